@@ -91,8 +91,13 @@ def _matmul(a: list[list[Any]], b: list[list[Any]]) -> list[list[Any]]:
 
 def _chain(theta: Any, ops: SimpleNamespace) -> tuple[list[Any], list[list[Any]], list[list[list[Any]]]]:
     """Tip position, joint origins and joint-frame rotations along the chain (7 chain joints)."""
-    q = joint_angles(theta, ops)
-    chain_q = q[:6] + [(q[6] + q[7]) / 2.0]
+    return _chain_from_joints(joint_angles(theta, ops), ops)
+
+
+def _chain_from_joints(q: Sequence[Any], ops: SimpleNamespace
+                       ) -> tuple[list[Any], list[list[Any]], list[list[list[Any]]]]:
+    """The chain of :func:`_chain` for given joint angles ``q`` (8, JOINT_NAMES order)."""
+    chain_q = list(q[:6]) + [(q[6] + q[7]) / 2.0]
     rot = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
     pos: list[Any] = [0.0, 0.0, 0.0]
     origins, frames = [], []
@@ -107,6 +112,16 @@ def _chain(theta: Any, ops: SimpleNamespace) -> tuple[list[Any], list[list[Any]]
 def tip_position(theta: Any, ops: SimpleNamespace = NUMPY_OPS) -> list[Any]:
     """Nominal tip position P(theta) = [x, y, z] in m."""
     return _chain(theta, ops)[0]
+
+
+def tip_position_from_joints(q: Sequence[Any], ops: SimpleNamespace = NUMPY_OPS) -> list[Any]:
+    """Forward kinematics of given joint angles: ``q`` (8 entries, JOINT_NAMES order, rad) → [x, y, z] m.
+
+    For joints that do not follow the nominal map, e.g. the plant's true joints (tendon stretch and
+    backlash make the two joints of an elbow, and the two jaws, differ from l(theta)). With
+    ``ops`` from the :mod:`math` module it evaluates plain floats, the fastest path per sample.
+    """
+    return _chain_from_joints(q, ops)[0]
 
 
 _AXIS_COLUMN = {"x": 0, "y": 1, "z": 2}

@@ -1,0 +1,508 @@
+"""Building the project's FMUs with pythonfmu and making their modelDescription.xml honest.
+
+Each FMU is one :class:`FmuSpec` in :data:`REGISTRY`: its model identifier, the wrapper script,
+a callable returning the unit of every Real variable, and the packages to bundle. Adding an FMU
+is one entry::
+
+    FmuSpec(name="TendonMpc", script="fmu_controller/tendon_mpc_fmu.py",
+            units=units_from("fmu_controller.controller_spec", "variable_units"),
+            packages=("plant_models", "fmu_controller"))
+
+Bundling: every package listed is copied (without ``__pycache__`` and ``*_fmu.py`` wrappers) into
+the FMU's ``resources/`` folder, which pythonfmu puts first on ``sys.path`` when it instantiates
+the FMU, so the FMU runs on a host that has only numpy/casadi/pythonfmu installed.
+
+One interpreter, one ``sys.modules``: all pythonfmu FMUs in a process share them, so two FMUs
+that bundle ``plant_models`` at different versions cannot both run their own copy; the first one
+imported wins silently. Decision: each FMU records a digest of every module it bundles (and the
+pythonfmu version) in ``resources/bundle.json``; the master compares these across the components
+of a system and against what this process has already imported, and refuses a conflict with a
+:class:`~cosim.errors.BundleConflictError` listing every clash. Identical copies are fine (the
+plant and the controller both bundle the same ``plant_models`` when built from one tree).
+
+Post-processing (pythonfmu's stock output fails ``fmpy validate``): UnitDefinitions and one
+TypeDefinition per unit, ``unit``/``declaredType`` on every Real, ``variability="discrete"`` for
+Integer/Boolean inputs/outputs/locals, ModelStructure with Outputs (``dependencies=""``: no
+co-simulation output here feeds through directly from an input) and InitialUnknowns,
+``canHandleVariableCommunicationStepSize="false"`` and DefaultExperiment stepSize 0.01 s.
+
+Non-Python hosts: the FMU's native library does not link libpython; a C importer needs
+``LD_PRELOAD=<libpython3.11.so>`` and ``PYTHONPATH`` pointing at numpy/casadi/pythonfmu.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime
+import hashlib
+import importlib
+import json
+import logging
+import os
+import shutil
+import sys
+import tempfile
+import xml.etree.ElementTree as ET
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Iterator, Mapping, Sequence
+
+from cosim.errors import BuildError, BundleConflictError
+
+log = logging.getLogger(__name__)
+
+#: The repository root (this package is installed editable from it).
+REPO_ROOT = Path(__file__).resolve().parents[1]
+#: Where ``python -m cosim build`` puts FMUs and where systems look for them by default.
+DEFAULT_FMU_DIR = REPO_ROOT / "build" / "fmus"
+#: Communication step written to every DefaultExperiment (the paper's 10 ms sampling).
+STEP_S = 0.01
+#: Name of the bundle manifest inside ``resources/``.
+MANIFEST_NAME = "bundle.json"
+
+
+@dataclass(frozen=True, kw_only=True)
+class UnitSpec:
+    """One FMI unit: its SI base-unit exponents and factor, and the TypeDefinition naming it."""
+
+    type_name: str
+    quantity: str
+    exponents: Mapping[str, int]
+    factor: float = 1.0
+
+
+#: Every unit an FMU of this project may declare (FMI 2.0 BaseUnit exponents).
+UNITS: Mapping[str, UnitSpec] = {
+    "rad": UnitSpec(type_name="Angle", quantity="Angle", exponents={"rad": 1}),
+    "rad/s": UnitSpec(type_name="AngularVelocity", quantity="AngularVelocity",
+                      exponents={"rad": 1, "s": -1}),
+    "rad/s2": UnitSpec(type_name="AngularAcceleration", quantity="AngularAcceleration",
+                       exponents={"rad": 1, "s": -2}),
+    "m": UnitSpec(type_name="Length", quantity="Length", exponents={"m": 1}),
+    "mN.m": UnitSpec(type_name="Torque", quantity="Torque", exponents={"kg": 1, "m": 2, "s": -2},
+                     factor=1e-3),
+    "s": UnitSpec(type_name="Time", quantity="Time", exponents={"s": 1}),
+    "ms": UnitSpec(type_name="Time_ms", quantity="Time", exponents={"s": 1}, factor=1e-3),
+    "us": UnitSpec(type_name="Time_us", quantity="Time", exponents={"s": 1}, factor=1e-6),
+    "1": UnitSpec(type_name="Dimensionless", quantity="Dimensionless", exponents={}),
+}
+
+
+def units_from(module: str, function: str) -> Callable[[], Mapping[str, str]]:
+    """A units callable that imports ``module`` only when called (``cosim run`` never needs it).
+
+    The function must return ``{variable name: unit}`` for at least every Real variable.
+    """
+
+    def load() -> Mapping[str, str]:
+        return getattr(importlib.import_module(module), function)()
+
+    load.__qualname__ = f"units_from({module}:{function})"
+    return load
+
+
+@dataclass(frozen=True, kw_only=True)
+class FmuSpec:
+    """A registered FMU.
+
+    Attributes:
+        name: model identifier = FMU file stem = the pythonfmu class's ``modelName``.
+        script: the wrapper script (path relative to ``root``); its file name must be unique
+            across all FMUs (it becomes a top-level module of the shared interpreter).
+        units: callable returning ``{variable: unit}``; every Real needs one from :data:`UNITS`.
+        packages: package directories (relative to ``root``) bundled as resource folders.
+        resources: extra files or directories bundled next to them.
+        root: the directory relative paths start from (the repository by default).
+    """
+
+    name: str
+    script: Path | str
+    units: Callable[[], Mapping[str, str]]
+    packages: tuple[Path | str, ...] = ()
+    resources: tuple[Path | str, ...] = ()
+    root: Path = field(default=REPO_ROOT)
+
+    def __post_init__(self) -> None:
+        if not self.name.isidentifier():
+            raise ValueError(f"FmuSpec.name: expected an identifier, got {self.name!r}")
+        if not str(self.script).endswith("_fmu.py"):
+            raise ValueError(f"FmuSpec.script: expected a '*_fmu.py' wrapper, got {self.script!r}")
+
+    @property
+    def script_path(self) -> Path:
+        return (self.root / self.script).resolve()
+
+    @property
+    def package_paths(self) -> tuple[Path, ...]:
+        return tuple((self.root / p).resolve() for p in self.packages)
+
+    @property
+    def resource_paths(self) -> tuple[Path, ...]:
+        return tuple((self.root / p).resolve() for p in self.resources)
+
+
+#: Every FMU ``python -m cosim build`` knows. One entry per FMU; scripts not yet written are
+#: skipped with a message.
+REGISTRY: tuple[FmuSpec, ...] = (
+    FmuSpec(name="MicroIgesPlant", script="plant_models/micro_iges_plant_fmu.py",
+            units=units_from("plant_models.plant_spec", "variable_units"),
+            packages=("plant_models",)),
+    FmuSpec(name="TendonMpc", script="fmu_controller/tendon_mpc_fmu.py",
+            units=units_from("fmu_controller.controller_spec", "variable_units"),
+            packages=("plant_models", "fmu_controller")),
+)
+
+
+@dataclass(frozen=True, kw_only=True)
+class BuildOutcome:
+    """What building one registered FMU gave: the file and its validation problems, or a skip."""
+
+    name: str
+    path: Path | None
+    problems: tuple[str, ...] = ()
+    skipped: str | None = None
+
+
+@dataclass(frozen=True, kw_only=True)
+class BundleManifest:
+    """``resources/bundle.json``: digests of the code an FMU brings into the shared interpreter."""
+
+    model_identifier: str
+    script_module: str
+    modules: Mapping[str, str]  # top-level module/package name -> sha256 of its bundled files
+    pythonfmu_version: str
+
+
+# --- bundling -------------------------------------------------------------------------------------
+
+def _skip_name(name: str) -> bool:
+    """Files and folders never bundled nor digested: caches, hidden files, other FMU wrappers."""
+    return (name == "__pycache__" or name.startswith(".") or name.endswith(".pyc")
+            or name.endswith("_fmu.py"))
+
+
+def _iter_files(path: Path) -> Iterator[Path]:
+    if path.is_file():
+        yield path
+        return
+    for entry in sorted(path.iterdir()):
+        if _skip_name(entry.name):
+            continue
+        if entry.is_dir():
+            yield from _iter_files(entry)
+        elif entry.is_file():
+            yield entry
+
+
+def tree_digest(path: Path) -> str:
+    """sha256 over the relative names and bytes of the files bundled from ``path`` (file or dir)."""
+    h = hashlib.sha256()
+    base = path if path.is_dir() else path.parent
+    for f in _iter_files(path):
+        h.update(f.relative_to(base).as_posix().encode() + b"\0")
+        h.update(f.read_bytes())
+        h.update(b"\0")
+    return h.hexdigest()
+
+
+def _copy_filtered(src: Path, dst: Path) -> None:
+    if src.is_file():
+        shutil.copy2(src, dst)
+        return
+    shutil.copytree(src, dst, ignore=lambda _d, names: [n for n in names if _skip_name(n)])
+
+
+def _pythonfmu_version() -> str:
+    from pythonfmu import __version__
+
+    return str(__version__)
+
+
+@contextlib.contextmanager
+def _import_state_restored(script_module: str, package_names: Sequence[str]) -> Iterator[None]:
+    """Undo what pythonfmu's builder leaves behind: its sys.path entry and the script's import.
+
+    The builder inserts the script's folder into ``sys.path`` and imports the script (and so the
+    packages it imports) into this process. Left there, a later FMU load in the same process
+    would reuse these modules instead of the bundled copies. Only modules new since entry are
+    removed, so nothing another part of the process holds is replaced.
+    """
+    saved_path = list(sys.path)
+    before = set(sys.modules)
+    try:
+        yield
+    finally:
+        sys.path[:] = saved_path
+        prefixes = tuple(package_names)
+        for name in set(sys.modules) - before:
+            top = name.split(".")[0]
+            if top == script_module or top in prefixes:
+                del sys.modules[name]
+
+
+def build_fmu(spec: FmuSpec, out_dir: Path) -> BuildOutcome:
+    """Build ``spec`` into ``out_dir/<name>.fmu``, post-process and validate it.
+
+    Returns the outcome with fmpy's validation problems (empty when valid). Raises
+    :class:`BuildError` when the script is missing, the class's modelName differs from
+    ``spec.name``, or a Real variable lacks a known unit.
+    """
+    from pythonfmu.builder import FmuBuilder
+
+    script = spec.script_path
+    if not script.is_file():
+        raise BuildError(f"{spec.name}: script {script} does not exist")
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    units = dict(spec.units())
+    with tempfile.TemporaryDirectory(prefix=f"cosim_build_{spec.name}_") as tmp:
+        stage = Path(tmp) / "stage"
+        stage.mkdir()
+        project_files: list[Path] = []
+        modules: dict[str, str] = {script.stem: tree_digest(script)}
+        for pkg in spec.package_paths:
+            if not (pkg / "__init__.py").is_file():
+                raise BuildError(f"{spec.name}: package {pkg} is not a package (no __init__.py)")
+            _copy_filtered(pkg, stage / pkg.name)
+            modules[pkg.name] = tree_digest(stage / pkg.name)
+            project_files.append(stage / pkg.name)
+        for res in spec.resource_paths:
+            if not res.exists():
+                raise BuildError(f"{spec.name}: resource {res} does not exist")
+            _copy_filtered(res, stage / res.name)
+            project_files.append(stage / res.name)
+        manifest = {"model_identifier": spec.name, "script_module": script.stem,
+                    "modules": modules, "pythonfmu_version": _pythonfmu_version(),
+                    "built_at": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
+        (stage / MANIFEST_NAME).write_text(json.dumps(manifest, indent=1, sort_keys=True))
+        project_files.append(stage / MANIFEST_NAME)
+
+        tmp_fmu = Path(tmp) / f"{spec.name}.fmu"
+        with _import_state_restored(script.stem, [p.name for p in spec.package_paths]):
+            built = FmuBuilder.build_FMU(script, dest=tmp_fmu, project_files=project_files,
+                                         canHandleVariableCommunicationStepSize=False)
+        md_name = _model_identifier(Path(built))
+        if md_name != spec.name:
+            raise BuildError(f"{spec.name}: the script's class has modelName {md_name!r}, "
+                             f"expected {spec.name!r} (FMU file stem and binary name must agree)")
+        postprocess_model_description(Path(built), units)
+        target = out_dir / f"{spec.name}.fmu"
+        shutil.move(str(built), str(target))  # whole file at once: no half-written FMU in out_dir
+    problems = tuple(validate(target))
+    log.info("built %s (%d validation problems)", target, len(problems))
+    return BuildOutcome(name=spec.name, path=target, problems=problems)
+
+
+def build_all(out_dir: Path = DEFAULT_FMU_DIR, specs: Sequence[FmuSpec] = REGISTRY) -> list[BuildOutcome]:
+    """Build every FMU of ``specs`` whose script exists; the others are skipped with a reason."""
+    outcomes = []
+    for spec in specs:
+        if not spec.script_path.is_file():
+            reason = f"script {spec.script_path} does not exist yet"
+            log.warning("skipping %s: %s", spec.name, reason)
+            outcomes.append(BuildOutcome(name=spec.name, path=None, skipped=reason))
+            continue
+        outcomes.append(build_fmu(spec, out_dir))
+    return outcomes
+
+
+# --- modelDescription post-processing --------------------------------------------------------------
+
+def _model_identifier(fmu: Path) -> str:
+    with zipfile.ZipFile(fmu) as zf:
+        root = ET.fromstring(zf.read("modelDescription.xml"))
+    cs = root.find("CoSimulation")
+    if cs is None:
+        raise BuildError(f"{fmu}: no CoSimulation element in modelDescription.xml")
+    return cs.get("modelIdentifier", "")
+
+
+def _fmt(x: float) -> str:
+    return repr(float(x))
+
+
+def rewrite_model_description(xml_bytes: bytes, units: Mapping[str, str]) -> bytes:
+    """The post-processed modelDescription.xml (see the module docstring for what changes).
+
+    Raises:
+        BuildError: a Real variable has no unit in ``units``, a unit is not in :data:`UNITS`,
+            or ``units`` names a variable the FMU does not have. All offenders are listed.
+    """
+    root = ET.fromstring(xml_bytes)
+    variables = root.find("ModelVariables")
+    if variables is None:
+        raise BuildError("modelDescription.xml has no ModelVariables")
+    svs = list(variables.findall("ScalarVariable"))
+    names = {sv.get("name") for sv in svs}
+    problems = [f"units name {n!r}, which is not a variable of the FMU" for n in units if n not in names]
+    used: dict[str, UnitSpec] = {}
+    for sv in svs:
+        name = sv.get("name")
+        typed = sv[0]
+        if typed.tag == "Real":
+            unit = units.get(name)
+            if unit is None:
+                problems.append(f"Real variable {name!r} has no unit")
+                continue
+            if unit not in UNITS:
+                problems.append(f"variable {name!r}: unit {unit!r} is not one of {sorted(UNITS)}")
+                continue
+            used[unit] = UNITS[unit]
+            typed.set("declaredType", UNITS[unit].type_name)
+            typed.set("unit", unit)
+        elif typed.tag in ("Integer", "Boolean", "String"):
+            if sv.get("causality", "local") in ("input", "output", "local") \
+                    and sv.get("variability", "continuous") == "continuous":
+                sv.set("variability", "discrete")
+    if problems:
+        raise BuildError("modelDescription units: " + "; ".join(problems))
+
+    cs = root.find("CoSimulation")
+    if cs is None:
+        raise BuildError("modelDescription.xml has no CoSimulation element")
+    cs.set("canHandleVariableCommunicationStepSize", "false")
+
+    for tag in ("UnitDefinitions", "TypeDefinitions", "DefaultExperiment", "ModelStructure"):
+        for old in root.findall(tag):
+            root.remove(old)
+    unit_defs = ET.Element("UnitDefinitions")
+    type_defs = ET.Element("TypeDefinitions")
+    for unit_name in sorted(used):
+        spec = used[unit_name]
+        u = ET.SubElement(unit_defs, "Unit", name=unit_name)
+        base = {k: str(v) for k, v in spec.exponents.items()}
+        if spec.factor != 1.0:
+            base["factor"] = _fmt(spec.factor)
+        ET.SubElement(u, "BaseUnit", base)
+        st = ET.SubElement(type_defs, "SimpleType", name=spec.type_name)
+        ET.SubElement(st, "Real", quantity=spec.quantity, unit=unit_name)
+    default_exp = ET.Element("DefaultExperiment", startTime="0.0", stepSize=_fmt(STEP_S))
+
+    structure = ET.Element("ModelStructure")
+    outputs = ET.SubElement(structure, "Outputs")
+    initial = ET.Element("InitialUnknowns")
+    for index, sv in enumerate(svs, start=1):
+        if sv.get("causality") != "output":
+            continue
+        # Co-simulation outputs here are functions of the state after doStep, never of the
+        # inputs set at the same instant: no direct feed-through, hence no algebraic loop.
+        ET.SubElement(outputs, "Unknown", index=str(index), dependencies="")
+        if sv.get("initial", "calculated") in ("calculated", "approx"):
+            ET.SubElement(initial, "Unknown", index=str(index))  # may depend on all knowns
+    if len(initial):
+        structure.append(initial)
+
+    # Schema order: CoSimulation, UnitDefinitions, TypeDefinitions, LogCategories,
+    # DefaultExperiment, VendorAnnotations, ModelVariables, ModelStructure.
+    children = list(root)
+    for c in children:
+        root.remove(c)
+    order = ["ModelExchange", "CoSimulation"]
+    head = [c for c in children if c.tag in order]
+    rest = {c.tag: c for c in children if c.tag not in order}
+    new = head + ([unit_defs, type_defs] if used else [])
+    if "LogCategories" in rest:
+        new.append(rest.pop("LogCategories"))
+    new.append(default_exp)
+    if "VendorAnnotations" in rest:
+        new.append(rest.pop("VendorAnnotations"))
+    new.append(rest.pop("ModelVariables"))
+    new.append(structure)
+    new.extend(rest.values())
+    root.extend(new)
+    ET.indent(root, space="  ")
+    return ET.tostring(root, encoding="UTF-8", xml_declaration=True)
+
+
+def postprocess_model_description(fmu: Path, units: Mapping[str, str]) -> None:
+    """Rewrite ``modelDescription.xml`` inside the zip ``fmu`` in place (via a temp file)."""
+    fmu = Path(fmu)
+    tmp = fmu.with_suffix(".fmu.tmp")
+    with zipfile.ZipFile(fmu) as src, zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED) as dst:
+        for item in src.infolist():
+            data = src.read(item.filename)
+            if item.filename == "modelDescription.xml":
+                data = rewrite_model_description(data, units)
+            dst.writestr(item, data)
+    os.replace(tmp, fmu)
+
+
+def validate(fmu: Path) -> list[str]:
+    """fmpy's validation problems for ``fmu`` (schema, model structure, units); empty = valid."""
+    from fmpy.validation import validate_fmu
+
+    return list(validate_fmu(str(fmu)))
+
+
+def check_dir(directory: Path = DEFAULT_FMU_DIR) -> dict[Path, list[str]]:
+    """Validate every ``*.fmu`` in ``directory``: ``{path: problems}``, sorted by name."""
+    directory = Path(directory)
+    if not directory.is_dir():
+        raise BuildError(f"FMU directory {directory} does not exist (run 'python -m cosim build')")
+    return {p: validate(p) for p in sorted(directory.glob("*.fmu"))}
+
+
+# --- bundle manifests and conflicts --------------------------------------------------------------
+
+def read_bundle_manifest(fmu: Path) -> BundleManifest | None:
+    """The manifest of an FMU built here, or None for an FMU without one (built elsewhere)."""
+    with zipfile.ZipFile(fmu) as zf:
+        try:
+            raw = json.loads(zf.read(f"resources/{MANIFEST_NAME}"))
+        except KeyError:
+            return None
+    return BundleManifest(model_identifier=raw["model_identifier"], script_module=raw["script_module"],
+                          modules=dict(raw["modules"]), pythonfmu_version=raw["pythonfmu_version"])
+
+
+def _imported_digest(name: str) -> str | None:
+    """Digest of module ``name`` as already imported in this process, if its files still exist."""
+    mod = sys.modules.get(name)
+    if mod is None:
+        return None
+    paths = list(getattr(mod, "__path__", []) or [])
+    src = Path(paths[0]) if paths else (Path(mod.__file__) if getattr(mod, "__file__", None) else None)
+    if src is None or not src.exists():
+        return None
+    return tree_digest(src)
+
+
+def check_bundle_conflicts(manifests: Sequence[tuple[str, BundleManifest]],
+                           loaded: Mapping[str, tuple[str, str]]) -> None:
+    """Refuse FMUs whose bundled code would be shadowed in the shared interpreter.
+
+    Args:
+        manifests: ``(component name, manifest)`` of every FMU about to be loaded.
+        loaded: ``{module: (digest, origin)}`` of modules FMUs already brought into this process.
+
+    Raises:
+        BundleConflictError: listing every module with two different contents.
+    """
+    seen: dict[str, tuple[str, str]] = dict(loaded)
+    problems: list[str] = []
+    pfmu: dict[str, str] = {}
+    for component, man in manifests:
+        pfmu.setdefault(man.pythonfmu_version, component)
+        for module, digest in man.modules.items():
+            if module in seen:
+                other_digest, origin = seen[module]
+                if other_digest != digest:
+                    problems.append(f"module {module!r}: component {component!r} "
+                                    f"({man.model_identifier}.fmu) bundles a different version "
+                                    f"than {origin}")
+                continue
+            imported = _imported_digest(module)
+            if imported is not None and imported != digest:
+                where = sys.modules[module].__file__
+                problems.append(f"module {module!r}: component {component!r} "
+                                f"({man.model_identifier}.fmu) bundles a different version than "
+                                f"the one this process already imported from {where}")
+            seen[module] = (digest, f"component {component!r} ({man.model_identifier}.fmu)")
+    if len(pfmu) > 1:
+        problems.append(f"pythonfmu versions differ between components: {pfmu}")
+    if problems:
+        raise BundleConflictError(
+            "FMUs share one interpreter, so the first copy of a module wins and the others would "
+            "silently run it; rebuild the FMUs from one tree or run them in separate processes:\n  "
+            + "\n  ".join(problems))

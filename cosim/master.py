@@ -1,0 +1,440 @@
+"""The co-simulation master: steps a :class:`~cosim.system.SystemConfig` with fmpy's FMU2Slave.
+
+Per step k (t_k = k·dt from the step counter, never accumulated), for each component in the
+configured order (Gauss–Seidel): set its inputs from the latest outputs of their sources, call
+``doStep(t_k, dt)``, read its outputs. A component earlier in the order therefore feeds the
+values it produced in this step to the ones after it; a component later in the order feeds
+its values from the previous step (one step of delay, made explicit by the order).
+Initialization does one such pass too: every component enters initialization mode, then in
+order its inputs are set, it leaves initialization mode and its outputs are read.
+
+Rows: one after initialization (t_0) and one after each step (t_{k+1}); an observer gets
+``on_step(step, t_s, values)`` for each, ``values`` aligned with :attr:`RunInfo.columns`.
+
+Every FMI status is checked in one place (:meth:`_FmuUnit._call`) and turned into a
+:class:`~cosim.errors.FmiCallError` with the component name and the FMU's log messages (the FMUs
+are instantiated with logging on; a logger callback collects them). FMU instances and their
+extraction directories are released on every path through one ``ExitStack``: each instance is
+terminated, and freed with fmi2FreeInstance unless it is a pythonfmu FMU, whose free corrupts
+the shared interpreter; no library is ever unloaded (see :meth:`_FmuUnit.release`).
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import logging
+import tempfile
+import time
+from ctypes import byref
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Protocol, Sequence
+
+from fmpy import extract
+from fmpy.fmi1 import FMICallException
+from fmpy.fmi2 import (FMU2Slave, fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
+                       fmi2CallbackFunctions, fmi2CallbackLoggerTYPE)
+
+from cosim.errors import CosimError, FmiCallError, RunFailed
+from cosim.fmu_build import check_bundle_conflicts, read_bundle_manifest
+from cosim.schedule import Schedule
+from cosim.system import FmuComponent, ScheduleComponent, SystemConfig, outputs_of
+
+log = logging.getLogger(__name__)
+
+#: Modules FMUs have brought into this process: {module: (digest, origin)}. One interpreter is
+#: shared by every FMU a process loads, so later FMUs are checked against it (see fmu_build).
+_PROCESS_BUNDLES: dict[str, tuple[str, str]] = {}
+_FMI_LABELS = ["OK", "WARNING", "DISCARD", "ERROR", "FATAL", "PENDING"]
+_MESSAGES_KEPT = 200
+
+
+@dataclass(frozen=True, kw_only=True)
+class Column:
+    """One logged output: ``component.variable [unit]``."""
+
+    component: str
+    variable: str
+    unit: str
+    type: str
+
+    @property
+    def header(self) -> str:
+        return f"{self.component}.{self.variable} [{self.unit}]"
+
+
+@dataclass(frozen=True, kw_only=True)
+class RunInfo:
+    """What observers learn at the start of a run."""
+
+    system: SystemConfig
+    columns: tuple[Column, ...]
+    n_steps: int
+    step_s: float
+    out_dir: Path
+
+
+@dataclass(frozen=True, kw_only=True)
+class RunResult:
+    """The outcome of a run.
+
+    Attributes:
+        status: ``"completed"`` or ``"failed: <exception>"``.
+        steps: steps completed (rows written = steps + 1, the first at t_0).
+        n_steps: steps planned (stop_time_s / step_s).
+    """
+
+    status: str
+    out_dir: Path
+    csv_path: Path
+    run_json_path: Path
+    steps: int
+    n_steps: int
+    step_s: float
+    stop_time_s: float
+    wall_time_s: float
+    error: str | None = None
+
+    @property
+    def completed(self) -> bool:
+        return self.status == "completed"
+
+
+class Observer(Protocol):
+    """A hook into a run (logging, summaries, plots). Exceptions it raises fail the run."""
+
+    def on_start(self, run: RunInfo) -> None: ...
+
+    def on_step(self, step: int, t_s: float, values: Sequence[Any]) -> None: ...
+
+    def on_end(self, result: RunResult) -> None: ...
+
+
+# --- FMU log messages ----------------------------------------------------------------------------
+# fmpy's native logger proxy (which formats the variadic message) keeps one Python logger per
+# process, so every FMU instance shares one callback struct and messages are routed to their
+# component by instance name (the component name, unique in a system).
+_LOG_ROUTES: dict[str, "_FmuUnit"] = {}
+_CALLBACKS: list[fmi2CallbackFunctions] = []  # created once, kept alive for the process
+
+
+def _route_log(_env: Any, instance: bytes | None, status: int, _category: bytes | None,
+               message: bytes | None) -> None:
+    name = (instance or b"").decode("utf-8", "replace")
+    text = (message or b"").decode("utf-8", "replace")
+    unit = _LOG_ROUTES.get(name)
+    if unit is not None:
+        unit.on_log(status, text)
+    else:
+        log.warning("FMU instance %r (not in this run) logged: %s", name, text)
+
+
+def _callbacks() -> fmi2CallbackFunctions:
+    if not _CALLBACKS:
+        from fmpy import calloc, free
+        from fmpy.logging import addLoggerProxy
+
+        cb = fmi2CallbackFunctions()
+        cb.logger = fmi2CallbackLoggerTYPE(_route_log)
+        cb.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
+        cb.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
+        addLoggerProxy(byref(cb))
+        _CALLBACKS.append(cb)
+    return _CALLBACKS[0]
+
+
+# --- units ---------------------------------------------------------------------------------------
+
+class _Plan:
+    """Value references grouped by FMI type with the cache slots they read from / write to."""
+
+    def __init__(self) -> None:
+        self.groups: dict[str, tuple[list[int], list[int]]] = {}
+
+    def add(self, typ: str, vr: int, slot: int) -> None:
+        vrs, slots = self.groups.setdefault(typ, ([], []))
+        vrs.append(vr)
+        slots.append(slot)
+
+
+class _FmuUnit:
+    """One FMU instance behind the thin FMI boundary; every call goes through :meth:`_call`."""
+
+    def __init__(self, comp: FmuComponent, stack: contextlib.ExitStack) -> None:
+        self.name = comp.name
+        self.comp = comp
+        self.messages: collections.deque[str] = collections.deque(maxlen=_MESSAGES_KEPT)
+        self.state = "loaded"  # -> instantiated -> initializing -> initialized -> terminated | error | fatal
+        unzip = stack.enter_context(tempfile.TemporaryDirectory(prefix=f"cosim_{comp.name}_"))
+        extract(str(comp.fmu), unzipdir=unzip)
+        iface = comp.interface
+        self.fmu = FMU2Slave(guid=iface.guid, unzipDirectory=unzip, modelIdentifier=iface.model_identifier,
+                             instanceName=comp.name)
+        stack.callback(self.release)
+        _LOG_ROUTES[comp.name] = self
+        stack.callback(_LOG_ROUTES.pop, comp.name, None)
+
+    def on_log(self, status: int, text: str) -> None:
+        label = _FMI_LABELS[status] if 0 <= status < len(_FMI_LABELS) else str(status)
+        self.messages.append(f"[{label}] {text}")
+        # Errors and fatals reach the user inside FmiCallError; only warnings need logging here.
+        log.log(logging.WARNING if status == 1 else logging.DEBUG, "%s [%s] %s", self.name, label, text)
+
+    def _call(self, function: str, fn: Callable[..., Any], *args: Any, t_s: float | None = None) -> Any:
+        """The one place FMI statuses are checked: > fmi2Warning becomes FmiCallError."""
+        try:
+            return fn(*args)
+        except FMICallException as exc:
+            self.state = "fatal" if exc.status >= 4 else "error"
+            raise FmiCallError(component=self.name, function=exc.function, status=exc.status,
+                               messages=list(self.messages), time_s=t_s) from exc
+
+    def instantiate(self) -> None:
+        try:
+            self.fmu.instantiate(callbacks=_callbacks(), loggingOn=True)
+        except Exception as exc:  # fmpy raises a plain Exception when no instance is returned
+            if self.fmu.component:
+                raise
+            raise FmiCallError(component=self.name, function="fmi2Instantiate", status=-1,
+                               messages=list(self.messages)) from exc
+        # loggingOn alone forwards every category; fmi2SetDebugLogging with a category list
+        # would filter pythonfmu's uncategorised fatal message out.
+        self.state = "instantiated"
+
+    def set_parameters(self) -> None:
+        for name, value in self.comp.parameters.items():
+            var = self.comp.interface.variables[name]
+            self.set_values(var.type, [var.value_reference], [value])
+
+    def setup(self, stop_time_s: float) -> None:
+        self._call("fmi2SetupExperiment", self.fmu.setupExperiment, None, 0.0, stop_time_s)
+        self._call("fmi2EnterInitializationMode", self.fmu.enterInitializationMode)
+        self.state = "initializing"
+
+    def exit_initialization(self) -> None:
+        self._call("fmi2ExitInitializationMode", self.fmu.exitInitializationMode)
+        self.state = "initialized"
+
+    def do_step(self, t_s: float, dt: float) -> None:
+        self._call("fmi2DoStep", self.fmu.doStep, t_s, dt, t_s=t_s)
+
+    def get_values(self, typ: str, vrs: list[int]) -> list[Any]:
+        getter = {"Real": self.fmu.getReal, "Integer": self.fmu.getInteger,
+                  "Enumeration": self.fmu.getInteger, "Boolean": self.fmu.getBoolean,
+                  "String": self.fmu.getString}[typ]
+        return self._call(f"fmi2Get{typ}", getter, vrs)
+
+    def set_values(self, typ: str, vrs: list[int], values: list[Any]) -> None:
+        setter = {"Real": self.fmu.setReal, "Integer": self.fmu.setInteger,
+                  "Enumeration": self.fmu.setInteger, "Boolean": self.fmu.setBoolean,
+                  "String": self.fmu.setString}[typ]
+        if typ == "String":
+            values = [str(v).encode("utf-8") for v in values]
+        self._call(f"fmi2Set{typ}", setter, vrs, values)
+
+    def terminate(self) -> None:
+        self._call("fmi2Terminate", self.fmu.terminate)
+        self.state = "terminated"
+
+    def release(self) -> None:
+        """Terminate if needed; free the instance unless it is a pythonfmu FMU; never unload.
+
+        pythonfmu 0.7.0's fmi2FreeInstance releases Python references it does not own: after it,
+        a later garbage collection in the same process segfaults (3 of 6 test sessions that ran
+        five short runs crashed; 0 of 8 without the free). So pythonfmu instances are terminated
+        and kept until the process ends (a few objects per run; long sweeps should run each
+        co-simulation in a child, see :mod:`cosim.isolation`). Libraries are never unloaded:
+        fmpy's ``freeInstance()`` would also dlclose, and code that Python objects still point
+        into must stay mapped. The CLI ends with os._exit (see cosim.cli).
+        """
+        if self.state in ("loaded", "freed", "kept"):
+            return
+        if self.state in ("initializing", "initialized"):
+            try:
+                self.fmu.terminate()
+            except FMICallException as exc:  # already failing: keep the first error
+                log.warning("%s: fmi2Terminate during cleanup failed: %s", self.name, exc)
+        if self.comp.interface.generation_tool.startswith("PythonFMU"):
+            self.state = "kept"  # see the docstring: freeing corrupts the shared interpreter
+            return
+        self.fmu.fmi2FreeInstance(self.fmu.component)
+        self.fmu.component = None
+        self.state = "freed"
+
+
+class _ScheduleUnit:
+    """A schedule behind the same small interface (outputs only)."""
+
+    def __init__(self, comp: ScheduleComponent) -> None:
+        self.name = comp.name
+        self.schedule = Schedule(comp.table)
+        self._now: list[float] = self.schedule.at(0.0)
+
+    def read_all(self) -> list[float]:
+        return self._now
+
+    def do_step(self, t_s: float, dt: float, next_t_s: float) -> None:
+        self._now = self.schedule.at(next_t_s)
+
+
+# --- the run -------------------------------------------------------------------------------------
+
+def columns_of(system: SystemConfig) -> tuple[Column, ...]:
+    """Every output of every component, in step order: the logged columns."""
+    cols = []
+    for comp in system.components:
+        for v in outputs_of(comp):
+            cols.append(Column(component=comp.name, variable=v.name, unit=v.unit or "1", type=v.type))
+    return tuple(cols)
+
+
+def _check_bundles(system: SystemConfig) -> list[tuple[str, Any]]:
+    manifests = []
+    for comp in system.components:
+        if isinstance(comp, FmuComponent):
+            man = read_bundle_manifest(comp.fmu)
+            if man is None:
+                log.info("%s: %s has no bundle manifest; shared-module check skipped", comp.name, comp.fmu)
+            else:
+                manifests.append((comp.name, man))
+    check_bundle_conflicts(manifests, _PROCESS_BUNDLES)
+    return manifests
+
+
+def run_system(system: SystemConfig, out_dir: Path, *, observers: Sequence[Observer] = (),
+               progress: bool = False) -> RunResult:
+    """Run ``system`` to its stop time, writing ``out_dir/run.csv`` and ``out_dir/run.json``.
+
+    Args:
+        system: a loaded configuration (:func:`cosim.system.load_system`).
+        out_dir: created if missing.
+        observers: called after the built-in CSV log and status file, in this order.
+        progress: show a tqdm bar on stderr (only when stderr is a terminal).
+
+    Returns:
+        The :class:`RunResult` of a completed run.
+
+    Raises:
+        RunFailed: the run stopped early (an FMI call failed, an observer raised); ``result``
+            says how far it got, ``__cause__`` is the original error. run.json says
+            ``"failed: ..."`` and the CSV keeps every row written.
+        BundleConflictError: two FMUs carry different code under one module name.
+    """
+    from cosim.run_log import CsvLog, ProgressBar, RunStatusFile
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    csv_path, json_path = out_dir / "run.csv", out_dir / "run.json"
+    exp = system.experiment
+    n, dt = exp.n_steps, exp.step_s
+    columns = columns_of(system)
+    info = RunInfo(system=system, columns=columns, n_steps=n, step_s=dt, out_dir=out_dir)
+    all_obs: list[Observer] = [RunStatusFile(json_path), CsvLog(csv_path)]
+    if progress:
+        all_obs.append(ProgressBar())
+    all_obs.extend(observers)
+
+    slot = {(c.component, c.variable): i for i, c in enumerate(columns)}
+    values: list[Any] = [0.0] * len(columns)
+    steps_done = 0
+    started = time.perf_counter()
+    manifests = _check_bundles(system)
+    try:
+        for ob in all_obs:
+            ob.on_start(info)
+        with contextlib.ExitStack() as stack:
+            units: list[Any] = []
+            out_plans: list[_Plan] = []
+            in_plans: list[_Plan] = []
+            for comp in system.components:
+                outp, inp = _Plan(), _Plan()
+                for v in outputs_of(comp):
+                    outp.add(v.type, v.value_reference, slot[(comp.name, v.name)])
+                for con in system.connections:
+                    if con.target.component == comp.name:
+                        var = comp.interface.variables[con.target.variable]  # type: ignore[union-attr]
+                        inp.add(var.type, var.value_reference,
+                                slot[(con.source.component, con.source.variable)])
+                out_plans.append(outp)
+                in_plans.append(inp)
+                units.append(_FmuUnit(comp, stack) if isinstance(comp, FmuComponent) else _ScheduleUnit(comp))
+
+            def read(i: int) -> None:
+                unit = units[i]
+                if isinstance(unit, _ScheduleUnit):
+                    for s, v in zip(out_plans[i].groups.get("Real", ([], []))[1], unit.read_all()):
+                        values[s] = v
+                    return
+                for typ, (vrs, slots) in out_plans[i].groups.items():
+                    for s, v in zip(slots, unit.get_values(typ, vrs)):
+                        values[s] = v
+
+            def write(i: int) -> None:
+                for typ, (vrs, slots) in in_plans[i].groups.items():
+                    units[i].set_values(typ, vrs, [values[s] for s in slots])
+
+            fmu_idx = [i for i, u in enumerate(units) if isinstance(u, _FmuUnit)]
+            for i in fmu_idx:
+                units[i].instantiate()
+            for comp_name, man in manifests:
+                for module, digest in man.modules.items():
+                    _PROCESS_BUNDLES.setdefault(module, (digest, f"{man.model_identifier}.fmu (loaded earlier)"))
+            for i in fmu_idx:
+                units[i].set_parameters()
+                units[i].setup(exp.stop_time_s)
+            for i in range(len(units)):
+                read(i)
+            for i, unit in enumerate(units):
+                if isinstance(unit, _FmuUnit):
+                    write(i)
+                    unit.exit_initialization()
+                read(i)
+
+            for ob in all_obs:
+                ob.on_step(0, 0.0, values)
+            for k in range(n):
+                t_k, t_next = k * dt, (k + 1) * dt
+                for i, unit in enumerate(units):
+                    if isinstance(unit, _FmuUnit):
+                        write(i)
+                        unit.do_step(t_k, dt)
+                    else:
+                        unit.do_step(t_k, dt, t_next)
+                    read(i)
+                steps_done = k + 1
+                for ob in all_obs:
+                    ob.on_step(k + 1, t_next, values)
+            for i in fmu_idx:
+                units[i].terminate()
+    except BaseException as exc:  # noqa: B036 - every exit path must mark the run failed
+        reason = "interrupted" if isinstance(exc, KeyboardInterrupt) else f"{type(exc).__name__}: {exc}"
+        result = _result(f"failed: {reason}", out_dir, csv_path, json_path, steps_done, exp, started,
+                         error=str(exc))
+        _end_all(all_obs, result)
+        if isinstance(exc, Exception):
+            raise RunFailed(f"run of {system.path} failed after {steps_done} of {n} steps: {reason}",
+                            result) from exc
+        raise
+    result = _result("completed", out_dir, csv_path, json_path, steps_done, exp, started)
+    _end_all(all_obs, result)
+    return result
+
+
+def _result(status: str, out_dir: Path, csv_path: Path, json_path: Path, steps: int, exp: Any,
+            started: float, error: str | None = None) -> RunResult:
+    return RunResult(status=status, out_dir=out_dir, csv_path=csv_path, run_json_path=json_path,
+                     steps=steps, n_steps=exp.n_steps, step_s=exp.step_s, stop_time_s=exp.stop_time_s,
+                     wall_time_s=time.perf_counter() - started, error=error)
+
+
+def _end_all(observers: Sequence[Observer], result: RunResult) -> None:
+    """Call every observer's on_end; one that fails is logged and does not stop the others."""
+    for ob in observers:
+        try:
+            ob.on_end(result)
+        except Exception:  # the run's own outcome is already decided; report and go on
+            log.exception("observer %r failed in on_end", ob)
+
+
+__all__ = ["Column", "CosimError", "Observer", "RunInfo", "RunResult", "columns_of", "run_system"]

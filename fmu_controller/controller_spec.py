@@ -1,0 +1,171 @@
+"""The controller FMU's variables (``TendonMpc.fmu``): one list drives the wrapper and the build.
+
+Inputs carry the plant-slot output names (``theta_R``, ``theta_dot_R``, ``tau_R`` ...) and the
+command outputs carry the plant-slot input names (``theta_cmd_R``, ``theta_dot_cmd_R`` ...), so a
+system wires the loop with two shorthand connections ``["plant.*", "controller.*"]`` and
+``["controller.*", "plant.*"]``.
+
+Output timing: the outputs set by ``doStep(t_k, dt)`` describe the command for [t_k, t_k+1]:
+``theta_cmd_*`` is the planned position at t_k+1 (the robot accepts desired positions), ``xi`` is
+the path parameter xi_k+1 that the command aims at and ``p_ref_*`` is P_d(xi_k+1), so a logged row
+at t_k+1 pairs the plant's measured state with the point it was sent toward.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+from plant_models.contract import PLANT_INPUTS, PLANT_OUTPUTS, Signal, names
+from plant_models.params import MOTOR_NAMES, TORQUE_NAMES
+
+
+@dataclass(frozen=True, kw_only=True)
+class Parameter:
+    """A tunable parameter of the controller FMU (causality parameter, variability fixed)."""
+
+    name: str
+    type: str  # "Real", "Integer" or "String"
+    unit: str  # "" for Integer/String
+    description: str
+
+
+def _inputs() -> list[Signal]:
+    return [Signal(name=s.name, causality="input", unit=s.unit, description=s.description)
+            for s in PLANT_OUTPUTS]
+
+
+def _outputs() -> list[Signal]:
+    out = [Signal(name=f"theta_cmd_{m}", causality="output", unit="rad",
+                  description=f"commanded motor position (planned for the end of the step), motor {m}")
+           for m in MOTOR_NAMES]
+    out += [Signal(name=f"theta_dot_cmd_{m}", causality="output", unit="rad/s",
+                   description=f"planned motor velocity at the end of the step, motor {m}") for m in MOTOR_NAMES]
+    out += [Signal(name=f"theta_ddot_cmd_{m}", causality="output", unit="rad/s2",
+                   description=f"planned acceleration over the step, motor {m}") for m in MOTOR_NAMES]
+    out += [Signal(name=f"tau_pred_{m}", causality="output", unit="mN.m",
+                   description=f"linearized network torque planned for the end of the step, motor {m}")
+            for m in TORQUE_NAMES]
+    out += [Signal(name=f"p_ref_{a}", causality="output", unit="m",
+                   description=f"desired tip position P_d(xi) the command aims at, {a}") for a in "xyz"]
+    out += [
+        Signal(name="s", causality="output", unit="1", description="path-speed scaling factor s_0 applied"),
+        Signal(name="xi", causality="output", unit="1", description="path parameter after this step, 0..1"),
+        Signal(name="slack_max", causality="output", unit="mN.m",
+               description="largest torque-bound slack of the plan"),
+        Signal(name="lin_err_max", causality="output", unit="mN.m",
+               description="largest |linearized - network torque| along the plan"),
+        Signal(name="solve_time", causality="output", unit="ms", description="wall time of this step's solve"),
+        Signal(name="qp_time", causality="output", unit="ms", description="wall time in the QP solver"),
+    ]
+    return out
+
+
+#: Integer outputs (variability discrete).
+INTEGER_OUTPUTS: tuple[tuple[str, str], ...] = (
+    ("status", "MpcStatus code of this step (0 = solved and inside bounds; see README)"),
+    ("fallback_count", "steps so far whose command came from a fallback"),
+    ("iterations", "solver iterations of this step"),
+)
+
+CONTROLLER_INPUTS: tuple[Signal, ...] = tuple(_inputs())
+CONTROLLER_OUTPUTS: tuple[Signal, ...] = tuple(_outputs())
+
+# The command outputs must be exactly the plant slot's inputs, so the shorthand wiring holds.
+assert names(CONTROLLER_OUTPUTS)[:len(PLANT_INPUTS)] == names(PLANT_INPUTS)
+
+
+# --- parameters -----------------------------------------------------------------------------------
+
+@dataclass(frozen=True, kw_only=True)
+class FmuParameter(Parameter):
+    """A parameter with its start value and the MpcConfig field it sets (None: handled by the wrapper)."""
+
+    start: float | int | str
+    config_field: str | None
+
+
+def _parameters() -> list[FmuParameter]:
+    from plant_models.params import THETA_MAX_RAD, PATH_ALPHA_F_RAD, PATH_RADIUS_M, PATH_Z_M
+
+    out = [
+        FmuParameter(name="tau_max", type="Real", unit="mN.m", start=1.0, config_field="tau_max_mnm",
+                     description="torque bound, all six motors: -tau_max <= torque <= tau_max (2f), softened by slacks"),
+        FmuParameter(name="theta_dot_max", type="Real", unit="rad/s", start=10.0, config_field="theta_dot_max_rad_s",
+                     description="velocity bound, all motors (2d), hard"),
+        FmuParameter(name="theta_ddot_max", type="Real", unit="rad/s2", start=10.0,
+                     config_field="theta_ddot_max_rad_s2", description="acceleration bound, all motors (2e), hard"),
+    ]
+    out += [FmuParameter(name=f"theta_max_{m}", type="Real", unit="rad", start=b, config_field=None,
+                         description=f"position bound of motor {m}: -theta_max <= theta <= theta_max (2c), hard")
+            for m, b in zip(MOTOR_NAMES, THETA_MAX_RAD)]
+    out += [
+        FmuParameter(name="T", type="Real", unit="s", start=30.0, config_field="path_period_s",
+                     description="desired period of the path, eq. (4): xi advances by s*dt/T"),
+        FmuParameter(name="s_ref", type="Real", unit="1", start=1.0, config_field="s_ref",
+                     description="reference path-speed factor, 0..1"),
+        FmuParameter(name="path_radius", type="Real", unit="m", start=PATH_RADIUS_M, config_field="path_radius_m",
+                     description="circle radius r of the path"),
+        FmuParameter(name="path_z", type="Real", unit="m", start=PATH_Z_M, config_field="path_z_m",
+                     description="constant height z of the path"),
+        FmuParameter(name="alpha_f", type="Real", unit="rad", start=PATH_ALPHA_F_RAD, config_field="path_alpha_f_rad",
+                     description="final path angle alpha_f (4*pi: two loops)"),
+        FmuParameter(name="N", type="Integer", unit="", start=10, config_field="horizon",
+                     description="prediction horizon in steps"),
+        FmuParameter(name="w_p", type="Real", unit="1", start=1e8, config_field="w_p",
+                     description="position-error weight Wp (each axis, on metres)"),
+        FmuParameter(name="w_s", type="Real", unit="1", start=10.0, config_field="w_s",
+                     description="path-speed weight Ws"),
+        FmuParameter(name="w_t", type="Real", unit="1", start=1e2, config_field="w_t",
+                     description="torque weight Wt (each motor, on mN.m)"),
+        FmuParameter(name="w_a", type="Real", unit="1", start=1e-2, config_field="w_a",
+                     description="acceleration weight Wa (each motor)"),
+        FmuParameter(name="w_sigma", type="Real", unit="1", start=1e6, config_field="w_sigma",
+                     description="slack weight W_sigma (each motor, on mN.m), > 0"),
+        FmuParameter(name="posture_weight", type="Real", unit="1", start=1e2, config_field="posture_weight",
+                     description="weight of the posture term that holds the two redundant directions"),
+        FmuParameter(name="qp_backend", type="String", unit="", start="qpoases", config_field="backend",
+                     description="QP solver of the real-time iteration (casadi conic plugin)"),
+        FmuParameter(name="solver_mode", type="String", unit="", start="rti", config_field="solver_mode",
+                     description="rti (one QP per step) or nlp (ipopt to convergence, the reference)"),
+        FmuParameter(name="model_file", type="String", unit="", start="", config_field=None,
+                     description="torque-model .npz; empty: the trained model shipped in the FMU"),
+    ]
+    return out
+
+
+PARAMETERS: tuple[FmuParameter, ...] = tuple(_parameters())
+
+
+def config_from_parameters(values: dict[str, Any]) -> Any:
+    """MpcConfig from the FMU's parameter values (name -> value); raises MpcConfigError naming the FMU parameter."""
+    from fmu_controller.errors import MpcConfigError
+    from fmu_controller.mpc_config import MpcConfig
+
+    fields: dict[str, Any] = {}
+    for p in PARAMETERS:
+        if p.config_field is not None:
+            fields[p.config_field] = values[p.name]
+    fields["theta_max_rad"] = tuple(values[f"theta_max_{m}"] for m in MOTOR_NAMES)
+    try:
+        return MpcConfig(**fields)
+    except MpcConfigError as exc:
+        raise MpcConfigError(f"parameter {_fmu_parameter_of(str(exc))}: {exc}") from exc
+
+
+def _fmu_parameter_of(message: str) -> str:
+    """The FMU parameter behind an MpcConfigError message ``"<field>[<i>]: ..."``."""
+    field, _, index = message.split(":", 1)[0].partition("[")
+    if field in ("theta_max_rad", "theta_min_rad"):
+        return f"theta_max_{MOTOR_NAMES[int(index.rstrip(']'))]}" if index else "theta_max_*"
+    for p in PARAMETERS:
+        if p.config_field is not None and field.startswith(p.config_field.rsplit("_max", 1)[0]):
+            return p.name
+    return field
+
+
+def variable_units() -> dict[str, str]:
+    """Unit of every Real variable of TendonMpc.fmu (for the build's modelDescription post-processing)."""
+    units = {s.name: s.unit for s in CONTROLLER_INPUTS + CONTROLLER_OUTPUTS}
+    units.update({p.name: p.unit for p in PARAMETERS if p.type == "Real"})
+    return units

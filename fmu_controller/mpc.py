@@ -1,0 +1,352 @@
+"""The MPC controller: built once, then ``step(theta_meas, theta_dot_meas) -> MpcResult`` every 10 ms.
+
+One step (real-time iteration, :mod:`fmu_controller.mpc_problem` for the problem):
+
+1. Check the measurement. Non-finite -> no solve: brake from the last commanded state
+   (INPUT_INVALID). A finite state outside the viable set V (bounds and braking rows,
+   :mod:`fmu_controller.safety`) is projected onto V and the plan starts there (STATE_PROJECTED).
+   The plan is always anchored at the (projected) measurement, not at the previous plan: the
+   plant follows position commands, and re-anchoring to the plan would hide a servo lag from the
+   torque linearization and the bounds (measured on a servo-lag stand-in, see the tests).
+2. Linearize the torque model once at that state (eq. 3).
+3. Build all QP data in one casadi call, linearizing P(theta_k) and P_d(xi_k) along the shifted
+   previous solution (Gauss-Newton), and solve one QP, warm-started from that shifted solution
+   (``rti_iterations`` > 1 repeats 3 at the same state: Gauss-Newton SQP). In NLP mode ipopt
+   solves the exact problem instead.
+4. Never trust the solver's verdict alone: the answer must be finite and satisfy every
+   constraint within ``feasibility_tol``. If not: the previous plan shifted by one step, if it is
+   still consistent with the measurement and viable (FALLBACK_SHIFTED), else brake
+   (FALLBACK_STOP). The warm start is then rebuilt from the fallback, never from the bad answer.
+5. The shield projects the command into the bounds and V whatever happened (BOUND_REPAIRED if
+   it had to move a solver's command by more than ``feasibility_tol``).
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+import time
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+
+from fmu_controller import safety
+from fmu_controller.errors import MpcInputError
+from fmu_controller.mpc_config import MpcConfig
+from fmu_controller.mpc_problem import NM, NT, ROW_GROUPS, SIGMA_SCALE, ProblemBuilder, condensing_matrices, \
+    config_parameters, free_response, row_count
+from fmu_controller.mpc_result import MotorCommand, MpcPlan, MpcResult, MpcStatus, MpcTimings
+from fmu_controller.mpc_solver import CasadiQp, IpoptNlp, QpBackend, QpSolution
+from plant_models import kinematics as K
+
+log = logging.getLogger(__name__)
+
+#: Points of the inverse-kinematics posture table along the path (xi in [0, 1]).
+POSTURE_TABLE_POINTS = 161
+
+
+class TorqueLinearizer(Protocol):
+    """The part of :class:`~fmu_controller.torque_model.TorqueModel` the MPC uses (mN·m)."""
+
+    def evaluate(self, theta: Any, theta_dot: Any) -> np.ndarray: ...
+
+    def linearize(self, theta: Any, theta_dot: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]: ...
+
+
+@functools.lru_cache(maxsize=8)
+def _qp_data_function(n: int, dt: float) -> Any:
+    return ProblemBuilder(n, dt).qp_data_function()
+
+
+@functools.lru_cache(maxsize=4)
+def _nlp_parts(n: int, dt: float) -> dict:
+    return ProblemBuilder(n, dt).nlp()
+
+
+@functools.lru_cache(maxsize=8)
+def posture_table(radius_m: float, z_m: float, alpha_f_rad: float, points: int = POSTURE_TABLE_POINTS) -> np.ndarray:
+    """(points, 5) motor positions reaching P_d(xi) on a uniform xi grid over [0, 1], rad.
+
+    Inverse kinematics chained from the straight tool (theta = 0) along the path, with its
+    null-space pull toward the previous point: the redundancy resolution the posture term holds.
+    """
+    xis = np.linspace(0.0, 1.0, points)
+    out = np.empty((points, NM))
+    guess = None
+    for i, xi in enumerate(xis):
+        guess = K.inverse_kinematics(K.path_point(xi, radius_m, z_m, alpha_f_rad), guess)
+        out[i] = guess
+    out.setflags(write=False)
+    return out
+
+
+@dataclass
+class _Plan:
+    """Internal plan: inputs and their rollout from the step's initial state."""
+
+    theta0: np.ndarray
+    v0: np.ndarray
+    a: np.ndarray  # (N, 5)
+    s: np.ndarray  # (N,)
+    sigma: np.ndarray  # (N, 6) mN·m
+    theta: np.ndarray  # (N, 5), k = 1..N
+    v: np.ndarray  # (N, 5)
+    xi: np.ndarray  # (N,)
+
+
+class MpcController:
+    """The paper's MPC with real-time iteration, a safety shield and fallbacks.
+
+    ``torque_model``: a :class:`TorqueLinearizer` (e.g. ``TorqueModel.load(path)``).
+    ``qp_backend``: overrides the casadi backend named in the config (tests inject failures).
+    ``posture_reference``: (G, 5) posture table over a uniform xi grid; default the inverse
+    kinematics of the configured path (:func:`posture_table`).
+    Raises :class:`~fmu_controller.errors.MpcBuildError` if casadi cannot build a solver.
+    """
+
+    def __init__(self, config: MpcConfig, torque_model: TorqueLinearizer, *, qp_backend: QpBackend | None = None,
+                 posture_reference: np.ndarray | None = None) -> None:
+        self.config = config
+        self.model = torque_model
+        self.bounds = safety.MotionBounds.from_config(config)
+        n, dt = config.horizon, config.dt_s
+        self.n = n
+        self._c_theta, self._c_v, self._c_xi = condensing_matrices(n, dt)
+        self._cfg_params = config_parameters(config)
+        self._qp_data = _qp_data_function(n, dt)
+        self._nlp: IpoptNlp | None = None
+        if config.solver_mode == "nlp":
+            parts = _nlp_parts(n, dt)
+            self._nlp = IpoptNlp(parts["nlp"], parts["bounds"], max_iter=config.nlp_max_iter)
+        if qp_backend is None and config.solver_mode == "rti":
+            qp_backend = CasadiQp(config.backend, self._qp_data.sparsity_out("h"), self._qp_data.sparsity_out("a"),
+                                  max_iter=config.qp_max_iter)
+        self.backend = qp_backend
+        if posture_reference is None:
+            posture_reference = (posture_table(config.path_radius_m, config.path_z_m, config.path_alpha_f_rad)
+                                 if config.posture_weight > 0.0 else np.zeros((2, NM)))
+        self._posture = np.asarray(posture_reference, dtype=float)
+        if self._posture.ndim != 2 or self._posture.shape[1] != NM or self._posture.shape[0] < 2:
+            raise MpcInputError(f"posture_reference: expected shape (G >= 2, {NM}), got {self._posture.shape}")
+        self._z_shift = _shift_index([(NM, n), (1, n), (NT, n)])
+        self._row_shift = _shift_index([(size, n) for _, size in ROW_GROUPS])
+        self.reset()
+
+    # --- lifecycle ------------------------------------------------------------------------------------
+
+    def reset(self, xi0: float = 0.0) -> None:
+        """Forget the plan, warm start and last command; restart the path at ``xi0`` in [0, 1]."""
+        if not (np.isfinite(xi0) and 0.0 <= xi0 <= 1.0):
+            raise MpcInputError(f"xi0: expected a number in [0, 1], got {xi0!r}")
+        self._xi = float(xi0)
+        self._plan: _Plan | None = None
+        self._lam_x = np.zeros(12 * self.n)
+        self._lam_a = np.zeros(row_count(self.n))
+        self._last_command: MotorCommand | None = None
+        self._shifted_fallbacks = 0
+
+    @property
+    def xi(self) -> float:
+        """Path parameter at the start of the next step."""
+        return self._xi
+
+    # --- the step -------------------------------------------------------------------------------------
+
+    def step(self, theta_meas: Any, theta_dot_meas: Any) -> MpcResult:
+        """One control step from the measured motor state (rad, rad/s; shape (5,) each).
+
+        Never raises for non-finite or out-of-bound values (they are statuses); raises
+        :class:`~fmu_controller.errors.MpcInputError` only for a wrong shape.
+        """
+        t_start = time.perf_counter()
+        theta_m = np.array(theta_meas, dtype=float)
+        v_m = np.array(theta_dot_meas, dtype=float)
+        if theta_m.shape != (NM,) or v_m.shape != (NM,):
+            raise MpcInputError(f"theta_meas, theta_dot_meas: expected shapes ({NM},), got {theta_m.shape}, {v_m.shape}")
+        if not (np.all(np.isfinite(theta_m)) and np.all(np.isfinite(v_m))):
+            return self._invalid_input_step(t_start)
+        cfg = self.config
+        projected = safety.violation(self.bounds, theta_m, v_m) > cfg.feasibility_tol
+        theta0, v0 = safety.project_state(self.bounds, theta_m, v_m)
+
+        t_lin = time.perf_counter()
+        tau0, mp, mv = self.model.linearize(theta0, v0)
+        tau0, mp, mv = np.asarray(tau0, float), np.asarray(mp, float), np.asarray(mv, float)
+        lin_s = time.perf_counter() - t_lin
+        lin = (tau0, mp, mv)
+        model_ok = all(np.all(np.isfinite(x)) for x in lin)
+
+        z_bar, lam_x, lam_a = self._warm_start()
+        solver_s, iterations, sol, ok = 0.0, 0, None, False
+        if model_ok:
+            for _ in range(cfg.rti_iterations):
+                p = self._parameters(theta0, v0, z_bar, lin)
+                if self._nlp is not None:
+                    t_sol = time.perf_counter()
+                    sol = self._nlp.solve(p, z_bar, lam_x, lam_a)
+                    solver_s += time.perf_counter() - t_sol
+                else:
+                    t_data = time.perf_counter()
+                    out = self._qp_data(p)
+                    data = dict(zip(("h", "g", "a", "lba", "uba", "lbx", "ubx"), out))
+                    lin_s += time.perf_counter() - t_data
+                    t_sol = time.perf_counter()
+                    sol = self.backend.solve(data, z_bar, lam_x, lam_a)
+                    solver_s += time.perf_counter() - t_sol
+                iterations += max(sol.iterations, 0)
+                ok = sol.success and self._answer_ok(sol, theta0, v0, lin)
+                if not ok:
+                    break
+                z_bar, lam_x, lam_a = sol.x, sol.lam_x, sol.lam_a
+        stop = safety.stop_step(self.bounds, theta0, v0)
+        if ok:
+            plan = self._rollout(theta0, v0, *self._split(sol.x))
+            status = MpcStatus.STATE_PROJECTED if projected else MpcStatus.OK
+            self._lam_x, self._lam_a = sol.lam_x, sol.lam_a
+            self._shifted_fallbacks = 0
+        else:
+            if hasattr(self.backend, "rebuild"):
+                self.backend.rebuild()  # a failed active-set solver must not hot-start from its failure
+            plan, status = self._fallback(theta0, v0, theta_m)
+            self._lam_x[:] = 0.0
+            self._lam_a[:] = 0.0
+        raw = MotorCommand(theta_rad=plan.theta[0], theta_dot_rad_s=plan.v[0], theta_ddot_rad_s2=plan.a[0])
+        command, change = safety.shield(self.bounds, raw, stop)
+        if ok and change > cfg.feasibility_tol:
+            status = max(status, MpcStatus.BOUND_REPAIRED)
+        return self._finish(plan, command, status, ok, sol, iterations, lin, lin_s, solver_s, t_start)
+
+    # --- pieces ---------------------------------------------------------------------------------------
+
+    def _warm_start(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The linearization point and duals: the previous solution shifted by one stage."""
+        n = self.n
+        if self._plan is None:
+            z = np.concatenate([np.zeros(NM * n), np.full(n, self.config.s_ref), np.zeros(NT * n)])
+            return z, np.zeros(12 * n), np.zeros(row_count(n))
+        z = np.concatenate([self._plan.a.ravel(), self._plan.s, self._plan.sigma.ravel() / SIGMA_SCALE])
+        return z[self._z_shift], self._lam_x[self._z_shift], self._lam_a[self._row_shift]
+
+    def _parameters(self, theta0: np.ndarray, v0: np.ndarray, z_bar: np.ndarray, lin: tuple) -> np.ndarray:
+        n, cfg = self.n, self.config
+        s_bar = z_bar[NM * n:NM * n + n]
+        xi_bar = np.minimum(self._xi + (cfg.dt_s / cfg.path_period_s) * (self._c_xi @ s_bar), 1.0)
+        tau0, mp, mv = lin
+        return np.concatenate([theta0, v0, [self._xi], z_bar[:NM * n + n], tau0, mp.ravel(order="F"),
+                               mv.ravel(order="F"), self._posture_at(xi_bar).ravel(), self._cfg_params])
+
+    def _posture_at(self, xi: np.ndarray) -> np.ndarray:
+        """(len(xi), 5) posture reference, linear interpolation on the uniform table."""
+        g = self._posture.shape[0] - 1
+        u = np.clip(xi, 0.0, 1.0) * g
+        i = np.minimum(np.floor(u).astype(int), g - 1)
+        w = (u - i)[:, None]
+        return (1.0 - w) * self._posture[i] + w * self._posture[i + 1]
+
+    def _split(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        n = self.n
+        return (x[:NM * n].reshape(n, NM), x[NM * n:NM * n + n].copy(),
+                x[NM * n + n:].reshape(n, NT) * SIGMA_SCALE)
+
+    def _rollout(self, theta0: np.ndarray, v0: np.ndarray, a: np.ndarray, s: np.ndarray, sigma: np.ndarray) -> _Plan:
+        cfg = self.config
+        theta = free_response(theta0, v0, self.n, cfg.dt_s) + self._c_theta @ a
+        v = v0[None, :] + self._c_v @ a
+        s = np.clip(s, 0.0, 1.0)
+        xi = np.minimum(self._xi + (cfg.dt_s / cfg.path_period_s) * (self._c_xi @ s), 1.0)
+        return _Plan(theta0=theta0, v0=v0, a=a, s=s, sigma=sigma, theta=theta, v=v, xi=xi)
+
+    def _torques(self, plan: _Plan, lin: tuple) -> np.ndarray:
+        tau0, mp, mv = lin
+        return tau0[None, :] + (plan.theta - plan.theta0) @ mp.T + (plan.v - plan.v0) @ mv.T
+
+    def _answer_ok(self, sol: QpSolution, theta0: np.ndarray, v0: np.ndarray, lin: tuple) -> bool:
+        """Finite and inside every constraint within feasibility_tol (checked on the rollout)."""
+        if sol.x.shape != (12 * self.n,) or not np.all(np.isfinite(sol.x)):
+            return False
+        tol, b = self.config.feasibility_tol, self.bounds
+        a, s, sigma = self._split(sol.x)
+        if np.any(a < b.theta_ddot_min - tol) or np.any(a > b.theta_ddot_max + tol):
+            return False
+        if np.any(s < -tol) or np.any(s > 1.0 + tol) or np.any(sigma < -tol):
+            return False
+        plan = self._rollout(theta0, v0, a, s, sigma)
+        if safety.violation(b, plan.theta, plan.v) > tol:
+            return False
+        tau = self._torques(plan, lin)
+        cfg = self.config
+        return bool(np.all(tau - sigma <= np.array(cfg.tau_max_mnm) + tol)
+                    and np.all(tau + sigma >= np.array(cfg.tau_min_mnm) - tol))
+
+    def _stop_plan(self, theta0: np.ndarray, v0: np.ndarray) -> _Plan:
+        """Brake at the bounds for the whole horizon, path halted."""
+        a = np.empty((self.n, NM))
+        th, v = theta0, v0
+        for k in range(self.n):
+            cmd = safety.stop_step(self.bounds, th, v)
+            a[k], th, v = cmd.theta_ddot_rad_s2, cmd.theta_rad, cmd.theta_dot_rad_s
+        return self._rollout(theta0, v0, a, np.zeros(self.n), np.zeros((self.n, NT)))
+
+    def _fallback(self, theta0: np.ndarray, v0: np.ndarray, theta_m: np.ndarray) -> tuple[_Plan, MpcStatus]:
+        prev, tol = self._plan, self.config.feasibility_tol
+        if (prev is not None and self._shifted_fallbacks < self.n - 1
+                and np.max(np.abs(theta_m - prev.theta[0])) <= self.config.fallback_tol_rad):
+            a = np.vstack([prev.a[1:], np.zeros((1, NM))])
+            s = np.append(prev.s[1:], 0.0)
+            sigma = np.vstack([prev.sigma[1:], prev.sigma[-1:]])
+            plan = self._rollout(theta0, v0, a, s, sigma)
+            # The last stage brakes (a zero input could leave V); only the remaining stages must be viable.
+            last = safety.stop_step(self.bounds, plan.theta[-2] if self.n > 1 else theta0,
+                                    plan.v[-2] if self.n > 1 else v0)
+            a[-1] = last.theta_ddot_rad_s2
+            plan = self._rollout(theta0, v0, a, s, sigma)
+            if safety.violation(self.bounds, plan.theta, plan.v, plan.a) <= tol:
+                self._shifted_fallbacks += 1
+                return plan, MpcStatus.FALLBACK_SHIFTED
+        self._shifted_fallbacks = self.n  # no plan to shift from until a solve succeeds
+        return self._stop_plan(theta0, v0), MpcStatus.FALLBACK_STOP
+
+    def _invalid_input_step(self, t_start: float) -> MpcResult:
+        """Non-finite measurement: brake from the last command (or from rest at the projected home)."""
+        if self._last_command is not None:
+            est_theta, est_v = self._last_command.theta_rad, self._last_command.theta_dot_rad_s
+        else:
+            est_theta, est_v = np.zeros(NM), np.zeros(NM)
+        theta0, v0 = safety.project_state(self.bounds, est_theta, est_v)
+        plan = self._stop_plan(theta0, v0)
+        stop = safety.stop_step(self.bounds, theta0, v0)
+        command, _ = safety.shield(self.bounds, stop, stop)
+        t_lin = time.perf_counter()
+        lin = tuple(np.asarray(x, float) for x in self.model.linearize(theta0, v0))
+        lin_s = time.perf_counter() - t_lin
+        self._shifted_fallbacks = self.n
+        return self._finish(plan, command, MpcStatus.INPUT_INVALID, False, None, 0, lin, lin_s, 0.0, t_start)
+
+    def _finish(self, plan: _Plan, command: MotorCommand, status: MpcStatus, ok: bool, sol: QpSolution | None,
+                iterations: int, lin: tuple, lin_s: float, solver_s: float, t_start: float) -> MpcResult:
+        tau_lin = self._torques(plan, lin)
+        tau_net = np.asarray(self.model.evaluate(plan.theta, plan.v), float)
+        lin_err = float(np.max(np.abs(tau_lin - tau_net)))
+        self._plan = plan
+        self._last_command = command
+        self._xi = float(plan.xi[0])
+        result_plan = MpcPlan(theta_rad=plan.theta, theta_dot_rad_s=plan.v, theta_ddot_rad_s2=plan.a, s=plan.s,
+                              xi=plan.xi, sigma_mnm=plan.sigma, tau_lin_mnm=tau_lin)
+        return MpcResult(
+            command=command, s0=float(plan.s[0]), xi=self._xi, status=status, solver_success=ok,
+            solver_return="" if sol is None else sol.return_status, iterations=iterations,
+            timings=MpcTimings(linearization_s=lin_s, solver_s=solver_s, total_s=time.perf_counter() - t_start),
+            slack_max_mnm=float(np.max(plan.sigma)), tau_pred_mnm=tau_lin[0], lin_err_max_mnm=lin_err,
+            plan=result_plan)
+
+
+def _shift_index(groups: list[tuple[int, int]]) -> np.ndarray:
+    """Index array that shifts stage-major groups (size per stage, stages) by one stage, repeating the last."""
+    out, start = [], 0
+    for size, stages in groups:
+        for k in range(stages):
+            src = min(k + 1, stages - 1)
+            out.extend(range(start + src * size, start + (src + 1) * size))
+        start += size * stages
+    return np.array(out, dtype=int)

@@ -1,0 +1,178 @@
+"""Configuration of the MPC: the paper's problem (2a)-(2h), its bounds and weights, the solver choice.
+
+Defaults are the paper's (section IV-B, paper-settings.md): N = 10, dt = 10 ms, the weights
+Wp = 1e8 (P in m), Ws = 10, Wt = 1e2 (torques in mN·m), Wa = 1e-2, Wsigma = 1e6, the motor
+position bounds ±[280, 55, 47, 74, 74] rad and the path of eq. (4). Velocity, acceleration and
+torque bounds default to Table II test 1 (±10 rad/s, ±10 rad/s², ±1 mN·m).
+
+Per-motor fields accept a scalar (same value for every motor) or a sequence of 5 (6 for the
+torques); they are stored as tuples of floats. A lower bound left at None mirrors the upper one.
+Every check raises :class:`~fmu_controller.errors.MpcConfigError` naming the field, the value and
+what was expected.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Sequence
+
+from fmu_controller.errors import MpcConfigError
+from plant_models import params as P
+
+#: casadi conic plugins that load and solve the condensed QP on this machine. hpipm is left out
+#: (it needs the OCP structure and ignores warm starts); fatrop likewise wants OCP structure.
+QP_BACKENDS: tuple[str, ...] = ("qpoases", "osqp", "daqp", "qrqp", "proxqp")
+#: How a step is solved: one Gauss-Newton QP (real-time iteration) or the full NLP with ipopt.
+SOLVER_MODES: tuple[str, ...] = ("rti", "nlp")
+
+Floats = tuple[float, ...]
+
+
+def _vector(name: str, value: Any, n: int) -> Floats:
+    """``value`` as a tuple of ``n`` finite floats (a scalar is repeated)."""
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        items = [float(value)] * n
+    else:
+        try:
+            items = [float(v) for v in value]
+        except (TypeError, ValueError) as exc:
+            raise MpcConfigError(f"{name}: expected a number or a sequence of {n} numbers, got {value!r}") from exc
+        if len(items) != n:
+            raise MpcConfigError(f"{name}: expected {n} values, got {len(items)} ({value!r})")
+    if not all(math.isfinite(v) for v in items):
+        raise MpcConfigError(f"{name}: expected finite values, got {value!r}")
+    return tuple(items)
+
+
+@dataclass(frozen=True, kw_only=True)
+class MpcConfig:
+    """Everything the MPC needs besides the torque model. SI units; torques in mN·m.
+
+    Bounds (per motor, 5 values; torques 6 values in TORQUE_NAMES order):
+        theta_max_rad / theta_min_rad: motor position bounds (2c).
+        theta_dot_max_rad_s / theta_dot_min_rad_s: velocity bounds (2d); min <= 0 <= max.
+        theta_ddot_max_rad_s2 / theta_ddot_min_rad_s2: acceleration bounds (2e); min < 0 < max,
+            so every motor can brake.
+        tau_max_mnm / tau_min_mnm: motor torque bounds (2f), softened by the slacks sigma.
+    Weights (diagonals, >= 0): w_p (3, on P in m), w_s, w_t (6, on mN·m), w_a (5), w_sigma (6).
+    Path (eq. 4): path_radius_m, path_z_m, path_alpha_f_rad, path_period_s (T), s_ref.
+    Horizon: horizon (N >= 1), dt_s (must equal STEP_S = 0.01 s: the FMU step).
+    posture_weight: weight of the null-space posture term (0 disables it), on the motor positions
+        scaled by their half range, pulling toward the inverse-kinematics posture along the path.
+    viability_factor: the braking constraint uses c = viability_factor * v_max / |a_brake|;
+        >= 1 keeps the constrained set control-invariant (see safety.py).
+    backend: one of QP_BACKENDS; solver_mode: one of SOLVER_MODES.
+    rti_iterations: Gauss-Newton QPs per step (1 = real-time iteration).
+    qp_max_iter, nlp_max_iter: iteration limits of the QP backend and ipopt.
+    feasibility_tol: how far a solver's answer may break a constraint before it counts as failed,
+        and the change above which the shield reports a repair (rad, rad/s, rad/s², mN·m).
+    fallback_tol_rad: largest distance of the measured position from the previous plan's
+        prediction for which the shifted previous plan is still used as a fallback.
+    """
+
+    horizon: int = 10
+    dt_s: float = P.STEP_S
+    theta_max_rad: Sequence[float] = P.THETA_MAX_RAD
+    theta_min_rad: Sequence[float] | None = None
+    theta_dot_max_rad_s: Sequence[float] | float = 10.0
+    theta_dot_min_rad_s: Sequence[float] | float | None = None
+    theta_ddot_max_rad_s2: Sequence[float] | float = 10.0
+    theta_ddot_min_rad_s2: Sequence[float] | float | None = None
+    tau_max_mnm: Sequence[float] | float = 1.0
+    tau_min_mnm: Sequence[float] | float | None = None
+    w_p: Sequence[float] | float = 1e8
+    w_s: float = 10.0
+    w_t: Sequence[float] | float = 1e2
+    w_a: Sequence[float] | float = 1e-2
+    w_sigma: Sequence[float] | float = 1e6
+    path_radius_m: float = P.PATH_RADIUS_M
+    path_z_m: float = P.PATH_Z_M
+    path_alpha_f_rad: float = P.PATH_ALPHA_F_RAD
+    path_period_s: float = 30.0
+    s_ref: float = 1.0
+    posture_weight: float = 1e2
+    viability_factor: float = 1.0
+    backend: str = "qpoases"
+    solver_mode: str = "rti"
+    rti_iterations: int = 1
+    qp_max_iter: int = 1000
+    nlp_max_iter: int = 200
+    feasibility_tol: float = 1e-6
+    fallback_tol_rad: float = 0.05
+
+    def __post_init__(self) -> None:
+        n, nt = P.N_MOTORS, P.N_TORQUES
+        if isinstance(self.horizon, bool) or not isinstance(self.horizon, int) or self.horizon < 1:
+            raise MpcConfigError(f"horizon: expected an integer >= 1, got {self.horizon!r}")
+        if not (isinstance(self.dt_s, (int, float)) and abs(float(self.dt_s) - P.STEP_S) < 1e-12):
+            raise MpcConfigError(f"dt_s: expected {P.STEP_S} (the FMU communication step), got {self.dt_s!r}")
+        pairs = (("theta", "_rad", n), ("theta_dot", "_rad_s", n), ("theta_ddot", "_rad_s2", n), ("tau", "_mnm", nt))
+        for stem, unit, size in pairs:
+            hi_name, lo_name = f"{stem}_max{unit}", f"{stem}_min{unit}"
+            hi = _vector(hi_name, getattr(self, hi_name), size)
+            lo_raw = getattr(self, lo_name)
+            lo = tuple(-v for v in hi) if lo_raw is None else _vector(lo_name, lo_raw, size)
+            for i, (a, b) in enumerate(zip(lo, hi)):
+                if not a < b:
+                    raise MpcConfigError(f"{lo_name}[{i}]: expected below {hi_name}[{i}] = {b}, got {a}")
+            object.__setattr__(self, hi_name, hi)
+            object.__setattr__(self, lo_name, lo)
+        for i, (a, b) in enumerate(zip(self.theta_dot_min_rad_s, self.theta_dot_max_rad_s)):
+            if not a <= 0.0 <= b:
+                raise MpcConfigError(
+                    f"theta_dot bounds[{i}]: expected min <= 0 <= max (standing still allowed), got [{a}, {b}]")
+        for i, (a, b) in enumerate(zip(self.theta_ddot_min_rad_s2, self.theta_ddot_max_rad_s2)):
+            if not a < 0.0 < b:
+                raise MpcConfigError(
+                    f"theta_ddot bounds[{i}]: expected min < 0 < max (every motor must brake), got [{a}, {b}]")
+        for name, size in (("w_p", 3), ("w_t", nt), ("w_a", n), ("w_sigma", nt)):
+            vec = _vector(name, getattr(self, name), size)
+            if any(v < 0.0 for v in vec):
+                raise MpcConfigError(f"{name}: expected weights >= 0, got {list(vec)}")
+            object.__setattr__(self, name, vec)
+        for name in ("w_s", "posture_weight"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0.0):
+                raise MpcConfigError(f"{name}: expected a finite weight >= 0, got {value!r}")
+            object.__setattr__(self, name, float(value))
+        if min(self.w_sigma) <= 0.0:
+            raise MpcConfigError(f"w_sigma: expected weights > 0 (the slacks must cost), got {list(self.w_sigma)}")
+        positive = {"path_radius_m": self.path_radius_m, "path_period_s": self.path_period_s,
+                    "feasibility_tol": self.feasibility_tol, "fallback_tol_rad": self.fallback_tol_rad}
+        for name, value in positive.items():
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0.0):
+                raise MpcConfigError(f"{name}: expected a finite number > 0, got {value!r}")
+        for name in ("path_z_m", "path_alpha_f_rad"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value)):
+                raise MpcConfigError(f"{name}: expected a finite number, got {value!r}")
+        if not (isinstance(self.s_ref, (int, float)) and 0.0 <= self.s_ref <= 1.0):
+            raise MpcConfigError(f"s_ref: expected a number in [0, 1] (eq. 2g), got {self.s_ref!r}")
+        if not (isinstance(self.viability_factor, (int, float)) and math.isfinite(self.viability_factor)
+                and self.viability_factor >= 1.0):
+            raise MpcConfigError(
+                f"viability_factor: expected a finite number >= 1 (below 1 the braking set is not "
+                f"control-invariant), got {self.viability_factor!r}")
+        if self.backend not in QP_BACKENDS:
+            raise MpcConfigError(f"backend: expected one of {list(QP_BACKENDS)}, got {self.backend!r}")
+        if self.solver_mode not in SOLVER_MODES:
+            raise MpcConfigError(f"solver_mode: expected one of {list(SOLVER_MODES)}, got {self.solver_mode!r}")
+        for name in ("rti_iterations", "qp_max_iter", "nlp_max_iter"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise MpcConfigError(f"{name}: expected an integer >= 1, got {value!r}")
+        object.__setattr__(self, "dt_s", float(self.dt_s))
+
+    # --- derived quantities -----------------------------------------------------------------------
+
+    def braking_gains_s(self) -> tuple[Floats, Floats]:
+        """Viability gains (c_up, c_low) in s per motor; see :mod:`fmu_controller.safety`.
+
+        c_up = f·v_max/|a_min| (braking a positive velocity uses the negative acceleration bound),
+        c_low = f·|v_min|/a_max; both at least dt/2, which the discrete-time invariance needs.
+        """
+        f, half_dt = float(self.viability_factor), 0.5 * self.dt_s
+        c_up = tuple(max(f * v / -a, half_dt) for v, a in zip(self.theta_dot_max_rad_s, self.theta_ddot_min_rad_s2))
+        c_low = tuple(max(f * -v / a, half_dt) for v, a in zip(self.theta_dot_min_rad_s, self.theta_ddot_max_rad_s2))
+        return c_up, c_low

@@ -1,0 +1,301 @@
+"""The condensed MPC problem (2a)-(2h) as casadi functions: QP data for one Gauss-Newton step, and the NLP.
+
+The only place the optimisation problem is written down. Decision vector (length 12·N):
+
+    z = [a_0 .. a_{N-1} (5 each, rad/s²),  s_0 .. s_{N-1},  sigma_1 .. sigma_N (6 each, scaled)]
+
+States are eliminated (condensed): the exact discretisation of the double integrator (2b) gives
+
+    theta_k = theta_0 + k·dt·v_0 + sum_{j<k} (k − j − ½)·dt²·a_j,   v_k = v_0 + dt·sum_{j<k} a_j,
+    xi_k = xi_0 + (dt/T)·sum_{j<k} s_j   (xi held at 1 at the end of the path: P_d(min(xi, 1))),
+
+with constant lower-triangular matrices C_theta, C_v, C_xi (N×N). Per motor the dynamics are the
+same, so every state block is a Kronecker product kron(C, ·) with a 5×5 (or 6×5) matrix: the QP
+data are assembled block-wise from small matrices, never by a dense J^T J over the whole horizon.
+
+Cost (½ of the sum over k = 1..N; weights in the paper's units, P in m, torques in mN·m):
+    ||P(theta_k) − P_d(xi_k)||²_Wp  +  Ws (s_ref − s_{k−1})²  +  ||Gamma_k||²_Wt  +  ||a_{k−1}||²_Wa
+    +  ||sigma_k||²_Wsigma  +  w_post ||N0 D⁻¹ (theta_k − theta_post,k)||²
+where Gamma_k = tau_0 + M_p (theta_k − theta_0) + M_v (v_k − v_0) is eq. (3) linearized once at the
+measured state, and the posture term pulls the motors toward a reference posture only in the null
+space N0 of the tip Jacobian at the measured state (D scales motors by their half range), so it
+holds the two redundant directions without biasing the tip.
+
+Constraints: bounds on a (2e), 0 <= s <= 1 (2g), sigma >= 0 (2h); rows on theta_k (2c), v_k (2d),
+the two braking rows theta_k + c v_k (viability, see safety.py), and the softened torque rows (2f)
+Gamma_k − sigma_k <= tau_max, Gamma_k + sigma_k >= tau_min.
+
+Gauss-Newton (real-time iteration): P(theta_k) and P_d(xi_k) are linearized at the states of a
+given linearization point (a_bar, s_bar), usually the shifted previous solution; every other term
+is already quadratic. The NLP keeps the exact P and P_d (and the same linearized torque).
+
+Everything per step enters through one flat parameter vector (layout: :class:`ParamLayout`), so
+one casadi call returns all QP data.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from fmu_controller.mpc_config import MpcConfig
+from plant_models import kinematics as K
+from plant_models import params as P
+
+NM, NT = P.N_MOTORS, P.N_TORQUES
+#: The slack enters the solvers as sigma / SIGMA_SCALE (µN·m when 1e-3): with Wsigma = 1e6 the
+#: Hessian entry becomes 1 instead of 1e6, next to entries near 1e-2 for the accelerations.
+SIGMA_SCALE = 1e-3
+#: Constraint row groups, in order, with their per-stage size.
+ROW_GROUPS: tuple[tuple[str, int], ...] = (("theta", NM), ("theta_dot", NM), ("brake_up", NM),
+                                           ("brake_low", NM), ("tau_up", NT), ("tau_low", NT))
+
+
+@dataclass(frozen=True)
+class ParamLayout:
+    """Slices of the flat parameter vector for horizon ``n``."""
+
+    n: int
+
+    def sizes(self) -> list[tuple[str, int]]:
+        n = self.n
+        return [("theta0", NM), ("v0", NM), ("xi0", 1), ("a_bar", NM * n), ("s_bar", n),
+                ("tau0", NT), ("mp", NT * NM), ("mv", NT * NM), ("theta_post", NM * n),
+                ("w_p", 3), ("w_s", 1), ("w_t", NT), ("w_a", NM), ("w_sigma", NT), ("w_post", 1),
+                ("s_ref", 1), ("path", 4), ("theta_min", NM), ("theta_max", NM), ("v_min", NM),
+                ("v_max", NM), ("a_min", NM), ("a_max", NM), ("tau_min", NT), ("tau_max", NT),
+                ("c_up", NM), ("c_low", NM), ("post_scale", NM)]
+
+    def slices(self) -> dict[str, slice]:
+        out, start = {}, 0
+        for name, size in self.sizes():
+            out[name] = slice(start, start + size)
+            start += size
+        return out
+
+    @property
+    def size(self) -> int:
+        return sum(s for _, s in self.sizes())
+
+    @property
+    def step_part(self) -> slice:
+        """The part that changes every step (state, linearization point, torque model, posture)."""
+        return slice(0, self.slices()["theta_post"].stop)
+
+
+def config_parameters(config: MpcConfig) -> np.ndarray:
+    """The constant tail of the parameter vector (weights, path, bounds) for ``config``."""
+    c_up, c_low = config.braking_gains_s()
+    half_range = 0.5 * (np.array(config.theta_max_rad) - np.array(config.theta_min_rad))
+    parts = [config.w_p, [config.w_s], config.w_t, config.w_a, config.w_sigma, [config.posture_weight],
+             [config.s_ref], [config.path_radius_m, config.path_z_m, config.path_alpha_f_rad, config.path_period_s],
+             config.theta_min_rad, config.theta_max_rad, config.theta_dot_min_rad_s, config.theta_dot_max_rad_s,
+             config.theta_ddot_min_rad_s2, config.theta_ddot_max_rad_s2, config.tau_min_mnm, config.tau_max_mnm,
+             c_up, c_low, half_range]
+    return np.concatenate([np.asarray(p, dtype=float).ravel() for p in parts])
+
+
+def condensing_matrices(n: int, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(C_theta, C_v, C_xi), each (n, n): row k−1 maps inputs j = 0..n−1 to the state at k."""
+    k = np.arange(1, n + 1)[:, None]
+    j = np.arange(n)[None, :]
+    below = j < k
+    c_theta = np.where(below, (k - j - 0.5) * dt * dt, 0.0)
+    c_v = np.where(below, dt, 0.0)
+    c_xi = np.where(below, 1.0, 0.0)
+    return c_theta, c_v, c_xi
+
+
+def free_response(theta0: np.ndarray, v0: np.ndarray, n: int, dt: float) -> np.ndarray:
+    """(n, 5) positions at k = 1..n with zero acceleration."""
+    return theta0[None, :] + dt * np.arange(1, n + 1)[:, None] * v0[None, :]
+
+
+class ProblemBuilder:
+    """Builds the casadi QP-data function and the NLP for a horizon ``n`` (built once, cached by n)."""
+
+    def __init__(self, n: int, dt: float) -> None:
+        import casadi as ca
+
+        self.ca = ca
+        self.n, self.dt = n, dt
+        self.layout = ParamLayout(n)
+        self.c_theta, self.c_v, self.c_xi = condensing_matrices(n, dt)
+        self.p = ca.SX.sym("p", self.layout.size)
+        self.nz = 12 * n
+
+    # --- pieces -------------------------------------------------------------------------------------
+
+    def _parts(self) -> dict:
+        ca, n, dt = self.ca, self.n, self.dt
+        sl = self.layout.slices()
+        p = self.p
+        g = {name: p[s] for name, s in sl.items()}
+        r, zt, alpha_f, period = g["path"][0], g["path"][1], g["path"][2], g["path"][3]
+        g["r"], g["zt"], g["alpha_f"], g["period"] = r, zt, alpha_f, period
+        ks = ca.DM(dt * np.arange(1, n + 1)).T  # 1×n
+        g["theta_free"] = ca.repmat(g["theta0"], 1, n) + ca.mtimes(g["v0"], ks)  # 5×n, zero-input positions
+        g["a_bar_m"] = ca.reshape(g["a_bar"], NM, n)
+        g["mp_m"] = ca.reshape(g["mp"], NT, NM)
+        g["mv_m"] = ca.reshape(g["mv"], NT, NM)
+        return g
+
+    def _path(self, xi):
+        ca = self.ca
+        g = self._g
+        xic = ca.fmin(xi, 1.0)
+        a = g["alpha_f"] * xic
+        pd = ca.vertcat(g["r"] * ca.cos(a), g["r"] * ca.sin(a), g["zt"])
+        dpd = ca.if_else(xi < 1.0, g["alpha_f"] * ca.vertcat(-g["r"] * ca.sin(a), g["r"] * ca.cos(a), 0.0),
+                         ca.DM.zeros(3))
+        return pd, dpd
+
+    def _sparse(self, m: np.ndarray):
+        return self.ca.sparsify(self.ca.DM(m))
+
+    def _quadratic_rest(self) -> tuple:
+        """Hessian and gradient of every term except tracking (exact quadratics), and the constraints."""
+        ca, n = self.ca, self.n
+        g = self._g
+        c_theta, c_v = self._sparse(self.c_theta), self._sparse(self.c_v)
+        ctc = self._sparse(self.c_theta.T @ self.c_theta)
+        ctv = self._sparse(self.c_theta.T @ self.c_v)
+        cvc = self._sparse(self.c_v.T @ self.c_v)
+        mp, mv = g["mp_m"], g["mv_m"]
+        wt = ca.diag(g["w_t"])
+        # Torque term: Gamma = gamma0 + G a with G = kron(C_theta, Mp) + kron(C_v, Mv).
+        h_aa = (ca.kron(ctc, ca.mtimes([mp.T, wt, mp])) + ca.kron(ctv, ca.mtimes([mp.T, wt, mv]))
+                + ca.kron(ctv.T, ca.mtimes([mv.T, wt, mp])) + ca.kron(cvc, ca.mtimes([mv.T, wt, mv])))
+        h_aa += ca.diag(ca.repmat(g["w_a"], n, 1))
+        ks = ca.DM(self.dt * np.arange(1, n + 1)).T
+        gamma0 = ca.repmat(g["tau0"], 1, n) + ca.mtimes(ca.mtimes(mp, g["v0"]), ks)  # 6×n
+        zt = ca.mtimes(wt, gamma0)
+        g_a = ca.vec(ca.mtimes([mp.T, zt, c_theta]) + ca.mtimes([mv.T, zt, c_v]))
+        # Posture term in the null space of the tip Jacobian at the measured state.
+        jac0 = ca.vertcat(*[ca.horzcat(*row) for row in K.tip_jacobian(g["theta0"], K.casadi_ops())])
+        jd = ca.mtimes(jac0, ca.diag(g["post_scale"]))
+        null = ca.DM.eye(NM) - ca.mtimes([jd.T, ca.inv(ca.mtimes(jd, jd.T) + 1e-12 * ca.DM.eye(3)), jd])
+        npost = ca.mtimes(null, ca.diag(1.0 / g["post_scale"]))
+        rpost = g["w_post"] * ca.mtimes(npost.T, npost)
+        h_aa += ca.kron(ctc, rpost)
+        e_post = g["theta_free"] - ca.reshape(g["theta_post"], NM, n)
+        g_a += ca.vec(ca.mtimes([rpost, e_post, c_theta]))
+        # Path speed and slacks.
+        h_ss = g["w_s"] * ca.DM.eye(n)
+        g_s = -g["w_s"] * g["s_ref"] * ca.DM.ones(n)
+        h_sig = ca.diag(ca.repmat(g["w_sigma"], n, 1)) * SIGMA_SCALE ** 2
+        # Constraints.
+        eye5 = ca.DM.eye(NM)
+        a_theta = ca.kron(c_theta, eye5)
+        a_vel = ca.kron(c_v, eye5)
+        a_up = a_theta + ca.kron(c_v, ca.diag(g["c_up"]))
+        a_low = a_theta + ca.kron(c_v, ca.diag(g["c_low"]))
+        big_g = ca.kron(c_theta, mp) + ca.kron(c_v, mv)
+        zs = ca.DM(NM * n, n)
+        z_sig5 = ca.DM(NM * n, NT * n)
+        z_s6 = ca.DM(NT * n, n)
+        eye_sig = SIGMA_SCALE * ca.DM.eye(NT * n)
+        a_mat = ca.vertcat(
+            ca.horzcat(a_theta, zs, z_sig5), ca.horzcat(a_vel, zs, z_sig5), ca.horzcat(a_up, zs, z_sig5),
+            ca.horzcat(a_low, zs, z_sig5), ca.horzcat(big_g, z_s6, -eye_sig), ca.horzcat(big_g, z_s6, eye_sig))
+        th_free = ca.vec(g["theta_free"])
+        v0_t = ca.repmat(g["v0"], n, 1)
+        inf_m = -np.inf * ca.DM.ones(NM * n)
+        inf_t = -np.inf * ca.DM.ones(NT * n)
+        gam = ca.vec(gamma0)
+        tile = lambda v: ca.repmat(v, n, 1)  # noqa: E731 - per-stage repetition
+        lba = ca.vertcat(tile(g["theta_min"]) - th_free, tile(g["v_min"]) - v0_t, inf_m,
+                         tile(g["theta_min"]) - th_free - tile(g["c_low"]) * v0_t,
+                         inf_t, tile(g["tau_min"]) - gam)
+        uba = ca.vertcat(tile(g["theta_max"]) - th_free, tile(g["v_max"]) - v0_t,
+                         tile(g["theta_max"]) - th_free - tile(g["c_up"]) * v0_t, -inf_m,
+                         tile(g["tau_max"]) - gam, -inf_t)
+        lbx = ca.vertcat(tile(g["a_min"]), ca.DM.zeros(n), ca.DM.zeros(NT * n))
+        ubx = ca.vertcat(tile(g["a_max"]), ca.DM.ones(n), np.inf * ca.DM.ones(NT * n))
+        h_rest = ca.blockcat([[h_aa, ca.DM(NM * n, n), z_sig5], [ca.DM(n, NM * n), h_ss, z_s6.T],
+                              [z_sig5.T, z_s6, h_sig]])
+        g_rest = ca.vertcat(g_a, g_s, ca.DM.zeros(NT * n))
+        return h_rest, g_rest, a_mat, lba, uba, lbx, ubx
+
+    def _states(self, a_m, s_vec):
+        """Positions (5×n) and path parameters (n) for inputs a_m (5×n) and s (n)."""
+        ca = self.ca
+        g = self._g
+        theta = g["theta_free"] + ca.mtimes(a_m, ca.DM(self.c_theta).T)
+        xi = g["xi0"] + (self.dt / g["period"]) * ca.mtimes(ca.DM(self.c_xi), s_vec)
+        return theta, xi
+
+    def _tracking_gn(self) -> tuple:
+        """Gauss-Newton Hessian and gradient (in z) of the tracking term at (a_bar, s_bar)."""
+        ca, n = self.ca, self.n
+        g = self._g
+        theta_bar, xi_bar = self._states(g["a_bar_m"], g["s_bar"])
+        wp = g["w_p"]
+        h_aa = ca.DM(NM * n, NM * n)
+        h_as = ca.DM(NM * n, n)
+        h_ss = ca.DM(n, n)
+        y_cols, u_vals = [], []
+        fac = self.dt / g["period"]
+        for k in range(n):
+            th = theta_bar[:, k]
+            pk = ca.vertcat(*K.tip_position(th, K.casadi_ops()))
+            jk = ca.vertcat(*[ca.horzcat(*row) for row in K.tip_jacobian(th, K.casadi_ops())])
+            pd, dpd = self._path(xi_bar[k])
+            e = pk - pd
+            q_aa = ca.mtimes([jk.T, ca.diag(wp), jk])
+            q_as = ca.mtimes(jk.T, wp * dpd)
+            rho = ca.dot(dpd, wp * dpd)
+            ct, cx = self.c_theta[k], self.c_xi[k]
+            h_aa += ca.kron(self._sparse(np.outer(ct, ct)), q_aa)
+            h_as += -fac * ca.kron(self._sparse(np.outer(ct, cx)), q_as)
+            h_ss += fac * fac * rho * self._sparse(np.outer(cx, cx))
+            y_cols.append(ca.mtimes(jk.T, wp * e))
+            u_vals.append(-fac * ca.dot(dpd, wp * e))
+        y = ca.horzcat(*y_cols)  # 5×n
+        g_a = ca.vec(ca.mtimes(y, ca.DM(self.c_theta)))
+        g_s = ca.mtimes(ca.DM(self.c_xi).T, ca.vertcat(*u_vals))
+        h = ca.blockcat([[h_aa, h_as, ca.DM(NM * n, NT * n)], [h_as.T, h_ss, ca.DM(n, NT * n)],
+                         [ca.DM(NT * n, NM * n), ca.DM(NT * n, n), ca.DM(NT * n, NT * n)]])
+        z_bar = ca.vertcat(g["a_bar"], g["s_bar"], ca.DM.zeros(NT * n))
+        grad = ca.vertcat(g_a, g_s, ca.DM.zeros(NT * n)) - ca.mtimes(h, z_bar)
+        return h, grad
+
+    # --- functions ------------------------------------------------------------------------------------
+
+    def qp_data_function(self):
+        """casadi Function ``qp_data(p) -> (h, g, a, lba, uba, lbx, ubx)`` of the Gauss-Newton QP."""
+        ca = self.ca
+        self._g = self._parts()
+        h_rest, g_rest, a_mat, lba, uba, lbx, ubx = self._quadratic_rest()
+        h_tr, g_tr = self._tracking_gn()
+        h = h_rest + h_tr
+        grad = g_rest + g_tr
+        # Common-subexpression elimination: the kinematics repeat the chain for P and its Jacobian
+        # (measured: 88k -> 58k instructions, 0.53 -> 0.43 ms per call).
+        outputs = ca.cse([h, grad, a_mat, lba, uba, lbx, ubx])
+        return ca.Function("mpc_qp_data", [self.p], outputs, ["p"], ["h", "g", "a", "lba", "uba", "lbx", "ubx"])
+
+    def nlp(self) -> dict:
+        """The NLP dict for ``casadi.nlpsol`` (x = z, p = the parameter vector) and its bounds function."""
+        ca, n = self.ca, self.n
+        self._g = self._parts()
+        g = self._g
+        h_rest, g_rest, a_mat, lba, uba, lbx, ubx = self._quadratic_rest()
+        z = ca.SX.sym("z", self.nz)
+        a_m = ca.reshape(z[:NM * n], NM, n)
+        theta, xi = self._states(a_m, z[NM * n:NM * n + n])
+        track = 0
+        for k in range(n):
+            pk = ca.vertcat(*K.tip_position(theta[:, k], K.casadi_ops()))
+            pd, _ = self._path(xi[k])
+            e = pk - pd
+            track += 0.5 * ca.dot(e, g["w_p"] * e)
+        f = track + 0.5 * ca.mtimes([z.T, h_rest, z]) + ca.dot(g_rest, z)
+        bounds = ca.Function("mpc_nlp_bounds", [self.p], [lba, uba, lbx, ubx], ["p"], ["lba", "uba", "lbx", "ubx"])
+        return {"nlp": {"x": z, "p": self.p, "f": f, "g": ca.mtimes(a_mat, z)}, "bounds": bounds}
+
+
+def row_count(n: int) -> int:
+    """Number of constraint rows for horizon ``n``."""
+    return n * sum(size for _, size in ROW_GROUPS)

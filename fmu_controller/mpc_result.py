@@ -1,0 +1,98 @@
+"""What one MPC step returns: the command, what the controller did to get it, and the plan.
+
+A solver that does not converge is a status here, not an exception. The status is the most
+severe thing that happened in the step (larger value = more severe); the command is inside the
+hard bounds and viable whatever the status (see :mod:`fmu_controller.safety`).
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass
+
+import numpy as np
+
+
+class MpcStatus(enum.IntEnum):
+    """Outcome of one step, ordered by severity. The integer is the FMU's ``status`` output."""
+
+    #: The solver's answer passed every check and left the shield unchanged.
+    OK = 0
+    #: The measured state was outside the viable set (bounds or braking constraint); the plan
+    #: starts from its projection onto that set.
+    STATE_PROJECTED = 1
+    #: The solver's answer was used, but the shield moved the command back inside the bounds.
+    BOUND_REPAIRED = 2
+    #: The solver failed (status, non-finite or infeasible answer); the previous plan, shifted
+    #: by one step, was still consistent with the measurement and gave the command.
+    FALLBACK_SHIFTED = 3
+    #: The solver failed and no consistent plan was left: brake every motor at its bound.
+    FALLBACK_STOP = 4
+    #: The measured state was not finite: brake from the last commanded state, no solve.
+    INPUT_INVALID = 5
+
+
+@dataclass(frozen=True, kw_only=True)
+class MotorCommand:
+    """A command to the five motors: position (rad), velocity (rad/s), acceleration (rad/s²), each (5,)."""
+
+    theta_rad: np.ndarray
+    theta_dot_rad_s: np.ndarray
+    theta_ddot_rad_s2: np.ndarray
+
+
+@dataclass(frozen=True, kw_only=True)
+class MpcTimings:
+    """Wall-clock seconds spent in one step: linearization (torque model and QP data), the
+    solver, and the whole step."""
+
+    linearization_s: float
+    solver_s: float
+    total_s: float
+
+
+@dataclass(frozen=True, kw_only=True)
+class MpcPlan:
+    """The planned trajectory over the horizon, k = 1..N for states, k = 0..N-1 for inputs.
+
+    theta_rad, theta_dot_rad_s (N, 5); theta_ddot_rad_s2 (N, 5); s (N,); xi (N,) (xi_1..xi_N);
+    sigma_mnm (N, 6) torque slacks; tau_lin_mnm (N, 6) linearized torques at the planned states.
+    """
+
+    theta_rad: np.ndarray
+    theta_dot_rad_s: np.ndarray
+    theta_ddot_rad_s2: np.ndarray
+    s: np.ndarray
+    xi: np.ndarray
+    sigma_mnm: np.ndarray
+    tau_lin_mnm: np.ndarray
+
+
+@dataclass(frozen=True, kw_only=True)
+class MpcResult:
+    """One step's result.
+
+    command: what leaves the controller (planned theta_1, theta_dot_1, theta_ddot_0), always
+        inside the hard bounds and viable.
+    s0: the path speed factor applied in this step; xi: the path parameter after the step.
+    status: see :class:`MpcStatus`; solver_success: the raw solver verdict (False also when the
+        answer failed the controller's own checks); solver_return: the solver's return string.
+    iterations: solver iterations (QP iterations summed over the Gauss-Newton steps, or ipopt's).
+    timings: see :class:`MpcTimings`.
+    slack_max_mnm: largest torque slack of the plan; tau_pred_mnm (6,): linearized torque
+        planned at k = 1; lin_err_max_mnm: max |linearized − network torque| along the plan.
+    plan: the trajectory behind the command (for a fallback, the fallback's plan).
+    """
+
+    command: MotorCommand
+    s0: float
+    xi: float
+    status: MpcStatus
+    solver_success: bool
+    solver_return: str
+    iterations: int
+    timings: MpcTimings
+    slack_max_mnm: float
+    tau_pred_mnm: np.ndarray
+    lin_err_max_mnm: float
+    plan: MpcPlan

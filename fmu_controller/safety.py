@@ -1,0 +1,167 @@
+"""The command shield: every command that leaves the controller is inside the hard bounds and viable.
+
+Viable means the motor can still stop inside its position bounds with its acceleration bounds. A
+10-step horizon (0.1 s) cannot see the braking distance by itself (at 10 rad/s and 10 rad/s² it is
+5 rad), so the MPC constrains every planned state, and this module every command, to the set
+
+    V = { theta_min <= theta <= theta_max,  v_min <= theta_dot <= v_max,
+          theta + c_up  * theta_dot <= theta_max,
+          theta + c_low * theta_dot >= theta_min }          (per motor)
+
+with c_up = f·v_max/|a_min|, c_low = f·|v_min|/a_max, f >= 1, and both c >= dt/2.
+
+Why V is sufficient (a state in V can stop inside the bounds): for 0 <= v <= v_max the
+continuous braking distance at |a_min| is v²/(2|a_min|) <= v·v_max/(2|a_min|) <= c_up·v / 2, so
+theta + c_up·v <= theta_max puts the stop point inside the bound (the negative side is the mirror).
+
+Why V is control-invariant (the next QP stays feasible): apply the braking input
+a = −min(|a_min|, v/dt) for v > 0 (mirror for v < 0). The exact discretisation gives
+theta' + c_up·v' − (theta + c_up·v) = dt·(v − |a|(c_up + dt/2)), which is <= 0 because either
+|a| = |a_min| and v <= v_max <= |a_min|·c_up, or |a| = v/dt and c_up >= dt/2. The velocity
+shrinks toward 0 without changing sign, so theta' <= theta_max (from the upper row) and the lower
+row holds because theta only grew. Hence from any state in V the stopping sequence stays in V
+at every sample, and the position moves monotonically between samples. With f = 1/2 the first
+argument still holds but the second fails for v > v_max/2: that is why f >= 1.
+
+All functions are numpy, per motor (arrays of shape (5,)), and never raise on non-finite values:
+they replace them (see each function).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from fmu_controller.errors import MpcInputError
+from fmu_controller.mpc_config import MpcConfig
+from fmu_controller.mpc_result import MotorCommand
+from plant_models import params as P
+
+
+@dataclass(frozen=True, kw_only=True)
+class MotionBounds:
+    """Hard bounds of the five motors and the viability gains, each a (5,) float array.
+
+    theta (rad), theta_dot (rad/s), theta_ddot (rad/s²), c_up and c_low (s); dt_s the step.
+    """
+
+    theta_min: np.ndarray
+    theta_max: np.ndarray
+    theta_dot_min: np.ndarray
+    theta_dot_max: np.ndarray
+    theta_ddot_min: np.ndarray
+    theta_ddot_max: np.ndarray
+    c_up: np.ndarray
+    c_low: np.ndarray
+    dt_s: float
+
+    @classmethod
+    def from_config(cls, config: MpcConfig) -> "MotionBounds":
+        c_up, c_low = config.braking_gains_s()
+        arr = lambda v: np.array(v, dtype=float)  # noqa: E731 - local shorthand
+        return cls(theta_min=arr(config.theta_min_rad), theta_max=arr(config.theta_max_rad),
+                   theta_dot_min=arr(config.theta_dot_min_rad_s), theta_dot_max=arr(config.theta_dot_max_rad_s),
+                   theta_ddot_min=arr(config.theta_ddot_min_rad_s2),
+                   theta_ddot_max=arr(config.theta_ddot_max_rad_s2),
+                   c_up=arr(c_up), c_low=arr(c_low), dt_s=config.dt_s)
+
+    def viable_velocity_range(self) -> tuple[np.ndarray, np.ndarray]:
+        """Velocities for which some position satisfies both braking rows (and the bounds)."""
+        span = self.theta_max - self.theta_min
+        return (np.maximum(self.theta_dot_min, -span / self.c_low),
+                np.minimum(self.theta_dot_max, span / self.c_up))
+
+    def position_range(self, theta_dot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Positions (lo, hi) that make (theta, theta_dot) viable, for a velocity in the viable range."""
+        hi = np.minimum(self.theta_max, self.theta_max - self.c_up * theta_dot)
+        lo = np.maximum(self.theta_min, self.theta_min - self.c_low * theta_dot)
+        return lo, hi
+
+
+def _vec(name: str, value: np.ndarray) -> np.ndarray:
+    out = np.asarray(value, dtype=float)
+    if out.shape != (P.N_MOTORS,):
+        raise MpcInputError(f"{name}: expected shape ({P.N_MOTORS},), got {out.shape}")
+    return out
+
+
+def violation(bounds: MotionBounds, theta: np.ndarray, theta_dot: np.ndarray,
+              theta_ddot: np.ndarray | None = None) -> float:
+    """Largest violation of V (and of the acceleration bounds if given), in the rows' units.
+
+    Arrays of shape (..., 5) (a whole plan at once). 0 inside; inf if any value is not finite.
+    Raises MpcInputError unless the last axis is 5 and the shapes agree.
+    """
+    theta, theta_dot = np.asarray(theta, dtype=float), np.asarray(theta_dot, dtype=float)
+    parts = [theta, theta_dot] + ([] if theta_ddot is None else [np.asarray(theta_ddot, dtype=float)])
+    if any(p.shape[-1:] != (P.N_MOTORS,) or p.shape != theta.shape for p in parts):
+        raise MpcInputError(f"theta, theta_dot, theta_ddot: expected equal shapes (..., {P.N_MOTORS}), "
+                            f"got {[p.shape for p in parts]}")
+    stacked = np.stack(parts)
+    if not np.all(np.isfinite(stacked)):
+        return float("inf")
+    b = bounds
+    rows = [b.theta_min - theta, theta - b.theta_max, b.theta_dot_min - theta_dot, theta_dot - b.theta_dot_max,
+            theta + b.c_up * theta_dot - b.theta_max, b.theta_min - (theta + b.c_low * theta_dot)]
+    if theta_ddot is not None:
+        rows += [b.theta_ddot_min - parts[2], parts[2] - b.theta_ddot_max]
+    return max(0.0, float(np.max(rows)))
+
+
+def project_state(bounds: MotionBounds, theta: np.ndarray, theta_dot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A state in V near (theta, theta_dot): clip the velocity to the viable range, then the position.
+
+    Not the Euclidean projection, but the identity inside V and cheap. Non-finite entries must
+    be replaced by the caller (here they become the nearest bound, NaN becomes 0 first).
+    """
+    theta = np.nan_to_num(_vec("theta", theta), nan=0.0, posinf=np.inf, neginf=-np.inf)
+    theta_dot = np.nan_to_num(_vec("theta_dot", theta_dot), nan=0.0, posinf=np.inf, neginf=-np.inf)
+    v_lo, v_hi = bounds.viable_velocity_range()
+    v = np.clip(theta_dot, v_lo, v_hi)
+    lo, hi = bounds.position_range(v)
+    return np.clip(theta, lo, hi), v
+
+
+def stop_step(bounds: MotionBounds, theta: np.ndarray, theta_dot: np.ndarray) -> MotorCommand:
+    """One braking step from a viable state: a = −min(|a_brake|, |v|/dt)·sign(v), exact discretisation.
+
+    Returns the next state as a command (theta_1, theta_dot_1, a_0). From a state in V the result
+    is in V (module docstring); callers project the state first.
+    """
+    theta, v = _vec("theta", theta), _vec("theta_dot", theta_dot)
+    dt = bounds.dt_s
+    a = np.where(v > 0.0, -np.minimum(-bounds.theta_ddot_min, v / dt),
+                 np.where(v < 0.0, np.minimum(bounds.theta_ddot_max, -v / dt), 0.0))
+    v1 = v + a * dt
+    # Full stop in this step: write zero exactly, not v + (−v/dt)·dt's rounding residue.
+    v1 = np.where(np.abs(a * dt + v) <= 1e-12 * np.maximum(1.0, np.abs(v)), 0.0, v1)
+    return MotorCommand(theta_rad=theta + v * dt + 0.5 * a * dt * dt, theta_dot_rad_s=v1, theta_ddot_rad_s2=a)
+
+
+def shield(bounds: MotionBounds, command: MotorCommand, fallback: MotorCommand) -> tuple[MotorCommand, float]:
+    """Return a command inside the bounds and V, and the largest change made to ``command``.
+
+    Non-finite entries of ``command`` are taken from ``fallback`` (which the caller builds from
+    :func:`stop_step`; it is shielded the same way); the change is then inf. Otherwise: the
+    acceleration is clipped to its bounds, the velocity to the viable range, and the position to
+    the range that keeps the braking rows. The result always satisfies
+    ``violation(bounds, ...) == 0`` up to rounding of the clip arithmetic (< 1e-12 relative).
+    """
+    parts = [_vec("theta_cmd", command.theta_rad), _vec("theta_dot_cmd", command.theta_dot_rad_s),
+             _vec("theta_ddot_cmd", command.theta_ddot_rad_s2)]
+    spare = [_vec("fallback theta", fallback.theta_rad), _vec("fallback theta_dot", fallback.theta_dot_rad_s),
+             _vec("fallback theta_ddot", fallback.theta_ddot_rad_s2)]
+    bad = any(not np.all(np.isfinite(p)) for p in parts)
+    theta, v, a = (np.where(np.isfinite(p), p, np.nan_to_num(s, nan=0.0)) for p, s in zip(parts, spare))
+    a = np.clip(a, bounds.theta_ddot_min, bounds.theta_ddot_max)
+    v_lo, v_hi = bounds.viable_velocity_range()
+    v = np.clip(v, v_lo, v_hi)
+    lo, hi = bounds.position_range(v)
+    theta = np.clip(theta, lo, hi)
+    if bad:
+        change = float("inf")
+    else:
+        change = float(max(np.max(np.abs(theta - parts[0])), np.max(np.abs(v - parts[1])),
+                           np.max(np.abs(a - parts[2]))))
+    return MotorCommand(theta_rad=theta, theta_dot_rad_s=v, theta_ddot_rad_s2=a), change

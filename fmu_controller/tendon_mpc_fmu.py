@@ -1,0 +1,103 @@
+"""TendonMpc.fmu: the paper's MPC as an FMI 2.0 co-simulation slave (thin pythonfmu wrapper).
+
+Variables come from :mod:`fmu_controller.controller_spec`; the work is done by
+:class:`fmu_controller.mpc.MpcController`. Nothing here decides anything about control: read the
+inputs, call the core once per step, write the outputs.
+
+Lifecycle: ``__init__`` only registers variables (pythonfmu runs it at build, instantiate and
+reset). The solver is built and the torque model loaded in ``exit_initialization_mode``, where an
+invalid parameter is rejected: the message (parameter, value, expectation) goes to the FMU log
+with status error and the call fails.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from pythonfmu import Fmi2Causality, Fmi2Slave, Fmi2Variability, Integer, Real, String
+from pythonfmu.enums import Fmi2Status
+
+import fmu_controller
+from fmu_controller.controller_spec import (CONTROLLER_INPUTS, CONTROLLER_OUTPUTS, INTEGER_OUTPUTS, PARAMETERS,
+                                            config_from_parameters)
+from fmu_controller.errors import ControllerError
+from fmu_controller.mpc import MpcController
+from fmu_controller.torque_model import TorqueModel
+from plant_models import kinematics as K
+from plant_models.params import N_MOTORS, STEP_S
+
+_DEFAULT_MODEL = Path(fmu_controller.__file__).with_name("data") / "torque_ann.npz"
+_INDEX = {s.name: i for i, s in enumerate(CONTROLLER_OUTPUTS)}
+_CMD = slice(_INDEX["theta_cmd_R"], _INDEX["theta_cmd_R"] + N_MOTORS)
+
+
+class TendonMpc(Fmi2Slave):
+    author = "tendon-mpc-cosim"
+    description = "Nonlinear MPC (real-time iteration) for the Micro-IGES tendon-driven surgical tool"
+
+    def __init__(self, **kwargs):
+        super().__init__(**kwargs)
+        self._in = np.zeros(len(CONTROLLER_INPUTS))
+        self._out = np.zeros(len(CONTROLLER_OUTPUTS))
+        self._int_out = {name: 0 for name, _ in INTEGER_OUTPUTS}
+        self._params = {p.name: p.start for p in PARAMETERS}
+        self._controller: MpcController | None = None
+        for i, s in enumerate(CONTROLLER_INPUTS):
+            self.register_variable(Real(s.name, causality=Fmi2Causality.input, variability=Fmi2Variability.continuous,
+                                        description=s.description, getter=lambda i=i: float(self._in[i]),
+                                        setter=lambda v, i=i: self._in.__setitem__(i, v)))
+        for i, s in enumerate(CONTROLLER_OUTPUTS):
+            self.register_variable(Real(s.name, causality=Fmi2Causality.output, variability=Fmi2Variability.continuous,
+                                        description=s.description, getter=lambda i=i: float(self._out[i])))
+        for name, text in INTEGER_OUTPUTS:
+            self.register_variable(Integer(name, causality=Fmi2Causality.output, variability=Fmi2Variability.discrete,
+                                           description=text, getter=lambda n=name: self._int_out[n]))
+        kinds = {"Real": Real, "Integer": Integer, "String": String}
+        for p in PARAMETERS:
+            self.register_variable(kinds[p.type](p.name, causality=Fmi2Causality.parameter,
+                                                 variability=Fmi2Variability.fixed, description=p.description,
+                                                 getter=lambda n=p.name: self._params[n],
+                                                 setter=lambda v, n=p.name: self._params.__setitem__(n, v)))
+
+    def exit_initialization_mode(self):
+        try:
+            config = config_from_parameters(self._params)
+            model_file = str(self._params["model_file"]) or str(_DEFAULT_MODEL)
+            model = TorqueModel.load(model_file)
+            self._controller = MpcController(config, model)
+        except (ControllerError, ValueError) as exc:
+            self.log(f"TendonMpc initialization rejected: {exc}", Fmi2Status.error)
+            raise
+        # Until the first step the command holds the measured position: never a jump to zero.
+        self._out[_CMD] = self._in[:N_MOTORS] if np.all(np.isfinite(self._in[:N_MOTORS])) else 0.0
+        self._write_reference(0.0)
+
+    def do_step(self, current_time, step_size):
+        if abs(step_size - STEP_S) > 1e-12:
+            self.log(f"step_size: expected {STEP_S} s (fixed communication step), got {step_size!r} s",
+                     Fmi2Status.discard)
+            return False
+        r = self._controller.step(self._in[:N_MOTORS], self._in[N_MOTORS:2 * N_MOTORS])
+        o, c = self._out, r.command
+        o[_CMD] = c.theta_rad
+        o[_INDEX["theta_dot_cmd_R"]:_INDEX["theta_dot_cmd_R"] + N_MOTORS] = c.theta_dot_rad_s
+        o[_INDEX["theta_ddot_cmd_R"]:_INDEX["theta_ddot_cmd_R"] + N_MOTORS] = c.theta_ddot_rad_s2
+        o[_INDEX["tau_pred_R"]:_INDEX["tau_pred_R"] + len(r.tau_pred_mnm)] = r.tau_pred_mnm
+        o[_INDEX["s"]] = r.s0
+        o[_INDEX["slack_max"]] = r.slack_max_mnm
+        o[_INDEX["lin_err_max"]] = r.lin_err_max_mnm
+        o[_INDEX["solve_time"]] = 1e3 * r.timings.total_s
+        o[_INDEX["qp_time"]] = 1e3 * r.timings.solver_s
+        self._write_reference(r.xi)
+        self._int_out["status"] = int(r.status)
+        self._int_out["iterations"] = int(r.iterations)
+        if r.status >= r.status.FALLBACK_SHIFTED:
+            self._int_out["fallback_count"] += 1
+        return True
+
+    def _write_reference(self, xi: float) -> None:
+        cfg = self._controller.config
+        self._out[_INDEX["xi"]] = xi
+        p_ref = K.path_point(xi, cfg.path_radius_m, cfg.path_z_m, cfg.path_alpha_f_rad)
+        self._out[_INDEX["p_ref_x"]:_INDEX["p_ref_x"] + 3] = p_ref

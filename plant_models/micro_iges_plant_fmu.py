@@ -1,0 +1,79 @@
+"""``MicroIgesPlant.fmu``: the simulated Micro-IGES as an FMI 2.0 co-simulation slave (pythonfmu).
+
+A thin wrapper around :class:`plant_models.transmission.TendonPlant`. The variables (names,
+causality, units, descriptions, start values) come from :mod:`plant_models.plant_spec`. The
+plant is built in ``exit_initialization_mode`` from the parameters. Invalid parameters are
+logged (naming the parameter, its value and what is expected) and fail the call with
+fmi2Error. The step is fixed at 10 ms: another ``step_size`` is logged and the step returns
+fmi2Discard without moving the plant.
+
+``__init__`` only registers variables: pythonfmu runs it at build time, at instantiate and at
+reset. Build with ``python -m cosim build`` (bundles ``plant_models`` and post-processes the
+model description).
+"""
+
+from __future__ import annotations
+
+import math
+
+from pythonfmu import Fmi2Causality, Fmi2Slave, Fmi2Variability, Integer, Real
+from pythonfmu.default_experiment import DefaultExperiment
+from pythonfmu.enums import Fmi2Status
+
+from plant_models import plant_spec
+from plant_models.params import STEP_S
+from plant_models.plant_params import PlantConfigError
+
+
+class MicroIgesPlant(Fmi2Slave):
+    """Six servoed motors, tendon pairs with stretch, backlash and friction, and the flexible section."""
+
+    author = "tendon-mpc-cosim"
+    description = ("Micro-IGES tendon-driven surgical tool, simulated: motor position servos, tendon "
+                   "elasticity, backlash and capstan friction, flexible-section stiffness; measured "
+                   "motor torques in mN.m with seeded sensor noise. Fixed 10 ms step.")
+
+    def __init__(self, **kwargs) -> None:
+        super().__init__(**kwargs)
+        self.default_experiment = DefaultExperiment(start_time=0.0, step_size=STEP_S)
+        self._values = plant_spec.start_values()
+        self._plant = None
+        for spec in plant_spec.VARIABLES:
+            self.register_variable(self._variable(spec))
+
+    def _variable(self, spec: plant_spec.VariableSpec) -> Real | Integer:
+        values, name = self._values, spec.name
+        kind, cast = (Real, float) if spec.type == "Real" else (Integer, int)
+        options = dict(causality=Fmi2Causality[spec.causality], variability=Fmi2Variability[spec.variability],
+                       description=spec.description, getter=lambda: values[name])
+        if spec.causality != "output":
+            options["setter"] = lambda value: values.__setitem__(name, cast(value))
+        return kind(name, **options)
+
+    def exit_initialization_mode(self) -> None:
+        try:
+            self._plant = plant_spec.plant_from_parameters(self._values, warn=self._warn)
+        except PlantConfigError as err:
+            self.log(f"invalid parameter: {err}", Fmi2Status.error)
+            raise
+        self._publish()
+
+    def do_step(self, current_time: float, step_size: float) -> bool:
+        if not math.isclose(step_size, STEP_S, rel_tol=1e-9, abs_tol=0.0):
+            self.log(f"step_size: expected {STEP_S} s (the plant's fixed step), got {step_size!r} s; "
+                     f"step at t = {current_time!r} s discarded", Fmi2Status.discard)
+            return False
+        values = self._values
+        self._plant.step([values[n] for n in plant_spec.THETA_CMD_NAMES],
+                         [values[n] for n in plant_spec.THETA_DOT_CMD_NAMES])
+        self._publish()
+        return True
+
+    def _publish(self) -> None:
+        values, plant = self._values, self._plant
+        values.update(zip(plant_spec.REAL_OUTPUT_NAMES, plant.outputs().vector.tolist()))
+        values["rejected_commands"] = plant.rejected_commands
+        values["clamped_commands"] = plant.clamped_commands
+
+    def _warn(self, message: str) -> None:
+        self.log(message, Fmi2Status.warning)

@@ -1,0 +1,164 @@
+"""The plant FMU's variable list (``MicroIgesPlant.fmu``): one record per FMI variable.
+
+Built from the plant contract (:mod:`plant_models.contract`: the inputs and outputs every
+plant-slot implementation offers, and the simulated plant's truth outputs), plus two command-fault
+counters and the parameters a user would tune (defaults from
+:class:`~plant_models.plant_params.PlantParams`). The FMU wrapper registers exactly these
+variables, in this order. ``cosim.fmu_build`` reads their units from :func:`variable_units`.
+:func:`plant_from_parameters` turns the FMU's parameter values into a plant.
+
+Real outputs follow the plant's output vector (:data:`plant_models.transmission.OUTPUT_LAYOUT`);
+this module checks that at import.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable, Mapping
+
+from plant_models.contract import PLANT_INPUTS, PLANT_OUTPUTS, PLANT_TRUTH_OUTPUTS, Signal
+from plant_models.params import MOTOR_NAMES, THETA_MAX_RAD
+from plant_models.plant_params import PlantConfigError, PlantParams
+from plant_models.transmission import N_OUTPUTS, OUTPUT_LAYOUT, TendonPlant
+
+_CAUSALITIES = ("input", "output", "parameter")
+_VARIABILITIES = ("continuous", "discrete", "fixed")
+_TYPES = ("Real", "Integer")
+
+
+@dataclass(frozen=True, kw_only=True)
+class VariableSpec:
+    """One scalar FMI variable of the plant FMU.
+
+    ``causality``: input, output or parameter. ``variability``: continuous (Real inputs and
+    outputs), discrete (Integer outputs), fixed (parameters, set before initialisation).
+    ``unit``: FMI unit of a Real ("1" = dimensionless); None for an Integer (FMI 2.0 Integers
+    carry no unit). ``start``: the start value of inputs and parameters; None for outputs, which
+    are calculated.
+    """
+
+    name: str
+    causality: str
+    variability: str
+    type: str
+    unit: str | None
+    description: str
+    start: float | int | None
+
+    def __post_init__(self) -> None:
+        if self.causality not in _CAUSALITIES:
+            raise ValueError(f"{self.name}.causality: expected one of {_CAUSALITIES}, got {self.causality!r}")
+        if self.variability not in _VARIABILITIES:
+            raise ValueError(f"{self.name}.variability: expected one of {_VARIABILITIES}, got {self.variability!r}")
+        if self.type not in _TYPES:
+            raise ValueError(f"{self.name}.type: expected one of {_TYPES}, got {self.type!r}")
+        if (self.unit is None) != (self.type == "Integer"):
+            raise ValueError(f"{self.name}.unit: expected a unit for a Real and none for an Integer, "
+                             f"got {self.unit!r} for a {self.type}")
+
+
+def _from_signal(signal: Signal) -> VariableSpec:
+    is_input = signal.causality == "input"
+    return VariableSpec(name=signal.name, causality=signal.causality, variability="continuous", type="Real",
+                        unit=signal.unit, description=signal.description,
+                        start=signal.start if is_input else None)
+
+
+_DEFAULTS = PlantParams()
+_SCALE_DESCRIPTIONS = {
+    "tau_noise_scale": "multiplies the torque-sensor noise std (default std = the paper's Table I test "
+                       "RMSE per motor); 0 gives noise-free torques",
+    "friction_scale": "multiplies every friction term (motor viscous and Coulomb, capstan friction)",
+    "backlash_scale": "multiplies every tendon backlash gap; 0 gives backlash-free tendons",
+    "stiffness_scale": "multiplies the flexible section's joint stiffness (the posture-dependent "
+                       "elastic-return torque)",
+}
+
+#: Inputs: the contract's commanded motion.
+INPUTS: tuple[VariableSpec, ...] = tuple(_from_signal(s) for s in PLANT_INPUTS)
+#: Real outputs: the contract's outputs, then the simulated plant's truth (joint angles, tip).
+REAL_OUTPUTS: tuple[VariableSpec, ...] = tuple(_from_signal(s) for s in PLANT_OUTPUTS + PLANT_TRUTH_OUTPUTS)
+#: Integer outputs: how many command steps the plant rejected or clamped so far.
+COUNTER_OUTPUTS: tuple[VariableSpec, ...] = (
+    VariableSpec(name="rejected_commands", causality="output", variability="discrete", type="Integer",
+                 unit=None, start=None,
+                 description="steps whose command had a non-finite entry; the motors held the last "
+                             "valid position with zero velocity feed-forward"),
+    VariableSpec(name="clamped_commands", causality="output", variability="discrete", type="Integer",
+                 unit=None, start=None,
+                 description="steps whose command had a position outside the motor bounds or a velocity "
+                             "feed-forward beyond the servo's limit; clamped"),
+)
+#: Parameters: the seed, the four scale factors, and the initial motor positions.
+PARAMETERS: tuple[VariableSpec, ...] = (
+    (VariableSpec(name="noise_seed", causality="parameter", variability="fixed", type="Integer", unit=None,
+                  start=_DEFAULTS.noise_seed,
+                  description="seed of the torque-sensor noise: the same seed gives the same noise"),)
+    + tuple(VariableSpec(name=name, causality="parameter", variability="fixed", type="Real", unit="1",
+                         start=float(getattr(_DEFAULTS, name)), description=text)
+            for name, text in _SCALE_DESCRIPTIONS.items())
+    + tuple(VariableSpec(name=f"theta0_{m}", causality="parameter", variability="fixed", type="Real", unit="rad",
+                         start=0.0,
+                         description=f"initial position of motor {m}; the plant starts at rest there, the "
+                                     f"tendons already carrying the elastic load")
+            for m in MOTOR_NAMES)
+)
+#: Every variable, in registration order.
+VARIABLES: tuple[VariableSpec, ...] = INPUTS + REAL_OUTPUTS + COUNTER_OUTPUTS + PARAMETERS
+
+THETA_CMD_NAMES: tuple[str, ...] = tuple(f"theta_cmd_{m}" for m in MOTOR_NAMES)
+THETA_DOT_CMD_NAMES: tuple[str, ...] = tuple(f"theta_dot_cmd_{m}" for m in MOTOR_NAMES)
+REAL_OUTPUT_NAMES: tuple[str, ...] = tuple(v.name for v in REAL_OUTPUTS)
+COUNTER_NAMES: tuple[str, ...] = tuple(v.name for v in COUNTER_OUTPUTS)
+PARAMETER_NAMES: tuple[str, ...] = tuple(v.name for v in PARAMETERS)
+
+
+def _check_layout() -> None:
+    """The Real outputs must be the plant's output vector, entry by entry, in the same order."""
+    expected = [v.name for v in INPUTS]
+    if tuple(expected) != THETA_CMD_NAMES + THETA_DOT_CMD_NAMES:
+        raise RuntimeError(f"plant contract inputs {expected} are not theta_cmd_*, theta_dot_cmd_* in motor order")
+    groups = {"theta": "theta_", "theta_dot": "theta_dot_", "tau_mnm": "tau_", "q": "q_", "tip": "tip_"}
+    if len(REAL_OUTPUT_NAMES) != N_OUTPUTS:
+        raise RuntimeError(f"plant spec has {len(REAL_OUTPUT_NAMES)} Real outputs, the plant {N_OUTPUTS}")
+    for key, where in OUTPUT_LAYOUT.items():
+        names = REAL_OUTPUT_NAMES[where]
+        if not all(n.startswith(groups[key]) for n in names):
+            raise RuntimeError(f"plant spec outputs {names} do not match the plant's {key!r} block")
+
+
+_check_layout()
+
+
+def variable_units() -> dict[str, str]:
+    """``{name: unit}`` for every Real variable (the build step's unit source)."""
+    return {v.name: v.unit for v in VARIABLES if v.type == "Real" and v.unit is not None}
+
+
+def start_values() -> dict[str, float | int]:
+    """Initial value of every variable: start values for inputs and parameters, 0 for outputs."""
+    return {v.name: (v.start if v.start is not None else (0 if v.type == "Integer" else 0.0)) for v in VARIABLES}
+
+
+def plant_from_parameters(values: Mapping[str, float | int], *,
+                          warn: Callable[[str], None] | None = None) -> TendonPlant:
+    """The plant for the FMU parameters in ``values`` (other keys are ignored).
+
+    Raises :class:`~plant_models.plant_params.PlantConfigError` naming the parameter, its value
+    and what is expected: a non-integer seed, a negative scale, an initial position outside
+    the motor bounds, ...
+    """
+    seed = values.get("noise_seed", _DEFAULTS.noise_seed)
+    if isinstance(seed, float) and seed.is_integer():
+        seed = int(seed)
+    scales = {name: float(values.get(name, getattr(_DEFAULTS, name))) for name in _SCALE_DESCRIPTIONS}
+    params = PlantParams(noise_seed=seed, **scales)
+    theta0 = []
+    for motor, bound in zip(MOTOR_NAMES, THETA_MAX_RAD):
+        name = f"theta0_{motor}"
+        value = float(values.get(name, 0.0))
+        if not (math.isfinite(value) and abs(value) <= bound):
+            raise PlantConfigError(f"{name}: expected a finite motor position within ±{bound:g} rad, got {value!r}")
+        theta0.append(value)
+    return TendonPlant(params, theta0, warn=warn)

@@ -1,0 +1,150 @@
+"""FMU building: post-processed modelDescriptions validate and say what is true; bundles are safe."""
+
+from __future__ import annotations
+
+import sys
+import xml.etree.ElementTree as ET
+import zipfile
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).parent / "fixtures"))
+
+from cosim_fixture_build import (FIXTURES, build_fixture_fmus, changed_fixture_root,  # noqa: E402
+                                 gain_spec, integrator_spec, write_system)
+
+from cosim import cli  # noqa: E402
+from cosim.errors import BuildError, BundleConflictError  # noqa: E402
+from cosim.fmu_build import (REGISTRY, FmuSpec, build_all, build_fmu, read_bundle_manifest,  # noqa: E402
+                             rewrite_model_description, validate)
+from cosim.master import run_system  # noqa: E402
+from cosim.system import load_system  # noqa: E402
+
+PLANT_SCRIPT = REGISTRY[0].script_path
+
+
+@pytest.fixture(scope="module")
+def fmus(tmp_path_factory) -> dict[str, Path]:
+    return build_fixture_fmus(tmp_path_factory.mktemp("fmus"))
+
+
+@pytest.fixture(scope="module")
+def stock_fmu(tmp_path_factory) -> Path:
+    """The same script built by pythonfmu alone, without post-processing."""
+    from pythonfmu.builder import FmuBuilder
+
+    saved = list(sys.path)
+    path = FmuBuilder.build_FMU(FIXTURES / "cosim_fixture_integrator_fmu.py",
+                                dest=tmp_path_factory.mktemp("stock"),
+                                project_files=[FIXTURES / "cosim_fixture_pkg"])
+    sys.path[:] = saved
+    for name in ("cosim_fixture_integrator_fmu", "cosim_fixture_pkg"):
+        sys.modules.pop(name, None)
+    return Path(path)
+
+
+def _md(fmu: Path) -> ET.Element:
+    with zipfile.ZipFile(fmu) as zf:
+        return ET.fromstring(zf.read("modelDescription.xml"))
+
+
+def test_stock_build_fails_validation_and_ours_passes(fmus, stock_fmu):
+    assert len(validate(stock_fmu)) > 0  # what the post-processing exists for
+    for path in fmus.values():
+        assert validate(path) == []
+
+
+def test_model_description_is_honest(fmus, stock_fmu):
+    root = _md(fmus["CosimFixtureIntegrator"])
+    stock = {sv.get("name"): sv for sv in _md(stock_fmu).iter("ScalarVariable")}
+    units = {u.get("name") for u in root.iter("Unit")}
+    types = {t.get("name"): t[0].get("unit") for t in root.iter("SimpleType")}
+    svs = list(root.find("ModelVariables"))
+    for sv in svs:
+        typed = sv[0]
+        assert sv.get("description") == stock[sv.get("name")].get("description")
+        if typed.tag == "Real":
+            assert typed.get("unit") in units
+            assert types[typed.get("declaredType")] == typed.get("unit")
+        elif sv.get("causality") == "output":
+            assert sv.get("variability") == "discrete"
+    assert {u: root.find(f".//Unit[@name='{u}']/BaseUnit").attrib for u in ("rad/s",)} == \
+        {"rad/s": {"rad": "1", "s": "-1"}}
+    outputs = [int(u.get("index")) for u in root.find("ModelStructure/Outputs")]
+    assert [svs[i - 1].get("causality") for i in outputs] == ["output"] * 4
+    assert all(u.get("dependencies") == "" for u in root.find("ModelStructure/Outputs"))
+    assert [int(u.get("index")) for u in root.find("ModelStructure/InitialUnknowns")] == outputs
+    assert root.find("CoSimulation").get("canHandleVariableCommunicationStepSize") == "false"
+    assert float(root.find("DefaultExperiment").get("stepSize")) == 0.01
+
+
+def test_torque_unit_scales_to_newton_metres():
+    xml = (b'<fmiModelDescription fmiVersion="2.0" modelName="M" guid="g"><CoSimulation modelIdentifier="M"/>'
+           b'<ModelVariables><ScalarVariable name="tau" valueReference="0" causality="output"><Real/>'
+           b'</ScalarVariable></ModelVariables></fmiModelDescription>')
+    root = ET.fromstring(rewrite_model_description(xml, {"tau": "mN.m"}))
+    base = root.find(".//Unit[@name='mN.m']/BaseUnit").attrib
+    assert base == {"kg": "1", "m": "2", "s": "-2", "factor": "0.001"}
+
+
+def test_missing_and_unknown_units_are_all_named():
+    xml = (b'<fmiModelDescription fmiVersion="2.0" modelName="M" guid="g"><CoSimulation modelIdentifier="M"/>'
+           b'<ModelVariables>'
+           + b"".join(f'<ScalarVariable name="{n}" valueReference="{i}" causality="output"><Real/></ScalarVariable>'
+                      .encode() for i, n in enumerate(["a", "b", "c"]))
+           + b'</ModelVariables></fmiModelDescription>')
+    with pytest.raises(BuildError) as err:
+        rewrite_model_description(xml, {"a": "furlong", "zz": "m"})
+    msg = str(err.value)
+    assert "'b' has no unit" in msg and "'c' has no unit" in msg
+    assert "'furlong'" in msg and "'zz'" in msg
+
+
+def test_bundle_manifest_and_clean_import_state(tmp_path):
+    before_path, before_modules = list(sys.path), set(sys.modules)
+    outcome = build_fmu(integrator_spec(), tmp_path)
+    assert sys.path == before_path
+    new = set(sys.modules) - before_modules
+    assert "cosim_fixture_integrator_fmu" not in new and "cosim_fixture_pkg" not in new
+    names = zipfile.ZipFile(outcome.path).namelist()
+    assert "resources/cosim_fixture_pkg/__init__.py" in names
+    assert not [n for n in names if "__pycache__" in n or n.endswith(".pyc")]
+    man = read_bundle_manifest(outcome.path)
+    assert man.script_module == "cosim_fixture_integrator_fmu"
+    assert set(man.modules) == {"cosim_fixture_integrator_fmu", "cosim_fixture_pkg"}
+
+
+def test_same_package_at_two_versions_is_refused(fmus, tmp_path):
+    root2 = changed_fixture_root(tmp_path, mark=2)
+    other = build_fmu(gain_spec(root2), tmp_path / "v2")
+    assert read_bundle_manifest(other.path).modules["cosim_fixture_pkg"] != \
+        read_bundle_manifest(fmus["CosimFixtureGain"]).modules["cosim_fixture_pkg"]
+    system = load_system(write_system(tmp_path, {**fmus, "CosimFixtureGain": other.path}))
+    with pytest.raises(BundleConflictError) as err:
+        run_system(system, tmp_path / "out")
+    assert "cosim_fixture_pkg" in str(err.value) and "'ctl'" in str(err.value)
+    assert not (tmp_path / "out" / "run.csv").exists()  # refused before anything ran
+
+
+def test_build_all_skips_missing_script(tmp_path):
+    ghost = FmuSpec(name="Ghost", script="ghost_fmu.py", units=dict, root=tmp_path)
+    [outcome] = build_all(tmp_path / "out", specs=[ghost])
+    assert outcome.path is None and "does not exist" in outcome.skipped
+
+
+def test_check_exit_code_counts_problems(fmus, stock_fmu, tmp_path, capsys):
+    assert cli.main(["check", "--dir", str(next(iter(fmus.values())).parent)]) == 0
+    (tmp_path / "stock").mkdir()
+    (tmp_path / "stock" / stock_fmu.name).write_bytes(stock_fmu.read_bytes())
+    assert cli.main(["check", "--dir", str(tmp_path / "stock")]) == len(validate(stock_fmu))
+    assert "InitialUnknowns" in capsys.readouterr().out
+
+
+@pytest.mark.skipif(not PLANT_SCRIPT.is_file(), reason="plant FMU script not written yet")
+def test_registered_plant_builds_valid(tmp_path):
+    [outcome] = build_all(tmp_path, specs=REGISTRY[:1])
+    assert outcome.problems == ()
+    root = _md(outcome.path)
+    reals = [sv for sv in root.iter("ScalarVariable") if sv[0].tag == "Real"]
+    assert reals and all(sv[0].get("unit") for sv in reals)

@@ -1,0 +1,177 @@
+"""System TOML loading: every mistake is an error naming the file, the key and what exists."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).parent / "fixtures"))
+
+from cosim_fixture_build import build_fixture_fmus, write_system  # noqa: E402
+
+from cosim.errors import ConfigError  # noqa: E402
+from cosim.schedule import Schedule, ScheduleTable, read_schedule_csv  # noqa: E402
+from cosim.system import (Experiment, FmuComponent, ScheduleComponent, load_system,  # noqa: E402
+                          parse_override)
+
+
+@pytest.fixture(scope="module")
+def fmus(tmp_path_factory) -> dict[str, Path]:
+    return build_fixture_fmus(tmp_path_factory.mktemp("fmus"))
+
+
+def _edit(path: Path, old: str, new: str) -> Path:
+    text = path.read_text()
+    assert old in text
+    path.write_text(text.replace(old, new))
+    return path
+
+
+def test_valid_system_loads_in_order_with_wildcard_expanded(fmus, tmp_path):
+    system = load_system(write_system(tmp_path, fmus))
+    assert [c.name for c in system.components] == ["cmd", "integ", "ctl"]
+    assert isinstance(system.components[0], ScheduleComponent)
+    assert isinstance(system.components[1], FmuComponent)
+    assert [(str(c.source), str(c.target)) for c in system.connections] == \
+        [("cmd.u", "integ.u"), ("integ.y", "ctl.y")]
+    # a schedule signal without a declared unit takes the unit of the input it drives
+    assert system.components[0].table.units == {"u": "rad/s"}
+    assert system.experiment.n_steps == 50
+
+
+@pytest.mark.parametrize("old,new,key", [
+    ("[experiment]\n", "[experiment]\nstop_tme_s = 1\n", "experiment.stop_tme_s"),
+    ("connections =", "conections = []\nconnections =", "conections"),
+    ('interpolation = "linear"', 'interpolation = "linear"\nunit = {}', "components.cmd.unit"),
+    ("[components.ctl]\n", "[components.ctl]\nparams = {}\n", "components.ctl.params"),
+])
+def test_unknown_key_names_key_and_file(fmus, tmp_path, old, new, key):
+    path = _edit(write_system(tmp_path, fmus), old, new)
+    with pytest.raises(ConfigError) as err:
+        load_system(path)
+    assert f"'{key}'" in str(err.value) and str(path) in str(err.value)
+
+
+def test_top_level_key_after_a_table_gets_a_hint(fmus, tmp_path):
+    path = write_system(tmp_path, fmus)
+    text = path.read_text().split("\n", 1)
+    path.write_text(text[1] + "\n" + text[0] + "\n")  # connections now inside [components.ctl]
+    with pytest.raises(ConfigError, match="must come before the first"):
+        load_system(path)
+
+
+def test_step_size_other_than_10_ms_is_rejected(fmus, tmp_path):
+    path = _edit(write_system(tmp_path, fmus), "[experiment]\n", "[experiment]\nstep_s = 0.02\n")
+    with pytest.raises(ConfigError, match=r"experiment\.step_s: expected 0\.01.*got 0\.02"):
+        load_system(path)
+    with pytest.raises(ConfigError, match="whole number"):
+        Experiment(stop_time_s=0.015)
+
+
+def test_all_bad_connection_names_in_one_error(fmus, tmp_path):
+    path = _edit(write_system(tmp_path, fmus), '["integ.y", "ctl.y"]',
+                 '["integ.yy", "ctl.y"], ["integ.y", "ctl.k"], ["intge.y", "ctl.y"], '
+                 '["integ.steps", "ctl.yyy"], ["integ.steps", "ctl.y"]')
+    with pytest.raises(ConfigError) as err:
+        load_system(path)
+    msg = str(err.value)
+    assert "5 problems" in msg
+    assert "'integ' has no output 'yy' (did you mean 'y'" in msg
+    assert "'k' is a parameter, not an input" in msg
+    assert "component 'intge' does not exist (did you mean 'integ'" in msg
+    assert "'ctl' has no input 'yyy' (did you mean 'y'" in msg
+    assert "type mismatch, Integer output to Real input" in msg
+
+
+def test_input_driven_twice_and_unit_mismatch(fmus, tmp_path):
+    path = _edit(write_system(tmp_path, fmus), '["integ.y", "ctl.y"]',
+                 '["integ.y", "ctl.y"], ["integ.y", "integ.u"], ["integ.y", "ctl.y"]')
+    with pytest.raises(ConfigError) as err:
+        load_system(path)
+    msg = str(err.value)
+    assert "unit mismatch, 'rad' output to 'rad/s' input" in msg
+    assert "input ctl.y is already driven by integ.y" in msg
+
+
+def test_missing_fmu_names_both_places_looked(fmus, tmp_path):
+    path = _edit(write_system(tmp_path, fmus), str(fmus["CosimFixtureGain"]), "Nope.fmu")
+    with pytest.raises(ConfigError) as err:
+        load_system(path, fmu_dir=tmp_path / "elsewhere")
+    assert str(tmp_path / "Nope.fmu") in str(err.value)
+    assert str(tmp_path / "elsewhere" / "Nope.fmu") in str(err.value)
+
+
+def test_fmu_found_in_fmu_dir(fmus, tmp_path):
+    path = _edit(write_system(tmp_path, fmus), str(fmus["CosimFixtureGain"]), "CosimFixtureGain.fmu")
+    system = load_system(path, fmu_dir=fmus["CosimFixtureGain"].parent)
+    assert system.component("ctl").fmu == fmus["CosimFixtureGain"]
+
+
+def test_parameters_and_overrides_checked_together(fmus, tmp_path):
+    path = _edit(write_system(tmp_path, fmus), "gain = 2.0", 'gain = "fast", gian = 1.0')
+    with pytest.raises(ConfigError) as err:
+        load_system(path, overrides=["ctl.k=true", "integ.fail_at_step=2.5", "ctl.u=1.0",
+                                     "cmd.x=1", "plant.k=1", "ctl.k=oops"])
+    msg = str(err.value)
+    for part in ["parameters.gain: expected a number (Real), got 'fast'",
+                 "no variable 'gian' (did you mean 'gain'",
+                 "parameters.k: expected a number (Real), got True",
+                 "parameters.fail_at_step: expected an integer (Integer), got 2.5",
+                 "'u' is an output, not a parameter",
+                 "'cmd' is a schedule", "no component 'plant'", "expected a TOML scalar"]:
+        assert part in msg, part
+
+
+def test_override_replaces_file_value(fmus, tmp_path):
+    system = load_system(write_system(tmp_path, fmus), overrides=["ctl.k=0.25", "integ.fail_at_step=7"],
+                         stop_time_s=0.2)
+    assert system.component("ctl").parameters == {"k": 0.25}
+    assert system.component("integ").parameters["fail_at_step"] == 7
+    assert system.experiment.n_steps == 20
+    assert parse_override('a.b="x y"') == ("a", "b", "x y")
+
+
+def test_order_must_list_every_component_once(fmus, tmp_path):
+    path = _edit(write_system(tmp_path, fmus), 'order = ["cmd", "integ", "ctl"]',
+                 'order = ["cmd", "integ", "integ", "ctrl"]')
+    with pytest.raises(ConfigError) as err:
+        load_system(path)
+    msg = str(err.value)
+    assert "missing ['ctl']" in msg and "repeated ['integ']" in msg and "'ctrl'" in msg
+
+
+def test_default_order_is_file_order(fmus, tmp_path):
+    path = _edit(write_system(tmp_path, fmus), 'order = ["cmd", "integ", "ctl"]\n', "")
+    assert [c.name for c in load_system(path).components] == ["cmd", "integ", "ctl"]
+
+
+def test_schedule_csv_and_interpolation(tmp_path):
+    csv = tmp_path / "s.csv"
+    csv.write_text("time [s],a [rad],b\n0.0,0.0,10\n1.0,2.0,20\n2.0,2.0,30\n")
+    table = read_schedule_csv(csv, "linear")
+    assert table.units == {"a": "rad"} and table.signals == ("a", "b")
+    lin = Schedule(table)
+    assert lin.at(0.5) == [1.0, 15.0]
+    assert lin.at(-1.0) == [0.0, 10.0] and lin.at(5.0) == [2.0, 30.0]  # clamped at both ends
+    hold = Schedule(read_schedule_csv(csv, "hold"))
+    assert hold.at(0.999) == [0.0, 10.0] and hold.at(1.0) == [2.0, 20.0]
+    assert hold.at(100 * 0.01) == [2.0, 20.0]  # k·dt slightly off a knot still counts as on it
+
+
+@pytest.mark.parametrize("kwargs,match", [
+    (dict(time_s=(0.0, 0.0), values={"a": (1.0, 2.0)}), "strictly increasing"),
+    (dict(time_s=(0.0, 1.0), values={"a": (1.0,)}), "expected 2 values"),
+    (dict(time_s=(0.0,), values={"a": (1.0,)}, interpolation="cubic"), "interpolation"),
+])
+def test_schedule_table_rejects_bad_tables(kwargs, match):
+    with pytest.raises(ConfigError, match=match):
+        ScheduleTable(**{"interpolation": "hold", **kwargs})
+
+
+def test_schedule_csv_errors_name_file_and_row(tmp_path):
+    csv = tmp_path / "bad.csv"
+    csv.write_text("time_s,a\n0.0,1\n1.0,x\n")
+    with pytest.raises(ConfigError, match=r"bad\.csv: row 3"):
+        read_schedule_csv(csv, "hold")
