@@ -1,12 +1,24 @@
-"""Command line: ``python -m cosim build | check | run`` (also installed as ``tendon-cosim``).
+"""Command line: ``python -m cosim build | check | run | table2 | demo | collect | train``
+(also installed as ``tendon-cosim``).
 
 - ``build [--out DIR]``: build every registered FMU (default ``build/fmus``); exit code = number
   of validation problems (a registered FMU whose script does not exist yet is skipped).
 - ``check [--dir DIR]``: validate every ``*.fmu`` in DIR with fmpy; print each problem; exit
   code = number of problems (capped at 255), 0 = all valid.
 - ``run SYSTEM.toml [--out DIR] [--stop-time S] [--set COMPONENT.PARAMETER=VALUE ...] [--quiet]``:
-  run a system; writes ``run.csv`` and ``run.json`` to DIR (default ``runs/<system>-<time>``).
-  Exit 0 completed, 1 the run failed, 2 a configuration error.
+  run a system; writes ``trajectory.csv`` and ``run.json`` to DIR (default
+  ``runs/<system>-<time>``) and, if the system has a ``[report]`` table, the report beside them
+  (``kind = "tracking"``: summary.json and plots, :mod:`cosim.tracking_report`), also after a
+  failed run (marked incomplete). Exit 0 completed, 1 the run or its report failed, 2 a
+  configuration error.
+- ``table2 [--out results] [--tests 1,2,...] [--jobs 2]``: the paper's Table II tests, each in
+  its own process (:mod:`cosim.table2`); exit 0 when every test completed, else 1.
+- ``demo [--out results]``: build, check, run Table II (or the plant-only demo while the
+  controller FMU cannot be built) and print the table (:mod:`cosim.demo`).
+- ``collect [--out data/excitation.npz]``: the excitation protocol on the plant FMU, saved as
+  the torque model's data set (:func:`cosim.collect.collect`).
+- ``train [--data data/excitation.npz] [--out models/torque_ann.npz]``: fit the torque networks
+  (:func:`fmu_controller.torque_training.train`; needs torch) and print the RMSE per motor.
 
 Exit-time crash: pythonfmu's native wrapper has a use-after-free in its unload handlers, so a
 process that loaded several pythonfmu FMUs can abort at interpreter exit ("corrupted
@@ -51,6 +63,32 @@ def _parser() -> argparse.ArgumentParser:
                    help="override an FMU parameter (VALUE is a TOML scalar); repeatable")
     r.add_argument("--fmu-dir", type=Path, default=DEFAULT_FMU_DIR, help="where FMUs are looked up")
     r.add_argument("-q", "--quiet", action="store_true", help="no progress bar, no summary line")
+    t = sub.add_parser("table2", help="run the paper's Table II tests and compare with the paper")
+    t.add_argument("--out", type=Path, default=Path("results"), help="output folder (results)")
+    t.add_argument("--tests", default=None, help="comma-separated test numbers (default: all seven)")
+    t.add_argument("--jobs", type=int, default=2, help="tests run at once, one process each (2)")
+    t.add_argument("--fmu-dir", type=Path, default=DEFAULT_FMU_DIR, help="where FMUs are looked up")
+    t.add_argument("--timeout", type=float, default=None, dest="timeout_s",
+                   help="kill a test running longer than this many seconds (default: no limit)")
+    d = sub.add_parser("demo", help="build, check, run Table II and print it")
+    d.add_argument("--out", type=Path, default=Path("results"), help="output folder (results)")
+    d.add_argument("--jobs", type=int, default=2, help="tests run at once (2)")
+    d.add_argument("--fmu-dir", type=Path, default=DEFAULT_FMU_DIR, help=f"FMU folder ({DEFAULT_FMU_DIR})")
+    co = sub.add_parser("collect", help="record the torque model's data set on the plant FMU")
+    co.add_argument("--out", type=Path, default=Path("data/excitation.npz"), help="data set (.npz)")
+    co.add_argument("--plant-fmu", type=Path, default=DEFAULT_FMU_DIR / "MicroIgesPlant.fmu", help="the plant FMU")
+    co.add_argument("--seed", type=int, default=0, help="row subsample and plant noise seed (0)")
+    co.add_argument("--plot", type=Path, default=None, help="also write the Fig. 3-style excitation plot here")
+    tr = sub.add_parser("train", help="train the torque networks on a data set (needs torch)")
+    tr.add_argument("--data", type=Path, default=Path("data/excitation.npz"), help="data set (.npz)")
+    tr.add_argument("--out", type=Path, default=Path("fmu_controller/data/torque_ann.npz"),
+                    help="model file (.npz); the default is the model the controller FMU ships")
+    tr.add_argument("--results", type=Path, default=Path("results"),
+                    help="where table1.csv/.md and the Fig. 4-style plot go (results)")
+    tr.add_argument("--seed", type=int, default=0, help="split and initialization seed (0)")
+    be = sub.add_parser("bench", help="measure MPC step times per QP backend against the NLP reference")
+    be.add_argument("--out", type=Path, default=Path("results/bench.json"), help="JSON file (results/bench.json)")
+    be.add_argument("--steps", type=int, default=300, help="closed-loop steps per backend (300)")
     return ap
 
 
@@ -95,9 +133,78 @@ def _run(args: argparse.Namespace) -> int:
     if out is None:
         stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
         out = Path("runs") / f"{Path(args.system).stem}-{stamp}"
-    result = run_system(system, out, progress=not args.quiet)
+    try:
+        result = run_system(system, out, progress=not args.quiet)
+    except RunFailed as exc:
+        if system.report is not None:
+            _report(system, exc.result.out_dir, exc.result.status, quiet=args.quiet)
+        raise
     if not args.quiet:
-        print(f"{result.status}: {result.steps} steps in {result.wall_time_s:.2f} s -> {result.csv_path}")
+        print(f"{result.status}: {result.steps} steps in {result.wall_time_s:.2f} s -> {result.csv_path}"
+              f" ({result.stop_reason})")
+    if system.report is not None:
+        return _report(system, result.out_dir, result.status, quiet=args.quiet)
+    return 0
+
+
+def _report(system, out_dir: Path, run_status: str, *, quiet: bool) -> int:
+    """Write the system's ``[report]`` beside its trajectory; 0, or 1 if it could not be written."""
+    from cosim.tracking_report import ReportError, report_for_run
+
+    try:
+        report = report_for_run(system, out_dir, run_status)
+    except ReportError as exc:
+        print(f"report error: {exc}", file=sys.stderr)
+        return 1
+    if not quiet:
+        s = report.summary
+        print(f"tracking report ({s['status']}): {report.summary_path}; T_act = {s['T_act_s']} s, "
+              f"err_max = {s['err_max_mm']} mm, violations = {s['violations']}")
+    return 0
+
+
+def _table2(args: argparse.Namespace) -> int:
+    from cosim.table2 import parse_tests, run_table2
+
+    tests = parse_tests(args.tests) if args.tests is not None else None
+    result = run_table2(args.out, tests=tests, jobs=args.jobs, fmu_dir=args.fmu_dir, timeout_s=args.timeout_s,
+                        progress=True,
+                        on_done=lambda o: print(f"test {o.test}: {o.error or 'done'} in {o.wall_time_s:.0f} s",
+                                                flush=True))
+    print(result.md_path.read_text())
+    print(f"wrote {result.csv_path}, {result.md_path}, {result.png_path}")
+    return 0 if result.all_completed else 1
+
+
+def _demo(args: argparse.Namespace) -> int:
+    from cosim.demo import run_demo
+
+    return run_demo(args.out, fmu_dir=args.fmu_dir, jobs=args.jobs, say=lambda text: print(text, flush=True)).exit_code
+
+
+def _collect(args: argparse.Namespace) -> int:
+    from cosim.collect import collect
+
+    result = collect(args.out, plant_fmu=args.plant_fmu, seed=args.seed, plot_path=args.plot, progress=True)
+    print(f"kept {result.n_samples} of {result.n_steps} steps in {result.wall_time_s:.1f} s -> {result.data_path}")
+    return 0
+
+
+def _train(args: argparse.Namespace) -> int:
+    from cosim.torque_report import train_and_report
+
+    report, _ = train_and_report(args.data, args.out, args.results, seed=args.seed)
+    print(f"trained in {report.wall_time_s:.1f} s ({report.epochs} epochs) -> {report.model_path}")
+    for split, values in report.rmse_mnm.items():
+        print(f"  RMSE {split:<10} [mN.m]: " + " ".join(f"{v:.3f}" for v in values))
+    print(f"Table I: {args.results / 'table1.md'}")
+    return 0
+
+
+def _bench(args: argparse.Namespace) -> int:
+    from cosim.bench import run_bench
+
+    run_bench(args.out, steps=args.steps, echo=print)
     return 0
 
 
@@ -107,7 +214,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
     try:
-        return {"build": _build, "check": _check, "run": _run}[args.command](args)
+        commands = {"build": _build, "check": _check, "run": _run, "table2": _table2, "demo": _demo,
+                    "collect": _collect, "train": _train,
+                    "bench": _bench}
+        return commands[args.command](args)
     except ConfigError as exc:
         print(f"configuration error: {exc}", file=sys.stderr)
         return 2

@@ -186,7 +186,8 @@ def _envelope(phase: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     product sin·window are C² everywhere, so commanded accelerations never jump.
     """
     quarter = 0.5 * math.pi
-    s = np.where(phase < quarter, phase / quarter, np.where(phase > 3.0 * quarter, (2.0 * math.pi - phase) / quarter, 1.0))
+    falling = np.where(phase > 3.0 * quarter, (2.0 * math.pi - phase) / quarter, 1.0)
+    s = np.where(phase < quarter, phase / quarter, falling)
     sign = np.where(phase > 3.0 * quarter, -1.0, 1.0)  # ds/dphase = sign / quarter in the ramps
     ramp = (phase < quarter) | (phase > 3.0 * quarter)
     e = 6 * s ** 5 - 15 * s ** 4 + 10 * s ** 3

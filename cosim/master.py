@@ -10,6 +10,9 @@ order its inputs are set, it leaves initialization mode and its outputs are read
 
 Rows: one after initialization (t_0) and one after each step (t_{k+1}); an observer gets
 ``on_step(step, t_s, values)`` for each, ``values`` aligned with :attr:`RunInfo.columns`.
+The run ends at the stop time, or earlier after the first step whose logged values satisfy the
+experiment's ``stop_when`` condition (status completed either way; :attr:`RunResult.stop_reason`
+and run.json say which).
 
 Every FMI status is checked in one place (:meth:`_FmuUnit._call`) and turned into a
 :class:`~cosim.errors.FmiCallError` with the component name and the FMU's log messages (the FMUs
@@ -47,6 +50,9 @@ log = logging.getLogger(__name__)
 #: shared by every FMU a process loads, so later FMUs are checked against it (see fmu_build).
 _PROCESS_BUNDLES: dict[str, tuple[str, str]] = {}
 _FMI_LABELS = ["OK", "WARNING", "DISCARD", "ERROR", "FATAL", "PENDING"]
+#: File names a run writes into its output folder.
+TRAJECTORY_CSV = "trajectory.csv"
+RUN_JSON = "run.json"
 _MESSAGES_KEPT = 200
 
 
@@ -83,6 +89,8 @@ class RunResult:
         status: ``"completed"`` or ``"failed: <exception>"``.
         steps: steps completed (rows written = steps + 1, the first at t_0).
         n_steps: steps planned (stop_time_s / step_s).
+        stop_reason: why a completed run ended (stop time reached, or the stop condition met
+            and when); None for a failed run.
     """
 
     status: str
@@ -95,6 +103,7 @@ class RunResult:
     stop_time_s: float
     wall_time_s: float
     error: str | None = None
+    stop_reason: str | None = None
 
     @property
     def completed(self) -> bool:
@@ -230,7 +239,7 @@ class _FmuUnit:
                   "Enumeration": self.fmu.setInteger, "Boolean": self.fmu.setBoolean,
                   "String": self.fmu.setString}[typ]
         if typ == "String":
-            values = [str(v).encode("utf-8") for v in values]
+            values = [str(v) for v in values]  # fmpy's setString encodes to UTF-8 itself
         self._call(f"fmi2Set{typ}", setter, vrs, values)
 
     def terminate(self) -> None:
@@ -304,7 +313,8 @@ def _check_bundles(system: SystemConfig) -> list[tuple[str, Any]]:
 
 def run_system(system: SystemConfig, out_dir: Path, *, observers: Sequence[Observer] = (),
                progress: bool = False) -> RunResult:
-    """Run ``system`` to its stop time, writing ``out_dir/run.csv`` and ``out_dir/run.json``.
+    """Run ``system`` to its stop time (or its stop condition), writing ``out_dir/trajectory.csv``
+    and ``out_dir/run.json``.
 
     Args:
         system: a loaded configuration (:func:`cosim.system.load_system`).
@@ -325,7 +335,7 @@ def run_system(system: SystemConfig, out_dir: Path, *, observers: Sequence[Obser
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    csv_path, json_path = out_dir / "run.csv", out_dir / "run.json"
+    csv_path, json_path = out_dir / TRAJECTORY_CSV, out_dir / RUN_JSON
     exp = system.experiment
     n, dt = exp.n_steps, exp.step_s
     columns = columns_of(system)
@@ -337,6 +347,9 @@ def run_system(system: SystemConfig, out_dir: Path, *, observers: Sequence[Obser
 
     slot = {(c.component, c.variable): i for i, c in enumerate(columns)}
     values: list[Any] = [0.0] * len(columns)
+    stop = exp.stop_when
+    stop_slot = slot[(stop.component, stop.variable)] if stop is not None else -1
+    stop_reason = "stop time reached"
     steps_done = 0
     started = time.perf_counter()
     manifests = _check_bundles(system)
@@ -405,6 +418,9 @@ def run_system(system: SystemConfig, out_dir: Path, *, observers: Sequence[Obser
                 steps_done = k + 1
                 for ob in all_obs:
                     ob.on_step(k + 1, t_next, values)
+                if stop is not None and stop.holds(values[stop_slot]):
+                    stop_reason = f"stop_when {stop} met at t = {t_next:.6g} s (step {k + 1} of {n})"
+                    break
             for i in fmu_idx:
                 units[i].terminate()
     except BaseException as exc:  # noqa: B036 - every exit path must mark the run failed
@@ -416,16 +432,17 @@ def run_system(system: SystemConfig, out_dir: Path, *, observers: Sequence[Obser
             raise RunFailed(f"run of {system.path} failed after {steps_done} of {n} steps: {reason}",
                             result) from exc
         raise
-    result = _result("completed", out_dir, csv_path, json_path, steps_done, exp, started)
+    result = _result("completed", out_dir, csv_path, json_path, steps_done, exp, started,
+                     stop_reason=stop_reason)
     _end_all(all_obs, result)
     return result
 
 
 def _result(status: str, out_dir: Path, csv_path: Path, json_path: Path, steps: int, exp: Any,
-            started: float, error: str | None = None) -> RunResult:
+            started: float, error: str | None = None, stop_reason: str | None = None) -> RunResult:
     return RunResult(status=status, out_dir=out_dir, csv_path=csv_path, run_json_path=json_path,
                      steps=steps, n_steps=exp.n_steps, step_s=exp.step_s, stop_time_s=exp.stop_time_s,
-                     wall_time_s=time.perf_counter() - started, error=error)
+                     wall_time_s=time.perf_counter() - started, error=error, stop_reason=stop_reason)
 
 
 def _end_all(observers: Sequence[Observer], result: RunResult) -> None:
@@ -437,4 +454,5 @@ def _end_all(observers: Sequence[Observer], result: RunResult) -> None:
             log.exception("observer %r failed in on_end", ob)
 
 
-__all__ = ["Column", "CosimError", "Observer", "RunInfo", "RunResult", "columns_of", "run_system"]
+__all__ = ["Column", "CosimError", "Observer", "RUN_JSON", "RunInfo", "RunResult", "TRAJECTORY_CSV",
+           "columns_of", "run_system"]

@@ -2,12 +2,13 @@
 
 All three are :class:`~cosim.master.Observer` s that the master attaches to every run.
 
-- ``run.csv``: header ``time [s]`` then ``component.variable [unit]`` for every output of every
+- ``trajectory.csv``: header ``time [s]`` then ``component.variable [unit]`` for every output of every
   component; one row at t_0 and one per step; every row is flushed as it is written, so an
   interrupted run keeps its rows. Reals are written with ``repr`` (round-trip exact), Integers
   as integers, Booleans as 0/1.
 - ``run.json``: ``"status": "running"`` at start, ``"completed"`` or ``"failed: ..."`` at the end
-  (a file still saying "running" marks a run that was killed), with steps, wall time and paths.
+  (a file still saying "running" marks a run that was killed), with steps, wall time, paths and,
+  for a completed run, ``stop_reason`` (stop time reached, or the ``stop_when`` condition met).
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from typing import IO, Any, Sequence
 
 from tqdm import tqdm
 
-from cosim.master import RunInfo, RunResult
+from cosim.master import TRAJECTORY_CSV, RunInfo, RunResult
 
 
 def _now() -> str:
@@ -37,7 +38,7 @@ def _cell(v: Any) -> str:
 
 
 class CsvLog:
-    """Writes ``run.csv``; see the module docstring."""
+    """Writes ``trajectory.csv``; see the module docstring."""
 
     def __init__(self, path: Path) -> None:
         self.path = Path(path)
@@ -76,7 +77,9 @@ class RunStatusFile:
                      "step_s": run.step_s, "n_steps": run.n_steps,
                      "stop_time_s": run.system.experiment.stop_time_s,
                      "components": [c.name for c in run.system.components],
-                     "csv": str(run.out_dir / "run.csv")}
+                     "stop_when": (str(run.system.experiment.stop_when)
+                                   if run.system.experiment.stop_when is not None else None),
+                     "csv": str(run.out_dir / TRAJECTORY_CSV)}
         self._write()
 
     def on_step(self, step: int, t_s: float, values: Sequence[Any]) -> None:
@@ -88,6 +91,8 @@ class RunStatusFile:
                           "csv": str(result.csv_path)})
         if result.error is not None:
             self._doc["error"] = result.error
+        if result.stop_reason is not None:
+            self._doc["stop_reason"] = result.stop_reason
         self._write()
 
 

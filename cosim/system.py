@@ -6,6 +6,7 @@ Schema (every other key is an error naming the file and the key)::
     stop_time_s = 4.0            # required; a whole number of steps
     step_s = 0.01                # optional; fixed at 0.01 s, any other value is rejected
     order = ["command", "plant"] # optional step order; default: the order of [components.*]
+    stop_when = "controller.xi >= 1"  # optional: end the run (completed) once this holds
 
     [components.plant]           # an FMU component
     fmu = "MicroIgesPlant.fmu"   # relative to this file, else build/fmus/ of the repository
@@ -23,6 +24,13 @@ Schema (every other key is an error naming the file and the key)::
         ["plant.theta_R", "controller.theta_R"],
     ]
 
+    [report]                     # optional: what ``python -m cosim run`` writes after the run
+    kind = "tracking"            # one of REPORT_KINDS
+    test = 1                     # optional: the paper's Table II test the run reproduces
+
+``stop_when`` is ``"COMPONENT.OUTPUT OP NUMBER"`` with OP one of ``>= <= > < == !=``; the master
+checks it on the values logged after every step (never at t_0) and ends the run there.
+
 Everything is checked at load against the FMUs' modelDescriptions, and every problem found is
 reported in one :class:`~cosim.errors.ConfigError`: unknown components and variables (with
 close matches), outputs/inputs on the wrong side, type and unit mismatches, inputs driven
@@ -31,8 +39,11 @@ twice, unknown parameters and badly typed values (also those given with ``--set`
 
 from __future__ import annotations
 
+import dataclasses
 import difflib
 import math
+import operator
+import re
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -46,8 +57,15 @@ from cosim.schedule import ScheduleTable, read_schedule_csv
 
 ParamValue = Union[bool, int, float, str]
 
-_TOP_KEYS = ("experiment", "components", "connections")
-_EXPERIMENT_KEYS = ("stop_time_s", "step_s", "order")
+_TOP_KEYS = ("experiment", "components", "connections", "report")
+_EXPERIMENT_KEYS = ("stop_time_s", "step_s", "order", "stop_when")
+_REPORT_KEYS = ("kind", "test")
+#: Report kinds a ``[report]`` table may ask for.
+REPORT_KINDS = ("tracking",)
+#: Comparison operators of ``stop_when``.
+STOP_OPERATORS: Mapping[str, Any] = {">=": operator.ge, "<=": operator.le, ">": operator.gt,
+                                     "<": operator.lt, "==": operator.eq, "!=": operator.ne}
+_STOP_WHEN = re.compile(r"^\s*([A-Za-z_]\w*)\.([A-Za-z_]\w*)\s*(>=|<=|==|!=|>|<)\s*(\S+)\s*$")
 _FMU_KEYS = ("fmu", "parameters")
 _SCHEDULE_KEYS = ("schedule", "time_s", "values", "units", "interpolation")
 _STEP_TOLERANCE = 1e-9  # relative; stop_time_s must be a whole number of steps within this
@@ -79,6 +97,7 @@ class Variable:
     value_reference: int
     variability: str | None = None
     description: str | None = None
+    start: str | None = None  # the modelDescription's start attribute, as written there
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -105,7 +124,7 @@ def read_interface(fmu: Path) -> FmuInterface:
         unit = v.unit if v.unit is not None else (v.declaredType.unit if v.declaredType is not None else None)
         variables[v.name] = Variable(name=v.name, causality=v.causality, type=v.type, unit=unit,
                                      value_reference=v.valueReference, variability=v.variability,
-                                     description=v.description)
+                                     description=v.description, start=v.start)
     return FmuInterface(path=Path(fmu), model_identifier=md.coSimulation.modelIdentifier,
                         guid=md.guid, variables=variables, generation_tool=md.generationTool or "")
 
@@ -130,11 +149,71 @@ class Connection:
 
 
 @dataclass(frozen=True, kw_only=True)
+class StopCondition:
+    """``component.variable op threshold``: a run ends after the first step at which it holds."""
+
+    component: str
+    variable: str
+    op: str
+    threshold: float
+
+    def __post_init__(self) -> None:
+        if self.op not in STOP_OPERATORS:
+            raise ConfigError(f"experiment.stop_when: expected an operator in {list(STOP_OPERATORS)}, "
+                              f"got {self.op!r}")
+        if not (isinstance(self.threshold, (int, float)) and math.isfinite(self.threshold)):
+            raise ConfigError(f"experiment.stop_when: expected a finite threshold, got {self.threshold!r}")
+
+    def holds(self, value: Any) -> bool:
+        return bool(STOP_OPERATORS[self.op](value, self.threshold))
+
+    def __str__(self) -> str:
+        return f"{self.component}.{self.variable} {self.op} {self.threshold:g}"
+
+
+def parse_stop_when(text: Any) -> StopCondition:
+    """``"controller.xi >= 1"`` -> :class:`StopCondition` (names are checked by the loader).
+
+    Raises:
+        ConfigError: the text is not ``COMPONENT.OUTPUT OP NUMBER``.
+    """
+    m = _STOP_WHEN.match(text) if isinstance(text, str) else None
+    if m is None:
+        raise ConfigError(f"experiment.stop_when: expected 'COMPONENT.OUTPUT OP NUMBER' with OP one of "
+                          f"{' '.join(STOP_OPERATORS)}, got {text!r}")
+    try:
+        threshold = float(m.group(4))
+    except ValueError:
+        raise ConfigError(f"experiment.stop_when: expected a number after {m.group(3)!r}, "
+                          f"got {m.group(4)!r}") from None
+    return StopCondition(component=m.group(1), variable=m.group(2), op=m.group(3), threshold=threshold)
+
+
+@dataclass(frozen=True, kw_only=True)
+class ReportSpec:
+    """The ``[report]`` table: which report ``python -m cosim run`` writes after the run."""
+
+    kind: str
+    test: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.kind not in REPORT_KINDS:
+            raise ConfigError(f"report.kind: expected one of {list(REPORT_KINDS)}, got {self.kind!r}")
+        if self.test is not None and (isinstance(self.test, bool) or not isinstance(self.test, int)
+                                      or self.test < 1):
+            raise ConfigError(f"report.test: expected a positive integer (a Table II test), got {self.test!r}")
+
+
+@dataclass(frozen=True, kw_only=True)
 class Experiment:
-    """Run length and step: n_steps = stop_time_s / step_s steps of t_k = k·step_s."""
+    """Run length and step: n_steps = stop_time_s / step_s steps of t_k = k·step_s.
+
+    ``stop_when`` (optional) ends the run earlier, after the first step at which it holds.
+    """
 
     stop_time_s: float
     step_s: float = STEP_S
+    stop_when: StopCondition | None = None
 
     def __post_init__(self) -> None:
         if self.step_s != STEP_S:
@@ -180,6 +259,7 @@ class SystemConfig:
     experiment: Experiment
     components: tuple[Component, ...]  # in step (Gauss–Seidel) order
     connections: tuple[Connection, ...]
+    report: ReportSpec | None = None
 
     def component(self, name: str) -> Component:
         for c in self.components:
@@ -382,7 +462,24 @@ def system_from_dict(doc: Mapping[str, Any], *, path: Path, overrides: Sequence[
             experiment = Experiment(**exp_kwargs)
     except ConfigError as exc:
         p.add(str(exc))
+    report = None
+    if "report" in doc:
+        rep_doc = doc["report"]
+        if not isinstance(rep_doc, dict):
+            p.add(f"report: expected a table, got {rep_doc!r}")
+        else:
+            p.unknown_keys(rep_doc, _REPORT_KEYS, "report.")
+            if "kind" not in rep_doc:
+                p.add(f"report.kind: required, expected one of {list(REPORT_KINDS)}")
+            else:
+                try:
+                    report = ReportSpec(kind=rep_doc["kind"], test=rep_doc.get("test"))
+                except ConfigError as exc:
+                    p.add(str(exc))
     p.raise_if_any()  # wiring checks below need every component
+    if "stop_when" in exp_doc and experiment is not None:
+        cond = _check_stop_when(exp_doc["stop_when"], components, p)
+        experiment = dataclasses.replace(experiment, stop_when=cond)
 
     # --- parameters -----------------------------------------------------------------------
     params: dict[str, dict[str, Any]] = {n: dict(c.parameters) for n, c in components.items()
@@ -458,7 +555,31 @@ def system_from_dict(doc: Mapping[str, Any], *, path: Path, overrides: Sequence[
                                     units=units))
     assert experiment is not None  # raise_if_any above guarantees it
     return SystemConfig(path=path, experiment=experiment,
-                        components=tuple(components[n] for n in order), connections=tuple(connections))
+                        components=tuple(components[n] for n in order), connections=tuple(connections),
+                        report=report)
+
+
+def _check_stop_when(text: Any, components: Mapping[str, Component], p: _Problems) -> StopCondition | None:
+    """The parsed ``stop_when`` if it names an existing numeric output, else None (problem added)."""
+    try:
+        cond = parse_stop_when(text)
+    except ConfigError as exc:
+        p.add(str(exc))
+        return None
+    comp = components.get(cond.component)
+    if comp is None:
+        p.add(f"experiment.stop_when: no component {cond.component!r} ({_near(cond.component, list(components))})")
+        return None
+    outs = {v.name: v for v in outputs_of(comp)}
+    var = outs.get(cond.variable)
+    if var is None:
+        p.add(f"experiment.stop_when: {cond.component!r} has no output {cond.variable!r} "
+              f"({_side_hint(comp, cond.variable, 'output')}{_near(cond.variable, list(outs))})")
+        return None
+    if var.type not in ("Real", "Integer", "Enumeration", "Boolean"):
+        p.add(f"experiment.stop_when: {cond.component}.{cond.variable} is a {var.type}, expected a number")
+        return None
+    return cond
 
 
 def _split_ref(text: Any, p: _Problems, where: str) -> tuple[str, str] | None:

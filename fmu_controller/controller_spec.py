@@ -128,6 +128,9 @@ def _parameters() -> list[FmuParameter]:
                      description="QP solver of the real-time iteration (casadi conic plugin)"),
         FmuParameter(name="solver_mode", type="String", unit="", start="rti", config_field="solver_mode",
                      description="rti (one QP per step) or nlp (ipopt to convergence, the reference)"),
+        FmuParameter(name="velocity_anchor", type="String", unit="", start="plan", config_field="velocity_anchor",
+                     description="plan: start each plan from the previous plan's velocity (the servo's lag "
+                                 "stays out of the plan); measured: from the measured velocity"),
         FmuParameter(name="model_file", type="String", unit="", start="", config_field=None,
                      description="torque-model .npz; empty: the trained model shipped in the FMU"),
     ]

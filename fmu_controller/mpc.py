@@ -5,9 +5,11 @@ One step (real-time iteration, :mod:`fmu_controller.mpc_problem` for the problem
 1. Check the measurement. Non-finite -> no solve: brake from the last commanded state
    (INPUT_INVALID). A finite state outside the viable set V (bounds and braking rows,
    :mod:`fmu_controller.safety`) is projected onto V and the plan starts there (STATE_PROJECTED).
-   The plan is always anchored at the (projected) measurement, not at the previous plan: the
-   plant follows position commands, and re-anchoring to the plan would hide a servo lag from the
-   torque linearization and the bounds (measured on a servo-lag stand-in, see the tests).
+   The position is always the measured one. The velocity is the measured one by default; with
+   ``velocity_anchor="plan"`` it is the previous command's velocity while the measured position
+   stays within ``fallback_tol_rad`` of the plan: on a position-servoed plant with lag the
+   measured velocity trails the command, and anchoring on it makes every step re-accelerate
+   from the lagging velocity (measured on a first-order-lag stand-in: the path stalls, s ~ 0).
 2. Linearize the torque model once at that state (eq. 3).
 3. Build all QP data in one casadi call, linearizing P(theta_k) and P_d(xi_k) along the shifted
    previous solution (Gauss-Newton), and solve one QP, warm-started from that shifted solution
@@ -38,6 +40,7 @@ from fmu_controller.mpc_problem import NM, NT, ROW_GROUPS, SIGMA_SCALE, ProblemB
     config_parameters, free_response, row_count
 from fmu_controller.mpc_result import MotorCommand, MpcPlan, MpcResult, MpcStatus, MpcTimings
 from fmu_controller.mpc_solver import CasadiQp, IpoptNlp, QpBackend, QpSolution
+from fmu_controller.qp_active_set import ActiveSetQp, QpBlocks, check_structure
 from plant_models import kinematics as K
 
 log = logging.getLogger(__name__)
@@ -120,8 +123,12 @@ class MpcController:
             parts = _nlp_parts(n, dt)
             self._nlp = IpoptNlp(parts["nlp"], parts["bounds"], max_iter=config.nlp_max_iter)
         if qp_backend is None and config.solver_mode == "rti":
-            qp_backend = CasadiQp(config.backend, self._qp_data.sparsity_out("h"), self._qp_data.sparsity_out("a"),
-                                  max_iter=config.qp_max_iter)
+            h_sp, a_sp = self._qp_data.sparsity_out("h"), self._qp_data.sparsity_out("a")
+            qp_backend = CasadiQp(config.backend, h_sp, a_sp, max_iter=config.qp_max_iter)
+            if config.qp_active_set:
+                blocks = QpBlocks(m=(NM + 1) * n, n_hard=row_count(n) - 2 * NT * n, n_soft=NT * n)
+                check_structure(blocks, h_sp, a_sp)
+                qp_backend = ActiveSetQp(blocks, qp_backend)
         self.backend = qp_backend
         if posture_reference is None:
             posture_reference = (posture_table(config.path_radius_m, config.path_z_m, config.path_alpha_f_rad)
@@ -167,6 +174,9 @@ class MpcController:
         if not (np.all(np.isfinite(theta_m)) and np.all(np.isfinite(v_m))):
             return self._invalid_input_step(t_start)
         cfg = self.config
+        if cfg.velocity_anchor == "plan" and self._last_command is not None and self._plan is not None \
+                and np.max(np.abs(theta_m - self._plan.theta[0])) <= cfg.fallback_tol_rad:
+            v_m = self._last_command.theta_dot_rad_s.copy()
         projected = safety.violation(self.bounds, theta_m, v_m) > cfg.feasibility_tol
         theta0, v0 = safety.project_state(self.bounds, theta_m, v_m)
 

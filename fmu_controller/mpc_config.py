@@ -23,6 +23,9 @@ from plant_models import params as P
 #: casadi conic plugins that load and solve the condensed QP on this machine. hpipm is left out
 #: (it needs the OCP structure and ignores warm starts); fatrop likewise wants OCP structure.
 QP_BACKENDS: tuple[str, ...] = ("qpoases", "osqp", "daqp", "qrqp", "proxqp")
+#: Where a step's initial velocity comes from: the measurement, or the previous plan's theta_dot_1
+#: (the commanded velocity; the position always comes from the measurement).
+VELOCITY_ANCHORS: tuple[str, ...] = ("measured", "plan")
 #: How a step is solved: one Gauss-Newton QP (real-time iteration) or the full NLP with ipopt.
 SOLVER_MODES: tuple[str, ...] = ("rti", "nlp")
 
@@ -67,6 +70,11 @@ class MpcConfig:
     qp_max_iter, nlp_max_iter: iteration limits of the QP backend and ipopt.
     feasibility_tol: how far a solver's answer may break a constraint before it counts as failed,
         and the change above which the shield reports a repair (rad, rad/s, rad/s², mN·m).
+    velocity_anchor: one of VELOCITY_ANCHORS. "plan" suits a position-servoed plant whose measured
+        velocity lags the command (the servo closes the loop on the commanded motion).
+    qp_active_set: solve each QP first with the hot-started, KKT-verified active-set method of
+        :mod:`fmu_controller.qp_active_set` (exact: it returns the QP's unique solution or hands
+        the QP to ``backend``).
     fallback_tol_rad: largest distance of the measured position from the previous plan's
         prediction for which the shifted previous plan is still used as a fallback.
     """
@@ -96,10 +104,12 @@ class MpcConfig:
     backend: str = "qpoases"
     solver_mode: str = "rti"
     rti_iterations: int = 1
+    velocity_anchor: str = "measured"
     qp_max_iter: int = 1000
     nlp_max_iter: int = 200
     feasibility_tol: float = 1e-6
     fallback_tol_rad: float = 0.05
+    qp_active_set: bool = False
 
     def __post_init__(self) -> None:
         n, nt = P.N_MOTORS, P.N_TORQUES
@@ -158,10 +168,15 @@ class MpcConfig:
             raise MpcConfigError(f"backend: expected one of {list(QP_BACKENDS)}, got {self.backend!r}")
         if self.solver_mode not in SOLVER_MODES:
             raise MpcConfigError(f"solver_mode: expected one of {list(SOLVER_MODES)}, got {self.solver_mode!r}")
+        if self.velocity_anchor not in VELOCITY_ANCHORS:
+            raise MpcConfigError(
+                f"velocity_anchor: expected one of {list(VELOCITY_ANCHORS)}, got {self.velocity_anchor!r}")
         for name in ("rti_iterations", "qp_max_iter", "nlp_max_iter"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise MpcConfigError(f"{name}: expected an integer >= 1, got {value!r}")
+        if not isinstance(self.qp_active_set, bool):
+            raise MpcConfigError(f"qp_active_set: expected True or False, got {self.qp_active_set!r}")
         object.__setattr__(self, "dt_s", float(self.dt_s))
 
     # --- derived quantities -----------------------------------------------------------------------

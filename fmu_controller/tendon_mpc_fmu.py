@@ -43,6 +43,7 @@ class TendonMpc(Fmi2Slave):
         self._int_out = {name: 0 for name, _ in INTEGER_OUTPUTS}
         self._params = {p.name: p.start for p in PARAMETERS}
         self._controller: MpcController | None = None
+        self._rejected = "TendonMpc is not initialized"
         for i, s in enumerate(CONTROLLER_INPUTS):
             self.register_variable(Real(s.name, causality=Fmi2Causality.input, variability=Fmi2Variability.continuous,
                                         description=s.description, getter=lambda i=i: float(self._in[i]),
@@ -67,13 +68,20 @@ class TendonMpc(Fmi2Slave):
             model = TorqueModel.load(model_file)
             self._controller = MpcController(config, model)
         except (ControllerError, ValueError) as exc:
-            self.log(f"TendonMpc initialization rejected: {exc}", Fmi2Status.error)
-            raise
+            # Not raised: in pythonfmu 0.7.0 an exception here after self.log makes the importer
+            # crash later in terminate/freeInstance. The instance stays unusable instead: every
+            # do_step repeats the reason and returns fmi2Discard.
+            self._rejected = f"TendonMpc initialization rejected: {exc}"
+            self.log(self._rejected, Fmi2Status.error)
+            return
         # Until the first step the command holds the measured position: never a jump to zero.
         self._out[_CMD] = self._in[:N_MOTORS] if np.all(np.isfinite(self._in[:N_MOTORS])) else 0.0
         self._write_reference(0.0)
 
     def do_step(self, current_time, step_size):
+        if self._controller is None:
+            self.log(self._rejected, Fmi2Status.error)
+            return False
         if abs(step_size - STEP_S) > 1e-12:
             self.log(f"step_size: expected {STEP_S} s (fixed communication step), got {step_size!r} s",
                      Fmi2Status.discard)

@@ -24,7 +24,9 @@ beyond the motor limit. It is evaluated as tanh(z/2), the same function without 
 
 Evaluation stacks the six networks: layer 1 as one dense (6·H1, 10) matrix (all networks see the
 same input), layers 2 and 3 as block-diagonal matrices, so one point costs three small
-matrix-vector products.
+matrix-vector products forward and three backward for the Jacobians (reverse mode: six scalar
+outputs, ten inputs). Measured on the shared 2-core machine: ~45-55 µs per single-point
+``linearize`` and ~35 µs per ``evaluate``, where every numpy call costs 1-3 µs on its own.
 """
 
 from __future__ import annotations
@@ -53,6 +55,7 @@ N_OUTPUTS = P.N_TORQUES
 #: The paper's hidden layer sizes.
 DEFAULT_HIDDEN: tuple[int, int] = (10, 30)
 
+_POINT = (P.N_MOTORS,)
 _ARRAY_KEYS = ("w1", "b1", "w2", "b2", "w3", "b3", "input_mean", "input_std")
 _REQUIRED_KEYS = ("format_version", "tau_max_mnm", "metadata_json") + _ARRAY_KEYS
 
@@ -263,7 +266,8 @@ class TorqueModel:
         """Predicted motor torques, mN·m, shape (..., 6) in TORQUE_NAMES order.
 
         theta (..., 5) rad and theta_dot (..., 5) rad/s, broadcast against each other. Raises
-        :class:`~fmu_controller.errors.TorqueModelInputError` on a wrong last axis.
+        :class:`~fmu_controller.errors.TorqueModelInputError` on a wrong last axis. Values are
+        not checked (this runs every step): a NaN input gives NaN torques.
         """
         x, lead = self._inputs(theta, theta_dot)
         h1 = np.tanh(x @ self._l1_w.T + self._l1_b)
@@ -279,6 +283,11 @@ class TorqueModel:
         (Appendix I). Raises :class:`~fmu_controller.errors.TorqueModelInputError` on a wrong
         last axis.
         """
+        if (type(theta) is np.ndarray and type(theta_dot) is np.ndarray and theta.shape == _POINT
+                and theta_dot.shape == _POINT and theta.dtype == np.float64 and theta_dot.dtype == np.float64):
+            # The MPC's call, once per step: skip the general shape handling.
+            tau, jac = self._linearize_point(np.concatenate((theta, theta_dot)))
+            return tau, jac[:, :P.N_MOTORS], jac[:, P.N_MOTORS:]
         x, lead = self._inputs(theta, theta_dot)
         if x.shape[0] == 1:
             tau, jac = self._linearize_point(x[0])

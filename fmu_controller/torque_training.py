@@ -30,6 +30,7 @@ import json
 import logging
 import math
 import time
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
@@ -61,7 +62,9 @@ class TrainConfig:
     LOSSES. max_epochs / patience: epochs at most, and without validation improvement before a
     network stops. batch_size: samples per Adam step (None: full batch). learning_rate, lr_final:
     Adam step size, decayed geometrically from the first to the second over max_epochs.
-    scale_every: epochs between robust-scale re-estimates. threads: torch intra-op threads.
+    scale_every: epochs between robust-scale re-estimates. threads: torch intra-op threads (1:
+    these matmuls are too small to split; measured on the shared 2-core machine, 2 threads made
+    a step 1.5-4x slower, so the second core is better left to the rest of the team).
     float32: train in single precision (about twice as fast on this CPU; the exported model is
     float64 and evaluated in float64 either way).
     """
@@ -69,13 +72,13 @@ class TrainConfig:
     hidden: tuple[int, int] = DEFAULT_HIDDEN
     split: tuple[float, float, float] = (0.75, 0.15, 0.10)
     loss: str = "cauchy"
-    max_epochs: int = 600
-    patience: int = 120
+    max_epochs: int = 350
+    patience: int = 60
     batch_size: int | None = 512
     learning_rate: float = 1e-2
     lr_final: float = 3e-4
     scale_every: int = 5
-    threads: int = 2
+    threads: int = 1
     float32: bool = True
     tau_max_mnm: float = P.TAU_MOTOR_MAX_MNM
 
@@ -157,7 +160,7 @@ def load_dataset(path: str | Path) -> Dataset:
             meta_raw = str(npz["metadata_json"]) if "metadata_json" in npz.files else "{}"
     except TrainingDataError:
         raise
-    except (OSError, ValueError, EOFError, KeyError) as exc:
+    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as exc:
         raise TrainingDataError(f"data set file {path}: expected a readable .npz archive, got "
                                 f"{type(exc).__name__}: {exc}") from exc
     try:
@@ -208,11 +211,15 @@ class BatchedTorqueNets(torch.nn.Module):
         self.tau_max_mnm = float(tau_max_mnm)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        n, h1n, _ = self.w1.shape
         u = (x - self.input_mean) / self.input_std
-        h1 = torch.tanh(torch.einsum("bi,nhi->bnh", u, self.w1) + self.b1)
-        h2 = torch.tanh(torch.einsum("bnh,nkh->bnk", h1, self.w2) + self.b2)
-        z = torch.einsum("bnk,nk->bn", h2, self.w3) + self.b3
-        return self.tau_max_mnm * (2.0 * torch.sigmoid(z) - 1.0)
+        # Layer 1 of all six networks as one matmul (they share the input), then batched matmuls
+        # over the network axis: fewer, larger ops than einsum's, which is what costs on a CPU.
+        a1 = torch.addmm(self.b1.reshape(-1), u, self.w1.reshape(n * h1n, -1).T)  # (B, 6·H1)
+        h1 = torch.tanh(a1).reshape(-1, n, h1n).transpose(0, 1)  # (6, B, H1)
+        h2 = torch.tanh(torch.baddbmm(self.b2.unsqueeze(1), h1, self.w2.transpose(1, 2)))  # (6, B, H2)
+        z = torch.bmm(h2, self.w3.unsqueeze(2)).squeeze(2) + self.b3.unsqueeze(1)  # (6, B)
+        return self.tau_max_mnm * (2.0 * torch.sigmoid(z.T) - 1.0)
 
     @classmethod
     def from_model(cls, model: TorqueModel, dtype: torch.dtype = torch.float64) -> "BatchedTorqueNets":

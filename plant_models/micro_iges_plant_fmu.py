@@ -2,10 +2,16 @@
 
 A thin wrapper around :class:`plant_models.transmission.TendonPlant`. The variables (names,
 causality, units, descriptions, start values) come from :mod:`plant_models.plant_spec`. The
-plant is built in ``exit_initialization_mode`` from the parameters. Invalid parameters are
-logged (naming the parameter, its value and what is expected) and fail the call with
-fmi2Error. The step is fixed at 10 ms: another ``step_size`` is logged and the step returns
-fmi2Discard without moving the plant.
+plant is built in ``exit_initialization_mode`` from the parameters. The step is fixed at 10 ms:
+another ``step_size`` is logged and the step returns fmi2Discard without moving the plant.
+
+Invalid parameters are logged at initialisation as an error naming the parameter, its value and
+what is expected. Every later ``do_step`` then logs the same message and returns fmi2Discard.
+They do not raise: pythonfmu 0.7.0 can only signal a failed ``exit_initialization_mode`` through
+an exception, which it turns into fmi2Fatal. An exception raised after ``self.log`` leaves a
+pending Python error while pythonfmu flushes the log queue. That gives "unknown error" and,
+with this FMU, a segmentation fault in the importer's later fmi2FreeInstance (seen every
+time).
 
 ``__init__`` only registers variables: pythonfmu runs it at build time, at instantiate and at
 reset. Build with ``python -m cosim build`` (bundles ``plant_models`` and post-processes the
@@ -38,6 +44,7 @@ class MicroIgesPlant(Fmi2Slave):
         self.default_experiment = DefaultExperiment(start_time=0.0, step_size=STEP_S)
         self._values = plant_spec.start_values()
         self._plant = None
+        self._invalid: str | None = None  # the parameter error, if initialisation rejected them
         for spec in plant_spec.VARIABLES:
             self.register_variable(self._variable(spec))
 
@@ -54,11 +61,16 @@ class MicroIgesPlant(Fmi2Slave):
         try:
             self._plant = plant_spec.plant_from_parameters(self._values, warn=self._warn)
         except PlantConfigError as err:
-            self.log(f"invalid parameter: {err}", Fmi2Status.error)
-            raise
+            self._invalid = f"invalid parameter: {err}"
+            self.log(self._invalid, Fmi2Status.error)  # no raise: see the module docstring
+            return
         self._publish()
 
     def do_step(self, current_time: float, step_size: float) -> bool:
+        if self._plant is None:
+            self.log(f"{self._invalid or 'not initialised'}; step at t = {current_time!r} s refused",
+                     Fmi2Status.error)
+            return False
         if not math.isclose(step_size, STEP_S, rel_tol=1e-9, abs_tol=0.0):
             self.log(f"step_size: expected {STEP_S} s (the plant's fixed step), got {step_size!r} s; "
                      f"step at t = {current_time!r} s discarded", Fmi2Status.discard)

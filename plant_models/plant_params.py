@@ -62,7 +62,7 @@ class PlantParams:
     # "small accelerations" assumption that lets torque depend on theta and theta_dot alone.
     motor_inertia_kgm2: tuple[float, ...] = (6e-7, 5e-7, 5e-7, 5e-7, 5e-7, 5e-7)
     # Viscous friction, N·m·s/rad. The roll turns the whole shaft in its bearings and seals: 0.035
-    # mN·m per rad/s puts the circle's ~8 rad/s roll at ~0.4 mN·m (T = 30 s) and ~0.7 mN·m at
+    # mN·m per rad/s puts the circle's ~8 rad/s roll at 0.34 mN·m (T = 30 s) and 0.62 mN·m at
     # T = 15 s, so only slowing down keeps it under a 0.5 mN·m bound (the paper's Tests 6–7).
     motor_viscous_nms_per_rad: tuple[float, ...] = (3.5e-5, 1.0e-5, 1.0e-5, 1.0e-5, 1.0e-5, 1.0e-5)
     # Coulomb (Dahl) friction level with unloaded tendons, N·m: motor brushes and bearings plus the
@@ -75,11 +75,13 @@ class PlantParams:
     # after a reversal. This rounded reversal is the hysteresis a [theta, theta_dot] model misses.
     dahl_presliding_rad: float = 0.05
     # Position servo (PID on motor position, with velocity feed-forward). Gains follow from the
-    # inertia: Kp = J·w², Kd = 2·zeta·J·w, Ki = Kp/Ti. 150 rad/s (24 Hz) with zeta 0.9 tracks the
-    # 10 ms command ramps within a few mrad; the integral (Ti = 50 ms) takes up the elastic load.
+    # inertia: Kp = J·w², Kd = 2·zeta·J·w, Ki = Kp/Ti. 150 rad/s (24 Hz) with zeta 0.9 tracks
+    # smooth commands within a few mrad. The integral takes up the elastic load; Ti = 0.2 s keeps
+    # the overshoot of an abrupt 1 rad step without feed-forward at 5 % (Ti = 50 ms: 20 %) and
+    # leaves the circle's tracking unchanged.
     servo_bandwidth_rad_s: float = 150.0
     servo_damping_ratio: float = 0.9
-    servo_integral_time_s: float = 0.05
+    servo_integral_time_s: float = 0.2
     # Torque limit of the drive, N·m (paper: ±4.3 mN·m). The servo saturates here.
     tau_max_nm: float = 4.3e-3
     # Velocity feed-forward commands beyond this are clamped (and counted): twice the paper's
@@ -87,27 +89,28 @@ class PlantParams:
     theta_dot_cmd_max_rad_s: float = 200.0
 
     # --- tendons and the flexible section (per tendon pair, TENDON_NAMES order) -----------------
-    # Tendon pair stiffness at the capstan, N·m/rad: 2 mN·m/rad stretches the tendons by ~0.3 rad
-    # of motor under the ~0.6 mN·m wrist load, a joint error of ~0.3°: sheathed polymer/steel
+    # Tendon pair stiffness at the capstan, N·m/rad: 2 mN·m/rad stretches the tendons by ~0.35 rad
+    # of motor under the 0.7 mN·m wrist load, a joint error of ~0.3°: sheathed polymer/steel
     # tendons are that compliant.
     tendon_stiffness_nm_per_rad: tuple[float, ...] = (2e-3,) * 7
     # Backlash: the full play between capstan and joint-side travel, rad of capstan (gear and
     # termination play). 0.4 rad of motor is ~0.4° of joint, the play of a small tendon drive.
     backlash_rad: tuple[float, ...] = (0.4,) * 7
     # Joint stiffness of the notched flexures (elastic return to straight), N·m/rad at the joint.
-    # 0.07 N·m/rad makes the wrist hold ~0.7 mN·m at the path's IK posture (37°), while a
-    # posture that shares the bend over the elbows holds each motor under ~0.4 mN·m. The jaws
-    # turn on a pin with a return spring: half as stiff.
+    # 0.07 N·m/rad makes the wrist hold 0.72 mN·m at the path's IK posture (37°), while a
+    # posture that shares the bend over elbows, wrist and jaws holds every motor at ≤ 0.29 mN·m.
+    # The jaws turn on a pin with a return spring: half as stiff.
     joint_stiffness_nm_per_rad: tuple[float, ...] = (0.07, 0.07, 0.07, 0.07, 0.07, 0.035, 0.035)
     # Damping of the flexible section, N·m·s/rad of capstan travel: a 10 ms time constant against
     # the tendon stiffness, i.e. 0.05 mN·m of viscous load at 2.5 rad/s of joint-side travel.
     joint_damping_nms_per_rad: tuple[float, ...] = (2e-5,) * 7
 
     # --- integration -----------------------------------------------------------------------------
-    # Substeps per 10 ms step (5 ms each): the servo's damping, the Dahl state and the joint side
-    # are implicit, so this is stable. On the T = 30 s circle, 2 substeps differ from 20 by
-    # < 0.001 mN·m (1 % of the sensor noise) once the start transient is over, and by 0.09 mN·m
-    # during the first 0.1 s, where the circle's command jumps to 8 rad/s (docs/plant-interface.md).
+    # Substeps per 10 ms step (5 ms each): the servo loop, the Dahl state and the joint side are
+    # implicit, so this is stable. On the T = 30 s circle, 2 substeps differ from 20 by
+    # ≤ 0.001 mN·m (3 % of the sensor noise) once the start transient is over, and by 0.05 mN·m
+    # during the first 0.1 s, where the circle's command jumps to 8 rad/s; tracking and step
+    # responses agree within 1 mrad (docs/plant-interface.md).
     substeps: int = 2
 
     def __post_init__(self) -> None:

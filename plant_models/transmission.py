@@ -26,16 +26,18 @@ This is the robot as hardware behaves, not the nominal model the controller uses
   current) plus seeded Gaussian noise, in mN·m.
 
 Integration: fixed ``substeps`` per 10 ms step, deterministic. Each substep is semi-implicit.
-The servo's damping term and the viscous friction are implicit in the motor velocity (the
-saturated torque is found by solving unsaturated and clipping). Position is updated
-symplectically from the new velocity. The Dahl state takes implicit Euler,
+The linear servo loop (P and D terms, motor inertia, viscous friction) takes backward Euler:
+the servo acts on the end-of-substep position and velocity, so it is unconditionally stable
+and adds no sampling lag. The saturated torque is found by solving unsaturated and clipping.
+Position follows from the new velocity. The Dahl state takes implicit Euler,
 ``z⁺ = (z + d)/(1 + |d|)`` with ``d = dtheta/presliding``, which keeps ``|z| ≤ 1`` for any
 displacement. The joint side takes implicit Euler with the dead zone solved exactly: the three
 candidate solutions (slack, pulled, pushed) are ordered, and the true one is their median. The
 elastic return is linearised about the joint state at the start of each 10 ms step (it changes
-by <1 % of its value over a step at the circle's speeds). Only the tendon load on the motor and
-the friction level are explicit; their stiffness is ~1/10 of the servo's, so they are stable
-at the 5 ms default. Every array op is vectorised over the motors (6) or the tendon pairs (7).
+by <1 % of its value over a step at the circle's speeds), and the friction level is evaluated
+at the tendon load of the start of the step. Only the tendon load on the motor and the Dahl
+friction force are explicit in a substep; their stiffness is ~1/10 of the servo's, so they are
+stable at the 5 ms default. Every array op is vectorised over the motors (6) or the tendon pairs (7).
 
 Commands: a command with any non-finite entry is rejected. The motors hold the last valid
 position with zero velocity feed-forward; the rejection is counted and a warning is given once
@@ -67,6 +69,7 @@ TENDON_KAPPA: tuple[float, ...] = (P.KAPPA_E1, P.KAPPA_E1, P.KAPPA_E2, P.KAPPA_E
 # guards a state pushed far beyond the bounds from producing NaN.
 _U_MAX = 0.999
 _MOTOR_BOUNDS_RAD = np.asarray(P.THETA_MAX_RAD, dtype=float)
+_NOISE_BLOCK = 1024  # steps of torque noise drawn per generator call
 # The (10,) command [theta_cmd, theta_dot_cmd] → the six motors' positions, then velocities.
 _COMMAND_TO_MOTORS = np.array([0, 1, 2, 3, 4, 4, 5, 6, 7, 8, 9, 9])
 
@@ -142,10 +145,14 @@ class TendonPlant:
         self._kd = 2.0 * zeta * w * inertia
         self._kih = self._kp / p.servo_integral_time_s * h
         viscous = p.friction_scale * np.asarray(p.motor_viscous_nms_per_rad, dtype=float)
-        # Motor velocity update with the servo damping implicit (unsaturated):
-        #   J·(w⁺ − w)/h = servo − Kd·w⁺ − b·w⁺ − resist  →  w⁺ = a_free·w + b_free·(servo − resist);
-        # when saturated, w_sat = w⁺ + b_sat·(tau − tau_free) with b_sat = h/(J + h·b).
-        free = inertia + h * (viscous + self._kd)
+        # Motor update, backward Euler for the linear servo loop (unsaturated): the servo sees the
+        # position and velocity at the end of the substep, theta⁺ = theta + h·w⁺, so
+        #   J·(w⁺ − w)/h = Kp·(r − theta − h·w⁺) + Kd·(w_ff − w⁺) + I − b·w⁺ − resist
+        #   →  w⁺ = a_free·w + b_free·(servo − resist), servo = Kp·(r − theta) + Kd·w_ff + I,
+        # with the servo's torque tau_free = servo − (Kd + Kp·h)·w⁺. Saturated, the torque is
+        # fixed instead: w_sat = w⁺ + b_sat·(tau − tau_free) with b_sat = h/(J + h·b).
+        self._kd_eff = self._kd + self._kp * h
+        free = inertia + h * (viscous + self._kd_eff)
         self._a_free = inertia / free
         self._b_free = h / free
         self._b_sat = h / (inertia + h * viscous)
@@ -160,7 +167,6 @@ class TendonPlant:
         self._tau_min = -self._tau_max
         # Limits of the command vector [theta_cmd (5), theta_dot_cmd (5)].
         self._cmd_limits = np.concatenate([_MOTOR_BOUNDS_RAD, np.full(P.N_MOTORS, p.theta_dot_cmd_max_rad_s)])
-        self._zeros_cmd = np.zeros(2 * P.N_MOTORS)
         self._noise_std_mnm = p.tau_noise_scale * np.asarray(p.tau_noise_std_mnm, dtype=float)
         # Tendon side.
         self._tendon_motor = np.asarray(TENDON_MOTOR)
@@ -173,6 +179,8 @@ class TendonPlant:
         kq = p.stiffness_scale * np.asarray(p.joint_stiffness_nm_per_rad, dtype=float)
         # E(x) = kq·q·dq/dx with q = 2·asin(u), u = kappa·x: E = kq·kappa·4·asin(u)/sqrt(1 − u²).
         self._e_gain = 4.0 * kq * self._kappa
+        self._e_slope_gain = self._e_gain * self._kappa
+        self._ones_tendon = np.ones(N_TENDONS)
         self._a = np.asarray(p.joint_damping_nms_per_rad, dtype=float) / h
         # load on motor m = sum over its tendon pairs j of gear_j · F_j  (a (7,) @ (7, 6) product)
         self._reflect = np.zeros((N_TENDONS, P.N_TORQUES))
@@ -183,20 +191,19 @@ class TendonPlant:
         theta = np.append(self._theta0, self._theta0[4])  # jaw 2 follows jaw 1
         capstan = theta[self._tendon_motor] * self._gear
         x = self._equilibrium_travel(capstan)
-        elastic, stiffness, joint = self._elastic(x)
-        load = elastic @ self._reflect  # at rest the tendons carry exactly the elastic return
+        load = self._elastic(x)[0] @ self._reflect  # at rest the tendons carry the elastic return
         self._th = theta
         self._om = np.zeros(P.N_TORQUES)
         self._integ = load.copy()  # the servo's integral already holds the load: no start transient
         self._z = np.zeros(P.N_TORQUES)
         self._x = x
         self._load = load
-        self._joint = joint
-        self._linearise(x, elastic, stiffness)
+        self._prepare_step(x, load)
         self._ref = theta.copy()
         self._last_cmd = self._theta0.copy()
         self._tau_applied = load.copy()
         self._rng = np.random.default_rng(self.params.noise_seed)
+        self._noise_row = _NOISE_BLOCK  # draw a block at the first step
         self._tau_meas_mnm = 1e3 * load  # no sample before the first step; report the noise-free load
         self._out = self._output_vector()
         self.rejected_commands = 0
@@ -231,21 +238,39 @@ class TendonPlant:
         dE/dx = 4·kq·kappa²·(1 + u·asin(u)/r)/r².
         """
         u = self._kappa * x
-        if np.abs(u).max() > _U_MAX:
+        if np.maximum.reduce(np.abs(u)) > _U_MAX:  # ufunc.reduce: no ndarray.max() wrapper
             u = np.minimum(np.maximum(u, -_U_MAX), _U_MAX)
-        r2 = 1.0 - u * u
-        r = np.sqrt(r2)
+        ones = self._ones_tendon
+        r2 = ones - u * u
         half_q = np.arcsin(u)
-        ratio = half_q / r
-        return self._e_gain * ratio, self._e_gain * self._kappa * (1.0 + u * ratio) / r2, 2.0 * half_q
+        ratio = half_q / np.sqrt(r2)
+        return self._e_gain * ratio, self._e_slope_gain * (ones + u * ratio) / r2, half_q + half_q
 
-    def _linearise(self, x: np.ndarray, elastic: np.ndarray, slope: np.ndarray) -> None:
-        """Constants of the next step's joint update: E(x') ≈ e_off + slope·x' about the state x."""
+    def _prepare_step(self, x: np.ndarray, load: np.ndarray) -> None:
+        """Joint angles and the constants of the next step at joint travel ``x`` and tendon ``load``.
+
+        The elastic return is linearised about ``x``, E(x') ≈ e_off + slope·x', and the motors'
+        friction levels are taken at ``load`` (6,) N·m (it changes by a few % per step).
+        """
+        elastic, slope, self._joint = self._elastic(x)
+        stiff = self._a + slope
+        inv_engaged = self._ones_tendon / (stiff + self._kt)
         self._e_off = elastic - slope * x
-        self._stiff = self._a + slope
-        self._inv_free = 1.0 / self._stiff
-        self._inv_engaged = 1.0 / (self._stiff + self._kt)
-        self._gap_shift = self._kt_gap * self._inv_engaged
+        self._stiff = stiff
+        self._inv_free = self._ones_tendon / stiff
+        self._inv_engaged = inv_engaged
+        self._gap_shift = self._kt_gap * inv_engaged
+        self._friction_level = self._coulomb + self._mu * np.abs(load)
+
+    def _noise_mnm(self) -> np.ndarray:
+        """The next torque-noise sample (6,) mN·m. Drawn in blocks of _NOISE_BLOCK steps from the
+        seeded generator (one call per block instead of per step); the sequence is fixed by the seed."""
+        if self._noise_row == _NOISE_BLOCK:
+            self._noise = self._noise_std_mnm * self._rng.standard_normal((_NOISE_BLOCK, P.N_TORQUES))
+            self._noise_row = 0
+        row = self._noise[self._noise_row]
+        self._noise_row += 1
+        return row
 
     # --- stepping --------------------------------------------------------------------------------
 
@@ -259,9 +284,10 @@ class TendonPlant:
         """
         cmd, vel = self._accept(theta_cmd, theta_dot_cmd)
         n = self._n
-        kp, kd, kih, tau_min, tau_max = self._kp, self._kd, self._kih, self._tau_min, self._tau_max
+        kp, kd, kd_eff, kih = self._kp, self._kd, self._kd_eff, self._kih
+        tau_min, tau_max = self._tau_min, self._tau_max
         a_free, b_free, b_sat = self._a_free, self._b_free, self._b_sat
-        coulomb, mu, h_pre, h, ones = self._coulomb, self._mu, self._h_presliding, self._h_arr, self._ones
+        friction, h_pre, h, ones = self._friction_level, self._h_presliding, self._h_arr, self._ones
         a, kt_gear, tmotor, reflect = self._a, self._kt_gear, self._tendon_motor, self._reflect
         # Joint update constants: the elastic return linearised about the joint state at the start
         # of the step, E(x) ≈ e_off + slope·x, so each substep's implicit update is linear per region.
@@ -275,15 +301,17 @@ class TendonPlant:
         for _ in range(n):
             ref = ref + ref_step
             err = ref - th
-            resist = (coulomb + mu * np.abs(load)) * z + load  # friction and tendon load, explicit
+            resist = friction * z + load  # Dahl friction and tendon load, explicit
             servo = kp * err + kd_ff + integ  # servo torque without its damping term
-            om_free = a_free * om + b_free * (servo - resist)  # damping implicit, unsaturated
-            tau_free = servo - kd * om_free
+            om_free = a_free * om + b_free * (servo - resist)  # servo loop implicit, unsaturated
+            tau_free = servo - kd_eff * om_free
             tau = np.minimum(np.maximum(tau_free, tau_min), tau_max)
             om = om_free + b_sat * (tau - tau_free)  # = om_free unless saturated
-            np.add(integ, kih * err, out=integ, where=tau == tau_free)  # frozen while saturated
             d = h_pre * om  # displacement over the presliding length
             th = th + h * om
+            # The integral takes the end-of-substep error, the one the implicit loop acted on (the
+            # start-of-substep error would settle the motor h·velocity ahead of the reference).
+            np.add(integ, kih * (ref - th), out=integ, where=tau == tau_free)  # frozen while saturated
             z = (z + d) / (ones + np.abs(d))
             # Joint side: implicit Euler, damping·(x⁺ − x)/h = k·dz(c − x⁺) − E(x⁺); the solution
             # is the median of the slack, pulled and pushed candidates (module docstring).
@@ -293,11 +321,9 @@ class TendonPlant:
             load = np.dot(stiff * x - rhs, reflect)  # tendon force F = damping·dx/dt + E(x), reflected
             tau_sum += tau
         self._th, self._om, self._integ, self._z, self._x, self._load, self._ref = th, om, integ, z, x, load, ref
-        elastic, slope, self._joint = self._elastic(x)
-        self._linearise(x, elastic, slope)
+        self._prepare_step(x, load)
         self._tau_applied = tau_sum * self._inv_n
-        self._tau_meas_mnm = self._to_mnm * self._tau_applied + self._noise_std_mnm * self._rng.standard_normal(
-            P.N_TORQUES)
+        self._tau_meas_mnm = self._to_mnm * self._tau_applied + self._noise_mnm()
         self.steps += 1
         self._out = self._output_vector()
         return PlantOutputs(vector=self._out)
@@ -308,8 +334,7 @@ class TendonPlant:
         if both.shape != (2 * P.N_MOTORS,) or len(theta_cmd) != P.N_MOTORS:
             raise ValueError(f"theta_cmd, theta_dot_cmd: expected shapes ({P.N_MOTORS},), "
                              f"got {np.shape(theta_cmd)} and {np.shape(theta_dot_cmd)}")
-        # both·0 is NaN exactly when an entry is NaN or ±inf (0·inf = NaN): one call instead of two.
-        if np.dot(both, self._zeros_cmd) != 0.0:
+        if not np.logical_and.reduce(np.isfinite(both)):  # ufunc.reduce: no ndarray.all() wrapper
             self.rejected_commands += 1
             if not self._rejecting:
                 self._warn(f"theta_cmd/theta_dot_cmd: expected finite values, got {both[:5].tolist()} / "
@@ -321,7 +346,7 @@ class TendonPlant:
         else:
             self._rejecting = False
             over = np.abs(both) > self._cmd_limits
-            if over.any():
+            if np.logical_or.reduce(over):  # ufunc.reduce: no ndarray.any() wrapper
                 self.clamped_commands += 1
                 if not self._clamping:
                     self._warn(self._clamp_message(both, over))

@@ -24,3 +24,23 @@ def pytest_unconfigure(config) -> None:  # runs after the terminal summary is wr
 
 def pytest_sessionfinish(session, exitstatus) -> None:
     session.config._tendon_exitstatus = exitstatus
+
+
+import pytest
+
+
+@pytest.fixture(scope="session")
+def project_fmus(tmp_path_factory):
+    """Every registered FMU of the project, built once per test session into a temp dir.
+
+    Tests never depend on a ``build/fmus`` left over from an earlier ``python -m cosim build``:
+    CI starts from a clean clone.
+    """
+    from cosim.fmu_build import REGISTRY, build_all
+
+    out = tmp_path_factory.mktemp("fmus")
+    outcomes = build_all(out, REGISTRY)
+    failed = [o for o in outcomes if o.path is None or o.problems]
+    if failed:
+        raise RuntimeError(f"building the project's FMUs failed: {failed}")
+    return out

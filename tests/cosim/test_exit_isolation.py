@@ -53,7 +53,7 @@ def test_cli_runs_exit_zero_with_complete_csv(system_and_fmu_dir, tmp_path):
         done = _cli("run", str(system), "--out", str(out), "--stop-time", str(STOP_S),
                     "--fmu-dir", str(fmu_dir), "--quiet")
         assert done.returncode == 0, f"run {i}: exit {done.returncode}\n{done.stderr[-2000:]}"
-        with (out / "run.csv").open(newline="") as f:
+        with (out / "trajectory.csv").open(newline="") as f:
             rows = list(csv.reader(f))
         assert len(rows) == 1 + n_steps + 1  # header, t_0, one per step
         assert float(rows[-1][0]) == n_steps * 0.01

@@ -124,7 +124,7 @@ def test_same_package_at_two_versions_is_refused(fmus, tmp_path):
     with pytest.raises(BundleConflictError) as err:
         run_system(system, tmp_path / "out")
     assert "cosim_fixture_pkg" in str(err.value) and "'ctl'" in str(err.value)
-    assert not (tmp_path / "out" / "run.csv").exists()  # refused before anything ran
+    assert not (tmp_path / "out" / "trajectory.csv").exists()  # refused before anything ran
 
 
 def test_build_all_skips_missing_script(tmp_path):

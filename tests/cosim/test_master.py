@@ -127,3 +127,25 @@ def test_a_second_run_in_the_same_process_works(fmus, tmp_path):
     for i in range(2):
         result = run_system(load_system(write_system(tmp_path, fmus, stop=0.05)), tmp_path / f"out{i}")
         assert result.completed and result.steps == 5
+
+
+def test_stop_when_ends_the_run_at_the_first_step_it_holds(fmus, tmp_path):
+    path = write_system(tmp_path, fmus, stop=2.0)
+    path.write_text(path.read_text().replace("[experiment]\n", '[experiment]\nstop_when = "integ.y >= 1.0"\n'))
+    result = run_system(load_system(path), tmp_path / "out")
+    assert result.completed and result.n_steps == 200 and 0 < result.steps < 200
+    assert result.csv_path.name == "trajectory.csv"
+    header, rows = _rows(result.csv_path)
+    y = [float(r[header.index("integ.y [rad]")]) for r in rows]
+    assert len(rows) == result.steps + 1
+    assert y[-1] >= 1.0 and all(v < 1.0 for v in y[:-1])  # stopped at the first row that holds
+    status = json.loads(result.run_json_path.read_text())
+    assert status["status"] == "completed" and status["stop_when"] == "integ.y >= 1"
+    assert status["stop_reason"].startswith("stop_when integ.y >= 1 met at t = ")
+    assert f"(step {result.steps} of 200)" in status["stop_reason"]
+
+
+def test_without_stop_when_the_reason_is_the_stop_time(fmus, tmp_path):
+    result = run_system(load_system(write_system(tmp_path, fmus, stop=0.05)), tmp_path / "out")
+    assert result.stop_reason == "stop time reached"
+    assert json.loads(result.run_json_path.read_text())["stop_reason"] == "stop time reached"

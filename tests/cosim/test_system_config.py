@@ -175,3 +175,41 @@ def test_schedule_csv_errors_name_file_and_row(tmp_path):
     csv.write_text("time_s,a\n0.0,1\n1.0,x\n")
     with pytest.raises(ConfigError, match=r"bad\.csv: row 3"):
         read_schedule_csv(csv, "hold")
+
+
+@pytest.mark.parametrize("cond,needle", [
+    ("integ.z >= 1", "'integ' has no output 'z'"),
+    ("integ.u >= 1", "'u' is an input, not an output"),
+    ("intg.y >= 1", "no component 'intg'"),
+    ("integ.y => 1", "expected 'COMPONENT.OUTPUT OP NUMBER'"),
+    ("integ.y >= one", "expected a number after '>='"),
+])
+def test_stop_when_is_checked_like_connections(fmus, tmp_path, cond, needle):
+    path = _edit(write_system(tmp_path, fmus), "[experiment]\n", f'[experiment]\nstop_when = "{cond}"\n')
+    with pytest.raises(ConfigError) as err:
+        load_system(path)
+    assert needle in str(err.value) and str(path) in str(err.value)
+
+
+def test_stop_when_and_report_are_parsed(fmus, tmp_path):
+    path = _edit(write_system(tmp_path, fmus), "[experiment]\n", '[experiment]\nstop_when = "integ.steps > 3"\n')
+    path.write_text(path.read_text() + '\n[report]\nkind = "tracking"\ntest = 4\n')
+    system = load_system(path)
+    cond = system.experiment.stop_when
+    assert (cond.component, cond.variable, cond.op, cond.threshold) == ("integ", "steps", ">", 3.0)
+    assert not cond.holds(3) and cond.holds(4)
+    assert system.report.kind == "tracking" and system.report.test == 4
+
+
+@pytest.mark.parametrize("table,needle", [
+    ('kind = "plots"', "report.kind: expected one of ['tracking']"),
+    ('kind = "tracking"\ntest = 0', "report.test: expected a positive integer"),
+    ('kind = "tracking"\ntests = 1', "unknown key 'report.tests'"),
+    ("test = 1", "report.kind: required"),
+])
+def test_bad_report_table_is_an_error(fmus, tmp_path, table, needle):
+    path = write_system(tmp_path, fmus)
+    path.write_text(path.read_text() + f"\n[report]\n{table}\n")
+    with pytest.raises(ConfigError) as err:
+        load_system(path)
+    assert needle in str(err.value)

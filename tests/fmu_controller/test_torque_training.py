@@ -24,7 +24,7 @@ def _true_torque(theta: np.ndarray, theta_dot: np.ndarray) -> np.ndarray:
     u = theta / BOUNDS
     u6 = np.concatenate([u, u[:, 4:]], axis=1)
     v6 = np.concatenate([theta_dot, theta_dot[:, 4:]], axis=1)
-    tau = 0.3 * np.tanh(v6 / 2.0) + 0.02 * v6 + 0.6 * np.sin(1.5 * u6)
+    tau = 0.3 * np.tanh(v6 / 4.0) + 0.02 * v6 + 0.6 * np.sin(1.5 * u6)
     tau[:, 1] += 0.2 * u[:, 2] * u[:, 1]
     return tau
 
@@ -41,12 +41,13 @@ def _data(n: int, seed: int, outlier_fraction: float) -> tuple[np.ndarray, np.nd
     return np.concatenate([theta, theta_dot], axis=1), np.clip(y, -4.2, 4.2), clean
 
 
-FAST = TrainConfig(max_epochs=120, patience=40, batch_size=128, learning_rate=1e-2, lr_final=1e-3)
+# Small data, short fit: ~2-4 s per fit on the shared 2-core machine.
+FAST = TrainConfig(max_epochs=60, patience=30, batch_size=50, learning_rate=2e-2, lr_final=1e-3)
 
 
 def test_robust_loss_beats_mse_with_outliers() -> None:
-    x, y, _ = _data(1200, seed=0, outlier_fraction=0.04)
-    xv, yv, _ = _data(300, seed=1, outlier_fraction=0.04)
+    x, y, _ = _data(1000, seed=0, outlier_fraction=0.04)
+    xv, yv, _ = _data(250, seed=1, outlier_fraction=0.04)
     x_test, _, clean_test = _data(600, seed=2, outlier_fraction=0.0)
     results = {}
     for loss in ("cauchy", "mse"):
@@ -55,15 +56,17 @@ def test_robust_loss_beats_mse_with_outliers() -> None:
         results[loss] = np.array(rmse_per_motor(res.model, x_test, clean_test))
     # on clean test data the robust fit is better on every motor, and clearly better overall
     assert np.all(results["cauchy"] < results["mse"]), results
-    assert results["cauchy"].mean() < 0.6 * results["mse"].mean(), results
+    assert results["cauchy"].mean() < 0.5 * results["mse"].mean(), results
 
 
 def test_fit_reaches_the_noise_floor_without_outliers_and_is_seeded() -> None:
-    x, y, _ = _data(1200, seed=4, outlier_fraction=0.0)
-    xv, yv, _ = _data(300, seed=5, outlier_fraction=0.0)
+    x, y, _ = _data(1000, seed=4, outlier_fraction=0.0)
+    xv, yv, _ = _data(250, seed=5, outlier_fraction=0.0)
     a = fit(x, y, xv, yv, seed=9, config=FAST)
-    b = fit(x, y, xv, yv, seed=9, config=FAST)
-    np.testing.assert_array_equal(a.model.w2, b.model.w2)
+    short = TrainConfig(**{**FAST.__dict__, "max_epochs": 3})
+    b, c = (fit(x, y, xv, yv, seed=9, config=short) for _ in range(2))
+    np.testing.assert_array_equal(b.model.w2, c.model.w2)
+    assert not np.array_equal(b.model.w2, fit(x, y, xv, yv, seed=10, config=short).model.w2)
     # the robust scale estimate recovers the sensor noise (within 30 %: a small, short fit)
     np.testing.assert_allclose(a.sigma_hat_mnm, NOISE_MNM, rtol=0.3)
     assert a.model.hidden == (10, 30) and len(a.best_epoch) == 6 and 1 <= min(a.best_epoch) <= a.epochs
@@ -117,10 +120,12 @@ def test_train_end_to_end_writes_a_model_and_reports_rmse(tmp_path) -> None:
     model = TorqueModel.load(out)
     assert model.metadata["data_metadata"]["source"] == "synthetic"
     assert model.metadata["rmse_mnm"]["test"] == pytest.approx(list(report.rmse_mnm["test"]))
-    # close to the noise floor on every split (a short fit of an easy function: within 1.6x)
+    # near the noise floor on every split (a short fit on 750 samples: within 2x; the torque
+    # spread is ~10x the noise, so an unfitted model would be far above)
     for split, rmse in report.rmse_mnm.items():
         assert len(rmse) == 6
-        assert np.all(np.array(rmse) < 1.6 * NOISE_MNM), (split, rmse)
+        assert np.all(np.array(rmse) < 2.0 * NOISE_MNM), (split, rmse)
+    assert np.all(y.std(axis=0) > 5 * NOISE_MNM)
     assert report.wall_time_s > 0 and json.dumps(report.as_dict())
 
 

@@ -1,0 +1,136 @@
+"""Table II assembly from summaries: rows, files, a failed test that does not sink the others."""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from cosim.errors import ConfigError
+from cosim.fmu_build import REGISTRY
+from cosim.scenarios import paper_test
+from cosim.table2 import (TABLE2_COLUMNS, parse_tests, row_from_summary, run_table2, table2_markdown,
+                          write_table2)
+
+
+def _summary(test: int, *, err=(0.4, 0.9, 1.1), status: str = "completed") -> dict:
+    p = paper_test(test)
+    return {"test": test, "T_s": p.T_s, "s_ref": p.s_ref, "T_act_s": p.T_s * 1.1, "err_max_mm": list(err),
+            "err_true_max_mm": [1.0, 1.0, 1.0], "tau_abs_max_mNm": 0.52, "s_mean": 0.91, "lin_err_max_mNm": 0.03,
+            "violations": {"theta": 0, "theta_dot": 0, "theta_ddot": 0, "tau": 4, "tau_excess_max_mNm": 0.02},
+            "status": status,
+            "bounds": {"tau_max_mnm": p.tau_bound_mNm, "theta_dot_max_rad_s": p.vel_bound_rad_s,
+                       "theta_ddot_max_rad_s2": p.acc_bound_rad_s2, "theta_max_rad": [280, 55, 47, 74, 74]}}
+
+
+def test_row_takes_results_from_the_summary():
+    row = row_from_summary(4, _summary(4))
+    assert list(row) == list(TABLE2_COLUMNS)
+    assert (row["err_x_max_mm"], row["err_y_max_mm"], row["err_z_max_mm"]) == (0.4, 0.9, 1.1)
+    assert row["T_act_s"] == pytest.approx(33.0) and row["s_mean"] == 0.91 and row["lin_err_max_mNm"] == 0.03
+    assert (row["tau_bound_mNm"], row["vel_bound_rad_s"], row["s_ref"]) == (0.5, 10.0, 1.0)
+    assert (row["viol_theta"], row["viol_theta_dot"], row["viol_theta_ddot"]) == (0, 0, 0)
+    assert row["tau_excess_max_mNm"] == 0.02 and row["status"] == "completed"
+
+
+def test_failed_test_is_marked_with_the_papers_setup_and_no_results():
+    row = row_from_summary(6, None, error="exit 1: boom")
+    assert row["status"] == "failed: exit 1: boom"
+    assert (row["T_s"], row["tau_bound_mNm"], row["s_ref"]) == (15.0, 0.5, 0.85)
+    assert all(row[k] is None for k in ("T_act_s", "err_x_max_mm", "s_mean", "viol_theta", "tau_abs_max_mNm"))
+    partial = row_from_summary(2, _summary(2, status="incomplete"), error="exit 1: FMU died")
+    assert partial["status"] == "incomplete: exit 1: FMU died" and partial["s_mean"] == 0.91
+
+
+def test_files_hold_every_row_and_the_papers_values(tmp_path):
+    rows = [row_from_summary(t, _summary(t)) for t in (1, 2)] + [row_from_summary(3, None, error="x")]
+    result = write_table2(rows, tmp_path)
+    with result.csv_path.open(newline="") as f:
+        table = list(csv.reader(f))
+    assert tuple(table[0]) == TABLE2_COLUMNS and len(table) == 4
+    assert table[3][TABLE2_COLUMNS.index("status")] == "failed: x"
+    assert table[3][TABLE2_COLUMNS.index("err_x_max_mm")] == ""
+    assert float(table[1][TABLE2_COLUMNS.index("err_z_max_mm")]) == 1.1
+    md = result.md_path.read_text()
+    assert "| 0.4 / 0.5 |" in md and "| 0.4 / 0.6 |" in md  # ours / paper, test 1 and test 2 err_x
+    assert "| 35.1 / 32.1 |" not in md and "| 33 / 32.1 |" in md  # T_act ours (1.1 T) / paper
+    assert "– / 2.3" in md  # the failed test 3: our err_z missing, the paper's shown
+    assert result.png_path.stat().st_size > 10_000
+    assert not result.all_completed
+
+
+def test_markdown_has_one_line_per_row():
+    md = table2_markdown([row_from_summary(t, _summary(t)) for t in range(1, 8)])
+    assert sum(1 for line in md.splitlines() if line.startswith("| ") and line[2].isdigit()) == 7
+
+
+_FAKE_CHILD = """
+import json, sys
+from pathlib import Path
+system, out = Path(sys.argv[1]), Path(sys.argv[2])
+test = int(system.stem.removeprefix("test"))
+if test == 3:
+    print("simulated crash of test 3")
+    sys.exit(1)
+out.joinpath("summary.json").write_text(json.dumps(json.loads(sys.argv[3])[str(test)]))
+"""
+
+
+def test_run_table2_in_parallel_children_survives_a_failed_test(tmp_path):
+    summaries = json.dumps({str(t): _summary(t) for t in (1, 5, 7)})
+    stale = tmp_path / "test3"
+    stale.mkdir()
+    (stale / "summary.json").write_text(json.dumps(_summary(3)))  # from an earlier run: must not count
+
+    def command(system: Path, out_dir: Path, fmu_dir: Path) -> list[str]:
+        return [sys.executable, "-c", _FAKE_CHILD, str(system), str(out_dir), summaries]
+
+    done = []
+    result = run_table2(tmp_path, tests=[1, 3, 5, 7], jobs=2, command=command, on_done=done.append)
+    assert sorted(o.test for o in done) == [1, 3, 5, 7]
+    status = {r["test"]: r["status"] for r in result.rows}
+    assert status[1] == status[5] == status[7] == "completed"
+    assert status[3].startswith("failed: exit 1: simulated crash of test 3")
+    assert [r["test"] for r in result.rows] == [1, 3, 5, 7]
+    assert result.rows[2]["s_ref"] == 0.85
+    assert (tmp_path / "test3" / "console.log").read_text().strip() == "simulated crash of test 3"
+
+
+def test_bad_test_selection_is_a_config_error(tmp_path):
+    assert parse_tests("1, 2,7") == [1, 2, 7]
+    for text in ("1,x", ""):
+        with pytest.raises(ConfigError, match="--tests"):
+            parse_tests(text)
+    with pytest.raises(ConfigError, match="tests: expected some of"):
+        run_table2(tmp_path, tests=[9])
+
+
+_CONTROLLER_READY = any(s.name == "TendonMpc" and s.script_path.is_file() for s in REGISTRY)
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not _CONTROLLER_READY, reason="TendonMpc.fmu is not buildable yet (not registered)")
+def test_short_closed_loop_smoke_run_writes_a_report(tmp_path):
+    repo = Path(__file__).resolve().parents[2]
+    cli = [sys.executable, "-m", "cosim"]
+    built = subprocess.run(cli + ["build", "--out", str(tmp_path / "fmus")], cwd=repo, capture_output=True,
+                           text=True, timeout=600)
+    assert built.returncode == 0, built.stdout + built.stderr
+    from fmu_controller.torque_model import TorqueModel
+
+    # A seeded random network stands in for the trained one: this checks the plumbing, not tracking.
+    model = TorqueModel.random(3, tau_max_mnm=0.3).save(tmp_path / "model.npz")
+    done = subprocess.run(cli + ["run", "systems/test7.toml", "--out", str(tmp_path / "run"), "--stop-time", "0.5",
+                                 "--fmu-dir", str(tmp_path / "fmus"), "--set", f'controller.model_file="{model}"',
+                                 "--quiet"],
+                          cwd=repo, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    s = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert s["steps"] == 50 and s["status"] == "incomplete" and s["T_act_s"] is None  # 0.5 s of a 15 s path
+    assert s["violations"]["theta"] == s["violations"]["theta_dot"] == s["violations"]["theta_ddot"] == 0
+    assert max(s["err_max_mm"]) < 5.0 and 0.0 <= s["s_mean"] <= 1.0 and s["solve_ms"]["median"] > 0
+    assert (tmp_path / "run" / "motors.png").is_file()

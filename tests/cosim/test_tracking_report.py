@@ -1,0 +1,192 @@
+"""The tracking report on a synthetic trajectory.csv whose errors, violations and timing are known."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from cosim.errors import ConfigError
+from cosim.scenarios import start_posture_rad
+from cosim.system import Variable
+from cosim.tracking_report import (ReportError, TrackingBounds, bounds_from_system, read_trajectory, summarize,
+                                   write_tracking_report)
+from plant_models.kinematics import tip_position_np
+from plant_models.params import MOTOR_NAMES, THETA_MAX_RAD, TORQUE_NAMES
+
+DT = 0.01
+N_ROWS = 201  # t_0 and 200 steps
+K_ACT = 150  # xi first reaches 1 at this row
+BOUNDS = TrackingBounds(tau_max_mnm=0.5, theta_dot_max_rad_s=10.0, theta_ddot_max_rad_s2=10.0)
+
+
+def _synthetic(rng: np.random.Generator, *, reach: bool = True) -> dict[str, np.ndarray]:
+    """Columns of a closed loop with known errors, violations, T_act (see the asserts)."""
+    k = np.arange(N_ROWS)
+    cols: dict[str, np.ndarray] = {}
+    xi = np.minimum(k / K_ACT, 1.0) if reach else np.minimum(k / K_ACT, 1.0) * 0.9
+    cols["controller.xi"] = xi
+    theta = np.array(start_posture_rad()) + 0.3 * np.sin(np.outer(k * DT, [1.0, 2.0, 3.0, 1.5, 2.5]))
+    for j, m in enumerate(MOTOR_NAMES):
+        cols[f"plant.theta_{m}"] = theta[:, j].copy()
+        cols[f"plant.theta_dot_{m}"] = np.zeros(N_ROWS)
+        cols[f"controller.theta_cmd_{m}"] = theta[:, j].copy()
+        cols[f"controller.theta_dot_cmd_{m}"] = rng.uniform(-9.9, 9.9, N_ROWS)
+        cols[f"controller.theta_ddot_cmd_{m}"] = rng.uniform(-9.9, 9.9, N_ROWS)
+    # nominal error P(theta) - p_ref: known peaks inside the motion, a bigger one after it
+    err = np.zeros((N_ROWS, 3))
+    err[:, 2] = 0.3e-3
+    err[40, 0] = 0.7e-3
+    err[90, 1] = -1.2e-3
+    err[180, :] = 9e-3  # after xi reached 1: not part of the motion
+    p_ref = tip_position_np(theta) - err
+    p_ref[0] = 0.0  # row 0 is no step: a garbage reference there must not count
+    true_err = np.zeros((N_ROWS, 3))
+    true_err[120] = [2.0e-3, -0.5e-3, 0.1e-3]
+    tip = p_ref + true_err
+    for j, a in enumerate("xyz"):
+        cols[f"controller.p_ref_{a}"] = p_ref[:, j]
+        cols[f"plant.tip_{a}"] = tip[:, j]
+    # command violations: one position beyond its bound, one within the relative tolerance
+    cols["controller.theta_cmd_e2"][120] = THETA_MAX_RAD[2] * (1 + 1e-6)
+    cols["controller.theta_cmd_e2"][130] = -THETA_MAX_RAD[2] * (1 + 1e-10)
+    cols["controller.theta_ddot_cmd_W"][10] = 10.5
+    cols["controller.theta_ddot_cmd_j1"][11] = -12.0
+    cols["controller.theta_ddot_cmd_R"][0] = 99.0  # row 0: not a step
+    # measured torques: one beyond in the motion, one after it
+    for j, m in enumerate(TORQUE_NAMES):
+        cols[f"plant.tau_{m}"] = 0.4 * np.sin(k * 0.05 + j)
+        cols[f"controller.tau_pred_{m}"] = 0.4 * np.sin(k * 0.05 + j)
+    cols["plant.tau_j2"][50] = -0.62
+    cols["plant.tau_e1"][190] = 0.55
+    # a velocity jump: finite-difference accelerations of +-20 rad/s2 at rows 30 and 31
+    cols["plant.theta_dot_e1"][30] = 0.2
+    s = np.full(N_ROWS, 0.8)
+    s[1:K_ACT + 1] = np.linspace(0.7, 0.9, K_ACT)
+    s[K_ACT + 1:] = 0.0  # after the motion: not in s_mean
+    cols["controller.s"] = s
+    lin = np.full(N_ROWS, 0.01)
+    lin[77], lin[170] = 0.05, 0.9
+    cols["controller.lin_err_max"] = lin
+    solve = np.full(N_ROWS, 2.0)
+    solve[100] = 9.0
+    cols["controller.solve_time"] = solve
+    cols["controller.fallback_count"] = np.where(k >= 60, 3, 0).astype(float)
+    return cols
+
+
+def _write_csv(path: Path, cols: dict[str, np.ndarray], *, truncate_last: bool = False) -> Path:
+    names = list(cols)
+    with path.open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["time [s]"] + [f"{n} [1]" for n in names])
+        for i in range(N_ROWS):
+            w.writerow([repr(i * DT)] + [repr(float(cols[n][i])) for n in names])
+    if truncate_last:
+        text = path.read_text()
+        path.write_text(text[: len(text) - 40])
+    return path
+
+
+@pytest.fixture()
+def run_dir(tmp_path) -> Path:
+    _write_csv(tmp_path / "trajectory.csv", _synthetic(np.random.default_rng(7)))
+    return tmp_path
+
+
+def test_summary_gives_the_known_numbers(run_dir):
+    report = write_tracking_report(run_dir, bounds=BOUNDS, test=4, T_s=1.2)
+    s = json.loads(report.summary_path.read_text())
+    assert s == report.summary
+    assert s["test"] == 4 and s["T_s"] == 1.2
+    assert s["T_act_s"] == pytest.approx(K_ACT * DT, abs=1e-12)
+    assert s["err_max_mm"] == pytest.approx([0.7, 1.2, 0.3], abs=1e-9)
+    assert s["err_true_max_mm"] == pytest.approx([2.0, 0.5, 0.1], abs=1e-9)
+    assert s["tau_abs_max_mNm"] == pytest.approx(0.62, abs=1e-12)
+    assert s["s_mean"] == pytest.approx(0.8, abs=1e-12)  # the linspace 0.7..0.9 over the motion only
+    assert s["lin_err_max_mNm"] == pytest.approx(0.05)
+    assert s["violations"] == {"theta": 1, "theta_dot": 0, "theta_ddot": 2, "tau": 2,
+                               "tau_excess_max_mNm": pytest.approx(0.12, abs=1e-12)}
+    assert s["violations_measured"] == {"theta": 0, "theta_dot": 0, "theta_ddot": 2}
+    assert s["solve_ms"] == {"median": 2.0, "p99": 2.0, "max": 9.0}
+    assert s["fallback_steps"] == 3
+    assert s["steps"] == N_ROWS - 1 and s["motion_steps"] == K_ACT
+    assert s["status"] == "completed" and s["run_status"] == "completed"
+    assert s["bounds"]["tau_max_mnm"] == 0.5 and s["bounds"]["theta_max_rad"] == list(THETA_MAX_RAD)
+    assert sorted(p.name for p in report.plots) == ["errors.png", "motors.png", "path.png", "torques.png"]
+    assert all(p.stat().st_size > 10_000 for p in report.plots)
+
+
+def test_motion_that_never_ends_is_incomplete_and_covers_every_step(tmp_path):
+    cols = _synthetic(np.random.default_rng(1), reach=False)
+    traj = read_trajectory(_write_csv(tmp_path / "trajectory.csv", cols))
+    s = summarize(traj, bounds=BOUNDS, test=1, T_s=30.0)
+    assert s["T_act_s"] is None and s["status"] == "incomplete"
+    assert s["err_max_mm"] == pytest.approx([9.0, 9.0, 9.0])  # the row-180 error is now in the window
+    assert s["lin_err_max_mNm"] == pytest.approx(0.9)
+    assert s["motion_steps"] == N_ROWS - 1
+
+
+def test_failed_run_and_truncated_last_row_are_reported_as_incomplete(tmp_path):
+    _write_csv(tmp_path / "trajectory.csv", _synthetic(np.random.default_rng(2)), truncate_last=True)
+    report = write_tracking_report(tmp_path, bounds=BOUNDS, run_status="failed: FmiCallError: x", plots=False)
+    assert report.summary["steps"] == N_ROWS - 2  # the half-written last row dropped
+    assert report.summary["status"] == "incomplete" and report.summary["T_act_s"] == pytest.approx(1.5)
+    assert report.plots == ()
+
+
+def test_a_nan_command_counts_as_a_violation_and_json_stays_valid(tmp_path):
+    cols = _synthetic(np.random.default_rng(3))
+    cols["controller.theta_dot_cmd_R"][5] = np.nan
+    cols["controller.solve_time"][:] = np.nan
+    _write_csv(tmp_path / "trajectory.csv", cols)
+    report = write_tracking_report(tmp_path, bounds=BOUNDS, plots=False)
+    assert report.summary["violations"]["theta_dot"] == 1
+    assert report.summary["solve_ms"] == {"median": None, "p99": None, "max": None}
+    json.loads(report.summary_path.read_text())
+
+
+def test_missing_xi_or_file_is_a_report_error(tmp_path):
+    with pytest.raises(ReportError, match="does not exist"):
+        read_trajectory(tmp_path / "nope.csv")
+    cols = _synthetic(np.random.default_rng(4))
+    del cols["controller.xi"]
+    with pytest.raises(ReportError, match="controller.xi"):
+        summarize(read_trajectory(_write_csv(tmp_path / "t.csv", cols)), bounds=BOUNDS)
+
+
+def _fake_system(params: dict, starts: dict) -> SimpleNamespace:
+    variables = {name: Variable(name=name, causality="parameter", type="Real", unit=None, value_reference=i,
+                                start=str(v)) for i, (name, v) in enumerate(starts.items())}
+    comp = SimpleNamespace(name="controller", parameters=params, interface=SimpleNamespace(variables=variables))
+
+    def component(name: str):
+        if name != "controller":
+            raise KeyError(name)
+        return comp
+    return SimpleNamespace(path=Path("sys.toml"), component=component)
+
+
+def test_bounds_come_from_the_system_then_the_fmu_defaults():
+    system = _fake_system({"tau_max": 0.5, "theta_dot_max": 100.0},
+                          {"tau_max": 1.0, "theta_ddot_max": 10.0, "theta_max_e1": 50.0})
+    b = bounds_from_system(system)
+    assert (b.tau_max_mnm, b.theta_dot_max_rad_s, b.theta_ddot_max_rad_s2) == (0.5, 100.0, 10.0)
+    assert b.theta_max_rad == (280.0, 50.0, 47.0, 74.0, 74.0)
+    with pytest.raises(ReportError, match="theta_ddot_max"):
+        bounds_from_system(_fake_system({"tau_max": 0.5, "theta_dot_max": 1.0}, {}))
+
+
+@pytest.mark.parametrize("kwargs,name", [
+    ({"tau_max_mnm": 0.0}, "tau_max_mnm"),
+    ({"theta_dot_max_rad_s": float("inf")}, "theta_dot_max_rad_s"),
+    ({"theta_max_rad": (1.0, 2.0)}, "theta_max_rad"),
+])
+def test_bounds_are_validated(kwargs, name):
+    base = {"tau_max_mnm": 1.0, "theta_dot_max_rad_s": 10.0, "theta_ddot_max_rad_s2": 10.0}
+    with pytest.raises(ConfigError, match=name):
+        TrackingBounds(**{**base, **kwargs})

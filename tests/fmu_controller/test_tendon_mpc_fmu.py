@@ -1,0 +1,132 @@
+"""TendonMpc.fmu through fmpy: validation, parameter rejection, garbage inputs, step size, closed loop."""
+
+from __future__ import annotations
+
+import json
+import math
+from contextlib import contextmanager
+
+import numpy as np
+import pytest
+from fmpy import extract, read_model_description
+from fmpy.fmi2 import FMU2Slave
+from fmpy.validation import validate_fmu
+
+from cosim.errors import RunFailed
+from cosim.master import run_system
+from cosim.scenarios import start_posture_rad, system_path
+from cosim.system import load_system
+from fmu_controller.controller_spec import CONTROLLER_INPUTS
+from plant_models.params import MOTOR_NAMES, THETA_MAX_RAD
+
+pytestmark = pytest.mark.reliability
+
+
+@contextmanager
+def controller(project_fmus, **parameters):
+    """An initialized TendonMpc instance (fmpy low-level API) with ``parameters`` set."""
+    path = str(project_fmus / "TendonMpc.fmu")
+    md = read_model_description(path)
+    vr = {v.name: v.valueReference for v in md.modelVariables}
+    slave = FMU2Slave(guid=md.guid, unzipDirectory=extract(path), modelIdentifier="TendonMpc",
+                      instanceName="controller")
+    slave.instantiate(loggingOn=False)
+    slave.setupExperiment(startTime=0.0)
+    theta0 = start_posture_rad()
+    slave.setReal([vr[f"theta_{m}"] for m in MOTOR_NAMES], list(theta0))
+    for name, value in parameters.items():
+        if isinstance(value, str):
+            slave.setString([vr[name]], [value])
+        elif isinstance(value, int):
+            slave.setInteger([vr[name]], [value])
+        else:
+            slave.setReal([vr[name]], [float(value)])
+    slave.enterInitializationMode()
+    slave.exitInitializationMode()
+    try:
+        yield slave, vr, theta0
+    finally:
+        slave.terminate()  # not freed: see cosim.master on pythonfmu's free-instance crash
+
+
+def _commands(slave, vr):
+    get = lambda stem: np.array(slave.getReal([vr[f"{stem}_{m}"] for m in MOTOR_NAMES]))  # noqa: E731
+    return get("theta_cmd"), get("theta_dot_cmd"), get("theta_ddot_cmd")
+
+
+def test_the_controller_fmu_validates_with_units_and_fixed_step(project_fmus):
+    path = project_fmus / "TendonMpc.fmu"
+    assert validate_fmu(str(path)) == []
+    md = read_model_description(str(path))
+    assert md.coSimulation.canHandleVariableCommunicationStepSize is False
+    reals = [v for v in md.modelVariables if v.type == "Real"]
+    assert reals and all(v.unit or v.declaredType for v in reals)
+    names = {v.name for v in md.modelVariables}
+    assert {s.name for s in CONTROLLER_INPUTS} <= names
+
+
+@pytest.mark.parametrize("parameter, value, needle", [
+    ("N", 0, "parameter N"),
+    ("w_a", -1.0, "parameter w_a"),
+    ("theta_max_e1", -3.0, "parameter theta_max_e1"),
+    ("theta_ddot_max", 0.0, "parameter theta_ddot_max"),
+    ("qp_backend", "gurobi", "parameter qp_backend"),
+    ("model_file", "/nonexistent/model.npz", "/nonexistent/model.npz"),
+])
+def test_invalid_parameters_are_rejected_at_initialization_naming_them(project_fmus, tmp_path, parameter, value,
+                                                                       needle):
+    system = load_system(system_path(2), fmu_dir=project_fmus, stop_time_s=0.05,
+                         overrides=[f"controller.{parameter}={json.dumps(value)}"])
+    with pytest.raises(RunFailed) as info:
+        run_system(system, tmp_path)
+    assert needle in str(info.value.__cause__)
+    assert "controller" in str(info.value.__cause__)
+
+
+def test_a_wrong_step_size_is_discarded(project_fmus):
+    from fmpy.fmi1 import FMICallException
+
+    with controller(project_fmus) as (slave, vr, _):
+        with pytest.raises(FMICallException):
+            slave.doStep(currentCommunicationPoint=0.0, communicationStepSize=0.02)
+
+
+@pytest.mark.parametrize("garbage", [math.nan, math.inf, -math.inf, 1e12])
+def test_garbage_in_every_input_keeps_commands_inside_the_hard_bounds(project_fmus, garbage):
+    bounds = np.asarray(THETA_MAX_RAD)
+    with controller(project_fmus, theta_dot_max=10.0, theta_ddot_max=10.0) as (slave, vr, theta0):
+        inputs = [vr[s.name] for s in CONTROLLER_INPUTS]
+        clean = list(theta0) + [0.0] * (len(inputs) - len(theta0))
+        statuses = []
+        t = 0.0
+        for k, victim in enumerate(list(range(len(inputs))) + ["all"]):
+            values = list(clean)
+            if victim == "all":
+                values = [garbage] * len(inputs)
+            else:
+                values[victim] = garbage
+            slave.setReal(inputs, values)
+            slave.doStep(currentCommunicationPoint=k * 0.01, communicationStepSize=0.01)
+            theta, theta_dot, theta_ddot = _commands(slave, vr)
+            assert np.all(np.isfinite(theta)) and np.all(np.abs(theta) <= bounds + 1e-9)
+            assert np.all(np.abs(theta_dot) <= 10.0 + 1e-9)
+            assert np.all(np.abs(theta_ddot) <= 10.0 + 1e-9)
+            statuses.append(slave.getInteger([vr["status"]])[0])
+            t += 0.01
+        # A garbage position or velocity is never reported as a clean solve.
+        assert all(s != 0 for s in statuses[:10]) and statuses[-1] != 0
+
+
+def test_closed_loop_with_the_plant_fmu_tracks_and_holds_the_bounds(project_fmus, tmp_path):
+    """One second of Table II test 1 through the master: the guarantee and a sane error."""
+    from cosim.tracking_report import report_for_run
+
+    system = load_system(system_path(1), fmu_dir=project_fmus, stop_time_s=1.0)
+    result = run_system(system, tmp_path)
+    assert result.status == "completed"
+    summary = report_for_run(system, tmp_path, result.status).summary
+    assert summary["violations"]["theta"] == 0
+    assert summary["violations"]["theta_dot"] == 0
+    assert summary["violations"]["theta_ddot"] == 0
+    assert max(summary["err_max_mm"]) < 2.0
+    assert summary["steps"] == 100
