@@ -1,4 +1,4 @@
-"""Command line: ``python -m cosim build | check | run | table2 | demo | collect | train``
+"""Command line: ``python -m cosim build | check | run | table2 | demo | collect | train | bench | emulate``
 (also installed as ``tendon-cosim``).
 
 - ``build [--out DIR]``: build every registered FMU (default ``build/fmus``); exit code = number
@@ -19,6 +19,10 @@
   the torque model's data set (:func:`cosim.collect.collect`).
 - ``train [--data data/excitation.npz] [--out models/torque_ann.npz]``: fit the torque networks
   (:func:`fmu_controller.torque_training.train`; needs torch) and print the RMSE per motor.
+- ``emulate [--port P] [--fmu F] [--loss F] [--delay-ms D] [--reorder F] [--duplicate F] [--seed S]``:
+  the plant FMU behind the HIL protocol, ticking on the wall clock at 10 ms, with injected faults
+  (:mod:`cosim.emulator`); prints ``emulator listening on HOST:PORT``, serves until SIGINT or
+  SIGTERM, prints its counters; exit 0 (1 if it cannot start).
 
 Exit-time crash: pythonfmu's native wrapper has a use-after-free in its unload handlers, so a
 process that loaded several pythonfmu FMUs can abort at interpreter exit ("corrupted
@@ -89,6 +93,18 @@ def _parser() -> argparse.ArgumentParser:
     be = sub.add_parser("bench", help="measure MPC step times per QP backend against the NLP reference")
     be.add_argument("--out", type=Path, default=Path("results/bench.json"), help="JSON file (results/bench.json)")
     be.add_argument("--steps", type=int, default=300, help="closed-loop steps per backend (300)")
+    em = sub.add_parser("emulate", help="serve the plant FMU as a robot over the HIL protocol (UDP, real time)")
+    em.add_argument("--host", default="127.0.0.1", help="address to bind (127.0.0.1)")
+    em.add_argument("--port", type=int, default=None, help="UDP port; 0 = any free one, printed at start "
+                                                            "(default: the adapter's default port)")
+    em.add_argument("--fmu", type=Path, default=DEFAULT_FMU_DIR / "MicroIgesPlant.fmu", help="the plant FMU")
+    em.add_argument("--loss", type=float, default=0.0, help="probability a datagram is lost, each direction (0)")
+    em.add_argument("--delay-ms", type=float, default=0.0, dest="delay_ms", help="one-way delay, ms (0)")
+    em.add_argument("--reorder", type=float, default=0.0, help="probability a datagram is held back 15 ms (0)")
+    em.add_argument("--duplicate", type=float, default=0.0, help="probability a datagram is sent twice (0)")
+    em.add_argument("--seed", type=int, default=0, help="seed of the fault draws (0)")
+    em.add_argument("--hold-after-ms", type=float, default=100.0, dest="hold_after_ms",
+                    help="no command for this long: states carry HOLDING (100)")
     return ap
 
 
@@ -140,8 +156,11 @@ def _run(args: argparse.Namespace) -> int:
             _report(system, exc.result.out_dir, exc.result.status, quiet=args.quiet)
         raise
     if not args.quiet:
+        pacing = result.pacing
+        paced = (f"; real time: {pacing.overruns} overruns, max {pacing.max_lateness_ms:g} ms late"
+                 if pacing is not None else "")
         print(f"{result.status}: {result.steps} steps in {result.wall_time_s:.2f} s -> {result.csv_path}"
-              f" ({result.stop_reason})")
+              f" ({result.stop_reason}{paced})")
     if system.report is not None:
         return _report(system, result.out_dir, result.status, quiet=args.quiet)
     return 0
@@ -208,6 +227,43 @@ def _bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _emulate(args: argparse.Namespace) -> int:
+    """Serve until SIGINT/SIGTERM; the bound address goes to stdout first, the counters last."""
+    import signal
+    import threading
+
+    from cosim.emulator import EmulatorConfig, EmulatorConfigError, FaultConfig, FmuPlant, RobotEmulator
+    from cosim.errors import CosimError
+    from cosim.hil_spec import DEFAULT_PORT
+
+    try:
+        faults = FaultConfig(loss=args.loss, delay_s=args.delay_ms / 1e3, reorder=args.reorder,
+                             duplicate=args.duplicate, seed=args.seed)
+        config = EmulatorConfig(host=args.host, port=DEFAULT_PORT if args.port is None else args.port,
+                                hold_after_s=args.hold_after_ms / 1e3, faults=faults)
+    except EmulatorConfigError as exc:
+        raise ConfigError(f"emulate: {exc}") from exc
+    stop = threading.Event()
+    previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
+    plant = None
+    try:
+        plant = FmuPlant(args.fmu, step_s=config.step_s)
+        with RobotEmulator(config, plant) as emulator:
+            host, port = emulator.address
+            print(f"emulator listening on {host}:{port}", flush=True)
+            emulator.serve(stop.is_set)
+            print(f"emulator stopped: {emulator.summary()}", flush=True)
+    except CosimError as exc:
+        print(f"emulate: {exc}", file=sys.stderr)
+        return 1
+    finally:
+        if plant is not None:
+            plant.close()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Parse ``argv``, run the command, return its exit code (never calls sys.exit itself)."""
     args = _parser().parse_args(argv)
@@ -216,7 +272,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         commands = {"build": _build, "check": _check, "run": _run, "table2": _table2, "demo": _demo,
                     "collect": _collect, "train": _train,
-                    "bench": _bench}
+                    "bench": _bench, "emulate": _emulate}
         return commands[args.command](args)
     except ConfigError as exc:
         print(f"configuration error: {exc}", file=sys.stderr)

@@ -151,6 +151,9 @@ REGISTRY: tuple[FmuSpec, ...] = (
     FmuSpec(name="TendonMpc", script="fmu_controller/tendon_mpc_fmu.py",
             units=units_from("fmu_controller.controller_spec", "variable_units"),
             packages=("plant_models", "fmu_controller")),
+    FmuSpec(name="HilAdapter", script="cosim/hil_adapter_fmu.py",
+            units=units_from("cosim.hil_spec", "variable_units"),
+            packages=("plant_models", "cosim")),
 )
 
 

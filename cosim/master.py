@@ -14,6 +14,14 @@ The run ends at the stop time, or earlier after the first step whose logged valu
 experiment's ``stop_when`` condition (status completed either way; :attr:`RunResult.stop_reason`
 and run.json say which).
 
+Real time: when a component of the system has ``realtime = true`` (the HIL adapter: a robot
+ticks on the wall clock), :class:`Pacer` holds step k until its absolute deadline
+t0 + k·dt (``time.monotonic``; t0 = when the stepping starts, after initialization) and sleeps
+only for that. A step (all components and the observers) that ends after t0 + (k+1)·dt is an
+overrun, handled by the experiment's ``overrun`` policy (warn, skip or abort; see
+:mod:`cosim.system`). The counts go into :attr:`RunResult.pacing` and run.json
+(``"realtime": {...}``). Without a realtime component the run goes as fast as it can.
+
 Every FMI status is checked in one place (:meth:`_FmuUnit._call`) and turned into a
 :class:`~cosim.errors.FmiCallError` with the component name and the FMU's log messages (the FMUs
 are instantiated with logging on; a logger callback collects them). FMU instances and their
@@ -26,11 +34,14 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import json
 import logging
+import math
+import os
 import tempfile
 import time
 from ctypes import byref
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Callable, Protocol, Sequence
 
@@ -104,10 +115,112 @@ class RunResult:
     wall_time_s: float
     error: str | None = None
     stop_reason: str | None = None
+    pacing: "PacingStats | None" = None
 
     @property
     def completed(self) -> bool:
         return self.status == "completed"
+
+
+class OverrunError(CosimError):
+    """A real-time step ended after its deadline under the ``abort`` overrun policy."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class PacingStats:
+    """How a real-time run kept to the wall clock.
+
+    Attributes:
+        policy: the overrun policy (warn, skip, abort).
+        steps: steps paced.
+        overruns: steps that ended after their deadline t0 + (k+1)·dt.
+        max_lateness_ms: the largest such lateness, ms (0 without overruns).
+        skipped_periods: whole periods the deadlines were moved back by (policy skip).
+        slept_s: total time slept waiting for deadlines, s.
+    """
+
+    policy: str
+    steps: int
+    overruns: int
+    max_lateness_ms: float
+    skipped_periods: int
+    slept_s: float
+
+
+class Pacer:
+    """Absolute-deadline pacing: :meth:`wait` before step k, :meth:`finished` after it.
+
+    Args:
+        step_s: the period dt.
+        policy: what an overrun does: ``warn`` (log the first and every 100th; later steps run at
+            once until caught up), ``skip`` (deadlines move back by the whole periods missed),
+            ``abort`` (:class:`OverrunError`).
+        clock, sleep: time.monotonic and time.sleep (replaceable in tests).
+    """
+
+    def __init__(self, step_s: float, policy: str, *, clock: Callable[[], float] = time.monotonic,
+                 sleep: Callable[[float], None] = time.sleep) -> None:
+        self.step_s, self.policy = step_s, policy
+        self._clock, self._sleep = clock, sleep
+        self._t0 = 0.0
+        self.steps = self.overruns = self.skipped_periods = 0
+        self.max_lateness_s = self.slept_s = 0.0
+
+    def start(self) -> None:
+        self._t0 = self._clock()
+
+    def wait(self, k: int) -> None:
+        """Sleep until step k's deadline t0 + k·dt (no sleep when it has passed)."""
+        remaining = self._t0 + k * self.step_s - self._clock()
+        if remaining > 0:
+            self._sleep(remaining)
+            self.slept_s += remaining
+
+    def finished(self, k: int) -> None:
+        """Step k is done: count it, and handle an overrun per the policy."""
+        self.steps += 1
+        late = self._clock() - (self._t0 + (k + 1) * self.step_s)
+        if late <= 0:
+            return
+        self.overruns += 1
+        self.max_lateness_s = max(self.max_lateness_s, late)
+        if self.policy == "abort":
+            raise OverrunError(f"real-time step {k} (t = {k * self.step_s:.6g} s) ended {late * 1e3:.2f} ms after "
+                               f"its deadline (experiment.overrun = 'abort')")
+        if self.policy == "skip":
+            missed = math.ceil(late / self.step_s)
+            self.skipped_periods += missed
+            self._t0 += missed * self.step_s
+        if self.overruns == 1 or self.overruns % 100 == 0:
+            log.warning("real-time step %d ended %.2f ms late (%d overruns so far, policy %s)", k, late * 1e3,
+                        self.overruns, self.policy)
+
+    def stats(self) -> PacingStats:
+        return PacingStats(policy=self.policy, steps=self.steps, overruns=self.overruns,
+                           max_lateness_ms=round(self.max_lateness_s * 1e3, 3), skipped_periods=self.skipped_periods,
+                           slept_s=round(self.slept_s, 6))
+
+
+class _PacingRecord:
+    """Adds ``"realtime": PacingStats`` to run.json after the status file has written it."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+
+    def on_start(self, run: "RunInfo") -> None:
+        pass
+
+    def on_step(self, step: int, t_s: float, values: Sequence[Any]) -> None:
+        pass
+
+    def on_end(self, result: RunResult) -> None:
+        if result.pacing is None or not self.path.is_file():
+            return
+        doc = json.loads(self.path.read_text())
+        doc["realtime"] = asdict(result.pacing)
+        tmp = self.path.with_suffix(".json.tmp")
+        tmp.write_text(json.dumps(doc, indent=2) + "\n")
+        os.replace(tmp, self.path)
 
 
 class Observer(Protocol):
@@ -340,7 +453,8 @@ def run_system(system: SystemConfig, out_dir: Path, *, observers: Sequence[Obser
     n, dt = exp.n_steps, exp.step_s
     columns = columns_of(system)
     info = RunInfo(system=system, columns=columns, n_steps=n, step_s=dt, out_dir=out_dir)
-    all_obs: list[Observer] = [RunStatusFile(json_path), CsvLog(csv_path)]
+    all_obs: list[Observer] = [RunStatusFile(json_path), _PacingRecord(json_path), CsvLog(csv_path)]
+    pacer = Pacer(dt, exp.overrun) if system.realtime else None
     if progress:
         all_obs.append(ProgressBar())
     all_obs.extend(observers)
@@ -406,8 +520,12 @@ def run_system(system: SystemConfig, out_dir: Path, *, observers: Sequence[Obser
 
             for ob in all_obs:
                 ob.on_step(0, 0.0, values)
+            if pacer is not None:
+                pacer.start()
             for k in range(n):
                 t_k, t_next = k * dt, (k + 1) * dt
+                if pacer is not None:
+                    pacer.wait(k)
                 for i, unit in enumerate(units):
                     if isinstance(unit, _FmuUnit):
                         write(i)
@@ -418,6 +536,8 @@ def run_system(system: SystemConfig, out_dir: Path, *, observers: Sequence[Obser
                 steps_done = k + 1
                 for ob in all_obs:
                     ob.on_step(k + 1, t_next, values)
+                if pacer is not None:
+                    pacer.finished(k)
                 if stop is not None and stop.holds(values[stop_slot]):
                     stop_reason = f"stop_when {stop} met at t = {t_next:.6g} s (step {k + 1} of {n})"
                     break
@@ -426,23 +546,25 @@ def run_system(system: SystemConfig, out_dir: Path, *, observers: Sequence[Obser
     except BaseException as exc:  # noqa: B036 - every exit path must mark the run failed
         reason = "interrupted" if isinstance(exc, KeyboardInterrupt) else f"{type(exc).__name__}: {exc}"
         result = _result(f"failed: {reason}", out_dir, csv_path, json_path, steps_done, exp, started,
-                         error=str(exc))
+                         error=str(exc), pacing=pacer.stats() if pacer is not None else None)
         _end_all(all_obs, result)
         if isinstance(exc, Exception):
             raise RunFailed(f"run of {system.path} failed after {steps_done} of {n} steps: {reason}",
                             result) from exc
         raise
     result = _result("completed", out_dir, csv_path, json_path, steps_done, exp, started,
-                     stop_reason=stop_reason)
+                     stop_reason=stop_reason, pacing=pacer.stats() if pacer is not None else None)
     _end_all(all_obs, result)
     return result
 
 
 def _result(status: str, out_dir: Path, csv_path: Path, json_path: Path, steps: int, exp: Any,
-            started: float, error: str | None = None, stop_reason: str | None = None) -> RunResult:
+            started: float, error: str | None = None, stop_reason: str | None = None,
+            pacing: PacingStats | None = None) -> RunResult:
     return RunResult(status=status, out_dir=out_dir, csv_path=csv_path, run_json_path=json_path,
                      steps=steps, n_steps=exp.n_steps, step_s=exp.step_s, stop_time_s=exp.stop_time_s,
-                     wall_time_s=time.perf_counter() - started, error=error, stop_reason=stop_reason)
+                     wall_time_s=time.perf_counter() - started, error=error, stop_reason=stop_reason,
+                     pacing=pacing)
 
 
 def _end_all(observers: Sequence[Observer], result: RunResult) -> None:
@@ -454,5 +576,5 @@ def _end_all(observers: Sequence[Observer], result: RunResult) -> None:
             log.exception("observer %r failed in on_end", ob)
 
 
-__all__ = ["Column", "CosimError", "Observer", "RUN_JSON", "RunInfo", "RunResult", "TRAJECTORY_CSV",
-           "columns_of", "run_system"]
+__all__ = ["Column", "CosimError", "Observer", "OverrunError", "Pacer", "PacingStats", "RUN_JSON", "RunInfo",
+           "RunResult", "TRAJECTORY_CSV", "columns_of", "run_system"]

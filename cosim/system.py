@@ -7,10 +7,12 @@ Schema (every other key is an error naming the file and the key)::
     step_s = 0.01                # optional; fixed at 0.01 s, any other value is rejected
     order = ["command", "plant"] # optional step order; default: the order of [components.*]
     stop_when = "controller.xi >= 1"  # optional: end the run (completed) once this holds
+    overrun = "warn"             # optional, real-time runs: "warn", "skip" or "abort" (see below)
 
     [components.plant]           # an FMU component
     fmu = "MicroIgesPlant.fmu"   # relative to this file, else build/fmus/ of the repository
     parameters = { name = 1.0 }  # optional; checked against the modelDescription
+    realtime = true              # optional: this component needs wall-clock pacing (hardware)
 
     [components.command]         # a schedule component (no FMU)
     schedule = "command.csv"     # a CSV next to this file ...
@@ -27,6 +29,12 @@ Schema (every other key is an error naming the file and the key)::
     [report]                     # optional: what ``python -m cosim run`` writes after the run
     kind = "tracking"            # one of REPORT_KINDS
     test = 1                     # optional: the paper's Table II test the run reproduces
+
+``realtime = true`` on any component makes the master pace the run to the wall clock (step k
+starts at t0 + k·dt); ``overrun`` says what a step that ends after its deadline does: ``warn``
+(default: count it, log, and run the next steps at once until caught up), ``skip`` (count it
+and move the later deadlines back by the whole periods missed, so steps stay dt apart) or
+``abort`` (the run fails). See :mod:`cosim.master`.
 
 ``stop_when`` is ``"COMPONENT.OUTPUT OP NUMBER"`` with OP one of ``>= <= > < == !=``; the master
 checks it on the values logged after every step (never at t_0) and ends the run there.
@@ -58,7 +66,9 @@ from cosim.schedule import ScheduleTable, read_schedule_csv
 ParamValue = Union[bool, int, float, str]
 
 _TOP_KEYS = ("experiment", "components", "connections", "report")
-_EXPERIMENT_KEYS = ("stop_time_s", "step_s", "order", "stop_when")
+_EXPERIMENT_KEYS = ("stop_time_s", "step_s", "order", "stop_when", "overrun")
+#: What a real-time run does with a step that ends after its deadline.
+OVERRUN_POLICIES = ("warn", "skip", "abort")
 _REPORT_KEYS = ("kind", "test")
 #: Report kinds a ``[report]`` table may ask for.
 REPORT_KINDS = ("tracking",)
@@ -66,7 +76,7 @@ REPORT_KINDS = ("tracking",)
 STOP_OPERATORS: Mapping[str, Any] = {">=": operator.ge, "<=": operator.le, ">": operator.gt,
                                      "<": operator.lt, "==": operator.eq, "!=": operator.ne}
 _STOP_WHEN = re.compile(r"^\s*([A-Za-z_]\w*)\.([A-Za-z_]\w*)\s*(>=|<=|==|!=|>|<)\s*(\S+)\s*$")
-_FMU_KEYS = ("fmu", "parameters")
+_FMU_KEYS = ("fmu", "parameters", "realtime")
 _SCHEDULE_KEYS = ("schedule", "time_s", "values", "units", "interpolation")
 _STEP_TOLERANCE = 1e-9  # relative; stop_time_s must be a whole number of steps within this
 
@@ -209,13 +219,18 @@ class Experiment:
     """Run length and step: n_steps = stop_time_s / step_s steps of t_k = k·step_s.
 
     ``stop_when`` (optional) ends the run earlier, after the first step at which it holds.
+    ``overrun``: the real-time overrun policy, one of :data:`OVERRUN_POLICIES` (used only when a
+    component has ``realtime = true``).
     """
 
     stop_time_s: float
     step_s: float = STEP_S
     stop_when: StopCondition | None = None
+    overrun: str = "warn"
 
     def __post_init__(self) -> None:
+        if self.overrun not in OVERRUN_POLICIES:
+            raise ConfigError(f"experiment.overrun: expected one of {list(OVERRUN_POLICIES)}, got {self.overrun!r}")
         if self.step_s != STEP_S:
             raise ConfigError(f"experiment.step_s: expected {STEP_S} (the fixed communication step "
                               f"of every FMU here), got {self.step_s!r}")
@@ -239,6 +254,7 @@ class FmuComponent:
     fmu: Path
     interface: FmuInterface
     parameters: Mapping[str, ParamValue] = field(default_factory=dict)
+    realtime: bool = False  # the component must be stepped in real time (e.g. hardware behind it)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -260,6 +276,11 @@ class SystemConfig:
     components: tuple[Component, ...]  # in step (Gauss–Seidel) order
     connections: tuple[Connection, ...]
     report: ReportSpec | None = None
+
+    @property
+    def realtime(self) -> bool:
+        """True when a component asks for wall-clock pacing (``realtime = true``)."""
+        return any(isinstance(c, FmuComponent) and c.realtime for c in self.components)
 
     def component(self, name: str) -> Component:
         for c in self.components:
@@ -415,8 +436,12 @@ def system_from_dict(doc: Mapping[str, Any], *, path: Path, overrides: Sequence[
             if not isinstance(params, dict):
                 p.add(f"{where}.parameters: expected a table, got {params!r}")
                 params = {}
+            realtime = cdoc.get("realtime", False)
+            if not isinstance(realtime, bool):
+                p.add(f"{where}.realtime: expected true or false, got {realtime!r}")
+                realtime = False
             components[name] = FmuComponent(name=name, fmu=fmu_path, interface=read_interface(fmu_path),
-                                            parameters=dict(params))
+                                            parameters=dict(params), realtime=realtime)
         elif "schedule" in cdoc or "time_s" in cdoc:
             p.unknown_keys(cdoc, _SCHEDULE_KEYS, f"{where}.")
             interp = cdoc.get("interpolation")
@@ -453,7 +478,7 @@ def system_from_dict(doc: Mapping[str, Any], *, path: Path, overrides: Sequence[
 
     experiment = None
     try:
-        exp_kwargs = {k: exp_doc[k] for k in ("stop_time_s", "step_s") if k in exp_doc}
+        exp_kwargs = {k: exp_doc[k] for k in ("stop_time_s", "step_s", "overrun") if k in exp_doc}
         if stop_time_s is not None:
             exp_kwargs["stop_time_s"] = stop_time_s
         if "stop_time_s" not in exp_kwargs:
@@ -512,8 +537,7 @@ def system_from_dict(doc: Mapping[str, Any], *, path: Path, overrides: Sequence[
                       f"got {value!r}")
         if isinstance(components[comp], FmuComponent):
             c = components[comp]
-            components[comp] = FmuComponent(name=c.name, fmu=c.fmu, interface=c.interface,  # type: ignore[union-attr]
-                                            parameters=values)
+            components[comp] = dataclasses.replace(c, parameters=values)  # type: ignore[type-var]
 
     # --- order ----------------------------------------------------------------------------
     order = list(components)

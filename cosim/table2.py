@@ -36,7 +36,7 @@ PAPER_COLUMNS = ("test", "T_s", "T_act_s", "tau_bound_mNm", "vel_bound_rad_s", "
                  "err_x_max_mm", "err_y_max_mm", "err_z_max_mm", "tau_abs_max_mNm", "s_ref", "s_mean",
                  "lin_err_max_mNm")
 TABLE2_COLUMNS = PAPER_COLUMNS + ("viol_theta", "viol_theta_dot", "viol_theta_ddot", "tau_excess_max_mNm",
-                                  "status")
+                                  "tau_model_abs_max_mNm", "status")
 #: How often running children are polled, s.
 _POLL_S = 0.2
 
@@ -110,6 +110,7 @@ def row_from_summary(test: int, summary: Mapping[str, Any] | None, *, error: str
         "viol_theta_dot": _get(summary, "violations", "theta_dot"),
         "viol_theta_ddot": _get(summary, "violations", "theta_ddot"),
         "tau_excess_max_mNm": _get(summary, "violations", "tau_excess_max_mNm"),
+        "tau_model_abs_max_mNm": _get(summary, "tau_model_abs_max_mNm"),
     }
     if summary is None or summary.get("steps") == 0:  # no step ran: nothing to report on
         row["status"] = f"failed: {error or 'no summary written'}"
@@ -158,7 +159,7 @@ def table2_markdown(rows: Sequence[Mapping[str, Any]], paper: Sequence[PaperTest
     by_test = {p.test: p for p in (paper if paper is not None else paper_table2())}
     head = ["test", "T (s)", "T_act (s)", "τ_M (mN·m)", "θ̇_M (rad/s)", "θ̈_M (rad/s²)", "|ε_x| (mm)",
             "|ε_y| (mm)", "|ε_z| (mm)", "|τ|max (mN·m)", "s_ref", "s̄", "|ε_lin| (mN·m)",
-            "viol θ/θ̇/θ̈", "τ excess (mN·m)", "status"]
+            "viol θ/θ̇/θ̈", "τ excess (mN·m)", "|Γ̃|max planned (mN·m)", "status"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         p = by_test.get(r["test"])
@@ -173,9 +174,11 @@ def table2_markdown(rows: Sequence[Mapping[str, Any]], paper: Sequence[PaperTest
             _fmt(r.get("vel_bound_rad_s")), _fmt(r.get("acc_bound_rad_s2")), both("err_x_max_mm"),
             both("err_y_max_mm"), both("err_z_max_mm"), both("tau_abs_max_mNm"), _fmt(r.get("s_ref")),
             both("s_mean"), both("lin_err_max_mNm"), viol, _fmt(r.get("tau_excess_max_mNm")),
-            str(r["status"]).replace("|", "/")]) + " |")
+            _fmt(r.get("tau_model_abs_max_mNm")), str(r["status"]).replace("|", "/")]) + " |")
     note = ("Each result cell is *ours / the paper's*. Errors: nominal P(θ) of the measured motor "
-            "positions vs P_d(ξ); viol: steps whose planned θ, θ̇, θ̈ break a hard bound (must be 0).")
+            "positions vs P_d(ξ); viol: steps whose planned θ, θ̇, θ̈ break a hard bound (must be 0). "
+            "|τ|max and τ excess are measured (model error and sensor noise included); |Γ̃|max planned is "
+            "the linearized network torque the controller held.")
     return "\n".join(lines) + "\n\n" + note + "\n"
 
 

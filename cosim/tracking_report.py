@@ -211,7 +211,8 @@ def summarize(traj: Trajectory, *, bounds: TrackingBounds, test: int | None = No
               step_s: float = STEP_S) -> dict[str, Any]:
     """The summary.json document of a closed-loop trajectory (see the module docstring).
 
-    Keys: test, T_s, s_ref (the set-up, as given), T_act_s, err_max_mm [x, y, z], err_true_max_mm, tau_abs_max_mNm, s_mean,
+    Keys: test, T_s, s_ref (the set-up, as given), T_act_s, err_max_mm [x, y, z], err_true_max_mm, tau_abs_max_mNm (measured),
+    tau_model_abs_max_mNm (planned, linearized networks), s_mean,
     lin_err_max_mNm, violations {theta, theta_dot, theta_ddot, tau, tau_excess_max_mNm},
     violations_measured {theta, theta_dot, theta_ddot}, solve_ms {median, p99, max},
     fallback_steps, steps, motion_steps, status (completed / incomplete), run_status, bounds.
@@ -245,6 +246,12 @@ def summarize(traj: Trajectory, *, bounds: TrackingBounds, test: int | None = No
     theta_max = np.asarray(bounds.theta_max_rad)
     tau_steps = tau[every] if tau is not None else None
     tau_abs = float(np.max(np.abs(tau_steps))) if tau_steps is not None and tau_steps.size else None
+    # The torque the controller planned with (the linearized networks): what the MPC itself held,
+    # beside the measured torque, which adds model error and sensor noise.
+    tau_pred = traj.stack([c(f"tau_pred_{m}") for m in TORQUE_NAMES])
+    tau_pred_steps = tau_pred[every] if tau_pred is not None else None
+    tau_model_abs = (float(np.max(np.abs(tau_pred_steps)))
+                     if tau_pred_steps is not None and tau_pred_steps.size else None)
     sel = lambda a: a[every] if a is not None else None  # noqa: E731
     violations = {
         "theta": _count_beyond(sel(cmd["theta"]), theta_max),
@@ -281,6 +288,7 @@ def summarize(traj: Trajectory, *, bounds: TrackingBounds, test: int | None = No
         "err_max_mm": _axis_max_mm(err),
         "err_true_max_mm": _axis_max_mm(err_true),
         "tau_abs_max_mNm": _num(tau_abs),
+        "tau_model_abs_max_mNm": _num(tau_model_abs),
         "s_mean": window_stat("s", np.mean, motion),
         "lin_err_max_mNm": window_stat("lin_err_max", np.max, motion),
         "violations": violations,

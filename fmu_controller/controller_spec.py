@@ -13,6 +13,7 @@ at t_k+1 pairs the plant's measured state with the point it was sent toward.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -122,7 +123,7 @@ def _parameters() -> list[FmuParameter]:
                      description="acceleration weight Wa (each motor)"),
         FmuParameter(name="w_sigma", type="Real", unit="1", start=1e6, config_field="w_sigma",
                      description="slack weight W_sigma (each motor, on mN.m), > 0"),
-        FmuParameter(name="posture_weight", type="Real", unit="1", start=1e2, config_field="posture_weight",
+        FmuParameter(name="posture_weight", type="Real", unit="1", start=1e4, config_field="posture_weight",
                      description="weight of the posture term that holds the two redundant directions"),
         FmuParameter(name="qp_backend", type="String", unit="", start="qpoases", config_field="backend",
                      description="QP solver of the real-time iteration (casadi conic plugin)"),
@@ -150,6 +151,10 @@ def config_from_parameters(values: dict[str, Any]) -> Any:
         if p.config_field is not None:
             fields[p.config_field] = values[p.name]
     fields["theta_max_rad"] = tuple(values[f"theta_max_{m}"] for m in MOTOR_NAMES)
+    for m, bound in zip(MOTOR_NAMES, fields["theta_max_rad"]):
+        # MpcConfig reports a non-finite entry for the whole vector; name the motor's parameter here.
+        if not (isinstance(bound, (int, float)) and math.isfinite(bound)):
+            raise MpcConfigError(f"parameter theta_max_{m}: expected a finite number, got {bound!r}")
     try:
         return MpcConfig(**fields)
     except MpcConfigError as exc:
@@ -161,6 +166,9 @@ def _fmu_parameter_of(message: str) -> str:
     field, _, index = message.split(":", 1)[0].partition("[")
     if field in ("theta_max_rad", "theta_min_rad"):
         return f"theta_max_{MOTOR_NAMES[int(index.rstrip(']'))]}" if index else "theta_max_*"
+    for p in PARAMETERS:  # exact names first: "w_sigma" also starts with "w_s"
+        if p.config_field == field:
+            return p.name
     for p in PARAMETERS:
         if p.config_field is not None and field.startswith(p.config_field.rsplit("_max", 1)[0]):
             return p.name

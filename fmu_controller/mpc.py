@@ -19,6 +19,8 @@ One step (real-time iteration, :mod:`fmu_controller.mpc_problem` for the problem
    constraint within ``feasibility_tol``. If not: the previous plan shifted by one step, if it is
    still consistent with the measurement and viable (FALLBACK_SHIFTED), else brake
    (FALLBACK_STOP). The warm start is then rebuilt from the fallback, never from the bad answer.
+   A sound answer whose solve (linearization, QP data and QP) took longer than
+   ``solve_time_budget_s`` is treated the same way: it arrived too late for its step.
 5. The shield projects the command into the bounds and V whatever happened (BOUND_REPAIRED if
    it had to move a solver's command by more than ``feasibility_tol``).
 """
@@ -27,14 +29,15 @@ from __future__ import annotations
 
 import functools
 import logging
+import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Protocol
 
 import numpy as np
 
 from fmu_controller import safety
-from fmu_controller.errors import MpcInputError
+from fmu_controller.errors import MpcConfigError, MpcInputError
 from fmu_controller.mpc_config import MpcConfig
 from fmu_controller.mpc_problem import NM, NT, ROW_GROUPS, SIGMA_SCALE, ProblemBuilder, condensing_matrices, \
     config_parameters, free_response, row_count
@@ -84,6 +87,18 @@ def posture_table(radius_m: float, z_m: float, alpha_f_rad: float, points: int =
     return out
 
 
+def _configured_posture_table(config: MpcConfig) -> np.ndarray:
+    """:func:`posture_table` of the configured path; MpcConfigError naming the path fields if unreachable."""
+    try:
+        return posture_table(config.path_radius_m, config.path_z_m, config.path_alpha_f_rad)
+    except K.InverseKinematicsError as exc:
+        # The message goes to FMU logs, whose importers treat it as a printf format: no percent sign.
+        raise MpcConfigError(
+            f"path_radius_m, path_z_m: expected a path inside the workspace (every point reachable within "
+            f"the motor bounds), got path_radius_m = {config.path_radius_m!r}, path_z_m = {config.path_z_m!r}"
+        ) from exc
+
+
 @dataclass
 class _Plan:
     """Internal plan: inputs and their rollout from the step's initial state."""
@@ -105,7 +120,9 @@ class MpcController:
     ``qp_backend``: overrides the casadi backend named in the config (tests inject failures).
     ``posture_reference``: (G, 5) posture table over a uniform xi grid; default the inverse
     kinematics of the configured path (:func:`posture_table`).
-    Raises :class:`~fmu_controller.errors.MpcBuildError` if casadi cannot build a solver.
+    Raises :class:`~fmu_controller.errors.MpcBuildError` if casadi cannot build a solver, and
+    :class:`~fmu_controller.errors.MpcConfigError` if the default posture table is needed and the
+    configured path leaves the workspace.
     """
 
     def __init__(self, config: MpcConfig, torque_model: TorqueLinearizer, *, qp_backend: QpBackend | None = None,
@@ -131,8 +148,8 @@ class MpcController:
                 qp_backend = ActiveSetQp(blocks, qp_backend)
         self.backend = qp_backend
         if posture_reference is None:
-            posture_reference = (posture_table(config.path_radius_m, config.path_z_m, config.path_alpha_f_rad)
-                                 if config.posture_weight > 0.0 else np.zeros((2, NM)))
+            posture_reference = (_configured_posture_table(config) if config.posture_weight > 0.0
+                                 else np.zeros((2, NM)))
         self._posture = np.asarray(posture_reference, dtype=float)
         if self._posture.ndim != 2 or self._posture.shape[1] != NM or self._posture.shape[0] < 2:
             raise MpcInputError(f"posture_reference: expected shape (G >= 2, {NM}), got {self._posture.shape}")
@@ -174,10 +191,13 @@ class MpcController:
         if not (np.all(np.isfinite(theta_m)) and np.all(np.isfinite(v_m))):
             return self._invalid_input_step(t_start)
         cfg = self.config
+        # Judged on the measurement itself, before any anchoring: an impossible measured velocity
+        # is reported (STATE_PROJECTED) even when the plan's velocity replaces it below.
+        measured_outside = safety.violation(self.bounds, theta_m, v_m) > cfg.feasibility_tol
         if cfg.velocity_anchor == "plan" and self._last_command is not None and self._plan is not None \
                 and np.max(np.abs(theta_m - self._plan.theta[0])) <= cfg.fallback_tol_rad:
             v_m = self._last_command.theta_dot_rad_s.copy()
-        projected = safety.violation(self.bounds, theta_m, v_m) > cfg.feasibility_tol
+        projected = measured_outside or safety.violation(self.bounds, theta_m, v_m) > cfg.feasibility_tol
         theta0, v0 = safety.project_state(self.bounds, theta_m, v_m)
 
         t_lin = time.perf_counter()
@@ -189,6 +209,7 @@ class MpcController:
 
         z_bar, lam_x, lam_a = self._warm_start()
         solver_s, iterations, sol, ok = 0.0, 0, None, False
+        budget_s = math.inf if cfg.solve_time_budget_s is None else cfg.solve_time_budget_s
         if model_ok:
             for _ in range(cfg.rti_iterations):
                 p = self._parameters(theta0, v0, z_bar, lin)
@@ -209,6 +230,17 @@ class MpcController:
                 if not ok:
                     break
                 z_bar, lam_x, lam_a = sol.x, sol.lam_x, sol.lam_a
+                if lin_s + solver_s > budget_s:
+                    break  # further Gauss-Newton iterations could only be later still
+        late = ok and lin_s + solver_s > budget_s
+        if late:
+            # The answer is sound but too late for its step: take the fallback path. The backend is
+            # not rebuilt (it did not fail; rebuilding would make the next step slower still).
+            ok = False
+            sol = replace(sol, return_status=(
+                f"{sol.return_status}; solve_time_budget_s = {budget_s:g} s exceeded "
+                f"({lin_s + solver_s:.6g} s)"))
+            log.debug("MPC step over its time budget: %s", sol.return_status)
         stop = safety.stop_step(self.bounds, theta0, v0)
         if ok:
             plan = self._rollout(theta0, v0, *self._split(sol.x))
@@ -216,7 +248,7 @@ class MpcController:
             self._lam_x, self._lam_a = sol.lam_x, sol.lam_a
             self._shifted_fallbacks = 0
         else:
-            if hasattr(self.backend, "rebuild"):
+            if not late and hasattr(self.backend, "rebuild"):
                 self.backend.rebuild()  # a failed active-set solver must not hot-start from its failure
             plan, status = self._fallback(theta0, v0, theta_m)
             self._lam_x[:] = 0.0

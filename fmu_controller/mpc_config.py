@@ -63,6 +63,11 @@ class MpcConfig:
     Horizon: horizon (N >= 1), dt_s (must equal STEP_S = 0.01 s: the FMU step).
     posture_weight: weight of the null-space posture term (0 disables it), on the motor positions
         scaled by their half range, pulling toward the inverse-kinematics posture along the path.
+        That posture is where the torque model's training data were taken (the paper's protocol
+        excites the IK postures of the circle); 1e4 keeps the closed loop there. Measured on
+        Table II test 1: at 1e2 the plan wanders into postures the networks never saw (wrist from
+        +40 to -48 rad) and the measured wrist torque departs from the model by 0.6 mN·m RMS; at
+        1e4 by 0.14, and the measured peak stays under the bound.
     viability_factor: the braking constraint uses c = viability_factor * v_max / |a_brake|;
         >= 1 keeps the constrained set control-invariant (see safety.py).
     backend: one of QP_BACKENDS; solver_mode: one of SOLVER_MODES.
@@ -77,6 +82,10 @@ class MpcConfig:
         the QP to ``backend``).
     fallback_tol_rad: largest distance of the measured position from the previous plan's
         prediction for which the shifted previous plan is still used as a fallback.
+    solve_time_budget_s: wall-time budget of a step's solve (linearization, QP data and QP), s;
+        an answer that took longer is not used and the step takes the fallback path, as for a
+        failed solve (a late command is as useless to a real-time loop as a wrong one). None: no
+        budget.
     """
 
     horizon: int = 10
@@ -99,7 +108,7 @@ class MpcConfig:
     path_alpha_f_rad: float = P.PATH_ALPHA_F_RAD
     path_period_s: float = 30.0
     s_ref: float = 1.0
-    posture_weight: float = 1e2
+    posture_weight: float = 1e4
     viability_factor: float = 1.0
     backend: str = "qpoases"
     solver_mode: str = "rti"
@@ -110,6 +119,7 @@ class MpcConfig:
     feasibility_tol: float = 1e-6
     fallback_tol_rad: float = 0.05
     qp_active_set: bool = False
+    solve_time_budget_s: float | None = None
 
     def __post_init__(self) -> None:
         n, nt = P.N_MOTORS, P.N_TORQUES
@@ -177,6 +187,13 @@ class MpcConfig:
                 raise MpcConfigError(f"{name}: expected an integer >= 1, got {value!r}")
         if not isinstance(self.qp_active_set, bool):
             raise MpcConfigError(f"qp_active_set: expected True or False, got {self.qp_active_set!r}")
+        budget = self.solve_time_budget_s
+        if budget is not None:
+            if isinstance(budget, bool) or not (isinstance(budget, (int, float)) and math.isfinite(budget)
+                                                and budget > 0.0):
+                raise MpcConfigError(f"solve_time_budget_s: expected None or a finite number > 0 (seconds), "
+                                     f"got {budget!r}")
+            object.__setattr__(self, "solve_time_budget_s", float(budget))
         object.__setattr__(self, "dt_s", float(self.dt_s))
 
     # --- derived quantities -----------------------------------------------------------------------

@@ -21,7 +21,7 @@ from pythonfmu.enums import Fmi2Status
 import fmu_controller
 from fmu_controller.controller_spec import (CONTROLLER_INPUTS, CONTROLLER_OUTPUTS, INTEGER_OUTPUTS, PARAMETERS,
                                             config_from_parameters)
-from fmu_controller.errors import ControllerError
+from fmu_controller.errors import ControllerError, TorqueModelFileError
 from fmu_controller.mpc import MpcController
 from fmu_controller.torque_model import TorqueModel
 from plant_models import kinematics as K
@@ -61,11 +61,19 @@ class TendonMpc(Fmi2Slave):
                                                  getter=lambda n=p.name: self._params[n],
                                                  setter=lambda v, n=p.name: self._params.__setitem__(n, v)))
 
+    def log(self, msg, status=Fmi2Status.ok, category=None, debug=None):
+        # FMI passes a log message as a printf format string (fmi2CallbackLogger): a bare '%' in
+        # it (a path, "95%") would be read as a conversion by the importer, or crash it.
+        super().log(str(msg).replace("%", "%%"), status, category, debug)
+
     def exit_initialization_mode(self):
         try:
             config = config_from_parameters(self._params)
             model_file = str(self._params["model_file"]) or str(_DEFAULT_MODEL)
-            model = TorqueModel.load(model_file)
+            try:
+                model = TorqueModel.load(model_file)
+            except TorqueModelFileError as exc:  # name the FMU parameter, like config_from_parameters
+                raise TorqueModelFileError(f"parameter model_file: {exc}") from exc
             self._controller = MpcController(config, model)
         except (ControllerError, ValueError) as exc:
             # Not raised: in pythonfmu 0.7.0 an exception here after self.log makes the importer

@@ -57,6 +57,11 @@ class MicroIgesPlant(Fmi2Slave):
             options["setter"] = lambda value: values.__setitem__(name, cast(value))
         return kind(name, **options)
 
+    def log(self, msg, status=Fmi2Status.ok, category=None, debug=None):
+        # FMI passes a log message as a printf format string (fmi2CallbackLogger): a bare '%' in
+        # it (a path, "95%") would be read as a conversion by the importer, or crash it.
+        super().log(str(msg).replace("%", "%%"), status, category, debug)
+
     def exit_initialization_mode(self) -> None:
         try:
             self._plant = plant_spec.plant_from_parameters(self._values, warn=self._warn)

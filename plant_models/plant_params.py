@@ -61,13 +61,18 @@ class PlantParams:
     # through its 20:1 reduction. Small on purpose: 100 rad/s² costs only 0.05 mN·m, the paper's
     # "small accelerations" assumption that lets torque depend on theta and theta_dot alone.
     motor_inertia_kgm2: tuple[float, ...] = (6e-7, 5e-7, 5e-7, 5e-7, 5e-7, 5e-7)
-    # Viscous friction, N·m·s/rad. The roll turns the whole shaft in its bearings and seals: 0.035
-    # mN·m per rad/s puts the circle's ~8 rad/s roll at 0.34 mN·m (T = 30 s) and 0.62 mN·m at
-    # T = 15 s, so only slowing down keeps it under a 0.5 mN·m bound (the paper's Tests 6–7).
-    motor_viscous_nms_per_rad: tuple[float, ...] = (3.5e-5, 1.0e-5, 1.0e-5, 1.0e-5, 1.0e-5, 1.0e-5)
-    # Coulomb (Dahl) friction level with unloaded tendons, N·m: motor brushes and bearings plus the
-    # capstan friction of the pretensioned tendons; ~10 % of the 0.5 mN·m bound.
-    coulomb_friction_nm: tuple[float, ...] = (0.06e-3, 0.05e-3, 0.05e-3, 0.05e-3, 0.04e-3, 0.04e-3)
+    # Viscous friction, N·m·s/rad, and the Coulomb (Dahl) friction level with unloaded tendons,
+    # N·m. The roll turns the whole shaft in its bearings and seals, which rub at a level that
+    # hardly depends on speed: 0.1 mN·m Coulomb plus 0.0035 mN·m per rad/s puts the circle's
+    # ~8 rad/s roll at ~0.13 mN·m at T = 30 s. The other motors: brushes, bearings and the capstan
+    # friction of the pretensioned tendons, ~10 % of the 0.5 mN·m bound. Velocity-proportional
+    # torque is kept small on purpose: with the paper's weights the MPC trades Ws·(s_ref − s)²
+    # against Wt·|Γ|², so a torque that grows with speed pulls s down; the paper's s̄ ≈ 0.93–0.95
+    # at T = 30 s implies its robot's torque was mainly posture-dependent (paper-settings.md). The
+    # Coulomb level matters too: the learned model turns it into a steep slope dτ/dθ̇ around rest,
+    # which the once-per-step linearization at a standing start reads as "speed costs torque".
+    motor_viscous_nms_per_rad: tuple[float, ...] = (3.5e-6, 1.0e-5, 1.0e-5, 1.0e-5, 1.0e-5, 1.0e-5)
+    coulomb_friction_nm: tuple[float, ...] = (0.10e-3, 0.05e-3, 0.05e-3, 0.05e-3, 0.04e-3, 0.04e-3)
     # Capstan/sheath friction grows with the tendon load it carries (capstan equation, e^{mu·phi}
     # − 1 ≈ 0.1 for mu ≈ 0.1 over ~1 rad of wrap): friction level += coeff · |tendon load|.
     tension_friction_coeff: float = 0.1
@@ -97,10 +102,12 @@ class PlantParams:
     # termination play). 0.4 rad of motor is ~0.4° of joint, the play of a small tendon drive.
     backlash_rad: tuple[float, ...] = (0.4,) * 7
     # Joint stiffness of the notched flexures (elastic return to straight), N·m/rad at the joint.
-    # 0.07 N·m/rad makes the wrist hold 0.72 mN·m at the path's IK posture (37°), while a
-    # posture that shares the bend over elbows, wrist and jaws holds every motor at ≤ 0.29 mN·m.
-    # The jaws turn on a pin with a return spring: half as stiff.
-    joint_stiffness_nm_per_rad: tuple[float, ...] = (0.07, 0.07, 0.07, 0.07, 0.07, 0.035, 0.035)
+    # 0.05 N·m/rad makes the wrist hold ~0.51 mN·m at the path's IK posture (37°), a little more with
+    # the capstan friction while moving: the busiest motor sits just above the paper's 0.5 mN·m
+    # bound and well under its 1 mN·m bound, the proportion of the paper's Table II (|τ|max 0.50–0.54
+    # at 0.5, 0.95–1.0 at 1). A posture that shares the bend over elbows, wrist and jaws holds
+    # less. The jaws turn on a pin with a return spring: half as stiff.
+    joint_stiffness_nm_per_rad: tuple[float, ...] = (0.05, 0.05, 0.05, 0.05, 0.05, 0.025, 0.025)
     # Damping of the flexible section, N·m·s/rad of capstan travel: a 10 ms time constant against
     # the tendon stiffness, i.e. 0.05 mN·m of viscous load at 2.5 rad/s of joint-side travel.
     joint_damping_nms_per_rad: tuple[float, ...] = (2e-5,) * 7

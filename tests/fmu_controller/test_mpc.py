@@ -18,7 +18,8 @@ from plant_models import kinematics as K
 MODEL = TorqueModel.random(0)
 # The random stand-in's torques react strongly to velocity; with the paper's Wt the torque term
 # dwarfs tracking (s -> 0, see paper-settings.md), so tracking tests weight it down.
-LOOSE = dict(theta_dot_max_rad_s=100.0, theta_ddot_max_rad_s2=100.0, tau_max_mnm=4.3, w_t=1e-2)
+# Loose bounds and weak torque and posture terms: the path is up to speed within ~1 s of a standing start.
+LOOSE = dict(theta_dot_max_rad_s=100.0, theta_ddot_max_rad_s2=100.0, tau_max_mnm=4.3, w_t=1e-2, posture_weight=1e2)
 
 
 def start_state(cfg: MpcConfig) -> tuple[np.ndarray, np.ndarray]:

@@ -206,11 +206,14 @@ def test_circle_at_30_s_needs_half_to_one_and_a_half_mnm_on_the_busiest_motor(ci
     busiest = tau30.max(axis=0).max()
     assert 0.5 <= busiest <= 1.5
     assert np.all(tau30.max(axis=0) < 1.5)  # not "3 mN.m everywhere"
-    # Faster needs more: the roll, which makes the circle, carries friction ~ velocity.
+    # The roll, which makes the circle, carries mostly Coulomb friction: twice the speed adds only
+    # its small viscous part (~0.03 mN.m), so slowing down barely lowers the torque (the paper's
+    # s-bar of 0.93-0.95 at T = 30 s needs that; see plant_params).
     tau15 = np.abs(_circle_torques(circle_ik, 15.0))
     steady = slice(100, None)
     roll30, roll15 = np.median(tau30[steady, 0]), np.median(tau15[steady, 0])
-    assert roll15 > 1.5 * roll30 and roll30 > 0.2
+    assert roll30 > 0.08
+    assert 0.01 < roll15 - roll30 < 0.1
 
 
 def test_another_posture_for_the_same_tip_holds_less_torque():

@@ -1,0 +1,335 @@
+"""The HIL adapter's UDP client: one session with a robot driver (pure Python sockets).
+
+:class:`HilLink` opens a session (HELLO, answered by the robot's first STATE), then once per
+communication step sends a COMMAND and takes the newest valid STATE (:meth:`HilLink.exchange`).
+The robot ticks on its own clock, so a step never waits for the answer to the command it has
+just sent: it takes what has arrived, and waits at most ``reply_timeout_s`` for a state newer
+than the last one used. The controller therefore sees the robot one step later than it sees the
+simulated plant (plus the network delay); see ``docs/hil-protocol.md``.
+
+Per received datagram, in this order: from the robot's address, a STATE, well-formed (size,
+magic, version, checksum, finite numbers), of this session, newer than every state used so far.
+Anything else is dropped and counted by :class:`~cosim.hil_protocol.DropReason`; nothing a
+peer sends can raise here.
+
+A step without a new state is *stale*: the last good state is returned unchanged (zero-order
+hold) and counted. A link that has had no new state for ``watchdog_timeout_s`` *trips*: the
+status latches at :attr:`LinkStatus.TRIPPED`, a BYE is sent (best effort) and every later
+exchange reports the trip. The caller (the adapter FMU) then fails the step, so the master stops
+the run; the robot's own command watchdog is what holds the motors (see the protocol document).
+"""
+
+from __future__ import annotations
+
+import collections
+import enum
+import ipaddress
+import logging
+import math
+import os
+import select
+import socket
+import time
+from dataclasses import dataclass
+from typing import Callable, Sequence
+
+from cosim.errors import ConfigError, CosimError
+from cosim.hil_protocol import (Bye, Command, DropReason, Flag, Header, Hello, Kind, ProtocolError, State, decode,
+                                encode)
+
+log = logging.getLogger(__name__)
+
+_RECV_BYTES = 2048  # larger than any valid datagram, so an oversize one is read whole and refused
+_HELLO_RESEND_S = 0.1
+
+
+class LinkConfigError(ConfigError):
+    """A link setting is invalid; the message names it, its value and what was expected."""
+
+
+class LinkError(CosimError):
+    """The session could not be opened (no answer, unresolvable host, socket failure)."""
+
+
+class LinkStatus(enum.IntEnum):
+    """The adapter's ``link_status`` output."""
+
+    FRESH = 0    # this step brought a new state
+    STALE = 1    # no new state this step: the last good one is held
+    TRIPPED = 2  # no new state for watchdog_timeout_s: latched, the run must stop
+    CLOSED = 3   # no session (before open, after close, or the handshake failed)
+
+
+@dataclass(frozen=True, kw_only=True)
+class LinkConfig:
+    """Where the robot is and how long to wait for it.
+
+    Attributes:
+        host: the robot driver's IPv4 address or host name.
+        port: its UDP port (1..65535).
+        reply_timeout_s: per step, the longest wait for a new state when none has arrived yet.
+        watchdog_timeout_s: no new state for this long trips the link (> reply_timeout_s).
+        connect_timeout_s: the longest wait for the answer to HELLO.
+        step_s: the communication step (the robot's tick), sent in HELLO.
+    """
+
+    host: str = "127.0.0.1"
+    port: int
+    reply_timeout_s: float = 0.005
+    watchdog_timeout_s: float = 0.2
+    connect_timeout_s: float = 2.0
+    step_s: float = 0.01
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.host, str) or not self.host.strip():
+            raise LinkConfigError(f"host: expected an IPv4 address or host name, got {self.host!r}")
+        if isinstance(self.port, bool) or not isinstance(self.port, int) or not 1 <= self.port <= 65535:
+            raise LinkConfigError(f"port: expected an integer 1..65535, got {self.port!r}")
+        for name in ("reply_timeout_s", "watchdog_timeout_s", "connect_timeout_s", "step_s"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise LinkConfigError(f"{name}: expected a positive number of seconds, got {value!r}")
+        if self.watchdog_timeout_s <= self.reply_timeout_s:
+            raise LinkConfigError(f"watchdog_timeout_s: expected more than reply_timeout_s = "
+                                  f"{self.reply_timeout_s!r} s, got {self.watchdog_timeout_s!r}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class LinkSample:
+    """What one exchange gives the adapter.
+
+    Attributes:
+        state: the newest good state (held when ``status`` is not FRESH).
+        status: FRESH, STALE or TRIPPED.
+        truth_valid: the state's q and tip are true values (TRUTH_VALID flag).
+        rtt_ms: round trip of the newest good state: now minus the send time of the command it
+            echoes, on this side's clock (includes the robot's wait for its tick); NaN before the
+            robot has applied a command.
+        stale_samples: stale steps so far.
+        since_fresh_s: time since the newest good state arrived.
+    """
+
+    state: State
+    status: LinkStatus
+    truth_valid: bool
+    rtt_ms: float
+    stale_samples: int
+    since_fresh_s: float
+
+
+def _new_session_id() -> int:
+    while True:
+        value = int.from_bytes(os.urandom(4), "little")
+        if value:
+            return value
+
+
+class HilLink:
+    """One UDP session with a robot driver; see the module docstring.
+
+    Args:
+        config: the link settings.
+        session: the session id (nonzero u32); default a random one.
+        clock_ns: monotonic clock in ns (stamps and timeouts; waits use the real one).
+    """
+
+    def __init__(self, config: LinkConfig, *, session: int | None = None,
+                 clock_ns: Callable[[], int] = time.monotonic_ns) -> None:
+        self.config = config
+        self.session = _new_session_id() if session is None else int(session)
+        if not 0 < self.session <= 0xFFFFFFFF:
+            raise LinkConfigError(f"session: expected a nonzero 32-bit id, got {session!r}")
+        self._clock = clock_ns
+        self._sock: socket.socket | None = None
+        self._peer: tuple[str, int] | None = None
+        self._seq = 0
+        self._newest_seq = 0
+        self._state: State | None = None
+        self._flags = Flag.NONE
+        self._last_fresh_ns = 0
+        self._rtt_ms = math.nan
+        self.status = LinkStatus.CLOSED
+        self.stale_samples = 0
+        #: Datagrams dropped, by reason, plus ``superseded`` (good states a newer one replaced
+        #: within one step), ``sent``, ``received``, ``accepted``, ``send_errors`` and ``recv_errors``.
+        self.counters: collections.Counter[str] = collections.Counter()
+
+    # --- lifecycle -----------------------------------------------------------------------------
+
+    def open(self, hello: Hello) -> State:
+        """Open the session: send HELLO (every 0.1 s) until the robot answers with a STATE.
+
+        Returns the robot's first state (also what the first :meth:`exchange` holds if no newer
+        state arrives). Raises :class:`LinkError` when the host cannot be resolved, the socket
+        cannot be opened, or no valid STATE of this session arrives within connect_timeout_s.
+        """
+        cfg = self.config
+        try:
+            infos = socket.getaddrinfo(cfg.host, cfg.port, socket.AF_INET, socket.SOCK_DGRAM)
+        except socket.gaierror as exc:
+            raise LinkError(f"host {cfg.host!r}: cannot resolve it to an IPv4 address: {exc}") from exc
+        self._peer = infos[0][4][:2]
+        local = "127.0.0.1" if ipaddress.ip_address(self._peer[0]).is_loopback else ""
+        try:
+            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            sock.bind((local, 0))
+            sock.setblocking(False)
+        except OSError as exc:
+            raise LinkError(f"cannot open a UDP socket for {cfg.host}:{cfg.port}: {exc}") from exc
+        self._sock = sock
+        start = self._clock()
+        deadline = start + int(cfg.connect_timeout_s * 1e9)
+        while True:
+            self._send(Kind.HELLO, hello)
+            resend = min(deadline, self._clock() + int(_HELLO_RESEND_S * 1e9))
+            if self._collect(resend):
+                self.status = LinkStatus.FRESH
+                assert self._state is not None
+                return self._state
+            if self._clock() >= deadline:
+                self.close()
+                raise LinkError(f"no STATE from the robot at {self._peer[0]}:{self._peer[1]} within "
+                                f"{cfg.connect_timeout_s:g} s of HELLO (is its driver or "
+                                f"'python -m cosim emulate --port {cfg.port}' running?); "
+                                f"dropped: {self.drop_summary() or 'none'}")
+
+    def close(self) -> None:
+        """Send BYE (best effort) and close the socket; idempotent."""
+        if self._sock is None:
+            return
+        if self._state is not None:
+            self._send(Kind.BYE, Bye())
+        self._sock.close()
+        self._sock = None
+        if self.status != LinkStatus.TRIPPED:
+            self.status = LinkStatus.CLOSED
+
+    @property
+    def local_address(self) -> tuple[str, int] | None:
+        return self._sock.getsockname()[:2] if self._sock is not None else None
+
+    # --- one step ------------------------------------------------------------------------------
+
+    def exchange(self, step: int, t_s: float, theta_cmd_rad: Sequence[float],
+                 theta_dot_cmd_rad_s: Sequence[float], *, hold: bool = False) -> LinkSample:
+        """Send the command for ``step`` and return the newest good state; see the module docstring.
+
+        ``hold``: send a HOLD command instead (the robot holds its last command with zero
+        velocity; the vectors are ignored and may be None), e.g. for a non-finite command.
+
+        Raises:
+            LinkError: the session is not open.
+            ValueError: a command vector of the wrong length or with a non-finite value.
+        """
+        if self._sock is None or self._state is None:
+            raise LinkError("exchange before open (or after close)")
+        if self.status == LinkStatus.TRIPPED:
+            return self.sample()
+        if hold:
+            zeros = (0.0,) * len(self._state.theta_rad)
+            command = Command(step=step, t_s=t_s, theta_cmd_rad=self._state.theta_rad, theta_dot_cmd_rad_s=zeros)
+        else:
+            command = Command(step=step, t_s=t_s, theta_cmd_rad=tuple(theta_cmd_rad),
+                              theta_dot_cmd_rad_s=tuple(theta_dot_cmd_rad_s))
+        self._send(Kind.COMMAND, command, flags=Flag.HOLD if hold else Flag.NONE)
+        now = self._clock()
+        if self._collect(now + int(self.config.reply_timeout_s * 1e9)):
+            self.status = LinkStatus.FRESH
+            return self.sample()
+        self.stale_samples += 1
+        self.status = LinkStatus.STALE
+        if self._clock() - self._last_fresh_ns > self.config.watchdog_timeout_s * 1e9:
+            self.status = LinkStatus.TRIPPED
+            log.error("HIL link to %s:%d tripped: no new state for %.3f s", *self._peer,
+                      (self._clock() - self._last_fresh_ns) / 1e9)
+            self._send(Kind.BYE, Bye())
+        return self.sample()
+
+    def sample(self) -> LinkSample:
+        """The current sample (newest good state, status, counters) without any I/O."""
+        if self._state is None:
+            raise LinkError("no state yet: the session is not open")
+        return LinkSample(state=self._state, status=self.status, truth_valid=bool(self._flags & Flag.TRUTH_VALID),
+                          rtt_ms=self._rtt_ms, stale_samples=self.stale_samples,
+                          since_fresh_s=(self._clock() - self._last_fresh_ns) / 1e9)
+
+    def drop_summary(self) -> str:
+        """``"reason=count, ..."`` over the drop reasons seen (empty when none)."""
+        reasons = {r.value for r in DropReason}
+        return ", ".join(f"{k}={v}" for k, v in sorted(self.counters.items()) if k in reasons and v)
+
+    @property
+    def dropped(self) -> int:
+        """Datagrams dropped for any :class:`DropReason`."""
+        return sum(self.counters[r.value] for r in DropReason)
+
+    # --- internals -----------------------------------------------------------------------------
+
+    def _send(self, kind: Kind, payload, flags: Flag = Flag.NONE) -> None:
+        assert self._sock is not None and self._peer is not None
+        self._seq += 1
+        data = encode(Header(kind=kind, session=self.session, seq=self._seq, stamp_ns=self._clock(), flags=flags),
+                      payload)
+        try:
+            self._sock.sendto(data, self._peer)
+            self.counters["sent"] += 1
+        except OSError as exc:  # e.g. no route; the watchdog decides whether the link is lost
+            self.counters["send_errors"] += 1
+            log.debug("HIL send failed: %s", exc)
+
+    def _collect(self, deadline_ns: int) -> bool:
+        """Read datagrams until one brings a new state or the deadline passes; then drain what is
+        queued. Keeps the newest new state. True if there was one."""
+        found = False
+        while True:
+            wait_s = 0.0 if found else max(0.0, (deadline_ns - self._clock()) / 1e9)
+            try:
+                ready, _, _ = select.select([self._sock], [], [], wait_s)
+            except InterruptedError:  # a signal; the loop re-checks the deadline
+                continue
+            if not ready:
+                return found
+            try:
+                data, address = self._sock.recvfrom(_RECV_BYTES)
+            except (BlockingIOError, InterruptedError):
+                continue
+            except OSError as exc:  # ICMP errors surface here on some systems; not fatal
+                self.counters["recv_errors"] += 1
+                log.debug("HIL receive failed: %s", exc)
+                continue
+            self.counters["received"] += 1
+            if self._accept(data, address):
+                if found:  # a newer state replaced one taken in this same call
+                    self.counters["superseded"] += 1
+                found = True
+
+    def _accept(self, data: bytes, address: tuple) -> bool:
+        reason = self._check(data, address)
+        if isinstance(reason, DropReason):
+            self.counters[reason.value] += 1
+            return False
+        message, now = reason, self._clock()
+        state: State = message.payload  # type: ignore[assignment]
+        self._newest_seq = message.header.seq
+        self._state, self._flags = state, message.header.flags
+        self._last_fresh_ns = now
+        if state.cmd_seq:
+            self._rtt_ms = (now - state.cmd_stamp_ns) / 1e6
+        self.counters["accepted"] += 1
+        return True
+
+    def _check(self, data: bytes, address: tuple):
+        """The decoded message if usable, else the DropReason."""
+        if tuple(address[:2]) != self._peer:
+            return DropReason.FOREIGN_ADDRESS
+        try:
+            message = decode(data, accept=(Kind.STATE,))
+        except ProtocolError as exc:
+            return exc.reason
+        if message.header.session != self.session:
+            return DropReason.WRONG_SESSION
+        if message.header.seq == self._newest_seq:
+            return DropReason.DUPLICATE
+        if message.header.seq < self._newest_seq:
+            return DropReason.LATE
+        return message

@@ -1,0 +1,132 @@
+"""The HIL adapter FMU's variable list (``HilAdapter.fmu``): the plant FMU's, then the link's.
+
+First every variable of :mod:`plant_models.plant_spec` with the same name, causality,
+variability, type and unit (the contract inputs and outputs, the truth outputs, the two command
+counters, the plant parameters), so a controller cannot tell the adapter from the simulated
+plant; a conformance test compares the two modelDescriptions. Only descriptions change, to say
+where a value comes from on hardware. Then the adapter's own parameters (robot address and
+timeouts) and outputs (link status, stale-sample count, round trip, dropped datagrams, truth
+availability).
+
+The plant parameters are sent to the robot in HELLO: a simulator (``python -m cosim emulate``)
+applies them all; a real robot driver ignores the simulation-only ones (noise seed, scales) and
+does not move because of ``theta0_*`` (see ``docs/hil-protocol.md``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Mapping
+
+from plant_models import plant_spec
+from plant_models.contract import PLANT_TRUTH_OUTPUTS
+
+_TYPES = ("Real", "Integer", "String")
+
+#: The robot port when none is given (any free UDP port; the emulator's default too).
+DEFAULT_PORT = 47810
+
+
+@dataclass(frozen=True, kw_only=True)
+class HilVariable:
+    """One scalar FMI variable of the adapter (fields as :class:`plant_models.plant_spec.VariableSpec`,
+    plus the String type for the host name)."""
+
+    name: str
+    causality: str
+    variability: str
+    type: str
+    unit: str | None
+    description: str
+    start: float | int | str | None
+
+    def __post_init__(self) -> None:
+        if self.type not in _TYPES:
+            raise ValueError(f"{self.name}.type: expected one of {_TYPES}, got {self.type!r}")
+        if (self.unit is None) != (self.type != "Real"):
+            raise ValueError(f"{self.name}.unit: expected a unit for a Real only, got {self.unit!r} for a {self.type}")
+
+
+_TRUTH = {s.name for s in PLANT_TRUTH_OUTPUTS}
+_HARDWARE_NOTES = {
+    "rejected_commands": "commands the robot driver rejected (a non-finite entry): it held the last valid "
+                         "position with zero velocity feed-forward; as the driver counts them",
+    "clamped_commands": "commands the robot driver clamped to its position or velocity limits; as the driver "
+                        "counts them",
+}
+
+
+def _describe(spec: plant_spec.VariableSpec) -> str:
+    if spec.name in _TRUTH:
+        return f"{spec.description}, as the robot reports it; 0 when it does not (truth_available = 0)"
+    if spec.name in _HARDWARE_NOTES:
+        return _HARDWARE_NOTES[spec.name]
+    if spec.causality == "parameter":
+        return f"sent to the robot at session start (a simulator applies it, a real robot ignores it): {spec.description}"
+    return spec.description
+
+
+def _from_plant(spec: plant_spec.VariableSpec) -> HilVariable:
+    fields = dataclasses.asdict(spec)
+    fields["description"] = _describe(spec)
+    return HilVariable(**fields)
+
+
+def _parameter(name: str, typ: str, unit: str | None, start, description: str) -> HilVariable:
+    return HilVariable(name=name, causality="parameter", variability="fixed", type=typ, unit=unit, start=start,
+                       description=description)
+
+
+def _output(name: str, typ: str, unit: str | None, description: str) -> HilVariable:
+    return HilVariable(name=name, causality="output", variability="discrete" if typ == "Integer" else "continuous",
+                       type=typ, unit=unit, start=None, description=description)
+
+
+#: The plant FMU's variables, in its registration order.
+PLANT_VARIABLES: tuple[HilVariable, ...] = tuple(_from_plant(v) for v in plant_spec.VARIABLES)
+#: The adapter's own parameters.
+LINK_PARAMETERS: tuple[HilVariable, ...] = (
+    _parameter("host", "String", None, "127.0.0.1", "IPv4 address or host name of the robot driver"),
+    _parameter("port", "Integer", None, DEFAULT_PORT, "UDP port of the robot driver"),
+    _parameter("reply_timeout", "Real", "s", 0.005,
+               "per step, the longest wait for a new state when none has arrived yet"),
+    _parameter("watchdog_timeout", "Real", "s", 0.2,
+               "no new state for this long trips the link: the step fails and the run stops"),
+    _parameter("connect_timeout", "Real", "s", 2.0, "the longest wait for the robot's answer to HELLO"),
+)
+#: The adapter's own outputs.
+LINK_OUTPUTS: tuple[HilVariable, ...] = (
+    _output("link_status", "Integer", None,
+            "0 fresh state this step; 1 stale (no new state: the last good one is held); 2 watchdog tripped; "
+            "3 no session"),
+    _output("stale_samples", "Integer", None, "steps so far that held the last good state"),
+    _output("rtt", "Real", "ms", "round trip of the newest state: from sending the command it echoes to its "
+                                 "arrival, including the robot's wait for its tick; 0 before the first"),
+    _output("dropped_packets", "Integer", None,
+            "received datagrams dropped so far: foreign address or session, bad version, checksum or size, "
+            "non-finite, duplicate or late"),
+    _output("truth_available", "Integer", None, "1 when the robot sends the true joint angles and tip (a "
+                                                "simulator), 0 when q_* and tip_* are placeholders"),
+)
+#: Every variable, in registration order.
+VARIABLES: tuple[HilVariable, ...] = PLANT_VARIABLES + LINK_PARAMETERS + LINK_OUTPUTS
+
+PLANT_PARAMETER_NAMES: tuple[str, ...] = plant_spec.PARAMETER_NAMES
+LINK_PARAMETER_NAMES: tuple[str, ...] = tuple(v.name for v in LINK_PARAMETERS)
+
+
+def variable_units() -> dict[str, str]:
+    """``{name: unit}`` for every Real variable (the build step's unit source)."""
+    return {v.name: v.unit for v in VARIABLES if v.type == "Real" and v.unit is not None}
+
+
+def start_values() -> dict[str, float | int | str]:
+    """Start values of inputs and parameters; 0 (or 0.0) for outputs."""
+    return {v.name: (v.start if v.start is not None else (0 if v.type == "Integer" else 0.0)) for v in VARIABLES}
+
+
+def link_config_values(values: Mapping[str, object]) -> dict[str, object]:
+    """The :class:`cosim.hil_link.LinkConfig` keyword arguments for the FMU's parameter values."""
+    return {"host": values["host"], "port": values["port"], "reply_timeout_s": values["reply_timeout"],
+            "watchdog_timeout_s": values["watchdog_timeout"], "connect_timeout_s": values["connect_timeout"]}

@@ -1,0 +1,295 @@
+"""HilAdapter.fmu: the plant FMU's interface, the same checks passed, and closed loops through the emulator.
+
+The robot is ``python -m cosim emulate --port 0`` in a child process (its port read back from
+its first line); every run is loopback-only and a few seconds of simulated time at most.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import json
+import math
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+import pytest
+from fmpy import extract, read_model_description
+from fmpy.fmi1 import FMICallException
+from fmpy.fmi2 import FMU2Slave
+
+from cosim.errors import FmiCallError, RunFailed
+from cosim.fmu_build import REPO_ROOT, validate
+from cosim.master import run_system
+from cosim.system import load_system
+from plant_models import plant_spec
+from plant_models.kinematics import tip_position_np
+from plant_models.params import MOTOR_NAMES, STEP_S
+
+SYSTEMS = REPO_ROOT / "systems"
+BOUNDS = {"theta": (280.0, 55.0, 47.0, 74.0, 74.0), "theta_dot": 100.0, "theta_ddot": 100.0}  # test 2
+
+
+@contextlib.contextmanager
+def emulator(fmu_dir: Path, *args: str) -> Iterator[tuple[subprocess.Popen, int]]:
+    proc = subprocess.Popen([sys.executable, "-m", "cosim", "emulate", "--port", "0",
+                             "--fmu", str(fmu_dir / "MicroIgesPlant.fmu"), *args],
+                            cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        line = proc.stdout.readline()
+        assert line.startswith("emulator listening on 127.0.0.1:"), line + proc.stderr.read()
+        yield proc, int(line.rsplit(":", 1)[1])
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=10)
+
+
+@pytest.fixture(scope="module")
+def robot(project_fmus):
+    with emulator(project_fmus) as (proc, port):
+        yield port
+    out = proc.stdout.read()
+    assert proc.returncode == 0 and "emulator stopped:" in out  # SIGTERM stops it cleanly
+
+
+def _variables(fmu: Path) -> dict:
+    return {v.name: v for v in read_model_description(str(fmu)).modelVariables}
+
+
+def test_the_adapter_declares_every_plant_variable_identically_and_adds_no_inputs(project_fmus):
+    plant, adapter = _variables(project_fmus / "MicroIgesPlant.fmu"), _variables(project_fmus / "HilAdapter.fmu")
+    key = lambda v: (v.causality, v.variability, v.type, v.unit, v.declaredType.name if v.declaredType else None)  # noqa: E731
+    assert {n: key(v) for n, v in plant.items()} == {n: key(adapter[n]) for n in plant}
+    extra = {n: v.causality for n, v in adapter.items() if n not in plant}
+    assert set(extra.values()) == {"parameter", "output"}
+    assert {"host", "port", "reply_timeout", "watchdog_timeout", "connect_timeout", "link_status",
+            "stale_samples", "rtt"} <= set(extra)
+    assert adapter["host"].start == "127.0.0.1" and adapter["rtt"].unit == "ms"
+    md = read_model_description(str(project_fmus / "HilAdapter.fmu"))
+    assert md.coSimulation.canHandleVariableCommunicationStepSize is False
+    assert math.isclose(float(md.defaultExperiment.stepSize), STEP_S)
+
+
+class _Instance:
+    """An initialised FMU instance through fmpy's low-level API; never freed (pythonfmu)."""
+
+    def __init__(self, fmu: Path, tmp: Path, parameters: dict) -> None:
+        md = read_model_description(str(fmu))
+        self.vr = {v.name: v.valueReference for v in md.modelVariables}
+        self.types = {v.name: v.type for v in md.modelVariables}
+        self.fmu = FMU2Slave(guid=md.guid, unzipDirectory=extract(str(fmu), str(tmp)),
+                             modelIdentifier=md.coSimulation.modelIdentifier, instanceName="plant")
+        self.fmu.instantiate(loggingOn=False)
+        self.fmu.setupExperiment(startTime=0.0)
+        self.fmu.enterInitializationMode()
+        for name, value in parameters.items():
+            if self.types[name] == "Integer":
+                self.fmu.setInteger([self.vr[name]], [value])
+            else:
+                self.fmu.setReal([self.vr[name]], [value])
+        self.fmu.exitInitializationMode()
+
+    def real(self, names) -> list[float]:
+        return self.fmu.getReal([self.vr[n] for n in names])
+
+
+@pytest.mark.parametrize("which", ["MicroIgesPlant", "HilAdapter"])
+def test_both_implementations_pass_the_same_checks(which, project_fmus, robot, tmp_path):
+    fmu = project_fmus / f"{which}.fmu"
+    assert validate(fmu) == []
+    params = {"theta0_W": 20.0, "theta0_e1": -5.0} | ({"port": robot} if which == "HilAdapter" else {})
+    inst = _Instance(fmu, tmp_path, params)
+    outputs = list(plant_spec.REAL_OUTPUT_NAMES)
+    assert inst.real(["theta_W", "theta_e1"]) == pytest.approx([20.0, -5.0], abs=1e-9)  # the start posture
+    cmd = [inst.vr[n] for n in plant_spec.THETA_CMD_NAMES]
+    inst.fmu.setReal(cmd, [0.0, -5.0, 0.0, 20.5, 0.0])
+    t0 = time.monotonic()
+    for k in range(30):
+        time.sleep(max(0.0, t0 + k * STEP_S - time.monotonic()))  # real time, as the robot needs
+        inst.fmu.doStep(currentCommunicationPoint=k * STEP_S, communicationStepSize=STEP_S)
+        assert all(math.isfinite(v) for v in inst.real(outputs))
+    assert inst.real(["theta_W"])[0] == pytest.approx(20.5, abs=0.05)  # the servo went to the command
+    before = inst.real(outputs)
+    with pytest.raises(FMICallException, match="discard"):
+        inst.fmu.doStep(currentCommunicationPoint=30 * STEP_S, communicationStepSize=0.02)
+    assert inst.real(outputs) == before  # nothing moved on the discarded step
+    inst.fmu.doStep(currentCommunicationPoint=30 * STEP_S, communicationStepSize=STEP_S)
+    inst.fmu.terminate()
+
+
+def test_no_robot_is_logged_at_initialisation_and_every_step_fails(project_fmus, tmp_path):
+    messages: list[str] = []
+    system = load_system(SYSTEMS / "test2_hil.toml", fmu_dir=project_fmus, stop_time_s=0.05,
+                         overrides=["plant.port=9", "plant.connect_timeout=0.2"])
+    with pytest.raises(RunFailed) as err:
+        run_system(system, tmp_path / "out")
+    cause = err.value.__cause__
+    assert isinstance(cause, FmiCallError) and cause.component == "plant" and cause.function == "fmi2DoStep"
+    messages = " ".join(cause.messages)
+    assert "no STATE from the robot at 127.0.0.1:9 within 0.2 s" in messages and "refused" in messages
+    assert err.value.result.steps == 0
+
+
+def _columns(path: Path) -> dict[str, np.ndarray]:
+    with path.open(newline="") as f:
+        rows = list(csv.reader(f))
+    data = np.array([[float(x) for x in r] for r in rows[1:]])
+    return {h.split(" ")[0]: data[:, i] for i, h in enumerate(rows[0])}
+
+
+def _assert_hard_bounds(c: dict[str, np.ndarray]) -> None:
+    for j, m in enumerate(MOTOR_NAMES):
+        assert np.all(np.abs(c[f"controller.theta_cmd_{m}"]) <= BOUNDS["theta"][j] * (1 + 1e-9))
+        assert np.all(np.abs(c[f"controller.theta_dot_cmd_{m}"]) <= BOUNDS["theta_dot"] * (1 + 1e-9))
+        assert np.all(np.abs(c[f"controller.theta_ddot_cmd_{m}"]) <= BOUNDS["theta_ddot"] * (1 + 1e-9))
+
+
+def _tracking_error_mm(c: dict[str, np.ndarray]) -> np.ndarray:
+    theta = np.stack([c[f"plant.theta_{m}"] for m in MOTOR_NAMES], axis=1)[1:]
+    p_ref = np.stack([c[f"controller.p_ref_{a}"] for a in "xyz"], axis=1)[1:]
+    return np.linalg.norm(tip_position_np(theta) - p_ref, axis=1) * 1e3
+
+
+STOP_S = 1.5
+
+
+def test_closed_loop_test2_through_the_emulator_matches_the_plant_fmu_run(project_fmus, tmp_path):
+    ref = run_system(load_system(SYSTEMS / "test2.toml", fmu_dir=project_fmus, stop_time_s=STOP_S), tmp_path / "fmu")
+    with emulator(project_fmus) as (_proc, port):
+        cmd = [sys.executable, "-m", "cosim", "run", str(SYSTEMS / "test2_hil.toml"), "--fmu-dir", str(project_fmus),
+               "--stop-time", str(STOP_S), "--set", f"plant.port={port}", "--out", str(tmp_path / "hil"), "-q"]
+        done = subprocess.run(cmd, cwd=REPO_ROOT, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stdout + done.stderr
+    run = json.loads((tmp_path / "hil" / "run.json").read_text())
+    assert run["status"] == "completed" and run["realtime"]["steps"] == round(STOP_S / STEP_S)
+    fmu, hil = _columns(ref.csv_path), _columns(tmp_path / "hil" / "trajectory.csv")
+    _assert_hard_bounds(fmu)
+    _assert_hard_bounds(hil)
+    assert set(hil["plant.link_status"][1:]) <= {0, 1} and hil["plant.truth_available"][-1] == 1
+    # Not exact: the robot ticks on its own clock, so the controller sees it one step later than
+    # the plant FMU (rtt ~ one tick), and overrunning steps leave ticks without a new command.
+    first = slice(0, 21)  # the first 0.2 s, before the path speeds differ
+    for m in MOTOR_NAMES:
+        assert np.max(np.abs(hil[f"plant.theta_{m}"][first] - fmu[f"plant.theta_{m}"][first])) < 0.3
+    # The controller answers the extra delay by slowing the path (s), not by tracking worse.
+    assert _tracking_error_mm(hil).max() < _tracking_error_mm(fmu).max() + 0.5
+    assert 0.0 < hil["controller.xi"][-1] <= fmu["controller.xi"][-1] * 1.1
+    assert np.median(hil["plant.rtt"][1:]) < 2.5 * STEP_S * 1e3
+
+
+def test_closed_loop_with_loss_duplicates_reordering_and_delay_completes_within_bounds(project_fmus, tmp_path):
+    system = None
+    with emulator(project_fmus, "--loss", "0.2", "--duplicate", "0.1", "--reorder", "0.1", "--delay-ms", "20",
+                  "--seed", "5") as (_proc, port):
+        system = load_system(SYSTEMS / "test2_hil.toml", fmu_dir=project_fmus, stop_time_s=STOP_S,
+                             overrides=[f"plant.port={port}"])
+        result = run_system(system, tmp_path / "out")
+    assert result.completed and result.pacing is not None and result.pacing.steps == round(STOP_S / STEP_S)
+    c = _columns(result.csv_path)
+    _assert_hard_bounds(c)
+    stale = c["plant.stale_samples"]
+    assert stale[-1] > 0 and np.all(np.diff(stale) >= 0)
+    assert np.array_equal(np.diff(stale) == 1, c["plant.link_status"][1:] == 1)  # each stale step flagged
+    assert c["plant.dropped_packets"][-1] > 0  # duplicates and overtaken (late) states
+    assert 2 not in c["plant.link_status"]
+    assert np.median(c["plant.rtt"][1:]) > 40.0  # two 20 ms legs
+
+
+def test_emulator_killed_mid_run_trips_the_watchdog_and_keeps_every_row(project_fmus, tmp_path):
+    watchdog_s = 0.2
+    killed: dict[str, float] = {}
+    with emulator(project_fmus) as (proc, port):
+        system = load_system(SYSTEMS / "test2_hil.toml", fmu_dir=project_fmus, stop_time_s=5.0,
+                             overrides=[f"plant.port={port}", f"plant.watchdog_timeout={watchdog_s}"])
+        csv_path = tmp_path / "out" / "trajectory.csv"
+
+        def kill_after_rows(n: int = 60) -> None:
+            deadline = time.monotonic() + 60
+            while time.monotonic() < deadline:
+                if csv_path.is_file() and csv_path.read_text().count("\n") > n:
+                    proc.kill()
+                    killed["at"] = time.monotonic()
+                    return
+                time.sleep(0.01)
+
+        killer = threading.Thread(target=kill_after_rows, daemon=True)
+        killer.start()
+        with pytest.raises(RunFailed) as err:
+            run_system(system, tmp_path / "out")
+        failed_at = time.monotonic()
+        killer.join(timeout=5)
+    cause = err.value.__cause__
+    assert isinstance(cause, FmiCallError) and cause.component == "plant" and cause.function == "fmi2DoStep"
+    assert any("watchdog tripped" in m for m in cause.messages)
+    # Trip within watchdog + one step + the reply wait (+ scheduling margin on a shared machine).
+    assert failed_at - killed["at"] < watchdog_s + STEP_S + 0.005 + 0.15
+    c = _columns(csv_path)
+    steps = err.value.result.steps
+    assert len(c["time"]) == steps + 1  # every step up to the fault is logged
+    last_fresh = int(np.nonzero(c["plant.link_status"] == 0)[0][-1])
+    assert np.all(c["plant.link_status"][last_fresh + 1:] == 1)  # held and flagged until the trip
+    assert json.loads((tmp_path / "out" / "run.json").read_text())["status"].startswith("failed")
+
+
+# --- real-time pacing (the master's Pacer, on a fake clock) -----------------------------------------
+
+class _FakeClock:
+    def __init__(self) -> None:
+        self.now, self.slept = 100.0, []
+
+    def __call__(self) -> float:
+        return self.now
+
+    def sleep(self, s: float) -> None:
+        self.slept.append(s)
+        self.now += s
+
+
+def _pace(policy: str, step_costs_s: list[float]):
+    from cosim.master import Pacer
+
+    clock = _FakeClock()
+    pacer = Pacer(STEP_S, policy, clock=clock, sleep=clock.sleep)
+    pacer.start()
+    starts = []
+    for k, cost in enumerate(step_costs_s):
+        pacer.wait(k)
+        starts.append(clock.now - 100.0)
+        clock.now += cost
+        pacer.finished(k)
+    return pacer.stats(), starts
+
+
+def test_pacer_starts_steps_on_absolute_deadlines_and_counts_overruns():
+    stats, starts = _pace("warn", [0.004, 0.025, 0.004, 0.004, 0.004])
+    assert starts == pytest.approx([0.0, 0.01, 0.035, 0.039, 0.043])  # late: next steps at once, no drift
+    assert stats.overruns == 3 and stats.max_lateness_ms == pytest.approx(15.0) and stats.skipped_periods == 0  # 15, 9, 3 ms
+    stats, starts = _pace("skip", [0.004, 0.025, 0.004, 0.004])
+    assert starts == pytest.approx([0.0, 0.01, 0.04, 0.05])  # deadlines moved back by the 2 periods missed
+    assert stats.overruns == 1 and stats.skipped_periods == 2
+
+
+def test_pacer_abort_policy_raises_and_the_config_checks_its_keys(project_fmus, tmp_path):
+    from cosim.errors import ConfigError
+    from cosim.master import OverrunError
+
+    with pytest.raises(OverrunError, match=r"real-time step 1 .* ended 5.00 ms after its deadline"):
+        _pace("abort", [0.004, 0.015])
+    text = (SYSTEMS / "test2_hil.toml").read_text()
+    path = tmp_path / "bad.toml"
+    path.write_text(text.replace("realtime = true", 'realtime = "yes"').replace(
+        'stop_when = "controller.xi >= 1"', 'stop_when = "controller.xi >= 1"\noverrun = "later"'))
+    with pytest.raises(ConfigError) as err:
+        load_system(path, fmu_dir=project_fmus)
+    assert "experiment.overrun: expected one of ['warn', 'skip', 'abort'], got 'later'" in str(err.value)
+    assert "components.plant.realtime: expected true or false, got 'yes'" in str(err.value)
+    system = load_system(SYSTEMS / "test2_hil.toml", fmu_dir=project_fmus)
+    assert system.realtime and system.experiment.overrun == "warn"
+    assert not load_system(SYSTEMS / "test2.toml", fmu_dir=project_fmus).realtime

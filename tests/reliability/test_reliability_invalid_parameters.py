@@ -1,0 +1,133 @@
+"""Every parameter of both FMUs set to invalid values, through the master: rejected at initialization.
+
+The lists of parameters come from the FMUs' specs (plant_models.plant_spec.PARAMETERS and
+fmu_controller.controller_spec.PARAMETERS): a parameter added there without a rejection case
+here fails :func:`test_every_parameter_has_rejection_cases`. Each case runs the system through
+``cosim.system.load_system(..., overrides=[...])`` and ``cosim.master.run_system``, which must
+raise RunFailed before the first step, its cause carrying the FMU's log message that names the
+parameter.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+from cosim.errors import RunFailed
+from cosim.fmu_build import REPO_ROOT
+from cosim.master import run_system
+from cosim.scenarios import system_path
+from cosim.system import load_system
+from fmu_controller import controller_spec
+from plant_models import plant_spec
+
+pytestmark = pytest.mark.reliability
+
+#: Invalid values per controller FMU parameter, as TOML scalars (``--set`` syntax).
+CONTROLLER_INVALID: dict[str, tuple[str, ...]] = {
+    "tau_max": ("0.0", "-1.0", "nan"),
+    "theta_dot_max": ("-1.0", "inf"),
+    "theta_ddot_max": ("0.0", "nan"),
+    "theta_max_R": ("-280.0", "nan"),
+    "theta_max_e1": ("-3.0", "0.0"),
+    "theta_max_e2": ("-inf",),
+    "theta_max_W": ("-74.0",),
+    "theta_max_j1": ("nan",),
+    "T": ("0.0", "-30.0", "inf"),
+    "s_ref": ("1.5", "-0.1", "nan"),
+    "path_radius": ("0.0", "-0.015", "nan"),
+    "path_z": ("nan", "inf"),
+    "alpha_f": ("nan", "-inf"),
+    "N": ("0", "-1"),
+    "w_p": ("-1.0", "nan"),
+    "w_s": ("-1.0", "inf"),
+    "w_t": ("-1e2",),
+    "w_a": ("-1e-2", "nan"),
+    "w_sigma": ("0.0", "-1e6"),
+    "posture_weight": ("-1.0", "nan"),
+    "qp_backend": ("'gurobi'", "''", "'hpipm'"),
+    "solver_mode": ("'sqp'", "''"),
+    "velocity_anchor": ("'estimated'",),
+    "model_file": ("'/nonexistent/torque_model.npz'", "'README.md'"),
+}
+#: Invalid values per plant FMU parameter.
+PLANT_INVALID: dict[str, tuple[str, ...]] = {
+    "noise_seed": ("-1",),
+    "tau_noise_scale": ("-1.0", "nan"),
+    "friction_scale": ("-0.5", "inf"),
+    "backlash_scale": ("-1.0", "nan"),
+    "stiffness_scale": ("-1e-3", "-inf"),
+    "theta0_R": ("281.0", "nan"),
+    "theta0_e1": ("-56.0",),
+    "theta0_e2": ("inf",),
+    "theta0_W": ("75.0",),
+    "theta0_j1": ("-1e300",),
+}
+
+
+def _cases(component: str, table: dict[str, tuple[str, ...]]) -> list:
+    return [pytest.param(component, name, value, id=f"{component}.{name}={value}")
+            for name, values in table.items() for value in values]
+
+
+def test_every_parameter_has_rejection_cases():
+    assert set(CONTROLLER_INVALID) == {p.name for p in controller_spec.PARAMETERS}
+    assert set(PLANT_INVALID) == set(plant_spec.PARAMETER_NAMES)
+
+
+def _rejection(system_file, fmu_dir, tmp_path, override: str) -> str:
+    system = load_system(system_file, fmu_dir=fmu_dir, stop_time_s=0.05, overrides=[override])
+    with pytest.raises(RunFailed) as info:
+        run_system(system, tmp_path)
+    assert info.value.result.steps == 0  # refused before the first step completed
+    assert info.value.result.status.startswith("failed")
+    return str(info.value.__cause__)
+
+
+@pytest.mark.parametrize("component, name, value",
+                         _cases("controller", CONTROLLER_INVALID) + _cases("plant", PLANT_INVALID))
+def test_an_invalid_parameter_is_rejected_at_initialization_naming_it(project_fmus, tmp_path, component, name,
+                                                                      value):
+    # The plant alone (a schedule drives it) for plant parameters: no controller to build.
+    system_file = system_path(2) if component == "controller" else REPO_ROOT / "systems" / "plant_demo.toml"
+    cause = _rejection(system_file, project_fmus, tmp_path, f"{component}.{name}={value}")
+    assert f"component '{component}'" in cause
+    if component == "controller":
+        assert f"TendonMpc initialization rejected: parameter {name}: " in cause
+    else:
+        assert f"invalid parameter: {name}: expected " in cause
+
+
+@pytest.mark.parametrize("name, value", [("path_radius", "1.0"), ("path_z", "0.2"), ("path_z", "-0.05")])
+def test_a_path_outside_the_workspace_is_rejected_naming_the_path_parameters(project_fmus, tmp_path, name,
+                                                                           value):
+    cause = _rejection(system_path(2), project_fmus, tmp_path, f"controller.{name}={value}")
+    assert "TendonMpc initialization rejected: path_radius_m, path_z_m: expected a path inside the workspace" \
+        in cause
+    assert f"{'path_radius_m' if name == 'path_radius' else 'path_z_m'} = {float(value)!r}" in cause
+
+
+def test_a_percent_sign_in_a_string_parameter_does_not_crash_the_master(project_fmus, tmp_path):
+    """In a child process: the crash is a segmentation fault that would end the test session."""
+    script = textwrap.dedent(f"""
+        import os, sys
+        from cosim.errors import RunFailed
+        from cosim.master import run_system
+        from cosim.scenarios import system_path
+        from cosim.system import load_system
+        system = load_system(system_path(2), fmu_dir={str(project_fmus)!r}, stop_time_s=0.05,
+                             overrides=["controller.model_file='/nonexistent/%s%s%s%s.npz'"])
+        try:
+            run_system(system, {str(tmp_path)!r})
+        except RunFailed as exc:
+            print(exc.__cause__)
+        sys.stdout.flush()
+        os._exit(0)
+    """)
+    done = subprocess.run([sys.executable, "-c", script], cwd=REPO_ROOT, capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "/nonexistent/%s%s%s%s.npz" in done.stdout
