@@ -129,6 +129,9 @@ def _parameters() -> list[FmuParameter]:
                      description="QP solver of the real-time iteration (casadi conic plugin)"),
         FmuParameter(name="solver_mode", type="String", unit="", start="rti", config_field="solver_mode",
                      description="rti (one QP per step) or nlp (ipopt to convergence, the reference)"),
+        FmuParameter(name="solve_time_budget", type="Real", unit="s", start=0.0, config_field="solve_time_budget_s",
+                     description="a solve that takes longer is not used: the fallback commands instead "
+                                 "(for real-time runs; 0: no budget)"),
         FmuParameter(name="velocity_anchor", type="String", unit="", start="plan", config_field="velocity_anchor",
                      description="plan: start each plan from the previous plan's velocity (the servo's lag "
                                  "stays out of the plan); measured: from the measured velocity"),
@@ -151,6 +154,8 @@ def config_from_parameters(values: dict[str, Any]) -> Any:
         if p.config_field is not None:
             fields[p.config_field] = values[p.name]
     fields["theta_max_rad"] = tuple(values[f"theta_max_{m}"] for m in MOTOR_NAMES)
+    if fields["solve_time_budget_s"] == 0:  # the FMU's "no budget"
+        fields["solve_time_budget_s"] = None
     for m, bound in zip(MOTOR_NAMES, fields["theta_max_rad"]):
         # MpcConfig reports a non-finite entry for the whole vector; name the motor's parameter here.
         if not (isinstance(bound, (int, float)) and math.isfinite(bound)):

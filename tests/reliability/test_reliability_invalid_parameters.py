@@ -51,6 +51,7 @@ CONTROLLER_INVALID: dict[str, tuple[str, ...]] = {
     "qp_backend": ("'gurobi'", "''", "'hpipm'"),
     "solver_mode": ("'sqp'", "''"),
     "velocity_anchor": ("'estimated'",),
+    "solve_time_budget": ("-0.001", "nan"),
     "model_file": ("'/nonexistent/torque_model.npz'", "'README.md'"),
 }
 #: Invalid values per plant FMU parameter.
