@@ -21,16 +21,6 @@ from plant_models.contract import PLANT_INPUTS, PLANT_OUTPUTS, Signal, names
 from plant_models.params import MOTOR_NAMES, TORQUE_NAMES
 
 
-@dataclass(frozen=True, kw_only=True)
-class Parameter:
-    """A tunable parameter of the controller FMU (causality parameter, variability fixed)."""
-
-    name: str
-    type: str  # "Real", "Integer" or "String"
-    unit: str  # "" for Integer/String
-    description: str
-
-
 def _inputs() -> list[Signal]:
     return [Signal(name=s.name, causality="input", unit=s.unit, description=s.description)
             for s in PLANT_OUTPUTS]
@@ -79,9 +69,17 @@ assert names(CONTROLLER_OUTPUTS)[:len(PLANT_INPUTS)] == names(PLANT_INPUTS)
 # --- parameters -----------------------------------------------------------------------------------
 
 @dataclass(frozen=True, kw_only=True)
-class FmuParameter(Parameter):
-    """A parameter with its start value and the MpcConfig field it sets (None: handled by the wrapper)."""
+class FmuParameter:
+    """A tunable parameter of the controller FMU (causality parameter, variability fixed).
 
+    ``config_field``: the MpcConfig field it sets (None: handled by the wrapper, or by
+    :func:`config_from_parameters` itself).
+    """
+
+    name: str
+    type: str  # "Real", "Integer" or "String"
+    unit: str  # "" for Integer/String
+    description: str
     start: float | int | str
     config_field: str | None
 

@@ -65,9 +65,9 @@ class MpcConfig:
         scaled by their half range, pulling toward the inverse-kinematics posture along the path.
         That posture is where the torque model's training data were taken (the paper's protocol
         excites the IK postures of the circle); 1e4 keeps the closed loop there. Measured on
-        Table II test 1: at 1e2 the plan wanders into postures the networks never saw (wrist from
-        +40 to -48 rad) and the measured wrist torque departs from the model by 0.6 mN·m RMS; at
-        1e4 by 0.14, and the measured peak stays under the bound.
+        Table II test 1: at 1e2 the plan wanders into postures the networks never saw and the
+        measured wrist torque departs from the model by 0.47 mN·m RMS (peak 0.94); at 1e4 by
+        0.08 (peak 0.55, under the bound).
     viability_factor: the braking constraint uses c = viability_factor * v_max / |a_brake|;
         >= 1 keeps the constrained set control-invariant (see safety.py).
     backend: one of QP_BACKENDS; solver_mode: one of SOLVER_MODES.

@@ -106,14 +106,8 @@ class CasadiQp:
                                lbx=data["lbx"], ubx=data["ubx"], x0=x0, lam_x0=lam_x0, lam_a0=lam_a0)
         except RuntimeError as exc:  # casadi raises on some internal errors even with error_on_fail off
             log.warning("QP backend %s raised: %s", self.name, exc)
-            nan = np.full(x0.shape, np.nan)
-            return QpSolution(x=nan, lam_x=nan, lam_a=np.full(lam_a0.shape, np.nan), success=False,
-                              return_status=f"exception: {exc}", iterations=0)
-        stats = self._solver.stats()
-        return QpSolution(x=np.array(out["x"]).ravel(), lam_x=np.array(out["lam_x"]).ravel(),
-                          lam_a=np.array(out["lam_a"]).ravel(), success=bool(stats.get("success", False)),
-                          return_status=str(stats.get("return_status", "")),
-                          iterations=int(stats.get("iter_count", -1)))
+            return _failed(exc, x0, lam_a0)
+        return _solution(out, out["lam_a"], self._solver.stats())
 
 
 class IpoptNlp:
@@ -138,11 +132,20 @@ class IpoptNlp:
             out = self._solver(x0=x0, p=p, lbg=lba, ubg=uba, lbx=lbx, ubx=ubx, lam_x0=lam_x0, lam_g0=lam_a0)
         except RuntimeError as exc:
             log.warning("ipopt raised: %s", exc)
-            nan = np.full(x0.shape, np.nan)
-            return QpSolution(x=nan, lam_x=nan, lam_a=np.full(lam_a0.shape, np.nan), success=False,
-                              return_status=f"exception: {exc}", iterations=0)
-        stats = self._solver.stats()
-        return QpSolution(x=np.array(out["x"]).ravel(), lam_x=np.array(out["lam_x"]).ravel(),
-                          lam_a=np.array(out["lam_g"]).ravel(), success=bool(stats.get("success", False)),
-                          return_status=str(stats.get("return_status", "")),
-                          iterations=int(stats.get("iter_count", -1)))
+            return _failed(exc, x0, lam_a0)
+        return _solution(out, out["lam_g"], self._solver.stats())
+
+
+def _solution(out: dict[str, Any], lam_a: Any, stats: dict[str, Any]) -> QpSolution:
+    """A casadi solver's answer and stats as a QpSolution (``lam_a``: the constraint multipliers)."""
+    return QpSolution(x=np.array(out["x"]).ravel(), lam_x=np.array(out["lam_x"]).ravel(),
+                      lam_a=np.array(lam_a).ravel(), success=bool(stats.get("success", False)),
+                      return_status=str(stats.get("return_status", "")),
+                      iterations=int(stats.get("iter_count", -1)))
+
+
+def _failed(exc: Exception, x0: np.ndarray, lam_a0: np.ndarray) -> QpSolution:
+    """A solver that raised: an all-NaN answer the controller's checks turn into a fallback."""
+    nan = np.full(x0.shape, np.nan)
+    return QpSolution(x=nan, lam_x=nan, lam_a=np.full(lam_a0.shape, np.nan), success=False,
+                      return_status=f"exception: {exc}", iterations=0)
