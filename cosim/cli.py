@@ -1,4 +1,5 @@
-"""Command line: ``python -m cosim build | check | run | table2 | demo | collect | train | bench | emulate``
+"""Command line: ``python -m cosim build | check | run | table2 | demo | collect | train | bench | emulate |
+sweep | export-ssp``
 (also installed as ``tendon-cosim``).
 
 - ``build [--out DIR]``: build every registered FMU (default ``build/fmus``); exit code = number
@@ -23,6 +24,13 @@
   the plant FMU behind the HIL protocol, ticking on the wall clock at 10 ms, with injected faults
   (:mod:`cosim.emulator`); prints ``emulator listening on HOST:PORT``, serves until SIGINT or
   SIGTERM, prints its counters; exit 0 (1 if it cannot start).
+
+- ``sweep SWEEP.toml [--out DIR] [--scheduler tcp://HOST:PORT] [--workers N]``: a parameter
+  sweep or weight tuning, one co-simulation process per task on Dask (:mod:`cosim.sweep`);
+  results.csv/.png (and tuning.md/.json) in DIR (default ``runs/sweeps/<name>``), resumable;
+  exit 0 when every run completed (tuning: a feasible best was found), else 1.
+- ``export-ssp [--test N] [--out build/TendonMpc.ssp] [--fmu-dir DIR]``: the scenario as an SSP
+  archive with its HIL variant (:mod:`cosim.ssp_export`).
 
 Exit-time crash: pythonfmu's native wrapper has a use-after-free in its unload handlers, so a
 process that loaded several pythonfmu FMUs can abort at interpreter exit ("corrupted
@@ -82,7 +90,8 @@ def _parser() -> argparse.ArgumentParser:
     co.add_argument("--out", type=Path, default=Path("data/excitation.npz"), help="data set (.npz)")
     co.add_argument("--plant-fmu", type=Path, default=DEFAULT_FMU_DIR / "MicroIgesPlant.fmu", help="the plant FMU")
     co.add_argument("--seed", type=int, default=0, help="row subsample and plant noise seed (0)")
-    co.add_argument("--plot", type=Path, default=None, help="also write the Fig. 3-style excitation plot here")
+    co.add_argument("--plot", type=Path, default=Path("results/fig3_excitation.png"),
+                    help="where the Fig. 3-style plot of the commanded motor values goes (results/fig3_excitation.png)")
     tr = sub.add_parser("train", help="train the torque networks on a data set (needs torch)")
     tr.add_argument("--data", type=Path, default=Path("data/excitation.npz"), help="data set (.npz)")
     tr.add_argument("--out", type=Path, default=Path("fmu_controller/data/torque_ann.npz"),
@@ -105,7 +114,48 @@ def _parser() -> argparse.ArgumentParser:
     em.add_argument("--seed", type=int, default=0, help="seed of the fault draws (0)")
     em.add_argument("--hold-after-ms", type=float, default=100.0, dest="hold_after_ms",
                     help="no command for this long: states carry HOLDING (100)")
+    sw = sub.add_parser("sweep", help="run a parameter sweep or weight tuning (a sweep TOML) on Dask")
+    sw.add_argument("sweep", type=Path, help="the sweep TOML file (see cosim.sweep)")
+    sw.add_argument("--out", type=Path, default=None, help="output folder (default runs/sweeps/<name>)")
+    sw.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT",
+                    help="an existing Dask scheduler (default: a local cluster)")
+    sw.add_argument("--workers", type=int, default=2, help="local cluster worker processes (2)")
+    sw.add_argument("--fmu-dir", type=Path, default=DEFAULT_FMU_DIR, help="where FMUs are looked up")
+    ex = sub.add_parser("export-ssp", help="write a scenario as an SSP archive (SSD, FMUs, parameter set, HIL variant)")
+    ex.add_argument("--test", type=int, default=2, help="the Table II scenario (2)")
+    ex.add_argument("--out", type=Path, default=Path("build/TendonMpc.ssp"), help="archive (build/TendonMpc.ssp)")
+    ex.add_argument("--fmu-dir", type=Path, default=DEFAULT_FMU_DIR, help="where the FMUs are taken from")
     return ap
+
+
+def _sweep(args: argparse.Namespace) -> int:
+    from cosim.sweep import load_sweep, run_sweep
+
+    cfg = load_sweep(args.sweep, fmu_dir=args.fmu_dir)
+    out = args.out if args.out is not None else Path("runs") / "sweeps" / cfg.name
+
+    def done(r) -> None:
+        params = ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in r.parameters.items())
+        print(f"{r.key} {r.system.stem} [{params}]: {'cached' if r.cached else r.status} "
+              f"({r.wall_time_s:.0f} s)", flush=True)
+
+    result = run_sweep(cfg, out, scheduler=args.scheduler, workers=args.workers, fmu_dir=args.fmu_dir,
+                       progress=True, on_done=done)
+    print(f"wrote {result.csv_path}, {result.png_path} ({len(result.results)} runs, {result.n_failed} failed)")
+    if result.tuning is not None:
+        print(result.tuning.md_path.read_text())
+        print(f"wrote {result.tuning.md_path}, {result.tuning.json_path}")
+        return 0 if result.tuning.best is not None else 1
+    return 0 if result.n_failed == 0 else 1
+
+
+def _export_ssp(args: argparse.Namespace) -> int:
+    from cosim.ssp_export import export_ssp
+
+    e = export_ssp(args.out, test=args.test, fmu_dir=args.fmu_dir)
+    print(f"wrote {e.path}: {', '.join(e.ssds)}; {', '.join(e.resources)}; {e.connections} connections, "
+          f"{e.parameters} parameters")
+    return 0
 
 
 def _build(args: argparse.Namespace) -> int:
@@ -272,7 +322,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         commands = {"build": _build, "check": _check, "run": _run, "table2": _table2, "demo": _demo,
                     "collect": _collect, "train": _train,
-                    "bench": _bench, "emulate": _emulate}
+                    "bench": _bench, "emulate": _emulate, "sweep": _sweep, "export-ssp": _export_ssp}
         return commands[args.command](args)
     except ConfigError as exc:
         print(f"configuration error: {exc}", file=sys.stderr)

@@ -1,0 +1,422 @@
+"""Export a closed-loop scenario as an SSP 1.0 archive (System Structure and Parameterization).
+
+``python -m cosim export-ssp --test N`` writes ``build/TendonMpc.ssp``::
+
+    SystemStructure.ssd        the scenario: controller + simulated plant (the default SSD)
+    SystemStructureHil.ssd     the HIL variant: the same system with HilAdapter.fmu in the plant slot
+    resources/TendonMpc.fmu    the FMUs, copied from build/fmus (or --fmu-dir)
+    resources/MicroIgesPlant.fmu
+    resources/HilAdapter.fmu
+    resources/testN.ssv        the scenario's parameter set, bound once at the root system
+
+What goes in:
+
+- **Connections**: every connection of ``systems/testN.toml`` as the system loader expands
+  it (``["plant.*", "controller.*"]`` becomes 16 named pairs, the other direction 10), one
+  ``ssd:Connection`` each. Each component declares a connector for every connected input and
+  for every Real/Integer/Boolean output (so an importer can record them), with its unit; the
+  units are declared in ``ssd:Units`` by SI base exponents (mN.m = 1e-3 kg·m²/s²).
+- **Parameters**: the scenario's controller and plant parameters as an SSV parameter set
+  ``resources/testN.ssv`` referenced by one ``ssd:ParameterBinding`` of the root system, so
+  the names are ``controller.T``, ``plant.theta0_W``, ... (component-qualified, as SSP
+  requires of a system-level binding). Both SSDs bind the same file: the HIL adapter has the
+  same ``theta0_*`` parameters.
+- **Variants**: SSP 1.0 puts variants of a system in further ``.ssd`` files at the archive's
+  root; ``SystemStructure.ssd`` is the default one. The HIL variant differs only in the plant
+  component's source and in an annotation (``org.tendon-mpc-cosim.realtime``) saying the
+  component must be stepped on the wall clock, which SSP 1.0 cannot say otherwise. Both SSDs
+  also carry an annotation ``org.tendon-mpc-cosim.master`` with the fixed 10 ms step, the
+  step order and the stop condition of the scenario, and a ``DefaultExperiment`` with its
+  stop time (an upper bound: the run ends when ``xi`` reaches 1).
+
+What fmpy 0.3.32's ``fmpy.ssp`` makes of it (read in its source, ``fmpy/ssp/*.py``): ``read_ssd``
+validates ``SystemStructure.ssd`` against the SSP 1.0 schema and parses components, connectors,
+connections and parameter bindings (inline or ``.ssv``); it ignores units, annotations, the
+default experiment and other SSD files. ``simulate_ssp`` applies only the ``parameter_set`` it is
+given (never the SSD's own bindings: pass ``ssd.system.parameterBindings[0].parameterValues[0]``,
+see :func:`bound_parameter_set`), sets Real/Integer/Boolean only (no String parameters), starts
+every connector at 0.0, steps the components as a Jacobi master (every component steps on the
+values of the previous step, then the connections are applied) with ``time += step_size``, and
+labels each row with the time at the start of the step whose results it holds. It frees each
+instance (fmi2FreeInstance and library unload) at the end, which pythonfmu FMUs do not survive
+in a process that goes on: run it in a child process (:mod:`cosim.isolation`).
+"""
+
+from __future__ import annotations
+
+import logging
+import shutil
+import tempfile
+import tomllib
+import xml.etree.ElementTree as ET
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+from cosim.errors import ConfigError
+from cosim.fmu_build import DEFAULT_FMU_DIR, REPO_ROOT, STEP_S
+from cosim.scenarios import SYSTEMS_DIR
+from cosim.system import FmuComponent, SystemConfig, inputs_of, load_system, outputs_of, system_from_dict
+
+log = logging.getLogger(__name__)
+
+#: The default SSD (the simulated plant) and the HIL variant, at the archive's root.
+SSD_NAME = "SystemStructure.ssd"
+HIL_SSD_NAME = "SystemStructureHil.ssd"
+#: Where ``python -m cosim export-ssp`` writes by default.
+DEFAULT_SSP = REPO_ROOT / "build" / "TendonMpc.ssp"
+#: The FMU the HIL variant puts in the plant slot (same variables as the plant FMU).
+HIL_FMU = "HilAdapter.fmu"
+PLANT_COMPONENT = "plant"
+
+_NS = {
+    "ssd": "http://ssp-standard.org/SSP1/SystemStructureDescription",
+    "ssc": "http://ssp-standard.org/SSP1/SystemStructureCommon",
+    "ssv": "http://ssp-standard.org/SSP1/SystemStructureParameterValues",
+}
+for _prefix, _uri in _NS.items():
+    ET.register_namespace(_prefix, _uri)
+#: Annotation types (reverse domain notation, as SSP asks) and the namespace of their content.
+MASTER_ANNOTATION = "org.tendon-mpc-cosim.master"
+REALTIME_ANNOTATION = "org.tendon-mpc-cosim.realtime"
+_ANNOTATION_NS = "urn:tendon-mpc-cosim:ssp-annotations:1"
+ET.register_namespace("tmc", _ANNOTATION_NS)
+
+#: The FMUs' units as SI base-unit exponents (and a factor): ssc:Unit/ssc:BaseUnit attributes.
+SI_UNITS: Mapping[str, Mapping[str, str]] = {
+    "1": {},
+    "rad": {"rad": "1"},
+    "rad/s": {"rad": "1", "s": "-1"},
+    "rad/s2": {"rad": "1", "s": "-2"},
+    "mN.m": {"kg": "1", "m": "2", "s": "-2", "factor": "0.001"},
+    "m": {"m": "1"},
+    "s": {"s": "1"},
+    "ms": {"s": "1", "factor": "0.001"},
+}
+#: Types fmpy.ssp can read and write through connectors.
+_CONNECTOR_TYPES = ("Real", "Integer", "Boolean")
+
+
+class SspExportError(ConfigError):
+    """The scenario cannot be exported (an FMU missing, a unit without an SI definition, ...)."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class SspExport:
+    """What :func:`export_ssp` wrote.
+
+    Attributes:
+        path: the .ssp archive.
+        test: the Table II scenario.
+        ssds: the SSD files in the archive, the default first.
+        resources: the files under ``resources/`` (FMUs and the .ssv).
+        connections: ``ssd:Connection`` elements in the default SSD.
+        parameters: parameters in the bound parameter set.
+        stop_time_s: the DefaultExperiment's stop time.
+    """
+
+    path: Path
+    test: int
+    ssds: tuple[str, ...]
+    resources: tuple[str, ...]
+    connections: int
+    parameters: int
+    stop_time_s: float
+
+
+def _q(prefix: str, tag: str) -> str:
+    return f"{{{_NS[prefix]}}}{tag}"
+
+
+def _number(value: Any) -> str:
+    return repr(float(value)) if isinstance(value, float) else str(value)
+
+
+def _type_element(parent: ET.Element, prefix: str, typ: str, unit: str | None, value: Any = None) -> None:
+    attrs: dict[str, str] = {}
+    if value is not None:
+        attrs["value"] = ("true" if value else "false") if isinstance(value, bool) else _number(value)
+    if unit is not None and typ == "Real":
+        attrs["unit"] = unit
+    ET.SubElement(parent, _q(prefix, typ), attrs)
+
+
+def _check_unit(unit: str | None, where: str) -> None:
+    if unit is not None and unit not in SI_UNITS:
+        raise SspExportError(f"{where}: unit {unit!r} has no SI definition here; expected one of "
+                             f"{sorted(SI_UNITS)} (add it to cosim.ssp_export.SI_UNITS)")
+
+
+def hil_variant(system_path: Path, *, fmu_dir: Path = DEFAULT_FMU_DIR) -> SystemConfig:
+    """The system of ``system_path`` with :data:`HIL_FMU` (``realtime = true``) in the plant slot.
+
+    Loaded through :func:`cosim.system.system_from_dict`, so the swapped system is checked like any
+    system file (every connection must exist on the adapter too).
+
+    Raises:
+        ConfigError: the file has no plant component, or the adapter does not fit it.
+    """
+    system_path = Path(system_path).resolve()
+    doc = tomllib.loads(system_path.read_text())
+    plant = doc.get("components", {}).get(PLANT_COMPONENT)
+    if not isinstance(plant, dict) or "fmu" not in plant:
+        raise SspExportError(f"{system_path}: expected an FMU component {PLANT_COMPONENT!r} to swap for "
+                             f"{HIL_FMU}, got {plant!r}")
+    plant["fmu"] = HIL_FMU
+    plant["realtime"] = True
+    return system_from_dict(doc, path=system_path, fmu_dir=fmu_dir)
+
+
+def parameter_set_xml(system: SystemConfig, *, name: str) -> bytes:
+    """The SSV document of every FMU component's parameters, named ``component.parameter``."""
+    root = ET.Element(_q("ssv", "ParameterSet"), {"version": "1.0", "name": name})
+    params = ET.SubElement(root, _q("ssv", "Parameters"))
+    for comp in system.components:
+        if not isinstance(comp, FmuComponent):
+            continue
+        for pname, value in comp.parameters.items():
+            var = comp.interface.variables[pname]
+            _check_unit(var.unit, f"{comp.name}.{pname}")
+            p = ET.SubElement(params, _q("ssv", "Parameter"), {"name": f"{comp.name}.{pname}"})
+            _type_element(p, "ssv", var.type, var.unit, value)
+    ET.indent(root)
+    return ET.tostring(root, xml_declaration=True, encoding="UTF-8")
+
+
+def _annotation(parent: ET.Element, kind: str, tag: str, attrs: Mapping[str, str]) -> None:
+    anns = ET.SubElement(parent, _q("ssd", "Annotations"))  # ssd element of type ssc:TAnnotations
+    ann = ET.SubElement(anns, _q("ssc", "Annotation"), {"type": kind})
+    ET.SubElement(ann, f"{{{_ANNOTATION_NS}}}{tag}", dict(attrs))
+
+
+def ssd_xml(system: SystemConfig, *, name: str, ssv_source: str, resources: Mapping[str, str]) -> bytes:
+    """The SSD document of ``system``.
+
+    Args:
+        system: a loaded system (FMU components only).
+        name: the SystemStructureDescription's name.
+        ssv_source: the archive path of the parameter set bound at the root system.
+        resources: {component name: archive path of its FMU}.
+
+    Raises:
+        SspExportError: a schedule component (SSP has no such element here), a unit without an
+            SI definition.
+    """
+    connected_inputs = {(c.target.component, c.target.variable) for c in system.connections}
+    root = ET.Element(_q("ssd", "SystemStructureDescription"),
+                      {"version": "1.0", "name": name, "generationTool": "tendon-mpc-cosim"})
+    sysel = ET.SubElement(root, _q("ssd", "System"), {"name": "TendonMpcLoop"})
+    bindings = ET.SubElement(sysel, _q("ssd", "ParameterBindings"))
+    ET.SubElement(bindings, _q("ssd", "ParameterBinding"),
+                  {"source": ssv_source, "type": "application/x-ssp-parameter-set"})
+    elements = ET.SubElement(sysel, _q("ssd", "Elements"))
+    units: set[str] = set()
+    for comp in system.components:
+        if not isinstance(comp, FmuComponent):
+            raise SspExportError(f"{system.path}: component {comp.name!r} is a schedule; only FMU "
+                                 f"components can be exported to SSP")
+        el = ET.SubElement(elements, _q("ssd", "Component"),
+                           {"name": comp.name, "type": "application/x-fmu-sharedlibrary",
+                            "source": resources[comp.name]})
+        conns = ET.SubElement(el, _q("ssd", "Connectors"))
+        chosen = [v for v in inputs_of(comp) if (comp.name, v.name) in connected_inputs]
+        chosen += [v for v in outputs_of(comp) if v.type in _CONNECTOR_TYPES]
+        for var in chosen:
+            _check_unit(var.unit, f"{comp.name}.{var.name}")
+            c = ET.SubElement(conns, _q("ssd", "Connector"), {"name": var.name, "kind": var.causality})
+            _type_element(c, "ssc", var.type, var.unit)
+            if var.unit is not None and var.type == "Real":
+                units.add(var.unit)
+        if comp.realtime:
+            _annotation(el, REALTIME_ANNOTATION, "Realtime",
+                        {"stepSize": repr(system.experiment.step_s), "overrun": system.experiment.overrun})
+    cons = ET.SubElement(sysel, _q("ssd", "Connections"))
+    for con in system.connections:
+        ET.SubElement(cons, _q("ssd", "Connection"),
+                      {"startElement": con.source.component, "startConnector": con.source.variable,
+                       "endElement": con.target.component, "endConnector": con.target.variable})
+    units_el = ET.SubElement(root, _q("ssd", "Units"))
+    for unit in sorted(units):
+        u = ET.SubElement(units_el, _q("ssc", "Unit"), {"name": unit})
+        ET.SubElement(u, _q("ssc", "BaseUnit"), dict(SI_UNITS[unit]))
+    exp = system.experiment
+    ET.SubElement(root, _q("ssd", "DefaultExperiment"), {"startTime": "0.0", "stopTime": repr(exp.stop_time_s)})
+    master = {"stepSize": repr(exp.step_s), "method": "gauss-seidel",
+              "order": " ".join(c.name for c in system.components)}
+    if exp.stop_when is not None:
+        master["stopWhen"] = str(exp.stop_when)
+    _annotation(root, MASTER_ANNOTATION, "Master", master)
+    ET.indent(root)
+    return ET.tostring(root, xml_declaration=True, encoding="UTF-8")
+
+
+def export_ssp(out: Path = DEFAULT_SSP, *, test: int = 2, fmu_dir: Path = DEFAULT_FMU_DIR,
+               systems_dir: Path = SYSTEMS_DIR) -> SspExport:
+    """Write the SSP of Table II test ``test`` (``systems_dir/test<N>.toml``) to ``out``.
+
+    Raises:
+        ConfigError: no such system file, an FMU missing from ``fmu_dir`` (build them first), or a
+            system that cannot be exported (see :func:`ssd_xml`).
+    """
+    system_path = Path(systems_dir) / f"test{test}.toml"
+    if not system_path.is_file():
+        raise SspExportError(f"--test {test!r}: expected a scenario with a system file, {system_path} "
+                             f"does not exist")
+    system = load_system(system_path, fmu_dir=fmu_dir)
+    hil = hil_variant(system_path, fmu_dir=fmu_dir)
+    ssv_name = f"resources/test{test}.ssv"
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    files: dict[str, Path] = {}
+    plans = ((SSD_NAME, system, f"test{test}"), (HIL_SSD_NAME, hil, f"test{test}-hil"))
+    ssds: dict[str, bytes] = {}
+    for ssd_name, sysconf, title in plans:
+        res = {}
+        for comp in sysconf.components:
+            assert isinstance(comp, FmuComponent)  # ssd_xml rejects schedules before anything is written
+            arc = f"resources/{comp.fmu.name}"
+            files[arc] = comp.fmu
+            res[comp.name] = arc
+        ssds[ssd_name] = ssd_xml(sysconf, name=title, ssv_source=ssv_name, resources=res)
+    ssv = parameter_set_xml(system, name=f"test{test}")
+    with tempfile.NamedTemporaryFile(dir=out.parent, suffix=".ssp.tmp", delete=False) as tmp:
+        tmp_path = Path(tmp.name)
+    try:
+        with zipfile.ZipFile(tmp_path, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+            for ssd_name, data in ssds.items():
+                zf.writestr(ssd_name, data)
+            zf.writestr(ssv_name, ssv)
+            for arc, src in sorted(files.items()):
+                zf.write(src, arc)
+        tmp_path.chmod(0o644)  # NamedTemporaryFile creates it private
+        shutil.move(tmp_path, out)  # a half-written archive never carries the final name
+    finally:
+        tmp_path.unlink(missing_ok=True)
+    log.info("wrote %s", out)
+    n_params = sum(len(c.parameters) for c in system.components if isinstance(c, FmuComponent))
+    return SspExport(path=out, test=test, ssds=tuple(ssds), resources=tuple(sorted([ssv_name, *files])),
+                     connections=len(system.connections), parameters=n_params,
+                     stop_time_s=system.experiment.stop_time_s)
+
+
+# --- simulating an exported archive with fmpy.ssp -------------------------------------------------
+
+def bound_parameter_set(ssp: Path) -> Any:
+    """The parameter set bound at the root of the default SSD, as fmpy's ``ParameterSet``.
+
+    ``fmpy.ssp.simulation.simulate_ssp`` reads the SSD's bindings but applies only the set passed
+    to it; this is the one to pass.
+
+    Raises:
+        SspExportError: the SSD binds no parameter set at its root.
+    """
+    from fmpy.ssp.ssd import read_ssd
+
+    ssd = read_ssd(str(ssp))
+    for binding in ssd.system.parameterBindings:
+        for pset in binding.parameterValues:
+            return pset
+    raise SspExportError(f"{ssp}: {SSD_NAME} binds no parameter set at its root system")
+
+
+def _columns(names: Sequence[str], available: Sequence[str], ssp: Path) -> None:
+    missing = [n for n in names if n not in available]
+    if missing:
+        raise SspExportError(f"{ssp}: no connectors {missing} in {SSD_NAME}")
+
+
+def simulate_with_fmpy(ssp: Path, stop_time_s: float, *, names: Sequence[str]) -> dict[str, list[float]]:
+    """Simulate the archive's default SSD with stock ``fmpy.ssp.simulation.simulate_ssp``.
+
+    10 ms steps, the SSD's bound parameter set (:func:`bound_parameter_set`). Returns
+    {"time": [...], name: [...]} for ``names`` (``component.connector``); row i holds the values
+    after fmpy's step i, which fmpy labels with the step's start time (≈ i·0.01 s, accumulated).
+    Run it in a child process (see the module docstring): fmpy frees the instances.
+
+    Raises:
+        SspExportError: a name that is no connector of the SSD.
+        Exception: whatever fmpy raises (a failing FMI call).
+    """
+    from fmpy.ssp.simulation import simulate_ssp
+
+    result = simulate_ssp(str(ssp), stop_time=stop_time_s, step_size=STEP_S,
+                          parameter_set=bound_parameter_set(ssp))
+    _columns(names, result.dtype.names, ssp)
+    return {n: [float(v) for v in result[n]] for n in ("time", *names)}
+
+
+#: Stepping schemes of :func:`replay_ssp`.
+REPLAY_METHODS = ("gauss-seidel", "jacobi")
+#: Where :func:`replay_ssp` takes the connectors' values for the first step from.
+REPLAY_STARTS = ("outputs", "zero")
+
+
+def replay_ssp(ssp: Path, stop_time_s: float, *, names: Sequence[str], method: str = "gauss-seidel",
+               start: str = "outputs") -> dict[str, list[float]]:
+    """Step the archive's default SSD with fmpy.ssp's own reader and component functions.
+
+    ``read_ssd``, ``get_connections``, ``instantiate_fmu`` (with the bound parameter set) and
+    ``do_step`` of ``fmpy.ssp`` do the work; only the loop is chosen here, so the same archive can
+    be stepped as the SSD's master annotation says (``method="gauss-seidel"`` in the SSD's
+    component order, connections applied after each component; ``start="outputs"``: every
+    connector starts from its source's value after initialization), which is what
+    ``python -m cosim run`` does, or as ``simulate_ssp`` does (``"jacobi"``: all components step on
+    the previous step's values, then the connections are applied; ``"zero"``: connectors start at
+    0.0). Time comes from the step counter, t_k = k·0.01 s.
+
+    Returns the same layout as :func:`simulate_with_fmpy` (row i = after step i, ``time`` = t_i).
+    The instances are terminated, not freed (pythonfmu, see :mod:`cosim.master`); run it in a
+    child process that ends with os._exit (:func:`cosim.isolation.run_in_subprocess`).
+
+    Raises:
+        SspExportError: an unknown method or start, a name that is no connector of the SSD.
+    """
+    from fmpy import extract
+    from fmpy.ssp.simulation import add_path, do_step, get_value, instantiate_fmu
+    from fmpy.ssp.ssd import find_components, find_connectors, get_connections, read_ssd
+
+    if method not in REPLAY_METHODS:
+        raise SspExportError(f"method: expected one of {list(REPLAY_METHODS)}, got {method!r}")
+    if start not in REPLAY_STARTS:
+        raise SspExportError(f"start: expected one of {list(REPLAY_STARTS)}, got {start!r}")
+    ssd = read_ssd(str(ssp))
+    add_path(ssd.system)
+    components = find_components(ssd.system)
+    connectors = {c.path: c for c in find_connectors(ssd.system)}
+    _columns(names, list(connectors), ssp)
+    connections = get_connections(ssd.system)
+    n_steps = int(round(stop_time_s / STEP_S))
+    params = bound_parameter_set(ssp)
+    with tempfile.TemporaryDirectory(prefix="cosim_ssp_") as unzip:
+        extract(str(ssp), unzipdir=unzip)
+        for c in connectors.values():
+            c.value = 0.0
+        for comp in components:
+            instantiate_fmu(comp, unzip, 0.0, stop_time_s, params)
+
+        def propagate(source_component: Any = None) -> None:
+            for a, b in connections:
+                if source_component is None or a.parent is source_component:
+                    b.value = a.value
+
+        if start == "outputs":
+            for comp in components:
+                for c in comp.connectors:
+                    if c.kind == "output":
+                        c.value = get_value(comp, c.name)
+            propagate()
+        rows: dict[str, list[float]] = {n: [] for n in ("time", *names)}
+        for k in range(n_steps):
+            for comp in components:
+                do_step(comp, k * STEP_S, STEP_S)
+                if method == "gauss-seidel":
+                    propagate(comp)
+            if method == "jacobi":
+                propagate()
+            rows["time"].append(k * STEP_S)
+            for n in names:
+                rows[n].append(float(connectors[n].value))
+        for comp in components:
+            comp.fmu.terminate()  # not freed: pythonfmu's free corrupts the shared interpreter
+    return rows
