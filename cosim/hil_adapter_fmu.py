@@ -26,6 +26,7 @@ from cosim import hil_spec
 from cosim.hil_link import HilLink, LinkConfig, LinkConfigError, LinkError, LinkStatus
 from cosim.hil_protocol import Hello
 from plant_models import plant_spec
+from plant_models.fixed_step import refuse_step
 from plant_models.params import STEP_S
 from plant_models.plant_params import PlantConfigError
 
@@ -50,7 +51,7 @@ class HilAdapter(Fmi2Slave):
         for spec in hil_spec.VARIABLES:
             self.register_variable(self._variable(spec))
 
-    def _variable(self, spec: hil_spec.HilVariable):
+    def _variable(self, spec: plant_spec.VariableSpec):
         values, name = self._values, spec.name
         kind, cast = _KINDS[spec.type]
         options = dict(causality=Fmi2Causality[spec.causality], variability=Fmi2Variability[spec.variability],
@@ -94,12 +95,10 @@ class HilAdapter(Fmi2Slave):
 
     def do_step(self, current_time: float, step_size: float) -> bool:
         link = self._link
-        if link is None:
-            self.log(f"{self._invalid or 'not initialised'}; step at t = {current_time!r} s refused", Fmi2Status.error)
-            return False
-        if not math.isclose(step_size, STEP_S, rel_tol=1e-9, abs_tol=0.0):
-            self.log(f"step_size: expected {STEP_S} s (the robot's fixed tick), got {step_size!r} s; "
-                     f"step at t = {current_time!r} s discarded", Fmi2Status.discard)
+        refusal = refuse_step(ready=link is not None, reason=self._invalid, current_time=current_time,
+                              step_size=step_size, step_name="the robot's fixed tick")
+        if refusal is not None:
+            self.log(refusal.message, Fmi2Status[refusal.status])
             return False
         values = self._values
         step = int(round(current_time / STEP_S))

@@ -16,36 +16,13 @@ does not move because of ``theta0_*`` (see ``docs/hil-protocol.md``).
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
 from typing import Mapping
 
 from plant_models import plant_spec
 from plant_models.contract import PLANT_TRUTH_OUTPUTS
 
-_TYPES = ("Real", "Integer", "String")
-
 #: The robot port when none is given (any free UDP port; the emulator's default too).
 DEFAULT_PORT = 47810
-
-
-@dataclass(frozen=True, kw_only=True)
-class HilVariable:
-    """One scalar FMI variable of the adapter (fields as :class:`plant_models.plant_spec.VariableSpec`,
-    plus the String type for the host name)."""
-
-    name: str
-    causality: str
-    variability: str
-    type: str
-    unit: str | None
-    description: str
-    start: float | int | str | None
-
-    def __post_init__(self) -> None:
-        if self.type not in _TYPES:
-            raise ValueError(f"{self.name}.type: expected one of {_TYPES}, got {self.type!r}")
-        if (self.unit is None) != (self.type != "Real"):
-            raise ValueError(f"{self.name}.unit: expected a unit for a Real only, got {self.unit!r} for a {self.type}")
 
 
 _TRUTH = {s.name for s in PLANT_TRUTH_OUTPUTS}
@@ -67,26 +44,25 @@ def _describe(spec: plant_spec.VariableSpec) -> str:
     return spec.description
 
 
-def _from_plant(spec: plant_spec.VariableSpec) -> HilVariable:
-    fields = dataclasses.asdict(spec)
-    fields["description"] = _describe(spec)
-    return HilVariable(**fields)
+def _from_plant(spec: plant_spec.VariableSpec) -> plant_spec.VariableSpec:
+    return dataclasses.replace(spec, description=_describe(spec))
 
 
-def _parameter(name: str, typ: str, unit: str | None, start, description: str) -> HilVariable:
-    return HilVariable(name=name, causality="parameter", variability="fixed", type=typ, unit=unit, start=start,
-                       description=description)
+def _parameter(name: str, typ: str, unit: str | None, start, description: str) -> plant_spec.VariableSpec:
+    return plant_spec.VariableSpec(name=name, causality="parameter", variability="fixed", type=typ, unit=unit,
+                                   start=start, description=description)
 
 
-def _output(name: str, typ: str, unit: str | None, description: str) -> HilVariable:
-    return HilVariable(name=name, causality="output", variability="discrete" if typ == "Integer" else "continuous",
-                       type=typ, unit=unit, start=None, description=description)
+def _output(name: str, typ: str, unit: str | None, description: str) -> plant_spec.VariableSpec:
+    variability = "discrete" if typ == "Integer" else "continuous"
+    return plant_spec.VariableSpec(name=name, causality="output", variability=variability, type=typ, unit=unit,
+                                   start=None, description=description)
 
 
 #: The plant FMU's variables, in its registration order.
-PLANT_VARIABLES: tuple[HilVariable, ...] = tuple(_from_plant(v) for v in plant_spec.VARIABLES)
+PLANT_VARIABLES: tuple[plant_spec.VariableSpec, ...] = tuple(_from_plant(v) for v in plant_spec.VARIABLES)
 #: The adapter's own parameters.
-LINK_PARAMETERS: tuple[HilVariable, ...] = (
+LINK_PARAMETERS: tuple[plant_spec.VariableSpec, ...] = (
     _parameter("host", "String", None, "127.0.0.1", "IPv4 address or host name of the robot driver"),
     _parameter("port", "Integer", None, DEFAULT_PORT, "UDP port of the robot driver"),
     _parameter("reply_timeout", "Real", "s", 0.005,
@@ -96,7 +72,7 @@ LINK_PARAMETERS: tuple[HilVariable, ...] = (
     _parameter("connect_timeout", "Real", "s", 2.0, "the longest wait for the robot's answer to HELLO"),
 )
 #: The adapter's own outputs.
-LINK_OUTPUTS: tuple[HilVariable, ...] = (
+LINK_OUTPUTS: tuple[plant_spec.VariableSpec, ...] = (
     _output("link_status", "Integer", None,
             "0 fresh state this step; 1 stale (no new state: the last good one is held); 2 watchdog tripped; "
             "3 no session"),
@@ -110,7 +86,7 @@ LINK_OUTPUTS: tuple[HilVariable, ...] = (
                                                 "simulator), 0 when q_* and tip_* are placeholders"),
 )
 #: Every variable, in registration order.
-VARIABLES: tuple[HilVariable, ...] = PLANT_VARIABLES + LINK_PARAMETERS + LINK_OUTPUTS
+VARIABLES: tuple[plant_spec.VariableSpec, ...] = PLANT_VARIABLES + LINK_PARAMETERS + LINK_OUTPUTS
 
 PLANT_PARAMETER_NAMES: tuple[str, ...] = plant_spec.PARAMETER_NAMES
 LINK_PARAMETER_NAMES: tuple[str, ...] = tuple(v.name for v in LINK_PARAMETERS)

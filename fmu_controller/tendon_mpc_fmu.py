@@ -25,7 +25,8 @@ from fmu_controller.errors import ControllerError, TorqueModelFileError
 from fmu_controller.mpc import MpcController
 from fmu_controller.torque_model import TorqueModel
 from plant_models import kinematics as K
-from plant_models.params import N_MOTORS, STEP_S
+from plant_models.fixed_step import refuse_step
+from plant_models.params import N_MOTORS
 
 _DEFAULT_MODEL = Path(fmu_controller.__file__).with_name("data") / "torque_ann.npz"
 _INDEX = {s.name: i for i, s in enumerate(CONTROLLER_OUTPUTS)}
@@ -87,12 +88,10 @@ class TendonMpc(Fmi2Slave):
         self._write_reference(0.0)
 
     def do_step(self, current_time, step_size):
-        if self._controller is None:
-            self.log(self._rejected, Fmi2Status.error)
-            return False
-        if abs(step_size - STEP_S) > 1e-12:
-            self.log(f"step_size: expected {STEP_S} s (fixed communication step), got {step_size!r} s",
-                     Fmi2Status.discard)
+        refusal = refuse_step(ready=self._controller is not None, reason=self._rejected, current_time=current_time,
+                              step_size=step_size, step_name="the controller's fixed step")
+        if refusal is not None:
+            self.log(refusal.message, Fmi2Status[refusal.status])
             return False
         r = self._controller.step(self._in[:N_MOTORS], self._in[N_MOTORS:2 * N_MOTORS])
         o, c = self._out, r.command

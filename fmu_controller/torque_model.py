@@ -60,6 +60,34 @@ _ARRAY_KEYS = ("w1", "b1", "w2", "b2", "w3", "b3", "input_mean", "input_std")
 _REQUIRED_KEYS = ("format_version", "tau_max_mnm", "metadata_json") + _ARRAY_KEYS
 
 
+def read_npz(path: Path, keys: tuple[str, ...], *, label: str,
+             error: type[Exception]) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """The arrays ``keys`` of an .npz file and its parsed ``metadata_json`` ({} if absent).
+
+    Raises ``error`` with a message starting ``"<label> <path>:"`` if the file is missing, not a
+    readable .npz archive (e.g. truncated), lacks a key, or its metadata is not valid JSON.
+    """
+    if not path.is_file():
+        raise error(f"{label} {path}: expected an existing .npz file, got none")
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            missing = [k for k in keys if k not in npz.files]
+            if missing:
+                raise error(f"{label} {path}: expected keys {list(keys)}, missing {missing}")
+            content = {k: npz[k] for k in keys}
+            meta_raw = str(npz["metadata_json"]) if "metadata_json" in npz.files else "{}"
+    except error:
+        raise
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as exc:
+        raise error(f"{label} {path}: expected a readable .npz archive, got "
+                    f"{type(exc).__name__}: {exc} (truncated, or not this kind of file?)") from exc
+    try:
+        metadata = json.loads(meta_raw)
+    except ValueError as exc:
+        raise error(f"{label} {path}: metadata_json is not valid JSON ({exc})") from exc
+    return content, metadata
+
+
 def _block_diag(blocks: np.ndarray) -> np.ndarray:
     """(n, r, c) stack of blocks -> (n·r, n·c) block-diagonal matrix."""
     n, r, c = blocks.shape
@@ -216,29 +244,11 @@ class TorqueModel:
         or holds arrays of inconsistent shapes or non-finite values.
         """
         path = Path(path)
-        if not path.is_file():
-            raise TorqueModelFileError(f"torque model file {path}: expected an existing .npz file, got none")
-        try:
-            with np.load(path, allow_pickle=False) as npz:
-                missing = [k for k in _REQUIRED_KEYS if k not in npz.files]
-                if missing:
-                    raise TorqueModelFileError(
-                        f"torque model file {path}: expected keys {list(_REQUIRED_KEYS)}, missing {missing}")
-                content = {k: npz[k] for k in _REQUIRED_KEYS}
-        except TorqueModelFileError:
-            raise
-        except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as exc:
-            raise TorqueModelFileError(
-                f"torque model file {path}: expected a readable .npz archive, got "
-                f"{type(exc).__name__}: {exc} (truncated or not a model file?)") from exc
+        content, metadata = read_npz(path, _REQUIRED_KEYS, label="torque model file", error=TorqueModelFileError)
         version = content["format_version"]
         if version.shape != () or int(version) != FORMAT_VERSION:
             raise TorqueModelFileError(
                 f"torque model file {path}: expected format_version {FORMAT_VERSION}, got {version.tolist()}")
-        try:
-            metadata = json.loads(str(content["metadata_json"]))
-        except ValueError as exc:
-            raise TorqueModelFileError(f"torque model file {path}: metadata_json is not valid JSON ({exc})") from exc
         try:
             return cls(**{k: content[k] for k in _ARRAY_KEYS},
                        tau_max_mnm=float(content["tau_max_mnm"]), metadata=metadata)

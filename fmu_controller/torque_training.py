@@ -26,11 +26,9 @@ error for ``loss="mse"``.
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import time
-import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
@@ -39,7 +37,7 @@ import numpy as np
 import torch
 
 from fmu_controller.errors import TrainingConfigError, TrainingDataError
-from fmu_controller.torque_model import DEFAULT_HIDDEN, N_INPUTS, N_OUTPUTS, TorqueModel
+from fmu_controller.torque_model import DEFAULT_HIDDEN, N_INPUTS, N_OUTPUTS, TorqueModel, read_npz
 from plant_models import params as P
 
 log = logging.getLogger(__name__)
@@ -149,24 +147,7 @@ def load_dataset(path: str | Path) -> Dataset:
     unreadable, lacks a key, or holds wrong shapes or non-finite values.
     """
     path = Path(path)
-    if not path.is_file():
-        raise TrainingDataError(f"data set file {path}: expected an existing .npz file, got none")
-    try:
-        with np.load(path, allow_pickle=False) as npz:
-            missing = [k for k in DATASET_KEYS if k not in npz.files]
-            if missing:
-                raise TrainingDataError(f"data set file {path}: expected keys {list(DATASET_KEYS)}, missing {missing}")
-            arrays = {k: npz[k] for k in DATASET_KEYS}
-            meta_raw = str(npz["metadata_json"]) if "metadata_json" in npz.files else "{}"
-    except TrainingDataError:
-        raise
-    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as exc:
-        raise TrainingDataError(f"data set file {path}: expected a readable .npz archive, got "
-                                f"{type(exc).__name__}: {exc}") from exc
-    try:
-        metadata = json.loads(meta_raw)
-    except ValueError as exc:
-        raise TrainingDataError(f"data set file {path}: metadata_json is not valid JSON ({exc})") from exc
+    arrays, metadata = read_npz(path, DATASET_KEYS, label="data set file", error=TrainingDataError)
     return Dataset(**arrays, metadata=metadata, source=f"data set file {path}")
 
 

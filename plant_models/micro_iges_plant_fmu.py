@@ -20,13 +20,13 @@ model description).
 
 from __future__ import annotations
 
-import math
 
 from pythonfmu import Fmi2Causality, Fmi2Slave, Fmi2Variability, Integer, Real
 from pythonfmu.default_experiment import DefaultExperiment
 from pythonfmu.enums import Fmi2Status
 
 from plant_models import plant_spec
+from plant_models.fixed_step import refuse_step
 from plant_models.params import STEP_S
 from plant_models.plant_params import PlantConfigError
 
@@ -72,13 +72,10 @@ class MicroIgesPlant(Fmi2Slave):
         self._publish()
 
     def do_step(self, current_time: float, step_size: float) -> bool:
-        if self._plant is None:
-            self.log(f"{self._invalid or 'not initialised'}; step at t = {current_time!r} s refused",
-                     Fmi2Status.error)
-            return False
-        if not math.isclose(step_size, STEP_S, rel_tol=1e-9, abs_tol=0.0):
-            self.log(f"step_size: expected {STEP_S} s (the plant's fixed step), got {step_size!r} s; "
-                     f"step at t = {current_time!r} s discarded", Fmi2Status.discard)
+        refusal = refuse_step(ready=self._plant is not None, reason=self._invalid, current_time=current_time,
+                              step_size=step_size, step_name="the plant's fixed step")
+        if refusal is not None:
+            self.log(refusal.message, Fmi2Status[refusal.status])
             return False
         values = self._values
         self._plant.step([values[n] for n in plant_spec.THETA_CMD_NAMES],

@@ -24,17 +24,17 @@ from plant_models.transmission import N_OUTPUTS, OUTPUT_LAYOUT, TendonPlant
 
 _CAUSALITIES = ("input", "output", "parameter")
 _VARIABILITIES = ("continuous", "discrete", "fixed")
-_TYPES = ("Real", "Integer")
+_TYPES = ("Real", "Integer", "String")
 
 
 @dataclass(frozen=True, kw_only=True)
 class VariableSpec:
-    """One scalar FMI variable of the plant FMU.
+    """One scalar FMI variable of a plant-slot FMU (the plant's; the HIL adapter's reuse it).
 
     ``causality``: input, output or parameter. ``variability``: continuous (Real inputs and
     outputs), discrete (Integer outputs), fixed (parameters, set before initialisation).
-    ``unit``: FMI unit of a Real ("1" = dimensionless); None for an Integer (FMI 2.0 Integers
-    carry no unit). ``start``: the start value of inputs and parameters; None for outputs, which
+    ``unit``: FMI unit of a Real ("1" = dimensionless); None for an Integer or a String (FMI 2.0
+    gives them no unit). ``start``: the start value of inputs and parameters; None for outputs, which
     are calculated.
     """
 
@@ -44,7 +44,7 @@ class VariableSpec:
     type: str
     unit: str | None
     description: str
-    start: float | int | None
+    start: float | int | str | None
 
     def __post_init__(self) -> None:
         if self.causality not in _CAUSALITIES:
@@ -53,8 +53,8 @@ class VariableSpec:
             raise ValueError(f"{self.name}.variability: expected one of {_VARIABILITIES}, got {self.variability!r}")
         if self.type not in _TYPES:
             raise ValueError(f"{self.name}.type: expected one of {_TYPES}, got {self.type!r}")
-        if (self.unit is None) != (self.type == "Integer"):
-            raise ValueError(f"{self.name}.unit: expected a unit for a Real and none for an Integer, "
+        if (self.unit is None) != (self.type != "Real"):
+            raise ValueError(f"{self.name}.unit: expected a unit for a Real and none otherwise, "
                              f"got {self.unit!r} for a {self.type}")
 
 
