@@ -6,7 +6,7 @@ sweep | export-ssp``
   of validation problems (a registered FMU whose script does not exist yet is skipped).
 - ``check [--dir DIR]``: validate every ``*.fmu`` in DIR with fmpy; print each problem; exit
   code = number of problems (capped at 255), 0 = all valid.
-- ``run SYSTEM.toml [--out DIR] [--stop-time S] [--set COMPONENT.PARAMETER=VALUE ...] [--quiet]``:
+- ``run SYSTEM.toml [--out DIR] [--stop-time S] [--coupling C] [--set COMPONENT.PARAMETER=VALUE ...] [--quiet]``:
   run a system; writes ``trajectory.csv`` and ``run.json`` to DIR (default
   ``runs/<system>-<time>``) and, if the system has a ``[report]`` table, the report beside them
   (``kind = "tracking"``: summary.json and plots, :mod:`cosim.tracking_report`), also after a
@@ -59,6 +59,7 @@ _MAX_EXIT = 255  # exit statuses wrap modulo 256: 256 problems must not read as 
 
 def _parser() -> argparse.ArgumentParser:
     from cosim.fmu_build import DEFAULT_FMU_DIR
+    from cosim.system import COUPLINGS
 
     ap = argparse.ArgumentParser(prog="python -m cosim", description="Micro-IGES MPC co-simulation")
     ap.add_argument("-v", "--verbose", action="store_true", help="debug logging (FMU messages too)")
@@ -71,6 +72,8 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("system", type=Path, help="the system TOML file")
     r.add_argument("--out", type=Path, default=None, help="output folder (default runs/<system>-<time>)")
     r.add_argument("--stop-time", type=float, default=None, dest="stop_time_s", help="override stop_time_s")
+    r.add_argument("--coupling", choices=COUPLINGS, default=None,
+                   help="override experiment.coupling (jacobi: as fmpy.ssp steps an SSP archive)")
     r.add_argument("--set", action="append", default=[], dest="overrides", metavar="COMP.PARAM=VALUE",
                    help="override an FMU parameter (VALUE is a TOML scalar); repeatable")
     r.add_argument("--fmu-dir", type=Path, default=DEFAULT_FMU_DIR, help="where FMUs are looked up")
@@ -194,7 +197,7 @@ def _run(args: argparse.Namespace) -> int:
     from cosim.system import load_system
 
     system = load_system(args.system, overrides=args.overrides, stop_time_s=args.stop_time_s,
-                         fmu_dir=args.fmu_dir)
+                         coupling=args.coupling, fmu_dir=args.fmu_dir)
     out = args.out
     if out is None:
         stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")

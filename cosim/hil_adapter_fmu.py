@@ -11,14 +11,16 @@ segfault in the importer (see ``plant_models/micro_iges_plant_fmu.py``). So an i
 parameter or an unanswered HELLO is logged at initialisation and repeated by every step, which
 fails; a tripped watchdog fails the step it trips in, with the link counters in the message.
 A command with a non-finite entry is not sent: the robot is told to hold instead (HOLD flag),
-counted on ``rejected_commands`` as the plant does.
+counted on ``rejected_commands`` as the plant does. A step with ``cmd_valid`` false holds the
+same way, uncounted (no command was sent). ``state_valid`` is true from the session's first
+state on: every published state came from the robot.
 """
 
 from __future__ import annotations
 
 import math
 
-from pythonfmu import Fmi2Causality, Fmi2Slave, Fmi2Variability, Integer, Real, String
+from pythonfmu import Fmi2Slave
 from pythonfmu.default_experiment import DefaultExperiment
 from pythonfmu.enums import Fmi2Status
 
@@ -27,11 +29,9 @@ from cosim.hil_link import HilLink, LinkConfig, LinkConfigError, LinkError, Link
 from cosim.hil_protocol import Hello
 from plant_models import plant_spec
 from plant_models.fixed_step import refuse_step
+from plant_models.fmu_variables import pythonfmu_variable
 from plant_models.params import STEP_S
 from plant_models.plant_params import PlantConfigError
-
-_KINDS = {"Real": (Real, float), "Integer": (Integer, int), "String": (String, str)}
-
 
 class HilAdapter(Fmi2Slave):
     """Sends each step's motor command to a robot driver and returns its measured state."""
@@ -49,18 +49,7 @@ class HilAdapter(Fmi2Slave):
         self._rejected_here = 0
         self._in_burst = False
         for spec in hil_spec.VARIABLES:
-            self.register_variable(self._variable(spec))
-
-    def _variable(self, spec: plant_spec.VariableSpec):
-        values, name = self._values, spec.name
-        kind, cast = _KINDS[spec.type]
-        options = dict(causality=Fmi2Causality[spec.causality], variability=Fmi2Variability[spec.variability],
-                       description=spec.description, getter=lambda: values[name])
-        if spec.causality != "output":
-            options["setter"] = lambda value: values.__setitem__(name, cast(value))
-        if spec.type == "String":
-            options["start"] = spec.start
-        return kind(name, **options)
+            self.register_variable(pythonfmu_variable(spec, self._values))
 
     def log(self, msg, status=Fmi2Status.ok, category=None, debug=None):
         # FMI passes a log message as a printf format string (fmi2CallbackLogger): a bare '%' in
@@ -104,14 +93,15 @@ class HilAdapter(Fmi2Slave):
         step = int(round(current_time / STEP_S))
         cmd = [values[n] for n in plant_spec.THETA_CMD_NAMES]
         vel = [values[n] for n in plant_spec.THETA_DOT_CMD_NAMES]
-        finite = all(math.isfinite(v) for v in cmd + vel)
+        valid = bool(values[plant_spec.CMD_VALID_NAME])
+        finite = not valid or all(math.isfinite(v) for v in cmd + vel)
         if not finite:
             self._rejected_here += 1
             if not self._in_burst:  # once per burst of faulty steps, as the plant does
                 self.log(f"command at t = {current_time!r} s: expected finite values, got a non-finite entry; "
                          f"the robot is told to hold", Fmi2Status.warning)
         self._in_burst = not finite
-        link.exchange(step, current_time, cmd, vel, hold=not finite)
+        link.exchange(step, current_time, cmd, vel, hold=not (valid and finite))
         self._publish()
         if link.status == LinkStatus.TRIPPED:
             self.log(f"robot link watchdog tripped at t = {current_time!r} s: no new state from "
@@ -130,6 +120,7 @@ class HilAdapter(Fmi2Slave):
         vector = (list(state.theta_rad) + list(state.theta_dot_rad_s) + list(state.tau_mnm)
                   + (list(state.q_rad) + list(state.tip_m) if truth else [0.0] * (len(state.q_rad) + len(state.tip_m))))
         values.update(zip(plant_spec.REAL_OUTPUT_NAMES, vector))
+        values["state_valid"] = True
         values["rejected_commands"] = state.rejected + self._rejected_here
         values["clamped_commands"] = state.clamped
         values["link_status"] = int(sample.status)

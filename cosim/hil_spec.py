@@ -97,9 +97,9 @@ def variable_units() -> dict[str, str]:
     return {v.name: v.unit for v in VARIABLES if v.type == "Real" and v.unit is not None}
 
 
-def start_values() -> dict[str, float | int | str]:
-    """Start values of inputs and parameters; 0 (or 0.0) for outputs."""
-    return {v.name: (v.start if v.start is not None else (0 if v.type == "Integer" else 0.0)) for v in VARIABLES}
+def start_values() -> dict[str, float | int | bool | str]:
+    """Start values of inputs and parameters; 0 (0.0, false) for outputs."""
+    return plant_spec.start_values(VARIABLES)
 
 
 def link_config_values(values: Mapping[str, object]) -> dict[str, object]:

@@ -8,6 +8,12 @@ its values from the previous step (one step of delay, made explicit by the order
 Initialization does one such pass too: every component enters initialization mode, then in
 order its inputs are set, it leaves initialization mode and its outputs are read.
 
+With ``coupling = "jacobi"`` every component of step k gets the outputs of the end of step k-1
+instead, and nothing is exchanged before the first step: every connected input reads zero
+(false) at step 0, as fmpy.ssp's ``simulate_ssp`` delivers it. Both units then see one step of
+delay, and the contract's ``state_valid`` / ``cmd_valid`` handshakes keep the zeros from being
+taken for a state or a command.
+
 Rows: one after initialization (t_0) and one after each step (t_{k+1}); an observer gets
 ``on_step(step, t_s, values)`` for each, ``values`` aligned with :attr:`RunInfo.columns`.
 The run ends at the stop time, or earlier after the first step whose logged values satisfy the
@@ -402,6 +408,9 @@ class _ScheduleUnit:
 
 # --- the run -------------------------------------------------------------------------------------
 
+#: A connection's value before its first exchange in a Jacobi run, by FMI type.
+_ZERO = {"Real": 0.0, "Integer": 0, "Enumeration": 0, "Boolean": False, "String": ""}
+
 def columns_of(system: SystemConfig) -> tuple[Column, ...]:
     """Every output of every component, in step order: the logged columns."""
     cols = []
@@ -497,9 +506,9 @@ def run_system(system: SystemConfig, out_dir: Path, *, observers: Sequence[Obser
                     for s, v in zip(slots, unit.get_values(typ, vrs)):
                         values[s] = v
 
-            def write(i: int) -> None:
+            def write(i: int, source: list[Any]) -> None:
                 for typ, (vrs, slots) in in_plans[i].groups.items():
-                    units[i].set_values(typ, vrs, [values[s] for s in slots])
+                    units[i].set_values(typ, vrs, [source[s] for s in slots])
 
             fmu_idx = [i for i, u in enumerate(units) if isinstance(u, _FmuUnit)]
             for i in fmu_idx:
@@ -512,11 +521,15 @@ def run_system(system: SystemConfig, out_dir: Path, *, observers: Sequence[Obser
                 units[i].setup(exp.stop_time_s)
             for i in range(len(units)):
                 read(i)
+            jacobi = exp.coupling == "jacobi"
             for i, unit in enumerate(units):
                 if isinstance(unit, _FmuUnit):
-                    write(i)
+                    if not jacobi:
+                        write(i, values)
                     unit.exit_initialization()
                 read(i)
+            # Jacobi: the values the units step on, exchanged after every step; zero before the first.
+            exchanged = [_ZERO[c.type] for c in columns] if jacobi else values
 
             for ob in all_obs:
                 ob.on_step(0, 0.0, values)
@@ -528,11 +541,13 @@ def run_system(system: SystemConfig, out_dir: Path, *, observers: Sequence[Obser
                     pacer.wait(k)
                 for i, unit in enumerate(units):
                     if isinstance(unit, _FmuUnit):
-                        write(i)
+                        write(i, exchanged)
                         unit.do_step(t_k, dt)
                     else:
                         unit.do_step(t_k, dt, t_next)
                     read(i)
+                if jacobi:
+                    exchanged = list(values)
                 steps_done = k + 1
                 for ob in all_obs:
                     ob.on_step(k + 1, t_next, values)

@@ -242,7 +242,7 @@ def ssd_xml(system: SystemConfig, *, name: str, ssv_source: str, resources: Mapp
         ET.SubElement(u, _q("ssc", "BaseUnit"), dict(SI_UNITS[unit]))
     exp = system.experiment
     ET.SubElement(root, _q("ssd", "DefaultExperiment"), {"startTime": "0.0", "stopTime": repr(exp.stop_time_s)})
-    master = {"stepSize": repr(exp.step_s), "method": "gauss-seidel",
+    master = {"stepSize": repr(exp.step_s), "method": exp.coupling,
               "order": " ".join(c.name for c in system.components)}
     if exp.stop_when is not None:
         master["stopWhen"] = str(exp.stop_when)
@@ -346,40 +346,26 @@ def simulate_with_fmpy(ssp: Path, stop_time_s: float, *, names: Sequence[str]) -
     return {n: [float(v) for v in result[n]] for n in ("time", *names)}
 
 
-#: Stepping schemes of :func:`replay_ssp`.
-REPLAY_METHODS = ("gauss-seidel", "jacobi")
-#: Where :func:`replay_ssp` takes the connectors' values for the first step from.
-REPLAY_STARTS = ("outputs", "zero")
-
-
-def replay_ssp(ssp: Path, stop_time_s: float, *, names: Sequence[str], method: str = "gauss-seidel",
-               start: str = "outputs") -> dict[str, list[float]]:
-    """Step the archive's default SSD with fmpy.ssp's own reader and component functions.
+def replay_ssp(ssp: Path, stop_time_s: float, *, names: Sequence[str]) -> dict[str, list[float]]:
+    """Step the archive's default SSD as its master annotation says, with fmpy.ssp's own parts.
 
     ``read_ssd``, ``get_connections``, ``instantiate_fmu`` (with the bound parameter set) and
-    ``do_step`` of ``fmpy.ssp`` do the work; only the loop is chosen here, so the same archive can
-    be stepped as the SSD's master annotation says (``method="gauss-seidel"`` in the SSD's
-    component order, connections applied after each component; ``start="outputs"``: every
-    connector starts from its source's value after initialization), which is what
-    ``python -m cosim run`` does, or as ``simulate_ssp`` does (``"jacobi"``: all components step on
-    the previous step's values, then the connections are applied; ``"zero"``: connectors start at
-    0.0). Time comes from the step counter, t_k = k·0.01 s.
+    ``do_step`` of ``fmpy.ssp`` do the work; only the loop is this function's: Gauss–Seidel in the
+    SSD's component order (connections applied after each component), every connector starting
+    from its source's value after initialization, t_k = k·0.01 s. That is the default coupling of
+    ``python -m cosim run``; ``simulate_ssp`` itself steps as ``--coupling jacobi`` does.
 
     Returns the same layout as :func:`simulate_with_fmpy` (row i = after step i, ``time`` = t_i).
     The instances are terminated, not freed (pythonfmu, see :mod:`cosim.master`); run it in a
     child process that ends with os._exit (:func:`cosim.isolation.run_in_subprocess`).
 
     Raises:
-        SspExportError: an unknown method or start, a name that is no connector of the SSD.
+        SspExportError: a name that is no connector of the SSD.
     """
     from fmpy import extract
     from fmpy.ssp.simulation import add_path, do_step, get_value, instantiate_fmu
     from fmpy.ssp.ssd import find_components, find_connectors, get_connections, read_ssd
 
-    if method not in REPLAY_METHODS:
-        raise SspExportError(f"method: expected one of {list(REPLAY_METHODS)}, got {method!r}")
-    if start not in REPLAY_STARTS:
-        raise SspExportError(f"start: expected one of {list(REPLAY_STARTS)}, got {start!r}")
     ssd = read_ssd(str(ssp))
     add_path(ssd.system)
     components = find_components(ssd.system)
@@ -400,20 +386,16 @@ def replay_ssp(ssp: Path, stop_time_s: float, *, names: Sequence[str], method: s
                 if source_component is None or a.parent is source_component:
                     b.value = a.value
 
-        if start == "outputs":
-            for comp in components:
-                for c in comp.connectors:
-                    if c.kind == "output":
-                        c.value = get_value(comp, c.name)
-            propagate()
+        for comp in components:
+            for c in comp.connectors:
+                if c.kind == "output":
+                    c.value = get_value(comp, c.name)
+        propagate()
         rows: dict[str, list[float]] = {n: [] for n in ("time", *names)}
         for k in range(n_steps):
             for comp in components:
                 do_step(comp, k * STEP_S, STEP_S)
-                if method == "gauss-seidel":
-                    propagate(comp)
-            if method == "jacobi":
-                propagate()
+                propagate(comp)
             rows["time"].append(k * STEP_S)
             for n in names:
                 rows[n].append(float(connectors[n].value))

@@ -8,6 +8,7 @@ Schema (every other key is an error naming the file and the key)::
     order = ["command", "plant"] # optional step order; default: the order of [components.*]
     stop_when = "controller.xi >= 1"  # optional: end the run (completed) once this holds
     overrun = "warn"             # optional, real-time runs: "warn", "skip" or "abort" (see below)
+    coupling = "gauss-seidel"    # optional: or "jacobi" (every unit steps on the previous step's values)
 
     [components.plant]           # an FMU component
     fmu = "MicroIgesPlant.fmu"   # relative to this file, else build/fmus/ of the repository
@@ -35,6 +36,12 @@ starts at t0 + k·dt); ``overrun`` says what a step that ends after its deadline
 (default: count it, log, and run the next steps at once until caught up), ``skip`` (count it
 and move the later deadlines back by the whole periods missed, so steps stay dt apart) or
 ``abort`` (the run fails). See :mod:`cosim.master`.
+
+``coupling``: ``gauss-seidel`` (default) steps the components in ``order``, each on the newest
+outputs; ``jacobi`` steps every component on the outputs of the previous communication point,
+with every connection at zero (false) before the first exchange — the scheme of fmpy.ssp's
+``simulate_ssp``, so an exported SSP archive can be checked against the master (see
+:mod:`cosim.master`).
 
 ``stop_when`` is ``"COMPONENT.OUTPUT OP NUMBER"`` with OP one of ``>= <= > < == !=``; the master
 checks it on the values logged after every step (never at t_0) and ends the run there.
@@ -66,9 +73,10 @@ from cosim.schedule import ScheduleTable, read_schedule_csv
 ParamValue = Union[bool, int, float, str]
 
 _TOP_KEYS = ("experiment", "components", "connections", "report")
-_EXPERIMENT_KEYS = ("stop_time_s", "step_s", "order", "stop_when", "overrun")
+_EXPERIMENT_KEYS = ("stop_time_s", "step_s", "order", "stop_when", "overrun", "coupling")
 #: What a real-time run does with a step that ends after its deadline.
 OVERRUN_POLICIES = ("warn", "skip", "abort")
+COUPLINGS = ("gauss-seidel", "jacobi")
 _REPORT_KEYS = ("kind", "test")
 #: Report kinds a ``[report]`` table may ask for.
 REPORT_KINDS = ("tracking",)
@@ -220,15 +228,18 @@ class Experiment:
 
     ``stop_when`` (optional) ends the run earlier, after the first step at which it holds.
     ``overrun``: the real-time overrun policy, one of :data:`OVERRUN_POLICIES` (used only when a
-    component has ``realtime = true``).
+    component has ``realtime = true``). ``coupling``: one of :data:`COUPLINGS` (module docstring).
     """
 
     stop_time_s: float
     step_s: float = STEP_S
     stop_when: StopCondition | None = None
     overrun: str = "warn"
+    coupling: str = "gauss-seidel"
 
     def __post_init__(self) -> None:
+        if self.coupling not in COUPLINGS:
+            raise ConfigError(f"experiment.coupling: expected one of {list(COUPLINGS)}, got {self.coupling!r}")
         if self.overrun not in OVERRUN_POLICIES:
             raise ConfigError(f"experiment.overrun: expected one of {list(OVERRUN_POLICIES)}, got {self.overrun!r}")
         if self.step_s != STEP_S:
@@ -371,7 +382,7 @@ def _check_value(var: Variable, value: Any) -> str | None:
 
 
 def load_system(path: Path | str, *, overrides: Sequence[str] = (), stop_time_s: float | None = None,
-                fmu_dir: Path = DEFAULT_FMU_DIR) -> SystemConfig:
+                coupling: str | None = None, fmu_dir: Path = DEFAULT_FMU_DIR) -> SystemConfig:
     """Load and check a system TOML file.
 
     Args:
@@ -379,6 +390,7 @@ def load_system(path: Path | str, *, overrides: Sequence[str] = (), stop_time_s:
         overrides: ``"COMPONENT.PARAMETER=VALUE"`` strings (the CLI's ``--set``), applied after
             the file's ``parameters`` and checked the same way.
         stop_time_s: replaces ``experiment.stop_time_s`` when given.
+        coupling: replaces ``experiment.coupling`` when given.
         fmu_dir: where FMU names not found next to the TOML file are looked up.
 
     Raises:
@@ -392,12 +404,13 @@ def load_system(path: Path | str, *, overrides: Sequence[str] = (), stop_time_s:
         doc = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
-    return system_from_dict(doc, path=path, overrides=overrides, stop_time_s=stop_time_s,
+    return system_from_dict(doc, path=path, overrides=overrides, stop_time_s=stop_time_s, coupling=coupling,
                             fmu_dir=fmu_dir)
 
 
 def system_from_dict(doc: Mapping[str, Any], *, path: Path, overrides: Sequence[str] = (),
-                     stop_time_s: float | None = None, fmu_dir: Path = DEFAULT_FMU_DIR) -> SystemConfig:
+                     stop_time_s: float | None = None, coupling: str | None = None,
+                     fmu_dir: Path = DEFAULT_FMU_DIR) -> SystemConfig:
     """Like :func:`load_system` for an already parsed document; ``path`` anchors relative files."""
     base = path.parent
     p = _Problems(str(path))
@@ -478,9 +491,11 @@ def system_from_dict(doc: Mapping[str, Any], *, path: Path, overrides: Sequence[
 
     experiment = None
     try:
-        exp_kwargs = {k: exp_doc[k] for k in ("stop_time_s", "step_s", "overrun") if k in exp_doc}
+        exp_kwargs = {k: exp_doc[k] for k in ("stop_time_s", "step_s", "overrun", "coupling") if k in exp_doc}
         if stop_time_s is not None:
             exp_kwargs["stop_time_s"] = stop_time_s
+        if coupling is not None:
+            exp_kwargs["coupling"] = coupling
         if "stop_time_s" not in exp_kwargs:
             p.add("experiment.stop_time_s: required (seconds)")
         else:

@@ -17,13 +17,13 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-from plant_models.contract import PLANT_INPUTS, PLANT_OUTPUTS, Signal, names
+from plant_models.contract import CMD_VALID, PLANT_INPUTS, PLANT_OUTPUTS, STATE_VALID, Signal, names, reals
 from plant_models.params import MOTOR_NAMES, TORQUE_NAMES
 
 
 def _inputs() -> list[Signal]:
     return [Signal(name=s.name, causality="input", unit=s.unit, description=s.description)
-            for s in PLANT_OUTPUTS]
+            for s in reals(PLANT_OUTPUTS)]
 
 
 def _outputs() -> list[Signal]:
@@ -59,11 +59,23 @@ INTEGER_OUTPUTS: tuple[tuple[str, str], ...] = (
     ("iterations", "solver iterations of this step"),
 )
 
+#: Real inputs: the plant slot's measured outputs.
 CONTROLLER_INPUTS: tuple[Signal, ...] = tuple(_inputs())
+#: Real outputs: the command (the plant slot's inputs), then what the controller did.
 CONTROLLER_OUTPUTS: tuple[Signal, ...] = tuple(_outputs())
+#: Boolean input: the plant slot's handshake. While false the controller has no measurement: it
+#: brakes from its last command, or, before it has ever had a state, sends no command at all.
+STATE_VALID_INPUT = Signal(name=STATE_VALID.name, causality="input", unit=None, type="Boolean", start=True,
+                           description=STATE_VALID.description + "; while false the controller does not "
+                                       "plan from them")
+#: Boolean output: the command handshake (false until the controller has seen a valid state).
+CMD_VALID_OUTPUT = Signal(name=CMD_VALID.name, causality="output", unit=None, type="Boolean", start=False,
+                          description="true when theta_cmd_* and theta_dot_cmd_* are a command; false until "
+                                      "the first valid measured state (the robot then holds)")
 
 # The command outputs must be exactly the plant slot's inputs, so the shorthand wiring holds.
-assert names(CONTROLLER_OUTPUTS)[:len(PLANT_INPUTS)] == names(PLANT_INPUTS)
+assert names(CONTROLLER_OUTPUTS)[:len(reals(PLANT_INPUTS))] == names(reals(PLANT_INPUTS))
+assert {s.name for s in PLANT_INPUTS} - {s.name for s in CONTROLLER_OUTPUTS} == {CMD_VALID_OUTPUT.name}
 
 
 # --- parameters -----------------------------------------------------------------------------------

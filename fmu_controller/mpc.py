@@ -177,18 +177,19 @@ class MpcController:
 
     # --- the step -------------------------------------------------------------------------------------
 
-    def step(self, theta_meas: Any, theta_dot_meas: Any) -> MpcResult:
+    def step(self, theta_meas: Any, theta_dot_meas: Any, *, state_valid: bool = True) -> MpcResult:
         """One control step from the measured motor state (rad, rad/s; shape (5,) each).
 
-        Never raises for non-finite or out-of-bound values (they are statuses); raises
-        :class:`~fmu_controller.errors.MpcInputError` only for a wrong shape.
+        ``state_valid`` false (the plant slot says the values are not a measured state) is handled
+        like a non-finite measurement. Never raises for non-finite or out-of-bound values (they are
+        statuses); raises :class:`~fmu_controller.errors.MpcInputError` only for a wrong shape.
         """
         t_start = time.perf_counter()
         theta_m = np.array(theta_meas, dtype=float)
         v_m = np.array(theta_dot_meas, dtype=float)
         if theta_m.shape != (NM,) or v_m.shape != (NM,):
             raise MpcInputError(f"theta_meas, theta_dot_meas: expected shapes ({NM},), got {theta_m.shape}, {v_m.shape}")
-        if not (np.all(np.isfinite(theta_m)) and np.all(np.isfinite(v_m))):
+        if not (state_valid and np.all(np.isfinite(theta_m)) and np.all(np.isfinite(v_m))):
             return self._invalid_input_step(t_start)
         cfg = self.config
         # Judged on the measurement itself, before any anchoring: an impossible measured velocity
@@ -350,8 +351,11 @@ class MpcController:
         return self._stop_plan(theta0, v0), MpcStatus.FALLBACK_STOP
 
     def _invalid_input_step(self, t_start: float) -> MpcResult:
-        """Non-finite measurement: brake from the last command (or from rest at the projected home)."""
-        if self._last_command is not None:
+        """No usable measurement: brake from the last command. Before any command there is nothing
+        to brake from and no position to go to: the result is marked ``command_valid`` false (the
+        robot holds where it stands) and the controller stays as reset."""
+        has_command = self._last_command is not None
+        if has_command:
             est_theta, est_v = self._last_command.theta_rad, self._last_command.theta_dot_rad_s
         else:
             est_theta, est_v = np.zeros(NM), np.zeros(NM)
@@ -363,16 +367,19 @@ class MpcController:
         lin = tuple(np.asarray(x, float) for x in self.model.linearize(theta0, v0))
         lin_s = time.perf_counter() - t_lin
         self._shifted_fallbacks = self.n
-        return self._finish(plan, command, MpcStatus.INPUT_INVALID, False, None, 0, lin, lin_s, 0.0, t_start)
+        return self._finish(plan, command, MpcStatus.INPUT_INVALID, False, None, 0, lin, lin_s, 0.0, t_start,
+                            command_valid=has_command)
 
     def _finish(self, plan: _Plan, command: MotorCommand, status: MpcStatus, ok: bool, sol: QpSolution | None,
-                iterations: int, lin: tuple, lin_s: float, solver_s: float, t_start: float) -> MpcResult:
+                iterations: int, lin: tuple, lin_s: float, solver_s: float, t_start: float, *,
+                command_valid: bool = True) -> MpcResult:
         tau_lin = self._torques(plan, lin)
         tau_net = np.asarray(self.model.evaluate(plan.theta, plan.v), float)
         lin_err = float(np.max(np.abs(tau_lin - tau_net)))
-        self._plan = plan
-        self._last_command = command
-        self._xi = float(plan.xi[0])
+        if command_valid:  # a command not sent is neither a plan to shift nor a state to brake from
+            self._plan = plan
+            self._last_command = command
+            self._xi = float(plan.xi[0])
         result_plan = MpcPlan(theta_rad=plan.theta, theta_dot_rad_s=plan.v, theta_ddot_rad_s2=plan.a, s=plan.s,
                               xi=plan.xi, sigma_mnm=plan.sigma, tau_lin_mnm=tau_lin)
         return MpcResult(
@@ -380,7 +387,7 @@ class MpcController:
             solver_return="" if sol is None else sol.return_status, iterations=iterations,
             timings=MpcTimings(linearization_s=lin_s, solver_s=solver_s, total_s=time.perf_counter() - t_start),
             slack_max_mnm=float(np.max(plan.sigma)), tau_pred_mnm=tau_lin[0], lin_err_max_mnm=lin_err,
-            plan=result_plan)
+            plan=result_plan, command_valid=command_valid)
 
 
 def _shift_index(groups: list[tuple[int, int]]) -> np.ndarray:

@@ -28,7 +28,8 @@ class MpcStatus(enum.IntEnum):
     FALLBACK_SHIFTED = 3
     #: The solver failed and no consistent plan was left: brake every motor at its bound.
     FALLBACK_STOP = 4
-    #: The measured state was not finite: brake from the last commanded state, no solve.
+    #: The measured state was not finite or not valid (``state_valid`` false): brake from the last
+    #: commanded state, no solve; before any command, send none (``cmd_valid`` false).
     INPUT_INVALID = 5
 
 
@@ -82,6 +83,8 @@ class MpcResult:
     slack_max_mnm: largest torque slack of the plan; tau_pred_mnm (6,): linearized torque
         planned at k = 1; lin_err_max_mnm: max |linearized − network torque| along the plan.
     plan: the trajectory behind the command (for a fallback, the fallback's plan).
+    command_valid: false only when there was no command to give (no valid measured state yet):
+        the robot is to hold where it stands (the contract's ``cmd_valid``).
     """
 
     command: MotorCommand
@@ -96,3 +99,4 @@ class MpcResult:
     tau_pred_mnm: np.ndarray
     lin_err_max_mnm: float
     plan: MpcPlan
+    command_valid: bool = True

@@ -15,12 +15,12 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from pythonfmu import Fmi2Causality, Fmi2Slave, Fmi2Variability, Integer, Real, String
+from pythonfmu import Boolean, Fmi2Causality, Fmi2Slave, Fmi2Variability, Integer, Real, String
 from pythonfmu.enums import Fmi2Status
 
 import fmu_controller
-from fmu_controller.controller_spec import (CONTROLLER_INPUTS, CONTROLLER_OUTPUTS, INTEGER_OUTPUTS, PARAMETERS,
-                                            config_from_parameters)
+from fmu_controller.controller_spec import (CMD_VALID_OUTPUT, CONTROLLER_INPUTS, CONTROLLER_OUTPUTS, INTEGER_OUTPUTS,
+                                            PARAMETERS, STATE_VALID_INPUT, config_from_parameters)
 from fmu_controller.errors import ControllerError, TorqueModelFileError
 from fmu_controller.mpc import MpcController
 from fmu_controller.torque_model import TorqueModel
@@ -42,6 +42,7 @@ class TendonMpc(Fmi2Slave):
         self._in = np.zeros(len(CONTROLLER_INPUTS))
         self._out = np.zeros(len(CONTROLLER_OUTPUTS))
         self._int_out = {name: 0 for name, _ in INTEGER_OUTPUTS}
+        self._flags = {STATE_VALID_INPUT.name: STATE_VALID_INPUT.start, CMD_VALID_OUTPUT.name: CMD_VALID_OUTPUT.start}
         self._params = {p.name: p.start for p in PARAMETERS}
         self._controller: MpcController | None = None
         self._rejected = "TendonMpc is not initialized"
@@ -52,6 +53,13 @@ class TendonMpc(Fmi2Slave):
         for i, s in enumerate(CONTROLLER_OUTPUTS):
             self.register_variable(Real(s.name, causality=Fmi2Causality.output, variability=Fmi2Variability.continuous,
                                         description=s.description, getter=lambda i=i: float(self._out[i])))
+        self.register_variable(Boolean(STATE_VALID_INPUT.name, causality=Fmi2Causality.input,
+                                       variability=Fmi2Variability.discrete, description=STATE_VALID_INPUT.description,
+                                       getter=lambda: self._flags[STATE_VALID_INPUT.name],
+                                       setter=lambda v: self._flags.__setitem__(STATE_VALID_INPUT.name, bool(v))))
+        self.register_variable(Boolean(CMD_VALID_OUTPUT.name, causality=Fmi2Causality.output,
+                                       variability=Fmi2Variability.discrete, description=CMD_VALID_OUTPUT.description,
+                                       getter=lambda: self._flags[CMD_VALID_OUTPUT.name]))
         for name, text in INTEGER_OUTPUTS:
             self.register_variable(Integer(name, causality=Fmi2Causality.output, variability=Fmi2Variability.discrete,
                                            description=text, getter=lambda n=name: self._int_out[n]))
@@ -83,8 +91,11 @@ class TendonMpc(Fmi2Slave):
             self._rejected = f"TendonMpc initialization rejected: {exc}"
             self.log(self._rejected, Fmi2Status.error)
             return
-        # Until the first step the command holds the measured position: never a jump to zero.
-        self._out[_CMD] = self._in[:N_MOTORS] if np.all(np.isfinite(self._in[:N_MOTORS])) else 0.0
+        # Until the first step the command holds the measured position (inside the bounds), flagged
+        # as no command (cmd_valid false): never a jump to zero.
+        bounds = self._controller.bounds
+        held = self._in[:N_MOTORS] if np.all(np.isfinite(self._in[:N_MOTORS])) else np.zeros(N_MOTORS)
+        self._out[_CMD] = np.clip(held, bounds.theta_min, bounds.theta_max)
         self._write_reference(0.0)
 
     def do_step(self, current_time, step_size):
@@ -93,11 +104,14 @@ class TendonMpc(Fmi2Slave):
         if refusal is not None:
             self.log(refusal.message, Fmi2Status[refusal.status])
             return False
-        r = self._controller.step(self._in[:N_MOTORS], self._in[N_MOTORS:2 * N_MOTORS])
+        r = self._controller.step(self._in[:N_MOTORS], self._in[N_MOTORS:2 * N_MOTORS],
+                                  state_valid=self._flags[STATE_VALID_INPUT.name])
         o, c = self._out, r.command
-        o[_CMD] = c.theta_rad
-        o[_INDEX["theta_dot_cmd_R"]:_INDEX["theta_dot_cmd_R"] + N_MOTORS] = c.theta_dot_rad_s
-        o[_INDEX["theta_ddot_cmd_R"]:_INDEX["theta_ddot_cmd_R"] + N_MOTORS] = c.theta_ddot_rad_s2
+        self._flags[CMD_VALID_OUTPUT.name] = r.command_valid
+        if r.command_valid:  # otherwise the held outputs stay (the robot ignores them anyway)
+            o[_CMD] = c.theta_rad
+            o[_INDEX["theta_dot_cmd_R"]:_INDEX["theta_dot_cmd_R"] + N_MOTORS] = c.theta_dot_rad_s
+            o[_INDEX["theta_ddot_cmd_R"]:_INDEX["theta_ddot_cmd_R"] + N_MOTORS] = c.theta_ddot_rad_s2
         o[_INDEX["tau_pred_R"]:_INDEX["tau_pred_R"] + len(r.tau_pred_mnm)] = r.tau_pred_mnm
         o[_INDEX["s"]] = r.s0
         o[_INDEX["slack_max"]] = r.slack_max_mnm
@@ -107,7 +121,7 @@ class TendonMpc(Fmi2Slave):
         self._write_reference(r.xi)
         self._int_out["status"] = int(r.status)
         self._int_out["iterations"] = int(r.iterations)
-        if r.status >= r.status.FALLBACK_SHIFTED:
+        if r.status >= r.status.FALLBACK_SHIFTED and r.command_valid:
             self._int_out["fallback_count"] += 1
         return True
 

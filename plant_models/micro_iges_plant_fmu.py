@@ -21,12 +21,13 @@ model description).
 from __future__ import annotations
 
 
-from pythonfmu import Fmi2Causality, Fmi2Slave, Fmi2Variability, Integer, Real
+from pythonfmu import Fmi2Slave
 from pythonfmu.default_experiment import DefaultExperiment
 from pythonfmu.enums import Fmi2Status
 
 from plant_models import plant_spec
 from plant_models.fixed_step import refuse_step
+from plant_models.fmu_variables import pythonfmu_variable
 from plant_models.params import STEP_S
 from plant_models.plant_params import PlantConfigError
 
@@ -46,16 +47,7 @@ class MicroIgesPlant(Fmi2Slave):
         self._plant = None
         self._invalid: str | None = None  # the parameter error, if initialisation rejected them
         for spec in plant_spec.VARIABLES:
-            self.register_variable(self._variable(spec))
-
-    def _variable(self, spec: plant_spec.VariableSpec) -> Real | Integer:
-        values, name = self._values, spec.name
-        kind, cast = (Real, float) if spec.type == "Real" else (Integer, int)
-        options = dict(causality=Fmi2Causality[spec.causality], variability=Fmi2Variability[spec.variability],
-                       description=spec.description, getter=lambda: values[name])
-        if spec.causality != "output":
-            options["setter"] = lambda value: values.__setitem__(name, cast(value))
-        return kind(name, **options)
+            self.register_variable(pythonfmu_variable(spec, self._values))
 
     def log(self, msg, status=Fmi2Status.ok, category=None, debug=None):
         # FMI passes a log message as a printf format string (fmi2CallbackLogger): a bare '%' in
@@ -79,13 +71,15 @@ class MicroIgesPlant(Fmi2Slave):
             return False
         values = self._values
         self._plant.step([values[n] for n in plant_spec.THETA_CMD_NAMES],
-                         [values[n] for n in plant_spec.THETA_DOT_CMD_NAMES])
+                         [values[n] for n in plant_spec.THETA_DOT_CMD_NAMES],
+                         valid=bool(values[plant_spec.CMD_VALID_NAME]))
         self._publish()
         return True
 
     def _publish(self) -> None:
         values, plant = self._values, self._plant
         values.update(zip(plant_spec.REAL_OUTPUT_NAMES, plant.outputs().vector.tolist()))
+        values["state_valid"] = True  # a simulated plant always knows its state
         values["rejected_commands"] = plant.rejected_commands
         values["clamped_commands"] = plant.clamped_commands
 

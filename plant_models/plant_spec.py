@@ -17,14 +17,14 @@ import math
 from dataclasses import dataclass
 from typing import Callable, Mapping
 
-from plant_models.contract import PLANT_INPUTS, PLANT_OUTPUTS, PLANT_TRUTH_OUTPUTS, Signal
+from plant_models.contract import CMD_VALID, PLANT_INPUTS, PLANT_OUTPUTS, PLANT_TRUTH_OUTPUTS, Signal, reals
 from plant_models.params import MOTOR_NAMES, THETA_MAX_RAD
 from plant_models.plant_params import PlantConfigError, PlantParams
 from plant_models.transmission import N_OUTPUTS, OUTPUT_LAYOUT, TendonPlant
 
 _CAUSALITIES = ("input", "output", "parameter")
 _VARIABILITIES = ("continuous", "discrete", "fixed")
-_TYPES = ("Real", "Integer", "String")
+_TYPES = ("Real", "Integer", "Boolean", "String")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -32,8 +32,8 @@ class VariableSpec:
     """One scalar FMI variable of a plant-slot FMU (the plant's; the HIL adapter's reuse it).
 
     ``causality``: input, output or parameter. ``variability``: continuous (Real inputs and
-    outputs), discrete (Integer outputs), fixed (parameters, set before initialisation).
-    ``unit``: FMI unit of a Real ("1" = dimensionless); None for an Integer or a String (FMI 2.0
+    outputs), discrete (Integer outputs, Boolean inputs and outputs), fixed (parameters, set before
+    initialisation). ``unit``: FMI unit of a Real ("1" = dimensionless); None otherwise (FMI 2.0
     gives them no unit). ``start``: the start value of inputs and parameters; None for outputs, which
     are calculated.
     """
@@ -60,7 +60,8 @@ class VariableSpec:
 
 def _from_signal(signal: Signal) -> VariableSpec:
     is_input = signal.causality == "input"
-    return VariableSpec(name=signal.name, causality=signal.causality, variability="continuous", type="Real",
+    return VariableSpec(name=signal.name, causality=signal.causality,
+                        variability="continuous" if signal.type == "Real" else "discrete", type=signal.type,
                         unit=signal.unit, description=signal.description,
                         start=signal.start if is_input else None)
 
@@ -75,10 +76,12 @@ _SCALE_DESCRIPTIONS = {
                        "elastic-return torque)",
 }
 
-#: Inputs: the contract's commanded motion.
+#: Inputs: the contract's commanded motion and its handshake ``cmd_valid``.
 INPUTS: tuple[VariableSpec, ...] = tuple(_from_signal(s) for s in PLANT_INPUTS)
-#: Real outputs: the contract's outputs, then the simulated plant's truth (joint angles, tip).
-REAL_OUTPUTS: tuple[VariableSpec, ...] = tuple(_from_signal(s) for s in PLANT_OUTPUTS + PLANT_TRUTH_OUTPUTS)
+#: Real outputs: the contract's Real outputs, then the simulated plant's truth (joint angles, tip).
+REAL_OUTPUTS: tuple[VariableSpec, ...] = tuple(_from_signal(s) for s in reals(PLANT_OUTPUTS) + PLANT_TRUTH_OUTPUTS)
+#: Boolean outputs: the contract's handshake ``state_valid``.
+FLAG_OUTPUTS: tuple[VariableSpec, ...] = tuple(_from_signal(s) for s in PLANT_OUTPUTS if s.type == "Boolean")
 #: Integer outputs: how many command steps the plant rejected or clamped so far.
 COUNTER_OUTPUTS: tuple[VariableSpec, ...] = (
     VariableSpec(name="rejected_commands", causality="output", variability="discrete", type="Integer",
@@ -105,18 +108,19 @@ PARAMETERS: tuple[VariableSpec, ...] = (
             for m in MOTOR_NAMES)
 )
 #: Every variable, in registration order.
-VARIABLES: tuple[VariableSpec, ...] = INPUTS + REAL_OUTPUTS + COUNTER_OUTPUTS + PARAMETERS
+VARIABLES: tuple[VariableSpec, ...] = INPUTS + REAL_OUTPUTS + FLAG_OUTPUTS + COUNTER_OUTPUTS + PARAMETERS
 
 THETA_CMD_NAMES: tuple[str, ...] = tuple(f"theta_cmd_{m}" for m in MOTOR_NAMES)
 THETA_DOT_CMD_NAMES: tuple[str, ...] = tuple(f"theta_dot_cmd_{m}" for m in MOTOR_NAMES)
 REAL_OUTPUT_NAMES: tuple[str, ...] = tuple(v.name for v in REAL_OUTPUTS)
+CMD_VALID_NAME: str = CMD_VALID.name
 COUNTER_NAMES: tuple[str, ...] = tuple(v.name for v in COUNTER_OUTPUTS)
 PARAMETER_NAMES: tuple[str, ...] = tuple(v.name for v in PARAMETERS)
 
 
 def _check_layout() -> None:
     """The Real outputs must be the plant's output vector, entry by entry, in the same order."""
-    expected = [v.name for v in INPUTS]
+    expected = [v.name for v in INPUTS if v.type == "Real"]
     if tuple(expected) != THETA_CMD_NAMES + THETA_DOT_CMD_NAMES:
         raise RuntimeError(f"plant contract inputs {expected} are not theta_cmd_*, theta_dot_cmd_* in motor order")
     groups = {"theta": "theta_", "theta_dot": "theta_dot_", "tau_mnm": "tau_", "q": "q_", "tip": "tip_"}
@@ -136,9 +140,10 @@ def variable_units() -> dict[str, str]:
     return {v.name: v.unit for v in VARIABLES if v.type == "Real" and v.unit is not None}
 
 
-def start_values() -> dict[str, float | int]:
-    """Initial value of every variable: start values for inputs and parameters, 0 for outputs."""
-    return {v.name: (v.start if v.start is not None else (0 if v.type == "Integer" else 0.0)) for v in VARIABLES}
+def start_values(variables: tuple[VariableSpec, ...] = VARIABLES) -> dict[str, float | int | bool | str]:
+    """Initial value of every variable: start values for inputs and parameters, 0 (false) for outputs."""
+    zero = {"Integer": 0, "Boolean": False}
+    return {v.name: (v.start if v.start is not None else zero.get(v.type, 0.0)) for v in variables}
 
 
 def plant_from_parameters(values: Mapping[str, float | int], *,

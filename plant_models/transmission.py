@@ -43,6 +43,8 @@ Commands: a command with any non-finite entry is rejected. The motors hold the l
 position with zero velocity feed-forward; the rejection is counted and a warning is given once
 per burst. A position outside the motor bounds, or a velocity feed-forward beyond
 ``theta_dot_cmd_max_rad_s``, is clamped and counted the same way, like a servo's software limits.
+A step marked not valid (the contract's ``cmd_valid`` false) holds the last valid position the
+same way, without counting: nobody sent a command (at start the motors hold ``theta0``).
 """
 
 from __future__ import annotations
@@ -274,15 +276,15 @@ class TendonPlant:
 
     # --- stepping --------------------------------------------------------------------------------
 
-    def step(self, theta_cmd: Sequence[float], theta_dot_cmd: Sequence[float]) -> PlantOutputs:
+    def step(self, theta_cmd: Sequence[float], theta_dot_cmd: Sequence[float], *, valid: bool = True) -> PlantOutputs:
         """Advance exactly one 10 ms step under the command; return the outputs at its end.
 
         ``theta_cmd`` (5,) rad: desired motor positions at the end of the step (R, e1, e2, W, j1).
-        ``theta_dot_cmd`` (5,) rad/s: velocity feed-forward. Non-finite or out-of-range values are
-        handled as the module docstring says, never raised. Raises ``ValueError`` only for a wrong
-        shape (a programming error).
+        ``theta_dot_cmd`` (5,) rad/s: velocity feed-forward. ``valid`` false: no command this step,
+        hold the last valid one. Non-finite or out-of-range values are handled as the module
+        docstring says, never raised. Raises ``ValueError`` only for a wrong shape (a programming error).
         """
-        cmd, vel = self._accept(theta_cmd, theta_dot_cmd)
+        cmd, vel = self._accept(theta_cmd, theta_dot_cmd, valid)
         n = self._n
         kp, kd, kd_eff, kih = self._kp, self._kd, self._kd_eff, self._kih
         tau_min, tau_max = self._tau_min, self._tau_max
@@ -328,13 +330,16 @@ class TendonPlant:
         self._out = self._output_vector()
         return PlantOutputs(vector=self._out)
 
-    def _accept(self, theta_cmd: Sequence[float], theta_dot_cmd: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
+    def _accept(self, theta_cmd: Sequence[float], theta_dot_cmd: Sequence[float],
+                valid: bool) -> tuple[np.ndarray, np.ndarray]:
         """The command actually applied, as (6,) position and velocity arrays (jaw 2 = jaw 1)."""
         both = np.concatenate((theta_cmd, theta_dot_cmd)).astype(float, copy=False)
         if both.shape != (2 * P.N_MOTORS,) or len(theta_cmd) != P.N_MOTORS:
             raise ValueError(f"theta_cmd, theta_dot_cmd: expected shapes ({P.N_MOTORS},), "
                              f"got {np.shape(theta_cmd)} and {np.shape(theta_dot_cmd)}")
-        if not np.logical_and.reduce(np.isfinite(both)):  # ufunc.reduce: no ndarray.all() wrapper
+        if not valid:
+            both = np.concatenate([self._last_cmd, np.zeros(P.N_MOTORS)])
+        elif not np.logical_and.reduce(np.isfinite(both)):  # ufunc.reduce: no ndarray.all() wrapper
             self.rejected_commands += 1
             if not self._rejecting:
                 self._warn(f"theta_cmd/theta_dot_cmd: expected finite values, got {both[:5].tolist()} / "

@@ -124,6 +124,25 @@ def test_both_implementations_pass_the_same_checks(which, project_fmus, robot, t
     inst.fmu.terminate()
 
 
+@pytest.mark.parametrize("which", ["MicroIgesPlant", "HilAdapter"])
+def test_both_implementations_hold_while_cmd_valid_is_false(which, project_fmus, robot, tmp_path):
+    params = {"theta0_W": 20.0} | ({"port": robot} if which == "HilAdapter" else {})
+    inst = _Instance(project_fmus / f"{which}.fmu", tmp_path, params)
+    assert inst.fmu.getBoolean([inst.vr["state_valid"]]) == [True]
+    cmd = [inst.vr[n] for n in plant_spec.THETA_CMD_NAMES]
+    inst.fmu.setReal(cmd, [0.0, 0.0, 0.0, 21.0, 0.0])
+    t0, k = time.monotonic(), 0
+    for valid in (False, True):
+        inst.fmu.setBoolean([inst.vr["cmd_valid"]], [valid])
+        for _ in range(30):
+            time.sleep(max(0.0, t0 + k * STEP_S - time.monotonic()))  # real time, as the robot needs
+            inst.fmu.doStep(currentCommunicationPoint=k * STEP_S, communicationStepSize=STEP_S)
+            k += 1
+        expected = 21.0 if valid else 20.0  # not valid: no command, the motors hold where they stand
+        assert inst.real(["theta_W"])[0] == pytest.approx(expected, abs=0.05), valid
+    assert inst.fmu.getInteger([inst.vr["rejected_commands"]]) == [0]  # holding is not a rejection
+
+
 def test_no_robot_is_logged_at_initialisation_and_every_step_fails(project_fmus, tmp_path):
     messages: list[str] = []
     system = load_system(SYSTEMS / "test2_hil.toml", fmu_dir=project_fmus, stop_time_s=0.05,

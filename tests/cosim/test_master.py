@@ -16,7 +16,7 @@ sys.path.insert(0, str(Path(__file__).parent / "fixtures"))
 from cosim_fixture_build import build_fixture_fmus, write_system  # noqa: E402
 
 from cosim import master  # noqa: E402
-from cosim.errors import FmiCallError, RunFailed  # noqa: E402
+from cosim.errors import ConfigError, FmiCallError, RunFailed  # noqa: E402
 from cosim.master import run_system  # noqa: E402
 from cosim.system import load_system  # noqa: E402
 
@@ -77,6 +77,22 @@ def test_order_decides_who_sees_the_previous_step(fmus, tmp_path):
     y = [float(r[header.index("integ.y [rad]")]) for r in rows]
     u = [float(r[header.index("ctl.u [rad/s]")]) for r in rows]
     assert all(u[k + 1] == pytest.approx(-3.0 * y[k], abs=1e-12) for k in range(10))
+
+
+def test_jacobi_coupling_steps_everyone_on_the_previous_values_from_zero(fmus, tmp_path):
+    path = write_system(tmp_path, fmus, stop=0.1)
+    result = run_system(load_system(path, coupling="jacobi"), tmp_path / "out")
+    header, rows = _rows(result.csv_path)
+    col = {h.split(" ")[0]: [float(r[i]) for r in rows] for i, h in enumerate(header)}
+    for k in range(10):
+        # step k sees the values logged at row k, except step 0, which sees 0 (nothing exchanged yet)
+        u = col["cmd.u"][k] if k else 0.0
+        y = col["integ.y"][k] if k else 0.0
+        assert col["integ.y"][k + 1] == pytest.approx(col["integ.y"][k] + 2.0 * u * DT, abs=1e-12)
+        assert col["ctl.u"][k + 1] == pytest.approx(-3.0 * y, abs=1e-12)
+    assert col["integ.y"][1] == col["integ.y"][0] == 0.5 and col["ctl.u"][1] == 0.0
+    with pytest.raises(ConfigError, match=r"experiment\.coupling: expected one of \['gauss-seidel', 'jacobi'\], got 'gs'"):
+        load_system(path, coupling="gs")
 
 
 class _Boom:

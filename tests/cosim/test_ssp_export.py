@@ -1,11 +1,11 @@
 """The SSP export: the archive fmpy.ssp reads, its parameter set, its HIL variant, and its runs.
 
-fmpy.ssp's ``simulate_ssp`` steps as a Jacobi master from connectors at 0.0, the project's master
-as Gauss–Seidel from the outputs after initialization, so the two runs differ (measured: up to
-6 rad on the wrist motor within 1 s). The tests pin the difference down to that alone:
-``replay_ssp`` drives the same archive with fmpy.ssp's own reader and component functions and
-reproduces ``simulate_ssp`` exactly with the Jacobi scheme, and the master's run exactly with
-the Gauss–Seidel one. Every FMU-loading run happens in a child process.
+fmpy.ssp's ``simulate_ssp`` steps as a Jacobi master from connectors at 0.0; the project's master
+does the same with ``coupling = "jacobi"``, and the tests require the two runs to be equal. The
+same archive stepped Gauss–Seidel from the outputs after initialization (``replay_ssp``, with
+fmpy.ssp's own reader and component functions) gives the master's default run. The zero start
+is harmless: 0.0 reads as ``state_valid`` / ``cmd_valid`` false, so the robot holds and the
+controller waits. Every FMU-loading run happens in a child process.
 """
 
 from __future__ import annotations
@@ -23,12 +23,14 @@ from cosim.isolation import run_in_subprocess
 from cosim.scenarios import system_path
 from cosim.ssp_export import (HIL_SSD_NAME, REALTIME_ANNOTATION, SSD_NAME, SspExportError, bound_parameter_set,
                               export_ssp, hil_variant, replay_ssp, simulate_with_fmpy)
+from cosim.system import COUPLINGS
 from cosim.system import load_system
 from cosim.tracking_report import read_trajectory
 from plant_models.params import MOTOR_NAMES
 
 STOP_S = 1.0
 THETA = [f"plant.theta_{m}" for m in MOTOR_NAMES]
+COMPARED = THETA + ["plant.tip_x", "plant.tip_y", "plant.tip_z", "controller.xi", "controller.cmd_valid"]
 
 
 @pytest.fixture(scope="module")
@@ -56,7 +58,7 @@ def test_fmpy_reads_the_scenario_connections_and_parameters(ssp, project_fmus):
     assert comps == {"controller": "resources/TendonMpc.fmu", "plant": "resources/MicroIgesPlant.fmu"}
     read = {(f"{c.startElement}.{c.startConnector}", f"{c.endElement}.{c.endConnector}")
             for c in ssd.system.connections}
-    assert read == _pairs(system) and len(read) == 26 == ssp.connections  # 16 measured, 10 commanded
+    assert read == _pairs(system) and len(read) == 28 == ssp.connections  # 16 + 1 measured, 10 + 1 commanded
     expected = {f"{c.name}.{k}": float(v) for c in system.components for k, v in c.parameters.items()}
     got = {p.name: float(p.value) for p in bound_parameter_set(ssp.path).parameters}
     assert got == expected and got["controller.theta_dot_max"] == 100.0  # test 2's bound
@@ -96,29 +98,31 @@ def test_cli_export_ssp(tmp_path, project_fmus):
     assert {p.name: float(p.value) for p in bound_parameter_set(out).parameters}["controller.T"] == 15.0
 
 
-def test_fmpy_simulates_it_and_the_master_run_matches(ssp, project_fmus, tmp_path):
-    run_dir = tmp_path / "master"
+def _master_run(out: Path, project_fmus: Path, coupling: str):
     subprocess.run([sys.executable, "-m", "cosim", "run", str(system_path(2)), "--stop-time", str(STOP_S),
-                    "--out", str(run_dir), "--fmu-dir", str(project_fmus), "--quiet"], cwd=REPO_ROOT, check=True,
-                   timeout=120)
-    master = read_trajectory(run_dir / "trajectory.csv")
-    stock = run_in_subprocess(simulate_with_fmpy, ssp.path, STOP_S, names=THETA)
-    jacobi = run_in_subprocess(replay_ssp, ssp.path, STOP_S, names=THETA, method="jacobi", start="zero")
-    gauss_seidel = run_in_subprocess(replay_ssp, ssp.path, STOP_S, names=THETA)
+                    "--coupling", coupling, "--out", str(out), "--fmu-dir", str(project_fmus), "--quiet"],
+                   cwd=REPO_ROOT, check=True, timeout=120)
+    return read_trajectory(out / "trajectory.csv")
+
+
+def test_fmpy_simulates_it_and_the_master_run_matches(ssp, project_fmus, tmp_path):
+    master = {c: _master_run(tmp_path / c, project_fmus, c) for c in COUPLINGS}
+    stock = run_in_subprocess(simulate_with_fmpy, ssp.path, STOP_S, names=COMPARED)
+    gauss_seidel = run_in_subprocess(replay_ssp, ssp.path, STOP_S, names=COMPARED)
 
     n = int(round(STOP_S / 0.01))
-    assert len(stock["time"]) == n == master.n_rows - 1
-    for name in THETA:
-        ours = master.columns[name][1:]  # master row k+1 = after step k = fmpy row k
-        # the archive is the scenario: stepped as the master steps, it gives the master's run
-        np.testing.assert_allclose(gauss_seidel[name], ours, rtol=0, atol=1e-9)
-        # and replay_ssp steps it as simulate_ssp does: the difference is the stepping alone
-        np.testing.assert_allclose(stock[name], jacobi[name], rtol=0, atol=1e-12)
-    # fmpy applied the bound parameters: the wrist starts at theta0_W = 40.55 rad, not 0
-    assert min(stock["plant.theta_W"]) > 20.0
-    # the zero start: in step 0 the plant servoes toward theta_cmd = 0, which pulls the motors
-    # that start away from 0 (e1, W) and leaves those that start at 0 (R, e2, j1) where the master has them
-    for m in ("R", "e2", "j1"):
-        assert abs(stock[f"plant.theta_{m}"][0] - master.columns[f"plant.theta_{m}"][1]) < 1e-3
-    for m in ("e1", "W"):
-        assert master.columns[f"plant.theta_{m}"][1] - stock[f"plant.theta_{m}"][0] > 0.1
+    assert len(stock["time"]) == n == master["jacobi"].n_rows - 1 == len(gauss_seidel["time"])
+    for name in COMPARED:
+        # master row k+1 = after step k = fmpy row k
+        np.testing.assert_allclose(stock[name], master["jacobi"].columns[name][1:], rtol=0, atol=1e-12,
+                                   err_msg=f"{name}: stock simulate_ssp against the master's Jacobi run")
+        np.testing.assert_allclose(gauss_seidel[name], master["gauss-seidel"].columns[name][1:], rtol=0,
+                                   atol=1e-9, err_msg=f"{name}: the archive stepped Gauss-Seidel against the master")
+    # fmpy applied the bound parameters, and its zero start moved nothing: in step 0 the controller
+    # saw state_valid false and sent no command, the robot saw cmd_valid false and held theta0.
+    theta0 = {p.name.removeprefix("plant.theta0_"): float(p.value) for p in bound_parameter_set(ssp.path).parameters
+              if p.name.startswith("plant.theta0_")}
+    for m in MOTOR_NAMES:
+        assert abs(stock[f"plant.theta_{m}"][0] - theta0.get(m, 0.0)) < 1e-9
+    assert stock["controller.cmd_valid"][:2] == [0.0, 1.0] and stock["controller.xi"][0] == 0.0
+    assert stock["controller.xi"][-1] > 0.0  # and then it tracks, one step behind the Gauss-Seidel run

@@ -133,6 +133,21 @@ def test_non_finite_input_brakes_and_does_not_poison_the_next_solve():
         ctl.step(np.zeros(4), np.zeros(5))
 
 
+def test_before_any_valid_state_there_is_no_command_and_no_progress():
+    cfg = MpcConfig(**LOOSE)
+    ctl = MpcController(cfg, MODEL)
+    theta, v = start_state(cfg)
+    for _ in range(3):  # e.g. a master that steps before it has exchanged any value
+        wait = ctl.step(np.zeros(5), np.zeros(5), state_valid=False)
+        assert not wait.command_valid and wait.status == MpcStatus.INPUT_INVALID and wait.xi == 0.0
+    first, fresh = ctl.step(theta, v), MpcController(cfg, MODEL).step(theta, v)
+    assert first.command_valid and first.status == MpcStatus.OK
+    np.testing.assert_array_equal(first.command.theta_rad, fresh.command.theta_rad)  # the wait left no trace
+    lost = ctl.step(theta, v, state_valid=False)  # a state that is not valid, after a command: brake from it
+    assert lost.command_valid and lost.status == MpcStatus.INPUT_INVALID and lost.s0 == 0.0
+    assert_command_safe(ctl, lost)
+
+
 class FailingBackend:
     def solve(self, data, x0, lam_x0, lam_a0):
         return QpSolution(x=x0, lam_x=lam_x0, lam_a=lam_a0, success=False, return_status="failed", iterations=0)

@@ -117,6 +117,25 @@ def test_garbage_in_every_input_keeps_commands_inside_the_hard_bounds(project_fm
         assert all(s != 0 for s in statuses[:10]) and statuses[-1] != 0
 
 
+def test_without_a_valid_state_it_sends_no_command_and_waits(project_fmus):
+    with controller(project_fmus) as (slave, vr, theta0):
+        flag = lambda name: bool(slave.getBoolean([vr[name]])[0])  # noqa: E731
+        assert flag("cmd_valid") is False  # nothing commanded before the first step
+        held = _commands(slave, vr)[0]
+        np.testing.assert_allclose(held, theta0)  # the measured position, never zero
+        slave.setReal([vr[f"theta_{m}"] for m in MOTOR_NAMES], [0.0] * len(MOTOR_NAMES))  # a zero-started master
+        slave.setBoolean([vr["state_valid"]], [False])
+        for k in range(3):
+            slave.doStep(currentCommunicationPoint=k * 0.01, communicationStepSize=0.01)
+            assert flag("cmd_valid") is False and slave.getReal([vr["xi"]]) == [0.0]
+            np.testing.assert_array_equal(_commands(slave, vr)[0], held)
+        slave.setReal([vr[f"theta_{m}"] for m in MOTOR_NAMES], list(theta0))
+        slave.setBoolean([vr["state_valid"]], [True])
+        slave.doStep(currentCommunicationPoint=0.03, communicationStepSize=0.01)
+        assert flag("cmd_valid") is True and slave.getReal([vr["xi"]])[0] > 0.0
+        assert slave.getInteger([vr["status"]]) == [0] and slave.getInteger([vr["fallback_count"]]) == [0]
+
+
 def test_closed_loop_with_the_plant_fmu_tracks_and_holds_the_bounds(project_fmus, tmp_path):
     """One second of Table II test 1 through the master: the guarantee and a sane error."""
     from cosim.tracking_report import report_for_run

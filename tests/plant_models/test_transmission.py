@@ -295,6 +295,24 @@ def test_non_finite_commands_are_rejected_held_counted_and_warned_once_per_burst
     assert "holding the last valid position [1.0, 2.0, -2.0, 3.0, 1.0]" in warnings[0]
 
 
+def test_a_step_without_a_valid_command_holds_the_last_valid_one_uncounted():
+    warnings: list[str] = []
+    theta0 = np.array([0.0, 1.0, 0.0, 20.0, 0.0])
+    plant = TendonPlant(PlantParams(**QUIET), theta0, warn=warnings.append)
+    reference = TendonPlant(PlantParams(**QUIET), theta0)
+    far = np.array([0.0, -3.0, 0.0, 0.0, 0.0])  # what a master's zero-initialised connection delivers
+    for _ in range(20):  # no command yet: hold theta0
+        np.testing.assert_array_equal(plant.step(far, far, valid=False).vector,
+                                      reference.step(theta0, np.zeros(5)).vector)
+    good = np.array([0.5, 1.5, -0.5, 20.5, 0.2])
+    plant.step(good, np.zeros(5))
+    reference.step(good, np.zeros(5))
+    for _ in range(20):  # after a command: hold that one
+        np.testing.assert_array_equal(plant.step(far * np.nan, far, valid=False).vector,
+                                      reference.step(good, np.zeros(5)).vector)
+    assert plant.rejected_commands == 0 and plant.clamped_commands == 0 and warnings == []
+
+
 def test_out_of_range_commands_are_clamped_to_the_bounds_and_counted():
     warnings: list[str] = []
     plant = TendonPlant(PlantParams(**QUIET), warn=warnings.append)
