@@ -8,6 +8,7 @@
     resources/MicroIgesPlant.fmu
     resources/HilAdapter.fmu
     resources/testN.ssv        the scenario's parameter set, bound once at the root system
+    resources/testN-hil.ssv    the same with the controller's measurement_delay = 1 (HIL variant)
 
 What goes in:
 
@@ -19,11 +20,13 @@ What goes in:
 - **Parameters**: the scenario's controller and plant parameters as an SSV parameter set
   ``resources/testN.ssv`` referenced by one ``ssd:ParameterBinding`` of the root system, so
   the names are ``controller.T``, ``plant.theta0_W``, ... (component-qualified, as SSP
-  requires of a system-level binding). Both SSDs bind the same file: the HIL adapter has the
-  same ``theta0_*`` parameters.
+  requires of a system-level binding). The HIL variant binds its own set,
+  ``resources/testN-hil.ssv``: the same (the HIL adapter has the plant's ``theta0_*``
+  parameters) plus ``controller.measurement_delay = 1``, as a robot on its own clock answers one
+  tick later.
 - **Variants**: SSP 1.0 puts variants of a system in further ``.ssd`` files at the archive's
-  root; ``SystemStructure.ssd`` is the default one. The HIL variant differs only in the plant
-  component's source and in an annotation (``org.tendon-mpc-cosim.realtime``) saying the
+  root; ``SystemStructure.ssd`` is the default one. The HIL variant differs in that parameter,
+  in the plant component's source and in an annotation (``org.tendon-mpc-cosim.realtime``) saying the
   component must be stepped on the wall clock, which SSP 1.0 cannot say otherwise. Both SSDs
   also carry an annotation ``org.tendon-mpc-cosim.master`` with the fixed 10 ms step, the
   step order and the stop condition of the scenario, and a ``DefaultExperiment`` with its
@@ -69,6 +72,9 @@ DEFAULT_SSP = REPO_ROOT / "build" / "TendonMpc.ssp"
 #: The FMU the HIL variant puts in the plant slot (same variables as the plant FMU).
 HIL_FMU = "HilAdapter.fmu"
 PLANT_COMPONENT = "plant"
+CONTROLLER_COMPONENT = "controller"
+#: The controller parameter, and its value, that a robot on its own clock needs (one tick later).
+HIL_DELAY_PARAMETER, HIL_DELAY_STEPS = "measurement_delay", 1
 
 _NS = {
     "ssd": "http://ssp-standard.org/SSP1/SystemStructureDescription",
@@ -149,7 +155,9 @@ def _check_unit(unit: str | None, where: str) -> None:
 
 
 def hil_variant(system_path: Path, *, fmu_dir: Path = DEFAULT_FMU_DIR) -> SystemConfig:
-    """The system of ``system_path`` with :data:`HIL_FMU` (``realtime = true``) in the plant slot.
+    """The system of ``system_path`` with :data:`HIL_FMU` (``realtime = true``) in the plant slot,
+    and the controller told of the robot's one step of measurement delay (a robot on its own
+    clock answers a command one tick later than a plant stepped after the controller).
 
     Loaded through :func:`cosim.system.system_from_dict`, so the swapped system is checked like any
     system file (every connection must exist on the adapter too).
@@ -165,6 +173,9 @@ def hil_variant(system_path: Path, *, fmu_dir: Path = DEFAULT_FMU_DIR) -> System
                              f"{HIL_FMU}, got {plant!r}")
     plant["fmu"] = HIL_FMU
     plant["realtime"] = True
+    controller = doc.get("components", {}).get(CONTROLLER_COMPONENT)
+    if isinstance(controller, dict):  # the robot ticks on its own clock: one step of measurement delay
+        controller.setdefault("parameters", {})[HIL_DELAY_PARAMETER] = HIL_DELAY_STEPS
     return system_from_dict(doc, path=system_path, fmu_dir=fmu_dir)
 
 
@@ -265,12 +276,12 @@ def export_ssp(out: Path = DEFAULT_SSP, *, test: int = 2, fmu_dir: Path = DEFAUL
                              f"does not exist")
     system = load_system(system_path, fmu_dir=fmu_dir)
     hil = hil_variant(system_path, fmu_dir=fmu_dir)
-    ssv_name = f"resources/test{test}.ssv"
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     files: dict[str, Path] = {}
     plans = ((SSD_NAME, system, f"test{test}"), (HIL_SSD_NAME, hil, f"test{test}-hil"))
     ssds: dict[str, bytes] = {}
+    ssvs: dict[str, bytes] = {}
     for ssd_name, sysconf, title in plans:
         res = {}
         for comp in sysconf.components:
@@ -278,15 +289,17 @@ def export_ssp(out: Path = DEFAULT_SSP, *, test: int = 2, fmu_dir: Path = DEFAUL
             arc = f"resources/{comp.fmu.name}"
             files[arc] = comp.fmu
             res[comp.name] = arc
+        ssv_name = f"resources/{title}.ssv"
         ssds[ssd_name] = ssd_xml(sysconf, name=title, ssv_source=ssv_name, resources=res)
-    ssv = parameter_set_xml(system, name=f"test{test}")
+        ssvs[ssv_name] = parameter_set_xml(sysconf, name=title)
     with tempfile.NamedTemporaryFile(dir=out.parent, suffix=".ssp.tmp", delete=False) as tmp:
         tmp_path = Path(tmp.name)
     try:
         with zipfile.ZipFile(tmp_path, "w", compression=zipfile.ZIP_DEFLATED) as zf:
             for ssd_name, data in ssds.items():
                 zf.writestr(ssd_name, data)
-            zf.writestr(ssv_name, ssv)
+            for ssv_name, data in ssvs.items():
+                zf.writestr(ssv_name, data)
             for arc, src in sorted(files.items()):
                 zf.write(src, arc)
         tmp_path.chmod(0o644)  # NamedTemporaryFile creates it private
@@ -295,7 +308,7 @@ def export_ssp(out: Path = DEFAULT_SSP, *, test: int = 2, fmu_dir: Path = DEFAUL
         tmp_path.unlink(missing_ok=True)
     log.info("wrote %s", out)
     n_params = sum(len(c.parameters) for c in system.components if isinstance(c, FmuComponent))
-    return SspExport(path=out, test=test, ssds=tuple(ssds), resources=tuple(sorted([ssv_name, *files])),
+    return SspExport(path=out, test=test, ssds=tuple(ssds), resources=tuple(sorted([*ssvs, *files])),
                      connections=len(system.connections), parameters=n_params,
                      stop_time_s=system.experiment.stop_time_s)
 

@@ -145,6 +145,10 @@ def _parameters() -> list[FmuParameter]:
         FmuParameter(name="velocity_anchor", type="String", unit="", start="plan", config_field="velocity_anchor",
                      description="plan: start each plan from the previous plan's velocity (the servo's lag "
                                  "stays out of the plan); measured: from the measured velocity"),
+        FmuParameter(name="measurement_delay", type="Integer", unit="", start=0, config_field="measurement_delay_steps",
+                     description="steps between the measured state and the moment a new command starts to act: 0 "
+                                 "in a Gauss-Seidel loop with the controller first, 1 under a Jacobi master "
+                                 "(fmpy.ssp) or on a robot that ticks on its own clock (HIL)"),
         FmuParameter(name="model_file", type="String", unit="", start="", config_field=None,
                      description="torque-model .npz; empty: the trained model shipped in the FMU"),
     ]

@@ -10,6 +10,10 @@ One step (real-time iteration, :mod:`fmu_controller.mpc_problem` for the problem
    stays within ``fallback_tol_rad`` of the plan: on a position-servoed plant with lag the
    measured velocity trails the command, and anchoring on it makes every step re-accelerate
    from the lagging velocity (measured on a first-order-lag stand-in: the path stalls, s ~ 0).
+   With ``measurement_delay_steps`` = d > 0 the command of this step acts only d steps after
+   the measurement was taken (a Jacobi master, a robot on its own clock): the state is first
+   advanced by the position and velocity increments of the last d commands, the ones still on
+   their way, so the plan starts where the robot will be.
 2. Linearize the torque model once at that state (eq. 3).
 3. Build all QP data in one casadi call, linearizing P(theta_k) and P_d(xi_k) along the shifted
    previous solution (Gauss-Newton), and solve one QP, warm-started from that shifted solution
@@ -27,6 +31,7 @@ One step (real-time iteration, :mod:`fmu_controller.mpc_problem` for the problem
 
 from __future__ import annotations
 
+import collections
 import functools
 import logging
 import math
@@ -38,7 +43,7 @@ import numpy as np
 
 from fmu_controller import safety
 from fmu_controller.errors import MpcConfigError, MpcInputError
-from fmu_controller.mpc_config import MpcConfig
+from fmu_controller.mpc_config import MAX_MEASUREMENT_DELAY_STEPS, MpcConfig
 from fmu_controller.mpc_problem import NM, NT, ROW_GROUPS, SIGMA_SCALE, ProblemBuilder, condensing_matrices, \
     config_parameters, free_response, row_count
 from fmu_controller.mpc_result import MotorCommand, MpcPlan, MpcResult, MpcStatus, MpcTimings
@@ -169,6 +174,8 @@ class MpcController:
         self._lam_a = np.zeros(row_count(self.n))
         self._last_command: MotorCommand | None = None
         self._shifted_fallbacks = 0
+        # (delta theta, delta theta_dot) of the latest commands over their anchors, newest last
+        self._increments: collections.deque = collections.deque(maxlen=MAX_MEASUREMENT_DELAY_STEPS)
 
     @property
     def xi(self) -> float:
@@ -195,6 +202,7 @@ class MpcController:
         # Judged on the measurement itself, before any anchoring: an impossible measured velocity
         # is reported (STATE_PROJECTED) even when the plan's velocity replaces it below.
         measured_outside = safety.violation(self.bounds, theta_m, v_m) > cfg.feasibility_tol
+        theta_m, v_m = self._ahead(theta_m, v_m)
         if cfg.velocity_anchor == "plan" and self._last_command is not None and self._plan is not None \
                 and np.max(np.abs(theta_m - self._plan.theta[0])) <= cfg.fallback_tol_rad:
             v_m = self._last_command.theta_dot_rad_s.copy()
@@ -258,9 +266,18 @@ class MpcController:
         command, change = safety.shield(self.bounds, raw, stop)
         if ok and change > cfg.feasibility_tol:
             status = max(status, MpcStatus.BOUND_REPAIRED)
-        return self._finish(plan, command, status, ok, sol, iterations, lin, lin_s, solver_s, t_start)
+        return self._finish(plan, command, status, ok, sol, iterations, lin, lin_s, solver_s, t_start,
+                            anchor=(theta0, v0))
 
     # --- pieces ---------------------------------------------------------------------------------------
+
+    def _ahead(self, theta_m: np.ndarray, v_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The measured state advanced over the commands still on their way (module docstring)."""
+        d = min(self.config.measurement_delay_steps, len(self._increments))
+        if d == 0:
+            return theta_m, v_m
+        recent = list(self._increments)[-d:]
+        return theta_m + sum(dt for dt, _ in recent), v_m + sum(dv for _, dv in recent)
 
     def _warm_start(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The linearization point and duals: the previous solution shifted by one stage."""
@@ -368,11 +385,11 @@ class MpcController:
         lin_s = time.perf_counter() - t_lin
         self._shifted_fallbacks = self.n
         return self._finish(plan, command, MpcStatus.INPUT_INVALID, False, None, 0, lin, lin_s, 0.0, t_start,
-                            command_valid=has_command)
+                            anchor=(theta0, v0), command_valid=has_command)
 
     def _finish(self, plan: _Plan, command: MotorCommand, status: MpcStatus, ok: bool, sol: QpSolution | None,
                 iterations: int, lin: tuple, lin_s: float, solver_s: float, t_start: float, *,
-                command_valid: bool = True) -> MpcResult:
+                anchor: tuple[np.ndarray, np.ndarray], command_valid: bool = True) -> MpcResult:
         tau_lin = self._torques(plan, lin)
         tau_net = np.asarray(self.model.evaluate(plan.theta, plan.v), float)
         lin_err = float(np.max(np.abs(tau_lin - tau_net)))
@@ -380,6 +397,7 @@ class MpcController:
             self._plan = plan
             self._last_command = command
             self._xi = float(plan.xi[0])
+            self._increments.append((command.theta_rad - anchor[0], command.theta_dot_rad_s - anchor[1]))
         result_plan = MpcPlan(theta_rad=plan.theta, theta_dot_rad_s=plan.v, theta_ddot_rad_s2=plan.a, s=plan.s,
                               xi=plan.xi, sigma_mnm=plan.sigma, tau_lin_mnm=tau_lin)
         return MpcResult(

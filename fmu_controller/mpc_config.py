@@ -26,6 +26,9 @@ QP_BACKENDS: tuple[str, ...] = ("qpoases", "osqp", "daqp", "qrqp", "proxqp")
 #: Where a step's initial velocity comes from: the measurement, or the previous plan's theta_dot_1
 #: (the commanded velocity; the position always comes from the measurement).
 VELOCITY_ANCHORS: tuple[str, ...] = ("measured", "plan")
+#: Longest measurement delay the plan compensates (50 ms); a longer one is a link fault, which the
+#: HIL adapter's watchdog handles, not something to predict across.
+MAX_MEASUREMENT_DELAY_STEPS = 5
 #: How a step is solved: one Gauss-Newton QP (real-time iteration) or the full NLP with ipopt.
 SOLVER_MODES: tuple[str, ...] = ("rti", "nlp")
 
@@ -86,6 +89,10 @@ class MpcConfig:
         an answer that took longer is not used and the step takes the fallback path, as for a
         failed solve (a late command is as useless to a real-time loop as a wrong one). None: no
         budget.
+    measurement_delay_steps: whole steps between the measured state and the moment this step's
+        command starts to act (0: it acts at once, a Gauss–Seidel loop with the controller first;
+        1: a Jacobi master, or a robot that ticks on its own clock). The plan then starts from the
+        measurement advanced by the increments of the commands already on their way.
     """
 
     horizon: int = 10
@@ -120,6 +127,7 @@ class MpcConfig:
     fallback_tol_rad: float = 0.05
     qp_active_set: bool = False
     solve_time_budget_s: float | None = None
+    measurement_delay_steps: int = 0
 
     def __post_init__(self) -> None:
         n, nt = P.N_MOTORS, P.N_TORQUES
@@ -194,6 +202,10 @@ class MpcConfig:
                 raise MpcConfigError(f"solve_time_budget_s: expected None or a finite number > 0 (seconds), "
                                      f"got {budget!r}")
             object.__setattr__(self, "solve_time_budget_s", float(budget))
+        delay = self.measurement_delay_steps
+        if isinstance(delay, bool) or not isinstance(delay, int) or not 0 <= delay <= MAX_MEASUREMENT_DELAY_STEPS:
+            raise MpcConfigError(f"measurement_delay_steps: expected an integer from 0 to "
+                                 f"{MAX_MEASUREMENT_DELAY_STEPS}, got {delay!r}")
         object.__setattr__(self, "dt_s", float(self.dt_s))
 
     # --- derived quantities -----------------------------------------------------------------------

@@ -192,14 +192,16 @@ def test_closed_loop_test2_through_the_emulator_matches_the_plant_fmu_run(projec
     _assert_hard_bounds(fmu)
     _assert_hard_bounds(hil)
     assert set(hil["plant.link_status"][1:]) <= {0, 1} and hil["plant.truth_available"][-1] == 1
-    # Not exact: the robot ticks on its own clock, so the controller sees it one step later than
-    # the plant FMU (rtt ~ one tick), and overrunning steps leave ticks without a new command.
-    first = slice(0, 21)  # the first 0.2 s, before the path speeds differ
+    # Not exact: the robot ticks on its own clock, so a command acts one tick later than on the
+    # plant FMU (rtt ~ one tick), and overrunning steps leave ticks without a new command.
+    first = slice(0, 21)  # the first 0.2 s
     for m in MOTOR_NAMES:
         assert np.max(np.abs(hil[f"plant.theta_{m}"][first] - fmu[f"plant.theta_{m}"][first])) < 0.3
-    # The controller answers the extra delay by slowing the path (s), not by tracking worse.
     assert _tracking_error_mm(hil).max() < _tracking_error_mm(fmu).max() + 0.5
-    assert 0.0 < hil["controller.xi"][-1] <= fmu["controller.xi"][-1] * 1.1
+    # measurement_delay = 1 plans over that tick: the path keeps the plant FMU's pace (measured
+    # xi 0.0240 against 0.0237 at 1.5 s; without it 0.0167, and s-bar 0.35 against 0.49 over 5 s).
+    # Loose bounds: a loaded machine misses real-time ticks.
+    assert 0.8 < hil["controller.xi"][-1] / fmu["controller.xi"][-1] < 1.25
     assert np.median(hil["plant.rtt"][1:]) < 2.5 * STEP_S * 1e3
 
 

@@ -45,7 +45,7 @@ def _pairs(system):
 def test_archive_holds_both_ssds_the_fmus_and_the_parameter_set(ssp):
     with zipfile.ZipFile(ssp.path) as zf:
         names = set(zf.namelist())
-    assert {SSD_NAME, HIL_SSD_NAME, "resources/test2.ssv", "resources/TendonMpc.fmu",
+    assert {SSD_NAME, HIL_SSD_NAME, "resources/test2.ssv", "resources/test2-hil.ssv", "resources/TendonMpc.fmu",
             "resources/MicroIgesPlant.fmu", "resources/HilAdapter.fmu"} == names
 
 
@@ -81,6 +81,8 @@ def test_hil_variant_is_the_shipped_hil_system(ssp, project_fmus):
     assert read == _pairs(shipped)
     derived = hil_variant(system_path(2), fmu_dir=project_fmus)
     assert derived.component("plant").parameters == shipped.component("plant").parameters
+    assert derived.component("controller").parameters == shipped.component("controller").parameters
+    assert shipped.component("controller").parameters["measurement_delay"] == 1  # the robot's tick
     assert derived.realtime and shipped.realtime
 
 

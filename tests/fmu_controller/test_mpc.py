@@ -56,6 +56,7 @@ def assert_command_safe(ctl: MpcController, r) -> None:
     (dict(theta_ddot_min_rad_s2=1.0), "every motor must brake"),
     (dict(viability_factor=0.5), "viability_factor: expected a finite number >= 1"),
     (dict(solver_mode="sqp"), "solver_mode: expected one of"),
+    (dict(measurement_delay_steps=6), "measurement_delay_steps: expected an integer from 0 to 5, got 6"),
 ])
 def test_config_rejects_bad_values_naming_field_value_and_expectation(kwargs, match):
     with pytest.raises(MpcConfigError, match=match):
@@ -146,6 +147,24 @@ def test_before_any_valid_state_there_is_no_command_and_no_progress():
     lost = ctl.step(theta, v, state_valid=False)  # a state that is not valid, after a command: brake from it
     assert lost.command_valid and lost.status == MpcStatus.INPUT_INVALID and lost.s0 == 0.0
     assert_command_safe(ctl, lost)
+
+
+def test_a_delayed_measurement_is_advanced_over_the_command_on_its_way():
+    """A robot one tick behind reports, after the first command, the state that command started
+    from; advanced by it, the delayed controller plans as the prompt one does from where the
+    command leads."""
+    prompt = MpcController(MpcConfig(**LOOSE, velocity_anchor="plan"), MODEL)
+    delayed = MpcController(MpcConfig(**LOOSE, velocity_anchor="plan", measurement_delay_steps=1), MODEL)
+    theta, v = start_state(prompt.config)
+    first, first_d = prompt.step(theta, v), delayed.step(theta, v)
+    np.testing.assert_array_equal(first.command.theta_rad, first_d.command.theta_rad)  # nothing on its way yet
+    reached = (first.command.theta_rad, first.command.theta_dot_rad_s)
+    second, second_d = prompt.step(*reached), delayed.step(theta, v)  # the robot has not moved yet
+    np.testing.assert_allclose(second_d.command.theta_rad, second.command.theta_rad, rtol=0, atol=1e-9)
+    assert second_d.xi == pytest.approx(second.xi, abs=1e-12) and second_d.status == MpcStatus.OK
+    undelayed = MpcController(MpcConfig(**LOOSE, velocity_anchor="plan"), MODEL)
+    undelayed.step(theta, v)
+    assert np.max(np.abs(undelayed.step(theta, v).command.theta_rad - second.command.theta_rad)) > 1e-6
 
 
 class FailingBackend:

@@ -52,6 +52,7 @@ CONTROLLER_INVALID: dict[str, tuple[str, ...]] = {
     "solver_mode": ("'sqp'", "''"),
     "velocity_anchor": ("'estimated'",),
     "solve_time_budget": ("-0.001", "nan"),
+    "measurement_delay": ("-1", "6"),
     "model_file": ("'/nonexistent/torque_model.npz'", "'README.md'"),
 }
 #: Invalid values per plant FMU parameter.
