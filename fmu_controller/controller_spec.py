@@ -123,7 +123,7 @@ def _parameters() -> list[FmuParameter]:
                      description="slack weight W_sigma (each motor, on mN.m), > 0"),
         FmuParameter(name="posture_weight", type="Real", unit="1", start=1e4, config_field="posture_weight",
                      description="weight of the posture term that holds the two redundant directions"),
-        FmuParameter(name="qp_backend", type="String", unit="", start="qpoases", config_field="backend",
+        FmuParameter(name="qp_backend", type="String", unit="", start="daqp", config_field="backend",
                      description="QP solver of the real-time iteration (casadi conic plugin)"),
         FmuParameter(name="solver_mode", type="String", unit="", start="rti", config_field="solver_mode",
                      description="rti (one QP per step) or nlp (ipopt to convergence, the reference)"),

@@ -39,11 +39,14 @@ import numpy as np
 from fmu_controller import safety
 from fmu_controller.errors import MpcConfigError, MpcInputError
 from fmu_controller.mpc_config import MpcConfig
+from fmu_controller.compiled_function import CompiledVectorFunction
 from fmu_controller.mpc_problem import NM, NT, ROW_GROUPS, SIGMA_SCALE, ProblemBuilder, condensing_matrices, \
     config_parameters, free_response, row_count
 from fmu_controller.mpc_result import MotorCommand, MpcPlan, MpcResult, MpcStatus, MpcTimings
 from fmu_controller.mpc_solver import CasadiQp, IpoptNlp, QpBackend, QpSolution
 from fmu_controller.qp_active_set import ActiveSetQp, QpBlocks, check_structure
+from fmu_controller.qp_daqp import DaqpQp
+from fmu_controller.qp_dense import DenseQpAssembler
 from plant_models import kinematics as K
 
 log = logging.getLogger(__name__)
@@ -63,6 +66,11 @@ class TorqueLinearizer(Protocol):
 @functools.lru_cache(maxsize=8)
 def _qp_data_function(n: int, dt: float) -> Any:
     return ProblemBuilder(n, dt).qp_data_function()
+
+
+@functools.lru_cache(maxsize=8)
+def _qp_parts_function(n: int, dt: float) -> Any:
+    return ProblemBuilder(n, dt).qp_parts_function()
 
 
 @functools.lru_cache(maxsize=4)
@@ -139,9 +147,20 @@ class MpcController:
         if config.solver_mode == "nlp":
             parts = _nlp_parts(n, dt)
             self._nlp = IpoptNlp(parts["nlp"], parts["bounds"], max_iter=config.nlp_max_iter)
+        # The direct DAQP path (backend "daqp"): the compact QP pieces, compiled to C once per
+        # machine, assembled into the slack-free dense QP. Any other backend, and any backend
+        # passed in or set later, gets the full QP data from the casadi function.
+        self._dense_backend: DaqpQp | None = None
+        self._rescue: CasadiQp | None = None
         if qp_backend is None and config.solver_mode == "rti":
             h_sp, a_sp = self._qp_data.sparsity_out("h"), self._qp_data.sparsity_out("a")
-            qp_backend = CasadiQp(config.backend, h_sp, a_sp, max_iter=config.qp_max_iter)
+            if config.backend == "daqp" and not config.qp_active_set:
+                qp_backend = self._dense_backend = DaqpQp(n, max_iter=config.qp_max_iter)
+                self._qp_parts = CompiledVectorFunction(_qp_parts_function(n, dt))
+                c_up, c_low = config.braking_gains_s()
+                self._assembler = DenseQpAssembler(n, dt, np.array(c_up), np.array(c_low))
+            else:
+                qp_backend = CasadiQp(config.backend, h_sp, a_sp, max_iter=config.qp_max_iter)
             if config.qp_active_set:
                 blocks = QpBlocks(m=(NM + 1) * n, n_hard=row_count(n) - 2 * NT * n, n_soft=NT * n)
                 check_structure(blocks, h_sp, a_sp)
@@ -217,10 +236,18 @@ class MpcController:
                     t_sol = time.perf_counter()
                     sol = self._nlp.solve(p, z_bar, lam_x, lam_a)
                     solver_s += time.perf_counter() - t_sol
+                elif self._dense_backend is not None and self.backend is self._dense_backend:
+                    t_data = time.perf_counter()
+                    qp = self._assembler.assemble(self._qp_parts(p))
+                    lin_s += time.perf_counter() - t_data
+                    t_sol = time.perf_counter()
+                    sol = self._dense_backend.solve_dense(qp, lam_x, lam_a)
+                    if not sol.success:
+                        sol = self._rescue_solve(p, z_bar, lam_x, lam_a, sol)
+                    solver_s += time.perf_counter() - t_sol
                 else:
                     t_data = time.perf_counter()
-                    out = self._qp_data(p)
-                    data = dict(zip(("h", "g", "a", "lba", "uba", "lbx", "ubx"), out))
+                    data = self._full_qp_data(p)
                     lin_s += time.perf_counter() - t_data
                     t_sol = time.perf_counter()
                     sol = self.backend.solve(data, z_bar, lam_x, lam_a)
@@ -269,6 +296,22 @@ class MpcController:
             return z, np.zeros(12 * n), np.zeros(row_count(n))
         z = np.concatenate([self._plan.a.ravel(), self._plan.s, self._plan.sigma.ravel() / SIGMA_SCALE])
         return z[self._z_shift], self._lam_x[self._z_shift], self._lam_a[self._row_shift]
+
+    def _full_qp_data(self, p: np.ndarray) -> dict[str, Any]:
+        return dict(zip(("h", "g", "a", "lba", "uba", "lbx", "ubx"), self._qp_data(p)))
+
+    def _rescue_solve(self, p: np.ndarray, z_bar: np.ndarray, lam_x: np.ndarray, lam_a: np.ndarray,
+                      failed: QpSolution) -> QpSolution:
+        """qpOASES on the full QP, for a QP the direct DAQP path could not answer (e.g. a singular H
+        when weights are zero, or a set of violated torque rows that does not settle)."""
+        log.debug("direct DAQP path failed (%s); solving with qpOASES", failed.return_status)
+        if self._rescue is None:
+            h_sp, a_sp = self._qp_data.sparsity_out("h"), self._qp_data.sparsity_out("a")
+            self._rescue = CasadiQp("qpoases", h_sp, a_sp, max_iter=self.config.qp_max_iter)
+        sol = self._rescue.solve(self._full_qp_data(p), z_bar, lam_x, lam_a)
+        if not sol.success:
+            self._rescue.rebuild()  # its hot start must not start from the failure
+        return replace(sol, return_status=f"{failed.return_status}; qpOASES: {sol.return_status}")
 
     def _parameters(self, theta0: np.ndarray, v0: np.ndarray, z_bar: np.ndarray, lin: tuple) -> np.ndarray:
         n, cfg = self.n, self.config

@@ -20,8 +20,11 @@ from typing import Any, Sequence
 from fmu_controller.errors import MpcConfigError
 from plant_models import params as P
 
-#: casadi conic plugins that load and solve the condensed QP on this machine. hpipm is left out
-#: (it needs the OCP structure and ignores warm starts); fatrop likewise wants OCP structure.
+#: QP solvers of the real-time iteration. "daqp" (the default) calls the DAQP package directly on
+#: the dense QP without slack variables (:mod:`fmu_controller.qp_daqp`, measured ~10x faster per
+#: step than the casadi plugins here); the others are casadi conic plugins that load and solve the
+#: condensed QP on this machine. hpipm is left out (it needs the OCP structure and ignores warm
+#: starts); fatrop likewise wants OCP structure.
 QP_BACKENDS: tuple[str, ...] = ("qpoases", "osqp", "daqp", "qrqp", "proxqp")
 #: Where a step's initial velocity comes from: the measurement, or the previous plan's theta_dot_1
 #: (the commanded velocity; the position always comes from the measurement).
@@ -70,7 +73,8 @@ class MpcConfig:
         0.08 (peak 0.55, under the bound).
     viability_factor: the braking constraint uses c = viability_factor * v_max / |a_brake|;
         >= 1 keeps the constrained set control-invariant (see safety.py).
-    backend: one of QP_BACKENDS; solver_mode: one of SOLVER_MODES.
+    backend: one of QP_BACKENDS ("daqp": direct DAQP, qpOASES answering what it cannot);
+        solver_mode: one of SOLVER_MODES.
     rti_iterations: Gauss-Newton QPs per step (1 = real-time iteration).
     qp_max_iter, nlp_max_iter: iteration limits of the QP backend and ipopt.
     feasibility_tol: how far a solver's answer may break a constraint before it counts as failed,
@@ -110,7 +114,7 @@ class MpcConfig:
     s_ref: float = 1.0
     posture_weight: float = 1e4
     viability_factor: float = 1.0
-    backend: str = "qpoases"
+    backend: str = "daqp"
     solver_mode: str = "rti"
     rti_iterations: int = 1
     velocity_anchor: str = "measured"

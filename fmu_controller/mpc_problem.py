@@ -154,20 +154,19 @@ class ProblemBuilder:
     def _sparse(self, m: np.ndarray):
         return self.ca.sparsify(self.ca.DM(m))
 
-    def _quadratic_rest(self) -> tuple:
-        """Hessian and gradient of every term except tracking (exact quadratics), and the constraints."""
+    def _small_blocks(self) -> dict:
+        """The per-motor blocks of the torque and posture terms, before the Kronecker products.
+
+        Torque: Gamma = gamma0 + G a with G = kron(C_theta, Mp) + kron(C_v, Mv), so its Hessian is
+        kron(C_theta'C_theta, Mp'WtMp) + kron(C_theta'C_v, Mp'WtMv) + kron(C_v'C_theta, Mv'WtMp)
+        + kron(C_v'C_v, Mv'WtMv); the posture Hessian is kron(C_theta'C_theta, rpost). g_a is the
+        gradient of both terms at a = 0.
+        """
         ca, n = self.ca, self.n
         g = self._g
         c_theta, c_v = self._sparse(self.c_theta), self._sparse(self.c_v)
-        ctc = self._sparse(self.c_theta.T @ self.c_theta)
-        ctv = self._sparse(self.c_theta.T @ self.c_v)
-        cvc = self._sparse(self.c_v.T @ self.c_v)
         mp, mv = g["mp_m"], g["mv_m"]
         wt = ca.diag(g["w_t"])
-        # Torque term: Gamma = gamma0 + G a with G = kron(C_theta, Mp) + kron(C_v, Mv).
-        h_aa = (ca.kron(ctc, ca.mtimes([mp.T, wt, mp])) + ca.kron(ctv, ca.mtimes([mp.T, wt, mv]))
-                + ca.kron(ctv.T, ca.mtimes([mv.T, wt, mp])) + ca.kron(cvc, ca.mtimes([mv.T, wt, mv])))
-        h_aa += ca.diag(ca.repmat(g["w_a"], n, 1))
         ks = ca.DM(self.dt * np.arange(1, n + 1)).T
         gamma0 = ca.repmat(g["tau0"], 1, n) + ca.mtimes(ca.mtimes(mp, g["v0"]), ks)  # 6×n
         zt = ca.mtimes(wt, gamma0)
@@ -178,9 +177,25 @@ class ProblemBuilder:
         null = ca.DM.eye(NM) - ca.mtimes([jd.T, ca.inv(ca.mtimes(jd, jd.T) + 1e-12 * ca.DM.eye(3)), jd])
         npost = ca.mtimes(null, ca.diag(1.0 / g["post_scale"]))
         rpost = g["w_post"] * ca.mtimes(npost.T, npost)
-        h_aa += ca.kron(ctc, rpost)
         e_post = g["theta_free"] - ca.reshape(g["theta_post"], NM, n)
         g_a += ca.vec(ca.mtimes([rpost, e_post, c_theta]))
+        return {"pp": ca.mtimes([mp.T, wt, mp]), "pv": ca.mtimes([mp.T, wt, mv]), "vp": ca.mtimes([mv.T, wt, mp]),
+                "vv": ca.mtimes([mv.T, wt, mv]), "rpost": rpost, "gamma0": gamma0, "g_a": g_a}
+
+    def _quadratic_rest(self) -> tuple:
+        """Hessian and gradient of every term except tracking (exact quadratics), and the constraints."""
+        ca, n = self.ca, self.n
+        g = self._g
+        c_theta, c_v = self._sparse(self.c_theta), self._sparse(self.c_v)
+        ctc = self._sparse(self.c_theta.T @ self.c_theta)
+        ctv = self._sparse(self.c_theta.T @ self.c_v)
+        cvc = self._sparse(self.c_v.T @ self.c_v)
+        mp, mv = g["mp_m"], g["mv_m"]
+        b = self._small_blocks()
+        h_aa = (ca.kron(ctc, b["pp"]) + ca.kron(ctv, b["pv"]) + ca.kron(ctv.T, b["vp"]) + ca.kron(cvc, b["vv"]))
+        h_aa += ca.diag(ca.repmat(g["w_a"], n, 1))
+        gamma0, g_a = b["gamma0"], b["g_a"]
+        h_aa += ca.kron(ctc, b["rpost"])
         # Path speed and slacks.
         h_ss = g["w_s"] * ca.DM.eye(n)
         g_s = -g["w_s"] * g["s_ref"] * ca.DM.ones(n)
@@ -261,6 +276,30 @@ class ProblemBuilder:
         grad = ca.vertcat(g_a, g_s, ca.DM.zeros(NT * n)) - ca.mtimes(h, z_bar)
         return h, grad
 
+    def _tracking_residual(self) -> tuple:
+        """The tracking term as a linearized residual at (a_bar, s_bar), per stage k (3 rows each):
+
+            r_k + Jt_k (theta_k − theta_bar_k) − ds_k (xi_k − xi_bar_k) / fac,   fac = dt / T,
+
+        with r_k = sqrt(Wp) e_k, Jt_k = sqrt(Wp) J_k and ds_k = fac sqrt(Wp) dP_d/dxi: its squared
+        norm over two is the Gauss-Newton model of :meth:`_tracking_gn`, whose Hessian is R'R.
+        """
+        ca, n = self.ca, self.n
+        g = self._g
+        theta_bar, xi_bar = self._states(g["a_bar_m"], g["s_bar"])
+        sw = ca.sqrt(g["w_p"])
+        fac = self.dt / g["period"]
+        jt, ds, r = [], [], []
+        for k in range(n):
+            th = theta_bar[:, k]
+            pk = ca.vertcat(*K.tip_position(th, K.casadi_ops()))
+            jk = ca.vertcat(*[ca.horzcat(*row) for row in K.tip_jacobian(th, K.casadi_ops())])
+            pd, dpd = self._path(xi_bar[k])
+            jt.append(ca.mtimes(ca.diag(sw), jk))
+            ds.append(fac * sw * dpd)
+            r.append(sw * (pk - pd))
+        return jt, ds, r
+
     # --- functions ------------------------------------------------------------------------------------
 
     def qp_data_function(self):
@@ -275,6 +314,55 @@ class ProblemBuilder:
         # (measured: 88k -> 58k instructions, 0.53 -> 0.43 ms per call).
         outputs = ca.cse([h, grad, a_mat, lba, uba, lbx, ubx])
         return ca.Function("mpc_qp_data", [self.p], outputs, ["p"], ["h", "g", "a", "lba", "uba", "lbx", "ubx"])
+
+    def qp_parts_function(self):
+        """casadi Function ``qp_parts(p) -> parts``: the same Gauss-Newton QP in a compact form.
+
+        One flat vector laid out by :func:`qp_parts_layout` (matrices row-major), in the motion
+        variables y = (a, s) (the slacks are left out, their weights included):
+
+        - r_jac (4N, 6N): the stage residual Jacobians of the tracking term (3 rows per stage, see
+          :meth:`_tracking_residual`) and sqrt(Ws)·I on s, so R'R is their Hessian;
+        - blocks (5, 25): the 5×5 blocks Mp'WtMp + rpost, Mp'WtMv, Mv'WtMp, Mv'WtMv, diag(Wa)
+          whose Kronecker products with C_theta'C_theta, C_theta'C_v, C_v'C_theta, C_v'C_v, I
+          sum to the torque, posture and acceleration Hessian in a;
+        - the gradient, the torque rows on y and every bound.
+
+        The two dense products (R'R and the Kronecker sum) are left to the caller
+        (:mod:`fmu_controller.qp_dense`): written out entry by entry they dominate the
+        instruction count (40k instead of 10k) and the C compile time (33 s instead of ~3 s),
+        while BLAS does each in ~12 µs.
+        """
+        ca, n = self.ca, self.n
+        self._g = self._parts()
+        g = self._g
+        b = self._small_blocks()
+        jt, ds, r = self._tracking_residual()
+        _, g_rest, a_mat, lba, uba, lbx, ubx = self._quadratic_rest()
+        nh = (len(ROW_GROUPS) - 2) * NM * n
+        ny = (NM + 1) * n
+        # R's block rows: stage k's residual moves with a_j through C_theta[k, j] and with s_j
+        # through C_xi[k, j]; both are lower triangular, so R is a sparse expression.
+        track = ca.vertcat(*[ca.horzcat(ca.kron(self._sparse(self.c_theta[k:k + 1]), jt[k]),
+                                        -ca.kron(self._sparse(self.c_xi[k:k + 1]), ds[k])) for k in range(n)])
+        r_vec = ca.vertcat(*r)
+        y_bar = ca.vertcat(g["a_bar"], g["s_bar"])
+        grad = g_rest[:ny] + ca.mtimes(track.T, r_vec - ca.mtimes(track, y_bar))
+        speed = ca.horzcat(ca.DM(n, NM * n), ca.sqrt(g["w_s"]) * ca.DM.eye(n))
+        row_major = lambda m: ca.vec(ca.densify(m).T)  # noqa: E731 - numpy reshape(rows, cols) reads it back
+        blocks = [b["pp"] + b["rpost"], b["pv"], b["vp"], b["vv"], ca.diag(g["w_a"])]
+        pieces = {
+            "r_jac": row_major(ca.vertcat(track, speed)), "blocks": ca.vertcat(*[row_major(m) for m in blocks]),
+            "g": grad, "a_soft": row_major(a_mat[nh:nh + NT * n, :ny]), "w_sigma": g["w_sigma"],
+            "lb_hard": lba[:nh], "ub_hard": uba[:nh], "lb_soft": lba[nh + NT * n:], "ub_soft": uba[nh:nh + NT * n],
+            "lb_y": lbx[:ny], "ub_y": ubx[:ny],
+        }
+        layout = qp_parts_layout(n)
+        missing = [name for name, _ in layout if name not in pieces]
+        if missing:
+            raise ValueError(f"qp parts: layout names {missing} have no expression")
+        flat = ca.vertcat(*[ca.densify(pieces[name]) for name, _ in layout])
+        return ca.Function("mpc_qp_parts", [self.p], ca.cse([flat]), ["p"], ["parts"])
 
     def nlp(self) -> dict:
         """The NLP dict for ``casadi.nlpsol`` (x = z, p = the parameter vector) and its bounds function."""
@@ -299,3 +387,12 @@ class ProblemBuilder:
 def row_count(n: int) -> int:
     """Number of constraint rows for horizon ``n``."""
     return n * sum(size for _, size in ROW_GROUPS)
+
+
+def qp_parts_layout(n: int) -> list[tuple[str, tuple[int, ...]]]:
+    """Names and numpy shapes of the pieces in the output of ``qp_parts_function``, in order."""
+    nh = (len(ROW_GROUPS) - 2) * NM * n
+    ny = (NM + 1) * n
+    return [("r_jac", (4 * n, ny)), ("blocks", (5, NM * NM)), ("g", (ny,)), ("a_soft", (NT * n, ny)),
+            ("w_sigma", (NT,)), ("lb_hard", (nh,)), ("ub_hard", (nh,)), ("lb_soft", (NT * n,)),
+            ("ub_soft", (NT * n,)), ("lb_y", (ny,)), ("ub_y", (ny,))]

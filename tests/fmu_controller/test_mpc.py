@@ -262,9 +262,10 @@ def test_active_set_path_equals_qpoases_on_random_problems():
     rng = np.random.default_rng(11)
     checked = 0
     for trial in range(3):
-        cfg = MpcConfig(**dict(LOOSE, tau_max_mnm=rng.uniform(0.2, 4.0), theta_dot_max_rad_s=rng.uniform(1.0, 20.0)))
+        cfg = MpcConfig(**dict(LOOSE, backend="qpoases", tau_max_mnm=rng.uniform(0.2, 4.0),
+                               theta_dot_max_rad_s=rng.uniform(1.0, 20.0)))
         ref = MpcController(cfg, MODEL)
-        fast = MpcController(MpcConfig(**dict(LOOSE, tau_max_mnm=cfg.tau_max_mnm[0],
+        fast = MpcController(MpcConfig(**dict(LOOSE, backend="qpoases", tau_max_mnm=cfg.tau_max_mnm[0],
                                               theta_dot_max_rad_s=cfg.theta_dot_max_rad_s[0], qp_active_set=True)),
                              MODEL)
         assert isinstance(fast.backend, ActiveSetQp) and isinstance(ref.backend, CasadiQp)
@@ -289,7 +290,7 @@ def test_active_set_path_equals_qpoases_on_random_problems():
 def test_active_set_path_hands_unverifiable_qps_to_the_fallback():
     from fmu_controller.qp_active_set import ActiveSetQp
 
-    cfg = MpcConfig(**dict(LOOSE, qp_active_set=True))
+    cfg = MpcConfig(**dict(LOOSE, backend="qpoases", qp_active_set=True))
     ctl = MpcController(cfg, MODEL)
     backend: ActiveSetQp = ctl.backend
     recorder = RecordingFallback(backend.fallback)

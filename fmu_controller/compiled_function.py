@@ -1,0 +1,145 @@
+"""A casadi Function of one dense vector, run as generated C when a C compiler is available.
+
+The controller evaluates its QP pieces every 10 ms. Interpreted, the casadi virtual machine costs
+~10 ns per instruction plus the Python call and the DM conversion of the result; the same
+function generated as C, compiled once and called through ctypes on preallocated numpy buffers
+costs a few µs of call overhead (measured on the shared 2-core machine: 10.5k instructions,
+~60 µs interpreted, ~5 µs compiled).
+
+Compiled libraries are cached on disk, keyed by a hash of the generated source, the compiler
+command and the casadi version, so every process that builds the same function (tests, FMU
+instances, sweeps) compiles it once. The library is written under a temporary name and renamed
+into place, so concurrent builders never load a half-written file. No compiler, a failed
+compile or ``TENDON_MPC_NO_COMPILE=1`` fall back to the interpreted Function (same numbers,
+slower); :attr:`CompiledVectorFunction.compiled` and ``.reason`` say which one runs.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import logging
+import os
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+#: Environment variable naming the cache directory of compiled functions.
+CACHE_ENV = "TENDON_MPC_CACHE_DIR"
+#: Environment variable that, set to 1, keeps every function interpreted (for tests of that path).
+NO_COMPILE_ENV = "TENDON_MPC_NO_COMPILE"
+#: -O1: measured on this machine for the 10.5k-instruction QP-parts function, -O1 compiles in
+#: ~2 s and runs within a few percent of -O2 (which takes several times longer to compile).
+COMPILE_FLAGS: tuple[str, ...] = ("-O1", "-fPIC", "-shared")
+COMPILE_TIMEOUT_S = 300.0
+
+
+def default_cache_dir() -> Path:
+    """``$TENDON_MPC_CACHE_DIR``, else ``$XDG_CACHE_HOME/tendon-mpc-cosim``, else ``~/.cache/tendon-mpc-cosim``."""
+    env = os.environ.get(CACHE_ENV)
+    if env:
+        return Path(env)
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "tendon-mpc-cosim"
+
+
+class CompiledVectorFunction:
+    """``f(p) -> out``: a casadi Function with one dense column input and one dense column output.
+
+    :meth:`__call__` returns the same output buffer every call (overwritten by the next call):
+    copy what must outlive the next call. ``cache_dir`` None: :func:`default_cache_dir`.
+    Raises ValueError if the function has another signature.
+    """
+
+    def __init__(self, fn: Any, *, cache_dir: str | Path | None = None) -> None:
+        if fn.n_in() != 1 or fn.n_out() != 1:
+            raise ValueError(f"fn: expected one input and one output, got {fn.n_in()} and {fn.n_out()}")
+        for kind, sp in (("input", fn.sparsity_in(0)), ("output", fn.sparsity_out(0))):
+            if not (sp.is_dense() and sp.size2() == 1):
+                raise ValueError(f"fn: expected a dense column {kind}, got shape {sp.shape} with {sp.nnz()} entries")
+        self.fn = fn
+        self.n_in, self.n_out = fn.size1_in(0), fn.size1_out(0)
+        self._in = np.zeros(self.n_in)
+        self._out = np.zeros(self.n_out)
+        self.compiled = False
+        self.reason = ""
+        self._call = None
+        if os.environ.get(NO_COMPILE_ENV) == "1":
+            self.reason = f"{NO_COMPILE_ENV}=1"
+            return
+        try:
+            self._load(Path(cache_dir) if cache_dir is not None else default_cache_dir())
+            self.compiled = True
+        except (OSError, RuntimeError, subprocess.SubprocessError, AttributeError) as exc:
+            self.reason = f"{type(exc).__name__}: {exc}"
+            log.warning("casadi function %s runs interpreted (slower): %s", fn.name(), self.reason)
+
+    def __call__(self, p: np.ndarray) -> np.ndarray:
+        if self._call is None:
+            self._out[:] = np.asarray(self.fn(p)).ravel()
+            return self._out
+        self._in[:] = p
+        if self._call() != 0:
+            raise RuntimeError(f"compiled casadi function {self.fn.name()} returned an error")
+        return self._out
+
+    # --- building ---------------------------------------------------------------------------------
+
+    def _load(self, cache_dir: Path) -> None:
+        import casadi as ca
+
+        compiler = shutil.which(os.environ.get("CC", "cc")) or shutil.which("gcc")
+        if compiler is None:
+            raise OSError("no C compiler found (cc, gcc; or set CC)")
+        name = self.fn.name()
+        gen = ca.CodeGenerator(name, {"with_header": False, "casadi_int": "long long int"})
+        gen.add(self.fn)
+        source = gen.dump()
+        key = hashlib.sha256("\n".join([source, compiler, *COMPILE_FLAGS, ca.__version__]).encode()).hexdigest()[:20]
+        lib_path = cache_dir / f"{name}_{key}.so"
+        if not lib_path.exists():
+            self._compile(compiler, source, cache_dir, lib_path)
+        lib = ctypes.CDLL(str(lib_path))
+        self._bind(lib, name)
+
+    @staticmethod
+    def _compile(compiler: str, source: str, cache_dir: Path, lib_path: Path) -> None:
+        cache_dir.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(dir=cache_dir) as tmp:
+            src = Path(tmp) / "f.c"
+            src.write_text(source)
+            out = Path(tmp) / lib_path.name
+            done = subprocess.run([compiler, *COMPILE_FLAGS, str(src), "-o", str(out), "-lm"], capture_output=True,
+                                  text=True, timeout=COMPILE_TIMEOUT_S)
+            if done.returncode != 0:
+                raise RuntimeError(f"{compiler} failed ({done.returncode}): {done.stderr.strip()[:500]}")
+            os.replace(out, lib_path)  # atomic: another process sees no file or the whole library
+        log.info("compiled %s", lib_path)
+
+    def _bind(self, lib: ctypes.CDLL, name: str) -> None:
+        c_int64 = ctypes.c_longlong
+        work = getattr(lib, f"{name}_work")
+        work.restype = ctypes.c_int
+        sizes = [c_int64() for _ in range(4)]
+        if work(*[ctypes.byref(s) for s in sizes]) != 0:
+            raise RuntimeError(f"{name}_work failed")
+        n_arg, n_res, n_iw, n_w = (max(int(s.value), 1) for s in sizes)
+        dptr = ctypes.POINTER(ctypes.c_double)
+        self._arg = (dptr * n_arg)()
+        self._res = (dptr * n_res)()
+        self._arg[0] = self._in.ctypes.data_as(dptr)
+        self._res[0] = self._out.ctypes.data_as(dptr)
+        self._iw = (c_int64 * n_iw)()
+        self._w = (ctypes.c_double * n_w)()
+        fn = getattr(lib, name)
+        fn.restype = ctypes.c_int
+        fn.argtypes = [type(self._arg), type(self._res), type(self._iw), type(self._w), ctypes.c_int]
+        self._lib = lib  # keep the library loaded as long as this object lives
+        args = (self._arg, self._res, self._iw, self._w, 0)
+        self._call = lambda: fn(*args)

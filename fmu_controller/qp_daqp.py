@@ -1,0 +1,190 @@
+"""QP backend "daqp": the DAQP dual active-set solver called directly on the dense, slack-free QP.
+
+The casadi ``daqp`` plugin solves the full QP (6N motion variables plus 6N slacks, 26N rows):
+DAQP's setup transforms every row with the inverse Cholesky factor of H, O(rows·nz²), and that
+dominates (measured ≈ 1.6 ms per step). Here DAQP sees the QP of :mod:`fmu_controller.qp_dense`
+instead: 6N variables and only the rows that can matter (≈ 60 µs per solve, measured).
+
+Two reductions, both exact:
+
+- Screening: a hard row whose range over the variable box lb <= y <= ub lies inside its bounds
+  cannot be violated by any y in the box, so it is left out (the answer is clipped to the box).
+  With the usual bounds most position, velocity and braking rows are far from active.
+- Slacks: each torque row i has the cost ½ w_i dist(D_i y, [lo_i, hi_i])² instead of a slack
+  variable. For a guessed set S of rows above (or below) their interval that cost is a plain
+  quadratic, ½ w_i (D_i y − t_i)² added to H and g, and the rows outside S cost nothing. The
+  guess is right when every row in S is beyond its bound on its side and every other row is
+  inside its interval; then the answer satisfies the Karush-Kuhn-Tucker conditions of the slack
+  QP, which is strictly convex: it is its unique solution. S starts from the warm-start duals
+  (usually right at once) and is corrected from every wrong row at once (a semi-smooth Newton
+  step), up to ``soft_iterations`` guesses. The torque rows are never hard rows for DAQP: a
+  torque bound that cannot be met would make that QP infeasible, where the slack QP is not.
+
+A failure (DAQP's exit flag, a non-converging guess, a singular H) is a ``success=False``
+answer, never an exception. Answers are returned in the full QP's layout (x with the scaled
+slacks, casadi's multiplier signs: > 0 at an upper bound), so the controller's checks, warm
+starts and fallbacks treat every backend alike.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+import numpy as np
+
+from fmu_controller.mpc_problem import NT, SIGMA_SCALE
+from fmu_controller.mpc_solver import QpSolution
+from fmu_controller.qp_dense import DenseQp, from_full_data
+
+log = logging.getLogger(__name__)
+
+#: DAQP constraint-sense bits (daqp/include/constants.h): in the working set, at the upper bound.
+_ACTIVE, _UPPER = 1, 2
+#: DAQP exit flag of an optimal solution (2 is "soft optimal", which this backend never asks for).
+_OPTIMAL = 1
+#: DAQP's infinity (DAQP_INF): bounds at or beyond it are absent.
+_DAQP_INF = 1e30
+
+
+class DaqpQp:
+    """QpBackend on DAQP for horizon ``n``; :meth:`solve_dense` is the controller's fast path.
+
+    ``max_iter``: DAQP's iteration limit per solve; ``soft_iterations``: guesses of the set of
+    violated torque rows; ``primal_tol``: DAQP's primal feasibility tolerance (row units: rad,
+    rad/s, mN·m), well below the controller's ``feasibility_tol``. Raises ImportError naming the
+    package if daqp is not installed.
+    """
+
+    name = "daqp"
+
+    def __init__(self, n: int, *, max_iter: int = 1000, soft_iterations: int = 12, primal_tol: float = 1e-9) -> None:
+        try:
+            import daqp
+        except ImportError as exc:
+            raise ImportError("backend 'daqp': the daqp package is missing (pip install daqp==0.11.0)") from exc
+        self._daqp = daqp
+        self.n = n
+        self.m = 6 * n
+        self.n_soft = NT * n
+        self.max_iter = max_iter
+        self.soft_iterations = soft_iterations
+        self.primal_tol = primal_tol
+        self._screen_key: bytes | None = None
+        self._ranges: tuple[np.ndarray, np.ndarray] | None = None
+        self.stats = {"solves": 0, "daqp_calls": 0, "failures": 0}
+
+    # --- the generic interface (full QP data, e.g. from the casadi QP-data function) -------------
+
+    def solve(self, data: dict[str, Any], x0: np.ndarray, lam_x0: np.ndarray, lam_a0: np.ndarray) -> QpSolution:
+        try:
+            qp = from_full_data(data, self.n)
+        except ValueError as exc:
+            return _failed(f"daqp: {exc}", self.m + self.n_soft, lam_a0.shape[0])
+        return self.solve_dense(qp, lam_x0, lam_a0)
+
+    # --- the fast path ----------------------------------------------------------------------------
+
+    def solve_dense(self, qp: DenseQp, lam_x0: np.ndarray, lam_a0: np.ndarray) -> QpSolution:
+        """Solve ``qp``; ``lam_x0`` (m + ns,) and ``lam_a0`` (rows of the full QP,) warm-start it."""
+        self.stats["solves"] += 1
+        m, ns = self.m, self.n_soft
+        nh = qp.a_hard.shape[0]
+        rows = nh + 2 * ns
+        try:
+            sol = self._solve(qp, lam_x0, lam_a0)
+        except (np.linalg.LinAlgError, ValueError, FloatingPointError) as exc:
+            sol = _failed(f"daqp: {type(exc).__name__}: {exc}", m + ns, rows)
+        if not sol.success:
+            self.stats["failures"] += 1
+        return sol
+
+    def _kept_hard_rows(self, qp: DenseQp) -> np.ndarray:
+        """Indices of the hard rows that some y in the box could violate (the others are left out)."""
+        key = qp.lb.tobytes() + qp.ub.tobytes()
+        if key != self._screen_key:  # the box is the config's: computed once per controller
+            pos, neg = np.maximum(qp.a_hard, 0.0), np.minimum(qp.a_hard, 0.0)
+            lo = pos @ qp.lb + neg @ qp.ub
+            hi = pos @ qp.ub + neg @ qp.lb
+            # Rounding of the row products: a relative margin, so a row at its bound is kept.
+            slack = 1e-9 * (np.abs(qp.a_hard) @ np.maximum(np.abs(qp.lb), np.abs(qp.ub)) + 1.0)
+            self._ranges = (lo - slack, hi + slack)
+            self._screen_key = key
+        lo, hi = self._ranges
+        return np.flatnonzero((lo < qp.lb_hard) | (hi > qp.ub_hard))
+
+    def _solve(self, qp: DenseQp, lam_x0: np.ndarray, lam_a0: np.ndarray) -> QpSolution:
+        m, ns = self.m, self.n_soft
+        nh = qp.a_hard.shape[0]
+        if not (np.all(np.isfinite(qp.h)) and np.all(np.isfinite(qp.g)) and np.all(np.isfinite(qp.a_soft))):
+            return _failed("daqp: non-finite QP data", m + ns, nh + 2 * ns)
+        kept = self._kept_hard_rows(qp)
+        a_kept = qp.a_hard[kept]
+        lb_kept, ub_kept = qp.lb_hard[kept], qp.ub_hard[kept]
+        # Warm start (casadi signs: > 0 upper bound active, < 0 lower).
+        bound_sense = _sense(lam_x0[:m])
+        hard_sense = _sense(lam_a0[kept])
+        up, low = lam_a0[nh:nh + ns], lam_a0[nh + ns:nh + 2 * ns]
+        side = np.where(up > 0.0, 1, np.where(low < 0.0, -1, 0)).astype(np.int8)  # S: +1 above, -1 below
+        seen: set[bytes] = set()
+        a_hard_kept = np.ascontiguousarray(a_kept)
+        # DAQP takes a missing bound as +-DAQP_INF; an IEEE inf turns its arithmetic into NaN.
+        bu = np.minimum(np.concatenate([qp.ub, ub_kept]), _DAQP_INF)
+        bl = np.maximum(np.concatenate([qp.lb, lb_kept]), -_DAQP_INF)
+        tol = self.primal_tol
+        for _ in range(self.soft_iterations):
+            key = side.tobytes()
+            if key in seen:
+                return _failed("daqp: the set of violated torque rows cycles", m + ns, nh + 2 * ns)
+            seen.add(key)
+            in_s = side != 0
+            if in_s.any():
+                target = np.where(side > 0, qp.hi_soft, qp.lo_soft)[in_s]
+                d_s, w_s = qp.a_soft[in_s], qp.w_soft[in_s]
+                h = qp.h + d_s.T @ (w_s[:, None] * d_s)
+                g = qp.g - d_s.T @ (w_s * target)
+            else:
+                h, g = qp.h, qp.g
+            sense = np.concatenate([bound_sense, hard_sense])
+            self.stats["daqp_calls"] += 1
+            y, _, flag, info = self._daqp.solve(h, g, a_hard_kept, bu, bl, sense, primal_tol=tol,
+                                                iter_limit=self.max_iter)
+            if flag != _OPTIMAL or not np.all(np.isfinite(y)):
+                return _failed(f"daqp: exit flag {flag}", m + ns, nh + 2 * ns, iterations=info.get("iterations", 0))
+            lam = np.asarray(info["lam"], dtype=float)
+            lam_bounds, lam_hard = lam[:m], lam[m:]
+            d = qp.a_soft @ y
+            above, below = d - qp.hi_soft, qp.lo_soft - d
+            # The side every row is on now; a row of S within tol of its bound stays (its slack ~ 0
+            # either way), so rounding at the kink cannot make the guess flip back and forth.
+            new_side = np.where(above > tol, 1, np.where(below > tol, -1, 0)).astype(np.int8)
+            keep = ((side > 0) & (above >= -tol)) | ((side < 0) & (below >= -tol))
+            new_side[keep] = side[keep]
+            if np.array_equal(new_side, side):
+                y = np.clip(y, qp.lb, qp.ub)  # screened rows hold for every y in the box
+                sigma = np.maximum(0.0, np.maximum(above, below))
+                lam_a = np.zeros(nh + 2 * ns)
+                lam_a[kept] = lam_hard
+                lam_a[nh:nh + ns] = np.where(side > 0, qp.w_soft * sigma, 0.0)
+                lam_a[nh + ns:] = np.where(side < 0, -qp.w_soft * sigma, 0.0)
+                return QpSolution(x=np.concatenate([y, sigma / SIGMA_SCALE]),
+                                  lam_x=np.concatenate([lam_bounds, np.zeros(ns)]), lam_a=lam_a, success=True,
+                                  return_status=f"daqp: optimal ({kept.size} of {nh} hard rows, "
+                                                f"{int(in_s.sum())} torque rows beyond their bounds)",
+                                  iterations=int(info.get("iterations", 0)))
+            side = new_side
+            bound_sense = _sense(lam_bounds)
+            hard_sense = _sense(lam_hard)
+        return _failed(f"daqp: no consistent set of violated torque rows in {self.soft_iterations} guesses",
+                       m + ns, nh + 2 * ns)
+
+
+def _sense(lam: np.ndarray) -> np.ndarray:
+    """DAQP working-set flags from casadi-signed multipliers."""
+    return np.where(lam > 0.0, _ACTIVE | _UPPER, np.where(lam < 0.0, _ACTIVE, 0)).astype(np.int32)
+
+
+def _failed(status: str, nz: int, rows: int, *, iterations: int = 0) -> QpSolution:
+    nan = np.full(nz, np.nan)
+    return QpSolution(x=nan, lam_x=nan.copy(), lam_a=np.full(rows, np.nan), success=False, return_status=status,
+                      iterations=iterations)

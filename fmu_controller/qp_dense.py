@@ -1,0 +1,143 @@
+"""The MPC's QP as dense numpy arrays without slack variables, assembled from the small QP pieces.
+
+Same problem as :meth:`~fmu_controller.mpc_problem.ProblemBuilder.qp_data_function`, in the
+motion variables y = (a, s) only (m = 6N). Each softened torque row i carries its own slack
+sigma_i >= 0 in both of its bounds (Gamma − sigma <= tau_max, Gamma + sigma >= tau_min) with cost
+½ w_i sigma_i²; since tau_min < tau_max at most one side can be violated, so the optimal slack is
+the distance of the row value to its interval and the QP in (y, sigma) is
+
+    min ½ y'H y + g'y + Σ_i ½ w_i dist(D_i y, [lo_i, hi_i])²
+    s.t. lb <= y <= ub,  lb_hard <= C y <= ub_hard.
+
+C (positions, velocities, braking rows) is constant for a horizon and the config's braking gains;
+H, g, D and the bounds come from the pieces of ``qp_parts_function``: H = R'R plus a sum of
+Kronecker products of constant factors with 5×5 blocks, the rest as computed there.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from fmu_controller.mpc_problem import NM, NT, ROW_GROUPS, SIGMA_SCALE, condensing_matrices, qp_parts_layout
+
+
+@dataclass
+class DenseQp:
+    """One step's QP in y (arrays owned by the assembler: valid until its next call).
+
+    h (m, m), g (m,), lb/ub (m,); hard rows a_hard (nh, m) with lb_hard/ub_hard (nh,); soft
+    rows a_soft (ns, m) with lo_soft/hi_soft (ns,) and slack weights w_soft (ns,).
+    """
+
+    h: np.ndarray
+    g: np.ndarray
+    lb: np.ndarray
+    ub: np.ndarray
+    a_hard: np.ndarray
+    lb_hard: np.ndarray
+    ub_hard: np.ndarray
+    a_soft: np.ndarray
+    lo_soft: np.ndarray
+    hi_soft: np.ndarray
+    w_soft: np.ndarray
+
+    @property
+    def m(self) -> int:
+        return self.h.shape[0]
+
+
+def hard_rows(n: int, dt: float, c_up: np.ndarray, c_low: np.ndarray) -> np.ndarray:
+    """(4·5N, 6N) rows on y of the positions, velocities and the two braking rows (s columns zero)."""
+    c_theta, c_v, _ = condensing_matrices(n, dt)
+    eye = np.eye(NM)
+    blocks = [np.kron(c_theta, eye), np.kron(c_v, eye), np.kron(c_theta, eye) + np.kron(c_v, np.diag(c_up)),
+              np.kron(c_theta, eye) + np.kron(c_v, np.diag(c_low))]
+    out = np.zeros((len(blocks) * NM * n, (NM + 1) * n))
+    out[:, :NM * n] = np.vstack(blocks)
+    return out
+
+
+class DenseQpAssembler:
+    """Turns the flat output of ``qp_parts_function`` into a :class:`DenseQp` (buffers reused).
+
+    Everything but the Hessian comes out of the parts function ready to use (views into
+    ``parts``): numpy spends several µs per call on this machine whatever the array size, so the
+    assembly is two products, H = R'R + sum_i kron(F_i, B_i), and their sum.
+    """
+
+    def __init__(self, n: int, dt: float, c_up: np.ndarray, c_low: np.ndarray) -> None:
+        self.n = n
+        self.m = (NM + 1) * n
+        self._slices = {}
+        start = 0
+        for name, shape in qp_parts_layout(n):
+            size = int(np.prod(shape))
+            self._slices[name] = (slice(start, start + size), shape)
+            start += size
+        self.parts_size = start
+        self._h = np.zeros((self.m, self.m))
+        c_theta, c_v, _ = condensing_matrices(n, dt)
+        # Kronecker factors of the five 5×5 blocks (see qp_parts_function), one column each.
+        factors = [c_theta.T @ c_theta, c_theta.T @ c_v, c_v.T @ c_theta, c_v.T @ c_v, np.eye(n)]
+        self._kron_factors = np.stack(factors).reshape(len(factors), n * n).T.copy()
+        self._w_soft: tuple[bytes, np.ndarray] | None = None
+        self.a_hard = hard_rows(n, dt, np.asarray(c_up, float), np.asarray(c_low, float))
+        self.a_hard.setflags(write=False)
+
+    def part(self, parts: np.ndarray, name: str) -> np.ndarray:
+        """The piece ``name`` of ``parts`` as a view of its numpy shape."""
+        sl, shape = self._slices[name]
+        return parts[sl].reshape(shape)
+
+    def assemble(self, parts: np.ndarray) -> DenseQp:
+        """The QP of the pieces ``parts`` (the output of ``qp_parts_function``)."""
+        if parts.shape != (self.parts_size,):
+            raise ValueError(f"parts: expected shape ({self.parts_size},), got {parts.shape}")
+        P = lambda name: self.part(parts, name)  # noqa: E731 - short accessor
+        n, na = self.n, NM * self.n
+        r_jac = P("r_jac")
+        h = self._h
+        np.matmul(r_jac.T, r_jac, out=h)
+        kron = (self._kron_factors @ P("blocks")).reshape(n, n, NM, NM).transpose(0, 2, 1, 3).reshape(na, na)
+        h[:na, :na] += kron
+        w_sigma = P("w_sigma")
+        if self._w_soft is None or self._w_soft[0] != w_sigma.tobytes():  # constant per config
+            self._w_soft = (w_sigma.tobytes(), np.tile(w_sigma, n))
+        return DenseQp(h=h, g=P("g"), lb=P("lb_y"), ub=P("ub_y"), a_hard=self.a_hard, lb_hard=P("lb_hard"),
+                       ub_hard=P("ub_hard"), a_soft=P("a_soft"), lo_soft=P("lb_soft"), hi_soft=P("ub_soft"),
+                       w_soft=self._w_soft[1])
+
+
+def full_solution(qp: DenseQp, y: np.ndarray) -> np.ndarray:
+    """z = (y, sigma / SIGMA_SCALE) of the full QP for a solution y: each slack at its row's distance."""
+    d = qp.a_soft @ y
+    sigma = np.maximum(0.0, np.maximum(d - qp.hi_soft, qp.lo_soft - d))
+    return np.concatenate([y, sigma / SIGMA_SCALE])
+
+
+def from_full_data(data: dict, n: int) -> DenseQp:
+    """The :class:`DenseQp` of full QP data (h, g, a, lba, uba, lbx, ubx as DMs or arrays) of horizon n.
+
+    For the backends that receive the full QP (the generic solver interface). Raises ValueError
+    unless the slack columns are the structure :mod:`fmu_controller.mpc_problem` builds.
+    """
+    def dense(v):
+        return np.asarray(v if isinstance(v, np.ndarray) else v.full(), dtype=float)
+
+    m, nh, ns = (NM + 1) * n, (len(ROW_GROUPS) - 2) * NM * n, NT * n
+    h, a = dense(data["h"]), dense(data["a"])
+    g, lba, uba, lbx, ubx = (dense(data[k]).ravel() for k in ("g", "lba", "uba", "lbx", "ubx"))
+    if h.shape != (m + ns, m + ns) or a.shape != (nh + 2 * ns, m + ns):
+        raise ValueError(f"QP data: expected h {m + ns}x{m + ns} and a {nh + 2 * ns}x{m + ns}, got {h.shape}, {a.shape}")
+    w_soft = np.diag(h[m:, m:]) / SIGMA_SCALE ** 2
+    soft_up, soft_low = a[nh:nh + ns, m:], a[nh + ns:, m:]
+    if (np.any(h[:m, m:] != 0.0) or np.any(g[m:] != 0.0) or not np.allclose(soft_up, -SIGMA_SCALE * np.eye(ns))
+            or not np.allclose(soft_low, SIGMA_SCALE * np.eye(ns)) or np.any(a[:nh, m:] != 0.0)
+            or np.any(w_soft <= 0.0)):
+        raise ValueError("QP data: expected each slack alone in its two soft rows, uncoupled in h")
+    c = np.ascontiguousarray  # solvers read the buffers as row-major
+    return DenseQp(h=c(h[:m, :m]), g=c(g[:m]), lb=c(lbx[:m]), ub=c(ubx[:m]), a_hard=c(a[:nh, :m]),
+                   lb_hard=c(lba[:nh]), ub_hard=c(uba[:nh]), a_soft=c(a[nh:nh + ns, :m]), lo_soft=c(lba[nh + ns:]),
+                   hi_soft=c(uba[nh:nh + ns]), w_soft=w_soft)
