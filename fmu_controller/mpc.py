@@ -119,6 +119,7 @@ class _Plan:
     theta: np.ndarray  # (N, 5), k = 1..N
     v: np.ndarray  # (N, 5)
     xi: np.ndarray  # (N,)
+    tau_lin: np.ndarray | None = None  # (N, 6) linearized torques, once computed
 
 
 class MpcController:
@@ -141,6 +142,9 @@ class MpcController:
         n, dt = config.horizon, config.dt_s
         self.n = n
         self._c_theta, self._c_v, self._c_xi = condensing_matrices(n, dt)
+        self._free_steps = dt * np.arange(1, n + 1)[:, None]  # theta_k = theta0 + k dt v0 + C_theta a
+        self._xi_rate = dt / config.path_period_s
+        self._tau_max, self._tau_min = np.array(config.tau_max_mnm), np.array(config.tau_min_mnm)
         self._cfg_params = config_parameters(config)
         self._qp_data = _qp_data_function(n, dt)
         self._nlp: IpoptNlp | None = None
@@ -207,16 +211,16 @@ class MpcController:
         v_m = np.array(theta_dot_meas, dtype=float)
         if theta_m.shape != (NM,) or v_m.shape != (NM,):
             raise MpcInputError(f"theta_meas, theta_dot_meas: expected shapes ({NM},), got {theta_m.shape}, {v_m.shape}")
-        if not (np.all(np.isfinite(theta_m)) and np.all(np.isfinite(v_m))):
+        if not safety.all_finite(theta_m, v_m):
             return self._invalid_input_step(t_start)
         cfg = self.config
         # Judged on the measurement itself, before any anchoring: an impossible measured velocity
         # is reported (STATE_PROJECTED) even when the plan's velocity replaces it below.
-        measured_outside = safety.violation(self.bounds, theta_m, v_m) > cfg.feasibility_tol
+        projected = safety.violation(self.bounds, theta_m, v_m) > cfg.feasibility_tol
         if cfg.velocity_anchor == "plan" and self._last_command is not None and self._plan is not None \
-                and np.max(np.abs(theta_m - self._plan.theta[0])) <= cfg.fallback_tol_rad:
+                and np.abs(theta_m - self._plan.theta[0]).max() <= cfg.fallback_tol_rad:
             v_m = self._last_command.theta_dot_rad_s.copy()
-        projected = measured_outside or safety.violation(self.bounds, theta_m, v_m) > cfg.feasibility_tol
+            projected = projected or safety.violation(self.bounds, theta_m, v_m) > cfg.feasibility_tol
         theta0, v0 = safety.project_state(self.bounds, theta_m, v_m)
 
         t_lin = time.perf_counter()
@@ -224,10 +228,10 @@ class MpcController:
         tau0, mp, mv = np.asarray(tau0, float), np.asarray(mp, float), np.asarray(mv, float)
         lin_s = time.perf_counter() - t_lin
         lin = (tau0, mp, mv)
-        model_ok = all(np.all(np.isfinite(x)) for x in lin)
+        model_ok = safety.all_finite(tau0, mp, mv)
 
         z_bar, lam_x, lam_a = self._warm_start()
-        solver_s, iterations, sol, ok = 0.0, 0, None, False
+        solver_s, iterations, sol, ok, plan = 0.0, 0, None, False, None
         budget_s = math.inf if cfg.solve_time_budget_s is None else cfg.solve_time_budget_s
         if model_ok:
             for _ in range(cfg.rti_iterations):
@@ -253,7 +257,8 @@ class MpcController:
                     sol = self.backend.solve(data, z_bar, lam_x, lam_a)
                     solver_s += time.perf_counter() - t_sol
                 iterations += max(sol.iterations, 0)
-                ok = sol.success and self._answer_ok(sol, theta0, v0, lin)
+                plan = self._checked_plan(sol, theta0, v0, lin) if sol.success else None
+                ok = plan is not None
                 if not ok:
                     break
                 z_bar, lam_x, lam_a = sol.x, sol.lam_x, sol.lam_a
@@ -270,7 +275,6 @@ class MpcController:
             log.debug("MPC step over its time budget: %s", sol.return_status)
         stop = safety.stop_step(self.bounds, theta0, v0)
         if ok:
-            plan = self._rollout(theta0, v0, *self._split(sol.x))
             status = MpcStatus.STATE_PROJECTED if projected else MpcStatus.OK
             self._lam_x, self._lam_a = sol.lam_x, sol.lam_a
             self._shifted_fallbacks = 0
@@ -336,33 +340,40 @@ class MpcController:
 
     def _rollout(self, theta0: np.ndarray, v0: np.ndarray, a: np.ndarray, s: np.ndarray, sigma: np.ndarray) -> _Plan:
         cfg = self.config
-        theta = free_response(theta0, v0, self.n, cfg.dt_s) + self._c_theta @ a
-        v = v0[None, :] + self._c_v @ a
-        s = np.clip(s, 0.0, 1.0)
-        xi = np.minimum(self._xi + (cfg.dt_s / cfg.path_period_s) * (self._c_xi @ s), 1.0)
+        theta = self._free_steps * v0 + theta0 + self._c_theta @ a
+        v = v0 + self._c_v @ a
+        s = np.minimum(np.maximum(s, 0.0), 1.0)
+        xi = np.minimum(self._xi + self._xi_rate * (self._c_xi @ s), 1.0)
         return _Plan(theta0=theta0, v0=v0, a=a, s=s, sigma=sigma, theta=theta, v=v, xi=xi)
 
     def _torques(self, plan: _Plan, lin: tuple) -> np.ndarray:
         tau0, mp, mv = lin
-        return tau0[None, :] + (plan.theta - plan.theta0) @ mp.T + (plan.v - plan.v0) @ mv.T
+        return tau0 + (plan.theta - plan.theta0) @ mp.T + (plan.v - plan.v0) @ mv.T
+
+    def _checked_plan(self, sol: QpSolution, theta0: np.ndarray, v0: np.ndarray, lin: tuple) -> _Plan | None:
+        """The rollout of a finite answer inside every constraint within feasibility_tol, else None."""
+        x = sol.x
+        if x.shape != (12 * self.n,) or not np.isfinite(x).all():
+            return None
+        tol, b = self.config.feasibility_tol, self.bounds
+        a, s, sigma = self._split(x)
+        # One max per bound family: the largest excess of a over its bounds, s outside [0, 1],
+        # a negative slack.
+        if max((a - b.theta_ddot_max).max(), (b.theta_ddot_min - a).max(), -s.min(), s.max() - 1.0,
+               -sigma.min()) > tol:
+            return None
+        plan = self._rollout(theta0, v0, a, s, sigma)
+        if safety.violation(b, plan.theta, plan.v) > tol:
+            return None
+        tau = self._torques(plan, lin)
+        if max((tau - sigma - self._tau_max).max(), (self._tau_min - tau - sigma).max()) > tol:
+            return None
+        plan.tau_lin = tau
+        return plan
 
     def _answer_ok(self, sol: QpSolution, theta0: np.ndarray, v0: np.ndarray, lin: tuple) -> bool:
         """Finite and inside every constraint within feasibility_tol (checked on the rollout)."""
-        if sol.x.shape != (12 * self.n,) or not np.all(np.isfinite(sol.x)):
-            return False
-        tol, b = self.config.feasibility_tol, self.bounds
-        a, s, sigma = self._split(sol.x)
-        if np.any(a < b.theta_ddot_min - tol) or np.any(a > b.theta_ddot_max + tol):
-            return False
-        if np.any(s < -tol) or np.any(s > 1.0 + tol) or np.any(sigma < -tol):
-            return False
-        plan = self._rollout(theta0, v0, a, s, sigma)
-        if safety.violation(b, plan.theta, plan.v) > tol:
-            return False
-        tau = self._torques(plan, lin)
-        cfg = self.config
-        return bool(np.all(tau - sigma <= np.array(cfg.tau_max_mnm) + tol)
-                    and np.all(tau + sigma >= np.array(cfg.tau_min_mnm) - tol))
+        return self._checked_plan(sol, theta0, v0, lin) is not None
 
     def _stop_plan(self, theta0: np.ndarray, v0: np.ndarray) -> _Plan:
         """Brake at the bounds for the whole horizon, path halted."""
@@ -410,9 +421,9 @@ class MpcController:
 
     def _finish(self, plan: _Plan, command: MotorCommand, status: MpcStatus, ok: bool, sol: QpSolution | None,
                 iterations: int, lin: tuple, lin_s: float, solver_s: float, t_start: float) -> MpcResult:
-        tau_lin = self._torques(plan, lin)
+        tau_lin = plan.tau_lin if plan.tau_lin is not None else self._torques(plan, lin)
         tau_net = np.asarray(self.model.evaluate(plan.theta, plan.v), float)
-        lin_err = float(np.max(np.abs(tau_lin - tau_net)))
+        lin_err = float(np.abs(tau_lin - tau_net).max())
         self._plan = plan
         self._last_command = command
         self._xi = float(plan.xi[0])
@@ -422,7 +433,7 @@ class MpcController:
             command=command, s0=float(plan.s[0]), xi=self._xi, status=status, solver_success=ok,
             solver_return="" if sol is None else sol.return_status, iterations=iterations,
             timings=MpcTimings(linearization_s=lin_s, solver_s=solver_s, total_s=time.perf_counter() - t_start),
-            slack_max_mnm=float(np.max(plan.sigma)), tau_pred_mnm=tau_lin[0], lin_err_max_mnm=lin_err,
+            slack_max_mnm=float(plan.sigma.max()), tau_pred_mnm=tau_lin[0], lin_err_max_mnm=lin_err,
             plan=result_plan)
 
 

@@ -29,6 +29,7 @@ starts and fallbacks treat every backend alike.
 from __future__ import annotations
 
 import logging
+import math
 from typing import Any
 
 import numpy as np
@@ -71,7 +72,10 @@ class DaqpQp:
         self.soft_iterations = soft_iterations
         self.primal_tol = primal_tol
         self._screen_key: bytes | None = None
+        self._screen_rows: np.ndarray | None = None
         self._ranges: tuple[np.ndarray, np.ndarray] | None = None
+        self._no_rows = np.zeros((0, self.m))
+        self._zero_soft = np.zeros(self.n_soft)
         self.stats = {"solves": 0, "daqp_calls": 0, "failures": 0}
 
     # --- the generic interface (full QP data, e.g. from the casadi QP-data function) -------------
@@ -102,86 +106,96 @@ class DaqpQp:
     def _kept_hard_rows(self, qp: DenseQp) -> np.ndarray:
         """Indices of the hard rows that some y in the box could violate (the others are left out)."""
         key = qp.lb.tobytes() + qp.ub.tobytes()
-        if key != self._screen_key:  # the box is the config's: computed once per controller
+        if qp.a_hard is not self._screen_rows or key != self._screen_key:  # once per controller
             pos, neg = np.maximum(qp.a_hard, 0.0), np.minimum(qp.a_hard, 0.0)
             lo = pos @ qp.lb + neg @ qp.ub
             hi = pos @ qp.ub + neg @ qp.lb
             # Rounding of the row products: a relative margin, so a row at its bound is kept.
             slack = 1e-9 * (np.abs(qp.a_hard) @ np.maximum(np.abs(qp.lb), np.abs(qp.ub)) + 1.0)
             self._ranges = (lo - slack, hi + slack)
-            self._screen_key = key
+            self._screen_key, self._screen_rows = key, qp.a_hard
         lo, hi = self._ranges
         return np.flatnonzero((lo < qp.lb_hard) | (hi > qp.ub_hard))
 
     def _solve(self, qp: DenseQp, lam_x0: np.ndarray, lam_a0: np.ndarray) -> QpSolution:
+        # Written for few numpy calls: each costs 1-5 µs on this machine whatever the size, which
+        # made the bookkeeping around DAQP cost more than DAQP itself.
         m, ns = self.m, self.n_soft
         nh = qp.a_hard.shape[0]
-        if not (np.all(np.isfinite(qp.h)) and np.all(np.isfinite(qp.g)) and np.all(np.isfinite(qp.a_soft))):
+        data_sum = float(qp.h.sum()) + float(qp.g.sum()) + float(qp.a_soft.sum())
+        # A sum is NaN if an entry is; +-inf bounds are fine (each array holds one sign of them).
+        bounds_nan = any(math.isnan(float(b.sum())) for b in (qp.lb_hard, qp.ub_hard, qp.lo_soft, qp.hi_soft))
+        if not math.isfinite(data_sum) or bounds_nan:
             return _failed("daqp: non-finite QP data", m + ns, nh + 2 * ns)
         kept = self._kept_hard_rows(qp)
-        a_kept = qp.a_hard[kept]
-        lb_kept, ub_kept = qp.lb_hard[kept], qp.ub_hard[kept]
+        if kept.size:
+            a_kept = qp.a_hard[kept]
+            # DAQP takes a missing bound as +-DAQP_INF; an IEEE inf turns its arithmetic into NaN.
+            bu = np.concatenate([qp.ub, np.minimum(qp.ub_hard[kept], _DAQP_INF)])
+            bl = np.concatenate([qp.lb, np.maximum(qp.lb_hard[kept], -_DAQP_INF)])
+        else:
+            a_kept, bu, bl = self._no_rows, qp.ub, qp.lb
         # Warm start (casadi signs: > 0 upper bound active, < 0 lower).
-        bound_sense = _sense(lam_x0[:m])
-        hard_sense = _sense(lam_a0[kept])
-        up, low = lam_a0[nh:nh + ns], lam_a0[nh + ns:nh + 2 * ns]
-        side = np.where(up > 0.0, 1, np.where(low < 0.0, -1, 0)).astype(np.int8)  # S: +1 above, -1 below
+        sense = _sense(lam_x0[:m] if not kept.size else np.concatenate([lam_x0[:m], lam_a0[kept]]))
+        side = ((lam_a0[nh:nh + ns] > 0.0).view(np.int8) - (lam_a0[nh + ns:nh + 2 * ns] < 0.0).view(np.int8))
         seen: set[bytes] = set()
-        a_hard_kept = np.ascontiguousarray(a_kept)
-        # DAQP takes a missing bound as +-DAQP_INF; an IEEE inf turns its arithmetic into NaN.
-        bu = np.minimum(np.concatenate([qp.ub, ub_kept]), _DAQP_INF)
-        bl = np.maximum(np.concatenate([qp.lb, lb_kept]), -_DAQP_INF)
         tol = self.primal_tol
         for _ in range(self.soft_iterations):
             key = side.tobytes()
             if key in seen:
                 return _failed("daqp: the set of violated torque rows cycles", m + ns, nh + 2 * ns)
             seen.add(key)
-            in_s = side != 0
-            if in_s.any():
+            n_in_s = int(np.count_nonzero(side))
+            if n_in_s:
+                in_s = side != 0
                 target = np.where(side > 0, qp.hi_soft, qp.lo_soft)[in_s]
                 d_s, w_s = qp.a_soft[in_s], qp.w_soft[in_s]
                 h = qp.h + d_s.T @ (w_s[:, None] * d_s)
                 g = qp.g - d_s.T @ (w_s * target)
             else:
                 h, g = qp.h, qp.g
-            sense = np.concatenate([bound_sense, hard_sense])
             self.stats["daqp_calls"] += 1
-            y, _, flag, info = self._daqp.solve(h, g, a_hard_kept, bu, bl, sense, primal_tol=tol,
-                                                iter_limit=self.max_iter)
-            if flag != _OPTIMAL or not np.all(np.isfinite(y)):
+            y, _, flag, info = self._daqp.solve(h, g, a_kept, bu, bl, sense, primal_tol=tol, iter_limit=self.max_iter)
+            if flag != _OPTIMAL or not math.isfinite(float(y.sum())):
                 return _failed(f"daqp: exit flag {flag}", m + ns, nh + 2 * ns, iterations=info.get("iterations", 0))
-            lam = np.asarray(info["lam"], dtype=float)
-            lam_bounds, lam_hard = lam[:m], lam[m:]
+            lam = info["lam"]
             d = qp.a_soft @ y
             above, below = d - qp.hi_soft, qp.lo_soft - d
-            # The side every row is on now; a row of S within tol of its bound stays (its slack ~ 0
-            # either way), so rounding at the kink cannot make the guess flip back and forth.
-            new_side = np.where(above > tol, 1, np.where(below > tol, -1, 0)).astype(np.int8)
-            keep = ((side > 0) & (above >= -tol)) | ((side < 0) & (below >= -tol))
-            new_side[keep] = side[keep]
-            if np.array_equal(new_side, side):
-                y = np.clip(y, qp.lb, qp.ub)  # screened rows hold for every y in the box
-                sigma = np.maximum(0.0, np.maximum(above, below))
+            if n_in_s == 0 and above.max() <= tol and below.max() <= tol:
+                new_side = side  # the usual step: no torque row beyond its bound, none guessed
+            else:
+                # The side every row is on now; a row of S within tol of its bound stays (its slack
+                # ~ 0 either way), so rounding at the kink cannot make the guess flip back and forth.
+                new_side = (above > tol).view(np.int8) - (below > tol).view(np.int8)
+                keep = ((side > 0) & (above >= -tol)) | ((side < 0) & (below >= -tol))
+                new_side[keep] = side[keep]
+            if new_side is side or np.array_equal(new_side, side):
+                y = np.minimum(np.maximum(y, qp.lb), qp.ub)  # screened rows hold for every y in the box
                 lam_a = np.zeros(nh + 2 * ns)
-                lam_a[kept] = lam_hard
-                lam_a[nh:nh + ns] = np.where(side > 0, qp.w_soft * sigma, 0.0)
-                lam_a[nh + ns:] = np.where(side < 0, -qp.w_soft * sigma, 0.0)
+                lam_a[kept] = lam[m:]
+                if n_in_s:
+                    sigma = np.maximum(0.0, np.maximum(above, below))
+                    lam_a[nh:nh + ns] = np.where(side > 0, qp.w_soft * sigma, 0.0)
+                    lam_a[nh + ns:] = np.where(side < 0, -qp.w_soft * sigma, 0.0)
+                else:
+                    sigma = self._zero_soft
                 return QpSolution(x=np.concatenate([y, sigma / SIGMA_SCALE]),
-                                  lam_x=np.concatenate([lam_bounds, np.zeros(ns)]), lam_a=lam_a, success=True,
+                                  lam_x=np.concatenate([lam[:m], self._zero_soft]), lam_a=lam_a, success=True,
                                   return_status=f"daqp: optimal ({kept.size} of {nh} hard rows, "
-                                                f"{int(in_s.sum())} torque rows beyond their bounds)",
+                                                f"{n_in_s} torque rows beyond their bounds)",
                                   iterations=int(info.get("iterations", 0)))
             side = new_side
-            bound_sense = _sense(lam_bounds)
-            hard_sense = _sense(lam_hard)
+            sense = _sense(lam)
         return _failed(f"daqp: no consistent set of violated torque rows in {self.soft_iterations} guesses",
                        m + ns, nh + 2 * ns)
 
 
 def _sense(lam: np.ndarray) -> np.ndarray:
-    """DAQP working-set flags from casadi-signed multipliers."""
-    return np.where(lam > 0.0, _ACTIVE | _UPPER, np.where(lam < 0.0, _ACTIVE, 0)).astype(np.int32)
+    """DAQP working-set flags from casadi-signed multipliers (active; active at the upper bound)."""
+    out = (lam > 0.0).astype(np.int32)
+    out *= _ACTIVE | _UPPER
+    out += lam < 0.0  # _ACTIVE
+    return out
 
 
 def _failed(status: str, nz: int, rows: int, *, iterations: int = 0) -> QpSolution:

@@ -24,12 +24,15 @@ at every sample, and the position moves monotonically between samples. With f = 
 argument still holds but the second fails for v > v_max/2: that is why f >= 1.
 
 All functions are numpy, per motor (arrays of shape (5,)), and never raise on non-finite values:
-they replace them (see each function).
+they replace them (see each function). They run several times per 10 ms step, and each numpy
+call costs 1-5 µs on the shared machine whatever the array size: the common case (finite values)
+takes a short path of few calls, and only non-finite input takes the longer exact one.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -55,6 +58,17 @@ class MotionBounds:
     c_up: np.ndarray
     c_low: np.ndarray
     dt_s: float
+    # Derived once (read-only): the viable velocity range, see viable_velocity_range.
+    _v_lo: np.ndarray = field(init=False, repr=False, compare=False)
+    _v_hi: np.ndarray = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        span = self.theta_max - self.theta_min
+        v_lo = np.maximum(self.theta_dot_min, -span / self.c_low)
+        v_hi = np.minimum(self.theta_dot_max, span / self.c_up)
+        for name, value in (("_v_lo", v_lo), ("_v_hi", v_hi)):
+            value.setflags(write=False)
+            object.__setattr__(self, name, value)
 
     @classmethod
     def from_config(cls, config: MpcConfig) -> "MotionBounds":
@@ -67,16 +81,19 @@ class MotionBounds:
                    c_up=arr(c_up), c_low=arr(c_low), dt_s=config.dt_s)
 
     def viable_velocity_range(self) -> tuple[np.ndarray, np.ndarray]:
-        """Velocities for which some position satisfies both braking rows (and the bounds)."""
-        span = self.theta_max - self.theta_min
-        return (np.maximum(self.theta_dot_min, -span / self.c_low),
-                np.minimum(self.theta_dot_max, span / self.c_up))
+        """Velocities for which some position satisfies both braking rows (and the bounds); read-only arrays."""
+        return self._v_lo, self._v_hi
 
     def position_range(self, theta_dot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Positions (lo, hi) that make (theta, theta_dot) viable, for a velocity in the viable range."""
         hi = np.minimum(self.theta_max, self.theta_max - self.c_up * theta_dot)
         lo = np.maximum(self.theta_min, self.theta_min - self.c_low * theta_dot)
         return lo, hi
+
+
+def all_finite(*arrays: np.ndarray) -> bool:
+    """True if no entry of the arrays is NaN or infinite."""
+    return all(np.isfinite(a).all() for a in arrays)
 
 
 def _vec(name: str, value: np.ndarray) -> np.ndarray:
@@ -98,15 +115,17 @@ def violation(bounds: MotionBounds, theta: np.ndarray, theta_dot: np.ndarray,
     if any(p.shape[-1:] != (P.N_MOTORS,) or p.shape != theta.shape for p in parts):
         raise MpcInputError(f"theta, theta_dot, theta_ddot: expected equal shapes (..., {P.N_MOTORS}), "
                             f"got {[p.shape for p in parts]}")
-    stacked = np.stack(parts)
-    if not np.all(np.isfinite(stacked)):
-        return float("inf")
     b = bounds
     rows = [b.theta_min - theta, theta - b.theta_max, b.theta_dot_min - theta_dot, theta_dot - b.theta_dot_max,
             theta + b.c_up * theta_dot - b.theta_max, b.theta_min - (theta + b.c_low * theta_dot)]
     if theta_ddot is not None:
         rows += [b.theta_ddot_min - parts[2], parts[2] - b.theta_ddot_max]
-    return max(0.0, float(np.max(rows)))
+    # Every value sits in a lower and an upper row, so +-inf makes some row +inf and NaN makes the
+    # (NaN-propagating) numpy max NaN: both are "not finite".
+    worst = float(np.concatenate([r.ravel() for r in rows]).max())
+    if not math.isfinite(worst):
+        return float("inf")
+    return max(0.0, worst)
 
 
 def project_state(bounds: MotionBounds, theta: np.ndarray, theta_dot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -115,12 +134,14 @@ def project_state(bounds: MotionBounds, theta: np.ndarray, theta_dot: np.ndarray
     Not the Euclidean projection, but the identity inside V and cheap. Non-finite entries must
     be replaced by the caller (here they become the nearest bound, NaN becomes 0 first).
     """
-    theta = np.nan_to_num(_vec("theta", theta), nan=0.0, posinf=np.inf, neginf=-np.inf)
-    theta_dot = np.nan_to_num(_vec("theta_dot", theta_dot), nan=0.0, posinf=np.inf, neginf=-np.inf)
-    v_lo, v_hi = bounds.viable_velocity_range()
-    v = np.clip(theta_dot, v_lo, v_hi)
+    theta, theta_dot = _vec("theta", theta), _vec("theta_dot", theta_dot)
+    if not all_finite(theta, theta_dot):  # replace NaN (infinities stay and are clipped)
+        theta = np.nan_to_num(theta, nan=0.0, posinf=np.inf, neginf=-np.inf)
+        theta_dot = np.nan_to_num(theta_dot, nan=0.0, posinf=np.inf, neginf=-np.inf)
+    # minimum(maximum(.)) is np.clip's definition, at a third of its call overhead.
+    v = np.minimum(np.maximum(theta_dot, bounds._v_lo), bounds._v_hi)
     lo, hi = bounds.position_range(v)
-    return np.clip(theta, lo, hi), v
+    return np.minimum(np.maximum(theta, lo), hi), v
 
 
 def stop_step(bounds: MotionBounds, theta: np.ndarray, theta_dot: np.ndarray) -> MotorCommand:
@@ -131,8 +152,12 @@ def stop_step(bounds: MotionBounds, theta: np.ndarray, theta_dot: np.ndarray) ->
     """
     theta, v = _vec("theta", theta), _vec("theta_dot", theta_dot)
     dt = bounds.dt_s
-    a = np.where(v > 0.0, -np.minimum(-bounds.theta_ddot_min, v / dt),
-                 np.where(v < 0.0, np.minimum(bounds.theta_ddot_max, -v / dt), 0.0))
+    if not all_finite(v):  # NaN velocities brake with a = 0, as the sign tests below give
+        a = np.where(v > 0.0, -np.minimum(-bounds.theta_ddot_min, v / dt),
+                     np.where(v < 0.0, np.minimum(bounds.theta_ddot_max, -v / dt), 0.0))
+    else:
+        # -v/dt clipped to [a_min, a_max]: -min(|a_min|, v/dt) for v > 0, min(a_max, -v/dt) for v < 0.
+        a = np.minimum(np.maximum(-v / dt, bounds.theta_ddot_min), bounds.theta_ddot_max)
     v1 = v + a * dt
     # Full stop in this step: write zero exactly, not v + (−v/dt)·dt's rounding residue.
     v1 = np.where(np.abs(a * dt + v) <= 1e-12 * np.maximum(1.0, np.abs(v)), 0.0, v1)
@@ -152,16 +177,17 @@ def shield(bounds: MotionBounds, command: MotorCommand, fallback: MotorCommand) 
              _vec("theta_ddot_cmd", command.theta_ddot_rad_s2)]
     spare = [_vec("fallback theta", fallback.theta_rad), _vec("fallback theta_dot", fallback.theta_dot_rad_s),
              _vec("fallback theta_ddot", fallback.theta_ddot_rad_s2)]
-    bad = any(not np.all(np.isfinite(p)) for p in parts)
-    theta, v, a = (np.where(np.isfinite(p), p, np.nan_to_num(s, nan=0.0)) for p, s in zip(parts, spare))
-    a = np.clip(a, bounds.theta_ddot_min, bounds.theta_ddot_max)
-    v_lo, v_hi = bounds.viable_velocity_range()
-    v = np.clip(v, v_lo, v_hi)
+    bad = not all_finite(*parts)
+    if bad:
+        theta, v, a = (np.where(np.isfinite(p), p, np.nan_to_num(s, nan=0.0)) for p, s in zip(parts, spare))
+    else:
+        theta, v, a = parts
+    a = np.minimum(np.maximum(a, bounds.theta_ddot_min), bounds.theta_ddot_max)
+    v = np.minimum(np.maximum(v, bounds._v_lo), bounds._v_hi)
     lo, hi = bounds.position_range(v)
-    theta = np.clip(theta, lo, hi)
+    theta = np.minimum(np.maximum(theta, lo), hi)
     if bad:
         change = float("inf")
     else:
-        change = float(max(np.max(np.abs(theta - parts[0])), np.max(np.abs(v - parts[1])),
-                           np.max(np.abs(a - parts[2]))))
+        change = float(np.abs(np.concatenate([theta - parts[0], v - parts[1], a - parts[2]])).max())
     return MotorCommand(theta_rad=theta, theta_dot_rad_s=v, theta_ddot_rad_s2=a), change
