@@ -3,8 +3,8 @@
 The controller evaluates its QP pieces every 10 ms. Interpreted, the casadi virtual machine costs
 ~10 ns per instruction plus the Python call and the DM conversion of the result; the same
 function generated as C, compiled once and called through ctypes on preallocated numpy buffers
-costs a few µs of call overhead (measured on the shared 2-core machine: 10.5k instructions,
-~60 µs interpreted, ~5 µs compiled).
+costs a few µs of call overhead (measured on the shared 2-core machine for the 21k-instruction
+QP-parts function: ~190 µs interpreted, ~15 µs compiled).
 
 Compiled libraries are cached on disk, keyed by a hash of the generated source, the compiler
 command and the casadi version, so every process that builds the same function (tests, FMU
@@ -34,9 +34,11 @@ log = logging.getLogger(__name__)
 CACHE_ENV = "TENDON_MPC_CACHE_DIR"
 #: Environment variable that, set to 1, keeps every function interpreted (for tests of that path).
 NO_COMPILE_ENV = "TENDON_MPC_NO_COMPILE"
-#: -O1: measured on this machine for the 10.5k-instruction QP-parts function, -O1 compiles in
-#: ~2 s and runs within a few percent of -O2 (which takes several times longer to compile).
-COMPILE_FLAGS: tuple[str, ...] = ("-O1", "-fPIC", "-shared")
+#: Measured on this machine for the 21k-instruction QP-parts function (straight-line code, one
+#: local per instruction): -O1 compiles in 10 s and runs in 14.5 µs; without the three tree
+#: passes below that scale worst with the function length, 4.5 s and 15 µs; -O0 2 s and 32 µs.
+COMPILE_FLAGS: tuple[str, ...] = ("-O1", "-fno-tree-dominator-opts", "-fno-tree-fre", "-fno-tree-pre", "-fPIC",
+                                  "-shared")
 COMPILE_TIMEOUT_S = 300.0
 
 

@@ -39,9 +39,10 @@ import numpy as np
 from fmu_controller import safety
 from fmu_controller.errors import MpcConfigError, MpcInputError
 from fmu_controller.mpc_config import MpcConfig
+from fmu_controller.answer_check import BOUND_INPUTS, STEP_INPUTS, answer_check_function, output_layout
 from fmu_controller.compiled_function import CompiledVectorFunction
-from fmu_controller.mpc_problem import NM, NT, ROW_GROUPS, SIGMA_SCALE, ProblemBuilder, condensing_matrices, \
-    config_parameters, free_response, row_count
+from fmu_controller.mpc_problem import NM, NT, ROW_GROUPS, SIGMA_SCALE, ParamLayout, ProblemBuilder, \
+    condensing_matrices, config_parameters, row_count
 from fmu_controller.mpc_result import MotorCommand, MpcPlan, MpcResult, MpcStatus, MpcTimings
 from fmu_controller.mpc_solver import CasadiQp, IpoptNlp, QpBackend, QpSolution
 from fmu_controller.qp_active_set import ActiveSetQp, QpBlocks, check_structure
@@ -145,7 +146,14 @@ class MpcController:
         self._free_steps = dt * np.arange(1, n + 1)[:, None]  # theta_k = theta0 + k dt v0 + C_theta a
         self._xi_rate = dt / config.path_period_s
         self._tau_max, self._tau_min = np.array(config.tau_max_mnm), np.array(config.tau_min_mnm)
+        self._check = CompiledVectorFunction(answer_check_function(n, dt))
+        self._check_in, self._check_slices = _answer_check_input(config, n)
+        self._check_views = _output_views(n)
         self._cfg_params = config_parameters(config)
+        layout = ParamLayout(n)
+        self._p_slices = layout.slices()
+        self._p = np.zeros(layout.size)
+        self._p[layout.step_part.stop:] = self._cfg_params
         self._qp_data = _qp_data_function(n, dt)
         self._nlp: IpoptNlp | None = None
         if config.solver_mode == "nlp":
@@ -176,6 +184,7 @@ class MpcController:
         self._posture = np.asarray(posture_reference, dtype=float)
         if self._posture.ndim != 2 or self._posture.shape[1] != NM or self._posture.shape[0] < 2:
             raise MpcInputError(f"posture_reference: expected shape (G >= 2, {NM}), got {self._posture.shape}")
+        self._posture_step = np.diff(self._posture, axis=0)
         self._z_shift = _shift_index([(NM, n), (1, n), (NT, n)])
         self._row_shift = _shift_index([(size, n) for _, size in ROW_GROUPS])
         self.reset()
@@ -273,7 +282,6 @@ class MpcController:
                 f"{sol.return_status}; solve_time_budget_s = {budget_s:g} s exceeded "
                 f"({lin_s + solver_s:.6g} s)"))
             log.debug("MPC step over its time budget: %s", sol.return_status)
-        stop = safety.stop_step(self.bounds, theta0, v0)
         if ok:
             status = MpcStatus.STATE_PROJECTED if projected else MpcStatus.OK
             self._lam_x, self._lam_a = sol.lam_x, sol.lam_a
@@ -285,6 +293,9 @@ class MpcController:
             self._lam_x[:] = 0.0
             self._lam_a[:] = 0.0
         raw = MotorCommand(theta_rad=plan.theta[0], theta_dot_rad_s=plan.v[0], theta_ddot_rad_s2=plan.a[0])
+        # The shield takes non-finite entries from its fallback; a checked answer has none, so the
+        # braking step is only computed for the fallback plans.
+        stop = raw if ok else safety.stop_step(self.bounds, theta0, v0)
         command, change = safety.shield(self.bounds, raw, stop)
         if ok and change > cfg.feasibility_tol:
             status = max(status, MpcStatus.BOUND_REPAIRED)
@@ -318,20 +329,29 @@ class MpcController:
         return replace(sol, return_status=f"{failed.return_status}; qpOASES: {sol.return_status}")
 
     def _parameters(self, theta0: np.ndarray, v0: np.ndarray, z_bar: np.ndarray, lin: tuple) -> np.ndarray:
-        n, cfg = self.n, self.config
+        """The parameter vector (layout ParamLayout), written into one buffer; the constant tail
+        (weights, path, bounds) is written once."""
+        n, cfg, p, sl = self.n, self.config, self._p, self._p_slices
         s_bar = z_bar[NM * n:NM * n + n]
-        xi_bar = np.minimum(self._xi + (cfg.dt_s / cfg.path_period_s) * (self._c_xi @ s_bar), 1.0)
+        xi_bar = np.minimum(self._xi + self._xi_rate * (self._c_xi @ s_bar), 1.0)
         tau0, mp, mv = lin
-        return np.concatenate([theta0, v0, [self._xi], z_bar[:NM * n + n], tau0, mp.ravel(order="F"),
-                               mv.ravel(order="F"), self._posture_at(xi_bar).ravel(), self._cfg_params])
+        p[sl["theta0"]] = theta0
+        p[sl["v0"]] = v0
+        p[sl["xi0"]] = self._xi
+        p[sl["a_bar"].start:sl["s_bar"].stop] = z_bar[:NM * n + n]
+        p[sl["tau0"]] = tau0
+        p[sl["mp"]] = mp.ravel(order="F")
+        p[sl["mv"]] = mv.ravel(order="F")
+        p[sl["theta_post"]] = self._posture_at(xi_bar).ravel()
+        return p
 
     def _posture_at(self, xi: np.ndarray) -> np.ndarray:
         """(len(xi), 5) posture reference, linear interpolation on the uniform table."""
         g = self._posture.shape[0] - 1
-        u = np.clip(xi, 0.0, 1.0) * g
-        i = np.minimum(np.floor(u).astype(int), g - 1)
+        u = np.minimum(np.maximum(xi, 0.0), 1.0) * g
+        i = np.minimum(u.astype(int), g - 1)  # u >= 0: truncation is the floor
         w = (u - i)[:, None]
-        return (1.0 - w) * self._posture[i] + w * self._posture[i + 1]
+        return self._posture[i] + w * self._posture_step[i]
 
     def _split(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         n = self.n
@@ -351,25 +371,32 @@ class MpcController:
         return tau0 + (plan.theta - plan.theta0) @ mp.T + (plan.v - plan.v0) @ mv.T
 
     def _checked_plan(self, sol: QpSolution, theta0: np.ndarray, v0: np.ndarray, lin: tuple) -> _Plan | None:
-        """The rollout of a finite answer inside every constraint within feasibility_tol, else None."""
+        """The rollout of a finite answer inside every constraint within feasibility_tol, else None.
+
+        One call of the answer-check function (:mod:`fmu_controller.answer_check`): rollout,
+        linearized torques and the worst violation of the box, motion and torque constraints.
+        """
         x = sol.x
         if x.shape != (12 * self.n,) or not np.isfinite(x).all():
             return None
-        tol, b = self.config.feasibility_tol, self.bounds
-        a, s, sigma = self._split(x)
-        # One max per bound family: the largest excess of a over its bounds, s outside [0, 1],
-        # a negative slack.
-        if max((a - b.theta_ddot_max).max(), (b.theta_ddot_min - a).max(), -s.min(), s.max() - 1.0,
-               -sigma.min()) > tol:
+        tau0, mp, mv = lin
+        q, sl = self._check_in, self._check_slices
+        q[sl["z"]] = x
+        q[sl["theta0"]] = theta0
+        q[sl["v0"]] = v0
+        q[sl["xi0"]] = self._xi
+        q[sl["tau0"]] = tau0
+        q[sl["mp"]] = mp.ravel(order="F")
+        q[sl["mv"]] = mv.ravel(order="F")
+        out = self._check(q)
+        # A NaN would hide from the worst values (C's fmax skips it), not from the sum.
+        if out[-3:].max() > self.config.feasibility_tol or not math.isfinite(float(out.sum())):
             return None
-        plan = self._rollout(theta0, v0, a, s, sigma)
-        if safety.violation(b, plan.theta, plan.v) > tol:
-            return None
-        tau = self._torques(plan, lin)
-        if max((tau - sigma - self._tau_max).max(), (self._tau_min - tau - sigma).max()) > tol:
-            return None
-        plan.tau_lin = tau
-        return plan
+        out = out.copy()  # the plan outlives the function's output buffer
+        v = self._check_views(out)
+        a, _, sigma = self._split(x)
+        return _Plan(theta0=theta0, v0=v0, a=a, s=v["s"], sigma=sigma, theta=v["theta"], v=v["v"], xi=v["xi"],
+                     tau_lin=v["tau"])
 
     def _answer_ok(self, sol: QpSolution, theta0: np.ndarray, v0: np.ndarray, lin: tuple) -> bool:
         """Finite and inside every constraint within feasibility_tol (checked on the rollout)."""
@@ -435,6 +462,34 @@ class MpcController:
             timings=MpcTimings(linearization_s=lin_s, solver_s=solver_s, total_s=time.perf_counter() - t_start),
             slack_max_mnm=float(plan.sigma.max()), tau_pred_mnm=tau_lin[0], lin_err_max_mnm=lin_err,
             plan=result_plan)
+
+
+def _answer_check_input(config: MpcConfig, n: int) -> tuple[np.ndarray, dict[str, slice]]:
+    """The answer check's input buffer with the config's bounds written in, and its slices."""
+    c_up, c_low = config.braking_gains_s()
+    bounds = {"theta_min": config.theta_min_rad, "theta_max": config.theta_max_rad,
+              "v_min": config.theta_dot_min_rad_s, "v_max": config.theta_dot_max_rad_s,
+              "a_min": config.theta_ddot_min_rad_s2, "a_max": config.theta_ddot_max_rad_s2, "c_up": c_up,
+              "c_low": c_low, "tau_min": config.tau_min_mnm, "tau_max": config.tau_max_mnm,
+              "xi_rate": [config.dt_s / config.path_period_s]}
+    slices, start = {"z": slice(0, 12 * n)}, 12 * n
+    for name, size in STEP_INPUTS + BOUND_INPUTS:
+        slices[name] = slice(start, start + size)
+        start += size
+    buf = np.zeros(start)
+    for name, _ in BOUND_INPUTS:
+        buf[slices[name]] = bounds[name]
+    return buf, slices
+
+
+def _output_views(n: int):
+    """A function mapping an answer-check output vector to named views of their shapes."""
+    layout, start, items = output_layout(n), 0, []
+    for name, shape in layout:
+        size = int(np.prod(shape))
+        items.append((name, slice(start, start + size), shape))
+        start += size
+    return lambda out: {name: out[sl].reshape(shape) for name, sl, shape in items}
 
 
 def _shift_index(groups: list[tuple[int, int]]) -> np.ndarray:

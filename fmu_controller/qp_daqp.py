@@ -122,10 +122,9 @@ class DaqpQp:
         # made the bookkeeping around DAQP cost more than DAQP itself.
         m, ns = self.m, self.n_soft
         nh = qp.a_hard.shape[0]
-        data_sum = float(qp.h.sum()) + float(qp.g.sum()) + float(qp.a_soft.sum())
-        # A sum is NaN if an entry is; +-inf bounds are fine (each array holds one sign of them).
-        bounds_nan = any(math.isnan(float(b.sum())) for b in (qp.lb_hard, qp.ub_hard, qp.lo_soft, qp.hi_soft))
-        if not math.isfinite(data_sum) or bounds_nan:
+        # Non-finite pieces show up in the gradient (every piece enters it) and a non-finite H in
+        # DAQP's answer; the controller checks every answer against the true constraints anyway.
+        if not math.isfinite(float(qp.g.sum())):
             return _failed("daqp: non-finite QP data", m + ns, nh + 2 * ns)
         kept = self._kept_hard_rows(qp)
         if kept.size:

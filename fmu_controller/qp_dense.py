@@ -78,11 +78,11 @@ class DenseQpAssembler:
             start += size
         self.parts_size = start
         self._h = np.zeros((self.m, self.m))
+        self._bound: np.ndarray | None = None
         c_theta, c_v, _ = condensing_matrices(n, dt)
         # Kronecker factors of the five 5×5 blocks (see qp_parts_function), one column each.
         factors = [c_theta.T @ c_theta, c_theta.T @ c_v, c_v.T @ c_theta, c_v.T @ c_v, np.eye(n)]
         self._kron_factors = np.stack(factors).reshape(len(factors), n * n).T.copy()
-        self._w_soft: tuple[bytes, np.ndarray] | None = None
         self.a_hard = hard_rows(n, dt, np.asarray(c_up, float), np.asarray(c_low, float))
         self.a_hard.setflags(write=False)
 
@@ -91,23 +91,40 @@ class DenseQpAssembler:
         sl, shape = self._slices[name]
         return parts[sl].reshape(shape)
 
-    def assemble(self, parts: np.ndarray) -> DenseQp:
-        """The QP of the pieces ``parts`` (the output of ``qp_parts_function``)."""
-        if parts.shape != (self.parts_size,):
-            raise ValueError(f"parts: expected shape ({self.parts_size},), got {parts.shape}")
+    def _bind(self, parts: np.ndarray) -> None:
+        """Views of every piece into ``parts`` and the DenseQp over them, made once per buffer."""
         P = lambda name: self.part(parts, name)  # noqa: E731 - short accessor
         n, na = self.n, NM * self.n
-        r_jac = P("r_jac")
-        h = self._h
-        np.matmul(r_jac.T, r_jac, out=h)
-        kron = (self._kron_factors @ P("blocks")).reshape(n, n, NM, NM).transpose(0, 2, 1, 3).reshape(na, na)
-        h[:na, :na] += kron
-        w_sigma = P("w_sigma")
-        if self._w_soft is None or self._w_soft[0] != w_sigma.tobytes():  # constant per config
-            self._w_soft = (w_sigma.tobytes(), np.tile(w_sigma, n))
-        return DenseQp(h=h, g=P("g"), lb=P("lb_y"), ub=P("ub_y"), a_hard=self.a_hard, lb_hard=P("lb_hard"),
-                       ub_hard=P("ub_hard"), a_soft=P("a_soft"), lo_soft=P("lb_soft"), hi_soft=P("ub_soft"),
-                       w_soft=self._w_soft[1])
+        self._bound = parts
+        self._r_jac, self._blocks = P("r_jac"), P("blocks")
+        # The a-block of H seen as (stage, motor, stage, motor): the Kronecker sum adds into it
+        # through a transposed view, without a temporary.
+        self._h_aa4 = self._h[:na, :na].reshape(n, NM, n, NM)
+        self._kron = np.zeros((n * n, NM * NM))
+        self._kron4 = self._kron.reshape(n, n, NM, NM).transpose(0, 2, 1, 3)
+        self._qp = DenseQp(h=self._h, g=P("g"), lb=P("lb_y"), ub=P("ub_y"), a_hard=self.a_hard,
+                           lb_hard=P("lb_hard"), ub_hard=P("ub_hard"), a_soft=P("a_soft"), lo_soft=P("lb_soft"),
+                           hi_soft=P("ub_soft"), w_soft=np.tile(P("w_sigma"), n))
+        self._w_sigma = P("w_sigma")
+
+    def assemble(self, parts: np.ndarray) -> DenseQp:
+        """The QP of the pieces ``parts`` (the output of ``qp_parts_function``).
+
+        The result views ``parts`` and the assembler's own Hessian buffer: it is valid until the
+        next call or until ``parts`` changes. A controller passes the same output buffer every
+        step, so the views are made once.
+        """
+        if parts is not self._bound:
+            if parts.shape != (self.parts_size,):
+                raise ValueError(f"parts: expected shape ({self.parts_size},), got {parts.shape}")
+            self._bind(parts)
+        qp = self._qp
+        np.matmul(self._r_jac.T, self._r_jac, out=self._h)
+        np.matmul(self._kron_factors, self._blocks, out=self._kron)
+        self._h_aa4 += self._kron4
+        if not np.array_equal(qp.w_soft[:NT], self._w_sigma):  # constant per config: almost never
+            qp.w_soft = np.tile(self._w_sigma, self.n)
+        return qp
 
 
 def full_solution(qp: DenseQp, y: np.ndarray) -> np.ndarray:

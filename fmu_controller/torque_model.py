@@ -26,7 +26,7 @@ Evaluation stacks the six networks: layer 1 as one dense (6·H1, 10) matrix (all
 same input), layers 2 and 3 as block-diagonal matrices, so one point costs three small
 matrix-vector products forward and three backward for the Jacobians (reverse mode: six scalar
 outputs, ten inputs). Measured on the shared 2-core machine: ~45-55 µs per single-point
-``linearize`` and ~35 µs per ``evaluate``, where every numpy call costs 1-3 µs on its own.
+``linearize`` and ~35 µs per single-point ``evaluate``, where every numpy call costs 1-3 µs on its own.
 """
 
 from __future__ import annotations
@@ -88,6 +88,17 @@ def read_npz(path: Path, keys: tuple[str, ...], *, label: str,
     return content, metadata
 
 
+def _tanh(x: np.ndarray) -> np.ndarray:
+    """tanh, through exp for large arrays (within 3e-16 of np.tanh): numpy's tanh costs ~30 ns
+    per element on this machine, twice exp and the cheap operations around it, while each of
+    those operations costs ~2 µs of call overhead (the MPC evaluates its plan's 10 points every
+    step: 2400 hidden units). NaN stays NaN, +-inf gives +-1."""
+    if x.size < 500:
+        return np.tanh(x)
+    t = np.exp(-2.0 * np.abs(x))
+    return np.copysign((1.0 - t) / (1.0 + t), x)
+
+
 def _block_diag(blocks: np.ndarray) -> np.ndarray:
     """(n, r, c) stack of blocks -> (n·r, n·c) block-diagonal matrix."""
     n, r, c = blocks.shape
@@ -133,6 +144,11 @@ class TorqueModel:
     _l3_b: np.ndarray = field(init=False, repr=False)
     _l3_w_half: np.ndarray = field(init=False, repr=False)
     _l3_b_half: np.ndarray = field(init=False, repr=False)
+    _l1_wt: np.ndarray = field(init=False, repr=False)
+    _w2_t: np.ndarray = field(init=False, repr=False)
+    _b2_col: np.ndarray = field(init=False, repr=False)
+    _w3_col: np.ndarray = field(init=False, repr=False)
+    _b3_col: np.ndarray = field(init=False, repr=False)
     _block_mask: np.ndarray = field(init=False, repr=False)
     _half_tau_max: float = field(init=False, repr=False)
 
@@ -175,7 +191,12 @@ class TorqueModel:
         l3_b = arrays["b3"].copy()
         derived = {"_l1_w": l1_w, "_l1_b": l1_b, "_l2_w": l2_w, "_l2_b": l2_b, "_l3_w": l3_w,
                    "_l3_b": l3_b, "_l3_w_half": 0.5 * l3_w, "_l3_b_half": 0.5 * l3_b,
-                   "_block_mask": np.kron(np.eye(n), np.ones((1, h1)))}
+                   "_block_mask": np.kron(np.eye(n), np.ones((1, h1))),
+                   # Batched evaluation, network by network (no block-diagonal zeros).
+                   "_l1_wt": np.ascontiguousarray(l1_w.T),
+                   "_w2_t": np.ascontiguousarray(np.transpose(arrays["w2"], (0, 2, 1))),
+                   "_b2_col": arrays["b2"][:, None, :].copy(), "_w3_col": arrays["w3"][:, :, None].copy(),
+                   "_b3_col": arrays["b3"][:, None].copy()}
         for name, value in derived.items():
             value.setflags(write=False)
             object.__setattr__(self, name, value)
@@ -280,10 +301,13 @@ class TorqueModel:
         not checked (this runs every step): a NaN input gives NaN torques.
         """
         x, lead = self._inputs(theta, theta_dot)
-        h1 = np.tanh(x @ self._l1_w.T + self._l1_b)
-        h2 = np.tanh(h1 @ self._l2_w.T + self._l2_b)
-        z = h2 @ self._l3_w.T + self._l3_b
-        return (self.tau_max_mnm * np.tanh(0.5 * z)).reshape(lead + (N_OUTPUTS,))
+        b = x.shape[0]
+        h1 = _tanh(x @ self._l1_wt + self._l1_b)  # (B, 6·H1)
+        # Layers 2 and 3 per network as batched products (6, B, ·): a third of the block-diagonal
+        # product's cost, which multiplies five zero blocks out of six.
+        h2 = _tanh(np.matmul(h1.reshape(b, N_OUTPUTS, -1).transpose(1, 0, 2), self._w2_t) + self._b2_col)
+        z = np.matmul(h2, self._w3_col)[:, :, 0] + self._b3_col  # (6, B)
+        return (self.tau_max_mnm * _tanh(0.5 * z)).T.reshape(lead + (N_OUTPUTS,))
 
     def linearize(self, theta: Any, theta_dot: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Torques and their exact Jacobians at (theta, theta_dot): eq. (3)'s Gamma, M_p, M_v.
