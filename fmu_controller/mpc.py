@@ -166,13 +166,20 @@ class MpcController:
         self._rescue: CasadiQp | None = None
         if qp_backend is None and config.solver_mode == "rti":
             h_sp, a_sp = self._qp_data.sparsity_out("h"), self._qp_data.sparsity_out("a")
-            if config.backend == "daqp" and not config.qp_active_set:
+            # H >= diag(w_a, w_s) (every other term is a Gram matrix): positive definite when both
+            # weights are. Otherwise it can be singular, which DAQP cannot take: qpOASES can.
+            definite = min(config.w_a) > 0.0 and config.w_s > 0.0
+            if config.backend == "daqp" and not config.qp_active_set and definite:
                 qp_backend = self._dense_backend = DaqpQp(n, max_iter=config.qp_max_iter)
                 self._qp_parts = CompiledVectorFunction(_qp_parts_function(n, dt))
                 c_up, c_low = config.braking_gains_s()
                 self._assembler = DenseQpAssembler(n, dt, np.array(c_up), np.array(c_low))
             else:
-                qp_backend = CasadiQp(config.backend, h_sp, a_sp, max_iter=config.qp_max_iter)
+                name = config.backend
+                if name == "daqp" and not definite:
+                    name = "qpoases"
+                    log.info("backend daqp: w_a or w_s is zero, so the QP Hessian can be singular; qpOASES solves it")
+                qp_backend = CasadiQp(name, h_sp, a_sp, max_iter=config.qp_max_iter)
             if config.qp_active_set:
                 blocks = QpBlocks(m=(NM + 1) * n, n_hard=row_count(n) - 2 * NT * n, n_soft=NT * n)
                 check_structure(blocks, h_sp, a_sp)

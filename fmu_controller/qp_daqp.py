@@ -53,7 +53,9 @@ class DaqpQp:
 
     ``max_iter``: DAQP's iteration limit per solve; ``soft_iterations``: guesses of the set of
     violated torque rows; ``primal_tol``: DAQP's primal feasibility tolerance (row units: rad,
-    rad/s, mN·m), well below the controller's ``feasibility_tol``. Raises ImportError naming the
+    rad/s, mN·m), well below the controller's ``feasibility_tol``. H must be positive definite
+    (DAQP factorises it; a semidefinite H fails, or with its proximal iterations converged to
+    ~1e-4 relative cost in 170 µs or to 1e-9 in 14 ms, measured). Raises ImportError naming the
     package if daqp is not installed.
     """
 

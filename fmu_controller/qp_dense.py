@@ -104,8 +104,7 @@ class DenseQpAssembler:
         self._kron4 = self._kron.reshape(n, n, NM, NM).transpose(0, 2, 1, 3)
         self._qp = DenseQp(h=self._h, g=P("g"), lb=P("lb_y"), ub=P("ub_y"), a_hard=self.a_hard,
                            lb_hard=P("lb_hard"), ub_hard=P("ub_hard"), a_soft=P("a_soft"), lo_soft=P("lb_soft"),
-                           hi_soft=P("ub_soft"), w_soft=np.tile(P("w_sigma"), n))
-        self._w_sigma = P("w_sigma")
+                           hi_soft=P("ub_soft"), w_soft=np.tile(P("w_sigma"), n))  # config weights: constant
 
     def assemble(self, parts: np.ndarray) -> DenseQp:
         """The QP of the pieces ``parts`` (the output of ``qp_parts_function``).
@@ -122,8 +121,6 @@ class DenseQpAssembler:
         np.matmul(self._r_jac.T, self._r_jac, out=self._h)
         np.matmul(self._kron_factors, self._blocks, out=self._kron)
         self._h_aa4 += self._kron4
-        if not np.array_equal(qp.w_soft[:NT], self._w_sigma):  # constant per config: almost never
-            qp.w_soft = np.tile(self._w_sigma, self.n)
         return qp
 
 

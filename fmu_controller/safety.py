@@ -93,7 +93,9 @@ class MotionBounds:
 
 def all_finite(*arrays: np.ndarray) -> bool:
     """True if no entry of the arrays is NaN or infinite."""
-    return all(np.isfinite(a).all() for a in arrays)
+    if len(arrays) == 1:
+        return bool(np.isfinite(arrays[0]).all())
+    return bool(np.isfinite(np.concatenate([a.ravel() for a in arrays])).all())
 
 
 def _vec(name: str, value: np.ndarray) -> np.ndarray:

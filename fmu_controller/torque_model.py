@@ -93,7 +93,7 @@ def _tanh(x: np.ndarray) -> np.ndarray:
     per element on this machine, twice exp and the cheap operations around it, while each of
     those operations costs ~2 µs of call overhead (the MPC evaluates its plan's 10 points every
     step: 2400 hidden units). NaN stays NaN, +-inf gives +-1."""
-    if x.size < 500:
+    if x.size < 200:
         return np.tanh(x)
     t = np.exp(-2.0 * np.abs(x))
     return np.copysign((1.0 - t) / (1.0 + t), x)
