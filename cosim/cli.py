@@ -170,6 +170,12 @@ def _build(args: argparse.Namespace) -> int:
         for p in o.problems:
             print(f"  {p}")
         total += len(o.problems)
+    from fmu_controller.compiled_function import default_cache_dir
+    from fmu_controller.mpc import precompile
+
+    compiled = precompile()  # the controller FMU's per-step functions, once per machine
+    state = "compiled" if all(f.compiled for f in compiled) else f"interpreted ({compiled[0].reason})"
+    print(f"controller step functions: {state}, cache {default_cache_dir()}")
     return min(total, _MAX_EXIT)
 
 

@@ -14,7 +14,9 @@ One step (real-time iteration, :mod:`fmu_controller.mpc_problem` for the problem
 3. Build all QP data in one casadi call, linearizing P(theta_k) and P_d(xi_k) along the shifted
    previous solution (Gauss-Newton), and solve one QP, warm-started from that shifted solution
    (``rti_iterations`` > 1 repeats 3 at the same state: Gauss-Newton SQP). In NLP mode ipopt
-   solves the exact problem instead.
+   solves the exact problem instead. With the default backend "daqp" the call returns compact
+   QP pieces (compiled C), assembled into the dense QP without slacks and solved by DAQP
+   (:mod:`fmu_controller.qp_daqp`); what DAQP cannot answer goes to qpOASES on the full QP.
 4. Never trust the solver's verdict alone: the answer must be finite and satisfy every
    constraint within ``feasibility_tol``. If not: the previous plan shifted by one step, if it is
    still consistent with the measurement and viable (FALLBACK_SHIFTED), else brake
@@ -49,6 +51,7 @@ from fmu_controller.qp_active_set import ActiveSetQp, QpBlocks, check_structure
 from fmu_controller.qp_daqp import DaqpQp
 from fmu_controller.qp_dense import DenseQpAssembler
 from plant_models import kinematics as K
+from plant_models import params as P
 
 log = logging.getLogger(__name__)
 
@@ -72,6 +75,13 @@ def _qp_data_function(n: int, dt: float) -> Any:
 @functools.lru_cache(maxsize=8)
 def _qp_parts_function(n: int, dt: float) -> Any:
     return ProblemBuilder(n, dt).qp_parts_function()
+
+
+def precompile(horizon: int = 10, dt: float = P.STEP_S) -> list[CompiledVectorFunction]:
+    """Compile the controller's per-step functions for ``horizon`` into the on-disk cache, so the
+    first controller built on this machine does not wait for the compiler (~6 s). Returns them
+    (``.compiled``/``.reason`` tell whether a compiler was found)."""
+    return [CompiledVectorFunction(_qp_parts_function(horizon, dt)), CompiledVectorFunction(answer_check_function(horizon, dt))]
 
 
 @functools.lru_cache(maxsize=4)
