@@ -42,6 +42,10 @@ COMPILE_FLAGS: tuple[str, ...] = ("-O1", "-fno-tree-dominator-opts", "-fno-tree-
 COMPILE_TIMEOUT_S = 300.0
 
 
+#: Libraries this process already resolved: (id of the Function, cache dir) -> (Function, path).
+_LIBRARIES: dict[tuple[int, str], tuple[Any, Path]] = {}
+
+
 def default_cache_dir() -> Path:
     """``$TENDON_MPC_CACHE_DIR``, else ``$XDG_CACHE_HOME/tendon-mpc-cosim``, else ``~/.cache/tendon-mpc-cosim``."""
     env = os.environ.get(CACHE_ENV)
@@ -96,17 +100,22 @@ class CompiledVectorFunction:
     def _load(self, cache_dir: Path) -> None:
         import casadi as ca
 
-        compiler = shutil.which(os.environ.get("CC", "cc")) or shutil.which("gcc")
-        if compiler is None:
-            raise OSError("no C compiler found (cc, gcc; or set CC)")
         name = self.fn.name()
-        gen = ca.CodeGenerator(name, {"with_header": False, "casadi_int": "long long int"})
-        gen.add(self.fn)
-        source = gen.dump()
-        key = hashlib.sha256("\n".join([source, compiler, *COMPILE_FLAGS, ca.__version__]).encode()).hexdigest()[:20]
-        lib_path = cache_dir / f"{name}_{key}.so"
-        if not lib_path.exists():
-            self._compile(compiler, source, cache_dir, lib_path)
+        known = _LIBRARIES.get((id(self.fn), str(cache_dir)))
+        if known is not None and known[0] is self.fn and known[1].exists():
+            lib_path = known[1]  # this process generated and hashed the source already (~0.1 s)
+        else:
+            compiler = shutil.which(os.environ.get("CC", "cc")) or shutil.which("gcc")
+            if compiler is None:
+                raise OSError("no C compiler found (cc, gcc; or set CC)")
+            gen = ca.CodeGenerator(name, {"with_header": False, "casadi_int": "long long int"})
+            gen.add(self.fn)
+            source = gen.dump()
+            key = hashlib.sha256("\n".join([source, compiler, *COMPILE_FLAGS, ca.__version__]).encode()).hexdigest()
+            lib_path = cache_dir / f"{name}_{key[:20]}.so"
+            if not lib_path.exists():
+                self._compile(compiler, source, cache_dir, lib_path)
+            _LIBRARIES[(id(self.fn), str(cache_dir))] = (self.fn, lib_path)  # keeps fn alive: its id stays its own
         lib = ctypes.CDLL(str(lib_path))
         self._bind(lib, name)
 

@@ -226,3 +226,17 @@ def test_compiled_answer_check_agrees_with_numpy_on_random_answers():
         sol = QpSolution(x=garbage, lam_x=np.zeros(120), lam_a=np.zeros(320), success=True, return_status="",
                          iterations=1)
         assert ctl._checked_plan(sol, theta, v, lin) is None
+
+
+def test_interpreted_step_functions_give_the_same_steps(monkeypatch):
+    compiled = MpcController(MpcConfig(**dict(LOOSE, tau_max_mnm=0.5)), MODEL)
+    monkeypatch.setenv(compiled_function.NO_COMPILE_ENV, "1")
+    interpreted = MpcController(MpcConfig(**dict(LOOSE, tau_max_mnm=0.5)), MODEL)
+    assert compiled._qp_parts.compiled and not interpreted._qp_parts.compiled and not interpreted._check.compiled
+    theta, v = start_state()
+    for _ in range(5):
+        a, b = compiled.step(theta, v), interpreted.step(theta, v)
+        assert a.status == b.status == MpcStatus.OK
+        assert np.allclose(a.plan.theta_ddot_rad_s2, b.plan.theta_ddot_rad_s2, rtol=1e-9, atol=1e-9)
+        assert np.allclose(a.plan.sigma_mnm, b.plan.sigma_mnm, rtol=1e-9, atol=1e-9)
+        theta, v = a.command.theta_rad, a.command.theta_dot_rad_s
