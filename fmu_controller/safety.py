@@ -26,7 +26,9 @@ argument still holds but the second fails for v > v_max/2: that is why f >= 1.
 All functions are numpy, per motor (arrays of shape (5,)), and never raise on non-finite values:
 they replace them (see each function). They run several times per 10 ms step, and each numpy
 call costs 1-5 µs on the shared machine whatever the array size: the common case (finite values)
-takes a short path of few calls, and only non-finite input takes the longer exact one.
+takes a short path of few calls, and only non-finite input takes the longer exact one. For one
+state (the controller's case) the short path is plain Python floats: 5 motors × a few rows cost
+less than one numpy call each. Both paths compute the same IEEE operations in the same order.
 """
 
 from __future__ import annotations
@@ -61,6 +63,9 @@ class MotionBounds:
     # Derived once (read-only): the viable velocity range, see viable_velocity_range.
     _v_lo: np.ndarray = field(init=False, repr=False, compare=False)
     _v_hi: np.ndarray = field(init=False, repr=False, compare=False)
+    # Per-motor rows of (theta_min, theta_max, v_min, v_max, a_min, a_max, c_up, c_low, v_lo, v_hi)
+    # as Python floats, for the single-state paths.
+    _motors: tuple[tuple[float, ...], ...] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         span = self.theta_max - self.theta_min
@@ -69,6 +74,9 @@ class MotionBounds:
         for name, value in (("_v_lo", v_lo), ("_v_hi", v_hi)):
             value.setflags(write=False)
             object.__setattr__(self, name, value)
+        columns = (self.theta_min, self.theta_max, self.theta_dot_min, self.theta_dot_max, self.theta_ddot_min,
+                   self.theta_ddot_max, self.c_up, self.c_low, v_lo, v_hi)
+        object.__setattr__(self, "_motors", tuple(zip(*(np.asarray(c, dtype=float).tolist() for c in columns))))
 
     @classmethod
     def from_config(cls, config: MpcConfig) -> "MotionBounds":
@@ -117,6 +125,9 @@ def violation(bounds: MotionBounds, theta: np.ndarray, theta_dot: np.ndarray,
     if any(p.shape[-1:] != (P.N_MOTORS,) or p.shape != theta.shape for p in parts):
         raise MpcInputError(f"theta, theta_dot, theta_ddot: expected equal shapes (..., {P.N_MOTORS}), "
                             f"got {[p.shape for p in parts]}")
+    if theta.shape == (P.N_MOTORS,):
+        return _violation_one(bounds, theta.tolist(), theta_dot.tolist(),
+                              None if theta_ddot is None else parts[2].tolist())
     b = bounds
     rows = [b.theta_min - theta, theta - b.theta_max, b.theta_dot_min - theta_dot, theta_dot - b.theta_dot_max,
             theta + b.c_up * theta_dot - b.theta_max, b.theta_min - (theta + b.c_low * theta_dot)]
@@ -130,6 +141,35 @@ def violation(bounds: MotionBounds, theta: np.ndarray, theta_dot: np.ndarray,
     return max(0.0, worst)
 
 
+def _finite(*values: list[float]) -> bool:
+    return all(math.isfinite(x) for vals in values for x in vals)
+
+
+def _violation_one(b: MotionBounds, theta: list[float], v: list[float], acc: list[float] | None) -> float:
+    """:func:`violation` of one state, in Python floats (same rows, same operation order)."""
+    if not _finite(theta, v, acc or ()):
+        return float("inf")
+    worst = 0.0
+    for i, (t_min, t_max, v_min, v_max, a_min, a_max, c_up, c_low, _, _) in enumerate(b._motors):
+        t, w = theta[i], v[i]
+        worst = max(worst, t_min - t, t - t_max, v_min - w, w - v_max, t + c_up * w - t_max, t_min - (t + c_low * w))
+        if acc is not None:
+            worst = max(worst, a_min - acc[i], acc[i] - a_max)
+    return worst
+
+
+def _clip_state(b: MotionBounds, theta: list[float], v: list[float]) -> tuple[list[float], list[float]]:
+    """Velocity into the viable range, then position into the range that keeps the braking rows."""
+    out_t, out_v = [], []
+    for i, (t_min, t_max, _, _, _, _, c_up, c_low, v_lo, v_hi) in enumerate(b._motors):
+        w = min(max(v[i], v_lo), v_hi)
+        hi = min(t_max, t_max - c_up * w)
+        lo = max(t_min, t_min - c_low * w)
+        out_t.append(min(max(theta[i], lo), hi))
+        out_v.append(w)
+    return out_t, out_v
+
+
 def project_state(bounds: MotionBounds, theta: np.ndarray, theta_dot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """A state in V near (theta, theta_dot): clip the velocity to the viable range, then the position.
 
@@ -137,6 +177,10 @@ def project_state(bounds: MotionBounds, theta: np.ndarray, theta_dot: np.ndarray
     be replaced by the caller (here they become the nearest bound, NaN becomes 0 first).
     """
     theta, theta_dot = _vec("theta", theta), _vec("theta_dot", theta_dot)
+    t, w = theta.tolist(), theta_dot.tolist()
+    if _finite(t, w):
+        t, w = _clip_state(bounds, t, w)
+        return np.array(t), np.array(w)
     if not all_finite(theta, theta_dot):  # replace NaN (infinities stay and are clipped)
         theta = np.nan_to_num(theta, nan=0.0, posinf=np.inf, neginf=-np.inf)
         theta_dot = np.nan_to_num(theta_dot, nan=0.0, posinf=np.inf, neginf=-np.inf)
@@ -154,6 +198,17 @@ def stop_step(bounds: MotionBounds, theta: np.ndarray, theta_dot: np.ndarray) ->
     """
     theta, v = _vec("theta", theta), _vec("theta_dot", theta_dot)
     dt = bounds.dt_s
+    vs = v.tolist()
+    if _finite(vs):
+        ts, t1, v1, acc = theta.tolist(), [], [], []
+        for i, (_, _, _, _, a_min, a_max, *_rest) in enumerate(bounds._motors):
+            w = vs[i]
+            a = min(max(-w / dt, a_min), a_max)
+            w1 = w + a * dt
+            v1.append(0.0 if abs(a * dt + w) <= 1e-12 * max(1.0, abs(w)) else w1)
+            t1.append(ts[i] + w * dt + 0.5 * a * dt * dt)
+            acc.append(a)
+        return MotorCommand(theta_rad=np.array(t1), theta_dot_rad_s=np.array(v1), theta_ddot_rad_s2=np.array(acc))
     if not all_finite(v):  # NaN velocities brake with a = 0, as the sign tests below give
         a = np.where(v > 0.0, -np.minimum(-bounds.theta_ddot_min, v / dt),
                      np.where(v < 0.0, np.minimum(bounds.theta_ddot_max, -v / dt), 0.0))
@@ -179,6 +234,12 @@ def shield(bounds: MotionBounds, command: MotorCommand, fallback: MotorCommand) 
              _vec("theta_ddot_cmd", command.theta_ddot_rad_s2)]
     spare = [_vec("fallback theta", fallback.theta_rad), _vec("fallback theta_dot", fallback.theta_dot_rad_s),
              _vec("fallback theta_ddot", fallback.theta_ddot_rad_s2)]
+    lists = [p.tolist() for p in parts]
+    if _finite(*lists):
+        a = [min(max(x, m[4]), m[5]) for x, m in zip(lists[2], bounds._motors)]
+        theta, v = _clip_state(bounds, lists[0], lists[1])
+        change = max(max(abs(x - y) for x, y in zip(new, old)) for new, old in zip((theta, v, a), lists))
+        return MotorCommand(theta_rad=np.array(theta), theta_dot_rad_s=np.array(v), theta_ddot_rad_s2=np.array(a)), change
     bad = not all_finite(*parts)
     if bad:
         theta, v, a = (np.where(np.isfinite(p), p, np.nan_to_num(s, nan=0.0)) for p, s in zip(parts, spare))
