@@ -415,10 +415,6 @@ class MpcController:
         return _Plan(theta0=theta0, v0=v0, a=a, s=v["s"], sigma=sigma, theta=v["theta"], v=v["v"], xi=v["xi"],
                      tau_lin=v["tau"])
 
-    def _answer_ok(self, sol: QpSolution, theta0: np.ndarray, v0: np.ndarray, lin: tuple) -> bool:
-        """Finite and inside every constraint within feasibility_tol (checked on the rollout)."""
-        return self._checked_plan(sol, theta0, v0, lin) is not None
-
     def _stop_plan(self, theta0: np.ndarray, v0: np.ndarray) -> _Plan:
         """Brake at the bounds for the whole horizon, path halted."""
         a = np.empty((self.n, NM))

@@ -124,13 +124,6 @@ class DenseQpAssembler:
         return qp
 
 
-def full_solution(qp: DenseQp, y: np.ndarray) -> np.ndarray:
-    """z = (y, sigma / SIGMA_SCALE) of the full QP for a solution y: each slack at its row's distance."""
-    d = qp.a_soft @ y
-    sigma = np.maximum(0.0, np.maximum(d - qp.hi_soft, qp.lo_soft - d))
-    return np.concatenate([y, sigma / SIGMA_SCALE])
-
-
 def from_full_data(data: dict, n: int) -> DenseQp:
     """The :class:`DenseQp` of full QP data (h, g, a, lba, uba, lbx, ubx as DMs or arrays) of horizon n.
 
