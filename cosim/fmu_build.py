@@ -102,6 +102,16 @@ def units_from(module: str, function: str) -> Callable[[], Mapping[str, str]]:
     return load
 
 
+def hook_from(module: str, function: str) -> Callable[[Path], None]:
+    """A staging hook that imports ``module`` only when called: ``function(staged_package_dir)``."""
+
+    def run(staged: Path) -> None:
+        getattr(importlib.import_module(module), function)(staged)
+
+    run.__qualname__ = f"hook_from({module}:{function})"
+    return run
+
+
 @dataclass(frozen=True, kw_only=True)
 class FmuSpec:
     """A registered FMU.
@@ -113,6 +123,8 @@ class FmuSpec:
         units: callable returning ``{variable: unit}``; every Real needs one from :data:`UNITS`.
         packages: package directories (relative to ``root``) bundled as resource folders.
         resources: extra files or directories bundled next to them.
+        stage_hooks: ``{package name: hook}``; each hook gets the staged copy of that package and
+            may add files generated from its code (not part of the package's digest).
         root: the directory relative paths start from (the repository by default).
     """
 
@@ -121,6 +133,7 @@ class FmuSpec:
     units: Callable[[], Mapping[str, str]]
     packages: tuple[Path | str, ...] = ()
     resources: tuple[Path | str, ...] = ()
+    stage_hooks: Mapping[str, Callable[[Path], None]] = field(default_factory=dict)
     root: Path = field(default=REPO_ROOT)
 
     def __post_init__(self) -> None:
@@ -150,7 +163,9 @@ REGISTRY: tuple[FmuSpec, ...] = (
             packages=("plant_models",)),
     FmuSpec(name="TendonMpc", script="fmu_controller/tendon_mpc_fmu.py",
             units=units_from("fmu_controller.controller_spec", "variable_units"),
-            packages=("plant_models", "fmu_controller")),
+            packages=("plant_models", "fmu_controller"),
+            # the compiled per-step functions ride along: the FMU runs compiled without a compiler
+            stage_hooks={"fmu_controller": hook_from("fmu_controller.mpc", "bundle_compiled")}),
     FmuSpec(name="HilAdapter", script="cosim/hil_adapter_fmu.py",
             units=units_from("cosim.hil_spec", "variable_units"),
             packages=("plant_models", "cosim")),
@@ -268,7 +283,9 @@ def build_fmu(spec: FmuSpec, out_dir: Path) -> BuildOutcome:
             if not (pkg / "__init__.py").is_file():
                 raise BuildError(f"{spec.name}: package {pkg} is not a package (no __init__.py)")
             _copy_filtered(pkg, stage / pkg.name)
-            modules[pkg.name] = tree_digest(stage / pkg.name)
+            modules[pkg.name] = tree_digest(stage / pkg.name)  # the code; generated files derive from it
+            if pkg.name in spec.stage_hooks:
+                spec.stage_hooks[pkg.name](stage / pkg.name)
             project_files.append(stage / pkg.name)
         for res in spec.resource_paths:
             if not res.exists():

@@ -18,7 +18,9 @@ One step (real-time iteration, :mod:`fmu_controller.mpc_problem` for the problem
 3. Build all QP data in one casadi call, linearizing P(theta_k) and P_d(xi_k) along the shifted
    previous solution (Gauss-Newton), and solve one QP, warm-started from that shifted solution
    (``rti_iterations`` > 1 repeats 3 at the same state: Gauss-Newton SQP). In NLP mode ipopt
-   solves the exact problem instead.
+   solves the exact problem instead. With the default backend "daqp" the call returns compact
+   QP pieces (compiled C), assembled into the dense QP without slacks and solved by DAQP
+   (:mod:`fmu_controller.qp_daqp`); what DAQP cannot answer goes to qpOASES on the full QP.
 4. Never trust the solver's verdict alone: the answer must be finite and satisfy every
    constraint within ``feasibility_tol``. If not: the previous plan shifted by one step, if it is
    still consistent with the measurement and viable (FALLBACK_SHIFTED), else brake
@@ -36,6 +38,7 @@ import functools
 import logging
 import math
 import time
+from pathlib import Path
 from dataclasses import dataclass, replace
 from typing import Any, Protocol
 
@@ -43,13 +46,18 @@ import numpy as np
 
 from fmu_controller import safety
 from fmu_controller.errors import MpcConfigError, MpcInputError
+from fmu_controller.answer_check import BOUND_INPUTS, STEP_INPUTS, answer_check_function, output_layout
+from fmu_controller.compiled_function import CompiledVectorFunction, bundle_libraries
 from fmu_controller.mpc_config import MAX_MEASUREMENT_DELAY_STEPS, MpcConfig
-from fmu_controller.mpc_problem import NM, NT, ROW_GROUPS, SIGMA_SCALE, ProblemBuilder, condensing_matrices, \
-    config_parameters, free_response, row_count
+from fmu_controller.mpc_problem import NM, NT, ROW_GROUPS, SIGMA_SCALE, ParamLayout, ProblemBuilder, \
+    condensing_matrices, config_parameters, row_count
 from fmu_controller.mpc_result import MotorCommand, MpcPlan, MpcResult, MpcStatus, MpcTimings
 from fmu_controller.mpc_solver import CasadiQp, IpoptNlp, QpBackend, QpSolution
 from fmu_controller.qp_active_set import ActiveSetQp, QpBlocks, check_structure
+from fmu_controller.qp_daqp import DaqpQp
+from fmu_controller.qp_dense import DenseQpAssembler
 from plant_models import kinematics as K
+from plant_models import params as P
 
 log = logging.getLogger(__name__)
 
@@ -68,6 +76,24 @@ class TorqueLinearizer(Protocol):
 @functools.lru_cache(maxsize=8)
 def _qp_data_function(n: int, dt: float) -> Any:
     return ProblemBuilder(n, dt).qp_data_function()
+
+
+@functools.lru_cache(maxsize=8)
+def _qp_parts_function(n: int, dt: float) -> Any:
+    return ProblemBuilder(n, dt).qp_parts_function()
+
+
+def precompile(horizon: int = 10, dt: float = P.STEP_S) -> list[CompiledVectorFunction]:
+    """Compile the controller's per-step functions for ``horizon`` into the on-disk cache, so the
+    first controller built on this machine does not wait for the compiler (~6 s). Returns them
+    (``.compiled``/``.reason`` tell whether a compiler was found)."""
+    return [CompiledVectorFunction(_qp_parts_function(horizon, dt)), CompiledVectorFunction(answer_check_function(horizon, dt))]
+
+
+def bundle_compiled(staged_package: Path) -> None:
+    """Build hook of TendonMpc.fmu: ship the default horizon's compiled step functions inside the
+    staged ``fmu_controller`` package (:func:`~fmu_controller.compiled_function.bundle_libraries`)."""
+    bundle_libraries(precompile(), staged_package)
 
 
 @functools.lru_cache(maxsize=4)
@@ -116,6 +142,7 @@ class _Plan:
     theta: np.ndarray  # (N, 5), k = 1..N
     v: np.ndarray  # (N, 5)
     xi: np.ndarray  # (N,)
+    tau_lin: np.ndarray | None = None  # (N, 6) linearized torques, once computed
 
 
 class MpcController:
@@ -138,15 +165,43 @@ class MpcController:
         n, dt = config.horizon, config.dt_s
         self.n = n
         self._c_theta, self._c_v, self._c_xi = condensing_matrices(n, dt)
+        self._free_steps = dt * np.arange(1, n + 1)[:, None]  # theta_k = theta0 + k dt v0 + C_theta a
+        self._xi_rate = dt / config.path_period_s
+        self._tau_max, self._tau_min = np.array(config.tau_max_mnm), np.array(config.tau_min_mnm)
+        self._check = CompiledVectorFunction(answer_check_function(n, dt))
+        self._check_in, self._check_slices = _answer_check_input(config, n)
+        self._check_views = _output_views(n)
         self._cfg_params = config_parameters(config)
+        layout = ParamLayout(n)
+        self._p_slices = layout.slices()
+        self._p = np.zeros(layout.size)
+        self._p[layout.step_part.stop:] = self._cfg_params
         self._qp_data = _qp_data_function(n, dt)
         self._nlp: IpoptNlp | None = None
         if config.solver_mode == "nlp":
             parts = _nlp_parts(n, dt)
             self._nlp = IpoptNlp(parts["nlp"], parts["bounds"], max_iter=config.nlp_max_iter)
+        # The direct DAQP path (backend "daqp"): the compact QP pieces, compiled to C once per
+        # machine, assembled into the slack-free dense QP. Any other backend, and any backend
+        # passed in or set later, gets the full QP data from the casadi function.
+        self._dense_backend: DaqpQp | None = None
+        self._rescue: CasadiQp | None = None
         if qp_backend is None and config.solver_mode == "rti":
             h_sp, a_sp = self._qp_data.sparsity_out("h"), self._qp_data.sparsity_out("a")
-            qp_backend = CasadiQp(config.backend, h_sp, a_sp, max_iter=config.qp_max_iter)
+            # H >= diag(w_a, w_s) (every other term is a Gram matrix): positive definite when both
+            # weights are. Otherwise it can be singular, which DAQP cannot take: qpOASES can.
+            definite = min(config.w_a) > 0.0 and config.w_s > 0.0
+            if config.backend == "daqp" and not config.qp_active_set and definite:
+                qp_backend = self._dense_backend = DaqpQp(n, max_iter=config.qp_max_iter)
+                self._qp_parts = CompiledVectorFunction(_qp_parts_function(n, dt))
+                c_up, c_low = config.braking_gains_s()
+                self._assembler = DenseQpAssembler(n, dt, np.array(c_up), np.array(c_low))
+            else:
+                name = config.backend
+                if name == "daqp" and not definite:
+                    name = "qpoases"
+                    log.info("backend daqp: w_a or w_s is zero, so the QP Hessian can be singular; qpOASES solves it")
+                qp_backend = CasadiQp(name, h_sp, a_sp, max_iter=config.qp_max_iter)
             if config.qp_active_set:
                 blocks = QpBlocks(m=(NM + 1) * n, n_hard=row_count(n) - 2 * NT * n, n_soft=NT * n)
                 check_structure(blocks, h_sp, a_sp)
@@ -158,6 +213,7 @@ class MpcController:
         self._posture = np.asarray(posture_reference, dtype=float)
         if self._posture.ndim != 2 or self._posture.shape[1] != NM or self._posture.shape[0] < 2:
             raise MpcInputError(f"posture_reference: expected shape (G >= 2, {NM}), got {self._posture.shape}")
+        self._posture_step = np.diff(self._posture, axis=0)
         self._z_shift = _shift_index([(NM, n), (1, n), (NT, n)])
         self._row_shift = _shift_index([(size, n) for _, size in ROW_GROUPS])
         self.reset()
@@ -196,17 +252,20 @@ class MpcController:
         v_m = np.array(theta_dot_meas, dtype=float)
         if theta_m.shape != (NM,) or v_m.shape != (NM,):
             raise MpcInputError(f"theta_meas, theta_dot_meas: expected shapes ({NM},), got {theta_m.shape}, {v_m.shape}")
-        if not (state_valid and np.all(np.isfinite(theta_m)) and np.all(np.isfinite(v_m))):
+        if not (state_valid and safety.all_finite(theta_m, v_m)):
             return self._invalid_input_step(t_start)
         cfg = self.config
         # Judged on the measurement itself, before any anchoring: an impossible measured velocity
         # is reported (STATE_PROJECTED) even when the plan's velocity replaces it below.
-        measured_outside = safety.violation(self.bounds, theta_m, v_m) > cfg.feasibility_tol
-        theta_m, v_m = self._ahead(theta_m, v_m)
+        projected = safety.violation(self.bounds, theta_m, v_m) > cfg.feasibility_tol
+        anchored = self._ahead(theta_m, v_m)
+        if anchored is not None:  # the state the command will act on: judged again below
+            theta_m, v_m = anchored
+            projected = projected or safety.violation(self.bounds, theta_m, v_m) > cfg.feasibility_tol
         if cfg.velocity_anchor == "plan" and self._last_command is not None and self._plan is not None \
-                and np.max(np.abs(theta_m - self._plan.theta[0])) <= cfg.fallback_tol_rad:
+                and np.abs(theta_m - self._plan.theta[0]).max() <= cfg.fallback_tol_rad:
             v_m = self._last_command.theta_dot_rad_s.copy()
-        projected = measured_outside or safety.violation(self.bounds, theta_m, v_m) > cfg.feasibility_tol
+            projected = projected or safety.violation(self.bounds, theta_m, v_m) > cfg.feasibility_tol
         theta0, v0 = safety.project_state(self.bounds, theta_m, v_m)
 
         t_lin = time.perf_counter()
@@ -214,10 +273,10 @@ class MpcController:
         tau0, mp, mv = np.asarray(tau0, float), np.asarray(mp, float), np.asarray(mv, float)
         lin_s = time.perf_counter() - t_lin
         lin = (tau0, mp, mv)
-        model_ok = all(np.all(np.isfinite(x)) for x in lin)
+        model_ok = safety.all_finite(tau0, mp, mv)
 
         z_bar, lam_x, lam_a = self._warm_start()
-        solver_s, iterations, sol, ok = 0.0, 0, None, False
+        solver_s, iterations, sol, ok, plan = 0.0, 0, None, False, None
         budget_s = math.inf if cfg.solve_time_budget_s is None else cfg.solve_time_budget_s
         if model_ok:
             for _ in range(cfg.rti_iterations):
@@ -226,16 +285,25 @@ class MpcController:
                     t_sol = time.perf_counter()
                     sol = self._nlp.solve(p, z_bar, lam_x, lam_a)
                     solver_s += time.perf_counter() - t_sol
+                elif self._dense_backend is not None and self.backend is self._dense_backend:
+                    t_data = time.perf_counter()
+                    qp = self._assembler.assemble(self._qp_parts(p))
+                    lin_s += time.perf_counter() - t_data
+                    t_sol = time.perf_counter()
+                    sol = self._dense_backend.solve_dense(qp, lam_x, lam_a)
+                    if not sol.success:
+                        sol = self._rescue_solve(p, z_bar, lam_x, lam_a, sol)
+                    solver_s += time.perf_counter() - t_sol
                 else:
                     t_data = time.perf_counter()
-                    out = self._qp_data(p)
-                    data = dict(zip(("h", "g", "a", "lba", "uba", "lbx", "ubx"), out))
+                    data = self._full_qp_data(p)
                     lin_s += time.perf_counter() - t_data
                     t_sol = time.perf_counter()
                     sol = self.backend.solve(data, z_bar, lam_x, lam_a)
                     solver_s += time.perf_counter() - t_sol
                 iterations += max(sol.iterations, 0)
-                ok = sol.success and self._answer_ok(sol, theta0, v0, lin)
+                plan = self._checked_plan(sol, theta0, v0, lin) if sol.success else None
+                ok = plan is not None
                 if not ok:
                     break
                 z_bar, lam_x, lam_a = sol.x, sol.lam_x, sol.lam_a
@@ -250,9 +318,7 @@ class MpcController:
                 f"{sol.return_status}; solve_time_budget_s = {budget_s:g} s exceeded "
                 f"({lin_s + solver_s:.6g} s)"))
             log.debug("MPC step over its time budget: %s", sol.return_status)
-        stop = safety.stop_step(self.bounds, theta0, v0)
         if ok:
-            plan = self._rollout(theta0, v0, *self._split(sol.x))
             status = MpcStatus.STATE_PROJECTED if projected else MpcStatus.OK
             self._lam_x, self._lam_a = sol.lam_x, sol.lam_a
             self._shifted_fallbacks = 0
@@ -263,6 +329,9 @@ class MpcController:
             self._lam_x[:] = 0.0
             self._lam_a[:] = 0.0
         raw = MotorCommand(theta_rad=plan.theta[0], theta_dot_rad_s=plan.v[0], theta_ddot_rad_s2=plan.a[0])
+        # The shield takes non-finite entries from its fallback; a checked answer has none, so the
+        # braking step is only computed for the fallback plans.
+        stop = raw if ok else safety.stop_step(self.bounds, theta0, v0)
         command, change = safety.shield(self.bounds, raw, stop)
         if ok and change > cfg.feasibility_tol:
             status = max(status, MpcStatus.BOUND_REPAIRED)
@@ -271,11 +340,12 @@ class MpcController:
 
     # --- pieces ---------------------------------------------------------------------------------------
 
-    def _ahead(self, theta_m: np.ndarray, v_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The measured state advanced over the commands still on their way (module docstring)."""
+    def _ahead(self, theta_m: np.ndarray, v_m: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """The measured state advanced over the commands still on their way (module docstring);
+        None when there are none (no delay configured, or no command sent yet)."""
         d = min(self.config.measurement_delay_steps, len(self._increments))
         if d == 0:
-            return theta_m, v_m
+            return None
         recent = list(self._increments)[-d:]
         return theta_m + sum(dt for dt, _ in recent), v_m + sum(dv for _, dv in recent)
 
@@ -288,21 +358,46 @@ class MpcController:
         z = np.concatenate([self._plan.a.ravel(), self._plan.s, self._plan.sigma.ravel() / SIGMA_SCALE])
         return z[self._z_shift], self._lam_x[self._z_shift], self._lam_a[self._row_shift]
 
+    def _full_qp_data(self, p: np.ndarray) -> dict[str, Any]:
+        return dict(zip(("h", "g", "a", "lba", "uba", "lbx", "ubx"), self._qp_data(p)))
+
+    def _rescue_solve(self, p: np.ndarray, z_bar: np.ndarray, lam_x: np.ndarray, lam_a: np.ndarray,
+                      failed: QpSolution) -> QpSolution:
+        """qpOASES on the full QP, for a QP the direct DAQP path could not answer (e.g. a singular H
+        when weights are zero, or a set of violated torque rows that does not settle)."""
+        log.debug("direct DAQP path failed (%s); solving with qpOASES", failed.return_status)
+        if self._rescue is None:
+            h_sp, a_sp = self._qp_data.sparsity_out("h"), self._qp_data.sparsity_out("a")
+            self._rescue = CasadiQp("qpoases", h_sp, a_sp, max_iter=self.config.qp_max_iter)
+        sol = self._rescue.solve(self._full_qp_data(p), z_bar, lam_x, lam_a)
+        if not sol.success:
+            self._rescue.rebuild()  # its hot start must not start from the failure
+        return replace(sol, return_status=f"{failed.return_status}; qpOASES: {sol.return_status}")
+
     def _parameters(self, theta0: np.ndarray, v0: np.ndarray, z_bar: np.ndarray, lin: tuple) -> np.ndarray:
-        n, cfg = self.n, self.config
+        """The parameter vector (layout ParamLayout), written into one buffer; the constant tail
+        (weights, path, bounds) is written once."""
+        n, cfg, p, sl = self.n, self.config, self._p, self._p_slices
         s_bar = z_bar[NM * n:NM * n + n]
-        xi_bar = np.minimum(self._xi + (cfg.dt_s / cfg.path_period_s) * (self._c_xi @ s_bar), 1.0)
+        xi_bar = np.minimum(self._xi + self._xi_rate * (self._c_xi @ s_bar), 1.0)
         tau0, mp, mv = lin
-        return np.concatenate([theta0, v0, [self._xi], z_bar[:NM * n + n], tau0, mp.ravel(order="F"),
-                               mv.ravel(order="F"), self._posture_at(xi_bar).ravel(), self._cfg_params])
+        p[sl["theta0"]] = theta0
+        p[sl["v0"]] = v0
+        p[sl["xi0"]] = self._xi
+        p[sl["a_bar"].start:sl["s_bar"].stop] = z_bar[:NM * n + n]
+        p[sl["tau0"]] = tau0
+        p[sl["mp"]] = mp.ravel(order="F")
+        p[sl["mv"]] = mv.ravel(order="F")
+        p[sl["theta_post"]] = self._posture_at(xi_bar).ravel()
+        return p
 
     def _posture_at(self, xi: np.ndarray) -> np.ndarray:
         """(len(xi), 5) posture reference, linear interpolation on the uniform table."""
         g = self._posture.shape[0] - 1
-        u = np.clip(xi, 0.0, 1.0) * g
-        i = np.minimum(np.floor(u).astype(int), g - 1)
+        u = np.minimum(np.maximum(xi, 0.0), 1.0) * g
+        i = np.minimum(u.astype(int), g - 1)  # u >= 0: truncation is the floor
         w = (u - i)[:, None]
-        return (1.0 - w) * self._posture[i] + w * self._posture[i + 1]
+        return self._posture[i] + w * self._posture_step[i]
 
     def _split(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         n = self.n
@@ -311,33 +406,43 @@ class MpcController:
 
     def _rollout(self, theta0: np.ndarray, v0: np.ndarray, a: np.ndarray, s: np.ndarray, sigma: np.ndarray) -> _Plan:
         cfg = self.config
-        theta = free_response(theta0, v0, self.n, cfg.dt_s) + self._c_theta @ a
-        v = v0[None, :] + self._c_v @ a
-        s = np.clip(s, 0.0, 1.0)
-        xi = np.minimum(self._xi + (cfg.dt_s / cfg.path_period_s) * (self._c_xi @ s), 1.0)
+        theta = self._free_steps * v0 + theta0 + self._c_theta @ a
+        v = v0 + self._c_v @ a
+        s = np.minimum(np.maximum(s, 0.0), 1.0)
+        xi = np.minimum(self._xi + self._xi_rate * (self._c_xi @ s), 1.0)
         return _Plan(theta0=theta0, v0=v0, a=a, s=s, sigma=sigma, theta=theta, v=v, xi=xi)
 
     def _torques(self, plan: _Plan, lin: tuple) -> np.ndarray:
         tau0, mp, mv = lin
-        return tau0[None, :] + (plan.theta - plan.theta0) @ mp.T + (plan.v - plan.v0) @ mv.T
+        return tau0 + (plan.theta - plan.theta0) @ mp.T + (plan.v - plan.v0) @ mv.T
 
-    def _answer_ok(self, sol: QpSolution, theta0: np.ndarray, v0: np.ndarray, lin: tuple) -> bool:
-        """Finite and inside every constraint within feasibility_tol (checked on the rollout)."""
-        if sol.x.shape != (12 * self.n,) or not np.all(np.isfinite(sol.x)):
-            return False
-        tol, b = self.config.feasibility_tol, self.bounds
-        a, s, sigma = self._split(sol.x)
-        if np.any(a < b.theta_ddot_min - tol) or np.any(a > b.theta_ddot_max + tol):
-            return False
-        if np.any(s < -tol) or np.any(s > 1.0 + tol) or np.any(sigma < -tol):
-            return False
-        plan = self._rollout(theta0, v0, a, s, sigma)
-        if safety.violation(b, plan.theta, plan.v) > tol:
-            return False
-        tau = self._torques(plan, lin)
-        cfg = self.config
-        return bool(np.all(tau - sigma <= np.array(cfg.tau_max_mnm) + tol)
-                    and np.all(tau + sigma >= np.array(cfg.tau_min_mnm) - tol))
+    def _checked_plan(self, sol: QpSolution, theta0: np.ndarray, v0: np.ndarray, lin: tuple) -> _Plan | None:
+        """The rollout of a finite answer inside every constraint within feasibility_tol, else None.
+
+        One call of the answer-check function (:mod:`fmu_controller.answer_check`): rollout,
+        linearized torques and the worst violation of the box, motion and torque constraints.
+        """
+        x = sol.x
+        if x.shape != (12 * self.n,) or not np.isfinite(x).all():
+            return None
+        tau0, mp, mv = lin
+        q, sl = self._check_in, self._check_slices
+        q[sl["z"]] = x
+        q[sl["theta0"]] = theta0
+        q[sl["v0"]] = v0
+        q[sl["xi0"]] = self._xi
+        q[sl["tau0"]] = tau0
+        q[sl["mp"]] = mp.ravel(order="F")
+        q[sl["mv"]] = mv.ravel(order="F")
+        out = self._check(q)
+        # A NaN would hide from the worst values (C's fmax skips it), not from the sum.
+        if out[-3:].max() > self.config.feasibility_tol or not math.isfinite(float(out.sum())):
+            return None
+        out = out.copy()  # the plan outlives the function's output buffer
+        v = self._check_views(out)
+        a, _, sigma = self._split(x)
+        return _Plan(theta0=theta0, v0=v0, a=a, s=v["s"], sigma=sigma, theta=v["theta"], v=v["v"], xi=v["xi"],
+                     tau_lin=v["tau"])
 
     def _stop_plan(self, theta0: np.ndarray, v0: np.ndarray) -> _Plan:
         """Brake at the bounds for the whole horizon, path halted."""
@@ -390,9 +495,9 @@ class MpcController:
     def _finish(self, plan: _Plan, command: MotorCommand, status: MpcStatus, ok: bool, sol: QpSolution | None,
                 iterations: int, lin: tuple, lin_s: float, solver_s: float, t_start: float, *,
                 anchor: tuple[np.ndarray, np.ndarray], command_valid: bool = True) -> MpcResult:
-        tau_lin = self._torques(plan, lin)
+        tau_lin = plan.tau_lin if plan.tau_lin is not None else self._torques(plan, lin)
         tau_net = np.asarray(self.model.evaluate(plan.theta, plan.v), float)
-        lin_err = float(np.max(np.abs(tau_lin - tau_net)))
+        lin_err = float(np.abs(tau_lin - tau_net).max())
         if command_valid:  # a command not sent is neither a plan to shift nor a state to brake from
             self._plan = plan
             self._last_command = command
@@ -404,8 +509,36 @@ class MpcController:
             command=command, s0=float(plan.s[0]), xi=self._xi, status=status, solver_success=ok,
             solver_return="" if sol is None else sol.return_status, iterations=iterations,
             timings=MpcTimings(linearization_s=lin_s, solver_s=solver_s, total_s=time.perf_counter() - t_start),
-            slack_max_mnm=float(np.max(plan.sigma)), tau_pred_mnm=tau_lin[0], lin_err_max_mnm=lin_err,
+            slack_max_mnm=float(plan.sigma.max()), tau_pred_mnm=tau_lin[0], lin_err_max_mnm=lin_err,
             plan=result_plan, command_valid=command_valid)
+
+
+def _answer_check_input(config: MpcConfig, n: int) -> tuple[np.ndarray, dict[str, slice]]:
+    """The answer check's input buffer with the config's bounds written in, and its slices."""
+    c_up, c_low = config.braking_gains_s()
+    bounds = {"theta_min": config.theta_min_rad, "theta_max": config.theta_max_rad,
+              "v_min": config.theta_dot_min_rad_s, "v_max": config.theta_dot_max_rad_s,
+              "a_min": config.theta_ddot_min_rad_s2, "a_max": config.theta_ddot_max_rad_s2, "c_up": c_up,
+              "c_low": c_low, "tau_min": config.tau_min_mnm, "tau_max": config.tau_max_mnm,
+              "xi_rate": [config.dt_s / config.path_period_s]}
+    slices, start = {"z": slice(0, 12 * n)}, 12 * n
+    for name, size in STEP_INPUTS + BOUND_INPUTS:
+        slices[name] = slice(start, start + size)
+        start += size
+    buf = np.zeros(start)
+    for name, _ in BOUND_INPUTS:
+        buf[slices[name]] = bounds[name]
+    return buf, slices
+
+
+def _output_views(n: int):
+    """A function mapping an answer-check output vector to named views of their shapes."""
+    layout, start, items = output_layout(n), 0, []
+    for name, shape in layout:
+        size = int(np.prod(shape))
+        items.append((name, slice(start, start + size), shape))
+        start += size
+    return lambda out: {name: out[sl].reshape(shape) for name, sl, shape in items}
 
 
 def _shift_index(groups: list[tuple[int, int]]) -> np.ndarray:

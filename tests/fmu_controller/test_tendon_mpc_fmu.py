@@ -2,9 +2,14 @@
 
 from __future__ import annotations
 
+import ast
 import json
 import math
+import subprocess
+import sys
+import zipfile
 from contextlib import contextmanager
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -115,6 +120,25 @@ def test_garbage_in_every_input_keeps_commands_inside_the_hard_bounds(project_fm
             t += 0.01
         # A garbage position or velocity is never reported as a clean solve.
         assert all(s != 0 for s in statuses[:10]) and statuses[-1] != 0
+
+
+def test_the_fmu_ships_its_compiled_step_functions_and_needs_no_compiler(project_fmus, tmp_path):
+    with zipfile.ZipFile(project_fmus / "TendonMpc.fmu") as zf:
+        shipped = [n for n in zf.namelist() if n.startswith("resources/fmu_controller/compiled/")]
+        zf.extractall(tmp_path / "fmu")
+    assert len(shipped) == 2 and all(n.endswith(".so") for n in shipped)
+    cache = tmp_path / "empty-cache"
+    probe = ("from fmu_controller.mpc import precompile\n"
+             "print([str(f.library) if f.compiled else f.reason for f in precompile()])")
+    env = {"PATH": str(Path(sys.executable).parent), "PYTHONPATH": str(tmp_path / "fmu" / "resources"),
+           "TENDON_MPC_CACHE_DIR": str(cache), "HOME": str(tmp_path)}  # no cc, no gcc on this PATH
+    done = subprocess.run([sys.executable, "-c", probe], env=env, cwd=tmp_path, capture_output=True, text=True,
+                          timeout=120)  # cwd: python -c imports from it first, and the repo has its own copy
+    assert done.returncode == 0, done.stderr
+    libraries = ast.literal_eval(done.stdout.strip())
+    bundled = tmp_path / "fmu" / "resources" / "fmu_controller" / "compiled"
+    assert [Path(p).parent for p in libraries] == [bundled, bundled]  # loaded from the FMU, nothing compiled
+    assert not cache.exists()
 
 
 def test_without_a_valid_state_it_sends_no_command_and_waits(project_fmus):
