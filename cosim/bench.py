@@ -8,9 +8,14 @@ path's first point, with the trained torque model when it exists (else ``TorqueM
 the result says which). Every configuration runs the same number of steps from the same start;
 the first ``warmup_steps`` are left out of the statistics (allocation, first hot start).
 
+The system-level numbers come from :mod:`cosim.bench_system` in the same run: the 30 s closed
+loop of test 2 through the FMUs (wall time, real-time factor, the FMU layer's cost per step), the
+peak RSS of a process that runs only the controller, and the torque model's training time.
+
 The machine is shared: the run is short by design, and the printout gives the load average so a
 reader can judge the numbers. Aims (issue "Benchmarks"): default-backend median <= 300 µs,
-p99 <= 1000 µs, >= 40x faster than the NLP reference; a missed aim is printed with its factor.
+p99 <= 1000 µs, >= 40x faster than the NLP reference, the 30 s FMU closed loop in <= 1 s, a
+controller-only peak RSS <= 300 MB; a missed aim is printed with its factor.
 """
 
 from __future__ import annotations
@@ -27,6 +32,9 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from cosim.bench_system import CLOSED_LOOP_S, CLOSED_LOOP_TEST, fmu_closed_loop, training_time
+from cosim.fmu_build import DEFAULT_FMU_DIR
+
 log = logging.getLogger(__name__)
 
 #: Backends measured by default. qrqp is left out: ~0.16 s per step on this QP (measured), it
@@ -35,7 +43,8 @@ DEFAULT_BACKENDS: tuple[str, ...] = ("qpoases", "proxqp", "daqp", "osqp")
 #: Row name of the active-set front end (``MpcConfig.qp_active_set``) with qpOASES behind it.
 ACTIVE_SET_ROW = "active-set+qpoases"
 AIM_MEDIAN_US, AIM_P99_US, AIM_SPEEDUP = 300.0, 1000.0, 40.0
-#: Keys other tools fill (FMU co-simulation, training); present in the JSON, None until measured.
+AIM_CLOSED_LOOP_WALL_S, AIM_PEAK_RSS_MB = 1.0, 300.0
+#: System-level keys (FMU closed loop, memory, training); None in the JSON when not measured.
 OTHER_KEYS: tuple[str, ...] = ("closed_loop_wall_s", "real_time_factor", "fmu_overhead_us_per_step",
                                "controller_peak_rss_mb", "train_wall_s")
 
@@ -135,14 +144,20 @@ def _rss_probe(steps: int) -> None:
 
 def run_bench(out_path: str | Path, *, steps: int = 300, nlp_steps: int = 100, warmup_steps: int = 10,
               backends: Sequence[str] = DEFAULT_BACKENDS, active_set: bool = True, measure_rss: bool = True,
-              model_path: str | Path | None = None, echo: Callable[[str], None] = print) -> dict[str, Any]:
-    """Measure the MPC step per backend and the NLP reference; write JSON to ``out_path``; return it.
+              model_path: str | Path | None = None, fmu_dir: str | Path | None = None,
+              closed_loop_s: float | None = None, train_data: str | Path | None = None,
+              echo: Callable[[str], None] = print) -> dict[str, Any]:
+    """Measure the MPC step per backend and the NLP reference, and the system-level numbers; write
+    JSON to ``out_path``; return it.
 
     ``steps`` per RTI configuration (``nlp_steps`` for ipopt), of which the first ``warmup_steps``
-    are not counted. ``echo`` receives the printed table (the CLI passes ``print``).
+    are not counted. ``fmu_dir``: run the ``closed_loop_s`` FMU closed loop with the FMUs there
+    (built there first if missing); None: not run. ``train_data``: time the training on that data
+    set (collected first if missing); None: not run. ``echo`` receives progress and the table.
     JSON keys: default_backend, model, settings, mpc_step_us {row: {median, p90, p99, max}},
     nlp_reference_step_us {median, p99}, speedup_vs_nlp, aims, machine, loops (per row: wall
-    time, final xi, statuses, active-set counts), and OTHER_KEYS (None where not measured here).
+    time, final xi, statuses, active-set counts), in_process_loop_wall_s, fmu_closed_loop,
+    training, and OTHER_KEYS (None where not measured).
     Raises ValueError for step counts that leave nothing to measure.
     """
     from fmu_controller.mpc_config import QP_BACKENDS, MpcConfig
@@ -159,6 +174,7 @@ def run_bench(out_path: str | Path, *, steps: int = 300, nlp_steps: int = 100, w
         rows.append((ACTIVE_SET_ROW, {"backend": "qpoases", "qp_active_set": True}))
     step_us: dict[str, dict[str, float]] = {}
     loops: dict[str, Any] = {}
+    echo(f"timing the MPC step: {len(rows)} configurations x {steps} steps, the NLP reference x {nlp_steps} ...")
     for name, overrides in rows:
         loop = closed_loop(bench_config(**overrides), model, steps)
         step_us[name] = _stats_us(loop["times_s"][warmup_steps:])
@@ -180,13 +196,21 @@ def run_bench(out_path: str | Path, *, steps: int = 300, nlp_steps: int = 100, w
         "speedup_vs_nlp": speedup,
         "machine": machine_info(),
         "loops": loops,
-        # Controller + plant in one process, no FMU layer: the in-process loop's wall time.
-        "closed_loop_wall_s": default_loop["wall_s"],
-        "real_time_factor": default_loop["wall_s"] / (steps * MpcConfig().dt_s),
+        # Controller + plant cores in this process, no FMU layer, `steps` steps.
+        "in_process_loop_wall_s": default_loop["wall_s"],
     })
     if measure_rss:
         result["controller_peak_rss_mb"] = controller_peak_rss_mb()
-    result["aims"] = _aims(step_us[ref_row], speedup)
+    if fmu_dir is not None:
+        result["fmu_closed_loop"] = _fmu_loop(Path(fmu_dir), closed_loop_s or CLOSED_LOOP_S, echo)
+        result["closed_loop_wall_s"] = result["fmu_closed_loop"]["wall_s"]
+        result["real_time_factor"] = result["fmu_closed_loop"]["real_time_factor"]
+        result["fmu_overhead_us_per_step"] = result["fmu_closed_loop"]["fmu_overhead_us_per_step"]
+    if train_data is not None:
+        plant_fmu = Path(fmu_dir or DEFAULT_FMU_DIR) / "MicroIgesPlant.fmu"
+        result["training"] = training_time(Path(train_data), plant_fmu=plant_fmu, echo=echo)
+        result["train_wall_s"] = result["training"]["train_wall_s"]
+    result["aims"] = _aims(step_us[ref_row], speedup, result)
     out = Path(out_path)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2, default=float) + "\n")
@@ -195,10 +219,31 @@ def run_bench(out_path: str | Path, *, steps: int = 300, nlp_steps: int = 100, w
     return result
 
 
-def _aims(default: dict[str, float], speedup: float) -> dict[str, Any]:
-    return {"median_us": {"aim": AIM_MEDIAN_US, "value": default["median"], "met": default["median"] <= AIM_MEDIAN_US},
-            "p99_us": {"aim": AIM_P99_US, "value": default["p99"], "met": default["p99"] <= AIM_P99_US},
-            "speedup_vs_nlp": {"aim": AIM_SPEEDUP, "value": speedup, "met": speedup >= AIM_SPEEDUP}}
+def _fmu_loop(fmu_dir: Path, stop_time_s: float, echo: Callable[[str], None]) -> dict[str, Any]:
+    """The FMU closed loop of :mod:`cosim.bench_system`, building the FMUs first if they are missing."""
+    if not all((fmu_dir / f"{name}.fmu").is_file() for name in ("TendonMpc", "MicroIgesPlant")):
+        from cosim.fmu_build import build_all
+
+        echo(f"building the FMUs into {fmu_dir} ...")
+        build_all(fmu_dir)
+    echo(f"closed loop: systems/test{CLOSED_LOOP_TEST}.toml through the FMUs, {stop_time_s:g} s simulated ...")
+    return fmu_closed_loop(fmu_dir, stop_time_s)
+
+
+def _aims(default: dict[str, float], speedup: float, result: dict[str, Any]) -> dict[str, Any]:
+    """Every aim with its measured value (None: not measured in this run) and whether it is met."""
+    def aim(target: float, value: float | None, at_most: bool = True) -> dict[str, Any]:
+        met = None if value is None else (value <= target if at_most else value >= target)
+        return {"aim": target, "value": value, "met": met}
+
+    return {"median_us": aim(AIM_MEDIAN_US, default["median"]),
+            "p99_us": aim(AIM_P99_US, default["p99"]),
+            "speedup_vs_nlp": aim(AIM_SPEEDUP, speedup, at_most=False),
+            "closed_loop_wall_s": aim(AIM_CLOSED_LOOP_WALL_S, result.get("closed_loop_wall_s")),
+            "controller_peak_rss_mb": aim(AIM_PEAK_RSS_MB, result.get("controller_peak_rss_mb"))}
+
+
+_AIM_UNITS = {"median_us": "µs", "p99_us": "µs", "closed_loop_wall_s": "s", "controller_peak_rss_mb": "MB"}
 
 
 def format_table(result: dict[str, Any]) -> list[str]:
@@ -213,15 +258,35 @@ def format_table(result: dict[str, Any]) -> list[str]:
     n = result["nlp_reference_step_us"]
     lines.append(f"{'nlp (ipopt) reference':24s} {n['median']:9.0f} {'':>9s} {n['p99']:9.0f}")
     lines.append(f"speedup of the default backend over the NLP reference (medians): {result['speedup_vs_nlp']:.1f}x")
+    if result.get("controller_peak_rss_mb") is not None:
+        lines.append(f"controller-only peak RSS: {result['controller_peak_rss_mb']:.0f} MB")
+    loop = result.get("fmu_closed_loop")
+    if loop is not None:
+        lines.append(f"closed loop through the FMUs, test {CLOSED_LOOP_TEST}, {loop['simulated_s']:g} s simulated: "
+                     f"{loop['wall_s']:.2f} s wall stepping ({loop['wall_with_setup_s']:.2f} s with set-up), "
+                     f"real-time factor {loop['real_time_factor']:.3f}")
+        per = 1e6 / loop["steps"]
+        lines.append(f"  per step: controller solve {loop['controller_solve_s'] * per:.0f} µs, plant physics "
+                     f"{loop['plant_core_s'] * per:.0f} µs, FMU layer and master {loop['fmu_overhead_us_per_step']:.0f} µs")
+    training = result.get("training")
+    if training is not None:
+        if training["train_wall_s"] is None:
+            lines.append(f"training: not measured, {training['reason']}")
+        else:
+            collected = (f" (data set collected first in {training['collect_wall_s']:.0f} s)"
+                         if training["collect_wall_s"] is not None else "")
+            lines.append(f"training the torque model: {training['train_wall_s']:.1f} s, {training['epochs']} epochs"
+                         f"{collected}")
     for key, a in result["aims"].items():
-        if a["met"]:
-            lines.append(f"aim {key}: met ({a['value']:.1f} vs {a['aim']:.0f})")
+        unit = _AIM_UNITS.get(key, "x")
+        if a["met"] is None:
+            lines.append(f"aim {key}: not measured in this run")
+        elif a["met"]:
+            lines.append(f"aim {key}: met ({a['value']:.1f} {unit} vs {a['aim']:g} {unit})")
         elif key == "speedup_vs_nlp":
             lines.append(f"aim {key}: MISSED, {a['value']:.1f}x vs >= {a['aim']:.0f}x "
                          f"(short by a factor {a['aim'] / a['value']:.1f})")
         else:
-            lines.append(f"aim {key}: MISSED, {a['value']:.0f} µs vs <= {a['aim']:.0f} µs "
+            lines.append(f"aim {key}: MISSED, {a['value']:.3g} {unit} vs <= {a['aim']:g} {unit} "
                          f"({a['value'] / a['aim']:.1f}x over)")
-    if result.get("controller_peak_rss_mb") is not None:
-        lines.append(f"controller-only peak RSS: {result['controller_peak_rss_mb']:.0f} MB")
     return lines

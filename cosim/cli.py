@@ -105,6 +105,11 @@ def _parser() -> argparse.ArgumentParser:
     be = sub.add_parser("bench", help="measure MPC step times per QP backend against the NLP reference")
     be.add_argument("--out", type=Path, default=Path("results/bench.json"), help="JSON file (results/bench.json)")
     be.add_argument("--steps", type=int, default=300, help="closed-loop steps per backend (300)")
+    be.add_argument("--fmu-dir", type=Path, default=DEFAULT_FMU_DIR,
+                    help=f"FMUs of the 30 s closed loop, built there if missing ({DEFAULT_FMU_DIR})")
+    be.add_argument("--data", type=Path, default=Path("data/excitation.npz"),
+                    help="data set the training is timed on, collected first if missing (data/excitation.npz)")
+    be.add_argument("--quick", action="store_true", help="only the step times: no FMU closed loop, no training")
     em = sub.add_parser("emulate", help="serve the plant FMU as a robot over the HIL protocol (UDP, real time)")
     em.add_argument("--host", default="127.0.0.1", help="address to bind (127.0.0.1)")
     em.add_argument("--port", type=int, default=None, help="UDP port; 0 = any free one, printed at start "
@@ -282,7 +287,8 @@ def _train(args: argparse.Namespace) -> int:
 def _bench(args: argparse.Namespace) -> int:
     from cosim.bench import run_bench
 
-    run_bench(args.out, steps=args.steps, echo=print)
+    run_bench(args.out, steps=args.steps, fmu_dir=None if args.quick else args.fmu_dir,
+              train_data=None if args.quick else args.data, echo=print)
     return 0
 
 

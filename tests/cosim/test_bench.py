@@ -3,17 +3,19 @@
 from __future__ import annotations
 
 import json
+import sys
 
 import pytest
 
 from cosim.bench import OTHER_KEYS, run_bench
+from cosim.bench_system import training_time
 
 
-def test_tiny_bench_writes_the_keys_with_positive_numbers(tmp_path):
+def test_tiny_bench_writes_the_keys_with_positive_numbers(tmp_path, project_fmus):
     lines: list[str] = []
     out = tmp_path / "bench" / "mpc.json"
     result = run_bench(out, steps=6, nlp_steps=4, warmup_steps=2, backends=("qpoases", "daqp"),
-                       measure_rss=False, echo=lines.append)
+                       measure_rss=False, fmu_dir=project_fmus, closed_loop_s=0.3, echo=lines.append)
     data = json.loads(out.read_text())
     for key in ("default_backend", "mpc_step_us", "nlp_reference_step_us", "speedup_vs_nlp", "machine") + OTHER_KEYS:
         assert key in data, key
@@ -24,9 +26,21 @@ def test_tiny_bench_writes_the_keys_with_positive_numbers(tmp_path):
         assert 0 < row["median"] <= row["p90"] <= row["p99"] <= row["max"]
     assert 0 < data["nlp_reference_step_us"]["median"] <= data["nlp_reference_step_us"]["p99"]
     assert data["speedup_vs_nlp"] > 0 and data["machine"]["cores"] >= 1 and data["machine"]["cpu_model"]
-    assert data["closed_loop_wall_s"] > 0 and data["real_time_factor"] > 0
+    loop = data["fmu_closed_loop"]
+    assert loop["steps"] == 30 and loop["simulated_s"] == pytest.approx(0.3)
+    assert data["closed_loop_wall_s"] == loop["wall_s"] > 0 and data["real_time_factor"] == loop["real_time_factor"] > 0
+    assert loop["wall_with_setup_s"] > loop["wall_s"]
+    # the parts add up to the stepping wall time, each positive
+    assert loop["controller_solve_s"] > 0 and loop["plant_core_s"] > 0 and data["fmu_overhead_us_per_step"] > 0
+    assert (loop["controller_solve_s"] + loop["plant_core_s"] + 1e-6 * loop["steps"] * data["fmu_overhead_us_per_step"]
+            == pytest.approx(loop["wall_s"]))
+    assert loop["violations"]["theta"] == 0 and data["train_wall_s"] is None  # training not asked for
+    assert data["aims"]["closed_loop_wall_s"]["value"] == loop["wall_s"]
+    assert data["aims"]["controller_peak_rss_mb"]["met"] is None  # not measured here
     assert result["mpc_step_us"] == data["mpc_step_us"]
     assert any("speedup" in line for line in lines) and any("model" in line for line in lines)
+    assert any(line.startswith("closed loop through the FMUs") for line in lines)
+    assert "aim controller_peak_rss_mb: not measured in this run" in lines
 
 
 def test_bench_rejects_step_counts_with_nothing_to_measure(tmp_path):
@@ -35,3 +49,10 @@ def test_bench_rejects_step_counts_with_nothing_to_measure(tmp_path):
     with pytest.raises(ValueError, match="backends: expected names"):
         run_bench(tmp_path / "x.json", steps=5, nlp_steps=5, warmup_steps=1, backends=("hpipm",),
                   measure_rss=False, echo=lambda _: None)
+
+
+def test_training_time_says_why_it_is_not_measured_without_torch(tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "torch", None)  # import torch now raises ImportError
+    out = training_time(tmp_path / "missing.npz", plant_fmu=tmp_path / "none.fmu", echo=lambda _: None)
+    assert out["train_wall_s"] is None and out["collect_wall_s"] is None
+    assert "torch is not installed" in out["reason"]
