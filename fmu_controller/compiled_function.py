@@ -101,6 +101,25 @@ class CompiledVectorFunction:
             raise RuntimeError(f"compiled casadi function {self.fn.name()} returned an error")
         return self._out
 
+    @property
+    def input(self) -> np.ndarray:
+        """The input buffer :meth:`call_in_place` reads: callers that keep constant parts of the
+        input (e.g. weights) write those once and then only the parts that change."""
+        return self._in
+
+    @property
+    def output(self) -> np.ndarray:
+        """The output buffer every call overwrites."""
+        return self._out
+
+    def call_in_place(self) -> np.ndarray:
+        """Evaluate on the current contents of :attr:`input`; returns :attr:`output`."""
+        if self._call is None:
+            self._out[:] = np.asarray(self.fn(self._in)).ravel()
+        elif self._call() != 0:
+            raise RuntimeError(f"compiled casadi function {self.fn.name()} returned an error")
+        return self._out
+
     # --- building ---------------------------------------------------------------------------------
 
     def _load(self, cache_dir: Path) -> None:

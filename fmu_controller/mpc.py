@@ -56,6 +56,9 @@ from fmu_controller.mpc_solver import CasadiQp, IpoptNlp, QpBackend, QpSolution
 from fmu_controller.qp_active_set import ActiveSetQp, QpBlocks, check_structure
 from fmu_controller.qp_daqp import DaqpQp
 from fmu_controller.qp_dense import DenseQpAssembler
+from fmu_controller.torque_model import DEFAULT_HIDDEN, TorqueModel
+from fmu_controller.torque_networks_compiled import CompiledTorqueNetworks, linearization_function, \
+    plan_torque_function
 from plant_models import kinematics as K
 from plant_models import params as P
 
@@ -87,7 +90,9 @@ def precompile(horizon: int = 10, dt: float = P.STEP_S) -> list[CompiledVectorFu
     """Compile the controller's per-step functions for ``horizon`` into the on-disk cache, so the
     first controller built on this machine does not wait for the compiler (~6 s). Returns them
     (``.compiled``/``.reason`` tell whether a compiler was found)."""
-    return [CompiledVectorFunction(_qp_parts_function(horizon, dt)), CompiledVectorFunction(answer_check_function(horizon, dt))]
+    return [CompiledVectorFunction(_qp_parts_function(horizon, dt)), CompiledVectorFunction(answer_check_function(horizon, dt)),
+            CompiledVectorFunction(linearization_function(*DEFAULT_HIDDEN)),
+            CompiledVectorFunction(plan_torque_function(horizon, *DEFAULT_HIDDEN))]
 
 
 def bundle_compiled(staged_package: Path) -> None:
@@ -161,6 +166,9 @@ class MpcController:
                  posture_reference: np.ndarray | None = None) -> None:
         self.config = config
         self.model = torque_model
+        # The trained networks run compiled when they can (weights as data: any TorqueModel of a
+        # compiled architecture); any other model, or no compiler, runs its own evaluators.
+        self._networks = _compiled_networks(torque_model, config.horizon)
         self.bounds = safety.MotionBounds.from_config(config)
         n, dt = config.horizon, config.dt_s
         self.n = n
@@ -269,10 +277,9 @@ class MpcController:
         theta0, v0 = safety.project_state(self.bounds, theta_m, v_m)
 
         t_lin = time.perf_counter()
-        tau0, mp, mv = self.model.linearize(theta0, v0)
-        tau0, mp, mv = np.asarray(tau0, float), np.asarray(mp, float), np.asarray(mv, float)
+        lin = self._linearize(theta0, v0)
+        tau0, mp, mv = lin
         lin_s = time.perf_counter() - t_lin
-        lin = (tau0, mp, mv)
         model_ok = safety.all_finite(tau0, mp, mv)
 
         z_bar, lam_x, lam_a = self._warm_start()
@@ -339,6 +346,18 @@ class MpcController:
                             anchor=(theta0, v0))
 
     # --- pieces ---------------------------------------------------------------------------------------
+
+    def _linearize(self, theta: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """tau, M_p, M_v at one state (those of the compiled networks are views of their buffers,
+        valid until the next step's linearization)."""
+        if self._networks is not None:
+            return self._networks.linearize(theta, v)
+        return tuple(np.asarray(x, float) for x in self.model.linearize(theta, v))
+
+    def _network_torques(self, plan: _Plan) -> np.ndarray:
+        if self._networks is not None:
+            return self._networks.evaluate_plan(plan.theta, plan.v)
+        return np.asarray(self.model.evaluate(plan.theta, plan.v), float)
 
     def _ahead(self, theta_m: np.ndarray, v_m: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
         """The measured state advanced over the commands still on their way (module docstring);
@@ -486,7 +505,7 @@ class MpcController:
         stop = safety.stop_step(self.bounds, theta0, v0)
         command, _ = safety.shield(self.bounds, stop, stop)
         t_lin = time.perf_counter()
-        lin = tuple(np.asarray(x, float) for x in self.model.linearize(theta0, v0))
+        lin = self._linearize(theta0, v0)
         lin_s = time.perf_counter() - t_lin
         self._shifted_fallbacks = self.n
         return self._finish(plan, command, MpcStatus.INPUT_INVALID, False, None, 0, lin, lin_s, 0.0, t_start,
@@ -496,7 +515,7 @@ class MpcController:
                 iterations: int, lin: tuple, lin_s: float, solver_s: float, t_start: float, *,
                 anchor: tuple[np.ndarray, np.ndarray], command_valid: bool = True) -> MpcResult:
         tau_lin = plan.tau_lin if plan.tau_lin is not None else self._torques(plan, lin)
-        tau_net = np.asarray(self.model.evaluate(plan.theta, plan.v), float)
+        tau_net = self._network_torques(plan)
         lin_err = float(np.abs(tau_lin - tau_net).max())
         if command_valid:  # a command not sent is neither a plan to shift nor a state to brake from
             self._plan = plan
@@ -511,6 +530,15 @@ class MpcController:
             timings=MpcTimings(linearization_s=lin_s, solver_s=solver_s, total_s=time.perf_counter() - t_start),
             slack_max_mnm=float(plan.sigma.max()), tau_pred_mnm=tau_lin[0], lin_err_max_mnm=lin_err,
             plan=result_plan, command_valid=command_valid)
+
+
+def _compiled_networks(model: Any, n: int) -> CompiledTorqueNetworks | None:
+    """The compiled evaluators of ``model`` if it is a plain TorqueModel (a subclass may evaluate
+    differently) and a compiler or a shipped library was found, else None."""
+    if type(model) is not TorqueModel:
+        return None
+    networks = CompiledTorqueNetworks(model, n)
+    return networks if networks.compiled else None
 
 
 def _answer_check_input(config: MpcConfig, n: int) -> tuple[np.ndarray, dict[str, slice]]:

@@ -126,7 +126,7 @@ def test_the_fmu_ships_its_compiled_step_functions_and_needs_no_compiler(project
     with zipfile.ZipFile(project_fmus / "TendonMpc.fmu") as zf:
         shipped = [n for n in zf.namelist() if n.startswith("resources/fmu_controller/compiled/")]
         zf.extractall(tmp_path / "fmu")
-    assert len(shipped) == 2 and all(n.endswith(".so") for n in shipped)
+    assert len(shipped) == 4 and all(n.endswith(".so") for n in shipped)
     cache = tmp_path / "empty-cache"
     probe = ("from fmu_controller.mpc import precompile\n"
              "print([str(f.library) if f.compiled else f.reason for f in precompile()])")
@@ -137,7 +137,7 @@ def test_the_fmu_ships_its_compiled_step_functions_and_needs_no_compiler(project
     assert done.returncode == 0, done.stderr
     libraries = ast.literal_eval(done.stdout.strip())
     bundled = tmp_path / "fmu" / "resources" / "fmu_controller" / "compiled"
-    assert [Path(p).parent for p in libraries] == [bundled, bundled]  # loaded from the FMU, nothing compiled
+    assert [Path(p).parent for p in libraries] == [bundled] * 4  # loaded from the FMU, nothing compiled
     assert not cache.exists()
 
 

@@ -1,0 +1,73 @@
+"""The compiled torque networks equal the numpy model, for any weights of an architecture, and the
+controller falls back to the numpy model without a compiler."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from fmu_controller import compiled_function
+from fmu_controller.mpc import MpcController
+from fmu_controller.mpc_config import MpcConfig
+from fmu_controller.torque_model import TorqueModel, default_model_path
+from fmu_controller.torque_networks_compiled import CompiledTorqueNetworks
+from plant_models import params as P
+
+N = 10
+
+
+def _states(rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Positions over twice the bounds and velocities up to ±60 rad/s: saturated units included."""
+    return rng.uniform(-2, 2, (n, 5)) * np.asarray(P.THETA_MAX_RAD), rng.uniform(-60, 60, (n, 5))
+
+
+MODELS = {"shipped": lambda: TorqueModel.load(default_model_path()), "random": lambda: TorqueModel.random(3),
+          "other architecture": lambda: TorqueModel.random(4, hidden=(4, 7))}
+
+
+@pytest.mark.parametrize("name", list(MODELS))
+def test_compiled_networks_equal_the_numpy_model(name):
+    model = MODELS[name]()
+    nets = CompiledTorqueNetworks(model, N)
+    assert nets.compiled, [f.reason for f in nets.functions]
+    rng = np.random.default_rng(11)
+    for _ in range(20):
+        theta, v = _states(rng, N)
+        tau, mp, mv = model.linearize(theta[0], v[0])
+        got = nets.linearize(theta[0], v[0])
+        for want, have in zip((tau, mp, mv), got):
+            assert have.shape == want.shape
+            np.testing.assert_allclose(have, want, rtol=0.0, atol=1e-12)
+        np.testing.assert_allclose(nets.evaluate_plan(theta, v), model.evaluate(theta, v), rtol=0.0, atol=1e-12)
+
+
+def test_one_library_serves_every_model_of_an_architecture():
+    a, b = CompiledTorqueNetworks(TorqueModel.random(1), N), CompiledTorqueNetworks(TorqueModel.random(2), N)
+    assert [f.library for f in a.functions] == [f.library for f in b.functions]
+    theta, v = _states(np.random.default_rng(0), N)
+    assert not np.allclose(a.evaluate_plan(theta, v), b.evaluate_plan(theta, v))  # each its own weights
+
+
+def test_non_finite_states_give_non_finite_torques():
+    nets = CompiledTorqueNetworks(TorqueModel.random(5), N)
+    theta, v = _states(np.random.default_rng(1), N)
+    theta[3, 2] = np.nan
+    tau = nets.evaluate_plan(theta, v)
+    assert np.isnan(tau[3]).all() and np.isfinite(np.delete(tau, 3, axis=0)).all()
+    tau0, mp, _ = nets.linearize(theta[3], v[3])
+    assert np.isnan(tau0).all() and np.isnan(mp).all()
+
+
+def test_interpreted_networks_and_the_controller_fallback(monkeypatch):
+    model = TorqueModel.random(6)
+    compiled = CompiledTorqueNetworks(model, N)
+    monkeypatch.setenv(compiled_function.NO_COMPILE_ENV, "1")
+    interpreted = CompiledTorqueNetworks(model, N)
+    assert not interpreted.compiled
+    theta, v = _states(np.random.default_rng(2), N)
+    np.testing.assert_allclose(interpreted.evaluate_plan(theta, v), compiled.evaluate_plan(theta, v), atol=1e-13)
+    for want, have in zip([x.copy() for x in compiled.linearize(theta[0], v[0])],
+                          interpreted.linearize(theta[0], v[0])):
+        np.testing.assert_allclose(have, want, rtol=0.0, atol=1e-13)
+    # Without a compiler the controller evaluates the numpy model (faster than interpreted casadi).
+    assert MpcController(MpcConfig(), model)._networks is None
