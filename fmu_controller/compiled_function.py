@@ -13,7 +13,9 @@ runs compiled on a machine without a compiler), then in the on-disk cache, where
 that builds the same function (tests, FMU instances, sweeps) compiles it once. The library is written under a temporary name and renamed
 into place, so concurrent builders never load a half-written file. No compiler, a failed
 compile or ``TENDON_MPC_NO_COMPILE=1`` fall back to the interpreted Function (same numbers,
-slower); :attr:`CompiledVectorFunction.compiled` and ``.reason`` say which one runs.
+slower); :attr:`CompiledVectorFunction.compiled` and ``.reason`` say which one runs. A function
+may come with its own hand-written C source (same calling convention) and compiler flags, which
+then replace the generated code in the key and the library.
 """
 
 from __future__ import annotations
@@ -68,13 +70,18 @@ class CompiledVectorFunction:
     Raises ValueError if the function has another signature.
     """
 
-    def __init__(self, fn: Any, *, cache_dir: str | Path | None = None) -> None:
+    def __init__(self, fn: Any, *, cache_dir: str | Path | None = None, source: str | None = None,
+                 flags: tuple[str, ...] = COMPILE_FLAGS) -> None:
         if fn.n_in() != 1 or fn.n_out() != 1:
             raise ValueError(f"fn: expected one input and one output, got {fn.n_in()} and {fn.n_out()}")
         for kind, sp in (("input", fn.sparsity_in(0)), ("output", fn.sparsity_out(0))):
             if not (sp.is_dense() and sp.size2() == 1):
                 raise ValueError(f"fn: expected a dense column {kind}, got shape {sp.shape} with {sp.nnz()} entries")
         self.fn = fn
+        # A hand-written C ``source`` (casadi's calling convention, function named fn.name()) runs
+        # instead of the generated code; ``fn`` stays the interpreted fallback and the reference.
+        self._source = source
+        self._flags = tuple(flags)
         self.n_in, self.n_out = fn.size1_in(0), fn.size1_out(0)
         self._in = np.zeros(self.n_in)
         self._out = np.zeros(self.n_out)
@@ -130,10 +137,12 @@ class CompiledVectorFunction:
         if known is not None and known[0] is self.fn and known[1].exists():
             lib_path = known[1]  # this process generated and hashed the source already (~0.1 s)
         else:
-            gen = ca.CodeGenerator(name, {"with_header": False, "casadi_int": "long long int"})
-            gen.add(self.fn)
-            source = gen.dump()
-            key = hashlib.sha256("\n".join([source, *COMPILE_FLAGS, ca.__version__]).encode()).hexdigest()
+            source = self._source
+            if source is None:
+                gen = ca.CodeGenerator(name, {"with_header": False, "casadi_int": "long long int"})
+                gen.add(self.fn)
+                source = gen.dump()
+            key = hashlib.sha256("\n".join([source, *self._flags, ca.__version__]).encode()).hexdigest()
             file_name = f"{name}_{key[:20]}.so"
             lib_path = BUNDLED_DIR / file_name
             if not lib_path.exists():
@@ -142,20 +151,20 @@ class CompiledVectorFunction:
                     compiler = shutil.which(os.environ.get("CC", "cc")) or shutil.which("gcc")
                     if compiler is None:
                         raise OSError("no C compiler found (cc, gcc; or set CC)")
-                    self._compile(compiler, source, cache_dir, lib_path)
+                    self._compile(compiler, source, cache_dir, lib_path, self._flags)
             _LIBRARIES[(id(self.fn), str(cache_dir))] = (self.fn, lib_path)  # keeps fn alive: its id stays its own
         lib = ctypes.CDLL(str(lib_path))
         self._bind(lib, name)
         self.library = lib_path
 
     @staticmethod
-    def _compile(compiler: str, source: str, cache_dir: Path, lib_path: Path) -> None:
+    def _compile(compiler: str, source: str, cache_dir: Path, lib_path: Path, flags: tuple[str, ...]) -> None:
         cache_dir.mkdir(parents=True, exist_ok=True)
         with tempfile.TemporaryDirectory(dir=cache_dir) as tmp:
             src = Path(tmp) / "f.c"
             src.write_text(source)
             out = Path(tmp) / lib_path.name
-            done = subprocess.run([compiler, *COMPILE_FLAGS, str(src), "-o", str(out), "-lm"], capture_output=True,
+            done = subprocess.run([compiler, *flags, str(src), "-o", str(out), "-lm"], capture_output=True,
                                   text=True, timeout=COMPILE_TIMEOUT_S)
             if done.returncode != 0:
                 raise RuntimeError(f"{compiler} failed ({done.returncode}): {done.stderr.strip()[:500]}")

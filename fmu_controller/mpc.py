@@ -57,8 +57,8 @@ from fmu_controller.qp_active_set import ActiveSetQp, QpBlocks, check_structure
 from fmu_controller.qp_daqp import DaqpQp
 from fmu_controller.qp_dense import DenseQpAssembler
 from fmu_controller.torque_model import DEFAULT_HIDDEN, TorqueModel
-from fmu_controller.torque_networks_compiled import CompiledTorqueNetworks, linearization_function, \
-    plan_torque_function
+from fmu_controller.torque_networks_compiled import CompiledTorqueNetworks, linearization_compiled, \
+    plan_torque_compiled
 from plant_models import kinematics as K
 from plant_models import params as P
 
@@ -91,8 +91,8 @@ def precompile(horizon: int = 10, dt: float = P.STEP_S) -> list[CompiledVectorFu
     first controller built on this machine does not wait for the compiler (~6 s). Returns them
     (``.compiled``/``.reason`` tell whether a compiler was found)."""
     return [CompiledVectorFunction(_qp_parts_function(horizon, dt)), CompiledVectorFunction(answer_check_function(horizon, dt)),
-            CompiledVectorFunction(linearization_function(*DEFAULT_HIDDEN)),
-            CompiledVectorFunction(plan_torque_function(horizon, *DEFAULT_HIDDEN))]
+            linearization_compiled(*DEFAULT_HIDDEN),
+            plan_torque_compiled(horizon, *DEFAULT_HIDDEN)]
 
 
 def bundle_compiled(staged_package: Path) -> None:

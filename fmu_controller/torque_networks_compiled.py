@@ -3,7 +3,10 @@
 :class:`~fmu_controller.torque_model.TorqueModel` evaluates the networks with numpy, where every
 call costs 1-5 µs on the shared machine whatever the array size: its single-point ``linearize``
 takes ~50 µs and ``evaluate`` at the plan's 10 points ~90 µs (measured), about a quarter of an
-MPC step. The same arithmetic as generated C costs a few µs plus the arithmetic itself.
+MPC step. The same arithmetic as C: 8 µs and 31 µs. Each function is a casadi Function (the
+reference, and the interpreted fallback without a compiler) run as hand-written C loops, which
+the compiler vectorises over the plan's points, where casadi's generated scalar code is 2.5x
+slower.
 
 The network weights are an *input* of the generated functions, not constants folded into the
 code: the library depends only on the architecture (hidden sizes H1, H2, and for the plan the
@@ -20,6 +23,7 @@ own, so both evaluate the same sums (they differ only in summation order: < 1e-1
 from __future__ import annotations
 
 import functools
+import string
 from typing import Any
 
 import numpy as np
@@ -30,6 +34,9 @@ from plant_models import params as P
 
 NX = N_INPUTS
 NMOT = P.N_MOTORS
+#: The plan's loops over points vectorise at -O3 (no -march: the library ships in the FMU and runs
+#: on any x86-64; no -ffast-math: NaN must stay NaN). Measured for 10 points: -O1 43 µs, -O3 29 µs.
+PLAN_FLAGS: tuple[str, ...] = ("-O3", "-fPIC", "-shared")
 
 
 def weight_count(h1: int, h2: int) -> int:
@@ -130,6 +137,147 @@ def plan_torque_function(n: int, h1: int, h2: int) -> Any:
     return ca.Function(f"torque_plan_{n}", [q], [ca.vec(taus)], ["q"], ["tau"])
 
 
+# Hand-written C of plan_torque_function, same operations in the same order (bitwise equal to the
+# generated code, measured): casadi emits one scalar statement per operation, point after point;
+# here every layer runs over all points in the innermost loop, which the compiler vectorises
+# (78 µs -> 29 µs for 10 points, measured). Casadi's calling convention, so CompiledVectorFunction
+# loads it like generated code, and the casadi Function stays its interpreted fallback.
+_PLAN_SOURCE = string.Template("""\
+#include <math.h>
+#define NP $n
+#define H1 $h1
+#define H2 $h2
+#define NX $nx
+#define NM $nm
+#define NNET $nnet
+#define NET_W (H1 * NX + H1 + H2 * H1 + H2 + H2 + 1)
+
+/* tanh through exp, as the casadi expression and the numpy model (copysign: NaN stays NaN) */
+static double act(double x) {
+  double t = exp(-2.0 * fabs(x));
+  return copysign((1.0 - t) / (1.0 + t), x);
+}
+
+int $name(const double** arg, double** res, long long int* iw, double* w, int mem) {
+  const double* q = arg[0];
+  double* out = res[0];
+  const double* theta = q + NNET * NET_W + 1;
+  const double* v = theta + NM * NP;
+  const double tau_max = q[NNET * NET_W];
+  double x[NX][NP], a1[H1][NP], a2[H2][NP], acc[NP];
+  int i, j, k, n;
+  (void)iw; (void)w; (void)mem;
+  for (k = 0; k < NP; ++k)
+    for (i = 0; i < NM; ++i) { x[i][k] = theta[k * NM + i]; x[NM + i][k] = v[k * NM + i]; }
+  for (n = 0; n < NNET; ++n) {
+    const double* W1 = q + n * NET_W;
+    const double* b1 = W1 + H1 * NX;
+    const double* W2 = b1 + H1;
+    const double* b2 = W2 + H2 * H1;
+    const double* w3 = b2 + H2;
+    const double b3 = w3[H2];
+    for (j = 0; j < H1; ++j) {
+      for (k = 0; k < NP; ++k) acc[k] = 0.0;
+      for (i = 0; i < NX; ++i) { double c = W1[j * NX + i]; for (k = 0; k < NP; ++k) acc[k] += c * x[i][k]; }
+      for (k = 0; k < NP; ++k) a1[j][k] = act(acc[k] + b1[j]);
+    }
+    for (j = 0; j < H2; ++j) {
+      for (k = 0; k < NP; ++k) acc[k] = 0.0;
+      for (i = 0; i < H1; ++i) { double c = W2[j * H1 + i]; for (k = 0; k < NP; ++k) acc[k] += c * a1[i][k]; }
+      for (k = 0; k < NP; ++k) a2[j][k] = act(acc[k] + b2[j]);
+    }
+    for (k = 0; k < NP; ++k) acc[k] = 0.0;
+    for (j = 0; j < H2; ++j) { double c = w3[j]; for (k = 0; k < NP; ++k) acc[k] += c * a2[j][k]; }
+    for (k = 0; k < NP; ++k) out[k * NNET + n] = tau_max * tanh(0.5 * (acc[k] + b3));
+  }
+  return 0;
+}
+
+int ${name}_work(long long int* sz_arg, long long int* sz_res, long long int* sz_iw, long long int* sz_w) {
+  *sz_arg = 1; *sz_res = 1; *sz_iw = 0; *sz_w = 0;
+  return 0;
+}
+""")
+
+
+# Hand-written C of linearization_function (same operations; sums in the same order): the
+# generated code took 15 µs per linearization, these loops 8 µs (both with the Python side, measured).
+_LINEARIZATION_SOURCE = string.Template("""\
+#include <math.h>
+#define H1 $h1
+#define H2 $h2
+#define NX $nx
+#define NNET $nnet
+#define NET_W (H1 * NX + H1 + H2 * H1 + H2 + H2 + 1)
+
+/* tanh through exp, as the casadi expression and the numpy model (copysign: NaN stays NaN) */
+static double act(double x) {
+  double t = exp(-2.0 * fabs(x));
+  return copysign((1.0 - t) / (1.0 + t), x);
+}
+
+int $name(const double** arg, double** res, long long int* iw, double* w, int mem) {
+  const double* q = arg[0];
+  double* tau = res[0];
+  double* jac = tau + NNET;
+  const double* x = q + NNET * NET_W + 1;
+  const double tau_max = q[NNET * NET_W];
+  double a1[H1], a2[H2], g1[H1], g2[H2], acc, t, dz;
+  int i, j, n;
+  (void)iw; (void)w; (void)mem;
+  for (n = 0; n < NNET; ++n) {
+    const double* W1 = q + n * NET_W;
+    const double* b1 = W1 + H1 * NX;
+    const double* W2 = b1 + H1;
+    const double* b2 = W2 + H2 * H1;
+    const double* w3 = b2 + H2;
+    const double b3 = w3[H2];
+    for (j = 0; j < H1; ++j) {
+      acc = 0.0;
+      for (i = 0; i < NX; ++i) acc += W1[j * NX + i] * x[i];
+      a1[j] = act(acc + b1[j]);
+    }
+    for (j = 0; j < H2; ++j) {
+      acc = 0.0;
+      for (i = 0; i < H1; ++i) acc += W2[j * H1 + i] * a1[i];
+      a2[j] = act(acc + b2[j]);
+    }
+    acc = 0.0;
+    for (j = 0; j < H2; ++j) acc += w3[j] * a2[j];
+    t = tanh(0.5 * (acc + b3));
+    tau[n] = tau_max * t;
+    dz = 0.5 * tau_max - 0.5 * tau_max * (t * t);  /* d/dz tau_max tanh(z/2) */
+    for (j = 0; j < H2; ++j) g2[j] = (dz * w3[j]) * (1.0 - a2[j] * a2[j]);
+    for (i = 0; i < H1; ++i) g1[i] = 0.0;
+    for (j = 0; j < H2; ++j) for (i = 0; i < H1; ++i) g1[i] += W2[j * H1 + i] * g2[j];
+    for (i = 0; i < H1; ++i) g1[i] *= 1.0 - a1[i] * a1[i];
+    for (i = 0; i < NX; ++i) jac[n * NX + i] = 0.0;
+    for (j = 0; j < H1; ++j) for (i = 0; i < NX; ++i) jac[n * NX + i] += W1[j * NX + i] * g1[j];
+  }
+  return 0;
+}
+
+int ${name}_work(long long int* sz_arg, long long int* sz_res, long long int* sz_iw, long long int* sz_w) {
+  *sz_arg = 1; *sz_res = 1; *sz_iw = 0; *sz_w = 0;
+  return 0;
+}
+""")
+
+
+def linearization_compiled(h1: int, h2: int) -> CompiledVectorFunction:
+    """:func:`linearization_function` run as its hand-written C (interpreted without a compiler)."""
+    fn = linearization_function(h1, h2)
+    source = _LINEARIZATION_SOURCE.substitute(name=fn.name(), h1=h1, h2=h2, nx=NX, nnet=N_OUTPUTS)
+    return CompiledVectorFunction(fn, source=source, flags=PLAN_FLAGS)
+
+
+def plan_torque_compiled(n: int, h1: int, h2: int) -> CompiledVectorFunction:
+    """:func:`plan_torque_function` run as its hand-written C (interpreted without a compiler)."""
+    fn = plan_torque_function(n, h1, h2)
+    source = _PLAN_SOURCE.substitute(name=fn.name(), n=n, h1=h1, h2=h2, nx=NX, nm=NMOT, nnet=N_OUTPUTS)
+    return CompiledVectorFunction(fn, source=source, flags=PLAN_FLAGS)
+
+
 class CompiledTorqueNetworks:
     """A TorqueModel's linearization at one state and evaluation at a plan's n points, compiled.
 
@@ -144,8 +292,8 @@ class CompiledTorqueNetworks:
         self.n = n
         weights = weight_vector(model)
         self.nw = weights.size
-        self._lin = CompiledVectorFunction(linearization_function(h1, h2))
-        self._plan = CompiledVectorFunction(plan_torque_function(n, h1, h2))
+        self._lin = linearization_compiled(h1, h2)
+        self._plan = plan_torque_compiled(n, h1, h2)
         self._lin.input[:self.nw] = weights
         self._plan.input[:self.nw] = weights
         self.compiled = self._lin.compiled and self._plan.compiled
