@@ -78,6 +78,9 @@ class DaqpQp:
         self._ranges: tuple[np.ndarray, np.ndarray] | None = None
         self._no_rows = np.zeros((0, self.m))
         self._zero_soft = np.zeros(self.n_soft)
+        self._zero_soft.setflags(write=False)
+        self._no_side = np.zeros(self.n_soft, dtype=np.int8)
+        self._no_side.setflags(write=False)
         self.stats = {"solves": 0, "daqp_calls": 0, "failures": 0}
 
     # --- the generic interface (full QP data, e.g. from the casadi QP-data function) -------------
@@ -138,7 +141,11 @@ class DaqpQp:
             a_kept, bu, bl = self._no_rows, qp.ub, qp.lb
         # Warm start (casadi signs: > 0 upper bound active, < 0 lower).
         sense = _sense(lam_x0[:m] if not kept.size else np.concatenate([lam_x0[:m], lam_a0[kept]]))
-        side = ((lam_a0[nh:nh + ns] > 0.0).view(np.int8) - (lam_a0[nh + ns:nh + 2 * ns] < 0.0).view(np.int8))
+        soft_duals = lam_a0[nh:nh + 2 * ns]
+        if soft_duals.any():
+            side = ((soft_duals[:ns] > 0.0).view(np.int8) - (soft_duals[ns:] < 0.0).view(np.int8))
+        else:  # the usual warm start: no torque row was beyond its bound (never written below)
+            side = self._no_side
         seen: set[bytes] = set()
         tol = self.primal_tol
         for _ in range(self.soft_iterations):
@@ -173,14 +180,16 @@ class DaqpQp:
             if new_side is side or np.array_equal(new_side, side):
                 y = np.minimum(np.maximum(y, qp.lb), qp.ub)  # screened rows hold for every y in the box
                 lam_a = np.zeros(nh + 2 * ns)
-                lam_a[kept] = lam[m:]
+                if kept.size:
+                    lam_a[kept] = lam[m:]
                 if n_in_s:
                     sigma = np.maximum(0.0, np.maximum(above, below))
                     lam_a[nh:nh + ns] = np.where(side > 0, qp.w_soft * sigma, 0.0)
                     lam_a[nh + ns:] = np.where(side < 0, -qp.w_soft * sigma, 0.0)
+                    scaled_sigma = sigma / SIGMA_SCALE
                 else:
-                    sigma = self._zero_soft
-                return QpSolution(x=np.concatenate([y, sigma / SIGMA_SCALE]),
+                    scaled_sigma = self._zero_soft
+                return QpSolution(x=np.concatenate([y, scaled_sigma]),
                                   lam_x=np.concatenate([lam[:m], self._zero_soft]), lam_a=lam_a, success=True,
                                   return_status=f"daqp: optimal ({kept.size} of {nh} hard rows, "
                                                 f"{n_in_s} torque rows beyond their bounds)",
