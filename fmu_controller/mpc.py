@@ -177,7 +177,9 @@ class MpcController:
         self._xi_rate = dt / config.path_period_s
         self._tau_max, self._tau_min = np.array(config.tau_max_mnm), np.array(config.tau_min_mnm)
         self._check = CompiledVectorFunction(answer_check_function(n, dt))
-        self._check_in, self._check_slices = _answer_check_input(config, n)
+        check_in, self._check_slices = _answer_check_input(config, n)
+        self._check.input[:] = check_in
+        self._check_in = self._check.input  # written in place each step: no copy into the function
         self._check_views = _output_views(n)
         self._cfg_params = config_parameters(config)
         layout = ParamLayout(n)
@@ -453,7 +455,7 @@ class MpcController:
         q[sl["tau0"]] = tau0
         q[sl["mp"]] = mp.ravel(order="F")
         q[sl["mv"]] = mv.ravel(order="F")
-        out = self._check(q)
+        out = self._check.call_in_place()
         # A NaN would hide from the worst values (C's fmax skips it), not from the sum.
         if out[-3:].max() > self.config.feasibility_tol or not math.isfinite(float(out.sum())):
             return None

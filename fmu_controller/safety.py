@@ -232,8 +232,10 @@ def shield(bounds: MotionBounds, command: MotorCommand, fallback: MotorCommand) 
     """
     parts = [_vec("theta_cmd", command.theta_rad), _vec("theta_dot_cmd", command.theta_dot_rad_s),
              _vec("theta_ddot_cmd", command.theta_ddot_rad_s2)]
-    spare = [_vec("fallback theta", fallback.theta_rad), _vec("fallback theta_dot", fallback.theta_dot_rad_s),
-             _vec("fallback theta_ddot", fallback.theta_ddot_rad_s2)]
+    # The controller passes a checked answer as its own fallback: already converted and checked.
+    spare = parts if fallback is command else [
+        _vec("fallback theta", fallback.theta_rad), _vec("fallback theta_dot", fallback.theta_dot_rad_s),
+        _vec("fallback theta_ddot", fallback.theta_ddot_rad_s2)]
     lists = [p.tolist() for p in parts]
     if _finite(*lists):
         a = [min(max(x, m[4]), m[5]) for x, m in zip(lists[2], bounds._motors)]
