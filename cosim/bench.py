@@ -220,11 +220,13 @@ def run_bench(out_path: str | Path, *, steps: int = 300, nlp_steps: int = 100, w
 
 
 def _fmu_loop(fmu_dir: Path, stop_time_s: float, echo: Callable[[str], None]) -> dict[str, Any]:
-    """The FMU closed loop of :mod:`cosim.bench_system`, building the FMUs first if they are missing."""
-    if not all((fmu_dir / f"{name}.fmu").is_file() for name in ("TendonMpc", "MicroIgesPlant")):
-        from cosim.fmu_build import build_all
+    """The FMU closed loop of :mod:`cosim.bench_system`, (re)building the FMUs first if they are
+    missing or older than this tree's code."""
+    from cosim.fmu_build import build_all, outdated
 
-        echo(f"building the FMUs into {fmu_dir} ...")
+    stale = outdated(fmu_dir)
+    if stale:
+        echo(f"building the FMUs into {fmu_dir} (missing or out of date: {', '.join(stale)}) ...")
         build_all(fmu_dir)
     echo(f"closed loop: systems/test{CLOSED_LOOP_TEST}.toml through the FMUs, {stop_time_s:g} s simulated ...")
     return fmu_closed_loop(fmu_dir, stop_time_s)

@@ -476,6 +476,20 @@ def read_bundle_manifest(fmu: Path) -> BundleManifest | None:
                           modules=dict(raw["modules"]), pythonfmu_version=raw["pythonfmu_version"])
 
 
+def outdated(directory: Path = DEFAULT_FMU_DIR, specs: Sequence[FmuSpec] = REGISTRY) -> list[str]:
+    """Names of the registered FMUs in ``directory`` that are missing or were built from other code
+    than this tree's (their manifest's digests differ from the sources')."""
+    out = []
+    for spec in specs:
+        fmu = Path(directory) / f"{spec.name}.fmu"
+        manifest = read_bundle_manifest(fmu) if fmu.is_file() else None
+        sources = {spec.script_path.stem: tree_digest(spec.script_path)}
+        sources.update({pkg.name: tree_digest(pkg) for pkg in spec.package_paths})
+        if manifest is None or dict(manifest.modules) != sources:
+            out.append(spec.name)
+    return out
+
+
 def _imported_digest(name: str) -> str | None:
     """Digest of module ``name`` as already imported in this process, if its files still exist."""
     mod = sys.modules.get(name)

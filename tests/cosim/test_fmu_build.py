@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+import shutil
 import sys
 import xml.etree.ElementTree as ET
 import zipfile
@@ -16,7 +18,7 @@ from cosim_fixture_build import (FIXTURES, build_fixture_fmus, changed_fixture_r
 
 from cosim import cli  # noqa: E402
 from cosim.errors import BuildError, BundleConflictError  # noqa: E402
-from cosim.fmu_build import (REGISTRY, FmuSpec, build_all, build_fmu, read_bundle_manifest,  # noqa: E402
+from cosim.fmu_build import (REGISTRY, REPO_ROOT, FmuSpec, build_all, build_fmu, outdated, read_bundle_manifest,  # noqa: E402
                              rewrite_model_description, validate)
 from cosim.master import run_system  # noqa: E402
 from cosim.system import load_system  # noqa: E402
@@ -148,3 +150,13 @@ def test_registered_plant_builds_valid(tmp_path):
     root = _md(outcome.path)
     reals = [sv for sv in root.iter("ScalarVariable") if sv[0].tag == "Real"]
     assert reals and all(sv[0].get("unit") for sv in reals)
+
+
+def test_outdated_names_missing_fmus_and_fmus_built_from_other_code(project_fmus, tmp_path):
+    assert outdated(project_fmus) == []  # built from this tree by the session fixture
+    assert outdated(tmp_path) == [spec.name for spec in REGISTRY]
+    changed = tmp_path / "src" / "plant_models"
+    shutil.copytree(REPO_ROOT / "plant_models", changed, ignore=shutil.ignore_patterns("__pycache__"))
+    (changed / "extra.py").write_text("EXTRA = 1\n")
+    plant = dataclasses.replace(REGISTRY[0], root=tmp_path / "src")
+    assert plant.name == "MicroIgesPlant" and outdated(project_fmus, specs=[plant]) == ["MicroIgesPlant"]
