@@ -182,7 +182,8 @@ def _build(args: argparse.Namespace) -> int:
     from fmu_controller.mpc import precompile
 
     compiled = precompile()  # already compiled by the build, which ships them in TendonMpc.fmu
-    state = "compiled" if all(f.compiled for f in compiled) else f"interpreted ({compiled[0].reason})"
+    missing = [f for f in compiled if not f.compiled]
+    state = "compiled" if not missing else f"{len(missing)} interpreted ({missing[0].reason})"
     print(f"controller step functions: {state} (in TendonMpc.fmu; cache {default_cache_dir()})")
     return min(total, _MAX_EXIT)
 

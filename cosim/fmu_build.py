@@ -213,11 +213,19 @@ def _iter_files(path: Path) -> Iterator[Path]:
             yield entry
 
 
+#: Folders a stage hook generates inside a package (compiled libraries): derived from the code,
+#: so not part of its digest, neither in the manifest nor when an extracted copy is digested.
+GENERATED_DIRS = frozenset({"compiled"})
+
+
 def tree_digest(path: Path) -> str:
-    """sha256 over the relative names and bytes of the files bundled from ``path`` (file or dir)."""
+    """sha256 over the relative names and bytes of the code bundled from ``path`` (file or dir),
+    generated folders (:data:`GENERATED_DIRS`) left out."""
     h = hashlib.sha256()
     base = path if path.is_dir() else path.parent
     for f in _iter_files(path):
+        if GENERATED_DIRS.intersection(f.relative_to(base).parts[:-1]):
+            continue
         h.update(f.relative_to(base).as_posix().encode() + b"\0")
         h.update(f.read_bytes())
         h.update(b"\0")
@@ -283,9 +291,9 @@ def build_fmu(spec: FmuSpec, out_dir: Path) -> BuildOutcome:
             if not (pkg / "__init__.py").is_file():
                 raise BuildError(f"{spec.name}: package {pkg} is not a package (no __init__.py)")
             _copy_filtered(pkg, stage / pkg.name)
-            modules[pkg.name] = tree_digest(stage / pkg.name)  # the code; generated files derive from it
             if pkg.name in spec.stage_hooks:
                 spec.stage_hooks[pkg.name](stage / pkg.name)
+            modules[pkg.name] = tree_digest(stage / pkg.name)  # the code: GENERATED_DIRS left out
             project_files.append(stage / pkg.name)
         for res in spec.resource_paths:
             if not res.exists():

@@ -174,8 +174,9 @@ def hil_variant(system_path: Path, *, fmu_dir: Path = DEFAULT_FMU_DIR) -> System
     plant["fmu"] = HIL_FMU
     plant["realtime"] = True
     controller = doc.get("components", {}).get(CONTROLLER_COMPONENT)
-    if isinstance(controller, dict):  # the robot ticks on its own clock: one step of measurement delay
-        controller.setdefault("parameters", {})[HIL_DELAY_PARAMETER] = HIL_DELAY_STEPS
+    if isinstance(controller, dict):  # the robot ticks on its own clock: at least one step of delay
+        params = controller.setdefault("parameters", {})
+        params[HIL_DELAY_PARAMETER] = max(int(params.get(HIL_DELAY_PARAMETER, 0)), HIL_DELAY_STEPS)
     return system_from_dict(doc, path=system_path, fmu_dir=fmu_dir)
 
 

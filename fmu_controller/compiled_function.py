@@ -49,8 +49,9 @@ COMPILE_TIMEOUT_S = 300.0
 #: Libraries shipped next to this module (read only; filled in the FMU by the build).
 BUNDLED_DIR = Path(__file__).with_name("compiled")
 
-#: Libraries this process already resolved: (id of the Function, cache dir) -> (Function, path).
-_LIBRARIES: dict[tuple[int, str], tuple[Any, Path]] = {}
+#: Libraries this process already resolved: (id of the Function, cache dir, digest of the
+#: hand-written source and flags) -> (Function, path).
+_LIBRARIES: dict[tuple[int, str, str], tuple[Any, Path]] = {}
 
 
 def default_cache_dir() -> Path:
@@ -133,7 +134,11 @@ class CompiledVectorFunction:
         import casadi as ca
 
         name = self.fn.name()
-        known = _LIBRARIES.get((id(self.fn), str(cache_dir)))
+        # The same Function may be built from casadi's C or from a hand-written source, with other
+        # flags: both belong to the key, or one would be handed the other's library.
+        variant = hashlib.sha256("\n".join([self._source or "", *self._flags]).encode()).hexdigest()
+        memo = (id(self.fn), str(cache_dir), variant)
+        known = _LIBRARIES.get(memo)
         if known is not None and known[0] is self.fn and known[1].exists():
             lib_path = known[1]  # this process generated and hashed the source already (~0.1 s)
         else:
@@ -152,7 +157,7 @@ class CompiledVectorFunction:
                     if compiler is None:
                         raise OSError("no C compiler found (cc, gcc; or set CC)")
                     self._compile(compiler, source, cache_dir, lib_path, self._flags)
-            _LIBRARIES[(id(self.fn), str(cache_dir))] = (self.fn, lib_path)  # keeps fn alive: its id stays its own
+            _LIBRARIES[memo] = (self.fn, lib_path)  # keeps fn alive: its id stays its own
         lib = ctypes.CDLL(str(lib_path))
         self._bind(lib, name)
         self.library = lib_path

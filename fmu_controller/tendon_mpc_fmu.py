@@ -84,15 +84,16 @@ class TendonMpc(Fmi2Slave):
             except TorqueModelFileError as exc:  # name the FMU parameter, like config_from_parameters
                 raise TorqueModelFileError(f"parameter model_file: {exc}") from exc
             self._controller = MpcController(config, model)
-        except (ControllerError, ValueError) as exc:
+        except (ControllerError, ValueError, ImportError) as exc:  # ImportError: a backend's package missing
             # Not raised: in pythonfmu 0.7.0 an exception here after self.log makes the importer
             # crash later in terminate/freeInstance. The instance stays unusable instead: every
             # do_step repeats the reason and returns fmi2Discard.
             self._rejected = f"TendonMpc initialization rejected: {exc}"
             self.log(self._rejected, Fmi2Status.error)
             return
-        # Until the first step the command holds the measured position (inside the bounds), flagged
-        # as no command (cmd_valid false): never a jump to zero.
+        # Until the first step the command holds the measured position (inside the bounds; 0 under a
+        # Jacobi master, which sets no input before the first step), flagged as no command
+        # (cmd_valid false): the robot holds wherever it stands.
         bounds = self._controller.bounds
         held = self._in[:N_MOTORS] if np.all(np.isfinite(self._in[:N_MOTORS])) else np.zeros(N_MOTORS)
         self._out[_CMD] = np.clip(held, bounds.theta_min, bounds.theta_max)

@@ -174,6 +174,19 @@ def test_compiled_function_equals_interpreted_and_is_cached(tmp_path, monkeypatc
     assert not CompiledVectorFunction(fn, cache_dir=tmp_path).compiled
 
 
+def test_one_function_with_other_flags_gets_its_own_library(tmp_path):
+    import casadi as ca
+
+    x = ca.MX.sym("x", 3)
+    fn = ca.Function("flags_probe", [x], [ca.sin(x) * 2.0])
+    default = CompiledVectorFunction(fn, cache_dir=tmp_path)
+    unoptimised = CompiledVectorFunction(fn, cache_dir=tmp_path, flags=("-O0", "-fPIC", "-shared"))
+    assert default.compiled and unoptimised.compiled
+    assert default.library != unoptimised.library and len(list(tmp_path.glob("*.so"))) == 2
+    q = np.array([0.1, -2.0, 3.0])
+    np.testing.assert_allclose(unoptimised(q).copy(), default(q), rtol=1e-15)
+
+
 def test_compiled_function_rejects_other_signatures():
     import casadi as ca
 

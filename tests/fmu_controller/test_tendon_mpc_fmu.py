@@ -18,6 +18,7 @@ from fmpy.fmi2 import FMU2Slave
 from fmpy.validation import validate_fmu
 
 from cosim.errors import RunFailed
+from cosim.fmu_build import REPO_ROOT, read_bundle_manifest, tree_digest
 from cosim.master import run_system
 from cosim.scenarios import start_posture_rad, system_path
 from cosim.system import load_system
@@ -139,6 +140,10 @@ def test_the_fmu_ships_its_compiled_step_functions_and_needs_no_compiler(project
     bundled = tmp_path / "fmu" / "resources" / "fmu_controller" / "compiled"
     assert [Path(p).parent for p in libraries] == [bundled] * 4  # loaded from the FMU, nothing compiled
     assert not cache.exists()
+    # the shipped libraries are not code of their own: the extracted package digests as the manifest says,
+    # so the shared-interpreter conflict check accepts a process that imported it from the FMU
+    manifest = read_bundle_manifest(project_fmus / "TendonMpc.fmu")
+    assert tree_digest(bundled.parent) == manifest.modules["fmu_controller"] == tree_digest(REPO_ROOT / "fmu_controller")
 
 
 def test_without_a_valid_state_it_sends_no_command_and_waits(project_fmus):
