@@ -137,18 +137,13 @@ def plan_torque_function(n: int, h1: int, h2: int) -> Any:
     return ca.Function(f"torque_plan_{n}", [q], [ca.vec(taus)], ["q"], ["tau"])
 
 
-# Hand-written C of plan_torque_function, same operations in the same order (bitwise equal to the
-# generated code, measured): casadi emits one scalar statement per operation, point after point;
-# here every layer runs over all points in the innermost loop, which the compiler vectorises
-# (78 µs -> 29 µs for 10 points, measured). Casadi's calling convention, so CompiledVectorFunction
-# loads it like generated code, and the casadi Function stays its interpreted fallback.
-_PLAN_SOURCE = string.Template("""\
+# What both hand-written sources share: the network shape, the activation, and casadi's work-size
+# query (one input, one output, no work arrays). Template text: $h1, $h2, $nx, $nnet, $name.
+_C_PRELUDE = """\
 #include <math.h>
-#define NP $n
 #define H1 $h1
 #define H2 $h2
 #define NX $nx
-#define NM $nm
 #define NNET $nnet
 #define NET_W (H1 * NX + H1 + H2 * H1 + H2 + H2 + 1)
 
@@ -157,6 +152,23 @@ static double act(double x) {
   double t = exp(-2.0 * fabs(x));
   return copysign((1.0 - t) / (1.0 + t), x);
 }
+"""
+_C_WORK = """
+int ${name}_work(long long int* sz_arg, long long int* sz_res, long long int* sz_iw, long long int* sz_w) {
+  *sz_arg = 1; *sz_res = 1; *sz_iw = 0; *sz_w = 0;
+  return 0;
+}
+"""
+
+
+# Hand-written C of plan_torque_function, same operations in the same order (bitwise equal to the
+# generated code, measured): casadi emits one scalar statement per operation, point after point;
+# here every layer runs over all points in the innermost loop, which the compiler vectorises
+# (78 µs -> 29 µs for 10 points, measured). Casadi's calling convention, so CompiledVectorFunction
+# loads it like generated code, and the casadi Function stays its interpreted fallback.
+_PLAN_SOURCE = string.Template(_C_PRELUDE + """\
+#define NP $n
+#define NM $nm
 
 int $name(const double** arg, double** res, long long int* iw, double* w, int mem) {
   const double* q = arg[0];
@@ -192,29 +204,12 @@ int $name(const double** arg, double** res, long long int* iw, double* w, int me
   }
   return 0;
 }
-
-int ${name}_work(long long int* sz_arg, long long int* sz_res, long long int* sz_iw, long long int* sz_w) {
-  *sz_arg = 1; *sz_res = 1; *sz_iw = 0; *sz_w = 0;
-  return 0;
-}
-""")
+""" + _C_WORK)
 
 
 # Hand-written C of linearization_function (same operations; sums in the same order): the
 # generated code took 15 µs per linearization, these loops 8 µs (both with the Python side, measured).
-_LINEARIZATION_SOURCE = string.Template("""\
-#include <math.h>
-#define H1 $h1
-#define H2 $h2
-#define NX $nx
-#define NNET $nnet
-#define NET_W (H1 * NX + H1 + H2 * H1 + H2 + H2 + 1)
-
-/* tanh through exp, as the casadi expression and the numpy model (copysign: NaN stays NaN) */
-static double act(double x) {
-  double t = exp(-2.0 * fabs(x));
-  return copysign((1.0 - t) / (1.0 + t), x);
-}
+_LINEARIZATION_SOURCE = string.Template(_C_PRELUDE + """\
 
 int $name(const double** arg, double** res, long long int* iw, double* w, int mem) {
   const double* q = arg[0];
@@ -256,12 +251,7 @@ int $name(const double** arg, double** res, long long int* iw, double* w, int me
   }
   return 0;
 }
-
-int ${name}_work(long long int* sz_arg, long long int* sz_res, long long int* sz_iw, long long int* sz_w) {
-  *sz_arg = 1; *sz_res = 1; *sz_iw = 0; *sz_w = 0;
-  return 0;
-}
-""")
+""" + _C_WORK)
 
 
 def linearization_compiled(h1: int, h2: int) -> CompiledVectorFunction:
