@@ -17,7 +17,8 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-from plant_models.contract import CMD_VALID, PLANT_INPUTS, PLANT_OUTPUTS, STATE_VALID, Signal, names, reals
+from plant_models.contract import (CMD_STEP, CMD_VALID, PLAN_POINTS, PLANT_INPUTS, PLANT_OUTPUTS, STATE_VALID, Signal,
+                                   names, plan_theta_dot_name, plan_theta_name, reals)
 from plant_models.params import MOTOR_NAMES, TORQUE_NAMES
 
 
@@ -32,6 +33,14 @@ def _outputs() -> list[Signal]:
            for m in MOTOR_NAMES]
     out += [Signal(name=f"theta_dot_cmd_{m}", causality="output", unit="rad/s",
                    description=f"planned motor velocity at the end of the step, motor {m}") for m in MOTOR_NAMES]
+    for j in range(1, PLAN_POINTS):
+        out += [Signal(name=plan_theta_name(m, j), causality="output", unit="rad",
+                       description=f"streamed plan: position at the end of step cmd_step + {j}, motor {m}")
+                for m in MOTOR_NAMES]
+    for j in range(1, PLAN_POINTS):
+        out += [Signal(name=plan_theta_dot_name(m, j), causality="output", unit="rad/s",
+                       description=f"streamed plan: velocity at the end of step cmd_step + {j}, motor {m}")
+                for m in MOTOR_NAMES]
     out += [Signal(name=f"theta_ddot_cmd_{m}", causality="output", unit="rad/s2",
                    description=f"planned acceleration over the step, motor {m}") for m in MOTOR_NAMES]
     out += [Signal(name=f"tau_pred_{m}", causality="output", unit="mN.m",
@@ -54,6 +63,7 @@ def _outputs() -> list[Signal]:
 
 #: Integer outputs (variability discrete).
 INTEGER_OUTPUTS: tuple[tuple[str, str], ...] = (
+    (CMD_STEP.name, "the step k this command belongs to (the plant slot echoes it as applied_step)"),
     ("status", "MpcStatus code of this step (0 = solved and inside bounds; see README)"),
     ("fallback_count", "steps so far whose command came from a fallback"),
     ("iterations", "solver iterations of this step"),
@@ -75,7 +85,9 @@ CMD_VALID_OUTPUT = Signal(name=CMD_VALID.name, causality="output", unit=None, ty
 
 # The command outputs must be exactly the plant slot's inputs, so the shorthand wiring holds.
 assert names(CONTROLLER_OUTPUTS)[:len(reals(PLANT_INPUTS))] == names(reals(PLANT_INPUTS))
-assert {s.name for s in PLANT_INPUTS} - {s.name for s in CONTROLLER_OUTPUTS} == {CMD_VALID_OUTPUT.name}
+assert ({s.name for s in PLANT_INPUTS} - {s.name for s in CONTROLLER_OUTPUTS}
+        == {CMD_VALID_OUTPUT.name, CMD_STEP.name})
+assert CMD_STEP.name in {name for name, _ in INTEGER_OUTPUTS}
 
 
 # --- parameters -----------------------------------------------------------------------------------

@@ -120,6 +120,7 @@ class TendonMpc(Fmi2Slave):
         o[_INDEX["solve_time"]] = 1e3 * r.timings.total_s
         o[_INDEX["qp_time"]] = 1e3 * r.timings.solver_s
         self._write_reference(r.xi)
+        self._int_out["cmd_step"] = int(round(current_time / step_size))
         self._int_out["status"] = int(r.status)
         self._int_out["iterations"] = int(r.iterations)
         if r.status >= r.status.FALLBACK_SHIFTED and r.command_valid:

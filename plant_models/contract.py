@@ -16,6 +16,17 @@ says the measured outputs are a real state; ``cmd_valid`` (controller → plant)
 is one. A false flag is what such a master delivers (0.0 reads as false): the robot holds the
 last valid command (at start: where it stands) and the controller neither plans from the
 measurement nor advances the path. Both start true, so a unit driven alone keeps working.
+
+Plan streaming and the echo. A command is the first point of a plan: ``theta_cmd_*`` /
+``theta_dot_cmd_*`` are the plan's state at the end of step ``cmd_step``, and
+``plan_theta_<m>_<j>`` / ``plan_theta_dot_<m>_<j>`` (j = 1 .. PLAN_POINTS-1) its state at the end
+of step ``cmd_step + j``. A robot on its own clock that gets no new command for a tick follows
+the plan it has (and brakes to a stop when it runs out, see docs/hil-protocol.md); a simulated
+plant stepped in lock-step with the controller always has a new command and uses point 0 only.
+Every measured state says which plan point the robot had applied when it was taken:
+``applied_step`` (the ``cmd_step`` of that plan, -1 before any) and ``applied_point`` (j; 0 when
+the command itself was applied). The controller compensates the loop's delay from this echo, a
+fact the robot reports, instead of from an assumed constant.
 """
 
 from __future__ import annotations
@@ -33,12 +44,26 @@ class Signal:
     causality: str  # "input" or "output"
     unit: str | None  # FMI unit name (declared in the modelDescription's UnitDefinitions); None: Boolean
     description: str
-    start: float | bool = 0.0
-    type: str = "Real"  # "Real" or "Boolean"
+    start: float | int | bool = 0.0
+    type: str = "Real"  # "Real", "Integer" or "Boolean"
 
 
 _MOTOR_LABEL = {"R": "roll", "e1": "elbow 1 (pitch)", "e2": "elbow 2 (yaw)", "W": "wrist pitch",
                 "j1": "jaw 1 (wrist yaw)", "j2": "jaw 2 (follows jaw 1)"}
+
+
+#: Points of a streamed plan, the command itself included (the command is point 0).
+PLAN_POINTS = 10
+
+
+def plan_theta_name(motor: str, j: int) -> str:
+    """Input name of the plan's position at the end of step cmd_step + j (j >= 1)."""
+    return f"plan_theta_{motor}_{j}"
+
+
+def plan_theta_dot_name(motor: str, j: int) -> str:
+    """Input name of the plan's velocity at the end of step cmd_step + j (j >= 1)."""
+    return f"plan_theta_dot_{motor}_{j}"
 
 
 def _motor_inputs() -> list[Signal]:
@@ -47,6 +72,20 @@ def _motor_inputs() -> list[Signal]:
     out += [Signal(name=f"theta_dot_cmd_{m}", causality="input", unit="rad/s",
                    description=f"velocity feed-forward of the desired motion, {_MOTOR_LABEL[m]} motor")
             for m in MOTOR_NAMES]
+    return out
+
+
+def _plan_inputs() -> list[Signal]:
+    """The plan beyond the command, point-major (j = 1, every motor's position; then velocities)."""
+    out = []
+    for j in range(1, PLAN_POINTS):
+        out += [Signal(name=plan_theta_name(m, j), causality="input", unit="rad",
+                       description=f"planned position at the end of step cmd_step + {j}, {_MOTOR_LABEL[m]} motor")
+                for m in MOTOR_NAMES]
+    for j in range(1, PLAN_POINTS):
+        out += [Signal(name=plan_theta_dot_name(m, j), causality="input", unit="rad/s",
+                       description=f"planned velocity at the end of step cmd_step + {j}, {_MOTOR_LABEL[m]} motor")
+                for m in MOTOR_NAMES]
     return out
 
 
@@ -78,10 +117,23 @@ CMD_VALID = Signal(name="cmd_valid", causality="input", unit=None, type="Boolean
 STATE_VALID = Signal(name="state_valid", causality="output", unit=None, type="Boolean", start=True,
                      description="true when theta_*, theta_dot_* and tau_* are a measured state of the robot")
 
-#: Inputs of the plant slot (commanded motion, then its handshake).
-PLANT_INPUTS: tuple[Signal, ...] = tuple(_motor_inputs()) + (CMD_VALID,)
-#: Outputs every plant-slot implementation offers: what the controller needs (Reals, then the handshake).
-PLANT_OUTPUTS: tuple[Signal, ...] = tuple(_outputs()) + (STATE_VALID,)
+#: The step a command (and the plan it starts) belongs to.
+CMD_STEP = Signal(name="cmd_step", causality="input", unit=None, type="Integer", start=-1,
+                  description="the controller step k the command belongs to: theta_cmd_* is the plan's state at "
+                              "the end of step k, plan_*_j at the end of step k + j; -1: no step given (the "
+                              "plant slot uses its own step count)")
+#: The echo: which plan point the robot had applied when the state was measured.
+APPLIED_STEP = Signal(name="applied_step", causality="output", unit=None, type="Integer", start=-1,
+                      description="cmd_step of the plan whose point the robot had applied when this state was "
+                                  "measured; -1 before the first command")
+APPLIED_POINT = Signal(name="applied_point", causality="output", unit=None, type="Integer", start=0,
+                       description="index j of that plan point (0: the command itself; j >= 1: the robot was "
+                                   "following the streamed plan; j >= PLAN_POINTS: braking past its end)")
+
+#: Inputs of the plant slot: commanded motion, the streamed plan, its step, then the handshake.
+PLANT_INPUTS: tuple[Signal, ...] = tuple(_motor_inputs()) + tuple(_plan_inputs()) + (CMD_STEP, CMD_VALID)
+#: Outputs every plant-slot implementation offers: what the controller needs (Reals, the echo, the handshake).
+PLANT_OUTPUTS: tuple[Signal, ...] = tuple(_outputs()) + (APPLIED_STEP, APPLIED_POINT, STATE_VALID)
 #: Outputs of the simulated plant beyond the contract (true state; HIL reports them as NaN-free
 #: zeros only if the robot sends them, so the controller never depends on them).
 PLANT_TRUTH_OUTPUTS: tuple[Signal, ...] = tuple(_plant_truth())
@@ -94,3 +146,8 @@ def names(signals: tuple[Signal, ...]) -> list[str]:
 def reals(signals: tuple[Signal, ...]) -> tuple[Signal, ...]:
     """The Real signals of a list (the ones that travel as numbers, not as handshakes)."""
     return tuple(s for s in signals if s.type == "Real")
+
+
+def of_type(signals: tuple[Signal, ...], typ: str) -> tuple[Signal, ...]:
+    """The signals of one FMI type ("Real", "Integer" or "Boolean")."""
+    return tuple(s for s in signals if s.type == typ)

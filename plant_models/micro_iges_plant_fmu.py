@@ -46,6 +46,7 @@ class MicroIgesPlant(Fmi2Slave):
         self._values = plant_spec.start_values()
         self._plant = None
         self._invalid: str | None = None  # the parameter error, if initialisation rejected them
+        self._values[plant_spec.APPLIED_STEP_NAME] = -1  # nothing applied before the first step
         for spec in plant_spec.VARIABLES:
             self.register_variable(pythonfmu_variable(spec, self._values))
 
@@ -70,9 +71,16 @@ class MicroIgesPlant(Fmi2Slave):
             self.log(refusal.message, Fmi2Status[refusal.status])
             return False
         values = self._values
+        valid = bool(values[plant_spec.CMD_VALID_NAME])
         self._plant.step([values[n] for n in plant_spec.THETA_CMD_NAMES],
-                         [values[n] for n in plant_spec.THETA_DOT_CMD_NAMES],
-                         valid=bool(values[plant_spec.CMD_VALID_NAME]))
+                         [values[n] for n in plant_spec.THETA_DOT_CMD_NAMES], valid=valid)
+        if valid:
+            # Stepped in lock-step with the controller, the plant always has this step's command:
+            # it applies point 0 and echoes it (the streamed plan_* inputs are for a robot on its
+            # own clock, which may miss a command). No cmd_step given: this step's own count.
+            step = int(values[plant_spec.CMD_STEP_NAME])
+            values[plant_spec.APPLIED_STEP_NAME] = step if step >= 0 else int(round(current_time / STEP_S))
+            values[plant_spec.APPLIED_POINT_NAME] = 0
         self._publish()
         return True
 

@@ -17,7 +17,9 @@ import math
 from dataclasses import dataclass
 from typing import Callable, Mapping
 
-from plant_models.contract import CMD_VALID, PLANT_INPUTS, PLANT_OUTPUTS, PLANT_TRUTH_OUTPUTS, Signal, reals
+from plant_models.contract import (APPLIED_POINT, APPLIED_STEP, CMD_STEP, CMD_VALID, PLAN_POINTS, PLANT_INPUTS,
+                                   PLANT_OUTPUTS, PLANT_TRUTH_OUTPUTS, Signal, of_type, plan_theta_dot_name,
+                                   plan_theta_name, reals)
 from plant_models.params import MOTOR_NAMES, THETA_MAX_RAD
 from plant_models.plant_params import PlantConfigError, PlantParams
 from plant_models.transmission import N_OUTPUTS, OUTPUT_LAYOUT, TendonPlant
@@ -80,6 +82,8 @@ _SCALE_DESCRIPTIONS = {
 INPUTS: tuple[VariableSpec, ...] = tuple(_from_signal(s) for s in PLANT_INPUTS)
 #: Real outputs: the contract's Real outputs, then the simulated plant's truth (joint angles, tip).
 REAL_OUTPUTS: tuple[VariableSpec, ...] = tuple(_from_signal(s) for s in reals(PLANT_OUTPUTS) + PLANT_TRUTH_OUTPUTS)
+#: Integer outputs of the contract: the echo ``applied_step``, ``applied_point``.
+ECHO_OUTPUTS: tuple[VariableSpec, ...] = tuple(_from_signal(s) for s in of_type(PLANT_OUTPUTS, "Integer"))
 #: Boolean outputs: the contract's handshake ``state_valid``.
 FLAG_OUTPUTS: tuple[VariableSpec, ...] = tuple(_from_signal(s) for s in PLANT_OUTPUTS if s.type == "Boolean")
 #: Integer outputs: how many command steps the plant rejected or clamped so far.
@@ -108,10 +112,18 @@ PARAMETERS: tuple[VariableSpec, ...] = (
             for m in MOTOR_NAMES)
 )
 #: Every variable, in registration order.
-VARIABLES: tuple[VariableSpec, ...] = INPUTS + REAL_OUTPUTS + FLAG_OUTPUTS + COUNTER_OUTPUTS + PARAMETERS
+VARIABLES: tuple[VariableSpec, ...] = INPUTS + REAL_OUTPUTS + ECHO_OUTPUTS + FLAG_OUTPUTS + COUNTER_OUTPUTS + PARAMETERS
 
 THETA_CMD_NAMES: tuple[str, ...] = tuple(f"theta_cmd_{m}" for m in MOTOR_NAMES)
 THETA_DOT_CMD_NAMES: tuple[str, ...] = tuple(f"theta_dot_cmd_{m}" for m in MOTOR_NAMES)
+#: The streamed plan beyond the command: PLAN_THETA_NAMES[j-1] are the 5 positions of point j.
+PLAN_THETA_NAMES: tuple[tuple[str, ...], ...] = tuple(tuple(plan_theta_name(m, j) for m in MOTOR_NAMES)
+                                                      for j in range(1, PLAN_POINTS))
+PLAN_THETA_DOT_NAMES: tuple[tuple[str, ...], ...] = tuple(tuple(plan_theta_dot_name(m, j) for m in MOTOR_NAMES)
+                                                          for j in range(1, PLAN_POINTS))
+CMD_STEP_NAME: str = CMD_STEP.name
+APPLIED_STEP_NAME: str = APPLIED_STEP.name
+APPLIED_POINT_NAME: str = APPLIED_POINT.name
 REAL_OUTPUT_NAMES: tuple[str, ...] = tuple(v.name for v in REAL_OUTPUTS)
 CMD_VALID_NAME: str = CMD_VALID.name
 COUNTER_NAMES: tuple[str, ...] = tuple(v.name for v in COUNTER_OUTPUTS)
@@ -121,8 +133,11 @@ PARAMETER_NAMES: tuple[str, ...] = tuple(v.name for v in PARAMETERS)
 def _check_layout() -> None:
     """The Real outputs must be the plant's output vector, entry by entry, in the same order."""
     expected = [v.name for v in INPUTS if v.type == "Real"]
-    if tuple(expected) != THETA_CMD_NAMES + THETA_DOT_CMD_NAMES:
-        raise RuntimeError(f"plant contract inputs {expected} are not theta_cmd_*, theta_dot_cmd_* in motor order")
+    plan = tuple(n for point in PLAN_THETA_NAMES for n in point) + tuple(n for point in PLAN_THETA_DOT_NAMES
+                                                                         for n in point)
+    if tuple(expected) != THETA_CMD_NAMES + THETA_DOT_CMD_NAMES + plan:
+        raise RuntimeError(f"plant contract inputs {expected} are not theta_cmd_*, theta_dot_cmd_*, plan_* in "
+                           f"motor order")
     groups = {"theta": "theta_", "theta_dot": "theta_dot_", "tau_mnm": "tau_", "q": "q_", "tip": "tip_"}
     if len(REAL_OUTPUT_NAMES) != N_OUTPUTS:
         raise RuntimeError(f"plant spec has {len(REAL_OUTPUT_NAMES)} Real outputs, the plant {N_OUTPUTS}")
