@@ -41,6 +41,9 @@ def _outputs() -> list[Signal]:
         out += [Signal(name=plan_theta_dot_name(m, j), causality="output", unit="rad/s",
                        description=f"streamed plan: velocity at the end of step cmd_step + {j}, motor {m}")
                 for m in MOTOR_NAMES]
+    out += [Signal(name="brake_decel", causality="output", unit="rad/s2",
+                   description="deceleration every planned state can stop at inside the position bounds: the "
+                               "robot brakes with it when the streamed plan runs out")]
     out += [Signal(name=f"theta_ddot_cmd_{m}", causality="output", unit="rad/s2",
                    description=f"planned acceleration over the step, motor {m}") for m in MOTOR_NAMES]
     out += [Signal(name=f"tau_pred_{m}", causality="output", unit="mN.m",

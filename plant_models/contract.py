@@ -117,6 +117,11 @@ CMD_VALID = Signal(name="cmd_valid", causality="input", unit=None, type="Boolean
 STATE_VALID = Signal(name="state_valid", causality="output", unit=None, type="Boolean", start=True,
                      description="true when theta_*, theta_dot_* and tau_* are a measured state of the robot")
 
+#: The deceleration the robot brakes with when the streamed plan runs out.
+BRAKE_DECEL = Signal(name="brake_decel", causality="input", unit="rad/s2", start=10.0,
+                     description="deceleration, every motor, a robot on its own clock brakes with when the streamed "
+                                 "plan runs out (the controller's: every planned state can stop inside the position "
+                                 "bounds at it); unused by a plant stepped in lock-step")
 #: The step a command (and the plan it starts) belongs to.
 CMD_STEP = Signal(name="cmd_step", causality="input", unit=None, type="Integer", start=-1,
                   description="the controller step k the command belongs to: theta_cmd_* is the plan's state at "
@@ -131,7 +136,8 @@ APPLIED_POINT = Signal(name="applied_point", causality="output", unit=None, type
                                    "following the streamed plan; j >= PLAN_POINTS: braking past its end)")
 
 #: Inputs of the plant slot: commanded motion, the streamed plan, its step, then the handshake.
-PLANT_INPUTS: tuple[Signal, ...] = tuple(_motor_inputs()) + tuple(_plan_inputs()) + (CMD_STEP, CMD_VALID)
+PLANT_INPUTS: tuple[Signal, ...] = (tuple(_motor_inputs()) + tuple(_plan_inputs())
+                                   + (BRAKE_DECEL, CMD_STEP, CMD_VALID))
 #: Outputs every plant-slot implementation offers: what the controller needs (Reals, the echo, the handshake).
 PLANT_OUTPUTS: tuple[Signal, ...] = tuple(_outputs()) + (APPLIED_STEP, APPLIED_POINT, STATE_VALID)
 #: Outputs of the simulated plant beyond the contract (true state; HIL reports them as NaN-free

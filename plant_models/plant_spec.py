@@ -17,7 +17,7 @@ import math
 from dataclasses import dataclass
 from typing import Callable, Mapping
 
-from plant_models.contract import (APPLIED_POINT, APPLIED_STEP, CMD_STEP, CMD_VALID, PLAN_POINTS, PLANT_INPUTS,
+from plant_models.contract import (APPLIED_POINT, APPLIED_STEP, BRAKE_DECEL, CMD_STEP, CMD_VALID, PLAN_POINTS, PLANT_INPUTS,
                                    PLANT_OUTPUTS, PLANT_TRUTH_OUTPUTS, Signal, of_type, plan_theta_dot_name,
                                    plan_theta_name, reals)
 from plant_models.params import MOTOR_NAMES, THETA_MAX_RAD
@@ -121,6 +121,7 @@ PLAN_THETA_NAMES: tuple[tuple[str, ...], ...] = tuple(tuple(plan_theta_name(m, j
                                                       for j in range(1, PLAN_POINTS))
 PLAN_THETA_DOT_NAMES: tuple[tuple[str, ...], ...] = tuple(tuple(plan_theta_dot_name(m, j) for m in MOTOR_NAMES)
                                                           for j in range(1, PLAN_POINTS))
+BRAKE_DECEL_NAME: str = BRAKE_DECEL.name
 CMD_STEP_NAME: str = CMD_STEP.name
 APPLIED_STEP_NAME: str = APPLIED_STEP.name
 APPLIED_POINT_NAME: str = APPLIED_POINT.name
@@ -135,9 +136,9 @@ def _check_layout() -> None:
     expected = [v.name for v in INPUTS if v.type == "Real"]
     plan = tuple(n for point in PLAN_THETA_NAMES for n in point) + tuple(n for point in PLAN_THETA_DOT_NAMES
                                                                          for n in point)
-    if tuple(expected) != THETA_CMD_NAMES + THETA_DOT_CMD_NAMES + plan:
+    if tuple(expected) != THETA_CMD_NAMES + THETA_DOT_CMD_NAMES + plan + (BRAKE_DECEL_NAME,):
         raise RuntimeError(f"plant contract inputs {expected} are not theta_cmd_*, theta_dot_cmd_*, plan_* in "
-                           f"motor order")
+                           f"motor order, then brake_decel")
     groups = {"theta": "theta_", "theta_dot": "theta_dot_", "tau_mnm": "tau_", "q": "q_", "tip": "tip_"}
     if len(REAL_OUTPUT_NAMES) != N_OUTPUTS:
         raise RuntimeError(f"plant spec has {len(REAL_OUTPUT_NAMES)} Real outputs, the plant {N_OUTPUTS}")
