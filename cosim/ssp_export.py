@@ -8,7 +8,7 @@
     resources/MicroIgesPlant.fmu
     resources/HilAdapter.fmu
     resources/testN.ssv        the scenario's parameter set, bound once at the root system
-    resources/testN-hil.ssv    the same with the controller's measurement_delay = 1 (HIL variant)
+    resources/testN-hil.ssv    the HIL variant's parameter set (the same parameters)
 
 What goes in:
 
@@ -22,11 +22,12 @@ What goes in:
   the names are ``controller.T``, ``plant.theta0_W``, ... (component-qualified, as SSP
   requires of a system-level binding). The HIL variant binds its own set,
   ``resources/testN-hil.ssv``: the same (the HIL adapter has the plant's ``theta0_*``
-  parameters) plus ``controller.measurement_delay = 1``, as a robot on its own clock answers one
-  tick later.
+  parameters). No delay setting: the controller reads the loop's delay every step from the plant
+  slot's echo (``applied_step``, ``applied_point``), whether a robot answers within the tick or a
+  Jacobi master (fmpy.ssp) delivers the state one step late.
 - **Variants**: SSP 1.0 puts variants of a system in further ``.ssd`` files at the archive's
-  root; ``SystemStructure.ssd`` is the default one. The HIL variant differs in that parameter,
-  in the plant component's source and in an annotation (``org.tendon-mpc-cosim.realtime``) saying the
+  root; ``SystemStructure.ssd`` is the default one. The HIL variant differs in the plant
+  component's source and in an annotation (``org.tendon-mpc-cosim.realtime``) saying the
   component must be stepped on the wall clock, which SSP 1.0 cannot say otherwise. Both SSDs
   also carry an annotation ``org.tendon-mpc-cosim.master`` with the fixed 10 ms step, the
   step order and the stop condition of the scenario, and a ``DefaultExperiment`` with its
@@ -73,8 +74,6 @@ DEFAULT_SSP = REPO_ROOT / "build" / "TendonMpc.ssp"
 HIL_FMU = "HilAdapter.fmu"
 PLANT_COMPONENT = "plant"
 CONTROLLER_COMPONENT = "controller"
-#: The controller parameter, and its value, that a robot on its own clock needs (one tick later).
-HIL_DELAY_PARAMETER, HIL_DELAY_STEPS = "measurement_delay", 1
 
 _NS = {
     "ssd": "http://ssp-standard.org/SSP1/SystemStructureDescription",
@@ -155,9 +154,8 @@ def _check_unit(unit: str | None, where: str) -> None:
 
 
 def hil_variant(system_path: Path, *, fmu_dir: Path = DEFAULT_FMU_DIR) -> SystemConfig:
-    """The system of ``system_path`` with :data:`HIL_FMU` (``realtime = true``) in the plant slot,
-    and the controller told of the robot's one step of measurement delay (a robot on its own
-    clock answers a command one tick later than a plant stepped after the controller).
+    """The system of ``system_path`` with :data:`HIL_FMU` (``realtime = true``) in the plant slot.
+    The controller's parameters stay as they are: it reads the robot's delay from the echo.
 
     Loaded through :func:`cosim.system.system_from_dict`, so the swapped system is checked like any
     system file (every connection must exist on the adapter too).
@@ -173,10 +171,6 @@ def hil_variant(system_path: Path, *, fmu_dir: Path = DEFAULT_FMU_DIR) -> System
                              f"{HIL_FMU}, got {plant!r}")
     plant["fmu"] = HIL_FMU
     plant["realtime"] = True
-    controller = doc.get("components", {}).get(CONTROLLER_COMPONENT)
-    if isinstance(controller, dict):  # the robot ticks on its own clock: at least one step of delay
-        params = controller.setdefault("parameters", {})
-        params[HIL_DELAY_PARAMETER] = max(int(params.get(HIL_DELAY_PARAMETER, 0)), HIL_DELAY_STEPS)
     return system_from_dict(doc, path=system_path, fmu_dir=fmu_dir)
 
 

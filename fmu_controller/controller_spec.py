@@ -17,8 +17,9 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-from plant_models.contract import (CMD_STEP, CMD_VALID, PLAN_POINTS, PLANT_INPUTS, PLANT_OUTPUTS, STATE_VALID, Signal,
-                                   names, plan_theta_dot_name, plan_theta_name, reals)
+from plant_models.contract import (APPLIED_POINT, APPLIED_STEP, CMD_STEP, CMD_VALID, PLAN_POINTS, PLANT_INPUTS,
+                                   PLANT_OUTPUTS, STATE_VALID, Signal, names, of_type, plan_theta_dot_name,
+                                   plan_theta_name, reals)
 from plant_models.params import MOTOR_NAMES, TORQUE_NAMES
 
 
@@ -70,7 +71,20 @@ INTEGER_OUTPUTS: tuple[tuple[str, str], ...] = (
     ("status", "MpcStatus code of this step (0 = solved and inside bounds; see README)"),
     ("fallback_count", "steps so far whose command came from a fallback"),
     ("iterations", "solver iterations of this step"),
+    ("fault", "safety supervisor: 0 none, 1 tracking error, 2 motor gap, 3 torque, 4 echo age, 5 stale rate "
+              "(latched; the controller then brakes to a stop)"),
 )
+#: Integer inputs: the plant slot's echo of the plan point it had applied.
+INTEGER_INPUTS: tuple[Signal, ...] = tuple(Signal(name=s.name, causality="input", unit=None, type="Integer",
+                                                  start=s.start, description=s.description)
+                                           for s in (APPLIED_STEP, APPLIED_POINT))
+#: String output: why the supervisor stopped the robot ("" while it has not).
+FAULT_REASON_OUTPUT = Signal(name="fault_reason", causality="output", unit=None, type="String", start="",
+                             description="the supervisor's reason for the supervised stop, with the threshold's "
+                                         "parameter and the time; empty while there is none")
+#: Boolean output: the supervised stop has brought every commanded velocity to 0.
+HALTED_OUTPUT = Signal(name="halted", causality="output", unit=None, type="Boolean", start=False,
+                       description="true once the supervised stop has brought every commanded velocity to 0")
 
 #: Real inputs: the plant slot's measured outputs.
 CONTROLLER_INPUTS: tuple[Signal, ...] = tuple(_inputs())
@@ -91,6 +105,8 @@ assert names(CONTROLLER_OUTPUTS)[:len(reals(PLANT_INPUTS))] == names(reals(PLANT
 assert ({s.name for s in PLANT_INPUTS} - {s.name for s in CONTROLLER_OUTPUTS}
         == {CMD_VALID_OUTPUT.name, CMD_STEP.name})
 assert CMD_STEP.name in {name for name, _ in INTEGER_OUTPUTS}
+# The echo inputs are exactly the plant slot's Integer outputs.
+assert names(INTEGER_INPUTS) == names(of_type(PLANT_OUTPUTS, "Integer"))
 
 
 # --- parameters -----------------------------------------------------------------------------------
@@ -160,14 +176,48 @@ def _parameters() -> list[FmuParameter]:
         FmuParameter(name="velocity_anchor", type="String", unit="", start="plan", config_field="velocity_anchor",
                      description="plan: start each plan from the previous plan's velocity (the servo's lag "
                                  "stays out of the plan); measured: from the measured velocity"),
-        FmuParameter(name="measurement_delay", type="Integer", unit="", start=0, config_field="measurement_delay_steps",
-                     description="steps between the measured state and the moment a new command starts to act: 0 "
-                                 "in a Gauss-Seidel loop with the controller first, 1 under a Jacobi master "
-                                 "(fmpy.ssp) or on a robot that ticks on its own clock (HIL)"),
+        FmuParameter(name="measurement_delay", type="Integer", unit="", start=-1, config_field="measurement_delay_steps",
+                     description="-1: the loop's delay read every step from the plant slot's echo (applied_step, "
+                                 "applied_point); 0..5: a fixed delay in steps between the measured state and the "
+                                 "moment a new command acts, for a plant slot that echoes nothing"),
         FmuParameter(name="model_file", type="String", unit="", start="", config_field=None,
                      description="torque-model .npz; empty: the trained model shipped in the FMU"),
     ]
+    out += _supervisor_parameters()
     return out
+
+
+#: FMU parameter -> SupervisorConfig field (the supervisor is configured apart from the optimizer).
+SUPERVISOR_FIELDS: dict[str, str] = {
+    "supervisor": "enabled", "sup_tracking_error": "tracking_error_m", "sup_motor_gap": "motor_gap_rad",
+    "sup_motion_share": "motion_share", "sup_torque_limit": "torque_limit_mnm", "sup_torque_steps": "torque_steps",
+    "sup_echo_age": "echo_age_steps", "sup_stale_rate": "stale_rate",
+}
+
+
+def _supervisor_parameters() -> list[FmuParameter]:
+    from fmu_controller.supervisor import SupervisorConfig
+
+    d = SupervisorConfig()
+    return [
+        FmuParameter(name="supervisor", type="Integer", unit="", start=1, config_field=None,
+                     description="safety supervisor: 1 on (a breach latches a braking stop, status 6), 0 off"),
+        FmuParameter(name="sup_tracking_error", type="Real", unit="m", start=d.tracking_error_m, config_field=None,
+                     description="largest tip error per axis, |P(theta_meas) - P_d(xi of the applied plan point)|"),
+        FmuParameter(name="sup_motor_gap", type="Real", unit="rad", start=d.motor_gap_rad, config_field=None,
+                     description="largest |theta_meas - theta of the applied plan point|, any motor"),
+        FmuParameter(name="sup_motion_share", type="Real", unit="1", start=d.motion_share, config_field=None,
+                     description="largest share of a motor's planned motion over the last 20 fresh echoes (at least "
+                                 "0.2 rad of it) that may fail to arrive (a stalled motor)"),
+        FmuParameter(name="sup_torque_limit", type="Real", unit="mN.m", start=d.torque_limit_mnm, config_field=None,
+                     description="measured |tau| above this for sup_torque_steps consecutive steps is a fault"),
+        FmuParameter(name="sup_torque_steps", type="Integer", unit="", start=d.torque_steps, config_field=None,
+                     description="consecutive steps over sup_torque_limit that make a torque fault"),
+        FmuParameter(name="sup_echo_age", type="Integer", unit="", start=d.echo_age_steps, config_field=None,
+                     description="most steps the echo (applied_step, applied_point) may stay unchanged"),
+        FmuParameter(name="sup_stale_rate", type="Real", unit="1", start=d.stale_rate, config_field=None,
+                     description="largest share of the last 100 steps whose echo did not advance"),
+    ]
 
 
 PARAMETERS: tuple[FmuParameter, ...] = tuple(_parameters())
@@ -193,6 +243,23 @@ def config_from_parameters(values: dict[str, Any]) -> Any:
         return MpcConfig(**fields)
     except MpcConfigError as exc:
         raise MpcConfigError(f"parameter {_fmu_parameter_of(str(exc))}: {exc}") from exc
+
+
+def supervisor_from_parameters(values: dict[str, Any]) -> Any:
+    """SupervisorConfig from the FMU's parameter values; raises MpcConfigError naming the FMU parameter."""
+    from fmu_controller.errors import MpcConfigError
+    from fmu_controller.supervisor import SupervisorConfig
+
+    switch = values["supervisor"]
+    if isinstance(switch, bool) or switch not in (0, 1):
+        raise MpcConfigError(f"parameter supervisor: expected 1 (on) or 0 (off), got {switch!r}")
+    fields = {field: values[name] for name, field in SUPERVISOR_FIELDS.items() if name != "supervisor"}
+    try:
+        return SupervisorConfig(enabled=switch == 1, **fields)
+    except MpcConfigError as exc:
+        field = str(exc).split(":", 1)[0]
+        name = next((n for n, f in SUPERVISOR_FIELDS.items() if f == field), field)
+        raise MpcConfigError(f"parameter {name}: {exc}") from exc
 
 
 def _fmu_parameter_of(message: str) -> str:

@@ -5,15 +5,22 @@ One step (real-time iteration, :mod:`fmu_controller.mpc_problem` for the problem
 1. Check the measurement. Non-finite -> no solve: brake from the last commanded state
    (INPUT_INVALID). A finite state outside the viable set V (bounds and braking rows,
    :mod:`fmu_controller.safety`) is projected onto V and the plan starts there (STATE_PROJECTED).
-   The position is always the measured one. The velocity is the measured one by default; with
-   ``velocity_anchor="plan"`` it is the previous command's velocity while the measured position
-   stays within ``fallback_tol_rad`` of the plan: on a position-servoed plant with lag the
-   measured velocity trails the command, and anchoring on it makes every step re-accelerate
-   from the lagging velocity (measured on a first-order-lag stand-in: the path stalls, s ~ 0).
-   With ``measurement_delay_steps`` = d > 0 the command of this step acts only d steps after
-   the measurement was taken (a Jacobi master, a robot on its own clock): the state is first
-   advanced by the position and velocity increments of the last d commands, the ones still on
-   their way, so the plan starts where the robot will be.
+   Where the plan starts (the handover point): the controller keeps the plans it sent, by step
+   (``PLAN_STORE`` of them), and the robot echoes which point (ks, j) of which plan it had applied
+   when the state was measured. With d = (k - 1) - (ks + j) plan steps between that point and the
+   start of this command:
+   d >= 0: theta0 = theta_meas + (c_{k-1}.theta - P_ks[j].theta), v0 = c_{k-1}.v: the robot's
+   tracking offset carried to where the last command leads (d = 0 in lock-step: theta0 = theta_meas);
+   d < 0 (the robot ran ahead along the plan while the controller stalled): theta0 = theta_meas,
+   v0 = P_ks[j].v; nothing applied yet (ks = -1): the offset from the first plan's anchor.
+   The velocity is the plan's (``velocity_anchor="plan"``, always: on a position-servoed plant
+   the measured velocity trails the command, and switching to it on a threshold of a quantity
+   the link disturbs made the HIL loop run away) or the measured one, shifted the same way.
+   ``measurement_delay_steps`` 0..5 replaces the echo by a fixed delay (the old behaviour, for a
+   plant slot that echoes nothing): the measurement is advanced by the increments of the last d
+   commands. Before this, the supervisor (:mod:`fmu_controller.supervisor`) judges the facts
+   (tracking error, motor gap, torque, echo age and rate); once it has tripped, every command is
+   the braking stop from the last command (SUPERVISED_STOP), with no solve.
 2. Linearize the torque model once at that state (eq. 3).
 3. Build all QP data in one casadi call, linearizing P(theta_k) and P_d(xi_k) along the shifted
    previous solution (Gauss-Newton), and solve one QP, warm-started from that shifted solution
@@ -28,7 +35,8 @@ One step (real-time iteration, :mod:`fmu_controller.mpc_problem` for the problem
    A sound answer whose solve (linearization, QP data and QP) took longer than
    ``solve_time_budget_s`` is treated the same way: it arrived too late for its step.
 5. The shield projects the command into the bounds and V whatever happened (BOUND_REPAIRED if
-   it had to move a solver's command by more than ``feasibility_tol``).
+   it had to move a solver's command by more than ``feasibility_tol``), and every streamed plan
+   point too (the robot follows them when commands are lost).
 """
 
 from __future__ import annotations
@@ -48,7 +56,7 @@ from fmu_controller import safety
 from fmu_controller.errors import MpcConfigError, MpcInputError
 from fmu_controller.answer_check import BOUND_INPUTS, STEP_INPUTS, answer_check_function, output_layout
 from fmu_controller.compiled_function import CompiledVectorFunction, bundle_libraries
-from fmu_controller.mpc_config import MAX_MEASUREMENT_DELAY_STEPS, MpcConfig
+from fmu_controller.mpc_config import ECHO_DELAY, MAX_MEASUREMENT_DELAY_STEPS, MpcConfig
 from fmu_controller.mpc_problem import NM, NT, ROW_GROUPS, SIGMA_SCALE, ParamLayout, ProblemBuilder, \
     condensing_matrices, config_parameters, row_count
 from fmu_controller.mpc_result import MotorCommand, MpcPlan, MpcResult, MpcStatus, MpcTimings
@@ -56,16 +64,20 @@ from fmu_controller.mpc_solver import CasadiQp, IpoptNlp, QpBackend, QpSolution
 from fmu_controller.qp_active_set import ActiveSetQp, QpBlocks, check_structure
 from fmu_controller.qp_daqp import DaqpQp
 from fmu_controller.qp_dense import DenseQpAssembler
+from fmu_controller.supervisor import FaultCode, PlanPoint, Supervisor, SupervisorConfig
 from fmu_controller.torque_model import DEFAULT_HIDDEN, TorqueModel
 from fmu_controller.torque_networks_compiled import CompiledTorqueNetworks, linearization_compiled, \
     plan_torque_compiled
 from plant_models import kinematics as K
 from plant_models import params as P
+from plant_models.contract import PLAN_POINTS
 
 log = logging.getLogger(__name__)
 
 #: Points of the inverse-kinematics posture table along the path (xi in [0, 1]).
 POSTURE_TABLE_POINTS = 161
+#: Sent plans kept for the echo (0.16 s): an echo naming an older one is a link fault.
+PLAN_STORE = 16
 
 
 class TorqueLinearizer(Protocol):
@@ -150,6 +162,30 @@ class _Plan:
     tau_lin: np.ndarray | None = None  # (N, 6) linearized torques, once computed
 
 
+@dataclass(frozen=True)
+class _SentPlan:
+    """A plan as streamed to the robot: points j = 0..PLAN_POINTS-1, each (5,) (theta rad, v rad/s),
+    and xi_j, the path parameter each aims at; past its end the robot brakes at ``decel``."""
+
+    theta: np.ndarray  # (PLAN_POINTS, 5)
+    v: np.ndarray
+    xi: np.ndarray  # (PLAN_POINTS,)
+    decel: float
+    dt: float
+    anchor: np.ndarray  # (5,) the state the plan started from (its theta0)
+
+    def point(self, j: int) -> tuple[np.ndarray, np.ndarray, float, np.ndarray]:
+        """(theta, v, xi, increment over the previous point) of point j >= 0 (beyond the stream:
+        the robot's braking continuation)."""
+        last = len(self.xi) - 1
+        if j <= last:
+            before = self.anchor if j == 0 else self.theta[j - 1]
+            return self.theta[j], self.v[j], float(self.xi[j]), self.theta[j] - before
+        theta, v = safety.brake_ticks(self.theta[last], self.v[last], self.decel, self.dt, j - last)
+        before, _ = safety.brake_ticks(self.theta[last], self.v[last], self.decel, self.dt, j - last - 1)
+        return theta, v, float(self.xi[last]), theta - before
+
+
 class MpcController:
     """The paper's MPC with real-time iteration, a safety shield and fallbacks.
 
@@ -157,19 +193,24 @@ class MpcController:
     ``qp_backend``: overrides the casadi backend named in the config (tests inject failures).
     ``posture_reference``: (G, 5) posture table over a uniform xi grid; default the inverse
     kinematics of the configured path (:func:`posture_table`).
+    ``supervisor``: the thresholds of the safety supervisor (default: :class:`SupervisorConfig`'s).
     Raises :class:`~fmu_controller.errors.MpcBuildError` if casadi cannot build a solver, and
     :class:`~fmu_controller.errors.MpcConfigError` if the default posture table is needed and the
     configured path leaves the workspace.
     """
 
     def __init__(self, config: MpcConfig, torque_model: TorqueLinearizer, *, qp_backend: QpBackend | None = None,
-                 posture_reference: np.ndarray | None = None) -> None:
+                 posture_reference: np.ndarray | None = None, supervisor: SupervisorConfig | None = None) -> None:
         self.config = config
+        self.supervisor = Supervisor(SupervisorConfig() if supervisor is None else supervisor,
+                                     (config.path_radius_m, config.path_z_m, config.path_alpha_f_rad), config.dt_s)
         self.model = torque_model
         # The trained networks run compiled when they can (weights as data: any TorqueModel of a
         # compiled architecture); any other model, or no compiler, runs its own evaluators.
         self._networks = _compiled_networks(torque_model, config.horizon)
         self.bounds = safety.MotionBounds.from_config(config)
+        #: The deceleration the robot brakes with past the streamed plan (the contract's brake_decel).
+        self.brake_decel = safety.brake_decel(self.bounds)
         n, dt = config.horizon, config.dt_s
         self.n = n
         self._c_theta, self._c_v, self._c_xi = condensing_matrices(n, dt)
@@ -242,6 +283,11 @@ class MpcController:
         self._shifted_fallbacks = 0
         # (delta theta, delta theta_dot) of the latest commands over their anchors, newest last
         self._increments: collections.deque = collections.deque(maxlen=MAX_MEASUREMENT_DELAY_STEPS)
+        self._sent: collections.OrderedDict[int, _SentPlan] = collections.OrderedDict()  # by cmd_step
+        self._first_anchor: np.ndarray | None = None  # theta0 of the first plan sent
+        self._first_xi = self._xi
+        self._next_step = 0
+        self.supervisor.reset()
 
     @property
     def xi(self) -> float:
@@ -250,32 +296,57 @@ class MpcController:
 
     # --- the step -------------------------------------------------------------------------------------
 
-    def step(self, theta_meas: Any, theta_dot_meas: Any, *, state_valid: bool = True) -> MpcResult:
+    def step(self, theta_meas: Any, theta_dot_meas: Any, *, state_valid: bool = True, tau_meas: Any = None,
+             applied_step: Any = None, applied_point: Any = 0, step_index: int | None = None) -> MpcResult:
         """One control step from the measured motor state (rad, rad/s; shape (5,) each).
 
         ``state_valid`` false (the plant slot says the values are not a measured state) is handled
-        like a non-finite measurement. Never raises for non-finite or out-of-bound values (they are
-        statuses); raises :class:`~fmu_controller.errors.MpcInputError` only for a wrong shape.
+        like a non-finite measurement. ``tau_meas`` (6,) mN·m: the measured torques (watched by the
+        supervisor; None: not watched). ``applied_step``/``applied_point``: the plant slot's echo
+        (None: no echo; the loop is taken as lock-step). ``step_index``: this step's k, the
+        ``cmd_step`` of its command (default: one more than the last). Never raises for non-finite,
+        out-of-bound or absurd values (they are statuses or supervisor faults); raises
+        :class:`~fmu_controller.errors.MpcInputError` only for a wrong shape of the state.
         """
         t_start = time.perf_counter()
+        k = self._next_step if step_index is None else int(step_index)
+        self._next_step = k + 1
         theta_m = np.array(theta_meas, dtype=float)
         v_m = np.array(theta_dot_meas, dtype=float)
         if theta_m.shape != (NM,) or v_m.shape != (NM,):
             raise MpcInputError(f"theta_meas, theta_dot_meas: expected shapes ({NM},), got {theta_m.shape}, {v_m.shape}")
-        if not (state_valid and safety.all_finite(theta_m, v_m)):
-            return self._invalid_input_step(t_start)
+        valid = bool(state_valid) and safety.all_finite(theta_m, v_m)
+        echo = _echo(applied_step, applied_point)
+        sent = self._lookup(echo) if valid else None
+        if self._last_command is not None:  # before the first command there is nothing to supervise
+            known = sent is not None or not valid or echo is None or echo[0] == -1
+            point = None
+            if sent is not None:
+                point = PlanPoint(sent[0], sent[2], sent[3])
+            elif valid and (echo is None or echo[0] == -1):
+                point = (PlanPoint(self._last_command.theta_rad, self._xi, self._increments[-1][0]) if echo is None
+                         else PlanPoint(self._first_anchor, self._first_xi))
+            self.supervisor.observe(k, theta_meas=theta_m if valid else None,
+                                    tau_meas=None if tau_meas is None else np.asarray(tau_meas, dtype=float).ravel(),
+                                    echo=echo, point=point, point_known=known)
+            if self.supervisor.tripped:
+                return self._supervised_step(t_start, k)
+        if not valid:
+            return self._invalid_input_step(t_start, k)
         cfg = self.config
         # Judged on the measurement itself, before any anchoring: an impossible measured velocity
         # is reported (STATE_PROJECTED) even when the plan's velocity replaces it below.
         projected = safety.violation(self.bounds, theta_m, v_m) > cfg.feasibility_tol
-        anchored = self._ahead(theta_m, v_m)
-        if anchored is not None:  # the state the command will act on: judged again below
-            theta_m, v_m = anchored
-            projected = projected or safety.violation(self.bounds, theta_m, v_m) > cfg.feasibility_tol
-        if cfg.velocity_anchor == "plan" and self._last_command is not None and self._plan is not None \
-                and np.abs(theta_m - self._plan.theta[0]).max() <= cfg.fallback_tol_rad:
-            v_m = self._last_command.theta_dot_rad_s.copy()
-            projected = projected or safety.violation(self.bounds, theta_m, v_m) > cfg.feasibility_tol
+        if cfg.measurement_delay_steps == ECHO_DELAY:
+            theta_m, v_m = self._handover(theta_m, v_m, k, echo, sent)
+        else:
+            anchored = self._ahead(theta_m, v_m)
+            if anchored is not None:
+                theta_m, v_m = anchored
+            if cfg.velocity_anchor == "plan" and self._last_command is not None:
+                v_m = self._last_command.theta_dot_rad_s.copy()
+        # the state the command will act on: judged again
+        projected = projected or safety.violation(self.bounds, theta_m, v_m) > cfg.feasibility_tol
         theta0, v0 = safety.project_state(self.bounds, theta_m, v_m)
 
         t_lin = time.perf_counter()
@@ -345,7 +416,36 @@ class MpcController:
         if ok and change > cfg.feasibility_tol:
             status = max(status, MpcStatus.BOUND_REPAIRED)
         return self._finish(plan, command, status, ok, sol, iterations, lin, lin_s, solver_s, t_start,
-                            anchor=(theta0, v0))
+                            anchor=(theta0, v0), k=k)
+
+    # --- the handover point ---------------------------------------------------------------------------
+
+    def _lookup(self, echo: tuple[int, int] | None) -> tuple[np.ndarray, np.ndarray, float, np.ndarray] | None:
+        """(theta, v, xi, increment) of the plan point the echo names, None if no such plan is stored."""
+        if echo is None or echo[1] < 0:
+            return None
+        plan = self._sent.get(echo[0])
+        return None if plan is None else plan.point(echo[1])
+
+    def _handover(self, theta_m: np.ndarray, v_m: np.ndarray, k: int, echo: tuple[int, int] | None,
+                  sent: tuple[np.ndarray, np.ndarray, float, np.ndarray] | None) -> tuple[np.ndarray, np.ndarray]:
+        """The state this step's plan starts from, from the measurement and the echo (module docstring)."""
+        last = self._last_command
+        if last is None:  # the first plan: from the measured state
+            return theta_m, v_m
+        plan_v = self.config.velocity_anchor == "plan"
+        c_theta, c_v = last.theta_rad, last.theta_dot_rad_s
+        if echo is not None and echo[0] == -1:  # commands sent, none applied yet: the robot stands still
+            return theta_m + (c_theta - self._first_anchor), (c_v.copy() if plan_v else v_m)
+        if sent is None:
+            # No echo (a lock-step plant slot), or an echo naming no stored plan (a link fault the
+            # supervisor reports): the measurement is taken as answering the last command.
+            return theta_m, (c_v.copy() if plan_v else v_m)
+        p_theta, p_v, _, _ = sent
+        d = (k - 1) - (echo[0] + echo[1])
+        if d >= 0:
+            return theta_m + (c_theta - p_theta), (c_v.copy() if plan_v else v_m + (c_v - p_v))
+        return theta_m, (p_v.copy() if plan_v else v_m)
 
     # --- pieces ---------------------------------------------------------------------------------------
 
@@ -493,7 +593,22 @@ class MpcController:
         self._shifted_fallbacks = self.n  # no plan to shift from until a solve succeeds
         return self._stop_plan(theta0, v0), MpcStatus.FALLBACK_STOP
 
-    def _invalid_input_step(self, t_start: float) -> MpcResult:
+    def _supervised_step(self, t_start: float, k: int) -> MpcResult:
+        """The supervisor has tripped: brake from the last command (projected into V), no solve.
+        The plan (and so the streamed points) is the rest of that braking sequence."""
+        last = self._last_command
+        theta0, v0 = safety.project_state(self.bounds, last.theta_rad, last.theta_dot_rad_s)
+        plan = self._stop_plan(theta0, v0)
+        stop = safety.stop_step(self.bounds, theta0, v0)
+        command, _ = safety.shield(self.bounds, stop, stop)
+        t_lin = time.perf_counter()
+        lin = self._linearize(theta0, v0)
+        lin_s = time.perf_counter() - t_lin
+        self._shifted_fallbacks = self.n
+        return self._finish(plan, command, MpcStatus.SUPERVISED_STOP, False, None, 0, lin, lin_s, 0.0, t_start,
+                            anchor=(theta0, v0), k=k)
+
+    def _invalid_input_step(self, t_start: float, k: int) -> MpcResult:
         """No usable measurement: brake from the last command. Before any command there is nothing
         to brake from and no position to go to: the result is marked ``command_valid`` false (the
         robot holds where it stands) and the controller stays as reset."""
@@ -511,19 +626,28 @@ class MpcController:
         lin_s = time.perf_counter() - t_lin
         self._shifted_fallbacks = self.n
         return self._finish(plan, command, MpcStatus.INPUT_INVALID, False, None, 0, lin, lin_s, 0.0, t_start,
-                            anchor=(theta0, v0), command_valid=has_command)
+                            anchor=(theta0, v0), k=k, command_valid=has_command)
 
     def _finish(self, plan: _Plan, command: MotorCommand, status: MpcStatus, ok: bool, sol: QpSolution | None,
                 iterations: int, lin: tuple, lin_s: float, solver_s: float, t_start: float, *,
-                anchor: tuple[np.ndarray, np.ndarray], command_valid: bool = True) -> MpcResult:
+                anchor: tuple[np.ndarray, np.ndarray], k: int, command_valid: bool = True) -> MpcResult:
         tau_lin = plan.tau_lin if plan.tau_lin is not None else self._torques(plan, lin)
         tau_net = self._network_torques(plan)
         lin_err = float(np.abs(tau_lin - tau_net).max())
+        stream_theta, stream_v, stream_xi = self._stream(plan, command)
         if command_valid:  # a command not sent is neither a plan to shift nor a state to brake from
+            if self._last_command is None:
+                self._first_anchor, self._first_xi = anchor[0].copy(), self._xi
             self._plan = plan
             self._last_command = command
             self._xi = float(plan.xi[0])
             self._increments.append((command.theta_rad - anchor[0], command.theta_dot_rad_s - anchor[1]))
+            self._sent[k] = _SentPlan(stream_theta, stream_v, stream_xi, self.brake_decel, self.config.dt_s,
+                                      anchor[0].copy())
+            self._sent.move_to_end(k)
+            while len(self._sent) > PLAN_STORE:
+                self._sent.popitem(last=False)
+        sup = self.supervisor
         result_plan = MpcPlan(theta_rad=plan.theta, theta_dot_rad_s=plan.v, theta_ddot_rad_s2=plan.a, s=plan.s,
                               xi=plan.xi, sigma_mnm=plan.sigma, tau_lin_mnm=tau_lin)
         return MpcResult(
@@ -531,7 +655,45 @@ class MpcController:
             solver_return="" if sol is None else sol.return_status, iterations=iterations,
             timings=MpcTimings(linearization_s=lin_s, solver_s=solver_s, total_s=time.perf_counter() - t_start),
             slack_max_mnm=float(plan.sigma.max()), tau_pred_mnm=tau_lin[0], lin_err_max_mnm=lin_err,
-            plan=result_plan, command_valid=command_valid)
+            plan=result_plan, command_valid=command_valid, cmd_step=k, stream_theta_rad=stream_theta,
+            stream_theta_dot_rad_s=stream_v, fault=int(sup.fault), fault_reason=sup.reason,
+            halted=sup.tripped and bool(np.all(command.theta_dot_rad_s == 0.0)))
+
+    def _stream(self, plan: _Plan, command: MotorCommand) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The PLAN_POINTS points streamed with ``command`` (point 0): the plan's later states,
+        past the horizon its braking continuation (safety.stop_step), every point inside the
+        bounds and V (a checked plan is only within feasibility_tol of them). (P, 5), (P, 5), (P,)."""
+        n_plan = min(self.n, PLAN_POINTS)
+        theta = np.empty((PLAN_POINTS, NM))
+        v = np.empty((PLAN_POINTS, NM))
+        theta[:n_plan], v[:n_plan] = plan.theta[:n_plan], plan.v[:n_plan]
+        theta[0], v[0] = command.theta_rad, command.theta_dot_rad_s
+        theta, v = safety.viable_stream(self.bounds, theta[:n_plan], v[:n_plan])
+        if n_plan < PLAN_POINTS:
+            tail_t, tail_v = [theta[-1]], [v[-1]]
+            for _ in range(PLAN_POINTS - n_plan):
+                cmd = safety.stop_step(self.bounds, tail_t[-1], tail_v[-1])
+                tail_t.append(cmd.theta_rad)
+                tail_v.append(cmd.theta_dot_rad_s)
+            theta = np.vstack([theta] + tail_t[1:])
+            v = np.vstack([v] + tail_v[1:])
+        xi = np.full(PLAN_POINTS, float(plan.xi[n_plan - 1]))
+        xi[:n_plan] = plan.xi[:n_plan]
+        return theta, v, xi
+
+
+def _echo(applied_step: Any, applied_point: Any) -> tuple[int, int] | None:
+    """The echo as a pair of ints; None without one. A value that is no whole number (NaN, inf,
+    1.5 from a careless caller) becomes (-2, -1): an echo naming no plan, which the supervisor reports."""
+    if applied_step is None:
+        return None
+    try:
+        ks, j = float(applied_step), float(applied_point)
+    except (TypeError, ValueError):
+        return -2, -1
+    if not (math.isfinite(ks) and math.isfinite(j) and ks.is_integer() and j.is_integer()):
+        return -2, -1
+    return int(ks), int(j)
 
 
 def _compiled_networks(model: Any, n: int) -> CompiledTorqueNetworks | None:

@@ -32,6 +32,8 @@ VELOCITY_ANCHORS: tuple[str, ...] = ("measured", "plan")
 #: Longest measurement delay the plan compensates (50 ms); a longer one is a link fault, which the
 #: HIL adapter's watchdog handles, not something to predict across.
 MAX_MEASUREMENT_DELAY_STEPS = 5
+#: measurement_delay_steps value meaning "from the echo" (the default).
+ECHO_DELAY = -1
 #: How a step is solved: one Gauss-Newton QP (real-time iteration) or the full NLP with ipopt.
 SOLVER_MODES: tuple[str, ...] = ("rti", "nlp")
 
@@ -82,21 +84,27 @@ class MpcConfig:
     qp_max_iter, nlp_max_iter: iteration limits of the QP backend and ipopt.
     feasibility_tol: how far a solver's answer may break a constraint before it counts as failed,
         and the change above which the shield reports a repair (rad, rad/s, rad/s², mN·m).
-    velocity_anchor: one of VELOCITY_ANCHORS. "plan" suits a position-servoed plant whose measured
+    velocity_anchor: one of VELOCITY_ANCHORS. "plan" (always the velocity of the plan at the
+        handover point, whatever the measurement says) suits a position-servoed plant whose measured
         velocity lags the command (the servo closes the loop on the commanded motion).
     qp_active_set: solve each QP first with the hot-started, KKT-verified active-set method of
         :mod:`fmu_controller.qp_active_set` (exact: it returns the QP's unique solution or hands
         the QP to ``backend``).
     fallback_tol_rad: largest distance of the measured position from the previous plan's
-        prediction for which the shifted previous plan is still used as a fallback.
+        prediction for which the shifted previous plan is still used as a fallback (only that: the
+        velocity anchor never switches on it).
     solve_time_budget_s: wall-time budget of a step's solve (linearization, QP data and QP), s;
         an answer that took longer is not used and the step takes the fallback path, as for a
         failed solve (a late command is as useless to a real-time loop as a wrong one). None: no
         budget.
-    measurement_delay_steps: whole steps between the measured state and the moment this step's
-        command starts to act (0: it acts at once, a Gauss–Seidel loop with the controller first;
-        1: a Jacobi master, or a robot that ticks on its own clock). The plan then starts from the
-        measurement advanced by the increments of the commands already on their way.
+    measurement_delay_steps: ECHO_DELAY (-1, the default): the delay is read every step from the
+        plant slot's echo of the plan point it had applied (``applied_step``, ``applied_point``),
+        see :mod:`fmu_controller.mpc`; without an echo the loop is taken as lock-step (delay 0).
+        0..MAX_MEASUREMENT_DELAY_STEPS: a fixed delay, for a plant slot that echoes nothing (whole
+        steps between the measured state and the moment this step's command starts to act; the plan
+        starts from the measurement advanced by the increments of the commands on their way). A
+        fixed delay is right only if the loop's timing never varies, which a robot on its own clock
+        does not promise (the HIL divergence of 2026-12-18).
     """
 
     horizon: int = 10
@@ -131,7 +139,7 @@ class MpcConfig:
     fallback_tol_rad: float = 0.05
     qp_active_set: bool = False
     solve_time_budget_s: float | None = None
-    measurement_delay_steps: int = 0
+    measurement_delay_steps: int = ECHO_DELAY
 
     def __post_init__(self) -> None:
         n, nt = P.N_MOTORS, P.N_TORQUES
@@ -207,9 +215,10 @@ class MpcConfig:
                                      f"got {budget!r}")
             object.__setattr__(self, "solve_time_budget_s", float(budget))
         delay = self.measurement_delay_steps
-        if isinstance(delay, bool) or not isinstance(delay, int) or not 0 <= delay <= MAX_MEASUREMENT_DELAY_STEPS:
-            raise MpcConfigError(f"measurement_delay_steps: expected an integer from 0 to "
-                                 f"{MAX_MEASUREMENT_DELAY_STEPS}, got {delay!r}")
+        if (isinstance(delay, bool) or not isinstance(delay, int)
+                or not ECHO_DELAY <= delay <= MAX_MEASUREMENT_DELAY_STEPS):
+            raise MpcConfigError(f"measurement_delay_steps: expected {ECHO_DELAY} (from the echo) or an integer "
+                                 f"from 0 to {MAX_MEASUREMENT_DELAY_STEPS}, got {delay!r}")
         object.__setattr__(self, "dt_s", float(self.dt_s))
 
     # --- derived quantities -----------------------------------------------------------------------

@@ -31,6 +31,9 @@ class MpcStatus(enum.IntEnum):
     #: The measured state was not finite or not valid (``state_valid`` false): brake from the last
     #: commanded state, no solve; before any command, send none (``cmd_valid`` false).
     INPUT_INVALID = 5
+    #: The safety supervisor has tripped (fault and reason in the result): every command from then
+    #: on brakes from the last one, latched until reset (:mod:`fmu_controller.supervisor`).
+    SUPERVISED_STOP = 6
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -85,6 +88,11 @@ class MpcResult:
     plan: the trajectory behind the command (for a fallback, the fallback's plan).
     command_valid: false only when there was no command to give (no valid measured state yet):
         the robot is to hold where it stands (the contract's ``cmd_valid``).
+    cmd_step: the step k the command belongs to (the contract's ``cmd_step``).
+    stream_theta_rad, stream_theta_dot_rad_s (PLAN_POINTS, 5): the streamed plan, point 0 = the
+        command, point j = the state at the end of step cmd_step + j; inside the bounds and V.
+    fault, fault_reason: the supervisor's latched fault code (supervisor.FaultCode) and its reason.
+    halted: the supervised stop has brought every commanded velocity to 0.
     """
 
     command: MotorCommand
@@ -100,3 +108,9 @@ class MpcResult:
     lin_err_max_mnm: float
     plan: MpcPlan
     command_valid: bool = True
+    cmd_step: int = -1
+    stream_theta_rad: np.ndarray | None = None
+    stream_theta_dot_rad_s: np.ndarray | None = None
+    fault: int = 0
+    fault_reason: str = ""
+    halted: bool = False

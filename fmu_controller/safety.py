@@ -256,3 +256,53 @@ def shield(bounds: MotionBounds, command: MotorCommand, fallback: MotorCommand) 
     else:
         change = float(np.abs(np.concatenate([theta - parts[0], v - parts[1], a - parts[2]])).max())
     return MotorCommand(theta_rad=theta, theta_dot_rad_s=v, theta_ddot_rad_s2=a), change
+
+
+def brake_decel(bounds: MotionBounds) -> float:
+    """The deceleration (rad/s², > 0) a robot brakes with when the streamed plan runs out.
+
+    The viability rows assume braking at |theta_ddot_min| (positive velocities, c_up) and at
+    theta_ddot_max (negative ones, c_low). One number serves every motor (the contract's
+    ``brake_decel``): the largest of them, because braking harder than a row assumes only shortens
+    the stop, while braking softer could carry a motor past its position bound. With the FMU's
+    symmetric, common ``theta_ddot_max`` all of them are that value.
+    """
+    return float(max(np.max(-bounds.theta_ddot_min), np.max(bounds.theta_ddot_max)))
+
+
+def brake_ticks(theta: np.ndarray, theta_dot: np.ndarray, decel: float, dt: float,
+                ticks: int) -> tuple[np.ndarray, np.ndarray]:
+    """Where the contract's braking law leaves a robot after ``ticks`` ticks from (theta, theta_dot).
+
+    The law (per motor, per tick): a = clip(-v/dt, -decel, decel), v' = v + a·dt,
+    theta' = theta + v·dt + a·dt²/2. In closed form, so an absurd tick count costs nothing: while
+    |v| > decel·dt a full-deceleration tick, then one tick that stops (a = -v/dt, theta += v·dt/2),
+    then rest. Arrays (5,); ticks >= 0. Non-finite velocities give non-finite results (callers
+    pass viable states).
+    """
+    theta, v = np.asarray(theta, dtype=float), np.asarray(theta_dot, dtype=float)
+    n = max(int(ticks), 0)
+    step = decel * dt
+    speed = np.abs(v)
+    sign = np.sign(v)
+    # Full ticks: the k-th (k = 0, 1, ...) runs at full deceleration while speed - k·step > step.
+    full = np.maximum(np.ceil(speed / step) - 1.0, 0.0)
+    f = np.minimum(full, float(n))
+    theta_f = theta + f * v * dt - sign * decel * dt * dt * 0.5 * f * f
+    v_f = v - sign * step * f
+    stopping = n > full  # one more tick: the stopping one, then rest
+    theta_out = np.where(stopping, theta_f + 0.5 * v_f * dt, theta_f)
+    v_out = np.where(stopping, 0.0, v_f)
+    return theta_out, v_out
+
+
+def viable_stream(bounds: MotionBounds, theta: np.ndarray, theta_dot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(P, 5) plan points moved inside the bounds and V (the shield's clip, for every point at once).
+
+    Non-finite entries become the nearest bound (NaN: 0 first), so the result is always finite.
+    """
+    theta = np.nan_to_num(np.asarray(theta, dtype=float), nan=0.0, posinf=np.inf, neginf=-np.inf)
+    v = np.nan_to_num(np.asarray(theta_dot, dtype=float), nan=0.0, posinf=np.inf, neginf=-np.inf)
+    v = np.minimum(np.maximum(v, bounds._v_lo), bounds._v_hi)
+    lo, hi = bounds.position_range(v)
+    return np.minimum(np.maximum(theta, lo), hi), v

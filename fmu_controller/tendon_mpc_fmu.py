@@ -4,6 +4,10 @@ Variables come from :mod:`fmu_controller.controller_spec`; the work is done by
 :class:`fmu_controller.mpc.MpcController`. Nothing here decides anything about control: read the
 inputs, call the core once per step, write the outputs.
 
+The streamed plan (``plan_theta_*_j``, ``plan_theta_dot_*_j``), ``brake_decel``, ``cmd_step`` and the
+supervisor's ``fault``/``fault_reason``/``halted`` are written from the step's result; the echo
+inputs ``applied_step``/``applied_point`` are passed to the core as they come (it judges them).
+
 Lifecycle: ``__init__`` only registers variables (pythonfmu runs it at build, instantiate and
 reset). The solver is built and the torque model loaded in ``exit_initialization_mode``, where an
 invalid parameter is rejected: the message (parameter, value, expectation) goes to the FMU log
@@ -19,18 +23,30 @@ from pythonfmu import Boolean, Fmi2Causality, Fmi2Slave, Fmi2Variability, Intege
 from pythonfmu.enums import Fmi2Status
 
 import fmu_controller
-from fmu_controller.controller_spec import (CMD_VALID_OUTPUT, CONTROLLER_INPUTS, CONTROLLER_OUTPUTS, INTEGER_OUTPUTS,
-                                            PARAMETERS, STATE_VALID_INPUT, config_from_parameters)
+from fmu_controller.controller_spec import (CMD_VALID_OUTPUT, CONTROLLER_INPUTS, CONTROLLER_OUTPUTS,
+                                            FAULT_REASON_OUTPUT, HALTED_OUTPUT, INTEGER_INPUTS, INTEGER_OUTPUTS,
+                                            PARAMETERS, STATE_VALID_INPUT, config_from_parameters,
+                                            supervisor_from_parameters)
 from fmu_controller.errors import ControllerError, TorqueModelFileError
 from fmu_controller.mpc import MpcController
 from fmu_controller.torque_model import TorqueModel
 from plant_models import kinematics as K
+from plant_models.contract import PLAN_POINTS, plan_theta_dot_name, plan_theta_name
 from plant_models.fixed_step import refuse_step
-from plant_models.params import N_MOTORS
+from plant_models.params import MOTOR_NAMES, N_MOTORS, N_TORQUES
 
 _DEFAULT_MODEL = Path(fmu_controller.__file__).with_name("data") / "torque_ann.npz"
 _INDEX = {s.name: i for i, s in enumerate(CONTROLLER_OUTPUTS)}
 _CMD = slice(_INDEX["theta_cmd_R"], _INDEX["theta_cmd_R"] + N_MOTORS)
+_IN = {s.name: i for i, s in enumerate(CONTROLLER_INPUTS)}
+_TAU = slice(_IN["tau_R"], _IN["tau_R"] + N_TORQUES)
+# The streamed points j = 1..PLAN_POINTS-1 are contiguous, point-major: positions, then velocities.
+_PLAN_THETA = slice(_INDEX[plan_theta_name(MOTOR_NAMES[0], 1)], _INDEX[plan_theta_name(MOTOR_NAMES[0], 1)]
+                    + N_MOTORS * (PLAN_POINTS - 1))
+_PLAN_THETA_DOT = slice(_INDEX[plan_theta_dot_name(MOTOR_NAMES[0], 1)],
+                        _INDEX[plan_theta_dot_name(MOTOR_NAMES[0], 1)] + N_MOTORS * (PLAN_POINTS - 1))
+assert _INDEX[plan_theta_name(MOTOR_NAMES[-1], PLAN_POINTS - 1)] == _PLAN_THETA.stop - 1
+assert _INDEX[plan_theta_dot_name(MOTOR_NAMES[-1], PLAN_POINTS - 1)] == _PLAN_THETA_DOT.stop - 1
 
 
 class TendonMpc(Fmi2Slave):
@@ -42,6 +58,10 @@ class TendonMpc(Fmi2Slave):
         self._in = np.zeros(len(CONTROLLER_INPUTS))
         self._out = np.zeros(len(CONTROLLER_OUTPUTS))
         self._int_out = {name: 0 for name, _ in INTEGER_OUTPUTS}
+        self._int_out["cmd_step"] = -1
+        self._int_in = {s.name: s.start for s in INTEGER_INPUTS}
+        self._fault_reason = ""
+        self._halted = False
         self._flags = {STATE_VALID_INPUT.name: STATE_VALID_INPUT.start, CMD_VALID_OUTPUT.name: CMD_VALID_OUTPUT.start}
         self._params = {p.name: p.start for p in PARAMETERS}
         self._controller: MpcController | None = None
@@ -60,6 +80,16 @@ class TendonMpc(Fmi2Slave):
         self.register_variable(Boolean(CMD_VALID_OUTPUT.name, causality=Fmi2Causality.output,
                                        variability=Fmi2Variability.discrete, description=CMD_VALID_OUTPUT.description,
                                        getter=lambda: self._flags[CMD_VALID_OUTPUT.name]))
+        for s in INTEGER_INPUTS:
+            self.register_variable(Integer(s.name, causality=Fmi2Causality.input, variability=Fmi2Variability.discrete,
+                                           description=s.description, getter=lambda n=s.name: self._int_in[n],
+                                           setter=lambda v, n=s.name: self._int_in.__setitem__(n, v)))
+        self.register_variable(String(FAULT_REASON_OUTPUT.name, causality=Fmi2Causality.output,
+                                      variability=Fmi2Variability.discrete, description=FAULT_REASON_OUTPUT.description,
+                                      getter=lambda: self._fault_reason))
+        self.register_variable(Boolean(HALTED_OUTPUT.name, causality=Fmi2Causality.output,
+                                       variability=Fmi2Variability.discrete, description=HALTED_OUTPUT.description,
+                                       getter=lambda: self._halted))
         for name, text in INTEGER_OUTPUTS:
             self.register_variable(Integer(name, causality=Fmi2Causality.output, variability=Fmi2Variability.discrete,
                                            description=text, getter=lambda n=name: self._int_out[n]))
@@ -83,7 +113,8 @@ class TendonMpc(Fmi2Slave):
                 model = TorqueModel.load(model_file)
             except TorqueModelFileError as exc:  # name the FMU parameter, like config_from_parameters
                 raise TorqueModelFileError(f"parameter model_file: {exc}") from exc
-            self._controller = MpcController(config, model)
+            supervisor = supervisor_from_parameters(self._params)
+            self._controller = MpcController(config, model, supervisor=supervisor)
         except (ControllerError, ValueError, ImportError) as exc:  # ImportError: a backend's package missing
             # Not raised: in pythonfmu 0.7.0 an exception here after self.log makes the importer
             # crash later in terminate/freeInstance. The instance stays unusable instead: every
@@ -97,6 +128,8 @@ class TendonMpc(Fmi2Slave):
         bounds = self._controller.bounds
         held = self._in[:N_MOTORS] if np.all(np.isfinite(self._in[:N_MOTORS])) else np.zeros(N_MOTORS)
         self._out[_CMD] = np.clip(held, bounds.theta_min, bounds.theta_max)
+        self._out[_PLAN_THETA] = np.tile(self._out[_CMD], PLAN_POINTS - 1)
+        self._out[_INDEX["brake_decel"]] = self._controller.brake_decel
         self._write_reference(0.0)
 
     def do_step(self, current_time, step_size):
@@ -105,14 +138,20 @@ class TendonMpc(Fmi2Slave):
         if refusal is not None:
             self.log(refusal.message, Fmi2Status[refusal.status])
             return False
+        k = int(round(current_time / step_size))
         r = self._controller.step(self._in[:N_MOTORS], self._in[N_MOTORS:2 * N_MOTORS],
-                                  state_valid=self._flags[STATE_VALID_INPUT.name])
+                                  state_valid=self._flags[STATE_VALID_INPUT.name],
+                                  tau_meas=self._in[_TAU],
+                                  applied_step=self._int_in["applied_step"],
+                                  applied_point=self._int_in["applied_point"], step_index=k)
         o, c = self._out, r.command
         self._flags[CMD_VALID_OUTPUT.name] = r.command_valid
         if r.command_valid:  # otherwise the held outputs stay (the robot ignores them anyway)
             o[_CMD] = c.theta_rad
             o[_INDEX["theta_dot_cmd_R"]:_INDEX["theta_dot_cmd_R"] + N_MOTORS] = c.theta_dot_rad_s
             o[_INDEX["theta_ddot_cmd_R"]:_INDEX["theta_ddot_cmd_R"] + N_MOTORS] = c.theta_ddot_rad_s2
+            o[_PLAN_THETA] = r.stream_theta_rad[1:].ravel()
+            o[_PLAN_THETA_DOT] = r.stream_theta_dot_rad_s[1:].ravel()
         o[_INDEX["tau_pred_R"]:_INDEX["tau_pred_R"] + len(r.tau_pred_mnm)] = r.tau_pred_mnm
         o[_INDEX["s"]] = r.s0
         o[_INDEX["slack_max"]] = r.slack_max_mnm
@@ -120,8 +159,13 @@ class TendonMpc(Fmi2Slave):
         o[_INDEX["solve_time"]] = 1e3 * r.timings.total_s
         o[_INDEX["qp_time"]] = 1e3 * r.timings.solver_s
         self._write_reference(r.xi)
-        self._int_out["cmd_step"] = int(round(current_time / step_size))
+        self._int_out["cmd_step"] = r.cmd_step
         self._int_out["status"] = int(r.status)
+        if r.fault and not self._int_out["fault"]:  # once: the fault is latched
+            self.log(f"supervised stop: {r.fault_reason}", Fmi2Status.warning)
+        self._int_out["fault"] = r.fault
+        self._fault_reason = r.fault_reason
+        self._halted = r.halted
         self._int_out["iterations"] = int(r.iterations)
         if r.status >= r.status.FALLBACK_SHIFTED and r.command_valid:
             self._int_out["fallback_count"] += 1

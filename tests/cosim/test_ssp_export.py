@@ -82,7 +82,8 @@ def test_hil_variant_is_the_shipped_hil_system(ssp, project_fmus):
     derived = hil_variant(system_path(2), fmu_dir=project_fmus)
     assert derived.component("plant").parameters == shipped.component("plant").parameters
     assert derived.component("controller").parameters == shipped.component("controller").parameters
-    assert shipped.component("controller").parameters["measurement_delay"] == 1  # the robot's tick
+    # no delay setting: the controller reads it from the echo (measurement_delay = -1, the default)
+    assert "measurement_delay" not in shipped.component("controller").parameters
     assert derived.realtime and shipped.realtime
 
 

@@ -12,6 +12,7 @@ from fmu_controller.mpc import MpcController, posture_table
 from fmu_controller.mpc_config import QP_BACKENDS, MpcConfig
 from fmu_controller.mpc_result import MpcStatus
 from fmu_controller.mpc_solver import QpSolution
+from fmu_controller.supervisor import SupervisorConfig
 from fmu_controller.torque_model import TorqueModel
 from plant_models import kinematics as K
 
@@ -56,7 +57,8 @@ def assert_command_safe(ctl: MpcController, r) -> None:
     (dict(theta_ddot_min_rad_s2=1.0), "every motor must brake"),
     (dict(viability_factor=0.5), "viability_factor: expected a finite number >= 1"),
     (dict(solver_mode="sqp"), "solver_mode: expected one of"),
-    (dict(measurement_delay_steps=6), "measurement_delay_steps: expected an integer from 0 to 5, got 6"),
+    (dict(measurement_delay_steps=6), "measurement_delay_steps: expected -1 \\(from the echo\\) or an integer from 0 to 5, got 6"),
+    (dict(measurement_delay_steps=-2), "measurement_delay_steps: expected -1 .* got -2"),
 ])
 def test_config_rejects_bad_values_naming_field_value_and_expectation(kwargs, match):
     with pytest.raises(MpcConfigError, match=match):
@@ -298,10 +300,13 @@ def test_active_set_path_equals_qpoases_on_random_problems():
     for trial in range(3):
         cfg = MpcConfig(**dict(LOOSE, backend="qpoases", tau_max_mnm=rng.uniform(0.2, 4.0),
                                theta_dot_max_rad_s=rng.uniform(1.0, 20.0)))
-        ref = MpcController(cfg, MODEL)
+        # Random states every step are no loop the supervisor would let run: it is off here (the
+        # test compares QP paths, not the loop).
+        off = SupervisorConfig(enabled=False)
+        ref = MpcController(cfg, MODEL, supervisor=off)
         fast = MpcController(MpcConfig(**dict(LOOSE, backend="qpoases", tau_max_mnm=cfg.tau_max_mnm[0],
                                               theta_dot_max_rad_s=cfg.theta_dot_max_rad_s[0], qp_active_set=True)),
-                             MODEL)
+                             MODEL, supervisor=off)
         assert isinstance(fast.backend, ActiveSetQp) and isinstance(ref.backend, CasadiQp)
         recorder = RecordingFallback(fast.backend.fallback)
         fast.backend.fallback = recorder

@@ -1,0 +1,208 @@
+"""The safety supervisor: watches the loop from facts and latches a supervised stop on a breach.
+
+Independent of the optimizer: it never looks at the QP, its status or its plan quality. Every
+step it gets what the robot reports (measured motor positions, measured torques, the echo of the
+plan point it had applied) and the plan point that echo names (from the controller's own store of
+the plans it sent), and checks five things, each against a threshold of :class:`SupervisorConfig`:
+
+1. tracking error: largest axis of |P(theta_meas) - P_d(xi of the applied point)| (m);
+2. motor gap: largest |theta_meas - theta of the applied point| over the motors (rad), and the
+   motion a motor did not deliver: over the last ``MOTION_WINDOW`` fresh echoes, |sum of the gaps|
+   against the sum of the planned increments of the applied points. The plan restarts from the
+   measured position every step, so a stalled motor never shows a large gap at one step (the
+   MPC re-anchors and slows the path down around it); it shows as planned motion that never
+   arrives, step after step (measured: a stalled roll motor leaves 0.8-1.0 of its planned motion
+   undelivered, a working one under 20 % loss and timing jitter at most 0.3);
+3. torque: largest measured |tau| above a servo limit for some consecutive steps (mN·m);
+4. echo age: steps since the echo last advanced (a dead link, or an echo naming a plan that is not
+   stored any more or never was);
+5. stale rate: share of the last ``STALE_WINDOW`` steps whose echo did not advance.
+
+The first breach latches (:attr:`Supervisor.fault` stays set until :meth:`Supervisor.reset`); the
+controller then commands only the braking stop from its last command (see
+:meth:`fmu_controller.mpc.MpcController.step`). The supervisor counts in steps, never in wall time.
+"""
+
+from __future__ import annotations
+
+import collections
+import enum
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from fmu_controller.errors import MpcConfigError
+from plant_models import kinematics as K
+
+#: Steps over which the stale rate is taken (1 s at 10 ms).
+STALE_WINDOW = 100
+#: Fresh echoes over which the undelivered motion is judged (0.2 s in lock-step).
+MOTION_WINDOW = 20
+#: Planned motion (rad, one motor, over the window) below which the undelivered share is not judged:
+#: a motor planned to stand (nearly) still cannot show a stall, and its servo noise is no evidence.
+MOTION_FLOOR_RAD = 0.2
+
+
+class FaultCode(enum.IntEnum):
+    """The FMU's ``fault`` output."""
+
+    NONE = 0
+    TRACKING = 1
+    MOTOR_GAP = 2
+    TORQUE = 3
+    ECHO_AGE = 4
+    STALE_RATE = 5
+
+
+@dataclass(frozen=True, kw_only=True)
+class SupervisorConfig:
+    """Thresholds of the supervisor (defaults: README, chosen from measured normal runs).
+
+    enabled: False turns every check off (nothing ever trips).
+    tracking_error_m: largest tip error per axis, m. Normal Table II runs (7 settings) and the link
+        model with 20 % loss stay below 1.6 mm against the applied plan point.
+    motor_gap_rad: largest |measured - applied plan point| motor position, rad.
+    motion_share: largest share of a motor's planned motion (over MOTION_WINDOW fresh echoes, at
+        least MOTION_FLOOR_RAD of it) that may fail to arrive.
+    torque_limit_mnm, torque_steps: |measured torque| above the limit for this many consecutive steps.
+    echo_age_steps: most steps the echo may stay unchanged (the robot follows a 10-point plan).
+    stale_rate: largest share of the last STALE_WINDOW steps without a new echo, in (0, 1].
+    Raises MpcConfigError naming the field, the value and the expectation.
+    """
+
+    enabled: bool = True
+    tracking_error_m: float = 0.002
+    motor_gap_rad: float = 1.0
+    motion_share: float = 0.9
+    torque_limit_mnm: float = 3.0
+    torque_steps: int = 5
+    echo_age_steps: int = 10
+    stale_rate: float = 0.5
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.enabled, bool):
+            raise MpcConfigError(f"supervisor enabled: expected True or False, got {self.enabled!r}")
+        for name in ("tracking_error_m", "motor_gap_rad", "torque_limit_mnm"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise MpcConfigError(f"{name}: expected a finite number > 0, got {value!r}")
+            object.__setattr__(self, name, float(value))
+        for name in ("torque_steps", "echo_age_steps"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= 1000:
+                raise MpcConfigError(f"{name}: expected an integer from 1 to 1000 (steps), got {value!r}")
+        share = self.motion_share
+        if isinstance(share, bool) or not (isinstance(share, (int, float)) and math.isfinite(share) and 0 < share <= 1):
+            raise MpcConfigError(f"motion_share: expected a number in (0, 1], got {share!r}")
+        object.__setattr__(self, "motion_share", float(share))
+        rate = self.stale_rate
+        if isinstance(rate, bool) or not (isinstance(rate, (int, float)) and math.isfinite(rate) and 0 < rate <= 1):
+            raise MpcConfigError(f"stale_rate: expected a number in (0, 1], got {rate!r}")
+        object.__setattr__(self, "stale_rate", float(rate))
+
+
+@dataclass(frozen=True)
+class PlanPoint:
+    """The plan point an echo names: motor positions (5,) rad, the path parameter it aims at, and
+    its planned increment over the plan's previous point (its start for point 0), rad (5,)."""
+
+    theta: np.ndarray
+    xi: float
+    increment: np.ndarray | None = None
+
+
+class Supervisor:
+    """Latching watchdog of one control loop (module docstring). ``path``: (radius_m, z_m, alpha_f_rad)."""
+
+    def __init__(self, config: SupervisorConfig, path: tuple[float, float, float], dt_s: float) -> None:
+        self.config = config
+        self._path = path
+        self._dt = dt_s
+        self.reset()
+
+    def reset(self) -> None:
+        self.fault = FaultCode.NONE
+        self.reason = ""
+        self.fault_step: int | None = None
+        self._last_echo: tuple[int, int] | None = None
+        self._age = 0
+        self._torque_run = 0
+        self._stale = collections.deque(maxlen=STALE_WINDOW)
+        self._gaps = collections.deque(maxlen=MOTION_WINDOW)  # (signed gap, |increment|) of fresh echoes
+
+    @property
+    def tripped(self) -> bool:
+        return self.fault != FaultCode.NONE
+
+    def observe(self, k: int, *, theta_meas: np.ndarray | None, tau_meas: np.ndarray | None,
+                echo: tuple[int, int] | None, point: PlanPoint | None, point_known: bool) -> FaultCode:
+        """Check step ``k`` (a controller step after the first command). Returns the (latched) fault.
+
+        theta_meas: (5,) measured motor positions, None if the measurement is not valid (only the
+            echo counters run). tau_meas: (6,) measured torques, mN·m, or None (not watched).
+        echo: (applied_step, applied_point) of the measurement, None if the caller gives none
+            (every step then counts as a fresh echo: a lock-step plant). point: the plan point that
+            echo names (or the last command, without an echo); point_known false: the echo names a
+            plan the controller does not have (too old, never sent, garbage): a link fault.
+        Never raises for non-finite inputs: a non-finite measurement is not judged here (the
+        controller brakes on it), a non-finite torque counts as over the limit.
+        """
+        if not self.config.enabled or self.tripped:
+            return self.fault
+        cfg = self.config
+        fresh = echo is None or self._last_echo is None or echo > self._last_echo
+        if echo is not None and fresh:
+            self._last_echo = echo
+        self._age = 0 if fresh else self._age + 1
+        self._stale.append(0 if fresh else 1)
+        if not point_known:
+            return self._trip(k, FaultCode.ECHO_AGE, f"echo names plan step {echo[0]} point {echo[1]}, "
+                                                     f"which this controller has not stored")
+        if self._age > cfg.echo_age_steps:
+            return self._trip(k, FaultCode.ECHO_AGE, f"echo age {self._age} steps > {cfg.echo_age_steps} "
+                                                     f"(sup_echo_age)")
+        if len(self._stale) == STALE_WINDOW:
+            rate = sum(self._stale) / STALE_WINDOW
+            if rate > cfg.stale_rate:
+                return self._trip(k, FaultCode.STALE_RATE, f"stale rate {rate:.2f} > {cfg.stale_rate:g} "
+                                                           f"(sup_stale_rate)")
+        if tau_meas is not None:
+            tau = np.asarray(tau_meas, dtype=float)
+            worst = float(np.max(np.abs(tau))) if tau.size else 0.0
+            over = not math.isfinite(worst) or worst > cfg.torque_limit_mnm
+            self._torque_run = self._torque_run + 1 if over else 0
+            if self._torque_run >= cfg.torque_steps:
+                return self._trip(k, FaultCode.TORQUE, f"torque {worst:.3g} mN.m > {cfg.torque_limit_mnm:g} mN.m "
+                                                       f"(sup_torque_limit) for {self._torque_run} steps")
+        if theta_meas is None or point is None or not np.all(np.isfinite(theta_meas)):
+            return self.fault
+        signed = theta_meas - point.theta
+        gap = float(np.max(np.abs(signed)))
+        if gap > cfg.motor_gap_rad:
+            return self._trip(k, FaultCode.MOTOR_GAP, f"motor gap {gap:.3g} rad > {cfg.motor_gap_rad:g} rad "
+                                                      f"(sup_motor_gap)")
+        if fresh and point.increment is not None:
+            self._gaps.append((signed, np.abs(point.increment)))
+            if len(self._gaps) == MOTION_WINDOW:
+                missing = np.abs(sum(g for g, _ in self._gaps))
+                planned = sum(p for _, p in self._gaps)
+                judged = planned >= MOTION_FLOOR_RAD
+                share = np.where(judged, missing / np.maximum(planned, MOTION_FLOOR_RAD), 0.0)
+                m = int(np.argmax(share))
+                if share[m] > cfg.motion_share:
+                    return self._trip(k, FaultCode.MOTOR_GAP, f"motor {m}: {share[m]:.3f} of its planned motion "
+                                      f"({planned[m]:.3g} rad) did not arrive > {cfg.motion_share:g} "
+                                      f"(sup_motion_share)")
+        tip = np.asarray(K.tip_position_np(theta_meas))
+        ref = np.asarray(K.path_point(point.xi, *self._path))
+        err = float(np.max(np.abs(tip - ref)))
+        if not err <= cfg.tracking_error_m:  # NaN from a far-off state counts as a breach too
+            return self._trip(k, FaultCode.TRACKING, f"tracking error {1e3 * err:.3g} mm > "
+                                                     f"{1e3 * cfg.tracking_error_m:g} mm (sup_tracking_error)")
+        return self.fault
+
+    def _trip(self, k: int, code: FaultCode, what: str) -> FaultCode:
+        self.fault, self.fault_step = code, k
+        self.reason = f"{what} at t = {k * self._dt:.2f} s"
+        return code
