@@ -52,8 +52,16 @@ CONTROLLER_INVALID: dict[str, tuple[str, ...]] = {
     "solver_mode": ("'sqp'", "''"),
     "velocity_anchor": ("'estimated'",),
     "solve_time_budget": ("-0.001", "nan"),
-    "measurement_delay": ("-1", "6"),
+    "measurement_delay": ("-2", "6"),
     "model_file": ("'/nonexistent/torque_model.npz'", "'README.md'"),
+    "supervisor": ("2", "-1"),
+    "sup_tracking_error": ("0.0", "-0.002", "nan"),
+    "sup_motor_gap": ("0.0", "inf"),
+    "sup_motion_share": ("0.0", "1.5", "nan"),
+    "sup_torque_limit": ("-3.0", "nan"),
+    "sup_torque_steps": ("0", "-5", "1001"),
+    "sup_echo_age": ("0", "100000"),
+    "sup_stale_rate": ("0.0", "1.01", "-inf"),
 }
 #: Invalid values per plant FMU parameter.
 PLANT_INVALID: dict[str, tuple[str, ...]] = {
