@@ -178,3 +178,46 @@ def test_closed_loop_with_the_plant_fmu_tracks_and_holds_the_bounds(project_fmus
     assert summary["violations"]["theta_ddot"] == 0
     assert max(summary["err_max_mm"]) < 2.0
     assert summary["steps"] == 100
+
+
+def test_the_streamed_plan_brake_decel_and_cmd_step_are_written(project_fmus):
+    from fmu_controller import safety
+    from fmu_controller.mpc_config import MpcConfig
+    from plant_models.contract import PLAN_POINTS, plan_theta_dot_name, plan_theta_name
+
+    bounds = safety.MotionBounds.from_config(MpcConfig(theta_dot_max_rad_s=10.0, theta_ddot_max_rad_s2=7.5))
+    with controller(project_fmus, theta_dot_max=10.0, theta_ddot_max=7.5) as (slave, vr, theta0):
+        assert slave.getReal([vr["brake_decel"]]) == [7.5]
+        theta, theta_dot = np.array(theta0), np.zeros(5)
+        for k in range(30):
+            slave.setReal([vr[f"theta_{m}"] for m in MOTOR_NAMES], list(theta))
+            slave.setReal([vr[f"theta_dot_{m}"] for m in MOTOR_NAMES], list(theta_dot))
+            slave.setInteger([vr["applied_step"], vr["applied_point"]], [k - 1, 0])  # a lock-step plant
+            slave.doStep(currentCommunicationPoint=k * 0.01, communicationStepSize=0.01)
+            assert slave.getInteger([vr["cmd_step"], vr["fault"]]) == [k, 0]
+            points = [_commands(slave, vr)[:2]]
+            points += [(np.array(slave.getReal([vr[plan_theta_name(m, j)] for m in MOTOR_NAMES])),
+                        np.array(slave.getReal([vr[plan_theta_dot_name(m, j)] for m in MOTOR_NAMES])))
+                       for j in range(1, PLAN_POINTS)]
+            for pt, pv in points:
+                assert safety.violation(bounds, pt, pv) <= 1e-9
+            theta, theta_dot = points[0]
+        # a plan, not a repeated command: the later points run ahead along the path
+        assert np.max(np.abs(points[-1][0] - points[0][0])) > 1e-3
+        assert slave.getString([vr["fault_reason"]]) == [b""] and not slave.getBoolean([vr["halted"]])[0]
+
+
+def test_an_echo_naming_no_plan_latches_a_supervised_stop_with_its_reason(project_fmus):
+    with controller(project_fmus) as (slave, vr, theta0):
+        theta = list(theta0)
+        for k in range(40):
+            slave.setReal([vr[f"theta_{m}"] for m in MOTOR_NAMES], theta)
+            slave.setInteger([vr["applied_step"], vr["applied_point"]], [k - 1 if k < 5 else -5, 0])
+            slave.doStep(currentCommunicationPoint=k * 0.01, communicationStepSize=0.01)
+            theta = list(_commands(slave, vr)[0])
+            if k == 5:
+                assert slave.getInteger([vr["fault"], vr["status"]]) == [4, 6]
+                reason = slave.getString([vr["fault_reason"]])[0].decode()
+                assert "plan step -5" in reason and reason.endswith("at t = 0.05 s")
+        assert slave.getInteger([vr["status"]]) == [6] and slave.getBoolean([vr["halted"]]) == [True]
+        assert np.all(_commands(slave, vr)[1] == 0.0)
