@@ -58,7 +58,9 @@ def test_fmpy_reads_the_scenario_connections_and_parameters(ssp, project_fmus):
     assert comps == {"controller": "resources/TendonMpc.fmu", "plant": "resources/MicroIgesPlant.fmu"}
     read = {(f"{c.startElement}.{c.startConnector}", f"{c.endElement}.{c.endConnector}")
             for c in ssd.system.connections}
-    assert read == _pairs(system) and len(read) == 28 == ssp.connections  # 16 + 1 measured, 10 + 1 commanded
+    # measured: 16 + state_valid + the echo (applied_step, applied_point); commanded: 10 + 90 streamed plan
+    # points + brake_decel, cmd_step, cmd_valid
+    assert read == _pairs(system) and len(read) == 122 == ssp.connections
     expected = {f"{c.name}.{k}": float(v) for c in system.components for k, v in c.parameters.items()}
     got = {p.name: float(p.value) for p in bound_parameter_set(ssp.path).parameters}
     assert got == expected and got["controller.theta_dot_max"] == 100.0  # test 2's bound
