@@ -176,7 +176,8 @@ def _parameters() -> list[FmuParameter]:
         FmuParameter(name="velocity_anchor", type="String", unit="", start="plan", config_field="velocity_anchor",
                      description="plan: start each plan from the previous plan's velocity (the servo's lag "
                                  "stays out of the plan); measured: from the measured velocity"),
-        FmuParameter(name="measurement_delay", type="Integer", unit="", start=-1, config_field="measurement_delay_steps",
+        FmuParameter(name="measurement_delay", type="Integer", unit="", start=-1,
+                     config_field="measurement_delay_steps",
                      description="-1: the loop's delay read every step from the plant slot's echo (applied_step, "
                                  "applied_point); 0..5: a fixed delay in steps between the measured state and the "
                                  "moment a new command acts, for a plant slot that echoes nothing"),

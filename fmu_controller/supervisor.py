@@ -11,8 +11,10 @@ the plans it sent), and checks five things, each against a threshold of :class:`
    against the sum of the planned increments of the applied points. The plan restarts from the
    measured position every step, so a stalled motor never shows a large gap at one step (the
    MPC re-anchors and slows the path down around it); it shows as planned motion that never
-   arrives, step after step (measured: a stalled roll motor leaves 0.8-1.0 of its planned motion
-   undelivered, a working one under 20 % loss and timing jitter at most 0.3);
+   arrives, step after step (measured over 20 fresh echoes: a stalled motor leaves 0.9-1.0 of its
+   planned motion undelivered, a working one at most 0.43 in the 7 Table II settings under 20 %
+   loss and timing jitter). A motor planned to move less than MOTION_FLOOR_RAD per window is not
+   judged: its stall cannot be told from servo error, and the MPC reaches the path around it;
 3. torque: largest measured |tau| above a servo limit for some consecutive steps (mN·m);
 4. echo age: steps since the echo last advanced (a dead link, or an echo naming a plan that is not
    stored any more or never was);
@@ -34,6 +36,7 @@ import numpy as np
 
 from fmu_controller.errors import MpcConfigError
 from plant_models import kinematics as K
+from plant_models.params import MOTOR_NAMES
 
 #: Steps over which the stale rate is taken (1 s at 10 ms).
 STALE_WINDOW = 100
@@ -191,7 +194,8 @@ class Supervisor:
                 share = np.where(judged, missing / np.maximum(planned, MOTION_FLOOR_RAD), 0.0)
                 m = int(np.argmax(share))
                 if share[m] > cfg.motion_share:
-                    return self._trip(k, FaultCode.MOTOR_GAP, f"motor {m}: {share[m]:.3f} of its planned motion "
+                    return self._trip(k, FaultCode.MOTOR_GAP,
+                                      f"motor {MOTOR_NAMES[m]}: {share[m]:.3f} of its planned motion "
                                       f"({planned[m]:.3g} rad) did not arrive > {cfg.motion_share:g} "
                                       f"(sup_motion_share)")
         tip = np.asarray(K.tip_position_np(theta_meas))

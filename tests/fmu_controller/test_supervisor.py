@@ -37,14 +37,24 @@ def _assert_stop(run, at: int, code: FaultCode):
 
 # --- fault injection --------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("at", [300, 1500, 2600])
-def test_a_stalled_roll_motor_ends_in_a_supervised_stop(at):
-    """The roll motor carries the circle; frozen, its planned motion never arrives (the MPC alone
-    would re-anchor on it every step and crawl)."""
-    run, ctl = run_link(steps=at + 120, stall_motor=0, stall_at=at, after_fault_steps=60)
+@pytest.mark.parametrize("motor, at", [(0, 300), (0, 1500), (0, 2600), (3, 150), (3, 300), (1, 100), (2, 100)])
+def test_a_stalled_motor_that_is_planned_to_move_ends_in_a_supervised_stop(motor, at):
+    """Roll carries the circle all along; the elbows and the wrist move in the first seconds of
+    test 2. Frozen, a motor's planned motion never arrives (the MPC alone would re-anchor on it
+    every step and crawl)."""
+    run, ctl = run_link(steps=at + 120, stall_motor=motor, stall_at=at, after_fault_steps=60)
     _assert_stop(run, at, FaultCode.MOTOR_GAP)
-    assert "sup_motion_share" in run.fault_reason
-    assert np.all(run.statuses[:at] != MpcStatus.SUPERVISED_STOP)
+    assert "sup_motion_share" in run.fault_reason and f"motor {'R e1 e2 W j1'.split()[motor]}:" in run.fault_reason
+    assert all(s != MpcStatus.SUPERVISED_STOP for s in run.statuses[:at])
+
+
+def test_a_stalled_motor_the_plan_holds_nearly_still_trips_nothing_and_the_tip_keeps_tracking():
+    """The limit of what can be seen: at 5 s of test 2 the wrist is planned to move ~0.05 rad per
+    0.25 s, less than the servo's error under timing jitter; frozen there, the MPC reaches the
+    path with the other motors (the tip stays within the clean run's error). Not a fault yet."""
+    run, _ = run_link(steps=800, stall_motor=3, stall_at=500)
+    assert run.fault == 0
+    assert run.err_max_m < 2.0e-3 and run.cmd_violation_max <= 1e-9
 
 
 @pytest.mark.parametrize("motor, at", [(0, 300), (1, 300), (3, 300), (0, 1500), (2, 1500)])
@@ -228,7 +238,8 @@ def test_tracking_error_names_threshold_and_time():
     assert ok == 0
     off = sup.observe(4173, theta_meas=theta, tau_meas=None, echo=None, point=PlanPoint(theta, 0.32), point_known=True)
     assert off == FaultCode.TRACKING
-    assert sup.reason.startswith("tracking error ") and sup.reason.endswith("mm > 2 mm (sup_tracking_error) at t = 41.73 s")
+    assert sup.reason.startswith("tracking error ")
+    assert sup.reason.endswith("mm > 2 mm (sup_tracking_error) at t = 41.73 s")
 
 
 def test_disabled_supervisor_never_trips():

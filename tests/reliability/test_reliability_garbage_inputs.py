@@ -2,10 +2,11 @@
 
 Garbage: NaN, +inf, -inf, +1e300, -1e300 and -0.0 (a valid number that must not be mistaken
 for garbage); on the controller's Integer echo inputs (applied_step, applied_point) absurd steps
-(-5, 2**31-1, a step in the future, -2**31) and points. Nothing may crash; what the FMU did must show on an output (the controller's
-``status``/``fallback_count``, the plant's ``rejected_commands``/``clamped_commands``); the
-controller's commands stay finite, inside the hard bounds and viable; the plant's state stays
-finite and its torques inside the drive's saturation.
+(-5, 2**31-1, a step in the future, -2**31) and points. Nothing may crash; what the FMU did must
+show on an output (the controller's ``status``/``fallback_count``/``fault``, the plant's
+``rejected_commands``/``clamped_commands``); the controller's commands and every streamed plan
+point stay finite, inside the hard bounds and viable; the plant's state stays finite and its
+torques inside the drive's saturation.
 """
 
 from __future__ import annotations
