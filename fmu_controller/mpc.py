@@ -9,8 +9,13 @@ One step (real-time iteration, :mod:`fmu_controller.mpc_problem` for the problem
    (``PLAN_STORE`` of them), and the robot echoes which point (ks, j) of which plan it had applied
    when the state was measured. With d = (k - 1) - (ks + j) plan steps between that point and the
    start of this command:
-   d >= 0: theta0 = theta_meas + (c_{k-1}.theta - P_ks[j].theta), v0 = c_{k-1}.v: the robot's
-   tracking offset carried to where the last command leads (d = 0 in lock-step: theta0 = theta_meas);
+   d >= 0: theta0 = c_{k-1}.theta + g_d (theta_meas - P_ks[j].theta), v0 = c_{k-1}.v: the robot's
+   tracking error at the applied point carried to where the last command leads (d = 0, lock-step:
+   theta0 = theta_meas). g_d = OFFSET_DECAY_PER_STEP ** d: a position servo closes its error
+   within a few ticks, and carrying the whole old error (g = 1, the design's first rule) closes a
+   position loop over the delay: measured in the link model, a total delay of 3 steps (20 ms
+   each way on the HIL link) made it oscillate to 18-41 mm and the torque bound; with g_d = 0.5**d
+   every delay up to 6 steps tracks as lock-step does (1.54 mm, same path speed);
    d < 0 (the robot ran ahead along the plan while the controller stalled): theta0 = theta_meas,
    v0 = P_ks[j].v; nothing applied yet (ks = -1): the offset from the first plan's anchor.
    The velocity is the plan's (``velocity_anchor="plan"``, always: on a position-servoed plant
@@ -78,6 +83,9 @@ log = logging.getLogger(__name__)
 POSTURE_TABLE_POINTS = 161
 #: Sent plans kept for the echo (0.16 s): an echo naming an older one is a link fault.
 PLAN_STORE = 16
+#: How much of the robot's tracking error at the applied point is carried per step of delay d
+#: into the handover point (gain OFFSET_DECAY_PER_STEP ** d; d = 0: all of it, theta0 = theta_meas).
+OFFSET_DECAY_PER_STEP = 0.5
 
 
 class TorqueLinearizer(Protocol):
@@ -443,8 +451,14 @@ class MpcController:
             return theta_m, (c_v.copy() if plan_v else v_m)
         p_theta, p_v, _, _ = sent
         d = (k - 1) - (echo[0] + echo[1])
-        if d >= 0:
+        if d == 0:  # the measurement answers the last command (lock-step: c_{k-1} is P_ks[j])
             return theta_m + (c_theta - p_theta), (c_v.copy() if plan_v else v_m + (c_v - p_v))
+        if d > 0:
+            # c_{k-1} plus the robot's tracking error at the applied point, decayed over the d steps
+            # since as the servo closes its loop (module docstring: carried whole, it is a delayed
+            # position loop that oscillates once the delay reaches 3 steps).
+            gain = OFFSET_DECAY_PER_STEP ** d
+            return c_theta + gain * (theta_m - p_theta), (c_v.copy() if plan_v else c_v + gain * (v_m - p_v))
         return theta_m, (p_v.copy() if plan_v else v_m)
 
     # --- pieces ---------------------------------------------------------------------------------------

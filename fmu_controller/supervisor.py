@@ -7,14 +7,13 @@ the plans it sent), and checks five things, each against a threshold of :class:`
 
 1. tracking error: largest axis of |P(theta_meas) - P_d(xi of the applied point)| (m);
 2. motor gap: largest |theta_meas - theta of the applied point| over the motors (rad), and the
-   motion a motor did not deliver: over the last ``MOTION_WINDOW`` fresh echoes, |sum of the gaps|
-   against the sum of the planned increments of the applied points. The plan restarts from the
-   measured position every step, so a stalled motor never shows a large gap at one step (the
-   MPC re-anchors and slows the path down around it); it shows as planned motion that never
-   arrives, step after step (measured over 20 fresh echoes: a stalled motor leaves 0.9-1.0 of its
-   planned motion undelivered, a working one at most 0.43 in the 7 Table II settings under 20 %
-   loss and timing jitter). A motor planned to move less than MOTION_FLOOR_RAD per window is not
-   judged: its stall cannot be told from servo error, and the MPC reaches the path around it;
+   motion a motor did not deliver: over the last ``MOTION_WINDOW`` fresh echoes, the sum of the
+   planned increments of the applied points against how far the motor really moved meanwhile.
+   The plan restarts from the measured position every step, so a stalled motor never shows a
+   large gap (the MPC re-anchors and slows the path down around it: the gap stays one step's
+   increment, or a few under link delay, as large as a working servo's lag); it shows as planned
+   motion that never arrives. A motor planned to move less than MOTION_FLOOR_RAD per window is
+   not judged: its stall cannot be told from servo error, and the MPC reaches the path around it;
 3. torque: largest measured |tau| above a servo limit for some consecutive steps (mN·m);
 4. echo age: steps since the echo last advanced (a dead link, or an echo naming a plan that is not
    stored any more or never was);
@@ -132,7 +131,8 @@ class Supervisor:
         self._age = 0
         self._torque_run = 0
         self._stale = collections.deque(maxlen=STALE_WINDOW)
-        self._gaps = collections.deque(maxlen=MOTION_WINDOW)  # (signed gap, |increment|) of fresh echoes
+        # (theta_meas, planned increment of the applied point) of the last fresh echoes
+        self._motion = collections.deque(maxlen=MOTION_WINDOW + 1)
 
     @property
     def tripped(self) -> bool:
@@ -186,17 +186,21 @@ class Supervisor:
             return self._trip(k, FaultCode.MOTOR_GAP, f"motor gap {gap:.3g} rad > {cfg.motor_gap_rad:g} rad "
                                                       f"(sup_motor_gap)")
         if fresh and point.increment is not None:
-            self._gaps.append((signed, np.abs(point.increment)))
-            if len(self._gaps) == MOTION_WINDOW:
-                missing = np.abs(sum(g for g, _ in self._gaps))
-                planned = sum(p for _, p in self._gaps)
-                judged = planned >= MOTION_FLOOR_RAD
-                share = np.where(judged, missing / np.maximum(planned, MOTION_FLOOR_RAD), 0.0)
+            self._motion.append((theta_meas.copy(), point.increment))
+            if len(self._motion) == MOTION_WINDOW + 1:
+                # planned: the increments of the applied points after the window's first sample;
+                # delivered: how far the motor really went meanwhile, along the planned direction.
+                planned = sum(inc for _, inc in list(self._motion)[1:])
+                moved = self._motion[-1][0] - self._motion[0][0]
+                size = np.abs(planned)
+                judged = size >= MOTION_FLOOR_RAD
+                share = np.where(judged, (planned - moved) * np.sign(planned) / np.maximum(size, MOTION_FLOOR_RAD),
+                                 0.0)
                 m = int(np.argmax(share))
                 if share[m] > cfg.motion_share:
                     return self._trip(k, FaultCode.MOTOR_GAP,
                                       f"motor {MOTOR_NAMES[m]}: {share[m]:.3f} of its planned motion "
-                                      f"({planned[m]:.3g} rad) did not arrive > {cfg.motion_share:g} "
+                                      f"({size[m]:.3g} rad) did not arrive > {cfg.motion_share:g} "
                                       f"(sup_motion_share)")
         tip = np.asarray(K.tip_position_np(theta_meas))
         ref = np.asarray(K.path_point(point.xi, *self._path))

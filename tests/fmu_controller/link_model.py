@@ -103,13 +103,16 @@ def run_link(*, steps: int, seed: int = 0, p_cmd: float = 0.0, p_state: float = 
              stall_motor: int | None = None, stall_at: int | None = None,
              friction_motor: int | None = None, friction_at: int | None = None, friction_nm: float = 0.05,
              controller: MpcController | None = None, config=None, xi0: float = 0.0,
-             after_fault_steps: int = 0, supervisor=None) -> tuple[LinkRun, MpcController]:
+             after_fault_steps: int = 0, supervisor=None, lag: tuple[int, int] | None = None,
+             state_lag: int = 0) -> tuple[LinkRun, MpcController]:
     """Run the loop for ``steps`` steps (see the module docstring); returns what it saw and the controller.
 
     stale_from/stale_len: a burst of lost states. stall_motor/stall_at: that motor's servo target
     frozen from step stall_at on. friction_motor/friction_at: that motor's Coulomb friction raised
     to ``friction_nm`` (N·m) from friction_at on (a seized joint: far beyond the servo's torque).
     The run ends ``after_fault_steps`` steps after the controller reports a fault.
+    lag=(lo, hi): commands take lo..hi ticks (uniform; replaces ``timing``); state_lag: the published
+    state is the one of state_lag ticks before (a link delay in the state direction too).
     """
     cfg = link_config() if config is None else config
     kw = {} if supervisor is None else {"supervisor": supervisor}
@@ -134,6 +137,7 @@ def run_link(*, steps: int, seed: int = 0, p_cmd: float = 0.0, p_state: float = 
     point = 0
     target_t, target_v = theta_start.copy(), np.zeros(5)
     frozen = None
+    history = []  # states after each tick (for state_lag)
     run = LinkRun()
     applied_xi = {}  # cmd_step -> xi per point (for the tracking error against the applied point)
     for k in range(steps):
@@ -159,8 +163,11 @@ def run_link(*, steps: int, seed: int = 0, p_cmd: float = 0.0, p_state: float = 
         elif u_cmd < p_cmd:
             run.lost_cmd += 1
         else:
-            lag = 0 if timing == "same" else 1 if timing == "late" else int(u_lag >= 0.5)
-            inbox.setdefault(k + lag, []).append((k, st_t.copy(), st_v.copy()))
+            if lag is not None:
+                delay = lag[0] + min(int(u_lag * (lag[1] - lag[0] + 1)), lag[1] - lag[0])
+            else:
+                delay = 0 if timing == "same" else 1 if timing == "late" else int(u_lag >= 0.5)
+            inbox.setdefault(k + delay, []).append((k, st_t.copy(), st_v.copy()))
         # robot tick k
         newest = max(inbox.pop(k, []), key=lambda x: x[0], default=None)
         if newest is not None and (current is None or newest[0] > current[0]):
@@ -185,10 +192,13 @@ def run_link(*, steps: int, seed: int = 0, p_cmd: float = 0.0, p_state: float = 
             plant._set_constants()  # test support: the fault is a changed plant, mid-run
         out = plant.step(cmd_t, cmd_v, valid=current is not None)
         echo = (current[0], point) if current is not None else (-1, 0)
+        history.append((out.theta.copy(), out.theta_dot.copy(), out.tau_mnm.copy(), *echo))
         if u_state < p_state or k in stale_at:
             run.stale += 1
-        else:
-            meas = (out.theta.copy(), out.theta_dot.copy(), out.tau_mnm.copy(), *echo)
+        elif len(history) > state_lag:
+            meas = history[-1 - state_lag]
+        if len(history) > state_lag + 1:
+            history.pop(0)
         # facts of this tick, against the point the robot applied
         p_ref = np.asarray(K.path_point(ctl.xi, *path))
         run.err_max_m = max(run.err_max_m, float(np.max(np.abs(np.asarray(out.tip) - p_ref))))

@@ -14,7 +14,7 @@ import pytest
 
 from fmu_controller import safety
 from fmu_controller.errors import MpcConfigError
-from fmu_controller.mpc import MpcController
+from fmu_controller.mpc import OFFSET_DECAY_PER_STEP, MpcController
 from fmu_controller.mpc_result import MpcStatus
 from fmu_controller.supervisor import FaultCode, PlanPoint, Supervisor, SupervisorConfig
 from link_model import link_config, run_link, torque_model
@@ -169,7 +169,7 @@ def test_brake_ticks_is_the_contracts_braking_law_in_closed_form():
 
 # --- the handover point from the echo --------------------------------------------------------------------
 
-def test_lock_step_echo_equals_no_echo_and_a_stale_echo_carries_the_offset():
+def test_lock_step_echo_equals_no_echo_and_a_stale_echo_carries_the_decayed_offset():
     a, b = _controller(), _controller()
     theta, v = _start(a)
     first_a = a.step(theta, v, applied_step=-1, applied_point=0, step_index=0)
@@ -179,8 +179,8 @@ def test_lock_step_echo_equals_no_echo_and_a_stale_echo_carries_the_offset():
     lock_a = a.step(reached, v, applied_step=0, applied_point=0, step_index=1)
     lock_b = b.step(reached, v)
     np.testing.assert_array_equal(lock_a.command.theta_rad, lock_b.command.theta_rad)
-    # A stale state (the one of step 0, echo 0/0) at step 2: the plan starts where the last command
-    # leads, offset by the robot's error against the point it had applied.
+    # A stale state (the one of step 0, echo 0/0) at step 2 (d = 1): the plan starts where the last
+    # command leads, offset by the robot's error against the point it had applied, decayed once.
     c = _controller()
     c.step(theta, v, applied_step=-1, step_index=0)
     c.step(reached, v, applied_step=0, applied_point=0, step_index=1)
@@ -189,7 +189,22 @@ def test_lock_step_echo_equals_no_echo_and_a_stale_echo_carries_the_offset():
     orig = c._linearize
     c._linearize = lambda th, w: started.append(th.copy()) or orig(th, w)
     c.step(reached, v, applied_step=0, applied_point=0, step_index=2)
-    np.testing.assert_allclose(started[0], reached + (last - first_a.command.theta_rad), atol=1e-12)
+    gain = OFFSET_DECAY_PER_STEP
+    np.testing.assert_allclose(started[0], last + gain * (reached - first_a.command.theta_rad), atol=1e-12)
+
+
+@pytest.mark.parametrize("lag, state_lag", [((2, 2), 1), ((3, 3), 3), ((1, 3), 2), ((2, 4), 2)])
+def test_link_delays_of_several_steps_track_as_lock_step_does(lag, state_lag):
+    """20-40 ms each way: with the whole old tracking error carried into the plan (the first
+    rule), a total delay of 3 steps oscillated to 18-41 mm; decayed, it tracks."""
+    run, _ = run_link(steps=600, lag=lag, state_lag=state_lag, seed=2)
+    _assert_tracks_clean(run)
+
+
+def _assert_tracks_clean(run):
+    assert run.fault == 0, run.fault_reason
+    assert run.err_max_m < 2.0e-3 and run.vcmd_max < 10.0 and run.tau_max_mnm < 1.0
+    assert run.cmd_violation_max <= 1e-9
 
 
 def test_without_echo_and_torques_the_controller_runs_and_the_supervisor_watches_positions():
