@@ -324,7 +324,9 @@ class MpcController:
         if theta_m.shape != (NM,) or v_m.shape != (NM,):
             raise MpcInputError(f"theta_meas, theta_dot_meas: expected shapes ({NM},), got {theta_m.shape}, {v_m.shape}")
         valid = bool(state_valid) and safety.all_finite(theta_m, v_m)
-        echo = _echo(applied_step, applied_point)
+        # A fixed delay is for a plant slot that echoes nothing: whatever its echo inputs hold
+        # (their start values) is not read, by the plan or by the supervisor.
+        echo = _echo(applied_step, applied_point) if self.config.measurement_delay_steps == ECHO_DELAY else None
         sent = self._lookup(echo) if valid else None
         if self._last_command is not None:  # before the first command there is nothing to supervise
             known = sent is not None or not valid or echo is None or echo[0] == -1
