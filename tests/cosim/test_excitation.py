@@ -13,7 +13,7 @@ from cosim.excitation import (PAPER_SAMPLES, ExcitationConfig, build_excitation,
 from cosim.schedule import read_schedule_csv
 from plant_models import kinematics as K
 from plant_models import params as P
-from plant_models.contract import PLANT_INPUTS, reals
+from plant_models import plant_spec
 
 BOUNDS = np.asarray(P.THETA_MAX_RAD)
 AMPLITUDE_DEG = 5.0
@@ -102,7 +102,9 @@ def test_schedule_csv_round_trips_through_the_masters_reader(tmp_path) -> None:
     exc = build_excitation(ExcitationConfig(n_points=2, combinations=(0, 5, 31), approach_s=1.0))
     path = write_schedule_csv(exc, tmp_path / "schedule.csv")
     table = read_schedule_csv(path, "linear")
-    assert set(table.signals) == {s.name for s in reals(PLANT_INPUTS)}  # cmd_valid keeps its start, true
+    # the commanded motion only: cmd_valid keeps its start (true), the streamed plan and cmd_step are for
+    # a robot on its own clock and stay at their starts
+    assert set(table.signals) == set(plant_spec.THETA_CMD_NAMES + plant_spec.THETA_DOT_CMD_NAMES)
     assert table.units["theta_cmd_W"] == "rad" and table.units["theta_dot_cmd_j1"] == "rad/s"
     np.testing.assert_allclose(table.time_s, exc.time_s, atol=1e-12)
     np.testing.assert_allclose(table.values["theta_cmd_R"], exc.theta_cmd[:, 0], rtol=1e-11, atol=1e-11)

@@ -25,6 +25,7 @@ from cosim.ssp_export import (HIL_SSD_NAME, REALTIME_ANNOTATION, SSD_NAME, SspEx
                               export_ssp, hil_variant, replay_ssp, simulate_with_fmpy)
 from cosim.system import COUPLINGS
 from cosim.system import load_system
+from plant_models.contract import PLANT_INPUTS, PLANT_OUTPUTS
 from cosim.tracking_report import read_trajectory
 from plant_models.params import MOTOR_NAMES
 
@@ -58,7 +59,10 @@ def test_fmpy_reads_the_scenario_connections_and_parameters(ssp, project_fmus):
     assert comps == {"controller": "resources/TendonMpc.fmu", "plant": "resources/MicroIgesPlant.fmu"}
     read = {(f"{c.startElement}.{c.startConnector}", f"{c.endElement}.{c.endConnector}")
             for c in ssd.system.connections}
-    assert read == _pairs(system) and len(read) == 28 == ssp.connections  # 16 + 1 measured, 10 + 1 commanded
+    # every contract output to the controller (16 measured, the echo, state_valid) and every contract
+    # input from it (the command, the streamed plan, brake_decel, cmd_step, cmd_valid)
+    contract = len(PLANT_OUTPUTS) + len(PLANT_INPUTS)
+    assert read == _pairs(system) and len(read) == contract == ssp.connections
     expected = {f"{c.name}.{k}": float(v) for c in system.components for k, v in c.parameters.items()}
     got = {p.name: float(p.value) for p in bound_parameter_set(ssp.path).parameters}
     assert got == expected and got["controller.theta_dot_max"] == 100.0  # test 2's bound
