@@ -1,0 +1,13 @@
+"""Hardware in the loop: the wire protocol, the adapter FMU's link, the robot emulator.
+
+Self-contained: it imports nothing else of :mod:`cosim` (only :mod:`plant_models`, the standard
+library, fmpy and pythonfmu), so ``HilAdapter.fmu`` bundles this package alone and editing any
+other part of ``cosim`` leaves the FMU's bundle digest, and so the master's shared-module check,
+unchanged. ``docs/hil-protocol.md`` is the normative description of the protocol.
+
+- :mod:`cosim.hil.protocol`: datagram layout, encode/decode (pure).
+- :mod:`cosim.hil.keys`: key files, key derivation, the HMAC tag.
+- :mod:`cosim.hil.link`: the adapter's UDP client.
+- :mod:`cosim.hil.emulator`: the robot side around a plant (``python -m cosim emulate``).
+- :mod:`cosim.hil.spec`: the adapter FMU's variables; ``adapter_fmu.py`` its pythonfmu wrapper.
+"""

@@ -1,0 +1,151 @@
+"""Pre-shared key files, the session-key derivation and the datagram tag (HMAC-SHA256).
+
+A key file is a text file holding at least 32 hex digits (16 bytes; ``python -m cosim hil-key F``
+writes 64, a 32-byte key); whitespace and line breaks between digits are ignored, lines starting
+with ``#`` are comments. It must not be readable or writable by group or others (mode 0600 or
+stricter): a key anyone on the machine can read authenticates nobody.
+
+Keys (``docs/hil-protocol.md``, "Authentication", has a test vector checked by the tests):
+
+- hello key ``K_h = HMAC-SHA256(psk, b"MIHL v2 hello")``: tags HELLO and WELCOME, the two
+  datagrams sent before both nonces are known;
+- session key ``K_s = HMAC-SHA256(psk, b"MIHL v2 session" | session (u32 LE) | nonce_a | nonce_r)``:
+  tags every other datagram of that session. The robot's fresh nonce makes a recorded session
+  useless in a new one; the adapter's makes a recorded WELCOME useless.
+- tag = the first 16 bytes of ``HMAC-SHA256(key, every byte before the tag)``.
+
+Without a key file both sides use the empty psk: the tags then only catch corruption (like the
+CRC of version 1), which is why that is allowed on loopback only (see :func:`require_key_or_loopback`).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import ipaddress
+import os
+import stat
+import struct
+from pathlib import Path
+
+from cosim.hil.errors import HilConfigError, KeyFileError
+
+#: Bytes of the tag on every datagram.
+TAG_BYTES = 16
+#: Bytes of each side's nonce.
+NONCE_BYTES = 16
+#: Bytes of a key written by :func:`write_key_file`.
+NEW_KEY_BYTES = 32
+#: Fewest hex digits a key file must hold.
+MIN_KEY_HEX_DIGITS = 32
+#: The psk both sides use without a key file (loopback only).
+NO_KEY = b""
+
+_HELLO_LABEL = b"MIHL v2 hello"
+_SESSION_LABEL = b"MIHL v2 session"
+
+
+def hello_key(psk: bytes) -> bytes:
+    """The key that tags HELLO and WELCOME (32 bytes)."""
+    return hmac.new(psk, _HELLO_LABEL, hashlib.sha256).digest()
+
+
+def session_key(psk: bytes, session: int, nonce_a: bytes, nonce_r: bytes) -> bytes:
+    """The key that tags every COMMAND, STATE and BYE of one session (32 bytes).
+
+    Raises ValueError for a nonce that is not :data:`NONCE_BYTES` long or a session outside u32.
+    """
+    if len(nonce_a) != NONCE_BYTES or len(nonce_r) != NONCE_BYTES:
+        raise ValueError(f"nonces: expected {NONCE_BYTES} bytes each, got {len(nonce_a)} and {len(nonce_r)}")
+    return hmac.new(psk, _SESSION_LABEL + struct.pack("<I", session) + nonce_a + nonce_r, hashlib.sha256).digest()
+
+
+def tag(key: bytes, body: bytes) -> bytes:
+    """The 16-byte tag of ``body`` (header and payload)."""
+    return hmac.new(key, body, hashlib.sha256).digest()[:TAG_BYTES]
+
+
+def tag_ok(key: bytes, body: bytes, received: bytes) -> bool:
+    """Whether ``received`` is the tag of ``body`` (constant-time compare)."""
+    return hmac.compare_digest(tag(key, body), received)
+
+
+def new_nonce() -> bytes:
+    return os.urandom(NONCE_BYTES)
+
+
+def load_key(path: str | os.PathLike) -> bytes:
+    """The pre-shared key in the key file ``path``.
+
+    Raises:
+        KeyFileError: the file is missing or unreadable; readable or writable by group or others
+            (the message gives its mode and the fix); or not at least 32 hex digits.
+    """
+    path = Path(path)
+    try:
+        info = path.stat()
+    except OSError as exc:
+        raise KeyFileError(f"key file {path}: cannot read it: {exc.strerror or exc}") from exc
+    if not stat.S_ISREG(info.st_mode):
+        raise KeyFileError(f"key file {path}: expected a regular file, got mode {stat.filemode(info.st_mode)}")
+    mode = stat.S_IMODE(info.st_mode)
+    if mode & 0o077:
+        raise KeyFileError(f"key file {path} has mode {mode:04o} ({stat.filemode(info.st_mode)}): it is readable or "
+                           f"writable by group or others; expected 0600 or stricter (chmod 600 {path})")
+    try:
+        text = path.read_text(encoding="ascii")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise KeyFileError(f"key file {path}: cannot read it as ASCII text: {exc}") from exc
+    digits = "".join("".join(line.split()) for line in text.splitlines() if not line.lstrip().startswith("#"))
+    if len(digits) < MIN_KEY_HEX_DIGITS or len(digits) % 2:
+        raise KeyFileError(f"key file {path}: expected an even number of at least {MIN_KEY_HEX_DIGITS} hex digits, "
+                           f"got {len(digits)} characters (write one with 'python -m cosim hil-key {path}')")
+    try:
+        return bytes.fromhex(digits)
+    except ValueError:
+        raise KeyFileError(f"key file {path}: expected hex digits only (0-9, a-f), got other characters") from None
+
+
+def write_key_file(path: str | os.PathLike) -> Path:
+    """Write a fresh 32-byte key (64 hex digits) to ``path``, created with mode 0600.
+
+    Raises KeyFileError when ``path`` exists (a key is never overwritten: the other side may
+    still use it) or cannot be created.
+    """
+    path = Path(path)
+    try:
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    except FileExistsError:
+        raise KeyFileError(f"key file {path} exists already; expected a new path (a key is never overwritten)") \
+            from None
+    except OSError as exc:
+        raise KeyFileError(f"key file {path}: cannot create it: {exc.strerror or exc}") from exc
+    with os.fdopen(fd, "w", encoding="ascii") as f:
+        os.fchmod(f.fileno(), 0o600)  # the umask may only have removed bits; make it exactly 0600
+        f.write(os.urandom(NEW_KEY_BYTES).hex() + "\n")
+    return path
+
+
+def is_loopback(host: str) -> bool:
+    """Whether ``host`` (an IPv4 address) is a loopback address; False for anything else."""
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def require_key_or_loopback(psk: bytes | None, *, local: str, remote: str | None, who: str) -> bytes:
+    """The psk to use: ``psk``, or :data:`NO_KEY` when there is none and both ends are loopback.
+
+    ``local``/``remote``: this side's bound address and the peer's (None: any peer, as a robot
+    listening for HELLOs). Raises HilConfigError when there is no key and an end is not loopback.
+    """
+    if psk is not None:
+        return psk
+    ends = [local] + ([remote] if remote is not None else [])
+    if all(is_loopback(h) for h in ends):
+        return NO_KEY
+    where = f"{local}" + (f" <-> {remote}" if remote is not None else " (listening)")
+    raise HilConfigError(f"{who}: no key file, but the link {where} is not loopback-only; an unauthenticated HIL "
+                         f"link is allowed on loopback only: write a key with 'python -m cosim hil-key F' and give "
+                         f"the same file to both sides (adapter parameter key_file, 'cosim emulate --key-file F')")
