@@ -1,29 +1,29 @@
-"""The HIL adapter's UDP client: one session with a robot driver (pure Python sockets).
+"""The HIL adapter's UDP client: one authenticated session with a robot driver (pure sockets).
 
-:class:`HilLink` opens a session (HELLO, answered by the robot's first STATE), then once per
-communication step sends a COMMAND and takes the newest valid STATE (:meth:`HilLink.exchange`).
-The robot ticks on its own clock, so a step never waits for the answer to the command it has
-just sent: it takes what has arrived, and waits at most ``reply_timeout_s`` for a state newer
-than the last one used. The controller therefore sees the robot one step later than it sees the
-simulated plant (plus the network delay); see ``docs/hil-protocol.md``.
+:class:`HilLink` opens a session (HELLO with the adapter's nonce, answered by the robot's WELCOME
+with its nonce, then its first STATE), then once per communication step sends a COMMAND (the
+controller's streamed plan) and takes the newest valid STATE (:meth:`HilLink.exchange`). The
+robot ticks on its own clock, so a step never waits for the answer to the command it has just
+sent: it takes what has arrived, and waits at most ``reply_timeout_s`` for a state newer than the
+last one used. What the robot applied is in the state's echo (applied_step, applied_point).
 
-Per received datagram, in this order: from the robot's address, a STATE, well-formed (size,
-magic, version, checksum, finite numbers), of this session, newer than every state used so far.
-Anything else is dropped and counted by :class:`~cosim.hil_protocol.DropReason`; nothing a
-peer sends can raise here.
+Per received datagram, in this order (``docs/hil-protocol.md``): size, magic, version (a
+version-1 peer is logged once), kind, size of that kind, a key for its session, the tag, finite
+numbers, then (without a key only) the robot's address, and the sequence number. Anything else
+is dropped and counted by :class:`~cosim.hil.protocol.DropReason`; the ones that could not be
+authenticated as new count as ``auth_dropped``. Nothing a peer sends can raise here.
 
 A step without a new state is *stale*: the last good state is returned unchanged (zero-order
-hold) and counted. A link that has had no new state for ``watchdog_timeout_s`` *trips*: the
-status latches at :attr:`LinkStatus.TRIPPED`, a BYE is sent (best effort) and every later
-exchange reports the trip. The caller (the adapter FMU) then fails the step, so the master stops
-the run; the robot's own command watchdog is what holds the motors (see the protocol document).
+hold, its echo included: the controller sees the robot's answer did not advance) and counted.
+A link without a new state for ``watchdog_timeout_s`` *trips*: the status latches at
+:attr:`LinkStatus.TRIPPED`, a BYE is sent (best effort) and every later exchange reports the
+trip; the adapter FMU then fails the step and the master stops the run.
 """
 
 from __future__ import annotations
 
 import collections
 import enum
-import ipaddress
 import logging
 import math
 import os
@@ -33,22 +33,21 @@ import time
 from dataclasses import dataclass
 from typing import Callable, Sequence
 
-from cosim.errors import ConfigError, CosimError
-from cosim.hil_protocol import (Bye, Command, DropReason, Flag, Header, Hello, Kind, ProtocolError, State, decode,
-                                encode)
+from cosim.hil import keys
+from cosim.hil.errors import HilConfigError, LinkError
+from cosim.hil.protocol import (AUTH_REASONS, HELLO_KEYED, MAX_SIZE, Bye, Command, DropReason, Flag, Header, Hello,
+                                Kind, Point, ProtocolError, State, Welcome, decode, encode)
 
 log = logging.getLogger(__name__)
 
-_RECV_BYTES = 2048  # larger than any valid datagram, so an oversize one is read whole and refused
+_RECV_BYTES = MAX_SIZE + 1024  # larger than any valid datagram, so an oversize one is read whole and refused
 _HELLO_RESEND_S = 0.1
 
+__all__ = ["HilLink", "LinkConfig", "LinkConfigError", "LinkError", "LinkSample", "LinkStatus"]
 
-class LinkConfigError(ConfigError):
+
+class LinkConfigError(HilConfigError):
     """A link setting is invalid; the message names it, its value and what was expected."""
-
-
-class LinkError(CosimError):
-    """The session could not be opened (no answer, unresolvable host, socket failure)."""
 
 
 class LinkStatus(enum.IntEnum):
@@ -62,7 +61,7 @@ class LinkStatus(enum.IntEnum):
 
 @dataclass(frozen=True, kw_only=True)
 class LinkConfig:
-    """Where the robot is and how long to wait for it.
+    """Where the robot is, how long to wait for it, and the key.
 
     Attributes:
         host: the robot driver's IPv4 address or host name.
@@ -71,6 +70,8 @@ class LinkConfig:
         watchdog_timeout_s: no new state for this long trips the link (> reply_timeout_s).
         connect_timeout_s: the longest wait for the answer to HELLO.
         step_s: the communication step (the robot's tick), sent in HELLO.
+        psk: the pre-shared key (:func:`cosim.hil.keys.load_key`); None: no key, allowed only
+            when the robot is on loopback (checked at :meth:`HilLink.open`).
     """
 
     host: str = "127.0.0.1"
@@ -79,6 +80,7 @@ class LinkConfig:
     watchdog_timeout_s: float = 0.2
     connect_timeout_s: float = 2.0
     step_s: float = 0.01
+    psk: bytes | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.host, str) or not self.host.strip():
@@ -92,6 +94,12 @@ class LinkConfig:
         if self.watchdog_timeout_s <= self.reply_timeout_s:
             raise LinkConfigError(f"watchdog_timeout_s: expected more than reply_timeout_s = "
                                   f"{self.reply_timeout_s!r} s, got {self.watchdog_timeout_s!r}")
+        if self.psk is not None and not (isinstance(self.psk, bytes) and len(self.psk) >= 16):
+            raise LinkConfigError(f"psk: expected at least 16 bytes or None, got {type(self.psk).__name__}")
+
+    def __repr__(self) -> str:  # never print the key
+        return (f"LinkConfig(host={self.host!r}, port={self.port}, key={'yes' if self.psk else 'none'}, "
+                f"reply_timeout_s={self.reply_timeout_s}, watchdog_timeout_s={self.watchdog_timeout_s})")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -99,7 +107,7 @@ class LinkSample:
     """What one exchange gives the adapter.
 
     Attributes:
-        state: the newest good state (held when ``status`` is not FRESH).
+        state: the newest good state (held, echo included, when ``status`` is not FRESH).
         status: FRESH, STALE or TRIPPED.
         truth_valid: the state's q and tip are true values (TRUTH_VALID flag).
         rtt_ms: round trip of the newest good state: now minus the send time of the command it
@@ -142,26 +150,33 @@ class HilLink:
         self._clock = clock_ns
         self._sock: socket.socket | None = None
         self._peer: tuple[str, int] | None = None
+        self._psk = keys.NO_KEY
+        self._hello_key = b""
+        self._session_key: bytes | None = None
+        self._nonce = b""
         self._seq = 0
         self._newest_seq = 0
         self._state: State | None = None
         self._flags = Flag.NONE
         self._last_fresh_ns = 0
         self._rtt_ms = math.nan
+        self._v1_logged: set[tuple] = set()
         self.status = LinkStatus.CLOSED
         self.stale_samples = 0
-        #: Datagrams dropped, by reason, plus ``superseded`` (good states a newer one replaced
-        #: within one step), ``sent``, ``received``, ``accepted``, ``send_errors`` and ``recv_errors``.
+        #: Datagrams dropped, by DropReason value, plus ``superseded`` (good states a newer one
+        #: replaced within one step), ``sent``, ``received``, ``accepted``, ``send_errors``,
+        #: ``recv_errors``.
         self.counters: collections.Counter[str] = collections.Counter()
 
     # --- lifecycle -----------------------------------------------------------------------------
 
     def open(self, hello: Hello) -> State:
-        """Open the session: send HELLO (every 0.1 s) until the robot answers with a STATE.
+        """Open the session: send HELLO (every 0.1 s, with this session's nonce in place of
+        ``hello.nonce``) until the robot's WELCOME and then a STATE of this session arrive.
 
-        Returns the robot's first state (also what the first :meth:`exchange` holds if no newer
-        state arrives). Raises :class:`LinkError` when the host cannot be resolved, the socket
-        cannot be opened, or no valid STATE of this session arrives within connect_timeout_s.
+        Returns the robot's first state. Raises :class:`LinkConfigError` when there is no key and
+        the robot is not on loopback, :class:`LinkError` when the host cannot be resolved, the
+        socket cannot be opened, or no valid STATE arrives within connect_timeout_s.
         """
         cfg = self.config
         try:
@@ -169,7 +184,19 @@ class HilLink:
         except socket.gaierror as exc:
             raise LinkError(f"host {cfg.host!r}: cannot resolve it to an IPv4 address: {exc}") from exc
         self._peer = infos[0][4][:2]
-        local = "127.0.0.1" if ipaddress.ip_address(self._peer[0]).is_loopback else ""
+        loopback = keys.is_loopback(self._peer[0])
+        local = "127.0.0.1" if loopback else ""
+        try:
+            self._psk = keys.require_key_or_loopback(cfg.psk, local="127.0.0.1" if loopback else "0.0.0.0",
+                                                     remote=self._peer[0], who="key_file")
+        except HilConfigError as exc:
+            raise LinkConfigError(f"{exc} (robot at {cfg.host}:{cfg.port})") from None
+        if cfg.psk is None:
+            log.warning("HIL link to %s:%d has no key file: unauthenticated, allowed because both ends are "
+                        "loopback", *self._peer)
+        self._hello_key = keys.hello_key(self._psk)
+        self._nonce = keys.new_nonce()
+        hello = Hello(**{**hello.__dict__, "nonce": self._nonce})
         try:
             sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             sock.bind((local, 0))
@@ -177,10 +204,9 @@ class HilLink:
         except OSError as exc:
             raise LinkError(f"cannot open a UDP socket for {cfg.host}:{cfg.port}: {exc}") from exc
         self._sock = sock
-        start = self._clock()
-        deadline = start + int(cfg.connect_timeout_s * 1e9)
+        deadline = self._clock() + int(cfg.connect_timeout_s * 1e9)
         while True:
-            self._send(Kind.HELLO, hello)
+            self._send(Kind.HELLO, hello, key=self._hello_key)
             resend = min(deadline, self._clock() + int(_HELLO_RESEND_S * 1e9))
             if self._collect(resend):
                 self.status = LinkStatus.FRESH
@@ -188,16 +214,18 @@ class HilLink:
                 return self._state
             if self._clock() >= deadline:
                 self.close()
+                hint = (" The robot drops a HELLO it cannot authenticate without answering: both sides need "
+                        "the same key file (or none, on loopback)." if self.counters["sent"] else "")
                 raise LinkError(f"no STATE from the robot at {self._peer[0]}:{self._peer[1]} within "
                                 f"{cfg.connect_timeout_s:g} s of HELLO (is its driver or "
                                 f"'python -m cosim emulate --port {cfg.port}' running?); "
-                                f"dropped: {self.drop_summary() or 'none'}")
+                                f"dropped: {self.drop_summary() or 'none'}.{hint}")
 
     def close(self) -> None:
         """Send BYE (best effort) and close the socket; idempotent."""
         if self._sock is None:
             return
-        if self._state is not None:
+        if self._state is not None and self._session_key is not None:
             self._send(Kind.BYE, Bye())
         self._sock.close()
         self._sock = None
@@ -210,16 +238,22 @@ class HilLink:
 
     # --- one step ------------------------------------------------------------------------------
 
-    def exchange(self, step: int, t_s: float, theta_cmd_rad: Sequence[float],
-                 theta_dot_cmd_rad_s: Sequence[float], *, hold: bool = False) -> LinkSample:
-        """Send the command for ``step`` and return the newest good state; see the module docstring.
+    def exchange(self, cmd_step: int, t_s: float, points: Sequence[tuple[Sequence[float], Sequence[float]]] | None,
+                 brake_decel: float = 10.0, *, hold: bool = False) -> LinkSample:
+        """Send the plan for ``cmd_step`` and return the newest good state; see the module docstring.
 
-        ``hold``: send a HOLD command instead (the robot holds its last command with zero
-        velocity; the vectors are ignored and may be None), e.g. for a non-finite command.
+        Args:
+            cmd_step: the controller step the plan belongs to (>= 0).
+            t_s: its time, s.
+            points: 1..PLAN_POINTS (theta (5, rad), theta_dot (5, rad/s)) pairs; point 0 is the
+                command. Ignored (may be None) with ``hold``.
+            brake_decel: rad/s² (> 0), what the robot brakes with past the last point.
+            hold: send a HOLD command instead (the robot holds its last target with zero velocity
+                and discards its plan), e.g. for a non-finite command.
 
         Raises:
             LinkError: the session is not open.
-            ValueError: a command vector of the wrong length or with a non-finite value.
+            ValueError: a point of the wrong length, a non-finite value, too many points.
         """
         if self._sock is None or self._state is None:
             raise LinkError("exchange before open (or after close)")
@@ -227,13 +261,13 @@ class HilLink:
             return self.sample()
         if hold:
             zeros = (0.0,) * len(self._state.theta_rad)
-            command = Command(step=step, t_s=t_s, theta_cmd_rad=self._state.theta_rad, theta_dot_cmd_rad_s=zeros)
+            command = Command(cmd_step=cmd_step, t_s=t_s, brake_decel=brake_decel,
+                              points=(Point(theta_rad=self._state.theta_rad, theta_dot_rad_s=zeros),))
         else:
-            command = Command(step=step, t_s=t_s, theta_cmd_rad=tuple(theta_cmd_rad),
-                              theta_dot_cmd_rad_s=tuple(theta_dot_cmd_rad_s))
+            command = Command(cmd_step=cmd_step, t_s=t_s, brake_decel=brake_decel,
+                              points=tuple(Point(theta_rad=tuple(th), theta_dot_rad_s=tuple(v)) for th, v in points))
         self._send(Kind.COMMAND, command, flags=Flag.HOLD if hold else Flag.NONE)
-        now = self._clock()
-        if self._collect(now + int(self.config.reply_timeout_s * 1e9)):
+        if self._collect(self._clock() + int(self.config.reply_timeout_s * 1e9)):
             self.status = LinkStatus.FRESH
             return self.sample()
         self.stale_samples += 1
@@ -263,13 +297,20 @@ class HilLink:
         """Datagrams dropped for any :class:`DropReason`."""
         return sum(self.counters[r.value] for r in DropReason)
 
+    @property
+    def auth_dropped(self) -> int:
+        """Datagrams dropped because they could not be authenticated as new (forged, replayed, other key)."""
+        return sum(self.counters[r.value] for r in AUTH_REASONS)
+
     # --- internals -----------------------------------------------------------------------------
 
-    def _send(self, kind: Kind, payload, flags: Flag = Flag.NONE) -> None:
+    def _send(self, kind: Kind, payload, flags: Flag = Flag.NONE, key: bytes | None = None) -> None:
         assert self._sock is not None and self._peer is not None
         self._seq += 1
+        key = key if key is not None else self._session_key
+        assert key is not None
         data = encode(Header(kind=kind, session=self.session, seq=self._seq, stamp_ns=self._clock(), flags=flags),
-                      payload)
+                      payload, key)
         try:
             self._sock.sendto(data, self._peer)
             self.counters["sent"] += 1
@@ -298,38 +339,60 @@ class HilLink:
                 log.debug("HIL receive failed: %s", exc)
                 continue
             self.counters["received"] += 1
-            if self._accept(data, address):
+            if self._accept(data, tuple(address[:2])):
                 if found:  # a newer state replaced one taken in this same call
                     self.counters["superseded"] += 1
                 found = True
 
+    def _key_for(self, header: Header) -> bytes | None:
+        if header.session != self.session:
+            return None
+        return self._hello_key if header.kind in HELLO_KEYED else self._session_key
+
     def _accept(self, data: bytes, address: tuple) -> bool:
-        reason = self._check(data, address)
-        if isinstance(reason, DropReason):
+        try:
+            message = decode(data, self._key_for, accept=(Kind.STATE, Kind.WELCOME))
+        except ProtocolError as exc:
+            reason = exc.reason
+            if (reason == DropReason.UNKNOWN_SESSION and self._session_key is None and exc.header is not None
+                    and exc.header.session == self.session):
+                reason = DropReason.BEFORE_WELCOME  # our session, its key not known yet: not an attack
+            self.counters[reason.value] += 1
+            if exc.reason == DropReason.VERSION_1 and address not in self._v1_logged:
+                self._v1_logged.add(address)
+                log.error("peer at %s:%d speaks HIL protocol v1; this side speaks v2 (authenticated plan "
+                          "streaming): update the robot driver", *address)
+            return False
+        header = message.header
+        keyed = self._psk != keys.NO_KEY
+        if not keyed and address != self._peer:  # without a key the address is all there is
+            self.counters[DropReason.FOREIGN_ADDRESS.value] += 1
+            return False
+        if header.seq <= self._newest_seq:
+            if address != self._peer:
+                reason = DropReason.REPLAYED  # authentic bytes sent again by someone else
+            else:
+                reason = DropReason.DUPLICATE if header.seq == self._newest_seq else DropReason.LATE
             self.counters[reason.value] += 1
             return False
-        message, now = reason, self._clock()
+        if header.kind == Kind.WELCOME:
+            welcome: Welcome = message.payload  # type: ignore[assignment]
+            if welcome.nonce_a != self._nonce:  # a WELCOME to another HELLO of this session id: replayed
+                self.counters[DropReason.REPLAYED.value] += 1
+                return False
+            if self._session_key is not None:
+                self.counters[DropReason.STRAY.value] += 1  # the answer to a resent HELLO; the key is set
+                self._newest_seq = header.seq
+                return False
+            self._session_key = keys.session_key(self._psk, self.session, self._nonce, welcome.nonce_r)
+            self._newest_seq = header.seq
+            return False  # the session is open once its first STATE arrives
+        now = self._clock()
         state: State = message.payload  # type: ignore[assignment]
-        self._newest_seq = message.header.seq
-        self._state, self._flags = state, message.header.flags
+        self._newest_seq = header.seq
+        self._state, self._flags = state, header.flags
         self._last_fresh_ns = now
         if state.cmd_seq:
             self._rtt_ms = (now - state.cmd_stamp_ns) / 1e6
         self.counters["accepted"] += 1
         return True
-
-    def _check(self, data: bytes, address: tuple):
-        """The decoded message if usable, else the DropReason."""
-        if tuple(address[:2]) != self._peer:
-            return DropReason.FOREIGN_ADDRESS
-        try:
-            message = decode(data, accept=(Kind.STATE,))
-        except ProtocolError as exc:
-            return exc.reason
-        if message.header.session != self.session:
-            return DropReason.WRONG_SESSION
-        if message.header.seq == self._newest_seq:
-            return DropReason.DUPLICATE
-        if message.header.seq < self._newest_seq:
-            return DropReason.LATE
-        return message
