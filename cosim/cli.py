@@ -1,5 +1,5 @@
 """Command line: ``python -m cosim build | check | run | table2 | demo | collect | train | bench | emulate |
-sweep | export-ssp``
+hil-key | sweep | export-ssp``
 (also installed as ``tendon-cosim``).
 
 - ``build [--out DIR]``: build every registered FMU (default ``build/fmus``); exit code = number
@@ -20,10 +20,14 @@ sweep | export-ssp``
   the torque model's data set (:func:`cosim.collect.collect`).
 - ``train [--data data/excitation.npz] [--out models/torque_ann.npz]``: fit the torque networks
   (:func:`fmu_controller.torque_training.train`; needs torch) and print the RMSE per motor.
-- ``emulate [--port P] [--fmu F] [--loss F] [--delay-ms D] [--reorder F] [--duplicate F] [--seed S]``:
-  the plant FMU behind the HIL protocol, ticking on the wall clock at 10 ms, with injected faults
-  (:mod:`cosim.emulator`); prints ``emulator listening on HOST:PORT``, serves until SIGINT or
-  SIGTERM, prints its counters; exit 0 (1 if it cannot start).
+- ``emulate [--port P] [--host H] [--fmu F] [--key-file F] [--loss F] [--burst-loss F --burst-len MIN,MAX]
+  [--delay-ms D] [--jitter-ms J] [--reorder F] [--duplicate F] [--seed S] [--stall-motor M --stall-at S]
+  [--tap-port P] [--summary-json F]``: the plant FMU behind the HIL protocol v2, ticking on the wall
+  clock at 10 ms, with injected faults (:mod:`cosim.hil.emulator`); prints ``emulator listening on
+  HOST:PORT``, serves until SIGINT or SIGTERM, prints its counters (and writes them to the summary
+  JSON every second and at exit); exit 0, 1 if it cannot start, 2 for a bad option or key file.
+- ``hil-key F``: write a fresh 32-byte HIL key (64 hex digits) to the new file F, mode 0600; exit
+  0, 2 if F exists or cannot be created.
 
 - ``sweep SWEEP.toml [--out DIR] [--scheduler tcp://HOST:PORT] [--workers N]``: a parameter
   sweep or weight tuning, one co-simulation process per task on Dask (:mod:`cosim.sweep`);
@@ -115,13 +119,31 @@ def _parser() -> argparse.ArgumentParser:
     em.add_argument("--port", type=int, default=None, help="UDP port; 0 = any free one, printed at start "
                                                             "(default: the adapter's default port)")
     em.add_argument("--fmu", type=Path, default=DEFAULT_FMU_DIR / "MicroIgesPlant.fmu", help="the plant FMU")
+    em.add_argument("--key-file", type=Path, default=None, dest="key_file",
+                    help="pre-shared key file, mode 0600 (see hil-key); without one: loopback only")
     em.add_argument("--loss", type=float, default=0.0, help="probability a datagram is lost, each direction (0)")
+    em.add_argument("--burst-loss", type=float, default=0.0, dest="burst_loss",
+                    help="long-run fraction of datagrams lost in bursts, each direction (0)")
+    em.add_argument("--burst-len", default="3,5", dest="burst_len", metavar="MIN,MAX",
+                    help="datagrams per loss burst, uniform in MIN..MAX (3,5)")
     em.add_argument("--delay-ms", type=float, default=0.0, dest="delay_ms", help="one-way delay, ms (0)")
+    em.add_argument("--jitter-ms", type=float, default=0.0, dest="jitter_ms",
+                    help="each delay uniform in [D-J, D+J] ms, clipped at 0 (0)")
     em.add_argument("--reorder", type=float, default=0.0, help="probability a datagram is held back 15 ms (0)")
     em.add_argument("--duplicate", type=float, default=0.0, help="probability a datagram is sent twice (0)")
     em.add_argument("--seed", type=int, default=0, help="seed of the fault draws (0)")
+    em.add_argument("--stall-motor", default=None, dest="stall_motor", metavar="M",
+                    help="motor (R, e1, e2, W, j1) whose servo target freezes where it is at --stall-at")
+    em.add_argument("--stall-at", type=float, default=None, dest="stall_at_s", metavar="S",
+                    help="session time of the stall, s")
+    em.add_argument("--tap-port", type=int, default=None, dest="tap_port", metavar="P",
+                    help="copy every datagram the robot receives to 127.0.0.1:P (a sniffer)")
+    em.add_argument("--summary-json", type=Path, default=None, dest="summary_json", metavar="F",
+                    help="write the counters as JSON to F every second and at exit")
     em.add_argument("--hold-after-ms", type=float, default=100.0, dest="hold_after_ms",
                     help="no command for this long: states carry HOLDING (100)")
+    hk = sub.add_parser("hil-key", help="write a fresh HIL pre-shared key file (mode 0600)")
+    hk.add_argument("file", type=Path, help="the new key file (must not exist)")
     sw = sub.add_parser("sweep", help="run a parameter sweep or weight tuning (a sweep TOML) on Dask")
     sw.add_argument("sweep", type=Path, help="the sweep TOML file (see cosim.sweep)")
     sw.add_argument("--out", type=Path, default=None, help="output folder (default runs/sweeps/<name>)")
@@ -293,40 +315,79 @@ def _bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _burst_len(text: str) -> tuple[int, int]:
+    try:
+        lo, hi = (int(v) for v in text.split(","))
+    except ValueError:
+        raise ConfigError(f"emulate: --burst-len: expected MIN,MAX (two integers), got {text!r}") from None
+    return lo, hi
+
+
 def _emulate(args: argparse.Namespace) -> int:
     """Serve until SIGINT/SIGTERM; the bound address goes to stdout first, the counters last."""
     import signal
     import threading
 
-    from cosim.emulator import EmulatorConfig, EmulatorConfigError, FaultConfig, FmuPlant, RobotEmulator
-    from cosim.errors import CosimError
-    from cosim.hil_spec import DEFAULT_PORT
+    from cosim.hil.emulator import EmulatorConfig, FaultConfig, FmuPlant, RobotEmulator
+    from cosim.hil.errors import HilConfigError, HilError
+    from cosim.hil.keys import load_key
+    from cosim.hil.spec import DEFAULT_PORT
 
     try:
-        faults = FaultConfig(loss=args.loss, delay_s=args.delay_ms / 1e3, reorder=args.reorder,
+        faults = FaultConfig(loss=args.loss, burst_loss=args.burst_loss, burst_len=_burst_len(args.burst_len),
+                             delay_s=args.delay_ms / 1e3, jitter_s=args.jitter_ms / 1e3, reorder=args.reorder,
                              duplicate=args.duplicate, seed=args.seed)
         config = EmulatorConfig(host=args.host, port=DEFAULT_PORT if args.port is None else args.port,
-                                hold_after_s=args.hold_after_ms / 1e3, faults=faults)
-    except EmulatorConfigError as exc:
+                                hold_after_s=args.hold_after_ms / 1e3, faults=faults,
+                                psk=load_key(args.key_file) if args.key_file is not None else None,
+                                stall_motor=args.stall_motor, stall_at_s=args.stall_at_s, tap_port=args.tap_port)
+    except HilConfigError as exc:
         raise ConfigError(f"emulate: {exc}") from exc
     stop = threading.Event()
     previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
     plant = None
+    emulator = None
+
+    def write_summary() -> None:
+        if args.summary_json is not None and emulator is not None:
+            try:
+                emulator.write_summary(args.summary_json)
+            except OSError as exc:
+                log.error("cannot write %s: %s", args.summary_json, exc)
+
     try:
         plant = FmuPlant(args.fmu, step_s=config.step_s)
-        with RobotEmulator(config, plant) as emulator:
+        emulator = RobotEmulator(config, plant)
+        with emulator:
             host, port = emulator.address
             print(f"emulator listening on {host}:{port}", flush=True)
-            emulator.serve(stop.is_set)
+            write_summary()
+            emulator.serve(stop.is_set, periodic=write_summary)
             print(f"emulator stopped: {emulator.summary()}", flush=True)
-    except CosimError as exc:
+    except HilConfigError as exc:
+        raise ConfigError(f"emulate: {exc}") from exc
+    except HilError as exc:
         print(f"emulate: {exc}", file=sys.stderr)
         return 1
     finally:
+        write_summary()  # at exit too: SIGTERM/SIGINT end serve() through the stop event
         if plant is not None:
             plant.close()
         for sig, handler in previous.items():
             signal.signal(sig, handler)
+    return 0
+
+
+def _hil_key(args: argparse.Namespace) -> int:
+    from cosim.hil.errors import KeyFileError
+    from cosim.hil.keys import write_key_file
+
+    try:
+        path = write_key_file(args.file)
+    except KeyFileError as exc:
+        raise ConfigError(f"hil-key: {exc}") from exc
+    print(f"wrote a new 32-byte HIL key to {path} (mode 0600); give the same file to the adapter "
+          f"(plant.key_file) and to the robot driver (--key-file)")
     return 0
 
 
@@ -338,7 +399,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         commands = {"build": _build, "check": _check, "run": _run, "table2": _table2, "demo": _demo,
                     "collect": _collect, "train": _train,
-                    "bench": _bench, "emulate": _emulate, "sweep": _sweep, "export-ssp": _export_ssp}
+                    "bench": _bench, "emulate": _emulate, "hil-key": _hil_key, "sweep": _sweep, "export-ssp": _export_ssp}
         return commands[args.command](args)
     except ConfigError as exc:
         print(f"configuration error: {exc}", file=sys.stderr)
