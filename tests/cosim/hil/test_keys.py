@@ -1,0 +1,99 @@
+"""Key files (permissions, format, ``cosim hil-key``) and the documented key derivation."""
+
+from __future__ import annotations
+
+import os
+import re
+import stat
+import subprocess
+import sys
+
+import pytest
+
+from cosim.hil import keys
+from cosim.hil import protocol as P
+from cosim.hil.errors import KeyFileError
+
+REPO = __import__("pathlib").Path(__file__).resolve().parents[3]
+
+
+def _doc_vector() -> dict[str, str]:
+    text = (REPO / "docs" / "hil-protocol.md").read_text()
+    block = text.split("### Test vector", 1)[1].split("```", 2)[1]
+    return dict(re.findall(r"^(\w+)\s*=\s*([0-9a-f]+)\s*$", block, flags=re.M))
+
+
+def test_the_documented_test_vector_is_what_the_code_computes():
+    v = _doc_vector()
+    psk, nonce_a, nonce_r = bytes.fromhex(v["psk"]), bytes.fromhex(v["nonce_a"]), bytes.fromhex(v["nonce_r"])
+    session = int(v["session"], 16)
+    assert keys.hello_key(psk).hex() == v["hello_key"]
+    key = keys.session_key(psk, session, nonce_a, nonce_r)
+    assert key.hex() == v["session_key"]
+    bye = P.encode(P.Header(kind=P.Kind.BYE, session=session, seq=int(v["bye_seq"]),
+                            stamp_ns=int(v["bye_stamp"])), P.Bye(), key)
+    assert bye.hex() == v["bye"] and bye[-16:].hex() == v["bye_tag"]
+    assert P.decode(bytes.fromhex(v["bye"]), lambda h: key).header.seq == 7
+
+
+def test_a_written_key_file_is_0600_and_loads_back(tmp_path):
+    path = keys.write_key_file(tmp_path / "hil.key")
+    assert stat.S_IMODE(path.stat().st_mode) == 0o600
+    key = keys.load_key(path)
+    assert len(key) == 32 and path.read_text().strip() == key.hex()
+    assert keys.load_key(keys.write_key_file(tmp_path / "other.key")) != key  # fresh every time
+    with pytest.raises(KeyFileError, match=r"hil.key exists already; expected a new path"):
+        keys.write_key_file(path)
+
+
+@pytest.mark.parametrize("mode", [0o640, 0o604, 0o620, 0o602, 0o644])
+def test_a_key_file_open_to_group_or_others_is_refused_naming_file_and_mode(tmp_path, mode):
+    path = keys.write_key_file(tmp_path / "hil.key")
+    os.chmod(path, mode)
+    with pytest.raises(KeyFileError) as err:
+        keys.load_key(path)
+    assert str(err.value).startswith(f"key file {path} has mode {mode:04o}")
+    assert "readable or writable by group or others; expected 0600 or stricter" in str(err.value)
+    assert f"chmod 600 {path}" in str(err.value)
+    os.chmod(path, 0o400)
+    assert len(keys.load_key(path)) == 32  # stricter is fine
+
+
+@pytest.mark.parametrize("text, needle", [
+    ("00" * 15, "expected an even number of at least 32 hex digits, got 30"),
+    ("0" * 33, "got 33"),
+    ("zz" * 16, "expected hex digits only"),
+])
+def test_a_key_file_without_a_key_is_refused(tmp_path, text, needle):
+    path = tmp_path / "k"
+    path.write_text(text)
+    path.chmod(0o600)
+    with pytest.raises(KeyFileError, match=needle):
+        keys.load_key(path)
+
+
+def test_comments_and_whitespace_in_a_key_file_are_ignored_and_a_missing_one_is_named(tmp_path):
+    path = tmp_path / "k"
+    path.write_text("# lab robot 3\n0011 2233 4455 6677\n8899aabbccddeeff\n")
+    path.chmod(0o600)
+    assert keys.load_key(path) == bytes.fromhex("00112233445566778899aabbccddeeff")
+    with pytest.raises(KeyFileError, match=rf"key file {tmp_path / 'nope'}: cannot read it"):
+        keys.load_key(tmp_path / "nope")
+
+
+def test_the_hil_key_command_writes_a_key_and_refuses_to_overwrite(tmp_path):
+    path = tmp_path / "robot.key"
+    cmd = [sys.executable, "-m", "cosim", "hil-key", str(path)]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=60, cwd=REPO)
+    assert done.returncode == 0, done.stderr
+    assert stat.S_IMODE(path.stat().st_mode) == 0o600 and len(keys.load_key(path)) == 32
+    again = subprocess.run(cmd, capture_output=True, text=True, timeout=60, cwd=REPO)
+    assert again.returncode == 2 and "exists already" in again.stderr
+
+
+def test_the_emulator_refuses_an_open_key_file_at_start(tmp_path):
+    path = keys.write_key_file(tmp_path / "robot.key")
+    path.chmod(0o644)
+    done = subprocess.run([sys.executable, "-m", "cosim", "emulate", "--port", "0", "--key-file", str(path)],
+                          capture_output=True, text=True, timeout=60, cwd=REPO)
+    assert done.returncode == 2 and f"key file {path} has mode 0644" in done.stderr
