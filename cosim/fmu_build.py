@@ -121,7 +121,10 @@ class FmuSpec:
         script: the wrapper script (path relative to ``root``); its file name must be unique
             across all FMUs (it becomes a top-level module of the shared interpreter).
         units: callable returning ``{variable: unit}``; every Real needs one from :data:`UNITS`.
-        packages: package directories (relative to ``root``) bundled as resource folders.
+        packages: package directories (relative to ``root``) bundled as resource folders. A
+            subpackage (``"cosim/hil"``) is bundled at the same place with only its parents'
+            ``__init__.py`` around it, and recorded in the manifest under its dotted name
+            (``cosim.hil``): the parents' other modules are neither bundled nor digested.
         resources: extra files or directories bundled next to them.
         stage_hooks: ``{package name: hook}``; each hook gets the staged copy of that package and
             may add files generated from its code (not part of the package's digest).
@@ -151,6 +154,12 @@ class FmuSpec:
         return tuple((self.root / p).resolve() for p in self.packages)
 
     @property
+    def package_modules(self) -> tuple[tuple[str, Path], ...]:
+        """``(dotted module name, source directory)`` of every bundled package."""
+        return tuple((Path(p).as_posix().strip("/").replace("/", "."), (self.root / p).resolve())
+                     for p in self.packages)
+
+    @property
     def resource_paths(self) -> tuple[Path, ...]:
         return tuple((self.root / p).resolve() for p in self.resources)
 
@@ -166,9 +175,11 @@ REGISTRY: tuple[FmuSpec, ...] = (
             packages=("plant_models", "fmu_controller"),
             # the compiled per-step functions ride along: the FMU runs compiled without a compiler
             stage_hooks={"fmu_controller": hook_from("fmu_controller.mpc", "bundle_compiled")}),
-    FmuSpec(name="HilAdapter", script="cosim/hil_adapter_fmu.py",
-            units=units_from("cosim.hil_spec", "variable_units"),
-            packages=("plant_models", "cosim")),
+    # cosim.hil alone (with an empty cosim/__init__.py around it): editing the rest of cosim
+    # leaves this FMU's digests, and so the master's shared-module check, unchanged.
+    FmuSpec(name="HilAdapter", script="cosim/hil/adapter_fmu.py",
+            units=units_from("cosim.hil.spec", "variable_units"),
+            packages=("plant_models", "cosim/hil")),
 )
 
 
@@ -263,7 +274,7 @@ def _import_state_restored(script_module: str, package_names: Sequence[str]) -> 
         prefixes = tuple(package_names)
         for name in set(sys.modules) - before:
             top = name.split(".")[0]
-            if top == script_module or top in prefixes:
+            if top == script_module or any(name == p or name.startswith(p + ".") for p in prefixes):
                 del sys.modules[name]
 
 
@@ -287,14 +298,23 @@ def build_fmu(spec: FmuSpec, out_dir: Path) -> BuildOutcome:
         stage.mkdir()
         project_files: list[Path] = []
         modules: dict[str, str] = {script.stem: tree_digest(script)}
-        for pkg in spec.package_paths:
+        for dotted, pkg in spec.package_modules:
             if not (pkg / "__init__.py").is_file():
                 raise BuildError(f"{spec.name}: package {pkg} is not a package (no __init__.py)")
-            _copy_filtered(pkg, stage / pkg.name)
+            parts = dotted.split(".")
+            staged = stage.joinpath(*parts)
+            for depth in range(1, len(parts)):  # a subpackage: its parents' __init__.py only
+                parent_src = spec.root.joinpath(*parts[:depth]) / "__init__.py"
+                if not parent_src.is_file():
+                    raise BuildError(f"{spec.name}: {parent_src.parent} is not a package (no __init__.py)")
+                stage.joinpath(*parts[:depth]).mkdir(exist_ok=True)
+                shutil.copy2(parent_src, stage.joinpath(*parts[:depth]) / "__init__.py")
+            _copy_filtered(pkg, staged)
             if pkg.name in spec.stage_hooks:
-                spec.stage_hooks[pkg.name](stage / pkg.name)
-            modules[pkg.name] = tree_digest(stage / pkg.name)  # the code: GENERATED_DIRS left out
-            project_files.append(stage / pkg.name)
+                spec.stage_hooks[pkg.name](staged)
+            modules[dotted] = tree_digest(staged)  # the code: GENERATED_DIRS left out
+            if stage / parts[0] not in project_files:
+                project_files.append(stage / parts[0])
         for res in spec.resource_paths:
             if not res.exists():
                 raise BuildError(f"{spec.name}: resource {res} does not exist")
@@ -307,7 +327,7 @@ def build_fmu(spec: FmuSpec, out_dir: Path) -> BuildOutcome:
         project_files.append(stage / MANIFEST_NAME)
 
         tmp_fmu = Path(tmp) / f"{spec.name}.fmu"
-        with _import_state_restored(script.stem, [p.name for p in spec.package_paths]):
+        with _import_state_restored(script.stem, [name for name, _ in spec.package_modules]):
             built = FmuBuilder.build_FMU(script, dest=tmp_fmu, project_files=project_files,
                                          canHandleVariableCommunicationStepSize=False)
         md_name = _model_identifier(Path(built))
@@ -492,7 +512,7 @@ def outdated(directory: Path = DEFAULT_FMU_DIR, specs: Sequence[FmuSpec] = REGIS
         fmu = Path(directory) / f"{spec.name}.fmu"
         manifest = read_bundle_manifest(fmu) if fmu.is_file() else None
         sources = {spec.script_path.stem: tree_digest(spec.script_path)}
-        sources.update({pkg.name: tree_digest(pkg) for pkg in spec.package_paths})
+        sources.update({name: tree_digest(pkg) for name, pkg in spec.package_modules})
         if manifest is None or dict(manifest.modules) != sources:
             out.append(spec.name)
     return out
@@ -502,6 +522,13 @@ def _imported_digest(name: str) -> str | None:
     """Digest of module ``name`` as already imported in this process, if its files still exist."""
     mod = sys.modules.get(name)
     if mod is None:
+        # A subpackage (cosim.hil) not imported yet, of a parent that is: the FMU's import of it
+        # would find the parent's copy, not the bundled one, so that copy is what counts.
+        parent, _, child = name.rpartition(".")
+        parent_mod = sys.modules.get(parent) if parent else None
+        for folder in list(getattr(parent_mod, "__path__", []) or []):
+            if (Path(folder) / child / "__init__.py").is_file():
+                return tree_digest(Path(folder) / child)
         return None
     paths = list(getattr(mod, "__path__", []) or [])
     src = Path(paths[0]) if paths else (Path(mod.__file__) if getattr(mod, "__file__", None) else None)
@@ -536,7 +563,8 @@ def check_bundle_conflicts(manifests: Sequence[tuple[str, BundleManifest]],
                 continue
             imported = _imported_digest(module)
             if imported is not None and imported != digest:
-                where = sys.modules[module].__file__
+                where = (getattr(sys.modules.get(module), "__file__", None)  # not imported yet: its parent's
+                         or f"the folder of the imported package {module.rpartition('.')[0]!r}")
                 problems.append(f"module {module!r}: component {component!r} "
                                 f"({man.model_identifier}.fmu) bundles a different version than "
                                 f"the one this process already imported from {where}")
