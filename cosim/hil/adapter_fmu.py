@@ -1,19 +1,23 @@
 """``HilAdapter.fmu``: the plant slot filled by a robot over UDP (thin pythonfmu wrapper).
 
-Variables come from :mod:`cosim.hil_spec` (the plant FMU's, then the link's); the work is done by
-:class:`cosim.hil_link.HilLink`. ``exit_initialization_mode`` checks the parameters and opens the
-session (HELLO, the robot's first state becomes the initial outputs). Each ``do_step`` sends the
-command and publishes the newest good state.
+Variables come from :mod:`cosim.hil.spec` (the plant FMU's, then the link's); the work is done by
+:class:`cosim.hil.link.HilLink`. ``exit_initialization_mode`` checks the parameters, reads the
+key file and opens the session (HELLO/WELCOME; the robot's first state becomes the initial
+outputs). Each ``do_step`` streams the controller's plan (``theta_cmd_*``/``theta_dot_cmd_*`` as
+point 0, ``plan_*_j`` as points 1..9, ``brake_decel``, ``cmd_step``; -1 means round(t/dt)) and
+publishes the newest good state with its echo ``applied_step``/``applied_point``. A stale step
+keeps the held state's echo: the controller sees the robot's answer did not advance.
 
 Failures are logged and make ``do_step`` return False (fmi2Discard), never raise: pythonfmu
 0.7.0 turns an exception in ``exit_initialization_mode`` into fmi2Fatal and, after a log call, a
 segfault in the importer (see ``plant_models/micro_iges_plant_fmu.py``). So an invalid
-parameter or an unanswered HELLO is logged at initialisation and repeated by every step, which
-fails; a tripped watchdog fails the step it trips in, with the link counters in the message.
-A command with a non-finite entry is not sent: the robot is told to hold instead (HOLD flag),
-counted on ``rejected_commands`` as the plant does. A step with ``cmd_valid`` false holds the
-same way, uncounted (no command was sent). ``state_valid`` is true from the session's first
-state on: every published state came from the robot.
+parameter, a key file with open permissions or an unanswered HELLO is logged at initialisation
+and repeated by every step, which fails; a tripped watchdog fails the step it trips in.
+A command with a non-finite entry in point 0 is not sent: the robot is told to hold instead
+(HOLD flag), counted on ``rejected_commands`` as the plant does; a non-finite later point cuts
+the plan there. A step with ``cmd_valid`` false holds the same way, uncounted. Plan inputs that
+are all exactly 0.0 (their start value: not connected, e.g. an older controller) are not sent:
+the command goes alone, so a missed command brakes instead of driving to 0 rad.
 """
 
 from __future__ import annotations
@@ -24,32 +28,38 @@ from pythonfmu import Fmi2Slave
 from pythonfmu.default_experiment import DefaultExperiment
 from pythonfmu.enums import Fmi2Status
 
-from cosim import hil_spec
-from cosim.hil_link import HilLink, LinkConfig, LinkConfigError, LinkError, LinkStatus
-from cosim.hil_protocol import Hello
+from cosim.hil import keys, spec
+from cosim.hil.errors import HilConfigError, LinkError
+from cosim.hil.link import HilLink, LinkConfig, LinkStatus
+from cosim.hil.protocol import Hello
 from plant_models import plant_spec
+from plant_models.contract import BRAKE_DECEL
 from plant_models.fixed_step import refuse_step
 from plant_models.fmu_variables import pythonfmu_variable
-from plant_models.params import STEP_S
+from plant_models.params import MOTOR_NAMES, STEP_S
 from plant_models.plant_params import PlantConfigError
 
+
 class HilAdapter(Fmi2Slave):
-    """Sends each step's motor command to a robot driver and returns its measured state."""
+    """Streams each step's plan to a robot driver and returns its measured state and echo."""
 
     author = "tendon-mpc-cosim"
     description = ("Hardware-in-the-loop adapter for the Micro-IGES: the plant FMU's interface, served by a "
-                   "robot driver over UDP (docs/hil-protocol.md). Fixed 10 ms step; needs real-time pacing.")
+                   "robot driver over authenticated UDP (docs/hil-protocol.md, version 2). Fixed 10 ms step; "
+                   "needs real-time pacing.")
 
     def __init__(self, **kwargs) -> None:
         super().__init__(**kwargs)
         self.default_experiment = DefaultExperiment(start_time=0.0, step_size=STEP_S)
-        self._values = hil_spec.start_values()
+        self._values = spec.start_values()
+        self._values[plant_spec.APPLIED_STEP_NAME] = -1
         self._link: HilLink | None = None
         self._invalid: str | None = None
         self._rejected_here = 0
         self._in_burst = False
-        for spec in hil_spec.VARIABLES:
-            self.register_variable(pythonfmu_variable(spec, self._values))
+        self._warned: set[str] = set()
+        for variable in spec.VARIABLES:
+            self.register_variable(pythonfmu_variable(variable, self._values))
 
     def log(self, msg, status=Fmi2Status.ok, category=None, debug=None):
         # FMI passes a log message as a printf format string (fmi2CallbackLogger): a bare '%' in
@@ -60,20 +70,25 @@ class HilAdapter(Fmi2Slave):
         values = self._values
         try:
             plant_spec.plant_from_parameters(values)  # the robot would refuse what the plant refuses
-            config = LinkConfig(**hil_spec.link_config_values(values), step_s=STEP_S)
-        except (PlantConfigError, LinkConfigError) as err:
+            key_file = str(values["key_file"]).strip()
+            psk = keys.load_key(key_file) if key_file else None
+            config = LinkConfig(**spec.link_config_values(values), step_s=STEP_S, psk=psk)
+        except (PlantConfigError, HilConfigError) as err:
             self._fail_init(f"invalid parameter: {err}")
             return
         hello = Hello(step_s=STEP_S, noise_seed=int(values["noise_seed"]),
                       tau_noise_scale=values["tau_noise_scale"], friction_scale=values["friction_scale"],
                       backlash_scale=values["backlash_scale"], stiffness_scale=values["stiffness_scale"],
-                      theta0_rad=tuple(values[f"theta0_{m}"] for m in _MOTORS))
+                      theta0_rad=tuple(values[f"theta0_{m}"] for m in MOTOR_NAMES), nonce=bytes(16))
         link = HilLink(config)
         try:
             link.open(hello)
-        except LinkError as err:
+        except (LinkError, HilConfigError) as err:
             self._fail_init(f"robot link: {err}")
             return
+        if psk is None:
+            self.log(f"key_file is empty: the link to {config.host}:{config.port} is unauthenticated "
+                     f"(allowed on loopback only)", Fmi2Status.warning)
         self._link = link
         self._publish()
 
@@ -81,6 +96,11 @@ class HilAdapter(Fmi2Slave):
         self._invalid = message
         self._values["link_status"] = int(LinkStatus.CLOSED)
         self.log(message, Fmi2Status.error)  # no raise: see the module docstring
+
+    def _warn_once(self, key: str, message: str) -> None:
+        if key not in self._warned:
+            self._warned.add(key)
+            self.log(message, Fmi2Status.warning)
 
     def do_step(self, current_time: float, step_size: float) -> bool:
         link = self._link
@@ -90,18 +110,24 @@ class HilAdapter(Fmi2Slave):
             self.log(refusal.message, Fmi2Status[refusal.status])
             return False
         values = self._values
-        step = int(round(current_time / STEP_S))
-        cmd = [values[n] for n in plant_spec.THETA_CMD_NAMES]
-        vel = [values[n] for n in plant_spec.THETA_DOT_CMD_NAMES]
+        step = int(values[plant_spec.CMD_STEP_NAME])
+        if step < 0:  # -1: no step given; this step's own count
+            step = int(round(current_time / STEP_S))
+        points = self._plan(values)
         valid = bool(values[plant_spec.CMD_VALID_NAME])
-        finite = not valid or all(math.isfinite(v) for v in cmd + vel)
+        finite = not valid or points is not None
         if not finite:
             self._rejected_here += 1
             if not self._in_burst:  # once per burst of faulty steps, as the plant does
                 self.log(f"command at t = {current_time!r} s: expected finite values, got a non-finite entry; "
                          f"the robot is told to hold", Fmi2Status.warning)
         self._in_burst = not finite
-        link.exchange(step, current_time, cmd, vel, hold=not (valid and finite))
+        brake = values[plant_spec.BRAKE_DECEL_NAME]
+        if not (math.isfinite(brake) and brake > 0):
+            self._warn_once("brake", f"brake_decel: expected a finite deceleration > 0 rad/s2, got {brake!r}; "
+                                     f"the robot is sent the contract's default {BRAKE_DECEL.start!r}")
+            brake = float(BRAKE_DECEL.start)
+        link.exchange(step, current_time, points, brake, hold=not (valid and finite))
         self._publish()
         if link.status == LinkStatus.TRIPPED:
             self.log(f"robot link watchdog tripped at t = {current_time!r} s: no new state from "
@@ -110,6 +136,25 @@ class HilAdapter(Fmi2Slave):
                      f"The robot holds on its own command watchdog; the run stops here.", Fmi2Status.error)
             return False
         return True
+
+    def _plan(self, values: dict) -> list[tuple[list[float], list[float]]] | None:
+        """The plan to stream: point 0 (the command) and the finite plan points after it; None when
+        point 0 has a non-finite entry."""
+        first = ([values[n] for n in plant_spec.THETA_CMD_NAMES], [values[n] for n in plant_spec.THETA_DOT_CMD_NAMES])
+        if not all(math.isfinite(v) for v in first[0] + first[1]):
+            return None
+        later = [([values[n] for n in th], [values[n] for n in vel])
+                 for th, vel in zip(plant_spec.PLAN_THETA_NAMES, plant_spec.PLAN_THETA_DOT_NAMES)]
+        if all(v == 0.0 for th, vel in later for v in th + vel):
+            self._warn_once("plan", "plan_* inputs are all 0 (not connected?): the command is streamed alone, "
+                                    "so the robot brakes after a missed command")
+            return [first]
+        points = [first]
+        for th, vel in later:
+            if not all(math.isfinite(v) for v in th + vel):
+                break  # the robot brakes past the last finite point
+            points.append((th, vel))
+        return points
 
     def _publish(self) -> None:
         link, values = self._link, self._values
@@ -120,6 +165,8 @@ class HilAdapter(Fmi2Slave):
         vector = (list(state.theta_rad) + list(state.theta_dot_rad_s) + list(state.tau_mnm)
                   + (list(state.q_rad) + list(state.tip_m) if truth else [0.0] * (len(state.q_rad) + len(state.tip_m))))
         values.update(zip(plant_spec.REAL_OUTPUT_NAMES, vector))
+        values[plant_spec.APPLIED_STEP_NAME] = state.applied_step
+        values[plant_spec.APPLIED_POINT_NAME] = state.applied_point
         values["state_valid"] = True
         values["rejected_commands"] = state.rejected + self._rejected_here
         values["clamped_commands"] = state.clamped
@@ -127,6 +174,7 @@ class HilAdapter(Fmi2Slave):
         values["stale_samples"] = sample.stale_samples
         values["rtt"] = sample.rtt_ms if math.isfinite(sample.rtt_ms) else 0.0
         values["dropped_packets"] = link.dropped
+        values["auth_dropped"] = link.auth_dropped
         values["truth_available"] = int(truth)
 
     def terminate(self) -> None:
@@ -135,6 +183,3 @@ class HilAdapter(Fmi2Slave):
             self.log(f"robot link closed: {link.stale_samples} stale steps; counters "
                      f"{dict(sorted(link.counters.items()))}", Fmi2Status.ok)
             link.close()
-
-
-_MOTORS = tuple(n.removeprefix("theta_cmd_") for n in plant_spec.THETA_CMD_NAMES)

@@ -1,7 +1,8 @@
 """HilAdapter.fmu: the plant FMU's interface, the same checks passed, and closed loops through the emulator.
 
 The robot is ``python -m cosim emulate --port 0`` in a child process (its port read back from
-its first line); every run is loopback-only and a few seconds of simulated time at most.
+its first line); every run is loopback-only and a few seconds of simulated time at most. Runs
+with a key use a fresh 0600 key file in a temp dir, given to both sides.
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ from fmpy.fmi2 import FMU2Slave
 
 from cosim.errors import FmiCallError, RunFailed
 from cosim.fmu_build import REPO_ROOT, validate
+from cosim.hil.keys import write_key_file
 from cosim.master import run_system
 from cosim.system import load_system
 from plant_models import plant_spec
@@ -52,11 +54,19 @@ def emulator(fmu_dir: Path, *args: str) -> Iterator[tuple[subprocess.Popen, int]
 
 
 @pytest.fixture(scope="module")
-def robot(project_fmus):
-    with emulator(project_fmus) as (proc, port):
+def robot(project_fmus, tmp_path_factory):
+    summary = tmp_path_factory.mktemp("robot") / "summary.json"
+    with emulator(project_fmus, "--summary-json", str(summary)) as (proc, port):
         yield port
     out = proc.stdout.read()
     assert proc.returncode == 0 and "emulator stopped:" in out  # SIGTERM stops it cleanly
+    counters = json.loads(summary.read_text())  # written at exit too
+    assert counters["sessions"] == 2 and counters["ticks"] > 50 and counters["auth_dropped"] == 0
+
+
+@pytest.fixture
+def key_file(tmp_path) -> Path:
+    return write_key_file(tmp_path / "hil.key")
 
 
 def _variables(fmu: Path) -> dict:
@@ -69,9 +79,10 @@ def test_the_adapter_declares_every_plant_variable_identically_and_adds_no_input
     assert {n: key(v) for n, v in plant.items()} == {n: key(adapter[n]) for n in plant}
     extra = {n: v.causality for n, v in adapter.items() if n not in plant}
     assert set(extra.values()) == {"parameter", "output"}
-    assert {"host", "port", "reply_timeout", "watchdog_timeout", "connect_timeout", "link_status",
-            "stale_samples", "rtt"} <= set(extra)
-    assert adapter["host"].start == "127.0.0.1" and adapter["rtt"].unit == "ms"
+    assert {"host", "port", "reply_timeout", "watchdog_timeout", "connect_timeout", "key_file", "link_status",
+            "stale_samples", "rtt", "dropped_packets", "auth_dropped", "truth_available"} <= set(extra)
+    assert adapter["host"].start == "127.0.0.1" and adapter["rtt"].unit == "ms" and adapter["key_file"].start == ""
+    assert adapter["key_file"].type == "String" and adapter["auth_dropped"].type == "Integer"
     md = read_model_description(str(project_fmus / "HilAdapter.fmu"))
     assert md.coSimulation.canHandleVariableCommunicationStepSize is False
     assert math.isclose(float(md.defaultExperiment.stepSize), STEP_S)
@@ -92,6 +103,8 @@ class _Instance:
         for name, value in parameters.items():
             if self.types[name] == "Integer":
                 self.fmu.setInteger([self.vr[name]], [value])
+            elif self.types[name] == "String":
+                self.fmu.setString([self.vr[name]], [value])
             else:
                 self.fmu.setReal([self.vr[name]], [value])
         self.fmu.exitInitializationMode()
@@ -156,6 +169,17 @@ def test_no_robot_is_logged_at_initialisation_and_every_step_fails(project_fmus,
     assert err.value.result.steps == 0
 
 
+def test_a_key_file_open_to_others_fails_the_run_at_initialisation_naming_it(project_fmus, tmp_path, key_file):
+    key_file.chmod(0o640)
+    system = load_system(SYSTEMS / "test2_hil.toml", fmu_dir=project_fmus, stop_time_s=0.05,
+                         overrides=["plant.port=9", f"plant.key_file='{key_file}'"])
+    with pytest.raises(RunFailed) as err:
+        run_system(system, tmp_path / "out")
+    messages = " ".join(err.value.__cause__.messages)
+    assert f"invalid parameter: key file {key_file} has mode 0640" in messages and "chmod 600" in messages
+    assert err.value.result.steps == 0
+
+
 def _columns(path: Path) -> dict[str, np.ndarray]:
     with path.open(newline="") as f:
         rows = list(csv.reader(f))
@@ -205,12 +229,15 @@ def test_closed_loop_test2_through_the_emulator_matches_the_plant_fmu_run(projec
     assert np.median(hil["plant.rtt"][1:]) < 2.5 * STEP_S * 1e3
 
 
-def test_closed_loop_with_loss_duplicates_reordering_and_delay_completes_within_bounds(project_fmus, tmp_path):
+def test_closed_loop_with_a_key_loss_duplicates_reordering_and_delay_completes_within_bounds(project_fmus, tmp_path,
+                                                                                          key_file):
     system = None
+    summary = tmp_path / "robot.json"
     with emulator(project_fmus, "--loss", "0.2", "--duplicate", "0.1", "--reorder", "0.1", "--delay-ms", "20",
-                  "--seed", "5") as (_proc, port):
+                  "--jitter-ms", "2", "--seed", "5", "--key-file", str(key_file),
+                  "--summary-json", str(summary)) as (_proc, port):
         system = load_system(SYSTEMS / "test2_hil.toml", fmu_dir=project_fmus, stop_time_s=STOP_S,
-                             overrides=[f"plant.port={port}"])
+                             overrides=[f"plant.port={port}", f"plant.key_file='{key_file}'"])
         result = run_system(system, tmp_path / "out")
     assert result.completed and result.pacing is not None and result.pacing.steps == round(STOP_S / STEP_S)
     c = _columns(result.csv_path)
@@ -221,6 +248,13 @@ def test_closed_loop_with_loss_duplicates_reordering_and_delay_completes_within_
     assert c["plant.dropped_packets"][-1] > 0  # duplicates and overtaken (late) states
     assert 2 not in c["plant.link_status"]
     assert np.median(c["plant.rtt"][1:]) > 40.0  # two 20 ms legs
+    assert c["plant.auth_dropped"][-1] == 0  # network faults are not forgeries
+    applied = c["plant.applied_step"][1:]
+    assert np.all(np.diff(applied) >= 0) and applied[-1] > 0.8 * STOP_S / STEP_S - 10  # the echo advances
+    assert c["plant.applied_point"].max() >= 1  # lost commands: the robot went on along (or past) the plan
+    robot = json.loads(summary.read_text())
+    assert robot["auth_dropped"] == 0 and robot["foreign_applied"] == 0 and robot["sessions"] == 1
+    assert robot["missed_commands"] > 0 and robot["plan_points_followed"] + robot["braking_ticks"] > 0
 
 
 def test_emulator_killed_mid_run_trips_the_watchdog_and_keeps_every_row(project_fmus, tmp_path):

@@ -4,9 +4,9 @@ First every variable of :mod:`plant_models.plant_spec` with the same name, causa
 variability, type and unit (the contract inputs and outputs, the truth outputs, the two command
 counters, the plant parameters), so a controller cannot tell the adapter from the simulated
 plant; a conformance test compares the two modelDescriptions. Only descriptions change, to say
-where a value comes from on hardware. Then the adapter's own parameters (robot address and
-timeouts) and outputs (link status, stale-sample count, round trip, dropped datagrams, truth
-availability).
+where a value comes from on hardware. Then the adapter's own parameters (robot address,
+timeouts, key file) and outputs (link status, stale-sample count, round trip, dropped and
+unauthenticated datagrams, truth availability).
 
 The plant parameters are sent to the robot in HELLO: a simulator (``python -m cosim emulate``)
 applies them all; a real robot driver ignores the simulation-only ones (noise seed, scales) and
@@ -70,6 +70,9 @@ LINK_PARAMETERS: tuple[plant_spec.VariableSpec, ...] = (
     _parameter("watchdog_timeout", "Real", "s", 0.2,
                "no new state for this long trips the link: the step fails and the run stops"),
     _parameter("connect_timeout", "Real", "s", 2.0, "the longest wait for the robot's answer to HELLO"),
+    _parameter("key_file", "String", None, "",
+               "pre-shared key file (at least 32 hex digits, mode 0600; 'python -m cosim hil-key F' writes one); "
+               "empty: no key, allowed only when the robot is on loopback"),
 )
 #: The adapter's own outputs.
 LINK_OUTPUTS: tuple[plant_spec.VariableSpec, ...] = (
@@ -80,8 +83,11 @@ LINK_OUTPUTS: tuple[plant_spec.VariableSpec, ...] = (
     _output("rtt", "Real", "ms", "round trip of the newest state: from sending the command it echoes to its "
                                  "arrival, including the robot's wait for its tick; 0 before the first"),
     _output("dropped_packets", "Integer", None,
-            "received datagrams dropped so far: foreign address or session, bad version, checksum or size, "
-            "non-finite, duplicate or late"),
+            "received datagrams dropped so far: bad size, magic, version or tag, unknown session, non-finite, "
+            "replayed, duplicate or late"),
+    _output("auth_dropped", "Integer", None,
+            "of those, the datagrams that could not be authenticated as new: a tag that does not match (forged, "
+            "corrupted, another key), an unknown session, or a replay"),
     _output("truth_available", "Integer", None, "1 when the robot sends the true joint angles and tip (a "
                                                 "simulator), 0 when q_* and tip_* are placeholders"),
 )
@@ -103,6 +109,7 @@ def start_values() -> dict[str, float | int | bool | str]:
 
 
 def link_config_values(values: Mapping[str, object]) -> dict[str, object]:
-    """The :class:`cosim.hil_link.LinkConfig` keyword arguments for the FMU's parameter values."""
+    """The :class:`cosim.hil.link.LinkConfig` keyword arguments for the FMU's parameter values
+    (all but the key, which :func:`cosim.hil.keys.load_key` reads from ``key_file``)."""
     return {"host": values["host"], "port": values["port"], "reply_timeout_s": values["reply_timeout"],
             "watchdog_timeout_s": values["watchdog_timeout"], "connect_timeout_s": values["connect_timeout"]}
