@@ -22,6 +22,7 @@ the command goes alone, so a missed command brakes instead of driving to 0 rad.
 
 from __future__ import annotations
 
+import logging
 import math
 
 from pythonfmu import Fmi2Slave
@@ -80,17 +81,18 @@ class HilAdapter(Fmi2Slave):
                       tau_noise_scale=values["tau_noise_scale"], friction_scale=values["friction_scale"],
                       backlash_scale=values["backlash_scale"], stiffness_scale=values["stiffness_scale"],
                       theta0_rad=tuple(values[f"theta0_{m}"] for m in MOTOR_NAMES), nonce=bytes(16))
-        link = HilLink(config)
+        link = HilLink(config, report=self._report)
         try:
             link.open(hello)
         except (LinkError, HilConfigError) as err:
             self._fail_init(f"robot link: {err}")
             return
-        if psk is None:
-            self.log(f"key_file is empty: the link to {config.host}:{config.port} is unauthenticated "
-                     f"(allowed on loopback only)", Fmi2Status.warning)
         self._link = link
         self._publish()
+
+    def _report(self, level: int, message: str) -> None:
+        """The link's one-off notices (no key on loopback, a version-1 peer) into the FMI log."""
+        self.log(message, Fmi2Status.error if level >= logging.ERROR else Fmi2Status.warning)
 
     def _fail_init(self, message: str) -> None:
         self._invalid = message

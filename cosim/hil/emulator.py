@@ -270,6 +270,7 @@ class _Session:
     target_vel: tuple[float, ...]
     tick: int = 0
     newest_rx_seq: int = 0         # newest COMMAND/BYE seq received (duplicates and older ones are dropped)
+    newest_step: int = -1          # cmd_step of the newest command received (HOLD included)
     cmd_seq: int = 0               # seq and stamp of the newest command applied (the echo)
     cmd_stamp_ns: int = 0
     pending: Command | None = None
@@ -485,11 +486,10 @@ class RobotEmulator:
             log.info("session %08x closed by BYE", s.session)
             return
         command: Command = message.payload  # type: ignore[assignment]
-        newest_step = max((c.cmd_step for c in (s.pending, s.plan) if c is not None), default=-1)
-        if command.cmd_step < newest_step:  # an older plan never replaces a newer one
+        if command.cmd_step < s.newest_step:  # an older plan never replaces a newer one
             self._drop(DropReason.LATE)
             return
-        s.newest_rx_seq = seq
+        s.newest_rx_seq, s.newest_step = seq, command.cmd_step
         s.pending, s.pending_hold = command, bool(message.header.flags & Flag.HOLD)
         s.pending_seq, s.pending_stamp_ns, s.pending_foreign = seq, message.header.stamp_ns, foreign
         s.last_cmd_ns = self._clock()

@@ -139,10 +139,14 @@ class HilLink:
         config: the link settings.
         session: the session id (nonzero u32); default a random one.
         clock_ns: monotonic clock in ns (stamps and timeouts; waits use the real one).
+        report: ``report(level, message)`` for the link's one-off notices (no key on loopback, a
+            version-1 peer); default this module's logger. The adapter FMU passes its FMI log.
     """
 
     def __init__(self, config: LinkConfig, *, session: int | None = None,
-                 clock_ns: Callable[[], int] = time.monotonic_ns) -> None:
+                 clock_ns: Callable[[], int] = time.monotonic_ns,
+                 report: Callable[[int, str], None] | None = None) -> None:
+        self._report = report if report is not None else log.log
         self.config = config
         self.session = _new_session_id() if session is None else int(session)
         if not 0 < self.session <= 0xFFFFFFFF:
@@ -192,8 +196,8 @@ class HilLink:
         except HilConfigError as exc:
             raise LinkConfigError(f"{exc} (robot at {cfg.host}:{cfg.port})") from None
         if cfg.psk is None:
-            log.warning("HIL link to %s:%d has no key file: unauthenticated, allowed because both ends are "
-                        "loopback", *self._peer)
+            self._report(logging.WARNING, f"HIL link to {self._peer[0]}:{self._peer[1]} has no key file: "
+                                          f"unauthenticated, allowed because both ends are loopback")
         self._hello_key = keys.hello_key(self._psk)
         self._nonce = keys.new_nonce()
         hello = Hello(**{**hello.__dict__, "nonce": self._nonce})
@@ -360,8 +364,8 @@ class HilLink:
             self.counters[reason.value] += 1
             if exc.reason == DropReason.VERSION_1 and address not in self._v1_logged:
                 self._v1_logged.add(address)
-                log.error("peer at %s:%d speaks HIL protocol v1; this side speaks v2 (authenticated plan "
-                          "streaming): update the robot driver", *address)
+                self._report(logging.ERROR, f"peer at {address[0]}:{address[1]} speaks HIL protocol v1; this side "
+                                            f"speaks v2 (authenticated plan streaming): update the robot driver")
             return False
         header = message.header
         keyed = self._psk != keys.NO_KEY

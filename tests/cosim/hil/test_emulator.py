@@ -215,6 +215,9 @@ def test_hold_discards_the_plan_and_keeps_the_last_target(rig):
     rig.tick(3)
     assert rig.plant.sent[2:] == [(_plan()[1][0], (0.0,) * 5)] * 3  # point 1's position, no velocity
     assert a.receive()[-1].payload.applied_point == 1 and rig.emu.counters["plan_points_followed"] == 1
+    rig.send(a.sock, a.command(6, [((9.0,) * 5, (0.0,) * 5)]))  # older than the HOLD of step 7
+    rig.tick()
+    assert rig.emu.counters["late"] == 1 and rig.plant.sent[-1][0] == _plan()[1][0]
 
 
 def _total_drops(emu) -> int:
