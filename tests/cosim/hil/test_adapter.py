@@ -181,6 +181,16 @@ def test_a_key_file_open_to_others_fails_the_run_at_initialisation_naming_it(pro
     assert err.value.result.steps == 0
 
 
+def test_no_key_file_for_a_robot_off_loopback_fails_at_initialisation(project_fmus, tmp_path):
+    system = load_system(SYSTEMS / "test2_hil.toml", fmu_dir=project_fmus, stop_time_s=0.05,
+                         overrides=["plant.host='192.0.2.1'", "plant.port=47810"])  # TEST-NET: nothing is sent
+    with pytest.raises(RunFailed) as err:
+        run_system(system, tmp_path / "out")
+    messages = " ".join(err.value.__cause__.messages)
+    assert "no key file, but the link 0.0.0.0 <-> 192.0.2.1 is not loopback-only" in messages
+    assert "python -m cosim hil-key F" in messages and err.value.result.steps == 0
+
+
 def _columns(path: Path) -> dict[str, np.ndarray]:
     with path.open(newline="") as f:
         rows = list(csv.reader(f))
@@ -364,7 +374,7 @@ def test_the_adapter_streams_the_plan_and_publishes_the_robot_echo(project_fmus,
     inst.fmu.setReal([inst.vr["brake_decel"]], [100.0])
     inst.fmu.setInteger([inst.vr["cmd_step"]], [40])
     inst.fmu.doStep(currentCommunicationPoint=0.0, communicationStepSize=STEP_S)
-    time.sleep(0.2)  # the master stalls: 20 robot ticks without a command
+    time.sleep(0.3)  # the master stalls: 30 robot ticks without a command (10 along the plan, then braking)
     inst.fmu.setInteger([inst.vr["cmd_step"]], [41])
     inst.fmu.setReal([inst.vr[n] for n in plant_spec.THETA_CMD_NAMES], [float("nan")] * 5)  # held, not sent
     inst.fmu.doStep(currentCommunicationPoint=STEP_S, communicationStepSize=STEP_S)

@@ -241,13 +241,16 @@ def test_forged_replayed_malformed_duplicate_and_late_datagrams_are_dropped_and_
     robot.sock.close()
 
 
-def test_an_authentic_state_from_a_new_address_is_accepted_with_a_key():
+def test_an_authentic_state_from_a_new_address_is_accepted_with_a_key_and_a_stale_step_keeps_its_echo():
     robot = ManualRobot()
     link = _opened(robot)
     moved = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     moved.bind(("127.0.0.1", 0))
-    moved.sendto(robot.state(5, (1.0,) * 5), link.local_address)  # the tag authenticates, not the address
-    assert link.exchange(0, 0.0, _plan(THETA0)).state.theta_rad == (1.0,) * 5
+    moved.sendto(robot.state(5, (1.0,) * 5, applied=(12, 3)), link.local_address)  # the tag authenticates
+    sample = link.exchange(0, 0.0, _plan(THETA0))
+    assert sample.state.theta_rad == (1.0,) * 5 and (sample.state.applied_step, sample.state.applied_point) == (12, 3)
+    stale = link.exchange(1, DT, _plan(THETA0))  # nothing new: the held state keeps its echo
+    assert stale.status == LinkStatus.STALE and (stale.state.applied_step, stale.state.applied_point) == (12, 3)
     link.close()
     moved.close()
     robot.sock.close()
