@@ -45,7 +45,7 @@ from typing import Any, Callable, Protocol, Sequence
 from cosim.hil import keys
 from cosim.hil.errors import HilConfigError, HilError, PlantError
 from cosim.hil.protocol import (AUTH_REASONS, MAX_SIZE, Command, DropReason, Flag, Header, Hello, Kind, Message,
-                                ProtocolError, State, Welcome, brake_step, decode, encode, peek_header)
+                                ProtocolError, State, Welcome, brake_step, decode, encode)
 from cosim.hil.spec import DEFAULT_PORT
 from plant_models.params import MOTOR_NAMES
 
