@@ -10,8 +10,11 @@ sweep | export-ssp``
   run a system; writes ``trajectory.csv`` and ``run.json`` to DIR (default
   ``runs/<system>-<time>``) and, if the system has a ``[report]`` table, the report beside them
   (``kind = "tracking"``: summary.json and plots, :mod:`cosim.tracking_report`), also after a
-  failed run (marked incomplete). Exit 0 completed, 1 the run or its report failed, 2 a
-  configuration error.
+  failed run (marked incomplete). ``--inject-stall DURATION_S,PERIOD_S``: the master's loop
+  sleeps DURATION_S before the step at every multiple of PERIOD_S of simulated time (a stalled
+  master, for soaks; counted in run.json ``injected_stalls``). Exit 0 completed, 1 the run or its
+  report failed, 2 a configuration error, 3 a supervised stop (a component's ``fault`` output
+  stopped the run; the reason is printed: ``run failed: supervised stop: <reason>``).
 - ``table2 [--out results] [--tests 1,2,...] [--jobs 2]``: the paper's Table II tests, each in
   its own process (:mod:`cosim.table2`); exit 0 when every test completed, else 1.
 - ``demo [--out results]``: build, check, run Table II (or the plant-only demo while the
@@ -55,6 +58,8 @@ from cosim.errors import BuildError, BundleConflictError, ConfigError, RunFailed
 
 log = logging.getLogger(__name__)
 _MAX_EXIT = 255  # exit statuses wrap modulo 256: 256 problems must not read as success
+#: ``run`` (and ``hil-soak``'s children): a component's supervisor stopped the run.
+EXIT_SUPERVISED_STOP = 3
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -78,6 +83,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="override an FMU parameter (VALUE is a TOML scalar); repeatable")
     r.add_argument("--fmu-dir", type=Path, default=DEFAULT_FMU_DIR, help="where FMUs are looked up")
     r.add_argument("-q", "--quiet", action="store_true", help="no progress bar, no summary line")
+    r.add_argument("--inject-stall", default=None, dest="inject_stall", metavar="DURATION_S,PERIOD_S",
+                   help="fault injection: sleep DURATION_S every PERIOD_S of simulated time (e.g. 0.15,3)")
     t = sub.add_parser("table2", help="run the paper's Table II tests and compare with the paper")
     t.add_argument("--out", type=Path, default=Path("results"), help="output folder (results)")
     t.add_argument("--tests", default=None, help="comma-separated test numbers (default: all seven)")
@@ -208,22 +215,28 @@ def _run(args: argparse.Namespace) -> int:
     from cosim.master import run_system
     from cosim.system import load_system
 
+    from cosim.master import StallInjection
+
+    stall = StallInjection.parse(args.inject_stall) if args.inject_stall is not None else None
     system = load_system(args.system, overrides=args.overrides, stop_time_s=args.stop_time_s,
                          coupling=args.coupling, fmu_dir=args.fmu_dir)
+    if stall is not None:
+        stall.period_steps(system.experiment.step_s)  # a bad period is a configuration error, before the run
     out = args.out
     if out is None:
         stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
         out = Path("runs") / f"{Path(args.system).stem}-{stamp}"
     try:
-        result = run_system(system, out, progress=not args.quiet)
+        result = run_system(system, out, progress=not args.quiet, inject_stall=stall)
     except RunFailed as exc:
         if system.report is not None:
             _report(system, exc.result.out_dir, exc.result.status, quiet=args.quiet)
         raise
     if not args.quiet:
         pacing = result.pacing
-        paced = (f"; real time: {pacing.overruns} overruns, max {pacing.max_lateness_ms:g} ms late"
-                 if pacing is not None else "")
+        paced = (f"; real time: {pacing.overruns} overruns, lateness p99 {pacing.lateness_ms_p99} ms, "
+                 f"max {pacing.max_lateness_ms:g} ms late, priority {pacing.priority['obtained']}"
+                 if pacing is not None and pacing.priority is not None else "")
         print(f"{result.status}: {result.steps} steps in {result.wall_time_s:.2f} s -> {result.csv_path}"
               f" ({result.stop_reason}{paced})")
     if system.report is not None:
@@ -349,7 +362,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except RunFailed as exc:
         print(f"run failed: {exc}\n  rows kept in {exc.result.csv_path}, status in "
               f"{exc.result.run_json_path}", file=sys.stderr)
-        return 1
+        return EXIT_SUPERVISED_STOP if exc.result.supervised_stop is not None else 1
     except BuildError as exc:
         print(f"build error: {exc}", file=sys.stderr)
         return 1

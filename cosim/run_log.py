@@ -3,9 +3,12 @@
 All three are :class:`~cosim.master.Observer` s that the master attaches to every run.
 
 - ``trajectory.csv``: header ``time [s]`` then ``component.variable [unit]`` for every output of every
-  component; one row at t_0 and one per step; every row is flushed as it is written, so an
-  interrupted run keeps its rows. Reals are written with ``repr`` (round-trip exact), Integers
-  as integers, Booleans as 0/1.
+  component; one row at t_0 and one per step. Each row is formatted in full and handed to the
+  kernel in one unbuffered ``write(2)`` (no Python buffer to flush), so a run killed at any moment,
+  even by SIGKILL, leaves only whole rows: a partial row would need a write to be cut in the middle,
+  which a signal cannot do to a regular file. Reals are written with ``repr`` (round-trip exact),
+  Integers as integers, Booleans as 0/1, Strings as text (in double quotes, with ``""`` for a
+  quote, when they hold a comma, quote or line break: RFC 4180, what :mod:`csv` reads).
 - ``run.json``: ``"status": "running"`` at start, ``"completed"`` or ``"failed: ..."`` at the end
   (a file still saying "running" marks a run that was killed), with steps, wall time, paths and,
   for a completed run, ``stop_reason`` (stop time reached, or the ``stop_when`` condition met).
@@ -29,35 +32,66 @@ def _now() -> str:
     return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
 
 
-def _cell(v: Any) -> str:
-    if isinstance(v, bool):
-        return "1" if v else "0"
-    if isinstance(v, float):
-        return repr(v)
-    return str(v)
+#: printf conversion per FMI type; "%r" of a float is its repr, "%d" of a bool is 1 / 0.
+_CONVERSION = {"Real": "%r", "Integer": "%d", "Enumeration": "%d", "Boolean": "%d", "String": "%s"}
+
+
+def _text_cell(v: Any) -> str:
+    """A String value as one CSV cell (quoted only when needed, as csv.QUOTE_MINIMAL does)."""
+    text = v.decode("utf-8", "replace") if isinstance(v, bytes) else ("" if v is None else str(v))
+    if any(c in text for c in ',"\r\n'):
+        return '"' + text.replace('"', '""') + '"'
+    return text
+
+
+def row_format(types: Sequence[str]) -> str:
+    """The printf format of one CSV row: the time (``%r``) then one conversion per column type."""
+    try:
+        return ",".join(["%r"] + [_CONVERSION[t] for t in types]) + "\n"
+    except KeyError as exc:
+        raise ValueError(f"CSV column type: expected one of {sorted(_CONVERSION)}, got {exc.args[0]!r}") from None
 
 
 class CsvLog:
-    """Writes ``trajectory.csv``; see the module docstring."""
+    """Writes ``trajectory.csv``; see the module docstring.
+
+    Hot path (measured with 153 columns, 140 Real: 74-86 us per row before, about 60 us now):
+    one precompiled printf format applied to the row tuple (no per-cell isinstance dispatch, no
+    per-cell function call), encoded once and written with ``os.write`` on an unbuffered
+    descriptor. The repr of the Reals is most of what is left, and it is the format.
+    """
 
     def __init__(self, path: Path) -> None:
         self.path = Path(path)
-        self._file: IO[str] | None = None
+        self._fd: int | None = None
+        self._format = ""
+        self._text: tuple[int, ...] = ()  # String columns, quoted before formatting
 
     def on_start(self, run: RunInfo) -> None:
-        self._file = self.path.open("w", newline="")
-        self._file.write(",".join(["time [s]"] + [c.header for c in run.columns]) + "\n")
-        self._file.flush()
+        types = [c.type for c in run.columns]
+        self._format = row_format(types)
+        self._text = tuple(i for i, t in enumerate(types) if t == "String")
+        self._fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        self._write(",".join(["time [s]"] + [c.header for c in run.columns]) + "\n")
+
+    def _write(self, line: str) -> None:
+        assert self._fd is not None, "on_step before on_start"
+        data = line.encode("utf-8")
+        written = os.write(self._fd, data)
+        if written != len(data):  # only a full disk or a file size limit cuts a regular-file write
+            raise OSError(f"{self.path}: wrote {written} of {len(data)} bytes of a row (disk full?)")
 
     def on_step(self, step: int, t_s: float, values: Sequence[Any]) -> None:
-        assert self._file is not None, "on_step before on_start"
-        self._file.write(repr(t_s) + "," + ",".join(map(_cell, values)) + "\n")
-        self._file.flush()
+        if self._text:
+            values = list(values)
+            for i in self._text:
+                values[i] = _text_cell(values[i])
+        self._write(self._format % (t_s, *values))
 
     def on_end(self, result: RunResult) -> None:
-        if self._file is not None:
-            self._file.close()
-            self._file = None
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
 
 
 class RunStatusFile:

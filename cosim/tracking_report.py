@@ -21,6 +21,8 @@ step) are reported as they are.
 
 from __future__ import annotations
 
+import csv
+import dataclasses
 import json
 import logging
 import math
@@ -92,6 +94,7 @@ class Trajectory:
     columns: Mapping[str, np.ndarray]
     units: Mapping[str, str]
     source: Path | None = None
+    text: Mapping[str, tuple[str, ...]] = dataclasses.field(default_factory=dict)  # String columns
 
     @property
     def n_rows(self) -> int:
@@ -111,38 +114,57 @@ class Trajectory:
 def read_trajectory(path: Path) -> Trajectory:
     """Read a ``trajectory.csv``; a truncated last row (a killed run) is dropped.
 
+    Text columns (String outputs such as a supervisor's ``fault_reason``; their first cell, at
+    t_0, is not a number) go to :attr:`Trajectory.text`; every other cell must be a number.
+
     Raises:
-        ReportError: no such file, or no valid header.
+        ReportError: no such file, no valid header, or a cell of a numeric column that is no number.
     """
     path = Path(path)
     if not path.is_file():
         raise ReportError(f"trajectory {path} does not exist")
-    lines = path.read_text().splitlines()
-    if not lines or not lines[0].startswith("time [s]"):
+    with path.open(newline="") as f:
+        lines = list(csv.reader(f))
+    if not lines or not lines[0] or lines[0][0] != "time [s]":
         raise ReportError(f"{path}: expected a header starting with 'time [s]', got {lines[:1]}")
     names, units = [], {}
-    for head in lines[0].split(",")[1:]:
+    for head in lines[0][1:]:
         m = _HEADER.match(head)
         if m is None:
             raise ReportError(f"{path}: header column {head!r}: expected 'component.variable [unit]'")
         names.append(m.group(1))
         units[m.group(1)] = m.group(2)
     width = len(names) + 1
-    rows: list[list[float]] = []
-    for i, line in enumerate(lines[1:], start=2):
-        cells = line.split(",")
+    body = lines[1:]
+    if body and len(body[-1]) != width:  # the last row of a killed run may be half written
+        log.warning("%s: dropping the incomplete last row %d (%d cells)", path, len(lines), len(body[-1]))
+        body = body[:-1]
+    for i, row in enumerate(body, start=2):
+        if len(row) != width:
+            raise ReportError(f"{path}: row {i}: expected {width} cells, got {len(row)}")
+
+    def is_number(cell: str) -> bool:
         try:
-            if len(cells) != width:
-                raise ValueError(f"{len(cells)} cells")
-            rows.append([float(c) for c in cells])
+            float(cell)
+        except ValueError:
+            return False
+        return True
+
+    text_cols = {j for j in range(1, width) if body and not is_number(body[0][j])}
+    numeric = [j for j in range(width) if j not in text_cols]
+    rows: list[list[float]] = []
+    for i, row in enumerate(body, start=2):
+        try:
+            rows.append([float(row[j]) for j in numeric])
         except ValueError as exc:
-            if i == len(lines):  # the last row of a killed run may be half written
+            if i == len(body) + 1:  # a last row cut inside its final cell
                 log.warning("%s: dropping the incomplete last row %d (%s)", path, i, exc)
                 break
-            raise ReportError(f"{path}: row {i}: expected {width} numbers ({exc})") from exc
-    data = np.array(rows, dtype=float).reshape(len(rows), width)
-    return Trajectory(time_s=data[:, 0].copy(), columns={n: data[:, j + 1].copy() for j, n in enumerate(names)},
-                      units=units, source=path)
+            raise ReportError(f"{path}: row {i}: expected a number in every numeric column ({exc})") from exc
+    data = np.array(rows, dtype=float).reshape(len(rows), len(numeric))
+    cols = {names[j - 1]: data[:, c].copy() for c, j in enumerate(numeric) if j > 0}
+    text = {names[j - 1]: tuple(row[j] for row in body[:len(rows)]) for j in sorted(text_cols)}
+    return Trajectory(time_s=data[:, 0].copy(), columns=cols, units=units, source=path, text=text)
 
 
 # --- bounds from a system ----------------------------------------------------------------------

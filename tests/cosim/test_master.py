@@ -165,3 +165,127 @@ def test_without_stop_when_the_reason_is_the_stop_time(fmus, tmp_path):
     result = run_system(load_system(write_system(tmp_path, fmus, stop=0.05)), tmp_path / "out")
     assert result.stop_reason == "stop time reached"
     assert json.loads(result.run_json_path.read_text())["stop_reason"] == "stop time reached"
+
+
+# --- supervised stop (a component's fault / fault_reason / halted outputs) -----------------------
+
+from cosim_fixture_build import build_supervised_fmu  # noqa: E402
+
+SUPERVISED_TOML = """\
+connections = [["cmd.*", "integ.*"], ["integ.y", "sup.y"]]
+
+[experiment]
+stop_time_s = {stop}
+order = ["cmd", "integ", "sup"]
+
+[components.cmd]
+time_s = [0.0, 0.2]
+values = {{ u = [1.0, 2.0] }}
+interpolation = "linear"
+
+[components.integ]
+fmu = "{integ}"
+
+[components.sup]
+fmu = "{sup}"
+parameters = {{ fault_at_step = {fault_at}, halt_steps = {halt}, code = 4 }}
+"""
+
+
+@pytest.fixture(scope="module")
+def supervised_fmu(tmp_path_factory) -> Path:
+    return build_supervised_fmu(tmp_path_factory.mktemp("sup_fmu"))
+
+
+def _supervised_system(tmp_path: Path, fmus, sup: Path, *, stop=1.0, fault_at=20, halt=3) -> Path:
+    path = tmp_path / "sup.toml"
+    path.write_text(SUPERVISED_TOML.format(stop=stop, integ=fmus["CosimFixtureIntegrator"], sup=sup,
+                                           fault_at=fault_at, halt=halt))
+    return path
+
+
+def test_a_fault_output_stops_the_run_once_the_component_has_halted(fmus, supervised_fmu, tmp_path):
+    path = _supervised_system(tmp_path, fmus, supervised_fmu)
+    with pytest.raises(RunFailed) as err:
+        run_system(load_system(path), tmp_path / "out")
+    result = err.value.result
+    assert isinstance(err.value.__cause__, master.SupervisedStop)
+    # fault first seen in the row at t = 0.20 (20th step), halted 3 steps later: the run keeps stepping to it
+    assert result.steps == 23
+    stop = result.supervised_stop
+    assert stop["component"] == "sup" and stop["code"] == 4
+    assert stop["t_fault_s"] == pytest.approx(0.20) and stop["t_halted_s"] == pytest.approx(0.23)
+    assert stop["reason"].startswith("test fault, y = ") and stop["reason"].endswith("at t = 0.20 s")
+    doc = json.loads(result.run_json_path.read_text())
+    assert doc["status"] == f"failed: supervised stop: {stop['reason']}"
+    assert doc["supervised_stop"] == stop and doc["steps"] == 23
+    header, rows = _rows(result.csv_path)
+    assert len(rows) == 24  # CSV complete: t_0 and every step through the halt
+    col = {h.split(" ")[0]: [r[i] for r in rows] for i, h in enumerate(header)}
+    assert col["sup.fault"][20] == "4" and col["sup.fault"][19] == "0"
+    assert col["sup.halted"][-1] == "1" and col["sup.halted"][-2] == "0"
+    assert col["sup.fault_reason"][20] == stop["reason"] and "," in stop["reason"]  # quoted cell, read back whole
+    assert [float(v) for v in col["sup.v"][20:]] == [3.0, 2.0, 1.0, 0.0]
+
+
+def test_a_fault_that_never_halts_ends_after_the_grace_time_and_beats_the_stop_time(fmus, supervised_fmu, tmp_path):
+    path = _supervised_system(tmp_path, fmus, supervised_fmu, halt=-1)
+    with pytest.raises(RunFailed) as err:
+        run_system(load_system(path), tmp_path / "a", fault_grace_s=0.1)
+    rec = err.value.result.supervised_stop
+    assert err.value.result.steps == 30 and rec["t_halted_s"] is None and rec["t_fault_s"] == pytest.approx(0.2)
+    assert "not halted within 0.1 s" in str(err.value.__cause__)
+    # the stop time comes during the grace time: still a supervised stop, not "completed"
+    with pytest.raises(RunFailed) as err:
+        run_system(load_system(_supervised_system(tmp_path, fmus, supervised_fmu, stop=0.22, halt=-1)), tmp_path / "b")
+    assert err.value.result.steps == 22 and err.value.result.supervised_stop["t_halted_s"] is None
+    assert json.loads(err.value.result.run_json_path.read_text())["status"].startswith("failed: supervised stop: ")
+
+
+def test_no_fault_no_supervised_stop(fmus, supervised_fmu, tmp_path):
+    result = run_system(load_system(_supervised_system(tmp_path, fmus, supervised_fmu, stop=0.1, fault_at=-1)),
+                        tmp_path / "out")
+    assert result.completed and result.supervised_stop is None
+    assert "supervised_stop" not in json.loads(result.run_json_path.read_text())
+
+
+def test_cli_run_exits_3_on_a_supervised_stop_and_prints_the_reason(fmus, supervised_fmu, tmp_path, capsys):
+    from cosim import cli
+
+    path = _supervised_system(tmp_path, fmus, supervised_fmu, stop=0.5)
+    code = cli.main(["run", str(path), "--out", str(tmp_path / "out"), "--quiet"])
+    err = capsys.readouterr().err
+    assert code == cli.EXIT_SUPERVISED_STOP == 3
+    assert "supervised stop: test fault, y = " in err and str(tmp_path / "out" / "trajectory.csv") in err
+
+
+# --- stall injection -----------------------------------------------------------------------------
+
+def test_inject_stall_sleeps_every_period_of_simulated_time_and_is_counted(fmus, tmp_path, monkeypatch):
+    slept: list[float] = []
+    monkeypatch.setattr(master.time, "sleep", slept.append)  # the master stalls through time.sleep
+    stall = master.StallInjection.parse("0.15,0.05")
+    result = run_system(load_system(write_system(tmp_path, fmus, stop=0.2)), tmp_path / "out", inject_stall=stall)
+    assert result.completed and slept == [0.15, 0.15, 0.15]  # before the steps at 0.05, 0.10, 0.15 s
+    doc = json.loads(result.run_json_path.read_text())["injected_stalls"]
+    assert doc["count"] == 3 and doc["duration_s"] == 0.15 and doc["period_s"] == 0.05
+
+
+@pytest.mark.parametrize("text, message", [
+    ("0.15", r"expected DURATION_S,PERIOD_S \(two numbers, e\.g\. 0\.15,3\), got '0\.15'"),
+    ("a,3", r"expected DURATION_S,PERIOD_S"),
+    ("-1,3", r"--inject-stall duration_s: expected a positive number of seconds, got -1\.0"),
+    ("0.1,nan", r"--inject-stall period_s: expected a positive number of seconds, got nan"),
+])
+def test_inject_stall_rejects_bad_values(text, message):
+    with pytest.raises(ConfigError, match=message):
+        master.StallInjection.parse(text)
+
+
+def test_inject_stall_period_must_be_whole_steps(fmus, tmp_path, capsys):
+    from cosim import cli
+
+    with pytest.raises(ConfigError, match=r"period_s: expected a whole number of 0\.01 s steps, got 0\.015"):
+        master.StallInjection.parse("0.1,0.015").period_steps(DT)
+    code = cli.main(["run", str(write_system(tmp_path, fmus)), "--inject-stall", "0.1,0.015", "--quiet"])
+    assert code == 2 and "whole number of 0.01 s steps" in capsys.readouterr().err
