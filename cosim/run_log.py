@@ -55,7 +55,8 @@ def row_format(types: Sequence[str]) -> str:
 class CsvLog:
     """Writes ``trajectory.csv``; see the module docstring.
 
-    Hot path (measured with 153 columns, 140 Real: 74-86 us per row before, about 60 us now):
+    Hot path (153 columns, 140 Real, on the shared 2-core machine: best 81-88 us per row before,
+    70-73 us now; the master calls it after the step's lateness is taken, in its slack):
     one precompiled printf format applied to the row tuple (no per-cell isinstance dispatch, no
     per-cell function call), encoded once and written with ``os.write`` on an unbuffered
     descriptor. The repr of the Reals is most of what is left, and it is the format.
