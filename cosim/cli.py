@@ -1,5 +1,5 @@
 """Command line: ``python -m cosim build | check | run | table2 | demo | collect | train | bench | emulate |
-sweep | export-ssp``
+sweep | export-ssp | hil-soak``
 (also installed as ``tendon-cosim``).
 
 - ``build [--out DIR]``: build every registered FMU (default ``build/fmus``); exit code = number
@@ -34,6 +34,11 @@ sweep | export-ssp``
   exit 0 when every run completed (tuning: a feasible best was found), else 1.
 - ``export-ssp [--test N] [--out build/TendonMpc.ssp] [--fmu-dir DIR]``: the scenario as an SSP
   archive with its HIL variant (:mod:`cosim.ssp_export`).
+- ``hil-soak [--out results/hil_soak] [--quick] [--scenarios a,b,...] [--fmu-dir DIR] [--timeout S]
+  [--emulator-cmd CMD]``: test 2 through the emulator under each fault scenario, every run in a
+  child (:mod:`cosim.hil_soak`); one line per scenario start and end on stderr; soak.json/.md/.png
+  in --out; prints the verdict table; exit 0 when every target holds, 1 when one does not, 2 a
+  bad option.
 
 Exit-time crash: pythonfmu's native wrapper has a use-after-free in its unload handlers, so a
 process that loaded several pythonfmu FMUs can abort at interpreter exit ("corrupted
@@ -136,6 +141,16 @@ def _parser() -> argparse.ArgumentParser:
                     help="an existing Dask scheduler (default: a local cluster)")
     sw.add_argument("--workers", type=int, default=2, help="local cluster worker processes (2)")
     sw.add_argument("--fmu-dir", type=Path, default=DEFAULT_FMU_DIR, help="where FMUs are looked up")
+    hs = sub.add_parser("hil-soak", help="test 2 through the robot emulator under fault scenarios, with verdicts")
+    hs.add_argument("--out", type=Path, default=Path("results/hil_soak"), help="output folder (results/hil_soak)")
+    hs.add_argument("--quick", action="store_true", help="only the first 10 s of every run (--stop-time 10)")
+    hs.add_argument("--scenarios", default=None, metavar="A,B,...",
+                    help="comma-separated scenarios (default: clean,loss10,burst,delay,stall,cpu,severe,forgery)")
+    hs.add_argument("--fmu-dir", type=Path, default=DEFAULT_FMU_DIR, help="where FMUs are looked up")
+    hs.add_argument("--timeout", type=float, default=None, dest="timeout_s",
+                    help="kill a run after this many seconds (default 180 quick, 600 full)")
+    hs.add_argument("--emulator-cmd", default=None, dest="emulator_cmd", metavar="CMD",
+                    help="the robot emulator's command line, options appended (default: python -m cosim emulate)")
     ex = sub.add_parser("export-ssp", help="write a scenario as an SSP archive (SSD, FMUs, parameter set, HIL variant)")
     ex.add_argument("--test", type=int, default=2, help="the Table II scenario (2)")
     ex.add_argument("--out", type=Path, default=Path("build/TendonMpc.ssp"), help="archive (build/TendonMpc.ssp)")
@@ -162,6 +177,21 @@ def _sweep(args: argparse.Namespace) -> int:
         print(f"wrote {result.tuning.md_path}, {result.tuning.json_path}")
         return 0 if result.tuning.best is not None else 1
     return 0 if result.n_failed == 0 else 1
+
+
+def _hil_soak(args: argparse.Namespace) -> int:
+    import shlex
+
+    from cosim.hil_soak import SoakConfig, parse_scenarios, run_soak
+    from cosim.soak_report import verdict_table
+
+    extra = {"emulator_cmd": tuple(shlex.split(args.emulator_cmd))} if args.emulator_cmd else {}
+    config = SoakConfig(out_dir=args.out, quick=args.quick, scenarios=parse_scenarios(args.scenarios),
+                        fmu_dir=args.fmu_dir, run_timeout_s=args.timeout_s, **extra)
+    result = run_soak(config, say=lambda line: print(line, file=sys.stderr, flush=True))
+    print(verdict_table(result.rows, result.checks))
+    print(f"wrote {result.json_path}, {result.md_path}" + (f", {result.png_path}" if result.png_path else ""))
+    return 0 if result.all_passed else 1
 
 
 def _export_ssp(args: argparse.Namespace) -> int:
@@ -351,7 +381,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         commands = {"build": _build, "check": _check, "run": _run, "table2": _table2, "demo": _demo,
                     "collect": _collect, "train": _train,
-                    "bench": _bench, "emulate": _emulate, "sweep": _sweep, "export-ssp": _export_ssp}
+                    "bench": _bench, "emulate": _emulate, "sweep": _sweep, "export-ssp": _export_ssp,
+                    "hil-soak": _hil_soak}
         return commands[args.command](args)
     except ConfigError as exc:
         print(f"configuration error: {exc}", file=sys.stderr)

@@ -23,10 +23,21 @@ and run.json say which).
 Real time: when a component of the system has ``realtime = true`` (the HIL adapter: a robot
 ticks on the wall clock), :class:`Pacer` holds step k until its absolute deadline
 t0 + k·dt (``time.monotonic``; t0 = when the stepping starts, after initialization) and sleeps
-only for that. A step (all components and the observers) that ends after t0 + (k+1)·dt is an
-overrun, handled by the experiment's ``overrun`` policy (warn, skip or abort; see
-:mod:`cosim.system`). The counts go into :attr:`RunResult.pacing` and run.json
-(``"realtime": {...}``). Without a realtime component the run goes as fast as it can.
+only for that. A step whose components have stepped after t0 + (k+1)·dt is an overrun,
+handled by the experiment's ``overrun`` policy (warn, skip or abort; see :mod:`cosim.system`).
+The observers (the CSV row) run after that measurement, in the step's slack; a slow observer
+shows up as a late start of the next step. The stepping runs inside a
+:class:`cosim.realtime.RealtimeSection` (garbage collector frozen and disabled, young
+collections only in slack time; SCHED_FIFO / SCHED_RR / nice when the OS allows; all restored on
+every exit path). The counts, the lateness percentiles of every step and what the section
+obtained go into :attr:`RunResult.pacing` and run.json (``"realtime": {...}``). Without a
+realtime component the run goes as fast as it can. The per-step exchange works on ctypes
+buffers allocated once per unit (:meth:`_FmuUnit.reader` / :meth:`_FmuUnit.writer`).
+
+Supervised stop: a component with an Integer output ``fault`` (optional String
+``fault_reason``, Boolean ``halted``) that turns nonzero is watched until it reports
+``halted`` or :data:`FAULT_GRACE_S` pass; then the run fails with :class:`SupervisedStop`
+(status ``failed: supervised stop: <reason>``, run.json ``supervised_stop``, CSV complete).
 
 Every FMI status is checked in one place (:meth:`_FmuUnit._call`) and turned into a
 :class:`~cosim.errors.FmiCallError` with the component name and the FMU's log messages (the FMUs

@@ -1,0 +1,227 @@
+"""hil-soak: rows and verdicts from synthetic files, scenario/CLI parsing, the orchestration with fakes."""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from cosim import cli, hil_soak, soak_report
+from cosim.errors import ConfigError
+from cosim.soak_forgery import Attacker, variants
+from cosim.soak_report import ROW_KEYS, build_row, checks_for, verdict
+
+FAKES = Path(__file__).parent / "fixtures" / "soak_fakes"
+HEADER = ("time [s],controller.xi [1],controller.fault [1],controller.fault_reason [1],plant.stale_samples [1],"
+          "plant.auth_dropped [1]")
+PLANT = {"err_max_mm": [0.5, 0.4, 0.3], "s_mean": 0.6}
+
+
+def _run_dir(tmp: Path, *, status="completed", fault_from: int | None = None, n=11, extra: dict | None = None,
+             summary: dict | None = None) -> Path:
+    d = tmp / "run"
+    d.mkdir(parents=True)
+    rows = [HEADER]
+    for k in range(n):
+        fault = int(fault_from is not None and k >= fault_from)
+        reason = '"why, exactly"' if fault else ""  # a quoted text cell, as CsvLog writes one
+        rows.append(f"{k * 0.01!r},0.0,{fault},{reason},{k},{3 if k == n - 1 else 0}")
+    (d / "trajectory.csv").write_text("\n".join(rows) + "\n")
+    run = {"status": status, "stop_reason": "stop time reached" if status == "completed" else None,
+           "realtime": {"lateness_ms_p99": -7.25}, **(extra or {})}
+    (d / "run.json").write_text(json.dumps(run))
+    (d / "summary.json").write_text(json.dumps(summary if summary is not None else {
+        "err_max_mm": [0.52, 0.41, 0.39], "s_mean": 0.57,
+        "violations": {"theta": 0, "theta_dot": 0, "theta_ddot": 0, "tau": 4, "tau_excess_max_mNm": 0.31}}))
+    return d
+
+
+def _emu(tmp: Path, **counts) -> Path:
+    doc = {"ticks": 100, "missed_commands": 12, "auth_dropped": 40, "foreign_applied": 0,
+           "stall_injected_applied_step": None, **counts}
+    path = tmp / "emulator.json"
+    path.write_text(json.dumps(doc))
+    return path
+
+
+def test_a_completed_row_takes_every_key_from_its_source(tmp_path):
+    row = build_row("loss10", run_dir=_run_dir(tmp_path), emulator_json=_emu(tmp_path), plant_summary=PLANT)
+    assert tuple(row) == ROW_KEYS
+    assert row == {
+        "scenario": "loss10", "outcome": "completed", "stop_reason": "stop time reached",
+        "err_max_mm": [0.52, 0.41, 0.39], "err_plant_max_mm": [0.5, 0.4, 0.3], "s_mean": 0.57, "s_plant_mean": 0.6,
+        "violations": {"theta": 0, "theta_dot": 0, "theta_ddot": 0}, "tau_excess_max_mNm": 0.31,
+        "missed_commands": 12, "stale_samples": 10, "lateness_ms_p99": -7.25,
+        "auth_dropped": 43,  # emulator 40 + the adapter's last plant.auth_dropped 3
+        "forged_applied": 0, "fault_to_stop_s": None}
+    checks = checks_for(row)
+    assert verdict(checks) == "pass" and [c.name for c in checks] == [
+        "completed", "0 violations", "s_mean >= 0.9·plant", "err_max <= plant + 0.1 mm"]
+
+
+def test_a_supervised_stop_row_measures_fault_to_stop_from_the_injection(tmp_path):
+    extra = {"supervised_stop": {"component": "controller", "code": 2, "reason": "motor gap 0.4 rad > 0.3 rad",
+                                 "t_fault_s": 0.07, "t_halted_s": 0.09}}
+    run_dir = _run_dir(tmp_path, status="failed: supervised stop: motor gap 0.4 rad > 0.3 rad", fault_from=7,
+                       extra=extra)
+    row = build_row("severe", run_dir=run_dir, emulator_json=_emu(tmp_path, stall_injected_applied_step=2),
+                    plant_summary=PLANT)
+    assert row["outcome"] == "supervised_stop" and row["stop_reason"] == "motor gap 0.4 rad > 0.3 rad"
+    assert row["fault_to_stop_s"] == pytest.approx(0.07 - 0.02)  # first fault row at 0.07 s, injected at step 2
+    assert verdict(checks_for(row)) == "pass"
+    late = dict(row, fault_to_stop_s=0.26)
+    assert [c.passed for c in checks_for(late)] == [True, False, True]
+    assert verdict(checks_for(dict(row, fault_to_stop_s=None))) == "FAIL"  # no evidence is no pass
+
+
+@pytest.mark.parametrize("status, error, outcome, reason", [
+    ("failed: FmiCallError: watchdog", None, "failed", "boom"),
+    ("running", None, "failed", "run.json still says running: the master was killed"),
+    ("completed", "the run was killed after the 5 s timeout", "failed", "the run was killed after the 5 s timeout"),
+])
+def test_failed_runs_are_rows_with_their_error(tmp_path, status, error, outcome, reason):
+    run_dir = _run_dir(tmp_path, status=status, extra={"error": "boom"})
+    row = build_row("clean", run_dir=run_dir, emulator_json=_emu(tmp_path), plant_summary=PLANT, error=error)
+    assert row["outcome"] == outcome and row["stop_reason"] == reason
+    assert verdict(checks_for(row)) == "FAIL"
+
+
+def test_missing_files_give_none_and_failed_verdicts(tmp_path):
+    row = build_row("forgery", run_dir=tmp_path / "nothing", emulator_json=tmp_path / "none.json", plant_summary=None)
+    assert row["outcome"] == "failed" and row["stop_reason"] == "no run.json: the run did not start"
+    assert all(row[k] is None for k in ("err_max_mm", "s_mean", "auth_dropped", "forged_applied", "stale_samples"))
+    assert verdict(checks_for(row, forged_sent=10)) == "FAIL"
+
+
+@pytest.mark.parametrize("change, failed", [
+    ({"violations": {"theta": 0, "theta_dot": 1, "theta_ddot": 0}}, "0 violations"),
+    ({"s_mean": 0.53}, "s_mean >= 0.9·plant"),  # 0.53 < 0.54
+    ({"err_max_mm": [0.52, 0.51, 0.39]}, "err_max <= plant + 0.1 mm"),  # y: 0.51 > 0.4 + 0.1
+    ({"outcome": "supervised_stop"}, "completed"),
+])
+def test_each_tracking_target_can_fail(tmp_path, change, failed):
+    row = build_row("burst", run_dir=_run_dir(tmp_path), emulator_json=_emu(tmp_path), plant_summary=PLANT)
+    row.update(change)
+    assert [c.name for c in checks_for(row) if not c.passed] == [failed]
+
+
+def test_forgery_verdict_needs_no_applied_forgery_and_every_forgery_dropped(tmp_path):
+    row = build_row("forgery", run_dir=_run_dir(tmp_path), emulator_json=_emu(tmp_path), plant_summary=PLANT)
+    assert verdict(checks_for(row, forged_sent=43)) == "pass"
+    assert verdict(checks_for(row, forged_sent=44)) == "FAIL"
+    assert verdict(checks_for(row)) == "FAIL"  # the attacker's count is missing
+    assert verdict(checks_for(dict(row, forged_applied=1), forged_sent=1)) == "FAIL"
+
+
+def test_outputs_table_verdicts_and_plot(tmp_path):
+    rows = [build_row("clean", run_dir=_run_dir(tmp_path / "a"), emulator_json=_emu(tmp_path), plant_summary=PLANT),
+            soak_report.failed_row("delay", "the master exited with code 2: bad | option")]
+    checks = {r["scenario"]: checks_for(r) for r in rows}
+    soak_report.write_json(rows, tmp_path)
+    assert json.loads((tmp_path / "soak.json").read_text()) == rows
+    md = soak_report.markdown(rows, checks)
+    assert "| clean | completed | [0.52, 0.41, 0.39] | [0.5, 0.4, 0.3] |" in md
+    assert "bad \\| option" in md and "| delay | FAIL | completed | FAIL | failed |" in md
+    table = soak_report.verdict_table(rows, checks)
+    assert "clean     pass" in table and "delay     FAIL" in table
+    assert soak_report.plot(rows, tmp_path / "soak.png").stat().st_size > 10_000
+
+
+def test_scenario_parsing_and_cli_errors(capsys):
+    assert hil_soak.parse_scenarios(None) == ("clean", "loss10", "burst", "delay", "stall", "cpu", "severe",
+                                              "forgery")
+    assert hil_soak.parse_scenarios("severe, clean") == ("severe", "clean")
+    with pytest.raises(ConfigError, match=r"expected comma-separated names from clean, .*got 'clean,nope' \(unknown: nope\)"):
+        hil_soak.parse_scenarios("clean,nope")
+    with pytest.raises(ConfigError, match=r"expected every scenario once, got clean repeated"):
+        hil_soak.parse_scenarios("clean,clean")
+    assert cli.main(["hil-soak", "--scenarios", "clean,nope"]) == 2
+    assert "unknown: nope" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        cli.main(["hil-soak", "--timeout", "soon"])
+    with pytest.raises(ConfigError, match=r"run_timeout_s: expected a positive number of seconds, got -1"):
+        hil_soak.SoakConfig(out_dir=Path("x"), run_timeout_s=-1)
+
+
+def test_forgery_variants_change_what_they_say():
+    d = b"MIHL\x02\x02\x00\x00" + (7).to_bytes(4, "little") + (41).to_bytes(4, "little") + bytes(8) + b"P" * 10 + b"T" * 16
+    got = dict(variants(d))
+    assert got["replay"] == d
+    assert sum(a != b for a, b in zip(got["flipped_byte"], d)) == 1 and got["flipped_byte"][-16:] == d[-16:]
+    assert int.from_bytes(got["bumped_seq"][12:16], "little") == 1041 and got["bumped_seq"][-16:] == d[-16:]
+    assert got["v1"][4] == 1 and got["v1"][5:] == d[5:]
+
+
+def test_attacker_replays_and_forges_each_captured_datagram_once():
+    now = [0.0]
+    target = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    target.bind(("127.0.0.1", 0))
+    target.settimeout(2)
+    attacker = Attacker(clock=lambda: now[0])
+    tap = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        attacker._target = target.getsockname()
+        d = b"MIHL\x02\x02\x00\x00" + bytes(16) + b"P" * 8 + b"T" * 16
+        tap.sendto(d, ("127.0.0.1", attacker.tap_port))
+        for _ in range(200):  # until the capture arrives (loopback: at once)
+            attacker.poll()
+            if attacker.captured:
+                break
+        assert attacker.captured == 1 and not attacker.sent  # not before ~50 ms
+        now[0] = 0.06
+        attacker.poll()
+        received = {target.recvfrom(4096)[0] for _ in range(4)}
+        assert received == {v for _, v in variants(d)}
+        tap.sendto(d, ("127.0.0.1", attacker.tap_port))  # the tap copies our replay back: ignored
+        for _ in range(20):
+            attacker.poll()
+        assert attacker.report() == {"captured": 1, "sent": {"replay": 1, "flipped_byte": 1, "bumped_seq": 1, "v1": 1},
+                                     "forged_sent": 4, "send_errors": 0}
+    finally:
+        attacker.stop()
+        tap.close()
+        target.close()
+
+
+def test_the_soak_orchestrates_children_and_keeps_every_row(tmp_path):
+    """Fake emulator and master (no FMUs): ports, key, attacker, busy load, rows, partial results."""
+    out = tmp_path / "soak"
+    lines: list[str] = []
+    config = hil_soak.SoakConfig(
+        out_dir=out, quick=True, scenarios=("clean", "stall", "delay", "severe", "forgery", "cpu"),
+        emulator_cmd=(sys.executable, str(FAKES / "soak_fake_emulator.py")),
+        master_cmd=(sys.executable, str(FAKES / "soak_fake_master.py")),
+        key_cmd=(sys.executable, "-c", "raise SystemExit(2)"),  # no hil-key: the soak writes the key itself
+        run_timeout_s=60)
+    result = hil_soak.run_soak(config, say=lines.append)
+    key = out / "hil.key"
+    assert key.stat().st_mode & 0o777 == 0o600 and len(key.read_text().strip()) == 64
+    rows = {r["scenario"]: r for r in result.rows}
+    assert list(rows) == ["clean", "stall", "delay", "severe", "forgery", "cpu"]
+    assert json.loads(result.json_path.read_text()) == list(result.rows)
+    assert rows["clean"]["outcome"] == "completed" and rows["clean"]["err_plant_max_mm"] == [0.5, 0.4, 0.3]
+    assert rows["clean"]["missed_commands"] == 7 and rows["clean"]["lateness_ms_p99"] == -6.5
+    assert rows["clean"]["auth_dropped"] == 2  # emulator 0 + adapter column 2
+    assert rows["delay"]["outcome"] == "failed"
+    assert "exited with code 2" in rows["delay"]["stop_reason"] and "key_file" in rows["delay"]["stop_reason"]
+    assert rows["severe"]["outcome"] == "supervised_stop"
+    assert rows["severe"]["fault_to_stop_s"] == pytest.approx(0.2)  # 5.2 s - step 500 * 0.01 s
+    attack = json.loads((out / "forgery" / "attacker.json").read_text())
+    assert attack["captured"] == 20 and attack["forged_sent"] == 80  # 4 variants per captured datagram
+    assert rows["forgery"]["auth_dropped"] == 80 + 2 and rows["forgery"]["forged_applied"] == 0
+    verdicts = {name: verdict(cs) for name, cs in result.checks.items()}
+    assert verdicts == {"clean": "pass", "stall": "pass", "delay": "FAIL", "severe": "pass", "forgery": "pass",
+                        "cpu": "pass"}
+    assert not result.all_passed and result.png_path is not None and result.png_path.is_file()
+    assert (out / "soak.md").read_text().count("\n| delay | failed |") == 1  # its row, then its 4 verdict lines
+    assert lines[0] == "plant reference: started" and lines[1].startswith("plant reference: completed")
+    assert lines[2] == "[1/6] clean: started (no faults)" and lines[3].startswith("[1/6] clean: completed in ")
+    assert any(line.startswith("[3/6] delay: failed in ") for line in lines)
+    # the plant reference of the same window is reused by the next soak
+    again = hil_soak.run_soak(hil_soak.SoakConfig(**{**config.__dict__, "scenarios": ("clean",)}), say=lines.append)
+    assert f"plant reference: reusing {out / 'plant'}" in lines and again.all_passed
