@@ -201,9 +201,9 @@ class _Emulator:
         self._seen.wait(timeout_s)
         if self._port is None:
             code = self.proc.poll()
-            state = f"exited with code {code}" if code is not None else "is still silent"
-            raise RuntimeError(f"emulator {state}: no 'listening on HOST:PORT' line within {timeout_s:g} s "
-                               f"(see {self.log.name})")
+            state = (f"exited with code {code} before printing 'listening on HOST:PORT'" if code is not None
+                     else f"printed no 'listening on HOST:PORT' line within {timeout_s:g} s")
+            raise RuntimeError(f"the emulator {state} (see {self.log.name})")
         return self._port
 
     def stop(self) -> int | None:
@@ -231,6 +231,10 @@ def _run_master(argv: Sequence[str], log_path: Path, timeout_s: float) -> tuple[
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
             return None, f"the run was killed after the {timeout_s:g} s timeout"
+        except BaseException:  # Ctrl-C: its own session does not get the terminal's SIGINT
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+            raise
     if code in (0, 1, 3):
         return code, None
     tail = log_path.read_text(errors="replace").strip().splitlines()[-3:]

@@ -97,8 +97,8 @@ def csv_facts(path: Path) -> CsvFacts:
     """Read ``plant.stale_samples``, ``plant.auth_dropped`` (last row) and the first ``controller.fault`` != 0."""
     try:
         traj = read_trajectory(path)
-    except ReportError as exc:
-        log.warning("soak: %s", exc)
+    except ReportError as exc:  # a run that never started has none: its row says so already
+        log.info("soak: %s", exc)
         return CsvFacts(stale_samples=None, auth_dropped=None, first_fault_s=None)
 
     def last(name: str) -> int | None:
