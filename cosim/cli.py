@@ -393,7 +393,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except RunFailed as exc:
         print(f"run failed: {exc}\n  rows kept in {exc.result.csv_path}, status in "
               f"{exc.result.run_json_path}", file=sys.stderr)
-        return EXIT_SUPERVISED_STOP if exc.result.supervised_stop is not None else 1
+        # 3 only when the supervisor ended the run (not for another failure during its grace time)
+        return EXIT_SUPERVISED_STOP if exc.result.status.startswith("failed: supervised stop:") else 1
     except BuildError as exc:
         print(f"build error: {exc}", file=sys.stderr)
         return 1
