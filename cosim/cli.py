@@ -12,7 +12,9 @@ sweep | export-ssp | hil-soak``
   (``kind = "tracking"``: summary.json and plots, :mod:`cosim.tracking_report`), also after a
   failed run (marked incomplete). ``--inject-stall DURATION_S,PERIOD_S``: the master's loop
   sleeps DURATION_S before the step at every multiple of PERIOD_S of simulated time (a stalled
-  master, for soaks; counted in run.json ``injected_stalls``). Exit 0 completed, 1 the run or its
+  master, for soaks; counted in run.json ``injected_stalls``). ``--no-rt-priority``: a real-time run
+  keeps the normal scheduling priority (by default it tries SCHED_FIFO 10, SCHED_RR, nice -5, and
+  run.json ``realtime.priority`` says what it got). Exit 0 completed, 1 the run or its
   report failed, 2 a configuration error, 3 a supervised stop (a component's ``fault`` output
   stopped the run; the reason is printed: ``run failed: supervised stop: <reason>``).
 - ``table2 [--out results] [--tests 1,2,...] [--jobs 2]``: the paper's Table II tests, each in
@@ -88,6 +90,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="override an FMU parameter (VALUE is a TOML scalar); repeatable")
     r.add_argument("--fmu-dir", type=Path, default=DEFAULT_FMU_DIR, help="where FMUs are looked up")
     r.add_argument("-q", "--quiet", action="store_true", help="no progress bar, no summary line")
+    r.add_argument("--no-rt-priority", action="store_false", dest="rt_priority",
+                   help="real-time runs: keep the normal scheduling priority (default: try SCHED_FIFO, SCHED_RR, nice)")
     r.add_argument("--inject-stall", default=None, dest="inject_stall", metavar="DURATION_S,PERIOD_S",
                    help="fault injection: sleep DURATION_S every PERIOD_S of simulated time (e.g. 0.15,3)")
     t = sub.add_parser("table2", help="run the paper's Table II tests and compare with the paper")
@@ -257,7 +261,8 @@ def _run(args: argparse.Namespace) -> int:
         stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
         out = Path("runs") / f"{Path(args.system).stem}-{stamp}"
     try:
-        result = run_system(system, out, progress=not args.quiet, inject_stall=stall)
+        result = run_system(system, out, progress=not args.quiet, inject_stall=stall,
+                            realtime_priority=args.rt_priority)
     except RunFailed as exc:
         if system.report is not None:
             _report(system, exc.result.out_dir, exc.result.status, quiet=args.quiet)

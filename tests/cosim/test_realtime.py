@@ -191,3 +191,12 @@ def test_a_run_can_be_told_not_to_touch_the_priority(fmus, tmp_path):
     assert result.pacing.priority["obtained"] == "none" and len(result.pacing.priority["refused"]) == 3
     result = run_system(load_system(_realtime_system(tmp_path, fmus)), tmp_path / "b", realtime_priority=False)
     assert result.pacing.priority["refused"] == ["not asked"]
+
+
+def test_cli_run_can_keep_the_normal_priority(fmus, tmp_path):
+    from cosim import cli
+
+    code = cli.main(["run", str(_realtime_system(tmp_path, fmus)), "--out", str(tmp_path / "out"), "--quiet",
+                     "--no-rt-priority"])
+    rt = json.loads((tmp_path / "out" / "run.json").read_text())["realtime"]
+    assert code == 0 and rt["priority"] == {"obtained": "none", "refused": ["not asked"]}
