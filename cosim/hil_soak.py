@@ -14,7 +14,7 @@ the pythonfmu exit-time crash and the master's real-time priority stay in the ch
    the files (:func:`cosim.soak_report.build_row`) and soak.json / soak.md are rewritten.
 
 The plant-FMU run of the same window (``systems/test2.toml``) runs once, first, and is reused
-while its run.json matches the window. The key is made with ``python -m cosim hil-key`` (or, if
+by later soaks while its run.json matches the window and is newer than the FMUs in ``fmu_dir``. The key is made with ``python -m cosim hil-key`` (or, if
 that command is missing, written here: 32 random bytes as 64 hex digits, mode 0600).
 
 Layout of ``--out``: ``hil.key``, ``plant/`` (the reference run), ``<scenario>/run/`` (the master's
@@ -250,8 +250,10 @@ def plant_reference(config: SoakConfig, say: Callable[[str], None]) -> dict[str,
     out = config.out_dir / "plant"
     run = read_json(out / "run.json")
     summary = read_json(out / "summary.json")
+    fmus = [Path(config.fmu_dir) / name for name in ("TendonMpc.fmu", "MicroIgesPlant.fmu")]
+    newest_fmu = max((f.stat().st_mtime for f in fmus if f.is_file()), default=0.0)
     if run is not None and summary is not None and run.get("status") == "completed" \
-            and run.get("stop_time_s") == config.stop_time_s:
+            and run.get("stop_time_s") == config.stop_time_s and (out / "run.json").stat().st_mtime > newest_fmu:
         say(f"plant reference: reusing {out}")
         return summary
     if out.exists():
