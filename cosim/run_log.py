@@ -12,6 +12,10 @@ All three are :class:`~cosim.master.Observer` s that the master attaches to ever
 - ``run.json``: ``"status": "running"`` at start, ``"completed"`` or ``"failed: ..."`` at the end
   (a file still saying "running" marks a run that was killed), with steps, wall time, paths and,
   for a completed run, ``stop_reason`` (stop time reached, or the ``stop_when`` condition met).
+  The master adds after the end (:class:`cosim.master.PacingStats`, ``RunResult``): ``realtime``
+  (paced runs: overruns, lateness p50/p99/max in ms, gc, priority), ``supervised_stop``
+  (``component, code, reason, t_fault_s, t_halted_s``) and ``injected_stalls``
+  (``duration_s, period_s, count, slept_s``), each only when the run has it.
 """
 
 from __future__ import annotations
