@@ -295,7 +295,7 @@ def run_scenario(sc: Scenario, config: SoakConfig, *, key: Path, plant_summary: 
         if attacker is not None:
             attacker.start(("127.0.0.1", port))
         argv = [*config.master_cmd, str(SYSTEM_HIL), "--out", str(sdir / "run"), "--set", f"plant.port={port}",
-                "--set", f"plant.key_file={key}", "--fmu-dir", str(config.fmu_dir), "--quiet",
+                "--set", f"plant.key_file={json.dumps(str(key))}", "--fmu-dir", str(config.fmu_dir), "--quiet",
                 *_window_args(config), *sc.master_args]
         _, error = _run_master(argv, sdir / "master.log", config.timeout_s)
     except (OSError, RuntimeError, subprocess.SubprocessError) as exc:
