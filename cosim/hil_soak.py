@@ -345,7 +345,10 @@ def run_soak(config: SoakConfig, *, say: Callable[[str], None] = lambda _: None)
             except Exception as exc:  # a bug in the soak itself must not cost the other scenarios' rows
                 row, attack = failed_row(name, f"soak error: {type(exc).__name__}: {exc}"), None
             rows.append(row)
-            checks[name] = checks_for(row, forged_sent=attack["forged_sent"] if attack else None)
+            emu = read_json(out / name / "emulator.json") or {}
+            checks[name] = checks_for(row, forged_sent=attack["forged_sent"] if attack else None,
+                                      v1_sent=attack["v1_sent"] if attack else None,
+                                      v1_counted=emu.get("v1_datagrams"))
             write_json(rows, out)
             md_path.write_text(markdown(rows, checks, header=header))
             say(f"[{i}/{len(config.scenarios)}] {name}: {row['outcome']} in {time.monotonic() - t:.0f} s, "

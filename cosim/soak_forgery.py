@@ -136,9 +136,10 @@ class Attacker:
         self.sock.close()
 
     def report(self) -> dict[str, Any]:
-        """``{"captured", "sent": {kind: n}, "forged_sent": total sent, "send_errors"}``."""
-        return {"captured": self.captured, "sent": dict(self.sent), "forged_sent": sum(self.sent.values()),
-                "send_errors": self.send_errors}
+        """``{"captured", "sent": {kind: n}, "forged_sent": all but the v1 ones, "v1_sent", "send_errors"}``."""
+        v1 = self.sent.get("v1", 0)
+        return {"captured": self.captured, "sent": dict(self.sent), "forged_sent": sum(self.sent.values()) - v1,
+                "v1_sent": v1, "send_errors": self.send_errors}
 
 
 class BusyLoad:

@@ -187,8 +187,15 @@ def _zero_violations(row: Mapping[str, Any]) -> Check:
                  detail=", ".join(f"{k} {v.get(k)}" for k in VIOLATION_KEYS))
 
 
-def checks_for(row: Mapping[str, Any], *, forged_sent: int | None = None) -> list[Check]:
-    """The targets of ``row``'s scenario (issue 11); an unknown scenario has none."""
+def checks_for(row: Mapping[str, Any], *, forged_sent: int | None = None, v1_sent: int | None = None,
+               v1_counted: int | None = None) -> list[Check]:
+    """The targets of ``row``'s scenario (issue 11); an unknown scenario has none.
+
+    Forgery: ``forged_sent`` = the attacker's authenticated-looking datagrams (replays, flipped
+    byte, bumped sequence number), which the robot must drop as ``auth_dropped``; ``v1_sent`` =
+    its version-1 datagrams, which the emulator drops and counts apart (``v1_datagrams`` =
+    ``v1_counted``, one clear log line), so they are checked against that counter.
+    """
     sc = row["scenario"]
     out: list[Check] = []
     if sc in TRACKING_SCENARIOS:
@@ -215,6 +222,9 @@ def checks_for(row: Mapping[str, Any], *, forged_sent: int | None = None) -> lis
         ad = row.get("auth_dropped")
         out.append(Check(name="auth_dropped >= forged sent", passed=ad is not None and forged_sent is not None
                          and ad >= forged_sent, detail=f"{ad} vs {forged_sent} sent"))
+        if v1_sent is not None:
+            out.append(Check(name="v1 datagrams all dropped", passed=v1_counted is not None and v1_counted >= v1_sent,
+                             detail=f"{v1_counted} counted vs {v1_sent} sent"))
     return out
 
 

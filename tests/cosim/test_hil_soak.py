@@ -116,6 +116,11 @@ def test_forgery_verdict_needs_no_applied_forgery_and_every_forgery_dropped(tmp_
     assert verdict(checks_for(row, forged_sent=44)) == "FAIL"
     assert verdict(checks_for(row)) == "FAIL"  # the attacker's count is missing
     assert verdict(checks_for(dict(row, forged_applied=1), forged_sent=1)) == "FAIL"
+    # v1 datagrams are dropped and counted apart (v1_datagrams), checked against what was sent
+    assert verdict(checks_for(row, forged_sent=43, v1_sent=5, v1_counted=5)) == "pass"
+    assert [c.name for c in checks_for(row, forged_sent=43, v1_sent=5, v1_counted=4) if not c.passed] == [
+        "v1 datagrams all dropped"]
+    assert verdict(checks_for(row, forged_sent=43, v1_sent=5)) == "FAIL"
 
 
 def test_outputs_table_verdicts_and_plot(tmp_path):
@@ -181,7 +186,7 @@ def test_attacker_replays_and_forges_each_captured_datagram_once():
         for _ in range(20):
             attacker.poll()
         assert attacker.report() == {"captured": 1, "sent": {"replay": 1, "flipped_byte": 1, "bumped_seq": 1, "v1": 1},
-                                     "forged_sent": 4, "send_errors": 0}
+                                     "forged_sent": 3, "v1_sent": 1, "send_errors": 0}
     finally:
         attacker.stop()
         tap.close()
@@ -212,8 +217,10 @@ def test_the_soak_orchestrates_children_and_keeps_every_row(tmp_path):
     assert rows["severe"]["outcome"] == "supervised_stop"
     assert rows["severe"]["fault_to_stop_s"] == pytest.approx(0.2)  # 5.2 s - step 500 * 0.01 s
     attack = json.loads((out / "forgery" / "attacker.json").read_text())
-    assert attack["captured"] == 20 and attack["forged_sent"] == 80  # 4 variants per captured datagram
-    assert rows["forgery"]["auth_dropped"] == 80 + 2 and rows["forgery"]["forged_applied"] == 0
+    assert attack["captured"] == 20 and attack["forged_sent"] == 60 and attack["v1_sent"] == 20  # 4 per capture
+    assert rows["forgery"]["auth_dropped"] == 60 + 2 and rows["forgery"]["forged_applied"] == 0
+    assert [c.name for c in result.checks["forgery"]] == ["forged_applied = 0", "auth_dropped >= forged sent",
+                                                          "v1 datagrams all dropped"]
     verdicts = {name: verdict(cs) for name, cs in result.checks.items()}
     assert verdicts == {"clean": "pass", "stall": "pass", "delay": "FAIL", "severe": "pass", "forgery": "pass",
                         "cpu": "pass"}
