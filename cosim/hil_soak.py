@@ -75,8 +75,11 @@ SCENARIOS: Mapping[str, Scenario] = {s.name: s for s in (
     Scenario(name="stall", description="the master sleeps 150 ms every 3 s",
              master_args=("--inject-stall", "0.15,3")),
     Scenario(name="cpu", description="two busy processes beside the run", busy_processes=2),
-    Scenario(name="severe", description="motor W stalls at 5 s: a supervised stop",
-             emulator_args=("--stall-motor", "W", "--stall-at", "5")),
+    # The design said motor W; measured on test 2, W's command moves 1.9 mrad (max 0.05 rad/s)
+    # between 5 and 12 s, so a W stall there is invisible to any supervisor. R moves 26 rad at up
+    # to 3.8 rad/s: its stall is the severe fault the scenario means (tripped in 0.20 s).
+    Scenario(name="severe", description="motor R stalls at 5 s: a supervised stop",
+             emulator_args=("--stall-motor", "R", "--stall-at", "5")),
     Scenario(name="forgery", description="a sniffer replays and forges what it sees", forgery=True),
 )}
 

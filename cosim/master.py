@@ -363,9 +363,11 @@ class _FmuUnit:
         iface = comp.interface
         self.fmu = FMU2Slave(guid=iface.guid, unzipDirectory=unzip, modelIdentifier=iface.model_identifier,
                              instanceName=comp.name)
-        stack.callback(self.release)
+        # ExitStack unwinds last-in first-out: release (which may terminate, and the FMU log while
+        # doing so) runs before the log route goes, so those messages still reach this component.
         _LOG_ROUTES[comp.name] = self
         stack.callback(_LOG_ROUTES.pop, comp.name, None)
+        stack.callback(self.release)
 
     def on_log(self, status: int, text: str) -> None:
         label = _FMI_LABELS[status] if 0 <= status < len(_FMI_LABELS) else str(status)

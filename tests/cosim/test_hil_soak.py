@@ -216,6 +216,9 @@ def test_the_soak_orchestrates_children_and_keeps_every_row(tmp_path):
     assert "exited with code 2" in rows["delay"]["stop_reason"] and "key_file" in rows["delay"]["stop_reason"]
     assert rows["severe"]["outcome"] == "supervised_stop"
     assert rows["severe"]["fault_to_stop_s"] == pytest.approx(0.2)  # 5.2 s - step 500 * 0.01 s
+    argv = {name: json.loads((out / name / "emulator.json").read_text())["argv"] for name in ("clean", "severe")}
+    assert "--stall-motor" not in argv["clean"] and argv["severe"][-4:] == ["--stall-motor", "R", "--stall-at", "5"]
+    assert argv["clean"][argv["clean"].index("--key-file") + 1] == str(out / "hil.key")
     attack = json.loads((out / "forgery" / "attacker.json").read_text())
     assert attack["captured"] == 20 and attack["forged_sent"] == 60 and attack["v1_sent"] == 20  # 4 per capture
     assert rows["forgery"]["auth_dropped"] == 60 + 2 and rows["forgery"]["forged_applied"] == 0
