@@ -41,7 +41,7 @@ hil-key | sweep | export-ssp | hil-soak``
 - ``export-ssp [--test N] [--out build/TendonMpc.ssp] [--fmu-dir DIR]``: the scenario as an SSP
   archive with its HIL variant (:mod:`cosim.ssp_export`).
 - ``hil-soak [--out results/hil_soak] [--quick] [--scenarios a,b,...] [--fmu-dir DIR] [--timeout S]
-  [--emulator-cmd CMD]``: test 2 through the emulator under each fault scenario, every run in a
+  [--set COMP.PARAM=VALUE ...] [--emulator-cmd CMD]``: test 2 through the emulator under each fault scenario, every run in a
   child (:mod:`cosim.hil_soak`); one line per scenario start and end on stderr; soak.json/.md/.png
   in --out; prints the verdict table; exit 0 when every target holds, 1 when one does not, 2 a
   bad option.
@@ -175,6 +175,8 @@ def _parser() -> argparse.ArgumentParser:
     hs.add_argument("--fmu-dir", type=Path, default=DEFAULT_FMU_DIR, help="where FMUs are looked up")
     hs.add_argument("--timeout", type=float, default=None, dest="timeout_s",
                     help="kill a run after this many seconds (default 180 quick, 600 full)")
+    hs.add_argument("--set", action="append", default=[], dest="overrides", metavar="COMP.PARAM=VALUE",
+                    help="an FMU parameter for every run, the plant reference's too (e.g. controller.*); repeatable")
     hs.add_argument("--emulator-cmd", default=None, dest="emulator_cmd", metavar="CMD",
                     help="the robot emulator's command line, options appended (default: python -m cosim emulate)")
     ex = sub.add_parser("export-ssp", help="write a scenario as an SSP archive (SSD, FMUs, parameter set, HIL variant)")
@@ -213,7 +215,7 @@ def _hil_soak(args: argparse.Namespace) -> int:
 
     extra = {"emulator_cmd": tuple(shlex.split(args.emulator_cmd))} if args.emulator_cmd else {}
     config = SoakConfig(out_dir=args.out, quick=args.quick, scenarios=parse_scenarios(args.scenarios),
-                        fmu_dir=args.fmu_dir, run_timeout_s=args.timeout_s, **extra)
+                        fmu_dir=args.fmu_dir, run_timeout_s=args.timeout_s, overrides=tuple(args.overrides), **extra)
     result = run_soak(config, say=lambda line: print(line, file=sys.stderr, flush=True))
     print(verdict_table(result.rows, result.checks))
     print(f"wrote {result.json_path}, {result.md_path}" + (f", {result.png_path}" if result.png_path else ""))

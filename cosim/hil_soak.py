@@ -14,7 +14,8 @@ the pythonfmu exit-time crash and the master's real-time priority stay in the ch
    the files (:func:`cosim.soak_report.build_row`) and soak.json / soak.md are rewritten.
 
 The plant-FMU run of the same window (``systems/test2.toml``) runs once, first, and is reused
-by later soaks while its run.json matches the window and is newer than the FMUs in ``fmu_dir``. The key is made with ``python -m cosim hil-key`` (or, if
+by later soaks while its run.json matches the window and the overrides and is newer than the FMUs
+in ``fmu_dir``. The key is made with ``python -m cosim hil-key`` (or, if
 that command is missing, written here: 32 random bytes as 64 hex digits, mode 0600).
 
 Layout of ``--out``: ``hil.key``, ``plant/`` (the reference run), ``<scenario>/run/`` (the master's
@@ -120,6 +121,8 @@ class SoakConfig:
             the key (defaults: ``python -m cosim emulate | run | hil-key``); tests put fakes here.
         run_timeout_s: a master child running longer is killed (default 180 s quick, 600 s full).
         start_timeout_s: how long the emulator may take to print its address.
+        overrides: ``COMP.PARAM=VALUE`` given to every run, the plant reference's too (so set only
+            what both systems have, e.g. ``controller.*``).
     """
 
     out_dir: Path
@@ -131,6 +134,7 @@ class SoakConfig:
     key_cmd: tuple[str, ...] = field(default_factory=lambda: _cosim("hil-key"))
     run_timeout_s: float | None = None
     start_timeout_s: float = 60.0
+    overrides: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         parse_scenarios(",".join(self.scenarios))
@@ -245,7 +249,9 @@ def _run_master(argv: Sequence[str], log_path: Path, timeout_s: float) -> tuple[
 
 
 def _window_args(config: SoakConfig) -> list[str]:
-    return ["--stop-time", f"{QUICK_STOP_S:g}"] if config.quick else []
+    """The options every run gets: the window, and the overrides."""
+    sets = [arg for text in config.overrides for arg in ("--set", text)]
+    return (["--stop-time", f"{QUICK_STOP_S:g}"] if config.quick else []) + sets
 
 
 def plant_reference(config: SoakConfig, say: Callable[[str], None]) -> dict[str, Any] | None:
@@ -255,7 +261,8 @@ def plant_reference(config: SoakConfig, say: Callable[[str], None]) -> dict[str,
     summary = read_json(out / "summary.json")
     fmus = [Path(config.fmu_dir) / name for name in ("TendonMpc.fmu", "MicroIgesPlant.fmu")]
     newest_fmu = max((f.stat().st_mtime for f in fmus if f.is_file()), default=0.0)
-    if run is not None and summary is not None and run.get("status") == "completed" \
+    same = read_json(out / "overrides.json") == {"overrides": list(config.overrides)}
+    if run is not None and summary is not None and run.get("status") == "completed" and same \
             and run.get("stop_time_s") == config.stop_time_s and (out / "run.json").stat().st_mtime > newest_fmu:
         say(f"plant reference: reusing {out}")
         return summary
@@ -267,6 +274,7 @@ def plant_reference(config: SoakConfig, say: Callable[[str], None]) -> dict[str,
     argv = [*config.master_cmd, str(SYSTEM_PLANT), "--out", str(out), "--fmu-dir", str(config.fmu_dir),
             "--quiet", *_window_args(config)]
     code, error = _run_master(argv, out / "master.log", config.timeout_s)
+    write_json_doc(out / "overrides.json", {"overrides": list(config.overrides)})
     summary = read_json(out / "summary.json")
     state = error or ("completed" if code == 0 else f"exit {code}, see {out / 'master.log'}")
     say(f"plant reference: {state} in {time.monotonic() - t:.0f} s")

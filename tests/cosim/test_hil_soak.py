@@ -202,7 +202,7 @@ def test_the_soak_orchestrates_children_and_keeps_every_row(tmp_path):
         emulator_cmd=(sys.executable, str(FAKES / "soak_fake_emulator.py")),
         master_cmd=(sys.executable, str(FAKES / "soak_fake_master.py")),
         key_cmd=(sys.executable, "-c", "raise SystemExit(2)"),  # no hil-key: the soak writes the key itself
-        run_timeout_s=60)
+        run_timeout_s=60, overrides=("controller.sup_tracking_error=0.003",))
     result = hil_soak.run_soak(config, say=lines.append)
     key = out / "hil.key"
     assert key.stat().st_mode & 0o777 == 0o600 and len(key.read_text().strip()) == 64
@@ -232,6 +232,12 @@ def test_the_soak_orchestrates_children_and_keeps_every_row(tmp_path):
     assert lines[0] == "plant reference: started" and lines[1].startswith("plant reference: completed")
     assert lines[2] == "[1/6] clean: started (no faults)" and lines[3].startswith("[1/6] clean: completed in ")
     assert any(line.startswith("[3/6] delay: failed in ") for line in lines)
-    # the plant reference of the same window is reused by the next soak
+    for run_json in (out / "plant" / "run.json", out / "clean" / "run" / "run.json"):  # --set reaches every run
+        assert json.loads(run_json.read_text())["sets"]["controller.sup_tracking_error"] == "0.003"
+    # the plant reference of the same window and overrides is reused by the next soak, not with other overrides
     again = hil_soak.run_soak(hil_soak.SoakConfig(**{**config.__dict__, "scenarios": ("clean",)}), say=lines.append)
     assert f"plant reference: reusing {out / 'plant'}" in lines and again.all_passed
+    lines.clear()
+    hil_soak.run_soak(hil_soak.SoakConfig(**{**config.__dict__, "scenarios": ("clean",), "overrides": ()}),
+                      say=lines.append)
+    assert lines[0] == "plant reference: started"
