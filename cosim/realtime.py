@@ -146,12 +146,16 @@ class RealtimeSection:
         self._grant = PriorityGrant(api=api) if priority else None
         self._collect, self._clock = collect, clock
         self._gc_was_enabled: bool | None = None
+        self._host_froze = False
         self.frozen_objects = 0
         self.collections = 0
         self.collect_max_s = 0.0
 
     def __enter__(self) -> "RealtimeSection":
         self._gc_was_enabled = gc.isenabled()
+        # gc.unfreeze() thaws everything: if the host process had frozen objects itself, leave
+        # them frozen at exit (with ours) rather than thaw what we did not freeze.
+        self._host_froze = gc.get_freeze_count() > 0
         self._collect(2)  # one full collection now, in set-up time, instead of one inside a step
         gc.freeze()
         self.frozen_objects = gc.get_freeze_count()
@@ -165,7 +169,8 @@ class RealtimeSection:
     def __exit__(self, *exc: Any) -> None:
         if self._grant is not None:
             self._grant.restore()
-        gc.unfreeze()
+        if not self._host_froze:
+            gc.unfreeze()
         if self._gc_was_enabled:
             gc.enable()
 

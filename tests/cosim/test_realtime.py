@@ -200,3 +200,16 @@ def test_cli_run_can_keep_the_normal_priority(fmus, tmp_path):
                      "--no-rt-priority"])
     rt = json.loads((tmp_path / "out" / "run.json").read_text())["realtime"]
     assert code == 0 and rt["priority"] == {"obtained": "none", "refused": ["not asked"]}
+
+
+def test_objects_the_host_froze_stay_frozen():
+    keep = [object() for _ in range(10)]
+    gc.freeze()
+    try:
+        before = gc.get_freeze_count()
+        with realtime.RealtimeSection(priority=False):
+            pass
+        assert gc.get_freeze_count() >= before and gc.isenabled()
+    finally:
+        gc.unfreeze()
+    del keep
