@@ -270,10 +270,8 @@ def _check(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from cosim.master import run_system
+    from cosim.master import StallInjection, run_system
     from cosim.system import load_system
-
-    from cosim.master import StallInjection
 
     stall = StallInjection.parse(args.inject_stall) if args.inject_stall is not None else None
     system = load_system(args.system, overrides=args.overrides, stop_time_s=args.stop_time_s,
