@@ -1,5 +1,5 @@
 """Command line: ``python -m cosim build | check | run | table2 | demo | collect | train | bench | emulate |
-hil-key | sweep | export-ssp``
+hil-key | sweep | export-ssp | hil-soak``
 (also installed as ``tendon-cosim``).
 
 - ``build [--out DIR]``: build every registered FMU (default ``build/fmus``); exit code = number
@@ -10,8 +10,13 @@ hil-key | sweep | export-ssp``
   run a system; writes ``trajectory.csv`` and ``run.json`` to DIR (default
   ``runs/<system>-<time>``) and, if the system has a ``[report]`` table, the report beside them
   (``kind = "tracking"``: summary.json and plots, :mod:`cosim.tracking_report`), also after a
-  failed run (marked incomplete). Exit 0 completed, 1 the run or its report failed, 2 a
-  configuration error.
+  failed run (marked incomplete). ``--inject-stall DURATION_S,PERIOD_S``: the master's loop
+  sleeps DURATION_S before the step at every multiple of PERIOD_S of simulated time (a stalled
+  master, for soaks; counted in run.json ``injected_stalls``). ``--no-rt-priority``: a real-time run
+  keeps the normal scheduling priority (by default it tries SCHED_FIFO 10, SCHED_RR, nice -5, and
+  run.json ``realtime.priority`` says what it got). Exit 0 completed, 1 the run or its
+  report failed, 2 a configuration error, 3 a supervised stop (a component's ``fault`` output
+  stopped the run; the reason is printed: ``run failed: supervised stop: <reason>``).
 - ``table2 [--out results] [--tests 1,2,...] [--jobs 2]``: the paper's Table II tests, each in
   its own process (:mod:`cosim.table2`); exit 0 when every test completed, else 1.
 - ``demo [--out results]``: build, check, run Table II (or the plant-only demo while the
@@ -35,6 +40,11 @@ hil-key | sweep | export-ssp``
   exit 0 when every run completed (tuning: a feasible best was found), else 1.
 - ``export-ssp [--test N] [--out build/TendonMpc.ssp] [--fmu-dir DIR]``: the scenario as an SSP
   archive with its HIL variant (:mod:`cosim.ssp_export`).
+- ``hil-soak [--out results/hil_soak] [--quick] [--scenarios a,b,...] [--fmu-dir DIR] [--timeout S]
+  [--set COMP.PARAM=VALUE ...] [--emulator-cmd CMD]``: test 2 through the emulator under each fault scenario, every run in a
+  child (:mod:`cosim.hil_soak`); one line per scenario start and end on stderr; soak.json/.md/.png
+  in --out; prints the verdict table; exit 0 when every target holds, 1 when one does not, 2 a
+  bad option.
 
 Exit-time crash: pythonfmu's native wrapper has a use-after-free in its unload handlers, so a
 process that loaded several pythonfmu FMUs can abort at interpreter exit ("corrupted
@@ -59,6 +69,8 @@ from cosim.errors import BuildError, BundleConflictError, ConfigError, RunFailed
 
 log = logging.getLogger(__name__)
 _MAX_EXIT = 255  # exit statuses wrap modulo 256: 256 problems must not read as success
+#: ``run`` (and ``hil-soak``'s children): a component's supervisor stopped the run.
+EXIT_SUPERVISED_STOP = 3
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -82,6 +94,10 @@ def _parser() -> argparse.ArgumentParser:
                    help="override an FMU parameter (VALUE is a TOML scalar); repeatable")
     r.add_argument("--fmu-dir", type=Path, default=DEFAULT_FMU_DIR, help="where FMUs are looked up")
     r.add_argument("-q", "--quiet", action="store_true", help="no progress bar, no summary line")
+    r.add_argument("--no-rt-priority", action="store_false", dest="rt_priority",
+                   help="real-time runs: keep the normal scheduling priority (default: try SCHED_FIFO, SCHED_RR, nice)")
+    r.add_argument("--inject-stall", default=None, dest="inject_stall", metavar="DURATION_S,PERIOD_S",
+                   help="fault injection: sleep DURATION_S every PERIOD_S of simulated time (e.g. 0.15,3)")
     t = sub.add_parser("table2", help="run the paper's Table II tests and compare with the paper")
     t.add_argument("--out", type=Path, default=Path("results"), help="output folder (results)")
     t.add_argument("--tests", default=None, help="comma-separated test numbers (default: all seven)")
@@ -151,6 +167,18 @@ def _parser() -> argparse.ArgumentParser:
                     help="an existing Dask scheduler (default: a local cluster)")
     sw.add_argument("--workers", type=int, default=2, help="local cluster worker processes (2)")
     sw.add_argument("--fmu-dir", type=Path, default=DEFAULT_FMU_DIR, help="where FMUs are looked up")
+    hs = sub.add_parser("hil-soak", help="test 2 through the robot emulator under fault scenarios, with verdicts")
+    hs.add_argument("--out", type=Path, default=Path("results/hil_soak"), help="output folder (results/hil_soak)")
+    hs.add_argument("--quick", action="store_true", help="only the first 10 s of every run (--stop-time 10)")
+    hs.add_argument("--scenarios", default=None, metavar="A,B,...",
+                    help="comma-separated scenarios (default: clean,loss10,burst,delay,stall,cpu,severe,forgery)")
+    hs.add_argument("--fmu-dir", type=Path, default=DEFAULT_FMU_DIR, help="where FMUs are looked up")
+    hs.add_argument("--timeout", type=float, default=None, dest="timeout_s",
+                    help="kill a run after this many seconds (default 180 quick, 600 full)")
+    hs.add_argument("--set", action="append", default=[], dest="overrides", metavar="COMP.PARAM=VALUE",
+                    help="an FMU parameter for every run, the plant reference's too (e.g. controller.*); repeatable")
+    hs.add_argument("--emulator-cmd", default=None, dest="emulator_cmd", metavar="CMD",
+                    help="the robot emulator's command line, options appended (default: python -m cosim emulate)")
     ex = sub.add_parser("export-ssp", help="write a scenario as an SSP archive (SSD, FMUs, parameter set, HIL variant)")
     ex.add_argument("--test", type=int, default=2, help="the Table II scenario (2)")
     ex.add_argument("--out", type=Path, default=Path("build/TendonMpc.ssp"), help="archive (build/TendonMpc.ssp)")
@@ -177,6 +205,21 @@ def _sweep(args: argparse.Namespace) -> int:
         print(f"wrote {result.tuning.md_path}, {result.tuning.json_path}")
         return 0 if result.tuning.best is not None else 1
     return 0 if result.n_failed == 0 else 1
+
+
+def _hil_soak(args: argparse.Namespace) -> int:
+    import shlex
+
+    from cosim.hil_soak import SoakConfig, parse_scenarios, run_soak
+    from cosim.soak_report import verdict_table
+
+    extra = {"emulator_cmd": tuple(shlex.split(args.emulator_cmd))} if args.emulator_cmd else {}
+    config = SoakConfig(out_dir=args.out, quick=args.quick, scenarios=parse_scenarios(args.scenarios),
+                        fmu_dir=args.fmu_dir, run_timeout_s=args.timeout_s, overrides=tuple(args.overrides), **extra)
+    result = run_soak(config, say=lambda line: print(line, file=sys.stderr, flush=True))
+    print(verdict_table(result.rows, result.checks))
+    print(f"wrote {result.json_path}, {result.md_path}" + (f", {result.png_path}" if result.png_path else ""))
+    return 0 if result.all_passed else 1
 
 
 def _export_ssp(args: argparse.Namespace) -> int:
@@ -227,25 +270,30 @@ def _check(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from cosim.master import run_system
+    from cosim.master import StallInjection, run_system
     from cosim.system import load_system
 
+    stall = StallInjection.parse(args.inject_stall) if args.inject_stall is not None else None
     system = load_system(args.system, overrides=args.overrides, stop_time_s=args.stop_time_s,
                          coupling=args.coupling, fmu_dir=args.fmu_dir)
+    if stall is not None:
+        stall.period_steps(system.experiment.step_s)  # a bad period is a configuration error, before the run
     out = args.out
     if out is None:
         stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
         out = Path("runs") / f"{Path(args.system).stem}-{stamp}"
     try:
-        result = run_system(system, out, progress=not args.quiet)
+        result = run_system(system, out, progress=not args.quiet, inject_stall=stall,
+                            realtime_priority=args.rt_priority)
     except RunFailed as exc:
         if system.report is not None:
             _report(system, exc.result.out_dir, exc.result.status, quiet=args.quiet)
         raise
     if not args.quiet:
         pacing = result.pacing
-        paced = (f"; real time: {pacing.overruns} overruns, max {pacing.max_lateness_ms:g} ms late"
-                 if pacing is not None else "")
+        paced = (f"; real time: {pacing.overruns} overruns, lateness p99 {pacing.lateness_ms_p99} ms, "
+                 f"max {pacing.max_lateness_ms:g} ms late, priority {pacing.priority['obtained']}"
+                 if pacing is not None and pacing.priority is not None else "")
         print(f"{result.status}: {result.steps} steps in {result.wall_time_s:.2f} s -> {result.csv_path}"
               f" ({result.stop_reason}{paced})")
     if system.report is not None:
@@ -399,7 +447,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         commands = {"build": _build, "check": _check, "run": _run, "table2": _table2, "demo": _demo,
                     "collect": _collect, "train": _train,
-                    "bench": _bench, "emulate": _emulate, "hil-key": _hil_key, "sweep": _sweep, "export-ssp": _export_ssp}
+                    "bench": _bench, "emulate": _emulate, "hil-key": _hil_key, "sweep": _sweep,
+                    "export-ssp": _export_ssp, "hil-soak": _hil_soak}
         return commands[args.command](args)
     except ConfigError as exc:
         print(f"configuration error: {exc}", file=sys.stderr)
@@ -410,7 +459,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except RunFailed as exc:
         print(f"run failed: {exc}\n  rows kept in {exc.result.csv_path}, status in "
               f"{exc.result.run_json_path}", file=sys.stderr)
-        return 1
+        # 3 only when the supervisor ended the run (not for another failure during its grace time)
+        return EXIT_SUPERVISED_STOP if exc.result.status.startswith("failed: supervised stop:") else 1
     except BuildError as exc:
         print(f"build error: {exc}", file=sys.stderr)
         return 1
