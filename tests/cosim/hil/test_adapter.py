@@ -192,10 +192,17 @@ def test_no_key_file_for_a_robot_off_loopback_fails_at_initialisation(project_fm
 
 
 def _columns(path: Path) -> dict[str, np.ndarray]:
+    """The numeric columns of a run's CSV by variable name (text columns, such as the controller's
+    String output fault_reason, are left out)."""
     with path.open(newline="") as f:
         rows = list(csv.reader(f))
-    data = np.array([[float(x) for x in r] for r in rows[1:]])
-    return {h.split(" ")[0]: data[:, i] for i, h in enumerate(rows[0])}
+    out = {}
+    for i, h in enumerate(rows[0]):
+        try:
+            out[h.split(" ")[0]] = np.array([float(r[i]) for r in rows[1:]])
+        except ValueError:
+            continue
+    return out
 
 
 def _assert_hard_bounds(c: dict[str, np.ndarray]) -> None:
@@ -273,7 +280,10 @@ def test_emulator_killed_mid_run_trips_the_watchdog_and_keeps_every_row(project_
     killed: dict[str, float] = {}
     with emulator(project_fmus) as (proc, port):
         system = load_system(SYSTEMS / "test2_hil.toml", fmu_dir=project_fmus, stop_time_s=5.0,
-                             overrides=[f"plant.port={port}", f"plant.watchdog_timeout={watchdog_s}"])
+                             overrides=[f"plant.port={port}", f"plant.watchdog_timeout={watchdog_s}",
+                                        # the controller's supervisor would stop the robot first (echo
+                                        # age 11 steps after the link dies); this test is the watchdog's
+                                        "controller.sup_echo_age=100"])
         csv_path = tmp_path / "out" / "trajectory.csv"
 
         def kill_after_rows(n: int = 60) -> None:
