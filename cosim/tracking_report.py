@@ -5,8 +5,15 @@ Read from the run's ``trajectory.csv`` (columns ``controller.*`` and ``plant.*``
 what it logged (marked ``incomplete``).
 
 Row timing (fmu_controller.controller_spec): the row at t_k+1 holds the plant's state measured
-at t_k+1 and the controller's ``p_ref`` = P_d(xi_k+1), the point the step's command aimed at, so
-errors are taken row by row. Row 0 (after initialization) is no step and enters no figure.
+at t_k+1 and the controller's ``p_ref`` = P_d(xi_k+1), the point the step's command aimed at.
+Errors (``err_max_mm``) judge each measured state against the reference of the plan point it
+answers: the controller's ``p_ref_meas`` of the next row (the step that read the measurement;
+it follows the plant slot's echo of the plan point applied). In a lock-step loop that is the same
+row's ``p_ref``; on a robot that answers a step or more later, or that followed the streamed plan
+through a stalled master, it is the reference the robot was actually commanded toward, where the
+row pairing would charge the observation delay to the tracking. The row pairing stays in
+``err_row_max_mm``. A trajectory without ``p_ref_meas`` (an older controller) uses the row pairing.
+Row 0 (after initialization) is no step and enters no figure.
 
 Windows: the errors, ``s_mean`` and ``lin_err_max_mNm`` cover the motion, steps 1 .. k_act where
 xi first reaches 1 (every step if it never does); torques, bound violations, solve times and
@@ -228,12 +235,23 @@ def _axis_max_mm(err: np.ndarray | None) -> list[float | None] | None:
     return [_num(np.max(np.abs(err[:, j])) * 1e3) for j in range(3)]
 
 
+def _measurement_reference(p_ref: np.ndarray | None, p_meas: np.ndarray | None) -> np.ndarray | None:
+    """(rows, 3) the reference each row's measured state is judged against (module docstring):
+    ``p_ref_meas`` of the next row; the last row, which no step read, keeps its own ``p_ref``."""
+    if p_ref is None or p_meas is None:
+        return p_ref
+    out = p_ref.copy()
+    out[:-1] = p_meas[1:]
+    return out
+
+
 def summarize(traj: Trajectory, *, bounds: TrackingBounds, test: int | None = None, T_s: float | None = None,
               s_ref: float | None = None, run_status: str = "completed", controller: str = "controller", plant: str = "plant",
               step_s: float = STEP_S) -> dict[str, Any]:
     """The summary.json document of a closed-loop trajectory (see the module docstring).
 
-    Keys: test, T_s, s_ref (the set-up, as given), T_act_s, err_max_mm [x, y, z], err_true_max_mm, tau_abs_max_mNm (measured),
+    Keys: test, T_s, s_ref (the set-up, as given), T_act_s, err_max_mm [x, y, z] (against the reference
+    the measurement answers), err_row_max_mm (against the same row's p_ref), err_true_max_mm, tau_abs_max_mNm (measured),
     tau_model_abs_max_mNm (planned, linearized networks), s_mean,
     lin_err_max_mNm, violations {theta, theta_dot, theta_ddot, tau, tau_excess_max_mNm},
     violations_measured {theta, theta_dot, theta_ddot}, solve_ms {median, p99, max},
@@ -262,8 +280,11 @@ def summarize(traj: Trajectory, *, bounds: TrackingBounds, test: int | None = No
     tip = traj.stack([p(f"tip_{a}") for a in "xyz"])
     cmd = {key: traj.stack([c(f"{key}_cmd_{m}") for m in MOTOR_NAMES]) for key in ("theta", "theta_dot", "theta_ddot")}
 
-    err = (tip_position_np(theta[motion]) - p_ref[motion]) if theta is not None and p_ref is not None else None
-    err_true = (tip[motion] - p_ref[motion]) if tip is not None and p_ref is not None else None
+    p_meas = traj.stack([c(f"p_ref_meas_{a}") for a in "xyz"])
+    judged = _measurement_reference(p_ref, p_meas)
+    err_row = (tip_position_np(theta[motion]) - p_ref[motion]) if theta is not None and p_ref is not None else None
+    err = (tip_position_np(theta[motion]) - judged[motion]) if theta is not None and judged is not None else None
+    err_true = (tip[motion] - judged[motion]) if tip is not None and judged is not None else None
 
     theta_max = np.asarray(bounds.theta_max_rad)
     tau_steps = tau[every] if tau is not None else None
@@ -308,6 +329,7 @@ def summarize(traj: Trajectory, *, bounds: TrackingBounds, test: int | None = No
         "s_ref": _num(s_ref),
         "T_act_s": _num(traj.time_s[k_act]) if k_act is not None else None,
         "err_max_mm": _axis_max_mm(err),
+        "err_row_max_mm": _axis_max_mm(err_row),
         "err_true_max_mm": _axis_max_mm(err_true),
         "tau_abs_max_mNm": _num(tau_abs),
         "tau_model_abs_max_mNm": _num(tau_model_abs),
@@ -405,7 +427,8 @@ def plot_tracking(traj: Trajectory, bounds: TrackingBounds, out_dir: Path, *, ti
     fig.savefig(written[-1], dpi=90)
 
     theta = traj.stack([f"{plant}.theta_{m}" for m in MOTOR_NAMES])
-    p_ref = traj.stack([f"{controller}.p_ref_{a}" for a in "xyz"])
+    p_ref = _measurement_reference(traj.stack([f"{controller}.p_ref_{a}" for a in "xyz"]),
+                                   traj.stack([f"{controller}.p_ref_meas_{a}" for a in "xyz"]))
     tip = traj.stack([f"{plant}.tip_{a}" for a in "xyz"])
     if theta is not None and p_ref is not None:
         err = (tip_position_np(theta[1:]) - p_ref[1:]) * 1e3

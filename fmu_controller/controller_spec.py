@@ -52,6 +52,10 @@ def _outputs() -> list[Signal]:
             for m in TORQUE_NAMES]
     out += [Signal(name=f"p_ref_{a}", causality="output", unit="m",
                    description=f"desired tip position P_d(xi) the command aims at, {a}") for a in "xyz"]
+    out += [Signal(name=f"p_ref_meas_{a}", causality="output", unit="m",
+                   description=f"P_d at the path parameter of the plan point this step's measured state answers "
+                               f"(the plant slot's echo; lock-step: the previous p_ref): the reference the "
+                               f"measurement is judged against, {a}") for a in "xyz"]
     out += [
         Signal(name="s", causality="output", unit="1", description="path-speed scaling factor s_0 applied"),
         Signal(name="xi", causality="output", unit="1", description="path parameter after this step, 0..1"),

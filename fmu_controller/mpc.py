@@ -17,7 +17,7 @@ One step (real-time iteration, :mod:`fmu_controller.mpc_problem` for the problem
    each way on the HIL link) made it oscillate to 18-41 mm and the torque bound; with g_d = 0.5**d
    every delay up to 6 steps tracks as lock-step does (1.54 mm, same path speed);
    d < 0 (the robot ran ahead along the plan while the controller stalled): theta0 = theta_meas,
-   v0 = P_ks[j].v; nothing applied yet (ks = -1): the offset from the first plan's anchor.
+   v0 = P_ks[j].v, and the path parameter moves up to P_ks[j]'s (never back); nothing applied yet (ks = -1): the offset from the first plan's anchor.
    The velocity is the plan's (``velocity_anchor="plan"``, always: on a position-servoed plant
    the measured velocity trails the command, and switching to it on a threshold of a quantity
    the link disturbs made the HIL loop run away) or the measured one, shifted the same way.
@@ -284,6 +284,7 @@ class MpcController:
         if not (np.isfinite(xi0) and 0.0 <= xi0 <= 1.0):
             raise MpcInputError(f"xi0: expected a number in [0, 1], got {xi0!r}")
         self._xi = float(xi0)
+        self._xi_measured = self._xi
         self._plan: _Plan | None = None
         self._lam_x = np.zeros(12 * self.n)
         self._lam_a = np.zeros(row_count(self.n))
@@ -295,6 +296,12 @@ class MpcController:
         self._first_anchor: np.ndarray | None = None  # theta0 of the first plan sent
         self._first_xi = self._xi
         self._next_step = 0
+        # The plan clock: the step label of the last command sent (None before the first). It is
+        # the master's step count until the robot runs ahead of it along a streamed plan (a
+        # stalled master); then the next label continues from the robot's point, so that the
+        # labels of later plans say where on the robot's own clock their points belong.
+        self._last_label: int | None = None
+        self._label_ahead: int | None = None
         self.supervisor.reset()
 
     @property
@@ -328,6 +335,10 @@ class MpcController:
         # (their start values) is not read, by the plan or by the supervisor.
         echo = _echo(applied_step, applied_point) if self.config.measurement_delay_steps == ECHO_DELAY else None
         sent = self._lookup(echo) if valid else None
+        # The path parameter the measurement answers: of the plan point the echo names (lock-step:
+        # the last command's), so the measured state is judged against the reference it was
+        # commanded toward, not against a newer one it could not yet have reached.
+        self._xi_measured = sent[2] if sent is not None else self._xi
         if self._last_command is not None:  # before the first command there is nothing to supervise
             known = sent is not None or not valid or echo is None or echo[0] == -1
             point = None
@@ -451,8 +462,9 @@ class MpcController:
             # No echo (a lock-step plant slot), or an echo naming no stored plan (a link fault the
             # supervisor reports): the measurement is taken as answering the last command.
             return theta_m, (c_v.copy() if plan_v else v_m)
-        p_theta, p_v, _, _ = sent
-        d = (k - 1) - (echo[0] + echo[1])
+        p_theta, p_v, p_xi, _ = sent
+        last_label = k - 1 if self._last_label is None else self._last_label
+        d = last_label - (echo[0] + echo[1])
         if d == 0:  # the measurement answers the last command (lock-step: c_{k-1} is P_ks[j])
             return theta_m + (c_theta - p_theta), (c_v.copy() if plan_v else v_m + (c_v - p_v))
         if d > 0:
@@ -461,6 +473,11 @@ class MpcController:
             # position loop that oscillates once the delay reaches 3 steps).
             gain = OFFSET_DECAY_PER_STEP ** d
             return c_theta + gain * (theta_m - p_theta), (c_v.copy() if plan_v else c_v + gain * (v_m - p_v))
+        # d < 0: the robot ran ahead of this step along the streamed plan (the master stalled; past
+        # the plan's end it braked). Plan from where it is, and move the path parameter up to the
+        # point it reached: a reference behind the robot would pull it back along the path.
+        self._xi = max(self._xi, p_xi)
+        self._label_ahead = echo[0] + echo[1] + 1  # this plan's point 0 follows the robot's point
         return theta_m, (p_v.copy() if plan_v else v_m)
 
     # --- pieces ---------------------------------------------------------------------------------------
@@ -650,17 +667,23 @@ class MpcController:
         tau_lin = plan.tau_lin if plan.tau_lin is not None else self._torques(plan, lin)
         tau_net = self._network_torques(plan)
         lin_err = float(np.abs(tau_lin - tau_net).max())
-        stream_theta, stream_v, stream_xi = self._stream(plan, command)
+        # Past the horizon a solved plan coasts; a braking plan (fallback, invalid input,
+        # supervised stop) goes on braking.
+        stream_theta, stream_v, stream_xi = self._stream(plan, command, coast=ok)
+        label = k if self._last_label is None else max(k, self._last_label + 1)
+        if self._label_ahead is not None:
+            label, self._label_ahead = max(label, self._label_ahead), None
         if command_valid:  # a command not sent is neither a plan to shift nor a state to brake from
+            self._last_label = label
             if self._last_command is None:
                 self._first_anchor, self._first_xi = anchor[0].copy(), self._xi
             self._plan = plan
             self._last_command = command
             self._xi = float(plan.xi[0])
             self._increments.append((command.theta_rad - anchor[0], command.theta_dot_rad_s - anchor[1]))
-            self._sent[k] = _SentPlan(stream_theta, stream_v, stream_xi, self.brake_decel, self.config.dt_s,
+            self._sent[label] = _SentPlan(stream_theta, stream_v, stream_xi, self.brake_decel, self.config.dt_s,
                                       anchor[0].copy())
-            self._sent.move_to_end(k)
+            self._sent.move_to_end(label)
             while len(self._sent) > PLAN_STORE:
                 self._sent.popitem(last=False)
         sup = self.supervisor
@@ -671,14 +694,17 @@ class MpcController:
             solver_return="" if sol is None else sol.return_status, iterations=iterations,
             timings=MpcTimings(linearization_s=lin_s, solver_s=solver_s, total_s=time.perf_counter() - t_start),
             slack_max_mnm=float(plan.sigma.max()), tau_pred_mnm=tau_lin[0], lin_err_max_mnm=lin_err,
-            plan=result_plan, command_valid=command_valid, cmd_step=k, stream_theta_rad=stream_theta,
-            stream_theta_dot_rad_s=stream_v, fault=int(sup.fault), fault_reason=sup.reason,
+            plan=result_plan, command_valid=command_valid, cmd_step=label, stream_theta_rad=stream_theta,
+            stream_theta_dot_rad_s=stream_v, xi_measured=self._xi_measured, fault=int(sup.fault),
+            fault_reason=sup.reason,
             halted=sup.tripped and bool(np.all(command.theta_dot_rad_s == 0.0)))
 
-    def _stream(self, plan: _Plan, command: MotorCommand) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _stream(self, plan: _Plan, command: MotorCommand, *, coast: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The PLAN_POINTS points streamed with ``command`` (point 0): the plan's later states,
-        past the horizon its braking continuation (safety.stop_step), every point inside the
-        bounds and V (a checked plan is only within feasibility_tol of them). (P, 5), (P, 5), (P,)."""
+        past the horizon its coasting continuation (safety.coast_step: the last velocity while it
+        stays viable, so a robot bridging a stalled master keeps moving along the path instead of
+        stopping and restarting), every point inside the bounds and V (a checked plan is only
+        within feasibility_tol of them); xi goes on at the last step's rate. (P, 5), (P, 5), (P,)."""
         n_plan = min(self.n, PLAN_POINTS)
         theta = np.empty((PLAN_POINTS, NM))
         v = np.empty((PLAN_POINTS, NM))
@@ -688,13 +714,21 @@ class MpcController:
         if n_plan < PLAN_POINTS:
             tail_t, tail_v = [theta[-1]], [v[-1]]
             for _ in range(PLAN_POINTS - n_plan):
-                cmd = safety.stop_step(self.bounds, tail_t[-1], tail_v[-1])
-                tail_t.append(cmd.theta_rad)
-                tail_v.append(cmd.theta_dot_rad_s)
+                if coast:
+                    nxt = safety.coast_step(self.bounds, tail_t[-1], tail_v[-1])
+                else:
+                    cmd = safety.stop_step(self.bounds, tail_t[-1], tail_v[-1])
+                    nxt = (cmd.theta_rad, cmd.theta_dot_rad_s)
+                tail_t.append(nxt[0])
+                tail_v.append(nxt[1])
             theta = np.vstack([theta] + tail_t[1:])
             v = np.vstack([v] + tail_v[1:])
-        xi = np.full(PLAN_POINTS, float(plan.xi[n_plan - 1]))
+        xi = np.empty(PLAN_POINTS)
         xi[:n_plan] = plan.xi[:n_plan]
+        # The path goes on at this step's rate (self._xi is still its start): the plan's far end
+        # may run s up toward s_ref, which the coasting velocities do not follow.
+        rate = float(plan.xi[0] - self._xi) if coast else 0.0
+        xi[n_plan:] = np.minimum(plan.xi[n_plan - 1] + max(rate, 0.0) * np.arange(1, PLAN_POINTS - n_plan + 1), 1.0)
         return theta, v, xi
 
 

@@ -88,9 +88,13 @@ class MpcResult:
     plan: the trajectory behind the command (for a fallback, the fallback's plan).
     command_valid: false only when there was no command to give (no valid measured state yet):
         the robot is to hold where it stands (the contract's ``cmd_valid``).
-    cmd_step: the step k the command belongs to (the contract's ``cmd_step``).
+    cmd_step: the step the command belongs to (the contract's ``cmd_step``): the master's step k,
+        or later once the robot has run ahead of the master along a streamed plan (the plan clock,
+        see MpcController._finish).
     stream_theta_rad, stream_theta_dot_rad_s (PLAN_POINTS, 5): the streamed plan, point 0 = the
         command, point j = the state at the end of step cmd_step + j; inside the bounds and V.
+    xi_measured: the path parameter of the plan point the step's measurement answers (the echo's;
+        lock-step: the last command's): the reference the measured state is judged against.
     fault, fault_reason: the supervisor's latched fault code (supervisor.FaultCode) and its reason.
     halted: the supervised stop has brought every commanded velocity to 0.
     """
@@ -111,6 +115,7 @@ class MpcResult:
     cmd_step: int = -1
     stream_theta_rad: np.ndarray | None = None
     stream_theta_dot_rad_s: np.ndarray | None = None
+    xi_measured: float = 0.0
     fault: int = 0
     fault_reason: str = ""
     halted: bool = False

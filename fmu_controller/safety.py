@@ -221,6 +221,24 @@ def stop_step(bounds: MotionBounds, theta: np.ndarray, theta_dot: np.ndarray) ->
     return MotorCommand(theta_rad=theta + v * dt + 0.5 * a * dt * dt, theta_dot_rad_s=v1, theta_ddot_rad_s2=a)
 
 
+def coast_step(bounds: MotionBounds, theta: np.ndarray, theta_dot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The next state of a viable state coasting: the same velocity while that stays in V, per motor;
+    a motor whose coast would leave V takes its braking step (:func:`stop_step`) instead.
+
+    Used past the horizon of a streamed plan: a robot that misses commands (a stalled master)
+    keeps the plan's last velocity for a few ticks rather than braking at once, and every point
+    is still viable, so braking from any of them stops inside the position bounds. Arrays (5,).
+    """
+    theta, v = np.asarray(theta, dtype=float), np.asarray(theta_dot, dtype=float)
+    coast = theta + v * bounds.dt_s
+    lo, hi = bounds.position_range(v)
+    keep = (coast >= lo) & (coast <= hi)
+    if keep.all():
+        return coast, v.copy()
+    stop = stop_step(bounds, theta, v)
+    return np.where(keep, coast, stop.theta_rad), np.where(keep, v, stop.theta_dot_rad_s)
+
+
 def shield(bounds: MotionBounds, command: MotorCommand, fallback: MotorCommand) -> tuple[MotorCommand, float]:
     """Return a command inside the bounds and V, and the largest change made to ``command``.
 

@@ -131,6 +131,7 @@ class TendonMpc(Fmi2Slave):
         self._out[_PLAN_THETA] = np.tile(self._out[_CMD], PLAN_POINTS - 1)
         self._out[_INDEX["brake_decel"]] = self._controller.brake_decel
         self._write_reference(0.0)
+        self._out[_INDEX["p_ref_meas_x"]:_INDEX["p_ref_meas_x"] + 3] = self._out[_INDEX["p_ref_x"]:_INDEX["p_ref_x"] + 3]
 
     def do_step(self, current_time, step_size):
         refusal = refuse_step(ready=self._controller is not None, reason=self._rejected, current_time=current_time,
@@ -159,6 +160,9 @@ class TendonMpc(Fmi2Slave):
         o[_INDEX["solve_time"]] = 1e3 * r.timings.total_s
         o[_INDEX["qp_time"]] = 1e3 * r.timings.solver_s
         self._write_reference(r.xi)
+        cfg = self._controller.config
+        self._out[_INDEX["p_ref_meas_x"]:_INDEX["p_ref_meas_x"] + 3] = K.path_point(
+            r.xi_measured, cfg.path_radius_m, cfg.path_z_m, cfg.path_alpha_f_rad)
         self._int_out["cmd_step"] = r.cmd_step
         self._int_out["status"] = int(r.status)
         if r.fault and not self._int_out["fault"]:  # once: the fault is latched

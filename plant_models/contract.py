@@ -52,8 +52,11 @@ _MOTOR_LABEL = {"R": "roll", "e1": "elbow 1 (pitch)", "e2": "elbow 2 (yaw)", "W"
                 "j1": "jaw 1 (wrist yaw)", "j2": "jaw 2 (follows jaw 1)"}
 
 
-#: Points of a streamed plan, the command itself included (the command is point 0).
-PLAN_POINTS = 10
+#: Points of a streamed plan, the command itself included (the command is point 0): 170 ms, so a
+#: robot bridges a master that stalls for 150 ms without braking (past the controller's 10-step
+#: horizon the points coast at the plan's last velocity while that stays viable). 17 points keep
+#: a COMMAND datagram (64 + 80 per point = 1424 bytes) inside one 1500-byte Ethernet frame.
+PLAN_POINTS = 17
 
 
 def plan_theta_name(motor: str, j: int) -> str:

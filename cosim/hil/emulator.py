@@ -555,7 +555,13 @@ class RobotEmulator:
             self._next_tick_ns += step_ns
 
     def _advance(self, s: _Session) -> None:
-        """Choose this tick's target: a newer plan's point 0, the next point, braking, or hold."""
+        """Choose this tick's target: a newer plan's point for this tick, the next point, braking, or hold.
+
+        A newer plan is entered at the point of its own that belongs to this tick on the plan
+        clock: the tick after the point last applied (applied_step + point + 1), counted from the
+        new plan's cmd_step. Normally that is point 0; a plan that arrives after the robot has run
+        ahead along the old one (a late datagram, a stalled master) is entered further on, so the
+        robot never steps back along the path."""
         zeros = (0.0,) * len(s.target_rad)
         if s.pending is not None:
             command, hold = s.pending, s.pending_hold
@@ -564,9 +570,18 @@ class RobotEmulator:
             if hold:  # hold the last target, forget the plan; the echo keeps the point last applied
                 s.plan, s.target_vel = None, zeros
                 return
-            s.plan, s.point, s.applied_step = command, 0, command.cmd_step
-            p = command.points[0]
-            s.target_rad, s.target_vel = p.theta_rad, p.theta_dot_rad_s
+            following = s.plan is not None
+            entry = max(0, s.applied_step + s.point + 1 - command.cmd_step) if following else 0
+            s.plan, s.point, s.applied_step = command, entry, command.cmd_step
+            if entry < len(command.points):
+                p = command.points[entry]
+                s.target_rad, s.target_vel = p.theta_rad, p.theta_dot_rad_s
+            else:  # the whole plan lies behind the robot's clock: brake on from where it is
+                s.target_rad, s.target_vel = brake_step(s.target_rad, s.target_vel, command.brake_decel,
+                                                        self.config.step_s)
+                self.counters["braking_ticks"] += 1
+            if entry:
+                self.counters["plans_entered_late"] += 1
             self.counters["commands_applied"] += 1
             if s.pending_foreign:
                 self.counters["foreign_applied"] += 1

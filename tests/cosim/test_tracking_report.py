@@ -123,6 +123,28 @@ def test_summary_gives_the_known_numbers(run_dir):
     assert all(p.stat().st_size > 10_000 for p in report.plots)
 
 
+def test_a_measured_state_is_judged_against_the_reference_it_answers(tmp_path):
+    # A robot that answers two steps late: the reference each measured row answers (the controller's
+    # p_ref_meas, logged by the step that read it: the next row) lies two rows behind that row's own
+    # p_ref. Against it the error is the robot's; the row pairing adds the delay.
+    cols = _synthetic(np.random.default_rng(3))
+    answered = np.stack([cols[f"controller.p_ref_{a}"] for a in "xyz"], axis=1)  # tip - the known errors
+    ahead = np.vstack([answered[2:], answered[-1:], answered[-1:]])  # the step's own target: two rows on
+    for j, a in enumerate("xyz"):
+        cols[f"controller.p_ref_{a}"] = ahead[:, j]
+        cols[f"controller.p_ref_meas_{a}"] = np.concatenate([[0.0], answered[:-1, j]])
+    s = summarize(read_trajectory(_write_csv(tmp_path / "trajectory.csv", cols)), bounds=BOUNDS)
+    assert s["err_max_mm"] == pytest.approx([0.7, 1.2, 0.3], abs=1e-9)  # the robot's own errors
+    # the row pairing charges the two-step lag to the tracking
+    assert max(abs(r - e) for r, e in zip(s["err_row_max_mm"], [0.7, 1.2, 0.3])) > 1e-2
+    # lock-step (p_ref_meas of the next row = this row's p_ref): the two pairings agree
+    cols = _synthetic(np.random.default_rng(3))
+    for a in "xyz":
+        cols[f"controller.p_ref_meas_{a}"] = np.concatenate([[0.0], cols[f"controller.p_ref_{a}"][:-1]])
+    s = summarize(read_trajectory(_write_csv(tmp_path / "trajectory.csv", cols)), bounds=BOUNDS)
+    assert s["err_max_mm"] == s["err_row_max_mm"] == pytest.approx([0.7, 1.2, 0.3], abs=1e-9)
+
+
 def test_motion_that_never_ends_is_incomplete_and_covers_every_step(tmp_path):
     cols = _synthetic(np.random.default_rng(1), reach=False)
     traj = read_trajectory(_write_csv(tmp_path / "trajectory.csv", cols))

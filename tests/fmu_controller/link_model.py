@@ -39,7 +39,10 @@ from plant_models.transmission import TendonPlant
 
 #: Whether the controller under test reads the echo (False: the code before issue 11).
 ECHO_API = "applied_step" in inspect.signature(MpcController.step).parameters
-PLAN_POINTS = 10
+try:  # the contract's stream length; the code before issue 11 streamed nothing (10: its horizon)
+    from plant_models.contract import PLAN_POINTS
+except ImportError:
+    PLAN_POINTS = 10
 
 
 @functools.lru_cache(maxsize=1)
@@ -167,12 +170,17 @@ def run_link(*, steps: int, seed: int = 0, p_cmd: float = 0.0, p_state: float = 
                 delay = lag[0] + min(int(u_lag * (lag[1] - lag[0] + 1)), lag[1] - lag[0])
             else:
                 delay = 0 if timing == "same" else 1 if timing == "late" else int(u_lag >= 0.5)
-            inbox.setdefault(k + delay, []).append((k, st_t.copy(), st_v.copy()))
-        # robot tick k
+            label = getattr(r, "cmd_step", k)  # the plan clock (the old code: the step)
+            inbox.setdefault(k + delay, []).append((label, st_t.copy(), st_v.copy()))
+        # robot tick k: a newer plan is entered at its point for this tick on the plan clock
         newest = max(inbox.pop(k, []), key=lambda x: x[0], default=None)
         if newest is not None and (current is None or newest[0] > current[0]):
-            current, point = newest, 0
-            target_t, target_v = current[1][0], current[2][0]
+            entry = max(0, current[0] + point + 1 - newest[0]) if current is not None else 0
+            current, point = newest, entry
+            if point < len(current[1]):
+                target_t, target_v = current[1][point], current[2][point]
+            else:
+                target_t, target_v = _brake(target_t, target_v, decel, dt)
         elif current is not None:
             point += 1
             if point < PLAN_POINTS:

@@ -72,6 +72,32 @@ def test_braking_from_any_projected_state_stays_viable_and_stops(b, theta, v):
         assert np.all(np.abs(vel) <= 1e-9)
 
 
+@settings(max_examples=200, deadline=None)
+@given(b=bound_sets(), theta=wild_vec, v=wild_vec)
+def test_coasting_from_any_projected_state_stays_viable_and_brakes_only_where_it_must(b, theta, v):
+    th, vel = safety.project_state(b, np.nan_to_num(theta), np.nan_to_num(v))
+    for _ in range(30):  # a stream's coasting tail and more
+        nth, nvel = safety.coast_step(b, th, vel)
+        assert safety.violation(b, nth, nvel) <= _scale(b)
+        kept = nvel == vel
+        # a motor keeps its velocity exactly where the coast stays viable, else takes the braking step
+        np.testing.assert_array_equal(nth[kept], (th + vel * b.dt_s)[kept])
+        stop = safety.stop_step(b, th, vel)
+        np.testing.assert_array_equal(nth[~kept], stop.theta_rad[~kept])
+        th, vel = nth, nvel
+
+
+def test_coasting_far_from_the_bounds_keeps_the_velocity_and_near_one_brakes():
+    b = safety.MotionBounds.from_config(MpcConfig(theta_dot_max_rad_s=10.0, theta_ddot_max_rad_s2=10.0))
+    theta, v = np.zeros(5), np.full(5, 5.0)
+    th, w = safety.coast_step(b, theta, v)
+    np.testing.assert_array_equal(w, v)
+    np.testing.assert_allclose(th, theta + v * b.dt_s)
+    near = b.theta_max - 5.0 * (b.c_up + 0.5 * b.dt_s)  # one coast step from leaving V (upper braking row)
+    th, w = safety.coast_step(b, near, v)
+    assert np.all(w < v) and safety.violation(b, th, w) <= 0.0
+
+
 def test_half_chord_braking_set_is_not_invariant_which_is_why_the_factor_is_at_least_one():
     # With c = v_max/(2 a_max) the state on the braking row at v_max cannot stay on it: the row
     # value grows under full braking (the reason MpcConfig rejects viability_factor < 1).

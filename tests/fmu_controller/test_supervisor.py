@@ -111,7 +111,7 @@ def _start(ctl):
     return K.inverse_kinematics(K.path_point(0.0, cfg.path_radius_m, cfg.path_z_m, cfg.path_alpha_f_rad)), np.zeros(5)
 
 
-def test_the_stream_is_the_plan_and_past_the_horizon_its_braking_continuation():
+def test_the_stream_is_the_plan_and_past_the_horizon_it_coasts_while_viable():
     ctl = _controller(horizon=4)
     theta, v = _start(ctl)
     for k in range(20):
@@ -121,12 +121,39 @@ def test_the_stream_is_the_plan_and_past_the_horizon_its_braking_continuation():
     np.testing.assert_array_equal(r.stream_theta_rad[0], r.command.theta_rad)
     np.testing.assert_allclose(r.stream_theta_rad[1:4], r.plan.theta_rad[1:4], atol=1e-6)
     th, w = r.stream_theta_rad[3], r.stream_theta_dot_rad_s[3]
+    assert np.abs(w).max() > 0.1  # the plan is moving at its horizon: the continuation must keep it moving
     for j in range(4, PLAN_POINTS):
-        stop = safety.stop_step(ctl.bounds, th, w)
-        th, w = stop.theta_rad, stop.theta_dot_rad_s
+        th, w = safety.coast_step(ctl.bounds, th, w)
         np.testing.assert_array_equal(r.stream_theta_rad[j], th)
         np.testing.assert_array_equal(r.stream_theta_dot_rad_s[j], w)
+        assert safety.violation(ctl.bounds, th, w) <= 0.0  # every coasting point stays viable
+    np.testing.assert_array_equal(r.stream_theta_dot_rad_s[-1], r.stream_theta_dot_rad_s[3])  # far from the bounds
     assert ctl.brake_decel == 100.0  # test 2's theta_ddot_max: what the viability rows assume
+
+
+def test_a_robot_that_ran_ahead_along_the_stream_moves_the_path_and_the_plan_clock_up():
+    # A stalled master: the robot followed the last plan for 16 ticks. The next plan must start where
+    # the robot is, aim at the path point the robot reached (not pull it back), and say on the plan
+    # clock where its points belong, so the robot enters it without stepping back.
+    ctl = _controller()
+    theta, v = _start(ctl)
+    for k in range(40):
+        r = ctl.step(theta, v, applied_step=k - 1 if k else -1, applied_point=0, step_index=k)
+        theta, v = r.command.theta_rad, r.command.theta_dot_rad_s
+    assert r.cmd_step == 39 and np.abs(v).max() > 0.1
+    pt = 15
+    ahead_theta, ahead_v = r.stream_theta_rad[pt], r.stream_theta_dot_rad_s[pt]
+    xi_before = ctl.xi
+    after = ctl.step(ahead_theta, ahead_v, applied_step=39, applied_point=pt, step_index=40)
+    assert after.status == MpcStatus.OK and after.fault == 0
+    assert after.cmd_step == 39 + pt + 1  # the plan clock follows the robot's point
+    assert after.xi_measured > xi_before + 10 * (xi_before / 40)  # the point reached lies ~16 steps on
+    assert ctl.xi >= after.xi_measured  # the path never goes back behind the robot
+    # the new plan starts from the robot's state: one step of its velocity on, not 16 steps back
+    assert np.abs(after.command.theta_rad - (ahead_theta + ahead_v * 0.01)).max() < 0.05
+    nxt = ctl.step(after.command.theta_rad, after.command.theta_dot_rad_s, applied_step=after.cmd_step,
+                   applied_point=0, step_index=41)
+    assert nxt.cmd_step == after.cmd_step + 1 and nxt.status == MpcStatus.OK
 
 
 @pytest.mark.parametrize("seed", range(4))

@@ -361,13 +361,13 @@ def test_pacer_abort_policy_raises_and_the_config_checks_its_keys(project_fmus, 
     text = (SYSTEMS / "test2_hil.toml").read_text()
     path = tmp_path / "bad.toml"
     path.write_text(text.replace("realtime = true", 'realtime = "yes"').replace(
-        'stop_when = "controller.xi >= 1"', 'stop_when = "controller.xi >= 1"\noverrun = "later"'))
+        'overrun = "skip"', 'overrun = "later"'))
     with pytest.raises(ConfigError) as err:
         load_system(path, fmu_dir=project_fmus)
     assert "experiment.overrun: expected one of ['warn', 'skip', 'abort'], got 'later'" in str(err.value)
     assert "components.plant.realtime: expected true or false, got 'yes'" in str(err.value)
     system = load_system(SYSTEMS / "test2_hil.toml", fmu_dir=project_fmus)
-    assert system.realtime and system.experiment.overrun == "warn"
+    assert system.realtime and system.experiment.overrun == "skip"  # no catch-up bursts on the robot
     assert not load_system(SYSTEMS / "test2.toml", fmu_dir=project_fmus).realtime
 
 
@@ -378,20 +378,21 @@ def test_the_adapter_streams_the_plan_and_publishes_the_robot_echo(project_fmus,
     assert inst.fmu.getInteger([inst.vr["applied_step"], inst.vr["applied_point"]]) == [-1, 0]
     names = list(plant_spec.THETA_CMD_NAMES) + [n for point in plant_spec.PLAN_THETA_NAMES for n in point]
     w = MOTOR_NAMES.index("W")
-    plan = [[20.0 + (0.05 * j if i == w else 0.0) for i in range(5)] for j in range(10)]  # W 20 -> 20.45 rad
+    last = len(plant_spec.PLAN_THETA_NAMES)  # the plan's last point: W 20 -> 20 + 0.05 * last rad
+    plan = [[20.0 + (0.05 * j if i == w else 0.0) for i in range(5)] for j in range(last + 1)]
     inst.fmu.setReal([inst.vr[n] for n in names], [v for point in plan for v in point])
-    inst.fmu.setReal([inst.vr[n] for point in plant_spec.PLAN_THETA_DOT_NAMES for n in point], [0.0] * 45)
+    inst.fmu.setReal([inst.vr[n] for point in plant_spec.PLAN_THETA_DOT_NAMES for n in point], [0.0] * (5 * last))
     inst.fmu.setReal([inst.vr["brake_decel"]], [100.0])
     inst.fmu.setInteger([inst.vr["cmd_step"]], [40])
     inst.fmu.doStep(currentCommunicationPoint=0.0, communicationStepSize=STEP_S)
-    time.sleep(0.3)  # the master stalls: 30 robot ticks without a command (10 along the plan, then braking)
+    time.sleep(0.3)  # the master stalls: 30 robot ticks without a command (17 along the plan, then braking)
     inst.fmu.setInteger([inst.vr["cmd_step"]], [41])
     inst.fmu.setReal([inst.vr[n] for n in plant_spec.THETA_CMD_NAMES], [float("nan")] * 5)  # held, not sent
     inst.fmu.doStep(currentCommunicationPoint=STEP_S, communicationStepSize=STEP_S)
     applied_step, applied_point = inst.fmu.getInteger([inst.vr["applied_step"], inst.vr["applied_point"]])
     # the newest state may already answer the HOLD, which keeps the echo: still plan 40, far along it
-    assert applied_step == 40 and applied_point >= 10, (applied_step, applied_point)
-    assert inst.real(["theta_W"])[0] == pytest.approx(20.45, abs=0.05)  # followed to the plan's last point
+    assert applied_step == 40 and applied_point >= last, (applied_step, applied_point)
+    assert inst.real(["theta_W"])[0] == pytest.approx(20.0 + 0.05 * last, abs=0.05)  # to the plan's last point
     inst.fmu.terminate()
 
 

@@ -206,6 +206,33 @@ def test_a_newer_plan_restarts_at_point_0_and_an_older_one_never_replaces_it(rig
     assert rig.plant.sent[-1][0] == (4.0,) * 5 and a.receive()[-1].payload.applied_step == 10
 
 
+def test_a_plan_that_arrives_after_the_robot_ran_ahead_is_entered_at_its_point_for_this_tick(rig):
+    # A stalled controller: the robot follows plan 5 for six ticks (plan clock 5..10); the next plan
+    # was labelled 8 before the stall. Entering it at point 0 would step the robot back three ticks
+    # along its path; the plan clock says tick 11 is its point 3.
+    a = Adapter(rig.emu)
+    rig.open(a)
+    rig.send(a.sock, a.command(5, _plan()))
+    rig.tick(6)
+    late = [((2.0 + 0.1 * j,) * 5, (1.0,) * 5) for j in range(6)]
+    rig.send(a.sock, a.command(8, late))
+    rig.tick(2)
+    states = [m.payload for m in a.receive() if m.header.kind == P.Kind.STATE]
+    assert [(s.applied_step, s.applied_point) for s in states[-3:]] == [(5, 5), (8, 3), (8, 4)]
+    assert rig.plant.sent[-2][0] == late[3][0] and rig.plant.sent[-1][0] == late[4][0]
+    assert rig.emu.counters["plans_entered_late"] == 1
+    # a plan wholly behind the robot's clock (next tick: clock 13; plan 9 has points for 9 and 10):
+    # braking on from the current target
+    behind = [((7.0,) * 5, (0.0,) * 5)] * 2
+    rig.send(a.sock, a.command(9, behind))
+    rig.tick()
+    echo = a.receive()[-1].payload
+    assert (echo.applied_step, echo.applied_point) == (9, 4)  # clock 13 = plan 9's point 4, past its end
+    assert rig.plant.sent[-1][0] != behind[0][0]  # never stepped back to the stale plan's points
+    theta, v = _design_brake(late[4][0][0], late[4][1][0], 100.0, DT)
+    assert rig.plant.sent[-1] == ((theta,) * 5, (v,) * 5)
+
+
 def test_hold_discards_the_plan_and_keeps_the_last_target(rig):
     a = Adapter(rig.emu)
     rig.open(a)

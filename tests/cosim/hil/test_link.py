@@ -13,6 +13,8 @@ import time
 
 import pytest
 
+from plant_models.contract import PLAN_POINTS
+
 from cosim.hil import keys
 from cosim.hil import protocol as P
 from cosim.hil.emulator import EmulatorConfig, EmulatorConfigError, FaultConfig, PlantReading, RobotEmulator
@@ -259,14 +261,15 @@ def test_an_authentic_state_from_a_new_address_is_accepted_with_a_key_and_a_stal
 def test_the_command_carries_the_plan_and_hold_sends_the_held_position():
     robot = ManualRobot()
     link = _opened(robot)
-    points = [((1.0 + j,) * 5, (2.0 * j,) * 5) for j in range(10)]
+    points = [((1.0 + j,) * 5, (2.0 * j,) * 5) for j in range(PLAN_POINTS)]
     link.exchange(7, 0.07, points, 55.0)
     link.exchange(8, 0.08, None, 55.0, hold=True)
     first, held = robot.commands()
-    assert first.payload.cmd_step == 7 and first.payload.brake_decel == 55.0 and len(first.payload.points) == 10
-    assert first.payload.points[9] == P.Point(theta_rad=(10.0,) * 5, theta_dot_rad_s=(18.0,) * 5)
+    last = PLAN_POINTS - 1
+    assert first.payload.cmd_step == 7 and first.payload.brake_decel == 55.0 and len(first.payload.points) == PLAN_POINTS
+    assert first.payload.points[last] == P.Point(theta_rad=(1.0 + last,) * 5, theta_dot_rad_s=(2.0 * last,) * 5)
     assert held.header.flags & P.Flag.HOLD and held.payload.points[0].theta_rad == THETA0
-    with pytest.raises(ValueError, match="expected 1..10 points, got 11"):
+    with pytest.raises(ValueError, match=f"expected 1..{PLAN_POINTS} points, got {PLAN_POINTS + 1}"):
         link.exchange(9, 0.09, points + points[:1])
     link.close()
     robot.sock.close()

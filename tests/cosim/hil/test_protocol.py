@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 
 from cosim.hil import keys
 from cosim.hil import protocol as P
+from plant_models.contract import PLAN_POINTS
 
 KEY = bytes(range(32))
 NONCE = bytes(range(100, 116))
@@ -19,7 +20,7 @@ HELLO = P.Hello(step_s=0.01, noise_seed=7, tau_noise_scale=1.0, friction_scale=0
                 stiffness_scale=2.0, theta0_rad=(0.0, 3.6, -1.0, 40.5, 0.25), nonce=NONCE)
 WELCOME = P.Welcome(nonce_a=NONCE, nonce_r=bytes(range(200, 216)))
 POINTS = tuple(P.Point(theta_rad=(1.0 + j, 2.0, 3.0, 4.0, 5.0), theta_dot_rad_s=(-1.0, -2.0, 0.0, 0.5, 9.0 - j))
-               for j in range(10))
+               for j in range(PLAN_POINTS))
 COMMAND = P.Command(cmd_step=41, t_s=0.41, brake_decel=100.0, points=POINTS)
 SHORT_COMMAND = P.Command(cmd_step=41, t_s=0.41, brake_decel=100.0, points=POINTS[:3])
 STATE = P.State(cmd_seq=40, cmd_stamp_ns=123_456_789, tick=39, t_s=0.39, theta_rad=(1.0, 2.0, 3.0, 4.0, 5.0),
@@ -55,7 +56,7 @@ def test_every_kind_round_trips_exactly(payload):
 
 def test_sizes_and_offsets_are_the_documented_little_endian_layout():
     # docs/hil-protocol.md: header 24 bytes, tag 16; payloads 100 / 32 / 24 + 80 n / 256 / 0 bytes.
-    assert P.SIZES == {P.Kind.HELLO: 140, P.Kind.WELCOME: 72, P.Kind.COMMAND: 864, P.Kind.STATE: 296,
+    assert P.SIZES == {P.Kind.HELLO: 140, P.Kind.WELCOME: 72, P.Kind.COMMAND: 1424, P.Kind.STATE: 296,
                        P.Kind.BYE: 40}
     assert P.size_of(P.Kind.COMMAND, 1) == 144
     data = P.encode(_header(P.Kind.COMMAND, seq=0x01020304, stamp_ns=0x1122334455667788, flags=P.Flag.HOLD),
@@ -87,7 +88,7 @@ def test_sizes_and_offsets_are_the_documented_little_endian_layout():
     (lambda d: _retag(d[:4] + b"\x03" + d[5:-16]), P.DropReason.BAD_VERSION),
     (lambda d: _retag(d[:4] + b"\x01" + d[5:-16]), P.DropReason.VERSION_1),
     (lambda d: _retag(d[:5] + b"\x09" + d[6:-16]), P.DropReason.BAD_KIND),
-    (lambda d: _retag(d[:36] + struct.pack("<I", 11) + d[40:-16]), P.DropReason.BAD_POINTS),
+    (lambda d: _retag(d[:36] + struct.pack("<I", PLAN_POINTS + 1) + d[40:-16]), P.DropReason.BAD_POINTS),
     (lambda d: _retag(d[:36] + struct.pack("<I", 0) + d[40:-16]), P.DropReason.BAD_POINTS),
     (lambda d: _retag(d[:36] + struct.pack("<I", 2) + d[40:-16]), P.DropReason.TRUNCATED),  # size != 2 points
     (lambda d: d[:60] + bytes([d[60] ^ 0x10]) + d[61:], P.DropReason.BAD_TAG),
@@ -121,9 +122,9 @@ def test_no_key_for_the_session_and_kinds_this_side_does_not_receive_are_refused
     (P.Command(cmd_step=1, t_s=0.0, brake_decel=1.0, points=(P.Point(theta_rad=(math.nan,) * 5,
                                                                         theta_dot_rad_s=(0.0,) * 5),)),
      _header(P.Kind.COMMAND), "expected finite numbers"),
-    (P.Command(cmd_step=1, t_s=0.0, brake_decel=1.0, points=()), _header(P.Kind.COMMAND), "expected 1..10 points"),
+    (P.Command(cmd_step=1, t_s=0.0, brake_decel=1.0, points=()), _header(P.Kind.COMMAND), f"expected 1..{PLAN_POINTS} points"),
     (P.Command(cmd_step=1, t_s=0.0, brake_decel=1.0, points=POINTS + POINTS[:1]), _header(P.Kind.COMMAND),
-     "expected 1..10 points, got 11"),
+     f"expected 1..{PLAN_POINTS} points, got {PLAN_POINTS + 1}"),
     (P.Command(cmd_step=1, t_s=0.0, brake_decel=-1.0, points=POINTS), _header(P.Kind.COMMAND),
      "brake_decel: expected a finite deceleration > 0"),
     (COMMAND, _header(P.Kind.COMMAND, seq=2**32), "header.seq: expected 0..4294967295"),
