@@ -630,27 +630,22 @@ class MpcController:
         """The supervisor has tripped: brake from the last command (projected into V), no solve.
         The plan (and so the streamed points) is the rest of that braking sequence."""
         last = self._last_command
-        theta0, v0 = safety.project_state(self.bounds, last.theta_rad, last.theta_dot_rad_s)
-        plan = self._stop_plan(theta0, v0)
-        stop = safety.stop_step(self.bounds, theta0, v0)
-        command, _ = safety.shield(self.bounds, stop, stop)
-        t_lin = time.perf_counter()
-        lin = self._linearize(theta0, v0)
-        lin_s = time.perf_counter() - t_lin
-        self._shifted_fallbacks = self.n
-        return self._finish(plan, command, MpcStatus.SUPERVISED_STOP, False, None, 0, lin, lin_s, 0.0, t_start,
-                            anchor=(theta0, v0), k=k)
+        return self._braking_step(t_start, k, last.theta_rad, last.theta_dot_rad_s, MpcStatus.SUPERVISED_STOP)
 
     def _invalid_input_step(self, t_start: float, k: int) -> MpcResult:
         """No usable measurement: brake from the last command. Before any command there is nothing
         to brake from and no position to go to: the result is marked ``command_valid`` false (the
         robot holds where it stands) and the controller stays as reset."""
-        has_command = self._last_command is not None
-        if has_command:
-            est_theta, est_v = self._last_command.theta_rad, self._last_command.theta_dot_rad_s
-        else:
-            est_theta, est_v = np.zeros(NM), np.zeros(NM)
-        theta0, v0 = safety.project_state(self.bounds, est_theta, est_v)
+        if self._last_command is None:
+            return self._braking_step(t_start, k, np.zeros(NM), np.zeros(NM), MpcStatus.INPUT_INVALID,
+                                      command_valid=False)
+        last = self._last_command
+        return self._braking_step(t_start, k, last.theta_rad, last.theta_dot_rad_s, MpcStatus.INPUT_INVALID)
+
+    def _braking_step(self, t_start: float, k: int, theta: np.ndarray, v: np.ndarray, status: MpcStatus, *,
+                      command_valid: bool = True) -> MpcResult:
+        """Brake from (theta, v), projected into V, with no solve: the braking plan and its first step."""
+        theta0, v0 = safety.project_state(self.bounds, theta, v)
         plan = self._stop_plan(theta0, v0)
         stop = safety.stop_step(self.bounds, theta0, v0)
         command, _ = safety.shield(self.bounds, stop, stop)
@@ -658,8 +653,8 @@ class MpcController:
         lin = self._linearize(theta0, v0)
         lin_s = time.perf_counter() - t_lin
         self._shifted_fallbacks = self.n
-        return self._finish(plan, command, MpcStatus.INPUT_INVALID, False, None, 0, lin, lin_s, 0.0, t_start,
-                            anchor=(theta0, v0), k=k, command_valid=has_command)
+        return self._finish(plan, command, status, False, None, 0, lin, lin_s, 0.0, t_start,
+                            anchor=(theta0, v0), k=k, command_valid=command_valid)
 
     def _finish(self, plan: _Plan, command: MotorCommand, status: MpcStatus, ok: bool, sol: QpSolution | None,
                 iterations: int, lin: tuple, lin_s: float, solver_s: float, t_start: float, *,
