@@ -192,9 +192,9 @@ def checks_for(row: Mapping[str, Any], *, forged_sent: int | None = None, v1_sen
     """The targets of ``row``'s scenario (issue 11); an unknown scenario has none.
 
     Forgery: ``forged_sent`` = the attacker's authenticated-looking datagrams (replays, flipped
-    byte, bumped sequence number), which the robot must drop as ``auth_dropped``; ``v1_sent`` =
-    its version-1 datagrams, which the emulator drops and counts apart (``v1_datagrams`` =
-    ``v1_counted``, one clear log line), so they are checked against that counter.
+    byte, bumped sequence number) and ``v1_sent`` its version-1 datagrams (no tag at all): the
+    robot must drop every one of them as ``auth_dropped``; the v1 ones are also counted apart
+    (``v1_datagrams`` = ``v1_counted``, for the one clear log line).
     """
     sc = row["scenario"]
     out: list[Check] = []
@@ -220,8 +220,10 @@ def checks_for(row: Mapping[str, Any], *, forged_sent: int | None = None, v1_sen
         fa = row.get("forged_applied")
         out.append(Check(name="forged_applied = 0", passed=fa == 0, detail=str(fa)))
         ad = row.get("auth_dropped")
-        out.append(Check(name="auth_dropped >= forged sent", passed=ad is not None and forged_sent is not None
-                         and ad >= forged_sent, detail=f"{ad} vs {forged_sent} sent"))
+        # every forged datagram is counted as auth_dropped, the unauthenticated v1 ones included
+        every = None if forged_sent is None else forged_sent + (v1_sent or 0)
+        out.append(Check(name="auth_dropped >= forged sent", passed=ad is not None and every is not None
+                         and ad >= every, detail=f"{ad} vs {every} sent"))
         if v1_sent is not None:
             out.append(Check(name="v1 datagrams all dropped", passed=v1_counted is not None and v1_counted >= v1_sent,
                              detail=f"{v1_counted} counted vs {v1_sent} sent"))

@@ -87,8 +87,11 @@ class DropReason(str, enum.Enum):
     BEFORE_WELCOME = "before_welcome"  # adapter: a STATE of this session before its WELCOME (that was lost)
 
 
-#: Reasons counted as ``auth_dropped``: the datagram could not be authenticated as new.
-AUTH_REASONS = frozenset({DropReason.UNKNOWN_SESSION, DropReason.BAD_TAG, DropReason.REPLAYED})
+#: Reasons counted as ``auth_dropped``: the datagram could not be authenticated as new. A version-1
+#: datagram carries no tag at all: unauthenticated, so it counts here too (and apart, as
+#: ``v1_datagram``, for the one log line that tells an old driver what to do).
+AUTH_REASONS = frozenset({DropReason.UNKNOWN_SESSION, DropReason.BAD_TAG, DropReason.REPLAYED,
+                          DropReason.VERSION_1})
 
 
 class ProtocolError(ValueError):

@@ -116,11 +116,13 @@ def test_forgery_verdict_needs_no_applied_forgery_and_every_forgery_dropped(tmp_
     assert verdict(checks_for(row, forged_sent=44)) == "FAIL"
     assert verdict(checks_for(row)) == "FAIL"  # the attacker's count is missing
     assert verdict(checks_for(dict(row, forged_applied=1), forged_sent=1)) == "FAIL"
-    # v1 datagrams are dropped and counted apart (v1_datagrams), checked against what was sent
-    assert verdict(checks_for(row, forged_sent=43, v1_sent=5, v1_counted=5)) == "pass"
-    assert [c.name for c in checks_for(row, forged_sent=43, v1_sent=5, v1_counted=4) if not c.passed] == [
+    # v1 datagrams (no tag) are unauthenticated: in auth_dropped too, and counted apart (v1_datagrams)
+    assert verdict(checks_for(row, forged_sent=38, v1_sent=5, v1_counted=5)) == "pass"
+    assert [c.name for c in checks_for(row, forged_sent=43, v1_sent=5, v1_counted=5) if not c.passed] == [
+        "auth_dropped >= forged sent"]
+    assert [c.name for c in checks_for(row, forged_sent=38, v1_sent=5, v1_counted=4) if not c.passed] == [
         "v1 datagrams all dropped"]
-    assert verdict(checks_for(row, forged_sent=43, v1_sent=5)) == "FAIL"
+    assert verdict(checks_for(row, forged_sent=38, v1_sent=5)) == "FAIL"
 
 
 def test_outputs_table_verdicts_and_plot(tmp_path):
@@ -221,7 +223,8 @@ def test_the_soak_orchestrates_children_and_keeps_every_row(tmp_path):
     assert argv["clean"][argv["clean"].index("--key-file") + 1] == str(out / "hil.key")
     attack = json.loads((out / "forgery" / "attacker.json").read_text())
     assert attack["captured"] == 20 and attack["forged_sent"] == 60 and attack["v1_sent"] == 20  # 4 per capture
-    assert rows["forgery"]["auth_dropped"] == 60 + 2 and rows["forgery"]["forged_applied"] == 0
+    # the fake robot drops 60 forged + 20 untagged v1 datagrams, the fake adapter column adds 2
+    assert rows["forgery"]["auth_dropped"] == 60 + 20 + 2 and rows["forgery"]["forged_applied"] == 0
     assert [c.name for c in result.checks["forgery"]] == ["forged_applied = 0", "auth_dropped >= forged sent",
                                                           "v1 datagrams all dropped"]
     verdicts = {name: verdict(cs) for name, cs in result.checks.items()}

@@ -236,7 +236,7 @@ def test_forged_replayed_malformed_duplicate_and_late_datagrams_are_dropped_and_
     counts = {r.value: link.counters[r.value] for r in P.DropReason if link.counters[r.value]}
     assert counts == {"unknown_session": 1, "truncated": 1, "bad_version": 1, "bad_tag": 3, "bad_magic": 1,
                       "v1_datagram": 3, "duplicate": 1, "replayed": 1, "late": 1}
-    assert link.auth_dropped == 1 + 3 + 1  # unknown session, three bad tags, the replay
+    assert link.auth_dropped == 1 + 3 + 1 + 3  # unknown session, three bad tags, the replay, three untagged v1
     assert link.dropped == 13 and link.stale_samples == 2
     link.close()
     rogue.close()
