@@ -81,8 +81,16 @@ log = logging.getLogger(__name__)
 
 #: Points of the inverse-kinematics posture table along the path (xi in [0, 1]).
 POSTURE_TABLE_POINTS = 161
-#: Sent plans kept for the echo (0.16 s): an echo naming an older one is a link fault.
-PLAN_STORE = 16
+#: Sent plans kept for the echo (0.64 s): an echo naming an older one is a link fault. Longer than
+#: the supervisor's plan age (sup_echo_age), so a robot that has stopped receiving plans is told
+#: apart by that check, with the plan it follows still at hand for the braking stop.
+PLAN_STORE = 64
+#: Ticks of braking by which a measured speed may trail the braking target of an echoed point past
+#: the stream's end (the servo's lag): a faster robot is not braking there, so the echo is no robot's.
+BRAKE_LAG_TICKS = 3
+#: A stop starts from the robot's echoed stream, not the last command, once the echo names a plan
+#: with more than this many plans sent after it (they did not reach the robot).
+STREAM_STOP_AGE = 3
 #: How much of the robot's tracking error at the applied point is carried per step of delay d
 #: into the handover point (gain OFFSET_DECAY_PER_STEP ** d; d = 0: all of it, theta0 = theta_meas).
 OFFSET_DECAY_PER_STEP = 0.5
@@ -181,6 +189,7 @@ class _SentPlan:
     decel: float
     dt: float
     anchor: np.ndarray  # (5,) the state the plan started from (its theta0)
+    seq: int = 0  # how many plans were sent before it: plans sent since = the controller's count - seq
 
     def point(self, j: int) -> tuple[np.ndarray, np.ndarray, float, np.ndarray]:
         """(theta, v, xi, increment over the previous point) of point j >= 0 (beyond the stream:
@@ -301,6 +310,10 @@ class MpcController:
         # stalled master); then the next label continues from the robot's point, so that the
         # labels of later plans say where on the robot's own clock their points belong.
         self._last_label: int | None = None
+        # (applied_step, applied_point, plan) of the last echo that named a stored, reachable plan
+        # point: the stream the robot follows, for a stop (see _robot_target)
+        self._robot_stream: tuple[int, int, _SentPlan] | None = None
+        self._plans_sent = 0
         self._label_ahead: int | None = None
         self.supervisor.reset()
 
@@ -335,12 +348,19 @@ class MpcController:
         # (their start values) is not read, by the plan or by the supervisor.
         echo = _echo(applied_step, applied_point) if self.config.measurement_delay_steps == ECHO_DELAY else None
         sent = self._lookup(echo) if valid else None
+        unreachable = sent is not None and not self._plausible(echo, sent, v_m)
+        if unreachable:
+            sent = None  # no robot following that plan can be there: not a point to plan from
+        plan_age = None  # plans sent after the one the echo names (not label steps: labels jump after a stall)
+        if sent is not None:
+            self._robot_stream = (echo[0], echo[1], self._sent[echo[0]])
+            plan_age = self._plans_sent - 1 - self._sent[echo[0]].seq
         # The path parameter the measurement answers: of the plan point the echo names (lock-step:
         # the last command's), so the measured state is judged against the reference it was
         # commanded toward, not against a newer one it could not yet have reached.
         self._xi_measured = sent[2] if sent is not None else self._xi
         if self._last_command is not None:  # before the first command there is nothing to supervise
-            known = sent is not None or not valid or echo is None or echo[0] == -1
+            known = sent is not None or unreachable or not valid or echo is None or echo[0] == -1
             point = None
             if sent is not None:
                 point = PlanPoint(sent[0], sent[2], sent[3])
@@ -349,7 +369,8 @@ class MpcController:
                          else PlanPoint(self._first_anchor, self._first_xi))
             self.supervisor.observe(k, theta_meas=theta_m if valid else None,
                                     tau_meas=None if tau_meas is None else np.asarray(tau_meas, dtype=float).ravel(),
-                                    echo=echo, point=point, point_known=known)
+                                    echo=echo, point=point, point_known=known, unreachable=unreachable,
+                                    plan_age=plan_age)
             if self.supervisor.tripped:
                 return self._supervised_step(t_start, k)
         if not valid:
@@ -440,6 +461,18 @@ class MpcController:
                             anchor=(theta0, v0), k=k)
 
     # --- the handover point ---------------------------------------------------------------------------
+
+    def _plausible(self, echo: tuple[int, int], sent: tuple, v_meas: np.ndarray) -> bool:
+        """Whether a robot can be at the echoed point. Inside the stream every point is one the plan
+        moves through at the velocity the controller sent. Past its end the robot brakes (at rest,
+        eventually, whatever the point count): its measured speed can trail that braking target only
+        by the servo's lag, BRAKE_LAG_TICKS ticks of braking. A faster robot is not there; planning
+        from that point (a braked velocity while it moves) would break the acceleration bound."""
+        if echo[1] < PLAN_POINTS:
+            return True
+        _, v_point, _, _ = sent
+        slack = self.brake_decel * self.config.dt_s * BRAKE_LAG_TICKS
+        return bool(np.all(np.abs(v_meas) <= np.abs(v_point) + slack))
 
     def _lookup(self, echo: tuple[int, int] | None) -> tuple[np.ndarray, np.ndarray, float, np.ndarray] | None:
         """(theta, v, xi, increment) of the plan point the echo names, None if no such plan is stored."""
@@ -627,10 +660,29 @@ class MpcController:
         return self._stop_plan(theta0, v0), MpcStatus.FALLBACK_STOP
 
     def _supervised_step(self, t_start: float, k: int) -> MpcResult:
-        """The supervisor has tripped: brake from the last command (projected into V), no solve.
-        The plan (and so the streamed points) is the rest of that braking sequence."""
+        """The supervisor has tripped: brake, no solve, from where the robot's target is (see
+        :meth:`_robot_target`). The plan (and so the streamed points) is the rest of that braking
+        sequence."""
+        theta, v = self._robot_target()
+        return self._braking_step(t_start, k, theta, v, MpcStatus.SUPERVISED_STOP)
+
+    def _robot_target(self) -> tuple[np.ndarray, np.ndarray]:
+        """Where the robot's target is at the plan clock's next step, for a stop. While the echo
+        trails the last plan sent by a normal delay (STREAM_STOP_AGE): the last command. When it
+        names an older plan (the later ones did not reach the robot, which follows that stream or
+        brakes past its end): the point of that stream at the last command's step, labelled so that
+        the robot enters the braking plan at its point 0."""
         last = self._last_command
-        return self._braking_step(t_start, k, last.theta_rad, last.theta_dot_rad_s, MpcStatus.SUPERVISED_STOP)
+        if self._robot_stream is None or self._last_label is None:
+            return last.theta_rad, last.theta_dot_rad_s
+        ks, j, plan = self._robot_stream
+        if self._plans_sent - 1 - plan.seq <= STREAM_STOP_AGE:
+            # the echo trails the last plans by a normal link delay: they are taken to have reached it
+            return last.theta_rad, last.theta_dot_rad_s
+        at = max(self._last_label, ks + j)
+        theta, v, _, _ = plan.point(at - ks)
+        self._label_ahead = at + 1
+        return theta, v
 
     def _invalid_input_step(self, t_start: float, k: int) -> MpcResult:
         """No usable measurement: brake from the last command. Before any command there is nothing
@@ -639,8 +691,8 @@ class MpcController:
         if self._last_command is None:
             return self._braking_step(t_start, k, np.zeros(NM), np.zeros(NM), MpcStatus.INPUT_INVALID,
                                       command_valid=False)
-        last = self._last_command
-        return self._braking_step(t_start, k, last.theta_rad, last.theta_dot_rad_s, MpcStatus.INPUT_INVALID)
+        theta, v = self._robot_target()
+        return self._braking_step(t_start, k, theta, v, MpcStatus.INPUT_INVALID)
 
     def _braking_step(self, t_start: float, k: int, theta: np.ndarray, v: np.ndarray, status: MpcStatus, *,
                       command_valid: bool = True) -> MpcResult:
@@ -677,8 +729,13 @@ class MpcController:
             self._xi = float(plan.xi[0])
             self._increments.append((command.theta_rad - anchor[0], command.theta_dot_rad_s - anchor[1]))
             self._sent[label] = _SentPlan(stream_theta, stream_v, stream_xi, self.brake_decel, self.config.dt_s,
-                                      anchor[0].copy())
+                                          anchor[0].copy(), self._plans_sent)
+            self._plans_sent += 1
             self._sent.move_to_end(label)
+            if status in (MpcStatus.SUPERVISED_STOP, MpcStatus.INPUT_INVALID):
+                # Until an echo says otherwise, the robot is taken to follow this braking plan, so the
+                # next stop goes on from it instead of starting over from an older stream.
+                self._robot_stream = (label, 0, self._sent[label])
             while len(self._sent) > PLAN_STORE:
                 self._sent.popitem(last=False)
         sup = self.supervisor

@@ -139,7 +139,8 @@ class Supervisor:
         return self.fault != FaultCode.NONE
 
     def observe(self, k: int, *, theta_meas: np.ndarray | None, tau_meas: np.ndarray | None,
-                echo: tuple[int, int] | None, point: PlanPoint | None, point_known: bool) -> FaultCode:
+                echo: tuple[int, int] | None, point: PlanPoint | None, point_known: bool,
+                unreachable: bool = False, plan_age: int | None = None) -> FaultCode:
         """Check step ``k`` (a controller step after the first command). Returns the (latched) fault.
 
         theta_meas: (5,) measured motor positions, None if the measurement is not valid (only the
@@ -148,6 +149,10 @@ class Supervisor:
             (every step then counts as a fresh echo: a lock-step plant). point: the plan point that
             echo names (or the last command, without an echo); point_known false: the echo names a
             plan the controller does not have (too old, never sent, garbage): a link fault.
+        unreachable: the echo names a point no robot can be at (past the stream's end, braking,
+            while the measured speed says it is not: a driver's garbage): a link fault.
+        plan_age: plans sent after the one the echo names; more than sup_echo_age means the
+            plans no longer reach the robot (it follows an old stream).
         Never raises for non-finite inputs: a non-finite measurement is not judged here (the
         controller brakes on it), a non-finite torque counts as over the limit.
         """
@@ -162,6 +167,16 @@ class Supervisor:
         if not point_known:
             return self._trip(k, FaultCode.ECHO_AGE, f"echo names plan step {echo[0]} point {echo[1]}, "
                                                      f"which this controller has not stored")
+        if unreachable:
+            return self._trip(k, FaultCode.ECHO_AGE, f"echo names plan step {echo[0]} point {echo[1]}, past the "
+                                                     f"plan's end, while the measured speed says the robot is not "
+                                                     f"braking there")
+        # judged on fresh echoes only: a held (stale) echo ages by the steps it is held, which the
+        # echo age above judges; a fresh one naming an old plan means the newer plans did not arrive
+        if fresh and plan_age is not None and plan_age > cfg.echo_age_steps:
+            return self._trip(k, FaultCode.ECHO_AGE, f"the robot has applied none of the {plan_age} plans sent "
+                                                     f"after step {echo[0]} > {cfg.echo_age_steps} (sup_echo_age): "
+                                                     f"commands do not reach it")
         if self._age > cfg.echo_age_steps:
             return self._trip(k, FaultCode.ECHO_AGE, f"echo age {self._age} steps > {cfg.echo_age_steps} "
                                                      f"(sup_echo_age)")

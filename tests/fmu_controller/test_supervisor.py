@@ -156,6 +156,56 @@ def test_a_robot_that_ran_ahead_along_the_stream_moves_the_path_and_the_plan_clo
     assert nxt.cmd_step == after.cmd_step + 1 and nxt.status == MpcStatus.OK
 
 
+def _lock_step(ctl, steps):
+    """``steps`` lock-step steps from the path's start (the robot applies every command at once)."""
+    theta, v = _start(ctl)
+    for k in range(steps):
+        r = ctl.step(theta, v, applied_step=k - 1 if k else -1, applied_point=0, step_index=k)
+        theta, v = r.command.theta_rad, r.command.theta_dot_rad_s
+    return r
+
+
+def test_an_echo_claiming_a_point_no_robot_can_have_reached_is_a_fault_not_a_plan():
+    # A driver's garbage: plan 39's point 1000 (long past its end: braked to rest) while the robot
+    # measures full speed. Planning from it (the ran-ahead rule) would start from a braked velocity
+    # while the robot moves: a velocity jump far beyond the acceleration bound. It is a link fault:
+    # a supervised stop, going on from the last command.
+    ctl = _controller()
+    r = _lock_step(ctl, 40)
+    bad = ctl.step(r.command.theta_rad, r.command.theta_dot_rad_s, applied_step=39, applied_point=1000,
+                   step_index=40)
+    assert bad.status == MpcStatus.SUPERVISED_STOP and bad.fault == FaultCode.ECHO_AGE
+    assert "while the measured speed says the robot is not braking there" in bad.fault_reason
+    a_max = ctl.bounds.theta_ddot_max
+    # the stop goes on from the last command: no velocity jump beyond the bound, every point viable
+    assert np.all(np.abs(bad.command.theta_dot_rad_s - r.command.theta_dot_rad_s) <= a_max * 0.01 + 1e-9)
+    for j in range(PLAN_POINTS):
+        assert safety.violation(ctl.bounds, bad.stream_theta_rad[j], bad.stream_theta_dot_rad_s[j]) <= 0.0
+
+
+def test_plans_that_stop_reaching_the_robot_stop_it_from_the_stream_it_follows():
+    # The uplink dies at step 40: the robot follows plan 39's stream (its echo says so), then brakes
+    # past its end, while the controller's own commands run on. The plan age trips the supervisor,
+    # and the stop starts where the robot's target is on that stream, not at the last command.
+    ctl = _controller()
+    r = _lock_step(ctl, 40)
+    stream = (r.stream_theta_rad.copy(), r.stream_theta_dot_rad_s.copy())
+    limit = ctl.supervisor.config.echo_age_steps
+    for j in range(1, limit + 3):
+        th = stream[0][min(j, PLAN_POINTS - 1)]
+        out = ctl.step(th, stream[1][min(j, PLAN_POINTS - 1)], applied_step=39, applied_point=j,
+                       step_index=39 + j)
+        if out.fault:
+            break
+    assert out.status == MpcStatus.SUPERVISED_STOP and "commands do not reach it" in out.fault_reason
+    at = out.cmd_step - 1  # the braking plan is labelled to follow the robot's point on plan 39's stream
+    assert at == 39 + j  # the point the echo names (ahead of the last command's step 38 + j)
+    start = stream[0][at - 39], stream[1][at - 39]
+    first = safety.stop_step(ctl.bounds, *safety.project_state(ctl.bounds, *start))
+    np.testing.assert_allclose(out.command.theta_rad, first.theta_rad, atol=1e-12)
+    np.testing.assert_allclose(out.command.theta_dot_rad_s, first.theta_dot_rad_s, atol=1e-12)
+
+
 @pytest.mark.parametrize("seed", range(4))
 def test_every_streamed_point_is_inside_the_bounds_and_viable_even_on_garbage(seed):
     rng = np.random.default_rng(seed)
