@@ -160,19 +160,26 @@ class RealtimeSection:
         gc.freeze()
         self.frozen_objects = gc.get_freeze_count()
         gc.disable()
-        if self._grant is not None:
-            self._grant.acquire()
-            if self._grant.obtained == "none":
-                log.info("real-time run at normal priority: %s", "; ".join(self._grant.attempts))
+        try:
+            if self._grant is not None:
+                self._grant.acquire()
+                if self._grant.obtained == "none":
+                    log.info("real-time run at normal priority: %s", "; ".join(self._grant.attempts))
+        except BaseException:
+            # a with-statement calls __exit__ only once __enter__ has returned: undo here
+            self.__exit__(None, None, None)
+            raise
         return self
 
     def __exit__(self, *exc: Any) -> None:
-        if self._grant is not None:
-            self._grant.restore()
-        if not self._host_froze:
-            gc.unfreeze()
-        if self._gc_was_enabled:
-            gc.enable()
+        try:
+            if self._grant is not None:
+                self._grant.restore()
+        finally:  # whatever restoring the priority raises, the collector comes back
+            if not self._host_froze:
+                gc.unfreeze()
+            if self._gc_was_enabled:
+                gc.enable()
 
     def collect_young(self, slack_s: float) -> None:
         """Collect generation 0 (and 1 when it is due) if ``slack_s`` >= GC_MIN_SLACK_S and gen 0 is due."""

@@ -121,6 +121,36 @@ def test_priority_tries_fifo_then_rr_then_nice_reports_and_restores(allow, obtai
         assert rep["priority"] == realtime.RT_PRIORITY and fake.calls[-1] == ("set", "OTHER", 0)
 
 
+def test_an_exception_while_entering_or_leaving_the_section_still_gives_the_collector_back():
+    # A Ctrl-C (or any non-OSError) while asking for the priority: with-statements call __exit__ only
+    # after __enter__ returned, so the section must undo itself; and a failing restore must not keep
+    # the collector off.
+    class Interrupting(_Os):
+        def api(self):
+            api = super().api()
+            def setsched(pid, policy, param):
+                raise KeyboardInterrupt
+            return realtime.OsApi(sched_getscheduler=api.sched_getscheduler, sched_getparam=api.sched_getparam,
+                                  sched_setscheduler=setsched, sched_param=api.sched_param, nice=api.nice)
+
+    was = gc.isenabled()
+    gc.enable()
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            with realtime.RealtimeSection(api=Interrupting(allow=set()).api()):
+                pass
+        assert gc.isenabled() and gc.get_freeze_count() == 0
+        section = realtime.RealtimeSection(api=_Os(allow={"SCHED_FIFO"}).api())
+        with pytest.raises(RuntimeError):
+            with section:
+                section._grant.restore = lambda: (_ for _ in ()).throw(RuntimeError("restore failed"))
+        assert gc.isenabled() and gc.get_freeze_count() == 0
+    finally:
+        gc.unfreeze()
+        if not was:
+            gc.disable()
+
+
 def test_young_collections_only_with_enough_slack_and_when_due():
     calls: list[int] = []
     section = realtime.RealtimeSection(priority=False, collect=lambda gen: calls.append(gen) or 0)
