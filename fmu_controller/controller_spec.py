@@ -17,9 +17,8 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-from plant_models.contract import (APPLIED_POINT, APPLIED_STEP, CMD_STEP, CMD_VALID, PLAN_POINTS, PLANT_INPUTS,
-                                   PLANT_OUTPUTS, STATE_VALID, Signal, names, of_type, plan_theta_dot_name,
-                                   plan_theta_name, reals)
+from plant_models.contract import (APPLIED_POINT, APPLIED_STEP, CMD_STEP, CMD_VALID, PLANT_INPUTS, PLANT_OUTPUTS,
+                                   STATE_VALID, Signal, names, of_type, plan_signals, reals)
 from plant_models.params import MOTOR_NAMES, TORQUE_NAMES
 
 
@@ -34,14 +33,7 @@ def _outputs() -> list[Signal]:
            for m in MOTOR_NAMES]
     out += [Signal(name=f"theta_dot_cmd_{m}", causality="output", unit="rad/s",
                    description=f"planned motor velocity at the end of the step, motor {m}") for m in MOTOR_NAMES]
-    for j in range(1, PLAN_POINTS):
-        out += [Signal(name=plan_theta_name(m, j), causality="output", unit="rad",
-                       description=f"streamed plan: position at the end of step cmd_step + {j}, motor {m}")
-                for m in MOTOR_NAMES]
-    for j in range(1, PLAN_POINTS):
-        out += [Signal(name=plan_theta_dot_name(m, j), causality="output", unit="rad/s",
-                       description=f"streamed plan: velocity at the end of step cmd_step + {j}, motor {m}")
-                for m in MOTOR_NAMES]
+    out += plan_signals("output")
     out += [Signal(name="brake_decel", causality="output", unit="rad/s2",
                    description="deceleration every planned state can stop at inside the position bounds: the "
                                "robot brakes with it when the streamed plan runs out")]

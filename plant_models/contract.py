@@ -78,17 +78,16 @@ def _motor_inputs() -> list[Signal]:
     return out
 
 
-def _plan_inputs() -> list[Signal]:
-    """The plan beyond the command, point-major (j = 1, every motor's position; then velocities)."""
+def plan_signals(causality: str) -> list[Signal]:
+    """The plan beyond the command, point-major (every motor's position at j = 1, 2, ...; then the
+    velocities): the plant slot's inputs, or (``causality="output"``) the controller's outputs."""
     out = []
-    for j in range(1, PLAN_POINTS):
-        out += [Signal(name=plan_theta_name(m, j), causality="input", unit="rad",
-                       description=f"planned position at the end of step cmd_step + {j}, {_MOTOR_LABEL[m]} motor")
-                for m in MOTOR_NAMES]
-    for j in range(1, PLAN_POINTS):
-        out += [Signal(name=plan_theta_dot_name(m, j), causality="input", unit="rad/s",
-                       description=f"planned velocity at the end of step cmd_step + {j}, {_MOTOR_LABEL[m]} motor")
-                for m in MOTOR_NAMES]
+    for quantity, unit, name_of in (("position", "rad", plan_theta_name), ("velocity", "rad/s", plan_theta_dot_name)):
+        for j in range(1, PLAN_POINTS):
+            out += [Signal(name=name_of(m, j), causality=causality, unit=unit,
+                           description=f"streamed plan: {quantity} at the end of step cmd_step + {j}, "
+                                       f"{_MOTOR_LABEL[m]} motor")
+                    for m in MOTOR_NAMES]
     return out
 
 
@@ -139,7 +138,7 @@ APPLIED_POINT = Signal(name="applied_point", causality="output", unit=None, type
                                    "following the streamed plan; j >= PLAN_POINTS: braking past its end)")
 
 #: Inputs of the plant slot: commanded motion, the streamed plan, its step, then the handshake.
-PLANT_INPUTS: tuple[Signal, ...] = (tuple(_motor_inputs()) + tuple(_plan_inputs())
+PLANT_INPUTS: tuple[Signal, ...] = (tuple(_motor_inputs()) + tuple(plan_signals("input"))
                                    + (BRAKE_DECEL, CMD_STEP, CMD_VALID))
 #: Outputs every plant-slot implementation offers: what the controller needs (Reals, the echo, the handshake).
 PLANT_OUTPUTS: tuple[Signal, ...] = tuple(_outputs()) + (APPLIED_STEP, APPLIED_POINT, STATE_VALID)

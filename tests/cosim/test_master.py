@@ -169,27 +169,8 @@ def test_without_stop_when_the_reason_is_the_stop_time(fmus, tmp_path):
 
 # --- supervised stop (a component's fault / fault_reason / halted outputs) -----------------------
 
-from cosim_fixture_build import build_supervised_fmu  # noqa: E402
+from cosim_fixture_build import build_supervised_fmu, system_toml  # noqa: E402
 
-SUPERVISED_TOML = """\
-connections = [["cmd.*", "integ.*"], ["integ.y", "sup.y"]]
-
-[experiment]
-stop_time_s = {stop}
-order = ["cmd", "integ", "sup"]
-
-[components.cmd]
-time_s = [0.0, 0.2]
-values = {{ u = [1.0, 2.0] }}
-interpolation = "linear"
-
-[components.integ]
-fmu = "{integ}"
-
-[components.sup]
-fmu = "{sup}"
-parameters = {{ fault_at_step = {fault_at}, halt_steps = {halt}, code = 4 }}
-"""
 
 
 @pytest.fixture(scope="module")
@@ -199,8 +180,9 @@ def supervised_fmu(tmp_path_factory) -> Path:
 
 def _supervised_system(tmp_path: Path, fmus, sup: Path, *, stop=1.0, fault_at=20, halt=3) -> Path:
     path = tmp_path / "sup.toml"
-    path.write_text(SUPERVISED_TOML.format(stop=stop, integ=fmus["CosimFixtureIntegrator"], sup=sup,
-                                           fault_at=fault_at, halt=halt))
+    path.write_text(system_toml(stop=stop, integ=fmus["CosimFixtureIntegrator"], last="sup", last_fmu=sup,
+                                last_parameters=f"fault_at_step = {fault_at}, halt_steps = {halt}, code = 4",
+                                integ_parameters=""))
     return path
 
 

@@ -15,6 +15,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).parent / "fixtures"))
 
 from cosim_fixture_build import build_fixture_fmus, write_system  # noqa: E402
+from cosim_fixture_clock import FakeClock  # noqa: E402
 
 from cosim import realtime  # noqa: E402
 from cosim.errors import RunFailed  # noqa: E402
@@ -24,20 +25,8 @@ from cosim.system import load_system  # noqa: E402
 DT = 0.01
 
 
-class _Clock:
-    def __init__(self) -> None:
-        self.now, self.slept = 100.0, []
-
-    def __call__(self) -> float:
-        return self.now
-
-    def sleep(self, s: float) -> None:
-        self.slept.append(s)
-        self.now += s
-
-
 def test_lateness_percentiles_are_those_of_every_step():
-    clock = _Clock()
+    clock = FakeClock()
     pacer = Pacer(DT, "warn", clock=clock, sleep=clock.sleep, capacity=10)  # grows past 10
     pacer.start()
     late_ms = list(range(-50, 50))  # 100 steps: -50 .. 49 ms
@@ -53,7 +42,7 @@ def test_lateness_percentiles_are_those_of_every_step():
 
 
 def test_lateness_is_taken_when_the_components_have_stepped_and_slack_goes_to_the_hook():
-    clock = _Clock()
+    clock = FakeClock()
     slack: list[float] = []
 
     def on_slack(s: float) -> None:

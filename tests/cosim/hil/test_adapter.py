@@ -26,6 +26,10 @@ from fmpy import extract, read_model_description
 from fmpy.fmi1 import FMICallException
 from fmpy.fmi2 import FMU2Slave
 
+sys.path.insert(0, str(Path(__file__).parents[1] / "fixtures"))
+
+from cosim_fixture_clock import FakeClock  # noqa: E402
+
 from cosim.errors import FmiCallError, RunFailed
 from cosim.fmu_build import REPO_ROOT, validate
 from cosim.hil.keys import write_key_file
@@ -316,22 +320,10 @@ def test_emulator_killed_mid_run_trips_the_watchdog_and_keeps_every_row(project_
 
 # --- real-time pacing (the master's Pacer, on a fake clock) -----------------------------------------
 
-class _FakeClock:
-    def __init__(self) -> None:
-        self.now, self.slept = 100.0, []
-
-    def __call__(self) -> float:
-        return self.now
-
-    def sleep(self, s: float) -> None:
-        self.slept.append(s)
-        self.now += s
-
-
 def _pace(policy: str, step_costs_s: list[float]):
     from cosim.master import Pacer
 
-    clock = _FakeClock()
+    clock = FakeClock()
     pacer = Pacer(STEP_S, policy, clock=clock, sleep=clock.sleep)
     pacer.start()
     starts = []
