@@ -4,8 +4,11 @@ hil-key | sweep | export-ssp | hil-soak``
 
 - ``build [--out DIR]``: build every registered FMU (default ``build/fmus``); exit code = number
   of validation problems (a registered FMU whose script does not exist yet is skipped).
-- ``check [--dir DIR]``: validate every ``*.fmu`` in DIR with fmpy; print each problem; exit
-  code = number of problems (capped at 255), 0 = all valid.
+- ``check [--dir DIR] [--host c [--case NAME ...] [--repeat N] [--work DIR]]``: validate every
+  ``*.fmu`` in DIR with fmpy; print each problem. ``--host c`` also runs the FMUs through our C
+  importer (:mod:`cosim.host_check`: plant, controller, three closed loops, HIL against the
+  emulator), each compared with the fmpy master to 1e-9 and required to exit 0 (``--repeat N``
+  host runs each). Exit code = validation problems + failed cases (capped at 255), 0 = all good.
 - ``run SYSTEM.toml [--out DIR] [--stop-time S] [--coupling C] [--set COMPONENT.PARAMETER=VALUE ...] [--quiet]``:
   run a system; writes ``trajectory.csv`` and ``run.json`` to DIR (default
   ``runs/<system>-<time>``) and, if the system has a ``[report]`` table, the report beside them
@@ -65,7 +68,7 @@ import sys
 from pathlib import Path
 from typing import Sequence
 
-from cosim.errors import BuildError, BundleConflictError, ConfigError, RunFailed
+from cosim.errors import BuildError, BundleConflictError, ConfigError, HostError, RunFailed
 
 log = logging.getLogger(__name__)
 _MAX_EXIT = 255  # exit statuses wrap modulo 256: 256 problems must not read as success
@@ -84,6 +87,13 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--out", type=Path, default=DEFAULT_FMU_DIR, help=f"output folder ({DEFAULT_FMU_DIR})")
     c = sub.add_parser("check", help="validate every FMU in a folder (exit code = problems)")
     c.add_argument("--dir", type=Path, default=DEFAULT_FMU_DIR, help=f"FMU folder ({DEFAULT_FMU_DIR})")
+    c.add_argument("--host", choices=("c",), default=None,
+                   help="also run every FMU through our C importer and compare with the fmpy master")
+    c.add_argument("--case", action="append", default=[], dest="cases",
+                   help="with --host c: only this case (repeatable; plant, controller, loop-gauss-seidel, "
+                        "loop-jacobi, loop-jacobi-exchanged, hil)")
+    c.add_argument("--repeat", type=int, default=1, help="with --host c: host runs per case (each must exit 0)")
+    c.add_argument("--work", type=Path, default=None, help="with --host c: keep the runs in this folder")
     r = sub.add_parser("run", help="run a system TOML file")
     r.add_argument("system", type=Path, help="the system TOML file")
     r.add_argument("--out", type=Path, default=None, help="output folder (default runs/<system>-<time>)")
@@ -266,7 +276,29 @@ def _check(args: argparse.Namespace) -> int:
         for p in problems:
             print(f"  {p}")
         total += len(problems)
+    if args.host == "c":
+        total += _check_c_host(args)
     return min(total, _MAX_EXIT)
+
+
+def _check_c_host(args: argparse.Namespace) -> int:
+    """The C-host cases (:mod:`cosim.host_check`), one line each as it ends; returns the failures."""
+    from cosim.host_check import TOLERANCE, check_c_host
+
+    if args.repeat < 1:
+        raise ConfigError(f"--repeat: expected at least 1, got {args.repeat}")
+
+    def show(r) -> None:
+        verdict = "ok" if r.passed else "FAILED"
+        print(f"c host {r.name}: {verdict}: exit {r.returncode} ({r.clean_exits}/{r.runs} runs exit 0), "
+              f"{r.rows} rows, largest difference {r.max_diff:.3g} (<= {TOLERANCE:g} required)", flush=True)
+        for p in r.problems[:10]:
+            print(f"  {p}", flush=True)
+
+    results = check_c_host(args.dir, args.work, names=args.cases, repeat=args.repeat, progress=show)
+    failed = sum(not r.passed for r in results)
+    print(f"c host: {len(results) - failed} of {len(results)} cases passed")
+    return failed
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -463,6 +495,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_SUPERVISED_STOP if exc.result.status.startswith("failed: supervised stop:") else 1
     except BuildError as exc:
         print(f"build error: {exc}", file=sys.stderr)
+        return 1
+    except HostError as exc:
+        print(f"C host error: {exc}", file=sys.stderr)
         return 1
 
 

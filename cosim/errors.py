@@ -75,3 +75,10 @@ class RunFailed(CosimError):
     def __init__(self, message: str, result: "RunResult") -> None:
         super().__init__(message)
         self.result = result
+
+    def __reduce__(self):  # picklable (a run in a child process sends it back): both arguments
+        return (type(self), (self.args[0], self.result))
+
+
+class HostError(CosimError):
+    """The C importer (:mod:`cosim.c_host`) could not be built or run, or a check could not start."""

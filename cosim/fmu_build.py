@@ -26,6 +26,9 @@ Integer/Boolean inputs/outputs/locals, ModelStructure with Outputs (``dependenci
 co-simulation output here feeds through directly from an input) and InitialUnknowns,
 ``canHandleVariableCommunicationStepSize="false"`` and DefaultExperiment stepSize 0.01 s.
 
+Native library: pythonfmu's is replaced by :mod:`cosim.fmu_binary`'s (compiled here; pythonfmu's
+crashes importers at unload and exit). ``bundle.json`` says which one an FMU carries.
+
 Non-Python hosts: the FMU's native library does not link libpython; a C importer needs
 ``LD_PRELOAD=<libpython3.11.so>`` and ``PYTHONPATH`` pointing at numpy/casadi/pythonfmu.
 """
@@ -49,6 +52,7 @@ from pathlib import Path
 from typing import Callable, Iterator, Mapping, Sequence
 
 from cosim.errors import BuildError, BundleConflictError
+from cosim.fmu_binary import PLATFORM
 
 log = logging.getLogger(__name__)
 
@@ -320,7 +324,9 @@ def build_fmu(spec: FmuSpec, out_dir: Path) -> BuildOutcome:
                 raise BuildError(f"{spec.name}: resource {res} does not exist")
             _copy_filtered(res, stage / res.name)
             project_files.append(stage / res.name)
+        native = _native_library(spec.name)
         manifest = {"model_identifier": spec.name, "script_module": script.stem,
+                    "native_library": native.name if native is not None else "pythonfmu",
                     "modules": modules, "pythonfmu_version": _pythonfmu_version(),
                     "built_at": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
         (stage / MANIFEST_NAME).write_text(json.dumps(manifest, indent=1, sort_keys=True))
@@ -334,7 +340,8 @@ def build_fmu(spec: FmuSpec, out_dir: Path) -> BuildOutcome:
         if md_name != spec.name:
             raise BuildError(f"{spec.name}: the script's class has modelName {md_name!r}, "
                              f"expected {spec.name!r} (FMU file stem and binary name must agree)")
-        postprocess_model_description(Path(built), units)
+        replace = {f"binaries/{PLATFORM}/{spec.name}.so": native.read_bytes()} if native is not None else {}
+        postprocess_model_description(Path(built), units, replace=replace)
         target = out_dir / f"{spec.name}.fmu"
         shutil.move(str(built), str(target))  # whole file at once: no half-written FMU in out_dir
     problems = tuple(validate(target))
@@ -463,17 +470,39 @@ def rewrite_model_description(xml_bytes: bytes, units: Mapping[str, str]) -> byt
     return ET.tostring(root, encoding="UTF-8", xml_declaration=True)
 
 
-def postprocess_model_description(fmu: Path, units: Mapping[str, str]) -> None:
-    """Rewrite ``modelDescription.xml`` inside the zip ``fmu`` in place (via a temp file)."""
+def postprocess_model_description(fmu: Path, units: Mapping[str, str], *,
+                                  replace: Mapping[str, bytes] | None = None) -> None:
+    """Rewrite ``modelDescription.xml`` inside the zip ``fmu`` in place (via a temp file), and
+    replace the members named in ``replace`` (each must exist) with the bytes given."""
     fmu = Path(fmu)
     tmp = fmu.with_suffix(".fmu.tmp")
+    pending = dict(replace or {})
     with zipfile.ZipFile(fmu) as src, zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED) as dst:
         for item in src.infolist():
             data = src.read(item.filename)
             if item.filename == "modelDescription.xml":
                 data = rewrite_model_description(data, units)
+            elif item.filename in pending:
+                data = pending.pop(item.filename)
             dst.writestr(item, data)
+    if pending:
+        tmp.unlink()
+        raise BuildError(f"{fmu}: no member {sorted(pending)} to replace")
     os.replace(tmp, fmu)
+
+
+def _native_library(model_identifier: str) -> Path | None:
+    """Our slave library for ``model_identifier`` (:mod:`cosim.fmu_binary`), or None when it cannot
+    be compiled here: the FMU then keeps pythonfmu's library, with a warning (it crashes C hosts
+    at exit, see cosim/fmu_binary/fmi2_pyslave.c)."""
+    from cosim.fmu_binary import NativeBuildError, build_slave_library
+
+    try:
+        return build_slave_library(model_identifier)
+    except NativeBuildError as exc:
+        log.warning("%s keeps pythonfmu's native library (it crashes C importers at exit): %s",
+                    model_identifier, exc)
+        return None
 
 
 def validate(fmu: Path) -> list[str]:

@@ -10,7 +10,8 @@ order its inputs are set, it leaves initialization mode and its outputs are read
 
 With ``coupling = "jacobi"`` every component of step k gets the outputs of the end of step k-1
 instead, and nothing is exchanged before the first step: every connected input reads zero
-(false) at step 0, as fmpy.ssp's ``simulate_ssp`` delivers it. Both units then see one step of
+(false) at step 0, as fmpy.ssp's ``simulate_ssp`` delivers it; with ``exchange_after_init`` the
+outputs of initialization are handed over before the first step instead, as OMSimulator does. Both units then see one step of
 delay, and the contract's ``state_valid`` / ``cmd_valid`` handshakes keep the zeros from being
 taken for a state or a command.
 
@@ -801,8 +802,12 @@ def run_system(system: SystemConfig, out_dir: Path, *, observers: Sequence[Obser
                         xch[i].write(values)
                     unit.exit_initialization()
                 xch[i].read(values)
-            # Jacobi: the values the units step on, exchanged after every step; zero before the first.
-            exchanged = [_ZERO[c.type] for c in columns] if jacobi else values
+            # Jacobi: the values the units step on, exchanged after every step; before the first,
+            # zero, or the outputs of initialization when they are handed over (exchange_after_init).
+            if not jacobi:
+                exchanged = values
+            else:
+                exchanged = list(values) if exp.exchange_after_init else [_ZERO[c.type] for c in columns]
             # (unit.step, exchange, is_fmu) once, so the loop does no isinstance or dict lookups
             steppers = [(u.do_step, xch[i], isinstance(u, _FmuUnit)) for i, u in enumerate(units)]
 

@@ -9,6 +9,7 @@ Schema (every other key is an error naming the file and the key)::
     stop_when = "controller.xi >= 1"  # optional: end the run (completed) once this holds
     overrun = "warn"             # optional, real-time runs: "warn", "skip" or "abort" (see below)
     coupling = "gauss-seidel"    # optional: or "jacobi" (every unit steps on the previous step's values)
+    exchange_after_init = false  # optional, jacobi only: hand the outputs of initialization over first
 
     [components.plant]           # an FMU component
     fmu = "MicroIgesPlant.fmu"   # relative to this file, else build/fmus/ of the repository
@@ -73,7 +74,7 @@ from cosim.schedule import ScheduleTable, read_schedule_csv
 ParamValue = Union[bool, int, float, str]
 
 _TOP_KEYS = ("experiment", "components", "connections", "report")
-_EXPERIMENT_KEYS = ("stop_time_s", "step_s", "order", "stop_when", "overrun", "coupling")
+_EXPERIMENT_KEYS = ("stop_time_s", "step_s", "order", "stop_when", "overrun", "coupling", "exchange_after_init")
 #: What a real-time run does with a step that ends after its deadline.
 OVERRUN_POLICIES = ("warn", "skip", "abort")
 COUPLINGS = ("gauss-seidel", "jacobi")
@@ -236,10 +237,16 @@ class Experiment:
     stop_when: StopCondition | None = None
     overrun: str = "warn"
     coupling: str = "gauss-seidel"
+    exchange_after_init: bool = False
 
     def __post_init__(self) -> None:
         if self.coupling not in COUPLINGS:
             raise ConfigError(f"experiment.coupling: expected one of {list(COUPLINGS)}, got {self.coupling!r}")
+        if not isinstance(self.exchange_after_init, bool):
+            raise ConfigError(f"experiment.exchange_after_init: expected true or false, got {self.exchange_after_init!r}")
+        if self.exchange_after_init and self.coupling != "jacobi":
+            raise ConfigError(f"experiment.exchange_after_init: expected only with coupling = \"jacobi\" (a "
+                              f"{self.coupling} initialization already exchanges in step order), got true")
         if self.overrun not in OVERRUN_POLICIES:
             raise ConfigError(f"experiment.overrun: expected one of {list(OVERRUN_POLICIES)}, got {self.overrun!r}")
         if self.step_s != STEP_S:
@@ -491,7 +498,8 @@ def system_from_dict(doc: Mapping[str, Any], *, path: Path, overrides: Sequence[
 
     experiment = None
     try:
-        exp_kwargs = {k: exp_doc[k] for k in ("stop_time_s", "step_s", "overrun", "coupling") if k in exp_doc}
+        exp_kwargs = {k: exp_doc[k] for k in ("stop_time_s", "step_s", "overrun", "coupling", "exchange_after_init")
+                      if k in exp_doc}
         if stop_time_s is not None:
             exp_kwargs["stop_time_s"] = stop_time_s
         if coupling is not None:
