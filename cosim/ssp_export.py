@@ -8,42 +8,75 @@
     resources/MicroIgesPlant.fmu
     resources/HilAdapter.fmu
     resources/testN.ssv        the scenario's parameter set, bound once at the root system
-    resources/testN-hil.ssv    the HIL variant's parameter set (the same parameters)
+    resources/testN_hil.ssv    the HIL variant's parameter set (the same parameters)
 
 What goes in:
 
 - **Connections**: every connection of ``systems/testN.toml`` as the system loader expands
-  it (``["plant.*", "controller.*"]`` becomes 16 named pairs, the other direction 10), one
-  ``ssd:Connection`` each. Each component declares a connector for every connected input and
-  for every Real/Integer/Boolean output (so an importer can record them), with its unit; the
-  units are declared in ``ssd:Units`` by SI base exponents (mN.m = 1e-3 kg·m²/s²).
+  it (``["plant.*", "controller.*"]`` and back become one named pair per variable of the plant
+  contract, :mod:`plant_models.contract`: 19 outputs, 173 inputs, most of them the streamed
+  plan), one ``ssd:Connection`` each. Each component declares a connector for every connected
+  input and for every Real/Integer/Boolean output (so an importer can record them), with its
+  unit; the units are declared in ``ssd:Units`` by SI base exponents (mN.m = 1e-3 kg·m²/s²).
 - **Parameters**: the scenario's controller and plant parameters as an SSV parameter set
   ``resources/testN.ssv`` referenced by one ``ssd:ParameterBinding`` of the root system, so
   the names are ``controller.T``, ``plant.theta0_W``, ... (component-qualified, as SSP
   requires of a system-level binding). The HIL variant binds its own set,
-  ``resources/testN-hil.ssv``: the same (the HIL adapter has the plant's ``theta0_*``
+  ``resources/testN_hil.ssv``: the same (the HIL adapter has the plant's ``theta0_*``
   parameters). No delay setting: the controller reads the loop's delay every step from the plant
   slot's echo (``applied_step``, ``applied_point``), whether a robot answers within the tick or a
   Jacobi master (fmpy.ssp) delivers the state one step late.
 - **Variants**: SSP 1.0 puts variants of a system in further ``.ssd`` files at the archive's
-  root; ``SystemStructure.ssd`` is the default one. The HIL variant differs in the plant
-  component's source and in an annotation (``org.tendon-mpc-cosim.realtime``) saying the
-  component must be stepped on the wall clock, which SSP 1.0 cannot say otherwise. Both SSDs
-  also carry an annotation ``org.tendon-mpc-cosim.master`` with the fixed 10 ms step, the
-  step order and the stop condition of the scenario, and a ``DefaultExperiment`` with its
-  stop time (an upper bound: the run ends when ``xi`` reaches 1).
+  root; ``SystemStructure.ssd`` is the default one. The HIL variant, named ``testN_hil`` like
+  ``systems/testN_hil.toml`` (OMSimulator takes the name for an identifier; its sources before
+  March 2026, commit f10e98b, reject a ``-`` in it), differs in the plant component's source
+  and in one annotation of the system.
+- **Step and experiment**: a ``DefaultExperiment`` with the stop time (an upper bound: the run
+  ends when ``xi`` reaches 1). SSP 1.0 has no element for the communication step, so the fixed
+  10 ms step goes in annotations:
+
+  ``org.openmodelica`` (the system's first annotation)
+      ``oms:Annotations/oms:SimulationInformation/oms:FixedStepMaster`` (``description="oms-ma"``,
+      ``stepSize="0.01"``): OMSimulator's fixed-step master. OMSimulator reads only the *first*
+      ``ssc:Annotation`` of a system, so this one comes first.
+  ``org.tendon-mpc-cosim.realtime`` (the system's second annotation, HIL variant only)
+      ``tmc:Realtime component="plant"``: that component must be stepped on the wall clock
+      (step and overrun policy), which SSP 1.0 cannot say otherwise.
+  ``org.tendon-mpc-cosim.master`` (the ``DefaultExperiment``'s annotation)
+      ``tmc:Master``: the step, the coupling (``gauss-seidel``), the step order and the stop
+      condition, for :func:`replay_ssp` and human readers. OMSimulator reads the first annotation
+      of the ``DefaultExperiment`` too, skips it if it is not its own, and warns ("Wrong/deprecated
+      content detected") if there is none.
+
+  Nothing else carries annotations: OMSimulator 3 rejects an ``ssd:Annotations`` at the
+  SystemStructureDescription level ("wrong xml schema detected") and one inside an
+  ``ssd:Component`` ("Unexpected tag"). Every file validates against the SSP 1.0 schemas fmpy
+  ships (annotation content is ``xs:any processContents="lax"``; its namespaces are declared on
+  the root). OMSimulator matches elements by their qualified names, so the prefixes ``ssd``,
+  ``ssc``, ``ssv`` and ``oms`` are the ones it writes itself.
 
 What fmpy 0.3.32's ``fmpy.ssp`` makes of it (read in its source, ``fmpy/ssp/*.py``): ``read_ssd``
 validates ``SystemStructure.ssd`` against the SSP 1.0 schema and parses components, connectors,
-connections and parameter bindings (inline or ``.ssv``); it ignores units, annotations, the
-default experiment and other SSD files. ``simulate_ssp`` applies only the ``parameter_set`` it is
-given (never the SSD's own bindings: pass ``ssd.system.parameterBindings[0].parameterValues[0]``,
-see :func:`bound_parameter_set`), sets Real/Integer/Boolean only (no String parameters), starts
-every connector at 0.0, steps the components as a Jacobi master (every component steps on the
-values of the previous step, then the connections are applied) with ``time += step_size``, and
-labels each row with the time at the start of the step whose results it holds. It frees each
-instance (fmi2FreeInstance and library unload) at the end, which pythonfmu FMUs do not survive
-in a process that goes on: run it in a child process (:mod:`cosim.isolation`).
+connections and parameter bindings (inline or ``.ssv``); it ignores units, annotations (the step
+too: pass ``step_size``), the default experiment and other SSD files. ``simulate_ssp`` applies
+only the ``parameter_set`` it is given (never the SSD's own bindings: pass
+``ssd.system.parameterBindings[0].parameterValues[0]``, see :func:`bound_parameter_set`), sets
+Real/Integer/Boolean only (no String parameters), starts every connector at 0.0, steps the
+components as a Jacobi master (every component steps on the values of the previous step, then the
+connections are applied) with ``time += step_size``, and labels each row with the time at the start
+of the step whose results it holds. It frees each instance (fmi2FreeInstance and library unload) at
+the end, which pythonfmu FMUs do not survive in a process that goes on: run it in a child process
+(:mod:`cosim.isolation`).
+
+What OMSimulator 3 makes of it (read in its source, ``src/OMSimulatorLib/Model.cpp``,
+``System.cpp``, ``SystemWC.cpp``, ``ComponentFMUCS.cpp``, ``Scope.cpp``, ``XercesValidator.cpp``,
+and seen by importing the archive with its C API): it loads ``SystemStructure.ssd``, validates it
+against its copy of the SSP 1.0 schemas (a failure is only a warning), takes the system's type
+from the first system annotation (a ``FixedStepMaster`` makes it a weakly coupled co-simulation
+system; without it the system cannot be added at all), the step from ``stepSize``, the start and
+stop time from the ``DefaultExperiment``, and the parameters from the system's ``.ssv`` binding.
+Other ``.ssd`` files are variants, named by their ``name`` attribute (``test2_hil``), that
+``oms_activateVariant`` loads. The ``tmc:`` annotations mean nothing to it.
 """
 
 from __future__ import annotations
@@ -87,6 +120,19 @@ MASTER_ANNOTATION = "org.tendon-mpc-cosim.master"
 REALTIME_ANNOTATION = "org.tendon-mpc-cosim.realtime"
 _ANNOTATION_NS = "urn:tendon-mpc-cosim:ssp-annotations:1"
 ET.register_namespace("tmc", _ANNOTATION_NS)
+#: OMSimulator's annotation: its type, the namespace its own SSD export declares for ``oms:``
+#: (``src/OMSimulatorLib/Snapshot.cpp``), and the fixed-step master it reads
+#: (``ssd/Tags.cpp``: ``oms:Annotations``, ``oms:SimulationInformation``, ``oms:FixedStepMaster``;
+#: ``SystemWC.cpp``: ``importFromSSD_SimulationInformation`` reads ``description``, ``stepSize``
+#: and ``relativeTolerance``, the three attributes ``schema/oms.xsd`` requires; no absolute
+#: tolerance is read). OMSimulator matches qualified names, so the prefix must be ``oms``.
+OMS_ANNOTATION = "org.openmodelica"
+OMS_NS = "https://raw.githubusercontent.com/OpenModelica/OMSimulator/master/schema/oms.xsd"
+ET.register_namespace("oms", OMS_NS)
+#: OMSimulator's fixed-step master, and its own default tolerance (``System.h``; oms-ma uses it
+#: only in its algebraic-loop solver), so the annotation sets nothing but the master and the step.
+OMS_FIXED_STEP_MASTER = "oms-ma"
+OMS_RELATIVE_TOLERANCE = 1e-4
 
 #: The FMUs' units as SI base-unit exponents (and a factor): ssc:Unit/ssc:BaseUnit attributes.
 SI_UNITS: Mapping[str, Mapping[str, str]] = {
@@ -190,10 +236,27 @@ def parameter_set_xml(system: SystemConfig, *, name: str) -> bytes:
     return ET.tostring(root, xml_declaration=True, encoding="UTF-8")
 
 
-def _annotation(parent: ET.Element, kind: str, tag: str, attrs: Mapping[str, str]) -> None:
-    anns = ET.SubElement(parent, _q("ssd", "Annotations"))  # ssd element of type ssc:TAnnotations
-    ann = ET.SubElement(anns, _q("ssc", "Annotation"), {"type": kind})
-    ET.SubElement(ann, f"{{{_ANNOTATION_NS}}}{tag}", dict(attrs))
+def _annotation(kind: str, content: ET.Element) -> ET.Element:
+    """An ``ssc:Annotation`` of type ``kind``; the schema allows one element of content."""
+    ann = ET.Element(_q("ssc", "Annotation"), {"type": kind})
+    ann.append(content)
+    return ann
+
+
+def _oms_simulation_information(step_s: float) -> ET.Element:
+    """OMSimulator's fixed-step master, the content of its ``org.openmodelica`` annotation.
+
+    The layout OMSimulator writes and reads for SSP 1.0 (``src/OMSimulatorLib/System.cpp``:
+    ``System::importFromSnapshot``; ``Model.cpp``: ``Model::getSystemType``): the *first*
+    ``ssc:Annotation`` of the system, of type ``org.openmodelica``, holding
+    ``oms:Annotations/oms:SimulationInformation/oms:FixedStepMaster``.
+    """
+    oms = ET.Element(f"{{{OMS_NS}}}Annotations")
+    info = ET.SubElement(oms, f"{{{OMS_NS}}}SimulationInformation")
+    ET.SubElement(info, f"{{{OMS_NS}}}FixedStepMaster",
+                  {"description": OMS_FIXED_STEP_MASTER, "stepSize": repr(step_s),
+                   "relativeTolerance": repr(OMS_RELATIVE_TOLERANCE)})
+    return oms
 
 
 def ssd_xml(system: SystemConfig, *, name: str, ssv_source: str, resources: Mapping[str, str]) -> bytes:
@@ -234,25 +297,35 @@ def ssd_xml(system: SystemConfig, *, name: str, ssv_source: str, resources: Mapp
             _type_element(c, "ssc", var.type, var.unit)
             if var.unit is not None and var.type == "Real":
                 units.add(var.unit)
-        if comp.realtime:
-            _annotation(el, REALTIME_ANNOTATION, "Realtime",
-                        {"stepSize": repr(system.experiment.step_s), "overrun": system.experiment.overrun})
     cons = ET.SubElement(sysel, _q("ssd", "Connections"))
     for con in system.connections:
         ET.SubElement(cons, _q("ssd", "Connection"),
                       {"startElement": con.source.component, "startConnector": con.source.variable,
                        "endElement": con.target.component, "endConnector": con.target.variable})
+    exp = system.experiment
+    anns = ET.SubElement(sysel, _q("ssd", "Annotations"))  # the last child of an ssd:TSystem
+    anns.append(_annotation(OMS_ANNOTATION, _oms_simulation_information(exp.step_s)))  # first: see above
+    for comp in system.components:
+        if isinstance(comp, FmuComponent) and comp.realtime:
+            # on the system, naming the component: OMSimulator rejects ssd:Annotations in a Component
+            anns.append(_annotation(REALTIME_ANNOTATION, ET.Element(
+                f"{{{_ANNOTATION_NS}}}Realtime",
+                {"component": comp.name, "stepSize": repr(exp.step_s), "overrun": exp.overrun})))
     units_el = ET.SubElement(root, _q("ssd", "Units"))
     for unit in sorted(units):
         u = ET.SubElement(units_el, _q("ssc", "Unit"), {"name": unit})
         ET.SubElement(u, _q("ssc", "BaseUnit"), dict(SI_UNITS[unit]))
-    exp = system.experiment
-    ET.SubElement(root, _q("ssd", "DefaultExperiment"), {"startTime": "0.0", "stopTime": repr(exp.stop_time_s)})
+    # no ssd:Annotations at this level: OMSimulator's Model::importFromSnapshot accepts only System,
+    # Enumerations, Units and DefaultExperiment here ("wrong xml schema detected" otherwise)
+    default = ET.SubElement(root, _q("ssd", "DefaultExperiment"),
+                            {"startTime": "0.0", "stopTime": repr(exp.stop_time_s)})
     master = {"stepSize": repr(exp.step_s), "method": exp.coupling,
               "order": " ".join(c.name for c in system.components)}
     if exp.stop_when is not None:
         master["stopWhen"] = str(exp.stop_when)
-    _annotation(root, MASTER_ANNOTATION, "Master", master)
+    # OMSimulator warns of "deprecated content" when the DefaultExperiment has no annotation
+    ET.SubElement(default, _q("ssd", "Annotations")).append(
+        _annotation(MASTER_ANNOTATION, ET.Element(f"{{{_ANNOTATION_NS}}}Master", master)))
     ET.indent(root)
     return ET.tostring(root, xml_declaration=True, encoding="UTF-8")
 
@@ -274,7 +347,7 @@ def export_ssp(out: Path = DEFAULT_SSP, *, test: int = 2, fmu_dir: Path = DEFAUL
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     files: dict[str, Path] = {}
-    plans = ((SSD_NAME, system, f"test{test}"), (HIL_SSD_NAME, hil, f"test{test}-hil"))
+    plans = ((SSD_NAME, system, f"test{test}"), (HIL_SSD_NAME, hil, f"test{test}_hil"))
     ssds: dict[str, bytes] = {}
     ssvs: dict[str, bytes] = {}
     for ssd_name, sysconf, title in plans:

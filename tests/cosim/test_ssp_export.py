@@ -6,10 +6,15 @@ same archive stepped Gauss–Seidel from the outputs after initialization (``rep
 fmpy.ssp's own reader and component functions) gives the master's default run. The zero start
 is harmless: 0.0 reads as ``state_valid`` / ``cmd_valid`` false, so the robot holds and the
 controller waits. Every FMU-loading run happens in a child process.
+
+Every SSD and SSV must validate against the SSP 1.0 schemas fmpy ships, and both SSDs must meet
+what OMSimulator 3's SSD reader requires, checked from its source (the reader is not installable
+here, see the design notes).
 """
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 import zipfile
@@ -21,8 +26,9 @@ import pytest
 from cosim.fmu_build import REPO_ROOT
 from cosim.isolation import run_in_subprocess
 from cosim.scenarios import system_path
-from cosim.ssp_export import (HIL_SSD_NAME, REALTIME_ANNOTATION, SSD_NAME, SspExportError, bound_parameter_set,
-                              export_ssp, hil_variant, replay_ssp, simulate_with_fmpy)
+from cosim.ssp_export import (HIL_SSD_NAME, MASTER_ANNOTATION, OMS_ANNOTATION, OMS_NS, REALTIME_ANNOTATION, SSD_NAME,
+                              SspExportError, bound_parameter_set, export_ssp, hil_variant, replay_ssp,
+                              simulate_with_fmpy)
 from cosim.system import COUPLINGS
 from cosim.system import load_system
 from plant_models.contract import PLANT_INPUTS, PLANT_OUTPUTS
@@ -46,7 +52,7 @@ def _pairs(system):
 def test_archive_holds_both_ssds_the_fmus_and_the_parameter_set(ssp):
     with zipfile.ZipFile(ssp.path) as zf:
         names = set(zf.namelist())
-    assert {SSD_NAME, HIL_SSD_NAME, "resources/test2.ssv", "resources/test2-hil.ssv", "resources/TendonMpc.fmu",
+    assert {SSD_NAME, HIL_SSD_NAME, "resources/test2.ssv", "resources/test2_hil.ssv", "resources/TendonMpc.fmu",
             "resources/MicroIgesPlant.fmu", "resources/HilAdapter.fmu"} == names
 
 
@@ -77,8 +83,11 @@ def test_hil_variant_is_the_shipped_hil_system(ssp, project_fmus):
     validate_tree(root, "SystemStructureDescription.xsd")
     plant = root.find("ssd:System/ssd:Elements/ssd:Component[@name='plant']", namespaces=ns)
     assert plant.get("source") == "resources/HilAdapter.fmu"
-    types = [a.get("type") for a in plant.findall("ssd:Annotations/ssc:Annotation", namespaces=ns)]
-    assert types == [REALTIME_ANNOTATION]
+    # the wall-clock requirement is a system annotation naming the component (see the OMSimulator test)
+    anns = {a.get("type"): a[0] for a in root.findall("ssd:System/ssd:Annotations/ssc:Annotation", namespaces=ns)}
+    assert list(anns) == [OMS_ANNOTATION, REALTIME_ANNOTATION]
+    realtime = anns[REALTIME_ANNOTATION]
+    assert realtime.get("component") == "plant" and float(realtime.get("stepSize")) == 0.01
     read = {(f"{c.get('startElement')}.{c.get('startConnector')}", f"{c.get('endElement')}.{c.get('endConnector')}")
             for c in root.findall("ssd:System/ssd:Connections/ssd:Connection", namespaces=ns)}
     shipped = load_system(REPO_ROOT / "systems" / "test2_hil.toml", fmu_dir=project_fmus)
@@ -89,6 +98,121 @@ def test_hil_variant_is_the_shipped_hil_system(ssp, project_fmus):
     # no delay setting: the controller reads it from the echo (measurement_delay = -1, the default)
     assert "measurement_delay" not in shipped.component("controller").parameters
     assert derived.realtime and shipped.realtime
+
+
+def _schema(xsd: str):
+    """One of the SSP 1.0 schemas fmpy ships (they import each other by relative path)."""
+    from lxml import etree
+    import fmpy
+
+    return etree.XMLSchema(file=str(Path(fmpy.__file__).parent / "ssp" / "schema" / xsd))
+
+
+#: The schema of each SSP 1.0 file kind, by file name extension.
+_SCHEMAS = {".ssd": "SystemStructureDescription.xsd", ".ssv": "SystemStructureParameterValues.xsd",
+            ".ssm": "SystemStructureParameterMapping.xsd", ".ssb": "SystemStructureSignalDictionary.xsd"}
+
+
+def test_every_ssd_and_ssv_is_valid_against_the_ssp_schemas(ssp):
+    from lxml import etree
+
+    errors, checked = [], []
+    with zipfile.ZipFile(ssp.path) as zf:
+        for name in zf.namelist():
+            xsd = _SCHEMAS.get(Path(name).suffix)
+            if xsd is None:
+                continue
+            schema = _schema(xsd)
+            if not schema.validate(etree.fromstring(zf.read(name))):
+                errors += [f"{name}:{e.line}: {e.message}" for e in schema.error_log]
+            checked.append(name)
+    assert sorted(checked) == sorted([SSD_NAME, HIL_SSD_NAME, "resources/test2.ssv", "resources/test2_hil.ssv"])
+    assert not errors, "\n".join(errors)
+
+
+def test_the_schema_check_rejects_a_misplaced_annotation(ssp):
+    # the check can fail: annotations are allowed on an ssd:System only after its connections
+    from lxml import etree
+    from fmpy.ssp.ssd import ns
+
+    with zipfile.ZipFile(ssp.path) as zf:
+        root = etree.fromstring(zf.read(SSD_NAME))
+    schema = _schema("SystemStructureDescription.xsd")
+    assert schema.validate(root)
+    system = root.find("ssd:System", namespaces=ns)
+    anns = etree.Element(f"{{{ns['ssd']}}}Annotations")
+    etree.SubElement(anns, f"{{{ns['ssc']}}}Annotation", type=MASTER_ANNOTATION)
+    system.insert(0, anns)
+    assert not schema.validate(root)
+
+
+def _qname(el) -> str:
+    from lxml import etree
+
+    return f"{el.prefix}:{etree.QName(el).localname}"
+
+
+def _only(parent, qname: str) -> list:
+    return [c for c in parent if isinstance(c.tag, str) and _qname(c) == qname]
+
+
+def _unexpected(parent, allowed: set[str]) -> list[str]:
+    return [f"{_qname(parent)} holds {_qname(c)}" for c in parent if isinstance(c.tag, str)
+            and _qname(c) not in allowed]
+
+
+def _omsimulator_problems(root) -> list[str]:
+    """What OMSimulator 3's SSD reader (pugixml, matching qualified names) rejects or misses, from
+    its source: src/OMSimulatorLib/Model.cpp (importFromSnapshot, getSystemType), System.cpp
+    (importFromSnapshot), ComponentFMUCS.cpp (NewComponent), SystemWC.cpp
+    (importFromSSD_SimulationInformation)."""
+    problems = []
+    if root.get("version") != "1.0":
+        problems.append(f"SSD version {root.get('version')!r}")
+    # model, system and component names are identifiers (ComRef.cpp; "-" only since March 2026)
+    named = [root, *root.iterfind("{*}System"), *root.iterfind("{*}System/{*}Elements/*")]
+    problems += [f"{_qname(el)} name {el.get('name')!r}" for el in named
+                 if not re.fullmatch(r"[a-zA-Z][a-zA-Z0-9_]*", el.get("name") or "")]
+    # anything else is "wrong xml schema detected"
+    problems += _unexpected(root, {"ssd:System", "ssd:Enumerations", "ssd:Units", "ssd:DefaultExperiment"})
+    for system in _only(root, "ssd:System"):
+        problems += _unexpected(system, {"ssd:Connectors", "ssd:ElementGeometry", "ssd:ParameterBindings",
+                                         "ssd:Elements", "ssd:Connections", "ssd:Annotations"})
+        for elements in _only(system, "ssd:Elements"):
+            for comp in elements:  # anything else, ssd:Annotations too, is an "Unexpected tag"
+                problems += _unexpected(comp, {"ssd:Connectors", "ssd:ElementGeometry", "ssd:ParameterBindings"})
+        # the system's type and step: the *first* ssc:Annotation of its ssd:Annotations
+        first = [a for anns in _only(system, "ssd:Annotations")[:1] for a in _only(anns, "ssc:Annotation")[:1]]
+        masters = [m for a in first if a.get("type") == OMS_ANNOTATION for oms in _only(a, "oms:Annotations")
+                   for info in _only(oms, "oms:SimulationInformation") for m in _only(info, "oms:FixedStepMaster")]
+        if not masters or root.nsmap.get("oms") != OMS_NS:
+            problems.append("no oms:FixedStepMaster in the first annotation of the system (type "
+                            f"{[a.get('type') for a in first]}, xmlns:oms {root.nsmap.get('oms')!r})")
+        for m in masters:
+            if (m.get("description"), m.get("stepSize")) != ("oms-ma", "0.01") or m.get("relativeTolerance") is None:
+                problems.append(f"oms:FixedStepMaster {dict(m.attrib)}")
+    for default in _only(root, "ssd:DefaultExperiment"):  # without an annotation: a "deprecated content" warning
+        if not [a for anns in _only(default, "ssd:Annotations")[:1] for a in _only(anns, "ssc:Annotation")]:
+            problems.append("ssd:DefaultExperiment without an ssc:Annotation")
+    return problems
+
+
+@pytest.mark.parametrize("ssd_name", [SSD_NAME, HIL_SSD_NAME])
+def test_omsimulator_finds_its_fixed_step_master_and_nothing_it_rejects(ssp, ssd_name):
+    from lxml import etree
+
+    with zipfile.ZipFile(ssp.path) as zf:
+        root = etree.fromstring(zf.read(ssd_name))
+    problems = _omsimulator_problems(root)
+    assert not problems, "\n".join(problems)
+    (experiment,) = _only(root, "ssd:DefaultExperiment")
+    assert float(experiment.get("startTime")) == 0.0 and float(experiment.get("stopTime")) == ssp.stop_time_s
+    # the project's own step description rides on the experiment
+    (annotation,) = experiment.iterfind("{*}Annotations/{*}Annotation")
+    assert annotation.get("type") == MASTER_ANNOTATION
+    (master,) = annotation
+    assert dict(master.attrib) == {"stepSize": "0.01", "method": "gauss-seidel", "order": "controller plant",
+                                   "stopWhen": "controller.xi >= 1"}
 
 
 def test_unknown_scenario_is_rejected(tmp_path, project_fmus):
