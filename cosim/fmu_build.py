@@ -1,11 +1,12 @@
 """Building the project's FMUs with pythonfmu and making their modelDescription.xml honest.
 
 Each FMU is one :class:`FmuSpec` in :data:`REGISTRY`: its model identifier, the wrapper script,
-a callable returning the unit of every Real variable, and the packages to bundle. Adding an FMU
-is one entry::
+callables returning the unit of every Real variable and what every output depends on, and the
+packages to bundle. Adding an FMU is one entry::
 
     FmuSpec(name="TendonMpc", script="fmu_controller/tendon_mpc_fmu.py",
-            units=units_from("fmu_controller.controller_spec", "variable_units"),
+            units=from_spec("fmu_controller.controller_spec", "variable_units"),
+            dependencies=from_spec("fmu_controller.controller_spec", "output_dependencies"),
             packages=("plant_models", "fmu_controller"))
 
 Bundling: every package listed is copied (without ``__pycache__`` and ``*_fmu.py`` wrappers) into
@@ -22,9 +23,12 @@ plant and the controller both bundle the same ``plant_models`` when built from o
 
 Post-processing (pythonfmu's stock output fails ``fmpy validate``): UnitDefinitions and one
 TypeDefinition per unit, ``unit``/``declaredType`` on every Real, ``variability="discrete"`` for
-Integer/Boolean inputs/outputs/locals, ModelStructure with Outputs (``dependencies=""``: no
-co-simulation output here feeds through directly from an input) and InitialUnknowns,
-``canHandleVariableCommunicationStepSize="false"`` and DefaultExperiment stepSize 0.01 s.
+Integer/Boolean inputs/outputs/locals, ModelStructure with Outputs and InitialUnknowns whose
+``dependencies`` are the ones the FMU's variable spec declares (:mod:`plant_models.model_structure`:
+no output feeds through from an input within a step; at initialization each lists the inputs and
+parameters ``exitInitializationMode`` reads for it), ``canHandleVariableCommunicationStepSize="false"``
+and DefaultExperiment stepSize 0.01 s. An FMU that declares no dependencies gets ``dependencies=""``
+on its Outputs and none on its InitialUnknowns (FMI 2.0: every known).
 
 Non-Python hosts: the FMU's native library does not link libpython; a C importer needs
 ``LD_PRELOAD=<libpython3.11.so>`` and ``PYTHONPATH`` pointing at numpy/casadi/pythonfmu.
@@ -46,7 +50,7 @@ import xml.etree.ElementTree as ET
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterator, Mapping, Sequence
+from typing import Any, Callable, Iterator, Mapping, Sequence
 
 from cosim.errors import BuildError, BundleConflictError
 
@@ -89,16 +93,16 @@ UNITS: Mapping[str, UnitSpec] = {
 }
 
 
-def units_from(module: str, function: str) -> Callable[[], Mapping[str, str]]:
-    """A units callable that imports ``module`` only when called (``cosim run`` never needs it).
-
-    The function must return ``{variable name: unit}`` for at least every Real variable.
+def from_spec(module: str, function: str) -> Callable[[], Mapping[str, Any]]:
+    """A callable that imports ``module`` only when called (``cosim run`` never needs it) and
+    returns ``function()``: ``{variable name: unit}`` for at least every Real variable
+    (``FmuSpec.units``), or ``{output name: Dependencies}`` for every output (``FmuSpec.dependencies``).
     """
 
-    def load() -> Mapping[str, str]:
+    def load() -> Mapping[str, Any]:
         return getattr(importlib.import_module(module), function)()
 
-    load.__qualname__ = f"units_from({module}:{function})"
+    load.__qualname__ = f"from_spec({module}:{function})"
     return load
 
 
@@ -121,6 +125,9 @@ class FmuSpec:
         script: the wrapper script (path relative to ``root``); its file name must be unique
             across all FMUs (it becomes a top-level module of the shared interpreter).
         units: callable returning ``{variable: unit}``; every Real needs one from :data:`UNITS`.
+        dependencies: callable returning ``{output: Dependencies}`` for every output (see
+            :mod:`plant_models.model_structure`); None: the FMI defaults described in the module
+            docstring.
         packages: package directories (relative to ``root``) bundled as resource folders. A
             subpackage (``"cosim/hil"``) is bundled at the same place with only its parents'
             ``__init__.py`` around it, and recorded in the manifest under its dotted name
@@ -134,6 +141,7 @@ class FmuSpec:
     name: str
     script: Path | str
     units: Callable[[], Mapping[str, str]]
+    dependencies: Callable[[], Mapping[str, Any]] | None = None
     packages: tuple[Path | str, ...] = ()
     resources: tuple[Path | str, ...] = ()
     stage_hooks: Mapping[str, Callable[[Path], None]] = field(default_factory=dict)
@@ -168,17 +176,20 @@ class FmuSpec:
 #: skipped with a message.
 REGISTRY: tuple[FmuSpec, ...] = (
     FmuSpec(name="MicroIgesPlant", script="plant_models/micro_iges_plant_fmu.py",
-            units=units_from("plant_models.plant_spec", "variable_units"),
+            units=from_spec("plant_models.plant_spec", "variable_units"),
+            dependencies=from_spec("plant_models.plant_spec", "output_dependencies"),
             packages=("plant_models",)),
     FmuSpec(name="TendonMpc", script="fmu_controller/tendon_mpc_fmu.py",
-            units=units_from("fmu_controller.controller_spec", "variable_units"),
+            units=from_spec("fmu_controller.controller_spec", "variable_units"),
+            dependencies=from_spec("fmu_controller.controller_spec", "output_dependencies"),
             packages=("plant_models", "fmu_controller"),
             # the compiled per-step functions ride along: the FMU runs compiled without a compiler
             stage_hooks={"fmu_controller": hook_from("fmu_controller.mpc", "bundle_compiled")}),
     # cosim.hil alone (with an empty cosim/__init__.py around it): editing the rest of cosim
     # leaves this FMU's digests, and so the master's shared-module check, unchanged.
     FmuSpec(name="HilAdapter", script="cosim/hil/adapter_fmu.py",
-            units=units_from("cosim.hil.spec", "variable_units"),
+            units=from_spec("cosim.hil.spec", "variable_units"),
+            dependencies=from_spec("cosim.hil.spec", "output_dependencies"),
             packages=("plant_models", "cosim/hil")),
 )
 
@@ -293,6 +304,7 @@ def build_fmu(spec: FmuSpec, out_dir: Path) -> BuildOutcome:
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     units = dict(spec.units())
+    dependencies = dict(spec.dependencies()) if spec.dependencies is not None else None
     with tempfile.TemporaryDirectory(prefix=f"cosim_build_{spec.name}_") as tmp:
         stage = Path(tmp) / "stage"
         stage.mkdir()
@@ -334,7 +346,7 @@ def build_fmu(spec: FmuSpec, out_dir: Path) -> BuildOutcome:
         if md_name != spec.name:
             raise BuildError(f"{spec.name}: the script's class has modelName {md_name!r}, "
                              f"expected {spec.name!r} (FMU file stem and binary name must agree)")
-        postprocess_model_description(Path(built), units)
+        postprocess_model_description(Path(built), units, dependencies)
         target = out_dir / f"{spec.name}.fmu"
         shutil.move(str(built), str(target))  # whole file at once: no half-written FMU in out_dir
     problems = tuple(validate(target))
@@ -370,12 +382,18 @@ def _fmt(x: float) -> str:
     return repr(float(x))
 
 
-def rewrite_model_description(xml_bytes: bytes, units: Mapping[str, str]) -> bytes:
+def rewrite_model_description(xml_bytes: bytes, units: Mapping[str, str],
+                              dependencies: Mapping[str, Any] | None = None) -> bytes:
     """The post-processed modelDescription.xml (see the module docstring for what changes).
+
+    ``dependencies``: ``{output: Dependencies}`` (:mod:`plant_models.model_structure`), or None.
 
     Raises:
         BuildError: a Real variable has no unit in ``units``, a unit is not in :data:`UNITS`,
-            or ``units`` names a variable the FMU does not have. All offenders are listed.
+            or ``units`` names a variable the FMU does not have; ``dependencies`` misses an
+            output, names a variable that is not one, or lists one that cannot be a dependency
+            (within a step only inputs, at initialization inputs and parameters). All
+            offenders are listed.
     """
     root = ET.fromstring(xml_bytes)
     variables = root.find("ModelVariables")
@@ -430,14 +448,21 @@ def rewrite_model_description(xml_bytes: bytes, units: Mapping[str, str]) -> byt
     structure = ET.Element("ModelStructure")
     outputs = ET.SubElement(structure, "Outputs")
     initial = ET.Element("InitialUnknowns")
+    index_of = {sv.get("name"): i for i, sv in enumerate(svs, start=1)}
+    if dependencies is not None:
+        _check_dependencies(svs, dependencies)
     for index, sv in enumerate(svs, start=1):
         if sv.get("causality") != "output":
             continue
-        # Co-simulation outputs here are functions of the state after doStep, never of the
-        # inputs set at the same instant: no direct feed-through, hence no algebraic loop.
-        ET.SubElement(outputs, "Unknown", index=str(index), dependencies="")
+        declared = dependencies[sv.get("name")] if dependencies is not None else None
+        step = "" if declared is None else _indices(declared.step, index_of)
+        ET.SubElement(outputs, "Unknown", index=str(index), dependencies=step)
         if sv.get("initial", "calculated") in ("calculated", "approx"):
-            ET.SubElement(initial, "Unknown", index=str(index))  # may depend on all knowns
+            if declared is None:
+                ET.SubElement(initial, "Unknown", index=str(index))  # FMI 2.0: depends on every known
+            else:
+                ET.SubElement(initial, "Unknown", index=str(index),
+                              dependencies=_indices(declared.initial, index_of))
     if len(initial):
         structure.append(initial)
 
@@ -463,7 +488,36 @@ def rewrite_model_description(xml_bytes: bytes, units: Mapping[str, str]) -> byt
     return ET.tostring(root, encoding="UTF-8", xml_declaration=True)
 
 
-def postprocess_model_description(fmu: Path, units: Mapping[str, str]) -> None:
+def _indices(names: Sequence[str], index_of: Mapping[str, int]) -> str:
+    """A ``dependencies`` attribute: the 1-based ScalarVariable indices of ``names``, ascending."""
+    return " ".join(str(i) for i in sorted({index_of[n] for n in names}))
+
+
+def _is_known(sv: ET.Element) -> bool:
+    """An input or a parameter set before initialization (FMI 2.0: initial="exact")."""
+    causality = sv.get("causality", "local")
+    return causality == "input" or (causality == "parameter" and sv.get("initial", "exact") == "exact")
+
+
+def _check_dependencies(svs: Sequence[ET.Element], dependencies: Mapping[str, Any]) -> None:
+    by_name = {sv.get("name"): sv for sv in svs}
+    outputs = [sv.get("name") for sv in svs if sv.get("causality") == "output"]
+    problems = [f"output {n!r} declares no dependencies" for n in outputs if n not in dependencies]
+    problems += [f"dependencies name {n!r}, which is not an output of the FMU" for n in dependencies
+                 if n not in outputs]
+    for name, declared in dependencies.items():
+        for known in declared.step:
+            if known not in by_name or by_name[known].get("causality") != "input":
+                problems.append(f"output {name!r}: step dependency {known!r} is not an input")
+        for known in declared.initial:
+            if known not in by_name or not _is_known(by_name[known]):
+                problems.append(f"output {name!r}: initial dependency {known!r} is not an input or a parameter")
+    if problems:
+        raise BuildError("modelDescription dependencies: " + "; ".join(problems))
+
+
+def postprocess_model_description(fmu: Path, units: Mapping[str, str],
+                                  dependencies: Mapping[str, Any] | None = None) -> None:
     """Rewrite ``modelDescription.xml`` inside the zip ``fmu`` in place (via a temp file)."""
     fmu = Path(fmu)
     tmp = fmu.with_suffix(".fmu.tmp")
@@ -471,7 +525,7 @@ def postprocess_model_description(fmu: Path, units: Mapping[str, str]) -> None:
         for item in src.infolist():
             data = src.read(item.filename)
             if item.filename == "modelDescription.xml":
-                data = rewrite_model_description(data, units)
+                data = rewrite_model_description(data, units, dependencies)
             dst.writestr(item, data)
     os.replace(tmp, fmu)
 

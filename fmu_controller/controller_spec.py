@@ -17,8 +17,10 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-from plant_models.contract import (APPLIED_POINT, APPLIED_STEP, CMD_STEP, CMD_VALID, PLANT_INPUTS, PLANT_OUTPUTS,
-                                   STATE_VALID, Signal, names, of_type, plan_signals, reals)
+from plant_models.contract import (APPLIED_POINT, APPLIED_STEP, CMD_STEP, CMD_VALID, PLAN_POINTS, PLANT_INPUTS,
+                                   PLANT_OUTPUTS, STATE_VALID, Signal, names, of_type, plan_signals, plan_theta_name,
+                                   reals)
+from plant_models.model_structure import CONSTANT, Dependencies
 from plant_models.params import MOTOR_NAMES, TORQUE_NAMES
 
 
@@ -103,6 +105,38 @@ assert ({s.name for s in PLANT_INPUTS} - {s.name for s in CONTROLLER_OUTPUTS}
 assert CMD_STEP.name in {name for name, _ in INTEGER_OUTPUTS}
 # The echo inputs are exactly the plant slot's Integer outputs.
 assert names(INTEGER_INPUTS) == names(of_type(PLANT_OUTPUTS, "Integer"))
+
+
+# --- what the outputs depend on ------------------------------------------------------------------
+
+#: The inputs ``exitInitializationMode`` reads: the measured positions, held as the command until the
+#: first step (all five together: a non-finite one makes the wrapper hold 0 on every motor).
+HELD_INPUTS: tuple[str, ...] = tuple(f"theta_{m}" for m in MOTOR_NAMES)
+#: The outputs it holds them on: the command's positions and every streamed plan point's.
+HELD_OUTPUTS: tuple[str, ...] = (tuple(f"theta_cmd_{m}" for m in MOTOR_NAMES)
+                                 + tuple(plan_theta_name(m, j) for j in range(1, PLAN_POINTS) for m in MOTOR_NAMES))
+#: The outputs it computes from the parameters alone: the braking deceleration, the path's first point.
+CONFIGURED_OUTPUTS: tuple[str, ...] = ("brake_decel",) + tuple(f"p_ref_{a}" for a in "xyz") + tuple(
+    f"p_ref_meas_{a}" for a in "xyz")
+assert names(CONTROLLER_INPUTS)[:len(HELD_INPUTS)] == list(HELD_INPUTS)  # the wrapper holds self._in[:5]
+assert set(HELD_OUTPUTS + CONFIGURED_OUTPUTS) <= set(names(CONTROLLER_OUTPUTS))
+
+
+def output_dependencies() -> dict[str, Dependencies]:
+    """What every output depends on (see :mod:`plant_models.model_structure`).
+
+    Within a step: no input (the outputs are the last ``doStep``'s answer). At initialization:
+    :data:`HELD_OUTPUTS` on :data:`HELD_INPUTS` and every parameter, :data:`CONFIGURED_OUTPUTS` on
+    every parameter (a rejected one leaves them unset), every other output on nothing (it keeps
+    its start: 0, ``cmd_valid`` false, ``cmd_step`` -1, ``fault_reason`` empty).
+    """
+    parameters = tuple(p.name for p in PARAMETERS)
+    outputs = (names(CONTROLLER_OUTPUTS) + [CMD_VALID_OUTPUT.name, FAULT_REASON_OUTPUT.name, HALTED_OUTPUT.name]
+               + [name for name, _ in INTEGER_OUTPUTS])
+    held, configured = set(HELD_OUTPUTS), set(CONFIGURED_OUTPUTS)
+    return {name: (Dependencies(initial=HELD_INPUTS + parameters) if name in held
+                   else Dependencies(initial=parameters) if name in configured else CONSTANT)
+            for name in outputs}
 
 
 # --- parameters -----------------------------------------------------------------------------------

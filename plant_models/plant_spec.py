@@ -20,6 +20,7 @@ from typing import Callable, Mapping
 from plant_models.contract import (APPLIED_POINT, APPLIED_STEP, BRAKE_DECEL, CMD_STEP, CMD_VALID, PLAN_POINTS, PLANT_INPUTS,
                                    PLANT_OUTPUTS, PLANT_TRUTH_OUTPUTS, Signal, of_type, plan_theta_dot_name,
                                    plan_theta_name, reals)
+from plant_models.model_structure import CONSTANT, Dependencies
 from plant_models.params import MOTOR_NAMES, THETA_MAX_RAD
 from plant_models.plant_params import PlantConfigError, PlantParams
 from plant_models.transmission import N_OUTPUTS, OUTPUT_LAYOUT, TendonPlant
@@ -154,6 +155,22 @@ _check_layout()
 def variable_units() -> dict[str, str]:
     """``{name: unit}`` for every Real variable (the build step's unit source)."""
     return {v.name: v.unit for v in VARIABLES if v.type == "Real" and v.unit is not None}
+
+
+#: Outputs the plant's initialization leaves at their start: nothing applied yet (-1, point 0).
+_CONSTANT_AT_START = (APPLIED_STEP.name, APPLIED_POINT.name)
+
+
+def output_dependencies(variables: tuple[VariableSpec, ...] = VARIABLES) -> dict[str, Dependencies]:
+    """What every output of ``variables`` depends on (see :mod:`plant_models.model_structure`).
+
+    No output feeds through from an input. At initialization the plant reads only its
+    parameters (``plant_from_parameters``), no input: every output it publishes then depends on
+    every parameter, the echo it leaves at its start on nothing.
+    """
+    parameters = tuple(v.name for v in variables if v.causality == "parameter")
+    return {v.name: CONSTANT if v.name in _CONSTANT_AT_START else Dependencies(initial=parameters)
+            for v in variables if v.causality == "output"}
 
 
 def start_values(variables: tuple[VariableSpec, ...] = VARIABLES) -> dict[str, float | int | bool | str]:

@@ -20,6 +20,7 @@ from typing import Mapping
 
 from plant_models import plant_spec
 from plant_models.contract import PLANT_TRUTH_OUTPUTS
+from plant_models.model_structure import Dependencies
 
 #: The robot port when none is given (any free UDP port; the emulator's default too).
 DEFAULT_PORT = 47810
@@ -101,6 +102,15 @@ LINK_PARAMETER_NAMES: tuple[str, ...] = tuple(v.name for v in LINK_PARAMETERS)
 def variable_units() -> dict[str, str]:
     """``{name: unit}`` for every Real variable (the build step's unit source)."""
     return {v.name: v.unit for v in VARIABLES if v.type == "Real" and v.unit is not None}
+
+
+def output_dependencies() -> dict[str, Dependencies]:
+    """What every output depends on (see :mod:`plant_models.model_structure`): no input, neither
+    within a step nor at initialization, which reads every parameter (the plant's go to the robot
+    in HELLO, the link's open the session) and publishes the robot's first state; so every output
+    depends on every parameter. The echo too: the robot reports it, it is not a constant here."""
+    parameters = tuple(v.name for v in VARIABLES if v.causality == "parameter")
+    return {v.name: Dependencies(initial=parameters) for v in VARIABLES if v.causality == "output"}
 
 
 def start_values() -> dict[str, float | int | bool | str]:

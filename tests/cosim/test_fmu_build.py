@@ -22,6 +22,9 @@ from cosim.fmu_build import (REGISTRY, REPO_ROOT, FmuSpec, build_all, build_fmu,
                              rewrite_model_description, validate)
 from cosim.master import run_system  # noqa: E402
 from cosim.system import load_system  # noqa: E402
+from fmpy import read_model_description  # noqa: E402
+from plant_models.model_structure import CONSTANT, Dependencies  # noqa: E402
+from plant_models.params import MOTOR_NAMES  # noqa: E402
 
 PLANT_SCRIPT = REGISTRY[0].script_path
 
@@ -160,3 +163,38 @@ def test_outdated_names_missing_fmus_and_fmus_built_from_other_code(project_fmus
     (changed / "extra.py").write_text("EXTRA = 1\n")
     plant = dataclasses.replace(REGISTRY[0], root=tmp_path / "src")
     assert plant.name == "MicroIgesPlant" and outdated(project_fmus, specs=[plant]) == ["MicroIgesPlant"]
+
+
+def test_every_project_fmu_ships_the_dependencies_its_spec_declares(project_fmus):
+    """Outputs and InitialUnknowns carry exactly the spec's dependencies; the plant slot's initial
+    outputs depend on no input (OMSimulator then sees no initialization loop through the loop)."""
+    for spec in REGISTRY:
+        md = read_model_description(str(project_fmus / f"{spec.name}.fmu"))
+        declared = spec.dependencies()
+        causality = {v.name: v.causality for v in md.modelVariables}
+        step = {u.variable.name: {d.name for d in u.dependencies} for u in md.outputs}
+        initial = {u.variable.name: {d.name for d in u.dependencies} for u in md.initialUnknowns}
+        outputs = {n for n, c in causality.items() if c == "output"}
+        assert set(step) == set(initial) == set(declared) == outputs, spec.name
+        assert step == {n: set(d.step) for n, d in declared.items()} and not any(step.values())
+        assert initial == {n: set(d.initial) for n, d in declared.items()}, spec.name
+        read_inputs = {d for deps in initial.values() for d in deps if causality[d] == "input"}
+        assert read_inputs == ({f"theta_{m}" for m in MOTOR_NAMES} if spec.name == "TendonMpc" else set())
+        assert validate(project_fmus / f"{spec.name}.fmu") == []
+
+
+def test_dependencies_that_miss_an_output_or_name_a_non_input_are_refused():
+    xml = (b'<fmiModelDescription fmiVersion="2.0" modelName="m" guid="g"><CoSimulation modelIdentifier="m"/>'
+           b'<ModelVariables><ScalarVariable name="u" valueReference="0" causality="input"><Real start="0"/>'
+           b'</ScalarVariable><ScalarVariable name="y" valueReference="1" causality="output"><Real/></ScalarVariable>'
+           b'<ScalarVariable name="z" valueReference="2" causality="output"><Real/></ScalarVariable>'
+           b'</ModelVariables></fmiModelDescription>')
+    units = {"u": "1", "y": "1", "z": "1"}
+    root = ET.fromstring(rewrite_model_description(xml, units, {"y": Dependencies(initial=("u",)), "z": CONSTANT}))
+    assert [(u.get("index"), u.get("dependencies")) for u in root.find("ModelStructure/InitialUnknowns")] == \
+        [("2", "1"), ("3", "")]
+    with pytest.raises(BuildError) as err:
+        rewrite_model_description(xml, units, {"y": Dependencies(step=("z",), initial=("y",)), "w": CONSTANT})
+    text = str(err.value)
+    assert "output 'z' declares no dependencies" in text and "'w', which is not an output" in text
+    assert "step dependency 'z' is not an input" in text and "initial dependency 'y' is not an input or a parameter" in text

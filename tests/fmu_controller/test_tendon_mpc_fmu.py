@@ -16,6 +16,7 @@ import pytest
 from fmpy import extract, read_model_description
 from fmpy.fmi2 import FMU2Slave
 from fmpy.validation import validate_fmu
+from fmu_initial_dependencies import check  # tests/: on sys.path through its conftest
 
 from cosim.errors import RunFailed
 from cosim.fmu_build import REPO_ROOT, read_bundle_manifest, tree_digest
@@ -69,6 +70,13 @@ def test_the_controller_fmu_validates_with_units_and_fixed_step(project_fmus):
     assert reals and all(v.unit or v.declaredType for v in reals)
     names = {v.name for v in md.modelVariables}
     assert {s.name for s in CONTROLLER_INPUTS} <= names
+
+
+def test_initial_command_depends_on_exactly_the_measured_positions(project_fmus):
+    """At initialization the held command (theta_cmd_*, plan_theta_*) reads the five theta_* inputs
+    and nothing else; every other input leaves every output unchanged, as the model description says."""
+    problems, noisy = check(str(project_fmus / "TendonMpc.fmu"))
+    assert problems == [] and noisy == set()
 
 
 @pytest.mark.parametrize("parameter, value, needle", [

@@ -18,6 +18,7 @@ fmu_build = pytest.importorskip("cosim.fmu_build", reason="cosim.fmu_build (buil
 fmi2 = pytest.importorskip("fmpy.fmi2")
 from fmpy import calloc, extract, free, read_model_description  # noqa: E402
 from fmpy.fmi1 import FMICallException  # noqa: E402  (fmi2 raises fmi1's exception class)
+from fmu_initial_dependencies import check  # noqa: E402  (tests/: on sys.path through its conftest)
 
 
 @pytest.fixture(scope="module")
@@ -109,6 +110,13 @@ def test_steps_exactly_like_the_core_plant(unpacked):
             fmu.doStep(currentCommunicationPoint=k * STEP_S, communicationStepSize=STEP_S)
             expected = core.step(cmd[k], vel[k]).vector
             np.testing.assert_array_equal(fmu.getReal(out_vrs), expected)
+
+
+def test_initial_outputs_depend_on_no_input_as_the_model_description_says(built):
+    """Perturbing any input during initialization changes no output (each listing none): an
+    importer that orders initialization by the declared dependencies finds no loop."""
+    problems, noisy = check(str(built.path))
+    assert problems == [] and noisy == set()
 
 
 def test_wrong_step_size_is_discarded_with_a_message_naming_both_values(unpacked):

@@ -29,6 +29,7 @@ from fmpy.fmi2 import FMU2Slave
 sys.path.insert(0, str(Path(__file__).parents[1] / "fixtures"))
 
 from cosim_fixture_clock import FakeClock  # noqa: E402
+from fmu_initial_dependencies import check  # noqa: E402  (tests/: on sys.path through its conftest)
 
 from cosim.errors import FmiCallError, RunFailed
 from cosim.fmu_build import REPO_ROOT, validate
@@ -159,6 +160,13 @@ def test_both_implementations_hold_while_cmd_valid_is_false(which, project_fmus,
         expected = 21.0 if valid else 20.0  # not valid: no command, the motors hold where they stand
         assert inst.real(["theta_W"])[0] == pytest.approx(expected, abs=0.05), valid
     assert inst.fmu.getInteger([inst.vr["rejected_commands"]]) == [0]  # holding is not a rejection
+
+
+def test_initial_outputs_depend_on_no_input_as_the_model_description_says(project_fmus, robot):
+    """A session per case with the emulator: perturbing any input during initialization changes
+    no output; the first state comes from the robot, which sees no input before the first step."""
+    problems, noisy = check(str(project_fmus / "HilAdapter.fmu"), parameters={"port": robot})
+    assert problems == [] and noisy <= {"rtt"}
 
 
 def test_no_robot_is_logged_at_initialisation_and_every_step_fails(project_fmus, tmp_path):
