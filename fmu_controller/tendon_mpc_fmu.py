@@ -138,7 +138,7 @@ class TendonMpc(Fmi2Slave):
                               step_size=step_size, step_name="the controller's fixed step")
         if refusal is not None:
             self.log(refusal.message, Fmi2Status[refusal.status])
-            return False
+            return refusal.taken
         k = int(round(current_time / step_size))
         r = self._controller.step(self._in[:N_MOTORS], self._in[N_MOTORS:2 * N_MOTORS],
                                   state_valid=self._flags[STATE_VALID_INPUT.name],

@@ -69,7 +69,7 @@ class MicroIgesPlant(Fmi2Slave):
                               step_size=step_size, step_name="the plant's fixed step")
         if refusal is not None:
             self.log(refusal.message, Fmi2Status[refusal.status])
-            return False
+            return refusal.taken
         values = self._values
         valid = bool(values[plant_spec.CMD_VALID_NAME])
         self._plant.step([values[n] for n in plant_spec.THETA_CMD_NAMES],

@@ -110,7 +110,7 @@ class HilAdapter(Fmi2Slave):
                               step_size=step_size, step_name="the robot's fixed tick")
         if refusal is not None:
             self.log(refusal.message, Fmi2Status[refusal.status])
-            return False
+            return refusal.taken
         values = self._values
         step = int(values[plant_spec.CMD_STEP_NAME])
         if step < 0:  # -1: no step given; this step's own count

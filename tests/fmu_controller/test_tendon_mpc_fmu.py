@@ -23,7 +23,7 @@ from cosim.fmu_build import REPO_ROOT, read_bundle_manifest, tree_digest
 from cosim.master import run_system
 from cosim.scenarios import start_posture_rad, system_path
 from cosim.system import load_system
-from fmu_controller.controller_spec import CONTROLLER_INPUTS
+from fmu_controller.controller_spec import CONTROLLER_INPUTS, CONTROLLER_OUTPUTS
 from plant_models.params import MOTOR_NAMES, THETA_MAX_RAD
 
 pytestmark = pytest.mark.reliability
@@ -103,6 +103,17 @@ def test_a_wrong_step_size_is_discarded(project_fmus):
     with controller(project_fmus) as (slave, vr, _):
         with pytest.raises(FMICallException):
             slave.doStep(currentCommunicationPoint=0.0, communicationStepSize=0.02)
+
+
+def test_a_rounding_sized_last_step_is_a_no_op(project_fmus):
+    with controller(project_fmus) as (slave, vr, _):
+        slave.doStep(currentCommunicationPoint=0.0, communicationStepSize=0.01)
+        outputs = [v for name, v in vr.items() if name in {s.name for s in CONTROLLER_OUTPUTS}]
+        before = slave.getReal(outputs), slave.getInteger([vr["cmd_step"], vr["status"], vr["iterations"]])
+        slave.doStep(currentCommunicationPoint=0.01, communicationStepSize=6.2e-14)  # OMSimulator's last step
+        assert (slave.getReal(outputs), slave.getInteger([vr["cmd_step"], vr["status"], vr["iterations"]])) == before
+        slave.doStep(currentCommunicationPoint=0.01, communicationStepSize=0.01)  # the run could go on
+        assert slave.getInteger([vr["cmd_step"]]) == [1]  # the step k = 1, as if nothing had come between
 
 
 @pytest.mark.parametrize("garbage", [math.nan, math.inf, -math.inf, 1e12])

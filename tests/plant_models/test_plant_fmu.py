@@ -130,6 +130,18 @@ def test_wrong_step_size_is_discarded_with_a_message_naming_both_values(unpacked
     assert "step_size: expected 0.01 s" in text and "got 0.02 s" in text
 
 
+def test_a_rounding_sized_last_step_is_a_no_op_logged_at_status_ok(unpacked):
+    with _instance(unpacked, {"theta0_W": 5.0}) as (fmu, vr, log):
+        fmu.setReal([vr["theta_cmd_W"]], [6.0])
+        fmu.doStep(currentCommunicationPoint=0.0, communicationStepSize=STEP_S)
+        outputs = [vr[n] for n in plant_spec.REAL_OUTPUT_NAMES]
+        before = fmu.getReal(outputs)
+        fmu.doStep(currentCommunicationPoint=STEP_S, communicationStepSize=6.2e-14)  # OMSimulator's last step
+        assert fmu.getReal(outputs) == before
+    assert not [m for status, m in log.messages if status > 0]
+    assert "taken as a no-op" in log.messages[-1][1]
+
+
 def test_invalid_parameter_is_logged_at_initialisation_and_every_step_refused(unpacked):
     with _instance(unpacked, {"friction_scale": -1.0, "theta0_e1": 60.0}) as (fmu, _vr, log):
         errors = [m for status, m in log.messages if status == 3]  # fmi2Error

@@ -140,6 +140,9 @@ def test_both_implementations_pass_the_same_checks(which, project_fmus, robot, t
         inst.fmu.doStep(currentCommunicationPoint=30 * STEP_S, communicationStepSize=0.02)
     assert inst.real(outputs) == before  # nothing moved on the discarded step
     inst.fmu.doStep(currentCommunicationPoint=30 * STEP_S, communicationStepSize=STEP_S)
+    after = inst.real(outputs) + inst.fmu.getInteger([inst.vr[n] for n in ("applied_step", "applied_point")])
+    inst.fmu.doStep(currentCommunicationPoint=31 * STEP_S, communicationStepSize=6.2e-14)  # an importer's last step
+    assert inst.real(outputs) + inst.fmu.getInteger([inst.vr[n] for n in ("applied_step", "applied_point")]) == after
     inst.fmu.terminate()
 
 
