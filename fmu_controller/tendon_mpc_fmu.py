@@ -33,6 +33,7 @@ from fmu_controller.torque_model import TorqueModel
 from plant_models import kinematics as K
 from plant_models.contract import PLAN_POINTS, plan_theta_dot_name, plan_theta_name
 from plant_models.fixed_step import refuse_step
+from plant_models.fmi_failure import reject_initialization
 from plant_models.params import MOTOR_NAMES, N_MOTORS, N_TORQUES
 
 _DEFAULT_MODEL = Path(fmu_controller.__file__).with_name("data") / "torque_ann.npz"
@@ -116,12 +117,8 @@ class TendonMpc(Fmi2Slave):
             supervisor = supervisor_from_parameters(self._params)
             self._controller = MpcController(config, model, supervisor=supervisor)
         except (ControllerError, ValueError, ImportError) as exc:  # ImportError: a backend's package missing
-            # Not raised: in pythonfmu 0.7.0 an exception here after self.log makes the importer
-            # crash later in terminate/freeInstance. The instance stays unusable instead: every
-            # do_step repeats the reason and returns fmi2Discard.
             self._rejected = f"TendonMpc initialization rejected: {exc}"
-            self.log(self._rejected, Fmi2Status.error)
-            return
+            reject_initialization(self, self._rejected)  # fmi2Fatal, safely: see plant_models.fmi_failure
         # Until the first step the command holds the measured position (inside the bounds; 0 under a
         # Jacobi master, which sets no input before the first step), flagged as no command
         # (cmd_valid false): the robot holds wherever it stands.

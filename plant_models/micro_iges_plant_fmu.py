@@ -27,6 +27,7 @@ from pythonfmu.enums import Fmi2Status
 
 from plant_models import plant_spec
 from plant_models.fixed_step import refuse_step
+from plant_models.fmi_failure import reject_initialization
 from plant_models.fmu_variables import pythonfmu_variable
 from plant_models.params import STEP_S
 from plant_models.plant_params import PlantConfigError
@@ -60,8 +61,7 @@ class MicroIgesPlant(Fmi2Slave):
             self._plant = plant_spec.plant_from_parameters(self._values, warn=self._warn)
         except PlantConfigError as err:
             self._invalid = f"invalid parameter: {err}"
-            self.log(self._invalid, Fmi2Status.error)  # no raise: see the module docstring
-            return
+            reject_initialization(self, self._invalid)  # fmi2Fatal, safely: see plant_models.fmi_failure
         self._publish()
 
     def do_step(self, current_time: float, step_size: float) -> bool:

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import logging
 import math
+from typing import NoReturn
 
 from pythonfmu import Fmi2Slave
 from pythonfmu.default_experiment import DefaultExperiment
@@ -36,6 +37,7 @@ from cosim.hil.protocol import Hello
 from plant_models import plant_spec
 from plant_models.contract import BRAKE_DECEL
 from plant_models.fixed_step import refuse_step
+from plant_models.fmi_failure import reject_initialization
 from plant_models.fmu_variables import pythonfmu_variable
 from plant_models.params import MOTOR_NAMES, STEP_S
 from plant_models.plant_params import PlantConfigError
@@ -76,7 +78,6 @@ class HilAdapter(Fmi2Slave):
             config = LinkConfig(**spec.link_config_values(values), step_s=STEP_S, psk=psk)
         except (PlantConfigError, HilConfigError) as err:
             self._fail_init(f"invalid parameter: {err}")
-            return
         hello = Hello(step_s=STEP_S, noise_seed=int(values["noise_seed"]),
                       tau_noise_scale=values["tau_noise_scale"], friction_scale=values["friction_scale"],
                       backlash_scale=values["backlash_scale"], stiffness_scale=values["stiffness_scale"],
@@ -86,7 +87,6 @@ class HilAdapter(Fmi2Slave):
             link.open(hello)
         except (LinkError, HilConfigError) as err:
             self._fail_init(f"robot link: {err}")
-            return
         self._link = link
         self._publish()
 
@@ -94,10 +94,10 @@ class HilAdapter(Fmi2Slave):
         """The link's one-off notices (no key on loopback, a version-1 peer) into the FMI log."""
         self.log(message, Fmi2Status.error if level >= logging.ERROR else Fmi2Status.warning)
 
-    def _fail_init(self, message: str) -> None:
+    def _fail_init(self, message: str) -> NoReturn:
         self._invalid = message
         self._values["link_status"] = int(LinkStatus.CLOSED)
-        self.log(message, Fmi2Status.error)  # no raise: see the module docstring
+        reject_initialization(self, message)  # fmi2Fatal, safely: see plant_models.fmi_failure
 
     def _warn_once(self, key: str, message: str) -> None:
         if key not in self._warned:

@@ -48,11 +48,12 @@ class _Messages:
 
 
 @contextlib.contextmanager
-def _instance(unpacked, parameters: dict[str, float | int] | None = None) -> Iterator[tuple]:
+def _instance(unpacked, parameters: dict[str, float | int] | None = None,
+              log: _Messages | None = None) -> Iterator[tuple]:
     """An initialised FMU instance (fmpy's low-level API), terminated and freed on every path."""
     md, unzip_dir = unpacked
     vr = {v.name: v.valueReference for v in md.modelVariables}
-    log = _Messages()
+    log = log or _Messages()
     fmu = fmi2.FMU2Slave(guid=md.guid, unzipDirectory=unzip_dir,
                          modelIdentifier=md.coSimulation.modelIdentifier, instanceName="plant")
     fmu.instantiate(callbacks=log.callbacks, loggingOn=True)
@@ -142,13 +143,15 @@ def test_a_rounding_sized_last_step_is_a_no_op_logged_at_status_ok(unpacked):
     assert "taken as a no-op" in log.messages[-1][1]
 
 
-def test_invalid_parameter_is_logged_at_initialisation_and_every_step_refused(unpacked):
-    with _instance(unpacked, {"friction_scale": -1.0, "theta0_e1": 60.0}) as (fmu, _vr, log):
-        errors = [m for status, m in log.messages if status == 3]  # fmi2Error
-        assert errors and "friction_scale: expected a finite number >= 0, got -1.0" in errors[0]
-        with pytest.raises(FMICallException, match="discard"):
-            fmu.doStep(currentCommunicationPoint=0.0, communicationStepSize=STEP_S)
-    assert "refused" in log.messages[-1][1] and "friction_scale" in log.messages[-1][1]
+def test_invalid_parameter_fails_initialisation_naming_it(unpacked):
+    """fmi2Fatal from exitInitializationMode (pythonfmu cannot return fmi2Error), the message
+    intact, and freeing the failed instance afterwards is safe (see plant_models.fmi_failure)."""
+    log = _Messages()
+    with pytest.raises(FMICallException, match="fmi2ExitInitializationMode failed with status 4"):
+        with _instance(unpacked, {"friction_scale": -1.0, "theta0_e1": 60.0}, log):
+            pass
+    [(status, message)] = log.messages
+    assert status == 4 and "invalid parameter: friction_scale: expected a finite number >= 0, got -1.0" in message
 
 
 def test_bad_commands_are_counted_on_the_integer_outputs(unpacked):

@@ -15,6 +15,7 @@ import signal
 import socket
 import subprocess
 import sys
+import textwrap
 import threading
 import time
 from pathlib import Path
@@ -167,22 +168,62 @@ def test_both_implementations_hold_while_cmd_valid_is_false(which, project_fmus,
 
 def test_initial_outputs_depend_on_no_input_as_the_model_description_says(project_fmus, robot):
     """A session per case with the emulator: perturbing any input during initialization changes
-    no output; the first state comes from the robot, which sees no input before the first step."""
-    problems, noisy = check(str(project_fmus / "HilAdapter.fmu"), parameters={"port": robot})
+    no output; the first state comes from the robot, which sees no input before the first step.
+    Torque noise off: the first state may be the robot's next tick (a new noise sample) instead of
+    the one HELLO found; at rest at theta0 every tick is the same state without noise."""
+    problems, noisy = check(str(project_fmus / "HilAdapter.fmu"), parameters={"port": robot, "tau_noise_scale": 0.0})
     assert problems == [] and noisy <= {"rtt"}
 
 
-def test_no_robot_is_logged_at_initialisation_and_every_step_fails(project_fmus, tmp_path):
-    messages: list[str] = []
+def test_no_robot_fails_initialisation(project_fmus, tmp_path):
     system = load_system(SYSTEMS / "test2_hil.toml", fmu_dir=project_fmus, stop_time_s=0.05,
                          overrides=["plant.port=9", "plant.connect_timeout=0.2"])
     with pytest.raises(RunFailed) as err:
         run_system(system, tmp_path / "out")
     cause = err.value.__cause__
-    assert isinstance(cause, FmiCallError) and cause.component == "plant" and cause.function == "fmi2DoStep"
+    assert isinstance(cause, FmiCallError) and cause.component == "plant"
+    assert cause.function == "fmi2ExitInitializationMode" and cause.status == 4  # pythonfmu: fatal, never error
     messages = " ".join(cause.messages)
-    assert "no STATE from the robot at 127.0.0.1:9 within 0.2 s" in messages and "refused" in messages
-    assert err.value.result.steps == 0
+    assert "robot link: no STATE from the robot at 127.0.0.1:9 within 0.2 s" in messages
+    assert "unknown error" not in messages and err.value.result.steps == 0
+
+
+def _fail_initialization_then_free(fmu: str) -> tuple[int, str]:
+    """In a fresh interpreter: the failed exitInitializationMode's status, its message, then
+    terminate and free the instance and end the process normally (unload handlers and all)."""
+    script = textwrap.dedent(f"""
+        import gc
+        from fmpy import extract, read_model_description
+        from fmpy.fmi2 import FMU2Slave
+        md = read_model_description({fmu!r})
+        vr = {{v.name: v.valueReference for v in md.modelVariables}}
+        s = FMU2Slave(guid=md.guid, unzipDirectory=extract({fmu!r}), modelIdentifier="HilAdapter", instanceName="p")
+        s.instantiate(loggingOn=True)
+        s.setupExperiment(startTime=0.0)
+        s.enterInitializationMode()
+        s.setInteger([vr["port"]], [9])
+        s.setReal([vr["connect_timeout"]], [0.1])
+        try:
+            s.exitInitializationMode()
+        except Exception as exc:
+            print("FAILED", exc, flush=True)
+        gc.collect()
+        s.terminate()
+        s.freeInstance()
+        gc.collect()
+        print("FREED", flush=True)
+    """)
+    done = subprocess.run([sys.executable, "-c", script], cwd=REPO_ROOT, capture_output=True, text=True, timeout=60)
+    return done.returncode, done.stdout + done.stderr
+
+
+def test_a_failed_initialisation_leaves_a_process_that_frees_the_instance_and_exits_cleanly(project_fmus):
+    """pythonfmu 0.7.0 frees the instance's Python objects twice after an exception unless the
+    wrapper holds one more reference (plant_models.fmi_failure); 3 runs, each must exit 0."""
+    for _ in range(3):
+        code, out = _fail_initialization_then_free(str(project_fmus / "HilAdapter.fmu"))
+        assert code == 0 and "FAILED fmi2ExitInitializationMode failed with status 4 (fatal)" in out \
+            and "FREED" in out, out
 
 
 def test_a_key_file_open_to_others_fails_the_run_at_initialisation_naming_it(project_fmus, tmp_path, key_file):

@@ -1,0 +1,62 @@
+"""Failing ``exitInitializationMode`` of a pythonfmu 0.7.0 slave without crashing the importer.
+
+Used by the three wrappers (plant, controller, HIL adapter) to reject invalid parameters or an
+unreachable robot at initialization, so the importer's ``fmi2ExitInitializationMode`` fails.
+
+What pythonfmu 0.7.0's native wrapper does (``src/pythonfmu/PySlaveInstance.cpp``, ``fmi2.cpp``):
+
+- Every Python exception becomes ``fatal_error`` in ``handle_py_exception``, which
+  ``fmi2ExitInitializationMode`` returns as **fmi2Fatal**. fmi2Error is unreachable from Python
+  (only a C++ exception other than ``fatal_error`` gives it). The message the importer gets (with
+  logging on) is ``"Fatal py exception encountered: [exitInitializationMode] ..."`` followed by
+  ``repr(exception)``, passed to the logger callback as a printf format string.
+- ``handle_py_exception`` first calls ``cleanPyObject()``: it flushes the log queue while the
+  exception is still pending (the flush's C-API calls clear it: the message degrades to
+  "unknown error" whenever something was logged before the raise), then ``Py_XDECREF``\\ s the
+  slave class, the slave instance and its log queue **without clearing the pointers**.
+  ``fmi2FreeInstance`` later runs the destructor, which calls ``cleanPyObject()`` again: a second
+  DECREF of three objects pythonfmu owns one reference to each, the instance already freed.
+  Measured with fmpy (10 runs each, a probe FMU): a raise, logged before or not, then
+  ``fmi2FreeInstance`` (with or without ``fmi2Terminate``) ended the process with SIGSEGV in
+  10 of 10 runs; without ``fmi2FreeInstance`` it exited 0.
+
+So :func:`reject_initialization` takes one extra reference to each of the three objects before
+it raises, which is exactly the reference the first DECREF drops: the pointers stay valid until
+the destructor's DECREF frees them once. Measured the same way: exit 0 in 30 of 30 runs each
+without a free, with ``fmi2FreeInstance`` and with ``fmi2Terminate`` + ``fmi2FreeInstance``. It
+also moves every message still queued into the exception's text (nothing is flushed with the
+exception pending, so the message survives) and gives the exception a ``repr`` that is the plain
+message, '%' doubled for the printf-style logger. Were the double DECREF fixed in a later
+pythonfmu, the extra references would leak three objects of a failed instance, nothing worse.
+"""
+
+from __future__ import annotations
+
+import ctypes
+from typing import Any, NoReturn
+
+
+class InitializationRejected(Exception):
+    """Raised out of ``exit_initialization_mode``; pythonfmu reports ``repr`` of it with fmi2Fatal."""
+
+    def __repr__(self) -> str:
+        return str(self)
+
+
+def reject_initialization(slave: Any, message: str) -> NoReturn:
+    """Fail ``exitInitializationMode`` with ``message`` (fmi2Fatal, see the module docstring).
+
+    ``slave`` is the pythonfmu ``Fmi2Slave`` whose ``exit_initialization_mode`` is running; call
+    this as that method's last act. Messages it queued with ``log`` before are appended to the
+    exception's text (they would otherwise erase it).
+
+    Raises:
+        InitializationRejected: always.
+    """
+    queue = slave.log_queue
+    earlier = [str(entry.msg) for entry in queue]  # already '%'-escaped by the wrappers' log()
+    del queue[:]  # the same list object: pythonfmu holds a pointer to it
+    text = message.replace("%", "%%") + (f" (logged before: {' | '.join(earlier)})" if earlier else "")
+    for obj in (slave, type(slave), queue):
+        ctypes.pythonapi.Py_IncRef(ctypes.py_object(obj))
+    raise InitializationRejected(text)
