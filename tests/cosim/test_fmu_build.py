@@ -198,3 +198,14 @@ def test_dependencies_that_miss_an_output_or_name_a_non_input_are_refused():
     text = str(err.value)
     assert "output 'z' declares no dependencies" in text and "'w', which is not an output" in text
     assert "step dependency 'z' is not an input" in text and "initial dependency 'y' is not an input or a parameter" in text
+
+
+def test_every_input_and_parameter_of_every_project_fmu_has_a_start_value(project_fmus):
+    """Booleans included (``cmd_valid`` starts true, the controller's ``state_valid`` true): an
+    importer that starts from the model description has a value for every known."""
+    for spec in REGISTRY:
+        md = read_model_description(str(project_fmus / f"{spec.name}.fmu"))
+        missing = [v.name for v in md.modelVariables if v.causality in ("input", "parameter") and v.start is None]
+        assert missing == [], spec.name
+        flags = {v.name: v.start for v in md.modelVariables if v.causality == "input" and v.type == "Boolean"}
+        assert flags == {"TendonMpc": {"state_valid": "true"}}.get(spec.name, {"cmd_valid": "true"}), spec.name

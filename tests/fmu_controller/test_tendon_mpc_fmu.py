@@ -240,3 +240,82 @@ def test_an_echo_naming_no_plan_latches_a_supervised_stop_with_its_reason(projec
                 assert "plan step -5" in reason and reason.endswith("at t = 0.05 s")
         assert slave.getInteger([vr["status"]]) == [6] and slave.getBoolean([vr["halted"]]) == [True]
         assert np.all(_commands(slave, vr)[1] == 0.0)
+
+
+def _first_steps(fmu_dir: str, exchange: bool) -> dict:
+    """In a spawned child: the plant and the controller initialized as an importer does, the
+    controller's inputs left at their start (0) through initialization; then either one exchange
+    of every connection (OMSimulator) or every input 0/false (fmpy.ssp's Jacobi master); then two
+    steps, the second after a real exchange. What each side did, per step."""
+    import tempfile
+
+    from plant_models.contract import PLANT_INPUTS, PLANT_OUTPUTS
+
+    def load(name: str):
+        path = str(Path(fmu_dir) / f"{name}.fmu")
+        md = read_model_description(path)
+        slave = FMU2Slave(guid=md.guid, unzipDirectory=extract(path, tempfile.mkdtemp()), modelIdentifier=name,
+                          instanceName=name)
+        slave.instantiate(loggingOn=False)
+        slave.setupExperiment(startTime=0.0)
+        slave.enterInitializationMode()
+        return slave, {v.name: (v.valueReference, v.type) for v in md.modelVariables}
+
+    def get(slave, vr, name):
+        ref, typ = vr[name]
+        return {"Real": slave.getReal, "Integer": slave.getInteger, "Boolean": slave.getBoolean}[typ]([ref])[0]
+
+    def put(slave, vr, name, value):
+        ref, typ = vr[name]
+        {"Real": slave.setReal, "Integer": slave.setInteger, "Boolean": slave.setBoolean}[typ]([ref], [value])
+
+    theta0 = start_posture_rad()
+    plant, pvr = load("MicroIgesPlant")
+    for m, value in zip(MOTOR_NAMES, theta0):
+        put(plant, pvr, f"theta0_{m}", value)
+    plant.exitInitializationMode()
+    ctl, cvr = load("TendonMpc")
+    ctl.exitInitializationMode()
+    to_controller = [s.name for s in PLANT_OUTPUTS]  # theta, theta_dot, tau, the echo, state_valid
+    to_plant = [s.name for s in PLANT_INPUTS]  # the command, the plan, brake_decel, cmd_step, cmd_valid
+    steps = []
+    for k in range(2):
+        if exchange or k > 0:
+            for name in to_controller:
+                put(ctl, cvr, name, get(plant, pvr, name))
+            for name in to_plant:
+                put(plant, pvr, name, get(ctl, cvr, name))
+        else:  # what a Jacobi master delivers before any exchange
+            for name in to_controller:
+                put(ctl, cvr, name, {"Real": 0.0, "Integer": 0, "Boolean": False}[cvr[name][1]])
+            for name in to_plant:
+                put(plant, pvr, name, {"Real": 0.0, "Integer": 0, "Boolean": False}[pvr[name][1]])
+        held = [get(ctl, cvr, f"theta_cmd_{m}") for m in MOTOR_NAMES]
+        ctl.doStep(currentCommunicationPoint=k * 0.01, communicationStepSize=0.01)
+        plant.doStep(currentCommunicationPoint=k * 0.01, communicationStepSize=0.01)
+        steps.append({"cmd_valid": bool(get(ctl, cvr, "cmd_valid")), "status": get(ctl, cvr, "status"),
+                      "iterations": get(ctl, cvr, "iterations"), "xi": get(ctl, cvr, "xi"), "held": held,
+                      "theta_cmd": [get(ctl, cvr, f"theta_cmd_{m}") for m in MOTOR_NAMES],
+                      "plant_theta": [get(plant, pvr, f"theta_{m}") for m in MOTOR_NAMES]})
+    return {"theta0": list(theta0), "steps": steps}
+
+
+@pytest.mark.parametrize("exchange", [True, False], ids=["one exchange after initialization", "Jacobi zeros"])
+def test_the_first_step_plans_after_an_exchange_and_holds_before_one(project_fmus, exchange):
+    """docs/plant-interface.md, "Initialization": an importer that exchanges outputs to inputs once
+    after initialization gives the controller theta0 with state_valid true, so its first step is a
+    real MPC step; one that does not (every input 0/false) gets a step with no command, the plant
+    holding at theta0, and the plan one step later. Both runs stay where the robot stands."""
+    from cosim.isolation import run_in_subprocess
+
+    run = run_in_subprocess(_first_steps, str(project_fmus), exchange)
+    theta0, (first, second) = np.array(run["theta0"]), run["steps"]
+    planned = [first, second] if exchange else [second]
+    for step in planned:  # a real MPC step: solved, the path advanced, the command moved
+        assert step["cmd_valid"] is True and step["status"] == 0 and step["iterations"] >= 1 and step["xi"] > 0.0
+        assert not np.allclose(step["theta_cmd"], step["held"], atol=1e-9, rtol=0.0)
+    if not exchange:  # no state, no command: nothing planned, nothing advanced
+        assert first["cmd_valid"] is False and first["xi"] == 0.0
+        np.testing.assert_array_equal(first["theta_cmd"], first["held"])
+    np.testing.assert_allclose(first["plant_theta"], theta0, atol=1e-3)  # held (cmd_valid false), never 0 rad
+    np.testing.assert_allclose(np.array(second["plant_theta"]) - theta0, 0.0, atol=0.05)

@@ -201,3 +201,41 @@ def test_reset_replays_the_same_run(unpacked):
         fmu.terminate()
     finally:
         fmu.freeInstance()
+
+
+def _fmpy_simulate_output(fmu: str, input_names: list[str] | None) -> str:
+    """In a spawned child: what fmpy's simulate_fmu prints for a 30 ms run, with an input table
+    holding ``input_names`` (their start values, held) or with none."""
+    import io
+    from contextlib import redirect_stdout
+
+    from fmpy import simulate_fmu
+
+    md = read_model_description(fmu)
+    inputs = {v.name: v for v in md.modelVariables if v.causality == "input"}
+    signals = None
+    if input_names is not None:
+        types = {"Real": np.float64, "Integer": np.int32, "Boolean": np.bool_}
+        dtype = [("time", np.float64)] + [(n, types[inputs[n].type]) for n in input_names]
+        row = tuple(inputs[n].start in ("true", True) if inputs[n].type == "Boolean" else float(inputs[n].start)
+                    for n in input_names)
+        signals = np.array([(0.0,) + row, (1.0,) + row], dtype=dtype)
+    out = io.StringIO()
+    with redirect_stdout(out):
+        simulate_fmu(fmu, stop_time=0.03, output_interval=STEP_S, input=signals)
+    return out.getvalue()
+
+
+def test_fmpy_simulate_warns_only_about_inputs_its_input_table_lacks(built):
+    """``fmpy simulate`` prints 'missing input for variable "cmd_valid"' when it is given an input
+    table without a cmd_valid column (any input, start value or not); without a table, or with
+    every input in it, it prints nothing: every input already has a start value."""
+    from cosim.isolation import run_in_subprocess
+
+    md = read_model_description(str(built.path))
+    inputs = [v.name for v in md.modelVariables if v.causality == "input"]
+    assert all(v.start is not None for v in md.modelVariables if v.causality in ("input", "parameter"))
+    assert run_in_subprocess(_fmpy_simulate_output, str(built.path), None) == ""
+    assert run_in_subprocess(_fmpy_simulate_output, str(built.path), inputs) == ""
+    without = run_in_subprocess(_fmpy_simulate_output, str(built.path), [n for n in inputs if n != "cmd_valid"])
+    assert without.strip() == 'Warning: missing input for variable "cmd_valid"'
