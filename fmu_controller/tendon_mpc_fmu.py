@@ -10,8 +10,17 @@ inputs ``applied_step``/``applied_point`` are passed to the core as they come (i
 
 Lifecycle: ``__init__`` only registers variables (pythonfmu runs it at build, instantiate and
 reset). The solver is built and the torque model loaded in ``exit_initialization_mode``, where an
-invalid parameter is rejected: the message (parameter, value, expectation) goes to the FMU log
-with status error and the call fails.
+invalid parameter is rejected: the call fails with fmi2Fatal (pythonfmu 0.7.0's only failure
+status; :func:`plant_models.fmi_failure.reject_initialization` keeps it safe to free the
+instance), the message naming the parameter, its value and the expectation.
+
+After initialization the command holds the measured ``theta_*`` inputs as set during
+initialization (0 if the importer set none), ``cmd_valid`` false: the plant slot holds. The
+first ``doStep`` plans as soon as it sees ``state_valid`` true, so a master that exchanges
+outputs to inputs once after initialization (OMSimulator) gets a real MPC step at t = 0, and one
+that does not (every input 0/false, fmpy.ssp) gets a command-free step and the plan one step
+later (docs/plant-interface.md, "Initialization"). A communication step of at most 1e-11 s is a
+no-op (``plant_models.fixed_step``).
 """
 
 from __future__ import annotations

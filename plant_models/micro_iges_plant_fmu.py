@@ -2,16 +2,18 @@
 
 A thin wrapper around :class:`plant_models.transmission.TendonPlant`. The variables (names,
 causality, units, descriptions, start values) come from :mod:`plant_models.plant_spec`. The
-plant is built in ``exit_initialization_mode`` from the parameters. The step is fixed at 10 ms:
+plant is built in ``exit_initialization_mode`` from the parameters. The step is fixed at 10 ms
+(``plant_models.fixed_step``): a rounding-sized step (<= 1e-11 s) is a no-op returning fmi2OK,
 another ``step_size`` is logged and the step returns fmi2Discard without moving the plant.
 
-Invalid parameters are logged at initialisation as an error naming the parameter, its value and
-what is expected. Every later ``do_step`` then logs the same message and returns fmi2Discard.
-They do not raise: pythonfmu 0.7.0 can only signal a failed ``exit_initialization_mode`` through
-an exception, which it turns into fmi2Fatal. An exception raised after ``self.log`` leaves a
-pending Python error while pythonfmu flushes the log queue. That gives "unknown error" and,
-with this FMU, a segmentation fault in the importer's later fmi2FreeInstance (seen every
-time).
+After initialization the outputs are the plant at rest at ``theta0_*`` (``state_valid`` true,
+``applied_step`` -1): they depend on the parameters and on no input, so a master may read them
+before it has set any input (docs/plant-interface.md, "Initialization").
+
+Invalid parameters fail ``exit_initialization_mode`` with fmi2Fatal (the only failure status
+pythonfmu 0.7.0 offers), the message naming the parameter, its value and what is expected;
+:func:`plant_models.fmi_failure.reject_initialization` makes that safe for the importer's later
+fmi2FreeInstance. A ``do_step`` after it is refused with fmi2Error.
 
 ``__init__`` only registers variables: pythonfmu runs it at build time, at instantiate and at
 reset. Build with ``python -m cosim build`` (bundles ``plant_models`` and post-processes the

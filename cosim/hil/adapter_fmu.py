@@ -8,11 +8,16 @@ point 0, ``plan_*_j`` as points 1..9, ``brake_decel``, ``cmd_step``; -1 means ro
 publishes the newest good state with its echo ``applied_step``/``applied_point``. A stale step
 keeps the held state's echo: the controller sees the robot's answer did not advance.
 
-Failures are logged and make ``do_step`` return False (fmi2Discard), never raise: pythonfmu
-0.7.0 turns an exception in ``exit_initialization_mode`` into fmi2Fatal and, after a log call, a
-segfault in the importer (see ``plant_models/micro_iges_plant_fmu.py``). So an invalid
-parameter, a key file with open permissions or an unanswered HELLO is logged at initialisation
-and repeated by every step, which fails; a tripped watchdog fails the step it trips in.
+After initialization the outputs are the robot's first state (its answer to HELLO), with
+``state_valid`` true: they depend on the parameters and on no input (docs/plant-interface.md,
+"Initialization").
+
+An invalid parameter, a key file with open permissions or an unanswered HELLO fails
+``exit_initialization_mode`` with fmi2Fatal (the importer's ``fmi2ExitInitializationMode`` fails;
+fmi2Error is not reachable from pythonfmu 0.7.0), through
+:func:`plant_models.fmi_failure.reject_initialization`, which keeps a later fmi2FreeInstance
+safe. A tripped watchdog fails the step it trips in (fmi2Discard). A communication step of at
+most 1e-11 s is a no-op (``plant_models.fixed_step``): nothing is sent to the robot.
 A command with a non-finite entry in point 0 is not sent: the robot is told to hold instead
 (HOLD flag), counted on ``rejected_commands`` as the plant does; a non-finite later point cuts
 the plan there. A step with ``cmd_valid`` false holds the same way, uncounted. Plan inputs that
