@@ -10,8 +10,17 @@ inputs ``applied_step``/``applied_point`` are passed to the core as they come (i
 
 Lifecycle: ``__init__`` only registers variables (pythonfmu runs it at build, instantiate and
 reset). The solver is built and the torque model loaded in ``exit_initialization_mode``, where an
-invalid parameter is rejected: the message (parameter, value, expectation) goes to the FMU log
-with status error and the call fails.
+invalid parameter is rejected: the call fails with fmi2Fatal (pythonfmu 0.7.0's only failure
+status; :func:`plant_models.fmi_failure.reject_initialization` keeps it safe to free the
+instance), the message naming the parameter, its value and the expectation.
+
+After initialization the command holds the measured ``theta_*`` inputs as set during
+initialization (0 if the importer set none), ``cmd_valid`` false: the plant slot holds. The
+first ``doStep`` plans as soon as it sees ``state_valid`` true, so a master that exchanges
+outputs to inputs once after initialization (OMSimulator) gets a real MPC step at t = 0, and one
+that does not (every input 0/false, fmpy.ssp) gets a command-free step and the plan one step
+later (docs/plant-interface.md, "Initialization"). A communication step of at most 1e-11 s is a
+no-op (``plant_models.fixed_step``).
 """
 
 from __future__ import annotations
@@ -33,6 +42,7 @@ from fmu_controller.torque_model import TorqueModel
 from plant_models import kinematics as K
 from plant_models.contract import PLAN_POINTS, plan_theta_dot_name, plan_theta_name
 from plant_models.fixed_step import refuse_step
+from plant_models.fmi_failure import reject_initialization
 from plant_models.params import MOTOR_NAMES, N_MOTORS, N_TORQUES
 
 _DEFAULT_MODEL = Path(fmu_controller.__file__).with_name("data") / "torque_ann.npz"
@@ -116,12 +126,8 @@ class TendonMpc(Fmi2Slave):
             supervisor = supervisor_from_parameters(self._params)
             self._controller = MpcController(config, model, supervisor=supervisor)
         except (ControllerError, ValueError, ImportError) as exc:  # ImportError: a backend's package missing
-            # Not raised: in pythonfmu 0.7.0 an exception here after self.log makes the importer
-            # crash later in terminate/freeInstance. The instance stays unusable instead: every
-            # do_step repeats the reason and returns fmi2Discard.
             self._rejected = f"TendonMpc initialization rejected: {exc}"
-            self.log(self._rejected, Fmi2Status.error)
-            return
+            reject_initialization(self, self._rejected)  # fmi2Fatal, safely: see plant_models.fmi_failure
         # Until the first step the command holds the measured position (inside the bounds; 0 under a
         # Jacobi master, which sets no input before the first step), flagged as no command
         # (cmd_valid false): the robot holds wherever it stands.
@@ -138,7 +144,7 @@ class TendonMpc(Fmi2Slave):
                               step_size=step_size, step_name="the controller's fixed step")
         if refusal is not None:
             self.log(refusal.message, Fmi2Status[refusal.status])
-            return False
+            return refusal.taken
         k = int(round(current_time / step_size))
         r = self._controller.step(self._in[:N_MOTORS], self._in[N_MOTORS:2 * N_MOTORS],
                                   state_valid=self._flags[STATE_VALID_INPUT.name],

@@ -8,11 +8,16 @@ point 0, ``plan_*_j`` as points 1..9, ``brake_decel``, ``cmd_step``; -1 means ro
 publishes the newest good state with its echo ``applied_step``/``applied_point``. A stale step
 keeps the held state's echo: the controller sees the robot's answer did not advance.
 
-Failures are logged and make ``do_step`` return False (fmi2Discard), never raise: pythonfmu
-0.7.0 turns an exception in ``exit_initialization_mode`` into fmi2Fatal and, after a log call, a
-segfault in the importer (see ``plant_models/micro_iges_plant_fmu.py``). So an invalid
-parameter, a key file with open permissions or an unanswered HELLO is logged at initialisation
-and repeated by every step, which fails; a tripped watchdog fails the step it trips in.
+After initialization the outputs are the robot's first state (its answer to HELLO), with
+``state_valid`` true: they depend on the parameters and on no input (docs/plant-interface.md,
+"Initialization").
+
+An invalid parameter, a key file with open permissions or an unanswered HELLO fails
+``exit_initialization_mode`` with fmi2Fatal (the importer's ``fmi2ExitInitializationMode`` fails;
+fmi2Error is not reachable from pythonfmu 0.7.0), through
+:func:`plant_models.fmi_failure.reject_initialization`, which keeps a later fmi2FreeInstance
+safe. A tripped watchdog fails the step it trips in (fmi2Discard). A communication step of at
+most 1e-11 s is a no-op (``plant_models.fixed_step``): nothing is sent to the robot.
 A command with a non-finite entry in point 0 is not sent: the robot is told to hold instead
 (HOLD flag), counted on ``rejected_commands`` as the plant does; a non-finite later point cuts
 the plan there. A step with ``cmd_valid`` false holds the same way, uncounted. Plan inputs that
@@ -24,6 +29,7 @@ from __future__ import annotations
 
 import logging
 import math
+from typing import NoReturn
 
 from pythonfmu import Fmi2Slave
 from pythonfmu.default_experiment import DefaultExperiment
@@ -36,6 +42,7 @@ from cosim.hil.protocol import Hello
 from plant_models import plant_spec
 from plant_models.contract import BRAKE_DECEL
 from plant_models.fixed_step import refuse_step
+from plant_models.fmi_failure import reject_initialization
 from plant_models.fmu_variables import pythonfmu_variable
 from plant_models.params import MOTOR_NAMES, STEP_S
 from plant_models.plant_params import PlantConfigError
@@ -76,7 +83,6 @@ class HilAdapter(Fmi2Slave):
             config = LinkConfig(**spec.link_config_values(values), step_s=STEP_S, psk=psk)
         except (PlantConfigError, HilConfigError) as err:
             self._fail_init(f"invalid parameter: {err}")
-            return
         hello = Hello(step_s=STEP_S, noise_seed=int(values["noise_seed"]),
                       tau_noise_scale=values["tau_noise_scale"], friction_scale=values["friction_scale"],
                       backlash_scale=values["backlash_scale"], stiffness_scale=values["stiffness_scale"],
@@ -86,7 +92,6 @@ class HilAdapter(Fmi2Slave):
             link.open(hello)
         except (LinkError, HilConfigError) as err:
             self._fail_init(f"robot link: {err}")
-            return
         self._link = link
         self._publish()
 
@@ -94,10 +99,10 @@ class HilAdapter(Fmi2Slave):
         """The link's one-off notices (no key on loopback, a version-1 peer) into the FMI log."""
         self.log(message, Fmi2Status.error if level >= logging.ERROR else Fmi2Status.warning)
 
-    def _fail_init(self, message: str) -> None:
+    def _fail_init(self, message: str) -> NoReturn:
         self._invalid = message
         self._values["link_status"] = int(LinkStatus.CLOSED)
-        self.log(message, Fmi2Status.error)  # no raise: see the module docstring
+        reject_initialization(self, message)  # fmi2Fatal, safely: see plant_models.fmi_failure
 
     def _warn_once(self, key: str, message: str) -> None:
         if key not in self._warned:
@@ -110,7 +115,7 @@ class HilAdapter(Fmi2Slave):
                               step_size=step_size, step_name="the robot's fixed tick")
         if refusal is not None:
             self.log(refusal.message, Fmi2Status[refusal.status])
-            return False
+            return refusal.taken
         values = self._values
         step = int(values[plant_spec.CMD_STEP_NAME])
         if step < 0:  # -1: no step given; this step's own count

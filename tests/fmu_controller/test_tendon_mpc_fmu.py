@@ -16,13 +16,14 @@ import pytest
 from fmpy import extract, read_model_description
 from fmpy.fmi2 import FMU2Slave
 from fmpy.validation import validate_fmu
+from fmu_initial_dependencies import check  # tests/: on sys.path through its conftest
 
 from cosim.errors import RunFailed
 from cosim.fmu_build import REPO_ROOT, read_bundle_manifest, tree_digest
 from cosim.master import run_system
 from cosim.scenarios import start_posture_rad, system_path
 from cosim.system import load_system
-from fmu_controller.controller_spec import CONTROLLER_INPUTS
+from fmu_controller.controller_spec import CONTROLLER_INPUTS, CONTROLLER_OUTPUTS
 from plant_models.params import MOTOR_NAMES, THETA_MAX_RAD
 
 pytestmark = pytest.mark.reliability
@@ -71,6 +72,13 @@ def test_the_controller_fmu_validates_with_units_and_fixed_step(project_fmus):
     assert {s.name for s in CONTROLLER_INPUTS} <= names
 
 
+def test_initial_command_depends_on_exactly_the_measured_positions(project_fmus):
+    """At initialization the held command (theta_cmd_*, plan_theta_*) reads the five theta_* inputs
+    and nothing else; every other input leaves every output unchanged, as the model description says."""
+    problems, noisy = check(str(project_fmus / "TendonMpc.fmu"))
+    assert problems == [] and noisy == set()
+
+
 @pytest.mark.parametrize("parameter, value, needle", [
     ("N", 0, "parameter N"),
     ("w_a", -1.0, "parameter w_a"),
@@ -95,6 +103,17 @@ def test_a_wrong_step_size_is_discarded(project_fmus):
     with controller(project_fmus) as (slave, vr, _):
         with pytest.raises(FMICallException):
             slave.doStep(currentCommunicationPoint=0.0, communicationStepSize=0.02)
+
+
+def test_a_rounding_sized_last_step_is_a_no_op(project_fmus):
+    with controller(project_fmus) as (slave, vr, _):
+        slave.doStep(currentCommunicationPoint=0.0, communicationStepSize=0.01)
+        outputs = [v for name, v in vr.items() if name in {s.name for s in CONTROLLER_OUTPUTS}]
+        before = slave.getReal(outputs), slave.getInteger([vr["cmd_step"], vr["status"], vr["iterations"]])
+        slave.doStep(currentCommunicationPoint=0.01, communicationStepSize=6.2e-14)  # OMSimulator's last step
+        assert (slave.getReal(outputs), slave.getInteger([vr["cmd_step"], vr["status"], vr["iterations"]])) == before
+        slave.doStep(currentCommunicationPoint=0.01, communicationStepSize=0.01)  # the run could go on
+        assert slave.getInteger([vr["cmd_step"]]) == [1]  # the step k = 1, as if nothing had come between
 
 
 @pytest.mark.parametrize("garbage", [math.nan, math.inf, -math.inf, 1e12])
@@ -221,3 +240,82 @@ def test_an_echo_naming_no_plan_latches_a_supervised_stop_with_its_reason(projec
                 assert "plan step -5" in reason and reason.endswith("at t = 0.05 s")
         assert slave.getInteger([vr["status"]]) == [6] and slave.getBoolean([vr["halted"]]) == [True]
         assert np.all(_commands(slave, vr)[1] == 0.0)
+
+
+def _first_steps(fmu_dir: str, exchange: bool) -> dict:
+    """In a spawned child: the plant and the controller initialized as an importer does, the
+    controller's inputs left at their start (0) through initialization; then either one exchange
+    of every connection (OMSimulator) or every input 0/false (fmpy.ssp's Jacobi master); then two
+    steps, the second after a real exchange. What each side did, per step."""
+    import tempfile
+
+    from plant_models.contract import PLANT_INPUTS, PLANT_OUTPUTS
+
+    def load(name: str):
+        path = str(Path(fmu_dir) / f"{name}.fmu")
+        md = read_model_description(path)
+        slave = FMU2Slave(guid=md.guid, unzipDirectory=extract(path, tempfile.mkdtemp()), modelIdentifier=name,
+                          instanceName=name)
+        slave.instantiate(loggingOn=False)
+        slave.setupExperiment(startTime=0.0)
+        slave.enterInitializationMode()
+        return slave, {v.name: (v.valueReference, v.type) for v in md.modelVariables}
+
+    def get(slave, vr, name):
+        ref, typ = vr[name]
+        return {"Real": slave.getReal, "Integer": slave.getInteger, "Boolean": slave.getBoolean}[typ]([ref])[0]
+
+    def put(slave, vr, name, value):
+        ref, typ = vr[name]
+        {"Real": slave.setReal, "Integer": slave.setInteger, "Boolean": slave.setBoolean}[typ]([ref], [value])
+
+    theta0 = start_posture_rad()
+    plant, pvr = load("MicroIgesPlant")
+    for m, value in zip(MOTOR_NAMES, theta0):
+        put(plant, pvr, f"theta0_{m}", value)
+    plant.exitInitializationMode()
+    ctl, cvr = load("TendonMpc")
+    ctl.exitInitializationMode()
+    to_controller = [s.name for s in PLANT_OUTPUTS]  # theta, theta_dot, tau, the echo, state_valid
+    to_plant = [s.name for s in PLANT_INPUTS]  # the command, the plan, brake_decel, cmd_step, cmd_valid
+    steps = []
+    for k in range(2):
+        if exchange or k > 0:
+            for name in to_controller:
+                put(ctl, cvr, name, get(plant, pvr, name))
+            for name in to_plant:
+                put(plant, pvr, name, get(ctl, cvr, name))
+        else:  # what a Jacobi master delivers before any exchange
+            for name in to_controller:
+                put(ctl, cvr, name, {"Real": 0.0, "Integer": 0, "Boolean": False}[cvr[name][1]])
+            for name in to_plant:
+                put(plant, pvr, name, {"Real": 0.0, "Integer": 0, "Boolean": False}[pvr[name][1]])
+        held = [get(ctl, cvr, f"theta_cmd_{m}") for m in MOTOR_NAMES]
+        ctl.doStep(currentCommunicationPoint=k * 0.01, communicationStepSize=0.01)
+        plant.doStep(currentCommunicationPoint=k * 0.01, communicationStepSize=0.01)
+        steps.append({"cmd_valid": bool(get(ctl, cvr, "cmd_valid")), "status": get(ctl, cvr, "status"),
+                      "iterations": get(ctl, cvr, "iterations"), "xi": get(ctl, cvr, "xi"), "held": held,
+                      "theta_cmd": [get(ctl, cvr, f"theta_cmd_{m}") for m in MOTOR_NAMES],
+                      "plant_theta": [get(plant, pvr, f"theta_{m}") for m in MOTOR_NAMES]})
+    return {"theta0": list(theta0), "steps": steps}
+
+
+@pytest.mark.parametrize("exchange", [True, False], ids=["one exchange after initialization", "Jacobi zeros"])
+def test_the_first_step_plans_after_an_exchange_and_holds_before_one(project_fmus, exchange):
+    """docs/plant-interface.md, "Initialization": an importer that exchanges outputs to inputs once
+    after initialization gives the controller theta0 with state_valid true, so its first step is a
+    real MPC step; one that does not (every input 0/false) gets a step with no command, the plant
+    holding at theta0, and the plan one step later. Both runs stay where the robot stands."""
+    from cosim.isolation import run_in_subprocess
+
+    run = run_in_subprocess(_first_steps, str(project_fmus), exchange)
+    theta0, (first, second) = np.array(run["theta0"]), run["steps"]
+    planned = [first, second] if exchange else [second]
+    for step in planned:  # a real MPC step: solved, the path advanced, the command moved
+        assert step["cmd_valid"] is True and step["status"] == 0 and step["iterations"] >= 1 and step["xi"] > 0.0
+        assert not np.allclose(step["theta_cmd"], step["held"], atol=1e-9, rtol=0.0)
+    if not exchange:  # no state, no command: nothing planned, nothing advanced
+        assert first["cmd_valid"] is False and first["xi"] == 0.0
+        np.testing.assert_array_equal(first["theta_cmd"], first["held"])
+    np.testing.assert_allclose(first["plant_theta"], theta0, atol=1e-3)  # held (cmd_valid false), never 0 rad
+    np.testing.assert_allclose(np.array(second["plant_theta"]) - theta0, 0.0, atol=0.05)

@@ -18,6 +18,7 @@ fmu_build = pytest.importorskip("cosim.fmu_build", reason="cosim.fmu_build (buil
 fmi2 = pytest.importorskip("fmpy.fmi2")
 from fmpy import calloc, extract, free, read_model_description  # noqa: E402
 from fmpy.fmi1 import FMICallException  # noqa: E402  (fmi2 raises fmi1's exception class)
+from fmu_initial_dependencies import check  # noqa: E402  (tests/: on sys.path through its conftest)
 
 
 @pytest.fixture(scope="module")
@@ -47,11 +48,12 @@ class _Messages:
 
 
 @contextlib.contextmanager
-def _instance(unpacked, parameters: dict[str, float | int] | None = None) -> Iterator[tuple]:
+def _instance(unpacked, parameters: dict[str, float | int] | None = None,
+              log: _Messages | None = None) -> Iterator[tuple]:
     """An initialised FMU instance (fmpy's low-level API), terminated and freed on every path."""
     md, unzip_dir = unpacked
     vr = {v.name: v.valueReference for v in md.modelVariables}
-    log = _Messages()
+    log = log or _Messages()
     fmu = fmi2.FMU2Slave(guid=md.guid, unzipDirectory=unzip_dir,
                          modelIdentifier=md.coSimulation.modelIdentifier, instanceName="plant")
     fmu.instantiate(callbacks=log.callbacks, loggingOn=True)
@@ -111,6 +113,13 @@ def test_steps_exactly_like_the_core_plant(unpacked):
             np.testing.assert_array_equal(fmu.getReal(out_vrs), expected)
 
 
+def test_initial_outputs_depend_on_no_input_as_the_model_description_says(built):
+    """Perturbing any input during initialization changes no output (each listing none): an
+    importer that orders initialization by the declared dependencies finds no loop."""
+    problems, noisy = check(str(built.path))
+    assert problems == [] and noisy == set()
+
+
 def test_wrong_step_size_is_discarded_with_a_message_naming_both_values(unpacked):
     with _instance(unpacked) as (fmu, vr, log):
         before = fmu.getReal([vr["theta_W"]])
@@ -122,13 +131,27 @@ def test_wrong_step_size_is_discarded_with_a_message_naming_both_values(unpacked
     assert "step_size: expected 0.01 s" in text and "got 0.02 s" in text
 
 
-def test_invalid_parameter_is_logged_at_initialisation_and_every_step_refused(unpacked):
-    with _instance(unpacked, {"friction_scale": -1.0, "theta0_e1": 60.0}) as (fmu, _vr, log):
-        errors = [m for status, m in log.messages if status == 3]  # fmi2Error
-        assert errors and "friction_scale: expected a finite number >= 0, got -1.0" in errors[0]
-        with pytest.raises(FMICallException, match="discard"):
-            fmu.doStep(currentCommunicationPoint=0.0, communicationStepSize=STEP_S)
-    assert "refused" in log.messages[-1][1] and "friction_scale" in log.messages[-1][1]
+def test_a_rounding_sized_last_step_is_a_no_op_logged_at_status_ok(unpacked):
+    with _instance(unpacked, {"theta0_W": 5.0}) as (fmu, vr, log):
+        fmu.setReal([vr["theta_cmd_W"]], [6.0])
+        fmu.doStep(currentCommunicationPoint=0.0, communicationStepSize=STEP_S)
+        outputs = [vr[n] for n in plant_spec.REAL_OUTPUT_NAMES]
+        before = fmu.getReal(outputs)
+        fmu.doStep(currentCommunicationPoint=STEP_S, communicationStepSize=6.2e-14)  # OMSimulator's last step
+        assert fmu.getReal(outputs) == before
+    assert not [m for status, m in log.messages if status > 0]
+    assert "taken as a no-op" in log.messages[-1][1]
+
+
+def test_invalid_parameter_fails_initialisation_naming_it(unpacked):
+    """fmi2Fatal from exitInitializationMode (pythonfmu cannot return fmi2Error), the message
+    intact, and freeing the failed instance afterwards is safe (see plant_models.fmi_failure)."""
+    log = _Messages()
+    with pytest.raises(FMICallException, match="fmi2ExitInitializationMode failed with status 4"):
+        with _instance(unpacked, {"friction_scale": -1.0, "theta0_e1": 60.0}, log):
+            pass
+    [(status, message)] = log.messages
+    assert status == 4 and "invalid parameter: friction_scale: expected a finite number >= 0, got -1.0" in message
 
 
 def test_bad_commands_are_counted_on_the_integer_outputs(unpacked):
@@ -178,3 +201,41 @@ def test_reset_replays_the_same_run(unpacked):
         fmu.terminate()
     finally:
         fmu.freeInstance()
+
+
+def _fmpy_simulate_output(fmu: str, input_names: list[str] | None) -> str:
+    """In a spawned child: what fmpy's simulate_fmu prints for a 30 ms run, with an input table
+    holding ``input_names`` (their start values, held) or with none."""
+    import io
+    from contextlib import redirect_stdout
+
+    from fmpy import simulate_fmu
+
+    md = read_model_description(fmu)
+    inputs = {v.name: v for v in md.modelVariables if v.causality == "input"}
+    signals = None
+    if input_names is not None:
+        types = {"Real": np.float64, "Integer": np.int32, "Boolean": np.bool_}
+        dtype = [("time", np.float64)] + [(n, types[inputs[n].type]) for n in input_names]
+        row = tuple(inputs[n].start in ("true", True) if inputs[n].type == "Boolean" else float(inputs[n].start)
+                    for n in input_names)
+        signals = np.array([(0.0,) + row, (1.0,) + row], dtype=dtype)
+    out = io.StringIO()
+    with redirect_stdout(out):
+        simulate_fmu(fmu, stop_time=0.03, output_interval=STEP_S, input=signals)
+    return out.getvalue()
+
+
+def test_fmpy_simulate_warns_only_about_inputs_its_input_table_lacks(built):
+    """``fmpy simulate`` prints 'missing input for variable "cmd_valid"' when it is given an input
+    table without a cmd_valid column (any input, start value or not); without a table, or with
+    every input in it, it prints nothing: every input already has a start value."""
+    from cosim.isolation import run_in_subprocess
+
+    md = read_model_description(str(built.path))
+    inputs = [v.name for v in md.modelVariables if v.causality == "input"]
+    assert all(v.start is not None for v in md.modelVariables if v.causality in ("input", "parameter"))
+    assert run_in_subprocess(_fmpy_simulate_output, str(built.path), None) == ""
+    assert run_in_subprocess(_fmpy_simulate_output, str(built.path), inputs) == ""
+    without = run_in_subprocess(_fmpy_simulate_output, str(built.path), [n for n in inputs if n != "cmd_valid"])
+    assert without.strip() == 'Warning: missing input for variable "cmd_valid"'
