@@ -10,8 +10,8 @@ inputs ``applied_step``/``applied_point`` are passed to the core as they come (i
 
 Lifecycle: ``__init__`` only registers variables (pythonfmu runs it at build, instantiate and
 reset). The solver is built and the torque model loaded in ``exit_initialization_mode``, where an
-invalid parameter is rejected: the call fails with fmi2Fatal (pythonfmu 0.7.0's only failure
-status; :func:`plant_models.fmi_failure.reject_initialization` keeps it safe to free the
+invalid parameter is rejected: the call fails with fmi2Error (fmi2Fatal under pythonfmu's native
+library; :func:`plant_models.fmi_failure.reject_initialization` keeps it safe to free the
 instance), the message naming the parameter, its value and the expectation.
 
 After initialization the command holds the measured ``theta_*`` inputs as set during
@@ -127,7 +127,7 @@ class TendonMpc(Fmi2Slave):
             self._controller = MpcController(config, model, supervisor=supervisor)
         except (ControllerError, ValueError, ImportError) as exc:  # ImportError: a backend's package missing
             self._rejected = f"TendonMpc initialization rejected: {exc}"
-            reject_initialization(self, self._rejected)  # fmi2Fatal, safely: see plant_models.fmi_failure
+            reject_initialization(self, self._rejected)  # the call fails (fmi2Error): see plant_models.fmi_failure
         # Until the first step the command holds the measured position (inside the bounds; 0 under a
         # Jacobi master, which sets no input before the first step), flagged as no command
         # (cmd_valid false): the robot holds wherever it stands.

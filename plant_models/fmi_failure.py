@@ -1,7 +1,15 @@
-"""Failing ``exitInitializationMode`` of a pythonfmu 0.7.0 slave without crashing the importer.
+"""Failing ``exitInitializationMode`` of a Python slave without crashing the importer.
 
 Used by the three wrappers (plant, controller, HIL adapter) to reject invalid parameters or an
 unreachable robot at initialization, so the importer's ``fmi2ExitInitializationMode`` fails.
+
+Which native library runs the slave decides how (``resources/bundle.json``, ``native_library``):
+
+- **Ours** (``cosim/fmu_binary/fmi2_pyslave.c``, what ``cosim build`` puts in the FMU): an
+  exception makes the call return **fmi2Error**, the queued messages are flushed first and the
+  exception's message is logged with status error; nothing is released twice. The exception is
+  simply raised.
+- **pythonfmu 0.7.0's** (an FMU built without a C compiler): the workaround below.
 
 What pythonfmu 0.7.0's native wrapper does (``src/pythonfmu/PySlaveInstance.cpp``, ``fmi2.cpp``):
 
@@ -33,26 +41,43 @@ pythonfmu, the extra references would leak three objects of a failed instance, n
 from __future__ import annotations
 
 import ctypes
+import json
+from pathlib import Path
 from typing import Any, NoReturn
 
 
 class InitializationRejected(Exception):
-    """Raised out of ``exit_initialization_mode``; pythonfmu reports ``repr`` of it with fmi2Fatal."""
+    """Raised out of ``exit_initialization_mode``: our library logs its message (no traceback:
+    ``fmi_plain_message``) with fmi2Error; pythonfmu's reports ``repr`` of it with fmi2Fatal."""
+
+    fmi_plain_message = True
 
     def __repr__(self) -> str:
         return str(self)
 
 
+def runs_on_pythonfmu_library(slave: Any) -> bool:
+    """True unless the slave's FMU says it carries our native library (``bundle.json``)."""
+    try:
+        manifest = json.loads((Path(str(slave.resources)) / "bundle.json").read_text())
+    except (OSError, ValueError, TypeError):
+        return True  # no manifest: built elsewhere, assume the stock library
+    return not str(manifest.get("native_library", "pythonfmu")).startswith("fmi2_pyslave")
+
+
 def reject_initialization(slave: Any, message: str) -> NoReturn:
-    """Fail ``exitInitializationMode`` with ``message`` (fmi2Fatal, see the module docstring).
+    """Fail ``exitInitializationMode`` with ``message`` (fmi2Error with our native library,
+    fmi2Fatal with pythonfmu's; see the module docstring).
 
     ``slave`` is the pythonfmu ``Fmi2Slave`` whose ``exit_initialization_mode`` is running; call
-    this as that method's last act. Messages it queued with ``log`` before are appended to the
-    exception's text (they would otherwise erase it).
+    this as that method's last act. Under pythonfmu's library, messages it queued with ``log``
+    before are appended to the exception's text (they would otherwise erase it).
 
     Raises:
         InitializationRejected: always.
     """
+    if not runs_on_pythonfmu_library(slave):
+        raise InitializationRejected(message)
     queue = slave.log_queue
     earlier = [str(entry.msg) for entry in queue]  # already '%'-escaped by the wrappers' log()
     del queue[:]  # the same list object: pythonfmu holds a pointer to it

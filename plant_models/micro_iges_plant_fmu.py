@@ -10,10 +10,10 @@ After initialization the outputs are the plant at rest at ``theta0_*`` (``state_
 ``applied_step`` -1): they depend on the parameters and on no input, so a master may read them
 before it has set any input (docs/plant-interface.md, "Initialization").
 
-Invalid parameters fail ``exit_initialization_mode`` with fmi2Fatal (the only failure status
-pythonfmu 0.7.0 offers), the message naming the parameter, its value and what is expected;
-:func:`plant_models.fmi_failure.reject_initialization` makes that safe for the importer's later
-fmi2FreeInstance. A ``do_step`` after it is refused with fmi2Error.
+Invalid parameters fail ``exit_initialization_mode`` with fmi2Error (fmi2Fatal in an FMU that
+carries pythonfmu's native library), the message naming the parameter, its value and what is
+expected; :func:`plant_models.fmi_failure.reject_initialization` keeps the importer's later
+fmi2FreeInstance safe with either library. A ``do_step`` after it is refused with fmi2Error.
 
 ``__init__`` only registers variables: pythonfmu runs it at build time, at instantiate and at
 reset. Build with ``python -m cosim build`` (bundles ``plant_models`` and post-processes the
@@ -63,7 +63,7 @@ class MicroIgesPlant(Fmi2Slave):
             self._plant = plant_spec.plant_from_parameters(self._values, warn=self._warn)
         except PlantConfigError as err:
             self._invalid = f"invalid parameter: {err}"
-            reject_initialization(self, self._invalid)  # fmi2Fatal, safely: see plant_models.fmi_failure
+            reject_initialization(self, self._invalid)  # the call fails (fmi2Error): see plant_models.fmi_failure
         self._publish()
 
     def do_step(self, current_time: float, step_size: float) -> bool:

@@ -21,10 +21,13 @@
  *     and visible, as pythonfmu's does. Only owned references are released.
  *   - Calls map to the slave's methods (setup_experiment, enter/exit_initialization_mode,
  *     do_step, terminate, get_/set_real/integer/boolean/string). A Python exception makes the
- *     call return fmi2Error, with the exception logged; do_step returning False is fmi2Discard.
+ *     call return fmi2Error, with the exception logged (its traceback; only its message when the
+ *     exception has the attribute fmi_plain_message); do_step returning False is fmi2Discard.
  *     fmi2Reset builds a new slave object. FMU state functions are not supported (fmi2Error).
  *   - Messages the slave queued (slave.log -> log_queue) go to the importer's logger after every
- *     call; the text is passed as the format string, as pythonfmu does (the slaves escape '%').
+ *     call; the text is passed as the format string, as pythonfmu does (the slaves escape '%'),
+ *     because importers such as fmpy print it without formatting; this library's own messages
+ *     go the same way with '%' doubled.
  *   - No Python object ever points into this library, so unloading it is safe.
  */
 #define PY_SSIZE_T_CLEAN
@@ -64,11 +67,27 @@ static void start_python(void) {
     py_ready = 1;
 }
 
+/* The logger's message is a printf format string, but many importers (fmpy) print it without
+ * formatting: so a text of ours goes as the format itself with every '%' doubled (as_format 0);
+ * the slave's queued messages are already escaped by the wrappers (as_format 1). */
 static void emit(Instance *in, fmi2Status status, const char *category, const char *text, int as_format) {
     if (!in->cb.logger) return;
     if (!in->logging_on && status < fmi2Warning) return;
-    if (as_format) in->cb.logger(in->cb.componentEnvironment, in->name, status, category, text);
-    else in->cb.logger(in->cb.componentEnvironment, in->name, status, category, "%s", text);
+    if (as_format) {
+        in->cb.logger(in->cb.componentEnvironment, in->name, status, category, text);
+        return;
+    }
+    size_t n = 0;
+    for (const char *p = text; *p; p++) n += (*p == '%') ? 2 : 1;
+    char *escaped = malloc(n + 1), *o = escaped;
+    if (!escaped) return;
+    for (const char *p = text; *p; p++) {
+        *o++ = *p;
+        if (*p == '%') *o++ = '%';
+    }
+    *o = 0;
+    in->cb.logger(in->cb.componentEnvironment, in->name, status, category, escaped);
+    free(escaped);
 }
 
 /* Forward the slave's queued messages (LogMsg: status, category, msg) and empty the queue. */
@@ -104,7 +123,10 @@ static void log_exception(Instance *in, const char *where) {
     PyErr_Fetch(&type, &value, &tb);
     PyErr_NormalizeException(&type, &value, &tb);
     PyObject *text = NULL;
-    PyObject *tbmod = PyImport_ImportModule("traceback");
+    /* An exception that is a message for the user (fmi_plain_message) is logged as its text;
+     * any other (a bug) with its traceback. */
+    int plain = value && PyObject_HasAttrString(value, "fmi_plain_message");
+    PyObject *tbmod = plain ? NULL : PyImport_ImportModule("traceback");
     if (tbmod) {
         PyObject *lines = PyObject_CallMethod(tbmod, "format_exception", "OOO", type ? type : Py_None,
                                               value ? value : Py_None, tb ? tb : Py_None);
@@ -121,7 +143,8 @@ static void log_exception(Instance *in, const char *where) {
     const char *t = text ? PyUnicode_AsUTF8(text) : NULL;
     PyErr_Clear();
     char head[256];
-    snprintf(head, sizeof head, "%s raised", where);
+    if (plain) snprintf(head, sizeof head, "%s", where);
+    else snprintf(head, sizeof head, "%s raised", where);
     size_t len = strlen(head) + (t ? strlen(t) : 0) + 3;
     char *msg = malloc(len);
     if (msg) {
@@ -255,8 +278,13 @@ static PyObject *call(Instance *in, const char *method, PyObject *args) {
     PyObject *f = PyObject_GetAttrString(in->slave, method);
     PyObject *r = f ? PyObject_CallObject(f, args) : NULL;
     Py_XDECREF(f);
-    flush_log(in);
-    if (!r) log_exception(in, method);
+    PyObject *type = NULL, *value = NULL, *tb = NULL;
+    if (!r) PyErr_Fetch(&type, &value, &tb);  /* flushing the log must not see it pending */
+    flush_log(in);                             /* what the slave logged comes first */
+    if (!r) {
+        PyErr_Restore(type, value, tb);
+        log_exception(in, method);
+    }
     return r;
 }
 

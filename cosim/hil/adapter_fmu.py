@@ -13,8 +13,8 @@ After initialization the outputs are the robot's first state (its answer to HELL
 "Initialization").
 
 An invalid parameter, a key file with open permissions or an unanswered HELLO fails
-``exit_initialization_mode`` with fmi2Fatal (the importer's ``fmi2ExitInitializationMode`` fails;
-fmi2Error is not reachable from pythonfmu 0.7.0), through
+``exit_initialization_mode`` with fmi2Error (the importer's ``fmi2ExitInitializationMode`` fails;
+fmi2Fatal in an FMU that carries pythonfmu's native library), through
 :func:`plant_models.fmi_failure.reject_initialization`, which keeps a later fmi2FreeInstance
 safe. A tripped watchdog fails the step it trips in (fmi2Discard). A communication step of at
 most 1e-11 s is a no-op (``plant_models.fixed_step``): nothing is sent to the robot.
@@ -102,7 +102,7 @@ class HilAdapter(Fmi2Slave):
     def _fail_init(self, message: str) -> NoReturn:
         self._invalid = message
         self._values["link_status"] = int(LinkStatus.CLOSED)
-        reject_initialization(self, message)  # fmi2Fatal, safely: see plant_models.fmi_failure
+        reject_initialization(self, message)  # the call fails (fmi2Error): see plant_models.fmi_failure
 
     def _warn_once(self, key: str, message: str) -> None:
         if key not in self._warned:

@@ -144,14 +144,15 @@ def test_a_rounding_sized_last_step_is_a_no_op_logged_at_status_ok(unpacked):
 
 
 def test_invalid_parameter_fails_initialisation_naming_it(unpacked):
-    """fmi2Fatal from exitInitializationMode (pythonfmu cannot return fmi2Error), the message
-    intact, and freeing the failed instance afterwards is safe (see plant_models.fmi_failure)."""
+    """fmi2Error from exitInitializationMode (our native library), the message intact, and
+    freeing the failed instance afterwards is safe (see plant_models.fmi_failure)."""
     log = _Messages()
-    with pytest.raises(FMICallException, match="fmi2ExitInitializationMode failed with status 4"):
+    with pytest.raises(FMICallException, match="fmi2ExitInitializationMode failed with status 3"):
         with _instance(unpacked, {"friction_scale": -1.0, "theta0_e1": 60.0}, log):
             pass
     [(status, message)] = log.messages
-    assert status == 4 and "invalid parameter: friction_scale: expected a finite number >= 0, got -1.0" in message
+    assert status == 3 and "invalid parameter: friction_scale: expected a finite number >= 0, got -1.0" in message
+    assert "Traceback" not in message  # a message for the user, not a bug report
 
 
 def test_bad_commands_are_counted_on_the_integer_outputs(unpacked):

@@ -182,7 +182,7 @@ def test_no_robot_fails_initialisation(project_fmus, tmp_path):
         run_system(system, tmp_path / "out")
     cause = err.value.__cause__
     assert isinstance(cause, FmiCallError) and cause.component == "plant"
-    assert cause.function == "fmi2ExitInitializationMode" and cause.status == 4  # pythonfmu: fatal, never error
+    assert cause.function == "fmi2ExitInitializationMode" and cause.status == 3  # fmi2Error
     messages = " ".join(cause.messages)
     assert "robot link: no STATE from the robot at 127.0.0.1:9 within 0.2 s" in messages
     assert "unknown error" not in messages and err.value.result.steps == 0
@@ -218,11 +218,12 @@ def _fail_initialization_then_free(fmu: str) -> tuple[int, str]:
 
 
 def test_a_failed_initialisation_leaves_a_process_that_frees_the_instance_and_exits_cleanly(project_fmus):
-    """pythonfmu 0.7.0 frees the instance's Python objects twice after an exception unless the
-    wrapper holds one more reference (plant_models.fmi_failure); 3 runs, each must exit 0."""
+    """Freeing an instance whose initialization failed, then a normal process exit (pythonfmu
+    0.7.0's library freed the Python objects twice there: plant_models.fmi_failure); 3 runs,
+    each must exit 0."""
     for _ in range(3):
         code, out = _fail_initialization_then_free(str(project_fmus / "HilAdapter.fmu"))
-        assert code == 0 and "FAILED fmi2ExitInitializationMode failed with status 4 (fatal)" in out \
+        assert code == 0 and "FAILED fmi2ExitInitializationMode failed with status 3 (error)" in out \
             and "FREED" in out, out
 
 
