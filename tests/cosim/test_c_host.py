@@ -134,3 +134,26 @@ def test_compare_runs_finds_a_difference_a_missing_row_and_a_text_mismatch(tmp_p
     assert "rows: the master logged 2, the host 1" in compare_runs(master, host)[2]
     host.write_text("time,a.x,a.n,a.r\n0,1.0,3,\"no\"\n0.01,2.0,3,\"ok\"\n")
     assert any("a.r row 0" in p for p in compare_runs(master, host)[2])
+
+
+@pytest.mark.parametrize("final_step_s, code", [(6.2e-14, 0), (0.005, 2)])
+def test_an_importers_rounding_of_the_last_step_is_a_no_op_other_sizes_are_discarded(final_step_s, code,
+                                                                                     project_fmus, tmp_path):
+    """OMSimulator ended a run with a 6.2e-14 s step: taken as a no-op (exit 0); 5 ms is refused."""
+    system = _case("loop-gauss-seidel").system(project_fmus)
+    plan = dataclasses.replace(plan_from_system(system, tmp_path), steps=5, final_step_s=final_step_s)
+    run = run_host(plan, tmp_path)
+    assert run.returncode == code, run.log
+    if code:
+        assert "fmi2DoStep returned fmi2Discard" in run.log
+
+
+def test_a_hil_adapter_without_a_robot_fails_initialization_with_fmi2error_and_exits_cleanly(project_fmus, tmp_path):
+    system = _case("hil").system(project_fmus)
+    plan = dataclasses.replace(plan_from_system(system, tmp_path), steps=2)
+    # port 9 (discard): nothing answers there
+    plan = dataclasses.replace(plan, starts=[*plan.starts, ("plant", "port", 9), ("plant", "connect_timeout", 0.2)])
+    run = run_host(plan, tmp_path)
+    assert run.returncode == 3, run.log  # fmi2Error, not a signal
+    assert "fmi2ExitInitializationMode returned fmi2Error" in run.log and "no STATE from the robot" in run.log
+    assert "fmi2_host: unloaded" in run.log

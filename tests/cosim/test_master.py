@@ -130,7 +130,7 @@ def test_fmu_failure_names_component_and_carries_its_log(fmus, tmp_path, private
         run_system(system, tmp_path / "out")
     cause = err.value.__cause__
     assert isinstance(cause, FmiCallError)
-    assert cause.component == "integ" and cause.function == "fmi2DoStep" and cause.status == 4
+    assert cause.component == "integ" and cause.function == "fmi2DoStep" and cause.status == 3  # fmi2Error
     assert cause.time_s == 12 * DT
     assert any("injected failure at t=0.12" in m for m in cause.messages)
     assert err.value.result.steps == 12
