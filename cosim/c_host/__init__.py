@@ -15,13 +15,10 @@ needs for them.
 
 from __future__ import annotations
 
-import hashlib
 import os
-import shutil
 import subprocess
 import sys
 import sysconfig
-import tempfile
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -51,27 +48,13 @@ def build_host(cache_dir: Path | None = None) -> Path:
     Raises:
         HostError: no C compiler, or the compile failed (its message included).
     """
-    from fmu_controller.compiled_function import default_cache_dir
+    from cosim.c_compile import CompileError, compile_cached
 
-    source = SOURCE.read_bytes()
-    key = hashlib.sha256(source).hexdigest()[:16]
-    cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
-    exe = cache / f"fmi2_host_{key}"
-    if exe.is_file():
-        return exe
-    compiler = shutil.which(os.environ.get("CC", "cc")) or shutil.which("gcc")
-    if compiler is None:
-        raise HostError("no C compiler found (cc, gcc; or set CC): the C host cannot be built")
-    cache.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(dir=cache) as tmp:
-        out = Path(tmp) / exe.name
-        done = subprocess.run([compiler, "-std=c11", "-O1", "-Wall", "-I", str(_fmi_headers()), str(SOURCE),
-                               "-o", str(out), "-ldl"], capture_output=True, text=True, timeout=120)
-        if done.returncode != 0:
-            raise HostError(f"compiling {SOURCE.name} with {compiler} failed ({done.returncode}):\n"
-                            f"{done.stderr.strip()[:2000]}")
-        os.replace(out, exe)  # atomic: a concurrent builder sees no file or the whole program
-    return exe
+    try:
+        return compile_cached(SOURCE, "fmi2_host", ["-std=c11", "-O1", "-Wall", "-I", str(_fmi_headers()), "-ldl"],
+                              cache_dir=cache_dir)
+    except CompileError as exc:
+        raise HostError(f"the C host cannot be built: {exc}") from exc
 
 
 def libpython() -> Path:

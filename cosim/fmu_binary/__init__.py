@@ -13,13 +13,8 @@ the identifier and the Python version, so ``cosim build`` compiles each once per
 
 from __future__ import annotations
 
-import hashlib
-import os
-import shutil
-import subprocess
 import sys
 import sysconfig
-import tempfile
 from pathlib import Path
 
 SOURCE = Path(__file__).with_name("fmi2_pyslave.c")
@@ -37,8 +32,6 @@ def build_slave_library(model_identifier: str, cache_dir: Path | None = None) ->
     Raises:
         NativeBuildError: not on Linux, no C compiler, missing headers, or the compile failed.
     """
-    from fmu_controller.compiled_function import default_cache_dir
-
     if not model_identifier.isidentifier():
         raise ValueError(f"model_identifier: expected a Python identifier, got {model_identifier!r}")
     if not sys.platform.startswith("linux"):
@@ -49,24 +42,12 @@ def build_slave_library(model_identifier: str, cache_dir: Path | None = None) ->
     include = Path(sysconfig.get_paths()["include"])
     if not (include / "Python.h").is_file():
         raise NativeBuildError(f"Python.h not found in {include} (install the Python development headers)")
-    source = SOURCE.read_bytes()
-    key = hashlib.sha256(source + model_identifier.encode() + sys.version.encode()).hexdigest()[:16]
-    cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
-    lib = cache / f"fmi2_pyslave_{model_identifier}_{key}.so"
-    if lib.is_file():
-        return lib
-    compiler = shutil.which(os.environ.get("CC", "cc")) or shutil.which("gcc")
-    if compiler is None:
-        raise NativeBuildError("no C compiler found (cc, gcc; or set CC)")
-    cache.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(dir=cache) as tmp:
-        out = Path(tmp) / lib.name
-        done = subprocess.run([compiler, "-std=c11", "-O2", "-fPIC", "-shared", "-Wall",
-                               f"-DMODEL_IDENTIFIER={model_identifier}", "-I", str(include), "-I", str(fmi_headers),
-                               str(SOURCE), "-o", str(out), "-lpthread"],
-                              capture_output=True, text=True, timeout=120)
-        if done.returncode != 0:
-            raise NativeBuildError(f"compiling {SOURCE.name} with {compiler} failed ({done.returncode}):\n"
-                                   f"{done.stderr.strip()[:2000]}")
-        os.replace(out, lib)  # atomic: a concurrent build sees no file or the whole library
-    return lib
+    from cosim.c_compile import CompileError, compile_cached
+
+    flags = ["-std=c11", "-O2", "-fPIC", "-shared", "-Wall", f"-DMODEL_IDENTIFIER={model_identifier}",
+             "-I", str(include), "-I", str(fmi_headers), "-lpthread"]
+    try:
+        return compile_cached(SOURCE, f"fmi2_pyslave_{model_identifier}", flags, suffix=".so",
+                              depends_on=sys.version.encode(), cache_dir=cache_dir)
+    except CompileError as exc:
+        raise NativeBuildError(str(exc)) from exc
