@@ -2,10 +2,11 @@
 
 The controller core (:class:`fmu_controller.mpc.MpcController`) drives the plant core
 (:class:`plant_models.transmission.TendonPlant`) in this process, without FMUs, so the numbers
-are the controller's own cost per 10 ms step. Settings are Table II test 2 (tau_max 1 mN·m,
-velocity and acceleration bounds 100), T = 30 s, from the inverse-kinematics posture of the
-path's first point, with the trained torque model when it exists (else ``TorqueModel.random(0)``;
-the result says which). Every configuration runs the same number of steps from the same start;
+are the controller's own cost per 10 ms step. The controller is configured as the controller FMU
+configures itself (its parameters' start values, :func:`bench_config`) with Table II test 2's
+parameters (tau_max 1 mN·m, velocity and acceleration bounds 100, T = 30 s), from the
+inverse-kinematics posture of the path's first point, with the trained torque model when it
+exists (else ``TorqueModel.random(0)``; the result says which). Every configuration runs the same number of steps from the same start;
 the first ``warmup_steps`` are left out of the statistics (allocation, first hot start).
 
 The system-level numbers come from :mod:`cosim.bench_system` in the same run: the 30 s closed
@@ -64,11 +65,22 @@ def _load_model(model_path: Path | None) -> tuple[Any, str]:
     return TorqueModel.random(0), "TorqueModel.random(0) (no trained model file)"
 
 
+#: The controller FMU parameters of the benchmark: Table II test 2 (systems/test2.toml).
+BENCH_PARAMETERS: dict[str, float] = {"T": 30.0, "s_ref": 1.0, "tau_max": 1.0, "theta_dot_max": 100.0,
+                                      "theta_ddot_max": 100.0}
+
+
 def bench_config(**overrides: Any) -> Any:
-    """The MpcConfig of the benchmark: Table II test 2 bounds, T = 30 s, plus ``overrides``."""
+    """The MpcConfig of the benchmark, plus ``overrides`` (MpcConfig fields).
+
+    Built as the controller FMU builds its own: from its parameters' start values
+    (:func:`fmu_controller.controller_spec.default_parameters`) with :data:`BENCH_PARAMETERS` set,
+    so the benchmark measures the controller users run.
+    """
+    from fmu_controller import controller_spec
     from fmu_controller.mpc_config import MpcConfig
 
-    fields = dict(tau_max_mnm=1.0, theta_dot_max_rad_s=100.0, theta_ddot_max_rad_s2=100.0, path_period_s=30.0)
+    fields = controller_spec.config_fields({**controller_spec.default_parameters(), **BENCH_PARAMETERS})
     fields.update(overrides)
     return MpcConfig(**fields)
 
@@ -160,7 +172,7 @@ def run_bench(out_path: str | Path, *, steps: int = 300, nlp_steps: int = 100, w
     training, and OTHER_KEYS (None where not measured).
     Raises ValueError for step counts that leave nothing to measure.
     """
-    from fmu_controller.mpc_config import QP_BACKENDS, MpcConfig
+    from fmu_controller.mpc_config import QP_BACKENDS
 
     if steps <= warmup_steps or nlp_steps <= warmup_steps or warmup_steps < 0:
         raise ValueError(f"steps, nlp_steps: expected > warmup_steps = {warmup_steps}, got {steps}, {nlp_steps}")
@@ -168,7 +180,8 @@ def run_bench(out_path: str | Path, *, steps: int = 300, nlp_steps: int = 100, w
     if unknown:
         raise ValueError(f"backends: expected names from {list(QP_BACKENDS)}, got {unknown}")
     model, model_name = _load_model(model_path)
-    default_backend = MpcConfig().backend
+    base = bench_config()
+    default_backend = base.backend
     rows: list[tuple[str, dict[str, Any]]] = [(b, {"backend": b}) for b in backends]
     if active_set:
         rows.append((ACTIVE_SET_ROW, {"backend": "qpoases", "qp_active_set": True}))
@@ -189,8 +202,10 @@ def run_bench(out_path: str | Path, *, steps: int = 300, nlp_steps: int = 100, w
     result.update({
         "default_backend": default_backend,
         "model": model_name,
-        "settings": {"tau_max_mnm": 1.0, "theta_dot_max_rad_s": 100.0, "theta_ddot_max_rad_s2": 100.0,
-                     "path_period_s": 30.0, "steps": steps, "nlp_steps": nlp_steps, "warmup_steps": warmup_steps},
+        "settings": {"tau_max_mnm": base.tau_max_mnm[0], "theta_dot_max_rad_s": base.theta_dot_max_rad_s[0],
+                     "theta_ddot_max_rad_s2": base.theta_ddot_max_rad_s2[0], "path_period_s": base.path_period_s,
+                     "velocity_anchor": base.velocity_anchor, "steps": steps, "nlp_steps": nlp_steps,
+                     "warmup_steps": warmup_steps},
         "mpc_step_us": step_us,
         "nlp_reference_step_us": {"median": nlp_stats["median"], "p99": nlp_stats["p99"]},
         "speedup_vs_nlp": speedup,

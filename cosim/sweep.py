@@ -76,6 +76,7 @@ import numpy as np
 from cosim.errors import ConfigError
 from cosim.fmu_build import DEFAULT_FMU_DIR, REPO_ROOT
 from cosim.system import ParamValue
+from fmu_controller import controller_spec
 
 log = logging.getLogger(__name__)
 
@@ -92,9 +93,9 @@ RESULTS_PNG = "results.png"
 TASK_JSON = "task.json"
 _SUMMARY_JSON = "summary.json"  # cosim.tracking_report.SUMMARY_JSON; not imported: workers stay light
 _RUN_JSON = "run.json"  # cosim.master.RUN_JSON
-#: The controller FMU's defaults: the paper's weights (fmu_controller.controller_spec).
-PAPER_WEIGHTS: Mapping[str, float] = {"controller.w_p": 1e8, "controller.w_s": 10.0, "controller.w_t": 1e2,
-                                      "controller.w_a": 1e-2}
+#: The controller FMU's defaults of the paper's weights: its parameters' start values.
+PAPER_WEIGHTS: Mapping[str, float] = {f"controller.{p.name}": p.start for p in controller_spec.PARAMETERS
+                                      if p.name in ("w_p", "w_s", "w_t", "w_a")}
 
 
 class SweepConfigError(ConfigError):

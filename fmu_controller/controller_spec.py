@@ -13,15 +13,19 @@ at t_k+1 pairs the plant's measured state with the point it was sent toward.
 
 from __future__ import annotations
 
+import dataclasses
 import math
-from dataclasses import dataclass
-from typing import Any
+from typing import Any, Mapping
 
+from fmu_controller.errors import MpcConfigError
+from fmu_controller.mpc_config import MpcConfig
+from fmu_controller.supervisor import SupervisorConfig
 from plant_models.contract import (APPLIED_POINT, APPLIED_STEP, CMD_STEP, CMD_VALID, PLAN_POINTS, PLANT_INPUTS,
                                    PLANT_OUTPUTS, STATE_VALID, Signal, names, of_type, plan_signals, plan_theta_name,
                                    reals)
 from plant_models.model_structure import CONSTANT, Dependencies
 from plant_models.params import MOTOR_NAMES, TORQUE_NAMES
+from plant_models.variable_spec import VariableSpec
 
 
 def _inputs() -> list[Signal]:
@@ -140,171 +144,159 @@ def output_dependencies() -> dict[str, Dependencies]:
 
 
 # --- parameters -----------------------------------------------------------------------------------
+#
+# One row per FMU parameter: its name, unit and description, and the field of the core's
+# configuration it sets. Its start value and FMI type are read from that field's default in
+# MpcConfig (or SupervisorConfig): the core's defaults are the FMU's, written once.
 
-@dataclass(frozen=True, kw_only=True)
-class FmuParameter:
-    """A tunable parameter of the controller FMU (causality parameter, variability fixed).
+#: MpcConfig fields whose None the FMU writes as 0 (an FMI Real has no None): "no budget".
+_ZERO_IS_NONE: tuple[str, ...] = ("solve_time_budget_s",)
+_FMI_TYPES: dict[type, str] = {float: "Real", int: "Integer", bool: "Integer", str: "String"}
 
-    ``config_field``: the MpcConfig field it sets (None: handled by the wrapper, or by
-    :func:`config_from_parameters` itself).
+
+def _parameter(config: type, name: str, unit: str, field: str | None, description: str, *,
+               index: int | None = None, start: Any = None) -> VariableSpec:
+    """The FMU parameter ``name`` that sets ``config.field`` (entry ``index`` of a per-motor field).
+
+    Its start is the field's default (None of a :data:`_ZERO_IS_NONE` field: 0.0, True: 1), its
+    type follows from the start; ``start`` is given only for a parameter with no field.
     """
-
-    name: str
-    type: str  # "Real", "Integer" or "String"
-    unit: str  # "" for Integer/String
-    description: str
-    start: float | int | str
-    config_field: str | None
-
-
-def _parameters() -> list[FmuParameter]:
-    from plant_models.params import THETA_MAX_RAD, PATH_ALPHA_F_RAD, PATH_RADIUS_M, PATH_Z_M
-
-    out = [
-        FmuParameter(name="tau_max", type="Real", unit="mN.m", start=1.0, config_field="tau_max_mnm",
-                     description="torque bound, all six motors: -tau_max <= torque <= tau_max (2f), softened by slacks"),
-        FmuParameter(name="theta_dot_max", type="Real", unit="rad/s", start=10.0, config_field="theta_dot_max_rad_s",
-                     description="velocity bound, all motors (2d), hard"),
-        FmuParameter(name="theta_ddot_max", type="Real", unit="rad/s2", start=10.0,
-                     config_field="theta_ddot_max_rad_s2", description="acceleration bound, all motors (2e), hard"),
-    ]
-    out += [FmuParameter(name=f"theta_max_{m}", type="Real", unit="rad", start=b, config_field=None,
-                         description=f"position bound of motor {m}: -theta_max <= theta <= theta_max (2c), hard")
-            for m, b in zip(MOTOR_NAMES, THETA_MAX_RAD)]
-    out += [
-        FmuParameter(name="T", type="Real", unit="s", start=30.0, config_field="path_period_s",
-                     description="desired period of the path, eq. (4): xi advances by s*dt/T"),
-        FmuParameter(name="s_ref", type="Real", unit="1", start=1.0, config_field="s_ref",
-                     description="reference path-speed factor, 0..1"),
-        FmuParameter(name="path_radius", type="Real", unit="m", start=PATH_RADIUS_M, config_field="path_radius_m",
-                     description="circle radius r of the path"),
-        FmuParameter(name="path_z", type="Real", unit="m", start=PATH_Z_M, config_field="path_z_m",
-                     description="constant height z of the path"),
-        FmuParameter(name="alpha_f", type="Real", unit="rad", start=PATH_ALPHA_F_RAD, config_field="path_alpha_f_rad",
-                     description="final path angle alpha_f (4*pi: two loops)"),
-        FmuParameter(name="N", type="Integer", unit="", start=10, config_field="horizon",
-                     description="prediction horizon in steps"),
-        FmuParameter(name="w_p", type="Real", unit="1", start=1e8, config_field="w_p",
-                     description="position-error weight Wp (each axis, on metres)"),
-        FmuParameter(name="w_s", type="Real", unit="1", start=10.0, config_field="w_s",
-                     description="path-speed weight Ws"),
-        FmuParameter(name="w_t", type="Real", unit="1", start=1e2, config_field="w_t",
-                     description="torque weight Wt (each motor, on mN.m)"),
-        FmuParameter(name="w_a", type="Real", unit="1", start=1e-2, config_field="w_a",
-                     description="acceleration weight Wa (each motor)"),
-        FmuParameter(name="w_sigma", type="Real", unit="1", start=1e6, config_field="w_sigma",
-                     description="slack weight W_sigma (each motor, on mN.m), > 0"),
-        FmuParameter(name="posture_weight", type="Real", unit="1", start=1e4, config_field="posture_weight",
-                     description="weight of the posture term that holds the two redundant directions"),
-        FmuParameter(name="qp_backend", type="String", unit="", start="daqp", config_field="backend",
-                     description="QP solver of the real-time iteration (casadi conic plugin)"),
-        FmuParameter(name="solver_mode", type="String", unit="", start="rti", config_field="solver_mode",
-                     description="rti (one QP per step) or nlp (ipopt to convergence, the reference)"),
-        FmuParameter(name="solve_time_budget", type="Real", unit="s", start=0.0, config_field="solve_time_budget_s",
-                     description="a solve that takes longer is not used: the fallback commands instead "
-                                 "(for real-time runs; 0: no budget)"),
-        FmuParameter(name="velocity_anchor", type="String", unit="", start="plan", config_field="velocity_anchor",
-                     description="plan: start each plan from the previous plan's velocity (the servo's lag "
-                                 "stays out of the plan); measured: from the measured velocity"),
-        FmuParameter(name="measurement_delay", type="Integer", unit="", start=-1,
-                     config_field="measurement_delay_steps",
-                     description="-1: the loop's delay read every step from the plant slot's echo (applied_step, "
-                                 "applied_point); 0..5: a fixed delay in steps between the measured state and the "
-                                 "moment a new command acts, for a plant slot that echoes nothing"),
-        FmuParameter(name="model_file", type="String", unit="", start="", config_field=None,
-                     description="torque-model .npz; empty: the trained model shipped in the FMU"),
-    ]
-    out += _supervisor_parameters()
-    return out
+    if field is not None:
+        start = {f.name: f.default for f in dataclasses.fields(config)}[field]
+        if index is not None:
+            start = start[index]
+        if start is None and field in _ZERO_IS_NONE:
+            start = 0.0
+        if isinstance(start, bool):
+            start = int(start)
+    typ = _FMI_TYPES[type(start)]
+    return VariableSpec(name=name, causality="parameter", variability="fixed", type=typ,
+                        unit=(unit if typ == "Real" else None), description=description, start=start, field=field,
+                        index=index)
 
 
-#: FMU parameter -> SupervisorConfig field (the supervisor is configured apart from the optimizer).
-SUPERVISOR_FIELDS: dict[str, str] = {
-    "supervisor": "enabled", "sup_tracking_error": "tracking_error_m", "sup_motor_gap": "motor_gap_rad",
-    "sup_motion_share": "motion_share", "sup_torque_limit": "torque_limit_mnm", "sup_torque_steps": "torque_steps",
-    "sup_echo_age": "echo_age_steps", "sup_stale_rate": "stale_rate",
-}
+def _mpc(name: str, unit: str, field: str, description: str, **kw: Any) -> VariableSpec:
+    return _parameter(MpcConfig, name, unit, field, description, **kw)
 
 
-def _supervisor_parameters() -> list[FmuParameter]:
-    from fmu_controller.supervisor import SupervisorConfig
-
-    d = SupervisorConfig()
-    return [
-        FmuParameter(name="supervisor", type="Integer", unit="", start=1, config_field=None,
-                     description="safety supervisor: 1 on (a breach latches a braking stop, status 6), 0 off"),
-        FmuParameter(name="sup_tracking_error", type="Real", unit="m", start=d.tracking_error_m, config_field=None,
-                     description="largest tip error per axis, |P(theta_meas) - P_d(xi of the applied plan point)|"),
-        FmuParameter(name="sup_motor_gap", type="Real", unit="rad", start=d.motor_gap_rad, config_field=None,
-                     description="largest |theta_meas - theta of the applied plan point|, any motor"),
-        FmuParameter(name="sup_motion_share", type="Real", unit="1", start=d.motion_share, config_field=None,
-                     description="largest share of a motor's planned motion over the last 20 fresh echoes (at least "
-                                 "0.2 rad of it) that may fail to arrive (a stalled motor)"),
-        FmuParameter(name="sup_torque_limit", type="Real", unit="mN.m", start=d.torque_limit_mnm, config_field=None,
-                     description="measured |tau| above this for sup_torque_steps consecutive steps is a fault"),
-        FmuParameter(name="sup_torque_steps", type="Integer", unit="", start=d.torque_steps, config_field=None,
-                     description="consecutive steps over sup_torque_limit that make a torque fault"),
-        FmuParameter(name="sup_echo_age", type="Integer", unit="", start=d.echo_age_steps, config_field=None,
-                     description="most steps the echo (applied_step, applied_point) may stay unchanged"),
-        FmuParameter(name="sup_stale_rate", type="Real", unit="1", start=d.stale_rate, config_field=None,
-                     description="largest share of the last 100 steps whose echo did not advance"),
-    ]
+def _sup(name: str, unit: str, field: str, description: str) -> VariableSpec:
+    return _parameter(SupervisorConfig, name, unit, field, description)
 
 
-PARAMETERS: tuple[FmuParameter, ...] = tuple(_parameters())
+#: Parameters that set MpcConfig fields.
+MPC_PARAMETERS: tuple[VariableSpec, ...] = (
+    _mpc("tau_max", "mN.m", "tau_max_mnm",
+         "torque bound, all six motors: -tau_max <= torque <= tau_max (2f), softened by slacks"),
+    _mpc("theta_dot_max", "rad/s", "theta_dot_max_rad_s", "velocity bound, all motors (2d), hard"),
+    _mpc("theta_ddot_max", "rad/s2", "theta_ddot_max_rad_s2", "acceleration bound, all motors (2e), hard"),
+    *(_mpc(f"theta_max_{m}", "rad", "theta_max_rad",
+           f"position bound of motor {m}: -theta_max <= theta <= theta_max (2c), hard", index=i)
+      for i, m in enumerate(MOTOR_NAMES)),
+    _mpc("T", "s", "path_period_s", "desired period of the path, eq. (4): xi advances by s*dt/T"),
+    _mpc("s_ref", "1", "s_ref", "reference path-speed factor, 0..1"),
+    _mpc("path_radius", "m", "path_radius_m", "circle radius r of the path"),
+    _mpc("path_z", "m", "path_z_m", "constant height z of the path"),
+    _mpc("alpha_f", "rad", "path_alpha_f_rad", "final path angle alpha_f (4*pi: two loops)"),
+    _mpc("N", "", "horizon", "prediction horizon in steps"),
+    _mpc("w_p", "1", "w_p", "position-error weight Wp (each axis, on metres)"),
+    _mpc("w_s", "1", "w_s", "path-speed weight Ws"),
+    _mpc("w_t", "1", "w_t", "torque weight Wt (each motor, on mN.m)"),
+    _mpc("w_a", "1", "w_a", "acceleration weight Wa (each motor)"),
+    _mpc("w_sigma", "1", "w_sigma", "slack weight W_sigma (each motor, on mN.m), > 0"),
+    _mpc("posture_weight", "1", "posture_weight",
+         "weight of the posture term that holds the two redundant directions"),
+    _mpc("qp_backend", "", "backend", "QP solver of the real-time iteration (casadi conic plugin)"),
+    _mpc("solver_mode", "", "solver_mode", "rti (one QP per step) or nlp (ipopt to convergence, the reference)"),
+    _mpc("solve_time_budget", "s", "solve_time_budget_s",
+         "a solve that takes longer is not used: the fallback commands instead (for real-time runs; 0: no budget)"),
+    _mpc("velocity_anchor", "", "velocity_anchor",
+         "plan: start each plan from the previous plan's velocity (the servo's lag stays out of the plan); "
+         "measured: from the measured velocity"),
+    _mpc("measurement_delay", "", "measurement_delay_steps",
+         "-1: the loop's delay read every step from the plant slot's echo (applied_step, applied_point); "
+         "0..5: a fixed delay in steps between the measured state and the moment a new command acts, for a "
+         "plant slot that echoes nothing"),
+)
+#: The wrapper's own parameter: which torque model to load.
+MODEL_FILE_PARAMETER = _parameter(MpcConfig, "model_file", "", None,
+                                  "torque-model .npz; empty: the trained model shipped in the FMU", start="")
+#: Parameters that set SupervisorConfig fields (the supervisor is configured apart from the optimizer).
+SUPERVISOR_PARAMETERS: tuple[VariableSpec, ...] = (
+    _sup("supervisor", "", "enabled", "safety supervisor: 1 on (a breach latches a braking stop, status 6), 0 off"),
+    _sup("sup_tracking_error", "m", "tracking_error_m",
+         "largest tip error per axis, |P(theta_meas) - P_d(xi of the applied plan point)|"),
+    _sup("sup_motor_gap", "rad", "motor_gap_rad", "largest |theta_meas - theta of the applied plan point|, any motor"),
+    _sup("sup_motion_share", "1", "motion_share",
+         "largest share of a motor's planned motion over the last 20 fresh echoes (at least 0.2 rad of it) that "
+         "may fail to arrive (a stalled motor)"),
+    _sup("sup_torque_limit", "mN.m", "torque_limit_mnm",
+         "measured |tau| above this for sup_torque_steps consecutive steps is a fault"),
+    _sup("sup_torque_steps", "", "torque_steps", "consecutive steps over sup_torque_limit that make a torque fault"),
+    _sup("sup_echo_age", "", "echo_age_steps",
+         "most steps the echo (applied_step, applied_point) may stay unchanged"),
+    _sup("sup_stale_rate", "1", "stale_rate", "largest share of the last 100 steps whose echo did not advance"),
+)
+#: Every parameter, in registration order.
+PARAMETERS: tuple[VariableSpec, ...] = MPC_PARAMETERS + (MODEL_FILE_PARAMETER,) + SUPERVISOR_PARAMETERS
 
 
-def config_from_parameters(values: dict[str, Any]) -> Any:
-    """MpcConfig from the FMU's parameter values (name -> value); raises MpcConfigError naming the FMU parameter."""
-    from fmu_controller.errors import MpcConfigError
-    from fmu_controller.mpc_config import MpcConfig
+def default_parameters() -> dict[str, float | int | str]:
+    """Every parameter's start value (name -> value): what an FMU whose parameters nobody set runs."""
+    return {p.name: p.start for p in PARAMETERS}
 
+
+def config_fields(values: Mapping[str, Any]) -> dict[str, Any]:
+    """The MpcConfig keyword arguments for the FMU's parameter values (name -> value), unchecked."""
     fields: dict[str, Any] = {}
-    for p in PARAMETERS:
-        if p.config_field is not None:
-            fields[p.config_field] = values[p.name]
-    fields["theta_max_rad"] = tuple(values[f"theta_max_{m}"] for m in MOTOR_NAMES)
-    if fields["solve_time_budget_s"] == 0:  # the FMU's "no budget"
-        fields["solve_time_budget_s"] = None
-    for m, bound in zip(MOTOR_NAMES, fields["theta_max_rad"]):
+    vectors: dict[str, dict[int, Any]] = {}
+    for p in MPC_PARAMETERS:
+        if p.index is None:
+            fields[p.field] = values[p.name]
+        else:
+            vectors.setdefault(p.field, {})[p.index] = values[p.name]
+    for field, entries in vectors.items():
+        fields[field] = tuple(entries[i] for i in sorted(entries))
+    for field in _ZERO_IS_NONE:
+        if fields[field] == 0:  # the FMU's "no budget"
+            fields[field] = None
+    return fields
+
+
+def config_from_parameters(values: Mapping[str, Any]) -> MpcConfig:
+    """MpcConfig from the FMU's parameter values (name -> value); raises MpcConfigError naming the FMU parameter."""
+    for p in MPC_PARAMETERS:
         # MpcConfig reports a non-finite entry for the whole vector; name the motor's parameter here.
-        if not (isinstance(bound, (int, float)) and math.isfinite(bound)):
-            raise MpcConfigError(f"parameter theta_max_{m}: expected a finite number, got {bound!r}")
+        bound = values[p.name]
+        if p.index is not None and not (isinstance(bound, (int, float)) and math.isfinite(bound)):
+            raise MpcConfigError(f"parameter {p.name}: expected a finite number, got {bound!r}", field=p.field,
+                                 index=p.index)
     try:
-        return MpcConfig(**fields)
+        return MpcConfig(**config_fields(values))
     except MpcConfigError as exc:
-        raise MpcConfigError(f"parameter {_fmu_parameter_of(str(exc))}: {exc}") from exc
+        raise MpcConfigError(f"parameter {_parameter_of(MPC_PARAMETERS, exc)}: {exc}", field=exc.field,
+                             index=exc.index) from exc
 
 
-def supervisor_from_parameters(values: dict[str, Any]) -> Any:
+def supervisor_from_parameters(values: Mapping[str, Any]) -> SupervisorConfig:
     """SupervisorConfig from the FMU's parameter values; raises MpcConfigError naming the FMU parameter."""
-    from fmu_controller.errors import MpcConfigError
-    from fmu_controller.supervisor import SupervisorConfig
-
     switch = values["supervisor"]
     if isinstance(switch, bool) or switch not in (0, 1):
-        raise MpcConfigError(f"parameter supervisor: expected 1 (on) or 0 (off), got {switch!r}")
-    fields = {field: values[name] for name, field in SUPERVISOR_FIELDS.items() if name != "supervisor"}
+        raise MpcConfigError(f"parameter supervisor: expected 1 (on) or 0 (off), got {switch!r}", field="enabled")
+    fields = {p.field: values[p.name] for p in SUPERVISOR_PARAMETERS if p.field != "enabled"}
     try:
         return SupervisorConfig(enabled=switch == 1, **fields)
     except MpcConfigError as exc:
-        field = str(exc).split(":", 1)[0]
-        name = next((n for n, f in SUPERVISOR_FIELDS.items() if f == field), field)
-        raise MpcConfigError(f"parameter {name}: {exc}") from exc
+        raise MpcConfigError(f"parameter {_parameter_of(SUPERVISOR_PARAMETERS, exc)}: {exc}", field=exc.field,
+                             index=exc.index) from exc
 
 
-def _fmu_parameter_of(message: str) -> str:
-    """The FMU parameter behind an MpcConfigError message ``"<field>[<i>]: ..."``."""
-    field, _, index = message.split(":", 1)[0].partition("[")
-    if field in ("theta_max_rad", "theta_min_rad"):
-        return f"theta_max_{MOTOR_NAMES[int(index.rstrip(']'))]}" if index else "theta_max_*"
-    for p in PARAMETERS:  # exact names first: "w_sigma" also starts with "w_s"
-        if p.config_field == field:
-            return p.name
-    for p in PARAMETERS:
-        if p.config_field is not None and field.startswith(p.config_field.rsplit("_max", 1)[0]):
-            return p.name
-    return field
+def _parameter_of(table: tuple[VariableSpec, ...], exc: MpcConfigError) -> str:
+    """The FMU parameter behind a configuration error: the row of its field (and motor), looked up."""
+    rows = [p for p in table if p.field == exc.field]
+    exact = [p for p in rows if p.index == exc.index]
+    if exact or rows:
+        return ", ".join(p.name for p in (exact or rows))
+    return str(exc.field)  # a field the FMU does not expose (cannot come from its parameters)
 
 
 def variable_units() -> dict[str, str]:

@@ -32,7 +32,18 @@ class TrainingConfigError(ControllerError, ValueError):
 
 
 class MpcConfigError(ControllerError, ValueError):
-    """An MPC configuration field is out of range; the message names the field, value and expectation."""
+    """An MPC or supervisor configuration field is out of range; the message names the field, value and
+    expectation.
+
+    ``field``: the configuration field at fault, as data (None: no single field), so a caller that
+    exposes the field under another name (the controller FMU's parameters) looks it up instead of
+    parsing the message; ``index``: the entry of a per-motor field (None: the whole field).
+    """
+
+    def __init__(self, message: str, *, field: str | None = None, index: int | None = None) -> None:
+        super().__init__(message)
+        self.field = field
+        self.index = index
 
 
 class MpcBuildError(ControllerError, RuntimeError):

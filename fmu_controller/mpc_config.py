@@ -5,10 +5,13 @@ Wp = 1e8 (P in m), Ws = 10, Wt = 1e2 (torques in mN·m), Wa = 1e-2, Wsigma = 1e6
 position bounds ±[280, 55, 47, 74, 74] rad and the path of eq. (4). Velocity, acceleration and
 torque bounds default to Table II test 1 (±10 rad/s, ±10 rad/s², ±1 mN·m).
 
+These defaults are the controller FMU's too: every start value of its parameter table
+(:mod:`fmu_controller.controller_spec`) is read from the fields here, never written again.
+
 Per-motor fields accept a scalar (same value for every motor) or a sequence of 5 (6 for the
 torques); they are stored as tuples of floats. A lower bound left at None mirrors the upper one.
 Every check raises :class:`~fmu_controller.errors.MpcConfigError` naming the field, the value and
-what was expected.
+what was expected; the field (and the motor's index) are also its ``field`` and ``index``.
 """
 
 from __future__ import annotations
@@ -48,11 +51,14 @@ def _vector(name: str, value: Any, n: int) -> Floats:
         try:
             items = [float(v) for v in value]
         except (TypeError, ValueError) as exc:
-            raise MpcConfigError(f"{name}: expected a number or a sequence of {n} numbers, got {value!r}") from exc
+            raise MpcConfigError(f"{name}: expected a number or a sequence of {n} numbers, got {value!r}",
+                                 field=name) from exc
         if len(items) != n:
-            raise MpcConfigError(f"{name}: expected {n} values, got {len(items)} ({value!r})")
-    if not all(math.isfinite(v) for v in items):
-        raise MpcConfigError(f"{name}: expected finite values, got {value!r}")
+            raise MpcConfigError(f"{name}: expected {n} values, got {len(items)} ({value!r})", field=name)
+    bad = [i for i, v in enumerate(items) if not math.isfinite(v)]
+    if bad:  # a sequence's first non-finite entry is named; a scalar is the whole field
+        raise MpcConfigError(f"{name}: expected finite values, got {value!r}", field=name,
+                             index=None if isinstance(value, (int, float)) else bad[0])
     return tuple(items)
 
 
@@ -84,9 +90,9 @@ class MpcConfig:
     qp_max_iter, nlp_max_iter: iteration limits of the QP backend and ipopt.
     feasibility_tol: how far a solver's answer may break a constraint before it counts as failed,
         and the change above which the shield reports a repair (rad, rad/s, rad/s², mN·m).
-    velocity_anchor: one of VELOCITY_ANCHORS. "plan" (always the velocity of the plan at the
-        handover point, whatever the measurement says) suits a position-servoed plant whose measured
-        velocity lags the command (the servo closes the loop on the commanded motion).
+    velocity_anchor: one of VELOCITY_ANCHORS. "plan" (the default, always the velocity of the plan
+        at the handover point, whatever the measurement says) suits a position-servoed plant whose
+        measured velocity lags the command (the servo closes the loop on the commanded motion).
     qp_active_set: solve each QP first with the hot-started, KKT-verified active-set method of
         :mod:`fmu_controller.qp_active_set` (exact: it returns the QP's unique solution or hands
         the QP to ``backend``).
@@ -132,7 +138,7 @@ class MpcConfig:
     backend: str = "daqp"
     solver_mode: str = "rti"
     rti_iterations: int = 1
-    velocity_anchor: str = "measured"
+    velocity_anchor: str = "plan"
     qp_max_iter: int = 1000
     nlp_max_iter: int = 200
     feasibility_tol: float = 1e-6
@@ -144,81 +150,92 @@ class MpcConfig:
     def __post_init__(self) -> None:
         n, nt = P.N_MOTORS, P.N_TORQUES
         if isinstance(self.horizon, bool) or not isinstance(self.horizon, int) or self.horizon < 1:
-            raise MpcConfigError(f"horizon: expected an integer >= 1, got {self.horizon!r}")
+            raise MpcConfigError(f"horizon: expected an integer >= 1, got {self.horizon!r}", field="horizon")
         if not (isinstance(self.dt_s, (int, float)) and abs(float(self.dt_s) - P.STEP_S) < 1e-12):
-            raise MpcConfigError(f"dt_s: expected {P.STEP_S} (the FMU communication step), got {self.dt_s!r}")
+            raise MpcConfigError(f"dt_s: expected {P.STEP_S} (the FMU communication step), got {self.dt_s!r}",
+                                 field="dt_s")
         pairs = (("theta", "_rad", n), ("theta_dot", "_rad_s", n), ("theta_ddot", "_rad_s2", n), ("tau", "_mnm", nt))
         for stem, unit, size in pairs:
             hi_name, lo_name = f"{stem}_max{unit}", f"{stem}_min{unit}"
             hi = _vector(hi_name, getattr(self, hi_name), size)
             lo_raw = getattr(self, lo_name)
             lo = tuple(-v for v in hi) if lo_raw is None else _vector(lo_name, lo_raw, size)
+            at_fault = hi_name if lo_raw is None else lo_name  # a mirrored lower bound is the upper one's
             for i, (a, b) in enumerate(zip(lo, hi)):
                 if not a < b:
-                    raise MpcConfigError(f"{lo_name}[{i}]: expected below {hi_name}[{i}] = {b}, got {a}")
+                    raise MpcConfigError(f"{lo_name}[{i}]: expected below {hi_name}[{i}] = {b}, got {a}",
+                                         field=at_fault, index=i)
             object.__setattr__(self, hi_name, hi)
             object.__setattr__(self, lo_name, lo)
         for i, (a, b) in enumerate(zip(self.theta_dot_min_rad_s, self.theta_dot_max_rad_s)):
             if not a <= 0.0 <= b:
                 raise MpcConfigError(
-                    f"theta_dot bounds[{i}]: expected min <= 0 <= max (standing still allowed), got [{a}, {b}]")
+                    f"theta_dot bounds[{i}]: expected min <= 0 <= max (standing still allowed), got [{a}, {b}]",
+                    field="theta_dot_max_rad_s" if b < 0.0 else "theta_dot_min_rad_s", index=i)
         for i, (a, b) in enumerate(zip(self.theta_ddot_min_rad_s2, self.theta_ddot_max_rad_s2)):
             if not a < 0.0 < b:
                 raise MpcConfigError(
-                    f"theta_ddot bounds[{i}]: expected min < 0 < max (every motor must brake), got [{a}, {b}]")
+                    f"theta_ddot bounds[{i}]: expected min < 0 < max (every motor must brake), got [{a}, {b}]",
+                    field="theta_ddot_max_rad_s2" if b <= 0.0 else "theta_ddot_min_rad_s2", index=i)
         for name, size in (("w_p", 3), ("w_t", nt), ("w_a", n), ("w_sigma", nt)):
             vec = _vector(name, getattr(self, name), size)
             if any(v < 0.0 for v in vec):
-                raise MpcConfigError(f"{name}: expected weights >= 0, got {list(vec)}")
+                raise MpcConfigError(f"{name}: expected weights >= 0, got {list(vec)}", field=name)
             object.__setattr__(self, name, vec)
         for name in ("w_s", "posture_weight"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0.0):
-                raise MpcConfigError(f"{name}: expected a finite weight >= 0, got {value!r}")
+                raise MpcConfigError(f"{name}: expected a finite weight >= 0, got {value!r}", field=name)
             object.__setattr__(self, name, float(value))
         if min(self.w_sigma) <= 0.0:
-            raise MpcConfigError(f"w_sigma: expected weights > 0 (the slacks must cost), got {list(self.w_sigma)}")
+            raise MpcConfigError(f"w_sigma: expected weights > 0 (the slacks must cost), got {list(self.w_sigma)}",
+                                 field="w_sigma")
         positive = {"path_radius_m": self.path_radius_m, "path_period_s": self.path_period_s,
                     "feasibility_tol": self.feasibility_tol, "fallback_tol_rad": self.fallback_tol_rad}
         for name, value in positive.items():
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0.0):
-                raise MpcConfigError(f"{name}: expected a finite number > 0, got {value!r}")
+                raise MpcConfigError(f"{name}: expected a finite number > 0, got {value!r}", field=name)
         for name in ("path_z_m", "path_alpha_f_rad"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value)):
-                raise MpcConfigError(f"{name}: expected a finite number, got {value!r}")
+                raise MpcConfigError(f"{name}: expected a finite number, got {value!r}", field=name)
         if not (isinstance(self.s_ref, (int, float)) and 0.0 <= self.s_ref <= 1.0):
-            raise MpcConfigError(f"s_ref: expected a number in [0, 1] (eq. 2g), got {self.s_ref!r}")
+            raise MpcConfigError(f"s_ref: expected a number in [0, 1] (eq. 2g), got {self.s_ref!r}", field="s_ref")
         if not (isinstance(self.viability_factor, (int, float)) and math.isfinite(self.viability_factor)
                 and self.viability_factor >= 1.0):
             raise MpcConfigError(
                 f"viability_factor: expected a finite number >= 1 (below 1 the braking set is not "
-                f"control-invariant), got {self.viability_factor!r}")
+                f"control-invariant), got {self.viability_factor!r}", field="viability_factor")
         if self.backend not in QP_BACKENDS:
-            raise MpcConfigError(f"backend: expected one of {list(QP_BACKENDS)}, got {self.backend!r}")
+            raise MpcConfigError(f"backend: expected one of {list(QP_BACKENDS)}, got {self.backend!r}",
+                                 field="backend")
         if self.solver_mode not in SOLVER_MODES:
-            raise MpcConfigError(f"solver_mode: expected one of {list(SOLVER_MODES)}, got {self.solver_mode!r}")
+            raise MpcConfigError(f"solver_mode: expected one of {list(SOLVER_MODES)}, got {self.solver_mode!r}",
+                                 field="solver_mode")
         if self.velocity_anchor not in VELOCITY_ANCHORS:
             raise MpcConfigError(
-                f"velocity_anchor: expected one of {list(VELOCITY_ANCHORS)}, got {self.velocity_anchor!r}")
+                f"velocity_anchor: expected one of {list(VELOCITY_ANCHORS)}, got {self.velocity_anchor!r}",
+                field="velocity_anchor")
         for name in ("rti_iterations", "qp_max_iter", "nlp_max_iter"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise MpcConfigError(f"{name}: expected an integer >= 1, got {value!r}")
+                raise MpcConfigError(f"{name}: expected an integer >= 1, got {value!r}", field=name)
         if not isinstance(self.qp_active_set, bool):
-            raise MpcConfigError(f"qp_active_set: expected True or False, got {self.qp_active_set!r}")
+            raise MpcConfigError(f"qp_active_set: expected True or False, got {self.qp_active_set!r}",
+                                 field="qp_active_set")
         budget = self.solve_time_budget_s
         if budget is not None:
             if isinstance(budget, bool) or not (isinstance(budget, (int, float)) and math.isfinite(budget)
                                                 and budget > 0.0):
                 raise MpcConfigError(f"solve_time_budget_s: expected None or a finite number > 0 (seconds), "
-                                     f"got {budget!r}")
+                                     f"got {budget!r}", field="solve_time_budget_s")
             object.__setattr__(self, "solve_time_budget_s", float(budget))
         delay = self.measurement_delay_steps
         if (isinstance(delay, bool) or not isinstance(delay, int)
                 or not ECHO_DELAY <= delay <= MAX_MEASUREMENT_DELAY_STEPS):
             raise MpcConfigError(f"measurement_delay_steps: expected {ECHO_DELAY} (from the echo) or an integer "
-                                 f"from 0 to {MAX_MEASUREMENT_DELAY_STEPS}, got {delay!r}")
+                                 f"from 0 to {MAX_MEASUREMENT_DELAY_STEPS}, got {delay!r}",
+                                 field="measurement_delay_steps")
         object.__setattr__(self, "dt_s", float(self.dt_s))
 
     # --- derived quantities -----------------------------------------------------------------------

@@ -70,7 +70,7 @@ class SupervisorConfig:
     torque_limit_mnm, torque_steps: |measured torque| above the limit for this many consecutive steps.
     echo_age_steps: most steps the echo may stay unchanged (the robot follows a 10-point plan).
     stale_rate: largest share of the last STALE_WINDOW steps without a new echo, in (0, 1].
-    Raises MpcConfigError naming the field, the value and the expectation.
+    Raises MpcConfigError naming the field (also as its ``field``), the value and the expectation.
     """
 
     enabled: bool = True
@@ -84,23 +84,24 @@ class SupervisorConfig:
 
     def __post_init__(self) -> None:
         if not isinstance(self.enabled, bool):
-            raise MpcConfigError(f"supervisor enabled: expected True or False, got {self.enabled!r}")
+            raise MpcConfigError(f"supervisor enabled: expected True or False, got {self.enabled!r}", field="enabled")
         for name in ("tracking_error_m", "motor_gap_rad", "torque_limit_mnm"):
             value = getattr(self, name)
             if isinstance(value, bool) or not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-                raise MpcConfigError(f"{name}: expected a finite number > 0, got {value!r}")
+                raise MpcConfigError(f"{name}: expected a finite number > 0, got {value!r}", field=name)
             object.__setattr__(self, name, float(value))
         for name in ("torque_steps", "echo_age_steps"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= 1000:
-                raise MpcConfigError(f"{name}: expected an integer from 1 to 1000 (steps), got {value!r}")
+                raise MpcConfigError(f"{name}: expected an integer from 1 to 1000 (steps), got {value!r}",
+                                     field=name)
         share = self.motion_share
         if isinstance(share, bool) or not (isinstance(share, (int, float)) and math.isfinite(share) and 0 < share <= 1):
-            raise MpcConfigError(f"motion_share: expected a number in (0, 1], got {share!r}")
+            raise MpcConfigError(f"motion_share: expected a number in (0, 1], got {share!r}", field="motion_share")
         object.__setattr__(self, "motion_share", float(share))
         rate = self.stale_rate
         if isinstance(rate, bool) or not (isinstance(rate, (int, float)) and math.isfinite(rate) and 0 < rate <= 1):
-            raise MpcConfigError(f"stale_rate: expected a number in (0, 1], got {rate!r}")
+            raise MpcConfigError(f"stale_rate: expected a number in (0, 1], got {rate!r}", field="stale_rate")
         object.__setattr__(self, "stale_rate", float(rate))
 
 

@@ -1,4 +1,4 @@
-"""The pythonfmu variable for one :class:`~plant_models.plant_spec.VariableSpec`, backed by a dict.
+"""The pythonfmu variable for one :class:`~plant_models.variable_spec.VariableSpec`, backed by a dict.
 
 Shared by the plant-slot wrappers (``MicroIgesPlant``, ``HilAdapter``), whose variables are the
 same records: the getter reads ``values[name]``, the setter (inputs and parameters only) stores
@@ -11,7 +11,7 @@ from typing import Any
 
 from pythonfmu import Boolean, Fmi2Causality, Fmi2Variability, Integer, Real, String
 
-from plant_models.plant_spec import VariableSpec
+from plant_models.variable_spec import VariableSpec
 
 _KINDS = {"Real": (Real, float), "Integer": (Integer, int), "Boolean": (Boolean, bool), "String": (String, str)}
 

@@ -14,60 +14,16 @@ this module checks that at import.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from typing import Callable, Mapping
 
 from plant_models.contract import (APPLIED_POINT, APPLIED_STEP, BRAKE_DECEL, CMD_STEP, CMD_VALID, PLAN_POINTS, PLANT_INPUTS,
-                                   PLANT_OUTPUTS, PLANT_TRUTH_OUTPUTS, Signal, of_type, plan_theta_dot_name,
+                                   PLANT_OUTPUTS, PLANT_TRUTH_OUTPUTS, of_type, plan_theta_dot_name,
                                    plan_theta_name, reals)
 from plant_models.model_structure import CONSTANT, Dependencies
 from plant_models.params import MOTOR_NAMES, THETA_MAX_RAD
 from plant_models.plant_params import PlantConfigError, PlantParams
 from plant_models.transmission import N_OUTPUTS, OUTPUT_LAYOUT, TendonPlant
-
-_CAUSALITIES = ("input", "output", "parameter")
-_VARIABILITIES = ("continuous", "discrete", "fixed")
-_TYPES = ("Real", "Integer", "Boolean", "String")
-
-
-@dataclass(frozen=True, kw_only=True)
-class VariableSpec:
-    """One scalar FMI variable of a plant-slot FMU (the plant's; the HIL adapter's reuse it).
-
-    ``causality``: input, output or parameter. ``variability``: continuous (Real inputs and
-    outputs), discrete (Integer outputs, Boolean inputs and outputs), fixed (parameters, set before
-    initialisation). ``unit``: FMI unit of a Real ("1" = dimensionless); None otherwise (FMI 2.0
-    gives them no unit). ``start``: the start value of inputs and parameters; None for outputs, which
-    are calculated.
-    """
-
-    name: str
-    causality: str
-    variability: str
-    type: str
-    unit: str | None
-    description: str
-    start: float | int | str | None
-
-    def __post_init__(self) -> None:
-        if self.causality not in _CAUSALITIES:
-            raise ValueError(f"{self.name}.causality: expected one of {_CAUSALITIES}, got {self.causality!r}")
-        if self.variability not in _VARIABILITIES:
-            raise ValueError(f"{self.name}.variability: expected one of {_VARIABILITIES}, got {self.variability!r}")
-        if self.type not in _TYPES:
-            raise ValueError(f"{self.name}.type: expected one of {_TYPES}, got {self.type!r}")
-        if (self.unit is None) != (self.type != "Real"):
-            raise ValueError(f"{self.name}.unit: expected a unit for a Real and none otherwise, "
-                             f"got {self.unit!r} for a {self.type}")
-
-
-def _from_signal(signal: Signal) -> VariableSpec:
-    is_input = signal.causality == "input"
-    return VariableSpec(name=signal.name, causality=signal.causality,
-                        variability="continuous" if signal.type == "Real" else "discrete", type=signal.type,
-                        unit=signal.unit, description=signal.description,
-                        start=signal.start if is_input else None)
-
+from plant_models.variable_spec import VariableSpec, from_signal  # VariableSpec: also plant_spec.VariableSpec
 
 _DEFAULTS = PlantParams()
 _SCALE_DESCRIPTIONS = {
@@ -80,13 +36,13 @@ _SCALE_DESCRIPTIONS = {
 }
 
 #: Inputs: the contract's commanded motion and its handshake ``cmd_valid``.
-INPUTS: tuple[VariableSpec, ...] = tuple(_from_signal(s) for s in PLANT_INPUTS)
+INPUTS: tuple[VariableSpec, ...] = tuple(from_signal(s) for s in PLANT_INPUTS)
 #: Real outputs: the contract's Real outputs, then the simulated plant's truth (joint angles, tip).
-REAL_OUTPUTS: tuple[VariableSpec, ...] = tuple(_from_signal(s) for s in reals(PLANT_OUTPUTS) + PLANT_TRUTH_OUTPUTS)
+REAL_OUTPUTS: tuple[VariableSpec, ...] = tuple(from_signal(s) for s in reals(PLANT_OUTPUTS) + PLANT_TRUTH_OUTPUTS)
 #: Integer outputs of the contract: the echo ``applied_step``, ``applied_point``.
-ECHO_OUTPUTS: tuple[VariableSpec, ...] = tuple(_from_signal(s) for s in of_type(PLANT_OUTPUTS, "Integer"))
+ECHO_OUTPUTS: tuple[VariableSpec, ...] = tuple(from_signal(s) for s in of_type(PLANT_OUTPUTS, "Integer"))
 #: Boolean outputs: the contract's handshake ``state_valid``.
-FLAG_OUTPUTS: tuple[VariableSpec, ...] = tuple(_from_signal(s) for s in PLANT_OUTPUTS if s.type == "Boolean")
+FLAG_OUTPUTS: tuple[VariableSpec, ...] = tuple(from_signal(s) for s in PLANT_OUTPUTS if s.type == "Boolean")
 #: Integer outputs: how many command steps the plant rejected or clamped so far.
 COUNTER_OUTPUTS: tuple[VariableSpec, ...] = (
     VariableSpec(name="rejected_commands", causality="output", variability="discrete", type="Integer",

@@ -56,3 +56,17 @@ def test_training_time_says_why_it_is_not_measured_without_torch(tmp_path, monke
     out = training_time(tmp_path / "missing.npz", plant_fmu=tmp_path / "none.fmu", echo=lambda _: None)
     assert out["train_wall_s"] is None and out["collect_wall_s"] is None
     assert "torch is not installed" in out["reason"]
+
+
+def test_bench_controller_is_the_fmu_default_configuration_with_test2_parameters():
+    import tomllib
+
+    from cosim.bench import bench_config
+    from cosim.fmu_build import REPO_ROOT
+    from fmu_controller import controller_spec
+
+    system = tomllib.loads((REPO_ROOT / "systems" / "test2.toml").read_text())
+    test2 = system["components"]["controller"]["parameters"]
+    fmu_config = controller_spec.config_from_parameters({**controller_spec.default_parameters(), **test2})
+    assert bench_config() == fmu_config
+    assert bench_config().velocity_anchor == controller_spec.default_parameters()["velocity_anchor"] == "plan"
