@@ -40,8 +40,6 @@ log = logging.getLogger(__name__)
 #: Backends measured by default. qrqp is left out: ~0.16 s per step on this QP (measured), it
 #: would dominate the run; it can still be named explicitly.
 DEFAULT_BACKENDS: tuple[str, ...] = ("qpoases", "proxqp", "daqp", "osqp")
-#: Row name of the active-set front end (``MpcConfig.qp_active_set``) with qpOASES behind it.
-ACTIVE_SET_ROW = "active-set+qpoases"
 AIM_MEDIAN_US, AIM_P99_US, AIM_SPEEDUP = 300.0, 1000.0, 40.0
 AIM_CLOSED_LOOP_WALL_S, AIM_PEAK_RSS_MB = 1.0, 300.0
 #: System-level keys (FMU closed loop, memory, training); None in the JSON when not measured.
@@ -143,7 +141,7 @@ def _rss_probe(steps: int) -> None:
 
 
 def run_bench(out_path: str | Path, *, steps: int = 300, nlp_steps: int = 100, warmup_steps: int = 10,
-              backends: Sequence[str] = DEFAULT_BACKENDS, active_set: bool = True, measure_rss: bool = True,
+              backends: Sequence[str] = DEFAULT_BACKENDS, measure_rss: bool = True,
               model_path: str | Path | None = None, fmu_dir: str | Path | None = None,
               closed_loop_s: float | None = None, train_data: str | Path | None = None,
               echo: Callable[[str], None] = print) -> dict[str, Any]:
@@ -170,8 +168,6 @@ def run_bench(out_path: str | Path, *, steps: int = 300, nlp_steps: int = 100, w
     model, model_name = _load_model(model_path)
     default_backend = MpcConfig().backend
     rows: list[tuple[str, dict[str, Any]]] = [(b, {"backend": b}) for b in backends]
-    if active_set:
-        rows.append((ACTIVE_SET_ROW, {"backend": "qpoases", "qp_active_set": True}))
     step_us: dict[str, dict[str, float]] = {}
     loops: dict[str, Any] = {}
     echo(f"timing the MPC step: {len(rows)} configurations x {steps} steps, the NLP reference x {nlp_steps} ...")

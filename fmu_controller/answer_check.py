@@ -20,7 +20,9 @@ from typing import Any
 
 import numpy as np
 
-from fmu_controller.mpc_problem import NM, NT, SIGMA_SCALE, condensing_matrices
+from fmu_controller.mpc_config import MpcConfig
+from fmu_controller.mpc_problem import NM, NT, SIGMA_SCALE, condensing_matrices, decision_layout
+from plant_models.layout import Layout
 
 #: Inputs after the answer z, with their sizes: the step's state and torque linearization, then
 #: the bounds (constant per controller).
@@ -29,16 +31,34 @@ STEP_INPUTS: tuple[tuple[str, int], ...] = (("theta0", NM), ("v0", NM), ("xi0", 
 BOUND_INPUTS: tuple[tuple[str, int], ...] = (("theta_min", NM), ("theta_max", NM), ("v_min", NM), ("v_max", NM),
                                               ("a_min", NM), ("a_max", NM), ("c_up", NM), ("c_low", NM),
                                               ("tau_min", NT), ("tau_max", NT), ("xi_rate", 1))
+_BOUNDS = Layout(BOUND_INPUTS)
 
 
-def output_layout(n: int) -> list[tuple[str, tuple[int, ...]]]:
-    """Names and numpy shapes of the check's outputs, in order."""
-    return [("theta", (n, NM)), ("v", (n, NM)), ("s", (n,)), ("xi", (n,)), ("tau", (n, NT)),
-            ("worst", (3,))]
+@functools.lru_cache(maxsize=8)
+def input_layout(n: int) -> Layout:
+    """The check's input: the answer z (12·n), then STEP_INPUTS and BOUND_INPUTS."""
+    return Layout([("z", 12 * n), *STEP_INPUTS, *BOUND_INPUTS])
 
 
-def input_size(n: int) -> int:
-    return 12 * n + sum(size for _, size in STEP_INPUTS + BOUND_INPUTS)
+@functools.lru_cache(maxsize=8)
+def output_layout(n: int) -> Layout:
+    """The check's output: the rollout, the linearized torques and the worst violations."""
+    return Layout([("theta", (n, NM)), ("v", (n, NM)), ("s", (n,)), ("xi", (n,)), ("tau", (n, NT)),
+                   ("worst", (3,))])
+
+
+def input_buffer(config: MpcConfig, n: int) -> np.ndarray:
+    """A zero input vector of horizon ``n`` with the config's bounds (BOUND_INPUTS) written in."""
+    c_up, c_low = config.braking_gains_s()
+    bounds = {"theta_min": config.theta_min_rad, "theta_max": config.theta_max_rad,
+              "v_min": config.theta_dot_min_rad_s, "v_max": config.theta_dot_max_rad_s,
+              "a_min": config.theta_ddot_min_rad_s2, "a_max": config.theta_ddot_max_rad_s2, "c_up": c_up,
+              "c_low": c_low, "tau_min": config.tau_min_mnm, "tau_max": config.tau_max_mnm,
+              "xi_rate": config.dt_s / config.path_period_s}
+    layout = input_layout(n)
+    buf = np.zeros(layout.size)
+    buf[layout.span(BOUND_INPUTS[0][0], BOUND_INPUTS[-1][0])] = _BOUNDS.pack(bounds)
+    return buf
 
 
 @functools.lru_cache(maxsize=8)
@@ -46,16 +66,14 @@ def answer_check_function(n: int, dt: float) -> Any:
     """casadi Function ``mpc_answer_check(q) -> out`` for horizon n (layouts above)."""
     import casadi as ca
 
-    q = ca.SX.sym("q", input_size(n))
-    z = q[:12 * n]
-    g, start = {}, 12 * n
-    for name, size in STEP_INPUTS + BOUND_INPUTS:
-        g[name] = q[start:start + size]
-        start += size
+    layout = input_layout(n)
+    q = ca.SX.sym("q", layout.size)
+    g = layout.parts(q)
+    z = decision_layout(n).parts(g["z"])
     c_theta, c_v, c_xi = (ca.DM(c) for c in condensing_matrices(n, dt))
-    a = ca.reshape(z[:NM * n], NM, n)  # column k: stage k
-    s = z[NM * n:NM * n + n]
-    sigma = ca.reshape(z[NM * n + n:] * SIGMA_SCALE, NT, n)
+    a = ca.reshape(z["a"], NM, n)  # column k: stage k
+    s = z["s"]
+    sigma = ca.reshape(z["sigma"] * SIGMA_SCALE, NT, n)
     steps = ca.DM(dt * np.arange(1, n + 1)).T
     theta = ca.repmat(g["theta0"], 1, n) + ca.mtimes(g["v0"], steps) + ca.mtimes(a, c_theta.T)
     v = ca.repmat(g["v0"], 1, n) + ca.mtimes(a, c_v.T)

@@ -5,22 +5,7 @@ One step (real-time iteration, :mod:`fmu_controller.mpc_problem` for the problem
 1. Check the measurement. Non-finite -> no solve: brake from the last commanded state
    (INPUT_INVALID). A finite state outside the viable set V (bounds and braking rows,
    :mod:`fmu_controller.safety`) is projected onto V and the plan starts there (STATE_PROJECTED).
-   Where the plan starts (the handover point): the controller keeps the plans it sent, by step
-   (``PLAN_STORE`` of them), and the robot echoes which point (ks, j) of which plan it had applied
-   when the state was measured. With d = (k - 1) - (ks + j) plan steps between that point and the
-   start of this command:
-   d >= 0: theta0 = c_{k-1}.theta + g_d (theta_meas - P_ks[j].theta), v0 = c_{k-1}.v: the robot's
-   tracking error at the applied point carried to where the last command leads (d = 0, lock-step:
-   theta0 = theta_meas). g_d = OFFSET_DECAY_PER_STEP ** d: a position servo closes its error
-   within a few ticks, and carrying the whole old error (g = 1, the design's first rule) closes a
-   position loop over the delay: measured in the link model, a total delay of 3 steps (20 ms
-   each way on the HIL link) made it oscillate to 18-41 mm and the torque bound; with g_d = 0.5**d
-   every delay up to 6 steps tracks as lock-step does (1.54 mm, same path speed);
-   d < 0 (the robot ran ahead along the plan while the controller stalled): theta0 = theta_meas,
-   v0 = P_ks[j].v, and the path parameter moves up to P_ks[j]'s (never back); nothing applied yet (ks = -1): the offset from the first plan's anchor.
-   The velocity is the plan's (``velocity_anchor="plan"``, always: on a position-servoed plant
-   the measured velocity trails the command, and switching to it on a threshold of a quantity
-   the link disturbs made the HIL loop run away) or the measured one, shifted the same way.
+   Where the plan starts (the handover point): :mod:`fmu_controller.plan_stream`.
    ``measurement_delay_steps`` 0..5 replaces the echo by a fixed delay (the old behaviour, for a
    plant slot that echoes nothing): the measurement is advanced by the increments of the last d
    commands. Before this, the supervisor (:mod:`fmu_controller.supervisor`) judges the facts
@@ -51,49 +36,35 @@ import functools
 import logging
 import math
 import time
-from pathlib import Path
 from dataclasses import dataclass, replace
+from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
 
 from fmu_controller import safety
-from fmu_controller.errors import MpcConfigError, MpcInputError
-from fmu_controller.answer_check import BOUND_INPUTS, STEP_INPUTS, answer_check_function, output_layout
+from fmu_controller.answer_check import answer_check_function, input_buffer, input_layout, output_layout
 from fmu_controller.compiled_function import CompiledVectorFunction, bundle_libraries
+from fmu_controller.errors import MpcConfigError, MpcInputError
 from fmu_controller.mpc_config import ECHO_DELAY, MAX_MEASUREMENT_DELAY_STEPS, MpcConfig
-from fmu_controller.mpc_problem import NM, NT, ROW_GROUPS, SIGMA_SCALE, ParamLayout, ProblemBuilder, \
-    condensing_matrices, config_parameters, row_count
+from fmu_controller.mpc_problem import NM, NT, ROW_GROUPS, SIGMA_SCALE, condensing_matrices, config_parameters, \
+    config_part, decision_layout, parameter_layout, row_count
 from fmu_controller.mpc_result import MotorCommand, MpcPlan, MpcResult, MpcStatus, MpcTimings
-from fmu_controller.mpc_solver import CasadiQp, IpoptNlp, QpBackend, QpSolution
-from fmu_controller.qp_active_set import ActiveSetQp, QpBlocks, check_structure
-from fmu_controller.qp_daqp import DaqpQp
-from fmu_controller.qp_dense import DenseQpAssembler
-from fmu_controller.supervisor import FaultCode, PlanPoint, Supervisor, SupervisorConfig
+from fmu_controller.mpc_solver import QpBackend, QpSolution
+from fmu_controller.plan_stream import (BRAKE_LAG_TICKS, OFFSET_DECAY_PER_STEP, PLAN_STORE,  # noqa: F401 - public here
+                                        STREAM_STOP_AGE, PlanStreaming, SentPlan, echo_pair)
+from fmu_controller.solve_path import FullQpPath, SolvePath, make_solve_path, qp_data_function, qp_parts_function
+from fmu_controller.supervisor import PlanPoint, Supervisor, SupervisorConfig
 from fmu_controller.torque_model import DEFAULT_HIDDEN, TorqueModel
 from fmu_controller.torque_networks_compiled import CompiledTorqueNetworks, linearization_compiled, \
     plan_torque_compiled
 from plant_models import kinematics as K
 from plant_models import params as P
-from plant_models.contract import PLAN_POINTS
 
 log = logging.getLogger(__name__)
 
 #: Points of the inverse-kinematics posture table along the path (xi in [0, 1]).
 POSTURE_TABLE_POINTS = 161
-#: Sent plans kept for the echo (0.64 s): an echo naming an older one is a link fault. Longer than
-#: the supervisor's plan age (sup_echo_age), so a robot that has stopped receiving plans is told
-#: apart by that check, with the plan it follows still at hand for the braking stop.
-PLAN_STORE = 64
-#: Ticks of braking by which a measured speed may trail the braking target of an echoed point past
-#: the stream's end (the servo's lag): a faster robot is not braking there, so the echo is no robot's.
-BRAKE_LAG_TICKS = 3
-#: A stop starts from the robot's echoed stream, not the last command, once the echo names a plan
-#: with more than this many plans sent after it (they did not reach the robot).
-STREAM_STOP_AGE = 3
-#: How much of the robot's tracking error at the applied point is carried per step of delay d
-#: into the handover point (gain OFFSET_DECAY_PER_STEP ** d; d = 0: all of it, theta0 = theta_meas).
-OFFSET_DECAY_PER_STEP = 0.5
 
 
 class TorqueLinearizer(Protocol):
@@ -104,21 +75,11 @@ class TorqueLinearizer(Protocol):
     def linearize(self, theta: Any, theta_dot: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]: ...
 
 
-@functools.lru_cache(maxsize=8)
-def _qp_data_function(n: int, dt: float) -> Any:
-    return ProblemBuilder(n, dt).qp_data_function()
-
-
-@functools.lru_cache(maxsize=8)
-def _qp_parts_function(n: int, dt: float) -> Any:
-    return ProblemBuilder(n, dt).qp_parts_function()
-
-
 def precompile(horizon: int = 10, dt: float = P.STEP_S) -> list[CompiledVectorFunction]:
     """Compile the controller's per-step functions for ``horizon`` into the on-disk cache, so the
     first controller built on this machine does not wait for the compiler (~6 s). Returns them
     (``.compiled``/``.reason`` tell whether a compiler was found)."""
-    return [CompiledVectorFunction(_qp_parts_function(horizon, dt)), CompiledVectorFunction(answer_check_function(horizon, dt)),
+    return [CompiledVectorFunction(qp_parts_function(horizon, dt)), CompiledVectorFunction(answer_check_function(horizon, dt)),
             linearization_compiled(*DEFAULT_HIDDEN),
             plan_torque_compiled(horizon, *DEFAULT_HIDDEN)]
 
@@ -127,11 +88,6 @@ def bundle_compiled(staged_package: Path) -> None:
     """Build hook of TendonMpc.fmu: ship the default horizon's compiled step functions inside the
     staged ``fmu_controller`` package (:func:`~fmu_controller.compiled_function.bundle_libraries`)."""
     bundle_libraries(precompile(), staged_package)
-
-
-@functools.lru_cache(maxsize=4)
-def _nlp_parts(n: int, dt: float) -> dict:
-    return ProblemBuilder(n, dt).nlp()
 
 
 @functools.lru_cache(maxsize=8)
@@ -178,32 +134,7 @@ class _Plan:
     tau_lin: np.ndarray | None = None  # (N, 6) linearized torques, once computed
 
 
-@dataclass(frozen=True)
-class _SentPlan:
-    """A plan as streamed to the robot: points j = 0..PLAN_POINTS-1, each (5,) (theta rad, v rad/s),
-    and xi_j, the path parameter each aims at; past its end the robot brakes at ``decel``."""
-
-    theta: np.ndarray  # (PLAN_POINTS, 5)
-    v: np.ndarray
-    xi: np.ndarray  # (PLAN_POINTS,)
-    decel: float
-    dt: float
-    anchor: np.ndarray  # (5,) the state the plan started from (its theta0)
-    seq: int = 0  # how many plans were sent before it: plans sent since = the controller's count - seq
-
-    def point(self, j: int) -> tuple[np.ndarray, np.ndarray, float, np.ndarray]:
-        """(theta, v, xi, increment over the previous point) of point j >= 0 (beyond the stream:
-        the robot's braking continuation)."""
-        last = len(self.xi) - 1
-        if j <= last:
-            before = self.anchor if j == 0 else self.theta[j - 1]
-            return self.theta[j], self.v[j], float(self.xi[j]), self.theta[j] - before
-        theta, v = safety.brake_ticks(self.theta[last], self.v[last], self.decel, self.dt, j - last)
-        before, _ = safety.brake_ticks(self.theta[last], self.v[last], self.decel, self.dt, j - last - 1)
-        return theta, v, float(self.xi[last]), theta - before
-
-
-class MpcController:
+class MpcController(PlanStreaming):
     """The paper's MPC with real-time iteration, a safety shield and fallbacks.
 
     ``torque_model``: a :class:`TorqueLinearizer` (e.g. ``TorqueModel.load(path)``).
@@ -233,48 +164,22 @@ class MpcController:
         self._c_theta, self._c_v, self._c_xi = condensing_matrices(n, dt)
         self._free_steps = dt * np.arange(1, n + 1)[:, None]  # theta_k = theta0 + k dt v0 + C_theta a
         self._xi_rate = dt / config.path_period_s
-        self._tau_max, self._tau_min = np.array(config.tau_max_mnm), np.array(config.tau_min_mnm)
         self._check = CompiledVectorFunction(answer_check_function(n, dt))
-        check_in, self._check_slices = _answer_check_input(config, n)
-        self._check.input[:] = check_in
+        self._check.input[:] = input_buffer(config, n)
         self._check_in = self._check.input  # written in place each step: no copy into the function
-        self._check_views = _output_views(n)
-        self._cfg_params = config_parameters(config)
-        layout = ParamLayout(n)
-        self._p_slices = layout.slices()
+        self._check_slices = dict(input_layout(n))
+        self._check_views = output_layout(n).views
+        self._worst = output_layout(n)["worst"]
+        self._z_layout = decision_layout(n)
+        layout = parameter_layout(n)
+        self._p_slices = dict(layout)
+        # The linearization point (a_bar, s_bar) is z_bar's (a, s).
+        self._p_bar, self._z_bar = layout.span("a_bar", "s_bar"), self._z_layout.span("a", "s")
         self._p = np.zeros(layout.size)
-        self._p[layout.step_part.stop:] = self._cfg_params
-        self._qp_data = _qp_data_function(n, dt)
-        self._nlp: IpoptNlp | None = None
-        if config.solver_mode == "nlp":
-            parts = _nlp_parts(n, dt)
-            self._nlp = IpoptNlp(parts["nlp"], parts["bounds"], max_iter=config.nlp_max_iter)
-        # The direct DAQP path (backend "daqp"): the compact QP pieces, compiled to C once per
-        # machine, assembled into the slack-free dense QP. Any other backend, and any backend
-        # passed in or set later, gets the full QP data from the casadi function.
-        self._dense_backend: DaqpQp | None = None
-        self._rescue: CasadiQp | None = None
-        if qp_backend is None and config.solver_mode == "rti":
-            h_sp, a_sp = self._qp_data.sparsity_out("h"), self._qp_data.sparsity_out("a")
-            # H >= diag(w_a, w_s) (every other term is a Gram matrix): positive definite when both
-            # weights are. Otherwise it can be singular, which DAQP cannot take: qpOASES can.
-            definite = min(config.w_a) > 0.0 and config.w_s > 0.0
-            if config.backend == "daqp" and not config.qp_active_set and definite:
-                qp_backend = self._dense_backend = DaqpQp(n, max_iter=config.qp_max_iter)
-                self._qp_parts = CompiledVectorFunction(_qp_parts_function(n, dt))
-                c_up, c_low = config.braking_gains_s()
-                self._assembler = DenseQpAssembler(n, dt, np.array(c_up), np.array(c_low))
-            else:
-                name = config.backend
-                if name == "daqp" and not definite:
-                    name = "qpoases"
-                    log.info("backend daqp: w_a or w_s is zero, so the QP Hessian can be singular; qpOASES solves it")
-                qp_backend = CasadiQp(name, h_sp, a_sp, max_iter=config.qp_max_iter)
-            if config.qp_active_set:
-                blocks = QpBlocks(m=(NM + 1) * n, n_hard=row_count(n) - 2 * NT * n, n_soft=NT * n)
-                check_structure(blocks, h_sp, a_sp)
-                qp_backend = ActiveSetQp(blocks, qp_backend)
-        self.backend = qp_backend
+        self._p[config_part(layout)] = config_parameters(config)
+        self._qp_data = qp_data_function(n, dt)
+        #: How each step's QP (or NLP) is solved: chosen here, once (:mod:`fmu_controller.solve_path`).
+        self.solve_path: SolvePath = make_solve_path(config, qp_backend=qp_backend)
         if posture_reference is None:
             posture_reference = (_configured_posture_table(config) if config.posture_weight > 0.0
                                  else np.zeros((2, NM)))
@@ -295,13 +200,13 @@ class MpcController:
         self._xi = float(xi0)
         self._xi_measured = self._xi
         self._plan: _Plan | None = None
-        self._lam_x = np.zeros(12 * self.n)
+        self._lam_x = np.zeros(self._z_layout.size)
         self._lam_a = np.zeros(row_count(self.n))
         self._last_command: MotorCommand | None = None
         self._shifted_fallbacks = 0
         # (delta theta, delta theta_dot) of the latest commands over their anchors, newest last
         self._increments: collections.deque = collections.deque(maxlen=MAX_MEASUREMENT_DELAY_STEPS)
-        self._sent: collections.OrderedDict[int, _SentPlan] = collections.OrderedDict()  # by cmd_step
+        self._sent: collections.OrderedDict[int, SentPlan] = collections.OrderedDict()  # by cmd_step
         self._first_anchor: np.ndarray | None = None  # theta0 of the first plan sent
         self._first_xi = self._xi
         self._next_step = 0
@@ -312,7 +217,7 @@ class MpcController:
         self._last_label: int | None = None
         # (applied_step, applied_point, plan) of the last echo that named a stored, reachable plan
         # point: the stream the robot follows, for a stop (see _robot_target)
-        self._robot_stream: tuple[int, int, _SentPlan] | None = None
+        self._robot_stream: tuple[int, int, SentPlan] | None = None
         self._plans_sent = 0
         self._label_ahead: int | None = None
         self.supervisor.reset()
@@ -321,6 +226,20 @@ class MpcController:
     def xi(self) -> float:
         """Path parameter at the start of the next step."""
         return self._xi
+
+    @property
+    def backend(self) -> QpBackend | None:
+        """The QP backend of the solve path (None in NLP mode)."""
+        return self.solve_path.backend
+
+    @backend.setter
+    def backend(self, backend: QpBackend) -> None:
+        """Solve every later step's full QP data with ``backend`` (tests inject failures). Raises
+        MpcConfigError in NLP mode, which solves no QP."""
+        if self.config.solver_mode == "nlp":
+            raise MpcConfigError(f"backend: expected solver_mode 'rti' to set a QP backend, got "
+                                 f"{self.config.solver_mode!r}")
+        self.solve_path = FullQpPath(self._qp_data, backend)
 
     # --- the step -------------------------------------------------------------------------------------
 
@@ -346,33 +265,10 @@ class MpcController:
         valid = bool(state_valid) and safety.all_finite(theta_m, v_m)
         # A fixed delay is for a plant slot that echoes nothing: whatever its echo inputs hold
         # (their start values) is not read, by the plan or by the supervisor.
-        echo = _echo(applied_step, applied_point) if self.config.measurement_delay_steps == ECHO_DELAY else None
-        sent = self._lookup(echo) if valid else None
-        unreachable = sent is not None and not self._plausible(echo, sent, v_m)
-        if unreachable:
-            sent = None  # no robot following that plan can be there: not a point to plan from
-        plan_age = None  # plans sent after the one the echo names (not label steps: labels jump after a stall)
-        if sent is not None:
-            self._robot_stream = (echo[0], echo[1], self._sent[echo[0]])
-            plan_age = self._plans_sent - 1 - self._sent[echo[0]].seq
-        # The path parameter the measurement answers: of the plan point the echo names (lock-step:
-        # the last command's), so the measured state is judged against the reference it was
-        # commanded toward, not against a newer one it could not yet have reached.
-        self._xi_measured = sent[2] if sent is not None else self._xi
-        if self._last_command is not None:  # before the first command there is nothing to supervise
-            known = sent is not None or unreachable or not valid or echo is None or echo[0] == -1
-            point = None
-            if sent is not None:
-                point = PlanPoint(sent[0], sent[2], sent[3])
-            elif valid and (echo is None or echo[0] == -1):
-                point = (PlanPoint(self._last_command.theta_rad, self._xi, self._increments[-1][0]) if echo is None
-                         else PlanPoint(self._first_anchor, self._first_xi))
-            self.supervisor.observe(k, theta_meas=theta_m if valid else None,
-                                    tau_meas=None if tau_meas is None else np.asarray(tau_meas, dtype=float).ravel(),
-                                    echo=echo, point=point, point_known=known, unreachable=unreachable,
-                                    plan_age=plan_age)
-            if self.supervisor.tripped:
-                return self._supervised_step(t_start, k)
+        echo = echo_pair(applied_step, applied_point) if self.config.measurement_delay_steps == ECHO_DELAY else None
+        sent = self._observe(k, theta_m, v_m, valid, tau_meas, echo)
+        if self._last_command is not None and self.supervisor.tripped:  # judged once a command was sent
+            return self._supervised_step(t_start, k)
         if not valid:
             return self._invalid_input_step(t_start, k)
         cfg = self.config
@@ -393,48 +289,15 @@ class MpcController:
 
         t_lin = time.perf_counter()
         lin = self._linearize(theta0, v0)
-        tau0, mp, mv = lin
         lin_s = time.perf_counter() - t_lin
-        model_ok = safety.all_finite(tau0, mp, mv)
-
-        z_bar, lam_x, lam_a = self._warm_start()
-        solver_s, iterations, sol, ok, plan = 0.0, 0, None, False, None
+        sol, plan, iterations, data_s, solver_s = self._solve(theta0, v0, lin, lin_s)
+        lin_s += data_s
+        ok = plan is not None
         budget_s = math.inf if cfg.solve_time_budget_s is None else cfg.solve_time_budget_s
-        if model_ok:
-            for _ in range(cfg.rti_iterations):
-                p = self._parameters(theta0, v0, z_bar, lin)
-                if self._nlp is not None:
-                    t_sol = time.perf_counter()
-                    sol = self._nlp.solve(p, z_bar, lam_x, lam_a)
-                    solver_s += time.perf_counter() - t_sol
-                elif self._dense_backend is not None and self.backend is self._dense_backend:
-                    t_data = time.perf_counter()
-                    qp = self._assembler.assemble(self._qp_parts(p))
-                    lin_s += time.perf_counter() - t_data
-                    t_sol = time.perf_counter()
-                    sol = self._dense_backend.solve_dense(qp, lam_x, lam_a)
-                    if not sol.success:
-                        sol = self._rescue_solve(p, z_bar, lam_x, lam_a, sol)
-                    solver_s += time.perf_counter() - t_sol
-                else:
-                    t_data = time.perf_counter()
-                    data = self._full_qp_data(p)
-                    lin_s += time.perf_counter() - t_data
-                    t_sol = time.perf_counter()
-                    sol = self.backend.solve(data, z_bar, lam_x, lam_a)
-                    solver_s += time.perf_counter() - t_sol
-                iterations += max(sol.iterations, 0)
-                plan = self._checked_plan(sol, theta0, v0, lin) if sol.success else None
-                ok = plan is not None
-                if not ok:
-                    break
-                z_bar, lam_x, lam_a = sol.x, sol.lam_x, sol.lam_a
-                if lin_s + solver_s > budget_s:
-                    break  # further Gauss-Newton iterations could only be later still
         late = ok and lin_s + solver_s > budget_s
         if late:
-            # The answer is sound but too late for its step: take the fallback path. The backend is
-            # not rebuilt (it did not fail; rebuilding would make the next step slower still).
+            # The answer is sound but too late for its step: take the fallback path. The solve path
+            # is not rebuilt (it did not fail; rebuilding would make the next step slower still).
             ok = False
             sol = replace(sol, return_status=(
                 f"{sol.return_status}; solve_time_budget_s = {budget_s:g} s exceeded "
@@ -445,8 +308,8 @@ class MpcController:
             self._lam_x, self._lam_a = sol.lam_x, sol.lam_a
             self._shifted_fallbacks = 0
         else:
-            if not late and hasattr(self.backend, "rebuild"):
-                self.backend.rebuild()  # a failed active-set solver must not hot-start from its failure
+            if not late:
+                self.solve_path.after_failure()
             plan, status = self._fallback(theta0, v0, theta_m)
             self._lam_x[:] = 0.0
             self._lam_a[:] = 0.0
@@ -460,58 +323,62 @@ class MpcController:
         return self._finish(plan, command, status, ok, sol, iterations, lin, lin_s, solver_s, t_start,
                             anchor=(theta0, v0), k=k)
 
-    # --- the handover point ---------------------------------------------------------------------------
+    def _observe(self, k: int, theta_m: np.ndarray, v_m: np.ndarray, valid: bool, tau_meas: Any,
+                 echo: tuple[int, int] | None) -> tuple | None:
+        """Look up the echoed plan point and let the supervisor judge the measurement (before the
+        first command there is nothing to supervise). Returns the echoed point (theta, v, xi,
+        increment), None if the echo names no reachable stored point."""
+        sent = self._lookup(echo) if valid else None
+        unreachable = sent is not None and not self._plausible(echo, sent, v_m)
+        if unreachable:
+            sent = None  # no robot following that plan can be there: not a point to plan from
+        plan_age = None  # plans sent after the one the echo names (not label steps: labels jump after a stall)
+        if sent is not None:
+            self._robot_stream = (echo[0], echo[1], self._sent[echo[0]])
+            plan_age = self._plans_sent - 1 - self._sent[echo[0]].seq
+        # The path parameter the measurement answers: of the plan point the echo names (lock-step:
+        # the last command's), so the measured state is judged against the reference it was
+        # commanded toward, not against a newer one it could not yet have reached.
+        self._xi_measured = sent[2] if sent is not None else self._xi
+        if self._last_command is not None:
+            known = sent is not None or unreachable or not valid or echo is None or echo[0] == -1
+            point = None
+            if sent is not None:
+                point = PlanPoint(sent[0], sent[2], sent[3])
+            elif valid and (echo is None or echo[0] == -1):
+                point = (PlanPoint(self._last_command.theta_rad, self._xi, self._increments[-1][0]) if echo is None
+                         else PlanPoint(self._first_anchor, self._first_xi))
+            self.supervisor.observe(k, theta_meas=theta_m if valid else None,
+                                    tau_meas=None if tau_meas is None else np.asarray(tau_meas, dtype=float).ravel(),
+                                    echo=echo, point=point, point_known=known, unreachable=unreachable,
+                                    plan_age=plan_age)
+        return sent
 
-    def _plausible(self, echo: tuple[int, int], sent: tuple, v_meas: np.ndarray) -> bool:
-        """Whether a robot can be at the echoed point. Inside the stream every point is one the plan
-        moves through at the velocity the controller sent. Past its end the robot brakes (at rest,
-        eventually, whatever the point count): its measured speed can trail that braking target only
-        by the servo's lag, BRAKE_LAG_TICKS ticks of braking. A faster robot is not there; planning
-        from that point (a braked velocity while it moves) would break the acceleration bound."""
-        if echo[1] < PLAN_POINTS:
-            return True
-        _, v_point, _, _ = sent
-        slack = self.brake_decel * self.config.dt_s * BRAKE_LAG_TICKS
-        return bool(np.all(np.abs(v_meas) <= np.abs(v_point) + slack))
-
-    def _lookup(self, echo: tuple[int, int] | None) -> tuple[np.ndarray, np.ndarray, float, np.ndarray] | None:
-        """(theta, v, xi, increment) of the plan point the echo names, None if no such plan is stored."""
-        if echo is None or echo[1] < 0:
-            return None
-        plan = self._sent.get(echo[0])
-        return None if plan is None else plan.point(echo[1])
-
-    def _handover(self, theta_m: np.ndarray, v_m: np.ndarray, k: int, echo: tuple[int, int] | None,
-                  sent: tuple[np.ndarray, np.ndarray, float, np.ndarray] | None) -> tuple[np.ndarray, np.ndarray]:
-        """The state this step's plan starts from, from the measurement and the echo (module docstring)."""
-        last = self._last_command
-        if last is None:  # the first plan: from the measured state
-            return theta_m, v_m
-        plan_v = self.config.velocity_anchor == "plan"
-        c_theta, c_v = last.theta_rad, last.theta_dot_rad_s
-        if echo is not None and echo[0] == -1:  # commands sent, none applied yet: the robot stands still
-            return theta_m + (c_theta - self._first_anchor), (c_v.copy() if plan_v else v_m)
-        if sent is None:
-            # No echo (a lock-step plant slot), or an echo naming no stored plan (a link fault the
-            # supervisor reports): the measurement is taken as answering the last command.
-            return theta_m, (c_v.copy() if plan_v else v_m)
-        p_theta, p_v, p_xi, _ = sent
-        last_label = k - 1 if self._last_label is None else self._last_label
-        d = last_label - (echo[0] + echo[1])
-        if d == 0:  # the measurement answers the last command (lock-step: c_{k-1} is P_ks[j])
-            return theta_m + (c_theta - p_theta), (c_v.copy() if plan_v else v_m + (c_v - p_v))
-        if d > 0:
-            # c_{k-1} plus the robot's tracking error at the applied point, decayed over the d steps
-            # since as the servo closes its loop (module docstring: carried whole, it is a delayed
-            # position loop that oscillates once the delay reaches 3 steps).
-            gain = OFFSET_DECAY_PER_STEP ** d
-            return c_theta + gain * (theta_m - p_theta), (c_v.copy() if plan_v else c_v + gain * (v_m - p_v))
-        # d < 0: the robot ran ahead of this step along the streamed plan (the master stalled; past
-        # the plan's end it braked). Plan from where it is, and move the path parameter up to the
-        # point it reached: a reference behind the robot would pull it back along the path.
-        self._xi = max(self._xi, p_xi)
-        self._label_ahead = echo[0] + echo[1] + 1  # this plan's point 0 follows the robot's point
-        return theta_m, (p_v.copy() if plan_v else v_m)
+    def _solve(self, theta0: np.ndarray, v0: np.ndarray, lin: tuple,
+               lin_s: float) -> tuple[QpSolution | None, _Plan | None, int, float, float]:
+        """The step's solves from the shifted warm start (``rti_iterations`` Gauss-Newton steps,
+        stopping at the first rejected answer or once over the time budget, the linearization's
+        ``lin_s`` included). Returns (last answer, its checked plan or None, iterations, seconds
+        building QP data, seconds solving); no solve (answer None) if the torque model is not finite."""
+        cfg = self.config
+        solver_s, data_s, iterations, sol, plan = 0.0, 0.0, 0, None, None
+        if not safety.all_finite(*lin):
+            return sol, plan, iterations, data_s, solver_s
+        budget_s = math.inf if cfg.solve_time_budget_s is None else cfg.solve_time_budget_s
+        warm = self._warm_start()
+        for _ in range(cfg.rti_iterations):
+            p = self._parameters(theta0, v0, warm[0], lin)
+            sol, (build_s, solve_s) = self.solve_path.solve(p, warm)
+            data_s += build_s
+            solver_s += solve_s
+            iterations += max(sol.iterations, 0)
+            plan = self._checked_plan(sol, theta0, v0, lin) if sol.success else None
+            if plan is None:
+                break
+            warm = (sol.x, sol.lam_x, sol.lam_a)
+            if lin_s + data_s + solver_s > budget_s:
+                break  # further Gauss-Newton iterations could only be later still
+        return sol, plan, iterations, data_s, solver_s
 
     # --- pieces ---------------------------------------------------------------------------------------
 
@@ -527,51 +394,27 @@ class MpcController:
             return self._networks.evaluate_plan(plan.theta, plan.v)
         return np.asarray(self.model.evaluate(plan.theta, plan.v), float)
 
-    def _ahead(self, theta_m: np.ndarray, v_m: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
-        """The measured state advanced over the commands still on their way (module docstring);
-        None when there are none (no delay configured, or no command sent yet)."""
-        d = min(self.config.measurement_delay_steps, len(self._increments))
-        if d == 0:
-            return None
-        recent = list(self._increments)[-d:]
-        return theta_m + sum(dt for dt, _ in recent), v_m + sum(dv for _, dv in recent)
-
     def _warm_start(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The linearization point and duals: the previous solution shifted by one stage."""
         n = self.n
         if self._plan is None:
-            z = np.concatenate([np.zeros(NM * n), np.full(n, self.config.s_ref), np.zeros(NT * n)])
-            return z, np.zeros(12 * n), np.zeros(row_count(n))
-        z = np.concatenate([self._plan.a.ravel(), self._plan.s, self._plan.sigma.ravel() / SIGMA_SCALE])
+            z = self._z_layout.pack({"a": np.zeros((n, NM)), "s": np.full(n, self.config.s_ref),
+                                     "sigma": np.zeros((n, NT))})
+            return z, np.zeros(self._z_layout.size), np.zeros(row_count(n))
+        z = self._z_layout.pack({"a": self._plan.a, "s": self._plan.s, "sigma": self._plan.sigma / SIGMA_SCALE})
         return z[self._z_shift], self._lam_x[self._z_shift], self._lam_a[self._row_shift]
 
-    def _full_qp_data(self, p: np.ndarray) -> dict[str, Any]:
-        return dict(zip(("h", "g", "a", "lba", "uba", "lbx", "ubx"), self._qp_data(p)))
-
-    def _rescue_solve(self, p: np.ndarray, z_bar: np.ndarray, lam_x: np.ndarray, lam_a: np.ndarray,
-                      failed: QpSolution) -> QpSolution:
-        """qpOASES on the full QP, for a QP the direct DAQP path could not answer (e.g. a singular H
-        when weights are zero, or a set of violated torque rows that does not settle)."""
-        log.debug("direct DAQP path failed (%s); solving with qpOASES", failed.return_status)
-        if self._rescue is None:
-            h_sp, a_sp = self._qp_data.sparsity_out("h"), self._qp_data.sparsity_out("a")
-            self._rescue = CasadiQp("qpoases", h_sp, a_sp, max_iter=self.config.qp_max_iter)
-        sol = self._rescue.solve(self._full_qp_data(p), z_bar, lam_x, lam_a)
-        if not sol.success:
-            self._rescue.rebuild()  # its hot start must not start from the failure
-        return replace(sol, return_status=f"{failed.return_status}; qpOASES: {sol.return_status}")
-
     def _parameters(self, theta0: np.ndarray, v0: np.ndarray, z_bar: np.ndarray, lin: tuple) -> np.ndarray:
-        """The parameter vector (layout ParamLayout), written into one buffer; the constant tail
-        (weights, path, bounds) is written once."""
-        n, cfg, p, sl = self.n, self.config, self._p, self._p_slices
-        s_bar = z_bar[NM * n:NM * n + n]
+        """The parameter vector (:func:`~fmu_controller.mpc_problem.parameter_layout`), written into
+        one buffer; the constant tail (weights, path, bounds) is written once."""
+        p, sl = self._p, self._p_slices
+        s_bar = z_bar[self._z_layout["s"]]
         xi_bar = np.minimum(self._xi + self._xi_rate * (self._c_xi @ s_bar), 1.0)
         tau0, mp, mv = lin
         p[sl["theta0"]] = theta0
         p[sl["v0"]] = v0
         p[sl["xi0"]] = self._xi
-        p[sl["a_bar"].start:sl["s_bar"].stop] = z_bar[:NM * n + n]
+        p[self._p_bar] = z_bar[self._z_bar]
         p[sl["tau0"]] = tau0
         p[sl["mp"]] = mp.ravel(order="F")
         p[sl["mv"]] = mv.ravel(order="F")
@@ -587,9 +430,9 @@ class MpcController:
         return self._posture[i] + w * self._posture_step[i]
 
     def _split(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        n = self.n
-        return (x[:NM * n].reshape(n, NM), x[NM * n:NM * n + n].copy(),
-                x[NM * n + n:].reshape(n, NT) * SIGMA_SCALE)
+        """(a (n, 5) view, s (n,) copy, sigma (n, 6) mN·m) of a decision vector."""
+        z = self._z_layout
+        return z.view(x, "a"), z.view(x, "s").copy(), z.view(x, "sigma") * SIGMA_SCALE
 
     def _rollout(self, theta0: np.ndarray, v0: np.ndarray, a: np.ndarray, s: np.ndarray, sigma: np.ndarray) -> _Plan:
         cfg = self.config
@@ -610,7 +453,7 @@ class MpcController:
         linearized torques and the worst violation of the box, motion and torque constraints.
         """
         x = sol.x
-        if x.shape != (12 * self.n,) or not np.isfinite(x).all():
+        if x.shape != (self._z_layout.size,) or not np.isfinite(x).all():
             return None
         tau0, mp, mv = lin
         q, sl = self._check_in, self._check_slices
@@ -623,7 +466,7 @@ class MpcController:
         q[sl["mv"]] = mv.ravel(order="F")
         out = self._check.call_in_place()
         # A NaN would hide from the worst values (C's fmax skips it), not from the sum.
-        if out[-3:].max() > self.config.feasibility_tol or not math.isfinite(float(out.sum())):
+        if out[self._worst].max() > self.config.feasibility_tol or not math.isfinite(float(out.sum())):
             return None
         out = out.copy()  # the plan outlives the function's output buffer
         v = self._check_views(out)
@@ -666,24 +509,6 @@ class MpcController:
         theta, v = self._robot_target()
         return self._braking_step(t_start, k, theta, v, MpcStatus.SUPERVISED_STOP)
 
-    def _robot_target(self) -> tuple[np.ndarray, np.ndarray]:
-        """Where the robot's target is at the plan clock's next step, for a stop. While the echo
-        trails the last plan sent by a normal delay (STREAM_STOP_AGE): the last command. When it
-        names an older plan (the later ones did not reach the robot, which follows that stream or
-        brakes past its end): the point of that stream at the last command's step, labelled so that
-        the robot enters the braking plan at its point 0."""
-        last = self._last_command
-        if self._robot_stream is None or self._last_label is None:
-            return last.theta_rad, last.theta_dot_rad_s
-        ks, j, plan = self._robot_stream
-        if self._plans_sent - 1 - plan.seq <= STREAM_STOP_AGE:
-            # the echo trails the last plans by a normal link delay: they are taken to have reached it
-            return last.theta_rad, last.theta_dot_rad_s
-        at = max(self._last_label, ks + j)
-        theta, v, _, _ = plan.point(at - ks)
-        self._label_ahead = at + 1
-        return theta, v
-
     def _invalid_input_step(self, t_start: float, k: int) -> MpcResult:
         """No usable measurement: brake from the last command. Before any command there is nothing
         to brake from and no position to go to: the result is marked ``command_valid`` false (the
@@ -717,9 +542,7 @@ class MpcController:
         # Past the horizon a solved plan coasts; a braking plan (fallback, invalid input,
         # supervised stop) goes on braking.
         stream_theta, stream_v, stream_xi = self._stream(plan, command, coast=ok)
-        label = k if self._last_label is None else max(k, self._last_label + 1)
-        if self._label_ahead is not None:
-            label, self._label_ahead = max(label, self._label_ahead), None
+        label = self._next_label(k)
         if command_valid:  # a command not sent is neither a plan to shift nor a state to brake from
             self._last_label = label
             if self._last_command is None:
@@ -728,16 +551,8 @@ class MpcController:
             self._last_command = command
             self._xi = float(plan.xi[0])
             self._increments.append((command.theta_rad - anchor[0], command.theta_dot_rad_s - anchor[1]))
-            self._sent[label] = _SentPlan(stream_theta, stream_v, stream_xi, self.brake_decel, self.config.dt_s,
-                                          anchor[0].copy(), self._plans_sent)
-            self._plans_sent += 1
-            self._sent.move_to_end(label)
-            if status in (MpcStatus.SUPERVISED_STOP, MpcStatus.INPUT_INVALID):
-                # Until an echo says otherwise, the robot is taken to follow this braking plan, so the
-                # next stop goes on from it instead of starting over from an older stream.
-                self._robot_stream = (label, 0, self._sent[label])
-            while len(self._sent) > PLAN_STORE:
-                self._sent.popitem(last=False)
+            self._keep_sent(label, stream_theta, stream_v, stream_xi, anchor[0],
+                            braking=status in (MpcStatus.SUPERVISED_STOP, MpcStatus.INPUT_INVALID))
         sup = self.supervisor
         result_plan = MpcPlan(theta_rad=plan.theta, theta_dot_rad_s=plan.v, theta_ddot_rad_s2=plan.a, s=plan.s,
                               xi=plan.xi, sigma_mnm=plan.sigma, tau_lin_mnm=tau_lin)
@@ -751,53 +566,6 @@ class MpcController:
             fault_reason=sup.reason,
             halted=sup.tripped and bool(np.all(command.theta_dot_rad_s == 0.0)))
 
-    def _stream(self, plan: _Plan, command: MotorCommand, *, coast: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The PLAN_POINTS points streamed with ``command`` (point 0): the plan's later states,
-        past the horizon its coasting continuation (safety.coast_step: the last velocity while it
-        stays viable, so a robot bridging a stalled master keeps moving along the path instead of
-        stopping and restarting), every point inside the bounds and V (a checked plan is only
-        within feasibility_tol of them); xi goes on at the last step's rate. (P, 5), (P, 5), (P,)."""
-        n_plan = min(self.n, PLAN_POINTS)
-        theta = np.empty((PLAN_POINTS, NM))
-        v = np.empty((PLAN_POINTS, NM))
-        theta[:n_plan], v[:n_plan] = plan.theta[:n_plan], plan.v[:n_plan]
-        theta[0], v[0] = command.theta_rad, command.theta_dot_rad_s
-        theta, v = safety.viable_stream(self.bounds, theta[:n_plan], v[:n_plan])
-        if n_plan < PLAN_POINTS:
-            tail_t, tail_v = [theta[-1]], [v[-1]]
-            for _ in range(PLAN_POINTS - n_plan):
-                if coast:
-                    nxt = safety.coast_step(self.bounds, tail_t[-1], tail_v[-1])
-                else:
-                    cmd = safety.stop_step(self.bounds, tail_t[-1], tail_v[-1])
-                    nxt = (cmd.theta_rad, cmd.theta_dot_rad_s)
-                tail_t.append(nxt[0])
-                tail_v.append(nxt[1])
-            theta = np.vstack([theta] + tail_t[1:])
-            v = np.vstack([v] + tail_v[1:])
-        xi = np.empty(PLAN_POINTS)
-        xi[:n_plan] = plan.xi[:n_plan]
-        # The path goes on at this step's rate (self._xi is still its start): the plan's far end
-        # may run s up toward s_ref, which the coasting velocities do not follow.
-        rate = float(plan.xi[0] - self._xi) if coast else 0.0
-        xi[n_plan:] = np.minimum(plan.xi[n_plan - 1] + max(rate, 0.0) * np.arange(1, PLAN_POINTS - n_plan + 1), 1.0)
-        return theta, v, xi
-
-
-def _echo(applied_step: Any, applied_point: Any) -> tuple[int, int] | None:
-    """The echo as a pair of ints; None without one. A value that is no whole number (NaN, inf,
-    1.5 from a careless caller) becomes (-2, -1): an echo naming no plan, which the supervisor reports."""
-    if applied_step is None:
-        return None
-    try:
-        ks, j = float(applied_step), float(applied_point)
-    except (TypeError, ValueError):
-        return -2, -1
-    if not (math.isfinite(ks) and math.isfinite(j) and ks.is_integer() and j.is_integer()):
-        return -2, -1
-    return int(ks), int(j)
-
-
 def _compiled_networks(model: Any, n: int) -> CompiledTorqueNetworks | None:
     """The compiled evaluators of ``model`` if it is a plain TorqueModel (a subclass may evaluate
     differently) and a compiler or a shipped library was found, else None."""
@@ -805,34 +573,6 @@ def _compiled_networks(model: Any, n: int) -> CompiledTorqueNetworks | None:
         return None
     networks = CompiledTorqueNetworks(model, n)
     return networks if networks.compiled else None
-
-
-def _answer_check_input(config: MpcConfig, n: int) -> tuple[np.ndarray, dict[str, slice]]:
-    """The answer check's input buffer with the config's bounds written in, and its slices."""
-    c_up, c_low = config.braking_gains_s()
-    bounds = {"theta_min": config.theta_min_rad, "theta_max": config.theta_max_rad,
-              "v_min": config.theta_dot_min_rad_s, "v_max": config.theta_dot_max_rad_s,
-              "a_min": config.theta_ddot_min_rad_s2, "a_max": config.theta_ddot_max_rad_s2, "c_up": c_up,
-              "c_low": c_low, "tau_min": config.tau_min_mnm, "tau_max": config.tau_max_mnm,
-              "xi_rate": [config.dt_s / config.path_period_s]}
-    slices, start = {"z": slice(0, 12 * n)}, 12 * n
-    for name, size in STEP_INPUTS + BOUND_INPUTS:
-        slices[name] = slice(start, start + size)
-        start += size
-    buf = np.zeros(start)
-    for name, _ in BOUND_INPUTS:
-        buf[slices[name]] = bounds[name]
-    return buf, slices
-
-
-def _output_views(n: int):
-    """A function mapping an answer-check output vector to named views of their shapes."""
-    layout, start, items = output_layout(n), 0, []
-    for name, shape in layout:
-        size = int(np.prod(shape))
-        items.append((name, slice(start, start + size), shape))
-        start += size
-    return lambda out: {name: out[sl].reshape(shape) for name, sl, shape in items}
 
 
 def _shift_index(groups: list[tuple[int, int]]) -> np.ndarray:

@@ -87,9 +87,6 @@ class MpcConfig:
     velocity_anchor: one of VELOCITY_ANCHORS. "plan" (always the velocity of the plan at the
         handover point, whatever the measurement says) suits a position-servoed plant whose measured
         velocity lags the command (the servo closes the loop on the commanded motion).
-    qp_active_set: solve each QP first with the hot-started, KKT-verified active-set method of
-        :mod:`fmu_controller.qp_active_set` (exact: it returns the QP's unique solution or hands
-        the QP to ``backend``).
     fallback_tol_rad: largest distance of the measured position from the previous plan's
         prediction for which the shifted previous plan is still used as a fallback (only that: the
         velocity anchor never switches on it).
@@ -137,7 +134,6 @@ class MpcConfig:
     nlp_max_iter: int = 200
     feasibility_tol: float = 1e-6
     fallback_tol_rad: float = 0.05
-    qp_active_set: bool = False
     solve_time_budget_s: float | None = None
     measurement_delay_steps: int = ECHO_DELAY
 
@@ -205,8 +201,6 @@ class MpcConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise MpcConfigError(f"{name}: expected an integer >= 1, got {value!r}")
-        if not isinstance(self.qp_active_set, bool):
-            raise MpcConfigError(f"qp_active_set: expected True or False, got {self.qp_active_set!r}")
         budget = self.solve_time_budget_s
         if budget is not None:
             if isinstance(budget, bool) or not (isinstance(budget, (int, float)) and math.isfinite(budget)

@@ -29,19 +29,20 @@ Gauss-Newton (real-time iteration): P(theta_k) and P_d(xi_k) are linearized at t
 given linearization point (a_bar, s_bar), usually the shifted previous solution; every other term
 is already quadratic. The NLP keeps the exact P and P_d (and the same linearized torque).
 
-Everything per step enters through one flat parameter vector (layout: :class:`ParamLayout`), so
+Everything per step enters through one flat parameter vector (layout: :func:`parameter_layout`), so
 one casadi call returns all QP data.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import functools
 
 import numpy as np
 
 from fmu_controller.mpc_config import MpcConfig
 from plant_models import kinematics as K
 from plant_models import params as P
+from plant_models.layout import Layout
 
 NM, NT = P.N_MOTORS, P.N_TORQUES
 #: The slack enters the solvers as sigma / SIGMA_SCALE (µN·m when 1e-3): with Wsigma = 1e6 the
@@ -52,48 +53,47 @@ ROW_GROUPS: tuple[tuple[str, int], ...] = (("theta", NM), ("theta_dot", NM), ("b
                                            ("brake_low", NM), ("tau_up", NT), ("tau_low", NT))
 
 
-@dataclass(frozen=True)
-class ParamLayout:
-    """Slices of the flat parameter vector for horizon ``n``."""
+@functools.lru_cache(maxsize=8)
+def decision_layout(n: int) -> Layout:
+    """The decision vector z of horizon ``n`` (module docstring): a (stage-major, n×5), s (n),
+    sigma / SIGMA_SCALE (n×6)."""
+    return Layout([("a", (n, NM)), ("s", n), ("sigma", (n, NT))])
 
-    n: int
 
-    def sizes(self) -> list[tuple[str, int]]:
-        n = self.n
-        return [("theta0", NM), ("v0", NM), ("xi0", 1), ("a_bar", NM * n), ("s_bar", n),
-                ("tau0", NT), ("mp", NT * NM), ("mv", NT * NM), ("theta_post", NM * n),
-                ("w_p", 3), ("w_s", 1), ("w_t", NT), ("w_a", NM), ("w_sigma", NT), ("w_post", 1),
-                ("s_ref", 1), ("path", 4), ("theta_min", NM), ("theta_max", NM), ("v_min", NM),
-                ("v_max", NM), ("a_min", NM), ("a_max", NM), ("tau_min", NT), ("tau_max", NT),
-                ("c_up", NM), ("c_low", NM), ("post_scale", NM)]
+#: The constant tail of the parameter vector: weights, path, bounds (packed by :func:`config_parameters`).
+CONFIG_PARAMETERS = Layout([("w_p", 3), ("w_s", 1), ("w_t", NT), ("w_a", NM), ("w_sigma", NT), ("w_post", 1),
+                            ("s_ref", 1), ("path", 4), ("theta_min", NM), ("theta_max", NM), ("v_min", NM),
+                            ("v_max", NM), ("a_min", NM), ("a_max", NM), ("tau_min", NT), ("tau_max", NT),
+                            ("c_up", NM), ("c_low", NM), ("post_scale", NM)])
 
-    def slices(self) -> dict[str, slice]:
-        out, start = {}, 0
-        for name, size in self.sizes():
-            out[name] = slice(start, start + size)
-            start += size
-        return out
 
-    @property
-    def size(self) -> int:
-        return sum(s for _, s in self.sizes())
+@functools.lru_cache(maxsize=8)
+def parameter_layout(n: int) -> Layout:
+    """The flat parameter vector for horizon ``n``: the part that changes every step (state,
+    linearization point, torque model (mp, mv column-major 6×5), posture), then CONFIG_PARAMETERS."""
+    step = [("theta0", NM), ("v0", NM), ("xi0", 1), ("a_bar", NM * n), ("s_bar", n), ("tau0", NT),
+            ("mp", NT * NM), ("mv", NT * NM), ("theta_post", NM * n)]
+    return Layout(step + CONFIG_PARAMETERS.pieces)
 
-    @property
-    def step_part(self) -> slice:
-        """The part that changes every step (state, linearization point, torque model, posture)."""
-        return slice(0, self.slices()["theta_post"].stop)
+
+def config_part(layout: Layout) -> slice:
+    """Where CONFIG_PARAMETERS sit in a parameter vector of ``layout``."""
+    names = list(CONFIG_PARAMETERS)
+    return layout.span(names[0], names[-1])
 
 
 def config_parameters(config: MpcConfig) -> np.ndarray:
-    """The constant tail of the parameter vector (weights, path, bounds) for ``config``."""
+    """The constant tail of the parameter vector (CONFIG_PARAMETERS: weights, path, bounds) for ``config``."""
     c_up, c_low = config.braking_gains_s()
     half_range = 0.5 * (np.array(config.theta_max_rad) - np.array(config.theta_min_rad))
-    parts = [config.w_p, [config.w_s], config.w_t, config.w_a, config.w_sigma, [config.posture_weight],
-             [config.s_ref], [config.path_radius_m, config.path_z_m, config.path_alpha_f_rad, config.path_period_s],
-             config.theta_min_rad, config.theta_max_rad, config.theta_dot_min_rad_s, config.theta_dot_max_rad_s,
-             config.theta_ddot_min_rad_s2, config.theta_ddot_max_rad_s2, config.tau_min_mnm, config.tau_max_mnm,
-             c_up, c_low, half_range]
-    return np.concatenate([np.asarray(p, dtype=float).ravel() for p in parts])
+    return CONFIG_PARAMETERS.pack({
+        "w_p": config.w_p, "w_s": config.w_s, "w_t": config.w_t, "w_a": config.w_a, "w_sigma": config.w_sigma,
+        "w_post": config.posture_weight, "s_ref": config.s_ref,
+        "path": [config.path_radius_m, config.path_z_m, config.path_alpha_f_rad, config.path_period_s],
+        "theta_min": config.theta_min_rad, "theta_max": config.theta_max_rad, "v_min": config.theta_dot_min_rad_s,
+        "v_max": config.theta_dot_max_rad_s, "a_min": config.theta_ddot_min_rad_s2,
+        "a_max": config.theta_ddot_max_rad_s2, "tau_min": config.tau_min_mnm, "tau_max": config.tau_max_mnm,
+        "c_up": c_up, "c_low": c_low, "post_scale": half_range})
 
 
 def condensing_matrices(n: int, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -107,11 +107,6 @@ def condensing_matrices(n: int, dt: float) -> tuple[np.ndarray, np.ndarray, np.n
     return c_theta, c_v, c_xi
 
 
-def free_response(theta0: np.ndarray, v0: np.ndarray, n: int, dt: float) -> np.ndarray:
-    """(n, 5) positions at k = 1..n with zero acceleration."""
-    return theta0[None, :] + dt * np.arange(1, n + 1)[:, None] * v0[None, :]
-
-
 class ProblemBuilder:
     """Builds the casadi QP-data function and the NLP for a horizon ``n`` (built once, cached by n)."""
 
@@ -120,7 +115,7 @@ class ProblemBuilder:
 
         self.ca = ca
         self.n, self.dt = n, dt
-        self.layout = ParamLayout(n)
+        self.layout = parameter_layout(n)
         self.c_theta, self.c_v, self.c_xi = condensing_matrices(n, dt)
         self.p = ca.SX.sym("p", self.layout.size)
         self.nz = 12 * n
@@ -129,9 +124,7 @@ class ProblemBuilder:
 
     def _parts(self) -> dict:
         ca, n, dt = self.ca, self.n, self.dt
-        sl = self.layout.slices()
-        p = self.p
-        g = {name: p[s] for name, s in sl.items()}
+        g = self.layout.parts(self.p)
         r, zt, alpha_f, period = g["path"][0], g["path"][1], g["path"][2], g["path"][3]
         g["r"], g["zt"], g["alpha_f"], g["period"] = r, zt, alpha_f, period
         ks = ca.DM(dt * np.arange(1, n + 1)).T  # 1×n
@@ -358,10 +351,10 @@ class ProblemBuilder:
             "lb_y": lbx[:ny], "ub_y": ubx[:ny],
         }
         layout = qp_parts_layout(n)
-        missing = [name for name, _ in layout if name not in pieces]
+        missing = [name for name in layout if name not in pieces]
         if missing:
             raise ValueError(f"qp parts: layout names {missing} have no expression")
-        flat = ca.vertcat(*[ca.densify(pieces[name]) for name, _ in layout])
+        flat = ca.vertcat(*[ca.densify(pieces[name]) for name in layout])
         return ca.Function("mpc_qp_parts", [self.p], ca.cse([flat]), ["p"], ["parts"])
 
     def nlp(self) -> dict:
@@ -389,10 +382,11 @@ def row_count(n: int) -> int:
     return n * sum(size for _, size in ROW_GROUPS)
 
 
-def qp_parts_layout(n: int) -> list[tuple[str, tuple[int, ...]]]:
-    """Names and numpy shapes of the pieces in the output of ``qp_parts_function``, in order."""
+@functools.lru_cache(maxsize=8)
+def qp_parts_layout(n: int) -> Layout:
+    """The output of ``qp_parts_function``: names and numpy shapes of its pieces, in order."""
     nh = (len(ROW_GROUPS) - 2) * NM * n
     ny = (NM + 1) * n
-    return [("r_jac", (4 * n, ny)), ("blocks", (5, NM * NM)), ("g", (ny,)), ("a_soft", (NT * n, ny)),
+    return Layout([("r_jac", (4 * n, ny)), ("blocks", (5, NM * NM)), ("g", (ny,)), ("a_soft", (NT * n, ny)),
             ("w_sigma", (NT,)), ("lb_hard", (nh,)), ("ub_hard", (nh,)), ("lb_soft", (NT * n,)),
-            ("ub_soft", (NT * n,)), ("lb_y", (ny,)), ("ub_y", (ny,))]
+            ("ub_soft", (NT * n,)), ("lb_y", (ny,)), ("ub_y", (ny,))])

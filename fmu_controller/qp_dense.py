@@ -70,13 +70,8 @@ class DenseQpAssembler:
     def __init__(self, n: int, dt: float, c_up: np.ndarray, c_low: np.ndarray) -> None:
         self.n = n
         self.m = (NM + 1) * n
-        self._slices = {}
-        start = 0
-        for name, shape in qp_parts_layout(n):
-            size = int(np.prod(shape))
-            self._slices[name] = (slice(start, start + size), shape)
-            start += size
-        self.parts_size = start
+        self._layout = qp_parts_layout(n)
+        self.parts_size = self._layout.size
         self._h = np.zeros((self.m, self.m))
         self._bound: np.ndarray | None = None
         c_theta, c_v, _ = condensing_matrices(n, dt)
@@ -88,8 +83,7 @@ class DenseQpAssembler:
 
     def part(self, parts: np.ndarray, name: str) -> np.ndarray:
         """The piece ``name`` of ``parts`` as a view of its numpy shape."""
-        sl, shape = self._slices[name]
-        return parts[sl].reshape(shape)
+        return self._layout.view(parts, name)
 
     def _bind(self, parts: np.ndarray) -> None:
         """Views of every piece into ``parts`` and the DenseQp over them, made once per buffer."""

@@ -57,6 +57,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from plant_models import params as P
+from plant_models.layout import Layout
 from plant_models.plant_params import N_TENDONS, PlantConfigError, PlantParams
 
 _LOG = logging.getLogger(__name__)
@@ -76,10 +77,10 @@ _NOISE_BLOCK = 1024  # steps of torque noise drawn per generator call
 _COMMAND_TO_MOTORS = np.array([0, 1, 2, 3, 4, 4, 5, 6, 7, 8, 9, 9])
 
 
-#: Layout of the plant's output vector: name → slice (the plant spec lists the variables in this order).
-OUTPUT_LAYOUT: dict[str, slice] = {"theta": slice(0, 5), "theta_dot": slice(5, 10), "tau_mnm": slice(10, 16),
-                                   "q": slice(16, 24), "tip": slice(24, 27)}
-N_OUTPUTS = 27
+#: Layout of the plant's output vector (the plant spec lists the variables in this order).
+OUTPUT_LAYOUT = Layout([("theta", P.N_MOTORS), ("theta_dot", P.N_MOTORS), ("tau_mnm", P.N_TORQUES),
+                        ("q", P.N_JOINTS), ("tip", 3)])
+N_OUTPUTS = OUTPUT_LAYOUT.size
 
 
 @dataclass(frozen=True, eq=False)
@@ -95,23 +96,23 @@ class PlantOutputs:
 
     @property
     def theta(self) -> np.ndarray:
-        return self.vector[0:5]
+        return self.vector[OUTPUT_LAYOUT["theta"]]
 
     @property
     def theta_dot(self) -> np.ndarray:
-        return self.vector[5:10]
+        return self.vector[OUTPUT_LAYOUT["theta_dot"]]
 
     @property
     def tau_mnm(self) -> np.ndarray:
-        return self.vector[10:16]
+        return self.vector[OUTPUT_LAYOUT["tau_mnm"]]
 
     @property
     def q(self) -> np.ndarray:
-        return self.vector[16:24]
+        return self.vector[OUTPUT_LAYOUT["q"]]
 
     @property
     def tip(self) -> np.ndarray:
-        return self.vector[24:27]
+        return self.vector[OUTPUT_LAYOUT["tip"]]
 
 
 class TendonPlant:
@@ -376,8 +377,8 @@ class TendonPlant:
     def _output_vector(self) -> np.ndarray:
         """The (27,) output vector of the current state (OUTPUT_LAYOUT), read-only."""
         q = [self._th[0] / P.ROLL_REDUCTION] + self._joint.tolist()
-        out = np.concatenate((self._th[:P.N_MOTORS], self._om[:P.N_MOTORS], self._tau_meas_mnm, q,
-                              _tip_from_joints(q)))
+        out = OUTPUT_LAYOUT.pack({"theta": self._th[:P.N_MOTORS], "theta_dot": self._om[:P.N_MOTORS],
+                                  "tau_mnm": self._tau_meas_mnm, "q": q, "tip": _tip_from_joints(q)})
         out.flags.writeable = False
         return out
 

@@ -20,7 +20,7 @@ def test_tiny_bench_writes_the_keys_with_positive_numbers(tmp_path, project_fmus
     for key in ("default_backend", "mpc_step_us", "nlp_reference_step_us", "speedup_vs_nlp", "machine") + OTHER_KEYS:
         assert key in data, key
     assert data["default_backend"] == "daqp"
-    assert set(data["mpc_step_us"]) == {"qpoases", "daqp", "active-set+qpoases"}
+    assert set(data["mpc_step_us"]) == {"qpoases", "daqp"}
     for row in data["mpc_step_us"].values():
         assert set(row) == {"median", "p90", "p99", "max"}
         assert 0 < row["median"] <= row["p90"] <= row["p99"] <= row["max"]

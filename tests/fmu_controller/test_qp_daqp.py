@@ -17,6 +17,7 @@ from fmu_controller.mpc_result import MpcStatus
 from fmu_controller.mpc_solver import QpSolution
 from fmu_controller.qp_daqp import DaqpQp
 from fmu_controller.qp_dense import from_full_data
+from fmu_controller.solve_path import full_qp_data
 from fmu_controller.torque_model import TorqueModel
 
 MODEL = TorqueModel.random(0)
@@ -88,8 +89,9 @@ def test_dense_assembly_is_the_casadi_qp():
         lin = tuple(np.asarray(x) for x in MODEL.linearize(th, vv))
         z = np.concatenate([rng.normal(0.0, 2.0, 5 * 10), rng.uniform(0.0, 1.0, 10), np.zeros(60)])
         p = ctl._parameters(th, vv, z, lin)
-        dense = ctl._assembler.assemble(ctl._qp_parts(p))
-        full = from_full_data(ctl._full_qp_data(p), 10)
+        path = ctl.solve_path
+        dense = path.assembler.assemble(path.parts(p))
+        full = from_full_data(full_qp_data(path.qp_data, p), 10)
         for name in ("h", "g", "lb", "ub", "a_hard", "lb_hard", "ub_hard", "a_soft", "lo_soft", "hi_soft", "w_soft"):
             got, want = getattr(dense, name), getattr(full, name)
             assert np.array_equal(np.isinf(got), np.isinf(want)), name
@@ -245,7 +247,7 @@ def test_interpreted_step_functions_give_the_same_steps(monkeypatch):
     compiled = MpcController(MpcConfig(**dict(LOOSE, tau_max_mnm=0.5)), MODEL)
     monkeypatch.setenv(compiled_function.NO_COMPILE_ENV, "1")
     interpreted = MpcController(MpcConfig(**dict(LOOSE, tau_max_mnm=0.5)), MODEL)
-    assert compiled._qp_parts.compiled and not interpreted._qp_parts.compiled and not interpreted._check.compiled
+    assert compiled.solve_path.parts.compiled and not interpreted.solve_path.parts.compiled and not interpreted._check.compiled
     theta, v = start_state()
     for _ in range(5):
         a, b = compiled.step(theta, v), interpreted.step(theta, v)
@@ -253,3 +255,14 @@ def test_interpreted_step_functions_give_the_same_steps(monkeypatch):
         assert np.allclose(a.plan.theta_ddot_rad_s2, b.plan.theta_ddot_rad_s2, rtol=1e-9, atol=1e-9)
         assert np.allclose(a.plan.sigma_mnm, b.plan.sigma_mnm, rtol=1e-9, atol=1e-9)
         theta, v = a.command.theta_rad, a.command.theta_dot_rad_s
+
+
+def test_the_solve_path_is_chosen_once_from_the_config():
+    from fmu_controller.mpc_solver import CasadiQp
+    from fmu_controller.solve_path import DenseDaqpPath, FullQpPath, NlpPath
+
+    assert isinstance(MpcController(MpcConfig(**LOOSE), MODEL).solve_path, DenseDaqpPath)
+    path = MpcController(MpcConfig(**dict(LOOSE, backend="qpoases")), MODEL).solve_path
+    assert isinstance(path, FullQpPath) and isinstance(path.backend, CasadiQp)
+    nlp = MpcController(MpcConfig(**dict(LOOSE, solver_mode="nlp")), MODEL)
+    assert isinstance(nlp.solve_path, NlpPath) and nlp.backend is None
