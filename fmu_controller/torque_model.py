@@ -208,6 +208,12 @@ class TorqueModel:
         """Hidden layer sizes (H1, H2)."""
         return (self.w1.shape[1], self.w2.shape[1])
 
+    def folded_layer1(self) -> tuple[np.ndarray, np.ndarray]:
+        """Layer 1 with the input normalisation folded in, acting on the raw input [theta rad,
+        theta_dot rad/s]: W (6, H1, 10) and b (6, H1), read-only (the evaluators' own arrays)."""
+        n, h1 = self.b1.shape
+        return self._l1_w.reshape(n, h1, N_INPUTS), self._l1_b.reshape(n, h1)
+
     # --- construction -----------------------------------------------------------------------------
 
     @classmethod

@@ -23,7 +23,7 @@ own, so both evaluate the same sums (they differ only in summation order: < 1e-1
 from __future__ import annotations
 
 import functools
-import string
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -46,9 +46,7 @@ def weight_count(h1: int, h2: int) -> int:
 
 def weight_vector(model: TorqueModel) -> np.ndarray:
     """The model's weights in the layout of the generated functions (module docstring)."""
-    h1, _ = model.hidden
-    l1_w = model._l1_w.reshape(N_OUTPUTS, h1, NX)  # normalisation folded in (TorqueModel.__post_init__)
-    l1_b = model._l1_b.reshape(N_OUTPUTS, h1)
+    l1_w, l1_b = model.folded_layer1()  # normalisation folded in: the numpy model's own layer 1
     chunks = []
     for n in range(N_OUTPUTS):
         chunks += [l1_w[n].ravel(), l1_b[n], model.w2[n].ravel(), model.b2[n], model.w3[n], model.b3[n:n + 1]]
@@ -137,134 +135,31 @@ def plan_torque_function(n: int, h1: int, h2: int) -> Any:
     return ca.Function(f"torque_plan_{n}", [q], [ca.vec(taus)], ["q"], ["tau"])
 
 
-# What both hand-written sources share: the network shape, the activation, and casadi's work-size
-# query (one input, one output, no work arrays). Template text: $h1, $h2, $nx, $nnet, $name.
-_C_PRELUDE = """\
-#include <math.h>
-#define H1 $h1
-#define H2 $h2
-#define NX $nx
-#define NNET $nnet
-#define NET_W (H1 * NX + H1 + H2 * H1 + H2 + H2 + 1)
-
-/* tanh through exp, as the casadi expression and the numpy model (copysign: NaN stays NaN) */
-static double act(double x) {
-  double t = exp(-2.0 * fabs(x));
-  return copysign((1.0 - t) / (1.0 + t), x);
-}
-"""
-_C_WORK = """
-int ${name}_work(long long int* sz_arg, long long int* sz_res, long long int* sz_iw, long long int* sz_w) {
-  *sz_arg = 1; *sz_res = 1; *sz_iw = 0; *sz_w = 0;
-  return 0;
-}
-"""
+#: The hand-written C sources (package data): per function a body, compiled after its defines and
+#: the shared header (:func:`c_source`).
+C_SOURCES_DIR = Path(__file__).with_name("c_sources")
 
 
-# Hand-written C of plan_torque_function, same operations in the same order (bitwise equal to the
-# generated code, measured): casadi emits one scalar statement per operation, point after point;
-# here every layer runs over all points in the innermost loop, which the compiler vectorises
-# (78 µs -> 29 µs for 10 points, measured). Casadi's calling convention, so CompiledVectorFunction
-# loads it like generated code, and the casadi Function stays its interpreted fallback.
-_PLAN_SOURCE = string.Template(_C_PRELUDE + """\
-#define NP $n
-#define NM $nm
-
-int $name(const double** arg, double** res, long long int* iw, double* w, int mem) {
-  const double* q = arg[0];
-  double* out = res[0];
-  const double* theta = q + NNET * NET_W + 1;
-  const double* v = theta + NM * NP;
-  const double tau_max = q[NNET * NET_W];
-  double x[NX][NP], a1[H1][NP], a2[H2][NP], acc[NP];
-  int i, j, k, n;
-  (void)iw; (void)w; (void)mem;
-  for (k = 0; k < NP; ++k)
-    for (i = 0; i < NM; ++i) { x[i][k] = theta[k * NM + i]; x[NM + i][k] = v[k * NM + i]; }
-  for (n = 0; n < NNET; ++n) {
-    const double* W1 = q + n * NET_W;
-    const double* b1 = W1 + H1 * NX;
-    const double* W2 = b1 + H1;
-    const double* b2 = W2 + H2 * H1;
-    const double* w3 = b2 + H2;
-    const double b3 = w3[H2];
-    for (j = 0; j < H1; ++j) {
-      for (k = 0; k < NP; ++k) acc[k] = 0.0;
-      for (i = 0; i < NX; ++i) { double c = W1[j * NX + i]; for (k = 0; k < NP; ++k) acc[k] += c * x[i][k]; }
-      for (k = 0; k < NP; ++k) a1[j][k] = act(acc[k] + b1[j]);
-    }
-    for (j = 0; j < H2; ++j) {
-      for (k = 0; k < NP; ++k) acc[k] = 0.0;
-      for (i = 0; i < H1; ++i) { double c = W2[j * H1 + i]; for (k = 0; k < NP; ++k) acc[k] += c * a1[i][k]; }
-      for (k = 0; k < NP; ++k) a2[j][k] = act(acc[k] + b2[j]);
-    }
-    for (k = 0; k < NP; ++k) acc[k] = 0.0;
-    for (j = 0; j < H2; ++j) { double c = w3[j]; for (k = 0; k < NP; ++k) acc[k] += c * a2[j][k]; }
-    for (k = 0; k < NP; ++k) out[k * NNET + n] = tau_max * tanh(0.5 * (acc[k] + b3));
-  }
-  return 0;
-}
-""" + _C_WORK)
-
-
-# Hand-written C of linearization_function (same operations; sums in the same order): the
-# generated code took 15 µs per linearization, these loops 8 µs (both with the Python side, measured).
-_LINEARIZATION_SOURCE = string.Template(_C_PRELUDE + """\
-
-int $name(const double** arg, double** res, long long int* iw, double* w, int mem) {
-  const double* q = arg[0];
-  double* tau = res[0];
-  double* jac = tau + NNET;
-  const double* x = q + NNET * NET_W + 1;
-  const double tau_max = q[NNET * NET_W];
-  double a1[H1], a2[H2], g1[H1], g2[H2], acc, t, dz;
-  int i, j, n;
-  (void)iw; (void)w; (void)mem;
-  for (n = 0; n < NNET; ++n) {
-    const double* W1 = q + n * NET_W;
-    const double* b1 = W1 + H1 * NX;
-    const double* W2 = b1 + H1;
-    const double* b2 = W2 + H2 * H1;
-    const double* w3 = b2 + H2;
-    const double b3 = w3[H2];
-    for (j = 0; j < H1; ++j) {
-      acc = 0.0;
-      for (i = 0; i < NX; ++i) acc += W1[j * NX + i] * x[i];
-      a1[j] = act(acc + b1[j]);
-    }
-    for (j = 0; j < H2; ++j) {
-      acc = 0.0;
-      for (i = 0; i < H1; ++i) acc += W2[j * H1 + i] * a1[i];
-      a2[j] = act(acc + b2[j]);
-    }
-    acc = 0.0;
-    for (j = 0; j < H2; ++j) acc += w3[j] * a2[j];
-    t = tanh(0.5 * (acc + b3));
-    tau[n] = tau_max * t;
-    dz = 0.5 * tau_max - 0.5 * tau_max * (t * t);  /* d/dz tau_max tanh(z/2) */
-    for (j = 0; j < H2; ++j) g2[j] = (dz * w3[j]) * (1.0 - a2[j] * a2[j]);
-    for (i = 0; i < H1; ++i) g1[i] = 0.0;
-    for (j = 0; j < H2; ++j) for (i = 0; i < H1; ++i) g1[i] += W2[j * H1 + i] * g2[j];
-    for (i = 0; i < H1; ++i) g1[i] *= 1.0 - a1[i] * a1[i];
-    for (i = 0; i < NX; ++i) jac[n * NX + i] = 0.0;
-    for (j = 0; j < H1; ++j) for (i = 0; i < NX; ++i) jac[n * NX + i] += W1[j * NX + i] * g1[j];
-  }
-  return 0;
-}
-""" + _C_WORK)
+def c_source(body: str, name: str, **defines: int) -> str:
+    """The C source of ``body`` (a file in C_SOURCES_DIR) for the casadi function ``name``: the
+    ``defines`` (upper-cased) and FN = name, the shared torque_common.h, then the body. Its text
+    is what keys the compiled library (:mod:`fmu_controller.compiled_function`)."""
+    head = "".join(f"#define {key.upper()} {int(value)}\n" for key, value in defines.items())
+    return (f"{head}#define FN {name}\n" + (C_SOURCES_DIR / "torque_common.h").read_text()
+            + (C_SOURCES_DIR / body).read_text())
 
 
 def linearization_compiled(h1: int, h2: int) -> CompiledVectorFunction:
     """:func:`linearization_function` run as its hand-written C (interpreted without a compiler)."""
     fn = linearization_function(h1, h2)
-    source = _LINEARIZATION_SOURCE.substitute(name=fn.name(), h1=h1, h2=h2, nx=NX, nnet=N_OUTPUTS)
+    source = c_source("torque_linearization.c", fn.name(), h1=h1, h2=h2, nx=NX, nnet=N_OUTPUTS)
     return CompiledVectorFunction(fn, source=source, flags=PLAN_FLAGS)
 
 
 def plan_torque_compiled(n: int, h1: int, h2: int) -> CompiledVectorFunction:
     """:func:`plan_torque_function` run as its hand-written C (interpreted without a compiler)."""
     fn = plan_torque_function(n, h1, h2)
-    source = _PLAN_SOURCE.substitute(name=fn.name(), n=n, h1=h1, h2=h2, nx=NX, nm=NMOT, nnet=N_OUTPUTS)
+    source = c_source("torque_plan.c", fn.name(), h1=h1, h2=h2, nx=NX, nnet=N_OUTPUTS, np=n, nm=NMOT)
     return CompiledVectorFunction(fn, source=source, flags=PLAN_FLAGS)
 
 

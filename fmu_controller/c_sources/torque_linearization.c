@@ -1,0 +1,45 @@
+/* linearization_function as hand-written C: the six networks' torques and Jacobians at one state
+ * (same operations, sums in the same order): the generated code took 15 us per linearization, these
+ * loops 8 us (both with the Python side, measured).
+ * Defines prepended: H1, H2, NX, NNET, FN; then torque_common.h. */
+
+int FN(const double** arg, double** res, long long int* iw, double* w, int mem) {
+  const double* q = arg[0];
+  double* tau = res[0];
+  double* jac = tau + NNET;
+  const double* x = q + NNET * NET_W + 1;
+  const double tau_max = q[NNET * NET_W];
+  double a1[H1], a2[H2], g1[H1], g2[H2], acc, t, dz;
+  int i, j, n;
+  (void)iw; (void)w; (void)mem;
+  for (n = 0; n < NNET; ++n) {
+    const double* W1 = q + n * NET_W;
+    const double* b1 = W1 + H1 * NX;
+    const double* W2 = b1 + H1;
+    const double* b2 = W2 + H2 * H1;
+    const double* w3 = b2 + H2;
+    const double b3 = w3[H2];
+    for (j = 0; j < H1; ++j) {
+      acc = 0.0;
+      for (i = 0; i < NX; ++i) acc += W1[j * NX + i] * x[i];
+      a1[j] = act(acc + b1[j]);
+    }
+    for (j = 0; j < H2; ++j) {
+      acc = 0.0;
+      for (i = 0; i < H1; ++i) acc += W2[j * H1 + i] * a1[i];
+      a2[j] = act(acc + b2[j]);
+    }
+    acc = 0.0;
+    for (j = 0; j < H2; ++j) acc += w3[j] * a2[j];
+    t = tanh(0.5 * (acc + b3));
+    tau[n] = tau_max * t;
+    dz = 0.5 * tau_max - 0.5 * tau_max * (t * t);  /* d/dz tau_max tanh(z/2) */
+    for (j = 0; j < H2; ++j) g2[j] = (dz * w3[j]) * (1.0 - a2[j] * a2[j]);
+    for (i = 0; i < H1; ++i) g1[i] = 0.0;
+    for (j = 0; j < H2; ++j) for (i = 0; i < H1; ++i) g1[i] += W2[j * H1 + i] * g2[j];
+    for (i = 0; i < H1; ++i) g1[i] *= 1.0 - a1[i] * a1[i];
+    for (i = 0; i < NX; ++i) jac[n * NX + i] = 0.0;
+    for (j = 0; j < H1; ++j) for (i = 0; i < NX; ++i) jac[n * NX + i] += W1[j * NX + i] * g1[j];
+  }
+  return 0;
+}

@@ -1,0 +1,41 @@
+/* plan_torque_function as hand-written C: the six networks at NP plan points. Same operations in the
+ * same order as casadi's generated code (bitwise equal, measured); there every operation is one
+ * scalar statement, point after point, here every layer runs over all points in the innermost loop,
+ * which the compiler vectorises (78 us -> 29 us for 10 points, measured). Casadi's calling
+ * convention, so CompiledVectorFunction loads it like generated code.
+ * Defines prepended: H1, H2, NX, NNET, NP, NM, FN; then torque_common.h. */
+
+int FN(const double** arg, double** res, long long int* iw, double* w, int mem) {
+  const double* q = arg[0];
+  double* out = res[0];
+  const double* theta = q + NNET * NET_W + 1;
+  const double* v = theta + NM * NP;
+  const double tau_max = q[NNET * NET_W];
+  double x[NX][NP], a1[H1][NP], a2[H2][NP], acc[NP];
+  int i, j, k, n;
+  (void)iw; (void)w; (void)mem;
+  for (k = 0; k < NP; ++k)
+    for (i = 0; i < NM; ++i) { x[i][k] = theta[k * NM + i]; x[NM + i][k] = v[k * NM + i]; }
+  for (n = 0; n < NNET; ++n) {
+    const double* W1 = q + n * NET_W;
+    const double* b1 = W1 + H1 * NX;
+    const double* W2 = b1 + H1;
+    const double* b2 = W2 + H2 * H1;
+    const double* w3 = b2 + H2;
+    const double b3 = w3[H2];
+    for (j = 0; j < H1; ++j) {
+      for (k = 0; k < NP; ++k) acc[k] = 0.0;
+      for (i = 0; i < NX; ++i) { double c = W1[j * NX + i]; for (k = 0; k < NP; ++k) acc[k] += c * x[i][k]; }
+      for (k = 0; k < NP; ++k) a1[j][k] = act(acc[k] + b1[j]);
+    }
+    for (j = 0; j < H2; ++j) {
+      for (k = 0; k < NP; ++k) acc[k] = 0.0;
+      for (i = 0; i < H1; ++i) { double c = W2[j * H1 + i]; for (k = 0; k < NP; ++k) acc[k] += c * a1[i][k]; }
+      for (k = 0; k < NP; ++k) a2[j][k] = act(acc[k] + b2[j]);
+    }
+    for (k = 0; k < NP; ++k) acc[k] = 0.0;
+    for (j = 0; j < H2; ++j) { double c = w3[j]; for (k = 0; k < NP; ++k) acc[k] += c * a2[j][k]; }
+    for (k = 0; k < NP; ++k) out[k * NNET + n] = tau_max * tanh(0.5 * (acc[k] + b3));
+  }
+  return 0;
+}
