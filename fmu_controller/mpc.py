@@ -272,21 +272,7 @@ class MpcController(PlanStreaming):
         if not valid:
             return self._invalid_input_step(t_start, k)
         cfg = self.config
-        # Judged on the measurement itself, before any anchoring: an impossible measured velocity
-        # is reported (STATE_PROJECTED) even when the plan's velocity replaces it below.
-        projected = safety.violation(self.bounds, theta_m, v_m) > cfg.feasibility_tol
-        if cfg.measurement_delay_steps == ECHO_DELAY:
-            theta_m, v_m = self._handover(theta_m, v_m, k, echo, sent)
-        else:
-            anchored = self._ahead(theta_m, v_m)
-            if anchored is not None:
-                theta_m, v_m = anchored
-            if cfg.velocity_anchor == "plan" and self._last_command is not None:
-                v_m = self._last_command.theta_dot_rad_s.copy()
-        # the state the command will act on: judged again
-        projected = projected or safety.violation(self.bounds, theta_m, v_m) > cfg.feasibility_tol
-        theta0, v0 = safety.project_state(self.bounds, theta_m, v_m)
-
+        theta_m, theta0, v0, projected = self._start_state(theta_m, v_m, k, echo, sent)
         t_lin = time.perf_counter()
         lin = self._linearize(theta0, v0)
         lin_s = time.perf_counter() - t_lin
@@ -322,6 +308,27 @@ class MpcController(PlanStreaming):
             status = max(status, MpcStatus.BOUND_REPAIRED)
         return self._finish(plan, command, status, ok, sol, iterations, lin, lin_s, solver_s, t_start,
                             anchor=(theta0, v0), k=k)
+
+    def _start_state(self, theta_m: np.ndarray, v_m: np.ndarray, k: int, echo: tuple[int, int] | None,
+                     sent: tuple | None) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
+        """(anchored measured position, theta0, v0 projected into V, whether a state was outside V):
+        the handover point of the echo, or the fixed-delay advance (module docstring)."""
+        cfg = self.config
+        # Judged on the measurement itself, before any anchoring: an impossible measured velocity
+        # is reported (STATE_PROJECTED) even when the plan's velocity replaces it below.
+        projected = safety.violation(self.bounds, theta_m, v_m) > cfg.feasibility_tol
+        if cfg.measurement_delay_steps == ECHO_DELAY:
+            theta_m, v_m = self._handover(theta_m, v_m, k, echo, sent)
+        else:
+            anchored = self._ahead(theta_m, v_m)
+            if anchored is not None:
+                theta_m, v_m = anchored
+            if cfg.velocity_anchor == "plan" and self._last_command is not None:
+                v_m = self._last_command.theta_dot_rad_s.copy()
+        # the state the command will act on: judged again
+        projected = projected or safety.violation(self.bounds, theta_m, v_m) > cfg.feasibility_tol
+        theta0, v0 = safety.project_state(self.bounds, theta_m, v_m)
+        return theta_m, theta0, v0, projected
 
     def _observe(self, k: int, theta_m: np.ndarray, v_m: np.ndarray, valid: bool, tau_meas: Any,
                  echo: tuple[int, int] | None) -> tuple | None:
@@ -435,7 +442,6 @@ class MpcController(PlanStreaming):
         return z.view(x, "a"), z.view(x, "s").copy(), z.view(x, "sigma") * SIGMA_SCALE
 
     def _rollout(self, theta0: np.ndarray, v0: np.ndarray, a: np.ndarray, s: np.ndarray, sigma: np.ndarray) -> _Plan:
-        cfg = self.config
         theta = self._free_steps * v0 + theta0 + self._c_theta @ a
         v = v0 + self._c_v @ a
         s = np.minimum(np.maximum(s, 0.0), 1.0)

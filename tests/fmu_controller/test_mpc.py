@@ -12,7 +12,6 @@ from fmu_controller.mpc import MpcController, posture_table
 from fmu_controller.mpc_config import QP_BACKENDS, MpcConfig
 from fmu_controller.mpc_result import MpcStatus
 from fmu_controller.mpc_solver import QpSolution
-from fmu_controller.supervisor import SupervisorConfig
 from fmu_controller.torque_model import TorqueModel
 from plant_models import kinematics as K
 
