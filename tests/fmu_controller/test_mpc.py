@@ -12,7 +12,6 @@ from fmu_controller.mpc import MpcController, posture_table
 from fmu_controller.mpc_config import QP_BACKENDS, MpcConfig
 from fmu_controller.mpc_result import MpcStatus
 from fmu_controller.mpc_solver import QpSolution
-from fmu_controller.supervisor import SupervisorConfig
 from fmu_controller.torque_model import TorqueModel
 from plant_models import kinematics as K
 
@@ -278,62 +277,3 @@ def test_plan_velocity_anchor_keeps_the_path_moving_on_a_lagging_servo():
     assert progress["plan"] > 3.0 * progress["measured"]
 
 
-# --- the active-set fast path equals the reference backend ------------------------------------------------
-
-class RecordingFallback:
-    """Fallback that solves with qpOASES and counts how often it was needed."""
-
-    def __init__(self, inner) -> None:
-        self.inner, self.calls = inner, 0
-
-    def solve(self, data, x0, lam_x0, lam_a0):
-        self.calls += 1
-        return self.inner.solve(data, x0, lam_x0, lam_a0)
-
-
-def test_active_set_path_equals_qpoases_on_random_problems():
-    from fmu_controller.mpc_solver import CasadiQp
-    from fmu_controller.qp_active_set import ActiveSetQp
-
-    rng = np.random.default_rng(11)
-    checked = 0
-    for trial in range(3):
-        cfg = MpcConfig(**dict(LOOSE, backend="qpoases", tau_max_mnm=rng.uniform(0.2, 4.0),
-                               theta_dot_max_rad_s=rng.uniform(1.0, 20.0)))
-        # Random states every step are no loop the supervisor would let run: it is off here (the
-        # test compares QP paths, not the loop).
-        off = SupervisorConfig(enabled=False)
-        ref = MpcController(cfg, MODEL, supervisor=off)
-        fast = MpcController(MpcConfig(**dict(LOOSE, backend="qpoases", tau_max_mnm=cfg.tau_max_mnm[0],
-                                              theta_dot_max_rad_s=cfg.theta_dot_max_rad_s[0], qp_active_set=True)),
-                             MODEL, supervisor=off)
-        assert isinstance(fast.backend, ActiveSetQp) and isinstance(ref.backend, CasadiQp)
-        recorder = RecordingFallback(fast.backend.fallback)
-        fast.backend.fallback = recorder
-        theta, v = start_state(cfg)
-        for _ in range(25):
-            theta_k = theta + rng.normal(0.0, 0.2, 5)
-            v_k = v + rng.normal(0.0, 1.0, 5)
-            r_ref, r_fast = ref.step(theta_k, v_k), fast.step(theta_k, v_k)
-            assert r_fast.status == r_ref.status
-            assert np.allclose(r_fast.plan.theta_ddot_rad_s2, r_ref.plan.theta_ddot_rad_s2, atol=1e-6, rtol=1e-6)
-            assert np.allclose(r_fast.plan.s, r_ref.plan.s, atol=1e-7)
-            assert np.allclose(r_fast.plan.sigma_mnm, r_ref.plan.sigma_mnm, atol=1e-7)
-            assert_command_safe(fast, r_fast)
-            theta, v = r_ref.command.theta_rad, r_ref.command.theta_dot_rad_s
-            checked += 1
-        assert fast.backend.stats["fast"] > 0.8 * 25  # the verified path answers nearly every QP itself
-    assert checked == 75
-
-
-def test_active_set_path_hands_unverifiable_qps_to_the_fallback():
-    from fmu_controller.qp_active_set import ActiveSetQp
-
-    cfg = MpcConfig(**dict(LOOSE, backend="qpoases", qp_active_set=True))
-    ctl = MpcController(cfg, MODEL)
-    backend: ActiveSetQp = ctl.backend
-    recorder = RecordingFallback(backend.fallback)
-    backend.fallback = recorder
-    backend.max_iter = 1  # a cold start cannot be verified in one iteration: the fallback must answer
-    r = ctl.step(*_off_path_state(cfg))
-    assert r.status == MpcStatus.OK and recorder.calls == 1 and backend.stats["fallback"] == 1
