@@ -6,13 +6,13 @@ hil-key | sweep | export-ssp | hil-soak``
   of validation problems (a registered FMU whose script does not exist yet is skipped).
 - ``check [--dir DIR] [--host c [--case NAME ...] [--repeat N] [--work DIR]]``: validate every
   ``*.fmu`` in DIR with fmpy; print each problem. ``--host c`` also runs the FMUs through our C
-  importer (:mod:`cosim.host_check`: plant, controller, three closed loops, HIL against the
+  importer (:mod:`cosim.tools.host_check`: plant, controller, three closed loops, HIL against the
   emulator), each compared with the fmpy master to 1e-9 and required to exit 0 (``--repeat N``
   host runs each). Exit code = validation problems + failed cases (capped at 255), 0 = all good.
 - ``run SYSTEM.toml [--out DIR] [--stop-time S] [--coupling C] [--set COMPONENT.PARAMETER=VALUE ...] [--quiet]``:
   run a system; writes ``trajectory.csv`` and ``run.json`` to DIR (default
   ``runs/<system>-<time>``) and, if the system has a ``[report]`` table, the report beside them
-  (``kind = "tracking"``: summary.json and plots, :mod:`cosim.tracking_report`), also after a
+  (``kind = "tracking"``: summary.json and plots, :mod:`cosim.paper.tracking_report`), also after a
   failed run (marked incomplete). ``--inject-stall DURATION_S,PERIOD_S``: the master's loop
   sleeps DURATION_S before the step at every multiple of PERIOD_S of simulated time (a stalled
   master, for soaks; counted in run.json ``injected_stalls``). ``--no-rt-priority``: a real-time run
@@ -21,11 +21,11 @@ hil-key | sweep | export-ssp | hil-soak``
   report failed, 2 a configuration error, 3 a supervised stop (a component's ``fault`` output
   stopped the run; the reason is printed: ``run failed: supervised stop: <reason>``).
 - ``table2 [--out results] [--tests 1,2,...] [--jobs 2]``: the paper's Table II tests, each in
-  its own process (:mod:`cosim.table2`); exit 0 when every test completed, else 1.
+  its own process (:mod:`cosim.paper.table2`); exit 0 when every test completed, else 1.
 - ``demo [--out results]``: build, check, run Table II (or the plant-only demo while the
-  controller FMU cannot be built) and print the table (:mod:`cosim.demo`).
+  controller FMU cannot be built) and print the table (:mod:`cosim.paper.demo`).
 - ``collect [--out data/excitation.npz]``: the excitation protocol on the plant FMU, saved as
-  the torque model's data set (:func:`cosim.collect.collect`).
+  the torque model's data set (:func:`cosim.paper.collect.collect`).
 - ``train [--data data/excitation.npz] [--out models/torque_ann.npz]``: fit the torque networks
   (:func:`fmu_controller.torque_training.train`; needs torch) and print the RMSE per motor.
 - ``emulate [--port P] [--host H] [--fmu F] [--key-file F] [--loss F] [--burst-loss F --burst-len MIN,MAX]
@@ -38,14 +38,14 @@ hil-key | sweep | export-ssp | hil-soak``
   0, 2 if F exists or cannot be created.
 
 - ``sweep SWEEP.toml [--out DIR] [--scheduler tcp://HOST:PORT] [--workers N]``: a parameter
-  sweep or weight tuning, one co-simulation process per task on Dask (:mod:`cosim.sweep`);
+  sweep or weight tuning, one co-simulation process per task on Dask (:mod:`cosim.tools.sweep`);
   results.csv/.png (and tuning.md/.json) in DIR (default ``runs/sweeps/<name>``), resumable;
   exit 0 when every run completed (tuning: a feasible best was found), else 1.
 - ``export-ssp [--test N] [--out build/TendonMpc.ssp] [--fmu-dir DIR]``: the scenario as an SSP
-  archive with its HIL variant (:mod:`cosim.ssp_export`).
+  archive with its HIL variant (:mod:`cosim.tools.ssp_export`).
 - ``hil-soak [--out results/hil_soak] [--quick] [--scenarios a,b,...] [--fmu-dir DIR] [--timeout S]
   [--set COMP.PARAM=VALUE ...] [--emulator-cmd CMD]``: test 2 through the emulator under each fault scenario, every run in a
-  child (:mod:`cosim.hil_soak`); one line per scenario start and end on stderr; soak.json/.md/.png
+  child (:mod:`cosim.tools.hil_soak`); one line per scenario start and end on stderr; soak.json/.md/.png
   in --out; prints the verdict table; exit 0 when every target holds, 1 when one does not, 2 a
   bad option.
 
@@ -68,7 +68,7 @@ import sys
 from pathlib import Path
 from typing import Sequence
 
-from cosim.errors import BuildError, BundleConflictError, ConfigError, HostError, RunFailed
+from cosim.core.errors import BuildError, BundleConflictError, ConfigError, HostError, RunFailed
 
 log = logging.getLogger(__name__)
 _MAX_EXIT = 255  # exit statuses wrap modulo 256: 256 problems must not read as success
@@ -77,8 +77,8 @@ EXIT_SUPERVISED_STOP = 3
 
 
 def _parser() -> argparse.ArgumentParser:
-    from cosim.fmu_build import DEFAULT_FMU_DIR
-    from cosim.system import COUPLINGS
+    from cosim.core.paths import DEFAULT_FMU_DIR
+    from cosim.core.system import COUPLINGS
 
     ap = argparse.ArgumentParser(prog="python -m cosim", description="Micro-IGES MPC co-simulation")
     ap.add_argument("-v", "--verbose", action="store_true", help="debug logging (FMU messages too)")
@@ -171,7 +171,7 @@ def _parser() -> argparse.ArgumentParser:
     hk = sub.add_parser("hil-key", help="write a fresh HIL pre-shared key file (mode 0600)")
     hk.add_argument("file", type=Path, help="the new key file (must not exist)")
     sw = sub.add_parser("sweep", help="run a parameter sweep or weight tuning (a sweep TOML) on Dask")
-    sw.add_argument("sweep", type=Path, help="the sweep TOML file (see cosim.sweep)")
+    sw.add_argument("sweep", type=Path, help="the sweep TOML file (see cosim.tools.sweep)")
     sw.add_argument("--out", type=Path, default=None, help="output folder (default runs/sweeps/<name>)")
     sw.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT",
                     help="an existing Dask scheduler (default: a local cluster)")
@@ -197,7 +197,7 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _sweep(args: argparse.Namespace) -> int:
-    from cosim.sweep import load_sweep, run_sweep
+    from cosim.tools.sweep import load_sweep, run_sweep
 
     cfg = load_sweep(args.sweep, fmu_dir=args.fmu_dir)
     out = args.out if args.out is not None else Path("runs") / "sweeps" / cfg.name
@@ -220,8 +220,8 @@ def _sweep(args: argparse.Namespace) -> int:
 def _hil_soak(args: argparse.Namespace) -> int:
     import shlex
 
-    from cosim.hil_soak import SoakConfig, parse_scenarios, run_soak
-    from cosim.soak_report import verdict_table
+    from cosim.tools.hil_soak import SoakConfig, parse_scenarios, run_soak
+    from cosim.tools.soak_report import verdict_table
 
     extra = {"emulator_cmd": tuple(shlex.split(args.emulator_cmd))} if args.emulator_cmd else {}
     config = SoakConfig(out_dir=args.out, quick=args.quick, scenarios=parse_scenarios(args.scenarios),
@@ -233,7 +233,7 @@ def _hil_soak(args: argparse.Namespace) -> int:
 
 
 def _export_ssp(args: argparse.Namespace) -> int:
-    from cosim.ssp_export import export_ssp
+    from cosim.tools.ssp_export import export_ssp
 
     e = export_ssp(args.out, test=args.test, fmu_dir=args.fmu_dir)
     print(f"wrote {e.path}: {', '.join(e.ssds)}; {', '.join(e.resources)}; {e.connections} connections, "
@@ -242,7 +242,7 @@ def _export_ssp(args: argparse.Namespace) -> int:
 
 
 def _build(args: argparse.Namespace) -> int:
-    from cosim.fmu_build import build_all
+    from cosim.packaging.fmu_build import build_all
 
     total = 0
     for o in build_all(args.out):
@@ -264,7 +264,7 @@ def _build(args: argparse.Namespace) -> int:
 
 
 def _check(args: argparse.Namespace) -> int:
-    from cosim.fmu_build import check_dir
+    from cosim.packaging.fmu_build import check_dir
 
     results = check_dir(args.dir)
     if not results:
@@ -282,8 +282,8 @@ def _check(args: argparse.Namespace) -> int:
 
 
 def _check_c_host(args: argparse.Namespace) -> int:
-    """The C-host cases (:mod:`cosim.host_check`), one line each as it ends; returns the failures."""
-    from cosim.host_check import TOLERANCE, check_c_host
+    """The C-host cases (:mod:`cosim.tools.host_check`), one line each as it ends; returns the failures."""
+    from cosim.tools.host_check import TOLERANCE, check_c_host
 
     if args.repeat < 1:
         raise ConfigError(f"--repeat: expected at least 1, got {args.repeat}")
@@ -302,8 +302,9 @@ def _check_c_host(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from cosim.master import StallInjection, run_system
-    from cosim.system import load_system
+    from cosim.core.master import run_system
+    from cosim.core.supervision import StallInjection
+    from cosim.core.system import load_system
 
     stall = StallInjection.parse(args.inject_stall) if args.inject_stall is not None else None
     system = load_system(args.system, overrides=args.overrides, stop_time_s=args.stop_time_s,
@@ -335,7 +336,7 @@ def _run(args: argparse.Namespace) -> int:
 
 def _report(system, out_dir: Path, run_status: str, *, quiet: bool) -> int:
     """Write the system's ``[report]`` beside its trajectory; 0, or 1 if it could not be written."""
-    from cosim.tracking_report import ReportError, report_for_run
+    from cosim.paper.tracking_report import ReportError, report_for_run
 
     try:
         report = report_for_run(system, out_dir, run_status)
@@ -350,7 +351,7 @@ def _report(system, out_dir: Path, run_status: str, *, quiet: bool) -> int:
 
 
 def _table2(args: argparse.Namespace) -> int:
-    from cosim.table2 import parse_tests, run_table2
+    from cosim.paper.table2 import parse_tests, run_table2
 
     tests = parse_tests(args.tests) if args.tests is not None else None
     result = run_table2(args.out, tests=tests, jobs=args.jobs, fmu_dir=args.fmu_dir, timeout_s=args.timeout_s,
@@ -363,13 +364,13 @@ def _table2(args: argparse.Namespace) -> int:
 
 
 def _demo(args: argparse.Namespace) -> int:
-    from cosim.demo import run_demo
+    from cosim.paper.demo import run_demo
 
     return run_demo(args.out, fmu_dir=args.fmu_dir, jobs=args.jobs, say=lambda text: print(text, flush=True)).exit_code
 
 
 def _collect(args: argparse.Namespace) -> int:
-    from cosim.collect import collect
+    from cosim.paper.collect import collect
 
     result = collect(args.out, plant_fmu=args.plant_fmu, seed=args.seed, plot_path=args.plot, progress=True)
     print(f"kept {result.n_samples} of {result.n_steps} steps in {result.wall_time_s:.1f} s -> {result.data_path}")
@@ -377,7 +378,7 @@ def _collect(args: argparse.Namespace) -> int:
 
 
 def _train(args: argparse.Namespace) -> int:
-    from cosim.torque_report import train_and_report
+    from cosim.paper.torque_report import train_and_report
 
     report, _ = train_and_report(args.data, args.out, args.results, seed=args.seed)
     print(f"trained in {report.wall_time_s:.1f} s ({report.epochs} epochs) -> {report.model_path}")
@@ -388,7 +389,7 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _bench(args: argparse.Namespace) -> int:
-    from cosim.bench import run_bench
+    from cosim.tools.bench import run_bench
 
     run_bench(args.out, steps=args.steps, fmu_dir=None if args.quick else args.fmu_dir,
               train_data=None if args.quick else args.data, echo=print)

@@ -5,7 +5,7 @@ unreachable robot at initialization, so the importer's ``fmi2ExitInitializationM
 
 Which native library runs the slave decides how (``resources/bundle.json``, ``native_library``):
 
-- **Ours** (``cosim/fmu_binary/fmi2_pyslave.c``, what ``cosim build`` puts in the FMU): an
+- **Ours** (``cosim/packaging/fmu_binary/fmi2_pyslave.c``, what ``cosim build`` puts in the FMU): an
   exception makes the call return **fmi2Error**, the queued messages are flushed first and the
   exception's message is logged with status error; nothing is released twice. The exception is
   simply raised.

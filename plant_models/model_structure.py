@@ -2,7 +2,7 @@
 
 Every FMU of the project declares one :class:`Dependencies` per output in its variable spec
 (``plant_models.plant_spec``, ``fmu_controller.controller_spec``, ``cosim.hil.spec``), and
-``cosim.fmu_build`` writes them: ``step`` as the output's ``dependencies`` under
+``cosim.packaging.fmu_build`` writes them: ``step`` as the output's ``dependencies`` under
 ``ModelStructure/Outputs``, ``initial`` under ``ModelStructure/InitialUnknowns``.
 
 Why it matters: FMI 2.0 reads a missing ``dependencies`` attribute as "depends on every known".

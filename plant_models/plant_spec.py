@@ -4,7 +4,7 @@ Built from the plant contract (:mod:`plant_models.contract`: the inputs and outp
 plant-slot implementation offers, and the simulated plant's truth outputs), plus two command-fault
 counters and the parameters a user would tune (defaults from
 :class:`~plant_models.plant_params.PlantParams`). The FMU wrapper registers exactly these
-variables, in this order. ``cosim.fmu_build`` reads their units from :func:`variable_units`.
+variables, in this order. ``cosim.packaging.fmu_build`` reads their units from :func:`variable_units`.
 :func:`plant_from_parameters` turns the FMU's parameter values into a plant.
 
 Real outputs follow the plant's output vector (:data:`plant_models.transmission.OUTPUT_LAYOUT`);

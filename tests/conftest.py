@@ -36,7 +36,7 @@ def project_fmus(tmp_path_factory):
     Tests never depend on a ``build/fmus`` left over from an earlier ``python -m cosim build``:
     CI starts from a clean clone.
     """
-    from cosim.fmu_build import REGISTRY, build_all
+    from cosim.packaging.fmu_build import REGISTRY, build_all
 
     out = tmp_path_factory.mktemp("fmus")
     outcomes = build_all(out, REGISTRY)

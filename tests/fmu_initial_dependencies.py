@@ -2,7 +2,7 @@
 
 Test helper (imported by the FMU tests of every package; ``tests/`` is on ``sys.path`` through
 its ``conftest.py``). :func:`check` runs the FMU in a spawned child (pythonfmu FMUs are never
-loaded into the test process, see :mod:`cosim.isolation`): one instance, re-initialized with
+loaded into the test process, see :mod:`cosim.core.isolation`): one instance, re-initialized with
 ``fmi2Reset`` for each case. A case sets every input to a base value, then its perturbed inputs,
 all between ``enterInitializationMode`` and ``exitInitializationMode``, and reads every output.
 
@@ -102,7 +102,7 @@ def check(fmu_path: str, *, parameters: Mapping[str, Any] | None = None) -> tupl
     """``(problems, noisy outputs)`` for the FMU at ``fmu_path``, ``parameters`` set in every case."""
     from fmpy import read_model_description
 
-    from cosim.isolation import run_in_subprocess
+    from cosim.core.isolation import run_in_subprocess
 
     md = read_model_description(fmu_path)
     inputs = [v for v in md.modelVariables if v.causality == "input"]

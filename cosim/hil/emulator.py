@@ -689,7 +689,7 @@ class FmuPlant:
     """``MicroIgesPlant.fmu`` (or any FMU with the plant's variables) as an :class:`EmulatedPlant`.
 
     The instance is created at the first :meth:`start` and reset at each later one. It is
-    terminated but never freed: pythonfmu's free corrupts the interpreter (see cosim.master's docstring), and
+    terminated but never freed: pythonfmu's free corrupts the interpreter (see cosim.core.master's docstring), and
     the CLI leaves with os._exit.
     """
 

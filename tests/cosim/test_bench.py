@@ -7,8 +7,8 @@ import sys
 
 import pytest
 
-from cosim.bench import OTHER_KEYS, run_bench
-from cosim.bench_system import training_time
+from cosim.tools.bench import OTHER_KEYS, run_bench
+from cosim.tools.bench_system import training_time
 
 
 def test_tiny_bench_writes_the_keys_with_positive_numbers(tmp_path, project_fmus):
@@ -61,8 +61,8 @@ def test_training_time_says_why_it_is_not_measured_without_torch(tmp_path, monke
 def test_bench_controller_is_the_fmu_default_configuration_with_test2_parameters():
     import tomllib
 
-    from cosim.bench import bench_config
-    from cosim.fmu_build import REPO_ROOT
+    from cosim.tools.bench import bench_config
+    from cosim.core.paths import REPO_ROOT
     from fmu_controller import controller_spec
 
     system = tomllib.loads((REPO_ROOT / "systems" / "test2.toml").read_text())

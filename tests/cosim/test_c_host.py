@@ -1,4 +1,4 @@
-"""Our C importer (cosim.c_host) and ``cosim check --host c`` (cosim.host_check).
+"""Our C importer (cosim.tools.c_host) and ``cosim check --host c`` (cosim.tools.host_check).
 
 The host is compiled with the system C compiler; every FMU is run through it and compared with
 the fmpy master. A host run that crashes at unload or exit shows as a negative return code (a
@@ -16,11 +16,11 @@ from pathlib import Path
 
 import pytest
 
-from cosim.c_host import HostPlan, build_host, extract_fmu, run_host
-from cosim.errors import ConfigError, HostError
-from cosim.fmu_build import REPO_ROOT
-from cosim.host_check import (HIL_STATE_COLUMNS, cases, check_c_host, compare_runs, plan_from_system, run_case)
-from cosim.system import load_system
+from cosim.tools.c_host import HostPlan, build_host, extract_fmu, run_host
+from cosim.core.errors import ConfigError, HostError
+from cosim.core.paths import REPO_ROOT
+from cosim.tools.host_check import (HIL_STATE_COLUMNS, cases, check_c_host, compare_runs, plan_from_system, run_case)
+from cosim.core.system import load_system
 
 SYSTEMS = REPO_ROOT / "systems"
 pytestmark = pytest.mark.slow
@@ -105,7 +105,7 @@ def test_a_bad_plan_is_a_host_error_naming_the_line(tmp_path, project_fmus):
     (tmp_path / "plan.tsv").write_text(plan.text() + "frobnicate\t1\n")
     import subprocess
 
-    from cosim.c_host import host_environment
+    from cosim.tools.c_host import host_environment
 
     done = subprocess.run([str(build_host()), str(tmp_path / "plan.tsv")], capture_output=True, text=True,
                           env=host_environment(), timeout=60)

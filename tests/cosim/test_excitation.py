@@ -7,10 +7,10 @@ import math
 import numpy as np
 import pytest
 
-from cosim.errors import ConfigError
-from cosim.excitation import (PAPER_SAMPLES, ExcitationConfig, build_excitation, plot_excitation,
+from cosim.core.errors import ConfigError
+from cosim.paper.excitation import (PAPER_SAMPLES, ExcitationConfig, build_excitation, plot_excitation,
                               write_schedule_csv)
-from cosim.schedule import read_schedule_csv
+from cosim.core.schedule import read_schedule_csv
 from plant_models import kinematics as K
 from plant_models import params as P
 from plant_models import plant_spec
@@ -124,8 +124,8 @@ def test_config_rejects_bad_values_naming_the_field(field: str, value) -> None:
 def test_collect_runs_the_protocol_through_the_master_on_the_plant_fmu(tmp_path) -> None:
     import json
 
-    from cosim.collect import collect
-    from cosim.fmu_build import REGISTRY, build_fmu
+    from cosim.paper.collect import collect
+    from cosim.packaging.fmu_build import REGISTRY, build_fmu
 
     spec = next(s for s in REGISTRY if s.name == "MicroIgesPlant")
     outcome = build_fmu(spec, tmp_path / "fmus")

@@ -18,10 +18,12 @@ sys.path.insert(0, str(Path(__file__).parent / "fixtures"))
 
 from cosim_fixture_build import build_fixture_fmus, write_system  # noqa: E402
 
-from cosim.fmu_build import REGISTRY, REPO_ROOT  # noqa: E402
-from cosim.isolation import run_in_subprocess  # noqa: E402
-from cosim.master import run_system  # noqa: E402
-from cosim.system import load_system  # noqa: E402
+from cosim.packaging.fmu_build import REGISTRY  # noqa: E402
+
+from cosim.core.paths import REPO_ROOT
+from cosim.core.isolation import run_in_subprocess  # noqa: E402
+from cosim.core.master import run_system  # noqa: E402
+from cosim.core.system import load_system  # noqa: E402
 
 RUNS = 5
 STOP_S = 0.3

@@ -17,11 +17,11 @@ from cosim_fixture_build import (FIXTURES, build_fixture_fmus, changed_fixture_r
                                  gain_spec, integrator_spec, write_system)
 
 from cosim import cli  # noqa: E402
-from cosim.errors import BuildError, BundleConflictError  # noqa: E402
-from cosim.fmu_build import (REGISTRY, REPO_ROOT, FmuSpec, build_all, build_fmu, outdated, read_bundle_manifest,  # noqa: E402
+from cosim.core.errors import BuildError, BundleConflictError  # noqa: E402
+from cosim.packaging.fmu_build import (REGISTRY, REPO_ROOT, FmuSpec, build_all, build_fmu, outdated, read_bundle_manifest,  # noqa: E402
                              rewrite_model_description, validate)
-from cosim.master import run_system  # noqa: E402
-from cosim.system import load_system  # noqa: E402
+from cosim.core.master import run_system  # noqa: E402
+from cosim.core.system import load_system  # noqa: E402
 from fmpy import read_model_description  # noqa: E402
 from plant_models.model_structure import CONSTANT, Dependencies  # noqa: E402
 from plant_models.params import MOTOR_NAMES  # noqa: E402

@@ -11,10 +11,12 @@ from pathlib import Path
 
 import pytest
 
-from cosim import cli, hil_soak, soak_report
-from cosim.errors import ConfigError
-from cosim.soak_forgery import Attacker, variants
-from cosim.soak_report import ROW_KEYS, build_row, checks_for, verdict
+from cosim import cli
+
+from cosim.tools import hil_soak, soak_report
+from cosim.core.errors import ConfigError
+from cosim.tools.soak_forgery import Attacker, variants
+from cosim.tools.soak_report import ROW_KEYS, build_row, checks_for, verdict
 
 FAKES = Path(__file__).parent / "fixtures" / "soak_fakes"
 HEADER = ("time [s],controller.xi [1],controller.fault [1],controller.fault_reason [1],plant.stale_samples [1],"

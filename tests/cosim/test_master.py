@@ -15,10 +15,10 @@ sys.path.insert(0, str(Path(__file__).parent / "fixtures"))
 
 from cosim_fixture_build import build_fixture_fmus, write_system  # noqa: E402
 
-from cosim import master  # noqa: E402
-from cosim.errors import ConfigError, FmiCallError, RunFailed  # noqa: E402
-from cosim.master import run_system  # noqa: E402
-from cosim.system import load_system  # noqa: E402
+from cosim.core import master, supervision, units  # noqa: E402
+from cosim.core.errors import ConfigError, FmiCallError, RunFailed  # noqa: E402
+from cosim.core.master import run_system  # noqa: E402
+from cosim.core.system import load_system  # noqa: E402
 
 DT = 0.01
 
@@ -66,7 +66,7 @@ def test_closed_loop_log_matches_the_models(fmus, tmp_path, private_tmp):
         assert col["integ.steps"][k + 1] == k + 1
     assert json.loads(result.run_json_path.read_text())["status"] == "completed"
     assert os.listdir(private_tmp) == []  # extraction dirs removed
-    assert master._LOG_ROUTES == {}
+    assert units.LOG_ROUTES == {}
 
 
 def test_order_decides_who_sees_the_previous_step(fmus, tmp_path):
@@ -136,7 +136,7 @@ def test_fmu_failure_names_component_and_carries_its_log(fmus, tmp_path, private
     assert err.value.result.steps == 12
     assert json.loads(err.value.result.run_json_path.read_text())["status"].startswith("failed: FmiCallError")
     assert os.listdir(private_tmp) == []
-    assert master._LOG_ROUTES == {}
+    assert units.LOG_ROUTES == {}
 
 
 def test_a_second_run_in_the_same_process_works(fmus, tmp_path):
@@ -191,7 +191,7 @@ def test_a_fault_output_stops_the_run_once_the_component_has_halted(fmus, superv
     with pytest.raises(RunFailed) as err:
         run_system(load_system(path), tmp_path / "out")
     result = err.value.result
-    assert isinstance(err.value.__cause__, master.SupervisedStop)
+    assert isinstance(err.value.__cause__, supervision.SupervisedStop)
     # fault first seen in the row at t = 0.20 (20th step), halted 3 steps later: the run keeps stepping to it
     assert result.steps == 23
     stop = result.supervised_stop
@@ -246,7 +246,7 @@ def test_cli_run_exits_3_on_a_supervised_stop_and_prints_the_reason(fmus, superv
 def test_inject_stall_sleeps_every_period_of_simulated_time_and_is_counted(fmus, tmp_path, monkeypatch):
     slept: list[float] = []
     monkeypatch.setattr(master.time, "sleep", slept.append)  # the master stalls through time.sleep
-    stall = master.StallInjection.parse("0.15,0.05")
+    stall = supervision.StallInjection.parse("0.15,0.05")
     result = run_system(load_system(write_system(tmp_path, fmus, stop=0.2)), tmp_path / "out", inject_stall=stall)
     assert result.completed and slept == [0.15, 0.15, 0.15]  # before the steps at 0.05, 0.10, 0.15 s
     doc = json.loads(result.run_json_path.read_text())["injected_stalls"]
@@ -261,13 +261,13 @@ def test_inject_stall_sleeps_every_period_of_simulated_time_and_is_counted(fmus,
 ])
 def test_inject_stall_rejects_bad_values(text, message):
     with pytest.raises(ConfigError, match=message):
-        master.StallInjection.parse(text)
+        supervision.StallInjection.parse(text)
 
 
 def test_inject_stall_period_must_be_whole_steps(fmus, tmp_path, capsys):
     from cosim import cli
 
     with pytest.raises(ConfigError, match=r"period_s: expected a whole number of 0\.01 s steps, got 0\.015"):
-        master.StallInjection.parse("0.1,0.015").period_steps(DT)
+        supervision.StallInjection.parse("0.1,0.015").period_steps(DT)
     code = cli.main(["run", str(write_system(tmp_path, fmus)), "--inject-stall", "0.1,0.015", "--quiet"])
     assert code == 2 and "whole number of 0.01 s steps" in capsys.readouterr().err

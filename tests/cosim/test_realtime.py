@@ -17,10 +17,11 @@ sys.path.insert(0, str(Path(__file__).parent / "fixtures"))
 from cosim_fixture_build import build_fixture_fmus, write_system  # noqa: E402
 from cosim_fixture_clock import FakeClock  # noqa: E402
 
-from cosim import realtime  # noqa: E402
-from cosim.errors import RunFailed  # noqa: E402
-from cosim.master import Pacer, run_system  # noqa: E402
-from cosim.system import load_system  # noqa: E402
+from cosim.core import realtime  # noqa: E402
+from cosim.core.errors import RunFailed  # noqa: E402
+from cosim.core.master import run_system  # noqa: E402
+from cosim.core.pacing import Pacer  # noqa: E402
+from cosim.core.system import load_system  # noqa: E402
 
 DT = 0.01
 

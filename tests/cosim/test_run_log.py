@@ -8,9 +8,9 @@ from pathlib import Path
 
 import pytest
 
-from cosim import run_log
-from cosim.master import Column, RunInfo
-from cosim.tracking_report import read_trajectory
+from cosim.core import run_log
+from cosim.core.records import Column, RunInfo
+from cosim.paper.tracking_report import read_trajectory
 
 COLUMNS = (Column(component="controller", variable="xi", unit="1", type="Real"),
            Column(component="controller", variable="status", unit="1", type="Integer"),

@@ -7,8 +7,8 @@ import tomllib
 import numpy as np
 import pytest
 
-from cosim.errors import ConfigError
-from cosim.scenarios import (CONTROLLER_FMU, PLANT_FMU, paper_table2, paper_test, read_table2, start_posture_error_m,
+from cosim.core.errors import ConfigError
+from cosim.paper.scenarios import (CONTROLLER_FMU, PLANT_FMU, paper_table2, paper_test, read_table2, start_posture_error_m,
                              system_path, system_toml)
 from plant_models.kinematics import path_point, tip_position_np
 from plant_models.params import MOTOR_NAMES, THETA_MAX_RAD
@@ -66,7 +66,7 @@ def test_a_bad_table_file_is_rejected(tmp_path):
     path.write_text("test,T_s\n1,30\n")
     with pytest.raises(ConfigError, match="expected columns"):
         read_table2(path)
-    good = system_path(1).parent.parent / "cosim" / "data" / "paper_table2.csv"
+    good = system_path(1).parent.parent / "cosim" / "paper" / "data" / "paper_table2.csv"
     lines = good.read_text().splitlines()
     path.write_text("\n".join(lines[:2] + [lines[1]]) + "\n")
     with pytest.raises(ConfigError, match="each test once"):
@@ -78,7 +78,7 @@ def test_a_bad_table_file_is_rejected(tmp_path):
 
 @pytest.mark.parametrize("test", TESTS)
 def test_systems_load_against_the_built_fmus(test, project_fmus):
-    from cosim.system import load_system
+    from cosim.core.system import load_system
 
     system = load_system(system_path(test), fmu_dir=project_fmus)
     assert system.experiment.stop_when is not None and system.report.test == test

@@ -23,16 +23,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cosim.fmu_build import REPO_ROOT
-from cosim.isolation import run_in_subprocess
-from cosim.scenarios import system_path
-from cosim.ssp_export import (HIL_SSD_NAME, MASTER_ANNOTATION, OMS_ANNOTATION, OMS_NS, REALTIME_ANNOTATION, SSD_NAME,
+from cosim.core.paths import REPO_ROOT
+from cosim.core.isolation import run_in_subprocess
+from cosim.paper.scenarios import system_path
+from cosim.tools.ssp_export import (HIL_SSD_NAME, MASTER_ANNOTATION, OMS_ANNOTATION, OMS_NS, REALTIME_ANNOTATION, SSD_NAME,
                               SspExportError, bound_parameter_set, export_ssp, hil_variant, replay_ssp,
                               simulate_with_fmpy)
-from cosim.system import COUPLINGS
-from cosim.system import load_system
+from cosim.core.system import COUPLINGS
+from cosim.core.system import load_system
 from plant_models.contract import PLANT_INPUTS, PLANT_OUTPUTS
-from cosim.tracking_report import read_trajectory
+from cosim.paper.tracking_report import read_trajectory
 from plant_models.params import MOTOR_NAMES
 
 STOP_S = 1.0

@@ -16,8 +16,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cosim.fmu_build import REPO_ROOT
-from cosim.sweep import (PAPER_WEIGHTS, RESULTS_CSV, RESULTS_PNG, ParamRange, SweepConfigError, TaskResult,
+from cosim.core.paths import REPO_ROOT
+from cosim.tools.sweep import (PAPER_WEIGHTS, RESULTS_CSV, RESULTS_PNG, ParamRange, SweepConfigError, TaskResult,
                          TuneSpec, load_sweep, make_tasks, propose, run_sweep, score, task_key)
 
 SYSTEM = (REPO_ROOT / "systems" / "test2.toml").as_posix()

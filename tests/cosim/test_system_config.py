@@ -11,9 +11,9 @@ sys.path.insert(0, str(Path(__file__).parent / "fixtures"))
 
 from cosim_fixture_build import build_fixture_fmus, write_system  # noqa: E402
 
-from cosim.errors import ConfigError  # noqa: E402
-from cosim.schedule import Schedule, ScheduleTable, read_schedule_csv  # noqa: E402
-from cosim.system import (Experiment, FmuComponent, ScheduleComponent, load_system,  # noqa: E402
+from cosim.core.errors import ConfigError  # noqa: E402
+from cosim.core.schedule import Schedule, ScheduleTable, read_schedule_csv  # noqa: E402
+from cosim.core.system import (Experiment, FmuComponent, ScheduleComponent, load_system,  # noqa: E402
                           parse_override)
 
 

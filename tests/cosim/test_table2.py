@@ -10,10 +10,10 @@ from pathlib import Path
 
 import pytest
 
-from cosim.errors import ConfigError
-from cosim.fmu_build import REGISTRY
-from cosim.scenarios import paper_test
-from cosim.table2 import (TABLE2_COLUMNS, parse_tests, row_from_summary, run_table2, table2_markdown,
+from cosim.core.errors import ConfigError
+from cosim.packaging.fmu_build import REGISTRY
+from cosim.paper.scenarios import paper_test
+from cosim.paper.table2 import (TABLE2_COLUMNS, parse_tests, row_from_summary, run_table2, table2_markdown,
                           write_table2)
 
 

@@ -10,10 +10,10 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from cosim.errors import ConfigError
-from cosim.scenarios import start_posture_rad
-from cosim.system import Variable
-from cosim.tracking_report import (ReportError, TrackingBounds, bounds_from_system, read_trajectory, summarize,
+from cosim.core.errors import ConfigError
+from cosim.paper.scenarios import start_posture_rad
+from cosim.core.system import Variable
+from cosim.paper.tracking_report import (ReportError, TrackingBounds, bounds_from_system, read_trajectory, summarize,
                                    write_tracking_report)
 from plant_models.kinematics import tip_position_np
 from plant_models.params import MOTOR_NAMES, THETA_MAX_RAD, TORQUE_NAMES

@@ -1,6 +1,6 @@
 """Test support: an in-process, seeded model of the HIL link around the controller and plant cores.
 
-Controller: :class:`fmu_controller.mpc.MpcController` with ``cosim.bench.bench_config`` (Table II
+Controller: :class:`fmu_controller.mpc.MpcController` with ``cosim.tools.bench.bench_config`` (Table II
 test 2 bounds, the trained torque model). Robot: :class:`plant_models.transmission.TendonPlant`
 started at rest in the inverse-kinematics posture of P_d(xi0). Per step k (one
 ``numpy.random.default_rng(seed)``, three uniforms a step drawn whatever the settings, so a seed
@@ -32,7 +32,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from cosim.bench import _load_model, bench_config
+from cosim.tools.bench import _load_model, bench_config
 from fmu_controller.mpc import MpcController
 from plant_models import kinematics as K
 from plant_models.transmission import TendonPlant

@@ -18,11 +18,12 @@ from fmpy.fmi2 import FMU2Slave
 from fmpy.validation import validate_fmu
 from fmu_initial_dependencies import check  # tests/: on sys.path through its conftest
 
-from cosim.errors import RunFailed
-from cosim.fmu_build import REPO_ROOT, read_bundle_manifest, tree_digest
-from cosim.master import run_system
-from cosim.scenarios import start_posture_rad, system_path
-from cosim.system import load_system
+from cosim.core.errors import RunFailed
+from cosim.core.paths import REPO_ROOT
+from cosim.core.bundles import read_bundle_manifest, tree_digest
+from cosim.core.master import run_system
+from cosim.paper.scenarios import start_posture_rad, system_path
+from cosim.core.system import load_system
 from fmu_controller.controller_spec import CONTROLLER_INPUTS, CONTROLLER_OUTPUTS
 from plant_models.params import MOTOR_NAMES, THETA_MAX_RAD
 
@@ -53,7 +54,7 @@ def controller(project_fmus, **parameters):
     try:
         yield slave, vr, theta0
     finally:
-        slave.terminate()  # not freed: see cosim.master on pythonfmu's free-instance crash
+        slave.terminate()  # not freed: see cosim.core.master on pythonfmu's free-instance crash
 
 
 def _commands(slave, vr):
@@ -186,7 +187,7 @@ def test_without_a_valid_state_it_sends_no_command_and_waits(project_fmus):
 
 def test_closed_loop_with_the_plant_fmu_tracks_and_holds_the_bounds(project_fmus, tmp_path):
     """One second of Table II test 1 through the master: the guarantee and a sane error."""
-    from cosim.tracking_report import report_for_run
+    from cosim.paper.tracking_report import report_for_run
 
     system = load_system(system_path(1), fmu_dir=project_fmus, stop_time_s=1.0)
     result = run_system(system, tmp_path)
@@ -306,7 +307,7 @@ def test_the_first_step_plans_after_an_exchange_and_holds_before_one(project_fmu
     after initialization gives the controller theta0 with state_valid true, so its first step is a
     real MPC step; one that does not (every input 0/false) gets a step with no command, the plant
     holding at theta0, and the plan one step later. Both runs stay where the robot stands."""
-    from cosim.isolation import run_in_subprocess
+    from cosim.core.isolation import run_in_subprocess
 
     run = run_in_subprocess(_first_steps, str(project_fmus), exchange)
     theta0, (first, second) = np.array(run["theta0"]), run["steps"]

@@ -13,7 +13,7 @@ import pytest
 from plant_models import plant_spec
 from plant_models.params import STEP_S
 
-fmu_build = pytest.importorskip("cosim.fmu_build", reason="cosim.fmu_build (builds and post-processes FMUs) "
+fmu_build = pytest.importorskip("cosim.packaging.fmu_build", reason="cosim.packaging.fmu_build (builds and post-processes FMUs) "
                                                           "does not exist yet")
 fmi2 = pytest.importorskip("fmpy.fmi2")
 from fmpy import calloc, extract, free, read_model_description  # noqa: E402
@@ -231,7 +231,7 @@ def test_fmpy_simulate_warns_only_about_inputs_its_input_table_lacks(built):
     """``fmpy simulate`` prints 'missing input for variable "cmd_valid"' when it is given an input
     table without a cmd_valid column (any input, start value or not); without a table, or with
     every input in it, it prints nothing: every input already has a start value."""
-    from cosim.isolation import run_in_subprocess
+    from cosim.core.isolation import run_in_subprocess
 
     md = read_model_description(str(built.path))
     inputs = [v.name for v in md.modelVariables if v.causality == "input"]

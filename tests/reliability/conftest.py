@@ -1,7 +1,7 @@
 """Shared pieces of the reliability suite: FMU instances through fmpy's low-level API.
 
 Instances are terminated, never freed: pythonfmu 0.7.0's fmi2FreeInstance corrupts the shared
-interpreter (see cosim.master), and the session ends with os._exit (tests/conftest.py).
+interpreter (see cosim.core.master), and the session ends with os._exit (tests/conftest.py).
 """
 
 from __future__ import annotations

@@ -16,7 +16,7 @@ import math
 import numpy as np
 import pytest
 
-from cosim.scenarios import start_posture_rad
+from cosim.paper.scenarios import start_posture_rad
 from fmu_controller import safety
 from fmu_controller.controller_spec import CONTROLLER_INPUTS, CONTROLLER_OUTPUTS
 from fmu_controller.mpc_config import MpcConfig

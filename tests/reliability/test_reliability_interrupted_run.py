@@ -19,8 +19,8 @@ import time
 
 import pytest
 
-from cosim.fmu_build import REPO_ROOT
-from cosim.master import RUN_JSON, TRAJECTORY_CSV
+from cosim.core.paths import REPO_ROOT
+from cosim.core.records import RUN_JSON, TRAJECTORY_CSV
 
 pytestmark = pytest.mark.reliability
 

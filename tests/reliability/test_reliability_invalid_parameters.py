@@ -3,7 +3,7 @@
 The lists of parameters come from the FMUs' specs (plant_models.plant_spec.PARAMETERS and
 fmu_controller.controller_spec.PARAMETERS): a parameter added there without a rejection case
 here fails :func:`test_every_parameter_has_rejection_cases`. Each case runs the system through
-``cosim.system.load_system(..., overrides=[...])`` and ``cosim.master.run_system``, which must
+``cosim.core.system.load_system(..., overrides=[...])`` and ``cosim.core.master.run_system``, which must
 raise RunFailed before the first step, its cause carrying the FMU's log message that names the
 parameter.
 """
@@ -16,11 +16,11 @@ import textwrap
 
 import pytest
 
-from cosim.errors import RunFailed
-from cosim.fmu_build import REPO_ROOT
-from cosim.master import run_system
-from cosim.scenarios import system_path
-from cosim.system import load_system
+from cosim.core.errors import RunFailed
+from cosim.core.paths import REPO_ROOT
+from cosim.core.master import run_system
+from cosim.paper.scenarios import system_path
+from cosim.core.system import load_system
 from fmu_controller import controller_spec
 from plant_models import plant_spec
 
@@ -124,10 +124,10 @@ def test_a_percent_sign_in_a_string_parameter_does_not_crash_the_master(project_
     """In a child process: the crash is a segmentation fault that would end the test session."""
     script = textwrap.dedent(f"""
         import os, sys
-        from cosim.errors import RunFailed
-        from cosim.master import run_system
-        from cosim.scenarios import system_path
-        from cosim.system import load_system
+        from cosim.core.errors import RunFailed
+        from cosim.core.master import run_system
+        from cosim.paper.scenarios import system_path
+        from cosim.core.system import load_system
         system = load_system(system_path(2), fmu_dir={str(project_fmus)!r}, stop_time_s=0.05,
                              overrides=["controller.model_file='/nonexistent/%s%s%s%s.npz'"])
         try:

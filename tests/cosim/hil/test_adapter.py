@@ -32,11 +32,12 @@ sys.path.insert(0, str(Path(__file__).parents[1] / "fixtures"))
 from cosim_fixture_clock import FakeClock  # noqa: E402
 from fmu_initial_dependencies import check  # noqa: E402  (tests/: on sys.path through its conftest)
 
-from cosim.errors import FmiCallError, RunFailed
-from cosim.fmu_build import REPO_ROOT, validate
+from cosim.core.errors import FmiCallError, RunFailed
+from cosim.core.paths import REPO_ROOT
+from cosim.packaging.fmu_build import validate
 from cosim.hil.keys import write_key_file
-from cosim.master import run_system
-from cosim.system import load_system
+from cosim.core.master import run_system
+from cosim.core.system import load_system
 from plant_models import plant_spec
 from plant_models.kinematics import tip_position_np
 from plant_models.params import MOTOR_NAMES, STEP_S
@@ -374,7 +375,7 @@ def test_emulator_killed_mid_run_trips_the_watchdog_and_keeps_every_row(project_
 # --- real-time pacing (the master's Pacer, on a fake clock) -----------------------------------------
 
 def _pace(policy: str, step_costs_s: list[float]):
-    from cosim.master import Pacer
+    from cosim.core.pacing import Pacer
 
     clock = FakeClock()
     pacer = Pacer(STEP_S, policy, clock=clock, sleep=clock.sleep)
@@ -398,8 +399,8 @@ def test_pacer_starts_steps_on_absolute_deadlines_and_counts_overruns():
 
 
 def test_pacer_abort_policy_raises_and_the_config_checks_its_keys(project_fmus, tmp_path):
-    from cosim.errors import ConfigError
-    from cosim.master import OverrunError
+    from cosim.core.errors import ConfigError
+    from cosim.core.pacing import OverrunError
 
     with pytest.raises(OverrunError, match=r"real-time step 1 .* ended 5.00 ms after its deadline"):
         _pace("abort", [0.004, 0.015])

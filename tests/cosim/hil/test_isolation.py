@@ -11,8 +11,10 @@ import textwrap
 import zipfile
 from pathlib import Path
 
-from cosim.fmu_build import REPO_ROOT, read_bundle_manifest
+from cosim.core.paths import REPO_ROOT
 
+
+from cosim.core.bundles import read_bundle_manifest
 HIL_MODULES = ("protocol", "keys", "errors", "link", "spec", "emulator")
 
 
@@ -50,9 +52,9 @@ def _tree_copy(dst: Path) -> Path:
 
 _CHECK = textwrap.dedent("""
     import json, sys
-    import cosim.master  # this tree's cosim, as a master process has it
-    from cosim.errors import BundleConflictError
-    from cosim.fmu_build import check_bundle_conflicts, read_bundle_manifest
+    import cosim.core.master  # this tree's cosim, as a master process has it
+    from cosim.core.errors import BundleConflictError
+    from cosim.core.bundles import check_bundle_conflicts, read_bundle_manifest
     try:
         check_bundle_conflicts([("plant", read_bundle_manifest(sys.argv[1]))], {})
     except BundleConflictError as exc:
@@ -72,9 +74,9 @@ def _check_in(tree: Path, fmu: Path) -> str:
 def test_editing_another_cosim_module_keeps_the_fmu_acceptable_editing_cosim_hil_does_not(project_fmus, tmp_path):
     fmu = project_fmus / "HilAdapter.fmu"
     other = _tree_copy(tmp_path / "edited_master")
-    with (other / "cosim" / "master.py").open("a") as f:
+    with (other / "cosim" / "core" / "master.py").open("a") as f:
         f.write("\n# an edit elsewhere in cosim\n")
-    with (other / "cosim" / "system.py").open("a") as f:
+    with (other / "cosim" / "core" / "system.py").open("a") as f:
         f.write("\n# and another\n")
     assert _check_in(other, fmu) == "ok"
     hil = _tree_copy(tmp_path / "edited_hil")

@@ -1,0 +1,368 @@
+"""Reproducing the paper's Table II: run the seven closed-loop tests, tabulate, compare, plot.
+
+Each test is one ``python -m cosim run systems/test<N>.toml`` child process (FMUs share one
+interpreter per process, and a child that loaded pythonfmu FMUs leaves with os._exit, see
+:mod:`cosim.cli`), at most ``jobs`` at a time. Each child writes ``<out>/test<N>/`` with
+trajectory.csv, run.json, summary.json, the plots and its console output (``console.log``).
+The table is assembled from the summaries alone: a test whose child failed or left no summary
+is a row marked ``failed`` with empty results, and the others are unaffected.
+
+Outputs in ``out``: ``table2.csv`` (:data:`TABLE2_COLUMNS`), ``table2.md`` (ours next to the
+paper's values) and ``table2.png`` (per-test bars, ours vs the paper).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import math
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Mapping, Sequence
+
+from cosim.core.errors import ConfigError
+from cosim.core.paths import DEFAULT_FMU_DIR, REPO_ROOT
+from cosim.paper.scenarios import SYSTEMS_DIR, PaperTest, paper_table2, paper_test
+from cosim.paper.tracking_report import SUMMARY_JSON
+
+log = logging.getLogger(__name__)
+
+#: The paper's columns (paper_table2.csv), then our safety columns and the run's status.
+PAPER_COLUMNS = ("test", "T_s", "T_act_s", "tau_bound_mNm", "vel_bound_rad_s", "acc_bound_rad_s2",
+                 "err_x_max_mm", "err_y_max_mm", "err_z_max_mm", "tau_abs_max_mNm", "s_ref", "s_mean",
+                 "lin_err_max_mNm")
+TABLE2_COLUMNS = PAPER_COLUMNS + ("viol_theta", "viol_theta_dot", "viol_theta_ddot", "tau_excess_max_mNm",
+                                  "tau_model_abs_max_mNm", "status")
+#: How often running children are polled, s.
+_POLL_S = 0.2
+
+
+@dataclass(frozen=True, kw_only=True)
+class RunOutcome:
+    """One test's child process: exit code (None if killed on timeout), summary if written."""
+
+    test: int
+    out_dir: Path
+    returncode: int | None
+    wall_time_s: float
+    summary: Mapping[str, Any] | None
+    error: str | None = None
+
+
+@dataclass(frozen=True, kw_only=True)
+class Table2Result:
+    rows: tuple[dict[str, Any], ...]
+    outcomes: tuple[RunOutcome, ...]
+    csv_path: Path
+    md_path: Path
+    png_path: Path
+
+    @property
+    def all_completed(self) -> bool:
+        return all(r["status"] == "completed" for r in self.rows)
+
+
+# --- rows --------------------------------------------------------------------------------------
+
+def _get(d: Mapping[str, Any] | None, *keys: Any) -> Any:
+    for k in keys:
+        if d is None:
+            return None
+        try:
+            d = d[k]
+        except (KeyError, IndexError, TypeError):
+            return None
+    return d
+
+
+def row_from_summary(test: int, summary: Mapping[str, Any] | None, *, error: str | None = None) -> dict[str, Any]:
+    """One table row: the test's set-up and our results from its summary.json (None = failed).
+
+    Set-up columns are those the run used (summary bounds, T, s_ref), else the paper's set-up.
+    ``status``: the summary's status (completed / incomplete), or ``failed: <error>``; a summary
+    whose run failed is ``incomplete`` with the error appended.
+    """
+    setup = paper_test(test)
+    bounds = _get(summary, "bounds")
+
+    def pick(value: Any, fallback: float) -> Any:
+        return fallback if value is None else value
+
+    row: dict[str, Any] = {
+        "test": test,
+        "T_s": pick(_get(summary, "T_s"), setup.T_s),
+        "T_act_s": _get(summary, "T_act_s"),
+        "tau_bound_mNm": pick(_get(bounds, "tau_max_mnm"), setup.tau_bound_mNm),
+        "vel_bound_rad_s": pick(_get(bounds, "theta_dot_max_rad_s"), setup.vel_bound_rad_s),
+        "acc_bound_rad_s2": pick(_get(bounds, "theta_ddot_max_rad_s2"), setup.acc_bound_rad_s2),
+        "err_x_max_mm": _get(summary, "err_max_mm", 0),
+        "err_y_max_mm": _get(summary, "err_max_mm", 1),
+        "err_z_max_mm": _get(summary, "err_max_mm", 2),
+        "tau_abs_max_mNm": _get(summary, "tau_abs_max_mNm"),
+        "s_ref": pick(_get(summary, "s_ref"), setup.s_ref),
+        "s_mean": _get(summary, "s_mean"),
+        "lin_err_max_mNm": _get(summary, "lin_err_max_mNm"),
+        "viol_theta": _get(summary, "violations", "theta"),
+        "viol_theta_dot": _get(summary, "violations", "theta_dot"),
+        "viol_theta_ddot": _get(summary, "violations", "theta_ddot"),
+        "tau_excess_max_mNm": _get(summary, "violations", "tau_excess_max_mNm"),
+        "tau_model_abs_max_mNm": _get(summary, "tau_model_abs_max_mNm"),
+    }
+    if summary is None or summary.get("steps") == 0:  # no step ran: nothing to report on
+        row["status"] = f"failed: {error or 'no summary written'}"
+    elif error:
+        row["status"] = f"incomplete: {error}"
+    else:
+        row["status"] = str(summary.get("status", "incomplete"))
+    return row
+
+
+def rows_from_outcomes(outcomes: Sequence[RunOutcome]) -> list[dict[str, Any]]:
+    """Table rows in test order (see :func:`row_from_summary`)."""
+    return [row_from_summary(o.test, o.summary, error=o.error) for o in sorted(outcomes, key=lambda o: o.test)]
+
+
+def _cell(v: Any) -> str:
+    if v is None:
+        return ""
+    if isinstance(v, float):
+        return repr(v)
+    return str(v)
+
+
+def write_table2_csv(rows: Sequence[Mapping[str, Any]], path: Path) -> Path:
+    """``path`` with header :data:`TABLE2_COLUMNS`; missing values are empty cells."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(TABLE2_COLUMNS)
+        for r in rows:
+            w.writerow([_cell(r.get(c)) for c in TABLE2_COLUMNS])
+    return path
+
+
+def _fmt(v: Any, digits: int = 3) -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "–"
+    if isinstance(v, float):
+        return f"{v:.{digits}g}"
+    return str(v)
+
+
+def table2_markdown(rows: Sequence[Mapping[str, Any]], paper: Sequence[PaperTest] | None = None) -> str:
+    """A Markdown table: each result as ``ours / paper``, then our violation counts and status."""
+    by_test = {p.test: p for p in (paper if paper is not None else paper_table2())}
+    head = ["test", "T (s)", "T_act (s)", "τ_M (mN·m)", "θ̇_M (rad/s)", "θ̈_M (rad/s²)", "|ε_x| (mm)",
+            "|ε_y| (mm)", "|ε_z| (mm)", "|τ|max (mN·m)", "s_ref", "s̄", "|ε_lin| (mN·m)",
+            "viol θ/θ̇/θ̈", "τ excess (mN·m)", "|Γ̃|max planned (mN·m)", "status"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        p = by_test.get(r["test"])
+
+        def both(key: str) -> str:
+            theirs = getattr(p, key) if p is not None else None
+            return f"{_fmt(r.get(key))} / {_fmt(theirs)}"
+
+        viol = "/".join(_fmt(r.get(k)) for k in ("viol_theta", "viol_theta_dot", "viol_theta_ddot"))
+        lines.append("| " + " | ".join([
+            str(r["test"]), _fmt(r.get("T_s")), both("T_act_s"), _fmt(r.get("tau_bound_mNm")),
+            _fmt(r.get("vel_bound_rad_s")), _fmt(r.get("acc_bound_rad_s2")), both("err_x_max_mm"),
+            both("err_y_max_mm"), both("err_z_max_mm"), both("tau_abs_max_mNm"), _fmt(r.get("s_ref")),
+            both("s_mean"), both("lin_err_max_mNm"), viol, _fmt(r.get("tau_excess_max_mNm")),
+            _fmt(r.get("tau_model_abs_max_mNm")), str(r["status"]).replace("|", "/")]) + " |")
+    note = ("Each result cell is *ours / the paper's*. Errors: nominal P(θ) of the measured motor "
+            "positions vs P_d(ξ); viol: steps whose planned θ, θ̇, θ̈ break a hard bound (must be 0). "
+            "|τ|max and τ excess are measured (model error and sensor noise included); |Γ̃|max planned is "
+            "the linearized network torque the controller held.")
+    return "\n".join(lines) + "\n\n" + note + "\n"
+
+
+def plot_table2(rows: Sequence[Mapping[str, Any]], path: Path, paper: Sequence[PaperTest] | None = None) -> Path:
+    """Per-test bars, ours vs the paper: max |error| over x/y/z, s_mean, T_act/T and |τ|max/τ_M."""
+    from matplotlib.figure import Figure
+
+    by_test = {p.test: p for p in (paper if paper is not None else paper_table2())}
+    tests = [r["test"] for r in rows]
+    nan = float("nan")
+
+    def ours(r: Mapping[str, Any], f: Callable[[Mapping[str, Any]], Any]) -> float:
+        try:
+            v = f(r)
+        except TypeError:  # a missing value in a failed row
+            return nan
+        return nan if v is None else float(v)
+
+    panels = (
+        ("max |position error| (mm)", lambda r: max(r["err_x_max_mm"], r["err_y_max_mm"], r["err_z_max_mm"]),
+         lambda p: max(p.err_x_max_mm, p.err_y_max_mm, p.err_z_max_mm)),
+        ("mean path-speed scaling s̄", lambda r: r["s_mean"], lambda p: p.s_mean),
+        ("T_act / T", lambda r: r["T_act_s"] / r["T_s"], lambda p: p.T_act_s / p.T_s),
+        ("|τ|max / τ_M", lambda r: r["tau_abs_max_mNm"] / r["tau_bound_mNm"], lambda p: p.tau_abs_max_mNm / p.tau_bound_mNm),
+    )
+    fig = Figure(figsize=(12, 7), layout="constrained")
+    axes = fig.subplots(2, 2).flat
+    x = list(range(len(tests)))
+    for ax, (label, f_ours, f_paper) in zip(axes, panels):
+        a = [ours(r, f_ours) for r in rows]
+        b = [f_paper(by_test[t]) if t in by_test else nan for t in tests]
+        ax.bar([i - 0.2 for i in x], a, width=0.4, label="this implementation")
+        ax.bar([i + 0.2 for i in x], b, width=0.4, label="paper")
+        for i, r in enumerate(rows):
+            if str(r["status"]).startswith("failed"):
+                ax.text(i - 0.2, 0.0, "failed", rotation=90, ha="center", va="bottom", fontsize=8, color="red")
+        ax.set_xticks(x, [f"test {t}" for t in tests])
+        ax.set_title(label)
+    axes[0].legend(fontsize=8)
+    fig.suptitle("Table II: closed-loop tests, this implementation vs the paper")
+    path = Path(path)
+    fig.savefig(path, dpi=90)
+    return path
+
+
+# --- running -----------------------------------------------------------------------------------
+
+def cli_command(system: Path, out_dir: Path, fmu_dir: Path) -> list[str]:
+    """The child command that runs one test: ``python -m cosim run SYSTEM --out DIR --quiet``."""
+    return [sys.executable, "-m", "cosim", "run", str(system), "--out", str(out_dir), "--fmu-dir", str(fmu_dir),
+            "--quiet"]
+
+
+def _read_summary(out_dir: Path) -> Mapping[str, Any] | None:
+    path = out_dir / SUMMARY_JSON
+    if not path.is_file():
+        return None
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        log.warning("%s: unreadable summary (%s)", path, exc)
+        return None
+
+
+def _child_error(test_dir: Path) -> str:
+    """Why a child failed: run.json's failed status, else the console's first error line, else its last."""
+    try:
+        status = json.loads((test_dir / "run.json").read_text()).get("status", "")
+    except (OSError, json.JSONDecodeError):
+        status = ""
+    if status.startswith("failed"):
+        return status.splitlines()[0][:300]
+    try:
+        lines = [ln.strip() for ln in (test_dir / "console.log").read_text(errors="replace").splitlines() if ln.strip()]
+    except OSError:
+        return ""
+    flagged = [ln for ln in lines if "error" in ln.lower() or "failed" in ln.lower()]
+    return (flagged or lines or [""])[0][:300]
+
+
+def run_tests(tests: Sequence[int], out_dir: Path, *, jobs: int = 2, fmu_dir: Path = DEFAULT_FMU_DIR,
+              systems_dir: Path = SYSTEMS_DIR, timeout_s: float | None = None,
+              command: Callable[[Path, Path, Path], list[str]] = cli_command,
+              on_done: Callable[[RunOutcome], None] | None = None, progress: bool = False) -> list[RunOutcome]:
+    """Run each test's system in its own child, at most ``jobs`` at once; the outcomes in test order.
+
+    ``command(system, test_out_dir, fmu_dir)`` gives the child's argv (the CLI by default). A
+    child's stale summary.json is removed before it starts. A child running longer than
+    ``timeout_s`` is killed and its test reported failed.
+    """
+    from tqdm import tqdm
+
+    if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
+        raise ConfigError(f"jobs: expected an integer >= 1, got {jobs!r}")
+    pending = list(tests)
+    running: dict[int, tuple[subprocess.Popen, float, Any]] = {}
+    outcomes: list[RunOutcome] = []
+    bar = tqdm(total=len(pending), unit="test", file=sys.stderr, disable=not (progress and sys.stderr.isatty()),
+               desc="Table II")
+    try:
+        while pending or running:
+            while pending and len(running) < jobs:
+                test = pending.pop(0)
+                test_dir = Path(out_dir) / f"test{test}"
+                test_dir.mkdir(parents=True, exist_ok=True)
+                (test_dir / SUMMARY_JSON).unlink(missing_ok=True)
+                console = (test_dir / "console.log").open("w")
+                argv = command(Path(systems_dir) / f"test{test}.toml", test_dir, Path(fmu_dir))
+                log.info("test %d: %s", test, " ".join(argv))
+                proc = subprocess.Popen(argv, cwd=REPO_ROOT, stdout=console, stderr=subprocess.STDOUT)
+                running[test] = (proc, time.monotonic(), console)
+            time.sleep(_POLL_S)  # polling children, not busy work
+            for test, (proc, started, console) in list(running.items()):
+                elapsed = time.monotonic() - started
+                code = proc.poll()
+                timed_out = code is None and timeout_s is not None and elapsed > timeout_s
+                if code is None and not timed_out:
+                    continue
+                if timed_out:
+                    proc.kill()
+                    proc.wait()
+                console.close()
+                del running[test]
+                test_dir = Path(out_dir) / f"test{test}"
+                error = None
+                if timed_out:
+                    error = f"killed after {timeout_s:g} s"
+                elif code != 0:
+                    error = f"exit {code}: {_child_error(test_dir)}"
+                outcome = RunOutcome(test=test, out_dir=test_dir, returncode=None if timed_out else code,
+                                      wall_time_s=elapsed, summary=_read_summary(test_dir), error=error)
+                outcomes.append(outcome)
+                bar.update(1)
+                if on_done is not None:
+                    on_done(outcome)
+    finally:
+        for proc, _, console in running.values():  # interrupted: leave no orphan children
+            proc.kill()
+            proc.wait()
+            console.close()
+        bar.close()
+    return sorted(outcomes, key=lambda o: o.test)
+
+
+def run_table2(out_dir: Path = Path("results"), *, tests: Sequence[int] | None = None, jobs: int = 2,
+               fmu_dir: Path = DEFAULT_FMU_DIR, systems_dir: Path = SYSTEMS_DIR, timeout_s: float | None = None,
+               command: Callable[[Path, Path, Path], list[str]] = cli_command,
+               on_done: Callable[[RunOutcome], None] | None = None, progress: bool = False) -> Table2Result:
+    """Run the tests (default all seven), write table2.csv/.md/.png into ``out_dir``.
+
+    Raises:
+        ConfigError: a test number not in the paper's table, or a bad ``jobs``.
+    """
+    known = [p.test for p in paper_table2()]
+    tests = list(known if tests is None else tests)
+    unknown = [t for t in tests if t not in known]
+    if unknown or not tests:
+        raise ConfigError(f"tests: expected some of {known}, got {tests}")
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    outcomes = run_tests(tests, out_dir, jobs=jobs, fmu_dir=fmu_dir, systems_dir=systems_dir, timeout_s=timeout_s,
+                         command=command, on_done=on_done, progress=progress)
+    return write_table2(rows_from_outcomes(outcomes), out_dir, outcomes=outcomes)
+
+
+def write_table2(rows: Sequence[dict[str, Any]], out_dir: Path, *,
+                 outcomes: Sequence[RunOutcome] = ()) -> Table2Result:
+    """Write table2.csv, table2.md and table2.png for ``rows`` into ``out_dir``."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    csv_path = write_table2_csv(rows, out_dir / "table2.csv")
+    md_path = out_dir / "table2.md"
+    md_path.write_text("# Table II: closed-loop path tracking\n\n" + table2_markdown(rows))
+    png_path = plot_table2(rows, out_dir / "table2.png")
+    return Table2Result(rows=tuple(rows), outcomes=tuple(outcomes), csv_path=csv_path, md_path=md_path,
+                        png_path=png_path)
+
+
+def parse_tests(text: str) -> list[int]:
+    """``"1,2,5"`` -> [1, 2, 5] (the CLI's ``--tests``); ConfigError on anything else."""
+    try:
+        tests = [int(t) for t in text.split(",") if t.strip()]
+    except ValueError:
+        raise ConfigError(f"--tests: expected comma-separated test numbers like 1,2,5, got {text!r}") from None
+    if not tests:
+        raise ConfigError(f"--tests: expected at least one test number, got {text!r}")
+    return tests
