@@ -2,8 +2,8 @@
 
 The plant FMU (``MicroIgesPlant.fmu``) and the hardware-in-the-loop adapter (``HilAdapter.fmu``)
 both expose exactly these inputs and outputs (names, units, causality), so the controller cannot
-tell them apart. The master checks a plant slot against this list at load, and the conformance
-tests run against both implementations.
+tell them apart. The conformance tests run against both implementations (the master checks
+only what every system gets: names, causality, types and units of each connection, at load).
 
 Torques are in mN·m (the unit the paper's weights and the torque networks use); everything else
 is SI.
