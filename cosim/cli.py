@@ -3,7 +3,7 @@ hil-key | sweep | export-ssp | hil-soak``
 (also installed as ``tendon-cosim``).
 
 - ``build [--out DIR]``: build every registered FMU (default ``build/fmus``); exit code = number
-  of validation problems (a registered FMU whose script does not exist yet is skipped).
+  of validation problems (a build error, a missing script included, is exit 1).
 - ``check [--dir DIR] [--host c [--case NAME ...] [--repeat N] [--work DIR]]``: validate every
   ``*.fmu`` in DIR with fmpy; print each problem. ``--host c`` also runs the FMUs through our C
   importer (:mod:`cosim.tools.host_check`: plant, controller, three closed loops, HIL against the
@@ -22,8 +22,8 @@ hil-key | sweep | export-ssp | hil-soak``
   stopped the run; the reason is printed: ``run failed: supervised stop: <reason>``).
 - ``table2 [--out results] [--tests 1,2,...] [--jobs 2]``: the paper's Table II tests, each in
   its own process (:mod:`cosim.paper.table2`); exit 0 when every test completed, else 1.
-- ``demo [--out results]``: build, check, run Table II (or the plant-only demo while the
-  controller FMU cannot be built) and print the table (:mod:`cosim.paper.demo`).
+- ``demo [--out results]``: build, check, run Table II and print the table (:mod:`cosim.paper.demo`);
+  exit 1 when the controller or the plant FMU cannot be built.
 - ``collect [--out data/excitation.npz]``: the excitation protocol on the plant FMU, saved as
   the torque model's data set (:func:`cosim.paper.collect.collect`).
 - ``train [--data data/excitation.npz] [--out models/torque_ann.npz]``: fit the torque networks

@@ -44,3 +44,15 @@ def project_fmus(tmp_path_factory):
     if failed:
         raise RuntimeError(f"building the project's FMUs failed: {failed}")
     return out
+
+
+@pytest.fixture
+def saved_figures(monkeypatch):
+    """Every figure the test saves, for :meth:`plot_check.SavedFigures.check` (content of a PNG)."""
+    from matplotlib.figure import Figure
+
+    from plot_check import SavedFigures
+
+    saved = SavedFigures()
+    monkeypatch.setattr(Figure, "savefig", saved.wrap(Figure.savefig))
+    return saved

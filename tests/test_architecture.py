@@ -140,12 +140,12 @@ def test_imports_for_annotations_only_are_not_edges(tmp_path):
     assert _imports(path, "cosim.x", known) == {"cosim.core.system"}
 
 
-@pytest.mark.parametrize("relative, expected", [(0, {"cosim.master"}), (1, {"cosim.master"})])
+@pytest.mark.parametrize("relative, expected", [(0, {"cosim.core.master"}), (1, {"cosim.core.master"})])
 def test_imports_resolve_absolute_and_relative_names(tmp_path, relative, expected):
-    src = "from cosim.master import run_system\n" if relative == 0 else "from .master import run_system\n"
+    src = "from cosim.core.master import run_system\n" if relative == 0 else "from .master import run_system\n"
     path = tmp_path / "x.py"
     path.write_text(src)
-    assert _imports(path, "cosim.x", {"cosim", "cosim.master", "cosim.x"}) == expected
+    assert _imports(path, "cosim.x", {"cosim", "cosim.core.master", "cosim.x"}) == expected
 
 
 #: What each part of ``cosim`` may import of the others: core <- packaging <- paper <- tools,

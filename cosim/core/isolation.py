@@ -8,10 +8,11 @@ never loads an FMU and only judges the child's results.
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing
 import os
 import sys
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 from cosim.core.errors import CosimError
 
@@ -31,6 +32,20 @@ def _child(conn: Any, fn: Callable[..., Any], args: tuple, kwargs: dict) -> None
     os._exit(0)
 
 
+@contextlib.contextmanager
+def _without_fmu_resources() -> Iterator[None]:
+    """``sys.path`` without the resource folders of FMUs this process loaded, while a child is
+    started: a spawned child starts from the parent's ``sys.path``, and an FMU's folder (first on
+    it, put there at instantiation) holds partial copies of the project's packages (HilAdapter's
+    ``cosim`` is only ``cosim.hil``), which the child would import instead of the project."""
+    saved = list(sys.path)
+    sys.path[:] = [p for p in saved if not (p and os.path.isfile(os.path.join(p, "slavemodule.txt")))]
+    try:
+        yield
+    finally:
+        sys.path[:] = saved
+
+
 def run_in_subprocess(fn: Callable[..., Any], *args: Any, **kwargs: Any) -> Any:
     """``fn(*args, **kwargs)`` in a spawned child; its return value, or its exception re-raised.
 
@@ -43,7 +58,8 @@ def run_in_subprocess(fn: Callable[..., Any], *args: Any, **kwargs: Any) -> Any:
     ctx = multiprocessing.get_context("spawn")
     recv, send = ctx.Pipe(duplex=False)
     proc = ctx.Process(target=_child, args=(send, fn, args, kwargs))
-    proc.start()
+    with _without_fmu_resources():
+        proc.start()
     send.close()
     try:
         kind, value = recv.recv()

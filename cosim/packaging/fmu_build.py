@@ -172,8 +172,7 @@ class FmuSpec:
         return tuple((self.root / p).resolve() for p in self.resources)
 
 
-#: Every FMU ``python -m cosim build`` knows. One entry per FMU; scripts not yet written are
-#: skipped with a message.
+#: Every FMU ``python -m cosim build`` knows. One entry per FMU; a missing script is a BuildError.
 REGISTRY: tuple[FmuSpec, ...] = (
     FmuSpec(name="MicroIgesPlant", script="plant_models/micro_iges_plant_fmu.py",
             units=from_spec("plant_models.plant_spec", "variable_units"),
@@ -196,7 +195,9 @@ REGISTRY: tuple[FmuSpec, ...] = (
 
 @dataclass(frozen=True, kw_only=True)
 class BuildOutcome:
-    """What building one registered FMU gave: the file and its validation problems, or a skip."""
+    """What building one registered FMU gave: the file and its validation problems. ``skipped``:
+    set (with ``path`` None) only by a caller that carries on after a BuildError (cosim.paper.demo), why
+    the FMU was not built."""
 
     name: str
     path: Path | None
@@ -311,16 +312,9 @@ def build_fmu(spec: FmuSpec, out_dir: Path) -> BuildOutcome:
 
 
 def build_all(out_dir: Path = DEFAULT_FMU_DIR, specs: Sequence[FmuSpec] = REGISTRY) -> list[BuildOutcome]:
-    """Build every FMU of ``specs`` whose script exists; the others are skipped with a reason."""
-    outcomes = []
-    for spec in specs:
-        if not spec.script_path.is_file():
-            reason = f"script {spec.script_path} does not exist yet"
-            log.warning("skipping %s: %s", spec.name, reason)
-            outcomes.append(BuildOutcome(name=spec.name, path=None, skipped=reason))
-            continue
-        outcomes.append(build_fmu(spec, out_dir))
-    return outcomes
+    """Build every FMU of ``specs``, in order. Raises :class:`BuildError` as :func:`build_fmu`
+    does, a missing script included."""
+    return [build_fmu(spec, out_dir) for spec in specs]
 
 
 # --- modelDescription post-processing --------------------------------------------------------------

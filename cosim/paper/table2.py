@@ -27,7 +27,7 @@ from typing import Any, Callable, Mapping, Sequence
 from cosim.core.errors import ConfigError
 from cosim.core.paths import DEFAULT_FMU_DIR, REPO_ROOT
 from cosim.paper.scenarios import SYSTEMS_DIR, PaperTest, paper_table2, paper_test
-from cosim.paper.tracking_report import SUMMARY_JSON
+from cosim.paper.summary import SUMMARY_JSON, Summary, SummaryError
 
 log = logging.getLogger(__name__)
 
@@ -49,7 +49,7 @@ class RunOutcome:
     out_dir: Path
     returncode: int | None
     wall_time_s: float
-    summary: Mapping[str, Any] | None
+    summary: Summary | None
     error: str | None = None
 
 
@@ -68,18 +68,7 @@ class Table2Result:
 
 # --- rows --------------------------------------------------------------------------------------
 
-def _get(d: Mapping[str, Any] | None, *keys: Any) -> Any:
-    for k in keys:
-        if d is None:
-            return None
-        try:
-            d = d[k]
-        except (KeyError, IndexError, TypeError):
-            return None
-    return d
-
-
-def row_from_summary(test: int, summary: Mapping[str, Any] | None, *, error: str | None = None) -> dict[str, Any]:
+def row_from_summary(test: int, summary: Summary | None, *, error: str | None = None) -> dict[str, Any]:
     """One table row: the test's set-up and our results from its summary.json (None = failed).
 
     Set-up columns are those the run used (summary bounds, T, s_ref), else the paper's set-up.
@@ -87,37 +76,42 @@ def row_from_summary(test: int, summary: Mapping[str, Any] | None, *, error: str
     whose run failed is ``incomplete`` with the error appended.
     """
     setup = paper_test(test)
-    bounds = _get(summary, "bounds")
+    if summary is None:
+        return {**dict.fromkeys(TABLE2_COLUMNS), "test": test, "T_s": setup.T_s, "tau_bound_mNm": setup.tau_bound_mNm,
+                "vel_bound_rad_s": setup.vel_bound_rad_s, "acc_bound_rad_s2": setup.acc_bound_rad_s2,
+                "s_ref": setup.s_ref, "status": f"failed: {error or 'no summary written'}"}
 
     def pick(value: Any, fallback: float) -> Any:
         return fallback if value is None else value
 
+    err = summary.err_max_mm or (None, None, None)
+    b, v = summary.bounds, summary.violations
     row: dict[str, Any] = {
         "test": test,
-        "T_s": pick(_get(summary, "T_s"), setup.T_s),
-        "T_act_s": _get(summary, "T_act_s"),
-        "tau_bound_mNm": pick(_get(bounds, "tau_max_mnm"), setup.tau_bound_mNm),
-        "vel_bound_rad_s": pick(_get(bounds, "theta_dot_max_rad_s"), setup.vel_bound_rad_s),
-        "acc_bound_rad_s2": pick(_get(bounds, "theta_ddot_max_rad_s2"), setup.acc_bound_rad_s2),
-        "err_x_max_mm": _get(summary, "err_max_mm", 0),
-        "err_y_max_mm": _get(summary, "err_max_mm", 1),
-        "err_z_max_mm": _get(summary, "err_max_mm", 2),
-        "tau_abs_max_mNm": _get(summary, "tau_abs_max_mNm"),
-        "s_ref": pick(_get(summary, "s_ref"), setup.s_ref),
-        "s_mean": _get(summary, "s_mean"),
-        "lin_err_max_mNm": _get(summary, "lin_err_max_mNm"),
-        "viol_theta": _get(summary, "violations", "theta"),
-        "viol_theta_dot": _get(summary, "violations", "theta_dot"),
-        "viol_theta_ddot": _get(summary, "violations", "theta_ddot"),
-        "tau_excess_max_mNm": _get(summary, "violations", "tau_excess_max_mNm"),
-        "tau_model_abs_max_mNm": _get(summary, "tau_model_abs_max_mNm"),
+        "T_s": pick(summary.T_s, setup.T_s),
+        "T_act_s": summary.T_act_s,
+        "tau_bound_mNm": b.tau_max_mnm,
+        "vel_bound_rad_s": b.theta_dot_max_rad_s,
+        "acc_bound_rad_s2": b.theta_ddot_max_rad_s2,
+        "err_x_max_mm": err[0],
+        "err_y_max_mm": err[1],
+        "err_z_max_mm": err[2],
+        "tau_abs_max_mNm": summary.tau_abs_max_mNm,
+        "s_ref": pick(summary.s_ref, setup.s_ref),
+        "s_mean": summary.s_mean,
+        "lin_err_max_mNm": summary.lin_err_max_mNm,
+        "viol_theta": v.theta,
+        "viol_theta_dot": v.theta_dot,
+        "viol_theta_ddot": v.theta_ddot,
+        "tau_excess_max_mNm": v.tau_excess_max_mNm,
+        "tau_model_abs_max_mNm": summary.tau_model_abs_max_mNm,
     }
-    if summary is None or summary.get("steps") == 0:  # no step ran: nothing to report on
+    if summary.steps == 0:  # no step ran: nothing to report on
         row["status"] = f"failed: {error or 'no summary written'}"
     elif error:
         row["status"] = f"incomplete: {error}"
     else:
-        row["status"] = str(summary.get("status", "incomplete"))
+        row["status"] = summary.status
     return row
 
 
@@ -232,13 +226,13 @@ def cli_command(system: Path, out_dir: Path, fmu_dir: Path) -> list[str]:
             "--quiet"]
 
 
-def _read_summary(out_dir: Path) -> Mapping[str, Any] | None:
+def _read_summary(out_dir: Path) -> Summary | None:
     path = out_dir / SUMMARY_JSON
     if not path.is_file():
         return None
     try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
+        return Summary.read(path)
+    except (SummaryError, ConfigError) as exc:
         log.warning("%s: unreadable summary (%s)", path, exc)
         return None
 

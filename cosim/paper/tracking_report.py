@@ -30,17 +30,17 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import json
 import logging
 import math
 import re
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from cosim.core.errors import ConfigError, CosimError
+from cosim.core.errors import CosimError
+from cosim.paper.summary import SUMMARY_JSON, MeasuredViolations, SolveTimes, Summary, TrackingBounds, Violations
 from plant_models.kinematics import tip_position_np
 from plant_models.params import MOTOR_NAMES, STEP_S, THETA_MAX_RAD, TORQUE_NAMES
 
@@ -48,7 +48,6 @@ log = logging.getLogger(__name__)
 
 #: Relative tolerance above a bound before a value counts as a violation.
 VIOLATION_RTOL = 1e-9
-SUMMARY_JSON = "summary.json"
 #: Controller FMU parameters the bounds come from (names fixed by the controller FMU).
 BOUND_PARAMETERS = ("tau_max", "theta_dot_max", "theta_ddot_max") + tuple(f"theta_max_{m}" for m in MOTOR_NAMES)
 _HEADER = re.compile(r"^(\S+) \[(.*)\]$")
@@ -56,41 +55,6 @@ _HEADER = re.compile(r"^(\S+) \[(.*)\]$")
 
 class ReportError(CosimError):
     """The trajectory cannot be reported on (no such file, no header, a required column missing)."""
-
-
-@dataclass(frozen=True, kw_only=True)
-class TrackingBounds:
-    """The hard bounds a run is judged against (symmetric: |x| <= bound).
-
-    Attributes:
-        tau_max_mnm: torque bound, all six motors, mN·m.
-        theta_dot_max_rad_s: velocity bound, all five motors, rad/s.
-        theta_ddot_max_rad_s2: acceleration bound, all five motors, rad/s².
-        theta_max_rad: position bounds, five motors (MOTOR_NAMES order), rad.
-    """
-
-    tau_max_mnm: float
-    theta_dot_max_rad_s: float
-    theta_ddot_max_rad_s2: float
-    theta_max_rad: tuple[float, ...] = THETA_MAX_RAD
-
-    def __post_init__(self) -> None:
-        for name in ("tau_max_mnm", "theta_dot_max_rad_s", "theta_ddot_max_rad_s2"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not (isinstance(value, (int, float)) and math.isfinite(value)
-                                               and value > 0):
-                raise ConfigError(f"TrackingBounds.{name}: expected a positive finite number, got {value!r}")
-            object.__setattr__(self, name, float(value))
-        theta = tuple(float(v) for v in self.theta_max_rad)
-        if len(theta) != len(MOTOR_NAMES) or not all(math.isfinite(v) and v > 0 for v in theta):
-            raise ConfigError(f"TrackingBounds.theta_max_rad: expected {len(MOTOR_NAMES)} positive finite "
-                              f"numbers, got {self.theta_max_rad!r}")
-        object.__setattr__(self, "theta_max_rad", theta)
-
-    def as_dict(self) -> dict[str, Any]:
-        d = asdict(self)
-        d["theta_max_rad"] = list(self.theta_max_rad)
-        return d
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -229,10 +193,11 @@ def _count_beyond(values: np.ndarray | None, bound: np.ndarray | float) -> int |
     return int(np.count_nonzero(over.any(axis=-1)))
 
 
-def _axis_max_mm(err: np.ndarray | None) -> list[float | None] | None:
+def _axis_max_mm(err: np.ndarray | None) -> tuple[float | None, float | None, float | None] | None:
     if err is None or err.shape[0] == 0:
         return None
-    return [_num(np.max(np.abs(err[:, j])) * 1e3) for j in range(3)]
+    x, y, z = (_num(np.max(np.abs(err[:, j])) * 1e3) for j in range(3))
+    return x, y, z
 
 
 def _measurement_reference(p_ref: np.ndarray | None, p_meas: np.ndarray | None) -> np.ndarray | None:
@@ -245,18 +210,14 @@ def _measurement_reference(p_ref: np.ndarray | None, p_meas: np.ndarray | None) 
     return out
 
 
-def summarize(traj: Trajectory, *, bounds: TrackingBounds, test: int | None = None, T_s: float | None = None,
-              s_ref: float | None = None, run_status: str = "completed", controller: str = "controller", plant: str = "plant",
-              step_s: float = STEP_S) -> dict[str, Any]:
-    """The summary.json document of a closed-loop trajectory (see the module docstring).
+def summary_of(traj: Trajectory, *, bounds: TrackingBounds, test: int | None = None, T_s: float | None = None,
+               s_ref: float | None = None, run_status: str = "completed", controller: str = "controller",
+               plant: str = "plant", step_s: float = STEP_S) -> Summary:
+    """The :class:`cosim.paper.summary.Summary` of a closed-loop trajectory (see the module docstring).
 
-    Keys: test, T_s, s_ref (the set-up, as given), T_act_s, err_max_mm [x, y, z] (against the reference
-    the measurement answers), err_row_max_mm (against the same row's p_ref), err_true_max_mm, tau_abs_max_mNm (measured),
-    tau_model_abs_max_mNm (planned, linearized networks), s_mean,
-    lin_err_max_mNm, violations {theta, theta_dot, theta_ddot, tau, tau_excess_max_mNm},
-    violations_measured {theta, theta_dot, theta_ddot}, solve_ms {median, p99, max},
-    fallback_steps, steps, motion_steps, status (completed / incomplete), run_status, bounds.
-    A metric whose columns are missing (or that has no step to cover) is None.
+    test, T_s, s_ref: the set-up, as given. err_max_mm is judged against the reference the
+    measurement answers, err_row_max_mm against the same row's p_ref. A metric whose columns are
+    missing (or that has no step to cover) is None.
 
     Raises:
         ReportError: the trajectory lacks the controller's ``xi`` column.
@@ -296,19 +257,19 @@ def summarize(traj: Trajectory, *, bounds: TrackingBounds, test: int | None = No
     tau_model_abs = (float(np.max(np.abs(tau_pred_steps)))
                      if tau_pred_steps is not None and tau_pred_steps.size else None)
     sel = lambda a: a[every] if a is not None else None  # noqa: E731
-    violations = {
-        "theta": _count_beyond(sel(cmd["theta"]), theta_max),
-        "theta_dot": _count_beyond(sel(cmd["theta_dot"]), bounds.theta_dot_max_rad_s),
-        "theta_ddot": _count_beyond(sel(cmd["theta_ddot"]), bounds.theta_ddot_max_rad_s2),
-        "tau": _count_beyond(tau_steps, bounds.tau_max_mnm),
-        "tau_excess_max_mNm": (_num(max(tau_abs - bounds.tau_max_mnm, 0.0)) if tau_abs is not None else None),
-    }
+    violations = Violations(
+        theta=_count_beyond(sel(cmd["theta"]), theta_max),
+        theta_dot=_count_beyond(sel(cmd["theta_dot"]), bounds.theta_dot_max_rad_s),
+        theta_ddot=_count_beyond(sel(cmd["theta_ddot"]), bounds.theta_ddot_max_rad_s2),
+        tau=_count_beyond(tau_steps, bounds.tau_max_mnm),
+        tau_excess_max_mNm=(_num(max(tau_abs - bounds.tau_max_mnm, 0.0)) if tau_abs is not None else None),
+    )
     acc_measured = np.diff(theta_dot, axis=0) / step_s if theta_dot is not None else None  # row k+1 - row k
-    measured = {
-        "theta": _count_beyond(sel(theta), theta_max),
-        "theta_dot": _count_beyond(sel(theta_dot), bounds.theta_dot_max_rad_s),
-        "theta_ddot": _count_beyond(acc_measured, bounds.theta_ddot_max_rad_s2),
-    }
+    measured = MeasuredViolations(
+        theta=_count_beyond(sel(theta), theta_max),
+        theta_dot=_count_beyond(sel(theta_dot), bounds.theta_dot_max_rad_s),
+        theta_ddot=_count_beyond(acc_measured, bounds.theta_ddot_max_rad_s2),
+    )
 
     def window_stat(name: str, fn: Any, where: slice) -> float | None:
         col = traj.get(c(name))
@@ -320,31 +281,37 @@ def summarize(traj: Trajectory, *, bounds: TrackingBounds, test: int | None = No
     solve_ms = None
     if solve is not None and solve[every].size:
         s = solve[every]
-        solve_ms = {"median": _num(np.median(s)), "p99": _num(np.percentile(s, 99)), "max": _num(np.max(s))}
+        solve_ms = SolveTimes(median=_num(np.median(s)), p99=_num(np.percentile(s, 99)), max=_num(np.max(s)))
     fallback = traj.get(c("fallback_count"))
     completed = run_status == "completed" and k_act is not None
-    return {
-        "test": test,
-        "T_s": _num(T_s),
-        "s_ref": _num(s_ref),
-        "T_act_s": _num(traj.time_s[k_act]) if k_act is not None else None,
-        "err_max_mm": _axis_max_mm(err),
-        "err_row_max_mm": _axis_max_mm(err_row),
-        "err_true_max_mm": _axis_max_mm(err_true),
-        "tau_abs_max_mNm": _num(tau_abs),
-        "tau_model_abs_max_mNm": _num(tau_model_abs),
-        "s_mean": window_stat("s", np.mean, motion),
-        "lin_err_max_mNm": window_stat("lin_err_max", np.max, motion),
-        "violations": violations,
-        "violations_measured": measured,
-        "solve_ms": solve_ms,
-        "fallback_steps": int(np.max(fallback)) if fallback is not None and fallback.size else None,
-        "steps": steps,
-        "motion_steps": (k_act if k_act is not None else steps),
-        "status": "completed" if completed else "incomplete",
-        "run_status": run_status,
-        "bounds": bounds.as_dict(),
-    }
+    return Summary(
+        test=test,
+        T_s=_num(T_s),
+        s_ref=_num(s_ref),
+        T_act_s=_num(traj.time_s[k_act]) if k_act is not None else None,
+        err_max_mm=_axis_max_mm(err),
+        err_row_max_mm=_axis_max_mm(err_row),
+        err_true_max_mm=_axis_max_mm(err_true),
+        tau_abs_max_mNm=_num(tau_abs),
+        tau_model_abs_max_mNm=_num(tau_model_abs),
+        s_mean=window_stat("s", np.mean, motion),
+        lin_err_max_mNm=window_stat("lin_err_max", np.max, motion),
+        violations=violations,
+        violations_measured=measured,
+        solve_ms=solve_ms,
+        fallback_steps=int(np.max(fallback)) if fallback is not None and fallback.size else None,
+        steps=steps,
+        motion_steps=(k_act if k_act is not None else steps),
+        status="completed" if completed else "incomplete",
+        run_status=run_status,
+        bounds=bounds,
+    )
+
+
+def summarize(traj: Trajectory, **kwargs: Any) -> dict[str, Any]:
+    """The summary.json document (:meth:`Summary.to_dict`) of :func:`summary_of` ``(traj, **kwargs)``,
+    for callers that read it by key (cosim.tools.bench_system)."""
+    return summary_of(traj, **kwargs).to_dict()
 
 
 # --- plots -------------------------------------------------------------------------------------
@@ -465,7 +432,8 @@ def plot_tracking(traj: Trajectory, bounds: TrackingBounds, out_dir: Path, *, ti
 
 @dataclass(frozen=True, kw_only=True)
 class TrackingReport:
-    """What :func:`write_tracking_report` wrote: the summary (as written) and the files."""
+    """What :func:`write_tracking_report` wrote: the summary (``summary``: the document as written,
+    :meth:`Summary.to_dict`) and the files."""
 
     summary: Mapping[str, Any]
     summary_path: Path
@@ -484,13 +452,12 @@ def write_tracking_report(out_dir: Path, *, bounds: TrackingBounds, test: int | 
     """
     out_dir = Path(out_dir)
     traj = read_trajectory(out_dir / trajectory_csv)
-    summary = summarize(traj, bounds=bounds, test=test, T_s=T_s, s_ref=s_ref, run_status=run_status,
-                        controller=controller, plant=plant)
-    path = out_dir / SUMMARY_JSON
-    path.write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n")
+    summary = summary_of(traj, bounds=bounds, test=test, T_s=T_s, s_ref=s_ref, run_status=run_status,
+                         controller=controller, plant=plant)
+    path = summary.write(out_dir / SUMMARY_JSON)
     title = f"test {test}" if test is not None else ""
     written = plot_tracking(traj, bounds, out_dir, title=title, controller=controller, plant=plant) if plots else []
-    return TrackingReport(summary=summary, summary_path=path, plots=tuple(written))
+    return TrackingReport(summary=summary.to_dict(), summary_path=path, plots=tuple(written))
 
 
 def report_for_run(system: Any, out_dir: Path, run_status: str) -> TrackingReport:

@@ -77,6 +77,7 @@ from cosim.core.errors import ConfigError
 from cosim.core.paths import DEFAULT_FMU_DIR, REPO_ROOT
 from cosim.core.system import ParamValue
 from fmu_controller import controller_spec
+from cosim.paper.summary import SUMMARY_JSON, Summary, SummaryError
 
 log = logging.getLogger(__name__)
 
@@ -91,7 +92,6 @@ RESULT_COLUMNS = ("status", "err_x_max_mm", "err_y_max_mm", "err_z_max_mm", "err
 RESULTS_CSV = "results.csv"
 RESULTS_PNG = "results.png"
 TASK_JSON = "task.json"
-_SUMMARY_JSON = "summary.json"  # cosim.paper.tracking_report.SUMMARY_JSON; not imported: workers stay light
 _RUN_JSON = "run.json"  # cosim.core.master.RUN_JSON
 #: The controller FMU's defaults of the paper's weights: its parameters' start values.
 PAPER_WEIGHTS: Mapping[str, float] = {f"controller.{p.name}": p.start for p in controller_spec.PARAMETERS
@@ -417,7 +417,7 @@ class TaskResult:
     system: Path
     parameters: Mapping[str, ParamValue]
     status: str
-    summary: Mapping[str, Any] | None
+    summary: Summary | None
     wall_time_s: float
     cached: bool = False
     error: str | None = None
@@ -443,13 +443,20 @@ def _read_json(path: Path) -> Any:
         return None
 
 
+def _read_summary(path: Path) -> Summary | None:
+    try:
+        return Summary.read(path)
+    except (OSError, SummaryError, ConfigError):
+        return None
+
+
 def completed_result(spec: TaskSpec) -> TaskResult | None:
     """The result of an earlier completed run in ``spec.out_dir`` (same key), else None."""
     task = _read_json(spec.out_dir / TASK_JSON)
     run = _read_json(spec.out_dir / _RUN_JSON)
-    summary = _read_json(spec.out_dir / _SUMMARY_JSON)
+    summary = _read_summary(spec.out_dir / SUMMARY_JSON)
     if not (isinstance(task, dict) and task.get("key") == spec.key and isinstance(run, dict)
-            and run.get("status") == "completed" and isinstance(summary, dict)):
+            and run.get("status") == "completed" and summary is not None):
         return None
     return TaskResult(key=spec.key, system=spec.system, parameters=dict(spec.parameters), status="completed",
                       summary=summary, wall_time_s=float(task.get("wall_time_s", 0.0)), cached=True)
@@ -475,7 +482,7 @@ def run_task(spec: TaskSpec) -> TaskResult:
     """
     out_dir = Path(spec.out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / _SUMMARY_JSON).unlink(missing_ok=True)  # a stale summary must not pass for this run's
+    (out_dir / SUMMARY_JSON).unlink(missing_ok=True)  # a stale summary must not pass for this run's
     argv = spec.argv()
     started = time.monotonic()
     error = None
@@ -487,10 +494,10 @@ def run_task(spec: TaskSpec) -> TaskResult:
         error = f"killed after {spec.timeout_s:g} s"
     wall = time.monotonic() - started
     (out_dir / "console.log").write_text(console if isinstance(console, str) else str(console))
-    summary = _read_json(out_dir / _SUMMARY_JSON)
+    summary = _read_summary(out_dir / SUMMARY_JSON)
     run = _read_json(out_dir / _RUN_JSON)
     if error is None and code == 0 and isinstance(run, dict) and run.get("status") == "completed" \
-            and isinstance(summary, dict):
+            and summary is not None:
         status = "completed"
     else:
         error = error or f"exit {code}: {_failure_text(out_dir, console)}"
@@ -499,7 +506,7 @@ def run_task(spec: TaskSpec) -> TaskResult:
             "stop_time_s": spec.stop_time_s, "argv": argv, "status": status, "wall_time_s": round(wall, 3)}
     (out_dir / TASK_JSON).write_text(json.dumps(task, indent=2) + "\n")
     return TaskResult(key=spec.key, system=spec.system, parameters=dict(spec.parameters), status=status,
-                      summary=summary if isinstance(summary, dict) else None, wall_time_s=wall, error=error)
+                      summary=summary, wall_time_s=wall, error=error)
 
 
 def make_tasks(cfg: SweepConfig, parameter_sets: Sequence[Mapping[str, ParamValue]], out_dir: Path,
@@ -578,29 +585,20 @@ def run_tasks(specs: Sequence[TaskSpec], client: Any, *, progress: bool = False,
 
 # --- the table -----------------------------------------------------------------------------------
 
-def _get(d: Any, *keys: Any) -> Any:
-    for k in keys:
-        try:
-            d = d[k]
-        except (KeyError, IndexError, TypeError):
-            return None
-    return d
-
-
 def result_row(result: TaskResult, varied: Sequence[str]) -> dict[str, Any]:
     """One results.csv row: task, system, the varied parameters, then :data:`RESULT_COLUMNS`."""
     s = result.summary if result.completed else None
-    errs = [_get(s, "err_max_mm", j) for j in range(3)]
+    errs = list(s.err_max_mm or (None, None, None)) if s is not None else [None, None, None]
+    v = s.violations if s is not None else None
     row: dict[str, Any] = {"task": result.key, "system": result.system.stem}
     row.update({k: result.parameters.get(k) for k in varied})
     row.update({
         "status": "completed" if result.completed else result.status,
         "err_x_max_mm": errs[0], "err_y_max_mm": errs[1], "err_z_max_mm": errs[2],
         "err_max_mm": max(errs) if all(e is not None for e in errs) else None,
-        "s_mean": _get(s, "s_mean"), "T_act_s": _get(s, "T_act_s"), "tau_abs_max_mNm": _get(s, "tau_abs_max_mNm"),
-        "viol_theta": _get(s, "violations", "theta"), "viol_theta_dot": _get(s, "violations", "theta_dot"),
-        "viol_theta_ddot": _get(s, "violations", "theta_ddot"),
-        "tau_excess_max_mNm": _get(s, "violations", "tau_excess_max_mNm"), "steps": _get(s, "steps"),
+        "s_mean": s and s.s_mean, "T_act_s": s and s.T_act_s, "tau_abs_max_mNm": s and s.tau_abs_max_mNm,
+        "viol_theta": v and v.theta, "viol_theta_dot": v and v.theta_dot, "viol_theta_ddot": v and v.theta_ddot,
+        "tau_excess_max_mNm": v and v.tau_excess_max_mNm, "steps": s and s.steps,
         "wall_time_s": round(result.wall_time_s, 3), "cached": result.cached, "error": result.error,
     })
     return row

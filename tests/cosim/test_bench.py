@@ -1,17 +1,35 @@
-"""Smoke run of the MPC benchmark: a few steps, the JSON keys and positive numbers (no timing aims)."""
+"""Smoke run of the MPC benchmark: a few steps, the JSON keys and positive numbers (no timing aims),
+and that each row's step times come from a controller set up as the bench reports."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 
+import numpy as np
 import pytest
 
+import fmu_controller.mpc
 from cosim.tools.bench import OTHER_KEYS, run_bench
 from cosim.tools.bench_system import training_time
 
 
-def test_tiny_bench_writes_the_keys_with_positive_numbers(tmp_path, project_fmus):
+def _record_controller_configs(monkeypatch) -> list:
+    """Every MpcConfig a controller is built with in this process, in order."""
+    used = []
+
+    class RecordingController(fmu_controller.mpc.MpcController):
+        def __init__(self, config, *args, **kwargs):
+            used.append(config)
+            super().__init__(config, *args, **kwargs)
+
+    monkeypatch.setattr(fmu_controller.mpc, "MpcController", RecordingController)
+    return used
+
+
+def test_tiny_bench_writes_the_keys_with_positive_numbers(tmp_path, project_fmus, monkeypatch):
+    used = _record_controller_configs(monkeypatch)
     lines: list[str] = []
     out = tmp_path / "bench" / "mpc.json"
     result = run_bench(out, steps=6, nlp_steps=4, warmup_steps=2, backends=("qpoases", "daqp"),
@@ -41,6 +59,22 @@ def test_tiny_bench_writes_the_keys_with_positive_numbers(tmp_path, project_fmus
     assert any("speedup" in line for line in lines) and any("model" in line for line in lines)
     assert any(line.startswith("closed loop through the FMUs") for line in lines)
     assert "aim controller_peak_rss_mb: not measured in this run" in lines
+
+    # The in-process rows (then the NLP reference) were timed on controllers set up as reported:
+    # the row's backend, the reported settings, and a loop that ran every step and moved along the path.
+    rows = [*data["mpc_step_us"], "nlp"]
+    assert len(used) == len(rows)
+    for row, config in zip(rows, used):
+        fields = dataclasses.asdict(config)
+        reported = {k: v for k, v in data["settings"].items() if k in fields}
+        assert len(reported) >= 4, data["settings"]  # the bounds and the path period
+        for key, value in reported.items():  # a scalar setting is every motor's (or torque's) bound
+            assert np.all(np.asarray(fields[key]) == value), (row, key, fields[key], value)
+        assert config.solver_mode == ("nlp" if row == "nlp" else "rti"), row
+        if row != "nlp":
+            assert config.backend == row
+        loop = data["loops"][row]
+        assert sum(loop["statuses"].values()) == (4 if row == "nlp" else 6) and loop["xi"] > 0, row
 
 
 def test_bench_rejects_step_counts_with_nothing_to_measure(tmp_path):

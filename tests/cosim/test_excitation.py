@@ -98,7 +98,7 @@ def test_sample_counts_are_as_documented(full) -> None:
     assert per_combo.min() > 400
 
 
-def test_schedule_csv_round_trips_through_the_masters_reader(tmp_path) -> None:
+def test_schedule_csv_round_trips_through_the_masters_reader(tmp_path, saved_figures) -> None:
     exc = build_excitation(ExcitationConfig(n_points=2, combinations=(0, 5, 31), approach_s=1.0))
     path = write_schedule_csv(exc, tmp_path / "schedule.csv")
     table = read_schedule_csv(path, "linear")
@@ -110,7 +110,7 @@ def test_schedule_csv_round_trips_through_the_masters_reader(tmp_path) -> None:
     np.testing.assert_allclose(table.values["theta_cmd_R"], exc.theta_cmd[:, 0], rtol=1e-11, atol=1e-11)
     np.testing.assert_allclose(table.values["theta_dot_cmd_e2"], exc.theta_dot_cmd[:, 2], rtol=1e-11, atol=1e-11)
     png = plot_excitation(exc, tmp_path / "fig3.png")
-    assert png.stat().st_size > 10_000
+    saved_figures.check(png, axes=5)  # one panel per motor
 
 
 @pytest.mark.parametrize("field,value", [("frequency_hz", 0.3), ("n_points", 0), ("combinations", (0, 32)),

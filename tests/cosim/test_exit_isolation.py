@@ -18,16 +18,13 @@ sys.path.insert(0, str(Path(__file__).parent / "fixtures"))
 
 from cosim_fixture_build import build_fixture_fmus, write_system  # noqa: E402
 
-from cosim.packaging.fmu_build import REGISTRY  # noqa: E402
-
-from cosim.core.paths import REPO_ROOT
+from cosim.core.paths import REPO_ROOT  # noqa: E402
 from cosim.core.isolation import run_in_subprocess  # noqa: E402
 from cosim.core.master import run_system  # noqa: E402
 from cosim.core.system import load_system  # noqa: E402
 
 RUNS = 5
 STOP_S = 0.3
-PLANT_READY = REGISTRY[0].script_path.is_file()
 
 
 def _cli(*args: str) -> subprocess.CompletedProcess:
@@ -37,14 +34,11 @@ def _cli(*args: str) -> subprocess.CompletedProcess:
 
 @pytest.fixture(scope="module")
 def system_and_fmu_dir(tmp_path_factory) -> tuple[Path, Path]:
-    """systems/plant_demo.toml with a freshly built plant, else a two-FMU fixture system."""
+    """systems/plant_demo.toml with the project's FMUs freshly built by ``python -m cosim build``."""
     tmp = tmp_path_factory.mktemp("iso")
-    if PLANT_READY:
-        done = _cli("build", "--out", str(tmp / "fmus"))
-        assert done.returncode == 0, done.stdout + done.stderr
-        return REPO_ROOT / "systems" / "plant_demo.toml", tmp / "fmus"
-    fmus = build_fixture_fmus(tmp / "fmus")
-    return write_system(tmp, fmus, stop=1.0), tmp / "fmus"
+    done = _cli("build", "--out", str(tmp / "fmus"))
+    assert done.returncode == 0, done.stdout + done.stderr
+    return REPO_ROOT / "systems" / "plant_demo.toml", tmp / "fmus"
 
 
 def test_cli_runs_exit_zero_with_complete_csv(system_and_fmu_dir, tmp_path):
@@ -79,3 +73,19 @@ def test_run_in_subprocess_returns_the_result(tmp_path):
     toml = write_system(tmp_path, fmus, stop=0.1)
     result = run_in_subprocess(_run_fixture, str(toml), str(tmp_path / "out"))
     assert result.completed and result.steps == 10 and result.csv_path.is_file()
+
+
+def test_a_child_imports_the_project_not_an_fmus_partial_copy_left_on_sys_path(tmp_path, monkeypatch):
+    """An FMU loaded in this process leaves its resources folder first on sys.path; HilAdapter's
+    holds a ``cosim`` with only ``cosim.hil`` in it. A spawned child must still find the project."""
+    resources = tmp_path / "resources"
+    (resources / "cosim").mkdir(parents=True)
+    # a child that imported this copy would die here: the test then fails with CosimError
+    (resources / "cosim" / "__init__.py").write_text("raise ImportError('an FMU copy of cosim was imported')\n")
+    (resources / "slavemodule.txt").write_text("adapter_fmu")
+    monkeypatch.syspath_prepend(str(resources))
+    fmus = build_fixture_fmus(tmp_path / "fmus")
+    toml = write_system(tmp_path, fmus, stop=0.05)
+    result = run_in_subprocess(_run_fixture, str(toml), str(tmp_path / "out"))
+    assert result.completed and result.steps == 5
+    assert sys.path[0] == str(resources)  # the parent's path is given back as it was

@@ -26,7 +26,6 @@ from fmpy import read_model_description  # noqa: E402
 from plant_models.model_structure import CONSTANT, Dependencies  # noqa: E402
 from plant_models.params import MOTOR_NAMES  # noqa: E402
 
-PLANT_SCRIPT = REGISTRY[0].script_path
 
 
 @pytest.fixture(scope="module")
@@ -132,10 +131,10 @@ def test_same_package_at_two_versions_is_refused(fmus, tmp_path):
     assert not (tmp_path / "out" / "trajectory.csv").exists()  # refused before anything ran
 
 
-def test_build_all_skips_missing_script(tmp_path):
+def test_build_all_with_a_missing_script_is_a_build_error(tmp_path):
     ghost = FmuSpec(name="Ghost", script="ghost_fmu.py", units=dict, root=tmp_path)
-    [outcome] = build_all(tmp_path / "out", specs=[ghost])
-    assert outcome.path is None and "does not exist" in outcome.skipped
+    with pytest.raises(BuildError, match="Ghost: script .*ghost_fmu.py does not exist"):
+        build_all(tmp_path / "out", specs=[ghost])
 
 
 def test_check_exit_code_counts_problems(fmus, stock_fmu, tmp_path, capsys):
@@ -146,7 +145,11 @@ def test_check_exit_code_counts_problems(fmus, stock_fmu, tmp_path, capsys):
     assert "InitialUnknowns" in capsys.readouterr().out
 
 
-@pytest.mark.skipif(not PLANT_SCRIPT.is_file(), reason="plant FMU script not written yet")
+def test_every_registered_script_exists():
+    """A renamed or moved FMU script is a failure here, not a skipped test elsewhere."""
+    assert [s.name for s in REGISTRY if not s.script_path.is_file()] == []
+
+
 def test_registered_plant_builds_valid(tmp_path):
     [outcome] = build_all(tmp_path, specs=REGISTRY[:1])
     assert outcome.problems == ()

@@ -127,7 +127,7 @@ def test_forgery_verdict_needs_no_applied_forgery_and_every_forgery_dropped(tmp_
     assert verdict(checks_for(row, forged_sent=38, v1_sent=5)) == "FAIL"
 
 
-def test_outputs_table_verdicts_and_plot(tmp_path):
+def test_outputs_table_verdicts_and_plot(tmp_path, saved_figures):
     rows = [build_row("clean", run_dir=_run_dir(tmp_path / "a"), emulator_json=_emu(tmp_path), plant_summary=PLANT),
             soak_report.failed_row("delay", "the master exited with code 2: bad | option")]
     checks = {r["scenario"]: checks_for(r) for r in rows}
@@ -138,7 +138,7 @@ def test_outputs_table_verdicts_and_plot(tmp_path):
     assert "bad \\| option" in md and "| delay | FAIL | completed | FAIL | failed |" in md
     table = soak_report.verdict_table(rows, checks)
     assert "clean     pass" in table and "delay     FAIL" in table
-    assert soak_report.plot(rows, tmp_path / "soak.png").stat().st_size > 10_000
+    saved_figures.check(soak_report.plot(rows, tmp_path / "soak.png"), axes=2)  # errors; s
 
 
 def test_scenario_parsing_and_cli_errors(capsys):

@@ -19,6 +19,7 @@ import pytest
 from cosim.core.paths import REPO_ROOT
 from cosim.tools.sweep import (PAPER_WEIGHTS, RESULTS_CSV, RESULTS_PNG, ParamRange, SweepConfigError, TaskResult,
                          TuneSpec, load_sweep, make_tasks, propose, run_sweep, score, task_key)
+from summary_factory import make_summary  # tests/: on sys.path through its conftest
 
 SYSTEM = (REPO_ROOT / "systems" / "test2.toml").as_posix()
 
@@ -29,12 +30,30 @@ def _write(tmp_path: Path, text: str, name: str = "sweep.toml") -> Path:
     return path
 
 
+def _sweep_module_file() -> str:
+    import cosim.tools.sweep
+
+    return cosim.tools.sweep.__file__
+
+
 @pytest.fixture(scope="module")
 def scheduler():
-    from distributed import LocalCluster
+    """A LocalCluster whose workers run this tree's cosim. Spawned workers start with this
+    process's sys.path, where FMUs loaded in-process by earlier tests put their resources (the
+    HIL adapter's holds a partial ``cosim``), ahead of the tree; the installed package is then
+    found instead of the code under test."""
+    from distributed import Client, LocalCluster
 
-    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
-                      silence_logs=40) as cluster:
+    saved = list(sys.path)
+    sys.path.insert(0, str(REPO_ROOT))
+    try:
+        cluster = LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
+                               silence_logs=40)
+    finally:
+        sys.path[:] = saved
+    with cluster, Client(cluster.scheduler_address) as client:
+        files = set(client.run(_sweep_module_file).values())
+        assert files == {str(REPO_ROOT / "cosim" / "tools" / "sweep.py")}, files
         yield cluster.scheduler_address
 
 
@@ -88,9 +107,8 @@ def test_task_keys_follow_the_parameter_set_and_stop_time():
 
 def _result(system: str, err: float, *, viol: int = 0, excess: float = 0.0, s_mean: float = 0.9,
             completed: bool = True) -> TaskResult:
-    summary = {"err_max_mm": [err / 2, err / 3, err], "s_mean": s_mean, "T_act_s": None, "tau_abs_max_mNm": 0.5,
-               "violations": {"theta": viol, "theta_dot": 0, "theta_ddot": 0, "tau_excess_max_mNm": excess},
-               "steps": 100}
+    summary = make_summary(err_max_mm=(err / 2, err / 3, err), s_mean=s_mean,
+                           violations=dict(theta=viol, tau_excess_max_mNm=excess))
     return TaskResult(key=system, system=Path(f"/x/{system}.toml"), parameters={}, wall_time_s=1.0,
                       status="completed" if completed else "failed: exit 1: boom", summary=summary,
                       error=None if completed else "exit 1: boom")
@@ -121,7 +139,7 @@ def test_proposals_are_seeded_stay_in_range_and_narrow():
 
 # --- on Dask -------------------------------------------------------------------------------------
 
-def test_sweep_runs_on_dask_reports_failures_and_resumes(tmp_path, project_fmus, scheduler):
+def test_sweep_runs_on_dask_reports_failures_and_resumes(tmp_path, project_fmus, scheduler, saved_figures):
     # N = 0 is an invalid horizon: the controller FMU refuses every step, so that run fails
     path = _write(tmp_path, "stop_time_s = 0.2\n[grid]\n'controller.N' = [0, 10]\n")
     cfg = load_sweep(path, fmu_dir=project_fmus)
@@ -129,7 +147,8 @@ def test_sweep_runs_on_dask_reports_failures_and_resumes(tmp_path, project_fmus,
     first = run_sweep(cfg, out, scheduler=scheduler, fmu_dir=project_fmus)
     with (out / RESULTS_CSV).open() as f:
         rows = {r["controller.N"]: r for r in csv.DictReader(f)}
-    assert set(rows) == {"0", "10"} and (out / RESULTS_PNG).stat().st_size > 0
+    assert set(rows) == {"0", "10"}
+    saved_figures.check(out / RESULTS_PNG, axes=1)  # one panel: the one varied parameter
     good, bad = rows["10"], rows["0"]
     assert good["status"] == "completed" and good["steps"] == "20"
     assert float(good["err_max_mm"]) == max(float(good[f"err_{a}_max_mm"]) for a in "xyz") < 1.0

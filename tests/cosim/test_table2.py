@@ -11,20 +11,21 @@ from pathlib import Path
 import pytest
 
 from cosim.core.errors import ConfigError
-from cosim.packaging.fmu_build import REGISTRY
 from cosim.paper.scenarios import paper_test
+from cosim.paper.summary import Summary
 from cosim.paper.table2 import (TABLE2_COLUMNS, parse_tests, row_from_summary, run_table2, table2_markdown,
                           write_table2)
+from plot_check import check_png  # tests/: on sys.path through its conftest
+from summary_factory import make_summary
 
 
-def _summary(test: int, *, err=(0.4, 0.9, 1.1), status: str = "completed") -> dict:
+def _summary(test: int, *, err=(0.4, 0.9, 1.1), status: str = "completed") -> Summary:
     p = paper_test(test)
-    return {"test": test, "T_s": p.T_s, "s_ref": p.s_ref, "T_act_s": p.T_s * 1.1, "err_max_mm": list(err),
-            "err_true_max_mm": [1.0, 1.0, 1.0], "tau_abs_max_mNm": 0.52, "s_mean": 0.91, "lin_err_max_mNm": 0.03,
-            "violations": {"theta": 0, "theta_dot": 0, "theta_ddot": 0, "tau": 4, "tau_excess_max_mNm": 0.02},
-            "status": status,
-            "bounds": {"tau_max_mnm": p.tau_bound_mNm, "theta_dot_max_rad_s": p.vel_bound_rad_s,
-                       "theta_ddot_max_rad_s2": p.acc_bound_rad_s2, "theta_max_rad": [280, 55, 47, 74, 74]}}
+    return make_summary(test=test, T_s=p.T_s, s_ref=p.s_ref, T_act_s=p.T_s * 1.1, err_max_mm=err,
+                        err_true_max_mm=(1.0, 1.0, 1.0), tau_abs_max_mNm=0.52, s_mean=0.91, lin_err_max_mNm=0.03,
+                        violations=dict(tau=4, tau_excess_max_mNm=0.02), status=status,
+                        bounds=dict(tau_max_mnm=p.tau_bound_mNm, theta_dot_max_rad_s=p.vel_bound_rad_s,
+                                    theta_ddot_max_rad_s2=p.acc_bound_rad_s2, theta_max_rad=(280, 55, 47, 74, 74)))
 
 
 def test_row_takes_results_from_the_summary():
@@ -46,7 +47,7 @@ def test_failed_test_is_marked_with_the_papers_setup_and_no_results():
     assert partial["status"] == "incomplete: exit 1: FMU died" and partial["s_mean"] == 0.91
 
 
-def test_files_hold_every_row_and_the_papers_values(tmp_path):
+def test_files_hold_every_row_and_the_papers_values(tmp_path, saved_figures):
     rows = [row_from_summary(t, _summary(t)) for t in (1, 2)] + [row_from_summary(3, None, error="x")]
     result = write_table2(rows, tmp_path)
     with result.csv_path.open(newline="") as f:
@@ -59,7 +60,7 @@ def test_files_hold_every_row_and_the_papers_values(tmp_path):
     assert "| 0.4 / 0.5 |" in md and "| 0.4 / 0.6 |" in md  # ours / paper, test 1 and test 2 err_x
     assert "| 35.1 / 32.1 |" not in md and "| 33 / 32.1 |" in md  # T_act ours (1.1 T) / paper
     assert "– / 2.3" in md  # the failed test 3: our err_z missing, the paper's shown
-    assert result.png_path.stat().st_size > 10_000
+    saved_figures.check(result.png_path, axes=4)
     assert not result.all_completed
 
 
@@ -81,10 +82,10 @@ out.joinpath("summary.json").write_text(json.dumps(json.loads(sys.argv[3])[str(t
 
 
 def test_run_table2_in_parallel_children_survives_a_failed_test(tmp_path):
-    summaries = json.dumps({str(t): _summary(t) for t in (1, 5, 7)})
+    summaries = json.dumps({str(t): _summary(t).to_dict() for t in (1, 5, 7)})
     stale = tmp_path / "test3"
     stale.mkdir()
-    (stale / "summary.json").write_text(json.dumps(_summary(3)))  # from an earlier run: must not count
+    _summary(3).write(stale / "summary.json")  # from an earlier run: must not count
 
     def command(system: Path, out_dir: Path, fmu_dir: Path) -> list[str]:
         return [sys.executable, "-c", _FAKE_CHILD, str(system), str(out_dir), summaries]
@@ -109,11 +110,7 @@ def test_bad_test_selection_is_a_config_error(tmp_path):
         run_table2(tmp_path, tests=[9])
 
 
-_CONTROLLER_READY = any(s.name == "TendonMpc" and s.script_path.is_file() for s in REGISTRY)
-
-
 @pytest.mark.slow
-@pytest.mark.skipif(not _CONTROLLER_READY, reason="TendonMpc.fmu is not buildable yet (not registered)")
 def test_short_closed_loop_smoke_run_writes_a_report(tmp_path):
     repo = Path(__file__).resolve().parents[2]
     cli = [sys.executable, "-m", "cosim"]
@@ -133,4 +130,4 @@ def test_short_closed_loop_smoke_run_writes_a_report(tmp_path):
     assert s["steps"] == 50 and s["status"] == "incomplete" and s["T_act_s"] is None  # 0.5 s of a 15 s path
     assert s["violations"]["theta"] == s["violations"]["theta_dot"] == s["violations"]["theta_ddot"] == 0
     assert max(s["err_max_mm"]) < 5.0 and 0.0 <= s["s_mean"] <= 1.0 and s["solve_ms"]["median"] > 0
-    assert (tmp_path / "run" / "motors.png").is_file()
+    check_png(tmp_path / "run" / "motors.png", width_px=16 * 90, height_px=8 * 90)  # cosim.paper.tracking_report

@@ -12,6 +12,7 @@ import pytest
 
 from cosim.core.errors import ConfigError
 from cosim.paper.scenarios import start_posture_rad
+from cosim.paper.summary import Summary
 from cosim.core.system import Variable
 from cosim.paper.tracking_report import (ReportError, TrackingBounds, bounds_from_system, read_trajectory, summarize,
                                    write_tracking_report)
@@ -99,10 +100,11 @@ def run_dir(tmp_path) -> Path:
     return tmp_path
 
 
-def test_summary_gives_the_known_numbers(run_dir):
+def test_summary_gives_the_known_numbers(run_dir, saved_figures):
     report = write_tracking_report(run_dir, bounds=BOUNDS, test=4, T_s=1.2)
     s = json.loads(report.summary_path.read_text())
     assert s == report.summary
+    assert Summary.read(report.summary_path).to_json() == report.summary_path.read_text()  # what readers see
     assert s["test"] == 4 and s["T_s"] == 1.2
     assert s["T_act_s"] == pytest.approx(K_ACT * DT, abs=1e-12)
     assert s["err_max_mm"] == pytest.approx([0.7, 1.2, 0.3], abs=1e-9)
@@ -120,7 +122,8 @@ def test_summary_gives_the_known_numbers(run_dir):
     assert s["status"] == "completed" and s["run_status"] == "completed"
     assert s["bounds"]["tau_max_mnm"] == 0.5 and s["bounds"]["theta_max_rad"] == list(THETA_MAX_RAD)
     assert sorted(p.name for p in report.plots) == ["errors.png", "motors.png", "path.png", "torques.png"]
-    assert all(p.stat().st_size > 10_000 for p in report.plots)
+    for name, axes in {"motors.png": 15, "torques.png": 6, "errors.png": 3, "path.png": 2}.items():
+        saved_figures.check(run_dir / name, axes=axes)  # motors: 3 rows x 5 motors; torques: 6 motors
 
 
 def test_a_measured_state_is_judged_against_the_reference_it_answers(tmp_path):

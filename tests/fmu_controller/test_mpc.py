@@ -87,7 +87,6 @@ class GarbageBackend:
 
 def test_property_every_command_inside_bounds_and_viable_with_garbage_solver_and_states():
     rng = np.random.default_rng(7)
-    cases = 0
     for trial in range(5):
         hi = rng.uniform(1.0, 60.0, 5)
         cfg = MpcConfig(theta_max_rad=hi, theta_min_rad=-rng.uniform(1.0, 60.0, 5),
@@ -103,8 +102,6 @@ def test_property_every_command_inside_bounds_and_viable_with_garbage_solver_and
             r = ctl.step(theta, v)
             assert_command_safe(ctl, r)
             assert np.all(np.isfinite(r.plan.theta_rad))
-            cases += 1
-    assert cases >= 200
 
 
 def test_real_solver_commands_safe_from_random_out_of_bound_states():

@@ -7,18 +7,16 @@ import math
 from pathlib import Path
 from typing import Iterator
 
+import fmpy.fmi2 as fmi2
 import numpy as np
 import pytest
+from fmpy import calloc, extract, free, read_model_description
+from fmpy.fmi1 import FMICallException  # fmi2 raises fmi1's exception class
 
+from cosim.packaging import fmu_build
+from fmu_initial_dependencies import check  # tests/: on sys.path through its conftest
 from plant_models import plant_spec
 from plant_models.params import STEP_S
-
-fmu_build = pytest.importorskip("cosim.packaging.fmu_build", reason="cosim.packaging.fmu_build (builds and post-processes FMUs) "
-                                                          "does not exist yet")
-fmi2 = pytest.importorskip("fmpy.fmi2")
-from fmpy import calloc, extract, free, read_model_description  # noqa: E402
-from fmpy.fmi1 import FMICallException  # noqa: E402  (fmi2 raises fmi1's exception class)
-from fmu_initial_dependencies import check  # noqa: E402  (tests/: on sys.path through its conftest)
 
 
 @pytest.fixture(scope="module")

@@ -12,9 +12,12 @@ STEPS steps in-process (MpcController + TendonPlant, as the FMUs would run them)
   starts at rest at the inverse-kinematics posture of P_d(0);
 - plant: friction, backlash and stiffness scale 0.5-1.5, a noise seed.
 
-Every command must be inside the hard bounds and viable (fmu_controller.safety). The worst
-tracking error |tip − P_d(xi)| over all cases is written to ``random_scenarios.json`` under
-pytest's tmp dir and printed (``pytest -s``).
+Every command must be inside the hard bounds and viable (fmu_controller.safety). The shield
+guarantees that much whatever the solver does, so the test also asks that the solver did the
+work: a stated share of the steps solved (status not a fallback) and the path progressed (xi
+advanced) in the loops, a path that does not start being a property of the controller's weights,
+never of the plant. The worst tracking error |tip − P_d(xi)| over all cases is written to
+``random_scenarios.json`` under pytest's tmp dir and printed (``pytest -s``).
 """
 
 from __future__ import annotations
@@ -51,6 +54,18 @@ ROUNDING = 1e-9 * max(THETA_MAX_RAD)
 #: it starts on the path, and xi only moves as fast as the plan lets it.
 ERROR_LIMIT_M = 5e-3
 PAPER = MpcConfig()
+#: Statuses of a step whose command came from the solver's answer (see MpcStatus).
+SOLVED = (MpcStatus.OK, MpcStatus.STATE_PROJECTED, MpcStatus.BOUND_REPAIRED)
+#: Least share of all steps solved. Measured (2026-12, SEED 20261): 8000 of 8000 steps OK (1.0).
+MIN_SOLVED_SHARE = 0.95
+#: Least share of one loop's steps solved. Measured: 1.0 in every loop.
+MIN_SOLVED_SHARE_PER_LOOP = 0.75
+#: A loop's path has started when xi ends above this, in the middle (log scale) of the measured
+#: gap: the 176 loops that started end at xi >= 1.8e-6, the other 24 (all four plants of 6
+#: controllers whose weights keep s = 0) at xi < 1e-17.
+XI_STARTED = 1e-11
+#: Least share of loops whose path started. Measured: 176 / 200 = 0.88.
+MIN_STARTED_SHARE = 0.8
 
 
 def _log_uniform_factor(rng: np.random.Generator, size: int | None = None):
@@ -99,7 +114,7 @@ def _run_case(ctl: MpcController, theta0: np.ndarray, plant_params: dict) -> dic
     ctl.reset()
     plant = TendonPlant(PlantParams(**plant_params), theta0)
     theta, theta_dot = plant.theta, plant.theta_dot
-    err_max, statuses = 0.0, []
+    err_max, statuses, xi = 0.0, [], [ctl.xi]
     for k in range(STEPS):
         r = ctl.step(theta, theta_dot)
         c = r.command
@@ -114,6 +129,8 @@ def _run_case(ctl: MpcController, theta0: np.ndarray, plant_params: dict) -> dic
         p_ref = K.path_point(r.xi, cfg.path_radius_m, cfg.path_z_m, cfg.path_alpha_f_rad)
         err_max = max(err_max, float(np.linalg.norm(out.tip - p_ref)))
         statuses.append(int(r.status))
+        xi.append(r.xi)
+    assert np.all(np.diff(xi) >= 0.0), "xi went back"
     return dict(err_max_m=err_max, xi_end=ctl.xi, statuses=statuses)
 
 
@@ -134,15 +151,19 @@ def test_random_bounds_weights_paths_and_plants_never_break_the_hard_bounds(tmp_
     errors = np.array([c["err_max_m"] for c in cases])
     worst = cases[int(np.argmax(errors))]
     statuses = np.concatenate([c["statuses"] for c in cases])
+    solved_share = float(np.mean(np.isin(statuses, SOLVED)))
+    started = [c["xi_end"] > XI_STARTED for c in cases]
     summary = {
         "seed": SEED, "cases": len(cases), "steps_per_case": STEPS, "wall_time_s": round(wall_s, 2),
         "worst_tracking_error_mm": 1e3 * worst["err_max_m"],
         "median_case_max_error_mm": 1e3 * float(np.median(errors)),
         "p90_case_max_error_mm": 1e3 * float(np.quantile(errors, 0.9)),
         "status_counts": {s.name: int(np.sum(statuses == s)) for s in MpcStatus},
+        "solved_share": solved_share,
         # A legitimate outcome, not a fault: with a weak speed weight (or strong torque and
         # acceleration weights) the optimum keeps s = 0 from rest for the whole short run.
-        "cases_path_not_started": int(sum(c["xi_end"] < 1e-6 for c in cases)),
+        "cases_path_not_started": int(len(cases) - sum(started)),
+        "xi_end_min_started": min((c["xi_end"] for c, ok in zip(cases, started) if ok), default=None),
         "worst_case": {k: v for k, v in worst.items() if k != "statuses"},
     }
     path = tmp_path / "random_scenarios.json"
@@ -150,7 +171,12 @@ def test_random_bounds_weights_paths_and_plants_never_break_the_hard_bounds(tmp_
     print(f"\nrandom scenarios ({path}):\n{json.dumps({k: v for k, v in summary.items() if k != 'worst_case'})}\n"
           f"worst case: {json.dumps(summary['worst_case'])}")
 
-    assert len(cases) >= 200
-    assert len({c["controller"] for c in cases}) == CONTROLLERS
     assert summary["worst_tracking_error_mm"] < 1e3 * ERROR_LIMIT_M
     assert summary["status_counts"]["INPUT_INVALID"] == 0
+    assert solved_share >= MIN_SOLVED_SHARE, summary["status_counts"]
+    for c in cases:
+        assert np.mean(np.isin(c["statuses"], SOLVED)) >= MIN_SOLVED_SHARE_PER_LOOP, c["case"]
+    assert np.mean(started) >= MIN_STARTED_SHARE, summary["cases_path_not_started"]
+    # Whether the path starts depends on the controller's weights, not on the plant it drives.
+    for i in range(CONTROLLERS):
+        assert len({ok for c, ok in zip(cases, started) if c["controller"] == i}) == 1, f"controller {i}"

@@ -1,0 +1,38 @@
+"""summary.json through cosim.paper.summary.Summary: the written text round-trips, a wrong key is named."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from cosim.paper.summary import Summary, SummaryError
+from summary_factory import make_summary  # tests/: on sys.path through its conftest
+
+
+def test_text_round_trips_and_keeps_the_field_order(tmp_path):
+    s = make_summary(test=2, T_s=30.0, s_ref=1.0, err_max_mm=(0.1, None, 0.3), violations=dict(tau=3))
+    path = s.write(tmp_path / "summary.json")
+    assert Summary.read(path) == s
+    doc = json.loads(path.read_text())
+    assert list(doc) == list(s.to_dict()) and doc["err_max_mm"] == [0.1, None, 0.3]
+    assert path.read_text() == json.dumps(doc, indent=2) + "\n"
+    assert list(doc["violations"]) == ["theta", "theta_dot", "theta_ddot", "tau", "tau_excess_max_mNm"]
+    assert doc["bounds"]["theta_max_rad"] == list(s.bounds.theta_max_rad) and doc["solve_ms"] is None
+
+
+def test_a_missing_or_unknown_key_is_named_with_the_file(tmp_path):
+    doc = make_summary().to_dict()
+    del doc["s_mean"]
+    doc["s_avg"] = 0.9
+    doc["violations"] = {**doc["violations"], "extra": 1}
+    path = tmp_path / "summary.json"
+    path.write_text(json.dumps(doc))
+    with pytest.raises(SummaryError, match=r"summary.json: missing key\(s\) \['s_mean'\]; unknown key\(s\) \['s_avg'\]"):
+        Summary.read(path)
+    doc["s_mean"] = 0.9
+    del doc["s_avg"]
+    with pytest.raises(SummaryError, match=r"violations: unknown key\(s\) \['extra'\]"):
+        Summary.from_dict(doc, source="x")
+    with pytest.raises(SummaryError, match="not JSON"):
+        Summary.from_json("{", source="x")
