@@ -140,12 +140,13 @@ def test_imports_for_annotations_only_are_not_edges(tmp_path):
     assert _imports(path, "cosim.x", known) == {"cosim.core.system"}
 
 
-@pytest.mark.parametrize("relative, expected", [(0, {"cosim.core.master"}), (1, {"cosim.core.master"})])
-def test_imports_resolve_absolute_and_relative_names(tmp_path, relative, expected):
-    src = "from cosim.core.master import run_system\n" if relative == 0 else "from .master import run_system\n"
+@pytest.mark.parametrize("source", ["from cosim.core.master import run_system\n",
+                                    "from .master import run_system\n", "from . import master\n"])
+def test_imports_resolve_absolute_and_relative_names(tmp_path, source):
     path = tmp_path / "x.py"
-    path.write_text(src)
-    assert _imports(path, "cosim.x", {"cosim", "cosim.core.master", "cosim.x"}) == expected
+    path.write_text(source)
+    known = {"cosim", "cosim.core", "cosim.core.master", "cosim.core.x"}
+    assert _imports(path, "cosim.core.x", known) == {"cosim.core.master"}
 
 
 #: What each part of ``cosim`` may import of the others: core <- packaging <- paper <- tools,
