@@ -100,9 +100,6 @@ class _RunExtras:
         os.replace(tmp, self.path)
 
 
-# --- units ---------------------------------------------------------------------------------------
-
-
 # --- the run -------------------------------------------------------------------------------------
 
 #: A connection's value before its first exchange in a Jacobi run, by FMI type.
@@ -169,165 +166,195 @@ def run_system(system: SystemConfig, out_dir: Path, *, observers: Sequence[Obser
         BundleConflictError: two FMUs carry different code under one module name.
         ConfigError: ``inject_stall`` does not fit the step.
     """
-    from cosim.core.realtime import RealtimeSection
-    from cosim.core.run_log import CsvLog, ProgressBar, RunStatusFile
+    return _Run(system, out_dir, observers=observers, progress=progress, inject_stall=inject_stall,
+                fault_grace_s=fault_grace_s, realtime_priority=realtime_priority, realtime_api=realtime_api).run()
 
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    csv_path, json_path = out_dir / TRAJECTORY_CSV, out_dir / RUN_JSON
-    exp = system.experiment
-    n, dt = exp.n_steps, exp.step_s
-    stall_every = inject_stall.period_steps(dt) if inject_stall is not None else 0
-    stalls = {"duration_s": inject_stall.duration_s, "period_s": inject_stall.period_s, "count": 0,
-              "slept_s": 0.0} if inject_stall is not None else None
-    columns = columns_of(system)
-    info = RunInfo(system=system, columns=columns, n_steps=n, step_s=dt, out_dir=out_dir)
-    all_obs: list[Observer] = [RunStatusFile(json_path), _RunExtras(json_path), CsvLog(csv_path)]
-    section = RealtimeSection(priority=realtime_priority, api=realtime_api) if system.realtime else None
-    pacer = (Pacer(dt, exp.overrun, capacity=n, on_slack=section.collect_young)
-             if section is not None else None)
-    if progress:
-        all_obs.append(ProgressBar())
-    all_obs.extend(observers)
 
-    slot = {(c.component, c.variable): i for i, c in enumerate(columns)}
-    values: list[Any] = [0.0] * len(columns)
-    stop = exp.stop_when
-    stop_slot = slot[(stop.component, stop.variable)] if stop is not None else -1
-    supervision = Supervision(system, slot, fault_grace_s)
-    stop_reason = "stop time reached"
-    steps_done = 0
-    started = time.perf_counter()
-    manifests = _check_bundles(system)
+class _Run:
+    """One run of :func:`run_system`: its outputs, observers, pacing and supervision, and the
+    phases (units, initialization, the steps, the outcome) as methods that share them."""
 
-    def pacing() -> PacingStats | None:
-        if pacer is None or section is None:
+    def __init__(self, system: SystemConfig, out_dir: Path, *, observers: Sequence[Observer], progress: bool,
+                 inject_stall: StallInjection | None, fault_grace_s: float, realtime_priority: bool,
+                 realtime_api: Any) -> None:
+        from cosim.core.realtime import RealtimeSection
+        from cosim.core.run_log import CsvLog, ProgressBar, RunStatusFile
+
+        self.system, self.exp = system, system.experiment
+        self.out_dir = Path(out_dir)
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        self.csv_path, self.json_path = self.out_dir / TRAJECTORY_CSV, self.out_dir / RUN_JSON
+        n, dt = self.exp.n_steps, self.exp.step_s
+        self.stall = inject_stall
+        self.stall_every = inject_stall.period_steps(dt) if inject_stall is not None else 0
+        self.stalls = {"duration_s": inject_stall.duration_s, "period_s": inject_stall.period_s, "count": 0,
+                       "slept_s": 0.0} if inject_stall is not None else None
+        self.columns = columns_of(system)
+        self.info = RunInfo(system=system, columns=self.columns, n_steps=n, step_s=dt, out_dir=self.out_dir)
+        self.observers: list[Observer] = [RunStatusFile(self.json_path), _RunExtras(self.json_path),
+                                          CsvLog(self.csv_path)]
+        self.section = RealtimeSection(priority=realtime_priority, api=realtime_api) if system.realtime else None
+        self.pacer = (Pacer(dt, self.exp.overrun, capacity=n, on_slack=self.section.collect_young)
+                      if self.section is not None else None)
+        if progress:
+            self.observers.append(ProgressBar())
+        self.observers.extend(observers)
+        self.slot = {(c.component, c.variable): i for i, c in enumerate(self.columns)}
+        self.values: list[Any] = [0.0] * len(self.columns)
+        stop = self.exp.stop_when
+        self.stop_slot = self.slot[(stop.component, stop.variable)] if stop is not None else -1
+        self.supervision = Supervision(system, self.slot, fault_grace_s)
+        self.stop_reason = "stop time reached"
+        self.steps_done = 0
+        self.started = time.perf_counter()
+        self.manifests = _check_bundles(system)
+
+    def pacing(self) -> PacingStats | None:
+        if self.pacer is None or self.section is None:
             return None
-        rep = section.report()
-        return pacer.stats(gc=rep["gc"], priority=rep["priority"])
+        rep = self.section.report()
+        return self.pacer.stats(gc=rep["gc"], priority=rep["priority"])
 
-    try:
-        for ob in all_obs:
-            ob.on_start(info)
-        with contextlib.ExitStack() as stack:
-            units: list[Any] = []
-            out_plans: list[SlotPlan] = []
-            in_plans: list[SlotPlan] = []
-            for comp in system.components:
-                outp, inp = SlotPlan(), SlotPlan()
-                for v in outputs_of(comp):
-                    outp.add(v.type, v.value_reference, slot[(comp.name, v.name)])
-                for con in system.connections:
-                    if con.target.component == comp.name:
-                        var = comp.interface.variables[con.target.variable]  # type: ignore[union-attr]
-                        inp.add(var.type, var.value_reference,
-                                slot[(con.source.component, con.source.variable)])
-                out_plans.append(outp)
-                in_plans.append(inp)
-                units.append(FmuUnit(comp, stack) if isinstance(comp, FmuComponent) else ScheduleUnit(comp))
+    def run(self) -> RunResult:
+        try:
+            for ob in self.observers:
+                ob.on_start(self.info)
+            with contextlib.ExitStack() as stack:
+                units, xch = self._units(stack)
+                steppers, exchanged = self._initialize(units, xch)
+                for ob in self.observers:
+                    ob.on_step(0, 0.0, self.values)
+                with contextlib.ExitStack() as hot:
+                    if self.section is not None:
+                        hot.enter_context(self.section)
+                    self._steps(steppers, exchanged)
+                if self.supervision.record is not None:
+                    raise self.supervision.error()
+                for unit in units:
+                    if isinstance(unit, FmuUnit):
+                        unit.terminate()
+        except BaseException as exc:  # noqa: B036 - every exit path must mark the run failed
+            self._fail(exc)
+            raise  # not reached for an Exception: _fail raises RunFailed from it
+        result = self._result("completed", stop_reason=self.stop_reason)
+        _end_all(self.observers, result)
+        return result
 
-            fmu_idx = [i for i, u in enumerate(units) if isinstance(u, FmuUnit)]
-            for i in fmu_idx:
-                units[i].instantiate()
-            for comp_name, man in manifests:
-                for module, digest in man.modules.items():
-                    _PROCESS_BUNDLES.setdefault(module, (digest, f"{man.model_identifier}.fmu (loaded earlier)"))
-            xch = [Exchange(u, out_plans[i], in_plans[i]) for i, u in enumerate(units)]
-            for i in fmu_idx:
-                units[i].set_parameters()
-                units[i].setup(exp.stop_time_s)
-            for x in xch:
+    def _units(self, stack: contextlib.ExitStack) -> tuple[list[Any], list[Exchange]]:
+        """Every component as a unit (FMUs instantiated) and its exchange with the value cache."""
+        system, slot = self.system, self.slot
+        units: list[Any] = []
+        plans: list[tuple[SlotPlan, SlotPlan]] = []
+        for comp in system.components:
+            outp, inp = SlotPlan(), SlotPlan()
+            for v in outputs_of(comp):
+                outp.add(v.type, v.value_reference, slot[(comp.name, v.name)])
+            for con in system.connections:
+                if con.target.component == comp.name:
+                    var = comp.interface.variables[con.target.variable]  # type: ignore[union-attr]
+                    inp.add(var.type, var.value_reference, slot[(con.source.component, con.source.variable)])
+            plans.append((outp, inp))
+            units.append(FmuUnit(comp, stack) if isinstance(comp, FmuComponent) else ScheduleUnit(comp))
+        for unit in units:
+            if isinstance(unit, FmuUnit):
+                unit.instantiate()
+        for _comp_name, man in self.manifests:
+            for module, digest in man.modules.items():
+                _PROCESS_BUNDLES.setdefault(module, (digest, f"{man.model_identifier}.fmu (loaded earlier)"))
+        return units, [Exchange(u, outp, inp) for u, (outp, inp) in zip(units, plans)]
+
+    def _initialize(self, units: list[Any], xch: list[Exchange]) -> tuple[list[tuple[Any, Exchange, bool]], list[Any]]:
+        """Parameters, setup, initialization in step order (Gauss–Seidel: each unit's inputs set
+        from the outputs before it); returns the steppers and the values the first step uses."""
+        exp, values = self.exp, self.values
+        for unit in units:
+            if isinstance(unit, FmuUnit):
+                unit.set_parameters()
+                unit.setup(exp.stop_time_s)
+        for x in xch:
+            x.read(values)
+        jacobi = exp.coupling == "jacobi"
+        for unit, x in zip(units, xch):
+            if isinstance(unit, FmuUnit):
+                if not jacobi:
+                    x.write(values)
+                unit.exit_initialization()
+            x.read(values)
+        # Jacobi: the values the units step on, exchanged after every step; before the first,
+        # zero, or the outputs of initialization when they are handed over (exchange_after_init).
+        if not jacobi:
+            exchanged = values
+        else:
+            exchanged = list(values) if exp.exchange_after_init else [_ZERO[c.type] for c in self.columns]
+        # (unit.step, exchange, is_fmu) once, so the loop does no isinstance or dict lookups
+        return [(u.do_step, x, isinstance(u, FmuUnit)) for u, x in zip(units, xch)], exchanged
+
+    def _steps(self, steppers: list[tuple[Any, Exchange, bool]], exchanged: list[Any]) -> None:
+        """The stepping loop (the hot path: locals only): pace, stall if asked, step every unit
+        in order, log the row, then the supervision and the stop condition."""
+        n, dt = self.exp.n_steps, self.exp.step_s
+        values, pacer, observers, supervision = self.values, self.pacer, self.observers, self.supervision
+        stop, stop_slot, stall_every = self.exp.stop_when, self.stop_slot, self.stall_every
+        jacobi = exchanged is not values
+        if pacer is not None:
+            pacer.start()
+        for k in range(n):
+            t_k, t_next = k * dt, (k + 1) * dt
+            if pacer is not None:
+                pacer.wait(k)
+            if stall_every and k and k % stall_every == 0:
+                self._stall()
+            for step, x, is_fmu in steppers:
+                if is_fmu:
+                    x.write(exchanged)
+                    step(t_k, dt)
+                else:
+                    step(t_k, dt, t_next)
                 x.read(values)
-            jacobi = exp.coupling == "jacobi"
-            for i, unit in enumerate(units):
-                if isinstance(unit, FmuUnit):
-                    if not jacobi:
-                        xch[i].write(values)
-                    unit.exit_initialization()
-                xch[i].read(values)
-            # Jacobi: the values the units step on, exchanged after every step; before the first,
-            # zero, or the outputs of initialization when they are handed over (exchange_after_init).
-            if not jacobi:
-                exchanged = values
-            else:
-                exchanged = list(values) if exp.exchange_after_init else [_ZERO[c.type] for c in columns]
-            # (unit.step, exchange, is_fmu) once, so the loop does no isinstance or dict lookups
-            steppers = [(u.do_step, xch[i], isinstance(u, FmuUnit)) for i, u in enumerate(units)]
+            if jacobi:
+                exchanged[:] = values
+            ended = pacer.now() if pacer is not None else 0.0
+            self.steps_done = k + 1
+            for ob in observers:
+                ob.on_step(k + 1, t_next, values)
+            if pacer is not None:
+                pacer.finished(k, ended)
+            if supervision.watch and supervision.check(values, t_next):
+                return
+            if supervision.record is None and stop is not None and stop.holds(values[stop_slot]):
+                self.stop_reason = f"stop_when {stop} met at t = {t_next:.6g} s (step {k + 1} of {n})"
+                return
 
-            for ob in all_obs:
-                ob.on_step(0, 0.0, values)
-            with contextlib.ExitStack() as hot:
-                if section is not None:
-                    hot.enter_context(section)
-                if pacer is not None:
-                    pacer.start()
-                for k in range(n):
-                    t_k, t_next = k * dt, (k + 1) * dt
-                    if pacer is not None:
-                        pacer.wait(k)
-                    if stall_every and k and k % stall_every == 0:
-                        assert stalls is not None and inject_stall is not None
-                        t_stall = time.monotonic()
-                        time.sleep(inject_stall.duration_s)  # the injected fault itself
-                        stalls["count"] += 1
-                        stalls["slept_s"] += time.monotonic() - t_stall
-                    for step, x, is_fmu in steppers:
-                        if is_fmu:
-                            x.write(exchanged)
-                            step(t_k, dt)
-                        else:
-                            step(t_k, dt, t_next)
-                        x.read(values)
-                    if jacobi:
-                        exchanged[:] = values
-                    ended = pacer.now() if pacer is not None else 0.0
-                    steps_done = k + 1
-                    for ob in all_obs:
-                        ob.on_step(k + 1, t_next, values)
-                    if pacer is not None:
-                        pacer.finished(k, ended)
-                    if supervision.watch and supervision.check(values, t_next):
-                        break
-                    if supervision.record is None and stop is not None and stop.holds(values[stop_slot]):
-                        stop_reason = f"stop_when {stop} met at t = {t_next:.6g} s (step {k + 1} of {n})"
-                        break
-            if supervision.record is not None:
-                raise supervision.error()
-            for i in fmu_idx:
-                units[i].terminate()
-    except BaseException as exc:  # noqa: B036 - every exit path must mark the run failed
+    def _stall(self) -> None:
+        """The injected fault itself: the master's loop sleeps (soak tests), counted."""
+        assert self.stalls is not None and self.stall is not None
+        t_stall = time.monotonic()
+        time.sleep(self.stall.duration_s)
+        self.stalls["count"] += 1
+        self.stalls["slept_s"] += time.monotonic() - t_stall
+
+    def _result(self, status: str, **kw: Any) -> RunResult:
+        exp = self.exp
+        stalls = self.stalls
+        return RunResult(status=status, out_dir=self.out_dir, csv_path=self.csv_path, run_json_path=self.json_path,
+                         steps=self.steps_done, n_steps=exp.n_steps, step_s=exp.step_s, stop_time_s=exp.stop_time_s,
+                         wall_time_s=time.perf_counter() - self.started, pacing=self.pacing(),
+                         injected_stalls=None if stalls is None else {**stalls, "slept_s": round(stalls["slept_s"], 6)},
+                         **kw)
+
+    def _fail(self, exc: BaseException) -> None:
+        """Mark the run failed (run.json, observers), then raise RunFailed from an Exception."""
         if isinstance(exc, SupervisedStop):
             reason = f"supervised stop: {exc.record['reason']}"
         elif isinstance(exc, KeyboardInterrupt):
             reason = "interrupted"
         else:
             reason = f"{type(exc).__name__}: {exc}"
-        result = _result(f"failed: {reason}", out_dir, csv_path, json_path, steps_done, exp, started,
-                         error=str(exc), pacing=pacing(), supervised_stop=supervision.record,
-                         injected_stalls=_rounded(stalls))
-        _end_all(all_obs, result)
+        result = self._result(f"failed: {reason}", error=str(exc), supervised_stop=self.supervision.record)
+        _end_all(self.observers, result)
         if isinstance(exc, Exception):
-            raise RunFailed(f"run of {system.path} failed after {steps_done} of {n} steps: {reason}",
-                            result) from exc
-        raise
-    result = _result("completed", out_dir, csv_path, json_path, steps_done, exp, started,
-                     stop_reason=stop_reason, pacing=pacing(), injected_stalls=_rounded(stalls))
-    _end_all(all_obs, result)
-    return result
-
-
-def _rounded(stalls: dict[str, Any] | None) -> dict[str, Any] | None:
-    return None if stalls is None else {**stalls, "slept_s": round(stalls["slept_s"], 6)}
-
-
-def _result(status: str, out_dir: Path, csv_path: Path, json_path: Path, steps: int, exp: Any,
-            started: float, error: str | None = None, stop_reason: str | None = None,
-            pacing: PacingStats | None = None, supervised_stop: dict[str, Any] | None = None,
-            injected_stalls: dict[str, Any] | None = None) -> RunResult:
-    return RunResult(status=status, out_dir=out_dir, csv_path=csv_path, run_json_path=json_path,
-                     steps=steps, n_steps=exp.n_steps, step_s=exp.step_s, stop_time_s=exp.stop_time_s,
-                     wall_time_s=time.perf_counter() - started, error=error, stop_reason=stop_reason,
-                     pacing=pacing, supervised_stop=supervised_stop, injected_stalls=injected_stalls)
+            raise RunFailed(f"run of {self.system.path} failed after {self.steps_done} of {self.exp.n_steps} "
+                            f"steps: {reason}", result) from exc
 
 
 def _end_all(observers: Sequence[Observer], result: RunResult) -> None:
