@@ -246,9 +246,6 @@ def _build(args: argparse.Namespace) -> int:
 
     total = 0
     for o in build_all(args.out):
-        if o.skipped:
-            print(f"skipped {o.name}: {o.skipped}")
-            continue
         print(f"built {o.path} ({len(o.problems)} problems)")
         for p in o.problems:
             print(f"  {p}")

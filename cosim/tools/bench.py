@@ -107,7 +107,7 @@ def closed_loop(config: Any, model: Any, steps: int) -> dict[str, Any]:
     fast = getattr(ctl.backend, "stats", None)
     return {"times_s": times, "wall_s": wall, "xi": ctl.xi, "statuses": {s.name: int(statuses[s]) for s in MpcStatus
                                                                          if statuses[s]},
-            "active_set_stats": dict(fast) if isinstance(fast, dict) else None}
+            "qp_stats": dict(fast) if isinstance(fast, dict) else None}  # the backend's own counters
 
 
 def _stats_us(times_s: np.ndarray) -> dict[str, float]:
