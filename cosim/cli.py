@@ -78,7 +78,7 @@ EXIT_SUPERVISED_STOP = 3
 
 def _parser() -> argparse.ArgumentParser:
     from cosim.core.paths import DEFAULT_FMU_DIR
-    from cosim.core.system import COUPLINGS
+    from cosim.core.system_records import COUPLINGS
 
     ap = argparse.ArgumentParser(prog="python -m cosim", description="Micro-IGES MPC co-simulation")
     ap.add_argument("-v", "--verbose", action="store_true", help="debug logging (FMU messages too)")

@@ -8,7 +8,7 @@ from cosim.core.lazy import lazy_exports
 __all__, __getattr__ = lazy_exports(__name__, {
     "CosimError": "errors", "ConfigError": "errors", "BuildError": "errors", "BundleConflictError": "errors",
     "FmiCallError": "errors", "RunFailed": "errors", "HostError": "errors",
-    "SystemConfig": "system", "load_system": "system", "system_from_dict": "system",
+    "SystemConfig": "system_records", "load_system": "system", "system_from_dict": "system",
     "Schedule": "schedule", "ScheduleTable": "schedule",
     "run_system": "master", "RunResult": "records", "SupervisedStop": "supervision", "StallInjection": "supervision",
     "run_in_subprocess": "isolation", "RealtimeSection": "realtime",

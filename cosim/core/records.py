@@ -10,7 +10,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol, Sequence
 
-from cosim.core.system import SystemConfig
+from cosim.core.system_records import SystemConfig
 
 
 #: File names a run writes into its output folder.

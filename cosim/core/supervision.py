@@ -10,7 +10,7 @@ from dataclasses import dataclass
 from typing import Any, Sequence
 
 from cosim.core.errors import ConfigError, CosimError
-from cosim.core.system import FmuComponent, SystemConfig, outputs_of
+from cosim.core.system_records import FmuComponent, SystemConfig, outputs_of
 
 log = logging.getLogger(__name__)
 

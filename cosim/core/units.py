@@ -23,7 +23,7 @@ from fmpy.fmi2 import (FMU2Slave, fmi2Boolean, fmi2CallbackAllocateMemoryTYPE, f
 
 from cosim.core.errors import FmiCallError
 from cosim.core.schedule import Schedule
-from cosim.core.system import FmuComponent, ScheduleComponent
+from cosim.core.system_records import FmuComponent, ScheduleComponent
 
 log = logging.getLogger(__name__)
 

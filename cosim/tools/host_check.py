@@ -36,7 +36,7 @@ from typing import Callable, Iterator, Sequence
 from cosim.tools.c_host import HostFmu, HostPlan, HostRun, build_host, extract_fmu, run_host
 from cosim.core.errors import CosimError, HostError
 from cosim.core.schedule import Schedule
-from cosim.core.system import FmuComponent, ScheduleComponent, SystemConfig
+from cosim.core.system_records import FmuComponent, ScheduleComponent, SystemConfig
 
 log = logging.getLogger(__name__)
 

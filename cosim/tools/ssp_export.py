@@ -95,7 +95,8 @@ from cosim.core.errors import ConfigError
 from cosim.core.paths import DEFAULT_FMU_DIR, REPO_ROOT
 from plant_models.params import STEP_S
 from cosim.paper.scenarios import SYSTEMS_DIR
-from cosim.core.system import FmuComponent, SystemConfig, inputs_of, load_system, outputs_of, system_from_dict
+from cosim.core.system import load_system, system_from_dict
+from cosim.core.system_records import FmuComponent, SystemConfig, inputs_of, outputs_of
 
 log = logging.getLogger(__name__)
 

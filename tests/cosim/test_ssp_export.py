@@ -29,7 +29,7 @@ from cosim.paper.scenarios import system_path
 from cosim.tools.ssp_export import (HIL_SSD_NAME, MASTER_ANNOTATION, OMS_ANNOTATION, OMS_NS, REALTIME_ANNOTATION, SSD_NAME,
                               SspExportError, bound_parameter_set, export_ssp, hil_variant, replay_ssp,
                               simulate_with_fmpy)
-from cosim.core.system import COUPLINGS
+from cosim.core.system_records import COUPLINGS
 from cosim.core.system import load_system
 from plant_models.contract import PLANT_INPUTS, PLANT_OUTPUTS
 from cosim.paper.tracking_report import read_trajectory

@@ -13,8 +13,8 @@ from cosim_fixture_build import build_fixture_fmus, write_system  # noqa: E402
 
 from cosim.core.errors import ConfigError  # noqa: E402
 from cosim.core.schedule import Schedule, ScheduleTable, read_schedule_csv  # noqa: E402
-from cosim.core.system import (Experiment, FmuComponent, ScheduleComponent, load_system,  # noqa: E402
-                          parse_override)
+from cosim.core.system import load_system, parse_override  # noqa: E402
+from cosim.core.system_records import Experiment, FmuComponent, ScheduleComponent  # noqa: E402
 
 
 @pytest.fixture(scope="module")

@@ -13,7 +13,7 @@ import pytest
 from cosim.core.errors import ConfigError
 from cosim.paper.scenarios import start_posture_rad
 from cosim.paper.summary import Summary
-from cosim.core.system import Variable
+from cosim.core.interface import Variable
 from cosim.paper.tracking_report import (ReportError, TrackingBounds, bounds_from_system, read_trajectory, summarize,
                                    write_tracking_report)
 from plant_models.kinematics import tip_position_np

@@ -6,7 +6,7 @@ import dataclasses
 
 import pytest
 
-from cosim.core.system import read_interface
+from cosim.core.interface import read_interface
 from fmu_controller import controller_spec as spec
 from fmu_controller.errors import MpcConfigError
 from fmu_controller.mpc_config import MpcConfig

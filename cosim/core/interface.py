@@ -1,0 +1,59 @@
+"""What an FMU offers the master: its co-simulation interface read from the modelDescription.xml
+(identifiers and variables by name, in file order), as plain typed records."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Mapping
+
+from fmpy import read_model_description
+
+from cosim.core.errors import ConfigError
+
+
+@dataclass(frozen=True, kw_only=True)
+class Variable:
+    """One scalar variable of a component as the master sees it."""
+
+    name: str
+    causality: str  # "input", "output", "parameter", "local", ...
+    type: str  # "Real", "Integer", "Boolean", "String", "Enumeration"
+    unit: str | None
+    value_reference: int
+    variability: str | None = None
+    description: str | None = None
+    start: str | None = None  # the modelDescription's start attribute, as written there
+
+
+@dataclass(frozen=True, kw_only=True)
+class FmuInterface:
+    """What a modelDescription.xml declares: identifiers and variables by name (file order)."""
+
+    path: Path
+    model_identifier: str
+    guid: str
+    variables: Mapping[str, Variable]
+    generation_tool: str = ""
+
+    def names(self, causality: str) -> list[str]:
+        return [v.name for v in self.variables.values() if v.causality == causality]
+
+
+def read_interface(fmu: Path) -> FmuInterface:
+    """Read the co-simulation interface of ``fmu`` (a .fmu file).
+
+    Raises:
+        ConfigError: the FMU has no CoSimulation element.
+    """
+    md = read_model_description(str(fmu))
+    if md.coSimulation is None:
+        raise ConfigError(f"{fmu}: expected a co-simulation FMU, it has no CoSimulation element")
+    variables = {}
+    for v in md.modelVariables:
+        unit = v.unit if v.unit is not None else (v.declaredType.unit if v.declaredType is not None else None)
+        variables[v.name] = Variable(name=v.name, causality=v.causality, type=v.type, unit=unit,
+                                     value_reference=v.valueReference, variability=v.variability,
+                                     description=v.description, start=v.start)
+    return FmuInterface(path=Path(fmu), model_identifier=md.coSimulation.modelIdentifier,
+                        guid=md.guid, variables=variables, generation_tool=md.generationTool or "")
