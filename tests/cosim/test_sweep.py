@@ -18,7 +18,7 @@ import pytest
 
 from cosim.core.paths import REPO_ROOT
 from cosim.tools.sweep import (PAPER_WEIGHTS, RESULTS_CSV, RESULTS_PNG, ParamRange, SweepConfigError, TaskResult,
-                         TuneSpec, load_sweep, make_tasks, propose, run_sweep, score, task_key)
+                               TuneSpec, load_sweep, make_tasks, propose, run_sweep, score, task_key)
 from summary_factory import make_summary  # tests/: on sys.path through its conftest
 
 SYSTEM = (REPO_ROOT / "systems" / "test2.toml").as_posix()
@@ -30,10 +30,11 @@ def _write(tmp_path: Path, text: str, name: str = "sweep.toml") -> Path:
     return path
 
 
-def _sweep_module_file() -> str:
-    import cosim.tools.sweep
+def _task_module_file() -> str:
+    """The file a worker takes the task function from: the module its pickle names."""
+    from cosim.tools.sweep import run_task
 
-    return cosim.tools.sweep.__file__
+    return sys.modules[run_task.__module__].__file__
 
 
 @pytest.fixture(scope="module")
@@ -52,8 +53,8 @@ def scheduler():
     finally:
         sys.path[:] = saved
     with cluster, Client(cluster.scheduler_address) as client:
-        files = set(client.run(_sweep_module_file).values())
-        assert files == {str(REPO_ROOT / "cosim" / "tools" / "sweep.py")}, files
+        files = set(client.run(_task_module_file).values())
+        assert files == {str(REPO_ROOT / "cosim" / "tools" / "sweep" / "tasks.py")}, files
         yield cluster.scheduler_address
 
 
@@ -137,7 +138,30 @@ def test_proposals_are_seeded_stay_in_range_and_narrow():
     assert np.std(np.log(second)) < 0.7 * np.std(np.log(first))  # the spread halves per round
 
 
-# --- on Dask -------------------------------------------------------------------------------------
+# --- the package ---------------------------------------------------------------------------------
+
+def test_the_task_function_is_pickled_by_its_module_path():
+    """Dask sends the function a worker runs as a pickle: a reference to its module and name
+    (unpickling gives the very same function), not its code by value."""
+    from distributed.protocol.pickle import dumps, loads
+
+    from cosim.tools.sweep import run_task
+
+    assert run_task.__module__ == "cosim.tools.sweep.tasks"
+    data = dumps(run_task)
+    assert b"cosim.tools.sweep.tasks" in data and loads(data) is run_task
+
+
+def test_every_re_exported_name_resolves():
+    import cosim.tools.sweep as sweep
+
+    for name in sweep.__all__:
+        getattr(sweep, name)  # an entry naming the wrong module raises AttributeError
+    with pytest.raises(AttributeError, match="no attribute 'nothing'"):
+        sweep.nothing  # noqa: B018
+
+
+# --- runs on Dask --------------------------------------------------------------------------------
 
 def test_sweep_runs_on_dask_reports_failures_and_resumes(tmp_path, project_fmus, scheduler, saved_figures):
     # N = 0 is an invalid horizon: the controller FMU refuses every step, so that run fails
