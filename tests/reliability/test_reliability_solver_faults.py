@@ -185,7 +185,10 @@ def test_gauss_newton_iterations_stop_once_the_budget_is_spent(model):
     ctl = MpcController(cfg, model)
     ctl.backend = backend = SlowBackend(_real_backend(ctl), 1, 0.6 * BUDGET_S)
     loop = closed_loop(ctl, steps=3)
-    assert backend.calls == 2 * 3  # the second QP of each step crosses the budget: no third
+    # Each QP sleeps 0.6 budgets, so two cross it: no step runs its third iteration (9 calls
+    # without the budget). A loaded machine may make the first QP cross it already (then 1 that
+    # step), so the count is bounded, not exact.
+    assert 3 <= backend.calls <= 2 * 3
     assert all(r.status in FALLBACKS for r in loop.results)
 
 
