@@ -21,14 +21,8 @@ of a system and against what this process has already imported, and refuses a co
 :class:`~cosim.core.errors.BundleConflictError` listing every clash. Identical copies are fine (the
 plant and the controller both bundle the same ``plant_models`` when built from one tree).
 
-Post-processing (pythonfmu's stock output fails ``fmpy validate``): UnitDefinitions and one
-TypeDefinition per unit, ``unit``/``declaredType`` on every Real, ``variability="discrete"`` for
-Integer/Boolean inputs/outputs/locals, ModelStructure with Outputs and InitialUnknowns whose
-``dependencies`` are the ones the FMU's variable spec declares (:mod:`plant_models.model_structure`:
-no output feeds through from an input within a step; at initialization each lists the inputs and
-parameters ``exitInitializationMode`` reads for it), ``canHandleVariableCommunicationStepSize="false"``
-and DefaultExperiment stepSize 0.01 s. An FMU that declares no dependencies gets ``dependencies=""``
-on its Outputs and none on its InitialUnknowns (FMI 2.0: every known).
+Post-processing: the modelDescription is made to pass ``fmpy validate`` (units, variabilities,
+model structure, fixed step) by :mod:`cosim.packaging.model_description`.
 
 Native library: pythonfmu's is replaced by :mod:`cosim.packaging.fmu_binary`'s (compiled here; pythonfmu's
 crashes importers at unload and exit). ``bundle.json`` says which one an FMU carries.
@@ -44,12 +38,9 @@ import datetime
 import importlib
 import json
 import logging
-import os
 import shutil
 import sys
 import tempfile
-import xml.etree.ElementTree as ET
-import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterator, Mapping, Sequence
@@ -57,40 +48,12 @@ from typing import Any, Callable, Iterator, Mapping, Sequence
 from cosim.core.bundles import MANIFEST_NAME, read_bundle_manifest, skip_name, tree_digest
 from cosim.core.errors import BuildError
 from cosim.core.paths import DEFAULT_FMU_DIR, REPO_ROOT
-from plant_models import params as P
 from cosim.packaging.fmu_binary import PLATFORM
+# STEP_S, UNITS, UnitSpec and rewrite_model_description stay importable from here (this module's API)
+from cosim.packaging.model_description import (STEP_S, UNITS, UnitSpec, model_identifier,  # noqa: F401
+                                               postprocess_model_description, rewrite_model_description)
 
 log = logging.getLogger(__name__)
-
-#: Communication step written to every DefaultExperiment (the paper's 10 ms sampling).
-STEP_S = P.STEP_S
-
-
-@dataclass(frozen=True, kw_only=True)
-class UnitSpec:
-    """One FMI unit: its SI base-unit exponents and factor, and the TypeDefinition naming it."""
-
-    type_name: str
-    quantity: str
-    exponents: Mapping[str, int]
-    factor: float = 1.0
-
-
-#: Every unit an FMU of this project may declare (FMI 2.0 BaseUnit exponents).
-UNITS: Mapping[str, UnitSpec] = {
-    "rad": UnitSpec(type_name="Angle", quantity="Angle", exponents={"rad": 1}),
-    "rad/s": UnitSpec(type_name="AngularVelocity", quantity="AngularVelocity",
-                      exponents={"rad": 1, "s": -1}),
-    "rad/s2": UnitSpec(type_name="AngularAcceleration", quantity="AngularAcceleration",
-                       exponents={"rad": 1, "s": -2}),
-    "m": UnitSpec(type_name="Length", quantity="Length", exponents={"m": 1}),
-    "mN.m": UnitSpec(type_name="Torque", quantity="Torque", exponents={"kg": 1, "m": 2, "s": -2},
-                     factor=1e-3),
-    "s": UnitSpec(type_name="Time", quantity="Time", exponents={"s": 1}),
-    "ms": UnitSpec(type_name="Time_ms", quantity="Time", exponents={"s": 1}, factor=1e-3),
-    "us": UnitSpec(type_name="Time_us", quantity="Time", exponents={"s": 1}, factor=1e-6),
-    "1": UnitSpec(type_name="Dimensionless", quantity="Dimensionless", exponents={}),
-}
 
 
 def from_spec(module: str, function: str) -> Callable[[], Mapping[str, Any]]:
@@ -250,8 +213,6 @@ def build_fmu(spec: FmuSpec, out_dir: Path) -> BuildOutcome:
     :class:`BuildError` when the script is missing, the class's modelName differs from
     ``spec.name``, or a Real variable lacks a known unit.
     """
-    from pythonfmu.builder import FmuBuilder
-
     script = spec.script_path
     if not script.is_file():
         raise BuildError(f"{spec.name}: script {script} does not exist")
@@ -262,53 +223,80 @@ def build_fmu(spec: FmuSpec, out_dir: Path) -> BuildOutcome:
     with tempfile.TemporaryDirectory(prefix=f"cosim_build_{spec.name}_") as tmp:
         stage = Path(tmp) / "stage"
         stage.mkdir()
-        project_files: list[Path] = []
-        modules: dict[str, str] = {script.stem: tree_digest(script)}
-        for dotted, pkg in spec.package_modules:
-            if not (pkg / "__init__.py").is_file():
-                raise BuildError(f"{spec.name}: package {pkg} is not a package (no __init__.py)")
-            parts = dotted.split(".")
-            staged = stage.joinpath(*parts)
-            for depth in range(1, len(parts)):  # a subpackage: its parents' __init__.py only
-                parent_src = spec.root.joinpath(*parts[:depth]) / "__init__.py"
-                if not parent_src.is_file():
-                    raise BuildError(f"{spec.name}: {parent_src.parent} is not a package (no __init__.py)")
-                stage.joinpath(*parts[:depth]).mkdir(exist_ok=True)
-                shutil.copy2(parent_src, stage.joinpath(*parts[:depth]) / "__init__.py")
-            _copy_filtered(pkg, staged)
-            if pkg.name in spec.stage_hooks:
-                spec.stage_hooks[pkg.name](staged)
-            modules[dotted] = tree_digest(staged)  # the code: GENERATED_DIRS left out
-            if stage / parts[0] not in project_files:
-                project_files.append(stage / parts[0])
-        for res in spec.resource_paths:
-            if not res.exists():
-                raise BuildError(f"{spec.name}: resource {res} does not exist")
-            _copy_filtered(res, stage / res.name)
-            project_files.append(stage / res.name)
+        modules, project_files = _stage_bundle(spec, stage)
         native = _native_library(spec.name)
-        manifest = {"model_identifier": spec.name, "script_module": script.stem,
-                    "native_library": native.name if native is not None else "pythonfmu",
-                    "modules": modules, "pythonfmu_version": _pythonfmu_version(),
-                    "built_at": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
-        (stage / MANIFEST_NAME).write_text(json.dumps(manifest, indent=1, sort_keys=True))
-        project_files.append(stage / MANIFEST_NAME)
-
-        tmp_fmu = Path(tmp) / f"{spec.name}.fmu"
-        with _import_state_restored(script.stem, [name for name, _ in spec.package_modules]):
-            built = FmuBuilder.build_FMU(script, dest=tmp_fmu, project_files=project_files,
-                                         canHandleVariableCommunicationStepSize=False)
-        md_name = _model_identifier(Path(built))
-        if md_name != spec.name:
-            raise BuildError(f"{spec.name}: the script's class has modelName {md_name!r}, "
-                             f"expected {spec.name!r} (FMU file stem and binary name must agree)")
+        project_files.append(_write_manifest(spec, stage, modules, native))
+        built = _pythonfmu_build(spec, Path(tmp) / f"{spec.name}.fmu", project_files)
         replace = {f"binaries/{PLATFORM}/{spec.name}.so": native.read_bytes()} if native is not None else {}
-        postprocess_model_description(Path(built), units, dependencies, replace=replace)
+        postprocess_model_description(built, units, dependencies, replace=replace)
         target = out_dir / f"{spec.name}.fmu"
         shutil.move(str(built), str(target))  # whole file at once: no half-written FMU in out_dir
     problems = tuple(validate(target))
     log.info("built %s (%d validation problems)", target, len(problems))
     return BuildOutcome(name=spec.name, path=target, problems=problems)
+
+
+def _stage_bundle(spec: FmuSpec, stage: Path) -> tuple[dict[str, str], list[Path]]:
+    """Copy the packages (run their stage hooks) and resources of ``spec`` into ``stage``.
+
+    Returns ``({module name: digest}`` of the script and every bundled package, the staged top
+    folders and files to hand pythonfmu as project files). Raises BuildError for a package
+    without ``__init__.py`` (a subpackage's parents included) or a missing resource.
+    """
+    script = spec.script_path
+    project_files: list[Path] = []
+    modules: dict[str, str] = {script.stem: tree_digest(script)}
+    for dotted, pkg in spec.package_modules:
+        if not (pkg / "__init__.py").is_file():
+            raise BuildError(f"{spec.name}: package {pkg} is not a package (no __init__.py)")
+        parts = dotted.split(".")
+        staged = stage.joinpath(*parts)
+        for depth in range(1, len(parts)):  # a subpackage: its parents' __init__.py only
+            parent_src = spec.root.joinpath(*parts[:depth]) / "__init__.py"
+            if not parent_src.is_file():
+                raise BuildError(f"{spec.name}: {parent_src.parent} is not a package (no __init__.py)")
+            stage.joinpath(*parts[:depth]).mkdir(exist_ok=True)
+            shutil.copy2(parent_src, stage.joinpath(*parts[:depth]) / "__init__.py")
+        _copy_filtered(pkg, staged)
+        if pkg.name in spec.stage_hooks:
+            spec.stage_hooks[pkg.name](staged)
+        modules[dotted] = tree_digest(staged)  # the code: GENERATED_DIRS left out
+        if stage / parts[0] not in project_files:
+            project_files.append(stage / parts[0])
+    for res in spec.resource_paths:
+        if not res.exists():
+            raise BuildError(f"{spec.name}: resource {res} does not exist")
+        _copy_filtered(res, stage / res.name)
+        project_files.append(stage / res.name)
+    return modules, project_files
+
+
+def _write_manifest(spec: FmuSpec, stage: Path, modules: Mapping[str, str], native: Path | None) -> Path:
+    """Write ``bundle.json`` (digests, native library, pythonfmu version, build time) into
+    ``stage``; returns its path."""
+    manifest = {"model_identifier": spec.name, "script_module": spec.script_path.stem,
+                "native_library": native.name if native is not None else "pythonfmu",
+                "modules": modules, "pythonfmu_version": _pythonfmu_version(),
+                "built_at": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
+    path = stage / MANIFEST_NAME
+    path.write_text(json.dumps(manifest, indent=1, sort_keys=True))
+    return path
+
+
+def _pythonfmu_build(spec: FmuSpec, dest: Path, project_files: Sequence[Path]) -> Path:
+    """pythonfmu's build of ``spec``'s script into ``dest`` (this process's import state restored
+    afterwards); raises BuildError when the script's modelName is not ``spec.name``."""
+    from pythonfmu.builder import FmuBuilder
+
+    script = spec.script_path
+    with _import_state_restored(script.stem, [name for name, _ in spec.package_modules]):
+        built = FmuBuilder.build_FMU(script, dest=dest, project_files=project_files,
+                                     canHandleVariableCommunicationStepSize=False)
+    md_name = model_identifier(Path(built))
+    if md_name != spec.name:
+        raise BuildError(f"{spec.name}: the script's class has modelName {md_name!r}, "
+                         f"expected {spec.name!r} (FMU file stem and binary name must agree)")
+    return Path(built)
 
 
 def build_all(out_dir: Path = DEFAULT_FMU_DIR, specs: Sequence[FmuSpec] = REGISTRY) -> list[BuildOutcome]:
@@ -317,175 +305,7 @@ def build_all(out_dir: Path = DEFAULT_FMU_DIR, specs: Sequence[FmuSpec] = REGIST
     return [build_fmu(spec, out_dir) for spec in specs]
 
 
-# --- modelDescription post-processing --------------------------------------------------------------
-
-def _model_identifier(fmu: Path) -> str:
-    with zipfile.ZipFile(fmu) as zf:
-        root = ET.fromstring(zf.read("modelDescription.xml"))
-    cs = root.find("CoSimulation")
-    if cs is None:
-        raise BuildError(f"{fmu}: no CoSimulation element in modelDescription.xml")
-    return cs.get("modelIdentifier", "")
-
-
-def _fmt(x: float) -> str:
-    return repr(float(x))
-
-
-def rewrite_model_description(xml_bytes: bytes, units: Mapping[str, str],
-                              dependencies: Mapping[str, Any] | None = None) -> bytes:
-    """The post-processed modelDescription.xml (see the module docstring for what changes).
-
-    ``dependencies``: ``{output: Dependencies}`` (:mod:`plant_models.model_structure`), or None.
-
-    Raises:
-        BuildError: a Real variable has no unit in ``units``, a unit is not in :data:`UNITS`,
-            or ``units`` names a variable the FMU does not have; ``dependencies`` misses an
-            output, names a variable that is not one, or lists one that cannot be a dependency
-            (within a step only inputs, at initialization inputs and parameters). All
-            offenders are listed.
-    """
-    root = ET.fromstring(xml_bytes)
-    variables = root.find("ModelVariables")
-    if variables is None:
-        raise BuildError("modelDescription.xml has no ModelVariables")
-    svs = list(variables.findall("ScalarVariable"))
-    names = {sv.get("name") for sv in svs}
-    problems = [f"units name {n!r}, which is not a variable of the FMU" for n in units if n not in names]
-    used: dict[str, UnitSpec] = {}
-    for sv in svs:
-        name = sv.get("name")
-        typed = sv[0]
-        if typed.tag == "Real":
-            unit = units.get(name)
-            if unit is None:
-                problems.append(f"Real variable {name!r} has no unit")
-                continue
-            if unit not in UNITS:
-                problems.append(f"variable {name!r}: unit {unit!r} is not one of {sorted(UNITS)}")
-                continue
-            used[unit] = UNITS[unit]
-            typed.set("declaredType", UNITS[unit].type_name)
-            typed.set("unit", unit)
-        elif typed.tag in ("Integer", "Boolean", "String"):
-            if sv.get("causality", "local") in ("input", "output", "local") \
-                    and sv.get("variability", "continuous") == "continuous":
-                sv.set("variability", "discrete")
-    if problems:
-        raise BuildError("modelDescription units: " + "; ".join(problems))
-
-    cs = root.find("CoSimulation")
-    if cs is None:
-        raise BuildError("modelDescription.xml has no CoSimulation element")
-    cs.set("canHandleVariableCommunicationStepSize", "false")
-
-    for tag in ("UnitDefinitions", "TypeDefinitions", "DefaultExperiment", "ModelStructure"):
-        for old in root.findall(tag):
-            root.remove(old)
-    unit_defs = ET.Element("UnitDefinitions")
-    type_defs = ET.Element("TypeDefinitions")
-    for unit_name in sorted(used):
-        spec = used[unit_name]
-        u = ET.SubElement(unit_defs, "Unit", name=unit_name)
-        base = {k: str(v) for k, v in spec.exponents.items()}
-        if spec.factor != 1.0:
-            base["factor"] = _fmt(spec.factor)
-        ET.SubElement(u, "BaseUnit", base)
-        st = ET.SubElement(type_defs, "SimpleType", name=spec.type_name)
-        ET.SubElement(st, "Real", quantity=spec.quantity, unit=unit_name)
-    default_exp = ET.Element("DefaultExperiment", startTime="0.0", stepSize=_fmt(STEP_S))
-
-    structure = ET.Element("ModelStructure")
-    outputs = ET.SubElement(structure, "Outputs")
-    initial = ET.Element("InitialUnknowns")
-    index_of = {sv.get("name"): i for i, sv in enumerate(svs, start=1)}
-    if dependencies is not None:
-        _check_dependencies(svs, dependencies)
-    for index, sv in enumerate(svs, start=1):
-        if sv.get("causality") != "output":
-            continue
-        declared = dependencies[sv.get("name")] if dependencies is not None else None
-        step = "" if declared is None else _indices(declared.step, index_of)
-        ET.SubElement(outputs, "Unknown", index=str(index), dependencies=step)
-        if sv.get("initial", "calculated") in ("calculated", "approx"):
-            if declared is None:
-                ET.SubElement(initial, "Unknown", index=str(index))  # FMI 2.0: depends on every known
-            else:
-                ET.SubElement(initial, "Unknown", index=str(index),
-                              dependencies=_indices(declared.initial, index_of))
-    if len(initial):
-        structure.append(initial)
-
-    # Schema order: CoSimulation, UnitDefinitions, TypeDefinitions, LogCategories,
-    # DefaultExperiment, VendorAnnotations, ModelVariables, ModelStructure.
-    children = list(root)
-    for c in children:
-        root.remove(c)
-    order = ["ModelExchange", "CoSimulation"]
-    head = [c for c in children if c.tag in order]
-    rest = {c.tag: c for c in children if c.tag not in order}
-    new = head + ([unit_defs, type_defs] if used else [])
-    if "LogCategories" in rest:
-        new.append(rest.pop("LogCategories"))
-    new.append(default_exp)
-    if "VendorAnnotations" in rest:
-        new.append(rest.pop("VendorAnnotations"))
-    new.append(rest.pop("ModelVariables"))
-    new.append(structure)
-    new.extend(rest.values())
-    root.extend(new)
-    ET.indent(root, space="  ")
-    return ET.tostring(root, encoding="UTF-8", xml_declaration=True)
-
-
-def _indices(names: Sequence[str], index_of: Mapping[str, int]) -> str:
-    """A ``dependencies`` attribute: the 1-based ScalarVariable indices of ``names``, ascending."""
-    return " ".join(str(i) for i in sorted({index_of[n] for n in names}))
-
-
-def _is_known(sv: ET.Element) -> bool:
-    """An input or a parameter set before initialization (FMI 2.0: initial="exact")."""
-    causality = sv.get("causality", "local")
-    return causality == "input" or (causality == "parameter" and sv.get("initial", "exact") == "exact")
-
-
-def _check_dependencies(svs: Sequence[ET.Element], dependencies: Mapping[str, Any]) -> None:
-    by_name = {sv.get("name"): sv for sv in svs}
-    outputs = [sv.get("name") for sv in svs if sv.get("causality") == "output"]
-    problems = [f"output {n!r} declares no dependencies" for n in outputs if n not in dependencies]
-    problems += [f"dependencies name {n!r}, which is not an output of the FMU" for n in dependencies
-                 if n not in outputs]
-    for name, declared in dependencies.items():
-        for known in declared.step:
-            if known not in by_name or by_name[known].get("causality") != "input":
-                problems.append(f"output {name!r}: step dependency {known!r} is not an input")
-        for known in declared.initial:
-            if known not in by_name or not _is_known(by_name[known]):
-                problems.append(f"output {name!r}: initial dependency {known!r} is not an input or a parameter")
-    if problems:
-        raise BuildError("modelDescription dependencies: " + "; ".join(problems))
-
-
-def postprocess_model_description(fmu: Path, units: Mapping[str, str],
-                                  dependencies: Mapping[str, Any] | None = None, *,
-                                  replace: Mapping[str, bytes] | None = None) -> None:
-    """Rewrite ``modelDescription.xml`` inside the zip ``fmu`` in place (via a temp file), and
-    replace the members named in ``replace`` (each must exist) with the bytes given."""
-    fmu = Path(fmu)
-    tmp = fmu.with_suffix(".fmu.tmp")
-    pending = dict(replace or {})
-    with zipfile.ZipFile(fmu) as src, zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED) as dst:
-        for item in src.infolist():
-            data = src.read(item.filename)
-            if item.filename == "modelDescription.xml":
-                data = rewrite_model_description(data, units, dependencies)
-            elif item.filename in pending:
-                data = pending.pop(item.filename)
-            dst.writestr(item, data)
-    if pending:
-        tmp.unlink()
-        raise BuildError(f"{fmu}: no member {sorted(pending)} to replace")
-    os.replace(tmp, fmu)
+# --- native library and validation ---------------------------------------------------------------
 
 
 def _native_library(model_identifier: str) -> Path | None:
