@@ -44,9 +44,9 @@ What goes in:
       (step and overrun policy), which SSP 1.0 cannot say otherwise.
   ``org.tendon-mpc-cosim.core.master`` (the ``DefaultExperiment``'s annotation)
       ``tmc:Master``: the step, the coupling (``gauss-seidel``), the step order and the stop
-      condition, for :func:`replay_ssp` and human readers. OMSimulator reads the first annotation
-      of the ``DefaultExperiment`` too, skips it if it is not its own, and warns ("Wrong/deprecated
-      content detected") if there is none.
+      condition, for :func:`cosim.tools.ssp_replay.replay_ssp` and human readers. OMSimulator
+      reads the first annotation of the ``DefaultExperiment`` too, skips it if it is not its own,
+      and warns ("Wrong/deprecated content detected") if there is none.
 
   Nothing else carries annotations: OMSimulator 3 rejects an ``ssd:Annotations`` at the
   SystemStructureDescription level ("wrong xml schema detected") and one inside an
@@ -55,18 +55,7 @@ What goes in:
   the root). OMSimulator matches elements by their qualified names, so the prefixes ``ssd``,
   ``ssc``, ``ssv`` and ``oms`` are the ones it writes itself.
 
-What fmpy 0.3.32's ``fmpy.ssp`` makes of it (read in its source, ``fmpy/ssp/*.py``): ``read_ssd``
-validates ``SystemStructure.ssd`` against the SSP 1.0 schema and parses components, connectors,
-connections and parameter bindings (inline or ``.ssv``); it ignores units, annotations (the step
-too: pass ``step_size``), the default experiment and other SSD files. ``simulate_ssp`` applies
-only the ``parameter_set`` it is given (never the SSD's own bindings: pass
-``ssd.system.parameterBindings[0].parameterValues[0]``, see :func:`bound_parameter_set`), sets
-Real/Integer/Boolean only (no String parameters), starts every connector at 0.0, steps the
-components as a Jacobi master (every component steps on the values of the previous step, then the
-connections are applied) with ``time += step_size``, and labels each row with the time at the start
-of the step whose results it holds. It frees each instance (fmi2FreeInstance and library unload) at
-the end, which pythonfmu FMUs do not survive in a process that goes on: run it in a child process
-(:mod:`cosim.core.isolation`).
+What fmpy.ssp makes of it, and how to simulate the archive with it: :mod:`cosim.tools.ssp_replay`.
 
 What OMSimulator 3 makes of it (read in its source, ``src/OMSimulatorLib/Model.cpp``,
 ``System.cpp``, ``SystemWC.cpp``, ``ComponentFMUCS.cpp``, ``Scope.cpp``, ``XercesValidator.cpp``,
@@ -89,11 +78,10 @@ import xml.etree.ElementTree as ET
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, Mapping
 
 from cosim.core.errors import ConfigError
 from cosim.core.paths import DEFAULT_FMU_DIR, REPO_ROOT
-from plant_models.params import STEP_S
 from cosim.paper.scenarios import SYSTEMS_DIR
 from cosim.core.system import load_system, system_from_dict
 from cosim.core.system_records import FmuComponent, SystemConfig, inputs_of, outputs_of
@@ -274,14 +262,38 @@ def ssd_xml(system: SystemConfig, *, name: str, ssv_source: str, resources: Mapp
         SspExportError: a schedule component (SSP has no such element here), a unit without an
             SI definition.
     """
-    connected_inputs = {(c.target.component, c.target.variable) for c in system.connections}
     root = ET.Element(_q("ssd", "SystemStructureDescription"),
                       {"version": "1.0", "name": name, "generationTool": "tendon-mpc-cosim"})
     sysel = ET.SubElement(root, _q("ssd", "System"), {"name": "TendonMpcLoop"})
     bindings = ET.SubElement(sysel, _q("ssd", "ParameterBindings"))
     ET.SubElement(bindings, _q("ssd", "ParameterBinding"),
                   {"source": ssv_source, "type": "application/x-ssp-parameter-set"})
-    elements = ET.SubElement(sysel, _q("ssd", "Elements"))
+    units = _add_components(ET.SubElement(sysel, _q("ssd", "Elements")), system, resources)
+    cons = ET.SubElement(sysel, _q("ssd", "Connections"))
+    for con in system.connections:
+        ET.SubElement(cons, _q("ssd", "Connection"),
+                      {"startElement": con.source.component, "startConnector": con.source.variable,
+                       "endElement": con.target.component, "endConnector": con.target.variable})
+    sysel.append(_system_annotations(system))  # the last child of an ssd:TSystem
+    units_el = ET.SubElement(root, _q("ssd", "Units"))
+    for unit in sorted(units):
+        u = ET.SubElement(units_el, _q("ssc", "Unit"), {"name": unit})
+        ET.SubElement(u, _q("ssc", "BaseUnit"), dict(SI_UNITS[unit]))
+    # no ssd:Annotations at this level: OMSimulator's Model::importFromSnapshot accepts only System,
+    # Enumerations, Units and DefaultExperiment here ("wrong xml schema detected" otherwise)
+    root.append(_default_experiment(system))
+    ET.indent(root)
+    return ET.tostring(root, xml_declaration=True, encoding="UTF-8")
+
+
+def _add_components(elements: ET.Element, system: SystemConfig, resources: Mapping[str, str]) -> set[str]:
+    """One ``ssd:Component`` per component of ``system`` under ``elements``, with a connector
+    for every connected input and every Real/Integer/Boolean output; returns the Real units used.
+
+    Raises:
+        SspExportError: a schedule component, a unit without an SI definition.
+    """
+    connected_inputs = {(c.target.component, c.target.variable) for c in system.connections}
     units: set[str] = set()
     for comp in system.components:
         if not isinstance(comp, FmuComponent):
@@ -299,13 +311,14 @@ def ssd_xml(system: SystemConfig, *, name: str, ssv_source: str, resources: Mapp
             _type_element(c, "ssc", var.type, var.unit)
             if var.unit is not None and var.type == "Real":
                 units.add(var.unit)
-    cons = ET.SubElement(sysel, _q("ssd", "Connections"))
-    for con in system.connections:
-        ET.SubElement(cons, _q("ssd", "Connection"),
-                      {"startElement": con.source.component, "startConnector": con.source.variable,
-                       "endElement": con.target.component, "endConnector": con.target.variable})
+    return units
+
+
+def _system_annotations(system: SystemConfig) -> ET.Element:
+    """The system's ``ssd:Annotations``: OMSimulator's fixed-step master first (it reads only the
+    first), then one real-time annotation per real-time component."""
     exp = system.experiment
-    anns = ET.SubElement(sysel, _q("ssd", "Annotations"))  # the last child of an ssd:TSystem
+    anns = ET.Element(_q("ssd", "Annotations"))
     anns.append(_annotation(OMS_ANNOTATION, _oms_simulation_information(exp.step_s)))  # first: see above
     for comp in system.components:
         if isinstance(comp, FmuComponent) and comp.realtime:
@@ -313,14 +326,14 @@ def ssd_xml(system: SystemConfig, *, name: str, ssv_source: str, resources: Mapp
             anns.append(_annotation(REALTIME_ANNOTATION, ET.Element(
                 f"{{{_ANNOTATION_NS}}}Realtime",
                 {"component": comp.name, "stepSize": repr(exp.step_s), "overrun": exp.overrun})))
-    units_el = ET.SubElement(root, _q("ssd", "Units"))
-    for unit in sorted(units):
-        u = ET.SubElement(units_el, _q("ssc", "Unit"), {"name": unit})
-        ET.SubElement(u, _q("ssc", "BaseUnit"), dict(SI_UNITS[unit]))
-    # no ssd:Annotations at this level: OMSimulator's Model::importFromSnapshot accepts only System,
-    # Enumerations, Units and DefaultExperiment here ("wrong xml schema detected" otherwise)
-    default = ET.SubElement(root, _q("ssd", "DefaultExperiment"),
-                            {"startTime": "0.0", "stopTime": repr(exp.stop_time_s)})
+    return anns
+
+
+def _default_experiment(system: SystemConfig) -> ET.Element:
+    """The ``ssd:DefaultExperiment`` (stop time) with the master annotation (step, coupling,
+    order, stop condition)."""
+    exp = system.experiment
+    default = ET.Element(_q("ssd", "DefaultExperiment"), {"startTime": "0.0", "stopTime": repr(exp.stop_time_s)})
     master = {"stepSize": repr(exp.step_s), "method": exp.coupling,
               "order": " ".join(c.name for c in system.components)}
     if exp.stop_when is not None:
@@ -328,8 +341,7 @@ def ssd_xml(system: SystemConfig, *, name: str, ssv_source: str, resources: Mapp
     # OMSimulator warns of "deprecated content" when the DefaultExperiment has no annotation
     ET.SubElement(default, _q("ssd", "Annotations")).append(
         _annotation(MASTER_ANNOTATION, ET.Element(f"{{{_ANNOTATION_NS}}}Master", master)))
-    ET.indent(root)
-    return ET.tostring(root, xml_declaration=True, encoding="UTF-8")
+    return default
 
 
 def export_ssp(out: Path = DEFAULT_SSP, *, test: int = 2, fmu_dir: Path = DEFAULT_FMU_DIR,
@@ -381,107 +393,3 @@ def export_ssp(out: Path = DEFAULT_SSP, *, test: int = 2, fmu_dir: Path = DEFAUL
     return SspExport(path=out, test=test, ssds=tuple(ssds), resources=tuple(sorted([*ssvs, *files])),
                      connections=len(system.connections), parameters=n_params,
                      stop_time_s=system.experiment.stop_time_s)
-
-
-# --- simulating an exported archive with fmpy.ssp -------------------------------------------------
-
-def bound_parameter_set(ssp: Path) -> Any:
-    """The parameter set bound at the root of the default SSD, as fmpy's ``ParameterSet``.
-
-    ``fmpy.ssp.simulation.simulate_ssp`` reads the SSD's bindings but applies only the set passed
-    to it; this is the one to pass.
-
-    Raises:
-        SspExportError: the SSD binds no parameter set at its root.
-    """
-    from fmpy.ssp.ssd import read_ssd
-
-    ssd = read_ssd(str(ssp))
-    for binding in ssd.system.parameterBindings:
-        for pset in binding.parameterValues:
-            return pset
-    raise SspExportError(f"{ssp}: {SSD_NAME} binds no parameter set at its root system")
-
-
-def _columns(names: Sequence[str], available: Sequence[str], ssp: Path) -> None:
-    missing = [n for n in names if n not in available]
-    if missing:
-        raise SspExportError(f"{ssp}: no connectors {missing} in {SSD_NAME}")
-
-
-def simulate_with_fmpy(ssp: Path, stop_time_s: float, *, names: Sequence[str]) -> dict[str, list[float]]:
-    """Simulate the archive's default SSD with stock ``fmpy.ssp.simulation.simulate_ssp``.
-
-    10 ms steps, the SSD's bound parameter set (:func:`bound_parameter_set`). Returns
-    {"time": [...], name: [...]} for ``names`` (``component.connector``); row i holds the values
-    after fmpy's step i, which fmpy labels with the step's start time (≈ i·0.01 s, accumulated).
-    Run it in a child process (see the module docstring): fmpy frees the instances.
-
-    Raises:
-        SspExportError: a name that is no connector of the SSD.
-        Exception: whatever fmpy raises (a failing FMI call).
-    """
-    from fmpy.ssp.simulation import simulate_ssp
-
-    result = simulate_ssp(str(ssp), stop_time=stop_time_s, step_size=STEP_S,
-                          parameter_set=bound_parameter_set(ssp))
-    _columns(names, result.dtype.names, ssp)
-    return {n: [float(v) for v in result[n]] for n in ("time", *names)}
-
-
-def replay_ssp(ssp: Path, stop_time_s: float, *, names: Sequence[str]) -> dict[str, list[float]]:
-    """Step the archive's default SSD as its master annotation says, with fmpy.ssp's own parts.
-
-    ``read_ssd``, ``get_connections``, ``instantiate_fmu`` (with the bound parameter set) and
-    ``do_step`` of ``fmpy.ssp`` do the work; only the loop is this function's: Gauss–Seidel in the
-    SSD's component order (connections applied after each component), every connector starting
-    from its source's value after initialization, t_k = k·0.01 s. That is the default coupling of
-    ``python -m cosim run``; ``simulate_ssp`` itself steps as ``--coupling jacobi`` does.
-
-    Returns the same layout as :func:`simulate_with_fmpy` (row i = after step i, ``time`` = t_i).
-    The instances are terminated, not freed (pythonfmu, see :mod:`cosim.core.master`); run it in a
-    child process that ends with os._exit (:func:`cosim.core.isolation.run_in_subprocess`).
-
-    Raises:
-        SspExportError: a name that is no connector of the SSD.
-    """
-    from fmpy import extract
-    from fmpy.ssp.simulation import add_path, do_step, get_value, instantiate_fmu
-    from fmpy.ssp.ssd import find_components, find_connectors, get_connections, read_ssd
-
-    ssd = read_ssd(str(ssp))
-    add_path(ssd.system)
-    components = find_components(ssd.system)
-    connectors = {c.path: c for c in find_connectors(ssd.system)}
-    _columns(names, list(connectors), ssp)
-    connections = get_connections(ssd.system)
-    n_steps = int(round(stop_time_s / STEP_S))
-    params = bound_parameter_set(ssp)
-    with tempfile.TemporaryDirectory(prefix="cosim_ssp_") as unzip:
-        extract(str(ssp), unzipdir=unzip)
-        for c in connectors.values():
-            c.value = 0.0
-        for comp in components:
-            instantiate_fmu(comp, unzip, 0.0, stop_time_s, params)
-
-        def propagate(source_component: Any = None) -> None:
-            for a, b in connections:
-                if source_component is None or a.parent is source_component:
-                    b.value = a.value
-
-        for comp in components:
-            for c in comp.connectors:
-                if c.kind == "output":
-                    c.value = get_value(comp, c.name)
-        propagate()
-        rows: dict[str, list[float]] = {n: [] for n in ("time", *names)}
-        for k in range(n_steps):
-            for comp in components:
-                do_step(comp, k * STEP_S, STEP_S)
-                propagate(comp)
-            rows["time"].append(k * STEP_S)
-            for n in names:
-                rows[n].append(float(connectors[n].value))
-        for comp in components:
-            comp.fmu.terminate()  # not freed: pythonfmu's free corrupts the shared interpreter
-    return rows

@@ -27,8 +27,8 @@ from cosim.core.paths import REPO_ROOT
 from cosim.core.isolation import run_in_subprocess
 from cosim.paper.scenarios import system_path
 from cosim.tools.ssp_export import (HIL_SSD_NAME, MASTER_ANNOTATION, OMS_ANNOTATION, OMS_NS, REALTIME_ANNOTATION, SSD_NAME,
-                              SspExportError, bound_parameter_set, export_ssp, hil_variant, replay_ssp,
-                              simulate_with_fmpy)
+                              SspExportError, export_ssp, hil_variant)
+from cosim.tools.ssp_replay import bound_parameter_set, replay_ssp, simulate_with_fmpy
 from cosim.core.system_records import COUPLINGS
 from cosim.core.system import load_system
 from plant_models.contract import PLANT_INPUTS, PLANT_OUTPUTS
