@@ -1,0 +1,302 @@
+"""The handlers of the command line's subcommands (:mod:`cosim.cli` parses, then calls one).
+
+Each handler takes the parsed arguments, delegates to the library and prints what it did; it
+returns the exit code (see :mod:`cosim.cli` for each command's codes) and lets the library's
+errors through, which :func:`cosim.cli.main` turns into exit codes. :data:`COMMANDS` maps every
+subcommand to its handler.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import logging
+import sys
+from pathlib import Path
+from typing import Callable, Mapping
+
+from cosim.core.errors import ConfigError, RunFailed
+
+log = logging.getLogger(__name__)
+_MAX_EXIT = 255  # exit statuses wrap modulo 256: 256 problems must not read as success
+
+
+def _sweep(args: argparse.Namespace) -> int:
+    from cosim.tools.sweep import load_sweep, run_sweep
+
+    cfg = load_sweep(args.sweep, fmu_dir=args.fmu_dir)
+    out = args.out if args.out is not None else Path("runs") / "sweeps" / cfg.name
+
+    def done(r) -> None:
+        params = ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in r.parameters.items())
+        print(f"{r.key} {r.system.stem} [{params}]: {'cached' if r.cached else r.status} "
+              f"({r.wall_time_s:.0f} s)", flush=True)
+
+    result = run_sweep(cfg, out, scheduler=args.scheduler, workers=args.workers, fmu_dir=args.fmu_dir,
+                       progress=True, on_done=done)
+    print(f"wrote {result.csv_path}, {result.png_path} ({len(result.results)} runs, {result.n_failed} failed)")
+    if result.tuning is not None:
+        print(result.tuning.md_path.read_text())
+        print(f"wrote {result.tuning.md_path}, {result.tuning.json_path}")
+        return 0 if result.tuning.best is not None else 1
+    return 0 if result.n_failed == 0 else 1
+
+
+def _hil_soak(args: argparse.Namespace) -> int:
+    import shlex
+
+    from cosim.tools.hil_soak import SoakConfig, parse_scenarios, run_soak
+    from cosim.tools.soak_report import verdict_table
+
+    extra = {"emulator_cmd": tuple(shlex.split(args.emulator_cmd))} if args.emulator_cmd else {}
+    config = SoakConfig(out_dir=args.out, quick=args.quick, scenarios=parse_scenarios(args.scenarios),
+                        fmu_dir=args.fmu_dir, run_timeout_s=args.timeout_s, overrides=tuple(args.overrides), **extra)
+    result = run_soak(config, say=lambda line: print(line, file=sys.stderr, flush=True))
+    print(verdict_table(result.rows, result.checks))
+    print(f"wrote {result.json_path}, {result.md_path}" + (f", {result.png_path}" if result.png_path else ""))
+    return 0 if result.all_passed else 1
+
+
+def _export_ssp(args: argparse.Namespace) -> int:
+    from cosim.tools.ssp_export import export_ssp
+
+    e = export_ssp(args.out, test=args.test, fmu_dir=args.fmu_dir)
+    print(f"wrote {e.path}: {', '.join(e.ssds)}; {', '.join(e.resources)}; {e.connections} connections, "
+          f"{e.parameters} parameters")
+    return 0
+
+
+def _build(args: argparse.Namespace) -> int:
+    from cosim.packaging.fmu_build import build_all
+
+    total = 0
+    for o in build_all(args.out):
+        print(f"built {o.path} ({len(o.problems)} problems)")
+        for p in o.problems:
+            print(f"  {p}")
+        total += len(o.problems)
+    from fmu_controller.compiled_function import default_cache_dir
+    from fmu_controller.mpc import precompile
+
+    compiled = precompile()  # already compiled by the build, which ships them in TendonMpc.fmu
+    missing = [f for f in compiled if not f.compiled]
+    state = "compiled" if not missing else f"{len(missing)} interpreted ({missing[0].reason})"
+    print(f"controller step functions: {state} (in TendonMpc.fmu; cache {default_cache_dir()})")
+    return min(total, _MAX_EXIT)
+
+
+def _check(args: argparse.Namespace) -> int:
+    from cosim.packaging.fmu_build import check_dir
+
+    results = check_dir(args.dir)
+    if not results:
+        print(f"no FMUs in {args.dir}")
+        return 1
+    total = 0
+    for path, problems in results.items():
+        print(f"{path.name}: {len(problems)} problems")
+        for p in problems:
+            print(f"  {p}")
+        total += len(problems)
+    if args.host == "c":
+        total += _check_c_host(args)
+    return min(total, _MAX_EXIT)
+
+
+def _check_c_host(args: argparse.Namespace) -> int:
+    """The C-host cases (:mod:`cosim.tools.host_check`), one line each as it ends; returns the failures."""
+    from cosim.tools.host_check import TOLERANCE, check_c_host
+
+    if args.repeat < 1:
+        raise ConfigError(f"--repeat: expected at least 1, got {args.repeat}")
+
+    def show(r) -> None:
+        verdict = "ok" if r.passed else "FAILED"
+        print(f"c host {r.name}: {verdict}: exit {r.returncode} ({r.clean_exits}/{r.runs} runs exit 0), "
+              f"{r.rows} rows, largest difference {r.max_diff:.3g} (<= {TOLERANCE:g} required)", flush=True)
+        for p in r.problems[:10]:
+            print(f"  {p}", flush=True)
+
+    results = check_c_host(args.dir, args.work, names=args.cases, repeat=args.repeat, progress=show)
+    failed = sum(not r.passed for r in results)
+    print(f"c host: {len(results) - failed} of {len(results)} cases passed")
+    return failed
+
+
+def _run(args: argparse.Namespace) -> int:
+    from cosim.core.master import run_system
+    from cosim.core.supervision import StallInjection
+    from cosim.core.system import load_system
+
+    stall = StallInjection.parse(args.inject_stall) if args.inject_stall is not None else None
+    system = load_system(args.system, overrides=args.overrides, stop_time_s=args.stop_time_s,
+                         coupling=args.coupling, fmu_dir=args.fmu_dir)
+    if stall is not None:
+        stall.period_steps(system.experiment.step_s)  # a bad period is a configuration error, before the run
+    out = args.out
+    if out is None:
+        stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+        out = Path("runs") / f"{Path(args.system).stem}-{stamp}"
+    try:
+        result = run_system(system, out, progress=not args.quiet, inject_stall=stall,
+                            realtime_priority=args.rt_priority)
+    except RunFailed as exc:
+        if system.report is not None:
+            _report(system, exc.result.out_dir, exc.result.status, quiet=args.quiet)
+        raise
+    if not args.quiet:
+        pacing = result.pacing
+        paced = (f"; real time: {pacing.overruns} overruns, lateness p99 {pacing.lateness_ms_p99} ms, "
+                 f"max {pacing.max_lateness_ms:g} ms late, priority {pacing.priority['obtained']}"
+                 if pacing is not None and pacing.priority is not None else "")
+        print(f"{result.status}: {result.steps} steps in {result.wall_time_s:.2f} s -> {result.csv_path}"
+              f" ({result.stop_reason}{paced})")
+    if system.report is not None:
+        return _report(system, result.out_dir, result.status, quiet=args.quiet)
+    return 0
+
+
+def _report(system, out_dir: Path, run_status: str, *, quiet: bool) -> int:
+    """Write the system's ``[report]`` beside its trajectory; 0, or 1 if it could not be written."""
+    from cosim.paper.tracking_report import ReportError, report_for_run
+
+    try:
+        report = report_for_run(system, out_dir, run_status)
+    except ReportError as exc:
+        print(f"report error: {exc}", file=sys.stderr)
+        return 1
+    if not quiet:
+        s = report.summary
+        print(f"tracking report ({s['status']}): {report.summary_path}; T_act = {s['T_act_s']} s, "
+              f"err_max = {s['err_max_mm']} mm, violations = {s['violations']}")
+    return 0
+
+
+def _table2(args: argparse.Namespace) -> int:
+    from cosim.paper.table2 import parse_tests, run_table2
+
+    tests = parse_tests(args.tests) if args.tests is not None else None
+    result = run_table2(args.out, tests=tests, jobs=args.jobs, fmu_dir=args.fmu_dir, timeout_s=args.timeout_s,
+                        progress=True,
+                        on_done=lambda o: print(f"test {o.test}: {o.error or 'done'} in {o.wall_time_s:.0f} s",
+                                                flush=True))
+    print(result.md_path.read_text())
+    print(f"wrote {result.csv_path}, {result.md_path}, {result.png_path}")
+    return 0 if result.all_completed else 1
+
+
+def _demo(args: argparse.Namespace) -> int:
+    from cosim.paper.demo import run_demo
+
+    return run_demo(args.out, fmu_dir=args.fmu_dir, jobs=args.jobs, say=lambda text: print(text, flush=True)).exit_code
+
+
+def _collect(args: argparse.Namespace) -> int:
+    from cosim.paper.collect import collect
+
+    result = collect(args.out, plant_fmu=args.plant_fmu, seed=args.seed, plot_path=args.plot, progress=True)
+    print(f"kept {result.n_samples} of {result.n_steps} steps in {result.wall_time_s:.1f} s -> {result.data_path}")
+    return 0
+
+
+def _train(args: argparse.Namespace) -> int:
+    from cosim.paper.torque_report import train_and_report
+
+    report, _ = train_and_report(args.data, args.out, args.results, seed=args.seed)
+    print(f"trained in {report.wall_time_s:.1f} s ({report.epochs} epochs) -> {report.model_path}")
+    for split, values in report.rmse_mnm.items():
+        print(f"  RMSE {split:<10} [mN.m]: " + " ".join(f"{v:.3f}" for v in values))
+    print(f"Table I: {args.results / 'table1.md'}")
+    return 0
+
+
+def _bench(args: argparse.Namespace) -> int:
+    from cosim.tools.bench import run_bench
+
+    run_bench(args.out, steps=args.steps, fmu_dir=None if args.quick else args.fmu_dir,
+              train_data=None if args.quick else args.data, echo=print)
+    return 0
+
+
+def _burst_len(text: str) -> tuple[int, int]:
+    try:
+        lo, hi = (int(v) for v in text.split(","))
+    except ValueError:
+        raise ConfigError(f"emulate: --burst-len: expected MIN,MAX (two integers), got {text!r}") from None
+    return lo, hi
+
+
+def _emulate(args: argparse.Namespace) -> int:
+    """Serve until SIGINT/SIGTERM; the bound address goes to stdout first, the counters last."""
+    import signal
+    import threading
+
+    from cosim.hil.emulator import EmulatorConfig, FaultConfig, FmuPlant, RobotEmulator
+    from cosim.hil.errors import HilConfigError, HilError
+    from cosim.hil.keys import load_key
+    from cosim.hil.spec import DEFAULT_PORT
+
+    try:
+        faults = FaultConfig(loss=args.loss, burst_loss=args.burst_loss, burst_len=_burst_len(args.burst_len),
+                             delay_s=args.delay_ms / 1e3, jitter_s=args.jitter_ms / 1e3, reorder=args.reorder,
+                             duplicate=args.duplicate, seed=args.seed)
+        config = EmulatorConfig(host=args.host, port=DEFAULT_PORT if args.port is None else args.port,
+                                hold_after_s=args.hold_after_ms / 1e3, faults=faults,
+                                psk=load_key(args.key_file) if args.key_file is not None else None,
+                                stall_motor=args.stall_motor, stall_at_s=args.stall_at_s, tap_port=args.tap_port)
+    except HilConfigError as exc:
+        raise ConfigError(f"emulate: {exc}") from exc
+    stop = threading.Event()
+    previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
+    plant = None
+    emulator = None
+
+    def write_summary() -> None:
+        if args.summary_json is not None and emulator is not None:
+            try:
+                emulator.write_summary(args.summary_json)
+            except OSError as exc:
+                log.error("cannot write %s: %s", args.summary_json, exc)
+
+    try:
+        plant = FmuPlant(args.fmu, step_s=config.step_s)
+        emulator = RobotEmulator(config, plant)
+        with emulator:
+            host, port = emulator.address
+            print(f"emulator listening on {host}:{port}", flush=True)
+            write_summary()
+            emulator.serve(stop.is_set, periodic=write_summary)
+            print(f"emulator stopped: {emulator.summary()}", flush=True)
+    except HilConfigError as exc:
+        raise ConfigError(f"emulate: {exc}") from exc
+    except HilError as exc:
+        print(f"emulate: {exc}", file=sys.stderr)
+        return 1
+    finally:
+        write_summary()  # at exit too: SIGTERM/SIGINT end serve() through the stop event
+        if plant is not None:
+            plant.close()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    return 0
+
+
+def _hil_key(args: argparse.Namespace) -> int:
+    from cosim.hil.errors import KeyFileError
+    from cosim.hil.keys import write_key_file
+
+    try:
+        path = write_key_file(args.file)
+    except KeyFileError as exc:
+        raise ConfigError(f"hil-key: {exc}") from exc
+    print(f"wrote a new 32-byte HIL key to {path} (mode 0600); give the same file to the adapter "
+          f"(plant.key_file) and to the robot driver (--key-file)")
+    return 0
+
+
+#: Every subcommand's handler, by the subcommand's name.
+COMMANDS: Mapping[str, Callable[[argparse.Namespace], int]] = {
+    "build": _build, "check": _check, "run": _run, "table2": _table2, "demo": _demo,
+    "collect": _collect, "train": _train,
+    "bench": _bench, "emulate": _emulate, "hil-key": _hil_key, "sweep": _sweep,
+    "export-ssp": _export_ssp, "hil-soak": _hil_soak}
