@@ -32,109 +32,36 @@ One step (real-time iteration, :mod:`fmu_controller.mpc_problem` for the problem
 from __future__ import annotations
 
 import collections
-import functools
 import logging
 import math
 import time
-from dataclasses import dataclass, replace
-from pathlib import Path
-from typing import Any, Protocol
+from dataclasses import replace
+from typing import Any
 
 import numpy as np
 
 from fmu_controller import safety
 from fmu_controller.answer_check import answer_check_function, input_buffer, input_layout, output_layout
-from fmu_controller.compiled_function import CompiledVectorFunction, bundle_libraries
+from fmu_controller.compiled_function import CompiledVectorFunction
 from fmu_controller.errors import MpcConfigError, MpcInputError
+from fmu_controller.mpc_build import (POSTURE_TABLE_POINTS, TorqueLinearizer, bundle_compiled,  # noqa: F401 - public here
+                                      compiled_networks, configured_posture_table, posture_table, precompile,
+                                      shift_index)
 from fmu_controller.mpc_config import ECHO_DELAY, MAX_MEASUREMENT_DELAY_STEPS, MpcConfig
+from fmu_controller.mpc_fallback import BrakingPlans, _Plan
+from fmu_controller.mpc_measurement import MeasurementIntake
 from fmu_controller.mpc_problem import NM, NT, ROW_GROUPS, SIGMA_SCALE, condensing_matrices, config_parameters, \
     config_part, decision_layout, parameter_layout, row_count
 from fmu_controller.mpc_result import MotorCommand, MpcPlan, MpcResult, MpcStatus, MpcTimings
 from fmu_controller.mpc_solver import QpBackend, QpSolution
 from fmu_controller.plan_stream import (BRAKE_LAG_TICKS, OFFSET_DECAY_PER_STEP, PLAN_STORE,  # noqa: F401 - public here
                                         STREAM_STOP_AGE, PlanStreaming, SentPlan, echo_pair)
-from fmu_controller.solve_path import FullQpPath, SolvePath, make_solve_path, qp_data_function, qp_parts_function
-from fmu_controller.supervisor import PlanPoint, Supervisor, SupervisorConfig
-from fmu_controller.torque_model import DEFAULT_HIDDEN, TorqueModel
-from fmu_controller.torque_networks_compiled import CompiledTorqueNetworks, linearization_compiled, \
-    plan_torque_compiled
-from plant_models import kinematics as K
-from plant_models import params as P
+from fmu_controller.solve_path import FullQpPath, SolvePath, make_solve_path, qp_data_function
+from fmu_controller.supervisor import Supervisor, SupervisorConfig
 
 log = logging.getLogger(__name__)
 
-#: Points of the inverse-kinematics posture table along the path (xi in [0, 1]).
-POSTURE_TABLE_POINTS = 161
-
-
-class TorqueLinearizer(Protocol):
-    """The part of :class:`~fmu_controller.torque_model.TorqueModel` the MPC uses (mN·m)."""
-
-    def evaluate(self, theta: Any, theta_dot: Any) -> np.ndarray: ...
-
-    def linearize(self, theta: Any, theta_dot: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]: ...
-
-
-def precompile(horizon: int = 10, dt: float = P.STEP_S) -> list[CompiledVectorFunction]:
-    """Compile the controller's per-step functions for ``horizon`` into the on-disk cache, so the
-    first controller built on this machine does not wait for the compiler (~6 s). Returns them
-    (``.compiled``/``.reason`` tell whether a compiler was found)."""
-    return [CompiledVectorFunction(qp_parts_function(horizon, dt)), CompiledVectorFunction(answer_check_function(horizon, dt)),
-            linearization_compiled(*DEFAULT_HIDDEN),
-            plan_torque_compiled(horizon, *DEFAULT_HIDDEN)]
-
-
-def bundle_compiled(staged_package: Path) -> None:
-    """Build hook of TendonMpc.fmu: ship the default horizon's compiled step functions inside the
-    staged ``fmu_controller`` package (:func:`~fmu_controller.compiled_function.bundle_libraries`)."""
-    bundle_libraries(precompile(), staged_package)
-
-
-@functools.lru_cache(maxsize=8)
-def posture_table(radius_m: float, z_m: float, alpha_f_rad: float, points: int = POSTURE_TABLE_POINTS) -> np.ndarray:
-    """(points, 5) motor positions reaching P_d(xi) on a uniform xi grid over [0, 1], rad.
-
-    Inverse kinematics chained from the straight tool (theta = 0) along the path, with its
-    null-space pull toward the previous point: the redundancy resolution the posture term holds.
-    """
-    xis = np.linspace(0.0, 1.0, points)
-    out = np.empty((points, NM))
-    guess = None
-    for i, xi in enumerate(xis):
-        guess = K.inverse_kinematics(K.path_point(xi, radius_m, z_m, alpha_f_rad), guess)
-        out[i] = guess
-    out.setflags(write=False)
-    return out
-
-
-def _configured_posture_table(config: MpcConfig) -> np.ndarray:
-    """:func:`posture_table` of the configured path; MpcConfigError naming the path fields if unreachable."""
-    try:
-        return posture_table(config.path_radius_m, config.path_z_m, config.path_alpha_f_rad)
-    except K.InverseKinematicsError as exc:
-        # The message goes to FMU logs, whose importers treat it as a printf format: no percent sign.
-        raise MpcConfigError(
-            f"path_radius_m, path_z_m: expected a path inside the workspace (every point reachable within "
-            f"the motor bounds), got path_radius_m = {config.path_radius_m!r}, path_z_m = {config.path_z_m!r}"
-        ) from exc
-
-
-@dataclass
-class _Plan:
-    """Internal plan: inputs and their rollout from the step's initial state."""
-
-    theta0: np.ndarray
-    v0: np.ndarray
-    a: np.ndarray  # (N, 5)
-    s: np.ndarray  # (N,)
-    sigma: np.ndarray  # (N, 6) mN·m
-    theta: np.ndarray  # (N, 5), k = 1..N
-    v: np.ndarray  # (N, 5)
-    xi: np.ndarray  # (N,)
-    tau_lin: np.ndarray | None = None  # (N, 6) linearized torques, once computed
-
-
-class MpcController(PlanStreaming):
+class MpcController(MeasurementIntake, BrakingPlans, PlanStreaming):
     """The paper's MPC with real-time iteration, a safety shield and fallbacks.
 
     ``torque_model``: a :class:`TorqueLinearizer` (e.g. ``TorqueModel.load(path)``).
@@ -155,7 +82,7 @@ class MpcController(PlanStreaming):
         self.model = torque_model
         # The trained networks run compiled when they can (weights as data: any TorqueModel of a
         # compiled architecture); any other model, or no compiler, runs its own evaluators.
-        self._networks = _compiled_networks(torque_model, config.horizon)
+        self._networks = compiled_networks(torque_model, config.horizon)
         self.bounds = safety.MotionBounds.from_config(config)
         #: The deceleration the robot brakes with past the streamed plan (the contract's brake_decel).
         self.brake_decel = safety.brake_decel(self.bounds)
@@ -181,14 +108,14 @@ class MpcController(PlanStreaming):
         #: How each step's QP (or NLP) is solved: chosen here, once (:mod:`fmu_controller.solve_path`).
         self.solve_path: SolvePath = make_solve_path(config, qp_backend=qp_backend)
         if posture_reference is None:
-            posture_reference = (_configured_posture_table(config) if config.posture_weight > 0.0
+            posture_reference = (configured_posture_table(config) if config.posture_weight > 0.0
                                  else np.zeros((2, NM)))
         self._posture = np.asarray(posture_reference, dtype=float)
         if self._posture.ndim != 2 or self._posture.shape[1] != NM or self._posture.shape[0] < 2:
             raise MpcInputError(f"posture_reference: expected shape (G >= 2, {NM}), got {self._posture.shape}")
         self._posture_step = np.diff(self._posture, axis=0)
-        self._z_shift = _shift_index([(NM, n), (1, n), (NT, n)])
-        self._row_shift = _shift_index([(size, n) for _, size in ROW_GROUPS])
+        self._z_shift = shift_index([(NM, n), (1, n), (NT, n)])
+        self._row_shift = shift_index([(size, n) for _, size in ROW_GROUPS])
         self.reset()
 
     # --- lifecycle ------------------------------------------------------------------------------------
@@ -278,27 +205,8 @@ class MpcController(PlanStreaming):
         lin_s = time.perf_counter() - t_lin
         sol, plan, iterations, data_s, solver_s = self._solve(theta0, v0, lin, lin_s)
         lin_s += data_s
-        ok = plan is not None
-        budget_s = math.inf if cfg.solve_time_budget_s is None else cfg.solve_time_budget_s
-        late = ok and lin_s + solver_s > budget_s
-        if late:
-            # The answer is sound but too late for its step: take the fallback path. The solve path
-            # is not rebuilt (it did not fail; rebuilding would make the next step slower still).
-            ok = False
-            sol = replace(sol, return_status=(
-                f"{sol.return_status}; solve_time_budget_s = {budget_s:g} s exceeded "
-                f"({lin_s + solver_s:.6g} s)"))
-            log.debug("MPC step over its time budget: %s", sol.return_status)
-        if ok:
-            status = MpcStatus.STATE_PROJECTED if projected else MpcStatus.OK
-            self._lam_x, self._lam_a = sol.lam_x, sol.lam_a
-            self._shifted_fallbacks = 0
-        else:
-            if not late:
-                self.solve_path.after_failure()
-            plan, status = self._fallback(theta0, v0, theta_m)
-            self._lam_x[:] = 0.0
-            self._lam_a[:] = 0.0
+        sol, plan, status = self._judged(sol, plan, lin_s + solver_s, theta0, v0, theta_m, projected)
+        ok = status <= MpcStatus.STATE_PROJECTED  # the answer is used (not a fallback)
         raw = MotorCommand(theta_rad=plan.theta[0], theta_dot_rad_s=plan.v[0], theta_ddot_rad_s2=plan.a[0])
         # The shield takes non-finite entries from its fallback; a checked answer has none, so the
         # braking step is only computed for the fallback plans.
@@ -309,57 +217,30 @@ class MpcController(PlanStreaming):
         return self._finish(plan, command, status, ok, sol, iterations, lin, lin_s, solver_s, t_start,
                             anchor=(theta0, v0), k=k)
 
-    def _start_state(self, theta_m: np.ndarray, v_m: np.ndarray, k: int, echo: tuple[int, int] | None,
-                     sent: tuple | None) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
-        """(anchored measured position, theta0, v0 projected into V, whether a state was outside V):
-        the handover point of the echo, or the fixed-delay advance (module docstring)."""
-        cfg = self.config
-        # Judged on the measurement itself, before any anchoring: an impossible measured velocity
-        # is reported (STATE_PROJECTED) even when the plan's velocity replaces it below.
-        projected = safety.violation(self.bounds, theta_m, v_m) > cfg.feasibility_tol
-        if cfg.measurement_delay_steps == ECHO_DELAY:
-            theta_m, v_m = self._handover(theta_m, v_m, k, echo, sent)
+    def _judged(self, sol: QpSolution | None, plan: _Plan | None, solve_s: float, theta0: np.ndarray,
+                v0: np.ndarray, theta_m: np.ndarray,
+                projected: bool) -> tuple[QpSolution | None, _Plan, MpcStatus]:
+        """(answer, plan, status) of the step: the checked plan if it came within the time budget
+        (``solve_s``: linearization, QP data and QP), else the fallback plan, the answer's status
+        then saying why it was not used. Keeps the duals of a used answer for the next warm start."""
+        budget_s = math.inf if self.config.solve_time_budget_s is None else self.config.solve_time_budget_s
+        late = plan is not None and solve_s > budget_s
+        if late:
+            # The answer is sound but too late for its step: take the fallback path. The solve path
+            # is not rebuilt (it did not fail; rebuilding would make the next step slower still).
+            sol = replace(sol, return_status=(
+                f"{sol.return_status}; solve_time_budget_s = {budget_s:g} s exceeded ({solve_s:.6g} s)"))
+            log.debug("MPC step over its time budget: %s", sol.return_status)
+        elif plan is not None:
+            self._lam_x, self._lam_a = sol.lam_x, sol.lam_a
+            self._shifted_fallbacks = 0
+            return sol, plan, MpcStatus.STATE_PROJECTED if projected else MpcStatus.OK
         else:
-            anchored = self._ahead(theta_m, v_m)
-            if anchored is not None:
-                theta_m, v_m = anchored
-            if cfg.velocity_anchor == "plan" and self._last_command is not None:
-                v_m = self._last_command.theta_dot_rad_s.copy()
-        # the state the command will act on: judged again
-        projected = projected or safety.violation(self.bounds, theta_m, v_m) > cfg.feasibility_tol
-        theta0, v0 = safety.project_state(self.bounds, theta_m, v_m)
-        return theta_m, theta0, v0, projected
-
-    def _observe(self, k: int, theta_m: np.ndarray, v_m: np.ndarray, valid: bool, tau_meas: Any,
-                 echo: tuple[int, int] | None) -> tuple | None:
-        """Look up the echoed plan point and let the supervisor judge the measurement (before the
-        first command there is nothing to supervise). Returns the echoed point (theta, v, xi,
-        increment), None if the echo names no reachable stored point."""
-        sent = self._lookup(echo) if valid else None
-        unreachable = sent is not None and not self._plausible(echo, sent, v_m)
-        if unreachable:
-            sent = None  # no robot following that plan can be there: not a point to plan from
-        plan_age = None  # plans sent after the one the echo names (not label steps: labels jump after a stall)
-        if sent is not None:
-            self._robot_stream = (echo[0], echo[1], self._sent[echo[0]])
-            plan_age = self._plans_sent - 1 - self._sent[echo[0]].seq
-        # The path parameter the measurement answers: of the plan point the echo names (lock-step:
-        # the last command's), so the measured state is judged against the reference it was
-        # commanded toward, not against a newer one it could not yet have reached.
-        self._xi_measured = sent[2] if sent is not None else self._xi
-        if self._last_command is not None:
-            known = sent is not None or unreachable or not valid or echo is None or echo[0] == -1
-            point = None
-            if sent is not None:
-                point = PlanPoint(sent[0], sent[2], sent[3])
-            elif valid and (echo is None or echo[0] == -1):
-                point = (PlanPoint(self._last_command.theta_rad, self._xi, self._increments[-1][0]) if echo is None
-                         else PlanPoint(self._first_anchor, self._first_xi))
-            self.supervisor.observe(k, theta_meas=theta_m if valid else None,
-                                    tau_meas=None if tau_meas is None else np.asarray(tau_meas, dtype=float).ravel(),
-                                    echo=echo, point=point, point_known=known, unreachable=unreachable,
-                                    plan_age=plan_age)
-        return sent
+            self.solve_path.after_failure()
+        plan, status = self._fallback(theta0, v0, theta_m)
+        self._lam_x[:] = 0.0
+        self._lam_a[:] = 0.0
+        return sol, plan, status
 
     def _solve(self, theta0: np.ndarray, v0: np.ndarray, lin: tuple,
                lin_s: float) -> tuple[QpSolution | None, _Plan | None, int, float, float]:
@@ -441,13 +322,6 @@ class MpcController(PlanStreaming):
         z = self._z_layout
         return z.view(x, "a"), z.view(x, "s").copy(), z.view(x, "sigma") * SIGMA_SCALE
 
-    def _rollout(self, theta0: np.ndarray, v0: np.ndarray, a: np.ndarray, s: np.ndarray, sigma: np.ndarray) -> _Plan:
-        theta = self._free_steps * v0 + theta0 + self._c_theta @ a
-        v = v0 + self._c_v @ a
-        s = np.minimum(np.maximum(s, 0.0), 1.0)
-        xi = np.minimum(self._xi + self._xi_rate * (self._c_xi @ s), 1.0)
-        return _Plan(theta0=theta0, v0=v0, a=a, s=s, sigma=sigma, theta=theta, v=v, xi=xi)
-
     def _torques(self, plan: _Plan, lin: tuple) -> np.ndarray:
         tau0, mp, mv = lin
         return tau0 + (plan.theta - plan.theta0) @ mp.T + (plan.v - plan.v0) @ mv.T
@@ -479,65 +353,6 @@ class MpcController(PlanStreaming):
         a, _, sigma = self._split(x)
         return _Plan(theta0=theta0, v0=v0, a=a, s=v["s"], sigma=sigma, theta=v["theta"], v=v["v"], xi=v["xi"],
                      tau_lin=v["tau"])
-
-    def _stop_plan(self, theta0: np.ndarray, v0: np.ndarray) -> _Plan:
-        """Brake at the bounds for the whole horizon, path halted."""
-        a = np.empty((self.n, NM))
-        th, v = theta0, v0
-        for k in range(self.n):
-            cmd = safety.stop_step(self.bounds, th, v)
-            a[k], th, v = cmd.theta_ddot_rad_s2, cmd.theta_rad, cmd.theta_dot_rad_s
-        return self._rollout(theta0, v0, a, np.zeros(self.n), np.zeros((self.n, NT)))
-
-    def _fallback(self, theta0: np.ndarray, v0: np.ndarray, theta_m: np.ndarray) -> tuple[_Plan, MpcStatus]:
-        prev, tol = self._plan, self.config.feasibility_tol
-        if (prev is not None and self._shifted_fallbacks < self.n - 1
-                and np.max(np.abs(theta_m - prev.theta[0])) <= self.config.fallback_tol_rad):
-            a = np.vstack([prev.a[1:], np.zeros((1, NM))])
-            s = np.append(prev.s[1:], 0.0)
-            sigma = np.vstack([prev.sigma[1:], prev.sigma[-1:]])
-            plan = self._rollout(theta0, v0, a, s, sigma)
-            # The last stage brakes (a zero input could leave V); only the remaining stages must be viable.
-            last = safety.stop_step(self.bounds, plan.theta[-2] if self.n > 1 else theta0,
-                                    plan.v[-2] if self.n > 1 else v0)
-            a[-1] = last.theta_ddot_rad_s2
-            plan = self._rollout(theta0, v0, a, s, sigma)
-            if safety.violation(self.bounds, plan.theta, plan.v, plan.a) <= tol:
-                self._shifted_fallbacks += 1
-                return plan, MpcStatus.FALLBACK_SHIFTED
-        self._shifted_fallbacks = self.n  # no plan to shift from until a solve succeeds
-        return self._stop_plan(theta0, v0), MpcStatus.FALLBACK_STOP
-
-    def _supervised_step(self, t_start: float, k: int) -> MpcResult:
-        """The supervisor has tripped: brake, no solve, from where the robot's target is (see
-        :meth:`_robot_target`). The plan (and so the streamed points) is the rest of that braking
-        sequence."""
-        theta, v = self._robot_target()
-        return self._braking_step(t_start, k, theta, v, MpcStatus.SUPERVISED_STOP)
-
-    def _invalid_input_step(self, t_start: float, k: int) -> MpcResult:
-        """No usable measurement: brake from the last command. Before any command there is nothing
-        to brake from and no position to go to: the result is marked ``command_valid`` false (the
-        robot holds where it stands) and the controller stays as reset."""
-        if self._last_command is None:
-            return self._braking_step(t_start, k, np.zeros(NM), np.zeros(NM), MpcStatus.INPUT_INVALID,
-                                      command_valid=False)
-        theta, v = self._robot_target()
-        return self._braking_step(t_start, k, theta, v, MpcStatus.INPUT_INVALID)
-
-    def _braking_step(self, t_start: float, k: int, theta: np.ndarray, v: np.ndarray, status: MpcStatus, *,
-                      command_valid: bool = True) -> MpcResult:
-        """Brake from (theta, v), projected into V, with no solve: the braking plan and its first step."""
-        theta0, v0 = safety.project_state(self.bounds, theta, v)
-        plan = self._stop_plan(theta0, v0)
-        stop = safety.stop_step(self.bounds, theta0, v0)
-        command, _ = safety.shield(self.bounds, stop, stop)
-        t_lin = time.perf_counter()
-        lin = self._linearize(theta0, v0)
-        lin_s = time.perf_counter() - t_lin
-        self._shifted_fallbacks = self.n
-        return self._finish(plan, command, status, False, None, 0, lin, lin_s, 0.0, t_start,
-                            anchor=(theta0, v0), k=k, command_valid=command_valid)
 
     def _finish(self, plan: _Plan, command: MotorCommand, status: MpcStatus, ok: bool, sol: QpSolution | None,
                 iterations: int, lin: tuple, lin_s: float, solver_s: float, t_start: float, *,
@@ -571,22 +386,3 @@ class MpcController(PlanStreaming):
             stream_theta_dot_rad_s=stream_v, xi_measured=self._xi_measured, fault=int(sup.fault),
             fault_reason=sup.reason,
             halted=sup.tripped and bool(np.all(command.theta_dot_rad_s == 0.0)))
-
-def _compiled_networks(model: Any, n: int) -> CompiledTorqueNetworks | None:
-    """The compiled evaluators of ``model`` if it is a plain TorqueModel (a subclass may evaluate
-    differently) and a compiler or a shipped library was found, else None."""
-    if type(model) is not TorqueModel:
-        return None
-    networks = CompiledTorqueNetworks(model, n)
-    return networks if networks.compiled else None
-
-
-def _shift_index(groups: list[tuple[int, int]]) -> np.ndarray:
-    """Index array that shifts stage-major groups (size per stage, stages) by one stage, repeating the last."""
-    out, start = [], 0
-    for size, stages in groups:
-        for k in range(stages):
-            src = min(k + 1, stages - 1)
-            out.extend(range(start + src * size, start + (src + 1) * size))
-        start += size * stages
-    return np.array(out, dtype=int)

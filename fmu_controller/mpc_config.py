@@ -144,12 +144,26 @@ class MpcConfig:
     measurement_delay_steps: int = ECHO_DELAY
 
     def __post_init__(self) -> None:
-        n, nt = P.N_MOTORS, P.N_TORQUES
+        """Check every field (module docstring); per-motor fields are stored as tuples of floats."""
+        self._check_horizon()
+        self._check_bounds()
+        self._check_weights()
+        self._check_path()
+        self._check_solver()
+        self._check_timing()
+        object.__setattr__(self, "dt_s", float(self.dt_s))
+
+    def _check_horizon(self) -> None:
         if isinstance(self.horizon, bool) or not isinstance(self.horizon, int) or self.horizon < 1:
             raise MpcConfigError(f"horizon: expected an integer >= 1, got {self.horizon!r}", field="horizon")
         if not (isinstance(self.dt_s, (int, float)) and abs(float(self.dt_s) - P.STEP_S) < 1e-12):
             raise MpcConfigError(f"dt_s: expected {P.STEP_S} (the FMU communication step), got {self.dt_s!r}",
                                  field="dt_s")
+
+    def _check_bounds(self) -> None:
+        """The bound pairs (2c)-(2f): lower below upper, a missing lower one mirrored; standing still
+        allowed and every motor able to brake."""
+        n, nt = P.N_MOTORS, P.N_TORQUES
         pairs = (("theta", "_rad", n), ("theta_dot", "_rad_s", n), ("theta_ddot", "_rad_s2", n), ("tau", "_mnm", nt))
         for stem, unit, size in pairs:
             hi_name, lo_name = f"{stem}_max{unit}", f"{stem}_min{unit}"
@@ -173,6 +187,9 @@ class MpcConfig:
                 raise MpcConfigError(
                     f"theta_ddot bounds[{i}]: expected min < 0 < max (every motor must brake), got [{a}, {b}]",
                     field="theta_ddot_max_rad_s2" if b <= 0.0 else "theta_ddot_min_rad_s2", index=i)
+
+    def _check_weights(self) -> None:
+        n, nt = P.N_MOTORS, P.N_TORQUES
         for name, size in (("w_p", 3), ("w_t", nt), ("w_a", n), ("w_sigma", nt)):
             vec = _vector(name, getattr(self, name), size)
             if any(v < 0.0 for v in vec):
@@ -186,6 +203,9 @@ class MpcConfig:
         if min(self.w_sigma) <= 0.0:
             raise MpcConfigError(f"w_sigma: expected weights > 0 (the slacks must cost), got {list(self.w_sigma)}",
                                  field="w_sigma")
+
+    def _check_path(self) -> None:
+        """The path of eq. (4), s_ref, the tolerances and the viability factor."""
         positive = {"path_radius_m": self.path_radius_m, "path_period_s": self.path_period_s,
                     "feasibility_tol": self.feasibility_tol, "fallback_tol_rad": self.fallback_tol_rad}
         for name, value in positive.items():
@@ -202,6 +222,9 @@ class MpcConfig:
             raise MpcConfigError(
                 f"viability_factor: expected a finite number >= 1 (below 1 the braking set is not "
                 f"control-invariant), got {self.viability_factor!r}", field="viability_factor")
+
+    def _check_solver(self) -> None:
+        """The named choices (backend, solver mode, velocity anchor) and the iteration counts."""
         if self.backend not in QP_BACKENDS:
             raise MpcConfigError(f"backend: expected one of {list(QP_BACKENDS)}, got {self.backend!r}",
                                  field="backend")
@@ -216,6 +239,9 @@ class MpcConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise MpcConfigError(f"{name}: expected an integer >= 1, got {value!r}", field=name)
+
+    def _check_timing(self) -> None:
+        """The solve-time budget and the measurement delay."""
         budget = self.solve_time_budget_s
         if budget is not None:
             if isinstance(budget, bool) or not (isinstance(budget, (int, float)) and math.isfinite(budget)
@@ -229,7 +255,6 @@ class MpcConfig:
             raise MpcConfigError(f"measurement_delay_steps: expected {ECHO_DELAY} (from the echo) or an integer "
                                  f"from 0 to {MAX_MEASUREMENT_DELAY_STEPS}, got {delay!r}",
                                  field="measurement_delay_steps")
-        object.__setattr__(self, "dt_s", float(self.dt_s))
 
     # --- derived quantities -----------------------------------------------------------------------
 

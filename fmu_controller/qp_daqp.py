@@ -131,14 +131,7 @@ class DaqpQp:
         # DAQP's answer; the controller checks every answer against the true constraints anyway.
         if not math.isfinite(float(qp.g.sum())):
             return _failed("daqp: non-finite QP data", m + ns, nh + 2 * ns)
-        kept = self._kept_hard_rows(qp)
-        if kept.size:
-            a_kept = qp.a_hard[kept]
-            # DAQP takes a missing bound as +-DAQP_INF; an IEEE inf turns its arithmetic into NaN.
-            bu = np.concatenate([qp.ub, np.minimum(qp.ub_hard[kept], _DAQP_INF)])
-            bl = np.concatenate([qp.lb, np.maximum(qp.lb_hard[kept], -_DAQP_INF)])
-        else:
-            a_kept, bu, bl = self._no_rows, qp.ub, qp.lb
+        kept, a_kept, bu, bl = self._hard_rows(qp)
         # Warm start (casadi signs: > 0 upper bound active, < 0 lower).
         sense = _sense(lam_x0[:m] if not kept.size else np.concatenate([lam_x0[:m], lam_a0[kept]]))
         soft_duals = lam_a0[nh:nh + 2 * ns]
@@ -178,26 +171,44 @@ class DaqpQp:
                 keep = ((side > 0) & (above >= -tol)) | ((side < 0) & (below >= -tol))
                 new_side[keep] = side[keep]
             if new_side is side or np.array_equal(new_side, side):
-                y = np.minimum(np.maximum(y, qp.lb), qp.ub)  # screened rows hold for every y in the box
-                lam_a = np.zeros(nh + 2 * ns)
-                if kept.size:
-                    lam_a[kept] = lam[m:]
-                if n_in_s:
-                    sigma = np.maximum(0.0, np.maximum(above, below))
-                    lam_a[nh:nh + ns] = np.where(side > 0, qp.w_soft * sigma, 0.0)
-                    lam_a[nh + ns:] = np.where(side < 0, -qp.w_soft * sigma, 0.0)
-                    scaled_sigma = sigma / SIGMA_SCALE
-                else:
-                    scaled_sigma = self._zero_soft
-                return QpSolution(x=np.concatenate([y, scaled_sigma]),
-                                  lam_x=np.concatenate([lam[:m], self._zero_soft]), lam_a=lam_a, success=True,
-                                  return_status=f"daqp: optimal ({kept.size} of {nh} hard rows, "
-                                                f"{n_in_s} torque rows beyond their bounds)",
-                                  iterations=int(info.get("iterations", 0)))
+                return self._solution(qp, y, lam, kept, side, n_in_s, above, below, info)
             side = new_side
             sense = _sense(lam)
         return _failed(f"daqp: no consistent set of violated torque rows in {self.soft_iterations} guesses",
                        m + ns, nh + 2 * ns)
+
+    def _hard_rows(self, qp: DenseQp) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(kept row indices, their rows, upper and lower bounds of box and kept rows) for DAQP."""
+        kept = self._kept_hard_rows(qp)
+        if not kept.size:
+            return kept, self._no_rows, qp.ub, qp.lb
+        # DAQP takes a missing bound as +-DAQP_INF; an IEEE inf turns its arithmetic into NaN.
+        bu = np.concatenate([qp.ub, np.minimum(qp.ub_hard[kept], _DAQP_INF)])
+        bl = np.concatenate([qp.lb, np.maximum(qp.lb_hard[kept], -_DAQP_INF)])
+        return kept, qp.a_hard[kept], bu, bl
+
+    def _solution(self, qp: DenseQp, y: np.ndarray, lam: np.ndarray, kept: np.ndarray, side: np.ndarray,
+                  n_in_s: int, above: np.ndarray, below: np.ndarray, info: dict) -> QpSolution:
+        """The answer once the guessed set of violated torque rows is consistent: y clipped to the
+        box, the slacks of the rows in that set, and casadi-signed multipliers of the full QP."""
+        m, ns = self.m, self.n_soft
+        nh = qp.a_hard.shape[0]
+        y = np.minimum(np.maximum(y, qp.lb), qp.ub)  # screened rows hold for every y in the box
+        lam_a = np.zeros(nh + 2 * ns)
+        if kept.size:
+            lam_a[kept] = lam[m:]
+        if n_in_s:
+            sigma = np.maximum(0.0, np.maximum(above, below))
+            lam_a[nh:nh + ns] = np.where(side > 0, qp.w_soft * sigma, 0.0)
+            lam_a[nh + ns:] = np.where(side < 0, -qp.w_soft * sigma, 0.0)
+            scaled_sigma = sigma / SIGMA_SCALE
+        else:
+            scaled_sigma = self._zero_soft
+        return QpSolution(x=np.concatenate([y, scaled_sigma]),
+                          lam_x=np.concatenate([lam[:m], self._zero_soft]), lam_a=lam_a, success=True,
+                          return_status=f"daqp: optimal ({kept.size} of {nh} hard rows, "
+                                        f"{n_in_s} torque rows beyond their bounds)",
+                          iterations=int(info.get("iterations", 0)))
 
 
 def _sense(lam: np.ndarray) -> np.ndarray:

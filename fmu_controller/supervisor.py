@@ -159,12 +159,24 @@ class Supervisor:
         """
         if not self.config.enabled or self.tripped:
             return self.fault
-        cfg = self.config
         fresh = echo is None or self._last_echo is None or echo > self._last_echo
         if echo is not None and fresh:
             self._last_echo = echo
         self._age = 0 if fresh else self._age + 1
         self._stale.append(0 if fresh else 1)
+        if (self._judge_echo(k, echo, fresh, point_known, unreachable, plan_age)
+                or (tau_meas is not None and self._judge_torque(k, tau_meas))):
+            return self.fault
+        if theta_meas is None or point is None or not np.all(np.isfinite(theta_meas)):
+            return self.fault
+        if self._judge_motion(k, theta_meas, point, fresh):
+            return self.fault
+        return self._judge_tracking(k, theta_meas, point)
+
+    def _judge_echo(self, k: int, echo: tuple[int, int] | None, fresh: bool, point_known: bool, unreachable: bool,
+                    plan_age: int | None) -> FaultCode:
+        """The link: an unknown or unreachable point, an old plan, the echo's age and stale rate."""
+        cfg = self.config
         if not point_known:
             return self._trip(k, FaultCode.ECHO_AGE, f"echo names plan step {echo[0]} point {echo[1]}, "
                                                      f"which this controller has not stored")
@@ -186,16 +198,24 @@ class Supervisor:
             if rate > cfg.stale_rate:
                 return self._trip(k, FaultCode.STALE_RATE, f"stale rate {rate:.2f} > {cfg.stale_rate:g} "
                                                            f"(sup_stale_rate)")
-        if tau_meas is not None:
-            tau = np.asarray(tau_meas, dtype=float)
-            worst = float(np.max(np.abs(tau))) if tau.size else 0.0
-            over = not math.isfinite(worst) or worst > cfg.torque_limit_mnm
-            self._torque_run = self._torque_run + 1 if over else 0
-            if self._torque_run >= cfg.torque_steps:
-                return self._trip(k, FaultCode.TORQUE, f"torque {worst:.3g} mN.m > {cfg.torque_limit_mnm:g} mN.m "
-                                                       f"(sup_torque_limit) for {self._torque_run} steps")
-        if theta_meas is None or point is None or not np.all(np.isfinite(theta_meas)):
-            return self.fault
+        return FaultCode.NONE
+
+    def _judge_torque(self, k: int, tau_meas: np.ndarray) -> FaultCode:
+        """The measured torques: over the limit (or not finite) for torque_steps steps in a row."""
+        cfg = self.config
+        tau = np.asarray(tau_meas, dtype=float)
+        worst = float(np.max(np.abs(tau))) if tau.size else 0.0
+        over = not math.isfinite(worst) or worst > cfg.torque_limit_mnm
+        self._torque_run = self._torque_run + 1 if over else 0
+        if self._torque_run >= cfg.torque_steps:
+            return self._trip(k, FaultCode.TORQUE, f"torque {worst:.3g} mN.m > {cfg.torque_limit_mnm:g} mN.m "
+                                                   f"(sup_torque_limit) for {self._torque_run} steps")
+        return FaultCode.NONE
+
+    def _judge_motion(self, k: int, theta_meas: np.ndarray, point: PlanPoint, fresh: bool) -> FaultCode:
+        """The motors: the gap to the plan point, and the share of the planned motion that did not
+        arrive over the last MOTION_WINDOW fresh echoes."""
+        cfg = self.config
         signed = theta_meas - point.theta
         gap = float(np.max(np.abs(signed)))
         if gap > cfg.motor_gap_rad:
@@ -218,6 +238,11 @@ class Supervisor:
                                       f"motor {MOTOR_NAMES[m]}: {share[m]:.3f} of its planned motion "
                                       f"({size[m]:.3g} rad) did not arrive > {cfg.motion_share:g} "
                                       f"(sup_motion_share)")
+        return FaultCode.NONE
+
+    def _judge_tracking(self, k: int, theta_meas: np.ndarray, point: PlanPoint) -> FaultCode:
+        """The tool tip against the path point the plan point aims at. Returns the (latched) fault."""
+        cfg = self.config
         tip = np.asarray(K.tip_position_np(theta_meas))
         ref = np.asarray(K.path_point(point.xi, *self._path))
         err = float(np.max(np.abs(tip - ref)))

@@ -50,15 +50,14 @@ same way, without counting: nobody sent a command (at start the motors hold ``th
 from __future__ import annotations
 
 import logging
-import math
-from dataclasses import dataclass
 from typing import Callable, Sequence
 
 import numpy as np
 
 from plant_models import params as P
-from plant_models.layout import Layout
+from plant_models.plant_outputs import N_OUTPUTS, OUTPUT_LAYOUT, PlantOutputs  # noqa: F401 - public here
 from plant_models.plant_params import N_TENDONS, PlantConfigError, PlantParams
+from plant_models.tip_position import tip_from_joints
 
 _LOG = logging.getLogger(__name__)
 
@@ -75,44 +74,6 @@ _MOTOR_BOUNDS_RAD = np.asarray(P.THETA_MAX_RAD, dtype=float)
 _NOISE_BLOCK = 1024  # steps of torque noise drawn per generator call
 # The (10,) command [theta_cmd, theta_dot_cmd] → the six motors' positions, then velocities.
 _COMMAND_TO_MOTORS = np.array([0, 1, 2, 3, 4, 4, 5, 6, 7, 8, 9, 9])
-
-
-#: Layout of the plant's output vector (the plant spec lists the variables in this order).
-OUTPUT_LAYOUT = Layout([("theta", P.N_MOTORS), ("theta_dot", P.N_MOTORS), ("tau_mnm", P.N_TORQUES),
-                        ("q", P.N_JOINTS), ("tip", 3)])
-N_OUTPUTS = OUTPUT_LAYOUT.size
-
-
-@dataclass(frozen=True, eq=False)
-class PlantOutputs:
-    """What the plant reports after a step, as views into one read-only (27,) vector.
-
-    ``theta`` (5,) rad and ``theta_dot`` (5,) rad/s: measured motor positions and velocities of
-    R, e1, e2, W, j1. ``tau_mnm`` (6,): measured motor torques, mN·m, TORQUE_NAMES order. ``q`` (8,)
-    rad: true joint angles, JOINT_NAMES order. ``tip`` (3,) m: true tip position in the base frame.
-    """
-
-    vector: np.ndarray  # (27,) theta, theta_dot, tau_mnm, q, tip (OUTPUT_LAYOUT); read-only
-
-    @property
-    def theta(self) -> np.ndarray:
-        return self.vector[OUTPUT_LAYOUT["theta"]]
-
-    @property
-    def theta_dot(self) -> np.ndarray:
-        return self.vector[OUTPUT_LAYOUT["theta_dot"]]
-
-    @property
-    def tau_mnm(self) -> np.ndarray:
-        return self.vector[OUTPUT_LAYOUT["tau_mnm"]]
-
-    @property
-    def q(self) -> np.ndarray:
-        return self.vector[OUTPUT_LAYOUT["q"]]
-
-    @property
-    def tip(self) -> np.ndarray:
-        return self.vector[OUTPUT_LAYOUT["tip"]]
 
 
 class TendonPlant:
@@ -378,7 +339,7 @@ class TendonPlant:
         """The (27,) output vector of the current state (OUTPUT_LAYOUT), read-only."""
         q = [self._th[0] / P.ROLL_REDUCTION] + self._joint.tolist()
         out = OUTPUT_LAYOUT.pack({"theta": self._th[:P.N_MOTORS], "theta_dot": self._om[:P.N_MOTORS],
-                                  "tau_mnm": self._tau_meas_mnm, "q": q, "tip": _tip_from_joints(q)})
+                                  "tau_mnm": self._tau_meas_mnm, "q": q, "tip": tip_from_joints(q)})
         out.flags.writeable = False
         return out
 
@@ -435,32 +396,3 @@ def _checked_theta0(theta0: Sequence[float] | None) -> np.ndarray:
         raise PlantConfigError(f"theta0: expected {P.N_MOTORS} finite motor positions within "
                                f"±{list(P.THETA_MAX_RAD)} rad, got {np.asarray(theta0).tolist()}")
     return value
-
-
-# The chain of plant_models.kinematics (roll about z, then pitch y, y, yaw x, x, wrist pitch y,
-# jaw yaw x about the mean of both jaws) in plain floats: right-multiplying the frame by a rotation
-# about one local axis mixes only two of its columns. 6x faster than the generic version on
-# floats; tests/plant_models/test_transmission.py checks it against
-# kinematics.tip_position_from_joints.
-_CHAIN = (("y", P.ELBOW_LINK_M), ("y", P.ELBOW_LINK_M), ("x", P.ELBOW_LINK_M), ("x", P.ELBOW_LINK_M),
-          ("y", P.WRIST_LINK_M))
-
-
-def _tip_from_joints(q: Sequence[float]) -> list[float]:
-    """True tip position [x, y, z] m of joint angles ``q`` (8, JOINT_NAMES order, rad)."""
-    c, s = math.cos(q[0]), math.sin(q[0])  # roll about z: the link after it has length 0
-    col0, col1, col2 = (c, s, 0.0), (-s, c, 0.0), (0.0, 0.0, 1.0)
-    px = py = pz = 0.0
-    for (axis, link), angle in zip(_CHAIN, q[1:6]):
-        c, s = math.cos(angle), math.sin(angle)
-        if axis == "y":
-            col0, col2 = ((c * col0[0] - s * col2[0], c * col0[1] - s * col2[1], c * col0[2] - s * col2[2]),
-                          (s * col0[0] + c * col2[0], s * col0[1] + c * col2[1], s * col0[2] + c * col2[2]))
-        else:
-            col1, col2 = ((c * col1[0] + s * col2[0], c * col1[1] + s * col2[1], c * col1[2] + s * col2[2]),
-                          (c * col2[0] - s * col1[0], c * col2[1] - s * col1[1], c * col2[2] - s * col1[2]))
-        px, py, pz = px + col2[0] * link, py + col2[1] * link, pz + col2[2] * link
-    jaw = 0.5 * (q[6] + q[7])  # jaw yaw about x
-    c, s = math.cos(jaw), math.sin(jaw)
-    tip_dir = (c * col2[0] - s * col1[0], c * col2[1] - s * col1[1], c * col2[2] - s * col1[2])
-    return [px + tip_dir[0] * P.JAW_LENGTH_M, py + tip_dir[1] * P.JAW_LENGTH_M, pz + tip_dir[2] * P.JAW_LENGTH_M]

@@ -11,7 +11,8 @@ from plant_models import kinematics as K
 from plant_models import params as P
 from plant_models.plant_params import (PAPER_TABLE1_TEST_RMSE_MNM, TENDON_NAMES, PlantConfigError,
                                        PlantParams)
-from plant_models.transmission import OUTPUT_LAYOUT, TendonPlant, _tip_from_joints
+from plant_models.tip_position import tip_from_joints
+from plant_models.transmission import OUTPUT_LAYOUT, TendonPlant
 
 DT = P.STEP_S
 W = P.MOTOR_NAMES.index("W")
@@ -71,7 +72,7 @@ def test_rigid_backlash_free_tendons_give_the_nominal_kinematics():
 def test_fast_forward_kinematics_matches_the_generic_chain():
     rng = np.random.default_rng(0)
     for q in rng.uniform(-1.2, 1.2, (50, P.N_JOINTS)):
-        np.testing.assert_allclose(_tip_from_joints(q.tolist()), K.tip_position_from_joints(list(q)),
+        np.testing.assert_allclose(tip_from_joints(q.tolist()), K.tip_position_from_joints(list(q)),
                                    rtol=0, atol=1e-15)
 
 

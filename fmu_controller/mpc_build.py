@@ -1,0 +1,99 @@
+"""What the MPC controller is built from, once: its compiled step functions (and their bundling
+into TendonMpc.fmu), the posture table of the path, the compiled torque networks, and the index
+arrays that shift a warm start by one stage. Nothing here runs in the 10 ms step.
+"""
+
+from __future__ import annotations
+
+import functools
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from fmu_controller.answer_check import answer_check_function
+from fmu_controller.compiled_function import CompiledVectorFunction, bundle_libraries
+from fmu_controller.errors import MpcConfigError
+from fmu_controller.mpc_config import MpcConfig
+from fmu_controller.mpc_problem import NM
+from fmu_controller.solve_path import qp_parts_function
+from fmu_controller.torque_model import DEFAULT_HIDDEN, TorqueModel
+from fmu_controller.torque_networks_compiled import CompiledTorqueNetworks, linearization_compiled, \
+    plan_torque_compiled
+from plant_models import kinematics as K
+from plant_models import params as P
+
+#: Points of the inverse-kinematics posture table along the path (xi in [0, 1]).
+POSTURE_TABLE_POINTS = 161
+
+
+class TorqueLinearizer(Protocol):
+    """The part of :class:`~fmu_controller.torque_model.TorqueModel` the MPC uses (mN·m)."""
+
+    def evaluate(self, theta: Any, theta_dot: Any) -> np.ndarray: ...
+
+    def linearize(self, theta: Any, theta_dot: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]: ...
+
+
+def precompile(horizon: int = 10, dt: float = P.STEP_S) -> list[CompiledVectorFunction]:
+    """Compile the controller's per-step functions for ``horizon`` into the on-disk cache, so the
+    first controller built on this machine does not wait for the compiler (~6 s). Returns them
+    (``.compiled``/``.reason`` tell whether a compiler was found)."""
+    return [CompiledVectorFunction(qp_parts_function(horizon, dt)), CompiledVectorFunction(answer_check_function(horizon, dt)),
+            linearization_compiled(*DEFAULT_HIDDEN),
+            plan_torque_compiled(horizon, *DEFAULT_HIDDEN)]
+
+
+def bundle_compiled(staged_package: Path) -> None:
+    """Build hook of TendonMpc.fmu: ship the default horizon's compiled step functions inside the
+    staged ``fmu_controller`` package (:func:`~fmu_controller.compiled_function.bundle_libraries`)."""
+    bundle_libraries(precompile(), staged_package)
+
+
+@functools.lru_cache(maxsize=8)
+def posture_table(radius_m: float, z_m: float, alpha_f_rad: float, points: int = POSTURE_TABLE_POINTS) -> np.ndarray:
+    """(points, 5) motor positions reaching P_d(xi) on a uniform xi grid over [0, 1], rad.
+
+    Inverse kinematics chained from the straight tool (theta = 0) along the path, with its
+    null-space pull toward the previous point: the redundancy resolution the posture term holds.
+    """
+    xis = np.linspace(0.0, 1.0, points)
+    out = np.empty((points, NM))
+    guess = None
+    for i, xi in enumerate(xis):
+        guess = K.inverse_kinematics(K.path_point(xi, radius_m, z_m, alpha_f_rad), guess)
+        out[i] = guess
+    out.setflags(write=False)
+    return out
+
+
+def configured_posture_table(config: MpcConfig) -> np.ndarray:
+    """:func:`posture_table` of the configured path; MpcConfigError naming the path fields if unreachable."""
+    try:
+        return posture_table(config.path_radius_m, config.path_z_m, config.path_alpha_f_rad)
+    except K.InverseKinematicsError as exc:
+        # The message goes to FMU logs, whose importers treat it as a printf format: no percent sign.
+        raise MpcConfigError(
+            f"path_radius_m, path_z_m: expected a path inside the workspace (every point reachable within "
+            f"the motor bounds), got path_radius_m = {config.path_radius_m!r}, path_z_m = {config.path_z_m!r}"
+        ) from exc
+
+
+def compiled_networks(model: Any, n: int) -> CompiledTorqueNetworks | None:
+    """The compiled evaluators of ``model`` if it is a plain TorqueModel (a subclass may evaluate
+    differently) and a compiler or a shipped library was found, else None."""
+    if type(model) is not TorqueModel:
+        return None
+    networks = CompiledTorqueNetworks(model, n)
+    return networks if networks.compiled else None
+
+
+def shift_index(groups: list[tuple[int, int]]) -> np.ndarray:
+    """Index array that shifts stage-major groups (size per stage, stages) by one stage, repeating the last."""
+    out, start = [], 0
+    for size, stages in groups:
+        for k in range(stages):
+            src = min(k + 1, stages - 1)
+            out.extend(range(start + src * size, start + (src + 1) * size))
+        start += size * stages
+    return np.array(out, dtype=int)
