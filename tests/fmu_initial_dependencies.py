@@ -98,8 +98,12 @@ def _same(a: Any, b: Any) -> bool:
     return a == b
 
 
-def check(fmu_path: str, *, parameters: Mapping[str, Any] | None = None) -> tuple[list[str], set[str]]:
-    """``(problems, noisy outputs)`` for the FMU at ``fmu_path``, ``parameters`` set in every case."""
+def check(fmu_path: str, *, parameters: Mapping[str, Any] | None = None,
+          wall_clock: Sequence[str] = ()) -> tuple[list[str], set[str]]:
+    """``(problems, noisy outputs)`` for the FMU at ``fmu_path``, ``parameters`` set in every case.
+
+    ``wall_clock``: outputs that count what the wall clock did (a link's drops, round trips), which
+    no perturbation can tell from an input's effect; they are left out like the noisy ones."""
     from fmpy import read_model_description
 
     from cosim.core.isolation import run_in_subprocess
@@ -112,7 +116,7 @@ def check(fmu_path: str, *, parameters: Mapping[str, Any] | None = None) -> tupl
     cases = [{v.name: value} for v in inputs for value in _perturbations(v)]
     results = run_in_subprocess(initial_outputs, fmu_path, dict(parameters or {}), [{}, {}] + cases)
     base, again = results[0], results[1]
-    noisy = {n for n in base if not _same(base[n], again[n])}
+    noisy = {n for n in base if not _same(base[n], again[n])} | set(wall_clock)
     observed: dict[str, set[str]] = {n: set() for n in base}
     for case, outputs in zip(cases, results[2:]):
         for name, value in outputs.items():

@@ -172,8 +172,12 @@ def test_initial_outputs_depend_on_no_input_as_the_model_description_says(projec
     no output; the first state comes from the robot, which sees no input before the first step.
     Torque noise off: the first state may be the robot's next tick (a new noise sample) instead of
     the one HELLO found; at rest at theta0 every tick is the same state without noise."""
-    problems, noisy = check(str(project_fmus / "HilAdapter.fmu"), parameters={"port": robot, "tau_noise_scale": 0.0})
-    assert problems == [] and noisy <= {"rtt"}
+    # The link's counters and round trip follow the wall clock (a datagram late on a loaded
+    # machine is dropped), not the inputs: left out of the perturbation check.
+    timing = ("rtt", "dropped_packets", "auth_dropped", "stale_samples", "link_status")
+    problems, noisy = check(str(project_fmus / "HilAdapter.fmu"), parameters={"port": robot, "tau_noise_scale": 0.0},
+                            wall_clock=timing)
+    assert problems == [] and noisy <= set(timing)
 
 
 def test_no_robot_fails_initialisation(project_fmus, tmp_path):
