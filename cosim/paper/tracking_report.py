@@ -2,7 +2,8 @@
 
 Read from the run's ``trajectory.csv`` (columns ``controller.*`` and ``plant.*``; see
 :mod:`cosim.core.run_log`), after the run, so a failed or interrupted run still gets a report of
-what it logged (marked ``incomplete``).
+what it logged (marked ``incomplete``). The log is read by :mod:`cosim.paper.trajectory`, the plots
+drawn by :mod:`cosim.paper.tracking_plots` (both re-exported here).
 
 Row timing (fmu_controller.controller_spec): the row at t_k+1 holds the plant's state measured
 at t_k+1 and the controller's ``p_ref`` = P_d(xi_k+1), the point the step's command aimed at.
@@ -28,114 +29,26 @@ step) are reported as they are.
 
 from __future__ import annotations
 
-import csv
-import dataclasses
-import logging
 import math
-import re
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, Callable, Mapping
 
 import numpy as np
 
-from cosim.core.errors import CosimError
 from cosim.paper.summary import SUMMARY_JSON, MeasuredViolations, SolveTimes, Summary, TrackingBounds, Violations
+from cosim.paper.tracking_plots import plot_tracking
+from cosim.paper.trajectory import ReportError, Trajectory, measurement_reference, read_trajectory
 from plant_models.kinematics import tip_position_np
 from plant_models.params import MOTOR_NAMES, STEP_S, THETA_MAX_RAD, TORQUE_NAMES
 
-log = logging.getLogger(__name__)
+__all__ = ["BOUND_PARAMETERS", "VIOLATION_RTOL", "ReportError", "TrackingReport", "Trajectory", "bounds_from_system",
+           "plot_tracking", "read_trajectory", "report_for_run", "summarize", "summary_of", "write_tracking_report"]
 
 #: Relative tolerance above a bound before a value counts as a violation.
 VIOLATION_RTOL = 1e-9
 #: Controller FMU parameters the bounds come from (names fixed by the controller FMU).
 BOUND_PARAMETERS = ("tau_max", "theta_dot_max", "theta_ddot_max") + tuple(f"theta_max_{m}" for m in MOTOR_NAMES)
-_HEADER = re.compile(r"^(\S+) \[(.*)\]$")
-
-
-class ReportError(CosimError):
-    """The trajectory cannot be reported on (no such file, no header, a required column missing)."""
-
-
-@dataclass(frozen=True, kw_only=True)
-class Trajectory:
-    """A run's log: ``time_s`` (n,) and ``columns`` {``component.variable``: (n,) float}."""
-
-    time_s: np.ndarray
-    columns: Mapping[str, np.ndarray]
-    units: Mapping[str, str]
-    source: Path | None = None
-    text: Mapping[str, tuple[str, ...]] = dataclasses.field(default_factory=dict)  # String columns
-
-    @property
-    def n_rows(self) -> int:
-        return int(self.time_s.shape[0])
-
-    def get(self, name: str) -> np.ndarray | None:
-        return self.columns.get(name)
-
-    def stack(self, names: Sequence[str]) -> np.ndarray | None:
-        """(n, len(names)) of the named columns, or None if any is missing."""
-        cols = [self.columns.get(n) for n in names]
-        if any(c is None for c in cols):
-            return None
-        return np.stack(cols, axis=-1) if cols else None  # type: ignore[arg-type]
-
-
-def read_trajectory(path: Path) -> Trajectory:
-    """Read a ``trajectory.csv``; a truncated last row (a killed run) is dropped.
-
-    Text columns (String outputs such as a supervisor's ``fault_reason``; their first cell, at
-    t_0, is not a number) go to :attr:`Trajectory.text`; every other cell must be a number.
-
-    Raises:
-        ReportError: no such file, no valid header, or a cell of a numeric column that is no number.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise ReportError(f"trajectory {path} does not exist")
-    with path.open(newline="") as f:
-        lines = list(csv.reader(f))
-    if not lines or not lines[0] or lines[0][0] != "time [s]":
-        raise ReportError(f"{path}: expected a header starting with 'time [s]', got {lines[:1]}")
-    names, units = [], {}
-    for head in lines[0][1:]:
-        m = _HEADER.match(head)
-        if m is None:
-            raise ReportError(f"{path}: header column {head!r}: expected 'component.variable [unit]'")
-        names.append(m.group(1))
-        units[m.group(1)] = m.group(2)
-    width = len(names) + 1
-    body = lines[1:]
-    if body and len(body[-1]) != width:  # the last row of a killed run may be half written
-        log.warning("%s: dropping the incomplete last row %d (%d cells)", path, len(lines), len(body[-1]))
-        body = body[:-1]
-    for i, row in enumerate(body, start=2):
-        if len(row) != width:
-            raise ReportError(f"{path}: row {i}: expected {width} cells, got {len(row)}")
-
-    def is_number(cell: str) -> bool:
-        try:
-            float(cell)
-        except ValueError:
-            return False
-        return True
-
-    text_cols = {j for j in range(1, width) if body and not is_number(body[0][j])}
-    numeric = [j for j in range(width) if j not in text_cols]
-    rows: list[list[float]] = []
-    for i, row in enumerate(body, start=2):
-        try:
-            rows.append([float(row[j]) for j in numeric])
-        except ValueError as exc:
-            if i == len(body) + 1:  # a last row cut inside its final cell
-                log.warning("%s: dropping the incomplete last row %d (%s)", path, i, exc)
-                break
-            raise ReportError(f"{path}: row {i}: expected a number in every numeric column ({exc})") from exc
-    data = np.array(rows, dtype=float).reshape(len(rows), len(numeric))
-    cols = {names[j - 1]: data[:, c].copy() for c, j in enumerate(numeric) if j > 0}
-    text = {names[j - 1]: tuple(row[j] for row in body[:len(rows)]) for j in sorted(text_cols)}
-    return Trajectory(time_s=data[:, 0].copy(), columns=cols, units=units, source=path, text=text)
 
 
 # --- bounds from a system ----------------------------------------------------------------------
@@ -200,14 +113,76 @@ def _axis_max_mm(err: np.ndarray | None) -> tuple[float | None, float | None, fl
     return x, y, z
 
 
-def _measurement_reference(p_ref: np.ndarray | None, p_meas: np.ndarray | None) -> np.ndarray | None:
-    """(rows, 3) the reference each row's measured state is judged against (module docstring):
-    ``p_ref_meas`` of the next row; the last row, which no step read, keeps its own ``p_ref``."""
-    if p_ref is None or p_meas is None:
-        return p_ref
-    out = p_ref.copy()
-    out[:-1] = p_meas[1:]
-    return out
+def _motion_window(xi: np.ndarray) -> tuple[int | None, slice]:
+    """k_act, the first step where xi reaches 1 (None if never), and the motion's rows 1 .. k_act."""
+    reached = np.nonzero(xi[1:] >= 1.0)[0]
+    k_act = int(reached[0]) + 1 if reached.size else None
+    return k_act, slice(1, (k_act + 1) if k_act is not None else xi.shape[0])
+
+
+def _tracking_errors(traj: Trajectory, motion: slice, c: Callable[[str], str], p: Callable[[str], str]
+                     ) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray | None]:
+    """(err, err_row, err_true), each (motion rows, 3) m or None: nominal P(theta) against the
+    reference the measurement answers and against the row's p_ref, and the true tip against the former."""
+    theta = traj.stack([p(f"theta_{m}") for m in MOTOR_NAMES])
+    p_ref = traj.stack([c(f"p_ref_{a}") for a in "xyz"])
+    tip = traj.stack([p(f"tip_{a}") for a in "xyz"])
+    p_meas = traj.stack([c(f"p_ref_meas_{a}") for a in "xyz"])
+    judged = measurement_reference(p_ref, p_meas)
+    err_row = (tip_position_np(theta[motion]) - p_ref[motion]) if theta is not None and p_ref is not None else None
+    err = (tip_position_np(theta[motion]) - judged[motion]) if theta is not None and judged is not None else None
+    err_true = (tip[motion] - judged[motion]) if tip is not None and judged is not None else None
+    return err, err_row, err_true
+
+
+def _abs_max(values: np.ndarray | None) -> float | None:
+    return float(np.max(np.abs(values))) if values is not None and values.size else None
+
+
+def _bound_checks(traj: Trajectory, bounds: TrackingBounds, every: slice, c: Callable[[str], str],
+                  p: Callable[[str], str], step_s: float
+                  ) -> tuple[Violations, MeasuredViolations, float | None, float | None]:
+    """The commanded and measured bound violations over ``every`` step, and the largest measured
+    and planned |torque| (mN·m, None without data)."""
+    theta = traj.stack([p(f"theta_{m}") for m in MOTOR_NAMES])
+    theta_dot = traj.stack([p(f"theta_dot_{m}") for m in MOTOR_NAMES])
+    tau = traj.stack([p(f"tau_{m}") for m in TORQUE_NAMES])
+    cmd = {key: traj.stack([c(f"{key}_cmd_{m}") for m in MOTOR_NAMES]) for key in ("theta", "theta_dot", "theta_ddot")}
+    theta_max = np.asarray(bounds.theta_max_rad)
+    sel = lambda a: a[every] if a is not None else None  # noqa: E731
+    tau_steps = sel(tau)
+    tau_abs = _abs_max(tau_steps)
+    # The torque the controller planned with (the linearized networks): what the MPC itself held,
+    # beside the measured torque, which adds model error and sensor noise.
+    tau_model_abs = _abs_max(sel(traj.stack([c(f"tau_pred_{m}") for m in TORQUE_NAMES])))
+    violations = Violations(
+        theta=_count_beyond(sel(cmd["theta"]), theta_max),
+        theta_dot=_count_beyond(sel(cmd["theta_dot"]), bounds.theta_dot_max_rad_s),
+        theta_ddot=_count_beyond(sel(cmd["theta_ddot"]), bounds.theta_ddot_max_rad_s2),
+        tau=_count_beyond(tau_steps, bounds.tau_max_mnm),
+        tau_excess_max_mNm=(_num(max(tau_abs - bounds.tau_max_mnm, 0.0)) if tau_abs is not None else None),
+    )
+    acc_measured = np.diff(theta_dot, axis=0) / step_s if theta_dot is not None else None  # row k+1 - row k
+    measured = MeasuredViolations(
+        theta=_count_beyond(sel(theta), theta_max),
+        theta_dot=_count_beyond(sel(theta_dot), bounds.theta_dot_max_rad_s),
+        theta_ddot=_count_beyond(acc_measured, bounds.theta_ddot_max_rad_s2),
+    )
+    return violations, measured, tau_abs, tau_model_abs
+
+
+def _window_stat(col: np.ndarray | None, fn: Any, where: slice) -> float | None:
+    """``fn`` of a column over ``where``; None without the column or rows."""
+    if col is None or col[where].size == 0:
+        return None
+    return _num(fn(col[where]))
+
+
+def _solve_times(solve: np.ndarray | None, every: slice) -> SolveTimes | None:
+    if solve is None or not solve[every].size:
+        return None
+    s = solve[every]
+    return SolveTimes(median=_num(np.median(s)), p99=_num(np.percentile(s, 99)), max=_num(np.max(s)))
 
 
 def summary_of(traj: Trajectory, *, bounds: TrackingBounds, test: int | None = None, T_s: float | None = None,
@@ -229,59 +204,10 @@ def summary_of(traj: Trajectory, *, bounds: TrackingBounds, test: int | None = N
         raise ReportError(f"{traj.source}: no column {c('xi')!r}: not a closed-loop trajectory")
     n = traj.n_rows
     steps = max(n - 1, 0)
-    reached = np.nonzero(xi[1:] >= 1.0)[0]
-    k_act = int(reached[0]) + 1 if reached.size else None
-    motion = slice(1, (k_act + 1) if k_act is not None else n)
+    k_act, motion = _motion_window(xi)
     every = slice(1, n)
-
-    theta = traj.stack([p(f"theta_{m}") for m in MOTOR_NAMES])
-    theta_dot = traj.stack([p(f"theta_dot_{m}") for m in MOTOR_NAMES])
-    tau = traj.stack([p(f"tau_{m}") for m in TORQUE_NAMES])
-    p_ref = traj.stack([c(f"p_ref_{a}") for a in "xyz"])
-    tip = traj.stack([p(f"tip_{a}") for a in "xyz"])
-    cmd = {key: traj.stack([c(f"{key}_cmd_{m}") for m in MOTOR_NAMES]) for key in ("theta", "theta_dot", "theta_ddot")}
-
-    p_meas = traj.stack([c(f"p_ref_meas_{a}") for a in "xyz"])
-    judged = _measurement_reference(p_ref, p_meas)
-    err_row = (tip_position_np(theta[motion]) - p_ref[motion]) if theta is not None and p_ref is not None else None
-    err = (tip_position_np(theta[motion]) - judged[motion]) if theta is not None and judged is not None else None
-    err_true = (tip[motion] - judged[motion]) if tip is not None and judged is not None else None
-
-    theta_max = np.asarray(bounds.theta_max_rad)
-    tau_steps = tau[every] if tau is not None else None
-    tau_abs = float(np.max(np.abs(tau_steps))) if tau_steps is not None and tau_steps.size else None
-    # The torque the controller planned with (the linearized networks): what the MPC itself held,
-    # beside the measured torque, which adds model error and sensor noise.
-    tau_pred = traj.stack([c(f"tau_pred_{m}") for m in TORQUE_NAMES])
-    tau_pred_steps = tau_pred[every] if tau_pred is not None else None
-    tau_model_abs = (float(np.max(np.abs(tau_pred_steps)))
-                     if tau_pred_steps is not None and tau_pred_steps.size else None)
-    sel = lambda a: a[every] if a is not None else None  # noqa: E731
-    violations = Violations(
-        theta=_count_beyond(sel(cmd["theta"]), theta_max),
-        theta_dot=_count_beyond(sel(cmd["theta_dot"]), bounds.theta_dot_max_rad_s),
-        theta_ddot=_count_beyond(sel(cmd["theta_ddot"]), bounds.theta_ddot_max_rad_s2),
-        tau=_count_beyond(tau_steps, bounds.tau_max_mnm),
-        tau_excess_max_mNm=(_num(max(tau_abs - bounds.tau_max_mnm, 0.0)) if tau_abs is not None else None),
-    )
-    acc_measured = np.diff(theta_dot, axis=0) / step_s if theta_dot is not None else None  # row k+1 - row k
-    measured = MeasuredViolations(
-        theta=_count_beyond(sel(theta), theta_max),
-        theta_dot=_count_beyond(sel(theta_dot), bounds.theta_dot_max_rad_s),
-        theta_ddot=_count_beyond(acc_measured, bounds.theta_ddot_max_rad_s2),
-    )
-
-    def window_stat(name: str, fn: Any, where: slice) -> float | None:
-        col = traj.get(c(name))
-        if col is None or col[where].size == 0:
-            return None
-        return _num(fn(col[where]))
-
-    solve = traj.get(c("solve_time"))
-    solve_ms = None
-    if solve is not None and solve[every].size:
-        s = solve[every]
-        solve_ms = SolveTimes(median=_num(np.median(s)), p99=_num(np.percentile(s, 99)), max=_num(np.max(s)))
+    err, err_row, err_true = _tracking_errors(traj, motion, c, p)
+    violations, measured, tau_abs, tau_model_abs = _bound_checks(traj, bounds, every, c, p, step_s)
     fallback = traj.get(c("fallback_count"))
     completed = run_status == "completed" and k_act is not None
     return Summary(
@@ -294,11 +220,11 @@ def summary_of(traj: Trajectory, *, bounds: TrackingBounds, test: int | None = N
         err_true_max_mm=_axis_max_mm(err_true),
         tau_abs_max_mNm=_num(tau_abs),
         tau_model_abs_max_mNm=_num(tau_model_abs),
-        s_mean=window_stat("s", np.mean, motion),
-        lin_err_max_mNm=window_stat("lin_err_max", np.max, motion),
+        s_mean=_window_stat(traj.get(c("s")), np.mean, motion),
+        lin_err_max_mNm=_window_stat(traj.get(c("lin_err_max")), np.max, motion),
         violations=violations,
         violations_measured=measured,
-        solve_ms=solve_ms,
+        solve_ms=_solve_times(traj.get(c("solve_time")), every),
         fallback_steps=int(np.max(fallback)) if fallback is not None and fallback.size else None,
         steps=steps,
         motion_steps=(k_act if k_act is not None else steps),
@@ -312,120 +238,6 @@ def summarize(traj: Trajectory, **kwargs: Any) -> dict[str, Any]:
     """The summary.json document (:meth:`Summary.to_dict`) of :func:`summary_of` ``(traj, **kwargs)``,
     for callers that read it by key (cosim.tools.bench_system)."""
     return summary_of(traj, **kwargs).to_dict()
-
-
-# --- plots -------------------------------------------------------------------------------------
-
-def _figure(rows: int, cols: int, *, width: float, height: float) -> tuple[Any, np.ndarray]:
-    from matplotlib.figure import Figure  # the object API: no pyplot state, Agg when saved
-
-    fig = Figure(figsize=(width, height), layout="constrained")
-    axes = np.asarray(fig.subplots(rows, cols, sharex=True, squeeze=False))
-    return fig, axes
-
-
-def _bounds_lines(ax: Any, bound: float) -> None:
-    for b in (bound, -bound):
-        ax.axhline(b, color="k", linestyle="--", linewidth=0.9)
-
-
-def plot_tracking(traj: Trajectory, bounds: TrackingBounds, out_dir: Path, *, title: str = "",
-                  controller: str = "controller", plant: str = "plant") -> list[Path]:
-    """Write the report's PNGs into ``out_dir``; the paths written (plots whose data is missing
-    are skipped).
-
-    - ``motors.png`` (Fig. 5a): planned theta, theta_dot, theta_ddot per motor (measured theta and
-      theta_dot thin), dashed bounds.
-    - ``torques.png`` (Fig. 6): measured torque and the planned (linearized) torque per motor,
-      dashed bounds.
-    - ``errors.png`` (Fig. 5b): Cartesian error x, y, z over time, mm (nominal P(theta) and true tip).
-    - ``path.png``: s and xi over time.
-    """
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    t = traj.time_s[1:]
-    g = lambda name: (traj.get(name)[1:] if traj.get(name) is not None else None)  # noqa: E731
-    written: list[Path] = []
-    if t.size == 0:
-        return written
-    suffix = f" — {title}" if title else ""
-
-    fig, axes = _figure(3, len(MOTOR_NAMES), width=16, height=8)
-    rows = (("theta", "rad", bounds.theta_max_rad), ("theta_dot", "rad/s", (bounds.theta_dot_max_rad_s,) * 5),
-            ("theta_ddot", "rad/s²", (bounds.theta_ddot_max_rad_s2,) * 5))
-    for r, (key, unit, bnd) in enumerate(rows):
-        for j, m in enumerate(MOTOR_NAMES):
-            ax = axes[r, j]
-            planned = g(f"{controller}.{key}_cmd_{m}")
-            if planned is not None:
-                ax.plot(t, planned, linewidth=1.0, label="planned")
-            if key != "theta_ddot":
-                measured = g(f"{plant}.{key}_{m}")
-                if measured is not None:
-                    ax.plot(t, measured, linewidth=0.6, alpha=0.7, label="measured")
-            _bounds_lines(ax, bnd[j])
-            if r == 0:
-                ax.set_title(f"motor {m}")
-            if j == 0:
-                ax.set_ylabel(f"{key} [{unit}]")
-            if r == 2:
-                ax.set_xlabel("t [s]")
-    axes[0, 0].legend(fontsize=7)
-    fig.suptitle(f"Motor positions, velocities, accelerations{suffix}")
-    written.append(out_dir / "motors.png")
-    fig.savefig(written[-1], dpi=90)
-
-    fig, axes = _figure(2, 3, width=13, height=6)
-    for j, m in enumerate(TORQUE_NAMES):
-        ax = axes.flat[j]
-        meas, pred = g(f"{plant}.tau_{m}"), g(f"{controller}.tau_pred_{m}")
-        if meas is not None:
-            ax.plot(t, meas, linewidth=0.7, label="measured")
-        if pred is not None:
-            ax.plot(t, pred, linewidth=1.0, label="planned (linearized model)")
-        _bounds_lines(ax, bounds.tau_max_mnm)
-        ax.set_title(f"motor {m}")
-        ax.set_ylabel("torque [mN·m]")
-        if j >= 3:
-            ax.set_xlabel("t [s]")
-    axes.flat[0].legend(fontsize=7)
-    fig.suptitle(f"Motor torques{suffix}")
-    written.append(out_dir / "torques.png")
-    fig.savefig(written[-1], dpi=90)
-
-    theta = traj.stack([f"{plant}.theta_{m}" for m in MOTOR_NAMES])
-    p_ref = _measurement_reference(traj.stack([f"{controller}.p_ref_{a}" for a in "xyz"]),
-                                   traj.stack([f"{controller}.p_ref_meas_{a}" for a in "xyz"]))
-    tip = traj.stack([f"{plant}.tip_{a}" for a in "xyz"])
-    if theta is not None and p_ref is not None:
-        err = (tip_position_np(theta[1:]) - p_ref[1:]) * 1e3
-        fig, axes = _figure(3, 1, width=10, height=7)
-        for j, a in enumerate("xyz"):
-            ax = axes[j, 0]
-            ax.plot(t, err[:, j], linewidth=0.9, label="nominal P(theta) - P_d")
-            if tip is not None:
-                ax.plot(t, (tip[1:, j] - p_ref[1:, j]) * 1e3, linewidth=0.7, alpha=0.8, label="true tip - P_d")
-            ax.set_ylabel(f"error {a} [mm]")
-        axes[-1, 0].set_xlabel("t [s]")
-        axes[0, 0].legend(fontsize=7)
-        fig.suptitle(f"Cartesian position error{suffix}")
-        written.append(out_dir / "errors.png")
-        fig.savefig(written[-1], dpi=90)
-
-    s, xi = g(f"{controller}.s"), g(f"{controller}.xi")
-    fig, axes = _figure(2, 1, width=10, height=5)
-    if s is not None:
-        axes[0, 0].plot(t, s, linewidth=0.9)
-    axes[0, 0].set_ylabel("s [1]")
-    if xi is not None:
-        axes[1, 0].plot(t, xi, linewidth=0.9)
-    axes[1, 0].axhline(1.0, color="k", linestyle="--", linewidth=0.9)
-    axes[1, 0].set_ylabel("xi [1]")
-    axes[1, 0].set_xlabel("t [s]")
-    fig.suptitle(f"Path-speed scaling and path parameter{suffix}")
-    written.append(out_dir / "path.png")
-    fig.savefig(written[-1], dpi=90)
-    return written
 
 
 # --- the whole report --------------------------------------------------------------------------

@@ -1,0 +1,149 @@
+"""The tracking report's plots (Fig. 5/6 style) of a closed-loop trajectory, one PNG per figure.
+
+Row 0 (after initialization) is no step and enters no figure; the errors are judged against the
+reference the measurement answers (:func:`cosim.paper.trajectory.measurement_reference`).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from cosim.paper.summary import TrackingBounds
+from cosim.paper.trajectory import Trajectory, measurement_reference
+from plant_models.kinematics import tip_position_np
+from plant_models.params import MOTOR_NAMES, TORQUE_NAMES
+
+#: A column from step 1 on, or None if the trajectory lacks it.
+_Steps = Callable[[str], "np.ndarray | None"]
+_DPI = 90
+
+
+def _figure(rows: int, cols: int, *, width: float, height: float) -> tuple[Any, np.ndarray]:
+    from matplotlib.figure import Figure  # the object API: no pyplot state, Agg when saved
+
+    fig = Figure(figsize=(width, height), layout="constrained")
+    axes = np.asarray(fig.subplots(rows, cols, sharex=True, squeeze=False))
+    return fig, axes
+
+
+def _bounds_lines(ax: Any, bound: float) -> None:
+    for b in (bound, -bound):
+        ax.axhline(b, color="k", linestyle="--", linewidth=0.9)
+
+
+def _save(fig: Any, path: Path) -> Path:
+    fig.savefig(path, dpi=_DPI)
+    return path
+
+
+def plot_motors(t: np.ndarray, g: _Steps, bounds: TrackingBounds, path: Path, *, suffix: str,
+                controller: str, plant: str) -> Path:
+    """``motors.png`` (Fig. 5a): planned theta, theta_dot, theta_ddot per motor (measured theta
+    and theta_dot thin), dashed bounds; 3 x 5 axes."""
+    fig, axes = _figure(3, len(MOTOR_NAMES), width=16, height=8)
+    rows = (("theta", "rad", bounds.theta_max_rad), ("theta_dot", "rad/s", (bounds.theta_dot_max_rad_s,) * 5),
+            ("theta_ddot", "rad/s²", (bounds.theta_ddot_max_rad_s2,) * 5))
+    for r, (key, unit, bnd) in enumerate(rows):
+        for j, m in enumerate(MOTOR_NAMES):
+            ax = axes[r, j]
+            planned = g(f"{controller}.{key}_cmd_{m}")
+            if planned is not None:
+                ax.plot(t, planned, linewidth=1.0, label="planned")
+            if key != "theta_ddot":
+                measured = g(f"{plant}.{key}_{m}")
+                if measured is not None:
+                    ax.plot(t, measured, linewidth=0.6, alpha=0.7, label="measured")
+            _bounds_lines(ax, bnd[j])
+            if r == 0:
+                ax.set_title(f"motor {m}")
+            if j == 0:
+                ax.set_ylabel(f"{key} [{unit}]")
+            if r == 2:
+                ax.set_xlabel("t [s]")
+    axes[0, 0].legend(fontsize=7)
+    fig.suptitle(f"Motor positions, velocities, accelerations{suffix}")
+    return _save(fig, path)
+
+
+def plot_torques(t: np.ndarray, g: _Steps, bounds: TrackingBounds, path: Path, *, suffix: str,
+                 controller: str, plant: str) -> Path:
+    """``torques.png`` (Fig. 6): measured and planned (linearized) torque per motor, dashed
+    bounds; 2 x 3 axes."""
+    fig, axes = _figure(2, 3, width=13, height=6)
+    for j, m in enumerate(TORQUE_NAMES):
+        ax = axes.flat[j]
+        meas, pred = g(f"{plant}.tau_{m}"), g(f"{controller}.tau_pred_{m}")
+        if meas is not None:
+            ax.plot(t, meas, linewidth=0.7, label="measured")
+        if pred is not None:
+            ax.plot(t, pred, linewidth=1.0, label="planned (linearized model)")
+        _bounds_lines(ax, bounds.tau_max_mnm)
+        ax.set_title(f"motor {m}")
+        ax.set_ylabel("torque [mN·m]")
+        if j >= 3:
+            ax.set_xlabel("t [s]")
+    axes.flat[0].legend(fontsize=7)
+    fig.suptitle(f"Motor torques{suffix}")
+    return _save(fig, path)
+
+
+def plot_errors(traj: Trajectory, t: np.ndarray, path: Path, *, suffix: str, controller: str,
+                plant: str) -> Path | None:
+    """``errors.png`` (Fig. 5b): Cartesian error x, y, z over time in mm, nominal P(theta) and
+    the true tip; 3 x 1 axes. None (nothing written) without theta or p_ref."""
+    theta = traj.stack([f"{plant}.theta_{m}" for m in MOTOR_NAMES])
+    p_ref = measurement_reference(traj.stack([f"{controller}.p_ref_{a}" for a in "xyz"]),
+                                  traj.stack([f"{controller}.p_ref_meas_{a}" for a in "xyz"]))
+    tip = traj.stack([f"{plant}.tip_{a}" for a in "xyz"])
+    if theta is None or p_ref is None:
+        return None
+    err = (tip_position_np(theta[1:]) - p_ref[1:]) * 1e3
+    fig, axes = _figure(3, 1, width=10, height=7)
+    for j, a in enumerate("xyz"):
+        ax = axes[j, 0]
+        ax.plot(t, err[:, j], linewidth=0.9, label="nominal P(theta) - P_d")
+        if tip is not None:
+            ax.plot(t, (tip[1:, j] - p_ref[1:, j]) * 1e3, linewidth=0.7, alpha=0.8, label="true tip - P_d")
+        ax.set_ylabel(f"error {a} [mm]")
+    axes[-1, 0].set_xlabel("t [s]")
+    axes[0, 0].legend(fontsize=7)
+    fig.suptitle(f"Cartesian position error{suffix}")
+    return _save(fig, path)
+
+
+def plot_path(t: np.ndarray, g: _Steps, path: Path, *, suffix: str, controller: str) -> Path:
+    """``path.png``: s and xi over time; 2 x 1 axes."""
+    s, xi = g(f"{controller}.s"), g(f"{controller}.xi")
+    fig, axes = _figure(2, 1, width=10, height=5)
+    if s is not None:
+        axes[0, 0].plot(t, s, linewidth=0.9)
+    axes[0, 0].set_ylabel("s [1]")
+    if xi is not None:
+        axes[1, 0].plot(t, xi, linewidth=0.9)
+    axes[1, 0].axhline(1.0, color="k", linestyle="--", linewidth=0.9)
+    axes[1, 0].set_ylabel("xi [1]")
+    axes[1, 0].set_xlabel("t [s]")
+    fig.suptitle(f"Path-speed scaling and path parameter{suffix}")
+    return _save(fig, path)
+
+
+def plot_tracking(traj: Trajectory, bounds: TrackingBounds, out_dir: Path, *, title: str = "",
+                  controller: str = "controller", plant: str = "plant") -> list[Path]:
+    """Write the report's PNGs into ``out_dir``: ``motors.png``, ``torques.png``, ``errors.png``
+    and ``path.png`` (see each ``plot_*``); the paths written (plots whose data is missing are
+    skipped; nothing for a trajectory without steps)."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    t = traj.time_s[1:]
+    g = lambda name: (traj.get(name)[1:] if traj.get(name) is not None else None)  # noqa: E731
+    if t.size == 0:
+        return []
+    names = {"suffix": f" — {title}" if title else "", "controller": controller}
+    written = [plot_motors(t, g, bounds, out_dir / "motors.png", plant=plant, **names),
+               plot_torques(t, g, bounds, out_dir / "torques.png", plant=plant, **names),
+               plot_errors(traj, t, out_dir / "errors.png", plant=plant, **names),
+               plot_path(t, g, out_dir / "path.png", **names)]
+    return [p for p in written if p is not None]
