@@ -253,6 +253,49 @@ def _child_error(test_dir: Path) -> str:
     return (flagged or lines or [""])[0][:300]
 
 
+@dataclass
+class _Child:
+    """A running test: its process, start time (time.monotonic, s) and open console log."""
+
+    proc: subprocess.Popen
+    started: float
+    console: Any
+
+
+def _start_child(test: int, out_dir: Path, systems_dir: Path, fmu_dir: Path,
+                 command: Callable[[Path, Path, Path], list[str]]) -> _Child:
+    """Start one test's child, its stale summary.json removed and its output going to console.log."""
+    test_dir = Path(out_dir) / f"test{test}"
+    test_dir.mkdir(parents=True, exist_ok=True)
+    (test_dir / SUMMARY_JSON).unlink(missing_ok=True)
+    console = (test_dir / "console.log").open("w")
+    argv = command(Path(systems_dir) / f"test{test}.toml", test_dir, Path(fmu_dir))
+    log.info("test %d: %s", test, " ".join(argv))
+    proc = subprocess.Popen(argv, cwd=REPO_ROOT, stdout=console, stderr=subprocess.STDOUT)
+    return _Child(proc=proc, started=time.monotonic(), console=console)
+
+
+def _finished(test: int, child: _Child, out_dir: Path, timeout_s: float | None) -> RunOutcome | None:
+    """The outcome of a child that ended or ran past ``timeout_s`` (then killed); None while it runs."""
+    elapsed = time.monotonic() - child.started
+    code = child.proc.poll()
+    timed_out = code is None and timeout_s is not None and elapsed > timeout_s
+    if code is None and not timed_out:
+        return None
+    if timed_out:
+        child.proc.kill()
+        child.proc.wait()
+    child.console.close()
+    test_dir = Path(out_dir) / f"test{test}"
+    error = None
+    if timed_out:
+        error = f"killed after {timeout_s:g} s"
+    elif code != 0:
+        error = f"exit {code}: {_child_error(test_dir)}"
+    return RunOutcome(test=test, out_dir=test_dir, returncode=None if timed_out else code,
+                      wall_time_s=elapsed, summary=_read_summary(test_dir), error=error)
+
+
 def run_tests(tests: Sequence[int], out_dir: Path, *, jobs: int = 2, fmu_dir: Path = DEFAULT_FMU_DIR,
               systems_dir: Path = SYSTEMS_DIR, timeout_s: float | None = None,
               command: Callable[[Path, Path, Path], list[str]] = cli_command,
@@ -268,7 +311,7 @@ def run_tests(tests: Sequence[int], out_dir: Path, *, jobs: int = 2, fmu_dir: Pa
     if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
         raise ConfigError(f"jobs: expected an integer >= 1, got {jobs!r}")
     pending = list(tests)
-    running: dict[int, tuple[subprocess.Popen, float, Any]] = {}
+    running: dict[int, _Child] = {}
     outcomes: list[RunOutcome] = []
     bar = tqdm(total=len(pending), unit="test", file=sys.stderr, disable=not (progress and sys.stderr.isatty()),
                desc="Table II")
@@ -276,43 +319,22 @@ def run_tests(tests: Sequence[int], out_dir: Path, *, jobs: int = 2, fmu_dir: Pa
         while pending or running:
             while pending and len(running) < jobs:
                 test = pending.pop(0)
-                test_dir = Path(out_dir) / f"test{test}"
-                test_dir.mkdir(parents=True, exist_ok=True)
-                (test_dir / SUMMARY_JSON).unlink(missing_ok=True)
-                console = (test_dir / "console.log").open("w")
-                argv = command(Path(systems_dir) / f"test{test}.toml", test_dir, Path(fmu_dir))
-                log.info("test %d: %s", test, " ".join(argv))
-                proc = subprocess.Popen(argv, cwd=REPO_ROOT, stdout=console, stderr=subprocess.STDOUT)
-                running[test] = (proc, time.monotonic(), console)
+                running[test] = _start_child(test, out_dir, systems_dir, fmu_dir, command)
             time.sleep(_POLL_S)  # polling children, not busy work
-            for test, (proc, started, console) in list(running.items()):
-                elapsed = time.monotonic() - started
-                code = proc.poll()
-                timed_out = code is None and timeout_s is not None and elapsed > timeout_s
-                if code is None and not timed_out:
+            for test, child in list(running.items()):
+                outcome = _finished(test, child, out_dir, timeout_s)
+                if outcome is None:
                     continue
-                if timed_out:
-                    proc.kill()
-                    proc.wait()
-                console.close()
                 del running[test]
-                test_dir = Path(out_dir) / f"test{test}"
-                error = None
-                if timed_out:
-                    error = f"killed after {timeout_s:g} s"
-                elif code != 0:
-                    error = f"exit {code}: {_child_error(test_dir)}"
-                outcome = RunOutcome(test=test, out_dir=test_dir, returncode=None if timed_out else code,
-                                      wall_time_s=elapsed, summary=_read_summary(test_dir), error=error)
                 outcomes.append(outcome)
                 bar.update(1)
                 if on_done is not None:
                     on_done(outcome)
     finally:
-        for proc, _, console in running.values():  # interrupted: leave no orphan children
-            proc.kill()
-            proc.wait()
-            console.close()
+        for child in running.values():  # interrupted: leave no orphan children
+            child.proc.kill()
+            child.proc.wait()
+            child.console.close()
         bar.close()
     return sorted(outcomes, key=lambda o: o.test)
 
