@@ -255,6 +255,61 @@ class FitResult:
     wall_time_s: float
 
 
+_NET_PARAMETERS = ("w1", "b1", "w2", "b2", "w3", "b3")
+
+
+def _input_scale(x_train: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(10,) mean and std of the training inputs; a zero std is replaced by 1."""
+    mean = x_train.mean(axis=0)
+    std = x_train.std(axis=0)
+    return mean, np.where(std > 1e-12, std, 1.0)
+
+
+def _targets(y_train: np.ndarray, dtype: torch.dtype, tau_max_mnm: float) -> torch.Tensor:
+    """The training torques as a tensor, clipped just inside ±tau_max_mnm where they reach it."""
+    yt = torch.as_tensor(y_train, dtype=dtype)
+    if torch.any(yt.abs() >= tau_max_mnm):
+        # The sigmoid output cannot reach the bound: clip such targets just inside it (they can only
+        # be measurement spikes, the motor cannot deliver more) so their gradient stays finite.
+        yt = yt.clamp(-0.999 * tau_max_mnm, 0.999 * tau_max_mnm)
+    return yt
+
+
+class _BestWeights:
+    """Per network, the weights of its best validation epoch (early stopping is per network)."""
+
+    def __init__(self, net: BatchedTorqueNets, dtype: torch.dtype) -> None:
+        self.weights = {k: getattr(net, k).detach().clone() for k in _NET_PARAMETERS}
+        self.score = torch.full((N_OUTPUTS,), math.inf, dtype=dtype)
+        self.epoch = torch.zeros(N_OUTPUTS, dtype=torch.long)
+
+    def update(self, net: BatchedTorqueNets, score: torch.Tensor, epoch: int) -> None:
+        """Keep the weights of each network whose (6,) validation ``score`` improved."""
+        improved = score < self.score
+        if improved.any():
+            self.score = torch.where(improved, score, self.score)
+            self.epoch = torch.where(improved, torch.tensor(epoch), self.epoch)
+            for k in _NET_PARAMETERS:
+                self.weights[k][improved] = getattr(net, k).detach()[improved]
+
+    def restore(self, net: BatchedTorqueNets) -> None:
+        for k in _NET_PARAMETERS:
+            getattr(net, k).copy_(self.weights[k])
+
+
+def _train_epoch(net: BatchedTorqueNets, opt: Any, xt: torch.Tensor, yt: torch.Tensor, *, batch: int,
+                 loss: str, sigma: torch.Tensor, gen: torch.Generator) -> None:
+    """One pass over the training set in seeded random mini-batches of ``batch`` rows."""
+    n = xt.shape[0]
+    perm = torch.randperm(n, generator=gen)
+    for start in range(0, n, batch):
+        idx = perm[start:start + batch]
+        opt.zero_grad(set_to_none=True)
+        per_net = loss_per_network(net(xt[idx]) - yt[idx], loss, sigma)
+        per_net.sum().backward()  # disjoint parameters: each network gets only its own gradient
+        opt.step()
+
+
 def fit(x_train: np.ndarray, y_train: np.ndarray, x_val: np.ndarray, y_val: np.ndarray, *,
         seed: int, config: TrainConfig = TrainConfig(), metadata: Mapping[str, Any] | None = None) -> FitResult:
     """Fit the six networks to (N, 10) inputs and (N, 6) torques in mN·m; early-stop on (x_val, y_val).
@@ -265,65 +320,42 @@ def fit(x_train: np.ndarray, y_train: np.ndarray, x_val: np.ndarray, y_val: np.n
     t_start = time.perf_counter()
     torch.set_num_threads(config.threads)
     gen = torch.Generator().manual_seed(int(seed))
-    mean = x_train.mean(axis=0)
-    std = x_train.std(axis=0)
-    std = np.where(std > 1e-12, std, 1.0)
+    mean, std = _input_scale(x_train)
     dtype = torch.float32 if config.float32 else torch.float64
     net = BatchedTorqueNets(hidden=config.hidden, input_mean=mean, input_std=std,
                             tau_max_mnm=config.tau_max_mnm, generator=gen, dtype=dtype)
     xt = torch.as_tensor(x_train, dtype=dtype)
-    yt = torch.as_tensor(y_train, dtype=dtype)
+    yt = _targets(y_train, dtype, config.tau_max_mnm)
     xv = torch.as_tensor(x_val, dtype=dtype)
     yv = torch.as_tensor(y_val, dtype=dtype)
-    if torch.any(yt.abs() >= config.tau_max_mnm):
-        # The sigmoid output cannot reach the bound: clip such targets just inside it (they can only
-        # be measurement spikes, the motor cannot deliver more) so their gradient stays finite.
-        yt = yt.clamp(-0.999 * config.tau_max_mnm, 0.999 * config.tau_max_mnm)
     opt = torch.optim.Adam(net.parameters(), lr=config.learning_rate)
     gamma = (config.lr_final / config.learning_rate) ** (1.0 / max(config.max_epochs - 1, 1))
     sched = torch.optim.lr_scheduler.ExponentialLR(opt, gamma=gamma)
-    n = xt.shape[0]
-    batch = n if config.batch_size is None else min(config.batch_size, n)
+    batch = xt.shape[0] if config.batch_size is None else min(config.batch_size, xt.shape[0])
 
-    params = ("w1", "b1", "w2", "b2", "w3", "b3")
-    best = {k: getattr(net, k).detach().clone() for k in params}
-    best_score = torch.full((N_OUTPUTS,), math.inf, dtype=dtype)
-    best_epoch = torch.zeros(N_OUTPUTS, dtype=torch.long)
+    best = _BestWeights(net, dtype)
     with torch.no_grad():
         sigma = robust_scale(net(xt) - yt)
     epoch = 0
     for epoch in range(1, config.max_epochs + 1):
-        perm = torch.randperm(n, generator=gen)
-        for start in range(0, n, batch):
-            idx = perm[start:start + batch]
-            opt.zero_grad(set_to_none=True)
-            per_net = loss_per_network(net(xt[idx]) - yt[idx], config.loss, sigma)
-            per_net.sum().backward()  # disjoint parameters: each network gets only its own gradient
-            opt.step()
+        _train_epoch(net, opt, xt, yt, batch=batch, loss=config.loss, sigma=sigma, gen=gen)
         sched.step()
         with torch.no_grad():
             rv = net(xv) - yv
-            score = (rv ** 2).mean(dim=0) if config.loss == "mse" else rv.abs().mean(dim=0)
-            improved = score < best_score
-            if improved.any():
-                best_score = torch.where(improved, score, best_score)
-                best_epoch = torch.where(improved, torch.tensor(epoch), best_epoch)
-                for k in params:
-                    best[k][improved] = getattr(net, k).detach()[improved]
+            best.update(net, (rv ** 2).mean(dim=0) if config.loss == "mse" else rv.abs().mean(dim=0), epoch)
             if config.loss != "mse" and epoch % config.scale_every == 0:
                 sigma = robust_scale(net(xt) - yt)
-        if bool(((epoch - best_epoch) >= config.patience).all()):
+        if bool(((epoch - best.epoch) >= config.patience).all()):
             break
     with torch.no_grad():
-        for k in params:
-            getattr(net, k).copy_(best[k])
+        best.restore(net)
         sigma = robust_scale(net(xt) - yt)
     wall = time.perf_counter() - t_start
     meta = dict(metadata or {})
     meta.update({"loss": config.loss, "seed": int(seed), "hidden": list(config.hidden), "epochs": epoch,
-                 "best_epoch": best_epoch.tolist(), "sigma_hat_mnm": sigma.tolist()})
+                 "best_epoch": best.epoch.tolist(), "sigma_hat_mnm": sigma.tolist()})
     log.info("fitted %d networks in %.1f s (%d epochs, loss %s)", N_OUTPUTS, wall, epoch, config.loss)
-    return FitResult(model=net.to_model(meta), epochs=epoch, best_epoch=tuple(best_epoch.tolist()),
+    return FitResult(model=net.to_model(meta), epochs=epoch, best_epoch=tuple(best.epoch.tolist()),
                      sigma_hat_mnm=tuple(sigma.tolist()), wall_time_s=wall)
 
 
