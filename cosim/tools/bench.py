@@ -170,27 +170,12 @@ def run_bench(out_path: str | Path, *, steps: int = 300, nlp_steps: int = 100, w
     training, and OTHER_KEYS (None where not measured).
     Raises ValueError for step counts that leave nothing to measure.
     """
-    from fmu_controller.mpc_config import QP_BACKENDS
-
-    if steps <= warmup_steps or nlp_steps <= warmup_steps or warmup_steps < 0:
-        raise ValueError(f"steps, nlp_steps: expected > warmup_steps = {warmup_steps}, got {steps}, {nlp_steps}")
-    unknown = [b for b in backends if b not in QP_BACKENDS]
-    if unknown:
-        raise ValueError(f"backends: expected names from {list(QP_BACKENDS)}, got {unknown}")
+    _check_counts(steps=steps, nlp_steps=nlp_steps, warmup_steps=warmup_steps, backends=backends)
     model, model_name = _load_model(model_path)
     base = bench_config()
     default_backend = base.backend
-    rows: list[tuple[str, dict[str, Any]]] = [(b, {"backend": b}) for b in backends]
-    step_us: dict[str, dict[str, float]] = {}
-    loops: dict[str, Any] = {}
-    echo(f"timing the MPC step: {len(rows)} configurations x {steps} steps, the NLP reference x {nlp_steps} ...")
-    for name, overrides in rows:
-        loop = closed_loop(bench_config(**overrides), model, steps)
-        step_us[name] = _stats_us(loop["times_s"][warmup_steps:])
-        loops[name] = {k: v for k, v in loop.items() if k != "times_s"}
-    nlp = closed_loop(bench_config(solver_mode="nlp"), model, nlp_steps)
-    nlp_stats = _stats_us(nlp["times_s"][warmup_steps:])
-    loops["nlp"] = {k: v for k, v in nlp.items() if k != "times_s"}
+    step_us, nlp_stats, loops = _time_steps(model, backends, steps=steps, nlp_steps=nlp_steps,
+                                            warmup_steps=warmup_steps, echo=echo)
     ref_row = default_backend if default_backend in step_us else next(iter(step_us))
     speedup = nlp_stats["median"] / step_us[ref_row]["median"]
     default_loop = loops[ref_row]
@@ -212,6 +197,49 @@ def run_bench(out_path: str | Path, *, steps: int = 300, nlp_steps: int = 100, w
     })
     if measure_rss:
         result["controller_peak_rss_mb"] = controller_peak_rss_mb()
+    _add_system_numbers(result, fmu_dir=fmu_dir, closed_loop_s=closed_loop_s, train_data=train_data, echo=echo)
+    result["aims"] = _aims(step_us[ref_row], speedup, result)
+    out = Path(out_path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=2, default=float) + "\n")
+    for line in format_table(result):
+        echo(line)
+    return result
+
+
+def _check_counts(*, steps: int, nlp_steps: int, warmup_steps: int, backends: Sequence[str]) -> None:
+    """Raise ValueError for step counts that leave nothing to measure or an unknown backend."""
+    from fmu_controller.mpc_config import QP_BACKENDS
+
+    if steps <= warmup_steps or nlp_steps <= warmup_steps or warmup_steps < 0:
+        raise ValueError(f"steps, nlp_steps: expected > warmup_steps = {warmup_steps}, got {steps}, {nlp_steps}")
+    unknown = [b for b in backends if b not in QP_BACKENDS]
+    if unknown:
+        raise ValueError(f"backends: expected names from {list(QP_BACKENDS)}, got {unknown}")
+
+
+def _time_steps(model: Any, backends: Sequence[str], *, steps: int, nlp_steps: int, warmup_steps: int,
+                echo: Callable[[str], None]
+                ) -> tuple[dict[str, dict[str, float]], dict[str, float], dict[str, Any]]:
+    """The in-process closed loops: step-time statistics (us) per backend and of the NLP reference,
+    and each loop's record without its times (keys: the backends, ``nlp``)."""
+    rows: list[tuple[str, dict[str, Any]]] = [(b, {"backend": b}) for b in backends]
+    step_us: dict[str, dict[str, float]] = {}
+    loops: dict[str, Any] = {}
+    echo(f"timing the MPC step: {len(rows)} configurations x {steps} steps, the NLP reference x {nlp_steps} ...")
+    for name, overrides in rows:
+        loop = closed_loop(bench_config(**overrides), model, steps)
+        step_us[name] = _stats_us(loop["times_s"][warmup_steps:])
+        loops[name] = {k: v for k, v in loop.items() if k != "times_s"}
+    nlp = closed_loop(bench_config(solver_mode="nlp"), model, nlp_steps)
+    nlp_stats = _stats_us(nlp["times_s"][warmup_steps:])
+    loops["nlp"] = {k: v for k, v in nlp.items() if k != "times_s"}
+    return step_us, nlp_stats, loops
+
+
+def _add_system_numbers(result: dict[str, Any], *, fmu_dir: str | Path | None, closed_loop_s: float | None,
+                        train_data: str | Path | None, echo: Callable[[str], None]) -> None:
+    """Into ``result``: the FMU closed loop (if ``fmu_dir``) and the training time (if ``train_data``)."""
     if fmu_dir is not None:
         result["fmu_closed_loop"] = _fmu_loop(Path(fmu_dir), closed_loop_s or CLOSED_LOOP_S, echo)
         result["closed_loop_wall_s"] = result["fmu_closed_loop"]["wall_s"]
@@ -221,13 +249,6 @@ def run_bench(out_path: str | Path, *, steps: int = 300, nlp_steps: int = 100, w
         plant_fmu = Path(fmu_dir or DEFAULT_FMU_DIR) / "MicroIgesPlant.fmu"
         result["training"] = training_time(Path(train_data), plant_fmu=plant_fmu, echo=echo)
         result["train_wall_s"] = result["training"]["train_wall_s"]
-    result["aims"] = _aims(step_us[ref_row], speedup, result)
-    out = Path(out_path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=2, default=float) + "\n")
-    for line in format_table(result):
-        echo(line)
-    return result
 
 
 def _fmu_loop(fmu_dir: Path, stop_time_s: float, echo: Callable[[str], None]) -> dict[str, Any]:
