@@ -147,9 +147,6 @@ def collect(out_path: str | Path = DEFAULT_DATA_PATH, *, plant_fmu: str | Path =
     Raises ConfigError if the plant FMU is missing or lacks a contract variable, and
     :class:`~cosim.core.errors.RunFailed` if the run stops early.
     """
-    from cosim.core.master import run_system
-    from cosim.core.system import system_from_dict
-
     plant_fmu = Path(plant_fmu).resolve()
     if not plant_fmu.is_file():
         raise ConfigError(f"plant_fmu: expected an FMU file, {plant_fmu} does not exist "
@@ -158,6 +155,22 @@ def collect(out_path: str | Path = DEFAULT_DATA_PATH, *, plant_fmu: str | Path =
     params = dict(plant_parameters or {})
     params.setdefault("noise_seed", int(seed))
     excitation = build_excitation(config)
+    _write_schedule_views(excitation, schedule_csv, plot_path)
+    recorder, result = _record(excitation, plant_fmu, params, seed=seed, work_dir=work_dir, progress=progress)
+    n_cols = 3 * P.N_MOTORS + P.N_TORQUES + P.N_MOTORS
+    rows = np.asarray(recorder.rows, dtype=float).reshape(-1, n_cols)
+    steps = np.asarray(recorder.steps, dtype=int)
+    metadata = _metadata(config, plant_fmu, params, seed=seed, n_steps=int(result.steps))
+    _save_dataset(out_path, rows, steps, excitation, metadata, step_s=config.step_s)
+    log.info("collected %d of %d rows in %.1f s into %s", rows.shape[0], result.steps + 1,
+             result.wall_time_s, out_path)
+    return CollectResult(data_path=out_path, n_samples=int(rows.shape[0]), n_steps=int(result.steps),
+                         wall_time_s=float(result.wall_time_s))
+
+
+def _write_schedule_views(excitation: Excitation, schedule_csv: str | Path | None,
+                          plot_path: str | Path | None) -> None:
+    """The schedule CSV and the Fig. 3-style plot, each only if asked for."""
     if schedule_csv is not None:
         from cosim.paper.excitation import write_schedule_csv
 
@@ -166,6 +179,15 @@ def collect(out_path: str | Path = DEFAULT_DATA_PATH, *, plant_fmu: str | Path =
         from cosim.paper.excitation import plot_excitation
 
         plot_excitation(excitation, plot_path)
+
+
+def _record(excitation: Excitation, plant_fmu: Path, params: Mapping[str, Any], *, seed: int,
+            work_dir: str | Path | None, progress: bool) -> tuple[_Recorder, Any]:
+    """Run the protocol through the master; the recorder holding the seeded subset of rows, and the
+    master's result. run.csv/run.json go to ``work_dir`` (default: a temporary directory, removed)."""
+    from cosim.core.master import run_system
+    from cosim.core.system import system_from_dict
+
     keep = excitation.subsample_indices(seed)
     recorder = _Recorder(keep, excitation.time_s.shape[0])
     with tempfile.TemporaryDirectory(prefix="collect-") as tmp:
@@ -173,11 +195,13 @@ def collect(out_path: str | Path = DEFAULT_DATA_PATH, *, plant_fmu: str | Path =
         system = system_from_dict(system_document(excitation, plant_fmu, params),
                                   path=run_dir / "excitation_system.toml")
         result = run_system(system, run_dir / "run", observers=[recorder], progress=progress)
-    n_cols = 3 * P.N_MOTORS + P.N_TORQUES + P.N_MOTORS
-    rows = np.asarray(recorder.rows, dtype=float).reshape(-1, n_cols)
-    steps = np.asarray(recorder.steps, dtype=int)
-    n5, n6 = P.N_MOTORS, P.N_TORQUES
-    metadata = {
+    return recorder, result
+
+
+def _metadata(config: ExcitationConfig, plant_fmu: Path, params: Mapping[str, Any], *, seed: int,
+              n_steps: int) -> dict[str, Any]:
+    """The data set's provenance: when, seed, plant FMU and parameters, protocol, code version."""
+    return {
         "created_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "seed": int(seed),
         "plant_fmu": str(plant_fmu),
@@ -185,19 +209,22 @@ def collect(out_path: str | Path = DEFAULT_DATA_PATH, *, plant_fmu: str | Path =
         "plant_parameters": _plant_parameters(params),
         "plant_bundle": (dataclasses.asdict(m) if (m := read_bundle_manifest(plant_fmu)) is not None else None),
         "excitation": dataclasses.asdict(config),
-        "n_steps_simulated": int(result.steps),
+        "n_steps_simulated": n_steps,
         "code_version": _code_version(),
         "torque_names": list(P.TORQUE_NAMES),
         "motor_names": list(P.MOTOR_NAMES),
     }
+
+
+def _save_dataset(out_path: Path, rows: np.ndarray, steps: np.ndarray, excitation: Excitation,
+                  metadata: Mapping[str, Any], *, step_s: float) -> None:
+    """Write the .npz: ``rows`` (N, 21) in the recorder's column order split into its arrays;
+    ``steps`` (N,) the kept step indices, ``step_s`` the step in s."""
+    n5, n6 = P.N_MOTORS, P.N_TORQUES
     out_path.parent.mkdir(parents=True, exist_ok=True)
     with open(out_path, "wb") as fh:
         np.savez(fh, theta=rows[:, :n5], theta_dot=rows[:, n5:2 * n5], tau_mnm=rows[:, 2 * n5:2 * n5 + n6],
                  theta_cmd=rows[:, 2 * n5 + n6:3 * n5 + n6], theta_dot_cmd=rows[:, 3 * n5 + n6:],
-                 time_s=steps * config.step_s, step=steps, point=excitation.point[steps],
+                 time_s=steps * step_s, step=steps, point=excitation.point[steps],
                  combination=excitation.combination[steps],
                  metadata_json=np.array(json.dumps(metadata, sort_keys=True, default=str)))
-    log.info("collected %d of %d rows in %.1f s into %s", rows.shape[0], result.steps + 1,
-             result.wall_time_s, out_path)
-    return CollectResult(data_path=out_path, n_samples=int(rows.shape[0]), n_steps=int(result.steps),
-                         wall_time_s=float(result.wall_time_s))
