@@ -4,9 +4,8 @@ Imported only by training code (the CLI's ``train`` step, reports, tests): the c
 result through :class:`fmu_controller.torque_model.TorqueModel`, which needs numpy alone.
 
 The six networks are trained at once as one batched torch module whose parameters are stacked
-along a leading axis of 6 (network n's parameters only ever meet network n's target, so they are
-independent; batching only saves Python overhead). Each network keeps its own best validation
-epoch.
+along a leading axis of 6 (:class:`fmu_controller.torque_nets_torch.BatchedTorqueNets`, re-exported
+here). Each network keeps its own best validation epoch.
 
 Robust loss. The paper learns with an outlier-insensitive method. We use the Cauchy (Lorentzian)
 M-estimator, rho(r) = c²/2 · log(1 + (r/c)²), per network, with c = 2.385 · sigma_hat (95 %
@@ -37,7 +36,8 @@ import numpy as np
 import torch
 
 from fmu_controller.errors import TrainingConfigError, TrainingDataError
-from fmu_controller.torque_model import DEFAULT_HIDDEN, N_INPUTS, N_OUTPUTS, TorqueModel, read_npz
+from fmu_controller.torque_model import DEFAULT_HIDDEN, N_OUTPUTS, TorqueModel, read_npz
+from fmu_controller.torque_nets_torch import BatchedTorqueNets
 from plant_models import params as P
 
 log = logging.getLogger(__name__)
@@ -160,65 +160,6 @@ def split_indices(n: int, fractions: tuple[float, float, float], seed: int) -> d
     return {name: np.sort(p) for name, p in zip(SPLITS, parts)}
 
 
-# --- the torch module ---------------------------------------------------------------------------
-
-class BatchedTorqueNets(torch.nn.Module):
-    """Six independent 10 -> H1 -> H2 -> 1 networks as one module; forward maps (B, 10) -> (B, 6) mN·m.
-
-    Same function as TorqueModel (tanh hidden layers, output tau_max · (2 sigmoid(z) − 1)), with
-    the input normalisation held as buffers.
-    """
-
-    def __init__(self, *, hidden: tuple[int, int], input_mean: np.ndarray, input_std: np.ndarray,
-                 tau_max_mnm: float, generator: torch.Generator | None = None,
-                 dtype: torch.dtype = torch.float64) -> None:
-        super().__init__()
-        h1, h2 = hidden
-        n = N_OUTPUTS
-
-        def uniform(shape: tuple[int, ...], fan_in: int, fan_out: int) -> torch.nn.Parameter:
-            bound = math.sqrt(6.0 / (fan_in + fan_out))  # Glorot uniform, suited to tanh
-            t = (torch.rand(shape, generator=generator, dtype=dtype) * 2.0 - 1.0) * bound
-            return torch.nn.Parameter(t)
-
-        self.w1 = uniform((n, h1, N_INPUTS), N_INPUTS, h1)
-        self.b1 = torch.nn.Parameter(torch.zeros(n, h1, dtype=dtype))
-        self.w2 = uniform((n, h2, h1), h1, h2)
-        self.b2 = torch.nn.Parameter(torch.zeros(n, h2, dtype=dtype))
-        self.w3 = uniform((n, h2), h2, 1)
-        self.b3 = torch.nn.Parameter(torch.zeros(n, dtype=dtype))
-        self.register_buffer("input_mean", torch.tensor(np.array(input_mean, dtype=float), dtype=dtype))
-        self.register_buffer("input_std", torch.tensor(np.array(input_std, dtype=float), dtype=dtype))
-        self.tau_max_mnm = float(tau_max_mnm)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        n, h1n, _ = self.w1.shape
-        u = (x - self.input_mean) / self.input_std
-        # Layer 1 of all six networks as one matmul (they share the input), then batched matmuls
-        # over the network axis: fewer, larger ops than einsum's, which is what costs on a CPU.
-        a1 = torch.addmm(self.b1.reshape(-1), u, self.w1.reshape(n * h1n, -1).T)  # (B, 6·H1)
-        h1 = torch.tanh(a1).reshape(-1, n, h1n).transpose(0, 1)  # (6, B, H1)
-        h2 = torch.tanh(torch.baddbmm(self.b2.unsqueeze(1), h1, self.w2.transpose(1, 2)))  # (6, B, H2)
-        z = torch.bmm(h2, self.w3.unsqueeze(2)).squeeze(2) + self.b3.unsqueeze(1)  # (6, B)
-        return self.tau_max_mnm * (2.0 * torch.sigmoid(z.T) - 1.0)
-
-    @classmethod
-    def from_model(cls, model: TorqueModel, dtype: torch.dtype = torch.float64) -> "BatchedTorqueNets":
-        """The torch twin of a TorqueModel (same weights), e.g. to check evaluators against autograd."""
-        net = cls(hidden=model.hidden, input_mean=model.input_mean, input_std=model.input_std,
-                  tau_max_mnm=model.tau_max_mnm, dtype=dtype)
-        with torch.no_grad():
-            for key in ("w1", "b1", "w2", "b2", "w3", "b3"):
-                getattr(net, key).copy_(torch.tensor(np.array(getattr(model, key)), dtype=dtype))
-        return net
-
-    def to_model(self, metadata: Mapping[str, Any] | None = None) -> TorqueModel:
-        """The trained weights as a (numpy, torch-free) TorqueModel."""
-        arrays = {k: getattr(self, k).detach().cpu().double().numpy().copy()
-                  for k in ("w1", "b1", "w2", "b2", "w3", "b3", "input_mean", "input_std")}
-        return TorqueModel(**arrays, tau_max_mnm=self.tau_max_mnm, metadata=dict(metadata or {}))
-
-
 # --- losses -------------------------------------------------------------------------------------
 
 def robust_scale(residual: torch.Tensor) -> torch.Tensor:
@@ -255,6 +196,61 @@ class FitResult:
     wall_time_s: float
 
 
+_NET_PARAMETERS = ("w1", "b1", "w2", "b2", "w3", "b3")
+
+
+def _input_scale(x_train: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(10,) mean and std of the training inputs; a zero std is replaced by 1."""
+    mean = x_train.mean(axis=0)
+    std = x_train.std(axis=0)
+    return mean, np.where(std > 1e-12, std, 1.0)
+
+
+def _targets(y_train: np.ndarray, dtype: torch.dtype, tau_max_mnm: float) -> torch.Tensor:
+    """The training torques as a tensor, clipped just inside ±tau_max_mnm where they reach it."""
+    yt = torch.as_tensor(y_train, dtype=dtype)
+    if torch.any(yt.abs() >= tau_max_mnm):
+        # The sigmoid output cannot reach the bound: clip such targets just inside it (they can only
+        # be measurement spikes, the motor cannot deliver more) so their gradient stays finite.
+        yt = yt.clamp(-0.999 * tau_max_mnm, 0.999 * tau_max_mnm)
+    return yt
+
+
+class _BestWeights:
+    """Per network, the weights of its best validation epoch (early stopping is per network)."""
+
+    def __init__(self, net: BatchedTorqueNets, dtype: torch.dtype) -> None:
+        self.weights = {k: getattr(net, k).detach().clone() for k in _NET_PARAMETERS}
+        self.score = torch.full((N_OUTPUTS,), math.inf, dtype=dtype)
+        self.epoch = torch.zeros(N_OUTPUTS, dtype=torch.long)
+
+    def update(self, net: BatchedTorqueNets, score: torch.Tensor, epoch: int) -> None:
+        """Keep the weights of each network whose (6,) validation ``score`` improved."""
+        improved = score < self.score
+        if improved.any():
+            self.score = torch.where(improved, score, self.score)
+            self.epoch = torch.where(improved, torch.tensor(epoch), self.epoch)
+            for k in _NET_PARAMETERS:
+                self.weights[k][improved] = getattr(net, k).detach()[improved]
+
+    def restore(self, net: BatchedTorqueNets) -> None:
+        for k in _NET_PARAMETERS:
+            getattr(net, k).copy_(self.weights[k])
+
+
+def _train_epoch(net: BatchedTorqueNets, opt: Any, xt: torch.Tensor, yt: torch.Tensor, *, batch: int,
+                 loss: str, sigma: torch.Tensor, gen: torch.Generator) -> None:
+    """One pass over the training set in seeded random mini-batches of ``batch`` rows."""
+    n = xt.shape[0]
+    perm = torch.randperm(n, generator=gen)
+    for start in range(0, n, batch):
+        idx = perm[start:start + batch]
+        opt.zero_grad(set_to_none=True)
+        per_net = loss_per_network(net(xt[idx]) - yt[idx], loss, sigma)
+        per_net.sum().backward()  # disjoint parameters: each network gets only its own gradient
+        opt.step()
+
+
 def fit(x_train: np.ndarray, y_train: np.ndarray, x_val: np.ndarray, y_val: np.ndarray, *,
         seed: int, config: TrainConfig = TrainConfig(), metadata: Mapping[str, Any] | None = None) -> FitResult:
     """Fit the six networks to (N, 10) inputs and (N, 6) torques in mN·m; early-stop on (x_val, y_val).
@@ -265,65 +261,42 @@ def fit(x_train: np.ndarray, y_train: np.ndarray, x_val: np.ndarray, y_val: np.n
     t_start = time.perf_counter()
     torch.set_num_threads(config.threads)
     gen = torch.Generator().manual_seed(int(seed))
-    mean = x_train.mean(axis=0)
-    std = x_train.std(axis=0)
-    std = np.where(std > 1e-12, std, 1.0)
+    mean, std = _input_scale(x_train)
     dtype = torch.float32 if config.float32 else torch.float64
     net = BatchedTorqueNets(hidden=config.hidden, input_mean=mean, input_std=std,
                             tau_max_mnm=config.tau_max_mnm, generator=gen, dtype=dtype)
     xt = torch.as_tensor(x_train, dtype=dtype)
-    yt = torch.as_tensor(y_train, dtype=dtype)
+    yt = _targets(y_train, dtype, config.tau_max_mnm)
     xv = torch.as_tensor(x_val, dtype=dtype)
     yv = torch.as_tensor(y_val, dtype=dtype)
-    if torch.any(yt.abs() >= config.tau_max_mnm):
-        # The sigmoid output cannot reach the bound: clip such targets just inside it (they can only
-        # be measurement spikes, the motor cannot deliver more) so their gradient stays finite.
-        yt = yt.clamp(-0.999 * config.tau_max_mnm, 0.999 * config.tau_max_mnm)
     opt = torch.optim.Adam(net.parameters(), lr=config.learning_rate)
     gamma = (config.lr_final / config.learning_rate) ** (1.0 / max(config.max_epochs - 1, 1))
     sched = torch.optim.lr_scheduler.ExponentialLR(opt, gamma=gamma)
-    n = xt.shape[0]
-    batch = n if config.batch_size is None else min(config.batch_size, n)
+    batch = xt.shape[0] if config.batch_size is None else min(config.batch_size, xt.shape[0])
 
-    params = ("w1", "b1", "w2", "b2", "w3", "b3")
-    best = {k: getattr(net, k).detach().clone() for k in params}
-    best_score = torch.full((N_OUTPUTS,), math.inf, dtype=dtype)
-    best_epoch = torch.zeros(N_OUTPUTS, dtype=torch.long)
+    best = _BestWeights(net, dtype)
     with torch.no_grad():
         sigma = robust_scale(net(xt) - yt)
     epoch = 0
     for epoch in range(1, config.max_epochs + 1):
-        perm = torch.randperm(n, generator=gen)
-        for start in range(0, n, batch):
-            idx = perm[start:start + batch]
-            opt.zero_grad(set_to_none=True)
-            per_net = loss_per_network(net(xt[idx]) - yt[idx], config.loss, sigma)
-            per_net.sum().backward()  # disjoint parameters: each network gets only its own gradient
-            opt.step()
+        _train_epoch(net, opt, xt, yt, batch=batch, loss=config.loss, sigma=sigma, gen=gen)
         sched.step()
         with torch.no_grad():
             rv = net(xv) - yv
-            score = (rv ** 2).mean(dim=0) if config.loss == "mse" else rv.abs().mean(dim=0)
-            improved = score < best_score
-            if improved.any():
-                best_score = torch.where(improved, score, best_score)
-                best_epoch = torch.where(improved, torch.tensor(epoch), best_epoch)
-                for k in params:
-                    best[k][improved] = getattr(net, k).detach()[improved]
+            best.update(net, (rv ** 2).mean(dim=0) if config.loss == "mse" else rv.abs().mean(dim=0), epoch)
             if config.loss != "mse" and epoch % config.scale_every == 0:
                 sigma = robust_scale(net(xt) - yt)
-        if bool(((epoch - best_epoch) >= config.patience).all()):
+        if bool(((epoch - best.epoch) >= config.patience).all()):
             break
     with torch.no_grad():
-        for k in params:
-            getattr(net, k).copy_(best[k])
+        best.restore(net)
         sigma = robust_scale(net(xt) - yt)
     wall = time.perf_counter() - t_start
     meta = dict(metadata or {})
     meta.update({"loss": config.loss, "seed": int(seed), "hidden": list(config.hidden), "epochs": epoch,
-                 "best_epoch": best_epoch.tolist(), "sigma_hat_mnm": sigma.tolist()})
+                 "best_epoch": best.epoch.tolist(), "sigma_hat_mnm": sigma.tolist()})
     log.info("fitted %d networks in %.1f s (%d epochs, loss %s)", N_OUTPUTS, wall, epoch, config.loss)
-    return FitResult(model=net.to_model(meta), epochs=epoch, best_epoch=tuple(best_epoch.tolist()),
+    return FitResult(model=net.to_model(meta), epochs=epoch, best_epoch=tuple(best.epoch.tolist()),
                      sigma_hat_mnm=tuple(sigma.tolist()), wall_time_s=wall)
 
 
