@@ -66,6 +66,7 @@ from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 from cosim.core.errors import ConfigError
+from cosim.core.toml_file import read_toml
 from cosim.core.interface import read_interface
 from cosim.core.paths import DEFAULT_FMU_DIR
 from cosim.core.schedule import ScheduleTable, read_schedule_csv
@@ -122,12 +123,7 @@ def load_system(path: Path | str, *, overrides: Sequence[str] = (), stop_time_s:
             parameters) with the file name.
     """
     path = Path(path).resolve()
-    if not path.is_file():
-        raise ConfigError(f"system file {path} does not exist")
-    try:
-        doc = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
+    doc = read_toml(path, "system file")
     return system_from_dict(doc, path=path, overrides=overrides, stop_time_s=stop_time_s, coupling=coupling,
                             fmu_dir=fmu_dir)
 

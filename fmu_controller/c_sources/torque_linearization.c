@@ -13,12 +13,7 @@ int FN(const double** arg, double** res, long long int* iw, double* w, int mem) 
   int i, j, n;
   (void)iw; (void)w; (void)mem;
   for (n = 0; n < NNET; ++n) {
-    const double* W1 = q + n * NET_W;
-    const double* b1 = W1 + H1 * NX;
-    const double* W2 = b1 + H1;
-    const double* b2 = W2 + H2 * H1;
-    const double* w3 = b2 + H2;
-    const double b3 = w3[H2];
+    NET_LAYERS(q, n);
     for (j = 0; j < H1; ++j) {
       acc = 0.0;
       for (i = 0; i < NX; ++i) acc += W1[j * NX + i] * x[i];

@@ -17,12 +17,7 @@ int FN(const double** arg, double** res, long long int* iw, double* w, int mem) 
   for (k = 0; k < NP; ++k)
     for (i = 0; i < NM; ++i) { x[i][k] = theta[k * NM + i]; x[NM + i][k] = v[k * NM + i]; }
   for (n = 0; n < NNET; ++n) {
-    const double* W1 = q + n * NET_W;
-    const double* b1 = W1 + H1 * NX;
-    const double* W2 = b1 + H1;
-    const double* b2 = W2 + H2 * H1;
-    const double* w3 = b2 + H2;
-    const double b3 = w3[H2];
+    NET_LAYERS(q, n);
     for (j = 0; j < H1; ++j) {
       for (k = 0; k < NP; ++k) acc[k] = 0.0;
       for (i = 0; i < NX; ++i) { double c = W1[j * NX + i]; for (k = 0; k < NP; ++k) acc[k] += c * x[i][k]; }

@@ -37,7 +37,6 @@ from __future__ import annotations
 import itertools
 import json
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
@@ -45,6 +44,7 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 
 from cosim.core.errors import ConfigError
+from cosim.core.toml_file import read_toml
 from cosim.core.paths import DEFAULT_FMU_DIR
 from cosim.core.system import ParamValue
 from cosim.tools.sweep.errors import SweepConfigError
@@ -234,12 +234,7 @@ def load_sweep(path: Path | str, *, fmu_dir: Path = DEFAULT_FMU_DIR) -> SweepCon
 
 def _read_toml(path: Path) -> dict[str, Any]:
     """The file's TOML document, its top-level keys checked."""
-    if not path.is_file():
-        raise SweepConfigError(f"sweep file {path} does not exist")
-    try:
-        doc = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise SweepConfigError(f"{path}: not valid TOML: {exc}") from exc
+    doc = read_toml(path, "sweep file", SweepConfigError)
     for key in doc:
         if key not in _TOP_KEYS:
             raise SweepConfigError(f"{path}: unknown key {key!r} (expected one of {list(_TOP_KEYS)})")
