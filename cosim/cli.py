@@ -82,6 +82,7 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("-v", "--verbose", action="store_true", help="debug logging (FMU messages too)")
     sub = ap.add_subparsers(dest="command", required=True)
     _add_build(sub)
+    _add_variables(sub)
     _add_check(sub)
     _add_run(sub)
     _add_table2(sub)
@@ -101,6 +102,12 @@ def _add_build(sub: argparse._SubParsersAction) -> None:
     """``build``'s arguments."""
     b = sub.add_parser("build", help="build every registered FMU")
     b.add_argument("--out", type=Path, default=DEFAULT_FMU_DIR, help=f"output folder ({DEFAULT_FMU_DIR})")
+
+
+def _add_variables(sub: argparse._SubParsersAction) -> None:
+    """``variables``' arguments."""
+    v = sub.add_parser("variables", help="every FMU's variables as Markdown, from the variable tables")
+    v.add_argument("--out", type=Path, default=None, help="write it to this file (docs/variables.md) instead of stdout")
 
 
 def _add_check(sub: argparse._SubParsersAction) -> None:

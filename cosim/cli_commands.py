@@ -85,6 +85,16 @@ def _build(args: argparse.Namespace) -> int:
     return min(total, _MAX_EXIT)
 
 
+def _variables(args: argparse.Namespace) -> int:
+    from cosim.packaging.variable_docs import variables_markdown, write_variables_markdown
+
+    if args.out is None:
+        print(variables_markdown(), end="")
+    else:
+        print(f"wrote {write_variables_markdown(args.out)}")
+    return 0
+
+
 def _check(args: argparse.Namespace) -> int:
     from cosim.packaging.fmu_build import check_dir
 
@@ -296,7 +306,7 @@ def _hil_key(args: argparse.Namespace) -> int:
 
 #: Every subcommand's handler, by the subcommand's name.
 COMMANDS: Mapping[str, Callable[[argparse.Namespace], int]] = {
-    "build": _build, "check": _check, "run": _run, "table2": _table2, "demo": _demo,
+    "build": _build, "variables": _variables, "check": _check, "run": _run, "table2": _table2, "demo": _demo,
     "collect": _collect, "train": _train,
     "bench": _bench, "emulate": _emulate, "hil-key": _hil_key, "sweep": _sweep,
     "export-ssp": _export_ssp, "hil-soak": _hil_soak}

@@ -21,92 +21,79 @@ from fmu_controller.errors import MpcConfigError
 from fmu_controller.mpc_config import MpcConfig
 from fmu_controller.supervisor import SupervisorConfig
 from plant_models.contract import (APPLIED_POINT, APPLIED_STEP, CMD_STEP, CMD_VALID, PLAN_POINTS, PLANT_INPUTS,
-                                   PLANT_OUTPUTS, STATE_VALID, Signal, names, of_type, plan_signals, plan_theta_name,
-                                   reals)
+                                   PLANT_OUTPUTS, STATE_VALID, plan_signals, plan_theta_name)
 from plant_models.model_structure import CONSTANT, Dependencies
 from plant_models.params import MOTOR_NAMES, TORQUE_NAMES
-from plant_models.variable_spec import VariableSpec
+from plant_models.variable_spec import VariableSpec, as_input, as_output, names, of_type, output_var, reals
 
 
-def _inputs() -> list[Signal]:
-    return [Signal(name=s.name, causality="input", unit=s.unit, description=s.description)
-            for s in reals(PLANT_OUTPUTS)]
-
-
-def _outputs() -> list[Signal]:
-    out = [Signal(name=f"theta_cmd_{m}", causality="output", unit="rad",
-                  description=f"commanded motor position (planned for the end of the step), motor {m}")
+def _outputs() -> list[VariableSpec]:
+    out = [output_var(f"theta_cmd_{m}", "rad", f"commanded motor position (planned for the end of the step), motor {m}")
            for m in MOTOR_NAMES]
-    out += [Signal(name=f"theta_dot_cmd_{m}", causality="output", unit="rad/s",
-                   description=f"planned motor velocity at the end of the step, motor {m}") for m in MOTOR_NAMES]
+    out += [output_var(f"theta_dot_cmd_{m}", "rad/s", f"planned motor velocity at the end of the step, motor {m}")
+            for m in MOTOR_NAMES]
     out += plan_signals("output")
-    out += [Signal(name="brake_decel", causality="output", unit="rad/s2",
-                   description="deceleration every planned state can stop at inside the position bounds: the "
-                               "robot brakes with it when the streamed plan runs out")]
-    out += [Signal(name=f"theta_ddot_cmd_{m}", causality="output", unit="rad/s2",
-                   description=f"planned acceleration over the step, motor {m}") for m in MOTOR_NAMES]
-    out += [Signal(name=f"tau_pred_{m}", causality="output", unit="mN.m",
-                   description=f"linearized network torque planned for the end of the step, motor {m}")
+    out += [output_var("brake_decel", "rad/s2", "deceleration every planned state can stop at inside the position "
+                                                "bounds: the robot brakes with it when the streamed plan runs out")]
+    out += [output_var(f"theta_ddot_cmd_{m}", "rad/s2", f"planned acceleration over the step, motor {m}")
+            for m in MOTOR_NAMES]
+    out += [output_var(f"tau_pred_{m}", "mN.m", f"linearized network torque planned for the end of the step, motor {m}")
             for m in TORQUE_NAMES]
-    out += [Signal(name=f"p_ref_{a}", causality="output", unit="m",
-                   description=f"desired tip position P_d(xi) the command aims at, {a}") for a in "xyz"]
-    out += [Signal(name=f"p_ref_meas_{a}", causality="output", unit="m",
-                   description=f"P_d at the path parameter of the plan point this step's measured state answers "
-                               f"(the plant slot's echo; lock-step: the previous p_ref): the reference the "
-                               f"measurement is judged against, {a}") for a in "xyz"]
+    out += [output_var(f"p_ref_{a}", "m", f"desired tip position P_d(xi) the command aims at, {a}") for a in "xyz"]
+    out += [output_var(f"p_ref_meas_{a}", "m",
+                       f"P_d at the path parameter of the plan point this step's measured state answers (the plant "
+                       f"slot's echo; lock-step: the previous p_ref): the reference the measurement is judged "
+                       f"against, {a}") for a in "xyz"]
     out += [
-        Signal(name="s", causality="output", unit="1", description="path-speed scaling factor s_0 applied"),
-        Signal(name="xi", causality="output", unit="1", description="path parameter after this step, 0..1"),
-        Signal(name="slack_max", causality="output", unit="mN.m",
-               description="largest torque-bound slack of the plan"),
-        Signal(name="lin_err_max", causality="output", unit="mN.m",
-               description="largest |linearized - network torque| along the plan"),
-        Signal(name="solve_time", causality="output", unit="ms", description="wall time of this step's solve"),
-        Signal(name="qp_time", causality="output", unit="ms", description="wall time in the QP solver"),
+        output_var("s", "1", "path-speed scaling factor s_0 applied"),
+        output_var("xi", "1", "path parameter after this step, 0..1"),
+        output_var("slack_max", "mN.m", "largest torque-bound slack of the plan"),
+        output_var("lin_err_max", "mN.m", "largest |linearized - network torque| along the plan"),
+        output_var("solve_time", "ms", "wall time of this step's solve"),
+        output_var("qp_time", "ms", "wall time in the QP solver"),
     ]
     return out
 
 
-#: Integer outputs (variability discrete).
-INTEGER_OUTPUTS: tuple[tuple[str, str], ...] = (
-    (CMD_STEP.name, "the step k this command belongs to (the plant slot echoes it as applied_step)"),
-    ("status", "MpcStatus code of this step (0 = solved and inside bounds; see README)"),
-    ("fallback_count", "steps so far whose command came from a fallback"),
-    ("iterations", "solver iterations of this step"),
-    ("fault", "safety supervisor: 0 none, 1 tracking error, 2 motor gap, 3 torque, 4 echo age, 5 stale rate "
-              "(latched; the controller then brakes to a stop)"),
-)
-#: Integer inputs: the plant slot's echo of the plan point it had applied.
-INTEGER_INPUTS: tuple[Signal, ...] = tuple(Signal(name=s.name, causality="input", unit=None, type="Integer",
-                                                  start=s.start, description=s.description)
-                                           for s in (APPLIED_STEP, APPLIED_POINT))
-#: String output: why the supervisor stopped the robot ("" while it has not).
-FAULT_REASON_OUTPUT = Signal(name="fault_reason", causality="output", unit=None, type="String", start="",
-                             description="the supervisor's reason for the supervised stop, with the threshold's "
-                                         "parameter and the time; empty while there is none")
-#: Boolean output: the supervised stop has brought every commanded velocity to 0.
-HALTED_OUTPUT = Signal(name="halted", causality="output", unit=None, type="Boolean", start=False,
-                       description="true once the supervised stop has brought every commanded velocity to 0")
-
 #: Real inputs: the plant slot's measured outputs.
-CONTROLLER_INPUTS: tuple[Signal, ...] = tuple(_inputs())
+CONTROLLER_INPUTS: tuple[VariableSpec, ...] = tuple(as_input(s, start=0.0) for s in reals(PLANT_OUTPUTS))
 #: Real outputs: the command (the plant slot's inputs), then what the controller did.
-CONTROLLER_OUTPUTS: tuple[Signal, ...] = tuple(_outputs())
+CONTROLLER_OUTPUTS: tuple[VariableSpec, ...] = tuple(_outputs())
 #: Boolean input: the plant slot's handshake. While false the controller has no measurement: it
 #: brakes from its last command, or, before it has ever had a state, sends no command at all.
-STATE_VALID_INPUT = Signal(name=STATE_VALID.name, causality="input", unit=None, type="Boolean", start=True,
-                           description=STATE_VALID.description + "; while false the controller does not "
-                                       "plan from them")
+STATE_VALID_INPUT = as_input(STATE_VALID, start=True,
+                             description=STATE_VALID.description + "; while false the controller does not plan "
+                                                                   "from them")
+#: Integer inputs: the plant slot's echo of the plan point it had applied (before any: step -1, point 0).
+INTEGER_INPUTS: tuple[VariableSpec, ...] = (as_input(APPLIED_STEP, start=-1), as_input(APPLIED_POINT, start=0))
 #: Boolean output: the command handshake (false until the controller has seen a valid state).
-CMD_VALID_OUTPUT = Signal(name=CMD_VALID.name, causality="output", unit=None, type="Boolean", start=False,
-                          description="true when theta_cmd_* and theta_dot_cmd_* are a command; false until "
-                                      "the first valid measured state (the robot then holds)")
+CMD_VALID_OUTPUT = as_output(CMD_VALID, description="true when theta_cmd_* and theta_dot_cmd_* are a command; false "
+                                                    "until the first valid measured state (the robot then holds)")
+#: String output: why the supervisor stopped the robot ("" while it has not).
+FAULT_REASON_OUTPUT = output_var("fault_reason", None, type="String", start="",
+                                 description="the supervisor's reason for the supervised stop, with the threshold's "
+                                             "parameter and the time; empty while there is none")
+#: Boolean output: the supervised stop has brought every commanded velocity to 0.
+HALTED_OUTPUT = output_var("halted", None, type="Boolean",
+                           description="true once the supervised stop has brought every commanded velocity to 0")
+#: Integer outputs.
+INTEGER_OUTPUTS: tuple[VariableSpec, ...] = (
+    as_output(CMD_STEP, description="the step k this command belongs to (the plant slot echoes it as applied_step)"),
+    output_var("status", None, "MpcStatus code of this step (0 = solved and inside bounds; see README)",
+               type="Integer"),
+    output_var("fallback_count", None, "steps so far whose command came from a fallback", type="Integer"),
+    output_var("iterations", None, "solver iterations of this step", type="Integer"),
+    output_var("fault", None, "safety supervisor: 0 none, 1 tracking error, 2 motor gap, 3 torque, 4 echo age, "
+                              "5 stale rate (latched; the controller then brakes to a stop)", type="Integer"),
+)
+#: What the wrapper's outputs hold before the first step computes them (the FMI default 0 otherwise).
+OUTPUT_START_VALUES: dict[str, int | bool] = {CMD_STEP.name: -1, CMD_VALID.name: False, HALTED_OUTPUT.name: False}
 
 # The command outputs must be exactly the plant slot's inputs, so the shorthand wiring holds.
 assert names(CONTROLLER_OUTPUTS)[:len(reals(PLANT_INPUTS))] == names(reals(PLANT_INPUTS))
 assert ({s.name for s in PLANT_INPUTS} - {s.name for s in CONTROLLER_OUTPUTS}
         == {CMD_VALID_OUTPUT.name, CMD_STEP.name})
-assert CMD_STEP.name in {name for name, _ in INTEGER_OUTPUTS}
+assert CMD_STEP.name in names(INTEGER_OUTPUTS)
 # The echo inputs are exactly the plant slot's Integer outputs.
 assert names(INTEGER_INPUTS) == names(of_type(PLANT_OUTPUTS, "Integer"))
 
@@ -135,8 +122,7 @@ def output_dependencies() -> dict[str, Dependencies]:
     its start: 0, ``cmd_valid`` false, ``cmd_step`` -1, ``fault_reason`` empty).
     """
     parameters = tuple(p.name for p in PARAMETERS)
-    outputs = (names(CONTROLLER_OUTPUTS) + [CMD_VALID_OUTPUT.name, FAULT_REASON_OUTPUT.name, HALTED_OUTPUT.name]
-               + [name for name, _ in INTEGER_OUTPUTS])
+    outputs = [v.name for v in VARIABLES if v.causality == "output"]
     held, configured = set(HELD_OUTPUTS), set(CONFIGURED_OUTPUTS)
     return {name: (Dependencies(initial=HELD_INPUTS + parameters) if name in held
                    else Dependencies(initial=parameters) if name in configured else CONSTANT)
@@ -299,8 +285,9 @@ def _parameter_of(table: tuple[VariableSpec, ...], exc: MpcConfigError) -> str:
     return str(exc.field)  # a field the FMU does not expose (cannot come from its parameters)
 
 
-def variable_units() -> dict[str, str]:
-    """Unit of every Real variable of TendonMpc.fmu (for the build's modelDescription post-processing)."""
-    units = {s.name: s.unit for s in CONTROLLER_INPUTS + CONTROLLER_OUTPUTS}
-    units.update({p.name: p.unit for p in PARAMETERS if p.type == "Real"})
-    return units
+#: Every variable of TendonMpc.fmu, in registration order: the one table the wrapper registers and
+#: the build writes the modelDescription from.
+VARIABLES: tuple[VariableSpec, ...] = (CONTROLLER_INPUTS + CONTROLLER_OUTPUTS + (STATE_VALID_INPUT, CMD_VALID_OUTPUT)
+                                       + INTEGER_INPUTS + (FAULT_REASON_OUTPUT, HALTED_OUTPUT) + INTEGER_OUTPUTS
+                                       + PARAMETERS)
+

@@ -28,14 +28,12 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from pythonfmu import Boolean, Fmi2Causality, Fmi2Slave, Fmi2Variability, Integer, Real, String
+from pythonfmu import Fmi2Causality, Fmi2Slave, Fmi2Variability, Real
 from pythonfmu.enums import Fmi2Status
 
 import fmu_controller
-from fmu_controller.controller_spec import (CMD_VALID_OUTPUT, CONTROLLER_INPUTS, CONTROLLER_OUTPUTS,
-                                            FAULT_REASON_OUTPUT, HALTED_OUTPUT, INTEGER_INPUTS, INTEGER_OUTPUTS,
-                                            PARAMETERS, STATE_VALID_INPUT, config_from_parameters,
-                                            supervisor_from_parameters)
+from fmu_controller.controller_spec import (CONTROLLER_INPUTS, CONTROLLER_OUTPUTS, OUTPUT_START_VALUES, VARIABLES,
+                                            config_from_parameters, supervisor_from_parameters)
 from fmu_controller.errors import ControllerError, TorqueModelFileError
 from fmu_controller.mpc import MpcController
 from fmu_controller.torque_model import TorqueModel
@@ -43,6 +41,7 @@ from plant_models import kinematics as K
 from plant_models.contract import PLAN_POINTS, plan_theta_dot_name, plan_theta_name
 from plant_models.fixed_step import refuse_step
 from plant_models.fmi_failure import reject_initialization
+from plant_models.fmu_variables import pythonfmu_variable
 from plant_models.params import MOTOR_NAMES, N_MOTORS, N_TORQUES
 
 _DEFAULT_MODEL = Path(fmu_controller.__file__).with_name("data") / "torque_ann.npz"
@@ -59,21 +58,28 @@ assert _INDEX[plan_theta_name(MOTOR_NAMES[-1], PLAN_POINTS - 1)] == _PLAN_THETA.
 assert _INDEX[plan_theta_dot_name(MOTOR_NAMES[-1], PLAN_POINTS - 1)] == _PLAN_THETA_DOT.stop - 1
 
 
+_ZERO = {"Real": 0.0, "Integer": 0, "Boolean": False, "String": ""}
+
+
+def _initial_value(variable) -> float | int | bool | str:
+    """A variable's value before anyone sets or computes it: its start, else the wrapper's own, else 0."""
+    if variable.start is not None:
+        return variable.start
+    return OUTPUT_START_VALUES.get(variable.name, _ZERO[variable.type])
+
+
 class TendonMpc(Fmi2Slave):
     author = "tendon-mpc-cosim"
     description = "Nonlinear MPC (real-time iteration) for the Micro-IGES tendon-driven surgical tool"
 
     def __init__(self, **kwargs):
         super().__init__(**kwargs)
+        # Real inputs and outputs live in two arrays (the step reads and writes them as slices);
+        # every other variable (handshakes, counters, the fault reason, the parameters) in a dict.
         self._in = np.zeros(len(CONTROLLER_INPUTS))
         self._out = np.zeros(len(CONTROLLER_OUTPUTS))
-        self._int_out = {name: 0 for name, _ in INTEGER_OUTPUTS}
-        self._int_out["cmd_step"] = -1
-        self._int_in = {s.name: s.start for s in INTEGER_INPUTS}
-        self._fault_reason = ""
-        self._halted = False
-        self._flags = {STATE_VALID_INPUT.name: STATE_VALID_INPUT.start, CMD_VALID_OUTPUT.name: CMD_VALID_OUTPUT.start}
-        self._params = {p.name: p.start for p in PARAMETERS}
+        self._values = {v.name: _initial_value(v) for v in VARIABLES
+                        if v.type != "Real" or v.causality == "parameter"}
         self._controller: MpcController | None = None
         self._rejected = "TendonMpc is not initialized"
         for i, s in enumerate(CONTROLLER_INPUTS):
@@ -83,32 +89,8 @@ class TendonMpc(Fmi2Slave):
         for i, s in enumerate(CONTROLLER_OUTPUTS):
             self.register_variable(Real(s.name, causality=Fmi2Causality.output, variability=Fmi2Variability.continuous,
                                         description=s.description, getter=lambda i=i: float(self._out[i])))
-        self.register_variable(Boolean(STATE_VALID_INPUT.name, causality=Fmi2Causality.input,
-                                       variability=Fmi2Variability.discrete, description=STATE_VALID_INPUT.description,
-                                       getter=lambda: self._flags[STATE_VALID_INPUT.name],
-                                       setter=lambda v: self._flags.__setitem__(STATE_VALID_INPUT.name, bool(v))))
-        self.register_variable(Boolean(CMD_VALID_OUTPUT.name, causality=Fmi2Causality.output,
-                                       variability=Fmi2Variability.discrete, description=CMD_VALID_OUTPUT.description,
-                                       getter=lambda: self._flags[CMD_VALID_OUTPUT.name]))
-        for s in INTEGER_INPUTS:
-            self.register_variable(Integer(s.name, causality=Fmi2Causality.input, variability=Fmi2Variability.discrete,
-                                           description=s.description, getter=lambda n=s.name: self._int_in[n],
-                                           setter=lambda v, n=s.name: self._int_in.__setitem__(n, v)))
-        self.register_variable(String(FAULT_REASON_OUTPUT.name, causality=Fmi2Causality.output,
-                                      variability=Fmi2Variability.discrete, description=FAULT_REASON_OUTPUT.description,
-                                      getter=lambda: self._fault_reason))
-        self.register_variable(Boolean(HALTED_OUTPUT.name, causality=Fmi2Causality.output,
-                                       variability=Fmi2Variability.discrete, description=HALTED_OUTPUT.description,
-                                       getter=lambda: self._halted))
-        for name, text in INTEGER_OUTPUTS:
-            self.register_variable(Integer(name, causality=Fmi2Causality.output, variability=Fmi2Variability.discrete,
-                                           description=text, getter=lambda n=name: self._int_out[n]))
-        kinds = {"Real": Real, "Integer": Integer, "String": String}
-        for p in PARAMETERS:
-            self.register_variable(kinds[p.type](p.name, causality=Fmi2Causality.parameter,
-                                                 variability=Fmi2Variability.fixed, description=p.description,
-                                                 getter=lambda n=p.name: self._params[n],
-                                                 setter=lambda v, n=p.name: self._params.__setitem__(n, v)))
+        for v in VARIABLES[len(CONTROLLER_INPUTS) + len(CONTROLLER_OUTPUTS):]:
+            self.register_variable(pythonfmu_variable(v, self._values))
 
     def log(self, msg, status=Fmi2Status.ok, category=None, debug=None):
         # FMI passes a log message as a printf format string (fmi2CallbackLogger): a bare '%' in
@@ -117,13 +99,13 @@ class TendonMpc(Fmi2Slave):
 
     def exit_initialization_mode(self):
         try:
-            config = config_from_parameters(self._params)
-            model_file = str(self._params["model_file"]) or str(_DEFAULT_MODEL)
+            config = config_from_parameters(self._values)
+            model_file = str(self._values["model_file"]) or str(_DEFAULT_MODEL)
             try:
                 model = TorqueModel.load(model_file)
             except TorqueModelFileError as exc:  # name the FMU parameter, like config_from_parameters
                 raise TorqueModelFileError(f"parameter model_file: {exc}") from exc
-            supervisor = supervisor_from_parameters(self._params)
+            supervisor = supervisor_from_parameters(self._values)
             self._controller = MpcController(config, model, supervisor=supervisor)
         except (ControllerError, ValueError, ImportError) as exc:  # ImportError: a backend's package missing
             self._rejected = f"TendonMpc initialization rejected: {exc}"
@@ -147,12 +129,12 @@ class TendonMpc(Fmi2Slave):
             return refusal.taken
         k = int(round(current_time / step_size))
         r = self._controller.step(self._in[:N_MOTORS], self._in[N_MOTORS:2 * N_MOTORS],
-                                  state_valid=self._flags[STATE_VALID_INPUT.name],
+                                  state_valid=self._values["state_valid"],
                                   tau_meas=self._in[_TAU],
-                                  applied_step=self._int_in["applied_step"],
-                                  applied_point=self._int_in["applied_point"], step_index=k)
-        o, c = self._out, r.command
-        self._flags[CMD_VALID_OUTPUT.name] = r.command_valid
+                                  applied_step=self._values["applied_step"],
+                                  applied_point=self._values["applied_point"], step_index=k)
+        o, c, values = self._out, r.command, self._values
+        values["cmd_valid"] = r.command_valid
         if r.command_valid:  # otherwise the held outputs stay (the robot ignores them anyway)
             o[_CMD] = c.theta_rad
             o[_INDEX["theta_dot_cmd_R"]:_INDEX["theta_dot_cmd_R"] + N_MOTORS] = c.theta_dot_rad_s
@@ -169,16 +151,16 @@ class TendonMpc(Fmi2Slave):
         cfg = self._controller.config
         self._out[_INDEX["p_ref_meas_x"]:_INDEX["p_ref_meas_x"] + 3] = K.path_point(
             r.xi_measured, cfg.path_radius_m, cfg.path_z_m, cfg.path_alpha_f_rad)
-        self._int_out["cmd_step"] = r.cmd_step
-        self._int_out["status"] = int(r.status)
-        if r.fault and not self._int_out["fault"]:  # once: the fault is latched
+        values["cmd_step"] = r.cmd_step
+        values["status"] = int(r.status)
+        if r.fault and not values["fault"]:  # once: the fault is latched
             self.log(f"supervised stop: {r.fault_reason}", Fmi2Status.warning)
-        self._int_out["fault"] = r.fault
-        self._fault_reason = r.fault_reason
-        self._halted = r.halted
-        self._int_out["iterations"] = int(r.iterations)
+        values["fault"] = r.fault
+        values["fault_reason"] = r.fault_reason
+        values["halted"] = r.halted
+        values["iterations"] = int(r.iterations)
         if r.status >= r.status.FALLBACK_SHIFTED and r.command_valid:
-            self._int_out["fallback_count"] += 1
+            values["fallback_count"] += 1
         return True
 
     def _write_reference(self, xi: float) -> None:

@@ -31,21 +31,12 @@ fact the robot reports, instead of from an assumed constant.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 from plant_models.params import JOINT_NAMES, MOTOR_NAMES, TORQUE_NAMES
+from plant_models.variable_spec import VariableSpec, input_var, names, of_type, output_var, reals
 
-
-@dataclass(frozen=True, kw_only=True)
-class Signal:
-    """One scalar FMU variable of the contract."""
-
-    name: str
-    causality: str  # "input" or "output"
-    unit: str | None  # FMI unit name (declared in the modelDescription's UnitDefinitions); None: Boolean
-    description: str
-    start: float | int | bool = 0.0
-    type: str = "Real"  # "Real", "Integer" or "Boolean"
+__all__ = ["APPLIED_POINT", "APPLIED_STEP", "BRAKE_DECEL", "CMD_STEP", "CMD_VALID", "PLAN_POINTS", "PLANT_INPUTS",
+           "PLANT_OUTPUTS", "PLANT_TRUTH_OUTPUTS", "STATE_VALID", "names", "of_type", "plan_signals",
+           "plan_theta_dot_name", "plan_theta_name", "reals"]
 
 
 _MOTOR_LABEL = {"R": "roll", "e1": "elbow 1 (pitch)", "e2": "elbow 2 (yaw)", "W": "wrist pitch",
@@ -69,93 +60,74 @@ def plan_theta_dot_name(motor: str, j: int) -> str:
     return f"plan_theta_dot_{motor}_{j}"
 
 
-def _motor_inputs() -> list[Signal]:
-    out = [Signal(name=f"theta_cmd_{m}", causality="input", unit="rad",
-                  description=f"desired motor position, {_MOTOR_LABEL[m]} motor") for m in MOTOR_NAMES]
-    out += [Signal(name=f"theta_dot_cmd_{m}", causality="input", unit="rad/s",
-                   description=f"velocity feed-forward of the desired motion, {_MOTOR_LABEL[m]} motor")
-            for m in MOTOR_NAMES]
+def _motor_inputs() -> list[VariableSpec]:
+    out = [input_var(f"theta_cmd_{m}", "rad", f"desired motor position, {_MOTOR_LABEL[m]} motor")
+           for m in MOTOR_NAMES]
+    out += [input_var(f"theta_dot_cmd_{m}", "rad/s",
+                      f"velocity feed-forward of the desired motion, {_MOTOR_LABEL[m]} motor") for m in MOTOR_NAMES]
     return out
 
 
-def plan_signals(causality: str) -> list[Signal]:
+def plan_signals(causality: str) -> list[VariableSpec]:
     """The plan beyond the command, point-major (every motor's position at j = 1, 2, ...; then the
     velocities): the plant slot's inputs, or (``causality="output"``) the controller's outputs."""
+    make = {"input": input_var, "output": output_var}[causality]
     out = []
     for quantity, unit, name_of in (("position", "rad", plan_theta_name), ("velocity", "rad/s", plan_theta_dot_name)):
         for j in range(1, PLAN_POINTS):
-            out += [Signal(name=name_of(m, j), causality=causality, unit=unit,
-                           description=f"streamed plan: {quantity} at the end of step cmd_step + {j}, "
-                                       f"{_MOTOR_LABEL[m]} motor")
+            out += [make(name_of(m, j), unit, f"streamed plan: {quantity} at the end of step cmd_step + {j}, "
+                                              f"{_MOTOR_LABEL[m]} motor")
                     for m in MOTOR_NAMES]
     return out
 
 
-def _outputs() -> list[Signal]:
-    out = [Signal(name=f"theta_{m}", causality="output", unit="rad",
-                  description=f"measured motor position, {_MOTOR_LABEL[m]} motor") for m in MOTOR_NAMES]
-    out += [Signal(name=f"theta_dot_{m}", causality="output", unit="rad/s",
-                   description=f"measured motor velocity, {_MOTOR_LABEL[m]} motor") for m in MOTOR_NAMES]
-    out += [Signal(name=f"tau_{m}", causality="output", unit="mN.m",
-                   description=f"measured motor torque, {_MOTOR_LABEL[m]} motor") for m in TORQUE_NAMES]
+def _outputs() -> list[VariableSpec]:
+    out = [output_var(f"theta_{m}", "rad", f"measured motor position, {_MOTOR_LABEL[m]} motor") for m in MOTOR_NAMES]
+    out += [output_var(f"theta_dot_{m}", "rad/s", f"measured motor velocity, {_MOTOR_LABEL[m]} motor")
+            for m in MOTOR_NAMES]
+    out += [output_var(f"tau_{m}", "mN.m", f"measured motor torque, {_MOTOR_LABEL[m]} motor") for m in TORQUE_NAMES]
     return out
 
 
-def _plant_truth() -> list[Signal]:
+def _plant_truth() -> list[VariableSpec]:
     """Outputs a simulated plant knows and a real robot does not measure (joints, true tip)."""
-    out = [Signal(name=f"q_{j}", causality="output", unit="rad", description=f"true joint angle {j}")
-           for j in JOINT_NAMES]
-    out += [Signal(name=f"tip_{a}", causality="output", unit="m",
-                   description=f"true tip position, {a} in the base frame") for a in "xyz"]
+    out = [output_var(f"q_{j}", "rad", f"true joint angle {j}") for j in JOINT_NAMES]
+    out += [output_var(f"tip_{a}", "m", f"true tip position, {a} in the base frame") for a in "xyz"]
     return out
 
 
 #: The command handshake (module docstring).
-CMD_VALID = Signal(name="cmd_valid", causality="input", unit=None, type="Boolean", start=True,
-                   description="true when theta_cmd_* and theta_dot_cmd_* carry a command; while false the "
-                               "motors hold the last valid command (at start: where they stand) with zero "
-                               "velocity feed-forward")
+CMD_VALID = input_var("cmd_valid", None, type="Boolean", start=True,
+                      description="true when theta_cmd_* and theta_dot_cmd_* carry a command; while false the "
+                                  "motors hold the last valid command (at start: where they stand) with zero "
+                                  "velocity feed-forward")
 #: The measurement handshake (module docstring).
-STATE_VALID = Signal(name="state_valid", causality="output", unit=None, type="Boolean", start=True,
-                     description="true when theta_*, theta_dot_* and tau_* are a measured state of the robot")
+STATE_VALID = output_var("state_valid", None, type="Boolean",
+                         description="true when theta_*, theta_dot_* and tau_* are a measured state of the robot")
 
 #: The deceleration the robot brakes with when the streamed plan runs out.
-BRAKE_DECEL = Signal(name="brake_decel", causality="input", unit="rad/s2", start=10.0,
-                     description="deceleration, every motor, a robot on its own clock brakes with when the streamed "
-                                 "plan runs out (the controller's: every planned state can stop inside the position "
-                                 "bounds at it); unused by a plant stepped in lock-step")
+BRAKE_DECEL = input_var("brake_decel", "rad/s2", start=10.0,
+                        description="deceleration, every motor, a robot on its own clock brakes with when the streamed "
+                                    "plan runs out (the controller's: every planned state can stop inside the position "
+                                    "bounds at it); unused by a plant stepped in lock-step")
 #: The step a command (and the plan it starts) belongs to.
-CMD_STEP = Signal(name="cmd_step", causality="input", unit=None, type="Integer", start=-1,
-                  description="the controller step k the command belongs to: theta_cmd_* is the plan's state at "
-                              "the end of step k, plan_*_j at the end of step k + j; -1: no step given (the "
-                              "plant slot uses its own step count)")
+CMD_STEP = input_var("cmd_step", None, type="Integer", start=-1,
+                     description="the controller step k the command belongs to: theta_cmd_* is the plan's state at "
+                                 "the end of step k, plan_*_j at the end of step k + j; -1: no step given (the "
+                                 "plant slot uses its own step count)")
 #: The echo: which plan point the robot had applied when the state was measured.
-APPLIED_STEP = Signal(name="applied_step", causality="output", unit=None, type="Integer", start=-1,
-                      description="cmd_step of the plan whose point the robot had applied when this state was "
-                                  "measured; -1 before the first command")
-APPLIED_POINT = Signal(name="applied_point", causality="output", unit=None, type="Integer", start=0,
-                       description="index j of that plan point (0: the command itself; j >= 1: the robot was "
-                                   "following the streamed plan; j >= PLAN_POINTS: braking past its end)")
+APPLIED_STEP = output_var("applied_step", None, type="Integer",
+                          description="cmd_step of the plan whose point the robot had applied when this state was "
+                                      "measured; -1 before the first command")
+APPLIED_POINT = output_var("applied_point", None, type="Integer",
+                           description="index j of that plan point (0: the command itself; j >= 1: the robot was "
+                                       "following the streamed plan; j >= PLAN_POINTS: braking past its end)")
 
 #: Inputs of the plant slot: commanded motion, the streamed plan, its step, then the handshake.
-PLANT_INPUTS: tuple[Signal, ...] = (tuple(_motor_inputs()) + tuple(plan_signals("input"))
+PLANT_INPUTS: tuple[VariableSpec, ...] = (tuple(_motor_inputs()) + tuple(plan_signals("input"))
                                    + (BRAKE_DECEL, CMD_STEP, CMD_VALID))
 #: Outputs every plant-slot implementation offers: what the controller needs (Reals, the echo, the handshake).
-PLANT_OUTPUTS: tuple[Signal, ...] = tuple(_outputs()) + (APPLIED_STEP, APPLIED_POINT, STATE_VALID)
+PLANT_OUTPUTS: tuple[VariableSpec, ...] = tuple(_outputs()) + (APPLIED_STEP, APPLIED_POINT, STATE_VALID)
 #: Outputs of the simulated plant beyond the contract (true state; HIL reports them as NaN-free
 #: zeros only if the robot sends them, so the controller never depends on them).
-PLANT_TRUTH_OUTPUTS: tuple[Signal, ...] = tuple(_plant_truth())
-
-
-def names(signals: tuple[Signal, ...]) -> list[str]:
-    return [s.name for s in signals]
-
-
-def reals(signals: tuple[Signal, ...]) -> tuple[Signal, ...]:
-    """The Real signals of a list (the ones that travel as numbers, not as handshakes)."""
-    return tuple(s for s in signals if s.type == "Real")
-
-
-def of_type(signals: tuple[Signal, ...], typ: str) -> tuple[Signal, ...]:
-    """The signals of one FMI type ("Real", "Integer" or "Boolean")."""
-    return tuple(s for s in signals if s.type == typ)
+PLANT_TRUTH_OUTPUTS: tuple[VariableSpec, ...] = tuple(_plant_truth())

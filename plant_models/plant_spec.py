@@ -4,7 +4,7 @@ Built from the plant contract (:mod:`plant_models.contract`: the inputs and outp
 plant-slot implementation offers, and the simulated plant's truth outputs), plus two command-fault
 counters and the parameters a user would tune (defaults from
 :class:`~plant_models.plant_params.PlantParams`). The FMU wrapper registers exactly these
-variables, in this order. ``cosim.packaging.fmu_build`` reads their units from :func:`variable_units`.
+variables, in this order. ``cosim.packaging.fmu_build`` reads their units from :data:`VARIABLES`.
 :func:`plant_from_parameters` turns the FMU's parameter values into a plant.
 
 Real outputs follow the plant's output vector (:data:`plant_models.transmission.OUTPUT_LAYOUT`);
@@ -23,7 +23,7 @@ from plant_models.model_structure import CONSTANT, Dependencies
 from plant_models.params import MOTOR_NAMES, THETA_MAX_RAD
 from plant_models.plant_params import PlantConfigError, PlantParams
 from plant_models.transmission import N_OUTPUTS, OUTPUT_LAYOUT, TendonPlant
-from plant_models.variable_spec import VariableSpec, from_signal  # VariableSpec: also plant_spec.VariableSpec
+from plant_models.variable_spec import VariableSpec  # VariableSpec: also plant_spec.VariableSpec
 
 _DEFAULTS = PlantParams()
 _SCALE_DESCRIPTIONS = {
@@ -36,13 +36,13 @@ _SCALE_DESCRIPTIONS = {
 }
 
 #: Inputs: the contract's commanded motion and its handshake ``cmd_valid``.
-INPUTS: tuple[VariableSpec, ...] = tuple(from_signal(s) for s in PLANT_INPUTS)
+INPUTS: tuple[VariableSpec, ...] = PLANT_INPUTS
 #: Real outputs: the contract's Real outputs, then the simulated plant's truth (joint angles, tip).
-REAL_OUTPUTS: tuple[VariableSpec, ...] = tuple(from_signal(s) for s in reals(PLANT_OUTPUTS) + PLANT_TRUTH_OUTPUTS)
+REAL_OUTPUTS: tuple[VariableSpec, ...] = reals(PLANT_OUTPUTS) + PLANT_TRUTH_OUTPUTS
 #: Integer outputs of the contract: the echo ``applied_step``, ``applied_point``.
-ECHO_OUTPUTS: tuple[VariableSpec, ...] = tuple(from_signal(s) for s in of_type(PLANT_OUTPUTS, "Integer"))
+ECHO_OUTPUTS: tuple[VariableSpec, ...] = of_type(PLANT_OUTPUTS, "Integer")
 #: Boolean outputs: the contract's handshake ``state_valid``.
-FLAG_OUTPUTS: tuple[VariableSpec, ...] = tuple(from_signal(s) for s in PLANT_OUTPUTS if s.type == "Boolean")
+FLAG_OUTPUTS: tuple[VariableSpec, ...] = of_type(PLANT_OUTPUTS, "Boolean")
 #: Integer outputs: how many command steps the plant rejected or clamped so far.
 COUNTER_OUTPUTS: tuple[VariableSpec, ...] = (
     VariableSpec(name="rejected_commands", causality="output", variability="discrete", type="Integer",
@@ -107,10 +107,6 @@ def _check_layout() -> None:
 
 _check_layout()
 
-
-def variable_units() -> dict[str, str]:
-    """``{name: unit}`` for every Real variable (the build step's unit source)."""
-    return {v.name: v.unit for v in VARIABLES if v.type == "Real" and v.unit is not None}
 
 
 #: Outputs the plant's initialization leaves at their start: nothing applied yet (-1, point 0).

@@ -99,10 +99,6 @@ PLANT_PARAMETER_NAMES: tuple[str, ...] = plant_spec.PARAMETER_NAMES
 LINK_PARAMETER_NAMES: tuple[str, ...] = tuple(v.name for v in LINK_PARAMETERS)
 
 
-def variable_units() -> dict[str, str]:
-    """``{name: unit}`` for every Real variable (the build step's unit source)."""
-    return {v.name: v.unit for v in VARIABLES if v.type == "Real" and v.unit is not None}
-
 
 def output_dependencies() -> dict[str, Dependencies]:
     """What every output depends on (see :mod:`plant_models.model_structure`): no input, neither

@@ -5,9 +5,13 @@ callables returning the unit of every Real variable and what every output depend
 packages to bundle. Adding an FMU is one entry::
 
     FmuSpec(name="TendonMpc", script="fmu_controller/tendon_mpc_fmu.py",
-            units=from_spec("fmu_controller.controller_spec", "variable_units"),
+            table="fmu_controller.controller_spec",
             dependencies=from_spec("fmu_controller.controller_spec", "output_dependencies"),
             packages=("plant_models", "fmu_controller"))
+
+``table`` names the module whose ``VARIABLES`` (a tuple of
+:class:`~plant_models.variable_spec.VariableSpec`, the wrapper registers exactly these) gives every
+Real variable's unit; ``docs/variables.md`` is written from the same tables.
 
 Bundling: every package listed is copied (without ``__pycache__`` and ``*_fmu.py`` wrappers) into
 the FMU's ``resources/`` folder, which pythonfmu puts first on ``sys.path`` when it instantiates
@@ -52,6 +56,7 @@ from cosim.packaging.fmu_binary import PLATFORM
 # STEP_S, UNITS, UnitSpec and rewrite_model_description stay importable from here (this module's API)
 from cosim.packaging.model_description import (STEP_S, UNITS, UnitSpec, model_identifier,  # noqa: F401
                                                postprocess_model_description, rewrite_model_description)
+from plant_models.variable_spec import VariableSpec, units_of
 
 log = logging.getLogger(__name__)
 
@@ -87,7 +92,9 @@ class FmuSpec:
         name: model identifier = FMU file stem = the pythonfmu class's ``modelName``.
         script: the wrapper script (path relative to ``root``); its file name must be unique
             across all FMUs (it becomes a top-level module of the shared interpreter).
-        units: callable returning ``{variable: unit}``; every Real needs one from :data:`UNITS`.
+        table: the module whose ``VARIABLES`` the wrapper registers; the units come from it.
+        units: instead of ``table`` (an FMU without a variable table, e.g. a test fixture): callable
+            returning ``{variable: unit}``. Every Real needs a unit from :data:`UNITS`.
         dependencies: callable returning ``{output: Dependencies}`` for every output (see
             :mod:`plant_models.model_structure`); None: the FMI defaults described in the module
             docstring.
@@ -103,7 +110,8 @@ class FmuSpec:
 
     name: str
     script: Path | str
-    units: Callable[[], Mapping[str, str]]
+    table: str | None = None
+    units: Callable[[], Mapping[str, str]] | None = None
     dependencies: Callable[[], Mapping[str, Any]] | None = None
     packages: tuple[Path | str, ...] = ()
     resources: tuple[Path | str, ...] = ()
@@ -115,6 +123,19 @@ class FmuSpec:
             raise ValueError(f"FmuSpec.name: expected an identifier, got {self.name!r}")
         if not str(self.script).endswith("_fmu.py"):
             raise ValueError(f"FmuSpec.script: expected a '*_fmu.py' wrapper, got {self.script!r}")
+        if (self.table is None) == (self.units is None):
+            raise ValueError(f"FmuSpec {self.name}: expected exactly one of table and units, got "
+                             f"table={self.table!r}, units={self.units!r}")
+
+    def variables(self) -> tuple[VariableSpec, ...]:
+        """The FMU's variable table (imported only when asked: ``cosim run`` never needs it)."""
+        if self.table is None:
+            raise ValueError(f"FmuSpec {self.name}: has no variable table, only units")
+        return tuple(importlib.import_module(self.table).VARIABLES)
+
+    def unit_map(self) -> dict[str, str]:
+        """``{variable: unit}`` for at least every Real variable."""
+        return dict(self.units()) if self.units is not None else units_of(self.variables())
 
     @property
     def script_path(self) -> Path:
@@ -138,11 +159,11 @@ class FmuSpec:
 #: Every FMU ``python -m cosim build`` knows. One entry per FMU; a missing script is a BuildError.
 REGISTRY: tuple[FmuSpec, ...] = (
     FmuSpec(name="MicroIgesPlant", script="plant_models/micro_iges_plant_fmu.py",
-            units=from_spec("plant_models.plant_spec", "variable_units"),
+            table="plant_models.plant_spec",
             dependencies=from_spec("plant_models.plant_spec", "output_dependencies"),
             packages=("plant_models",)),
     FmuSpec(name="TendonMpc", script="fmu_controller/tendon_mpc_fmu.py",
-            units=from_spec("fmu_controller.controller_spec", "variable_units"),
+            table="fmu_controller.controller_spec",
             dependencies=from_spec("fmu_controller.controller_spec", "output_dependencies"),
             packages=("plant_models", "fmu_controller"),
             # the compiled per-step functions ride along: the FMU runs compiled without a compiler
@@ -150,7 +171,7 @@ REGISTRY: tuple[FmuSpec, ...] = (
     # cosim.hil alone (with an empty cosim/__init__.py around it): editing the rest of cosim
     # leaves this FMU's digests, and so the master's shared-module check, unchanged.
     FmuSpec(name="HilAdapter", script="cosim/hil/adapter_fmu.py",
-            units=from_spec("cosim.hil.spec", "variable_units"),
+            table="cosim.hil.spec",
             dependencies=from_spec("cosim.hil.spec", "output_dependencies"),
             packages=("plant_models", "cosim/hil")),
 )
@@ -218,7 +239,7 @@ def build_fmu(spec: FmuSpec, out_dir: Path) -> BuildOutcome:
         raise BuildError(f"{spec.name}: script {script} does not exist")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    units = dict(spec.units())
+    units = spec.unit_map()
     dependencies = dict(spec.dependencies()) if spec.dependencies is not None else None
     with tempfile.TemporaryDirectory(prefix=f"cosim_build_{spec.name}_") as tmp:
         stage = Path(tmp) / "stage"
