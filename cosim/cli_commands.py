@@ -32,13 +32,21 @@ def _sweep(args: argparse.Namespace) -> int:
         print(f"{r.key} {r.system.stem} [{params}]: {'cached' if r.cached else r.status} "
               f"({r.wall_time_s:.0f} s)", flush=True)
 
+    def progress(doc) -> None:
+        best = doc["best"]
+        best_text = "none feasible yet" if best is None else \
+            f"trial {best['trial']}: error ratio {best['error_ratio']:.3g}, time ratio {best['time_ratio']:.3g}"
+        print(f"tuning: {doc['completed']} completed, {doc['running']} running, {doc['failed']} failed of "
+              f"{doc['trials']} trials ({doc['elapsed_s']:.0f} s); best so far {best_text}", flush=True)
+
     result = run_sweep(cfg, out, scheduler=args.scheduler, workers=args.workers, fmu_dir=args.fmu_dir,
-                       progress=True, on_done=done)
+                       progress=True, on_done=done, on_progress=progress)
     print(f"wrote {result.csv_path}, {result.png_path} ({len(result.results)} runs, {result.n_failed} failed)")
     if result.tuning is not None:
-        print(result.tuning.md_path.read_text())
-        print(f"wrote {result.tuning.md_path}, {result.tuning.json_path}")
-        return 0 if result.tuning.best is not None else 1
+        t = result.tuning
+        print(t.md_path.read_text())
+        print(f"wrote {t.md_path}, {t.json_path}, {t.csv_path}, {t.png_path}")
+        return 0 if t.chosen is not None else 1
     return 0 if result.n_failed == 0 else 1
 
 

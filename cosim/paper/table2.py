@@ -28,6 +28,7 @@ from cosim.core.errors import ConfigError
 from cosim.core.paths import DEFAULT_FMU_DIR, REPO_ROOT
 from cosim.paper.scenarios import SYSTEMS_DIR, PaperTest, paper_table2, paper_test
 from cosim.paper.summary import SUMMARY_JSON, Summary, SummaryError
+from cosim.paper.time_optimal import paper_test_min_time
 
 log = logging.getLogger(__name__)
 
@@ -36,7 +37,7 @@ PAPER_COLUMNS = ("test", "T_s", "T_act_s", "tau_bound_mNm", "vel_bound_rad_s", "
                  "err_x_max_mm", "err_y_max_mm", "err_z_max_mm", "tau_abs_max_mNm", "s_ref", "s_mean",
                  "lin_err_max_mNm")
 TABLE2_COLUMNS = PAPER_COLUMNS + ("viol_theta", "viol_theta_dot", "viol_theta_ddot", "tau_excess_max_mNm",
-                                  "tau_model_abs_max_mNm", "status")
+                                  "tau_model_abs_max_mNm", "T_min_s", "status")
 #: How often running children are polled, s.
 _POLL_S = 0.2
 
@@ -74,11 +75,14 @@ def row_from_summary(test: int, summary: Summary | None, *, error: str | None = 
     Set-up columns are those the run used (summary bounds, T, s_ref), else the paper's set-up.
     ``status``: the summary's status (completed / incomplete), or ``failed: <error>``; a summary
     whose run failed is ``incomplete`` with the error appended.
+    ``T_min_s``: the least time the robot needs for the path inside the bounds the run used
+    (:func:`cosim.paper.time_optimal.paper_test_min_time`).
     """
     setup = paper_test(test)
     if summary is None:
         return {**dict.fromkeys(TABLE2_COLUMNS), "test": test, "T_s": setup.T_s, "tau_bound_mNm": setup.tau_bound_mNm,
                 "vel_bound_rad_s": setup.vel_bound_rad_s, "acc_bound_rad_s2": setup.acc_bound_rad_s2,
+                "T_min_s": paper_test_min_time(setup.vel_bound_rad_s, setup.acc_bound_rad_s2),
                 "s_ref": setup.s_ref, "status": f"failed: {error or 'no summary written'}"}
 
     def pick(value: Any, fallback: float) -> Any:
@@ -105,6 +109,7 @@ def row_from_summary(test: int, summary: Summary | None, *, error: str | None = 
         "viol_theta_ddot": v.theta_ddot,
         "tau_excess_max_mNm": v.tau_excess_max_mNm,
         "tau_model_abs_max_mNm": summary.tau_model_abs_max_mNm,
+        "T_min_s": paper_test_min_time(b.theta_dot_max_rad_s, b.theta_ddot_max_rad_s2),
     }
     if summary.steps == 0:  # no step ran: nothing to report on
         row["status"] = f"failed: {error or 'no summary written'}"
@@ -153,7 +158,7 @@ def table2_markdown(rows: Sequence[Mapping[str, Any]], paper: Sequence[PaperTest
     by_test = {p.test: p for p in (paper if paper is not None else paper_table2())}
     head = ["test", "T (s)", "T_act (s)", "τ_M (mN·m)", "θ̇_M (rad/s)", "θ̈_M (rad/s²)", "|ε_x| (mm)",
             "|ε_y| (mm)", "|ε_z| (mm)", "|τ|max (mN·m)", "s_ref", "s̄", "|ε_lin| (mN·m)",
-            "viol θ/θ̇/θ̈", "τ excess (mN·m)", "|Γ̃|max planned (mN·m)", "status"]
+            "viol θ/θ̇/θ̈", "τ excess (mN·m)", "|Γ̃|max planned (mN·m)", "T_min (s)", "status"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         p = by_test.get(r["test"])
@@ -168,11 +173,12 @@ def table2_markdown(rows: Sequence[Mapping[str, Any]], paper: Sequence[PaperTest
             _fmt(r.get("vel_bound_rad_s")), _fmt(r.get("acc_bound_rad_s2")), both("err_x_max_mm"),
             both("err_y_max_mm"), both("err_z_max_mm"), both("tau_abs_max_mNm"), _fmt(r.get("s_ref")),
             both("s_mean"), both("lin_err_max_mNm"), viol, _fmt(r.get("tau_excess_max_mNm")),
-            _fmt(r.get("tau_model_abs_max_mNm")), str(r["status"]).replace("|", "/")]) + " |")
+            _fmt(r.get("tau_model_abs_max_mNm")), _fmt(r.get("T_min_s")), str(r["status"]).replace("|", "/")]) + " |")
     note = ("Each result cell is *ours / the paper's*. Errors: nominal P(θ) of the measured motor "
             "positions vs P_d(ξ); viol: steps whose planned θ, θ̇, θ̈ break a hard bound (must be 0). "
             "|τ|max and τ excess are measured (model error and sensor noise included); |Γ̃|max planned is "
-            "the linearized network torque the controller held.")
+            "the linearized network torque the controller held. T_min: the least time the robot needs for the "
+            "path inside the test's velocity and acceleration bounds, along the posture the controller holds.")
     return "\n".join(lines) + "\n\n" + note + "\n"
 
 

@@ -17,8 +17,9 @@ import numpy as np
 import pytest
 
 from cosim.core.paths import REPO_ROOT
-from cosim.tools.sweep import (PAPER_WEIGHTS, RESULTS_CSV, RESULTS_PNG, ParamRange, SweepConfigError, TaskResult,
-                               TuneSpec, load_sweep, make_tasks, propose, run_sweep, score, task_key)
+from cosim.tools.sweep import (PROGRESS_JSON, RESULTS_CSV, RESULTS_PNG, FileStore, SweepConfigError, TaskResult,
+                               TrialRecord, choose, evaluate, load_sweep, make_tasks, pareto_front, run_sweep,
+                               task_key, paper_target)
 from summary_factory import make_summary  # tests/: on sys.path through its conftest
 
 SYSTEM = (REPO_ROOT / "systems" / "test2.toml").as_posix()
@@ -67,8 +68,11 @@ def scheduler():
     ("[grid]\n'controller.w_tt' = [1.0]\n", r"has no variable 'w_tt'.*did you mean 'w_t'"),
     ("[grid]\n'controller.N' = [10, 2.5]\n", r"parameters.N: expected an integer"),
     ("[grid]\n'plant.friction_scale' = []\n", r"grid.plant.friction_scale: expected a non-empty list"),
-    ("[tune]\nrounds = 1\nbatch = 1\nseed = 0\ntau_excess_cap_mnm = 0.1\n"
-     "'controller.w_t' = { low = 0.0, high = 2.0, log = true }\n", r"tune.controller.w_t: low: expected > 0"),
+    ("[tune]\ntrials = 1\nseed = 0\n'controller.w_t' = { low = 0.0, high = 2.0, log = true }\n",
+     r"tune.controller.w_t: low: expected > 0"),
+    ("[tune]\ntrials = 2\nseed = 0\ntime_factor = 0.9\n'controller.w_t' = { low = 1.0, high = 2.0 }\n",
+     r"tune.time_factor: expected a finite number >= 1, got 0.9"),
+    ("[tune]\nseed = 0\n'controller.w_t' = { low = 1.0, high = 2.0 }\n", r"tune.trials: required"),
     ("[random]\ncount = 2\nseed = 0\n'controller.w_t' = { low = 3.0, high = 2.0 }\n", r"expected low < high"),
     ("[grid]\n'controller.w_t' = [1.0]\n[random]\ncount = 1\nseed = 0\n'controller.w_a' = { low = 1.0, high = 2.0 }\n",
      r"expected exactly one of \[grid\], \[random\], \[tune\]"),
@@ -96,46 +100,83 @@ def test_random_draws_are_seeded_and_inside_the_ranges(tmp_path, project_fmus):
     assert 0.5 < np.mean(np.log10(values) > 1.0) < 0.9  # log-uniform: 2 of 4 decades above 10, not 99 %
 
 
-def test_task_keys_follow_the_parameter_set_and_stop_time():
-    system = Path(SYSTEM)
-    k = task_key(system, {"controller.w_t": 10.0}, 3.0)
-    assert k == task_key(system, {"controller.w_t": 10.0}, 3.0)
-    assert len({k, task_key(system, {"controller.w_t": 11.0}, 3.0), task_key(system, {"controller.w_t": 10.0}, 4.0),
-                task_key(system, {}, 3.0)}) == 4
+def test_task_keys_follow_the_system_text_its_files_the_parameters_and_stop_time():
+    text, files = "a = 1\n", {"X.fmu": "ab" * 32}
+    k = task_key(text, files, {"controller.w_t": 10.0}, 3.0)
+    assert k == task_key(text, files, {"controller.w_t": 10.0}, 3.0)
+    others = {task_key(text, files, {"controller.w_t": 11.0}, 3.0), task_key(text, files, {"controller.w_t": 10.0}, 4.0),
+              task_key(text, files, {}, 3.0), task_key("a = 2\n", files, {"controller.w_t": 10.0}, 3.0),
+              task_key(text, {"X.fmu": "cd" * 32}, {"controller.w_t": 10.0}, 3.0)}
+    assert len(others | {k}) == 6
+
+
+def test_tasks_carry_the_system_text_and_file_digests_not_paths(tmp_path, project_fmus):
+    cfg = load_sweep(_write(tmp_path, "stop_time_s = 0.2\n[grid]\n'controller.w_t' = [1.0, 2.0]\n"),
+                     fmu_dir=project_fmus)
+    store = FileStore()
+    specs = make_tasks(cfg, cfg.parameter_sets(), project_fmus, store)
+    assert len(specs) == 2 and specs[0].system_text == Path(SYSTEM).read_text()
+    assert set(specs[0].files) == {"TendonMpc.fmu", "MicroIgesPlant.fmu"}
+    for name, digest in specs[0].files.items():
+        assert store.read(digest) == (project_fmus / name).read_bytes()
+    argv = specs[0].argv(tmp_path / "w" / "system.toml", tmp_path / "w" / "run")
+    assert str(project_fmus) not in " ".join(argv) and str(REPO_ROOT) not in " ".join(argv)
 
 
 # --- tuning logic --------------------------------------------------------------------------------
 
-def _result(system: str, err: float, *, viol: int = 0, excess: float = 0.0, s_mean: float = 0.9,
+def _result(test: int, err: float, *, viol: int = 0, tau_model: float = 0.5, T_act: float | None = 30.0,
             completed: bool = True) -> TaskResult:
-    summary = make_summary(err_max_mm=(err / 2, err / 3, err), s_mean=s_mean,
-                           violations=dict(theta=viol, tau_excess_max_mNm=excess))
-    return TaskResult(key=system, system=Path(f"/x/{system}.toml"), parameters={}, wall_time_s=1.0,
+    summary = make_summary(err_max_mm=(err / 2, err / 3, err), T_act_s=T_act, tau_model_abs_max_mNm=tau_model,
+                           violations=dict(theta=viol))
+    return TaskResult(key=f"k{test}", system=Path(f"/x/test{test}.toml"), parameters={}, wall_time_s=1.0,
                       status="completed" if completed else "failed: exit 1: boom", summary=summary,
                       error=None if completed else "exit 1: boom")
 
 
-def test_score_takes_the_worst_system_and_applies_every_constraint():
-    spec = TuneSpec(rounds=1, batch=1, seed=0, tau_excess_cap_mnm=0.1, s_mean_min=0.5,
-                    ranges={"controller.w_t": ParamRange(low=1.0, high=10.0)})
-    varied = ("controller.w_t",)
-    ok = score(0, 0, {}, [_result("test1", 0.4), _result("test6", 0.7)], spec, varied)
-    assert ok.feasible and ok.objective_mm == 0.7
-    for bad, what in ((_result("test6", 0.1, viol=2), "hard-bound"), (_result("test6", 0.1, excess=0.2), "excess"),
-                      (_result("test6", 0.1, s_mean=0.2), "s_mean"), (_result("test6", 0.1, completed=False), "boom")):
-        c = score(1, 0, {}, [_result("test1", 0.4), bad], spec, varied)
-        assert not c.feasible and what in c.reason
+@pytest.fixture(scope="module")
+def targets():
+    return {f"test{n}": paper_target(REPO_ROOT / "systems" / f"test{n}.toml") for n in (1, 6)}
 
 
-def test_proposals_are_seeded_stay_in_range_and_narrow():
-    r = ParamRange(low=1e-2, high=1e2, log=True)
-    spec = TuneSpec(rounds=3, batch=200, seed=5, tau_excess_cap_mnm=0.1, ranges={"controller.w_t": r})
-    center = {"controller.w_t": 1.0}
-    first = [p["controller.w_t"] for p in propose(spec, 1, center)]
-    second = [p["controller.w_t"] for p in propose(spec, 2, center)]
-    assert first == [p["controller.w_t"] for p in propose(spec, 1, center)]
-    assert all(1e-2 <= v <= 1e2 for v in first + second)
-    assert np.std(np.log(second)) < 0.7 * np.std(np.log(first))  # the spread halves per round
+def test_targets_are_the_papers_with_t_min_and_the_start_states_torque(targets):
+    t1, t6 = targets["test1"], targets["test6"]
+    assert t1.err_mm == (0.5, 0.8, 1.6) and t1.T_act_target_s == 32.1  # the paper's T_act is above T_min
+    assert t6.T_min_s > t6.T_act_paper_s == 20.9 and t6.T_act_target_s == t6.T_min_s  # roll-bound test
+    # test 1's bound (1 mN.m) is above the start state's torque; test 6's (0.5) is not
+    assert t1.tau_excess_start_mNm == 0.0 and t1.tau_excess_cap_mNm == 0.0
+    assert t6.tau_excess_cap_mNm == t6.tau_excess_start_mNm > t6.tau_excess_paper_mNm
+
+
+def test_evaluate_takes_the_worst_test_and_applies_every_constraint(targets):
+    ok = evaluate([_result(1, 0.8, tau_model=0.9), _result(6, 1.0, T_act=12.0)], targets)
+    # test 1: x error 0.4 of the paper's 0.5 is the worst ratio; its T_act 30 s of 32.1 the slowest
+    assert ok.feasible and ok.objectives == (pytest.approx(0.4 / 0.5), pytest.approx(30.0 / 32.1))
+    viol = evaluate([_result(1, 0.8, viol=3, tau_model=0.9), _result(6, 1.0)], targets)
+    assert not viol.feasible and viol.constraints[0] == 3 and "test1: 3 hard-bound" in viol.reason
+    over = evaluate([_result(1, 0.8, tau_model=1.01), _result(6, 1.0)], targets)
+    assert not over.feasible and over.constraints[1] == pytest.approx(0.01) and "test1: torque" in over.reason
+    for bad, what in ((_result(6, 1.0, completed=False), "boom"), (_result(6, 1.0, T_act=None), "never reached")):
+        failed = evaluate([_result(1, 0.8), bad], targets)
+        assert failed.objectives is None and what in failed.reason
+
+
+def _record(n: int, objectives, constraints=(0.0, 0.0)) -> TrialRecord:
+    return TrialRecord(number=n, state="complete", parameters={}, objectives=objectives, constraints=constraints,
+                       reason="", per_test={})
+
+
+def test_an_infeasible_point_is_never_on_the_front_nor_chosen():
+    records = [_record(0, (2.0, 2.0)), _record(1, (0.5, 1.2)), _record(2, (0.9, 1.0)), _record(3, (1.5, 0.9)),
+               _record(4, (0.1, 0.1), constraints=(1.0, 0.0)),  # dominates all, but violates a hard bound
+               _record(5, (0.2, 0.2), constraints=(0.0, 0.02)),  # dominates all, torque over its cap
+               TrialRecord(number=6, state="fail", parameters={}, objectives=None, constraints=None, reason="x",
+                           per_test={})]
+    front, chosen = choose(records, 1.05)
+    assert [r.number for r in front] == [1, 2, 3]
+    assert chosen.number == 2  # max(0.9, 1.0 / 1.05) is the smallest distance to both targets
+    assert pareto_front([(1, 1), (1, 1), (0, 2)]) == [0, 1, 2]  # equal points do not dominate each other
+    assert choose(records[4:], 1.05) == ([], None)
 
 
 # --- the package ---------------------------------------------------------------------------------
@@ -187,23 +228,75 @@ def test_sweep_runs_on_dask_reports_failures_and_resumes(tmp_path, project_fmus,
     by_status = {r.completed: r for r in again.results}
     assert by_status[True].cached and run_json.stat().st_mtime_ns == stamp  # not rerun
     assert not by_status[False].cached  # a failed task is tried again
-    assert [t.key for t in make_tasks(cfg, cfg.parameter_sets(), out, project_fmus)] == [r.key for r in again.results]
+    assert [t.key for t in make_tasks(cfg, cfg.parameter_sets(), project_fmus, FileStore())] == \
+        [r.key for r in again.results]
 
 
-def test_tuning_runs_the_paper_weights_and_writes_its_report(tmp_path, project_fmus, scheduler):
-    path = _write(tmp_path, "stop_time_s = 0.2\n[tune]\nrounds = 2\nbatch = 1\nseed = 1\ntau_excess_cap_mnm = 0.5\n"
-                            "'controller.w_t' = { low = 1.0, high = 1000.0, log = true }\n"
-                            "'controller.w_a' = { low = 1e-3, high = 1.0, log = true }\n")
+def _fast_test2(tmp_path: Path) -> Path:
+    """Test 2 with T = 3 s (a full path in about 300 steps), judged as test 2."""
+    text = (REPO_ROOT / "systems" / "test2.toml").read_text().replace("T = 30.0", "T = 3.0")
+    path = tmp_path / "test2_fast.toml"
+    path.write_text(text.replace("stop_time_s = 120.0", "stop_time_s = 12.0"))
+    return path
+
+
+def _tune_file(tmp_path: Path, trials: int) -> Path:
+    path = tmp_path / "tune.toml"
+    path.write_text(f'name = "t"\nsystem = "{_fast_test2(tmp_path).as_posix()}"\n[tune]\ntrials = {trials}\n'
+                    "parallel = 1\nseed = 1\nstartup_trials = 2\n"
+                    "'controller.w_t' = { low = 1e-2, high = 1e3, log = true }\n"
+                    "'controller.w_s' = { low = 1.0, high = 1e3, log = true }\n")
+    return path
+
+
+def test_tuning_starts_from_the_papers_weights_and_writes_its_front(tmp_path, project_fmus, scheduler, saved_figures):
     out = tmp_path / "tune"
-    result = run_sweep(load_sweep(path, fmu_dir=project_fmus), out, scheduler=scheduler, fmu_dir=project_fmus)
+    result = run_sweep(load_sweep(_tune_file(tmp_path, 2), fmu_dir=project_fmus), out, scheduler=scheduler,
+                       fmu_dir=project_fmus)
     tuning = result.tuning
-    assert len(tuning.candidates) == 3 and len(result.results) == 3  # paper + 1 per round, one system
-    assert tuning.paper.parameters == {k: PAPER_WEIGHTS[k] for k in ("controller.w_t", "controller.w_a")}
-    feasible = [c for c in tuning.candidates if c.feasible]
-    assert tuning.best is not None and tuning.best.objective_mm == min(c.objective_mm for c in feasible)
+    assert len(tuning.records) == 2 and tuning.paper.parameters == {"controller.w_t": 100.0, "controller.w_s": 10.0}
+    assert all(r.feasible for r in tuning.front) and (tuning.chosen is None or tuning.chosen.feasible)
     doc = json.loads(tuning.json_path.read_text())
-    assert doc["best"]["parameters"] == tuning.best.parameters and len(doc["candidates"]) == 3
-    assert "| controller.w_t | 100 |" in tuning.md_path.read_text()
+    assert len(doc["trials"]) == 2 and doc["counts"]["completed"] + doc["counts"]["failed"] == 2
+    with tuning.csv_path.open() as f:
+        assert len(list(csv.DictReader(f))) == 2
+    saved_figures.check(tuning.png_path, axes=1)
+    progress = json.loads((out / PROGRESS_JSON).read_text())
+    assert progress["running"] == 0 and progress["completed"] + progress["failed"] == 2
+
+
+def test_a_killed_tuning_resumes_from_its_journal(tmp_path, project_fmus):
+    """SIGKILL the whole CLI (its cluster too) once a trial is told; the same command finishes the
+    budget, keeps the told trial and reruns none of its runs."""
+    import os
+    import signal
+    import time
+
+    path, out = _tune_file(tmp_path, 3), tmp_path / "resume"
+    argv = [sys.executable, "-m", "cosim", "sweep", str(path), "--out", str(out), "--workers", "1",
+            "--fmu-dir", str(project_fmus)]
+    proc = subprocess.Popen(argv, cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            start_new_session=True)
+    deadline = time.monotonic() + 240
+    try:
+        while time.monotonic() < deadline:
+            if proc.stdout.readline().startswith("tuning: "):  # printed once a trial is told
+                break
+        else:
+            pytest.fail("no trial was told within 240 s")
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+    first = json.loads((out / PROGRESS_JSON).read_text())
+    told = first["completed"] + first["failed"]
+    assert told >= 1 and (out / "study.journal").is_file()
+    stamps = {p: p.stat().st_mtime_ns for p in out.glob("tasks/*/run.json")}
+    again = subprocess.run(argv, cwd=REPO_ROOT, capture_output=True, text=True, timeout=300)
+    assert again.returncode in (0, 1), again.stdout[-2000:] + again.stderr[-2000:]
+    doc = json.loads((out / "tuning.json").read_text())
+    assert doc["counts"]["completed"] + doc["counts"]["failed"] == 3
+    assert doc["trials"][0]["parameters"] == {"controller.w_t": 100.0, "controller.w_s": 10.0}
+    assert all(p.stat().st_mtime_ns == t for p, t in stamps.items())  # nothing completed was rerun
 
 
 def test_cli_sweep_with_its_own_local_cluster(tmp_path, project_fmus):

@@ -18,12 +18,12 @@ A sweep file (TOML; every other key is an error naming the file and the key)::
     seed = 1
     "controller.w_t" = { low = 1.0, high = 1000.0, log = true }
 
-    [tune]                             # ... or a seeded search for the best weights (see below)
-    rounds = 3
-    batch = 4
+    [tune]                             # ... or a search for the weights (see below)
+    trials = 40                        # evaluations: one trial runs every system once
+    parallel = 2                       # optional: trials in flight at once (2)
     seed = 0
-    tau_excess_cap_mnm = 0.1           # measured torque above tau_max allowed, mN.m
-    s_mean_min = 0.0                   # optional: the mean path speed a run must keep
+    startup_trials = 8                 # optional: random trials before the model-based sampler (8)
+    time_factor = 1.05                 # optional: T_act may be this times its target (1.05)
     "controller.w_t" = { low = 1.0, high = 1000.0, log = true }
 
 Exactly one of ``[grid]``, ``[random]`` and ``[tune]`` (the search: :mod:`cosim.tools.sweep.tuning`).
@@ -51,7 +51,7 @@ from cosim.tools.sweep.errors import SweepConfigError
 
 _TOP_KEYS = ("name", "system", "systems", "stop_time_s", "timeout_s", "grid", "random", "tune")
 _RANDOM_KEYS = ("count", "seed")
-_TUNE_KEYS = ("rounds", "batch", "seed", "tau_excess_cap_mnm", "s_mean_min")
+_TUNE_KEYS = ("trials", "parallel", "seed", "startup_trials", "time_factor")
 _RANGE_KEYS = ("low", "high", "log")
 
 
@@ -129,23 +129,23 @@ class RandomSpec:
 class TuneSpec:
     """The ``[tune]`` table (see the module docstring and :mod:`cosim.tools.sweep.tuning`)."""
 
-    rounds: int
-    batch: int
+    trials: int
     seed: int
     ranges: Mapping[str, ParamRange]
-    tau_excess_cap_mnm: float
-    s_mean_min: float = 0.0
+    parallel: int = 2
+    startup_trials: int = 8
+    time_factor: float = 1.05
 
     def __post_init__(self) -> None:
-        positive_int(self.rounds, "tune.rounds")
-        positive_int(self.batch, "tune.batch")
+        positive_int(self.trials, "tune.trials")
+        positive_int(self.parallel, "tune.parallel")
+        positive_int(self.startup_trials, "tune.startup_trials")
         _seed(self.seed, "tune.seed")
         if not self.ranges:
             raise SweepConfigError("tune: expected at least one 'COMPONENT.PARAMETER' = { low, high } range")
-        for name in ("tau_excess_cap_mnm", "s_mean_min"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
-                raise SweepConfigError(f"tune.{name}: expected a finite number >= 0, got {v!r}")
+        v = self.time_factor
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 1.0:
+            raise SweepConfigError(f"tune.time_factor: expected a finite number >= 1, got {v!r}")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -184,14 +184,13 @@ class SweepConfig:
         return tuple(spec.ranges)
 
     def parameter_sets(self) -> list[dict[str, ParamValue]]:
-        """The grid's product or the random draws (for ``[tune]``, round 0's draws come from
-        :func:`cosim.tools.sweep.tuning.propose`)."""
+        """The grid's product or the random draws (``[tune]``'s come from its sampler, trial by trial)."""
         if self.grid:
             keys = list(self.grid)
             return [dict(zip(keys, combo)) for combo in itertools.product(*self.grid.values())]
         if self.random is not None:
             return self.random.parameter_sets()
-        raise SweepConfigError(f"{self.path}: a [tune] sweep proposes its parameter sets round by round")
+        raise SweepConfigError(f"{self.path}: a [tune] sweep proposes its parameter sets trial by trial")
 
 
 def override(name: str, value: ParamValue) -> str:
@@ -333,9 +332,9 @@ def _random_spec(path: Path, table: Any) -> RandomSpec:
 def _tune_spec(path: Path, table: Any) -> TuneSpec:
     ranges = _ranges(path, "tune", table, _TUNE_KEYS)
     try:
-        _required(table, "tune", ("rounds", "batch", "seed", "tau_excess_cap_mnm"))
-        return TuneSpec(rounds=table["rounds"], batch=table["batch"], seed=table["seed"], ranges=ranges,
-                        tau_excess_cap_mnm=table["tau_excess_cap_mnm"], s_mean_min=table.get("s_mean_min", 0.0))
+        _required(table, "tune", ("trials", "seed"))
+        optional = {k: table[k] for k in ("parallel", "startup_trials", "time_factor") if k in table}
+        return TuneSpec(trials=table["trials"], seed=table["seed"], ranges=ranges, **optional)
     except SweepConfigError as exc:
         raise SweepConfigError(f"{path}: {exc}") from None
 

@@ -1,192 +1,197 @@
-"""Weight tuning (``[tune]``): a seeded search for the controller weights with the smallest
-largest tracking error, and its report.
+"""Weight tuning (``[tune]``): a constrained two-objective search with optuna, evaluated on Dask.
 
-Round 0 runs the controller's defaults (the paper's weights) and ``batch`` log-uniform draws
-from the ranges; each later round draws ``batch`` candidates around the best so far (Gaussian in
-log space, the spread halving every round). Every candidate runs on every system. A candidate is
-feasible when all its runs completed with 0 hard-bound violations (commanded θ, θ̇, θ̈), a
-measured torque excess of at most ``tau_excess_cap_mnm`` and a mean path speed of at least
-``s_mean_min`` (a controller that stands still tracks perfectly); the best feasible candidate has
-the smallest largest error over axes and systems. Written to ``tuning.json`` and ``tuning.md``,
-beside the sweep's table.
+Why optuna: its TPE sampler takes several objectives and constraints at once (``Trial.set_constraint``),
+works with a few dozen evaluations (each of ours is seven closed-loop runs), is driven trial by
+trial through ask and tell, so our Dask tasks do the evaluating, and its journal storage is an
+append-only file that survives a killed process. cma is single-objective (a scalarized target
+would hide the front); nevergrad's multi-objective mode has no storage to resume from.
+
+Each trial asks the sampler for the ranged parameters, runs every system of the sweep once (the
+paper's tests over their full paths) and tells the sampler the two objectives and two
+constraints of :mod:`~cosim.tools.sweep.objectives`. The first trial is the paper's weights.
+``parallel`` trials are in flight at once; a trial's runs are ordinary sweep tasks, so a run that
+completed before a kill is not run again.
+
+Resuming: the study lives in ``OUT/study.journal``. Run the same sweep into the same folder and
+it goes on: a trial that was running when the process died is marked failed (user attribute
+``interrupted``), its parameters are queued again, and only the trials still missing from
+``trials`` are asked for. ``OUT/progress.json`` says, after every trial, how many are completed,
+running and failed and the best so far; the report is :mod:`~cosim.tools.sweep.tuning_report`.
 """
 
 from __future__ import annotations
 
 import json
 import logging
-from dataclasses import asdict, dataclass
+import time
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
-import numpy as np
-
-from cosim.tools.sweep.cluster import run_tasks
+from cosim.tools.sweep.cluster import TaskRunner
 from cosim.tools.sweep.config import SweepConfig, TuneSpec
-from cosim.tools.sweep.results import result_row
-from cosim.tools.sweep.tasks import TaskResult, make_tasks, task_key
+from cosim.tools.sweep.objectives import PaperTarget, evaluate, target_distance, paper_target
+from cosim.tools.sweep.tasks import TaskResult, TaskSpec, make_tasks
+from cosim.tools.sweep.tuning_report import (ATTR_INTERRUPTED, ATTR_PER_TEST, ATTR_REASON,
+                                             trial_counts, write_tuning)
 from fmu_controller import controller_spec
 
 log = logging.getLogger(__name__)
 
 #: The controller FMU's defaults of the paper's weights: its parameters' start values.
 PAPER_WEIGHTS: Mapping[str, float] = {f"controller.{p.name}": p.start for p in controller_spec.PARAMETERS
-                                      if p.name in ("w_p", "w_s", "w_t", "w_a")}
+                                      if p.name in ("w_p", "w_s", "w_t", "w_a", "w_sigma")}
+STUDY_JOURNAL = "study.journal"
+#: The names the two constraints of objectives.evaluate are told under.
+CONSTRAINT_NAMES = ("hard_bound_violations", "tau_excess_over_cap_mNm")
+PROGRESS_JSON = "progress.json"
+
+def _defaults(spec: TuneSpec) -> dict[str, float]:
+    """The first trial: the controller's defaults (the paper's weights) of the ranged parameters
+    it has (a plant parameter is left to the sampler)."""
+    defaults = controller_spec.default_parameters()
+    return {k: float(defaults[k.split(".", 1)[1]]) for k in spec.ranges
+            if k.startswith("controller.") and k.split(".", 1)[1] in defaults}
 
 
-@dataclass(frozen=True, kw_only=True)
-class Candidate:
-    """One tuned parameter set and how it did on every system.
+def open_study(cfg: SweepConfig, out_dir: Path) -> Any:
+    """The sweep's study in ``out_dir/study.journal`` (made, or loaded to resume); interrupted
+    trials marked and their parameters queued again; the paper's weights queued first."""
+    import optuna
+    from optuna.storages import JournalStorage
+    from optuna.storages.journal import JournalFileBackend
 
-    Attributes:
-        objective_mm: the largest tracking error over axes and systems (None if a run failed).
-        feasible: every run completed within the constraints (see the module docstring).
-        reason: why not, when not.
-        per_system: {system stem: results.csv row} of its runs.
-    """
-
-    index: int
-    round: int
-    parameters: Mapping[str, float]
-    objective_mm: float | None
-    feasible: bool
-    reason: str
-    per_system: Mapping[str, Mapping[str, Any]]
-
-
-@dataclass(frozen=True, kw_only=True)
-class TuningResult:
-    paper: Candidate
-    best: Candidate | None
-    candidates: tuple[Candidate, ...]
-    json_path: Path
-    md_path: Path
-
-
-def score(index: int, round_: int, params: Mapping[str, float], results: Sequence[TaskResult],
-          spec: TuneSpec, varied: Sequence[str]) -> Candidate:
-    """A :class:`Candidate` from its runs (one per system): objective and feasibility."""
-    rows = {r.system.stem: result_row(r, varied) for r in results}
-    reasons = []
-    errs = []
-    for system, row in rows.items():
-        if row["status"] != "completed":
-            reasons.append(f"{system}: {row['status']}")
-            continue
-        errs.append(row["err_max_mm"])
-        hard = [row[k] for k in ("viol_theta", "viol_theta_dot", "viol_theta_ddot")]
-        if any(v is None or v > 0 for v in hard):
-            reasons.append(f"{system}: hard-bound violations {hard}")
-        excess = row["tau_excess_max_mNm"]
-        if excess is None or excess > spec.tau_excess_cap_mnm:
-            reasons.append(f"{system}: torque excess {excess} mN.m > cap {spec.tau_excess_cap_mnm}")
-        s_mean = row["s_mean"]
-        if s_mean is None or s_mean < spec.s_mean_min:
-            reasons.append(f"{system}: s_mean {s_mean} < {spec.s_mean_min}")
-    ok = len(errs) == len(rows) and all(e is not None for e in errs)
-    objective = max(errs) if ok and errs else None
-    return Candidate(index=index, round=round_, parameters=dict(params), objective_mm=objective,
-                     feasible=not reasons and objective is not None, reason="; ".join(reasons), per_system=rows)
-
-
-def _rank(c: Candidate) -> tuple:
-    return (not c.feasible, c.objective_mm is None, c.objective_mm if c.objective_mm is not None else 0.0, c.index)
-
-
-def propose(spec: TuneSpec, round_: int, center: Mapping[str, float] | None) -> list[dict[str, float]]:
-    """Round ``round_``'s ``batch`` candidates: log-uniform draws in round 0 (or without a
-    center), else Gaussian around ``center`` in the ranges' unit (log) coordinates with a spread
-    of 0.25 / 2**(round - 1), clipped to the ranges. Seeded by (seed, round)."""
-    rng = np.random.default_rng([spec.seed, round_])
-    if round_ == 0 or center is None:
-        return [{k: r.draw(rng) for k, r in spec.ranges.items()} for _ in range(spec.batch)]
-    sigma = 0.25 / 2 ** (round_ - 1)
-    out = []
-    for _ in range(spec.batch):
-        out.append({k: r.from_unit(r.to_unit(min(max(center[k], r.low), r.high)) + rng.normal(0.0, sigma))
-                    for k, r in spec.ranges.items()})
-    return out
-
-
-def tune(cfg: SweepConfig, out_dir: Path, client: Any, fmu_dir: Path, progress: bool,
-         on_done: Callable[[TaskResult], None] | None) -> tuple[list[TaskResult], TuningResult]:
-    """Run the ``[tune]`` search on ``client`` and write tuning.json/.md: (every task's result,
-    in run order; the tuning result)."""
     spec = cfg.tune
     assert spec is not None
-    paper = {k: PAPER_WEIGHTS.get(k, spec.ranges[k].from_unit(0.5)) for k in spec.ranges}
-    candidates: list[Candidate] = []
-    all_results: list[TaskResult] = []
-    best: Candidate | None = None
-    for round_ in range(spec.rounds):
-        center = best.parameters if best is not None and best.objective_mm is not None else None
-        batch = ([paper] if round_ == 0 else []) + propose(spec, round_, center)
-        specs = make_tasks(cfg, batch, out_dir, fmu_dir)
-        results = {r.key: r for r in run_tasks(specs, client, progress=progress, on_done=on_done)}
-        all_results += [results[s.key] for s in specs]
-        for params in batch:
-            runs = [results[task_key(system, params, cfg.stop_time_s)] for system in cfg.systems]
-            candidates.append(score(len(candidates), round_, params, runs, spec, cfg.varied))
-        best = min(candidates, key=_rank)
-        log.info("tuning round %d: best %s (%s mm)", round_, best.parameters, best.objective_mm)
-    paper_candidate = candidates[0]
-    winner = best if best is not None and best.feasible else None
-    json_path, md_path = write_tuning(cfg, paper_candidate, winner, candidates, out_dir)
-    return all_results, TuningResult(paper=paper_candidate, best=winner, candidates=tuple(candidates),
-                                     json_path=json_path, md_path=md_path)
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    storage = JournalStorage(JournalFileBackend(str(Path(out_dir) / STUDY_JOURNAL)))
+    sampler = optuna.samplers.TPESampler(seed=spec.seed, n_startup_trials=spec.startup_trials, multivariate=True)
+    study = optuna.create_study(study_name=cfg.name, storage=storage, sampler=sampler,
+                                directions=["minimize", "minimize"], load_if_exists=True)
+    if not study.trials:
+        study.enqueue_trial(_defaults(spec))
+    for t in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.RUNNING,)):
+        # the process that ran it is gone: its result will never be told
+        study._storage.set_trial_user_attr(t._trial_id, ATTR_INTERRUPTED, True)
+        study.tell(t.number, state=optuna.trial.TrialState.FAIL)
+        study.enqueue_trial(t.params)
+    return study
 
 
-def _fmt(v: Any) -> str:
-    if v is None:
-        return "–"
-    if isinstance(v, float):
-        return f"{v:.3g}"
-    return str(v)
+def best_so_far(study: Any, time_factor: float) -> Any | None:
+    """The feasible completed trial nearest to meeting both targets (objectives.target_distance)."""
+    from optuna.trial import TrialState
+
+    feasible = [t for t in study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
+                if t.constraints and all(c <= 0.0 for c in t.constraints.values())]
+    return min(feasible, key=lambda t: (target_distance(tuple(t.values), time_factor), t.number), default=None)
 
 
-def write_tuning(cfg: SweepConfig, paper: Candidate, best: Candidate | None, candidates: Sequence[Candidate],
-                 out_dir: Path) -> tuple[Path, Path]:
-    """tuning.json (everything) and tuning.md (the best weights against the paper's)."""
-    spec = cfg.tune
-    assert spec is not None
-    doc = {"sweep": str(cfg.path), "systems": [str(s) for s in cfg.systems], "stop_time_s": cfg.stop_time_s,
-           "objective": "min over candidates of the largest |tracking error| over x/y/z and systems (mm)",
-           "constraints": {"hard_bound_violations": 0, "tau_excess_cap_mnm": spec.tau_excess_cap_mnm,
-                           "s_mean_min": spec.s_mean_min},
-           "search": {"rounds": spec.rounds, "batch": spec.batch, "seed": spec.seed,
-                      "ranges": {k: asdict(r) for k, r in spec.ranges.items()}},
-           "paper": asdict(paper), "best": asdict(best) if best is not None else None,
-           "candidates": [asdict(c) for c in candidates]}
-    json_path = Path(out_dir) / "tuning.json"
-    json_path.write_text(json.dumps(doc, indent=2, default=str) + "\n")
-    md_path = Path(out_dir) / "tuning.md"
-    md_path.write_text("\n".join(_tuning_markdown(cfg, spec, paper, best, candidates)) + "\n")
-    return json_path, md_path
+@dataclass
+class _Trial:
+    """A trial in flight: the optuna trial, its tasks and the results gathered so far."""
+
+    trial: Any
+    specs: list[TaskSpec]
+    results: dict[str, TaskResult] = field(default_factory=dict)
+
+    @property
+    def done(self) -> bool:
+        return len(self.results) == len(self.specs)
 
 
-def _tuning_markdown(cfg: SweepConfig, spec: TuneSpec, paper: Candidate, best: Candidate | None,
-                     candidates: Sequence[Candidate]) -> list[str]:
-    """The lines of tuning.md: the search, the weights, the runs of the paper's and the best."""
-    lines = [f"# Weight tuning: {cfg.name}", "",
-             f"Systems: {', '.join(s.stem for s in cfg.systems)}; stop time {_fmt(cfg.stop_time_s)} s; "
-             f"{len(candidates)} candidates in {spec.rounds} rounds of {spec.batch} (seed {spec.seed}), plus the "
-             f"paper's weights. Objective: the largest |tracking error| over x/y/z and systems. Feasible: 0 "
-             f"hard-bound violations, measured torque excess <= {spec.tau_excess_cap_mnm:g} mN·m, "
-             f"s̄ >= {spec.s_mean_min:g} on every system.", "",
-             "| weight | paper | best |", "|---|---|---|"]
-    for k in cfg.varied:
-        lines.append(f"| {k} | {_fmt(paper.parameters.get(k))} | "
-                     f"{_fmt(best.parameters.get(k)) if best is not None else '–'} |")
-    lines += ["", "| candidate | system | max err (mm) | s̄ | τ excess (mN·m) | hard violations |",
-              "|---|---|---|---|---|---|"]
-    for label, cand in (("paper", paper), ("best", best)):
-        if cand is None:
-            lines.append(f"| {label} | – | no feasible candidate | | | |")
-            continue
-        for system, row in cand.per_system.items():
-            viol = "/".join(_fmt(row.get(k)) for k in ("viol_theta", "viol_theta_dot", "viol_theta_ddot"))
-            lines.append(f"| {label} (#{cand.index}) | {system} | {_fmt(row.get('err_max_mm'))} | "
-                         f"{_fmt(row.get('s_mean'))} | {_fmt(row.get('tau_excess_max_mNm'))} | {viol} |")
-    if not paper.feasible:
-        lines += ["", f"The paper's weights are not feasible here: {paper.reason}."]
-    return lines
+def _tell(study: Any, pending: _Trial, targets: Mapping[str, PaperTarget]) -> None:
+    from optuna.trial import TrialState
+
+    ev = evaluate([pending.results[s.key] for s in pending.specs], targets)
+    trial = pending.trial
+    trial.set_user_attr(ATTR_PER_TEST, dict(ev.per_test))
+    trial.set_user_attr(ATTR_REASON, ev.reason)
+    if ev.objectives is None:
+        study.tell(trial, state=TrialState.FAIL)
+    else:
+        for name, value in zip(CONSTRAINT_NAMES, ev.constraints):
+            trial.set_constraint(name, value)  # the sampler models feasibility from these
+        study.tell(trial, list(ev.objectives))
+
+
+def write_progress(study: Any, spec: TuneSpec, out_dir: Path, running: int, elapsed_s: float) -> dict[str, Any]:
+    """``progress.json``: the counts, the budget and the best so far."""
+    best = best_so_far(study, spec.time_factor)
+    doc = {**trial_counts(study, running), "trials": spec.trials, "elapsed_s": round(elapsed_s, 1),
+           "best": None if best is None else {"trial": best.number, "parameters": best.params,
+                                              "error_ratio": best.values[0], "time_ratio": best.values[1]}}
+    (Path(out_dir) / PROGRESS_JSON).write_text(json.dumps(doc, indent=2) + "\n")
+    log.info("tuning: %(completed)d completed, %(running)d running, %(failed)d failed of %(trials)d; best %(best)s", doc)
+    return doc
+
+
+class _Search:
+    """The ask/run/tell loop of one tuning session."""
+
+    def __init__(self, cfg: SweepConfig, runner: TaskRunner, fmu_dir: Path,
+                 on_done: Callable[[TaskResult], None] | None, on_progress: Callable[[dict], None] | None) -> None:
+        from distributed import as_completed
+
+        self.cfg, self.spec, self.runner, self.fmu_dir = cfg, cfg.tune, runner, fmu_dir
+        self.on_done, self.on_progress = on_done, on_progress
+        self.targets = {Path(s).stem: paper_target(s) for s in cfg.systems}
+        self.study = open_study(cfg, runner.out_dir)
+        self.in_flight: dict[int, _Trial] = {}
+        self.futures: dict[Any, tuple[int, TaskSpec]] = {}
+        self.queue = as_completed()
+        self.results: list[TaskResult] = []
+        self.started = time.monotonic()
+
+    def _finished_count(self) -> int:
+        c = trial_counts(self.study)
+        return c["completed"] + c["failed"]
+
+    def _add(self, number: int, result: TaskResult) -> None:
+        pending = self.in_flight[number]
+        pending.results[result.key] = result
+        self.results.append(result)
+        if self.on_done is not None:
+            self.on_done(result)
+        if pending.done:
+            del self.in_flight[number]
+            _tell(self.study, pending, self.targets)
+            doc = write_progress(self.study, self.spec, self.runner.out_dir, len(self.in_flight),
+                                 time.monotonic() - self.started)
+            if self.on_progress is not None:
+                self.on_progress(doc)
+
+    def _ask(self) -> None:
+        trial = self.study.ask()
+        params = {k: trial.suggest_float(k, r.low, r.high, log=r.log) for k, r in self.spec.ranges.items()}
+        specs = make_tasks(self.cfg, [params], self.fmu_dir, self.runner.store, keep_trajectory=False)
+        self.in_flight[trial.number] = _Trial(trial=trial, specs=specs)
+        for s in specs:
+            submitted = self.runner.submit(s)
+            if isinstance(submitted, TaskResult):
+                self._add(trial.number, submitted)
+            else:
+                self.futures[submitted] = (trial.number, s)
+                self.queue.add(submitted)
+
+    def run(self) -> list[TaskResult]:
+        write_progress(self.study, self.spec, self.runner.out_dir, 0, 0.0)
+        while True:
+            while len(self.in_flight) < self.spec.parallel and \
+                    self._finished_count() + len(self.in_flight) < self.spec.trials:
+                self._ask()
+            if not self.in_flight:
+                return self.results
+            future = next(self.queue)
+            number, s = self.futures.pop(future)
+            self._add(number, self.runner.collect(s, future))
+
+
+def tune(cfg: SweepConfig, runner: TaskRunner, fmu_dir: Path, on_done: Callable[[TaskResult], None] | None = None,
+         on_progress: Callable[[dict], None] | None = None) -> tuple[list[TaskResult], Any]:
+    """Run (or resume) the ``[tune]`` search and write its report: (the results of the runs made
+    or found in this session, the :class:`~cosim.tools.sweep.tuning_report.TuningResult`)."""
+    search = _Search(cfg, runner, fmu_dir, on_done, on_progress)
+    results = search.run()
+    return results, write_tuning(cfg, search.study, runner.out_dir, search.targets,
+                                 wall_time_s=time.monotonic() - search.started)
