@@ -152,6 +152,9 @@ def _add_table2(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--fmu-dir", type=Path, default=DEFAULT_FMU_DIR, help="where FMUs are looked up")
     t.add_argument("--timeout", type=float, default=None, dest="timeout_s",
                    help="kill a test running longer than this many seconds (default: no limit)")
+    t.add_argument("--weights", default="paper",
+                   help="the controller's weight preset (paper); another preset also runs the paper's weights "
+                        "into OUT/paper_weights and prints the two beside the paper's")
 
 
 def _add_demo(sub: argparse._SubParsersAction) -> None:

@@ -192,15 +192,28 @@ def _report(system, out_dir: Path, run_status: str, *, quiet: bool) -> int:
 
 def _table2(args: argparse.Namespace) -> int:
     from cosim.paper.table2 import parse_tests, run_table2
+    from cosim.paper.table2_compare import comparison_markdown, weights_command
 
     tests = parse_tests(args.tests) if args.tests is not None else None
-    result = run_table2(args.out, tests=tests, jobs=args.jobs, fmu_dir=args.fmu_dir, timeout_s=args.timeout_s,
-                        progress=True,
-                        on_done=lambda o: print(f"test {o.test}: {o.error or 'done'} in {o.wall_time_s:.0f} s",
-                                                flush=True))
+    command = weights_command(args.weights)
+
+    def run(out: Path, command):
+        return run_table2(out, tests=tests, jobs=args.jobs, fmu_dir=args.fmu_dir, timeout_s=args.timeout_s,
+                          progress=True, command=command,
+                          on_done=lambda o: print(f"test {o.test}: {o.error or 'done'} in {o.wall_time_s:.0f} s",
+                                                  flush=True))
+
+    result = run(args.out, command)
     print(result.md_path.read_text())
     print(f"wrote {result.csv_path}, {result.md_path}, {result.png_path}")
-    return 0 if result.all_completed else 1
+    if args.weights == "paper":
+        return 0 if result.all_completed else 1
+    baseline = run(args.out / "paper_weights", weights_command("paper"))
+    text = comparison_markdown(args.weights, result.rows, baseline.rows)
+    (args.out / "table2_compare.md").write_text(text)
+    print(text)
+    print(f"wrote {args.out / 'table2_compare.md'}")
+    return 0 if result.all_completed and baseline.all_completed else 1
 
 
 def _demo(args: argparse.Namespace) -> int:

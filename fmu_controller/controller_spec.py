@@ -189,6 +189,9 @@ MPC_PARAMETERS: tuple[VariableSpec, ...] = (
     _mpc("w_t", "1", "w_t", "torque weight Wt (each motor, on mN.m)"),
     _mpc("w_a", "1", "w_a", "acceleration weight Wa (each motor)"),
     _mpc("w_sigma", "1", "w_sigma", "slack weight W_sigma (each motor, on mN.m), > 0"),
+    _mpc("weights", "", "weights",
+         "weight preset: paper (the paper's weights, the defaults) or a preset of the FMU's weight_presets.toml; "
+         "it sets the weights left at their defaults"),
     _mpc("posture_weight", "1", "posture_weight",
          "weight of the posture term that holds the two redundant directions"),
     _mpc("qp_backend", "", "backend", "QP solver of the real-time iteration (casadi conic plugin)"),

@@ -16,6 +16,7 @@ what was expected; the field (and the motor's index) are also its ``field`` and 
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Any, Sequence
@@ -100,6 +101,9 @@ class MpcConfig:
         an answer that took longer is not used and the step takes the fallback path, as for a
         failed solve (a late command is as useless to a real-time loop as a wrong one). None: no
         budget.
+    weights: a weight preset (:mod:`fmu_controller.weight_presets`): "paper" (the defaults, the
+        paper's weights) or a preset of ``data/weight_presets.toml``, which sets the weights left at
+        their defaults.
     measurement_delay_steps: ECHO_DELAY (-1, the default): the delay is read every step from the
         plant slot's echo of the plan point it had applied (``applied_step``, ``applied_point``),
         see :mod:`fmu_controller.mpc`; without an echo the loop is taken as lock-step (delay 0).
@@ -142,9 +146,11 @@ class MpcConfig:
     fallback_tol_rad: float = 0.05
     solve_time_budget_s: float | None = None
     measurement_delay_steps: int = ECHO_DELAY
+    weights: str = "paper"
 
     def __post_init__(self) -> None:
         """Check every field (module docstring); per-motor fields are stored as tuples of floats."""
+        self._apply_preset()
         self._check_horizon()
         self._check_bounds()
         self._check_weights()
@@ -152,6 +158,15 @@ class MpcConfig:
         self._check_solver()
         self._check_timing()
         object.__setattr__(self, "dt_s", float(self.dt_s))
+
+    def _apply_preset(self) -> None:
+        """The weight preset ``weights`` sets the weights still at their defaults (weight_presets)."""
+        from fmu_controller.weight_presets import preset
+
+        defaults = {f.name: f.default for f in dataclasses.fields(self)}
+        for name, value in preset(self.weights).items():
+            if getattr(self, name) == defaults[name]:
+                object.__setattr__(self, name, value)
 
     def _check_horizon(self) -> None:
         if isinstance(self.horizon, bool) or not isinstance(self.horizon, int) or self.horizon < 1:

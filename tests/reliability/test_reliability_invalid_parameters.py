@@ -47,6 +47,7 @@ CONTROLLER_INVALID: dict[str, tuple[str, ...]] = {
     "w_t": ("-1e2",),
     "w_a": ("-1e-2", "nan"),
     "w_sigma": ("0.0", "-1e6"),
+    "weights": ("'tuned-by-hand'", "''"),
     "posture_weight": ("-1.0", "nan"),
     "qp_backend": ("'gurobi'", "''", "'hpipm'"),
     "solver_mode": ("'sqp'", "''"),
