@@ -32,13 +32,21 @@ def _sweep(args: argparse.Namespace) -> int:
         print(f"{r.key} {r.system.stem} [{params}]: {'cached' if r.cached else r.status} "
               f"({r.wall_time_s:.0f} s)", flush=True)
 
+    def progress(doc) -> None:
+        best = doc["best"]
+        best_text = "none feasible yet" if best is None else \
+            f"trial {best['trial']}: error ratio {best['error_ratio']:.3g}, time ratio {best['time_ratio']:.3g}"
+        print(f"tuning: {doc['completed']} completed, {doc['running']} running, {doc['failed']} failed of "
+              f"{doc['trials']} trials ({doc['elapsed_s']:.0f} s); best so far {best_text}", flush=True)
+
     result = run_sweep(cfg, out, scheduler=args.scheduler, workers=args.workers, fmu_dir=args.fmu_dir,
-                       progress=True, on_done=done)
+                       progress=True, on_done=done, on_progress=progress)
     print(f"wrote {result.csv_path}, {result.png_path} ({len(result.results)} runs, {result.n_failed} failed)")
     if result.tuning is not None:
-        print(result.tuning.md_path.read_text())
-        print(f"wrote {result.tuning.md_path}, {result.tuning.json_path}")
-        return 0 if result.tuning.best is not None else 1
+        t = result.tuning
+        print(t.md_path.read_text())
+        print(f"wrote {t.md_path}, {t.json_path}, {t.csv_path}, {t.png_path}")
+        return 0 if t.chosen is not None else 1
     return 0 if result.n_failed == 0 else 1
 
 
@@ -184,15 +192,28 @@ def _report(system, out_dir: Path, run_status: str, *, quiet: bool) -> int:
 
 def _table2(args: argparse.Namespace) -> int:
     from cosim.paper.table2 import parse_tests, run_table2
+    from cosim.paper.table2_compare import comparison_markdown, weights_command
 
     tests = parse_tests(args.tests) if args.tests is not None else None
-    result = run_table2(args.out, tests=tests, jobs=args.jobs, fmu_dir=args.fmu_dir, timeout_s=args.timeout_s,
-                        progress=True,
-                        on_done=lambda o: print(f"test {o.test}: {o.error or 'done'} in {o.wall_time_s:.0f} s",
-                                                flush=True))
+    command = weights_command(args.weights)
+
+    def run(out: Path, command):
+        return run_table2(out, tests=tests, jobs=args.jobs, fmu_dir=args.fmu_dir, timeout_s=args.timeout_s,
+                          progress=True, command=command,
+                          on_done=lambda o: print(f"test {o.test}: {o.error or 'done'} in {o.wall_time_s:.0f} s",
+                                                  flush=True))
+
+    result = run(args.out, command)
     print(result.md_path.read_text())
     print(f"wrote {result.csv_path}, {result.md_path}, {result.png_path}")
-    return 0 if result.all_completed else 1
+    if args.weights == "paper":
+        return 0 if result.all_completed else 1
+    baseline = run(args.out / "paper_weights", weights_command("paper"))
+    text = comparison_markdown(args.weights, result.rows, baseline.rows)
+    (args.out / "table2_compare.md").write_text(text)
+    print(text)
+    print(f"wrote {args.out / 'table2_compare.md'}")
+    return 0 if result.all_completed and baseline.all_completed else 1
 
 
 def _demo(args: argparse.Namespace) -> int:
