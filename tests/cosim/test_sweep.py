@@ -297,6 +297,9 @@ def test_a_killed_tuning_resumes_from_its_journal(tmp_path, project_fmus):
     assert doc["counts"]["completed"] + doc["counts"]["failed"] == 3
     assert doc["trials"][0]["parameters"] == {"controller.w_t": 100.0, "controller.w_s": 10.0}
     assert all(p.stat().st_mtime_ns == t for p, t in stamps.items())  # nothing completed was rerun
+    with (out / RESULTS_CSV).open() as f:  # every trial's run, the killed session's too
+        listed = {r["task"] for r in csv.DictReader(f)}
+    assert {p.parent.name for p in stamps} <= listed == {p.name for p in (out / "tasks").iterdir()}
 
 
 def test_cli_sweep_with_its_own_local_cluster(tmp_path, project_fmus):

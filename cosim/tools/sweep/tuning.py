@@ -26,12 +26,12 @@ import logging
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any, Callable, Mapping
 
 from cosim.tools.sweep.cluster import TaskRunner
 from cosim.tools.sweep.config import SweepConfig, TuneSpec
 from cosim.tools.sweep.objectives import PaperTarget, evaluate, target_distance, paper_target
-from cosim.tools.sweep.tasks import TaskResult, TaskSpec, make_tasks
+from cosim.tools.sweep.tasks import TaskResult, TaskSpec, completed_result, failed_result, make_tasks
 from cosim.tools.sweep.tuning_report import (ATTR_INTERRUPTED, ATTR_PER_TEST, ATTR_REASON,
                                              trial_counts, write_tuning)
 from fmu_controller import controller_spec
@@ -187,11 +187,32 @@ class _Search:
             self._add(number, self.runner.collect(s, future))
 
 
+def _earlier_results(search: _Search) -> list[TaskResult]:
+    """The runs of the trials an earlier (killed) session finished, read back from the results
+    folder: results.csv of a resumed tuning lists every trial's runs, not only this session's."""
+    seen = {r.key for r in search.results}
+    earlier: list[TaskResult] = []
+    for trial in search.study.trials:
+        finished = trial.state.name in ("COMPLETE", "FAIL") and not trial.user_attrs.get(ATTR_INTERRUPTED)
+        if not finished or not trial.params:
+            continue  # an interrupted trial was queued again: its runs are this session's
+        for spec in make_tasks(search.cfg, [trial.params], search.fmu_dir, search.runner.store,
+                               keep_trajectory=False):
+            if spec.key in seen:
+                continue
+            seen.add(spec.key)
+            done = completed_result(spec, search.runner.task_dir(spec))
+            earlier.append(done if done is not None else failed_result(
+                spec, RuntimeError(f"failed in an earlier session (see {search.runner.task_dir(spec)})")))
+    return earlier
+
+
 def tune(cfg: SweepConfig, runner: TaskRunner, fmu_dir: Path, on_done: Callable[[TaskResult], None] | None = None,
          on_progress: Callable[[dict], None] | None = None) -> tuple[list[TaskResult], Any]:
     """Run (or resume) the ``[tune]`` search and write its report: (the results of the runs made
     or found in this session, the :class:`~cosim.tools.sweep.tuning_report.TuningResult`)."""
     search = _Search(cfg, runner, fmu_dir, on_done, on_progress)
     results = search.run()
+    results = _earlier_results(search) + results
     return results, write_tuning(cfg, search.study, runner.out_dir, search.targets,
                                  wall_time_s=time.monotonic() - search.started)
