@@ -107,13 +107,16 @@ def parse_override(text: str) -> tuple[str, str, ParamValue]:
 
 
 def load_system(path: Path | str, *, overrides: Sequence[str] = (), stop_time_s: float | None = None,
-                coupling: str | None = None, fmu_dir: Path = DEFAULT_FMU_DIR) -> SystemConfig:
+                coupling: str | None = None, fmu_dir: Path = DEFAULT_FMU_DIR,
+                override_prefix: str = "--set ") -> SystemConfig:
     """Load and check a system TOML file.
 
     Args:
         path: the TOML file.
         overrides: ``"COMPONENT.PARAMETER=VALUE"`` strings (the CLI's ``--set``), applied after
             the file's ``parameters`` and checked the same way.
+        override_prefix: how a problem names an override: this, then ``COMPONENT.PARAMETER``
+            (a sweep names its own table, e.g. ``"grid."``).
         stop_time_s: replaces ``experiment.stop_time_s`` when given.
         coupling: replaces ``experiment.coupling`` when given.
         fmu_dir: where FMU names not found next to the TOML file are looked up.
@@ -125,17 +128,17 @@ def load_system(path: Path | str, *, overrides: Sequence[str] = (), stop_time_s:
     path = Path(path).resolve()
     doc = read_toml(path, "system file")
     return system_from_dict(doc, path=path, overrides=overrides, stop_time_s=stop_time_s, coupling=coupling,
-                            fmu_dir=fmu_dir)
+                            fmu_dir=fmu_dir, override_prefix=override_prefix)
 
 
 def system_from_dict(doc: Mapping[str, Any], *, path: Path, overrides: Sequence[str] = (),
                      stop_time_s: float | None = None, coupling: str | None = None,
-                     fmu_dir: Path = DEFAULT_FMU_DIR) -> SystemConfig:
+                     fmu_dir: Path = DEFAULT_FMU_DIR, override_prefix: str = "--set ") -> SystemConfig:
     """Like :func:`load_system` for an already parsed document; ``path`` anchors relative files.
 
-    Two phases, each ending in one error listing all its problems: the sections on their own
-    ([experiment], [components.*], [report]), then what needs every component (stop_when,
-    parameters and ``--set``, order, connections).
+    One error lists every problem found: the sections on their own ([experiment],
+    [components.*], [report]), the parameters and ``--set`` of every component that loaded, and,
+    when every component loaded, what needs them all (stop_when, order, connections).
     """
     p = Problems(str(path), top_keys=_TOP_KEYS)
     p.unknown_keys(doc, _TOP_KEYS, "")
@@ -143,14 +146,19 @@ def system_from_dict(doc: Mapping[str, Any], *, path: Path, overrides: Sequence[
     components = _parse_components(doc, path.parent, Path(fmu_dir), p)
     experiment = _parse_experiment(exp_doc, stop_time_s, coupling, p)
     report = _parse_report(doc, p)
-    p.raise_if_any()  # wiring checks below need every component
-    assert experiment is not None  # raise_if_any above guarantees it
-    if "stop_when" in exp_doc:
-        experiment = dataclasses.replace(experiment, stop_when=check_stop_when(exp_doc["stop_when"], components, p))
-    _apply_parameters(components, overrides, p)
-    order = _parse_order(exp_doc, components, p)
-    connections = check_connections(doc.get("connections", []), components, p)
+    declared = doc.get("components") if isinstance(doc.get("components"), dict) else {}
+    # Parameters need only their own component, so they are checked even when other sections
+    # have problems: one error then lists every typo of the file.
+    _apply_parameters(components, overrides, p, declared=declared, prefix=override_prefix)
+    stop_when, order, connections = None, list(components), []
+    if components and set(components) == set(declared):  # the wiring needs every component: a missing one is noise
+        if "stop_when" in exp_doc:
+            stop_when = check_stop_when(exp_doc["stop_when"], components, p)
+        order = _parse_order(exp_doc, components, p)
+        connections = check_connections(doc.get("connections", []), components, p)
     p.raise_if_any()
+    assert experiment is not None  # raise_if_any above guarantees it
+    experiment = dataclasses.replace(experiment, stop_when=stop_when)
     _units_from_inputs(components, connections)
     return SystemConfig(path=path, experiment=experiment,
                         components=tuple(components[n] for n in order), connections=tuple(connections),
@@ -324,11 +332,15 @@ def _units_from_inputs(components: dict[str, Component], connections: Sequence[C
 
 # --- parameters and --set ------------------------------------------------------------------------
 
-def _apply_parameters(components: dict[str, Component], overrides: Sequence[str], p: Problems) -> None:
+def _apply_parameters(components: dict[str, Component], overrides: Sequence[str], p: Problems, *,
+                      declared: Mapping[str, Any], prefix: str) -> None:
     """Apply the ``--set`` overrides over the FMU components' ``parameters`` and check them all
-    against the modelDescriptions (components replaced in place)."""
+    against the modelDescriptions (components replaced in place). An override of a ``declared``
+    component that did not load is skipped: that component's own problem is reported. A problem
+    of an override is named ``prefix + COMPONENT.PARAMETER``."""
     params: dict[str, dict[str, Any]] = {n: dict(c.parameters) for n, c in components.items()
                                          if isinstance(c, FmuComponent)}
+    labels: dict[str, dict[str, str]] = {n: {} for n in params}
     for text in overrides:
         try:
             comp, name, value = parse_override(text)
@@ -336,15 +348,17 @@ def _apply_parameters(components: dict[str, Component], overrides: Sequence[str]
             p.add(str(exc))
             continue
         if comp not in components:
-            p.add(f"--set {text!r}: no component {comp!r} ({near(comp, list(components))})")
+            if comp not in declared:
+                p.add(f"{prefix}{comp}.{name}: no component {comp!r} ({near(comp, list(declared))})")
         elif comp not in params:
-            p.add(f"--set {text!r}: component {comp!r} is a schedule, it has no parameters")
+            p.add(f"{prefix}{comp}.{name}: component {comp!r} is a schedule, it has no parameters")
         else:
             params[comp][name] = value
+            labels[comp][name] = f"{prefix}{comp}.{name}"
     for comp, values in params.items():
         fmu = components[comp]
         assert isinstance(fmu, FmuComponent)  # params holds the FMU components only
-        check_parameters(fmu, values, p)
+        check_parameters(fmu, values, p, labels=labels[comp])
         components[comp] = dataclasses.replace(fmu, parameters=values)
 
 

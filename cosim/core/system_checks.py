@@ -16,13 +16,22 @@ from cosim.core.system_records import (Component, Connection, FmuComponent, Stop
                                        outputs_of, parse_stop_when)
 
 
+#: How much less alike than the best match a name may be and still be suggested (difflib ratio).
+_NEAR_MARGIN = 0.1
+
+
 def a_or_an(word: str) -> str:
     return ("an " if word[:1] in "aeiou" else "a ") + word
 
 
 def near(name: str, candidates: Sequence[str]) -> str:
-    """A hint for an unknown ``name``: the close matches among ``candidates``, else what exists."""
-    close = difflib.get_close_matches(name, list(candidates), n=3, cutoff=0.5)
+    """A hint for an unknown ``name``: the close matches among ``candidates``, else what exists.
+
+    Only the matches about as close as the best are named: 'stop_tme_s' suggests 'stop_time_s'
+    alone, not also 'step_s' and 'stop_when'."""
+    ratios = {c: difflib.SequenceMatcher(None, name, c).ratio() for c in candidates}
+    ranked = sorted((c for c in ratios if ratios[c] >= 0.5), key=lambda c: -ratios[c])
+    close = [c for c in ranked[:3] if ratios[c] >= ratios[ranked[0]] - _NEAR_MARGIN]
     if close:
         return "did you mean " + ", ".join(repr(c) for c in close) + "?"
     shown = ", ".join(list(candidates)[:12])
@@ -83,22 +92,24 @@ def check_stop_when(text: Any, components: Mapping[str, Component], p: Problems)
     return cond
 
 
-def check_parameters(comp: FmuComponent, values: Mapping[str, Any], p: Problems) -> None:
+def check_parameters(comp: FmuComponent, values: Mapping[str, Any], p: Problems, *,
+                     labels: Mapping[str, str] | None = None) -> None:
     """Add a problem for every entry of ``values`` that is not a parameter of ``comp``'s FMU or
-    does not fit its type."""
+    does not fit its type. Each problem is headed by where the value came from: ``labels[name]``
+    (e.g. ``--set controller.tau_max``), else the file's ``components.NAME.parameters.KEY``."""
     iface = comp.interface
     param_names = iface.names("parameter")
     for name, value in values.items():
+        where = (labels or {}).get(name, f"components.{comp.name}.parameters.{name}")
         var = iface.variables.get(name)
         if var is None:
-            p.add(f"components.{comp.name}.parameters: {iface.model_identifier} has no variable "
+            p.add(f"{where}: expected a parameter of {iface.model_identifier}, it has no variable "
                   f"{name!r} ({near(name, param_names)})")
         elif var.causality != "parameter":
-            p.add(f"components.{comp.name}.parameters: {name!r} is {a_or_an(var.causality)}, not a "
-                  f"parameter ({near(name, param_names)})")
+            p.add(f"{where}: expected a parameter of {iface.model_identifier}, {name!r} is "
+                  f"{a_or_an(var.causality)}, not a parameter ({near(name, param_names)})")
         elif (expected := _check_value(var, value)) is not None:
-            p.add(f"components.{comp.name}.parameters.{name}: expected {expected} ({var.type}), "
-                  f"got {value!r}")
+            p.add(f"{where}: expected {expected} ({var.type}), got {value!r}")
 
 
 def _check_value(var: Variable, value: Any) -> str | None:

@@ -65,7 +65,7 @@ def scheduler():
     ("[random]\ncount = 2\nseed = 0\nsede = 1\n'controller.w_t' = { low = 1.0, high = 2.0 }\n",
      r"unknown key 'random.sede'"),
     ("[grid]\n'controller.w_tt' = [1.0]\n", r"has no variable 'w_tt'.*did you mean 'w_t'"),
-    ("[grid]\n'controller.N' = [10, 2.5]\n", r"parameters.N: expected an integer"),
+    ("[grid]\n'controller.N' = [10, 2.5]\n", r"grid.controller.N: expected an integer"),
     ("[grid]\n'plant.friction_scale' = []\n", r"grid.plant.friction_scale: expected a non-empty list"),
     ("[tune]\nrounds = 1\nbatch = 1\nseed = 0\ntau_excess_cap_mnm = 0.1\n"
      "'controller.w_t' = { low = 0.0, high = 2.0, log = true }\n", r"tune.controller.w_t: low: expected > 0"),

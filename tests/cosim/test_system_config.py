@@ -115,13 +115,42 @@ def test_parameters_and_overrides_checked_together(fmus, tmp_path):
         load_system(path, overrides=["ctl.k=true", "integ.fail_at_step=2.5", "ctl.u=1.0",
                                      "cmd.x=1", "plant.k=1", "ctl.k=oops"])
     msg = str(err.value)
-    for part in ["parameters.gain: expected a number (Real), got 'fast'",
-                 "no variable 'gian' (did you mean 'gain'",
-                 "parameters.k: expected a number (Real), got True",
-                 "parameters.fail_at_step: expected an integer (Integer), got 2.5",
-                 "'u' is an output, not a parameter",
+    for part in ["components.integ.parameters.gain: expected a number (Real), got 'fast'",
+                 "components.integ.parameters.gian: expected a parameter of CosimFixtureIntegrator, it has no "
+                 "variable 'gian' (did you mean 'gain'",
+                 "--set ctl.k: expected a number (Real), got True",
+                 "--set integ.fail_at_step: expected an integer (Integer), got 2.5",
+                 "--set ctl.u: expected a parameter of CosimFixtureGain, 'u' is an output, not a parameter",
                  "'cmd' is a schedule", "no component 'plant'", "expected a TOML scalar"]:
         assert part in msg, part
+    # an override is blamed on the command line, never on the file's parameters table
+    assert "components.ctl.parameters" not in msg and "parameters.fail_at_step" not in msg
+
+
+def test_every_typo_of_a_file_is_in_one_error(fmus, tmp_path):
+    # A typo in [experiment] used to end the load before the parameters were looked at, so a
+    # second typo came only with the next run.
+    path = _edit(write_system(tmp_path, fmus), "stop_time_s =", "stop_tme_s =")
+    path = _edit(path, "gain = 2.0", "gainn = 2.0")
+    with pytest.raises(ConfigError) as err:
+        load_system(path, overrides=["ctl.kk=1"])
+    msg = str(err.value)
+    assert msg.startswith(f"{path}: ")
+    assert "unknown key 'experiment.stop_tme_s' (did you mean 'stop_time_s'?)" in msg
+    assert "components.integ.parameters.gainn: expected a parameter of CosimFixtureIntegrator" in msg
+    assert "(did you mean 'gain'?)" in msg
+    assert "--set ctl.kk: expected a parameter of CosimFixtureGain" in msg and "(did you mean 'k'?)" in msg
+
+
+def test_a_missing_fmu_hides_only_the_wiring_checks(fmus, tmp_path):
+    path = _edit(write_system(tmp_path, fmus), str(fmus["CosimFixtureGain"]), "Nope.fmu")
+    path = _edit(path, "gain = 2.0", "gainn = 2.0")
+    with pytest.raises(ConfigError) as err:
+        load_system(path, overrides=["ctl.k=1"], fmu_dir=tmp_path / "elsewhere")
+    msg = str(err.value)
+    assert "2 problems" in msg  # the missing FMU and the other component's typo
+    assert "'Nope.fmu' not found" in msg and "parameters.gainn" in msg
+    assert "connections" not in msg and "--set" not in msg  # nothing blamed on the absent component
 
 
 def test_override_replaces_file_value(fmus, tmp_path):

@@ -352,10 +352,11 @@ def _check_parameters(cfg: SweepConfig, fmu_dir: Path) -> None:
         spec = cfg.random or cfg.tune
         assert spec is not None
         probes = [{k: r.low for k, r in spec.ranges.items()}, {k: r.high for k, r in spec.ranges.items()}]
+    table = "grid" if cfg.grid else ("random" if cfg.random else "tune")
     for system in cfg.systems:
         for probe in probes:
             try:
                 load_system(system, overrides=[override(k, v) for k, v in probe.items()],
-                            stop_time_s=cfg.stop_time_s, fmu_dir=fmu_dir)
+                            stop_time_s=cfg.stop_time_s, fmu_dir=fmu_dir, override_prefix=f"{table}.")
             except ConfigError as exc:
                 raise SweepConfigError(f"{cfg.path}: the parameters do not fit {system}: {exc}") from exc
