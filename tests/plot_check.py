@@ -45,6 +45,11 @@ class SavedFigures:
 
         return recording_savefig
 
+    def figure(self, path: Path) -> Any:
+        """The figure saved to ``path`` in this test (to look at what it draws)."""
+        assert Path(path).resolve() in self.by_path, f"{path} was not saved through Figure.savefig in this test"
+        return self.by_path[Path(path).resolve()][0]
+
     def check(self, path: Path, *, axes: int) -> None:
         """Assert that ``path`` is a PNG of the recorded figure's pixel size, that the figure has
         ``axes`` axes, and that each axes' area holds more than one colour (something drawn)."""
@@ -62,3 +67,32 @@ class SavedFigures:
             area = img[top:bottom, left:right].reshape(-1, img.shape[2])
             assert area.size and len(np.unique(area, axis=0)) > 1, \
                 f"{path.name}: axes {i} ({ax.get_title()!r}) has a blank plot area"
+
+
+def legends_clear_of_data(fig: Any) -> list[Any]:
+    """Assert that no legend of ``fig`` (its own or an axes') covers a plot area; the legends.
+
+    Uses the layout of the last draw (the saved PNG's), in the figure's own display units."""
+    legends = list(fig.legends) + [ax.get_legend() for ax in fig.axes if ax.get_legend() is not None]
+    for legend in legends:
+        box = legend.get_window_extent()
+        for i, ax in enumerate(fig.axes):
+            assert not box.overlaps(ax.get_window_extent()), \
+                f"a legend covers the plot area of axes {i} ({ax.get_title()!r})"
+    return legends
+
+
+def legend_labels(fig: Any) -> set[str]:
+    """Every entry of every legend of ``fig``."""
+    legends = list(fig.legends) + [ax.get_legend() for ax in fig.axes if ax.get_legend() is not None]
+    return {t.get_text() for legend in legends for t in legend.get_texts()}
+
+
+def horizontal_lines(ax: Any) -> list[float]:
+    """The y values of the horizontal lines (axhline and constant lines) drawn in ``ax``."""
+    out = []
+    for line in ax.get_lines():
+        y = np.asarray(line.get_ydata(), dtype=float)
+        if y.size and np.all(y == y[0]):
+            out.append(float(y[0]))
+    return out

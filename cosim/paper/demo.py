@@ -66,13 +66,13 @@ def run_demo(out_dir: Path = Path("results"), *, fmu_dir: Path = DEFAULT_FMU_DIR
     built = {o.name for o in builds if o.path is not None}
     ctl_name, plant_name = Path(CONTROLLER_FMU).stem, Path(PLANT_FMU).stem
     if ctl_name in built and plant_name in built:
-        from cosim.paper.table2 import run_table2
+        from cosim.paper.table2 import run_table2, table2_console
 
         say(f"running the Table II tests ({jobs} at a time) into {out_dir} ...")
         result = run_table2(out_dir, jobs=jobs, fmu_dir=fmu_dir, progress=True,
                             on_done=lambda o: say(f"test {o.test}: {o.error or 'done'} in {o.wall_time_s:.0f} s"))
-        say(result.md_path.read_text())
-        say(f"wrote {result.csv_path}, {result.md_path}, {result.png_path}")
+        say(table2_console(result.rows, details=str(result.md_path)))
+        say(result.files_line())
         return DemoResult(exit_code=0 if result.all_completed else 1, builds=tuple(builds),
                           validation_problems=problems, table_md=result.md_path)
 

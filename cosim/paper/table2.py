@@ -8,37 +8,40 @@ The table is assembled from the summaries alone: a test whose child failed or le
 is a row marked ``failed`` with empty results, and the others are unaffected.
 
 Outputs in ``out``: ``table2.csv`` (:data:`TABLE2_COLUMNS`), ``table2.md`` (ours next to the
-paper's values) and ``table2.png`` (per-test bars, ours vs the paper).
+paper's values) and ``table2.png`` (per-test bars, ours vs the paper; only when some test gave a
+result), written by :mod:`cosim.paper.table2_render`; :func:`table2_console` is the table for a
+terminal. Missing FMUs stop the whole run before any test starts.
 """
 
 from __future__ import annotations
 
-import csv
 import json
 import logging
-import math
 import subprocess
 import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any, Callable, Sequence
 
 from cosim.core.errors import ConfigError
 from cosim.core.paths import DEFAULT_FMU_DIR, REPO_ROOT
-from cosim.paper.scenarios import SYSTEMS_DIR, PaperTest, paper_table2, paper_test
+from cosim.paper.scenarios import CONTROLLER_FMU, PLANT_FMU, SYSTEMS_DIR, paper_table2, paper_test
 from cosim.paper.summary import SUMMARY_JSON, Summary, SummaryError
+# The files and texts of the table are in table2_render; these are re-exported for their users.
+from cosim.paper.table2_render import (PAPER_COLUMNS, TABLE2_COLUMNS, has_results, plot_table2, table2_console,
+                                       table2_markdown, write_table2_csv)
+
+__all__ = ["PAPER_COLUMNS", "TABLE2_COLUMNS", "RunOutcome", "Table2Result", "missing_fmus", "parse_tests",
+           "plot_table2", "row_from_summary", "rows_from_outcomes", "run_table2", "run_tests", "table2_console",
+           "table2_markdown", "write_table2", "write_table2_csv"]
 
 log = logging.getLogger(__name__)
 
-#: The paper's columns (paper_table2.csv), then our safety columns and the run's status.
-PAPER_COLUMNS = ("test", "T_s", "T_act_s", "tau_bound_mNm", "vel_bound_rad_s", "acc_bound_rad_s2",
-                 "err_x_max_mm", "err_y_max_mm", "err_z_max_mm", "tau_abs_max_mNm", "s_ref", "s_mean",
-                 "lin_err_max_mNm")
-TABLE2_COLUMNS = PAPER_COLUMNS + ("viol_theta", "viol_theta_dot", "viol_theta_ddot", "tau_excess_max_mNm",
-                                  "tau_model_abs_max_mNm", "status")
 #: How often running children are polled, s.
 _POLL_S = 0.2
+#: The longest failure reason a row carries, characters.
+_ERROR_CHARS = 600
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -59,11 +62,16 @@ class Table2Result:
     outcomes: tuple[RunOutcome, ...]
     csv_path: Path
     md_path: Path
-    png_path: Path
+    png_path: Path | None  # None: no test gave a result, so there is nothing to plot
 
     @property
     def all_completed(self) -> bool:
         return all(r["status"] == "completed" for r in self.rows)
+
+    def files_line(self) -> str:
+        """``wrote CSV, MD, PNG`` (the PNG only when written, else why not)."""
+        png = str(self.png_path) if self.png_path is not None else "no table2.png (no test gave a result)"
+        return f"wrote {self.csv_path}, {self.md_path}, {png}"
 
 
 # --- rows --------------------------------------------------------------------------------------
@@ -120,104 +128,6 @@ def rows_from_outcomes(outcomes: Sequence[RunOutcome]) -> list[dict[str, Any]]:
     return [row_from_summary(o.test, o.summary, error=o.error) for o in sorted(outcomes, key=lambda o: o.test)]
 
 
-def _cell(v: Any) -> str:
-    if v is None:
-        return ""
-    if isinstance(v, float):
-        return repr(v)
-    return str(v)
-
-
-def write_table2_csv(rows: Sequence[Mapping[str, Any]], path: Path) -> Path:
-    """``path`` with header :data:`TABLE2_COLUMNS`; missing values are empty cells."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with path.open("w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(TABLE2_COLUMNS)
-        for r in rows:
-            w.writerow([_cell(r.get(c)) for c in TABLE2_COLUMNS])
-    return path
-
-
-def _fmt(v: Any, digits: int = 3) -> str:
-    if v is None or (isinstance(v, float) and not math.isfinite(v)):
-        return "–"
-    if isinstance(v, float):
-        return f"{v:.{digits}g}"
-    return str(v)
-
-
-def table2_markdown(rows: Sequence[Mapping[str, Any]], paper: Sequence[PaperTest] | None = None) -> str:
-    """A Markdown table: each result as ``ours / paper``, then our violation counts and status."""
-    by_test = {p.test: p for p in (paper if paper is not None else paper_table2())}
-    head = ["test", "T (s)", "T_act (s)", "τ_M (mN·m)", "θ̇_M (rad/s)", "θ̈_M (rad/s²)", "|ε_x| (mm)",
-            "|ε_y| (mm)", "|ε_z| (mm)", "|τ|max (mN·m)", "s_ref", "s̄", "|ε_lin| (mN·m)",
-            "viol θ/θ̇/θ̈", "τ excess (mN·m)", "|Γ̃|max planned (mN·m)", "status"]
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for r in rows:
-        p = by_test.get(r["test"])
-
-        def both(key: str) -> str:
-            theirs = getattr(p, key) if p is not None else None
-            return f"{_fmt(r.get(key))} / {_fmt(theirs)}"
-
-        viol = "/".join(_fmt(r.get(k)) for k in ("viol_theta", "viol_theta_dot", "viol_theta_ddot"))
-        lines.append("| " + " | ".join([
-            str(r["test"]), _fmt(r.get("T_s")), both("T_act_s"), _fmt(r.get("tau_bound_mNm")),
-            _fmt(r.get("vel_bound_rad_s")), _fmt(r.get("acc_bound_rad_s2")), both("err_x_max_mm"),
-            both("err_y_max_mm"), both("err_z_max_mm"), both("tau_abs_max_mNm"), _fmt(r.get("s_ref")),
-            both("s_mean"), both("lin_err_max_mNm"), viol, _fmt(r.get("tau_excess_max_mNm")),
-            _fmt(r.get("tau_model_abs_max_mNm")), str(r["status"]).replace("|", "/")]) + " |")
-    note = ("Each result cell is *ours / the paper's*. Errors: nominal P(θ) of the measured motor "
-            "positions vs P_d(ξ); viol: steps whose planned θ, θ̇, θ̈ break a hard bound (must be 0). "
-            "|τ|max and τ excess are measured (model error and sensor noise included); |Γ̃|max planned is "
-            "the linearized network torque the controller held.")
-    return "\n".join(lines) + "\n\n" + note + "\n"
-
-
-def plot_table2(rows: Sequence[Mapping[str, Any]], path: Path, paper: Sequence[PaperTest] | None = None) -> Path:
-    """Per-test bars, ours vs the paper: max |error| over x/y/z, s_mean, T_act/T and |τ|max/τ_M."""
-    from matplotlib.figure import Figure
-
-    by_test = {p.test: p for p in (paper if paper is not None else paper_table2())}
-    tests = [r["test"] for r in rows]
-    nan = float("nan")
-
-    def ours(r: Mapping[str, Any], f: Callable[[Mapping[str, Any]], Any]) -> float:
-        try:
-            v = f(r)
-        except TypeError:  # a missing value in a failed row
-            return nan
-        return nan if v is None else float(v)
-
-    panels = (
-        ("max |position error| (mm)", lambda r: max(r["err_x_max_mm"], r["err_y_max_mm"], r["err_z_max_mm"]),
-         lambda p: max(p.err_x_max_mm, p.err_y_max_mm, p.err_z_max_mm)),
-        ("mean path-speed scaling s̄", lambda r: r["s_mean"], lambda p: p.s_mean),
-        ("T_act / T", lambda r: r["T_act_s"] / r["T_s"], lambda p: p.T_act_s / p.T_s),
-        ("|τ|max / τ_M", lambda r: r["tau_abs_max_mNm"] / r["tau_bound_mNm"], lambda p: p.tau_abs_max_mNm / p.tau_bound_mNm),
-    )
-    fig = Figure(figsize=(12, 7), layout="constrained")
-    axes = fig.subplots(2, 2).flat
-    x = list(range(len(tests)))
-    for ax, (label, f_ours, f_paper) in zip(axes, panels):
-        a = [ours(r, f_ours) for r in rows]
-        b = [f_paper(by_test[t]) if t in by_test else nan for t in tests]
-        ax.bar([i - 0.2 for i in x], a, width=0.4, label="this implementation")
-        ax.bar([i + 0.2 for i in x], b, width=0.4, label="paper")
-        for i, r in enumerate(rows):
-            if str(r["status"]).startswith("failed"):
-                ax.text(i - 0.2, 0.0, "failed", rotation=90, ha="center", va="bottom", fontsize=8, color="red")
-        ax.set_xticks(x, [f"test {t}" for t in tests])
-        ax.set_title(label)
-    axes[0].legend(fontsize=8)
-    fig.suptitle("Table II: closed-loop tests, this implementation vs the paper")
-    path = Path(path)
-    fig.savefig(path, dpi=90)
-    return path
-
-
 # --- running -----------------------------------------------------------------------------------
 
 def cli_command(system: Path, out_dir: Path, fmu_dir: Path) -> list[str]:
@@ -237,20 +147,30 @@ def _read_summary(out_dir: Path) -> Summary | None:
         return None
 
 
+def _one_line(lines: Sequence[str]) -> str:
+    """An error of several lines (a head and its problems) as one, at most _ERROR_CHARS long."""
+    text = " ".join(ln.strip() for ln in lines if ln.strip())
+    return text if len(text) <= _ERROR_CHARS else text[:_ERROR_CHARS - 1] + "…"
+
+
 def _child_error(test_dir: Path) -> str:
-    """Why a child failed: run.json's failed status, else the console's first error line, else its last."""
+    """Why a child failed: run.json's failed status, else the console's first error (with the
+    problems listed under it), else its last line; one line."""
     try:
         status = json.loads((test_dir / "run.json").read_text()).get("status", "")
     except (OSError, json.JSONDecodeError):
         status = ""
     if status.startswith("failed"):
-        return status.splitlines()[0][:300]
+        return _one_line(status.splitlines())
     try:
-        lines = [ln.strip() for ln in (test_dir / "console.log").read_text(errors="replace").splitlines() if ln.strip()]
+        lines = [ln for ln in (test_dir / "console.log").read_text(errors="replace").splitlines() if ln.strip()]
     except OSError:
         return ""
-    flagged = [ln for ln in lines if "error" in ln.lower() or "failed" in ln.lower()]
-    return (flagged or lines or [""])[0][:300]
+    first = next((i for i, ln in enumerate(lines) if "error" in ln.lower() or "failed" in ln.lower()), None)
+    if first is None:
+        return _one_line(lines[-1:])
+    listed = [ln for ln in lines[first + 1:] if ln.startswith(" ")]  # a ConfigError's problems, indented
+    return _one_line([lines[first]] + listed)
 
 
 @dataclass
@@ -346,13 +266,20 @@ def run_table2(out_dir: Path = Path("results"), *, tests: Sequence[int] | None =
     """Run the tests (default all seven), write table2.csv/.md/.png into ``out_dir``.
 
     Raises:
-        ConfigError: a test number not in the paper's table, or a bad ``jobs``.
+        ConfigError: a test number not in the paper's table, a bad ``jobs``, or an FMU of the tests
+            neither in ``fmu_dir`` nor next to the systems (see :func:`missing_fmus`); nothing is
+            run or written then.
     """
     known = [p.test for p in paper_table2()]
     tests = list(known if tests is None else tests)
     unknown = [t for t in tests if t not in known]
     if unknown or not tests:
         raise ConfigError(f"tests: expected some of {known}, got {tests}")
+    missing = missing_fmus(Path(systems_dir), Path(fmu_dir))
+    if missing:  # every test would fail the same way: say it once, before starting any
+        raise ConfigError(f"Table II needs {' and '.join(missing)}, not found in {fmu_dir} (nor next to the "
+                          f"systems in {systems_dir}): build the FMUs first with 'python -m cosim build' "
+                          f"(or give --fmu-dir the folder they are in)")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     outcomes = run_tests(tests, out_dir, jobs=jobs, fmu_dir=fmu_dir, systems_dir=systems_dir, timeout_s=timeout_s,
@@ -360,15 +287,28 @@ def run_table2(out_dir: Path = Path("results"), *, tests: Sequence[int] | None =
     return write_table2(rows_from_outcomes(outcomes), out_dir, outcomes=outcomes)
 
 
+def missing_fmus(systems_dir: Path, fmu_dir: Path) -> list[str]:
+    """The FMUs the tests' systems name that are neither next to them nor in ``fmu_dir`` (where
+    the loader looks, :mod:`cosim.core.system`)."""
+    return [name for name in (CONTROLLER_FMU, PLANT_FMU)
+            if not (systems_dir / name).is_file() and not (fmu_dir / name).is_file()]
+
+
 def write_table2(rows: Sequence[dict[str, Any]], out_dir: Path, *,
                  outcomes: Sequence[RunOutcome] = ()) -> Table2Result:
-    """Write table2.csv, table2.md and table2.png for ``rows`` into ``out_dir``."""
+    """Write table2.csv and table2.md for ``rows`` into ``out_dir``, and table2.png when some test
+    gave a result (else an older table2.png is removed: no plot of nothing stands as a result)."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     csv_path = write_table2_csv(rows, out_dir / "table2.csv")
     md_path = out_dir / "table2.md"
     md_path.write_text("# Table II: closed-loop path tracking\n\n" + table2_markdown(rows))
-    png_path = plot_table2(rows, out_dir / "table2.png")
+    png_path: Path | None = out_dir / "table2.png"
+    if has_results(rows):
+        png_path = plot_table2(rows, png_path)
+    else:
+        png_path.unlink(missing_ok=True)
+        png_path = None
     return Table2Result(rows=tuple(rows), outcomes=tuple(outcomes), csv_path=csv_path, md_path=md_path,
                         png_path=png_path)
 

@@ -13,9 +13,11 @@ import pytest
 from cosim.core.errors import ConfigError
 from cosim.paper.scenarios import paper_test
 from cosim.paper.summary import Summary
-from cosim.paper.table2 import (TABLE2_COLUMNS, parse_tests, row_from_summary, run_table2, table2_markdown,
-                          write_table2)
-from plot_check import check_png  # tests/: on sys.path through its conftest
+from cosim.paper.scenarios import CONTROLLER_FMU, PLANT_FMU
+from cosim.paper.table2 import (TABLE2_COLUMNS, parse_tests, row_from_summary, run_table2, table2_console,
+                                table2_markdown, write_table2)
+from cosim.paper.table2_render import CONSOLE_WIDTH
+from plot_check import check_png, horizontal_lines, legend_labels, legends_clear_of_data  # tests/: on sys.path
 from summary_factory import make_summary
 
 
@@ -61,7 +63,33 @@ def test_files_hold_every_row_and_the_papers_values(tmp_path, saved_figures):
     assert "| 35.1 / 32.1 |" not in md and "| 33 / 32.1 |" in md  # T_act ours (1.1 T) / paper
     assert "– / 2.3" in md  # the failed test 3: our err_z missing, the paper's shown
     saved_figures.check(result.png_path, axes=4)
+    fig = saved_figures.figure(result.png_path)
+    assert 1.0 in horizontal_lines(fig.axes[3])  # |τ|max / τ_M against its bound
+    assert {"this implementation", "paper"} <= legend_labels(fig) and legends_clear_of_data(fig)
+    assert all(ax.get_legend() is None for ax in fig.axes)  # one legend, for every panel
     assert not result.all_completed
+
+
+def test_a_table_without_any_result_has_no_plot(tmp_path):
+    (tmp_path / "table2.png").write_bytes(b"from an earlier run")
+    result = write_table2([row_from_summary(t, None, error="exit 2: x") for t in (1, 2)], tmp_path)
+    assert result.png_path is None and not (tmp_path / "table2.png").exists()
+    assert result.csv_path.is_file() and "no table2.png" in result.files_line()
+
+
+def test_console_table_fits_100_columns_and_says_why_a_test_failed():
+    reason = "exit 2: configuration error: systems/test3.toml: 2 problems: " + "x" * 150 + " the end"
+    rows = [row_from_summary(t, _summary(t, err=(0.123456, 12.3456, 1.5))) for t in range(1, 8) if t != 3]
+    rows.insert(2, row_from_summary(3, None, error=reason))
+    text = table2_console(rows, details="results/table2.md")
+    lines = text.splitlines()
+    assert max(len(line) for line in lines) <= CONSOLE_WIDTH
+    assert len(max(table2_markdown(rows).splitlines(), key=len)) > CONSOLE_WIDTH  # the file keeps every column
+    body = [line for line in lines[1:8]]
+    assert [line.split()[0] for line in body] == [str(t) for t in range(1, 8)]
+    assert "0.12/12.35/1.50" in body[0] and "0.5/0.8/1.6" in body[0]  # ours, then the paper's, per axis
+    assert "33 / 32.1" in body[0] and body[2].split()[-1] == "failed"
+    assert "the end" in text and "results/table2.md" in text  # the whole reason, wrapped below
 
 
 def test_markdown_has_one_line_per_row():
@@ -81,6 +109,14 @@ out.joinpath("summary.json").write_text(json.dumps(json.loads(sys.argv[3])[str(t
 """
 
 
+def _placeholder_fmus(directory: Path) -> Path:
+    """Files under the FMUs' names: the children below are fakes that never open them."""
+    directory.mkdir()
+    for name in (CONTROLLER_FMU, PLANT_FMU):
+        (directory / name).write_bytes(b"")
+    return directory
+
+
 def test_run_table2_in_parallel_children_survives_a_failed_test(tmp_path):
     summaries = json.dumps({str(t): _summary(t).to_dict() for t in (1, 5, 7)})
     stale = tmp_path / "test3"
@@ -91,7 +127,8 @@ def test_run_table2_in_parallel_children_survives_a_failed_test(tmp_path):
         return [sys.executable, "-c", _FAKE_CHILD, str(system), str(out_dir), summaries]
 
     done = []
-    result = run_table2(tmp_path, tests=[1, 3, 5, 7], jobs=2, command=command, on_done=done.append)
+    result = run_table2(tmp_path, tests=[1, 3, 5, 7], jobs=2, command=command, on_done=done.append,
+                        fmu_dir=_placeholder_fmus(tmp_path / "fmus"))
     assert sorted(o.test for o in done) == [1, 3, 5, 7]
     status = {r["test"]: r["status"] for r in result.rows}
     assert status[1] == status[5] == status[7] == "completed"
@@ -99,6 +136,40 @@ def test_run_table2_in_parallel_children_survives_a_failed_test(tmp_path):
     assert [r["test"] for r in result.rows] == [1, 3, 5, 7]
     assert result.rows[2]["s_ref"] == 0.85
     assert (tmp_path / "test3" / "console.log").read_text().strip() == "simulated crash of test 3"
+
+
+def test_missing_fmus_stop_table2_before_any_test(tmp_path):
+    started = []
+
+    def command(system: Path, out_dir: Path, fmu_dir: Path) -> list[str]:
+        started.append(system)
+        return [sys.executable, "-c", "pass"]
+
+    with pytest.raises(ConfigError) as err:
+        run_table2(tmp_path / "out", tests=[1, 2], command=command, fmu_dir=tmp_path / "no-fmus")
+    msg = str(err.value)
+    assert "python -m cosim build" in msg and CONTROLLER_FMU in msg and PLANT_FMU in msg
+    assert str(tmp_path / "no-fmus") in msg
+    assert started == [] and not (tmp_path / "out").exists()  # no test run, no table, no plot
+
+
+_CONFIG_ERROR_CHILD = """
+import json, sys
+from pathlib import Path
+out = Path(sys.argv[1])
+out.joinpath("run.json").write_text(json.dumps({"status": "failed: x.toml: 2 problems:\\n  first one\\n  second one"}))
+print("configuration error: x.toml: 2 problems:\\n  first one\\n  second one", file=sys.stderr)
+sys.exit(2)
+"""
+
+
+def test_a_failed_childs_reason_keeps_every_problem_it_lists(tmp_path):
+    def command(system: Path, out_dir: Path, fmu_dir: Path) -> list[str]:
+        return [sys.executable, "-c", _CONFIG_ERROR_CHILD, str(out_dir)]
+
+    result = run_table2(tmp_path, tests=[4], command=command, fmu_dir=_placeholder_fmus(tmp_path / "fmus"))
+    assert result.rows[0]["status"] == "failed: exit 2: failed: x.toml: 2 problems: first one second one"
+    assert result.png_path is None
 
 
 def test_bad_test_selection_is_a_config_error(tmp_path):
