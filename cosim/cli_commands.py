@@ -166,22 +166,20 @@ def _report(system, out_dir: Path, run_status: str, *, quiet: bool) -> int:
         print(f"report error: {exc}", file=sys.stderr)
         return 1
     if not quiet:
-        s = report.summary
-        print(f"tracking report ({s['status']}): {report.summary_path}; T_act = {s['T_act_s']} s, "
-              f"err_max = {s['err_max_mm']} mm, violations = {s['violations']}")
+        print(report.line)
     return 0
 
 
 def _table2(args: argparse.Namespace) -> int:
-    from cosim.paper.table2 import parse_tests, run_table2
+    from cosim.paper.table2 import parse_tests, run_table2, table2_console
 
     tests = parse_tests(args.tests) if args.tests is not None else None
     result = run_table2(args.out, tests=tests, jobs=args.jobs, fmu_dir=args.fmu_dir, timeout_s=args.timeout_s,
                         progress=True,
                         on_done=lambda o: print(f"test {o.test}: {o.error or 'done'} in {o.wall_time_s:.0f} s",
                                                 flush=True))
-    print(result.md_path.read_text())
-    print(f"wrote {result.csv_path}, {result.md_path}, {result.png_path}")
+    print(table2_console(result.rows, details=str(result.md_path)))
+    print(result.files_line())
     return 0 if result.all_completed else 1
 
 

@@ -36,6 +36,8 @@ Schema (every other key is an error naming the file and the key)::
     [report]                     # optional: what ``python -m cosim run`` writes after the run
     kind = "tracking"            # one of REPORT_KINDS
     test = 1                     # optional: the paper's Table II test the run reproduces
+    title = "my path"            # optional: the run's name in the report (default: "test N" for
+                                 # the paper's systems/testN.toml, else the file's stem)
 
 ``realtime = true`` on any component makes the master pace the run to the wall clock (step k
 starts at t0 + k·dt); ``overrun`` says what a step that ends after its deadline does: ``warn``
@@ -81,7 +83,7 @@ __all__ = ["load_system", "system_from_dict", "parse_override", "SystemConfig", 
 
 _TOP_KEYS = ("experiment", "components", "connections", "report")
 _EXPERIMENT_KEYS = ("stop_time_s", "step_s", "order", "stop_when", "overrun", "coupling", "exchange_after_init")
-_REPORT_KEYS = ("kind", "test")
+_REPORT_KEYS = ("kind", "test", "title")
 _FMU_KEYS = ("fmu", "parameters", "realtime")
 _SCHEDULE_KEYS = ("schedule", "time_s", "values", "units", "interpolation")
 
@@ -376,7 +378,7 @@ def _parse_report(doc: Mapping[str, Any], p: Problems) -> ReportSpec | None:
         p.add(f"report.kind: required, expected one of {list(REPORT_KINDS)}")
         return None
     try:
-        return ReportSpec(kind=rep_doc["kind"], test=rep_doc.get("test"))
+        return ReportSpec(kind=rep_doc["kind"], test=rep_doc.get("test"), title=rep_doc.get("title"))
     except ConfigError as exc:
         p.add(str(exc))
         return None

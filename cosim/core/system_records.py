@@ -98,10 +98,13 @@ class ReportSpec:
 
     kind: str
     test: int | None = None
+    title: str | None = None  # what the report and its plots call the run
 
     def __post_init__(self) -> None:
         if self.kind not in REPORT_KINDS:
             raise ConfigError(f"report.kind: expected one of {list(REPORT_KINDS)}, got {self.kind!r}")
+        if self.title is not None and not (isinstance(self.title, str) and self.title.strip()):
+            raise ConfigError(f"report.title: expected a non-empty string, got {self.title!r}")
         if self.test is not None and (isinstance(self.test, bool) or not isinstance(self.test, int)
                                       or self.test < 1):
             raise ConfigError(f"report.test: expected a positive integer (a Table II test), got {self.test!r}")

@@ -101,8 +101,10 @@ AxisTriple = tuple[float | None, float | None, float | None]
 class Summary:
     """One run's summary (see :mod:`cosim.paper.tracking_report` for each window and reference).
 
-    test, T_s (s), s_ref: the set-up as given (None: not a paper test / not known). T_act_s: when
-    xi first reached 1 (None: never). err_max_mm, err_row_max_mm, err_true_max_mm: largest |error|
+    test, T_s (s), s_ref: the set-up as given (None: not a paper test / not known). title: what
+    the report and its plots call the run (``test N`` for the paper's, else the system's name).
+    T_act_s: when xi first reached 1 (None: never); xi_end: xi at the last logged step (None
+    without a step). err_max_mm, err_row_max_mm, err_true_max_mm: largest |error|
     per axis. tau_abs_max_mNm (measured), tau_model_abs_max_mNm (planned, linearized networks),
     s_mean, lin_err_max_mNm. violations, violations_measured, solve_ms: see their types.
     fallback_steps: fallback count at the end; steps: logged steps; motion_steps: steps up to
@@ -111,9 +113,11 @@ class Summary:
     """
 
     test: int | None
+    title: str | None
     T_s: float | None
     s_ref: float | None
     T_act_s: float | None
+    xi_end: float | None
     err_max_mm: AxisTriple | None
     err_row_max_mm: AxisTriple | None
     err_true_max_mm: AxisTriple | None
@@ -134,6 +138,22 @@ class Summary:
     @property
     def completed(self) -> bool:
         return self.status == "completed"
+
+    def line(self) -> str:
+        """The summary in one line for a person: T_act (or how far xi got), the largest error per
+        axis in mm, s̄, the hard-bound violations in words, the measured torque above its bound."""
+        name = f" of {self.title}" if self.title else ""
+        if self.T_act_s is not None:
+            reached = f"T_act = {self.T_act_s:.2f} s"
+        else:
+            reached = "T_act not reached" + (f" (xi = {self.xi_end:.2f})" if self.xi_end is not None else "")
+        parts = [reached]
+        if self.err_max_mm is not None:
+            parts.append("largest error x/y/z = " + " / ".join(_mm(e) for e in self.err_max_mm) + " mm")
+        if self.s_mean is not None:
+            parts.append(f"s mean = {self.s_mean:.2f}")
+        parts += [_hard_bound_words(self.violations), *_torque_words(self.violations, self.bounds)]
+        return f"tracking report ({self.status}){name}: " + ", ".join(parts)
 
     def to_dict(self) -> dict[str, Any]:
         """The JSON document (plain dicts, lists, numbers, strings, None), keys in field order."""
@@ -192,6 +212,32 @@ class Summary:
         path = Path(path)
         path.write_text(self.to_json())
         return path
+
+
+def _mm(value: float | None) -> str:
+    return "–" if value is None else f"{value:.2f}"
+
+
+def _steps(n: int) -> str:
+    return f"{n} step{'' if n == 1 else 's'}"
+
+
+def _hard_bound_words(v: Violations) -> str:
+    """``0 hard-bound violations``, or which commanded quantity broke its bound in how many steps."""
+    counts = {"theta": v.theta, "theta_dot": v.theta_dot, "theta_ddot": v.theta_ddot}
+    if any(n is None for n in counts.values()):
+        unchecked = [k for k, n in counts.items() if n is None]
+        return f"hard bounds of {', '.join(unchecked)} not checked (no commanded values logged)"
+    broken = [f"{k} in {_steps(n)}" for k, n in counts.items() if n]
+    return "hard-bound violations: " + ", ".join(broken) if broken else "0 hard-bound violations"
+
+
+def _torque_words(v: Violations, bounds: TrackingBounds) -> list[str]:
+    """The measured torque above tau_max (the softened bound), if it ever was; else nothing."""
+    if not v.tau:
+        return []
+    excess = f" (at most {v.tau_excess_max_mNm:.3f} mN·m over)" if v.tau_excess_max_mNm is not None else ""
+    return [f"measured torque above {bounds.tau_max_mnm:g} mN·m in {_steps(v.tau)}{excess}"]
 
 
 def _checked(kind: type, doc: Any, source: str) -> dict[str, Any]:

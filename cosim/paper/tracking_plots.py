@@ -19,6 +19,12 @@ from plant_models.params import MOTOR_NAMES, TORQUE_NAMES
 #: A column from step 1 on, or None if the trajectory lacks it.
 _Steps = Callable[[str], "np.ndarray | None"]
 _DPI = 90
+#: How each kind of line is drawn in every figure: the plan dashed over the measurement, in
+#: colours of their own (the measurement broad and pale), so the two stay apart where they
+#: coincide; bounds black, dash-dotted.
+PLANNED = {"color": "tab:blue", "linestyle": "--", "linewidth": 1.1}
+MEASURED = {"color": "tab:orange", "linestyle": "-", "linewidth": 2.0, "alpha": 0.6}
+BOUND = {"color": "k", "linestyle": "-.", "linewidth": 0.9}
 
 
 def _figure(rows: int, cols: int, *, width: float, height: float) -> tuple[Any, np.ndarray]:
@@ -30,19 +36,27 @@ def _figure(rows: int, cols: int, *, width: float, height: float) -> tuple[Any, 
 
 
 def _bounds_lines(ax: Any, bound: float) -> None:
-    for b in (bound, -bound):
-        ax.axhline(b, color="k", linestyle="--", linewidth=0.9)
+    ax.axhline(bound, label="bound", **BOUND)
+    ax.axhline(-bound, **BOUND)
 
 
 def _save(fig: Any, path: Path) -> Path:
+    """One legend for the whole figure, below the panels (never over the data), then the PNG."""
+    entries: dict[str, Any] = {}
+    for ax in fig.axes:
+        for handle, label in zip(*ax.get_legend_handles_labels()):
+            entries.setdefault(label, handle)
+    if entries:
+        fig.legend(list(entries.values()), list(entries), loc="outside lower center", ncols=len(entries),
+                   fontsize=8)
     fig.savefig(path, dpi=_DPI)
     return path
 
 
 def plot_motors(t: np.ndarray, g: _Steps, bounds: TrackingBounds, path: Path, *, suffix: str,
                 controller: str, plant: str) -> Path:
-    """``motors.png`` (Fig. 5a): planned theta, theta_dot, theta_ddot per motor (measured theta
-    and theta_dot thin), dashed bounds; 3 x 5 axes."""
+    """``motors.png`` (Fig. 5a): planned theta, theta_dot, theta_ddot per motor (dashed) over the
+    measured theta and theta_dot, the bounds; 3 x 5 axes."""
     fig, axes = _figure(3, len(MOTOR_NAMES), width=16, height=8)
     rows = (("theta", "rad", bounds.theta_max_rad), ("theta_dot", "rad/s", (bounds.theta_dot_max_rad_s,) * 5),
             ("theta_ddot", "rad/s²", (bounds.theta_ddot_max_rad_s2,) * 5))
@@ -50,12 +64,12 @@ def plot_motors(t: np.ndarray, g: _Steps, bounds: TrackingBounds, path: Path, *,
         for j, m in enumerate(MOTOR_NAMES):
             ax = axes[r, j]
             planned = g(f"{controller}.{key}_cmd_{m}")
-            if planned is not None:
-                ax.plot(t, planned, linewidth=1.0, label="planned")
             if key != "theta_ddot":
                 measured = g(f"{plant}.{key}_{m}")
                 if measured is not None:
-                    ax.plot(t, measured, linewidth=0.6, alpha=0.7, label="measured")
+                    ax.plot(t, measured, label="measured", **MEASURED)
+            if planned is not None:
+                ax.plot(t, planned, label="planned", **PLANNED)
             _bounds_lines(ax, bnd[j])
             if r == 0:
                 ax.set_title(f"motor {m}")
@@ -63,29 +77,27 @@ def plot_motors(t: np.ndarray, g: _Steps, bounds: TrackingBounds, path: Path, *,
                 ax.set_ylabel(f"{key} [{unit}]")
             if r == 2:
                 ax.set_xlabel("t [s]")
-    axes[0, 0].legend(fontsize=7)
     fig.suptitle(f"Motor positions, velocities, accelerations{suffix}")
     return _save(fig, path)
 
 
 def plot_torques(t: np.ndarray, g: _Steps, bounds: TrackingBounds, path: Path, *, suffix: str,
                  controller: str, plant: str) -> Path:
-    """``torques.png`` (Fig. 6): measured and planned (linearized) torque per motor, dashed
+    """``torques.png`` (Fig. 6): measured and planned (linearized, dashed) torque per motor, the
     bounds; 2 x 3 axes."""
     fig, axes = _figure(2, 3, width=13, height=6)
     for j, m in enumerate(TORQUE_NAMES):
         ax = axes.flat[j]
         meas, pred = g(f"{plant}.tau_{m}"), g(f"{controller}.tau_pred_{m}")
         if meas is not None:
-            ax.plot(t, meas, linewidth=0.7, label="measured")
+            ax.plot(t, meas, label="measured", **MEASURED)
         if pred is not None:
-            ax.plot(t, pred, linewidth=1.0, label="planned (linearized model)")
+            ax.plot(t, pred, label="planned (linearized model)", **PLANNED)
         _bounds_lines(ax, bounds.tau_max_mnm)
         ax.set_title(f"motor {m}")
         ax.set_ylabel("torque [mN·m]")
         if j >= 3:
             ax.set_xlabel("t [s]")
-    axes.flat[0].legend(fontsize=7)
     fig.suptitle(f"Motor torques{suffix}")
     return _save(fig, path)
 
@@ -104,26 +116,29 @@ def plot_errors(traj: Trajectory, t: np.ndarray, path: Path, *, suffix: str, con
     fig, axes = _figure(3, 1, width=10, height=7)
     for j, a in enumerate("xyz"):
         ax = axes[j, 0]
-        ax.plot(t, err[:, j], linewidth=0.9, label="nominal P(theta) - P_d")
+        ax.plot(t, err[:, j], color="tab:blue", linewidth=0.9, label="nominal P(theta) - P_d")
         if tip is not None:
-            ax.plot(t, (tip[1:, j] - p_ref[1:, j]) * 1e3, linewidth=0.7, alpha=0.8, label="true tip - P_d")
+            ax.plot(t, (tip[1:, j] - p_ref[1:, j]) * 1e3, color="tab:orange", linewidth=0.7,
+                    label="true tip - P_d")
         ax.set_ylabel(f"error {a} [mm]")
     axes[-1, 0].set_xlabel("t [s]")
-    axes[0, 0].legend(fontsize=7)
     fig.suptitle(f"Cartesian position error{suffix}")
     return _save(fig, path)
 
 
-def plot_path(t: np.ndarray, g: _Steps, path: Path, *, suffix: str, controller: str) -> Path:
-    """``path.png``: s and xi over time; 2 x 1 axes."""
+def plot_path(t: np.ndarray, g: _Steps, path: Path, *, suffix: str, controller: str,
+              s_ref: float | None = None) -> Path:
+    """``path.png``: s against s_ref (when known) and xi against its end, 1, over time; 2 x 1 axes."""
     s, xi = g(f"{controller}.s"), g(f"{controller}.xi")
     fig, axes = _figure(2, 1, width=10, height=5)
     if s is not None:
-        axes[0, 0].plot(t, s, linewidth=0.9)
+        axes[0, 0].plot(t, s, color="tab:blue", linewidth=0.9, label="s")
+    if s_ref is not None:
+        axes[0, 0].axhline(s_ref, color="k", linestyle="--", linewidth=0.9, label=f"s_ref = {s_ref:g}")
     axes[0, 0].set_ylabel("s [1]")
     if xi is not None:
-        axes[1, 0].plot(t, xi, linewidth=0.9)
-    axes[1, 0].axhline(1.0, color="k", linestyle="--", linewidth=0.9)
+        axes[1, 0].plot(t, xi, color="tab:green", linewidth=0.9, label="xi")
+    axes[1, 0].axhline(1.0, color="k", linestyle=":", linewidth=0.9, label="end of the path, xi = 1")
     axes[1, 0].set_ylabel("xi [1]")
     axes[1, 0].set_xlabel("t [s]")
     fig.suptitle(f"Path-speed scaling and path parameter{suffix}")
@@ -131,10 +146,10 @@ def plot_path(t: np.ndarray, g: _Steps, path: Path, *, suffix: str, controller: 
 
 
 def plot_tracking(traj: Trajectory, bounds: TrackingBounds, out_dir: Path, *, title: str = "",
-                  controller: str = "controller", plant: str = "plant") -> list[Path]:
+                  s_ref: float | None = None, controller: str = "controller", plant: str = "plant") -> list[Path]:
     """Write the report's PNGs into ``out_dir``: ``motors.png``, ``torques.png``, ``errors.png``
-    and ``path.png`` (see each ``plot_*``); the paths written (plots whose data is missing are
-    skipped; nothing for a trajectory without steps)."""
+    and ``path.png`` (see each ``plot_*``), each titled with ``title``; the paths written (plots
+    whose data is missing are skipped; nothing for a trajectory without steps)."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     t = traj.time_s[1:]
@@ -145,5 +160,5 @@ def plot_tracking(traj: Trajectory, bounds: TrackingBounds, out_dir: Path, *, ti
     written = [plot_motors(t, g, bounds, out_dir / "motors.png", plant=plant, **names),
                plot_torques(t, g, bounds, out_dir / "torques.png", plant=plant, **names),
                plot_errors(traj, t, out_dir / "errors.png", plant=plant, **names),
-               plot_path(t, g, out_dir / "path.png", **names)]
+               plot_path(t, g, out_dir / "path.png", s_ref=s_ref, **names)]
     return [p for p in written if p is not None]

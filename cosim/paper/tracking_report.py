@@ -36,6 +36,7 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
+from cosim.paper.scenarios import system_path
 from cosim.paper.summary import SUMMARY_JSON, MeasuredViolations, SolveTimes, Summary, TrackingBounds, Violations
 from cosim.paper.tracking_plots import plot_tracking
 from cosim.paper.trajectory import ReportError, Trajectory, measurement_reference, read_trajectory
@@ -43,7 +44,8 @@ from plant_models.kinematics import tip_position_np
 from plant_models.params import MOTOR_NAMES, STEP_S, THETA_MAX_RAD, TORQUE_NAMES
 
 __all__ = ["BOUND_PARAMETERS", "VIOLATION_RTOL", "ReportError", "TrackingReport", "Trajectory", "bounds_from_system",
-           "plot_tracking", "read_trajectory", "report_for_run", "summarize", "summary_of", "write_tracking_report"]
+           "plot_tracking", "read_trajectory", "report_for_run", "run_name", "summarize", "summary_of",
+           "write_tracking_report"]
 
 #: Relative tolerance above a bound before a value counts as a violation.
 VIOLATION_RTOL = 1e-9
@@ -185,12 +187,12 @@ def _solve_times(solve: np.ndarray | None, every: slice) -> SolveTimes | None:
     return SolveTimes(median=_num(np.median(s)), p99=_num(np.percentile(s, 99)), max=_num(np.max(s)))
 
 
-def summary_of(traj: Trajectory, *, bounds: TrackingBounds, test: int | None = None, T_s: float | None = None,
-               s_ref: float | None = None, run_status: str = "completed", controller: str = "controller",
-               plant: str = "plant", step_s: float = STEP_S) -> Summary:
+def summary_of(traj: Trajectory, *, bounds: TrackingBounds, test: int | None = None, title: str | None = None,
+               T_s: float | None = None, s_ref: float | None = None, run_status: str = "completed",
+               controller: str = "controller", plant: str = "plant", step_s: float = STEP_S) -> Summary:
     """The :class:`cosim.paper.summary.Summary` of a closed-loop trajectory (see the module docstring).
 
-    test, T_s, s_ref: the set-up, as given. err_max_mm is judged against the reference the
+    test, title, T_s, s_ref: the set-up, as given. err_max_mm is judged against the reference the
     measurement answers, err_row_max_mm against the same row's p_ref. A metric whose columns are
     missing (or that has no step to cover) is None.
 
@@ -212,9 +214,11 @@ def summary_of(traj: Trajectory, *, bounds: TrackingBounds, test: int | None = N
     completed = run_status == "completed" and k_act is not None
     return Summary(
         test=test,
+        title=title,
         T_s=_num(T_s),
         s_ref=_num(s_ref),
         T_act_s=_num(traj.time_s[k_act]) if k_act is not None else None,
+        xi_end=_num(xi[-1]) if steps else None,
         err_max_mm=_axis_max_mm(err),
         err_row_max_mm=_axis_max_mm(err_row),
         err_true_max_mm=_axis_max_mm(err_true),
@@ -245,36 +249,60 @@ def summarize(traj: Trajectory, **kwargs: Any) -> dict[str, Any]:
 @dataclass(frozen=True, kw_only=True)
 class TrackingReport:
     """What :func:`write_tracking_report` wrote: the summary (``summary``: the document as written,
-    :meth:`Summary.to_dict`) and the files."""
+    :meth:`Summary.to_dict`), the files, and ``line``: the summary in words with its file."""
 
     summary: Mapping[str, Any]
     summary_path: Path
     plots: tuple[Path, ...]
+    line: str
 
 
 def write_tracking_report(out_dir: Path, *, bounds: TrackingBounds, test: int | None = None,
-                          T_s: float | None = None, s_ref: float | None = None,
+                          title: str | None = None, T_s: float | None = None, s_ref: float | None = None,
                           run_status: str = "completed", plots: bool = True,
                           controller: str = "controller", plant: str = "plant",
                           trajectory_csv: str = "trajectory.csv") -> TrackingReport:
     """Summarize ``out_dir/trajectory.csv`` into ``out_dir/summary.json`` and the plots.
+
+    ``title`` names the run in both (default ``test N`` for a ``test``, else none); ``s_ref`` is
+    drawn in path.png.
 
     Raises:
         ReportError: the trajectory is missing or not a closed-loop log.
     """
     out_dir = Path(out_dir)
     traj = read_trajectory(out_dir / trajectory_csv)
-    summary = summary_of(traj, bounds=bounds, test=test, T_s=T_s, s_ref=s_ref, run_status=run_status,
+    title = title if title is not None else (f"test {test}" if test is not None else None)
+    summary = summary_of(traj, bounds=bounds, test=test, title=title, T_s=T_s, s_ref=s_ref, run_status=run_status,
                          controller=controller, plant=plant)
     path = summary.write(out_dir / SUMMARY_JSON)
-    title = f"test {test}" if test is not None else ""
-    written = plot_tracking(traj, bounds, out_dir, title=title, controller=controller, plant=plant) if plots else []
-    return TrackingReport(summary=summary.to_dict(), summary_path=path, plots=tuple(written))
+    written = (plot_tracking(traj, bounds, out_dir, title=title or "", s_ref=summary.s_ref, controller=controller,
+                             plant=plant) if plots else [])
+    return TrackingReport(summary=summary.to_dict(), summary_path=path, plots=tuple(written),
+                          line=f"{summary.line()} -> {path}")
+
+
+def run_name(system: Any) -> tuple[int | None, str | None]:
+    """(test, title) of a run of ``system``: the paper's test only for the paper's own file
+    (``systems/testN.toml`` with ``[report] test = N``), so a copy elsewhere, edited or not, is
+    not passed off as the paper's run; the title is ``[report] title``, else ``test N`` for the
+    paper's run, else the system file's stem."""
+    spec = system.report
+    path = Path(system.path).resolve() if system.path is not None else None
+    test = spec.test if spec is not None else None
+    if test is not None and path != system_path(test).resolve():
+        test = None
+    if spec is not None and spec.title is not None:
+        return test, spec.title
+    if test is not None:
+        return test, f"test {test}"
+    return None, path.stem if path is not None else None
 
 
 def report_for_run(system: Any, out_dir: Path, run_status: str) -> TrackingReport:
-    """The tracking report of a run of ``system`` (its ``[report]`` table) in ``out_dir``."""
-    spec = system.report
-    return write_tracking_report(out_dir, bounds=bounds_from_system(system), test=spec.test if spec else None,
+    """The tracking report of a run of ``system`` (its ``[report]`` table) in ``out_dir``; named
+    by :func:`run_name`."""
+    test, title = run_name(system)
+    return write_tracking_report(out_dir, bounds=bounds_from_system(system), test=test, title=title,
                                  T_s=_parameter(system, "controller", "T"),
                                  s_ref=_parameter(system, "controller", "s_ref"), run_status=run_status)

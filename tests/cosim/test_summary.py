@@ -36,3 +36,18 @@ def test_a_missing_or_unknown_key_is_named_with_the_file(tmp_path):
         Summary.from_dict(doc, source="x")
     with pytest.raises(SummaryError, match="not JSON"):
         Summary.from_json("{", source="x")
+
+
+def test_the_line_a_person_reads():
+    s = make_summary(title="test 1", T_act_s=48.61234, err_max_mm=(0.23947481291016967, 0.3124, 1.3561),
+                     s_mean=0.6178)
+    assert s.line() == ("tracking report (completed) of test 1: T_act = 48.61 s, largest error x/y/z = "
+                        "0.24 / 0.31 / 1.36 mm, s mean = 0.62, 0 hard-bound violations")
+    late = make_summary(status="incomplete", xi_end=0.8712, violations=dict(theta_dot=1, theta_ddot=3, tau=12,
+                                                                            tau_excess_max_mNm=0.0523))
+    line = late.line()
+    assert "T_act not reached (xi = 0.87)" in line and "None" not in line and "{" not in line
+    assert "hard-bound violations: theta_dot in 1 step, theta_ddot in 3 steps" in line
+    assert "measured torque above 0.5 mN·m in 12 steps (at most 0.052 mN·m over)" in line
+    unchecked = make_summary(violations=dict(theta=None, theta_dot=None, theta_ddot=None), err_max_mm=None)
+    assert "hard bounds of theta, theta_dot, theta_ddot not checked" in unchecked.line()

@@ -16,7 +16,11 @@ from cosim.paper.summary import Summary
 from cosim.core.interface import Variable
 from cosim.paper.tracking_report import (ReportError, TrackingBounds, bounds_from_system, read_trajectory, summarize,
                                    write_tracking_report)
+from cosim.core.system_records import ReportSpec
+from cosim.paper.scenarios import system_path
+from cosim.paper.tracking_report import report_for_run, run_name
 from plant_models.kinematics import tip_position_np
+from plot_check import horizontal_lines, legend_labels, legends_clear_of_data  # tests/: on sys.path
 from plant_models.params import MOTOR_NAMES, THETA_MAX_RAD, TORQUE_NAMES
 
 DT = 0.01
@@ -105,7 +109,7 @@ def test_summary_gives_the_known_numbers(run_dir, saved_figures):
     s = json.loads(report.summary_path.read_text())
     assert s == report.summary
     assert Summary.read(report.summary_path).to_json() == report.summary_path.read_text()  # what readers see
-    assert s["test"] == 4 and s["T_s"] == 1.2
+    assert s["test"] == 4 and s["T_s"] == 1.2 and s["title"] == "test 4" and s["xi_end"] == 1.0
     assert s["T_act_s"] == pytest.approx(K_ACT * DT, abs=1e-12)
     assert s["err_max_mm"] == pytest.approx([0.7, 1.2, 0.3], abs=1e-9)
     assert s["err_true_max_mm"] == pytest.approx([2.0, 0.5, 0.1], abs=1e-9)
@@ -124,6 +128,48 @@ def test_summary_gives_the_known_numbers(run_dir, saved_figures):
     assert sorted(p.name for p in report.plots) == ["errors.png", "motors.png", "path.png", "torques.png"]
     for name, axes in {"motors.png": 15, "torques.png": 6, "errors.png": 3, "path.png": 2}.items():
         saved_figures.check(run_dir / name, axes=axes)  # motors: 3 rows x 5 motors; torques: 6 motors
+
+
+def test_plots_keep_plan_and_measurement_apart_and_legends_off_the_data(run_dir, saved_figures):
+    write_tracking_report(run_dir, bounds=BOUNDS, title="my path", s_ref=0.85)
+    motors = saved_figures.figure(run_dir / "motors.png")
+    for ax in motors.axes[:10]:  # theta and theta_dot rows: plan and measurement in each
+        lines = {line.get_label(): line for line in ax.get_lines()}
+        planned, measured = lines["planned"], lines["measured"]
+        assert planned.get_linestyle() == "--" and measured.get_linestyle() == "-"
+        assert planned.get_color() != measured.get_color()
+        assert planned.get_zorder() >= measured.get_zorder() and ax.get_lines().index(planned) > \
+            ax.get_lines().index(measured)  # the dashed plan is drawn over the measurement
+    for name in ("motors.png", "torques.png", "errors.png", "path.png"):
+        fig = saved_figures.figure(run_dir / name)
+        assert legends_clear_of_data(fig), f"{name} has no legend"
+        assert "my path" in fig.get_suptitle()
+    assert {"measured", "planned (linearized model)", "bound"} <= legend_labels(
+        saved_figures.figure(run_dir / "torques.png"))
+    s_axes, xi_axes = saved_figures.figure(run_dir / "path.png").axes
+    assert 0.85 in horizontal_lines(s_axes) and 1.0 in horizontal_lines(xi_axes)
+
+
+def test_only_the_papers_own_file_is_named_after_its_test(tmp_path):
+    spec = ReportSpec(kind="tracking", test=1)
+    paper = SimpleNamespace(path=system_path(1), report=spec)
+    assert run_name(paper) == (1, "test 1")
+    copy = SimpleNamespace(path=tmp_path / "mycircle.toml", report=spec)  # a copy of test1.toml elsewhere
+    assert run_name(copy) == (None, "mycircle")
+    titled = SimpleNamespace(path=tmp_path / "mycircle.toml", report=ReportSpec(kind="tracking", test=1,
+                                                                                  title="slow circle"))
+    assert run_name(titled) == (None, "slow circle")
+    assert run_name(SimpleNamespace(path=system_path(2), report=spec)) == (None, "test2")  # test = 1 in test2.toml
+
+
+def test_the_report_of_a_copy_names_the_copy(run_dir, saved_figures):
+    system = _fake_system({"tau_max": 0.5, "theta_dot_max": 10.0, "theta_ddot_max": 10.0, "s_ref": 0.9}, {})
+    system.path, system.report = run_dir / "mycircle.toml", ReportSpec(kind="tracking", test=1)
+    report = report_for_run(system, run_dir, "completed")
+    assert report.summary["test"] is None and report.summary["title"] == "mycircle"
+    assert report.line.startswith("tracking report (completed) of mycircle: T_act = 1.50 s, ")
+    assert saved_figures.figure(run_dir / "motors.png").get_suptitle().endswith("mycircle")
+    assert "test 1" not in report.line
 
 
 def test_a_measured_state_is_judged_against_the_reference_it_answers(tmp_path):
