@@ -94,12 +94,12 @@ def table2_markdown(rows: Sequence[Mapping[str, Any]], paper: Sequence[PaperTest
 
 
 def _console_cells(r: Mapping[str, Any], p: PaperTest | None) -> list[str]:
-    """One console row: test, T, T_act, our and the paper's errors, |τ|max, s̄, violations, status."""
+    """One console row: test, T_act, our and the paper's errors, |τ|max, s̄, violations, status."""
     def both(key: str, digits: int = 3) -> str:
         return f"{_fmt(r.get(key), digits)} / {_fmt(getattr(p, key) if p is not None else None, digits)}"
 
     status = str(r["status"])
-    return [str(r["test"]), _fmt(r.get("T_s")), both("T_act_s"),
+    return [str(r["test"]), both("T_act_s"),
             "/".join(_mm(r.get(k)) for k in _ERR_KEYS),
             "/".join(_fmt(getattr(p, k), 2) for k in _ERR_KEYS) if p is not None else "–",
             both("tau_abs_max_mNm"), both("s_mean"), "/".join(_fmt(r.get(k)) for k in _VIOL_KEYS),
@@ -108,19 +108,20 @@ def _console_cells(r: Mapping[str, Any], p: PaperTest | None) -> list[str]:
 
 def table2_console(rows: Sequence[Mapping[str, Any]], paper: Sequence[PaperTest] | None = None,
                    *, details: str = "table2.md") -> str:
-    """Table II for a terminal, no line longer than :data:`CONSOLE_WIDTH`: per test T, T_act, the
+    """Table II for a terminal, no line longer than :data:`CONSOLE_WIDTH`: per test T_act, the
     largest error per axis (ours, then the paper's), |τ|max, s̄ (``ours / paper's``), the hard-bound
     violations and the status word; then, wrapped, why each test that did not complete did not.
-    ``details`` names where every column is (the Markdown file)."""
+    ``details`` names where every column is (the Markdown file: the set-up, |ε_lin|, ...)."""
     by_test = _paper_by_test(paper)
-    head = ["test", "T (s)", "T_act (s)", "|ε| x/y/z (mm)", "paper's", "|τ|max (mN·m)", "s mean",
-            "viol", "status"]
+    head = ["test", "T_act (s)", "|ε| x/y/z (mm)", "paper's", "|τ|max (mN·m)", "s mean", "viol", "status"]
     body = [_console_cells(r, by_test.get(r["test"])) for r in rows]
     widths = [max(len(line[i]) for line in [head] + body) for i in range(len(head))]
 
     def line(cells: Sequence[str]) -> str:
-        text = "  ".join(c.rjust(w) if i < len(cells) - 1 else c for i, (c, w) in enumerate(zip(cells, widths)))
-        return text[:CONSOLE_WIDTH]  # only an absurdly long status word could reach this
+        text = "  ".join(c.rjust(w) for c, w in zip(cells[:-1], widths))
+        room = max(CONSOLE_WIDTH - len(text) - 2, 1)  # the status word takes what is left
+        status = cells[-1] if len(cells[-1]) <= room else cells[-1][:room - 1] + "…"
+        return f"{text}  {status}"
 
     out = [line(head)] + [line(cells) for cells in body]
     notes = [f"test {r['test']}: {r['status']}" for r in rows if r["status"] != "completed"]

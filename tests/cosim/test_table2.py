@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import subprocess
 import sys
@@ -79,7 +80,10 @@ def test_a_table_without_any_result_has_no_plot(tmp_path):
 
 def test_console_table_fits_100_columns_and_says_why_a_test_failed():
     reason = "exit 2: configuration error: systems/test3.toml: 2 problems: " + "x" * 150 + " the end"
-    rows = [row_from_summary(t, _summary(t, err=(0.123456, 12.3456, 1.5))) for t in range(1, 8) if t != 3]
+    # three significant digits everywhere, as a real run gives them (0.552, 0.617, 48.6)
+    summaries = {t: dataclasses.replace(_summary(t, err=(0.123456, 12.3456, 1.5)), T_act_s=48.61, s_mean=0.6172,
+                                        tau_abs_max_mNm=0.5518) for t in range(1, 8)}
+    rows = [row_from_summary(t, summaries[t]) for t in range(1, 8) if t != 3]
     rows.insert(2, row_from_summary(3, None, error=reason))
     text = table2_console(rows, details="results/table2.md")
     lines = text.splitlines()
@@ -87,8 +91,9 @@ def test_console_table_fits_100_columns_and_says_why_a_test_failed():
     assert len(max(table2_markdown(rows).splitlines(), key=len)) > CONSOLE_WIDTH  # the file keeps every column
     body = [line for line in lines[1:8]]
     assert [line.split()[0] for line in body] == [str(t) for t in range(1, 8)]
+    assert [line.split()[-1] for line in body] == ["completed"] * 2 + ["failed"] + ["completed"] * 4
     assert "0.12/12.35/1.50" in body[0] and "0.5/0.8/1.6" in body[0]  # ours, then the paper's, per axis
-    assert "33 / 32.1" in body[0] and body[2].split()[-1] == "failed"
+    assert "48.6 / 32.1" in body[0] and "0.552 / 0.949" in body[0] and "0.617 / 0.934" in body[0]
     assert "the end" in text and "results/table2.md" in text  # the whole reason, wrapped below
 
 
