@@ -125,6 +125,8 @@ def test_score_takes_the_worst_system_and_applies_every_constraint():
                       (_result("test6", 0.1, s_mean=0.2), "s_mean"), (_result("test6", 0.1, completed=False), "boom")):
         c = score(1, 0, {}, [_result("test1", 0.4), bad], spec, varied)
         assert not c.feasible and what in c.reason
+    slow = score(2, 0, {}, [_result("test1", 0.4), _result("test6", 0.1, s_mean=0.023996142511406846)], spec, varied)
+    assert slow.reason == "test6: s_mean 0.024 < 0.5"  # written for a reader, not Python's repr
 
 
 def test_proposals_are_seeded_stay_in_range_and_narrow():

@@ -79,10 +79,10 @@ def score(index: int, round_: int, params: Mapping[str, float], results: Sequenc
             reasons.append(f"{system}: hard-bound violations {hard}")
         excess = row["tau_excess_max_mNm"]
         if excess is None or excess > spec.tau_excess_cap_mnm:
-            reasons.append(f"{system}: torque excess {excess} mN.m > cap {spec.tau_excess_cap_mnm}")
+            reasons.append(f"{system}: torque excess {_fmt(excess)} mN.m > cap {spec.tau_excess_cap_mnm:g}")
         s_mean = row["s_mean"]
         if s_mean is None or s_mean < spec.s_mean_min:
-            reasons.append(f"{system}: s_mean {s_mean} < {spec.s_mean_min}")
+            reasons.append(f"{system}: s_mean {_fmt(s_mean)} < {spec.s_mean_min:g}")
     ok = len(errs) == len(rows) and all(e is not None for e in errs)
     objective = max(errs) if ok and errs else None
     return Candidate(index=index, round=round_, parameters=dict(params), objective_mm=objective,
