@@ -184,14 +184,12 @@ def _report(system, out_dir: Path, run_status: str, *, quiet: bool) -> int:
         print(f"report error: {exc}", file=sys.stderr)
         return 1
     if not quiet:
-        s = report.summary
-        print(f"tracking report ({s['status']}): {report.summary_path}; T_act = {s['T_act_s']} s, "
-              f"err_max = {s['err_max_mm']} mm, violations = {s['violations']}")
+        print(report.line)
     return 0
 
 
 def _table2(args: argparse.Namespace) -> int:
-    from cosim.paper.table2 import parse_tests, run_table2
+    from cosim.paper.table2 import parse_tests, run_table2, table2_console
     from cosim.paper.table2_compare import comparison_markdown, weights_command
 
     tests = parse_tests(args.tests) if args.tests is not None else None
@@ -204,8 +202,8 @@ def _table2(args: argparse.Namespace) -> int:
                                                   flush=True))
 
     result = run(args.out, command)
-    print(result.md_path.read_text())
-    print(f"wrote {result.csv_path}, {result.md_path}, {result.png_path}")
+    print(table2_console(result.rows, details=str(result.md_path)))
+    print(result.files_line())
     if args.weights == "paper":
         return 0 if result.all_completed else 1
     baseline = run(args.out / "paper_weights", weights_command("paper"))

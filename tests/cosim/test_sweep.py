@@ -66,7 +66,7 @@ def scheduler():
     ("[random]\ncount = 2\nseed = 0\nsede = 1\n'controller.w_t' = { low = 1.0, high = 2.0 }\n",
      r"unknown key 'random.sede'"),
     ("[grid]\n'controller.w_tt' = [1.0]\n", r"has no variable 'w_tt'.*did you mean 'w_t'"),
-    ("[grid]\n'controller.N' = [10, 2.5]\n", r"parameters.N: expected an integer"),
+    ("[grid]\n'controller.N' = [10, 2.5]\n", r"grid.controller.N: expected an integer"),
     ("[grid]\n'plant.friction_scale' = []\n", r"grid.plant.friction_scale: expected a non-empty list"),
     ("[tune]\ntrials = 1\nseed = 0\n'controller.w_t' = { low = 0.0, high = 2.0, log = true }\n",
      r"tune.controller.w_t: low: expected > 0"),
@@ -120,7 +120,8 @@ def test_tasks_carry_the_system_text_and_file_digests_not_paths(tmp_path, projec
     for name, digest in specs[0].files.items():
         assert store.read(digest) == (project_fmus / name).read_bytes()
     argv = specs[0].argv(tmp_path / "w" / "system.toml", tmp_path / "w" / "run")
-    assert str(project_fmus) not in " ".join(argv) and str(REPO_ROOT) not in " ".join(argv)
+    assert argv[0] == sys.executable  # the worker's own interpreter (a venv may live in the repository)
+    assert str(project_fmus) not in " ".join(argv[1:]) and str(REPO_ROOT) not in " ".join(argv[1:])
 
 
 # --- tuning logic --------------------------------------------------------------------------------
