@@ -181,6 +181,8 @@ class Summary:
             SummaryError: not a mapping, a key missing or unknown (here or in a nested record).
             ConfigError: the bounds are not valid bounds.
         """
+        if isinstance(doc, Mapping):  # a summary.json written before these keys existed reads with None
+            doc = {**dict.fromkeys(_ADDED_KEYS), **doc}
         fields = _checked(cls, doc, source)
         nested = {"violations": Violations, "violations_measured": MeasuredViolations, "solve_ms": SolveTimes}
         for name, kind in nested.items():
@@ -212,6 +214,10 @@ class Summary:
         path = Path(path)
         path.write_text(self.to_json())
         return path
+
+
+#: Keys added to summary.json after its first release: an older file without them still loads.
+_ADDED_KEYS = ("title", "xi_end")
 
 
 def _mm(value: float | None) -> str:

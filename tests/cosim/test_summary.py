@@ -51,3 +51,10 @@ def test_the_line_a_person_reads():
     assert "measured torque above 0.5 mN·m in 12 steps (at most 0.052 mN·m over)" in line
     unchecked = make_summary(violations=dict(theta=None, theta_dot=None, theta_ddot=None), err_max_mm=None)
     assert "hard bounds of theta, theta_dot, theta_ddot not checked" in unchecked.line()
+
+
+def test_a_summary_written_before_title_and_xi_end_still_loads():
+    doc = make_summary(test=2).to_dict()
+    del doc["title"], doc["xi_end"]
+    old = Summary.from_dict(doc, source="old summary.json")
+    assert old.title is None and old.xi_end is None and old.s_mean == make_summary(test=2).s_mean
