@@ -208,7 +208,7 @@ def checks_for(row: Mapping[str, Any], *, forged_sent: int | None = None, v1_sen
         ok = (isinstance(e, list) and isinstance(ep, list) and len(e) == len(ep) == 3
               and all(a is not None and b is not None and a <= b + ERR_MARGIN_MM for a, b in zip(e, ep)))
         out.append(Check(name=f"err_max <= plant + {ERR_MARGIN_MM} mm", passed=ok,
-                         detail=f"{_fmt_list(e)} vs {_fmt_list(ep)}"))
+                         detail=f"{_fmt_list(e)} mm vs the plant's {_fmt_list(ep)} mm"))
     elif sc == "severe":
         out.append(Check(name="supervised stop", passed=row["outcome"] == "supervised_stop",
                          detail=str(row["outcome"])))
@@ -239,7 +239,8 @@ def _fmt(x: Any) -> str:
 
 
 def _fmt_list(xs: Any) -> str:
-    return "[" + ", ".join(_fmt(x) for x in xs) + "]" if isinstance(xs, list) else "—"
+    """x / y / z values as a reader writes them."""
+    return " / ".join(_fmt(x) for x in xs) if isinstance(xs, list) else "—"
 
 
 # --- outputs -------------------------------------------------------------------------------------

@@ -134,7 +134,7 @@ def test_outputs_table_verdicts_and_plot(tmp_path, saved_figures):
     soak_report.write_json(rows, tmp_path)
     assert json.loads((tmp_path / "soak.json").read_text()) == rows
     md = soak_report.markdown(rows, checks)
-    assert "| clean | completed | [0.52, 0.41, 0.39] | [0.5, 0.4, 0.3] |" in md
+    assert "| clean | completed | 0.52 / 0.41 / 0.39 | 0.5 / 0.4 / 0.3 |" in md
     assert "bad \\| option" in md and "| delay | FAIL | completed | FAIL | failed |" in md
     table = soak_report.verdict_table(rows, checks)
     assert "clean     pass" in table and "delay     FAIL" in table
