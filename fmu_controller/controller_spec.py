@@ -25,6 +25,7 @@ from plant_models.contract import (APPLIED_POINT, APPLIED_STEP, CMD_STEP, CMD_VA
                                    reals)
 from plant_models.model_structure import CONSTANT, Dependencies
 from plant_models.params import MOTOR_NAMES, TORQUE_NAMES
+from plant_models.paths.spec import PATH_PARAMETERS
 from plant_models.variable_spec import VariableSpec
 
 
@@ -194,9 +195,8 @@ MPC_PARAMETERS: tuple[VariableSpec, ...] = (
       for i, m in enumerate(MOTOR_NAMES)),
     _mpc("T", "s", "path_period_s", "desired period of the path, eq. (4): xi advances by s*dt/T"),
     _mpc("s_ref", "1", "s_ref", "reference path-speed factor, 0..1"),
-    _mpc("path_radius", "m", "path_radius_m", "circle radius r of the path"),
-    _mpc("path_z", "m", "path_z_m", "constant height z of the path"),
-    _mpc("alpha_f", "rad", "path_alpha_f_rad", "final path angle alpha_f (4*pi: two loops)"),
+    # The path's rows are the path package's (the system loader reads a path by the same names).
+    *(_mpc(p.name, p.unit, p.field, p.description, index=p.index) for p in PATH_PARAMETERS),
     _mpc("N", "", "horizon", "prediction horizon in steps"),
     _mpc("w_p", "1", "w_p", "position-error weight Wp (each axis, on metres)"),
     _mpc("w_s", "1", "w_s", "path-speed weight Ws"),

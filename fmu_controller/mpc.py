@@ -67,7 +67,8 @@ class MpcController(MeasurementIntake, BrakingPlans, PlanStreaming):
     ``torque_model``: a :class:`TorqueLinearizer` (e.g. ``TorqueModel.load(path)``).
     ``qp_backend``: overrides the casadi backend named in the config (tests inject failures).
     ``posture_reference``: (G, 5) posture table over a uniform xi grid; default the inverse
-    kinematics of the configured path (:func:`posture_table`).
+    kinematics of the configured path (:func:`posture_table`), which must reach every one of its
+    points inside the motor bounds.
     ``supervisor``: the thresholds of the safety supervisor (default: :class:`SupervisorConfig`'s).
     Raises :class:`~fmu_controller.errors.MpcBuildError` if casadi cannot build a solver, and
     :class:`~fmu_controller.errors.MpcConfigError` if the default posture table is needed and the
@@ -77,8 +78,8 @@ class MpcController(MeasurementIntake, BrakingPlans, PlanStreaming):
     def __init__(self, config: MpcConfig, torque_model: TorqueLinearizer, *, qp_backend: QpBackend | None = None,
                  posture_reference: np.ndarray | None = None, supervisor: SupervisorConfig | None = None) -> None:
         self.config = config
-        self.supervisor = Supervisor(SupervisorConfig() if supervisor is None else supervisor,
-                                     (config.path_radius_m, config.path_z_m, config.path_alpha_f_rad), config.dt_s)
+        self.supervisor = Supervisor(SupervisorConfig() if supervisor is None else supervisor, config.path,
+                                     config.dt_s)
         self.model = torque_model
         # The trained networks run compiled when they can (weights as data: any TorqueModel of a
         # compiled architecture); any other model, or no compiler, runs its own evaluators.
@@ -91,6 +92,7 @@ class MpcController(MeasurementIntake, BrakingPlans, PlanStreaming):
         self._c_theta, self._c_v, self._c_xi = condensing_matrices(n, dt)
         self._free_steps = dt * np.arange(1, n + 1)[:, None]  # theta_k = theta0 + k dt v0 + C_theta a
         self._xi_rate = dt / config.path_period_s
+        self._path = config.path
         self._check = CompiledVectorFunction(answer_check_function(n, dt))
         self._check.input[:] = input_buffer(config, n)
         self._check_in = self._check.input  # written in place each step: no copy into the function
@@ -108,8 +110,10 @@ class MpcController(MeasurementIntake, BrakingPlans, PlanStreaming):
         #: How each step's QP (or NLP) is solved: chosen here, once (:mod:`fmu_controller.solve_path`).
         self.solve_path: SolvePath = make_solve_path(config, qp_backend=qp_backend)
         if posture_reference is None:
-            posture_reference = (configured_posture_table(config) if config.posture_weight > 0.0
-                                 else np.zeros((2, NM)))
+            # Built (and so every point's reach checked) whatever the weight: an unreachable path is
+            # a configuration error even when no posture is held.
+            table = configured_posture_table(config)
+            posture_reference = table if config.posture_weight > 0.0 else np.zeros((2, NM))
         self._posture = np.asarray(posture_reference, dtype=float)
         if self._posture.ndim != 2 or self._posture.shape[1] != NM or self._posture.shape[0] < 2:
             raise MpcInputError(f"posture_reference: expected shape (G >= 2, {NM}), got {self._posture.shape}")
@@ -307,6 +311,11 @@ class MpcController(MeasurementIntake, BrakingPlans, PlanStreaming):
         p[sl["mp"]] = mp.ravel(order="F")
         p[sl["mv"]] = mv.ravel(order="F")
         p[sl["theta_post"]] = self._posture_at(xi_bar).ravel()
+        # The path where the linearization point's stages are: their xi summed stage by stage, in
+        # the order the QP's own rollout sums them (no BLAS reordering), so that P_d matches it.
+        p_d, dp_d = self._path.reference(self._xi + self._xi_rate * np.cumsum(s_bar))
+        p[sl["p_d"]] = p_d.ravel()
+        p[sl["dp_d"]] = dp_d.ravel()
         return p
 
     def _posture_at(self, xi: np.ndarray) -> np.ndarray:

@@ -15,13 +15,15 @@ from fmu_controller.answer_check import answer_check_function
 from fmu_controller.compiled_function import CompiledVectorFunction, bundle_libraries
 from fmu_controller.errors import MpcConfigError
 from fmu_controller.mpc_config import MpcConfig
-from fmu_controller.mpc_problem import NM
 from fmu_controller.solve_path import qp_parts_function
 from fmu_controller.torque_model import DEFAULT_HIDDEN, TorqueModel
 from fmu_controller.torque_networks_compiled import CompiledTorqueNetworks, linearization_compiled, \
     plan_torque_compiled
-from plant_models import kinematics as K
 from plant_models import params as P
+from plant_models.paths import reach
+from plant_models.paths.base import TipPath
+from plant_models.paths.errors import PathReachError
+from plant_models.paths.spec import SHAPE_FIELDS
 
 #: Points of the inverse-kinematics posture table along the path (xi in [0, 1]).
 POSTURE_TABLE_POINTS = 161
@@ -51,32 +53,25 @@ def bundle_compiled(staged_package: Path) -> None:
 
 
 @functools.lru_cache(maxsize=8)
-def posture_table(radius_m: float, z_m: float, alpha_f_rad: float, points: int = POSTURE_TABLE_POINTS) -> np.ndarray:
-    """(points, 5) motor positions reaching P_d(xi) on a uniform xi grid over [0, 1], rad.
-
-    Inverse kinematics chained from the straight tool (theta = 0) along the path, with its
-    null-space pull toward the previous point: the redundancy resolution the posture term holds.
-    """
-    xis = np.linspace(0.0, 1.0, points)
-    out = np.empty((points, NM))
-    guess = None
-    for i, xi in enumerate(xis):
-        guess = K.inverse_kinematics(K.path_point(xi, radius_m, z_m, alpha_f_rad), guess)
-        out[i] = guess
-    out.setflags(write=False)
-    return out
+def posture_table(path: TipPath, points: int = POSTURE_TABLE_POINTS) -> np.ndarray:
+    """(points, 5) motor positions reaching P_d(xi) of ``path`` on a uniform xi grid over [0, 1], rad
+    (:func:`plant_models.paths.reach.posture_table`: the redundancy resolution the posture term
+    holds). Raises PathReachError at the first point out of reach."""
+    return reach.posture_table(path, points)
 
 
 def configured_posture_table(config: MpcConfig) -> np.ndarray:
-    """:func:`posture_table` of the configured path; MpcConfigError naming the path fields if unreachable."""
+    """:func:`posture_table` of the configured path; MpcConfigError naming the fields that define
+    the path, the first xi out of reach and its point, if one is."""
     try:
-        return posture_table(config.path_radius_m, config.path_z_m, config.path_alpha_f_rad)
-    except K.InverseKinematicsError as exc:
-        # The message goes to FMU logs, whose importers treat it as a printf format: no percent sign.
+        return posture_table(config.path)
+    except PathReachError as exc:
+        spec = config.path_spec()
+        fields = SHAPE_FIELDS[spec.path_shape]
         raise MpcConfigError(
-            f"path_radius_m, path_z_m: expected a path inside the workspace (every point reachable within "
-            f"the motor bounds), got path_radius_m = {config.path_radius_m!r}, path_z_m = {config.path_z_m!r}"
-        ) from exc
+            f"{', '.join(fields[:2])}: expected a path inside the workspace (every point reachable within the "
+            f"motor bounds), got {spec.defining()}: {exc}",
+            field=fields[0]) from exc
 
 
 def compiled_networks(model: Any, n: int) -> CompiledTorqueNetworks | None:

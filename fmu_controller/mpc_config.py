@@ -22,6 +22,9 @@ from typing import Any, Sequence
 
 from fmu_controller.errors import MpcConfigError
 from plant_models import params as P
+from plant_models.paths.base import TipPath
+from plant_models.paths.errors import PathError
+from plant_models.paths.spec import PathSpec, build_path
 
 #: QP solvers of the real-time iteration. "daqp" (the default) calls the DAQP package directly on
 #: the dense QP without slack variables (:mod:`fmu_controller.qp_daqp`, measured ~10x faster per
@@ -41,6 +44,8 @@ ECHO_DELAY = -1
 SOLVER_MODES: tuple[str, ...] = ("rti", "nlp")
 
 Floats = tuple[float, ...]
+#: The path fields' defaults: the PathSpec's (the paper's circle).
+_PATH = PathSpec()
 
 
 def _vector(name: str, value: Any, n: int) -> Floats:
@@ -73,7 +78,10 @@ class MpcConfig:
             so every motor can brake.
         tau_max_mnm / tau_min_mnm: motor torque bounds (2f), softened by the slacks sigma.
     Weights (diagonals, >= 0): w_p (3, on P in m), w_s, w_t (6, on mN·m), w_a (5), w_sigma (6).
-    Path (eq. 4): path_radius_m, path_z_m, path_alpha_f_rad, path_period_s (T), s_ref.
+    Path: path_shape and the fields of :class:`~plant_models.paths.spec.PathSpec` of the same
+        names (the circle of eq. 4 by default: path_radius_m, path_z_m, path_alpha_f_rad; an
+        ellipse; a polyline or a spline through the waypoints of path_file), built once into
+        :attr:`path`; path_period_s (T): the time of the whole path at s = 1; s_ref.
     Horizon: horizon (N >= 1), dt_s (must equal STEP_S = 0.01 s: the FMU step).
     posture_weight: weight of the null-space posture term (0 disables it), on the motor positions
         scaled by their half range, pulling toward the inverse-kinematics posture along the path.
@@ -125,9 +133,16 @@ class MpcConfig:
     w_t: Sequence[float] | float = 1e2
     w_a: Sequence[float] | float = 1e-2
     w_sigma: Sequence[float] | float = 1e6
-    path_radius_m: float = P.PATH_RADIUS_M
-    path_z_m: float = P.PATH_Z_M
-    path_alpha_f_rad: float = P.PATH_ALPHA_F_RAD
+    path_shape: str = _PATH.path_shape
+    path_radius_m: float = _PATH.path_radius_m
+    path_z_m: float = _PATH.path_z_m
+    path_alpha_f_rad: float = _PATH.path_alpha_f_rad
+    path_ellipse_centre_m: Sequence[float] = _PATH.path_ellipse_centre_m
+    path_ellipse_axes_m: Sequence[float] = _PATH.path_ellipse_axes_m
+    path_ellipse_heading_rad: float = _PATH.path_ellipse_heading_rad
+    path_ellipse_tilt_rad: float = _PATH.path_ellipse_tilt_rad
+    path_file: str = _PATH.path_file
+    path_corner_radius_m: float = _PATH.path_corner_radius_m
     path_period_s: float = 30.0
     s_ref: float = 1.0
     posture_weight: float = 1e4
@@ -205,16 +220,22 @@ class MpcConfig:
                                  field="w_sigma")
 
     def _check_path(self) -> None:
-        """The path of eq. (4), s_ref, the tolerances and the viability factor."""
-        positive = {"path_radius_m": self.path_radius_m, "path_period_s": self.path_period_s,
-                    "feasibility_tol": self.feasibility_tol, "fallback_tol_rad": self.fallback_tol_rad}
+        """The path (its PathSpec's checks, then its build: a waypoint file is read here), s_ref,
+        the tolerances and the viability factor."""
+        try:
+            spec = self.path_spec()
+            path = build_path(spec)
+        except PathError as exc:
+            text = str(exc) if str(exc).startswith(f"{exc.field}") else f"{exc.field}: {exc}"
+            raise MpcConfigError(text, field=exc.field, index=exc.index) from exc
+        for name in spec.__dataclass_fields__:
+            object.__setattr__(self, name, getattr(spec, name))
+        object.__setattr__(self, "_path", path)
+        positive = {"path_period_s": self.path_period_s, "feasibility_tol": self.feasibility_tol,
+                    "fallback_tol_rad": self.fallback_tol_rad}
         for name, value in positive.items():
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0.0):
                 raise MpcConfigError(f"{name}: expected a finite number > 0, got {value!r}", field=name)
-        for name in ("path_z_m", "path_alpha_f_rad"):
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value)):
-                raise MpcConfigError(f"{name}: expected a finite number, got {value!r}", field=name)
         if not (isinstance(self.s_ref, (int, float)) and 0.0 <= self.s_ref <= 1.0):
             raise MpcConfigError(f"s_ref: expected a number in [0, 1] (eq. 2g), got {self.s_ref!r}", field="s_ref")
         if not (isinstance(self.viability_factor, (int, float)) and math.isfinite(self.viability_factor)
@@ -222,6 +243,15 @@ class MpcConfig:
             raise MpcConfigError(
                 f"viability_factor: expected a finite number >= 1 (below 1 the braking set is not "
                 f"control-invariant), got {self.viability_factor!r}", field="viability_factor")
+
+    def path_spec(self) -> PathSpec:
+        """The path fields as a :class:`~plant_models.paths.spec.PathSpec` (PathError if one is invalid)."""
+        return PathSpec(**{name: getattr(self, name) for name in PathSpec.__dataclass_fields__})
+
+    @property
+    def path(self) -> TipPath:
+        """The configured path P_d(xi), built once when the configuration was checked."""
+        return self._path  # type: ignore[attr-defined]  # set in __post_init__
 
     def _check_solver(self) -> None:
         """The named choices (backend, solver mode, velocity anchor) and the iteration counts."""

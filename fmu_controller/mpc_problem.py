@@ -27,7 +27,10 @@ Gamma_k − sigma_k <= tau_max, Gamma_k + sigma_k >= tau_min.
 
 Gauss-Newton (real-time iteration): P(theta_k) and P_d(xi_k) are linearized at the states of a
 given linearization point (a_bar, s_bar), usually the shifted previous solution; every other term
-is already quadratic. The NLP keeps the exact P and P_d (and the same linearized torque).
+is already quadratic. P_d and dP_d/dxi at that point's xi_k come in as parameters (``p_d``,
+``dp_d``), evaluated by the path itself (:mod:`plant_models.paths`): the QP functions hold no
+path, so a new path needs no new compiled code. The NLP keeps the exact P and P_d (the path's
+casadi form) and the same linearized torque.
 
 Everything per step enters through one flat parameter vector (layout: :func:`parameter_layout`), so
 one casadi call returns all QP data.
@@ -43,6 +46,7 @@ from fmu_controller.mpc_config import MpcConfig
 from plant_models import kinematics as K
 from plant_models import params as P
 from plant_models.layout import Layout
+from plant_models.paths.base import TipPath
 
 NM, NT = P.N_MOTORS, P.N_TORQUES
 #: The slack enters the solvers as sigma / SIGMA_SCALE (µN·m when 1e-3): with Wsigma = 1e6 the
@@ -60,9 +64,10 @@ def decision_layout(n: int) -> Layout:
     return Layout([("a", (n, NM)), ("s", n), ("sigma", (n, NT))])
 
 
-#: The constant tail of the parameter vector: weights, path, bounds (packed by :func:`config_parameters`).
+#: The constant tail of the parameter vector: weights, the path's period T, bounds (packed by
+#: :func:`config_parameters`).
 CONFIG_PARAMETERS = Layout([("w_p", 3), ("w_s", 1), ("w_t", NT), ("w_a", NM), ("w_sigma", NT), ("w_post", 1),
-                            ("s_ref", 1), ("path", 4), ("theta_min", NM), ("theta_max", NM), ("v_min", NM),
+                            ("s_ref", 1), ("period", 1), ("theta_min", NM), ("theta_max", NM), ("v_min", NM),
                             ("v_max", NM), ("a_min", NM), ("a_max", NM), ("tau_min", NT), ("tau_max", NT),
                             ("c_up", NM), ("c_low", NM), ("post_scale", NM)])
 
@@ -70,9 +75,10 @@ CONFIG_PARAMETERS = Layout([("w_p", 3), ("w_s", 1), ("w_t", NT), ("w_a", NM), ("
 @functools.lru_cache(maxsize=8)
 def parameter_layout(n: int) -> Layout:
     """The flat parameter vector for horizon ``n``: the part that changes every step (state,
-    linearization point, torque model (mp, mv column-major 6×5), posture), then CONFIG_PARAMETERS."""
+    linearization point, torque model (mp, mv column-major 6×5), posture, the path's P_d and
+    dP_d/dxi at the linearization point's xi_1..xi_n (stage-major, 3 each)), then CONFIG_PARAMETERS."""
     step = [("theta0", NM), ("v0", NM), ("xi0", 1), ("a_bar", NM * n), ("s_bar", n), ("tau0", NT),
-            ("mp", NT * NM), ("mv", NT * NM), ("theta_post", NM * n)]
+            ("mp", NT * NM), ("mv", NT * NM), ("theta_post", NM * n), ("p_d", 3 * n), ("dp_d", 3 * n)]
     return Layout(step + CONFIG_PARAMETERS.pieces)
 
 
@@ -89,7 +95,7 @@ def config_parameters(config: MpcConfig) -> np.ndarray:
     return CONFIG_PARAMETERS.pack({
         "w_p": config.w_p, "w_s": config.w_s, "w_t": config.w_t, "w_a": config.w_a, "w_sigma": config.w_sigma,
         "w_post": config.posture_weight, "s_ref": config.s_ref,
-        "path": [config.path_radius_m, config.path_z_m, config.path_alpha_f_rad, config.path_period_s],
+        "period": config.path_period_s,
         "theta_min": config.theta_min_rad, "theta_max": config.theta_max_rad, "v_min": config.theta_dot_min_rad_s,
         "v_max": config.theta_dot_max_rad_s, "a_min": config.theta_ddot_min_rad_s2,
         "a_max": config.theta_ddot_max_rad_s2, "tau_min": config.tau_min_mnm, "tau_max": config.tau_max_mnm,
@@ -125,24 +131,14 @@ class ProblemBuilder:
     def _parts(self) -> dict:
         ca, n, dt = self.ca, self.n, self.dt
         g = self.layout.parts(self.p)
-        r, zt, alpha_f, period = g["path"][0], g["path"][1], g["path"][2], g["path"][3]
-        g["r"], g["zt"], g["alpha_f"], g["period"] = r, zt, alpha_f, period
+        g["p_d_m"] = ca.reshape(g["p_d"], 3, n)  # 3×n: stage k's P_d in column k-1
+        g["dp_d_m"] = ca.reshape(g["dp_d"], 3, n)
         ks = ca.DM(dt * np.arange(1, n + 1)).T  # 1×n
         g["theta_free"] = ca.repmat(g["theta0"], 1, n) + ca.mtimes(g["v0"], ks)  # 5×n, zero-input positions
         g["a_bar_m"] = ca.reshape(g["a_bar"], NM, n)
         g["mp_m"] = ca.reshape(g["mp"], NT, NM)
         g["mv_m"] = ca.reshape(g["mv"], NT, NM)
         return g
-
-    def _path(self, xi):
-        ca = self.ca
-        g = self._g
-        xic = ca.fmin(xi, 1.0)
-        a = g["alpha_f"] * xic
-        pd = ca.vertcat(g["r"] * ca.cos(a), g["r"] * ca.sin(a), g["zt"])
-        dpd = ca.if_else(xi < 1.0, g["alpha_f"] * ca.vertcat(-g["r"] * ca.sin(a), g["r"] * ca.cos(a), 0.0),
-                         ca.DM.zeros(3))
-        return pd, dpd
 
     def _sparse(self, m: np.ndarray):
         return self.ca.sparsify(self.ca.DM(m))
@@ -238,7 +234,7 @@ class ProblemBuilder:
         """Gauss-Newton Hessian and gradient (in z) of the tracking term at (a_bar, s_bar)."""
         ca, n = self.ca, self.n
         g = self._g
-        theta_bar, xi_bar = self._states(g["a_bar_m"], g["s_bar"])
+        theta_bar, _ = self._states(g["a_bar_m"], g["s_bar"])
         wp = g["w_p"]
         h_aa = ca.DM(NM * n, NM * n)
         h_as = ca.DM(NM * n, n)
@@ -249,7 +245,7 @@ class ProblemBuilder:
             th = theta_bar[:, k]
             pk = ca.vertcat(*K.tip_position(th, K.casadi_ops()))
             jk = ca.vertcat(*[ca.horzcat(*row) for row in K.tip_jacobian(th, K.casadi_ops())])
-            pd, dpd = self._path(xi_bar[k])
+            pd, dpd = g["p_d_m"][:, k], g["dp_d_m"][:, k]
             e = pk - pd
             q_aa = ca.mtimes([jk.T, ca.diag(wp), jk])
             q_as = ca.mtimes(jk.T, wp * dpd)
@@ -279,7 +275,7 @@ class ProblemBuilder:
         """
         ca, n = self.ca, self.n
         g = self._g
-        theta_bar, xi_bar = self._states(g["a_bar_m"], g["s_bar"])
+        theta_bar, _ = self._states(g["a_bar_m"], g["s_bar"])
         sw = ca.sqrt(g["w_p"])
         fac = self.dt / g["period"]
         jt, ds, r = [], [], []
@@ -287,7 +283,7 @@ class ProblemBuilder:
             th = theta_bar[:, k]
             pk = ca.vertcat(*K.tip_position(th, K.casadi_ops()))
             jk = ca.vertcat(*[ca.horzcat(*row) for row in K.tip_jacobian(th, K.casadi_ops())])
-            pd, dpd = self._path(xi_bar[k])
+            pd, dpd = g["p_d_m"][:, k], g["dp_d_m"][:, k]
             jt.append(ca.mtimes(ca.diag(sw), jk))
             ds.append(fac * sw * dpd)
             r.append(sw * (pk - pd))
@@ -357,8 +353,9 @@ class ProblemBuilder:
         flat = ca.vertcat(*[ca.densify(pieces[name]) for name in layout])
         return ca.Function("mpc_qp_parts", [self.p], ca.cse([flat]), ["p"], ["parts"])
 
-    def nlp(self) -> dict:
-        """The NLP dict for ``casadi.nlpsol`` (x = z, p = the parameter vector) and its bounds function."""
+    def nlp(self, path: TipPath) -> dict:
+        """The NLP dict for ``casadi.nlpsol`` (x = z, p = the parameter vector; its ``p_d``, ``dp_d``
+        unused) on the exact ``path``, and its bounds function."""
         ca, n = self.ca, self.n
         self._g = self._parts()
         g = self._g
@@ -369,7 +366,7 @@ class ProblemBuilder:
         track = 0
         for k in range(n):
             pk = ca.vertcat(*K.tip_position(theta[:, k], K.casadi_ops()))
-            pd, _ = self._path(xi[k])
+            pd, _ = path.casadi_reference(xi[k])
             e = pk - pd
             track += 0.5 * ca.dot(e, g["w_p"] * e)
         f = track + 0.5 * ca.mtimes([z.T, h_rest, z]) + ca.dot(g_rest, z)

@@ -31,6 +31,7 @@ from fmu_controller.mpc_problem import ProblemBuilder
 from fmu_controller.mpc_solver import CasadiQp, IpoptNlp, QpBackend, QpSolution
 from fmu_controller.qp_daqp import DaqpQp
 from fmu_controller.qp_dense import DenseQpAssembler
+from plant_models.paths.base import TipPath
 
 log = logging.getLogger(__name__)
 
@@ -53,8 +54,9 @@ def qp_parts_function(n: int, dt: float) -> Any:
 
 
 @functools.lru_cache(maxsize=4)
-def nlp_parts(n: int, dt: float) -> dict:
-    return ProblemBuilder(n, dt).nlp()
+def nlp_parts(n: int, dt: float, path: TipPath) -> dict:
+    """The exact NLP of horizon ``n`` on ``path`` (:meth:`~fmu_controller.mpc_problem.ProblemBuilder.nlp`)."""
+    return ProblemBuilder(n, dt).nlp(path)
 
 
 def full_qp_data(qp_data: Any, p: np.ndarray) -> dict[str, Any]:
@@ -154,7 +156,7 @@ def make_solve_path(config: MpcConfig, *, qp_backend: QpBackend | None = None) -
     ImportError (naming the package) if daqp is missing for backend "daqp"."""
     n, dt = config.horizon, config.dt_s
     if config.solver_mode == "nlp":
-        parts = nlp_parts(n, dt)
+        parts = nlp_parts(n, dt, config.path)
         return NlpPath(IpoptNlp(parts["nlp"], parts["bounds"], max_iter=config.nlp_max_iter))
     qp_data = qp_data_function(n, dt)
     if qp_backend is not None:

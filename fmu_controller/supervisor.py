@@ -36,6 +36,7 @@ import numpy as np
 from fmu_controller.errors import MpcConfigError
 from plant_models import kinematics as K
 from plant_models.params import MOTOR_NAMES
+from plant_models.paths.base import TipPath
 
 #: Steps over which the stale rate is taken (1 s at 10 ms).
 STALE_WINDOW = 100
@@ -116,9 +117,9 @@ class PlanPoint:
 
 
 class Supervisor:
-    """Latching watchdog of one control loop (module docstring). ``path``: (radius_m, z_m, alpha_f_rad)."""
+    """Latching watchdog of one control loop (module docstring). ``path``: the path P_d(xi) the loop follows."""
 
-    def __init__(self, config: SupervisorConfig, path: tuple[float, float, float], dt_s: float) -> None:
+    def __init__(self, config: SupervisorConfig, path: TipPath, dt_s: float) -> None:
         self.config = config
         self._path = path
         self._dt = dt_s
@@ -244,7 +245,7 @@ class Supervisor:
         """The tool tip against the path point the plan point aims at. Returns the (latched) fault."""
         cfg = self.config
         tip = np.asarray(K.tip_position_np(theta_meas))
-        ref = np.asarray(K.path_point(point.xi, *self._path))
+        ref = self._path.point(point.xi)
         err = float(np.max(np.abs(tip - ref)))
         if not err <= cfg.tracking_error_m:  # NaN from a far-off state counts as a breach too
             return self._trip(k, FaultCode.TRACKING, f"tracking error {1e3 * err:.3g} mm > "

@@ -39,7 +39,6 @@ from fmu_controller.controller_spec import (CMD_VALID_OUTPUT, CONTROLLER_INPUTS,
 from fmu_controller.errors import ControllerError, TorqueModelFileError
 from fmu_controller.mpc import MpcController
 from fmu_controller.torque_model import TorqueModel
-from plant_models import kinematics as K
 from plant_models.contract import PLAN_POINTS, plan_theta_dot_name, plan_theta_name
 from plant_models.fixed_step import refuse_step
 from plant_models.fmi_failure import reject_initialization
@@ -166,9 +165,8 @@ class TendonMpc(Fmi2Slave):
         o[_INDEX["solve_time"]] = 1e3 * r.timings.total_s
         o[_INDEX["qp_time"]] = 1e3 * r.timings.solver_s
         self._write_reference(r.xi)
-        cfg = self._controller.config
-        self._out[_INDEX["p_ref_meas_x"]:_INDEX["p_ref_meas_x"] + 3] = K.path_point(
-            r.xi_measured, cfg.path_radius_m, cfg.path_z_m, cfg.path_alpha_f_rad)
+        path = self._controller.config.path
+        self._out[_INDEX["p_ref_meas_x"]:_INDEX["p_ref_meas_x"] + 3] = path.point(r.xi_measured)
         self._int_out["cmd_step"] = r.cmd_step
         self._int_out["status"] = int(r.status)
         if r.fault and not self._int_out["fault"]:  # once: the fault is latched
@@ -182,7 +180,5 @@ class TendonMpc(Fmi2Slave):
         return True
 
     def _write_reference(self, xi: float) -> None:
-        cfg = self._controller.config
         self._out[_INDEX["xi"]] = xi
-        p_ref = K.path_point(xi, cfg.path_radius_m, cfg.path_z_m, cfg.path_alpha_f_rad)
-        self._out[_INDEX["p_ref_x"]:_INDEX["p_ref_x"] + 3] = p_ref
+        self._out[_INDEX["p_ref_x"]:_INDEX["p_ref_x"] + 3] = self._controller.config.path.point(xi)

@@ -15,12 +15,14 @@ this map; the MPC only ever sees this nominal model.
 
 from __future__ import annotations
 
+import math
 from types import SimpleNamespace
 from typing import Any, Sequence
 
 import numpy as np
 
 from plant_models import params as P
+from plant_models.paths.trig import Circle
 
 NUMPY_OPS = SimpleNamespace(sin=np.sin, cos=np.cos, arcsin=np.arcsin)
 
@@ -214,14 +216,17 @@ def tip_position_function() -> Any:
 
 def path_point(xi: Any, radius_m: float = P.PATH_RADIUS_M, z_m: float = P.PATH_Z_M,
                alpha_f_rad: float = P.PATH_ALPHA_F_RAD) -> np.ndarray:
-    """The paper's path, eq. (4): P_d(xi) = [r cos(alpha_f xi), r sin(alpha_f xi), z], shape (..., 3)."""
-    xi = np.asarray(xi, dtype=float)
-    a = alpha_f_rad * xi
-    return np.stack([radius_m * np.cos(a), radius_m * np.sin(a), np.full_like(a, z_m)], axis=-1)
+    """The paper's path, eq. (4): P_d(xi) = [r cos(alpha_f xi), r sin(alpha_f xi), z], shape (..., 3)
+    (:class:`plant_models.paths.trig.Circle`, where paths are defined)."""
+    return Circle(radius_m, z_m, alpha_f_rad).point(xi)
 
 
 class InverseKinematicsError(ValueError):
-    """The target is not reached inside the motor bounds."""
+    """The target is not reached inside the motor bounds; ``residual_m``: how far from it the search ended."""
+
+    def __init__(self, message: str, residual_m: float = math.nan) -> None:
+        super().__init__(message)
+        self.residual_m = residual_m
 
 
 def inverse_kinematics(target_m: Sequence[float], theta_guess: Sequence[float] | None = None, *,
@@ -254,4 +259,5 @@ def inverse_kinematics(target_m: Sequence[float], theta_guess: Sequence[float] |
         theta = np.clip(theta + dz * scale, -bounds, bounds)
     raise InverseKinematicsError(
         f"target_m: expected a point reachable within {bound_fraction:.0%} of the motor bounds, "
-        f"got {target.tolist()} (residual {np.linalg.norm(err):.3g} m after {max_iter} iterations)")
+        f"got {target.tolist()} (residual {np.linalg.norm(err):.3g} m after {max_iter} iterations)",
+        residual_m=float(np.linalg.norm(err)))

@@ -26,7 +26,7 @@ LOOSE = dict(theta_dot_max_rad_s=100.0, theta_ddot_max_rad_s2=100.0, tau_max_mnm
 
 def start_state() -> tuple[np.ndarray, np.ndarray]:
     cfg = MpcConfig()
-    return posture_table(cfg.path_radius_m, cfg.path_z_m, cfg.path_alpha_f_rad)[0].copy(), np.zeros(NM)
+    return posture_table(cfg.path)[0].copy(), np.zeros(NM)
 
 
 class Recorder:

@@ -21,6 +21,7 @@ from link_model import link_config, run_link, torque_model
 from plant_models import kinematics as K
 from plant_models import params as P
 from plant_models.contract import PLAN_POINTS
+from plant_models.paths.trig import Circle
 
 #: 0.25 s at the 10 ms step: the longest a fault may take to trip.
 TRIP_STEPS = 25
@@ -306,7 +307,7 @@ PATH = (P.PATH_RADIUS_M, P.PATH_Z_M, P.PATH_ALPHA_F_RAD)
 
 
 def _sup(**kw) -> Supervisor:
-    return Supervisor(SupervisorConfig(**kw), PATH, 0.01)
+    return Supervisor(SupervisorConfig(**kw), Circle(*PATH), 0.01)
 
 
 def test_torque_needs_consecutive_steps_and_the_fault_latches_with_its_reason():
