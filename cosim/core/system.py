@@ -70,6 +70,7 @@ from cosim.core.toml_file import read_toml
 from cosim.core.interface import read_interface
 from cosim.core.paths import DEFAULT_FMU_DIR
 from cosim.core.schedule import ScheduleTable, read_schedule_csv
+from cosim.core.start_posture import with_start_postures
 from cosim.core.system_checks import Problems, check_connections, check_parameters, check_stop_when, near
 # The records live in cosim.core.system_records; these are re-exported for their importers here
 # (the master, the sweep) and because SystemConfig is what this module's loader returns.
@@ -135,7 +136,8 @@ def system_from_dict(doc: Mapping[str, Any], *, path: Path, overrides: Sequence[
 
     Two phases, each ending in one error listing all its problems: the sections on their own
     ([experiment], [components.*], [report]), then what needs every component (stop_when,
-    parameters and ``--set``, order, connections).
+    parameters and ``--set``, order, connections). Then each plant slot a controller drives is
+    given its start posture (:mod:`cosim.core.start_posture`).
     """
     p = Problems(str(path), top_keys=_TOP_KEYS)
     p.unknown_keys(doc, _TOP_KEYS, "")
@@ -151,6 +153,7 @@ def system_from_dict(doc: Mapping[str, Any], *, path: Path, overrides: Sequence[
     order = _parse_order(exp_doc, components, p)
     connections = check_connections(doc.get("connections", []), components, p)
     p.raise_if_any()
+    components = with_start_postures(components, connections, path.parent)
     _units_from_inputs(components, connections)
     return SystemConfig(path=path, experiment=experiment,
                         components=tuple(components[n] for n in order), connections=tuple(connections),

@@ -23,6 +23,8 @@ class TipPath:
 
     shape: str = ""
     closed: bool = False
+    #: Its casadi form takes SX too (a closed form); else MX only (a segment looked up at run time).
+    sx_form: bool = True
 
     # --- what a subclass gives ----------------------------------------------------------------------
 
@@ -31,7 +33,8 @@ class TipPath:
         raise NotImplementedError
 
     def _casadi_parts(self, xi: Any) -> tuple[Any, Any]:
-        """(P_d, dP_d/dxi) as casadi 3×1 expressions of a scalar expression ``xi`` in [0, 1]."""
+        """(P_d, dP_d/dxi) as casadi 3×1 expressions of a scalar expression ``xi`` in [0, 1] (MX:
+        every path; SX: the closed-form ones)."""
         raise NotImplementedError
 
     @property
@@ -63,7 +66,7 @@ class TipPath:
     # --- casadi -------------------------------------------------------------------------------------
 
     def casadi_reference(self, xi: Any) -> tuple[Any, Any]:
-        """:meth:`reference` as casadi 3×1 expressions of a scalar expression ``xi``."""
+        """:meth:`reference` as casadi 3×1 expressions of a scalar casadi MX expression ``xi``."""
         import casadi as ca
 
         p, dp = self._casadi_parts(ca.fmin(xi, 1.0))

@@ -3,8 +3,9 @@
 Segment i covers [knots[i], knots[i+1]] (knots from 0 to 1, increasing) and is
 P(xi) = c0 + c1 t + c2 t² + c3 t³ with t = xi − knots[i] (coefficients (K, 4, 3), m per power of
 xi). The spline through waypoints and the rounded polyline build one; numpy finds a point's
-segment by bisection, casadi by a chain of comparisons (used by the exact NLP only: the QP takes
-the path's values at its stages from numpy, so no path is ever compiled into C).
+segment by bisection, casadi (MX) by ``casadi.low`` and an indexed read of the coefficients, so
+its cost does not grow with the number of segments (used by the exact NLP only: the QP takes the
+path's values at its stages from numpy, so no path is ever compiled into C).
 """
 
 from __future__ import annotations
@@ -37,6 +38,8 @@ class PiecewiseCubic(TipPath):
     represents ("polyline", "waypoints"); ``closed``: whether it ends where it starts (with its
     tangent); ``source``: where its data came from (a file), for messages.
     """
+
+    sx_form = False
 
     def __init__(self, knots: np.ndarray, coef: np.ndarray, *, shape: str, closed: bool, source: str = "") -> None:
         knots = np.array(knots, dtype=float)
@@ -84,14 +87,12 @@ class PiecewiseCubic(TipPath):
     def _casadi_parts(self, xi: Any) -> tuple[Any, Any]:
         import casadi as ca
 
-        def segment(i: int) -> tuple[Any, Any]:
-            rows = [ca.DM(self.coef[i, k]) for k in range(4)]
-            t = xi - float(self.knots[i])
-            return horner(rows, t, 0), horner(rows, t, 1)
-
-        p, dp = segment(self.segments - 1)
-        for i in range(self.segments - 2, -1, -1):  # from the end: the first segment whose end is past xi
-            pi, dpi = segment(i)
-            below = xi < float(self.knots[i + 1])
-            p, dp = ca.if_else(below, pi, p), ca.if_else(below, dpi, dp)
-        return p, dp
+        if not isinstance(xi, ca.MX):
+            raise TypeError(f"xi: expected a casadi MX expression (the segment is looked up at run time), "
+                            f"got {type(xi).__name__}")
+        knots = ca.MX(ca.DM(self.knots))
+        coef = ca.MX(ca.DM(self.coef.reshape(-1)))  # segment-major: segment i's 12 numbers at 12 i
+        i = ca.fmax(ca.fmin(ca.low(knots, xi), self.segments - 1), 0)  # the last knot is in the last segment
+        rows = [ca.vertcat(*[coef[12 * i + 3 * k + j] for j in range(3)]) for k in range(4)]
+        t = xi - knots[i]
+        return horner(rows, t, 0), horner(rows, t, 1)

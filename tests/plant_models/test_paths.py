@@ -63,17 +63,18 @@ def test_numpy_and_casadi_give_the_same_point_and_tangent(tmp_path, kind):
     import casadi as ca
 
     path = shapes(tmp_path)[kind]
-    x = ca.SX.sym("xi")
-    p, dp = path.casadi_reference(x)
-    f = ca.Function("ref", [x], [p, dp])
-    xis = np.concatenate([np.linspace(0.0, 1.0, 97), [0.3333, 1.0, 1.02, 1.5]])
+    xis = np.concatenate([np.linspace(0.0, 1.0, 97), path.knots if hasattr(path, "knots") else [],
+                          [0.3333, 1.0, 1.02, 1.5]])
     p_np, dp_np = path.reference(xis)
-    for i, xi in enumerate(xis):
-        p_ca, dp_ca = (np.array(v).ravel() for v in f(xi))
-        np.testing.assert_allclose(p_ca, p_np[i], rtol=0, atol=1e-15)
-        np.testing.assert_allclose(dp_ca, dp_np[i], rtol=0, atol=1e-13)
+    for sym in (ca.MX, ca.SX) if path.sx_form else (ca.MX,):  # a path from points looks up its segment: MX
+        x = sym.sym("xi")
+        f = ca.Function("ref", [x], list(path.casadi_reference(x)))
+        for i, xi in enumerate(xis):
+            p_ca, dp_ca = (np.array(v).ravel() for v in f(xi))
+            np.testing.assert_allclose(p_ca, p_np[i], rtol=0, atol=1e-15)
+            np.testing.assert_allclose(dp_ca, dp_np[i], rtol=0, atol=1e-13)
     assert np.all(dp_np[xis >= 1.0] == 0.0)  # the end of the path holds
-    np.testing.assert_array_equal(p_np[xis >= 1.0], np.broadcast_to(path.point(1.0), (4, 3)))
+    np.testing.assert_array_equal(p_np[xis >= 1.0], np.broadcast_to(path.point(1.0), p_np[xis >= 1.0].shape))
 
 
 @pytest.mark.parametrize("kind", KINDS)

@@ -38,9 +38,19 @@ CONTROLLER_INVALID: dict[str, tuple[str, ...]] = {
     "theta_max_j1": ("nan",),
     "T": ("0.0", "-30.0", "inf"),
     "s_ref": ("1.5", "-0.1", "nan"),
+    "path_shape": ("'spiral'", "''", "'Circle'"),
     "path_radius": ("0.0", "-0.015", "nan"),
     "path_z": ("nan", "inf"),
     "alpha_f": ("nan", "-inf"),
+    "ellipse_x": ("nan",),
+    "ellipse_y": ("inf",),
+    "ellipse_z": ("-inf",),
+    "ellipse_a": ("0.0", "-0.01", "nan"),
+    "ellipse_b": ("0.0", "inf"),
+    "ellipse_heading": ("nan", "inf"),
+    "ellipse_tilt": ("-inf", "nan"),
+    "path_file": ("'/nonexistent/path.csv'", "'README.md'"),
+    "corner_radius": ("0.0", "-0.001", "nan"),
     "N": ("0", "-1"),
     "w_p": ("-1.0", "nan"),
     "w_s": ("-1.0", "inf"),
@@ -117,7 +127,39 @@ def test_a_path_outside_the_workspace_is_rejected_naming_the_path_parameters(pro
     cause = _rejection(system_path(2), project_fmus, tmp_path, f"controller.{name}={value}")
     assert "TendonMpc initialization rejected: path_radius_m, path_z_m: expected a path inside the workspace" \
         in cause
+    assert "P_d(xi = 0) = [" in cause  # the first point out of reach: the start
     assert f"{'path_radius_m' if name == 'path_radius' else 'path_z_m'} = {float(value)!r}" in cause
+
+
+def _rejections(system_file, fmu_dir, tmp_path, overrides: list[str]) -> str:
+    system = load_system(system_file, fmu_dir=fmu_dir, stop_time_s=0.05, overrides=overrides)
+    with pytest.raises(RunFailed) as info:
+        run_system(system, tmp_path)
+    assert info.value.result.steps == 0
+    return str(info.value.__cause__)
+
+
+@pytest.mark.parametrize("text, where", [
+    ("x [m],y [m]\n0.015,0\n0.012,0.003\n", "row 1: expected a column 'z [m]'"),
+    ("x [m],y [m],z [m]\n0.015,0,0.0514\n", "expected at least 2 points, got 1"),
+    ("x [m],y [m],z [m]\n0.015,0,0.0514\n0.012,nan,0.0514\n", "row 3, column 'y [m]': expected a finite number"),
+])
+def test_a_bad_waypoint_file_is_rejected_naming_file_row_and_column(project_fmus, tmp_path, text, where):
+    bad = tmp_path / "bad.csv"
+    bad.write_text(text)
+    cause = _rejections(system_path(2), project_fmus, tmp_path,
+                        ["controller.path_shape='waypoints'", f"controller.path_file='{bad}'"])
+    assert f"TendonMpc initialization rejected: parameter path_file: path_file: file {bad}" in cause
+    assert where in cause
+
+
+def test_a_waypoint_path_out_of_reach_is_rejected_naming_the_first_xi_and_point(project_fmus, tmp_path):
+    far = tmp_path / "far.csv"  # up the side of the workspace, past what the bent tool reaches
+    far.write_text("x [m],y [m],z [m]\n0.012,0,0.0514\n0.012,0,0.053\n0.012,0,0.058\n")
+    cause = _rejections(system_path(2), project_fmus, tmp_path,
+                        ["controller.path_shape='waypoints'", f"controller.path_file='{far}'"])
+    assert "rejected: path_file: expected a path inside the workspace" in cause
+    assert f"got path_file = '{far}': P_d(xi = 0." in cause and "m is out of reach within the motor bounds" in cause
 
 
 def test_a_percent_sign_in_a_string_parameter_does_not_crash_the_master(project_fmus, tmp_path):

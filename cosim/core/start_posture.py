@@ -1,0 +1,121 @@
+"""Where a plant starts: at the posture the controller holds at the start of its path.
+
+For every controller component (an FMU with path parameters, :data:`plant_models.paths.spec.PATH_PARAMETERS`)
+the loader reads its path from its parameters (the modelDescription's start values, then the
+system's values) and, for each plant slot its command drives (``theta_cmd_<m>`` wired to the
+plant's input of the same name):
+
+- a plant that is given no ``theta0_<m>`` starts at the inverse-kinematics posture of P_d(0),
+  the first entry of the controller's own posture table (:func:`plant_models.paths.reach.start_posture`),
+  so the run has no start transient;
+- a plant that is given one whose nominal tip is more than :data:`START_TOLERANCE_M` from P_d(0)
+  starts there, with a warning giving the distance.
+
+A relative ``path_file`` is taken relative to the system file, and handed to the controller as an
+absolute name. A path the loader cannot build is left to the controller, which rejects it at
+initialization with the full reason; the plant then keeps its own start.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+from cosim.core.interface import Variable
+from cosim.core.system_records import Component, Connection, FmuComponent
+from plant_models.kinematics import tip_position_np
+from plant_models.params import MOTOR_NAMES
+from plant_models.paths.errors import PathError
+from plant_models.paths.reach import start_posture
+from plant_models.paths.spec import PATH_PARAMETERS, build_path, spec_from_parameters
+
+log = logging.getLogger(__name__)
+
+#: Largest distance (m) of a given start posture's tip from P_d(0) that starts without a warning.
+START_TOLERANCE_M = 1e-4
+_PATH_NAMES = {p.name for p in PATH_PARAMETERS}
+_COMMAND = tuple(f"theta_cmd_{m}" for m in MOTOR_NAMES)
+_START = tuple(f"theta0_{m}" for m in MOTOR_NAMES)
+
+
+def _start_value(var: Variable) -> Any:
+    """A parameter's start value as the master would set it (the modelDescription holds text)."""
+    if var.type == "String":
+        return var.start or ""
+    if var.type in ("Integer", "Enumeration"):
+        return int(var.start) if var.start is not None else 0
+    return float(var.start) if var.start is not None else 0.0
+
+
+def _is_controller(comp: Component) -> bool:
+    return (isinstance(comp, FmuComponent) and _PATH_NAMES & set(comp.interface.names("parameter"))
+            and set(_COMMAND) <= set(comp.interface.names("output")))
+
+
+def _driven_plants(controller: str, components: Mapping[str, Component],
+                   connections: Sequence[Connection]) -> list[str]:
+    """The components with ``theta0_*`` parameters whose ``theta_cmd_*`` inputs ``controller`` drives."""
+    names = {c.target.component for c in connections if c.source.component == controller
+             and c.source.variable in _COMMAND and c.target.variable == c.source.variable}
+    return [n for n in sorted(names) if isinstance(components[n], FmuComponent)
+            and set(_START) <= set(components[n].interface.names("parameter"))]  # type: ignore[union-attr]
+
+
+def _resolved(comp: FmuComponent, base: Path) -> FmuComponent:
+    """``comp`` with a relative ``path_file`` made absolute against ``base`` (the system file's folder)."""
+    name = comp.parameters.get("path_file")
+    if not isinstance(name, str) or not name or Path(name).is_absolute():
+        return comp
+    return dataclasses.replace(comp, parameters={**comp.parameters, "path_file": str((base / name).resolve())})
+
+
+def _controller_start(comp: FmuComponent) -> tuple[np.ndarray, np.ndarray] | None:
+    """(P_d(0) (3,) m, the start posture (5,) rad) of the controller's path, or None if it cannot be built."""
+    iface = comp.interface
+    values = {n: _start_value(iface.variables[n]) for n in _PATH_NAMES if n in iface.variables}
+    values.update({n: v for n, v in comp.parameters.items() if n in _PATH_NAMES})
+    try:
+        path = build_path(spec_from_parameters(values))
+        return path.point(0.0), start_posture(path)
+    except PathError as exc:  # the controller rejects it at initialization, naming the parameter
+        log.debug("%s: no start posture from its path (%s)", comp.name, exc)
+        return None
+
+
+def _placed(plant: FmuComponent, controller: str, p0: np.ndarray, theta: np.ndarray) -> FmuComponent:
+    """``plant`` started at ``theta`` if it is given no theta0_*, else as given (with a warning
+    when its tip is more than START_TOLERANCE_M from ``p0``)."""
+    given = {n: plant.parameters[n] for n in _START if n in plant.parameters}
+    if not given:
+        start = {n: float(v) for n, v in zip(_START, theta)}
+        log.info("%s: starting at the posture of %s's path start, %s", plant.name, controller, start)
+        return dataclasses.replace(plant, parameters={**plant.parameters, **start})
+    theta0 = np.array([float(given.get(n, _start_value(plant.interface.variables[n]))) for n in _START])
+    distance = float(np.linalg.norm(tip_position_np(theta0) - p0))
+    if distance > START_TOLERANCE_M:
+        log.warning("%s: theta0_* puts the tip %.3g mm from the start of %s's path, P_d(0) = %s m (more than "
+                    "%.3g mm): the run starts with that error; leave theta0_* out to start on the path",
+                    plant.name, 1e3 * distance, controller, np.round(p0, 6).tolist(), 1e3 * START_TOLERANCE_M)
+    return plant
+
+
+def with_start_postures(components: dict[str, Component], connections: Sequence[Connection],
+                        base: Path) -> dict[str, Component]:
+    """``components`` with every controller's ``path_file`` resolved against ``base`` and every
+    plant slot it drives placed at its path's start (module docstring)."""
+    out = dict(components)
+    for name, comp in components.items():
+        if not _is_controller(comp):
+            continue
+        controller = _resolved(comp, base)  # type: ignore[arg-type]
+        out[name] = controller
+        start = _controller_start(controller)
+        if start is None:
+            continue
+        for plant in _driven_plants(name, out, connections):
+            out[plant] = _placed(out[plant], name, *start)  # type: ignore[arg-type]
+    return out
