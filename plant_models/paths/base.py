@@ -61,7 +61,8 @@ class TipPath:
         linearizes the path with at the stages' xi (...), which may run past the end."""
         xi = np.asarray(xi, dtype=float)
         p, dp = self._numpy_parts(np.minimum(xi, 1.0))
-        return p, np.where((xi < 1.0)[..., None], dp, 0.0)
+        dp[xi >= 1.0] = 0.0  # a fresh array of the parts: zeroed in place (this runs every step)
+        return p, dp
 
     # --- casadi -------------------------------------------------------------------------------------
 
@@ -85,5 +86,8 @@ class TipPath:
 
 
 def stack_components(parts: list[Any]) -> np.ndarray:
-    """Three numpy components (arrays or scalars, broadcast together) as one (..., 3) array."""
-    return np.stack(np.broadcast_arrays(*parts), axis=-1)
+    """Three numpy components (arrays or scalars, broadcast together) as one new (..., 3) array."""
+    out = np.empty(np.broadcast_shapes(*(np.shape(c) for c in parts)) + (3,))
+    for i, c in enumerate(parts):
+        out[..., i] = c
+    return out
