@@ -72,6 +72,7 @@ from cosim.core.toml_file import read_toml
 from cosim.core.interface import read_interface
 from cosim.core.paths import DEFAULT_FMU_DIR
 from cosim.core.schedule import ScheduleTable, read_schedule_csv
+from cosim.core.start_posture import with_start_postures
 from cosim.core.system_checks import Problems, check_connections, check_parameters, check_stop_when, near
 # The records live in cosim.core.system_records; these are re-exported for their importers here
 # (the master, the sweep) and because SystemConfig is what this module's loader returns.
@@ -141,6 +142,8 @@ def system_from_dict(doc: Mapping[str, Any], *, path: Path, overrides: Sequence[
     One error lists every problem found: the sections on their own ([experiment],
     [components.*], [report]), the parameters and ``--set`` of every component that loaded, and,
     when every component loaded, what needs them all (stop_when, order, connections).
+    Then each plant slot a controller drives is given its start posture
+    (:mod:`cosim.core.start_posture`).
     """
     p = Problems(str(path), top_keys=_TOP_KEYS)
     p.unknown_keys(doc, _TOP_KEYS, "")
@@ -161,6 +164,7 @@ def system_from_dict(doc: Mapping[str, Any], *, path: Path, overrides: Sequence[
     p.raise_if_any()
     assert experiment is not None  # raise_if_any above guarantees it
     experiment = dataclasses.replace(experiment, stop_when=stop_when)
+    components = with_start_postures(components, connections, path.parent)
     _units_from_inputs(components, connections)
     return SystemConfig(path=path, experiment=experiment,
                         components=tuple(components[n] for n in order), connections=tuple(connections),

@@ -150,8 +150,9 @@ def paper_test_min_time(vel_bound_rad_s: float, acc_bound_rad_s2: float) -> floa
     posture the controller holds, inside the test's velocity and acceleration bounds."""
     from fmu_controller.mpc_build import posture_table
     from plant_models import params as P
+    from plant_models.paths.trig import Circle
 
-    table = posture_table(P.PATH_RADIUS_M, P.PATH_Z_M, P.PATH_ALPHA_F_RAD)
+    table = posture_table(Circle(P.PATH_RADIUS_M, P.PATH_Z_M, P.PATH_ALPHA_F_RAD))
     if np.any(np.abs(table) > np.asarray(P.THETA_MAX_RAD)):
         raise ConfigError("posture table: expected every point inside the motor position bounds")
     s, dq, ddq = table_derivatives(table)
