@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from fmu_controller.compiled_function import CompiledVectorFunction
 from fmu_controller.mpc_config import MpcConfig
 from fmu_controller.mpc_problem import NM, NT, SIGMA_SCALE, condensing_matrices, decision_layout
 from plant_models.layout import Layout
@@ -92,3 +93,8 @@ def answer_check_function(n: int, dt: float) -> Any:
     worst = ca.vertcat(ca.mmax(box), ca.mmax(motion), ca.mmax(torque))
     out = ca.vertcat(ca.vec(theta), ca.vec(v), s_clip, xi, ca.vec(tau), worst)
     return ca.Function("mpc_answer_check", [q], [ca.densify(out)], ["q"], ["out"])
+
+
+def compiled_answer_check(n: int, dt: float) -> CompiledVectorFunction:
+    """:func:`answer_check_function` compiled (bundled, cached, or compiled now with a message)."""
+    return CompiledVectorFunction(answer_check_function(n, dt), label=f"the answer check of horizon N = {n}")

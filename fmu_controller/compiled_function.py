@@ -8,7 +8,7 @@ QP-parts function: ~190 µs interpreted, ~15 µs compiled).
 
 Compiled libraries are keyed by a hash of the generated source, the compiler flags and the
 casadi version. They are looked up first in :data:`BUNDLED_DIR` (``fmu_controller/compiled``:
-``cosim build`` puts the default horizon's libraries there inside TendonMpc.fmu, so the FMU
+``cosim build`` puts the bundled horizons' libraries there inside TendonMpc.fmu, so the FMU
 runs compiled on a machine without a compiler), then in the on-disk cache, where every process
 that builds the same function (tests, FMU instances, sweeps) compiles it once. The library is written under a temporary name and renamed
 into place, so concurrent builders never load a half-written file. No compiler, a failed
@@ -27,6 +27,7 @@ import os
 import shutil
 import subprocess
 import tempfile
+import time
 from pathlib import Path
 from typing import Any
 
@@ -72,13 +73,15 @@ class CompiledVectorFunction:
     """
 
     def __init__(self, fn: Any, *, cache_dir: str | Path | None = None, source: str | None = None,
-                 flags: tuple[str, ...] = COMPILE_FLAGS) -> None:
+                 flags: tuple[str, ...] = COMPILE_FLAGS, label: str | None = None) -> None:
         if fn.n_in() != 1 or fn.n_out() != 1:
             raise ValueError(f"fn: expected one input and one output, got {fn.n_in()} and {fn.n_out()}")
         for kind, sp in (("input", fn.sparsity_in(0)), ("output", fn.sparsity_out(0))):
             if not (sp.is_dense() and sp.size2() == 1):
                 raise ValueError(f"fn: expected a dense column {kind}, got shape {sp.shape} with {sp.nnz()} entries")
         self.fn = fn
+        #: What the compile messages call it (default: the function's name).
+        self.label = label or fn.name()
         # A hand-written C ``source`` (casadi's calling convention, function named fn.name()) runs
         # instead of the generated code; ``fn`` stays the interpreted fallback and the reference.
         self._source = source
@@ -156,11 +159,20 @@ class CompiledVectorFunction:
                     compiler = shutil.which(os.environ.get("CC", "cc")) or shutil.which("gcc")
                     if compiler is None:
                         raise OSError("no C compiler found (cc, gcc; or set CC)")
-                    self._compile(compiler, source, cache_dir, lib_path, self._flags)
+                    self._compile_announced(compiler, source, cache_dir, lib_path)
             _LIBRARIES[memo] = (self.fn, lib_path)  # keeps fn alive: its id stays its own
         lib = ctypes.CDLL(str(lib_path))
         self._bind(lib, name)
         self.library = lib_path
+
+    def _compile_announced(self, compiler: str, source: str, cache_dir: Path, lib_path: Path) -> None:
+        """:meth:`_compile`, told before and after: the caller waits for it (seconds to a minute,
+        the first time a horizon is used on a machine), so the wait must not be silent. Logged as
+        warnings, the level a command line shows by default (``cosim run`` prints them on stderr)."""
+        log.warning("compiling %s to C, once for this machine (cache: %s) ...", self.label, cache_dir)
+        t0 = time.perf_counter()
+        self._compile(compiler, source, cache_dir, lib_path, self._flags)
+        log.warning("compiled %s in %.1f s (cache: %s)", self.label, time.perf_counter() - t0, cache_dir)
 
     @staticmethod
     def _compile(compiler: str, source: str, cache_dir: Path, lib_path: Path, flags: tuple[str, ...]) -> None:
@@ -174,7 +186,6 @@ class CompiledVectorFunction:
             if done.returncode != 0:
                 raise RuntimeError(f"{compiler} failed ({done.returncode}): {done.stderr.strip()[:500]}")
             os.replace(out, lib_path)  # atomic: another process sees no file or the whole library
-        log.info("compiled %s", lib_path)
 
     def _bind(self, lib: ctypes.CDLL, name: str) -> None:
         c_int64 = ctypes.c_longlong

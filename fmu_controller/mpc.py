@@ -41,8 +41,7 @@ from typing import Any
 import numpy as np
 
 from fmu_controller import safety
-from fmu_controller.answer_check import answer_check_function, input_buffer, input_layout, output_layout
-from fmu_controller.compiled_function import CompiledVectorFunction
+from fmu_controller.answer_check import compiled_answer_check, input_buffer, input_layout, output_layout
 from fmu_controller.errors import MpcConfigError, MpcInputError
 from fmu_controller.mpc_build import (POSTURE_TABLE_POINTS, TorqueLinearizer, bundle_compiled,  # noqa: F401 - public here
                                       compiled_networks, configured_posture_table, posture_table, precompile,
@@ -91,7 +90,7 @@ class MpcController(MeasurementIntake, BrakingPlans, PlanStreaming):
         self._c_theta, self._c_v, self._c_xi = condensing_matrices(n, dt)
         self._free_steps = dt * np.arange(1, n + 1)[:, None]  # theta_k = theta0 + k dt v0 + C_theta a
         self._xi_rate = dt / config.path_period_s
-        self._check = CompiledVectorFunction(answer_check_function(n, dt))
+        self._check = compiled_answer_check(n, dt)
         self._check.input[:] = input_buffer(config, n)
         self._check_in = self._check.input  # written in place each step: no copy into the function
         self._check_slices = dict(input_layout(n))
@@ -104,7 +103,6 @@ class MpcController(MeasurementIntake, BrakingPlans, PlanStreaming):
         self._p_bar, self._z_bar = layout.span("a_bar", "s_bar"), self._z_layout.span("a", "s")
         self._p = np.zeros(layout.size)
         self._p[config_part(layout)] = config_parameters(config)
-        self._qp_data = qp_data_function(n, dt)
         #: How each step's QP (or NLP) is solved: chosen here, once (:mod:`fmu_controller.solve_path`).
         self.solve_path: SolvePath = make_solve_path(config, qp_backend=qp_backend)
         if posture_reference is None:
@@ -166,7 +164,8 @@ class MpcController(MeasurementIntake, BrakingPlans, PlanStreaming):
         if self.config.solver_mode == "nlp":
             raise MpcConfigError(f"backend: expected solver_mode 'rti' to set a QP backend, got "
                                  f"{self.config.solver_mode!r}")
-        self.solve_path = FullQpPath(self._qp_data, backend)
+        # The full QP-data function is built only here: its build grows with N³ (4 s at N = 20).
+        self.solve_path = FullQpPath(qp_data_function(self.n, self.config.dt_s), backend)
 
     # --- the step -------------------------------------------------------------------------------------
 

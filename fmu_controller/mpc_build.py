@@ -7,16 +7,16 @@ from __future__ import annotations
 
 import functools
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Protocol, Sequence
 
 import numpy as np
 
-from fmu_controller.answer_check import answer_check_function
+from fmu_controller.answer_check import compiled_answer_check
 from fmu_controller.compiled_function import CompiledVectorFunction, bundle_libraries
 from fmu_controller.errors import MpcConfigError
 from fmu_controller.mpc_config import MpcConfig
 from fmu_controller.mpc_problem import NM
-from fmu_controller.solve_path import qp_parts_function
+from fmu_controller.solve_path import compiled_qp_parts
 from fmu_controller.torque_model import DEFAULT_HIDDEN, TorqueModel
 from fmu_controller.torque_networks_compiled import CompiledTorqueNetworks, linearization_compiled, \
     plan_torque_compiled
@@ -25,6 +25,12 @@ from plant_models import params as P
 
 #: Points of the inverse-kinematics posture table along the path (xi in [0, 1]).
 POSTURE_TABLE_POINTS = 161
+#: Horizons whose compiled step functions ``cosim build`` ships in TendonMpc.fmu; any other
+#: horizon compiles on first use into the cache (with a message). Measured on the shared 2-core
+#: machine (load 4-6): the QP pieces of N = 20, 30, 40 compile in 5.5, 16 and 35 s and add 0.14,
+#: 0.24 and 0.38 MB to the FMU (compressed); the answer checks and plan torques a few seconds
+#: and 0.1 MB together.
+BUNDLED_HORIZONS: tuple[int, ...] = (10, 20, 30, 40)
 
 
 class TorqueLinearizer(Protocol):
@@ -35,17 +41,20 @@ class TorqueLinearizer(Protocol):
     def linearize(self, theta: Any, theta_dot: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]: ...
 
 
-def precompile(horizon: int = 10, dt: float = P.STEP_S) -> list[CompiledVectorFunction]:
-    """Compile the controller's per-step functions for ``horizon`` into the on-disk cache, so the
-    first controller built on this machine does not wait for the compiler (~6 s). Returns them
-    (``.compiled``/``.reason`` tell whether a compiler was found)."""
-    return [CompiledVectorFunction(qp_parts_function(horizon, dt)), CompiledVectorFunction(answer_check_function(horizon, dt)),
-            linearization_compiled(*DEFAULT_HIDDEN),
-            plan_torque_compiled(horizon, *DEFAULT_HIDDEN)]
+def precompile(horizons: Sequence[int] = BUNDLED_HORIZONS, dt: float = P.STEP_S) -> list[CompiledVectorFunction]:
+    """Compile the controller's per-step functions for ``horizons`` into the on-disk cache (those
+    already there or bundled are loaded), so no controller of these horizons waits for the
+    compiler. Returns them: the linearization (one for every horizon), then per horizon the QP
+    pieces, the answer check and the plan's torques (``.compiled``/``.reason`` tell whether a
+    compiler was found)."""
+    functions = [linearization_compiled(*DEFAULT_HIDDEN)]
+    for n in horizons:
+        functions += [compiled_qp_parts(n, dt), compiled_answer_check(n, dt), plan_torque_compiled(n, *DEFAULT_HIDDEN)]
+    return functions
 
 
 def bundle_compiled(staged_package: Path) -> None:
-    """Build hook of TendonMpc.fmu: ship the default horizon's compiled step functions inside the
+    """Build hook of TendonMpc.fmu: ship the compiled step functions of BUNDLED_HORIZONS inside the
     staged ``fmu_controller`` package (:func:`~fmu_controller.compiled_function.bundle_libraries`)."""
     bundle_libraries(precompile(), staged_package)
 

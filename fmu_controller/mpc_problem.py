@@ -314,24 +314,29 @@ class ProblemBuilder:
         One flat vector laid out by :func:`qp_parts_layout` (matrices row-major), in the motion
         variables y = (a, s) (the slacks are left out, their weights included):
 
-        - r_jac (4N, 6N): the stage residual Jacobians of the tracking term (3 rows per stage, see
-          :meth:`_tracking_residual`) and sqrt(Ws)·I on s, so R'R is their Hessian;
+        - jt (N, 3, 5), ds (N, 3), sqrt_w_s: the stage pieces of the tracking residual (see
+          :meth:`_tracking_residual`) and sqrt(Ws); its Jacobian R, whose R'R is their Hessian,
+          has the block C_theta[k, j]·Jt_k at (stage k, a_j), −C_xi[k, j]·ds_k at (k, s_j) and
+          sqrt(Ws)·I on s;
         - blocks (5, 25): the 5×5 blocks Mp'WtMp + rpost, Mp'WtMv, Mv'WtMp, Mv'WtMv, diag(Wa)
           whose Kronecker products with C_theta'C_theta, C_theta'C_v, C_v'C_theta, C_v'C_v, I
           sum to the torque, posture and acceleration Hessian in a;
-        - the gradient, the torque rows on y and every bound.
+        - mp, mv (6, 5): the torque linearization, whose rows on y are kron(C_theta, Mp) +
+          kron(C_v, Mv);
+        - the gradient and every bound.
 
-        The two dense products (R'R and the Kronecker sum) are left to the caller
-        (:mod:`fmu_controller.qp_dense`): written out entry by entry they dominate the
-        instruction count (40k instead of 10k) and the C compile time (33 s instead of ~3 s),
-        while BLAS does each in ~12 µs.
+        The dense matrices (R, the torque rows) and the two dense products (R'R and the
+        Kronecker sum) are left to the caller (:mod:`fmu_controller.qp_dense`): written out
+        entry by entry they grow with N² and dominate the instruction count and the C compile
+        time (measured at N = 20: 64k instructions and 37 s of gcc with them, 37k and 8 s
+        without), while numpy lays them out from these pieces with the same products.
         """
         ca, n = self.ca, self.n
         self._g = self._parts()
         g = self._g
         b = self._small_blocks()
         jt, ds, r = self._tracking_residual()
-        _, g_rest, a_mat, lba, uba, lbx, ubx = self._quadratic_rest()
+        _, g_rest, _, lba, uba, lbx, ubx = self._quadratic_rest()
         nh = (len(ROW_GROUPS) - 2) * NM * n
         ny = (NM + 1) * n
         # R's block rows: stage k's residual moves with a_j through C_theta[k, j] and with s_j
@@ -341,12 +346,12 @@ class ProblemBuilder:
         r_vec = ca.vertcat(*r)
         y_bar = ca.vertcat(g["a_bar"], g["s_bar"])
         grad = g_rest[:ny] + ca.mtimes(track.T, r_vec - ca.mtimes(track, y_bar))
-        speed = ca.horzcat(ca.DM(n, NM * n), ca.sqrt(g["w_s"]) * ca.DM.eye(n))
         row_major = lambda m: ca.vec(ca.densify(m).T)  # noqa: E731 - numpy reshape(rows, cols) reads it back
         blocks = [b["pp"] + b["rpost"], b["pv"], b["vp"], b["vv"], ca.diag(g["w_a"])]
         pieces = {
-            "r_jac": row_major(ca.vertcat(track, speed)), "blocks": ca.vertcat(*[row_major(m) for m in blocks]),
-            "g": grad, "a_soft": row_major(a_mat[nh:nh + NT * n, :ny]), "w_sigma": g["w_sigma"],
+            "jt": ca.vertcat(*[row_major(j) for j in jt]), "ds": ca.vertcat(*ds), "sqrt_w_s": ca.sqrt(g["w_s"]),
+            "blocks": ca.vertcat(*[row_major(m) for m in blocks]), "mp": row_major(g["mp_m"]),
+            "mv": row_major(g["mv_m"]), "g": grad, "w_sigma": g["w_sigma"],
             "lb_hard": lba[:nh], "ub_hard": uba[:nh], "lb_soft": lba[nh + NT * n:], "ub_soft": uba[nh:nh + NT * n],
             "lb_y": lbx[:ny], "ub_y": ubx[:ny],
         }
@@ -387,6 +392,7 @@ def qp_parts_layout(n: int) -> Layout:
     """The output of ``qp_parts_function``: names and numpy shapes of its pieces, in order."""
     nh = (len(ROW_GROUPS) - 2) * NM * n
     ny = (NM + 1) * n
-    return Layout([("r_jac", (4 * n, ny)), ("blocks", (5, NM * NM)), ("g", (ny,)), ("a_soft", (NT * n, ny)),
-            ("w_sigma", (NT,)), ("lb_hard", (nh,)), ("ub_hard", (nh,)), ("lb_soft", (NT * n,)),
-            ("ub_soft", (NT * n,)), ("lb_y", (ny,)), ("ub_y", (ny,))])
+    return Layout([("jt", (n, 3, NM)), ("ds", (n, 3)), ("sqrt_w_s", (1,)), ("blocks", (5, NM * NM)),
+                   ("mp", (NT, NM)), ("mv", (NT, NM)), ("g", (ny,)), ("w_sigma", (NT,)), ("lb_hard", (nh,)),
+                   ("ub_hard", (nh,)), ("lb_soft", (NT * n,)), ("ub_soft", (NT * n,)), ("lb_y", (ny,)),
+                   ("ub_y", (ny,))])

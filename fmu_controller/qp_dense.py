@@ -62,9 +62,11 @@ def hard_rows(n: int, dt: float, c_up: np.ndarray, c_low: np.ndarray) -> np.ndar
 class DenseQpAssembler:
     """Turns the flat output of ``qp_parts_function`` into a :class:`DenseQp` (buffers reused).
 
-    Everything but the Hessian comes out of the parts function ready to use (views into
-    ``parts``): numpy spends several µs per call on this machine whatever the array size, so the
-    assembly is two products, H = R'R + sum_i kron(F_i, B_i), and their sum.
+    The gradient and the bounds come out of the parts function ready to use (views into
+    ``parts``). R and the torque rows D are laid out here from their stage pieces, block by block
+    with the products the casadi expressions write (so the entries are the same numbers), and
+    numpy spends several µs per call on this machine whatever the array size, so the rest is two
+    products, H = R'R + sum_i kron(F_i, B_i), and their sum.
     """
 
     def __init__(self, n: int, dt: float, c_up: np.ndarray, c_low: np.ndarray) -> None:
@@ -80,6 +82,27 @@ class DenseQpAssembler:
         self._kron_factors = np.stack(factors).reshape(len(factors), n * n).T.copy()
         self.a_hard = hard_rows(n, dt, np.asarray(c_up, float), np.asarray(c_low, float))
         self.a_hard.setflags(write=False)
+        # Stage k's blocks on a_j (and s_j) are nonzero for j <= k only: C_theta, C_v and C_xi are
+        # lower triangular, with entries that depend on k - j alone.
+        self._lower = (c_theta != 0.0)[:, None, :]
+        self._c_theta4 = c_theta[:, None, :, None]
+        self._r_jac = np.zeros((4 * n, self.m))
+        self._a_soft = np.zeros((NT * n, self.m))
+        na = NM * n
+        self._r_a = self._r_jac[:3 * n, :na].reshape(n, 3, n, NM)  # views: (stage, row, input stage, motor)
+        self._r_s = self._r_jac[:3 * n, na:].reshape(n, 3, n)
+        self._r_speed = np.einsum("ii->i", self._r_jac[3 * n:, na:])  # the diagonal sqrt(Ws)·I, writable
+        # D's block (k, j) is B[k - j] = C_theta[k - j, 0]·Mp + C_v[k - j, 0]·Mv (zero above the
+        # diagonal): n blocks computed, then copied through a strided view of B padded with n - 1
+        # zero blocks, which reads B[k - j] at (k, j). 40 µs at N = 30 where three masked
+        # products over every (k, j) took 330 µs (measured).
+        self._c_theta_d, self._c_v_d = c_theta[:, 0, None, None], c_v[:, 0, None, None]
+        self._b_pad = np.zeros((2 * n - 1, NT, NM))
+        self._b, self._b_v = self._b_pad[n - 1:], np.zeros((n, NT, NM))
+        s0, s1, s2 = self._b_pad.strides
+        self._b_toeplitz = np.lib.stride_tricks.as_strided(self._b, shape=(n, NT, n, NM), strides=(s0, s1, -s0, s2),
+                                                           writeable=False)
+        self._d_a = self._a_soft[:, :na].reshape(n, NT, n, NM)
 
     def part(self, parts: np.ndarray, name: str) -> np.ndarray:
         """The piece ``name`` of ``parts`` as a view of its numpy shape."""
@@ -90,7 +113,9 @@ class DenseQpAssembler:
         P = lambda name: self.part(parts, name)  # noqa: E731 - short accessor
         n, na = self.n, NM * self.n
         self._bound = parts
-        self._r_jac, self._blocks = P("r_jac"), P("blocks")
+        self._jt4, self._ds3 = P("jt")[:, :, None, :], P("ds")[:, :, None]
+        self._sqrt_w_s, self._mp, self._mv = P("sqrt_w_s"), P("mp"), P("mv")
+        self._blocks = P("blocks")
         # The Kronecker sum comes out of its product as (stage, stage, motor, motor); reordered into
         # a contiguous (stage, motor, stage, motor) buffer first, the add into the a-block of H is
         # a plain 2-D one: 17 µs for the three steps instead of 22 through a transposed 4-D view
@@ -101,26 +126,40 @@ class DenseQpAssembler:
         self._kron_aa = np.zeros((n, NM, n, NM))
         self._kron_aa2 = self._kron_aa.reshape(na, na)
         self._qp = DenseQp(h=self._h, g=P("g"), lb=P("lb_y"), ub=P("ub_y"), a_hard=self.a_hard,
-                           lb_hard=P("lb_hard"), ub_hard=P("ub_hard"), a_soft=P("a_soft"), lo_soft=P("lb_soft"),
+                           lb_hard=P("lb_hard"), ub_hard=P("ub_hard"), a_soft=self._a_soft, lo_soft=P("lb_soft"),
                            hi_soft=P("ub_soft"), w_soft=np.tile(P("w_sigma"), n))  # config weights: constant
+
+    def _lay_out(self) -> None:
+        """R and D from their stage pieces: C_theta[k, j]·Jt_k, −ds_k (C_xi is 1 below the
+        diagonal), sqrt(Ws) on the diagonal, C_theta[k, j]·Mp + C_v[k, j]·Mv."""
+        np.multiply(self._c_theta4, self._jt4, out=self._r_a)
+        # Above the diagonal that product is 0·Jt, -0.0 where Jt < 0; adding +0.0 makes it the
+        # +0.0 of casadi's structural zeros and changes no other entry (x + 0.0 = x).
+        np.add(self._r_a, 0.0, out=self._r_a)
+        np.negative(self._ds3, out=self._r_s, where=self._lower)
+        self._r_speed[:] = self._sqrt_w_s
+        np.multiply(self._c_theta_d, self._mp, out=self._b)
+        np.multiply(self._c_v_d, self._mv, out=self._b_v)
+        np.add(self._b, self._b_v, out=self._b)
+        np.copyto(self._d_a, self._b_toeplitz)
 
     def assemble(self, parts: np.ndarray) -> DenseQp:
         """The QP of the pieces ``parts`` (the output of ``qp_parts_function``).
 
-        The result views ``parts`` and the assembler's own Hessian buffer: it is valid until the
-        next call or until ``parts`` changes. A controller passes the same output buffer every
-        step, so the views are made once.
+        The result views ``parts`` and the assembler's own buffers: it is valid until the next
+        call or until ``parts`` changes. A controller passes the same output buffer every step,
+        so the views are made once.
         """
         if parts is not self._bound:
             if parts.shape != (self.parts_size,):
                 raise ValueError(f"parts: expected shape ({self.parts_size},), got {parts.shape}")
             self._bind(parts)
-        qp = self._qp
+        self._lay_out()
         np.matmul(self._r_jac.T, self._r_jac, out=self._h)
         np.matmul(self._kron_factors, self._blocks, out=self._kron)
         np.copyto(self._kron_aa, self._kron4)
         self._h_aa += self._kron_aa2
-        return qp
+        return self._qp
 
 
 def from_full_data(data: dict, n: int) -> DenseQp:
@@ -147,3 +186,23 @@ def from_full_data(data: dict, n: int) -> DenseQp:
     return DenseQp(h=c(h[:m, :m]), g=c(g[:m]), lb=c(lbx[:m]), ub=c(ubx[:m]), a_hard=c(a[:nh, :m]),
                    lb_hard=c(lba[:nh]), ub_hard=c(uba[:nh]), a_soft=c(a[nh:nh + ns, :m]), lo_soft=c(lba[nh + ns:]),
                    hi_soft=c(uba[nh:nh + ns]), w_soft=w_soft)
+
+
+def to_full_data(qp: DenseQp) -> dict[str, np.ndarray]:
+    """The full QP data (h, g, a, lba, uba, lbx, ubx, dense) of ``qp``: the slacks put back as
+    variables, in the layout of :meth:`~fmu_controller.mpc_problem.ProblemBuilder.qp_data_function`
+    (:func:`from_full_data` is its inverse). For a backend that takes the full QP (the qpOASES
+    rescue of the DAQP path), without building that casadi function, whose size grows with N³."""
+    m, nh, ns = qp.m, qp.a_hard.shape[0], qp.w_soft.shape[0]
+    h = np.zeros((m + ns, m + ns))
+    h[:m, :m] = qp.h
+    h[m:, m:] = np.diag(qp.w_soft * SIGMA_SCALE ** 2)
+    a = np.zeros((nh + 2 * ns, m + ns))
+    a[:nh, :m] = qp.a_hard
+    a[nh:nh + ns, :m] = a[nh + ns:, :m] = qp.a_soft
+    a[nh:nh + ns, m:] = -SIGMA_SCALE * np.eye(ns)
+    a[nh + ns:, m:] = SIGMA_SCALE * np.eye(ns)
+    inf = np.full(ns, np.inf)
+    return {"h": h, "g": np.concatenate([qp.g, np.zeros(ns)]), "a": a,
+            "lba": np.concatenate([qp.lb_hard, -inf, qp.lo_soft]), "uba": np.concatenate([qp.ub_hard, qp.hi_soft, inf]),
+            "lbx": np.concatenate([qp.lb, np.zeros(ns)]), "ubx": np.concatenate([qp.ub, inf])}

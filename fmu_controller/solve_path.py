@@ -25,12 +25,13 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from fmu_controller.blas_threads import SingleThreadedBlas
 from fmu_controller.compiled_function import CompiledVectorFunction
 from fmu_controller.mpc_config import MpcConfig
 from fmu_controller.mpc_problem import ProblemBuilder
 from fmu_controller.mpc_solver import CasadiQp, IpoptNlp, QpBackend, QpSolution
 from fmu_controller.qp_daqp import DaqpQp
-from fmu_controller.qp_dense import DenseQpAssembler
+from fmu_controller.qp_dense import DenseQp, DenseQpAssembler, to_full_data
 
 log = logging.getLogger(__name__)
 
@@ -50,6 +51,12 @@ def qp_data_function(n: int, dt: float) -> Any:
 def qp_parts_function(n: int, dt: float) -> Any:
     """The casadi function of the compact QP pieces (:func:`~fmu_controller.mpc_problem.qp_parts_layout`)."""
     return ProblemBuilder(n, dt).qp_parts_function()
+
+
+def compiled_qp_parts(n: int, dt: float) -> CompiledVectorFunction:
+    """:func:`qp_parts_function` compiled (from the bundle or the cache, else compiled now, with a
+    message: :class:`~fmu_controller.compiled_function.CompiledVectorFunction`)."""
+    return CompiledVectorFunction(qp_parts_function(n, dt), label=f"the QP pieces of horizon N = {n}")
 
 
 @functools.lru_cache(maxsize=4)
@@ -113,36 +120,41 @@ class FullQpPath:
 
 class DenseDaqpPath:
     """The compact QP pieces (compiled), the dense slack-free QP, DAQP; qpOASES on the full QP
-    for what DAQP cannot answer (e.g. a set of violated torque rows that does not settle)."""
+    (put together from the dense one) for what DAQP cannot answer (e.g. a set of violated torque
+    rows that does not settle). BLAS runs on one thread meanwhile (:mod:`fmu_controller.blas_threads`)."""
 
-    def __init__(self, config: MpcConfig, qp_data: Any) -> None:
+    def __init__(self, config: MpcConfig) -> None:
         n, dt = config.horizon, config.dt_s
         self.backend = DaqpQp(n, max_iter=config.qp_max_iter)
-        self.parts = CompiledVectorFunction(qp_parts_function(n, dt))
+        self.parts = compiled_qp_parts(n, dt)
         c_up, c_low = config.braking_gains_s()
         self.assembler = DenseQpAssembler(n, dt, np.array(c_up), np.array(c_low))
-        self.qp_data = qp_data
+        self._blas = SingleThreadedBlas()
         self._max_iter = config.qp_max_iter
         self._rescue: CasadiQp | None = None  # built at its first use
 
     def solve(self, p: np.ndarray, warm: WarmStart) -> tuple[QpSolution, SolveTimes]:
-        t_data = time.perf_counter()
-        qp = self.assembler.assemble(self.parts(p))
-        t_sol = time.perf_counter()
-        sol = self.backend.solve_dense(qp, warm[1], warm[2])
-        if not sol.success:
-            sol = self._rescue_solve(p, warm, sol)
+        with self._blas:
+            t_data = time.perf_counter()
+            qp = self.assembler.assemble(self.parts(p))
+            t_sol = time.perf_counter()
+            sol = self.backend.solve_dense(qp, warm[1], warm[2])
+            if not sol.success:
+                sol = self._rescue_solve(qp, warm, sol)
         return sol, (t_sol - t_data, time.perf_counter() - t_sol)
 
     def after_failure(self) -> None:
         pass  # DAQP keeps no state between solves; the rescue rebuilds itself
 
-    def _rescue_solve(self, p: np.ndarray, warm: WarmStart, failed: QpSolution) -> QpSolution:
+    def _rescue_solve(self, qp: DenseQp, warm: WarmStart, failed: QpSolution) -> QpSolution:
         log.debug("direct DAQP path failed (%s); solving with qpOASES", failed.return_status)
+        data = to_full_data(qp)
         if self._rescue is None:
-            h_sp, a_sp = self.qp_data.sparsity_out("h"), self.qp_data.sparsity_out("a")
+            import casadi as ca
+
+            h_sp, a_sp = (ca.Sparsity.dense(*data[k].shape) for k in ("h", "a"))  # qpOASES works dense anyway
             self._rescue = CasadiQp("qpoases", h_sp, a_sp, max_iter=self._max_iter)
-        sol = self._rescue.solve(full_qp_data(self.qp_data, p), *warm)
+        sol = self._rescue.solve(data, *warm)
         if not sol.success:
             self._rescue.rebuild()  # its hot start must not start from the failure
         return replace(sol, return_status=f"{failed.return_status}; qpOASES: {sol.return_status}")
@@ -156,14 +168,14 @@ def make_solve_path(config: MpcConfig, *, qp_backend: QpBackend | None = None) -
     if config.solver_mode == "nlp":
         parts = nlp_parts(n, dt)
         return NlpPath(IpoptNlp(parts["nlp"], parts["bounds"], max_iter=config.nlp_max_iter))
-    qp_data = qp_data_function(n, dt)
     if qp_backend is not None:
-        return FullQpPath(qp_data, qp_backend)
+        return FullQpPath(qp_data_function(n, dt), qp_backend)
     # H >= diag(w_a, w_s) (every other term is a Gram matrix): positive definite when both
     # weights are. Otherwise it can be singular, which DAQP cannot take: qpOASES can.
     definite = min(config.w_a) > 0.0 and config.w_s > 0.0
     if config.backend == "daqp" and definite:
-        return DenseDaqpPath(config, qp_data)
+        return DenseDaqpPath(config)
+    qp_data = qp_data_function(n, dt)
     name = config.backend
     if name == "daqp":
         name = "qpoases"

@@ -153,14 +153,14 @@ def linearization_compiled(h1: int, h2: int) -> CompiledVectorFunction:
     """:func:`linearization_function` run as its hand-written C (interpreted without a compiler)."""
     fn = linearization_function(h1, h2)
     source = c_source("torque_linearization.c", fn.name(), h1=h1, h2=h2, nx=NX, nnet=N_OUTPUTS)
-    return CompiledVectorFunction(fn, source=source, flags=PLAN_FLAGS)
+    return CompiledVectorFunction(fn, source=source, flags=PLAN_FLAGS, label="the torque networks' linearization")
 
 
 def plan_torque_compiled(n: int, h1: int, h2: int) -> CompiledVectorFunction:
     """:func:`plan_torque_function` run as its hand-written C (interpreted without a compiler)."""
     fn = plan_torque_function(n, h1, h2)
     source = c_source("torque_plan.c", fn.name(), h1=h1, h2=h2, nx=NX, nnet=N_OUTPUTS, np=n, nm=NMOT)
-    return CompiledVectorFunction(fn, source=source, flags=PLAN_FLAGS)
+    return CompiledVectorFunction(fn, source=source, flags=PLAN_FLAGS, label=f"the torque networks at {n} plan points")
 
 
 class CompiledTorqueNetworks:

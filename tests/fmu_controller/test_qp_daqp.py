@@ -16,11 +16,12 @@ from fmu_controller.mpc_problem import NM, SIGMA_SCALE
 from fmu_controller.mpc_result import MpcStatus
 from fmu_controller.mpc_solver import QpSolution
 from fmu_controller.qp_daqp import DaqpQp
-from fmu_controller.qp_dense import from_full_data
-from fmu_controller.solve_path import full_qp_data
+from fmu_controller.qp_dense import from_full_data, to_full_data
+from fmu_controller.solve_path import full_qp_data, qp_data_function
 from fmu_controller.torque_model import TorqueModel
 
 MODEL = TorqueModel.random(0)
+DENSE_FIELDS = ("h", "g", "lb", "ub", "a_hard", "lb_hard", "ub_hard", "a_soft", "lo_soft", "hi_soft", "w_soft")
 LOOSE = dict(theta_dot_max_rad_s=100.0, theta_ddot_max_rad_s2=100.0, tau_max_mnm=4.3, w_t=1e-2, posture_weight=1e2)
 
 
@@ -80,23 +81,34 @@ def test_daqp_answers_equal_qpoases_on_random_qps(config):
         assert slacks * SIGMA_SCALE > 1e-3  # the case really exercises the slacks
 
 
-def test_dense_assembly_is_the_casadi_qp():
+@pytest.mark.parametrize("n", [5, 10, 13])
+def test_dense_assembly_is_the_casadi_qp(n):
     rng = np.random.default_rng(2)
-    ctl = MpcController(MpcConfig(**LOOSE), MODEL)
+    ctl = MpcController(MpcConfig(**LOOSE, horizon=n), MODEL)
+    qp_data = qp_data_function(n, 0.01)
     theta, v = start_state()
     for _ in range(5):
         th, vv = theta + rng.normal(0.0, 0.3, NM), rng.normal(0.0, 2.0, NM)
         lin = tuple(np.asarray(x) for x in MODEL.linearize(th, vv))
-        z = np.concatenate([rng.normal(0.0, 2.0, 5 * 10), rng.uniform(0.0, 1.0, 10), np.zeros(60)])
+        z = np.concatenate([rng.normal(0.0, 2.0, 5 * n), rng.uniform(0.0, 1.0, n), np.zeros(6 * n)])
         p = ctl._parameters(th, vv, z, lin)
         path = ctl.solve_path
         dense = path.assembler.assemble(path.parts(p))
-        full = from_full_data(full_qp_data(path.qp_data, p), 10)
-        for name in ("h", "g", "lb", "ub", "a_hard", "lb_hard", "ub_hard", "a_soft", "lo_soft", "hi_soft", "w_soft"):
+        full = from_full_data(full_qp_data(qp_data, p), n)
+        for name in DENSE_FIELDS:
             got, want = getattr(dense, name), getattr(full, name)
             assert np.array_equal(np.isinf(got), np.isinf(want)), name
             fin = np.isfinite(want)
             assert np.allclose(got[fin], want[fin], rtol=1e-12, atol=1e-12 * (1.0 + np.max(np.abs(want[fin])))), name
+        # The full QP put back together from the dense one is the casadi QP's, slacks included.
+        back = to_full_data(dense)
+        for name, want in full_qp_data(qp_data, p).items():
+            want = want.full() if name in ("h", "a") else want.full().ravel()  # casadi's vectors are columns
+            assert back[name].shape == want.shape and np.array_equal(np.isinf(back[name]), np.isinf(want)), name
+            fin = np.isfinite(want)
+            assert np.allclose(back[name][fin], want[fin], rtol=1e-12,
+                               atol=1e-12 * (1.0 + np.max(np.abs(want[fin])))), name
+        assert all(np.array_equal(getattr(from_full_data(back, n), f), getattr(dense, f)) for f in DENSE_FIELDS)
 
 
 def test_screened_rows_hold_everywhere_in_the_box():

@@ -20,6 +20,7 @@ from fmu_controller.mpc import MpcController
 from fmu_controller.mpc_config import MpcConfig
 from fmu_controller.mpc_result import MpcResult, MpcStatus
 from fmu_controller.mpc_solver import CasadiQp, QpSolution
+from fmu_controller.solve_path import qp_data_function
 from plant_models import kinematics as K
 from plant_models.plant_params import PlantParams
 from plant_models.transmission import TendonPlant
@@ -74,7 +75,8 @@ class SlowBackend:
 
 
 def _real_backend(ctl: MpcController) -> CasadiQp:
-    h_sp, a_sp = ctl._qp_data.sparsity_out("h"), ctl._qp_data.sparsity_out("a")
+    qp_data = qp_data_function(ctl.n, ctl.config.dt_s)
+    h_sp, a_sp = qp_data.sparsity_out("h"), qp_data.sparsity_out("a")
     return CasadiQp(ctl.config.backend, h_sp, a_sp, max_iter=ctl.config.qp_max_iter)
 
 
