@@ -25,7 +25,10 @@ no-op (``plant_models.fixed_step``).
 
 from __future__ import annotations
 
+import contextlib
+import logging
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 from pythonfmu import Boolean, Fmi2Causality, Fmi2Slave, Fmi2Variability, Integer, Real, String
@@ -57,6 +60,22 @@ _PLAN_THETA_DOT = slice(_INDEX[plan_theta_dot_name(MOTOR_NAMES[0], 1)],
                         _INDEX[plan_theta_dot_name(MOTOR_NAMES[0], 1)] + N_MOTORS * (PLAN_POINTS - 1))
 assert _INDEX[plan_theta_name(MOTOR_NAMES[-1], PLAN_POINTS - 1)] == _PLAN_THETA.stop - 1
 assert _INDEX[plan_theta_dot_name(MOTOR_NAMES[-1], PLAN_POINTS - 1)] == _PLAN_THETA_DOT.stop - 1
+
+
+@contextlib.contextmanager
+def _forwarded_to_fmu_log(slave: Fmi2Slave) -> Iterator[None]:
+    """The controller package's log records (warnings, as its compile notices) also go to the FMU
+    log for the block, with status ok: an importer that shows FMU logs but not this interpreter's
+    logging sees them there (the fmpy master of ``cosim run`` shows the logging itself, live, and
+    keeps FMU log messages of status ok out of its output)."""
+    handler = logging.Handler()
+    handler.emit = lambda record: slave.log(record.getMessage(), Fmi2Status.ok)
+    logger = logging.getLogger("fmu_controller")
+    logger.addHandler(handler)
+    try:
+        yield
+    finally:
+        logger.removeHandler(handler)
 
 
 class TendonMpc(Fmi2Slave):
@@ -124,7 +143,8 @@ class TendonMpc(Fmi2Slave):
             except TorqueModelFileError as exc:  # name the FMU parameter, like config_from_parameters
                 raise TorqueModelFileError(f"parameter model_file: {exc}") from exc
             supervisor = supervisor_from_parameters(self._params)
-            self._controller = MpcController(config, model, supervisor=supervisor)
+            with _forwarded_to_fmu_log(self):  # e.g. a horizon compiled on its first use: say so
+                self._controller = MpcController(config, model, supervisor=supervisor)
         except (ControllerError, ValueError, ImportError) as exc:  # ImportError: a backend's package missing
             self._rejected = f"TendonMpc initialization rejected: {exc}"
             reject_initialization(self, self._rejected)  # the call fails (fmi2Error): see plant_models.fmi_failure

@@ -25,6 +25,7 @@ from cosim.core.master import run_system
 from cosim.paper.scenarios import start_posture_rad, system_path
 from cosim.core.system import load_system
 from fmu_controller.controller_spec import CONTROLLER_INPUTS, CONTROLLER_OUTPUTS
+from fmu_controller.mpc_build import BUNDLED_HORIZONS
 from plant_models.params import MOTOR_NAMES, THETA_MAX_RAD
 
 pytestmark = pytest.mark.reliability
@@ -147,7 +148,8 @@ def test_the_fmu_ships_its_compiled_step_functions_and_needs_no_compiler(project
     with zipfile.ZipFile(project_fmus / "TendonMpc.fmu") as zf:
         shipped = [n for n in zf.namelist() if n.startswith("resources/fmu_controller/compiled/")]
         zf.extractall(tmp_path / "fmu")
-    assert len(shipped) == 4 and all(n.endswith(".so") for n in shipped)
+    # the networks' linearization, and per bundled horizon the QP pieces, the answer check, the plan's torques
+    assert len(shipped) == 1 + 3 * len(BUNDLED_HORIZONS) and all(n.endswith(".so") for n in shipped)
     cache = tmp_path / "empty-cache"
     probe = ("from fmu_controller.mpc import precompile\n"
              "print([str(f.library) if f.compiled else f.reason for f in precompile()])")
@@ -158,7 +160,7 @@ def test_the_fmu_ships_its_compiled_step_functions_and_needs_no_compiler(project
     assert done.returncode == 0, done.stderr
     libraries = ast.literal_eval(done.stdout.strip())
     bundled = tmp_path / "fmu" / "resources" / "fmu_controller" / "compiled"
-    assert [Path(p).parent for p in libraries] == [bundled] * 4  # loaded from the FMU, nothing compiled
+    assert [Path(p).parent for p in libraries] == [bundled] * len(shipped)  # loaded from the FMU, nothing compiled
     assert not cache.exists()
     # the shipped libraries are not code of their own: the extracted package digests as the manifest says,
     # so the shared-interpreter conflict check accepts a process that imported it from the FMU
