@@ -76,12 +76,13 @@ def _build(args: argparse.Namespace) -> int:
             print(f"  {p}")
         total += len(o.problems)
     from fmu_controller.compiled_function import default_cache_dir
-    from fmu_controller.mpc import precompile
+    from fmu_controller.mpc_build import BUNDLED_HORIZONS, precompile
 
     compiled = precompile()  # already compiled by the build, which ships them in TendonMpc.fmu
     missing = [f for f in compiled if not f.compiled]
     state = "compiled" if not missing else f"{len(missing)} interpreted ({missing[0].reason})"
-    print(f"controller step functions: {state} (in TendonMpc.fmu; cache {default_cache_dir()})")
+    print(f"controller step functions of N = {', '.join(map(str, BUNDLED_HORIZONS))}: {state} (in TendonMpc.fmu); "
+          f"other horizons compile on first use into the cache {default_cache_dir()}")
     return min(total, _MAX_EXIT)
 
 
@@ -212,9 +213,14 @@ def _train(args: argparse.Namespace) -> int:
 
 def _bench(args: argparse.Namespace) -> int:
     from cosim.tools.bench import run_bench
+    from cosim.tools.bench_horizons import parse_horizons
 
+    try:
+        horizons = () if args.horizons is None else parse_horizons(args.horizons, name="--horizons")
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
     run_bench(args.out, steps=args.steps, fmu_dir=None if args.quick else args.fmu_dir,
-              train_data=None if args.quick else args.data, echo=print)
+              train_data=None if args.quick else args.data, horizons=horizons, echo=print)
     return 0
 
 

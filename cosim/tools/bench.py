@@ -33,6 +33,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from cosim.tools.bench_horizons import check_horizons, format_horizons, time_horizons
 from cosim.tools.bench_system import CLOSED_LOOP_S, CLOSED_LOOP_TEST, fmu_closed_loop, training_time
 from cosim.core.paths import DEFAULT_FMU_DIR
 
@@ -156,26 +157,32 @@ def run_bench(out_path: str | Path, *, steps: int = 300, nlp_steps: int = 100, w
               backends: Sequence[str] = DEFAULT_BACKENDS, measure_rss: bool = True,
               model_path: str | Path | None = None, fmu_dir: str | Path | None = None,
               closed_loop_s: float | None = None, train_data: str | Path | None = None,
-              echo: Callable[[str], None] = print) -> dict[str, Any]:
+              horizons: Sequence[int] = (), echo: Callable[[str], None] = print) -> dict[str, Any]:
     """Measure the MPC step per backend and the NLP reference, and the system-level numbers; write
     JSON to ``out_path``; return it.
 
     ``steps`` per RTI configuration (``nlp_steps`` for ipopt), of which the first ``warmup_steps``
     are not counted. ``fmu_dir``: run the ``closed_loop_s`` FMU closed loop with the FMUs there
     (built there first if missing); None: not run. ``train_data``: time the training on that data
-    set (collected first if missing); None: not run. ``echo`` receives progress and the table.
+    set (collected first if missing); None: not run. ``horizons``: also time the default backend at
+    these horizons N (5..40, :mod:`cosim.tools.bench_horizons`). ``echo`` receives progress and the table.
     JSON keys: default_backend, model, settings, mpc_step_us {row: {median, p90, p99, max}},
     nlp_reference_step_us {median, p99}, speedup_vs_nlp, aims, machine, loops (per row: wall
     time, final xi, statuses, active-set counts), in_process_loop_wall_s, fmu_closed_loop,
-    training, and OTHER_KEYS (None where not measured).
-    Raises ValueError for step counts that leave nothing to measure.
+    training, mpc_step_us_by_horizon {"N": {median, p90, p99, max}} (None without ``horizons``),
+    and OTHER_KEYS (None where not measured).
+    Raises ValueError for step counts that leave nothing to measure, or a horizon out of range.
     """
     _check_counts(steps=steps, nlp_steps=nlp_steps, warmup_steps=warmup_steps, backends=backends)
+    horizons = check_horizons(horizons)
     model, model_name = _load_model(model_path)
     base = bench_config()
     default_backend = base.backend
     step_us, nlp_stats, loops = _time_steps(model, backends, steps=steps, nlp_steps=nlp_steps,
                                             warmup_steps=warmup_steps, echo=echo)
+    by_horizon = (time_horizons(model, horizons, steps=steps, warmup_steps=warmup_steps,
+                                config_of=lambda n: bench_config(horizon=n), stats_of=_stats_us, echo=echo)
+                  if horizons else None)
     ref_row = default_backend if default_backend in step_us else next(iter(step_us))
     speedup = nlp_stats["median"] / step_us[ref_row]["median"]
     default_loop = loops[ref_row]
@@ -188,6 +195,7 @@ def run_bench(out_path: str | Path, *, steps: int = 300, nlp_steps: int = 100, w
                      "velocity_anchor": base.velocity_anchor, "steps": steps, "nlp_steps": nlp_steps,
                      "warmup_steps": warmup_steps},
         "mpc_step_us": step_us,
+        "mpc_step_us_by_horizon": by_horizon,
         "nlp_reference_step_us": {"median": nlp_stats["median"], "p99": nlp_stats["p99"]},
         "speedup_vs_nlp": speedup,
         "machine": machine_info(),
@@ -292,6 +300,7 @@ def format_table(result: dict[str, Any]) -> list[str]:
     n = result["nlp_reference_step_us"]
     lines.append(f"{'nlp (ipopt) reference':24s} {n['median']:9.0f} {'':>9s} {n['p99']:9.0f}")
     lines.append(f"speedup of the default backend over the NLP reference (medians): {result['speedup_vs_nlp']:.1f}x")
+    lines.extend(format_horizons(result.get("mpc_step_us_by_horizon") or {}))
     if result.get("controller_peak_rss_mb") is not None:
         lines.append(f"controller-only peak RSS: {result['controller_peak_rss_mb']:.0f} MB")
     loop = result.get("fmu_closed_loop")
