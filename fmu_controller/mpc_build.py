@@ -27,10 +27,11 @@ from plant_models import params as P
 POSTURE_TABLE_POINTS = 161
 #: Horizons whose compiled step functions ``cosim build`` ships in TendonMpc.fmu; any other
 #: horizon compiles on first use into the cache (with a message). Measured on the shared 2-core
-#: machine (load 4-6): the QP pieces of N = 20, 30, 40 compile in 5.5, 16 and 35 s and add 0.14,
-#: 0.24 and 0.38 MB to the FMU (compressed); the answer checks and plan torques a few seconds
-#: and 0.1 MB together.
-BUNDLED_HORIZONS: tuple[int, ...] = (10, 20, 30, 40)
+#: machine (load 0.7-0.9): the QP pieces of N = 20, 30, 40 compile in 3.5, 9.1 and 20 s and add
+#: 0.5, 1.0 and 1.6 MB to the FMU (stored uncompressed), their answer checks 1-3 s and 0.2-0.35 MB.
+#: N = 40 would double a cold build (49 s with it, 6.6 s with N = 10 alone) for the largest
+#: horizon of the range, which then compiles on its first use instead.
+BUNDLED_HORIZONS: tuple[int, ...] = (10, 20, 30)
 
 
 class TorqueLinearizer(Protocol):

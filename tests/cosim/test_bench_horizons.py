@@ -71,18 +71,21 @@ def test_the_bench_times_each_horizon_on_a_controller_of_that_horizon(tmp_path, 
 
 
 def test_cosim_run_shows_the_compile_of_a_new_horizon_with_its_cache(project_fmus, tmp_path):
+    """On stderr as the user sees it (live, from the controller's logging) and in the FMU log."""
     cache = tmp_path / "cold-cache"
     (tmp_path / "test1.toml").write_text((REPO_ROOT / "systems" / "test1.toml").read_text())
     for fmu in ("TendonMpc.fmu", "MicroIgesPlant.fmu"):  # found next to the system file
         (tmp_path / fmu).symlink_to(project_fmus / fmu)
     env = dict(os.environ, TENDON_MPC_CACHE_DIR=str(cache), PYTHONPATH=str(REPO_ROOT))
-    cmd = [sys.executable, "-m", "cosim", "run", str(tmp_path / "test1.toml"), "--out", str(tmp_path / "run"),
+    cmd = [sys.executable, "-m", "cosim", "-v", "run", str(tmp_path / "test1.toml"), "--out", str(tmp_path / "run"),
            "--stop-time", "0.05", "--set", "controller.N=5"]
     done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600, cwd=tmp_path)
     assert done.returncode == 0, done.stderr
-    lines = done.stderr.splitlines()
+    lines = [line for line in done.stderr.splitlines() if line.startswith("WARNING fmu_controller.")]
     start = [i for i, line in enumerate(lines) if "compiling the QP pieces of horizon N = 5" in line]
     end = [i for i, line in enumerate(lines) if re.search(r"compiled the QP pieces of horizon N = 5 in \d+\.\d s", line)]
     assert len(start) == len(end) == 1 and start[0] < end[0], done.stderr
     assert f"(cache: {cache})" in lines[start[0]] and f"(cache: {cache})" in lines[end[0]]
     assert any(p.name.startswith("mpc_qp_parts_") for p in cache.iterdir())
+    # The FMU's own log has them too (status OK: the master shows those only with -v, as DEBUG).
+    assert any("controller [OK] compiling the QP pieces of horizon N = 5" in line for line in done.stderr.splitlines())
