@@ -25,7 +25,10 @@ no-op (``plant_models.fixed_step``).
 
 from __future__ import annotations
 
+import contextlib
+import logging
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 from pythonfmu import Fmi2Causality, Fmi2Slave, Fmi2Variability, Real
@@ -67,6 +70,22 @@ def _initial_value(variable) -> float | int | bool | str:
     return OUTPUT_START_VALUES.get(variable.name, _ZERO[variable.type])
 
 
+@contextlib.contextmanager
+def _forwarded_to_fmu_log(slave: Fmi2Slave) -> Iterator[None]:
+    """The controller package's log records (warnings, as its compile notices) also go to the FMU
+    log for the block, with status ok: an importer that shows FMU logs but not this interpreter's
+    logging sees them there (the fmpy master of ``cosim run`` shows the logging itself, live, and
+    keeps FMU log messages of status ok out of its output)."""
+    handler = logging.Handler()
+    handler.emit = lambda record: slave.log(record.getMessage(), Fmi2Status.ok)
+    logger = logging.getLogger("fmu_controller")
+    logger.addHandler(handler)
+    try:
+        yield
+    finally:
+        logger.removeHandler(handler)
+
+
 class TendonMpc(Fmi2Slave):
     author = "tendon-mpc-cosim"
     description = "Nonlinear MPC (real-time iteration) for the Micro-IGES tendon-driven surgical tool"
@@ -105,7 +124,8 @@ class TendonMpc(Fmi2Slave):
             except TorqueModelFileError as exc:  # name the FMU parameter, like config_from_parameters
                 raise TorqueModelFileError(f"parameter model_file: {exc}") from exc
             supervisor = supervisor_from_parameters(self._values)
-            self._controller = MpcController(config, model, supervisor=supervisor)
+            with _forwarded_to_fmu_log(self):  # e.g. a horizon compiled on its first use: say so
+                self._controller = MpcController(config, model, supervisor=supervisor)
         except (ControllerError, ValueError, ImportError) as exc:  # ImportError: a backend's package missing
             self._rejected = f"TendonMpc initialization rejected: {exc}"
             reject_initialization(self, self._rejected)  # the call fails (fmi2Error): see plant_models.fmi_failure
