@@ -29,8 +29,8 @@ Gauss-Newton (real-time iteration): P(theta_k) and P_d(xi_k) are linearized at t
 given linearization point (a_bar, s_bar), usually the shifted previous solution; every other term
 is already quadratic. P_d and dP_d/dxi at that point's xi_k come in as parameters (``p_d``,
 ``dp_d``), evaluated by the path itself (:mod:`plant_models.paths`): the QP functions hold no
-path, so a new path needs no new compiled code. The NLP keeps the exact P and P_d (the path's
-casadi form) and the same linearized torque.
+path, so a new path needs no new compiled code. The NLP (:mod:`fmu_controller.mpc_nlp`) keeps the exact P and
+P_d (the path's casadi form) and the same linearized torque.
 
 Everything per step enters through one flat parameter vector (layout: :func:`parameter_layout`), so
 one casadi call returns all QP data.
@@ -46,7 +46,6 @@ from fmu_controller.mpc_config import MpcConfig
 from plant_models import kinematics as K
 from plant_models import params as P
 from plant_models.layout import Layout
-from plant_models.paths.base import TipPath
 
 NM, NT = P.N_MOTORS, P.N_TORQUES
 #: The slack enters the solvers as sigma / SIGMA_SCALE (µN·m when 1e-3): with Wsigma = 1e6 the
@@ -357,36 +356,6 @@ class ProblemBuilder:
             raise ValueError(f"qp parts: layout names {missing} have no expression")
         flat = ca.vertcat(*[ca.densify(pieces[name]) for name in layout])
         return ca.Function("mpc_qp_parts", [self.p], ca.cse([flat]), ["p"], ["parts"])
-
-    def nlp(self, path: TipPath) -> dict:
-        """The NLP dict for ``casadi.nlpsol`` (x = z, p = the parameter vector; its ``p_d``, ``dp_d``
-        unused) on the exact ``path``, and its bounds function.
-
-        A closed-form path (``path.sx_form``) is written into the SX graph of the QP's terms. A path
-        from points looks its segment up at run time, which needs MX: the SX terms are then called
-        from an MX graph (an SX graph would hold every segment, and build for minutes; on the
-        circle the MX graph solved 65x slower per step, measured, so the closed-form paths keep SX).
-        """
-        ca, n = self.ca, self.n
-        self._g = self._parts()
-        g = self._g
-        h_rest, g_rest, a_mat, lba, uba, lbx, ubx = self._quadratic_rest()
-        z = ca.SX.sym("z", self.nz)
-        a_m = ca.reshape(z[:NM * n], NM, n)
-        theta, xi = self._states(a_m, z[NM * n:NM * n + n])
-        tips = ca.horzcat(*[ca.vertcat(*K.tip_position(theta[:, k], K.casadi_ops())) for k in range(n)])
-        quadratic = 0.5 * ca.mtimes([z.T, h_rest, z]) + ca.dot(g_rest, z)
-        bounds = ca.Function("mpc_nlp_bounds", [self.p], [lba, uba, lbx, ubx], ["p"], ["lba", "uba", "lbx", "ubx"])
-        x, p, rows, wp = z, self.p, ca.mtimes(a_mat, z), g["w_p"]
-        if not path.sx_form:
-            inner = ca.Function("mpc_nlp_terms", [z, self.p], [quadratic, tips, xi, wp, rows])
-            x, p = ca.MX.sym("z", self.nz), ca.MX.sym("p", self.layout.size)
-            quadratic, tips, xi, wp, rows = inner(x, p)
-        track = 0
-        for k in range(n):
-            e = tips[:, k] - path.casadi_reference(xi[k])[0]
-            track += 0.5 * ca.dot(e, wp * e)
-        return {"nlp": {"x": x, "p": p, "f": track + quadratic, "g": rows}, "bounds": bounds}
 
 
 def row_count(n: int) -> int:

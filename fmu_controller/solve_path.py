@@ -28,6 +28,7 @@ import numpy as np
 from fmu_controller.blas_threads import SingleThreadedBlas
 from fmu_controller.compiled_function import CompiledVectorFunction
 from fmu_controller.mpc_config import MpcConfig
+from fmu_controller.mpc_nlp import NlpBuilder
 from fmu_controller.mpc_problem import ProblemBuilder
 from fmu_controller.mpc_solver import CasadiQp, IpoptNlp, QpBackend, QpSolution
 from fmu_controller.qp_daqp import DaqpQp
@@ -63,7 +64,7 @@ def compiled_qp_parts(n: int, dt: float) -> CompiledVectorFunction:
 @functools.lru_cache(maxsize=4)
 def nlp_parts(n: int, dt: float, path: TipPath) -> dict:
     """The exact NLP of horizon ``n`` on ``path`` (:meth:`~fmu_controller.mpc_problem.ProblemBuilder.nlp`)."""
-    return ProblemBuilder(n, dt).nlp(path)
+    return NlpBuilder(n, dt).nlp(path)
 
 
 def full_qp_data(qp_data: Any, p: np.ndarray) -> dict[str, Any]:

@@ -180,3 +180,29 @@ def test_the_parts_of_cosim_import_one_way():
 def test_the_core_needs_no_controller():
     assert [f"{m} imports {d}" for m, deps in _graph().items() if m.startswith("cosim.core")
             for d in deps if d.startswith("fmu_controller")] == []
+
+
+#: The size a module and a function may have (the house rule: small modules named for what they do).
+MAX_MODULE_LINES, MAX_FUNCTION_LINES = 400, 60
+
+
+def _sources() -> list[Path]:
+    return sorted(p for pkg in PACKAGES for p in (ROOT / pkg).rglob("*.py"))
+
+
+def test_no_module_is_longer_than_the_house_rule():
+    long = {str(p.relative_to(ROOT)): n for p in _sources()
+            if (n := len(p.read_text().splitlines())) > MAX_MODULE_LINES}
+    assert long == {}, f"modules above {MAX_MODULE_LINES} lines: split them by role"
+
+
+def test_no_function_is_longer_than_the_house_rule_without_a_reason():
+    """A longer function says why in its docstring ("Long because ...")."""
+    long = []
+    for p in _sources():
+        for node in ast.walk(ast.parse(p.read_text())):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                lines = node.end_lineno - node.lineno + 1
+                if lines > MAX_FUNCTION_LINES and "Long because" not in (ast.get_docstring(node) or ""):
+                    long.append(f"{p.relative_to(ROOT)}:{node.lineno} {node.name} ({lines} lines)")
+    assert long == []
