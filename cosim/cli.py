@@ -1,5 +1,5 @@
 """Command line: ``python -m cosim build | check | run | table2 | demo | collect | train | bench | emulate |
-hil-key | sweep | export-ssp | hil-soak``
+hil-key | sweep | held-out | export-ssp | hil-soak``
 (also installed as ``tendon-cosim``). This module parses and maps errors to exit codes; each
 command's handler is in :mod:`cosim.cli_commands`.
 
@@ -42,6 +42,10 @@ command's handler is in :mod:`cosim.cli_commands`.
   sweep or weight tuning, one co-simulation process per task on Dask (:mod:`cosim.tools.sweep`);
   results.csv/.png (and tuning.md/.json) in DIR (default ``runs/sweeps/<name>``), resumable;
   exit 0 when every run completed (tuning: a feasible best was found), else 1.
+- ``held-out [--weights [LABEL:]w_p=V,...] [--paths N] [--seed S] [--out DIR] [--stop-time S]``: the
+  two scenarios and N seeded random paths with the paper's weights and each given set
+  (:mod:`cosim.tools.sweep.held_out`); held_out.{csv,md,json,png}; exit 0 when every given set
+  meets the target (0 violations, errors no worse than the paper's weights), 1 when one misses it.
 - ``export-ssp [--test N] [--out build/TendonMpc.ssp] [--fmu-dir DIR]``: the scenario as an SSP
   archive with its HIL variant (:mod:`cosim.tools.ssp_export`).
 - ``hil-soak [--out results/hil_soak] [--quick] [--scenarios a,b,...] [--fmu-dir DIR] [--timeout S]
@@ -93,6 +97,7 @@ def _parser() -> argparse.ArgumentParser:
     _add_emulate(sub)
     _add_hil_key(sub)
     _add_sweep(sub)
+    _add_held_out(sub)
     _add_hil_soak(sub)
     _add_export_ssp(sub)
     return ap
@@ -247,6 +252,23 @@ def _add_sweep(sub: argparse._SubParsersAction) -> None:
                     help="an existing Dask scheduler (default: a local cluster)")
     sw.add_argument("--workers", type=int, default=2, help="local cluster worker processes (2)")
     sw.add_argument("--fmu-dir", type=Path, default=DEFAULT_FMU_DIR, help="where FMUs are looked up")
+
+
+def _add_held_out(sub: argparse._SubParsersAction) -> None:
+    """``held-out``'s arguments (numbers as text: the library names a bad one)."""
+    h = sub.add_parser("held-out", help="paths the tuning never saw, with the paper's weights and with others")
+    h.add_argument("--weights", action="append", default=[], metavar="[LABEL:]w_p=V,w_s=V,...",
+                   help="a weight set beside the paper's (repeatable)")
+    h.add_argument("--paths", default="6", help="seeded random held-out paths beside the two scenarios (6)")
+    h.add_argument("--seed", default="0", help="the seed of the held-out paths (0)")
+    h.add_argument("--out", type=Path, default=Path("runs/held_out"), help="output folder (runs/held_out)")
+    h.add_argument("--stop-time", default=None, dest="stop_time_s", help="stop every run at S s (default: its path's end)")
+    h.add_argument("--no-scenarios", action="store_false", dest="scenarios",
+                   help="only the random paths, without systems/ellipse_offcentre and suture_zigzag")
+    h.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT",
+                   help="an existing Dask scheduler (default: a local cluster)")
+    h.add_argument("--workers", default="2", help="local cluster worker processes (2)")
+    h.add_argument("--fmu-dir", type=Path, default=DEFAULT_FMU_DIR, help="where FMUs are looked up")
 
 
 def _add_hil_soak(sub: argparse._SubParsersAction) -> None:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import json
 import logging
 import sys
 from pathlib import Path
@@ -48,6 +49,30 @@ def _sweep(args: argparse.Namespace) -> int:
         print(f"wrote {t.md_path}, {t.json_path}, {t.csv_path}, {t.png_path}")
         return 0 if t.chosen is not None else 1
     return 0 if result.n_failed == 0 else 1
+
+
+def _held_out(args: argparse.Namespace) -> int:
+    from cosim.tools.sweep.held_out import parse_number, parse_weights, run_held_out
+    from cosim.tools.sweep.held_out_report import write_held_out
+
+    weights = [parse_weights(w) for w in args.weights]
+    paths, seed = parse_number(args.paths, "--paths", whole=True), parse_number(args.seed, "--seed", whole=True)
+    workers = parse_number(args.workers, "--workers", whole=True, low=1)
+    stop = None if args.stop_time_s is None else parse_number(args.stop_time_s, "--stop-time", low=1e-9,
+                                                                   what="a positive number of seconds")
+
+    def done(r) -> None:
+        print(f"{r.key} {r.system.stem}: {'cached' if r.cached else r.status.splitlines()[0][:120]} "
+              f"({r.wall_time_s:.0f} s)", flush=True)
+
+    run = run_held_out(weights, paths=int(paths), seed=int(seed), out_dir=args.out, fmu_dir=args.fmu_dir,
+                       stop_time_s=stop, scenarios=args.scenarios, scheduler=args.scheduler, workers=int(workers),
+                       on_done=done)
+    files = write_held_out(run)
+    print(files["md"].read_text())
+    print("wrote " + ", ".join(str(f) for f in files.values()))
+    verdict = json.loads(files["json"].read_text())["verdict"]
+    return 0 if all(v["meets_target"] is not False for v in verdict.values()) else 1
 
 
 def _hil_soak(args: argparse.Namespace) -> int:
@@ -334,4 +359,4 @@ COMMANDS: Mapping[str, Callable[[argparse.Namespace], int]] = {
     "build": _build, "variables": _variables, "check": _check, "run": _run, "table2": _table2, "demo": _demo,
     "collect": _collect, "train": _train,
     "bench": _bench, "emulate": _emulate, "hil-key": _hil_key, "sweep": _sweep,
-    "export-ssp": _export_ssp, "hil-soak": _hil_soak}
+    "held-out": _held_out, "export-ssp": _export_ssp, "hil-soak": _hil_soak}

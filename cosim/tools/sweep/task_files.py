@@ -1,4 +1,4 @@
-"""The files a sweep task carries: the FMUs and schedule CSVs its system names, content-addressed.
+"""The files a sweep task carries: the FMUs, schedule CSVs and waypoint CSVs its system names, content-addressed.
 
 A worker may run on another machine: nothing it does may refer to the client's disk. The client
 reads each file its systems name once and calls it by the SHA-256 of its bytes
@@ -54,7 +54,7 @@ def system_files(system: Path, fmu_dir: Path) -> dict[str, Path]:
     """The files ``system`` names, ``{name as written in its TOML: the client's file}``.
 
     FMUs are resolved as :func:`cosim.core.system.load_system` does (next to the file, else in
-    ``fmu_dir``); schedule CSVs next to the file. Raises SweepConfigError for a name that cannot
+    ``fmu_dir``); schedule CSVs and a component's ``path_file`` next to the file. Raises SweepConfigError for a name that cannot
     be laid out in a worker's folder (absolute, or leaving it with '..'), ConfigError for a
     system that does not load.
     """
@@ -68,6 +68,10 @@ def system_files(system: Path, fmu_dir: Path) -> dict[str, Path]:
             files[_portable(system, f"components.{name}.fmu", cdoc["fmu"])] = comp.fmu
         elif isinstance(comp, ScheduleComponent) and comp.source is not None:
             files[_portable(system, f"components.{name}.schedule", cdoc["schedule"])] = comp.source
+        path_file = cdoc.get("parameters", {}).get("path_file")
+        if isinstance(comp, FmuComponent) and isinstance(path_file, str) and path_file:
+            # a waypoint path is read by the controller at initialization, relative to the system file
+            files[_portable(system, f"components.{name}.parameters.path_file", path_file)] = system.parent / path_file
     return files
 
 

@@ -132,20 +132,28 @@ class FileStore:
 
 def make_tasks(cfg: SweepConfig, parameter_sets: Sequence[Mapping[str, ParamValue]], fmu_dir: Path,
                store: FileStore, *, keep_trajectory: bool = True) -> list[TaskSpec]:
-    """One task per (system, parameter set), system-major; duplicates (same key) once. The files
-    the systems name are hashed into ``store``."""
+    """One task per (system, parameter set) of the sweep ``cfg`` (:func:`tasks_for`)."""
+    return tasks_for(cfg.systems, parameter_sets, fmu_dir, store, stop_time_s=cfg.stop_time_s,
+                     timeout_s=cfg.timeout_s, keep_trajectory=keep_trajectory)
+
+
+def tasks_for(systems: Sequence[Path], parameter_sets: Sequence[Mapping[str, ParamValue]], fmu_dir: Path,
+              store: FileStore, *, stop_time_s: float | None = None, timeout_s: float | None = None,
+              keep_trajectory: bool = True) -> list[TaskSpec]:
+    """One task per (system, parameter set), parameter-set-major; duplicates (same key) once. The
+    files the systems name are hashed into ``store``."""
     layouts = {}
-    for system in cfg.systems:
+    for system in systems:
         files = {name: store.add(path) for name, path in system_files(system, Path(fmu_dir)).items()}
         layouts[system] = (Path(system).read_text(), files)
     specs: dict[str, TaskSpec] = {}
     for params in parameter_sets:
-        for system in cfg.systems:
+        for system in systems:
             text, files = layouts[system]
-            key = task_key(text, files, params, cfg.stop_time_s)
+            key = task_key(text, files, params, stop_time_s)
             specs.setdefault(key, TaskSpec(key=key, system=Path(system), system_text=text, files=files,
-                                           parameters=dict(params), stop_time_s=cfg.stop_time_s,
-                                           timeout_s=cfg.timeout_s, keep_trajectory=keep_trajectory))
+                                           parameters=dict(params), stop_time_s=stop_time_s,
+                                           timeout_s=timeout_s, keep_trajectory=keep_trajectory))
     return list(specs.values())
 
 
