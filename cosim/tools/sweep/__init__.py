@@ -16,7 +16,9 @@ The parts, in the order a sweep uses them:
 - :mod:`~cosim.tools.sweep.objectives`: what a tuning trial is judged by (the paper's tests);
 - :mod:`~cosim.tools.sweep.tuning`: the ``[tune]`` search (optuna, resumable) and
   :mod:`~cosim.tools.sweep.tuning_report`: its front, chosen point and report;
-- :mod:`~cosim.tools.sweep.run`: :func:`run_sweep`, all of it for one sweep file.
+- :mod:`~cosim.tools.sweep.run`: :func:`run_sweep`, all of it for one sweep file;
+- :mod:`~cosim.tools.sweep.held_out_paths`, :mod:`~cosim.tools.sweep.held_out` and
+  :mod:`~cosim.tools.sweep.held_out_report`: a weight set on seeded paths the tuning never saw.
 
 The names below are re-exported lazily (:mod:`cosim.core.lazy`).
 """
