@@ -46,3 +46,15 @@ def test_a_bad_presets_file_is_reported_with_its_key(tmp_path, monkeypatch):
     monkeypatch.setattr(weight_presets, "PRESETS_FILE", path)
     with pytest.raises(MpcConfigError, match=r"\[fast\]: expected the keys"):
         MpcConfig(weights="fast")
+
+
+def test_every_shipped_preset_loads_and_configures_a_controller():
+    names = weight_presets.preset_names()
+    assert names[0] == "paper" and len(names) == len(set(names))
+    for name in names[1:]:
+        weights = weight_presets.preset(name)
+        assert weights and set(weights) <= set(weight_presets.PRESET_FIELDS)
+        cfg = MpcConfig(weights=name)
+        for field, value in weights.items():  # each weight the preset names is the one configured
+            configured = getattr(cfg, field)
+            assert (configured == value) if not isinstance(configured, tuple) else set(configured) == {value}
