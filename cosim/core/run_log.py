@@ -119,6 +119,8 @@ class RunStatusFile:
                      "stop_when": (str(run.system.experiment.stop_when)
                                    if run.system.experiment.stop_when is not None else None),
                      "csv": str(run.out_dir / TRAJECTORY_CSV)}
+        if run.system.warnings:  # what the loader warned about stays with the run, not only in a log
+            self._doc["warnings"] = list(run.system.warnings)
         self._write()
 
     def on_step(self, step: int, t_s: float, values: Sequence[Any]) -> None:

@@ -86,9 +86,10 @@ def _controller_start(comp: FmuComponent) -> tuple[np.ndarray, np.ndarray] | Non
         return None
 
 
-def _placed(plant: FmuComponent, controller: str, p0: np.ndarray, theta: np.ndarray) -> FmuComponent:
-    """``plant`` started at ``theta`` if it is given no theta0_*, else as given (with a warning
-    when its tip is more than START_TOLERANCE_M from ``p0``)."""
+def _placed(plant: FmuComponent, controller: str, p0: np.ndarray, theta: np.ndarray,
+            warnings: list[str]) -> FmuComponent:
+    """``plant`` started at ``theta`` if it is given no theta0_*, else as given (with a warning,
+    logged and appended to ``warnings``, when its tip is more than START_TOLERANCE_M from ``p0``)."""
     given = {n: plant.parameters[n] for n in _START if n in plant.parameters}
     if not given:
         start = {n: float(v) for n, v in zip(_START, theta)}
@@ -97,16 +98,20 @@ def _placed(plant: FmuComponent, controller: str, p0: np.ndarray, theta: np.ndar
     theta0 = np.array([float(given.get(n, _start_value(plant.interface.variables[n]))) for n in _START])
     distance = float(np.linalg.norm(tip_position_np(theta0) - p0))
     if distance > START_TOLERANCE_M:
-        log.warning("%s: theta0_* puts the tip %.3g mm from the start of %s's path, P_d(0) = %s m (more than "
-                    "%.3g mm): the run starts with that error; leave theta0_* out to start on the path",
-                    plant.name, 1e3 * distance, controller, np.round(p0, 6).tolist(), 1e3 * START_TOLERANCE_M)
+        warning = (f"{plant.name}: theta0_* puts the tip {1e3 * distance:.3g} mm from the start of {controller}'s "
+                   f"path, P_d(0) = {np.round(p0, 6).tolist()} m (more than {1e3 * START_TOLERANCE_M:.3g} mm): the "
+                   f"run starts with that error; leave theta0_* out to start on the path")
+        log.warning("%s", warning)
+        warnings.append(warning)
     return plant
 
 
 def with_start_postures(components: dict[str, Component], connections: Sequence[Connection],
-                        base: Path) -> dict[str, Component]:
+                        base: Path, warnings: list[str] | None = None) -> dict[str, Component]:
     """``components`` with every controller's ``path_file`` resolved against ``base`` and every
-    plant slot it drives placed at its path's start (module docstring)."""
+    plant slot it drives placed at its path's start (module docstring); a start off the path is
+    warned about in the log and in ``warnings`` (the system keeps them for run.json)."""
+    warnings = [] if warnings is None else warnings
     out = dict(components)
     for name, comp in components.items():
         if not _is_controller(comp):
@@ -117,5 +122,5 @@ def with_start_postures(components: dict[str, Component], connections: Sequence[
         if start is None:
             continue
         for plant in _driven_plants(name, out, connections):
-            out[plant] = _placed(out[plant], name, *start)  # type: ignore[arg-type]
+            out[plant] = _placed(out[plant], name, *start, warnings)  # type: ignore[arg-type]
     return out

@@ -164,11 +164,12 @@ def system_from_dict(doc: Mapping[str, Any], *, path: Path, overrides: Sequence[
     p.raise_if_any()
     assert experiment is not None  # raise_if_any above guarantees it
     experiment = dataclasses.replace(experiment, stop_when=stop_when)
-    components = with_start_postures(components, connections, path.parent)
+    warnings: list[str] = []
+    components = with_start_postures(components, connections, path.parent, warnings)
     _units_from_inputs(components, connections)
     return SystemConfig(path=path, experiment=experiment,
                         components=tuple(components[n] for n in order), connections=tuple(connections),
-                        report=report)
+                        report=report, warnings=tuple(warnings))
 
 
 # --- [experiment] --------------------------------------------------------------------------------

@@ -181,6 +181,8 @@ class SystemConfig:
     components: tuple[Component, ...]  # in step (Gauss–Seidel) order
     connections: tuple[Connection, ...]
     report: ReportSpec | None = None
+    #: What the loader warned about (e.g. a start posture off the path); run.json keeps them.
+    warnings: tuple[str, ...] = ()
 
     @property
     def realtime(self) -> bool:

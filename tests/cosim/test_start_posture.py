@@ -4,12 +4,14 @@ scenarios beyond the paper (through the FMUs): no start transient, every command
 
 from __future__ import annotations
 
+import json
 import logging
 import shutil
 
 import numpy as np
 import pytest
 
+from cosim.core.errors import RunFailed
 from cosim.core.master import run_system
 from cosim.core.paths import REPO_ROOT
 from cosim.core.system import load_system
@@ -61,10 +63,23 @@ def test_a_given_theta0_off_the_path_start_is_kept_with_a_warning_giving_the_dis
     assert _plant_start(system)[1] == 3.646162975  # as given
     [record] = caplog.records
     assert "plant: theta0_* puts the tip 5 mm from the start of controller's path" in record.getMessage()
+    assert system.warnings == (record.getMessage(),)  # kept with the system, for run.json
     caplog.clear()
     with caplog.at_level(logging.WARNING, logger="cosim.core.start_posture"):
         load_system(_copy(tmp_path, "test1.toml"), fmu_dir=project_fmus)  # on its own path: silent
     assert caplog.records == []
+
+
+def test_the_start_warning_is_kept_in_run_json(project_fmus, tmp_path):
+    system = load_system(_copy(tmp_path, "test1.toml", extra="path_radius = 0.010\n"), fmu_dir=project_fmus,
+                         stop_time_s=0.05)
+    with pytest.raises(RunFailed, match="supervised stop: tracking error 5 mm"):  # 5 mm off: stopped, not followed
+        run_system(system, tmp_path / "out")
+    doc = json.loads((tmp_path / "out" / "run.json").read_text())
+    assert doc["status"] != "running" and len(doc["warnings"]) == 1 and "5 mm" in doc["warnings"][0]
+    on_path = load_system(_copy(tmp_path, "test1.toml"), fmu_dir=project_fmus, stop_time_s=0.05)
+    run_system(on_path, tmp_path / "out2")
+    assert "warnings" not in json.loads((tmp_path / "out2" / "run.json").read_text())
 
 
 def test_a_relative_path_file_is_relative_to_the_system_file(project_fmus, tmp_path, monkeypatch):
