@@ -22,6 +22,11 @@ from cosim.core.errors import ConfigError, CosimError
 from plant_models.params import MOTOR_NAMES, THETA_MAX_RAD
 
 SUMMARY_JSON = "summary.json"
+#: How long the robot takes to leave its start state (s): the planned torque is also judged from
+#: then on (``tau_model_settled_max_mNm``). The robot starts at rest in the inverse-kinematics
+#: posture of P_d(0), where the networks predict up to 0.565 mN·m on the wrist; with the paper's
+#: weights a 0.5 mN·m test needs 8 steps to bring the plan inside its bound.
+START_TRANSIENT_S = 0.1
 
 
 class SummaryError(CosimError):
@@ -106,6 +111,7 @@ class Summary:
     T_act_s: when xi first reached 1 (None: never); xi_end: xi at the last logged step (None
     without a step). err_max_mm, err_row_max_mm, err_true_max_mm: largest |error|
     per axis. tau_abs_max_mNm (measured), tau_model_abs_max_mNm (planned, linearized networks),
+    tau_model_settled_max_mNm (planned, from t = START_TRANSIENT_S on: the robot has left its start state),
     s_mean, lin_err_max_mNm. violations, violations_measured, solve_ms: see their types.
     fallback_steps: fallback count at the end; steps: logged steps; motion_steps: steps up to
     T_act (all if never). status: ``completed`` or ``incomplete``; run_status: the master's.
@@ -123,6 +129,7 @@ class Summary:
     err_true_max_mm: AxisTriple | None
     tau_abs_max_mNm: float | None
     tau_model_abs_max_mNm: float | None
+    tau_model_settled_max_mNm: float | None
     s_mean: float | None
     lin_err_max_mNm: float | None
     violations: Violations
@@ -217,7 +224,7 @@ class Summary:
 
 
 #: Keys added to summary.json after its first release: an older file without them still loads.
-_ADDED_KEYS = ("title", "xi_end")
+_ADDED_KEYS = ("title", "xi_end", "tau_model_settled_max_mNm")
 
 
 def _mm(value: float | None) -> str:

@@ -37,7 +37,7 @@ from typing import Any, Callable, Mapping
 import numpy as np
 
 from cosim.paper.scenarios import system_path
-from cosim.paper.summary import SUMMARY_JSON, MeasuredViolations, SolveTimes, Summary, TrackingBounds, Violations
+from cosim.paper.summary import START_TRANSIENT_S, SUMMARY_JSON, MeasuredViolations, SolveTimes, Summary, TrackingBounds, Violations
 from cosim.paper.tracking_plots import plot_tracking
 from cosim.paper.trajectory import ReportError, Trajectory, measurement_reference, read_trajectory
 from plant_models.kinematics import tip_position_np
@@ -141,6 +141,15 @@ def _abs_max(values: np.ndarray | None) -> float | None:
     return float(np.max(np.abs(values))) if values is not None and values.size else None
 
 
+def _settled_model_torque(traj: Trajectory, c: Callable[[str], str]) -> float | None:
+    """The largest planned |torque| (mN·m) from t = START_TRANSIENT_S on (None without those rows):
+    what the controller held once it had left the start state, which no weights can change."""
+    tau = traj.stack([c(f"tau_pred_{m}") for m in TORQUE_NAMES])
+    if tau is None:
+        return None
+    return _abs_max(tau[traj.time_s >= START_TRANSIENT_S - 1e-9])
+
+
 def _bound_checks(traj: Trajectory, bounds: TrackingBounds, every: slice, c: Callable[[str], str],
                   p: Callable[[str], str], step_s: float
                   ) -> tuple[Violations, MeasuredViolations, float | None, float | None]:
@@ -224,6 +233,7 @@ def summary_of(traj: Trajectory, *, bounds: TrackingBounds, test: int | None = N
         err_true_max_mm=_axis_max_mm(err_true),
         tau_abs_max_mNm=_num(tau_abs),
         tau_model_abs_max_mNm=_num(tau_model_abs),
+        tau_model_settled_max_mNm=_num(_settled_model_torque(traj, c)),
         s_mean=_window_stat(traj.get(c("s")), np.mean, motion),
         lin_err_max_mNm=_window_stat(traj.get(c("lin_err_max")), np.max, motion),
         violations=violations,

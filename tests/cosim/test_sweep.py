@@ -126,9 +126,10 @@ def test_tasks_carry_the_system_text_and_file_digests_not_paths(tmp_path, projec
 
 # --- tuning logic --------------------------------------------------------------------------------
 
-def _result(test: int, err: float, *, viol: int = 0, tau_model: float = 0.5, T_act: float | None = 30.0,
-            completed: bool = True) -> TaskResult:
+def _result(test: int, err: float, *, viol: int = 0, tau_model: float = 0.5, tau_settled: float | None = None,
+            T_act: float | None = 30.0, completed: bool = True) -> TaskResult:
     summary = make_summary(err_max_mm=(err / 2, err / 3, err), T_act_s=T_act, tau_model_abs_max_mNm=tau_model,
+                           tau_model_settled_max_mNm=tau_model if tau_settled is None else tau_settled,
                            violations=dict(theta=viol))
     return TaskResult(key=f"k{test}", system=Path(f"/x/test{test}.toml"), parameters={}, wall_time_s=1.0,
                       status="completed" if completed else "failed: exit 1: boom", summary=summary,
@@ -144,9 +145,11 @@ def test_targets_are_the_papers_with_t_min_and_the_start_states_torque(targets):
     t1, t6 = targets["test1"], targets["test6"]
     assert t1.err_mm == (0.5, 0.8, 1.6) and t1.T_act_target_s == 32.1  # the paper's T_act is above T_min
     assert t6.T_min_s > t6.T_act_paper_s == 20.9 and t6.T_act_target_s == t6.T_min_s  # roll-bound test
-    # test 1's bound (1 mN.m) is above the start state's torque; test 6's (0.5) is not
-    assert t1.tau_excess_start_mNm == 0.0 and t1.tau_excess_cap_mNm == 0.0
-    assert t6.tau_excess_cap_mNm == t6.tau_excess_start_mNm > t6.tau_excess_paper_mNm
+    # test 1's bound (1 mN.m) is above the start state's torque: one cap for the whole run
+    assert t1.tau_start_mNm < 1.0 and t1.tau_cap_start_mNm == t1.tau_cap_settled_mNm == 1.0
+    # test 6 (0.5 mN.m, the paper 0.007 above it) starts at the wrist's 0.565 mN.m at rest
+    assert t6.tau_cap_settled_mNm == pytest.approx(0.507)
+    assert t6.tau_cap_start_mNm == t6.tau_start_mNm == pytest.approx(0.565, abs=1e-3)
 
 
 def test_evaluate_takes_the_worst_test_and_applies_every_constraint(targets):
@@ -156,10 +159,24 @@ def test_evaluate_takes_the_worst_test_and_applies_every_constraint(targets):
     viol = evaluate([_result(1, 0.8, viol=3, tau_model=0.9), _result(6, 1.0)], targets)
     assert not viol.feasible and viol.constraints[0] == 3 and "test1: 3 hard-bound" in viol.reason
     over = evaluate([_result(1, 0.8, tau_model=1.01), _result(6, 1.0)], targets)
-    assert not over.feasible and over.constraints[1] == pytest.approx(0.01) and "test1: torque" in over.reason
+    assert not over.feasible and over.constraints[1] == pytest.approx(0.01) and "test1: the networks'" in over.reason
     for bad, what in ((_result(6, 1.0, completed=False), "boom"), (_result(6, 1.0, T_act=None), "never reached")):
         failed = evaluate([_result(1, 0.8), bad], targets)
         assert failed.objectives is None and what in failed.reason
+
+
+def test_the_torque_is_judged_after_the_start_transient_and_may_not_rise_above_the_start(targets):
+    def over(whole, settled):
+        return evaluate([_result(1, 0.8), _result(6, 1.0, tau_model=whole, tau_settled=settled)], targets)
+
+    start = targets["test6"].tau_start_mNm
+    leaves = over(start, 0.507)  # the first steps at the start state's torque, then at the paper's
+    assert leaves.feasible and leaves.constraints[1] == pytest.approx(0.0, abs=1e-12)
+    settled = over(start, 0.52)  # after 0.1 s still above the paper's excess
+    assert not settled.feasible and settled.constraints[1] == pytest.approx(0.013)
+    worse = over(start + 0.02, 0.5)  # leaving the start state raised it
+    assert not worse.feasible and worse.constraints[1] == pytest.approx(0.02)
+    assert "test6: the networks' torque 0.02 mN.m above its cap" in worse.reason
 
 
 def _record(n: int, objectives, constraints=(0.0, 0.0)) -> TrialRecord:
@@ -264,6 +281,78 @@ def test_tuning_starts_from_the_papers_weights_and_writes_its_front(tmp_path, pr
     saved_figures.check(tuning.png_path, axes=1)
     progress = json.loads((out / PROGRESS_JSON).read_text())
     assert progress["running"] == 0 and progress["completed"] + progress["failed"] == 2
+
+
+class _NoRunner:
+    """A TaskRunner that records what it is given and runs nothing."""
+
+    def __init__(self, out_dir: Path) -> None:
+        self.out_dir, self.store, self.submitted = out_dir, FileStore(), []
+
+    def submit(self, spec):
+        self.submitted.append(spec)
+        return TaskResult(key=spec.key, system=spec.system, parameters=dict(spec.parameters), wall_time_s=0.0,
+                          status="failed: exit 1: not run here", summary=None, error="not run here")
+
+    def task_dir(self, spec) -> Path:
+        return self.out_dir / "tasks" / spec.key
+
+
+def _ask_and_tell(study, spec, count: int) -> list[dict]:
+    asked = []
+    for _ in range(count):
+        trial = study.ask()
+        asked.append({k: trial.suggest_float(k, r.low, r.high, log=r.log) for k, r in spec.ranges.items()})
+        study.tell(trial, [1.0, 1.0])
+    return asked
+
+
+def test_a_resumed_tuning_draws_new_proposals_and_never_runs_a_repeated_one(tmp_path, project_fmus):
+    """A resumed session once re-drew the first session's random proposals (the sampler's seed
+    was the same), so whole trials repeated earlier ones."""
+    from cosim.tools.sweep import tuning
+    from cosim.tools.sweep.tuning_report import ATTR_DUPLICATE_OF, trial_counts
+
+    cfg = load_sweep(_tune_file(tmp_path, 10), fmu_dir=project_fmus)
+    out = tmp_path / "t"
+    out.mkdir()
+    first = _ask_and_tell(tuning.open_study(cfg, out), cfg.tune, 4)  # the paper's weights, then 3 draws
+    again = _ask_and_tell(tuning.open_study(cfg, out), cfg.tune, 3)
+    assert not [p for p in again if p in first], (first, again)
+    runner = _NoRunner(out)
+    search = tuning._Search(cfg, runner, project_fmus, None, None)
+    search.study.enqueue_trial(first[2])  # the sampler proposes trial 2's parameters once more
+    search._ask()
+    last = search.study.trials[-1]
+    assert last.user_attrs[ATTR_DUPLICATE_OF] == 2 and not runner.submitted and not search.in_flight
+    counts = trial_counts(search.study)
+    assert counts["duplicates"] == 1 and counts["completed"] == 7  # not counted toward the budget
+    search._ask()  # a new proposal is run
+    assert len(runner.submitted) == 1 and ATTR_DUPLICATE_OF not in search.study.trials[-1].user_attrs
+
+
+def test_start_presets_are_queued_after_the_papers_weights_and_checked(tmp_path, project_fmus):
+    from cosim.tools.sweep import tuning
+    from fmu_controller.weight_presets import preset
+
+    path = _tune_file(tmp_path, 3)
+    path.write_text(path.read_text().replace("[tune]\n", "[tune]\nstart_presets = ['tuned']\n"))
+    cfg = load_sweep(path, fmu_dir=project_fmus)
+    out = tmp_path / "t"
+    out.mkdir()
+    asked = _ask_and_tell(tuning.open_study(cfg, out), cfg.tune, 2)
+    assert asked[0] == {"controller.w_t": 100.0, "controller.w_s": 10.0}
+    assert asked[1] == {"controller.w_t": preset("tuned")["w_t"], "controller.w_s": preset("tuned")["w_s"]}
+    for value, what in (("['nope']", "expected one of"), ("'tuned'", "expected a list"),
+                        ("['tuned']", "expected a value inside its range")):
+        text = path.read_text().replace("start_presets = ['tuned']", f"start_presets = {value}")
+        if what.startswith("expected a value"):  # the preset's w_t = 0.587 lies below this range
+            text = text.replace("'controller.w_t' = { low = 1e-2", "'controller.w_t' = { low = 1.0")
+        path.write_text(text)
+        with pytest.raises(SweepConfigError, match="tune.start_presets: .*" + what):
+            load_sweep(path, fmu_dir=project_fmus)
+        path.write_text(text.replace(f"start_presets = {value}", "start_presets = ['tuned']")
+                        .replace("'controller.w_t' = { low = 1.0", "'controller.w_t' = { low = 1e-2"))
 
 
 def test_a_killed_tuning_resumes_from_its_journal(tmp_path, project_fmus):

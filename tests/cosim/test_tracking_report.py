@@ -67,7 +67,8 @@ def _synthetic(rng: np.random.Generator, *, reach: bool = True) -> dict[str, np.
         cols[f"plant.tau_{m}"] = 0.4 * np.sin(k * 0.05 + j)
         cols[f"controller.tau_pred_{m}"] = 0.4 * np.sin(k * 0.05 + j)
     cols["plant.tau_j2"][50] = -0.62
-    cols["controller.tau_pred_W"][70] = -0.47  # the planned torque's own maximum
+    cols["controller.tau_pred_W"][70] = -0.47  # the planned torque's own maximum after the start transient
+    cols["controller.tau_pred_R"][9] = 0.49  # t = 0.09 s: inside the start transient (0.1 s)
     cols["plant.tau_e1"][190] = 0.55
     # a velocity jump: finite-difference accelerations of +-20 rad/s2 at rows 30 and 31
     cols["plant.theta_dot_e1"][30] = 0.2
@@ -114,7 +115,8 @@ def test_summary_gives_the_known_numbers(run_dir, saved_figures):
     assert s["err_max_mm"] == pytest.approx([0.7, 1.2, 0.3], abs=1e-9)
     assert s["err_true_max_mm"] == pytest.approx([2.0, 0.5, 0.1], abs=1e-9)
     assert s["tau_abs_max_mNm"] == pytest.approx(0.62, abs=1e-12)
-    assert s["tau_model_abs_max_mNm"] == pytest.approx(0.47, abs=1e-12)
+    assert s["tau_model_abs_max_mNm"] == pytest.approx(0.49, abs=1e-12)
+    assert s["tau_model_settled_max_mNm"] == pytest.approx(0.47, abs=1e-12)
     assert s["s_mean"] == pytest.approx(0.8, abs=1e-12)  # the linspace 0.7..0.9 over the motion only
     assert s["lin_err_max_mNm"] == pytest.approx(0.05)
     assert s["violations"] == {"theta": 1, "theta_dot": 0, "theta_ddot": 2, "tau": 2,

@@ -32,10 +32,10 @@ def test_a_preset_sets_the_weights_left_at_their_defaults(presets_file):
 
 
 def test_an_unknown_preset_names_the_parameter_the_value_and_the_choices(presets_file):
-    with pytest.raises(MpcConfigError, match=r"weights: expected one of \['paper', 'fast'\], got 'tuned'") as err:
-        MpcConfig(weights="tuned")
+    with pytest.raises(MpcConfigError, match=r"weights: expected one of \['paper', 'fast'\], got 'nope'") as err:
+        MpcConfig(weights="nope")
     assert err.value.field == "weights"
-    values = {**controller_spec.default_parameters(), "weights": "tuned"}
+    values = {**controller_spec.default_parameters(), "weights": "nope"}
     with pytest.raises(MpcConfigError, match=r"parameter weights: weights: expected one of"):
         controller_spec.config_from_parameters(values)
 

@@ -24,6 +24,7 @@ A sweep file (TOML; every other key is an error naming the file and the key)::
     seed = 0
     startup_trials = 8                 # optional: random trials before the model-based sampler (8)
     time_factor = 1.05                 # optional: T_act may be this times its target (1.05)
+    start_presets = ["tuned"]          # optional: weight presets tried right after the paper's ([])
     "controller.w_t" = { low = 1.0, high = 1000.0, log = true }
 
 Exactly one of ``[grid]``, ``[random]`` and ``[tune]`` (the search: :mod:`cosim.tools.sweep.tuning`).
@@ -51,7 +52,7 @@ from cosim.tools.sweep.errors import SweepConfigError
 
 _TOP_KEYS = ("name", "system", "systems", "stop_time_s", "timeout_s", "grid", "random", "tune")
 _RANDOM_KEYS = ("count", "seed")
-_TUNE_KEYS = ("trials", "parallel", "seed", "startup_trials", "time_factor")
+_TUNE_KEYS = ("trials", "parallel", "seed", "startup_trials", "time_factor", "start_presets")
 _RANGE_KEYS = ("low", "high", "log")
 
 
@@ -135,9 +136,11 @@ class TuneSpec:
     parallel: int = 2
     startup_trials: int = 8
     time_factor: float = 1.05
+    start_presets: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         positive_int(self.trials, "tune.trials")
+        _check_start_presets(self.start_presets, self.ranges)
         positive_int(self.parallel, "tune.parallel")
         positive_int(self.startup_trials, "tune.startup_trials")
         _seed(self.seed, "tune.seed")
@@ -146,6 +149,25 @@ class TuneSpec:
         v = self.time_factor
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 1.0:
             raise SweepConfigError(f"tune.time_factor: expected a finite number >= 1, got {v!r}")
+
+
+def _check_start_presets(names: Any, ranges: Mapping[str, ParamRange]) -> None:
+    """tune.start_presets: known weight presets whose ranged weights lie inside their ranges."""
+    from fmu_controller.errors import MpcConfigError
+    from fmu_controller.weight_presets import preset
+
+    if not isinstance(names, tuple) or not all(isinstance(n, str) for n in names):
+        raise SweepConfigError(f"tune.start_presets: expected a list of weight preset names, got {names!r}")
+    for name in names:
+        try:
+            weights = preset(name)
+        except MpcConfigError as exc:
+            raise SweepConfigError(f"tune.start_presets: {exc}") from None
+        for key, r in ranges.items():
+            value = weights.get(key.removeprefix("controller."))
+            if key.startswith("controller.") and value is not None and not r.low <= value <= r.high:
+                raise SweepConfigError(f"tune.start_presets: preset {name!r} sets {key} = {value!r}, expected a "
+                                       f"value inside its range [{r.low!r}, {r.high!r}]")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -334,6 +356,9 @@ def _tune_spec(path: Path, table: Any) -> TuneSpec:
     try:
         _required(table, "tune", ("trials", "seed"))
         optional = {k: table[k] for k in ("parallel", "startup_trials", "time_factor") if k in table}
+        if "start_presets" in table:
+            presets = table["start_presets"]
+            optional["start_presets"] = tuple(presets) if isinstance(presets, list) else presets
         return TuneSpec(trials=table["trials"], seed=table["seed"], ranges=ranges, **optional)
     except SweepConfigError as exc:
         raise SweepConfigError(f"{path}: {exc}") from None

@@ -6,15 +6,19 @@ error per axis, ``max(the paper's T_act, T_min)`` (T_min: the least time the rob
 path, :func:`cosim.paper.time_optimal.paper_test_min_time`; our roll bound puts the paper's T_act
 out of reach on tests 6 and 7) and a cap on the networks' torque above the bound.
 
-That cap is the larger of the paper's excess (``|τ|max - τ_M`` of its table, or 0) and the excess
-of the networks at the test's start state: the robot starts at rest in the inverse-kinematics
-posture of P_d(0), where the wrist's predicted torque is 0.565 mN·m, so a 0.5 mN·m test starts
-0.065 above its bound whatever the weights, and no controller can do better on the first steps.
+The networks' torque is judged in two windows, because the robot starts at rest in the
+inverse-kinematics posture of P_d(0), where the networks predict 0.565 mN·m on the wrist: a
+0.5 mN·m test starts 0.065 above its bound whatever the weights, and the controller needs a few
+steps to move out of it (8 with the paper's weights). From t = START_TRANSIENT_S (0.1 s) on, the
+planned torque may exceed the bound by no more than the paper's excess (``|τ|max - τ_M`` of its
+table, or 0): the target. Over the whole run, including the first steps, it may not rise
+above the larger of that and the start state's own torque: leaving the start state must not make
+it worse.
 
 Two objectives, both minimized and both 1 at the target (:func:`evaluate`): the largest error
 ratio (error / the paper's, over axes and tests) and the largest time ratio (T_act / its target).
 Two constraints, feasible when <= 0: the count of hard-bound violations (commanded θ, θ̇, θ̈)
-over all tests, and the largest torque excess above its cap (mN·m). A trial with a failed run,
+over all tests, and the largest planned torque above its cap (mN·m, the worse window). A trial with a failed run,
 or one that never reached the path's end, has no objectives.
 """
 
@@ -29,6 +33,7 @@ import numpy as np
 from cosim.core.errors import ConfigError
 from cosim.core.toml_file import read_toml
 from cosim.paper.scenarios import paper_test
+from cosim.paper.summary import START_TRANSIENT_S
 from cosim.paper.time_optimal import paper_test_min_time
 from cosim.tools.sweep.errors import SweepConfigError
 from cosim.tools.sweep.tasks import TaskResult
@@ -45,25 +50,31 @@ class PaperTarget:
     T_min_s: float
     tau_bound_mNm: float
     tau_excess_paper_mNm: float
-    tau_excess_start_mNm: float
+    tau_start_mNm: float
 
     @property
     def T_act_target_s(self) -> float:
         return max(self.T_act_paper_s, self.T_min_s)
 
     @property
-    def tau_excess_cap_mNm(self) -> float:
-        return max(self.tau_excess_paper_mNm, self.tau_excess_start_mNm)
+    def tau_cap_settled_mNm(self) -> float:
+        """The most the planned |torque| may reach from t = START_TRANSIENT_S on: the bound plus the paper's excess."""
+        return self.tau_bound_mNm + self.tau_excess_paper_mNm
+
+    @property
+    def tau_cap_start_mNm(self) -> float:
+        """The most it may reach over the whole run: the settled cap, or the start state's torque if higher."""
+        return max(self.tau_cap_settled_mNm, self.tau_start_mNm)
 
 
-def _start_excess(doc: Mapping[str, Any], tau_bound: float) -> float:
-    """How far the networks' torque at the system's start state (at rest) lies above the bound."""
+def _start_torque(doc: Mapping[str, Any]) -> float:
+    """The networks' largest |torque| (mN·m) at the system's start state (at rest)."""
     from fmu_controller.torque_model import TorqueModel, default_model_path
 
     plant = doc.get("components", {}).get("plant", {}).get("parameters", {})
     theta0 = np.array([float(plant.get(f"theta0_{m}", 0.0)) for m in MOTOR_NAMES])
     tau = TorqueModel.load(default_model_path()).evaluate(theta0, np.zeros(len(MOTOR_NAMES)))
-    return max(float(np.max(np.abs(tau))) - tau_bound, 0.0)
+    return float(np.max(np.abs(tau)))
 
 
 def paper_target(system: Path) -> PaperTarget:
@@ -80,7 +91,7 @@ def paper_target(system: Path) -> PaperTarget:
                       T_min_s=paper_test_min_time(paper.vel_bound_rad_s, paper.acc_bound_rad_s2),
                       tau_bound_mNm=paper.tau_bound_mNm,
                       tau_excess_paper_mNm=max(paper.tau_abs_max_mNm - paper.tau_bound_mNm, 0.0),
-                      tau_excess_start_mNm=_start_excess(doc, paper.tau_bound_mNm))
+                      tau_start_mNm=_start_torque(doc))
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -108,15 +119,17 @@ def _test_numbers(result: TaskResult, target: PaperTarget) -> dict[str, Any] | s
         return "the path's end was never reached"
     v = s.violations
     hard = [v.theta, v.theta_dot, v.theta_ddot]
-    tau_model = s.tau_model_abs_max_mNm
-    excess = max((tau_model if tau_model is not None else np.inf) - target.tau_bound_mNm, 0.0)
+    whole, settled = s.tau_model_abs_max_mNm, s.tau_model_settled_max_mNm
+    # the torque constraint: how far the worse of the two windows lies above its cap (module docstring)
+    over = max((whole if whole is not None else np.inf) - target.tau_cap_start_mNm,
+               (settled if settled is not None else np.inf) - target.tau_cap_settled_mNm)
     return {"test": target.test, "err_mm": list(s.err_max_mm), "T_act_s": s.T_act_s, "s_mean": s.s_mean,
             "err_ratio": max(e / p for e, p in zip(s.err_max_mm, target.err_mm)),
             "time_ratio": s.T_act_s / target.T_act_target_s, "T_act_target_s": target.T_act_target_s,
             "violations": sum(h if h is not None else 1 for h in hard),
-            "tau_model_abs_max_mNm": tau_model, "tau_model_excess_mNm": excess,
-            "tau_excess_cap_mNm": target.tau_excess_cap_mNm,
-            "tau_measured_excess_mNm": v.tau_excess_max_mNm}
+            "tau_model_abs_max_mNm": whole, "tau_model_settled_max_mNm": settled,
+            "tau_cap_start_mNm": target.tau_cap_start_mNm, "tau_cap_settled_mNm": target.tau_cap_settled_mNm,
+            "tau_over_cap_mNm": over, "tau_measured_excess_mNm": v.tau_excess_max_mNm}
 
 
 def evaluate(results: Sequence[TaskResult], targets: Mapping[str, PaperTarget]) -> Evaluation:
@@ -134,11 +147,17 @@ def evaluate(results: Sequence[TaskResult], targets: Mapping[str, PaperTarget]) 
     rows = per_test.values()
     objectives = (max(r["err_ratio"] for r in rows), max(r["time_ratio"] for r in rows))
     constraints = (float(sum(r["violations"] for r in rows)),
-                   max(r["tau_model_excess_mNm"] - r["tau_excess_cap_mNm"] for r in rows))
+                   max(r["tau_over_cap_mNm"] for r in rows))
     broken = [f"{k}: {r['violations']} hard-bound violations" for k, r in per_test.items() if r["violations"]]
-    broken += [f"{k}: torque {r['tau_model_excess_mNm']:.3g} mN.m over the bound, cap {r['tau_excess_cap_mNm']:.3g}"
-               for k, r in per_test.items() if r["tau_model_excess_mNm"] > r["tau_excess_cap_mNm"]]
+    broken += [f"{k}: the networks' torque {r['tau_over_cap_mNm']:.3g} mN.m above its cap (at most "
+               f"{_fmt(r['tau_model_settled_max_mNm'])} from t = {START_TRANSIENT_S:g} s on against "
+               f"{r['tau_cap_settled_mNm']:.3g}, {_fmt(r['tau_model_abs_max_mNm'])} over the run against "
+               f"{r['tau_cap_start_mNm']:.3g})" for k, r in per_test.items() if r["tau_over_cap_mNm"] > 0.0]
     return Evaluation(objectives=objectives, constraints=constraints, reason="; ".join(broken), per_test=per_test)
+
+
+def _fmt(x: float | None) -> str:
+    return "none" if x is None else f"{x:.4g}"
 
 
 def pareto_front(points: Sequence[tuple[float, float]]) -> list[int]:

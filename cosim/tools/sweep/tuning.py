@@ -8,14 +8,19 @@ would hide the front); nevergrad's multi-objective mode has no storage to resume
 
 Each trial asks the sampler for the ranged parameters, runs every system of the sweep once (the
 paper's tests over their full paths) and tells the sampler the two objectives and two
-constraints of :mod:`~cosim.tools.sweep.objectives`. The first trial is the paper's weights.
+constraints of :mod:`~cosim.tools.sweep.objectives`. The first trial is the paper's weights,
+then the weight presets named in ``start_presets`` (so a new tuning starts from what is known).
 ``parallel`` trials are in flight at once; a trial's runs are ordinary sweep tasks, so a run that
-completed before a kill is not run again.
+completed before a kill is not run again. A proposal equal to an earlier trial's parameters is
+not run and does not count toward ``trials``: it is told as failed with the user attribute
+``duplicate_of`` (the sampler learns nothing new from a point it has seen).
 
 Resuming: the study lives in ``OUT/study.journal``. Run the same sweep into the same folder and
 it goes on: a trial that was running when the process died is marked failed (user attribute
 ``interrupted``), its parameters are queued again, and only the trials still missing from
-``trials`` are asked for. ``OUT/progress.json`` says, after every trial, how many are completed,
+``trials`` are asked for. Each session seeds the sampler with ``seed`` plus the number of trials
+already in the study: a fresh study is reproducible, and a resumed one does not draw the first
+session's random proposals again. ``OUT/progress.json`` says, after every trial, how many are completed,
 running and failed and the best so far; the report is :mod:`~cosim.tools.sweep.tuning_report`.
 """
 
@@ -32,9 +37,9 @@ from cosim.tools.sweep.cluster import TaskRunner
 from cosim.tools.sweep.config import SweepConfig, TuneSpec
 from cosim.tools.sweep.objectives import PaperTarget, evaluate, target_distance, paper_target
 from cosim.tools.sweep.tasks import TaskResult, TaskSpec, completed_result, failed_result, make_tasks
-from cosim.tools.sweep.tuning_report import (ATTR_INTERRUPTED, ATTR_PER_TEST, ATTR_REASON,
+from cosim.tools.sweep.tuning_report import (ATTR_DUPLICATE_OF, ATTR_INTERRUPTED, ATTR_PER_TEST, ATTR_REASON,
                                              trial_counts, write_tuning)
-from fmu_controller import controller_spec
+from fmu_controller import controller_spec, weight_presets
 
 log = logging.getLogger(__name__)
 
@@ -54,9 +59,16 @@ def _defaults(spec: TuneSpec) -> dict[str, float]:
             if k.startswith("controller.") and k.split(".", 1)[1] in defaults}
 
 
+def _preset_start(spec: TuneSpec, name: str) -> dict[str, float]:
+    """The ranged parameters of weight preset ``name`` over the defaults (config checked the ranges)."""
+    weights = weight_presets.preset(name)
+    return {k: float(weights.get(k.split(".", 1)[1], v)) for k, v in _defaults(spec).items()}
+
+
 def open_study(cfg: SweepConfig, out_dir: Path) -> Any:
     """The sweep's study in ``out_dir/study.journal`` (made, or loaded to resume); interrupted
-    trials marked and their parameters queued again; the paper's weights queued first."""
+    trials marked and their parameters queued again; a new study queues the paper's weights and
+    the start presets first. The sampler's seed is ``seed`` + the trials already told."""
     import optuna
     from optuna.storages import JournalStorage
     from optuna.storages.journal import JournalFileBackend
@@ -65,17 +77,29 @@ def open_study(cfg: SweepConfig, out_dir: Path) -> Any:
     assert spec is not None
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     storage = JournalStorage(JournalFileBackend(str(Path(out_dir) / STUDY_JOURNAL)))
-    sampler = optuna.samplers.TPESampler(seed=spec.seed, n_startup_trials=spec.startup_trials, multivariate=True)
-    study = optuna.create_study(study_name=cfg.name, storage=storage, sampler=sampler,
-                                directions=["minimize", "minimize"], load_if_exists=True)
+    study = optuna.create_study(study_name=cfg.name, storage=storage, directions=["minimize", "minimize"],
+                                load_if_exists=True)
+    study.sampler = optuna.samplers.TPESampler(seed=spec.seed + len(study.trials),
+                                               n_startup_trials=spec.startup_trials, multivariate=True)
     if not study.trials:
         study.enqueue_trial(_defaults(spec))
+        for name in spec.start_presets:
+            study.enqueue_trial(_preset_start(spec, name))
     for t in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.RUNNING,)):
         # the process that ran it is gone: its result will never be told
         study._storage.set_trial_user_attr(t._trial_id, ATTR_INTERRUPTED, True)
         study.tell(t.number, state=optuna.trial.TrialState.FAIL)
         study.enqueue_trial(t.params)
     return study
+
+
+def _duplicate_of(study: Any, trial: Any) -> int | None:
+    """The number of an earlier trial (not interrupted) with the same parameters, or None."""
+    for t in study.get_trials(deepcopy=False):
+        if t.number != trial.number and t.params == trial.params and not t.user_attrs.get(ATTR_INTERRUPTED) \
+                and t.user_attrs.get(ATTR_DUPLICATE_OF) is None:
+            return t.number
+    return None
 
 
 def best_so_far(study: Any, time_factor: float) -> Any | None:
@@ -141,6 +165,7 @@ class _Search:
         self.futures: dict[Any, tuple[int, TaskSpec]] = {}
         self.queue = as_completed()
         self.results: list[TaskResult] = []
+        self.duplicates = 0
         self.started = time.monotonic()
 
     def _finished_count(self) -> int:
@@ -162,8 +187,17 @@ class _Search:
                 self.on_progress(doc)
 
     def _ask(self) -> None:
+        from optuna.trial import TrialState
+
         trial = self.study.ask()
         params = {k: trial.suggest_float(k, r.low, r.high, log=r.log) for k, r in self.spec.ranges.items()}
+        same = _duplicate_of(self.study, trial)
+        if same is not None and self.duplicates < self.spec.trials:
+            self.duplicates += 1  # bounded, so a sampler that only repeats itself still ends
+            trial.set_user_attr(ATTR_DUPLICATE_OF, same)
+            self.study.tell(trial, state=TrialState.FAIL)
+            log.info("tuning: trial %d repeats trial %d's parameters: not run", trial.number, same)
+            return
         specs = make_tasks(self.cfg, [params], self.fmu_dir, self.runner.store, keep_trajectory=False)
         self.in_flight[trial.number] = _Trial(trial=trial, specs=specs)
         for s in specs:

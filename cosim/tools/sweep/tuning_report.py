@@ -26,17 +26,23 @@ TUNING_JSON, TUNING_MD, FRONT_CSV, FRONT_PNG = "tuning.json", "tuning.md", "fron
 
 #: User attributes a trial carries (JSON in the study's journal).
 ATTR_PER_TEST, ATTR_REASON, ATTR_INTERRUPTED = "per_test", "reason", "interrupted"
+#: A proposal that repeated an earlier trial's parameters (the number): not run, not counted.
+ATTR_DUPLICATE_OF = "duplicate_of"
+
+
+def _state(t: Any) -> str:
+    """complete, fail, running, ... as optuna says, or interrupted / duplicate (failed by us)."""
+    if t.user_attrs.get(ATTR_INTERRUPTED):
+        return "interrupted"
+    return "duplicate" if t.user_attrs.get(ATTR_DUPLICATE_OF) is not None else t.state.name.lower()
 
 
 def trial_counts(study: Any, running: int = 0) -> dict[str, int]:
-    """{completed, failed, interrupted, running} of a study (running: trials in flight here)."""
-    from optuna.trial import TrialState
-
-    trials = study.get_trials(deepcopy=False)
-    failed = [t for t in trials if t.state == TrialState.FAIL]
-    interrupted = sum(bool(t.user_attrs.get(ATTR_INTERRUPTED)) for t in failed)
-    return {"completed": sum(t.state == TrialState.COMPLETE for t in trials), "failed": len(failed) - interrupted,
-            "interrupted": interrupted, "running": running}
+    """{completed, failed, interrupted, duplicates, running} of a study (running: trials in
+    flight here). Only completed and failed trials count toward the budget."""
+    states = [_state(t) for t in study.get_trials(deepcopy=False)]
+    return {"completed": states.count("complete"), "failed": states.count("fail"),
+            "interrupted": states.count("interrupted"), "duplicates": states.count("duplicate"), "running": running}
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -77,7 +83,7 @@ class TuningResult:
 def records_of(study: Any) -> list[TrialRecord]:
     out = []
     for t in study.get_trials(deepcopy=False):
-        state = "interrupted" if t.user_attrs.get(ATTR_INTERRUPTED) else t.state.name.lower()
+        state = _state(t)
         constraints = list(t.constraints.values()) if t.constraints else None
         out.append(TrialRecord(number=t.number, state=state, parameters=dict(t.params),
                                objectives=tuple(t.values) if t.values is not None else None,
@@ -110,9 +116,12 @@ def write_tuning(cfg: SweepConfig, study: Any, out_dir: Path, targets: Mapping[s
            "objectives": ["max over tests and axes of error / the paper's error",
                           "max over tests of T_act / max(the paper's T_act, T_min)"],
            "constraints": ["hard-bound violations over all tests (<= 0)",
-                           "max over tests of the networks' torque excess - its cap, mN.m (<= 0)"],
+                           "max over tests of the networks' torque - its cap, mN.m (<= 0): from t = 0.1 s on the "
+                           "cap is the bound plus the paper's excess; over the whole run the larger of that and "
+                           "the start state's torque"],
            "time_factor": spec.time_factor, "targets": {k: {**asdict(t), "T_act_target_s": t.T_act_target_s,
-                                                              "tau_excess_cap_mNm": t.tau_excess_cap_mNm}
+                                                              "tau_cap_settled_mNm": t.tau_cap_settled_mNm,
+                                                              "tau_cap_start_mNm": t.tau_cap_start_mNm}
                                                           for k, t in targets.items()},
            "meets_targets": meets, "chosen": asdict(chosen) if chosen else None,
            "front": [r.number for r in front], "trials": [asdict(r) for r in records]}
@@ -181,7 +190,8 @@ def _markdown(cfg: SweepConfig, records: Sequence[TrialRecord], front: Sequence[
               chosen: TrialRecord | None, meets: bool, counts: Mapping[str, int]) -> list[str]:
     lines = [f"# Weight tuning: {cfg.name}", "",
              f"Trials: {counts['completed']} completed, {counts['failed']} failed, {counts['interrupted']} "
-             f"interrupted (rerun). Systems: {', '.join(s.stem for s in cfg.systems)}.",
+             f"interrupted (rerun), {counts['duplicates']} repeated proposals (not run). "
+             f"Systems: {', '.join(s.stem for s in cfg.systems)}.",
              f"Chosen: {'trial ' + str(chosen.number) if chosen else 'none feasible'}; "
              f"{'meets' if meets else 'does not meet'} both targets.", "",
              "| trial | " + " | ".join(cfg.varied) + " | error ratio | time ratio | feasible |",
@@ -193,10 +203,11 @@ def _markdown(cfg: SweepConfig, records: Sequence[TrialRecord], front: Sequence[
         lines.append(f"| {r.number}{tag} | " + " | ".join(_fmt(r.parameters.get(k)) for k in cfg.varied) +
                      f" | {_fmt(obj[0])} | {_fmt(obj[1])} | {r.feasible} |")
     if chosen is not None:
-        lines += ["", "| test | err x/y/z (mm) | T_act (s) | target (s) | Γ̃ excess (mN·m) | cap | violations |",
-                  "|---|---|---|---|---|---|---|"]
+        lines += ["", "| test | err x/y/z (mm) | T_act (s) | target (s) | |Γ̃|max from 0.1 s (mN·m) | cap | "
+                  "|Γ̃|max whole run | cap | violations |", "|---|---|---|---|---|---|---|---|---|"]
         for k, t in chosen.per_test.items():
             lines.append(f"| {k} | {'/'.join(_fmt(e) for e in t['err_mm'])} | {_fmt(t['T_act_s'])} | "
-                         f"{_fmt(t['T_act_target_s'])} | {_fmt(t['tau_model_excess_mNm'])} | "
-                         f"{_fmt(t['tau_excess_cap_mNm'])} | {t['violations']} |")
+                         f"{_fmt(t['T_act_target_s'])} | {_fmt(t.get('tau_model_settled_max_mNm'))} | "
+                         f"{_fmt(t.get('tau_cap_settled_mNm'))} | {_fmt(t['tau_model_abs_max_mNm'])} | "
+                         f"{_fmt(t.get('tau_cap_start_mNm'))} | {t['violations']} |")
     return lines
