@@ -29,6 +29,7 @@ from cosim.core.paths import DEFAULT_FMU_DIR, REPO_ROOT
 from cosim.paper.scenarios import CONTROLLER_FMU, PLANT_FMU, SYSTEMS_DIR, paper_table2, paper_test
 from cosim.paper.summary import SUMMARY_JSON, Summary, SummaryError
 from cosim.paper.time_optimal import paper_test_min_time
+from cosim.paper.time_optimal_free import FreeTimeOptimalError, paper_test_min_time_free
 # The files and texts of the table are in table2_render; these are re-exported for their users.
 from cosim.paper.table2_render import (PAPER_COLUMNS, TABLE2_COLUMNS, has_results, plot_table2, table2_console,
                                        table2_markdown, write_table2_csv)
@@ -84,13 +85,15 @@ def row_from_summary(test: int, summary: Summary | None, *, error: str | None = 
     ``status``: the summary's status (completed / incomplete), or ``failed: <error>``; a summary
     whose run failed is ``incomplete`` with the error appended.
     ``T_min_s``: the least time the robot needs for the path inside the bounds the run used
-    (:func:`cosim.paper.time_optimal.paper_test_min_time`).
+    (:func:`cosim.paper.time_optimal.paper_test_min_time`); ``T_min_free_s`` the same over every
+    joint path that keeps the tip on the path (:func:`_min_time_free`).
     """
     setup = paper_test(test)
     if summary is None:
         return {**dict.fromkeys(TABLE2_COLUMNS), "test": test, "T_s": setup.T_s, "tau_bound_mNm": setup.tau_bound_mNm,
                 "vel_bound_rad_s": setup.vel_bound_rad_s, "acc_bound_rad_s2": setup.acc_bound_rad_s2,
                 "T_min_s": paper_test_min_time(setup.vel_bound_rad_s, setup.acc_bound_rad_s2),
+                "T_min_free_s": _min_time_free(setup.vel_bound_rad_s, setup.acc_bound_rad_s2),
                 "s_ref": setup.s_ref, "status": f"failed: {error or 'no summary written'}"}
 
     def pick(value: Any, fallback: float) -> Any:
@@ -118,6 +121,7 @@ def row_from_summary(test: int, summary: Summary | None, *, error: str | None = 
         "tau_excess_max_mNm": v.tau_excess_max_mNm,
         "tau_model_abs_max_mNm": summary.tau_model_abs_max_mNm,
         "T_min_s": paper_test_min_time(b.theta_dot_max_rad_s, b.theta_ddot_max_rad_s2),
+        "T_min_free_s": _min_time_free(b.theta_dot_max_rad_s, b.theta_ddot_max_rad_s2),
     }
     if summary.steps == 0:  # no step ran: nothing to report on
         row["status"] = f"failed: {error or 'no summary written'}"
@@ -126,6 +130,16 @@ def row_from_summary(test: int, summary: Summary | None, *, error: str | None = 
     else:
         row["status"] = summary.status
     return row
+
+
+def _min_time_free(vel_bound_rad_s: float, acc_bound_rad_s2: float) -> float | None:
+    """:func:`cosim.paper.time_optimal_free.paper_test_min_time_free`, or None (an empty cell, logged)
+    when IPOPT does not converge: the tests' results are written all the same."""
+    try:
+        return paper_test_min_time_free(vel_bound_rad_s, acc_bound_rad_s2)
+    except FreeTimeOptimalError as exc:
+        log.warning("T_min_free at %g rad/s, %g rad/s²: %s", vel_bound_rad_s, acc_bound_rad_s2, exc)
+        return None
 
 
 def rows_from_outcomes(outcomes: Sequence[RunOutcome]) -> list[dict[str, Any]]:

@@ -3,7 +3,8 @@
 :func:`weights_command` is the child command of a test run with the preset ``NAME`` (the
 controller's ``weights`` parameter set on the command line; "paper" runs the systems as they
 are); :func:`comparison_markdown` puts each test's results side by side: *ours with the preset /
-ours with the paper's weights / the paper's*, with T_min and the target T_act ≤ 1.05 ·
+ours with the paper's weights / the paper's*, with T_min (over the posture the controller holds),
+T_min free (over every joint path on the path) and the target T_act ≤ 1.05 ·
 max(the paper's T_act, T_min).
 """
 
@@ -54,7 +55,7 @@ def comparison_markdown(name: str, ours: Sequence[Mapping[str, Any]], baseline: 
     """Per test: each result as *ours ({name}) / ours (paper's weights) / the paper's*."""
     by_test = {p.test: p for p in (paper if paper is not None else paper_table2())}
     base = {r["test"]: r for r in baseline}
-    head = ["test", "T_act (s)", "T_min (s)", "T_act target (s)", "|ε_x| (mm)", "|ε_y| (mm)", "|ε_z| (mm)",
+    head = ["test", "T_act (s)", "T_min (s)", "T_min free (s)", "T_act target (s)", "|ε_x| (mm)", "|ε_y| (mm)", "|ε_z| (mm)",
             "|Γ̃|max (mN·m)", "|τ|max measured (mN·m)", "τ_M", "viol θ/θ̇/θ̈"]
     lines = [f"Each cell: *ours ({name}) / ours (paper's weights) / the paper's*.", "",
              "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -68,7 +69,7 @@ def comparison_markdown(name: str, ours: Sequence[Mapping[str, Any]], baseline: 
         target = None if p is None or r.get("T_min_s") is None else TIME_FACTOR * max(p.T_act_s, r["T_min_s"])
         viol = "/".join(_fmt(r.get(k)) for k in ("viol_theta", "viol_theta_dot", "viol_theta_ddot"))
         lines.append("| " + " | ".join([
-            str(r["test"]), three("T_act_s"), _fmt(r.get("T_min_s")), _fmt(target), three("err_x_max_mm"),
+            str(r["test"]), three("T_act_s"), _fmt(r.get("T_min_s")), _fmt(r.get("T_min_free_s")), _fmt(target), three("err_x_max_mm"),
             three("err_y_max_mm"), three("err_z_max_mm"), three("tau_model_abs_max_mNm", "tau_abs_max_mNm"),
             f"{_fmt(r.get('tau_abs_max_mNm'))} / {_fmt(b.get('tau_abs_max_mNm'))}", _fmt(r.get("tau_bound_mNm")),
             viol]) + " |")

@@ -18,6 +18,7 @@ from cosim.paper.scenarios import CONTROLLER_FMU, PLANT_FMU
 from cosim.paper.table2 import (TABLE2_COLUMNS, parse_tests, row_from_summary, run_table2, table2_console,
                                 table2_markdown, write_table2)
 from cosim.paper.table2_render import CONSOLE_WIDTH
+from cosim.paper.time_optimal_free import FreeTimeOptimalError, paper_test_min_time_free
 from plot_check import check_png, horizontal_lines, legend_labels, legends_clear_of_data  # tests/: on sys.path
 from summary_factory import make_summary
 
@@ -39,6 +40,18 @@ def test_row_takes_results_from_the_summary():
     assert (row["tau_bound_mNm"], row["vel_bound_rad_s"], row["s_ref"]) == (0.5, 10.0, 1.0)
     assert (row["viol_theta"], row["viol_theta_dot"], row["viol_theta_ddot"]) == (0, 0, 0)
     assert row["tau_excess_max_mNm"] == 0.02 and row["status"] == "completed"
+    # the least time over the redundancy is below the one along the posture table
+    assert 0.0 < row["T_min_free_s"] == paper_test_min_time_free(10.0, 10.0) < row["T_min_s"]
+
+
+def test_a_free_min_time_that_does_not_converge_leaves_its_cell_empty(monkeypatch, caplog):
+    def not_converged(v: float, a: float) -> float:
+        raise FreeTimeOptimalError("IPOPT: expected a converged solve on 160 intervals, got status 'x'")
+
+    monkeypatch.setattr("cosim.paper.table2.paper_test_min_time_free", not_converged)
+    row = row_from_summary(4, _summary(4))
+    assert row["T_min_free_s"] is None and row["T_min_s"] > 0.0 and row["status"] == "completed"
+    assert "T_min_free at 10 rad/s" in caplog.text and "status 'x'" in caplog.text
 
 
 def test_failed_test_is_marked_with_the_papers_setup_and_no_results():
