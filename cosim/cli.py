@@ -42,7 +42,7 @@ command's handler is in :mod:`cosim.cli_commands`.
   sweep or weight tuning, one co-simulation process per task on Dask (:mod:`cosim.tools.sweep`);
   results.csv/.png (and tuning.md/.json) in DIR (default ``runs/sweeps/<name>``), resumable;
   exit 0 when every run completed (tuning: a feasible best was found), else 1.
-- ``held-out [--weights [LABEL:]w_p=V,...] [--paths N] [--seed S] [--out DIR] [--stop-time S]``: the
+- ``held-out [--weights [LABEL:]w_p=V,...|PRESET] [--paths N] [--seed S] [--out DIR] [--stop-time S]``: the
   two scenarios and N seeded random paths with the paper's weights and each given set
   (:mod:`cosim.tools.sweep.held_out`); held_out.{csv,md,json,png}; exit 0 when every given set
   meets the target (0 violations, errors no worse than the paper's weights), 1 when one misses it.
@@ -257,8 +257,8 @@ def _add_sweep(sub: argparse._SubParsersAction) -> None:
 def _add_held_out(sub: argparse._SubParsersAction) -> None:
     """``held-out``'s arguments (numbers as text: the library names a bad one)."""
     h = sub.add_parser("held-out", help="paths the tuning never saw, with the paper's weights and with others")
-    h.add_argument("--weights", action="append", default=[], metavar="[LABEL:]w_p=V,w_s=V,...",
-                   help="a weight set beside the paper's (repeatable)")
+    h.add_argument("--weights", action="append", default=[], metavar="[LABEL:]w_p=V,w_s=V,... | PRESET",
+                   help="a weight set beside the paper's, or a weight preset such as tuned (repeatable)")
     h.add_argument("--paths", default="6", help="seeded random held-out paths beside the two scenarios (6)")
     h.add_argument("--seed", default="0", help="the seed of the held-out paths (0)")
     h.add_argument("--out", type=Path, default=Path("runs/held_out"), help="output folder (runs/held_out)")

@@ -120,6 +120,7 @@ def row_from_summary(test: int, summary: Summary | None, *, error: str | None = 
         "viol_theta_ddot": v.theta_ddot,
         "tau_excess_max_mNm": v.tau_excess_max_mNm,
         "tau_model_abs_max_mNm": summary.tau_model_abs_max_mNm,
+        "tau_model_settled_max_mNm": summary.tau_model_settled_max_mNm,
         "T_min_s": paper_test_min_time(b.theta_dot_max_rad_s, b.theta_ddot_max_rad_s2),
         "T_min_free_s": _min_time_free(b.theta_dot_max_rad_s, b.theta_ddot_max_rad_s2),
     }

@@ -55,8 +55,8 @@ def comparison_markdown(name: str, ours: Sequence[Mapping[str, Any]], baseline: 
     """Per test: each result as *ours ({name}) / ours (paper's weights) / the paper's*."""
     by_test = {p.test: p for p in (paper if paper is not None else paper_table2())}
     base = {r["test"]: r for r in baseline}
-    head = ["test", "T_act (s)", "T_min (s)", "T_min free (s)", "T_act target (s)", "|ε_x| (mm)", "|ε_y| (mm)", "|ε_z| (mm)",
-            "|Γ̃|max (mN·m)", "|τ|max measured (mN·m)", "τ_M", "viol θ/θ̇/θ̈"]
+    head = ["test", "T_act (s)", "T_min (s)", "T_min free (s)", "T_act target (s)", "|ε_x| (mm)", "|ε_y| (mm)",
+            "|ε_z| (mm)", "|Γ̃|max (mN·m)", "|Γ̃|max from 0.1 s", "|τ|max measured (mN·m)", "τ_M", "viol θ/θ̇/θ̈"]
     lines = [f"Each cell: *ours ({name}) / ours (paper's weights) / the paper's*.", "",
              "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in ours:
@@ -69,8 +69,13 @@ def comparison_markdown(name: str, ours: Sequence[Mapping[str, Any]], baseline: 
         target = None if p is None or r.get("T_min_s") is None else TIME_FACTOR * max(p.T_act_s, r["T_min_s"])
         viol = "/".join(_fmt(r.get(k)) for k in ("viol_theta", "viol_theta_dot", "viol_theta_ddot"))
         lines.append("| " + " | ".join([
-            str(r["test"]), three("T_act_s"), _fmt(r.get("T_min_s")), _fmt(r.get("T_min_free_s")), _fmt(target), three("err_x_max_mm"),
-            three("err_y_max_mm"), three("err_z_max_mm"), three("tau_model_abs_max_mNm", "tau_abs_max_mNm"),
+            str(r["test"]), three("T_act_s"), _fmt(r.get("T_min_s")), _fmt(r.get("T_min_free_s")), _fmt(target),
+            three("err_x_max_mm"), three("err_y_max_mm"), three("err_z_max_mm"),
+            three("tau_model_abs_max_mNm", "tau_abs_max_mNm"), three("tau_model_settled_max_mNm", "tau_abs_max_mNm"),
             f"{_fmt(r.get('tau_abs_max_mNm'))} / {_fmt(b.get('tau_abs_max_mNm'))}", _fmt(r.get("tau_bound_mNm")),
             viol]) + " |")
-    return "\n".join(lines) + "\n"
+    note = ("|Γ̃|max: the networks' (planned, linearized) torque over the run; from 0.1 s: after the robot has "
+            "left its start state (at rest in the inverse-kinematics posture of P_d(0), 0.565 mN·m on the wrist), "
+            "where the tuning judges it against the paper's |τ|max. The measured torque adds model error and "
+            "sensor noise.")
+    return "\n".join(lines) + "\n\n" + note + "\n"

@@ -21,7 +21,8 @@ PAPER_COLUMNS = ("test", "T_s", "T_act_s", "tau_bound_mNm", "vel_bound_rad_s", "
                  "err_x_max_mm", "err_y_max_mm", "err_z_max_mm", "tau_abs_max_mNm", "s_ref", "s_mean",
                  "lin_err_max_mNm")
 TABLE2_COLUMNS = PAPER_COLUMNS + ("viol_theta", "viol_theta_dot", "viol_theta_ddot", "tau_excess_max_mNm",
-                                  "tau_model_abs_max_mNm", "T_min_s", "T_min_free_s", "status")
+                                  "tau_model_abs_max_mNm", "tau_model_settled_max_mNm", "T_min_s", "T_min_free_s",
+                                  "status")
 #: The console table's width, characters: a terminal of 100 columns shows it unwrapped.
 CONSOLE_WIDTH = 100
 _ERR_KEYS = ("err_x_max_mm", "err_y_max_mm", "err_z_max_mm")
@@ -70,7 +71,8 @@ def table2_markdown(rows: Sequence[Mapping[str, Any]], paper: Sequence[PaperTest
     by_test = _paper_by_test(paper)
     head = ["test", "T (s)", "T_act (s)", "τ_M (mN·m)", "θ̇_M (rad/s)", "θ̈_M (rad/s²)", "|ε_x| (mm)",
             "|ε_y| (mm)", "|ε_z| (mm)", "|τ|max (mN·m)", "s_ref", "s̄", "|ε_lin| (mN·m)",
-            "viol θ/θ̇/θ̈", "τ excess (mN·m)", "|Γ̃|max planned (mN·m)", "T_min (s)", "T_min free (s)", "status"]
+            "viol θ/θ̇/θ̈", "τ excess (mN·m)", "|Γ̃|max planned (mN·m)", "from 0.1 s", "T_min (s)", "T_min free (s)",
+            "status"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         p = by_test.get(r["test"])
@@ -85,12 +87,14 @@ def table2_markdown(rows: Sequence[Mapping[str, Any]], paper: Sequence[PaperTest
             _fmt(r.get("vel_bound_rad_s")), _fmt(r.get("acc_bound_rad_s2")), both("err_x_max_mm"),
             both("err_y_max_mm"), both("err_z_max_mm"), both("tau_abs_max_mNm"), _fmt(r.get("s_ref")),
             both("s_mean"), both("lin_err_max_mNm"), viol, _fmt(r.get("tau_excess_max_mNm")),
-            _fmt(r.get("tau_model_abs_max_mNm")), _fmt(r.get("T_min_s")), _fmt(r.get("T_min_free_s")),
+            _fmt(r.get("tau_model_abs_max_mNm")), _fmt(r.get("tau_model_settled_max_mNm")), _fmt(r.get("T_min_s")),
+            _fmt(r.get("T_min_free_s")),
             str(r["status"]).replace("|", "/")]) + " |")
     note = ("Each result cell is *ours / the paper's*. Errors: nominal P(θ) of the measured motor "
             "positions vs P_d(ξ); viol: steps whose planned θ, θ̇, θ̈ break a hard bound (must be 0). "
             "|τ|max and τ excess are measured (model error and sensor noise included); |Γ̃|max planned is "
-            "the linearized network torque the controller held. T_min: the least time the robot needs for the "
+            "the linearized network torque the controller held (from 0.1 s: once the robot has left its start "
+            "state). T_min: the least time the robot needs for the "
             "path inside the test's velocity and acceleration bounds, along the posture the controller holds; "
             "T_min free: the same over every joint path that keeps the nominal tip on the path (the motors' "
             "redundancy used; a local optimum).")

@@ -14,6 +14,7 @@ import pytest
 
 from cosim.cli import main
 from cosim.core.paths import REPO_ROOT
+from cosim.tools.sweep.errors import SweepConfigError
 from cosim.tools.sweep.held_out import parse_weights
 from cosim.tools.sweep.held_out_paths import (KINDS, WORKSPACE, HeldOutPath, Workspace, held_out_paths,
                                               sampled_points, usable)
@@ -77,6 +78,17 @@ def test_a_given_set_keeps_the_papers_other_weights():
     assert w.label == "t1"
     assert w.parameters["controller.w_t"] == 4.14 and w.parameters["controller.w_s"] == 140.0
     assert w.parameters["controller.w_p"] == 1e8  # the paper's
+
+
+def test_a_preset_name_is_a_weight_set_and_a_wrong_one_is_named():
+    from fmu_controller.weight_presets import preset
+
+    w = parse_weights("tuned")
+    assert w.label == "tuned"
+    assert all(w.parameters[f"controller.{k}"] == v for k, v in preset("tuned").items())
+    for text, what in (("nope", "expected one of"), ("paper", "always run")):
+        with pytest.raises(SweepConfigError, match=f"--weights '{text}': .*{what}"):
+            parse_weights(text)
 
 
 def _row(path: str, weights: str, err: float, *, status: str = "completed", violations: int = 0) -> dict:

@@ -44,8 +44,11 @@ class WeightSet:
 
 
 def parse_weights(text: str) -> WeightSet:
-    """``[LABEL:]w_p=1.57e8,w_s=140,...`` -> a WeightSet (the paper's weights, these replacing
-    theirs; LABEL defaults to the pairs as written). SweepConfigError names ``--weights``."""
+    """``[LABEL:]w_p=1.57e8,w_s=140,...`` or a weight preset's name (``tuned``) -> a WeightSet (the
+    paper's weights, these replacing theirs; LABEL defaults to the pairs as written, a preset is
+    labelled with its name). SweepConfigError names ``--weights``."""
+    if "=" not in text and ":" not in text:
+        return _preset_weights(text)
     label, sep, pairs = text.partition(":")
     if not sep:
         label, pairs = text, text
@@ -68,6 +71,21 @@ def parse_weights(text: str) -> WeightSet:
             raise SweepConfigError(f"--weights {text!r}: {name}: expected a finite number >= 0, got {value!r}")
         given[f"controller.{name}"] = number
     return WeightSet(label=label, parameters={**PAPER_WEIGHTS, **given})
+
+
+def _preset_weights(name: str) -> WeightSet:
+    from fmu_controller.errors import MpcConfigError
+    from fmu_controller.weight_presets import preset
+
+    if name.strip() == PAPER_LABEL:
+        raise SweepConfigError(f"--weights {name!r}: the paper's weights always run; expected another preset "
+                               "or NAME=VALUE pairs")
+    try:
+        weights = preset(name.strip())
+    except MpcConfigError as exc:
+        raise SweepConfigError(f"--weights {name!r}: expected NAME=VALUE pairs or a weight preset: {exc}") from None
+    return WeightSet(label=name.strip(), parameters={**PAPER_WEIGHTS,
+                                                     **{f"controller.{k}": v for k, v in weights.items()}})
 
 
 def parse_number(text: str, name: str, *, whole: bool = False, low: float = 0.0, what: str = "") -> float:
