@@ -4,9 +4,11 @@ All three are :class:`~cosim.core.master.Observer` s that the master attaches to
 
 - ``trajectory.csv``: header ``time [s]`` then ``component.variable [unit]`` for every output of every
   component; one row at t_0 and one per step. Each row is formatted in full and handed to the
-  kernel in one unbuffered ``write(2)`` (no Python buffer to flush), so a run killed at any moment,
-  even by SIGKILL, leaves only whole rows: a partial row would need a write to be cut in the middle,
-  which a signal cannot do to a regular file. Reals are written with ``repr`` (round-trip exact),
+  kernel in one unbuffered ``write(2)`` (no Python buffer to flush), so a run killed at any moment
+  leaves every row but the last whole. SIGKILL can cut the row being written: Linux ends a write
+  between pages once the process has a fatal signal (measured: a run killed on a loaded machine
+  left a last line of 21 of its 43 cells). Only a whole row ends in a newline, so a reader drops
+  a last line without one (:func:`cosim.paper.trajectory.read_trajectory` does). Reals are written with ``repr`` (round-trip exact),
   Integers as integers, Booleans as 0/1, Strings as text (in double quotes, with ``""`` for a
   quote, when they hold a comma, quote or line break: RFC 4180, what :mod:`csv` reads).
 - ``run.json``: ``"status": "running"`` at start, ``"completed"`` or ``"failed: ..."`` at the end

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import io
 import logging
 import re
 from dataclasses import dataclass
@@ -54,19 +55,25 @@ class Trajectory:
 
 
 def read_trajectory(path: Path) -> Trajectory:
-    """Read a ``trajectory.csv``; a truncated last row (a killed run) is dropped.
+    """Read a ``trajectory.csv``; a cut last line (a killed run) is dropped.
+
+    A row is written whole with its newline (:class:`cosim.core.run_log.CsvLog`), but a SIGKILL
+    can cut the write in progress, so a file that does not end in a newline ends in a cut row,
+    whatever its cells look like (a number cut short still parses). Every other row must be whole.
 
     Text columns (String outputs such as a supervisor's ``fault_reason``; their first cell, at
     t_0, is not a number) go to :attr:`Trajectory.text`; every other cell must be a number.
 
     Raises:
-        ReportError: no such file, no valid header, or a cell of a numeric column that is no number.
+        ReportError: no such file, no valid header, a row that is not whole, or a cell of a
+            numeric column that is no number.
     """
     path = Path(path)
     if not path.is_file():
         raise ReportError(f"trajectory {path} does not exist")
     with path.open(newline="") as f:
-        lines = list(csv.reader(f))
+        content = f.read()
+    lines = list(csv.reader(io.StringIO(content, newline="")))
     if not lines or not lines[0] or lines[0][0] != "time [s]":
         raise ReportError(f"{path}: expected a header starting with 'time [s]', got {lines[:1]}")
     names, units = [], {}
@@ -78,8 +85,8 @@ def read_trajectory(path: Path) -> Trajectory:
         units[m.group(1)] = m.group(2)
     width = len(names) + 1
     body = lines[1:]
-    if body and len(body[-1]) != width:  # the last row of a killed run may be half written
-        log.warning("%s: dropping the incomplete last row %d (%d cells)", path, len(lines), len(body[-1]))
+    if body and not content.endswith("\n"):  # the last row of a killed run, cut while written
+        log.warning("%s: dropping the cut last row %d (%d cells, no line end)", path, len(lines), len(body[-1]))
         body = body[:-1]
     for i, row in enumerate(body, start=2):
         if len(row) != width:
@@ -99,9 +106,6 @@ def read_trajectory(path: Path) -> Trajectory:
         try:
             rows.append([float(row[j]) for j in numeric])
         except ValueError as exc:
-            if i == len(body) + 1:  # a last row cut inside its final cell
-                log.warning("%s: dropping the incomplete last row %d (%s)", path, i, exc)
-                break
             raise ReportError(f"{path}: row {i}: expected a number in every numeric column ({exc})") from exc
     data = np.array(rows, dtype=float).reshape(len(rows), len(numeric))
     cols = {names[j - 1]: data[:, c].copy() for c, j in enumerate(numeric) if j > 0}

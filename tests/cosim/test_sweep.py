@@ -152,6 +152,19 @@ def test_targets_are_the_papers_with_t_min_and_the_start_states_torque(targets):
     assert t6.tau_cap_start_mNm == t6.tau_start_mNm == pytest.approx(0.565, abs=1e-3)
 
 
+def test_a_plant_without_theta0_is_judged_at_the_start_posture_the_loader_gives_it(targets, tmp_path):
+    import re
+
+    text = (REPO_ROOT / "systems" / "test6.toml").read_text()
+    bare = tmp_path / "test6_bare.toml"
+    bare.write_text(re.sub(r"(?m)^theta0_\w+ = .*$", "", text))
+    assert "theta0_W" not in bare.read_text()
+    assert paper_target(bare).tau_start_mNm == pytest.approx(targets["test6"].tau_start_mNm, abs=1e-6)
+    at_zero = tmp_path / "test6_zero.toml"  # a plant given theta0 = 0 starts (and is judged) there
+    at_zero.write_text(re.sub(r"(?m)^(theta0_\w+) = .*$", r"\1 = 0.0", text))
+    assert paper_target(at_zero).tau_start_mNm < 0.5 < targets["test6"].tau_start_mNm
+
+
 def test_evaluate_takes_the_worst_test_and_applies_every_constraint(targets):
     ok = evaluate([_result(1, 0.8, tau_model=0.9), _result(6, 1.0, T_act=12.0)], targets)
     # test 1: x error 0.4 of the paper's 0.5 is the worst ratio; its T_act 30 s of 32.1 the slowest

@@ -214,6 +214,20 @@ def test_failed_run_and_truncated_last_row_are_reported_as_incomplete(tmp_path):
     assert report.plots == ()
 
 
+def test_a_last_row_cut_inside_its_last_number_is_dropped_not_read_short(tmp_path):
+    """A kill can cut the row being written anywhere, also inside its last number, which then
+    still parses: only the missing line end tells, and every report must drop that row."""
+    from cosim.paper.trajectory import read_trajectory
+
+    path = _write_csv(tmp_path / "trajectory.csv", _synthetic(np.random.default_rng(4)))
+    text = path.read_text()
+    path.write_text(text[:-3])  # the newline and the last two digits of the last cell
+    traj = read_trajectory(path)
+    assert traj.n_rows == N_ROWS - 1 and traj.time_s[-1] == pytest.approx((N_ROWS - 2) * DT)
+    path.write_text(text)
+    assert read_trajectory(path).n_rows == N_ROWS
+
+
 def test_a_nan_command_counts_as_a_violation_and_json_stays_valid(tmp_path):
     cols = _synthetic(np.random.default_rng(3))
     cols["controller.theta_dot_cmd_R"][5] = np.nan

@@ -2,13 +2,16 @@
 
 ``python -m cosim run systems/plant_demo.toml`` runs in a child process with a long stop time;
 once its trajectory.csv has a few hundred rows the child is killed (no handler, no flush, no
-cleanup can run). Every row on disk must be complete (all columns, numbers, consecutive steps
-t_k = k·0.01 s) and run.json must still say "running".
+cleanup can run). Every row that ends in a newline must be complete (all columns, numbers,
+consecutive steps t_k = k·0.01 s); only the last line may be cut (SIGKILL can stop the write in
+progress between pages), and then it has no newline and the trajectory reader drops it. run.json
+must still say "running".
 """
 
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
 import os
@@ -21,6 +24,7 @@ import pytest
 
 from cosim.core.paths import REPO_ROOT
 from cosim.core.records import RUN_JSON, TRAJECTORY_CSV
+from cosim.paper.trajectory import read_trajectory
 
 pytestmark = pytest.mark.reliability
 
@@ -61,8 +65,11 @@ def test_a_killed_run_keeps_complete_rows_and_says_running(project_fmus, tmp_pat
     assert status["status"] == "running"
     assert status["n_steps"] == round(STOP_TIME_S / 0.01)
 
-    with open(out / TRAJECTORY_CSV, newline="") as f:
-        rows = list(csv.reader(f))
+    with (out / TRAJECTORY_CSV).open(newline="") as f:
+        content = f.read()
+    rows = list(csv.reader(io.StringIO(content, newline="")))
+    if not content.endswith("\n"):  # the row being written when the kill came
+        rows = rows[:-1]
     header, data = rows[0], rows[1:]
     assert header[0] == "time [s]" and "plant.theta_W [rad]" in header and "command.theta_cmd_W [rad]" in header
     assert ROWS_BEFORE_KILL <= len(data) < status["n_steps"] + 1
@@ -71,3 +78,5 @@ def test_a_killed_run_keeps_complete_rows_and_says_running(project_fmus, tmp_pat
         values = [float(cell) for cell in row]
         assert values[0] == k * 0.01  # t_k from the step counter, every step present
         assert all(math.isfinite(v) for v in values), f"row {k}"
+    traj = read_trajectory(out / TRAJECTORY_CSV)  # what every report reads: exactly those rows
+    assert traj.n_rows == len(data) and traj.time_s[-1] == (len(data) - 1) * 0.01

@@ -67,13 +67,29 @@ class PaperTarget:
         return max(self.tau_cap_settled_mNm, self.tau_start_mNm)
 
 
-def _start_torque(doc: Mapping[str, Any]) -> float:
+def _start_posture(doc: Mapping[str, Any], system: Path) -> np.ndarray:
+    """The motor positions a system's plant starts at: its ``theta0_*``, and where it has none the
+    start posture the system loader gives it (the controller's path at xi = 0, cosim.core.start_posture)."""
+    from plant_models.paths.reach import start_posture
+    from plant_models.paths.spec import build_path, spec_from_parameters
+
+    components = doc.get("components", {})
+    plant = components.get("plant", {}).get("parameters", {})
+    given = [plant.get(f"theta0_{m}") for m in MOTOR_NAMES]
+    if all(v is not None for v in given):
+        return np.array([float(v) for v in given])
+    path_params = dict(components.get("controller", {}).get("parameters", {}))
+    if path_params.get("path_file"):  # relative to the system file, as the loader takes it
+        path_params["path_file"] = str((Path(system).parent / path_params["path_file"]).resolve())
+    held = start_posture(build_path(spec_from_parameters(path_params)))
+    return np.array([float(v) if v is not None else held[i] for i, v in enumerate(given)])
+
+
+def _start_torque(doc: Mapping[str, Any], system: Path) -> float:
     """The networks' largest |torque| (mN·m) at the system's start state (at rest)."""
     from fmu_controller.torque_model import TorqueModel, default_model_path
 
-    plant = doc.get("components", {}).get("plant", {}).get("parameters", {})
-    theta0 = np.array([float(plant.get(f"theta0_{m}", 0.0)) for m in MOTOR_NAMES])
-    tau = TorqueModel.load(default_model_path()).evaluate(theta0, np.zeros(len(MOTOR_NAMES)))
+    tau = TorqueModel.load(default_model_path()).evaluate(_start_posture(doc, system), np.zeros(len(MOTOR_NAMES)))
     return float(np.max(np.abs(tau)))
 
 
@@ -91,7 +107,7 @@ def paper_target(system: Path) -> PaperTarget:
                       T_min_s=paper_test_min_time(paper.vel_bound_rad_s, paper.acc_bound_rad_s2),
                       tau_bound_mNm=paper.tau_bound_mNm,
                       tau_excess_paper_mNm=max(paper.tau_abs_max_mNm - paper.tau_bound_mNm, 0.0),
-                      tau_start_mNm=_start_torque(doc))
+                      tau_start_mNm=_start_torque(doc, Path(system)))
 
 
 @dataclass(frozen=True, kw_only=True)
