@@ -154,6 +154,7 @@ def plot_front(records: Sequence[TrialRecord], front: Sequence[TrialRecord], cho
                time_factor: float, path: Path) -> Path:
     """Error ratio against time ratio of every judged trial; the targets as dashed lines."""
     from matplotlib.figure import Figure
+    from matplotlib.ticker import FuncFormatter
 
     fig = Figure(figsize=(6.5, 4.8), layout="constrained")
     ax = fig.subplots()
@@ -172,12 +173,22 @@ def plot_front(records: Sequence[TrialRecord], front: Sequence[TrialRecord], cho
                 label="the paper's weights")
     if chosen is not None:
         ax.plot(chosen.objectives[1], chosen.objectives[0], "*", color="gold", mec="black", ms=16, label="chosen")
+    for r in front:  # the front's points sit close together: name them
+        ax.annotate(str(r.number), (r.objectives[1], r.objectives[0]), textcoords="offset points", xytext=(6, -3),
+                    fontsize=7)
     ax.axhline(1.0, ls="--", color="grey")
     ax.axvline(time_factor, ls="--", color="grey")
-    ax.set_xlabel("max over tests of T_act / max(paper's T_act, T_min)")
-    ax.set_ylabel("max over tests, axes of error / paper's error")
+    # log axes: the ratios span decades (errors of 0.04 to 2x the paper's), the front the lowest one
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    plain = FuncFormatter(lambda v, _: f"{v:g}")  # 1.5, not 1.5x10^0
+    for axis in (ax.xaxis, ax.yaxis):
+        axis.set_major_formatter(plain)
+        axis.set_minor_formatter(plain)
+    ax.set_xlabel("max over tests of T_act / max(paper's T_act, T_min) (log)")
+    ax.set_ylabel("max over tests, axes of error / paper's error (log)")
     ax.set_title("weight tuning: the seven tests over their full paths")
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=8, loc="center right")
     fig.savefig(path, dpi=90)
     return Path(path)
 
