@@ -237,7 +237,8 @@ def _earlier_results(search: _Search) -> list[TaskResult]:
             seen.add(spec.key)
             done = completed_result(spec, search.runner.task_dir(spec))
             earlier.append(done if done is not None else failed_result(
-                spec, RuntimeError(f"failed in an earlier session (see {search.runner.task_dir(spec)})")))
+                spec, RuntimeError(f"no completed run in an earlier session under this key: it failed (see "
+                                   f"{search.runner.task_dir(spec)}), or the FMUs or systems changed since")))
     return earlier
 
 
