@@ -25,7 +25,7 @@ SUMMARY_JSON = "summary.json"
 #: How long the robot takes to leave its start state (s): the planned torque is also judged from
 #: then on (``tau_model_settled_max_mNm``). The robot starts at rest in the inverse-kinematics
 #: posture of P_d(0), where the networks predict up to 0.565 mN·m on the wrist; with the paper's
-#: weights a 0.5 mN·m test needs 8 steps to bring the plan inside its bound.
+#: weights a 0.5 mN·m test at 10 rad/s needs 8 steps to bring the plan inside its bound.
 START_TRANSIENT_S = 0.1
 
 

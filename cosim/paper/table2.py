@@ -15,6 +15,7 @@ terminal. Missing FMUs stop the whole run before any test starts.
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import subprocess
@@ -133,6 +134,7 @@ def row_from_summary(test: int, summary: Summary | None, *, error: str | None = 
     return row
 
 
+@functools.lru_cache(maxsize=16)  # a failed solve too: it would fail again, 1-3 s per row
 def _min_time_free(vel_bound_rad_s: float, acc_bound_rad_s2: float) -> float | None:
     """:func:`cosim.paper.time_optimal_free.paper_test_min_time_free`, or None (an empty cell, logged)
     when IPOPT does not converge: the tests' results are written all the same."""

@@ -54,12 +54,19 @@ class Trajectory:
         return np.stack(cols, axis=-1) if cols else None  # type: ignore[arg-type]
 
 
+def _ends_inside_quotes(content: str) -> bool:
+    """Whether the text ends inside a quoted cell. The writer quotes a text cell whole and doubles
+    a quote inside it (RFC 4180), so every whole row holds an even number of quotes."""
+    return content.count('"') % 2 == 1
+
+
 def read_trajectory(path: Path) -> Trajectory:
     """Read a ``trajectory.csv``; a cut last line (a killed run) is dropped.
 
     A row is written whole with its newline (:class:`cosim.core.run_log.CsvLog`), but a SIGKILL
-    can cut the write in progress, so a file that does not end in a newline ends in a cut row,
-    whatever its cells look like (a number cut short still parses). Every other row must be whole.
+    can cut the write in progress, so a file that does not end in a newline, or ends inside a
+    quoted text cell (cut after a line break the text holds), ends in a cut row, whatever its
+    cells look like (a number cut short still parses). Every other row must be whole.
 
     Text columns (String outputs such as a supervisor's ``fault_reason``; their first cell, at
     t_0, is not a number) go to :attr:`Trajectory.text`; every other cell must be a number.
@@ -74,6 +81,7 @@ def read_trajectory(path: Path) -> Trajectory:
     with path.open(newline="") as f:
         content = f.read()
     lines = list(csv.reader(io.StringIO(content, newline="")))
+    cut = bool(lines) and len(lines) > 1 and (not content.endswith("\n") or _ends_inside_quotes(content))
     if not lines or not lines[0] or lines[0][0] != "time [s]":
         raise ReportError(f"{path}: expected a header starting with 'time [s]', got {lines[:1]}")
     names, units = [], {}
@@ -85,7 +93,7 @@ def read_trajectory(path: Path) -> Trajectory:
         units[m.group(1)] = m.group(2)
     width = len(names) + 1
     body = lines[1:]
-    if body and not content.endswith("\n"):  # the last row of a killed run, cut while written
+    if body and cut:  # the last row of a killed run, cut while written
         log.warning("%s: dropping the cut last row %d (%d cells, no line end)", path, len(lines), len(body[-1]))
         body = body[:-1]
     for i, row in enumerate(body, start=2):

@@ -259,8 +259,18 @@ def test_sweep_runs_on_dask_reports_failures_and_resumes(tmp_path, project_fmus,
     by_status = {r.completed: r for r in again.results}
     assert by_status[True].cached and run_json.stat().st_mtime_ns == stamp  # not rerun
     assert not by_status[False].cached  # a failed task is tried again
-    assert [t.key for t in make_tasks(cfg, cfg.parameter_sets(), project_fmus, FileStore())] == \
-        [r.key for r in again.results]
+    specs = make_tasks(cfg, cfg.parameter_sets(), project_fmus, FileStore())
+    assert [t.key for t in specs] == [r.key for r in again.results]
+    # a summary written before one of today's fields existed is not reused: it is run again
+    from cosim.tools.sweep.tasks import completed_result
+
+    ok_spec = next(t for t in specs if t.key == ok_key)
+    assert completed_result(ok_spec, out / "tasks" / ok_key) is not None
+    summary_json = out / "tasks" / ok_key / "summary.json"
+    old = json.loads(summary_json.read_text())
+    del old["tau_model_settled_max_mNm"]
+    summary_json.write_text(json.dumps(old))
+    assert completed_result(ok_spec, out / "tasks" / ok_key) is None
 
 
 def _fast_test2(tmp_path: Path) -> Path:
@@ -344,28 +354,56 @@ def test_a_resumed_tuning_draws_new_proposals_and_never_runs_a_repeated_one(tmp_
     assert len(runner.submitted) == 1 and ATTR_DUPLICATE_OF not in search.study.trials[-1].user_attrs
 
 
+_WEIGHT_RANGES = {"w_p": (1e6, 1e10), "w_s": (1.0, 1e3), "w_t": (1e-3, 1e3), "w_a": (1e-4, 1.0),
+                  "posture_weight": (1e2, 1e5)}
+
+
+def _preset_tune_file(tmp_path: Path, ranges: dict) -> Path:
+    path = tmp_path / "tune_presets.toml"
+    path.write_text(f'name = "t"\nsystem = "{_fast_test2(tmp_path).as_posix()}"\n[tune]\ntrials = 3\nseed = 1\n'
+                    "start_presets = ['tuned']\n" + "".join(
+                        f"'controller.{k}' = {{ low = {lo!r}, high = {hi!r}, log = true }}\n"
+                        for k, (lo, hi) in ranges.items()))
+    return path
+
+
 def test_start_presets_are_queued_after_the_papers_weights_and_checked(tmp_path, project_fmus):
     from cosim.tools.sweep import tuning
+    from fmu_controller import controller_spec
     from fmu_controller.weight_presets import preset
 
-    path = _tune_file(tmp_path, 3)
-    path.write_text(path.read_text().replace("[tune]\n", "[tune]\nstart_presets = ['tuned']\n"))
-    cfg = load_sweep(path, fmu_dir=project_fmus)
+    cfg = load_sweep(_preset_tune_file(tmp_path, _WEIGHT_RANGES), fmu_dir=project_fmus)
     out = tmp_path / "t"
     out.mkdir()
     asked = _ask_and_tell(tuning.open_study(cfg, out), cfg.tune, 2)
-    assert asked[0] == {"controller.w_t": 100.0, "controller.w_s": 10.0}
-    assert asked[1] == {"controller.w_t": preset("tuned")["w_t"], "controller.w_s": preset("tuned")["w_s"]}
-    for value, what in (("['nope']", "expected one of"), ("'tuned'", "expected a list"),
-                        ("['tuned']", "expected a value inside its range")):
-        text = path.read_text().replace("start_presets = ['tuned']", f"start_presets = {value}")
-        if what.startswith("expected a value"):  # the preset's w_t = 0.587 lies below this range
-            text = text.replace("'controller.w_t' = { low = 1e-2", "'controller.w_t' = { low = 1.0")
-        path.write_text(text)
+    defaults = controller_spec.default_parameters()
+    assert asked[0] == {f"controller.{k}": defaults[k] for k in _WEIGHT_RANGES}  # the paper's weights
+    assert asked[1] == {f"controller.{k}": v for k, v in preset("tuned").items()}  # the preset, whole
+    text = _preset_tune_file(tmp_path, _WEIGHT_RANGES).read_text()
+    for bad, what in ((text.replace("['tuned']", "['nope']"), "expected one of"),
+                      (text.replace("['tuned']", "'tuned'"), "expected a list"),
+                      (text.replace("'controller.w_t' = { low = 0.001", "'controller.w_t' = { low = 1.0"),
+                       "w_t = 0.332, expected a value inside its range"),
+                      (_preset_tune_file(tmp_path, {k: v for k, v in _WEIGHT_RANGES.items() if k != "posture_weight"})
+                       .read_text(), r"sets \['controller.posture_weight'\], which \[tune\] does not range")):
+        path = tmp_path / "bad.toml"
+        path.write_text(bad)
         with pytest.raises(SweepConfigError, match="tune.start_presets: .*" + what):
             load_sweep(path, fmu_dir=project_fmus)
-        path.write_text(text.replace(f"start_presets = {value}", "start_presets = ['tuned']")
-                        .replace("'controller.w_t' = { low = 1.0", "'controller.w_t' = { low = 1e-2"))
+
+
+def test_a_study_judged_by_another_rule_is_not_resumed(tmp_path, project_fmus):
+    from cosim.tools.sweep import tuning
+
+    cfg = load_sweep(_tune_file(tmp_path, 3), fmu_dir=project_fmus)
+    out = tmp_path / "t"
+    out.mkdir()
+    study = tuning.open_study(cfg, out)
+    _ask_and_tell(study, cfg.tune, 1)
+    assert tuning.open_study(cfg, out).user_attrs[tuning.ATTR_JUDGED_BY] == tuning.JUDGED_BY  # resumes
+    study.set_user_attr(tuning.ATTR_JUDGED_BY, "objectives 1")
+    with pytest.raises(SweepConfigError, match="judged by 'objectives 1', expected .*new output folder"):
+        tuning.open_study(cfg, out)
 
 
 def test_a_killed_tuning_resumes_from_its_journal(tmp_path, project_fmus):

@@ -48,10 +48,18 @@ def test_a_free_min_time_that_does_not_converge_leaves_its_cell_empty(monkeypatc
     def not_converged(v: float, a: float) -> float:
         raise FreeTimeOptimalError("IPOPT: expected a converged solve on 160 intervals, got status 'x'")
 
+    from cosim.paper import table2
+
     monkeypatch.setattr("cosim.paper.table2.paper_test_min_time_free", not_converged)
-    row = row_from_summary(4, _summary(4))
+    table2._min_time_free.cache_clear()  # an earlier test's answer is cached
+    try:
+        row = row_from_summary(4, _summary(4))
+        row_from_summary(5, _summary(5))  # the same bounds: the failure is not solved again
+    finally:
+        table2._min_time_free.cache_clear()
     assert row["T_min_free_s"] is None and row["T_min_s"] > 0.0 and row["status"] == "completed"
     assert "T_min_free at 10 rad/s" in caplog.text and "status 'x'" in caplog.text
+    assert caplog.text.count("T_min_free at 10 rad/s") == 1
 
 
 def test_failed_test_is_marked_with_the_papers_setup_and_no_results():

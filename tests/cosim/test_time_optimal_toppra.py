@@ -13,9 +13,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import toppra
-import toppra.algorithm
-import toppra.constraint
+
+toppra = pytest.importorskip("toppra")  # the dev extra pins it
+import toppra.algorithm  # noqa: E402
+import toppra.constraint  # noqa: E402
 
 from cosim.paper.time_optimal import table_derivatives, time_optimal
 from fmu_controller.mpc_build import posture_table

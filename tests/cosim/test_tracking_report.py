@@ -228,6 +228,24 @@ def test_a_last_row_cut_inside_its_last_number_is_dropped_not_read_short(tmp_pat
     assert read_trajectory(path).n_rows == N_ROWS
 
 
+def test_a_last_row_cut_inside_a_quoted_text_after_its_line_break_is_dropped(tmp_path):
+    """A text cell may hold a line break; a row cut right after it ends the file in a newline,
+    but inside the quotes."""
+    from cosim.paper.trajectory import read_trajectory
+
+    head = "time [s],c.x [1],c.reason [1]\n"
+    rows = ['0.0,1.0,""\n', '0.01,2.0,"stop, because\nthe link"\n']
+    path = tmp_path / "trajectory.csv"
+    path.write_text(head + "".join(rows))
+    whole = read_trajectory(path)
+    assert whole.n_rows == 2 and whole.text["c.reason"][1] == "stop, because\nthe link"
+    path.write_text(head + rows[0] + '0.01,2.0,"stop, because\n')
+    cut = read_trajectory(path)
+    assert cut.n_rows == 1 and cut.columns["c.x"].tolist() == [1.0]
+    path.write_text(head)  # header only: no rows, nothing dropped
+    assert read_trajectory(path).n_rows == 0
+
+
 def test_a_nan_command_counts_as_a_violation_and_json_stays_valid(tmp_path):
     cols = _synthetic(np.random.default_rng(3))
     cols["controller.theta_dot_cmd_R"][5] = np.nan

@@ -163,6 +163,10 @@ def _check_start_presets(names: Any, ranges: Mapping[str, ParamRange]) -> None:
             weights = preset(name)
         except MpcConfigError as exc:
             raise SweepConfigError(f"tune.start_presets: {exc}") from None
+        unranged = [f"controller.{k}" for k in weights if f"controller.{k}" not in ranges]
+        if unranged:  # a trial is its ranged parameters: the queued point would not be the preset
+            raise SweepConfigError(f"tune.start_presets: preset {name!r} sets {unranged}, which [tune] does not "
+                                   f"range: expected a range for each weight the preset sets")
         for key, r in ranges.items():
             value = weights.get(key.removeprefix("controller."))
             if key.startswith("controller.") and value is not None and not r.low <= value <= r.high:

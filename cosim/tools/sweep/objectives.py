@@ -8,8 +8,10 @@ out of reach on tests 6 and 7) and a cap on the networks' torque above the bound
 
 The networks' torque is judged in two windows, because the robot starts at rest in the
 inverse-kinematics posture of P_d(0), where the networks predict 0.565 mN·m on the wrist: a
-0.5 mN·m test starts 0.065 above its bound whatever the weights, and the controller needs a few
-steps to move out of it (8 with the paper's weights). From t = START_TRANSIENT_S (0.1 s) on, the
+0.5 mN·m test starts 0.065 above its bound, and its first planned step is above it whatever the
+weights (0.556 mN·m at 10 rad/s; about 0.50 at test 3's 100 rad/s, where the robot leaves the
+start faster). With the paper's weights the plan is inside the bound after 8 steps at 10 rad/s.
+From t = START_TRANSIENT_S (0.1 s) on, the
 planned torque may exceed the bound by no more than the paper's excess (``|τ|max - τ_M`` of its
 table, or 0): the target. Over the whole run, including the first steps, it may not rise
 above the larger of that and the start state's own torque: leaving the start state must not make
@@ -68,21 +70,21 @@ class PaperTarget:
 
 
 def _start_posture(doc: Mapping[str, Any], system: Path) -> np.ndarray:
-    """The motor positions a system's plant starts at: its ``theta0_*``, and where it has none the
-    start posture the system loader gives it (the controller's path at xi = 0, cosim.core.start_posture)."""
+    """The motor positions a system's plant starts at, by the system loader's rule
+    (cosim.core.start_posture): a plant given no ``theta0_*`` starts at the controller's path at
+    xi = 0; one given some starts at those, its own default (0) for the rest."""
     from plant_models.paths.reach import start_posture
     from plant_models.paths.spec import build_path, spec_from_parameters
 
     components = doc.get("components", {})
     plant = components.get("plant", {}).get("parameters", {})
     given = [plant.get(f"theta0_{m}") for m in MOTOR_NAMES]
-    if all(v is not None for v in given):
-        return np.array([float(v) for v in given])
+    if any(v is not None for v in given):
+        return np.array([float(v) if v is not None else 0.0 for v in given])
     path_params = dict(components.get("controller", {}).get("parameters", {}))
     if path_params.get("path_file"):  # relative to the system file, as the loader takes it
         path_params["path_file"] = str((Path(system).parent / path_params["path_file"]).resolve())
-    held = start_posture(build_path(spec_from_parameters(path_params)))
-    return np.array([float(v) if v is not None else held[i] for i, v in enumerate(given)])
+    return np.asarray(start_posture(build_path(spec_from_parameters(path_params))), float)
 
 
 def _start_torque(doc: Mapping[str, Any], system: Path) -> float:

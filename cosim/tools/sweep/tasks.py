@@ -16,6 +16,7 @@ error, never an exception.
 
 from __future__ import annotations
 
+import dataclasses
 import gzip
 import hashlib
 import json
@@ -180,13 +181,26 @@ def _read_text(path: Path) -> str | None:
         return None
 
 
+def _has_every_summary_key(text: str | None) -> bool:
+    """Whether a summary.json names every field of today's Summary: one written before a field
+    existed still loads (with None there), but judging it would take the missing number for a
+    failed measurement, so its run is made again."""
+    try:
+        doc = json.loads(text) if text is not None else None
+    except json.JSONDecodeError:
+        return False
+    return isinstance(doc, dict) and all(f.name in doc for f in dataclasses.fields(Summary))
+
+
 def completed_result(spec: TaskSpec, task_dir: Path) -> TaskResult | None:
-    """The result of an earlier completed run kept in ``task_dir`` (same key), else None."""
+    """The result of an earlier completed run kept in ``task_dir`` (same key), else None (also
+    for a summary.json written before one of today's summary fields existed)."""
     task = _read_json(task_dir / TASK_JSON)
     run = _read_json(task_dir / RUN_JSON)
-    summary = _parse_summary(_read_text(task_dir / SUMMARY_JSON), str(task_dir / SUMMARY_JSON))
+    text = _read_text(task_dir / SUMMARY_JSON)
+    summary = _parse_summary(text, str(task_dir / SUMMARY_JSON))
     if not (isinstance(task, dict) and task.get("key") == spec.key and isinstance(run, dict)
-            and run.get("status") == "completed" and summary is not None):
+            and run.get("status") == "completed" and summary is not None and _has_every_summary_key(text)):
         return None
     return TaskResult(key=spec.key, system=spec.system, parameters=dict(spec.parameters), status="completed",
                       summary=summary, wall_time_s=float(task.get("wall_time_s", 0.0)), cached=True,

@@ -11,16 +11,18 @@ paper's tests over their full paths) and tells the sampler the two objectives an
 constraints of :mod:`~cosim.tools.sweep.objectives`. The first trial is the paper's weights,
 then the weight presets named in ``start_presets`` (so a new tuning starts from what is known).
 ``parallel`` trials are in flight at once; a trial's runs are ordinary sweep tasks, so a run that
-completed before a kill is not run again. A proposal equal to an earlier trial's parameters is
-not run and does not count toward ``trials``: it is told as failed with the user attribute
-``duplicate_of`` (the sampler learns nothing new from a point it has seen).
+completed before a kill is not run again. A proposal equal to an earlier completed trial's
+parameters is not run and does not count toward ``trials``: it is told as failed with the user
+attribute ``duplicate_of`` (the sampler learns nothing new from a point it has seen).
 
 Resuming: the study lives in ``OUT/study.journal``. Run the same sweep into the same folder and
 it goes on: a trial that was running when the process died is marked failed (user attribute
 ``interrupted``), its parameters are queued again, and only the trials still missing from
 ``trials`` are asked for. Each session seeds the sampler with ``seed`` plus the number of trials
 already in the study: a fresh study is reproducible, and a resumed one does not draw the first
-session's random proposals again. ``OUT/progress.json`` says, after every trial, how many are completed,
+session's random proposals again. A study records the rule its trials were judged by
+(:data:`JUDGED_BY`); one judged by another rule is not resumed (its told constraints would mix
+two definitions). ``OUT/progress.json`` says, after every trial, how many are completed,
 running and failed and the best so far; the report is :mod:`~cosim.tools.sweep.tuning_report`.
 """
 
@@ -35,6 +37,7 @@ from typing import Any, Callable, Mapping
 
 from cosim.tools.sweep.cluster import TaskRunner
 from cosim.tools.sweep.config import SweepConfig, TuneSpec
+from cosim.tools.sweep.errors import SweepConfigError
 from cosim.tools.sweep.objectives import PaperTarget, evaluate, target_distance, paper_target
 from cosim.tools.sweep.tasks import TaskResult, TaskSpec, completed_result, failed_result, make_tasks
 from cosim.tools.sweep.tuning_report import (ATTR_DUPLICATE_OF, ATTR_INTERRUPTED, ATTR_PER_TEST, ATTR_REASON,
@@ -50,6 +53,10 @@ STUDY_JOURNAL = "study.journal"
 #: The names the two constraints of objectives.evaluate are told under.
 CONSTRAINT_NAMES = ("hard_bound_violations", "tau_excess_over_cap_mNm")
 PROGRESS_JSON = "progress.json"
+#: The rule a study's told objectives and constraints follow (objectives.py), kept as a study
+#: attribute; change it whenever objectives.evaluate changes what it tells.
+JUDGED_BY = "objectives 2: the networks' torque from 0.1 s on within the paper's excess, never above the start's"
+ATTR_JUDGED_BY = "judged_by"
 
 def _defaults(spec: TuneSpec) -> dict[str, float]:
     """The first trial: the controller's defaults (the paper's weights) of the ranged parameters
@@ -82,9 +89,16 @@ def open_study(cfg: SweepConfig, out_dir: Path) -> Any:
     study.sampler = optuna.samplers.TPESampler(seed=spec.seed + len(study.trials),
                                                n_startup_trials=spec.startup_trials, multivariate=True)
     if not study.trials:
+        study.set_user_attr(ATTR_JUDGED_BY, JUDGED_BY)
         study.enqueue_trial(_defaults(spec))
         for name in spec.start_presets:
             study.enqueue_trial(_preset_start(spec, name))
+    elif study.user_attrs.get(ATTR_JUDGED_BY) != JUDGED_BY:
+        raise SweepConfigError(f"{Path(out_dir) / STUDY_JOURNAL}: its trials were judged by "
+                               f"{study.user_attrs.get(ATTR_JUDGED_BY) or 'an earlier rule'!r}, expected "
+                               f"{JUDGED_BY!r}: tune into a new output folder (--out)")
+    elif spec.start_presets:
+        log.info("tuning: resuming, so start_presets %s are not queued again", list(spec.start_presets))
     for t in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.RUNNING,)):
         # the process that ran it is gone: its result will never be told
         study._storage.set_trial_user_attr(t._trial_id, ATTR_INTERRUPTED, True)
@@ -94,10 +108,13 @@ def open_study(cfg: SweepConfig, out_dir: Path) -> Any:
 
 
 def _duplicate_of(study: Any, trial: Any) -> int | None:
-    """The number of an earlier trial (not interrupted) with the same parameters, or None."""
-    for t in study.get_trials(deepcopy=False):
-        if t.number != trial.number and t.params == trial.params and not t.user_attrs.get(ATTR_INTERRUPTED) \
-                and t.user_attrs.get(ATTR_DUPLICATE_OF) is None:
+    """The number of an earlier completed trial with the same parameters, or None. A failed one
+    may be proposed again: its failure may have been the worker's (a timeout, a lost worker), and
+    its completed runs are found by key, not run again."""
+    from optuna.trial import TrialState
+
+    for t in study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,)):
+        if t.number != trial.number and t.params == trial.params:
             return t.number
     return None
 
@@ -155,15 +172,13 @@ class _Search:
 
     def __init__(self, cfg: SweepConfig, runner: TaskRunner, fmu_dir: Path,
                  on_done: Callable[[TaskResult], None] | None, on_progress: Callable[[dict], None] | None) -> None:
-        from distributed import as_completed
-
         self.cfg, self.spec, self.runner, self.fmu_dir = cfg, cfg.tune, runner, fmu_dir
         self.on_done, self.on_progress = on_done, on_progress
         self.targets = {Path(s).stem: paper_target(s) for s in cfg.systems}
         self.study = open_study(cfg, runner.out_dir)
         self.in_flight: dict[int, _Trial] = {}
         self.futures: dict[Any, tuple[int, TaskSpec]] = {}
-        self.queue = as_completed()
+        self.queue: Any = None  # distributed.as_completed, made with the first future (it needs a client)
         self.results: list[TaskResult] = []
         self.duplicates = 0
         self.started = time.monotonic()
@@ -206,6 +221,10 @@ class _Search:
                 self._add(trial.number, submitted)
             else:
                 self.futures[submitted] = (trial.number, s)
+                if self.queue is None:
+                    from distributed import as_completed
+
+                    self.queue = as_completed()
                 self.queue.add(submitted)
 
     def run(self) -> list[TaskResult]:
