@@ -163,6 +163,14 @@ def test_a_plant_without_theta0_is_judged_at_the_start_posture_the_loader_gives_
     at_zero = tmp_path / "test6_zero.toml"  # a plant given theta0 = 0 starts (and is judged) there
     at_zero.write_text(re.sub(r"(?m)^(theta0_\w+) = .*$", r"\1 = 0.0", text))
     assert paper_target(at_zero).tau_start_mNm < 0.5 < targets["test6"].tau_start_mNm
+    only_w = tmp_path / "test6_w.toml"  # as the loader starts it: the given theta0, the FMU's 0 for the rest
+    only_w.write_text(re.sub(r"(?m)^theta0_(R|e1|e2|j1) = .*$", "", text))
+    from fmu_controller.torque_model import TorqueModel, default_model_path
+
+    theta = np.zeros(5)
+    theta[3] = float(re.search(r"(?m)^theta0_W = (.*)$", text).group(1))
+    expected = np.max(np.abs(TorqueModel.load(default_model_path()).evaluate(theta, np.zeros(5))))
+    assert paper_target(only_w).tau_start_mNm == pytest.approx(expected, abs=1e-12)
 
 
 def test_evaluate_takes_the_worst_test_and_applies_every_constraint(targets):
