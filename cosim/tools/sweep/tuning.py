@@ -75,7 +75,7 @@ def _preset_start(spec: TuneSpec, name: str) -> dict[str, float]:
 def open_study(cfg: SweepConfig, out_dir: Path) -> Any:
     """The sweep's study in ``out_dir/study.journal`` (made, or loaded to resume); interrupted
     trials marked and their parameters queued again; a new study queues the paper's weights and
-    the start presets first. The sampler's seed is ``seed`` + the trials already told."""
+    the start presets first. The sampler's seed is ``seed`` + the number of trials in the study."""
     import optuna
     from optuna.storages import JournalStorage
     from optuna.storages.journal import JournalFileBackend
