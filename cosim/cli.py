@@ -141,6 +141,9 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--set", action="append", default=[], dest="overrides", metavar="COMP.PARAM=VALUE",
                    help="override an FMU parameter (VALUE is a TOML scalar); repeatable")
     r.add_argument("--fmu-dir", type=Path, default=DEFAULT_FMU_DIR, help="where FMUs are looked up")
+    r.add_argument("--fmu", action="append", default=[], dest="fmus", metavar="COMP=FILE.fmu",
+                   help="run component COMP with this FMU instead of the file's (repeatable), "
+                        "e.g. controller=TendonMpcNative.fmu")
     r.add_argument("-q", "--quiet", action="store_true", help="no progress bar, no summary line")
     r.add_argument("--no-rt-priority", action="store_false", dest="rt_priority",
                    help="real-time runs: keep the normal scheduling priority (default: try SCHED_FIFO, SCHED_RR, nice)")
@@ -157,6 +160,8 @@ def _add_table2(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--fmu-dir", type=Path, default=DEFAULT_FMU_DIR, help="where FMUs are looked up")
     t.add_argument("--timeout", type=float, default=None, dest="timeout_s",
                    help="kill a test running longer than this many seconds (default: no limit)")
+    t.add_argument("--controller", choices=("python", "native"), default="python",
+                   help="the controller FMU: TendonMpc.fmu (python, default) or TendonMpcNative.fmu (native)")
     t.add_argument("--weights", default="paper",
                    help="the controller's weight preset (paper); another preset also runs the paper's weights "
                         "into OUT/paper_weights and prints the two beside the paper's")

@@ -168,13 +168,14 @@ def _check_c_host(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
+    from cosim.core.fmu_choice import parse_fmu_choices
     from cosim.core.master import run_system
     from cosim.core.supervision import StallInjection
     from cosim.core.system import load_system
 
     stall = StallInjection.parse(args.inject_stall) if args.inject_stall is not None else None
     system = load_system(args.system, overrides=args.overrides, stop_time_s=args.stop_time_s,
-                         coupling=args.coupling, fmu_dir=args.fmu_dir)
+                         coupling=args.coupling, fmu_dir=args.fmu_dir, fmus=parse_fmu_choices(args.fmus))
     if stall is not None:
         stall.period_steps(system.experiment.step_s)  # a bad period is a configuration error, before the run
     out = args.out
@@ -218,12 +219,14 @@ def _table2(args: argparse.Namespace) -> int:
     from cosim.paper.table2 import parse_tests, run_table2, table2_console
     from cosim.paper.table2_compare import comparison_markdown, weights_command
 
+    from cosim.paper.scenarios import CONTROLLER_FMUS
+
     tests = parse_tests(args.tests) if args.tests is not None else None
-    command = weights_command(args.weights)
+    command = weights_command(args.weights, args.controller)
 
     def run(out: Path, command):
         return run_table2(out, tests=tests, jobs=args.jobs, fmu_dir=args.fmu_dir, timeout_s=args.timeout_s,
-                          progress=True, command=command,
+                          progress=True, command=command, controller_fmu=CONTROLLER_FMUS[args.controller],
                           on_done=lambda o: print(f"test {o.test}: {o.error or 'done'} in {o.wall_time_s:.0f} s",
                                                   flush=True))
 
@@ -232,7 +235,7 @@ def _table2(args: argparse.Namespace) -> int:
     print(result.files_line())
     if args.weights == "paper":
         return 0 if result.all_completed else 1
-    baseline = run(args.out / "paper_weights", weights_command("paper"))
+    baseline = run(args.out / "paper_weights", weights_command("paper", args.controller))
     text = comparison_markdown(args.weights, result.rows, baseline.rows)
     (args.out / "table2_compare.md").write_text(text)
     print(text)

@@ -68,6 +68,7 @@ from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 from cosim.core.errors import ConfigError
+from cosim.core.fmu_choice import with_fmus
 from cosim.core.toml_file import read_toml
 from cosim.core.interface import read_interface
 from cosim.core.paths import DEFAULT_FMU_DIR
@@ -111,7 +112,7 @@ def parse_override(text: str) -> tuple[str, str, ParamValue]:
 
 def load_system(path: Path | str, *, overrides: Sequence[str] = (), stop_time_s: float | None = None,
                 coupling: str | None = None, fmu_dir: Path = DEFAULT_FMU_DIR,
-                override_prefix: str = "--set ") -> SystemConfig:
+                override_prefix: str = "--set ", fmus: Mapping[str, str] | None = None) -> SystemConfig:
     """Load and check a system TOML file.
 
     Args:
@@ -123,13 +124,15 @@ def load_system(path: Path | str, *, overrides: Sequence[str] = (), stop_time_s:
         stop_time_s: replaces ``experiment.stop_time_s`` when given.
         coupling: replaces ``experiment.coupling`` when given.
         fmu_dir: where FMU names not found next to the TOML file are looked up.
+        fmus: component -> FMU file replacing the file's choice (the CLI's ``--fmu``,
+            :mod:`cosim.core.fmu_choice`).
 
     Raises:
         ConfigError: listing every problem of the file (unknown keys, missing FMUs, bad wiring,
             parameters) with the file name.
     """
     path = Path(path).resolve()
-    doc = read_toml(path, "system file")
+    doc = with_fmus(read_toml(path, "system file"), fmus or {}, str(path))
     return system_from_dict(doc, path=path, overrides=overrides, stop_time_s=stop_time_s, coupling=coupling,
                             fmu_dir=fmu_dir, override_prefix=override_prefix)
 

@@ -38,6 +38,9 @@ STOP_TIME_FACTOR = 4.0
 POSTURE_DECIMALS = 9
 #: The controller and plant FMUs of the closed loop.
 CONTROLLER_FMU = "TendonMpc.fmu"
+#: The controller FMUs a run can choose (``cosim table2 --controller``): the Python one the systems
+#: name, and the native one, which gives the same commands with no Python on the host.
+CONTROLLER_FMUS: dict[str, str] = {"python": CONTROLLER_FMU, "native": "TendonMpcNative.fmu"}
 PLANT_FMU = "MicroIgesPlant.fmu"
 
 

@@ -284,7 +284,8 @@ def run_tests(tests: Sequence[int], out_dir: Path, *, jobs: int = 2, fmu_dir: Pa
 def run_table2(out_dir: Path = Path("results"), *, tests: Sequence[int] | None = None, jobs: int = 2,
                fmu_dir: Path = DEFAULT_FMU_DIR, systems_dir: Path = SYSTEMS_DIR, timeout_s: float | None = None,
                command: Callable[[Path, Path, Path], list[str]] = cli_command,
-               on_done: Callable[[RunOutcome], None] | None = None, progress: bool = False) -> Table2Result:
+               on_done: Callable[[RunOutcome], None] | None = None, progress: bool = False,
+               controller_fmu: str = CONTROLLER_FMU) -> Table2Result:
     """Run the tests (default all seven), write table2.csv/.md/.png into ``out_dir``.
 
     Raises:
@@ -297,7 +298,7 @@ def run_table2(out_dir: Path = Path("results"), *, tests: Sequence[int] | None =
     unknown = [t for t in tests if t not in known]
     if unknown or not tests:
         raise ConfigError(f"tests: expected some of {known}, got {tests}")
-    missing = missing_fmus(Path(systems_dir), Path(fmu_dir))
+    missing = missing_fmus(Path(systems_dir), Path(fmu_dir), controller_fmu)
     if missing:  # every test would fail the same way: say it once, before starting any
         raise ConfigError(f"Table II needs {' and '.join(missing)}, not found in {fmu_dir} (nor next to the "
                           f"systems in {systems_dir}): build the FMUs first with 'python -m cosim build' "
@@ -309,10 +310,10 @@ def run_table2(out_dir: Path = Path("results"), *, tests: Sequence[int] | None =
     return write_table2(rows_from_outcomes(outcomes), out_dir, outcomes=outcomes)
 
 
-def missing_fmus(systems_dir: Path, fmu_dir: Path) -> list[str]:
-    """The FMUs the tests' systems name that are neither next to them nor in ``fmu_dir`` (where
-    the loader looks, :mod:`cosim.core.system`)."""
-    return [name for name in (CONTROLLER_FMU, PLANT_FMU)
+def missing_fmus(systems_dir: Path, fmu_dir: Path, controller_fmu: str = CONTROLLER_FMU) -> list[str]:
+    """The FMUs the tests run (the systems' plant, and ``controller_fmu``) that are neither next to
+    the systems nor in ``fmu_dir`` (where the loader looks, :mod:`cosim.core.system`)."""
+    return [name for name in (controller_fmu, PLANT_FMU)
             if not (systems_dir / name).is_file() and not (fmu_dir / name).is_file()]
 
 

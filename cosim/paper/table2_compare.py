@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
 from cosim.core.errors import ConfigError
-from cosim.paper.scenarios import PaperTest, paper_table2
+from cosim.paper.scenarios import CONTROLLER_FMUS, PaperTest, paper_table2
 from cosim.paper.table2 import cli_command
 
 #: T_act may exceed max(the paper's T_act, T_min) by this factor (the tuning's target).
@@ -32,14 +32,18 @@ def check_weights(name: str) -> str:
     return name
 
 
-def weights_command(name: str) -> Callable[[Path, Path, Path], list[str]]:
-    """The child command of :func:`cosim.paper.table2.run_tests` for the weight preset ``name``."""
+def weights_command(name: str, controller: str = "python") -> Callable[[Path, Path, Path], list[str]]:
+    """The child command of :func:`cosim.paper.table2.run_tests` for the weight preset ``name``,
+    with the controller FMU ``controller`` (a key of :data:`~cosim.paper.scenarios.CONTROLLER_FMUS`)."""
     check_weights(name)
-    if name == "paper":
+    extra = [] if name == "paper" else ["--set", f'controller.weights="{name}"']
+    if controller != "python":
+        extra += ["--fmu", f"controller={CONTROLLER_FMUS[controller]}"]
+    if not extra:
         return cli_command
 
     def command(system: Path, out_dir: Path, fmu_dir: Path) -> list[str]:
-        return cli_command(system, out_dir, fmu_dir) + ["--set", f'controller.weights="{name}"']
+        return cli_command(system, out_dir, fmu_dir) + extra
 
     return command
 
