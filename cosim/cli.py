@@ -206,6 +206,8 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     be.add_argument("--data", type=Path, default=Path("data/excitation.npz"),
                     help="data set the training is timed on, collected first if missing (data/excitation.npz)")
     be.add_argument("--quick", action="store_true", help="only the step times: no FMU closed loop, no training")
+    be.add_argument("--no-native", action="store_true", dest="no_native",
+                    help="leave out the native controller FMU (its step times and closed loop)")
     be.add_argument("--horizons", default=None, metavar="N,N,...",
                     help="also time the default backend at these horizons N (5..40), e.g. 10,20,30")
 

@@ -277,7 +277,8 @@ def _bench(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
     run_bench(args.out, steps=args.steps, fmu_dir=None if args.quick else args.fmu_dir,
-              train_data=None if args.quick else args.data, horizons=horizons, echo=print)
+              train_data=None if args.quick else args.data, horizons=horizons,
+              native_fmu_dir=None if args.no_native else args.fmu_dir, echo=print)
     return 0
 
 

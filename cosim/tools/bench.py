@@ -34,6 +34,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from cosim.tools.bench_horizons import check_horizons, format_horizons, time_horizons
+from cosim.tools.bench_native import format_native, native_aims
 from cosim.tools.bench_system import CLOSED_LOOP_S, CLOSED_LOOP_TEST, fmu_closed_loop, training_time
 from cosim.core.paths import DEFAULT_FMU_DIR
 
@@ -156,7 +157,8 @@ def run_bench(out_path: str | Path, *, steps: int = 300, nlp_steps: int = 100, w
               backends: Sequence[str] = DEFAULT_BACKENDS, measure_rss: bool = True,
               model_path: str | Path | None = None, fmu_dir: str | Path | None = None,
               closed_loop_s: float | None = None, train_data: str | Path | None = None,
-              horizons: Sequence[int] = (), echo: Callable[[str], None] = print) -> dict[str, Any]:
+              horizons: Sequence[int] = (), native_fmu_dir: str | Path | None = None,
+              echo: Callable[[str], None] = print) -> dict[str, Any]:
     """Measure the MPC step per backend and the NLP reference, and the system-level numbers; write
     JSON to ``out_path``; return it.
 
@@ -164,7 +166,10 @@ def run_bench(out_path: str | Path, *, steps: int = 300, nlp_steps: int = 100, w
     are not counted. ``fmu_dir``: run the ``closed_loop_s`` FMU closed loop with the FMUs there
     (built there first if missing); None: not run. ``train_data``: time the training on that data
     set (collected first if missing); None: not run. ``horizons``: also time the default backend at
-    these horizons N (5..40, :mod:`cosim.tools.bench_horizons`). ``echo`` receives progress and the table.
+    these horizons N (5..40, :mod:`cosim.tools.bench_horizons`). ``native_fmu_dir``: time the native
+    controller FMU there (built first if missing; :mod:`cosim.tools.bench_native`) as ``mpc_step_us``
+    rows ``native`` (its step inside our C host) and ``native_do_step_fmpy``, and its 30 s closed
+    loop as ``native_closed_loop``; None: not run. ``echo`` receives progress and the table.
     JSON keys: default_backend, model, settings, mpc_step_us {row: {median, p90, p99, max}},
     nlp_reference_step_us {median, p99}, speedup_vs_nlp, aims, machine, loops (per row: wall
     time, final xi, statuses, active-set counts), in_process_loop_wall_s, fmu_closed_loop,
@@ -189,10 +194,7 @@ def run_bench(out_path: str | Path, *, steps: int = 300, nlp_steps: int = 100, w
     result.update({
         "default_backend": default_backend,
         "model": model_name,
-        "settings": {"tau_max_mnm": base.tau_max_mnm[0], "theta_dot_max_rad_s": base.theta_dot_max_rad_s[0],
-                     "theta_ddot_max_rad_s2": base.theta_ddot_max_rad_s2[0], "path_period_s": base.path_period_s,
-                     "velocity_anchor": base.velocity_anchor, "steps": steps, "nlp_steps": nlp_steps,
-                     "warmup_steps": warmup_steps},
+        "settings": _settings(base, steps=steps, nlp_steps=nlp_steps, warmup_steps=warmup_steps),
         "mpc_step_us": step_us,
         "mpc_step_us_by_horizon": by_horizon,
         "nlp_reference_step_us": {"median": nlp_stats["median"], "p99": nlp_stats["p99"]},
@@ -205,13 +207,22 @@ def run_bench(out_path: str | Path, *, steps: int = 300, nlp_steps: int = 100, w
     if measure_rss:
         result["controller_peak_rss_mb"] = controller_peak_rss_mb()
     _add_system_numbers(result, fmu_dir=fmu_dir, closed_loop_s=closed_loop_s, train_data=train_data, echo=echo)
-    result["aims"] = _aims(step_us[ref_row], speedup, result)
+    if native_fmu_dir is not None:
+        _add_native(result, Path(native_fmu_dir), closed_loop_s or CLOSED_LOOP_S, warmup_steps, echo)
+    result["aims"] = _aims(step_us[ref_row], speedup, result) | native_aims(result)
     out = Path(out_path)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2, default=float) + "\n")
     for line in format_table(result):
         echo(line)
     return result
+
+
+def _settings(base: Any, **counts: int) -> dict[str, Any]:
+    """The measured configuration's bounds and path period, and the step counts, for the JSON."""
+    return {"tau_max_mnm": base.tau_max_mnm[0], "theta_dot_max_rad_s": base.theta_dot_max_rad_s[0],
+            "theta_ddot_max_rad_s2": base.theta_ddot_max_rad_s2[0], "path_period_s": base.path_period_s,
+            "velocity_anchor": base.velocity_anchor, **counts}
 
 
 def _check_counts(*, steps: int, nlp_steps: int, warmup_steps: int, backends: Sequence[str]) -> None:
@@ -258,6 +269,42 @@ def _add_system_numbers(result: dict[str, Any], *, fmu_dir: str | Path | None, c
         result["train_wall_s"] = result["training"]["train_wall_s"]
 
 
+def _add_native(result: dict[str, Any], fmu_dir: Path, stop_time_s: float, warmup_steps: int,
+                echo: Callable[[str], None]) -> None:
+    """Into ``result``: the native controller's rows and closed loop, or why they were not measured."""
+    from cosim.tools.bench_native import NATIVE_FMU, bench_native
+
+    reason = _native_fmus_ready(fmu_dir, echo)
+    if reason is not None:
+        echo(f"native controller: not measured, {reason}")
+        result["native"] = {"reason": reason}
+        return
+    native = bench_native(fmu_dir, stop_time_s=stop_time_s, warmup_steps=warmup_steps, stats_of=_stats_us,
+                          echo=echo)
+    result["mpc_step_us"]["native"] = native["c_host_step_us"]
+    result["mpc_step_us"]["native_do_step_fmpy"] = native["fmpy_do_step_us"]
+    result["native_closed_loop"] = native["closed_loop"]
+    result["native"] = {"fmu": NATIVE_FMU, "replay_max_diff_rad": native["replay_max_diff_rad"]}
+
+
+def _native_fmus_ready(fmu_dir: Path, echo: Callable[[str], None]) -> str | None:
+    """Build what the native closed loop needs in ``fmu_dir`` if missing; None, or why it cannot run."""
+    from cosim.packaging.fmu_build import build_all, outdated
+    from cosim.packaging.native_fmu import NativeBuildError, build_native_fmu, native_outdated
+
+    stale = outdated(fmu_dir)
+    if stale:
+        echo(f"building the FMUs into {fmu_dir} (missing or out of date: {', '.join(stale)}) ...")
+        build_all(fmu_dir)
+    if native_outdated(fmu_dir):
+        echo(f"building the native controller FMU into {fmu_dir} ...")
+        try:
+            build_native_fmu(fmu_dir)
+        except NativeBuildError as exc:
+            return str(exc)
+    return None
+
+
 def _fmu_loop(fmu_dir: Path, stop_time_s: float, echo: Callable[[str], None]) -> dict[str, Any]:
     """The FMU closed loop of :mod:`cosim.tools.bench_system`, (re)building the FMUs first if they are
     missing or older than this tree's code."""
@@ -284,7 +331,9 @@ def _aims(default: dict[str, float], speedup: float, result: dict[str, Any]) -> 
             "controller_peak_rss_mb": aim(AIM_PEAK_RSS_MB, result.get("controller_peak_rss_mb"))}
 
 
-_AIM_UNITS = {"median_us": "µs", "p99_us": "µs", "closed_loop_wall_s": "s", "controller_peak_rss_mb": "MB"}
+_AIM_UNITS = {"median_us": "µs", "p99_us": "µs", "closed_loop_wall_s": "s", "controller_peak_rss_mb": "MB",
+              "native_median_us": "µs", "native_p99_us": "µs", "native_do_step_median_us": "µs",
+              "native_controller_share_percent": "%"}
 
 
 def format_table(result: dict[str, Any]) -> list[str]:
@@ -294,6 +343,8 @@ def format_table(result: dict[str, Any]) -> list[str]:
              f"load {m['load_average']}",
              f"{'configuration':24s} {'median':>9s} {'p90':>9s} {'p99':>9s} {'max':>9s}   (µs per step)"]
     for name, s in result["mpc_step_us"].items():
+        if name.startswith("native"):
+            continue  # printed with the native closed loop below
         tag = "  (default)" if name == result["default_backend"] else ""
         lines.append(f"{name:24s} {s['median']:9.0f} {s['p90']:9.0f} {s['p99']:9.0f} {s['max']:9.0f}{tag}")
     n = result["nlp_reference_step_us"]
@@ -310,6 +361,13 @@ def format_table(result: dict[str, Any]) -> list[str]:
         per = 1e6 / loop["steps"]
         lines.append(f"  per step: controller solve {loop['controller_solve_s'] * per:.0f} µs, plant physics "
                      f"{loop['plant_core_s'] * per:.0f} µs, FMU layer and master {loop['fmu_overhead_us_per_step']:.0f} µs")
+    if result.get("native_closed_loop") is not None:
+        lines.extend(format_native({"closed_loop": result["native_closed_loop"],
+                                    "c_host_step_us": result["mpc_step_us"]["native"],
+                                    "fmpy_do_step_us": result["mpc_step_us"]["native_do_step_fmpy"],
+                                    "replay_max_diff_rad": result["native"]["replay_max_diff_rad"]}))
+    elif result.get("native") is not None:
+        lines.append(f"native controller: not measured, {result['native']['reason']}")
     training = result.get("training")
     if training is not None:
         if training["train_wall_s"] is None:

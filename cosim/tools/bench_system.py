@@ -36,8 +36,11 @@ CLOSED_LOOP_S = 30.0
 CLOSED_LOOP_TEST = 2
 
 
-def fmu_closed_loop(fmu_dir: Path, stop_time_s: float = CLOSED_LOOP_S) -> dict[str, Any]:
+def fmu_closed_loop(fmu_dir: Path, stop_time_s: float = CLOSED_LOOP_S, *, controller_fmu: str | None = None,
+                    keep_csv: Path | None = None) -> dict[str, Any]:
     """Run the test-2 loop through the FMUs in ``fmu_dir`` in a child process; its timings.
+    ``controller_fmu``: another controller FMU than the system's (e.g. the native one);
+    ``keep_csv``: copy the run's trajectory.csv there.
 
     Returns {"wall_s", "wall_with_setup_s", "steps", "simulated_s", "real_time_factor" (wall / simulated),
     "controller_solve_s", "plant_core_s", "fmu_overhead_us_per_step", "violations"}.
@@ -45,16 +48,21 @@ def fmu_closed_loop(fmu_dir: Path, stop_time_s: float = CLOSED_LOOP_S) -> dict[s
     """
     from cosim.core.isolation import run_in_subprocess
 
-    return run_in_subprocess(_closed_loop_child, str(fmu_dir), float(stop_time_s))
+    return run_in_subprocess(_closed_loop_child, str(fmu_dir), float(stop_time_s), controller_fmu,
+                             None if keep_csv is None else str(keep_csv))
 
 
-def _closed_loop_child(fmu_dir: str, stop_time_s: float) -> dict[str, Any]:
+def _closed_loop_child(fmu_dir: str, stop_time_s: float, controller_fmu: str | None = None,
+                       keep_csv: str | None = None) -> dict[str, Any]:
+    import shutil
+
     from cosim.core.master import run_system
     from cosim.paper.scenarios import system_path
     from cosim.core.system import load_system
     from cosim.paper.tracking_report import bounds_from_system, read_trajectory, summarize
 
-    system = load_system(system_path(CLOSED_LOOP_TEST), fmu_dir=Path(fmu_dir), stop_time_s=stop_time_s)
+    fmus = {} if controller_fmu is None else {"controller": controller_fmu}
+    system = load_system(system_path(CLOSED_LOOP_TEST), fmu_dir=Path(fmu_dir), stop_time_s=stop_time_s, fmus=fmus)
     clock = _SteppingClock()
     with tempfile.TemporaryDirectory(prefix="cosim_bench_") as out:
         t0 = time.perf_counter()
@@ -62,6 +70,8 @@ def _closed_loop_child(fmu_dir: str, stop_time_s: float) -> dict[str, Any]:
         total = time.perf_counter() - t0
         wall = clock.end - clock.start  # from the row at t_0 (initialized) to the last row
         traj = read_trajectory(result.csv_path)
+        if keep_csv is not None:
+            shutil.copyfile(result.csv_path, keep_csv)
         summary = summarize(traj, bounds=bounds_from_system(system), test=CLOSED_LOOP_TEST)
     steps = result.steps
     solve_s = float(np.sum(np.asarray(traj.columns["controller.solve_time"][1:steps + 1], float))) / 1e3
