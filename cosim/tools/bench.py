@@ -166,15 +166,13 @@ def run_bench(out_path: str | Path, *, steps: int = 300, nlp_steps: int = 100, w
     are not counted. ``fmu_dir``: run the ``closed_loop_s`` FMU closed loop with the FMUs there
     (built there first if missing); None: not run. ``train_data``: time the training on that data
     set (collected first if missing); None: not run. ``horizons``: also time the default backend at
-    these horizons N (5..40, :mod:`cosim.tools.bench_horizons`). ``native_fmu_dir``: time the native
-    controller FMU there (built first if missing; :mod:`cosim.tools.bench_native`) as ``mpc_step_us``
-    rows ``native`` (its step inside our C host) and ``native_do_step_fmpy``, and its 30 s closed
-    loop as ``native_closed_loop``; None: not run. ``echo`` receives progress and the table.
+    these horizons N (5..40, :mod:`cosim.tools.bench_horizons`). ``native_fmu_dir``: the native FMU
+    there too (:mod:`cosim.tools.bench_native`). ``echo`` receives progress and the table.
     JSON keys: default_backend, model, settings, mpc_step_us {row: {median, p90, p99, max}},
     nlp_reference_step_us {median, p99}, speedup_vs_nlp, aims, machine, loops (per row: wall
     time, final xi, statuses, active-set counts), in_process_loop_wall_s, fmu_closed_loop,
-    training, mpc_step_us_by_horizon {"N": {median, p90, p99, max}} (None without ``horizons``),
-    and OTHER_KEYS (None where not measured).
+    training, mpc_step_us_by_horizon {"N": {...}} (None without ``horizons``), OTHER_KEYS (None where
+    not measured), native rows ``native``/``native_do_step_fmpy`` and ``native_closed_loop``.
     Raises ValueError for step counts that leave nothing to measure, or a horizon out of range.
     """
     _check_counts(steps=steps, nlp_steps=nlp_steps, warmup_steps=warmup_steps, backends=backends)
