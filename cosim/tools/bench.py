@@ -205,8 +205,7 @@ def run_bench(out_path: str | Path, *, steps: int = 300, nlp_steps: int = 100, w
     if measure_rss:
         result["controller_peak_rss_mb"] = controller_peak_rss_mb()
     _add_system_numbers(result, fmu_dir=fmu_dir, closed_loop_s=closed_loop_s, train_data=train_data, echo=echo)
-    if native_fmu_dir is not None:
-        _add_native(result, Path(native_fmu_dir), closed_loop_s or CLOSED_LOOP_S, warmup_steps, echo)
+    _add_native(result, native_fmu_dir, closed_loop_s or CLOSED_LOOP_S, warmup_steps, echo)
     result["aims"] = _aims(step_us[ref_row], speedup, result) | native_aims(result)
     out = Path(out_path)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -267,11 +266,15 @@ def _add_system_numbers(result: dict[str, Any], *, fmu_dir: str | Path | None, c
         result["train_wall_s"] = result["training"]["train_wall_s"]
 
 
-def _add_native(result: dict[str, Any], fmu_dir: Path, stop_time_s: float, warmup_steps: int,
+def _add_native(result: dict[str, Any], fmu_dir: str | Path | None, stop_time_s: float, warmup_steps: int,
                 echo: Callable[[str], None]) -> None:
-    """Into ``result``: the native controller's rows and closed loop, or why they were not measured."""
+    """Into ``result``: the native controller's rows and closed loop (``fmu_dir`` None: not run), or
+    why they were not measured."""
     from cosim.tools.bench_native import NATIVE_FMU, bench_native
 
+    if fmu_dir is None:
+        return
+    fmu_dir = Path(fmu_dir)
     reason = _native_fmus_ready(fmu_dir, echo)
     if reason is not None:
         echo(f"native controller: not measured, {reason}")
