@@ -1,0 +1,54 @@
+/* Internal to the configuration modules (nm_config*.c): Python's text of a value, so that the
+ * native FMU's messages read exactly as the Python controller's; the path's parameters between
+ * nm_config.c and nm_config_path.c; the weight-preset table (nm_presets.c, written at build by
+ * fmu_controller/native_presets.py from data/weight_presets.toml). */
+#ifndef NM_CONFIG_INTERNAL_H
+#define NM_CONFIG_INTERNAL_H
+
+#include <stddef.h>
+
+#include "nm_types.h"
+
+/* A message being written into a fixed buffer: always terminated, cut (never overrun) when long. */
+typedef struct {
+  char *buf;
+  size_t len, cap;
+} nm_text;
+
+void nm_text_init(nm_text *t, char *buf, size_t cap);
+void nm_text_put(nm_text *t, const char *s);
+void nm_text_printf(nm_text *t, const char *fmt, ...)
+#if defined(__GNUC__)
+    __attribute__((format(printf, 2, 3)))
+#endif
+    ;
+void nm_text_float(nm_text *t, double x);                        /* repr(float(x)) */
+void nm_text_str(nm_text *t, const char *s);                     /* repr(str) */
+void nm_text_floats(nm_text *t, const double *x, int n, const char *open, const char *close);  /* list/tuple repr */
+/* repr(float) into out (at least 32 bytes). */
+void nm_float_repr(double x, char *out, size_t out_len);
+
+/* One weight preset: a field is set when its count is > 0 (1: a scalar, else one value per entry). */
+typedef struct {
+  const char *name;
+  int w_p_n, w_s_n, w_t_n, w_a_n, w_sigma_n, posture_weight_n;
+  double w_p[3], w_s, w_t[6], w_a[5], w_sigma[6], posture_weight;
+} nm_preset;
+
+extern const nm_preset nm_presets[];
+extern const int nm_preset_count;
+
+/* The path's FMU parameters (plant_models.paths.spec.PathSpec fields). */
+typedef struct {
+  const char *shape, *file;
+  double radius, z, alpha_f, centre[3], axes[2], heading, tilt, corner_radius;
+} nm_path_spec;
+
+/* PathSpec.__post_init__ + build_path, the message as MpcConfig._check_path and
+ * config_from_parameters word it ("parameter <name>: ..."); 0 on failure. */
+int nm_config_path_build(const nm_path_spec *spec, nm_path *path, nm_text *t);
+/* mpc_build.configured_posture_table: (points, NM) into table; 0 and Python's message if a point
+ * is out of reach. */
+int nm_config_posture(const nm_path_spec *spec, const nm_path *path, int points, double *table, nm_text *t);
+
+#endif
