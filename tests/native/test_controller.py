@@ -1,0 +1,455 @@
+"""The native controller step (nm_controller*.c, nm_plan_stream.c, nm_intake.c, nm_fallback.c)
+against the Python MpcController it follows.
+
+Both controllers run side by side on the same inputs, step by step, in closed loops that reach
+every branch of a step: lock-step and delayed echoes, a stalled echo, a robot ahead of the plan
+and past the stream's end, an echo naming no stored plan, invalid and out-of-bound states, a
+tripped supervisor, fixed measurement delays, Gauss-Newton iterations, a time budget, and
+solver failures (DAQP out of iterations, a torque model that gives NaN). Every field of the C
+result is compared with the MpcResult: codes, labels and texts exactly, numbers to 1e-9.
+
+The Python controller runs with DAQP only: its qpOASES rescue of a failed DAQP solve is turned
+off, as the native solve path has none.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fmu_controller import mpc_build
+from fmu_controller.mpc import MpcController
+from fmu_controller.mpc_config import MpcConfig
+from fmu_controller.mpc_result import MpcStatus
+from fmu_controller.solve_path import DenseDaqpPath
+from fmu_controller.supervisor import SupervisorConfig
+from fmu_controller.torque_model import TorqueModel
+from fmu_controller.torque_networks_compiled import weight_vector
+from plant_models.contract import PLAN_POINTS
+from tests.native.native_lib import NATIVE_DIR, build_library, compiler
+
+MODEL_FILE = Path(__file__).resolve().parents[2] / "fmu_controller" / "data" / "torque_ann.npz"
+NM, NT = 5, 6
+#: The flags the generated code is compiled with (tests/native/test_generated.py).
+GEN_FLAGS = ("-O1", "-fno-tree-dominator-opts", "-fno-tree-fre", "-fno-tree-pre")
+TOL = 1e-9
+D = ctypes.c_double
+
+
+def _arr(n):
+    return D * n
+
+
+class NmPath(ctypes.Structure):
+    _fields_ = [("shape", ctypes.c_int), ("radius", D), ("z", D), ("alpha_f", D), ("centre", _arr(3)),
+                ("u", _arr(3)), ("v", _arr(3)), ("segments", ctypes.c_int), ("knots", ctypes.POINTER(D)),
+                ("coef", ctypes.POINTER(D))]
+
+
+class NmSupervisorConfig(ctypes.Structure):
+    _fields_ = [("enabled", ctypes.c_int), ("tracking_error_m", D), ("motor_gap_rad", D), ("motion_share", D),
+                ("torque_limit_mnm", D), ("torque_steps", ctypes.c_int), ("echo_age_steps", ctypes.c_int),
+                ("stale_rate", D)]
+
+
+class NmConfig(ctypes.Structure):
+    _fields_ = [("horizon", ctypes.c_int), ("dt", D)] + [
+        (f, _arr(NM)) for f in ("theta_min", "theta_max", "v_min", "v_max", "a_min", "a_max")] + [
+        ("tau_min", _arr(NT)), ("tau_max", _arr(NT)), ("w_p", _arr(3)), ("w_s", D), ("w_t", _arr(NT)),
+        ("w_a", _arr(NM)), ("w_sigma", _arr(NT)), ("posture_weight", D), ("s_ref", D), ("path_period_s", D),
+        ("viability_factor", D), ("c_up", _arr(NM)), ("c_low", _arr(NM)), ("path", NmPath),
+        ("rti_iterations", ctypes.c_int), ("qp_max_iter", ctypes.c_int), ("feasibility_tol", D),
+        ("fallback_tol_rad", D), ("solve_time_budget_s", D), ("measurement_delay_steps", ctypes.c_int),
+        ("velocity_anchor_plan", ctypes.c_int), ("supervisor", NmSupervisorConfig), ("posture_points", ctypes.c_int),
+        ("posture", ctypes.POINTER(D))]
+
+
+class NmTorqueModel(ctypes.Structure):
+    _fields_ = [("h1", ctypes.c_int), ("h2", ctypes.c_int), ("nw", ctypes.c_int), ("w", ctypes.POINTER(D)),
+                ("tau_max_mnm", D)]
+
+
+class NmStepInput(ctypes.Structure):
+    _fields_ = [("theta", _arr(NM)), ("theta_dot", _arr(NM)), ("tau", _arr(NT)), ("state_valid", ctypes.c_int),
+                ("applied_step", ctypes.c_long), ("applied_point", ctypes.c_long), ("step_index", ctypes.c_long)]
+
+
+class NmCommand(ctypes.Structure):
+    _fields_ = [("theta", _arr(NM)), ("theta_dot", _arr(NM)), ("theta_ddot", _arr(NM))]
+
+
+class NmStepResult(ctypes.Structure):
+    _fields_ = [("command_valid", ctypes.c_int), ("command", NmCommand), ("stream_theta", _arr(PLAN_POINTS * NM)),
+                ("stream_theta_dot", _arr(PLAN_POINTS * NM)), ("tau_pred", _arr(NT))] + [
+        (f, D) for f in ("s0", "xi", "xi_measured", "slack_max", "lin_err_max", "total_s", "solver_s",
+                         "linearization_s")] + [
+        ("status", ctypes.c_int), ("iterations", ctypes.c_int), ("cmd_step", ctypes.c_long), ("fault", ctypes.c_int),
+        ("halted", ctypes.c_int), ("fault_reason", ctypes.c_char_p), ("solver_return", ctypes.c_char_p)]
+
+
+#: The modules the step needs (each may be split into more files of the same stem).
+STEP_MODULES = ("nm_controller", "nm_plan_stream", "nm_intake", "nm_fallback", "nm_safety", "nm_path", "nm_kinematics",
+                "nm_supervisor", "nm_torque", "nm_qp")
+
+
+#: Files that are not the step's: the FMU layer and the configuration.
+NOT_STEP = ("nm_fmi2", "nm_config", "nm_generated")
+
+
+def step_sources() -> list[Path]:
+    """The C files of the step: every module's but NOT_STEP's (modules may be split into helper files)."""
+    return sorted(p for p in NATIVE_DIR.glob("nm_*.c") if not p.stem.startswith(NOT_STEP))
+
+
+def _global(lib_path: Path) -> ctypes.CDLL:
+    """Loaded with its symbols visible to the libraries loaded after it (they link against it)."""
+    return ctypes.CDLL(str(lib_path), mode=ctypes.RTLD_GLOBAL)
+
+
+@pytest.fixture(scope="module")
+def lib(tmp_path_factory):
+    compiler()
+    missing = [m for m in STEP_MODULES if not any(p.stem.startswith(m) for p in step_sources())]
+    if missing:
+        pytest.skip(f"native modules not written yet: {missing}")
+    from cosim.packaging.daqp_source import DAQP_FLAGS, daqp_sources
+    from fmu_controller.native_sources import write_horizon_sources
+
+    out = tmp_path_factory.mktemp("controller")
+    daqp = daqp_sources()
+    # Each part with the flags it is built with elsewhere: DAQP with its setup.py's (its sums are
+    # reassociated there), the generated code with the Python controller's.
+    build_library(out, list(daqp.c_files), name="daqp", include=list(daqp.include_dirs),
+                  flags=DAQP_FLAGS)
+    keep = [_global(out / "libdaqp.so")]
+    build_library(out, write_horizon_sources(out / "gen", (10,)), name="gen", flags=GEN_FLAGS)
+    keep.append(_global(out / "libgen.so"))
+    lib = build_library(out, step_sources(), name="controller", include=list(daqp.include_dirs))
+    lib._keep = keep
+    lib.nm_controller_create.restype = ctypes.c_void_p
+    lib.nm_controller_create.argtypes = [ctypes.POINTER(NmConfig), ctypes.POINTER(NmTorqueModel), ctypes.c_char_p,
+                                         ctypes.c_size_t]
+    lib.nm_controller_step.argtypes = [ctypes.c_void_p, ctypes.POINTER(NmStepInput), ctypes.POINTER(NmStepResult)]
+    lib.nm_controller_free.argtypes = [ctypes.c_void_p]
+    lib.nm_controller_brake_decel.restype = D
+    lib.nm_controller_brake_decel.argtypes = [ctypes.c_void_p]
+    lib.nm_torque_load.argtypes = [ctypes.c_char_p, ctypes.POINTER(NmTorqueModel), ctypes.c_char_p, ctypes.c_size_t]
+    lib.nm_torque_free.argtypes = [ctypes.POINTER(NmTorqueModel)]
+    return lib
+
+
+@pytest.fixture(autouse=True)
+def _daqp_only(monkeypatch):
+    """The native solve path is DAQP alone: a failed DAQP solve is the answer (no qpOASES rescue)."""
+    monkeypatch.setattr(DenseDaqpPath, "_rescue_solve", lambda self, qp, warm, failed: failed)
+
+
+def _fill(array, values):
+    for i, x in enumerate(values):
+        array[i] = float(x)
+
+
+def native_config(config: MpcConfig, supervisor: SupervisorConfig, posture: np.ndarray) -> NmConfig:
+    """The nm_config of ``config`` (a circle path), as nm_config.c would build it."""
+    cfg = NmConfig()
+    cfg.horizon, cfg.dt = config.horizon, config.dt_s
+    for name, field in (("theta_min", "theta_min_rad"), ("theta_max", "theta_max_rad"),
+                        ("v_min", "theta_dot_min_rad_s"), ("v_max", "theta_dot_max_rad_s"),
+                        ("a_min", "theta_ddot_min_rad_s2"), ("a_max", "theta_ddot_max_rad_s2"),
+                        ("tau_min", "tau_min_mnm"), ("tau_max", "tau_max_mnm"), ("w_p", "w_p"), ("w_t", "w_t"),
+                        ("w_a", "w_a"), ("w_sigma", "w_sigma")):
+        _fill(getattr(cfg, name), getattr(config, field))
+    cfg.w_s, cfg.posture_weight, cfg.s_ref = config.w_s, config.posture_weight, config.s_ref
+    cfg.path_period_s, cfg.viability_factor = config.path_period_s, config.viability_factor
+    c_up, c_low = config.braking_gains_s()
+    _fill(cfg.c_up, c_up)
+    _fill(cfg.c_low, c_low)
+    path = config.path
+    assert type(path).__name__ == "Circle"
+    cfg.path.shape, cfg.path.radius, cfg.path.z, cfg.path.alpha_f = 0, path.radius_m, path.z_m, path.alpha_f_rad
+    cfg.rti_iterations, cfg.qp_max_iter = config.rti_iterations, config.qp_max_iter
+    cfg.feasibility_tol, cfg.fallback_tol_rad = config.feasibility_tol, config.fallback_tol_rad
+    cfg.solve_time_budget_s = -1.0 if config.solve_time_budget_s is None else config.solve_time_budget_s
+    cfg.measurement_delay_steps = config.measurement_delay_steps
+    cfg.velocity_anchor_plan = int(config.velocity_anchor == "plan")
+    s = cfg.supervisor
+    s.enabled, s.tracking_error_m, s.motor_gap_rad = int(supervisor.enabled), supervisor.tracking_error_m, \
+        supervisor.motor_gap_rad
+    s.motion_share, s.torque_limit_mnm, s.torque_steps = supervisor.motion_share, supervisor.torque_limit_mnm, \
+        supervisor.torque_steps
+    s.echo_age_steps, s.stale_rate = supervisor.echo_age_steps, supervisor.stale_rate
+    cfg._posture = np.ascontiguousarray(posture, dtype=float)
+    cfg.posture_points = cfg._posture.shape[0]
+    cfg.posture = cfg._posture.ctypes.data_as(ctypes.POINTER(D))
+    return cfg
+
+
+class Pair:
+    """The Python and the native controller of one configuration, stepped together."""
+
+    def __init__(self, lib, config: MpcConfig, supervisor: SupervisorConfig = SupervisorConfig(), *,
+                 nan_weight: bool = False) -> None:
+        self.lib = lib
+        model = TorqueModel.load(MODEL_FILE)
+        if nan_weight:  # one output weight of the first network: its torque, and so the linearization, NaN
+            model.w3[0][0] = math.nan
+        self.py = MpcController(config, model, supervisor=supervisor)
+        table = mpc_build.configured_posture_table(config)
+        self.table = table
+        posture = table if config.posture_weight > 0.0 else np.zeros((2, NM))
+        self.cfg = native_config(config, supervisor, posture)
+        self.model = NmTorqueModel()
+        err = ctypes.create_string_buffer(512)
+        lib.nm_torque_load(str(MODEL_FILE).encode(), ctypes.byref(self.model), err, 512)
+        assert self.model.w and not err.value, err.value
+        w = weight_vector(model)
+        assert self.model.nw == w.size
+        native_w = np.ctypeslib.as_array(self.model.w, shape=(w.size,))
+        assert np.array_equal(np.isnan(native_w), np.zeros(w.size, bool))
+        native_w[:] = w  # the same weights (NaN included), bit for bit
+        self.c = lib.nm_controller_create(ctypes.byref(self.cfg), ctypes.byref(self.model), err, 512)
+        assert self.c, err.value
+        assert lib.nm_controller_brake_decel(self.c) == self.py.brake_decel
+        self.results: list = []
+        self.worst = 0.0
+        self.statuses: set[int] = set()
+
+    def close(self):
+        self.lib.nm_controller_free(self.c)
+        self.lib.nm_torque_free(ctypes.byref(self.model))
+
+    def step(self, k, theta, v, tau, *, valid=True, applied_step=-1, applied_point=0):
+        inp = NmStepInput()
+        _fill(inp.theta, theta)
+        _fill(inp.theta_dot, v)
+        _fill(inp.tau, tau)
+        inp.state_valid, inp.applied_step, inp.applied_point, inp.step_index = int(valid), applied_step, \
+            applied_point, k
+        out = NmStepResult()
+        self.lib.nm_controller_step(self.c, ctypes.byref(inp), ctypes.byref(out))
+        r = self.py.step(np.array(theta, float), np.array(v, float), state_valid=valid, tau_meas=np.array(tau, float),
+                         applied_step=applied_step, applied_point=applied_point, step_index=k)
+        self.compare(k, r, out)
+        self.results.append(r)
+        self.statuses.add(int(r.status))
+        return r
+
+    def compare(self, k, r, out):
+        where = f"step {k} (status {MpcStatus(r.status).name})"
+        assert out.status == int(r.status), f"{where}: C status {out.status}"
+        assert out.command_valid == int(r.command_valid), where
+        assert out.cmd_step == r.cmd_step, f"{where}: cmd_step C {out.cmd_step} Python {r.cmd_step}"
+        assert out.fault == r.fault and out.halted == int(r.halted), where
+        assert out.fault_reason.decode() == r.fault_reason, where
+        assert out.iterations == r.iterations, f"{where}: iterations C {out.iterations} Python {r.iterations}"
+        c_ret, py_ret = out.solver_return.decode(), r.solver_return
+        cut = py_ret.find(" exceeded (")  # the measured solve time differs
+        if cut >= 0:
+            c_ret, py_ret = c_ret[:c_ret.find(" exceeded (")], py_ret[:cut]
+        assert c_ret == py_ret, f"{where}: solver_return C {c_ret!r} Python {py_ret!r}"
+        pairs = [(np.array(out.command.theta), r.command.theta_rad),
+                 (np.array(out.command.theta_dot), r.command.theta_dot_rad_s),
+                 (np.array(out.command.theta_ddot), r.command.theta_ddot_rad_s2),
+                 (np.array(out.stream_theta), r.stream_theta_rad.ravel()),
+                 (np.array(out.stream_theta_dot), r.stream_theta_dot_rad_s.ravel()),
+                 (np.array(out.tau_pred), r.tau_pred_mnm),
+                 (np.array([out.s0, out.xi, out.xi_measured, out.slack_max, out.lin_err_max]),
+                  np.array([r.s0, r.xi, r.xi_measured, r.slack_max_mnm, r.lin_err_max_mnm]))]
+        for c_val, py_val in pairs:
+            py_val = np.asarray(py_val, float)
+            assert np.array_equal(np.isnan(c_val), np.isnan(py_val)), f"{where}: NaN in one only"
+            ok = np.isfinite(py_val)
+            assert np.array_equal(c_val[~ok & ~np.isnan(py_val)], py_val[~ok & ~np.isnan(py_val)]), where
+            diff = np.abs(c_val[ok] - py_val[ok])
+            if diff.size:
+                self.worst = max(self.worst, float(diff.max()))
+                assert diff.max() <= TOL, f"{where}: difference {diff.max():.3e}\nC {c_val}\nPython {py_val}"
+        assert out.total_s >= 0.0 and out.solver_s >= 0.0 and out.linearization_s >= 0.0
+
+
+def run_loop(pair: Pair, steps: int, *, echo=None, measure=None, seed=0, start_k=0):
+    """A closed loop: the measurement is the last command plus a lag and noise. ``echo(k, labels)``
+    -> (applied_step, applied_point), default lock-step (the last cmd_step, point 0); ``measure(k,
+    theta, v)`` may change the measurement (returns theta, v, valid)."""
+    rng = np.random.default_rng(seed)
+    theta = pair.table[0].copy()
+    v = np.zeros(NM)
+    labels: list[int] = []  # cmd_step of every sent command, in order
+    prev_theta = theta.copy()
+    for k in range(start_k, start_k + steps):
+        valid = True
+        if measure is not None:
+            m_theta, m_v, valid = measure(k, theta.copy(), v.copy())
+        else:
+            m_theta, m_v = theta, v
+        if echo is not None:
+            ks, j = echo(k, labels)
+        else:
+            ks, j = (labels[-1], 0) if labels else (-1, 0)
+        tau = rng.uniform(-0.5, 0.5, NT)
+        r = pair.step(k, m_theta, m_v, tau, valid=valid, applied_step=ks, applied_point=j)
+        if r.command_valid:
+            labels.append(r.cmd_step)
+            cmd_theta, cmd_v = r.command.theta_rad, r.command.theta_dot_rad_s
+            # a servo that trails its command slightly, with measurement noise
+            theta = cmd_theta - 0.05 * (cmd_theta - prev_theta) + rng.normal(0.0, 1e-6, NM)
+            v = 0.9 * cmd_v + rng.normal(0.0, 1e-5, NM)
+            prev_theta = cmd_theta.copy()
+    return labels
+
+
+@pytest.fixture
+def pairs(lib):
+    made = []
+
+    def make(config=None, supervisor=SupervisorConfig(), **kw):
+        p = Pair(lib, MpcConfig() if config is None else config, supervisor, **kw)
+        made.append(p)
+        return p
+
+    yield make
+    worst = max((p.worst for p in made), default=0.0)
+    print(f"\nlargest difference C - Python over the run(s): {worst:.3e}")
+    for p in made:
+        p.close()
+
+
+def test_lock_step_loop(pairs):
+    pair = pairs()
+    run_loop(pair, 300)
+    assert MpcStatus.OK in pair.statuses
+    assert pair.results[-1].xi > 0.05  # the tip moved along the path
+
+
+def test_delayed_stalled_and_ahead_echoes(pairs):
+    pair = pairs()
+
+    def echo(k, labels):
+        if not labels:
+            return -1, 0
+        phase = (k // 25) % 6
+        if phase == 0:
+            return labels[-1], 0
+        if phase == 1:  # an echo 1-3 plans old, naming that plan's point 0 (d > 0)
+            back = 1 + k % 3
+            return labels[max(len(labels) - 1 - back, 0)], 0
+        if phase == 2:  # the same delay naming the point the robot reached on that plan (d = 0)
+            back = 1 + k % 3
+            i = max(len(labels) - 1 - back, 0)
+            return labels[i], len(labels) - 1 - i
+        if phase == 3:  # stalled: the echo held for 4 steps at a time
+            return labels[max(len(labels) - 1 - k % 4, 0)], 0
+        if phase == 4:  # the robot ahead of the controller along the last plan (d < 0)
+            return labels[-1], 1 + k % 2
+        return labels[-1], 0
+
+    run_loop(pair, 300, echo=echo, seed=1)
+    assert pair.results[-1].fault == 0, pair.results[-1].fault_reason
+
+
+def test_past_the_stream_and_unknown_plan(pairs):
+    pair = pairs()
+
+    def echo(k, labels):
+        if not labels:
+            return -1, 0
+        if k == 40:  # past the stream's end while moving: no robot can be there
+            return labels[-1], PLAN_POINTS + 5
+        return labels[-1], 0
+
+    run_loop(pair, 80, echo=echo, seed=2)
+    assert pair.results[40].fault != 0 and MpcStatus.SUPERVISED_STOP in pair.statuses
+    assert pair.results[-1].halted
+
+    pair = pairs()
+    run_loop(pair, 60, echo=lambda k, labels: (99999, 0) if k >= 30 else (labels[-1], 0) if labels else (-1, 0),
+             seed=3)
+    assert pair.results[30].fault != 0
+
+    pair = pairs()  # an echo of plans never applied (-1) for a while, then lock-step
+    run_loop(pair, 60, echo=lambda k, labels: (labels[-1], 0) if labels and k > 5 else (-1, 0), seed=4)
+
+
+def test_invalid_and_out_of_bound_states(pairs):
+    pair = pairs()
+    bounds = pair.py.bounds
+
+    def measure(k, theta, v):
+        if k in (0, 1):  # before any command: no command at all
+            return theta, v, False
+        if k in (20, 21, 50):
+            return theta, v, False
+        if k == 30:
+            theta[2] = math.nan
+            return theta, v, True
+        if k == 31:
+            v[0] = math.inf
+            return theta, v, True
+        if 60 <= k < 64:  # outside the position and velocity bounds
+            theta[1] = bounds.theta_max[1] + 0.01
+            v[3] = bounds.theta_dot_max[3] * 2.0
+            return theta, v, True
+        return theta, v, True
+
+    run_loop(pair, 120, measure=measure, seed=5)
+    assert not pair.results[0].command_valid
+    assert {MpcStatus.INPUT_INVALID, MpcStatus.STATE_PROJECTED} <= pair.statuses
+
+
+def test_tripped_supervisor_brakes_to_a_halt(pairs):
+    pair = pairs()
+
+    def measure(k, theta, v):
+        if k == 40:
+            theta = theta + 0.02  # a tip far off the path
+        return theta, v, True
+
+    run_loop(pair, 200, measure=measure, seed=6)
+    assert pair.results[40].fault != 0
+    assert MpcStatus.SUPERVISED_STOP in pair.statuses and pair.results[-1].halted
+
+
+def test_fixed_delay_and_measured_velocity(pairs):
+    for delay, anchor in ((2, "plan"), (0, "measured"), (5, "measured")):
+        pair = pairs(MpcConfig(measurement_delay_steps=delay, velocity_anchor=anchor))
+        run_loop(pair, 120, seed=7 + delay)
+    pair = pairs(MpcConfig(velocity_anchor="measured"))
+    run_loop(pair, 120, seed=11)
+
+
+def test_gauss_newton_iterations(pairs):
+    pair = pairs(MpcConfig(rti_iterations=3))
+    run_loop(pair, 150, seed=12)
+    assert any(r.iterations > 0 for r in pair.results)
+
+
+def test_time_budget(pairs):
+    pair = pairs(MpcConfig(solve_time_budget_s=1e-9, rti_iterations=2))  # every answer too late
+    run_loop(pair, 60, seed=13)
+    assert all(r.status >= MpcStatus.FALLBACK_SHIFTED for r in pair.results)
+    assert "solve_time_budget_s = 1e-09 s exceeded" in pair.results[-1].solver_return
+    pair = pairs(MpcConfig(solve_time_budget_s=10.0, rti_iterations=2))  # never late
+    run_loop(pair, 60, seed=14)
+
+
+def test_solver_failures(pairs):
+    for max_iter in (1, 3, 6):
+        pair = pairs(MpcConfig(qp_max_iter=max_iter))
+        run_loop(pair, 150, seed=15 + max_iter)
+    assert MpcStatus.FALLBACK_STOP in pair.statuses or MpcStatus.FALLBACK_SHIFTED in pair.statuses
+    pair = pairs(nan_weight=True)  # the torque model gives NaN: no solve, braking fallbacks
+    run_loop(pair, 40, seed=20)
+    assert MpcStatus.FALLBACK_STOP in pair.statuses
+
+
+def test_unknown_horizon_is_refused(lib):
+    config = MpcConfig(horizon=7)
+    cfg = native_config(config, SupervisorConfig(), np.zeros((2, NM)))
+    model = NmTorqueModel()
+    err = ctypes.create_string_buffer(512)
+    assert not lib.nm_controller_create(ctypes.byref(cfg), ctypes.byref(model), err, 512)
+    assert b"horizon" in err.value and b"7" in err.value
