@@ -1,0 +1,176 @@
+"""Building TendonMpcNative.fmu: the controller compiled to C, an FMU that needs no Python on the host.
+
+The build generates the C that depends on Python tables (the shipped horizons' casadi code,
+the weight presets, the kinematics constants, the variable table), takes DAQP's C sources (the
+pinned sdist, :mod:`cosim.packaging.daqp_source`), compiles them with every
+``fmu_controller/native/*.c`` into ``binaries/linux64/TendonMpcNative.so`` (only the fmi2 functions
+exported, libc and libm only: checked with ``ldd`` after the build), and zips it with the shipped
+torque model in ``resources/`` and a modelDescription equal to TendonMpc.fmu's in every variable
+and in ModelStructure (:mod:`cosim.packaging.native_model_description`).
+
+A retrained torque model or weight preset file needs a rebuild: both are read at build time.
+Without a C compiler there is no native FMU (:class:`NoCompilerError`; ``cosim build`` says so and
+builds the Python FMUs).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+import zipfile
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import Sequence
+
+from cosim.core.errors import BuildError
+from cosim.core.paths import DEFAULT_FMU_DIR, REPO_ROOT
+from cosim.packaging.fmu_binary import PLATFORM
+
+NAME = "TendonMpcNative"
+NATIVE_DIR = REPO_ROOT / "fmu_controller" / "native"
+MODEL_FILE = REPO_ROOT / "fmu_controller" / "data" / "torque_ann.npz"
+#: Our C is held to the project's flags; DAQP's and casadi's generated C to their own warnings.
+C_FLAGS = ("-std=c99", "-D_POSIX_C_SOURCE=200809L", "-O2", "-fPIC", "-fvisibility=hidden")
+STRICT_FLAGS = ("-Wall", "-Werror")
+#: The shared libraries the binary may need: what every Linux host has.
+ALLOWED_LIBRARIES = ("linux-vdso.so", "linux-gate.so", "libc.so", "libm.so", "ld-linux")
+COMPILE_TIMEOUT_S = 600.0
+
+
+class NoCompilerError(BuildError):
+    """No C compiler here: the native FMU cannot be built."""
+
+
+def compiler() -> str:
+    """The C compiler (``$CC``, ``cc`` or ``gcc``); NoCompilerError without one."""
+    cc = shutil.which(os.environ.get("CC", "cc")) or shutil.which("gcc")
+    if cc is None:
+        raise NoCompilerError(f"no C compiler found (cc, gcc; or set CC): {NAME}.fmu is not built")
+    return cc
+
+
+def generate_sources(out_dir: Path) -> list[Path]:
+    """Write the generated C and headers into ``out_dir``; returns the .c files to compile."""
+    from cosim.packaging.native_variable_table import write_table
+    from fmu_controller.native_kinematics_constants import HEADER_NAME, header_text
+    from fmu_controller.native_presets import write_presets_source
+    from fmu_controller.native_sources import write_horizon_sources
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    write_table(out_dir)
+    (out_dir / HEADER_NAME).write_text(header_text())
+    return [*write_horizon_sources(out_dir), write_presets_source(out_dir)]
+
+
+def _fmi_headers() -> Path:
+    import fmpy
+
+    return Path(fmpy.__file__).with_name("c-code")
+
+
+def _compile(cc: str, source: Path, obj: Path, includes: Sequence[Path], strict: bool,
+             defines: Sequence[str]) -> None:
+    cmd = [cc, *C_FLAGS, *(STRICT_FLAGS if strict else ("-w",)), *defines, *(f"-I{p}" for p in includes),
+           "-c", str(source), "-o", str(obj)]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=COMPILE_TIMEOUT_S)
+    if done.returncode != 0:
+        raise BuildError(f"{NAME}: compiling {source.name} failed ({done.returncode}):\n{done.stderr.strip()[:3000]}")
+
+
+def check_libraries(library: Path) -> list[str]:
+    """The shared libraries ``ldd`` lists for ``library`` (BuildError if any is not libc/libm/the loader)."""
+    ldd = shutil.which("ldd")
+    if ldd is None:
+        raise BuildError(f"{NAME}: ldd not found, the binary's dependencies cannot be checked")
+    done = subprocess.run([ldd, str(library)], capture_output=True, text=True)
+    if done.returncode != 0:
+        raise BuildError(f"{NAME}: ldd {library.name} failed: {(done.stdout + done.stderr).strip()}")
+    names = [line.split()[0] for line in done.stdout.splitlines() if line.strip()]
+    extra = [n for n in names if not any(Path(n).name.startswith(a) for a in ALLOWED_LIBRARIES)]
+    if extra:
+        raise BuildError(f"{NAME}: the binary needs {extra}; expected only libc and libm")
+    return names
+
+
+def build_library(out: Path, work: Path, *, sources: Sequence[Path] | None = None,
+                  extra_sources: Sequence[Path] = (), defines: Sequence[str] = ()) -> list[Path]:
+    """Compile the native controller into the shared library ``out``; returns every source compiled.
+
+    ``sources``: our C files (default: every ``fmu_controller/native/*.c``); ``extra_sources`` and
+    ``defines`` are compiled with them (a test's stand-ins for modules not written yet).
+    """
+    from cosim.packaging.daqp_source import daqp_sources
+
+    cc = compiler()
+    work = Path(work)
+    generated = generate_sources(work / "generated")
+    daqp = daqp_sources()
+    ours = list(sources if sources is not None else sorted(NATIVE_DIR.glob("*.c"))) + list(extra_sources)
+    includes = [NATIVE_DIR, work / "generated", _fmi_headers(), *daqp.include_dirs]
+    jobs = [(s, True) for s in ours] + [(s, True) for s in generated] + [(s, False) for s in daqp.c_files]
+    objs = [work / "obj" / f"{i:03d}_{Path(s).stem}.o" for i, (s, _) in enumerate(jobs)]
+    objs[0].parent.mkdir(parents=True, exist_ok=True)
+    with ThreadPoolExecutor(max_workers=os.cpu_count() or 2) as pool:
+        for f in [pool.submit(_compile, cc, Path(s), o, includes, strict, defines)
+                  for (s, strict), o in zip(jobs, objs)]:
+            f.result()
+    # -z defs: a function no module defines fails here, not in the importer's dlopen
+    cmd = [cc, "-shared", "-fPIC", "-static-libgcc", "-Wl,-z,defs", *map(str, objs), "-o", str(out), "-lm"]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=COMPILE_TIMEOUT_S)
+    if done.returncode != 0:
+        raise BuildError(f"{NAME}: linking failed ({done.returncode}):\n{done.stderr.strip()[:3000]}")
+    check_libraries(out)
+    return [Path(s) for s, _ in jobs]
+
+
+def _digest(paths: Sequence[Path], extra: bytes) -> str:
+    h = hashlib.sha256(extra)
+    for p in paths:
+        h.update(Path(p).name.encode() + b"\0" + Path(p).read_bytes() + b"\0")
+    return h.hexdigest()
+
+
+def build_native_fmu(out_dir: Path = DEFAULT_FMU_DIR, *, sources: Sequence[Path] | None = None,
+                     extra_sources: Sequence[Path] = (), defines: Sequence[str] = ()):
+    """Build ``out_dir/TendonMpcNative.fmu`` and validate it; returns the BuildOutcome.
+
+    Raises NoCompilerError without a C compiler, BuildError when a piece fails (compile, link,
+    a library other than libc/libm).
+    """
+    from cosim.packaging.fmu_build import BuildOutcome, validate
+    from cosim.packaging.native_model_description import model_description
+    from fmu_controller import controller_spec as spec
+    from fmu_controller.tendon_mpc_fmu import TendonMpc
+    from plant_models.variable_spec import units_of
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(prefix=f"cosim_build_{NAME}_") as tmp:
+        library = Path(tmp) / f"{NAME}.so"
+        compiled = build_library(library, Path(tmp), sources=sources, extra_sources=extra_sources, defines=defines)
+        xml, _guid = model_description(
+            spec.VARIABLES, units_of(spec.VARIABLES), spec.output_dependencies(), model_identifier=NAME,
+            description=TendonMpc.description + " (native)", author=TendonMpc.author,
+            sources_digest=_digest([*compiled, MODEL_FILE], "\0".join(defines).encode()))
+        staged = Path(tmp) / f"{NAME}.fmu"
+        with zipfile.ZipFile(staged, "w", zipfile.ZIP_DEFLATED) as zf:
+            zf.writestr("modelDescription.xml", xml)
+            zf.write(library, f"binaries/{PLATFORM}/{NAME}.so")
+            zf.write(MODEL_FILE, f"resources/{MODEL_FILE.name}")
+            daqp_license = _daqp_license()
+            if daqp_license is not None:
+                zf.write(daqp_license, "documentation/licenses/daqp-LICENSE")
+        target = out_dir / f"{NAME}.fmu"
+        shutil.move(str(staged), str(target))  # whole file at once: no half-written FMU in out_dir
+    return BuildOutcome(name=NAME, path=target, problems=tuple(validate(target)))
+
+
+def _daqp_license() -> Path | None:
+    from cosim.packaging.daqp_source import daqp_sources
+
+    path = daqp_sources().license
+    return path if path.is_file() else None
