@@ -3,8 +3,10 @@ hil-key | sweep | held-out | export-ssp | hil-soak``
 (also installed as ``tendon-cosim``). This module parses and maps errors to exit codes; each
 command's handler is in :mod:`cosim.cli_commands`.
 
-- ``build [--out DIR]``: build every registered FMU (default ``build/fmus``); exit code = number
-  of validation problems (a build error, a missing script included, is exit 1).
+- ``build [--out DIR] [--native]``: build every registered FMU (default ``build/fmus``) and
+  TendonMpcNative.fmu beside them (no C compiler: said in one line, the Python FMUs only);
+  ``--native``: only the native one (no C compiler: a build error). Exit code = number of
+  validation problems (a build error, a missing script included, is exit 1).
 - ``check [--dir DIR] [--host c [--case NAME ...] [--repeat N] [--work DIR]]``: validate every
   ``*.fmu`` in DIR with fmpy; print each problem. ``--host c`` also runs the FMUs through our C
   importer (:mod:`cosim.tools.host_check`: plant, controller, three closed loops, HIL against the
@@ -107,6 +109,8 @@ def _add_build(sub: argparse._SubParsersAction) -> None:
     """``build``'s arguments."""
     b = sub.add_parser("build", help="build every registered FMU")
     b.add_argument("--out", type=Path, default=DEFAULT_FMU_DIR, help=f"output folder ({DEFAULT_FMU_DIR})")
+    b.add_argument("--native", action="store_true",
+                   help="build only TendonMpcNative.fmu (the controller in C, no Python on the host)")
 
 
 def _add_variables(sub: argparse._SubParsersAction) -> None:

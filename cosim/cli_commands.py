@@ -100,6 +100,29 @@ def _export_ssp(args: argparse.Namespace) -> int:
 
 
 def _build(args: argparse.Namespace) -> int:
+    """The Python FMUs and TendonMpcNative.fmu beside them (``--native``: only that one). Without a C
+    compiler the native FMU is skipped with one line (exit 0); with ``--native`` that is a build error."""
+    from cosim.packaging.native_fmu import NoCompilerError, build_native_fmu
+
+    total = 0
+    if not getattr(args, "native", False):
+        total = _build_python(args)
+    try:
+        outcomes = [build_native_fmu(args.out)]
+    except NoCompilerError as exc:
+        if getattr(args, "native", False):
+            raise
+        print(f"skipped TendonMpcNative.fmu: {exc}")
+        outcomes = []
+    for o in outcomes:
+        print(f"built {o.path} ({len(o.problems)} problems)")
+        for p in o.problems:
+            print(f"  {p}")
+        total += len(o.problems)
+    return min(total, _MAX_EXIT)
+
+
+def _build_python(args: argparse.Namespace) -> int:
     from cosim.packaging.fmu_build import build_all
 
     total = 0
@@ -116,7 +139,7 @@ def _build(args: argparse.Namespace) -> int:
     state = "compiled" if not missing else f"{len(missing)} interpreted ({missing[0].reason})"
     print(f"controller step functions of N = {', '.join(map(str, BUNDLED_HORIZONS))}: {state} (in TendonMpc.fmu); "
           f"other horizons compile on first use into the cache {default_cache_dir()}")
-    return min(total, _MAX_EXIT)
+    return total
 
 
 def _variables(args: argparse.Namespace) -> int:
