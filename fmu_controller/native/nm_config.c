@@ -23,43 +23,6 @@ static const char *const MOTOR_NAMES[NM] = {"R", "e1", "e2", "W", "j1"};
 #define W_SIGMA_DEFAULT 1e6
 #define POSTURE_WEIGHT_DEFAULT 1e4
 
-/* The FMU's parameter values, read once: a missing one is the FMU layer's mistake, named. */
-typedef struct {
-  const nm_values *v;
-  nm_text *t;
-  int ok;
-} reader;
-
-static double get_real(reader *r, const char *name) {
-  double x = 0.0;
-  if (r->ok && !nm_values_real(r->v, name, &x)) {
-    nm_text_printf(r->t, "parameter %s: expected a Real parameter of that name, got none", name);
-    r->ok = 0;
-  }
-  return x;
-}
-
-static int get_int(reader *r, const char *name) {
-  int x = 0;
-  if (r->ok && !nm_values_int(r->v, name, &x)) {
-    nm_text_printf(r->t, "parameter %s: expected an Integer parameter of that name, got none", name);
-    r->ok = 0;
-  }
-  return x;
-}
-
-static const char *get_string(reader *r, const char *name) {
-  const char *s = r->ok ? nm_values_string(r->v, name) : "";
-  if (r->ok && s == NULL) {
-    nm_text_printf(r->t, "parameter %s: expected a String parameter of that name, got none", name);
-    r->ok = 0;
-  }
-  return s ? s : "";
-}
-
-/* "parameter <name>: " of config_from_parameters' wrapping (the field's row of the table). */
-static void at(nm_text *t, const char *parameter) { nm_text_printf(t, "parameter %s: ", parameter); }
-
 static void fill(double *out, int n, double value) {
   for (int i = 0; i < n; ++i) out[i] = value;
 }
@@ -86,14 +49,14 @@ static int weight_vector(nm_text *t, const char *field, const weight *w, int siz
   if (w->n == 1) fill(out, size, w->x[0]);
   else memcpy(out, w->x, (size_t)size * sizeof(double));
   if (!isfinite(w->x[0])) {
-    at(t, field);
+    nm_config_at(t, field);
     nm_text_printf(t, "%s: expected finite values, got ", field);
     nm_text_float(t, w->x[0]);
     return 0;
   }
   for (int i = 0; i < size; ++i)
     if (out[i] < 0.0) {
-      at(t, field);
+      nm_config_at(t, field);
       nm_text_printf(t, "%s: expected weights >= 0, got ", field);
       nm_text_floats(t, out, size, "[", "]");
       return 0;
@@ -108,7 +71,7 @@ static int bound_pair(nm_text *t, const char *stem, const char *unit, const char
   for (int i = 0; i < size; ++i) lo[i] = -hi[i];
   for (int i = 0; i < size; ++i)
     if (!(lo[i] < hi[i])) {
-      at(t, parameter_of_index ? parameter_of_index[i] : parameter);
+      nm_config_at(t, parameter_of_index ? parameter_of_index[i] : parameter);
       nm_text_printf(t, "%s_min%s[%d]: expected below %s_max%s[%d] = ", stem, unit, i, stem, unit, i);
       nm_text_float(t, hi[i]);
       nm_text_put(t, ", got ");
@@ -121,7 +84,7 @@ static int bound_pair(nm_text *t, const char *stem, const char *unit, const char
 /* A scalar bound parameter through _vector: finite, then repeated over the motors. */
 static int bound_scalar(nm_text *t, const char *parameter, const char *field, double value, double *out, int size) {
   if (!isfinite(value)) {
-    at(t, parameter);
+    nm_config_at(t, parameter);
     nm_text_printf(t, "%s: expected finite values, got ", field);
     nm_text_float(t, value);
     return 0;
@@ -149,7 +112,7 @@ static void choices_text(nm_text *t, const char *const *choices, int n) {
 static int choice(nm_text *t, const char *parameter, const char *field, const char *s, const char *const *choices,
                   int n) {
   if (one_of(s, choices, n)) return 1;
-  at(t, parameter);
+  nm_config_at(t, parameter);
   nm_text_printf(t, "%s: expected one of ", field);
   choices_text(t, choices, n);
   nm_text_put(t, ", got ");
@@ -164,7 +127,7 @@ static const nm_preset *find_preset(nm_text *t, const char *name, int *ok) {
   for (int i = 0; i < nm_preset_count; ++i)
     if (strcmp(name, nm_presets[i].name) == 0) return &nm_presets[i];
   *ok = 0;
-  at(t, "weights");
+  nm_config_at(t, "weights");
   nm_text_put(t, "weights: expected one of [");
   nm_text_str(t, "paper");
   for (int i = 0; i < nm_preset_count; ++i) {
@@ -174,99 +137,6 @@ static const nm_preset *find_preset(nm_text *t, const char *name, int *ok) {
   nm_text_put(t, "], got ");
   nm_text_str(t, name);
   return NULL;
-}
-
-/* A finite number > 0 (MpcConfig._check_path's tolerances and period, SupervisorConfig's limits). */
-static int positive(nm_text *t, const char *parameter, const char *field, double value) {
-  if (isfinite(value) && value > 0.0) return 1;
-  at(t, parameter);
-  nm_text_printf(t, "%s: expected a finite number > 0, got ", field);
-  nm_text_float(t, value);
-  return 0;
-}
-
-/* SupervisorConfig.__post_init__ (after supervisor_from_parameters' switch check). */
-static int supervisor_from(reader *r, nm_supervisor_config *s) {
-  nm_text *t = r->t;
-  int sw = get_int(r, "supervisor");
-  s->tracking_error_m = get_real(r, "sup_tracking_error");
-  s->motor_gap_rad = get_real(r, "sup_motor_gap");
-  s->motion_share = get_real(r, "sup_motion_share");
-  s->torque_limit_mnm = get_real(r, "sup_torque_limit");
-  s->torque_steps = get_int(r, "sup_torque_steps");
-  s->echo_age_steps = get_int(r, "sup_echo_age");
-  s->stale_rate = get_real(r, "sup_stale_rate");
-  if (!r->ok) return 0;
-  if (sw != 0 && sw != 1) {
-    nm_text_printf(t, "parameter supervisor: expected 1 (on) or 0 (off), got %d", sw);
-    return 0;
-  }
-  s->enabled = sw == 1;
-  if (!positive(t, "sup_tracking_error", "tracking_error_m", s->tracking_error_m)
-      || !positive(t, "sup_motor_gap", "motor_gap_rad", s->motor_gap_rad)
-      || !positive(t, "sup_torque_limit", "torque_limit_mnm", s->torque_limit_mnm))
-    return 0;
-  const char *steps[2][2] = {{"sup_torque_steps", "torque_steps"}, {"sup_echo_age", "echo_age_steps"}};
-  int values[2] = {s->torque_steps, s->echo_age_steps};
-  for (int i = 0; i < 2; ++i)
-    if (!(1 <= values[i] && values[i] <= 1000)) {
-      at(t, steps[i][0]);
-      nm_text_printf(t, "%s: expected an integer from 1 to 1000 (steps), got %d", steps[i][1], values[i]);
-      return 0;
-    }
-  if (!(isfinite(s->motion_share) && 0 < s->motion_share && s->motion_share <= 1)) {
-    at(t, "sup_motion_share");
-    nm_text_put(t, "motion_share: expected a number in (0, 1], got ");
-    nm_text_float(t, s->motion_share);
-    return 0;
-  }
-  if (!(isfinite(s->stale_rate) && 0 < s->stale_rate && s->stale_rate <= 1)) {
-    at(t, "sup_stale_rate");
-    nm_text_put(t, "stale_rate: expected a number in (0, 1], got ");
-    nm_text_float(t, s->stale_rate);
-    return 0;
-  }
-  return 1;
-}
-
-/* What the Python controller accepts but the native one cannot run: it has DAQP compiled in and
- * nothing else (solve_path.make_solve_path would take qpOASES for a singular Hessian). */
-static int native_solver(nm_text *t, const char *backend, const char *mode, const nm_config *cfg) {
-  if (strcmp(backend, "daqp") != 0) {
-    at(t, "qp_backend");
-    nm_text_put(t, "expected 'daqp' (TendonMpcNative.fmu solves with DAQP only; use TendonMpc.fmu for "
-                   "qp_backend ");
-    nm_text_str(t, backend);
-    nm_text_put(t, "), got ");
-    nm_text_str(t, backend);
-    return 0;
-  }
-  if (strcmp(mode, "rti") != 0) {
-    at(t, "solver_mode");
-    nm_text_put(t, "expected 'rti' (TendonMpcNative.fmu solves one QP per step with DAQP only; use TendonMpc.fmu "
-                   "for solver_mode ");
-    nm_text_str(t, mode);
-    nm_text_put(t, "), got ");
-    nm_text_str(t, mode);
-    return 0;
-  }
-  double w_a_min = cfg->w_a[0];
-  for (int i = 1; i < NM; ++i) w_a_min = cfg->w_a[i] < w_a_min ? cfg->w_a[i] : w_a_min;
-  if (!(w_a_min > 0.0)) {
-    at(t, "w_a");
-    nm_text_put(t, "expected weights > 0 (TendonMpcNative.fmu solves with DAQP only, which needs a positive "
-                   "definite Hessian; TendonMpc.fmu solves w_a = 0 with qpOASES), got ");
-    nm_text_floats(t, cfg->w_a, NM, "[", "]");
-    return 0;
-  }
-  if (!(cfg->w_s > 0.0)) {
-    at(t, "w_s");
-    nm_text_put(t, "expected a weight > 0 (TendonMpcNative.fmu solves with DAQP only, which needs a positive "
-                   "definite Hessian; TendonMpc.fmu solves w_s = 0 with qpOASES), got ");
-    nm_text_float(t, cfg->w_s);
-    return 0;
-  }
-  return 1;
 }
 
 /* MpcConfig.braking_gains_s: max(f v / -a, dt / 2) keeps the first argument unless dt / 2 is larger. */
@@ -290,40 +160,40 @@ int nm_config_from_values(const nm_values *values, nm_config *cfg, char *err, si
   memset(cfg, 0, sizeof *cfg);
   nm_text text, *t = &text;
   nm_text_init(t, err, err_len);
-  reader r = {values, t, 1};
+  nm_config_reader r = {values, t, 1};
   char name[32];
 
-  double tau_max = get_real(&r, "tau_max"), v_max = get_real(&r, "theta_dot_max");
-  double a_max = get_real(&r, "theta_ddot_max");
+  double tau_max = nm_config_real(&r, "tau_max"), v_max = nm_config_real(&r, "theta_dot_max");
+  double a_max = nm_config_real(&r, "theta_ddot_max");
   for (int i = 0; i < NM; ++i) {
     snprintf(name, sizeof name, "theta_max_%s", MOTOR_NAMES[i]);
-    cfg->theta_max[i] = get_real(&r, name);
+    cfg->theta_max[i] = nm_config_real(&r, name);
   }
-  cfg->path_period_s = get_real(&r, "T");
-  cfg->s_ref = get_real(&r, "s_ref");
+  cfg->path_period_s = nm_config_real(&r, "T");
+  cfg->s_ref = nm_config_real(&r, "s_ref");
   nm_path_spec spec;
-  spec.shape = get_string(&r, "path_shape");
-  spec.radius = get_real(&r, "path_radius");
-  spec.z = get_real(&r, "path_z");
-  spec.alpha_f = get_real(&r, "alpha_f");
-  spec.centre[0] = get_real(&r, "ellipse_x");
-  spec.centre[1] = get_real(&r, "ellipse_y");
-  spec.centre[2] = get_real(&r, "ellipse_z");
-  spec.axes[0] = get_real(&r, "ellipse_a");
-  spec.axes[1] = get_real(&r, "ellipse_b");
-  spec.heading = get_real(&r, "ellipse_heading");
-  spec.tilt = get_real(&r, "ellipse_tilt");
-  spec.file = get_string(&r, "path_file");
-  spec.corner_radius = get_real(&r, "corner_radius");
-  cfg->horizon = get_int(&r, "N");
-  double w_p = get_real(&r, "w_p"), w_s = get_real(&r, "w_s"), w_t = get_real(&r, "w_t");
-  double w_a = get_real(&r, "w_a"), w_sigma = get_real(&r, "w_sigma");
-  const char *weights = get_string(&r, "weights");
-  double posture_weight = get_real(&r, "posture_weight");
-  const char *backend = get_string(&r, "qp_backend"), *mode = get_string(&r, "solver_mode");
-  double budget = get_real(&r, "solve_time_budget");
-  const char *anchor = get_string(&r, "velocity_anchor");
-  cfg->measurement_delay_steps = get_int(&r, "measurement_delay");
+  spec.shape = nm_config_string(&r, "path_shape");
+  spec.radius = nm_config_real(&r, "path_radius");
+  spec.z = nm_config_real(&r, "path_z");
+  spec.alpha_f = nm_config_real(&r, "alpha_f");
+  spec.centre[0] = nm_config_real(&r, "ellipse_x");
+  spec.centre[1] = nm_config_real(&r, "ellipse_y");
+  spec.centre[2] = nm_config_real(&r, "ellipse_z");
+  spec.axes[0] = nm_config_real(&r, "ellipse_a");
+  spec.axes[1] = nm_config_real(&r, "ellipse_b");
+  spec.heading = nm_config_real(&r, "ellipse_heading");
+  spec.tilt = nm_config_real(&r, "ellipse_tilt");
+  spec.file = nm_config_string(&r, "path_file");
+  spec.corner_radius = nm_config_real(&r, "corner_radius");
+  cfg->horizon = nm_config_int(&r, "N");
+  double w_p = nm_config_real(&r, "w_p"), w_s = nm_config_real(&r, "w_s"), w_t = nm_config_real(&r, "w_t");
+  double w_a = nm_config_real(&r, "w_a"), w_sigma = nm_config_real(&r, "w_sigma");
+  const char *weights = nm_config_string(&r, "weights");
+  double posture_weight = nm_config_real(&r, "posture_weight");
+  const char *backend = nm_config_string(&r, "qp_backend"), *mode = nm_config_string(&r, "solver_mode");
+  double budget = nm_config_real(&r, "solve_time_budget");
+  const char *anchor = nm_config_string(&r, "velocity_anchor");
+  cfg->measurement_delay_steps = nm_config_int(&r, "measurement_delay");
   if (!r.ok) return 0;
 
   /* config_from_parameters: a per-motor entry names its own parameter when not finite. */
@@ -381,7 +251,7 @@ int nm_config_from_values(const nm_values *values, nm_config *cfg, char *err, si
   const double scalar_values[2] = {ws.x[0], wpost.x[0]};
   for (int i = 0; i < 2; ++i)
     if (!(isfinite(scalar_values[i]) && scalar_values[i] >= 0.0)) {
-      at(t, scalar_names[i]);
+      nm_config_at(t, scalar_names[i]);
       nm_text_printf(t, "%s: expected a finite weight >= 0, got ", scalar_names[i]);
       nm_text_float(t, scalar_values[i]);
       return 0;
@@ -391,7 +261,7 @@ int nm_config_from_values(const nm_values *values, nm_config *cfg, char *err, si
   double w_sigma_min = cfg->w_sigma[0];
   for (int i = 1; i < NT; ++i) w_sigma_min = cfg->w_sigma[i] < w_sigma_min ? cfg->w_sigma[i] : w_sigma_min;
   if (w_sigma_min <= 0.0) {
-    at(t, "w_sigma");
+    nm_config_at(t, "w_sigma");
     nm_text_put(t, "w_sigma: expected weights > 0 (the slacks must cost), got ");
     nm_text_floats(t, cfg->w_sigma, NT, "[", "]");
     return 0;
@@ -402,9 +272,9 @@ int nm_config_from_values(const nm_values *values, nm_config *cfg, char *err, si
   cfg->feasibility_tol = 1e-6;
   cfg->fallback_tol_rad = 0.05;
   cfg->viability_factor = 1.0;
-  if (!positive(t, "T", "path_period_s", cfg->path_period_s)) goto fail;
+  if (!nm_config_positive(t, "T", "path_period_s", cfg->path_period_s)) goto fail;
   if (!(0.0 <= cfg->s_ref && cfg->s_ref <= 1.0)) {
-    at(t, "s_ref");
+    nm_config_at(t, "s_ref");
     nm_text_put(t, "s_ref: expected a number in [0, 1] (eq. 2g), got ");
     nm_text_float(t, cfg->s_ref);
     goto fail;
@@ -423,7 +293,7 @@ int nm_config_from_values(const nm_values *values, nm_config *cfg, char *err, si
   if (budget == 0.0) {
     cfg->solve_time_budget_s = 0.0;
   } else if (!(isfinite(budget) && budget > 0.0)) {
-    at(t, "solve_time_budget");
+    nm_config_at(t, "solve_time_budget");
     nm_text_put(t, "solve_time_budget_s: expected None or a finite number > 0 (seconds), got ");
     nm_text_float(t, budget);
     goto fail;
@@ -438,7 +308,7 @@ int nm_config_from_values(const nm_values *values, nm_config *cfg, char *err, si
   }
   braking_gains(cfg);
 
-  if (!supervisor_from(&r, &cfg->supervisor) || !native_solver(t, backend, mode, cfg)) goto fail;
+  if (!nm_config_supervisor(&r, &cfg->supervisor) || !nm_config_native_solver(t, backend, mode, cfg)) goto fail;
 
   /* MpcController: the table is built (every point's reach checked) whatever the weight; held
    * only when the posture weight is on, else zeros((2, NM)). */

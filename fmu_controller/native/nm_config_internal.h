@@ -51,4 +51,24 @@ int nm_config_path_build(const nm_path_spec *spec, nm_path *path, nm_text *t);
  * is out of reach. */
 int nm_config_posture(const nm_path_spec *spec, const nm_path *path, int points, double *table, nm_text *t);
 
+/* The FMU's parameter values, read once: a missing one (the FMU layer's mistake) is named and
+ * ok turns 0; the reads after it return 0 or "". */
+typedef struct {
+  const nm_values *v;
+  nm_text *t;
+  int ok;
+} nm_config_reader;
+
+double nm_config_real(nm_config_reader *r, const char *name);
+int nm_config_int(nm_config_reader *r, const char *name);
+const char *nm_config_string(nm_config_reader *r, const char *name);
+/* "parameter <name>: ", config_from_parameters' wrapping of a field's message. */
+void nm_config_at(nm_text *t, const char *parameter);
+/* A finite number > 0, else "parameter <parameter>: <field>: expected a finite number > 0, got x". */
+int nm_config_positive(nm_text *t, const char *parameter, const char *field, double value);
+/* supervisor_from_parameters: the supervisor's parameters into s; 0 with Python's message. */
+int nm_config_supervisor(nm_config_reader *r, nm_supervisor_config *s);
+/* The settings Python runs and the native FMU has no solver for (backend, solver_mode, w_a, w_s). */
+int nm_config_native_solver(nm_text *t, const char *backend, const char *mode, const nm_config *cfg);
+
 #endif

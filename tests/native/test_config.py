@@ -21,12 +21,14 @@ from fmu_controller import mpc_build
 from fmu_controller.controller_spec import PARAMETERS, config_from_parameters, default_parameters, \
     supervisor_from_parameters
 from fmu_controller.errors import MpcConfigError
+from fmu_controller.native_kinematics_constants import HEADER_NAME as KINEMATICS_HEADER
+from fmu_controller.native_kinematics_constants import header_text as kinematics_header
 from fmu_controller.native_presets import write_presets_source
 from plant_models.paths.spec import SHAPE_FIELDS
 from tests.native.native_lib import NATIVE_DIR, build_library, compiler
 
 HERE = NATIVE_DIR.parents[1] / "tests" / "native"
-CONFIG_SOURCES = ["nm_config.c", "nm_config_path.c", "nm_config_text.c"]
+CONFIG_SOURCES = ["nm_config.c", "nm_config_checks.c", "nm_config_path.c", "nm_config_text.c"]
 NM, NT = 5, 6
 D = ctypes.c_double
 
@@ -54,9 +56,10 @@ class Config_(ctypes.Structure):
                    ("posture_points", ctypes.c_int), ("posture", ctypes.POINTER(D))])
 
 
-def _compiles(sources: list[str]) -> bool:
+def _compiles(sources: list[str], include) -> bool:
     done = subprocess.run([compiler(), "-std=c99", "-D_POSIX_C_SOURCE=200809L", "-Wall", "-Werror", "-fsyntax-only",
-                           f"-I{NATIVE_DIR}", *(str(NATIVE_DIR / s) for s in sources)], capture_output=True)
+                           f"-I{NATIVE_DIR}", f"-I{include}", *(str(NATIVE_DIR / s) for s in sources)],
+                          capture_output=True)
     return done.returncode == 0
 
 
@@ -65,9 +68,11 @@ def native(tmp_path_factory):
     """(lib, real): the configuration library, and whether the real path and kinematics are in it."""
     out = tmp_path_factory.mktemp("config")
     presets = write_presets_source(out)
-    real = _compiles(["nm_path.c", "nm_kinematics.c"])
+    (out / KINEMATICS_HEADER).write_text(kinematics_header())
+    real = _compiles(["nm_path.c", "nm_kinematics.c"], out)
     others = ["nm_path.c", "nm_kinematics.c"] if real else [HERE / "stubs_config_path.c"]
-    lib = build_library(out, [*CONFIG_SOURCES, presets, HERE / "stubs_config.c", *others], name="config_test")
+    lib = build_library(out, [*CONFIG_SOURCES, presets, HERE / "stubs_config.c", *others], name="config_test",
+                        include=[out])
     lib.stub_values_new.restype = ctypes.c_void_p
     lib.stub_values_free.argtypes = [ctypes.c_void_p]
     lib.stub_set_real.argtypes = [ctypes.c_void_p, ctypes.c_char_p, D]
@@ -81,8 +86,9 @@ def native(tmp_path_factory):
     return lib, real
 
 
-def run_c(lib, values: dict):
-    """(config or None, message) of nm_config_from_values for the parameter values."""
+def run_c(lib, values: dict, err_len: int = 2048):
+    """(config or None, message) of nm_config_from_values for the parameter values, the message
+    in a buffer of ``err_len`` bytes (the FMU's is NM_ERR_LEN = 512: a longer message is cut)."""
     v = lib.stub_values_new()
     try:
         for p in PARAMETERS:
@@ -95,8 +101,8 @@ def run_c(lib, values: dict):
             else:
                 lib.stub_set_string(v, key, x.encode())
         cfg = Config_()
-        err = ctypes.create_string_buffer(512)
-        ok = lib.nm_config_from_values(v, ctypes.byref(cfg), err, 512)
+        err = ctypes.create_string_buffer(err_len)
+        ok = lib.nm_config_from_values(v, ctypes.byref(cfg), err, err_len)
         return (cfg if ok else None), err.value.decode()
     finally:
         lib.stub_values_free(v)
@@ -215,7 +221,13 @@ def _check_posture_message(values, config, message, real):
     if real:
         with pytest.raises(MpcConfigError) as exc:
             mpc_build.configured_posture_table(config)
-        assert message == str(exc.value)
+        # The residual where the inverse kinematics gives up on a point out of reach is
+        # nm_kinematics.c's (test_kinematics.py); the rest of the message is this module's.
+        head, _, residual = message.rpartition(" ends ")
+        py_head, _, py_residual = str(exc.value).rpartition(" ends ")
+        assert head == py_head
+        assert residual.endswith(" m from it)") and float(residual.split()[0]) > 0.0
+        RESIDUALS.append((float(residual.split()[0]), float(py_residual.split()[0])))
         return
     # The stand-in fails at point 37 with a tenth of the path's size as the residual.
     path, spec = config.path, config.path_spec()
@@ -228,6 +240,9 @@ def _check_posture_message(values, config, message, real):
                 f"is out of reach within the motor bounds (the inverse kinematics ends {size / 10.0:.3g} m from it)")
     assert message == expected
 
+
+#: (C, Python) residuals of the points out of reach met (kinematics.py's and nm_kinematics.c's).
+RESIDUALS: list[tuple[float, float]] = []
 
 BAD_REALS = (math.nan, math.inf, -math.inf, -1.0, 0.0, -0.0, 1e-320, 0.5, 1.0, 1.5, 2.0, 7.0, 1e300, -1e300)
 BAD_INTS = (-100000, -2, -1, 0, 1, 2, 5, 6, 30, 1000, 1001, 100000)
@@ -316,3 +331,29 @@ def test_native_refusals(native):
         cfg, message = run_c(lib, values)
         assert cfg is None and _native_refusal(values, message), message
         assert "TendonMpcNative.fmu" in message and (name != "path_shape" or "TendonMpc.fmu" in message)
+
+
+def test_a_long_message_is_cut_not_overrun(native):
+    """The FMU's buffer is NM_ERR_LEN (512): a longer message (an ellipse out of reach) arrives cut."""
+    lib, _ = native
+    values = default_parameters()
+    values.update(path_shape="ellipse", ellipse_a=0.05000000000000001, ellipse_heading=0.1234567891234567,
+                  ellipse_tilt=1.234567891234567e-17, ellipse_x=1.234567891234567e-7, ellipse_y=-1.234567891234567e-7,
+                  ellipse_b=0.010000000000000002, alpha_f=12.566370614359174)
+    _, full = run_c(lib, values, 2048)
+    _, cut = run_c(lib, values, 512)
+    assert len(full) > 511 and cut == full[:511]
+
+
+def test_presets_generator_refuses_what_the_table_cannot_hold(tmp_path):
+    from fmu_controller.native_presets import presets_source
+
+    good = tmp_path / "good.toml"
+    good.write_text('[vec]\nobtained = "by hand"\nw_p = [1.0, 2.0, 3e9]\nw_s = 5\n')
+    text = presets_source(good)
+    assert ".w_p_n = 3, .w_p = {1.0, 2.0, 3000000000.0}" in text and ".w_s_n = 1, .w_s = 5.0" in text
+    for bad in ("w_p = [1.0, 2.0]", "w_s = -1.0", "w_sigma = 0.0", "w_t = nan", "w_s = [1.0]"):
+        path = tmp_path / "bad.toml"
+        path.write_text(f'[bad]\nobtained = "by hand"\n{bad}\n')
+        with pytest.raises(MpcConfigError, match=r"weight preset \[bad\]"):
+            presets_source(path)
