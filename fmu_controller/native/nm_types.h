@@ -31,7 +31,7 @@
 #define NT 6            /* torques (N_TORQUES) */
 #define PLAN_POINTS 17  /* plant_models.contract.PLAN_POINTS */
 #define NM_MAX_N 30     /* largest horizon a controller buffer is sized for */
-#define NM_ERR_LEN 512
+#define NM_ERR_LEN 1024
 
 /* ---- bounds and the viable set (nm_safety.c, fmu_controller/safety.py) ------------------------ */
 
