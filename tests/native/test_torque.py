@@ -284,7 +284,9 @@ def test_a_file_not_an_uncompressed_npz_is_refused_by_name(lib, tmp_path):
         path = tmp_path / name
         if content is not None:
             path.write_bytes(content)
-        if name != "damaged.npz":  # np.load reads an entry without reaching zipfile's CRC check
+        # Python reads a compressed archive, and np.load reads an entry without reaching zipfile's
+        # CRC check: the native reader refuses both (no inflate here; a damaged model is refused).
+        if name not in ("damaged.npz", "compressed.npz"):
             with pytest.raises(TorqueModelFileError):
                 TorqueModel.load(path)
         loaded = Loaded(lib, path)
