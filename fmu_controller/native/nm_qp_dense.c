@@ -1,0 +1,187 @@
+/* The dense, slack-free QP of one step from its pieces (fmu_controller/qp_dense.py), and the
+ * nm_qp object around it (fmu_controller/solve_path.py DenseDaqpPath).
+ *
+ * numpy forms H = R'R and the Kronecker sum with BLAS (dsyrk/dgemm), whose summation order (and
+ * use of FMA) is the library's; the loops here sum in index order, so H can differ from numpy's
+ * in the last bits (measured in tests/native/test_qp.py). Every other entry is the same product
+ * as numpy's, so it is the same number. */
+#include "nm_qp_internal.h"
+
+#include <math.h>
+#include <stdlib.h>
+#include <string.h>
+
+/* mpc_problem.condensing_matrices: C_theta[k-1, j] = (k - j - 0.5) dt^2, C_v = dt, below the diagonal. */
+static void condensing(int n, double dt, double *c_theta, double *c_v) {
+  int k, j;
+  for (k = 1; k <= n; k++)
+    for (j = 0; j < n; j++) {
+      int below = j < k;
+      c_theta[(k - 1) * n + j] = below ? ((double)(k - j) - 0.5) * dt * dt : 0.0;
+      c_v[(k - 1) * n + j] = below ? dt : 0.0;
+    }
+}
+
+/* qp_dense.hard_rows: positions, velocities and the two braking rows on a (s columns zero). */
+static void hard_rows(nm_qp *qp, const double c_up[NM], const double c_low[NM]) {
+  int n = qp->n, m = qp->m, blk, k, i, j, i2;
+  for (blk = 0; blk < 4; blk++)
+    for (k = 0; k < n; k++)
+      for (i = 0; i < NM; i++) {
+        double *row = qp->a_hard + (size_t)(blk * NM * n + NM * k + i) * m;
+        for (j = 0; j < n; j++)
+          for (i2 = 0; i2 < NM; i2++) {
+            double eye = i == i2 ? 1.0 : 0.0, ct = qp->c_theta[k * n + j] * eye, cv = qp->c_v[k * n + j];
+            double v;
+            if (blk == 0) v = ct;
+            else if (blk == 1) v = cv * eye;
+            else v = ct + cv * (i == i2 ? (blk == 2 ? c_up[i] : c_low[i]) : 0.0);
+            row[NM * j + i2] = v;
+          }
+      }
+}
+
+/* The Kronecker factors of DenseQpAssembler.__init__ (C' C products summed in index order, see the
+ * file comment). */
+static void kron_factors(nm_qp *qp) {
+  int n = qp->n, k, j, l;
+  const double *ct = qp->c_theta, *cv = qp->c_v;
+  for (k = 0; k < n; k++)
+    for (j = 0; j < n; j++) {
+      double f[4] = {0.0, 0.0, 0.0, 0.0};
+      for (l = 0; l < n; l++) {
+        f[0] += ct[l * n + k] * ct[l * n + j];
+        f[1] += ct[l * n + k] * cv[l * n + j];
+        f[2] += cv[l * n + k] * ct[l * n + j];
+        f[3] += cv[l * n + k] * cv[l * n + j];
+      }
+      double *row = qp->kron_factors + (size_t)(k * n + j) * 5;
+      row[0] = f[0]; row[1] = f[1]; row[2] = f[2]; row[3] = f[3];
+      row[4] = k == j ? 1.0 : 0.0;
+    }
+}
+
+/* DenseQpAssembler._lay_out and assemble (H = R'R + sum_i kron(F_i, B_i)). */
+void nm_qp_assemble(nm_qp *qp) {
+  const nm_parts_layout *L = &qp->h->parts;
+  const double *parts = qp->parts, *jt = parts + L->jt, *ds = parts + L->ds, *mp = parts + L->mp, *mv = parts + L->mv;
+  const double *blocks = parts + L->blocks, sqrt_w_s = parts[L->sqrt_w_s];
+  int n = qp->n, m = qp->m, na = qp->na, k, r, j, i, t, a, b, f;
+  double *R = qp->r_jac;
+  for (k = 0; k < n; k++)
+    for (r = 0; r < 3; r++) {
+      double *row = R + (size_t)(3 * k + r) * m;
+      for (j = 0; j < n; j++) {
+        for (i = 0; i < NM; i++)  /* + 0.0: casadi's +0.0 where 0 * Jt would be -0.0 (qp_dense) */
+          row[NM * j + i] = qp->c_theta[k * n + j] * jt[(3 * k + r) * NM + i] + 0.0;
+        if (qp->c_theta[k * n + j] != 0.0) row[na + j] = -ds[3 * k + r];
+      }
+    }
+  for (k = 0; k < n; k++) R[(size_t)(3 * n + k) * m + na + k] = sqrt_w_s;
+  /* D's blocks B[k] = C_theta[k, 0] Mp + C_v[k, 0] Mv, Toeplitz below the diagonal. */
+  for (k = 0; k < n; k++)
+    for (t = 0; t < NT; t++)
+      for (j = 0; j < n; j++)
+        for (i = 0; i < NM; i++) {
+          double v = 0.0;
+          if (k >= j) {
+            int d = k - j;
+            v = qp->c_theta[d * n] * mp[t * NM + i] + qp->c_v[d * n] * mv[t * NM + i];
+          }
+          qp->a_soft[(size_t)(NT * k + t) * m + NM * j + i] = v;
+        }
+  /* H = R'R, upper triangle mirrored (numpy's dsyrk gives a symmetric H too). Row 3k + r of R
+   * is structurally zero left of stage k, so the sum over rows starts at the later stage. */
+  for (a = 0; a < m; a++) {
+    int sa = a < na ? a / NM : a - na;
+    for (b = a; b < m; b++) {
+      int sb = b < na ? b / NM : b - na, s0 = sa > sb ? sa : sb;
+      double acc = 0.0;
+      for (r = 3 * s0; r < 3 * n; r++) acc += R[(size_t)r * m + a] * R[(size_t)r * m + b];
+      if (a == b && a >= na) acc += sqrt_w_s * sqrt_w_s;
+      qp->hess[(size_t)a * m + b] = acc;
+      qp->hess[(size_t)b * m + a] = acc;
+    }
+  }
+  for (k = 0; k < n * n; k++)
+    for (t = 0; t < NM * NM; t++) {
+      double acc = 0.0;
+      for (f = 0; f < 5; f++) acc += qp->kron_factors[k * 5 + f] * blocks[f * NM * NM + t];
+      qp->kron[(size_t)k * NM * NM + t] = acc;
+    }
+  for (k = 0; k < n; k++)
+    for (i = 0; i < NM; i++)
+      for (j = 0; j < n; j++)
+        for (t = 0; t < NM; t++)
+          qp->hess[(size_t)(NM * k + i) * m + NM * j + t] += qp->kron[(size_t)(k * n + j) * NM * NM + NM * i + t];
+}
+
+void nm_qp_free(nm_qp *qp) {
+  if (!qp) return;
+  double *bufs[] = {qp->c_theta, qp->c_v, qp->kron_factors, qp->a_hard, qp->parts, qp->r_jac, qp->a_soft, qp->hess,
+                    qp->kron, qp->w_soft, qp->screen_lb, qp->screen_ub, qp->range_lo, qp->range_hi, qp->a_kept,
+                    qp->bu, qp->bl, qp->h_s, qp->g_s, qp->t_s, qp->y, qp->lam, qp->d, qp->above, qp->below,
+                    qp->sol_buf.x, qp->sol_buf.lam_x, qp->sol_buf.lam_a};
+  size_t i;
+  for (i = 0; i < sizeof bufs / sizeof bufs[0]; i++) free(bufs[i]);
+  free(qp->kept); free(qp->sense); free(qp->side); free(qp->new_side); free(qp->seen);
+  free(qp);
+}
+
+/* DenseDaqpPath.__init__ (DaqpQp(n, max_iter), DenseQpAssembler(n, dt, c_up, c_low)); NULL if
+ * out of memory or h is NULL. */
+nm_qp *nm_qp_create(const nm_horizon *h, double dt, const double c_up[NM], const double c_low[NM], int max_iter) {
+  if (!h) return NULL;
+  nm_qp *qp = calloc(1, sizeof *qp);
+  if (!qp) return NULL;
+  int n = h->n, m = 6 * n, nh = 4 * NM * n, ns = NT * n;
+  size_t mm = (size_t)m * m, nn = (size_t)n * n;
+  qp->h = h; qp->n = n; qp->m = m; qp->na = NM * n; qp->ns = ns; qp->nh = nh; qp->rows = h->rows;
+  qp->z_size = h->z_size; qp->max_iter = max_iter;
+#define NM_ALLOC(p, count) ((p) = calloc((count) > 0 ? (size_t)(count) : 1, sizeof *(p)))
+  int ok = NM_ALLOC(qp->c_theta, nn) && NM_ALLOC(qp->c_v, nn) && NM_ALLOC(qp->kron_factors, nn * 5) &&
+           NM_ALLOC(qp->a_hard, (size_t)nh * m) && NM_ALLOC(qp->parts, h->parts.size) &&
+           NM_ALLOC(qp->r_jac, (size_t)4 * n * m) && NM_ALLOC(qp->a_soft, (size_t)ns * m) && NM_ALLOC(qp->hess, mm) &&
+           NM_ALLOC(qp->kron, nn * NM * NM) && NM_ALLOC(qp->w_soft, ns) && NM_ALLOC(qp->screen_lb, m) &&
+           NM_ALLOC(qp->screen_ub, m) && NM_ALLOC(qp->range_lo, nh) && NM_ALLOC(qp->range_hi, nh) &&
+           NM_ALLOC(qp->kept, nh + ns) && NM_ALLOC(qp->a_kept, (size_t)nh * m) && NM_ALLOC(qp->bu, m + nh) &&
+           NM_ALLOC(qp->bl, m + nh) && NM_ALLOC(qp->sense, m + nh) && NM_ALLOC(qp->h_s, mm) &&
+           NM_ALLOC(qp->g_s, m) && NM_ALLOC(qp->t_s, ns) && NM_ALLOC(qp->y, m) && NM_ALLOC(qp->lam, m + nh) &&
+           NM_ALLOC(qp->d, ns) && NM_ALLOC(qp->above, ns) && NM_ALLOC(qp->below, ns) && NM_ALLOC(qp->side, ns) &&
+           NM_ALLOC(qp->new_side, ns) && NM_ALLOC(qp->seen, (size_t)NM_QP_SOFT_ITERATIONS * ns) &&
+           NM_ALLOC(qp->sol_buf.x, h->z_size) && NM_ALLOC(qp->sol_buf.lam_x, h->z_size) &&
+           NM_ALLOC(qp->sol_buf.lam_a, h->rows);
+#undef NM_ALLOC
+  if (!ok) { nm_qp_free(qp); return NULL; }
+  condensing(n, dt, qp->c_theta, qp->c_v);
+  kron_factors(qp);
+  hard_rows(qp, c_up, c_low);
+  const nm_parts_layout *L = &h->parts;
+  qp->g = qp->parts + L->g; qp->lb = qp->parts + L->lb_y; qp->ub = qp->parts + L->ub_y;
+  qp->lb_hard = qp->parts + L->lb_hard; qp->ub_hard = qp->parts + L->ub_hard;
+  qp->lo_soft = qp->parts + L->lb_soft; qp->hi_soft = qp->parts + L->ub_soft;
+  return qp;
+}
+
+/* DenseDaqpPath.solve without the qpOASES rescue: a failed DAQP answer stays a failure. */
+void nm_qp_solve(nm_qp *qp, const double *p, const double *lam_x0, const double *lam_a0, nm_qp_solution *sol,
+                 double *data_s, double *solve_s) {
+  int k, t;
+  sol->x = qp->sol_buf.x; sol->lam_x = qp->sol_buf.lam_x; sol->lam_a = qp->sol_buf.lam_a;
+  double t_data = nm_now_s();
+  int rc = qp->h->qp_parts(p, qp->parts);
+  /* w_soft = np.tile(w_sigma, n): the config's weights, read from this step's pieces. */
+  for (k = 0; k < qp->n; k++)
+    for (t = 0; t < NT; t++) qp->w_soft[k * NT + t] = qp->parts[qp->h->parts.w_sigma + t];
+  nm_qp_assemble(qp);
+  double t_sol = nm_now_s();
+  (void)rc;  /* casadi's generated code has no failing path: it always returns 0 */
+  nm_qp_solve_dense(qp, lam_x0, lam_a0, sol);
+  if (!sol->success) {
+    size_t len = strlen(sol->status);
+    const char *tail = "; no qpOASES in the native controller";
+    if (len + strlen(tail) < sizeof sol->status) memcpy(sol->status + len, tail, strlen(tail) + 1);
+  }
+  *data_s = t_sol - t_data;
+  *solve_s = nm_now_s() - t_sol;
+}

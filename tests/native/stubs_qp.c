@@ -1,0 +1,18 @@
+/* For tests/native/test_qp.py: the clock nm_controller.c gives the native controller, and views
+ * of the QP module's buffers, so its assembly can be compared with the Python one piece by piece. */
+#include <time.h>
+
+#include "nm_qp_internal.h"
+
+double nm_now_s(void) {
+  struct timespec t;
+  clock_gettime(CLOCK_MONOTONIC, &t);
+  return (double)t.tv_sec + 1e-9 * (double)t.tv_nsec;
+}
+
+double *nm_qp_test_parts(nm_qp *qp) { return qp->parts; }
+const double *nm_qp_test_hess(const nm_qp *qp) { return qp->hess; }
+const double *nm_qp_test_a_soft(const nm_qp *qp) { return qp->a_soft; }
+const double *nm_qp_test_a_hard(const nm_qp *qp) { return qp->a_hard; }
+const double *nm_qp_test_kron_factors(const nm_qp *qp) { return qp->kron_factors; }
+const double *nm_qp_test_r_jac(const nm_qp *qp) { return qp->r_jac; }
