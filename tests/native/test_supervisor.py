@@ -9,6 +9,7 @@ test (nm_kinematics.c is tested on its own)."""
 from __future__ import annotations
 
 import ctypes
+import re
 from pathlib import Path
 
 import numpy as np
@@ -17,12 +18,13 @@ import pytest
 from fmu_controller.supervisor import FaultCode, PlanPoint, Supervisor, SupervisorConfig
 from plant_models import kinematics as K
 from plant_models.paths.piecewise import PiecewiseCubic
-from tests.native.native_lib import build_library
+from tests.native.native_lib import NATIVE_DIR, build_library
 from tests.native.test_path import CPath, c_path
 
 pytestmark = pytest.mark.filterwarnings("ignore::RuntimeWarning")
 
 HERE = Path(__file__).resolve().parent
+ERR_LEN = int(re.search(r"#define NM_ERR_LEN (\d+)", (NATIVE_DIR / "nm_types.h").read_text()).group(1))
 D5 = ctypes.c_double * 5
 D6 = ctypes.c_double * 6
 
@@ -43,7 +45,7 @@ class Point(ctypes.Structure):
 
 class Sup(ctypes.Structure):
     _fields_ = [("config", Config), ("path", ctypes.POINTER(CPath)), ("dt", ctypes.c_double),
-                ("fault", ctypes.c_int), ("fault_step", ctypes.c_long), ("reason", ctypes.c_char * 512),
+                ("fault", ctypes.c_int), ("fault_step", ctypes.c_long), ("reason", ctypes.c_char * ERR_LEN),
                 ("last_echo", Echo), ("age", ctypes.c_long), ("torque_run", ctypes.c_int),
                 ("stale", ctypes.c_ubyte * 100), ("stale_count", ctypes.c_int), ("stale_head", ctypes.c_int),
                 ("motion_theta", (ctypes.c_double * 5) * 21), ("motion_inc", (ctypes.c_double * 5) * 21),
@@ -52,8 +54,14 @@ class Sup(ctypes.Structure):
 
 @pytest.fixture(scope="module")
 def lib(tmp_path_factory):
-    lib = build_library(tmp_path_factory.mktemp("supervisor"),
-                        ["nm_supervisor.c", "nm_path.c", "nm_safety.c", HERE / "stubs_h1.c"])
+    out = tmp_path_factory.mktemp("supervisor")
+    sizes = out / "sizes.c"  # the struct sizes C sees, to check the ctypes mirrors above against
+    sizes.write_text('#include "nm_types.h"\nsize_t sizeof_supervisor(void) { return sizeof(nm_supervisor); }\n'
+                     'size_t sizeof_plan_point(void) { return sizeof(nm_plan_point); }\n')
+    lib = build_library(out, ["nm_supervisor.c", "nm_path.c", "nm_safety.c", HERE / "stubs_h1.c", sizes])
+    for name, mirror in (("sizeof_supervisor", Sup), ("sizeof_plan_point", Point)):
+        getattr(lib, name).restype = ctypes.c_size_t
+        assert getattr(lib, name)() == ctypes.sizeof(mirror), name
     P = ctypes.POINTER(ctypes.c_double)
     lib.nm_supervisor_init.argtypes = [ctypes.POINTER(Sup), ctypes.POINTER(Config), ctypes.POINTER(CPath),
                                        ctypes.c_double]
