@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import ctypes
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -38,6 +39,8 @@ NM, NT = 5, 6
 #: The flags the generated code is compiled with (tests/native/test_generated.py).
 GEN_FLAGS = ("-O1", "-fno-tree-dominator-opts", "-fno-tree-fre", "-fno-tree-pre")
 TOL = 1e-9
+#: What the native solve path adds to a failed DAQP's return status (nm_qp).
+NO_RESCUE = "no qpOASES in the native controller"
 D = ctypes.c_double
 
 
@@ -150,7 +153,8 @@ def lib(tmp_path_factory):
 @pytest.fixture(autouse=True)
 def _daqp_only(monkeypatch):
     """The native solve path is DAQP alone: a failed DAQP solve is the answer (no qpOASES rescue)."""
-    monkeypatch.setattr(DenseDaqpPath, "_rescue_solve", lambda self, qp, warm, failed: failed)
+    monkeypatch.setattr(DenseDaqpPath, "_rescue_solve", lambda self, qp, warm, failed: replace(
+        failed, return_status=f"{failed.return_status}; {NO_RESCUE}"))
 
 
 def _fill(array, values):
@@ -196,12 +200,9 @@ def native_config(config: MpcConfig, supervisor: SupervisorConfig, posture: np.n
 class Pair:
     """The Python and the native controller of one configuration, stepped together."""
 
-    def __init__(self, lib, config: MpcConfig, supervisor: SupervisorConfig = SupervisorConfig(), *,
-                 nan_weight: bool = False) -> None:
+    def __init__(self, lib, config: MpcConfig, supervisor: SupervisorConfig = SupervisorConfig()) -> None:
         self.lib = lib
         model = TorqueModel.load(MODEL_FILE)
-        if nan_weight:  # one output weight of the first network: its torque, and so the linearization, NaN
-            model.w3[0][0] = math.nan
         self.py = MpcController(config, model, supervisor=supervisor)
         table = mpc_build.configured_posture_table(config)
         self.table = table
@@ -215,13 +216,26 @@ class Pair:
         assert self.model.nw == w.size
         native_w = np.ctypeslib.as_array(self.model.w, shape=(w.size,))
         assert np.array_equal(np.isnan(native_w), np.zeros(w.size, bool))
-        native_w[:] = w  # the same weights (NaN included), bit for bit
+        native_w[:] = w  # the same weights, bit for bit
+        self.native_w, self.w = native_w, w
+        h1, h2 = model.hidden
+        self.w3_first = h1 * 10 + h1 + h2 * h1 + h2  # the first network's first output weight
         self.c = lib.nm_controller_create(ctypes.byref(self.cfg), ctypes.byref(self.model), err, 512)
         assert self.c, err.value
         assert lib.nm_controller_brake_decel(self.c) == self.py.brake_decel
         self.results: list = []
         self.worst = 0.0
         self.statuses: set[int] = set()
+
+    def poison(self, value: float = math.nan) -> None:
+        """One output weight of the first network set to ``value`` in both controllers' models (a
+        NaN: its torque, and so the linearization, NaN); ``value`` None: the trained weight again."""
+        value = self.w[self.w3_first] if value is None else value
+        networks = self.py._networks
+        assert networks is not None, "the Python controller runs the compiled networks"
+        for fn in networks.functions:
+            fn.input[self.w3_first] = value
+        self.native_w[self.w3_first] = value
 
     def close(self):
         self.lib.nm_controller_free(self.c)
@@ -276,34 +290,34 @@ class Pair:
         assert out.total_s >= 0.0 and out.solver_s >= 0.0 and out.linearization_s >= 0.0
 
 
-def run_loop(pair: Pair, steps: int, *, echo=None, measure=None, seed=0, start_k=0):
-    """A closed loop: the measurement is the last command plus a lag and noise. ``echo(k, labels)``
-    -> (applied_step, applied_point), default lock-step (the last cmd_step, point 0); ``measure(k,
-    theta, v)`` may change the measurement (returns theta, v, valid)."""
+def run_loop(pair: Pair, steps: int, *, echo=None, measure=None, seed=0):
+    """A closed loop: the robot measured at the plan point the echo names, plus a servo's lag and
+    noise. ``echo(k, labels)`` -> (applied_step, applied_point), default lock-step (the last
+    cmd_step, point 0); ``measure(k, theta, v)`` may change the measurement (-> theta, v, valid)."""
     rng = np.random.default_rng(seed)
-    theta = pair.table[0].copy()
-    v = np.zeros(NM)
+    start = pair.table[0].copy()
     labels: list[int] = []  # cmd_step of every sent command, in order
-    prev_theta = theta.copy()
-    for k in range(start_k, start_k + steps):
+    streams: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # by label: the streamed points
+    for k in range(steps):
+        ks, j = echo(k, labels) if echo is not None else ((labels[-1], 0) if labels else (-1, 0))
+        if ks in streams and 0 <= j < PLAN_POINTS:
+            points, speeds = streams[ks]
+            before = points[j - 1] if j else (streams[labels[labels.index(ks) - 1]][0][0] if labels.index(ks) else start)
+            theta = points[j] - 0.05 * (points[j] - before) + rng.normal(0.0, 1e-6, NM)
+            v = 0.9 * speeds[j] + rng.normal(0.0, 1e-5, NM)
+        elif labels:  # no such point: where the last command leads
+            points, speeds = streams[labels[-1]]
+            theta, v = points[0] + rng.normal(0.0, 1e-6, NM), speeds[0].copy()
+        else:
+            theta, v = start.copy(), np.zeros(NM)
         valid = True
         if measure is not None:
-            m_theta, m_v, valid = measure(k, theta.copy(), v.copy())
-        else:
-            m_theta, m_v = theta, v
-        if echo is not None:
-            ks, j = echo(k, labels)
-        else:
-            ks, j = (labels[-1], 0) if labels else (-1, 0)
+            theta, v, valid = measure(k, theta.copy(), v.copy())
         tau = rng.uniform(-0.5, 0.5, NT)
-        r = pair.step(k, m_theta, m_v, tau, valid=valid, applied_step=ks, applied_point=j)
+        r = pair.step(k, theta, v, tau, valid=valid, applied_step=ks, applied_point=j)
         if r.command_valid:
             labels.append(r.cmd_step)
-            cmd_theta, cmd_v = r.command.theta_rad, r.command.theta_dot_rad_s
-            # a servo that trails its command slightly, with measurement noise
-            theta = cmd_theta - 0.05 * (cmd_theta - prev_theta) + rng.normal(0.0, 1e-6, NM)
-            v = 0.9 * cmd_v + rng.normal(0.0, 1e-5, NM)
-            prev_theta = cmd_theta.copy()
+            streams[r.cmd_step] = (r.stream_theta_rad.copy(), r.stream_theta_dot_rad_s.copy())
     return labels
 
 
@@ -394,15 +408,28 @@ def test_invalid_and_out_of_bound_states(pairs):
         if k == 31:
             v[0] = math.inf
             return theta, v, True
-        if 60 <= k < 64:  # outside the position and velocity bounds
-            theta[1] = bounds.theta_max[1] + 0.01
+        if 60 <= k < 64:  # an impossible measured velocity (the plan's replaces it)
             v[3] = bounds.theta_dot_max[3] * 2.0
-            return theta, v, True
         return theta, v, True
 
     run_loop(pair, 120, measure=measure, seed=5)
-    assert not pair.results[0].command_valid
+    assert not pair.results[0].command_valid and pair.results[2].command_valid
     assert {MpcStatus.INPUT_INVALID, MpcStatus.STATE_PROJECTED} <= pair.statuses
+    assert pair.results[-1].fault == 0, pair.results[-1].fault_reason
+
+    # positions outside the bounds, unsupervised (a tip that far off would trip the supervisor)
+    pair = pairs(supervisor=SupervisorConfig(enabled=False))
+
+    def outside(k, theta, v):
+        if 30 <= k < 40:
+            theta[1] = bounds.theta_max[1] + 0.05 * (k - 29)
+            theta[4] = bounds.theta_min[4] - 1.0
+        if 70 <= k < 72:
+            theta[0], v[2] = -math.inf, math.nan
+        return theta, v, True
+
+    run_loop(pair, 100, measure=outside, seed=6)
+    assert MpcStatus.STATE_PROJECTED in pair.statuses
 
 
 def test_tripped_supervisor_brakes_to_a_halt(pairs):
@@ -410,11 +437,11 @@ def test_tripped_supervisor_brakes_to_a_halt(pairs):
 
     def measure(k, theta, v):
         if k == 40:
-            theta = theta + 0.02  # a tip far off the path
+            theta = theta + 0.3  # a tip far off the path
         return theta, v, True
 
     run_loop(pair, 200, measure=measure, seed=6)
-    assert pair.results[40].fault != 0
+    assert pair.results[40].fault != 0, pair.results[40]
     assert MpcStatus.SUPERVISED_STOP in pair.statuses and pair.results[-1].halted
 
 
@@ -446,9 +473,18 @@ def test_solver_failures(pairs):
         pair = pairs(MpcConfig(qp_max_iter=max_iter))
         run_loop(pair, 150, seed=15 + max_iter)
     assert MpcStatus.FALLBACK_STOP in pair.statuses or MpcStatus.FALLBACK_SHIFTED in pair.statuses
-    pair = pairs(nan_weight=True)  # the torque model gives NaN: no solve, braking fallbacks
-    run_loop(pair, 40, seed=20)
-    assert MpcStatus.FALLBACK_STOP in pair.statuses
+    pair = pairs()
+
+    def poisoned(k, theta, v):  # the torque model gives NaN for a while: no solve, fallbacks
+        if k in (0, 40, 80):
+            pair.poison()
+        if k in (1, 45, 95):
+            pair.poison(None)
+        return theta, v, True
+
+    run_loop(pair, 120, measure=poisoned, seed=20)
+    assert {MpcStatus.FALLBACK_SHIFTED, MpcStatus.FALLBACK_STOP} <= pair.statuses
+    assert pair.results[0].status == MpcStatus.FALLBACK_STOP and pair.results[-1].status == MpcStatus.OK
 
 
 def test_unknown_horizon_is_refused(lib):
