@@ -36,7 +36,7 @@ static void sense_of(const double *lam, int count, int *out) {
 
 /* DaqpQp._kept_hard_rows: ranges over the box once per controller (remade if lb or ub change),
  * then the rows those ranges do not keep inside this step's bounds. */
-static void kept_hard_rows(nm_qp *qp) {
+void nm_qp_kept_hard_rows(nm_qp *qp) {
   int m = qp->m, nh = qp->nh, r, j;
   if (!qp->screened || memcmp(qp->screen_lb, qp->lb, m * sizeof(double)) != 0 ||
       memcmp(qp->screen_ub, qp->ub, m * sizeof(double)) != 0) {
@@ -67,7 +67,7 @@ static void kept_hard_rows(nm_qp *qp) {
  * an IEEE inf turns DAQP's arithmetic into NaN). */
 static void hard_rows_for_daqp(nm_qp *qp) {
   int m = qp->m, i;
-  kept_hard_rows(qp);
+  nm_qp_kept_hard_rows(qp);
   memcpy(qp->bu, qp->ub, m * sizeof(double));
   memcpy(qp->bl, qp->lb, m * sizeof(double));
   for (i = 0; i < qp->n_kept; i++) {

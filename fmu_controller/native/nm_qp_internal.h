@@ -41,6 +41,8 @@ struct nm_qp {
 
 /* DenseQpAssembler.assemble: R, D, H from qp->parts (nm_qp_dense.c). */
 void nm_qp_assemble(nm_qp *qp);
+/* DaqpQp._kept_hard_rows into qp->kept, qp->n_kept (nm_qp_daqp.c). */
+void nm_qp_kept_hard_rows(nm_qp *qp);
 /* DaqpQp.solve_dense on the assembled QP (nm_qp_daqp.c). */
 void nm_qp_solve_dense(nm_qp *qp, const double *lam_x0, const double *lam_a0, nm_qp_solution *sol);
 

@@ -64,6 +64,9 @@ def lib(tmp_path_factory):
     lib.nm_qp_free.argtypes = [vp]
     lib.nm_qp_solve.argtypes = [vp, dp, dp, dp, ctypes.POINTER(Solution), dp, dp]
     lib.nm_qp_assemble.argtypes = [vp]
+    lib.nm_qp_kept_hard_rows.argtypes = [vp]
+    lib.nm_qp_test_kept.restype = ctypes.POINTER(ctypes.c_int)
+    lib.nm_qp_test_kept.argtypes = [vp, ctypes.POINTER(ctypes.c_int)]
     for name in ("parts", "hess", "a_soft", "a_hard", "kron_factors", "r_jac"):
         fn = getattr(lib, f"nm_qp_test_{name}")
         fn.restype, fn.argtypes = dp, [vp]
@@ -160,6 +163,43 @@ def test_assembly_equals_python(lib, loop):
     print(f"H: largest difference to numpy {worst:.2e} of max |H|")
 
 
+def _kept(lib, qp) -> np.ndarray:
+    count = ctypes.c_int()
+    rows = lib.nm_qp_test_kept(qp, ctypes.byref(count))
+    return np.array([rows[i] for i in range(count.value)], dtype=np.int64)
+
+
+def test_screening_equals_python(lib, loop):
+    """The kept hard rows, also with bounds moved onto a row's range over the box (where the
+    relative margin decides) and with a changed box (the ranges are remade)."""
+    _, config, ctl, records = loop
+    path = ctl.solve_path
+    backend = path.backend
+    qp, _ = _native_qp(lib, config)
+    rng = np.random.default_rng(3)
+    try:
+        for i, rec in enumerate(records[::7]):
+            parts = np.array(path.parts(rec["p"]), dtype=float)
+            layout = path.assembler._layout
+            dense = path.assembler.assemble(parts)
+            pos, neg = np.maximum(dense.a_hard, 0.0), np.minimum(dense.a_hard, 0.0)
+            lo, hi = pos @ dense.lb + neg @ dense.ub, pos @ dense.ub + neg @ dense.lb
+            rows = rng.choice(lo.size, size=20, replace=False)
+            margin = 1e-9 * (np.abs(dense.a_hard) @ np.maximum(np.abs(dense.lb), np.abs(dense.ub)) + 1.0)
+            shift = rng.choice([-2.0, -1.1, -0.9, 0.9, 1.1, 2.0], size=20) * margin[rows]
+            parts[layout["ub_hard"]][rows[:10]] = hi[rows[:10]] + shift[:10]
+            parts[layout["lb_hard"]][rows[10:]] = lo[rows[10:]] + shift[10:]
+            if i % 3 == 2:
+                parts[layout["ub_y"]][: 5] *= 0.5
+            dense = path.assembler.assemble(parts)
+            np.ctypeslib.as_array(lib.nm_qp_test_parts(qp), shape=(parts.size,))[:] = parts
+            lib.nm_qp_assemble(qp)
+            lib.nm_qp_kept_hard_rows(qp)
+            assert np.array_equal(_kept(lib, qp), backend._kept_hard_rows(dense))
+    finally:
+        lib.nm_qp_free(qp)
+
+
 def test_solve_equals_python_dense_daqp_path(lib, loop):
     name, config, ctl, records = loop
     qp, _ = _native_qp(lib, config)
@@ -206,6 +246,7 @@ def test_warm_start_variants_and_failures(lib, loop):
     sol = Solution()
     t = ctypes.c_double()
     rng = np.random.default_rng(5)
+    failures = 0
     try:
         for i, rec in enumerate(records[::10]):
             p, lam_x, lam_a = rec["p"].copy(), rec["lam_x"].copy(), rec["lam_a"].copy()
@@ -228,5 +269,7 @@ def test_warm_start_variants_and_failures(lib, loop):
             else:
                 assert sol.status.decode().startswith(want.return_status.split("; qpOASES")[0])
                 assert np.isnan(_array(sol.x, nz)).all()
+                failures += 1
     finally:
         lib.nm_qp_free(qp)
+    assert failures >= 5  # the NaN parameters at least
