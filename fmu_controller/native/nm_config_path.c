@@ -1,11 +1,12 @@
-/* The configured path: plant_models/paths/spec.py PathSpec's checks and build_path for the
- * closed-form shapes (trig.Circle, trig.Ellipse), worded as MpcConfig._check_path and
+/* The configured path: plant_models/paths/spec.py PathSpec's checks and build_path (trig.Circle,
+ * trig.Ellipse, and a waypoint file's path by nm_path_file.c), worded as MpcConfig._check_path and
  * config_from_parameters report them, and mpc_build.configured_posture_table's message. */
 #include <math.h>
 #include <stdio.h>
 #include <string.h>
 
 #include "nm_config_internal.h"
+#include "nm_path_build.h"
 #include "nm_types.h"
 
 /* The FMU parameter of each PathSpec field (spec.PATH_PARAMETERS), for "parameter <name>: ". */
@@ -79,12 +80,13 @@ int nm_config_path_build(const nm_path_spec *s, nm_path *path, nm_text *t) {
     return 0;
   }
   memset(path, 0, sizeof *path);
-  if (file_shape) {
-    at(t, "path_shape");
-    nm_text_put(t, "expected 'circle' or 'ellipse', got ");
-    nm_text_str(t, s->shape);
-    nm_text_put(t, ": TendonMpcNative.fmu builds circle and ellipse paths; use TendonMpc.fmu for path_shape ");
-    nm_text_str(t, s->shape);
+  if (file_shape) {   /* build_path's file branch; its PathError's field names the parameter */
+    char msg[NM_ERR_LEN];
+    int corner = 0;
+    if (nm_path_build_file(s->file, shape == 2, s->corner_radius, path, msg, sizeof msg, &corner)) return 1;
+    at(t, corner ? "corner_radius" : "path_file");
+    if (!corner) nm_text_put(t, "path_file: ");   /* _check_path: the text does not start with the field */
+    nm_text_put(t, msg);
     return 0;
   }
   /* build_path: trig.Circle / trig.Ellipse keep float() of their arguments */
@@ -103,6 +105,15 @@ int nm_config_path_build(const nm_path_spec *s, nm_path *path, nm_text *t) {
 
 /* PathSpec.defining: "name = repr(value), ..." of the shape's fields (vectors are tuples). */
 static void defining(nm_text *t, const nm_path_spec *s) {
+  if (strcmp(s->shape, "polyline") == 0 || strcmp(s->shape, "waypoints") == 0) {
+    nm_text_put(t, "path_file = ");
+    nm_text_str(t, s->file);
+    if (s->shape[0] == 'p') {
+      nm_text_put(t, ", path_corner_radius_m = ");
+      nm_text_float(t, s->corner_radius);
+    }
+    return;
+  }
   if (strcmp(s->shape, "circle") == 0) {
     nm_text_put(t, "path_radius_m = ");
     nm_text_float(t, s->radius);
@@ -134,8 +145,11 @@ int nm_config_posture(const nm_path_spec *s, const nm_path *path, int points, do
   double p[3], rounded[3];
   nm_path_point(path, xi, p);
   for (int j = 0; j < 3; ++j) rounded[j] = rint(p[j] * 1e9) / 1e9;
-  int circle = strcmp(s->shape, "circle") == 0;
-  nm_text_put(t, circle ? "path_radius_m, path_z_m" : "path_ellipse_centre_m, path_ellipse_axes_m");
+  const char *fields = strcmp(s->shape, "circle") == 0    ? "path_radius_m, path_z_m"
+                       : strcmp(s->shape, "ellipse") == 0   ? "path_ellipse_centre_m, path_ellipse_axes_m"
+                       : strcmp(s->shape, "polyline") == 0  ? "path_file, path_corner_radius_m"
+                                                            : "path_file";   /* SHAPE_FIELDS[shape][:2] */
+  nm_text_put(t, fields);
   nm_text_put(t, ": expected a path inside the workspace (every point reachable within the motor bounds), got ");
   defining(t, s);
   nm_text_printf(t, ": P_d(xi = %.6g) = ", xi);
