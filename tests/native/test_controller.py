@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fmu_controller import mpc_build
+from fmu_controller import mpc_build, safety
 from fmu_controller.mpc import MpcController
 from fmu_controller.mpc_config import MpcConfig
 from fmu_controller.mpc_result import MpcStatus
@@ -305,6 +305,10 @@ def run_loop(pair: Pair, steps: int, *, echo=None, measure=None, seed=0):
             before = points[j - 1] if j else (streams[labels[labels.index(ks) - 1]][0][0] if labels.index(ks) else start)
             theta = points[j] - 0.05 * (points[j] - before) + rng.normal(0.0, 1e-6, NM)
             v = 0.9 * speeds[j] + rng.normal(0.0, 1e-5, NM)
+        elif ks in streams and j >= PLAN_POINTS:  # past the stream's end: braked as the contract says
+            points, speeds = streams[ks]
+            theta, v = safety.brake_ticks(points[-1], speeds[-1], pair.py.brake_decel, pair.py.config.dt_s,
+                                          j - PLAN_POINTS + 1)
         elif labels:  # no such point: where the last command leads
             points, speeds = streams[labels[-1]]
             theta, v = points[0] + rng.normal(0.0, 1e-6, NM), speeds[0].copy()
@@ -380,7 +384,10 @@ def test_past_the_stream_and_unknown_plan(pairs):
             return labels[-1], PLAN_POINTS + 5
         return labels[-1], 0
 
-    run_loop(pair, 80, echo=echo, seed=2)
+    def moving(k, theta, v):
+        return theta, (v + 1.0 if k == 40 else v), True
+
+    run_loop(pair, 80, echo=echo, measure=moving, seed=2)
     assert pair.results[40].fault != 0 and MpcStatus.SUPERVISED_STOP in pair.statuses
     assert pair.results[-1].halted
 
@@ -391,6 +398,51 @@ def test_past_the_stream_and_unknown_plan(pairs):
 
     pair = pairs()  # an echo of plans never applied (-1) for a while, then lock-step
     run_loop(pair, 60, echo=lambda k, labels: (labels[-1], 0) if labels and k > 5 else (-1, 0), seed=4)
+
+
+def test_robot_past_the_stream_end(pairs):
+    """A master that stalled: the robot ran through an older plan's stream and braked past its end;
+    the plan starts where it is, and the labels jump ahead of the step count."""
+    pair = pairs()
+
+    def echo(k, labels):
+        if not labels:
+            return -1, 0
+        if k in (40, 70):
+            return labels[-8], PLAN_POINTS + 3
+        return labels[-1], 0
+
+    run_loop(pair, 100, echo=echo, seed=21)
+    assert any(r.cmd_step > k for k, r in enumerate(pair.results))
+
+
+def test_stops_from_an_old_stream(pairs):
+    """The echo names plans 6 steps old (the later ones did not arrive): a stop starts from the
+    stream the robot follows, not from the last command."""
+    pair = pairs()
+
+    def echo(k, labels):
+        if len(labels) < 8 or k < 30:
+            return (labels[-1], 0) if labels else (-1, 0)
+        return labels[-7], 6 if k < 80 else 0
+
+    def measure(k, theta, v):
+        if 60 <= k < 63:
+            return theta, v, False
+        if k == 90:
+            theta = theta + 0.3
+        return theta, v, True
+
+    run_loop(pair, 250, echo=echo, measure=measure, seed=22)
+    assert MpcStatus.INPUT_INVALID in pair.statuses and pair.results[-1].status == MpcStatus.SUPERVISED_STOP
+    assert pair.results[-1].halted
+
+
+def test_answers_rejected_by_the_check(pairs):
+    """A feasibility tolerance below DAQP's own: some answers fail the controller's check."""
+    pair = pairs(MpcConfig(feasibility_tol=1e-13))
+    run_loop(pair, 150, seed=23)
+    assert MpcStatus.OK in pair.statuses
 
 
 def test_invalid_and_out_of_bound_states(pairs):
@@ -428,7 +480,12 @@ def test_invalid_and_out_of_bound_states(pairs):
             theta[0], v[2] = -math.inf, math.nan
         return theta, v, True
 
-    run_loop(pair, 100, measure=outside, seed=6)
+    def unknown(k, labels):  # an echo naming no stored plan, not judged: taken as lock-step
+        if 50 <= k < 55:
+            return 99999, 0
+        return (labels[-1], 0) if labels else (-1, 0)
+
+    run_loop(pair, 100, echo=unknown, measure=outside, seed=6)
     assert MpcStatus.STATE_PROJECTED in pair.statuses
 
 
