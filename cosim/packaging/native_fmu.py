@@ -32,7 +32,8 @@ from cosim.packaging.fmu_binary import PLATFORM
 NAME = "TendonMpcNative"
 NATIVE_DIR = REPO_ROOT / "fmu_controller" / "native"
 MODEL_FILE = REPO_ROOT / "fmu_controller" / "data" / "torque_ann.npz"
-#: Our C is held to the project's flags; DAQP's and casadi's generated C to their own warnings.
+C_SOURCES_DIR = REPO_ROOT / "fmu_controller" / "c_sources"  # the torque networks' C nm_torque.c includes
+#: Every part; our C also -Wall -Werror, DAQP's with its own flags and no warnings.
 C_FLAGS = ("-std=c99", "-D_POSIX_C_SOURCE=200809L", "-O2", "-fPIC", "-fvisibility=hidden")
 STRICT_FLAGS = ("-Wall", "-Werror")
 #: The shared libraries the binary may need: what every Linux host has.
@@ -72,10 +73,9 @@ def _fmi_headers() -> Path:
     return Path(fmpy.__file__).with_name("c-code")
 
 
-def _compile(cc: str, source: Path, obj: Path, includes: Sequence[Path], strict: bool,
+def _compile(cc: str, source: Path, obj: Path, includes: Sequence[Path], group: Sequence[str],
              defines: Sequence[str]) -> None:
-    cmd = [cc, *C_FLAGS, *(STRICT_FLAGS if strict else ("-w",)), *defines, *(f"-I{p}" for p in includes),
-           "-c", str(source), "-o", str(obj)]
+    cmd = [cc, *C_FLAGS, *group, *defines, *(f"-I{p}" for p in includes), "-c", str(source), "-o", str(obj)]
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=COMPILE_TIMEOUT_S)
     if done.returncode != 0:
         raise BuildError(f"{NAME}: compiling {source.name} failed ({done.returncode}):\n{done.stderr.strip()[:3000]}")
@@ -103,20 +103,26 @@ def build_library(out: Path, work: Path, *, sources: Sequence[Path] | None = Non
     ``sources``: our C files (default: every ``fmu_controller/native/*.c``); ``extra_sources`` and
     ``defines`` are compiled with them (a test's stand-ins for modules not written yet).
     """
-    from cosim.packaging.daqp_source import daqp_sources
+    from cosim.packaging.daqp_source import DAQP_FLAGS, daqp_sources
+    from fmu_controller.compiled_function import COMPILE_FLAGS
 
     cc = compiler()
     work = Path(work)
     generated = generate_sources(work / "generated")
     daqp = daqp_sources()
     ours = list(sources if sources is not None else sorted(NATIVE_DIR.glob("*.c"))) + list(extra_sources)
-    includes = [NATIVE_DIR, work / "generated", _fmi_headers(), *daqp.include_dirs]
-    jobs = [(s, True) for s in ours] + [(s, True) for s in generated] + [(s, False) for s in daqp.c_files]
+    includes = [NATIVE_DIR, work / "generated", C_SOURCES_DIR, _fmi_headers(), *daqp.include_dirs]
+    # Each part with the optimization its Python twin is compiled with: the casadi code as the
+    # Python controller's compiled functions (fmu_controller.compiled_function), DAQP as its
+    # package's setup.py, so both do the same arithmetic.
+    gen_flags = (*STRICT_FLAGS, *(f for f in COMPILE_FLAGS if f.startswith("-O") or f.startswith("-fno-tree")))
+    jobs = ([(s, STRICT_FLAGS) for s in ours] + [(s, gen_flags) for s in generated]
+            + [(s, ("-w", *DAQP_FLAGS)) for s in daqp.c_files])
     objs = [work / "obj" / f"{i:03d}_{Path(s).stem}.o" for i, (s, _) in enumerate(jobs)]
     objs[0].parent.mkdir(parents=True, exist_ok=True)
     with ThreadPoolExecutor(max_workers=os.cpu_count() or 2) as pool:
-        for f in [pool.submit(_compile, cc, Path(s), o, includes, strict, defines)
-                  for (s, strict), o in zip(jobs, objs)]:
+        for f in [pool.submit(_compile, cc, Path(s), o, includes, group, defines)
+                  for (s, group), o in zip(jobs, objs)]:
             f.result()
     # -z defs: a function no module defines fails here, not in the importer's dlopen
     cmd = [cc, "-shared", "-fPIC", "-static-libgcc", "-Wl,-z,defs", *map(str, objs), "-o", str(out), "-lm"]
