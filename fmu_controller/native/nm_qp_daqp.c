@@ -169,16 +169,21 @@ void nm_qp_solve_dense(nm_qp *qp, const double *lam_x0, const double *lam_a0, nm
           rows_s[q++] = s;
           qp->t_s[s] = qp->w_soft[s] * (qp->side[s] > 0 ? qp->hi_soft[s] : qp->lo_soft[s]);
         }
+      /* Each entry summed over S in order, the rows of S outermost for the cache. Torque row s
+       * (stage s / NT) is zero from column NM (s / NT + 1) on: those products only add zeros. */
+      memset(qp->h_s, 0, (size_t)m * m * sizeof(double));
+      for (q = 0; q < n_in_s; q++) {
+        const double *row = qp->a_soft + (size_t)rows_s[q] * m;
+        int width = NM * (rows_s[q] / NT + 1);
+        for (j = 0; j < width; j++) qp->w_row[j] = qp->w_soft[rows_s[q]] * row[j];
+        for (i = 0; i < width; i++) {
+          double *out = qp->h_s + (size_t)i * m, ri = row[i];
+          for (j = 0; j < width; j++) out[j] += ri * qp->w_row[j];
+        }
+      }
+      for (i = 0; i < m * m; i++) qp->h_s[i] = qp->hess[i] + qp->h_s[i];
       for (i = 0; i < m; i++) {
         double acc_g = 0.0;
-        for (j = 0; j < m; j++) {
-          double acc = 0.0;
-          for (q = 0; q < n_in_s; q++) {
-            const double *row = qp->a_soft + (size_t)rows_s[q] * m;
-            acc += row[i] * (qp->w_soft[rows_s[q]] * row[j]);
-          }
-          qp->h_s[(size_t)i * m + j] = qp->hess[(size_t)i * m + j] + acc;
-        }
         for (q = 0; q < n_in_s; q++) acc_g += qp->a_soft[(size_t)rows_s[q] * m + i] * qp->t_s[rows_s[q]];
         qp->g_s[i] = qp->g[i] - acc_g;
       }

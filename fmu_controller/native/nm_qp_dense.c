@@ -120,7 +120,7 @@ void nm_qp_free(nm_qp *qp) {
   if (!qp) return;
   double *bufs[] = {qp->c_theta, qp->c_v, qp->kron_factors, qp->a_hard, qp->parts, qp->r_jac, qp->a_soft, qp->hess,
                     qp->kron, qp->w_soft, qp->screen_lb, qp->screen_ub, qp->range_lo, qp->range_hi, qp->a_kept,
-                    qp->bu, qp->bl, qp->h_s, qp->g_s, qp->t_s, qp->y, qp->lam, qp->d, qp->above, qp->below,
+                    qp->bu, qp->bl, qp->h_s, qp->g_s, qp->t_s, qp->w_row, qp->y, qp->lam, qp->d, qp->above, qp->below,
                     qp->sol_buf.x, qp->sol_buf.lam_x, qp->sol_buf.lam_a};
   size_t i;
   for (i = 0; i < sizeof bufs / sizeof bufs[0]; i++) free(bufs[i]);
@@ -146,7 +146,7 @@ nm_qp *nm_qp_create(const nm_horizon *h, double dt, const double c_up[NM], const
            NM_ALLOC(qp->screen_ub, m) && NM_ALLOC(qp->range_lo, nh) && NM_ALLOC(qp->range_hi, nh) &&
            NM_ALLOC(qp->kept, nh + ns) && NM_ALLOC(qp->a_kept, (size_t)nh * m) && NM_ALLOC(qp->bu, m + nh) &&
            NM_ALLOC(qp->bl, m + nh) && NM_ALLOC(qp->sense, m + nh) && NM_ALLOC(qp->h_s, mm) &&
-           NM_ALLOC(qp->g_s, m) && NM_ALLOC(qp->t_s, ns) && NM_ALLOC(qp->y, m) && NM_ALLOC(qp->lam, m + nh) &&
+           NM_ALLOC(qp->g_s, m) && NM_ALLOC(qp->t_s, ns) && NM_ALLOC(qp->w_row, m) && NM_ALLOC(qp->y, m) && NM_ALLOC(qp->lam, m + nh) &&
            NM_ALLOC(qp->d, ns) && NM_ALLOC(qp->above, ns) && NM_ALLOC(qp->below, ns) && NM_ALLOC(qp->side, ns) &&
            NM_ALLOC(qp->new_side, ns) && NM_ALLOC(qp->seen, (size_t)NM_QP_SOFT_ITERATIONS * ns) &&
            NM_ALLOC(qp->sol_buf.x, h->z_size) && NM_ALLOC(qp->sol_buf.lam_x, h->z_size) &&

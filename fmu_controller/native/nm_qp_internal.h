@@ -34,7 +34,7 @@ struct nm_qp {
   int *kept; int n_kept;         /* nh + ns: the tail holds the rows of S during a guess */
   double *a_kept, *bu, *bl;      /* nh x m; m + nh; m + nh */
   int *sense;                    /* m + nh */
-  double *h_s, *g_s, *t_s, *y, *lam, *d, *above, *below;
+  double *h_s, *g_s, *t_s, *w_row, *y, *lam, *d, *above, *below;
   signed char *side, *new_side, *seen;   /* ns; ns; SOFT_ITERATIONS x ns */
   nm_qp_solution sol_buf;
 };
