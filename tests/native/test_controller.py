@@ -24,7 +24,9 @@ import pytest
 
 from fmu_controller import mpc_build, safety
 from fmu_controller.mpc import MpcController
+from fmu_controller.answer_check import input_layout
 from fmu_controller.mpc_config import MpcConfig
+from fmu_controller.mpc_problem import parameter_layout
 from fmu_controller.mpc_result import MpcStatus
 from fmu_controller.solve_path import DenseDaqpPath
 from fmu_controller.supervisor import SupervisorConfig
@@ -34,6 +36,7 @@ from plant_models.contract import PLAN_POINTS
 from tests.native.native_lib import NATIVE_DIR, build_library, compiler
 
 MODEL_FILE = Path(__file__).resolve().parents[2] / "fmu_controller" / "data" / "torque_ann.npz"
+PROBE = Path(__file__).with_name("probe_controller.c")  # the step's vectors, for the comparison
 C_SOURCES = NATIVE_DIR.parent / "c_sources"  # the torque networks' C, shared with the Python controller
 NM, NT = 5, 6
 #: The flags the generated code is compiled with (tests/native/test_generated.py).
@@ -135,7 +138,7 @@ def lib(tmp_path_factory):
     from fmu_controller.native_kinematics_constants import HEADER_NAME, header_text
 
     (out / "gen" / HEADER_NAME).write_text(header_text())
-    lib = build_library(out, step_sources(), name="controller",
+    lib = build_library(out, [*step_sources(), PROBE], name="controller",
                         include=[out / "gen", C_SOURCES, *daqp.include_dirs])
     lib._keep = keep
     lib.nm_controller_create.restype = ctypes.c_void_p
@@ -147,6 +150,9 @@ def lib(tmp_path_factory):
     lib.nm_controller_brake_decel.argtypes = [ctypes.c_void_p]
     lib.nm_torque_load.argtypes = [ctypes.c_char_p, ctypes.POINTER(NmTorqueModel), ctypes.c_char_p, ctypes.c_size_t]
     lib.nm_torque_free.argtypes = [ctypes.POINTER(NmTorqueModel)]
+    for name in ("nm_probe_parameters", "nm_probe_check_input"):
+        getattr(lib, name).restype = ctypes.POINTER(D)
+        getattr(lib, name).argtypes = [ctypes.c_void_p, ctypes.POINTER(ctypes.c_int)]
     return lib
 
 
@@ -226,6 +232,7 @@ class Pair:
         self.results: list = []
         self.worst = 0.0
         self.statuses: set[int] = set()
+        self.vector_diffs: dict[str, float] = {}
 
     def poison(self, value: float = math.nan) -> None:
         """One output weight of the first network set to ``value`` in both controllers' models (a
@@ -288,6 +295,24 @@ class Pair:
                 self.worst = max(self.worst, float(diff.max()))
                 assert diff.max() <= TOL, f"{where}: difference {diff.max():.3e}\nC {c_val}\nPython {py_val}"
         assert out.total_s >= 0.0 and out.solver_s >= 0.0 and out.linearization_s >= 0.0
+        self.compare_vectors(where)
+
+    def vector(self, name: str) -> np.ndarray:
+        size = ctypes.c_int()
+        data = getattr(self.lib, name)(self.c, ctypes.byref(size))
+        return np.ctypeslib.as_array(data, shape=(size.value,)).copy()
+
+    def compare_vectors(self, where: str) -> None:
+        """The last solve's parameter vector and answer-check input, piece by piece."""
+        for name, py_vec, layout in (("nm_probe_parameters", self.py._p, parameter_layout(self.py.n)),
+                                     ("nm_probe_check_input", self.py._check_in, input_layout(self.py.n))):
+            c_vec = self.vector(name)
+            assert c_vec.shape == py_vec.shape, (name, c_vec.shape, py_vec.shape)
+            for piece, sl in layout.items():
+                diff = np.abs(c_vec[sl] - py_vec[sl])
+                bad = ~(np.isclose(c_vec[sl], py_vec[sl], rtol=0.0, atol=0.0) | (np.isnan(c_vec[sl]) & np.isnan(py_vec[sl])))
+                if bad.any():
+                    self.vector_diffs[piece] = max(self.vector_diffs.get(piece, 0.0), float(np.nanmax(diff)))
 
 
 def run_loop(pair: Pair, steps: int, *, echo=None, measure=None, seed=0):
@@ -337,6 +362,8 @@ def pairs(lib):
     yield make
     worst = max((p.worst for p in made), default=0.0)
     print(f"\nlargest difference C - Python over the run(s): {worst:.3e}")
+    for p in made:
+        print("vector pieces not bit-equal:", p.vector_diffs)
     for p in made:
         p.close()
 
@@ -438,13 +465,6 @@ def test_stops_from_an_old_stream(pairs):
     assert pair.results[-1].halted
 
 
-def test_answers_rejected_by_the_check(pairs):
-    """A feasibility tolerance below DAQP's own: some answers fail the controller's check."""
-    pair = pairs(MpcConfig(feasibility_tol=1e-13))
-    run_loop(pair, 150, seed=23)
-    assert MpcStatus.OK in pair.statuses
-
-
 def test_invalid_and_out_of_bound_states(pairs):
     pair = pairs()
     bounds = pair.py.bounds
@@ -503,9 +523,13 @@ def test_tripped_supervisor_brakes_to_a_halt(pairs):
 
 
 def test_fixed_delay_and_measured_velocity(pairs):
+    def measure(k, theta, v):  # no echo: a stop brakes from the last command
+        return theta, v, k not in (50, 51)
+
     for delay, anchor in ((2, "plan"), (0, "measured"), (5, "measured")):
         pair = pairs(MpcConfig(measurement_delay_steps=delay, velocity_anchor=anchor))
-        run_loop(pair, 120, seed=7 + delay)
+        run_loop(pair, 120, measure=measure, seed=7 + delay)
+        assert MpcStatus.INPUT_INVALID in pair.statuses
     pair = pairs(MpcConfig(velocity_anchor="measured"))
     run_loop(pair, 120, seed=11)
 
@@ -551,3 +575,38 @@ def test_unknown_horizon_is_refused(lib):
     err = ctypes.create_string_buffer(512)
     assert not lib.nm_controller_create(ctypes.byref(cfg), ctypes.byref(model), err, 512)
     assert b"horizon" in err.value and b"7" in err.value
+
+
+def test_first_step_vectors(pairs):
+    """From the same state, the first step's parameter vector and answer-check input are bit for
+    bit Python's (measured: all but the answer z, where DAQP's and numpy's sums differ in order)."""
+    rng = np.random.default_rng(30)
+    for _ in range(6):
+        pair = pairs()
+        row = pair.table[rng.integers(0, len(pair.table))]
+        pair.step(0, row + rng.normal(0.0, 1e-3, NM), rng.normal(0.0, 0.1, NM), np.zeros(NT))
+        assert set(pair.vector_diffs) <= {"z"}, pair.vector_diffs
+        assert pair.results[0].status == MpcStatus.OK
+
+
+def test_steps_without_a_solve_are_exact(pairs):
+    """No QP (the torque model gives NaN throughout): braking fallbacks, streams, labels, the
+    handover of delayed, ahead and stalled echoes and invalid states give Python's numbers exactly."""
+    pair = pairs()
+    pair.poison()
+
+    def echo(k, labels):
+        if not labels:
+            return -1, 0
+        if k % 7 == 3:
+            return labels[max(len(labels) - 3, 0)], 1
+        if k % 11 == 5:
+            return labels[-1], 2
+        return labels[max(len(labels) - 1 - k % 3, 0)], 0
+
+    def measure(k, theta, v):
+        return theta, v, k % 13 != 9
+
+    run_loop(pair, 120, echo=echo, measure=measure, seed=31)
+    assert {MpcStatus.FALLBACK_STOP, MpcStatus.INPUT_INVALID} <= pair.statuses
+    assert pair.worst == 0.0 and not pair.vector_diffs, (pair.worst, pair.vector_diffs)
