@@ -38,12 +38,27 @@ def project_fmus(tmp_path_factory):
     """
     from cosim.packaging.fmu_build import REGISTRY, build_all
 
+    from cosim.packaging.native_fmu import NoCompilerError, build_native_fmu
+
     out = tmp_path_factory.mktemp("fmus")
     outcomes = build_all(out, REGISTRY)
+    try:  # TendonMpcNative.fmu beside them, as `cosim build` does (tests of it skip without a compiler)
+        outcomes.append(build_native_fmu(out))
+    except NoCompilerError:
+        pass
     failed = [o for o in outcomes if o.path is None or o.problems]
     if failed:
         raise RuntimeError(f"building the project's FMUs failed: {failed}")
     return out
+
+
+@pytest.fixture(scope="session")
+def native_fmu(project_fmus):
+    """TendonMpcNative.fmu of the session's FMUs (skip without a C compiler: it is not built then)."""
+    path = project_fmus / "TendonMpcNative.fmu"
+    if not path.is_file():
+        pytest.skip("no C compiler: TendonMpcNative.fmu is not built here")
+    return path
 
 
 @pytest.fixture

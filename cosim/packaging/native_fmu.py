@@ -41,6 +41,10 @@ ALLOWED_LIBRARIES = ("linux-vdso.so", "linux-gate.so", "libc.so", "libm.so", "ld
 COMPILE_TIMEOUT_S = 600.0
 
 
+#: The error a failed native build raises (the bench catches it to say why it measured nothing).
+NativeBuildError = BuildError
+
+
 class NoCompilerError(BuildError):
     """No C compiler here: the native FMU cannot be built."""
 
@@ -133,6 +137,31 @@ def build_library(out: Path, work: Path, *, sources: Sequence[Path] | None = Non
     return [Path(s) for s, _ in jobs]
 
 
+#: The tree's files a native build reads, for :func:`native_outdated`: its C, the Python that
+#: generates C from tables (and those tables), the model, the presets and this build.
+_INPUT_GLOBS = ("fmu_controller/native/*", "fmu_controller/c_sources/*", "fmu_controller/native_*.py",
+                "fmu_controller/controller_spec.py", "fmu_controller/mpc_problem.py", "fmu_controller/answer_check.py",
+                "fmu_controller/mpc_build.py", "fmu_controller/data/*", "plant_models/params.py",
+                "plant_models/contract.py", "cosim/packaging/native_*.py", "cosim/packaging/daqp_source.py")
+INPUTS_DIGEST = "resources/build_inputs.sha256"
+
+
+def inputs_digest() -> str:
+    """Digest of every file of this tree a native build reads (:data:`_INPUT_GLOBS`)."""
+    files = sorted({f for g in _INPUT_GLOBS for f in REPO_ROOT.glob(g) if f.is_file()})
+    return _digest(files, b"native-build-inputs")
+
+
+def native_outdated(directory: Path = DEFAULT_FMU_DIR) -> bool:
+    """Whether ``directory``'s TendonMpcNative.fmu is missing or was built from other files than this tree's."""
+    fmu = Path(directory) / f"{NAME}.fmu"
+    try:
+        with zipfile.ZipFile(fmu) as zf:
+            return zf.read(INPUTS_DIGEST).decode().strip() != inputs_digest()
+    except (OSError, KeyError, zipfile.BadZipFile):
+        return True
+
+
 def _digest(paths: Sequence[Path], extra: bytes) -> str:
     h = hashlib.sha256(extra)
     for p in paths:
@@ -167,6 +196,7 @@ def build_native_fmu(out_dir: Path = DEFAULT_FMU_DIR, *, sources: Sequence[Path]
             zf.writestr("modelDescription.xml", xml)
             zf.write(library, f"binaries/{PLATFORM}/{NAME}.so")
             zf.write(MODEL_FILE, f"resources/{MODEL_FILE.name}")
+            zf.writestr(INPUTS_DIGEST, inputs_digest() + "\n")
             daqp_license = _daqp_license()
             if daqp_license is not None:
                 zf.write(daqp_license, "documentation/licenses/daqp-LICENSE")

@@ -4,9 +4,8 @@ TendonMpc.fmu's, its binary's dependencies, and runs in fmpy and in our C host.
 The FMI layer (nm_fmi2*.c) is first checked alone, linked with the stand-ins of
 tests/native/stubs_fmi2.c (simple known numbers), so every output's place, every refusal's
 message and status, and the rejection can be compared with what tendon_mpc_fmu.py and
-plant_models.fixed_step give. The FMU itself is built once per session; while the controller's
-modules do not all build yet it is built with the stand-ins (``stand_in``), and the tests that
-need the real controller skip.
+plant_models.fixed_step give. The FMU itself is the session's (tests/conftest.py, built beside the
+Python FMUs as ``cosim build`` does).
 """
 
 from __future__ import annotations
@@ -284,37 +283,19 @@ def test_wrong_types_and_outputs_are_refused(layer_dir):
 # --- the built FMU --------------------------------------------------------------------------------
 
 
-@pytest.fixture(scope="session")
-def native_fmu(tmp_path_factory):
-    """``(path, stand_in)``: TendonMpcNative.fmu built from the tree, or with the stand-ins while
-    the controller's modules do not all build yet."""
-    from cosim.core.errors import BuildError
-    from cosim.packaging.native_fmu import build_native_fmu
-
-    compiler()
-    out = tmp_path_factory.mktemp("native_fmu")
-    try:
-        outcome, stand_in = build_native_fmu(out), False
-    except BuildError as exc:
-        if "compiling nm_fmi2" in str(exc):
-            raise
-        outcome = build_native_fmu(out, sources=LAYER, extra_sources=[STUBS], defines=ALL_STUBS)
-        stand_in = True
-    return outcome, stand_in
-
-
 def _md(fmu: Path) -> ET.Element:
     with zipfile.ZipFile(fmu) as zf:
         return ET.fromstring(zf.read("modelDescription.xml"))
 
 
 def test_validates(native_fmu):
-    outcome, _ = native_fmu
-    assert outcome.problems == ()
+    from cosim.packaging.fmu_build import validate
+
+    assert validate(native_fmu) == []
 
 
 def test_model_description_is_the_python_fmus(native_fmu, project_fmus):
-    native, python = _md(native_fmu[0].path), _md(project_fmus / "TendonMpc.fmu")
+    native, python = _md(native_fmu), _md(project_fmus / "TendonMpc.fmu")
     for tag in ("ModelVariables", "ModelStructure", "UnitDefinitions", "TypeDefinitions", "DefaultExperiment"):
         assert ET.tostring(native.find(tag)) == ET.tostring(python.find(tag)), tag
     a, b = dict(native.find("CoSimulation").attrib), dict(python.find("CoSimulation").attrib)
@@ -327,16 +308,14 @@ def test_model_description_is_the_python_fmus(native_fmu, project_fmus):
 def test_guid_is_stable_across_builds(native_fmu, tmp_path):
     from cosim.packaging.native_fmu import build_native_fmu
 
-    outcome, stand_in = native_fmu
-    kw = dict(sources=LAYER, extra_sources=[STUBS], defines=ALL_STUBS) if stand_in else {}
-    again = build_native_fmu(tmp_path, **kw)
-    assert _md(again.path).get("guid") == _md(outcome.path).get("guid")
+    again = build_native_fmu(tmp_path)
+    assert _md(again.path).get("guid") == _md(native_fmu).get("guid")
 
 
 def test_binary_needs_only_libc_and_libm(native_fmu, tmp_path):
     from cosim.packaging.native_fmu import check_libraries
 
-    with zipfile.ZipFile(native_fmu[0].path) as zf:
+    with zipfile.ZipFile(native_fmu) as zf:
         zf.extractall(tmp_path)
     lib = tmp_path / "binaries" / "linux64" / "TendonMpcNative.so"
     names = check_libraries(lib)
@@ -347,7 +326,7 @@ def test_binary_needs_only_libc_and_libm(native_fmu, tmp_path):
 
 
 def test_rejected_horizon_names_the_parameter(native_fmu, tmp_path):
-    with zipfile.ZipFile(native_fmu[0].path) as zf:
+    with zipfile.ZipFile(native_fmu) as zf:
         zf.extractall(tmp_path)
     s = Slave(tmp_path)
     try:
@@ -361,7 +340,7 @@ def test_rejected_horizon_names_the_parameter(native_fmu, tmp_path):
 def test_c_host_runs_it_without_python(native_fmu, tmp_path):
     from cosim.tools.c_host import HostPlan, extract_fmu, run_host
 
-    fmu = extract_fmu(native_fmu[0].path, "controller", tmp_path)
+    fmu = extract_fmu(native_fmu, "controller", tmp_path)
     plan = HostPlan(fmus=[fmu], steps=50, starts=[("controller", "theta_e1", 0.1)],
                     outputs=[("controller", "theta_cmd_R"), ("controller", "xi")])
     env = {k: v for k, v in os.environ.items() if k not in ("LD_PRELOAD", "PYTHONPATH")}
@@ -376,11 +355,9 @@ def test_closed_loop_with_the_plant_keeps_commands_in_bounds(native_fmu, project
 
     from plant_models.params import MOTOR_NAMES
 
-    if native_fmu[1]:
-        pytest.skip("the native controller's modules do not all build yet: the FMU carries stand-ins")
     system = tomllib.loads((Path(__file__).resolve().parents[2] / "systems" / "test2.toml").read_text())
     dirs = {}
-    for name, fmu in (("controller", native_fmu[0].path), ("plant", project_fmus / "MicroIgesPlant.fmu")):
+    for name, fmu in (("controller", native_fmu), ("plant", project_fmus / "MicroIgesPlant.fmu")):
         with zipfile.ZipFile(fmu) as zf:
             zf.extractall(tmp_path / name)
         dirs[name] = tmp_path / name
