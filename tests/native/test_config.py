@@ -71,6 +71,7 @@ def native(tmp_path_factory):
     (out / KINEMATICS_HEADER).write_text(kinematics_header())
     real = _compiles(["nm_path.c", "nm_kinematics.c"], out)
     others = ["nm_path.c", "nm_kinematics.c"] if real else [HERE / "stubs_config_path.c"]
+    others += ["nm_path_file.c", "nm_path_spline.c"]  # the waypoint-file paths
     lib = build_library(out, [*CONFIG_SOURCES, presets, HERE / "stubs_config.c", *others], name="config_test",
                         include=[out])
     lib.stub_values_new.restype = ctypes.c_void_p
@@ -167,11 +168,15 @@ def _check_same(cfg, python, real):
     for name in ("tracking_error_m", "motor_gap_rad", "motion_share", "torque_limit_mnm", "stale_rate"):
         assert getattr(s, name) == getattr(sup, name), name
     path = config.path
-    assert cfg.path.alpha_f == path.alpha_f_rad
-    if path.shape == "circle":
+    if path.shape in ("polyline", "waypoints"):  # the file's piecewise cubic: tests/native/test_path_file.py
+        assert cfg.path.shape == 2 and cfg.path.segments == path.segments
+        knots = np.ctypeslib.as_array(cfg.path.knots, shape=(cfg.path.segments + 1,))
+        assert float(np.max(np.abs(knots - path.knots))) <= 1e-12
+    elif path.shape == "circle":
+        assert cfg.path.alpha_f == path.alpha_f_rad
         assert cfg.path.shape == 0 and (cfg.path.radius, cfg.path.z) == (path.radius_m, path.z_m)
     else:
-        assert cfg.path.shape == 1
+        assert cfg.path.shape == 1 and cfg.path.alpha_f == path.alpha_f_rad
         assert list(cfg.path.centre) == list(path.centre_m)
         assert list(cfg.path.u) == path._u.tolist() and list(cfg.path.v) == path._v.tolist()
     posture = np.ctypeslib.as_array(cfg.posture, shape=(cfg.posture_points, NM)).copy()
@@ -190,8 +195,7 @@ def _native_refusal(values: dict, message: str) -> bool:
     if "TendonMpcNative.fmu" not in message:
         return False
     for name, bad in (("qp_backend", values["qp_backend"] != "daqp"), ("solver_mode", values["solver_mode"] == "nlp"),
-                      ("w_a", values["w_a"] == 0.0), ("w_s", values["w_s"] == 0.0),
-                      ("path_shape", values["path_shape"] in ("polyline", "waypoints"))):
+                      ("w_a", values["w_a"] == 0.0), ("w_s", values["w_s"] == 0.0)):
         if bad:
             return message.startswith(f"parameter {name}: ") and repr(values[name]) in message
     return False
@@ -200,8 +204,6 @@ def _native_refusal(values: dict, message: str) -> bool:
 def _compare(lib, real, values: dict, differences: list[float]) -> None:
     cfg, message = run_c(lib, values)
     python, py_message = run_python(values)
-    if cfg is None and values["path_shape"] in ("polyline", "waypoints") and _native_refusal(values, message):
-        return  # Python reads the file here (and may refuse it): not ported
     if python is None:
         assert cfg is None and message == py_message, values
         return
@@ -323,14 +325,12 @@ def test_unreachable_paths(native):
 def test_native_refusals(native):
     lib, _ = native
     for name, value in (("qp_backend", "qpoases"), ("qp_backend", "osqp"), ("solver_mode", "nlp"), ("w_a", 0.0),
-                        ("w_s", 0.0), ("path_shape", "polyline"), ("path_shape", "waypoints")):
+                        ("w_s", 0.0)):
         values = default_parameters()
         values[name] = value
-        if name == "path_shape":
-            values["path_file"] = "systems/suture_zigzag.csv"
         cfg, message = run_c(lib, values)
         assert cfg is None and _native_refusal(values, message), message
-        assert "TendonMpcNative.fmu" in message and (name != "path_shape" or "TendonMpc.fmu" in message)
+        assert "TendonMpcNative.fmu" in message
 
 
 def test_a_long_message_is_cut_not_overrun(native):
