@@ -6,6 +6,7 @@
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
+#include <sys/stat.h>
 
 #define SIG_LOCAL 0x04034b50UL
 #define SIG_CENTRAL 0x02014b50UL
@@ -100,9 +101,13 @@ int nm_npz_read(const char *path, const char *label, nm_npz *z, char *err, size_
   const unsigned char *b, *end = NULL, *c;
   size_t i, entries, cd_off;
   memset(z, 0, sizeof *z);
+  struct stat st;
+  if (stat(path, &st) != 0 || !S_ISREG(st.st_mode)) /* read_npz: not path.is_file() */
+    return fail(err, err_len, label, path, "expected an existing .npz file, got none");
   if (!read_file(path, z)) {
     nm_npz_free(z);
-    return fail(err, err_len, label, path, "expected an existing, readable .npz file, got none");
+    return fail(err, err_len, label, path, "expected a readable .npz archive, got a file that cannot be read "
+                "(truncated, or not this kind of file?)");
   }
   b = z->bytes;
   for (i = z->size >= 22 ? z->size - 22 : 0; z->size >= 22; --i) {  /* the end record, before a comment */

@@ -1,4 +1,5 @@
-"""Garbage on every FMU input, one at a time and all together, for both FMUs (through fmpy).
+"""Garbage on every FMU input, one at a time and all together, for both FMUs (through fmpy),
+the controller's tests once per controller FMU (TendonMpc and TendonMpcNative).
 
 Garbage: NaN, +inf, -inf, +1e300, -1e300 and -0.0 (a valid number that must not be mistaken
 for garbage); on the controller's Integer echo inputs (applied_step, applied_point) absurd steps
@@ -90,14 +91,14 @@ class _Controller:
 
 @pytest.mark.parametrize("anchor", ["plan", "measured"])
 @pytest.mark.parametrize("label", list(GARBAGE))
-def test_controller_survives_garbage_on_every_input_and_says_so(open_fmu, label, anchor):
+def test_controller_survives_garbage_on_every_input_and_says_so(open_fmu, controller_fmu, label, anchor):
     """The optimizer's own handling (supervisor off: with it on, a huge state latches a stop,
     tested below)."""
     garbage = GARBAGE[label]
     non_finite = not math.isfinite(garbage)
     start = {n: v for n, v in zip(STATE_INPUTS, start_posture_rad())}
-    with open_fmu("TendonMpc", inputs=start, velocity_anchor=anchor, supervisor=0) as victim_fmu, \
-            open_fmu("TendonMpc", inputs=start, velocity_anchor=anchor, supervisor=0) as twin_fmu:
+    with open_fmu(controller_fmu, inputs=start, velocity_anchor=anchor, supervisor=0) as victim_fmu, \
+            open_fmu(controller_fmu, inputs=start, velocity_anchor=anchor, supervisor=0) as twin_fmu:
         victim, twin = _Controller(*victim_fmu), _Controller(*twin_fmu)
         for _ in range(3):
             assert victim.step() == twin.step()
@@ -144,9 +145,9 @@ def _echo(ctl: "_Controller", echo):
 
 
 @pytest.mark.parametrize("echo", ECHO_GARBAGE, ids=[f"{a}/{b}" for a, b in ECHO_GARBAGE])
-def test_garbage_echo_never_commands_outside_the_bounds_and_stops_under_supervision(open_fmu, echo):
+def test_garbage_echo_never_commands_outside_the_bounds_and_stops_under_supervision(open_fmu, controller_fmu, echo):
     start = {n: v for n, v in zip(STATE_INPUTS, start_posture_rad())}
-    with open_fmu("TendonMpc", inputs=start) as fmu:
+    with open_fmu(controller_fmu, inputs=start) as fmu:
         ctl = _Controller(*fmu)
         for _ in range(3):
             assert ctl.step()["status"] == MpcStatus.OK
@@ -162,11 +163,11 @@ def test_garbage_echo_never_commands_outside_the_bounds_and_stops_under_supervis
 
 
 @pytest.mark.parametrize("label", list(GARBAGE))
-def test_garbage_with_the_supervisor_on_never_commands_outside_the_bounds(open_fmu, label):
+def test_garbage_with_the_supervisor_on_never_commands_outside_the_bounds(open_fmu, controller_fmu, label):
     """Every Real input in turn, then all with an absurd echo; a huge finite state latches a stop."""
     garbage = GARBAGE[label]
     start = {n: v for n, v in zip(STATE_INPUTS, start_posture_rad())}
-    with open_fmu("TendonMpc", inputs=start) as fmu:
+    with open_fmu(controller_fmu, inputs=start) as fmu:
         ctl = _Controller(*fmu)
         for _ in range(3):
             ctl.step()
@@ -179,9 +180,9 @@ def test_garbage_with_the_supervisor_on_never_commands_outside_the_bounds(open_f
         assert ctl.statuses[-1] == MpcStatus.SUPERVISED_STOP  # an echo naming no plan always trips
 
 
-def test_huge_measured_velocity_is_flagged_with_the_plan_anchor(open_fmu):
+def test_huge_measured_velocity_is_flagged_with_the_plan_anchor(open_fmu, controller_fmu):
     start = {n: v for n, v in zip(STATE_INPUTS, start_posture_rad())}
-    with open_fmu("TendonMpc", inputs=start, velocity_anchor="plan") as fmu:
+    with open_fmu(controller_fmu, inputs=start, velocity_anchor="plan") as fmu:
         ctl = _Controller(*fmu)
         for _ in range(3):
             ctl.step()

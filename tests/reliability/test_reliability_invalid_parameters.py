@@ -1,4 +1,7 @@
-"""Every parameter of both FMUs set to invalid values, through the master: rejected at initialization.
+"""Every parameter of the FMUs set to invalid values, through the master: rejected at initialization.
+
+The controller's cases run against both controller FMUs (TendonMpc and TendonMpcNative, the
+``controller_fmu`` fixture), and the two must say the same words.
 
 The lists of parameters come from the FMUs' specs (plant_models.plant_spec.PARAMETERS and
 fmu_controller.controller_spec.PARAMETERS): a parameter added there without a rejection case
@@ -10,6 +13,7 @@ parameter.
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 import textwrap
@@ -99,8 +103,13 @@ def test_every_parameter_has_rejection_cases():
     assert set(PLANT_INVALID) == set(plant_spec.PARAMETER_NAMES)
 
 
-def _rejection(system_file, fmu_dir, tmp_path, override: str) -> str:
-    system = load_system(system_file, fmu_dir=fmu_dir, stop_time_s=0.05, overrides=[override])
+def _fmus(controller_fmu: str) -> dict[str, str]:
+    return {"controller": f"{controller_fmu}.fmu"}
+
+
+def _rejection(system_file, fmu_dir, tmp_path, override: str, controller_fmu: str = "TendonMpc") -> str:
+    fmus = _fmus(controller_fmu) if override.startswith("controller.") else {}
+    system = load_system(system_file, fmu_dir=fmu_dir, stop_time_s=0.05, overrides=[override], fmus=fmus)
     with pytest.raises(RunFailed) as info:
         run_system(system, tmp_path)
     assert info.value.result.steps == 0  # refused before the first step completed
@@ -108,32 +117,55 @@ def _rejection(system_file, fmu_dir, tmp_path, override: str) -> str:
     return str(info.value.__cause__)
 
 
-@pytest.mark.parametrize("component, name, value",
-                         _cases("controller", CONTROLLER_INVALID) + _cases("plant", PLANT_INVALID))
-def test_an_invalid_parameter_is_rejected_at_initialization_naming_it(project_fmus, tmp_path, component, name,
-                                                                      value):
-    # The plant alone (a schedule drives it) for plant parameters: no controller to build.
-    system_file = system_path(2) if component == "controller" else REPO_ROOT / "systems" / "plant_demo.toml"
-    cause = _rejection(system_file, project_fmus, tmp_path, f"{component}.{name}={value}")
-    assert f"component '{component}'" in cause
-    if component == "controller":
-        assert f"TendonMpc initialization rejected: parameter {name}: " in cause
-    else:
-        assert f"invalid parameter: {name}: expected " in cause
+@pytest.mark.parametrize("name, value", [p.values[1:] for p in _cases("controller", CONTROLLER_INVALID)],
+                         ids=[p.id for p in _cases("controller", CONTROLLER_INVALID)])
+def test_an_invalid_controller_parameter_is_rejected_at_initialization_naming_it(project_fmus, tmp_path, name,
+                                                                                 value, controller_fmu):
+    cause = _rejection(system_path(2), project_fmus, tmp_path, f"controller.{name}={value}", controller_fmu)
+    assert "component 'controller'" in cause
+    assert f"TendonMpc initialization rejected: parameter {name}: " in cause
+
+
+def test_both_controller_fmus_reject_with_the_same_words(project_fmus, tmp_path, native_fmu):
+    """The native FMU's messages are the Python one's, word for word (a sample of every kind). Not a
+    model file that is no .npz: Python's message then quotes numpy's loader, the native one says
+    what it found (both name the parameter and the file: the case above)."""
+    for name, value in (("tau_max", "nan"), ("path_shape", "'spiral'"), ("N", "0"), ("weights", "''"),
+                        ("model_file", "'/nonexistent/torque_model.npz'"), ("sup_echo_age", "0"), ("path_radius", "1.0"),
+                        ("path_file", "'/nonexistent/path.csv'")):
+        override = f"controller.{name}={value}"
+        if name == "path_file":
+            override = [override, "controller.path_shape='waypoints'"]
+        words = [_rejections(system_path(2), project_fmus, tmp_path / fmu, [override] if isinstance(override, str)
+                             else override, fmus=_fmus(fmu)).split("rejected: ", 1)[1]
+                 for fmu in ("TendonMpc", "TendonMpcNative")]
+        # Where a failed inverse-kinematics search ends is chaotic (a last-bit change of the target
+        # moves it): that one number may differ, the rest of the message may not.
+        masked = [re.sub(r"ends \S+ m from it", "ends ... m from it", w) for w in words]
+        assert masked[0] == masked[1], name
+
+
+@pytest.mark.parametrize("name, value", [p.values[1:] for p in _cases("plant", PLANT_INVALID)],
+                         ids=[p.id for p in _cases("plant", PLANT_INVALID)])
+def test_an_invalid_plant_parameter_is_rejected_at_initialization_naming_it(project_fmus, tmp_path, name, value):
+    # The plant alone (a schedule drives it): no controller to build.
+    cause = _rejection(REPO_ROOT / "systems" / "plant_demo.toml", project_fmus, tmp_path, f"plant.{name}={value}")
+    assert "component 'plant'" in cause
+    assert f"invalid parameter: {name}: expected " in cause
 
 
 @pytest.mark.parametrize("name, value", [("path_radius", "1.0"), ("path_z", "0.2"), ("path_z", "-0.05")])
 def test_a_path_outside_the_workspace_is_rejected_naming_the_path_parameters(project_fmus, tmp_path, name,
-                                                                           value):
-    cause = _rejection(system_path(2), project_fmus, tmp_path, f"controller.{name}={value}")
+                                                                           value, controller_fmu):
+    cause = _rejection(system_path(2), project_fmus, tmp_path, f"controller.{name}={value}", controller_fmu)
     assert "TendonMpc initialization rejected: path_radius_m, path_z_m: expected a path inside the workspace" \
         in cause
     assert "P_d(xi = 0) = [" in cause  # the first point out of reach: the start
     assert f"{'path_radius_m' if name == 'path_radius' else 'path_z_m'} = {float(value)!r}" in cause
 
 
-def _rejections(system_file, fmu_dir, tmp_path, overrides: list[str]) -> str:
-    system = load_system(system_file, fmu_dir=fmu_dir, stop_time_s=0.05, overrides=overrides)
+def _rejections(system_file, fmu_dir, tmp_path, overrides: list[str], fmus: dict[str, str] | None = None) -> str:
+    system = load_system(system_file, fmu_dir=fmu_dir, stop_time_s=0.05, overrides=overrides, fmus=fmus)
     with pytest.raises(RunFailed) as info:
         run_system(system, tmp_path)
     assert info.value.result.steps == 0
@@ -145,20 +177,22 @@ def _rejections(system_file, fmu_dir, tmp_path, overrides: list[str]) -> str:
     ("x [m],y [m],z [m]\n0.015,0,0.0514\n", "expected at least 2 points, got 1"),
     ("x [m],y [m],z [m]\n0.015,0,0.0514\n0.012,nan,0.0514\n", "row 3, column 'y [m]': expected a finite number"),
 ])
-def test_a_bad_waypoint_file_is_rejected_naming_file_row_and_column(project_fmus, tmp_path, text, where):
+def test_a_bad_waypoint_file_is_rejected_naming_file_row_and_column(project_fmus, tmp_path, text, where,
+                                                                   controller_fmu):
     bad = tmp_path / "bad.csv"
     bad.write_text(text)
     cause = _rejections(system_path(2), project_fmus, tmp_path,
-                        ["controller.path_shape='waypoints'", f"controller.path_file='{bad}'"])
+                        ["controller.path_shape='waypoints'", f"controller.path_file='{bad}'"], _fmus(controller_fmu))
     assert f"TendonMpc initialization rejected: parameter path_file: path_file: file {bad}" in cause
     assert where in cause
 
 
-def test_a_waypoint_path_out_of_reach_is_rejected_naming_the_first_xi_and_point(project_fmus, tmp_path):
+def test_a_waypoint_path_out_of_reach_is_rejected_naming_the_first_xi_and_point(project_fmus, tmp_path,
+                                                                                controller_fmu):
     far = tmp_path / "far.csv"  # up the side of the workspace, past what the bent tool reaches
     far.write_text("x [m],y [m],z [m]\n0.012,0,0.0514\n0.012,0,0.053\n0.012,0,0.058\n")
     cause = _rejections(system_path(2), project_fmus, tmp_path,
-                        ["controller.path_shape='waypoints'", f"controller.path_file='{far}'"])
+                        ["controller.path_shape='waypoints'", f"controller.path_file='{far}'"], _fmus(controller_fmu))
     assert "rejected: path_file: expected a path inside the workspace" in cause
     assert f"got path_file = '{far}': P_d(xi = 0." in cause and "m is out of reach within the motor bounds" in cause
 
