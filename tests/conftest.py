@@ -26,6 +26,8 @@ def pytest_sessionfinish(session, exitstatus) -> None:
     session.config._tendon_exitstatus = exitstatus
 
 
+from pathlib import Path
+
 import pytest
 
 
@@ -59,6 +61,19 @@ def native_fmu(project_fmus):
     if not path.is_file():
         pytest.skip("no C compiler: TendonMpcNative.fmu is not built here")
     return path
+
+
+#: The controller FMUs a test can run against (the ``controller_fmu`` fixture): the Python one and the
+#: native one (same variables, same answers; the native one is skipped where no C compiler built it).
+CONTROLLER_FMU_NAMES = ("TendonMpc", "TendonMpcNative")
+
+
+@pytest.fixture(params=CONTROLLER_FMU_NAMES)
+def controller_fmu(request, project_fmus) -> str:
+    """The model name of one controller FMU (the test runs once per controller FMU)."""
+    if not (Path(project_fmus) / f"{request.param}.fmu").is_file():
+        pytest.skip(f"{request.param}.fmu is not built here (no C compiler)")
+    return request.param
 
 
 @pytest.fixture

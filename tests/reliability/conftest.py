@@ -52,15 +52,3 @@ def open_fmu(project_fmus, tmp_path_factory) -> Callable[..., Any]:
 
     return _open
 
-
-#: The controller FMUs the suite runs against: the Python one and the native one (same variables,
-#: same answers; the native one is skipped where no C compiler built it).
-CONTROLLER_FMU_NAMES = ("TendonMpc", "TendonMpcNative")
-
-
-@pytest.fixture(params=CONTROLLER_FMU_NAMES)
-def controller_fmu(request, project_fmus) -> str:
-    """The model name of one controller FMU (the test runs once per controller FMU)."""
-    if not (Path(project_fmus) / f"{request.param}.fmu").is_file():
-        pytest.skip(f"{request.param}.fmu is not built here (no C compiler)")
-    return request.param

@@ -310,14 +310,15 @@ def test_closed_loop_test2_through_the_emulator_matches_the_plant_fmu_run(projec
 
 
 def test_closed_loop_with_a_key_loss_duplicates_reordering_and_delay_completes_within_bounds(project_fmus, tmp_path,
-                                                                                          key_file):
+                                                                                          key_file, controller_fmu):
     system = None
     summary = tmp_path / "robot.json"
     with emulator(project_fmus, "--loss", "0.2", "--duplicate", "0.1", "--reorder", "0.1", "--delay-ms", "20",
                   "--jitter-ms", "2", "--seed", "5", "--key-file", str(key_file),
                   "--summary-json", str(summary)) as (_proc, port):
         system = load_system(SYSTEMS / "test2_hil.toml", fmu_dir=project_fmus, stop_time_s=STOP_S,
-                             overrides=[f"plant.port={port}", f"plant.key_file='{key_file}'"])
+                             overrides=[f"plant.port={port}", f"plant.key_file='{key_file}'"],
+                             fmus={"controller": f"{controller_fmu}.fmu"})
         result = run_system(system, tmp_path / "out")
     assert result.completed and result.pacing is not None and result.pacing.steps == round(STOP_S / STEP_S)
     c = _columns(result.csv_path)
