@@ -11,6 +11,9 @@ String columns exactly). The cases (:func:`cases`):
 - ``loop-gauss-seidel``, ``loop-jacobi``, ``loop-jacobi-exchanged``: TendonMpc + MicroIgesPlant,
   test 2 for 5 s, stepped Gauss–Seidel, Jacobi, and Jacobi with the outputs of initialization
   handed over before the first step (what OMSimulator does);
+- ``controller-native``: TendonMpcNative alone, as ``controller``, the host run with no
+  ``LD_PRELOAD`` and no ``PYTHONPATH`` (the native FMU needs no Python); ``loop-native``: it with
+  MicroIgesPlant, test 2 for 5 s, Gauss–Seidel;
 - ``hil``: HilAdapter alone against ``cosim emulate`` for 1 s, no command, the robot at rest in
   its own start posture: its state then does not depend on the wall-clock timing, so both runs
   must agree exactly on it (positions, velocities, state_valid). The robot ticks on its own clock,
@@ -25,6 +28,8 @@ t_{k+1}, which is what the master hands a component that steps after the schedul
 from __future__ import annotations
 
 import contextlib
+import functools
+import os
 import csv
 import logging
 import math
@@ -179,9 +184,11 @@ def _number(text: str) -> float | None:
 
 
 def run_case(name: str, system: SystemConfig, work_dir: Path, *, exe: Path | None = None,
-             noisy: Sequence[str] = (), only: Sequence[str] = (), repeat: int = 1) -> CaseResult:
+             noisy: Sequence[str] = (), only: Sequence[str] = (), repeat: int = 1,
+             without_python: bool = False) -> CaseResult:
     """Run ``system`` through the master (child process) and ``repeat`` times through the host;
-    compare each host run with the master's (see the module docstring)."""
+    compare each host run with the master's (see the module docstring). ``without_python``: the
+    host runs with no LD_PRELOAD and no PYTHONPATH (FMUs that need no Python, the native controller)."""
     if repeat < 1:
         raise ValueError(f"repeat: expected at least 1 run, got {repeat!r}")
     from cosim.core.isolation import run_in_subprocess
@@ -195,7 +202,9 @@ def run_case(name: str, system: SystemConfig, work_dir: Path, *, exe: Path | Non
     codes: list[int] = []
     worst, rows = 0.0, 0
     for attempt in range(repeat):
-        run: HostRun = run_host(plan, work_dir / "host", exe=exe)
+        env = ({k: v for k, v in os.environ.items() if k not in ("LD_PRELOAD", "PYTHONPATH")}
+               if without_python else None)
+        run: HostRun = run_host(plan, work_dir / "host", exe=exe, env=env)
         codes.append(run.returncode)
         if run.returncode != 0:
             tail = " | ".join(run.log.strip().splitlines()[-4:])
@@ -228,6 +237,7 @@ class Case:
     noisy: tuple[str, ...] = TIMING_COLUMNS
     only: tuple[str, ...] = ()  # compare just these columns (all when empty)
     needs_robot: bool = False
+    without_python: bool = False  # the host's environment has no LD_PRELOAD, no PYTHONPATH
 
 
 def _plant_alone(fmu_dir: Path) -> SystemConfig:
@@ -236,36 +246,41 @@ def _plant_alone(fmu_dir: Path) -> SystemConfig:
     return load_system(_SYSTEMS / "plant_demo.toml", stop_time_s=2.0, fmu_dir=fmu_dir)
 
 
-def _controller_alone(fmu_dir: Path) -> SystemConfig:
-    """TendonMpc on a held measured state: test 2's start posture at rest, no torque, no echo.
+def _controller_alone(fmu_dir: Path, controller: str = "python") -> SystemConfig:
+    """The controller FMU (``controller``: a key of CONTROLLER_FMUS) on a held measured state: test
+    2's start posture at rest, no torque, no echo.
 
     The supervisor is off: it watches a robot follow the plan, and this state never moves."""
     import tomllib
 
     from cosim.core.system import system_from_dict
-    from cosim.paper.scenarios import start_posture_rad
+    from cosim.paper.scenarios import CONTROLLER_FMUS, start_posture_rad
     from plant_models.params import MOTOR_NAMES, TORQUE_NAMES
 
     doc = tomllib.loads((_SYSTEMS / "test2.toml").read_text())
     held = {f"theta_{m}": [v, v] for m, v in zip(MOTOR_NAMES, start_posture_rad())}
     held.update({f"theta_dot_{m}": [0.0, 0.0] for m in MOTOR_NAMES})
     held.update({f"tau_{name}": [0.0, 0.0] for name in TORQUE_NAMES})
-    controller = dict(doc["components"]["controller"])
-    controller["parameters"] = dict(controller["parameters"], supervisor=0)
+    component = dict(doc["components"]["controller"])
+    component["parameters"] = dict(component["parameters"], supervisor=0)
+    component["fmu"] = CONTROLLER_FMUS[controller]
     doc = {"experiment": {"stop_time_s": 1.0, "order": ["measured", "controller"]},
            "components": {"measured": {"time_s": [0.0, 1.0], "values": held, "interpolation": "hold"},
-                          "controller": controller},
+                          "controller": component},
            "connections": [["measured.*", "controller.*"]]}
     return system_from_dict(doc, path=_SYSTEMS / "controller_alone.toml", fmu_dir=fmu_dir)
 
 
-def _loop(coupling: str, exchange_after_init: bool = False) -> Callable[[Path], SystemConfig]:
+def _loop(coupling: str, exchange_after_init: bool = False,
+          controller: str = "python") -> Callable[[Path], SystemConfig]:
     def make(fmu_dir: Path) -> SystemConfig:
         import dataclasses
 
         from cosim.core.system import load_system
+        from cosim.paper.scenarios import CONTROLLER_FMUS
 
-        system = load_system(_SYSTEMS / "test2.toml", stop_time_s=5.0, fmu_dir=fmu_dir, coupling=coupling)
+        system = load_system(_SYSTEMS / "test2.toml", stop_time_s=5.0, fmu_dir=fmu_dir, coupling=coupling,
+                             fmus={"controller": CONTROLLER_FMUS[controller]})
         if exchange_after_init:
             system = dataclasses.replace(system, experiment=dataclasses.replace(
                 system.experiment, exchange_after_init=True))
@@ -303,7 +318,11 @@ def cases(robot_port: int | None = None) -> list[Case]:
              Case(name="controller", system=_controller_alone),
              Case(name="loop-gauss-seidel", system=_loop("gauss-seidel")),
              Case(name="loop-jacobi", system=_loop("jacobi")),
-             Case(name="loop-jacobi-exchanged", system=_loop("jacobi", exchange_after_init=True))]
+             Case(name="loop-jacobi-exchanged", system=_loop("jacobi", exchange_after_init=True)),
+             # The native controller: alone with no Python in the host's environment, and in the loop.
+             Case(name="controller-native", system=functools.partial(_controller_alone, controller="native"),
+                  without_python=True),
+             Case(name="loop-native", system=_loop("gauss-seidel", controller="native"))]
     if robot_port is not None:
         found.append(Case(name="hil", system=_hil_alone(robot_port), noisy=(), only=HIL_STATE_COLUMNS,
                           needs_robot=True))
@@ -360,7 +379,8 @@ def check_c_host(fmu_dir: Path, work_dir: Path | None = None, *, with_hil: bool 
                 continue
             try:
                 result = run_case(case.name, case.system(Path(fmu_dir)), root / case.name, exe=exe,
-                                  noisy=case.noisy, only=case.only, repeat=repeat)
+                                  noisy=case.noisy, only=case.only, repeat=repeat,
+                                  without_python=case.without_python)
             except CosimError as exc:  # the master's run failed: the case fails, the others still run
                 result = CaseResult(name=case.name, returncode=-1, max_diff=math.inf, rows=0,
                                     problems=(f"{type(exc).__name__}: {exc}",))
