@@ -37,6 +37,8 @@ def _rows(path: Path) -> list[dict[str, str]]:
 
 def test_every_fmu_carries_our_native_library_not_pythonfmus(project_fmus):
     for fmu in sorted(project_fmus.glob("*.fmu")):
+        if fmu.stem == "TendonMpcNative":  # no Python at all: tests/native/test_native_fmu.py
+            continue
         with zipfile.ZipFile(fmu) as zf:
             manifest = json.loads(zf.read("resources/bundle.json"))
             binary = zf.read(f"binaries/linux64/{fmu.stem}.so")
@@ -44,10 +46,14 @@ def test_every_fmu_carries_our_native_library_not_pythonfmus(project_fmus):
         assert b"pythonfmu::PyState" not in binary  # pythonfmu's library has this class; ours none
 
 
-@pytest.mark.parametrize("name", ["plant", "controller", "loop-gauss-seidel", "loop-jacobi", "loop-jacobi-exchanged"])
+@pytest.mark.parametrize("name", ["plant", "controller", "loop-gauss-seidel", "loop-jacobi", "loop-jacobi-exchanged",
+                                  "controller-native", "loop-native"])
 def test_the_c_host_agrees_with_the_fmpy_master_and_exits_0(name, project_fmus, tmp_path):
     case = _case(name)
-    result = run_case(name, case.system(project_fmus), tmp_path, noisy=case.noisy, only=case.only, repeat=2)
+    if "native" in name and not (project_fmus / "TendonMpcNative.fmu").is_file():
+        pytest.skip("no C compiler: TendonMpcNative.fmu is not built here")
+    result = run_case(name, case.system(project_fmus), tmp_path, noisy=case.noisy, only=case.only, repeat=2,
+                      without_python=case.without_python)
     assert result.passed, result.problems
     assert result.clean_exits == 2 and result.max_diff <= 1e-9
     rows = _rows(tmp_path / "host" / "outputs.csv")
