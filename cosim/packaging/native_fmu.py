@@ -34,8 +34,11 @@ NATIVE_DIR = REPO_ROOT / "fmu_controller" / "native"
 MODEL_FILE = REPO_ROOT / "fmu_controller" / "data" / "torque_ann.npz"
 C_SOURCES_DIR = REPO_ROOT / "fmu_controller" / "c_sources"  # the torque networks' C nm_torque.c includes
 #: Every part; our C also -Wall -Werror, DAQP's with its own flags and no warnings.
-C_FLAGS = ("-std=c99", "-D_POSIX_C_SOURCE=200809L", "-O2", "-fPIC", "-fvisibility=hidden")
-STRICT_FLAGS = ("-Wall", "-Werror")
+#: -O3 vectorises element-wise loops only: without -ffast-math GCC reorders no sum, so the numbers
+#: are -O2's (the agreement test holds either way); -std=c99 (not gnu99) keeps multiply-adds unfused.
+C_FLAGS = ("-std=c99", "-D_POSIX_C_SOURCE=200809L", "-O3", "-fPIC", "-fvisibility=hidden")
+#: Messages are cut at their buffer's end on purpose (snprintf): -O3's truncation warning is no error.
+STRICT_FLAGS = ("-Wall", "-Werror", "-Wno-format-truncation")
 #: The shared libraries the binary may need: what every Linux host has.
 ALLOWED_LIBRARIES = ("linux-vdso.so", "linux-gate.so", "libc.so", "libm.so", "ld-linux")
 COMPILE_TIMEOUT_S = 600.0
