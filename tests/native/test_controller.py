@@ -439,8 +439,14 @@ def test_robot_past_the_stream_end(pairs):
             return labels[-8], PLAN_POINTS + 3
         return labels[-1], 0
 
-    run_loop(pair, 100, echo=echo, seed=21)
+    def trailing(k, theta, v):  # a servo lagging its braking target by two ticks: still there
+        if k == 70:
+            v[0] += 2.0 * pair.py.brake_decel * pair.py.config.dt_s
+        return theta, v, True
+
+    run_loop(pair, 100, echo=echo, measure=trailing, seed=21)
     assert any(r.cmd_step > k for k, r in enumerate(pair.results))
+    assert pair.results[-1].fault == 0, pair.results[-1].fault_reason
 
 
 def test_stops_from_an_old_stream(pairs):
@@ -566,6 +572,20 @@ def test_solver_failures(pairs):
     run_loop(pair, 120, measure=poisoned, seed=20)
     assert {MpcStatus.FALLBACK_SHIFTED, MpcStatus.FALLBACK_STOP} <= pair.statuses
     assert pair.results[0].status == MpcStatus.FALLBACK_STOP and pair.results[-1].status == MpcStatus.OK
+
+    # torque bounds the plan must soften (slacks > 0), so that the shifted plans carry them on
+    pair = pairs(MpcConfig(tau_max_mnm=0.3))
+
+    def early(k, theta, v):  # while the start's torque is still above the bound
+        if k == 10:
+            pair.poison()
+        if k == 14:
+            pair.poison(None)
+        return theta, v, True
+
+    run_loop(pair, 60, measure=early, seed=24)
+    assert MpcStatus.FALLBACK_SHIFTED in pair.statuses
+    assert max(r.slack_max_mnm for r in pair.results if r.status == MpcStatus.FALLBACK_SHIFTED) > 0.0
 
 
 def test_unknown_horizon_is_refused(lib):
