@@ -11,6 +11,7 @@
 
 #include "nm_controller_impl.h"
 
+/* time.perf_counter's part in mpc.py: a clock that never jumps (the step's timings and budget). */
 double nm_now_s(void) {
   struct timespec ts;
   clock_gettime(CLOCK_MONOTONIC, &ts);
@@ -41,9 +42,7 @@ static void controller_reset(nm_controller *c) {
   c->shifted_fallbacks = 0;
   c->inc_count = c->inc_head = 0;
   c->sent_count = c->sent_head = 0;
-  c->has_first_anchor = 0;
   c->first_xi = c->xi;
-  c->next_step = 0;
   c->has_last_label = 0;
   c->has_robot_stream = 0;
   c->plans_sent = 0;
@@ -134,6 +133,7 @@ nm_controller *nm_controller_create(const nm_config *cfg, const nm_torque_model 
   return c;
 }
 
+/* What nm_controller_create made (the config and the model are the caller's). */
 void nm_controller_free(nm_controller *c) {
   if (c == NULL) return;
   if (c->qp) nm_qp_free(c->qp);
@@ -144,6 +144,7 @@ void nm_controller_free(nm_controller *c) {
   free(c);
 }
 
+/* MpcController.bounds and .brake_decel (the FMU layer's held command and brake_decel output). */
 const nm_bounds *nm_controller_bounds(const nm_controller *c) { return &c->bounds; }
 double nm_controller_brake_decel(const nm_controller *c) { return c->brake_decel; }
 
@@ -193,7 +194,6 @@ void nmc_finish(nm_controller *c, const nm_plan *plan, const nm_command *command
     c->has_last_label = 1;
     c->last_label = label;
     if (!c->has_last_command) {
-      c->has_first_anchor = 1;
       memcpy(c->first_anchor, anchor_theta, sizeof c->first_anchor);
       c->first_xi = c->xi;
     }

@@ -65,8 +65,7 @@ struct nm_controller {
   int inc_count, inc_head;                                        /* head: the oldest */
   nm_sent_plan sent[NM_PLAN_STORE];      /* _sent, a ring in insertion order */
   int sent_count, sent_head;
-  int has_first_anchor; double first_anchor[NM]; double first_xi;
-  long next_step;
+  double first_anchor[NM]; double first_xi;   /* set with the first command sent */
   int has_last_label; long last_label;
   int has_robot_stream; long robot_ks, robot_j; nm_sent_plan robot_plan;   /* _robot_stream */
   long plans_sent;
@@ -75,7 +74,6 @@ struct nm_controller {
   nm_plan scratch_plan;
   double warm_z[12 * NM_MAX_N], warm_lx[12 * NM_MAX_N], warm_la[26 * NM_MAX_N];
   char solver_return[NM_RETURN_LEN];
-  char fault_reason[NM_ERR_LEN];
 };
 
 /* numpy's minimum/maximum: NaN in either argument gives NaN (C's fmin/fmax drop it). */

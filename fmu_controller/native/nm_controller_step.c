@@ -120,6 +120,7 @@ static int checked_plan(nm_controller *c, const nm_qp_solution *sol, const doubl
   return 1;
 }
 
+/* The solve time budget as mpc.py reads it: math.inf for None (nm_config: <= 0). */
 static double budget_of(const nm_config *cfg) {
   return cfg->solve_time_budget_s > 0.0 ? cfg->solve_time_budget_s : INFINITY;
 }
@@ -184,12 +185,12 @@ static int judged(nm_controller *c, solve_out *r, double solve_s, const double t
   return status;
 }
 
-/* MpcController.step (with the FMU's inputs: the echo is always given, tau_meas always watched). */
+/* MpcController.step with what TendonMpc.do_step passes: step_index, the echo and tau_meas are
+ * always given (the echo is read only with measurement_delay_steps = ECHO_DELAY). */
 void nm_controller_step(nm_controller *c, const nm_step_input *in, nm_step_result *out) {
   const double t_start = nm_now_s();
   const nm_config *cfg = c->cfg;
-  const long k = in->step_index;
-  c->next_step = k + 1;
+  const long k = in->step_index;   /* the FMU always gives step_index: no count of its own */
   const int valid = in->state_valid && nm_all_finite(in->theta, NM) && nm_all_finite(in->theta_dot, NM);
   /* a fixed delay is for a plant slot that echoes nothing: its echo inputs are not read */
   nm_echo echo = {0, 0, 0};
