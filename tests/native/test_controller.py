@@ -375,29 +375,29 @@ def test_lock_step_loop(pairs):
     assert pair.results[-1].xi > 0.03  # the tip moved along the path
 
 
+def mixed_echo(k, labels):
+    """Lock-step, then 25 steps each: an echo 1-3 plans old naming that plan's point 0 (d > 0),
+    the same delay naming the point the robot reached on it (d = 0), an echo held for 4 steps
+    at a time (stalled), and the robot ahead of the controller along the last plan (d < 0)."""
+    if not labels:
+        return -1, 0
+    phase = (k // 25) % 6
+    back = 1 + k % 3
+    i = max(len(labels) - 1 - back, 0)
+    if phase == 1:
+        return labels[i], 0
+    if phase == 2:
+        return labels[i], len(labels) - 1 - i
+    if phase == 3:
+        return labels[max(len(labels) - 1 - k % 4, 0)], 0
+    if phase == 4:
+        return labels[-1], 1 + k % 2
+    return labels[-1], 0
+
+
 def test_delayed_stalled_and_ahead_echoes(pairs):
     pair = pairs()
-
-    def echo(k, labels):
-        if not labels:
-            return -1, 0
-        phase = (k // 25) % 6
-        if phase == 0:
-            return labels[-1], 0
-        if phase == 1:  # an echo 1-3 plans old, naming that plan's point 0 (d > 0)
-            back = 1 + k % 3
-            return labels[max(len(labels) - 1 - back, 0)], 0
-        if phase == 2:  # the same delay naming the point the robot reached on that plan (d = 0)
-            back = 1 + k % 3
-            i = max(len(labels) - 1 - back, 0)
-            return labels[i], len(labels) - 1 - i
-        if phase == 3:  # stalled: the echo held for 4 steps at a time
-            return labels[max(len(labels) - 1 - k % 4, 0)], 0
-        if phase == 4:  # the robot ahead of the controller along the last plan (d < 0)
-            return labels[-1], 1 + k % 2
-        return labels[-1], 0
-
-    run_loop(pair, 300, echo=echo, seed=1)
+    run_loop(pair, 300, echo=mixed_echo, seed=1)
     assert pair.results[-1].fault == 0, pair.results[-1].fault_reason
 
 
@@ -536,8 +536,8 @@ def test_fixed_delay_and_measured_velocity(pairs):
         pair = pairs(MpcConfig(measurement_delay_steps=delay, velocity_anchor=anchor))
         run_loop(pair, 120, measure=measure, seed=7 + delay)
         assert MpcStatus.INPUT_INVALID in pair.statuses
-    pair = pairs(MpcConfig(velocity_anchor="measured"))
-    run_loop(pair, 120, seed=11)
+    pair = pairs(MpcConfig(velocity_anchor="measured"))  # the handover's velocity rules too
+    run_loop(pair, 150, echo=mixed_echo, seed=11)
 
 
 def test_gauss_newton_iterations(pairs):
