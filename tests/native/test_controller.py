@@ -375,6 +375,14 @@ def test_lock_step_loop(pairs):
     assert pair.results[-1].xi > 0.03  # the tip moved along the path
 
 
+def test_thirty_second_loop(pairs):
+    """The whole path period (30 s, 3000 steps) in lock-step: the numbers stay within 1e-9."""
+    pair = pairs()
+    run_loop(pair, 3000, seed=40)
+    assert pair.results[-1].fault == 0, pair.results[-1].fault_reason
+    assert pair.results[-1].xi > 0.4
+
+
 def mixed_echo(k, labels):
     """Lock-step, then 25 steps each: an echo 1-3 plans old naming that plan's point 0 (d > 0),
     the same delay naming the point the robot reached on it (d = 0), an echo held for 4 steps
