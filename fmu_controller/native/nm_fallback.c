@@ -62,8 +62,8 @@ int nmc_fallback(nm_controller *c, const double theta0[NM], const double v0[NM],
   const int n = c->n;
   const nm_plan *prev = &c->plan;
   if (c->has_plan && c->shifted_fallbacks < n - 1) {
-    double gap = 0.0;   /* np.max(np.abs(.)): NaN propagates, and then the test below fails */
-    for (int i = 0; i < NM; i++) gap = i == 0 ? fabs(theta_m[0] - prev->theta[0]) : nm_np_max(gap, fabs(theta_m[i] - prev->theta[i]));
+    double gap = fabs(theta_m[0] - prev->theta[0]);   /* np.max: a NaN propagates, and fails the test below */
+    for (int i = 1; i < NM; i++) gap = nm_np_max(gap, fabs(theta_m[i] - prev->theta[i]));
     if (gap <= c->cfg->fallback_tol_rad) {
       double a[NM_MAX_N * NM], s[NM_MAX_N], sigma[NM_MAX_N * NT];
       memcpy(a, prev->a + NM, sizeof(double) * (n - 1) * NM);

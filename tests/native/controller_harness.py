@@ -297,10 +297,11 @@ class Pair:
             c_vec = self.vector(name)
             assert c_vec.shape == py_vec.shape, (name, c_vec.shape, py_vec.shape)
             for piece, sl in layout.items():
-                diff = np.abs(c_vec[sl] - py_vec[sl])
-                bad = ~(np.isclose(c_vec[sl], py_vec[sl], rtol=0.0, atol=0.0) | (np.isnan(c_vec[sl]) & np.isnan(py_vec[sl])))
+                c_piece, py_piece = c_vec[sl], py_vec[sl]
+                bad = ~((c_piece == py_piece) | (np.isnan(c_piece) & np.isnan(py_piece)))
                 if bad.any():
-                    self.vector_diffs[piece] = max(self.vector_diffs.get(piece, 0.0), float(np.nanmax(diff)))
+                    diff = float(np.nanmax(np.abs(c_piece - py_piece)))
+                    self.vector_diffs[piece] = max(self.vector_diffs.get(piece, 0.0), diff)
 
 
 def run_loop(pair: Pair, steps: int, *, echo=None, measure=None, seed=0):
@@ -315,7 +316,8 @@ def run_loop(pair: Pair, steps: int, *, echo=None, measure=None, seed=0):
         ks, j = echo(k, labels) if echo is not None else ((labels[-1], 0) if labels else (-1, 0))
         if ks in streams and 0 <= j < PLAN_POINTS:
             points, speeds = streams[ks]
-            before = points[j - 1] if j else (streams[labels[labels.index(ks) - 1]][0][0] if labels.index(ks) else start)
+            at = labels.index(ks)
+            before = points[j - 1] if j else (streams[labels[at - 1]][0][0] if at else start)
             theta = points[j] - 0.05 * (points[j] - before) + rng.normal(0.0, 1e-6, NM)
             v = 0.9 * speeds[j] + rng.normal(0.0, 1e-5, NM)
         elif ks in streams and j >= PLAN_POINTS:  # past the stream's end: braked as the contract says
