@@ -35,6 +35,8 @@ NM, NT = 5, 6
 #: The flags the generated code is compiled with (tests/native/test_generated.py).
 GEN_FLAGS = ("-O1", "-fno-tree-dominator-opts", "-fno-tree-fre", "-fno-tree-pre")
 TOL = 1e-9
+#: Horizons the library is built for: the default, and one longer than the stream (PLAN_POINTS).
+HORIZONS = (10, 20)
 #: What the native solve path adds to a failed DAQP's return status (nm_qp).
 NO_RESCUE = "no qpOASES in the native controller"
 D = ctypes.c_double
@@ -111,7 +113,7 @@ def _global(lib_path: Path) -> ctypes.CDLL:
 
 
 def build_controller_library(out: Path) -> ctypes.CDLL:
-    """The step's modules, DAQP and the generated code of N = 10 compiled into ``out``, loaded
+    """The step's modules, DAQP and the generated code of HORIZONS compiled into ``out``, loaded
     with the argument types set (skips without a compiler or with a module not written yet)."""
     compiler()
     missing = [m for m in STEP_MODULES if not any(p.stem.startswith(m) for p in step_sources())]
@@ -126,7 +128,7 @@ def build_controller_library(out: Path) -> ctypes.CDLL:
     build_library(out, list(daqp.c_files), name="daqp", include=list(daqp.include_dirs),
                   flags=DAQP_FLAGS)
     keep = [_global(out / "libdaqp.so")]
-    build_library(out, write_horizon_sources(out / "gen", (10,)), name="gen", flags=GEN_FLAGS)
+    build_library(out, write_horizon_sources(out / "gen", HORIZONS), name="gen", flags=GEN_FLAGS)
     keep.append(_global(out / "libgen.so"))
     from fmu_controller.native_kinematics_constants import HEADER_NAME, header_text
 

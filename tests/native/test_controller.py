@@ -240,6 +240,13 @@ def test_fixed_delay_and_measured_velocity(pairs):
     run_loop(pair, 150, echo=mixed_echo, seed=11)
 
 
+def test_horizon_longer_than_the_stream(pairs):
+    """N = 20 > PLAN_POINTS: the stream is the plan's first points alone, nothing coasts."""
+    pair = pairs(MpcConfig(horizon=20))
+    run_loop(pair, 100, echo=mixed_echo, seed=25)
+    assert MpcStatus.OK in pair.statuses
+
+
 def test_gauss_newton_iterations(pairs):
     pair = pairs(MpcConfig(rti_iterations=3))
     run_loop(pair, 150, seed=12)
