@@ -295,6 +295,19 @@ def test_solver_failures(pairs):
     assert max(r.slack_max_mnm for r in pair.results if r.status == MpcStatus.FALLBACK_SHIFTED) > 0.0
 
 
+def test_controllers_side_by_side_keep_their_own_state(pairs):
+    """Two native controllers in one process, stepped in turn: neither sees the other's state."""
+    a, b = pairs(), pairs(MpcConfig(velocity_anchor="measured"))
+    state = {id(p): (p.table[0].copy(), np.zeros(NM), -1) for p in (a, b)}
+    for k in range(80):
+        for p, lag in ((a, 0.05), (b, 0.2)):
+            theta, v, label = state[id(p)]
+            r = p.step(k, theta, v, np.zeros(NT), applied_step=label, applied_point=0)
+            cmd = r.command.theta_rad
+            state[id(p)] = (cmd - lag * (cmd - theta), 0.8 * r.command.theta_dot_rad_s, r.cmd_step)
+    assert not np.array_equal(a.results[-1].command.theta_rad, b.results[-1].command.theta_rad)
+
+
 def test_unknown_horizon_is_refused(lib):
     config = MpcConfig(horizon=7)
     cfg = native_config(config, SupervisorConfig(), np.zeros((2, NM)))
