@@ -54,8 +54,12 @@ static void controller_reset(nm_controller *c) {
 nm_controller *nm_controller_create(const nm_config *cfg, const nm_torque_model *model, char *err, size_t err_len) {
   const int n = cfg->horizon;
   const nm_horizon *h = n >= 1 && n <= NM_MAX_N ? nm_horizon_find(n) : NULL;
-  if (h == NULL) {
-    snprintf(err, err_len, "horizon: expected a horizon this FMU was built for (at most %d), got %d", NM_MAX_N, n);
+  if (h == NULL) {   /* named with the horizons there are, so the message says what to choose */
+    char built[128] = "";
+    size_t used = 0;
+    for (int i = 0; i < nm_horizon_count && used < sizeof built; i++)
+      used += (size_t)snprintf(built + used, sizeof built - used, "%s%d", i ? ", " : "", nm_horizon_list[i]);
+    snprintf(err, err_len, "horizon: expected one of the horizons this FMU was built for (%s), got %d", built, n);
     return NULL;
   }
   if (cfg->posture_points < 2 || cfg->posture == NULL) {

@@ -314,7 +314,7 @@ def test_unknown_horizon_is_refused(lib):
     model = NmTorqueModel()
     err = ctypes.create_string_buffer(512)
     assert not lib.nm_controller_create(ctypes.byref(cfg), ctypes.byref(model), err, 512)
-    assert b"horizon" in err.value and b"7" in err.value
+    assert err.value.decode() == "horizon: expected one of the horizons this FMU was built for (10, 20), got 7"
 
 
 def test_first_step_vectors(pairs):
