@@ -189,6 +189,9 @@ void nm_qp_solve(nm_qp *qp, const double *p, const double *lam_x0, const double 
   double t_sol = nm_now_s();
   (void)rc;  /* casadi's generated code has no failing path: it always returns 0 */
   nm_qp_solve_dense(qp, lam_x0, lam_a0, sol);
+#ifdef NM_FAULT_INJECTION
+  nm_qp_fault_injection(sol);  /* test builds only: a solver that fails or lies (tests/native) */
+#endif
   if (!sol->success) {
     size_t len = strlen(sol->status);
     const char *tail = "; no qpOASES in the native controller";

@@ -45,5 +45,10 @@ void nm_qp_assemble(nm_qp *qp);
 void nm_qp_kept_hard_rows(nm_qp *qp);
 /* DaqpQp.solve_dense on the assembled QP (nm_qp_daqp.c). */
 void nm_qp_solve_dense(nm_qp *qp, const double *lam_x0, const double *lam_a0, nm_qp_solution *sol);
+#ifdef NM_FAULT_INJECTION
+/* Test builds only (-DNM_FAULT_INJECTION, tests/native/fault_injection.c): may corrupt the answer
+ * of a solve, as the reliability suite's faulty backends do; the shipped FMU has no such hook. */
+void nm_qp_fault_injection(nm_qp_solution *sol);
+#endif
 
 #endif

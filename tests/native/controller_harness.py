@@ -112,9 +112,11 @@ def _global(lib_path: Path) -> ctypes.CDLL:
     return ctypes.CDLL(str(lib_path), mode=ctypes.RTLD_GLOBAL)
 
 
-def build_controller_library(out: Path) -> ctypes.CDLL:
+def build_controller_library(out: Path, *, extra_sources: tuple[Path, ...] = (),
+                             defines: tuple[str, ...] = ()) -> ctypes.CDLL:
     """The step's modules, DAQP and the generated code of HORIZONS compiled into ``out``, loaded
-    with the argument types set (skips without a compiler or with a module not written yet)."""
+    with the argument types set (skips without a compiler or with a module not written yet).
+    ``extra_sources`` and ``defines`` go into the step's library (the fault injection's)."""
     compiler()
     missing = [m for m in STEP_MODULES if not any(p.stem.startswith(m) for p in step_sources())]
     if missing:
@@ -133,8 +135,8 @@ def build_controller_library(out: Path) -> ctypes.CDLL:
     from fmu_controller.native_kinematics_constants import HEADER_NAME, header_text
 
     (out / "gen" / HEADER_NAME).write_text(header_text())
-    lib = build_library(out, [*step_sources(), PROBE], name="controller",
-                        include=[out / "gen", C_SOURCES, *daqp.include_dirs])
+    lib = build_library(out, [*step_sources(), PROBE, *extra_sources], name="controller",
+                        include=[out / "gen", C_SOURCES, *daqp.include_dirs], flags=("-O2", *defines))
     lib._keep = keep
     lib.nm_controller_create.restype = ctypes.c_void_p
     lib.nm_controller_create.argtypes = [ctypes.POINTER(NmConfig), ctypes.POINTER(NmTorqueModel), ctypes.c_char_p,
@@ -340,3 +342,59 @@ def run_loop(pair: Pair, steps: int, *, echo=None, measure=None, seed=0):
             labels.append(r.cmd_step)
             streams[r.cmd_step] = (r.stream_theta_rad.copy(), r.stream_theta_dot_rad_s.copy())
     return labels
+
+
+class NativeController:
+    """The native controller of ``config`` alone, with the part of MpcController's interface the
+    reliability tests use: ``step(theta, theta_dot)`` (lock-step: each measurement answers the last
+    command, as the echo says), ``reset()``, ``xi``, ``config``, ``bounds``, ``n``. A step's result
+    has ``command`` (theta_rad, theta_dot_rad_s, theta_ddot_rad_s2), ``status``, ``xi``, ``s0``,
+    ``solver_success``, ``solver_return``, ``timings`` (linearization_s, solver_s, total_s)."""
+
+    def __init__(self, lib, config: MpcConfig, supervisor: SupervisorConfig = SupervisorConfig()):
+        self.lib, self.config, self.supervisor = lib, config, supervisor
+        self.bounds = safety.MotionBounds.from_config(config)
+        self.n = config.horizon
+        posture = mpc_build.configured_posture_table(config) if config.posture_weight > 0.0 else np.zeros((2, NM))
+        self.cfg = native_config(config, supervisor, posture)
+        self.model = NmTorqueModel()
+        err = ctypes.create_string_buffer(1024)
+        lib.nm_torque_load(str(MODEL_FILE).encode(), ctypes.byref(self.model), err, 1024)
+        assert self.model.w and not err.value, err.value
+        self.c = None
+        self.reset()
+
+    def reset(self) -> None:
+        if self.c is not None:
+            self.lib.nm_controller_free(self.c)
+        err = ctypes.create_string_buffer(1024)
+        self.c = self.lib.nm_controller_create(ctypes.byref(self.cfg), ctypes.byref(self.model), err, 1024)
+        assert self.c, err.value
+        self.k, self.last_step, self.xi = 0, -1, 0.0
+
+    def close(self) -> None:
+        self.lib.nm_controller_free(self.c)
+        self.lib.nm_torque_free(ctypes.byref(self.model))
+
+    def step(self, theta, theta_dot, tau=(0.0,) * NT):
+        from types import SimpleNamespace
+
+        inp = NmStepInput()
+        _fill(inp.theta, theta)
+        _fill(inp.theta_dot, theta_dot)
+        _fill(inp.tau, tau)
+        inp.state_valid, inp.applied_step, inp.applied_point, inp.step_index = 1, self.last_step, 0, self.k
+        out = NmStepResult()
+        self.lib.nm_controller_step(self.c, ctypes.byref(inp), ctypes.byref(out))
+        self.k += 1
+        if out.command_valid:
+            self.last_step = out.cmd_step
+        self.xi = out.xi
+        c = out.command
+        command = SimpleNamespace(theta_rad=np.array(c.theta[:]), theta_dot_rad_s=np.array(c.theta_dot[:]),
+                                  theta_ddot_rad_s2=np.array(c.theta_ddot[:]))
+        return SimpleNamespace(command=command, status=MpcStatus(out.status), xi=out.xi, s0=out.s0,
+                               solver_success=out.status <= MpcStatus.BOUND_REPAIRED,
+                               solver_return=(out.solver_return or b"").decode(),
+                               timings=SimpleNamespace(linearization_s=out.linearization_s, solver_s=out.solver_s,
+                                                       total_s=out.total_s))

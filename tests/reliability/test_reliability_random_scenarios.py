@@ -1,7 +1,8 @@
 """Randomized closed loops (seeded): random bounds, weights, paths and plant perturbations.
 
 CONTROLLERS random controller set-ups, each with PLANTS_PER_CONTROLLER random plants, run
-STEPS steps in-process (MpcController + TendonPlant, as the FMUs would run them). Drawn:
+STEPS steps in-process (MpcController + TendonPlant, as the FMUs would run them; and the native
+controller on the same draws, tests/native/controller_harness.py). Drawn:
 
 - bounds: |theta_dot| <= 2..100 rad/s, |theta_ddot| <= 2..100 rad/s², |tau| <= 0.3..2 mN·m,
   position bounds 50-100 % of the paper's (each side of each motor drawn alone), always
@@ -134,13 +135,28 @@ def _run_case(ctl: MpcController, theta0: np.ndarray, plant_params: dict) -> dic
     return dict(err_max_m=err_max, xi_end=ctl.xi, statuses=statuses)
 
 
-def test_random_bounds_weights_paths_and_plants_never_break_the_hard_bounds(tmp_path):
+@pytest.fixture(scope="module")
+def native_lib(tmp_path_factory):
+    from tests.native.controller_harness import build_controller_library
+
+    return build_controller_library(tmp_path_factory.mktemp("native_random"))
+
+
+@pytest.mark.parametrize("controller", ["python", "native"])
+def test_random_bounds_weights_paths_and_plants_never_break_the_hard_bounds(tmp_path, controller, request):
+    """Once with the Python controller, once with the native one on the same draws."""
     model = TorqueModel.load(Path(fmu_controller.__file__).with_name("data") / "torque_ann.npz")
+    if controller == "native":
+        from tests.native.controller_harness import NativeController
+
+        lib = request.getfixturevalue("native_lib")
     rng = np.random.default_rng(SEED)
     started = time.perf_counter()
     cases = []
     for i in range(CONTROLLERS):
         ctl, theta0, drawn = _draw_controller(rng, model)
+        if controller == "native":
+            ctl = NativeController(lib, ctl.config)
         for j in range(PLANTS_PER_CONTROLLER):
             plant_params = _draw_plant(rng)
             outcome = _run_case(ctl, theta0, plant_params)
@@ -154,7 +170,7 @@ def test_random_bounds_weights_paths_and_plants_never_break_the_hard_bounds(tmp_
     solved_share = float(np.mean(np.isin(statuses, SOLVED)))
     started = [c["xi_end"] > XI_STARTED for c in cases]
     summary = {
-        "seed": SEED, "cases": len(cases), "steps_per_case": STEPS, "wall_time_s": round(wall_s, 2),
+        "controller": controller, "seed": SEED, "cases": len(cases), "steps_per_case": STEPS, "wall_time_s": round(wall_s, 2),
         "worst_tracking_error_mm": 1e3 * worst["err_max_m"],
         "median_case_max_error_mm": 1e3 * float(np.median(errors)),
         "p90_case_max_error_mm": 1e3 * float(np.quantile(errors, 0.9)),
@@ -166,7 +182,7 @@ def test_random_bounds_weights_paths_and_plants_never_break_the_hard_bounds(tmp_
         "xi_end_min_started": min((c["xi_end"] for c, ok in zip(cases, started) if ok), default=None),
         "worst_case": {k: v for k, v in worst.items() if k != "statuses"},
     }
-    path = tmp_path / "random_scenarios.json"
+    path = tmp_path / f"random_scenarios_{controller}.json"
     path.write_text(json.dumps(summary, indent=2) + "\n")
     print(f"\nrandom scenarios ({path}):\n{json.dumps({k: v for k, v in summary.items() if k != 'worst_case'})}\n"
           f"worst case: {json.dumps(summary['worst_case'])}")
