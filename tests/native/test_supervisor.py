@@ -3,8 +3,7 @@ observe() calls (fresh, stale, older and absent echoes, unknown and unreachable 
 torque runs, stalled motors, motor gaps, tracking breaches, invalid measurements, resets), fault,
 fault_step and reason compared after every call.
 
-nm_tip_position comes from tests/native/stubs_h1.c, a port of kinematics.tip_position for this
-test (nm_kinematics.c is tested on its own)."""
+nm_tip_position is nm_kinematics.c's (tested on its own against plant_models.kinematics)."""
 
 from __future__ import annotations
 
@@ -58,7 +57,10 @@ def lib(tmp_path_factory):
     sizes = out / "sizes.c"  # the struct sizes C sees, to check the ctypes mirrors above against
     sizes.write_text('#include "nm_types.h"\nsize_t sizeof_supervisor(void) { return sizeof(nm_supervisor); }\n'
                      'size_t sizeof_plan_point(void) { return sizeof(nm_plan_point); }\n')
-    lib = build_library(out, ["nm_supervisor.c", "nm_path.c", "nm_safety.c", HERE / "stubs_h1.c", sizes])
+    from fmu_controller.native_kinematics_constants import HEADER_NAME, header_text
+
+    (out / HEADER_NAME).write_text(header_text())
+    lib = build_library(out, ["nm_supervisor.c", "nm_path.c", "nm_safety.c", "nm_kinematics.c", sizes], include=[out])
     for name, mirror in (("sizeof_supervisor", Sup), ("sizeof_plan_point", Point)):
         getattr(lib, name).restype = ctypes.c_size_t
         assert getattr(lib, name)() == ctypes.sizeof(mirror), name

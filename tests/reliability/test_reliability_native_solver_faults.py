@@ -13,13 +13,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fmu_controller import safety
 from fmu_controller.mpc_config import MpcConfig
 from fmu_controller.mpc_result import MpcStatus
-from plant_models import kinematics as K
-from plant_models.plant_params import PlantParams
-from plant_models.transmission import TendonPlant
 from tests.native.controller_harness import NativeController, build_controller_library
+# The same loop on the same plant as the Python controller's faults (it asserts every command
+# inside the hard bounds and viable; a non-finite one counts as outside).
+from tests.reliability.test_reliability_solver_faults import closed_loop
 
 pytestmark = pytest.mark.reliability
 
@@ -42,26 +41,6 @@ def lib(tmp_path_factory):
     return lib
 
 
-def closed_loop(ctl: NativeController, steps: int = STEPS):
-    """The native controller on the simulated plant (no noise), from rest at the IK posture of P_d(0)."""
-    cfg = ctl.config
-    theta0 = K.inverse_kinematics(K.path_point(0.0, cfg.path_radius_m, cfg.path_z_m, cfg.path_alpha_f_rad))
-    plant = TendonPlant(PlantParams(tau_noise_scale=0.0), theta0)
-    theta, theta_dot = plant.theta, plant.theta_dot
-    results, errors = [], []
-    for _ in range(steps):
-        r = ctl.step(theta, theta_dot)
-        c = r.command
-        assert np.all(np.isfinite(np.concatenate([c.theta_rad, c.theta_dot_rad_s, c.theta_ddot_rad_s2])))
-        assert safety.violation(ctl.bounds, c.theta_rad, c.theta_dot_rad_s, c.theta_ddot_rad_s2) <= 1e-9
-        out = plant.step(c.theta_rad, c.theta_dot_rad_s)
-        theta, theta_dot = out.theta.copy(), out.theta_dot.copy()
-        errors.append(np.linalg.norm(out.tip - K.path_point(r.xi, cfg.path_radius_m, cfg.path_z_m,
-                                                             cfg.path_alpha_f_rad)))
-        results.append(r)
-    return results, np.array(errors)
-
-
 def _inject(lib, ctl: NativeController, k: int, mode: str, delay_s: float = 0.0) -> None:
     lib.nm_test_inject(k, MODES[mode], delay_s, 12 * ctl.n)
 
@@ -70,10 +49,10 @@ def _inject(lib, ctl: NativeController, k: int, mode: str, delay_s: float = 0.0)
 def clean_loop(lib):
     ctl = NativeController(lib, CONFIG)
     _inject(lib, ctl, 0, "fail")
-    results, errors = closed_loop(ctl)
+    loop = closed_loop(ctl, STEPS)
     ctl.close()
-    assert all(r.status <= MpcStatus.BOUND_REPAIRED for r in results)
-    return results, errors
+    assert all(r.status <= MpcStatus.BOUND_REPAIRED for r in loop.results)
+    return loop.results, loop.errors_m
 
 
 @pytest.mark.parametrize("k", [2, 3, 7])
@@ -81,7 +60,8 @@ def clean_loop(lib):
 def test_a_solver_failing_every_kth_step_is_replaced_by_the_fallback(lib, clean_loop, mode, k):
     ctl = NativeController(lib, CONFIG)
     _inject(lib, ctl, k, mode)
-    results, errors = closed_loop(ctl)
+    loop = closed_loop(ctl, STEPS)
+    results, errors = loop.results, loop.errors_m
     ctl.close()
     assert lib.nm_test_calls() == STEPS and lib.nm_test_injected() == STEPS // k
     for step, r in enumerate(results, start=1):
@@ -99,7 +79,7 @@ def test_a_solver_failing_every_kth_step_is_replaced_by_the_fallback(lib, clean_
 def test_a_solver_failing_every_step_brakes_to_a_stop(lib):
     ctl = NativeController(lib, CONFIG)
     _inject(lib, ctl, 1, "fail")
-    results, _ = closed_loop(ctl, steps=2 * CONFIG.horizon)
+    results = closed_loop(ctl, steps=2 * CONFIG.horizon).results
     ctl.close()
     assert [r.status for r in results] == [MpcStatus.FALLBACK_STOP] * len(results)
     assert all(r.xi == 0.0 and r.s0 == 0.0 for r in results)
@@ -113,7 +93,7 @@ DELAY_S = 0.04
 def test_an_answer_over_the_time_budget_is_not_used(lib):
     ctl = NativeController(lib, MpcConfig(velocity_anchor="plan", solve_time_budget_s=BUDGET_S))
     _inject(lib, ctl, 4, "slow", DELAY_S)
-    results, _ = closed_loop(ctl)
+    results = closed_loop(ctl, STEPS).results
     ctl.close()
     assert lib.nm_test_injected() == STEPS // 4
     for step, r in enumerate(results, start=1):
