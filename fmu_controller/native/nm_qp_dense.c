@@ -97,18 +97,32 @@ void nm_qp_assemble(nm_qp *qp) {
    * (structurally zero left of stage k) adds exact zeros and is skipped. */
   double *H = qp->hess;
   for (a = 0; a < m * m; a++) H[a] = 0.0;
-  for (r = 0; r < 3 * n; r++) {
-    /* Stage k's row has its nonzeros in the a-columns of inputs 0..k and the s-columns 0..k
-     * (C_theta is lower triangular): the other products are exact zeros, left out. */
-    const double *row = R + (size_t)r * m;
-    const int stage = r / 3, a_end = NM * (stage + 1), s_end = na + stage + 1;
+  for (k = 0; k < n; k++) {
+    /* Stage k's three rows have their nonzeros in the a-columns of inputs 0..k and the
+     * s-columns 0..k (C_theta is lower triangular): the other products are exact zeros, left
+     * out. The three rows go together, each entry still adding row 3k, 3k + 1, 3k + 2 in that
+     * order, so H is read and written once per stage instead of once per row. */
+    const double *r0 = R + (size_t)(3 * k) * m, *r1 = r0 + m, *r2 = r1 + m;
+    const int a_end = NM * (k + 1), s_end = na + k + 1;
     for (a = 0; a < s_end; a = (a + 1 == a_end) ? na : a + 1) {
-      const double ra = row[a];
-      if (ra == 0.0) continue;
+      const double x0 = r0[a], x1 = r1[a], x2 = r2[a];
+      if (x0 == 0.0 && x1 == 0.0 && x2 == 0.0) continue;
       double *h_row = H + (size_t)a * m;
       if (a < a_end)
-        for (b = a; b < a_end; b++) h_row[b] += ra * row[b];
-      for (b = a < na ? na : a; b < s_end; b++) h_row[b] += ra * row[b];
+        for (b = a; b < a_end; b++) {
+          double h = h_row[b];
+          h += x0 * r0[b];
+          h += x1 * r1[b];
+          h += x2 * r2[b];
+          h_row[b] = h;
+        }
+      for (b = a < na ? na : a; b < s_end; b++) {
+        double h = h_row[b];
+        h += x0 * r0[b];
+        h += x1 * r1[b];
+        h += x2 * r2[b];
+        h_row[b] = h;
+      }
     }
   }
   for (a = 0; a < m; a++) {

@@ -48,6 +48,10 @@
 #undef FN
 
 #define NW_BUILT (NNET * NET_W + 1)   /* torque_networks_compiled.weight_count(H1, H2) */
+/* Room behind the weights for a call's state: the networks read (weights, state) as one vector,
+ * so the model's buffer is their input (no 22 KB copy per call). A model serves one controller
+ * (each FMU instance loads its own). */
+#define STATE_ROOM (2 * NM * NP > NX ? 2 * NM * NP : NX)
 
 static const char *const array_keys[] = {"w1", "b1", "w2", "b2", "w3", "b3", "input_mean", "input_std"};
 #define N_ARRAY_KEYS 8
@@ -194,7 +198,7 @@ int nm_torque_load(const char *path, nm_torque_model *model, char *err, size_t e
     refuse(err, err_len, path, msg);
     goto failed;
   }
-  w = malloc(NW_BUILT * sizeof *w);
+  w = malloc((NW_BUILT + STATE_ROOM) * sizeof *w);
   w1s = malloc((size_t)(H1 * NX) * sizeof *w1s);
   if (!w || !w1s) {
     free(w);
@@ -243,16 +247,14 @@ void nm_torque_free(nm_torque_model *model) {
 }
 
 /* CompiledTorqueNetworks.linearize: torque_linearization.c on (weights, theta, theta_dot); its
- * output (tau, then dtau/dx row by row, 6 x 10) split into M_p and M_v. The weights are copied
- * into a buffer on the stack with the state behind them (the function reads them as one vector),
- * so a model is never written while it is in use. */
+ * output (tau, then dtau/dx row by row, 6 x 10) split into M_p and M_v. The state is written
+ * behind the weights in the model's buffer (STATE_ROOM), which only this call then reads. */
 void nm_torque_linearize(const nm_torque_model *m, const double theta[NM], const double v[NM], double tau[NT],
                          double mp[NT * NM], double mv[NT * NM]) {
-  double q[NW_BUILT + NX], out[NNET + NNET * NX];
+  double *q = m->w, out[NNET + NNET * NX];
   const double *arg[1];
   double *res[1];
   int i, n;
-  memcpy(q, m->w, NW_BUILT * sizeof *q);
   for (i = 0; i < NM; ++i) {
     q[NW_BUILT + i] = theta[i];
     q[NW_BUILT + NM + i] = v[i];
@@ -271,11 +273,10 @@ void nm_torque_linearize(const nm_torque_model *m, const double theta[NM], const
 
 /* CompiledTorqueNetworks.evaluate_plan: torque_plan.c, NM_TORQUE_CHUNK points per call (see there). */
 void nm_torque_plan(const nm_torque_model *m, int n, const double *theta, const double *v, double *tau) {
-  double q[NW_BUILT + 2 * NM * NP], out[NP * NNET];
+  double *q = m->w, out[NP * NNET];  /* the state behind the weights, as nm_torque_linearize */
   const double *arg[1];
   double *res[1];
   int start, k, i, count;
-  memcpy(q, m->w, NW_BUILT * sizeof *q);
   arg[0] = q;
   res[0] = out;
   for (start = 0; start < n; start += NP) {

@@ -77,9 +77,11 @@ class Given(Loaded):
 
     def __init__(self, lib, model: TorqueModel):
         self.lib, self.ok, self.message = lib, False, ""
-        self._w = np.ascontiguousarray(weight_vector(model))
+        w = weight_vector(model)
+        # nm_torque.c writes a call's state behind the weights (its STATE_ROOM: 2 x 5 x 10 points)
+        self._w = np.concatenate([w, np.zeros(100)])
         h1, h2 = model.hidden
-        self.model = NmTorqueModel(h1=h1, h2=h2, nw=self._w.size, w=ptr(self._w), tau_max_mnm=model.tau_max_mnm)
+        self.model = NmTorqueModel(h1=h1, h2=h2, nw=w.size, w=ptr(self._w), tau_max_mnm=model.tau_max_mnm)
 
 
 def folded_bias_mask(h1: int, h2: int) -> np.ndarray:
