@@ -10,17 +10,21 @@
  * Modules (one .c each, in this directory):
  *   nm_safety.c      fmu_controller/safety.py              bounds, viable set V, shield, braking
  *   nm_path.c        plant_models/paths (trig, piecewise)  P_d(xi), dP_d/dxi
+ *   nm_path_file.c, nm_path_spline.c   paths/waypoint_file.py, polyline.py, spline.py (the file paths)
  *   nm_kinematics.c  plant_models/kinematics.py, paths/reach.py   tip position, IK, posture table
  *   nm_supervisor.c  fmu_controller/supervisor.py          the safety supervisor
- *   nm_torque.c      fmu_controller/torque_model.py, torque_networks_compiled.py, c_sources/
+ *   nm_torque.c, nm_npz.c   fmu_controller/torque_model.py, torque_networks_compiled.py, c_sources/
  *                                                          the .npz model and the six networks
- *   nm_qp.c          fmu_controller/qp_dense.py, qp_daqp.py   dense QP from its pieces, DAQP
- *   nm_controller.c  fmu_controller/mpc.py, plan_stream.py, mpc_measurement.py, mpc_fallback.py
- *   nm_config.c      fmu_controller/controller_spec.py, mpc_config.py, supervisor.py (config)
- *   nm_fmi2.c        fmu_controller/tendon_mpc_fmu.py      the FMI 2.0 co-simulation layer
- * Generated at build (fmu_controller/native_sources.py): nm_generated.c/.h, the casadi C of the
- * QP pieces and the answer check per shipped horizon, their layouts, the variable table and the
- * weight presets.
+ *   nm_qp_dense.c, nm_qp_daqp.c   fmu_controller/qp_dense.py, qp_daqp.py   dense QP, DAQP
+ *   nm_controller*.c, nm_plan_stream.c, nm_intake.c, nm_fallback.c
+ *                    fmu_controller/mpc.py, plan_stream.py, mpc_measurement.py, mpc_fallback.py
+ *   nm_config*.c     fmu_controller/controller_spec.py, mpc_config.py, supervisor.py (config)
+ *   nm_fmi2*.c       fmu_controller/tendon_mpc_fmu.py      the FMI 2.0 co-simulation layer
+ * Generated at build from the Python tables (cosim/packaging/native_fmu.py): nm_generated*.c (the
+ * casadi C of the QP pieces and the answer check per shipped horizon, and their layouts;
+ * fmu_controller/native_sources.py), nm_presets.c (the weight presets; native_presets.py),
+ * nm_kinematics_constants.h (native_kinematics_constants.py) and nm_fmi2_table.h (the variable
+ * table; cosim/packaging/native_variable_table.py).
  */
 #ifndef NM_TYPES_H
 #define NM_TYPES_H
