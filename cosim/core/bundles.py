@@ -36,9 +36,11 @@ class BundleManifest:
 
 
 def skip_name(name: str) -> bool:
-    """Files and folders never bundled nor digested: caches, hidden files, other FMU wrappers."""
+    """Files and folders never bundled nor digested: caches, hidden files, other FMU wrappers, and
+    the native controller's C sources (``fmu_controller/native``: compiled into
+    TendonMpcNative.fmu, never run by a Python FMU, so editing them leaves those FMUs current)."""
     return (name == "__pycache__" or name.startswith(".") or name.endswith(".pyc")
-            or name.endswith("_fmu.py"))
+            or name.endswith("_fmu.py") or name == "native")
 
 
 def _iter_files(path: Path) -> Iterator[Path]:

@@ -1,8 +1,8 @@
 """``python -m cosim demo``: the whole job on embedded defaults, from source tree to Table II.
 
-Steps: build every registered FMU (:func:`cosim.packaging.fmu_build.build_all`, one FMU at a time so one
-that fails to build does not hide the others), validate the folder, then run the seven Table II
-tests (:func:`cosim.paper.table2.run_table2`) and show the table. When the controller
+Steps: build every registered FMU (:func:`cosim.packaging.fmu_build.build_all`, one FMU at a time so
+one that fails to build does not hide the others) and TendonMpcNative.fmu (when a C compiler is
+there), validate the folder, then run the seven Table II tests (:func:`cosim.paper.table2.run_table2`) and show the table. When the controller
 (``TendonMpc.fmu``) or the plant (``MicroIgesPlant.fmu``) cannot be built, the demo says why and
 fails. Messages go to ``say`` (the CLI passes ``print``; default: logging).
 """
@@ -45,7 +45,25 @@ def _build_each(fmu_dir: Path, say: Callable[[str], None]) -> list[BuildOutcome]
         else:
             say(f"not built {spec.name}: {outcome.skipped}")
         outcomes.append(outcome)
+    outcomes.append(_build_native(fmu_dir, say))
     return outcomes
+
+
+def _build_native(fmu_dir: Path, say: Callable[[str], None]) -> BuildOutcome:
+    """TendonMpcNative.fmu beside the others, as ``cosim build`` does (Table II does not need it:
+    a machine without a C compiler, or a failed native build, is said and the demo goes on)."""
+    from cosim.packaging.native_fmu import NAME, NoCompilerError, build_native_fmu
+
+    try:
+        outcome = build_native_fmu(fmu_dir)
+    except NoCompilerError as exc:
+        say(f"skipped {NAME}.fmu: {exc}")
+        return BuildOutcome(name=NAME, path=None, skipped=str(exc))
+    except BuildError as exc:
+        say(f"not built {NAME}: build failed: {exc}")
+        return BuildOutcome(name=NAME, path=None, skipped=f"build failed: {exc}")
+    say(f"built {outcome.path} ({len(outcome.problems)} validation problems)")
+    return outcome
 
 
 def run_demo(out_dir: Path = Path("results"), *, fmu_dir: Path = DEFAULT_FMU_DIR, jobs: int = 2,
