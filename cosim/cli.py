@@ -3,8 +3,10 @@ hil-key | sweep | held-out | export-ssp | hil-soak``
 (also installed as ``tendon-cosim``). This module parses and maps errors to exit codes; each
 command's handler is in :mod:`cosim.cli_commands`.
 
-- ``build [--out DIR]``: build every registered FMU (default ``build/fmus``); exit code = number
-  of validation problems (a build error, a missing script included, is exit 1).
+- ``build [--out DIR] [--native]``: build every registered FMU (default ``build/fmus``) and
+  TendonMpcNative.fmu beside them (no C compiler: said in one line, the Python FMUs only);
+  ``--native``: only the native one (no C compiler: a build error). Exit code = number of
+  validation problems (a build error, a missing script included, is exit 1).
 - ``check [--dir DIR] [--host c [--case NAME ...] [--repeat N] [--work DIR]]``: validate every
   ``*.fmu`` in DIR with fmpy; print each problem. ``--host c`` also runs the FMUs through our C
   importer (:mod:`cosim.tools.host_check`: plant, controller, three closed loops, HIL against the
@@ -107,6 +109,8 @@ def _add_build(sub: argparse._SubParsersAction) -> None:
     """``build``'s arguments."""
     b = sub.add_parser("build", help="build every registered FMU")
     b.add_argument("--out", type=Path, default=DEFAULT_FMU_DIR, help=f"output folder ({DEFAULT_FMU_DIR})")
+    b.add_argument("--native", action="store_true",
+                   help="build only TendonMpcNative.fmu (the controller in C, no Python on the host)")
 
 
 def _add_variables(sub: argparse._SubParsersAction) -> None:
@@ -141,6 +145,9 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--set", action="append", default=[], dest="overrides", metavar="COMP.PARAM=VALUE",
                    help="override an FMU parameter (VALUE is a TOML scalar); repeatable")
     r.add_argument("--fmu-dir", type=Path, default=DEFAULT_FMU_DIR, help="where FMUs are looked up")
+    r.add_argument("--fmu", action="append", default=[], dest="fmus", metavar="COMP=FILE.fmu",
+                   help="run component COMP with this FMU instead of the file's (repeatable), "
+                        "e.g. controller=TendonMpcNative.fmu")
     r.add_argument("-q", "--quiet", action="store_true", help="no progress bar, no summary line")
     r.add_argument("--no-rt-priority", action="store_false", dest="rt_priority",
                    help="real-time runs: keep the normal scheduling priority (default: try SCHED_FIFO, SCHED_RR, nice)")
@@ -157,6 +164,8 @@ def _add_table2(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--fmu-dir", type=Path, default=DEFAULT_FMU_DIR, help="where FMUs are looked up")
     t.add_argument("--timeout", type=float, default=None, dest="timeout_s",
                    help="kill a test running longer than this many seconds (default: no limit)")
+    t.add_argument("--controller", choices=("python", "native"), default="python",
+                   help="the controller FMU: TendonMpc.fmu (python, default) or TendonMpcNative.fmu (native)")
     t.add_argument("--weights", default="paper",
                    help="the controller's weight preset (paper); another preset also runs the paper's weights "
                         "into OUT/paper_weights and prints the two beside the paper's")
@@ -201,6 +210,8 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     be.add_argument("--data", type=Path, default=Path("data/excitation.npz"),
                     help="data set the training is timed on, collected first if missing (data/excitation.npz)")
     be.add_argument("--quick", action="store_true", help="only the step times: no FMU closed loop, no training")
+    be.add_argument("--no-native", action="store_true", dest="no_native",
+                    help="leave out the native controller FMU (its step times and closed loop)")
     be.add_argument("--horizons", default=None, metavar="N,N,...",
                     help="also time the default backend at these horizons N (5..40), e.g. 10,20,30")
 

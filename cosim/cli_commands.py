@@ -100,6 +100,29 @@ def _export_ssp(args: argparse.Namespace) -> int:
 
 
 def _build(args: argparse.Namespace) -> int:
+    """The Python FMUs and TendonMpcNative.fmu beside them (``--native``: only that one). Without a C
+    compiler the native FMU is skipped with one line (exit 0); with ``--native`` that is a build error."""
+    from cosim.packaging.native_fmu import NoCompilerError, build_native_fmu
+
+    total = 0
+    if not getattr(args, "native", False):
+        total = _build_python(args)
+    try:
+        outcomes = [build_native_fmu(args.out)]
+    except NoCompilerError as exc:
+        if getattr(args, "native", False):
+            raise
+        print(f"skipped TendonMpcNative.fmu: {exc}")
+        outcomes = []
+    for o in outcomes:
+        print(f"built {o.path} ({len(o.problems)} problems)")
+        for p in o.problems:
+            print(f"  {p}")
+        total += len(o.problems)
+    return min(total, _MAX_EXIT)
+
+
+def _build_python(args: argparse.Namespace) -> int:
     from cosim.packaging.fmu_build import build_all
 
     total = 0
@@ -116,7 +139,7 @@ def _build(args: argparse.Namespace) -> int:
     state = "compiled" if not missing else f"{len(missing)} interpreted ({missing[0].reason})"
     print(f"controller step functions of N = {', '.join(map(str, BUNDLED_HORIZONS))}: {state} (in TendonMpc.fmu); "
           f"other horizons compile on first use into the cache {default_cache_dir()}")
-    return min(total, _MAX_EXIT)
+    return total
 
 
 def _variables(args: argparse.Namespace) -> int:
@@ -168,13 +191,14 @@ def _check_c_host(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
+    from cosim.core.fmu_choice import parse_fmu_choices
     from cosim.core.master import run_system
     from cosim.core.supervision import StallInjection
     from cosim.core.system import load_system
 
     stall = StallInjection.parse(args.inject_stall) if args.inject_stall is not None else None
     system = load_system(args.system, overrides=args.overrides, stop_time_s=args.stop_time_s,
-                         coupling=args.coupling, fmu_dir=args.fmu_dir)
+                         coupling=args.coupling, fmu_dir=args.fmu_dir, fmus=parse_fmu_choices(args.fmus))
     if stall is not None:
         stall.period_steps(system.experiment.step_s)  # a bad period is a configuration error, before the run
     out = args.out
@@ -218,12 +242,14 @@ def _table2(args: argparse.Namespace) -> int:
     from cosim.paper.table2 import parse_tests, run_table2, table2_console
     from cosim.paper.table2_compare import comparison_markdown, weights_command
 
+    from cosim.paper.scenarios import CONTROLLER_FMUS
+
     tests = parse_tests(args.tests) if args.tests is not None else None
-    command = weights_command(args.weights)
+    command = weights_command(args.weights, args.controller)
 
     def run(out: Path, command):
         return run_table2(out, tests=tests, jobs=args.jobs, fmu_dir=args.fmu_dir, timeout_s=args.timeout_s,
-                          progress=True, command=command,
+                          progress=True, command=command, controller_fmu=CONTROLLER_FMUS[args.controller],
                           on_done=lambda o: print(f"test {o.test}: {o.error or 'done'} in {o.wall_time_s:.0f} s",
                                                   flush=True))
 
@@ -232,7 +258,7 @@ def _table2(args: argparse.Namespace) -> int:
     print(result.files_line())
     if args.weights == "paper":
         return 0 if result.all_completed else 1
-    baseline = run(args.out / "paper_weights", weights_command("paper"))
+    baseline = run(args.out / "paper_weights", weights_command("paper", args.controller))
     text = comparison_markdown(args.weights, result.rows, baseline.rows)
     (args.out / "table2_compare.md").write_text(text)
     print(text)
@@ -274,7 +300,8 @@ def _bench(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
     run_bench(args.out, steps=args.steps, fmu_dir=None if args.quick else args.fmu_dir,
-              train_data=None if args.quick else args.data, horizons=horizons, echo=print)
+              train_data=None if args.quick else args.data, horizons=horizons,
+              native_fmu_dir=None if args.no_native else args.fmu_dir, echo=print)
     return 0
 
 

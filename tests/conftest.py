@@ -26,6 +26,8 @@ def pytest_sessionfinish(session, exitstatus) -> None:
     session.config._tendon_exitstatus = exitstatus
 
 
+from pathlib import Path
+
 import pytest
 
 
@@ -38,12 +40,40 @@ def project_fmus(tmp_path_factory):
     """
     from cosim.packaging.fmu_build import REGISTRY, build_all
 
+    from cosim.packaging.native_fmu import NoCompilerError, build_native_fmu
+
     out = tmp_path_factory.mktemp("fmus")
     outcomes = build_all(out, REGISTRY)
+    try:  # TendonMpcNative.fmu beside them, as `cosim build` does (tests of it skip without a compiler)
+        outcomes.append(build_native_fmu(out))
+    except NoCompilerError:
+        pass
     failed = [o for o in outcomes if o.path is None or o.problems]
     if failed:
         raise RuntimeError(f"building the project's FMUs failed: {failed}")
     return out
+
+
+@pytest.fixture(scope="session")
+def native_fmu(project_fmus):
+    """TendonMpcNative.fmu of the session's FMUs (skip without a C compiler: it is not built then)."""
+    path = project_fmus / "TendonMpcNative.fmu"
+    if not path.is_file():
+        pytest.skip("no C compiler: TendonMpcNative.fmu is not built here")
+    return path
+
+
+#: The controller FMUs a test can run against (the ``controller_fmu`` fixture): the Python one and the
+#: native one (same variables, same answers; the native one is skipped where no C compiler built it).
+CONTROLLER_FMU_NAMES = ("TendonMpc", "TendonMpcNative")
+
+
+@pytest.fixture(params=CONTROLLER_FMU_NAMES)
+def controller_fmu(request, project_fmus) -> str:
+    """The model name of one controller FMU (the test runs once per controller FMU)."""
+    if not (Path(project_fmus) / f"{request.param}.fmu").is_file():
+        pytest.skip(f"{request.param}.fmu is not built here (no C compiler)")
+    return request.param
 
 
 @pytest.fixture

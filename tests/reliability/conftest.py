@@ -51,3 +51,4 @@ def open_fmu(project_fmus, tmp_path_factory) -> Callable[..., Any]:
             slave.terminate()  # never freeInstance: see the module docstring
 
     return _open
+
