@@ -108,7 +108,7 @@ def build_library(out: Path, work: Path, *, sources: Sequence[Path] | None = Non
     """Compile the native controller into the shared library ``out``; returns every source compiled.
 
     ``sources``: our C files (default: every ``fmu_controller/native/*.c``); ``extra_sources`` and
-    ``defines`` are compiled with them (a test's stand-ins for modules not written yet).
+    ``defines`` are compiled with them (a test's stand-ins for the modules it leaves out).
     """
     from cosim.packaging.daqp_source import DAQP_FLAGS, daqp_sources
     from fmu_controller.compiled_function import COMPILE_FLAGS

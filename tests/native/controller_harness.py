@@ -14,7 +14,6 @@ import math
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from fmu_controller import mpc_build, safety
 from fmu_controller.answer_check import input_layout
@@ -115,12 +114,11 @@ def _global(lib_path: Path) -> ctypes.CDLL:
 def build_controller_library(out: Path, *, extra_sources: tuple[Path, ...] = (),
                              defines: tuple[str, ...] = ()) -> ctypes.CDLL:
     """The step's modules, DAQP and the generated code of HORIZONS compiled into ``out``, loaded
-    with the argument types set (skips without a compiler or with a module not written yet).
+    with the argument types set (skips without a compiler; a step module missing is a failure).
     ``extra_sources`` and ``defines`` go into the step's library (the fault injection's)."""
     compiler()
     missing = [m for m in STEP_MODULES if not any(p.stem.startswith(m) for p in step_sources())]
-    if missing:
-        pytest.skip(f"native modules not written yet: {missing}")
+    assert not missing, f"native step modules missing: {missing}"
     from cosim.packaging.daqp_source import DAQP_FLAGS, daqp_sources
     from fmu_controller.native_sources import write_horizon_sources
 

@@ -3,9 +3,7 @@ mpc_build.configured_posture_table: every accepted parameter set gives the same 
 every rejected one the same message (str(exc)), parameter by parameter.
 
 The parameter values come through tests/native/stubs_config.c (a name -> value table). The
-path and the posture table are nm_path.c's and nm_kinematics.c's when they compile; otherwise
-tests/native/stubs_config_path.c stands in, and the posture message is checked for its wording
-against Python's formatting of the stand-in's failing point.
+path and the posture table are nm_path.c's and nm_kinematics.c's.
 """
 
 from __future__ import annotations
@@ -24,7 +22,6 @@ from fmu_controller.errors import MpcConfigError
 from fmu_controller.native_kinematics_constants import HEADER_NAME as KINEMATICS_HEADER
 from fmu_controller.native_kinematics_constants import header_text as kinematics_header
 from fmu_controller.native_presets import write_presets_source
-from plant_models.paths.spec import SHAPE_FIELDS
 from tests.native.native_lib import NATIVE_DIR, build_library, compiler
 
 HERE = NATIVE_DIR.parents[1] / "tests" / "native"
@@ -65,13 +62,13 @@ def _compiles(sources: list[str], include) -> bool:
 
 @pytest.fixture(scope="module")
 def native(tmp_path_factory):
-    """(lib, real): the configuration library, and whether the real path and kinematics are in it."""
+    """(lib, real): the configuration library, with the real path and kinematics (``real`` is True)."""
     out = tmp_path_factory.mktemp("config")
     presets = write_presets_source(out)
     (out / KINEMATICS_HEADER).write_text(kinematics_header())
     real = _compiles(["nm_path.c", "nm_kinematics.c"], out)
-    others = ["nm_path.c", "nm_kinematics.c"] if real else [HERE / "stubs_config_path.c"]
-    others += ["nm_path_file.c", "nm_path_spline.c"]  # the waypoint-file paths
+    assert real, "nm_path.c and nm_kinematics.c do not compile"
+    others = ["nm_path.c", "nm_kinematics.c", "nm_path_file.c", "nm_path_spline.c"]
     lib = build_library(out, [*CONFIG_SOURCES, presets, HERE / "stubs_config.c", *others], name="config_test",
                         include=[out])
     lib.stub_values_new.restype = ctypes.c_void_p
@@ -220,27 +217,15 @@ def _compare(lib, real, values: dict, differences: list[float]) -> None:
 
 
 def _check_posture_message(values, config, message, real):
-    if real:
-        with pytest.raises(MpcConfigError) as exc:
-            mpc_build.configured_posture_table(config)
-        # The residual where the inverse kinematics gives up on a point out of reach is
-        # nm_kinematics.c's (test_kinematics.py); the rest of the message is this module's.
-        head, _, residual = message.rpartition(" ends ")
-        py_head, _, py_residual = str(exc.value).rpartition(" ends ")
-        assert head == py_head
-        assert residual.endswith(" m from it)") and float(residual.split()[0]) > 0.0
-        RESIDUALS.append((float(residual.split()[0]), float(py_residual.split()[0])))
-        return
-    # The stand-in fails at point 37 with a tenth of the path's size as the residual.
-    path, spec = config.path, config.path_spec()
-    size = spec.path_radius_m if spec.path_shape == "circle" else spec.path_ellipse_axes_m[0]
-    xi = np.linspace(0.0, 1.0, mpc_build.POSTURE_TABLE_POINTS)[37]
-    target = path.point(xi)
-    fields = SHAPE_FIELDS[spec.path_shape]
-    expected = (f"{', '.join(fields[:2])}: expected a path inside the workspace (every point reachable within the "
-                f"motor bounds), got {spec.defining()}: P_d(xi = {float(xi):.6g}) = {np.round(target, 9).tolist()} m "
-                f"is out of reach within the motor bounds (the inverse kinematics ends {size / 10.0:.3g} m from it)")
-    assert message == expected
+    with pytest.raises(MpcConfigError) as exc:
+        mpc_build.configured_posture_table(config)
+    # The residual where the inverse kinematics gives up on a point out of reach is
+    # nm_kinematics.c's (test_kinematics.py); the rest of the message is this module's.
+    head, _, residual = message.rpartition(" ends ")
+    py_head, _, py_residual = str(exc.value).rpartition(" ends ")
+    assert head == py_head
+    assert residual.endswith(" m from it)") and float(residual.split()[0]) > 0.0
+    RESIDUALS.append((float(residual.split()[0]), float(py_residual.split()[0])))
 
 
 #: (C, Python) residuals of the points out of reach met (kinematics.py's and nm_kinematics.c's).

@@ -17,7 +17,7 @@ from fmu_controller.mpc_build import BUNDLED_HORIZONS
 from fmu_controller.mpc_config import MpcConfig
 from fmu_controller.mpc_problem import config_part, config_parameters, decision_layout, parameter_layout, row_count
 from fmu_controller.native_sources import (CHECK_IN_FIELDS, CHECK_OUT_FIELDS, PARAM_FIELDS, PARTS_FIELDS,
-                                           function_names, horizon_layouts, write_horizon_sources)
+                                           horizon_layouts, write_horizon_sources)
 from fmu_controller.solve_path import qp_parts_function
 from plant_models import params as P
 from tests.native.native_lib import build_library, ptr

@@ -10,7 +10,6 @@ Python FMUs as ``cosim build`` does).
 
 from __future__ import annotations
 
-import ctypes
 import math
 import os
 import re

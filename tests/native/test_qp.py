@@ -28,7 +28,7 @@ from fmu_controller.native_sources import write_horizon_sources
 from fmu_controller.qp_dense import hard_rows
 from fmu_controller.supervisor import SupervisorConfig
 from fmu_controller.torque_model import TorqueModel
-from tests.native.native_lib import NATIVE_DIR, build_library, compiler, ptr
+from tests.native.native_lib import build_library, compiler, ptr
 
 HERE = Path(__file__).resolve().parent
 MODEL = Path(__file__).resolve().parents[2] / "fmu_controller" / "data" / "torque_ann.npz"
@@ -181,7 +181,6 @@ def test_screening_equals_python(lib, loop):
     relative margin decides) and with a changed box (the ranges are remade)."""
     _, config, ctl, records = loop
     path = ctl.solve_path
-    N = config.horizon
     backend = path.backend
     qp, _ = _native_qp(lib, config)
     rng = np.random.default_rng(3)

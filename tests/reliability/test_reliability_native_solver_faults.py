@@ -10,7 +10,6 @@ tracking between the faults. A wrong-shaped answer has no C counterpart (the buf
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
 
 from fmu_controller.mpc_config import MpcConfig
