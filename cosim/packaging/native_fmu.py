@@ -117,8 +117,11 @@ def build_library(out: Path, work: Path, *, sources: Sequence[Path] | None = Non
     work = Path(work)
     generated = generate_sources(work / "generated")
     daqp = daqp_sources()
-    ours = list(sources if sources is not None else sorted(NATIVE_DIR.glob("*.c"))) + list(extra_sources)
-    includes = [NATIVE_DIR, work / "generated", C_SOURCES_DIR, _fmi_headers(), *daqp.include_dirs]
+    from cosim.packaging.fmu_binary import COMMON
+
+    ours = (list(sources if sources is not None else sorted(NATIVE_DIR.glob("*.c"))) + [COMMON]
+            + list(extra_sources))
+    includes = [NATIVE_DIR, work / "generated", C_SOURCES_DIR, _fmi_headers(), COMMON.parent, *daqp.include_dirs]
     # Each part with the optimization its Python twin is compiled with: the casadi code as the
     # Python controller's compiled functions (fmu_controller.compiled_function), DAQP as its
     # package's setup.py, so both do the same arithmetic.
@@ -145,7 +148,8 @@ def build_library(out: Path, work: Path, *, sources: Sequence[Path] | None = Non
 _INPUT_GLOBS = ("fmu_controller/native/*", "fmu_controller/c_sources/*", "fmu_controller/native_*.py",
                 "fmu_controller/controller_spec.py", "fmu_controller/mpc_problem.py", "fmu_controller/answer_check.py",
                 "fmu_controller/mpc_build.py", "fmu_controller/data/*", "plant_models/params.py",
-                "plant_models/contract.py", "cosim/packaging/native_*.py", "cosim/packaging/daqp_source.py")
+                "plant_models/contract.py", "cosim/packaging/native_*.py", "cosim/packaging/daqp_source.py",
+                "cosim/packaging/fmu_binary/fmi2_common.*")
 INPUTS_DIGEST = "resources/build_inputs.sha256"
 
 

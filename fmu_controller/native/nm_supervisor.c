@@ -72,6 +72,23 @@ static int trip(nm_supervisor *s, long k, int code, text *what)
 }
 
 /* The reason buffer, emptied, to write a new reason into. */
+/* "<what> <value><unit> > <limit><unit> (<parameter>)": the shape of every threshold breach's
+ * reason in supervisor.py (value as ``spec``, the threshold as {:g}). */
+static void put_breach(text *t, const char *what, const char *spec, double value, const char *unit, double limit,
+                       const char *parameter)
+{
+  put(t, what);
+  put(t, " ");
+  put_num(t, spec, value);
+  put(t, unit);
+  put(t, " > ");
+  put_num(t, "%g", limit);
+  put(t, unit);
+  put(t, " (");
+  put(t, parameter);
+  put(t, ")");
+}
+
 static text reason(nm_supervisor *s)
 {
   text t = {s->reason, sizeof s->reason, 0};
@@ -144,11 +161,7 @@ static int judge_echo(nm_supervisor *s, long k, nm_echo echo, int fresh, int poi
     double rate = (double)sum / NM_STALE_WINDOW;   /* int / int in Python: the correctly rounded quotient */
     if (rate > cfg->stale_rate) {
       text t = reason(s);
-      put(&t, "stale rate ");
-      put_num(&t, "%.2f", rate);
-      put(&t, " > ");
-      put_num(&t, "%g", cfg->stale_rate);
-      put(&t, " (sup_stale_rate)");
+      put_breach(&t, "stale rate", "%.2f", rate, "", cfg->stale_rate, "sup_stale_rate");
       return trip(s, k, NM_FAULT_STALE_RATE, &t);
     }
   }
@@ -164,11 +177,8 @@ static int judge_torque(nm_supervisor *s, long k, const double tau[NT])
   s->torque_run = over ? s->torque_run + 1 : 0;
   if (s->torque_run >= cfg->torque_steps) {
     text t = reason(s);
-    put(&t, "torque ");
-    put_num(&t, "%.3g", worst);
-    put(&t, " mN.m > ");
-    put_num(&t, "%g", cfg->torque_limit_mnm);
-    put(&t, " mN.m (sup_torque_limit) for ");
+    put_breach(&t, "torque", "%.3g", worst, " mN.m", cfg->torque_limit_mnm, "sup_torque_limit");
+    put(&t, " for ");
     put_long(&t, s->torque_run);
     put(&t, " steps");
     return trip(s, k, NM_FAULT_TORQUE, &t);
@@ -185,11 +195,7 @@ static int judge_motion(nm_supervisor *s, long k, const double theta_meas[NM], c
   double gap = max_abs(signed_gap, NM);
   if (gap > cfg->motor_gap_rad) {
     text t = reason(s);
-    put(&t, "motor gap ");
-    put_num(&t, "%.3g", gap);
-    put(&t, " rad > ");
-    put_num(&t, "%g", cfg->motor_gap_rad);
-    put(&t, " rad (sup_motor_gap)");
+    put_breach(&t, "motor gap", "%.3g", gap, " rad", cfg->motor_gap_rad, "sup_motor_gap");
     return trip(s, k, NM_FAULT_MOTOR_GAP, &t);
   }
   if (!(fresh && point->has_increment)) return NM_FAULT_NONE;
@@ -247,11 +253,8 @@ static int judge_tracking(nm_supervisor *s, long k, const double theta_meas[NM],
   double err = max_abs(diff, 3);
   if (!(err <= s->config.tracking_error_m)) {
     text t = reason(s);
-    put(&t, "tracking error ");
-    put_num(&t, "%.3g", 1e3 * err);
-    put(&t, " mm > ");
-    put_num(&t, "%g", 1e3 * s->config.tracking_error_m);
-    put(&t, " mm (sup_tracking_error)");
+    put_breach(&t, "tracking error", "%.3g", 1e3 * err, " mm", 1e3 * s->config.tracking_error_m,
+               "sup_tracking_error");
     return trip(s, k, NM_FAULT_TRACKING, &t);
   }
   return s->fault;

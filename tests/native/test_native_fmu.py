@@ -26,7 +26,8 @@ from tests.native.native_lib import NATIVE_DIR, compiler
 
 STUBS = Path(__file__).with_name("stubs_fmi2.c")
 ALL_STUBS = ("-DNM_STUB_CONFIG", "-DNM_STUB_TORQUE", "-DNM_STUB_PATH", "-DNM_STUB_CONTROLLER")
-LAYER = [NATIVE_DIR / "nm_fmi2.c", NATIVE_DIR / "nm_fmi2_values.c"]
+LAYER = [NATIVE_DIR / "nm_fmi2.c", NATIVE_DIR / "nm_fmi2_values.c",
+         NATIVE_DIR.parents[1] / "cosim" / "packaging" / "fmu_binary" / "fmi2_common.c"]
 
 
 def _fmi_headers() -> Path:
@@ -61,8 +62,8 @@ def layer_dir(tmp_path_factory):
     write_table(tmp)
     lib = tmp / "layer.so"
     cmd = [compiler(), "-O2", "-std=c99", "-D_POSIX_C_SOURCE=200809L", "-Wall", "-Werror", "-fPIC", "-shared",
-           "-Wl,-z,defs", *ALL_STUBS, f"-I{NATIVE_DIR}", f"-I{tmp}", f"-I{_fmi_headers()}", *map(str, LAYER),
-           str(STUBS), "-o", str(lib), "-lm"]
+           "-Wl,-z,defs", *ALL_STUBS, f"-I{NATIVE_DIR}", f"-I{tmp}", f"-I{_fmi_headers()}", f"-I{LAYER[-1].parent}",
+           *map(str, LAYER), str(STUBS), "-o", str(lib), "-lm"]
     done = subprocess.run(cmd, capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
     return _unzip_with(tmp / "fmu", lib)

@@ -150,14 +150,19 @@ def test_violation_is_not_trivial(lib):
     assert got == S.violation(b, theta, v) and got > 0.5 - 1e-12
 
 
-def test_project_state(lib):
-    for rng, b in cases(4):
+def _check_state_map(lib, seed: int, python, c_name: str) -> None:
+    """A (theta, v) -> (theta, v) function of safety.py against its C twin on random states."""
+    for rng, b in cases(seed):
         cb = c_bounds(lib, b)
         theta, v = random_state(rng, b)
-        want_t, want_v = S.project_state(b, theta, v)
+        want_t, want_v = python(b, theta, v)
         got_t, got_v = np.empty(5), np.empty(5)
-        lib.nm_project_state(ctypes.byref(cb), ptr(theta), ptr(v), ptr(got_t), ptr(got_v))
+        getattr(lib, c_name)(ctypes.byref(cb), ptr(theta), ptr(v), ptr(got_t), ptr(got_v))
         assert same(got_t, want_t) and same(got_v, want_v), (theta, v, got_t, want_t, got_v, want_v)
+
+
+def test_project_state(lib):
+    _check_state_map(lib, 4, S.project_state, "nm_project_state")
 
 
 def test_stop_step(lib):
@@ -175,13 +180,7 @@ def test_stop_step(lib):
 
 
 def test_coast_step(lib):
-    for rng, b in cases(6):
-        cb = c_bounds(lib, b)
-        theta, v = random_state(rng, b)
-        want_t, want_v = S.coast_step(b, theta, v)
-        got_t, got_v = np.empty(5), np.empty(5)
-        lib.nm_coast_step(ctypes.byref(cb), ptr(theta), ptr(v), ptr(got_t), ptr(got_v))
-        assert same(got_t, want_t) and same(got_v, want_v), (theta, v)
+    _check_state_map(lib, 6, S.coast_step, "nm_coast_step")
 
 
 def test_shield(lib):

@@ -18,6 +18,9 @@ import sysconfig
 from pathlib import Path
 
 SOURCE = Path(__file__).with_name("fmi2_pyslave.c")
+#: What SOURCE shares with the native controller's binary (included by SOURCE, compiled into the other).
+COMMON = Path(__file__).with_name("fmi2_common.c")
+COMMON_HEADER = COMMON.with_suffix(".h")
 #: The platform folder of ``binaries/`` the library is built for.
 PLATFORM = "linux64"
 
@@ -48,6 +51,7 @@ def build_slave_library(model_identifier: str, cache_dir: Path | None = None) ->
              "-I", str(include), "-I", str(fmi_headers), "-lpthread"]
     try:
         return compile_cached(SOURCE, f"fmi2_pyslave_{model_identifier}", flags, suffix=".so",
-                              depends_on=sys.version.encode(), cache_dir=cache_dir)
+                              depends_on=sys.version.encode() + COMMON.read_bytes() + COMMON_HEADER.read_bytes(),
+                              cache_dir=cache_dir)
     except CompileError as exc:
         raise NativeBuildError(str(exc)) from exc

@@ -37,6 +37,7 @@
 #include <string.h>
 
 #include "fmi2Functions.h"
+#include "fmi2_common.h"  /* the resource URI's path; defined in fmi2_common.c, included below */
 
 #ifndef MODEL_IDENTIFIER
 #error "compile with -DMODEL_IDENTIFIER=Name (the Fmi2Slave subclass, = the FMU's model identifier)"
@@ -168,29 +169,6 @@ static int make_slave(Instance *in) {
     return 1;
 }
 
-static char *from_uri(const char *uri) {
-    const char *p = uri ? uri : "";
-    if (!strncmp(p, "file://", 7)) {
-        p += 7;
-        if (!strncmp(p, "localhost/", 10)) p += 9;
-    } else if (!strncmp(p, "file:", 5)) {
-        p += 5;
-    }
-    char *out = malloc(strlen(p) + 1), *o = out;
-    if (!out) return NULL;
-    for (; *p; p++) {
-        if (*p == '%' && p[1] && p[2]) {
-            char hex[3] = {p[1], p[2], 0};
-            *o++ = (char)strtol(hex, NULL, 16);
-            p += 2;
-        } else *o++ = *p;
-    }
-    *o = 0;
-    size_t n = strlen(out);
-    while (n > 1 && out[n - 1] == '/') out[--n] = 0;
-    return out;
-}
-
 static void free_instance(Instance *in) {
     if (!in) return;
     if (py_ready) {
@@ -207,9 +185,6 @@ static void free_instance(Instance *in) {
 
 /* --- the FMI 2.0 co-simulation interface ------------------------------------------------------- */
 
-const char *fmi2GetTypesPlatform(void) { return fmi2TypesPlatform; }
-const char *fmi2GetVersion(void) { return fmi2Version; }
-
 fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2String guid,
                               fmi2String resourceLocation, const fmi2CallbackFunctions *functions,
                               fmi2Boolean visible, fmi2Boolean loggingOn) {
@@ -217,7 +192,7 @@ fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2Str
     Instance *in = calloc(1, sizeof *in);
     if (!in) return NULL;
     in->name = strdup(instanceName ? instanceName : STR(MODEL_IDENTIFIER));
-    in->resources = from_uri(resourceLocation);
+    in->resources = fmi2_path_from_uri(resourceLocation);
     if (functions) in->cb = *functions;
     in->logging_on = loggingOn;
     in->visible = visible;
@@ -474,31 +449,5 @@ fmi2Status fmi2SetString(fmi2Component c, const fmi2ValueReference vr[], size_t 
     return set(c, "set_string", vr, n, string_item, v);
 }
 
-/* --- not supported: FMU state, derivatives, asynchronous status -------------------------------- */
-fmi2Status fmi2GetFMUstate(fmi2Component c, fmi2FMUstate *s) { (void)c; (void)s; return fmi2Error; }
-fmi2Status fmi2SetFMUstate(fmi2Component c, fmi2FMUstate s) { (void)c; (void)s; return fmi2Error; }
-fmi2Status fmi2FreeFMUstate(fmi2Component c, fmi2FMUstate *s) { (void)c; (void)s; return fmi2Error; }
-fmi2Status fmi2SerializedFMUstateSize(fmi2Component c, fmi2FMUstate s, size_t *n) { (void)c; (void)s; (void)n; return fmi2Error; }
-fmi2Status fmi2SerializeFMUstate(fmi2Component c, fmi2FMUstate s, fmi2Byte b[], size_t n) {
-    (void)c; (void)s; (void)b; (void)n; return fmi2Error;
-}
-fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte b[], size_t n, fmi2FMUstate *s) {
-    (void)c; (void)b; (void)n; (void)s; return fmi2Error;
-}
-fmi2Status fmi2GetDirectionalDerivative(fmi2Component c, const fmi2ValueReference u[], size_t nu,
-                                        const fmi2ValueReference z[], size_t nz, const fmi2Real dv[], fmi2Real dz[]) {
-    (void)c; (void)u; (void)nu; (void)z; (void)nz; (void)dv; (void)dz; return fmi2Error;
-}
-fmi2Status fmi2SetRealInputDerivatives(fmi2Component c, const fmi2ValueReference vr[], size_t n,
-                                       const fmi2Integer order[], const fmi2Real value[]) {
-    (void)c; (void)vr; (void)n; (void)order; (void)value; return fmi2Error;
-}
-fmi2Status fmi2GetRealOutputDerivatives(fmi2Component c, const fmi2ValueReference vr[], size_t n,
-                                        const fmi2Integer order[], fmi2Real value[]) {
-    (void)c; (void)vr; (void)n; (void)order; (void)value; return fmi2Error;
-}
-fmi2Status fmi2GetStatus(fmi2Component c, const fmi2StatusKind s, fmi2Status *v) { (void)c; (void)s; (void)v; return fmi2Discard; }
-fmi2Status fmi2GetRealStatus(fmi2Component c, const fmi2StatusKind s, fmi2Real *v) { (void)c; (void)s; (void)v; return fmi2Discard; }
-fmi2Status fmi2GetIntegerStatus(fmi2Component c, const fmi2StatusKind s, fmi2Integer *v) { (void)c; (void)s; (void)v; return fmi2Discard; }
-fmi2Status fmi2GetBooleanStatus(fmi2Component c, const fmi2StatusKind s, fmi2Boolean *v) { (void)c; (void)s; (void)v; return fmi2Discard; }
-fmi2Status fmi2GetStringStatus(fmi2Component c, const fmi2StatusKind s, fmi2String *v) { (void)c; (void)s; (void)v; return fmi2Discard; }
+/* --- shared with the native controller: the resource URI's path, and what is not supported ---- */
+#include "fmi2_common.c"
