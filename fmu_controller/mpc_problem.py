@@ -39,6 +39,7 @@ one casadi call returns all QP data.
 from __future__ import annotations
 
 import functools
+from typing import Any
 
 import numpy as np
 
@@ -112,10 +113,27 @@ def condensing_matrices(n: int, dt: float) -> tuple[np.ndarray, np.ndarray, np.n
     return c_theta, c_v, c_xi
 
 
-class ProblemBuilder:
-    """Builds the casadi QP-data function and the NLP for a horizon ``n`` (built once, cached by n)."""
+@functools.lru_cache(maxsize=1)
+def tip_kinematics_function() -> Any:
+    """casadi Function ``tip_kinematics(theta) -> (P, J)``: the tip position (3) and its Jacobian
+    (3×5) at one motor position, never inlined: a function that calls it once per stage holds its
+    code once instead of N times (:meth:`ProblemBuilder.qp_parts_function`)."""
+    import casadi as ca
 
-    def __init__(self, n: int, dt: float) -> None:
+    theta = ca.SX.sym("theta", NM)
+    pos = ca.vertcat(*K.tip_position(theta, K.casadi_ops()))
+    jac = ca.vertcat(*[ca.horzcat(*row) for row in K.tip_jacobian(theta, K.casadi_ops())])
+    return ca.Function("tip_kinematics", [theta], ca.cse([pos, jac]), ["theta"], ["P", "J"], {"never_inline": True})
+
+
+class ProblemBuilder:
+    """Builds the casadi QP-data function and the NLP for a horizon ``n`` (built once, cached by n).
+
+    ``kinematics_calls``: the stage kinematics as calls of :func:`tip_kinematics_function`
+    instead of written out per stage (the same operations, so the same numbers).
+    """
+
+    def __init__(self, n: int, dt: float, *, kinematics_calls: bool = False) -> None:
         import casadi as ca
 
         self.ca = ca
@@ -123,7 +141,16 @@ class ProblemBuilder:
         self.layout = parameter_layout(n)
         self.c_theta, self.c_v, self.c_xi = condensing_matrices(n, dt)
         self.p = ca.SX.sym("p", self.layout.size)
+        self.kinematics_calls = kinematics_calls
         self.nz = 12 * n
+
+    def _tip(self, theta: Any) -> tuple[Any, Any]:
+        """Tip position and Jacobian at ``theta``."""
+        ca = self.ca
+        if self.kinematics_calls:
+            return tip_kinematics_function()(theta)
+        pos = ca.vertcat(*K.tip_position(theta, K.casadi_ops()))
+        return pos, ca.vertcat(*[ca.horzcat(*row) for row in K.tip_jacobian(theta, K.casadi_ops())])
 
     # --- pieces -------------------------------------------------------------------------------------
 
@@ -242,8 +269,7 @@ class ProblemBuilder:
         fac = self.dt / g["period"]
         for k in range(n):
             th = theta_bar[:, k]
-            pk = ca.vertcat(*K.tip_position(th, K.casadi_ops()))
-            jk = ca.vertcat(*[ca.horzcat(*row) for row in K.tip_jacobian(th, K.casadi_ops())])
+            pk, jk = self._tip(th)
             pd, dpd = g["p_d_m"][:, k], g["dp_d_m"][:, k]
             e = pk - pd
             q_aa = ca.mtimes([jk.T, ca.diag(wp), jk])
@@ -280,8 +306,7 @@ class ProblemBuilder:
         jt, ds, r = [], [], []
         for k in range(n):
             th = theta_bar[:, k]
-            pk = ca.vertcat(*K.tip_position(th, K.casadi_ops()))
-            jk = ca.vertcat(*[ca.horzcat(*row) for row in K.tip_jacobian(th, K.casadi_ops())])
+            pk, jk = self._tip(th)
             pd, dpd = g["p_d_m"][:, k], g["dp_d_m"][:, k]
             jt.append(ca.mtimes(ca.diag(sw), jk))
             ds.append(fac * sw * dpd)
@@ -336,11 +361,18 @@ class ProblemBuilder:
         ny = (NM + 1) * n
         # R's block rows: stage k's residual moves with a_j through C_theta[k, j] and with s_j
         # through C_xi[k, j]; both are lower triangular, so R is a sparse expression.
-        track = ca.vertcat(*[ca.horzcat(ca.kron(self._sparse(self.c_theta[k:k + 1]), jt[k]),
-                                        -ca.kron(self._sparse(self.c_xi[k:k + 1]), ds[k])) for k in range(n)])
-        r_vec = ca.vertcat(*r)
-        y_bar = ca.vertcat(g["a_bar"], g["s_bar"])
-        grad = g_rest[:ny] + ca.mtimes(track.T, r_vec - ca.mtimes(track, y_bar))
+        # The tracking gradient R'(r − R y_bar), stage by stage: R's block row k is
+        # (C_theta[k, :] ⊗ Jt_k, −C_xi[k, :] ⊗ ds_k), so (R y_bar)_k = Jt_k da_k − ds_k dx_k with
+        # da = a_bar C_theta', dx = C_xi s_bar, and R' sums the stage terms back through C_theta and
+        # C_xi. Written with R the products expand to N² scalar terms (at N = 10, 4.1k of the
+        # function's 14.8k instructions; this way 1k).
+        c_theta, c_xi = self._sparse(self.c_theta), self._sparse(self.c_xi)
+        da = ca.mtimes(g["a_bar_m"], c_theta.T)
+        dx = ca.mtimes(c_xi, g["s_bar"])
+        res = [r[k] - (ca.mtimes(jt[k], da[:, k]) - ds[k] * dx[k]) for k in range(n)]
+        u_a = ca.horzcat(*[ca.mtimes(jt[k].T, res[k]) for k in range(n)])
+        u_s = ca.vertcat(*[-ca.dot(ds[k], res[k]) for k in range(n)])
+        grad = g_rest[:ny] + ca.vertcat(ca.vec(ca.mtimes(u_a, c_theta)), ca.mtimes(c_xi.T, u_s))
         row_major = lambda m: ca.vec(ca.densify(m).T)  # noqa: E731 - numpy reshape(rows, cols) reads it back
         blocks = [b["pp"] + b["rpost"], b["pv"], b["vp"], b["vv"], ca.diag(g["w_a"])]
         pieces = {

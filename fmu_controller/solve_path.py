@@ -52,7 +52,7 @@ def qp_data_function(n: int, dt: float) -> Any:
 @functools.lru_cache(maxsize=8)
 def qp_parts_function(n: int, dt: float) -> Any:
     """The casadi function of the compact QP pieces (:func:`~fmu_controller.mpc_problem.qp_parts_layout`)."""
-    return ProblemBuilder(n, dt).qp_parts_function()
+    return ProblemBuilder(n, dt, kinematics_calls=True).qp_parts_function()
 
 
 def compiled_qp_parts(n: int, dt: float) -> CompiledVectorFunction:

@@ -35,8 +35,11 @@ from plant_models import params as P
 NX = N_INPUTS
 NMOT = P.N_MOTORS
 #: The plan's loops over points vectorise at -O3 (no -march: the library ships in the FMU and runs
-#: on any x86-64; no -ffast-math: NaN must stay NaN). Measured for 10 points: -O1 43 µs, -O3 29 µs.
-PLAN_FLAGS: tuple[str, ...] = ("-O3", "-fPIC", "-shared")
+#: on any x86-64, with an AVX2 copy picked at load, see torque_common.h; no -ffast-math: NaN must
+#: stay NaN). -fno-trapping-math lets act's clamp vectorise: it changes no result, only which
+#: floating-point flags an operation may raise. Measured for 10 points: -O1 43 µs, -O3 29 µs;
+#: with act's own exp 14.7 µs, and 9.3 µs in the AVX2 copy (glibc's exp: 16 µs).
+PLAN_FLAGS: tuple[str, ...] = ("-O3", "-fno-trapping-math", "-fPIC", "-shared")
 
 
 def weight_count(h1: int, h2: int) -> int:

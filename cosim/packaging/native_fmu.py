@@ -103,6 +103,12 @@ def check_libraries(library: Path) -> list[str]:
     return names
 
 
+def _flags_of(source: Path) -> tuple[str, ...]:
+    """Our C's flags; the networks (nm_torque.c, with fmu_controller/c_sources) add their Python
+    twin's -fno-trapping-math (torque_networks_compiled.PLAN_FLAGS), so their loops vectorise alike."""
+    return (*STRICT_FLAGS, "-fno-trapping-math") if source.name == "nm_torque.c" else STRICT_FLAGS
+
+
 def build_library(out: Path, work: Path, *, sources: Sequence[Path] | None = None,
                   extra_sources: Sequence[Path] = (), defines: Sequence[str] = ()) -> list[Path]:
     """Compile the native controller into the shared library ``out``; returns every source compiled.
@@ -126,7 +132,7 @@ def build_library(out: Path, work: Path, *, sources: Sequence[Path] | None = Non
     # Python controller's compiled functions (fmu_controller.compiled_function), DAQP as its
     # package's setup.py, so both do the same arithmetic.
     gen_flags = (*STRICT_FLAGS, *(f for f in COMPILE_FLAGS if f.startswith("-O") or f.startswith("-fno-tree")))
-    jobs = ([(s, STRICT_FLAGS) for s in ours] + [(s, gen_flags) for s in generated]
+    jobs = ([(s, _flags_of(Path(s))) for s in ours] + [(s, gen_flags) for s in generated]
             + [(s, ("-w", *DAQP_FLAGS)) for s in daqp.c_files])
     objs = [work / "obj" / f"{i:03d}_{Path(s).stem}.o" for i, (s, _) in enumerate(jobs)]
     objs[0].parent.mkdir(parents=True, exist_ok=True)

@@ -1,19 +1,17 @@
 /* plan_torque_function as hand-written C: the six networks at NP plan points. Same operations in the
- * same order as casadi's generated code (bitwise equal, measured); there every operation is one
- * scalar statement, point after point, here every layer runs over all points in the innermost loop,
- * which the compiler vectorises (78 us -> 29 us for 10 points, measured). Casadi's calling
- * convention, so CompiledVectorFunction loads it like generated code.
- * Defines prepended: H1, H2, NX, NNET, NP, NM, FN; then torque_common.h. */
+ * same order as casadi's generated code, but for exp (written out in act, torque_common.h: within
+ * 1 ulp of libm's); there every operation is one scalar statement, point after point, here every
+ * layer runs over all points in the innermost loop, which the compiler vectorises (78 us -> 29 us
+ * for 10 points, measured). Casadi's calling convention, so CompiledVectorFunction loads it like
+ * generated code. Defines prepended: H1, H2, NX, NNET, NP, NM, FN; then torque_common.h. */
 
-int FN(const double** arg, double** res, long long int* iw, double* w, int mem) {
-  const double* q = arg[0];
-  double* out = res[0];
+/* The loops, inlined into both copies below. */
+static inline TORQUE_INLINE void CAT(FN, _loops)(const double* q, double* out) {
   const double* theta = q + NNET * NET_W + 1;
   const double* v = theta + NM * NP;
   const double tau_max = q[NNET * NET_W];
   double x[NX][NP], a1[H1][NP], a2[H2][NP], acc[NP];
   int i, j, k, n;
-  (void)iw; (void)w; (void)mem;
   for (k = 0; k < NP; ++k)
     for (i = 0; i < NM; ++i) { x[i][k] = theta[k * NM + i]; x[NM + i][k] = v[k * NM + i]; }
   for (n = 0; n < NNET; ++n) {
@@ -32,5 +30,20 @@ int FN(const double** arg, double** res, long long int* iw, double* w, int mem) 
     for (j = 0; j < H2; ++j) { double c = w3[j]; for (k = 0; k < NP; ++k) acc[k] += c * a2[j][k]; }
     for (k = 0; k < NP; ++k) out[k * NNET + n] = tau_max * tanh(0.5 * (acc[k] + b3));
   }
+}
+
+#ifdef TORQUE_AVX2
+static TORQUE_AVX2 void CAT(FN, _avx2)(const double* q, double* out) { CAT(FN, _loops)(q, out); }
+#endif
+
+int FN(const double** arg, double** res, long long int* iw, double* w, int mem) {
+  (void)iw; (void)w; (void)mem;
+#ifdef TORQUE_AVX2
+  if (__builtin_cpu_supports("avx2")) {
+    CAT(FN, _avx2)(arg[0], res[0]);
+    return 0;
+  }
+#endif
+  CAT(FN, _loops)(arg[0], res[0]);
   return 0;
 }
