@@ -73,6 +73,24 @@ def _wrapper(name: str, cs_name: str, fn: Any) -> str:
             f"}}\n")
 
 
+#: casadi's fmax, one call of the C library's fmax per use (the answer check has about 600 a
+#: step), is replaced by the same function inlined (INLINE_FMAX): glibc's fmax gives the larger
+#: operand, the first of two equal ones (fmax(+0, -0) is +0, fmax(-0, +0) is -0), and the other
+#: operand for a NaN (measured). tests/native/test_generated.py holds the maxima to the Python's
+#: bit for bit, signs of zero included.
+CASADI_FMAX = """casadi_real casadi_fmax(casadi_real x, casadi_real y) {
+/* Pre-c99 compatibility */
+#if __STDC_VERSION__ < 199901L
+  return x>y ? x : y;
+#else
+  return fmax(x, y);
+#endif
+}"""
+INLINE_FMAX = """static inline casadi_real casadi_fmax(casadi_real x, casadi_real y) {
+  return (x >= y || y != y) ? x : y;
+}"""
+
+
 def horizon_source(n: int, dt: float = P.STEP_S) -> str:
     """The C of horizon ``n``: casadi's code of both functions, then the two wrappers."""
     import casadi as ca
@@ -83,6 +101,10 @@ def horizon_source(n: int, dt: float = P.STEP_S) -> str:
     for _, fn in fns:
         gen.add(fn)
     code = gen.dump()
+    if CASADI_FMAX not in code:
+        raise RuntimeError("native_sources: casadi's fmax is not the one INLINE_FMAX stands in for "
+                           f"(casadi {ca.__version__}); compare the two")
+    code = code.replace(CASADI_FMAX, INLINE_FMAX)
     # casadi names the exported symbols after the Function (the same for every horizon); renamed
     # per horizon so all horizons link into one library. Only whole identifiers change.
     for name, fn in fns:

@@ -54,7 +54,7 @@ static inline double act(double x) {
   return copysign((1.0 - t) / (1.0 + t), x);
 }
 
-/* The plan's loops in an AVX2 copy too, called when the machine has it (torque_plan.c): 4 points
+/* The networks' loops in an AVX2 copy too, called when the machine has it (torque_plan.c): 4 values
  * per instruction instead of 2. Without FMA (not enabled), so both copies do the same operations
  * and give the same bits. A plain branch, not GCC's target_clones, whose ifunc would export the
  * function from the FMU's binary. */

@@ -1,29 +1,30 @@
 /* linearization_function as hand-written C: the six networks' torques and Jacobians at one state
  * (same operations, sums in the same order): the generated code took 15 us per linearization, these
- * loops 8 us (both with the Python side, measured).
+ * loops 8 us (both with the Python side, measured). Each layer's sums come first and its
+ * activations after, in a loop of their own that vectorises (act, torque_common.h).
  * Defines prepended: H1, H2, NX, NNET, FN; then torque_common.h. */
 
-int FN(const double** arg, double** res, long long int* iw, double* w, int mem) {
-  const double* q = arg[0];
-  double* tau = res[0];
+/* The loops, inlined into both copies below (see torque_plan.c). */
+static inline TORQUE_INLINE void CAT(FN, _loops)(const double* q, double* tau) {
   double* jac = tau + NNET;
   const double* x = q + NNET * NET_W + 1;
   const double tau_max = q[NNET * NET_W];
   double a1[H1], a2[H2], g1[H1], g2[H2], acc, t, dz;
   int i, j, n;
-  (void)iw; (void)w; (void)mem;
   for (n = 0; n < NNET; ++n) {
     NET_LAYERS(q, n);
     for (j = 0; j < H1; ++j) {
       acc = 0.0;
       for (i = 0; i < NX; ++i) acc += W1[j * NX + i] * x[i];
-      a1[j] = act(acc + b1[j]);
+      a1[j] = acc + b1[j];
     }
+    for (j = 0; j < H1; ++j) a1[j] = act(a1[j]);
     for (j = 0; j < H2; ++j) {
       acc = 0.0;
       for (i = 0; i < H1; ++i) acc += W2[j * H1 + i] * a1[i];
-      a2[j] = act(acc + b2[j]);
+      a2[j] = acc + b2[j];
     }
+    for (j = 0; j < H2; ++j) a2[j] = act(a2[j]);
     acc = 0.0;
     for (j = 0; j < H2; ++j) acc += w3[j] * a2[j];
     t = tanh(0.5 * (acc + b3));
@@ -36,5 +37,20 @@ int FN(const double** arg, double** res, long long int* iw, double* w, int mem) 
     for (i = 0; i < NX; ++i) jac[n * NX + i] = 0.0;
     for (j = 0; j < H1; ++j) for (i = 0; i < NX; ++i) jac[n * NX + i] += W1[j * NX + i] * g1[j];
   }
+}
+
+#ifdef TORQUE_AVX2
+static TORQUE_AVX2 void CAT(FN, _avx2)(const double* q, double* tau) { CAT(FN, _loops)(q, tau); }
+#endif
+
+int FN(const double** arg, double** res, long long int* iw, double* w, int mem) {
+  (void)iw; (void)w; (void)mem;
+#ifdef TORQUE_AVX2
+  if (__builtin_cpu_supports("avx2")) {
+    CAT(FN, _avx2)(arg[0], res[0]);
+    return 0;
+  }
+#endif
+  CAT(FN, _loops)(arg[0], res[0]);
   return 0;
 }

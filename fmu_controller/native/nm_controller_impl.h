@@ -64,6 +64,7 @@ struct nm_controller {
   double inc_theta[NM_MAX_DELAY][NM], inc_v[NM_MAX_DELAY][NM];   /* _increments, a ring */
   int inc_count, inc_head;                                        /* head: the oldest */
   nm_sent_plan sent[NM_PLAN_STORE];      /* _sent, a ring in insertion order */
+  long sent_labels[NM_PLAN_STORE];       /* sent[i].label, packed: a search reads 8 cache lines, not 64 */
   int sent_count, sent_head;
   double first_anchor[NM]; double first_xi;   /* set with the first command sent */
   int has_last_label; long last_label;

@@ -28,13 +28,19 @@ void nmc_point(const nm_controller *c, const nm_sent_plan *plan, long j, nm_poin
   for (int i = 0; i < NM; i++) out->increment[i] = out->theta[i] - before[i];
 }
 
+/* The ring position of the stored plan of `label`, -1 if none (labels are unique in the store). */
+static int sent_slot(const nm_controller *c, long label) {
+  for (int i = 0; i < c->sent_count; i++) {
+    int slot = (c->sent_head + i) % NM_PLAN_STORE;
+    if (c->sent_labels[slot] == label) return slot;
+  }
+  return -1;
+}
+
 /* self._sent.get(label): the stored plan of that label, NULL if none. */
 const nm_sent_plan *nmc_sent_get(const nm_controller *c, long label) {
-  for (int i = 0; i < c->sent_count; i++) {
-    const nm_sent_plan *p = &c->sent[(c->sent_head + i) % NM_PLAN_STORE];
-    if (p->label == label) return p;
-  }
-  return NULL;
+  int slot = sent_slot(c, label);
+  return slot < 0 ? NULL : &c->sent[slot];
 }
 
 /* PlanStreaming._plausible: whether a robot can be at the echoed point. */
@@ -159,18 +165,21 @@ long nmc_next_label(nm_controller *c, long k) {
  * stored moves to the end; the oldest beyond PLAN_STORE are dropped). */
 void nmc_keep_sent(nm_controller *c, long label, const double *stream_theta, const double *stream_v,
                    const double *stream_xi, const double anchor[NM], int braking) {
-  for (int i = 0; i < c->sent_count; i++) {   /* labels only grow, so this is for exactness alone */
-    if (c->sent[(c->sent_head + i) % NM_PLAN_STORE].label != label) continue;
-    for (int r = i; r < c->sent_count - 1; r++)
-      c->sent[(c->sent_head + r) % NM_PLAN_STORE] = c->sent[(c->sent_head + r + 1) % NM_PLAN_STORE];
+  int slot = sent_slot(c, label);   /* labels only grow, so this is for exactness alone */
+  if (slot >= 0) {
+    for (int r = (slot - c->sent_head + NM_PLAN_STORE) % NM_PLAN_STORE; r < c->sent_count - 1; r++) {
+      int to = (c->sent_head + r) % NM_PLAN_STORE, from = (c->sent_head + r + 1) % NM_PLAN_STORE;
+      c->sent[to] = c->sent[from];
+      c->sent_labels[to] = c->sent_labels[from];
+    }
     c->sent_count--;
-    break;
   }
   if (c->sent_count == NM_PLAN_STORE) {
     c->sent_head = (c->sent_head + 1) % NM_PLAN_STORE;
     c->sent_count--;
   }
   nm_sent_plan *p = &c->sent[(c->sent_head + c->sent_count) % NM_PLAN_STORE];
+  c->sent_labels[(c->sent_head + c->sent_count) % NM_PLAN_STORE] = label;
   c->sent_count++;
   p->label = label;
   memcpy(p->theta, stream_theta, sizeof p->theta);

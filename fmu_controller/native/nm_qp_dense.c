@@ -61,8 +61,9 @@ static void kron_factors(nm_qp *qp) {
     }
 }
 
-/* DenseQpAssembler._lay_out and assemble (H = R'R + sum_i kron(F_i, B_i)). */
-void nm_qp_assemble(nm_qp *qp) {
+/* DenseQpAssembler._lay_out and assemble (H = R'R + sum_i kron(F_i, B_i)); inlined into both
+ * copies of nm_qp_assemble below. */
+static inline NM_ALWAYS_INLINE void assemble(nm_qp *qp) {
   const nm_parts_layout *L = &qp->h->parts;
   const double *parts = qp->parts, *jt = parts + L->jt, *ds = parts + L->ds, *mp = parts + L->mp, *mv = parts + L->mv;
   const double *blocks = parts + L->blocks, sqrt_w_s = parts[L->sqrt_w_s];
@@ -140,6 +141,20 @@ void nm_qp_assemble(nm_qp *qp) {
       for (j = 0; j < n; j++)
         for (t = 0; t < NM; t++)
           qp->hess[(size_t)(NM * k + i) * m + NM * j + t] += qp->kron[(size_t)(k * n + j) * NM * NM + NM * i + t];
+}
+
+#ifdef NM_AVX2
+static NM_AVX2 void assemble_avx2(nm_qp *qp) { assemble(qp); }
+#endif
+
+void nm_qp_assemble(nm_qp *qp) {
+#ifdef NM_AVX2
+  if (__builtin_cpu_supports("avx2")) {
+    assemble_avx2(qp);
+    return;
+  }
+#endif
+  assemble(qp);
 }
 
 void nm_qp_free(nm_qp *qp) {

@@ -37,6 +37,16 @@
 #define NM_MAX_N 30     /* largest horizon a controller buffer is sized for */
 #define NM_ERR_LEN 1024
 
+/* A hot loop's AVX2 copy, called when the machine has it (__builtin_cpu_supports): no -march, so
+ * the binary runs on any x86-64. Without FMA, so both copies give the same bits (as the torque
+ * networks' copies, fmu_controller/c_sources/torque_common.h). */
+#if defined(__GNUC__) && defined(__x86_64__)
+#define NM_AVX2 __attribute__((target("avx2")))
+#define NM_ALWAYS_INLINE __attribute__((always_inline))
+#else
+#define NM_ALWAYS_INLINE
+#endif
+
 /* ---- bounds and the viable set (nm_safety.c, fmu_controller/safety.py) ------------------------ */
 
 typedef struct {

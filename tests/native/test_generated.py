@@ -123,6 +123,31 @@ def test_answer_check_equals_casadi(lib, n):
         _equal(out, np.asarray(fn(q)).ravel())
 
 
+def test_answer_check_maxima_match_the_c_library_fmax(lib):
+    """The native code inlines casadi's fmax (native_sources.INLINE_FMAX): the worst violations
+    must be the Python's to the bit, a NaN entry ignored and the sign of a zero maximum kept (with
+    z = 0, -s and -sigma are -0.0, so the box maximum is a zero whose sign is fmax's choice)."""
+    n = BUNDLED_HORIZONS[0]
+    h = lib.nm_horizon_find(n).contents
+    fn = answer_check.answer_check_function(n, P.STEP_S)
+    z = decision_layout(n)
+    worst = slice(h.check_out.worst, h.check_out.worst + 3)
+    a_max = answer_check.input_layout(n)["a_max"].start
+    for nan_at in (None, z["a"].start, z["s"].start + 2, z["sigma"].start + 3):
+        q = answer_check.input_buffer(MpcConfig(), n)
+        if nan_at is None:  # a_0 at its bound: +0.0, then the -0.0 of -s: fmax(+0, -0) is -0
+            q[z["a"].start] = q[a_max]
+        else:
+            q[nan_at] = np.nan
+        out = np.full(h.check_out.size, np.nan)
+        assert h.answer_check(ptr(q), ptr(out)) == 0
+        py = np.asarray(fn(q)).ravel()
+        assert np.isfinite(py[worst][0]), "a NaN entry is ignored by fmax"
+        assert np.array_equal(out[worst], py[worst], equal_nan=True)
+        assert np.array_equal(np.signbit(out[worst]), np.signbit(py[worst]))
+    assert np.signbit(out[worst][0]), "the case of a -0.0 maximum was reached"
+
+
 def test_non_finite_inputs_propagate_like_casadi(lib):
     n = BUNDLED_HORIZONS[0]
     h = lib.nm_horizon_find(n).contents
