@@ -183,17 +183,28 @@ class ProblemBuilder:
         mp, mv = g["mp_m"], g["mv_m"]
         wt = ca.diag(g["w_t"])
         ks = ca.DM(self.dt * np.arange(1, n + 1)).T
-        gamma0 = ca.repmat(g["tau0"], 1, n) + ca.mtimes(ca.mtimes(mp, g["v0"]), ks)  # 6×n
-        zt = ca.mtimes(wt, gamma0)
-        g_a = ca.vec(ca.mtimes([mp.T, zt, c_theta]) + ca.mtimes([mv.T, zt, c_v]))
+        mp_v0 = ca.mtimes(mp, g["v0"])
+        gamma0 = ca.repmat(g["tau0"], 1, n) + ca.mtimes(mp_v0, ks)  # 6×n
+        # g_a = vec(Mp'Wt gamma0 C_theta + Mv'Wt gamma0 C_v) + the posture term below. gamma0 is
+        # tau0 1' + (Mp v0) ks, so gamma0 C = tau0 (1'C) + (Mp v0) (ks C) with constant rows 1'C and
+        # ks C: four 5-vectors times constants instead of two products over the horizon (the QP
+        # pieces at N = 10: 9.2k -> 8.0k instructions).
+        ones = ca.DM.ones(1, n)
+        wt_tau0, wt_mpv0 = ca.mtimes(wt, g["tau0"]), ca.mtimes(wt, mp_v0)
+        rows = lambda c: (self._sparse(ones @ c), self._sparse(ks @ c))  # noqa: E731 - 1'C, ks C
+        (s_theta, k_theta), (s_v, k_v) = rows(self.c_theta), rows(self.c_v)
+        g_a = (ca.mtimes(ca.mtimes(mp.T, wt_tau0), s_theta) + ca.mtimes(ca.mtimes(mp.T, wt_mpv0), k_theta)
+               + ca.mtimes(ca.mtimes(mv.T, wt_tau0), s_v) + ca.mtimes(ca.mtimes(mv.T, wt_mpv0), k_v))
         # Posture term in the null space of the tip Jacobian at the measured state.
         jac0 = ca.vertcat(*[ca.horzcat(*row) for row in K.tip_jacobian(g["theta0"], K.casadi_ops())])
         jd = ca.mtimes(jac0, ca.diag(g["post_scale"]))
         null = ca.DM.eye(NM) - ca.mtimes([jd.T, ca.inv(ca.mtimes(jd, jd.T) + 1e-12 * ca.DM.eye(3)), jd])
         npost = ca.mtimes(null, ca.diag(1.0 / g["post_scale"]))
         rpost = g["w_post"] * ca.mtimes(npost.T, npost)
-        e_post = g["theta_free"] - ca.reshape(g["theta_post"], NM, n)
-        g_a += ca.vec(ca.mtimes([rpost, e_post, c_theta]))
+        # e_post C_theta with theta_free = theta0 1' + v0 ks, as above.
+        e_post_c = (ca.mtimes(g["theta0"], s_theta) + ca.mtimes(g["v0"], k_theta)
+                    - ca.mtimes(ca.reshape(g["theta_post"], NM, n), c_theta))
+        g_a = ca.vec(g_a + ca.mtimes(rpost, e_post_c))
         return {"pp": ca.mtimes([mp.T, wt, mp]), "pv": ca.mtimes([mp.T, wt, mv]), "vp": ca.mtimes([mv.T, wt, mp]),
                 "vv": ca.mtimes([mv.T, wt, mv]), "rpost": rpost, "gamma0": gamma0, "g_a": g_a}
 

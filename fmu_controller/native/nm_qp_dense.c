@@ -2,9 +2,10 @@
  * nm_qp object around it (fmu_controller/solve_path.py DenseDaqpPath).
  *
  * numpy forms H = R'R and the Kronecker sum with BLAS (dsyrk/dgemm), whose summation order (and
- * use of FMA) is the library's; the loops here sum in index order, so H can differ from numpy's
- * in the last bits (measured in tests/native/test_qp.py). Every other entry is the same product
- * as numpy's, so it is the same number. */
+ * use of FMA) is the library's; here R'R comes from R's stage structure (track_hessian) and the
+ * Kronecker sum is summed in index order, so H can differ from numpy's in the last bits (measured
+ * in tests/native/test_qp.py). R itself is not formed. Every other entry is the same product as
+ * numpy's, so it is the same number. */
 #include "nm_qp_internal.h"
 
 #include <math.h>
@@ -61,24 +62,66 @@ static void kron_factors(nm_qp *qp) {
     }
 }
 
+/* R'R of the tracking rows, from R's stage structure instead of R itself. Stage k's three rows
+ * are C_theta[k, j] Jt_k on the a-columns of input j and -ds_k on the s-columns j <= k (C_xi is 1
+ * there), zero elsewhere; C_theta[k, j] is nonzero for j <= k. So with Q_k = Jt_k'Jt_k,
+ * u_k = Jt_k'ds_k and q_k = ds_k'ds_k (sums over the three rows):
+ *   H[a_j1, a_j2] = sum_{k >= max(j1, j2)} C_theta[k, j1] C_theta[k, j2] Q_k,
+ *   H[a_j1, s_j2] = -sum_{k >= max(j1, j2)} C_theta[k, j1] u_k,
+ *   H[s_j1, s_j2] = sum_{k >= max(j1, j2)} q_k,
+ * about N^3/6 small-block products (5.5k multiply-adds at N = 10) where R'R row by row takes
+ * 21k. numpy forms R'R with BLAS; the sums here are grouped otherwise, so H differs from numpy's
+ * in the last bits (tests/native/test_qp.py holds it to 1e-14 of max |H|). Upper triangle only. */
+static inline NM_ALWAYS_INLINE void track_hessian(nm_qp *qp, const double *jt, const double *ds) {
+  const int n = qp->n, m = qp->m, na = qp->na;
+  const double *c = qp->c_theta;
+  double q[NM_MAX_N][NM * NM], u[NM_MAX_N][NM], qs[NM_MAX_N], block[NM * NM];
+  int k, r, i, t, j1, j2;
+  for (k = 0; k < n; k++) {
+    const double *jk = jt + (size_t)3 * k * NM, *dk = ds + 3 * k;
+    for (t = 0; t < NM * NM; t++) q[k][t] = 0.0;
+    for (i = 0; i < NM; i++) u[k][i] = 0.0;
+    qs[k] = 0.0;
+    for (r = 0; r < 3; r++) {
+      for (i = 0; i < NM; i++) {
+        for (t = 0; t < NM; t++) q[k][i * NM + t] += jk[r * NM + i] * jk[r * NM + t];
+        u[k][i] += jk[r * NM + i] * dk[r];
+      }
+      qs[k] += dk[r] * dk[r];
+    }
+  }
+  for (j1 = 0; j1 < n; j1++) {
+    for (j2 = j1; j2 < n; j2++) {
+      for (t = 0; t < NM * NM; t++) block[t] = 0.0;
+      for (k = j2; k < n; k++) {
+        const double w = c[k * n + j1] * c[k * n + j2];
+        for (t = 0; t < NM * NM; t++) block[t] += w * q[k][t];
+      }
+      for (i = 0; i < NM; i++)
+        memcpy(qp->hess + (size_t)(NM * j1 + i) * m + NM * j2, block + i * NM, NM * sizeof(double));
+    }
+    for (j2 = 0; j2 < n; j2++) {
+      double acc[NM] = {0.0};
+      for (k = j1 > j2 ? j1 : j2; k < n; k++)
+        for (i = 0; i < NM; i++) acc[i] += c[k * n + j1] * u[k][i];
+      for (i = 0; i < NM; i++) qp->hess[(size_t)(NM * j1 + i) * m + na + j2] = -acc[i];
+    }
+  }
+  for (j1 = 0; j1 < n; j1++)
+    for (j2 = j1; j2 < n; j2++) {
+      double acc = 0.0;
+      for (k = j2; k < n; k++) acc += qs[k];
+      qp->hess[(size_t)(na + j1) * m + na + j2] = acc;
+    }
+}
+
 /* DenseQpAssembler._lay_out and assemble (H = R'R + sum_i kron(F_i, B_i)); inlined into both
  * copies of nm_qp_assemble below. */
 static inline NM_ALWAYS_INLINE void assemble(nm_qp *qp) {
   const nm_parts_layout *L = &qp->h->parts;
   const double *parts = qp->parts, *jt = parts + L->jt, *ds = parts + L->ds, *mp = parts + L->mp, *mv = parts + L->mv;
   const double *blocks = parts + L->blocks, sqrt_w_s = parts[L->sqrt_w_s];
-  int n = qp->n, m = qp->m, na = qp->na, k, r, j, i, t, a, b, f;
-  double *R = qp->r_jac;
-  for (k = 0; k < n; k++)
-    for (r = 0; r < 3; r++) {
-      double *row = R + (size_t)(3 * k + r) * m;
-      for (j = 0; j < n; j++) {
-        for (i = 0; i < NM; i++)  /* + 0.0: casadi's +0.0 where 0 * Jt would be -0.0 (qp_dense) */
-          row[NM * j + i] = qp->c_theta[k * n + j] * jt[(3 * k + r) * NM + i] + 0.0;
-        if (qp->c_theta[k * n + j] != 0.0) row[na + j] = -ds[3 * k + r];
-      }
-    }
-  for (k = 0; k < n; k++) R[(size_t)(3 * n + k) * m + na + k] = sqrt_w_s;
+  int n = qp->n, m = qp->m, na = qp->na, k, j, i, t, a, b, f;
   /* D's blocks B[k] = C_theta[k, 0] Mp + C_v[k, 0] Mv, Toeplitz below the diagonal. */
   for (k = 0; k < n; k++)
     for (t = 0; t < NT; t++)
@@ -91,41 +134,8 @@ static inline NM_ALWAYS_INLINE void assemble(nm_qp *qp) {
           }
           qp->a_soft[(size_t)(NT * k + t) * m + NM * j + i] = v;
         }
-  /* H = R'R, upper triangle mirrored (numpy's dsyrk gives a symmetric H too). Each entry sums
-   * its rows' products in row order, as a dot product would, but the rows are the outer loop:
-   * the inner loop over b is then independent multiply-adds the compiler vectorises, where one
-   * dot product per entry is a chain of dependent adds (3x slower, measured). A zero R[r][a]
-   * (structurally zero left of stage k) adds exact zeros and is skipped. */
   double *H = qp->hess;
-  for (a = 0; a < m * m; a++) H[a] = 0.0;
-  for (k = 0; k < n; k++) {
-    /* Stage k's three rows have their nonzeros in the a-columns of inputs 0..k and the
-     * s-columns 0..k (C_theta is lower triangular): the other products are exact zeros, left
-     * out. The three rows go together, each entry still adding row 3k, 3k + 1, 3k + 2 in that
-     * order, so H is read and written once per stage instead of once per row. */
-    const double *r0 = R + (size_t)(3 * k) * m, *r1 = r0 + m, *r2 = r1 + m;
-    const int a_end = NM * (k + 1), s_end = na + k + 1;
-    for (a = 0; a < s_end; a = (a + 1 == a_end) ? na : a + 1) {
-      const double x0 = r0[a], x1 = r1[a], x2 = r2[a];
-      if (x0 == 0.0 && x1 == 0.0 && x2 == 0.0) continue;
-      double *h_row = H + (size_t)a * m;
-      if (a < a_end)
-        for (b = a; b < a_end; b++) {
-          double h = h_row[b];
-          h += x0 * r0[b];
-          h += x1 * r1[b];
-          h += x2 * r2[b];
-          h_row[b] = h;
-        }
-      for (b = a < na ? na : a; b < s_end; b++) {
-        double h = h_row[b];
-        h += x0 * r0[b];
-        h += x1 * r1[b];
-        h += x2 * r2[b];
-        h_row[b] = h;
-      }
-    }
-  }
+  track_hessian(qp, jt, ds);
   for (a = 0; a < m; a++) {
     if (a >= na) H[(size_t)a * m + a] += sqrt_w_s * sqrt_w_s;  /* the speed rows 3n + k, after the others */
     for (b = a + 1; b < m; b++) H[(size_t)b * m + a] = H[(size_t)a * m + b];
@@ -159,7 +169,7 @@ void nm_qp_assemble(nm_qp *qp) {
 
 void nm_qp_free(nm_qp *qp) {
   if (!qp) return;
-  double *bufs[] = {qp->c_theta, qp->c_v, qp->kron_factors, qp->a_hard, qp->parts, qp->r_jac, qp->a_soft, qp->hess,
+  double *bufs[] = {qp->c_theta, qp->c_v, qp->kron_factors, qp->a_hard, qp->parts, qp->a_soft, qp->hess,
                     qp->kron, qp->w_soft, qp->screen_lb, qp->screen_ub, qp->range_lo, qp->range_hi, qp->a_kept,
                     qp->bu, qp->bl, qp->h_s, qp->g_s, qp->t_s, qp->w_row, qp->y, qp->lam, qp->d, qp->above, qp->below,
                     qp->sol_buf.x, qp->sol_buf.lam_x, qp->sol_buf.lam_a};
@@ -182,7 +192,7 @@ nm_qp *nm_qp_create(const nm_horizon *h, double dt, const double c_up[NM], const
 #define NM_ALLOC(p, count) ((p) = calloc((count) > 0 ? (size_t)(count) : 1, sizeof *(p)))
   int ok = NM_ALLOC(qp->c_theta, nn) && NM_ALLOC(qp->c_v, nn) && NM_ALLOC(qp->kron_factors, nn * 5) &&
            NM_ALLOC(qp->a_hard, (size_t)nh * m) && NM_ALLOC(qp->parts, h->parts.size) &&
-           NM_ALLOC(qp->r_jac, (size_t)4 * n * m) && NM_ALLOC(qp->a_soft, (size_t)ns * m) && NM_ALLOC(qp->hess, mm) &&
+           NM_ALLOC(qp->a_soft, (size_t)ns * m) && NM_ALLOC(qp->hess, mm) &&
            NM_ALLOC(qp->kron, nn * NM * NM) && NM_ALLOC(qp->w_soft, ns) && NM_ALLOC(qp->screen_lb, m) &&
            NM_ALLOC(qp->screen_ub, m) && NM_ALLOC(qp->range_lo, nh) && NM_ALLOC(qp->range_hi, nh) &&
            NM_ALLOC(qp->kept, nh + ns) && NM_ALLOC(qp->a_kept, (size_t)nh * m) && NM_ALLOC(qp->bu, m + nh) &&

@@ -20,7 +20,6 @@ struct nm_qp {
   double *a_hard;                /* hard_rows(n, dt, c_up, c_low): nh x m */
   /* per step (the assembler's buffers) */
   double *parts;                 /* h->qp_parts output */
-  double *r_jac;                 /* 4n x m */
   double *a_soft;                /* ns x m */
   double *hess;                  /* m x m */
   double *kron;                  /* n*n x 25 */

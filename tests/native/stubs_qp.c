@@ -15,5 +15,4 @@ const double *nm_qp_test_hess(const nm_qp *qp) { return qp->hess; }
 const double *nm_qp_test_a_soft(const nm_qp *qp) { return qp->a_soft; }
 const double *nm_qp_test_a_hard(const nm_qp *qp) { return qp->a_hard; }
 const double *nm_qp_test_kron_factors(const nm_qp *qp) { return qp->kron_factors; }
-const double *nm_qp_test_r_jac(const nm_qp *qp) { return qp->r_jac; }
 const int *nm_qp_test_kept(const nm_qp *qp, int *count) { *count = qp->n_kept; return qp->kept; }

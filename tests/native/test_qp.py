@@ -67,7 +67,7 @@ def lib(tmp_path_factory):
     lib.nm_qp_kept_hard_rows.argtypes = [vp]
     lib.nm_qp_test_kept.restype = ctypes.POINTER(ctypes.c_int)
     lib.nm_qp_test_kept.argtypes = [vp, ctypes.POINTER(ctypes.c_int)]
-    for name in ("parts", "hess", "a_soft", "a_hard", "kron_factors", "r_jac"):
+    for name in ("parts", "hess", "a_soft", "a_hard", "kron_factors"):
         fn = getattr(lib, f"nm_qp_test_{name}")
         fn.restype, fn.argtypes = dp, [vp]
     return lib
@@ -144,7 +144,8 @@ def test_constant_rows_equal_python(lib, loop):
 
 
 def test_assembly_equals_python(lib, loop):
-    """R and D exactly, H to the rounding of numpy's BLAS products (largest difference printed)."""
+    """D exactly, H (R'R formed by stages in C, by BLAS in numpy) to 1e-14 of max |H| (largest
+    difference printed)."""
     _, config, ctl, records = loop
     path = ctl.solve_path
     N = config.horizon
@@ -159,7 +160,6 @@ def test_assembly_equals_python(lib, loop):
             lib.nm_qp_assemble(qp)
             m = dense.m
             assert np.array_equal(_array(lib.nm_qp_test_a_soft(qp), NT * N * m), dense.a_soft.ravel())
-            assert np.array_equal(_array(lib.nm_qp_test_r_jac(qp), 4 * N * m), path.assembler._r_jac.ravel())
             hess = _array(lib.nm_qp_test_hess(qp), m * m).reshape(m, m)
             scale = np.abs(dense.h).max()
             diff = np.abs(hess - dense.h).max() / scale
