@@ -196,17 +196,21 @@ class ProblemBuilder:
         g_a = (ca.mtimes(ca.mtimes(mp.T, wt_tau0), s_theta) + ca.mtimes(ca.mtimes(mp.T, wt_mpv0), k_theta)
                + ca.mtimes(ca.mtimes(mv.T, wt_tau0), s_v) + ca.mtimes(ca.mtimes(mv.T, wt_mpv0), k_v))
         # Posture term in the null space of the tip Jacobian at the measured state.
-        jac0 = ca.vertcat(*[ca.horzcat(*row) for row in K.tip_jacobian(g["theta0"], K.casadi_ops())])
+        jac0 = self._tip(g["theta0"])[1]
         jd = ca.mtimes(jac0, ca.diag(g["post_scale"]))
         null = ca.DM.eye(NM) - ca.mtimes([jd.T, ca.inv(ca.mtimes(jd, jd.T) + 1e-12 * ca.DM.eye(3)), jd])
         npost = ca.mtimes(null, ca.diag(1.0 / g["post_scale"]))
-        rpost = g["w_post"] * ca.mtimes(npost.T, npost)
+        symmetric = lambda x: ca.densify(ca.triu(x) + ca.triu(x, False).T)  # noqa: E731 - from the upper triangle
+        rpost = g["w_post"] * symmetric(ca.mtimes(npost.T, npost))
         # e_post C_theta with theta_free = theta0 1' + v0 ks, as above.
         e_post_c = (ca.mtimes(g["theta0"], s_theta) + ca.mtimes(g["v0"], k_theta)
                     - ca.mtimes(ca.reshape(g["theta_post"], NM, n), c_theta))
         g_a = ca.vec(g_a + ca.mtimes(rpost, e_post_c))
-        return {"pp": ca.mtimes([mp.T, wt, mp]), "pv": ca.mtimes([mp.T, wt, mv]), "vp": ca.mtimes([mv.T, wt, mp]),
-                "vv": ca.mtimes([mv.T, wt, mv]), "rpost": rpost, "gamma0": gamma0, "g_a": g_a}
+        # Mp'WtMp and Mv'WtMv from their upper triangles, Mv'WtMp as (Mp'WtMv)': the same matrices,
+        # exactly symmetric, in 0.5k fewer instructions.
+        pv = ca.mtimes([mp.T, wt, mv])
+        return {"pp": symmetric(ca.mtimes([mp.T, wt, mp])), "pv": pv, "vp": pv.T,
+                "vv": symmetric(ca.mtimes([mv.T, wt, mv])), "rpost": rpost, "gamma0": gamma0, "g_a": g_a}
 
     def _quadratic_rest(self) -> tuple:
         """Hessian and gradient of every term except tracking (exact quadratics), and the constraints."""
@@ -354,21 +358,25 @@ class ProblemBuilder:
           sum to the torque, posture and acceleration Hessian in a;
         - mp, mv (6, 5): the torque linearization, whose rows on y are kron(C_theta, Mp) +
           kron(C_v, Mv);
-        - the gradient and every bound.
+        - the gradient;
+        - theta0, v0, tau0, Mp v0 and the config bounds (:data:`BOUND_PIECES`), from which the
+          caller lays out the bounds of y and of the rows (:meth:`~fmu_controller.qp_dense.DenseQpAssembler._lay_out_bounds`).
 
         The dense matrices (R, the torque rows) and the two dense products (R'R and the
         Kronecker sum) are left to the caller (:mod:`fmu_controller.qp_dense`): written out
         entry by entry they grow with N² and dominate the instruction count and the C compile
         time (measured at N = 20: 64k instructions and 37 s of gcc with them, 37k and 8 s
-        without), while numpy lays them out from these pieces with the same products.
+        without), while numpy lays them out from these pieces with the same products. So are
+        the bounds, element-wise expressions whose 640 entries at N = 10 took 1.7k of the
+        function's 7.1k instructions (the native controller runs this code every step, and
+        its size is what a cold cache pays for).
         """
         ca, n = self.ca, self.n
         self._g = self._parts()
         g = self._g
         b = self._small_blocks()
         jt, ds, r = self._tracking_residual()
-        _, g_rest, _, lba, uba, lbx, ubx = self._quadratic_rest()
-        nh = (len(ROW_GROUPS) - 2) * NM * n
+        _, g_rest, *_ = self._quadratic_rest()
         ny = (NM + 1) * n
         # R's block rows: stage k's residual moves with a_j through C_theta[k, j] and with s_j
         # through C_xi[k, j]; both are lower triangular, so R is a sparse expression.
@@ -390,8 +398,8 @@ class ProblemBuilder:
             "jt": ca.vertcat(*[row_major(j) for j in jt]), "ds": ca.vertcat(*ds), "sqrt_w_s": ca.sqrt(g["w_s"]),
             "blocks": ca.vertcat(*[row_major(m) for m in blocks]), "mp": row_major(g["mp_m"]),
             "mv": row_major(g["mv_m"]), "g": grad, "w_sigma": g["w_sigma"],
-            "lb_hard": lba[:nh], "ub_hard": uba[:nh], "lb_soft": lba[nh + NT * n:], "ub_soft": uba[nh:nh + NT * n],
-            "lb_y": lbx[:ny], "ub_y": ubx[:ny],
+            "theta0": g["theta0"], "v0": g["v0"], "tau0": g["tau0"], "mp_v0": ca.mtimes(g["mp_m"], g["v0"]),
+            **{name: g[name] for name in BOUND_PIECES},
         }
         layout = qp_parts_layout(n)
         missing = [name for name in layout if name not in pieces]
@@ -399,6 +407,13 @@ class ProblemBuilder:
             raise ValueError(f"qp parts: layout names {missing} have no expression")
         flat = ca.vertcat(*[ca.densify(pieces[name]) for name in layout])
         return ca.Function("mpc_qp_parts", [self.p], ca.cse([flat]), ["p"], ["parts"])
+
+
+#: The config bounds the QP pieces pass on (:func:`qp_parts_layout`): the bounds of y and of the
+#: hard and soft rows are laid out from them by the caller (:mod:`fmu_controller.qp_dense`), entry
+#: by entry as the constraint expressions of :meth:`ProblemBuilder._quadratic_rest` write them.
+BOUND_PIECES: tuple[str, ...] = ("theta_min", "theta_max", "v_min", "v_max", "a_min", "a_max", "tau_min", "tau_max",
+                                 "c_up", "c_low")
 
 
 def row_count(n: int) -> int:
@@ -412,6 +427,6 @@ def qp_parts_layout(n: int) -> Layout:
     nh = (len(ROW_GROUPS) - 2) * NM * n
     ny = (NM + 1) * n
     return Layout([("jt", (n, 3, NM)), ("ds", (n, 3)), ("sqrt_w_s", (1,)), ("blocks", (5, NM * NM)),
-                   ("mp", (NT, NM)), ("mv", (NT, NM)), ("g", (ny,)), ("w_sigma", (NT,)), ("lb_hard", (nh,)),
-                   ("ub_hard", (nh,)), ("lb_soft", (NT * n,)), ("ub_soft", (NT * n,)), ("lb_y", (ny,)),
-                   ("ub_y", (ny,))])
+                   ("mp", (NT, NM)), ("mv", (NT, NM)), ("g", (ny,)), ("w_sigma", (NT,)), ("theta0", (NM,)),
+                   ("v0", (NM,)), ("tau0", (NT,)), ("mp_v0", (NT,)),
+                   *((name, (NT if name.startswith("tau") else NM,)) for name in BOUND_PIECES)])

@@ -25,8 +25,8 @@ from plant_models import params as P
 #: nm_types.h struct fields -> the layout piece whose start they hold ("size": the layout's size).
 PARAM_FIELDS = ("size", "theta0", "v0", "xi0", "a_bar", "s_bar", "tau0", "mp", "mv", "theta_post", "p_d", "dp_d",
                 "config")
-PARTS_FIELDS = ("size", "jt", "ds", "sqrt_w_s", "blocks", "mp", "mv", "g", "w_sigma", "lb_hard", "ub_hard",
-                "lb_soft", "ub_soft", "lb_y", "ub_y")
+PARTS_FIELDS = ("size", "jt", "ds", "sqrt_w_s", "blocks", "mp", "mv", "g", "w_sigma", "theta0", "v0", "tau0", "mp_v0",
+                "theta_min", "theta_max", "v_min", "v_max", "a_min", "a_max", "tau_min", "tau_max", "c_up", "c_low")
 CHECK_IN_FIELDS = ("size", "z", "theta0", "v0", "xi0", "tau0", "mp", "mv", "bounds")
 CHECK_OUT_FIELDS = ("size", "theta", "v", "s", "xi", "tau", "worst")
 #: Struct fields named otherwise than their layout piece: the first piece of a constant tail.

@@ -20,7 +20,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fmu_controller.mpc_problem import NM, NT, ROW_GROUPS, SIGMA_SCALE, condensing_matrices, qp_parts_layout
+from fmu_controller.mpc_problem import (BOUND_PIECES, NM, NT, ROW_GROUPS, SIGMA_SCALE, condensing_matrices,
+                                         qp_parts_layout)
 
 
 @dataclass
@@ -62,10 +63,10 @@ def hard_rows(n: int, dt: float, c_up: np.ndarray, c_low: np.ndarray) -> np.ndar
 class DenseQpAssembler:
     """Turns the flat output of ``qp_parts_function`` into a :class:`DenseQp` (buffers reused).
 
-    The gradient and the bounds come out of the parts function ready to use (views into
-    ``parts``). R and the torque rows D are laid out here from their stage pieces, block by block
-    with the products the casadi expressions write (so the entries are the same numbers), and
-    numpy spends several µs per call on this machine whatever the array size, so the rest is two
+    The gradient comes out of the parts function ready to use (a view into ``parts``). R, the
+    torque rows D and the bounds are laid out here from their pieces, block by block with the
+    operations the casadi expressions write (so the entries are the same numbers), and numpy
+    spends several µs per call on this machine whatever the array size, so the rest is two
     products, H = R'R + sum_i kron(F_i, B_i), and their sum.
     """
 
@@ -103,6 +104,14 @@ class DenseQpAssembler:
         self._b_toeplitz = np.lib.stride_tricks.as_strided(self._b, shape=(n, NT, n, NM), strides=(s0, s1, -s0, s2),
                                                            writeable=False)
         self._d_a = self._a_soft[:, :na].reshape(n, NT, n, NM)
+        # The bounds (see _lay_out_bounds): of y, of the four hard row groups and of the torque
+        # rows, with the step times k·dt of the condensed states.
+        self._ks = (dt * np.arange(1, n + 1))[:, None]
+        self._lb, self._ub = np.empty(self.m), np.empty(self.m)
+        self._lb_hard, self._ub_hard = np.empty(4 * NM * n), np.empty(4 * NM * n)
+        self._lo_soft, self._hi_soft = np.empty((n, NT)), np.empty((n, NT))
+        self._lo4, self._hi4 = self._lb_hard.reshape(4, n, NM), self._ub_hard.reshape(4, n, NM)
+        self._th_free, self._gamma0, self._brake = np.empty((n, NM)), np.empty((n, NT)), np.empty(NM)
 
     def part(self, parts: np.ndarray, name: str) -> np.ndarray:
         """The piece ``name`` of ``parts`` as a view of its numpy shape."""
@@ -125,9 +134,35 @@ class DenseQpAssembler:
         self._kron4 = self._kron.reshape(n, n, NM, NM).transpose(0, 2, 1, 3)
         self._kron_aa = np.zeros((n, NM, n, NM))
         self._kron_aa2 = self._kron_aa.reshape(na, na)
-        self._qp = DenseQp(h=self._h, g=P("g"), lb=P("lb_y"), ub=P("ub_y"), a_hard=self.a_hard,
-                           lb_hard=P("lb_hard"), ub_hard=P("ub_hard"), a_soft=self._a_soft, lo_soft=P("lb_soft"),
-                           hi_soft=P("ub_soft"), w_soft=np.tile(P("w_sigma"), n))  # config weights: constant
+        self._state = {name: P(name) for name in ("theta0", "v0", "tau0", "mp_v0", *BOUND_PIECES)}
+        self._qp = DenseQp(h=self._h, g=P("g"), lb=self._lb, ub=self._ub, a_hard=self.a_hard,
+                           lb_hard=self._lb_hard, ub_hard=self._ub_hard, a_soft=self._a_soft,
+                           lo_soft=self._lo_soft.reshape(-1), hi_soft=self._hi_soft.reshape(-1),
+                           w_soft=np.tile(P("w_sigma"), n))  # config weights: constant
+
+    def _lay_out_bounds(self) -> None:
+        """The bounds from theta0, v0, tau0, Mp v0 and the config bounds, as the constraint
+        expressions of mpc_problem's _quadratic_rest write them (stage-major, motor within): rows
+        theta_k and v_k within their bounds, the braking rows theta_k + c v_k (one side each), the
+        torque rows Gamma_k = tau0 + (Mp v0) k·dt + ... within [tau_min, tau_max], with the states
+        theta_free = theta0 + v0 k·dt of zero input; a within [a_min, a_max], s within [0, 1]."""
+        b, na, lo, hi = self._state, NM * self.n, self._lo4, self._hi4
+        np.multiply(b["v0"], self._ks, out=self._th_free)
+        np.add(b["theta0"], self._th_free, out=self._th_free)
+        np.subtract(b["theta_min"], self._th_free, out=lo[0])
+        np.subtract(b["theta_max"], self._th_free, out=hi[0])
+        np.subtract(b["v_min"], b["v0"], out=lo[1])
+        np.subtract(b["v_max"], b["v0"], out=hi[1])
+        np.subtract(hi[0], np.multiply(b["c_up"], b["v0"], out=self._brake), out=hi[2])
+        np.subtract(lo[0], np.multiply(b["c_low"], b["v0"], out=self._brake), out=lo[3])
+        np.multiply(b["mp_v0"], self._ks, out=self._gamma0)
+        np.add(b["tau0"], self._gamma0, out=self._gamma0)
+        np.subtract(b["tau_min"], self._gamma0, out=self._lo_soft)
+        np.subtract(b["tau_max"], self._gamma0, out=self._hi_soft)
+        lo[2], hi[3] = -np.inf, np.inf  # the braking rows bound one side only
+        self._lb[:na].reshape(self.n, NM)[:] = b["a_min"]
+        self._ub[:na].reshape(self.n, NM)[:] = b["a_max"]
+        self._lb[na:], self._ub[na:] = 0.0, 1.0
 
     def _lay_out(self) -> None:
         """R and D from their stage pieces: C_theta[k, j]·Jt_k, −ds_k (C_xi is 1 below the
@@ -155,6 +190,7 @@ class DenseQpAssembler:
                 raise ValueError(f"parts: expected shape ({self.parts_size},), got {parts.shape}")
             self._bind(parts)
         self._lay_out()
+        self._lay_out_bounds()
         np.matmul(self._r_jac.T, self._r_jac, out=self._h)
         np.matmul(self._kron_factors, self._blocks, out=self._kron)
         np.copyto(self._kron_aa, self._kron4)

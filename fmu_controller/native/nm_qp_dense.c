@@ -115,6 +115,41 @@ static inline NM_ALWAYS_INLINE void track_hessian(nm_qp *qp, const double *jt, c
     }
 }
 
+/* DenseQpAssembler._lay_out_bounds: the bounds of y, the hard rows and the torque rows from
+ * theta0, v0, tau0, Mp v0 and the config bounds, each entry the operations of qp_dense's numpy
+ * (and mpc_problem's casadi expressions), so the same numbers. */
+static void bounds(nm_qp *qp) {
+  const nm_parts_layout *L = &qp->h->parts;
+  const double *P = qp->parts;
+  const double *theta0 = P + L->theta0, *v0 = P + L->v0, *tau0 = P + L->tau0, *mp_v0 = P + L->mp_v0;
+  const int n = qp->n, na = qp->na, block = NM * n;
+  int k, i;
+  for (k = 0; k < n; k++) {
+    const double ks = qp->dt * (double)(k + 1);
+    for (i = 0; i < NM; i++) {
+      const int r = k * NM + i;
+      const double th_free = theta0[i] + v0[i] * ks;
+      qp->lb_hard[r] = P[L->theta_min + i] - th_free;
+      qp->ub_hard[r] = P[L->theta_max + i] - th_free;
+      qp->lb_hard[block + r] = P[L->v_min + i] - v0[i];
+      qp->ub_hard[block + r] = P[L->v_max + i] - v0[i];
+      qp->lb_hard[2 * block + r] = -INFINITY;
+      qp->ub_hard[2 * block + r] = qp->ub_hard[r] - P[L->c_up + i] * v0[i];
+      qp->lb_hard[3 * block + r] = qp->lb_hard[r] - P[L->c_low + i] * v0[i];
+      qp->ub_hard[3 * block + r] = INFINITY;
+      qp->lb[r] = P[L->a_min + i];
+      qp->ub[r] = P[L->a_max + i];
+    }
+    for (i = 0; i < NT; i++) {
+      const double gamma0 = tau0[i] + mp_v0[i] * ks;
+      qp->lo_soft[k * NT + i] = P[L->tau_min + i] - gamma0;
+      qp->hi_soft[k * NT + i] = P[L->tau_max + i] - gamma0;
+    }
+    qp->lb[na + k] = 0.0;
+    qp->ub[na + k] = 1.0;
+  }
+}
+
 /* DenseQpAssembler._lay_out and assemble (H = R'R + sum_i kron(F_i, B_i)); inlined into both
  * copies of nm_qp_assemble below. */
 static inline NM_ALWAYS_INLINE void assemble(nm_qp *qp) {
@@ -135,6 +170,7 @@ static inline NM_ALWAYS_INLINE void assemble(nm_qp *qp) {
           qp->a_soft[(size_t)(NT * k + t) * m + NM * j + i] = v;
         }
   double *H = qp->hess;
+  bounds(qp);
   track_hessian(qp, jt, ds);
   for (a = 0; a < m; a++) {
     if (a >= na) H[(size_t)a * m + a] += sqrt_w_s * sqrt_w_s;  /* the speed rows 3n + k, after the others */
@@ -169,7 +205,8 @@ void nm_qp_assemble(nm_qp *qp) {
 
 void nm_qp_free(nm_qp *qp) {
   if (!qp) return;
-  double *bufs[] = {qp->c_theta, qp->c_v, qp->kron_factors, qp->a_hard, qp->parts, qp->a_soft, qp->hess,
+  double *bufs[] = {qp->c_theta, qp->c_v, qp->kron_factors, qp->a_hard, qp->parts, qp->a_soft, qp->hess, qp->lb,
+                    qp->ub, qp->lb_hard, qp->ub_hard, qp->lo_soft, qp->hi_soft,
                     qp->kron, qp->w_soft, qp->screen_lb, qp->screen_ub, qp->range_lo, qp->range_hi, qp->a_kept,
                     qp->bu, qp->bl, qp->h_s, qp->g_s, qp->t_s, qp->w_row, qp->y, qp->lam, qp->d, qp->above, qp->below,
                     qp->sol_buf.x, qp->sol_buf.lam_x, qp->sol_buf.lam_a};
@@ -188,14 +225,16 @@ nm_qp *nm_qp_create(const nm_horizon *h, double dt, const double c_up[NM], const
   int n = h->n, m = 6 * n, nh = 4 * NM * n, ns = NT * n;
   size_t mm = (size_t)m * m, nn = (size_t)n * n;
   qp->h = h; qp->n = n; qp->m = m; qp->na = NM * n; qp->ns = ns; qp->nh = nh; qp->rows = h->rows;
-  qp->z_size = h->z_size; qp->max_iter = max_iter;
+  qp->z_size = h->z_size; qp->max_iter = max_iter; qp->dt = dt;
 #define NM_ALLOC(p, count) ((p) = calloc((count) > 0 ? (size_t)(count) : 1, sizeof *(p)))
   int ok = NM_ALLOC(qp->c_theta, nn) && NM_ALLOC(qp->c_v, nn) && NM_ALLOC(qp->kron_factors, nn * 5) &&
            NM_ALLOC(qp->a_hard, (size_t)nh * m) && NM_ALLOC(qp->parts, h->parts.size) &&
            NM_ALLOC(qp->a_soft, (size_t)ns * m) && NM_ALLOC(qp->hess, mm) &&
            NM_ALLOC(qp->kron, nn * NM * NM) && NM_ALLOC(qp->w_soft, ns) && NM_ALLOC(qp->screen_lb, m) &&
            NM_ALLOC(qp->screen_ub, m) && NM_ALLOC(qp->range_lo, nh) && NM_ALLOC(qp->range_hi, nh) &&
-           NM_ALLOC(qp->kept, nh + ns) && NM_ALLOC(qp->a_kept, (size_t)nh * m) && NM_ALLOC(qp->bu, m + nh) &&
+           NM_ALLOC(qp->kept, nh + ns) && NM_ALLOC(qp->lb, m) && NM_ALLOC(qp->ub, m) &&
+           NM_ALLOC(qp->lb_hard, nh) && NM_ALLOC(qp->ub_hard, nh) && NM_ALLOC(qp->lo_soft, ns) &&
+           NM_ALLOC(qp->hi_soft, ns) && NM_ALLOC(qp->a_kept, (size_t)nh * m) && NM_ALLOC(qp->bu, m + nh) &&
            NM_ALLOC(qp->bl, m + nh) && NM_ALLOC(qp->sense, m + nh) && NM_ALLOC(qp->h_s, mm) &&
            NM_ALLOC(qp->g_s, m) && NM_ALLOC(qp->t_s, ns) && NM_ALLOC(qp->w_row, m) && NM_ALLOC(qp->y, m) && NM_ALLOC(qp->lam, m + nh) &&
            NM_ALLOC(qp->d, ns) && NM_ALLOC(qp->above, ns) && NM_ALLOC(qp->below, ns) && NM_ALLOC(qp->side, ns) &&
@@ -208,9 +247,7 @@ nm_qp *nm_qp_create(const nm_horizon *h, double dt, const double c_up[NM], const
   kron_factors(qp);
   hard_rows(qp, c_up, c_low);
   const nm_parts_layout *L = &h->parts;
-  qp->g = qp->parts + L->g; qp->lb = qp->parts + L->lb_y; qp->ub = qp->parts + L->ub_y;
-  qp->lb_hard = qp->parts + L->lb_hard; qp->ub_hard = qp->parts + L->ub_hard;
-  qp->lo_soft = qp->parts + L->lb_soft; qp->hi_soft = qp->parts + L->ub_soft;
+  qp->g = qp->parts + L->g;
   return qp;
 }
 

@@ -14,6 +14,7 @@ struct nm_qp {
   const nm_horizon *h;
   int n, m, na, ns, nh, rows, z_size;
   int max_iter;
+  double dt;
   /* constant per controller (DenseQpAssembler.__init__) */
   double *c_theta, *c_v;         /* condensing_matrices(n, dt), n x n */
   double *kron_factors;          /* (n*n, 5): C_theta'C_theta, C_theta'C_v, C_v'C_theta, C_v'C_v, I */
@@ -24,8 +25,9 @@ struct nm_qp {
   double *hess;                  /* m x m */
   double *kron;                  /* n*n x 25 */
   double *w_soft;                /* np.tile(w_sigma, n) */
-  /* views into parts */
-  const double *g, *lb, *ub, *lb_hard, *ub_hard, *lo_soft, *hi_soft;
+  /* the gradient, a view into parts; the bounds, laid out from the parts (bounds()) */
+  const double *g;
+  double *lb, *ub, *lb_hard, *ub_hard, *lo_soft, *hi_soft;  /* m; m; nh; nh; ns; ns */
   /* the screening (DaqpQp._kept_hard_rows), remade when lb or ub change */
   int screened;
   double *screen_lb, *screen_ub, *range_lo, *range_hi;

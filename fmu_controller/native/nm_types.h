@@ -174,7 +174,8 @@ typedef struct {      /* mpc_problem.parameter_layout(n): offsets; config = star
   int size, theta0, v0, xi0, a_bar, s_bar, tau0, mp, mv, theta_post, p_d, dp_d, config;
 } nm_param_layout;
 typedef struct {      /* mpc_problem.qp_parts_layout(n) */
-  int size, jt, ds, sqrt_w_s, blocks, mp, mv, g, w_sigma, lb_hard, ub_hard, lb_soft, ub_soft, lb_y, ub_y;
+  int size, jt, ds, sqrt_w_s, blocks, mp, mv, g, w_sigma, theta0, v0, tau0, mp_v0;
+  int theta_min, theta_max, v_min, v_max, a_min, a_max, tau_min, tau_max, c_up, c_low;
 } nm_parts_layout;
 typedef struct {      /* answer_check.input_layout(n); bounds = start of BOUND_INPUTS */
   int size, z, theta0, v0, xi0, tau0, mp, mv, bounds;

@@ -15,4 +15,10 @@ const double *nm_qp_test_hess(const nm_qp *qp) { return qp->hess; }
 const double *nm_qp_test_a_soft(const nm_qp *qp) { return qp->a_soft; }
 const double *nm_qp_test_a_hard(const nm_qp *qp) { return qp->a_hard; }
 const double *nm_qp_test_kron_factors(const nm_qp *qp) { return qp->kron_factors; }
+double *nm_qp_test_lb(nm_qp *qp) { return qp->lb; }
+double *nm_qp_test_ub(nm_qp *qp) { return qp->ub; }
+double *nm_qp_test_lb_hard(nm_qp *qp) { return qp->lb_hard; }
+double *nm_qp_test_ub_hard(nm_qp *qp) { return qp->ub_hard; }
+double *nm_qp_test_lo_soft(nm_qp *qp) { return qp->lo_soft; }
+double *nm_qp_test_hi_soft(nm_qp *qp) { return qp->hi_soft; }
 const int *nm_qp_test_kept(const nm_qp *qp, int *count) { *count = qp->n_kept; return qp->kept; }

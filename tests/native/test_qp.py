@@ -67,7 +67,8 @@ def lib(tmp_path_factory):
     lib.nm_qp_kept_hard_rows.argtypes = [vp]
     lib.nm_qp_test_kept.restype = ctypes.POINTER(ctypes.c_int)
     lib.nm_qp_test_kept.argtypes = [vp, ctypes.POINTER(ctypes.c_int)]
-    for name in ("parts", "hess", "a_soft", "a_hard", "kron_factors"):
+    for name in ("parts", "hess", "a_soft", "a_hard", "kron_factors", "lb", "ub", "lb_hard", "ub_hard", "lo_soft",
+                 "hi_soft"):
         fn = getattr(lib, f"nm_qp_test_{name}")
         fn.restype, fn.argtypes = dp, [vp]
     return lib
@@ -187,20 +188,27 @@ def test_screening_equals_python(lib, loop):
     try:
         for i, rec in enumerate(records[::7]):
             parts = np.array(path.parts(rec["p"]), dtype=float)
-            layout = path.assembler._layout
             dense = path.assembler.assemble(parts)
+            np.ctypeslib.as_array(lib.nm_qp_test_parts(qp), shape=(parts.size,))[:] = parts
+            lib.nm_qp_assemble(qp)
+            # Views of the C's bounds (writable); laid out as numpy does, to the bit.
+            c_bounds = {name: np.ctypeslib.as_array(getattr(lib, f"nm_qp_test_{name}")(qp),
+                                                    shape=(getattr(dense, name).size,))
+                        for name in ("lb", "ub", "lb_hard", "ub_hard", "lo_soft", "hi_soft")}
+            for name, c_value in c_bounds.items():
+                assert np.array_equal(c_value, getattr(dense, name)), name
+                assert np.array_equal(np.signbit(c_value), np.signbit(getattr(dense, name))), name
             pos, neg = np.maximum(dense.a_hard, 0.0), np.minimum(dense.a_hard, 0.0)
             lo, hi = pos @ dense.lb + neg @ dense.ub, pos @ dense.ub + neg @ dense.lb
             rows = rng.choice(lo.size, size=20, replace=False)
             margin = 1e-9 * (np.abs(dense.a_hard) @ np.maximum(np.abs(dense.lb), np.abs(dense.ub)) + 1.0)
             shift = rng.choice([-2.0, -1.1, -0.9, 0.9, 1.1, 2.0], size=20) * margin[rows]
-            parts[layout["ub_hard"]][rows[:10]] = hi[rows[:10]] + shift[:10]
-            parts[layout["lb_hard"]][rows[10:]] = lo[rows[10:]] + shift[10:]
-            if i % 3 == 2:
-                parts[layout["ub_y"]][: 5] *= 0.5
-            dense = path.assembler.assemble(parts)
-            np.ctypeslib.as_array(lib.nm_qp_test_parts(qp), shape=(parts.size,))[:] = parts
-            lib.nm_qp_assemble(qp)
+            # Both sides' bounds moved alike: rows onto the edge of their range, and a tighter box.
+            for bounds in (c_bounds, {name: getattr(dense, name) for name in c_bounds}):
+                bounds["ub_hard"][rows[:10]] = hi[rows[:10]] + shift[:10]
+                bounds["lb_hard"][rows[10:]] = lo[rows[10:]] + shift[10:]
+                if i % 3 == 2:
+                    bounds["ub"][: 5] *= 0.5
             lib.nm_qp_kept_hard_rows(qp)
             assert np.array_equal(_kept(lib, qp), backend._kept_hard_rows(dense))
     finally:
