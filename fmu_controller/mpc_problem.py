@@ -179,7 +179,7 @@ class ProblemBuilder:
         """
         ca, n = self.ca, self.n
         g = self._g
-        c_theta, c_v = self._sparse(self.c_theta), self._sparse(self.c_v)
+        c_theta = self._sparse(self.c_theta)
         mp, mv = g["mp_m"], g["mv_m"]
         wt = ca.diag(g["w_t"])
         ks = ca.DM(self.dt * np.arange(1, n + 1)).T
@@ -271,47 +271,14 @@ class ProblemBuilder:
         xi = g["xi0"] + (self.dt / g["period"]) * ca.mtimes(ca.DM(self.c_xi), s_vec)
         return theta, xi
 
-    def _tracking_gn(self) -> tuple:
-        """Gauss-Newton Hessian and gradient (in z) of the tracking term at (a_bar, s_bar)."""
-        ca, n = self.ca, self.n
-        g = self._g
-        theta_bar, _ = self._states(g["a_bar_m"], g["s_bar"])
-        wp = g["w_p"]
-        h_aa = ca.DM(NM * n, NM * n)
-        h_as = ca.DM(NM * n, n)
-        h_ss = ca.DM(n, n)
-        y_cols, u_vals = [], []
-        fac = self.dt / g["period"]
-        for k in range(n):
-            th = theta_bar[:, k]
-            pk, jk = self._tip(th)
-            pd, dpd = g["p_d_m"][:, k], g["dp_d_m"][:, k]
-            e = pk - pd
-            q_aa = ca.mtimes([jk.T, ca.diag(wp), jk])
-            q_as = ca.mtimes(jk.T, wp * dpd)
-            rho = ca.dot(dpd, wp * dpd)
-            ct, cx = self.c_theta[k], self.c_xi[k]
-            h_aa += ca.kron(self._sparse(np.outer(ct, ct)), q_aa)
-            h_as += -fac * ca.kron(self._sparse(np.outer(ct, cx)), q_as)
-            h_ss += fac * fac * rho * self._sparse(np.outer(cx, cx))
-            y_cols.append(ca.mtimes(jk.T, wp * e))
-            u_vals.append(-fac * ca.dot(dpd, wp * e))
-        y = ca.horzcat(*y_cols)  # 5×n
-        g_a = ca.vec(ca.mtimes(y, ca.DM(self.c_theta)))
-        g_s = ca.mtimes(ca.DM(self.c_xi).T, ca.vertcat(*u_vals))
-        h = ca.blockcat([[h_aa, h_as, ca.DM(NM * n, NT * n)], [h_as.T, h_ss, ca.DM(n, NT * n)],
-                         [ca.DM(NT * n, NM * n), ca.DM(NT * n, n), ca.DM(NT * n, NT * n)]])
-        z_bar = ca.vertcat(g["a_bar"], g["s_bar"], ca.DM.zeros(NT * n))
-        grad = ca.vertcat(g_a, g_s, ca.DM.zeros(NT * n)) - ca.mtimes(h, z_bar)
-        return h, grad
-
     def _tracking_residual(self) -> tuple:
         """The tracking term as a linearized residual at (a_bar, s_bar), per stage k (3 rows each):
 
             r_k + Jt_k (theta_k − theta_bar_k) − ds_k (xi_k − xi_bar_k) / fac,   fac = dt / T,
 
         with r_k = sqrt(Wp) e_k, Jt_k = sqrt(Wp) J_k and ds_k = fac sqrt(Wp) dP_d/dxi: its squared
-        norm over two is the Gauss-Newton model of :meth:`_tracking_gn`, whose Hessian is R'R.
+        norm over two is the Gauss-Newton model of the tracking term (its Hessian R'R; the full QP
+        writes it out, :mod:`fmu_controller.mpc_full_qp`).
         """
         ca, n = self.ca, self.n
         g = self._g
@@ -328,20 +295,24 @@ class ProblemBuilder:
             r.append(sw * (pk - pd))
         return jt, ds, r
 
-    # --- functions ------------------------------------------------------------------------------------
+    def _tracking_gradient(self, jt: list, ds: list, r: list) -> Any:
+        """The tracking term's gradient in y = (a, s) at y = 0, R'(r − R y_bar), stage by stage.
 
-    def qp_data_function(self):
-        """casadi Function ``qp_data(p) -> (h, g, a, lba, uba, lbx, ubx)`` of the Gauss-Newton QP."""
-        ca = self.ca
-        self._g = self._parts()
-        h_rest, g_rest, a_mat, lba, uba, lbx, ubx = self._quadratic_rest()
-        h_tr, g_tr = self._tracking_gn()
-        h = h_rest + h_tr
-        grad = g_rest + g_tr
-        # Common-subexpression elimination: the kinematics repeat the chain for P and its Jacobian
-        # (measured: 88k -> 58k instructions, 0.53 -> 0.43 ms per call).
-        outputs = ca.cse([h, grad, a_mat, lba, uba, lbx, ubx])
-        return ca.Function("mpc_qp_data", [self.p], outputs, ["p"], ["h", "g", "a", "lba", "uba", "lbx", "ubx"])
+        R's block row k is (C_theta[k, :] ⊗ Jt_k, −C_xi[k, :] ⊗ ds_k), so (R y_bar)_k =
+        Jt_k da_k − ds_k dx_k with da = a_bar C_theta', dx = C_xi s_bar, and R' sums the stage
+        terms back through C_theta and C_xi. Written with R the products expand to N² scalar
+        terms (at N = 10, 4.1k of the QP pieces' 14.8k instructions; this way 1k).
+        """
+        ca, n, g = self.ca, self.n, self._g
+        c_theta, c_xi = self._sparse(self.c_theta), self._sparse(self.c_xi)
+        da = ca.mtimes(g["a_bar_m"], c_theta.T)
+        dx = ca.mtimes(c_xi, g["s_bar"])
+        res = [r[k] - (ca.mtimes(jt[k], da[:, k]) - ds[k] * dx[k]) for k in range(n)]
+        u_a = ca.horzcat(*[ca.mtimes(jt[k].T, res[k]) for k in range(n)])
+        u_s = ca.vertcat(*[-ca.dot(ds[k], res[k]) for k in range(n)])
+        return ca.vertcat(ca.vec(ca.mtimes(u_a, c_theta)), ca.mtimes(c_xi.T, u_s))
+
+    # --- functions ------------------------------------------------------------------------------------
 
     def qp_parts_function(self):
         """casadi Function ``qp_parts(p) -> parts``: the same Gauss-Newton QP in a compact form.
@@ -380,18 +351,7 @@ class ProblemBuilder:
         ny = (NM + 1) * n
         # R's block rows: stage k's residual moves with a_j through C_theta[k, j] and with s_j
         # through C_xi[k, j]; both are lower triangular, so R is a sparse expression.
-        # The tracking gradient R'(r − R y_bar), stage by stage: R's block row k is
-        # (C_theta[k, :] ⊗ Jt_k, −C_xi[k, :] ⊗ ds_k), so (R y_bar)_k = Jt_k da_k − ds_k dx_k with
-        # da = a_bar C_theta', dx = C_xi s_bar, and R' sums the stage terms back through C_theta and
-        # C_xi. Written with R the products expand to N² scalar terms (at N = 10, 4.1k of the
-        # function's 14.8k instructions; this way 1k).
-        c_theta, c_xi = self._sparse(self.c_theta), self._sparse(self.c_xi)
-        da = ca.mtimes(g["a_bar_m"], c_theta.T)
-        dx = ca.mtimes(c_xi, g["s_bar"])
-        res = [r[k] - (ca.mtimes(jt[k], da[:, k]) - ds[k] * dx[k]) for k in range(n)]
-        u_a = ca.horzcat(*[ca.mtimes(jt[k].T, res[k]) for k in range(n)])
-        u_s = ca.vertcat(*[-ca.dot(ds[k], res[k]) for k in range(n)])
-        grad = g_rest[:ny] + ca.vertcat(ca.vec(ca.mtimes(u_a, c_theta)), ca.mtimes(c_xi.T, u_s))
+        grad = g_rest[:ny] + self._tracking_gradient(jt, ds, r)
         row_major = lambda m: ca.vec(ca.densify(m).T)  # noqa: E731 - numpy reshape(rows, cols) reads it back
         blocks = [b["pp"] + b["rpost"], b["pv"], b["vp"], b["vv"], ca.diag(g["w_a"])]
         pieces = {
@@ -424,7 +384,6 @@ def row_count(n: int) -> int:
 @functools.lru_cache(maxsize=8)
 def qp_parts_layout(n: int) -> Layout:
     """The output of ``qp_parts_function``: names and numpy shapes of its pieces, in order."""
-    nh = (len(ROW_GROUPS) - 2) * NM * n
     ny = (NM + 1) * n
     return Layout([("jt", (n, 3, NM)), ("ds", (n, 3)), ("sqrt_w_s", (1,)), ("blocks", (5, NM * NM)),
                    ("mp", (NT, NM)), ("mv", (NT, NM)), ("g", (ny,)), ("w_sigma", (NT,)), ("theta0", (NM,)),

@@ -29,6 +29,7 @@ from fmu_controller.blas_threads import SingleThreadedBlas
 from fmu_controller.compiled_function import CompiledVectorFunction
 from fmu_controller.mpc_config import MpcConfig
 from fmu_controller.mpc_nlp import NlpBuilder
+from fmu_controller.mpc_full_qp import FullQpBuilder
 from fmu_controller.mpc_problem import ProblemBuilder
 from fmu_controller.mpc_solver import CasadiQp, IpoptNlp, QpBackend, QpSolution
 from fmu_controller.qp_daqp import DaqpQp
@@ -46,7 +47,7 @@ SolveTimes = tuple[float, float]
 @functools.lru_cache(maxsize=8)
 def qp_data_function(n: int, dt: float) -> Any:
     """The casadi function of the full QP data (h, g, a, lba, uba, lbx, ubx) for horizon ``n``."""
-    return ProblemBuilder(n, dt).qp_data_function()
+    return FullQpBuilder(n, dt).qp_data_function()
 
 
 @functools.lru_cache(maxsize=8)
