@@ -31,12 +31,15 @@ from cosim.packaging.fmu_binary import PLATFORM
 
 NAME = "TendonMpcNative"
 NATIVE_DIR = REPO_ROOT / "fmu_controller" / "native"
+DAQP_ARENA = NATIVE_DIR / "nm_daqp_arena.c"  # compiled in every build: DAQP calls it (DAQP_ALLOCATOR)
 MODEL_FILE = REPO_ROOT / "fmu_controller" / "data" / "torque_ann.npz"
 C_SOURCES_DIR = REPO_ROOT / "fmu_controller" / "c_sources"  # the torque networks' C nm_torque.c includes
 #: Every part; our C also -Wall -Werror, DAQP's with its own flags and no warnings.
 #: -O3 vectorises element-wise loops only: without -ffast-math GCC reorders no sum, so the numbers
 #: are -O2's (the agreement test holds either way); -std=c99 (not gnu99) keeps multiply-adds unfused.
 C_FLAGS = ("-std=c99", "-D_POSIX_C_SOURCE=200809L", "-O3", "-fPIC", "-fvisibility=hidden")
+#: DAQP's malloc, calloc and free, renamed to the arena of nm_daqp_arena.h (why: there).
+DAQP_ALLOCATOR = ("-Dmalloc=nm_daqp_malloc", "-Dcalloc=nm_daqp_calloc", "-Dfree=nm_daqp_free")
 #: Messages are cut at their buffer's end on purpose (snprintf): -O3's truncation warning is no error.
 STRICT_FLAGS = ("-Wall", "-Werror", "-Wno-format-truncation")
 #: The shared libraries the binary may need: what every Linux host has.
@@ -127,13 +130,15 @@ def build_library(out: Path, work: Path, *, sources: Sequence[Path] | None = Non
 
     ours = (list(sources if sources is not None else sorted(NATIVE_DIR.glob("*.c"))) + [COMMON]
             + list(extra_sources))
+    if DAQP_ARENA not in ours:
+        ours.append(DAQP_ARENA)
     includes = [NATIVE_DIR, work / "generated", C_SOURCES_DIR, _fmi_headers(), COMMON.parent, *daqp.include_dirs]
     # Each part with the optimization its Python twin is compiled with: the casadi code as the
     # Python controller's compiled functions (fmu_controller.compiled_function), DAQP as its
     # package's setup.py, so both do the same arithmetic.
     gen_flags = (*STRICT_FLAGS, *(f for f in COMPILE_FLAGS if f.startswith("-O") or f.startswith("-fno-tree")))
     jobs = ([(s, _flags_of(Path(s))) for s in ours] + [(s, gen_flags) for s in generated]
-            + [(s, ("-w", *DAQP_FLAGS)) for s in daqp.c_files])
+            + [(s, ("-w", *DAQP_FLAGS, *DAQP_ALLOCATOR)) for s in daqp.c_files])
     objs = [work / "obj" / f"{i:03d}_{Path(s).stem}.o" for i, (s, _) in enumerate(jobs)]
     objs[0].parent.mkdir(parents=True, exist_ok=True)
     with ThreadPoolExecutor(max_workers=os.cpu_count() or 2) as pool:

@@ -2,7 +2,7 @@
  * as the daqp Python package's daqp.solve calls it: daqp_quadprog with the settings' defaults,
  * primal_tol and iter_limit set, the sense flags as warm start. daqp_quadprog allocates its
  * workspace per call, as daqp.solve does: a kept workspace would take DAQP's update path, whose
- * numbers need not be daqp.solve's.
+ * numbers need not be daqp.solve's. The workspace comes from the QP's arena (nm_daqp_arena.h).
  *
  * The products d_s'(w d_s), d_s'(w t) and a_soft y are numpy's BLAS products in the Python;
  * here they are summed in index order (last-bit differences, see nm_qp_dense.c). */
@@ -104,7 +104,9 @@ static int daqp_solve_as_python(nm_qp *qp, double *hess, double *f, int *iterati
   settings.eq_reduction = DAQP_EQ_REDUCTION_AUTO;
   settings.presolve = 1;
   DAQPResult res = {qp->y, qp->lam, 0, 0, 0, 0, 0, 0, 0};
+  nm_daqp_arena_begin(&qp->arena);
   daqp_quadprog(&res, &problem, &settings);
+  nm_daqp_arena_end(&qp->arena);
   *iterations = res.iter;
   return res.exitflag;
 }

@@ -213,6 +213,7 @@ void nm_qp_free(nm_qp *qp) {
   size_t i;
   for (i = 0; i < sizeof bufs / sizeof bufs[0]; i++) free(bufs[i]);
   free(qp->kept); free(qp->sense); free(qp->side); free(qp->new_side); free(qp->seen);
+  nm_daqp_arena_free(&qp->arena);
   free(qp);
 }
 

@@ -4,6 +4,7 @@
 #ifndef NM_QP_INTERNAL_H
 #define NM_QP_INTERNAL_H
 
+#include "nm_daqp_arena.h"
 #include "nm_types.h"
 
 #define NM_QP_SOFT_ITERATIONS 12    /* DaqpQp(soft_iterations=12) */
@@ -37,6 +38,7 @@ struct nm_qp {
   int *sense;                    /* m + nh */
   double *h_s, *g_s, *t_s, *w_row, *y, *lam, *d, *above, *below;
   signed char *side, *new_side, *seen;   /* ns; ns; SOFT_ITERATIONS x ns */
+  nm_daqp_arena arena;           /* DAQP's workspace, call after call */
   nm_qp_solution sol_buf;
 };
 

@@ -58,6 +58,22 @@ def test_non_finite_states_give_non_finite_torques():
     assert np.isnan(tau0).all() and np.isnan(mp).all()
 
 
+def test_extreme_states_equal_the_numpy_model():
+    """act's own exp (c_sources/torque_common.h) at the ends of its range: units driven to ±1 by
+    huge or infinite sums (the clamp at -40), and tiny ones, against numpy's exp."""
+    model = TorqueModel.random(7)
+    nets = CompiledTorqueNetworks(model, N)
+    theta, v = _states(np.random.default_rng(3), N)
+    theta[1], v[2], theta[3, 0] = 1e300, -1e300, np.inf
+    v[4, 1], theta[5], v[5] = -np.inf, 1e-300, -1e-300
+    theta[6] *= 1e-9
+    with np.errstate(all="ignore"):
+        want = model.evaluate(theta, v)
+    got = nets.evaluate_plan(theta, v)
+    assert np.array_equal(np.isnan(got), np.isnan(want))
+    np.testing.assert_allclose(got[~np.isnan(want)], want[~np.isnan(want)], rtol=0.0, atol=1e-12)
+
+
 def test_interpreted_networks_and_the_controller_fallback(monkeypatch):
     model = TorqueModel.random(6)
     compiled = CompiledTorqueNetworks(model, N)

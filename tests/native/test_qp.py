@@ -21,6 +21,7 @@ import numpy as np
 import pytest
 
 from cosim.packaging.daqp_source import DAQP_FLAGS, daqp_sources
+from cosim.packaging.native_fmu import DAQP_ALLOCATOR
 from fmu_controller.mpc import MpcController
 from fmu_controller.mpc_config import MpcConfig
 from fmu_controller.mpc_problem import NM, NT, row_count
@@ -46,16 +47,18 @@ class Solution(ctypes.Structure):
 def lib(tmp_path_factory):
     out = tmp_path_factory.mktemp("qp")
     daqp = daqp_sources()
-    # DAQP with the flags of its own setup.py (the Python package's build), not the project's.
+    # DAQP with the flags of its own setup.py (the Python package's build), not the project's, and
+    # its allocations through the QP's arena, as in the FMU.
     objects = []
     for src in daqp.c_files:
         obj = out / f"daqp_{src.stem}.o"
-        done = subprocess.run([compiler(), *DAQP_FLAGS, "-fPIC", *(f"-I{d}" for d in daqp.include_dirs), "-c",
-                               str(src), "-o", str(obj)], capture_output=True, text=True)
+        done = subprocess.run([compiler(), *DAQP_FLAGS, *DAQP_ALLOCATOR, "-fPIC", *(f"-I{d}" for d in daqp.include_dirs),
+                               "-c", str(src), "-o", str(obj)], capture_output=True, text=True)
         assert done.returncode == 0, done.stderr
         objects.append(obj)
     generated = write_horizon_sources(out / "gen", horizons=HORIZONS)
-    lib = build_library(out, ["nm_qp_dense.c", "nm_qp_daqp.c", HERE / "stubs_qp.c", *generated, *objects],
+    lib = build_library(out, ["nm_qp_dense.c", "nm_qp_daqp.c", "nm_daqp_arena.c", HERE / "stubs_qp.c", *generated,
+                              *objects],
                         name="qp", include=list(daqp.include_dirs))
     vp, dp = ctypes.c_void_p, ctypes.POINTER(ctypes.c_double)
     lib.nm_horizon_find.restype = vp
