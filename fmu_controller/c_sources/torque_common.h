@@ -58,7 +58,7 @@ static inline double act(double x) {
  * per instruction instead of 2. Without FMA (not enabled), so both copies do the same operations
  * and give the same bits. A plain branch, not GCC's target_clones, whose ifunc would export the
  * function from the FMU's binary. */
-#if defined(__GNUC__) && defined(__x86_64__)
+#if defined(__GNUC__) && defined(__x86_64__) && !defined(TORQUE_NO_AVX2)  /* NO_AVX2: the tests' build */
 #define TORQUE_AVX2 __attribute__((target("avx2")))
 #define TORQUE_INLINE __attribute__((always_inline))
 #else

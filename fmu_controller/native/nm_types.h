@@ -40,7 +40,7 @@
 /* A hot loop's AVX2 copy, called when the machine has it (__builtin_cpu_supports): no -march, so
  * the binary runs on any x86-64. Without FMA, so both copies give the same bits (as the torque
  * networks' copies, fmu_controller/c_sources/torque_common.h). */
-#if defined(__GNUC__) && defined(__x86_64__)
+#if defined(__GNUC__) && defined(__x86_64__) && !defined(NM_NO_AVX2)  /* NM_NO_AVX2: the tests' build */
 #define NM_AVX2 __attribute__((target("avx2")))
 #define NM_ALWAYS_INLINE __attribute__((always_inline))
 #else

@@ -74,6 +74,29 @@ def test_extreme_states_equal_the_numpy_model():
     np.testing.assert_allclose(got[~np.isnan(want)], want[~np.isnan(want)], rtol=0.0, atol=1e-12)
 
 
+def test_the_avx2_copy_gives_the_bits_of_the_plain_one(tmp_path):
+    """The networks' C runs an AVX2 copy where the machine has it (torque_common.h); built
+    without it (TORQUE_NO_AVX2) the plain copy must give the same bits."""
+    from fmu_controller.compiled_function import CompiledVectorFunction
+    from fmu_controller.torque_model import N_OUTPUTS
+    from fmu_controller.torque_networks_compiled import (PLAN_FLAGS, NMOT, NX, c_source, linearization_function,
+                                                         plan_torque_function)
+
+    model = TorqueModel.random(8)
+    nets = CompiledTorqueNetworks(model, N)  # functions: the linearization, then the plan
+    h1, h2 = model.hidden
+    fns = (linearization_function(h1, h2), plan_torque_function(N, h1, h2))
+    plain = [CompiledVectorFunction(fn, cache_dir=tmp_path, flags=(*PLAN_FLAGS, "-DTORQUE_NO_AVX2"),
+                                    source=c_source(body, fn.name(), h1=h1, h2=h2, nx=NX, nnet=N_OUTPUTS, **extra))
+             for fn, body, extra in zip(fns, ("torque_linearization.c", "torque_plan.c"), ({}, {"np": N, "nm": NMOT}))]
+    assert all(f.compiled for f in plain) and all(f.compiled for f in nets.functions)
+    rng = np.random.default_rng(4)
+    for _ in range(5):
+        for have, want in zip(nets.functions, plain):
+            q = rng.standard_normal(have.n_in) * 3.0
+            assert np.array_equal(have(q), want(q))
+
+
 def test_interpreted_networks_and_the_controller_fallback(monkeypatch):
     model = TorqueModel.random(6)
     compiled = CompiledTorqueNetworks(model, N)

@@ -44,7 +44,8 @@ class Solution(ctypes.Structure):
 
 
 @pytest.fixture(scope="module")
-def lib(tmp_path_factory):
+def qp_objects(tmp_path_factory):
+    """DAQP's objects and the generated sources, for the libraries below."""
     out = tmp_path_factory.mktemp("qp")
     daqp = daqp_sources()
     # DAQP with the flags of its own setup.py (the Python package's build), not the project's, and
@@ -57,9 +58,24 @@ def lib(tmp_path_factory):
         assert done.returncode == 0, done.stderr
         objects.append(obj)
     generated = write_horizon_sources(out / "gen", horizons=HORIZONS)
-    lib = build_library(out, ["nm_qp_dense.c", "nm_qp_daqp.c", "nm_daqp_arena.c", HERE / "stubs_qp.c", *generated,
-                              *objects],
-                        name="qp", include=list(daqp.include_dirs))
+    return out, list(daqp.include_dirs), [*generated, *objects]
+
+
+@pytest.fixture(scope="module")
+def lib(qp_objects):
+    return _qp_library(qp_objects, "qp")
+
+
+@pytest.fixture(scope="module")
+def lib_plain(qp_objects):
+    """The same without the AVX2 copy of the assembly (nm_types.h NM_NO_AVX2)."""
+    return _qp_library(qp_objects, "qp_plain", flags=("-O2", "-DNM_NO_AVX2"))
+
+
+def _qp_library(qp_objects, name: str, flags: tuple[str, ...] = ("-O2",)):
+    out, include, extra = qp_objects
+    lib = build_library(out, ["nm_qp_dense.c", "nm_qp_daqp.c", "nm_daqp_arena.c", HERE / "stubs_qp.c", *extra],
+                        name=name, include=include, flags=flags)
     vp, dp = ctypes.c_void_p, ctypes.POINTER(ctypes.c_double)
     lib.nm_horizon_find.restype = vp
     lib.nm_qp_create.restype = vp
@@ -172,6 +188,25 @@ def test_assembly_equals_python(lib, loop):
     finally:
         lib.nm_qp_free(qp)
     print(f"H: largest difference to numpy {worst:.2e} of max |H|")
+
+
+def test_the_avx2_assembly_gives_the_bits_of_the_plain_one(lib, lib_plain, loop):
+    _, config, ctl, records = loop
+    path = ctl.solve_path
+    qps = [_native_qp(lib, config)[0], _native_qp(lib_plain, config)[0]]
+    m, N = path.assembler.m, config.horizon
+    try:
+        for rec in records[::9]:
+            parts = np.array(path.parts(rec["p"]), dtype=float)
+            out = []
+            for library, qp in zip((lib, lib_plain), qps):
+                np.ctypeslib.as_array(library.nm_qp_test_parts(qp), shape=(parts.size,))[:] = parts
+                library.nm_qp_assemble(qp)
+                out.append((_array(library.nm_qp_test_hess(qp), m * m), _array(library.nm_qp_test_a_soft(qp), NT * N * m)))
+            assert all(np.array_equal(a, b) for a, b in zip(*out))
+    finally:
+        lib.nm_qp_free(qps[0])
+        lib_plain.nm_qp_free(qps[1])
 
 
 def _kept(lib, qp) -> np.ndarray:
