@@ -39,6 +39,7 @@ one casadi call returns all QP data.
 from __future__ import annotations
 
 import functools
+from typing import Any
 
 import numpy as np
 
@@ -112,10 +113,27 @@ def condensing_matrices(n: int, dt: float) -> tuple[np.ndarray, np.ndarray, np.n
     return c_theta, c_v, c_xi
 
 
-class ProblemBuilder:
-    """Builds the casadi QP-data function and the NLP for a horizon ``n`` (built once, cached by n)."""
+@functools.lru_cache(maxsize=1)
+def tip_kinematics_function() -> Any:
+    """casadi Function ``tip_kinematics(theta) -> (P, J)``: the tip position (3) and its Jacobian
+    (3×5) at one motor position, never inlined: a function that calls it once per stage holds its
+    code once instead of N times (:meth:`ProblemBuilder.qp_parts_function`)."""
+    import casadi as ca
 
-    def __init__(self, n: int, dt: float) -> None:
+    theta = ca.SX.sym("theta", NM)
+    pos = ca.vertcat(*K.tip_position(theta, K.casadi_ops()))
+    jac = ca.vertcat(*[ca.horzcat(*row) for row in K.tip_jacobian(theta, K.casadi_ops())])
+    return ca.Function("tip_kinematics", [theta], ca.cse([pos, jac]), ["theta"], ["P", "J"], {"never_inline": True})
+
+
+class ProblemBuilder:
+    """Builds the casadi QP-data function and the NLP for a horizon ``n`` (built once, cached by n).
+
+    ``kinematics_calls``: the stage kinematics as calls of :func:`tip_kinematics_function`
+    instead of written out per stage (the same operations, so the same numbers).
+    """
+
+    def __init__(self, n: int, dt: float, *, kinematics_calls: bool = False) -> None:
         import casadi as ca
 
         self.ca = ca
@@ -123,7 +141,16 @@ class ProblemBuilder:
         self.layout = parameter_layout(n)
         self.c_theta, self.c_v, self.c_xi = condensing_matrices(n, dt)
         self.p = ca.SX.sym("p", self.layout.size)
+        self.kinematics_calls = kinematics_calls
         self.nz = 12 * n
+
+    def _tip(self, theta: Any) -> tuple[Any, Any]:
+        """Tip position and Jacobian at ``theta``."""
+        ca = self.ca
+        if self.kinematics_calls:
+            return tip_kinematics_function()(theta)
+        pos = ca.vertcat(*K.tip_position(theta, K.casadi_ops()))
+        return pos, ca.vertcat(*[ca.horzcat(*row) for row in K.tip_jacobian(theta, K.casadi_ops())])
 
     # --- pieces -------------------------------------------------------------------------------------
 
@@ -152,23 +179,38 @@ class ProblemBuilder:
         """
         ca, n = self.ca, self.n
         g = self._g
-        c_theta, c_v = self._sparse(self.c_theta), self._sparse(self.c_v)
+        c_theta = self._sparse(self.c_theta)
         mp, mv = g["mp_m"], g["mv_m"]
         wt = ca.diag(g["w_t"])
         ks = ca.DM(self.dt * np.arange(1, n + 1)).T
-        gamma0 = ca.repmat(g["tau0"], 1, n) + ca.mtimes(ca.mtimes(mp, g["v0"]), ks)  # 6×n
-        zt = ca.mtimes(wt, gamma0)
-        g_a = ca.vec(ca.mtimes([mp.T, zt, c_theta]) + ca.mtimes([mv.T, zt, c_v]))
+        mp_v0 = ca.mtimes(mp, g["v0"])
+        gamma0 = ca.repmat(g["tau0"], 1, n) + ca.mtimes(mp_v0, ks)  # 6×n
+        # g_a = vec(Mp'Wt gamma0 C_theta + Mv'Wt gamma0 C_v) + the posture term below. gamma0 is
+        # tau0 1' + (Mp v0) ks, so gamma0 C = tau0 (1'C) + (Mp v0) (ks C) with constant rows 1'C and
+        # ks C: four 5-vectors times constants instead of two products over the horizon (the QP
+        # pieces at N = 10: 9.2k -> 8.0k instructions).
+        ones = ca.DM.ones(1, n)
+        wt_tau0, wt_mpv0 = ca.mtimes(wt, g["tau0"]), ca.mtimes(wt, mp_v0)
+        rows = lambda c: (self._sparse(ones @ c), self._sparse(ks @ c))  # noqa: E731 - 1'C, ks C
+        (s_theta, k_theta), (s_v, k_v) = rows(self.c_theta), rows(self.c_v)
+        g_a = (ca.mtimes(ca.mtimes(mp.T, wt_tau0), s_theta) + ca.mtimes(ca.mtimes(mp.T, wt_mpv0), k_theta)
+               + ca.mtimes(ca.mtimes(mv.T, wt_tau0), s_v) + ca.mtimes(ca.mtimes(mv.T, wt_mpv0), k_v))
         # Posture term in the null space of the tip Jacobian at the measured state.
-        jac0 = ca.vertcat(*[ca.horzcat(*row) for row in K.tip_jacobian(g["theta0"], K.casadi_ops())])
+        jac0 = self._tip(g["theta0"])[1]
         jd = ca.mtimes(jac0, ca.diag(g["post_scale"]))
         null = ca.DM.eye(NM) - ca.mtimes([jd.T, ca.inv(ca.mtimes(jd, jd.T) + 1e-12 * ca.DM.eye(3)), jd])
         npost = ca.mtimes(null, ca.diag(1.0 / g["post_scale"]))
-        rpost = g["w_post"] * ca.mtimes(npost.T, npost)
-        e_post = g["theta_free"] - ca.reshape(g["theta_post"], NM, n)
-        g_a += ca.vec(ca.mtimes([rpost, e_post, c_theta]))
-        return {"pp": ca.mtimes([mp.T, wt, mp]), "pv": ca.mtimes([mp.T, wt, mv]), "vp": ca.mtimes([mv.T, wt, mp]),
-                "vv": ca.mtimes([mv.T, wt, mv]), "rpost": rpost, "gamma0": gamma0, "g_a": g_a}
+        symmetric = lambda x: ca.densify(ca.triu(x) + ca.triu(x, False).T)  # noqa: E731 - from the upper triangle
+        rpost = g["w_post"] * symmetric(ca.mtimes(npost.T, npost))
+        # e_post C_theta with theta_free = theta0 1' + v0 ks, as above.
+        e_post_c = (ca.mtimes(g["theta0"], s_theta) + ca.mtimes(g["v0"], k_theta)
+                    - ca.mtimes(ca.reshape(g["theta_post"], NM, n), c_theta))
+        g_a = ca.vec(g_a + ca.mtimes(rpost, e_post_c))
+        # Mp'WtMp and Mv'WtMv from their upper triangles, Mv'WtMp as (Mp'WtMv)': the same matrices,
+        # exactly symmetric, in 0.5k fewer instructions.
+        pv = ca.mtimes([mp.T, wt, mv])
+        return {"pp": symmetric(ca.mtimes([mp.T, wt, mp])), "pv": pv, "vp": pv.T,
+                "vv": symmetric(ca.mtimes([mv.T, wt, mv])), "rpost": rpost, "gamma0": gamma0, "g_a": g_a}
 
     def _quadratic_rest(self) -> tuple:
         """Hessian and gradient of every term except tracking (exact quadratics), and the constraints."""
@@ -229,48 +271,14 @@ class ProblemBuilder:
         xi = g["xi0"] + (self.dt / g["period"]) * ca.mtimes(ca.DM(self.c_xi), s_vec)
         return theta, xi
 
-    def _tracking_gn(self) -> tuple:
-        """Gauss-Newton Hessian and gradient (in z) of the tracking term at (a_bar, s_bar)."""
-        ca, n = self.ca, self.n
-        g = self._g
-        theta_bar, _ = self._states(g["a_bar_m"], g["s_bar"])
-        wp = g["w_p"]
-        h_aa = ca.DM(NM * n, NM * n)
-        h_as = ca.DM(NM * n, n)
-        h_ss = ca.DM(n, n)
-        y_cols, u_vals = [], []
-        fac = self.dt / g["period"]
-        for k in range(n):
-            th = theta_bar[:, k]
-            pk = ca.vertcat(*K.tip_position(th, K.casadi_ops()))
-            jk = ca.vertcat(*[ca.horzcat(*row) for row in K.tip_jacobian(th, K.casadi_ops())])
-            pd, dpd = g["p_d_m"][:, k], g["dp_d_m"][:, k]
-            e = pk - pd
-            q_aa = ca.mtimes([jk.T, ca.diag(wp), jk])
-            q_as = ca.mtimes(jk.T, wp * dpd)
-            rho = ca.dot(dpd, wp * dpd)
-            ct, cx = self.c_theta[k], self.c_xi[k]
-            h_aa += ca.kron(self._sparse(np.outer(ct, ct)), q_aa)
-            h_as += -fac * ca.kron(self._sparse(np.outer(ct, cx)), q_as)
-            h_ss += fac * fac * rho * self._sparse(np.outer(cx, cx))
-            y_cols.append(ca.mtimes(jk.T, wp * e))
-            u_vals.append(-fac * ca.dot(dpd, wp * e))
-        y = ca.horzcat(*y_cols)  # 5×n
-        g_a = ca.vec(ca.mtimes(y, ca.DM(self.c_theta)))
-        g_s = ca.mtimes(ca.DM(self.c_xi).T, ca.vertcat(*u_vals))
-        h = ca.blockcat([[h_aa, h_as, ca.DM(NM * n, NT * n)], [h_as.T, h_ss, ca.DM(n, NT * n)],
-                         [ca.DM(NT * n, NM * n), ca.DM(NT * n, n), ca.DM(NT * n, NT * n)]])
-        z_bar = ca.vertcat(g["a_bar"], g["s_bar"], ca.DM.zeros(NT * n))
-        grad = ca.vertcat(g_a, g_s, ca.DM.zeros(NT * n)) - ca.mtimes(h, z_bar)
-        return h, grad
-
     def _tracking_residual(self) -> tuple:
         """The tracking term as a linearized residual at (a_bar, s_bar), per stage k (3 rows each):
 
             r_k + Jt_k (theta_k − theta_bar_k) − ds_k (xi_k − xi_bar_k) / fac,   fac = dt / T,
 
         with r_k = sqrt(Wp) e_k, Jt_k = sqrt(Wp) J_k and ds_k = fac sqrt(Wp) dP_d/dxi: its squared
-        norm over two is the Gauss-Newton model of :meth:`_tracking_gn`, whose Hessian is R'R.
+        norm over two is the Gauss-Newton model of the tracking term (its Hessian R'R; the full QP
+        writes it out, :mod:`fmu_controller.mpc_full_qp`).
         """
         ca, n = self.ca, self.n
         g = self._g
@@ -280,28 +288,31 @@ class ProblemBuilder:
         jt, ds, r = [], [], []
         for k in range(n):
             th = theta_bar[:, k]
-            pk = ca.vertcat(*K.tip_position(th, K.casadi_ops()))
-            jk = ca.vertcat(*[ca.horzcat(*row) for row in K.tip_jacobian(th, K.casadi_ops())])
+            pk, jk = self._tip(th)
             pd, dpd = g["p_d_m"][:, k], g["dp_d_m"][:, k]
             jt.append(ca.mtimes(ca.diag(sw), jk))
             ds.append(fac * sw * dpd)
             r.append(sw * (pk - pd))
         return jt, ds, r
 
-    # --- functions ------------------------------------------------------------------------------------
+    def _tracking_gradient(self, jt: list, ds: list, r: list) -> Any:
+        """The tracking term's gradient in y = (a, s) at y = 0, R'(r − R y_bar), stage by stage.
 
-    def qp_data_function(self):
-        """casadi Function ``qp_data(p) -> (h, g, a, lba, uba, lbx, ubx)`` of the Gauss-Newton QP."""
-        ca = self.ca
-        self._g = self._parts()
-        h_rest, g_rest, a_mat, lba, uba, lbx, ubx = self._quadratic_rest()
-        h_tr, g_tr = self._tracking_gn()
-        h = h_rest + h_tr
-        grad = g_rest + g_tr
-        # Common-subexpression elimination: the kinematics repeat the chain for P and its Jacobian
-        # (measured: 88k -> 58k instructions, 0.53 -> 0.43 ms per call).
-        outputs = ca.cse([h, grad, a_mat, lba, uba, lbx, ubx])
-        return ca.Function("mpc_qp_data", [self.p], outputs, ["p"], ["h", "g", "a", "lba", "uba", "lbx", "ubx"])
+        R's block row k is (C_theta[k, :] ⊗ Jt_k, −C_xi[k, :] ⊗ ds_k), so (R y_bar)_k =
+        Jt_k da_k − ds_k dx_k with da = a_bar C_theta', dx = C_xi s_bar, and R' sums the stage
+        terms back through C_theta and C_xi. Written with R the products expand to N² scalar
+        terms (at N = 10, 4.1k of the QP pieces' 14.8k instructions; this way 1k).
+        """
+        ca, n, g = self.ca, self.n, self._g
+        c_theta, c_xi = self._sparse(self.c_theta), self._sparse(self.c_xi)
+        da = ca.mtimes(g["a_bar_m"], c_theta.T)
+        dx = ca.mtimes(c_xi, g["s_bar"])
+        res = [r[k] - (ca.mtimes(jt[k], da[:, k]) - ds[k] * dx[k]) for k in range(n)]
+        u_a = ca.horzcat(*[ca.mtimes(jt[k].T, res[k]) for k in range(n)])
+        u_s = ca.vertcat(*[-ca.dot(ds[k], res[k]) for k in range(n)])
+        return ca.vertcat(ca.vec(ca.mtimes(u_a, c_theta)), ca.mtimes(c_xi.T, u_s))
+
+    # --- functions ------------------------------------------------------------------------------------
 
     def qp_parts_function(self):
         """casadi Function ``qp_parts(p) -> parts``: the same Gauss-Newton QP in a compact form.
@@ -318,37 +329,37 @@ class ProblemBuilder:
           sum to the torque, posture and acceleration Hessian in a;
         - mp, mv (6, 5): the torque linearization, whose rows on y are kron(C_theta, Mp) +
           kron(C_v, Mv);
-        - the gradient and every bound.
+        - the gradient;
+        - theta0, v0, tau0, Mp v0 and the config bounds (:data:`BOUND_PIECES`), from which the
+          caller lays out the bounds of y and of the rows (:meth:`~fmu_controller.qp_dense.DenseQpAssembler._lay_out_bounds`).
 
         The dense matrices (R, the torque rows) and the two dense products (R'R and the
         Kronecker sum) are left to the caller (:mod:`fmu_controller.qp_dense`): written out
         entry by entry they grow with N² and dominate the instruction count and the C compile
         time (measured at N = 20: 64k instructions and 37 s of gcc with them, 37k and 8 s
-        without), while numpy lays them out from these pieces with the same products.
+        without), while numpy lays them out from these pieces with the same products. So are
+        the bounds, element-wise expressions whose 640 entries at N = 10 took 1.7k of the
+        function's 7.1k instructions (the native controller runs this code every step, and
+        its size is what a cold cache pays for).
         """
         ca, n = self.ca, self.n
         self._g = self._parts()
         g = self._g
         b = self._small_blocks()
         jt, ds, r = self._tracking_residual()
-        _, g_rest, _, lba, uba, lbx, ubx = self._quadratic_rest()
-        nh = (len(ROW_GROUPS) - 2) * NM * n
+        _, g_rest, *_ = self._quadratic_rest()
         ny = (NM + 1) * n
         # R's block rows: stage k's residual moves with a_j through C_theta[k, j] and with s_j
         # through C_xi[k, j]; both are lower triangular, so R is a sparse expression.
-        track = ca.vertcat(*[ca.horzcat(ca.kron(self._sparse(self.c_theta[k:k + 1]), jt[k]),
-                                        -ca.kron(self._sparse(self.c_xi[k:k + 1]), ds[k])) for k in range(n)])
-        r_vec = ca.vertcat(*r)
-        y_bar = ca.vertcat(g["a_bar"], g["s_bar"])
-        grad = g_rest[:ny] + ca.mtimes(track.T, r_vec - ca.mtimes(track, y_bar))
+        grad = g_rest[:ny] + self._tracking_gradient(jt, ds, r)
         row_major = lambda m: ca.vec(ca.densify(m).T)  # noqa: E731 - numpy reshape(rows, cols) reads it back
         blocks = [b["pp"] + b["rpost"], b["pv"], b["vp"], b["vv"], ca.diag(g["w_a"])]
         pieces = {
             "jt": ca.vertcat(*[row_major(j) for j in jt]), "ds": ca.vertcat(*ds), "sqrt_w_s": ca.sqrt(g["w_s"]),
             "blocks": ca.vertcat(*[row_major(m) for m in blocks]), "mp": row_major(g["mp_m"]),
             "mv": row_major(g["mv_m"]), "g": grad, "w_sigma": g["w_sigma"],
-            "lb_hard": lba[:nh], "ub_hard": uba[:nh], "lb_soft": lba[nh + NT * n:], "ub_soft": uba[nh:nh + NT * n],
-            "lb_y": lbx[:ny], "ub_y": ubx[:ny],
+            "theta0": g["theta0"], "v0": g["v0"], "tau0": g["tau0"], "mp_v0": ca.mtimes(g["mp_m"], g["v0"]),
+            **{name: g[name] for name in BOUND_PIECES},
         }
         layout = qp_parts_layout(n)
         missing = [name for name in layout if name not in pieces]
@@ -356,6 +367,13 @@ class ProblemBuilder:
             raise ValueError(f"qp parts: layout names {missing} have no expression")
         flat = ca.vertcat(*[ca.densify(pieces[name]) for name in layout])
         return ca.Function("mpc_qp_parts", [self.p], ca.cse([flat]), ["p"], ["parts"])
+
+
+#: The config bounds the QP pieces pass on (:func:`qp_parts_layout`): the bounds of y and of the
+#: hard and soft rows are laid out from them by the caller (:mod:`fmu_controller.qp_dense`), entry
+#: by entry as the constraint expressions of :meth:`ProblemBuilder._quadratic_rest` write them.
+BOUND_PIECES: tuple[str, ...] = ("theta_min", "theta_max", "v_min", "v_max", "a_min", "a_max", "tau_min", "tau_max",
+                                 "c_up", "c_low")
 
 
 def row_count(n: int) -> int:
@@ -366,9 +384,8 @@ def row_count(n: int) -> int:
 @functools.lru_cache(maxsize=8)
 def qp_parts_layout(n: int) -> Layout:
     """The output of ``qp_parts_function``: names and numpy shapes of its pieces, in order."""
-    nh = (len(ROW_GROUPS) - 2) * NM * n
     ny = (NM + 1) * n
     return Layout([("jt", (n, 3, NM)), ("ds", (n, 3)), ("sqrt_w_s", (1,)), ("blocks", (5, NM * NM)),
-                   ("mp", (NT, NM)), ("mv", (NT, NM)), ("g", (ny,)), ("w_sigma", (NT,)), ("lb_hard", (nh,)),
-                   ("ub_hard", (nh,)), ("lb_soft", (NT * n,)), ("ub_soft", (NT * n,)), ("lb_y", (ny,)),
-                   ("ub_y", (ny,))])
+                   ("mp", (NT, NM)), ("mv", (NT, NM)), ("g", (ny,)), ("w_sigma", (NT,)), ("theta0", (NM,)),
+                   ("v0", (NM,)), ("tau0", (NT,)), ("mp_v0", (NT,)),
+                   *((name, (NT if name.startswith("tau") else NM,)) for name in BOUND_PIECES)])

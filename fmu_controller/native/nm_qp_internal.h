@@ -4,6 +4,7 @@
 #ifndef NM_QP_INTERNAL_H
 #define NM_QP_INTERNAL_H
 
+#include "nm_daqp_arena.h"
 #include "nm_types.h"
 
 #define NM_QP_SOFT_ITERATIONS 12    /* DaqpQp(soft_iterations=12) */
@@ -14,19 +15,20 @@ struct nm_qp {
   const nm_horizon *h;
   int n, m, na, ns, nh, rows, z_size;
   int max_iter;
+  double dt;
   /* constant per controller (DenseQpAssembler.__init__) */
   double *c_theta, *c_v;         /* condensing_matrices(n, dt), n x n */
   double *kron_factors;          /* (n*n, 5): C_theta'C_theta, C_theta'C_v, C_v'C_theta, C_v'C_v, I */
   double *a_hard;                /* hard_rows(n, dt, c_up, c_low): nh x m */
   /* per step (the assembler's buffers) */
   double *parts;                 /* h->qp_parts output */
-  double *r_jac;                 /* 4n x m */
   double *a_soft;                /* ns x m */
   double *hess;                  /* m x m */
   double *kron;                  /* n*n x 25 */
   double *w_soft;                /* np.tile(w_sigma, n) */
-  /* views into parts */
-  const double *g, *lb, *ub, *lb_hard, *ub_hard, *lo_soft, *hi_soft;
+  /* the gradient, a view into parts; the bounds, laid out from the parts (bounds()) */
+  const double *g;
+  double *lb, *ub, *lb_hard, *ub_hard, *lo_soft, *hi_soft;  /* m; m; nh; nh; ns; ns */
   /* the screening (DaqpQp._kept_hard_rows), remade when lb or ub change */
   int screened;
   double *screen_lb, *screen_ub, *range_lo, *range_hi;
@@ -36,6 +38,7 @@ struct nm_qp {
   int *sense;                    /* m + nh */
   double *h_s, *g_s, *t_s, *w_row, *y, *lam, *d, *above, *below;
   signed char *side, *new_side, *seen;   /* ns; ns; SOFT_ITERATIONS x ns */
+  nm_daqp_arena arena;           /* DAQP's workspace, call after call */
   nm_qp_solution sol_buf;
 };
 

@@ -37,6 +37,16 @@
 #define NM_MAX_N 30     /* largest horizon a controller buffer is sized for */
 #define NM_ERR_LEN 1024
 
+/* A hot loop's AVX2 copy, called when the machine has it (__builtin_cpu_supports): no -march, so
+ * the binary runs on any x86-64. Without FMA, so both copies give the same bits (as the torque
+ * networks' copies, fmu_controller/c_sources/torque_common.h). */
+#if defined(__GNUC__) && defined(__x86_64__) && !defined(NM_NO_AVX2)  /* NM_NO_AVX2: the tests' build */
+#define NM_AVX2 __attribute__((target("avx2")))
+#define NM_ALWAYS_INLINE __attribute__((always_inline))
+#else
+#define NM_ALWAYS_INLINE
+#endif
+
 /* ---- bounds and the viable set (nm_safety.c, fmu_controller/safety.py) ------------------------ */
 
 typedef struct {
@@ -164,7 +174,8 @@ typedef struct {      /* mpc_problem.parameter_layout(n): offsets; config = star
   int size, theta0, v0, xi0, a_bar, s_bar, tau0, mp, mv, theta_post, p_d, dp_d, config;
 } nm_param_layout;
 typedef struct {      /* mpc_problem.qp_parts_layout(n) */
-  int size, jt, ds, sqrt_w_s, blocks, mp, mv, g, w_sigma, lb_hard, ub_hard, lb_soft, ub_soft, lb_y, ub_y;
+  int size, jt, ds, sqrt_w_s, blocks, mp, mv, g, w_sigma, theta0, v0, tau0, mp_v0;
+  int theta_min, theta_max, v_min, v_max, a_min, a_max, tau_min, tau_max, c_up, c_low;
 } nm_parts_layout;
 typedef struct {      /* answer_check.input_layout(n); bounds = start of BOUND_INPUTS */
   int size, z, theta0, v0, xi0, tau0, mp, mv, bounds;

@@ -21,6 +21,7 @@ import numpy as np
 import pytest
 
 from cosim.packaging.daqp_source import DAQP_FLAGS, daqp_sources
+from cosim.packaging.native_fmu import DAQP_ALLOCATOR
 from fmu_controller.mpc import MpcController
 from fmu_controller.mpc_config import MpcConfig
 from fmu_controller.mpc_problem import NM, NT, row_count
@@ -43,20 +44,38 @@ class Solution(ctypes.Structure):
 
 
 @pytest.fixture(scope="module")
-def lib(tmp_path_factory):
+def qp_objects(tmp_path_factory):
+    """DAQP's objects and the generated sources, for the libraries below."""
     out = tmp_path_factory.mktemp("qp")
     daqp = daqp_sources()
-    # DAQP with the flags of its own setup.py (the Python package's build), not the project's.
+    # DAQP with the flags of its own setup.py (the Python package's build), not the project's, and
+    # its allocations through the QP's arena, as in the FMU.
     objects = []
     for src in daqp.c_files:
         obj = out / f"daqp_{src.stem}.o"
-        done = subprocess.run([compiler(), *DAQP_FLAGS, "-fPIC", *(f"-I{d}" for d in daqp.include_dirs), "-c",
-                               str(src), "-o", str(obj)], capture_output=True, text=True)
+        done = subprocess.run([compiler(), *DAQP_FLAGS, *DAQP_ALLOCATOR, "-fPIC", *(f"-I{d}" for d in daqp.include_dirs),
+                               "-c", str(src), "-o", str(obj)], capture_output=True, text=True)
         assert done.returncode == 0, done.stderr
         objects.append(obj)
     generated = write_horizon_sources(out / "gen", horizons=HORIZONS)
-    lib = build_library(out, ["nm_qp_dense.c", "nm_qp_daqp.c", HERE / "stubs_qp.c", *generated, *objects],
-                        name="qp", include=list(daqp.include_dirs))
+    return out, list(daqp.include_dirs), [*generated, *objects]
+
+
+@pytest.fixture(scope="module")
+def lib(qp_objects):
+    return _qp_library(qp_objects, "qp")
+
+
+@pytest.fixture(scope="module")
+def lib_plain(qp_objects):
+    """The same without the AVX2 copy of the assembly (nm_types.h NM_NO_AVX2)."""
+    return _qp_library(qp_objects, "qp_plain", flags=("-O2", "-DNM_NO_AVX2"))
+
+
+def _qp_library(qp_objects, name: str, flags: tuple[str, ...] = ("-O2",)):
+    out, include, extra = qp_objects
+    lib = build_library(out, ["nm_qp_dense.c", "nm_qp_daqp.c", "nm_daqp_arena.c", HERE / "stubs_qp.c", *extra],
+                        name=name, include=include, flags=flags)
     vp, dp = ctypes.c_void_p, ctypes.POINTER(ctypes.c_double)
     lib.nm_horizon_find.restype = vp
     lib.nm_qp_create.restype = vp
@@ -67,7 +86,8 @@ def lib(tmp_path_factory):
     lib.nm_qp_kept_hard_rows.argtypes = [vp]
     lib.nm_qp_test_kept.restype = ctypes.POINTER(ctypes.c_int)
     lib.nm_qp_test_kept.argtypes = [vp, ctypes.POINTER(ctypes.c_int)]
-    for name in ("parts", "hess", "a_soft", "a_hard", "kron_factors", "r_jac"):
+    for name in ("parts", "hess", "a_soft", "a_hard", "kron_factors", "lb", "ub", "lb_hard", "ub_hard", "lo_soft",
+                 "hi_soft"):
         fn = getattr(lib, f"nm_qp_test_{name}")
         fn.restype, fn.argtypes = dp, [vp]
     return lib
@@ -144,7 +164,8 @@ def test_constant_rows_equal_python(lib, loop):
 
 
 def test_assembly_equals_python(lib, loop):
-    """R and D exactly, H to the rounding of numpy's BLAS products (largest difference printed)."""
+    """D exactly, H (R'R formed by stages in C, by BLAS in numpy) to 1e-14 of max |H| (largest
+    difference printed)."""
     _, config, ctl, records = loop
     path = ctl.solve_path
     N = config.horizon
@@ -159,7 +180,6 @@ def test_assembly_equals_python(lib, loop):
             lib.nm_qp_assemble(qp)
             m = dense.m
             assert np.array_equal(_array(lib.nm_qp_test_a_soft(qp), NT * N * m), dense.a_soft.ravel())
-            assert np.array_equal(_array(lib.nm_qp_test_r_jac(qp), 4 * N * m), path.assembler._r_jac.ravel())
             hess = _array(lib.nm_qp_test_hess(qp), m * m).reshape(m, m)
             scale = np.abs(dense.h).max()
             diff = np.abs(hess - dense.h).max() / scale
@@ -168,6 +188,25 @@ def test_assembly_equals_python(lib, loop):
     finally:
         lib.nm_qp_free(qp)
     print(f"H: largest difference to numpy {worst:.2e} of max |H|")
+
+
+def test_the_avx2_assembly_gives_the_bits_of_the_plain_one(lib, lib_plain, loop):
+    _, config, ctl, records = loop
+    path = ctl.solve_path
+    qps = [_native_qp(lib, config)[0], _native_qp(lib_plain, config)[0]]
+    m, N = path.assembler.m, config.horizon
+    try:
+        for rec in records[::9]:
+            parts = np.array(path.parts(rec["p"]), dtype=float)
+            out = []
+            for library, qp in zip((lib, lib_plain), qps):
+                np.ctypeslib.as_array(library.nm_qp_test_parts(qp), shape=(parts.size,))[:] = parts
+                library.nm_qp_assemble(qp)
+                out.append((_array(library.nm_qp_test_hess(qp), m * m), _array(library.nm_qp_test_a_soft(qp), NT * N * m)))
+            assert all(np.array_equal(a, b) for a, b in zip(*out))
+    finally:
+        lib.nm_qp_free(qps[0])
+        lib_plain.nm_qp_free(qps[1])
 
 
 def _kept(lib, qp) -> np.ndarray:
@@ -187,20 +226,27 @@ def test_screening_equals_python(lib, loop):
     try:
         for i, rec in enumerate(records[::7]):
             parts = np.array(path.parts(rec["p"]), dtype=float)
-            layout = path.assembler._layout
             dense = path.assembler.assemble(parts)
+            np.ctypeslib.as_array(lib.nm_qp_test_parts(qp), shape=(parts.size,))[:] = parts
+            lib.nm_qp_assemble(qp)
+            # Views of the C's bounds (writable); laid out as numpy does, to the bit.
+            c_bounds = {name: np.ctypeslib.as_array(getattr(lib, f"nm_qp_test_{name}")(qp),
+                                                    shape=(getattr(dense, name).size,))
+                        for name in ("lb", "ub", "lb_hard", "ub_hard", "lo_soft", "hi_soft")}
+            for name, c_value in c_bounds.items():
+                assert np.array_equal(c_value, getattr(dense, name)), name
+                assert np.array_equal(np.signbit(c_value), np.signbit(getattr(dense, name))), name
             pos, neg = np.maximum(dense.a_hard, 0.0), np.minimum(dense.a_hard, 0.0)
             lo, hi = pos @ dense.lb + neg @ dense.ub, pos @ dense.ub + neg @ dense.lb
             rows = rng.choice(lo.size, size=20, replace=False)
             margin = 1e-9 * (np.abs(dense.a_hard) @ np.maximum(np.abs(dense.lb), np.abs(dense.ub)) + 1.0)
             shift = rng.choice([-2.0, -1.1, -0.9, 0.9, 1.1, 2.0], size=20) * margin[rows]
-            parts[layout["ub_hard"]][rows[:10]] = hi[rows[:10]] + shift[:10]
-            parts[layout["lb_hard"]][rows[10:]] = lo[rows[10:]] + shift[10:]
-            if i % 3 == 2:
-                parts[layout["ub_y"]][: 5] *= 0.5
-            dense = path.assembler.assemble(parts)
-            np.ctypeslib.as_array(lib.nm_qp_test_parts(qp), shape=(parts.size,))[:] = parts
-            lib.nm_qp_assemble(qp)
+            # Both sides' bounds moved alike: rows onto the edge of their range, and a tighter box.
+            for bounds in (c_bounds, {name: getattr(dense, name) for name in c_bounds}):
+                bounds["ub_hard"][rows[:10]] = hi[rows[:10]] + shift[:10]
+                bounds["lb_hard"][rows[10:]] = lo[rows[10:]] + shift[10:]
+                if i % 3 == 2:
+                    bounds["ub"][: 5] *= 0.5
             lib.nm_qp_kept_hard_rows(qp)
             assert np.array_equal(_kept(lib, qp), backend._kept_hard_rows(dense))
     finally:
