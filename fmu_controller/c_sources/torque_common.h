@@ -65,6 +65,26 @@ static inline double act(double x) {
 #define TORQUE_INLINE
 #endif
 
+/* The casadi entry point FN of a source whose loops are CAT(FN, _loops)(q, out) (defined before
+ * it): the AVX2 copy of the loops where the machine has it, else the plain one. */
+#ifdef TORQUE_AVX2
+#define TORQUE_ENTRY                                                                          \
+  static TORQUE_AVX2 void CAT(FN, _avx2)(const double* q, double* out) { CAT(FN, _loops)(q, out); } \
+  int FN(const double** arg, double** res, long long int* iw, double* w, int mem) {          \
+    (void)iw; (void)w; (void)mem;                                                             \
+    if (__builtin_cpu_supports("avx2")) CAT(FN, _avx2)(arg[0], res[0]);                       \
+    else CAT(FN, _loops)(arg[0], res[0]);                                                     \
+    return 0;                                                                                 \
+  }
+#else
+#define TORQUE_ENTRY                                                                 \
+  int FN(const double** arg, double** res, long long int* iw, double* w, int mem) { \
+    (void)iw; (void)w; (void)mem;                                                    \
+    CAT(FN, _loops)(arg[0], res[0]);                                                 \
+    return 0;                                                                        \
+  }
+#endif
+
 int CAT(FN, _work)(long long int* sz_arg, long long int* sz_res, long long int* sz_iw, long long int* sz_w) {
   *sz_arg = 1; *sz_res = 1; *sz_iw = 0; *sz_w = 0;
   return 0;

@@ -4,7 +4,7 @@
  * activations after, in a loop of their own that vectorises (act, torque_common.h).
  * Defines prepended: H1, H2, NX, NNET, FN; then torque_common.h. */
 
-/* The loops, inlined into both copies below (see torque_plan.c). */
+/* The loops, inlined into both copies of TORQUE_ENTRY (torque_common.h). */
 static inline TORQUE_INLINE void CAT(FN, _loops)(const double* q, double* tau) {
   double* jac = tau + NNET;
   const double* x = q + NNET * NET_W + 1;
@@ -39,18 +39,4 @@ static inline TORQUE_INLINE void CAT(FN, _loops)(const double* q, double* tau) {
   }
 }
 
-#ifdef TORQUE_AVX2
-static TORQUE_AVX2 void CAT(FN, _avx2)(const double* q, double* tau) { CAT(FN, _loops)(q, tau); }
-#endif
-
-int FN(const double** arg, double** res, long long int* iw, double* w, int mem) {
-  (void)iw; (void)w; (void)mem;
-#ifdef TORQUE_AVX2
-  if (__builtin_cpu_supports("avx2")) {
-    CAT(FN, _avx2)(arg[0], res[0]);
-    return 0;
-  }
-#endif
-  CAT(FN, _loops)(arg[0], res[0]);
-  return 0;
-}
+TORQUE_ENTRY

@@ -5,7 +5,7 @@
  * for 10 points, measured). Casadi's calling convention, so CompiledVectorFunction loads it like
  * generated code. Defines prepended: H1, H2, NX, NNET, NP, NM, FN; then torque_common.h. */
 
-/* The loops, inlined into both copies below. */
+/* The loops, inlined into both copies of TORQUE_ENTRY (torque_common.h). */
 static inline TORQUE_INLINE void CAT(FN, _loops)(const double* q, double* out) {
   const double* theta = q + NNET * NET_W + 1;
   const double* v = theta + NM * NP;
@@ -32,18 +32,4 @@ static inline TORQUE_INLINE void CAT(FN, _loops)(const double* q, double* out) {
   }
 }
 
-#ifdef TORQUE_AVX2
-static TORQUE_AVX2 void CAT(FN, _avx2)(const double* q, double* out) { CAT(FN, _loops)(q, out); }
-#endif
-
-int FN(const double** arg, double** res, long long int* iw, double* w, int mem) {
-  (void)iw; (void)w; (void)mem;
-#ifdef TORQUE_AVX2
-  if (__builtin_cpu_supports("avx2")) {
-    CAT(FN, _avx2)(arg[0], res[0]);
-    return 0;
-  }
-#endif
-  CAT(FN, _loops)(arg[0], res[0]);
-  return 0;
-}
+TORQUE_ENTRY
