@@ -14,6 +14,13 @@ import numpy as np
 from fmu_controller import safety
 from fmu_controller.mpc_config import ECHO_DELAY
 from fmu_controller.supervisor import PlanPoint
+from plant_models.contract import PLAN_POINTS
+
+
+#: After a driver restart the robot is taken to stand once every measured speed is at most this
+#: many ticks of braking (brake_decel·dt): from there it stops within a quarter tick, so a plan
+#: from its measured state starts where it will be.
+RESTART_REST_TICKS = 0.25
 
 
 class MeasurementIntake:
@@ -40,19 +47,54 @@ class MeasurementIntake:
         theta0, v0 = safety.project_state(self.bounds, theta_m, v_m)
         return theta_m, theta0, v0, projected
 
+    def _robot_restarted(self, theta_m: np.ndarray) -> None:
+        """The echo says no plan applied after plans were: the robot's driver restarted (a HIL
+        link resumed with a new driver process), and the robot, left without plans, braked to
+        rest on its own. Once it stands (``_restart_wait``, :meth:`_at_rest`: a plan from a
+        moving robot's stale measurement would start behind it), plan again from the measured
+        state, as for the first plan: no command of
+        the old session is an anchor any more (the warm start and the increments go too), the
+        supervisor forgets the old session's echoes, and the plan clock goes on. The path
+        parameter moves up to the point of the stream the robot followed that is nearest to where
+        it stands (it went on along that stream, then braked), so the reference is not behind it."""
+        if self._robot_stream is not None:
+            _, j, plan = self._robot_stream
+            start = min(j, PLAN_POINTS - 1)
+            gaps = [float(np.max(np.abs(plan.theta[i] - theta_m))) for i in range(start, PLAN_POINTS)]
+            self._xi = max(self._xi, float(plan.xi[start + int(np.argmin(gaps))]))
+        self._last_command = None
+        self._plan = None
+        self._lam_x[:] = 0.0
+        self._lam_a[:] = 0.0
+        self._increments.clear()
+        self._robot_stream = None
+        self._echo_seen = False
+        self._lead_js.clear()
+        self._lead_clock = None
+        self._restart_wait = True
+        self.supervisor.restart()
+
+    def _at_rest(self, v_m: np.ndarray) -> bool:
+        """Whether every measured speed (5,) rad/s is within RESTART_REST_TICKS ticks of braking."""
+        return bool(np.all(np.abs(v_m) <= RESTART_REST_TICKS * self.brake_decel * self.config.dt_s))
+
     def _observe(self, k: int, theta_m: np.ndarray, v_m: np.ndarray, valid: bool, tau_meas: Any,
                  echo: tuple[int, int] | None) -> tuple | None:
         """Look up the echoed plan point and let the supervisor judge the measurement (before the
         first command there is nothing to supervise). Returns the echoed point (theta, v, xi,
         increment), None if the echo names no reachable stored point."""
+        if valid and echo is not None and echo[0] == -1 and self._echo_seen:
+            self._robot_restarted(theta_m)
         sent = self._lookup(echo) if valid else None
         unreachable = sent is not None and not self._plausible(echo, sent, v_m)
         if unreachable:
             sent = None  # no robot following that plan can be there: not a point to plan from
         plan_age = None  # plans sent after the one the echo names (not label steps: labels jump after a stall)
         if sent is not None:
+            self._echo_seen = True
             self._robot_stream = (echo[0], echo[1], self._sent[echo[0]])
             plan_age = self._plans_sent - 1 - self._sent[echo[0]].seq
+            self._read_lead(echo)
         # The path parameter the measurement answers: of the plan point the echo names (lock-step:
         # the last command's), so the measured state is judged against the reference it was
         # commanded toward, not against a newer one it could not yet have reached.

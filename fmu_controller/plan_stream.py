@@ -19,6 +19,20 @@ v0 = P_ks[j].v, and the path parameter moves up to P_ks[j]'s (never back); nothi
 The velocity is the plan's (``velocity_anchor="plan"``, always: on a position-servoed plant
 the measured velocity trails the command, and switching to it on a threshold of a quantity
 the link disturbs made the HIL loop run away) or the measured one, shifted the same way.
+
+The robot's lead on the plan clock. d counts plan steps, and it is the measurement's real age
+only while the robot enters each new plan at its point 0. A late master (the ``skip`` overrun
+policy) leaves the robot L points ahead along its stream; it then enters every later plan L
+points in, for good (the entry rule never steps back), and d reads D - L for a measurement D
+steps old. Relabelling from the echo (d < 0) takes back only what the echo shows, which is D
+steps old too, so a lead of about D stayed: d = 0, a stale measurement at full gain, and the
+oscillation of a 3-step delay (measured in the link model: 930-2540 rad/s2 against a 100 rad/s2
+bound, tests/fmu_controller/test_link_lead.py). So the lead is read as a fact of its own: the
+echoed point j of a fresh sample is the point the robot entered its plan at plus the ticks it
+followed it since; over LEAD_WINDOW fresh samples in a row the smallest j is the lead L. The
+next plan is then labelled L steps further on and starts from the robot's stream at that clock
+(the last plan sent, L points on: where the robot will be), so the robot enters it at point 0
+again and d is the real age again.
 """
 
 from __future__ import annotations
@@ -50,6 +64,16 @@ STREAM_STOP_AGE = 3
 #: How much of the robot's tracking error at the applied point is carried per step of delay d
 #: into the handover point (gain OFFSET_DECAY_PER_STEP ** d; d = 0: all of it, theta0 = theta_meas).
 OFFSET_DECAY_PER_STEP = 0.5
+#: Fresh samples in a row whose echoed points must all be LEAD_MIN or more before the robot is
+#: taken to lead the plan clock (by the smallest of them). A point past 0 also comes from a lost or
+#: late command, but then only for the few steps of a burst (3-5 in the soak): LEAD_WINDOW of them
+#: in a row is a lead. Reading one where there is none would make the robot jump ahead.
+LEAD_WINDOW = 8
+#: The smallest lead that is taken back. Under jitter the robot's clock runs ahead of a plan by that
+#: plan's lateness against the fastest delivery so far, so plans are entered at 0 or 1 at random;
+#: taking back a lead of 1 would, the next time a plan came fast, make the robot jump a tick ahead.
+#: A lead of 1 is left (d = D - 1, a decayed gain still); a late master's lead is 2 and more.
+LEAD_MIN = 2
 
 
 @dataclass(frozen=True)
@@ -81,7 +105,9 @@ class PlanStreaming:
     """The plan-streaming part of :class:`~fmu_controller.mpc.MpcController` (a mixin: the state
     is the controller's own, set in its ``reset``): the sent plans ``_sent`` by label, the plan
     clock ``_last_label``, the stream the robot follows ``_robot_stream``, ``_plans_sent``,
-    ``_label_ahead`` and the first plan's ``_first_anchor``, ``_first_xi``."""
+    ``_label_ahead``, the lead's evidence ``_lead_js`` (echoed points of fresh samples),
+    ``_lead_clock`` (the newest sample's ks + j) and ``_lead_from`` (the first label it counts
+    from), and the first plan's ``_first_anchor``, ``_first_xi``."""
 
     def _plausible(self, echo: tuple[int, int], sent: tuple, v_meas: np.ndarray) -> bool:
         """Whether a robot can be at the echoed point. Inside the stream every point is one the plan
@@ -117,6 +143,14 @@ class PlanStreaming:
             # supervisor reports): the measurement is taken as answering the last command.
             return theta_m, (c_v.copy() if plan_v else v_m)
         p_theta, p_v, p_xi, _ = sent
+        ahead = self._stream_ahead()
+        if ahead is not None and ahead[0] >= echo[0] + echo[1]:
+            # The robot leads the plan clock (module docstring): this plan starts where the robot's
+            # stream is at the clock it will enter it, with the error carried over the real delay.
+            c, a_theta, a_v, a_xi = ahead
+            gain = OFFSET_DECAY_PER_STEP ** (c - (echo[0] + echo[1]))
+            self._xi = max(self._xi, a_xi)
+            return a_theta + gain * (theta_m - p_theta), (a_v.copy() if plan_v else a_v + gain * (v_m - p_v))
         last_label = k - 1 if self._last_label is None else self._last_label
         d = last_label - (echo[0] + echo[1])
         if d == 0:  # the measurement answers the last command (lock-step: c_{k-1} is P_ks[j])
@@ -131,8 +165,41 @@ class PlanStreaming:
         # the plan's end it braked). Plan from where it is, and move the path parameter up to the
         # point it reached: a reference behind the robot would pull it back along the path.
         self._xi = max(self._xi, p_xi)
-        self._label_ahead = echo[0] + echo[1] + 1  # this plan's point 0 follows the robot's point
+        self._relabel(echo[0] + echo[1] + 1)  # this plan's point 0 follows the robot's point
         return theta_m, (p_v.copy() if plan_v else v_m)
+
+    def _relabel(self, label: int) -> None:
+        """The next plan is labelled ``label`` at least; the lead is read afresh from the plans
+        labelled from there on (older ones still in flight are entered on the old labels)."""
+        self._label_ahead = label
+        self._lead_from = label
+        self._lead_js.clear()
+
+    def _read_lead(self, echo: tuple[int, int]) -> None:
+        """Take a fresh sample's echoed point (of a stored plan) as evidence of the robot's lead on
+        the plan clock; once LEAD_WINDOW in a row are all LEAD_MIN or more, relabel by the smallest
+        (module docstring). A sample no newer than the last one (a held state) is no evidence."""
+        ks, j = echo
+        if j >= PLAN_POINTS or self._last_label is None or ks < self._lead_from:
+            return  # braking past a stream's end, or a plan labelled before the last relabelling
+        if self._lead_clock is not None and ks + j <= self._lead_clock:
+            return
+        self._lead_clock = ks + j
+        self._lead_js.append(j)
+        if len(self._lead_js) == LEAD_WINDOW and min(self._lead_js) >= LEAD_MIN:
+            self._relabel(max(self._label_ahead or 0, self._last_label + 1 + min(self._lead_js)))
+
+    def _stream_ahead(self) -> tuple[int, np.ndarray, np.ndarray, float] | None:
+        """(c, theta, v, xi): the point of the last plan sent at plan clock c = the pending label - 1,
+        when a relabelling for the robot's lead has put it past the last label; else None."""
+        if self._label_ahead is None or self._last_label is None or self._label_ahead - 1 <= self._last_label:
+            return None
+        plan = self._sent.get(self._last_label)
+        if plan is None:
+            return None
+        c = self._label_ahead - 1
+        theta, v, xi, _ = plan.point(c - self._last_label)
+        return c, theta, v, xi
 
     def _robot_target(self) -> tuple[np.ndarray, np.ndarray]:
         """Where the robot's target is at the plan clock's next step, for a stop. While the echo
@@ -145,11 +212,15 @@ class PlanStreaming:
             return last.theta_rad, last.theta_dot_rad_s
         ks, j, plan = self._robot_stream
         if self._plans_sent - 1 - plan.seq <= STREAM_STOP_AGE:
-            # the echo trails the last plans by a normal link delay: they are taken to have reached it
+            # the echo trails the last plans by a normal link delay: they are taken to have reached
+            # it, and it is where their stream is at the pending label (the robot's lead) if one is
+            ahead = self._stream_ahead()
+            if ahead is not None:
+                return ahead[1], ahead[2]
             return last.theta_rad, last.theta_dot_rad_s
         at = max(self._last_label, ks + j)
         theta, v, _, _ = plan.point(at - ks)
-        self._label_ahead = at + 1
+        self._relabel(at + 1)
         return theta, v
 
     def _ahead(self, theta_m: np.ndarray, v_m: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:

@@ -136,6 +136,14 @@ class Supervisor:
         # (theta_meas, planned increment of the applied point) of the last fresh echoes
         self._motion = collections.deque(maxlen=MOTION_WINDOW + 1)
 
+    def restart(self) -> None:
+        """The robot's driver restarted (its echo went back to "no plan applied"): the echo and
+        motion history of the old session say nothing of the new one. A latched fault stays."""
+        self._last_echo = None
+        self._age = 0
+        self._stale.clear()
+        self._motion.clear()
+
     @property
     def tripped(self) -> bool:
         return self.fault != FaultCode.NONE
@@ -145,8 +153,10 @@ class Supervisor:
                 unreachable: bool = False, plan_age: int | None = None) -> FaultCode:
         """Check step ``k`` (a controller step after the first command). Returns the (latched) fault.
 
-        theta_meas: (5,) measured motor positions, None if the measurement is not valid (only the
-            echo counters run). tau_meas: (6,) measured torques, mN·m, or None (not watched).
+        theta_meas: (5,) measured motor positions, None if the measurement is not valid: then
+            only the torques are judged, and the echo neither ages nor counts as stale (no sample
+            arrived: the controller brakes on it, e.g. while a HIL link reconnects to a restarted
+            driver). tau_meas: (6,) measured torques, mN·m, or None (not watched).
         echo: (applied_step, applied_point) of the measurement, None if the caller gives none
             (every step then counts as a fresh echo: a lock-step plant). point: the plan point that
             echo names (or the last command, without an echo); point_known false: the echo names a
@@ -159,6 +169,10 @@ class Supervisor:
         controller brakes on it), a non-finite torque counts as over the limit.
         """
         if not self.config.enabled or self.tripped:
+            return self.fault
+        if theta_meas is None:
+            if tau_meas is not None:
+                self._judge_torque(k, tau_meas)
             return self.fault
         fresh = echo is None or self._last_echo is None or echo > self._last_echo
         if echo is not None and fresh:

@@ -47,6 +47,11 @@ static void controller_reset(nm_controller *c) {
   c->has_robot_stream = 0;
   c->plans_sent = 0;
   c->has_label_ahead = 0;
+  c->lead_count = c->lead_head = 0;
+  c->has_lead_clock = 0;
+  c->lead_from = -1;
+  c->echo_seen = 0;
+  c->restart_wait = 0;
   nm_supervisor_reset(&c->sup);
 }
 

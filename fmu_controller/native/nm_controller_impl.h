@@ -12,6 +12,9 @@
 #define NM_BRAKE_LAG_TICKS 3           /* plan_stream.BRAKE_LAG_TICKS */
 #define NM_STREAM_STOP_AGE 3           /* plan_stream.STREAM_STOP_AGE */
 #define NM_OFFSET_DECAY_PER_STEP 0.5   /* plan_stream.OFFSET_DECAY_PER_STEP */
+#define NM_LEAD_WINDOW 8               /* plan_stream.LEAD_WINDOW */
+#define NM_LEAD_MIN 2                  /* plan_stream.LEAD_MIN */
+#define NM_RESTART_REST_TICKS 0.25     /* mpc_measurement.RESTART_REST_TICKS */
 #define NM_MAX_DELAY 5                 /* mpc_config.MAX_MEASUREMENT_DELAY_STEPS */
 #define NM_ECHO_DELAY (-1)             /* mpc_config.ECHO_DELAY */
 #define NM_SIGMA_SCALE 1e-3            /* mpc_problem.SIGMA_SCALE */
@@ -71,6 +74,11 @@ struct nm_controller {
   int has_robot_stream; long robot_ks, robot_j; nm_sent_plan robot_plan;   /* _robot_stream */
   long plans_sent;
   int has_label_ahead; long label_ahead;
+  long lead_js[NM_LEAD_WINDOW]; int lead_count, lead_head;   /* _lead_js, a ring (head: the oldest) */
+  int has_lead_clock; long lead_clock;                         /* _lead_clock */
+  long lead_from;                                              /* _lead_from */
+  int echo_seen;                                               /* _echo_seen */
+  int restart_wait;                                            /* _restart_wait */
   /* per-step scratch, made at creation */
   nm_plan scratch_plan;
   double warm_z[12 * NM_MAX_N], warm_lx[12 * NM_MAX_N], warm_la[26 * NM_MAX_N];
@@ -92,6 +100,7 @@ int nmc_lookup(const nm_controller *c, nm_echo echo, nm_point *out);
 void nmc_handover(nm_controller *c, const double theta_m[NM], const double v_m[NM], long k, nm_echo echo,
                   const nm_point *sent, double theta_out[NM], double v_out[NM]);
 void nmc_robot_target(nm_controller *c, double theta[NM], double v[NM]);
+void nmc_read_lead(nm_controller *c, nm_echo echo);
 int nmc_ahead(const nm_controller *c, const double theta_m[NM], const double v_m[NM], double theta_out[NM],
               double v_out[NM]);
 long nmc_next_label(nm_controller *c, long k);

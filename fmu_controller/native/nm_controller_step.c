@@ -218,6 +218,16 @@ void nm_controller_step(nm_controller *c, const nm_step_input *in, nm_step_resul
     nmc_braking_step(c, t_start, k, theta, v, NM_INPUT_INVALID, 1, out);
     return;
   }
+  if (c->restart_wait) {   /* after a driver restart: no plan until the robot stands */
+    int rest = 1;
+    for (int i = 0; i < NM; i++)
+      if (!(fabs(in->theta_dot[i]) <= NM_RESTART_REST_TICKS * c->brake_decel * c->cfg->dt)) rest = 0;
+    if (echo.present && echo.ks == -1 && !rest) {
+      nmc_braking_step(c, t_start, k, in->theta, in->theta_dot, NM_INPUT_INVALID, 0, out);
+      return;
+    }
+    c->restart_wait = 0;
+  }
   double theta_m[NM], theta0[NM], v0[NM];
   int projected;
   nmc_start_state(c, in->theta, in->theta_dot, k, echo, has_sent ? &sent : NULL, theta_m, theta0, v0, &projected);

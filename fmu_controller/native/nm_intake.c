@@ -2,6 +2,7 @@
  * the measured state anchored at the handover point (or advanced over a fixed delay) and
  * projected into the viable set (fmu_controller/mpc_measurement.py).
  */
+#include <math.h>
 #include <string.h>
 
 #include "nm_controller_impl.h"
@@ -30,11 +31,43 @@ void nmc_start_state(nm_controller *c, const double theta_m[NM], const double v_
   *projected = proj;
 }
 
+/* MeasurementIntake._robot_restarted: the echo says no plan applied after plans were (the
+ * driver restarted): plan again from the measured state as for the first plan. */
+static void robot_restarted(nm_controller *c, const double theta_m[NM]) {
+  if (c->has_robot_stream) {
+    const nm_sent_plan *plan = &c->robot_plan;
+    const long start = c->robot_j < PLAN_POINTS - 1 ? c->robot_j : PLAN_POINTS - 1;
+    long best = start;
+    double best_gap = 0.0;
+    for (long i = start; i < PLAN_POINTS; i++) {   /* np.argmin: the first of equal gaps */
+      double gap = 0.0;
+      for (int m = 0; m < NM; m++) gap = nm_np_max(gap, fabs(plan->theta[i * NM + m] - theta_m[m]));
+      if (i == start || gap < best_gap) {
+        best = i;
+        best_gap = gap;
+      }
+    }
+    c->xi = nm_py_max(c->xi, plan->xi[best]);
+  }
+  c->has_last_command = 0;
+  c->has_plan = 0;
+  memset(c->lam_x, 0, sizeof c->lam_x);
+  memset(c->lam_a, 0, sizeof c->lam_a);
+  c->inc_count = c->inc_head = 0;
+  c->has_robot_stream = 0;
+  c->echo_seen = 0;
+  c->lead_count = c->lead_head = 0;
+  c->has_lead_clock = 0;
+  c->restart_wait = 1;
+  nm_supervisor_restart(&c->sup);
+}
+
 /* MeasurementIntake._observe: look up the echoed point and let the supervisor judge the
  * measurement (nothing to supervise before the first command). Returns 1 and the point in *sent
  * if the echo names a stored, reachable one. */
 int nmc_observe(nm_controller *c, long k, const double theta_m[NM], const double v_m[NM], int valid,
                 const double *tau_meas, nm_echo echo, nm_point *sent) {
+  if (valid && echo.present && echo.ks == -1 && c->echo_seen) robot_restarted(c, theta_m);
   int has_sent = valid ? nmc_lookup(c, echo, sent) : 0;
   const int unreachable = has_sent && !nmc_plausible(c, echo, sent, v_m);
   if (unreachable) has_sent = 0;   /* no robot following that plan can be there */
@@ -46,8 +79,10 @@ int nmc_observe(nm_controller *c, long k, const double theta_m[NM], const double
     c->robot_ks = echo.ks;
     c->robot_j = echo.j;
     c->robot_plan = *plan;
+    c->echo_seen = 1;
     has_age = 1;
     plan_age = c->plans_sent - 1 - plan->seq;
+    nmc_read_lead(c, echo);
   }
   /* judged against the reference the measured state was commanded toward */
   c->xi_measured = has_sent ? sent->xi : c->xi;

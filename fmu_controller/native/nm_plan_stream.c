@@ -61,6 +61,47 @@ int nmc_lookup(const nm_controller *c, nm_echo echo, nm_point *out) {
   return 1;
 }
 
+/* PlanStreaming._relabel: the next plan is labelled `label` at least; the lead is read afresh. */
+static void relabel(nm_controller *c, long label) {
+  c->has_label_ahead = 1;
+  c->label_ahead = label;
+  c->lead_from = label;
+  c->lead_count = c->lead_head = 0;
+}
+
+/* PlanStreaming._read_lead: a fresh sample's echoed point as evidence of the robot's lead on the
+ * plan clock; LEAD_WINDOW in a row all LEAD_MIN or more relabel by the smallest. */
+void nmc_read_lead(nm_controller *c, nm_echo echo) {
+  if (echo.j >= PLAN_POINTS || !c->has_last_label || echo.ks < c->lead_from) return;
+  if (c->has_lead_clock && echo.ks + echo.j <= c->lead_clock) return;
+  c->has_lead_clock = 1;
+  c->lead_clock = echo.ks + echo.j;
+  if (c->lead_count < NM_LEAD_WINDOW) {
+    c->lead_js[(c->lead_head + c->lead_count) % NM_LEAD_WINDOW] = echo.j;
+    c->lead_count++;
+  } else {
+    c->lead_js[c->lead_head] = echo.j;
+    c->lead_head = (c->lead_head + 1) % NM_LEAD_WINDOW;
+  }
+  if (c->lead_count < NM_LEAD_WINDOW) return;
+  long least = c->lead_js[0];
+  for (int i = 1; i < NM_LEAD_WINDOW; i++)
+    if (c->lead_js[i] < least) least = c->lead_js[i];
+  if (least < NM_LEAD_MIN) return;
+  relabel(c, nm_py_maxl(c->has_label_ahead ? c->label_ahead : 0, c->last_label + 1 + least));
+}
+
+/* PlanStreaming._stream_ahead: 1 and the point of the last plan sent at plan clock *clock = the
+ * pending label - 1, when a relabelling for the robot's lead put it past the last label; else 0. */
+static int stream_ahead(const nm_controller *c, long *clock, nm_point *out) {
+  if (!c->has_label_ahead || !c->has_last_label || c->label_ahead - 1 <= c->last_label) return 0;
+  const nm_sent_plan *plan = nmc_sent_get(c, c->last_label);
+  if (plan == NULL) return 0;
+  *clock = c->label_ahead - 1;
+  nmc_point(c, plan, *clock - c->last_label, out);
+  return 1;
+}
+
 /* PlanStreaming._handover: the state this step's plan starts from (plan_stream docstring). */
 void nmc_handover(nm_controller *c, const double theta_m[NM], const double v_m[NM], long k, nm_echo echo,
                   const nm_point *sent, double theta_out[NM], double v_out[NM]) {
@@ -85,6 +126,18 @@ void nmc_handover(nm_controller *c, const double theta_m[NM], const double v_m[N
     }
     return;
   }
+  long clock;
+  nm_point ahead;
+  if (stream_ahead(c, &clock, &ahead) && clock >= echo.ks + echo.j) {
+    /* the robot leads the plan clock: start where its stream is at the clock it enters this plan */
+    const double gain = pow(NM_OFFSET_DECAY_PER_STEP, (double)(clock - (echo.ks + echo.j)));
+    c->xi = nm_py_max(c->xi, ahead.xi);
+    for (int i = 0; i < NM; i++) {
+      theta_out[i] = ahead.theta[i] + gain * (theta_m[i] - sent->theta[i]);
+      v_out[i] = plan_v ? ahead.v[i] : ahead.v[i] + gain * (v_m[i] - sent->v[i]);
+    }
+    return;
+  }
   const long last_label = c->has_last_label ? c->last_label : k - 1;
   const long d = last_label - (echo.ks + echo.j);
   if (d == 0) {
@@ -105,8 +158,7 @@ void nmc_handover(nm_controller *c, const double theta_m[NM], const double v_m[N
   }
   /* d < 0: the robot ran ahead along the streamed plan; the path parameter never moves back. */
   c->xi = nm_py_max(c->xi, sent->xi);
-  c->has_label_ahead = 1;
-  c->label_ahead = echo.ks + echo.j + 1;
+  relabel(c, echo.ks + echo.j + 1);
   for (int i = 0; i < NM; i++) {
     theta_out[i] = theta_m[i];
     v_out[i] = plan_v ? sent->v[i] : v_m[i];
@@ -115,17 +167,23 @@ void nmc_handover(nm_controller *c, const double theta_m[NM], const double v_m[N
 
 /* PlanStreaming._robot_target: where the robot's target is at the plan clock's next step, for a stop. */
 void nmc_robot_target(nm_controller *c, double theta[NM], double v[NM]) {
-  if (!c->has_robot_stream || !c->has_last_label ||
-      c->plans_sent - 1 - c->robot_plan.seq <= NM_STREAM_STOP_AGE) {
+  if (!c->has_robot_stream || !c->has_last_label) {
     memcpy(theta, c->last_command.theta, sizeof(double) * NM);
     memcpy(v, c->last_command.theta_dot, sizeof(double) * NM);
+    return;
+  }
+  if (c->plans_sent - 1 - c->robot_plan.seq <= NM_STREAM_STOP_AGE) {
+    long clock;
+    nm_point ahead;
+    const int has_ahead = stream_ahead(c, &clock, &ahead);   /* the robot's lead, if one is pending */
+    memcpy(theta, has_ahead ? ahead.theta : c->last_command.theta, sizeof(double) * NM);
+    memcpy(v, has_ahead ? ahead.v : c->last_command.theta_dot, sizeof(double) * NM);
     return;
   }
   const long at = nm_py_maxl(c->last_label, c->robot_ks + c->robot_j);
   nm_point pt;
   nmc_point(c, &c->robot_plan, at - c->robot_ks, &pt);
-  c->has_label_ahead = 1;
-  c->label_ahead = at + 1;
+  relabel(c, at + 1);
   memcpy(theta, pt.theta, sizeof(double) * NM);
   memcpy(v, pt.v, sizeof(double) * NM);
 }

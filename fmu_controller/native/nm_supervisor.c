@@ -110,6 +110,16 @@ void nm_supervisor_reset(nm_supervisor *s)
   s->motion_count = s->motion_head = 0;
 }
 
+/* Supervisor.restart: the echo and motion history of the old session go; a latched fault stays. */
+void nm_supervisor_restart(nm_supervisor *s)
+{
+  s->last_echo.present = 0;
+  s->last_echo.ks = s->last_echo.j = 0;
+  s->age = 0;
+  s->stale_count = s->stale_head = 0;
+  s->motion_count = s->motion_head = 0;
+}
+
 /* Supervisor.__init__. */
 void nm_supervisor_init(nm_supervisor *s, const nm_supervisor_config *config, const nm_path *path, double dt)
 {
@@ -266,6 +276,10 @@ int nm_supervisor_observe(nm_supervisor *s, long k, const double *theta_meas, co
                           long plan_age)
 {
   if (!s->config.enabled || s->fault != NM_FAULT_NONE) return s->fault;
+  if (!theta_meas) {   /* not a measurement: torques judged, the echo neither ages nor is stale */
+    if (tau_meas) judge_torque(s, k, tau_meas);
+    return s->fault;
+  }
   /* echo > self._last_echo: tuples compare lexicographically */
   int fresh = !echo.present || !s->last_echo.present || echo.ks > s->last_echo.ks ||
               (echo.ks == s->last_echo.ks && echo.j > s->last_echo.j);

@@ -145,6 +145,7 @@ typedef struct {
 
 void nm_supervisor_init(nm_supervisor *s, const nm_supervisor_config *config, const nm_path *path, double dt);
 void nm_supervisor_reset(nm_supervisor *s);
+void nm_supervisor_restart(nm_supervisor *s);
 /* Supervisor.observe; theta_meas, tau_meas (NT), point may be NULL; has_plan_age 0: None. */
 int nm_supervisor_observe(nm_supervisor *s, long k, const double *theta_meas, const double *tau_meas, nm_echo echo,
                           const nm_plan_point *point, int point_known, int unreachable, int has_plan_age,

@@ -80,6 +80,11 @@ class LinkRun:
     halted_step: int | None = None
     lost_cmd: int = 0
     stale: int = 0
+    master_stalled: int = 0  # ticks the controller missed (master_stall)
+    entries: list = field(default_factory=list)  # (tick, point) each newer plan was entered at (0: on time)
+    acc_max: float = 0.0  # largest measured |theta_ddot| (finite difference of the measured velocity)
+    acc_step: int = 0  # the tick it was reached at
+    restarts: int = 0  # driver restarts (driver_restart)
 
     @property
     def s_mean(self) -> float:
@@ -101,13 +106,43 @@ def _stream(result, ctl) -> tuple[np.ndarray, np.ndarray]:
     return result.plan.theta_rad[:PLAN_POINTS], result.plan.theta_dot_rad_s[:PLAN_POINTS]
 
 
+def _send(r, ctl, k, run, bounds, applied_xi, inbox, p_cmd, u_cmd, u_lag, lag, timing) -> None:
+    """Record what step result ``r`` (at tick k) commands and put its plan on the way to the robot."""
+    from fmu_controller import safety
+
+    run.statuses.append(int(r.status))
+    st_t, st_v = _stream(r, ctl)
+    for jj in range(len(st_t)):
+        run.cmd_violation_max = max(run.cmd_violation_max, safety.violation(bounds, st_t[jj], st_v[jj]))
+    run.vcmd_max = max(run.vcmd_max, float(np.max(np.abs(r.command.theta_dot_rad_s))))
+    run.s_sum += r.s0
+    label = getattr(r, "cmd_step", k)  # the plan clock (the old code: the step)
+    applied_xi[label] = np.append(r.plan.xi[:PLAN_POINTS],
+                                  np.full(max(0, PLAN_POINTS - len(r.plan.xi)), r.plan.xi[-1]))
+    if getattr(r, "fault", 0) and run.fault == 0:
+        run.fault, run.fault_reason, run.fault_step = r.fault, r.fault_reason, k
+    if getattr(r, "halted", False) and run.halted_step is None:
+        run.halted_step = k
+    if not r.command_valid:
+        return
+    if u_cmd < p_cmd:
+        run.lost_cmd += 1
+        return
+    if lag is not None:
+        delay = lag[0] + min(int(u_lag * (lag[1] - lag[0] + 1)), lag[1] - lag[0])
+    else:
+        delay = 0 if timing == "same" else 1 if timing == "late" else int(u_lag >= 0.5)
+    inbox.setdefault(k + delay, []).append((label, st_t.copy(), st_v.copy()))
+
+
 def run_link(*, steps: int, seed: int = 0, p_cmd: float = 0.0, p_state: float = 0.0, timing: str = "same",
              stale_at: tuple = (), stale_from: int | None = None, stale_len: int = 0,
              stall_motor: int | None = None, stall_at: int | None = None,
              friction_motor: int | None = None, friction_at: int | None = None, friction_nm: float = 0.05,
              controller: MpcController | None = None, config=None, xi0: float = 0.0,
              after_fault_steps: int = 0, supervisor=None, lag: tuple[int, int] | None = None,
-             state_lag: int = 0) -> tuple[LinkRun, MpcController]:
+             state_lag: int = 0, master_stall: tuple[int, int] | None = None,
+             driver_restart: tuple[int, int] | None = None) -> tuple[LinkRun, MpcController]:
     """Run the loop for ``steps`` steps (see the module docstring); returns what it saw and the controller.
 
     stale_from/stale_len: a burst of lost states. stall_motor/stall_at: that motor's servo target
@@ -116,6 +151,15 @@ def run_link(*, steps: int, seed: int = 0, p_cmd: float = 0.0, p_state: float = 
     The run ends ``after_fault_steps`` steps after the controller reports a fault.
     lag=(lo, hi): commands take lo..hi ticks (uniform; replaces ``timing``); state_lag: the published
     state is the one of state_lag ticks before (a link delay in the state direction too).
+    master_stall=(length, period): from tick ``period`` on, every ``period`` ticks the controller
+    misses ``length`` ticks (a late master under the ``skip`` overrun policy: no command is sent
+    then, and its step count, the ``step_index`` of later steps, falls behind the robot's ticks
+    for good); the robot goes on ticking along the plan it has.
+    driver_restart=(tick, gap): the robot's driver dies at that tick and a new one answers ``gap``
+    ticks later. Meanwhile no command reaches the robot, which follows its plan and brakes past its
+    end (its drive, not the driver), and the controller steps on ``state_valid`` false (the adapter
+    reconnecting); the new driver has no plan: it brakes on from its target to rest, echoing
+    (-1, 0) until a plan arrives.
     """
     cfg = link_config() if config is None else config
     kw = {} if supervisor is None else {"supervisor": supervisor}
@@ -143,40 +187,39 @@ def run_link(*, steps: int, seed: int = 0, p_cmd: float = 0.0, p_state: float = 
     history = []  # states after each tick (for state_lag)
     run = LinkRun()
     applied_xi = {}  # cmd_step -> xi per point (for the tracking error against the applied point)
+    k_ctl = 0  # the controller's own step count (behind k after master stalls)
+    fresh_driver = awaiting = False
     for k in range(steps):
         u_cmd, u_state, u_lag = rng.random(3)
         th, v, tau, ks, j = meas
-        if ECHO_API:
-            r = ctl.step(th, v, tau_meas=tau, applied_step=ks, applied_point=j, step_index=k)
+        stalled = master_stall is not None and k >= master_stall[1] and k % master_stall[1] < master_stall[0]
+        down = driver_restart is not None and driver_restart[0] <= k < driver_restart[0] + driver_restart[1]
+        if driver_restart is not None and k == driver_restart[0] + driver_restart[1]:
+            current, fresh_driver = None, True  # the new driver: no plan, no session
+            awaiting = True  # until its first state is published, the adapter has none to give
+            run.restarts += 1
+        if stalled:
+            run.master_stalled += 1
+            r = None
+        elif ECHO_API:
+            r = ctl.step(th, v, state_valid=not (down or awaiting), tau_meas=tau, applied_step=ks, applied_point=j,
+                         step_index=k_ctl)
+            k_ctl += 1
         else:
             r = ctl.step(th, v)
-        run.statuses.append(int(r.status))
-        st_t, st_v = _stream(r, ctl)
-        for jj in range(len(st_t)):
-            run.cmd_violation_max = max(run.cmd_violation_max, safety.violation(bounds, st_t[jj], st_v[jj]))
-        run.vcmd_max = max(run.vcmd_max, float(np.max(np.abs(r.command.theta_dot_rad_s))))
-        run.s_sum += r.s0
-        applied_xi[k] = np.append(r.plan.xi[:PLAN_POINTS], np.full(max(0, PLAN_POINTS - len(r.plan.xi)), r.plan.xi[-1]))
-        if getattr(r, "fault", 0) and run.fault == 0:
-            run.fault, run.fault_reason, run.fault_step = r.fault, r.fault_reason, k
-        if getattr(r, "halted", False) and run.halted_step is None:
-            run.halted_step = k
-        if not r.command_valid:
-            pass
-        elif u_cmd < p_cmd:
-            run.lost_cmd += 1
-        else:
-            if lag is not None:
-                delay = lag[0] + min(int(u_lag * (lag[1] - lag[0] + 1)), lag[1] - lag[0])
-            else:
-                delay = 0 if timing == "same" else 1 if timing == "late" else int(u_lag >= 0.5)
-            label = getattr(r, "cmd_step", k)  # the plan clock (the old code: the step)
-            inbox.setdefault(k + delay, []).append((label, st_t.copy(), st_v.copy()))
+            k_ctl += 1
+        if r is not None:
+            _send(r, ctl, k, run, bounds, applied_xi, inbox, p_cmd, u_cmd, u_lag, lag, timing)
+        if down or awaiting:
+            # Nothing reaches a dead driver; and the adapter gives the new one HOLD, not the commands
+            # of steps that had not seen its first state (docs/hil-protocol.md, restart).
+            inbox.clear()
         # robot tick k: a newer plan is entered at its point for this tick on the plan clock
         newest = max(inbox.pop(k, []), key=lambda x: x[0], default=None)
         if newest is not None and (current is None or newest[0] > current[0]):
             entry = max(0, current[0] + point + 1 - newest[0]) if current is not None else 0
             current, point = newest, entry
+            run.entries.append((k, entry))
             if point < len(current[1]):
                 target_t, target_v = current[1][point], current[2][point]
             else:
@@ -187,6 +230,8 @@ def run_link(*, steps: int, seed: int = 0, p_cmd: float = 0.0, p_state: float = 
                 target_t, target_v = current[1][point], current[2][point]
             else:
                 target_t, target_v = _brake(target_t, target_v, decel, dt)
+        elif fresh_driver:  # a restarted driver without a plan brakes to rest
+            target_t, target_v = _brake(target_t, target_v, decel, dt)
         cmd_t = target_t.copy()
         cmd_v = target_v.copy()
         if stall_motor is not None and k >= stall_at:
@@ -198,13 +243,22 @@ def run_link(*, steps: int, seed: int = 0, p_cmd: float = 0.0, p_state: float = 
             coulomb[friction_motor] = friction_nm
             plant.params = replace(plant.params, coulomb_friction_nm=tuple(coulomb))
             plant._set_constants()  # test support: the fault is a changed plant, mid-run
-        out = plant.step(cmd_t, cmd_v, valid=current is not None)
+        v_before = plant.outputs().theta_dot.copy() if k == 0 else v_prev
+        out = plant.step(cmd_t, cmd_v, valid=current is not None or fresh_driver)
+        v_prev = out.theta_dot.copy()
+        if run.fault == 0:
+            acc = float(np.max(np.abs(out.theta_dot - v_before))) / dt
+            if acc > run.acc_max:
+                run.acc_max, run.acc_step = acc, k
         echo = (current[0], point) if current is not None else (-1, 0)
         history.append((out.theta.copy(), out.theta_dot.copy(), out.tau_mnm.copy(), *echo))
-        if u_state < p_state or k in stale_at:
+        if down:  # a dead driver sends nothing; the new one starts its own history
+            history.clear()
+        elif u_state < p_state or k in stale_at:
             run.stale += 1
         elif len(history) > state_lag:
             meas = history[-1 - state_lag]
+            awaiting = False
         if len(history) > state_lag + 1:
             history.pop(0)
         # facts of this tick, against the point the robot applied

@@ -101,6 +101,51 @@ def test_delayed_stalled_and_ahead_echoes(pairs):
     assert pair.results[-1].fault == 0, pair.results[-1].fault_reason
 
 
+def leading_echo(k, labels, *, delay=3, lead_at=40, lead=4):
+    """A robot that leads the plan clock: from step ``lead_at`` on it enters every plan ``lead``
+    points further in than it was labelled (a late master left it ahead), seen ``delay`` plans
+    late; once the controller has relabelled (labels jump past k + lead), it enters them at 0."""
+    if len(labels) <= delay:
+        return -1, 0
+    ks = labels[-1 - delay]
+    if k < lead_at or labels[-1] - (len(labels) - 1) >= lead:  # before the lead, or taken back
+        return ks, 0
+    return ks, lead
+
+
+def test_a_robot_leading_the_plan_clock_is_relabelled_alike(pairs):
+    pair = pairs()
+    labels = run_loop(pair, 160, echo=leading_echo, seed=5)
+    assert pair.results[-1].fault == 0, pair.results[-1].fault_reason
+    # both took the lead back: the labels jumped by it once, past the lock-step count
+    assert labels[-1] - (len(labels) - 1) >= 4
+
+
+def test_a_restarted_driver_is_planned_through_alike(pairs):
+    """The link reconnecting (invalid states), then a new driver's echo "no plan applied" while the
+    robot still moves (no plan until it stands), then at rest (plans again), then lock-step."""
+    pair = pairs()
+
+    def echo(k, labels):
+        if not labels:
+            return -1, 0
+        return (-1, 0) if 60 <= k < 75 else (labels[-1], 0)
+
+    def measure(k, theta, v):
+        if 55 <= k < 60:
+            return theta, v, False
+        if 60 <= k < 66:
+            return theta, v, True  # moving: the controller waits
+        if 66 <= k < 75:
+            return theta, np.zeros(NM), True  # at rest: it plans again
+        return theta, v, True
+
+    run_loop(pair, 140, echo=echo, measure=measure, seed=6)
+    statuses = [r.status for r in pair.results]
+    assert pair.results[-1].fault == 0, pair.results[-1].fault_reason
+    assert MpcStatus.INPUT_INVALID in statuses[60:66] and MpcStatus.OK in statuses[66:75]
+
+
 def test_past_the_stream_and_unknown_plan(pairs):
     pair = pairs()
 
