@@ -25,6 +25,10 @@ _DPI = 90
 PLANNED = {"color": "tab:blue", "linestyle": "--", "linewidth": 1.1}
 MEASURED = {"color": "tab:orange", "linestyle": "-", "linewidth": 2.0, "alpha": 0.6}
 BOUND = {"color": "k", "linestyle": "-.", "linewidth": 0.9}
+#: tip_xy.png: the desired path P_d black and dashed, drawn over the measured tip (nominal P(theta),
+#: broad and pale, as every measurement) and the plant's true tip (thin, its own colour).
+DESIRED = {"color": "k", "linestyle": "--", "linewidth": 1.0}
+TRUE_TIP = {"color": "tab:green", "linestyle": "-", "linewidth": 0.9}
 
 
 def _figure(rows: int, cols: int, *, width: float, height: float) -> tuple[Any, np.ndarray]:
@@ -126,6 +130,46 @@ def plot_errors(traj: Trajectory, t: np.ndarray, path: Path, *, suffix: str, con
     return _save(fig, path)
 
 
+def plot_tip_xy(traj: Trajectory, t: np.ndarray, path: Path, *, suffix: str, controller: str,
+                plant: str) -> Path | None:
+    """``tip_xy.png`` (after the paper's Fig. 5): the tip path in x-y, in mm, P_d (the rows'
+    ``p_ref``) against the measured tip (nominal P(theta) of the measured motor positions) and the
+    true tip (the plant's ``tip_*``, when logged); below it the z error over time, in mm, of each
+    against the reference the measurement answers (as in errors.png); 2 x 1 axes. None (nothing
+    written) without theta or p_ref."""
+    theta = traj.stack([f"{plant}.theta_{m}" for m in MOTOR_NAMES])
+    p_ref = traj.stack([f"{controller}.p_ref_{a}" for a in "xyz"])
+    judged = measurement_reference(p_ref, traj.stack([f"{controller}.p_ref_meas_{a}" for a in "xyz"]))
+    tip = traj.stack([f"{plant}.tip_{a}" for a in "xyz"])
+    if theta is None or p_ref is None:
+        return None
+    desired_mm, ref_mm = p_ref[1:] * 1e3, judged[1:] * 1e3
+    measured_mm = tip_position_np(theta[1:]) * 1e3
+    true_mm = tip[1:] * 1e3 if tip is not None else None
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(8, 10), layout="constrained")
+    xy, z = fig.subplots(2, 1, height_ratios=(3, 1))
+    xy.plot(measured_mm[:, 0], measured_mm[:, 1], label="measured tip P(theta)", **MEASURED)
+    z.plot(t, measured_mm[:, 2] - ref_mm[:, 2], label="measured tip P(theta)", **MEASURED)
+    if true_mm is not None:
+        xy.plot(true_mm[:, 0], true_mm[:, 1], label="true tip (plant)", **TRUE_TIP)
+        z.plot(t, true_mm[:, 2] - ref_mm[:, 2], label="true tip (plant)", **TRUE_TIP)
+    xy.plot(desired_mm[:, 0], desired_mm[:, 1], label="P_d", **DESIRED)
+    xy.plot(desired_mm[:1, 0], desired_mm[:1, 1], linestyle="none", marker="o", color="k", markersize=5,
+            label="start")
+    z.axhline(0.0, **DESIRED)
+    xy.set_aspect("equal", adjustable="datalim")  # a circle stays a circle
+    xy.set_xlabel("x [mm]")
+    xy.set_ylabel("y [mm]")
+    xy.set_title("tip path, x-y")
+    z.set_xlabel("t [s]")
+    z.set_ylabel("z - z of P_d [mm]")
+    z.set_title("z error")
+    fig.suptitle(f"Tip path{suffix}")
+    return _save(fig, path)
+
+
 def plot_path(t: np.ndarray, g: _Steps, path: Path, *, suffix: str, controller: str,
               s_ref: float | None = None) -> Path:
     """``path.png``: s against s_ref (when known) and xi against its end, 1, over time; 2 x 1 axes."""
@@ -147,8 +191,8 @@ def plot_path(t: np.ndarray, g: _Steps, path: Path, *, suffix: str, controller: 
 
 def plot_tracking(traj: Trajectory, bounds: TrackingBounds, out_dir: Path, *, title: str = "",
                   s_ref: float | None = None, controller: str = "controller", plant: str = "plant") -> list[Path]:
-    """Write the report's PNGs into ``out_dir``: ``motors.png``, ``torques.png``, ``errors.png``
-    and ``path.png`` (see each ``plot_*``), each titled with ``title``; the paths written (plots
+    """Write the report's PNGs into ``out_dir``: ``motors.png``, ``torques.png``, ``errors.png``,
+    ``tip_xy.png`` and ``path.png`` (see each ``plot_*``), each titled with ``title``; the paths written (plots
     whose data is missing are skipped; nothing for a trajectory without steps)."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -160,5 +204,6 @@ def plot_tracking(traj: Trajectory, bounds: TrackingBounds, out_dir: Path, *, ti
     written = [plot_motors(t, g, bounds, out_dir / "motors.png", plant=plant, **names),
                plot_torques(t, g, bounds, out_dir / "torques.png", plant=plant, **names),
                plot_errors(traj, t, out_dir / "errors.png", plant=plant, **names),
+               plot_tip_xy(traj, t, out_dir / "tip_xy.png", plant=plant, **names),
                plot_path(t, g, out_dir / "path.png", s_ref=s_ref, **names)]
     return [p for p in written if p is not None]

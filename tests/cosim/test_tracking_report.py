@@ -127,8 +127,9 @@ def test_summary_gives_the_known_numbers(run_dir, saved_figures):
     assert s["steps"] == N_ROWS - 1 and s["motion_steps"] == K_ACT
     assert s["status"] == "completed" and s["run_status"] == "completed"
     assert s["bounds"]["tau_max_mnm"] == 0.5 and s["bounds"]["theta_max_rad"] == list(THETA_MAX_RAD)
-    assert sorted(p.name for p in report.plots) == ["errors.png", "motors.png", "path.png", "torques.png"]
-    for name, axes in {"motors.png": 15, "torques.png": 6, "errors.png": 3, "path.png": 2}.items():
+    assert sorted(p.name for p in report.plots) == ["errors.png", "motors.png", "path.png", "tip_xy.png",
+                                                    "torques.png"]
+    for name, axes in {"motors.png": 15, "torques.png": 6, "errors.png": 3, "path.png": 2, "tip_xy.png": 2}.items():
         saved_figures.check(run_dir / name, axes=axes)  # motors: 3 rows x 5 motors; torques: 6 motors
 
 
@@ -142,7 +143,7 @@ def test_plots_keep_plan_and_measurement_apart_and_legends_off_the_data(run_dir,
         assert planned.get_color() != measured.get_color()
         assert planned.get_zorder() >= measured.get_zorder() and ax.get_lines().index(planned) > \
             ax.get_lines().index(measured)  # the dashed plan is drawn over the measurement
-    for name in ("motors.png", "torques.png", "errors.png", "path.png"):
+    for name in ("motors.png", "torques.png", "errors.png", "path.png", "tip_xy.png"):
         fig = saved_figures.figure(run_dir / name)
         assert legends_clear_of_data(fig), f"{name} has no legend"
         assert "my path" in fig.get_suptitle()
@@ -150,6 +151,58 @@ def test_plots_keep_plan_and_measurement_apart_and_legends_off_the_data(run_dir,
         saved_figures.figure(run_dir / "torques.png"))
     s_axes, xi_axes = saved_figures.figure(run_dir / "path.png").axes
     assert 0.85 in horizontal_lines(s_axes) and 1.0 in horizontal_lines(xi_axes)
+
+
+def _lines(ax) -> dict:
+    return {line.get_label(): line for line in ax.get_lines()}
+
+
+def test_tip_xy_draws_the_desired_path_the_measured_and_the_true_tip(run_dir, saved_figures):
+    write_tracking_report(run_dir, bounds=BOUNDS, title="circle")
+    cols = _synthetic(np.random.default_rng(7))  # what the fixture wrote to trajectory.csv
+    theta = np.stack([cols[f"plant.theta_{m}"] for m in MOTOR_NAMES], axis=1)[1:]
+    p_ref = np.stack([cols[f"controller.p_ref_{a}"] for a in "xyz"], axis=1)[1:]
+    tip = np.stack([cols[f"plant.tip_{a}"] for a in "xyz"], axis=1)[1:]
+    saved_figures.check(run_dir / "tip_xy.png", axes=2)
+    fig = saved_figures.figure(run_dir / "tip_xy.png")
+    assert "circle" in fig.get_suptitle() and legends_clear_of_data(fig)
+    assert {"P_d", "measured tip P(theta)", "true tip (plant)"} <= legend_labels(fig)
+    xy, z = fig.axes
+    assert xy.get_xlabel() == "x [mm]" and xy.get_ylabel() == "y [mm]" and xy.get_aspect() == 1.0
+    lines = _lines(xy)
+    for label, want in (("P_d", p_ref), ("measured tip P(theta)", tip_position_np(theta)), ("true tip (plant)", tip)):
+        np.testing.assert_allclose(lines[label].get_xdata(), want[:, 0] * 1e3, rtol=1e-12, atol=0)
+        np.testing.assert_allclose(lines[label].get_ydata(), want[:, 1] * 1e3, rtol=1e-12, atol=0)
+    np.testing.assert_allclose(lines["start"].get_xydata(), p_ref[:1, :2] * 1e3)
+    assert xy.get_lines().index(lines["P_d"]) > xy.get_lines().index(lines["measured tip P(theta)"])  # drawn over
+    # the z strip: the known errors of the synthetic run (P(theta) 0.3 mm above P_d, 9 mm at row 180;
+    # the true tip 0.1 mm above at row 120), over time, and P_d's own line at 0
+    strip = _lines(z)
+    t = np.arange(1, N_ROWS) * DT
+    want_meas = np.full(N_ROWS - 1, 0.3)
+    want_meas[179] = 9.0
+    want_true = np.zeros(N_ROWS - 1)
+    want_true[119] = 0.1
+    for label, want in (("measured tip P(theta)", want_meas), ("true tip (plant)", want_true)):
+        np.testing.assert_allclose(strip[label].get_xdata(), t, atol=1e-12)
+        np.testing.assert_allclose(strip[label].get_ydata(), want, atol=1e-9)
+    assert 0.0 in horizontal_lines(z) and z.get_xlabel() == "t [s]" and "mm" in z.get_ylabel()
+
+
+def test_tip_xy_without_the_true_tip_or_the_reference(tmp_path, saved_figures):
+    cols = _synthetic(np.random.default_rng(5))
+    for a in "xyz":
+        del cols[f"plant.tip_{a}"]
+    _write_csv(tmp_path / "trajectory.csv", cols)
+    write_tracking_report(tmp_path, bounds=BOUNDS)
+    fig = saved_figures.figure(tmp_path / "tip_xy.png")
+    assert "true tip (plant)" not in legend_labels(fig) and "P_d" in _lines(fig.axes[0])
+    for a in "xyz":
+        del cols[f"controller.p_ref_{a}"]
+    _write_csv(tmp_path / "trajectory.csv", cols)
+    (tmp_path / "tip_xy.png").unlink()
+    report = write_tracking_report(tmp_path, bounds=BOUNDS)
+    assert "tip_xy.png" not in {p.name for p in report.plots} and not (tmp_path / "tip_xy.png").exists()
 
 
 def test_only_the_papers_own_file_is_named_after_its_test(tmp_path):
