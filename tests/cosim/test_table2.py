@@ -9,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from cosim.core.errors import ConfigError
@@ -207,19 +208,29 @@ def test_bad_test_selection_is_a_config_error(tmp_path):
         run_table2(tmp_path, tests=[9])
 
 
-@pytest.mark.slow
-def test_short_closed_loop_smoke_run_writes_a_report(tmp_path):
-    repo = Path(__file__).resolve().parents[2]
-    cli = [sys.executable, "-m", "cosim"]
-    built = subprocess.run(cli + ["build", "--out", str(tmp_path / "fmus")], cwd=repo, capture_output=True,
+@pytest.fixture(scope="module")
+def built_fmus(tmp_path_factory) -> Path:
+    """The FMUs as ``python -m cosim build`` writes them, once for this module's closed-loop runs."""
+    out = tmp_path_factory.mktemp("fmus")
+    built = subprocess.run([sys.executable, "-m", "cosim", "build", "--out", str(out)], cwd=REPO, capture_output=True,
                            text=True, timeout=600)
     assert built.returncode == 0, built.stdout + built.stderr
+    return out
+
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+@pytest.mark.slow
+def test_short_closed_loop_smoke_run_writes_a_report(tmp_path, built_fmus):
+    repo = REPO
+    cli = [sys.executable, "-m", "cosim"]
     from fmu_controller.torque_model import TorqueModel
 
     # A seeded random network stands in for the trained one: this checks the plumbing, not tracking.
     model = TorqueModel.random(3, tau_max_mnm=0.3).save(tmp_path / "model.npz")
     done = subprocess.run(cli + ["run", "systems/test7.toml", "--out", str(tmp_path / "run"), "--stop-time", "0.5",
-                                 "--fmu-dir", str(tmp_path / "fmus"), "--set", f'controller.model_file="{model}"',
+                                 "--fmu-dir", str(built_fmus), "--set", f'controller.model_file="{model}"',
                                  "--quiet"],
                           cwd=repo, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
@@ -228,3 +239,39 @@ def test_short_closed_loop_smoke_run_writes_a_report(tmp_path):
     assert s["violations"]["theta"] == s["violations"]["theta_dot"] == s["violations"]["theta_ddot"] == 0
     assert max(s["err_max_mm"]) < 5.0 and 0.0 <= s["s_mean"] <= 1.0 and s["solve_ms"]["median"] > 0
     check_png(tmp_path / "run" / "motors.png", width_px=16 * 90, height_px=8 * 90)  # cosim.paper.tracking_report
+
+
+@pytest.mark.slow
+def test_each_tests_output_has_its_tip_path(tmp_path, built_fmus, saved_figures):
+    """A real Table II child (``cosim run``, 1 s of test 7) writes tip_xy.png beside its trajectory,
+    and the picture is the one drawn here from that trajectory: P_d and P(theta) of its rows."""
+    import shutil
+
+    from matplotlib.image import imread
+
+    from cosim.paper.table2 import cli_command
+    from cosim.paper.tracking_report import read_trajectory, write_tracking_report
+    from plant_models.kinematics import tip_position_np
+    from plant_models.params import MOTOR_NAMES
+
+    def command(system: Path, out_dir: Path, fmu_dir: Path) -> list[str]:
+        return cli_command(system, out_dir, fmu_dir) + ["--stop-time", "1.0"]
+
+    result = run_table2(tmp_path / "t2", tests=[7], command=command, fmu_dir=built_fmus, timeout_s=600)
+    test_dir = tmp_path / "t2" / "test7"
+    assert result.rows[0]["status"] == "incomplete", result.rows[0]["status"]  # 1 s of a 15 s path
+    child_png = check_png(test_dir / "tip_xy.png", width_px=8 * 90, height_px=10 * 90)
+    again = tmp_path / "again"
+    again.mkdir()
+    shutil.copy(test_dir / "trajectory.csv", again)
+    write_tracking_report(again, bounds=Summary.read(test_dir / "summary.json").bounds, test=7)
+    assert np.array_equal(imread(again / "tip_xy.png"), child_png)  # the child drew this very figure
+    saved_figures.check(again / "tip_xy.png", axes=2)
+    traj = read_trajectory(test_dir / "trajectory.csv")
+    p_ref = traj.stack([f"controller.p_ref_{a}" for a in "xyz"])[1:] * 1e3
+    measured = tip_position_np(traj.stack([f"plant.theta_{m}" for m in MOTOR_NAMES])[1:]) * 1e3
+    xy = saved_figures.figure(again / "tip_xy.png").axes[0]
+    lines = {line.get_label(): line for line in xy.get_lines()}
+    np.testing.assert_allclose(lines["P_d"].get_xydata(), p_ref[:, :2], rtol=1e-12)
+    np.testing.assert_allclose(lines["measured tip P(theta)"].get_xydata(), measured[:, :2], rtol=1e-12)
+    assert len(p_ref) == 100 and np.ptp(p_ref[:, 1]) > 0.1  # 100 steps along the circle, not one point
