@@ -37,8 +37,9 @@ command's handler is in :mod:`cosim.cli_commands`.
   clock at 10 ms, with injected faults (:mod:`cosim.hil.emulator`); prints ``emulator listening on
   HOST:PORT``, serves until SIGINT or SIGTERM, prints its counters (and writes them to the summary
   JSON every second and at exit); exit 0, 1 if it cannot start, 2 for a bad option or key file.
-- ``hil-key F``: write a fresh 32-byte HIL key (64 hex digits) to the new file F, mode 0600; exit
-  0, 2 if F exists or cannot be created.
+- ``hil-key F [--force]``: write a fresh 32-byte HIL key (64 hex digits) to the new file F, mode
+  0600; exit 0, 2 if F exists or cannot be created, or lies in a git work tree (where ``git add .``
+  could commit it) without ``--force``.
 
 - ``sweep SWEEP.toml [--out DIR] [--scheduler tcp://HOST:PORT] [--workers N]``: a parameter
   sweep or weight tuning, one co-simulation process per task on Dask (:mod:`cosim.tools.sweep`);
@@ -251,7 +252,10 @@ def _add_emulate(sub: argparse._SubParsersAction) -> None:
 def _add_hil_key(sub: argparse._SubParsersAction) -> None:
     """``hil-key``'s arguments."""
     hk = sub.add_parser("hil-key", help="write a fresh HIL pre-shared key file (mode 0600)")
-    hk.add_argument("file", type=Path, help="the new key file (must not exist)")
+    hk.add_argument("file", type=Path, help="the new key file (must not exist, nor lie in a git work tree)")
+    hk.add_argument("--force", action="store_true",
+                    help="write it inside a git work tree all the same (a deliberate, git-ignored place); "
+                         "an existing file is still never overwritten")
 
 
 def _add_sweep(sub: argparse._SubParsersAction) -> None:

@@ -370,14 +370,16 @@ def _emulate(args: argparse.Namespace) -> int:
 
 def _hil_key(args: argparse.Namespace) -> int:
     from cosim.hil.errors import KeyFileError
-    from cosim.hil.keys import write_key_file
+    from cosim.hil.keys import git_work_tree, write_key_file
 
     try:
-        path = write_key_file(args.file)
+        path = write_key_file(args.file, allow_work_tree=args.force)
     except KeyFileError as exc:
         raise ConfigError(f"hil-key: {exc}") from exc
+    root = git_work_tree(path)
+    inside = f"; it is inside the git work tree {root} (--force): keep it out of every commit" if root else ""
     print(f"wrote a new 32-byte HIL key to {path} (mode 0600); give the same file to the adapter "
-          f"(plant.key_file) and to the robot driver (--key-file)")
+          f"(plant.key_file) and to the robot driver (--key-file){inside}")
     return 0
 
 

@@ -24,8 +24,10 @@ import hashlib
 import hmac
 import ipaddress
 import os
+import shutil
 import stat
 import struct
+import subprocess
 from pathlib import Path
 
 from cosim.hil.errors import HilConfigError, KeyFileError
@@ -106,13 +108,63 @@ def load_key(path: str | os.PathLike) -> bytes:
         raise KeyFileError(f"key file {path}: expected hex digits only (0-9, a-f), got other characters") from None
 
 
-def write_key_file(path: str | os.PathLike) -> Path:
+def git_work_tree(path: str | os.PathLike) -> Path | None:
+    """The git work tree ``path`` lies in: the nearest folder above it holding a ``.git`` entry (a
+    folder, or a linked work tree's file), or None. ``path`` itself need not exist."""
+    folder = Path(path).expanduser().resolve().parent
+    for candidate in (folder, *folder.parents):
+        if (candidate / ".git").exists():
+            return candidate
+    return None
+
+
+def _git_ignores(root: Path, path: Path) -> bool | None:
+    """Whether git in ``root`` ignores ``path`` (``git check-ignore``); None when git cannot say."""
+    git = shutil.which("git")
+    if git is None:
+        return None
+    try:
+        done = subprocess.run([git, "-C", str(root), "check-ignore", "-q", str(path)], capture_output=True,
+                              timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return {0: True, 1: False}.get(done.returncode)  # 128: not a repository git can read
+
+
+def refuse_work_tree(path: str | os.PathLike) -> None:
+    """Raise KeyFileError when ``path`` lies in a git work tree, saying why and what to do.
+
+    A key there is one ``git add .`` (or a ``.gitignore`` without its rule, or ``git add -f``)
+    from a commit, and a committed key stays readable in the history wherever it is pushed.
+    """
+    path = Path(path)
+    root = git_work_tree(path)
+    if root is None:
+        return
+    ignored = _git_ignores(root, path.expanduser().resolve())
+    if ignored:
+        why = ("git ignores that path now, but one 'git add -f' or a .gitignore without that rule "
+               "would commit the key")
+    elif ignored is False:
+        why = "git does not ignore that path: 'git add .' would commit the key"
+    else:
+        why = "'git add .' would commit the key unless the repository ignores that path"
+    raise KeyFileError(f"key file {path} is inside the git work tree {root}: {why}, and a committed key stays in "
+                       f"the history wherever it is pushed; expected a path outside any work tree (e.g. "
+                       f"~/.config/tendon-mpc/hil.key or a temporary folder), or --force when this place is "
+                       f"deliberate and git-ignored")
+
+
+def write_key_file(path: str | os.PathLike, *, allow_work_tree: bool = False) -> Path:
     """Write a fresh 32-byte key (64 hex digits) to ``path``, created with mode 0600.
 
     Raises KeyFileError when ``path`` exists (a key is never overwritten: the other side may
-    still use it) or cannot be created.
+    still use it), lies in a git work tree and ``allow_work_tree`` is false (see
+    :func:`refuse_work_tree`), or cannot be created.
     """
     path = Path(path)
+    if not allow_work_tree:
+        refuse_work_tree(path)
     try:
         fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
     except FileExistsError:

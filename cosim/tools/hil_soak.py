@@ -15,8 +15,9 @@ the pythonfmu exit-time crash and the master's real-time priority stay in the ch
 
 The plant-FMU run of the same window (``systems/test2.toml``) runs once, first, and is reused
 by later soaks while its run.json matches the window and the overrides and is newer than the FMUs
-in ``fmu_dir``. The key is made with ``python -m cosim hil-key`` (or, if
-that command is missing, written here: 32 random bytes as 64 hex digits, mode 0600).
+in ``fmu_dir``. The key is made with ``python -m cosim hil-key --force`` (``--out`` may lie in
+the work tree: the default ``results/hil_soak`` does, git-ignored), or, if that command is missing,
+written here: 32 random bytes as 64 hex digits, mode 0600.
 
 Layout of ``--out``: ``hil.key``, ``plant/`` (the reference run), ``<scenario>/run/`` (the master's
 output), ``<scenario>/emulator.json``, ``emulator.log``, ``master.log``, ``attacker.json``
@@ -118,7 +119,7 @@ class SoakConfig:
         scenarios: names from :data:`SCENARIOS`, run in this order.
         fmu_dir: where the master and the emulator find the FMUs.
         emulator_cmd, master_cmd, key_cmd: the command lines started for the emulator, a run and
-            the key (defaults: ``python -m cosim emulate | run | hil-key``); tests put fakes here.
+            the key (defaults: ``python -m cosim emulate | run | hil-key --force``); tests put fakes here.
         run_timeout_s: a master child running longer is killed (default 180 s quick, 600 s full).
         start_timeout_s: how long the emulator may take to print its address.
         overrides: ``COMP.PARAM=VALUE`` given to every run, the plant reference's too (so set only
@@ -131,7 +132,9 @@ class SoakConfig:
     fmu_dir: Path = DEFAULT_FMU_DIR
     emulator_cmd: tuple[str, ...] = field(default_factory=lambda: _cosim("emulate"))
     master_cmd: tuple[str, ...] = field(default_factory=lambda: _cosim("run"))
-    key_cmd: tuple[str, ...] = field(default_factory=lambda: _cosim("hil-key"))
+    # --force: the key lives in --out on purpose (both children read it there; results/ and *.key are
+    # git-ignored), and hil-key refuses a path in a git work tree without it.
+    key_cmd: tuple[str, ...] = field(default_factory=lambda: _cosim("hil-key", "--force"))
     run_timeout_s: float | None = None
     start_timeout_s: float = 60.0
     overrides: tuple[str, ...] = ()

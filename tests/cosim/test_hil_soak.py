@@ -246,3 +246,22 @@ def test_the_soak_orchestrates_children_and_keeps_every_row(tmp_path):
     hil_soak.run_soak(hil_soak.SoakConfig(**{**config.__dict__, "scenarios": ("clean",), "overrides": ()}),
                       say=lines.append)
     assert lines[0] == "plant reference: started"
+
+
+def test_the_soaks_key_command_writes_its_key_inside_a_git_work_tree(tmp_path):
+    """The soak's --out (by default results/hil_soak) lies in the project's work tree, where
+    hil-key refuses a key without --force: the soak's own command must still write it."""
+    import shutil
+    import subprocess
+
+    if shutil.which("git") is None:
+        pytest.skip("git is not installed")
+    repo = tmp_path / "repo"
+    subprocess.run(["git", "init", "-q", str(repo)], check=True, capture_output=True, timeout=60)
+    key = repo / "results" / "hil_soak" / "hil.key"
+    key.parent.mkdir(parents=True)
+    config = hil_soak.SoakConfig(out_dir=key.parent)
+    done = subprocess.run([*config.key_cmd, str(key)], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr  # written by hil-key itself, not by make_key's fallback
+    assert key.stat().st_mode & 0o777 == 0o600 and len(key.read_text().strip()) == 64
+    assert hil_soak.make_key(key, config.key_cmd) == key and len(key.read_text().strip()) == 64  # kept

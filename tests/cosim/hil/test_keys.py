@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import re
+import shutil
 import stat
 import subprocess
 import sys
@@ -97,3 +98,57 @@ def test_the_emulator_refuses_an_open_key_file_at_start(tmp_path):
     done = subprocess.run([sys.executable, "-m", "cosim", "emulate", "--port", "0", "--key-file", str(path)],
                           capture_output=True, text=True, timeout=60, cwd=REPO)
     assert done.returncode == 2 and f"key file {path} has mode 0644" in done.stderr
+
+
+def _git_repo(path):
+    """A fresh git repository at ``path`` (``git init``); skip where git is not installed."""
+    if shutil.which("git") is None:
+        pytest.skip("git is not installed")
+    subprocess.run(["git", "init", "-q", str(path)], check=True, capture_output=True, timeout=60)
+    return path
+
+
+def test_hil_key_refuses_a_path_in_a_git_work_tree_and_says_why(tmp_path):
+    repo = _git_repo(tmp_path / "repo")
+    (repo / "sub").mkdir()
+    path = repo / "sub" / "robot.key"
+    done = subprocess.run([sys.executable, "-m", "cosim", "hil-key", str(path)], capture_output=True, text=True,
+                          timeout=60, cwd=REPO)
+    assert done.returncode == 2 and not path.exists()
+    msg = " ".join(done.stderr.split())
+    assert f"key file {path} is inside the git work tree {repo}" in msg
+    assert "git does not ignore that path: 'git add .' would commit the key" in msg and "--force" in msg
+    (repo / ".gitignore").write_text("*.key\n")  # ignored now: refused all the same, and told so
+    with pytest.raises(KeyFileError, match=r"git ignores that path now, but one 'git add -f'"):
+        keys.write_key_file(path)
+    assert not path.exists()
+
+
+def test_hil_key_force_writes_in_a_work_tree_but_never_overwrites(tmp_path):
+    repo = _git_repo(tmp_path / "repo")
+    path = repo / "robot.key"
+    cmd = [sys.executable, "-m", "cosim", "hil-key", str(path), "--force"]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=60, cwd=REPO)
+    assert done.returncode == 0, done.stderr
+    assert stat.S_IMODE(path.stat().st_mode) == 0o600 and len(keys.load_key(path)) == 32
+    assert f"inside the git work tree {repo} (--force)" in done.stdout
+    again = subprocess.run(cmd, capture_output=True, text=True, timeout=60, cwd=REPO)
+    assert again.returncode == 2 and "exists already" in again.stderr
+
+
+def test_the_work_tree_is_found_from_any_depth_and_a_linked_one_by_its_git_file(tmp_path):
+    assert keys.git_work_tree(tmp_path / "k.key") is None  # pytest's temporary folders are in no repository
+    (tmp_path / "wt").mkdir()
+    (tmp_path / "wt" / ".git").write_text("gitdir: /elsewhere/.git/worktrees/wt\n")  # as `git worktree add`
+    assert keys.git_work_tree(tmp_path / "wt" / "a" / "b" / "k.key") == tmp_path / "wt"
+    with pytest.raises(KeyFileError, match=rf"inside the git work tree {tmp_path / 'wt'}"):
+        keys.write_key_file(tmp_path / "wt" / "k.key")
+    assert keys.load_key(keys.write_key_file(tmp_path / "wt" / "k.key", allow_work_tree=True))
+
+
+def test_the_project_ignores_key_files():
+    if shutil.which("git") is None or keys.git_work_tree(REPO / "hil.key") is None:
+        pytest.skip("not a git checkout")
+    for name in ("hil.key", "results/hil_soak/hil.key", "lab/robot3.key"):
+        done = subprocess.run(["git", "-C", str(REPO), "check-ignore", "-q", name], timeout=60)
+        assert done.returncode == 0, f"{name} is not git-ignored"
