@@ -5,10 +5,12 @@ writes 64, a 32-byte key); whitespace and line breaks between digits are ignored
 with ``#`` are comments. It must not be readable or writable by group or others (mode 0600 or
 stricter): a key anyone on the machine can read authenticates nobody.
 
-Keys (``docs/hil-protocol.md``, "Authentication", has a test vector checked by the tests):
+Keys (``docs/hil-protocol.md``, "Authentication", has a test vector checked by the tests), with
+labels per protocol version (``v2`` or ``v3``: a key of one version never authenticates the other's
+datagrams):
 
 - hello key ``K_h = HMAC-SHA256(psk, b"MIHL v2 hello")``: tags HELLO and WELCOME, the two
-  datagrams sent before both nonces are known;
+  datagrams sent before both nonces are known (and, in v3, RESTART);
 - session key ``K_s = HMAC-SHA256(psk, b"MIHL v2 session" | session (u32 LE) | nonce_a | nonce_r)``:
   tags every other datagram of that session. The robot's fresh nonce makes a recorded session
   useless in a new one; the adapter's makes a recorded WELCOME useless.
@@ -41,23 +43,32 @@ MIN_KEY_HEX_DIGITS = 32
 #: The psk both sides use without a key file (loopback only).
 NO_KEY = b""
 
-_HELLO_LABEL = b"MIHL v2 hello"
-_SESSION_LABEL = b"MIHL v2 session"
+#: (hello label, session label) per protocol version.
+_LABELS = {2: (b"MIHL v2 hello", b"MIHL v2 session"), 3: (b"MIHL v3 hello", b"MIHL v3 session")}
 
 
-def hello_key(psk: bytes) -> bytes:
-    """The key that tags HELLO and WELCOME (32 bytes)."""
-    return hmac.new(psk, _HELLO_LABEL, hashlib.sha256).digest()
+def _labels(version: int) -> tuple[bytes, bytes]:
+    try:
+        return _LABELS[version]
+    except (KeyError, TypeError):
+        raise ValueError(f"version: expected one of {sorted(_LABELS)}, got {version!r}") from None
 
 
-def session_key(psk: bytes, session: int, nonce_a: bytes, nonce_r: bytes) -> bytes:
-    """The key that tags every COMMAND, STATE and BYE of one session (32 bytes).
+def hello_key(psk: bytes, version: int = 2) -> bytes:
+    """The key of protocol ``version`` that tags HELLO and WELCOME (and v3's RESTART), 32 bytes."""
+    return hmac.new(psk, _labels(version)[0], hashlib.sha256).digest()
 
-    Raises ValueError for a nonce that is not :data:`NONCE_BYTES` long or a session outside u32.
+
+def session_key(psk: bytes, session: int, nonce_a: bytes, nonce_r: bytes, version: int = 2) -> bytes:
+    """The key of protocol ``version`` that tags every COMMAND, STATE and BYE of one session (32 bytes).
+
+    Raises ValueError for a nonce that is not :data:`NONCE_BYTES` long, a session outside u32 or
+    an unknown version.
     """
+    label = _labels(version)[1]
     if len(nonce_a) != NONCE_BYTES or len(nonce_r) != NONCE_BYTES:
         raise ValueError(f"nonces: expected {NONCE_BYTES} bytes each, got {len(nonce_a)} and {len(nonce_r)}")
-    return hmac.new(psk, _SESSION_LABEL + struct.pack("<I", session) + nonce_a + nonce_r, hashlib.sha256).digest()
+    return hmac.new(psk, label + struct.pack("<I", session) + nonce_a + nonce_r, hashlib.sha256).digest()
 
 
 def tag(key: bytes, body: bytes) -> bytes:

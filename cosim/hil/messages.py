@@ -1,4 +1,4 @@
-"""The HIL protocol's messages (version 2): kinds, header flags and one record per datagram kind.
+"""The HIL protocol's messages (versions 2 and 3): kinds, header flags and one record per datagram kind.
 
 What a datagram says, not its bytes: :mod:`cosim.hil.protocol` lays these records out on the wire
 (and re-exports them, as the protocol's API); ``docs/hil-protocol.md`` is the normative description.
@@ -10,9 +10,13 @@ import enum
 from dataclasses import dataclass
 from typing import Union
 
-#: Protocol version of these messages (the one :mod:`cosim.hil.protocol` speaks); a datagram of any
-#: other version is dropped.
+#: The protocol version a caller gets when it names none (a header's default, the decoder's default):
+#: version 2, so that code written for version 2 keeps speaking it.
 VERSION = 2
+#: Version 3: sessions open on their first COMMAND, the driver's own tick, RESTART notices.
+VERSION_3 = 3
+#: The versions :mod:`cosim.hil.protocol` lays out; a datagram of any other version is dropped.
+VERSIONS = (VERSION, VERSION_3)
 #: The previous version (CRC trailer, one point per command): recognised to log a clear line.
 VERSION_1 = 1
 
@@ -25,6 +29,14 @@ class Kind(enum.IntEnum):
     STATE = 3    # robot -> adapter: measured state after one robot tick, with the applied-point echo
     BYE = 4      # adapter -> robot: the session ends; the robot holds
     WELCOME = 5  # robot -> adapter: the answer to HELLO: both nonces (the session key follows from them)
+    RESTART = 6  # robot -> adapter (version 3 only): "I do not know your session" (the driver restarted)
+
+
+#: The kinds each version has; a kind code outside its version's set is unknown (``bad_kind``).
+KINDS_OF_VERSION: dict[int, frozenset[Kind]] = {
+    VERSION: frozenset(Kind) - {Kind.RESTART},
+    VERSION_3: frozenset(Kind),
+}
 
 
 class Flag(enum.IntFlag):
@@ -35,6 +47,17 @@ class Flag(enum.IntFlag):
     TRUTH_VALID = 1 << 1  # STATE: q and tip carry true values (a simulator); else all zero
     HOLDING = 1 << 2      # STATE: the robot is holding (no command within its own watchdog)
     FAULT = 1 << 3        # STATE: the robot driver reports a fault; the state is still measured
+    RESUME = 1 << 4       # HELLO (v3): a later session of the same run: a simulator keeps its plant as it is
+    REFUSED = 1 << 5      # WELCOME (v3): the driver refuses the session; refuse_reason says why
+
+
+class RefuseReason(enum.IntEnum):
+    """Why a v3 driver refuses a session (WELCOME ``refuse_reason``, with flag REFUSED)."""
+
+    ACCEPTED = 0
+    STEP_S = 1   # the HELLO's step_s is not 0.01
+    BUSY = 2     # the driver cannot serve now
+    FAULT = 3    # the robot is in a fault
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -65,12 +88,25 @@ class Hello:
     nonce: bytes
 
 
+#: Bytes of a v3 driver's boot id (WELCOME, RESTART).
+BOOT_ID_BYTES = 8
+
+
 @dataclass(frozen=True, kw_only=True)
 class Welcome:
-    """The robot's answer to HELLO: the adapter's nonce echoed and the robot's fresh nonce."""
+    """The robot's answer to HELLO: the adapter's nonce echoed and the robot's fresh nonce.
+
+    Version 3 only (version 2 carries none of them; they keep their defaults there):
+    ``tick_ns``: the driver's control tick, ns (1 000 000 .. 10 000 000 is what an adapter
+    accepts); ``refuse_reason``: a :class:`RefuseReason` code (with flag REFUSED); ``boot_id``:
+    8 bytes drawn once per driver process (a new one says the driver restarted).
+    """
 
     nonce_a: bytes
     nonce_r: bytes
+    tick_ns: int = 0
+    refuse_reason: int = 0
+    boot_id: bytes = bytes(BOOT_ID_BYTES)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -104,6 +140,11 @@ class State:
     the driver's counts of commands it rejected or clamped. ``applied_step``/``applied_point``:
     the cmd_step of the plan whose point j the robot had applied at this measurement (-1, 0
     before any; j >= n_points: braking past the plan's end).
+
+    Version 3 only (zero in version 2): ``sample_lag_ns``: sample time minus the time of the
+    echoed plan point, ns; ``missed_commands``: plan steps of this session that began with no new
+    plan; ``interp_clamps``: driver ticks whose reference acceleration was clamped;
+    ``missed_ticks``: driver ticks skipped because the driver ran late.
     """
 
     cmd_seq: int
@@ -119,6 +160,10 @@ class State:
     clamped: int
     applied_step: int = -1
     applied_point: int = 0
+    sample_lag_ns: int = 0
+    missed_commands: int = 0
+    interp_clamps: int = 0
+    missed_ticks: int = 0
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -126,10 +171,21 @@ class Bye:
     """Ends the session (no payload)."""
 
 
-Payload = Union[Hello, Welcome, Command, State, Bye]
-KIND_OF = {Hello: Kind.HELLO, Welcome: Kind.WELCOME, Command: Kind.COMMAND, State: Kind.STATE, Bye: Kind.BYE}
-#: Kinds tagged with the hello key (sent before the session key exists).
-HELLO_KEYED = frozenset({Kind.HELLO, Kind.WELCOME})
+@dataclass(frozen=True, kw_only=True)
+class Restart:
+    """Version 3, robot -> adapter: the driver does not know the session of a COMMAND or BYE it
+    received (it restarted). ``boot_id``: the driver's; ``seen_seq``: that datagram's header seq.
+    The header's session is that datagram's session; tagged with the hello key."""
+
+    boot_id: bytes
+    seen_seq: int
+
+
+Payload = Union[Hello, Welcome, Command, State, Bye, Restart]
+KIND_OF = {Hello: Kind.HELLO, Welcome: Kind.WELCOME, Command: Kind.COMMAND, State: Kind.STATE, Bye: Kind.BYE,
+           Restart: Kind.RESTART}
+#: Kinds tagged with the hello key (sent before, or without, a session key).
+HELLO_KEYED = frozenset({Kind.HELLO, Kind.WELCOME, Kind.RESTART})
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import hashlib
+import hmac
 import os
 import re
 import stat
@@ -34,6 +36,47 @@ def test_the_documented_test_vector_is_what_the_code_computes():
                             stamp_ns=int(v["bye_stamp"])), P.Bye(), key)
     assert bye.hex() == v["bye"] and bye[-16:].hex() == v["bye_tag"]
     assert P.decode(bytes.fromhex(v["bye"]), lambda h: key).header.seq == 7
+
+
+#: The version-3 vector (the v2 one's psk, session and nonces; v3 labels), computed once and pinned
+#: here; docs/hil-protocol-v3-vectors.md carries the same values.
+V3_VECTOR = {
+    "hello_key": "26351e8b1c04d1678f37c1935e9b0de88ead2b367e368fd4f48e0381d6cc2b9e",
+    "session_key": "19690c702db2dc09c1eba665268fc96ebf0e58f4125bb13f2a55ab3e35231811",
+    "bye": "4d49484c03040000040302010700000015cd5b07000000001c62b2f3385d6ba3a30f625849c318a7",
+}
+
+
+def test_the_v3_test_vector_is_what_the_code_computes_and_differs_from_v2():
+    v = _doc_vector()
+    psk, nonce_a, nonce_r = bytes.fromhex(v["psk"]), bytes.fromhex(v["nonce_a"]), bytes.fromhex(v["nonce_r"])
+    session = int(v["session"], 16)
+    hello = keys.hello_key(psk, version=3)
+    assert hello.hex() == V3_VECTOR["hello_key"]
+    assert hello == hmac.new(psk, b"MIHL v3 hello", hashlib.sha256).digest()  # the label as the design writes it
+    key = keys.session_key(psk, session, nonce_a, nonce_r, version=3)
+    assert key.hex() == V3_VECTOR["session_key"]
+    assert key == hmac.new(psk, b"MIHL v3 session" + bytes([4, 3, 2, 1]) + nonce_a + nonce_r, hashlib.sha256).digest()
+    assert hello.hex() != v["hello_key"] and key.hex() != v["session_key"]  # domain separation
+    bye = P.encode(P.Header(kind=P.Kind.BYE, session=session, seq=7, stamp_ns=123456789, version=3), P.Bye(), key)
+    assert bye.hex() == V3_VECTOR["bye"] and bye[4] == 3
+    message = P.decode(bye, lambda h: key, versions=(2, 3))
+    assert message.header.version == 3 and message.header.seq == 7
+    with pytest.raises(P.ProtocolError) as err:  # the v2 key of the same session does not authenticate it
+        P.decode(bye, lambda h: bytes.fromhex(v["session_key"]), versions=(3,))
+    assert err.value.reason == P.DropReason.BAD_TAG
+    doc = (REPO / "docs" / "hil-protocol-v3-vectors.md").read_text()
+    pinned = dict(re.findall(r"^(\w+)\s*=\s*([0-9a-f]+)\s*$", doc, flags=re.M))
+    assert {k: pinned[k] for k in V3_VECTOR} == V3_VECTOR
+    assert {k: pinned[k] for k in ("psk", "session", "nonce_a", "nonce_r")} == \
+        {k: v[k] for k in ("psk", "session", "nonce_a", "nonce_r")}
+
+
+def test_key_derivation_refuses_an_unknown_version():
+    with pytest.raises(ValueError, match=r"version: expected one of \[2, 3\], got 4"):
+        keys.hello_key(b"k" * 16, version=4)
+    with pytest.raises(ValueError, match=r"version: expected one of \[2, 3\], got 1"):
+        keys.session_key(b"k" * 16, 1, bytes(16), bytes(16), version=1)
 
 
 def test_a_written_key_file_is_0600_and_loads_back(tmp_path):

@@ -1,5 +1,5 @@
-"""The HIL wire format v2: exact layout, round trips, the tag, and a decoder that refuses every
-malformed or unauthenticated datagram."""
+"""The HIL wire format, versions 2 and 3: exact layout, round trips, the tag, the version check
+both ways, and a decoder that refuses every malformed or unauthenticated datagram."""
 
 from __future__ import annotations
 
@@ -27,15 +27,29 @@ STATE = P.State(cmd_seq=40, cmd_stamp_ns=123_456_789, tick=39, t_s=0.39, theta_r
                 theta_dot_rad_s=(0.1,) * 5, tau_mnm=(0.2, -0.3, 0.4, -0.5, 0.6, -0.7), q_rad=(0.01,) * 8,
                 tip_m=(0.015, 0.0, 0.0514), rejected=2, clamped=3, applied_step=38, applied_point=12)
 ALL = [HELLO, WELCOME, COMMAND, SHORT_COMMAND, STATE, P.Bye()]
+WELCOME_V3 = P.Welcome(nonce_a=NONCE, nonce_r=bytes(range(200, 216)), tick_ns=4_000_000, refuse_reason=0,
+                       boot_id=bytes(range(1, 9)))
+STATE_V3 = P.State(**{**STATE.__dict__, "sample_lag_ns": 2_000_000, "missed_commands": 11, "interp_clamps": 12,
+                      "missed_ticks": 0xFFFFFFFF})
+RESTART = P.Restart(boot_id=bytes(range(50, 58)), seen_seq=0x0A0B0C0D)
+ALL_V3 = [HELLO, WELCOME_V3, COMMAND, SHORT_COMMAND, STATE_V3, P.Bye(), RESTART]
+#: (version, payload) for every kind of both versions.
+BOTH = [(2, p) for p in ALL] + [(3, p) for p in ALL_V3]
 
 
 def _header(kind: P.Kind, **kw) -> P.Header:
     return P.Header(kind=kind, session=kw.get("session", 0xDEADBEEF), seq=kw.get("seq", 5),
-                    stamp_ns=kw.get("stamp_ns", 2**40 + 3), flags=kw.get("flags", P.Flag.NONE))
+                    stamp_ns=kw.get("stamp_ns", 2**40 + 3), flags=kw.get("flags", P.Flag.NONE),
+                    version=kw.get("version", 2))
 
 
-def _datagram(payload, key: bytes = KEY) -> bytes:
-    return P.encode(_header(P.KIND_OF[type(payload)]), payload, key)
+def _datagram(payload, key: bytes = KEY, version: int = 2) -> bytes:
+    return P.encode(_header(P.KIND_OF[type(payload)], version=version), payload, key)
+
+
+def _name(item) -> str:
+    version, payload = item if isinstance(item, tuple) else (2, item)
+    return f"v{version}-{type(payload).__name__}{len(getattr(payload, 'points', ()))}"
 
 
 def _key(_header) -> bytes:
@@ -46,12 +60,73 @@ def _retag(body: bytes, key: bytes = KEY) -> bytes:
     return body + keys.tag(key, body)
 
 
-@pytest.mark.parametrize("payload", ALL, ids=lambda p: type(p).__name__ + str(len(getattr(p, "points", ()))))
-def test_every_kind_round_trips_exactly(payload):
-    header = _header(P.KIND_OF[type(payload)], flags=P.Flag.TRUTH_VALID | P.Flag.HOLDING)
-    message = P.decode(P.encode(header, payload, KEY), _key)
-    assert message.header == header
-    assert message.payload == payload
+@pytest.mark.parametrize("version, payload", BOTH, ids=[_name(b) for b in BOTH])
+def test_every_kind_round_trips_exactly_in_both_versions(version, payload):
+    header = _header(P.KIND_OF[type(payload)], flags=P.Flag.TRUTH_VALID | P.Flag.HOLDING | P.Flag.RESUME,
+                     version=version)
+    data = P.encode(header, payload, KEY)
+    assert data[4] == version
+    for versions in ((version,), (2, 3)):
+        message = P.decode(data, _key, versions=versions)
+        assert message.header == header and message.header.version == version
+        assert message.payload == payload
+
+
+def test_v2_callers_that_name_no_version_get_v2_exactly():
+    header = P.Header(kind=P.Kind.STATE, session=1, seq=2, stamp_ns=3)
+    assert header.version == 2
+    data = P.encode(header, STATE, KEY)
+    assert data[4] == 2 and len(data) == 296
+    assert P.decode(data, _key).header.version == 2
+    with pytest.raises(P.ProtocolError) as err:  # and a v3 datagram is not theirs
+        P.decode(_datagram(STATE_V3, version=3), _key)
+    assert err.value.reason == P.DropReason.BAD_VERSION and err.value.version == 3
+
+
+@pytest.mark.parametrize("payload", [HELLO, WELCOME_V3, SHORT_COMMAND, STATE_V3, P.Bye(), RESTART],
+                         ids=lambda p: type(p).__name__)
+def test_a_v2_side_drops_v3_and_a_v3_side_drops_v2_as_bad_version(payload):
+    v3 = _datagram(payload, version=3)
+    with pytest.raises(P.ProtocolError) as err:
+        P.decode(v3, _key, versions=(2,))
+    assert err.value.reason == P.DropReason.BAD_VERSION and err.value.version == 3
+    if isinstance(payload, P.Restart):
+        return  # no v2 RESTART exists
+    v2_payload = {P.Welcome: WELCOME, P.State: STATE}.get(type(payload), payload)
+    with pytest.raises(P.ProtocolError) as err:
+        P.decode(_datagram(v2_payload, version=2), _key, versions=(3,))
+    assert err.value.reason == P.DropReason.BAD_VERSION and err.value.version == 2
+    assert err.value.reason not in P.AUTH_REASONS  # a peer of the other version, not an attack
+    for versions in ((2,), (3,), (2, 3)):  # version 1 stays v1_datagram (auth) whatever this side speaks
+        with pytest.raises(P.ProtocolError) as err:
+            P.decode(_retag(v3[:4] + b"\x01" + v3[5:-16]), _key, versions=versions)
+        assert err.value.reason == P.DropReason.VERSION_1 and err.value.reason in P.AUTH_REASONS
+
+
+def test_the_restart_kind_code_is_unknown_in_v2_and_a_kind_sent_the_wrong_way_is_an_auth_drop():
+    restart_v3 = _datagram(RESTART, version=3)
+    as_v2 = _retag(restart_v3[:4] + b"\x02" + restart_v3[5:-16])
+    with pytest.raises(P.ProtocolError) as err:
+        P.decode(as_v2, _key, versions=(2, 3))
+    assert err.value.reason == P.DropReason.BAD_KIND  # kind 6 does not exist in v2
+    assert P.DropReason.WRONG_DIRECTION in P.AUTH_REASONS and P.DropReason.BAD_KIND not in P.AUTH_REASONS
+    robot_receives = (P.Kind.HELLO, P.Kind.COMMAND, P.Kind.BYE)
+    adapter_receives = (P.Kind.STATE, P.Kind.WELCOME, P.Kind.RESTART)
+    for version, payload in BOTH:
+        kind = P.KIND_OF[type(payload)]
+        data = _datagram(payload, version=version)
+        wrong = adapter_receives if kind in robot_receives else robot_receives
+        with pytest.raises(P.ProtocolError) as err:
+            P.decode(data, _key, accept=wrong, versions=(2, 3))
+        assert err.value.reason == P.DropReason.WRONG_DIRECTION, (version, kind)
+        right = robot_receives if kind in robot_receives else adapter_receives
+        assert P.decode(data, _key, accept=right, versions=(2, 3)).payload == payload
+    for code in (0, 7, 9, 255):  # unknown codes stay bad_kind in both versions
+        for version in (2, 3):
+            data = _datagram(P.Bye(), version=version)
+            with pytest.raises(P.ProtocolError) as err:
+                P.decode(_retag(data[:5] + bytes([code]) + data[6:-16]), _key, versions=(2, 3))
+            assert err.value.reason == P.DropReason.BAD_KIND, (code, version)
 
 
 def test_sizes_and_offsets_are_the_documented_little_endian_layout():
@@ -79,13 +154,43 @@ def test_sizes_and_offsets_are_the_documented_little_endian_layout():
     assert P.encode(_header(P.Kind.WELCOME), WELCOME, KEY)[24:56] == WELCOME.nonce_a + WELCOME.nonce_r
 
 
+def test_v3_sizes_and_offsets_are_the_designed_layout():
+    # v3: HELLO 140, WELCOME 24 + 48 + 16 = 88, STATE 296 + 16 = 312, RESTART 24 + 12 + 16 = 52,
+    # COMMAND 64 + 80 n, BYE 40.
+    assert P.SIZES_V3 == {P.Kind.HELLO: 140, P.Kind.WELCOME: 88, P.Kind.COMMAND: 64 + 80 * PLAN_POINTS,
+                          P.Kind.STATE: 312, P.Kind.BYE: 40, P.Kind.RESTART: 52}
+    for n in (1, 2, PLAN_POINTS):
+        assert P.size_of(P.Kind.COMMAND, n, version=3) == 64 + 80 * n
+        assert len(P.encode(_header(P.Kind.COMMAND, version=3),
+                            P.Command(cmd_step=1, t_s=0.01, brake_decel=1.0, points=POINTS[:n]), KEY)) == 64 + 80 * n
+    for version, payload in BOTH:
+        kind = P.KIND_OF[type(payload)]
+        n = len(getattr(payload, "points", ())) or PLAN_POINTS
+        assert len(_datagram(payload, version=version)) == P.size_of(kind, n, version=version)
+    welcome = P.encode(_header(P.Kind.WELCOME, version=3, flags=P.Flag.REFUSED),
+                       P.Welcome(**{**WELCOME_V3.__dict__, "refuse_reason": 2}), KEY)
+    assert welcome[4] == 3 and welcome[5] == 5 and welcome[6:8] == b"\x20\x00"  # REFUSED is bit 5
+    assert welcome[24:56] == WELCOME_V3.nonce_a + WELCOME_V3.nonce_r
+    assert struct.unpack_from("<II8s", welcome, 56) == (4_000_000, 2, bytes(range(1, 9)))
+    state = P.encode(_header(P.Kind.STATE, version=3), STATE_V3, KEY)
+    assert state[:296 - 16] == P.encode(_header(P.Kind.STATE, version=3), STATE, KEY)[:280]  # v2's fields first
+    assert struct.unpack_from("<IIiI", state, 24 + 24 + 27 * 8) == (2, 3, 38, 12)
+    assert struct.unpack_from("<IIII", state, 280) == (2_000_000, 11, 12, 0xFFFFFFFF)
+    restart = P.encode(_header(P.Kind.RESTART, version=3, seq=1), RESTART, keys.hello_key(KEY, version=3))
+    assert restart[5] == 6 and struct.unpack_from("<8sI", restart, 24) == (bytes(range(50, 58)), 0x0A0B0C0D)
+    hello = P.encode(_header(P.Kind.HELLO, version=3, flags=P.Flag.RESUME), HELLO, KEY)
+    assert hello[6:8] == b"\x10\x00" and hello[8:-16] == P.encode(_header(P.Kind.HELLO), HELLO, KEY)[8:-16]
+    assert P.Kind.RESTART in P.HELLO_KEYED  # tagged with the hello key, like HELLO and WELCOME
+
+
 @pytest.mark.parametrize("mutate, reason", [
     (lambda d: d[:-1], P.DropReason.TRUNCATED),
     (lambda d: d + b"\0", P.DropReason.TRUNCATED),
     (lambda d: d[:10], P.DropReason.TRUNCATED),
     (lambda d: d[:30], P.DropReason.TRUNCATED),
     (lambda d: b"XIHL" + d[4:], P.DropReason.BAD_MAGIC),
-    (lambda d: _retag(d[:4] + b"\x03" + d[5:-16]), P.DropReason.BAD_VERSION),
+    (lambda d: _retag(d[:4] + bytes([5 - d[4]]) + d[5:-16]), P.DropReason.BAD_VERSION),  # the other version
+    (lambda d: _retag(d[:4] + b"\x04" + d[5:-16]), P.DropReason.BAD_VERSION),
     (lambda d: _retag(d[:4] + b"\x01" + d[5:-16]), P.DropReason.VERSION_1),
     (lambda d: _retag(d[:5] + b"\x09" + d[6:-16]), P.DropReason.BAD_KIND),
     (lambda d: _retag(d[:36] + struct.pack("<I", PLAN_POINTS + 1) + d[40:-16]), P.DropReason.BAD_POINTS),
@@ -98,9 +203,10 @@ def test_sizes_and_offsets_are_the_documented_little_endian_layout():
     (lambda d: _retag(d[:40] + struct.pack("<d", -math.inf) + d[48:-16]), P.DropReason.NON_FINITE),
     (lambda d: _retag(d[:40] + struct.pack("<d", 0.0) + d[48:-16]), P.DropReason.NON_FINITE),  # brake_decel 0
 ])
-def test_malformed_datagrams_are_refused_with_their_reason(mutate, reason):
+@pytest.mark.parametrize("version", [2, 3])
+def test_malformed_datagrams_are_refused_with_their_reason(mutate, reason, version):
     with pytest.raises(P.ProtocolError) as err:
-        P.decode(mutate(_datagram(SHORT_COMMAND)), _key)
+        P.decode(mutate(_datagram(SHORT_COMMAND, version=version)), _key, versions=(version,))
     assert err.value.reason == reason
 
 
@@ -110,7 +216,7 @@ def test_no_key_for_the_session_and_kinds_this_side_does_not_receive_are_refused
     assert err.value.reason == P.DropReason.UNKNOWN_SESSION and err.value.header.session == 0xDEADBEEF
     with pytest.raises(P.ProtocolError) as err:
         P.decode(_datagram(COMMAND), _key, accept=(P.Kind.STATE,))
-    assert err.value.reason == P.DropReason.BAD_KIND
+    assert err.value.reason == P.DropReason.WRONG_DIRECTION
     assert P.decode(_datagram(STATE), _key, accept=(P.Kind.STATE,)).payload == STATE
 
 
@@ -130,6 +236,16 @@ def test_no_key_for_the_session_and_kinds_this_side_does_not_receive_are_refused
     (COMMAND, _header(P.Kind.COMMAND, seq=2**32), "header.seq: expected 0..4294967295"),
     (P.Command(cmd_step=-1, t_s=0.0, brake_decel=1.0, points=POINTS), _header(P.Kind.COMMAND), "out of range"),
     (P.Hello(**{**HELLO.__dict__, "nonce": b"short"}), _header(P.Kind.HELLO), "nonce: expected 16 bytes"),
+    (RESTART, _header(P.Kind.RESTART), "the RESTART kind does not exist in version 2"),
+    (WELCOME_V3, _header(P.Kind.WELCOME), "Welcome.tick_ns: version 2 does not carry it"),
+    (STATE_V3, _header(P.Kind.STATE), "State.sample_lag_ns: version 2 does not carry it"),
+    (P.Restart(boot_id=b"1234567", seen_seq=1), _header(P.Kind.RESTART, version=3), "boot_id: expected 8 bytes"),
+    (P.Welcome(**{**WELCOME_V3.__dict__, "boot_id": b""}), _header(P.Kind.WELCOME, version=3),
+     "boot_id: expected 8 bytes"),
+    (P.Restart(boot_id=bytes(8), seen_seq=-1), _header(P.Kind.RESTART, version=3), "out of range"),
+    (P.State(**{**STATE.__dict__, "missed_ticks": 2**32}), _header(P.Kind.STATE, version=3), "out of range"),
+    (P.Bye(), _header(P.Kind.BYE, version=256), r"header.version: expected 0..255"),
+    (RESTART, _header(P.Kind.RESTART, version=4), "the RESTART kind does not exist in version 2"),
 ])
 def test_encode_refuses_what_the_receiver_would_drop(payload, header, match):
     with pytest.raises(ValueError, match=match):
@@ -137,31 +253,43 @@ def test_encode_refuses_what_the_receiver_would_drop(payload, header, match):
 
 
 @settings(max_examples=400, deadline=None)
-@given(st.binary(max_size=1000))
-def test_random_bytes_never_raise_anything_but_protocol_error(data):
+@given(st.binary(max_size=1000), st.sampled_from([(2,), (3,), (2, 3)]))
+def test_random_bytes_never_raise_anything_but_protocol_error(data, versions):
     try:
-        P.decode(data, _key)
+        P.decode(data, _key, versions=versions)
     except P.ProtocolError as exc:
         assert isinstance(exc.reason, P.DropReason)
 
 
-@settings(max_examples=300, deadline=None)
-@given(st.sampled_from(ALL), st.data())
-def test_a_flipped_bit_anywhere_is_refused(payload, data):
-    datagram = bytearray(_datagram(payload))
+@settings(max_examples=200, deadline=None)
+@given(st.sampled_from([2, 3]), st.sampled_from(list(P.Kind)), st.binary(max_size=1500))
+def test_a_valid_header_on_random_bytes_never_raises_anything_else(version, kind, rest):
+    data = struct.pack("<4sBBHIIQ", b"MIHL", version, int(kind), 0, 1, 1, 1) + rest
+    try:
+        P.decode(data, _key, versions=(2, 3))
+    except P.ProtocolError as exc:
+        assert isinstance(exc.reason, P.DropReason)
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.sampled_from(BOTH), st.data())
+def test_a_flipped_bit_anywhere_is_refused_in_both_versions(item, data):
+    version, payload = item
+    datagram = bytearray(_datagram(payload, version=version))
     bit = data.draw(st.integers(0, len(datagram) * 8 - 1))
     datagram[bit // 8] ^= 1 << (bit % 8)
-    with pytest.raises(P.ProtocolError):
-        P.decode(bytes(datagram), _key)  # the tag covers every byte; header bytes may fail earlier
+    with pytest.raises(P.ProtocolError):  # even by a side that speaks both (a flip 2 <-> 3 of the version byte)
+        P.decode(bytes(datagram), _key, versions=(2, 3))  # the tag covers every byte; header bytes may fail earlier
 
 
 @settings(max_examples=200, deadline=None)
-@given(st.sampled_from(ALL), st.binary(min_size=1, max_size=40), st.integers(0, 2000))
-def test_random_prefixes_suffixes_and_splices_never_raise_anything_else(payload, junk, where):
-    good = _datagram(payload)
+@given(st.sampled_from(BOTH), st.binary(min_size=1, max_size=40), st.integers(0, 2000))
+def test_random_prefixes_suffixes_and_splices_never_raise_anything_else(item, junk, where):
+    version, payload = item
+    good = _datagram(payload, version=version)
     for data in (junk + good, good + junk, good[:where] + junk + good[where:]):
         try:
-            P.decode(data, _key)
+            P.decode(data, _key, versions=(2, 3))
         except P.ProtocolError:
             pass
 
