@@ -31,10 +31,13 @@ command's handler is in :mod:`cosim.cli_commands`.
   the torque model's data set (:func:`cosim.paper.collect.collect`).
 - ``train [--data data/excitation.npz] [--out models/torque_ann.npz]``: fit the torque networks
   (:func:`fmu_controller.torque_training.train`; needs torch) and print the RMSE per motor.
-- ``emulate [--port P] [--host H] [--fmu F] [--key-file F] [--loss F] [--burst-loss F --burst-len MIN,MAX]
+- ``emulate [--port P] [--host H] [--fmu F] [--key-file F] [--protocol {2,3}] [--tick-ms T] [--brake-decel A]
+  [--restart-at S ... --restart-gap-ms G] [--loss F] [--burst-loss F --burst-len MIN,MAX]
   [--delay-ms D] [--jitter-ms J] [--reorder F] [--duplicate F] [--seed S] [--stall-motor M --stall-at S]
-  [--tap-port P] [--summary-json F]``: the plant FMU behind the HIL protocol v2, ticking on the wall
-  clock at 10 ms, with injected faults (:mod:`cosim.hil.emulator`); prints ``emulator listening on
+  [--tap-port P] [--summary-json F]``: the plant FMU behind the HIL protocol (v3, or v2 with
+  ``--protocol 2``), ticking on the wall clock every T ms (10; the plant model in process for
+  another tick: the FMU's step is fixed at 10 ms), with injected faults and simulated driver
+  restarts (:mod:`cosim.hil.emulator`); prints ``emulator listening on
   HOST:PORT``, serves until SIGINT or SIGTERM, prints its counters (and writes them to the summary
   JSON every second and at exit); exit 0, 1 if it cannot start, 2 for a bad option or key file.
 - ``hil-key F``: write a fresh 32-byte HIL key (64 hex digits) to the new file F, mode 0600; exit
@@ -246,6 +249,16 @@ def _add_emulate(sub: argparse._SubParsersAction) -> None:
                     help="write the counters as JSON to F every second and at exit")
     em.add_argument("--hold-after-ms", type=float, default=100.0, dest="hold_after_ms",
                     help="no command for this long: states carry HOLDING (100)")
+    em.add_argument("--protocol", type=int, choices=(2, 3), default=3,
+                    help="HIL protocol version served (3); 2: the version-2 robot exactly")
+    em.add_argument("--tick-ms", type=float, default=10.0, dest="tick_ms", metavar="T",
+                    help="protocol 3: the driver's tick, 1..10 ms; the plant is stepped with it (10)")
+    em.add_argument("--brake-decel", type=float, default=100.0, dest="brake_decel", metavar="A",
+                    help="protocol 3: the driver's own braking deceleration with no plan, rad/s2 (100)")
+    em.add_argument("--restart-at", type=float, action="append", default=[], dest="restart_at", metavar="S",
+                    help="protocol 3: simulate a driver restart at S s of session time (repeatable)")
+    em.add_argument("--restart-gap-ms", type=float, default=100.0, dest="restart_gap_ms", metavar="G",
+                    help="how long the restarted driver's socket stays closed, ms (100)")
 
 
 def _add_hil_key(sub: argparse._SubParsersAction) -> None:

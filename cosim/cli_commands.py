@@ -318,7 +318,7 @@ def _emulate(args: argparse.Namespace) -> int:
     import signal
     import threading
 
-    from cosim.hil.emulator import EmulatorConfig, FaultConfig, FmuPlant, RobotEmulator
+    from cosim.hil.emulator import EmulatorConfig, FaultConfig, FmuPlant, ModelPlant, RobotEmulator
     from cosim.hil.errors import HilConfigError, HilError
     from cosim.hil.keys import load_key
     from cosim.hil.spec import DEFAULT_PORT
@@ -330,7 +330,12 @@ def _emulate(args: argparse.Namespace) -> int:
         config = EmulatorConfig(host=args.host, port=DEFAULT_PORT if args.port is None else args.port,
                                 hold_after_s=args.hold_after_ms / 1e3, faults=faults,
                                 psk=load_key(args.key_file) if args.key_file is not None else None,
-                                stall_motor=args.stall_motor, stall_at_s=args.stall_at_s, tap_port=args.tap_port)
+                                stall_motor=args.stall_motor, stall_at_s=args.stall_at_s, tap_port=args.tap_port,
+                                protocol=args.protocol, tick_ms=args.tick_ms, brake_decel_rad_s2=args.brake_decel,
+                                restart_at_s=tuple(args.restart_at), restart_gap_ms=args.restart_gap_ms)
+        if args.restart_gap_ms != 100.0 and not args.restart_at:
+            raise HilConfigError(f"--restart-gap-ms: {args.restart_gap_ms!r} given without --restart-at; expected "
+                                 f"both or neither")
     except HilConfigError as exc:
         raise ConfigError(f"emulate: {exc}") from exc
     stop = threading.Event()
@@ -346,7 +351,12 @@ def _emulate(args: argparse.Namespace) -> int:
                 log.error("cannot write %s: %s", args.summary_json, exc)
 
     try:
-        plant = FmuPlant(args.fmu, step_s=config.step_s)
+        if config.tick_ms == 10.0:
+            plant = FmuPlant(args.fmu, step_s=config.step_s)
+        else:  # the plant FMU's step is fixed at 10 ms: the model it wraps, stepped at the driver's tick
+            log.info("driver tick %g ms: the plant model runs in process (the plant FMU steps 10 ms only)",
+                     config.tick_ms)
+            plant = ModelPlant(step_s=config.tick_ms / 1e3)
         emulator = RobotEmulator(config, plant)
         with emulator:
             host, port = emulator.address

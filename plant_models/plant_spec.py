@@ -132,8 +132,9 @@ def start_values(variables: tuple[VariableSpec, ...] = VARIABLES) -> dict[str, f
 
 
 def plant_from_parameters(values: Mapping[str, float | int], *,
-                          warn: Callable[[str], None] | None = None) -> TendonPlant:
-    """The plant for the FMU parameters in ``values`` (other keys are ignored).
+                          warn: Callable[[str], None] | None = None, step_s: float | None = None) -> TendonPlant:
+    """The plant for the FMU parameters in ``values`` (other keys are ignored), stepped every
+    ``step_s`` (default the FMU's fixed 10 ms).
 
     Raises :class:`~plant_models.plant_params.PlantConfigError` naming the parameter, its value
     and what is expected: a non-integer seed, a negative scale, an initial position outside
@@ -151,4 +152,6 @@ def plant_from_parameters(values: Mapping[str, float | int], *,
         if not (math.isfinite(value) and abs(value) <= bound):
             raise PlantConfigError(f"{name}: expected a finite motor position within ±{bound:g} rad, got {value!r}")
         theta0.append(value)
-    return TendonPlant(params, theta0, warn=warn)
+    if step_s is None:
+        return TendonPlant(params, theta0, warn=warn)
+    return TendonPlant(params, theta0, warn=warn, step_s=step_s)

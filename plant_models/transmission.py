@@ -82,14 +82,19 @@ class TendonPlant:
     ``theta0`` (5,) rad: initial motor positions of R, e1, e2, W, j1 (default zeros), within the
     motor bounds. The plant starts at rest there with the tendons already carrying the elastic
     load (no start transient). ``warn`` receives the command-fault warnings (default: this
-    module's logger). Raises :class:`~plant_models.plant_params.PlantConfigError` for a bad
-    ``theta0``.
+    module's logger). ``step_s``: the step's length (default the 10 ms of every FMU; the HIL
+    robot emulator steps it at its own driver tick, 1 to 10 ms), each split into ``substeps``.
+    Raises :class:`~plant_models.plant_params.PlantConfigError` for a bad ``theta0`` or
+    ``step_s``.
     """
 
     def __init__(self, params: PlantParams | None = None, theta0: Sequence[float] | None = None, *,
-                 warn: Callable[[str], None] | None = None) -> None:
+                 warn: Callable[[str], None] | None = None, step_s: float = P.STEP_S) -> None:
         self.params = PlantParams() if params is None else params
         self._theta0 = _checked_theta0(theta0)
+        if isinstance(step_s, bool) or not (isinstance(step_s, (int, float)) and 0.0 < step_s <= P.STEP_S):
+            raise PlantConfigError(f"step_s: expected a step of more than 0 and at most {P.STEP_S} s, got {step_s!r}")
+        self.step_s = float(step_s)
         self._warn = _LOG.warning if warn is None else warn
         self._set_constants()
         self.reset()
@@ -99,7 +104,7 @@ class TendonPlant:
     def _set_constants(self) -> None:
         p = self.params
         n = p.substeps
-        h = P.STEP_S / n
+        h = self.step_s / n
         inertia = np.asarray(p.motor_inertia_kgm2, dtype=float)
         w, zeta = p.servo_bandwidth_rad_s, p.servo_damping_ratio
         self._n, self._h = n, h
@@ -239,7 +244,8 @@ class TendonPlant:
     # --- stepping --------------------------------------------------------------------------------
 
     def step(self, theta_cmd: Sequence[float], theta_dot_cmd: Sequence[float], *, valid: bool = True) -> PlantOutputs:
-        """Advance exactly one 10 ms step under the command; return the outputs at its end.
+        """Advance exactly one step (10 ms unless built with another ``step_s``) under the command;
+        return the outputs at its end.
 
         ``theta_cmd`` (5,) rad: desired motor positions at the end of the step (R, e1, e2, W, j1).
         ``theta_dot_cmd`` (5,) rad/s: velocity feed-forward. ``valid`` false: no command this step,

@@ -5,13 +5,14 @@ library, fmpy and pythonfmu), so ``HilAdapter.fmu`` bundles this package alone a
 other part of ``cosim`` leaves the FMU's bundle digest, and so the master's shared-module check,
 unchanged. ``docs/hil-protocol.md`` is the normative description of the protocol.
 
-- :mod:`cosim.hil.protocol`: datagram layout, encode/decode (pure); the message records
+- :mod:`cosim.hil.protocol`: datagram layout of versions 2 and 3, encode/decode (pure); the message records
   (:mod:`cosim.hil.messages`) re-exported.
 - :mod:`cosim.hil.keys`: key files, key derivation, the HMAC tag.
 - :mod:`cosim.hil.link`: the adapter's UDP client; its settings and samples in :mod:`cosim.hil.link_records`.
 - :mod:`cosim.hil.emulator`: the robot side around a plant (``python -m cosim emulate``), with its
   settings (:mod:`cosim.hil.emulator_config`), fault injection (:mod:`cosim.hil.fault_channel`),
-  session and plan following (:mod:`cosim.hil.robot_session`), plant (:mod:`cosim.hil.emulated_plant`)
-  and counters (:mod:`cosim.hil.emulator_summary`).
+  session and plan following with version 3's interpolator (:mod:`cosim.hil.robot_session`), version
+  3's driver (:mod:`cosim.hil.robot_driver`), plant (:mod:`cosim.hil.emulated_plant`) and counters
+  (:mod:`cosim.hil.emulator_summary`).
 - :mod:`cosim.hil.spec`: the adapter FMU's variables; ``adapter_fmu.py`` its pythonfmu wrapper.
 """

@@ -1,5 +1,7 @@
 """What the robot emulator drives: the plant contract (:class:`EmulatedPlant`, its
-:class:`PlantReading`) and its implementation by the plant FMU through fmpy (:class:`FmuPlant`)."""
+:class:`PlantReading`) and its implementations: the plant FMU through fmpy (:class:`FmuPlant`,
+10 ms steps, the FMU's fixed step) and the plant model the FMU wraps, in process, at any driver
+tick of 1 to 10 ms (:class:`ModelPlant`)."""
 
 from __future__ import annotations
 
@@ -14,7 +16,7 @@ from cosim.hil.protocol import Hello
 
 log = logging.getLogger("cosim.hil.emulator")  # the emulator's one logger, where its CLI and tests listen
 
-__all__ = ["EmulatedPlant", "FmuPlant", "PlantReading"]
+__all__ = ["EmulatedPlant", "FmuPlant", "ModelPlant", "PlantReading"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -41,6 +43,56 @@ class EmulatedPlant(Protocol):
     def step(self, theta_cmd_rad: Sequence[float], theta_dot_cmd_rad_s: Sequence[float]) -> PlantReading: ...
 
     def close(self) -> None: ...
+
+
+def _hello_values(hello: Hello) -> dict[str, float]:
+    """The plant parameters a HELLO carries, by the plant FMU's parameter names."""
+    from plant_models.params import MOTOR_NAMES
+
+    values = {"noise_seed": hello.noise_seed, "tau_noise_scale": hello.tau_noise_scale,
+              "friction_scale": hello.friction_scale, "backlash_scale": hello.backlash_scale,
+              "stiffness_scale": hello.stiffness_scale}
+    values.update({f"theta0_{m}": v for m, v in zip(MOTOR_NAMES, hello.theta0_rad)})
+    return values
+
+
+class ModelPlant:
+    """The plant model the plant FMU wraps (:class:`plant_models.transmission.TendonPlant`), run in
+    process and stepped every ``step_s``: a driver tick other than the FMU's fixed 10 ms (the FMU
+    discards any other step). Restarted with a HELLO's parameters at each :meth:`start`."""
+
+    def __init__(self, *, step_s: float) -> None:
+        from plant_models import plant_spec
+
+        self.step_s = step_s
+        self._spec = plant_spec
+        self._plant = None
+
+    def start(self, hello: Hello) -> PlantReading:
+        from plant_models.plant_params import PlantConfigError
+
+        try:
+            self._plant = self._spec.plant_from_parameters(_hello_values(hello), step_s=self.step_s,
+                                                           warn=lambda m: log.warning("plant: %s", m))
+        except PlantConfigError as exc:
+            raise PlantError(f"invalid HELLO parameter: {exc}") from exc
+        return self._read()
+
+    def step(self, theta_cmd_rad: Sequence[float], theta_dot_cmd_rad_s: Sequence[float]) -> PlantReading:
+        if self._plant is None:
+            raise PlantError("step before start")
+        self._plant.step(list(theta_cmd_rad), list(theta_dot_cmd_rad_s))
+        return self._read()
+
+    def _read(self) -> PlantReading:
+        assert self._plant is not None
+        v = self._plant.outputs().vector.tolist()
+        return PlantReading(theta_rad=tuple(v[0:5]), theta_dot_rad_s=tuple(v[5:10]), tau_mnm=tuple(v[10:16]),
+                            q_rad=tuple(v[16:24]), tip_m=tuple(v[24:27]), rejected=self._plant.rejected_commands,
+                            clamped=self._plant.clamped_commands)
+
+    def close(self) -> None:
+        self._plant = None
 
 
 class FmuPlant:
@@ -95,13 +147,9 @@ class FmuPlant:
         from fmpy.fmi1 import FMICallException
         from fmpy.fmi2 import FMU2Slave
 
-        from plant_models.params import MOTOR_NAMES
         from plant_models.plant_params import PlantConfigError
 
-        values = {"noise_seed": hello.noise_seed, "tau_noise_scale": hello.tau_noise_scale,
-                  "friction_scale": hello.friction_scale, "backlash_scale": hello.backlash_scale,
-                  "stiffness_scale": hello.stiffness_scale}
-        values.update({f"theta0_{m}": v for m, v in zip(MOTOR_NAMES, hello.theta0_rad)})
+        values = _hello_values(hello)
         try:
             self._spec.plant_from_parameters(values)  # refuse before the FMU would
         except PlantConfigError as exc:

@@ -1,8 +1,13 @@
-"""The robot emulator: the simulated plant behind the HIL protocol v2, ticking on the wall clock.
+"""The robot emulator: the simulated plant behind the HIL protocol (version 3 by default, or 2),
+ticking on the wall clock.
 
 ``python -m cosim emulate`` runs :class:`RobotEmulator` with :class:`FmuPlant`
-(``MicroIgesPlant.fmu`` through fmpy). It behaves as ``docs/hil-protocol.md`` asks of a robot
-driver:
+(``MicroIgesPlant.fmu`` through fmpy; with a driver tick other than 10 ms, :class:`ModelPlant`,
+the model the FMU wraps, in process). With ``protocol=3`` the robot is
+:class:`cosim.hil.robot_driver.DriverV3` (sessions open on their first COMMAND, the driver's own
+tick with an interpolated reference, RESTART notices, simulated driver restarts); this class
+keeps the socket, the fault channels and the counters. With ``protocol=2`` it behaves as
+``docs/hil-protocol.md`` (v2) asks of a robot driver:
 
 - A HELLO with a new adapter nonce opens a session (the latest wins): the emulator answers with
   WELCOME (its own nonce; both derive the session key) and a STATE (tick 0), restarts the plant
@@ -40,19 +45,20 @@ from pathlib import Path
 from typing import Any, Callable
 
 from cosim.hil import emulator_summary, keys
-from cosim.hil.emulated_plant import EmulatedPlant, FmuPlant, PlantReading
+from cosim.hil.emulated_plant import EmulatedPlant, FmuPlant, ModelPlant, PlantReading
 from cosim.hil.emulator_config import EmulatorConfig, EmulatorConfigError, FaultConfig
 from cosim.hil.errors import HilError, PlantError
 from cosim.hil.fault_channel import FaultyChannel
 from cosim.hil.protocol import (MAX_SIZE, Command, DropReason, Flag, Header, Hello, Kind, Message,
                                 ProtocolError, State, Welcome, decode, encode)
+from cosim.hil.robot_driver import DriverV3
 from cosim.hil.robot_session import Session, advance
 from plant_models.params import MOTOR_NAMES
 
 log = logging.getLogger(__name__)
 
 __all__ = ["EmulatedPlant", "EmulatorConfig", "EmulatorConfigError", "FaultConfig", "FaultyChannel", "FmuPlant",
-           "PlantError", "PlantReading", "RobotEmulator"]
+           "ModelPlant", "PlantError", "PlantReading", "RobotEmulator"]
 
 _RECV_BYTES = MAX_SIZE + 1024
 _IDLE_WAIT_S = 0.05      # longest select() wait, so a stop request is seen promptly
@@ -86,12 +92,20 @@ class RobotEmulator:
         self._v1_logged: set[tuple] = set()
         self._stall_index = MOTOR_NAMES.index(config.stall_motor) if config.stall_motor else None
         self._stall_theta: float | None = None
+        self._bound_address: tuple[str, int] | None = None
         #: Drops by DropReason value, plus ticks, states_sent, commands_applied, missed_commands,
         #: plan_points_followed, braking_ticks, foreign_applied, sessions, hello_refused,
         #: tick_overruns, plant_errors, received, send_errors, recv_errors, tapped.
         self.counters: collections.Counter[str] = collections.Counter()
         self.stall_injected_tick: int | None = None
         self.stall_injected_applied_step: int | None = None
+        #: The version-3 driver (None with protocol 2).
+        self.driver: DriverV3 | None = DriverV3(self) if config.protocol == 3 else None
+
+    @property
+    def stall_index(self) -> int | None:
+        """Index of the stalled motor, None without a stall."""
+        return self._stall_index
 
     # --- lifecycle -----------------------------------------------------------------------------
 
@@ -107,19 +121,41 @@ class RobotEmulator:
             log.warning("emulator on %s has no key file: unauthenticated, allowed because it listens on loopback "
                         "only", self.config.host)
         self._hello_key = keys.hello_key(self._psk)
+        if self.driver is not None:
+            self.driver.set_psk(self._psk)
+        self._sock = self._open_socket((self.config.host, self.config.port))
+        self._bound_address = self.address
+        return self.address
+
+    @staticmethod
+    def _open_socket(where: tuple[str, int]) -> socket.socket:
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
-            sock.bind((self.config.host, self.config.port))
+            sock.bind(where)
         except OSError as exc:
             sock.close()
-            raise HilError(f"cannot bind UDP {self.config.host}:{self.config.port}: {exc}") from exc
+            raise HilError(f"cannot bind UDP {where[0]}:{where[1]}: {exc}") from exc
         sock.setblocking(False)
-        self._sock = sock
-        return self.address
+        return sock
+
+    def close_socket_for_restart(self) -> None:
+        """A simulated driver restart: the socket closes; what is on its way to or from it is lost."""
+        if self._sock is not None:
+            self._sock.close()
+            self._sock = None
+        self.counters["lost_in_restart"] += len(self._queue)
+        self._queue.clear()
+
+    def reopen_socket_after_restart(self) -> None:
+        """The restarted driver binds the same address again."""
+        assert self._bound_address is not None
+        self._sock = self._open_socket(self._bound_address)
 
     @property
     def address(self) -> tuple[str, int]:
         if self._sock is None:
+            if self._bound_address is not None:  # closed for a simulated restart: the address it comes back on
+                return self._bound_address
             raise HilError("the emulator is not bound")
         return self._sock.getsockname()[:2]
 
@@ -127,6 +163,7 @@ class RobotEmulator:
         if self._sock is not None:
             self._sock.close()
             self._sock = None
+        self._bound_address = None
 
     def __enter__(self) -> "RobotEmulator":
         self.bind()
@@ -147,7 +184,11 @@ class RobotEmulator:
         while not should_stop():
             now = self._clock()
             events = [self._queue[0][0]] if self._queue else []
-            if self._session is not None and self._session.open:
+            if self.driver is not None:
+                event = self.driver.next_event_ns()
+                if event is not None:
+                    events.append(event)
+            elif self._session is not None and self._session.open:
                 events.append(self._next_tick_ns)
             self.pump(min([_IDLE_WAIT_S] + [(e - now) / 1e9 for e in events]))
             if periodic is not None and self._clock() >= next_periodic:
@@ -158,13 +199,16 @@ class RobotEmulator:
         """One pass of the loop: wait up to ``wait_s`` for datagrams, receive them, deliver what
         the fault channels have made due, run the ticks that are due, send what is due."""
         if self._sock is None:
-            raise HilError("the emulator is not bound")
-        try:
-            ready, _, _ = select.select([self._sock], [], [], max(0.0, wait_s))
-        except InterruptedError:
-            ready = []
-        if ready:
-            self._receive_all()
+            if self._bound_address is None:
+                raise HilError("the emulator is not bound")
+            time.sleep(max(0.0, wait_s))  # closed for a simulated driver restart: the robot ticks on
+        else:
+            try:
+                ready, _, _ = select.select([self._sock], [], [], max(0.0, wait_s))
+            except InterruptedError:
+                ready = []
+            if ready:
+                self._receive_all()
         self._release_due()
         self._tick_if_due()
         self._release_due()
@@ -184,11 +228,34 @@ class RobotEmulator:
             for t in self.inbound.schedule(self._clock()):
                 heapq.heappush(self._queue, (t, next(self._order), "in", data, tuple(address[:2])))
 
+    def now_ns(self) -> int:
+        """The emulator's clock, ns."""
+        return self._clock()
+
+    def enqueue_out(self, data: bytes, address: tuple[str, int]) -> None:
+        """Send ``data`` to ``address`` through the outbound fault channel."""
+        for t in self.outbound.schedule(self._clock()):
+            heapq.heappush(self._queue, (t, next(self._order), "out", data, address))
+
+    def stall_injected(self, *, tick: int, applied_step: int, theta: float) -> None:
+        """The version-3 driver froze the stalled motor: recorded as for version 2."""
+        self.stall_injected_tick, self.stall_injected_applied_step = tick, applied_step
+        log.warning("stall injected: motor %s frozen at %.6g rad from tick %d", self.config.stall_motor, theta, tick)
+
+    def note_version_1(self, exc: ProtocolError, address: tuple) -> None:
+        """One log line per peer address that speaks version 1."""
+        if exc.reason == DropReason.VERSION_1 and address not in self._v1_logged:
+            self._v1_logged.add(address)
+            log.error("peer at %s:%d speaks HIL protocol v1; this side speaks v%d (authenticated plan "
+                      "streaming): update the adapter (rebuild HilAdapter.fmu)", *address, self.config.protocol)
+
     def _release_due(self) -> None:
         now = self._clock()
         while self._queue and self._queue[0][0] <= now:
             _, _, direction, data, address = heapq.heappop(self._queue)
             if direction == "in":
+                if self._sock is None:  # closed for a simulated restart meanwhile: lost
+                    continue
                 self.handle(data, address)
                 if self.config.tap_port is not None:  # after handling: a sniffer sees what the robot got
                     self._sendto(data, ("127.0.0.1", self.config.tap_port), counter="tapped")
@@ -204,7 +271,9 @@ class RobotEmulator:
             heapq.heappush(self._queue, (t, next(self._order), "out", data, session.peer))
 
     def _sendto(self, data: bytes, address: tuple, counter: str = "datagrams_sent") -> None:
-        assert self._sock is not None
+        if self._sock is None:  # closed for a simulated driver restart
+            self.counters["lost_in_restart"] += 1
+            return
         try:
             self._sock.sendto(data, address)
             self.counters[counter] += 1
@@ -227,14 +296,14 @@ class RobotEmulator:
         """Handle one datagram delivered to the robot (after the fault channel) from ``address``:
         checked in the documented order, then dropped and counted or acted on. Never raises."""
         address = tuple(address[:2])
+        if self.driver is not None:
+            self.driver.handle(data, address)
+            return
         try:
             message = decode(data, self._key_for, accept=(Kind.HELLO, Kind.COMMAND, Kind.BYE))
         except ProtocolError as exc:
             self._drop(exc.reason)
-            if exc.reason == DropReason.VERSION_1 and address not in self._v1_logged:
-                self._v1_logged.add(address)
-                log.error("peer at %s:%d speaks HIL protocol v1; this side speaks v2 (authenticated plan "
-                          "streaming): update the adapter (rebuild HilAdapter.fmu)", *address)
+            self.note_version_1(exc, address)
             return
         kind = message.header.kind
         if kind == Kind.HELLO:
@@ -316,6 +385,9 @@ class RobotEmulator:
     # --- ticks ---------------------------------------------------------------------------------
 
     def _tick_if_due(self) -> None:
+        if self.driver is not None:
+            self.driver.tick_if_due()
+            return
         s = self._session
         if s is None or not s.open:
             return
@@ -382,7 +454,8 @@ class RobotEmulator:
         """Every counter, as the soak reads them (``docs/hil-protocol.md``, "Emulator")."""
         return emulator_summary.summary_dict(self.counters, self.inbound.counts, self.outbound.counts,
                                              stall_injected_tick=self.stall_injected_tick,
-                                             stall_injected_applied_step=self.stall_injected_applied_step)
+                                             stall_injected_applied_step=self.stall_injected_applied_step,
+                                             protocol=self.config.protocol, tick_ms=self.config.tick_ms)
 
     def write_summary(self, path: Path) -> None:
         """Write :meth:`summary_dict` as JSON to ``path`` atomically (a reader never sees half a file)."""

@@ -90,6 +90,15 @@ class EmulatorConfig:
             is from ``stall_at_s`` of session time on; None: no stall.
         stall_at_s: when the stall starts, s after the session opened.
         tap_port: every datagram delivered to the robot is also sent to 127.0.0.1:tap_port.
+        protocol: the HIL protocol version served, 2 or 3 (``--protocol``); with 2 the emulator
+            is the version-2 robot exactly (the options below keep their defaults).
+        tick_ms: version 3: the driver's control tick, ms, 1..10 (``--tick-ms``); the plant is
+            stepped with it. The plan clock stays at ``step_s``.
+        brake_decel_rad_s2: version 3: the driver's own braking deceleration, rad/s², used with
+            no plan (a new or restarted driver) and as the interpolator's clamp then.
+        restart_at_s: version 3: simulated driver restarts, each at this time (s) after the
+            plant (re)started, i.e. of the run's session time (``--restart-at``).
+        restart_gap_ms: how long the restarted driver's socket stays closed, ms.
     """
 
     host: str = "127.0.0.1"
@@ -101,8 +110,14 @@ class EmulatorConfig:
     stall_motor: str | None = None
     stall_at_s: float | None = None
     tap_port: int | None = None
+    protocol: int = 3
+    tick_ms: float = 10.0
+    brake_decel_rad_s2: float = 100.0
+    restart_at_s: tuple[float, ...] = ()
+    restart_gap_ms: float = 100.0
 
     def __post_init__(self) -> None:
+        self._check_v3()
         if isinstance(self.port, bool) or not isinstance(self.port, int) or not 0 <= self.port <= 65535:
             raise EmulatorConfigError(f"port: expected an integer 0..65535 (0 = any free port), got {self.port!r}")
         for name in ("step_s", "hold_after_s"):
@@ -122,7 +137,42 @@ class EmulatorConfig:
         if self.psk is not None and not (isinstance(self.psk, bytes) and len(self.psk) >= 16):
             raise EmulatorConfigError(f"psk: expected at least 16 bytes or None, got {type(self.psk).__name__}")
 
+    def _check_v3(self) -> None:
+        if self.protocol not in (2, 3) or isinstance(self.protocol, bool):
+            raise EmulatorConfigError(f"protocol (--protocol): expected 2 or 3, got {self.protocol!r}")
+        t = self.tick_ms
+        if isinstance(t, bool) or not (isinstance(t, (int, float)) and math.isfinite(t) and 1.0 <= t <= 10.0):
+            raise EmulatorConfigError(f"tick_ms (--tick-ms): expected a driver tick of 1 to 10 ms, got {t!r}")
+        b = self.brake_decel_rad_s2
+        if isinstance(b, bool) or not (isinstance(b, (int, float)) and math.isfinite(b) and b > 0):
+            raise EmulatorConfigError(f"brake_decel_rad_s2 (--brake-decel): expected a finite deceleration > 0 "
+                                      f"rad/s2, got {b!r}")
+        at = self.restart_at_s
+        if not isinstance(at, tuple):
+            raise EmulatorConfigError(f"restart_at_s (--restart-at): expected a tuple of times in s, got {at!r}")
+        for value in at:
+            if isinstance(value, bool) or not (isinstance(value, (int, float)) and math.isfinite(value)
+                                               and 0.0 < value <= 1e6):
+                raise EmulatorConfigError(f"restart_at_s (--restart-at): expected session times in (0, 1e6] s, "
+                                          f"got {value!r}")
+        g = self.restart_gap_ms
+        if isinstance(g, bool) or not (isinstance(g, (int, float)) and math.isfinite(g) and 0.0 <= g <= 60_000.0):
+            raise EmulatorConfigError(f"restart_gap_ms (--restart-gap-ms): expected 0 to 60000 ms, got {g!r}")
+        if self.protocol == 2:
+            for name, value, default in (("tick_ms (--tick-ms)", t, 10.0), ("restart_at_s (--restart-at)", at, ())):
+                if value != default:
+                    raise EmulatorConfigError(f"{name}: {value!r} needs protocol 3; expected {default!r} with "
+                                              f"--protocol 2 (a version-2 robot ticks with the plan clock and "
+                                              f"never restarts)")
+
+    @property
+    def tick_ns(self) -> int:
+        """The driver's tick, ns (what a v3 WELCOME carries)."""
+        return int(round(self.tick_ms * 1e6))
+
     def __repr__(self) -> str:  # never print the key
         return (f"EmulatorConfig(host={self.host!r}, port={self.port}, key={'yes' if self.psk else 'none'}, "
                 f"faults={self.faults!r}, stall_motor={self.stall_motor!r}, stall_at_s={self.stall_at_s!r}, "
-                f"tap_port={self.tap_port!r})")
+                f"tap_port={self.tap_port!r}, protocol={self.protocol}, tick_ms={self.tick_ms!r}, "
+                f"brake_decel_rad_s2={self.brake_decel_rad_s2!r}, restart_at_s={self.restart_at_s!r}, "
+                f"restart_gap_ms={self.restart_gap_ms!r})")

@@ -21,13 +21,21 @@ def auth_dropped(counters: collections.Counter[str]) -> int:
 
 
 def summary_dict(counters: collections.Counter[str], inbound: Mapping[str, int], outbound: Mapping[str, int], *,
-                 stall_injected_tick: int | None, stall_injected_applied_step: int | None) -> dict[str, Any]:
+                 stall_injected_tick: int | None, stall_injected_applied_step: int | None,
+                 protocol: int = 2, tick_ms: float = 10.0) -> dict[str, Any]:
     """Every counter: the emulator's ``counters``, the fault counts of the ``inbound`` and ``outbound``
-    channels, and where the stall was injected."""
+    channels, where the stall was injected, and the protocol and driver tick served.
+
+    Version 3's: ``interp_clamps`` (plan steps whose reference acceleration was clamped),
+    ``missed_ticks`` (driver ticks skipped because the process ran late), ``restarts`` (simulated
+    driver restarts), ``pending_sessions`` (handshakes answered with a WELCOME); ``sessions``
+    counts the sessions that became current. ``ticks`` counts driver ticks (plan steps in v2)."""
     c = counters
     out: dict[str, Any] = {name: c[name] for name in (
         "ticks", "commands_applied", "missed_commands", "plan_points_followed", "braking_ticks",
-        "foreign_applied", "sessions")}
+        "foreign_applied", "sessions", "interp_clamps", "missed_ticks", "restarts", "pending_sessions")}
+    out["protocol"] = protocol
+    out["tick_ms"] = tick_ms
     out["auth_dropped"] = auth_dropped(c)
     out["v1_datagrams"] = c[DropReason.VERSION_1.value]
     out["stall_injected_tick"] = stall_injected_tick

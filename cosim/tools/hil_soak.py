@@ -129,7 +129,8 @@ class SoakConfig:
     quick: bool = False
     scenarios: tuple[str, ...] = tuple(SCENARIOS)
     fmu_dir: Path = DEFAULT_FMU_DIR
-    emulator_cmd: tuple[str, ...] = field(default_factory=lambda: _cosim("emulate"))
+    # version 2: the protocol HilAdapter.fmu speaks today
+    emulator_cmd: tuple[str, ...] = field(default_factory=lambda: _cosim("emulate", "--protocol", "2"))
     master_cmd: tuple[str, ...] = field(default_factory=lambda: _cosim("run"))
     key_cmd: tuple[str, ...] = field(default_factory=lambda: _cosim("hil-key"))
     run_timeout_s: float | None = None

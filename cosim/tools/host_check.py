@@ -336,7 +336,7 @@ def emulated_robot(fmu_dir: Path, timeout_s: float = 60.0) -> Iterator[int]:
     import subprocess
     import sys
 
-    proc = subprocess.Popen([sys.executable, "-m", "cosim", "emulate", "--port", "0",
+    proc = subprocess.Popen([sys.executable, "-m", "cosim", "emulate", "--port", "0", "--protocol", "2",
                              "--fmu", str(Path(fmu_dir) / "MicroIgesPlant.fmu")],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:

@@ -48,7 +48,7 @@ BOUNDS = {"theta": (280.0, 55.0, 47.0, 74.0, 74.0), "theta_dot": 100.0, "theta_d
 
 @contextlib.contextmanager
 def emulator(fmu_dir: Path, *args: str) -> Iterator[tuple[subprocess.Popen, int]]:
-    proc = subprocess.Popen([sys.executable, "-m", "cosim", "emulate", "--port", "0",
+    proc = subprocess.Popen([sys.executable, "-m", "cosim", "emulate", "--port", "0", "--protocol", "2",
                              "--fmu", str(fmu_dir / "MicroIgesPlant.fmu"), *args],
                             cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:

@@ -116,6 +116,7 @@ class Rig:
     def __init__(self, **config) -> None:
         self.clock = Clock()
         self.plant = ScriptedPlant()
+        config.setdefault("protocol", 2)
         self.emu = RobotEmulator(EmulatorConfig(port=0, psk=config.pop("psk", PSK), **config), self.plant,
                                  clock_ns=self.clock)
         self.emu.bind()

@@ -62,6 +62,7 @@ class RunningEmulator:
     def __init__(self, faults: FaultConfig = FaultConfig(), hold_after_s: float = 0.1, psk: bytes | None = PSK,
                  **kw) -> None:
         self.plant = ServoStub()
+        kw.setdefault("protocol", 2)  # the link speaks version 2
         self.emulator = RobotEmulator(EmulatorConfig(port=0, faults=faults, hold_after_s=hold_after_s, psk=psk, **kw),
                                       self.plant)
         self._stop = threading.Event()
