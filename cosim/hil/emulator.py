@@ -95,7 +95,9 @@ class RobotEmulator:
         self._bound_address: tuple[str, int] | None = None
         #: Drops by DropReason value, plus ticks, states_sent, commands_applied, missed_commands,
         #: plan_points_followed, braking_ticks, foreign_applied, sessions, hello_refused,
-        #: tick_overruns, plant_errors, received, send_errors, recv_errors, tapped.
+        #: tick_overruns, plant_errors, received, send_errors, recv_errors, tapped; version 3:
+        #: pending_sessions, welcomes_repeated, interp_clamps, missed_ticks, restarts,
+        #: restart_notices, restart_notices_withheld, lost_in_restart.
         self.counters: collections.Counter[str] = collections.Counter()
         self.stall_injected_tick: int | None = None
         self.stall_injected_applied_step: int | None = None

@@ -18,8 +18,10 @@ What it does (``docs/hil-protocol.md``, version 3):
   BYE only stops the STATEs: the plan is followed and braked past its end.
 - A COMMAND or BYE of a session it does not know gets a RESTART notice (at most one per 50 ms).
 - Ticks the process missed (it ran late) are skipped, not run in a burst: the robot's servo holds
-  its last setpoint through them (the plant is stepped with it), the plan steps that passed are
-  decided at once, and the reference's clamp bounds its acceleration.
+  its last setpoint through them (the plant is stepped with it, for at most one plan step's worth
+  of ticks: further behind, the plant's time falls behind the wall clock rather than the process
+  falling further behind with a burst of plant steps), the plan steps that passed are decided at
+  once, and the reference's clamp bounds its acceleration.
 - A simulated restart (``restart_at_s``) forgets sessions, handshakes, nonces and commands,
   draws a new boot_id and closes the socket for ``restart_gap_ms``; the robot's drive goes on
   following the last plan and braking past it; the new driver brakes from the measured state.
@@ -52,7 +54,6 @@ __all__ = ["DriverV3", "SessionV3"]
 _PLAN_STEP_S = 0.01
 _PLAN_STEP_NS = 10_000_000
 _RESTART_NOTICE_GAP_NS = 50_000_000   # at most one RESTART notice per 50 ms
-_MAX_HELD_TICKS = 1000                # missed ticks the plant is stepped through (more: it falls behind)
 _REMEMBERED_NONCES = 4096
 _ECHOES_KEPT = 64                     # decisions remembered for the STATE that samples them
 
@@ -339,9 +340,9 @@ class DriverV3:
         self.counters["missed_ticks"] += n
         if self.session is not None:
             self.session.missed_ticks += n
-        held = min(n, _MAX_HELD_TICKS)
+        held = min(n, max(1, _PLAN_STEP_NS // self.tick_ns))
         if held < n:
-            self.counters["tick_overruns"] += 1
+            self.counters["tick_overruns"] += 1  # the plant's time falls behind by n - held ticks
         assert self._servo is not None
         theta, _ = self._servo
         zeros = (0.0,) * len(theta)
@@ -433,9 +434,10 @@ class DriverV3:
             assert self.reading is not None
             self._stall_theta = self.reading.theta_rad[i]
             base = self.session.tick_base if self.session is not None else 0
+            # the first STATE measured with the motor frozen: this tick's, or the next one's
             first = max(self._next_sample, (end - self._plan0_ns) // _PLAN_STEP_NS)
-            self.emu.stall_injected(tick=first - base, applied_step=self.drive.applied_step if self.drive else -1,
-                                    theta=self._stall_theta)
+            echo = self._echoes.get(first - 1, self._current_echo())
+            self.emu.stall_injected(tick=first - base, applied_step=echo.applied_step, theta=self._stall_theta)
         return theta[:i] + (self._stall_theta,) + theta[i + 1:], vel[:i] + (0.0,) + vel[i + 1:]
 
     def _send_state(self, s: SessionV3, *, tick: int, lag_ns: int, echo: _Echo) -> None:

@@ -365,9 +365,11 @@ def test_missed_ticks_are_skipped_not_run_in_a_burst_and_the_plan_clock_follows_
         rig.to(t0 + 37 * MS)                    # the process was away 31 ms: ticks ending 8 .. 36 are due
         states = _states(a.receive())
         assert rig.emu.counters["missed_ticks"] == 14 and rig.emu.counters["ticks"] == before + 1
-        # the robot's servo held its last setpoint through the missed ticks (the plant kept time)
+        # the robot's servo held its last setpoint through the missed ticks, for one plan step's worth
+        # (5 ticks of 2 ms; further behind, the plant's time falls behind instead of a longer burst)
         held = rig.plant.sent[before:-1]
-        assert len(held) == 14 and all(cmd == rig.plant.sent[before - 1][0] and v == (0.0,) * 5 for cmd, v in held)
+        assert len(held) == 5 and all(cmd == rig.plant.sent[before - 1][0] and v == (0.0,) * 5 for cmd, v in held)
+        assert rig.emu.counters["tick_overruns"] == 1
         # plan steps 1..3 passed at once: one STATE, the last one's (boundary 3, sampled at 36 ms)
         assert [(s.tick, s.sample_lag_ns, s.missed_ticks) for s in states] == [(0, 0, 0), (3, 6 * MS, 14)]
         assert (states[-1].applied_step, states[-1].applied_point) == (0, 2)
@@ -512,3 +514,24 @@ def test_the_plant_model_is_stepped_with_the_driver_tick():
     for k in range(1, 11):                      # 10 steps of 4 ms are 40 ms, not 100 ms
         reading = plant.step((THETA0[0] + 2.0 * k * 0.004,) + THETA0[1:], (2.0, 0.0, 0.0, 0.0, 0.0))
     assert abs(reading.theta_rad[0] - 0.08) < 0.01
+
+
+def test_the_stalled_motor_is_frozen_where_it_is_at_a_4_ms_tick_and_the_injection_is_recorded():
+    rig = Rig(tick_ms=4.0, stall_motor="W", stall_at_s=0.03)
+    try:
+        a = Client()
+        t0, states, _ = _run_on_the_plan_clock(rig, a, 6)
+        w = 3
+        frozen_from = next(k for k, (cmd, _) in enumerate(rig.plant.sent) if (k + 1) * 4 >= 30)  # tick ending 32 ms
+        assert frozen_from == 7
+        frozen = {cmd[w] for cmd, _ in rig.plant.sent[frozen_from:]}
+        assert frozen == {rig.plant.sent[frozen_from - 1][0][w]} and all(v[w] == 0.0
+                                                                         for _, v in rig.plant.sent[frozen_from:])
+        assert rig.plant.sent[-1][0][0] == pytest.approx(_traj(0.06)[0][0], abs=1e-9)  # the others follow
+        summary = rig.emu.summary_dict()
+        # the first STATE measured with the motor frozen: boundary 3's, sampled at 32 ms, echoing plan 2
+        assert summary["stall_injected_tick"] == 3 and summary["stall_injected_applied_step"] == 2
+        assert (states[3].tick, states[3].applied_step) == (3, 2)
+        assert [s.applied_step for s in states][-1] == 5  # the echo goes on as if it followed
+    finally:
+        rig.close()
