@@ -280,6 +280,7 @@ class DriverV3:
                 log.error("session %08x from %s:%d not opened: %s", s.session, *s.peer, exc)
                 self.pending = None
                 return False
+            now = self.emu.now_ns()  # the plan clock starts once the plant is there (an FMU takes its time)
             self._restart_robot(reading, now)
         else:
             s.tick_base = self._next_sample - 1

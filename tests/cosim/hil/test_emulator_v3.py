@@ -1,15 +1,19 @@
 """The emulator's version-3 robot, driven by a test-side client built on protocol.py, on a fake
 clock: the handshake (a session opens on its first COMMAND; a recorded HELLO earns only a WELCOME),
 driver ticks of 1, 4 and 10 ms against the 10 ms plan clock (one STATE per plan step, the echo,
-sample_lag_ns, the interpolated reference), clamps, missed ticks, BYE, RESTART notices and the
-simulated driver restart. No FMU, no real-time waits."""
+sample_lag_ns, the interpolated reference), clamps, missed ticks, BYE, RESTART notices, the
+simulated driver restart and the stall; the settings; and the ``emulate`` command once on the real
+clock (properties only that no lateness can break). No FMU."""
 
 from __future__ import annotations
 
+import json
 import select
+import signal
 import socket
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -535,3 +539,40 @@ def test_the_stalled_motor_is_frozen_where_it_is_at_a_4_ms_tick_and_the_injectio
         assert [s.applied_step for s in states][-1] == 5  # the echo goes on as if it followed
     finally:
         rig.close()
+
+
+def test_the_emulate_command_serves_v3_at_a_4_ms_tick_and_restarts_its_driver(tmp_path):
+    """The CLI end to end on the real clock (the plant model in process: no FMU needed at 4 ms).
+    Only properties that hold however late the loaded machine runs are asserted."""
+    summary_path = tmp_path / "summary.json"
+    proc = subprocess.Popen([sys.executable, "-m", "cosim", "emulate", "--port", "0", "--tick-ms", "4",
+                             "--restart-at", "0.3", "--restart-gap-ms", "50", "--summary-json", str(summary_path)],
+                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        line = proc.stdout.readline()
+        assert line.startswith("emulator listening on 127.0.0.1:"), line + proc.stderr.read()
+        port = int(line.rsplit(":", 1)[1])
+        a = Client(psk=keys.NO_KEY)
+        to = ("127.0.0.1", port)
+        a.sock.sendto(a.hello(), to)
+        a.receive(wait_s=10.0)
+        assert a.welcome is not None and a.welcome.tick_ns == 4 * MS
+        a.sock.sendto(a.hold(), to)
+        states, notices = [], []
+        deadline = time.monotonic() + 20.0
+        step = 1
+        while not notices and time.monotonic() < deadline:
+            for m in a.receive(wait_s=0.01):
+                (notices if m.header.kind == P.Kind.RESTART else states).append(m)
+            a.sock.sendto(a.hold(step), to)
+            step += 1
+        assert states and states[0].payload.tick == 0
+        assert all(s.payload.sample_lag_ns % (2 * MS) == 0 for s in states)  # tick ends on 4 ms, boundaries on 10
+        assert [s.payload.tick for s in states] == sorted({s.payload.tick for s in states})  # one per plan step
+        assert notices and notices[0].payload.boot_id != a.welcome.boot_id and notices[0].header.session == a.session
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 0 and "emulator stopped:" in out, err
+    summary = json.loads(summary_path.read_text())
+    assert (summary["protocol"], summary["tick_ms"], summary["restarts"], summary["sessions"]) == (3, 4.0, 1, 1)
