@@ -576,3 +576,24 @@ def test_the_emulate_command_serves_v3_at_a_4_ms_tick_and_restarts_its_driver(tm
     assert proc.returncode == 0 and "emulator stopped:" in out, err
     summary = json.loads(summary_path.read_text())
     assert (summary["protocol"], summary["tick_ms"], summary["restarts"], summary["sessions"]) == (3, 4.0, 1, 1)
+
+
+def test_a_flipped_bit_anywhere_in_a_command_is_dropped_and_never_applied_or_crashes(rig):
+    a = Client()
+    t0 = rig.open(a)
+    rig.run_to(t0 + 10 * MS)
+    good = a.command(1, [((1.0,) * 5, (0.0,) * 5)])
+    applied = rig.emu.counters["commands_applied"]
+    header_checked = set(range(0, 6 * 8)) | set(range(36 * 8, 40 * 8))  # magic, version, kind; n_points
+    for bit in range(len(good) * 8):
+        data = bytearray(good)
+        data[bit // 8] ^= 1 << (bit % 8)
+        auth = rig.emu.auth_dropped
+        rig.emu.handle(bytes(data), a.sock.getsockname())
+        if bit not in header_checked:
+            assert rig.emu.auth_dropped == auth + 1, bit  # the tag (or, for the session id, no key) catches it
+    for junk in (b"", b"MIHL", bytes(64), good[:-1], good + b"\0", b"MIHL\x03\x06" + bytes(46)):
+        rig.emu.handle(junk, a.sock.getsockname())
+    rig.run_to(t0 + 30 * MS)
+    assert rig.emu.counters["commands_applied"] == applied  # not one forged command applied
+    assert [s.tick for s in _states(a.receive())][-1] == 3  # and the session goes on
