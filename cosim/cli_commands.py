@@ -313,13 +313,10 @@ def _burst_len(text: str) -> tuple[int, int]:
     return lo, hi
 
 
-def _emulate(args: argparse.Namespace) -> int:
-    """Serve until SIGINT/SIGTERM; the bound address goes to stdout first, the counters last."""
-    import signal
-    import threading
-
-    from cosim.hil.emulator import EmulatorConfig, FaultConfig, FmuPlant, ModelPlant, RobotEmulator
-    from cosim.hil.errors import HilConfigError, HilError
+def _emulator_config(args: argparse.Namespace):
+    """The :class:`~cosim.hil.emulator.EmulatorConfig` of ``emulate``'s options (ConfigError naming a bad one)."""
+    from cosim.hil.emulator import EmulatorConfig, FaultConfig
+    from cosim.hil.errors import HilConfigError
     from cosim.hil.keys import load_key
     from cosim.hil.spec import DEFAULT_PORT
 
@@ -327,17 +324,26 @@ def _emulate(args: argparse.Namespace) -> int:
         faults = FaultConfig(loss=args.loss, burst_loss=args.burst_loss, burst_len=_burst_len(args.burst_len),
                              delay_s=args.delay_ms / 1e3, jitter_s=args.jitter_ms / 1e3, reorder=args.reorder,
                              duplicate=args.duplicate, seed=args.seed)
-        config = EmulatorConfig(host=args.host, port=DEFAULT_PORT if args.port is None else args.port,
-                                hold_after_s=args.hold_after_ms / 1e3, faults=faults,
-                                psk=load_key(args.key_file) if args.key_file is not None else None,
-                                stall_motor=args.stall_motor, stall_at_s=args.stall_at_s, tap_port=args.tap_port,
-                                protocol=args.protocol, tick_ms=args.tick_ms, brake_decel_rad_s2=args.brake_decel,
-                                restart_at_s=tuple(args.restart_at), restart_gap_ms=args.restart_gap_ms)
-        if args.restart_gap_ms != 100.0 and not args.restart_at:
-            raise HilConfigError(f"--restart-gap-ms: {args.restart_gap_ms!r} given without --restart-at; expected "
-                                 f"both or neither")
+        return EmulatorConfig(host=args.host, port=DEFAULT_PORT if args.port is None else args.port,
+                              hold_after_s=args.hold_after_ms / 1e3, faults=faults,
+                              psk=load_key(args.key_file) if args.key_file is not None else None,
+                              stall_motor=args.stall_motor, stall_at_s=args.stall_at_s, tap_port=args.tap_port,
+                              protocol=args.protocol, tick_ms=args.tick_ms, brake_decel_rad_s2=args.brake_decel,
+                              restart_at_s=tuple(args.restart_at), restart_gap_ms=args.restart_gap_ms)
     except HilConfigError as exc:
         raise ConfigError(f"emulate: {exc}") from exc
+
+
+def _emulate(args: argparse.Namespace) -> int:
+    """Serve until SIGINT/SIGTERM; the bound address goes to stdout first, the counters last."""
+    import signal
+    import threading
+
+    from cosim.hil.emulated_plant import plant_for_tick
+    from cosim.hil.emulator import RobotEmulator
+    from cosim.hil.errors import HilConfigError, HilError
+
+    config = _emulator_config(args)
     stop = threading.Event()
     previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
     plant = None
@@ -351,12 +357,7 @@ def _emulate(args: argparse.Namespace) -> int:
                 log.error("cannot write %s: %s", args.summary_json, exc)
 
     try:
-        if config.tick_ms == 10.0:
-            plant = FmuPlant(args.fmu, step_s=config.step_s)
-        else:  # the plant FMU's step is fixed at 10 ms: the model it wraps, stepped at the driver's tick
-            log.info("driver tick %g ms: the plant model runs in process (the plant FMU steps 10 ms only)",
-                     config.tick_ms)
-            plant = ModelPlant(step_s=config.tick_ms / 1e3)
+        plant = plant_for_tick(args.fmu, config.tick_ms)
         emulator = RobotEmulator(config, plant)
         with emulator:
             host, port = emulator.address

@@ -20,7 +20,7 @@ from plant_models.contract import (APPLIED_POINT, APPLIED_STEP, BRAKE_DECEL, CMD
                                    PLANT_OUTPUTS, PLANT_TRUTH_OUTPUTS, of_type, plan_theta_dot_name,
                                    plan_theta_name, reals)
 from plant_models.model_structure import CONSTANT, Dependencies
-from plant_models.params import MOTOR_NAMES, THETA_MAX_RAD
+from plant_models.params import MOTOR_NAMES, STEP_S, THETA_MAX_RAD
 from plant_models.plant_params import PlantConfigError, PlantParams
 from plant_models.transmission import N_OUTPUTS, OUTPUT_LAYOUT, TendonPlant
 from plant_models.variable_spec import VariableSpec  # VariableSpec: also plant_spec.VariableSpec
@@ -154,4 +154,6 @@ def plant_from_parameters(values: Mapping[str, float | int], *,
         theta0.append(value)
     if step_s is None:
         return TendonPlant(params, theta0, warn=warn)
+    if isinstance(step_s, bool) or not (isinstance(step_s, (int, float)) and 0.0 < step_s <= STEP_S):
+        raise PlantConfigError(f"step_s: expected a step of more than 0 and at most {STEP_S} s, got {step_s!r}")
     return TendonPlant(params, theta0, warn=warn, step_s=step_s)

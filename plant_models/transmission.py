@@ -82,19 +82,15 @@ class TendonPlant:
     ``theta0`` (5,) rad: initial motor positions of R, e1, e2, W, j1 (default zeros), within the
     motor bounds. The plant starts at rest there with the tendons already carrying the elastic
     load (no start transient). ``warn`` receives the command-fault warnings (default: this
-    module's logger). ``step_s``: the step's length (default the 10 ms of every FMU; the HIL
-    robot emulator steps it at its own driver tick, 1 to 10 ms), each split into ``substeps``.
-    Raises :class:`~plant_models.plant_params.PlantConfigError` for a bad ``theta0`` or
-    ``step_s``.
+    module's logger). ``step_s``: the step, 0 < s <= 10 ms (:func:`plant_spec.plant_from_parameters`
+    checks it). Raises :class:`~plant_models.plant_params.PlantConfigError` for a bad ``theta0``.
     """
 
     def __init__(self, params: PlantParams | None = None, theta0: Sequence[float] | None = None, *,
                  warn: Callable[[str], None] | None = None, step_s: float = P.STEP_S) -> None:
         self.params = PlantParams() if params is None else params
         self._theta0 = _checked_theta0(theta0)
-        if isinstance(step_s, bool) or not (isinstance(step_s, (int, float)) and 0.0 < step_s <= P.STEP_S):
-            raise PlantConfigError(f"step_s: expected a step of more than 0 and at most {P.STEP_S} s, got {step_s!r}")
-        self.step_s = float(step_s)
+        self.step_s = float(step_s)  # the FMUs' fixed 10 ms, or the HIL emulator's driver tick
         self._warn = _LOG.warning if warn is None else warn
         self._set_constants()
         self.reset()
@@ -244,8 +240,7 @@ class TendonPlant:
     # --- stepping --------------------------------------------------------------------------------
 
     def step(self, theta_cmd: Sequence[float], theta_dot_cmd: Sequence[float], *, valid: bool = True) -> PlantOutputs:
-        """Advance exactly one step (10 ms unless built with another ``step_s``) under the command;
-        return the outputs at its end.
+        """Advance exactly one step (``step_s``, 10 ms by default) under the command; return the outputs at its end.
 
         ``theta_cmd`` (5,) rad: desired motor positions at the end of the step (R, e1, e2, W, j1).
         ``theta_dot_cmd`` (5,) rad/s: velocity feed-forward. ``valid`` false: no command this step,

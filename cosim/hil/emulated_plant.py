@@ -16,7 +16,7 @@ from cosim.hil.protocol import Hello
 
 log = logging.getLogger("cosim.hil.emulator")  # the emulator's one logger, where its CLI and tests listen
 
-__all__ = ["EmulatedPlant", "FmuPlant", "ModelPlant", "PlantReading"]
+__all__ = ["EmulatedPlant", "FmuPlant", "ModelPlant", "PlantReading", "plant_for_tick"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -206,3 +206,13 @@ class FmuPlant:
             self._fmu.terminate()
             self._state = "terminated"
         shutil.rmtree(self._unzip, ignore_errors=True)
+
+
+def plant_for_tick(fmu: Path, tick_ms: float) -> EmulatedPlant:
+    """The plant of a driver ticking every ``tick_ms``: the plant FMU ``fmu`` at 10 ms; at another
+    tick the model it wraps, in process (:class:`ModelPlant`), since the FMU discards any step but
+    its fixed 10 ms. Raises PlantError for a missing FMU."""
+    if tick_ms == 10.0:
+        return FmuPlant(fmu, step_s=0.01)
+    log.info("driver tick %g ms: the plant model runs in process (the plant FMU steps 10 ms only)", tick_ms)
+    return ModelPlant(step_s=tick_ms / 1e3)

@@ -158,6 +158,9 @@ class EmulatorConfig:
         g = self.restart_gap_ms
         if isinstance(g, bool) or not (isinstance(g, (int, float)) and math.isfinite(g) and 0.0 <= g <= 60_000.0):
             raise EmulatorConfigError(f"restart_gap_ms (--restart-gap-ms): expected 0 to 60000 ms, got {g!r}")
+        if g != 100.0 and not at:
+            raise EmulatorConfigError(f"restart_gap_ms (--restart-gap-ms): {g!r} given without restart_at_s "
+                                      f"(--restart-at); expected both or neither")
         if self.protocol == 2:
             for name, value, default in (("tick_ms (--tick-ms)", t, 10.0), ("restart_at_s (--restart-at)", at, ())):
                 if value != default:

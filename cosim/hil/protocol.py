@@ -33,22 +33,11 @@ from cosim.hil import keys
 from cosim.hil.messages import (BOOT_ID_BYTES, HELLO_KEYED, KIND_OF, KINDS_OF_VERSION, VERSION,  # noqa: F401
                                 VERSION_1, VERSION_3, VERSIONS, Bye, Command, Flag, Header, Hello, Kind, Message,
                                 Payload, Point, RefuseReason, Restart, State, Welcome)
+# The layout (header, payload formats, sizes) is the protocol's API too.
+from cosim.hil.wire_layout import (FIXED_BYTES, FORMATS, HEADER, MAGIC, MAX_SIZE, MIN_SIZE, N_JOINTS,  # noqa: F401
+                                   N_MOTORS, N_TIP, N_TORQUES, PAYLOAD_FORMATS, PAYLOAD_FORMATS_V3, POINT, SIZES,
+                                   SIZES_V3, TAG_BYTES, U32_MAX, U64_MAX, formats_of, size_of)
 from plant_models.contract import PLAN_POINTS
-from plant_models.params import JOINT_NAMES, MOTOR_NAMES, TORQUE_NAMES
-
-MAGIC = b"MIHL"
-N_MOTORS = 5
-N_TORQUES = 6
-N_JOINTS = 8
-N_TIP = 3
-if (len(MOTOR_NAMES), len(TORQUE_NAMES), len(JOINT_NAMES)) != (N_MOTORS, N_TORQUES, N_JOINTS):
-    raise RuntimeError("the wire format's vector sizes no longer match plant_models.params")
-
-HEADER = struct.Struct("<4sBBHIIQ")
-TAG_BYTES = keys.TAG_BYTES
-_U32_MAX = 0xFFFFFFFF
-_U64_MAX = 0xFFFFFFFFFFFFFFFF
-_I32 = (-(2 ** 31), 2 ** 31 - 1)
 
 
 class DropReason(str, enum.Enum):
@@ -92,63 +81,6 @@ class ProtocolError(ValueError):
         self.header = header
 
 
-#: Fixed payload layouts of version 2 (after the 24-byte header, before the tag). COMMAND: this
-#: head, then n_points x POINT.
-PAYLOAD_FORMATS: dict[Kind, struct.Struct] = {
-    # step_s, noise_seed, tau_noise_scale, friction_scale, backlash_scale, stiffness_scale, theta0[5], nonce_a
-    Kind.HELLO: struct.Struct(f"<di4d{N_MOTORS}d{keys.NONCE_BYTES}s"),
-    # nonce_a (echoed), nonce_r
-    Kind.WELCOME: struct.Struct(f"<{keys.NONCE_BYTES}s{keys.NONCE_BYTES}s"),
-    # cmd_step, t_s, n_points, brake_decel
-    Kind.COMMAND: struct.Struct("<IdId"),
-    # cmd_seq, cmd_stamp_ns, tick, t_s, theta[5], theta_dot[5], tau[6], q[8], tip[3], rejected, clamped,
-    # applied_step, applied_point
-    Kind.STATE: struct.Struct(f"<IQId{N_MOTORS}d{N_MOTORS}d{N_TORQUES}d{N_JOINTS}d{N_TIP}dIIiI"),
-    Kind.BYE: struct.Struct("<"),
-}
-#: What version 3 appends to version 2's STATE: sample_lag_ns, missed_commands, interp_clamps, missed_ticks.
-_STATE_V3_TAIL = "IIII"
-#: Fixed payload layouts of version 3: version 2's, with a longer WELCOME and STATE and the RESTART kind.
-PAYLOAD_FORMATS_V3: dict[Kind, struct.Struct] = {
-    **PAYLOAD_FORMATS,
-    # nonce_a (echoed), nonce_r, tick_ns, refuse_reason, boot_id
-    Kind.WELCOME: struct.Struct(f"<{keys.NONCE_BYTES}s{keys.NONCE_BYTES}sII{BOOT_ID_BYTES}s"),
-    Kind.STATE: struct.Struct(PAYLOAD_FORMATS[Kind.STATE].format + _STATE_V3_TAIL),
-    # boot_id, seen_seq
-    Kind.RESTART: struct.Struct(f"<{BOOT_ID_BYTES}sI"),
-}
-#: The payload layouts of each version.
-FORMATS: dict[int, dict[Kind, struct.Struct]] = {VERSION: PAYLOAD_FORMATS, VERSION_3: PAYLOAD_FORMATS_V3}
-#: One plan point of a COMMAND: theta[5] (rad), theta_dot[5] (rad/s).
-POINT = struct.Struct(f"<{N_MOTORS}d{N_MOTORS}d")
-_FIXED = HEADER.size + TAG_BYTES
-
-
-def _formats(version: int) -> dict[Kind, struct.Struct]:
-    try:
-        return FORMATS[version]
-    except (KeyError, TypeError):
-        raise ValueError(f"version: expected one of {list(VERSIONS)}, got {version!r}") from None
-
-
-def size_of(kind: Kind, n_points: int = PLAN_POINTS, version: int = VERSION) -> int:
-    """Whole datagram size of ``kind`` in ``version`` in bytes (a COMMAND's depends on its n_points).
-
-    Raises ValueError for a version it does not lay out, or a kind that version lacks (RESTART in v2).
-    """
-    formats = _formats(version)
-    if kind not in formats:
-        raise ValueError(f"kind: {Kind(kind).name} does not exist in version {version}")
-    extra = POINT.size * n_points if kind == Kind.COMMAND else 0
-    return _FIXED + formats[kind].size + extra
-
-
-#: Size of every fixed-size kind of version 2, and of a full COMMAND.
-SIZES: dict[Kind, int] = {k: size_of(k) for k in PAYLOAD_FORMATS}
-#: The same for version 3.
-SIZES_V3: dict[Kind, int] = {k: size_of(k, version=VERSION_3) for k in PAYLOAD_FORMATS_V3}
-MIN_SIZE = min(_FIXED + f.size for formats in FORMATS.values() for f in formats.values())
-MAX_SIZE = max(max(SIZES.values()), max(SIZES_V3.values()))
 
 
 def _vector(values: Sequence[float], n: int, name: str) -> list[float]:
@@ -187,7 +119,7 @@ def _refuse_v3_fields_in_v2(payload: Payload) -> None:
 
 def _payload_bytes(payload: Payload, version: int) -> bytes:
     """The packed payload of ``version``; ValueError for a wrong length, a non-finite number or a bad range."""
-    formats = _formats(version)
+    formats = formats_of(version)
     if version == VERSION:
         _refuse_v3_fields_in_v2(payload)
     if isinstance(payload, Hello):
@@ -257,8 +189,8 @@ def encode(header: Header, payload: Payload, key: bytes) -> bytes:
         raise ValueError(f"header.kind: expected {kind.name} for a {type(payload).__name__}, got {header.kind!r}")
     if not (isinstance(header.version, int) and 0 <= header.version <= 0xFF):
         raise ValueError(f"header.version: expected 0..255 (2 or 3 laid out as such), got {header.version!r}")
-    for name, value, top in (("session", header.session, _U32_MAX), ("seq", header.seq, _U32_MAX),
-                             ("stamp_ns", header.stamp_ns, _U64_MAX)):
+    for name, value, top in (("session", header.session, U32_MAX), ("seq", header.seq, U32_MAX),
+                             ("stamp_ns", header.stamp_ns, U64_MAX)):
         if not 0 <= value <= top:
             raise ValueError(f"header.{name}: expected 0..{top}, got {value!r}")
     try:

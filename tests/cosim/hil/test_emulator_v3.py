@@ -486,6 +486,7 @@ def test_the_new_driver_brakes_from_the_measured_state_when_it_comes_back_during
     ({"restart_gap_ms": -5.0}, "restart_gap_ms (--restart-gap-ms): expected 0 to 60000 ms, got -5.0"),
     ({"protocol": 2, "tick_ms": 4.0}, "tick_ms (--tick-ms): 4.0 needs protocol 3; expected 10.0 with --protocol 2"),
     ({"protocol": 2, "restart_at_s": (1.0,)}, "restart_at_s (--restart-at): (1.0,) needs protocol 3"),
+    ({"restart_gap_ms": 50.0}, "restart_gap_ms (--restart-gap-ms): 50.0 given without restart_at_s (--restart-at)"),
 ])
 def test_bad_v3_settings_are_refused_naming_them(kwargs, needle):
     with pytest.raises(EmulatorConfigError) as err:

@@ -1,0 +1,220 @@
+"""The version-3 emulated robot's motion on its own tick (:class:`RobotMotion`): the plan it follows,
+the plan clock, the interpolated reference sent to the plant, missed ticks and the stalled motor.
+It knows no sessions: :class:`cosim.hil.robot_driver.DriverV3` feeds it commands and sends the
+STATEs of the samples it returns.
+
+- Ticks of ``tick_ns`` on a grid from the plant's start; the plan clock's boundaries every 10 ms
+  from the same instant. The decision for the segment that ends at boundary n+1 is taken at the
+  first tick whose end is past boundary n (:func:`cosim.hil.robot_session.decide_step`), and the
+  reference's acceleration toward its step target (:func:`cosim.hil.robot_session.segment_accel`);
+  a tick that crosses a boundary is split at it.
+- A sample (:class:`Sample`) per plan step, at the first tick ending at or after each boundary,
+  after that tick's motion, echoing the decision of the segment just ended.
+- Ticks the process missed (it ran late) are skipped, not run in a burst: the servo holds its last
+  setpoint through them (the plant is stepped with it, for at most one plan step's worth of ticks:
+  further behind, the plant's time falls behind the wall clock rather than the process falling
+  further behind with a burst of plant steps), the boundaries that passed are decided at once,
+  and the clamp bounds the reference's acceleration.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+from dataclasses import dataclass
+from typing import Callable
+
+from cosim.hil.emulated_plant import EmulatedPlant, PlantReading
+from cosim.hil.errors import PlantError
+from cosim.hil.protocol import Command, brake_step
+from cosim.hil.robot_session import PlanState, decide_step, move_reference, segment_accel, snap_to_target
+
+log = logging.getLogger("cosim.hil.emulator")
+
+__all__ = ["Echo", "RobotMotion", "Sample"]
+
+PLAN_STEP_S = 0.01
+PLAN_STEP_NS = 10_000_000
+_ECHOES_KEPT = 64  # decisions remembered for the sample of their segment's end
+
+Vector = tuple[float, ...]
+
+
+@dataclass(frozen=True)
+class Echo:
+    """What a decision applied (a STATE echoes it): the plan step and point, the command's seq and stamp."""
+
+    applied_step: int
+    applied_point: int
+    cmd_seq: int
+    cmd_stamp_ns: int
+
+
+@dataclass(frozen=True)
+class Sample:
+    """The robot measured at the first tick ending at or after plan-clock boundary ``boundary``."""
+
+    boundary: int
+    lag_ns: int
+    echo: Echo
+
+
+class RobotMotion:
+    """The robot's plan following and ticking (see the module docstring).
+
+    ``stall(boundary, applied_step, theta)`` is told when the stalled motor freezes (the boundary
+    of the first sample measured so). ``missed_commands``, ``interp_clamps`` and ``missed_ticks``
+    count since the plant's start (a session reports its part of them).
+    """
+
+    def __init__(self, plant: EmulatedPlant, counters: collections.Counter[str], *, tick_ns: int,
+                 own_brake_decel: float, stall_index: int | None = None, stall_at_s: float | None = None,
+                 stall: Callable[[int, int, float], None] | None = None) -> None:
+        self.plant, self.counters, self.tick_ns = plant, counters, tick_ns
+        self.own_brake_decel = own_brake_decel
+        self._stall_index, self._stall_at_s, self._on_stall = stall_index, stall_at_s, stall
+        self.drive: PlanState | None = None   # None until the plant starts, and after it failed
+        self.reading: PlantReading | None = None
+        self.missed_commands = self.interp_clamps = self.missed_ticks = 0
+
+    # --- (re)starts ----------------------------------------------------------------------------
+
+    def restart(self, reading: PlantReading, now_ns: int) -> None:
+        """The plant has just (re)started at rest: a fresh drive, tick grid and plan clock from ``now_ns``."""
+        theta, vel = tuple(reading.theta_rad), tuple(reading.theta_dot_rad_s)
+        self.drive = PlanState(target_rad=theta, target_vel=vel, braking_free=True)
+        self.reading = reading
+        self.theta_r, self.v_r = theta, vel
+        self._seg_accel: Vector = (0.0,) * len(theta)
+        self._servo: tuple[Vector, Vector] = (theta, (0.0,) * len(theta))
+        self.next_tick_end_ns = now_ns + self.tick_ns
+        self.start_ns = now_ns
+        self._next_decide, self.next_sample = 0, 1
+        self._echoes: dict[int, Echo] = {}
+        self._stall_theta: float | None = None
+        self.missed_commands = self.interp_clamps = self.missed_ticks = 0
+
+    def forget_plan(self) -> None:
+        """A new driver process: no plan, braking from the measured state with the own deceleration."""
+        if self.drive is None or self.reading is None:
+            return
+        theta, vel = tuple(self.reading.theta_rad), tuple(self.reading.theta_dot_rad_s)
+        self.drive = PlanState(target_rad=theta, target_vel=vel, braking_free=True)
+        self._echoes.clear()
+        self.theta_r, self.v_r = theta, vel
+        target, _ = brake_step(theta, vel, self.own_brake_decel, PLAN_STEP_S)
+        self._seg_accel, _ = segment_accel(theta, vel, target, PLAN_STEP_S, self.own_brake_decel)
+
+    def receive(self, command: Command, *, hold: bool, seq: int, stamp_ns: int, foreign: bool) -> None:
+        """A command for the next decision (the newest received wins)."""
+        d = self.drive
+        assert d is not None
+        d.pending, d.pending_hold = command, hold
+        d.pending_seq, d.pending_stamp_ns, d.pending_foreign = seq, stamp_ns, foreign
+
+    def current_echo(self) -> Echo:
+        d = self.drive
+        assert d is not None
+        return Echo(d.applied_step, d.point, d.cmd_seq, d.cmd_stamp_ns)
+
+    # --- ticks ---------------------------------------------------------------------------------
+
+    def _boundary_ns(self, n: int) -> int:
+        return self.start_ns + n * PLAN_STEP_NS
+
+    def tick_if_due(self, now_ns: int) -> tuple[int, Sample | None] | None:
+        """Run the tick due at ``now_ns`` (skipping, and counting, any the process missed): its end
+        (ns) and its sample, if it reached a boundary; None when no tick was due (or the plant failed)."""
+        if self.drive is None or now_ns < self.next_tick_end_ns:
+            return None
+        due = (now_ns - self.next_tick_end_ns) // self.tick_ns + 1
+        if due > 1 and not self._skip_ticks(due - 1):
+            return None
+        end = self.next_tick_end_ns
+        self.next_tick_end_ns += self.tick_ns
+        return self._tick(end - self.tick_ns, end)
+
+    def _skip_ticks(self, n: int) -> bool:
+        """``n`` ticks the driver missed: not run; the robot's servo holds its last setpoint meanwhile."""
+        self.counters["missed_ticks"] += n
+        self.missed_ticks += n
+        held = min(n, max(1, PLAN_STEP_NS // self.tick_ns))
+        if held < n:
+            self.counters["tick_overruns"] += 1  # the plant's time falls behind by n - held ticks
+        theta, _ = self._servo
+        zeros = (0.0,) * len(theta)
+        self.next_tick_end_ns += n * self.tick_ns
+        return all(self._step_plant(theta, zeros) for _ in range(held))
+
+    def _step_plant(self, theta: Vector, vel: Vector) -> bool:
+        try:
+            self.reading = self.plant.step(theta, vel)
+        except PlantError as exc:  # the robot stops: no more ticks; the adapter's watchdog trips
+            self.counters["plant_errors"] += 1
+            log.error("plant failed, the robot stops: %s", exc)
+            self.drive = None
+            return False
+        return True
+
+    def _tick(self, start: int, end: int) -> tuple[int, Sample | None] | None:
+        """One tick [start, end] ns: decide every boundary before its end, move the reference, step the
+        plant; the sample of the newest boundary it reached."""
+        t = start
+        while self._boundary_ns(self._next_decide) < end:
+            boundary = self._boundary_ns(self._next_decide)
+            split = max(boundary, t)
+            if split > t:
+                self.theta_r, self.v_r = move_reference(self.theta_r, self.v_r, self._seg_accel, (split - t) / 1e9)
+                t = split
+            self._decide(self._next_decide, on_time=boundary >= start)
+            self._next_decide += 1
+        self.theta_r, self.v_r = move_reference(self.theta_r, self.v_r, self._seg_accel, (end - t) / 1e9)
+        theta, vel = self._servo_target(end)
+        if not self._step_plant(theta, vel):
+            return None
+        self._servo = (theta, vel)
+        self.counters["ticks"] += 1
+        if end < self._boundary_ns(self.next_sample):
+            return end, None
+        n = (end - self.start_ns) // PLAN_STEP_NS
+        self.next_sample = n + 1
+        return end, Sample(n, end - self._boundary_ns(n), self._echoes.get(n - 1, self.current_echo()))
+
+    def _decide(self, n: int, *, on_time: bool) -> None:
+        """The decision at boundary ``n``: the step target for boundary n + 1 and the reference's
+        acceleration toward it. ``on_time``: the reference has been moved to the boundary (not a
+        decision caught up after missed ticks)."""
+        d = self.drive
+        assert d is not None
+        if on_time:
+            # the reference has just reached the previous step target: remove the rounding residue
+            # (without it a held reference would keep a velocity of ~1e-12 rad/s for ever)
+            self.theta_r, self.v_r = snap_to_target(self.theta_r, self.v_r, d.target_rad, d.target_vel)
+        if d.pending is None:
+            self.missed_commands += 1
+        decide_step(d, self.counters, PLAN_STEP_S, self.own_brake_decel)
+        a_max = d.plan.brake_decel if d.plan is not None else self.own_brake_decel
+        self._seg_accel, clamped = segment_accel(self.theta_r, self.v_r, d.target_rad, PLAN_STEP_S, a_max)
+        if clamped:
+            self.counters["interp_clamps"] += 1
+            self.interp_clamps += 1
+        self._echoes[n] = self.current_echo()
+        self._echoes.pop(n - _ECHOES_KEPT, None)
+
+    def _servo_target(self, end: int) -> tuple[Vector, Vector]:
+        """The reference sent to the plant, with a stalled motor frozen where it is."""
+        theta, vel = self.theta_r, self.v_r
+        i, at = self._stall_index, self._stall_at_s
+        if i is None or at is None:
+            return theta, vel
+        if self._stall_theta is None:
+            if end - self.start_ns < at * 1e9 - 1e-3:
+                return theta, vel
+            assert self.reading is not None
+            self._stall_theta = self.reading.theta_rad[i]
+            # the first sample measured with the motor frozen: this tick's, or the next one's
+            first = max(self.next_sample, (end - self.start_ns) // PLAN_STEP_NS)
+            if self._on_stall is not None:
+                self._on_stall(first, self._echoes.get(first - 1, self.current_echo()).applied_step,
+                               self._stall_theta)
+        return theta[:i] + (self._stall_theta,) + theta[i + 1:], vel[:i] + (0.0,) + vel[i + 1:]
