@@ -6,8 +6,8 @@ STATEs of the samples it returns.
 - Ticks of ``tick_ns`` on a grid from the plant's start; the plan clock's boundaries every 10 ms
   from the same instant. The decision for the segment that ends at boundary n+1 is taken at the
   first tick whose end is past boundary n (:func:`cosim.hil.robot_session.decide_step`), and the
-  reference's acceleration toward its step target (:func:`cosim.hil.robot_session.segment_accel`);
-  a tick that crosses a boundary is split at it.
+  reference's accelerations toward its step target (:func:`cosim.hil.robot_session.segment_accels`);
+  a tick that crosses a boundary is split at it (and at the segment's midpoint).
 - A sample (:class:`Sample`) per plan step, at the first tick ending at or after each boundary,
   after that tick's motion, echoing the decision of the segment just ended.
 - Ticks the process missed (it ran late) are skipped, not run in a burst: the servo holds its last
@@ -27,7 +27,7 @@ from typing import Callable
 from cosim.hil.emulated_plant import EmulatedPlant, PlantReading
 from cosim.hil.errors import PlantError
 from cosim.hil.protocol import Command, brake_step
-from cosim.hil.robot_session import PlanState, decide_step, move_reference, segment_accel, snap_to_target
+from cosim.hil.robot_session import PlanState, decide_step, move_in_segment, segment_accels, snap_to_target
 
 log = logging.getLogger("cosim.hil.emulator")
 
@@ -85,8 +85,10 @@ class RobotMotion:
         self.drive = PlanState(target_rad=theta, target_vel=vel, braking_free=True)
         self.reading = reading
         self.theta_r, self.v_r = theta, vel
-        self._seg_accel: Vector = (0.0,) * len(theta)
-        self._servo: tuple[Vector, Vector] = (theta, (0.0,) * len(theta))
+        zeros = (0.0,) * len(theta)
+        self._seg_accels: tuple[Vector, Vector] = (zeros, zeros)
+        self._seg_start_ns = now_ns
+        self._servo: tuple[Vector, Vector] = (theta, zeros)
         self.next_tick_end_ns = now_ns + self.tick_ns
         self.start_ns = now_ns
         self._next_decide, self.next_sample = 0, 1
@@ -102,8 +104,10 @@ class RobotMotion:
         self.drive = PlanState(target_rad=theta, target_vel=vel, braking_free=True)
         self._echoes.clear()
         self.theta_r, self.v_r = theta, vel
-        target, _ = brake_step(theta, vel, self.own_brake_decel, PLAN_STEP_S)
-        self._seg_accel, _ = segment_accel(theta, vel, target, PLAN_STEP_S, self.own_brake_decel)
+        target, v_target = brake_step(theta, vel, self.own_brake_decel, PLAN_STEP_S)
+        first, second, _ = segment_accels(theta, vel, target, v_target, PLAN_STEP_S, self.own_brake_decel)
+        self._seg_accels = (first, second)
+        self._seg_start_ns = self.next_tick_end_ns - self.tick_ns  # from the next tick on
 
     def receive(self, command: Command, *, hold: bool, seq: int, stamp_ns: int, foreign: bool) -> None:
         """A command for the next decision (the newest received wins)."""
@@ -121,6 +125,13 @@ class RobotMotion:
 
     def _boundary_ns(self, n: int) -> int:
         return self.start_ns + n * PLAN_STEP_NS
+
+    def _move(self, t_from: int, t_to: int) -> None:
+        """The reference moved from ``t_from`` to ``t_to`` (ns) within its current segment."""
+        if t_to > t_from:
+            self.theta_r, self.v_r = move_in_segment(self.theta_r, self.v_r, self._seg_accels,
+                                                     (t_from - self._seg_start_ns) / 1e9, (t_to - t_from) / 1e9,
+                                                     PLAN_STEP_S)
 
     def tick_if_due(self, now_ns: int) -> tuple[int, Sample | None] | None:
         """Run the tick due at ``now_ns`` (skipping, and counting, any the process missed): its end
@@ -163,12 +174,12 @@ class RobotMotion:
         while self._boundary_ns(self._next_decide) < end:
             boundary = self._boundary_ns(self._next_decide)
             split = max(boundary, t)
-            if split > t:
-                self.theta_r, self.v_r = move_reference(self.theta_r, self.v_r, self._seg_accel, (split - t) / 1e9)
-                t = split
+            self._move(t, split)
+            t = split
             self._decide(self._next_decide, on_time=boundary >= start)
+            self._seg_start_ns = t
             self._next_decide += 1
-        self.theta_r, self.v_r = move_reference(self.theta_r, self.v_r, self._seg_accel, (end - t) / 1e9)
+        self._move(t, end)
         theta, vel = self._servo_target(end)
         if not self._step_plant(theta, vel):
             return None
@@ -194,7 +205,9 @@ class RobotMotion:
             self.missed_commands += 1
         decide_step(d, self.counters, PLAN_STEP_S, self.own_brake_decel)
         a_max = d.plan.brake_decel if d.plan is not None else self.own_brake_decel
-        self._seg_accel, clamped = segment_accel(self.theta_r, self.v_r, d.target_rad, PLAN_STEP_S, a_max)
+        first, second, clamped = segment_accels(self.theta_r, self.v_r, d.target_rad, d.target_vel, PLAN_STEP_S,
+                                                a_max)
+        self._seg_accels = (first, second)
         if clamped:
             self.counters["interp_clamps"] += 1
             self.interp_clamps += 1

@@ -1,21 +1,30 @@
 """The emulated robot's plan following: what it follows (:class:`PlanState`), one session with an
 adapter (:class:`Session`, version 2), the law that chooses each plan step's target from the
 commands received (:func:`advance`, and :func:`decide_step` with version 3's braking from the
-measured state), and version 3's interpolator between plan points (:func:`segment_accel`,
-:func:`move_reference`).
+measured state), and version 3's interpolator between plan points (:func:`segment_accels`,
+:func:`move_in_segment`).
 
 The plan-step decision: a newer plan, the next point of the current one, braking past its end
 (:func:`cosim.hil.protocol.brake_step`), or hold. In version 2 it is taken every 10 ms tick and
-its target goes to the servo as it is. In version 3 it gives the *step target* for the next
-plan-clock boundary; a driver ticking faster than the plan clock moves a double-integrator
-reference toward it (``docs/hil-protocol.md``, "Driver tick"):
+its target goes to the servo as it is. In version 3 it gives the *step target* (θ*, v*) for the
+next plan-clock boundary; a driver ticking faster than the plan clock moves a double-integrator
+reference (θr, vr) toward it, per motor, over the segment of T = 10 ms (h = T/2):
 
-    a = clip(2·(θ* − θr − vr·T)/T², −a_max, a_max)      at the start of a segment of T = 10 ms
-    θr ← θr + vr·τ + ½·a·τ²,  vr ← vr + a·τ               for each piece τ of a tick in it
+- a constant acceleration in each half of the segment, the pair that reaches θ* *and* v* at its
+  end, when both are within ±a_max:
+  S = (v* − vr)/h,  P = 2·(θ* − θr − vr·T)/h²,  a1 = (P − S)/2,  a2 = (3S − P)/2;
+- else (a clamp, counted) one acceleration for the whole segment, the one that minimises
+  (θ_end − θ*)² + (T·(v_end − v*))², clipped to ±a_max:
+  a = clip(−(e_θ + 2·T·e_v)/(2.5·T²), −a_max, a_max),  e_θ = θr + vr·T − θ*,  e_v = vr − v*;
+- each piece τ of a tick: θr ← θr + vr·τ + ½·a·τ²,  vr ← vr + a·τ.
 
-For a plan of constant-acceleration segments (the controller's) this reproduces the plan's
-motion exactly between its points; for an inconsistent one the clamp keeps the reference's
-acceleration within a_max.
+For a plan of constant-acceleration segments (the controller's: θ_{k+1} = θ_k + v_k·T + ½a_k·T²,
+v_{k+1} = v_k + a_k·T) both give a = a_k: the plan's motion is reproduced exactly between its
+points. A reference a little off the plan (a new plan from a measured state) is back on it at the
+next point; one further off (behind after missed ticks, a jump) converges to it with bounded
+acceleration. The acceleration that reaches θ* only, a = 2·(θ* − θr − vr·T)/T² (the law of the
+design note), would carry a velocity error on, its sign flipped, from segment to segment for ever,
+and clipped it falls into a lasting oscillation about a target at rest.
 """
 
 from __future__ import annotations
@@ -27,7 +36,8 @@ from typing import Sequence
 from cosim.hil.emulated_plant import PlantReading
 from cosim.hil.protocol import Command, brake_step
 
-__all__ = ["PlanState", "Session", "advance", "decide_step", "move_reference", "segment_accel", "snap_to_target"]
+__all__ = ["PlanState", "Session", "advance", "decide_step", "move_in_segment", "move_reference", "segment_accels",
+           "snap_to_target"]
 
 Vector = tuple[float, ...]
 
@@ -135,21 +145,46 @@ def decide_step(s: PlanState, counters: collections.Counter[str], step_s: float,
     advance(s, counters, step_s)
 
 
-def segment_accel(theta_r: Sequence[float], v_r: Sequence[float], theta_target: Sequence[float],
-                  segment_s: float, a_max: float) -> tuple[Vector, bool]:
-    """The reference's acceleration (rad/s², per motor) for a segment of ``segment_s`` from
-    (``theta_r``, ``v_r``) toward ``theta_target``: the one that reaches it at the segment's end,
-    clipped to ±``a_max``; and whether any motor was clipped."""
-    inv = 2.0 / (segment_s * segment_s)
-    out, clamped = [], False
-    for th, v, target in zip(theta_r, v_r, theta_target):
-        a = (target - th - v * segment_s) * inv
-        if a > a_max:
-            a, clamped = a_max, True
-        elif a < -a_max:
-            a, clamped = -a_max, True
-        out.append(a)
-    return tuple(out), clamped
+#: Relative excess over a_max below which a clipped acceleration is rounding, not a clamp.
+_CLAMP_REL_TOL = 1e-6
+
+
+def segment_accels(theta_r: Sequence[float], v_r: Sequence[float], theta_target: Sequence[float],
+                   v_target: Sequence[float], segment_s: float, a_max: float) -> tuple[Vector, Vector, bool]:
+    """The reference's accelerations (rad/s², per motor) in the first and second half of a segment of
+    ``segment_s`` from (``theta_r``, ``v_r``): the pair that reaches (``theta_target``,
+    ``v_target``) at its end when both are within ±``a_max``, else (a clamp) the least-squares
+    single acceleration (module docstring), clipped to ±``a_max``, for both halves; and whether
+    any motor was clamped."""
+    h = 0.5 * segment_s
+    counted = a_max * (1.0 + _CLAMP_REL_TOL)  # a plan at exactly a_max is no clamp, whatever the rounding
+    first, second, clamped = [], [], False
+    for th, v, target, v_t in zip(theta_r, v_r, theta_target, v_target):
+        s_term = (v_t - v) / h
+        p_term = 2.0 * (target - th - v * segment_s) / (h * h)
+        a1, a2 = (p_term - s_term) / 2.0, (3.0 * s_term - p_term) / 2.0
+        if abs(a1) > counted or abs(a2) > counted:  # beyond a_max: the least-squares single acceleration
+            clamped = True
+            e_theta, e_v = th + v * segment_s - target, v - v_t
+            a1 = a2 = -(e_theta + 2.0 * segment_s * e_v) / (2.5 * segment_s * segment_s)
+        first.append(min(max(a1, -a_max), a_max))
+        second.append(min(max(a2, -a_max), a_max))
+    return tuple(first), tuple(second), clamped
+
+
+def move_in_segment(theta_r: Sequence[float], v_r: Sequence[float], accels: tuple[Vector, Vector],
+                    elapsed_s: float, tau_s: float, segment_s: float) -> tuple[Vector, Vector]:
+    """The reference moved on by ``tau_s`` from ``elapsed_s`` into its segment of ``segment_s``, with
+    the first half's acceleration before the midpoint and the second half's after it."""
+    theta, vel = tuple(theta_r), tuple(v_r)
+    mid = 0.5 * segment_s
+    if elapsed_s < mid:
+        first = min(tau_s, mid - elapsed_s)
+        theta, vel = move_reference(theta, vel, accels[0], first)
+        tau_s -= first
+    if tau_s > 0.0:
+        theta, vel = move_reference(theta, vel, accels[1], tau_s)
+    return theta, vel
 
 
 def move_reference(theta_r: Sequence[float], v_r: Sequence[float], accel: Sequence[float],
