@@ -82,14 +82,15 @@ class TendonPlant:
     ``theta0`` (5,) rad: initial motor positions of R, e1, e2, W, j1 (default zeros), within the
     motor bounds. The plant starts at rest there with the tendons already carrying the elastic
     load (no start transient). ``warn`` receives the command-fault warnings (default: this
-    module's logger). Raises :class:`~plant_models.plant_params.PlantConfigError` for a bad
-    ``theta0``.
+    module's logger). ``step_s``: the step, 0 < s <= 10 ms (:func:`plant_spec.plant_from_parameters`
+    checks it). Raises :class:`~plant_models.plant_params.PlantConfigError` for a bad ``theta0``.
     """
 
     def __init__(self, params: PlantParams | None = None, theta0: Sequence[float] | None = None, *,
-                 warn: Callable[[str], None] | None = None) -> None:
+                 warn: Callable[[str], None] | None = None, step_s: float = P.STEP_S) -> None:
         self.params = PlantParams() if params is None else params
         self._theta0 = _checked_theta0(theta0)
+        self.step_s = float(step_s)  # the FMUs' fixed 10 ms, or the HIL emulator's driver tick
         self._warn = _LOG.warning if warn is None else warn
         self._set_constants()
         self.reset()
@@ -99,7 +100,7 @@ class TendonPlant:
     def _set_constants(self) -> None:
         p = self.params
         n = p.substeps
-        h = P.STEP_S / n
+        h = self.step_s / n
         inertia = np.asarray(p.motor_inertia_kgm2, dtype=float)
         w, zeta = p.servo_bandwidth_rad_s, p.servo_damping_ratio
         self._n, self._h = n, h
@@ -239,7 +240,7 @@ class TendonPlant:
     # --- stepping --------------------------------------------------------------------------------
 
     def step(self, theta_cmd: Sequence[float], theta_dot_cmd: Sequence[float], *, valid: bool = True) -> PlantOutputs:
-        """Advance exactly one 10 ms step under the command; return the outputs at its end.
+        """Advance exactly one step (``step_s``, 10 ms by default) under the command; return the outputs at its end.
 
         ``theta_cmd`` (5,) rad: desired motor positions at the end of the step (R, e1, e2, W, j1).
         ``theta_dot_cmd`` (5,) rad/s: velocity feed-forward. ``valid`` false: no command this step,

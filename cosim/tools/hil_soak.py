@@ -130,7 +130,8 @@ class SoakConfig:
     quick: bool = False
     scenarios: tuple[str, ...] = tuple(SCENARIOS)
     fmu_dir: Path = DEFAULT_FMU_DIR
-    emulator_cmd: tuple[str, ...] = field(default_factory=lambda: _cosim("emulate"))
+    # version 2: the protocol HilAdapter.fmu speaks today
+    emulator_cmd: tuple[str, ...] = field(default_factory=lambda: _cosim("emulate", "--protocol", "2"))
     master_cmd: tuple[str, ...] = field(default_factory=lambda: _cosim("run"))
     # --force: the key lives in --out on purpose (both children read it there; results/ and *.key are
     # git-ignored), and hil-key refuses a path in a git work tree without it.
