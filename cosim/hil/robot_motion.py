@@ -204,7 +204,8 @@ class RobotMotion:
         if d.pending is None:
             self.missed_commands += 1
         decide_step(d, self.counters, PLAN_STEP_S, self.own_brake_decel)
-        a_max = d.plan.brake_decel if d.plan is not None else self.own_brake_decel
+        a_max = (d.plan.brake_decel if d.plan is not None
+                 else d.free_decel if d.free_decel is not None else self.own_brake_decel)
         first, second, clamped = segment_accels(self.theta_r, self.v_r, d.target_rad, d.target_vel, PLAN_STEP_S,
                                                 a_max)
         self._seg_accels = (first, second)

@@ -58,9 +58,11 @@ class PlanState:
     plan: Command | None = None    # the plan being followed; None: hold (or brake freely, below)
     point: int = 0                 # the index applied at the last decision (>= n_points: braking)
     applied_step: int = -1
-    #: Version 3, no plan and no HOLD (a new or restarted driver): brake from the target (first the
-    #: measured state) to rest with the driver's own deceleration, then hold.
+    #: Version 3, no plan (a new or restarted driver, or after HOLD): brake from the target (for a
+    #: new driver first the measured state) to rest, then hold; at ``free_decel`` (rad/s²: the
+    #: last plan's brake_decel after a HOLD), or, when None, the driver's own deceleration.
     braking_free: bool = False
+    free_decel: float | None = None
 
 
 @dataclass(kw_only=True)
@@ -133,16 +135,26 @@ def advance(s: PlanState, counters: collections.Counter[str], step_s: float) -> 
 
 def decide_step(s: PlanState, counters: collections.Counter[str], step_s: float,
                 own_brake_decel: float) -> None:
-    """Version 3's plan-step decision: :func:`advance`, except that a driver with no plan that was
-    not told to HOLD (``s.braking_free``) brakes its target to rest with ``own_brake_decel``
-    (rad/s²) instead of holding it."""
-    if s.pending is None and s.plan is None and s.braking_free:
+    """Version 3's plan-step decision: :func:`advance`, except that a driver with no plan
+    (``s.braking_free``: new, restarted, or told to HOLD) brakes its target to rest instead of
+    holding it where it is with zero velocity, which is a dead stop for a robot still moving (a
+    HOLD can reach one: a controller that lost its measurement, a restarted driver still braking).
+    After a HOLD it brakes with the last plan's brake_decel, else with ``own_brake_decel`` (rad/s²)."""
+    if s.pending is not None and s.pending_hold:
+        s.cmd_seq, s.cmd_stamp_ns = s.pending_seq, s.pending_stamp_ns
+        s.pending = None
+        s.free_decel = s.plan.brake_decel if s.plan is not None else s.free_decel
+        s.plan, s.braking_free = None, True  # the echo keeps the point last applied
+        counters["holds"] += 1
+    elif s.pending is None and s.plan is None and s.braking_free:
         counters["missed_commands"] += 1
-        if any(v != 0.0 for v in s.target_vel):
-            counters["braking_ticks"] += 1
-        s.target_rad, s.target_vel = brake_step(s.target_rad, s.target_vel, own_brake_decel, step_s)
+    else:
+        advance(s, counters, step_s)
         return
-    advance(s, counters, step_s)
+    if any(v != 0.0 for v in s.target_vel):
+        counters["braking_ticks"] += 1
+    decel = own_brake_decel if s.free_decel is None else s.free_decel
+    s.target_rad, s.target_vel = brake_step(s.target_rad, s.target_vel, decel, step_s)
 
 
 #: Relative excess over a_max below which a clipped acceleration is rounding, not a clamp.

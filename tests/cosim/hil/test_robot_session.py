@@ -7,6 +7,7 @@ from __future__ import annotations
 import collections
 import random
 
+import numpy as np
 import pytest
 
 from cosim.hil import protocol as P
@@ -143,12 +144,20 @@ def test_with_no_plan_the_v3_decision_brakes_the_measured_state_to_rest_then_hol
     held = s.target_rad
     decide_step(s, counters, T, 10.0)
     assert s.target_rad == held  # at rest: held
-    # a plan ends free braking; HOLD after it holds (the v2 law) rather than brakes freely
+    # a plan ends free braking; a HOLD after it brakes with the plan's brake_decel (5 rad/s2 here,
+    # not the driver's own 10) to rest, never a dead stop from 1 rad/s (v3; v2 holds at once)
     s.pending = P.Command(cmd_step=3, t_s=0.03, brake_decel=5.0,
                           points=(P.Point(theta_rad=(1.5, 2.5), theta_dot_rad_s=(1.0, 1.0)),))
     decide_step(s, counters, T, 10.0)
     assert s.target_rad == (1.5, 2.5) and not s.braking_free and s.applied_step == 3
     s.pending, s.pending_hold = s.plan, True
+    speeds = []
+    for _ in range(25):
+        decide_step(s, counters, T, 10.0)
+        speeds.append(s.target_vel[0])
+    assert s.plan is None and s.braking_free and counters["holds"] == 1 and s.applied_step == 3
+    assert speeds[0] == pytest.approx(0.95) and np.all(np.diff(speeds) >= -0.05 - 1e-12)
+    assert speeds[-1] == 0.0 and s.target_vel == (0.0, 0.0)
+    held = s.target_rad
     decide_step(s, counters, T, 10.0)
-    decide_step(s, counters, T, 10.0)
-    assert s.target_rad == (1.5, 2.5) and s.target_vel == (0.0, 0.0)
+    assert s.target_rad == held
