@@ -870,10 +870,30 @@ static void decide_target(hil_driver *d) {
     }
 }
 
-/* Decide the segment that ends at boundary seg_index + 1 and start it: the step target, the
- * echo, and the reference's acceleration toward the target (clamped to the braking deceleration). */
+/* The acceleration a limited to +-a_max; a within CLAMP_SLACK above the limit is rounding and is
+ * kept. Sets *clamped when it limited a. */
+static double clamp_accel(double a, double a_max, int *clamped) {
+    if (fabs(a) > a_max * (1.0 + CLAMP_SLACK)) {
+        *clamped = 1;
+        return a > 0 ? a_max : -a_max;
+    }
+    return a;
+}
+
+/* Decide the segment that ends at boundary seg_index + 1 and start it: the step target, the echo,
+ * and the reference's accelerations toward the target.
+ *
+ * The segment is two halves of constant acceleration (a1, a2) that bring the reference from
+ * (theta_r, v_r) to the step target (theta*, v*) in position and velocity. When the target is on a
+ * constant-acceleration path from the reference (a controller's plan, the braking law), a1 = a2 =
+ * 2 (theta* - theta_r - v_r T) / T^2: one constant acceleration over the segment. A single
+ * acceleration per segment reaches the position only: a velocity error (a HOLD while moving, a
+ * plan that does not continue the reference, a clamp) would flip sign at every boundary and
+ * never decay; the second half removes it. Each half is clamped to +-a_max (the plan's
+ * brake_decel, or the driver's own without a plan); after a clamped first half the second half
+ * aims at the target's velocity, and the position error left is taken up by the next segments. */
 static void start_segment(hil_driver *d) {
-    const double T = STEP_S;
+    const double T = STEP_S, h = 0.5 * STEP_S;
     double a_max;
     int i;
     d->seg_index++;
@@ -883,35 +903,67 @@ static void start_segment(hil_driver *d) {
     d->echo_cur_step = d->applied_step;
     d->echo_cur_point = d->point;
     a_max = d->has_plan ? d->plan.brake_decel : d->cfg.brake_decel_rad_s2;
-    d->seg_clamped = 0;
+    d->clamp1_mask = d->clamp_mask = 0;
+    d->second_half = 0;
     for (i = 0; i < HIL_N_MOTORS; i++) {
-        double a = 2.0 * (d->target_theta[i] - d->theta_r[i] - d->v_r[i] * T) / (T * T);
-        if (fabs(a) > a_max * (1.0 + CLAMP_SLACK)) {
-            a = a > 0 ? a_max : -a_max;
-            d->seg_clamped = 1;
-        }
-        d->a_r[i] = a;
+        double pos = (d->target_theta[i] - d->theta_r[i] - d->v_r[i] * T) / (h * h);
+        double dv = d->target_vel[i] - d->v_r[i];
+        double a1 = pos - 0.5 * dv / h, a2 = dv / h - a1;
+        int clamped = 0;
+        d->a_r[i] = clamp_accel(a1, a_max, &clamped);
+        d->a2_r[i] = a2;
+        if (clamped) d->clamp1_mask |= 1u << i;
+    }
+    d->clamp_mask = d->clamp1_mask;
+}
+
+/* At the middle of the segment: the second half's accelerations. */
+static void start_second_half(hil_driver *d) {
+    const double h = 0.5 * STEP_S;
+    double a_max = d->has_plan ? d->plan.brake_decel : d->cfg.brake_decel_rad_s2;
+    int i;
+    for (i = 0; i < HIL_N_MOTORS; i++) {
+        int clamped = 0;
+        double a2 = (d->clamp1_mask & (1u << i)) ? (d->target_vel[i] - d->v_r[i]) / h : d->a2_r[i];
+        d->a_r[i] = clamp_accel(a2, a_max, &clamped);
+        if (clamped) d->clamp_mask |= 1u << i;
+    }
+    d->second_half = 1;
+}
+
+/* At the end of the segment: a motor whose accelerations were not clamped has reached its step
+ * target exactly (up to rounding, which is removed here so that a hold is exactly at rest). */
+static void end_segment(hil_driver *d) {
+    int i;
+    for (i = 0; i < HIL_N_MOTORS; i++) {
+        if (d->clamp_mask & (1u << i)) continue;
+        d->theta_r[i] = d->target_theta[i];
+        d->v_r[i] = d->target_vel[i];
     }
 }
 
-/* Moves the reference from ref_ns to t_end_ns, starting each segment at its boundary. Returns 1
- * if a clamped acceleration acted on some part of it. */
+/* Moves the reference from ref_ns to t_end_ns, starting each segment at its boundary and its
+ * second half at its middle. Returns 1 if a clamped acceleration acted on some part of it. */
 static int advance_reference(hil_driver *d, uint64_t t_end_ns) {
     int clamped = 0;
     while (d->ref_ns < t_end_ns) {
-        uint64_t seg_end, t;
+        uint64_t seg_end, mid, stop;
         double dt;
         int i;
         if (d->ref_ns >= boundary_ns(d, d->seg_index)) start_segment(d);
         seg_end = boundary_ns(d, d->seg_index);
-        t = seg_end < t_end_ns ? seg_end : t_end_ns;
-        dt = (double)(t - d->ref_ns) * 1e-9;
+        mid = seg_end - HIL_STEP_NS / 2;
+        if (!d->second_half && d->ref_ns >= mid) start_second_half(d);
+        stop = d->second_half ? seg_end : mid;
+        if (stop > t_end_ns) stop = t_end_ns;
+        dt = (double)(stop - d->ref_ns) * 1e-9;
         for (i = 0; i < HIL_N_MOTORS; i++) {
             d->theta_r[i] = d->theta_r[i] + d->v_r[i] * dt + 0.5 * d->a_r[i] * dt * dt;
             d->v_r[i] = d->v_r[i] + d->a_r[i] * dt;
         }
-        clamped |= d->seg_clamped;
-        d->ref_ns = t;
+        clamped |= d->clamp_mask != 0;
+        d->ref_ns = stop;
+        if (stop == seg_end) end_segment(d);
     }
     return clamped;
 }

@@ -17,7 +17,10 @@
  *   - the motion: the plan (up to 17 points) entered on the plan clock (10 ms plan steps),
  *     followed after missed commands, the braking law past its end, HOLD, and the interpolation
  *     law (a double-integrator reference with an acceleration clamp) at the caller's tick (any
- *     value 1 ms .. 10 ms); one STATE per plan step with its sample_lag_ns; ticks the caller
+ *     value 1 ms .. 10 ms): each 10 ms plan step is two halves of constant acceleration that
+ *     reach the step target's position and velocity (one constant acceleration, the plan's own,
+ *     when the target continues the reference on a constant-acceleration path, as a controller's
+ *     plan and the braking law do); one STATE per plan step with its sample_lag_ns; ticks the caller
  *     missed are skipped, not run in a burst; with no plan at start it brakes from the measured
  *     state to rest and holds.
  *
@@ -386,7 +389,9 @@ typedef struct {
     uint64_t ref_ns;             /* the time (theta_r, v_r) belong to */
     uint64_t last_tick_ns;
     double theta_r[HIL_N_MOTORS], v_r[HIL_N_MOTORS], a_r[HIL_N_MOTORS];
-    int seg_clamped;
+    double a2_r[HIL_N_MOTORS];   /* the second half's acceleration */
+    int second_half;             /* the reference is in the segment's second half */
+    unsigned clamp1_mask, clamp_mask; /* motors clamped in the first half / anywhere in the segment */
     /* the outbox */
     uint8_t box[HIL_OUTBOX_SLOTS][HIL_OUTBOX_SLOT_BYTES];
     uint16_t box_len[HIL_OUTBOX_SLOTS];
