@@ -22,7 +22,9 @@ command's handler is in :mod:`cosim.cli_commands`.
   keeps the normal scheduling priority (by default it tries SCHED_FIFO 10, SCHED_RR, nice -5, and
   run.json ``realtime.priority`` says what it got). Exit 0 completed, 1 the run or its
   report failed, 2 a configuration error, 3 a supervised stop (a component's ``fault`` output
-  stopped the run; the reason is printed: ``run failed: supervised stop: <reason>``).
+  stopped the run; the reason is printed: ``run failed: supervised stop: <reason>``). With a HIL
+  adapter the summary line (or the failure message) ends with every non-zero link counter
+  (``link: auth_dropped=3, stale_samples=12 (protocol 3, tick_ms 10)``; run.json ``"link"``).
 - ``table2 [--out results] [--tests 1,2,...] [--jobs 2]``: the paper's Table II tests, each in
   its own process (:mod:`cosim.paper.table2`); exit 0 when every test completed, else 1.
 - ``demo [--out results]``: build, check, run Table II and print the table (:mod:`cosim.paper.demo`);
@@ -76,6 +78,7 @@ from typing import Sequence
 
 from cosim.cli_commands import COMMANDS
 from cosim.core.errors import BuildError, BundleConflictError, ConfigError, HostError, RunFailed
+from cosim.core.link_report import summary_line
 from cosim.core.paths import DEFAULT_FMU_DIR
 
 #: ``run`` (and ``hil-soak``'s children): a component's supervisor stopped the run.
@@ -320,8 +323,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except RunFailed as exc:
+        link = summary_line(exc.result.link)
         print(f"run failed: {exc}\n  rows kept in {exc.result.csv_path}, status in "
-              f"{exc.result.run_json_path}", file=sys.stderr)
+              f"{exc.result.run_json_path}" + (f"\n  {link}" if link else ""), file=sys.stderr)
         # 3 only when the supervisor ended the run (not for another failure during its grace time)
         return EXIT_SUPERVISED_STOP if exc.result.status.startswith("failed: supervised stop:") else 1
     except BuildError as exc:

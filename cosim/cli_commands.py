@@ -192,6 +192,7 @@ def _check_c_host(args: argparse.Namespace) -> int:
 
 def _run(args: argparse.Namespace) -> int:
     from cosim.core.fmu_choice import parse_fmu_choices
+    from cosim.core.link_report import summary_line
     from cosim.core.master import run_system
     from cosim.core.supervision import StallInjection
     from cosim.core.system import load_system
@@ -217,8 +218,9 @@ def _run(args: argparse.Namespace) -> int:
         paced = (f"; real time: {pacing.overruns} overruns, lateness p99 {pacing.lateness_ms_p99} ms, "
                  f"max {pacing.max_lateness_ms:g} ms late, priority {pacing.priority['obtained']}"
                  if pacing is not None and pacing.priority is not None else "")
+        link = summary_line(result.link)
         print(f"{result.status}: {result.steps} steps in {result.wall_time_s:.2f} s -> {result.csv_path}"
-              f" ({result.stop_reason}{paced})")
+              f" ({result.stop_reason}{paced})" + (f"; {link}" if link else ""))
     if system.report is not None:
         return _report(system, result.out_dir, result.status, quiet=args.quiet)
     return 0

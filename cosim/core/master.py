@@ -40,6 +40,10 @@ Supervised stop: a component with an Integer output ``fault`` (optional String
 ``halted`` or :data:`FAULT_GRACE_S` pass; then the run fails with :class:`SupervisedStop`
 (status ``failed: supervised stop: <reason>``, run.json ``supervised_stop``, CSV complete).
 
+HIL link counters: the final value of every String output named ``link_counters`` (the HIL
+adapter's) goes into :attr:`RunResult.link` and run.json ``"link"`` (:mod:`cosim.core.link_report`),
+read once more from the FMU when the run fails, so a watchdog trip records its counters.
+
 Every FMI status is checked in one place (:meth:`FmuUnit._call`) and turned into a
 :class:`~cosim.core.errors.FmiCallError` with the component name and the FMU's log messages (the FMUs
 are instantiated with logging on; a logger callback collects them). FMU instances and their
@@ -61,6 +65,7 @@ from typing import Any, Sequence
 
 from cosim.core.bundles import check_bundle_conflicts, read_bundle_manifest
 from cosim.core.errors import RunFailed
+from cosim.core.link_report import LINK_COUNTERS_OUTPUT, link_counters, link_slots, run_json_link
 from cosim.core.pacing import Pacer
 from cosim.core.records import RUN_JSON, TRAJECTORY_CSV, Column, Observer, PacingStats, RunInfo, RunResult
 from cosim.core.supervision import FAULT_GRACE_S, StallInjection, SupervisedStop, Supervision
@@ -75,8 +80,8 @@ _PROCESS_BUNDLES: dict[str, tuple[str, str]] = {}
 
 
 class _RunExtras:
-    """Adds ``realtime``, ``supervised_stop`` and ``injected_stalls`` to run.json after the status
-    file has written it (each only when the run has it)."""
+    """Adds ``realtime``, ``supervised_stop``, ``injected_stalls`` and ``link`` to run.json after
+    the status file has written it (each only when the run has it)."""
 
     def __init__(self, path: Path) -> None:
         self.path = path
@@ -89,7 +94,8 @@ class _RunExtras:
 
     def on_end(self, result: RunResult) -> None:
         extras = {"realtime": asdict(result.pacing) if result.pacing is not None else None,
-                  "supervised_stop": result.supervised_stop, "injected_stalls": result.injected_stalls}
+                  "supervised_stop": result.supervised_stop, "injected_stalls": result.injected_stalls,
+                  "link": run_json_link(result.link or {})}
         extras = {k: v for k, v in extras.items() if v is not None}
         if not extras or not self.path.is_file():
             return
@@ -204,6 +210,7 @@ class _Run:
         stop = self.exp.stop_when
         self.stop_slot = self.slot[(stop.component, stop.variable)] if stop is not None else -1
         self.supervision = Supervision(system, self.slot, fault_grace_s)
+        self.link_slots = link_slots(self.columns)
         self.stop_reason = "stop time reached"
         self.steps_done = 0
         self.started = time.perf_counter()
@@ -221,13 +228,17 @@ class _Run:
                 ob.on_start(self.info)
             with contextlib.ExitStack() as stack:
                 units, xch = self._units(stack)
-                steppers, exchanged = self._initialize(units, xch)
-                for ob in self.observers:
-                    ob.on_step(0, 0.0, self.values)
-                with contextlib.ExitStack() as hot:
-                    if self.section is not None:
-                        hot.enter_context(self.section)
-                    self._steps(steppers, exchanged)
+                try:
+                    steppers, exchanged = self._initialize(units, xch)
+                    for ob in self.observers:
+                        ob.on_step(0, 0.0, self.values)
+                    with contextlib.ExitStack() as hot:
+                        if self.section is not None:
+                            hot.enter_context(self.section)
+                        self._steps(steppers, exchanged)
+                except BaseException:  # noqa: B036 - read the final counters, then fail as before
+                    self._read_link_counters(units)
+                    raise
                 if self.supervision.record is not None:
                     raise self.supervision.error()
                 for unit in units:
@@ -325,6 +336,20 @@ class _Run:
                 self.stop_reason = f"stop_when {stop} met at t = {t_next:.6g} s (step {k + 1} of {n})"
                 return
 
+    def _read_link_counters(self, units: list[Any]) -> None:
+        """Read the ``link_counters`` outputs once more from the FMUs (a failing step, e.g. a HIL
+        watchdog trip, updated them but the master did not read its outputs): best effort, the
+        last value read stays when the FMU no longer answers."""
+        for unit in units:
+            slot = self.link_slots.get(unit.name)
+            if slot is None or not isinstance(unit, FmuUnit) or unit.state in ("loaded", "fatal"):
+                continue
+            var = unit.comp.interface.variables[LINK_COUNTERS_OUTPUT]
+            try:
+                self.values[slot] = unit.get_values("String", [var.value_reference])[0]
+            except Exception as exc:  # noqa: BLE001 - the run is failing already; keep its first error
+                log.debug("%s: reading %s after the failure failed: %s", unit.name, LINK_COUNTERS_OUTPUT, exc)
+
     def _stall(self) -> None:
         """The injected fault itself: the master's loop sleeps (soak tests), counted."""
         assert self.stalls is not None and self.stall is not None
@@ -340,7 +365,7 @@ class _Run:
                          steps=self.steps_done, n_steps=exp.n_steps, step_s=exp.step_s, stop_time_s=exp.stop_time_s,
                          wall_time_s=time.perf_counter() - self.started, pacing=self.pacing(),
                          injected_stalls=None if stalls is None else {**stalls, "slept_s": round(stalls["slept_s"], 6)},
-                         **kw)
+                         link=link_counters(self.link_slots, self.values) or None, **kw)
 
     def _fail(self, exc: BaseException) -> None:
         """Mark the run failed (run.json, observers), then raise RunFailed from an Exception."""

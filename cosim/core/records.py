@@ -61,6 +61,9 @@ class RunResult:
             the grace time).
         injected_stalls: ``{"duration_s", "period_s", "count", "slept_s"}`` when the run was
             asked to stall (:class:`StallInjection`).
+        link: ``{component: counters}``, the final value of every component's ``link_counters``
+            output (a HIL link's counters, :mod:`cosim.core.link_report`); None when no component
+            published any.
     """
 
     status: str
@@ -77,6 +80,7 @@ class RunResult:
     pacing: "PacingStats | None" = None
     supervised_stop: dict[str, Any] | None = None
     injected_stalls: dict[str, Any] | None = None
+    link: dict[str, dict[str, Any]] | None = None
 
     @property
     def completed(self) -> bool:

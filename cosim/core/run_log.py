@@ -17,7 +17,8 @@ All three are :class:`~cosim.core.master.Observer` s that the master attaches to
   The master adds after the end (:class:`cosim.core.master.PacingStats`, ``RunResult``): ``realtime``
   (paced runs: overruns, lateness p50/p99/max in ms, gc, priority), ``supervised_stop``
   (``component, code, reason, t_fault_s, t_halted_s``) and ``injected_stalls``
-  (``duration_s, period_s, count, slept_s``), each only when the run has it.
+  (``duration_s, period_s, count, slept_s``) and ``link`` (a HIL link's final counters, from a
+  ``link_counters`` output: :mod:`cosim.core.link_report`), each only when the run has it.
 """
 
 from __future__ import annotations

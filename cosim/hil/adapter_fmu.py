@@ -27,6 +27,7 @@ the command goes alone, so a missed command brakes instead of driving to 0 rad.
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 from typing import NoReturn
@@ -91,6 +92,8 @@ class HilAdapter(Fmi2Slave):
         try:
             link.open(hello)
         except (LinkError, HilConfigError) as err:
+            # what the failed handshake saw (e.g. HELLOs answered with another key's tags) stays readable
+            values[spec.LINK_COUNTERS_NAME] = json.dumps(link.link_counters(), separators=(",", ":"))
             self._fail_init(f"robot link: {err}")
         self._link = link
         self._publish()
@@ -183,6 +186,7 @@ class HilAdapter(Fmi2Slave):
         values["dropped_packets"] = link.dropped
         values["auth_dropped"] = link.auth_dropped
         values["truth_available"] = int(truth)
+        values[spec.LINK_COUNTERS_NAME] = json.dumps(link.link_counters(), separators=(",", ":"))
 
     def terminate(self) -> None:
         if self._link is not None:

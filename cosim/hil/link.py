@@ -87,6 +87,11 @@ class HilLink:
         self._v1_logged: set[tuple] = set()
         self.status = LinkStatus.CLOSED
         self.stale_samples = 0
+        #: STATE datagrams dropped as duplicate or late, or superseded by a newer one in a step.
+        self.late_samples = 0
+        #: The protocol version spoken (2 until v3 is negotiated) and the driver's tick, ms.
+        self.protocol = 2
+        self.tick_ms = 10.0
         #: Datagrams dropped, by DropReason value, plus ``superseded`` (good states a newer one
         #: replaced within one step), ``sent``, ``received``, ``accepted``, ``send_errors``,
         #: ``recv_errors``.
@@ -216,6 +221,18 @@ class HilLink:
         reasons = {r.value for r in DropReason}
         return ", ".join(f"{k}={v}" for k, v in sorted(self.counters.items()) if k in reasons and v)
 
+    def link_counters(self) -> dict[str, object]:
+        """The counters of the adapter's ``link_counters`` output (names: docs/hil-protocol.md,
+        "Counters"): protocol, the driver's tick (ms), drops (``dropped``: per reason, non-zero
+        only), stale and late samples, the driver's own counts from its newest STATE (0 with v2),
+        restarts, resumes and steps spent reconnecting."""
+        reasons = {r.value for r in DropReason}
+        return {"protocol": self.protocol, "tick_ms": self.tick_ms, "auth_dropped": self.auth_dropped,
+                "dropped": {k: v for k, v in sorted(self.counters.items()) if k in reasons and v},
+                "stale_samples": self.stale_samples, "late_samples": self.late_samples,
+                "missed_commands": 0, "interp_clamps": 0, "missed_ticks": 0,
+                "restarts": 0, "resumed": 0, "reconnecting_steps": 0}
+
     @property
     def dropped(self) -> int:
         """Datagrams dropped for any :class:`DropReason`."""
@@ -266,6 +283,7 @@ class HilLink:
             if self._accept(data, tuple(address[:2])):
                 if found:  # a newer state replaced one taken in this same call
                     self.counters["superseded"] += 1
+                    self.late_samples += 1
                 found = True
 
     def _key_for(self, header: Header) -> bytes | None:
@@ -297,6 +315,8 @@ class HilLink:
                 reason = DropReason.REPLAYED  # authentic bytes sent again by someone else
             else:
                 reason = DropReason.DUPLICATE if header.seq == self._newest_seq else DropReason.LATE
+                if header.kind == Kind.STATE:
+                    self.late_samples += 1
             self.counters[reason.value] += 1
             return False
         if header.kind == Kind.WELCOME:

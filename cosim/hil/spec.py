@@ -6,7 +6,7 @@ counters, the plant parameters), so a controller cannot tell the adapter from th
 plant; a conformance test compares the two modelDescriptions. Only descriptions change, to say
 where a value comes from on hardware. Then the adapter's own parameters (robot address,
 timeouts, key file) and outputs (link status, stale-sample count, round trip, dropped and
-unauthenticated datagrams, truth availability).
+unauthenticated datagrams, truth availability, every link counter as JSON).
 
 The plant parameters are sent to the robot in HELLO: a simulator (``python -m cosim emulate``)
 applies them all; a real robot driver ignores the simulation-only ones (noise seed, scales) and
@@ -21,6 +21,9 @@ from typing import Mapping
 from plant_models import plant_spec
 from plant_models.contract import PLANT_TRUTH_OUTPUTS
 from plant_models.model_structure import Dependencies
+
+#: The String output with the link's counters (JSON); the master copies it into run.json as "link".
+LINK_COUNTERS_NAME = "link_counters"
 
 #: The robot port when none is given (any free UDP port; the emulator's default too).
 DEFAULT_PORT = 47810
@@ -55,9 +58,10 @@ def _parameter(name: str, typ: str, unit: str | None, start, description: str) -
 
 
 def _output(name: str, typ: str, unit: str | None, description: str) -> plant_spec.VariableSpec:
-    variability = "discrete" if typ == "Integer" else "continuous"
+    variability = "continuous" if typ == "Real" else "discrete"
+    # pythonfmu writes a String output's start (its value before initialization): empty
     return plant_spec.VariableSpec(name=name, causality="output", variability=variability, type=typ, unit=unit,
-                                   start=None, description=description)
+                                   start="" if typ == "String" else None, description=description)
 
 
 #: The plant FMU's variables, in its registration order.
@@ -91,6 +95,13 @@ LINK_OUTPUTS: tuple[plant_spec.VariableSpec, ...] = (
             "corrupted, another key), an unknown session, or a replay"),
     _output("truth_available", "Integer", None, "1 when the robot sends the true joint angles and tip (a "
                                                 "simulator), 0 when q_* and tip_* are placeholders"),
+    _output(LINK_COUNTERS_NAME, "String", None,
+            "the link's counters as a JSON object, updated every step: protocol (2 or 3), tick_ms (the driver's "
+            "tick), auth_dropped, dropped (per drop reason, non-zero only), stale_samples, late_samples (states "
+            "dropped as duplicate or late, or superseded within a step), missed_commands, interp_clamps, "
+            "missed_ticks (the driver's own, from its newest state; 0 with v2), restarts (driver restarts seen), "
+            "resumed (sessions resumed), reconnecting_steps; the master copies its final value into run.json "
+            "as \"link\""),
 )
 #: Every variable, in registration order.
 VARIABLES: tuple[plant_spec.VariableSpec, ...] = PLANT_VARIABLES + LINK_PARAMETERS + LINK_OUTPUTS

@@ -174,7 +174,7 @@ def test_initial_outputs_depend_on_no_input_as_the_model_description_says(projec
     the one HELLO found; at rest at theta0 every tick is the same state without noise."""
     # The link's counters and round trip follow the wall clock (a datagram late on a loaded
     # machine is dropped), not the inputs: left out of the perturbation check.
-    timing = ("rtt", "dropped_packets", "auth_dropped", "stale_samples", "link_status")
+    timing = ("rtt", "dropped_packets", "auth_dropped", "stale_samples", "link_status", "link_counters")
     problems, noisy = check(str(project_fmus / "HilAdapter.fmu"), parameters={"port": robot, "tau_noise_scale": 0.0},
                             wall_clock=timing)
     assert problems == [] and noisy <= set(timing)
@@ -333,6 +333,9 @@ def test_closed_loop_with_a_key_loss_duplicates_reordering_and_delay_completes_w
     applied = c["plant.applied_step"][1:]
     assert np.all(np.diff(applied) >= 0) and applied[-1] > 0.8 * STOP_S / STEP_S - 10  # the echo advances
     assert c["plant.applied_point"].max() >= 1  # lost commands: the robot went on along (or past) the plan
+    link = json.loads(result.run_json_path.read_text())["link"]  # the adapter's final link_counters
+    assert sum(link["dropped"].values()) == c["plant.dropped_packets"][-1] and link["auth_dropped"] == 0
+    assert link["stale_samples"] == stale[-1] and link["late_samples"] > 0 and result.link == {"plant": link}
     robot = json.loads(summary.read_text())
     assert robot["auth_dropped"] == 0 and robot["foreign_applied"] == 0 and robot["sessions"] == 1
     assert robot["missed_commands"] > 0 and robot["plan_points_followed"] + robot["braking_ticks"] > 0
@@ -374,7 +377,10 @@ def test_emulator_killed_mid_run_trips_the_watchdog_and_keeps_every_row(project_
     assert len(c["time"]) == steps + 1  # every step up to the fault is logged
     last_fresh = int(np.nonzero(c["plant.link_status"] == 0)[0][-1])
     assert np.all(c["plant.link_status"][last_fresh + 1:] == 1)  # held and flagged until the trip
-    assert json.loads((tmp_path / "out" / "run.json").read_text())["status"].startswith("failed")
+    doc = json.loads((tmp_path / "out" / "run.json").read_text())
+    assert doc["status"].startswith("failed")
+    # the counters of the step that tripped (read after it failed): its own stale step included
+    assert doc["link"]["stale_samples"] == c["plant.stale_samples"][-1] + 1 and doc["link"]["protocol"] == 2
 
 
 # --- real-time pacing (the master's Pacer, on a fake clock) -----------------------------------------

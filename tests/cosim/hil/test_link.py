@@ -238,6 +238,10 @@ def test_forged_replayed_malformed_duplicate_and_late_datagrams_are_dropped_and_
                       "v1_datagram": 3, "duplicate": 1, "replayed": 1, "late": 1}
     assert link.auth_dropped == 1 + 3 + 1 + 3  # unknown session, three bad tags, the replay, three untagged v1
     assert link.dropped == 13 and link.stale_samples == 2
+    published = link.link_counters()  # the adapter's link_counters output
+    assert published["dropped"] == counts and published["auth_dropped"] == link.auth_dropped
+    assert published["late_samples"] == 2  # the duplicate and the late state; the replay counts as auth
+    assert (published["protocol"], published["tick_ms"], published["stale_samples"]) == (2, 10.0, 2)
     link.close()
     rogue.close()
     robot.sock.close()
