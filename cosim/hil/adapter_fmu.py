@@ -8,6 +8,12 @@ point 0, ``plan_*_j`` as points 1..9, ``brake_decel``, ``cmd_step``; -1 means ro
 publishes the newest good state with its echo ``applied_step``/``applied_point``. A stale step
 keeps the held state's echo: the controller sees the robot's answer did not advance.
 
+Protocol (parameter ``protocol``: 0 auto, 2, 3): with v3, ``theta_*`` are the measured positions
+corrected for the driver's sampling lag, and a link that gets no new state for ``resume_after``
+(or hears that the driver restarted) resumes in a new session: meanwhile ``link_status`` is 4 and
+``state_valid`` false (the last good state held); it trips only after ``reconnect_timeout`` of
+reconnecting. ``link_counters`` (JSON) carries every link counter, every step.
+
 After initialization the outputs are the robot's first state (its answer to HELLO), with
 ``state_valid`` true: they depend on the parameters and on no input (docs/plant-interface.md,
 "Initialization").
@@ -54,7 +60,7 @@ class HilAdapter(Fmi2Slave):
 
     author = "tendon-mpc-cosim"
     description = ("Hardware-in-the-loop adapter for the Micro-IGES: the plant FMU's interface, served by a "
-                   "robot driver over authenticated UDP (docs/hil-protocol.md, version 2). Fixed 10 ms step; "
+                   "robot driver over authenticated UDP (docs/hil-protocol.md, versions 2 and 3). Fixed 10 ms step; "
                    "needs real-time pacing.")
 
     def __init__(self, **kwargs) -> None:
@@ -140,10 +146,10 @@ class HilAdapter(Fmi2Slave):
         link.exchange(step, current_time, points, brake, hold=not (valid and finite))
         self._publish()
         if link.status == LinkStatus.TRIPPED:
-            self.log(f"robot link watchdog tripped at t = {current_time!r} s: no new state from "
-                     f"{link.config.host}:{link.config.port} for more than {link.config.watchdog_timeout_s:g} s "
-                     f"({link.stale_samples} stale steps so far; dropped: {link.drop_summary() or 'none'}). "
-                     f"The robot holds on its own command watchdog; the run stops here.", Fmi2Status.error)
+            self.log(f"robot link watchdog tripped at t = {current_time!r} s: {link.config.host}:{link.config.port}: "
+                     f"{link.trip_reason} ({link.stale_samples} stale steps so far; dropped: "
+                     f"{link.drop_summary() or 'none'}). The robot follows its last plan and brakes to rest on "
+                     f"its own; the run stops here.", Fmi2Status.error)
             return False
         return True
 
@@ -177,7 +183,7 @@ class HilAdapter(Fmi2Slave):
         values.update(zip(plant_spec.REAL_OUTPUT_NAMES, vector))
         values[plant_spec.APPLIED_STEP_NAME] = state.applied_step
         values[plant_spec.APPLIED_POINT_NAME] = state.applied_point
-        values["state_valid"] = True
+        values["state_valid"] = sample.status != LinkStatus.RECONNECTING  # v3 resume: the held state is not new
         values["rejected_commands"] = state.rejected + self._rejected_here
         values["clamped_commands"] = state.clamped
         values["link_status"] = int(sample.status)

@@ -1,28 +1,48 @@
-"""The HIL adapter's UDP client: one authenticated session with a robot driver (pure sockets).
+"""The HIL adapter's UDP client: an authenticated session with a robot driver, protocol v2 or v3 (pure sockets).
 
-:class:`HilLink` opens a session (HELLO with the adapter's nonce, answered by the robot's WELCOME
-with its nonce, then its first STATE), then once per communication step sends a COMMAND (the
+:class:`HilLink` opens a session, then once per communication step sends a COMMAND (the
 controller's streamed plan) and takes the newest valid STATE (:meth:`HilLink.exchange`). The
 robot ticks on its own clock, so a step never waits for the answer to the command it has just
 sent: it takes what has arrived, and waits at most ``reply_timeout_s`` for a state newer than the
 last one used. What the robot applied is in the state's echo (applied_step, applied_point).
 
-Per received datagram, in this order (``docs/hil-protocol.md``): size, magic, version (a
-version-1 peer is logged once), kind, size of that kind, a key for its session, the tag, finite
-numbers, then (without a key only) the robot's address, and the sequence number. Anything else
-is dropped and counted by :class:`~cosim.hil.protocol.DropReason`; the ones that could not be
-authenticated as new count as ``auth_dropped``. Nothing a peer sends can raise here.
+Opening (``docs/hil-protocol.md``): HELLO with the adapter's nonce, resent every 0.1 s, answered
+by the driver's WELCOME with its nonce (both derive the session key). Protocol ``0`` (auto)
+sends a v3 and a v2 HELLO at every round, each with its own session id and nonce; the first
+valid WELCOME decides the version and the other handshake is abandoned. v2: the driver then
+sends its first STATE. v3: the WELCOME also carries the driver's tick (1..10 ms, anything else
+is refused here), a refusal (flag REFUSED, a reason) and its boot id; the adapter sends the first
+COMMAND of the session at once (a HOLD at initialisation), which makes the session current on
+the driver, and the driver's answer is the first STATE. A v3 STATE's measured position is
+corrected to the time of the plan point it echoes: theta - theta_dot * sample_lag.
+
+Per received datagram, in this order: size, magic, version (a version-1 peer is logged once;
+after negotiation only the negotiated version), kind (one this side never receives:
+``wrong_direction``), size of that kind, a key for its session, the tag, finite numbers, then
+(without a key only) the robot's address, and the sequence number. Anything else is dropped and
+counted by :class:`~cosim.hil.protocol.DropReason`; the ones that could not be authenticated as
+new count as ``auth_dropped``. Nothing a peer sends can raise here.
 
 A step without a new state is *stale*: the last good state is returned unchanged (zero-order
 hold, its echo included: the controller sees the robot's answer did not advance) and counted.
-A link without a new state for ``watchdog_timeout_s`` *trips*: the status latches at
-:attr:`LinkStatus.TRIPPED`, a BYE is sent (best effort) and every later exchange reports the
-trip; the adapter FMU then fails the step and the master stops the run.
+v3 *resume*: no new state for ``resume_after_s``, or an authentic RESTART naming the current
+session (a driver that restarted and does not know it), starts a new session: a HELLO with flag
+RESUME every 20 ms (a new session id and nonce each round) while the controller's COMMANDs go
+on in the old session (a driver that was only slow goes on following them; any new STATE of the
+old session ends the resume). Meanwhile the status is :attr:`LinkStatus.RECONNECTING`. On the
+new session's WELCOME its first COMMAND is the newest plan, and its STATEs are used from then on.
+A RESTART from the same driver process (its boot id unchanged) means another session took the
+robot over: no resume then, the watchdog decides.
+A link *trips* without a new state for ``watchdog_timeout_s`` (v3 while resuming: after
+``reconnect_timeout_s`` of reconnecting): the status latches at :attr:`LinkStatus.TRIPPED`, a BYE
+is sent (best effort) and every later exchange reports the trip; the adapter FMU then fails the
+step and the master stops the run.
 """
 
 from __future__ import annotations
 
 import collections
+import dataclasses
 import logging
 import math
 import os
@@ -33,16 +53,29 @@ from typing import Callable, Sequence
 
 from cosim.hil import keys
 from cosim.hil.errors import HilConfigError, LinkError
-from cosim.hil.link_records import LinkConfig, LinkConfigError, LinkSample, LinkStatus
-from cosim.hil.protocol import (AUTH_REASONS, HELLO_KEYED, MAX_SIZE, Bye, Command, DropReason, Flag, Header, Hello,
-                                Kind, Point, ProtocolError, State, Welcome, decode, encode)
+from cosim.hil.link_records import (PROTOCOL_AUTO, LinkConfig, LinkConfigError, LinkSample,  # noqa: F401
+                                    LinkStatus)
+from cosim.hil.protocol import (AUTH_REASONS, HELLO_KEYED, MAX_SIZE, VERSION, VERSION_3, Bye, Command, DropReason,
+                                Flag, Header, Hello, Kind, Point, ProtocolError, RefuseReason, Restart, State,
+                                Welcome, decode, encode)
 
 log = logging.getLogger(__name__)
 
 _RECV_BYTES = MAX_SIZE + 1024  # larger than any valid datagram, so an oversize one is read whole and refused
 _HELLO_RESEND_S = 0.1
+_RESUME_HELLO_S = 0.02
+#: The driver ticks (WELCOME tick_ns) a v3 session accepts: 1 ms to 10 ms.
+TICK_NS_RANGE = (1_000_000, 10_000_000)
+#: Abandoned handshakes and former sessions remembered, so their late datagrams count as stray, not as attacks.
+_FORMER_KEPT = 16
+#: What the adapter sends as brake_decel in a HOLD it makes up itself (points are ignored under HOLD).
+_HOLD_BRAKE_DECEL = 10.0
+_ACCEPTED = (Kind.STATE, Kind.WELCOME, Kind.RESTART)
+_REFUSALS = {int(RefuseReason.STEP_S): "step_s: the driver serves only a 0.01 s plan step",
+             int(RefuseReason.BUSY): "busy: the driver cannot serve now",
+             int(RefuseReason.FAULT): "fault: the robot is in a fault"}
 
-__all__ = ["HilLink", "LinkConfig", "LinkConfigError", "LinkError", "LinkSample", "LinkStatus"]
+__all__ = ["TICK_NS_RANGE", "HilLink", "LinkConfig", "LinkConfigError", "LinkError", "LinkSample", "LinkStatus"]
 
 
 def _new_session_id() -> int:
@@ -52,15 +85,39 @@ def _new_session_id() -> int:
             return value
 
 
+def refusal_text(reason: int) -> str:
+    """What a v3 WELCOME's ``refuse_reason`` means, for a message."""
+    return f"reason {reason} ({_REFUSALS.get(reason, 'not a reason this adapter knows')})"
+
+
+@dataclasses.dataclass(eq=False)
+class _Session:
+    """One session of the link, or a handshake for one: its version, id, nonce and (after its
+    WELCOME) key; the seq it sent last, the newest seq used from the driver; v3: the driver's
+    boot id and tick."""
+
+    version: int
+    session: int
+    nonce: bytes
+    hello_key: bytes
+    resume: bool = False
+    key: bytes | None = None
+    seq: int = 0
+    newest_seq: int = 0
+    boot_id: bytes | None = None
+    tick_ns: int = 0
+
+
 class HilLink:
-    """One UDP session with a robot driver; see the module docstring.
+    """Sessions with one robot driver; see the module docstring.
 
     Args:
         config: the link settings.
-        session: the session id (nonzero u32); default a random one.
+        session: the id of the first session (nonzero u32; with protocol 0 the v3 handshake's,
+            the v2 one gets a random id); default a random one.
         clock_ns: monotonic clock in ns (stamps and timeouts; waits use the real one).
         report: ``report(level, message)`` for the link's one-off notices (no key on loopback, a
-            version-1 peer); default this module's logger. The adapter FMU passes its FMI log.
+            version-1 peer, a resume); default this module's logger. The adapter FMU passes its FMI log.
     """
 
     def __init__(self, config: LinkConfig, *, session: int | None = None,
@@ -75,37 +132,53 @@ class HilLink:
         self._sock: socket.socket | None = None
         self._peer: tuple[str, int] | None = None
         self._psk = keys.NO_KEY
-        self._hello_key = b""
-        self._session_key: bytes | None = None
-        self._nonce = b""
-        self._seq = 0
-        self._newest_seq = 0
+        self._hello: Hello | None = None
+        self._versions: tuple[int, ...] = (VERSION_3, VERSION) if config.protocol == PROTOCOL_AUTO \
+            else (config.protocol,)
+        self._current: _Session | None = None         # the session whose STATEs are used
+        self._pending: list[_Session] = []            # handshakes waiting for their WELCOME
+        self._known: collections.OrderedDict[int, _Session] = collections.OrderedDict()  # by session id
+        self._last_command: tuple[Command, Flag] | None = None
         self._state: State | None = None
         self._flags = Flag.NONE
         self._last_fresh_ns = 0
         self._rtt_ms = math.nan
         self._v1_logged: set[tuple] = set()
+        self._reconnecting_since_ns: int | None = None
+        self._next_resume_hello_ns = 0
+        self._displaced = False
+        self._resume_unconfirmed = False
         self.status = LinkStatus.CLOSED
         self.stale_samples = 0
         #: STATE datagrams dropped as duplicate or late, or superseded by a newer one in a step.
         self.late_samples = 0
-        #: The protocol version spoken (2 until v3 is negotiated) and the driver's tick, ms.
-        self.protocol = 2
+        #: The protocol version spoken (set by the first WELCOME) and the driver's tick, ms (v2: 10).
+        self.protocol = VERSION_3 if config.protocol == VERSION_3 else VERSION
         self.tick_ms = 10.0
+        #: v3: the driver restarts seen (a new boot id in a WELCOME), sessions resumed, steps spent reconnecting.
+        self.restarts = 0
+        self.resumed = 0
+        self.reconnecting_steps = 0
+        #: Why the newest handshake was refused (a REFUSED WELCOME, a tick out of range); None if none was.
+        self.refusal: str | None = None
+        #: Why the link tripped (for the adapter's message); empty until it does.
+        self.trip_reason = ""
         #: Datagrams dropped, by DropReason value, plus ``superseded`` (good states a newer one
-        #: replaced within one step), ``sent``, ``received``, ``accepted``, ``send_errors``,
-        #: ``recv_errors``.
+        #: replaced within one step), ``refused`` (WELCOMEs refused), ``restart_notices``, ``sent``,
+        #: ``received``, ``accepted``, ``send_errors``, ``recv_errors``.
         self.counters: collections.Counter[str] = collections.Counter()
 
     # --- lifecycle -----------------------------------------------------------------------------
 
     def open(self, hello: Hello) -> State:
-        """Open the session: send HELLO (every 0.1 s, with this session's nonce in place of
-        ``hello.nonce``) until the robot's WELCOME and then a STATE of this session arrive.
+        """Open the session: send HELLO (every 0.1 s, with the link's own nonce in place of
+        ``hello.nonce``; with protocol 0 a v3 and a v2 one) until the robot's WELCOME and then a
+        STATE of this session arrive (v3: the first COMMAND, a HOLD, is sent on the WELCOME).
 
         Returns the robot's first state. Raises :class:`LinkConfigError` when there is no key and
         the robot is not on loopback, :class:`LinkError` when the host cannot be resolved, the
-        socket cannot be opened, or no valid STATE arrives within connect_timeout_s.
+        socket cannot be opened, the driver refuses the session (the message names why), or no
+        valid STATE arrives within connect_timeout_s.
         """
         cfg = self.config
         try:
@@ -123,9 +196,9 @@ class HilLink:
         if cfg.psk is None:
             self._report(logging.WARNING, f"HIL link to {self._peer[0]}:{self._peer[1]} has no key file: "
                                           f"unauthenticated, allowed because both ends are loopback")
-        self._hello_key = keys.hello_key(self._psk)
-        self._nonce = keys.new_nonce()
-        hello = Hello(**{**hello.__dict__, "nonce": self._nonce})
+        self._hello = hello
+        for i, version in enumerate(self._versions):
+            self._handshake(version, session=self.session if i == 0 else None)
         try:
             sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             sock.bind((local, 0))
@@ -135,12 +208,19 @@ class HilLink:
         self._sock = sock
         deadline = self._clock() + int(cfg.connect_timeout_s * 1e9)
         while True:
-            self._send(Kind.HELLO, hello, key=self._hello_key)
+            if self._current is None:
+                for handshake in self._pending:
+                    self._send_hello(handshake)
+            elif self._current.version == VERSION_3:  # WELCOME came, its first COMMAND (or the STATE) was lost
+                self._send_first_command(self._current)
             resend = min(deadline, self._clock() + int(_HELLO_RESEND_S * 1e9))
             if self._collect(resend):
                 self.status = LinkStatus.FRESH
                 assert self._state is not None
                 return self._state
+            if self.refusal is not None and self._current is None:
+                self.close()
+                raise LinkError(f"the robot at {self._peer[0]}:{self._peer[1]} refused the session: {self.refusal}")
             if self._clock() >= deadline:
                 self.close()
                 hint = (" The robot drops a HELLO it cannot authenticate without answering: both sides need "
@@ -154,8 +234,8 @@ class HilLink:
         """Send BYE (best effort) and close the socket; idempotent."""
         if self._sock is None:
             return
-        if self._state is not None and self._session_key is not None:
-            self._send(Kind.BYE, Bye())
+        if self._state is not None and self._current is not None and self._current.key is not None:
+            self._send(self._current, Kind.BYE, Bye())
         self._sock.close()
         self._sock = None
         if self.status != LinkStatus.TRIPPED:
@@ -164,6 +244,15 @@ class HilLink:
     @property
     def local_address(self) -> tuple[str, int] | None:
         return self._sock.getsockname()[:2] if self._sock is not None else None
+
+    @property
+    def current_session(self) -> int | None:
+        """The id of the session whose states are used (None before the first WELCOME)."""
+        return self._current.session if self._current is not None else None
+
+    @property
+    def reconnecting(self) -> bool:
+        return self._reconnecting_since_ns is not None
 
     # --- one step ------------------------------------------------------------------------------
 
@@ -184,7 +273,7 @@ class HilLink:
             LinkError: the session is not open.
             ValueError: a point of the wrong length, a non-finite value, too many points.
         """
-        if self._sock is None or self._state is None:
+        if self._sock is None or self._state is None or self._current is None:
             raise LinkError("exchange before open (or after close)")
         if self.status == LinkStatus.TRIPPED:
             return self.sample()
@@ -195,17 +284,35 @@ class HilLink:
         else:
             command = Command(cmd_step=cmd_step, t_s=t_s, brake_decel=brake_decel,
                               points=tuple(Point(theta_rad=tuple(th), theta_dot_rad_s=tuple(v)) for th, v in points))
-        self._send(Kind.COMMAND, command, flags=Flag.HOLD if hold else Flag.NONE)
+        flags = Flag.HOLD if hold else Flag.NONE
+        self._last_command = (command, flags)
+        self._send(self._current, Kind.COMMAND, command, flags=flags)  # while resuming: the old session's
+        if self.reconnecting:
+            self._resume_round()
         if self._collect(self._clock() + int(self.config.reply_timeout_s * 1e9)):
+            self._reconnecting_since_ns = None  # a new state (of the old session or the resumed one)
             self.status = LinkStatus.FRESH
             return self.sample()
         self.stale_samples += 1
+        now = self._clock()
+        since_fresh_s = (now - self._last_fresh_ns) / 1e9
+        if not self.reconnecting and self._may_resume() and since_fresh_s > self.config.resume_after_s:
+            self._start_resume(f"no new state for {since_fresh_s:.3f} s")
+        if self.reconnecting:
+            assert self._reconnecting_since_ns is not None
+            reconnecting_s = (now - self._reconnecting_since_ns) / 1e9
+            if reconnecting_s > self.config.reconnect_timeout_s:
+                refused = f"; the newest attempt was refused: {self.refusal}" if self.refusal else ""
+                return self._trip(f"reconnecting for {reconnecting_s:.3f} s (reconnect_timeout "
+                                  f"{self.config.reconnect_timeout_s:g} s) without a new session{refused}")
+            self.status = LinkStatus.RECONNECTING
+            self.reconnecting_steps += 1
+            return self.sample()
+        if since_fresh_s > self.config.watchdog_timeout_s:
+            taken = "; another session took the robot over" if self._displaced else ""
+            return self._trip(f"no new state for {since_fresh_s:.3f} s (watchdog_timeout "
+                              f"{self.config.watchdog_timeout_s:g} s){taken}")
         self.status = LinkStatus.STALE
-        if self._clock() - self._last_fresh_ns > self.config.watchdog_timeout_s * 1e9:
-            self.status = LinkStatus.TRIPPED
-            log.error("HIL link to %s:%d tripped: no new state for %.3f s", *self._peer,
-                      (self._clock() - self._last_fresh_ns) / 1e9)
-            self._send(Kind.BYE, Bye())
         return self.sample()
 
     def sample(self) -> LinkSample:
@@ -227,11 +334,14 @@ class HilLink:
         only), stale and late samples, the driver's own counts from its newest STATE (0 with v2),
         restarts, resumes and steps spent reconnecting."""
         reasons = {r.value for r in DropReason}
+        state = self._state
         return {"protocol": self.protocol, "tick_ms": self.tick_ms, "auth_dropped": self.auth_dropped,
                 "dropped": {k: v for k, v in sorted(self.counters.items()) if k in reasons and v},
                 "stale_samples": self.stale_samples, "late_samples": self.late_samples,
-                "missed_commands": 0, "interp_clamps": 0, "missed_ticks": 0,
-                "restarts": 0, "resumed": 0, "reconnecting_steps": 0}
+                "missed_commands": state.missed_commands if state is not None else 0,
+                "interp_clamps": state.interp_clamps if state is not None else 0,
+                "missed_ticks": state.missed_ticks if state is not None else 0,
+                "restarts": self.restarts, "resumed": self.resumed, "reconnecting_steps": self.reconnecting_steps}
 
     @property
     def dropped(self) -> int:
@@ -240,18 +350,108 @@ class HilLink:
 
     @property
     def auth_dropped(self) -> int:
-        """Datagrams dropped because they could not be authenticated as new (forged, replayed, other key)."""
+        """Datagrams dropped because they could not be authenticated as new (forged, replayed, other
+        key, a kind sent the wrong way)."""
         return sum(self.counters[r.value] for r in AUTH_REASONS)
+
+    # --- sessions ------------------------------------------------------------------------------
+
+    def _handshake(self, version: int, *, session: int | None = None, resume: bool = False) -> _Session:
+        """A new handshake (session id, fresh nonce) of ``version``, pending until its WELCOME."""
+        handshake = _Session(version=version, session=_new_session_id() if session is None else session,
+                             nonce=keys.new_nonce(), hello_key=keys.hello_key(self._psk, version), resume=resume)
+        while handshake.session in self._known:  # a random id already ours: draw again
+            handshake.session = _new_session_id()
+        self._remember(handshake)
+        self._pending.append(handshake)
+        return handshake
+
+    def _remember(self, session: _Session) -> None:
+        """Keep ``session`` by id; forget the oldest that is neither current nor pending beyond _FORMER_KEPT."""
+        self._known[session.session] = session
+        for sid, known in list(self._known.items()):
+            if len(self._known) <= _FORMER_KEPT:
+                break
+            if known is not session and known is not self._current and known not in self._pending:
+                del self._known[sid]
+
+    def _send_hello(self, handshake: _Session) -> None:
+        assert self._hello is not None
+        hello = dataclasses.replace(self._hello, nonce=handshake.nonce)
+        self._send(handshake, Kind.HELLO, hello, flags=Flag.RESUME if handshake.resume else Flag.NONE)
+
+    def _send_first_command(self, session: _Session) -> None:
+        """The COMMAND that makes a v3 session current on the driver: the newest plan, or a HOLD
+        (cmd_step 0, a zeros point: points are ignored under HOLD) when there is none yet."""
+        if self._last_command is not None:
+            command, flags = self._last_command
+        else:
+            zeros = (0.0,) * 5
+            command = Command(cmd_step=0, t_s=0.0, brake_decel=_HOLD_BRAKE_DECEL,
+                              points=(Point(theta_rad=zeros, theta_dot_rad_s=zeros),))
+            flags = Flag.HOLD
+        self._send(session, Kind.COMMAND, command, flags=flags)
+
+    def _may_resume(self) -> bool:
+        """v3 resumes (v2 does not: a v2 simulator would restart its plant on a new HELLO)."""
+        return self._current is not None and self._current.version == VERSION_3 and not self._displaced
+
+    def _start_resume(self, why: str) -> None:
+        self._reconnecting_since_ns = self._clock()
+        self._next_resume_hello_ns = self._reconnecting_since_ns
+        self.refusal = None
+        self.status = LinkStatus.RECONNECTING
+        log.warning("HIL link to %s:%d: resuming the session (%s)", *self._peer, why)
+        self._resume_round()
+
+    def _resume_round(self) -> None:
+        """While reconnecting: a new handshake with RESUME every 20 ms (the previous one abandoned)."""
+        now = self._clock()
+        if now < self._next_resume_hello_ns:
+            return
+        self._next_resume_hello_ns = now + int(_RESUME_HELLO_S * 1e9)
+        self._pending.clear()  # an earlier round's late WELCOME is stray from now on
+        self._send_hello(self._handshake(VERSION_3, resume=True))
+
+    def _switch_to(self, session: _Session, welcome: Welcome) -> None:
+        """The WELCOME of a pending handshake came: it becomes the current session."""
+        previous = self._current
+        self._pending.clear()
+        self._current = session
+        self._versions = (session.version,)  # a datagram of the other version is bad_version from now on
+        self.protocol = session.version
+        if session.version != VERSION_3:
+            return
+        self.tick_ms = welcome.tick_ns / 1e6
+        session.boot_id = welcome.boot_id
+        if previous is not None:
+            if previous.boot_id is not None and welcome.boot_id != previous.boot_id:
+                self.restarts += 1
+            self._resume_unconfirmed = True  # counted as resumed at the new session's first state
+            # the resume goes on until the new session's first STATE: the next round not before resume_after
+            self._next_resume_hello_ns = self._clock() + int(self.config.resume_after_s * 1e9)
+            log.warning("HIL link to %s:%d: session resumed as %08x (driver %s)", *self._peer, session.session,
+                        "restarted" if welcome.boot_id != previous.boot_id else "the same process")
+        self._send_first_command(session)
+
+    def _trip(self, reason: str) -> LinkSample:
+        self.status = LinkStatus.TRIPPED
+        self._reconnecting_since_ns = None
+        self.trip_reason = reason
+        log.error("HIL link to %s:%d tripped: %s", *self._peer, reason)
+        if self._current is not None and self._current.key is not None:
+            self._send(self._current, Kind.BYE, Bye())
+        return self.sample()
 
     # --- internals -----------------------------------------------------------------------------
 
-    def _send(self, kind: Kind, payload, flags: Flag = Flag.NONE, key: bytes | None = None) -> None:
+    def _send(self, session: _Session, kind: Kind, payload, flags: Flag = Flag.NONE) -> None:
         assert self._sock is not None and self._peer is not None
-        self._seq += 1
-        key = key if key is not None else self._session_key
+        session.seq += 1
+        key = session.hello_key if kind in HELLO_KEYED else session.key
         assert key is not None
-        data = encode(Header(kind=kind, session=self.session, seq=self._seq, stamp_ns=self._clock(), flags=flags),
-                      payload, key)
+        data = encode(Header(kind=kind, session=session.session, seq=session.seq, stamp_ns=self._clock(), flags=flags,
+                             version=session.version), payload, key)
         try:
             self._sock.sendto(data, self._peer)
             self.counters["sent"] += 1
@@ -287,56 +487,105 @@ class HilLink:
                 found = True
 
     def _key_for(self, header: Header) -> bytes | None:
-        if header.session != self.session:
+        if header.kind == Kind.RESTART:  # names a session the driver does not know: checked after the tag
+            return keys.hello_key(self._psk, VERSION_3)
+        session = self._known.get(header.session)
+        if session is None or session.version != header.version:
             return None
-        return self._hello_key if header.kind in HELLO_KEYED else self._session_key
+        return session.hello_key if header.kind in HELLO_KEYED else session.key
 
     def _accept(self, data: bytes, address: tuple) -> bool:
         try:
-            message = decode(data, self._key_for, accept=(Kind.STATE, Kind.WELCOME))
+            message = decode(data, self._key_for, accept=_ACCEPTED, versions=self._versions)
         except ProtocolError as exc:
             reason = exc.reason
-            if (reason == DropReason.UNKNOWN_SESSION and self._session_key is None and exc.header is not None
-                    and exc.header.session == self.session):
-                reason = DropReason.BEFORE_WELCOME  # our session, its key not known yet: not an attack
+            if reason == DropReason.UNKNOWN_SESSION and exc.header is not None:
+                known = self._known.get(exc.header.session)
+                if known is not None and known.key is None and known.version == exc.header.version:
+                    reason = DropReason.BEFORE_WELCOME  # our session, its key not known yet: not an attack
             self.counters[reason.value] += 1
             if exc.reason == DropReason.VERSION_1 and address not in self._v1_logged:
                 self._v1_logged.add(address)
                 self._report(logging.ERROR, f"peer at {address[0]}:{address[1]} speaks HIL protocol v1; this side "
-                                            f"speaks v2 (authenticated plan streaming): update the robot driver")
+                                            f"speaks v{max(self._versions)} (authenticated plan streaming): update "
+                                            f"the robot driver")
             return False
         header = message.header
         keyed = self._psk != keys.NO_KEY
         if not keyed and address != self._peer:  # without a key the address is all there is
             self.counters[DropReason.FOREIGN_ADDRESS.value] += 1
             return False
-        if header.seq <= self._newest_seq:
+        if header.kind == Kind.RESTART:
+            self._on_restart(header, message.payload)  # type: ignore[arg-type]
+            return False
+        session = self._known[header.session]
+        if header.seq <= session.newest_seq:
             if address != self._peer:
                 reason = DropReason.REPLAYED  # authentic bytes sent again by someone else
             else:
-                reason = DropReason.DUPLICATE if header.seq == self._newest_seq else DropReason.LATE
+                reason = DropReason.DUPLICATE if header.seq == session.newest_seq else DropReason.LATE
                 if header.kind == Kind.STATE:
                     self.late_samples += 1
             self.counters[reason.value] += 1
             return False
         if header.kind == Kind.WELCOME:
-            welcome: Welcome = message.payload  # type: ignore[assignment]
-            if welcome.nonce_a != self._nonce:  # a WELCOME to another HELLO of this session id: replayed
-                self.counters[DropReason.REPLAYED.value] += 1
-                return False
-            if self._session_key is not None:
-                self.counters[DropReason.STRAY.value] += 1  # the answer to a resent HELLO; the key is set
-                self._newest_seq = header.seq
-                return False
-            self._session_key = keys.session_key(self._psk, self.session, self._nonce, welcome.nonce_r)
-            self._newest_seq = header.seq
-            return False  # the session is open once its first STATE arrives
+            self._on_welcome(session, header, message.payload)  # type: ignore[arg-type]
+            return False
+        session.newest_seq = header.seq
+        if session is not self._current:  # an abandoned handshake's or a former session's state
+            self.counters[DropReason.STRAY.value] += 1
+            return False
         now = self._clock()
         state: State = message.payload  # type: ignore[assignment]
-        self._newest_seq = header.seq
+        if state.sample_lag_ns:  # v3: the measurement at the plan point's time (the echo's)
+            lag_s = state.sample_lag_ns * 1e-9
+            state = dataclasses.replace(state, theta_rad=tuple(th - v * lag_s for th, v in
+                                                               zip(state.theta_rad, state.theta_dot_rad_s)))
         self._state, self._flags = state, header.flags
         self._last_fresh_ns = now
+        if self._resume_unconfirmed:
+            self._resume_unconfirmed = False
+            self.resumed += 1
         if state.cmd_seq:
             self._rtt_ms = (now - state.cmd_stamp_ns) / 1e6
         self.counters["accepted"] += 1
         return True
+
+    def _on_welcome(self, session: _Session, header: Header, welcome: Welcome) -> None:
+        if welcome.nonce_a != session.nonce:  # a WELCOME to another HELLO of this session id: replayed
+            self.counters[DropReason.REPLAYED.value] += 1
+            return
+        session.newest_seq = header.seq
+        if session.key is not None or session not in self._pending:
+            self.counters[DropReason.STRAY.value] += 1  # the answer to a resent HELLO, or an abandoned handshake
+            return
+        if session.version == VERSION_3:
+            problem = None
+            if header.flags & Flag.REFUSED:
+                problem = refusal_text(welcome.refuse_reason)
+            elif not TICK_NS_RANGE[0] <= welcome.tick_ns <= TICK_NS_RANGE[1]:
+                problem = (f"its WELCOME gives a driver tick of {welcome.tick_ns} ns ({welcome.tick_ns / 1e6:g} ms); "
+                           f"expected 1 ms to 10 ms ({TICK_NS_RANGE[0]} .. {TICK_NS_RANGE[1]} ns)")
+            if problem is not None:
+                self.counters["refused"] += 1
+                self.refusal = problem
+                self._pending.remove(session)  # while resuming the next round tries again
+                return
+        session.key = keys.session_key(self._psk, session.session, session.nonce, welcome.nonce_r, session.version)
+        self._switch_to(session, welcome)
+
+    def _on_restart(self, header: Header, restart: Restart) -> None:
+        current = self._current
+        if current is None or current.version != VERSION_3 or header.session != current.session:
+            self.counters[DropReason.STRAY.value] += 1  # names no session of ours that is current
+            return
+        self.counters["restart_notices"] += 1
+        if restart.boot_id == current.boot_id:
+            if not self._displaced:  # the same driver process: another session took the robot over
+                self._displaced = True
+                self._report(logging.WARNING, f"robot at {self._peer[0]}:{self._peer[1]} no longer knows session "
+                                              f"{current.session:08x} but did not restart: another session took "
+                                              f"the robot over; not resuming")
+            return
+        if not self.reconnecting and self.status != LinkStatus.TRIPPED and self._state is not None:
+            self._start_resume("the driver restarted (RESTART notice)")

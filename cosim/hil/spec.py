@@ -5,7 +5,7 @@ variability, type and unit (the contract inputs and outputs, the truth outputs, 
 counters, the plant parameters), so a controller cannot tell the adapter from the simulated
 plant; a conformance test compares the two modelDescriptions. Only descriptions change, to say
 where a value comes from on hardware. Then the adapter's own parameters (robot address,
-timeouts, key file) and outputs (link status, stale-sample count, round trip, dropped and
+timeouts, key file, protocol version, resume timing) and outputs (link status, stale-sample count, round trip, dropped and
 unauthenticated datagrams, truth availability, every link counter as JSON).
 
 The plant parameters are sent to the robot in HELLO: a simulator (``python -m cosim emulate``)
@@ -21,6 +21,7 @@ from typing import Mapping
 from plant_models import plant_spec
 from plant_models.contract import PLANT_TRUTH_OUTPUTS
 from plant_models.model_structure import Dependencies
+from plant_models.params import MOTOR_NAMES
 
 #: The String output with the link's counters (JSON); the master copies it into run.json as "link".
 LINK_COUNTERS_NAME = "link_counters"
@@ -30,6 +31,10 @@ DEFAULT_PORT = 47810
 
 
 _TRUTH = {s.name for s in PLANT_TRUTH_OUTPUTS}
+#: The measured motor positions: v3 corrects them for the driver's sampling lag.
+_THETA_OUTPUTS = frozenset(f"theta_{m}" for m in MOTOR_NAMES)
+if not _THETA_OUTPUTS <= set(plant_spec.REAL_OUTPUT_NAMES):
+    raise RuntimeError("the plant's motor position outputs are no longer named theta_<motor>")
 _HARDWARE_NOTES = {
     "rejected_commands": "commands the robot driver rejected (a non-finite entry): it held the last valid "
                          "position with zero velocity feed-forward; as the driver counts them",
@@ -43,6 +48,9 @@ def _describe(spec: plant_spec.VariableSpec) -> str:
         return f"{spec.description}, as the robot reports it; 0 when it does not (truth_available = 0)"
     if spec.name in _HARDWARE_NOTES:
         return _HARDWARE_NOTES[spec.name]
+    if spec.name in _THETA_OUTPUTS:
+        return (f"{spec.description}; as the robot measured it, with protocol v3 corrected to the time of the "
+                f"plan point it echoes: theta - theta_dot * sample_lag (the driver's sampling lag)")
     if spec.causality == "parameter":
         return f"sent to the robot at session start (a simulator applies it, a real robot ignores it): {spec.description}"
     return spec.description
@@ -78,12 +86,20 @@ LINK_PARAMETERS: tuple[plant_spec.VariableSpec, ...] = (
     _parameter("key_file", "String", None, "",
                "pre-shared key file (at least 32 hex digits, mode 0600; 'python -m cosim hil-key F' writes one); "
                "empty: no key, allowed only when the robot is on loopback"),
+    _parameter("protocol", "Integer", None, 0,
+               "HIL protocol version: 0 auto (a v3 and a v2 HELLO at every round, the driver's answer decides), "
+               "2 or 3 that version only"),
+    _parameter("resume_after", "Real", "s", 0.05,
+               "v3: no new state for this long starts a resume (a new session while the old one's commands go on; "
+               "state_valid false meanwhile); at or above watchdog_timeout the watchdog trips first"),
+    _parameter("reconnect_timeout", "Real", "s", 1.0,
+               "v3: reconnecting for this long without success trips the link: the step fails and the run stops"),
 )
 #: The adapter's own outputs.
 LINK_OUTPUTS: tuple[plant_spec.VariableSpec, ...] = (
     _output("link_status", "Integer", None,
             "0 fresh state this step; 1 stale (no new state: the last good one is held); 2 watchdog tripped; "
-            "3 no session"),
+            "3 no session; 4 reconnecting (v3 resume: the last good state is held, state_valid false)"),
     _output("stale_samples", "Integer", None, "steps so far that held the last good state"),
     _output("rtt", "Real", "ms", "round trip of the newest state: from sending the command it echoes to its "
                                  "arrival, including the robot's wait for its tick; 0 before the first"),
@@ -129,4 +145,6 @@ def link_config_values(values: Mapping[str, object]) -> dict[str, object]:
     """The :class:`cosim.hil.link.LinkConfig` keyword arguments for the FMU's parameter values
     (all but the key, which :func:`cosim.hil.keys.load_key` reads from ``key_file``)."""
     return {"host": values["host"], "port": values["port"], "reply_timeout_s": values["reply_timeout"],
-            "watchdog_timeout_s": values["watchdog_timeout"], "connect_timeout_s": values["connect_timeout"]}
+            "watchdog_timeout_s": values["watchdog_timeout"], "connect_timeout_s": values["connect_timeout"],
+            "protocol": values["protocol"], "resume_after_s": values["resume_after"],
+            "reconnect_timeout_s": values["reconnect_timeout"]}

@@ -127,9 +127,17 @@ def test_no_robot_fails_the_handshake_within_the_connect_timeout():
     with pytest.raises(LinkError, match=rf"no STATE from the robot at 127.0.0.1:{port} within 0.3 s"):
         link.open(HELLO)
     assert time.monotonic() - started < 0.6
-    hellos = [P.decode(d, lambda h: keys.hello_key(PSK)) for d in _drain(sock)]
-    assert len(hellos) >= 3 and len({h.payload.nonce for h in hellos}) == 1  # resent every 0.1 s, one nonce
-    assert hellos[0].payload.nonce != bytes(16)  # the link's own fresh nonce, not the placeholder
+    hellos = [P.decode(d, lambda h: keys.hello_key(PSK, h.version), versions=(2, 3)) for d in _drain(sock)]
+    by_version = {v: [h for h in hellos if h.header.version == v] for v in (2, 3)}
+    # protocol 0 (auto): a v3 and a v2 HELLO at every round, each resent every 0.1 s with one nonce and session
+    for version, sent in by_version.items():
+        assert len(sent) >= 3 and len({h.payload.nonce for h in sent}) == 1, version
+        assert len({h.header.session for h in sent}) == 1 and [h.header.seq for h in sent] == list(
+            range(1, len(sent) + 1))  # every datagram a new seq
+        assert sent[0].payload.nonce != bytes(16)  # the link's own fresh nonce, not the placeholder
+    assert by_version[2][0].payload.nonce != by_version[3][0].payload.nonce
+    assert by_version[2][0].header.session != by_version[3][0].header.session
+    assert hellos[0].header.version == 3  # v3 first in each round
     sock.close()
 
 
@@ -169,7 +177,10 @@ class ManualRobot:
 
     def _answer_hello(self) -> None:
         self.sock.settimeout(2.0)
-        self.hello_datagram, self.peer = self.sock.recvfrom(4096)
+        while True:  # a v2 driver: the adapter's v3 HELLO (protocol 0) is dropped, as its version is not 2
+            self.hello_datagram, self.peer = self.sock.recvfrom(4096)
+            if self.hello_datagram[4] == P.VERSION:
+                break
         hello = P.decode(self.hello_datagram, lambda h: keys.hello_key(self.psk))
         self.session = hello.header.session
         nonce_r = bytes(range(50, 66))
