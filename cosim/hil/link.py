@@ -290,8 +290,7 @@ class HilLink:
         if self.reconnecting:
             self._resume_round()
         if self._collect(self._clock() + int(self.config.reply_timeout_s * 1e9)):
-            self._reconnecting_since_ns = None  # a new state (of the old session or the resumed one)
-            self.status = LinkStatus.FRESH
+            self.status = LinkStatus.FRESH  # a resume ended with it (a state of the old session or the new one)
             return self.sample()
         self.stale_samples += 1
         now = self._clock()
@@ -546,6 +545,9 @@ class HilLink:
         if self._resume_unconfirmed:
             self._resume_unconfirmed = False
             self.resumed += 1
+        if self.reconnecting:  # any new state ends a resume: a later WELCOME of its handshake is stray
+            self._reconnecting_since_ns = None
+            self._pending.clear()
         if state.cmd_seq:
             self._rtt_ms = (now - state.cmd_stamp_ns) / 1e6
         self.counters["accepted"] += 1
