@@ -89,7 +89,7 @@ class HilAdapter(Fmi2Slave):
             psk = keys.load_key(key_file) if key_file else None
             config = LinkConfig(**spec.link_config_values(values), step_s=STEP_S, psk=psk)
         except (PlantConfigError, HilConfigError) as err:
-            self._fail_init(f"invalid parameter: {err}")
+            self._fail_init(f"invalid parameter: {spec.in_parameter_names(str(err))}")
         hello = Hello(step_s=STEP_S, noise_seed=int(values["noise_seed"]),
                       tau_noise_scale=values["tau_noise_scale"], friction_scale=values["friction_scale"],
                       backlash_scale=values["backlash_scale"], stiffness_scale=values["stiffness_scale"],

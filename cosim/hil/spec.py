@@ -141,10 +141,22 @@ def start_values() -> dict[str, float | int | bool | str]:
     return plant_spec.start_values(VARIABLES)
 
 
+#: The adapter parameter behind each :class:`cosim.hil.link.LinkConfig` field (the key aside).
+_LINK_FIELDS = {"host": "host", "port": "port", "reply_timeout": "reply_timeout_s",
+                "watchdog_timeout": "watchdog_timeout_s", "connect_timeout": "connect_timeout_s",
+                "protocol": "protocol", "resume_after": "resume_after_s", "reconnect_timeout": "reconnect_timeout_s"}
+
+
 def link_config_values(values: Mapping[str, object]) -> dict[str, object]:
     """The :class:`cosim.hil.link.LinkConfig` keyword arguments for the FMU's parameter values
     (all but the key, which :func:`cosim.hil.keys.load_key` reads from ``key_file``)."""
-    return {"host": values["host"], "port": values["port"], "reply_timeout_s": values["reply_timeout"],
-            "watchdog_timeout_s": values["watchdog_timeout"], "connect_timeout_s": values["connect_timeout"],
-            "protocol": values["protocol"], "resume_after_s": values["resume_after"],
-            "reconnect_timeout_s": values["reconnect_timeout"]}
+    return {field: values[parameter] for parameter, field in _LINK_FIELDS.items()}
+
+
+def in_parameter_names(message: str) -> str:
+    """A :class:`~cosim.hil.link.LinkConfigError` message with the field it starts with
+    (``resume_after_s: ...``) named as the adapter's parameter (``resume_after: ...``)."""
+    for parameter, field in _LINK_FIELDS.items():
+        if message.startswith(f"{field}:"):
+            return parameter + message[len(field):]
+    return message

@@ -88,7 +88,10 @@ def test_the_adapter_declares_every_plant_variable_identically_and_adds_no_input
     extra = {n: v.causality for n, v in adapter.items() if n not in plant}
     assert set(extra.values()) == {"parameter", "output"}
     assert {"host", "port", "reply_timeout", "watchdog_timeout", "connect_timeout", "key_file", "link_status",
-            "stale_samples", "rtt", "dropped_packets", "auth_dropped", "truth_available"} <= set(extra)
+            "stale_samples", "rtt", "dropped_packets", "auth_dropped", "truth_available", "protocol", "resume_after",
+            "reconnect_timeout", "link_counters"} <= set(extra)
+    assert adapter["protocol"].start == "0" and adapter["resume_after"].start == "0.05"
+    assert adapter["reconnect_timeout"].unit == "s" and adapter["link_counters"].type == "String"
     assert adapter["host"].start == "127.0.0.1" and adapter["rtt"].unit == "ms" and adapter["key_file"].start == ""
     assert adapter["key_file"].type == "String" and adapter["auth_dropped"].type == "Integer"
     md = read_model_description(str(project_fmus / "HilAdapter.fmu"))
@@ -241,6 +244,21 @@ def test_a_key_file_open_to_others_fails_the_run_at_initialisation_naming_it(pro
     messages = " ".join(err.value.__cause__.messages)
     assert f"invalid parameter: key file {key_file} has mode 0640" in messages and "chmod 600" in messages
     assert err.value.result.steps == 0
+
+
+@pytest.mark.parametrize("override, needle", [
+    ("plant.protocol=4", "invalid parameter: protocol: expected 0 (auto), 2 or 3, got 4"),
+    ("plant.resume_after=-0.5", "invalid parameter: resume_after: expected a positive number of seconds, got -0.5"),
+    ("plant.reconnect_timeout=0", "invalid parameter: reconnect_timeout: expected a positive number of seconds, "
+                                  "got 0.0"),
+    ("plant.reply_timeout=-1", "invalid parameter: reply_timeout: expected a positive number of seconds, got -1.0"),
+])
+def test_an_invalid_link_parameter_fails_at_initialisation_naming_it(project_fmus, tmp_path, override, needle):
+    system = load_system(SYSTEMS / "test2_hil.toml", fmu_dir=project_fmus, stop_time_s=0.05,
+                         overrides=["plant.port=9", override])
+    with pytest.raises(RunFailed) as err:
+        run_system(system, tmp_path / "out")
+    assert needle in " ".join(err.value.__cause__.messages) and err.value.result.steps == 0
 
 
 def test_no_key_file_for_a_robot_off_loopback_fails_at_initialisation(project_fmus, tmp_path):

@@ -387,6 +387,11 @@ def test_without_a_key_only_loopback_is_allowed_and_a_warning_says_so(caplog):
     ({"port": 5, "watchdog_timeout_s": 0.001}, "watchdog_timeout_s: expected more than reply_timeout_s"),
     ({"port": 5, "connect_timeout_s": math.nan}, "connect_timeout_s"),
     ({"port": 5, "psk": b"short"}, "psk: expected at least 16 bytes"),
+    ({"port": 5, "protocol": 4}, r"protocol: expected 0 \(auto\), 2 or 3, got 4"),
+    ({"port": 5, "protocol": True}, r"protocol: expected 0 \(auto\), 2 or 3, got True"),
+    ({"port": 5, "resume_after_s": 0.0}, "resume_after_s: expected a positive number of seconds, got 0.0"),
+    ({"port": 5, "reconnect_timeout_s": math.inf}, "reconnect_timeout_s: expected a positive number of seconds, "
+                                                   "got inf"),
 ])
 def test_link_config_names_the_bad_field(kwargs, needle):
     with pytest.raises(LinkConfigError, match=needle):
