@@ -16,7 +16,8 @@
  *   --summary-json F  the driver's counters as JSON, written at exit
  * It prints "listening on HOST:PORT" on stdout once bound, runs until SIGTERM or SIGINT and
  * then exits with status 0 (2 for a usage or key-file error, 1 for a socket error).
- * A plant restarts at the HELLO's theta0 (at rest) when a session without RESUME becomes current.
+ * The plant restarts at the HELLO's theta0 (at rest) when a session without RESUME becomes current,
+ * and when the first session of the process does (a restarted process has no plant to keep).
  */
 #define _POSIX_C_SOURCE 200809L
 #include "hil_driver.h"
@@ -221,7 +222,7 @@ int main(int argc, char **argv) {
     unsigned long send_errors = 0;
     uint64_t tick_ns, next_tick;
     plant p;
-    int i;
+    int i, plant_started = 0;
 
     for (i = 1; i < argc; i++) {
         const char *a = argv[i], *v = i + 1 < argc ? argv[i + 1] : NULL;
@@ -330,9 +331,11 @@ int main(int argc, char **argv) {
                 addr.host = from.sin_addr.s_addr;
                 addr.port = from.sin_port;
                 hil_driver_receive(&d, buf, (size_t)n, &addr, now_ns());
-                if (hil_driver_take_session_start(&d, &start) && !start.resume) {
+                if (hil_driver_take_session_start(&d, &start) && (!start.resume || !plant_started)) {
                     hil_measurement m;
-                    /* a new run: the simulated robot starts at the HELLO's posture, at rest */
+                    /* a new run (or the first session of this process, which has no plant to keep):
+                     * the simulated robot starts at the HELLO's posture, at rest */
+                    plant_started = 1;
                     memcpy(p.theta, start.hello.theta0_rad, sizeof p.theta);
                     memset(p.theta_dot, 0, sizeof p.theta_dot);
                     plant_measure(&p, &m);

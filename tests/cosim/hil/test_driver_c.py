@@ -774,3 +774,193 @@ def test_hold_while_moving_comes_to_rest_within_the_acceleration_limit(lib):
     assert _accel_bound(refs, 2e-3) <= 100.0 * (1 + 1e-9)
     assert all(tuple(r.theta_dot_rad_s) == (0.0,) * 5 for r in refs[-10:])
     assert len({tuple(r.theta_rad) for r in refs[-10:]}) == 1
+
+
+# --- hil_robot_sim end to end -----------------------------------------------------------------------
+
+import json  # noqa: E402
+import signal  # noqa: E402
+import subprocess  # noqa: E402
+import time  # noqa: E402
+
+from cosim.hil.link import HilLink, LinkConfig, LinkStatus  # noqa: E402
+
+
+class Sim:
+    """hil_robot_sim as a child process, started on a port and stopped by SIGTERM (or killed)."""
+
+    def __init__(self, path, *args: str) -> None:
+        self.proc = subprocess.Popen([str(path), *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        line = self.proc.stdout.readline()
+        if not line.startswith("listening on "):
+            self.proc.kill()
+            raise AssertionError(f"hil_robot_sim did not start: {line!r} {self.proc.stderr.read()}")
+        self.port = int(line.rsplit(":", 1)[1])
+
+    def stop(self, sig=signal.SIGTERM) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(sig)
+        try:
+            return self.proc.wait(timeout=10)
+        finally:
+            self.proc.stdout.close()
+            self.proc.stderr.close()
+
+
+@pytest.fixture()
+def key_file(tmp_path):
+    return keys.write_key_file(tmp_path / "hil.key")
+
+
+def trajectory(n_steps, amplitude=0.2, hz=1.0):
+    """traj[i]: (theta, theta_dot) at i * 10 ms of a motion from THETA0 at rest, built from steps
+    of constant acceleration (a controller's kind of plan): theta0 + A (1 - cos(w t)) on every motor."""
+    w = 2 * math.pi * hz
+    th, v = list(THETA0), [0.0] * 5
+    out = [(tuple(th), tuple(v))]
+    for i in range(n_steps):
+        a = amplitude * w * w * math.cos(w * (i + 0.5) * T_S)
+        th = [x + u * T_S + 0.5 * a * T_S * T_S for x, u in zip(th, v)]
+        v = [u + a * T_S for u in v]
+        out.append((tuple(th), tuple(v)))
+    return out
+
+
+def plan_at(traj, k):
+    """The plan for step k: the states at the end of steps k .. k+16."""
+    return [traj[min(k + j + 1, len(traj) - 1)] for j in range(17)]
+
+
+def pace(t0, k):
+    delay = t0 + k * T_S - time.monotonic()
+    if delay > 0:
+        time.sleep(delay)
+
+
+def tracking_errors(samples, traj, shift=0):
+    """Per fresh sample that echoes a plan point: |corrected theta - the trajectory at that point| (max over motors)."""
+    out = []
+    for s in samples:
+        st = s.state
+        if s.status != LinkStatus.FRESH or st.applied_step < 0:
+            continue
+        i = st.applied_step + st.applied_point + 1 + shift
+        if 0 <= i < len(traj):
+            out.append(max(abs(a - b) for a, b in zip(st.theta_rad, traj[i][0])))
+    return out
+
+
+def median(xs):
+    xs = sorted(xs)
+    return xs[len(xs) // 2]
+
+
+@pytest.mark.parametrize("tick_ms", [1, 4, 10])
+def test_hil_link_streams_to_hil_robot_sim_follows_brakes_and_resumes_after_a_restart(built, key_file, tick_ms):
+    sim_path = built[1]
+    sim = Sim(sim_path, "--port", "0", "--tick-ms", str(tick_ms), "--key-file", str(key_file), "--lag-ms", "0.5")
+    link = HilLink(LinkConfig(port=sim.port, psk=keys.load_key(key_file), protocol=0, reply_timeout_s=0.004))
+    hello = P.Hello(step_s=T_S, noise_seed=0, tau_noise_scale=1.0, friction_scale=1.0, backlash_scale=1.0,
+                    stiffness_scale=1.0, theta0_rad=THETA0, nonce=bytes(16))
+    restarted = None
+    try:
+        first = link.open(hello)
+        assert first.tick == 0 and first.applied_step == -1
+        assert first.theta_rad == pytest.approx(THETA0, abs=1e-12)  # the plant started at theta0
+        c = link.link_counters()
+        assert (c["protocol"], c["tick_ms"]) == (3, tick_ms)
+        traj = trajectory(400)
+        t0 = time.monotonic()
+        samples = []
+        for k in range(100):  # 1 s streamed on the plan clock
+            pace(t0, k)
+            samples.append(link.exchange(k, k * T_S, plan_at(traj, k), brake_decel=50.0))
+        fresh = [s for s in samples if s.status == LinkStatus.FRESH]
+        assert len(fresh) >= 50
+        errors = tracking_errors(samples[20:], traj)
+        assert len(errors) >= 30
+        # the echo names the plan point the measurement belongs to: one step off fits much worse
+        assert max(errors) < 5e-3
+        assert median(errors) < 0.3 * min(median(tracking_errors(samples[20:], traj, d)) for d in (-1, 1))
+        # sampled at the first tick at or after each boundary: 0 when the tick divides 10 ms (4 ms:
+        # 0 or 2 ms); a tick the loaded machine made the driver skip delays a sample by a tick more
+        lags = [s.state.sample_lag_ns for s in fresh]
+        expected = {0, 2_000_000} if tick_ms == 4 else {0}
+        assert all(lag < STEP_NS for lag in lags)
+        assert sum(lag in expected for lag in lags) >= 0.8 * len(lags)
+
+        # commands lost for 250 ms: the driver follows the plan (17 points), then brakes to rest
+        time.sleep(0.25)
+        k = 100 + 25
+        t0 = time.monotonic() - k * T_S
+        s = link.exchange(k, k * T_S, [traj[125]] * 17, brake_decel=50.0)
+        late = s.state
+        assert late.applied_step == 99 and late.applied_point >= 17
+        assert max(abs(v) for v in late.theta_dot_rad_s) < 1e-6
+        assert late.missed_commands >= 20
+        # a still plan from where the robot is: followed again
+        here = tuple(late.theta_rad)
+        for k in range(126, 150):
+            pace(t0, k)
+            s = link.exchange(k, k * T_S, [(here, (0.0,) * 5)] * 17, brake_decel=50.0)
+        assert s.status == LinkStatus.FRESH and s.state.applied_step >= 140
+        assert s.state.theta_rad == pytest.approx(here, abs=1e-6)
+
+        # the driver process is killed and restarted on the same port: the link resumes
+        sim.stop(signal.SIGKILL)
+        restarted = Sim(sim_path, "--port", str(sim.port), "--tick-ms", str(tick_ms), "--key-file", str(key_file),
+                        "--lag-ms", "0.5")
+        after = []
+        for k in range(150, 300):
+            pace(t0, k)
+            after.append(link.exchange(k, k * T_S, [(here, (0.0,) * 5)] * 17, brake_decel=50.0))
+            assert after[-1].status != LinkStatus.TRIPPED, link.link_counters()
+        c = link.link_counters()
+        assert c["restarts"] == 1 and c["resumed"] == 1
+        assert after[-1].status == LinkStatus.FRESH and after[-1].state.applied_step >= 290
+        # the new process started its plant at theta0 and joined the plan from there
+        assert after[-1].state.theta_rad == pytest.approx(here, abs=1e-6)
+        assert any(s.state.applied_step == -1 for s in after)
+    finally:
+        link.close()
+        for p in (sim, restarted):
+            if p is not None:
+                p.stop()
+
+
+def test_hil_robot_sim_exits_cleanly_on_sigterm_and_writes_its_counters(built, key_file, tmp_path):
+    summary = tmp_path / "summary.json"
+    sim = Sim(built[1], "--port", "0", "--key-file", str(key_file), "--summary-json", str(summary))
+    with socket_to(sim.port) as s:
+        s.send(b"MIHL\x02" + bytes(60))  # a version-2 datagram: dropped, counted
+        time.sleep(0.1)
+    assert sim.stop() == 0
+    counters = json.loads(summary.read_text())
+    assert counters["dropped"] == {"bad_version": 1} and counters["protocol"] == 3 and counters["ticks"] > 0
+
+
+def test_hil_robot_sim_refuses_a_key_file_others_can_read(built, key_file):
+    key_file.chmod(0o644)
+    done = subprocess.run([str(built[1]), "--port", "0", "--key-file", str(key_file)], capture_output=True, text=True,
+                          timeout=10)
+    assert done.returncode == 2
+    assert "0644" in done.stderr and f"chmod 600 {key_file}" in done.stderr
+
+
+def test_hil_robot_sim_without_a_key_listens_on_loopback_only(built):
+    done = subprocess.run([str(built[1]), "--port", "0", "--host", "0.0.0.0"], capture_output=True, text=True,
+                          timeout=10)
+    assert done.returncode == 2 and "hil-key" in done.stderr
+
+
+class socket_to:
+    def __init__(self, port):
+        import socket
+        self.s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.s.connect(("127.0.0.1", port))
+
+    def __enter__(self):
+        return self.s
+
+    def __exit__(self, *exc):
+        self.s.close()
