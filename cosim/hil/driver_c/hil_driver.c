@@ -995,10 +995,12 @@ int hil_driver_reset_motion(hil_driver *d, const hil_measurement *m) {
     if (d == NULL || m == NULL) return HIL_E_ARG;
     if (!measurement_finite(m)) return HIL_E_MEASUREMENT;
     start_from(d, m);
-    if (d->started) { /* a segment starts at once, from the new state */
+    if (d->started) { /* a segment starts at once, from the new state: the plan clock restarts */
         d->origin_ns = d->ref_ns;
         d->seg_index = 0;
         d->last_sampled = -1;
+        /* within a session its STATEs' tick goes on counting from the newest one sent */
+        if (d->current.active && !d->state0_due) d->step_base = -(int64_t)d->last_state_tick - 1;
     }
     return HIL_OK;
 }
@@ -1035,6 +1037,7 @@ static void send_state(hil_driver *d, uint64_t now_ns, const hil_measurement *m,
     s->missed_commands = d->s_missed_commands;
     s->interp_clamps = d->s_interp_clamps;
     s->missed_ticks = d->s_missed_ticks;
+    d->last_state_tick = s->tick;
     if (send_msg(d, &msg, d->current.key, &d->current.peer) > 0) d->counters.states_sent++;
 }
 

@@ -36,6 +36,10 @@
  *         sleep until the next tick;
  *     }
  *
+ * Build: `cc -std=c99 -O2 -c hil_driver.c` (add -lm when linking). ISO mode (or -ffp-contract=off)
+ * keeps the compiler from fusing multiply-adds, so the braking law gives the same bits as the
+ * protocol's reference (cosim.hil.protocol.brake_step), as the tests check.
+ *
  * Units: positions rad, velocities rad/s, accelerations rad/s^2, torques mN*m, times ns on the
  * caller's monotonic clock (any origin; it must never go back).
  * Thread safety: none; call every function of one instance from one thread (or under one lock).
@@ -372,6 +376,7 @@ typedef struct {
     int state0_due;              /* the session became current: its tick-0 STATE is due */
     int64_t step_base;           /* plan-step index of the session's tick 0 */
     int64_t last_sampled;        /* plan-step index of the newest STATE sent */
+    uint32_t last_state_tick;    /* the tick field of the newest STATE sent */
     uint32_t s_missed_commands, s_interp_clamps, s_missed_ticks; /* this session's, for the STATE */
     /* the plan and its echo */
     int has_plan, start_braking;
@@ -426,8 +431,10 @@ int hil_driver_receive(hil_driver *d, const uint8_t *data, size_t len, const hil
  * plan-step boundary at or before now_ns when the session has not had it (sample_lag_ns = now_ns
  * minus that boundary), takes the plan-step decisions that fall in this tick (the newest command
  * received, else the next plan point, else braking, else hold), and writes to *out the servo
- * reference for now_ns + tick_ns. A call later than one tick after the previous one skips the
- * missed ticks (counted): the plan clock follows now_ns. Returns HIL_OK; HIL_E_MEASUREMENT when
+ * reference for now_ns + tick_ns. A call 1.5 ticks or more after the previous one skips the
+ * missed ticks (counted, rounded to whole ticks): the reference and the plan clock follow now_ns,
+ * the plan steps that passed are decided in order, and only the newest boundary gets a STATE.
+ * Returns HIL_OK; HIL_E_MEASUREMENT when
  * *m has a non-finite theta or theta_dot (no STATE is sent; before the first finite measurement
  * *out is left unchanged, later the reference goes on from where it was); HIL_E_ARG for a NULL
  * pointer or a now_ns before the previous tick's. */

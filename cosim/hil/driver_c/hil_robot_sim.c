@@ -1,8 +1,9 @@
 /* hil_robot_sim: a simulated robot behind the C driver library (hil_driver.c), for tests and for
  * the conformance checker: a POSIX UDP socket, the library ticked every --tick-ms on absolute
  * deadlines, and a servo plant in which each motor's measured position follows the servo
- * reference with a first-order lag (time constant --lag-ms) and the measured velocity is its
- * derivative over the tick; torques are 0, no truth (q, tip) is sent.
+ * reference with a first-order lag (time constant --lag-ms; over ticks the loop ran late it
+ * follows the last reference it was given) and the measured velocity is its mean over the time
+ * since the previous tick; torques are 0, no truth (q, tip) is sent.
  *
  * Usage: hil_robot_sim --port P [--host H] [--tick-ms T] [--key-file F] [--brake-decel A]
  *                      [--lag-ms L] [--summary-json F]
@@ -137,13 +138,16 @@ static void plant_measure(const plant *p, hil_measurement *m) {
     memcpy(m->theta_dot_rad_s, p->theta_dot, sizeof p->theta_dot);
 }
 
-/* One tick of tau_s toward the reference for its end: a first-order lag of time constant lag_s. */
-static void plant_step(plant *p, const hil_servo_ref *ref, double tau_s, double lag_s) {
-    double alpha = lag_s > 0 ? 1.0 - exp(-tau_s / lag_s) : 1.0;
+/* The plant over dt_s toward the servo reference it was given last (held when no new one comes,
+ * e.g. over ticks the loop ran late): a first-order lag of time constant lag_s; the velocity is
+ * the mean over dt_s. */
+static void plant_advance(plant *p, const hil_servo_ref *ref, double dt_s, double lag_s) {
+    double alpha = lag_s > 0 ? 1.0 - exp(-dt_s / lag_s) : 1.0;
     int i;
+    if (!(dt_s > 0)) return;
     for (i = 0; i < HIL_N_MOTORS; i++) {
         double next = p->theta[i] + (ref->theta_rad[i] - p->theta[i]) * alpha;
-        p->theta_dot[i] = (next - p->theta[i]) / tau_s;
+        p->theta_dot[i] = (next - p->theta[i]) / dt_s;
         p->theta[i] = next;
     }
 }
@@ -220,7 +224,9 @@ int main(int argc, char **argv) {
     socklen_t sa_len = sizeof sa;
     struct sigaction act;
     unsigned long send_errors = 0;
-    uint64_t tick_ns, next_tick;
+    uint64_t tick_ns, next_tick, plant_ns = 0;
+    hil_servo_ref last_ref;
+    int have_ref = 0;
     plant p;
     int i, plant_started = 0;
 
@@ -308,8 +314,14 @@ int main(int argc, char **argv) {
             hil_servo_ref ref;
             if (now >= next_tick + tick_ns) /* late: skip the deadlines that passed (the library counts them) */
                 next_tick += (now - next_tick) / tick_ns * tick_ns;
+            /* the robot moved toward the last reference since the previous tick (longer if that was late) */
+            if (have_ref) plant_advance(&p, &last_ref, (double)(next_tick - plant_ns) * 1e-9, lag_ms * 1e-3);
+            plant_ns = next_tick;
             plant_measure(&p, &m);
-            if (hil_driver_tick(&d, next_tick, &m, &ref) == HIL_OK) plant_step(&p, &ref, (double)tick_ns * 1e-9, lag_ms * 1e-3);
+            if (hil_driver_tick(&d, next_tick, &m, &ref) == HIL_OK) {
+                last_ref = ref;
+                have_ref = 1;
+            }
             next_tick += tick_ns;
             continue;
         }
@@ -338,6 +350,7 @@ int main(int argc, char **argv) {
                     plant_started = 1;
                     memcpy(p.theta, start.hello.theta0_rad, sizeof p.theta);
                     memset(p.theta_dot, 0, sizeof p.theta_dot);
+                    have_ref = 0; /* the old reference does not apply to the moved plant */
                     plant_measure(&p, &m);
                     hil_driver_reset_motion(&d, &m);
                 }

@@ -872,16 +872,26 @@ def test_hil_link_streams_to_hil_robot_sim_follows_brakes_and_resumes_after_a_re
         traj = trajectory(400)
         t0 = time.monotonic()
         samples = []
-        for k in range(100):  # 1 s streamed on the plan clock
+        k = 0
+        while k < 100:  # 1 s streamed, steps labelled by the wall clock (a late step is skipped)
             pace(t0, k)
+            k = max(k, int((time.monotonic() - t0) / T_S))
             samples.append(link.exchange(k, k * T_S, plan_at(traj, k), brake_decel=50.0))
+            k += 1
         fresh = [s for s in samples if s.status == LinkStatus.FRESH]
         assert len(fresh) >= 50
+        # the echo names the plan point the measurement belongs to: one step off fits much worse
         errors = tracking_errors(samples[20:], traj)
         assert len(errors) >= 30
-        # the echo names the plan point the measurement belongs to: one step off fits much worse
-        assert max(errors) < 5e-3
         assert median(errors) < 0.3 * min(median(tracking_errors(samples[20:], traj, d)) for d in (-1, 1))
+        # and where the driver ran on time (no tick skipped, no clamp, in this plan step and the one
+        # before) the corrected measurement is on the plan point to within the plant's lag
+        calm = [b for a, b in zip(samples[19:], samples[20:])
+                if (a.state.missed_ticks, a.state.interp_clamps) == (b.state.missed_ticks, b.state.interp_clamps)
+                and a.state.tick + 1 == b.state.tick]
+        calm_errors = tracking_errors(calm, traj)
+        assert len(calm_errors) >= 20
+        assert max(calm_errors) < 2e-3
         # sampled at the first tick at or after each boundary: 0 when the tick divides 10 ms (4 ms:
         # 0 or 2 ms); a tick the loaded machine made the driver skip delays a sample by a tick more
         lags = [s.state.sample_lag_ns for s in fresh]
@@ -964,3 +974,17 @@ class socket_to:
 
     def __exit__(self, *exc):
         self.s.close()
+
+
+def test_reset_motion_mid_session_restarts_the_reference_and_the_tick_count_goes_on(lib):
+    d, a = fresh_session(lib)
+    for k in range(5):
+        d.tick(T0 + k * STEP_NS, THETA0)
+    m = __import__("driver_c_binding").Measurement()
+    moved = tuple(x + 0.5 for x in THETA0)
+    m.theta_rad[:] = list(moved)
+    assert lib.hil_driver_reset_motion(d.mem, C.byref(m)) == 0
+    for k in range(5, 8):
+        _, ref = d.tick(T0 + k * STEP_NS, moved)
+    assert tuple(ref.theta_rad) == pytest.approx(moved, abs=1e-12)
+    assert [s.payload.tick for s in states(a, d.take_sent())] == list(range(8))
