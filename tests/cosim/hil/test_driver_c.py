@@ -9,16 +9,22 @@ from __future__ import annotations
 import ctypes as C
 import hashlib
 import hmac
+import json
 import math
 import os
 import random
+import signal
+import socket
 import struct
+import subprocess
+import time
 
 import pytest
 
 from cosim.hil import keys
 from cosim.hil import protocol as P
-from driver_c_binding import Driver, Message, build, compiler, drop_names, load
+from cosim.hil.link import HilLink, LinkConfig, LinkStatus
+from driver_c_binding import Driver, Measurement, Message, build, compiler, drop_names, load
 
 V3 = 3
 STEP_NS = 10_000_000
@@ -366,8 +372,8 @@ def fresh_session(lib, psk=PSK, **kw):
 def test_every_drop_reason_is_counted_by_its_name(lib):
     d, a = fresh_session(lib)
     names = drop_names(lib)
-    assert names == [r.value for r in P.DropReason if r != P.DropReason.BEFORE_WELCOME][:len(names)] or \
-        set(names) <= {r.value for r in P.DropReason}
+    # the protocol's reasons, in its order; before_welcome is the adapter's alone
+    assert names == [r.value for r in P.DropReason if r != P.DropReason.BEFORE_WELCOME]
     good = a.command(1, [((0.0,) * 5, (0.0,) * 5)])
     cases = {
         "truncated": [good[:20], good[:-1], good + b"\0"],
@@ -378,7 +384,6 @@ def test_every_drop_reason_is_counted_by_its_name(lib):
         "wrong_direction": [good[:5] + bytes([k]) + good[6:] for k in (3, 5, 6)],
         "bad_points": [good[:36] + struct.pack("<I", n) + good[40:] for n in (0, 18)],
         "bad_tag": [good[:-1] + bytes([good[-1] ^ 1]), good[:50] + bytes([good[50] ^ 4]) + good[51:]],
-        "non_finite": [a.command(2, [((math.nan,) + (0.0,) * 4, (0.0,) * 5)]) if False else None],
     }
     # non-finite numbers and a brake_decel <= 0, tagged correctly (protocol.encode refuses to make them)
     raw = bytearray(good[:-16])
@@ -405,7 +410,7 @@ def test_every_drop_reason_is_counted_by_its_name(lib):
     stranger.key = bytes(32)
     assert names[d.receive(stranger.command(0, hold_point()), stranger.addr, T0)] == "unknown_session"
     c = d.counters()
-    auth = {"v1_datagram", "wrong_direction", "bad_tag", "replayed", "unknown_session"}
+    auth = {r.value for r in P.AUTH_REASONS}
     assert c["auth_dropped"] == sum(v for k, v in c["dropped"].items() if k in auth)
     assert [lib.hil_drop_reason_is_auth(i) for i in range(len(names))] == [int(n in auth) for n in names]
 
@@ -778,14 +783,6 @@ def test_hold_while_moving_comes_to_rest_within_the_acceleration_limit(lib):
 
 # --- hil_robot_sim end to end -----------------------------------------------------------------------
 
-import json  # noqa: E402
-import signal  # noqa: E402
-import subprocess  # noqa: E402
-import time  # noqa: E402
-
-from cosim.hil.link import HilLink, LinkConfig, LinkStatus  # noqa: E402
-
-
 class Sim:
     """hil_robot_sim as a child process, started on a port and stopped by SIGTERM (or killed)."""
 
@@ -941,8 +938,8 @@ def test_hil_link_streams_to_hil_robot_sim_follows_brakes_and_resumes_after_a_re
 def test_hil_robot_sim_exits_cleanly_on_sigterm_and_writes_its_counters(built, key_file, tmp_path):
     summary = tmp_path / "summary.json"
     sim = Sim(built[1], "--port", "0", "--key-file", str(key_file), "--summary-json", str(summary))
-    with socket_to(sim.port) as s:
-        s.send(b"MIHL\x02" + bytes(60))  # a version-2 datagram: dropped, counted
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.sendto(b"MIHL\x02" + bytes(60), ("127.0.0.1", sim.port))  # a version-2 datagram: dropped, counted
         time.sleep(0.1)
     assert sim.stop() == 0
     counters = json.loads(summary.read_text())
@@ -963,24 +960,11 @@ def test_hil_robot_sim_without_a_key_listens_on_loopback_only(built):
     assert done.returncode == 2 and "hil-key" in done.stderr
 
 
-class socket_to:
-    def __init__(self, port):
-        import socket
-        self.s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.s.connect(("127.0.0.1", port))
-
-    def __enter__(self):
-        return self.s
-
-    def __exit__(self, *exc):
-        self.s.close()
-
-
 def test_reset_motion_mid_session_restarts_the_reference_and_the_tick_count_goes_on(lib):
     d, a = fresh_session(lib)
     for k in range(5):
         d.tick(T0 + k * STEP_NS, THETA0)
-    m = __import__("driver_c_binding").Measurement()
+    m = Measurement()
     moved = tuple(x + 0.5 for x in THETA0)
     m.theta_rad[:] = list(moved)
     assert lib.hil_driver_reset_motion(d.mem, C.byref(m)) == 0
