@@ -524,7 +524,8 @@ int hil_driver_init(hil_driver *d, const hil_driver_config *cfg, char *err, size
         set_err(err, err_len, "brake_decel_rad_s2: expected a finite deceleration > 0 rad/s^2", NULL);
         return HIL_E_ARG;
     }
-    if (cfg->psk_len != 0 && (cfg->psk == NULL || cfg->psk_len < HIL_MIN_PSK_BYTES || cfg->psk_len > HIL_MAX_PSK_BYTES)) {
+    if (cfg->psk_len != 0 &&
+        (cfg->psk == NULL || cfg->psk_len < HIL_MIN_PSK_BYTES || cfg->psk_len > HIL_MAX_PSK_BYTES)) {
         set_err(err, err_len, "psk_len: expected 0 (no key) or 16 .. 64 bytes with a psk, got ",
                 dec_u64(cfg->psk_len, num));
         return HIL_E_ARG;
@@ -1017,7 +1018,8 @@ static void send_state(hil_driver *d, uint64_t now_ns, const hil_measurement *m,
     msg.header.seq = ++d->current.out_seq;
     msg.header.stamp_ns = now_ns;
     msg.header.flags = (uint16_t)((m->truth_valid ? HIL_FLAG_TRUTH_VALID : 0) | (m->fault ? HIL_FLAG_FAULT : 0) |
-                                  (now_ns - d->last_cmd_ns > d->cfg.hold_after_ns ? HIL_FLAG_HOLDING : 0));
+                                  (now_ns > d->last_cmd_ns && now_ns - d->last_cmd_ns > d->cfg.hold_after_ns
+                                       ? HIL_FLAG_HOLDING : 0));
     s->cmd_seq = d->echo_cmd_seq;
     s->cmd_stamp_ns = d->echo_cmd_stamp_ns;
     s->tick = (uint32_t)(boundary - d->step_base);
@@ -1073,11 +1075,7 @@ static void sample(hil_driver *d, uint64_t now_ns, const hil_measurement *m, int
         return; /* a caller ahead of its own reference (an early tick): sampled at the next one */
     }
     d->last_sampled = latest;
-    if (!sendable) {
-        d->counters.bad_measurements++;
-        return;
-    }
-    send_state(d, now_ns, m, latest, step, point);
+    if (sendable) send_state(d, now_ns, m, latest, step, point); /* else this plan step has no STATE */
 }
 
 int hil_driver_tick(hil_driver *d, uint64_t now_ns, const hil_measurement *m, hil_servo_ref *out) {
@@ -1108,6 +1106,7 @@ int hil_driver_tick(hil_driver *d, uint64_t now_ns, const hil_measurement *m, hi
         advance_reference(d, now_ns); /* plan steps that passed meanwhile are decided in order */
     }
     sendable = measurement_sendable(m);
+    if (!sendable) d->counters.bad_measurements++;
     sample(d, now_ns, m, sendable);
     clamped = advance_reference(d, now_ns + tau);
     if (clamped) {

@@ -83,7 +83,8 @@ static int load_key(const char *path, uint8_t *psk, size_t *psk_len) {
     }
     if (st.st_mode & 077) {
         fprintf(stderr, "hil_robot_sim: key file %s has mode %04o: it is readable or writable by group or "
-                        "others; expected 0600 or stricter (chmod 600 %s)\n", path, (unsigned)(st.st_mode & 07777), path);
+                        "others; expected 0600 or stricter (chmod 600 %s)\n",
+                path, (unsigned)(st.st_mode & 07777), path);
         return 2;
     }
     f = fopen(path, "r");

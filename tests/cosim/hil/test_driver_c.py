@@ -972,3 +972,14 @@ def test_reset_motion_mid_session_restarts_the_reference_and_the_tick_count_goes
         _, ref = d.tick(T0 + k * STEP_NS, moved)
     assert tuple(ref.theta_rad) == pytest.approx(moved, abs=1e-12)
     assert [s.payload.tick for s in states(a, d.take_sent())] == list(range(8))
+
+
+def test_states_say_holding_after_hold_after_without_a_command_and_fault_and_truth_when_set(lib):
+    d, a = fresh_session(lib, hold_after_ns=30_000_000)
+    d.tick(T0, THETA0)
+    d.tick(T0 + STEP_NS, THETA0, fault=1)
+    d.tick(T0 + 4 * STEP_NS, THETA0, truth_valid=1)
+    got = states(a, d.take_sent())
+    flags = [s.header.flags for s in got]
+    assert not flags[0] & P.Flag.HOLDING and flags[1] & P.Flag.FAULT and not flags[0] & P.Flag.FAULT
+    assert flags[2] & P.Flag.HOLDING and flags[2] & P.Flag.TRUTH_VALID
