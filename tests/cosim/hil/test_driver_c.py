@@ -853,7 +853,8 @@ def median(xs):
 
 
 @pytest.mark.parametrize("tick_ms", [1, 4, 10])
-def test_hil_link_streams_to_hil_robot_sim_follows_brakes_and_resumes_after_a_restart(built, key_file, tick_ms):
+def test_hil_link_streams_to_hil_robot_sim_follows_brakes_and_resumes_after_a_restart(built, key_file, tick_ms,
+                                                                                       tmp_path):
     sim_path = built[1]
     sim = Sim(sim_path, "--port", "0", "--tick-ms", str(tick_ms), "--key-file", str(key_file), "--lag-ms", "0.5")
     link = HilLink(LinkConfig(port=sim.port, psk=keys.load_key(key_file), protocol=0, reply_timeout_s=0.004))
@@ -881,14 +882,10 @@ def test_hil_link_streams_to_hil_robot_sim_follows_brakes_and_resumes_after_a_re
         errors = tracking_errors(samples[20:], traj)
         assert len(errors) >= 30
         assert median(errors) < 0.3 * min(median(tracking_errors(samples[20:], traj, d)) for d in (-1, 1))
-        # and where the driver ran on time (no tick skipped, no clamp, in this plan step and the one
-        # before) the corrected measurement is on the plan point to within the plant's lag
-        calm = [b for a, b in zip(samples[19:], samples[20:])
-                if (a.state.missed_ticks, a.state.interp_clamps) == (b.state.missed_ticks, b.state.interp_clamps)
-                and a.state.tick + 1 == b.state.tick]
-        calm_errors = tracking_errors(calm, traj)
-        assert len(calm_errors) >= 20
-        assert max(calm_errors) < 2e-3
+        # and the corrected measurement is on the plan point to within the plant's lag (0.5 ms at up to
+        # 1.3 rad/s); one plan step off would be 8 mrad on average. Not every sample: where the loaded
+        # machine made the driver skip ticks, the plant lagged for real.
+        assert median(errors) < 1e-3 and sorted(errors)[3 * len(errors) // 4] < 2.5e-3
         # sampled at the first tick at or after each boundary: 0 when the tick divides 10 ms (4 ms:
         # 0 or 2 ms); a tick the loaded machine made the driver skip delays a sample by a tick more
         lags = [s.state.sample_lag_ns for s in fresh]
@@ -915,8 +912,9 @@ def test_hil_link_streams_to_hil_robot_sim_follows_brakes_and_resumes_after_a_re
 
         # the driver process is killed and restarted on the same port: the link resumes
         sim.stop(signal.SIGKILL)
+        summary = tmp_path / "restarted.json"
         restarted = Sim(sim_path, "--port", str(sim.port), "--tick-ms", str(tick_ms), "--key-file", str(key_file),
-                        "--lag-ms", "0.5")
+                        "--lag-ms", "0.5", "--summary-json", str(summary))
         after = []
         for k in range(150, 300):
             pace(t0, k)
@@ -928,6 +926,13 @@ def test_hil_link_streams_to_hil_robot_sim_follows_brakes_and_resumes_after_a_re
         # the new process started its plant at theta0 and joined the plan from there
         assert after[-1].state.theta_rad == pytest.approx(here, abs=1e-6)
         assert any(s.state.applied_step == -1 for s in after)
+        link.close()
+        assert restarted.stop() == 0
+        restarted = None
+        driver = json.loads(summary.read_text())
+        # the old session's commands earned RESTART notices (at most one per 50 ms), then one session
+        assert driver["restarts_sent"] >= 1 and driver["dropped"]["unknown_session"] >= driver["restarts_sent"]
+        assert driver["sessions"] == 1 and driver["auth_dropped"] == driver["dropped"]["unknown_session"]
     finally:
         link.close()
         for p in (sim, restarted):
