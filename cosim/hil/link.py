@@ -133,6 +133,7 @@ class HilLink:
         self._peer: tuple[str, int] | None = None
         self._psk = keys.NO_KEY
         self._hello: Hello | None = None
+        self._restart_key = b""
         self._versions: tuple[int, ...] = (VERSION_3, VERSION) if config.protocol == PROTOCOL_AUTO \
             else (config.protocol,)
         self._current: _Session | None = None         # the session whose STATEs are used
@@ -197,6 +198,7 @@ class HilLink:
             self._report(logging.WARNING, f"HIL link to {self._peer[0]}:{self._peer[1]} has no key file: "
                                           f"unauthenticated, allowed because both ends are loopback")
         self._hello = hello
+        self._restart_key = keys.hello_key(self._psk, VERSION_3)
         for i, version in enumerate(self._versions):
             self._handshake(version, session=self.session if i == 0 else None)
         try:
@@ -213,6 +215,8 @@ class HilLink:
                     self._send_hello(handshake)
             elif self._current.version == VERSION_3:  # WELCOME came, its first COMMAND (or the STATE) was lost
                 self._send_first_command(self._current)
+            else:  # v2: WELCOME came, its STATE was lost: a resent HELLO is answered with the state again
+                self._send_hello(self._current)
             resend = min(deadline, self._clock() + int(_HELLO_RESEND_S * 1e9))
             if self._collect(resend):
                 self.status = LinkStatus.FRESH
@@ -487,7 +491,7 @@ class HilLink:
 
     def _key_for(self, header: Header) -> bytes | None:
         if header.kind == Kind.RESTART:  # names a session the driver does not know: checked after the tag
-            return keys.hello_key(self._psk, VERSION_3)
+            return self._restart_key
         session = self._known.get(header.session)
         if session is None or session.version != header.version:
             return None

@@ -304,6 +304,7 @@ def test_the_watchdog_trips_latches_and_says_bye():
     assert link.exchange(99, 0.99, _plan(THETA0)).status == LinkStatus.TRIPPED
     kinds = [P.decode(d, lambda h: robot.key).header.kind for d in _drain(robot.sock)]
     assert P.Kind.BYE in kinds and kinds[-1] == P.Kind.BYE  # nothing sent after the trip but BYE
+    assert P.Kind.HELLO not in kinds and link.reconnecting_steps == 0  # v2: no resume, the v2 trip
     link.close()
     robot.sock.close()
 
@@ -553,6 +554,14 @@ class StubDriverV3:
             self._state(peer, header.session, message)
 
 
+def _eventually(check, timeout_s: float = 2.0):
+    """``check()`` once it is truthy, polled every 5 ms for at most ``timeout_s``; else its last value."""
+    deadline = time.monotonic() + timeout_s
+    while not (value := check()) and time.monotonic() < deadline:
+        time.sleep(0.005)
+    return value
+
+
 def _v3(stub: StubDriverV3, **kw) -> HilLink:
     return HilLink(_config(stub.port, **{"reply_timeout_s": 0.004, **kw}))
 
@@ -572,7 +581,7 @@ def test_v3_negotiated_in_auto_opens_on_a_first_command_that_holds():
     assert sample.status == LinkStatus.FRESH and counters["protocol"] == 3 and counters["tick_ms"] == 4.0
     assert (counters["missed_commands"], counters["interp_clamps"], counters["missed_ticks"]) == (2, 3, 4)
     link.close()
-    assert stub.of_kind(P.Kind.BYE)
+    assert _eventually(lambda: stub.of_kind(P.Kind.BYE))  # the stub's thread reads it soon after
     stub.close()
 
 
