@@ -11,6 +11,7 @@ import contextlib
 import csv
 import json
 import math
+import re
 import signal
 import socket
 import subprocess
@@ -305,10 +306,13 @@ def test_closed_loop_test2_through_the_emulator_matches_the_plant_fmu_run(projec
     ref = run_system(load_system(SYSTEMS / "test2.toml", fmu_dir=project_fmus, stop_time_s=STOP_S), tmp_path / "fmu")
     with emulator(project_fmus) as (_proc, port):
         cmd = [sys.executable, "-m", "cosim", "run", str(SYSTEMS / "test2_hil.toml"), "--fmu-dir", str(project_fmus),
-               "--stop-time", str(STOP_S), "--set", f"plant.port={port}", "--out", str(tmp_path / "hil"), "-q"]
+               "--stop-time", str(STOP_S), "--set", f"plant.port={port}", "--out", str(tmp_path / "hil")]
         done = subprocess.run(cmd, cwd=REPO_ROOT, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stdout + done.stderr
     run = json.loads((tmp_path / "hil" / "run.json").read_text())
+    # the summary line (the report's line follows it) ends with the link's non-zero counters, protocol, tick
+    assert re.search(rf"; link: .*\(protocol {run['link']['protocol']}, tick_ms 10\)$", done.stdout.splitlines()[0]), \
+        done.stdout
     assert run["status"] == "completed" and run["realtime"]["steps"] == round(STOP_S / STEP_S)
     fmu, hil = _columns(ref.csv_path), _columns(tmp_path / "hil" / "trajectory.csv")
     _assert_hard_bounds(fmu)
@@ -510,6 +514,11 @@ def test_forged_and_replayed_datagrams_from_a_sniffer_are_never_applied_and_all_
     robot = json.loads(summary.read_text())
     assert sent["forged"] > 150  # it saw (and answered) most of the run's datagrams
     assert robot["foreign_applied"] == 0 and robot["sessions"] == 1
-    assert robot["auth_dropped"] == sent["forged"], robot["dropped"]  # every one of them, nothing else
+    # Every one of them, nothing else, but for the copies of the adapter's HELLO of the version the
+    # robot does not speak (protocol 0 sends both): that one, and the attacker's two copies of it,
+    # fail the version check before any tag is looked at (bad_version, 3 per HELLO round).
+    other_version = robot["dropped"].get("bad_version", 0)
+    assert other_version % 3 == 0 and 1 <= other_version // 3 <= 3, robot["dropped"]
+    assert robot["auth_dropped"] + 2 * other_version // 3 == sent["forged"], robot["dropped"]
     c = _columns(result.csv_path)
     assert c["plant.auth_dropped"][-1] == 0 and set(c["plant.link_status"][1:]) <= {0, 1}
