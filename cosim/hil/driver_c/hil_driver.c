@@ -727,8 +727,8 @@ static void promote(hil_driver *d, uint64_t now_ns) {
     d->session_start.resume = (d->current.hello_flags & HIL_FLAG_RESUME) != 0;
     d->session_start.hello = d->current.hello;
     d->state0_due = 1;
-    d->echo_cmd_seq = 0;
-    d->echo_cmd_stamp_ns = 0;
+    d->echo_cmd_seq = d->echo_prev_cmd_seq = d->echo_cur_cmd_seq = 0; /* none of this session's applied yet */
+    d->echo_cmd_stamp_ns = d->echo_prev_cmd_stamp = d->echo_cur_cmd_stamp = 0;
     d->s_missed_commands = d->s_interp_clamps = d->s_missed_ticks = 0;
     d->last_cmd_ns = now_ns;
 }
@@ -901,8 +901,12 @@ static void start_segment(hil_driver *d) {
     decide_target(d);
     d->echo_prev_step = d->echo_cur_step;
     d->echo_prev_point = d->echo_cur_point;
+    d->echo_prev_cmd_seq = d->echo_cur_cmd_seq;
+    d->echo_prev_cmd_stamp = d->echo_cur_cmd_stamp;
     d->echo_cur_step = d->applied_step;
     d->echo_cur_point = d->point;
+    d->echo_cur_cmd_seq = d->echo_cmd_seq;
+    d->echo_cur_cmd_stamp = d->echo_cmd_stamp_ns;
     a_max = d->has_plan ? d->plan.brake_decel : d->cfg.brake_decel_rad_s2;
     d->clamp1_mask = d->clamp_mask = 0;
     d->second_half = 0;
@@ -1006,8 +1010,14 @@ int hil_driver_reset_motion(hil_driver *d, const hil_measurement *m) {
     return HIL_OK;
 }
 
-static void send_state(hil_driver *d, uint64_t now_ns, const hil_measurement *m, int64_t boundary, int32_t step,
-                       uint32_t point) {
+/* The echo a STATE carries: the plan point, and the command it came from, of one segment. */
+typedef struct {
+    int32_t step;
+    uint32_t point, cmd_seq;
+    uint64_t cmd_stamp_ns;
+} echo_;
+
+static void send_state(hil_driver *d, uint64_t now_ns, const hil_measurement *m, int64_t boundary, const echo_ *e) {
     hil_message msg;
     hil_state *s = &msg.u.state;
     int64_t lag = (int64_t)(now_ns - boundary_ns(d, boundary));
@@ -1020,8 +1030,8 @@ static void send_state(hil_driver *d, uint64_t now_ns, const hil_measurement *m,
     msg.header.flags = (uint16_t)((m->truth_valid ? HIL_FLAG_TRUTH_VALID : 0) | (m->fault ? HIL_FLAG_FAULT : 0) |
                                   (now_ns > d->last_cmd_ns && now_ns - d->last_cmd_ns > d->cfg.hold_after_ns
                                        ? HIL_FLAG_HOLDING : 0));
-    s->cmd_seq = d->echo_cmd_seq;
-    s->cmd_stamp_ns = d->echo_cmd_stamp_ns;
+    s->cmd_seq = e->cmd_seq;
+    s->cmd_stamp_ns = e->cmd_stamp_ns;
     s->tick = (uint32_t)(boundary - d->step_base);
     s->t_s = (double)s->tick * STEP_S;
     memcpy(s->theta_rad, m->theta_rad, sizeof s->theta_rad);
@@ -1033,8 +1043,8 @@ static void send_state(hil_driver *d, uint64_t now_ns, const hil_measurement *m,
     }
     s->rejected = m->rejected;
     s->clamped = m->clamped;
-    s->applied_step = step;
-    s->applied_point = point;
+    s->applied_step = e->step;
+    s->applied_point = e->point;
     s->sample_lag_ns = lag < 0 ? 0u : (lag > 0xFFFFFFFFll ? 0xFFFFFFFFu : (uint32_t)lag);
     s->missed_commands = d->s_missed_commands;
     s->interp_clamps = d->s_interp_clamps;
@@ -1046,8 +1056,7 @@ static void send_state(hil_driver *d, uint64_t now_ns, const hil_measurement *m,
 /* The STATE of the newest boundary at or before now_ns, if the session has not had it. */
 static void sample(hil_driver *d, uint64_t now_ns, const hil_measurement *m, int sendable) {
     int64_t latest;
-    int32_t step;
-    uint32_t point;
+    echo_ e;
     if (!d->current.active || now_ns < d->origin_ns) return;
     latest = (int64_t)((now_ns - d->origin_ns) / HIL_STEP_NS);
     if (d->state0_due) {
@@ -1066,16 +1075,20 @@ static void sample(hil_driver *d, uint64_t now_ns, const hil_measurement *m, int
     }
     if (latest <= d->last_sampled) return;
     if (latest == d->seg_index && d->ref_ns >= boundary_ns(d, d->seg_index)) {
-        step = d->echo_cur_step;
-        point = d->echo_cur_point;
+        e.step = d->echo_cur_step;
+        e.point = d->echo_cur_point;
+        e.cmd_seq = d->echo_cur_cmd_seq;
+        e.cmd_stamp_ns = d->echo_cur_cmd_stamp;
     } else if (latest == d->seg_index - 1) {
-        step = d->echo_prev_step;
-        point = d->echo_prev_point;
+        e.step = d->echo_prev_step;
+        e.point = d->echo_prev_point;
+        e.cmd_seq = d->echo_prev_cmd_seq;
+        e.cmd_stamp_ns = d->echo_prev_cmd_stamp;
     } else {
         return; /* a caller ahead of its own reference (an early tick): sampled at the next one */
     }
     d->last_sampled = latest;
-    if (sendable) send_state(d, now_ns, m, latest, step, point); /* else this plan step has no STATE */
+    if (sendable) send_state(d, now_ns, m, latest, &e); /* else this plan step has no STATE */
 }
 
 int hil_driver_tick(hil_driver *d, uint64_t now_ns, const hil_measurement *m, hil_servo_ref *out) {

@@ -386,6 +386,8 @@ typedef struct {
     double target_theta[HIL_N_MOTORS], target_vel[HIL_N_MOTORS]; /* the current step target */
     int32_t echo_prev_step, echo_cur_step; /* echo of the segment ending at seg_start / seg_end */
     uint32_t echo_prev_point, echo_cur_point;
+    uint32_t echo_prev_cmd_seq, echo_cur_cmd_seq; /* the command applied for that segment */
+    uint64_t echo_prev_cmd_stamp, echo_cur_cmd_stamp;
     /* the plan clock and the interpolator */
     int started;                 /* the first finite measurement has been seen */
     uint64_t origin_ns;          /* plan-clock boundaries at origin_ns + n * 10 ms */

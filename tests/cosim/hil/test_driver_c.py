@@ -988,3 +988,26 @@ def test_states_say_holding_after_hold_after_without_a_command_and_fault_and_tru
     flags = [s.header.flags for s in got]
     assert not flags[0] & P.Flag.HOLDING and flags[1] & P.Flag.FAULT and not flags[0] & P.Flag.FAULT
     assert flags[2] & P.Flag.HOLDING and flags[2] & P.Flag.TRUTH_VALID
+
+
+@pytest.mark.parametrize("tick_us", [1000, 4000, 7300, 10000])
+def test_a_states_cmd_seq_is_the_command_whose_plan_point_it_echoes(lib, tick_us):
+    """With a tick below the plan step the next segment is decided before the boundary's STATE is
+    sampled: the STATE still names the command of the segment that ended, with its plan point."""
+    tick_ns = tick_us * 1000
+    d, a = fresh_session(lib, tick_ns=tick_ns)
+    pts = [(THETA0, (0.0,) * 5)] * 17
+    seq_of = {}
+    rng = random.Random(tick_us)
+    t = 0
+    for k in range(30):  # a command per plan step, landing anywhere within it
+        arrive = k * STEP_NS + rng.randrange(STEP_NS)
+        while t <= arrive:
+            d.tick(T0 + t, THETA0)
+            t += tick_ns
+        d.receive(a.command(k, pts, stamp_ns=1000 + k), a.addr, T0 + arrive)
+        seq_of[k] = a.seq
+    got = [s.payload for s in states(a, d.take_sent()) if s.payload.applied_step >= 0]
+    assert len(got) >= 20
+    for st in got:
+        assert st.cmd_seq == seq_of[st.applied_step] and st.cmd_stamp_ns == 1000 + st.applied_step
