@@ -41,6 +41,108 @@ def build(out_dir: Path) -> tuple[Path, Path]:
     return lib, sim
 
 
+def build_fuzzer(out_dir: Path) -> tuple[Path, bool]:
+    """The fuzzing program (below) linked with the library, with AddressSanitizer and
+    UndefinedBehaviorSanitizer where the compiler has them; its path and whether it has them."""
+    cc = compiler()
+    assert cc is not None
+    src = out_dir / "fuzz_driver.c"
+    src.write_text(_FUZZER)
+    exe = out_dir / "fuzz_driver"
+    base = [cc, *CFLAGS, f"-I{SOURCE_DIR}", str(src), str(SOURCE_DIR / "hil_driver.c"), "-o", str(exe), "-lm"]
+    sanitized = base + ["-g", "-fsanitize=address,undefined", "-fno-sanitize-recover=all"]
+    if subprocess.run(sanitized, capture_output=True).returncode == 0:
+        return exe, True
+    done = subprocess.run(base, capture_output=True, text=True)
+    if done.returncode:
+        raise RuntimeError(f"{' '.join(base)} failed:\n{done.stderr}")
+    return exe, False
+
+
+# Feeds a driver valid, bit-flipped, truncated and random datagrams of a live session (and resent
+# HELLOs) while ticking it, with late ticks now and then; exits 1 if a tick fails or the servo
+# reference leaves finite, bounded values. argv[1]: iterations, argv[2]: seed.
+_FUZZER = r"""
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include "hil_driver.h"
+static unsigned long long rs;
+static unsigned long long xr(void) { rs ^= rs << 13; rs ^= rs >> 7; rs ^= rs << 17; return rs; }
+static int rnd(void *u, uint8_t *b, size_t n) { (void)u; while (n--) *b++ = (uint8_t)xr(); return 0; }
+int main(int argc, char **argv) {
+    static hil_driver d;
+    hil_driver_config cfg;
+    char err[128];
+    uint8_t psk[32], hk[32], sk[32], hello[512], out[2048];
+    hil_message m, w;
+    hil_addr a = {1, 2}, to;
+    hil_measurement meas;
+    hil_servo_ref ref;
+    uint64_t now = 1000000000ull;
+    long iters = argc > 1 ? atol(argv[1]) : 1000, it;
+    int hn, n, i;
+    rs = argc > 2 ? strtoull(argv[2], NULL, 10) * 2654435761ull + 88172645463325252ull : 88172645463325252ull;
+    memset(psk, 7, sizeof psk);
+    hil_driver_config_default(&cfg);
+    cfg.psk = psk; cfg.psk_len = 32; cfg.random = rnd; cfg.tick_ns = 1000000u + (uint32_t)(xr() % 9000001u);
+    if (hil_driver_init(&d, &cfg, err, sizeof err)) { puts(err); return 1; }
+    hil_hello_key(psk, 32, hk);
+    memset(&m, 0, sizeof m);
+    m.header.version = 3; m.header.kind = HIL_KIND_HELLO; m.header.session = 77; m.header.seq = 1;
+    m.u.hello.step_s = 0.01; memset(m.u.hello.nonce_a, 3, 16);
+    hn = hil_encode(&m, hk, hello, sizeof hello);
+    hil_driver_receive(&d, hello, (size_t)hn, &a, now);
+    n = hil_driver_outbox_pop(&d, out, sizeof out, &to);
+    if (n <= 0 || hil_decode(out, (size_t)n, 3, 1u << 5, hk, &w) != -1) { puts("no WELCOME"); return 1; }
+    hil_session_key(psk, 32, 77, m.u.hello.nonce_a, w.u.welcome.nonce_r, sk);
+    memset(&meas, 0, sizeof meas);
+    memset(&ref, 0, sizeof ref);
+    for (it = 0; it < iters; it++) {
+        uint8_t buf[2048];
+        size_t len;
+        unsigned j;
+        hil_message c;
+        memset(&c, 0, sizeof c);
+        c.header.version = 3; c.header.kind = (xr() % 9 == 0) ? HIL_KIND_BYE : HIL_KIND_COMMAND;
+        c.header.session = (xr() % 13 == 0) ? (uint32_t)xr() : 77u; c.header.seq = (uint32_t)(it + 2);
+        c.u.command.cmd_step = (uint32_t)(it / 3); c.u.command.n_points = 1 + (uint32_t)(xr() % 17);
+        c.u.command.brake_decel = 1 + (double)(xr() % 200);
+        for (j = 0; j < c.u.command.n_points; j++)
+            for (i = 0; i < 5; i++) {
+                c.u.command.points[j].theta_rad[i] = (double)(int)(xr() % 2000) / 100.0 - 10;
+                c.u.command.points[j].theta_dot_rad_s[i] = (double)(int)(xr() % 2000) / 100.0 - 10;
+            }
+        if (xr() % 7 == 0) c.header.flags = HIL_FLAG_HOLD;
+        len = (size_t)hil_encode(&c, sk, buf, sizeof buf);
+        switch (xr() % 5) {
+        case 1: buf[xr() % len] ^= (uint8_t)(1u << (xr() % 8)); break;
+        case 2: len = xr() % 1500; for (j = 0; j < len; j++) buf[j] = (uint8_t)xr(); break;
+        case 3: len = xr() % len; break;
+        default: break;
+        }
+        hil_driver_receive(&d, buf, len, &a, now);
+        if (xr() % 4 == 0) hil_driver_receive(&d, hello, (size_t)hn, &a, now);
+        now += cfg.tick_ns * (1 + (xr() % 50 == 0 ? xr() % 20 : 0));
+        for (i = 0; i < 5; i++) {
+            meas.theta_rad[i] = ref.theta_rad[i];
+            meas.theta_dot_rad_s[i] = ref.theta_dot_rad_s[i];
+        }
+        if (hil_driver_tick(&d, now, &meas, &ref) != HIL_OK) { puts("tick failed"); return 1; }
+        for (i = 0; i < 5; i++)
+            if (!(ref.theta_rad[i] > -1e6 && ref.theta_rad[i] < 1e6)) {
+                printf("reference %g\n", ref.theta_rad[i]);
+                return 1;
+            }
+        while (hil_driver_outbox_pop(&d, out, sizeof out, &to) > 0) {}
+    }
+    printf("ok: %u STATEs, %u auth drops\n", hil_driver_counters(&d)->states_sent,
+           hil_driver_counters(&d)->auth_dropped);
+    return 0;
+}
+"""
+
+
 # The compiler's view of the structs, so that a mismatch with the ctypes mirror below fails loudly.
 _HARNESS = r"""
 #include <stddef.h>

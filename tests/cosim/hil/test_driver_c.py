@@ -24,7 +24,7 @@ import pytest
 from cosim.hil import keys
 from cosim.hil import protocol as P
 from cosim.hil.link import HilLink, LinkConfig, LinkStatus
-from driver_c_binding import Driver, Measurement, Message, build, compiler, drop_names, load
+from driver_c_binding import Driver, Measurement, Message, build, build_fuzzer, compiler, drop_names, load
 
 V3 = 3
 STEP_NS = 10_000_000
@@ -357,6 +357,17 @@ def test_decode_never_fails_otherwise_on_random_bytes_and_bit_flips(lib):
         bad = bytearray(good)
         bad[bit // 8] ^= 1 << (bit % 8)
         assert lib.hil_decode(bytes(bad), len(bad), V3, ALL_KINDS, key, C.byref(m)) >= 0, bit
+
+
+def test_a_fuzzed_session_never_breaks_the_driver_under_the_sanitizers(built, tmp_path):
+    """Valid, bit-flipped, truncated and random datagrams into a live session, late ticks, resent
+    HELLOs: no memory error or undefined behaviour (AddressSanitizer, UBSan where the compiler has
+    them), every tick succeeds, the reference stays finite and bounded."""
+    exe, sanitized = build_fuzzer(tmp_path)
+    for seed in (1, 2, 3):
+        done = subprocess.run([str(exe), "10000", str(seed)], capture_output=True, text=True, timeout=120)
+        assert done.returncode == 0 and done.stdout.startswith("ok"), \
+            f"sanitizers: {sanitized}\n{done.stdout}{done.stderr}"
 
 
 # --- the driver's drop reasons ----------------------------------------------------------------------
