@@ -599,18 +599,6 @@ static int send_msg(hil_driver *d, const hil_message *m, const uint8_t *key, con
 
 static int same_addr(const hil_addr *a, const hil_addr *b) { return a->host == b->host && a->port == b->port; }
 
-static void remember_ended(hil_driver *d, uint32_t session) {
-    d->ended[d->ended_next] = session;
-    d->ended_next = (d->ended_next + 1) % HIL_ENDED_SESSIONS;
-}
-
-static int was_known(const hil_driver *d, uint32_t session) {
-    unsigned i;
-    for (i = 0; i < HIL_ENDED_SESSIONS; i++)
-        if (session != 0 && d->ended[i] == session) return 1;
-    return 0;
-}
-
 static void drop(hil_driver *d, int reason) {
     d->counters.dropped[reason]++;
     if (hil_drop_reason_is_auth(reason)) d->counters.auth_dropped++;
@@ -697,8 +685,7 @@ static int on_hello(hil_driver *d, const hil_message *msg, const hil_addr *from,
         return -1;
     }
     s = &d->pending;
-    if (s->active) remember_ended(d, s->session); /* only the latest pending session is kept */
-    memset(s, 0, sizeof *s);
+    memset(s, 0, sizeof *s); /* only the latest pending session is kept */
     if (d->cfg.random(d->cfg.random_user, s->nonce_r, HIL_NONCE_BYTES) != 0) {
         d->counters.random_errors++;
         return -1; /* unanswered: the adapter resends */
@@ -718,8 +705,7 @@ static int on_hello(hil_driver *d, const hil_message *msg, const hil_addr *from,
 
 /* The pending session becomes current (its first authentic COMMAND). */
 static void promote(hil_driver *d, uint64_t now_ns) {
-    if (d->current.active) remember_ended(d, d->current.session);
-    d->current = d->pending;
+    d->current = d->pending; /* the previous session ends: its datagrams are unknown_session now */
     memset(&d->pending, 0, sizeof d->pending);
     d->counters.sessions++;
     d->session_start_due = 1;
@@ -742,7 +728,8 @@ static int on_session_datagram(hil_driver *d, const uint8_t *data, size_t len, c
     else if (d->pending.active && d->pending.session == h->session) { s = &d->pending; is_pending = 1; }
     if (s == NULL) {
         drop(d, HIL_DROP_UNKNOWN_SESSION);
-        if (!was_known(d, h->session)) send_restart(d, h, from, now_ns); /* e.g. this driver restarted */
+        /* this instance restarted, or another session took the robot over: the boot id tells which */
+        send_restart(d, h, from, now_ns);
         return HIL_DROP_UNKNOWN_SESSION;
     }
     msg.header = *h;
@@ -758,7 +745,6 @@ static int on_session_datagram(hil_driver *d, const uint8_t *data, size_t len, c
     }
     if (h->kind == HIL_KIND_BYE) {
         s->newest_rx_seq = h->seq;
-        remember_ended(d, s->session);
         /* the robot goes on along its plan and brakes past its end; only the STATEs stop */
         s->active = 0;
         if (!is_pending) d->state0_due = 0;

@@ -12,7 +12,8 @@
  *   - authentication: HMAC-SHA256 of its own (hil_hmac_sha256), tags compared in constant time;
  *   - the session: a HELLO earns a WELCOME and a *pending* session; its first authentic COMMAND
  *     makes it current; sequence numbers, duplicate / late / replayed rules; BYE; a RESTART
- *     notice (at most one per 50 ms) for a COMMAND or BYE of a session this instance never knew;
+ *     notice (at most one per 50 ms) for a COMMAND or BYE of a session that is not current or
+ *     pending (its boot id tells the adapter whether the driver restarted or was taken over);
  *     a boot id drawn once per instance from the caller's random source;
  *   - the motion: the plan (up to 17 points) entered on the plan clock (10 ms plan steps),
  *     followed after missed commands, the braking law past its end, HOLD, and the interpolation
@@ -333,7 +334,6 @@ typedef struct {
 
 #define HIL_OUTBOX_SLOTS 8
 #define HIL_OUTBOX_SLOT_BYTES HIL_STATE_BYTES /* the largest datagram a driver sends */
-#define HIL_ENDED_SESSIONS 8                  /* ended session ids remembered (no RESTART for them) */
 
 /* Internal: one session (pending or current). */
 typedef struct {
@@ -360,8 +360,6 @@ typedef struct {
     int restart_sent_once;
     uint64_t restart_last_ns;
     hil_session_slot_ current, pending;
-    uint32_t ended[HIL_ENDED_SESSIONS];
-    unsigned ended_next;
     int session_start_due;       /* hil_driver_take_session_start has something */
     hil_session_start session_start;
     /* the newest command received, not yet applied */
@@ -424,7 +422,8 @@ int hil_driver_init(hil_driver *d, const hil_driver_config *cfg, char *err, size
  * the documented order and either dropped (counted per reason) or acted on: a HELLO is answered
  * with a WELCOME (a pending session, or a refusal), a COMMAND is kept for the next plan step (the
  * first of a pending session makes it current), a BYE ends its session; a COMMAND or BYE of a
- * session this instance never knew is answered with a RESTART notice (at most one per 50 ms).
+ * session that is neither current nor pending (one of a previous process, one that ended, one
+ * another session replaced) is answered with a RESTART notice (at most one per 50 ms).
  * Replies go to the outbox or the send callback. Returns -1 when the datagram was used, else the
  * hil_drop_reason it was dropped for (never fails otherwise, whatever the bytes). */
 int hil_driver_receive(hil_driver *d, const uint8_t *data, size_t len, const hil_addr *from, uint64_t now_ns);

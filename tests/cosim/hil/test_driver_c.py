@@ -494,9 +494,13 @@ def test_a_new_handshake_leaves_the_current_session_untouched_until_its_first_co
     d.tick(now + 4 * STEP_NS, THETA0)
     (s,) = states(b, d.take_sent())
     assert s.payload.tick == 0
-    # the old session's datagrams are unknown now, and earn no RESTART (this driver knew it)
+    # the old session's datagrams are unknown now; the RESTART they earn carries the same boot id
+    # (the old adapter learns that another session took the robot over, not that it restarted)
     assert drop_names(lib)[d.receive(a.command(5, hold_point()), a.addr, now + 5 * STEP_NS)] == "unknown_session"
-    assert d.take_sent() == []
+    (data, to), = d.take_sent()
+    notice = a.read(data)
+    assert notice.header.kind == P.Kind.RESTART and notice.header.session == a.session and to == a.addr
+    assert notice.payload.boot_id == a.welcome.boot_id
 
 
 def test_a_hello_with_another_step_is_refused_and_busy_or_fault_refuse_too(lib):
