@@ -1026,3 +1026,35 @@ def test_a_states_cmd_seq_is_the_command_whose_plan_point_it_echoes(lib, tick_us
     assert len(got) >= 20
     for st in got:
         assert st.cmd_seq == seq_of[st.applied_step] and st.cmd_stamp_ns == 1000 + st.applied_step
+
+
+def test_a_second_adapter_takes_the_robot_over_and_the_first_one_trips_without_fighting(built, key_file, tmp_path):
+    summary = tmp_path / "driver.json"
+    sim = Sim(built[1], "--port", "0", "--tick-ms", "4", "--key-file", str(key_file), "--summary-json", str(summary))
+    psk = keys.load_key(key_file)
+    hello = P.Hello(step_s=T_S, noise_seed=0, tau_noise_scale=1.0, friction_scale=1.0, backlash_scale=1.0,
+                    stiffness_scale=1.0, theta0_rad=THETA0, nonce=bytes(16))
+    first = HilLink(LinkConfig(port=sim.port, psk=psk, protocol=3))
+    second = HilLink(LinkConfig(port=sim.port, psk=psk, protocol=3))
+    still = [(THETA0, (0.0,) * 5)] * 17
+    try:
+        first.open(hello)
+        t0 = time.monotonic()
+        for k in range(10):
+            pace(t0, k)
+            first.exchange(k, k * T_S, still)
+        second.open(hello)
+        statuses = []
+        for k in range(10, 60):  # both go on sending; the robot follows the newer session
+            pace(t0, k)
+            a, b = first.exchange(k, k * T_S, still), second.exchange(k, k * T_S, still)
+            statuses.append((a.status, b.status))
+        assert statuses[-1][0] == LinkStatus.TRIPPED  # displaced: no resume, the watchdog decides
+        assert sum(b == LinkStatus.FRESH for _, b in statuses) >= 25
+        assert first.link_counters()["resumed"] == 0 and second.link_counters()["resumed"] == 0
+    finally:
+        first.close()
+        second.close()
+        assert sim.stop() == 0
+    driver = json.loads(summary.read_text())
+    assert driver["sessions"] == 2 and driver["restarts_sent"] >= 1
