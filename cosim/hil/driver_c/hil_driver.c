@@ -477,8 +477,8 @@ void hil_brake_step(double *theta, double *v, int n, double b, double dt_s) {
 #define DRIVER_ACCEPTS ((1u << HIL_KIND_HELLO) | (1u << HIL_KIND_COMMAND) | (1u << HIL_KIND_BYE))
 #define STEP_S 0.01
 /* A reference acceleration within this share above the limit is rounding, not a clamp: a plan at
- * exactly its limit must not count as clamped. */
-#define CLAMP_SLACK 1e-9
+ * exactly its limit must not count as clamped (the emulator's tolerance too). */
+#define CLAMP_SLACK 1e-6
 
 size_t hil_driver_size(void) { return sizeof(hil_driver); }
 
@@ -857,31 +857,29 @@ static void decide_target(hil_driver *d) {
     }
 }
 
-/* The acceleration a limited to +-a_max; a within CLAMP_SLACK above the limit is rounding and is
- * kept. Sets *clamped when it limited a. */
-static double clamp_accel(double a, double a_max, int *clamped) {
-    if (fabs(a) > a_max * (1.0 + CLAMP_SLACK)) {
-        *clamped = 1;
-        return a > 0 ? a_max : -a_max;
-    }
-    return a;
-}
+static double clip(double a, double a_max) { return a > a_max ? a_max : (a < -a_max ? -a_max : a); }
 
 /* Decide the segment that ends at boundary seg_index + 1 and start it: the step target, the echo,
- * and the reference's accelerations toward the target.
+ * and the reference's accelerations toward the target, per motor (T = 10 ms, h = T/2):
  *
- * The segment is two halves of constant acceleration (a1, a2) that bring the reference from
- * (theta_r, v_r) to the step target (theta*, v*) in position and velocity. When the target is on a
- * constant-acceleration path from the reference (a controller's plan, the braking law), a1 = a2 =
- * 2 (theta* - theta_r - v_r T) / T^2: one constant acceleration over the segment. A single
- * acceleration per segment reaches the position only: a velocity error (a HOLD while moving, a
- * plan that does not continue the reference, a clamp) would flip sign at every boundary and
- * never decay; the second half removes it. Each half is clamped to +-a_max (the plan's
- * brake_decel, or the driver's own without a plan); after a clamped first half the second half
- * aims at the target's velocity, and the position error left is taken up by the next segments. */
+ * - a constant acceleration in each half of the segment, the pair that brings the reference from
+ *   (theta_r, v_r) to the step target (theta*, v*) in position and velocity, when both are within
+ *   +-a_max (a_max: the plan's brake_decel, or the driver's own without a plan):
+ *   S = (v* - v_r)/h, P = 2 (theta* - theta_r - v_r T)/h^2, a1 = (P - S)/2, a2 = (3S - P)/2;
+ * - else (a clamp) one acceleration for the whole segment, the one that minimises
+ *   (theta_end - theta*)^2 + (T (v_end - v*))^2, clipped to +-a_max:
+ *   a = -(e_theta + 2 T e_v) / (2.5 T^2), e_theta = theta_r + v_r T - theta*, e_v = v_r - v*.
+ *
+ * On a target that continues the reference on a constant-acceleration path (a controller's plan,
+ * the braking law) a1 = a2 = 2 (theta* - theta_r - v_r T)/T^2, the path's own acceleration: the
+ * planned motion is reproduced exactly. A single acceleration reaching the position only would
+ * carry a velocity error (a HOLD while moving, a plan from a measured state, a plan entered late)
+ * on with its sign flipped at every boundary for ever; the pair removes it at the next point, and
+ * the least-squares fallback converges with bounded acceleration from further off. The same law
+ * as the emulator's (cosim.hil.robot_session.segment_accels). */
 static void start_segment(hil_driver *d) {
     const double T = STEP_S, h = 0.5 * STEP_S;
-    double a_max;
+    double a_max, counted;
     int i;
     d->seg_index++;
     decide_target(d);
@@ -894,31 +892,27 @@ static void start_segment(hil_driver *d) {
     d->echo_cur_cmd_seq = d->echo_cmd_seq;
     d->echo_cur_cmd_stamp = d->echo_cmd_stamp_ns;
     a_max = d->has_plan ? d->plan.brake_decel : d->cfg.brake_decel_rad_s2;
-    d->clamp1_mask = d->clamp_mask = 0;
+    counted = a_max * (1.0 + CLAMP_SLACK);
+    d->clamp_mask = 0;
     d->second_half = 0;
     for (i = 0; i < HIL_N_MOTORS; i++) {
-        double pos = (d->target_theta[i] - d->theta_r[i] - d->v_r[i] * T) / (h * h);
-        double dv = d->target_vel[i] - d->v_r[i];
-        double a1 = pos - 0.5 * dv / h, a2 = dv / h - a1;
-        int clamped = 0;
-        d->a_r[i] = clamp_accel(a1, a_max, &clamped);
-        d->a2_r[i] = a2;
-        if (clamped) d->clamp1_mask |= 1u << i;
+        double S = (d->target_vel[i] - d->v_r[i]) / h;
+        double P = 2.0 * (d->target_theta[i] - d->theta_r[i] - d->v_r[i] * T) / (h * h);
+        double a1 = (P - S) / 2.0, a2 = (3.0 * S - P) / 2.0;
+        if (fabs(a1) > counted || fabs(a2) > counted) {
+            double e_theta = d->theta_r[i] + d->v_r[i] * T - d->target_theta[i];
+            double e_v = d->v_r[i] - d->target_vel[i];
+            a1 = a2 = -(e_theta + 2.0 * T * e_v) / (2.5 * T * T);
+            d->clamp_mask |= 1u << i;
+        }
+        d->a_r[i] = clip(a1, a_max);
+        d->a2_r[i] = clip(a2, a_max);
     }
-    d->clamp_mask = d->clamp1_mask;
 }
 
 /* At the middle of the segment: the second half's accelerations. */
 static void start_second_half(hil_driver *d) {
-    const double h = 0.5 * STEP_S;
-    double a_max = d->has_plan ? d->plan.brake_decel : d->cfg.brake_decel_rad_s2;
-    int i;
-    for (i = 0; i < HIL_N_MOTORS; i++) {
-        int clamped = 0;
-        double a2 = (d->clamp1_mask & (1u << i)) ? (d->target_vel[i] - d->v_r[i]) / h : d->a2_r[i];
-        d->a_r[i] = clamp_accel(a2, a_max, &clamped);
-        if (clamped) d->clamp_mask |= 1u << i;
-    }
+    memcpy(d->a_r, d->a2_r, sizeof d->a_r);
     d->second_half = 1;
 }
 

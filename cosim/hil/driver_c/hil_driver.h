@@ -21,7 +21,8 @@
  *     value 1 ms .. 10 ms): each 10 ms plan step is two halves of constant acceleration that
  *     reach the step target's position and velocity (one constant acceleration, the plan's own,
  *     when the target continues the reference on a constant-acceleration path, as a controller's
- *     plan and the braking law do); one STATE per plan step with its sample_lag_ns; ticks the caller
+ *     plan and the braking law do; beyond the acceleration limit the least-squares single
+ *     acceleration, clipped); one STATE per plan step with its sample_lag_ns; ticks the caller
  *     missed are skipped, not run in a burst; with no plan at start it brakes from the measured
  *     state to rest and holds.
  *
@@ -396,7 +397,7 @@ typedef struct {
     double theta_r[HIL_N_MOTORS], v_r[HIL_N_MOTORS], a_r[HIL_N_MOTORS];
     double a2_r[HIL_N_MOTORS];   /* the second half's acceleration */
     int second_half;             /* the reference is in the segment's second half */
-    unsigned clamp1_mask, clamp_mask; /* motors clamped in the first half / anywhere in the segment */
+    unsigned clamp_mask;         /* motors whose segment acceleration is the clamped fallback */
     /* the outbox */
     uint8_t box[HIL_OUTBOX_SLOTS][HIL_OUTBOX_SLOT_BYTES];
     uint16_t box_len[HIL_OUTBOX_SLOTS];
