@@ -142,8 +142,9 @@ def test_no_robot_fails_the_handshake_within_the_connect_timeout():
     sock.close()
 
 
-def test_a_robot_with_another_key_never_opens_a_session():
-    with RunningEmulator(psk=bytes(32)) as emu:
+@pytest.mark.parametrize("version", [2, 3])
+def test_a_robot_with_another_key_never_opens_a_session(version):
+    with RunningEmulator(psk=bytes(32), protocol=version) as emu:
         link = HilLink(_config(emu.port, connect_timeout_s=0.3))
         with pytest.raises(LinkError, match="same key file"):
             link.open(HELLO)
@@ -310,9 +311,10 @@ def test_the_watchdog_trips_latches_and_says_bye():
     robot.sock.close()
 
 
-def test_twenty_percent_loss_with_duplicates_reordering_delay_and_jitter_keeps_the_link_up():
+@pytest.mark.parametrize("version", [2, 3])
+def test_twenty_percent_loss_with_duplicates_reordering_delay_and_jitter_keeps_the_link_up(version):
     faults = FaultConfig(loss=0.2, duplicate=0.2, reorder=0.2, delay_s=0.02, jitter_s=0.003, seed=3)
-    with RunningEmulator(faults=faults) as emu:
+    with RunningEmulator(faults=faults, protocol=version) as emu:
         link = HilLink(_config(emu.port, watchdog_timeout_s=0.2))
         link.open(HELLO)
         samples = _paced(link, 100, cmd=lambda k: tuple(t + 0.01 * k for t in THETA0), points=10)
@@ -353,8 +355,9 @@ def test_the_robot_brakes_to_a_stop_when_commands_stop():
     assert sample.state.applied_point >= 10  # the echo says: braking past the plan's end
 
 
-def test_a_second_session_restarts_the_plant_and_the_old_one_is_ignored():
-    with RunningEmulator() as emu:
+@pytest.mark.parametrize("version", [2, 3])
+def test_a_second_session_restarts_the_plant_and_the_old_one_is_ignored(version):
+    with RunningEmulator(protocol=version) as emu:
         first = HilLink(_config(emu.port), session=11)
         first.open(HELLO)
         second = HilLink(_config(emu.port), session=22)
@@ -362,6 +365,8 @@ def test_a_second_session_restarts_the_plant_and_the_old_one_is_ignored():
         assert state.theta_rad == (1.0,) * 5
         first.exchange(0, 0.0, _plan((5.0,) * 5))
         samples = _paced(second, 10, cmd=lambda k: (1.0,) * 5)
+        first.exchange(1, DT, _plan((5.0,) * 5))  # v3: the driver's RESTART notice names the same boot id:
+        assert first.status != LinkStatus.RECONNECTING and first.resumed == 0  # taken over, not resumed
         first.close()
         second.close()
     assert samples[-1].state.theta_rad == pytest.approx((1.0,) * 5)  # the old session's command was not applied
@@ -713,3 +718,89 @@ def test_commands_sent_to_the_adapter_are_wrong_direction_and_count_as_auth():
     assert link.link_counters()["dropped"] == {"wrong_direction": 2}
     link.close()
     robot.sock.close()
+
+
+# --- protocol v3 through the emulator ---------------------------------------------------------------
+
+@pytest.mark.parametrize("version", [2, 3])
+def test_auto_speaks_the_version_of_the_driver(version):
+    with RunningEmulator(protocol=version) as emu:
+        link = HilLink(_config(emu.port))  # protocol 0: a v3 and a v2 HELLO
+        link.open(HELLO)
+        samples = _paced(link, 20)
+        link.close()
+    assert link.protocol == version and link.link_counters()["protocol"] == version
+    assert emu.emulator.counters["bad_version"] >= 1  # the driver dropped the HELLO of the other version
+    assert emu.emulator.counters["sessions"] == 1 and emu.emulator.auth_dropped == 0
+    assert sum(s.status == LinkStatus.FRESH for s in samples) >= 15 and link.dropped == 0
+
+
+def test_a_link_fixed_to_v2_is_not_served_by_a_v3_driver():
+    with RunningEmulator(protocol=3) as emu:
+        link = HilLink(_config(emu.port, protocol=2, connect_timeout_s=0.3))
+        with pytest.raises(LinkError, match="no STATE from the robot"):
+            link.open(HELLO)
+    assert emu.emulator.counters["bad_version"] >= 3 and emu.emulator.counters["sessions"] == 0
+
+
+def test_a_4_ms_driver_tick_is_taken_and_its_states_are_corrected_to_the_plan_points(monkeypatch):
+    from cosim.hil import link as link_module
+
+    raw: list[P.State] = []
+
+    def recording_decode(data, key_for, **kw):
+        message = P.decode(data, key_for, **kw)
+        if message.header.kind == P.Kind.STATE:
+            raw.append(message.payload)
+        return message
+
+    monkeypatch.setattr(link_module, "decode", recording_decode)
+    with RunningEmulator(protocol=3, tick_ms=4.0) as emu:
+        link = HilLink(_config(emu.port))
+        link.open(HELLO)
+        used: list[P.State] = []
+        for sample in _paced(link, 40, cmd=lambda k: tuple(t + 0.002 * k for t in THETA0)):
+            if sample.status == LinkStatus.FRESH:
+                used.append(sample.state)
+        link.close()
+    assert link.tick_ms == 4.0 and link.protocol == 3 and len(used) >= 30
+    assert {s.sample_lag_ns for s in raw} >= {0, 2_000_000}  # ticks at 4 ms: boundaries hit, or 2 ms past
+    by_tick = {(s.tick, s.cmd_seq): s for s in raw}
+    lagged = 0
+    for state in used:
+        source = by_tick[(state.tick, state.cmd_seq)]
+        lag_s = source.sample_lag_ns * 1e-9
+        assert state.theta_rad == pytest.approx(tuple(th - v * lag_s for th, v in
+                                                      zip(source.theta_rad, source.theta_dot_rad_s)), abs=1e-12)
+        lagged += source.sample_lag_ns > 0 and any(source.theta_dot_rad_s)
+    assert lagged >= 5  # moving, and sampled past the boundary: corrected
+
+
+def test_v3_resumes_after_a_driver_restart_and_is_fresh_again_within_100_ms_of_its_return():
+    restart_s, gap_s = 0.3, 0.3  # the gap is longer than the 0.2 s watchdog: only a resume keeps the link
+    with RunningEmulator(protocol=3, restart_at_s=(restart_s,), restart_gap_ms=gap_s * 1e3) as emu:
+        link = HilLink(_config(emu.port))
+        before_open = time.monotonic()
+        link.open(HELLO)
+        timeline = []
+        t0 = time.monotonic()
+        for k in range(120):  # 1.2 s
+            time.sleep(max(0.0, t0 + k * DT - time.monotonic()))
+            timeline.append((time.monotonic(), link.exchange(k, k * DT, _plan(THETA0)).status))
+        link.close()
+    statuses = [status for _, status in timeline]
+    assert LinkStatus.TRIPPED not in statuses and LinkStatus.RECONNECTING in statuses
+    counters = link.link_counters()
+    assert (counters["restarts"], counters["resumed"]) == (1, 1) and emu.emulator.counters["restarts"] == 1
+    assert counters["reconnecting_steps"] == statuses.count(LinkStatus.RECONNECTING) >= 5
+    first_reconnecting = statuses.index(LinkStatus.RECONNECTING)
+    back_fresh = next(t for t, status in timeline[first_reconnecting:] if status == LinkStatus.FRESH)
+    # the driver is back at most restart_s + gap_s after the session opened (which was after before_open)
+    assert back_fresh - (before_open + restart_s + gap_s) < 0.1
+    assert statuses[-20:].count(LinkStatus.FRESH) >= 15  # and it stays up in the new session
+    c = emu.emulator.counters
+    assert c["sessions"] == 2, c
+    # the old session's commands that reached the restarted driver: unknown to it (auth), each answered
+    # with a RESTART notice or withheld (at most one per 50 ms); nothing else unauthenticated
+    assert emu.emulator.auth_dropped == c["unknown_session"] == c["restart_notices"] + c["restart_notices_withheld"], \
+        (c["unknown_session"], c["restart_notices"], c["restart_notices_withheld"], emu.emulator.auth_dropped)
