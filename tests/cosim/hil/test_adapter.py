@@ -49,6 +49,8 @@ BOUNDS = {"theta": (280.0, 55.0, 47.0, 74.0, 74.0), "theta_dot": 100.0, "theta_d
 
 @contextlib.contextmanager
 def emulator(fmu_dir: Path, *args: str) -> Iterator[tuple[subprocess.Popen, int]]:
+    # version 2 unless the args say otherwise (the last --protocol wins): the tests that compare with
+    # the plant FMU's step semantics (a command jump reached in one tick) are version 2's
     proc = subprocess.Popen([sys.executable, "-m", "cosim", "emulate", "--port", "0", "--protocol", "2",
                              "--fmu", str(fmu_dir / "MicroIgesPlant.fmu"), *args],
                             cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -302,16 +304,18 @@ def _tracking_error_mm(c: dict[str, np.ndarray]) -> np.ndarray:
 STOP_S = 1.5
 
 
-def test_closed_loop_test2_through_the_emulator_matches_the_plant_fmu_run(project_fmus, tmp_path):
+@pytest.mark.parametrize("version, tick_ms", [(2, 10), (3, 10), (3, 4)])
+def test_closed_loop_test2_through_the_emulator_matches_the_plant_fmu_run(project_fmus, tmp_path, version, tick_ms):
     ref = run_system(load_system(SYSTEMS / "test2.toml", fmu_dir=project_fmus, stop_time_s=STOP_S), tmp_path / "fmu")
-    with emulator(project_fmus) as (_proc, port):
+    options = ("--protocol", str(version)) + (("--tick-ms", str(tick_ms)) if tick_ms != 10 else ())
+    with emulator(project_fmus, *options) as (_proc, port):
         cmd = [sys.executable, "-m", "cosim", "run", str(SYSTEMS / "test2_hil.toml"), "--fmu-dir", str(project_fmus),
                "--stop-time", str(STOP_S), "--set", f"plant.port={port}", "--out", str(tmp_path / "hil")]
         done = subprocess.run(cmd, cwd=REPO_ROOT, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stdout + done.stderr
     run = json.loads((tmp_path / "hil" / "run.json").read_text())
     # the summary line (the report's line follows it) ends with the link's non-zero counters, protocol, tick
-    assert re.search(rf"; link: .*\(protocol {run['link']['protocol']}, tick_ms 10\)$", done.stdout.splitlines()[0]), \
+    assert re.search(rf"; link: .*\(protocol {version}, tick_ms {tick_ms}\)$", done.stdout.splitlines()[0]), \
         done.stdout
     assert run["status"] == "completed" and run["realtime"]["steps"] == round(STOP_S / STEP_S)
     fmu, hil = _columns(ref.csv_path), _columns(tmp_path / "hil" / "trajectory.csv")
@@ -331,11 +335,13 @@ def test_closed_loop_test2_through_the_emulator_matches_the_plant_fmu_run(projec
     assert np.median(hil["plant.rtt"][1:]) < 2.5 * STEP_S * 1e3
 
 
+@pytest.mark.parametrize("version", [2, 3])
 def test_closed_loop_with_a_key_loss_duplicates_reordering_and_delay_completes_within_bounds(project_fmus, tmp_path,
-                                                                                          key_file, controller_fmu):
+                                                                                          key_file, controller_fmu,
+                                                                                          version):
     system = None
     summary = tmp_path / "robot.json"
-    with emulator(project_fmus, "--loss", "0.2", "--duplicate", "0.1", "--reorder", "0.1", "--delay-ms", "20",
+    with emulator(project_fmus, "--protocol", str(version), "--loss", "0.2", "--duplicate", "0.1", "--reorder", "0.1", "--delay-ms", "20",
                   "--jitter-ms", "2", "--seed", "5", "--key-file", str(key_file),
                   "--summary-json", str(summary)) as (_proc, port):
         system = load_system(SYSTEMS / "test2_hil.toml", fmu_dir=project_fmus, stop_time_s=STOP_S,
@@ -347,7 +353,8 @@ def test_closed_loop_with_a_key_loss_duplicates_reordering_and_delay_completes_w
     _assert_hard_bounds(c)
     stale = c["plant.stale_samples"]
     assert stale[-1] > 0 and np.all(np.diff(stale) >= 0)
-    assert np.array_equal(np.diff(stale) == 1, c["plant.link_status"][1:] == 1)  # each stale step flagged
+    # each stale step flagged: 1, or (v3) 4 while a resume is under way
+    assert np.array_equal(np.diff(stale) == 1, np.isin(c["plant.link_status"][1:], (1, 4)))
     assert c["plant.dropped_packets"][-1] > 0  # duplicates and overtaken (late) states
     assert 2 not in c["plant.link_status"]
     assert np.median(c["plant.rtt"][1:]) > 40.0  # two 20 ms legs
@@ -363,6 +370,22 @@ def test_closed_loop_with_a_key_loss_duplicates_reordering_and_delay_completes_w
     assert robot["missed_commands"] > 0 and robot["plan_points_followed"] + robot["braking_ticks"] > 0
 
 
+def _killer(proc: subprocess.Popen, csv_path: Path, killed: dict[str, float], rows: int = 60) -> threading.Thread:
+    """A started thread that kills the emulator once the run's CSV has more than ``rows`` lines (60 s at most)."""
+    def kill_after_rows() -> None:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            if csv_path.is_file() and csv_path.read_text().count("\n") > rows:
+                proc.kill()
+                killed["at"] = time.monotonic()
+                return
+            time.sleep(0.01)
+
+    thread = threading.Thread(target=kill_after_rows, daemon=True)
+    thread.start()
+    return thread
+
+
 def test_emulator_killed_mid_run_trips_the_watchdog_and_keeps_every_row(project_fmus, tmp_path):
     watchdog_s = 0.2
     killed: dict[str, float] = {}
@@ -373,18 +396,7 @@ def test_emulator_killed_mid_run_trips_the_watchdog_and_keeps_every_row(project_
                                         # age 11 steps after the link dies); this test is the watchdog's
                                         "controller.sup_echo_age=100"])
         csv_path = tmp_path / "out" / "trajectory.csv"
-
-        def kill_after_rows(n: int = 60) -> None:
-            deadline = time.monotonic() + 60
-            while time.monotonic() < deadline:
-                if csv_path.is_file() and csv_path.read_text().count("\n") > n:
-                    proc.kill()
-                    killed["at"] = time.monotonic()
-                    return
-                time.sleep(0.01)
-
-        killer = threading.Thread(target=kill_after_rows, daemon=True)
-        killer.start()
+        killer = _killer(proc, csv_path, killed)
         with pytest.raises(RunFailed) as err:
             run_system(system, tmp_path / "out")
         failed_at = time.monotonic()
@@ -403,6 +415,65 @@ def test_emulator_killed_mid_run_trips_the_watchdog_and_keeps_every_row(project_
     assert doc["status"].startswith("failed")
     # the counters of the step that tripped (read after it failed): its own stale step included
     assert doc["link"]["stale_samples"] == c["plant.stale_samples"][-1] + 1 and doc["link"]["protocol"] == 2
+
+
+# The controller's own supervisor would stop the run first (the echo stops advancing; after a
+# driver restart the robot is off the old plan); what the controller does while the link
+# reconnects, and after, is the controller's: these tests are the link's.
+_SUPERVISOR_PATIENT = ["controller.sup_echo_age=100", "controller.sup_stale_rate=1", "controller.sup_motor_gap=100"]
+
+
+def test_v3_emulator_killed_mid_run_reconnects_then_trips_and_run_json_keeps_the_counters(project_fmus, tmp_path):
+    reconnect_s, resume_s = 0.3, 0.05
+    killed: dict[str, float] = {}
+    with emulator(project_fmus, "--protocol", "3") as (proc, port):
+        system = load_system(SYSTEMS / "test2_hil.toml", fmu_dir=project_fmus, stop_time_s=5.0,
+                             overrides=[f"plant.port={port}", f"plant.reconnect_timeout={reconnect_s}",
+                                        *_SUPERVISOR_PATIENT])
+        csv_path = tmp_path / "out" / "trajectory.csv"
+        killer = _killer(proc, csv_path, killed)
+        with pytest.raises(RunFailed) as err:
+            run_system(system, tmp_path / "out")
+        failed_at = time.monotonic()
+        killer.join(timeout=5)
+    cause = err.value.__cause__
+    assert isinstance(cause, FmiCallError) and cause.function == "fmi2DoStep"
+    assert any("watchdog tripped" in m and "reconnecting for" in m for m in cause.messages), cause.messages
+    # not at the 0.2 s watchdog: resume after 0.05 s, then reconnect_timeout of trying
+    assert resume_s + reconnect_s <= failed_at - killed["at"] < resume_s + reconnect_s + STEP_S + 0.005 + 0.15
+    c = _columns(csv_path)
+    status = c["plant.link_status"]
+    last_fresh = int(np.nonzero(status == 0)[0][-1])
+    assert set(status[last_fresh + 1:]) == {1, 4} and status[-1] == 4  # stale, then reconnecting to the end
+    assert np.array_equal(c["plant.state_valid"][1:] == 0, status[1:] == 4)  # not valid exactly while reconnecting
+    link = json.loads((tmp_path / "out" / "run.json").read_text())["link"]
+    assert link["protocol"] == 3 and (link["restarts"], link["resumed"]) == (0, 0)
+    assert link["reconnecting_steps"] == np.count_nonzero(status == 4) and link["reconnecting_steps"] >= 25
+    assert link["stale_samples"] == c["plant.stale_samples"][-1] + 1  # the tripping step's counters
+
+
+def test_v3_driver_restart_mid_run_is_resumed_and_the_summary_line_names_it(project_fmus, tmp_path):
+    summary = tmp_path / "robot.json"
+    with emulator(project_fmus, "--protocol", "3", "--restart-at", "0.6", "--restart-gap-ms", "150",
+                  "--summary-json", str(summary)) as (_proc, port):
+        cmd = [sys.executable, "-m", "cosim", "run", str(SYSTEMS / "test2_hil.toml"), "--fmu-dir", str(project_fmus),
+               "--stop-time", str(STOP_S), "--set", f"plant.port={port}", "--out", str(tmp_path / "hil"),
+               *[a for o in _SUPERVISOR_PATIENT for a in ("--set", o)]]
+        done = subprocess.run(cmd, cwd=REPO_ROOT, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stdout + done.stderr
+    line = done.stdout.splitlines()[0]
+    assert "restarts=1" in line and "resumed=1" in line and line.endswith("(protocol 3, tick_ms 10)"), line
+    run = json.loads((tmp_path / "hil" / "run.json").read_text())
+    link = run["link"]
+    assert run["status"] == "completed" and (link["restarts"], link["resumed"]) == (1, 1)
+    c = _columns(tmp_path / "hil" / "trajectory.csv")
+    status = c["plant.link_status"]
+    assert link["reconnecting_steps"] == np.count_nonzero(status == 4) >= 10  # the 150 ms gap, and the resume
+    assert np.array_equal(c["plant.state_valid"][1:] == 0, status[1:] == 4)
+    assert np.count_nonzero(status[-30:] == 0) >= 20  # fresh states again in the new session
+    _assert_hard_bounds(c)
+    robot = json.loads(summary.read_text())
+    assert robot["restarts"] == 1 and robot["sessions"] == 2 and robot["foreign_applied"] == 0
 
 
 # --- real-time pacing (the master's Pacer, on a fake clock) -----------------------------------------
@@ -475,8 +546,9 @@ def test_the_adapter_streams_the_plan_and_publishes_the_robot_echo(project_fmus,
     inst.fmu.terminate()
 
 
+@pytest.mark.parametrize("version", [2, 3])
 def test_forged_and_replayed_datagrams_from_a_sniffer_are_never_applied_and_all_counted(project_fmus, tmp_path,
-                                                                                          key_file):
+                                                                                          key_file, version):
     sniffer = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sniffer.bind(("127.0.0.1", 0))
     sniffer.settimeout(0.05)
@@ -499,7 +571,8 @@ def test_forged_and_replayed_datagrams_from_a_sniffer_are_never_applied_and_all_
             sniffer.sendto(forged, target)
             sent["forged"] += 2
 
-    with emulator(project_fmus, "--key-file", str(key_file), "--tap-port", str(sniffer.getsockname()[1]),
+    with emulator(project_fmus, "--protocol", str(version), "--key-file", str(key_file), "--tap-port",
+                  str(sniffer.getsockname()[1]),
                   "--summary-json", str(summary)) as (proc, port):
         attacker = threading.Thread(target=attack, args=(("127.0.0.1", port),), daemon=True)
         attacker.start()
@@ -516,9 +589,14 @@ def test_forged_and_replayed_datagrams_from_a_sniffer_are_never_applied_and_all_
     assert robot["foreign_applied"] == 0 and robot["sessions"] == 1
     # Every one of them, nothing else, but for the copies of the adapter's HELLO of the version the
     # robot does not speak (protocol 0 sends both): that one, and the attacker's two copies of it,
-    # fail the version check before any tag is looked at (bad_version, 3 per HELLO round).
+    # fail the version check before any tag is looked at (bad_version, 3 per HELLO round). A v3
+    # robot also answers a replayed HELLO of its session with the same WELCOME (harmless: opening a
+    # session needs a COMMAND with the session key) instead of dropping it; the attacker's copies of
+    # what it sends back (that WELCOME, RESTART notices for commands of the ended session) are
+    # kinds a robot never receives: wrong_direction, counted as auth.
     other_version = robot["dropped"].get("bad_version", 0)
     assert other_version % 3 == 0 and 1 <= other_version // 3 <= 3, robot["dropped"]
-    assert robot["auth_dropped"] + 2 * other_version // 3 == sent["forged"], robot["dropped"]
+    answered = robot["other"].get("welcomes_repeated", 0) if version == 3 else 0
+    assert robot["auth_dropped"] + 2 * other_version // 3 + answered == sent["forged"], (robot["dropped"], answered)
     c = _columns(result.csv_path)
     assert c["plant.auth_dropped"][-1] == 0 and set(c["plant.link_status"][1:]) <= {0, 1}
