@@ -341,8 +341,8 @@ def test_closed_loop_with_a_key_loss_duplicates_reordering_and_delay_completes_w
                                                                                           version):
     system = None
     summary = tmp_path / "robot.json"
-    with emulator(project_fmus, "--protocol", str(version), "--loss", "0.2", "--duplicate", "0.1", "--reorder", "0.1", "--delay-ms", "20",
-                  "--jitter-ms", "2", "--seed", "5", "--key-file", str(key_file),
+    with emulator(project_fmus, "--protocol", str(version), "--loss", "0.2", "--duplicate", "0.1", "--reorder", "0.1",
+                  "--delay-ms", "20", "--jitter-ms", "2", "--seed", "5", "--key-file", str(key_file),
                   "--summary-json", str(summary)) as (_proc, port):
         system = load_system(SYSTEMS / "test2_hil.toml", fmu_dir=project_fmus, stop_time_s=STOP_S,
                              overrides=[f"plant.port={port}", f"plant.key_file='{key_file}'"],

@@ -435,9 +435,10 @@ class StubDriverV3:
     """A minimal v3 driver on a thread: WELCOME for a HELLO (pending session), the first COMMAND
     makes a session current, one STATE per COMMAND of it, RESTART for a COMMAND of a session it
     does not know. ``mute`` stops every answer (:meth:`stall` keeps what arrives meanwhile and
-    :meth:`unstall` answers it all, in order: a driver that was only slow); :meth:`restart` forgets every session and draws a
-    new boot id (a restarted process), :meth:`forget` forgets them keeping the boot id (another
-    session took over). Records every datagram as (version, kind, session, flags, payload)."""
+    :meth:`unstall` answers it all, in order: a driver that was only slow); :meth:`restart`
+    forgets every session and draws a new boot id (a restarted process), :meth:`forget` forgets
+    them keeping the boot id (another session took over). Records every datagram as (version,
+    kind, session, flags, payload)."""
 
     def __init__(self, psk: bytes = PSK, tick_ns: int = 10_000_000, refuse: int = 0, lag_ns: int = 0,
                  theta_dot=(0.5,) * 5) -> None:
@@ -709,7 +710,8 @@ def test_v3_a_session_taken_over_by_another_is_not_resumed():
 def test_commands_sent_to_the_adapter_are_wrong_direction_and_count_as_auth():
     robot = ManualRobot()
     link = _opened(robot)
-    command = P.Command(cmd_step=1, t_s=DT, brake_decel=10.0, points=(P.Point(theta_rad=THETA0, theta_dot_rad_s=ZEROS),))
+    command = P.Command(cmd_step=1, t_s=DT, brake_decel=10.0,
+                        points=(P.Point(theta_rad=THETA0, theta_dot_rad_s=ZEROS),))
     good = P.encode(P.Header(kind=P.Kind.COMMAND, session=robot.session, seq=9, stamp_ns=1), command, robot.key)
     robot.sock.sendto(good, link.local_address)                                  # authentic, but the wrong way
     robot.sock.sendto(good[:-1] + bytes([good[-1] ^ 1]), link.local_address)     # and with a wrong tag
