@@ -1,15 +1,19 @@
 """The emulator's version-3 robot, driven by a test-side client built on protocol.py, on a fake
 clock: the handshake (a session opens on its first COMMAND; a recorded HELLO earns only a WELCOME),
 driver ticks of 1, 4 and 10 ms against the 10 ms plan clock (one STATE per plan step, the echo,
-sample_lag_ns, the interpolated reference), clamps, missed ticks, BYE, RESTART notices and the
-simulated driver restart. No FMU, no real-time waits."""
+sample_lag_ns, the interpolated reference), clamps, missed ticks, BYE, RESTART notices, the
+simulated driver restart and the stall; the settings; and the ``emulate`` command once on the real
+clock (properties only that no lateness can break). No FMU."""
 
 from __future__ import annotations
 
+import json
 import select
+import signal
 import socket
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -365,9 +369,11 @@ def test_missed_ticks_are_skipped_not_run_in_a_burst_and_the_plan_clock_follows_
         rig.to(t0 + 37 * MS)                    # the process was away 31 ms: ticks ending 8 .. 36 are due
         states = _states(a.receive())
         assert rig.emu.counters["missed_ticks"] == 14 and rig.emu.counters["ticks"] == before + 1
-        # the robot's servo held its last setpoint through the missed ticks (the plant kept time)
+        # the robot's servo held its last setpoint through the missed ticks, for one plan step's worth
+        # (5 ticks of 2 ms; further behind, the plant's time falls behind instead of a longer burst)
         held = rig.plant.sent[before:-1]
-        assert len(held) == 14 and all(cmd == rig.plant.sent[before - 1][0] and v == (0.0,) * 5 for cmd, v in held)
+        assert len(held) == 5 and all(cmd == rig.plant.sent[before - 1][0] and v == (0.0,) * 5 for cmd, v in held)
+        assert rig.emu.counters["tick_overruns"] == 1
         # plan steps 1..3 passed at once: one STATE, the last one's (boundary 3, sampled at 36 ms)
         assert [(s.tick, s.sample_lag_ns, s.missed_ticks) for s in states] == [(0, 0, 0), (3, 6 * MS, 14)]
         assert (states[-1].applied_step, states[-1].applied_point) == (0, 2)
@@ -480,6 +486,7 @@ def test_the_new_driver_brakes_from_the_measured_state_when_it_comes_back_during
     ({"restart_gap_ms": -5.0}, "restart_gap_ms (--restart-gap-ms): expected 0 to 60000 ms, got -5.0"),
     ({"protocol": 2, "tick_ms": 4.0}, "tick_ms (--tick-ms): 4.0 needs protocol 3; expected 10.0 with --protocol 2"),
     ({"protocol": 2, "restart_at_s": (1.0,)}, "restart_at_s (--restart-at): (1.0,) needs protocol 3"),
+    ({"restart_gap_ms": 50.0}, "restart_gap_ms (--restart-gap-ms): 50.0 given without restart_at_s (--restart-at)"),
 ])
 def test_bad_v3_settings_are_refused_naming_them(kwargs, needle):
     with pytest.raises(EmulatorConfigError) as err:
@@ -512,3 +519,82 @@ def test_the_plant_model_is_stepped_with_the_driver_tick():
     for k in range(1, 11):                      # 10 steps of 4 ms are 40 ms, not 100 ms
         reading = plant.step((THETA0[0] + 2.0 * k * 0.004,) + THETA0[1:], (2.0, 0.0, 0.0, 0.0, 0.0))
     assert abs(reading.theta_rad[0] - 0.08) < 0.01
+
+
+def test_the_stalled_motor_is_frozen_where_it_is_at_a_4_ms_tick_and_the_injection_is_recorded():
+    rig = Rig(tick_ms=4.0, stall_motor="W", stall_at_s=0.03)
+    try:
+        a = Client()
+        t0, states, _ = _run_on_the_plan_clock(rig, a, 6)
+        w = 3
+        frozen_from = next(k for k, (cmd, _) in enumerate(rig.plant.sent) if (k + 1) * 4 >= 30)  # tick ending 32 ms
+        assert frozen_from == 7
+        frozen = {cmd[w] for cmd, _ in rig.plant.sent[frozen_from:]}
+        assert frozen == {rig.plant.sent[frozen_from - 1][0][w]} and all(v[w] == 0.0
+                                                                         for _, v in rig.plant.sent[frozen_from:])
+        assert rig.plant.sent[-1][0][0] == pytest.approx(_traj(0.06)[0][0], abs=1e-9)  # the others follow
+        summary = rig.emu.summary_dict()
+        # the first STATE measured with the motor frozen: boundary 3's, sampled at 32 ms, echoing plan 2
+        assert summary["stall_injected_tick"] == 3 and summary["stall_injected_applied_step"] == 2
+        assert (states[3].tick, states[3].applied_step) == (3, 2)
+        assert [s.applied_step for s in states][-1] == 5  # the echo goes on as if it followed
+    finally:
+        rig.close()
+
+
+def test_the_emulate_command_serves_v3_at_a_4_ms_tick_and_restarts_its_driver(tmp_path):
+    """The CLI end to end on the real clock (the plant model in process: no FMU needed at 4 ms).
+    Only properties that hold however late the loaded machine runs are asserted."""
+    summary_path = tmp_path / "summary.json"
+    proc = subprocess.Popen([sys.executable, "-m", "cosim", "emulate", "--port", "0", "--tick-ms", "4",
+                             "--restart-at", "0.3", "--restart-gap-ms", "50", "--summary-json", str(summary_path)],
+                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        line = proc.stdout.readline()
+        assert line.startswith("emulator listening on 127.0.0.1:"), line + proc.stderr.read()
+        port = int(line.rsplit(":", 1)[1])
+        a = Client(psk=keys.NO_KEY)
+        to = ("127.0.0.1", port)
+        a.sock.sendto(a.hello(), to)
+        a.receive(wait_s=10.0)
+        assert a.welcome is not None and a.welcome.tick_ns == 4 * MS
+        a.sock.sendto(a.hold(), to)
+        states, notices = [], []
+        deadline = time.monotonic() + 20.0
+        step = 1
+        while not notices and time.monotonic() < deadline:
+            for m in a.receive(wait_s=0.01):
+                (notices if m.header.kind == P.Kind.RESTART else states).append(m)
+            a.sock.sendto(a.hold(step), to)
+            step += 1
+        assert states and states[0].payload.tick == 0
+        assert all(s.payload.sample_lag_ns % (2 * MS) == 0 for s in states)  # tick ends on 4 ms, boundaries on 10
+        assert [s.payload.tick for s in states] == sorted({s.payload.tick for s in states})  # one per plan step
+        assert notices and notices[0].payload.boot_id != a.welcome.boot_id and notices[0].header.session == a.session
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 0 and "emulator stopped:" in out, err
+    summary = json.loads(summary_path.read_text())
+    assert (summary["protocol"], summary["tick_ms"], summary["restarts"], summary["sessions"]) == (3, 4.0, 1, 1)
+
+
+def test_a_flipped_bit_anywhere_in_a_command_is_dropped_and_never_applied_or_crashes(rig):
+    a = Client()
+    t0 = rig.open(a)
+    rig.run_to(t0 + 10 * MS)
+    good = a.command(1, [((1.0,) * 5, (0.0,) * 5)])
+    applied = rig.emu.counters["commands_applied"]
+    header_checked = set(range(0, 6 * 8)) | set(range(36 * 8, 40 * 8))  # magic, version, kind; n_points
+    for bit in range(len(good) * 8):
+        data = bytearray(good)
+        data[bit // 8] ^= 1 << (bit % 8)
+        auth = rig.emu.auth_dropped
+        rig.emu.handle(bytes(data), a.sock.getsockname())
+        if bit not in header_checked:
+            assert rig.emu.auth_dropped == auth + 1, bit  # the tag (or, for the session id, no key) catches it
+    for junk in (b"", b"MIHL", bytes(64), good[:-1], good + b"\0", b"MIHL\x03\x06" + bytes(46)):
+        rig.emu.handle(junk, a.sock.getsockname())
+    rig.run_to(t0 + 30 * MS)
+    assert rig.emu.counters["commands_applied"] == applied  # not one forged command applied
+    assert [s.tick for s in _states(a.receive())][-1] == 3  # and the session goes on
