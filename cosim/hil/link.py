@@ -16,12 +16,8 @@ COMMAND of the session at once (a HOLD at initialisation), which makes the sessi
 the driver, and the driver's answer is the first STATE. A v3 STATE's measured position is
 corrected to the time of the plan point it echoes: theta - theta_dot * sample_lag.
 
-Per received datagram, in this order: size, magic, version (a version-1 peer is logged once;
-after negotiation only the negotiated version), kind (one this side never receives:
-``wrong_direction``), size of that kind, a key for its session, the tag, finite numbers, then
-(without a key only) the robot's address, and the sequence number. Anything else is dropped and
-counted by :class:`~cosim.hil.protocol.DropReason`; the ones that could not be authenticated as
-new count as ``auth_dropped``. Nothing a peer sends can raise here.
+Every received datagram is checked by :class:`cosim.hil.link_transport.LinkTransport` (dropped and
+counted by reason; nothing a peer sends can raise here).
 
 A step without a new state is *stale*: the last good state is returned unchanged (zero-order
 hold, its echo included: the controller sees the robot's answer did not advance) and counted.
@@ -41,36 +37,28 @@ step and the master stops the run.
 
 from __future__ import annotations
 
-import collections
 import dataclasses
 import logging
 import math
-import os
-import select
-import socket
 import time
 from typing import Callable, Sequence
 
 from cosim.hil import keys
-from cosim.hil.errors import HilConfigError, LinkError
+from cosim.hil.errors import LinkError
 from cosim.hil.link_records import (PROTOCOL_AUTO, LinkConfig, LinkConfigError, LinkSample,  # noqa: F401
                                     LinkStatus)
-from cosim.hil.protocol import (AUTH_REASONS, HELLO_KEYED, MAX_SIZE, VERSION, VERSION_3, Bye, Command, DropReason,
-                                Flag, Header, Hello, Kind, Point, ProtocolError, RefuseReason, Restart, State,
-                                Welcome, decode, encode)
+from cosim.hil.link_transport import LinkSession, LinkTransport, new_session_id
+from cosim.hil.protocol import (VERSION, VERSION_3, Bye, Command, DropReason, Flag, Header, Hello, Kind, Point,
+                                RefuseReason, Restart, State, Welcome)
 
 log = logging.getLogger(__name__)
 
-_RECV_BYTES = MAX_SIZE + 1024  # larger than any valid datagram, so an oversize one is read whole and refused
 _HELLO_RESEND_S = 0.1
 _RESUME_HELLO_S = 0.02
 #: The driver ticks (WELCOME tick_ns) a v3 session accepts: 1 ms to 10 ms.
 TICK_NS_RANGE = (1_000_000, 10_000_000)
-#: Abandoned handshakes and former sessions remembered, so their late datagrams count as stray, not as attacks.
-_FORMER_KEPT = 16
 #: What the adapter sends as brake_decel in a HOLD it makes up itself (points are ignored under HOLD).
 _HOLD_BRAKE_DECEL = 10.0
-_ACCEPTED = (Kind.STATE, Kind.WELCOME, Kind.RESTART)
 _REFUSALS = {int(RefuseReason.STEP_S): "step_s: the driver serves only a 0.01 s plan step",
              int(RefuseReason.BUSY): "busy: the driver cannot serve now",
              int(RefuseReason.FAULT): "fault: the robot is in a fault"}
@@ -78,37 +66,12 @@ _REFUSALS = {int(RefuseReason.STEP_S): "step_s: the driver serves only a 0.01 s 
 __all__ = ["TICK_NS_RANGE", "HilLink", "LinkConfig", "LinkConfigError", "LinkError", "LinkSample", "LinkStatus"]
 
 
-def _new_session_id() -> int:
-    while True:
-        value = int.from_bytes(os.urandom(4), "little")
-        if value:
-            return value
-
-
 def refusal_text(reason: int) -> str:
     """What a v3 WELCOME's ``refuse_reason`` means, for a message."""
     return f"reason {reason} ({_REFUSALS.get(reason, 'not a reason this adapter knows')})"
 
 
-@dataclasses.dataclass(eq=False)
-class _Session:
-    """One session of the link, or a handshake for one: its version, id, nonce and (after its
-    WELCOME) key; the seq it sent last, the newest seq used from the driver; v3: the driver's
-    boot id and tick."""
-
-    version: int
-    session: int
-    nonce: bytes
-    hello_key: bytes
-    resume: bool = False
-    key: bytes | None = None
-    seq: int = 0
-    newest_seq: int = 0
-    boot_id: bytes | None = None
-    tick_ns: int = 0
-
-
-class HilLink:
+class HilLink(LinkTransport):
     """Sessions with one robot driver; see the module docstring.
 
     Args:
@@ -123,36 +86,24 @@ class HilLink:
     def __init__(self, config: LinkConfig, *, session: int | None = None,
                  clock_ns: Callable[[], int] = time.monotonic_ns,
                  report: Callable[[int, str], None] | None = None) -> None:
-        self._report = report if report is not None else log.log
+        super().__init__((VERSION_3, VERSION) if config.protocol == PROTOCOL_AUTO else (config.protocol,), clock_ns,
+                         report if report is not None else log.log)
         self.config = config
-        self.session = _new_session_id() if session is None else int(session)
+        self.session = new_session_id() if session is None else int(session)
         if not 0 < self.session <= 0xFFFFFFFF:
             raise LinkConfigError(f"session: expected a nonzero 32-bit id, got {session!r}")
-        self._clock = clock_ns
-        self._sock: socket.socket | None = None
-        self._peer: tuple[str, int] | None = None
-        self._psk = keys.NO_KEY
         self._hello: Hello | None = None
-        self._restart_key = b""
-        self._versions: tuple[int, ...] = (VERSION_3, VERSION) if config.protocol == PROTOCOL_AUTO \
-            else (config.protocol,)
-        self._current: _Session | None = None         # the session whose STATEs are used
-        self._pending: list[_Session] = []            # handshakes waiting for their WELCOME
-        self._known: collections.OrderedDict[int, _Session] = collections.OrderedDict()  # by session id
         self._last_command: tuple[Command, Flag] | None = None
         self._state: State | None = None
         self._flags = Flag.NONE
         self._last_fresh_ns = 0
         self._rtt_ms = math.nan
-        self._v1_logged: set[tuple] = set()
         self._reconnecting_since_ns: int | None = None
         self._next_resume_hello_ns = 0
         self._displaced = False
         self._resume_unconfirmed = False
         self.status = LinkStatus.CLOSED
         self.stale_samples = 0
-        #: STATE datagrams dropped as duplicate or late, or superseded by a newer one in a step.
-        self.late_samples = 0
         #: The protocol version spoken (set by the first WELCOME) and the driver's tick, ms (v2: 10).
         self.protocol = VERSION_3 if config.protocol == VERSION_3 else VERSION
         self.tick_ms = 10.0
@@ -164,10 +115,6 @@ class HilLink:
         self.refusal: str | None = None
         #: Why the link tripped (for the adapter's message); empty until it does.
         self.trip_reason = ""
-        #: Datagrams dropped, by DropReason value, plus ``superseded`` (good states a newer one
-        #: replaced within one step), ``refused`` (WELCOMEs refused), ``restart_notices``, ``sent``,
-        #: ``received``, ``accepted``, ``send_errors``, ``recv_errors``.
-        self.counters: collections.Counter[str] = collections.Counter()
 
     # --- lifecycle -----------------------------------------------------------------------------
 
@@ -182,32 +129,10 @@ class HilLink:
         valid STATE arrives within connect_timeout_s.
         """
         cfg = self.config
-        try:
-            infos = socket.getaddrinfo(cfg.host, cfg.port, socket.AF_INET, socket.SOCK_DGRAM)
-        except socket.gaierror as exc:
-            raise LinkError(f"host {cfg.host!r}: cannot resolve it to an IPv4 address: {exc}") from exc
-        self._peer = infos[0][4][:2]
-        loopback = keys.is_loopback(self._peer[0])
-        local = "127.0.0.1" if loopback else ""
-        try:
-            self._psk = keys.require_key_or_loopback(cfg.psk, local="127.0.0.1" if loopback else "0.0.0.0",
-                                                     remote=self._peer[0], who="key_file")
-        except HilConfigError as exc:
-            raise LinkConfigError(f"{exc} (robot at {cfg.host}:{cfg.port})") from None
-        if cfg.psk is None:
-            self._report(logging.WARNING, f"HIL link to {self._peer[0]}:{self._peer[1]} has no key file: "
-                                          f"unauthenticated, allowed because both ends are loopback")
+        self._connect(cfg)
         self._hello = hello
-        self._restart_key = keys.hello_key(self._psk, VERSION_3)
         for i, version in enumerate(self._versions):
             self._handshake(version, session=self.session if i == 0 else None)
-        try:
-            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            sock.bind((local, 0))
-            sock.setblocking(False)
-        except OSError as exc:
-            raise LinkError(f"cannot open a UDP socket for {cfg.host}:{cfg.port}: {exc}") from exc
-        self._sock = sock
         deadline = self._clock() + int(cfg.connect_timeout_s * 1e9)
         while True:
             if self._current is None:
@@ -244,15 +169,6 @@ class HilLink:
         self._sock = None
         if self.status != LinkStatus.TRIPPED:
             self.status = LinkStatus.CLOSED
-
-    @property
-    def local_address(self) -> tuple[str, int] | None:
-        return self._sock.getsockname()[:2] if self._sock is not None else None
-
-    @property
-    def current_session(self) -> int | None:
-        """The id of the session whose states are used (None before the first WELCOME)."""
-        return self._current.session if self._current is not None else None
 
     @property
     def reconnecting(self) -> bool:
@@ -326,11 +242,6 @@ class HilLink:
                           rtt_ms=self._rtt_ms, stale_samples=self.stale_samples,
                           since_fresh_s=(self._clock() - self._last_fresh_ns) / 1e9)
 
-    def drop_summary(self) -> str:
-        """``"reason=count, ..."`` over the drop reasons seen (empty when none)."""
-        reasons = {r.value for r in DropReason}
-        return ", ".join(f"{k}={v}" for k, v in sorted(self.counters.items()) if k in reasons and v)
-
     def link_counters(self) -> dict[str, object]:
         """The counters of the adapter's ``link_counters`` output (names: docs/hil-protocol.md,
         "Counters"): protocol, the driver's tick (ms), drops (``dropped``: per reason, non-zero
@@ -346,44 +257,14 @@ class HilLink:
                 "missed_ticks": state.missed_ticks if state is not None else 0,
                 "restarts": self.restarts, "resumed": self.resumed, "reconnecting_steps": self.reconnecting_steps}
 
-    @property
-    def dropped(self) -> int:
-        """Datagrams dropped for any :class:`DropReason`."""
-        return sum(self.counters[r.value] for r in DropReason)
-
-    @property
-    def auth_dropped(self) -> int:
-        """Datagrams dropped because they could not be authenticated as new (forged, replayed, other
-        key, a kind sent the wrong way)."""
-        return sum(self.counters[r.value] for r in AUTH_REASONS)
-
     # --- sessions ------------------------------------------------------------------------------
 
-    def _handshake(self, version: int, *, session: int | None = None, resume: bool = False) -> _Session:
-        """A new handshake (session id, fresh nonce) of ``version``, pending until its WELCOME."""
-        handshake = _Session(version=version, session=_new_session_id() if session is None else session,
-                             nonce=keys.new_nonce(), hello_key=keys.hello_key(self._psk, version), resume=resume)
-        while handshake.session in self._known:  # a random id already ours: draw again
-            handshake.session = _new_session_id()
-        self._remember(handshake)
-        self._pending.append(handshake)
-        return handshake
-
-    def _remember(self, session: _Session) -> None:
-        """Keep ``session`` by id; forget the oldest that is neither current nor pending beyond _FORMER_KEPT."""
-        self._known[session.session] = session
-        for sid, known in list(self._known.items()):
-            if len(self._known) <= _FORMER_KEPT:
-                break
-            if known is not session and known is not self._current and known not in self._pending:
-                del self._known[sid]
-
-    def _send_hello(self, handshake: _Session) -> None:
+    def _send_hello(self, handshake: LinkSession) -> None:
         assert self._hello is not None
         hello = dataclasses.replace(self._hello, nonce=handshake.nonce)
         self._send(handshake, Kind.HELLO, hello, flags=Flag.RESUME if handshake.resume else Flag.NONE)
 
-    def _send_first_command(self, session: _Session) -> None:
+    def _send_first_command(self, session: LinkSession) -> None:
         """The COMMAND that makes a v3 session current on the driver: the newest plan, or a HOLD
         (cmd_step 0, a zeros point: points are ignored under HOLD) when there is none yet."""
         if self._last_command is not None:
@@ -416,7 +297,7 @@ class HilLink:
         self._pending.clear()  # an earlier round's late WELCOME is stray from now on
         self._send_hello(self._handshake(VERSION_3, resume=True))
 
-    def _switch_to(self, session: _Session, welcome: Welcome) -> None:
+    def _switch_to(self, session: LinkSession, welcome: Welcome) -> None:
         """The WELCOME of a pending handshake came: it becomes the current session."""
         previous = self._current
         self._pending.clear()
@@ -446,100 +327,10 @@ class HilLink:
             self._send(self._current, Kind.BYE, Bye())
         return self.sample()
 
-    # --- internals -----------------------------------------------------------------------------
+    # --- what the transport hands over ---------------------------------------------------------
 
-    def _send(self, session: _Session, kind: Kind, payload, flags: Flag = Flag.NONE) -> None:
-        assert self._sock is not None and self._peer is not None
-        session.seq += 1
-        key = session.hello_key if kind in HELLO_KEYED else session.key
-        assert key is not None
-        data = encode(Header(kind=kind, session=session.session, seq=session.seq, stamp_ns=self._clock(), flags=flags,
-                             version=session.version), payload, key)
-        try:
-            self._sock.sendto(data, self._peer)
-            self.counters["sent"] += 1
-        except OSError as exc:  # e.g. no route; the watchdog decides whether the link is lost
-            self.counters["send_errors"] += 1
-            log.debug("HIL send failed: %s", exc)
-
-    def _collect(self, deadline_ns: int) -> bool:
-        """Read datagrams until one brings a new state or the deadline passes; then drain what is
-        queued. Keeps the newest new state. True if there was one."""
-        found = False
-        while True:
-            wait_s = 0.0 if found else max(0.0, (deadline_ns - self._clock()) / 1e9)
-            try:
-                ready, _, _ = select.select([self._sock], [], [], wait_s)
-            except InterruptedError:  # a signal; the loop re-checks the deadline
-                continue
-            if not ready:
-                return found
-            try:
-                data, address = self._sock.recvfrom(_RECV_BYTES)
-            except (BlockingIOError, InterruptedError):
-                continue
-            except OSError as exc:  # ICMP errors surface here on some systems; not fatal
-                self.counters["recv_errors"] += 1
-                log.debug("HIL receive failed: %s", exc)
-                continue
-            self.counters["received"] += 1
-            if self._accept(data, tuple(address[:2])):
-                if found:  # a newer state replaced one taken in this same call
-                    self.counters["superseded"] += 1
-                    self.late_samples += 1
-                found = True
-
-    def _key_for(self, header: Header) -> bytes | None:
-        if header.kind == Kind.RESTART:  # names a session the driver does not know: checked after the tag
-            return self._restart_key
-        session = self._known.get(header.session)
-        if session is None or session.version != header.version:
-            return None
-        return session.hello_key if header.kind in HELLO_KEYED else session.key
-
-    def _accept(self, data: bytes, address: tuple) -> bool:
-        try:
-            message = decode(data, self._key_for, accept=_ACCEPTED, versions=self._versions)
-        except ProtocolError as exc:
-            reason = exc.reason
-            if reason == DropReason.UNKNOWN_SESSION and exc.header is not None:
-                known = self._known.get(exc.header.session)
-                if known is not None and known.key is None and known.version == exc.header.version:
-                    reason = DropReason.BEFORE_WELCOME  # our session, its key not known yet: not an attack
-            self.counters[reason.value] += 1
-            if exc.reason == DropReason.VERSION_1 and address not in self._v1_logged:
-                self._v1_logged.add(address)
-                self._report(logging.ERROR, f"peer at {address[0]}:{address[1]} speaks HIL protocol v1; this side "
-                                            f"speaks v{max(self._versions)} (authenticated plan streaming): update "
-                                            f"the robot driver")
-            return False
-        header = message.header
-        keyed = self._psk != keys.NO_KEY
-        if not keyed and address != self._peer:  # without a key the address is all there is
-            self.counters[DropReason.FOREIGN_ADDRESS.value] += 1
-            return False
-        if header.kind == Kind.RESTART:
-            self._on_restart(header, message.payload)  # type: ignore[arg-type]
-            return False
-        session = self._known[header.session]
-        if header.seq <= session.newest_seq:
-            if address != self._peer:
-                reason = DropReason.REPLAYED  # authentic bytes sent again by someone else
-            else:
-                reason = DropReason.DUPLICATE if header.seq == session.newest_seq else DropReason.LATE
-                if header.kind == Kind.STATE:
-                    self.late_samples += 1
-            self.counters[reason.value] += 1
-            return False
-        if header.kind == Kind.WELCOME:
-            self._on_welcome(session, header, message.payload)  # type: ignore[arg-type]
-            return False
-        session.newest_seq = header.seq
-        if session is not self._current:  # an abandoned handshake's or a former session's state
-            self.counters[DropReason.STRAY.value] += 1
-            return False
+    def _on_state(self, header: Header, state: State) -> bool:
         now = self._clock()
-        state: State = message.payload  # type: ignore[assignment]
         if state.sample_lag_ns:  # v3: the measurement at the plan point's time (the echo's)
             lag_s = state.sample_lag_ns * 1e-9
             state = dataclasses.replace(state, theta_rad=tuple(th - v * lag_s for th, v in
@@ -554,10 +345,9 @@ class HilLink:
             self._pending.clear()
         if state.cmd_seq:
             self._rtt_ms = (now - state.cmd_stamp_ns) / 1e6
-        self.counters["accepted"] += 1
         return True
 
-    def _on_welcome(self, session: _Session, header: Header, welcome: Welcome) -> None:
+    def _on_welcome(self, session: LinkSession, header: Header, welcome: Welcome) -> None:
         if welcome.nonce_a != session.nonce:  # a WELCOME to another HELLO of this session id: replayed
             self.counters[DropReason.REPLAYED.value] += 1
             return

@@ -417,65 +417,6 @@ def test_emulator_killed_mid_run_trips_the_watchdog_and_keeps_every_row(project_
     assert doc["link"]["stale_samples"] == c["plant.stale_samples"][-1] + 1 and doc["link"]["protocol"] == 2
 
 
-# The controller's own supervisor would stop the run first (the echo stops advancing; after a
-# driver restart the robot is off the old plan); what the controller does while the link
-# reconnects, and after, is the controller's: these tests are the link's.
-_SUPERVISOR_PATIENT = ["controller.sup_echo_age=100", "controller.sup_stale_rate=1", "controller.sup_motor_gap=100"]
-
-
-def test_v3_emulator_killed_mid_run_reconnects_then_trips_and_run_json_keeps_the_counters(project_fmus, tmp_path):
-    reconnect_s, resume_s = 0.3, 0.05
-    killed: dict[str, float] = {}
-    with emulator(project_fmus, "--protocol", "3") as (proc, port):
-        system = load_system(SYSTEMS / "test2_hil.toml", fmu_dir=project_fmus, stop_time_s=5.0,
-                             overrides=[f"plant.port={port}", f"plant.reconnect_timeout={reconnect_s}",
-                                        *_SUPERVISOR_PATIENT])
-        csv_path = tmp_path / "out" / "trajectory.csv"
-        killer = _killer(proc, csv_path, killed)
-        with pytest.raises(RunFailed) as err:
-            run_system(system, tmp_path / "out")
-        failed_at = time.monotonic()
-        killer.join(timeout=5)
-    cause = err.value.__cause__
-    assert isinstance(cause, FmiCallError) and cause.function == "fmi2DoStep"
-    assert any("watchdog tripped" in m and "reconnecting for" in m for m in cause.messages), cause.messages
-    # not at the 0.2 s watchdog: resume after 0.05 s, then reconnect_timeout of trying
-    assert resume_s + reconnect_s <= failed_at - killed["at"] < resume_s + reconnect_s + STEP_S + 0.005 + 0.15
-    c = _columns(csv_path)
-    status = c["plant.link_status"]
-    last_fresh = int(np.nonzero(status == 0)[0][-1])
-    assert set(status[last_fresh + 1:]) == {1, 4} and status[-1] == 4  # stale, then reconnecting to the end
-    assert np.array_equal(c["plant.state_valid"][1:] == 0, status[1:] == 4)  # not valid exactly while reconnecting
-    link = json.loads((tmp_path / "out" / "run.json").read_text())["link"]
-    assert link["protocol"] == 3 and (link["restarts"], link["resumed"]) == (0, 0)
-    assert link["reconnecting_steps"] == np.count_nonzero(status == 4) and link["reconnecting_steps"] >= 25
-    assert link["stale_samples"] == c["plant.stale_samples"][-1] + 1  # the tripping step's counters
-
-
-def test_v3_driver_restart_mid_run_is_resumed_and_the_summary_line_names_it(project_fmus, tmp_path):
-    summary = tmp_path / "robot.json"
-    with emulator(project_fmus, "--protocol", "3", "--restart-at", "0.6", "--restart-gap-ms", "150",
-                  "--summary-json", str(summary)) as (_proc, port):
-        cmd = [sys.executable, "-m", "cosim", "run", str(SYSTEMS / "test2_hil.toml"), "--fmu-dir", str(project_fmus),
-               "--stop-time", str(STOP_S), "--set", f"plant.port={port}", "--out", str(tmp_path / "hil"),
-               *[a for o in _SUPERVISOR_PATIENT for a in ("--set", o)]]
-        done = subprocess.run(cmd, cwd=REPO_ROOT, capture_output=True, text=True, timeout=120)
-    assert done.returncode == 0, done.stdout + done.stderr
-    line = done.stdout.splitlines()[0]
-    assert "restarts=1" in line and "resumed=1" in line and line.endswith("(protocol 3, tick_ms 10)"), line
-    run = json.loads((tmp_path / "hil" / "run.json").read_text())
-    link = run["link"]
-    assert run["status"] == "completed" and (link["restarts"], link["resumed"]) == (1, 1)
-    c = _columns(tmp_path / "hil" / "trajectory.csv")
-    status = c["plant.link_status"]
-    assert link["reconnecting_steps"] == np.count_nonzero(status == 4) >= 10  # the 150 ms gap, and the resume
-    assert np.array_equal(c["plant.state_valid"][1:] == 0, status[1:] == 4)
-    assert np.count_nonzero(status[-30:] == 0) >= 20  # fresh states again in the new session
-    _assert_hard_bounds(c)
-    robot = json.loads(summary.read_text())
-    assert robot["restarts"] == 1 and robot["sessions"] == 2 and robot["foreign_applied"] == 0
-
-
 # --- real-time pacing (the master's Pacer, on a fake clock) -----------------------------------------
 
 def _pace(policy: str, step_costs_s: list[float]):

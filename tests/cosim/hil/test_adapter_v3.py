@@ -1,0 +1,84 @@
+"""HilAdapter.fmu with protocol v3 through the emulator (``cosim emulate --protocol 3``): a driver
+that dies is reconnected, then the link trips and run.json keeps its counters; a driver that
+restarts mid-run is resumed and the ``cosim run`` summary line names it.
+
+The helpers (the emulator child, the CSV columns, the bounds) are test_adapter.py's; every run is
+loopback-only and a few seconds of simulated time at most.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from cosim.core.errors import FmiCallError, RunFailed
+from cosim.core.master import run_system
+from cosim.core.paths import REPO_ROOT
+from cosim.core.system import load_system
+from plant_models.params import STEP_S
+
+from test_adapter import STOP_S, SYSTEMS, _assert_hard_bounds, _columns, _killer, emulator
+
+
+# The controller's own supervisor would stop the run first (the echo stops advancing; after a
+# driver restart the robot is off the old plan); what the controller does while the link
+# reconnects, and after, is the controller's: these tests are the link's.
+_SUPERVISOR_PATIENT = ["controller.sup_echo_age=100", "controller.sup_stale_rate=1", "controller.sup_motor_gap=100"]
+
+
+def test_v3_emulator_killed_mid_run_reconnects_then_trips_and_run_json_keeps_the_counters(project_fmus, tmp_path):
+    reconnect_s, resume_s = 0.3, 0.05
+    killed: dict[str, float] = {}
+    with emulator(project_fmus, "--protocol", "3") as (proc, port):
+        system = load_system(SYSTEMS / "test2_hil.toml", fmu_dir=project_fmus, stop_time_s=5.0,
+                             overrides=[f"plant.port={port}", f"plant.reconnect_timeout={reconnect_s}",
+                                        *_SUPERVISOR_PATIENT])
+        csv_path = tmp_path / "out" / "trajectory.csv"
+        killer = _killer(proc, csv_path, killed)
+        with pytest.raises(RunFailed) as err:
+            run_system(system, tmp_path / "out")
+        failed_at = time.monotonic()
+        killer.join(timeout=5)
+    cause = err.value.__cause__
+    assert isinstance(cause, FmiCallError) and cause.function == "fmi2DoStep"
+    assert any("watchdog tripped" in m and "reconnecting for" in m for m in cause.messages), cause.messages
+    # not at the 0.2 s watchdog: resume after 0.05 s, then reconnect_timeout of trying
+    assert resume_s + reconnect_s <= failed_at - killed["at"] < resume_s + reconnect_s + STEP_S + 0.005 + 0.15
+    c = _columns(csv_path)
+    status = c["plant.link_status"]
+    last_fresh = int(np.nonzero(status == 0)[0][-1])
+    assert set(status[last_fresh + 1:]) == {1, 4} and status[-1] == 4  # stale, then reconnecting to the end
+    assert np.array_equal(c["plant.state_valid"][1:] == 0, status[1:] == 4)  # not valid exactly while reconnecting
+    link = json.loads((tmp_path / "out" / "run.json").read_text())["link"]
+    assert link["protocol"] == 3 and (link["restarts"], link["resumed"]) == (0, 0)
+    assert link["reconnecting_steps"] == np.count_nonzero(status == 4) and link["reconnecting_steps"] >= 25
+    assert link["stale_samples"] == c["plant.stale_samples"][-1] + 1  # the tripping step's counters
+
+
+def test_v3_driver_restart_mid_run_is_resumed_and_the_summary_line_names_it(project_fmus, tmp_path):
+    summary = tmp_path / "robot.json"
+    with emulator(project_fmus, "--protocol", "3", "--restart-at", "0.6", "--restart-gap-ms", "150",
+                  "--summary-json", str(summary)) as (_proc, port):
+        cmd = [sys.executable, "-m", "cosim", "run", str(SYSTEMS / "test2_hil.toml"), "--fmu-dir", str(project_fmus),
+               "--stop-time", str(STOP_S), "--set", f"plant.port={port}", "--out", str(tmp_path / "hil"),
+               *[a for o in _SUPERVISOR_PATIENT for a in ("--set", o)]]
+        done = subprocess.run(cmd, cwd=REPO_ROOT, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stdout + done.stderr
+    line = done.stdout.splitlines()[0]
+    assert "restarts=1" in line and "resumed=1" in line and line.endswith("(protocol 3, tick_ms 10)"), line
+    run = json.loads((tmp_path / "hil" / "run.json").read_text())
+    link = run["link"]
+    assert run["status"] == "completed" and (link["restarts"], link["resumed"]) == (1, 1)
+    c = _columns(tmp_path / "hil" / "trajectory.csv")
+    status = c["plant.link_status"]
+    assert link["reconnecting_steps"] == np.count_nonzero(status == 4) >= 10  # the 150 ms gap, and the resume
+    assert np.array_equal(c["plant.state_valid"][1:] == 0, status[1:] == 4)
+    assert np.count_nonzero(status[-30:] == 0) >= 20  # fresh states again in the new session
+    _assert_hard_bounds(c)
+    robot = json.loads(summary.read_text())
+    assert robot["restarts"] == 1 and robot["sessions"] == 2 and robot["foreign_applied"] == 0
