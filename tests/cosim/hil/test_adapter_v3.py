@@ -25,10 +25,10 @@ from plant_models.params import STEP_S
 from test_adapter import STOP_S, SYSTEMS, _assert_hard_bounds, _columns, _killer, emulator
 
 
-# The controller's own supervisor would stop the run first (the echo stops advancing; after a
-# driver restart the robot is off the old plan); what the controller does while the link
-# reconnects, and after, is the controller's: these tests are the link's.
-_SUPERVISOR_PATIENT = ["controller.sup_echo_age=100", "controller.sup_stale_rate=1", "controller.sup_motor_gap=100"]
+# The controller's supervisor is off: after a dead or restarted driver the echo stops advancing
+# and the robot is off the old plan, which the supervisor judges as faults; what the controller
+# does while the link reconnects, and after, is the controller's. These tests are the link's.
+_SUPERVISOR_OFF = ["controller.supervisor=0"]
 
 
 def test_v3_emulator_killed_mid_run_reconnects_then_trips_and_run_json_keeps_the_counters(project_fmus, tmp_path):
@@ -37,7 +37,7 @@ def test_v3_emulator_killed_mid_run_reconnects_then_trips_and_run_json_keeps_the
     with emulator(project_fmus, "--protocol", "3") as (proc, port):
         system = load_system(SYSTEMS / "test2_hil.toml", fmu_dir=project_fmus, stop_time_s=5.0,
                              overrides=[f"plant.port={port}", f"plant.reconnect_timeout={reconnect_s}",
-                                        *_SUPERVISOR_PATIENT])
+                                        *_SUPERVISOR_OFF])
         csv_path = tmp_path / "out" / "trajectory.csv"
         killer = _killer(proc, csv_path, killed)
         with pytest.raises(RunFailed) as err:
@@ -66,7 +66,7 @@ def test_v3_driver_restart_mid_run_is_resumed_and_the_summary_line_names_it(proj
                   "--summary-json", str(summary)) as (_proc, port):
         cmd = [sys.executable, "-m", "cosim", "run", str(SYSTEMS / "test2_hil.toml"), "--fmu-dir", str(project_fmus),
                "--stop-time", str(STOP_S), "--set", f"plant.port={port}", "--out", str(tmp_path / "hil"),
-               *[a for o in _SUPERVISOR_PATIENT for a in ("--set", o)]]
+               *[a for o in _SUPERVISOR_OFF for a in ("--set", o)]]
         done = subprocess.run(cmd, cwd=REPO_ROOT, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stdout + done.stderr
     line = done.stdout.splitlines()[0]

@@ -15,7 +15,7 @@ from cosim.core.paths import REPO_ROOT
 
 
 from cosim.core.bundles import read_bundle_manifest
-HIL_MODULES = ("protocol", "messages", "keys", "errors", "link", "link_records", "spec", "emulator",
+HIL_MODULES = ("protocol", "messages", "keys", "errors", "link", "link_records", "link_transport", "spec", "emulator",
                "emulator_config", "emulator_summary", "emulated_plant", "fault_channel", "robot_session",
                "robot_driver", "robot_driver_v2", "robot_motion", "wire_layout")
 
