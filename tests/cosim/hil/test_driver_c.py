@@ -24,6 +24,7 @@ import pytest
 from cosim.hil import keys
 from cosim.hil import protocol as P
 from cosim.hil.link import HilLink, LinkConfig, LinkStatus
+from cosim.hil.robot_session import move_in_segment, segment_accels, snap_to_target
 from driver_c_binding import Driver, Measurement, Message, build, build_fuzzer, compiler, drop_names, load
 
 V3 = 3
@@ -1062,3 +1063,37 @@ def test_a_second_adapter_takes_the_robot_over_and_the_first_one_trips_without_f
         assert sim.stop() == 0
     driver = json.loads(summary.read_text())
     assert driver["sessions"] == 2 and driver["restarts_sent"] >= 1
+
+
+def _emulator_reference(theta, vel, target, a_max, tick_s, n_ticks):
+    """The emulator's interpolator (cosim.hil.robot_session) toward a constant step target: the
+    reference at the end of each tick."""
+    out = []
+    per_segment = round(T_S / tick_s)
+    for k in range(n_ticks):
+        if k % per_segment == 0:
+            accels = segment_accels(theta, vel, target[0], target[1], T_S, a_max)[:2]
+        theta, vel = move_in_segment(theta, vel, accels, (k % per_segment) * tick_s, tick_s, T_S)
+        if (k + 1) % per_segment == 0:
+            theta, vel = snap_to_target(theta, vel, target[0], target[1])
+        out.append((theta, vel))
+    return out
+
+
+@pytest.mark.parametrize("v0,tick_us", [(1.0, 2000), (18.0, 2000), (18.0, 5000), (-7.0, 1000)])
+def test_hold_while_moving_gives_the_emulators_reference_and_comes_to_rest(lib, v0, tick_us):
+    """From v0 to a HOLD's target at rest: the reference equals the emulator's tick by tick (the
+    pair of half-step accelerations near the target, the least-squares one, clipped, far from it),
+    stays within the driver's 100 rad/s2 and ends at rest."""
+    tick_ns = tick_us * 1000
+    d, a = fresh_session(lib, tick_ns=tick_ns)
+    v = (v0, 0.5 * v0, 0.0, -0.2 * v0, 0.1)
+    n = int(1.2e9 // tick_ns)
+    expected = _emulator_reference(THETA0, v, (THETA0, (0.0,) * 5), 100.0, tick_ns * 1e-9, n)
+    d.receive(a.command(1, hold_point(), hold=True), a.addr, T0 - 1)
+    refs = [d.tick(T0 + k * tick_ns, THETA0, v if k == 0 else (0.0,) * 5)[1] for k in range(n)]
+    worst = max(abs(r.theta_rad[i] - e[0][i]) + abs(r.theta_dot_rad_s[i] - e[1][i]) * T_S
+                for r, e in zip(refs, expected) for i in range(5))
+    assert worst < 1e-9
+    assert _accel_bound(refs, tick_ns * 1e-9) <= 100.0 * (1 + 1e-6)
+    assert tuple(refs[-1].theta_dot_rad_s) == (0.0,) * 5 and tuple(refs[-1].theta_rad) == THETA0
