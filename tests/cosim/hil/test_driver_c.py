@@ -904,11 +904,13 @@ def test_hil_link_streams_to_hil_robot_sim_follows_brakes_and_resumes_after_a_re
         # machine made the driver skip ticks, the plant lagged for real.
         assert median(errors) < 1e-3 and sorted(errors)[3 * len(errors) // 4] < 2.5e-3
         # sampled at the first tick at or after each boundary: 0 when the tick divides 10 ms (4 ms:
-        # 0 or 2 ms); a tick the loaded machine made the driver skip delays a sample by a tick more
-        lags = [s.state.sample_lag_ns for s in fresh]
+        # 0 or 2 ms); later only when the driver skipped ticks in that plan step (the loaded machine)
         expected = {0, 2_000_000} if tick_ms == 4 else {0}
-        assert all(lag < STEP_NS for lag in lags)
-        assert sum(lag in expected for lag in lags) >= 0.8 * len(lags)
+        pairs = [(a.state, b.state) for a, b in zip(fresh, fresh[1:]) if b.state.tick == a.state.tick + 1]
+        assert len(pairs) >= 30
+        for a, b in pairs:
+            assert b.sample_lag_ns in expected or b.missed_ticks > a.missed_ticks, (a, b)
+        assert all(s.state.sample_lag_ns < STEP_NS for s in fresh)
 
         # commands lost for 250 ms: the driver follows the plan (17 points), then brakes to rest
         time.sleep(0.25)
