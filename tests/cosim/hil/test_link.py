@@ -128,14 +128,23 @@ def test_no_robot_fails_the_handshake_within_the_connect_timeout():
     with pytest.raises(LinkError, match=rf"no STATE from the robot at 127.0.0.1:{port} within 0.3 s"):
         link.open(HELLO)
     assert time.monotonic() - started < 0.6
-    hellos = [P.decode(d, lambda h: keys.hello_key(PSK)) for d in _drain(sock)]
-    assert len(hellos) >= 3 and len({h.payload.nonce for h in hellos}) == 1  # resent every 0.1 s, one nonce
-    assert hellos[0].payload.nonce != bytes(16)  # the link's own fresh nonce, not the placeholder
+    hellos = [P.decode(d, lambda h: keys.hello_key(PSK, h.version), versions=(2, 3)) for d in _drain(sock)]
+    by_version = {v: [h for h in hellos if h.header.version == v] for v in (2, 3)}
+    # protocol 0 (auto): a v3 and a v2 HELLO at every round, each resent every 0.1 s with one nonce and session
+    for version, sent in by_version.items():
+        assert len(sent) >= 3 and len({h.payload.nonce for h in sent}) == 1, version
+        assert len({h.header.session for h in sent}) == 1 and [h.header.seq for h in sent] == list(
+            range(1, len(sent) + 1))  # every datagram a new seq
+        assert sent[0].payload.nonce != bytes(16)  # the link's own fresh nonce, not the placeholder
+    assert by_version[2][0].payload.nonce != by_version[3][0].payload.nonce
+    assert by_version[2][0].header.session != by_version[3][0].header.session
+    assert hellos[0].header.version == 3  # v3 first in each round
     sock.close()
 
 
-def test_a_robot_with_another_key_never_opens_a_session():
-    with RunningEmulator(psk=bytes(32)) as emu:
+@pytest.mark.parametrize("version", [2, 3])
+def test_a_robot_with_another_key_never_opens_a_session(version):
+    with RunningEmulator(psk=bytes(32), protocol=version) as emu:
         link = HilLink(_config(emu.port, connect_timeout_s=0.3))
         with pytest.raises(LinkError, match="same key file"):
             link.open(HELLO)
@@ -170,7 +179,10 @@ class ManualRobot:
 
     def _answer_hello(self) -> None:
         self.sock.settimeout(2.0)
-        self.hello_datagram, self.peer = self.sock.recvfrom(4096)
+        while True:  # a v2 driver: the adapter's v3 HELLO (protocol 0) is dropped, as its version is not 2
+            self.hello_datagram, self.peer = self.sock.recvfrom(4096)
+            if self.hello_datagram[4] == P.VERSION:
+                break
         hello = P.decode(self.hello_datagram, lambda h: keys.hello_key(self.psk))
         self.session = hello.header.session
         nonce_r = bytes(range(50, 66))
@@ -239,6 +251,10 @@ def test_forged_replayed_malformed_duplicate_and_late_datagrams_are_dropped_and_
                       "v1_datagram": 3, "duplicate": 1, "replayed": 1, "late": 1}
     assert link.auth_dropped == 1 + 3 + 1 + 3  # unknown session, three bad tags, the replay, three untagged v1
     assert link.dropped == 13 and link.stale_samples == 2
+    published = link.link_counters()  # the adapter's link_counters output
+    assert published["dropped"] == counts and published["auth_dropped"] == link.auth_dropped
+    assert published["late_samples"] == 2  # the duplicate and the late state; the replay counts as auth
+    assert (published["protocol"], published["tick_ms"], published["stale_samples"]) == (2, 10.0, 2)
     link.close()
     rogue.close()
     robot.sock.close()
@@ -290,13 +306,15 @@ def test_the_watchdog_trips_latches_and_says_bye():
     assert link.exchange(99, 0.99, _plan(THETA0)).status == LinkStatus.TRIPPED
     kinds = [P.decode(d, lambda h: robot.key).header.kind for d in _drain(robot.sock)]
     assert P.Kind.BYE in kinds and kinds[-1] == P.Kind.BYE  # nothing sent after the trip but BYE
+    assert P.Kind.HELLO not in kinds and link.reconnecting_steps == 0  # v2: no resume, the v2 trip
     link.close()
     robot.sock.close()
 
 
-def test_twenty_percent_loss_with_duplicates_reordering_delay_and_jitter_keeps_the_link_up():
+@pytest.mark.parametrize("version", [2, 3])
+def test_twenty_percent_loss_with_duplicates_reordering_delay_and_jitter_keeps_the_link_up(version):
     faults = FaultConfig(loss=0.2, duplicate=0.2, reorder=0.2, delay_s=0.02, jitter_s=0.003, seed=3)
-    with RunningEmulator(faults=faults) as emu:
+    with RunningEmulator(faults=faults, protocol=version) as emu:
         link = HilLink(_config(emu.port, watchdog_timeout_s=0.2))
         link.open(HELLO)
         samples = _paced(link, 100, cmd=lambda k: tuple(t + 0.01 * k for t in THETA0), points=10)
@@ -337,8 +355,9 @@ def test_the_robot_brakes_to_a_stop_when_commands_stop():
     assert sample.state.applied_point >= 10  # the echo says: braking past the plan's end
 
 
-def test_a_second_session_restarts_the_plant_and_the_old_one_is_ignored():
-    with RunningEmulator() as emu:
+@pytest.mark.parametrize("version", [2, 3])
+def test_a_second_session_restarts_the_plant_and_the_old_one_is_ignored(version):
+    with RunningEmulator(protocol=version) as emu:
         first = HilLink(_config(emu.port), session=11)
         first.open(HELLO)
         second = HilLink(_config(emu.port), session=22)
@@ -346,6 +365,8 @@ def test_a_second_session_restarts_the_plant_and_the_old_one_is_ignored():
         assert state.theta_rad == (1.0,) * 5
         first.exchange(0, 0.0, _plan((5.0,) * 5))
         samples = _paced(second, 10, cmd=lambda k: (1.0,) * 5)
+        first.exchange(1, DT, _plan((5.0,) * 5))  # v3: the driver's RESTART notice names the same boot id:
+        assert first.status != LinkStatus.RECONNECTING and first.resumed == 0  # taken over, not resumed
         first.close()
         second.close()
     assert samples[-1].state.theta_rad == pytest.approx((1.0,) * 5)  # the old session's command was not applied
@@ -373,6 +394,11 @@ def test_without_a_key_only_loopback_is_allowed_and_a_warning_says_so(caplog):
     ({"port": 5, "watchdog_timeout_s": 0.001}, "watchdog_timeout_s: expected more than reply_timeout_s"),
     ({"port": 5, "connect_timeout_s": math.nan}, "connect_timeout_s"),
     ({"port": 5, "psk": b"short"}, "psk: expected at least 16 bytes"),
+    ({"port": 5, "protocol": 4}, r"protocol: expected 0 \(auto\), 2 or 3, got 4"),
+    ({"port": 5, "protocol": True}, r"protocol: expected 0 \(auto\), 2 or 3, got True"),
+    ({"port": 5, "resume_after_s": 0.0}, "resume_after_s: expected a positive number of seconds, got 0.0"),
+    ({"port": 5, "reconnect_timeout_s": math.inf}, "reconnect_timeout_s: expected a positive number of seconds, "
+                                                   "got inf"),
 ])
 def test_link_config_names_the_bad_field(kwargs, needle):
     with pytest.raises(LinkConfigError, match=needle):
