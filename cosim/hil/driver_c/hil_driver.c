@@ -802,9 +802,15 @@ const uint8_t *hil_driver_boot_id(const hil_driver *d) { return d->boot_id; }
 
 static uint64_t boundary_ns(const hil_driver *d, int64_t n) { return d->origin_ns + (uint64_t)n * HIL_STEP_NS; }
 
+/* The deceleration a driver without a plan brakes with: the last plan's after a HOLD, else its own. */
+static double free_decel(const hil_driver *d) {
+    return d->has_free_decel ? d->free_decel : d->cfg.brake_decel_rad_s2;
+}
+
 /* The plan-step decision at a boundary (the v2 law): the newest command, else the next point of
- * the plan, else the braking law past its end; without a plan, brake at the driver's own
- * deceleration (a hold once at rest). Sets the step target and the echo. */
+ * the plan, else the braking law past its end; without a plan (a new driver, or after HOLD),
+ * brake to rest (a hold once at rest): HOLD never stops a moving robot dead. Sets the step target
+ * and the echo. */
 static void decide_target(hil_driver *d) {
     int in_session = d->current.active;
     if (d->cmd_due) {
@@ -813,9 +819,13 @@ static void decide_target(hil_driver *d) {
         d->cmd_due = 0;
         d->echo_cmd_seq = d->cmd_seq_rx;
         d->echo_cmd_stamp_ns = d->cmd_stamp_rx;
-        if (d->cmd_hold) { /* hold the last target, forget the plan; the echo stays */
+        if (d->cmd_hold) { /* forget the plan and brake to rest with its brake_decel; the echo stays */
+            if (d->has_plan) {
+                d->free_decel = d->plan.brake_decel;
+                d->has_free_decel = 1;
+            }
             d->has_plan = 0;
-            memset(d->target_vel, 0, sizeof d->target_vel);
+            hil_brake_step(d->target_theta, d->target_vel, HIL_N_MOTORS, free_decel(d), STEP_S);
             return;
         }
         if (d->has_plan) {
@@ -843,7 +853,7 @@ static void decide_target(hil_driver *d) {
         d->s_missed_commands++;
     }
     if (!d->has_plan) {
-        hil_brake_step(d->target_theta, d->target_vel, HIL_N_MOTORS, d->cfg.brake_decel_rad_s2, STEP_S);
+        hil_brake_step(d->target_theta, d->target_vel, HIL_N_MOTORS, free_decel(d), STEP_S);
         return;
     }
     d->point++;
@@ -891,7 +901,7 @@ static void start_segment(hil_driver *d) {
     d->echo_cur_point = d->point;
     d->echo_cur_cmd_seq = d->echo_cmd_seq;
     d->echo_cur_cmd_stamp = d->echo_cmd_stamp_ns;
-    a_max = d->has_plan ? d->plan.brake_decel : d->cfg.brake_decel_rad_s2;
+    a_max = d->has_plan ? d->plan.brake_decel : free_decel(d);
     counted = a_max * (1.0 + CLAMP_SLACK);
     d->clamp_mask = 0;
     d->second_half = 0;
@@ -907,6 +917,10 @@ static void start_segment(hil_driver *d) {
         }
         d->a_r[i] = clip(a1, a_max);
         d->a2_r[i] = clip(a2, a_max);
+    }
+    if (d->clamp_mask) { /* counted per plan step, as the emulator counts them */
+        d->counters.interp_clamps++;
+        if (d->current.active) d->s_interp_clamps++;
     }
 }
 
@@ -970,6 +984,7 @@ static void start_from(hil_driver *d, const hil_measurement *m) {
     memcpy(d->target_theta, m->theta_rad, sizeof d->target_theta);
     memcpy(d->target_vel, m->theta_dot_rad_s, sizeof d->target_vel);
     d->has_plan = 0;
+    d->has_free_decel = 0;
     d->applied_step = -1;
     d->point = 0;
     d->echo_prev_step = d->echo_cur_step = -1;
@@ -1073,7 +1088,7 @@ static void sample(hil_driver *d, uint64_t now_ns, const hil_measurement *m, int
 
 int hil_driver_tick(hil_driver *d, uint64_t now_ns, const hil_measurement *m, hil_servo_ref *out) {
     uint64_t tau;
-    int sendable, clamped;
+    int sendable;
     if (d == NULL || m == NULL || out == NULL) return HIL_E_ARG;
     tau = d->cfg.tick_ns;
     if (!d->started) {
@@ -1101,11 +1116,7 @@ int hil_driver_tick(hil_driver *d, uint64_t now_ns, const hil_measurement *m, hi
     sendable = measurement_sendable(m);
     if (!sendable) d->counters.bad_measurements++;
     sample(d, now_ns, m, sendable);
-    clamped = advance_reference(d, now_ns + tau);
-    if (clamped) {
-        d->counters.interp_clamps++;
-        if (d->current.active) d->s_interp_clamps++;
-    }
+    (void)advance_reference(d, now_ns + tau);
     d->counters.ticks++;
     memcpy(out->theta_rad, d->theta_r, sizeof out->theta_rad);
     memcpy(out->theta_dot_rad_s, d->v_r, sizeof out->theta_dot_rad_s);

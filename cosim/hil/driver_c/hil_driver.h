@@ -97,7 +97,7 @@ typedef enum {
 } hil_kind;
 
 /* Header flag bits. */
-#define HIL_FLAG_HOLD 0x0001u        /* COMMAND: hold the last target, zero velocity, drop the plan */
+#define HIL_FLAG_HOLD 0x0001u        /* COMMAND: drop the plan, brake to rest with its brake_decel, hold */
 #define HIL_FLAG_TRUTH_VALID 0x0002u /* STATE: q and tip are true values (a simulator) */
 #define HIL_FLAG_HOLDING 0x0004u     /* STATE: no command for hold_after_ns */
 #define HIL_FLAG_FAULT 0x0008u       /* STATE: the robot reports a fault; the state is still measured */
@@ -301,7 +301,7 @@ typedef struct {
     uint32_t plan_points_followed;    /* of those, a plan point was followed */
     uint32_t braking_ticks;           /* plan steps whose target came from the braking law */
     uint32_t plans_entered_late;      /* plans entered at a point > 0 */
-    uint32_t interp_clamps;           /* ticks whose reference acceleration was clamped */
+    uint32_t interp_clamps;           /* plan steps whose reference acceleration was clamped */
     uint32_t missed_ticks;            /* ticks skipped because the caller ran late */
     uint32_t bad_measurements;        /* ticks with a non-finite measurement (no STATE sent) */
     uint32_t outbox_overflow;         /* datagrams lost because the outbox was full */
@@ -379,6 +379,8 @@ typedef struct {
     uint32_t s_missed_commands, s_interp_clamps, s_missed_ticks; /* this session's, for the STATE */
     /* the plan and its echo */
     int has_plan, start_braking;
+    int has_free_decel;          /* without a plan after a HOLD: brake with that plan's brake_decel */
+    double free_decel;
     hil_command plan;
     uint32_t point;              /* index applied at the last plan step (>= n_points: braking) */
     int32_t applied_step;

@@ -6,6 +6,7 @@ hil_robot_sim, the UDP host program around it, end to end against a Python clien
 
 from __future__ import annotations
 
+import collections
 import ctypes as C
 import hashlib
 import hmac
@@ -24,7 +25,7 @@ import pytest
 from cosim.hil import keys
 from cosim.hil import protocol as P
 from cosim.hil.link import HilLink, LinkConfig, LinkStatus
-from cosim.hil.robot_session import move_in_segment, segment_accels, snap_to_target
+from cosim.hil.robot_session import PlanState, decide_step, move_in_segment, segment_accels, snap_to_target
 from driver_c_binding import Driver, Measurement, Message, build, build_fuzzer, compiler, drop_names, load
 
 V3 = 3
@@ -1067,13 +1068,20 @@ def test_a_second_adapter_takes_the_robot_over_and_the_first_one_trips_without_f
     assert driver["sessions"] == 2 and driver["restarts_sent"] >= 1
 
 
-def _emulator_reference(theta, vel, target, a_max, tick_s, n_ticks):
-    """The emulator's interpolator (cosim.hil.robot_session) toward a constant step target: the
+def _emulator_hold_reference(theta, vel, a_max, tick_s, n_ticks):
+    """The emulator's robot (cosim.hil.robot_session) told to HOLD while moving, with no plan: its
+    plan-step decision brakes the target to rest (decide_step) and its interpolator follows; the
     reference at the end of each tick."""
+    state = PlanState(target_rad=tuple(theta), target_vel=tuple(vel), braking_free=True)
+    state.pending, state.pending_hold = P.Command(cmd_step=1, t_s=0.01, brake_decel=a_max,
+                                                  points=(P.Point(theta_rad=THETA0, theta_dot_rad_s=(0.0,) * 5),)), True
+    counters = collections.Counter()
     out = []
     per_segment = round(T_S / tick_s)
     for k in range(n_ticks):
         if k % per_segment == 0:
+            decide_step(state, counters, T_S, a_max)
+            target = (state.target_rad, state.target_vel)
             accels = segment_accels(theta, vel, target[0], target[1], T_S, a_max)[:2]
         theta, vel = move_in_segment(theta, vel, accels, (k % per_segment) * tick_s, tick_s, T_S)
         if (k + 1) % per_segment == 0:
@@ -1084,18 +1092,19 @@ def _emulator_reference(theta, vel, target, a_max, tick_s, n_ticks):
 
 @pytest.mark.parametrize("v0,tick_us", [(1.0, 2000), (18.0, 2000), (18.0, 5000), (-7.0, 1000)])
 def test_hold_while_moving_gives_the_emulators_reference_and_comes_to_rest(lib, v0, tick_us):
-    """From v0 to a HOLD's target at rest: the reference equals the emulator's tick by tick (the
-    pair of half-step accelerations near the target, the least-squares one, clipped, far from it),
-    stays within the driver's 100 rad/s2 and ends at rest."""
+    """A HOLD reaching a robot that moves at v0: the target brakes to rest (never a dead stop),
+    the reference equals the emulator's tick by tick, stays within the driver's 100 rad/s2 and
+    ends at rest where the braking took it."""
     tick_ns = tick_us * 1000
     d, a = fresh_session(lib, tick_ns=tick_ns)
     v = (v0, 0.5 * v0, 0.0, -0.2 * v0, 0.1)
     n = int(1.2e9 // tick_ns)
-    expected = _emulator_reference(THETA0, v, (THETA0, (0.0,) * 5), 100.0, tick_ns * 1e-9, n)
+    expected = _emulator_hold_reference(THETA0, v, 100.0, tick_ns * 1e-9, n)
     d.receive(a.command(1, hold_point(), hold=True), a.addr, T0 - 1)
     refs = [d.tick(T0 + k * tick_ns, THETA0, v if k == 0 else (0.0,) * 5)[1] for k in range(n)]
     worst = max(abs(r.theta_rad[i] - e[0][i]) + abs(r.theta_dot_rad_s[i] - e[1][i]) * T_S
                 for r, e in zip(refs, expected) for i in range(5))
     assert worst < 1e-9
     assert _accel_bound(refs, tick_ns * 1e-9) <= 100.0 * (1 + 1e-6)
-    assert tuple(refs[-1].theta_dot_rad_s) == (0.0,) * 5 and tuple(refs[-1].theta_rad) == THETA0
+    assert tuple(refs[-1].theta_dot_rad_s) == (0.0,) * 5 and tuple(refs[-1].theta_rad) == expected[-1][0]
+    assert abs(refs[-1].theta_rad[0] - THETA0[0]) >= 0.5 * v0 * v0 / 100.0 - 1e-9  # it braked, forward
