@@ -286,9 +286,11 @@ def _add_hil_soak(sub: argparse._SubParsersAction) -> None:
     """``hil-soak``'s arguments."""
     hs = sub.add_parser("hil-soak", help="test 2 through the robot emulator under fault scenarios, with verdicts")
     hs.add_argument("--out", type=Path, default=Path("results/hil_soak"), help="output folder (results/hil_soak)")
-    hs.add_argument("--quick", action="store_true", help="only the first 10 s of every run (--stop-time 10)")
+    hs.add_argument("--quick", action="store_true", help="only the first 10 s of every run (--stop-time 10; restart then restarts the driver at 5 s)")
     hs.add_argument("--scenarios", default=None, metavar="A,B,...",
-                    help="comma-separated scenarios (default: clean,loss10,burst,delay,stall,cpu,severe,forgery)")
+                    help="comma-separated scenarios (default: all: clean,loss10,burst,delay,stall,cpu,severe,forgery,"
+                         "delay_stall,loss_delay_stall,jitter_stall,reorder_dup,restart,tick_1ms,tick_2ms,tick_4ms,"
+                         "tick_8ms)")
     hs.add_argument("--fmu-dir", type=Path, default=DEFAULT_FMU_DIR, help="where FMUs are looked up")
     hs.add_argument("--timeout", type=float, default=None, dest="timeout_s",
                     help="kill a run after this many seconds (default 180 quick, 600 full)")

@@ -9,9 +9,16 @@ the pythonfmu exit-time crash and the master's real-time priority stay in the ch
 2. beside it, per scenario: two busy processes (``cpu``) or an :class:`~cosim.tools.soak_forgery.Attacker`
    on the emulator's ``--tap-port`` (``forgery``);
 3. the master: ``python -m cosim run systems/test2_hil.toml --set plant.port=P --set
-   plant.key_file=K`` (+ ``--inject-stall 0.15,3`` for ``stall``); ``--quick``: ``--stop-time 10``;
+   plant.key_file=K`` (+ the scenario's options, e.g. ``--inject-stall 0.15,3`` for ``stall``);
+   ``--quick``: ``--stop-time 10``;
 4. the emulator is stopped with SIGTERM (it writes its summary at exit), the row is built from
    the files (:func:`cosim.tools.soak_report.build_row`) and soak.json / soak.md are rewritten.
+
+Scenarios (:data:`SCENARIOS`): single faults (``clean`` … ``forgery``), faults that come
+together (``delay_stall``, ``loss_delay_stall``, ``jitter_stall``, ``reorder_dup``), a simulated
+driver-process restart (``restart``) and the robot tick rates real drivers use (``tick_1ms`` …
+``tick_8ms``). Every one but ``severe`` and ``forgery`` is judged as a fault the link must
+tolerate (:func:`cosim.tools.soak_report.checks_for`).
 
 The plant-FMU run of the same window (``systems/test2.toml``) runs once, first, and is reused
 by later soaks while its run.json matches the window and the overrides and is newer than the FMUs
@@ -56,7 +63,11 @@ LISTENING = re.compile(r"listening on (\S+):(\d+)")
 
 @dataclass(frozen=True, kw_only=True)
 class Scenario:
-    """One soak scenario: what is added to the emulator's and the master's command lines."""
+    """One soak scenario: what is added to the emulator's and the master's command lines.
+
+    ``quick_emulator_args``: the emulator's options in a ``--quick`` soak instead of
+    ``emulator_args`` (None: the same), for a fault that would otherwise fall outside the 10 s window.
+    """
 
     name: str
     description: str
@@ -64,6 +75,31 @@ class Scenario:
     master_args: tuple[str, ...] = ()
     busy_processes: int = 0
     forgery: bool = False
+    quick_emulator_args: tuple[str, ...] | None = None
+
+    def emulator_argv(self, quick: bool) -> tuple[str, ...]:
+        """The emulator's options of this scenario in a quick or a full soak."""
+        return self.quick_emulator_args if quick and self.quick_emulator_args is not None else self.emulator_args
+
+    @property
+    def tick_ms(self) -> float | None:
+        """The driver tick this scenario asks the emulator for (``--tick-ms``), ms; None: its default."""
+        args = self.emulator_args
+        return float(args[args.index("--tick-ms") + 1]) if "--tick-ms" in args else None
+
+    def restarts_before(self, stop_s: float, *, quick: bool) -> int:
+        """How many simulated driver restarts (``--restart-at S``) fall before ``stop_s``."""
+        args = self.emulator_argv(quick)
+        return sum(1 for flag, value in zip(args, args[1:]) if flag == "--restart-at" and float(value) < stop_s)
+
+
+#: The master's stall of the combined scenarios: 50 ms every 5 s (``--inject-stall DURATION_S,PERIOD_S``).
+_STALLS = ("--inject-stall", "0.05,5")
+
+
+def _tick(ms: int) -> Scenario:
+    return Scenario(name=f"tick_{ms}ms", description=f"the driver ticks every {ms} ms",
+                    emulator_args=("--tick-ms", str(ms)))
 
 
 SCENARIOS: Mapping[str, Scenario] = {s.name: s for s in (
@@ -82,6 +118,21 @@ SCENARIOS: Mapping[str, Scenario] = {s.name: s for s in (
     Scenario(name="severe", description="motor R stalls at 5 s: a supervised stop",
              emulator_args=("--stall-motor", "R", "--stall-at", "5")),
     Scenario(name="forgery", description="a sniffer replays and forges what it sees", forgery=True),
+    # Faults that come together: each is harmless alone, a delay with a late master step is not
+    # (it oscillated once), so they are judged together.
+    Scenario(name="delay_stall", description="15 ms one-way delay, the master sleeps 50 ms every 5 s",
+             emulator_args=("--delay-ms", "15"), master_args=_STALLS),
+    Scenario(name="loss_delay_stall", description="10 % loss and 15 ms delay each way, 50 ms stalls every 5 s",
+             emulator_args=("--loss", "0.1", "--delay-ms", "15"), master_args=_STALLS),
+    Scenario(name="jitter_stall", description="10 ± 8 ms one-way delay, 50 ms stalls every 5 s",
+             emulator_args=("--delay-ms", "10", "--jitter-ms", "8"), master_args=_STALLS),
+    Scenario(name="reorder_dup", description="10 % reordered, 10 % duplicated, 10 ms one-way delay",
+             emulator_args=("--reorder", "0.1", "--duplicate", "0.1", "--delay-ms", "10")),
+    # A restart at 15 s lies outside --quick's 10 s window: the quick soak restarts at 5 s.
+    Scenario(name="restart", description="the driver process restarts at 15 s, 150 ms without a driver",
+             emulator_args=("--restart-at", "15", "--restart-gap-ms", "150"),
+             quick_emulator_args=("--restart-at", "5", "--restart-gap-ms", "150")),
+    _tick(1), _tick(2), _tick(4), _tick(8),
 )}
 
 
@@ -293,7 +344,7 @@ def run_scenario(sc: Scenario, config: SoakConfig, *, key: Path, plant_summary: 
     busy = BusyLoad(sc.busy_processes) if sc.busy_processes else None
     emu_argv = [*config.emulator_cmd, "--host", "127.0.0.1", "--port", "0", "--key-file", str(key),
                 "--summary-json", str(emu_json), "--seed", str(SEED),
-                "--fmu", str(Path(config.fmu_dir) / "MicroIgesPlant.fmu"), *sc.emulator_args]
+                "--fmu", str(Path(config.fmu_dir) / "MicroIgesPlant.fmu"), *sc.emulator_argv(config.quick)]
     if attacker is not None:
         emu_argv += ["--tap-port", str(attacker.tap_port)]
     error: str | None = None
@@ -359,7 +410,8 @@ def run_soak(config: SoakConfig, *, say: Callable[[str], None] = lambda _: None)
             emu = read_json(out / name / "emulator.json") or {}
             checks[name] = checks_for(row, forged_sent=attack["forged_sent"] if attack else None,
                                       v1_sent=attack["v1_sent"] if attack else None,
-                                      v1_counted=emu.get("v1_datagrams"))
+                                      v1_counted=emu.get("v1_datagrams"), tick_ms=sc.tick_ms,
+                                      restarts=sc.restarts_before(config.stop_time_s, quick=config.quick))
             write_json(rows, out)
             md_path.write_text(markdown(rows, checks, header=header))
             say(f"[{i}/{len(config.scenarios)}] {name}: {row['outcome']} in {time.monotonic() - t:.0f} s, "

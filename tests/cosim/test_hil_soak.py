@@ -21,11 +21,19 @@ from cosim.tools.soak_report import ROW_KEYS, build_row, checks_for, verdict
 FAKES = Path(__file__).parent / "fixtures" / "soak_fakes"
 HEADER = ("time [s],controller.xi [1],controller.fault [1],controller.fault_reason [1],plant.stale_samples [1],"
           "plant.auth_dropped [1]")
-PLANT = {"err_max_mm": [0.5, 0.4, 0.3], "s_mean": 0.6}
+BOUNDS = {"tau_max_mnm": 1.0, "theta_dot_max_rad_s": 100.0, "theta_ddot_max_rad_s2": 100.0,
+          "theta_max_rad": [280.0, 55.0, 47.0, 74.0, 74.0]}
+PLANT = {"err_max_mm": [0.5, 0.4, 0.3], "s_mean": 0.6, "tau_abs_max_mNm": 1.25, "bounds": BOUNDS,
+         "violations_measured": {"theta": 0, "theta_dot": 0, "theta_ddot": 2}}
+LINK = {"protocol": 3, "tick_ms": 4.0, "auth_dropped": 0, "dropped": {}, "stale_samples": 10, "late_samples": 1,
+        "missed_commands": 12, "interp_clamps": 6, "missed_ticks": 0, "restarts": 1, "resumed": 2,
+        "reconnecting_steps": 8}
+TRACKING_CHECKS = ["completed", "0 commanded violations", "0 measured violations", "s_mean >= 0.9·plant",
+                   "err_max <= plant + 0.1 mm", "tau excess <= plant + 0.05 mN·m"]
 
 
 def _run_dir(tmp: Path, *, status="completed", fault_from: int | None = None, n=11, extra: dict | None = None,
-             summary: dict | None = None) -> Path:
+             summary: dict | None = None, link: dict | str | None = LINK) -> Path:
     d = tmp / "run"
     d.mkdir(parents=True)
     rows = [HEADER]
@@ -35,17 +43,18 @@ def _run_dir(tmp: Path, *, status="completed", fault_from: int | None = None, n=
         rows.append(f"{k * 0.01!r},0.0,{fault},{reason},{k},{3 if k == n - 1 else 0}")
     (d / "trajectory.csv").write_text("\n".join(rows) + "\n")
     run = {"status": status, "stop_reason": "stop time reached" if status == "completed" else None,
-           "realtime": {"lateness_ms_p99": -7.25}, **(extra or {})}
+           "realtime": {"lateness_ms_p99": -7.25}, **({"link": link} if link is not None else {}), **(extra or {})}
     (d / "run.json").write_text(json.dumps(run))
     (d / "summary.json").write_text(json.dumps(summary if summary is not None else {
-        "err_max_mm": [0.52, 0.41, 0.39], "s_mean": 0.57,
-        "violations": {"theta": 0, "theta_dot": 0, "theta_ddot": 0, "tau": 4, "tau_excess_max_mNm": 0.31}}))
+        "err_max_mm": [0.52, 0.41, 0.39], "s_mean": 0.57, "tau_abs_max_mNm": 1.28, "bounds": BOUNDS,
+        "violations": {"theta": 0, "theta_dot": 0, "theta_ddot": 0, "tau": 4, "tau_excess_max_mNm": 0.28},
+        "violations_measured": {"theta": 0, "theta_dot": 0, "theta_ddot": 0}}))
     return d
 
 
 def _emu(tmp: Path, **counts) -> Path:
     doc = {"ticks": 100, "missed_commands": 12, "auth_dropped": 40, "foreign_applied": 0,
-           "stall_injected_applied_step": None, **counts}
+           "stall_injected_applied_step": None, "tick_ms": 10.0, "interp_clamps": 3, **counts}
     path = tmp / "emulator.json"
     path.write_text(json.dumps(doc))
     return path
@@ -57,13 +66,18 @@ def test_a_completed_row_takes_every_key_from_its_source(tmp_path):
     assert row == {
         "scenario": "loss10", "outcome": "completed", "stop_reason": "stop time reached",
         "err_max_mm": [0.52, 0.41, 0.39], "err_plant_max_mm": [0.5, 0.4, 0.3], "s_mean": 0.57, "s_plant_mean": 0.6,
-        "violations": {"theta": 0, "theta_dot": 0, "theta_ddot": 0}, "tau_excess_max_mNm": 0.31,
+        "violations": {"theta": 0, "theta_dot": 0, "theta_ddot": 0},
+        "meas_violations": {"theta": 0, "theta_dot": 0, "theta_ddot": 0},
+        "meas_violations_plant": {"theta": 0, "theta_dot": 0, "theta_ddot": 2},
+        "tau_excess_max_mNm": 0.28,
+        "tau_meas_excess_max_mNm": pytest.approx(0.28), "tau_meas_excess_plant_mNm": pytest.approx(0.25),
         "missed_commands": 12, "stale_samples": 10, "lateness_ms_p99": -7.25,
         "auth_dropped": 43,  # emulator 40 + the adapter's last plant.auth_dropped 3
-        "forged_applied": 0, "fault_to_stop_s": None}
+        "forged_applied": 0, "fault_to_stop_s": None,
+        "tick_ms": 4.0, "interpolation_clamps": 6,  # the adapter's view first (the emulator says 10 ms, 3)
+        "restarts": 1, "resumed": 2}
     checks = checks_for(row)
-    assert verdict(checks) == "pass" and [c.name for c in checks] == [
-        "completed", "0 violations", "s_mean >= 0.9·plant", "err_max <= plant + 0.1 mm"]
+    assert verdict(checks) == "pass" and [c.name for c in checks] == TRACKING_CHECKS
 
 
 def test_a_supervised_stop_row_measures_fault_to_stop_from_the_injection(tmp_path):
@@ -101,7 +115,10 @@ def test_missing_files_give_none_and_failed_verdicts(tmp_path):
 
 
 @pytest.mark.parametrize("change, failed", [
-    ({"violations": {"theta": 0, "theta_dot": 1, "theta_ddot": 0}}, "0 violations"),
+    ({"violations": {"theta": 0, "theta_dot": 1, "theta_ddot": 0}}, "0 commanded violations"),
+    ({"meas_violations": {"theta": 0, "theta_dot": 0, "theta_ddot": 1}}, "0 measured violations"),
+    ({"meas_violations": {"theta": 3, "theta_dot": 0, "theta_ddot": 0}}, "0 measured violations"),
+    ({"tau_meas_excess_max_mNm": 0.31}, "tau excess <= plant + 0.05 mN·m"),  # 0.31 > 0.25 + 0.05
     ({"s_mean": 0.53}, "s_mean >= 0.9·plant"),  # 0.53 < 0.54
     ({"err_max_mm": [0.52, 0.51, 0.39]}, "err_max <= plant + 0.1 mm"),  # y: 0.51 > 0.4 + 0.1
     ({"outcome": "supervised_stop"}, "completed"),
@@ -138,12 +155,13 @@ def test_outputs_table_verdicts_and_plot(tmp_path, saved_figures):
     assert "bad \\| option" in md and "| delay | FAIL | completed | FAIL | failed |" in md
     table = soak_report.verdict_table(rows, checks)
     assert "clean     pass" in table and "delay     FAIL" in table
-    saved_figures.check(soak_report.plot(rows, tmp_path / "soak.png"), axes=2)  # errors; s
+    saved_figures.check(soak_report.plot(rows, tmp_path / "soak.png"), axes=4)  # errors; s; torque; violations
 
 
 def test_scenario_parsing_and_cli_errors(capsys):
-    assert hil_soak.parse_scenarios(None) == ("clean", "loss10", "burst", "delay", "stall", "cpu", "severe",
-                                              "forgery")
+    assert hil_soak.parse_scenarios(None) == (
+        "clean", "loss10", "burst", "delay", "stall", "cpu", "severe", "forgery", "delay_stall", "loss_delay_stall",
+        "jitter_stall", "reorder_dup", "restart", "tick_1ms", "tick_2ms", "tick_4ms", "tick_8ms")
     assert hil_soak.parse_scenarios("severe, clean") == ("severe", "clean")
     with pytest.raises(ConfigError, match=r"expected comma-separated names from clean, .*got 'clean,nope' \(unknown: nope\)"):
         hil_soak.parse_scenarios("clean,nope")
@@ -202,7 +220,8 @@ def test_the_soak_orchestrates_children_and_keeps_every_row(tmp_path):
     out = tmp_path / "soak"
     lines: list[str] = []
     config = hil_soak.SoakConfig(
-        out_dir=out, quick=True, scenarios=("clean", "stall", "delay", "severe", "forgery", "cpu"),
+        out_dir=out, quick=True, scenarios=("clean", "stall", "delay", "severe", "forgery", "cpu", "delay_stall",
+                                            "restart", "tick_4ms"),
         emulator_cmd=(sys.executable, str(FAKES / "soak_fake_emulator.py")),
         master_cmd=(sys.executable, str(FAKES / "soak_fake_master.py")),
         key_cmd=(sys.executable, "-c", "raise SystemExit(2)"),  # no hil-key: the soak writes the key itself
@@ -211,7 +230,7 @@ def test_the_soak_orchestrates_children_and_keeps_every_row(tmp_path):
     key = out / "hil.key"
     assert key.stat().st_mode & 0o777 == 0o600 and len(key.read_text().strip()) == 64
     rows = {r["scenario"]: r for r in result.rows}
-    assert list(rows) == ["clean", "stall", "delay", "severe", "forgery", "cpu"]
+    assert list(rows) == ["clean", "stall", "delay", "severe", "forgery", "cpu", "delay_stall", "restart", "tick_4ms"]
     assert json.loads(result.json_path.read_text()) == list(result.rows)
     assert rows["clean"]["outcome"] == "completed" and rows["clean"]["err_plant_max_mm"] == [0.5, 0.4, 0.3]
     assert rows["clean"]["missed_commands"] == 7 and rows["clean"]["lateness_ms_p99"] == -6.5
@@ -231,12 +250,29 @@ def test_the_soak_orchestrates_children_and_keeps_every_row(tmp_path):
                                                           "v1 datagrams all dropped"]
     verdicts = {name: verdict(cs) for name, cs in result.checks.items()}
     assert verdicts == {"clean": "pass", "stall": "pass", "delay": "FAIL", "severe": "pass", "forgery": "pass",
-                        "cpu": "pass"}
+                        "cpu": "pass", "delay_stall": "pass", "restart": "pass", "tick_4ms": "pass"}
+    # the new scenarios' options reached the children (the fake master asserts delay_stall's --inject-stall 0.05,5)
+    argv = {name: json.loads((out / name / "emulator.json").read_text())["argv"]
+            for name in ("delay_stall", "restart", "tick_4ms")}
+    assert argv["delay_stall"][-2:] == ["--delay-ms", "15"]
+    assert argv["restart"][-4:] == ["--restart-at", "5", "--restart-gap-ms", "150"]  # quick: inside the 10 s
+    assert argv["tick_4ms"][-2:] == ["--tick-ms", "4"]
+    assert rows["tick_4ms"]["tick_ms"] == 4.0 and rows["tick_4ms"]["interpolation_clamps"] == 0  # link's, not emu's 5
+    assert "driver tick = 4 ms" in [c.name for c in result.checks["tick_4ms"]]
+    assert (rows["restart"]["restarts"], rows["restart"]["resumed"]) == (1, 1)
+    assert [c.name for c in result.checks["restart"]][-2:] == ["restarts >= 1", "resumed >= 1"]
+    assert (rows["clean"]["restarts"], rows["clean"]["tau_meas_excess_max_mNm"]) == (0, pytest.approx(0.23))
+    assert rows["clean"]["tau_meas_excess_plant_mNm"] == pytest.approx(0.2)
+    # cpu's master wrote no link object: n/a, clamps from the emulator, and nothing judged needs them
+    assert (rows["cpu"]["restarts"], rows["cpu"]["resumed"], rows["cpu"]["interpolation_clamps"]) == (None, None, 0)
+    md = (out / "soak.md").read_text()
+    assert "\n| cpu | 10 | 7 | 10 | 0 | n/a | n/a |" in md
     assert not result.all_passed and result.png_path is not None and result.png_path.is_file()
-    assert (out / "soak.md").read_text().count("\n| delay | failed |") == 1  # its row, then its 4 verdict lines
+    assert md.count("\n| delay | failed |") == 2  # in the motion table and in how each run ended
+    assert md.count("\n| delay | FAIL |") == 6  # its verdict lines
     assert lines[0] == "plant reference: started" and lines[1].startswith("plant reference: completed")
-    assert lines[2] == "[1/6] clean: started (no faults)" and lines[3].startswith("[1/6] clean: completed in ")
-    assert any(line.startswith("[3/6] delay: failed in ") for line in lines)
+    assert lines[2] == "[1/9] clean: started (no faults)" and lines[3].startswith("[1/9] clean: completed in ")
+    assert any(line.startswith("[3/9] delay: failed in ") for line in lines)
     for run_json in (out / "plant" / "run.json", out / "clean" / "run" / "run.json"):  # --set reaches every run
         assert json.loads(run_json.read_text())["sets"]["controller.sup_tracking_error"] == "0.003"
     # the plant reference of the same window and overrides is reused by the next soak, not with other overrides
