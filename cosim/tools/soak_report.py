@@ -467,7 +467,7 @@ def plot(rows: Sequence[Mapping[str, Any]], path: Path) -> Path:
     for i, r in enumerate(rows):
         colour = _COLOUR.get(r["outcome"], "tab:gray")
         err, plant = r.get("err_max_mm") or [None] * 3, r.get("err_plant_max_mm") or [None] * 3
-        meas = r.get("meas_violations") or {}
+        meas, meas_plant = r.get("meas_violations") or {}, r.get("meas_violations_plant") or {}
         for j in range(3):
             x = i + (j - 1) * width
             if err[j] is not None:
@@ -477,27 +477,35 @@ def plot(rows: Sequence[Mapping[str, Any]], path: Path) -> Path:
             n = meas.get(VIOLATION_KEYS[j])
             if n is not None:
                 ax_v.bar(x, n, width * 0.9, color=colour, alpha=0.55 + 0.15 * j)
+            n = meas_plant.get(VIOLATION_KEYS[j])
+            if n is not None:
+                ax_v.plot([x - width * 0.45, x + width * 0.45], [n] * 2, color="black", lw=1.5)
         for ax, key, plant_key in ((ax_s, "s_mean", "s_plant_mean"),
                                    (ax_tau, "tau_meas_excess_max_mNm", "tau_meas_excess_plant_mNm")):
             if r.get(key) is not None:
                 ax.bar(i, r[key], 0.6, color=colour)
             if r.get(plant_key) is not None:
                 ax.plot([i - 0.35, i + 0.35], [r[plant_key]] * 2, color="black", lw=1.5)
-        ax_v.annotate(f"restarts {_fmt(r.get('restarts'))}\nresumed {_fmt(r.get('resumed'))}\n"
-                      f"clamps {_fmt(r.get('interpolation_clamps'))}", (i, 0), xycoords=("data", "axes fraction"),
-                      xytext=(0, 3), textcoords="offset points", ha="center", va="bottom", fontsize=6.5)
-    for ax in (ax_err, ax_s, ax_tau, ax_v):
+    for ax in (ax_err, ax_s, ax_tau):
         ax.set_xticks(range(len(names)), names, rotation=30, ha="right", fontsize=8)
+    # the link's counters under each scenario of the last panel (n/a: the run did not report them)
+    ax_v.set_xticks(range(len(names)), [
+        f"{r['scenario']}\nrestarts {_fmt(r.get('restarts'))}\nresumed {_fmt(r.get('resumed'))}\n"
+        f"clamps {_fmt(r.get('interpolation_clamps'))}" for r in rows], fontsize=6.5)
+    for ax in (ax_err, ax_s, ax_tau, ax_v):
         ax.set_xlim(-0.6, len(names) - 0.4)
         ax.grid(axis="y", alpha=0.3)
     ax_err.set_ylabel("max tracking error, mm (x, y, z)")
-    ax_err.set_title("HIL soak: bars = HIL run per axis x/y/z, black lines = plant FMU, same window")
+    ax_err.set_title("HIL soak: bars = HIL run (per axis x/y/z, per kind θ/θ̇/θ̈), black lines = plant FMU, "
+                     "same window")
     ax_s.set_ylabel("s̄ (mean path speed)")
     ax_tau.set_ylabel("measured |τ| above bound, mN·m")
     ax_v.set_ylabel("measured θ / θ̇ / θ̈ violations")
-    ax_v.set_ylim(bottom=0)
-    ax_v.margins(y=0.6)  # room above the bars' zero line for the link counters written there
-    ax_s.legend(handles=[Patch(color=c, label=o) for o, c in _COLOUR.items()]
-                + [Patch(color="black", label="plant FMU")], loc="upper right", fontsize=8)
+    counts = [n for r in rows for key in ("meas_violations", "meas_violations_plant")
+              for n in (r.get(key) or {}).values() if n is not None]
+    ax_v.set_ylim(0, max([1.0, *counts]) * 1.1)  # 0 violations everywhere: still a readable axis
+    ax_v.yaxis.get_major_locator().set_params(integer=True)
+    fig.legend(handles=[Patch(color=c, label=o) for o, c in _COLOUR.items()]
+               + [Patch(color="black", label="plant FMU")], loc="outside lower center", ncols=4, fontsize=8)
     fig.savefig(path, dpi=110)
     return Path(path)

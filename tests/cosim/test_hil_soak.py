@@ -282,3 +282,126 @@ def test_the_soak_orchestrates_children_and_keeps_every_row(tmp_path):
     hil_soak.run_soak(hil_soak.SoakConfig(**{**config.__dict__, "scenarios": ("clean",), "overrides": ()}),
                       say=lines.append)
     assert lines[0] == "plant reference: started"
+
+
+def test_the_scenario_table_has_every_fault_with_its_options(capsys):
+    want = {
+        "delay_stall": (("--delay-ms", "15"), ("--inject-stall", "0.05,5")),
+        "loss_delay_stall": (("--loss", "0.1", "--delay-ms", "15"), ("--inject-stall", "0.05,5")),
+        "jitter_stall": (("--delay-ms", "10", "--jitter-ms", "8"), ("--inject-stall", "0.05,5")),
+        "reorder_dup": (("--reorder", "0.1", "--duplicate", "0.1", "--delay-ms", "10"), ()),
+        "restart": (("--restart-at", "15", "--restart-gap-ms", "150"), ()),
+        **{f"tick_{ms}ms": (("--tick-ms", str(ms)), ()) for ms in (1, 2, 4, 8)},
+    }
+    for name, (emulator, master) in want.items():
+        sc = hil_soak.SCENARIOS[name]
+        assert (sc.emulator_argv(quick=False), sc.master_args) == (emulator, master), name
+        assert name in soak_report.TRACKING_SCENARIOS, name  # judged as a fault the link must tolerate
+    assert {n: hil_soak.SCENARIOS[n].tick_ms for n in want if n.startswith("tick")} == {
+        "tick_1ms": 1.0, "tick_2ms": 2.0, "tick_4ms": 4.0, "tick_8ms": 8.0}
+    assert hil_soak.SCENARIOS["clean"].tick_ms is None
+    restart = hil_soak.SCENARIOS["restart"]
+    assert restart.restarts_before(hil_soak.FULL_STOP_S, quick=False) == 1
+    # --quick keeps its 10 s window: the restart at 15 s would fall outside it, so it restarts at 5 s
+    assert restart.emulator_argv(quick=True) == ("--restart-at", "5", "--restart-gap-ms", "150")
+    assert restart.restarts_before(hil_soak.QUICK_STOP_S, quick=True) == 1
+    assert restart.restarts_before(4.0, quick=True) == 0
+    assert hil_soak.SCENARIOS["delay_stall"].emulator_argv(quick=True) == ("--delay-ms", "15")
+    with pytest.raises(SystemExit):
+        cli.main(["hil-soak", "--help"])
+    help_text = "".join(capsys.readouterr().out.split())  # argparse wraps the list anywhere
+    assert all(name in help_text for name in hil_soak.SCENARIOS)
+
+
+@pytest.mark.parametrize("kwargs, change, failed", [
+    ({"tick_ms": 4.0}, {"tick_ms": 10.0}, ["driver tick = 4 ms"]),
+    ({"tick_ms": 8.0}, {"tick_ms": 4.0}, ["driver tick = 8 ms"]),
+    ({"tick_ms": 4.0}, {}, []),
+    ({"restarts": 1}, {"restarts": 0}, ["restarts >= 1"]),
+    ({"restarts": 1}, {"resumed": 0}, ["resumed >= 1"]),
+    ({"restarts": 2}, {"restarts": 2, "resumed": 2}, []),
+    ({"restarts": 2}, {}, ["restarts >= 2"]),  # the row says 1 restart, 2 resumes
+    ({}, {"meas_violations": {"theta": 0, "theta_dot": 0, "theta_ddot": 0}}, []),
+    ({}, {"tau_meas_excess_max_mNm": 0.29}, []),  # 0.29 <= 0.25 + 0.05
+    ({}, {"tau_meas_excess_max_mNm": 0.0, "tau_meas_excess_plant_mNm": 0.0}, []),
+    ({}, {"tau_meas_excess_max_mNm": 0.06, "tau_meas_excess_plant_mNm": 0.0}, ["tau excess <= plant + 0.05 mN·m"]),
+])
+def test_the_tick_restart_and_torque_checks_fail_only_when_broken(tmp_path, kwargs, change, failed):
+    row = build_row("restart", run_dir=_run_dir(tmp_path), emulator_json=_emu(tmp_path), plant_summary=PLANT)
+    row.update(change)
+    checks = checks_for(row, **kwargs)
+    assert [c.name for c in checks][:6] == TRACKING_CHECKS
+    assert [c.name for c in checks if not c.passed] == failed
+
+
+@pytest.mark.parametrize("key, check, says", [
+    ("s_mean", "s_mean >= 0.9·plant", "missing: s_mean (the run's summary.json s_mean)"),
+    ("s_plant_mean", "s_mean >= 0.9·plant", "missing: s_plant_mean (the plant reference's summary.json s_mean)"),
+    ("err_plant_max_mm", "err_max <= plant + 0.1 mm", "missing: err_plant_max_mm"),
+    ("tau_meas_excess_max_mNm", "tau excess <= plant + 0.05 mN·m",
+     "missing: tau_meas_excess_max_mNm (the run's summary.json tau_abs_max_mNm and bounds.tau_max_mnm)"),
+    ("tau_meas_excess_plant_mNm", "tau excess <= plant + 0.05 mN·m", "missing: tau_meas_excess_plant_mNm"),
+    ("tick_ms", "driver tick = 4 ms", "missing: tick_ms"),
+    ("restarts", "restarts >= 1", "missing: restarts (run.json link.restarts)"),
+    ("resumed", "resumed >= 1", "missing: resumed (run.json link.resumed)"),
+])
+def test_a_check_without_its_value_fails_and_names_it(tmp_path, key, check, says):
+    row = build_row("restart", run_dir=_run_dir(tmp_path), emulator_json=_emu(tmp_path), plant_summary=PLANT)
+    assert verdict(checks_for(row, tick_ms=4.0, restarts=1)) == "pass"
+    row[key] = None
+    bad = [c for c in checks_for(row, tick_ms=4.0, restarts=1) if not c.passed]
+    assert [c.name for c in bad] == [check] and bad[0].detail.startswith(says)
+
+
+def test_measured_violations_missing_in_part_fail_and_say_which(tmp_path):
+    summary = json.loads((_run_dir(tmp_path / "a") / "summary.json").read_text())
+    summary["violations_measured"] = {"theta": 0, "theta_dot": 0}  # an older report: no theta_ddot
+    row = build_row("tick_2ms", run_dir=_run_dir(tmp_path / "b", summary=summary), emulator_json=_emu(tmp_path),
+                    plant_summary=PLANT)
+    assert row["meas_violations"] == {"theta": 0, "theta_dot": 0, "theta_ddot": None}
+    bad = [c for c in checks_for(row) if not c.passed]
+    assert [c.name for c in bad] == ["0 measured violations"]
+    assert bad[0].detail.startswith("missing: theta_ddot (the run's summary.json violations_measured)")
+
+
+def test_the_measured_torque_excess_is_the_measured_torque_above_its_bound(tmp_path):
+    summary = json.loads((_run_dir(tmp_path / "a") / "summary.json").read_text())
+    assert soak_report.tau_meas_excess(summary) == pytest.approx(0.28)  # 1.28 mN·m measured, bound 1.0
+    assert soak_report.tau_meas_excess({**summary, "tau_abs_max_mNm": 0.7}) == 0.0  # below the bound: no excess
+    assert soak_report.tau_meas_excess({**summary, "bounds": {**BOUNDS, "tau_max_mnm": 1.5}}) == 0.0
+    assert soak_report.tau_meas_excess({**summary, "tau_abs_max_mNm": None}) is None
+    assert soak_report.tau_meas_excess({k: v for k, v in summary.items() if k != "bounds"}) is None
+    assert soak_report.tau_meas_excess(None) is None
+
+
+def test_missing_link_counters_are_na_and_fail_only_where_judged(tmp_path, saved_figures):
+    emu = _emu(tmp_path, tick_ms=4.0, interp_clamps=None, other={"interp_clamps": 9})  # clamps under "other"
+    rows = [build_row(name, run_dir=_run_dir(tmp_path / name, link=None), emulator_json=emu, plant_summary=PLANT)
+            for name in ("clean", "tick_4ms", "restart")]
+    for row in rows:
+        assert (row["restarts"], row["resumed"]) == (None, None)
+        assert (row["tick_ms"], row["interpolation_clamps"]) == (4.0, 9)  # the emulator's, when the link has none
+    clean, tick, restart = rows
+    checks = {"clean": checks_for(clean), "tick_4ms": checks_for(tick, tick_ms=4.0),
+              "restart": checks_for(restart, restarts=1)}
+    assert verdict(checks["clean"]) == "pass" and verdict(checks["tick_4ms"]) == "pass"
+    assert [c.name for c in checks["restart"] if not c.passed] == ["restarts >= 1", "resumed >= 1"]
+    md = soak_report.markdown(rows, checks)
+    assert "\n| restart | 4 | 12 | 10 | 9 | n/a | n/a |" in md
+    assert "| restart | FAIL | restarts >= 1 | FAIL | missing: restarts (run.json link.restarts) |" in md
+    assert json.loads(json.dumps(rows))[2]["restarts"] is None  # soak.json: null
+    saved_figures.check(soak_report.plot(rows, tmp_path / "soak.png"), axes=4)
+
+
+def test_the_link_object_is_read_defensively(tmp_path):
+    def row_with(link):
+        d = tmp_path / str(len(list(tmp_path.iterdir())))
+        return build_row("restart", run_dir=_run_dir(d, link=link), emulator_json=_emu(d), plant_summary=PLANT)
+
+    as_text = row_with(json.dumps(LINK))  # the String output itself, not parsed by the master
+    assert (as_text["restarts"], as_text["resumed"], as_text["interpolation_clamps"]) == (1, 2, 6)
+    garbled = row_with("{not json")
+    assert (garbled["restarts"], garbled["interpolation_clamps"], garbled["tick_ms"]) == (None, 3, 10.0)
+    odd = row_with({"restarts": "one", "resumed": True, "interp_clamps": -1.5e400})  # wrong types: not numbers
+    assert (odd["restarts"], odd["resumed"], odd["interpolation_clamps"]) == (None, None, 3)
+    assert soak_report.link_counters({"link": [1, 2]}) is None and soak_report.link_counters(None) is None
