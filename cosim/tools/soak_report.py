@@ -147,9 +147,16 @@ def csv_facts(path: Path) -> CsvFacts:
                     first_fault_s=first)
 
 
+#: The component of test 2's HIL system whose ``link_counters`` the soak reads (the adapter).
+LINK_COMPONENT = "plant"
+
+
 def link_counters(run: Mapping[str, Any] | None) -> dict[str, Any] | None:
-    """run.json's ``"link"`` object (the adapter's final ``link_counters``), or None when the run
-    has none (a master or adapter that does not write it). A JSON text is read as the object."""
+    """run.json's ``"link"`` object (the adapter's final ``link_counters``, copied by the master),
+    or None when the run has none (a master or adapter that does not write it) or an unreadable
+    one (``{"error", "raw"}``). Read defensively: a JSON text is parsed; the ``{component:
+    counters}`` form (several components with counters) gives the adapter's
+    (:data:`LINK_COMPONENT`, else the only one)."""
     link = (run or {}).get("link")
     if isinstance(link, str):  # the String output as the adapter gives it, not parsed by the master
         try:
@@ -157,7 +164,12 @@ def link_counters(run: Mapping[str, Any] | None) -> dict[str, Any] | None:
         except ValueError:
             log.warning("run.json link: not a JSON object: %.80r", link)
             return None
-    return link if isinstance(link, dict) else None
+    if not isinstance(link, dict) or ("error" in link and "raw" in link):
+        return None
+    if link and all(isinstance(v, dict) for v in link.values()) and "dropped" not in link:
+        nested = link.get(LINK_COMPONENT, next(iter(link.values())) if len(link) == 1 else None)
+        return link_counters({"link": nested}) if nested is not None else None
+    return link
 
 
 def tau_meas_excess(summary: Mapping[str, Any] | None) -> float | None:

@@ -405,3 +405,9 @@ def test_the_link_object_is_read_defensively(tmp_path):
     odd = row_with({"restarts": "one", "resumed": True, "interp_clamps": -1.5e400})  # wrong types: not numbers
     assert (odd["restarts"], odd["resumed"], odd["interpolation_clamps"]) == (None, None, 3)
     assert soak_report.link_counters({"link": [1, 2]}) is None and soak_report.link_counters(None) is None
+    # the master's other forms: {component: counters} when several publish, {"error", "raw"} when unreadable
+    assert soak_report.link_counters({"link": {"plant": LINK, "arm": {"restarts": 9}}}) == LINK
+    assert soak_report.link_counters({"link": {"adapter": LINK}}) == LINK
+    assert soak_report.link_counters({"link": {"a": LINK, "b": LINK}}) is None  # which one is the robot's: unknown
+    unreadable = row_with({"error": "plant.link_counters: expected a JSON object", "raw": "[1"})
+    assert (unreadable["restarts"], unreadable["resumed"]) == (None, None)
