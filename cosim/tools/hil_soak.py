@@ -118,8 +118,8 @@ SCENARIOS: Mapping[str, Scenario] = {s.name: s for s in (
     Scenario(name="severe", description="motor R stalls at 5 s: a supervised stop",
              emulator_args=("--stall-motor", "R", "--stall-at", "5")),
     Scenario(name="forgery", description="a sniffer replays and forges what it sees", forgery=True),
-    # Faults that come together: each is harmless alone, a delay with a late master step is not
-    # (it oscillated once), so they are judged together.
+    # Faults that come together: a delay is harmless alone and so is a late master step; together
+    # they have made the loop oscillate, so pairs are judged as well as single faults.
     Scenario(name="delay_stall", description="15 ms one-way delay, the master sleeps 50 ms every 5 s",
              emulator_args=("--delay-ms", "15"), master_args=_STALLS),
     Scenario(name="loss_delay_stall", description="10 % loss and 15 ms delay each way, 50 ms stalls every 5 s",
