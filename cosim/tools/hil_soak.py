@@ -95,11 +95,14 @@ class Scenario:
 
 #: The master's stall of the combined scenarios: 50 ms every 5 s (``--inject-stall DURATION_S,PERIOD_S``).
 _STALLS = ("--inject-stall", "0.05,5")
+#: Driver restarts and ticks other than 10 ms exist only in protocol 3: the emulator refuses them
+#: with ``--protocol 2``, which the soak's default emulator command may give (the last one counts).
+_V3 = ("--protocol", "3")
 
 
 def _tick(ms: int) -> Scenario:
     return Scenario(name=f"tick_{ms}ms", description=f"the driver ticks every {ms} ms",
-                    emulator_args=("--tick-ms", str(ms)))
+                    emulator_args=(*_V3, "--tick-ms", str(ms)))
 
 
 SCENARIOS: Mapping[str, Scenario] = {s.name: s for s in (
@@ -130,8 +133,8 @@ SCENARIOS: Mapping[str, Scenario] = {s.name: s for s in (
              emulator_args=("--reorder", "0.1", "--duplicate", "0.1", "--delay-ms", "10")),
     # A restart at 15 s lies outside --quick's 10 s window: the quick soak restarts at 5 s.
     Scenario(name="restart", description="the driver process restarts at 15 s, 150 ms without a driver",
-             emulator_args=("--restart-at", "15", "--restart-gap-ms", "150"),
-             quick_emulator_args=("--restart-at", "5", "--restart-gap-ms", "150")),
+             emulator_args=(*_V3, "--restart-at", "15", "--restart-gap-ms", "150"),
+             quick_emulator_args=(*_V3, "--restart-at", "5", "--restart-gap-ms", "150")),
     _tick(1), _tick(2), _tick(4), _tick(8),
 )}
 

@@ -290,8 +290,9 @@ def test_the_scenario_table_has_every_fault_with_its_options(capsys):
         "loss_delay_stall": (("--loss", "0.1", "--delay-ms", "15"), ("--inject-stall", "0.05,5")),
         "jitter_stall": (("--delay-ms", "10", "--jitter-ms", "8"), ("--inject-stall", "0.05,5")),
         "reorder_dup": (("--reorder", "0.1", "--duplicate", "0.1", "--delay-ms", "10"), ()),
-        "restart": (("--restart-at", "15", "--restart-gap-ms", "150"), ()),
-        **{f"tick_{ms}ms": (("--tick-ms", str(ms)), ()) for ms in (1, 2, 4, 8)},
+        # the v3-only options come with --protocol 3 (the default command may say --protocol 2)
+        "restart": (("--protocol", "3", "--restart-at", "15", "--restart-gap-ms", "150"), ()),
+        **{f"tick_{ms}ms": (("--protocol", "3", "--tick-ms", str(ms)), ()) for ms in (1, 2, 4, 8)},
     }
     for name, (emulator, master) in want.items():
         sc = hil_soak.SCENARIOS[name]
@@ -303,7 +304,7 @@ def test_the_scenario_table_has_every_fault_with_its_options(capsys):
     restart = hil_soak.SCENARIOS["restart"]
     assert restart.restarts_before(hil_soak.FULL_STOP_S, quick=False) == 1
     # --quick keeps its 10 s window: the restart at 15 s would fall outside it, so it restarts at 5 s
-    assert restart.emulator_argv(quick=True) == ("--restart-at", "5", "--restart-gap-ms", "150")
+    assert restart.emulator_argv(quick=True) == ("--protocol", "3", "--restart-at", "5", "--restart-gap-ms", "150")
     assert restart.restarts_before(hil_soak.QUICK_STOP_S, quick=True) == 1
     assert restart.restarts_before(4.0, quick=True) == 0
     assert hil_soak.SCENARIOS["delay_stall"].emulator_argv(quick=True) == ("--delay-ms", "15")
