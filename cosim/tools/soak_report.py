@@ -26,7 +26,8 @@ A row (keys :data:`ROW_KEYS`):
 - from run.json's ``"link"`` object (the adapter's final ``link_counters``, copied by the master):
   ``restarts``, ``resumed``; ``interpolation_clamps`` = its ``interp_clamps``, else the emulator
   summary's; ``tick_ms`` = the driver tick the adapter was told (its ``tick_ms``), else the
-  emulator summary's.
+  emulator summary's (the tick it was started with); ``tick_ms_source``: ``link``, ``emulator``
+  or None, which of the two.
 
 A value whose source is missing is None (shown as ``n/a``), and a verdict that needs it fails with
 a message naming what was missing: missing evidence is never a pass.
@@ -49,7 +50,7 @@ ROW_KEYS = ("scenario", "outcome", "stop_reason", "err_max_mm", "err_plant_max_m
             "violations", "meas_violations", "meas_violations_plant", "tau_excess_max_mNm",
             "tau_meas_excess_max_mNm", "tau_meas_excess_plant_mNm", "missed_commands", "stale_samples",
             "lateness_ms_p99", "auth_dropped", "forged_applied", "fault_to_stop_s", "tick_ms",
-            "interpolation_clamps", "restarts", "resumed")
+            "tick_ms_source", "interpolation_clamps", "restarts", "resumed")
 OUTCOMES = ("completed", "supervised_stop", "failed")
 VIOLATION_KEYS = ("theta", "theta_dot", "theta_ddot")
 STEP_S = 0.01
@@ -215,11 +216,14 @@ def build_row(scenario: str, *, run_dir: Path, emulator_json: Path, plant_summar
     link = link_counters(run) or {}
     emu_other = emu.get("other") if isinstance(emu.get("other"), Mapping) else {}
 
-    def link_or_emulator(key: str, conv: Any) -> Any:
-        for value in (link.get(key), emu.get(key), emu_other.get(key)):
+    def link_or_emulator(key: str, conv: Any) -> tuple[Any, str | None]:
+        """(value, "link" | "emulator") of the first source that has ``key``; (None, None)."""
+        for source, value in (("link", link.get(key)), ("emulator", emu.get(key)), ("emulator", emu_other.get(key))):
             if conv(value) is not None:
-                return conv(value)
-        return None
+                return conv(value), source
+        return None, None
+
+    tick_ms, tick_source = link_or_emulator("tick_ms", _float)
 
     row = {
         "scenario": scenario,
@@ -241,8 +245,9 @@ def build_row(scenario: str, *, run_dir: Path, emulator_json: Path, plant_summar
         "auth_dropped": emu_auth + csv_auth if emu_auth is not None and csv_auth is not None else None,
         "forged_applied": _int(emu.get("foreign_applied")),
         "fault_to_stop_s": fault_to_stop,
-        "tick_ms": link_or_emulator("tick_ms", _float),
-        "interpolation_clamps": link_or_emulator("interp_clamps", _int),
+        "tick_ms": tick_ms,
+        "tick_ms_source": tick_source,
+        "interpolation_clamps": link_or_emulator("interp_clamps", _int)[0],
         "restarts": _int(link.get("restarts")),
         "resumed": _int(link.get("resumed")),
     }
@@ -344,8 +349,11 @@ def checks_for(row: Mapping[str, Any], *, forged_sent: int | None = None, v1_sen
     if sc in TRACKING_SCENARIOS:
         out += _tracking_checks(row)
         if tick_ms is not None:
+            said = {"link": "the adapter's link counters",
+                    "emulator": "the emulator's summary: the adapter reported no tick"}
             out.append(_judged(f"driver tick = {tick_ms:g} ms", row, ("tick_ms",),
-                               lambda t: abs(t - tick_ms) <= TICK_TOL_MS, lambda t: f"{t:g} ms"))
+                               lambda t: abs(t - tick_ms) <= TICK_TOL_MS,
+                               lambda t: f"{t:g} ms ({said.get(row.get('tick_ms_source'), 'source unknown')})"))
         if restarts:
             for key in ("restarts", "resumed"):
                 out.append(_judged(f"{key} >= {restarts}", row, (key,), lambda n: n >= restarts,

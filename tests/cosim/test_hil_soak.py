@@ -74,7 +74,8 @@ def test_a_completed_row_takes_every_key_from_its_source(tmp_path):
         "missed_commands": 12, "stale_samples": 10, "lateness_ms_p99": -7.25,
         "auth_dropped": 43,  # emulator 40 + the adapter's last plant.auth_dropped 3
         "forged_applied": 0, "fault_to_stop_s": None,
-        "tick_ms": 4.0, "interpolation_clamps": 6,  # the adapter's view first (the emulator says 10 ms, 3)
+        "tick_ms": 4.0, "tick_ms_source": "link",
+        "interpolation_clamps": 6,  # the adapter's view first (the emulator says 10 ms, 3)
         "restarts": 1, "resumed": 2}
     checks = checks_for(row)
     assert verdict(checks) == "pass" and [c.name for c in checks] == TRACKING_CHECKS
@@ -381,11 +382,12 @@ def test_missing_link_counters_are_na_and_fail_only_where_judged(tmp_path, saved
             for name in ("clean", "tick_4ms", "restart")]
     for row in rows:
         assert (row["restarts"], row["resumed"]) == (None, None)
-        assert (row["tick_ms"], row["interpolation_clamps"]) == (4.0, 9)  # the emulator's, when the link has none
+        assert (row["tick_ms"], row["tick_ms_source"], row["interpolation_clamps"]) == (4.0, "emulator", 9)
     clean, tick, restart = rows
     checks = {"clean": checks_for(clean), "tick_4ms": checks_for(tick, tick_ms=4.0),
               "restart": checks_for(restart, restarts=1)}
     assert verdict(checks["clean"]) == "pass" and verdict(checks["tick_4ms"]) == "pass"
+    assert checks["tick_4ms"][-1].detail == "4 ms (the emulator's summary: the adapter reported no tick)"
     assert [c.name for c in checks["restart"] if not c.passed] == ["restarts >= 1", "resumed >= 1"]
     md = soak_report.markdown(rows, checks)
     assert "\n| restart | 4 | 12 | 10 | 9 | n/a | n/a |" in md
