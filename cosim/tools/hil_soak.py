@@ -132,7 +132,7 @@ SCENARIOS: Mapping[str, Scenario] = {s.name: s for s in (
     Scenario(name="reorder_dup", description="10 % reordered, 10 % duplicated, 10 ms one-way delay",
              emulator_args=("--reorder", "0.1", "--duplicate", "0.1", "--delay-ms", "10")),
     # A restart at 15 s lies outside --quick's 10 s window: the quick soak restarts at 5 s.
-    Scenario(name="restart", description="the driver process restarts at 15 s, 150 ms without a driver",
+    Scenario(name="restart", description="the driver process restarts (at 15 s; --quick: 5 s), 150 ms without a driver",
              emulator_args=(*_V3, "--restart-at", "15", "--restart-gap-ms", "150"),
              quick_emulator_args=(*_V3, "--restart-at", "5", "--restart-gap-ms", "150")),
     _tick(1), _tick(2), _tick(4), _tick(8),
