@@ -307,18 +307,17 @@ STOP_S = 1.5
 # (A 4 ms driver tick is test_link_v3's, on a stand-in plant: the emulator stepping the plant FMU
 # every 4 ms in Python misses ticks on a loaded machine (measured: 44 of 375 in one run at load 4 on
 # 2 cores, and the controller's supervisor then stopped the run), which this comparison would judge.)
-@pytest.mark.parametrize("version, tick_ms", [(2, 10), (3, 10)])
-def test_closed_loop_test2_through_the_emulator_matches_the_plant_fmu_run(project_fmus, tmp_path, version, tick_ms):
+@pytest.mark.parametrize("version", [2, 3])
+def test_closed_loop_test2_through_the_emulator_matches_the_plant_fmu_run(project_fmus, tmp_path, version):
     ref = run_system(load_system(SYSTEMS / "test2.toml", fmu_dir=project_fmus, stop_time_s=STOP_S), tmp_path / "fmu")
-    options = ("--protocol", str(version)) + (("--tick-ms", str(tick_ms)) if tick_ms != 10 else ())
-    with emulator(project_fmus, *options) as (_proc, port):
+    with emulator(project_fmus, "--protocol", str(version)) as (_proc, port):
         cmd = [sys.executable, "-m", "cosim", "run", str(SYSTEMS / "test2_hil.toml"), "--fmu-dir", str(project_fmus),
                "--stop-time", str(STOP_S), "--set", f"plant.port={port}", "--out", str(tmp_path / "hil")]
         done = subprocess.run(cmd, cwd=REPO_ROOT, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stdout + done.stderr
     run = json.loads((tmp_path / "hil" / "run.json").read_text())
     # the summary line (the report's line follows it) ends with the link's non-zero counters, protocol, tick
-    assert re.search(rf"; link: .*\(protocol {version}, tick_ms {tick_ms}\)$", done.stdout.splitlines()[0]), \
+    assert re.search(rf"; link: .*\(protocol {version}, tick_ms 10\)$", done.stdout.splitlines()[0]), \
         done.stdout
     assert run["status"] == "completed" and run["realtime"]["steps"] == round(STOP_S / STEP_S)
     fmu, hil = _columns(ref.csv_path), _columns(tmp_path / "hil" / "trajectory.csv")
