@@ -47,8 +47,9 @@ def test_v3_emulator_killed_mid_run_reconnects_then_trips_and_run_json_keeps_the
     cause = err.value.__cause__
     assert isinstance(cause, FmiCallError) and cause.function == "fmi2DoStep"
     assert any("watchdog tripped" in m and "reconnecting for" in m for m in cause.messages), cause.messages
-    # not at the 0.2 s watchdog: resume after 0.05 s, then reconnect_timeout of trying
-    assert resume_s + reconnect_s <= failed_at - killed["at"] < resume_s + reconnect_s + STEP_S + 0.005 + 0.15
+    # not at the 0.2 s watchdog: resume 0.05 s after the last state (just before the kill), then
+    # reconnect_timeout of trying
+    assert reconnect_s <= failed_at - killed["at"] < resume_s + reconnect_s + STEP_S + 0.005 + 0.15
     c = _columns(csv_path)
     status = c["plant.link_status"]
     last_fresh = int(np.nonzero(status == 0)[0][-1])
