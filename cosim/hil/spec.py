@@ -5,8 +5,9 @@ variability, type and unit (the contract inputs and outputs, the truth outputs, 
 counters, the plant parameters), so a controller cannot tell the adapter from the simulated
 plant; a conformance test compares the two modelDescriptions. Only descriptions change, to say
 where a value comes from on hardware. Then the adapter's own parameters (robot address,
-timeouts, key file, protocol version, resume timing) and outputs (link status, stale-sample count, round trip, dropped and
-unauthenticated datagrams, truth availability, every link counter as JSON).
+timeouts, key file, protocol version, resume timing) and outputs (link status, stale-sample
+count, round trip, dropped and unauthenticated datagrams, truth availability, every link counter
+as JSON).
 
 The plant parameters are sent to the robot in HELLO: a simulator (``python -m cosim emulate``)
 applies them all; a real robot driver ignores the simulation-only ones (noise seed, scales) and
