@@ -192,6 +192,7 @@ class HilAdapter(Fmi2Slave):
         values["dropped_packets"] = link.dropped
         values["auth_dropped"] = link.auth_dropped
         values["truth_available"] = int(truth)
+        values[spec.SAMPLE_TIME_NAME] = state.t_s + getattr(state, "sample_lag_ns", 0) * 1e-9
         values[spec.LINK_COUNTERS_NAME] = json.dumps(link.link_counters(), separators=(",", ":"))
 
     def terminate(self) -> None:

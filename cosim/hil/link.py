@@ -55,6 +55,9 @@ log = logging.getLogger(__name__)
 
 _HELLO_RESEND_S = 0.1
 _RESUME_HELLO_S = 0.02
+#: After a resume with a restarted driver: HOLD is sent until its first state has been published
+#: (_HOLD_UNTIL_STATE), and at the exchange after that the controller's commands go through again.
+_HOLD_UNTIL_STATE, _RELEASE_NEXT = 1, 2
 #: The driver ticks (WELCOME tick_ns) a v3 session accepts: 1 ms to 10 ms.
 TICK_NS_RANGE = (1_000_000, 10_000_000)
 #: What the adapter sends as brake_decel in a HOLD it makes up itself (points are ignored under HOLD).
@@ -102,6 +105,7 @@ class HilLink(LinkTransport):
         self._next_resume_hello_ns = 0
         self._displaced = False
         self._resume_unconfirmed = False
+        self._restart_hold = 0  # _HOLD_UNTIL_STATE, _RELEASE_NEXT: see exchange()
         self.status = LinkStatus.CLOSED
         self.stale_samples = 0
         #: The protocol version spoken (set by the first WELCOME) and the driver's tick, ms (v2: 10).
@@ -186,8 +190,9 @@ class HilLink(LinkTransport):
             points: 1..PLAN_POINTS (theta (5, rad), theta_dot (5, rad/s)) pairs; point 0 is the
                 command. Ignored (may be None) with ``hold``.
             brake_decel: rad/s² (> 0), what the robot brakes with past the last point.
-            hold: send a HOLD command instead (the robot holds its last target with zero velocity
-                and discards its plan), e.g. for a non-finite command.
+            hold: send a HOLD command instead (the robot discards its plan; v3 brakes to rest
+                and holds there, v2 holds its last target with zero velocity), e.g. for a
+                non-finite command.
 
         Raises:
             LinkError: the session is not open.
@@ -206,6 +211,12 @@ class HilLink(LinkTransport):
                               points=tuple(Point(theta_rad=tuple(th), theta_dot_rad_s=tuple(v)) for th, v in points))
         flags = Flag.HOLD if hold else Flag.NONE
         self._last_command = (command, flags)
+        if self._restart_hold == _RELEASE_NEXT:
+            self._restart_hold = 0  # this command comes from a controller step that saw the new driver
+        if self._restart_hold:
+            # A restarted driver, still braking to rest on its own, gets HOLD in place of commands of
+            # controller steps that had not yet seen its first state (planned for the old driver).
+            flags = Flag.HOLD
         self._send(self._current, Kind.COMMAND, command, flags=flags)  # while resuming: the old session's
         if self.reconnecting:
             self._resume_round()
@@ -269,6 +280,8 @@ class HilLink(LinkTransport):
         (cmd_step 0, a zeros point: points are ignored under HOLD) when there is none yet."""
         if self._last_command is not None:
             command, flags = self._last_command
+            if self._restart_hold:  # a restarted driver: nothing planned for the old one reaches it
+                flags = Flag.HOLD
         else:
             zeros = (0.0,) * 5
             command = Command(cmd_step=0, t_s=0.0, brake_decel=_HOLD_BRAKE_DECEL,
@@ -311,6 +324,7 @@ class HilLink(LinkTransport):
         if previous is not None:
             if previous.boot_id is not None and welcome.boot_id != previous.boot_id:
                 self.restarts += 1
+                self._restart_hold = _HOLD_UNTIL_STATE
             self._resume_unconfirmed = True  # counted as resumed at the new session's first state
             # the resume goes on until the new session's first STATE: the next round not before resume_after
             self._next_resume_hello_ns = self._clock() + int(self.config.resume_after_s * 1e9)
@@ -340,6 +354,8 @@ class HilLink(LinkTransport):
         if self._resume_unconfirmed:
             self._resume_unconfirmed = False
             self.resumed += 1
+        if self._restart_hold == _HOLD_UNTIL_STATE:
+            self._restart_hold = _RELEASE_NEXT  # published now: the controller sees it at its next step
         if self.reconnecting:  # any new state ends a resume: a later WELCOME of its handshake is stray
             self._reconnecting_since_ns = None
             self._pending.clear()

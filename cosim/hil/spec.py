@@ -24,6 +24,8 @@ from plant_models.contract import PLANT_TRUTH_OUTPUTS
 from plant_models.model_structure import Dependencies
 from plant_models.params import MOTOR_NAMES
 
+#: The output with the robot's own time of each sample (the tracking report's measured rates).
+SAMPLE_TIME_NAME = "sample_time"
 #: The String output with the link's counters (JSON); the master copies it into run.json as "link".
 LINK_COUNTERS_NAME = "link_counters"
 
@@ -112,6 +114,10 @@ LINK_OUTPUTS: tuple[plant_spec.VariableSpec, ...] = (
             "corrupted, another key), an unknown session, or a replay"),
     _output("truth_available", "Integer", None, "1 when the robot sends the true joint angles and tip (a "
                                                 "simulator), 0 when q_* and tip_* are placeholders"),
+    _output(SAMPLE_TIME_NAME, "Real", "s",
+            "the robot's own time of the newest state: its session time t_s plus the sampling lag (v3), so "
+            "that rates are taken over the time between the robot's samples, not the master's steps (a "
+            "held state repeats it; a new session starts it again); 0 before the first"),
     _output(LINK_COUNTERS_NAME, "String", None,
             "the link's counters as a JSON object, updated every step: protocol (2 or 3), tick_ms (the driver's "
             "tick), auth_dropped, dropped (per drop reason, non-zero only), stale_samples, late_samples (states "

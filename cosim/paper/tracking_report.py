@@ -150,6 +150,25 @@ def _settled_model_torque(traj: Trajectory, c: Callable[[str], str]) -> float | 
     return _abs_max(tau[traj.time_s >= START_TRANSIENT_S - 1e-9])
 
 
+def _measured_acceleration(theta_dot: np.ndarray | None, sample_time: np.ndarray | None,
+                           step_s: float) -> np.ndarray | None:
+    """The measured theta_ddot (m, 5) rad/s² by finite differences of the measured velocity: over
+    one step (row k+1 - row k) for a plant in lock-step; over the time between the robot's own
+    samples where the plant slot gives it (``sample_time``, the HIL adapter: its states arrive one
+    step, two or none apart with the clocks' phase, so a difference per master step doubled or
+    hid the robot's acceleration). A row whose sample is not newer (held, or a new session's)
+    gives no difference."""
+    if theta_dot is None:
+        return None
+    if sample_time is None:
+        return np.diff(theta_dot, axis=0) / step_s
+    # the rows that carry a sample newer than the row before (a held state repeats its time)
+    rows = np.flatnonzero(np.concatenate(([True], np.diff(sample_time) > 1e-6)))
+    dv, dt = np.diff(theta_dot[rows], axis=0), np.diff(sample_time[rows])
+    apart = dt > 1e-6  # across a new session the time starts again: no difference there
+    return dv[apart] / dt[apart, None]
+
+
 def _bound_checks(traj: Trajectory, bounds: TrackingBounds, every: slice, c: Callable[[str], str],
                   p: Callable[[str], str], step_s: float
                   ) -> tuple[Violations, MeasuredViolations, float | None, float | None]:
@@ -173,7 +192,7 @@ def _bound_checks(traj: Trajectory, bounds: TrackingBounds, every: slice, c: Cal
         tau=_count_beyond(tau_steps, bounds.tau_max_mnm),
         tau_excess_max_mNm=(_num(max(tau_abs - bounds.tau_max_mnm, 0.0)) if tau_abs is not None else None),
     )
-    acc_measured = np.diff(theta_dot, axis=0) / step_s if theta_dot is not None else None  # row k+1 - row k
+    acc_measured = _measured_acceleration(theta_dot, traj.columns.get(p("sample_time")), step_s)
     measured = MeasuredViolations(
         theta=_count_beyond(sel(theta), theta_max),
         theta_dot=_count_beyond(sel(theta_dot), bounds.theta_dot_max_rad_s),

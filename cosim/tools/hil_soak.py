@@ -97,7 +97,7 @@ class Scenario:
 #: The master's stall of the combined scenarios: 50 ms every 5 s (``--inject-stall DURATION_S,PERIOD_S``).
 _STALLS = ("--inject-stall", "0.05,5")
 #: Driver restarts and ticks other than 10 ms exist only in protocol 3: the emulator refuses them
-#: with ``--protocol 2``, which the soak's default emulator command may give (the last one counts).
+#: with ``--protocol 2``, which an ``--emulator-cmd`` may give (the last one counts).
 _V3 = ("--protocol", "3")
 
 
@@ -184,8 +184,8 @@ class SoakConfig:
     quick: bool = False
     scenarios: tuple[str, ...] = tuple(SCENARIOS)
     fmu_dir: Path = DEFAULT_FMU_DIR
-    # version 2: the protocol HilAdapter.fmu speaks today
-    emulator_cmd: tuple[str, ...] = field(default_factory=lambda: _cosim("emulate", "--protocol", "2"))
+    # the emulator's default protocol (3); the adapter negotiates it (its protocol parameter is auto)
+    emulator_cmd: tuple[str, ...] = field(default_factory=lambda: _cosim("emulate"))
     master_cmd: tuple[str, ...] = field(default_factory=lambda: _cosim("run"))
     # --force: the key lives in --out on purpose (both children read it there; results/ and *.key are
     # git-ignored), and hil-key refuses a path in a git work tree without it.

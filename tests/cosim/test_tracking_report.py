@@ -350,3 +350,21 @@ def test_bounds_are_validated(kwargs, name):
     base = {"tau_max_mnm": 1.0, "theta_dot_max_rad_s": 10.0, "theta_ddot_max_rad_s2": 10.0}
     with pytest.raises(ConfigError, match=name):
         TrackingBounds(**{**base, **kwargs})
+
+
+def test_measured_acceleration_is_taken_over_the_robots_own_sample_times():
+    """A HIL robot's samples arrive 1, 2 or 0 steps apart (the clocks' phase, a lost state): at a
+    constant 60 rad/s2 the difference per master step read 120 where two ticks came at once; over
+    the adapter's sample_time it is 60 everywhere; a held row gives no difference, and a new
+    session (its time starts again) none across it."""
+    from cosim.paper.tracking_report import _measured_acceleration
+
+    dt = 0.01
+    ticks = np.array([0, 1, 3, 4, 4, 5, 7, 8, 0, 1, 2], dtype=float)  # held at row 4, a new session at row 8
+    v = 60.0 * (ticks + np.where(np.arange(ticks.size) >= 8, 100.0, 0.0)) * dt
+    theta_dot = np.repeat(v[:, None], 5, axis=1)
+    per_step = _measured_acceleration(theta_dot[:8], None, dt)
+    assert per_step.max() == pytest.approx(120.0)  # the artefact the robot's times remove
+    robot = _measured_acceleration(theta_dot, ticks * dt, dt)
+    np.testing.assert_allclose(robot, 60.0)
+    assert robot.shape == (ticks.size - 1 - 2, 5)  # no difference for the held row, none across sessions

@@ -241,9 +241,16 @@ def test_v3_resumes_at_once_when_the_driver_restarted(caplog):
                for r in caplog.records)
     resume_hellos = [r for r in stub.of_kind(P.Kind.HELLO) if r[2] not in (old_session,)]
     assert resume_hellos and all(r[3] & P.Flag.RESUME for r in resume_hellos)
-    first_new = [r for r in stub.of_kind(P.Kind.COMMAND) if r[2] == link.current_session][0]
-    assert not first_new[3] & P.Flag.HOLD and first_new[4].cmd_step >= 5  # the newest plan, not a HOLD
     assert counters["reconnecting_steps"] == sum(s.status == LinkStatus.RECONNECTING for s in samples)
+    # A restarted driver gets HOLD (it brakes to rest on its own) up to the exchange that published
+    # its first state; from the next one on the controller's commands, which have seen it, go through.
+    first_fresh = 5 + [s.status for s in samples].index(LinkStatus.FRESH)
+    _until(link, lambda s: len(s) >= 3, start=5 + len(samples))
+    new = [r for r in stub.of_kind(P.Kind.COMMAND) if r[2] == link.current_session]
+    assert new[0][3] & P.Flag.HOLD
+    assert all(r[3] & P.Flag.HOLD for r in new if r[4].cmd_step <= first_fresh), \
+        ([(r[4].cmd_step, bool(r[3] & P.Flag.HOLD)) for r in new], first_fresh)
+    assert [r[4].cmd_step for r in new if not r[3] & P.Flag.HOLD][:1] == [first_fresh + 1]
     link.close()
     stub.close()
 
