@@ -367,4 +367,4 @@ def test_measured_acceleration_is_taken_over_the_robots_own_sample_times():
     assert per_step.max() == pytest.approx(120.0)  # the artefact the robot's times remove
     robot = _measured_acceleration(theta_dot, ticks * dt, dt)
     np.testing.assert_allclose(robot, 60.0)
-    assert robot.shape == (ticks.size - 1 - 2, 5)  # no difference for the held row, none across sessions
+    assert robot.shape == (7, 5)  # 9 rows carry a new sample (not the held one, nor the reset one); none across
