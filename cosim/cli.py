@@ -1,5 +1,5 @@
 """Command line: ``python -m cosim build | check | run | table2 | demo | collect | train | bench | emulate |
-hil-key | sweep | held-out | export-ssp | hil-soak``
+hil-key | hil-check | sweep | held-out | export-ssp | hil-soak``
 (also installed as ``tendon-cosim``). This module parses and maps errors to exit codes; each
 command's handler is in :mod:`cosim.cli_commands`.
 
@@ -37,6 +37,11 @@ command's handler is in :mod:`cosim.cli_commands`.
   clock at 10 ms, with injected faults (:mod:`cosim.hil.emulator`); prints ``emulator listening on
   HOST:PORT``, serves until SIGINT or SIGTERM, prints its counters (and writes them to the summary
   JSON every second and at exit); exit 0, 1 if it cannot start, 2 for a bad option or key file.
+- ``hil-check [--port P] [--host H] [--key-file F] [--timeout S] [--json F] [--restart-check]``: act as
+  the adapter and test a running robot driver against every obligation of the HIL protocol v3
+  (:mod:`cosim.hil.conformance`); one ``PASS name`` / ``FAIL name: expected ..., got ...`` line per
+  check; the robot moves (within 0.05 rad of where it stands, below 1 rad/s); exit 0 when every
+  check passed, 1 when one failed, 2 for a bad option or key file.
 - ``hil-key F``: write a fresh 32-byte HIL key (64 hex digits) to the new file F, mode 0600; exit
   0, 2 if F exists or cannot be created.
 
@@ -98,6 +103,7 @@ def _parser() -> argparse.ArgumentParser:
     _add_bench(sub)
     _add_emulate(sub)
     _add_hil_key(sub)
+    _add_hil_check(sub)
     _add_sweep(sub)
     _add_held_out(sub)
     _add_hil_soak(sub)
@@ -252,6 +258,28 @@ def _add_hil_key(sub: argparse._SubParsersAction) -> None:
     """``hil-key``'s arguments."""
     hk = sub.add_parser("hil-key", help="write a fresh HIL pre-shared key file (mode 0600)")
     hk.add_argument("file", type=Path, help="the new key file (must not exist)")
+
+
+def _add_hil_check(sub: argparse._SubParsersAction) -> None:
+    """``hil-check``'s arguments."""
+    from cosim.hil.conformance import MAX_EXCURSION_RAD, MAX_SPEED_RAD_S
+    from cosim.hil.spec import DEFAULT_PORT
+
+    hc = sub.add_parser(
+        "hil-check", help="test a running robot driver against the HIL protocol v3 obligations",
+        description=f"Acts as the adapter and drives a running robot driver through every obligation of "
+                    f"docs/hil-protocol.md; prints PASS/FAIL per check, exit 0 only if all pass. THE ROBOT MOVES: "
+                    f"every plan stays within +-{MAX_EXCURSION_RAD} rad of where the robot stands at the start and "
+                    f"below {MAX_SPEED_RAD_S} rad/s; keep it clear and its own limits armed.")
+    hc.add_argument("--port", type=int, default=DEFAULT_PORT, help=f"the driver's UDP port ({DEFAULT_PORT})")
+    hc.add_argument("--host", default="127.0.0.1", help="the driver's address (127.0.0.1)")
+    hc.add_argument("--key-file", type=Path, default=None, dest="key_file",
+                    help="pre-shared key file, mode 0600 (see hil-key); without one: loopback only")
+    hc.add_argument("--timeout", type=float, default=2.0, dest="timeout_s",
+                    help="the longest wait for any one answer of the driver, s (2)")
+    hc.add_argument("--json", type=Path, default=None, dest="json", metavar="F", help="write the results as JSON to F")
+    hc.add_argument("--restart-check", action="store_true", dest="restart_check",
+                    help="also check a driver restart: restart the driver process when prompted (within 60 s)")
 
 
 def _add_sweep(sub: argparse._SubParsersAction) -> None:

@@ -381,9 +381,31 @@ def _hil_key(args: argparse.Namespace) -> int:
     return 0
 
 
+def _hil_check(args: argparse.Namespace) -> int:
+    """Run the conformance checks, one line each as it ends; exit 0 only if all passed."""
+    from cosim.hil.conformance import CheckerConfig, check_driver
+    from cosim.hil.errors import HilConfigError
+    from cosim.hil.keys import load_key
+
+    try:
+        config = CheckerConfig(host=args.host, port=args.port, timeout_s=args.timeout_s,
+                               psk=load_key(args.key_file) if args.key_file is not None else None,
+                               restart_check=args.restart_check)
+        results = check_driver(config, report=lambda r: print(r.line(), flush=True),
+                               restart_prompt=lambda text: print(text, file=sys.stderr, flush=True))
+    except HilConfigError as exc:
+        raise ConfigError(f"hil-check: {exc}") from exc
+    failed = [r.name for r in results if not r.passed]
+    print(f"hil-check: {len(results) - len(failed)} of {len(results)} checks passed"
+          + (f"; failed: {', '.join(failed)}" if failed else ""), flush=True)
+    if args.json is not None:
+        args.json.write_text(json.dumps([r.as_dict() for r in results], indent=2) + "\n")
+    return 0 if not failed else 1
+
+
 #: Every subcommand's handler, by the subcommand's name.
 COMMANDS: Mapping[str, Callable[[argparse.Namespace], int]] = {
     "build": _build, "variables": _variables, "check": _check, "run": _run, "table2": _table2, "demo": _demo,
     "collect": _collect, "train": _train,
-    "bench": _bench, "emulate": _emulate, "hil-key": _hil_key, "sweep": _sweep,
+    "bench": _bench, "emulate": _emulate, "hil-key": _hil_key, "hil-check": _hil_check, "sweep": _sweep,
     "held-out": _held_out, "export-ssp": _export_ssp, "hil-soak": _hil_soak}
