@@ -950,8 +950,9 @@ class _Run:
 
     def check_restart(self) -> None:
         name = "restart"
-        expected = ("after the driver restarted: a resume HELLO (RESUME) answered by a WELCOME with a new boot_id, "
-                    "the new session's first STATE of tick 0 with applied_step -1")
+        expected = ("after the driver restarted: a RESTART naming the old session (whose COMMANDs go on), a resume "
+                    "HELLO (RESUME) answered by a WELCOME with a new boot_id, the new session's first STATE of "
+                    "tick 0 with applied_step -1")
         old = self.main
         if self.restart_prompt is not None:
             self.restart_prompt(f"restart the driver now (within {self.cfg.restart_wait_s:g} s)")
@@ -975,14 +976,19 @@ class _Run:
         if resumed is None:
             self.add(_fail(name, expected, f"no WELCOME with a new boot_id within {self.cfg.restart_wait_s:g} s"))
             return
+        new_boot = resumed.welcomes[0][2].boot_id
+        notices = [n for _, h, n in self.p.restarts if h.session == old.id and n.boot_id == new_boot]
         self.p.command(resumed, 0, None, hold=True)
         first = self.p.next_state(resumed, self.t)
-        if first is None:
+        if not notices:
+            self.add(_fail(name, expected, f"no RESTART naming the old session {old.id:08x} with the new boot_id "
+                                           f"(the old session's COMMANDs went on every 10 ms)"))
+        elif first is None:
             self.add(_fail(name, expected, "no STATE of the resumed session"))
         elif (first[2].tick, first[2].applied_step) != (0, -1):
             self.add(_fail(name, expected, f"tick {first[2].tick}, applied_step {first[2].applied_step}"))
         else:
-            self.add(_pass(name, expected, f"boot_id {self.boot_id.hex()} -> {resumed.welcomes[0][2].boot_id.hex()}"))
+            self.add(_pass(name, expected, f"boot_id {self.boot_id.hex()} -> {new_boot.hex()}"))
 
     # --- the whole run ------------------------------------------------------------------------------
 
