@@ -10,7 +10,7 @@ The robot moves during the check. Every plan it is sent stays within :data:`MAX_
 of the position the robot reports at the start, below :data:`MAX_SPEED_RAD_S`, with
 constant-acceleration segments of at most :data:`PLAN_ACCEL_RAD_S2` and braking at
 :data:`BRAKE_DECEL_RAD_S2`; the plans are built and checked against those bounds before any is
-sent (:func:`swing`).
+sent (:func:`cosim.hil.conformance_motion.swing`).
 
 The run, in order (later checks need a session, so a failed handshake marks them not run):
 handshake (``welcome``, ``tick_range``, ``hello_resend``, ``no_state_before_command``,
@@ -23,41 +23,25 @@ restarts the driver when prompted).
 
 from __future__ import annotations
 
-import collections
-import logging
 import math
 import os
-import select
-import socket
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Callable, Sequence
 
 from cosim.hil import keys
-from cosim.hil.errors import HilConfigError, HilError
-from cosim.hil.protocol import (MAX_SIZE, VERSION_3, Bye, Command, DropReason, Flag, Header, Hello, Kind, Message,
-                                Point, ProtocolError, RefuseReason, Restart, State, Welcome, brake_step, decode,
-                                encode)
+from cosim.hil.conformance_motion import (BRAKE_DECEL_RAD_S2, MAX_EXCURSION_RAD, MAX_SPEED_RAD_S, PLAN_STEP_S,
+                                          ConformanceError, Motion, plan_points, rest_of, rest_plan, swing, toward)
+from cosim.hil.conformance_probe import Probe, ProbeSession, new_session_id
+from cosim.hil.errors import HilConfigError
+from cosim.hil.protocol import Flag, Header, RefuseReason, Restart, State
 from cosim.hil.spec import DEFAULT_PORT
-from plant_models import plant_spec
 from plant_models.contract import PLAN_POINTS
 from plant_models.params import MOTOR_NAMES
-
-log = logging.getLogger(__name__)
 
 __all__ = ["BRAKE_DECEL_RAD_S2", "CHECK_NAMES", "CheckResult", "CheckerConfig", "ConformanceError",
            "MAX_EXCURSION_RAD", "MAX_SPEED_RAD_S", "check_driver", "swing"]
 
-#: No plan moves a motor further than this from where the robot stood at the start, rad.
-MAX_EXCURSION_RAD = 0.05
-#: No plan is faster than this, rad/s.
-MAX_SPEED_RAD_S = 1.0
-#: The plans' largest acceleration, rad/s².
-PLAN_ACCEL_RAD_S2 = 4.0
-#: The plans' braking deceleration (COMMAND brake_decel), rad/s².
-BRAKE_DECEL_RAD_S2 = 10.0
-#: The plan clock's period, s (HELLO step_s).
-PLAN_STEP_S = 0.01
 #: The driver ticks an adapter accepts, ns.
 TICK_NS_RANGE = (1_000_000, 10_000_000)
 #: Every check, in the order the run reports them.
@@ -66,22 +50,16 @@ CHECK_NAMES = ("welcome", "tick_range", "hello_resend", "no_state_before_command
                "duplicate_command", "late_seq", "late_step", "wrong_tag", "hold", "restart_notice", "bye",
                "counters", "restart")
 
-_SWING_PERIOD_STEPS = 40   # one swing of the test motion: 0.4 s
 _REST_SPEED_RAD_S = 0.02   # "at rest": every motor's measured speed below this
 _QUIET_AFTER_WELCOME_S = 0.15
 _BYE_GRACE_S = 0.05        # STATEs already in flight when the BYE was sent
 _RESTART_NOTICE_GAP_S = 0.05
 _FOLLOW_TOLERANCE = 0.2    # following: RMS error at most this share of the planned motion's range (+ 0.5 mrad)
-_RECV_BYTES = MAX_SIZE + 1024
 #: A plan answering a STATE is labelled for the plan step after next: when a STATE of boundary n
 #: is sent, the driver has already decided the segment after n (at the first tick past n), so
 #: the next decision it can still use a plan for is the one after boundary n+1.
 _LEAD = 2
 _N = len(MOTOR_NAMES)
-
-
-class ConformanceError(HilError):
-    """The checker itself cannot run (its socket, or a plan that would leave the safe bounds)."""
 
 
 @dataclass(frozen=True)
@@ -139,246 +117,6 @@ class CheckerConfig:
                 f"timeout_s={self.timeout_s}, restart_check={self.restart_check})")
 
 
-Motion = list[tuple[tuple[float, ...], tuple[float, ...]]]
-
-
-def swing(theta_start_rad: Sequence[float], direction: Sequence[float], steps: int, *,
-          origin_rad: Sequence[float] | None = None) -> Motion:
-    """A gentle test motion: (theta (5, rad), theta_dot (5, rad/s)) at the end of plan steps 0..steps.
-
-    Starts at rest at ``theta_start_rad`` and swings by constant-acceleration segments
-    (a_k = ±PLAN_ACCEL_RAD_S2·cos(2π(k + ½)/40): a swing that does not drift; the sign per motor from ``direction``), exactly as the
-    controller's plans are built: θ_{k+1} = θ_k + v_k·T + ½a_k·T², v_{k+1} = v_k + a_k·T.
-
-    Raises ConformanceError if a point, or braking to rest from one, would leave
-    ±MAX_EXCURSION_RAD around ``origin_rad`` (default the start) or exceed MAX_SPEED_RAD_S.
-    """
-    origin = tuple(theta_start_rad if origin_rad is None else origin_rad)
-    theta, v = list(map(float, theta_start_rad)), [0.0] * _N
-    out: Motion = [(tuple(theta), tuple(v))]
-    for k in range(steps):
-        a = [PLAN_ACCEL_RAD_S2 * math.cos(2 * math.pi * (k + 0.5) / _SWING_PERIOD_STEPS) * (1.0 if d >= 0 else -1.0)
-             for d in direction]
-        theta = [th + vi * PLAN_STEP_S + 0.5 * ai * PLAN_STEP_S ** 2 for th, vi, ai in zip(theta, v, a)]
-        v = [vi + ai * PLAN_STEP_S for vi, ai in zip(v, a)]
-        out.append((tuple(theta), tuple(v)))
-    for th, vel in out:
-        rest = _rest_of(th, vel)
-        for m in range(_N):
-            if abs(vel[m]) > MAX_SPEED_RAD_S or max(abs(th[m] - origin[m]), abs(rest[m] - origin[m])) > MAX_EXCURSION_RAD:
-                raise ConformanceError(f"test motion: motor {MOTOR_NAMES[m]} would reach {th[m]:.4f} rad "
-                                       f"(rest {rest[m]:.4f}), {vel[m]:.3f} rad/s; expected within "
-                                       f"±{MAX_EXCURSION_RAD} rad of {origin[m]:.4f} and {MAX_SPEED_RAD_S} rad/s")
-    return out
-
-
-def _rest_of(theta: Sequence[float], v: Sequence[float]) -> tuple[float, ...]:
-    """Where the braking law brings (theta, v) to rest at BRAKE_DECEL_RAD_S2."""
-    th, vel = tuple(theta), tuple(v)
-    for _ in range(10_000):
-        if not any(vel):
-            break
-        th, vel = brake_step(th, vel, BRAKE_DECEL_RAD_S2, PLAN_STEP_S)
-    return th
-
-
-def _toward(origin: Sequence[float], here: Sequence[float]) -> tuple[float, ...]:
-    """Per motor +1 or -1: the swing direction that keeps the motion nearest the start."""
-    return tuple(1.0 if o >= h else -1.0 for o, h in zip(origin, here))
-
-
-def _rest_plan(theta: Sequence[float]) -> tuple[Point, ...]:
-    return tuple(Point(theta_rad=tuple(theta), theta_dot_rad_s=(0.0,) * _N) for _ in range(PLAN_POINTS))
-
-
-def _plan(motion: Motion, r: int) -> tuple[Point, ...]:
-    """Points r .. r+16 of ``motion`` (the end of the motion repeated: it is at the last point)."""
-    pts = [motion[min(r + j, len(motion) - 1)] for j in range(PLAN_POINTS)]
-    return tuple(Point(theta_rad=th, theta_dot_rad_s=v) for th, v in pts)
-
-
-def _new_session_id() -> int:
-    while True:
-        value = int.from_bytes(os.urandom(4), "little")
-        if value:
-            return value
-
-
-@dataclass
-class _Session:
-    """One session the checker offers: its keys, its own seq, what the driver sent in it."""
-
-    id: int
-    nonce_a: bytes
-    seq: int = 0
-    key: bytes | None = None
-    welcomes: list[tuple[int, Header, Welcome]] = field(default_factory=list)
-    states: list[tuple[int, Header, State]] = field(default_factory=list)
-    sent: dict[int, int] = field(default_factory=dict)  # COMMAND seq -> stamp_ns
-
-
-@dataclass(frozen=True)
-class _Rx:
-    arrival_ns: int
-    message: Message
-
-
-class _Probe:
-    """The checker's adapter side: one UDP socket, the sessions it offered, everything received."""
-
-    def __init__(self, config: CheckerConfig) -> None:
-        try:
-            infos = socket.getaddrinfo(config.host, config.port, socket.AF_INET, socket.SOCK_DGRAM)
-        except socket.gaierror as exc:
-            raise ConformanceError(f"host {config.host!r}: cannot resolve it to an IPv4 address: {exc}") from exc
-        self.peer = infos[0][4][:2]
-        loopback = keys.is_loopback(self.peer[0])
-        self.psk = keys.require_key_or_loopback(config.psk, local="127.0.0.1" if loopback else "0.0.0.0",
-                                                remote=self.peer[0], who="hil-check --key-file")
-        self.hello_key = keys.hello_key(self.psk, version=VERSION_3)
-        self.sessions: dict[int, _Session] = {}
-        self.restarts: list[tuple[int, Header, Restart]] = []
-        self.dropped: collections.Counter[str] = collections.Counter()
-        self.other: list[_Rx] = []
-        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        try:
-            self._sock.bind(("127.0.0.1" if loopback else "", 0))
-        except OSError as exc:
-            self._sock.close()
-            raise ConformanceError(f"cannot open a UDP socket for {config.host}:{config.port}: {exc}") from exc
-        self._sock.setblocking(False)
-
-    def close(self) -> None:
-        self._sock.close()
-
-    # --- sending --------------------------------------------------------------------------------
-
-    def session(self) -> _Session:
-        s = _Session(id=_new_session_id(), nonce_a=keys.new_nonce())
-        self.sessions[s.id] = s
-        return s
-
-    def send(self, data: bytes) -> None:
-        try:
-            self._sock.sendto(data, self.peer)
-        except OSError as exc:  # the driver's port may be closed (a restart); the checks see the silence
-            log.debug("hil-check send failed: %s", exc)
-
-    def _header(self, s: _Session, kind: Kind, flags: Flag, seq: int | None) -> Header:
-        if seq is None:
-            s.seq += 1
-            seq = s.seq
-        return Header(kind=kind, session=s.id, seq=seq, stamp_ns=time.monotonic_ns(), flags=flags, version=VERSION_3)
-
-    def hello(self, s: _Session, *, step_s: float = PLAN_STEP_S, resume: bool = False) -> bytes:
-        values = plant_spec.start_values()
-        hello = Hello(step_s=step_s, noise_seed=int(values["noise_seed"]), tau_noise_scale=values["tau_noise_scale"],
-                      friction_scale=values["friction_scale"], backlash_scale=values["backlash_scale"],
-                      stiffness_scale=values["stiffness_scale"],
-                      theta0_rad=tuple(float(values[f"theta0_{m}"]) for m in MOTOR_NAMES), nonce=s.nonce_a)
-        data = encode(self._header(s, Kind.HELLO, Flag.RESUME if resume else Flag.NONE, None), hello, self.hello_key)
-        self.send(data)
-        return data
-
-    def command(self, s: _Session, cmd_step: int, points: Sequence[Point] | None, *, hold: bool = False,
-                seq: int | None = None, key: bytes | None = None, corrupt: bool = False) -> tuple[int, int, bytes]:
-        """Send a COMMAND; returns (seq, stamp_ns, datagram). ``corrupt``: flip the tag's last bit."""
-        if hold or not points:
-            points = (Point(theta_rad=(0.0,) * _N, theta_dot_rad_s=(0.0,) * _N),)
-        header = self._header(s, Kind.COMMAND, Flag.HOLD if hold else Flag.NONE, seq)
-        key = key if key is not None else s.key
-        assert key is not None
-        data = encode(header, Command(cmd_step=cmd_step, t_s=cmd_step * PLAN_STEP_S, brake_decel=BRAKE_DECEL_RAD_S2,
-                                      points=tuple(points)), key)
-        if corrupt:
-            data = data[:-1] + bytes([data[-1] ^ 1])
-        else:
-            s.sent[header.seq] = header.stamp_ns
-        self.send(data)
-        return header.seq, header.stamp_ns, data
-
-    def bye(self, s: _Session) -> None:
-        assert s.key is not None
-        self.send(encode(self._header(s, Kind.BYE, Flag.NONE, None), Bye(), s.key))
-
-    # --- receiving ------------------------------------------------------------------------------
-
-    def _key_for(self, header: Header) -> bytes | None:
-        if header.kind in (Kind.WELCOME, Kind.RESTART):
-            return self.hello_key
-        s = self.sessions.get(header.session)
-        return s.key if s is not None else None
-
-    def poll(self, until_ns: int, *, first: bool = False) -> list[_Rx]:
-        """Receive until ``until_ns`` (at least once, without waiting, when it has passed); with
-        ``first``, return as soon as a batch of valid datagrams has been read."""
-        got: list[_Rx] = []
-        while True:
-            wait_s = max(0.0, (until_ns - time.monotonic_ns()) / 1e9)
-            try:
-                ready, _, _ = select.select([self._sock], [], [], wait_s)
-            except InterruptedError:
-                continue
-            if not ready:
-                return got
-            while True:
-                try:
-                    data, _address = self._sock.recvfrom(_RECV_BYTES)
-                except (BlockingIOError, InterruptedError):
-                    break
-                except OSError as exc:  # ICMP port unreachable of an earlier send: the driver is away
-                    log.debug("hil-check receive failed: %s", exc)
-                    break
-                rx = self._accept(data)
-                if rx is not None:
-                    got.append(rx)
-            if (first and got) or time.monotonic_ns() >= until_ns:
-                return got
-
-    def _accept(self, data: bytes) -> _Rx | None:
-        now = time.monotonic_ns()
-        try:
-            message = decode(data, self._key_for, accept=(Kind.STATE, Kind.WELCOME, Kind.RESTART),
-                             versions=(VERSION_3,))
-        except ProtocolError as exc:
-            self.dropped[exc.reason.value] += 1
-            return None
-        header, payload = message.header, message.payload
-        s = self.sessions.get(header.session)
-        if isinstance(payload, Welcome) and s is not None:
-            if payload.nonce_a != s.nonce_a:
-                self.dropped[DropReason.REPLAYED.value] += 1
-                return None
-            s.welcomes.append((now, header, payload))
-            if s.key is None and not header.flags & Flag.REFUSED:
-                s.key = keys.session_key(self.psk, s.id, s.nonce_a, payload.nonce_r, version=VERSION_3)
-        elif isinstance(payload, State) and s is not None:
-            s.states.append((now, header, payload))
-        elif isinstance(payload, Restart):
-            self.restarts.append((now, header, payload))
-        else:
-            self.other.append(_Rx(now, message))
-        return _Rx(now, message)
-
-    def wait(self, predicate: Callable[[_Rx], bool], timeout_s: float) -> _Rx | None:
-        """The first datagram received within ``timeout_s`` for which ``predicate`` is true."""
-        deadline = time.monotonic_ns() + int(timeout_s * 1e9)
-        while True:
-            for rx in self.poll(deadline, first=True):
-                if predicate(rx):
-                    return rx
-            if time.monotonic_ns() >= deadline:
-                return None
-
-    def next_state(self, s: _Session, timeout_s: float) -> tuple[int, Header, State] | None:
-        n = len(s.states)
-        rx = self.wait(lambda _rx: len(s.states) > n, timeout_s)
-        return s.states[n] if rx is not None else None
-
-    def idle(self, seconds: float) -> None:
-        self.poll(time.monotonic_ns() + int(seconds * 1e9))
-
-
 def _fmt(values: Sequence[float]) -> str:
     return "(" + ", ".join(f"{v:.4g}" for v in values) + ")"
 
@@ -411,15 +149,15 @@ def _index(state: State) -> int:
 class _Run:
     """One run of the checks against one driver; each ``check_*`` method is one obligation."""
 
-    def __init__(self, config: CheckerConfig, probe: _Probe, restart_prompt: Callable[[str], None] | None,
+    def __init__(self, config: CheckerConfig, probe: Probe, restart_prompt: Callable[[str], None] | None,
                  report: Callable[[CheckResult], None] | None) -> None:
         self.cfg, self.p = config, probe
         self.restart_prompt = restart_prompt
         self.report = report
         self.results: list[CheckResult] = []
         self.t = config.timeout_s
-        self.main: _Session | None = None      # the session the checks run in
-        self.earlier: _Session | None = None   # a handshake offered first and never opened
+        self.main: ProbeSession | None = None      # the session the checks run in
+        self.earlier: ProbeSession | None = None   # a handshake offered first and never opened
         self.boot_id = b""
         self.tick_ns = 0
         self.origin: tuple[float, ...] = ()
@@ -453,7 +191,7 @@ class _Run:
         self.check_no_state_before_command()
         return self.check_first_state(s)
 
-    def check_welcome(self, s: _Session) -> bool:
+    def check_welcome(self, s: ProbeSession) -> bool:
         name = "welcome"
         expected = (f"a v3 WELCOME ({88} bytes, hello-key tag) echoing nonce_a, REFUSED clear, refuse_reason 0, "
                     f"within {self.t:g} s of HELLO")
@@ -470,14 +208,14 @@ class _Run:
         self.boot_id, self.tick_ns = w.boot_id, w.tick_ns
         return self.add(_pass(name, expected)).passed
 
-    def check_tick_range(self, s: _Session) -> None:
+    def check_tick_range(self, s: ProbeSession) -> None:
         lo, hi = TICK_NS_RANGE
         tick = s.welcomes[0][2].tick_ns
         expected = f"tick_ns in {lo}..{hi}"
         self.add(_pass("tick_range", expected, f"{tick}") if lo <= tick <= hi
                  else _fail("tick_range", expected, f"{tick}"))
 
-    def check_hello_resend(self, s: _Session) -> None:
+    def check_hello_resend(self, s: ProbeSession) -> None:
         name = "hello_resend"
         expected = "a resent HELLO (new seq) answered by a WELCOME with a higher seq and the same nonce_r, " \
                    "tick_ns and boot_id"
@@ -503,7 +241,7 @@ class _Run:
         self.add(_fail("no_state_before_command", expected, f"STATEs {early}") if early
                  else _pass("no_state_before_command", expected))
 
-    def check_first_state(self, s: _Session) -> bool:
+    def check_first_state(self, s: ProbeSession) -> bool:
         name = "first_state"
         seq, stamp, _ = self.p.command(s, 0, None, hold=True)
         expected = (f"a STATE of tick 0 answering the first COMMAND (cmd_seq {seq}) within {self.t:g} s, with "
@@ -551,17 +289,19 @@ class _Run:
     def check_state_timing(self, states: Sequence[tuple[int, Header, State]]) -> None:
         name = "state_timing"
         expected = ("tick +1 per STATE (more only with missed_ticks growing), t_s = tick*0.01, sample_lag_ns < "
-                    "tick_ns, one STATE per 10 ms on average (9..11 ms)")
+                    "tick_ns (unless missed_ticks grew), one STATE per 10 ms on average (9..11 ms)")
         problems = []
         for (_, _, a), (_, _, b) in zip(states, states[1:]):
             d = b.tick - a.tick
             if d < 1 or (d > 1 and b.missed_ticks <= a.missed_ticks):
                 problems.append(f"tick {a.tick} -> {b.tick} with missed_ticks {a.missed_ticks} -> {b.missed_ticks}")
-        for _, _, st in states:
+        for k, (_, _, st) in enumerate(states):
             if abs(st.t_s - st.tick * PLAN_STEP_S) > 1e-9:
                 problems.append(f"tick {st.tick} with t_s {st.t_s!r}")
-            if st.sample_lag_ns >= max(self.tick_ns, 1):
-                problems.append(f"tick {st.tick} with sample_lag_ns {st.sample_lag_ns} >= tick_ns {self.tick_ns}")
+            late = k > 0 and st.missed_ticks > states[k - 1][2].missed_ticks  # a driver that ran late samples later
+            if st.sample_lag_ns >= max(self.tick_ns, 1) and not late:
+                problems.append(f"tick {st.tick} with sample_lag_ns {st.sample_lag_ns} >= tick_ns {self.tick_ns} "
+                                f"and no missed tick")
         if len(states) >= 2:
             span_ms = (states[-1][0] - states[0][0]) / 1e6
             ticks = states[-1][2].tick - states[0][2].tick
@@ -605,7 +345,7 @@ class _Run:
 
     # --- streaming a plan, then stopping ----------------------------------------------------------
 
-    def stream(self, s: _Session, motion: Motion, r_last: int, *, stop_when: Callable[[int], bool] | None = None
+    def stream(self, s: ProbeSession, motion: Motion, r_last: int, *, stop_when: Callable[[int], bool] | None = None
                ) -> dict:
         """Answer each STATE with the plan for its next index (cmd_step = applied_step +
         applied_point + 1) until plan r_last was sent. Returns what was sent and seen."""
@@ -624,7 +364,7 @@ class _Run:
                 if r > r_last:
                     break
                 continue
-            seq, _, data = self.p.command(s, label, _plan(motion, r))
+            seq, _, data = self.p.command(s, label, plan_points(motion, r))
             sent[label] = (seq, r)
             self.last_command = data
             if r == r_last:
@@ -708,10 +448,10 @@ class _Run:
                 self.p.send(self.last_command)
                 injected.setdefault("duplicate_command", (len(s.states), last_seq))
             elif k == 6:
-                seq, _, _ = self.p.command(s, _index(st) + _LEAD, _plan(motion, r_next), seq=max(1, last_seq - 1))
+                seq, _, _ = self.p.command(s, _index(st) + _LEAD, plan_points(motion, r_next), seq=max(1, last_seq - 1))
                 injected["late_seq"] = (len(s.states), seq)
             elif k == 9:
-                seq, _, _ = self.p.command(s, c_last - 1, _plan(motion, r_last - 1))
+                seq, _, _ = self.p.command(s, c_last - 1, plan_points(motion, r_last - 1))
                 injected["late_step"] = (len(s.states), seq)
             if st.applied_point >= PLAN_POINTS + 3 and max(map(abs, st.theta_dot_rad_s)) < _REST_SPEED_RAD_S \
                     and k > 12:
@@ -785,13 +525,13 @@ class _Run:
         label = _index(here) + _LEAD
         expected = ("a COMMAND with a wrong tag (and seq +1000) ignored; the next authentic COMMAND (seq +1) "
                     "entered (at point 0, or 1 when it came just after the decision)")
-        self.p.command(s, label, _rest_plan(here.theta_rad), seq=s.seq + 1000, corrupt=True)
+        self.p.command(s, label, rest_plan(here.theta_rad), seq=s.seq + 1000, corrupt=True)
         self.p.idle(0.03)
         forged = [st for _, _, st in s.states if st.cmd_seq == s.seq + 1000]
-        motion = swing(here.theta_rad, _toward(self.origin, here.theta_rad), 60, origin_rad=self.origin)
+        motion = swing(here.theta_rad, toward(self.origin, here.theta_rad), 60, origin_rad=self.origin)
         cur = s.states[-1][2]
         label = _index(cur) + _LEAD
-        seq, _, _ = self.p.command(s, label, _plan(motion, 0))
+        seq, _, _ = self.p.command(s, label, plan_points(motion, 0))
         got = self.p.wait(lambda rx: s.states[-1][2].applied_step == label, self.t)
         if forged:
             self.add(_fail(name, expected, "the forged COMMAND was applied"))
@@ -822,7 +562,7 @@ class _Run:
             if r > 12:
                 break
             if r >= 1:
-                self.p.command(s, c0 + r, _plan(motion, r))
+                self.p.command(s, c0 + r, plan_points(motion, r))
         hold_step = c0 + r
         seq, stamp, _ = self.p.command(s, hold_step, None, hold=True)
         at = len(s.states)
@@ -840,11 +580,11 @@ class _Run:
             if max(map(abs, echoed[-1].theta_dot_rad_s)) >= _REST_SPEED_RAD_S:
                 problems.append(f"speeds {_fmt(echoed[-1].theta_dot_rad_s)} rad/s 0.5 s after the HOLD")
         here = s.states[-1][2].theta_rad if s.states else self.origin
-        old, _, _ = self.p.command(s, hold_step - 1, _rest_plan(here))
+        old, _, _ = self.p.command(s, hold_step - 1, rest_plan(here))
         self.p.idle(0.05)
         if any(st.cmd_seq == old for _, _, st in s.states[-3:]):
             problems.append(f"a plan with cmd_step {hold_step - 1} < the HOLD's {hold_step} was applied")
-        newer, _, _ = self.p.command(s, hold_step + 5, _rest_plan(here))
+        newer, _, _ = self.p.command(s, hold_step + 5, rest_plan(here))
         got = self.p.wait(lambda rx: s.states[-1][2].applied_step == hold_step + 5, self.t)
         if got is None:
             problems.append(f"a plan with cmd_step {hold_step + 5} was not applied")
@@ -859,7 +599,7 @@ class _Run:
         expected = ("a COMMAND of an unknown session answered by one RESTART (52 bytes, hello-key tag) naming its "
                     "session and seq, with the WELCOME's boot_id, no second one within 50 ms; the session goes on")
         s = self.main
-        stranger = _Session(id=_new_session_id(), nonce_a=keys.new_nonce())
+        stranger = ProbeSession(id=new_session_id(), nonce_a=keys.new_nonce())
         key = os.urandom(32)
         n_restarts, n_states = len(self.p.restarts), len(s.states)
         self.p.command(stranger, 1, None, hold=True, seq=77, key=key)
@@ -888,7 +628,7 @@ class _Run:
         name = "bye"
         s = self.main
         here = s.states[-1][2].theta_rad
-        motion = swing(here, _toward(self.origin, here), 60, origin_rad=self.origin)
+        motion = swing(here, toward(self.origin, here), 60, origin_rad=self.origin)
         run = self.stream(s, motion, 4)
         c_last = max(run["sent"]) if run["sent"] else None
         entered = self.p.wait(lambda rx: bool(s.states) and s.states[-1][2].applied_step == c_last, self.t)
@@ -900,7 +640,7 @@ class _Run:
         st = s.states[-1][2]
         r_last = run["sent"][c_last][1]
         th_end, v_end = motion[min(r_last + PLAN_POINTS - 1, len(motion) - 1)]
-        predicted = _rest_of(th_end, v_end)
+        predicted = rest_of(th_end, v_end)
         at_bye = st.theta_rad
         self.p.bye(s)
         bye_ns = time.monotonic_ns()
@@ -942,7 +682,7 @@ class _Run:
                 for f in fields:
                     if getattr(b, f) < getattr(a, f):
                         problems.append(f"{f} {getattr(a, f)} -> {getattr(b, f)} at tick {b.tick}")
-        clean = [st for _, _, st in self.earlier_main.states[self.clean_from:self.clean_to]]
+        clean = [st for _, _, st in self.stream_session.states[self.clean_from:self.clean_to]]
         if len(clean) >= 2 and clean[-1].interp_clamps > clean[0].interp_clamps:
             problems.append(f"interp_clamps {clean[0].interp_clamps} -> {clean[-1].interp_clamps} while following "
                             f"a consistent plan")
@@ -957,7 +697,7 @@ class _Run:
         if self.restart_prompt is not None:
             self.restart_prompt(f"restart the driver now (within {self.cfg.restart_wait_s:g} s)")
         deadline = time.monotonic_ns() + int(self.cfg.restart_wait_s * 1e9)
-        resumed: _Session | None = None
+        resumed: ProbeSession | None = None
         step = _index(old.states[-1][2]) + 1 if old.states else 0
         next_hello = 0
         while time.monotonic_ns() < deadline and resumed is None:
@@ -1005,11 +745,11 @@ class _Run:
         self.check_state_timing(s.states[idle_from:])
         self.check_hello_replay()
         here = s.states[-1][2].theta_rad
-        motion = swing(here, _toward(self.origin, here), 120, origin_rad=self.origin)
+        motion = swing(here, toward(self.origin, here), 120, origin_rad=self.origin)
         # stop after plan 34: its last point (index 50) is near the motion's top speed, so braking shows
         run = self.stream(s, motion, 34)
         run["to"] = len(s.states)
-        self.earlier_main, self.clean_from, self.clean_to = s, run["from"] + 4, run["to"]
+        self.stream_session, self.clean_from, self.clean_to = s, run["from"] + 4, run["to"]
         self.check_plan_entry(run)
         self.check_following(run)
         stop = self.stopped(run)
@@ -1046,7 +786,7 @@ def check_driver(config: CheckerConfig, *, restart_prompt: Callable[[str], None]
         ConformanceError: the checker's socket cannot be opened or the host resolved.
         HilConfigError: no key and the driver is not on loopback.
     """
-    probe = _Probe(config)
+    probe = Probe(config.host, config.port, config.psk)
     try:
         return _Run(config, probe, restart_prompt, report).run()
     finally:
