@@ -88,7 +88,10 @@ def test_the_adapter_declares_every_plant_variable_identically_and_adds_no_input
     extra = {n: v.causality for n, v in adapter.items() if n not in plant}
     assert set(extra.values()) == {"parameter", "output"}
     assert {"host", "port", "reply_timeout", "watchdog_timeout", "connect_timeout", "key_file", "link_status",
-            "stale_samples", "rtt", "dropped_packets", "auth_dropped", "truth_available"} <= set(extra)
+            "stale_samples", "rtt", "dropped_packets", "auth_dropped", "truth_available", "protocol", "resume_after",
+            "reconnect_timeout", "link_counters"} <= set(extra)
+    assert adapter["protocol"].start == "0" and adapter["resume_after"].start == "0.05"
+    assert adapter["reconnect_timeout"].unit == "s" and adapter["link_counters"].type == "String"
     assert adapter["host"].start == "127.0.0.1" and adapter["rtt"].unit == "ms" and adapter["key_file"].start == ""
     assert adapter["key_file"].type == "String" and adapter["auth_dropped"].type == "Integer"
     md = read_model_description(str(project_fmus / "HilAdapter.fmu"))
@@ -174,7 +177,7 @@ def test_initial_outputs_depend_on_no_input_as_the_model_description_says(projec
     the one HELLO found; at rest at theta0 every tick is the same state without noise."""
     # The link's counters and round trip follow the wall clock (a datagram late on a loaded
     # machine is dropped), not the inputs: left out of the perturbation check.
-    timing = ("rtt", "dropped_packets", "auth_dropped", "stale_samples", "link_status")
+    timing = ("rtt", "dropped_packets", "auth_dropped", "stale_samples", "link_status", "link_counters")
     problems, noisy = check(str(project_fmus / "HilAdapter.fmu"), parameters={"port": robot, "tau_noise_scale": 0.0},
                             wall_clock=timing)
     assert problems == [] and noisy <= set(timing)
@@ -241,6 +244,21 @@ def test_a_key_file_open_to_others_fails_the_run_at_initialisation_naming_it(pro
     messages = " ".join(err.value.__cause__.messages)
     assert f"invalid parameter: key file {key_file} has mode 0640" in messages and "chmod 600" in messages
     assert err.value.result.steps == 0
+
+
+@pytest.mark.parametrize("override, needle", [
+    ("plant.protocol=4", "invalid parameter: protocol: expected 0 (auto), 2 or 3, got 4"),
+    ("plant.resume_after=-0.5", "invalid parameter: resume_after: expected a positive number of seconds, got -0.5"),
+    ("plant.reconnect_timeout=0", "invalid parameter: reconnect_timeout: expected a positive number of seconds, "
+                                  "got 0.0"),
+    ("plant.reply_timeout=-1", "invalid parameter: reply_timeout: expected a positive number of seconds, got -1.0"),
+])
+def test_an_invalid_link_parameter_fails_at_initialisation_naming_it(project_fmus, tmp_path, override, needle):
+    system = load_system(SYSTEMS / "test2_hil.toml", fmu_dir=project_fmus, stop_time_s=0.05,
+                         overrides=["plant.port=9", override])
+    with pytest.raises(RunFailed) as err:
+        run_system(system, tmp_path / "out")
+    assert needle in " ".join(err.value.__cause__.messages) and err.value.result.steps == 0
 
 
 def test_no_key_file_for_a_robot_off_loopback_fails_at_initialisation(project_fmus, tmp_path):
@@ -333,6 +351,9 @@ def test_closed_loop_with_a_key_loss_duplicates_reordering_and_delay_completes_w
     applied = c["plant.applied_step"][1:]
     assert np.all(np.diff(applied) >= 0) and applied[-1] > 0.8 * STOP_S / STEP_S - 10  # the echo advances
     assert c["plant.applied_point"].max() >= 1  # lost commands: the robot went on along (or past) the plan
+    link = json.loads(result.run_json_path.read_text())["link"]  # the adapter's final link_counters
+    assert sum(link["dropped"].values()) == c["plant.dropped_packets"][-1] and link["auth_dropped"] == 0
+    assert link["stale_samples"] == stale[-1] and link["late_samples"] > 0 and result.link == {"plant": link}
     robot = json.loads(summary.read_text())
     assert robot["auth_dropped"] == 0 and robot["foreign_applied"] == 0 and robot["sessions"] == 1
     assert robot["missed_commands"] > 0 and robot["plan_points_followed"] + robot["braking_ticks"] > 0
@@ -374,7 +395,10 @@ def test_emulator_killed_mid_run_trips_the_watchdog_and_keeps_every_row(project_
     assert len(c["time"]) == steps + 1  # every step up to the fault is logged
     last_fresh = int(np.nonzero(c["plant.link_status"] == 0)[0][-1])
     assert np.all(c["plant.link_status"][last_fresh + 1:] == 1)  # held and flagged until the trip
-    assert json.loads((tmp_path / "out" / "run.json").read_text())["status"].startswith("failed")
+    doc = json.loads((tmp_path / "out" / "run.json").read_text())
+    assert doc["status"].startswith("failed")
+    # the counters of the step that tripped (read after it failed): its own stale step included
+    assert doc["link"]["stale_samples"] == c["plant.stale_samples"][-1] + 1 and doc["link"]["protocol"] == 2
 
 
 # --- real-time pacing (the master's Pacer, on a fake clock) -----------------------------------------
