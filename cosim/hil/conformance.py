@@ -55,10 +55,12 @@ _QUIET_AFTER_WELCOME_S = 0.15
 _BYE_GRACE_S = 0.05        # STATEs already in flight when the BYE was sent
 _RESTART_NOTICE_GAP_S = 0.05
 _FOLLOW_TOLERANCE = 0.2    # following: RMS error at most this share of the planned motion's range (+ 0.5 mrad)
-#: A plan answering a STATE is labelled for the plan step after next: when a STATE of boundary n
-#: is sent, the driver has already decided the segment after n (at the first tick past n), so
-#: the next decision it can still use a plan for is the one after boundary n+1.
-_LEAD = 2
+#: A plan answering a STATE of echo index e (applied_step + applied_point) is labelled e + 1: the
+#: segment after that STATE's boundary. A driver that decided that segment before it sent the
+#: STATE (the usual case) enters the plan one point on at the next boundary; one that decides
+#: just after it enters it at point 0. Either way the robot's reference stays on the motion
+#: (a label further ahead would be entered early at point 0 by the second kind: a step skipped).
+_LEAD = 1
 _N = len(MOTOR_NAMES)
 
 
@@ -245,7 +247,8 @@ class _Run:
         name = "first_state"
         seq, stamp, _ = self.p.command(s, 0, None, hold=True)
         expected = (f"a STATE of tick 0 answering the first COMMAND (cmd_seq {seq}) within {self.t:g} s, with "
-                    f"applied_step -1 and cmd_seq 0 or {seq}; cmd_seq {seq} and its cmd_stamp_ns echoed by tick 1")
+                    f"applied_step -1 and cmd_seq 0 or {seq}; cmd_seq {seq} and its cmd_stamp_ns echoed by the next "
+                    f"STATE, of tick 1 (later only with missed_ticks grown)")
         got = self.p.next_state(s, self.t)
         if got is None:
             return self.add(_fail(name, expected, "no STATE")).passed
@@ -256,9 +259,10 @@ class _Run:
         self.origin = st.theta_rad
         if st.cmd_seq != seq:
             nxt = self.p.next_state(s, self.t)
-            if nxt is None or nxt[2].tick != 1 or (nxt[2].cmd_seq, nxt[2].cmd_stamp_ns) != (seq, stamp):
-                seen = "no STATE" if nxt is None else (f"tick {nxt[2].tick}, cmd_seq {nxt[2].cmd_seq}, cmd_stamp_ns "
-                                                       f"{nxt[2].cmd_stamp_ns}")
+            skipped = nxt is not None and nxt[2].tick > 1 and nxt[2].missed_ticks > st.missed_ticks
+            if nxt is None or (nxt[2].tick != 1 and not skipped) or (nxt[2].cmd_seq, nxt[2].cmd_stamp_ns) != (seq, stamp):
+                seen = "no STATE" if nxt is None else (f"tick {nxt[2].tick} (missed_ticks {nxt[2].missed_ticks}), "
+                                                       f"cmd_seq {nxt[2].cmd_seq}, cmd_stamp_ns {nxt[2].cmd_stamp_ns}")
                 return self.add(_fail(name, expected, f"then {seen}")).passed
         return self.add(_pass(name, expected)).passed
 
@@ -298,7 +302,8 @@ class _Run:
         for k, (_, _, st) in enumerate(states):
             if abs(st.t_s - st.tick * PLAN_STEP_S) > 1e-9:
                 problems.append(f"tick {st.tick} with t_s {st.t_s!r}")
-            late = k > 0 and st.missed_ticks > states[k - 1][2].missed_ticks  # a driver that ran late samples later
+            # a driver that ran late samples later: missed ticks counted in this STATE or the one before
+            late = k > 0 and st.missed_ticks > states[max(0, k - 2)][2].missed_ticks
             if st.sample_lag_ns >= max(self.tick_ns, 1) and not late:
                 problems.append(f"tick {st.tick} with sample_lag_ns {st.sample_lag_ns} >= tick_ns {self.tick_ns} "
                                 f"and no missed tick")
@@ -374,8 +379,8 @@ class _Run:
     def check_plan_entry(self, run: dict) -> None:
         name = "plan_entry"
         expected = ("applied_step + applied_point advancing exactly with tick, applied_step one of the plans sent, "
-                    "the plans entered at point 0 or 1 (>= 30 % at point 0: used at the first boundary after they "
-                    "arrive), cmd_seq/cmd_stamp_ns those of the plan echoed")
+                    "echoing point 0, 1 or 2 while a plan is sent every plan step, cmd_seq/cmd_stamp_ns those of "
+                    "the plan echoed")
         s, sent = self.main, run["sent"]
         states = [st for _, _, st in s.states[run["from"]:run["to"]]]
         entered = [st for st in states if st.applied_step in sent]
@@ -400,11 +405,11 @@ class _Run:
                                 f"(cmd_seq must name the COMMAND applied, not the newest received)")
                 break
         body = entered[1:]
-        if body:
-            at_zero = sum(st.applied_point == 0 for st in body) / len(body)
-            worst = max(st.applied_point for st in body)
-            if at_zero < 0.3 or worst > 2:
-                problems.append(f"{at_zero:.0%} of STATEs at point 0, points up to {worst} while plans streamed")
+        if body and max(st.applied_point for st in body) > 2:
+            worst = max(body, key=lambda st: st.applied_point)
+            problems.append(f"echo ({worst.applied_step}, {worst.applied_point}) at tick {worst.tick} while a plan "
+                            f"was sent every plan step (a plan must be used at the first or second boundary after "
+                            f"it arrives)")
         self.add(_fail(name, expected, "; ".join(problems)) if problems else _pass(name, expected))
 
     def check_following(self, run: dict) -> None:
@@ -674,7 +679,8 @@ class _Run:
     def check_counters(self) -> None:
         name = "counters"
         expected = ("rejected, clamped, missed_commands, interp_clamps, missed_ticks never decreasing within a "
-                    "session; interp_clamps not growing while the first streamed plan was followed")
+                    "session; interp_clamps not growing while the first streamed plan was followed (unless ticks were "
+                    "missed meanwhile)")
         problems = []
         fields = ("rejected", "clamped", "missed_commands", "interp_clamps", "missed_ticks")
         for s in self.p.sessions.values():
@@ -683,7 +689,9 @@ class _Run:
                     if getattr(b, f) < getattr(a, f):
                         problems.append(f"{f} {getattr(a, f)} -> {getattr(b, f)} at tick {b.tick}")
         clean = [st for _, _, st in self.stream_session.states[self.clean_from:self.clean_to]]
-        if len(clean) >= 2 and clean[-1].interp_clamps > clean[0].interp_clamps:
+        # a driver that missed ticks must clamp to catch up (that is what the clamp is for): judged without them
+        if len(clean) >= 2 and clean[-1].interp_clamps > clean[0].interp_clamps \
+                and clean[-1].missed_ticks == clean[0].missed_ticks:
             problems.append(f"interp_clamps {clean[0].interp_clamps} -> {clean[-1].interp_clamps} while following "
                             f"a consistent plan")
         self.add(_fail(name, expected, "; ".join(problems[:3])) if problems else _pass(name, expected))

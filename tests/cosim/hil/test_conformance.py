@@ -1,16 +1,18 @@
 """The conformance checker (``python -m cosim hil-check``) against real drivers: the C driver
-library's host program ``hil_robot_sim`` at ticks of 1, 4 and 10 ms (restarted when the restart
-check asks), and the same driver behind a small tampering relay that breaks one obligation at a
+library's host program ``hil_robot_sim`` at ticks of 1, 4 and 10 ms and the v3 emulator at 4, 8
+and 10 ms (each restarted when the restart check asks), and the C driver behind a small tampering relay that breaks one obligation at a
 time, to show the checker reports that obligation as FAIL. Plus the checker's own pieces: the
 test motion's bounds, the result lines, the settings' errors, the command line."""
 
 from __future__ import annotations
 
 import json
+import os
 import select
 import shutil
 import socket
 import subprocess
+import sys
 import threading
 from pathlib import Path
 
@@ -25,11 +27,15 @@ from cosim.hil.protocol import HEADER, Kind, PAYLOAD_FORMATS, brake_step
 
 REPO = Path(__file__).resolve().parents[3]
 DRIVER_C = REPO / "cosim" / "hil" / "driver_c"
-#: Checks hil_robot_sim fails at ticks that do not equal the plan step (reported to its authors):
-#: plan_entry (its STATE echoes the newest COMMAND received as cmd_seq, not the one whose plan
-#: the echo names) and hold (after a HOLD sent while moving its reference swings on instead of
-#: coming to rest).
-KNOWN_C_FAILURES = {1: {"plan_entry", "hold"}, 4: {"plan_entry", "hold"}, 10: set()}
+#: Checks hil_robot_sim fails at ticks other than the plan step (reported): plan_entry (its STATE
+#: echoes the newest COMMAND received as cmd_seq, before the decision that enters its plan, so
+#: cmd_seq and the echo name different plans; whether a run shows it depends on when a COMMAND
+#: lands within a tick).
+KNOWN_C_FAILURES = {1: {"plan_entry"}, 4: {"plan_entry"}, 10: set()}
+#: Checks the v3 emulator fails (reported): hold (after a HOLD sent while moving its reference
+#: swings about the held target, the velocity changing sign every plan step, instead of coming
+#: to rest; whether 0.5 s later the speed is above 0.02 rad/s depends on the phase).
+KNOWN_EMULATOR_FAILURES = {"hold"}
 
 
 @pytest.fixture(scope="module")
@@ -98,7 +104,46 @@ def test_the_c_driver_passes_every_check_at_its_tick(sim_factory, tick_ms):
     failed = _failed(results)
     known = KNOWN_C_FAILURES[tick_ms]
     if failed and failed <= known:  # which of them shows depends on when a COMMAND lands within a tick
-        pytest.xfail(f"hil_robot_sim at {tick_ms} ms fails {sorted(known)} (reported): "
+        pytest.xfail(f"hil_robot_sim at {tick_ms} ms fails {sorted(failed)} (reported): "
+                     + " | ".join(r.line() for r in results if not r.passed))
+    assert not failed, "\n".join(r.line() for r in results if not r.passed)
+
+
+class Emulator(Sim):
+    """``python -m cosim emulate`` (version 3) as a child process. At a 10 ms tick the CLI steps the
+    plant FMU; the same emulator with the plant model it wraps (as the CLI runs it at any other
+    tick) keeps the test free of a built FMU."""
+
+    _AT_10_MS = ("import sys, signal, threading; from cosim.hil.emulator import EmulatorConfig, ModelPlant, "
+                 "RobotEmulator; stop = threading.Event(); signal.signal(signal.SIGTERM, lambda *a: stop.set()); "
+                 "emu = RobotEmulator(EmulatorConfig(port=int(sys.argv[1]), tick_ms=10.0), ModelPlant(step_s=0.01)); "
+                 "emu.bind(); print('emulator listening on %s:%d' % emu.address, flush=True); emu.serve(stop.is_set)")
+
+    def _start(self) -> subprocess.Popen:
+        if self.tick_ms == 10:
+            cmd = [sys.executable, "-c", self._AT_10_MS, str(self.port)]
+        else:
+            cmd = [sys.executable, "-m", "cosim", "emulate", "--port", str(self.port), "--tick-ms", f"{self.tick_ms:g}"]
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, cwd=REPO,
+                                env={**os.environ, "PYTHONPATH": str(REPO)})
+        line = proc.stdout.readline().strip()
+        assert line.startswith("emulator listening on "), f"the emulator printed {line!r}"
+        self.port = int(line.rsplit(":", 1)[1])
+        return proc
+
+
+@pytest.mark.parametrize("tick_ms", [4, 8, 10])
+def test_the_v3_emulator_passes_every_check(tick_ms):
+    emu = Emulator(Path(sys.executable), tick_ms)
+    try:
+        results = check_driver(CheckerConfig(port=emu.port, restart_check=tick_ms == 4, restart_wait_s=20),
+                               restart_prompt=emu.restart)
+    finally:
+        emu.stop()
+    assert len(results) == len(CHECK_NAMES) - (tick_ms != 4)
+    failed = _failed(results)
+    if failed and failed <= KNOWN_EMULATOR_FAILURES:
+        pytest.xfail(f"the emulator at {tick_ms} ms fails {sorted(failed)} (reported): "
                      + " | ".join(r.line() for r in results if not r.passed))
     assert not failed, "\n".join(r.line() for r in results if not r.passed)
 
