@@ -350,10 +350,11 @@ class _Run:
 
     # --- streaming a plan, then stopping ----------------------------------------------------------
 
-    def stream(self, s: ProbeSession, motion: Motion, r_last: int, *, stop_when: Callable[[int], bool] | None = None
-               ) -> dict:
-        """Answer each STATE with the plan for its next index (cmd_step = applied_step +
-        applied_point + 1) until plan r_last was sent. Returns what was sent and seen."""
+    def stream(self, s: ProbeSession, motion: Motion, r_last: int) -> dict:
+        """Answer each STATE with the plan for the segment after its boundary (cmd_step =
+        applied_step + applied_point + 1; point j = ``motion`` at plan step cmd_step - c0 + j, c0
+        the first label) until plan r_last was sent. Returns c0, what was sent (cmd_step -> (seq,
+        r)), the index of the first STATE and the motion."""
         sent: dict[int, tuple[int, int]] = {}   # cmd_step -> (seq, r)
         c0: int | None = None
         first_state = len(s.states)

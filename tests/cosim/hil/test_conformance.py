@@ -261,6 +261,23 @@ def test_the_command_line_prints_one_line_per_check_and_writes_json(sim_factory,
     assert printed[-1] == f"hil-check: {len(doc)} of {len(doc)} checks passed"
 
 
+def test_with_a_key_the_checks_pass_and_another_key_gets_no_welcome(robot_sim, tmp_path, capsys):
+    key_file = keys.write_key_file(tmp_path / "hil.key")
+    other = keys.write_key_file(tmp_path / "other.key")
+    proc = subprocess.Popen([str(robot_sim), "--port", "0", "--key-file", str(key_file)], stdout=subprocess.PIPE,
+                            stderr=subprocess.DEVNULL, text=True)
+    try:
+        port = int(proc.stdout.readline().strip().rsplit(":", 1)[1])
+        results = check_driver(CheckerConfig(port=port, psk=keys.load_key(key_file)))
+        assert all(r.passed for r in results), "\n".join(r.line() for r in results if not r.passed)
+        code = main(["hil-check", "--port", str(port), "--key-file", str(other), "--timeout", "0.3"])
+        first = capsys.readouterr().out.splitlines()[0]
+    finally:
+        proc.terminate()
+        proc.wait(timeout=5)
+    assert code == 1 and first.startswith("FAIL welcome: ") and "a driver with another key answers nothing" in first
+
+
 def test_no_driver_fails_the_handshake_and_marks_the_rest_not_run(capsys):
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:  # a port nobody answers on
         s.bind(("127.0.0.1", 0))
