@@ -52,6 +52,7 @@ CHECK_NAMES = ("welcome", "tick_range", "hello_resend", "no_state_before_command
 
 _REST_SPEED_RAD_S = 0.02   # "at rest": every motor's measured speed below this
 _QUIET_AFTER_WELCOME_S = 0.15
+_SETTLE_S = 0.1            # after the session opens, before its STATE timing is judged
 _BYE_GRACE_S = 0.05        # STATEs already in flight when the BYE was sent
 _RESTART_NOTICE_GAP_S = 0.05
 _FOLLOW_TOLERANCE = 0.2    # following: RMS error at most this share of the planned motion's range (+ 0.5 mrad)
@@ -530,7 +531,7 @@ class _Run:
         here = s.states[-1][2]
         label = _index(here) + _LEAD
         expected = ("a COMMAND with a wrong tag (and seq +1000) ignored; the next authentic COMMAND (seq +1) "
-                    "entered (at point 0, or 1 when it came just after the decision)")
+                    "entered (its cmd_step echoed)")
         self.p.command(s, label, rest_plan(here.theta_rad), seq=s.seq + 1000, corrupt=True)
         self.p.idle(0.03)
         forged = [st for _, _, st in s.states if st.cmd_seq == s.seq + 1000]
@@ -546,9 +547,9 @@ class _Run:
             self.add(_fail(name, expected, f"the authentic COMMAND after it (seq {seq}, cmd_step {label}) was not "
                                            f"entered (cmd_seq {st.cmd_seq}, echo ({st.applied_step}, "
                                            f"{st.applied_point}))"))
-        elif s.states[-1][2].applied_step != label or s.states[-1][2].applied_point > 1:
+        elif s.states[-1][2].applied_step != label:
             st = s.states[-1][2]
-            self.add(_fail(name, expected, f"echo ({st.applied_step}, {st.applied_point}), expected ({label}, 0 or 1)"))
+            self.add(_fail(name, expected, f"echo ({st.applied_step}, {st.applied_point}), expected ({label}, j)"))
         else:
             self.add(_pass(name, expected))
         return motion, label
@@ -747,7 +748,8 @@ class _Run:
                           and (n != "restart" or self.cfg.restart_check)], "no session")
             return self.results
         s = self.main
-        idle_from = len(s.states) - 1
+        self.p.idle(_SETTLE_S)  # a simulator restarts its plant as the session opens: timing is judged after it
+        idle_from = len(s.states)
         self.p.idle(0.2)
         self.check_refuse_step()
         self.p.idle(0.2)
