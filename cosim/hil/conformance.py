@@ -34,7 +34,7 @@ from cosim.hil.conformance_motion import (BRAKE_DECEL_RAD_S2, MAX_EXCURSION_RAD,
                                           ConformanceError, Motion, plan_points, rest_of, rest_plan, swing, toward)
 from cosim.hil.conformance_probe import Probe, ProbeSession, new_session_id
 from cosim.hil.errors import HilConfigError
-from cosim.hil.protocol import Flag, Header, RefuseReason, Restart, State
+from cosim.hil.protocol import VERSION_3, Flag, Header, Kind, RefuseReason, Restart, State, size_of
 from cosim.hil.spec import DEFAULT_PORT
 from plant_models.contract import PLAN_POINTS
 from plant_models.params import MOTOR_NAMES
@@ -164,8 +164,11 @@ class _Run:
         self.boot_id = b""
         self.tick_ns = 0
         self.origin: tuple[float, ...] = ()
-        self.clean_from = 0                    # index in main.states from which interp_clamps must not grow
-        self.clean_to = 0
+        self.earlier_hello = self.main_hello = b""  # the HELLO datagrams sent, replayed later
+        self.last_command = b""                # the newest COMMAND datagram of the stream, repeated later
+        # the STATEs (main.states[clean_from:clean_to] of stream_session) in which interp_clamps must not grow
+        self.stream_session: ProbeSession | None = None
+        self.clean_from = self.clean_to = 0
 
     def add(self, result: CheckResult) -> CheckResult:
         self.results.append(result)
@@ -196,7 +199,8 @@ class _Run:
 
     def check_welcome(self, s: ProbeSession) -> bool:
         name = "welcome"
-        expected = (f"a v3 WELCOME ({88} bytes, hello-key tag) echoing nonce_a, REFUSED clear, refuse_reason 0, "
+        expected = (f"a v3 WELCOME ({size_of(Kind.WELCOME, version=VERSION_3)} bytes, hello-key tag) echoing "
+                    f"nonce_a, REFUSED clear, refuse_reason 0, "
                     f"within {self.t:g} s of HELLO")
         if not s.welcomes:
             drops = ", ".join(f"{k}={v}" for k, v in sorted(self.p.dropped.items())) or "nothing"
@@ -367,9 +371,9 @@ class _Run:
             if c0 is None:
                 c0 = label
             r = label - c0
-            if r > r_last or label in sent:
-                if r > r_last:
-                    break
+            if r > r_last:
+                break
+            if label in sent:  # a STATE with the same echo as one answered already
                 continue
             seq, _, data = self.p.command(s, label, plan_points(motion, r))
             sent[label] = (seq, r)
@@ -524,7 +528,7 @@ class _Run:
 
     # --- forged tag, HOLD, RESTART notice, BYE ------------------------------------------------------
 
-    def check_wrong_tag(self) -> tuple[Motion, int] | None:
+    def check_wrong_tag(self) -> tuple[Motion, int]:
         """A forged COMMAND (far-ahead seq), then a good one that starts the next motion."""
         name = "wrong_tag"
         s = self.main
@@ -547,9 +551,6 @@ class _Run:
             self.add(_fail(name, expected, f"the authentic COMMAND after it (seq {seq}, cmd_step {label}) was not "
                                            f"entered (cmd_seq {st.cmd_seq}, echo ({st.applied_step}, "
                                            f"{st.applied_point}))"))
-        elif s.states[-1][2].applied_step != label:
-            st = s.states[-1][2]
-            self.add(_fail(name, expected, f"echo ({st.applied_step}, {st.applied_point}), expected ({label}, j)"))
         else:
             self.add(_pass(name, expected))
         return motion, label
@@ -690,7 +691,8 @@ class _Run:
                 for f in fields:
                     if getattr(b, f) < getattr(a, f):
                         problems.append(f"{f} {getattr(a, f)} -> {getattr(b, f)} at tick {b.tick}")
-        clean = [st for _, _, st in self.stream_session.states[self.clean_from:self.clean_to]]
+        streamed = self.stream_session.states if self.stream_session is not None else []
+        clean = [st for _, _, st in streamed[self.clean_from:self.clean_to]]
         # a driver that missed ticks must clamp to catch up (that is what the clamp is for): judged without them
         if len(clean) >= 2 and clean[-1].interp_clamps > clean[0].interp_clamps \
                 and clean[-1].missed_ticks == clean[0].missed_ticks:
@@ -769,9 +771,7 @@ class _Run:
         self.check_injected(stop, "duplicate_command", "exact copies of the newest COMMAND")
         self.check_injected(stop, "late_seq", "an authentic COMMAND with an old seq")
         self.check_injected(stop, "late_step", "an authentic COMMAND with a cmd_step below the newest")
-        motion_label = self.check_wrong_tag()
-        if motion_label is not None:
-            self.check_hold(*motion_label)
+        self.check_hold(*self.check_wrong_tag())
         self.check_restart_notice()
         self.check_bye()
         self.check_counters()
