@@ -178,3 +178,12 @@ def test_the_checker_section_lists_every_check_in_order():
     text = _section("The conformance checker")
     listed = re.findall(r"`(\w+)`", text.split("Checks, in order:", 1)[1])
     assert listed == list(CHECK_NAMES)
+
+
+def test_the_emulator_summary_keys_the_document_names_are_written():
+    from cosim.hil.emulator import EmulatorConfig, ModelPlant, RobotEmulator
+
+    bullet = _section("The emulator").split("`--summary-json F`", 1)[1]
+    named = set(re.findall(r"`(\w+)`", bullet.split("`faults`", 1)[0])) | {"faults"}
+    written = set(RobotEmulator(EmulatorConfig(port=0), ModelPlant(step_s=0.01)).summary_dict())
+    assert len(named) > 15 and not named - written, f"documented but not written: {sorted(named - written)}"
