@@ -187,3 +187,12 @@ def test_the_emulator_summary_keys_the_document_names_are_written():
     named = set(re.findall(r"`(\w+)`", bullet.split("`faults`", 1)[0])) | {"faults"}
     written = set(RobotEmulator(EmulatorConfig(port=0), ModelPlant(step_s=0.01)).summary_dict())
     assert len(named) > 15 and not named - written, f"documented but not written: {sorted(named - written)}"
+
+
+def test_the_link_counters_the_document_names_are_the_adapter_s():
+    from cosim.hil.link import HilLink, LinkConfig
+
+    text = _section("The adapter")
+    listed = text.split("a JSON object updated every", 1)[1].split("The master copies", 1)[0]
+    named = set(re.findall(r"`(\w+)`", listed))
+    assert named == set(HilLink(LinkConfig(port=47810)).link_counters())
