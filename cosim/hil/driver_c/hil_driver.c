@@ -524,7 +524,8 @@ int hil_driver_init(hil_driver *d, const hil_driver_config *cfg, char *err, size
         set_err(err, err_len, "brake_decel_rad_s2: expected a finite deceleration > 0 rad/s^2", NULL);
         return HIL_E_ARG;
     }
-    if (cfg->psk_len != 0 && (cfg->psk == NULL || cfg->psk_len < HIL_MIN_PSK_BYTES || cfg->psk_len > HIL_MAX_PSK_BYTES)) {
+    if (cfg->psk_len != 0 &&
+        (cfg->psk == NULL || cfg->psk_len < HIL_MIN_PSK_BYTES || cfg->psk_len > HIL_MAX_PSK_BYTES)) {
         set_err(err, err_len, "psk_len: expected 0 (no key) or 16 .. 64 bytes with a psk, got ",
                 dec_u64(cfg->psk_len, num));
         return HIL_E_ARG;
@@ -597,18 +598,6 @@ static int send_msg(hil_driver *d, const hil_message *m, const uint8_t *key, con
  * ========================================================================================== */
 
 static int same_addr(const hil_addr *a, const hil_addr *b) { return a->host == b->host && a->port == b->port; }
-
-static void remember_ended(hil_driver *d, uint32_t session) {
-    d->ended[d->ended_next] = session;
-    d->ended_next = (d->ended_next + 1) % HIL_ENDED_SESSIONS;
-}
-
-static int was_known(const hil_driver *d, uint32_t session) {
-    unsigned i;
-    for (i = 0; i < HIL_ENDED_SESSIONS; i++)
-        if (session != 0 && d->ended[i] == session) return 1;
-    return 0;
-}
 
 static void drop(hil_driver *d, int reason) {
     d->counters.dropped[reason]++;
@@ -696,8 +685,7 @@ static int on_hello(hil_driver *d, const hil_message *msg, const hil_addr *from,
         return -1;
     }
     s = &d->pending;
-    if (s->active) remember_ended(d, s->session); /* only the latest pending session is kept */
-    memset(s, 0, sizeof *s);
+    memset(s, 0, sizeof *s); /* only the latest pending session is kept */
     if (d->cfg.random(d->cfg.random_user, s->nonce_r, HIL_NONCE_BYTES) != 0) {
         d->counters.random_errors++;
         return -1; /* unanswered: the adapter resends */
@@ -717,8 +705,7 @@ static int on_hello(hil_driver *d, const hil_message *msg, const hil_addr *from,
 
 /* The pending session becomes current (its first authentic COMMAND). */
 static void promote(hil_driver *d, uint64_t now_ns) {
-    if (d->current.active) remember_ended(d, d->current.session);
-    d->current = d->pending;
+    d->current = d->pending; /* the previous session ends: its datagrams are unknown_session now */
     memset(&d->pending, 0, sizeof d->pending);
     d->counters.sessions++;
     d->session_start_due = 1;
@@ -726,8 +713,8 @@ static void promote(hil_driver *d, uint64_t now_ns) {
     d->session_start.resume = (d->current.hello_flags & HIL_FLAG_RESUME) != 0;
     d->session_start.hello = d->current.hello;
     d->state0_due = 1;
-    d->echo_cmd_seq = 0;
-    d->echo_cmd_stamp_ns = 0;
+    d->echo_cmd_seq = d->echo_prev_cmd_seq = d->echo_cur_cmd_seq = 0; /* none of this session's applied yet */
+    d->echo_cmd_stamp_ns = d->echo_prev_cmd_stamp = d->echo_cur_cmd_stamp = 0;
     d->s_missed_commands = d->s_interp_clamps = d->s_missed_ticks = 0;
     d->last_cmd_ns = now_ns;
 }
@@ -741,7 +728,8 @@ static int on_session_datagram(hil_driver *d, const uint8_t *data, size_t len, c
     else if (d->pending.active && d->pending.session == h->session) { s = &d->pending; is_pending = 1; }
     if (s == NULL) {
         drop(d, HIL_DROP_UNKNOWN_SESSION);
-        if (!was_known(d, h->session)) send_restart(d, h, from, now_ns); /* e.g. this driver restarted */
+        /* this instance restarted, or another session took the robot over: the boot id tells which */
+        send_restart(d, h, from, now_ns);
         return HIL_DROP_UNKNOWN_SESSION;
     }
     msg.header = *h;
@@ -757,7 +745,6 @@ static int on_session_datagram(hil_driver *d, const uint8_t *data, size_t len, c
     }
     if (h->kind == HIL_KIND_BYE) {
         s->newest_rx_seq = h->seq;
-        remember_ended(d, s->session);
         /* the robot goes on along its plan and brakes past its end; only the STATEs stop */
         s->active = 0;
         if (!is_pending) d->state0_due = 0;
@@ -900,8 +887,12 @@ static void start_segment(hil_driver *d) {
     decide_target(d);
     d->echo_prev_step = d->echo_cur_step;
     d->echo_prev_point = d->echo_cur_point;
+    d->echo_prev_cmd_seq = d->echo_cur_cmd_seq;
+    d->echo_prev_cmd_stamp = d->echo_cur_cmd_stamp;
     d->echo_cur_step = d->applied_step;
     d->echo_cur_point = d->point;
+    d->echo_cur_cmd_seq = d->echo_cmd_seq;
+    d->echo_cur_cmd_stamp = d->echo_cmd_stamp_ns;
     a_max = d->has_plan ? d->plan.brake_decel : d->cfg.brake_decel_rad_s2;
     d->clamp1_mask = d->clamp_mask = 0;
     d->second_half = 0;
@@ -995,16 +986,24 @@ int hil_driver_reset_motion(hil_driver *d, const hil_measurement *m) {
     if (d == NULL || m == NULL) return HIL_E_ARG;
     if (!measurement_finite(m)) return HIL_E_MEASUREMENT;
     start_from(d, m);
-    if (d->started) { /* a segment starts at once, from the new state */
+    if (d->started) { /* a segment starts at once, from the new state: the plan clock restarts */
         d->origin_ns = d->ref_ns;
         d->seg_index = 0;
         d->last_sampled = -1;
+        /* within a session its STATEs' tick goes on counting from the newest one sent */
+        if (d->current.active && !d->state0_due) d->step_base = -(int64_t)d->last_state_tick - 1;
     }
     return HIL_OK;
 }
 
-static void send_state(hil_driver *d, uint64_t now_ns, const hil_measurement *m, int64_t boundary, int32_t step,
-                       uint32_t point) {
+/* The echo a STATE carries: the plan point, and the command it came from, of one segment. */
+typedef struct {
+    int32_t step;
+    uint32_t point, cmd_seq;
+    uint64_t cmd_stamp_ns;
+} echo_;
+
+static void send_state(hil_driver *d, uint64_t now_ns, const hil_measurement *m, int64_t boundary, const echo_ *e) {
     hil_message msg;
     hil_state *s = &msg.u.state;
     int64_t lag = (int64_t)(now_ns - boundary_ns(d, boundary));
@@ -1015,9 +1014,10 @@ static void send_state(hil_driver *d, uint64_t now_ns, const hil_measurement *m,
     msg.header.seq = ++d->current.out_seq;
     msg.header.stamp_ns = now_ns;
     msg.header.flags = (uint16_t)((m->truth_valid ? HIL_FLAG_TRUTH_VALID : 0) | (m->fault ? HIL_FLAG_FAULT : 0) |
-                                  (now_ns - d->last_cmd_ns > d->cfg.hold_after_ns ? HIL_FLAG_HOLDING : 0));
-    s->cmd_seq = d->echo_cmd_seq;
-    s->cmd_stamp_ns = d->echo_cmd_stamp_ns;
+                                  (now_ns > d->last_cmd_ns && now_ns - d->last_cmd_ns > d->cfg.hold_after_ns
+                                       ? HIL_FLAG_HOLDING : 0));
+    s->cmd_seq = e->cmd_seq;
+    s->cmd_stamp_ns = e->cmd_stamp_ns;
     s->tick = (uint32_t)(boundary - d->step_base);
     s->t_s = (double)s->tick * STEP_S;
     memcpy(s->theta_rad, m->theta_rad, sizeof s->theta_rad);
@@ -1029,20 +1029,20 @@ static void send_state(hil_driver *d, uint64_t now_ns, const hil_measurement *m,
     }
     s->rejected = m->rejected;
     s->clamped = m->clamped;
-    s->applied_step = step;
-    s->applied_point = point;
+    s->applied_step = e->step;
+    s->applied_point = e->point;
     s->sample_lag_ns = lag < 0 ? 0u : (lag > 0xFFFFFFFFll ? 0xFFFFFFFFu : (uint32_t)lag);
     s->missed_commands = d->s_missed_commands;
     s->interp_clamps = d->s_interp_clamps;
     s->missed_ticks = d->s_missed_ticks;
+    d->last_state_tick = s->tick;
     if (send_msg(d, &msg, d->current.key, &d->current.peer) > 0) d->counters.states_sent++;
 }
 
 /* The STATE of the newest boundary at or before now_ns, if the session has not had it. */
 static void sample(hil_driver *d, uint64_t now_ns, const hil_measurement *m, int sendable) {
     int64_t latest;
-    int32_t step;
-    uint32_t point;
+    echo_ e;
     if (!d->current.active || now_ns < d->origin_ns) return;
     latest = (int64_t)((now_ns - d->origin_ns) / HIL_STEP_NS);
     if (d->state0_due) {
@@ -1061,20 +1061,20 @@ static void sample(hil_driver *d, uint64_t now_ns, const hil_measurement *m, int
     }
     if (latest <= d->last_sampled) return;
     if (latest == d->seg_index && d->ref_ns >= boundary_ns(d, d->seg_index)) {
-        step = d->echo_cur_step;
-        point = d->echo_cur_point;
+        e.step = d->echo_cur_step;
+        e.point = d->echo_cur_point;
+        e.cmd_seq = d->echo_cur_cmd_seq;
+        e.cmd_stamp_ns = d->echo_cur_cmd_stamp;
     } else if (latest == d->seg_index - 1) {
-        step = d->echo_prev_step;
-        point = d->echo_prev_point;
+        e.step = d->echo_prev_step;
+        e.point = d->echo_prev_point;
+        e.cmd_seq = d->echo_prev_cmd_seq;
+        e.cmd_stamp_ns = d->echo_prev_cmd_stamp;
     } else {
         return; /* a caller ahead of its own reference (an early tick): sampled at the next one */
     }
     d->last_sampled = latest;
-    if (!sendable) {
-        d->counters.bad_measurements++;
-        return;
-    }
-    send_state(d, now_ns, m, latest, step, point);
+    if (sendable) send_state(d, now_ns, m, latest, &e); /* else this plan step has no STATE */
 }
 
 int hil_driver_tick(hil_driver *d, uint64_t now_ns, const hil_measurement *m, hil_servo_ref *out) {
@@ -1105,6 +1105,7 @@ int hil_driver_tick(hil_driver *d, uint64_t now_ns, const hil_measurement *m, hi
         advance_reference(d, now_ns); /* plan steps that passed meanwhile are decided in order */
     }
     sendable = measurement_sendable(m);
+    if (!sendable) d->counters.bad_measurements++;
     sample(d, now_ns, m, sendable);
     clamped = advance_reference(d, now_ns + tau);
     if (clamped) {

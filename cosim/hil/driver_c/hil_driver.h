@@ -12,7 +12,8 @@
  *   - authentication: HMAC-SHA256 of its own (hil_hmac_sha256), tags compared in constant time;
  *   - the session: a HELLO earns a WELCOME and a *pending* session; its first authentic COMMAND
  *     makes it current; sequence numbers, duplicate / late / replayed rules; BYE; a RESTART
- *     notice (at most one per 50 ms) for a COMMAND or BYE of a session this instance never knew;
+ *     notice (at most one per 50 ms) for a COMMAND or BYE of a session that is not current or
+ *     pending (its boot id tells the adapter whether the driver restarted or was taken over);
  *     a boot id drawn once per instance from the caller's random source;
  *   - the motion: the plan (up to 17 points) entered on the plan clock (10 ms plan steps),
  *     followed after missed commands, the braking law past its end, HOLD, and the interpolation
@@ -35,6 +36,10 @@
  *         while ((n = hil_driver_outbox_pop(&d, out, sizeof out, &to)) > 0) sendto(to, out, n);
  *         sleep until the next tick;
  *     }
+ *
+ * Build: `cc -std=c99 -O2 -c hil_driver.c` (add -lm when linking). ISO mode (or -ffp-contract=off)
+ * keeps the compiler from fusing multiply-adds, so the braking law gives the same bits as the
+ * protocol's reference (cosim.hil.protocol.brake_step), as the tests check.
  *
  * Units: positions rad, velocities rad/s, accelerations rad/s^2, torques mN*m, times ns on the
  * caller's monotonic clock (any origin; it must never go back).
@@ -329,7 +334,6 @@ typedef struct {
 
 #define HIL_OUTBOX_SLOTS 8
 #define HIL_OUTBOX_SLOT_BYTES HIL_STATE_BYTES /* the largest datagram a driver sends */
-#define HIL_ENDED_SESSIONS 8                  /* ended session ids remembered (no RESTART for them) */
 
 /* Internal: one session (pending or current). */
 typedef struct {
@@ -356,8 +360,6 @@ typedef struct {
     int restart_sent_once;
     uint64_t restart_last_ns;
     hil_session_slot_ current, pending;
-    uint32_t ended[HIL_ENDED_SESSIONS];
-    unsigned ended_next;
     int session_start_due;       /* hil_driver_take_session_start has something */
     hil_session_start session_start;
     /* the newest command received, not yet applied */
@@ -372,6 +374,7 @@ typedef struct {
     int state0_due;              /* the session became current: its tick-0 STATE is due */
     int64_t step_base;           /* plan-step index of the session's tick 0 */
     int64_t last_sampled;        /* plan-step index of the newest STATE sent */
+    uint32_t last_state_tick;    /* the tick field of the newest STATE sent */
     uint32_t s_missed_commands, s_interp_clamps, s_missed_ticks; /* this session's, for the STATE */
     /* the plan and its echo */
     int has_plan, start_braking;
@@ -381,6 +384,8 @@ typedef struct {
     double target_theta[HIL_N_MOTORS], target_vel[HIL_N_MOTORS]; /* the current step target */
     int32_t echo_prev_step, echo_cur_step; /* echo of the segment ending at seg_start / seg_end */
     uint32_t echo_prev_point, echo_cur_point;
+    uint32_t echo_prev_cmd_seq, echo_cur_cmd_seq; /* the command applied for that segment */
+    uint64_t echo_prev_cmd_stamp, echo_cur_cmd_stamp;
     /* the plan clock and the interpolator */
     int started;                 /* the first finite measurement has been seen */
     uint64_t origin_ns;          /* plan-clock boundaries at origin_ns + n * 10 ms */
@@ -417,7 +422,8 @@ int hil_driver_init(hil_driver *d, const hil_driver_config *cfg, char *err, size
  * the documented order and either dropped (counted per reason) or acted on: a HELLO is answered
  * with a WELCOME (a pending session, or a refusal), a COMMAND is kept for the next plan step (the
  * first of a pending session makes it current), a BYE ends its session; a COMMAND or BYE of a
- * session this instance never knew is answered with a RESTART notice (at most one per 50 ms).
+ * session that is neither current nor pending (one of a previous process, one that ended, one
+ * another session replaced) is answered with a RESTART notice (at most one per 50 ms).
  * Replies go to the outbox or the send callback. Returns -1 when the datagram was used, else the
  * hil_drop_reason it was dropped for (never fails otherwise, whatever the bytes). */
 int hil_driver_receive(hil_driver *d, const uint8_t *data, size_t len, const hil_addr *from, uint64_t now_ns);
@@ -426,8 +432,10 @@ int hil_driver_receive(hil_driver *d, const uint8_t *data, size_t len, const hil
  * plan-step boundary at or before now_ns when the session has not had it (sample_lag_ns = now_ns
  * minus that boundary), takes the plan-step decisions that fall in this tick (the newest command
  * received, else the next plan point, else braking, else hold), and writes to *out the servo
- * reference for now_ns + tick_ns. A call later than one tick after the previous one skips the
- * missed ticks (counted): the plan clock follows now_ns. Returns HIL_OK; HIL_E_MEASUREMENT when
+ * reference for now_ns + tick_ns. A call 1.5 ticks or more after the previous one skips the
+ * missed ticks (counted, rounded to whole ticks): the reference and the plan clock follow now_ns,
+ * the plan steps that passed are decided in order, and only the newest boundary gets a STATE.
+ * Returns HIL_OK; HIL_E_MEASUREMENT when
  * *m has a non-finite theta or theta_dot (no STATE is sent; before the first finite measurement
  * *out is left unchanged, later the reference goes on from where it was); HIL_E_ARG for a NULL
  * pointer or a now_ns before the previous tick's. */

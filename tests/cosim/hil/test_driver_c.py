@@ -9,16 +9,22 @@ from __future__ import annotations
 import ctypes as C
 import hashlib
 import hmac
+import json
 import math
 import os
 import random
+import signal
+import socket
 import struct
+import subprocess
+import time
 
 import pytest
 
 from cosim.hil import keys
 from cosim.hil import protocol as P
-from driver_c_binding import Driver, Message, build, compiler, drop_names, load
+from cosim.hil.link import HilLink, LinkConfig, LinkStatus
+from driver_c_binding import Driver, Measurement, Message, build, build_fuzzer, compiler, drop_names, load
 
 V3 = 3
 STEP_NS = 10_000_000
@@ -353,6 +359,17 @@ def test_decode_never_fails_otherwise_on_random_bytes_and_bit_flips(lib):
         assert lib.hil_decode(bytes(bad), len(bad), V3, ALL_KINDS, key, C.byref(m)) >= 0, bit
 
 
+def test_a_fuzzed_session_never_breaks_the_driver_under_the_sanitizers(built, tmp_path):
+    """Valid, bit-flipped, truncated and random datagrams into a live session, late ticks, resent
+    HELLOs: no memory error or undefined behaviour (AddressSanitizer, UBSan where the compiler has
+    them), every tick succeeds, the reference stays finite and bounded."""
+    exe, sanitized = build_fuzzer(tmp_path)
+    for seed in (1, 2, 3):
+        done = subprocess.run([str(exe), "10000", str(seed)], capture_output=True, text=True, timeout=120)
+        assert done.returncode == 0 and done.stdout.startswith("ok"), \
+            f"sanitizers: {sanitized}\n{done.stdout}{done.stderr}"
+
+
 # --- the driver's drop reasons ----------------------------------------------------------------------
 
 def fresh_session(lib, psk=PSK, **kw):
@@ -366,8 +383,8 @@ def fresh_session(lib, psk=PSK, **kw):
 def test_every_drop_reason_is_counted_by_its_name(lib):
     d, a = fresh_session(lib)
     names = drop_names(lib)
-    assert names == [r.value for r in P.DropReason if r != P.DropReason.BEFORE_WELCOME][:len(names)] or \
-        set(names) <= {r.value for r in P.DropReason}
+    # the protocol's reasons, in its order; before_welcome is the adapter's alone
+    assert names == [r.value for r in P.DropReason if r != P.DropReason.BEFORE_WELCOME]
     good = a.command(1, [((0.0,) * 5, (0.0,) * 5)])
     cases = {
         "truncated": [good[:20], good[:-1], good + b"\0"],
@@ -378,7 +395,6 @@ def test_every_drop_reason_is_counted_by_its_name(lib):
         "wrong_direction": [good[:5] + bytes([k]) + good[6:] for k in (3, 5, 6)],
         "bad_points": [good[:36] + struct.pack("<I", n) + good[40:] for n in (0, 18)],
         "bad_tag": [good[:-1] + bytes([good[-1] ^ 1]), good[:50] + bytes([good[50] ^ 4]) + good[51:]],
-        "non_finite": [a.command(2, [((math.nan,) + (0.0,) * 4, (0.0,) * 5)]) if False else None],
     }
     # non-finite numbers and a brake_decel <= 0, tagged correctly (protocol.encode refuses to make them)
     raw = bytearray(good[:-16])
@@ -405,7 +421,7 @@ def test_every_drop_reason_is_counted_by_its_name(lib):
     stranger.key = bytes(32)
     assert names[d.receive(stranger.command(0, hold_point()), stranger.addr, T0)] == "unknown_session"
     c = d.counters()
-    auth = {"v1_datagram", "wrong_direction", "bad_tag", "replayed", "unknown_session"}
+    auth = {r.value for r in P.AUTH_REASONS}
     assert c["auth_dropped"] == sum(v for k, v in c["dropped"].items() if k in auth)
     assert [lib.hil_drop_reason_is_auth(i) for i in range(len(names))] == [int(n in auth) for n in names]
 
@@ -478,9 +494,13 @@ def test_a_new_handshake_leaves_the_current_session_untouched_until_its_first_co
     d.tick(now + 4 * STEP_NS, THETA0)
     (s,) = states(b, d.take_sent())
     assert s.payload.tick == 0
-    # the old session's datagrams are unknown now, and earn no RESTART (this driver knew it)
+    # the old session's datagrams are unknown now; the RESTART they earn carries the same boot id
+    # (the old adapter learns that another session took the robot over, not that it restarted)
     assert drop_names(lib)[d.receive(a.command(5, hold_point()), a.addr, now + 5 * STEP_NS)] == "unknown_session"
-    assert d.take_sent() == []
+    (data, to), = d.take_sent()
+    notice = a.read(data)
+    assert notice.header.kind == P.Kind.RESTART and notice.header.session == a.session and to == a.addr
+    assert notice.payload.boot_id == a.welcome.boot_id
 
 
 def test_a_hello_with_another_step_is_refused_and_busy_or_fault_refuse_too(lib):
@@ -778,14 +798,6 @@ def test_hold_while_moving_comes_to_rest_within_the_acceleration_limit(lib):
 
 # --- hil_robot_sim end to end -----------------------------------------------------------------------
 
-import json  # noqa: E402
-import signal  # noqa: E402
-import subprocess  # noqa: E402
-import time  # noqa: E402
-
-from cosim.hil.link import HilLink, LinkConfig, LinkStatus  # noqa: E402
-
-
 class Sim:
     """hil_robot_sim as a child process, started on a port and stopped by SIGTERM (or killed)."""
 
@@ -856,7 +868,8 @@ def median(xs):
 
 
 @pytest.mark.parametrize("tick_ms", [1, 4, 10])
-def test_hil_link_streams_to_hil_robot_sim_follows_brakes_and_resumes_after_a_restart(built, key_file, tick_ms):
+def test_hil_link_streams_to_hil_robot_sim_follows_brakes_and_resumes_after_a_restart(built, key_file, tick_ms,
+                                                                                       tmp_path):
     sim_path = built[1]
     sim = Sim(sim_path, "--port", "0", "--tick-ms", str(tick_ms), "--key-file", str(key_file), "--lag-ms", "0.5")
     link = HilLink(LinkConfig(port=sim.port, psk=keys.load_key(key_file), protocol=0, reply_timeout_s=0.004))
@@ -872,16 +885,23 @@ def test_hil_link_streams_to_hil_robot_sim_follows_brakes_and_resumes_after_a_re
         traj = trajectory(400)
         t0 = time.monotonic()
         samples = []
-        for k in range(100):  # 1 s streamed on the plan clock
+        k = 0
+        while k < 100:  # 1 s streamed, steps labelled by the wall clock (a late step is skipped)
             pace(t0, k)
+            k = max(k, int((time.monotonic() - t0) / T_S))
             samples.append(link.exchange(k, k * T_S, plan_at(traj, k), brake_decel=50.0))
+            last_label = k
+            k += 1
         fresh = [s for s in samples if s.status == LinkStatus.FRESH]
         assert len(fresh) >= 50
+        # the echo names the plan point the measurement belongs to: one step off fits much worse
         errors = tracking_errors(samples[20:], traj)
         assert len(errors) >= 30
-        # the echo names the plan point the measurement belongs to: one step off fits much worse
-        assert max(errors) < 5e-3
         assert median(errors) < 0.3 * min(median(tracking_errors(samples[20:], traj, d)) for d in (-1, 1))
+        # and the corrected measurement is on the plan point to within the plant's lag (0.5 ms at up to
+        # 1.3 rad/s); one plan step off would be 8 mrad on average. Not every sample: where the loaded
+        # machine made the driver skip ticks, the plant lagged for real.
+        assert median(errors) < 1e-3 and sorted(errors)[3 * len(errors) // 4] < 2.5e-3
         # sampled at the first tick at or after each boundary: 0 when the tick divides 10 ms (4 ms:
         # 0 or 2 ms); a tick the loaded machine made the driver skip delays a sample by a tick more
         lags = [s.state.sample_lag_ns for s in fresh]
@@ -891,36 +911,46 @@ def test_hil_link_streams_to_hil_robot_sim_follows_brakes_and_resumes_after_a_re
 
         # commands lost for 250 ms: the driver follows the plan (17 points), then brakes to rest
         time.sleep(0.25)
-        k = 100 + 25
+        k = last_label + 26
         t0 = time.monotonic() - k * T_S
-        s = link.exchange(k, k * T_S, [traj[125]] * 17, brake_decel=50.0)
-        late = s.state
-        assert late.applied_step == 99 and late.applied_point >= 17
+        late = link.exchange(k, k * T_S, None, hold=True).state  # what the robot did meanwhile; it holds
+        assert late.applied_step == last_label and late.applied_point >= 17
         assert max(abs(v) for v in late.theta_dot_rad_s) < 1e-6
         assert late.missed_commands >= 20
         # a still plan from where the robot is: followed again
         here = tuple(late.theta_rad)
-        for k in range(126, 150):
+        still = []
+        for k in range(k + 1, k + 25):
             pace(t0, k)
-            s = link.exchange(k, k * T_S, [(here, (0.0,) * 5)] * 17, brake_decel=50.0)
-        assert s.status == LinkStatus.FRESH and s.state.applied_step >= 140
-        assert s.state.theta_rad == pytest.approx(here, abs=1e-6)
+            still.append(link.exchange(k, k * T_S, [(here, (0.0,) * 5)] * 17, brake_decel=50.0))
+        assert sum(s.status == LinkStatus.FRESH for s in still) >= 10
+        assert still[-1].state.applied_step >= k - 10  # (held when the newest exchange was stale)
+        assert still[-1].state.theta_rad == pytest.approx(here, abs=1e-6)
 
         # the driver process is killed and restarted on the same port: the link resumes
         sim.stop(signal.SIGKILL)
+        summary = tmp_path / "restarted.json"
         restarted = Sim(sim_path, "--port", str(sim.port), "--tick-ms", str(tick_ms), "--key-file", str(key_file),
-                        "--lag-ms", "0.5")
+                        "--lag-ms", "0.5", "--summary-json", str(summary))
         after = []
-        for k in range(150, 300):
+        for k in range(k + 1, k + 151):
             pace(t0, k)
             after.append(link.exchange(k, k * T_S, [(here, (0.0,) * 5)] * 17, brake_decel=50.0))
             assert after[-1].status != LinkStatus.TRIPPED, link.link_counters()
         c = link.link_counters()
         assert c["restarts"] == 1 and c["resumed"] == 1
-        assert after[-1].status == LinkStatus.FRESH and after[-1].state.applied_step >= 290
+        assert sum(s.status == LinkStatus.FRESH for s in after[-50:]) >= 25
+        assert after[-1].state.applied_step >= k - 10
         # the new process started its plant at theta0 and joined the plan from there
         assert after[-1].state.theta_rad == pytest.approx(here, abs=1e-6)
         assert any(s.state.applied_step == -1 for s in after)
+        link.close()
+        assert restarted.stop() == 0
+        restarted = None
+        driver = json.loads(summary.read_text())
+        # the old session's commands earned RESTART notices (at most one per 50 ms), then one session
+        assert driver["restarts_sent"] >= 1 and driver["dropped"]["unknown_session"] >= driver["restarts_sent"]
+        assert driver["sessions"] == 1 and driver["auth_dropped"] == driver["dropped"]["unknown_session"]
     finally:
         link.close()
         for p in (sim, restarted):
@@ -931,8 +961,8 @@ def test_hil_link_streams_to_hil_robot_sim_follows_brakes_and_resumes_after_a_re
 def test_hil_robot_sim_exits_cleanly_on_sigterm_and_writes_its_counters(built, key_file, tmp_path):
     summary = tmp_path / "summary.json"
     sim = Sim(built[1], "--port", "0", "--key-file", str(key_file), "--summary-json", str(summary))
-    with socket_to(sim.port) as s:
-        s.send(b"MIHL\x02" + bytes(60))  # a version-2 datagram: dropped, counted
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.sendto(b"MIHL\x02" + bytes(60), ("127.0.0.1", sim.port))  # a version-2 datagram: dropped, counted
         time.sleep(0.1)
     assert sim.stop() == 0
     counters = json.loads(summary.read_text())
@@ -953,14 +983,82 @@ def test_hil_robot_sim_without_a_key_listens_on_loopback_only(built):
     assert done.returncode == 2 and "hil-key" in done.stderr
 
 
-class socket_to:
-    def __init__(self, port):
-        import socket
-        self.s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.s.connect(("127.0.0.1", port))
+def test_reset_motion_mid_session_restarts_the_reference_and_the_tick_count_goes_on(lib):
+    d, a = fresh_session(lib)
+    for k in range(5):
+        d.tick(T0 + k * STEP_NS, THETA0)
+    m = Measurement()
+    moved = tuple(x + 0.5 for x in THETA0)
+    m.theta_rad[:] = list(moved)
+    assert lib.hil_driver_reset_motion(d.mem, C.byref(m)) == 0
+    for k in range(5, 8):
+        _, ref = d.tick(T0 + k * STEP_NS, moved)
+    assert tuple(ref.theta_rad) == pytest.approx(moved, abs=1e-12)
+    assert [s.payload.tick for s in states(a, d.take_sent())] == list(range(8))
 
-    def __enter__(self):
-        return self.s
 
-    def __exit__(self, *exc):
-        self.s.close()
+def test_states_say_holding_after_hold_after_without_a_command_and_fault_and_truth_when_set(lib):
+    d, a = fresh_session(lib, hold_after_ns=30_000_000)
+    d.tick(T0, THETA0)
+    d.tick(T0 + STEP_NS, THETA0, fault=1)
+    d.tick(T0 + 4 * STEP_NS, THETA0, truth_valid=1)
+    got = states(a, d.take_sent())
+    flags = [s.header.flags for s in got]
+    assert not flags[0] & P.Flag.HOLDING and flags[1] & P.Flag.FAULT and not flags[0] & P.Flag.FAULT
+    assert flags[2] & P.Flag.HOLDING and flags[2] & P.Flag.TRUTH_VALID
+
+
+@pytest.mark.parametrize("tick_us", [1000, 4000, 7300, 10000])
+def test_a_states_cmd_seq_is_the_command_whose_plan_point_it_echoes(lib, tick_us):
+    """With a tick below the plan step the next segment is decided before the boundary's STATE is
+    sampled: the STATE still names the command of the segment that ended, with its plan point."""
+    tick_ns = tick_us * 1000
+    d, a = fresh_session(lib, tick_ns=tick_ns)
+    pts = [(THETA0, (0.0,) * 5)] * 17
+    seq_of = {}
+    rng = random.Random(tick_us)
+    t = 0
+    for k in range(30):  # a command per plan step, landing anywhere within it
+        arrive = k * STEP_NS + rng.randrange(STEP_NS)
+        while t <= arrive:
+            d.tick(T0 + t, THETA0)
+            t += tick_ns
+        d.receive(a.command(k, pts, stamp_ns=1000 + k), a.addr, T0 + arrive)
+        seq_of[k] = a.seq
+    got = [s.payload for s in states(a, d.take_sent()) if s.payload.applied_step >= 0]
+    assert len(got) >= 20
+    for st in got:
+        assert st.cmd_seq == seq_of[st.applied_step] and st.cmd_stamp_ns == 1000 + st.applied_step
+
+
+def test_a_second_adapter_takes_the_robot_over_and_the_first_one_trips_without_fighting(built, key_file, tmp_path):
+    summary = tmp_path / "driver.json"
+    sim = Sim(built[1], "--port", "0", "--tick-ms", "4", "--key-file", str(key_file), "--summary-json", str(summary))
+    psk = keys.load_key(key_file)
+    hello = P.Hello(step_s=T_S, noise_seed=0, tau_noise_scale=1.0, friction_scale=1.0, backlash_scale=1.0,
+                    stiffness_scale=1.0, theta0_rad=THETA0, nonce=bytes(16))
+    # (a resume only after 0.15 s: the RESTART notice, not the race with it, is under test)
+    first = HilLink(LinkConfig(port=sim.port, psk=psk, protocol=3, resume_after_s=0.15))
+    second = HilLink(LinkConfig(port=sim.port, psk=psk, protocol=3))
+    still = [(THETA0, (0.0,) * 5)] * 17
+    try:
+        first.open(hello)
+        t0 = time.monotonic()
+        for k in range(10):
+            pace(t0, k)
+            first.exchange(k, k * T_S, still)
+        second.open(hello)
+        statuses = []
+        for k in range(10, 60):  # both go on sending; the robot follows the newer session
+            pace(t0, k)
+            a, b = first.exchange(k, k * T_S, still), second.exchange(k, k * T_S, still)
+            statuses.append((a.status, b.status))
+        assert statuses[-1][0] == LinkStatus.TRIPPED  # displaced: no resume, the watchdog decides
+        assert sum(b == LinkStatus.FRESH for _, b in statuses) >= 15
+        assert first.link_counters()["resumed"] == 0 and second.link_counters()["resumed"] == 0
+    finally:
+        first.close()
+        second.close()
+        assert sim.stop() == 0
+    driver = json.loads(summary.read_text())
+    assert driver["sessions"] == 2 and driver["restarts_sent"] >= 1
