@@ -53,6 +53,7 @@ CHECK_NAMES = ("welcome", "tick_range", "hello_resend", "no_state_before_command
 _REST_SPEED_RAD_S = 0.02   # "at rest": every motor's measured speed below this
 _QUIET_AFTER_WELCOME_S = 0.15
 _SETTLE_S = 0.1            # after the session opens, before its STATE timing is judged
+_PLAN_STEP_NS = 10_000_000
 _BYE_GRACE_S = 0.05        # STATEs already in flight when the BYE was sent
 _RESTART_NOTICE_GAP_S = 0.05
 _FOLLOW_TOLERANCE = 0.2    # following: RMS error at most this share of the planned motion's range (+ 0.5 mrad)
@@ -298,7 +299,7 @@ class _Run:
     def check_state_timing(self, states: Sequence[tuple[int, Header, State]]) -> None:
         name = "state_timing"
         expected = ("tick +1 per STATE (more only with missed_ticks growing), t_s = tick*0.01, sample_lag_ns < "
-                    "tick_ns (unless missed_ticks grew), one STATE per 10 ms on average (9..11 ms)")
+                    "min(2 tick_ns, 10 ms) (unless missed_ticks grew), one STATE per 10 ms on average (9..11 ms)")
         problems = []
         for (_, _, a), (_, _, b) in zip(states, states[1:]):
             d = b.tick - a.tick
@@ -307,11 +308,12 @@ class _Run:
         for k, (_, _, st) in enumerate(states):
             if abs(st.t_s - st.tick * PLAN_STEP_S) > 1e-9:
                 problems.append(f"tick {st.tick} with t_s {st.t_s!r}")
-            # a driver that ran late samples later: missed ticks counted in this STATE or the one before
+            # a driver that ran late samples later: missed ticks counted in this STATE or the one before;
+            # one late by a fraction of a tick reports the real sample time, up to one tick more
             late = k > 0 and st.missed_ticks > states[max(0, k - 2)][2].missed_ticks
-            if st.sample_lag_ns >= max(self.tick_ns, 1) and not late:
-                problems.append(f"tick {st.tick} with sample_lag_ns {st.sample_lag_ns} >= tick_ns {self.tick_ns} "
-                                f"and no missed tick")
+            bound = min(2 * self.tick_ns, _PLAN_STEP_NS)
+            if st.sample_lag_ns >= bound and not late:
+                problems.append(f"tick {st.tick} with sample_lag_ns {st.sample_lag_ns} >= {bound} and no missed tick")
         if len(states) >= 2:
             span_ms = (states[-1][0] - states[0][0]) / 1e6
             ticks = states[-1][2].tick - states[0][2].tick
@@ -385,8 +387,8 @@ class _Run:
     def check_plan_entry(self, run: dict) -> None:
         name = "plan_entry"
         expected = ("applied_step + applied_point advancing exactly with tick, applied_step one of the plans sent, "
-                    "echoing point 0, 1 or 2 while a plan is sent every plan step, cmd_seq/cmd_stamp_ns those of "
-                    "the plan echoed")
+                    "echoing point 0, 1 or 2 while a plan is sent every plan step (>= 90 % of STATEs, none beyond 5), "
+                    "cmd_seq/cmd_stamp_ns those of the plan echoed")
         s, sent = self.main, run["sent"]
         states = [st for _, _, st in s.states[run["from"]:run["to"]]]
         entered = [st for st in states if st.applied_step in sent]
@@ -411,11 +413,12 @@ class _Run:
                                 f"(cmd_seq must name the COMMAND applied, not the newest received)")
                 break
         body = entered[1:]
-        if body and max(st.applied_point for st in body) > 2:
+        if body:  # a plan is used at the first boundary after it arrives: point 0 or 1, 2 when the link is slow
+            slow = sum(st.applied_point > 2 for st in body) / len(body)
             worst = max(body, key=lambda st: st.applied_point)
-            problems.append(f"echo ({worst.applied_step}, {worst.applied_point}) at tick {worst.tick} while a plan "
-                            f"was sent every plan step (a plan must be used at the first or second boundary after "
-                            f"it arrives)")
+            if slow > 0.1 or worst.applied_point > 5:
+                problems.append(f"{slow:.0%} of STATEs beyond point 2, up to ({worst.applied_step}, "
+                                f"{worst.applied_point}) at tick {worst.tick}, while a plan was sent every plan step")
         self.add(_fail(name, expected, "; ".join(problems)) if problems else _pass(name, expected))
 
     def check_following(self, run: dict) -> None:

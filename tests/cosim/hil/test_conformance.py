@@ -32,10 +32,6 @@ DRIVER_C = REPO / "cosim" / "hil" / "driver_c"
 #: cmd_seq and the echo name different plans; whether a run shows it depends on when a COMMAND
 #: lands within a tick).
 KNOWN_C_FAILURES = {1: {"plan_entry"}, 4: {"plan_entry"}, 10: set()}
-#: Checks the v3 emulator fails (reported): hold (after a HOLD sent while moving its reference
-#: swings about the held target, the velocity changing sign every plan step, instead of coming
-#: to rest; whether 0.5 s later the speed is above 0.02 rad/s depends on the phase).
-KNOWN_EMULATOR_FAILURES = {"hold"}
 
 
 @pytest.fixture(scope="module")
@@ -141,11 +137,7 @@ def test_the_v3_emulator_passes_every_check(tick_ms):
     finally:
         emu.stop()
     assert len(results) == len(CHECK_NAMES) - (tick_ms != 4)
-    failed = _failed(results)
-    if failed and failed <= KNOWN_EMULATOR_FAILURES:
-        pytest.xfail(f"the emulator at {tick_ms} ms fails {sorted(failed)} (reported): "
-                     + " | ".join(r.line() for r in results if not r.passed))
-    assert not failed, "\n".join(r.line() for r in results if not r.passed)
+    assert not _failed(results), "\n".join(r.line() for r in results if not r.passed)
 
 
 class Relay:
