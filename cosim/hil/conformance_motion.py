@@ -42,8 +42,9 @@ def swing(theta_start_rad: Sequence[float], direction: Sequence[float], steps: i
     """A gentle test motion: (theta (5, rad), theta_dot (5, rad/s)) at the end of plan steps 0..steps.
 
     Starts at rest at ``theta_start_rad`` and swings by constant-acceleration segments
-    (a_k = ±PLAN_ACCEL_RAD_S2·cos(2π(k + ½)/40): a swing that does not drift; the sign per motor from ``direction``), exactly as the
-    controller's plans are built: θ_{k+1} = θ_k + v_k·T + ½a_k·T², v_{k+1} = v_k + a_k·T.
+    (a_k = ±PLAN_ACCEL_RAD_S2·cos(2π(k + ½)/40): a swing that does not drift; the sign per motor
+    from ``direction``), exactly as the controller's plans are built:
+    θ_{k+1} = θ_k + v_k·T + ½a_k·T², v_{k+1} = v_k + a_k·T.
 
     Raises ConformanceError if a point, or braking to rest from one, would leave
     ±MAX_EXCURSION_RAD around ``origin_rad`` (default the start) or exceed MAX_SPEED_RAD_S.
@@ -60,7 +61,8 @@ def swing(theta_start_rad: Sequence[float], direction: Sequence[float], steps: i
     for th, vel in out:
         rest = rest_of(th, vel)
         for m in range(_N):
-            if abs(vel[m]) > MAX_SPEED_RAD_S or max(abs(th[m] - origin[m]), abs(rest[m] - origin[m])) > MAX_EXCURSION_RAD:
+            excursion = max(abs(th[m] - origin[m]), abs(rest[m] - origin[m]))
+            if abs(vel[m]) > MAX_SPEED_RAD_S or excursion > MAX_EXCURSION_RAD:
                 raise ConformanceError(f"test motion: motor {MOTOR_NAMES[m]} would reach {th[m]:.4f} rad "
                                        f"(rest {rest[m]:.4f}), {vel[m]:.3f} rad/s; expected within "
                                        f"±{MAX_EXCURSION_RAD} rad of {origin[m]:.4f} and {MAX_SPEED_RAD_S} rad/s")
