@@ -27,11 +27,6 @@ from cosim.hil.protocol import HEADER, Kind, PAYLOAD_FORMATS, brake_step
 
 REPO = Path(__file__).resolve().parents[3]
 DRIVER_C = REPO / "cosim" / "hil" / "driver_c"
-#: Checks hil_robot_sim fails at ticks other than the plan step (reported): plan_entry (its STATE
-#: echoes the newest COMMAND received as cmd_seq, before the decision that enters its plan, so
-#: cmd_seq and the echo name different plans; whether a run shows it depends on when a COMMAND
-#: lands within a tick).
-KNOWN_C_FAILURES = {1: {"plan_entry"}, 4: {"plan_entry"}, 10: set()}
 
 
 @pytest.fixture(scope="module")
@@ -97,12 +92,7 @@ def test_the_c_driver_passes_every_check_at_its_tick(sim_factory, tick_ms):
     results = check_driver(CheckerConfig(port=sim.port, restart_check=True, restart_wait_s=10),
                            restart_prompt=sim.restart)
     assert [r.name for r in results] == list(CHECK_NAMES)
-    failed = _failed(results)
-    known = KNOWN_C_FAILURES[tick_ms]
-    if failed and failed <= known:  # which of them shows depends on when a COMMAND lands within a tick
-        pytest.xfail(f"hil_robot_sim at {tick_ms} ms fails {sorted(failed)} (reported): "
-                     + " | ".join(r.line() for r in results if not r.passed))
-    assert not failed, "\n".join(r.line() for r in results if not r.passed)
+    assert not _failed(results), "\n".join(r.line() for r in results if not r.passed)
 
 
 class Emulator(Sim):
