@@ -23,6 +23,7 @@ from cosim.hil import keys
 from cosim.hil.conformance import (BRAKE_DECEL_RAD_S2, CHECK_NAMES, MAX_EXCURSION_RAD, MAX_SPEED_RAD_S, CheckerConfig,
                                    CheckResult, ConformanceError, check_driver, swing)
 from cosim.hil.errors import HilConfigError
+from cosim.hil import protocol as P
 from cosim.hil.protocol import HEADER, Kind, PAYLOAD_FORMATS, brake_step
 
 REPO = Path(__file__).resolve().parents[3]
@@ -205,14 +206,28 @@ def _breakages(relay_ref: list) -> dict:
         body[_MISSED_COMMANDS_AT:_MISSED_COMMANDS_AT + 4] = bytes(4)
         return [bytes(body) + keys.tag(relay.session_keys[session], bytes(body))]
 
+    opened: set[int] = set()
+
+    def state_on_welcome(data: bytes) -> list[bytes]:  # a driver that opens the session on HELLO (as v2 did)
+        relay = relay_ref[0]
+        session = int.from_bytes(data[8:12], "little")
+        if _kind(data) != Kind.WELCOME or session not in relay.session_keys or session in opened:
+            return [data]
+        opened.add(session)
+        state = P.State(cmd_seq=0, cmd_stamp_ns=0, tick=0, t_s=0.0, theta_rad=(0.0,) * 5, theta_dot_rad_s=(0.0,) * 5,
+                        tau_mnm=(0.0,) * 6, q_rad=(0.0,) * 8, tip_m=(0.0,) * 3, rejected=0, clamped=0)
+        header = P.Header(kind=Kind.STATE, session=session, seq=1000, stamp_ns=1, version=3)
+        return [data, P.encode(header, state, relay.session_keys[session])]
+
     return {
+        "no_state_before_command": dict(from_driver=state_on_welcome),
         "bye": dict(to_driver=lambda d: [] if _kind(d) == Kind.BYE else [d]),            # BYE ignored
         "restart_notice": dict(from_driver=lambda d: [] if _kind(d) == Kind.RESTART else [d]),  # never says so
         "missed_commands": dict(from_driver=zero_missed_commands),                       # does not count them
     }
 
 
-@pytest.mark.parametrize("broken", ["bye", "restart_notice", "missed_commands"])
+@pytest.mark.parametrize("broken", ["no_state_before_command", "bye", "restart_notice", "missed_commands"])
 def test_a_driver_that_breaks_one_obligation_fails_that_check(sim_factory, broken):
     sim = sim_factory(10)
     ref: list = []
