@@ -44,7 +44,8 @@ class HandshakeChecks:
         if not s.welcomes:
             drops = ", ".join(f"{k}={v}" for k, v in sorted(self.p.dropped.items())) or "nothing"
             return self.add(failed(name, expected, f"no WELCOME (received and dropped: {drops}; a driver "
-                                                  f"with another key answers nothing)")).passed
+                                                  f"with another key answers nothing, and so does one that "
+                                                  f"speaks version 2 only)")).passed
         _, header, w = s.welcomes[0]
         if header.flags & Flag.REFUSED or w.refuse_reason:
             return self.add(failed(name, expected, f"REFUSED {bool(header.flags & Flag.REFUSED)}, refuse_reason "
