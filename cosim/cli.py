@@ -47,8 +47,9 @@ command's handler is in :mod:`cosim.cli_commands`.
   (:mod:`cosim.hil.conformance`); one ``PASS name`` / ``FAIL name: expected ..., got ...`` line per
   check; the robot moves (within 0.05 rad of where it stands, below 1 rad/s); exit 0 when every
   check passed, 1 when one failed, 2 for a bad option or key file.
-- ``hil-key F``: write a fresh 32-byte HIL key (64 hex digits) to the new file F, mode 0600; exit
-  0, 2 if F exists or cannot be created.
+- ``hil-key F [--force]``: write a fresh 32-byte HIL key (64 hex digits) to the new file F, mode
+  0600; exit 0, 2 if F exists or cannot be created, or lies in a git work tree (where ``git add .``
+  could commit it) without ``--force``.
 
 - ``sweep SWEEP.toml [--out DIR] [--scheduler tcp://HOST:PORT] [--workers N]``: a parameter
   sweep or weight tuning, one co-simulation process per task on Dask (:mod:`cosim.tools.sweep`);
@@ -273,7 +274,10 @@ def _add_emulate(sub: argparse._SubParsersAction) -> None:
 def _add_hil_key(sub: argparse._SubParsersAction) -> None:
     """``hil-key``'s arguments."""
     hk = sub.add_parser("hil-key", help="write a fresh HIL pre-shared key file (mode 0600)")
-    hk.add_argument("file", type=Path, help="the new key file (must not exist)")
+    hk.add_argument("file", type=Path, help="the new key file (must not exist, nor lie in a git work tree)")
+    hk.add_argument("--force", action="store_true",
+                    help="write it inside a git work tree all the same (a deliberate, git-ignored place); "
+                         "an existing file is still never overwritten")
 
 
 def _add_hil_check(sub: argparse._SubParsersAction) -> None:
@@ -330,9 +334,11 @@ def _add_hil_soak(sub: argparse._SubParsersAction) -> None:
     """``hil-soak``'s arguments."""
     hs = sub.add_parser("hil-soak", help="test 2 through the robot emulator under fault scenarios, with verdicts")
     hs.add_argument("--out", type=Path, default=Path("results/hil_soak"), help="output folder (results/hil_soak)")
-    hs.add_argument("--quick", action="store_true", help="only the first 10 s of every run (--stop-time 10)")
+    hs.add_argument("--quick", action="store_true", help="only the first 10 s of every run (--stop-time 10; restart then restarts the driver at 5 s)")
     hs.add_argument("--scenarios", default=None, metavar="A,B,...",
-                    help="comma-separated scenarios (default: clean,loss10,burst,delay,stall,cpu,severe,forgery)")
+                    help="comma-separated scenarios (default: all: clean,loss10,burst,delay,stall,cpu,severe,forgery,"
+                         "delay_stall,loss_delay_stall,jitter_stall,reorder_dup,restart,tick_1ms,tick_2ms,tick_4ms,"
+                         "tick_8ms)")
     hs.add_argument("--fmu-dir", type=Path, default=DEFAULT_FMU_DIR, help="where FMUs are looked up")
     hs.add_argument("--timeout", type=float, default=None, dest="timeout_s",
                     help="kill a run after this many seconds (default 180 quick, 600 full)")

@@ -21,7 +21,8 @@
  *     value 1 ms .. 10 ms): each 10 ms plan step is two halves of constant acceleration that
  *     reach the step target's position and velocity (one constant acceleration, the plan's own,
  *     when the target continues the reference on a constant-acceleration path, as a controller's
- *     plan and the braking law do); one STATE per plan step with its sample_lag_ns; ticks the caller
+ *     plan and the braking law do; beyond the acceleration limit the least-squares single
+ *     acceleration, clipped); one STATE per plan step with its sample_lag_ns; ticks the caller
  *     missed are skipped, not run in a burst; with no plan at start it brakes from the measured
  *     state to rest and holds.
  *
@@ -96,7 +97,7 @@ typedef enum {
 } hil_kind;
 
 /* Header flag bits. */
-#define HIL_FLAG_HOLD 0x0001u        /* COMMAND: hold the last target, zero velocity, drop the plan */
+#define HIL_FLAG_HOLD 0x0001u        /* COMMAND: drop the plan, brake to rest with its brake_decel, hold */
 #define HIL_FLAG_TRUTH_VALID 0x0002u /* STATE: q and tip are true values (a simulator) */
 #define HIL_FLAG_HOLDING 0x0004u     /* STATE: no command for hold_after_ns */
 #define HIL_FLAG_FAULT 0x0008u       /* STATE: the robot reports a fault; the state is still measured */
@@ -300,7 +301,7 @@ typedef struct {
     uint32_t plan_points_followed;    /* of those, a plan point was followed */
     uint32_t braking_ticks;           /* plan steps whose target came from the braking law */
     uint32_t plans_entered_late;      /* plans entered at a point > 0 */
-    uint32_t interp_clamps;           /* ticks whose reference acceleration was clamped */
+    uint32_t interp_clamps;           /* plan steps whose reference acceleration was clamped */
     uint32_t missed_ticks;            /* ticks skipped because the caller ran late */
     uint32_t bad_measurements;        /* ticks with a non-finite measurement (no STATE sent) */
     uint32_t outbox_overflow;         /* datagrams lost because the outbox was full */
@@ -378,6 +379,8 @@ typedef struct {
     uint32_t s_missed_commands, s_interp_clamps, s_missed_ticks; /* this session's, for the STATE */
     /* the plan and its echo */
     int has_plan, start_braking;
+    int has_free_decel;          /* without a plan after a HOLD: brake with that plan's brake_decel */
+    double free_decel;
     hil_command plan;
     uint32_t point;              /* index applied at the last plan step (>= n_points: braking) */
     int32_t applied_step;
@@ -396,7 +399,7 @@ typedef struct {
     double theta_r[HIL_N_MOTORS], v_r[HIL_N_MOTORS], a_r[HIL_N_MOTORS];
     double a2_r[HIL_N_MOTORS];   /* the second half's acceleration */
     int second_half;             /* the reference is in the segment's second half */
-    unsigned clamp1_mask, clamp_mask; /* motors clamped in the first half / anywhere in the segment */
+    unsigned clamp_mask;         /* motors whose segment acceleration is the clamped fallback */
     /* the outbox */
     uint8_t box[HIL_OUTBOX_SLOTS][HIL_OUTBOX_SLOT_BYTES];
     uint16_t box_len[HIL_OUTBOX_SLOTS];
