@@ -1,4 +1,5 @@
-"""docs/variables.md is the variable tables, and the README's controller table names every parameter."""
+"""docs/variables.md is the variable tables, and the FMU reference page's controller table
+(docs/pages/reference/fmus.md) names every parameter."""
 
 from __future__ import annotations
 
@@ -40,9 +41,13 @@ def test_a_changed_default_changes_the_page():
     assert f"| {tau_max.start + 1.0!r} |" in row
 
 
-def _readme_controller_names() -> set[str]:
-    """Every backticked name in the README's TendonMpc variable table, `<m>`/`<t>` expanded."""
-    text = (REPO_ROOT / "README.md").read_text(encoding="utf-8")
+#: The page whose TendonMpc table says what each controller variable means.
+FMU_REFERENCE = REPO_ROOT / "docs" / "pages" / "reference" / "fmus.md"
+
+
+def _reference_controller_names() -> set[str]:
+    """Every backticked name in the FMU reference's TendonMpc variable table, `<m>`/`<t>` expanded."""
+    text = FMU_REFERENCE.read_text(encoding="utf-8")
     start = text.index("**`TendonMpc.fmu`**")
     table = text[text.index("| name |", start):text.index("\n\n", text.index("| name |", start))]
     names: set[str] = set()
@@ -60,10 +65,10 @@ def _readme_controller_names() -> set[str]:
     return names
 
 
-def test_the_readme_names_every_controller_parameter():
-    documented = _readme_controller_names()
+def test_the_reference_names_every_controller_parameter():
+    documented = _reference_controller_names()
     missing = [p.name for p in controller_spec.PARAMETERS if p.name not in documented]
-    assert missing == [], f"README's TendonMpc table lacks {missing}"
+    assert missing == [], f"{FMU_REFERENCE.name}'s TendonMpc table lacks {missing}"
     unknown = sorted(n for n in documented if n not in {v.name for v in controller_spec.VARIABLES}
                      and not n.startswith("plan_"))
-    assert unknown == [], f"README's TendonMpc table names {unknown}, which TendonMpc.fmu does not have"
+    assert unknown == [], f"{FMU_REFERENCE.name}'s TendonMpc table names {unknown}, which TendonMpc.fmu does not have"
