@@ -60,12 +60,23 @@ def test_the_site_builds_strict(tmp_path):
     for page in TUTORIALS:
         assert (out / "tutorials" / page.stem / "index.html").is_file(), page.name
     # The included reference pages carry the files they include, not an empty shell.
-    protocol = (out / "reference" / "hil-protocol" / "index.html").read_text(encoding="utf-8")
-    first_heading = next(line for line in (DOCS / "hil-protocol.md").read_text(encoding="utf-8").splitlines()
-                         if line.startswith("# "))
-    assert first_heading[2:].split()[0] in protocol
+    for name in ("hil-protocol", "plant-interface", "architecture"):
+        folder = "explanation" if name == "architecture" else "reference"
+        html = (out / folder / name / "index.html").read_text(encoding="utf-8")
+        phrase = _plain_phrase(DOCS / f"{name}.md")
+        assert phrase in html, f"the site's {name} page lacks docs/{name}.md's {phrase!r}"
     variables = (out / "reference" / "variables" / "index.html").read_text(encoding="utf-8")
     assert "theta_cmd_R" in variables
+
+
+def _plain_phrase(path: Path) -> str:
+    """Six plain words in a row from a Markdown file's prose (rendered unchanged into HTML)."""
+    for line in path.read_text(encoding="utf-8").splitlines():
+        if not line.startswith(("#", "|", "    ", "```")):
+            found = re.search(r"(?<![\w`*])(?:[A-Za-z]+ ){5}[A-Za-z]+(?![\w`*])", line)
+            if found:
+                return found.group(0)
+    raise AssertionError(f"{path} has no line of six plain words")
 
 
 def test_every_tutorial_has_runnable_blocks():
