@@ -80,7 +80,7 @@ HALTED_OUTPUT = output_var("halted", None, type="Boolean",
 #: Integer outputs.
 INTEGER_OUTPUTS: tuple[VariableSpec, ...] = (
     as_output(CMD_STEP, description="the step k this command belongs to (the plant slot echoes it as applied_step)"),
-    output_var("status", None, "MpcStatus code of this step (0 = solved and inside bounds; see README)",
+    output_var("status", None, "MpcStatus code of this step (0 = solved and inside bounds; see docs/pages/reference/fmus.md)",
                type="Integer"),
     output_var("fallback_count", None, "steps so far whose command came from a fallback", type="Integer"),
     output_var("iterations", None, "solver iterations of this step", type="Integer"),

@@ -60,7 +60,7 @@ class FaultCode(enum.IntEnum):
 
 @dataclass(frozen=True, kw_only=True)
 class SupervisorConfig:
-    """Thresholds of the supervisor (defaults: README, chosen from measured normal runs).
+    """Thresholds of the supervisor (defaults: docs/pages/explanation/design.md, chosen from measured normal runs).
 
     enabled: False turns every check off (nothing ever trips).
     tracking_error_m: largest tip error per axis, m. Normal Table II runs (7 settings) and the link
