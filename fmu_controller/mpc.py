@@ -53,7 +53,7 @@ from fmu_controller.mpc_problem import NM, NT, ROW_GROUPS, SIGMA_SCALE, condensi
     config_part, decision_layout, parameter_layout, row_count
 from fmu_controller.mpc_result import MotorCommand, MpcPlan, MpcResult, MpcStatus, MpcTimings
 from fmu_controller.mpc_solver import QpBackend, QpSolution
-from fmu_controller.plan_stream import (BRAKE_LAG_TICKS, LEAD_WINDOW, OFFSET_DECAY_PER_STEP, PLAN_STORE,  # noqa: F401 - public here
+from fmu_controller.plan_stream import (BRAKE_LAG_TICKS, OFFSET_DECAY_PER_STEP, PLAN_STORE,  # noqa: F401 - public here
                                         STREAM_STOP_AGE, PlanStreaming, SentPlan, echo_pair)
 from fmu_controller.solve_path import FullQpPath, SolvePath, make_solve_path, qp_data_function
 from fmu_controller.supervisor import Supervisor, SupervisorConfig
@@ -149,11 +149,7 @@ class MpcController(MeasurementIntake, BrakingPlans, PlanStreaming):
         self._robot_stream: tuple[int, int, SentPlan] | None = None
         self._plans_sent = 0
         self._label_ahead: int | None = None
-        self._lead_js: collections.deque = collections.deque(maxlen=LEAD_WINDOW)
-        self._lead_clock: int | None = None
-        self._lead_from = -1
-        self._echo_seen = False  # an echo has named a stored plan (a later "none applied" is a restart)
-        self._restart_wait = False  # after a restart, until the robot stands (mpc_measurement)
+        self._reset_lead()
         self.supervisor.reset()
 
     @property
@@ -206,12 +202,8 @@ class MpcController(MeasurementIntake, BrakingPlans, PlanStreaming):
             return self._supervised_step(t_start, k)
         if not valid:
             return self._invalid_input_step(t_start, k)
-        if self._restart_wait:
-            if echo is not None and echo[0] == -1 and not self._at_rest(v_m):
-                # A restarted driver brakes the robot to rest on its own (mpc_measurement): no plan
-                # from a moving, stale measurement until it stands.
-                return self._braking_step(t_start, k, theta_m, v_m, MpcStatus.INPUT_INVALID, command_valid=False)
-            self._restart_wait = False
+        if self._waiting_for_rest(echo, v_m):  # a restarted driver brakes the robot to rest on its own
+            return self._braking_step(t_start, k, theta_m, v_m, MpcStatus.INPUT_INVALID, command_valid=False)
         cfg = self.config
         theta_m, theta0, v0, projected = self._start_state(theta_m, v_m, k, echo, sent)
         t_lin = time.perf_counter()

@@ -50,7 +50,7 @@ class MeasurementIntake:
     def _robot_restarted(self, theta_m: np.ndarray) -> None:
         """The echo says no plan applied after plans were: the robot's driver restarted (a HIL
         link resumed with a new driver process), and the robot, left without plans, braked to
-        rest on its own. Once it stands (``_restart_wait``, :meth:`_at_rest`: a plan from a
+        rest on its own. Once it stands (``_restart_wait``, :meth:`_waiting_for_rest`: a plan from a
         moving robot's stale measurement would start behind it), plan again from the measured
         state, as for the first plan: no command of
         the old session is an anchor any more (the warm start and the increments go too), the
@@ -74,9 +74,15 @@ class MeasurementIntake:
         self._restart_wait = True
         self.supervisor.restart()
 
-    def _at_rest(self, v_m: np.ndarray) -> bool:
-        """Whether every measured speed (5,) rad/s is within RESTART_REST_TICKS ticks of braking."""
-        return bool(np.all(np.abs(v_m) <= RESTART_REST_TICKS * self.brake_decel * self.config.dt_s))
+    def _waiting_for_rest(self, echo: tuple[int, int] | None, v_m: np.ndarray) -> bool:
+        """After a restart (``_robot_restarted``): whether the robot still moves, braking on its own
+        with no plan applied (echo (-1, .)): no plan from its moving, stale measurement until every
+        measured speed (5,) rad/s is within RESTART_REST_TICKS ticks of braking. False ends the wait."""
+        if self._restart_wait and echo is not None and echo[0] == -1:
+            if not np.all(np.abs(v_m) <= RESTART_REST_TICKS * self.brake_decel * self.config.dt_s):
+                return True
+        self._restart_wait = False
+        return False
 
     def _observe(self, k: int, theta_m: np.ndarray, v_m: np.ndarray, valid: bool, tau_meas: Any,
                  echo: tuple[int, int] | None) -> tuple | None:

@@ -37,6 +37,7 @@ again and d is the real age again.
 
 from __future__ import annotations
 
+import collections
 import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
@@ -167,6 +168,14 @@ class PlanStreaming:
         self._xi = max(self._xi, p_xi)
         self._relabel(echo[0] + echo[1] + 1)  # this plan's point 0 follows the robot's point
         return theta_m, (p_v.copy() if plan_v else v_m)
+
+    def _reset_lead(self) -> None:
+        """No evidence of a lead, and none of a restart (the controller's reset)."""
+        self._lead_js: collections.deque = collections.deque(maxlen=LEAD_WINDOW)
+        self._lead_clock: int | None = None
+        self._lead_from = -1
+        self._echo_seen = False  # an echo has named a stored plan (a later "none applied" is a restart)
+        self._restart_wait = False  # after a restart, until the robot stands (mpc_measurement)
 
     def _relabel(self, label: int) -> None:
         """The next plan is labelled ``label`` at least; the lead is read afresh from the plans

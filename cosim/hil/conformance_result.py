@@ -6,11 +6,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Sequence
 
-from cosim.hil.protocol import State
+from cosim.hil.protocol import TICK_NS_RANGE, State  # noqa: F401 - the ticks the checks accept
 from plant_models.params import MOTOR_NAMES
 
-#: The driver ticks an adapter accepts, ns.
-TICK_NS_RANGE = (1_000_000, 10_000_000)
 N_MOTORS = len(MOTOR_NAMES)
 REST_SPEED_RAD_S = 0.02   # "at rest": every motor's measured speed below this
 QUIET_AFTER_WELCOME_S = 0.15

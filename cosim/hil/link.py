@@ -26,9 +26,10 @@ session (a driver that restarted and does not know it), starts a new session: a 
 RESUME every 20 ms (a new session id and nonce each round) while the controller's COMMANDs go
 on in the old session (a driver that was only slow goes on following them; any new STATE of the
 old session ends the resume). Meanwhile the status is :attr:`LinkStatus.RECONNECTING`. On the
-new session's WELCOME its first COMMAND is the newest plan, and its STATEs are used from then on.
-A RESTART from the same driver process (its boot id unchanged) means another session took the
-robot over: no resume then, the watchdog decides.
+new session's WELCOME its first COMMAND is the newest plan (a restarted driver, its boot id new:
+HOLD, until the controller has seen its first state), and its STATEs are used from then on. A
+RESTART from the same driver process (boot id unchanged) means another session took the robot
+over: no resume then, the watchdog decides.
 A link *trips* without a new state for ``watchdog_timeout_s`` (v3 while resuming: after
 ``reconnect_timeout_s`` of reconnecting): the status latches at :attr:`LinkStatus.TRIPPED`, a BYE
 is sent (best effort) and every later exchange reports the trip; the adapter FMU then fails the
@@ -48,30 +49,20 @@ from cosim.hil.errors import LinkError
 from cosim.hil.link_records import (PROTOCOL_AUTO, LinkConfig, LinkConfigError, LinkSample,  # noqa: F401
                                     LinkStatus)
 from cosim.hil.link_transport import LinkSession, LinkTransport, new_session_id
-from cosim.hil.protocol import (VERSION, VERSION_3, Bye, Command, DropReason, Flag, Header, Hello, Kind, Point,
-                                RefuseReason, Restart, State, Welcome)
+from cosim.hil.protocol import (TICK_NS_RANGE, VERSION, VERSION_3, Bye, Command, DropReason, Flag, Header, Hello,
+                                Kind, Point, Restart, State, Welcome, refusal_text)
 
 log = logging.getLogger(__name__)
 
 _HELLO_RESEND_S = 0.1
 _RESUME_HELLO_S = 0.02
-#: After a resume with a restarted driver: HOLD is sent until its first state has been published
-#: (_HOLD_UNTIL_STATE), and at the exchange after that the controller's commands go through again.
+#: A restarted driver gets HOLD until its first state is published, then from the next exchange on
+#: the controller's commands: the two stages of that (``HilLink._restart_hold``; 0: none).
 _HOLD_UNTIL_STATE, _RELEASE_NEXT = 1, 2
-#: The driver ticks (WELCOME tick_ns) a v3 session accepts: 1 ms to 10 ms.
-TICK_NS_RANGE = (1_000_000, 10_000_000)
 #: What the adapter sends as brake_decel in a HOLD it makes up itself (points are ignored under HOLD).
 _HOLD_BRAKE_DECEL = 10.0
-_REFUSALS = {int(RefuseReason.STEP_S): "step_s: the driver serves only a 0.01 s plan step",
-             int(RefuseReason.BUSY): "busy: the driver cannot serve now",
-             int(RefuseReason.FAULT): "fault: the robot is in a fault"}
 
 __all__ = ["TICK_NS_RANGE", "HilLink", "LinkConfig", "LinkConfigError", "LinkError", "LinkSample", "LinkStatus"]
-
-
-def refusal_text(reason: int) -> str:
-    """What a v3 WELCOME's ``refuse_reason`` means, for a message."""
-    return f"reason {reason} ({_REFUSALS.get(reason, 'not a reason this adapter knows')})"
 
 
 class HilLink(LinkTransport):
@@ -105,7 +96,7 @@ class HilLink(LinkTransport):
         self._next_resume_hello_ns = 0
         self._displaced = False
         self._resume_unconfirmed = False
-        self._restart_hold = 0  # _HOLD_UNTIL_STATE, _RELEASE_NEXT: see exchange()
+        self._restart_hold = 0
         self.status = LinkStatus.CLOSED
         self.stale_samples = 0
         #: The protocol version spoken (set by the first WELCOME) and the driver's tick, ms (v2: 10).
@@ -202,21 +193,7 @@ class HilLink(LinkTransport):
             raise LinkError("exchange before open (or after close)")
         if self.status == LinkStatus.TRIPPED:
             return self.sample()
-        if hold:
-            zeros = (0.0,) * len(self._state.theta_rad)
-            command = Command(cmd_step=cmd_step, t_s=t_s, brake_decel=brake_decel,
-                              points=(Point(theta_rad=self._state.theta_rad, theta_dot_rad_s=zeros),))
-        else:
-            command = Command(cmd_step=cmd_step, t_s=t_s, brake_decel=brake_decel,
-                              points=tuple(Point(theta_rad=tuple(th), theta_dot_rad_s=tuple(v)) for th, v in points))
-        flags = Flag.HOLD if hold else Flag.NONE
-        self._last_command = (command, flags)
-        if self._restart_hold == _RELEASE_NEXT:
-            self._restart_hold = 0  # this command comes from a controller step that saw the new driver
-        if self._restart_hold:
-            # A restarted driver, still braking to rest on its own, gets HOLD in place of commands of
-            # controller steps that had not yet seen its first state (planned for the old driver).
-            flags = Flag.HOLD
+        command, flags = self._outgoing(cmd_step, t_s, points, brake_decel, hold)
         self._send(self._current, Kind.COMMAND, command, flags=flags)  # while resuming: the old session's
         if self.reconnecting:
             self._resume_round()
@@ -244,6 +221,20 @@ class HilLink(LinkTransport):
                               f"{self.config.watchdog_timeout_s:g} s){taken}")
         self.status = LinkStatus.STALE
         return self.sample()
+
+    def _outgoing(self, cmd_step: int, t_s: float, points, brake_decel: float, hold: bool) -> tuple[Command, Flag]:
+        """This step's COMMAND and flags (exchange's arguments). A restarted driver, still braking
+        to rest on its own, gets HOLD in place of the commands of controller steps that had not
+        yet seen its first state (they were planned for the old driver)."""
+        if hold:
+            zeros = (0.0,) * len(self._state.theta_rad)
+            points = ((self._state.theta_rad, zeros),)
+        command = Command(cmd_step=cmd_step, t_s=t_s, brake_decel=brake_decel,
+                          points=tuple(Point(theta_rad=tuple(th), theta_dot_rad_s=tuple(v)) for th, v in points))
+        self._last_command = (command, Flag.HOLD if hold else Flag.NONE)
+        if self._restart_hold == _RELEASE_NEXT:
+            self._restart_hold = 0  # this command comes from a controller step that saw the new driver
+        return command, Flag.HOLD if hold or self._restart_hold else Flag.NONE
 
     def sample(self) -> LinkSample:
         """The current sample (newest good state, status, counters) without any I/O."""

@@ -60,6 +60,18 @@ class RefuseReason(enum.IntEnum):
     FAULT = 3    # the robot is in a fault
 
 
+#: The driver ticks (WELCOME tick_ns) a v3 session accepts: 1 ms to 10 ms.
+TICK_NS_RANGE = (1_000_000, 10_000_000)
+_REFUSALS = {int(RefuseReason.STEP_S): "step_s: the driver serves only a 0.01 s plan step",
+             int(RefuseReason.BUSY): "busy: the driver cannot serve now",
+             int(RefuseReason.FAULT): "fault: the robot is in a fault"}
+
+
+def refusal_text(reason: int) -> str:
+    """What a v3 WELCOME's ``refuse_reason`` means, for a message."""
+    return f"reason {reason} ({_REFUSALS.get(reason, 'not a reason this adapter knows')})"
+
+
 @dataclass(frozen=True, kw_only=True)
 class Header:
     """The common header. ``stamp_ns``: the sender's monotonic clock when it sent, ns."""

@@ -32,7 +32,8 @@ from cosim.hil import keys
 # The message records are the protocol's API too: re-exported here, where link, emulator and drivers look.
 from cosim.hil.messages import (BOOT_ID_BYTES, HELLO_KEYED, KIND_OF, KINDS_OF_VERSION, VERSION,  # noqa: F401
                                 VERSION_1, VERSION_3, VERSIONS, Bye, Command, Flag, Header, Hello, Kind, Message,
-                                Payload, Point, RefuseReason, Restart, State, Welcome)
+                                Payload, Point, RefuseReason, Restart, State, TICK_NS_RANGE, Welcome,
+                                refusal_text)
 # The layout (header, payload formats, sizes) is the protocol's API too.
 from cosim.hil.wire_layout import (FIXED_BYTES, FORMATS, HEADER, MAGIC, MAX_SIZE, MIN_SIZE, N_JOINTS,  # noqa: F401
                                    N_MOTORS, N_TIP, N_TORQUES, PAYLOAD_FORMATS, PAYLOAD_FORMATS_V3, POINT, SIZES,
