@@ -10,11 +10,13 @@ STATEs of the samples it returns.
   a tick that crosses a boundary is split at it (and at the segment's midpoint).
 - A sample (:class:`Sample`) per plan step, at the first tick ending at or after each boundary,
   after that tick's motion, echoing the decision of the segment just ended.
-- Ticks the process missed (it ran late) are skipped, not run in a burst: the servo holds its last
-  setpoint through them (the plant is stepped with it, for at most one plan step's worth of ticks:
-  further behind, the plant's time falls behind the wall clock rather than the process falling
-  further behind with a burst of plant steps), the boundaries that passed are decided at once,
-  and the clamp bounds the reference's acceleration.
+- Ticks the process ran late for are run at once, in order, up to one plan step's worth (the
+  robot is simulated: its lateness is the host's, not the robot's); further behind, the rest are
+  skipped as a real driver skips them: the servo holds its last setpoint through them (the plant
+  is stepped with it, for at most one plan step's worth of ticks: further behind, the plant's time
+  falls behind the wall clock rather than the process falling further behind with a burst of plant
+  steps), the boundaries that passed are decided at once, and the clamp bounds the reference's
+  acceleration.
 """
 
 from __future__ import annotations
@@ -134,16 +136,33 @@ class RobotMotion:
                                                      PLAN_STEP_S)
 
     def tick_if_due(self, now_ns: int) -> tuple[int, Sample | None] | None:
-        """Run the tick due at ``now_ns`` (skipping, and counting, any the process missed): its end
-        (ns) and its sample, if it reached a boundary; None when no tick was due (or the plant failed)."""
+        """Run the ticks due by ``now_ns``: their end (ns) and the newest sample, if one reached a
+        boundary; None when no tick was due (or the plant failed).
+
+        Ticks this process was late for, up to one plan step's worth, are run now, in order (counted
+        ``late_ticks``): the robot here is simulated, and its drive and plant run on while the process
+        that computes them is late, so its lateness must not reach the motion (holding the setpoint
+        for a late tick made the servo stop and catch up: a measured 114 rad/s2 against a bound of
+        100 in a clean soak). Further behind, the rest are skipped (``missed_ticks``) as a real
+        driver skips them."""
         if self.drive is None or now_ns < self.next_tick_end_ns:
             return None
         due = (now_ns - self.next_tick_end_ns) // self.tick_ns + 1
-        if due > 1 and not self._skip_ticks(due - 1):
+        catch_up = max(1, PLAN_STEP_NS // self.tick_ns)
+        if due > catch_up and not self._skip_ticks(due - catch_up):
             return None
-        end = self.next_tick_end_ns
-        self.next_tick_end_ns += self.tick_ns
-        return self._tick(end - self.tick_ns, end)
+        if min(due, catch_up) > 1:
+            self.counters["late_ticks"] += min(due, catch_up) - 1
+        newest = None
+        for _ in range(min(due, catch_up)):
+            end = self.next_tick_end_ns
+            self.next_tick_end_ns += self.tick_ns
+            done = self._tick(end - self.tick_ns, end)
+            if done is None:
+                return None
+            if newest is None or done[1] is not None:
+                newest = done
+        return newest
 
     def _skip_ticks(self, n: int) -> bool:
         """``n`` ticks the driver missed: not run; the robot's servo holds its last setpoint meanwhile."""

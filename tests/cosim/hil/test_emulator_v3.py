@@ -359,7 +359,27 @@ def test_an_inconsistent_plan_is_clamped_to_its_brake_decel_and_counted():
         rig.close()
 
 
-def test_missed_ticks_are_skipped_not_run_in_a_burst_and_the_plan_clock_follows_the_wall_clock():
+def test_ticks_the_emulator_was_late_for_are_run_in_order_and_its_motion_is_the_on_time_one():
+    """The emulated robot's drive runs on while the emulator's process is late (a host's lateness,
+    not the robot's): up to one plan step's worth of late ticks are run at once, with the same
+    setpoints an on-time process gives (holding the setpoint made the servo stop and catch up)."""
+    late, on_time = Rig(tick_ms=2.0), Rig(tick_ms=2.0)
+    try:
+        a, b = Client(), Client()
+        t0 = late.open(a, lambda: a.command(0, _plan_for(0, 17)))
+        t1 = on_time.open(b, lambda: b.command(0, _plan_for(0, 17)))
+        late.run_to(t0 + 6 * MS, step_ms=2.0)
+        late.to(t0 + 15 * MS)                     # away 9 ms: the ticks ending 8, 10, 12 and 14 are due
+        on_time.run_to(t1 + 15 * MS, step_ms=2.0)
+        assert late.emu.counters["late_ticks"] == 3 and late.emu.counters["missed_ticks"] == 0
+        assert late.plant.sent == on_time.plant.sent
+        assert [s.tick for s in _states(a.receive())] == [s.tick for s in _states(b.receive())]
+    finally:
+        late.close()
+        on_time.close()
+
+
+def test_ticks_missed_beyond_a_plan_step_are_skipped_and_the_plan_clock_follows_the_wall_clock():
     rig = Rig(tick_ms=2.0)
     try:
         a = Client()
@@ -368,15 +388,15 @@ def test_missed_ticks_are_skipped_not_run_in_a_burst_and_the_plan_clock_follows_
         before = len(rig.plant.sent)
         rig.to(t0 + 37 * MS)                    # the process was away 31 ms: ticks ending 8 .. 36 are due
         states = _states(a.receive())
-        assert rig.emu.counters["missed_ticks"] == 14 and rig.emu.counters["ticks"] == before + 1
-        # the robot's servo held its last setpoint through the missed ticks, for one plan step's worth
-        # (5 ticks of 2 ms; further behind, the plant's time falls behind instead of a longer burst)
-        held = rig.plant.sent[before:-1]
-        assert len(held) == 5 and all(cmd == rig.plant.sent[before - 1][0] and v == (0.0,) * 5 for cmd, v in held)
-        assert rig.emu.counters["tick_overruns"] == 1
-        # plan steps 1..3 passed at once: one STATE, the last one's (boundary 3, sampled at 36 ms)
-        assert [(s.tick, s.sample_lag_ns, s.missed_ticks) for s in states] == [(0, 0, 0), (3, 6 * MS, 14)]
-        assert (states[-1].applied_step, states[-1].applied_point) == (0, 2)
+        # the last plan step's worth (5 ticks of 2 ms, ending 28 .. 36) is run; the 10 before it skipped
+        assert rig.emu.counters["missed_ticks"] == 10 and rig.emu.counters["late_ticks"] == 4
+        assert rig.emu.counters["ticks"] == before + 5 and rig.emu.counters["tick_overruns"] == 1
+        # through the skipped ticks the robot's servo held its last setpoint, for one plan step's
+        # worth (5 ticks; further behind, the plant's time falls behind instead of a longer burst)
+        held = rig.plant.sent[before:before + 5]
+        assert all(cmd == rig.plant.sent[before - 1][0] and v == (0.0,) * 5 for cmd, v in held)
+        # plan steps 1..3 passed: one STATE for them, boundary 3's (the tick ending at 30 ms)
+        assert [(s.tick, s.sample_lag_ns, s.missed_ticks) for s in states] == [(0, 0, 0), (3, 0, 10)]
         assert states[-1].missed_commands == 3  # boundaries 1, 2, 3 began with no new plan
         # afterwards the reference moves on with a bounded acceleration toward the plan
         prev = rig.plant.sent[-1][1]
