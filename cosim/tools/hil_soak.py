@@ -12,13 +12,12 @@ the pythonfmu exit-time crash and the master's real-time priority stay in the ch
    plant.key_file=K`` (+ the scenario's options, e.g. ``--inject-stall 0.15,3`` for ``stall``);
    ``--quick``: ``--stop-time 10``;
 4. the emulator is stopped with SIGTERM (it writes its summary at exit), the row is built from
-   the files (:func:`cosim.tools.soak_report.build_row`) and soak.json / soak.md are rewritten.
+   the files (:func:`cosim.tools.soak_rows.build_row`) and soak.json / soak.md are rewritten.
 
-Scenarios (:data:`SCENARIOS`): single faults (``clean`` … ``forgery``), faults that come
-together (``delay_stall``, ``loss_delay_stall``, ``jitter_stall``, ``reorder_dup``), a simulated
-driver-process restart (``restart``) and the robot tick rates real drivers use (``tick_1ms`` …
-``tick_8ms``). Every one but ``severe`` and ``forgery`` is judged as a fault the link must
-tolerate (:func:`cosim.tools.soak_report.checks_for`).
+This module only puts the parts together: the scenarios (each one's faults and options) are
+:data:`cosim.tools.soak_scenarios.SCENARIOS`, the children :mod:`cosim.tools.soak_processes`,
+the rows :mod:`cosim.tools.soak_rows`, their targets :mod:`cosim.tools.soak_verdicts` and the
+files written :mod:`cosim.tools.soak_report`.
 
 The plant-FMU run of the same window (``systems/test2.toml``) runs once, first, and is reused
 by later soaks while its run.json matches the window and the overrides and is newer than the FMUs
@@ -35,14 +34,9 @@ no file of an earlier soak can stand in for a missing one.
 from __future__ import annotations
 
 import json
-import os
-import re
-import secrets
 import shutil
-import signal
 import subprocess
 import sys
-import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -51,112 +45,22 @@ from typing import Any, Callable, Mapping, Sequence
 from cosim.core.errors import ConfigError
 from cosim.core.paths import DEFAULT_FMU_DIR, REPO_ROOT
 from cosim.tools.soak_forgery import Attacker, BusyLoad
-from cosim.tools.soak_report import (SOAK_MD, SOAK_PNG, Check, build_row, checks_for, failed_row, markdown, plot,
-                               read_json, verdict, write_json)
+from cosim.tools.soak_processes import LISTENING, EmulatorProcess, make_key, run_master
+from cosim.tools.soak_report import SOAK_MD, SOAK_PNG, markdown, plot, write_json
+from cosim.tools.soak_rows import build_row, failed_row, read_json
+from cosim.tools.soak_scenarios import SCENARIOS, Scenario, parse_scenarios
+from cosim.tools.soak_verdicts import Check, checks_for, verdict
+
+__all__ = ["SYSTEM_HIL", "SYSTEM_PLANT", "QUICK_STOP_S", "FULL_STOP_S", "SEED", "SoakConfig", "SoakResult",
+           "plant_reference", "run_scenario", "run_soak", "write_json_doc",
+           # re-exported: the scenarios and the children
+           "SCENARIOS", "Scenario", "parse_scenarios", "LISTENING", "make_key"]
 
 SYSTEM_HIL = REPO_ROOT / "systems" / "test2_hil.toml"
 SYSTEM_PLANT = REPO_ROOT / "systems" / "test2.toml"
 QUICK_STOP_S = 10.0
 FULL_STOP_S = 120.0  # test2's stop_time_s: the run ends at xi >= 1 (about 30 s) well before
 SEED = 11
-LISTENING = re.compile(r"listening on (\S+):(\d+)")
-
-
-@dataclass(frozen=True, kw_only=True)
-class Scenario:
-    """One soak scenario: what is added to the emulator's and the master's command lines.
-
-    ``quick_emulator_args``: the emulator's options in a ``--quick`` soak instead of
-    ``emulator_args`` (None: the same), for a fault that would otherwise fall outside the 10 s window.
-    """
-
-    name: str
-    description: str
-    emulator_args: tuple[str, ...] = ()
-    master_args: tuple[str, ...] = ()
-    busy_processes: int = 0
-    forgery: bool = False
-    quick_emulator_args: tuple[str, ...] | None = None
-
-    def emulator_argv(self, quick: bool) -> tuple[str, ...]:
-        """The emulator's options of this scenario in a quick or a full soak."""
-        return self.quick_emulator_args if quick and self.quick_emulator_args is not None else self.emulator_args
-
-    @property
-    def tick_ms(self) -> float | None:
-        """The driver tick this scenario asks the emulator for (``--tick-ms``), ms; None: its default."""
-        args = self.emulator_args
-        return float(args[args.index("--tick-ms") + 1]) if "--tick-ms" in args else None
-
-    def restarts_before(self, stop_s: float, *, quick: bool) -> int:
-        """How many simulated driver restarts (``--restart-at S``) fall before ``stop_s``."""
-        args = self.emulator_argv(quick)
-        return sum(1 for flag, value in zip(args, args[1:]) if flag == "--restart-at" and float(value) < stop_s)
-
-
-#: The master's stall of the combined scenarios: 50 ms every 5 s (``--inject-stall DURATION_S,PERIOD_S``).
-_STALLS = ("--inject-stall", "0.05,5")
-#: Driver restarts and ticks other than 10 ms exist only in protocol 3: the emulator refuses them
-#: with ``--protocol 2``, which an ``--emulator-cmd`` may give (the last one counts).
-_V3 = ("--protocol", "3")
-
-
-def _tick(ms: int) -> Scenario:
-    return Scenario(name=f"tick_{ms}ms", description=f"the driver ticks every {ms} ms",
-                    emulator_args=(*_V3, "--tick-ms", str(ms)))
-
-
-SCENARIOS: Mapping[str, Scenario] = {s.name: s for s in (
-    Scenario(name="clean", description="no faults"),
-    Scenario(name="loss10", description="10 % datagram loss each way", emulator_args=("--loss", "0.1")),
-    Scenario(name="burst", description="10 % loss in bursts of 3-5",
-             emulator_args=("--burst-loss", "0.1", "--burst-len", "3,5")),
-    Scenario(name="delay", description="20 ms one-way delay, 5 ms jitter",
-             emulator_args=("--delay-ms", "20", "--jitter-ms", "5")),
-    Scenario(name="stall", description="the master sleeps 150 ms every 3 s",
-             master_args=("--inject-stall", "0.15,3")),
-    Scenario(name="cpu", description="two busy processes beside the run", busy_processes=2),
-    # The design said motor W; measured on test 2, W's command moves 1.9 mrad (max 0.05 rad/s)
-    # between 5 and 12 s, so a W stall there is invisible to any supervisor. R moves 26 rad at up
-    # to 3.8 rad/s: its stall is the severe fault the scenario means (tripped in 0.20 s).
-    Scenario(name="severe", description="motor R stalls at 5 s: a supervised stop",
-             emulator_args=("--stall-motor", "R", "--stall-at", "5")),
-    Scenario(name="forgery", description="a sniffer replays and forges what it sees", forgery=True),
-    # Faults that come together: a delay is harmless alone and so is a late master step; together
-    # they have made the loop oscillate, so pairs are judged as well as single faults.
-    Scenario(name="delay_stall", description="15 ms one-way delay, the master sleeps 50 ms every 5 s",
-             emulator_args=("--delay-ms", "15"), master_args=_STALLS),
-    Scenario(name="loss_delay_stall", description="10 % loss and 15 ms delay each way, 50 ms stalls every 5 s",
-             emulator_args=("--loss", "0.1", "--delay-ms", "15"), master_args=_STALLS),
-    Scenario(name="jitter_stall", description="10 ± 8 ms one-way delay, 50 ms stalls every 5 s",
-             emulator_args=("--delay-ms", "10", "--jitter-ms", "8"), master_args=_STALLS),
-    Scenario(name="reorder_dup", description="10 % reordered, 10 % duplicated, 10 ms one-way delay",
-             emulator_args=("--reorder", "0.1", "--duplicate", "0.1", "--delay-ms", "10")),
-    # A restart at 15 s lies outside --quick's 10 s window: the quick soak restarts at 5 s.
-    Scenario(name="restart", description="the driver process restarts (at 15 s; --quick: 5 s), 150 ms without a driver",
-             emulator_args=(*_V3, "--restart-at", "15", "--restart-gap-ms", "150"),
-             quick_emulator_args=(*_V3, "--restart-at", "5", "--restart-gap-ms", "150")),
-    _tick(1), _tick(2), _tick(4), _tick(8),
-)}
-
-
-def parse_scenarios(text: str | None) -> tuple[str, ...]:
-    """``"a,b"`` -> ("a", "b"), in the given order; None -> every scenario.
-
-    Raises:
-        ConfigError: an unknown or repeated name (the message lists the known ones).
-    """
-    if text is None:
-        return tuple(SCENARIOS)
-    names = tuple(n.strip() for n in text.split(",") if n.strip())
-    unknown = [n for n in names if n not in SCENARIOS]
-    if unknown or not names:
-        raise ConfigError(f"--scenarios: expected comma-separated names from {', '.join(SCENARIOS)}, "
-                          f"got {text!r}" + (f" (unknown: {', '.join(unknown)})" if unknown else ""))
-    repeated = sorted({n for n in names if names.count(n) > 1})
-    if repeated:
-        raise ConfigError(f"--scenarios: expected every scenario once, got {', '.join(repeated)} repeated")
-    return names
 
 
 def _cosim(*sub: str) -> tuple[str, ...]:
@@ -222,90 +126,6 @@ class SoakResult:
         return bool(self.rows) and all(verdict(self.checks.get(r["scenario"], [])) == "pass" for r in self.rows)
 
 
-# --- children ------------------------------------------------------------------------------------
-
-def make_key(path: Path, key_cmd: Sequence[str]) -> Path:
-    """A key file at ``path`` (kept if it exists): by ``key_cmd PATH``, else 64 hex digits written here."""
-    path = Path(path)
-    if path.is_file():
-        return path
-    done = subprocess.run([*key_cmd, str(path)], stdin=subprocess.DEVNULL, capture_output=True, text=True,
-                          timeout=60)
-    if done.returncode != 0 or not path.is_file():  # the command is missing (older tree): same format
-        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
-        with os.fdopen(fd, "w") as f:
-            f.write(secrets.token_hex(32) + "\n")
-    os.chmod(path, 0o600)
-    return path
-
-
-class _Emulator:
-    """The emulator child: started, its port read from stdout, stopped with SIGTERM."""
-
-    def __init__(self, argv: Sequence[str], log_path: Path) -> None:
-        self.log = log_path.open("w")
-        self.proc = subprocess.Popen(list(argv), stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-                                     stderr=self.log, text=True, start_new_session=True)
-        self._port: int | None = None
-        self._seen = threading.Event()
-        self._reader = threading.Thread(target=self._read, daemon=True)
-        self._reader.start()
-
-    def _read(self) -> None:
-        assert self.proc.stdout is not None
-        for line in self.proc.stdout:  # keeps draining so the pipe never fills
-            self.log.write(line)
-            self.log.flush()
-            m = LISTENING.search(line)
-            if m is not None and self._port is None:
-                self._port = int(m.group(2))
-                self._seen.set()
-        self._seen.set()
-
-    def port(self, timeout_s: float) -> int:
-        self._seen.wait(timeout_s)
-        if self._port is None:
-            code = self.proc.poll()
-            state = (f"exited with code {code} before printing 'listening on HOST:PORT'" if code is not None
-                     else f"printed no 'listening on HOST:PORT' line within {timeout_s:g} s")
-            raise RuntimeError(f"the emulator {state} (see {self.log.name})")
-        return self._port
-
-    def stop(self) -> int | None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)  # it writes its summary JSON at exit
-            try:
-                self.proc.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-        self._reader.join(timeout=5)
-        self.log.close()
-        return self.proc.returncode
-
-
-def _run_master(argv: Sequence[str], log_path: Path, timeout_s: float) -> tuple[int | None, str | None]:
-    """(exit code, orchestration error or None). Exit 0 completed, 1 failed, 3 supervised stop:
-    those are the run's own outcomes (run.json says which); anything else is an error."""
-    with log_path.open("w") as log:
-        proc = subprocess.Popen(list(argv), stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
-                                start_new_session=True)
-        try:
-            code = proc.wait(timeout=timeout_s)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
-            return None, f"the run was killed after the {timeout_s:g} s timeout"
-        except BaseException:  # Ctrl-C: its own session does not get the terminal's SIGINT
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
-            raise
-    if code in (0, 1, 3):
-        return code, None
-    tail = log_path.read_text(errors="replace").strip().splitlines()[-3:]
-    return code, f"the master exited with code {code}: {' / '.join(tail) or '(no output)'}"
-
-
 def _window_args(config: SoakConfig) -> list[str]:
     """The options every run gets: the window, and the overrides."""
     sets = [arg for text in config.overrides for arg in ("--set", text)]
@@ -331,7 +151,7 @@ def plant_reference(config: SoakConfig, say: Callable[[str], None]) -> dict[str,
     t = time.monotonic()
     argv = [*config.master_cmd, str(SYSTEM_PLANT), "--out", str(out), "--fmu-dir", str(config.fmu_dir),
             "--quiet", *_window_args(config)]
-    code, error = _run_master(argv, out / "master.log", config.timeout_s)
+    code, error = run_master(argv, out / "master.log", config.timeout_s)
     write_json_doc(out / "overrides.json", {"overrides": list(config.overrides)})
     summary = read_json(out / "summary.json")
     state = error or ("completed" if code == 0 else f"exit {code}, see {out / 'master.log'}")
@@ -356,7 +176,7 @@ def run_scenario(sc: Scenario, config: SoakConfig, *, key: Path, plant_summary: 
         emu_argv += ["--tap-port", str(attacker.tap_port)]
     error: str | None = None
     attack: dict[str, Any] | None = None
-    emulator = _Emulator(emu_argv, sdir / "emulator.log")
+    emulator = EmulatorProcess(emu_argv, sdir / "emulator.log")
     try:
         port = emulator.port(config.start_timeout_s)
         if busy is not None:
@@ -366,7 +186,7 @@ def run_scenario(sc: Scenario, config: SoakConfig, *, key: Path, plant_summary: 
         argv = [*config.master_cmd, str(SYSTEM_HIL), "--out", str(sdir / "run"), "--set", f"plant.port={port}",
                 "--set", f"plant.key_file={json.dumps(str(key))}", "--fmu-dir", str(config.fmu_dir), "--quiet",
                 *_window_args(config), *sc.master_args]
-        _, error = _run_master(argv, sdir / "master.log", config.timeout_s)
+        _, error = run_master(argv, sdir / "master.log", config.timeout_s)
     except (OSError, RuntimeError, subprocess.SubprocessError) as exc:
         error = f"{type(exc).__name__}: {exc}"
     finally:
