@@ -3,7 +3,8 @@
 Each handler takes the parsed arguments, delegates to the library and prints what it did; it
 returns the exit code (see :mod:`cosim.cli` for each command's codes) and lets the library's
 errors through, which :func:`cosim.cli.main` turns into exit codes. :data:`COMMANDS` maps every
-subcommand to its handler.
+subcommand to its handler. Here: building and checking FMUs, runs, the paper's results, the bench,
+sweeps and the SSP export; the HIL subcommands' handlers are in :mod:`cosim.cli_hil_commands`.
 """
 
 from __future__ import annotations
@@ -11,14 +12,13 @@ from __future__ import annotations
 import argparse
 import datetime
 import json
-import logging
 import sys
 from pathlib import Path
 from typing import Callable, Mapping
 
+from cosim.cli_hil_commands import HIL_COMMANDS
 from cosim.core.errors import ConfigError, RunFailed
 
-log = logging.getLogger(__name__)
 _MAX_EXIT = 255  # exit statuses wrap modulo 256: 256 problems must not read as success
 
 
@@ -73,21 +73,6 @@ def _held_out(args: argparse.Namespace) -> int:
     print("wrote " + ", ".join(str(f) for f in files.values()))
     verdict = json.loads(files["json"].read_text())["verdict"]
     return 0 if all(v["meets_target"] is not False for v in verdict.values()) else 1
-
-
-def _hil_soak(args: argparse.Namespace) -> int:
-    import shlex
-
-    from cosim.tools.hil_soak import SoakConfig, parse_scenarios, run_soak
-    from cosim.tools.soak_report import verdict_table
-
-    extra = {"emulator_cmd": tuple(shlex.split(args.emulator_cmd))} if args.emulator_cmd else {}
-    config = SoakConfig(out_dir=args.out, quick=args.quick, scenarios=parse_scenarios(args.scenarios),
-                        fmu_dir=args.fmu_dir, run_timeout_s=args.timeout_s, overrides=tuple(args.overrides), **extra)
-    result = run_soak(config, say=lambda line: print(line, file=sys.stderr, flush=True))
-    print(verdict_table(result.rows, result.checks))
-    print(f"wrote {result.json_path}, {result.md_path}" + (f", {result.png_path}" if result.png_path else ""))
-    return 0 if result.all_passed else 1
 
 
 def _export_ssp(args: argparse.Namespace) -> int:
@@ -307,120 +292,8 @@ def _bench(args: argparse.Namespace) -> int:
     return 0
 
 
-def _burst_len(text: str) -> tuple[int, int]:
-    try:
-        lo, hi = (int(v) for v in text.split(","))
-    except ValueError:
-        raise ConfigError(f"emulate: --burst-len: expected MIN,MAX (two integers), got {text!r}") from None
-    return lo, hi
-
-
-def _emulator_config(args: argparse.Namespace):
-    """The :class:`~cosim.hil.emulator.EmulatorConfig` of ``emulate``'s options (ConfigError naming a bad one)."""
-    from cosim.hil.emulator import EmulatorConfig, FaultConfig
-    from cosim.hil.errors import HilConfigError
-    from cosim.hil.keys import load_key
-    from cosim.hil.spec import DEFAULT_PORT
-
-    try:
-        faults = FaultConfig(loss=args.loss, burst_loss=args.burst_loss, burst_len=_burst_len(args.burst_len),
-                             delay_s=args.delay_ms / 1e3, jitter_s=args.jitter_ms / 1e3, reorder=args.reorder,
-                             duplicate=args.duplicate, seed=args.seed)
-        return EmulatorConfig(host=args.host, port=DEFAULT_PORT if args.port is None else args.port,
-                              hold_after_s=args.hold_after_ms / 1e3, faults=faults,
-                              psk=load_key(args.key_file) if args.key_file is not None else None,
-                              stall_motor=args.stall_motor, stall_at_s=args.stall_at_s, tap_port=args.tap_port,
-                              protocol=args.protocol, tick_ms=args.tick_ms, brake_decel_rad_s2=args.brake_decel,
-                              restart_at_s=tuple(args.restart_at), restart_gap_ms=args.restart_gap_ms)
-    except HilConfigError as exc:
-        raise ConfigError(f"emulate: {exc}") from exc
-
-
-def _emulate(args: argparse.Namespace) -> int:
-    """Serve until SIGINT/SIGTERM; the bound address goes to stdout first, the counters last."""
-    import signal
-    import threading
-
-    from cosim.hil.emulated_plant import plant_for_tick
-    from cosim.hil.emulator import RobotEmulator
-    from cosim.hil.errors import HilConfigError, HilError
-
-    config = _emulator_config(args)
-    stop = threading.Event()
-    previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
-    plant = None
-    emulator = None
-
-    def write_summary() -> None:
-        if args.summary_json is not None and emulator is not None:
-            try:
-                emulator.write_summary(args.summary_json)
-            except OSError as exc:
-                log.error("cannot write %s: %s", args.summary_json, exc)
-
-    try:
-        plant = plant_for_tick(args.fmu, config.tick_ms)
-        emulator = RobotEmulator(config, plant)
-        with emulator:
-            host, port = emulator.address
-            print(f"emulator listening on {host}:{port}", flush=True)
-            write_summary()
-            emulator.serve(stop.is_set, periodic=write_summary)
-            print(f"emulator stopped: {emulator.summary()}", flush=True)
-    except HilConfigError as exc:
-        raise ConfigError(f"emulate: {exc}") from exc
-    except HilError as exc:
-        print(f"emulate: {exc}", file=sys.stderr)
-        return 1
-    finally:
-        write_summary()  # at exit too: SIGTERM/SIGINT end serve() through the stop event
-        if plant is not None:
-            plant.close()
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
-    return 0
-
-
-def _hil_key(args: argparse.Namespace) -> int:
-    from cosim.hil.errors import KeyFileError
-    from cosim.hil.keys import git_work_tree, write_key_file
-
-    try:
-        path = write_key_file(args.file, allow_work_tree=args.force)
-    except KeyFileError as exc:
-        raise ConfigError(f"hil-key: {exc}") from exc
-    root = git_work_tree(path)
-    inside = f"; it is inside the git work tree {root} (--force): keep it out of every commit" if root else ""
-    print(f"wrote a new 32-byte HIL key to {path} (mode 0600); give the same file to the adapter "
-          f"(plant.key_file) and to the robot driver (--key-file){inside}")
-    return 0
-
-
-def _hil_check(args: argparse.Namespace) -> int:
-    """Run the conformance checks, one line each as it ends; exit 0 only if all passed."""
-    from cosim.hil.conformance import CheckerConfig, check_driver
-    from cosim.hil.errors import HilConfigError
-    from cosim.hil.keys import load_key
-
-    try:
-        config = CheckerConfig(host=args.host, port=args.port, timeout_s=args.timeout_s,
-                               psk=load_key(args.key_file) if args.key_file is not None else None,
-                               restart_check=args.restart_check)
-        results = check_driver(config, report=lambda r: print(r.line(), flush=True),
-                               restart_prompt=lambda text: print(text, file=sys.stderr, flush=True))
-    except HilConfigError as exc:
-        raise ConfigError(f"hil-check: {exc}") from exc
-    failed = [r.name for r in results if not r.passed]
-    print(f"hil-check: {len(results) - len(failed)} of {len(results)} checks passed"
-          + (f"; failed: {', '.join(failed)}" if failed else ""), flush=True)
-    if args.json is not None:
-        args.json.write_text(json.dumps([r.as_dict() for r in results], indent=2) + "\n")
-    return 0 if not failed else 1
-
-
 #: Every subcommand's handler, by the subcommand's name.
 COMMANDS: Mapping[str, Callable[[argparse.Namespace], int]] = {
     "build": _build, "variables": _variables, "check": _check, "run": _run, "table2": _table2, "demo": _demo,
-    "collect": _collect, "train": _train,
-    "bench": _bench, "emulate": _emulate, "hil-key": _hil_key, "hil-check": _hil_check, "sweep": _sweep,
-    "held-out": _held_out, "export-ssp": _export_ssp, "hil-soak": _hil_soak}
+    "collect": _collect, "train": _train, "bench": _bench, "sweep": _sweep, "held-out": _held_out,
+    "export-ssp": _export_ssp, **HIL_COMMANDS}

@@ -150,7 +150,8 @@ def test_imports_resolve_absolute_and_relative_names(tmp_path, source):
 
 
 #: What each part of ``cosim`` may import of the others: core <- packaging <- paper <- tools,
-#: the HIL package alone, the command line on top (its parser in ``cli``, its handlers in ``cli_commands``).
+#: the HIL package alone, the command line on top (its parser in ``cli``, its handlers in ``cli_commands``,
+#: those of the HIL subcommands in ``cli_hil_commands``).
 COSIM_LAYERS = {
     "cosim.core": set(),
     "cosim.packaging": {"cosim.core"},
@@ -158,7 +159,9 @@ COSIM_LAYERS = {
     "cosim.tools": {"cosim.core", "cosim.packaging", "cosim.paper"},
     "cosim.hil": set(),
     "cosim.cli": {"cosim.core", "cosim.packaging", "cosim.paper", "cosim.tools", "cosim.hil", "cosim.cli_commands"},
-    "cosim.cli_commands": {"cosim.core", "cosim.packaging", "cosim.paper", "cosim.tools", "cosim.hil"},
+    "cosim.cli_commands": {"cosim.core", "cosim.packaging", "cosim.paper", "cosim.tools", "cosim.hil",
+                           "cosim.cli_hil_commands"},
+    "cosim.cli_hil_commands": {"cosim.core", "cosim.tools", "cosim.hil"},
     "cosim.__main__": {"cosim.cli"},
 }
 
