@@ -24,7 +24,7 @@ from plant_models import params as P
 from plant_models.paths import reach
 from plant_models.paths.base import TipPath
 from plant_models.paths.errors import PathReachError
-from plant_models.paths.spec import SHAPE_FIELDS
+from plant_models.paths.spec import SHAPE_FIELDS, shape_parameters
 
 #: Points of the inverse-kinematics posture table along the path (xi in [0, 1]).
 POSTURE_TABLE_POINTS = 161
@@ -78,11 +78,11 @@ def configured_posture_table(config: MpcConfig) -> np.ndarray:
         return posture_table(config.path)
     except PathReachError as exc:
         spec = config.path_spec()
-        fields = SHAPE_FIELDS[spec.path_shape]
+        lead = ", ".join(p.name for p in shape_parameters(spec.path_shape, 2))
         raise MpcConfigError(
-            f"{', '.join(fields[:2])}: expected a path inside the workspace (every point reachable within the "
-            f"motor bounds), got {spec.defining()}: {exc}",
-            field=fields[0]) from exc
+            f"{lead}: expected a path inside the workspace (every point reachable within the motor bounds), got "
+            f"{spec.defining()}: {exc}",
+            field=SHAPE_FIELDS[spec.path_shape][0]) from exc
 
 
 def compiled_networks(model: Any, n: int) -> CompiledTorqueNetworks | None:

@@ -8,6 +8,7 @@ include directory of the compiler.
 from __future__ import annotations
 
 from plant_models import params as P
+from plant_models import posture_search
 
 HEADER_NAME = "nm_kinematics_constants.h"
 
@@ -24,7 +25,11 @@ def constants() -> dict[str, float]:
         "NM_KIN_ELBOW_LINK_M": P.ELBOW_LINK_M,
         "NM_KIN_WRIST_LINK_M": P.WRIST_LINK_M,
         "NM_KIN_JAW_LENGTH_M": P.JAW_LENGTH_M,
+        "NM_TOOL_LENGTH_M": posture_search.TOOL_LENGTH_M,
     }
+    for s, row in enumerate(posture_search.SEED_BENDS):
+        for m, value in enumerate(row):
+            values[f"NM_KIN_SEED_{s}_{m}"] = value
     for i, value in enumerate(P.THETA_MAX_RAD):
         values[f"NM_KIN_THETA_MAX_{i}"] = value
     return {name: float(value) for name, value in values.items()}

@@ -103,58 +103,63 @@ int nm_config_path_build(const nm_path_spec *s, nm_path *path, nm_text *t) {
   return 1;
 }
 
-/* PathSpec.defining: "name = repr(value), ..." of the shape's fields (vectors are tuples). */
+/* PathSpec.defining: "parameter = repr(value), ..." of the FMU parameters of the shape's fields. */
 static void defining(nm_text *t, const nm_path_spec *s) {
   if (strcmp(s->shape, "polyline") == 0 || strcmp(s->shape, "waypoints") == 0) {
     nm_text_put(t, "path_file = ");
     nm_text_str(t, s->file);
     if (s->shape[0] == 'p') {
-      nm_text_put(t, ", path_corner_radius_m = ");
+      nm_text_put(t, ", corner_radius = ");
       nm_text_float(t, s->corner_radius);
     }
     return;
   }
   if (strcmp(s->shape, "circle") == 0) {
-    nm_text_put(t, "path_radius_m = ");
+    nm_text_put(t, "path_radius = ");
     nm_text_float(t, s->radius);
-    nm_text_put(t, ", path_z_m = ");
+    nm_text_put(t, ", path_z = ");
     nm_text_float(t, s->z);
   } else {
-    nm_text_put(t, "path_ellipse_centre_m = ");
-    nm_text_floats(t, s->centre, 3, "(", ")");
-    nm_text_put(t, ", path_ellipse_axes_m = ");
-    nm_text_floats(t, s->axes, 2, "(", ")");
-    nm_text_put(t, ", path_ellipse_heading_rad = ");
-    nm_text_float(t, s->heading);
-    nm_text_put(t, ", path_ellipse_tilt_rad = ");
-    nm_text_float(t, s->tilt);
+    static const char *const names[8] = {"ellipse_x", "ellipse_y", "ellipse_z", "ellipse_a", "ellipse_b",
+                                         "ellipse_heading", "ellipse_tilt", NULL};
+    const double values[7] = {s->centre[0], s->centre[1], s->centre[2], s->axes[0], s->axes[1], s->heading,
+                              s->tilt};
+    for (int i = 0; names[i]; ++i) {
+      nm_text_printf(t, "%s%s = ", i ? ", " : "", names[i]);
+      nm_text_float(t, values[i]);
+    }
   }
-  nm_text_put(t, ", path_alpha_f_rad = ");
+  nm_text_put(t, ", alpha_f = ");
   nm_text_float(t, s->alpha_f);
 }
 
 /* configured_posture_table over reach.posture_table; the failing point's message is
- * reach._reached's: xi from np.linspace(0, 1, points) (i * step, the last exactly 1), the point
- * as np.round(target, 9) (rint(x * 1e9) / 1e9, numpy's order) and the residual to 3 digits. */
+ * reach.reach_failure's: xi from np.linspace(0, 1, points) (i * step, the last exactly 1), the
+ * point as np.round(target, 9) (rint(x * 1e9) / 1e9, numpy's order), then either the point's
+ * distance from the tool's base (shown out of reach) or the starts and the closest distance. */
 int nm_config_posture(const nm_path_spec *s, const nm_path *path, int points, double *table, nm_text *t) {
-  double residual = 0.0;
-  int bad = nm_posture_table(path, points, table, &residual);
+  nm_reach why = {0, 0.0, 0, 0.0, 0.0};
+  int bad = nm_posture_table(path, points, table, &why);
   if (bad < 0) return 1;
   double step = 1.0 / (double)(points - 1);
   double xi = bad == points - 1 ? 1.0 : (double)bad * step + 0.0;
   double p[3], rounded[3];
   nm_path_point(path, xi, p);
   for (int j = 0; j < 3; ++j) rounded[j] = rint(p[j] * 1e9) / 1e9;
-  const char *fields = strcmp(s->shape, "circle") == 0    ? "path_radius_m, path_z_m"
-                       : strcmp(s->shape, "ellipse") == 0   ? "path_ellipse_centre_m, path_ellipse_axes_m"
-                       : strcmp(s->shape, "polyline") == 0  ? "path_file, path_corner_radius_m"
-                                                            : "path_file";   /* SHAPE_FIELDS[shape][:2] */
-  nm_text_put(t, fields);
+  const char *lead = strcmp(s->shape, "circle") == 0    ? "path_radius, path_z"
+                     : strcmp(s->shape, "ellipse") == 0 ? "ellipse_x, ellipse_y, ellipse_z, ellipse_a, ellipse_b"
+                     : strcmp(s->shape, "polyline") == 0 ? "path_file, corner_radius"
+                                                         : "path_file";   /* shape_parameters(shape, 2) */
+  nm_text_put(t, lead);
   nm_text_put(t, ": expected a path inside the workspace (every point reachable within the motor bounds), got ");
   defining(t, s);
   nm_text_printf(t, ": P_d(xi = %.6g) = ", xi);
   nm_text_floats(t, rounded, 3, "[", "]");
-  nm_text_printf(t, " m is out of reach within the motor bounds (the inverse kinematics ends %.3g m from it)",
-                 residual);
+  if (why.beyond_tool)
+    nm_text_printf(t, " m is out of reach: it is %.4g m from the tool's base, farther than the tool is long (%.4g m)",
+                   why.distance_m, why.tool_length_m);
+  else
+    nm_text_printf(t, " m: no posture found within the motor bounds after %d starts; the closest came within %.3g m",
+                   why.starts, why.closest_m);
   return 0;
 }

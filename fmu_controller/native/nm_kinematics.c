@@ -21,6 +21,11 @@
 #define IK_TOL_M 1e-9
 #define IK_MAX_ITER 300
 #define IK_BOUND_FRACTION 0.95
+/* posture_search: the continuation's steps and the number of SEED_BENDS rows (the header holds
+ * the rows; a test holds the count of starts to Python's). */
+#define NM_CONTINUATION_STEPS 8
+#define NM_SEED_COUNT 8
+#define NM_PI 3.141592653589793
 /* np.linalg.pinv's default rcond: singular values below rcond * the largest are dropped. */
 #define PINV_RCOND 1e-15
 
@@ -297,11 +302,92 @@ int nm_inverse_kinematics_counted(const double target[3], const double *guess_in
   return 0;
 }
 
-/* reach.posture_table: inverse kinematics of P_d(xi) on np.linspace(0, 1, points), each point's
- * guess the previous point's answer (none for the first). Returns -1 when every point is reached,
- * else the index of the first point out of reach (rows before it are filled). */
-int nm_posture_table(const nm_path *path, int points, double *table, double *residual_m) {
-  double target[3], residual = 0.0, step, xi;
+/* ---- posture_search.reach_posture: the starts in its order ---------------------------------- */
+
+/* posture_search.turned_roll: theta_r + G (phi + 2 pi k), k nearest reference_r, inside 95 % of the bound. */
+static double turned_roll(double theta_r, double phi, double reference_r) {
+  double g = NM_KIN_ROLL_REDUCTION, two_pi = 2.0 * NM_PI;
+  double k = floor((reference_r - theta_r - g * phi) / (g * two_pi) + 0.5);
+  double roll = theta_r + g * (phi + two_pi * k), bound = 0.95 * theta_max[0];
+  if (roll > bound) roll = roll - g * two_pi;
+  else if (roll < -bound) roll = roll + g * two_pi;
+  return roll;
+}
+
+/* posture_search._continued: the previous posture carried to the target in NM_CONTINUATION_STEPS
+ * straight steps; 0 and the bound on how far from the target the failing step ended. */
+static int continued(const double target[3], const double previous[NM], double theta_out[NM], double *closest) {
+  double start[3], point[3], guess[NM], residual = 0.0, rest[3];
+  int j, i, m;
+  nm_tip_position(previous, start);
+  for (m = 0; m < NM; ++m) guess[m] = previous[m];
+  for (j = 1; j <= NM_CONTINUATION_STEPS; ++j) {
+    for (i = 0; i < 3; ++i) point[i] = start[i] + (target[i] - start[i]) * ((double)j / (double)NM_CONTINUATION_STEPS);
+    if (!nm_inverse_kinematics(point, guess, theta_out, &residual)) {
+      for (i = 0; i < 3; ++i) rest[i] = target[i] - point[i];
+      *closest = residual + norm3(rest);
+      return 0;
+    }
+    for (m = 0; m < NM; ++m) guess[m] = theta_out[m];
+  }
+  return 1;
+}
+
+/* posture_search.SEED_BENDS: (e1, e2, W, j1) as fractions of their bounds, roll 0. */
+#define SEED_ROW(s) {NM_KIN_SEED_##s##_0, NM_KIN_SEED_##s##_1, NM_KIN_SEED_##s##_2, NM_KIN_SEED_##s##_3}
+static const double seed_bends[NM_SEED_COUNT][NM - 1] = {SEED_ROW(0), SEED_ROW(1), SEED_ROW(2), SEED_ROW(3),
+                                                         SEED_ROW(4), SEED_ROW(5), SEED_ROW(6), SEED_ROW(7)};
+
+int nm_reach_posture(const double target[3], const double *previous, double theta_out[NM], nm_reach *out) {
+  double residual = 0.0, closest, radial[3], seed[NM], found[NM], turned[NM], phi, reference_r;
+  int s, m;
+  out->starts = 1;
+  out->beyond_tool = 0;
+  out->closest_m = 0.0;
+  out->tool_length_m = NM_TOOL_LENGTH_M;
+  out->distance_m = sqrt(target[0] * target[0] + target[1] * target[1] + target[2] * target[2]);
+  if (nm_inverse_kinematics(target, previous, theta_out, &residual)) return 1;
+  closest = residual;
+  out->closest_m = closest;
+  if (!(isfinite(target[0]) && isfinite(target[1]) && isfinite(target[2]))) return 0;
+  if (hypot(hypot(target[0], target[1]), target[2]) > NM_TOOL_LENGTH_M) {
+    out->beyond_tool = 1;
+    return 0;
+  }
+  if (previous) {
+    out->starts += 1;
+    if (continued(target, previous, theta_out, &residual)) { out->closest_m = 0.0; return 1; }
+    if (residual < closest) closest = residual;
+  }
+  phi = atan2(target[1], target[0]);
+  radial[0] = hypot(target[0], target[1]);
+  radial[1] = 0.0;
+  radial[2] = target[2];
+  reference_r = previous ? previous[0] : 0.0;
+  for (s = 0; s < NM_SEED_COUNT; ++s) {
+    seed[0] = 0.0;
+    for (m = 1; m < NM; ++m) seed[m] = seed_bends[s][m - 1] * theta_max[m];
+    out->starts += 1;
+    if (!nm_inverse_kinematics(radial, seed, found, &residual)) {
+      if (residual < closest) closest = residual;
+      continue;
+    }
+    for (m = 0; m < NM; ++m) turned[m] = found[m];
+    turned[0] = turned_roll(found[0], phi, reference_r);
+    if (nm_inverse_kinematics(target, turned, theta_out, &residual)) { out->closest_m = 0.0; return 1; }
+    if (residual < closest) closest = residual;
+  }
+  out->closest_m = closest;
+  return 0;
+}
+
+/* reach.posture_table: nm_reach_posture of P_d(xi) on np.linspace(0, 1, points), each point's
+ * previous posture the previous point's answer (none for the first). Returns -1 when every point
+ * is reached, else the index of the first point no start reached (rows before it are filled,
+ * *failure says why). */
+int nm_posture_table(const nm_path *path, int points, double *table, nm_reach *failure) {
+  double target[3], step, xi;
+  nm_reach r;
   int i, div = points - 1;
   /* np.linspace: i * (delta / div) + start, the last point set to stop; one point is start. */
   step = div > 0 ? 1.0 / (double)div : 0.0;
@@ -309,8 +395,8 @@ int nm_posture_table(const nm_path *path, int points, double *table, double *res
     xi = div > 0 ? (double)i * step + 0.0 : 0.0;
     if (div > 0 && i == points - 1) xi = 1.0;
     nm_path_point(path, xi, target);
-    if (!nm_inverse_kinematics(target, i > 0 ? table + (i - 1) * NM : NULL, table + i * NM, &residual)) {
-      if (residual_m) *residual_m = residual;
+    if (!nm_reach_posture(target, i > 0 ? table + (i - 1) * NM : NULL, table + i * NM, &r)) {
+      if (failure) *failure = r;
       return i;
     }
   }

@@ -101,9 +101,20 @@ void nm_tip_position(const double theta[NM], double p[3]);
 void nm_tip_jacobian(const double theta[NM], double jac[3 * NM]);
 /* inverse_kinematics(target, guess (NULL: none)); 0 and residual_m set if not reached. */
 int nm_inverse_kinematics(const double target[3], const double *guess, double theta_out[NM], double *residual_m);
+/* Why posture_search.reach_posture found no posture: the starts tried, how close the closest came
+ * (m), and whether the target is farther from the tool's base than the tool is long (that
+ * distance and the tool's length, m). */
+typedef struct {
+  int starts;
+  double closest_m;
+  int beyond_tool;
+  double distance_m, tool_length_m;
+} nm_reach;
+/* posture_search.reach_posture(target, previous (NULL: none)): 1 and theta_out, or 0 and *out. */
+int nm_reach_posture(const double target[3], const double *previous, double theta_out[NM], nm_reach *out);
 /* reach.posture_table(path, points) into table (points * NM); returns -1 if every point was
- * reached, else the index of the first point out of reach (its residual in *residual_m). */
-int nm_posture_table(const nm_path *path, int points, double *table, double *residual_m);
+ * reached, else the index of the first point no start reached (why in *failure, may be NULL). */
+int nm_posture_table(const nm_path *path, int points, double *table, nm_reach *failure);
 
 /* ---- the supervisor (nm_supervisor.c, fmu_controller/supervisor.py) ----------------------------- */
 

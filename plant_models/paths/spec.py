@@ -91,8 +91,14 @@ class PathSpec:
                             f"of a path_shape in {list(FILE_SHAPES)}), got {self.path_file!r}", field="path_file")
 
     def defining(self) -> str:
-        """The fields that define this shape with their values, ``name = value, ...``."""
-        return ", ".join(f"{name} = {getattr(self, name)!r}" for name in SHAPE_FIELDS[self.path_shape])
+        """The FMU parameters that define this shape with their values, ``name = value, ...``
+        (the names a system file gives them, :data:`PATH_PARAMETERS`)."""
+        return ", ".join(f"{p.name} = {self.value_of(p)!r}" for p in shape_parameters(self.path_shape))
+
+    def value_of(self, parameter: "PathParameter") -> Any:
+        """The value of FMU parameter ``parameter`` (an entry of a vector field) in this spec."""
+        value = getattr(self, parameter.field)
+        return value if parameter.index is None else value[parameter.index]
 
 
 def _finite(name: str, value: Any, index: int | None = None) -> float:
@@ -178,6 +184,13 @@ PATH_PARAMETERS: tuple[PathParameter, ...] = (
                   "polyline or waypoints path; a relative name is relative to the system file"),
     PathParameter("corner_radius", "m", "path_corner_radius_m", "radius of a polyline's rounded corners"),
 )
+
+
+def shape_parameters(shape: str, fields: int | None = None) -> tuple[PathParameter, ...]:
+    """The FMU parameters of the fields that define ``shape`` (SHAPE_FIELDS, the first ``fields``
+    of them if given), in that order: what a message about the whole path names."""
+    names = SHAPE_FIELDS[shape] if fields is None else SHAPE_FIELDS[shape][:fields]
+    return tuple(p for f in names for p in PATH_PARAMETERS if p.field == f)
 
 
 def spec_from_parameters(values: Mapping[str, Any]) -> PathSpec:

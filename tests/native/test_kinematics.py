@@ -34,6 +34,11 @@ class NmPath(ctypes.Structure):
                 ("knots", ctypes.POINTER(ctypes.c_double)), ("coef", ctypes.POINTER(ctypes.c_double))]
 
 
+class NmReach(ctypes.Structure):
+    _fields_ = [("starts", ctypes.c_int), ("closest_m", ctypes.c_double), ("beyond_tool", ctypes.c_int),
+                ("distance_m", ctypes.c_double), ("tool_length_m", ctypes.c_double)]
+
+
 @pytest.fixture(scope="module")
 def lib(tmp_path_factory):
     out = tmp_path_factory.mktemp("kinematics")
@@ -44,7 +49,8 @@ def lib(tmp_path_factory):
     lib.nm_tip_jacobian.argtypes = [dp, dp]
     lib.nm_inverse_kinematics.argtypes = [dp, dp, dp, dp]
     lib.nm_inverse_kinematics_counted.argtypes = [dp, dp, dp, dp, ctypes.POINTER(ctypes.c_int)]
-    lib.nm_posture_table.argtypes = [ctypes.POINTER(NmPath), ctypes.c_int, dp, dp]
+    lib.nm_posture_table.argtypes = [ctypes.POINTER(NmPath), ctypes.c_int, dp, ctypes.POINTER(NmReach)]
+    lib.nm_reach_posture.argtypes = [dp, dp, dp, ctypes.POINTER(NmReach)]
     return lib
 
 
@@ -188,9 +194,9 @@ def c_table(lib, path, points):
     xis = np.linspace(0.0, 1.0, points)
     knots, coef = np.ascontiguousarray(xis), np.ascontiguousarray(path.point(xis), dtype=float)
     stand_in = NmPath(segments=points, knots=ptr(knots), coef=ptr(coef))
-    table, res = np.zeros((points, P.N_MOTORS)), np.zeros(1)
-    first = lib.nm_posture_table(ctypes.byref(stand_in), points, ptr(table), ptr(res))
-    return first, table, float(res[0])
+    table, why = np.zeros((points, P.N_MOTORS)), NmReach()
+    first = lib.nm_posture_table(ctypes.byref(stand_in), points, ptr(table), ctypes.byref(why))
+    return first, table, why
 
 
 def ellipse_path():
@@ -234,9 +240,9 @@ def test_posture_table_names_the_first_point_out_of_reach(lib):
     path = Circle(0.04, P.PATH_Z_M, P.PATH_ALPHA_F_RAD)  # 40 mm: beyond the tool's reach
     with pytest.raises(PathReachError) as raised:
         reach.posture_table(path, 21)
-    first, _, residual = c_table(lib, path, 21)
+    first, _, why = c_table(lib, path, 21)
     assert first == int(round(raised.value.xi * 20))
-    assert residual > 1e-9
+    assert why.closest_m > 1e-9
     # A path out of reach only from some point on: the first failing index, not 0.
     pts = np.linspace(0.0, 1.0, 9)
 
@@ -249,3 +255,67 @@ def test_posture_table_names_the_first_point_out_of_reach(lib):
     growing = Growing(P.PATH_RADIUS_M, P.PATH_Z_M, P.PATH_ALPHA_F_RAD)
     first, _, _ = c_table(lib, growing, 9)
     assert first == int(np.argmax(pts > 0.6))
+
+
+def c_reach(lib, target, previous):
+    target, out, why = np.ascontiguousarray(target, dtype=float), np.empty(P.N_MOTORS), NmReach()
+    prev = None if previous is None else ptr(np.ascontiguousarray(previous, dtype=float))
+    ok = lib.nm_reach_posture(ptr(target), prev, ptr(out), ctypes.byref(why))
+    return bool(ok), out, why
+
+
+def rounded_square(tmp_path, start):
+    """The 12 mm square of corner radius 2 mm about (1, 2) mm at z = 51 mm, its file starting at ``start`` (mm)."""
+    loop = [(-5, -4), (7, -4), (7, 8), (-5, 8)]
+    i = loop.index(start)
+    rows = loop[i:] + loop[:i] + [start]
+    file = tmp_path / f"square_{i}.csv"
+    file.write_text("x [m],y [m],z [m]\n" + "".join(f"{x / 1000},{y / 1000},0.051\n" for x, y in rows))
+    return build_path(PathSpec(path_shape="polyline", path_file=str(file), path_corner_radius_m=0.002))
+
+
+@pytest.mark.parametrize("corner", range(4))
+def test_posture_table_of_the_rounded_square_follows_python(lib, tmp_path, corner):
+    # From each corner the straight tool alone does not reach P_d(0): the roll seeds do, in both.
+    path = rounded_square(tmp_path, [(-5, -4), (7, -4), (7, 8), (-5, 8)][corner])
+    from plant_models.posture_search import reach_posture
+
+    found = reach_posture(path.point(0.0), None)
+    assert found.theta is not None and found.starts > 1
+    ok, theta, _ = c_reach(lib, path.point(0.0), None)
+    assert ok and np.max(np.abs(theta - found.theta)) < 1e-10
+    expected = reach.posture_table(path, POSTURE_TABLE_POINTS)
+    first, table, _ = c_table(lib, path, POSTURE_TABLE_POINTS)
+    assert first == -1
+    assert np.max(np.abs(table - expected)) < 1e-10
+
+
+def test_reach_posture_follows_python_on_seeded_and_continued_targets(lib):
+    from plant_models.posture_search import MAX_STARTS, reach_posture
+
+    rng = np.random.default_rng(11)
+    cases = []
+    for _ in range(50):  # tips of postures, from the straight tool and from a far posture
+        theta = rng.uniform(-0.85, 0.85, 5) * BOUNDS
+        target = np.asarray(K.tip_position_np(theta))
+        cases += [(target, None), (target, -theta)]
+    cases += [(np.array([0.0, 0.0, 0.2]), None), (np.array([0.02, 0.03, 0.0]), None)]  # beyond the tool
+    multi = stable = 0
+    for target, previous in cases:
+        py = reach_posture(target, previous)
+        # A search that wanders (test_inverse_kinematics_follows_python) makes Python's own outcome
+        # change when the target moves by 1e-15 of itself: held to Python's only where it does not.
+        again = reach_posture(target * (1.0 + 1e-15), previous)
+        if (again.theta is None) != (py.theta is None) or again.starts != py.starts or (
+                py.theta is not None and np.max(np.abs(again.theta - py.theta)) > 1e-11):
+            continue
+        stable += 1
+        ok, theta, why = c_reach(lib, target, previous)
+        assert ok == (py.theta is not None), (target, previous)
+        if ok:
+            assert np.max(np.abs(theta - py.theta)) < 1e-10
+            multi += py.starts > 1
+        else:
+            assert why.starts == py.starts <= MAX_STARTS and bool(why.beyond_tool) == py.beyond_tool
+    assert stable >= 70 and multi >= 5, (stable, multi)
+    print(f"reach_posture: {stable} of {len(cases)} targets stable in Python, {multi} found after the first start")
