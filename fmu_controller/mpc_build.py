@@ -24,10 +24,11 @@ from plant_models import params as P
 from plant_models.paths import reach
 from plant_models.paths.base import TipPath
 from plant_models.paths.errors import PathReachError
-from plant_models.paths.spec import SHAPE_FIELDS, shape_parameters
+from plant_models.paths.spec import SHAPE_FIELDS
 
-#: Points of the inverse-kinematics posture table along the path (xi in [0, 1]).
-POSTURE_TABLE_POINTS = 161
+#: Points of the inverse-kinematics posture table along the path (xi in [0, 1]); the system loader
+#: checks a path on the same grid.
+POSTURE_TABLE_POINTS = reach.POSTURE_TABLE_POINTS
 #: Horizons whose compiled step functions ``cosim build`` ships in TendonMpc.fmu; any other
 #: horizon compiles on first use into the cache (with a message). Measured on the shared 2-core
 #: machine (load 0.7-0.9): the QP pieces of N = 20, 30, 40 compile in 3.5, 9.1 and 20 s and add
@@ -78,11 +79,7 @@ def configured_posture_table(config: MpcConfig) -> np.ndarray:
         return posture_table(config.path)
     except PathReachError as exc:
         spec = config.path_spec()
-        lead = ", ".join(p.name for p in shape_parameters(spec.path_shape, 2))
-        raise MpcConfigError(
-            f"{lead}: expected a path inside the workspace (every point reachable within the motor bounds), got "
-            f"{spec.defining()}: {exc}",
-            field=SHAPE_FIELDS[spec.path_shape][0]) from exc
+        raise MpcConfigError(reach.whole_path_message(spec, exc), field=SHAPE_FIELDS[spec.path_shape][0]) from exc
 
 
 def compiled_networks(model: Any, n: int) -> CompiledTorqueNetworks | None:

@@ -12,8 +12,11 @@ plant's input of the same name):
   starts there, with a warning giving the distance.
 
 A relative ``path_file`` is taken relative to the system file, and handed to the controller as an
-absolute name. A path the loader cannot build is left to the controller, which rejects it at
-initialization with the full reason; the plant then keeps its own start.
+absolute name; a ``path_file`` given without ``path_shape`` is a ``waypoints`` path. The loader
+checks the whole path before any FMU starts, as the controller would at initialization: its
+parameters, the waypoint file (columns, cells) and that every point of the controller's
+posture-table grid is reached inside the motor bounds. A path that fails is a problem of the
+system file (:func:`path_problems`), in the controller's words.
 """
 
 from __future__ import annotations
@@ -29,9 +32,10 @@ from cosim.core.interface import Variable
 from cosim.core.system_records import Component, Connection, FmuComponent
 from plant_models.kinematics import tip_position_np
 from plant_models.params import MOTOR_NAMES
-from plant_models.paths.errors import PathError
-from plant_models.paths.reach import start_posture
-from plant_models.paths.spec import PATH_PARAMETERS, build_path, spec_from_parameters
+from plant_models.paths.errors import PathError, PathReachError
+from plant_models.paths.reach import (POSTURE_TABLE_POINTS, parameter_message, posture_table,
+                                      whole_path_message)
+from plant_models.paths.spec import FILE_SHAPES, PATH_PARAMETERS, build_path, spec_from_parameters
 
 log = logging.getLogger(__name__)
 
@@ -66,24 +70,44 @@ def _driven_plants(controller: str, components: Mapping[str, Component],
 
 
 def _resolved(comp: FmuComponent, base: Path) -> FmuComponent:
-    """``comp`` with a relative ``path_file`` made absolute against ``base`` (the system file's folder)."""
+    """``comp`` with a relative ``path_file`` made absolute against ``base`` (the system file's
+    folder), and ``path_shape = "waypoints"`` when a file is given without a shape."""
     name = comp.parameters.get("path_file")
-    if not isinstance(name, str) or not name or Path(name).is_absolute():
+    if not isinstance(name, str) or not name:
         return comp
-    return dataclasses.replace(comp, parameters={**comp.parameters, "path_file": str((base / name).resolve())})
+    parameters = dict(comp.parameters)
+    if not Path(name).is_absolute():
+        parameters["path_file"] = str((base / name).resolve())
+    parameters.setdefault("path_shape", "waypoints")
+    return dataclasses.replace(comp, parameters=parameters)
 
 
-def _controller_start(comp: FmuComponent) -> tuple[np.ndarray, np.ndarray] | None:
-    """(P_d(0) (3,) m, the start posture (5,) rad) of the controller's path, or None if it cannot be built."""
+class _PathProblem(Exception):
+    """The controller's path is invalid: the message names the parameters as the system file does."""
+
+
+def _controller_start(comp: FmuComponent, given: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+    """(P_d(0) (3,) m, the start posture (5,) rad) of the controller's path, once the whole path
+    is checked on the posture-table grid; ``given``: its parameters as the system file wrote them
+    (before :func:`_resolved`). Raises _PathProblem."""
     iface = comp.interface
     values = {n: _start_value(iface.variables[n]) for n in _PATH_NAMES if n in iface.variables}
     values.update({n: v for n, v in comp.parameters.items() if n in _PATH_NAMES})
+    shape, file = given.get("path_shape"), given.get("path_file")
+    if file and shape is not None and shape not in FILE_SHAPES:
+        raise _PathProblem(f"parameter path_file: path_file = {file!r} is given with path_shape = {shape!r}: a file "
+                           f"gives the points of a path_shape in {list(FILE_SHAPES)}; set path_shape to one of "
+                           f"them, or leave path_shape out (a path_file alone is 'waypoints')")
     try:
-        path = build_path(spec_from_parameters(values))
-        return path.point(0.0), start_posture(path)
-    except PathError as exc:  # the controller rejects it at initialization, naming the parameter
-        log.debug("%s: no start posture from its path (%s)", comp.name, exc)
-        return None
+        spec = spec_from_parameters(values)
+        path = build_path(spec)
+    except PathError as exc:
+        raise _PathProblem(parameter_message(exc)) from exc
+    try:
+        table = posture_table(path, POSTURE_TABLE_POINTS)
+    except PathReachError as exc:
+        raise _PathProblem(whole_path_message(spec, exc)) from exc
+    return path.point(0.0), table[0].copy()
 
 
 def _placed(plant: FmuComponent, controller: str, p0: np.ndarray, theta: np.ndarray,
@@ -107,10 +131,13 @@ def _placed(plant: FmuComponent, controller: str, p0: np.ndarray, theta: np.ndar
 
 
 def with_start_postures(components: dict[str, Component], connections: Sequence[Connection],
-                        base: Path, warnings: list[str] | None = None) -> dict[str, Component]:
+                        base: Path, warnings: list[str] | None = None,
+                        problems: list[str] | None = None) -> dict[str, Component]:
     """``components`` with every controller's ``path_file`` resolved against ``base`` and every
     plant slot it drives placed at its path's start (module docstring); a start off the path is
-    warned about in the log and in ``warnings`` (the system keeps them for run.json)."""
+    warned about in the log and in ``warnings`` (the system keeps them for run.json). A
+    controller whose path is invalid is appended to ``problems`` (``components.<name>: ...``)
+    and its plants keep their own start; without ``problems`` it is logged and skipped."""
     warnings = [] if warnings is None else warnings
     out = dict(components)
     for name, comp in components.items():
@@ -118,8 +145,13 @@ def with_start_postures(components: dict[str, Component], connections: Sequence[
             continue
         controller = _resolved(comp, base)  # type: ignore[arg-type]
         out[name] = controller
-        start = _controller_start(controller)
-        if start is None:
+        try:
+            start = _controller_start(controller, comp.parameters)  # type: ignore[union-attr]
+        except _PathProblem as exc:
+            if problems is None:
+                log.debug("%s: no start posture from its path (%s)", name, exc)
+                continue
+            problems.append(f"components.{name}: {exc}")
             continue
         for plant in _driven_plants(name, out, connections):
             out[plant] = _placed(out[plant], name, *start, warnings)  # type: ignore[arg-type]

@@ -145,8 +145,9 @@ def system_from_dict(doc: Mapping[str, Any], *, path: Path, overrides: Sequence[
     One error lists every problem found: the sections on their own ([experiment],
     [components.*], [report]), the parameters and ``--set`` of every component that loaded, and,
     when every component loaded, what needs them all (stop_when, order, connections).
-    Then each plant slot a controller drives is given its start posture
-    (:mod:`cosim.core.start_posture`).
+    Then every controller's path is checked (parameters, waypoint file, reach on the posture-table
+    grid) and each plant slot it drives is given its start posture (:mod:`cosim.core.start_posture`);
+    an invalid path is a ConfigError too, before any FMU starts.
     """
     p = Problems(str(path), top_keys=_TOP_KEYS)
     p.unknown_keys(doc, _TOP_KEYS, "")
@@ -168,7 +169,9 @@ def system_from_dict(doc: Mapping[str, Any], *, path: Path, overrides: Sequence[
     assert experiment is not None  # raise_if_any above guarantees it
     experiment = dataclasses.replace(experiment, stop_when=stop_when)
     warnings: list[str] = []
-    components = with_start_postures(components, connections, path.parent, warnings)
+    path_problems = Problems(str(path))
+    components = with_start_postures(components, connections, path.parent, warnings, path_problems.items)
+    path_problems.raise_if_any()  # a controller's path that cannot run: before any FMU starts
     _units_from_inputs(components, connections)
     return SystemConfig(path=path, experiment=experiment,
                         components=tuple(components[n] for n in order), connections=tuple(connections),

@@ -18,8 +18,13 @@ import numpy as np
 
 from plant_models import params as P
 from plant_models.paths.base import TipPath
-from plant_models.paths.errors import PathReachError
+from plant_models.paths.errors import PathError, PathReachError
+from plant_models.paths.spec import PATH_PARAMETERS, PathSpec, shape_parameters
 from plant_models.posture_search import TOOL_LENGTH_M, reach_posture
+
+#: The points of the controller's posture table (np.linspace(0, 1, POSTURE_TABLE_POINTS)): the
+#: grid on which a path must be reached.
+POSTURE_TABLE_POINTS = 161
 
 
 def reach_failure(xi: float, target: np.ndarray, starts: int, closest_m: float, beyond_tool: bool) -> str:
@@ -58,3 +63,20 @@ def posture_table(path: TipPath, points: int) -> np.ndarray:
         out[i] = guess
     out.setflags(write=False)
     return out
+
+
+def whole_path_message(spec: PathSpec, exc: PathReachError) -> str:
+    """The message of a path that ``exc`` found a point of out of reach, naming the FMU parameters
+    that define it with their values (as a system file names them)."""
+    lead = ", ".join(p.name for p in shape_parameters(spec.path_shape, 2))
+    return (f"{lead}: expected a path inside the workspace (every point reachable within the motor bounds), got "
+            f"{spec.defining()}: {exc}")
+
+
+def parameter_message(exc: PathError) -> str:
+    """``parameter <FMU parameter>: <field>: ...`` of a path error about one field (the controller
+    FMU's words for it)."""
+    name = next((p.name for p in PATH_PARAMETERS if p.field == exc.field and p.index in (None, exc.index)),
+                exc.field)
+    text = str(exc) if str(exc).startswith(f"{exc.field}") else f"{exc.field}: {exc}"
+    return f"parameter {name}: {text}"

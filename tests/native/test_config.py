@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import ctypes
 import math
+import re
 import subprocess
 
 import numpy as np
@@ -206,7 +207,7 @@ def _compare(lib, real, values: dict, differences: list[float]) -> None:
         return
     if cfg is None and _native_refusal(values, message):
         return
-    if cfg is None and message.startswith(("path_radius_m, path_z_m:", "path_ellipse_centre_m, ")):
+    if cfg is None and message.startswith(("path_radius, path_z:", "ellipse_x, ellipse_y, ")):
         _check_posture_message(values, python[0], message, real)
         return
     assert cfg is not None, message
@@ -219,16 +220,19 @@ def _compare(lib, real, values: dict, differences: list[float]) -> None:
 def _check_posture_message(values, config, message, real):
     with pytest.raises(MpcConfigError) as exc:
         mpc_build.configured_posture_table(config)
-    # The residual where the inverse kinematics gives up on a point out of reach is
-    # nm_kinematics.c's (test_kinematics.py); the rest of the message is this module's.
-    head, _, residual = message.rpartition(" ends ")
-    py_head, _, py_residual = str(exc.value).rpartition(" ends ")
+    # How close the closest failed search came is nm_kinematics.c's (test_kinematics.py: a search
+    # that wanders ends where rounding takes it); the rest of the message is this module's.
+    pattern = r"the closest came within (\S+) m$"
+    head, py_head = re.sub(pattern, "", message), re.sub(pattern, "", str(exc.value))
     assert head == py_head
-    assert residual.endswith(" m from it)") and float(residual.split()[0]) > 0.0
-    RESIDUALS.append((float(residual.split()[0]), float(py_residual.split()[0])))
+    closest, py_closest = re.search(pattern, message), re.search(pattern, str(exc.value))
+    assert (closest is None) == (py_closest is None)
+    if closest is not None:
+        assert float(closest.group(1)) > 0.0
+        RESIDUALS.append((float(closest.group(1)), float(py_closest.group(1))))
 
 
-#: (C, Python) residuals of the points out of reach met (kinematics.py's and nm_kinematics.c's).
+#: (C, Python) closest distances of the points no start reached (kinematics.py's and nm_kinematics.c's).
 RESIDUALS: list[tuple[float, float]] = []
 
 BAD_REALS = (math.nan, math.inf, -math.inf, -1.0, 0.0, -0.0, 1e-320, 0.5, 1.0, 1.5, 2.0, 7.0, 1e300, -1e300)

@@ -141,7 +141,7 @@ def test_both_controller_fmus_reject_with_the_same_words(project_fmus, tmp_path,
                  for fmu in ("TendonMpc", "TendonMpcNative")]
         # Where a failed inverse-kinematics search ends is chaotic (a last-bit change of the target
         # moves it): that one number may differ, the rest of the message may not.
-        masked = [re.sub(r"ends \S+ m from it", "ends ... m from it", w) for w in words]
+        masked = [re.sub(r"came within \S+ m", "came within ... m", w) for w in words]
         assert masked[0] == masked[1], name
 
 
@@ -158,10 +158,14 @@ def test_an_invalid_plant_parameter_is_rejected_at_initialization_naming_it(proj
 def test_a_path_outside_the_workspace_is_rejected_naming_the_path_parameters(project_fmus, tmp_path, name,
                                                                            value, controller_fmu):
     cause = _rejection(system_path(2), project_fmus, tmp_path, f"controller.{name}={value}", controller_fmu)
-    assert "TendonMpc initialization rejected: path_radius_m, path_z_m: expected a path inside the workspace" \
+    assert "TendonMpc initialization rejected: path_radius, path_z: expected a path inside the workspace" \
         in cause
-    assert "P_d(xi = 0) = [" in cause  # the first point out of reach: the start
-    assert f"{'path_radius_m' if name == 'path_radius' else 'path_z_m'} = {float(value)!r}" in cause
+    assert "P_d(xi = 0) = [" in cause  # the first point no start reaches: the start
+    assert f"{name} = {float(value)!r}" in cause  # the parameter as the system file names it
+    # Out of reach only where shown: farther from the base than the tool is long.
+    shown = name == "path_radius" or float(value) > 0.0
+    assert ("is out of reach: it is" in cause) == shown
+    assert ("no posture found within the motor bounds after" in cause) == (not shown)
 
 
 def _rejections(system_file, fmu_dir, tmp_path, overrides: list[str], fmus: dict[str, str] | None = None) -> str:
@@ -194,7 +198,8 @@ def test_a_waypoint_path_out_of_reach_is_rejected_naming_the_first_xi_and_point(
     cause = _rejections(system_path(2), project_fmus, tmp_path,
                         ["controller.path_shape='waypoints'", f"controller.path_file='{far}'"], _fmus(controller_fmu))
     assert "rejected: path_file: expected a path inside the workspace" in cause
-    assert f"got path_file = '{far}': P_d(xi = 0." in cause and "m is out of reach within the motor bounds" in cause
+    assert f"got path_file = '{far}': P_d(xi = 0." in cause
+    assert "is out of reach: it is" in cause or "no posture found within the motor bounds after" in cause
 
 
 def test_a_percent_sign_in_a_string_parameter_does_not_crash_the_master(project_fmus, tmp_path):
