@@ -25,6 +25,9 @@ from plant_models import params as P
 from plant_models.paths.trig import Circle
 
 NUMPY_OPS = SimpleNamespace(sin=np.sin, cos=np.cos, arcsin=np.arcsin)
+#: Plain floats (the math module): one posture at a time, several times faster than numpy on
+#: 0-d arrays; the inverse kinematics evaluates one posture per step.
+MATH_OPS = SimpleNamespace(sin=math.sin, cos=math.cos, arcsin=math.asin)
 
 
 def _casadi_ops() -> SimpleNamespace:
@@ -135,7 +138,13 @@ def tip_jacobian(theta: Any, ops: SimpleNamespace = NUMPY_OPS) -> list[list[Any]
     Column of a revolute joint = axis × (tip − joint origin); the jaw joint is the mean of two
     jaws that both follow motor j1, so its rate is the j1 rate.
     """
-    tip, origins, frames = _chain(theta, ops)
+    return _jacobian_of_chain(theta, _chain(theta, ops), ops)
+
+
+def _jacobian_of_chain(theta: Any, chain: tuple[list[Any], list[list[Any]], list[list[list[Any]]]],
+                       ops: SimpleNamespace) -> list[list[Any]]:
+    """:func:`tip_jacobian` from the chain :func:`_chain` gave for ``theta`` (its tip, origins and frames)."""
+    tip, origins, frames = chain
     rates = joint_rates(theta, ops)
     # Chain joint -> (motor index, dq/dtheta): roll, e1a, e1b, e2a, e2b, W, jaw.
     chain_motor = (0, 1, 1, 2, 2, 3, 4)
@@ -157,15 +166,49 @@ def joint_angles_np(theta: np.ndarray) -> np.ndarray:
     return np.stack(np.broadcast_arrays(*joint_angles(np.asarray(theta, dtype=float))), axis=-1)
 
 
+def _one_posture(theta: np.ndarray) -> list[float] | None:
+    """The five floats of a single finite posture (the math module's path), else None (numpy's:
+    batches, and NaN where a bend leaves asin's domain, where math raises)."""
+    if theta.shape != (P.N_MOTORS,) or not np.all(np.isfinite(theta)):
+        return None
+    return [float(v) for v in theta]
+
+
 def tip_position_np(theta: np.ndarray) -> np.ndarray:
     """(..., 5) motor positions → (..., 3) nominal tip positions, m."""
     theta = np.asarray(theta, dtype=float)
+    one = _one_posture(theta)
+    if one is not None:
+        try:
+            return np.array(tip_position(one, MATH_OPS))
+        except ValueError:  # a bend past asin's domain: numpy's NaN below
+            pass
     return np.stack(np.broadcast_arrays(*tip_position(theta)), axis=-1)
+
+
+def tip_and_jacobian_np(theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(tip_position_np(theta), tip_jacobian_np(theta)) of one posture (5,), from one pass along
+    the chain (the inverse kinematics needs both at every step); the same numbers as the two calls."""
+    theta = np.asarray(theta, dtype=float)
+    one = _one_posture(theta)
+    if one is not None:
+        try:
+            chain = _chain(one, MATH_OPS)
+            return np.array(chain[0]), np.array(_jacobian_of_chain(one, chain, MATH_OPS))
+        except (ValueError, ZeroDivisionError):  # as tip_jacobian_np: numpy's NaN below
+            pass
+    return tip_position_np(theta), tip_jacobian_np(theta)
 
 
 def tip_jacobian_np(theta: np.ndarray) -> np.ndarray:
     """(..., 5) motor positions → (..., 3, 5) analytic dP/dtheta, m/rad."""
     theta = np.asarray(theta, dtype=float)
+    one = _one_posture(theta)
+    if one is not None:
+        try:
+            return np.array(tip_jacobian(one, MATH_OPS))
+        except (ValueError, ZeroDivisionError):  # asin's domain, or a bend at its limit (cos(q/2) = 0)
+            pass
     jac = tip_jacobian(theta)
     rows = [np.stack(np.broadcast_arrays(*row), axis=-1) for row in jac]
     return np.stack(rows, axis=-2)
@@ -247,10 +290,11 @@ def inverse_kinematics(target_m: Sequence[float], theta_guess: Sequence[float] |
     theta = np.clip(guess, -bounds, bounds)
     err = target - tip_position_np(theta)
     for _ in range(max_iter):
-        err = target - tip_position_np(theta)
+        tip, jac = tip_and_jacobian_np(theta)
+        err = target - tip
         if np.linalg.norm(err) < tol_m:
             return theta
-        jac = tip_jacobian_np(theta) * scale
+        jac = jac * scale
         pinv = jac.T @ np.linalg.inv(jac @ jac.T + damping * np.eye(3))
         # Exact projector (undamped pseudo-inverse): a damped one would leak the posture pull
         # into the task directions and stall convergence near the straight pose.

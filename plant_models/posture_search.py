@@ -77,10 +77,10 @@ def turned_roll(theta_r: float, phi_rad: float, reference_r: float) -> float:
     k = math.floor((reference_r - theta_r - g * phi_rad) / (g * _TWO_PI) + 0.5)
     roll = theta_r + g * (phi_rad + _TWO_PI * k)
     bound = 0.95 * P.THETA_MAX_RAD[0]
-    # A turn is G * 2 pi = 126 rad, the bound 266 rad: one turn back is always inside.
-    if roll > bound:
+    # A turn is G * 2 pi = 126 rad, the bound 266 rad: turning back lands inside.
+    while roll > bound:
         roll = roll - g * _TWO_PI
-    elif roll < -bound:
+    while roll < -bound:
         roll = roll + g * _TWO_PI
     return roll
 

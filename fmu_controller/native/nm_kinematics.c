@@ -309,8 +309,8 @@ static double turned_roll(double theta_r, double phi, double reference_r) {
   double g = NM_KIN_ROLL_REDUCTION, two_pi = 2.0 * NM_PI;
   double k = floor((reference_r - theta_r - g * phi) / (g * two_pi) + 0.5);
   double roll = theta_r + g * (phi + two_pi * k), bound = 0.95 * theta_max[0];
-  if (roll > bound) roll = roll - g * two_pi;
-  else if (roll < -bound) roll = roll + g * two_pi;
+  while (roll > bound) roll = roll - g * two_pi;   /* a turn (126 rad) is less than the bound (266 rad) */
+  while (roll < -bound) roll = roll + g * two_pi;
   return roll;
 }
 

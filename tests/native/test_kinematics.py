@@ -77,16 +77,18 @@ def c_ik(lib, target, guess):
 def py_ik(target, guess, monkeypatch):
     """Python's inverse_kinematics and its step count (Jacobians evaluated), or its error."""
     calls = []
-    original = K.tip_jacobian_np
+    original = K.tip_and_jacobian_np
 
     def counted(theta):
         calls.append(1)
         return original(theta)
 
+    # Python evaluates the tip and the Jacobian at every step, the converged one too; the C the
+    # Jacobian only past the check: its count is one less on a success.
     with monkeypatch.context() as m:
-        m.setattr(K, "tip_jacobian_np", counted)
+        m.setattr(K, "tip_and_jacobian_np", counted)
         try:
-            return True, K.inverse_kinematics(target, guess), np.nan, len(calls)
+            return True, K.inverse_kinematics(target, guess), np.nan, len(calls) - 1
         except K.InverseKinematicsError as exc:
             return False, None, exc.residual_m, len(calls)
 
