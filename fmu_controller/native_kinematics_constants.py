@@ -27,6 +27,8 @@ def constants() -> dict[str, float]:
         "NM_KIN_JAW_LENGTH_M": P.JAW_LENGTH_M,
         "NM_TOOL_LENGTH_M": posture_search.TOOL_LENGTH_M,
     }
+    for i, value in enumerate(posture_search.PULL_FRACTIONS):
+        values[f"NM_KIN_PULL_{i}"] = value
     for s, row in enumerate(posture_search.SEED_BENDS):
         for m, value in enumerate(row):
             values[f"NM_KIN_SEED_{s}_{m}"] = value

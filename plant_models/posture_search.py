@@ -9,7 +9,12 @@ module tries starts in a fixed order until one reaches the target:
 2. continuation: from the previous posture, the same search in :data:`CONTINUATION_STEPS` steps
    along the straight line from where the previous posture's tip is to the target (only with a
    previous posture);
-3. the roll seeds. The roll turns the whole tool about z (P(theta_R + G phi, ...) = Rz(phi) P(theta)),
+3. the previous posture pulled each of :data:`PULL_FRACTIONS` of the way toward the straight tool
+   (only with a previous posture): the pull toward the previous posture lets the redundant motors drift
+   along a path, and one that has drifted to its bound holds the search there; from a little inside
+   it the search finds a posture near the previous one (a small step in the table, where the roll
+   seeds could find a posture of another branch);
+4. the roll seeds. The roll turns the whole tool about z (P(theta_R + G phi, ...) = Rz(phi) P(theta)),
    so a target at angle phi = atan2(y, x) and radius rho is the target [rho, 0, z] turned by phi.
    Each row of :data:`SEED_BENDS` (the four bending motors as fractions of their bounds) is tried
    for [rho, 0, z]; a posture found there is turned by phi (its roll chosen nearest the previous
@@ -37,6 +42,8 @@ from plant_models import params as P
 TOOL_LENGTH_M = 4 * P.ELBOW_LINK_M + P.WRIST_LINK_M + P.JAW_LENGTH_M
 #: The steps of the continuation from the previous posture's tip to the target (start 2).
 CONTINUATION_STEPS = 8
+#: How far the starts 3 pull the previous posture toward the straight tool, in order.
+PULL_FRACTIONS: tuple[float, ...] = (0.05, 0.2, 0.5)
 #: Starts for the target turned onto +x: (e1, e2, W, j1) as fractions of their bounds, roll 0.
 #: The straight tool first; then bends toward +x (e1 and W positive move the tip to +x), an
 #: S-bend for targets near the axis, and bends with the out-of-plane motors (e2, j1) too, each
@@ -52,8 +59,8 @@ SEED_BENDS: tuple[tuple[float, float, float, float], ...] = (
     (-0.2, -0.1, 0.4, 0.3),
     (-0.2, 0.1, 0.4, -0.3),
 )
-#: The most starts a target gets (given start, continuation, each seed).
-MAX_STARTS = 2 + len(SEED_BENDS)
+#: The most starts a target gets (given start, continuation, pulled-in previous posture, each seed).
+MAX_STARTS = 2 + len(PULL_FRACTIONS) + len(SEED_BENDS)
 _TWO_PI = 2.0 * math.pi
 
 
@@ -124,6 +131,12 @@ def reach_posture(target_m: np.ndarray, previous: np.ndarray | None = None) -> P
         if theta is not None:
             return PostureSearch(theta, starts, 0.0)
         closest = min(closest, residual)
+        for pull in PULL_FRACTIONS:
+            theta, residual = _search(target, (1.0 - pull) * np.asarray(previous, dtype=float))
+            starts += 1
+            if theta is not None:
+                return PostureSearch(theta, starts, 0.0)
+            closest = min(closest, residual)
     phi = math.atan2(target[1], target[0])
     radial = np.array([math.hypot(target[0], target[1]), 0.0, target[2]])
     reference_r = 0.0 if previous is None else float(previous[0])

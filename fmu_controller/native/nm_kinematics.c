@@ -21,10 +21,11 @@
 #define IK_TOL_M 1e-9
 #define IK_MAX_ITER 300
 #define IK_BOUND_FRACTION 0.95
-/* posture_search: the continuation's steps and the number of SEED_BENDS rows (the header holds
- * the rows; a test holds the count of starts to Python's). */
+/* posture_search: the continuation's steps and the numbers of PULL_FRACTIONS and SEED_BENDS (the
+ * header holds their values; a test holds the count of starts to Python's). */
 #define NM_CONTINUATION_STEPS 8
 #define NM_SEED_COUNT 8
+#define NM_PULL_COUNT 3
 #define NM_PI 3.141592653589793
 /* np.linalg.pinv's default rcond: singular values below rcond * the largest are dropped. */
 #define PINV_RCOND 1e-15
@@ -334,6 +335,8 @@ static int continued(const double target[3], const double previous[NM], double t
 }
 
 /* posture_search.SEED_BENDS: (e1, e2, W, j1) as fractions of their bounds, roll 0. */
+/* posture_search.PULL_FRACTIONS */
+static const double pulls[NM_PULL_COUNT] = {NM_KIN_PULL_0, NM_KIN_PULL_1, NM_KIN_PULL_2};
 #define SEED_ROW(s) {NM_KIN_SEED_##s##_0, NM_KIN_SEED_##s##_1, NM_KIN_SEED_##s##_2, NM_KIN_SEED_##s##_3}
 static const double seed_bends[NM_SEED_COUNT][NM - 1] = {SEED_ROW(0), SEED_ROW(1), SEED_ROW(2), SEED_ROW(3),
                                                          SEED_ROW(4), SEED_ROW(5), SEED_ROW(6), SEED_ROW(7)};
@@ -358,6 +361,12 @@ int nm_reach_posture(const double target[3], const double *previous, double thet
     out->starts += 1;
     if (continued(target, previous, theta_out, &residual)) { out->closest_m = 0.0; return 1; }
     if (residual < closest) closest = residual;
+    for (s = 0; s < NM_PULL_COUNT; ++s) {
+      for (m = 0; m < NM; ++m) seed[m] = (1.0 - pulls[s]) * previous[m];
+      out->starts += 1;
+      if (nm_inverse_kinematics(target, seed, theta_out, &residual)) { out->closest_m = 0.0; return 1; }
+      if (residual < closest) closest = residual;
+    }
   }
   phi = atan2(target[1], target[0]);
   radial[0] = hypot(target[0], target[1]);

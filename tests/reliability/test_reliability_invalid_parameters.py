@@ -8,25 +8,32 @@ fmu_controller.controller_spec.PARAMETERS): a parameter added there without a re
 here fails :func:`test_every_parameter_has_rejection_cases`. Each case runs the system through
 ``cosim.core.system.load_system(..., overrides=[...])`` and ``cosim.core.master.run_system``, which must
 raise RunFailed before the first step, its cause carrying the FMU's log message that names the
-parameter.
+parameter. The loader checks a controller's path itself (a ConfigError naming the parameter,
+before any FMU starts): for the path parameters that is checked, and the FMUs' own rejection
+(for masters other than this one) is reached by setting the value on the loaded system.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import re
 import subprocess
 import sys
 import textwrap
+import tomllib
 
 import pytest
 
-from cosim.core.errors import RunFailed
+from cosim.core.errors import ConfigError, RunFailed
 from cosim.core.paths import REPO_ROOT
 from cosim.core.master import run_system
 from cosim.paper.scenarios import system_path
 from cosim.core.system import load_system
 from fmu_controller import controller_spec
 from plant_models import plant_spec
+from plant_models.paths.spec import PATH_PARAMETERS
+
+_PATH_NAMES = {p.name for p in PATH_PARAMETERS}
 
 pytestmark = pytest.mark.reliability
 
@@ -107,9 +114,31 @@ def _fmus(controller_fmu: str) -> dict[str, str]:
     return {"controller": f"{controller_fmu}.fmu"}
 
 
+def _loaded(system_file, fmu_dir, overrides: list[str], fmus: dict[str, str]):
+    """The system with ``overrides`` (``component.name=value``). One that sets a controller's path
+    parameter must be refused by the loader naming it; it is then set on the system loaded without
+    it, so that the FMU meets it."""
+    path = [o for o in overrides if o.startswith("controller.") and o.split(".", 1)[1].split("=", 1)[0] in _PATH_NAMES]
+    if not path:
+        return load_system(system_file, fmu_dir=fmu_dir, stop_time_s=0.05, overrides=overrides, fmus=fmus)
+    with pytest.raises(ConfigError) as refused:
+        load_system(system_file, fmu_dir=fmu_dir, stop_time_s=0.05, overrides=overrides, fmus=fmus)
+    assert "components.controller: parameter " in str(refused.value) or \
+        "components.controller: path_" in str(refused.value), str(refused.value)
+    system = load_system(system_file, fmu_dir=fmu_dir, stop_time_s=0.05,
+                         overrides=[o for o in overrides if o not in path], fmus=fmus)
+    values = {}
+    for o in path:
+        name, text = o.split(".", 1)[1].split("=", 1)
+        values[name] = tomllib.loads(f"v = {text}")["v"]
+    comps = tuple(dataclasses.replace(c, parameters={**c.parameters, **values}) if c.name == "controller" else c
+                  for c in system.components)
+    return dataclasses.replace(system, components=comps)
+
+
 def _rejection(system_file, fmu_dir, tmp_path, override: str, controller_fmu: str = "TendonMpc") -> str:
     fmus = _fmus(controller_fmu) if override.startswith("controller.") else {}
-    system = load_system(system_file, fmu_dir=fmu_dir, stop_time_s=0.05, overrides=[override], fmus=fmus)
+    system = _loaded(system_file, fmu_dir, [override], fmus)
     with pytest.raises(RunFailed) as info:
         run_system(system, tmp_path)
     assert info.value.result.steps == 0  # refused before the first step completed
@@ -169,7 +198,7 @@ def test_a_path_outside_the_workspace_is_rejected_naming_the_path_parameters(pro
 
 
 def _rejections(system_file, fmu_dir, tmp_path, overrides: list[str], fmus: dict[str, str] | None = None) -> str:
-    system = load_system(system_file, fmu_dir=fmu_dir, stop_time_s=0.05, overrides=overrides, fmus=fmus)
+    system = _loaded(system_file, fmu_dir, overrides, fmus or {})
     with pytest.raises(RunFailed) as info:
         run_system(system, tmp_path)
     assert info.value.result.steps == 0
@@ -206,7 +235,7 @@ def test_a_percent_sign_in_a_string_parameter_does_not_crash_the_master(project_
     """In a child process: the crash is a segmentation fault that would end the test session."""
     script = textwrap.dedent(f"""
         import os, sys
-        from cosim.core.errors import RunFailed
+        from cosim.core.errors import ConfigError, RunFailed
         from cosim.core.master import run_system
         from cosim.paper.scenarios import system_path
         from cosim.core.system import load_system
