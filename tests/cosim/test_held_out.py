@@ -51,8 +51,10 @@ def test_a_draw_out_of_reach_or_outside_the_workspace_is_not_usable(tmp_path):
     assert usable(good, tmp_path) is not None
     assert usable(good, tmp_path, Workspace(radius_m=0.001)) is None
     far = HeldOutPath(name="far", kind="ellipse",
-                      parameters={**good.parameters, "ellipse_z": 0.030, "ellipse_a": 0.030, "ellipse_b": 0.030})
-    assert usable(far, tmp_path, Workspace(radius_m=1.0, z_low_m=0.0, z_high_m=1.0)) is None  # out of reach
+                      parameters={**good.parameters, "ellipse_x": 0.0, "ellipse_y": 0.0, "ellipse_z": 0.030,
+                                  "ellipse_a": 0.050, "ellipse_b": 0.050, "ellipse_tilt": 0.0})
+    # every point 58 mm from the tool's base, which is 56 mm long: out of reach
+    assert usable(far, tmp_path, Workspace(radius_m=1.0, z_low_m=0.0, z_high_m=1.0)) is None
 
 
 @pytest.mark.parametrize("argv, names", [
