@@ -1,5 +1,5 @@
 """Command line: ``python -m cosim build | check | run | table2 | demo | collect | train | bench | emulate |
-hil-key | sweep | held-out | export-ssp | hil-soak``
+hil-key | hil-check | sweep | held-out | export-ssp | hil-soak``
 (also installed as ``tendon-cosim``). This module parses and maps errors to exit codes; each
 command's handler is in :mod:`cosim.cli_commands`.
 
@@ -22,7 +22,9 @@ command's handler is in :mod:`cosim.cli_commands`.
   keeps the normal scheduling priority (by default it tries SCHED_FIFO 10, SCHED_RR, nice -5, and
   run.json ``realtime.priority`` says what it got). Exit 0 completed, 1 the run or its
   report failed, 2 a configuration error, 3 a supervised stop (a component's ``fault`` output
-  stopped the run; the reason is printed: ``run failed: supervised stop: <reason>``).
+  stopped the run; the reason is printed: ``run failed: supervised stop: <reason>``). With a HIL
+  adapter the summary line (or the failure message) ends with every non-zero link counter
+  (``link: auth_dropped=3, stale_samples=12 (protocol 3, tick_ms 10)``; run.json ``"link"``).
 - ``table2 [--out results] [--tests 1,2,...] [--jobs 2]``: the paper's Table II tests, each in
   its own process (:mod:`cosim.paper.table2`); exit 0 when every test completed, else 1.
 - ``demo [--out results]``: build, check, run Table II and print the table (:mod:`cosim.paper.demo`);
@@ -31,14 +33,23 @@ command's handler is in :mod:`cosim.cli_commands`.
   the torque model's data set (:func:`cosim.paper.collect.collect`).
 - ``train [--data data/excitation.npz] [--out models/torque_ann.npz]``: fit the torque networks
   (:func:`fmu_controller.torque_training.train`; needs torch) and print the RMSE per motor.
-- ``emulate [--port P] [--host H] [--fmu F] [--key-file F] [--loss F] [--burst-loss F --burst-len MIN,MAX]
+- ``emulate [--port P] [--host H] [--fmu F] [--key-file F] [--protocol {2,3}] [--tick-ms T] [--brake-decel A]
+  [--restart-at S ... --restart-gap-ms G] [--loss F] [--burst-loss F --burst-len MIN,MAX]
   [--delay-ms D] [--jitter-ms J] [--reorder F] [--duplicate F] [--seed S] [--stall-motor M --stall-at S]
-  [--tap-port P] [--summary-json F]``: the plant FMU behind the HIL protocol v2, ticking on the wall
-  clock at 10 ms, with injected faults (:mod:`cosim.hil.emulator`); prints ``emulator listening on
+  [--tap-port P] [--summary-json F]``: the plant FMU behind the HIL protocol (v3, or v2 with
+  ``--protocol 2``), ticking on the wall clock every T ms (10; the plant model in process for
+  another tick: the FMU's step is fixed at 10 ms), with injected faults and simulated driver
+  restarts (:mod:`cosim.hil.emulator`); prints ``emulator listening on
   HOST:PORT``, serves until SIGINT or SIGTERM, prints its counters (and writes them to the summary
   JSON every second and at exit); exit 0, 1 if it cannot start, 2 for a bad option or key file.
-- ``hil-key F``: write a fresh 32-byte HIL key (64 hex digits) to the new file F, mode 0600; exit
-  0, 2 if F exists or cannot be created.
+- ``hil-check [--port P] [--host H] [--key-file F] [--timeout S] [--json F] [--restart-check]``: act as
+  the adapter and test a running robot driver against every obligation of the HIL protocol v3
+  (:mod:`cosim.hil.conformance`); one ``PASS name`` / ``FAIL name: expected ..., got ...`` line per
+  check; the robot moves (within 0.05 rad of where it stands, below 1 rad/s); exit 0 when every
+  check passed, 1 when one failed, 2 for a bad option or key file.
+- ``hil-key F [--force]``: write a fresh 32-byte HIL key (64 hex digits) to the new file F, mode
+  0600; exit 0, 2 if F exists or cannot be created, or lies in a git work tree (where ``git add .``
+  could commit it) without ``--force``.
 
 - ``sweep SWEEP.toml [--out DIR] [--scheduler tcp://HOST:PORT] [--workers N]``: a parameter
   sweep or weight tuning, one co-simulation process per task on Dask (:mod:`cosim.tools.sweep`);
@@ -76,6 +87,7 @@ from typing import Sequence
 
 from cosim.cli_commands import COMMANDS
 from cosim.core.errors import BuildError, BundleConflictError, ConfigError, HostError, RunFailed
+from cosim.core.link_report import summary_line
 from cosim.core.paths import DEFAULT_FMU_DIR
 
 #: ``run`` (and ``hil-soak``'s children): a component's supervisor stopped the run.
@@ -98,6 +110,7 @@ def _parser() -> argparse.ArgumentParser:
     _add_bench(sub)
     _add_emulate(sub)
     _add_hil_key(sub)
+    _add_hil_check(sub)
     _add_sweep(sub)
     _add_held_out(sub)
     _add_hil_soak(sub)
@@ -246,12 +259,47 @@ def _add_emulate(sub: argparse._SubParsersAction) -> None:
                     help="write the counters as JSON to F every second and at exit")
     em.add_argument("--hold-after-ms", type=float, default=100.0, dest="hold_after_ms",
                     help="no command for this long: states carry HOLDING (100)")
+    em.add_argument("--protocol", type=int, choices=(2, 3), default=3,
+                    help="HIL protocol version served (3); 2: the version-2 robot exactly")
+    em.add_argument("--tick-ms", type=float, default=10.0, dest="tick_ms", metavar="T",
+                    help="protocol 3: the driver's tick, 1..10 ms; the plant is stepped with it (10)")
+    em.add_argument("--brake-decel", type=float, default=100.0, dest="brake_decel", metavar="A",
+                    help="protocol 3: the driver's own braking deceleration with no plan, rad/s2 (100)")
+    em.add_argument("--restart-at", type=float, action="append", default=[], dest="restart_at", metavar="S",
+                    help="protocol 3: simulate a driver restart at S s of session time (repeatable)")
+    em.add_argument("--restart-gap-ms", type=float, default=100.0, dest="restart_gap_ms", metavar="G",
+                    help="how long the restarted driver's socket stays closed, ms (100)")
 
 
 def _add_hil_key(sub: argparse._SubParsersAction) -> None:
     """``hil-key``'s arguments."""
     hk = sub.add_parser("hil-key", help="write a fresh HIL pre-shared key file (mode 0600)")
-    hk.add_argument("file", type=Path, help="the new key file (must not exist)")
+    hk.add_argument("file", type=Path, help="the new key file (must not exist, nor lie in a git work tree)")
+    hk.add_argument("--force", action="store_true",
+                    help="write it inside a git work tree all the same (a deliberate, git-ignored place); "
+                         "an existing file is still never overwritten")
+
+
+def _add_hil_check(sub: argparse._SubParsersAction) -> None:
+    """``hil-check``'s arguments."""
+    from cosim.hil.conformance import MAX_EXCURSION_RAD, MAX_SPEED_RAD_S
+    from cosim.hil.spec import DEFAULT_PORT
+
+    hc = sub.add_parser(
+        "hil-check", help="test a running robot driver against the HIL protocol v3 obligations",
+        description=f"Acts as the adapter and drives a running robot driver through every obligation of "
+                    f"docs/hil-protocol.md; prints PASS/FAIL per check, exit 0 only if all pass. THE ROBOT MOVES: "
+                    f"every plan stays within +-{MAX_EXCURSION_RAD} rad of where the robot stands at the start and "
+                    f"below {MAX_SPEED_RAD_S} rad/s; keep it clear and its own limits armed.")
+    hc.add_argument("--port", type=int, default=DEFAULT_PORT, help=f"the driver's UDP port ({DEFAULT_PORT})")
+    hc.add_argument("--host", default="127.0.0.1", help="the driver's address (127.0.0.1)")
+    hc.add_argument("--key-file", type=Path, default=None, dest="key_file",
+                    help="pre-shared key file, mode 0600 (see hil-key); without one: loopback only")
+    hc.add_argument("--timeout", type=float, default=2.0, dest="timeout_s",
+                    help="the longest wait for any one answer of the driver, s (2)")
+    hc.add_argument("--json", type=Path, default=None, dest="json", metavar="F", help="write the results as JSON to F")
+    hc.add_argument("--restart-check", action="store_true", dest="restart_check",
+                    help="also check a driver restart: restart the driver process when prompted (within 60 s)")
 
 
 def _add_sweep(sub: argparse._SubParsersAction) -> None:
@@ -286,9 +334,11 @@ def _add_hil_soak(sub: argparse._SubParsersAction) -> None:
     """``hil-soak``'s arguments."""
     hs = sub.add_parser("hil-soak", help="test 2 through the robot emulator under fault scenarios, with verdicts")
     hs.add_argument("--out", type=Path, default=Path("results/hil_soak"), help="output folder (results/hil_soak)")
-    hs.add_argument("--quick", action="store_true", help="only the first 10 s of every run (--stop-time 10)")
+    hs.add_argument("--quick", action="store_true", help="only the first 10 s of every run (--stop-time 10; restart then restarts the driver at 5 s)")
     hs.add_argument("--scenarios", default=None, metavar="A,B,...",
-                    help="comma-separated scenarios (default: clean,loss10,burst,delay,stall,cpu,severe,forgery)")
+                    help="comma-separated scenarios (default: all: clean,loss10,burst,delay,stall,cpu,severe,forgery,"
+                         "delay_stall,loss_delay_stall,jitter_stall,reorder_dup,restart,tick_1ms,tick_2ms,tick_4ms,"
+                         "tick_8ms)")
     hs.add_argument("--fmu-dir", type=Path, default=DEFAULT_FMU_DIR, help="where FMUs are looked up")
     hs.add_argument("--timeout", type=float, default=None, dest="timeout_s",
                     help="kill a run after this many seconds (default 180 quick, 600 full)")
@@ -320,8 +370,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except RunFailed as exc:
+        link = summary_line(exc.result.link)
         print(f"run failed: {exc}\n  rows kept in {exc.result.csv_path}, status in "
-              f"{exc.result.run_json_path}", file=sys.stderr)
+              f"{exc.result.run_json_path}" + (f"\n  {link}" if link else ""), file=sys.stderr)
         # 3 only when the supervisor ended the run (not for another failure during its grace time)
         return EXIT_SUPERVISED_STOP if exc.result.status.startswith("failed: supervised stop:") else 1
     except BuildError as exc:

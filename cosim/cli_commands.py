@@ -192,6 +192,7 @@ def _check_c_host(args: argparse.Namespace) -> int:
 
 def _run(args: argparse.Namespace) -> int:
     from cosim.core.fmu_choice import parse_fmu_choices
+    from cosim.core.link_report import summary_line
     from cosim.core.master import run_system
     from cosim.core.supervision import StallInjection
     from cosim.core.system import load_system
@@ -217,8 +218,9 @@ def _run(args: argparse.Namespace) -> int:
         paced = (f"; real time: {pacing.overruns} overruns, lateness p99 {pacing.lateness_ms_p99} ms, "
                  f"max {pacing.max_lateness_ms:g} ms late, priority {pacing.priority['obtained']}"
                  if pacing is not None and pacing.priority is not None else "")
+        link = summary_line(result.link)
         print(f"{result.status}: {result.steps} steps in {result.wall_time_s:.2f} s -> {result.csv_path}"
-              f" ({result.stop_reason}{paced})")
+              f" ({result.stop_reason}{paced})" + (f"; {link}" if link else ""))
     if system.report is not None:
         return _report(system, result.out_dir, result.status, quiet=args.quiet)
     return 0
@@ -313,13 +315,10 @@ def _burst_len(text: str) -> tuple[int, int]:
     return lo, hi
 
 
-def _emulate(args: argparse.Namespace) -> int:
-    """Serve until SIGINT/SIGTERM; the bound address goes to stdout first, the counters last."""
-    import signal
-    import threading
-
-    from cosim.hil.emulator import EmulatorConfig, FaultConfig, FmuPlant, RobotEmulator
-    from cosim.hil.errors import HilConfigError, HilError
+def _emulator_config(args: argparse.Namespace):
+    """The :class:`~cosim.hil.emulator.EmulatorConfig` of ``emulate``'s options (ConfigError naming a bad one)."""
+    from cosim.hil.emulator import EmulatorConfig, FaultConfig
+    from cosim.hil.errors import HilConfigError
     from cosim.hil.keys import load_key
     from cosim.hil.spec import DEFAULT_PORT
 
@@ -327,12 +326,26 @@ def _emulate(args: argparse.Namespace) -> int:
         faults = FaultConfig(loss=args.loss, burst_loss=args.burst_loss, burst_len=_burst_len(args.burst_len),
                              delay_s=args.delay_ms / 1e3, jitter_s=args.jitter_ms / 1e3, reorder=args.reorder,
                              duplicate=args.duplicate, seed=args.seed)
-        config = EmulatorConfig(host=args.host, port=DEFAULT_PORT if args.port is None else args.port,
-                                hold_after_s=args.hold_after_ms / 1e3, faults=faults,
-                                psk=load_key(args.key_file) if args.key_file is not None else None,
-                                stall_motor=args.stall_motor, stall_at_s=args.stall_at_s, tap_port=args.tap_port)
+        return EmulatorConfig(host=args.host, port=DEFAULT_PORT if args.port is None else args.port,
+                              hold_after_s=args.hold_after_ms / 1e3, faults=faults,
+                              psk=load_key(args.key_file) if args.key_file is not None else None,
+                              stall_motor=args.stall_motor, stall_at_s=args.stall_at_s, tap_port=args.tap_port,
+                              protocol=args.protocol, tick_ms=args.tick_ms, brake_decel_rad_s2=args.brake_decel,
+                              restart_at_s=tuple(args.restart_at), restart_gap_ms=args.restart_gap_ms)
     except HilConfigError as exc:
         raise ConfigError(f"emulate: {exc}") from exc
+
+
+def _emulate(args: argparse.Namespace) -> int:
+    """Serve until SIGINT/SIGTERM; the bound address goes to stdout first, the counters last."""
+    import signal
+    import threading
+
+    from cosim.hil.emulated_plant import plant_for_tick
+    from cosim.hil.emulator import RobotEmulator
+    from cosim.hil.errors import HilConfigError, HilError
+
+    config = _emulator_config(args)
     stop = threading.Event()
     previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
     plant = None
@@ -346,7 +359,7 @@ def _emulate(args: argparse.Namespace) -> int:
                 log.error("cannot write %s: %s", args.summary_json, exc)
 
     try:
-        plant = FmuPlant(args.fmu, step_s=config.step_s)
+        plant = plant_for_tick(args.fmu, config.tick_ms)
         emulator = RobotEmulator(config, plant)
         with emulator:
             host, port = emulator.address
@@ -370,20 +383,44 @@ def _emulate(args: argparse.Namespace) -> int:
 
 def _hil_key(args: argparse.Namespace) -> int:
     from cosim.hil.errors import KeyFileError
-    from cosim.hil.keys import write_key_file
+    from cosim.hil.keys import git_work_tree, write_key_file
 
     try:
-        path = write_key_file(args.file)
+        path = write_key_file(args.file, allow_work_tree=args.force)
     except KeyFileError as exc:
         raise ConfigError(f"hil-key: {exc}") from exc
+    root = git_work_tree(path)
+    inside = f"; it is inside the git work tree {root} (--force): keep it out of every commit" if root else ""
     print(f"wrote a new 32-byte HIL key to {path} (mode 0600); give the same file to the adapter "
-          f"(plant.key_file) and to the robot driver (--key-file)")
+          f"(plant.key_file) and to the robot driver (--key-file){inside}")
     return 0
+
+
+def _hil_check(args: argparse.Namespace) -> int:
+    """Run the conformance checks, one line each as it ends; exit 0 only if all passed."""
+    from cosim.hil.conformance import CheckerConfig, check_driver
+    from cosim.hil.errors import HilConfigError
+    from cosim.hil.keys import load_key
+
+    try:
+        config = CheckerConfig(host=args.host, port=args.port, timeout_s=args.timeout_s,
+                               psk=load_key(args.key_file) if args.key_file is not None else None,
+                               restart_check=args.restart_check)
+        results = check_driver(config, report=lambda r: print(r.line(), flush=True),
+                               restart_prompt=lambda text: print(text, file=sys.stderr, flush=True))
+    except HilConfigError as exc:
+        raise ConfigError(f"hil-check: {exc}") from exc
+    failed = [r.name for r in results if not r.passed]
+    print(f"hil-check: {len(results) - len(failed)} of {len(results)} checks passed"
+          + (f"; failed: {', '.join(failed)}" if failed else ""), flush=True)
+    if args.json is not None:
+        args.json.write_text(json.dumps([r.as_dict() for r in results], indent=2) + "\n")
+    return 0 if not failed else 1
 
 
 #: Every subcommand's handler, by the subcommand's name.
 COMMANDS: Mapping[str, Callable[[argparse.Namespace], int]] = {
     "build": _build, "variables": _variables, "check": _check, "run": _run, "table2": _table2, "demo": _demo,
     "collect": _collect, "train": _train,
-    "bench": _bench, "emulate": _emulate, "hil-key": _hil_key, "sweep": _sweep,
+    "bench": _bench, "emulate": _emulate, "hil-key": _hil_key, "hil-check": _hil_check, "sweep": _sweep,
     "held-out": _held_out, "export-ssp": _export_ssp, "hil-soak": _hil_soak}

@@ -5,10 +5,12 @@ writes 64, a 32-byte key); whitespace and line breaks between digits are ignored
 with ``#`` are comments. It must not be readable or writable by group or others (mode 0600 or
 stricter): a key anyone on the machine can read authenticates nobody.
 
-Keys (``docs/hil-protocol.md``, "Authentication", has a test vector checked by the tests):
+Keys (``docs/hil-protocol.md``, "Authentication", has a test vector checked by the tests), with
+labels per protocol version (``v2`` or ``v3``: a key of one version never authenticates the other's
+datagrams):
 
 - hello key ``K_h = HMAC-SHA256(psk, b"MIHL v2 hello")``: tags HELLO and WELCOME, the two
-  datagrams sent before both nonces are known;
+  datagrams sent before both nonces are known (and, in v3, RESTART);
 - session key ``K_s = HMAC-SHA256(psk, b"MIHL v2 session" | session (u32 LE) | nonce_a | nonce_r)``:
   tags every other datagram of that session. The robot's fresh nonce makes a recorded session
   useless in a new one; the adapter's makes a recorded WELCOME useless.
@@ -24,8 +26,10 @@ import hashlib
 import hmac
 import ipaddress
 import os
+import shutil
 import stat
 import struct
+import subprocess
 from pathlib import Path
 
 from cosim.hil.errors import HilConfigError, KeyFileError
@@ -41,23 +45,32 @@ MIN_KEY_HEX_DIGITS = 32
 #: The psk both sides use without a key file (loopback only).
 NO_KEY = b""
 
-_HELLO_LABEL = b"MIHL v2 hello"
-_SESSION_LABEL = b"MIHL v2 session"
+#: (hello label, session label) per protocol version.
+_LABELS = {2: (b"MIHL v2 hello", b"MIHL v2 session"), 3: (b"MIHL v3 hello", b"MIHL v3 session")}
 
 
-def hello_key(psk: bytes) -> bytes:
-    """The key that tags HELLO and WELCOME (32 bytes)."""
-    return hmac.new(psk, _HELLO_LABEL, hashlib.sha256).digest()
+def _labels(version: int) -> tuple[bytes, bytes]:
+    try:
+        return _LABELS[version]
+    except (KeyError, TypeError):
+        raise ValueError(f"version: expected one of {sorted(_LABELS)}, got {version!r}") from None
 
 
-def session_key(psk: bytes, session: int, nonce_a: bytes, nonce_r: bytes) -> bytes:
-    """The key that tags every COMMAND, STATE and BYE of one session (32 bytes).
+def hello_key(psk: bytes, version: int = 2) -> bytes:
+    """The key of protocol ``version`` that tags HELLO and WELCOME (and v3's RESTART), 32 bytes."""
+    return hmac.new(psk, _labels(version)[0], hashlib.sha256).digest()
 
-    Raises ValueError for a nonce that is not :data:`NONCE_BYTES` long or a session outside u32.
+
+def session_key(psk: bytes, session: int, nonce_a: bytes, nonce_r: bytes, version: int = 2) -> bytes:
+    """The key of protocol ``version`` that tags every COMMAND, STATE and BYE of one session (32 bytes).
+
+    Raises ValueError for a nonce that is not :data:`NONCE_BYTES` long, a session outside u32 or
+    an unknown version.
     """
+    label = _labels(version)[1]
     if len(nonce_a) != NONCE_BYTES or len(nonce_r) != NONCE_BYTES:
         raise ValueError(f"nonces: expected {NONCE_BYTES} bytes each, got {len(nonce_a)} and {len(nonce_r)}")
-    return hmac.new(psk, _SESSION_LABEL + struct.pack("<I", session) + nonce_a + nonce_r, hashlib.sha256).digest()
+    return hmac.new(psk, label + struct.pack("<I", session) + nonce_a + nonce_r, hashlib.sha256).digest()
 
 
 def tag(key: bytes, body: bytes) -> bytes:
@@ -106,13 +119,63 @@ def load_key(path: str | os.PathLike) -> bytes:
         raise KeyFileError(f"key file {path}: expected hex digits only (0-9, a-f), got other characters") from None
 
 
-def write_key_file(path: str | os.PathLike) -> Path:
+def git_work_tree(path: str | os.PathLike) -> Path | None:
+    """The git work tree ``path`` lies in: the nearest folder above it holding a ``.git`` entry (a
+    folder, or a linked work tree's file), or None. ``path`` itself need not exist."""
+    folder = Path(path).expanduser().resolve().parent
+    for candidate in (folder, *folder.parents):
+        if (candidate / ".git").exists():
+            return candidate
+    return None
+
+
+def _git_ignores(root: Path, path: Path) -> bool | None:
+    """Whether git in ``root`` ignores ``path`` (``git check-ignore``); None when git cannot say."""
+    git = shutil.which("git")
+    if git is None:
+        return None
+    try:
+        done = subprocess.run([git, "-C", str(root), "check-ignore", "-q", str(path)], capture_output=True,
+                              timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return {0: True, 1: False}.get(done.returncode)  # 128: not a repository git can read
+
+
+def refuse_work_tree(path: str | os.PathLike) -> None:
+    """Raise KeyFileError when ``path`` lies in a git work tree, saying why and what to do.
+
+    A key there is one ``git add .`` (or a ``.gitignore`` without its rule, or ``git add -f``)
+    from a commit, and a committed key stays readable in the history wherever it is pushed.
+    """
+    path = Path(path)
+    root = git_work_tree(path)
+    if root is None:
+        return
+    ignored = _git_ignores(root, path.expanduser().resolve())
+    if ignored:
+        why = ("git ignores that path now, but one 'git add -f' or a .gitignore without that rule "
+               "would commit the key")
+    elif ignored is False:
+        why = "git does not ignore that path: 'git add .' would commit the key"
+    else:
+        why = "'git add .' would commit the key unless the repository ignores that path"
+    raise KeyFileError(f"key file {path} is inside the git work tree {root}: {why}, and a committed key stays in "
+                       f"the history wherever it is pushed; expected a path outside any work tree (e.g. "
+                       f"~/.config/tendon-mpc/hil.key or a temporary folder), or --force when this place is "
+                       f"deliberate and git-ignored")
+
+
+def write_key_file(path: str | os.PathLike, *, allow_work_tree: bool = False) -> Path:
     """Write a fresh 32-byte key (64 hex digits) to ``path``, created with mode 0600.
 
     Raises KeyFileError when ``path`` exists (a key is never overwritten: the other side may
-    still use it) or cannot be created.
+    still use it), lies in a git work tree and ``allow_work_tree`` is false (see
+    :func:`refuse_work_tree`), or cannot be created.
     """
     path = Path(path)
+    if not allow_work_tree:
+        refuse_work_tree(path)
     try:
         fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
     except FileExistsError:

@@ -1,141 +1,159 @@
-"""The HIL adapter's UDP client: one authenticated session with a robot driver (pure sockets).
+"""The HIL adapter's UDP client: an authenticated session with a robot driver, protocol v2 or v3 (pure sockets).
 
-:class:`HilLink` opens a session (HELLO with the adapter's nonce, answered by the robot's WELCOME
-with its nonce, then its first STATE), then once per communication step sends a COMMAND (the
+:class:`HilLink` opens a session, then once per communication step sends a COMMAND (the
 controller's streamed plan) and takes the newest valid STATE (:meth:`HilLink.exchange`). The
 robot ticks on its own clock, so a step never waits for the answer to the command it has just
 sent: it takes what has arrived, and waits at most ``reply_timeout_s`` for a state newer than the
 last one used. What the robot applied is in the state's echo (applied_step, applied_point).
 
-Per received datagram, in this order (``docs/hil-protocol.md``): size, magic, version (a
-version-1 peer is logged once), kind, size of that kind, a key for its session, the tag, finite
-numbers, then (without a key only) the robot's address, and the sequence number. Anything else
-is dropped and counted by :class:`~cosim.hil.protocol.DropReason`; the ones that could not be
-authenticated as new count as ``auth_dropped``. Nothing a peer sends can raise here.
+Opening (``docs/hil-protocol.md``): HELLO with the adapter's nonce, resent every 0.1 s, answered
+by the driver's WELCOME with its nonce (both derive the session key). Protocol ``0`` (auto)
+sends a v3 and a v2 HELLO at every round, each with its own session id and nonce; the first
+valid WELCOME decides the version and the other handshake is abandoned. v2: the driver then
+sends its first STATE. v3: the WELCOME also carries the driver's tick (1..10 ms, anything else
+is refused here), a refusal (flag REFUSED, a reason) and its boot id; the adapter sends the first
+COMMAND of the session at once (a HOLD at initialisation), which makes the session current on
+the driver, and the driver's answer is the first STATE. A v3 STATE's measured position is
+corrected to the time of the plan point it echoes: theta - theta_dot * sample_lag.
+
+Every received datagram is checked by :class:`cosim.hil.link_transport.LinkTransport` (dropped and
+counted by reason; nothing a peer sends can raise here).
 
 A step without a new state is *stale*: the last good state is returned unchanged (zero-order
 hold, its echo included: the controller sees the robot's answer did not advance) and counted.
-A link without a new state for ``watchdog_timeout_s`` *trips*: the status latches at
-:attr:`LinkStatus.TRIPPED`, a BYE is sent (best effort) and every later exchange reports the
-trip; the adapter FMU then fails the step and the master stops the run.
+v3 *resume*: no new state for ``resume_after_s``, or an authentic RESTART naming the current
+session (a driver that restarted and does not know it), starts a new session: a HELLO with flag
+RESUME every 20 ms (a new session id and nonce each round) while the controller's COMMANDs go
+on in the old session (a driver that was only slow goes on following them; any new STATE of the
+old session ends the resume). Meanwhile the status is :attr:`LinkStatus.RECONNECTING`. On the
+new session's WELCOME its first COMMAND is the newest plan, and its STATEs are used from then on.
+A RESTART from the same driver process (its boot id unchanged) means another session took the
+robot over: no resume then, the watchdog decides.
+A link *trips* without a new state for ``watchdog_timeout_s`` (v3 while resuming: after
+``reconnect_timeout_s`` of reconnecting): the status latches at :attr:`LinkStatus.TRIPPED`, a BYE
+is sent (best effort) and every later exchange reports the trip; the adapter FMU then fails the
+step and the master stops the run.
 """
 
 from __future__ import annotations
 
-import collections
+import dataclasses
 import logging
 import math
-import os
-import select
-import socket
 import time
 from typing import Callable, Sequence
 
 from cosim.hil import keys
-from cosim.hil.errors import HilConfigError, LinkError
-from cosim.hil.link_records import LinkConfig, LinkConfigError, LinkSample, LinkStatus
-from cosim.hil.protocol import (AUTH_REASONS, HELLO_KEYED, MAX_SIZE, Bye, Command, DropReason, Flag, Header, Hello,
-                                Kind, Point, ProtocolError, State, Welcome, decode, encode)
+from cosim.hil.errors import LinkError
+from cosim.hil.link_records import (PROTOCOL_AUTO, LinkConfig, LinkConfigError, LinkSample,  # noqa: F401
+                                    LinkStatus)
+from cosim.hil.link_transport import LinkSession, LinkTransport, new_session_id
+from cosim.hil.protocol import (VERSION, VERSION_3, Bye, Command, DropReason, Flag, Header, Hello, Kind, Point,
+                                RefuseReason, Restart, State, Welcome)
 
 log = logging.getLogger(__name__)
 
-_RECV_BYTES = MAX_SIZE + 1024  # larger than any valid datagram, so an oversize one is read whole and refused
 _HELLO_RESEND_S = 0.1
+_RESUME_HELLO_S = 0.02
+#: After a resume with a restarted driver: HOLD is sent until its first state has been published
+#: (_HOLD_UNTIL_STATE), and at the exchange after that the controller's commands go through again.
+_HOLD_UNTIL_STATE, _RELEASE_NEXT = 1, 2
+#: The driver ticks (WELCOME tick_ns) a v3 session accepts: 1 ms to 10 ms.
+TICK_NS_RANGE = (1_000_000, 10_000_000)
+#: What the adapter sends as brake_decel in a HOLD it makes up itself (points are ignored under HOLD).
+_HOLD_BRAKE_DECEL = 10.0
+_REFUSALS = {int(RefuseReason.STEP_S): "step_s: the driver serves only a 0.01 s plan step",
+             int(RefuseReason.BUSY): "busy: the driver cannot serve now",
+             int(RefuseReason.FAULT): "fault: the robot is in a fault"}
 
-__all__ = ["HilLink", "LinkConfig", "LinkConfigError", "LinkError", "LinkSample", "LinkStatus"]
+__all__ = ["TICK_NS_RANGE", "HilLink", "LinkConfig", "LinkConfigError", "LinkError", "LinkSample", "LinkStatus"]
 
 
-def _new_session_id() -> int:
-    while True:
-        value = int.from_bytes(os.urandom(4), "little")
-        if value:
-            return value
+def refusal_text(reason: int) -> str:
+    """What a v3 WELCOME's ``refuse_reason`` means, for a message."""
+    return f"reason {reason} ({_REFUSALS.get(reason, 'not a reason this adapter knows')})"
 
 
-class HilLink:
-    """One UDP session with a robot driver; see the module docstring.
+class HilLink(LinkTransport):
+    """Sessions with one robot driver; see the module docstring.
 
     Args:
         config: the link settings.
-        session: the session id (nonzero u32); default a random one.
+        session: the id of the first session (nonzero u32; with protocol 0 the v3 handshake's,
+            the v2 one gets a random id); default a random one.
         clock_ns: monotonic clock in ns (stamps and timeouts; waits use the real one).
         report: ``report(level, message)`` for the link's one-off notices (no key on loopback, a
-            version-1 peer); default this module's logger. The adapter FMU passes its FMI log.
+            version-1 peer, a resume); default this module's logger. The adapter FMU passes its FMI log.
     """
 
     def __init__(self, config: LinkConfig, *, session: int | None = None,
                  clock_ns: Callable[[], int] = time.monotonic_ns,
                  report: Callable[[int, str], None] | None = None) -> None:
-        self._report = report if report is not None else log.log
+        super().__init__((VERSION_3, VERSION) if config.protocol == PROTOCOL_AUTO else (config.protocol,), clock_ns,
+                         report if report is not None else log.log)
         self.config = config
-        self.session = _new_session_id() if session is None else int(session)
+        self.session = new_session_id() if session is None else int(session)
         if not 0 < self.session <= 0xFFFFFFFF:
             raise LinkConfigError(f"session: expected a nonzero 32-bit id, got {session!r}")
-        self._clock = clock_ns
-        self._sock: socket.socket | None = None
-        self._peer: tuple[str, int] | None = None
-        self._psk = keys.NO_KEY
-        self._hello_key = b""
-        self._session_key: bytes | None = None
-        self._nonce = b""
-        self._seq = 0
-        self._newest_seq = 0
+        self._hello: Hello | None = None
+        self._last_command: tuple[Command, Flag] | None = None
         self._state: State | None = None
         self._flags = Flag.NONE
         self._last_fresh_ns = 0
         self._rtt_ms = math.nan
-        self._v1_logged: set[tuple] = set()
+        self._reconnecting_since_ns: int | None = None
+        self._next_resume_hello_ns = 0
+        self._displaced = False
+        self._resume_unconfirmed = False
+        self._restart_hold = 0  # _HOLD_UNTIL_STATE, _RELEASE_NEXT: see exchange()
         self.status = LinkStatus.CLOSED
         self.stale_samples = 0
-        #: Datagrams dropped, by DropReason value, plus ``superseded`` (good states a newer one
-        #: replaced within one step), ``sent``, ``received``, ``accepted``, ``send_errors``,
-        #: ``recv_errors``.
-        self.counters: collections.Counter[str] = collections.Counter()
+        #: The protocol version spoken (set by the first WELCOME) and the driver's tick, ms (v2: 10).
+        self.protocol = VERSION_3 if config.protocol == VERSION_3 else VERSION
+        self.tick_ms = 10.0
+        #: v3: the driver restarts seen (a new boot id in a WELCOME), sessions resumed, steps spent reconnecting.
+        self.restarts = 0
+        self.resumed = 0
+        self.reconnecting_steps = 0
+        #: Why the newest handshake was refused (a REFUSED WELCOME, a tick out of range); None if none was.
+        self.refusal: str | None = None
+        #: Why the link tripped (for the adapter's message); empty until it does.
+        self.trip_reason = ""
 
     # --- lifecycle -----------------------------------------------------------------------------
 
     def open(self, hello: Hello) -> State:
-        """Open the session: send HELLO (every 0.1 s, with this session's nonce in place of
-        ``hello.nonce``) until the robot's WELCOME and then a STATE of this session arrive.
+        """Open the session: send HELLO (every 0.1 s, with the link's own nonce in place of
+        ``hello.nonce``; with protocol 0 a v3 and a v2 one) until the robot's WELCOME and then a
+        STATE of this session arrive (v3: the first COMMAND, a HOLD, is sent on the WELCOME).
 
         Returns the robot's first state. Raises :class:`LinkConfigError` when there is no key and
         the robot is not on loopback, :class:`LinkError` when the host cannot be resolved, the
-        socket cannot be opened, or no valid STATE arrives within connect_timeout_s.
+        socket cannot be opened, the driver refuses the session (the message names why), or no
+        valid STATE arrives within connect_timeout_s.
         """
         cfg = self.config
-        try:
-            infos = socket.getaddrinfo(cfg.host, cfg.port, socket.AF_INET, socket.SOCK_DGRAM)
-        except socket.gaierror as exc:
-            raise LinkError(f"host {cfg.host!r}: cannot resolve it to an IPv4 address: {exc}") from exc
-        self._peer = infos[0][4][:2]
-        loopback = keys.is_loopback(self._peer[0])
-        local = "127.0.0.1" if loopback else ""
-        try:
-            self._psk = keys.require_key_or_loopback(cfg.psk, local="127.0.0.1" if loopback else "0.0.0.0",
-                                                     remote=self._peer[0], who="key_file")
-        except HilConfigError as exc:
-            raise LinkConfigError(f"{exc} (robot at {cfg.host}:{cfg.port})") from None
-        if cfg.psk is None:
-            self._report(logging.WARNING, f"HIL link to {self._peer[0]}:{self._peer[1]} has no key file: "
-                                          f"unauthenticated, allowed because both ends are loopback")
-        self._hello_key = keys.hello_key(self._psk)
-        self._nonce = keys.new_nonce()
-        hello = Hello(**{**hello.__dict__, "nonce": self._nonce})
-        try:
-            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            sock.bind((local, 0))
-            sock.setblocking(False)
-        except OSError as exc:
-            raise LinkError(f"cannot open a UDP socket for {cfg.host}:{cfg.port}: {exc}") from exc
-        self._sock = sock
+        self._connect(cfg)
+        self._hello = hello
+        for i, version in enumerate(self._versions):
+            self._handshake(version, session=self.session if i == 0 else None)
         deadline = self._clock() + int(cfg.connect_timeout_s * 1e9)
         while True:
-            self._send(Kind.HELLO, hello, key=self._hello_key)
+            if self._current is None:
+                for handshake in self._pending:
+                    self._send_hello(handshake)
+            elif self._current.version == VERSION_3:  # WELCOME came, its first COMMAND (or the STATE) was lost
+                self._send_first_command(self._current)
+            else:  # v2: WELCOME came, its STATE was lost: a resent HELLO is answered with the state again
+                self._send_hello(self._current)
             resend = min(deadline, self._clock() + int(_HELLO_RESEND_S * 1e9))
             if self._collect(resend):
                 self.status = LinkStatus.FRESH
                 assert self._state is not None
                 return self._state
+            if self.refusal is not None and self._current is None:
+                self.close()
+                raise LinkError(f"the robot at {self._peer[0]}:{self._peer[1]} refused the session: {self.refusal}")
             if self._clock() >= deadline:
                 self.close()
                 hint = (" The robot drops a HELLO it cannot authenticate without answering: both sides need "
@@ -149,16 +167,16 @@ class HilLink:
         """Send BYE (best effort) and close the socket; idempotent."""
         if self._sock is None:
             return
-        if self._state is not None and self._session_key is not None:
-            self._send(Kind.BYE, Bye())
+        if self._state is not None and self._current is not None and self._current.key is not None:
+            self._send(self._current, Kind.BYE, Bye())
         self._sock.close()
         self._sock = None
         if self.status != LinkStatus.TRIPPED:
             self.status = LinkStatus.CLOSED
 
     @property
-    def local_address(self) -> tuple[str, int] | None:
-        return self._sock.getsockname()[:2] if self._sock is not None else None
+    def reconnecting(self) -> bool:
+        return self._reconnecting_since_ns is not None
 
     # --- one step ------------------------------------------------------------------------------
 
@@ -172,14 +190,15 @@ class HilLink:
             points: 1..PLAN_POINTS (theta (5, rad), theta_dot (5, rad/s)) pairs; point 0 is the
                 command. Ignored (may be None) with ``hold``.
             brake_decel: rad/s² (> 0), what the robot brakes with past the last point.
-            hold: send a HOLD command instead (the robot holds its last target with zero velocity
-                and discards its plan), e.g. for a non-finite command.
+            hold: send a HOLD command instead (the robot discards its plan; v3 brakes to rest
+                and holds there, v2 holds its last target with zero velocity), e.g. for a
+                non-finite command.
 
         Raises:
             LinkError: the session is not open.
             ValueError: a point of the wrong length, a non-finite value, too many points.
         """
-        if self._sock is None or self._state is None:
+        if self._sock is None or self._state is None or self._current is None:
             raise LinkError("exchange before open (or after close)")
         if self.status == LinkStatus.TRIPPED:
             return self.sample()
@@ -190,17 +209,40 @@ class HilLink:
         else:
             command = Command(cmd_step=cmd_step, t_s=t_s, brake_decel=brake_decel,
                               points=tuple(Point(theta_rad=tuple(th), theta_dot_rad_s=tuple(v)) for th, v in points))
-        self._send(Kind.COMMAND, command, flags=Flag.HOLD if hold else Flag.NONE)
+        flags = Flag.HOLD if hold else Flag.NONE
+        self._last_command = (command, flags)
+        if self._restart_hold == _RELEASE_NEXT:
+            self._restart_hold = 0  # this command comes from a controller step that saw the new driver
+        if self._restart_hold:
+            # A restarted driver, still braking to rest on its own, gets HOLD in place of commands of
+            # controller steps that had not yet seen its first state (planned for the old driver).
+            flags = Flag.HOLD
+        self._send(self._current, Kind.COMMAND, command, flags=flags)  # while resuming: the old session's
+        if self.reconnecting:
+            self._resume_round()
         if self._collect(self._clock() + int(self.config.reply_timeout_s * 1e9)):
-            self.status = LinkStatus.FRESH
+            self.status = LinkStatus.FRESH  # a resume ended with it (a state of the old session or the new one)
             return self.sample()
         self.stale_samples += 1
+        now = self._clock()
+        since_fresh_s = (now - self._last_fresh_ns) / 1e9
+        if not self.reconnecting and self._may_resume() and since_fresh_s > self.config.resume_after_s:
+            self._start_resume(f"no new state for {since_fresh_s:.3f} s")
+        if self.reconnecting:
+            assert self._reconnecting_since_ns is not None
+            reconnecting_s = (now - self._reconnecting_since_ns) / 1e9
+            if reconnecting_s > self.config.reconnect_timeout_s:
+                refused = f"; the newest attempt was refused: {self.refusal}" if self.refusal else ""
+                return self._trip(f"reconnecting for {reconnecting_s:.3f} s (reconnect_timeout "
+                                  f"{self.config.reconnect_timeout_s:g} s) without a new session{refused}")
+            self.status = LinkStatus.RECONNECTING
+            self.reconnecting_steps += 1
+            return self.sample()
+        if since_fresh_s > self.config.watchdog_timeout_s:
+            taken = "; another session took the robot over" if self._displaced else ""
+            return self._trip(f"no new state for {since_fresh_s:.3f} s (watchdog_timeout "
+                              f"{self.config.watchdog_timeout_s:g} s){taken}")
         self.status = LinkStatus.STALE
-        if self._clock() - self._last_fresh_ns > self.config.watchdog_timeout_s * 1e9:
-            self.status = LinkStatus.TRIPPED
-            log.error("HIL link to %s:%d tripped: no new state for %.3f s", *self._peer,
-                      (self._clock() - self._last_fresh_ns) / 1e9)
-            self._send(Kind.BYE, Bye())
         return self.sample()
 
     def sample(self) -> LinkSample:
@@ -211,112 +253,151 @@ class HilLink:
                           rtt_ms=self._rtt_ms, stale_samples=self.stale_samples,
                           since_fresh_s=(self._clock() - self._last_fresh_ns) / 1e9)
 
-    def drop_summary(self) -> str:
-        """``"reason=count, ..."`` over the drop reasons seen (empty when none)."""
+    def link_counters(self) -> dict[str, object]:
+        """The counters of the adapter's ``link_counters`` output (names: docs/hil-protocol.md,
+        "Counters"): protocol, the driver's tick (ms), drops (``dropped``: per reason, non-zero
+        only), stale and late samples, the driver's own counts from its newest STATE (0 with v2),
+        restarts, resumes and steps spent reconnecting."""
         reasons = {r.value for r in DropReason}
-        return ", ".join(f"{k}={v}" for k, v in sorted(self.counters.items()) if k in reasons and v)
+        state = self._state
+        return {"protocol": self.protocol, "tick_ms": self.tick_ms, "auth_dropped": self.auth_dropped,
+                "dropped": {k: v for k, v in sorted(self.counters.items()) if k in reasons and v},
+                "stale_samples": self.stale_samples, "late_samples": self.late_samples,
+                "missed_commands": state.missed_commands if state is not None else 0,
+                "interp_clamps": state.interp_clamps if state is not None else 0,
+                "missed_ticks": state.missed_ticks if state is not None else 0,
+                "restarts": self.restarts, "resumed": self.resumed, "reconnecting_steps": self.reconnecting_steps}
 
-    @property
-    def dropped(self) -> int:
-        """Datagrams dropped for any :class:`DropReason`."""
-        return sum(self.counters[r.value] for r in DropReason)
+    # --- sessions ------------------------------------------------------------------------------
 
-    @property
-    def auth_dropped(self) -> int:
-        """Datagrams dropped because they could not be authenticated as new (forged, replayed, other key)."""
-        return sum(self.counters[r.value] for r in AUTH_REASONS)
+    def _send_hello(self, handshake: LinkSession) -> None:
+        assert self._hello is not None
+        hello = dataclasses.replace(self._hello, nonce=handshake.nonce)
+        self._send(handshake, Kind.HELLO, hello, flags=Flag.RESUME if handshake.resume else Flag.NONE)
 
-    # --- internals -----------------------------------------------------------------------------
+    def _send_first_command(self, session: LinkSession) -> None:
+        """The COMMAND that makes a v3 session current on the driver: the newest plan, or a HOLD
+        (cmd_step 0, a zeros point: points are ignored under HOLD) when there is none yet."""
+        if self._last_command is not None:
+            command, flags = self._last_command
+            if self._restart_hold:  # a restarted driver: nothing planned for the old one reaches it
+                flags = Flag.HOLD
+        else:
+            zeros = (0.0,) * 5
+            command = Command(cmd_step=0, t_s=0.0, brake_decel=_HOLD_BRAKE_DECEL,
+                              points=(Point(theta_rad=zeros, theta_dot_rad_s=zeros),))
+            flags = Flag.HOLD
+        self._send(session, Kind.COMMAND, command, flags=flags)
 
-    def _send(self, kind: Kind, payload, flags: Flag = Flag.NONE, key: bytes | None = None) -> None:
-        assert self._sock is not None and self._peer is not None
-        self._seq += 1
-        key = key if key is not None else self._session_key
-        assert key is not None
-        data = encode(Header(kind=kind, session=self.session, seq=self._seq, stamp_ns=self._clock(), flags=flags),
-                      payload, key)
-        try:
-            self._sock.sendto(data, self._peer)
-            self.counters["sent"] += 1
-        except OSError as exc:  # e.g. no route; the watchdog decides whether the link is lost
-            self.counters["send_errors"] += 1
-            log.debug("HIL send failed: %s", exc)
+    def _may_resume(self) -> bool:
+        """v3 resumes (v2 does not: a v2 simulator would restart its plant on a new HELLO)."""
+        return self._current is not None and self._current.version == VERSION_3 and not self._displaced
 
-    def _collect(self, deadline_ns: int) -> bool:
-        """Read datagrams until one brings a new state or the deadline passes; then drain what is
-        queued. Keeps the newest new state. True if there was one."""
-        found = False
-        while True:
-            wait_s = 0.0 if found else max(0.0, (deadline_ns - self._clock()) / 1e9)
-            try:
-                ready, _, _ = select.select([self._sock], [], [], wait_s)
-            except InterruptedError:  # a signal; the loop re-checks the deadline
-                continue
-            if not ready:
-                return found
-            try:
-                data, address = self._sock.recvfrom(_RECV_BYTES)
-            except (BlockingIOError, InterruptedError):
-                continue
-            except OSError as exc:  # ICMP errors surface here on some systems; not fatal
-                self.counters["recv_errors"] += 1
-                log.debug("HIL receive failed: %s", exc)
-                continue
-            self.counters["received"] += 1
-            if self._accept(data, tuple(address[:2])):
-                if found:  # a newer state replaced one taken in this same call
-                    self.counters["superseded"] += 1
-                found = True
+    def _start_resume(self, why: str) -> None:
+        self._reconnecting_since_ns = self._clock()
+        self._next_resume_hello_ns = self._reconnecting_since_ns
+        self.refusal = None
+        self.status = LinkStatus.RECONNECTING
+        log.warning("HIL link to %s:%d: resuming the session (%s)", *self._peer, why)
+        self._resume_round()
 
-    def _key_for(self, header: Header) -> bytes | None:
-        if header.session != self.session:
-            return None
-        return self._hello_key if header.kind in HELLO_KEYED else self._session_key
-
-    def _accept(self, data: bytes, address: tuple) -> bool:
-        try:
-            message = decode(data, self._key_for, accept=(Kind.STATE, Kind.WELCOME))
-        except ProtocolError as exc:
-            reason = exc.reason
-            if (reason == DropReason.UNKNOWN_SESSION and self._session_key is None and exc.header is not None
-                    and exc.header.session == self.session):
-                reason = DropReason.BEFORE_WELCOME  # our session, its key not known yet: not an attack
-            self.counters[reason.value] += 1
-            if exc.reason == DropReason.VERSION_1 and address not in self._v1_logged:
-                self._v1_logged.add(address)
-                self._report(logging.ERROR, f"peer at {address[0]}:{address[1]} speaks HIL protocol v1; this side "
-                                            f"speaks v2 (authenticated plan streaming): update the robot driver")
-            return False
-        header = message.header
-        keyed = self._psk != keys.NO_KEY
-        if not keyed and address != self._peer:  # without a key the address is all there is
-            self.counters[DropReason.FOREIGN_ADDRESS.value] += 1
-            return False
-        if header.seq <= self._newest_seq:
-            if address != self._peer:
-                reason = DropReason.REPLAYED  # authentic bytes sent again by someone else
-            else:
-                reason = DropReason.DUPLICATE if header.seq == self._newest_seq else DropReason.LATE
-            self.counters[reason.value] += 1
-            return False
-        if header.kind == Kind.WELCOME:
-            welcome: Welcome = message.payload  # type: ignore[assignment]
-            if welcome.nonce_a != self._nonce:  # a WELCOME to another HELLO of this session id: replayed
-                self.counters[DropReason.REPLAYED.value] += 1
-                return False
-            if self._session_key is not None:
-                self.counters[DropReason.STRAY.value] += 1  # the answer to a resent HELLO; the key is set
-                self._newest_seq = header.seq
-                return False
-            self._session_key = keys.session_key(self._psk, self.session, self._nonce, welcome.nonce_r)
-            self._newest_seq = header.seq
-            return False  # the session is open once its first STATE arrives
+    def _resume_round(self) -> None:
+        """While reconnecting: a new handshake with RESUME every 20 ms (the previous one abandoned)."""
         now = self._clock()
-        state: State = message.payload  # type: ignore[assignment]
-        self._newest_seq = header.seq
+        if now < self._next_resume_hello_ns:
+            return
+        self._next_resume_hello_ns = now + int(_RESUME_HELLO_S * 1e9)
+        self._pending.clear()  # an earlier round's late WELCOME is stray from now on
+        self._send_hello(self._handshake(VERSION_3, resume=True))
+
+    def _switch_to(self, session: LinkSession, welcome: Welcome) -> None:
+        """The WELCOME of a pending handshake came: it becomes the current session."""
+        previous = self._current
+        self._pending.clear()
+        self._current = session
+        self._versions = (session.version,)  # a datagram of the other version is bad_version from now on
+        self.protocol = session.version
+        if session.version != VERSION_3:
+            return
+        self.tick_ms = welcome.tick_ns / 1e6
+        session.boot_id = welcome.boot_id
+        if previous is not None:
+            if previous.boot_id is not None and welcome.boot_id != previous.boot_id:
+                self.restarts += 1
+                self._restart_hold = _HOLD_UNTIL_STATE
+            self._resume_unconfirmed = True  # counted as resumed at the new session's first state
+            # the resume goes on until the new session's first STATE: the next round not before resume_after
+            self._next_resume_hello_ns = self._clock() + int(self.config.resume_after_s * 1e9)
+            log.warning("HIL link to %s:%d: session resumed as %08x (driver %s)", *self._peer, session.session,
+                        "restarted" if welcome.boot_id != previous.boot_id else "the same process")
+        self._send_first_command(session)
+
+    def _trip(self, reason: str) -> LinkSample:
+        self.status = LinkStatus.TRIPPED
+        self._reconnecting_since_ns = None
+        self.trip_reason = reason
+        log.error("HIL link to %s:%d tripped: %s", *self._peer, reason)
+        if self._current is not None and self._current.key is not None:
+            self._send(self._current, Kind.BYE, Bye())
+        return self.sample()
+
+    # --- what the transport hands over ---------------------------------------------------------
+
+    def _on_state(self, header: Header, state: State) -> bool:
+        now = self._clock()
+        if state.sample_lag_ns:  # v3: the measurement at the plan point's time (the echo's)
+            lag_s = state.sample_lag_ns * 1e-9
+            state = dataclasses.replace(state, theta_rad=tuple(th - v * lag_s for th, v in
+                                                               zip(state.theta_rad, state.theta_dot_rad_s)))
         self._state, self._flags = state, header.flags
         self._last_fresh_ns = now
+        if self._resume_unconfirmed:
+            self._resume_unconfirmed = False
+            self.resumed += 1
+        if self._restart_hold == _HOLD_UNTIL_STATE:
+            self._restart_hold = _RELEASE_NEXT  # published now: the controller sees it at its next step
+        if self.reconnecting:  # any new state ends a resume: a later WELCOME of its handshake is stray
+            self._reconnecting_since_ns = None
+            self._pending.clear()
         if state.cmd_seq:
             self._rtt_ms = (now - state.cmd_stamp_ns) / 1e6
-        self.counters["accepted"] += 1
         return True
+
+    def _on_welcome(self, session: LinkSession, header: Header, welcome: Welcome) -> None:
+        if welcome.nonce_a != session.nonce:  # a WELCOME to another HELLO of this session id: replayed
+            self.counters[DropReason.REPLAYED.value] += 1
+            return
+        session.newest_seq = header.seq
+        if session.key is not None or session not in self._pending:
+            self.counters[DropReason.STRAY.value] += 1  # the answer to a resent HELLO, or an abandoned handshake
+            return
+        if session.version == VERSION_3:
+            problem = None
+            if header.flags & Flag.REFUSED:
+                problem = refusal_text(welcome.refuse_reason)
+            elif not TICK_NS_RANGE[0] <= welcome.tick_ns <= TICK_NS_RANGE[1]:
+                problem = (f"its WELCOME gives a driver tick of {welcome.tick_ns} ns ({welcome.tick_ns / 1e6:g} ms); "
+                           f"expected 1 ms to 10 ms ({TICK_NS_RANGE[0]} .. {TICK_NS_RANGE[1]} ns)")
+            if problem is not None:
+                self.counters["refused"] += 1
+                self.refusal = problem
+                self._pending.remove(session)  # while resuming the next round tries again
+                return
+        session.key = keys.session_key(self._psk, session.session, session.nonce, welcome.nonce_r, session.version)
+        self._switch_to(session, welcome)
+
+    def _on_restart(self, header: Header, restart: Restart) -> None:
+        current = self._current
+        if current is None or current.version != VERSION_3 or header.session != current.session:
+            self.counters[DropReason.STRAY.value] += 1  # names no session of ours that is current
+            return
+        self.counters["restart_notices"] += 1
+        if restart.boot_id == current.boot_id:
+            if not self._displaced:  # the same driver process: another session took the robot over
+                self._displaced = True
+                self._report(logging.WARNING, f"robot at {self._peer[0]}:{self._peer[1]} no longer knows session "
+                                              f"{current.session:08x} but did not restart: another session took "
+                                              f"the robot over; not resuming")
+            return
+        if not self.reconnecting and self.status != LinkStatus.TRIPPED and self._state is not None:
+            self._start_resume("the driver restarted (RESTART notice)")

@@ -11,6 +11,7 @@ import contextlib
 import csv
 import json
 import math
+import re
 import signal
 import socket
 import subprocess
@@ -48,7 +49,9 @@ BOUNDS = {"theta": (280.0, 55.0, 47.0, 74.0, 74.0), "theta_dot": 100.0, "theta_d
 
 @contextlib.contextmanager
 def emulator(fmu_dir: Path, *args: str) -> Iterator[tuple[subprocess.Popen, int]]:
-    proc = subprocess.Popen([sys.executable, "-m", "cosim", "emulate", "--port", "0",
+    # version 2 unless the args say otherwise (the last --protocol wins): the tests that compare with
+    # the plant FMU's step semantics (a command jump reached in one tick) are version 2's
+    proc = subprocess.Popen([sys.executable, "-m", "cosim", "emulate", "--port", "0", "--protocol", "2",
                              "--fmu", str(fmu_dir / "MicroIgesPlant.fmu"), *args],
                             cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
@@ -88,7 +91,10 @@ def test_the_adapter_declares_every_plant_variable_identically_and_adds_no_input
     extra = {n: v.causality for n, v in adapter.items() if n not in plant}
     assert set(extra.values()) == {"parameter", "output"}
     assert {"host", "port", "reply_timeout", "watchdog_timeout", "connect_timeout", "key_file", "link_status",
-            "stale_samples", "rtt", "dropped_packets", "auth_dropped", "truth_available"} <= set(extra)
+            "stale_samples", "rtt", "dropped_packets", "auth_dropped", "truth_available", "protocol", "resume_after",
+            "reconnect_timeout", "link_counters"} <= set(extra)
+    assert adapter["protocol"].start == "0" and adapter["resume_after"].start == "0.05"
+    assert adapter["reconnect_timeout"].unit == "s" and adapter["link_counters"].type == "String"
     assert adapter["host"].start == "127.0.0.1" and adapter["rtt"].unit == "ms" and adapter["key_file"].start == ""
     assert adapter["key_file"].type == "String" and adapter["auth_dropped"].type == "Integer"
     md = read_model_description(str(project_fmus / "HilAdapter.fmu"))
@@ -174,7 +180,7 @@ def test_initial_outputs_depend_on_no_input_as_the_model_description_says(projec
     the one HELLO found; at rest at theta0 every tick is the same state without noise."""
     # The link's counters and round trip follow the wall clock (a datagram late on a loaded
     # machine is dropped), not the inputs: left out of the perturbation check.
-    timing = ("rtt", "dropped_packets", "auth_dropped", "stale_samples", "link_status")
+    timing = ("rtt", "dropped_packets", "auth_dropped", "stale_samples", "link_status", "link_counters")
     problems, noisy = check(str(project_fmus / "HilAdapter.fmu"), parameters={"port": robot, "tau_noise_scale": 0.0},
                             wall_clock=timing)
     assert problems == [] and noisy <= set(timing)
@@ -243,6 +249,21 @@ def test_a_key_file_open_to_others_fails_the_run_at_initialisation_naming_it(pro
     assert err.value.result.steps == 0
 
 
+@pytest.mark.parametrize("override, needle", [
+    ("plant.protocol=4", "invalid parameter: protocol: expected 0 (auto), 2 or 3, got 4"),
+    ("plant.resume_after=-0.5", "invalid parameter: resume_after: expected a positive number of seconds, got -0.5"),
+    ("plant.reconnect_timeout=0", "invalid parameter: reconnect_timeout: expected a positive number of seconds, "
+                                  "got 0.0"),
+    ("plant.reply_timeout=-1", "invalid parameter: reply_timeout: expected a positive number of seconds, got -1.0"),
+])
+def test_an_invalid_link_parameter_fails_at_initialisation_naming_it(project_fmus, tmp_path, override, needle):
+    system = load_system(SYSTEMS / "test2_hil.toml", fmu_dir=project_fmus, stop_time_s=0.05,
+                         overrides=["plant.port=9", override])
+    with pytest.raises(RunFailed) as err:
+        run_system(system, tmp_path / "out")
+    assert needle in " ".join(err.value.__cause__.messages) and err.value.result.steps == 0
+
+
 def test_no_key_file_for_a_robot_off_loopback_fails_at_initialisation(project_fmus, tmp_path):
     system = load_system(SYSTEMS / "test2_hil.toml", fmu_dir=project_fmus, stop_time_s=0.05,
                          overrides=["plant.host='192.0.2.1'", "plant.port=47810"])  # TEST-NET: nothing is sent
@@ -283,14 +304,21 @@ def _tracking_error_mm(c: dict[str, np.ndarray]) -> np.ndarray:
 STOP_S = 1.5
 
 
-def test_closed_loop_test2_through_the_emulator_matches_the_plant_fmu_run(project_fmus, tmp_path):
+# (A 4 ms driver tick is test_link_v3's, on a stand-in plant: the emulator stepping the plant FMU
+# every 4 ms in Python misses ticks on a loaded machine (measured: 44 of 375 in one run at load 4 on
+# 2 cores, and the controller's supervisor then stopped the run), which this comparison would judge.)
+@pytest.mark.parametrize("version", [2, 3])
+def test_closed_loop_test2_through_the_emulator_matches_the_plant_fmu_run(project_fmus, tmp_path, version):
     ref = run_system(load_system(SYSTEMS / "test2.toml", fmu_dir=project_fmus, stop_time_s=STOP_S), tmp_path / "fmu")
-    with emulator(project_fmus) as (_proc, port):
+    with emulator(project_fmus, "--protocol", str(version)) as (_proc, port):
         cmd = [sys.executable, "-m", "cosim", "run", str(SYSTEMS / "test2_hil.toml"), "--fmu-dir", str(project_fmus),
-               "--stop-time", str(STOP_S), "--set", f"plant.port={port}", "--out", str(tmp_path / "hil"), "-q"]
+               "--stop-time", str(STOP_S), "--set", f"plant.port={port}", "--out", str(tmp_path / "hil")]
         done = subprocess.run(cmd, cwd=REPO_ROOT, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stdout + done.stderr
     run = json.loads((tmp_path / "hil" / "run.json").read_text())
+    # the summary line (the report's line follows it) ends with the link's non-zero counters, protocol, tick
+    assert re.search(rf"; link: .*\(protocol {version}, tick_ms 10\)$", done.stdout.splitlines()[0]), \
+        done.stdout
     assert run["status"] == "completed" and run["realtime"]["steps"] == round(STOP_S / STEP_S)
     fmu, hil = _columns(ref.csv_path), _columns(tmp_path / "hil" / "trajectory.csv")
     _assert_hard_bounds(fmu)
@@ -309,12 +337,14 @@ def test_closed_loop_test2_through_the_emulator_matches_the_plant_fmu_run(projec
     assert np.median(hil["plant.rtt"][1:]) < 2.5 * STEP_S * 1e3
 
 
+@pytest.mark.parametrize("version", [2, 3])
 def test_closed_loop_with_a_key_loss_duplicates_reordering_and_delay_completes_within_bounds(project_fmus, tmp_path,
-                                                                                          key_file, controller_fmu):
+                                                                                          key_file, controller_fmu,
+                                                                                          version):
     system = None
     summary = tmp_path / "robot.json"
-    with emulator(project_fmus, "--loss", "0.2", "--duplicate", "0.1", "--reorder", "0.1", "--delay-ms", "20",
-                  "--jitter-ms", "2", "--seed", "5", "--key-file", str(key_file),
+    with emulator(project_fmus, "--protocol", str(version), "--loss", "0.2", "--duplicate", "0.1", "--reorder", "0.1",
+                  "--delay-ms", "20", "--jitter-ms", "2", "--seed", "5", "--key-file", str(key_file),
                   "--summary-json", str(summary)) as (_proc, port):
         system = load_system(SYSTEMS / "test2_hil.toml", fmu_dir=project_fmus, stop_time_s=STOP_S,
                              overrides=[f"plant.port={port}", f"plant.key_file='{key_file}'"],
@@ -325,7 +355,8 @@ def test_closed_loop_with_a_key_loss_duplicates_reordering_and_delay_completes_w
     _assert_hard_bounds(c)
     stale = c["plant.stale_samples"]
     assert stale[-1] > 0 and np.all(np.diff(stale) >= 0)
-    assert np.array_equal(np.diff(stale) == 1, c["plant.link_status"][1:] == 1)  # each stale step flagged
+    # each stale step flagged: 1, or (v3) 4 while a resume is under way
+    assert np.array_equal(np.diff(stale) == 1, np.isin(c["plant.link_status"][1:], (1, 4)))
     assert c["plant.dropped_packets"][-1] > 0  # duplicates and overtaken (late) states
     assert 2 not in c["plant.link_status"]
     assert np.median(c["plant.rtt"][1:]) > 40.0  # two 20 ms legs
@@ -333,9 +364,28 @@ def test_closed_loop_with_a_key_loss_duplicates_reordering_and_delay_completes_w
     applied = c["plant.applied_step"][1:]
     assert np.all(np.diff(applied) >= 0) and applied[-1] > 0.8 * STOP_S / STEP_S - 10  # the echo advances
     assert c["plant.applied_point"].max() >= 1  # lost commands: the robot went on along (or past) the plan
+    link = json.loads(result.run_json_path.read_text())["link"]  # the adapter's final link_counters
+    assert sum(link["dropped"].values()) == c["plant.dropped_packets"][-1] and link["auth_dropped"] == 0
+    assert link["stale_samples"] == stale[-1] and link["late_samples"] > 0 and result.link == {"plant": link}
     robot = json.loads(summary.read_text())
     assert robot["auth_dropped"] == 0 and robot["foreign_applied"] == 0 and robot["sessions"] == 1
     assert robot["missed_commands"] > 0 and robot["plan_points_followed"] + robot["braking_ticks"] > 0
+
+
+def _killer(proc: subprocess.Popen, csv_path: Path, killed: dict[str, float], rows: int = 60) -> threading.Thread:
+    """A started thread that kills the emulator once the run's CSV has more than ``rows`` lines (60 s at most)."""
+    def kill_after_rows() -> None:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            if csv_path.is_file() and csv_path.read_text().count("\n") > rows:
+                proc.kill()
+                killed["at"] = time.monotonic()
+                return
+            time.sleep(0.01)
+
+    thread = threading.Thread(target=kill_after_rows, daemon=True)
+    thread.start()
+    return thread
 
 
 def test_emulator_killed_mid_run_trips_the_watchdog_and_keeps_every_row(project_fmus, tmp_path):
@@ -348,18 +398,7 @@ def test_emulator_killed_mid_run_trips_the_watchdog_and_keeps_every_row(project_
                                         # age 11 steps after the link dies); this test is the watchdog's
                                         "controller.sup_echo_age=100"])
         csv_path = tmp_path / "out" / "trajectory.csv"
-
-        def kill_after_rows(n: int = 60) -> None:
-            deadline = time.monotonic() + 60
-            while time.monotonic() < deadline:
-                if csv_path.is_file() and csv_path.read_text().count("\n") > n:
-                    proc.kill()
-                    killed["at"] = time.monotonic()
-                    return
-                time.sleep(0.01)
-
-        killer = threading.Thread(target=kill_after_rows, daemon=True)
-        killer.start()
+        killer = _killer(proc, csv_path, killed)
         with pytest.raises(RunFailed) as err:
             run_system(system, tmp_path / "out")
         failed_at = time.monotonic()
@@ -374,7 +413,10 @@ def test_emulator_killed_mid_run_trips_the_watchdog_and_keeps_every_row(project_
     assert len(c["time"]) == steps + 1  # every step up to the fault is logged
     last_fresh = int(np.nonzero(c["plant.link_status"] == 0)[0][-1])
     assert np.all(c["plant.link_status"][last_fresh + 1:] == 1)  # held and flagged until the trip
-    assert json.loads((tmp_path / "out" / "run.json").read_text())["status"].startswith("failed")
+    doc = json.loads((tmp_path / "out" / "run.json").read_text())
+    assert doc["status"].startswith("failed")
+    # the counters of the step that tripped (read after it failed): its own stale step included
+    assert doc["link"]["stale_samples"] == c["plant.stale_samples"][-1] + 1 and doc["link"]["protocol"] == 2
 
 
 # --- real-time pacing (the master's Pacer, on a fake clock) -----------------------------------------
@@ -447,8 +489,9 @@ def test_the_adapter_streams_the_plan_and_publishes_the_robot_echo(project_fmus,
     inst.fmu.terminate()
 
 
+@pytest.mark.parametrize("version", [2, 3])
 def test_forged_and_replayed_datagrams_from_a_sniffer_are_never_applied_and_all_counted(project_fmus, tmp_path,
-                                                                                          key_file):
+                                                                                          key_file, version):
     sniffer = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sniffer.bind(("127.0.0.1", 0))
     sniffer.settimeout(0.05)
@@ -471,7 +514,8 @@ def test_forged_and_replayed_datagrams_from_a_sniffer_are_never_applied_and_all_
             sniffer.sendto(forged, target)
             sent["forged"] += 2
 
-    with emulator(project_fmus, "--key-file", str(key_file), "--tap-port", str(sniffer.getsockname()[1]),
+    with emulator(project_fmus, "--protocol", str(version), "--key-file", str(key_file), "--tap-port",
+                  str(sniffer.getsockname()[1]),
                   "--summary-json", str(summary)) as (proc, port):
         attacker = threading.Thread(target=attack, args=(("127.0.0.1", port),), daemon=True)
         attacker.start()
@@ -486,6 +530,16 @@ def test_forged_and_replayed_datagrams_from_a_sniffer_are_never_applied_and_all_
     robot = json.loads(summary.read_text())
     assert sent["forged"] > 150  # it saw (and answered) most of the run's datagrams
     assert robot["foreign_applied"] == 0 and robot["sessions"] == 1
-    assert robot["auth_dropped"] == sent["forged"], robot["dropped"]  # every one of them, nothing else
+    # Every one of them, nothing else, but for the copies of the adapter's HELLO of the version the
+    # robot does not speak (protocol 0 sends both): that one, and the attacker's two copies of it,
+    # fail the version check before any tag is looked at (bad_version, 3 per HELLO round). A v3
+    # robot also answers a replayed HELLO of its session with the same WELCOME (harmless: opening a
+    # session needs a COMMAND with the session key) instead of dropping it; the attacker's copies of
+    # what it sends back (that WELCOME, RESTART notices for commands of the ended session) are
+    # kinds a robot never receives: wrong_direction, counted as auth.
+    other_version = robot["dropped"].get("bad_version", 0)
+    assert other_version % 3 == 0 and 1 <= other_version // 3 <= 3, robot["dropped"]
+    answered = robot["other"].get("welcomes_repeated", 0) if version == 3 else 0
+    assert robot["auth_dropped"] + 2 * other_version // 3 + answered == sent["forged"], (robot["dropped"], answered)
     c = _columns(result.csv_path)
     assert c["plant.auth_dropped"][-1] == 0 and set(c["plant.link_status"][1:]) <= {0, 1}
