@@ -59,7 +59,7 @@ class LinkConfig:
     step_s: float = 0.01
     psk: bytes | None = None
     protocol: int = PROTOCOL_AUTO
-    resume_after_s: float = 0.05
+    resume_after_s: float = 0.08
     reconnect_timeout_s: float = 1.0
 
     def __post_init__(self) -> None:

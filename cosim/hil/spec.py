@@ -92,7 +92,7 @@ LINK_PARAMETERS: tuple[plant_spec.VariableSpec, ...] = (
     _parameter("protocol", "Integer", None, 0,
                "HIL protocol version: 0 auto (a v3 and a v2 HELLO at every round, the driver's answer decides), "
                "2 or 3 that version only"),
-    _parameter("resume_after", "Real", "s", 0.05,
+    _parameter("resume_after", "Real", "s", 0.08,
                "v3: no new state for this long starts a resume (a new session while the old one's commands go on; "
                "state_valid false meanwhile); at or above watchdog_timeout the watchdog trips first"),
     _parameter("reconnect_timeout", "Real", "s", 1.0,

@@ -51,8 +51,8 @@ log = logging.getLogger(__name__)
 ROW_KEYS = ("scenario", "outcome", "stop_reason", "err_max_mm", "err_plant_max_mm", "s_mean", "s_plant_mean",
             "violations", "meas_violations", "meas_violations_plant", "tau_excess_max_mNm",
             "tau_meas_excess_max_mNm", "tau_meas_excess_plant_mNm", "missed_commands", "stale_samples",
-            "lateness_ms_p99", "auth_dropped", "forged_applied", "fault_to_stop_s", "tick_ms",
-            "tick_ms_source", "interpolation_clamps", "restarts", "resumed")
+            "lateness_ms_p99", "auth_dropped", "other_version_dropped", "forged_applied", "fault_to_stop_s",
+            "tick_ms", "tick_ms_source", "interpolation_clamps", "restarts", "resumed")
 OUTCOMES = ("completed", "supervised_stop", "failed")
 VIOLATION_KEYS = ("theta", "theta_dot", "theta_ddot")
 STEP_S = 0.01
@@ -224,6 +224,9 @@ def _link_fields(run: Mapping[str, Any] | None, emu: Mapping[str, Any], facts: C
         "stale_samples": facts.stale_samples,
         "lateness_ms_p99": as_float(realtime.get("lateness_ms_p99")),
         "auth_dropped": emu_auth + csv_auth if emu_auth is not None and csv_auth is not None else None,
+        # the robot's bad_version drops: copies of the HELLO of the version it does not speak (the
+        # adapter's auto mode sends both), which a replaying attacker sends on too
+        "other_version_dropped": as_int((emu.get("dropped") or {}).get("bad_version", 0)),
         "forged_applied": as_int(emu.get("foreign_applied")),
         "fault_to_stop_s": _fault_to_stop_s(facts, emu),
         "tick_ms": tick_ms,

@@ -143,9 +143,12 @@ def checks_for(row: Mapping[str, Any], *, forged_sent: int | None = None, v1_sen
     elif sc == "forgery":
         out.append(_judged("forged_applied = 0", row, ("forged_applied",), lambda fa: fa == 0, str))
         ad = row.get("auth_dropped")
-        # every forged datagram is counted as auth_dropped, the unauthenticated v1 ones included
+        # every forged datagram is dropped: as auth_dropped (the unauthenticated v1 ones included), or
+        # as bad_version when it is a copy of the adapter's HELLO of the version the robot does not speak
         every = None if forged_sent is None else forged_sent + (v1_sent or 0)
-        name = "auth_dropped >= forged sent"
+        if ad is not None:
+            ad += row.get("other_version_dropped") or 0
+        name = "auth_dropped (+ bad_version) >= forged sent"
         if ad is None or every is None:
             out.append(Check(name=name, passed=False, detail=_missing(
                 *(["auth_dropped"] if ad is None else []),

@@ -73,7 +73,7 @@ def test_a_completed_row_takes_every_key_from_its_source(tmp_path):
         "tau_meas_excess_max_mNm": pytest.approx(0.28), "tau_meas_excess_plant_mNm": pytest.approx(0.25),
         "missed_commands": 12, "stale_samples": 10, "lateness_ms_p99": -7.25,
         "auth_dropped": 43,  # emulator 40 + the adapter's last plant.auth_dropped 3
-        "forged_applied": 0, "fault_to_stop_s": None,
+        "other_version_dropped": 0, "forged_applied": 0, "fault_to_stop_s": None,
         "tick_ms": 4.0, "tick_ms_source": "link",
         "interpolation_clamps": 6,  # the adapter's view first (the emulator says 10 ms, 3)
         "restarts": 1, "resumed": 2}
@@ -139,10 +139,13 @@ def test_forgery_verdict_needs_no_applied_forgery_and_every_forgery_dropped(tmp_
     # v1 datagrams (no tag) are unauthenticated: in auth_dropped too, and counted apart (v1_datagrams)
     assert verdict(checks_for(row, forged_sent=38, v1_sent=5, v1_counted=5)) == "pass"
     assert [c.name for c in checks_for(row, forged_sent=43, v1_sent=5, v1_counted=5) if not c.passed] == [
-        "auth_dropped >= forged sent"]
+        "auth_dropped (+ bad_version) >= forged sent"]
     assert [c.name for c in checks_for(row, forged_sent=38, v1_sent=5, v1_counted=4) if not c.passed] == [
         "v1 datagrams all dropped"]
     assert verdict(checks_for(row, forged_sent=38, v1_sent=5)) == "FAIL"
+    # copies of the adapter's HELLO of the other version are dropped as bad_version, not authentication
+    assert verdict(checks_for(dict(row, other_version_dropped=4), forged_sent=47)) == "pass"
+    assert verdict(checks_for(dict(row, other_version_dropped=4), forged_sent=48)) == "FAIL"
 
 
 def test_outputs_table_verdicts_and_plot(tmp_path, saved_figures):
@@ -247,7 +250,7 @@ def test_the_soak_orchestrates_children_and_keeps_every_row(tmp_path):
     assert attack["captured"] == 20 and attack["forged_sent"] == 60 and attack["v1_sent"] == 20  # 4 per capture
     # the fake robot drops 60 forged + 20 untagged v1 datagrams, the fake adapter column adds 2
     assert rows["forgery"]["auth_dropped"] == 60 + 20 + 2 and rows["forgery"]["forged_applied"] == 0
-    assert [c.name for c in result.checks["forgery"]] == ["forged_applied = 0", "auth_dropped >= forged sent",
+    assert [c.name for c in result.checks["forgery"]] == ["forged_applied = 0", "auth_dropped (+ bad_version) >= forged sent",
                                                           "v1 datagrams all dropped"]
     verdicts = {name: verdict(cs) for name, cs in result.checks.items()}
     assert verdicts == {"clean": "pass", "stall": "pass", "delay": "FAIL", "severe": "pass", "forgery": "pass",

@@ -93,7 +93,7 @@ def test_the_adapter_declares_every_plant_variable_identically_and_adds_no_input
     assert {"host", "port", "reply_timeout", "watchdog_timeout", "connect_timeout", "key_file", "link_status",
             "stale_samples", "rtt", "dropped_packets", "auth_dropped", "truth_available", "protocol", "resume_after",
             "reconnect_timeout", "link_counters"} <= set(extra)
-    assert adapter["protocol"].start == "0" and adapter["resume_after"].start == "0.05"
+    assert adapter["protocol"].start == "0" and adapter["resume_after"].start == "0.08"
     assert adapter["reconnect_timeout"].unit == "s" and adapter["link_counters"].type == "String"
     assert adapter["host"].start == "127.0.0.1" and adapter["rtt"].unit == "ms" and adapter["key_file"].start == ""
     assert adapter["key_file"].type == "String" and adapter["auth_dropped"].type == "Integer"

@@ -262,19 +262,19 @@ def test_v3_a_slow_driver_is_resumed_in_its_own_session_and_reconnecting_holds_t
     session = link.current_session
     _until(link, lambda s: len(s) >= 3)
     stub.stall()
-    quiet = _until(link, lambda s: len(s) >= 10, start=3)  # 100 ms without an answer: > resume_after
+    quiet = _until(link, lambda s: len(s) >= 13, start=3)  # 130 ms without an answer: > resume_after
     statuses = [s.status for s in quiet]
     assert LinkStatus.RECONNECTING in statuses and LinkStatus.TRIPPED not in statuses
     first_reconnecting = statuses.index(LinkStatus.RECONNECTING)
-    assert first_reconnecting >= 1 and set(statuses[:first_reconnecting]) == {LinkStatus.STALE}  # after 50 ms
+    assert first_reconnecting >= 1 and set(statuses[:first_reconnecting]) == {LinkStatus.STALE}  # after 80 ms
     held = quiet[-1].state
     assert all(s.state == held for s in quiet)  # the last good state is held while reconnecting
-    assert stub.unstall() >= 10 + 2  # the old session's commands went on meanwhile, and resume HELLOs
+    assert stub.unstall() >= 13 + 1  # the old session's commands went on meanwhile, and resume HELLOs
     # the driver answers its backlog: old-session states, then WELCOMEs to resume HELLOs, which are stray now
-    back = _until(link, lambda s: s and s[-1].status == LinkStatus.FRESH, start=13)
+    back = _until(link, lambda s: s and s[-1].status == LinkStatus.FRESH, start=16)
     assert back[-1].status == LinkStatus.FRESH and link.current_session == session  # nothing changed
     assert (link.resumed, link.restarts) == (0, 0) and link.link_counters()["reconnecting_steps"] >= 4
-    _until(link, lambda s: len(s) >= 5, start=20)
+    _until(link, lambda s: len(s) >= 5, start=23)
     assert link.current_session == session and link.counters["stray"] >= 1 and link.status == LinkStatus.FRESH
     link.close()
     stub.close()
