@@ -77,7 +77,8 @@ def test_v3_driver_restart_mid_run_is_resumed_and_the_summary_line_names_it(proj
     assert run["status"] == "completed" and (link["restarts"], link["resumed"]) == (1, 1)
     c = _columns(tmp_path / "hil" / "trajectory.csv")
     status = c["plant.link_status"]
-    assert link["reconnecting_steps"] == np.count_nonzero(status == 4) >= 10  # the 150 ms gap, and the resume
+    # the 150 ms gap less resume_after (80 ms: stale until then), and the resume's own steps
+    assert link["reconnecting_steps"] == np.count_nonzero(status == 4) >= 5
     assert np.array_equal(c["plant.state_valid"][1:] == 0, status[1:] == 4)
     assert np.count_nonzero(status[-30:] == 0) >= 20  # fresh states again in the new session
     _assert_hard_bounds(c)
