@@ -139,7 +139,8 @@ class RobotMotion:
         """Run the ticks due by ``now_ns``: their end (ns) and the newest sample, if one reached a
         boundary; None when no tick was due (or the plant failed).
 
-        Ticks this process was late for, up to one plan step's worth, are run now, in order (counted
+        Ticks this process was late for, up to one plan step's worth (and one late tick at least), are
+        run now, in order (counted
         ``late_ticks``): the robot here is simulated, and its drive and plant run on while the process
         that computes them is late, so its lateness must not reach the motion (holding the setpoint
         for a late tick made the servo stop and catch up: a measured 114 rad/s2 against a bound of
@@ -148,7 +149,7 @@ class RobotMotion:
         if self.drive is None or now_ns < self.next_tick_end_ns:
             return None
         due = (now_ns - self.next_tick_end_ns) // self.tick_ns + 1
-        catch_up = max(1, PLAN_STEP_NS // self.tick_ns)
+        catch_up = max(2, PLAN_STEP_NS // self.tick_ns)  # at a 10 ms tick: one late tick is caught up
         if due > catch_up and not self._skip_ticks(due - catch_up):
             return None
         if min(due, catch_up) > 1:

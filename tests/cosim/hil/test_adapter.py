@@ -180,7 +180,8 @@ def test_initial_outputs_depend_on_no_input_as_the_model_description_says(projec
     the one HELLO found; at rest at theta0 every tick is the same state without noise."""
     # The link's counters and round trip follow the wall clock (a datagram late on a loaded
     # machine is dropped), not the inputs: left out of the perturbation check.
-    timing = ("rtt", "dropped_packets", "auth_dropped", "stale_samples", "link_status", "link_counters")
+    timing = ("rtt", "dropped_packets", "auth_dropped", "stale_samples", "link_status", "link_counters",
+              "sample_time")  # the robot's clock: a newer state may come between the two initializations
     problems, noisy = check(str(project_fmus / "HilAdapter.fmu"), parameters={"port": robot, "tau_noise_scale": 0.0},
                             wall_clock=timing)
     assert problems == [] and noisy <= set(timing)

@@ -359,21 +359,26 @@ def test_an_inconsistent_plan_is_clamped_to_its_brake_decel_and_counted():
         rig.close()
 
 
-def test_ticks_the_emulator_was_late_for_are_run_in_order_and_its_motion_is_the_on_time_one():
+@pytest.mark.parametrize("tick_ms, away_ms, late_ticks", [(2.0, 9, 3), (10.0, 20, 1)])
+def test_ticks_the_emulator_was_late_for_are_run_in_order_and_its_motion_is_the_on_time_one(tick_ms, away_ms,
+                                                                                             late_ticks):
     """The emulated robot's drive runs on while the emulator's process is late (a host's lateness,
-    not the robot's): up to one plan step's worth of late ticks are run at once, with the same
+    not the robot's): up to one plan step's worth of late ticks (one at least: at a 10 ms tick a
+    held setpoint measured 163-200 rad/s2 in a loaded soak) are run at once, with the same
     setpoints an on-time process gives (holding the setpoint made the servo stop and catch up)."""
-    late, on_time = Rig(tick_ms=2.0), Rig(tick_ms=2.0)
+    late, on_time = Rig(tick_ms=tick_ms), Rig(tick_ms=tick_ms)
     try:
         a, b = Client(), Client()
         t0 = late.open(a, lambda: a.command(0, _plan_for(0, 17)))
         t1 = on_time.open(b, lambda: b.command(0, _plan_for(0, 17)))
-        late.run_to(t0 + 6 * MS, step_ms=2.0)
-        late.to(t0 + 15 * MS)                     # away 9 ms: the ticks ending 8, 10, 12 and 14 are due
-        on_time.run_to(t1 + 15 * MS, step_ms=2.0)
-        assert late.emu.counters["late_ticks"] == 3 and late.emu.counters["missed_ticks"] == 0
+        late.run_to(t0 + 6 * MS, step_ms=tick_ms)
+        late.to(t0 + (6 + away_ms) * MS)          # away: the ticks that ended meanwhile are due at once
+        on_time.run_to(t1 + (6 + away_ms) * MS, step_ms=tick_ms)
+        assert late.emu.counters["late_ticks"] == late_ticks and late.emu.counters["missed_ticks"] == 0
         assert late.plant.sent == on_time.plant.sent
-        assert [s.tick for s in _states(a.receive())] == [s.tick for s in _states(b.receive())]
+        # the STATEs: the on-time ones, but one for the plan steps that passed while it was away
+        late_ticks_seen, on_time_ticks = [s.tick for s in _states(a.receive())], [s.tick for s in _states(b.receive())]
+        assert late_ticks_seen[-1] == on_time_ticks[-1] and set(late_ticks_seen) <= set(on_time_ticks)
     finally:
         late.close()
         on_time.close()
