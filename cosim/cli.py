@@ -36,10 +36,11 @@ command's handler is in :mod:`cosim.cli_commands`.
 - ``emulate [--port P] [--host H] [--fmu F] [--key-file F] [--protocol {2,3}] [--tick-ms T] [--brake-decel A]
   [--restart-at S ... --restart-gap-ms G] [--loss F] [--burst-loss F --burst-len MIN,MAX]
   [--delay-ms D] [--jitter-ms J] [--reorder F] [--duplicate F] [--seed S] [--stall-motor M --stall-at S]
-  [--tap-port P] [--summary-json F]``: the plant FMU behind the HIL protocol (v3, or v2 with
-  ``--protocol 2``), ticking on the wall clock every T ms (10; the plant model in process for
+  [--tap-port P] [--summary-json F] [--no-rt-priority]``: the plant FMU behind the HIL protocol (v3, or
+  v2 with ``--protocol 2``), ticking on the wall clock every T ms (10; the plant model in process for
   another tick: the FMU's step is fixed at 10 ms), with injected faults and simulated driver
-  restarts (:mod:`cosim.hil.emulator`); prints ``emulator listening on
+  restarts (:mod:`cosim.hil.emulator`), at a real-time priority where the OS allows it, as the
+  master; prints ``emulator listening on
   HOST:PORT``, serves until SIGINT or SIGTERM, prints its counters (and writes them to the summary
   JSON every second and at exit); exit 0, 1 if it cannot start, 2 for a bad option or key file.
 - ``hil-check [--port P] [--host H] [--key-file F] [--timeout S] [--json F] [--restart-check]``: act as
@@ -269,6 +270,9 @@ def _add_emulate(sub: argparse._SubParsersAction) -> None:
                     help="protocol 3: simulate a driver restart at S s of session time (repeatable)")
     em.add_argument("--restart-gap-ms", type=float, default=100.0, dest="restart_gap_ms", metavar="G",
                     help="how long the restarted driver's socket stays closed, ms (100)")
+    em.add_argument("--no-rt-priority", action="store_false", dest="rt_priority",
+                    help="keep the normal scheduling priority (default: try SCHED_FIFO, SCHED_RR, nice, as a robot "
+                         "driver runs; the emulated robot's ticks then hold beside a busy machine)")
 
 
 def _add_hil_key(sub: argparse._SubParsersAction) -> None:

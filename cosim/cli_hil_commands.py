@@ -54,6 +54,7 @@ def _emulate(args: argparse.Namespace) -> int:
     import signal
     import threading
 
+    from cosim.core.realtime import GC_MIN_SLACK_S, RealtimeSection
     from cosim.hil.emulated_plant import plant_for_tick
     from cosim.hil.emulator import RobotEmulator
     from cosim.hil.errors import HilConfigError, HilError
@@ -74,11 +75,20 @@ def _emulate(args: argparse.Namespace) -> int:
     try:
         plant = plant_for_tick(args.fmu, config.tick_ms)
         emulator = RobotEmulator(config, plant)
-        with emulator:
+        with emulator, RealtimeSection(priority=args.rt_priority) as section:
+            # The emulated robot stands for hardware with its own real-time controller: like the
+            # master, it runs at a real-time priority where the OS allows it, with the collector
+            # frozen, so that a busy machine does not stop its servo (at a 1 ms tick, a loaded
+            # machine made it late on 18 % of its ticks at normal priority).
             host, port = emulator.address
             print(f"emulator listening on {host}:{port}", flush=True)
             write_summary()
-            emulator.serve(stop.is_set, periodic=write_summary)
+
+            def every_second() -> None:
+                write_summary()
+                section.collect_young(GC_MIN_SLACK_S)  # young objects only: well under a tick
+
+            emulator.serve(stop.is_set, periodic=every_second)
             print(f"emulator stopped: {emulator.summary()}", flush=True)
     except HilConfigError as exc:
         raise ConfigError(f"emulate: {exc}") from exc

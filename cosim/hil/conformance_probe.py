@@ -207,6 +207,15 @@ class Probe:
             if time.monotonic_ns() >= deadline:
                 return None
 
+    def first_state(self, s: ProbeSession, predicate: Callable[[State], bool], timeout_s: float) -> State | None:
+        """The first STATE of ``s`` received within ``timeout_s`` for which ``predicate`` is true.
+
+        Judged datagram by datagram: on a loaded machine one poll may bring two STATEs, and the
+        newest of them is a tick later than the one that answers the question."""
+        rx = self.wait(lambda rx: (isinstance(rx.message.payload, State) and rx.message.header.session == s.id
+                                   and predicate(rx.message.payload)), timeout_s)
+        return rx.message.payload if rx is not None else None
+
     def next_state(self, s: ProbeSession, timeout_s: float) -> tuple[int, Header, State] | None:
         n = len(s.states)
         rx = self.wait(lambda _rx: len(s.states) > n, timeout_s)

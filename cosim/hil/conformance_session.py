@@ -86,12 +86,11 @@ class SessionChecks:
         self.p.idle(0.05)
         if any(st.cmd_seq == old for _, _, st in s.states[-3:]):
             problems.append(f"a plan with cmd_step {hold_step - 1} < the HOLD's {hold_step} was applied")
-        newer, _, _ = self.p.command(s, hold_step + 5, rest_plan(here))
-        got = self.p.wait(lambda rx: s.states[-1][2].applied_step == hold_step + 5, self.t)
-        if got is None:
+        self.p.command(s, hold_step + 5, rest_plan(here))
+        st = self.p.first_state(s, lambda st: st.applied_step == hold_step + 5, self.t)
+        if st is None:
             problems.append(f"a plan with cmd_step {hold_step + 5} was not applied")
-        elif (s.states[-1][2].applied_step, s.states[-1][2].applied_point) != (hold_step + 5, 0):
-            st = s.states[-1][2]
+        elif st.applied_point != 0:
             problems.append(f"the plan after the HOLD echoed ({st.applied_step}, {st.applied_point}), expected "
                             f"({hold_step + 5}, 0)")
         self.add(failed(name, expected, "; ".join(problems)) if problems else passed(name, expected))

@@ -1,9 +1,13 @@
 /* hil_robot_sim: a simulated robot behind the C driver library (hil_driver.c), for tests and for
  * the conformance checker: a POSIX UDP socket, the library ticked every --tick-ms on absolute
  * deadlines, and a servo plant in which each motor's measured position follows the servo
- * reference with a first-order lag (time constant --lag-ms; over ticks the loop ran late it
- * follows the last reference it was given) and the measured velocity is its mean over the time
- * since the previous tick; torques are 0, no truth (q, tip) is sent.
+ * reference with a first-order lag (time constant --lag-ms) and the measured velocity is its mean
+ * over the time since the previous tick; torques are 0, no truth (q, tip) is sent.
+ * Ticks the process was late for are run when it wakes, in order, up to one plan step's worth (and
+ * one late tick at least), as the Python emulator does (counted "late_ticks"): the simulated robot's
+ * servo and plant run on while the process that computes them is descheduled, so that lateness must
+ * not reach the motion. Further behind, the older deadlines are skipped, as a real driver skips them
+ * (the library counts them as missed ticks) and the plant follows the last reference meanwhile.
  *
  * Usage: hil_robot_sim --port P [--host H] [--tick-ms T] [--key-file F] [--brake-decel A]
  *                      [--lag-ms L] [--summary-json F]
@@ -165,7 +169,8 @@ static void send_datagram(void *user, const uint8_t *data, size_t len, const hil
     if (sendto(sock_fd, data, len, 0, (struct sockaddr *)&sa, sizeof sa) < 0) (*errors)++;
 }
 
-static void write_summary(const char *path, const hil_driver *d, double tick_ms, unsigned long send_errors) {
+static void write_summary(const char *path, const hil_driver *d, double tick_ms, unsigned long send_errors,
+                          unsigned long late_ticks) {
     const hil_counters *c = hil_driver_counters(d);
     FILE *f;
     int i, first = 1;
@@ -188,11 +193,11 @@ static void write_summary(const char *path, const hil_driver *d, double tick_ms,
                "\"pending_sessions\": %u, \"sessions\": %u, \"commands_applied\": %u, \"foreign_applied\": %u, "
                "\"missed_commands\": %u, \"plan_points_followed\": %u, \"braking_ticks\": %u, "
                "\"plans_entered_late\": %u, \"interp_clamps\": %u, \"missed_ticks\": %u, \"bad_measurements\": %u, "
-               "\"send_errors\": %lu}\n",
+               "\"send_errors\": %lu, \"late_ticks\": %lu}\n",
             c->auth_dropped, c->received, c->ticks, c->states_sent, c->welcomes_sent, c->restarts_sent,
             c->restart_suppressed, c->hello_refused, c->pending_sessions, c->sessions, c->commands_applied,
             c->foreign_applied, c->missed_commands, c->plan_points_followed, c->braking_ticks,
-            c->plans_entered_late, c->interp_clamps, c->missed_ticks, c->bad_measurements, send_errors);
+            c->plans_entered_late, c->interp_clamps, c->missed_ticks, c->bad_measurements, send_errors, late_ticks);
     if (fclose(f) != 0 || rename(tmp, path) != 0)
         fprintf(stderr, "hil_robot_sim: --summary-json %s: cannot write it: %s\n", path, strerror(errno));
 }
@@ -224,8 +229,8 @@ int main(int argc, char **argv) {
     struct sockaddr_in sa;
     socklen_t sa_len = sizeof sa;
     struct sigaction act;
-    unsigned long send_errors = 0;
-    uint64_t tick_ns, next_tick, plant_ns = 0;
+    unsigned long send_errors = 0, late_ticks = 0;
+    uint64_t tick_ns, next_tick, plant_ns = 0, catch_up;
     hil_servo_ref last_ref;
     int have_ref = 0;
     plant p;
@@ -274,6 +279,7 @@ int main(int argc, char **argv) {
         return 1;
     }
     tick_ns = (uint64_t)llround(tick_ms * 1e6);
+    catch_up = HIL_STEP_NS / tick_ns < 2 ? 2 : HIL_STEP_NS / tick_ns; /* late ticks run, at most */
     hil_driver_config_default(&cfg);
     cfg.psk = psk_len ? psk : NULL;
     cfg.psk_len = psk_len;
@@ -313,9 +319,15 @@ int main(int argc, char **argv) {
         if (now >= next_tick) {
             hil_measurement m;
             hil_servo_ref ref;
-            if (now >= next_tick + tick_ns) /* late: skip the deadlines that passed (the library counts them) */
-                next_tick += (now - next_tick) / tick_ns * tick_ns;
-            /* the robot moved toward the last reference since the previous tick (longer if that was late) */
+            if (now >= next_tick + tick_ns) { /* late: this tick's successor is due too */
+                uint64_t due = (now - next_tick) / tick_ns + 1;
+                if (due > catch_up) { /* the oldest ones are skipped (the library counts them) */
+                    next_tick += (due - catch_up) * tick_ns;
+                    due = catch_up;
+                }
+                if (due > 1) late_ticks++; /* run now, the next iteration runs its successor */
+            }
+            /* the robot moved toward the last reference since the previous tick (longer after a skip) */
             if (have_ref) plant_advance(&p, &last_ref, (double)(next_tick - plant_ns) * 1e-9, lag_ms * 1e-3);
             plant_ns = next_tick;
             plant_measure(&p, &m);
@@ -358,7 +370,7 @@ int main(int argc, char **argv) {
             }
         }
     }
-    write_summary(summary, &d, tick_ms, send_errors);
+    write_summary(summary, &d, tick_ms, send_errors, late_ticks);
     close(sock_fd);
     close(urandom_fd);
     return 0;

@@ -973,6 +973,23 @@ def test_hil_robot_sim_exits_cleanly_on_sigterm_and_writes_its_counters(built, k
     assert counters["dropped"] == {"bad_version": 1} and counters["protocol"] == 3 and counters["ticks"] > 0
 
 
+def test_hil_robot_sim_runs_the_ticks_it_was_late_for_up_to_a_plan_step_and_skips_older_ones(built, key_file,
+                                                                                            tmp_path):
+    # the process is stopped for 60 ms at a 1 ms tick: on waking it runs the newest 10 deadlines (one
+    # plan step's worth: its simulated servo ran on meanwhile) and skips the rest, counted as missed
+    summary = tmp_path / "summary.json"
+    sim = Sim(built[1], "--port", "0", "--tick-ms", "1", "--key-file", str(key_file), "--summary-json", str(summary))
+    time.sleep(0.05)
+    sim.proc.send_signal(signal.SIGSTOP)
+    time.sleep(0.06)
+    sim.proc.send_signal(signal.SIGCONT)
+    time.sleep(0.05)
+    assert sim.stop() == 0
+    counters = json.loads(summary.read_text())
+    assert counters["late_ticks"] >= 9  # 0 when every late deadline was skipped
+    assert counters["missed_ticks"] >= 40  # 0 when every late deadline was run
+
+
 def test_hil_robot_sim_refuses_a_key_file_others_can_read(built, key_file):
     key_file.chmod(0o644)
     done = subprocess.run([str(built[1]), "--port", "0", "--key-file", str(key_file)], capture_output=True, text=True,

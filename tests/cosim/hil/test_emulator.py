@@ -16,50 +16,12 @@ import pytest
 
 from cosim.hil import keys
 from cosim.hil import protocol as P
-from cosim.hil.emulator import EmulatorConfig, FaultConfig, FaultyChannel, PlantReading, RobotEmulator
+from cosim.hil.emulator import EmulatorConfig, FaultConfig, FaultyChannel, RobotEmulator
+from emulator_fakes import THETA0, Clock, ScriptedPlant, loopback_socket
 
 DT = 0.01
 STEP_NS = 10_000_000
 PSK = bytes(range(7, 39))
-THETA0 = (0.0, 3.6, 0.0, 40.5, 0.0)
-
-
-class Clock:
-    def __init__(self) -> None:
-        self.now = 1_000_000_000
-
-    def __call__(self) -> int:
-        return self.now
-
-
-class ScriptedPlant:
-    """A perfect servo: the measured position is the target it was sent; records every target."""
-
-    def __init__(self) -> None:
-        self.theta = THETA0
-        self.sent: list[tuple[tuple[float, ...], tuple[float, ...]]] = []
-
-    def _reading(self, vel) -> PlantReading:
-        return PlantReading(theta_rad=tuple(self.theta), theta_dot_rad_s=tuple(vel), tau_mnm=(0.0,) * 6,
-                            q_rad=(0.0,) * 8, tip_m=(0.0,) * 3, truth=False)
-
-    def start(self, hello):
-        self.theta = tuple(hello.theta0_rad)
-        return self._reading((0.0,) * 5)
-
-    def step(self, cmd, vel):
-        self.sent.append((tuple(cmd), tuple(vel)))
-        self.theta = tuple(cmd)
-        return self._reading(vel)
-
-    def close(self) -> None:
-        pass
-
-
-def _socket() -> socket.socket:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    return s
 
 
 class Adapter:
@@ -67,7 +29,7 @@ class Adapter:
 
     def __init__(self, emu: RobotEmulator, session: int = 0x1234, psk: bytes = PSK) -> None:
         self.emu, self.session, self.psk = emu, session, psk
-        self.sock = _socket()
+        self.sock = loopback_socket()
         self.seq = 0
         self.nonce = keys.new_nonce()
         self.key: bytes | None = None
@@ -114,7 +76,7 @@ class Rig:
     """An emulator on a fake clock, fed through its socket and pumped by hand."""
 
     def __init__(self, **config) -> None:
-        self.clock = Clock()
+        self.clock = Clock(1_000_000_000)
         self.plant = ScriptedPlant()
         config.setdefault("protocol", 2)
         self.emu = RobotEmulator(EmulatorConfig(port=0, psk=config.pop("psk", PSK), **config), self.plant,
@@ -276,7 +238,7 @@ def test_replays_within_a_session_and_of_a_recorded_hello_are_dropped_and_counte
                                                    backlash_scale=1.0, stiffness_scale=1.0, theta0_rad=THETA0,
                                                    nonce=a.nonce), seq=1)  # the HELLO as recorded on the wire
     command = a.command(5, _plan(1))
-    attacker = _socket()
+    attacker = loopback_socket()
     rig.send(a.sock, command)
     rig.tick()
     rig.send(attacker, command)                  # the same authentic bytes from elsewhere: a replay
@@ -297,7 +259,7 @@ def test_replays_within_a_session_and_of_a_recorded_hello_are_dropped_and_counte
 def test_an_authentic_command_from_another_address_is_applied_and_counted_foreign(rig):
     a = Adapter(rig.emu)
     rig.open(a)
-    moved = _socket()
+    moved = loopback_socket()
     rig.send(moved, a.command(5, _plan(1)))
     rig.tick()
     assert rig.emu.counters["commands_applied"] == 1 and rig.emu.counters["foreign_applied"] == 1
@@ -310,7 +272,7 @@ def test_without_a_key_the_address_is_what_counts():
     rig = Rig(psk=None)
     a = Adapter(rig.emu, psk=keys.NO_KEY)
     rig.open(a)
-    rig.send(_socket(), a.command(5, _plan(1)))
+    rig.send(loopback_socket(), a.command(5, _plan(1)))
     rig.tick()
     assert rig.emu.counters["foreign_address"] == 1 and rig.emu.counters["commands_applied"] == 0
     rig.close()
@@ -322,7 +284,7 @@ def _v1_hello() -> bytes:
 
 
 def test_a_v1_peer_gets_one_clear_log_line(rig, caplog):
-    peer = _socket()
+    peer = loopback_socket()
     with caplog.at_level(logging.ERROR, logger="cosim.hil.emulator"):
         for _ in range(4):
             rig.send(peer, _v1_hello())
@@ -351,7 +313,7 @@ def test_the_stalled_motor_is_frozen_where_it_is_and_the_injection_is_recorded()
 
 
 def test_the_tap_sees_every_datagram_delivered_and_the_summary_file_has_the_counters(tmp_path):
-    tap = _socket()
+    tap = loopback_socket()
     rig = Rig(tap_port=tap.getsockname()[1])
     a = Adapter(rig.emu)
     rig.open(a)

@@ -8,6 +8,7 @@ clock (properties only that no lateness can break). No FMU."""
 from __future__ import annotations
 
 import json
+import os
 import select
 import signal
 import socket
@@ -20,52 +21,12 @@ import pytest
 
 from cosim.hil import keys
 from cosim.hil import protocol as P
-from cosim.hil.emulator import EmulatorConfig, EmulatorConfigError, ModelPlant, PlantReading, RobotEmulator
+from cosim.hil.emulator import EmulatorConfig, EmulatorConfigError, ModelPlant, RobotEmulator
+from emulator_fakes import THETA0, Clock, ScriptedPlant, loopback_socket
 
 MS = 1_000_000
 PSK = bytes(range(7, 39))
-THETA0 = (0.0, 3.6, 0.0, 40.5, 0.0)
 REPO = Path(__file__).resolve().parents[3]
-
-
-class Clock:
-    def __init__(self) -> None:
-        self.now = 5_000_000_000
-
-    def __call__(self) -> int:
-        return self.now
-
-
-class ScriptedPlant:
-    """A perfect servo: the measured state is the reference it was sent; counts its (re)starts."""
-
-    def __init__(self) -> None:
-        self.theta, self.vel = THETA0, (0.0,) * 5
-        self.sent: list[tuple[tuple[float, ...], tuple[float, ...]]] = []
-        self.starts = 0
-
-    def _reading(self) -> PlantReading:
-        return PlantReading(theta_rad=tuple(self.theta), theta_dot_rad_s=tuple(self.vel), tau_mnm=(0.0,) * 6,
-                            q_rad=(0.0,) * 8, tip_m=(0.0,) * 3, truth=False)
-
-    def start(self, hello):
-        self.starts += 1
-        self.theta, self.vel = tuple(hello.theta0_rad), (0.0,) * 5
-        return self._reading()
-
-    def step(self, cmd, vel):
-        self.sent.append((tuple(cmd), tuple(vel)))
-        self.theta, self.vel = tuple(cmd), tuple(vel)
-        return self._reading()
-
-    def close(self) -> None:
-        pass
-
-
-def _socket() -> socket.socket:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    return s
 
 
 class Client:
@@ -73,7 +34,7 @@ class Client:
 
     def __init__(self, session: int = 0x1234, psk: bytes = PSK, resume: bool = False) -> None:
         self.session, self.psk = session, psk
-        self.sock = _socket()
+        self.sock = loopback_socket()
         self.seq = 0
         self.nonce = keys.new_nonce()
         self.key: bytes | None = None
@@ -126,7 +87,7 @@ class Rig:
     """A version-3 emulator on a fake clock, fed through its socket and pumped by hand."""
 
     def __init__(self, **config) -> None:
-        self.clock = Clock()
+        self.clock = Clock(5_000_000_000)
         self.plant = ScriptedPlant()
         self.emu = RobotEmulator(EmulatorConfig(port=0, psk=config.pop("psk", PSK), protocol=3, **config),
                                  self.plant, clock_ns=self.clock)
@@ -235,7 +196,7 @@ def test_a_recorded_hello_earns_a_welcome_only_never_displacing_the_session_or_r
     assert rig.plant.starts == 2
     rig.run_to(t0 + 20 * MS)
     a.receive()
-    attacker = _socket()
+    attacker = loopback_socket()
     for data in (recorded, recorded, a.last_hello):  # twice the old one, then the current session's own
         rig.send(attacker, data)
     welcomes = [P.decode(m, lambda h: a.hello_key, versions=(3,)).payload for m in _read_all(attacker)]
@@ -602,6 +563,33 @@ def test_the_emulate_command_serves_v3_at_a_4_ms_tick_and_restarts_its_driver(tm
     assert proc.returncode == 0 and "emulator stopped:" in out, err
     summary = json.loads(summary_path.read_text())
     assert (summary["protocol"], summary["tick_ms"], summary["restarts"], summary["sessions"]) == (3, 4.0, 1, 1)
+
+
+def _granted_here() -> tuple[int, int]:
+    """(policy, niceness) this process obtains when it asks for a real-time priority (then undone)."""
+    from cosim.core.realtime import PriorityGrant
+
+    grant = PriorityGrant().acquire()
+    try:
+        return os.sched_getscheduler(0), os.getpriority(os.PRIO_PROCESS, 0)
+    finally:
+        grant.restore()
+
+
+@pytest.mark.parametrize("extra", [[], ["--no-rt-priority"]])
+def test_the_emulate_command_serves_at_the_priority_the_os_grants_unless_told_not_to(extra):
+    before = (os.sched_getscheduler(0), os.getpriority(os.PRIO_PROCESS, 0))
+    expected = before if extra else _granted_here()
+    proc = subprocess.Popen([sys.executable, "-m", "cosim", "emulate", "--port", "0", "--tick-ms", "4", *extra],
+                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        line = proc.stdout.readline()
+        assert line.startswith("emulator listening on "), line + proc.stderr.read()
+        got = (os.sched_getscheduler(proc.pid), os.getpriority(os.PRIO_PROCESS, proc.pid))
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        proc.communicate(timeout=30)
+    assert got == expected and proc.returncode == 0
 
 
 def test_a_flipped_bit_anywhere_in_a_command_is_dropped_and_never_applied_or_crashes(rig):

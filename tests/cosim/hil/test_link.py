@@ -211,8 +211,27 @@ class ManualRobot:
         return [P.decode(d, lambda h: self.key) for d in _drain(self.sock) if d[5] == P.Kind.COMMAND]
 
 
-def _opened(robot: ManualRobot, **kw) -> HilLink:
-    link = HilLink(_config(robot.port, **{"reply_timeout_s": 0.02, "watchdog_timeout_s": 5.0, **kw}))
+class SteppedClock:
+    """The link's clock: the real one until :meth:`hold`, then a value the test moves (the waits
+    inside an exchange stay real, and short), so that timeouts are judged without timing luck."""
+
+    def __init__(self) -> None:
+        self._held: int | None = None
+
+    def __call__(self) -> int:
+        return time.monotonic_ns() if self._held is None else self._held
+
+    def hold(self) -> None:
+        self._held = time.monotonic_ns()
+
+    def advance(self, seconds: float) -> None:
+        assert self._held is not None
+        self._held += int(round(seconds * 1e9))
+
+
+def _opened(robot: ManualRobot, clock_ns=time.monotonic_ns, **kw) -> HilLink:
+    link = HilLink(_config(robot.port, **{"reply_timeout_s": 0.02, "watchdog_timeout_s": 5.0, **kw}),
+                   clock_ns=clock_ns)
     link.open(HELLO)
     robot.wait()
     return link
@@ -294,14 +313,18 @@ def test_the_command_carries_the_plan_and_hold_sends_the_held_position():
 
 def test_the_watchdog_trips_latches_and_says_bye():
     robot = ManualRobot()
-    link = _opened(robot, reply_timeout_s=0.005, watchdog_timeout_s=0.05)
-    opened = time.monotonic()
+    clock = SteppedClock()
+    link = _opened(robot, reply_timeout_s=0.005, watchdog_timeout_s=0.05, clock_ns=clock)
+    clock.hold()
+    age_s = link.sample().since_fresh_s  # of the opening's state when the clock stopped
     statuses = []
-    while time.monotonic() - opened < 1.0 and (not statuses or statuses[-1] != LinkStatus.TRIPPED):
+    while len(statuses) < 100 and (not statuses or statuses[-1] != LinkStatus.TRIPPED):
         statuses.append(link.exchange(len(statuses), len(statuses) * DT, _plan(THETA0)).status)
-    tripped_after = time.monotonic() - opened
-    assert statuses[-1] == LinkStatus.TRIPPED and set(statuses[:-1]) == {LinkStatus.STALE}
-    assert 0.05 <= tripped_after < 0.05 + 0.005 + 0.05  # watchdog + one reply wait + scheduling margin
+        clock.advance(DT)
+    # stale while the newest state is at most the watchdog's 50 ms old, tripped at the first exchange after
+    first_late = next(k for k in range(100) if k * DT + age_s > 0.05)
+    assert statuses == [LinkStatus.STALE] * first_late + [LinkStatus.TRIPPED]
+    assert "watchdog_timeout 0.05 s" in link.trip_reason
     robot.send_state(3, (1.0,) * 5)  # a late answer does not un-trip the link
     assert link.exchange(99, 0.99, _plan(THETA0)).status == LinkStatus.TRIPPED
     kinds = [P.decode(d, lambda h: robot.key).header.kind for d in _drain(robot.sock)]

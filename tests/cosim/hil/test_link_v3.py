@@ -19,7 +19,8 @@ from cosim.hil import keys
 from cosim.hil import protocol as P
 from cosim.hil.link import HilLink, LinkError, LinkStatus
 
-from test_link import DT, HELLO, PSK, THETA0, ZEROS, ManualRobot, RunningEmulator, _config, _opened, _paced, _plan
+from test_link import (DT, HELLO, PSK, THETA0, ZEROS, ManualRobot, RunningEmulator, SteppedClock, _config, _opened,
+                       _paced, _plan)
 
 
 # --- protocol v3, against a scripted v3 driver ----------------------------------------------------
@@ -282,13 +283,24 @@ def test_v3_a_slow_driver_is_resumed_in_its_own_session_and_reconnecting_holds_t
 
 def test_v3_reconnecting_without_success_trips_after_the_reconnect_timeout():
     stub = StubDriverV3()
-    link = _v3(stub, reconnect_timeout_s=0.2)
+    clock = SteppedClock()
+    link = HilLink(_config(stub.port, reply_timeout_s=0.004, reconnect_timeout_s=0.2), clock_ns=clock)
     link.open(HELLO)
     stub.mute = True
-    muted = time.monotonic()
-    samples = _until(link, lambda s: s and s[-1].status == LinkStatus.TRIPPED, limit_s=2.0)
-    after = time.monotonic() - muted
-    assert samples[-1].status == LinkStatus.TRIPPED and 0.05 + 0.2 <= after < 0.05 + 0.2 + 0.15
+    clock.hold()
+    age_s = link.sample().since_fresh_s
+    samples, k = [], 0
+    while k < 200 and not (samples and samples[-1].status == LinkStatus.TRIPPED):
+        samples.append(link.exchange(k, k * DT, _plan(THETA0)))
+        clock.advance(DT)
+        k += 1
+    statuses = [s.status for s in samples]
+    # stale until the newest state is over resume_after old, then reconnecting; tripped at the first
+    # exchange over reconnect_timeout (0.2 s) after the resume began
+    resume_at = next(k for k in range(200) if k * DT + age_s > link.config.resume_after_s)
+    tripped_at = next(k for k in range(resume_at, 200) if (k - resume_at) * DT > 0.2 + 1e-12)
+    assert statuses == ([LinkStatus.STALE] * resume_at + [LinkStatus.RECONNECTING] * (tripped_at - resume_at)
+                        + [LinkStatus.TRIPPED]), statuses
     assert "reconnecting for" in link.trip_reason and "reconnect_timeout 0.2 s" in link.trip_reason
     hellos = [r for r in stub.of_kind(P.Kind.HELLO) if r[3] & P.Flag.RESUME]
     assert len({r[2] for r in hellos}) >= 5  # a new session id each 20 ms round
