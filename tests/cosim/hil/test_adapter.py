@@ -373,44 +373,47 @@ def test_closed_loop_with_a_key_loss_duplicates_reordering_and_delay_completes_w
     assert robot["missed_commands"] > 0 and robot["plan_points_followed"] + robot["braking_ticks"] > 0
 
 
-def _killer(proc: subprocess.Popen, csv_path: Path, killed: dict[str, float], rows: int = 60) -> threading.Thread:
-    """A started thread that kills the emulator once the run's CSV has more than ``rows`` lines (60 s at most)."""
-    def kill_after_rows() -> None:
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
-            if csv_path.is_file() and csv_path.read_text().count("\n") > rows:
-                proc.kill()
-                killed["at"] = time.monotonic()
-                return
-            time.sleep(0.01)
+def run_killed_mid_run(project_fmus: Path, out: Path, overrides: list[str], *emulator_args: str,
+                       rows: int = 60) -> RunFailed:
+    """Run test 2 for 5 s against an emulator that is killed once the run's CSV has more than
+    ``rows`` lines; the run's failure (``overrides`` get ``plant.port``)."""
+    with emulator(project_fmus, *emulator_args) as (proc, port):
+        system = load_system(SYSTEMS / "test2_hil.toml", fmu_dir=project_fmus, stop_time_s=5.0,
+                             overrides=[f"plant.port={port}", *overrides])
+        csv_path = out / "trajectory.csv"
 
-    thread = threading.Thread(target=kill_after_rows, daemon=True)
-    thread.start()
-    return thread
+        def kill_after_rows() -> None:
+            deadline = time.monotonic() + 60
+            while time.monotonic() < deadline:
+                if csv_path.is_file() and csv_path.read_text().count("\n") > rows:
+                    proc.kill()
+                    return
+                time.sleep(0.01)
+
+        killer = threading.Thread(target=kill_after_rows, daemon=True)
+        killer.start()
+        with pytest.raises(RunFailed) as err:
+            run_system(system, out)
+        killer.join(timeout=5)
+    return err.value
 
 
 def test_emulator_killed_mid_run_trips_the_watchdog_and_keeps_every_row(project_fmus, tmp_path):
     watchdog_s = 0.2
-    killed: dict[str, float] = {}
-    with emulator(project_fmus) as (proc, port):
-        system = load_system(SYSTEMS / "test2_hil.toml", fmu_dir=project_fmus, stop_time_s=5.0,
-                             overrides=[f"plant.port={port}", f"plant.watchdog_timeout={watchdog_s}",
-                                        # the controller's supervisor would stop the robot first (echo
-                                        # age 11 steps after the link dies); this test is the watchdog's
-                                        "controller.sup_echo_age=100"])
-        csv_path = tmp_path / "out" / "trajectory.csv"
-        killer = _killer(proc, csv_path, killed)
-        with pytest.raises(RunFailed) as err:
-            run_system(system, tmp_path / "out")
-        failed_at = time.monotonic()
-        killer.join(timeout=5)
-    cause = err.value.__cause__
+    csv_path = tmp_path / "out" / "trajectory.csv"
+    # the controller's supervisor would stop the robot first (echo age 11 steps after the link
+    # dies); this test is the watchdog's
+    failure = run_killed_mid_run(project_fmus, tmp_path / "out",
+                                 [f"plant.watchdog_timeout={watchdog_s}", "controller.sup_echo_age=100"])
+    cause = failure.__cause__
     assert isinstance(cause, FmiCallError) and cause.component == "plant" and cause.function == "fmi2DoStep"
     assert any("watchdog tripped" in m for m in cause.messages)
-    # Trip within watchdog + one step + the reply wait (+ scheduling margin on a shared machine).
-    assert failed_at - killed["at"] < watchdog_s + STEP_S + 0.005 + 0.15
+    # tripped on the link's own clock once the newest state was older than the watchdog (how soon
+    # after: test_link.py, on a stepped clock; here a loaded machine may stretch a step)
+    ages = [float(m) for msg in cause.messages for m in re.findall(r"no new state for ([0-9.]+) s", msg)]
+    assert ages and ages[0] > watchdog_s and "watchdog_timeout 0.2 s" in " ".join(cause.messages)
     c = _columns(csv_path)
-    steps = err.value.result.steps
+    steps = failure.result.steps
     assert len(c["time"]) == steps + 1  # every step up to the fault is logged
     last_fresh = int(np.nonzero(c["plant.link_status"] == 0)[0][-1])
     assert np.all(c["plant.link_status"][last_fresh + 1:] == 1)  # held and flagged until the trip

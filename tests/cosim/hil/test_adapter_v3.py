@@ -9,20 +9,16 @@ loopback-only and a few seconds of simulated time at most.
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
-import time
 
 import numpy as np
-import pytest
 
-from cosim.core.errors import FmiCallError, RunFailed
-from cosim.core.master import run_system
+from cosim.core.errors import FmiCallError
 from cosim.core.paths import REPO_ROOT
-from cosim.core.system import load_system
-from plant_models.params import STEP_S
 
-from test_adapter import STOP_S, SYSTEMS, _assert_hard_bounds, _columns, _killer, emulator
+from test_adapter import STOP_S, SYSTEMS, _assert_hard_bounds, _columns, emulator, run_killed_mid_run
 
 
 # The controller's supervisor is off: after a dead or restarted driver the echo stops advancing
@@ -32,24 +28,17 @@ _SUPERVISOR_OFF = ["controller.supervisor=0"]
 
 
 def test_v3_emulator_killed_mid_run_reconnects_then_trips_and_run_json_keeps_the_counters(project_fmus, tmp_path):
-    reconnect_s, resume_s = 0.3, 0.05
-    killed: dict[str, float] = {}
-    with emulator(project_fmus, "--protocol", "3") as (proc, port):
-        system = load_system(SYSTEMS / "test2_hil.toml", fmu_dir=project_fmus, stop_time_s=5.0,
-                             overrides=[f"plant.port={port}", f"plant.reconnect_timeout={reconnect_s}",
-                                        *_SUPERVISOR_OFF])
-        csv_path = tmp_path / "out" / "trajectory.csv"
-        killer = _killer(proc, csv_path, killed)
-        with pytest.raises(RunFailed) as err:
-            run_system(system, tmp_path / "out")
-        failed_at = time.monotonic()
-        killer.join(timeout=5)
-    cause = err.value.__cause__
+    reconnect_s = 0.3
+    csv_path = tmp_path / "out" / "trajectory.csv"
+    failure = run_killed_mid_run(project_fmus, tmp_path / "out", [f"plant.reconnect_timeout={reconnect_s}",
+                                                                   *_SUPERVISOR_OFF], "--protocol", "3")
+    cause = failure.__cause__
     assert isinstance(cause, FmiCallError) and cause.function == "fmi2DoStep"
     assert any("watchdog tripped" in m and "reconnecting for" in m for m in cause.messages), cause.messages
-    # not at the 0.2 s watchdog: resume 0.05 s after the last state (just before the kill), then
-    # reconnect_timeout of trying
-    assert reconnect_s <= failed_at - killed["at"] < resume_s + reconnect_s + STEP_S + 0.005 + 0.15
+    # not at the 0.2 s watchdog: a resume once the newest state was resume_after old, then
+    # reconnect_timeout of trying, on the link's own clock (how soon after: test_link_v3.py)
+    tried = [float(m) for msg in cause.messages for m in re.findall(r"reconnecting for ([0-9.]+) s", msg)]
+    assert tried and tried[0] > reconnect_s
     c = _columns(csv_path)
     status = c["plant.link_status"]
     last_fresh = int(np.nonzero(status == 0)[0][-1])
