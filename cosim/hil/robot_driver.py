@@ -35,7 +35,7 @@ from cosim.hil import keys
 from cosim.hil.errors import PlantError
 from cosim.hil.protocol import (BOOT_ID_BYTES, VERSION_3, Command, DropReason, Flag, Header, Hello, Kind,
                                 Message, ProtocolError, RefuseReason, Restart, State, Welcome, decode, encode)
-from cosim.hil.robot_motion import PLAN_STEP_S, Echo, RobotMotion
+from cosim.hil.robot_motion import PLAN_STEP_S, Echo, RobotMotion, Sample
 
 if TYPE_CHECKING:  # the emulator imports this module
     from cosim.hil.emulator import RobotEmulator
@@ -282,15 +282,18 @@ class DriverV3:
         now = self.emu.now_ns()
         if self.gap_until_ns is not None and now >= self.gap_until_ns:
             self._end_gap()
-        ran = self.motion.tick_if_due(now)
+        s = self.session
+
+        def send(sample: Sample) -> None:
+            if s is not None and s.open and self.gap_until_ns is None:
+                self._send_state(s, tick=sample.boundary - s.tick_base, lag_ns=sample.lag_ns, echo=sample.echo)
+
+        ran = self.motion.tick_if_due(now, on_sample=send)
         if ran is None:
             if self.motion.drive is None and self.session is not None:  # the plant failed
                 self.session.open = False
             return
-        end, sample = ran
-        s = self.session
-        if sample is not None and s is not None and s.open and self.gap_until_ns is None:
-            self._send_state(s, tick=sample.boundary - s.tick_base, lag_ns=sample.lag_ns, echo=sample.echo)
+        end, _ = ran
         if self._restarts_left and end - self.motion.start_ns >= self._restarts_left[0] * 1e9:
             self._restarts_left.pop(0)
             self._simulated_restart(end)

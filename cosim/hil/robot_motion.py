@@ -135,9 +135,12 @@ class RobotMotion:
                                                      (t_from - self._seg_start_ns) / 1e9, (t_to - t_from) / 1e9,
                                                      PLAN_STEP_S)
 
-    def tick_if_due(self, now_ns: int) -> tuple[int, Sample | None] | None:
+    def tick_if_due(self, now_ns: int, on_sample: Callable[[Sample], None] | None = None
+                    ) -> tuple[int, Sample | None] | None:
         """Run the ticks due by ``now_ns``: their end (ns) and the newest sample, if one reached a
-        boundary; None when no tick was due (or the plant failed).
+        boundary; None when no tick was due (or the plant failed). ``on_sample`` is called with
+        each tick's sample right after that tick, while :attr:`reading` is still its own: of
+        ticks run late, every boundary's STATE is sent, in order (one STATE per plan step).
 
         Ticks this process was late for, up to one plan step's worth (and one late tick at least), are
         run now, in order (counted
@@ -161,6 +164,8 @@ class RobotMotion:
             done = self._tick(end - self.tick_ns, end)
             if done is None:
                 return None
+            if on_sample is not None and done[1] is not None:
+                on_sample(done[1])
             if newest is None or done[1] is not None:
                 newest = done
         return newest

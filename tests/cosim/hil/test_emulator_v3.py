@@ -361,9 +361,16 @@ def test_ticks_missed_beyond_a_plan_step_are_skipped_and_the_plan_clock_follows_
         # worth (5 ticks; further behind, the plant's time falls behind instead of a longer burst)
         held = rig.plant.sent[before:before + 5]
         assert all(cmd == rig.plant.sent[before - 1][0] and v == (0.0,) * 5 for cmd, v in held)
-        # plan steps 1..3 passed: one STATE for them, boundary 3's (the tick ending at 30 ms)
-        assert [(s.tick, s.sample_lag_ns, s.missed_ticks) for s in states] == [(0, 0, 0), (3, 0, 10)]
-        assert states[-1].missed_commands == 3  # boundaries 1, 2, 3 began with no new plan
+        # boundary 1 passed in the skipped ticks: no STATE of its own. The ticks run (ending 28 .. 36)
+        # each send the STATE of a boundary they reach, in order: boundary 2's at its first tick run
+        # (8 ms late, after the skip: missed_ticks tells), boundary 3's at the tick ending at 30 ms
+        assert [(s.tick, s.sample_lag_ns, s.missed_ticks) for s in states] == [(0, 0, 0), (2, 8 * MS, 10),
+                                                                             (3, 0, 10)]
+        # boundaries 1 and 2 began with no new plan; boundary 3's segment is decided in the tick after
+        # its sample (the tick ending at 32 ms), so its STATE does not count it yet
+        assert states[-1].missed_commands == 2
+        # each STATE is its own tick's measurement: boundary 2's (28 ms) is not boundary 3's (30 ms)
+        assert states[1].theta_rad != states[2].theta_rad
         # afterwards the reference moves on with a bounded acceleration toward the plan
         prev = rig.plant.sent[-1][1]
         for ms in range(39, 80, 2):
@@ -373,6 +380,20 @@ def test_ticks_missed_beyond_a_plan_step_are_skipped_and_the_plan_clock_follows_
             prev = v
     finally:
         rig.close()
+
+
+def test_a_tick_run_late_at_a_10_ms_tick_sends_its_own_state_before_the_next_ones(rig):
+    # the process wakes 20 ms after the tick ending at 10 ms: the ticks ending at 20 and 30 ms are
+    # run at once, in order, and each sends the STATE of its boundary (none is skipped: no missed tick)
+    a = Client()
+    t0 = rig.open(a, lambda: a.command(0, _plan_for(0, 17)))
+    rig.run_to(t0 + 10 * MS, step_ms=10.0)
+    first = _states(a.receive())
+    rig.to(t0 + 30 * MS)
+    late = _states(a.receive())
+    assert [s.tick for s in first] == [0, 1] and rig.emu.counters["late_ticks"] == 1
+    assert [(s.tick, s.sample_lag_ns, s.missed_ticks) for s in late] == [(2, 0, 0), (3, 0, 0)]
+    assert late[0].theta_rad != late[1].theta_rad  # each its own tick's measurement
 
 
 def test_after_bye_the_robot_follows_its_plan_and_brakes_to_rest_without_states(rig):
