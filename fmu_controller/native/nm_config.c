@@ -99,22 +99,13 @@ static int one_of(const char *s, const char *const *choices, int n) {
   return 0;
 }
 
-static void choices_text(nm_text *t, const char *const *choices, int n) {
-  nm_text_put(t, "[");
-  for (int i = 0; i < n; ++i) {
-    if (i > 0) nm_text_put(t, ", ");
-    nm_text_str(t, choices[i]);
-  }
-  nm_text_put(t, "]");
-}
-
 /* "expected one of [...], got '<s>'" of _check_solver and weight_presets.preset. */
 static int choice(nm_text *t, const char *parameter, const char *field, const char *s, const char *const *choices,
                   int n) {
   if (one_of(s, choices, n)) return 1;
   nm_config_at(t, parameter);
   nm_text_printf(t, "%s: expected one of ", field);
-  choices_text(t, choices, n);
+  nm_text_strs(t, choices, n);
   nm_text_put(t, ", got ");
   nm_text_str(t, s);
   return 0;

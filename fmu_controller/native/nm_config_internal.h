@@ -1,5 +1,5 @@
-/* Internal to the configuration modules (nm_config*.c): Python's text of a value, so that the
- * native FMU's messages read exactly as the Python controller's; the path's parameters between
+/* Internal to the configuration modules (nm_config*.c): the messages (nm_text.h, Python's text
+ * of a value, so that they read exactly as the Python controller's); the path's parameters between
  * nm_config.c and nm_config_path.c; the weight-preset table (nm_presets.c, written at build by
  * fmu_controller/native_presets.py from data/weight_presets.toml). */
 #ifndef NM_CONFIG_INTERNAL_H
@@ -7,26 +7,8 @@
 
 #include <stddef.h>
 
+#include "nm_text.h"
 #include "nm_types.h"
-
-/* A message being written into a fixed buffer: always terminated, cut (never overrun) when long. */
-typedef struct {
-  char *buf;
-  size_t len, cap;
-} nm_text;
-
-void nm_text_init(nm_text *t, char *buf, size_t cap);
-void nm_text_put(nm_text *t, const char *s);
-void nm_text_printf(nm_text *t, const char *fmt, ...)
-#if defined(__GNUC__)
-    __attribute__((format(printf, 2, 3)))
-#endif
-    ;
-void nm_text_float(nm_text *t, double x);                        /* repr(float(x)) */
-void nm_text_str(nm_text *t, const char *s);                     /* repr(str) */
-void nm_text_floats(nm_text *t, const double *x, int n, const char *open, const char *close);  /* list/tuple repr */
-/* repr(float) into out (at least 32 bytes). */
-void nm_float_repr(double x, char *out, size_t out_len);
 
 /* One weight preset: a field is set when its count is > 0 (1: a scalar, else one value per entry). */
 typedef struct {

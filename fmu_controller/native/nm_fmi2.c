@@ -15,6 +15,7 @@
 
 #include "fmi2_common.h"  /* cosim/packaging/fmu_binary: shared with the Python FMUs' binary */
 #include "nm_fmi2.h"
+#include "nm_text.h"
 
 #define MODEL_FILE_NAME "torque_ann.npz"   /* the shipped model, in the FMU's resources folder */
 
@@ -164,8 +165,8 @@ static int is_close(double a, double b, double rel) {
  * under our library, the not-initialized case included); -1: the step may run. */
 static int refused(nm_instance *in, double t, double h) {
   char ts[40], hs[40], msg[NM_ERR_LEN + 256];
-  nm_fmi2_repr(t, ts, sizeof ts);
-  nm_fmi2_repr(h, hs, sizeof hs);
+  nm_float_repr(t, ts, sizeof ts);
+  nm_float_repr(h, hs, sizeof hs);
   if (!in->controller) {
     snprintf(msg, sizeof msg, "%s; step at t = %s s refused", in->rejected[0] ? in->rejected : "not initialised", ts);
     nm_fmi2_log(in, fmi2Error, msg);

@@ -40,8 +40,6 @@ void nm_fmi2_log(nm_instance *in, fmi2Status status, const char *text);
  * 0 when out of memory. */
 int nm_fmi2_values_init(nm_values *v);
 void nm_fmi2_values_free(nm_values *v);
-/* Python's repr of a float (shortest round-trip, 'e' from 1e16 and below 1e-4), for messages. */
-void nm_fmi2_repr(double x, char *out, size_t len);
 /* Store a copy of text in String slot `slot`; 0 when out of memory (the old value stays). */
 int nm_fmi2_set_string_slot(nm_values *v, int slot, const char *text);
 

@@ -2,7 +2,6 @@
  * configuration reads (nm_values_*), the log. Follows pythonfmu's Fmi2Slave.get_ and set_ methods over the
  * variables tendon_mpc_fmu.TendonMpc registers, as our Python FMU library runs them
  * (cosim/packaging/fmu_binary/fmi2_pyslave.c). */
-#include <math.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
@@ -35,40 +34,6 @@ void nm_fmi2_log(nm_instance *in, fmi2Status status, const char *text) {
   *o = 0;
   in->cb.logger(in->cb.componentEnvironment, in->name, status, category_of(status), escaped);
   if (escaped != small) free(escaped);
-}
-
-/* repr(float): the shortest digits that read back to x, laid out as Python's float_repr_style
- * 'short' does (exponent when the decimal point is at most -4 or beyond 16 digits). */
-void nm_fmi2_repr(double x, char *out, size_t len) {
-  if (isnan(x)) { snprintf(out, len, "nan"); return; }
-  if (isinf(x)) { snprintf(out, len, x < 0 ? "-inf" : "inf"); return; }
-  const char *sign = signbit(x) ? "-" : "";
-  double a = fabs(x);
-  if (a == 0.0) { snprintf(out, len, "%s0.0", sign); return; }
-  char buf[40];
-  for (int p = 1; p <= 17; p++) {
-    snprintf(buf, sizeof buf, "%.*e", p - 1, a);
-    if (strtod(buf, NULL) == a) break;
-  }
-  char digits[24];
-  int nd = 0;
-  const char *e = strchr(buf, 'e');
-  for (const char *q = buf; q < e; q++)
-    if (*q != '.') digits[nd++] = *q;
-  while (nd > 1 && digits[nd - 1] == '0') nd--;
-  digits[nd] = 0;
-  int decpt = atoi(e + 1) + 1;
-  if (decpt <= -4 || decpt > 16) {
-    int ex = decpt - 1;
-    snprintf(out, len, "%s%c%s%se%c%02d", sign, digits[0], nd > 1 ? "." : "", digits + 1, ex < 0 ? '-' : '+',
-             ex < 0 ? -ex : ex);
-  } else if (decpt <= 0) {
-    snprintf(out, len, "%s0.%.*s%s", sign, -decpt, "0000", digits);
-  } else if (decpt >= nd) {
-    snprintf(out, len, "%s%s%.*s.0", sign, digits, decpt - nd, "0000000000000000");
-  } else {
-    snprintf(out, len, "%s%.*s.%s", sign, decpt, digits, digits + decpt);
-  }
 }
 
 int nm_fmi2_set_string_slot(nm_values *v, int slot, const char *text) {

@@ -3,30 +3,15 @@
  * nm_path_spline.c (paths/spline.py and paths/polyline.py). The result is an nm_path of shape
  * NM_PATH_PIECEWISE in nm_path.c's layout: knots[segments + 1], coef[12 * segments].
  *
- * Messages are Python's str(exc) of the PathFileError or PathError, written into a fixed
- * buffer here (not nm_config_text.c, so that the path modules link without the configuration). */
+ * Messages are Python's str(exc) of the PathFileError or PathError, written with nm_text.c
+ * (which the configuration shares: the path modules link without the configuration). */
 #ifndef NM_PATH_BUILD_H
 #define NM_PATH_BUILD_H
 
 #include <stddef.h>
 
+#include "nm_text.h"
 #include "nm_types.h"
-
-/* A message being written into (buf, cap): always terminated, cut when long. */
-typedef struct {
-  char *buf;
-  size_t len, cap;
-} nm_msg;
-
-void nm_msg_init(nm_msg *m, char *buf, size_t cap);
-void nm_msg_put(nm_msg *m, const char *s);
-void nm_msg_printf(nm_msg *m, const char *fmt, ...)
-#if defined(__GNUC__)
-    __attribute__((format(printf, 2, 3)))
-#endif
-    ;
-void nm_msg_float(nm_msg *m, double x);          /* repr(float(x)) */
-void nm_msg_str(nm_msg *m, const char *s);       /* repr(str) */
 
 /* waypoint_file.Waypoints: points (n, 3), times (n,) or NULL, each point's row; owned. */
 typedef struct {

@@ -11,7 +11,6 @@
 #include <errno.h>
 #include <locale.h>
 #include <math.h>
-#include <stdarg.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
@@ -22,149 +21,15 @@
 #define MIN_STEP_M 1e-9
 static const char *const COLUMNS[4] = {"x [m]", "y [m]", "z [m]", "t [s]"};   /* POINT_COLUMNS + TIME_COLUMN */
 
-/* ---- messages ---------------------------------------------------------------------------------- */
-
-void nm_msg_init(nm_msg *m, char *buf, size_t cap) {
-  m->buf = buf;
-  m->cap = cap;
-  m->len = 0;
-  if (cap) buf[0] = '\0';
-}
-
-void nm_msg_put(nm_msg *m, const char *s) {
-  if (!m->cap) return;
-  size_t n = strlen(s), room = m->cap - 1 - m->len;
-  if (n > room) n = room;
-  memcpy(m->buf + m->len, s, n);
-  m->len += n;
-  m->buf[m->len] = '\0';
-}
-
-void nm_msg_printf(nm_msg *m, const char *fmt, ...) {
-  char tmp[NM_ERR_LEN];
-  va_list ap;
-  va_start(ap, fmt);
-  vsnprintf(tmp, sizeof tmp, fmt, ap);
-  va_end(ap);
-  nm_msg_put(m, tmp);
-}
-
-/* float.__repr__: the shortest digits that read back (at each precision the correctly rounded
- * ones and their neighbours, for the narrow side of a power of two), fixed notation for
- * decimal exponents -4 < e <= 16, else d.ddde+XX. */
-void nm_msg_float(nm_msg *m, double x) {
-  char out[48], sci[40], digits[24] = "0";
-  if (isnan(x) || isinf(x) || x == 0.0) {
-    nm_msg_put(m, isnan(x) ? "nan" : isinf(x) ? (x > 0 ? "inf" : "-inf") : signbit(x) ? "-0.0" : "0.0");
-    return;
-  }
-  double a = fabs(x);
-  int nd = 0, decpt = 0;
-  for (int p = 1; p <= 17 && !nd; ++p) {
-    snprintf(sci, sizeof sci, "%.*e", p - 1, a);
-    long long mant = 0;
-    const char *s = sci;
-    for (; *s != 'e'; ++s)
-      if (*s != '.') mant = 10 * mant + (*s - '0');
-    int e = atoi(s + 1) - (p - 1);
-    long long tries[3] = {mant, mant - 1, mant + 1};
-    for (int k = 0; k < 3 && !nd; ++k) {
-      char cand[48];
-      snprintf(cand, sizeof cand, "%llde%d", tries[k], e);
-      if (tries[k] > 0 && strtod(cand, NULL) == a) {
-        nd = snprintf(digits, sizeof digits, "%lld", tries[k]);
-        decpt = e + nd;
-        while (nd > 1 && digits[nd - 1] == '0') digits[--nd] = '\0';
-      }
-    }
-  }
-  size_t k = 0;
-  if (x < 0) out[k++] = '-';
-  if (decpt > -4 && decpt <= 16) {
-    if (decpt <= 0) {
-      out[k++] = '0';
-      out[k++] = '.';
-      for (int i = 0; i < -decpt; ++i) out[k++] = '0';
-    }
-    for (int i = 0; i < nd || i < decpt; ++i) {
-      if (i == decpt && decpt > 0) out[k++] = '.';
-      out[k++] = i < nd ? digits[i] : '0';
-    }
-    if (decpt >= nd) {
-      out[k++] = '.';
-      out[k++] = '0';
-    }
-    out[k] = '\0';
-  } else {
-    out[k++] = digits[0];
-    if (nd > 1) out[k++] = '.';
-    for (int i = 1; i < nd; ++i) out[k++] = digits[i];
-    snprintf(out + k, sizeof out - k, "e%c%02d", decpt - 1 < 0 ? '-' : '+', abs(decpt - 1));
-  }
-  nm_msg_put(m, out);
-}
-
-/* The code point of the UTF-8 sequence at s (valid: the file was checked), its length in *len. */
-static unsigned utf8_at(const unsigned char *s, int *len) {
-  if (s[0] < 0x80) return *len = 1, s[0];
-  if (s[0] < 0xe0) return *len = 2, ((s[0] & 0x1fu) << 6) | (s[1] & 0x3fu);
-  if (s[0] < 0xf0) return *len = 3, ((s[0] & 0x0fu) << 12) | ((s[1] & 0x3fu) << 6) | (s[2] & 0x3fu);
-  return *len = 4, ((s[0] & 0x07u) << 18) | ((s[1] & 0x3fu) << 12) | ((s[2] & 0x3fu) << 6) | (s[3] & 0x3fu);
-}
-
-/* Characters beyond ASCII that str.isprintable() refuses and repr() escapes (the usual ones:
- * C1 controls, the spaces other than ' ', format characters, the line separators). */
-static int unprintable(unsigned c) {
-  return (c >= 0x80 && c <= 0xa0) || c == 0xad || c == 0x1680 || (c >= 0x2000 && c <= 0x200f)
-         || (c >= 0x2028 && c <= 0x202f) || (c >= 0x205f && c <= 0x206f) || c == 0x3000 || c == 0xfeff
-         || (c >= 0xfff9 && c <= 0xfffb);
-}
-
-/* str.__repr__: single quotes unless the text has one and no double quote. */
-void nm_msg_str(nm_msg *m, const char *s) {
-  int quote = (strchr(s, '\'') && !strchr(s, '"')) ? '"' : '\'';
-  char e[16] = {(char)quote, '\0'};
-  nm_msg_put(m, e);
-  for (const unsigned char *c = (const unsigned char *)s; *c;) {
-    int len = 1;
-    unsigned u = utf8_at(c, &len);
-    if (u == '\\' || u == (unsigned)quote) snprintf(e, sizeof e, "\\%c", (char)u);
-    else if (u == '\t') snprintf(e, sizeof e, "\\t");
-    else if (u == '\n') snprintf(e, sizeof e, "\\n");
-    else if (u == '\r') snprintf(e, sizeof e, "\\r");
-    else if (u < 0x20 || u == 0x7f || (u >= 0x80 && u < 0x100 && unprintable(u))) snprintf(e, sizeof e, "\\x%02x", u);
-    else if (unprintable(u)) snprintf(e, sizeof e, "\\u%04x", u);
-    else {
-      memcpy(e, c, (size_t)len);
-      e[len] = '\0';
-    }
-    nm_msg_put(m, e);
-    c += len;
-  }
-  e[0] = (char)quote;
-  e[1] = '\0';
-  nm_msg_put(m, e);
-}
-
-/* "[repr, repr, ...]" of n strings. */
-static void str_list(nm_msg *m, const char *const *s, int n) {
-  nm_msg_put(m, "[");
-  for (int i = 0; i < n; ++i) {
-    if (i) nm_msg_put(m, ", ");
-    nm_msg_str(m, s[i]);
-  }
-  nm_msg_put(m, "]");
-}
-
 /* ---- the text ---------------------------------------------------------------------------------- */
 
 /* The first UTF-8 error as Python's decoder words it ("'utf-8' codec can't decode ..."), or 0. */
-static int utf8_error(const unsigned char *s, size_t n, nm_msg *m) {
+static int utf8_error(const unsigned char *s, size_t n, nm_text *m) {
   for (size_t i = 0; i < n;) {
     unsigned c = s[i];
     size_t need = c < 0x80 ? 0 : c >= 0xc2 && c <= 0xdf ? 1 : c >= 0xe0 && c <= 0xef ? 2 : c >= 0xf0 && c <= 0xf4 ? 3 : 9;
     if (need == 9) {
-      nm_msg_printf(m, "'utf-8' codec can't decode byte 0x%02x in position %zu: invalid start byte", c, i);
+      nm_text_printf(m, "'utf-8' codec can't decode byte 0x%02x in position %zu: invalid start byte", c, i);
       return 1;
     }
     size_t k = 1;
@@ -178,8 +43,8 @@ static int utf8_error(const unsigned char *s, size_t n, nm_msg *m) {
     }
     if (k <= need) {
       const char *why = i + k >= n ? "unexpected end of data" : "invalid continuation byte";
-      if (k == 1) nm_msg_printf(m, "'utf-8' codec can't decode byte 0x%02x in position %zu: %s", c, i, why);
-      else nm_msg_printf(m, "'utf-8' codec can't decode bytes in position %zu-%zu: %s", i, i + k - 1, why);
+      if (k == 1) nm_text_printf(m, "'utf-8' codec can't decode byte 0x%02x in position %zu: %s", c, i, why);
+      else nm_text_printf(m, "'utf-8' codec can't decode bytes in position %zu-%zu: %s", i, i + k - 1, why);
       return 1;
     }
     i += need + 1;
@@ -200,7 +65,7 @@ static int space_at(const unsigned char *s) {
   if (*s == ' ' || (*s >= 0x09 && *s <= 0x0d) || (*s >= 0x1c && *s <= 0x1f)) return 1;
   if (*s < 0x80) return 0;
   int len;
-  unsigned c = utf8_at(s, &len);
+  unsigned c = nm_utf8_at(s, &len);
   int space = c == 0x85 || c == 0xa0 || c == 0x1680 || (c >= 0x2000 && c <= 0x200a) || c == 0x2028 || c == 0x2029
               || c == 0x202f || c == 0x205f || c == 0x3000;
   return space ? len : 0;
@@ -304,7 +169,7 @@ static void read_records(const char *text, size_t n, table *t) {
 
 /* Path.read_text(): the bytes (NUL-terminated, in *n), with universal newlines ("\r\n" and "\r"
  * to "\n"); NULL and the message of read_waypoints's first error if it cannot. */
-static char *read_text(const char *file, size_t *n, nm_msg *m) {
+static char *read_text(const char *file, size_t *n, nm_text *m) {
   FILE *f = fopen(file, "rb");
   char *text = NULL, why[NM_ERR_LEN / 2] = "";
   size_t len = 0, cap = 0;
@@ -326,13 +191,13 @@ static char *read_text(const char *file, size_t *n, nm_msg *m) {
   if (f) fclose(f);
   if (!error && !text) text = malloc(1);
   if (!error && !text) error = ENOMEM;
-  nm_msg w;
-  nm_msg_init(&w, why, sizeof why);
+  nm_text w;
+  nm_text_init(&w, why, sizeof why);
   if (error) {   /* OSError.__str__ */
-    nm_msg_printf(&w, "[Errno %d] %s: ", error, strerror(error));
-    nm_msg_str(&w, file);
+    nm_text_printf(&w, "[Errno %d] %s: ", error, strerror(error));
+    nm_text_str(&w, file);
   } else if (memchr(text, '\0', len)) {
-    nm_msg_put(&w, "line contains NUL");
+    nm_text_put(&w, "line contains NUL");
   } else if (!utf8_error((const unsigned char *)text, len, &w)) {
     size_t k = 0;
     for (size_t i = 0; i < len; ++i) {
@@ -347,9 +212,9 @@ static char *read_text(const char *file, size_t *n, nm_msg *m) {
     *n = k;
     return text;
   }
-  nm_msg_put(m, "expected a readable CSV file of waypoints, got ");
-  nm_msg_str(m, file);
-  nm_msg_printf(m, " (%s)", why);
+  nm_text_put(m, "expected a readable CSV file of waypoints, got ");
+  nm_text_str(m, file);
+  nm_text_printf(m, " (%s)", why);
   free(text);
   return NULL;
 }
@@ -413,7 +278,7 @@ int nm_waypoints_closed(const nm_waypoints *wp) {
 }
 
 /* waypoint_file._columns: each header cell's column (0..3), checked as Python does. */
-static int columns(const char *file, const record *head, char **cells, int index[4], nm_msg *m) {
+static int columns(const char *file, const record *head, char **cells, int index[4], nm_text *m) {
   for (int j = 0; j < 4; ++j) index[j] = -1;
   for (int c = 0; c < head->count; ++c) {
     const char *name = cells[head->first + c];
@@ -421,27 +286,27 @@ static int columns(const char *file, const record *head, char **cells, int index
     for (int j = 0; j < 4; ++j)
       if (strcmp(name, COLUMNS[j]) == 0) which = j;
     for (int d = 0; d < head->count; ++d) times += strcmp(name, cells[head->first + d]) == 0;
-    nm_msg_printf(m, "file %s, row %d, column ", file, head->number);
-    nm_msg_str(m, name);
+    nm_text_printf(m, "file %s, row %d, column ", file, head->number);
+    nm_text_str(m, name);
     if (which < 0) {
-      nm_msg_put(m, ": expected one of ");
-      str_list(m, COLUMNS, 4);
-      nm_msg_put(m, " (name [unit])");
+      nm_text_put(m, ": expected one of ");
+      nm_text_strs(m, COLUMNS, 4);
+      nm_text_put(m, " (name [unit])");
       return 0;
     }
     if (times > 1) {
-      nm_msg_printf(m, ": expected once, got %d times", times);
+      nm_text_printf(m, ": expected once, got %d times", times);
       return 0;
     }
-    nm_msg_init(m, m->buf, m->cap);
+    nm_text_init(m, m->buf, m->cap);
     if (index[which] < 0) index[which] = c;   /* header.index(name) */
   }
   for (int j = 0; j < 3; ++j)
     if (index[j] < 0) {
-      nm_msg_printf(m, "file %s, row %d: expected a column ", file, head->number);
-      nm_msg_str(m, COLUMNS[j]);
-      nm_msg_put(m, ", got columns ");
-      str_list(m, (const char *const *)cells + head->first, head->count);
+      nm_text_printf(m, "file %s, row %d: expected a column ", file, head->number);
+      nm_text_str(m, COLUMNS[j]);
+      nm_text_put(m, ", got columns ");
+      nm_text_strs(m, (const char *const *)cells + head->first, head->count);
       return 0;
     }
   return 1;
@@ -449,20 +314,20 @@ static int columns(const char *file, const record *head, char **cells, int index
 
 /* waypoint_file._number */
 static int cell_number(const char *file, const record *r, int column, char **cells, int index, double *out,
-                       nm_msg *m) {
+                       nm_text *m) {
   const char *text = cells[r->first + index];
   *out = number(text);
   if (isfinite(*out)) return 1;
-  nm_msg_printf(m, "file %s, row %d, column ", file, r->number);
-  nm_msg_str(m, COLUMNS[column]);
-  nm_msg_put(m, ": expected a finite number, got ");
-  nm_msg_str(m, text);
+  nm_text_printf(m, "file %s, row %d, column ", file, r->number);
+  nm_text_str(m, COLUMNS[column]);
+  nm_text_put(m, ": expected a finite number, got ");
+  nm_text_str(m, text);
   return 0;
 }
 
 /* The checks of read_waypoints on the records after the header (body, count of them). */
 static int body_checks(const char *file, const record *body, int count, char **cells, const int index[4],
-                       nm_waypoints *wp, nm_msg *m) {
+                       nm_waypoints *wp, nm_text *m) {
   for (int i = 0; i < count; ++i) {
     const record *r = body + i;
     for (int j = 0; j < 3; ++j)
@@ -471,16 +336,16 @@ static int body_checks(const char *file, const record *body, int count, char **c
   }
   if (index[3] >= 0) {
     wp->times = malloc(sizeof(double) * (size_t)count);
-    if (!wp->times) return nm_msg_put(m, "out of memory"), 0;
+    if (!wp->times) return nm_text_put(m, "out of memory"), 0;
     for (int i = 0; i < count; ++i)
       if (!cell_number(file, body + i, 3, cells, index[3], wp->times + i, m)) return 0;
     for (int i = 1; i < count; ++i)
       if (wp->times[i] - wp->times[i - 1] <= 0.0) {
-        nm_msg_printf(m, "file %s, row %d, column 't [s]': expected a time after the previous row's ", file,
+        nm_text_printf(m, "file %s, row %d, column 't [s]': expected a time after the previous row's ", file,
                       wp->rows[i]);
-        nm_msg_float(m, wp->times[i - 1]);
-        nm_msg_put(m, ", got ");
-        nm_msg_float(m, wp->times[i]);
+        nm_text_float(m, wp->times[i - 1]);
+        nm_text_put(m, ", got ");
+        nm_text_float(m, wp->times[i]);
         return 0;
       }
   }
@@ -488,13 +353,13 @@ static int body_checks(const char *file, const record *body, int count, char **c
     const double *a = wp->points + 3 * (i - 1), *b = a + 3;
     double d[3] = {b[0] - a[0], b[1] - a[1], b[2] - a[2]};
     if (sqrt((d[0] * d[0] + d[1] * d[1]) + d[2] * d[2]) < MIN_STEP_M) {   /* norm(axis=1): in turn */
-      nm_msg_printf(m, "file %s, row %d: expected a point apart from the previous row's, got the same point [", file,
+      nm_text_printf(m, "file %s, row %d: expected a point apart from the previous row's, got the same point [", file,
                     wp->rows[i]);
       for (int j = 0; j < 3; ++j) {
-        if (j) nm_msg_put(m, ", ");
-        nm_msg_float(m, b[j]);
+        if (j) nm_text_put(m, ", ");
+        nm_text_float(m, b[j]);
       }
-      nm_msg_put(m, "]");
+      nm_text_put(m, "]");
       return 0;
     }
   }
@@ -502,8 +367,8 @@ static int body_checks(const char *file, const record *body, int count, char **c
 }
 
 int nm_read_waypoints(const char *file, nm_waypoints *wp, char *err, size_t err_len) {
-  nm_msg m;
-  nm_msg_init(&m, err, err_len);
+  nm_text m;
+  nm_text_init(&m, err, err_len);
   memset(wp, 0, sizeof *wp);
   size_t n = 0;
   char *text = read_text(file, &n, &m);
@@ -511,24 +376,24 @@ int nm_read_waypoints(const char *file, nm_waypoints *wp, char *err, size_t err_
   table t = {malloc(2 * n + 2), 0, malloc(sizeof(char *) * (2 * n + 2)), 0, malloc(sizeof(record) * (n + 2)), 0};
   int ok = 0, index[4];
   if (!t.arena || !t.cells || !t.records) {
-    nm_msg_put(&m, "out of memory");
+    nm_text_put(&m, "out of memory");
     goto done;
   }
   read_records(text, n, &t);
   if (!t.nrecords) {
-    nm_msg_printf(&m, "file %s: expected a header with ['x [m]', 'y [m]', 'z [m]'], got an empty file", file);
+    nm_text_printf(&m, "file %s: expected a header with ['x [m]', 'y [m]', 'z [m]'], got an empty file", file);
     goto done;
   }
   const record *head = t.records, *body = t.records + 1;
   int count = t.nrecords - 1;
   if (!columns(file, head, t.cells, index, &m)) goto done;
   if (count < 2) {
-    nm_msg_printf(&m, "file %s: expected at least 2 points, got %d", file, count);
+    nm_text_printf(&m, "file %s: expected at least 2 points, got %d", file, count);
     goto done;
   }
   for (int i = 0; i < count; ++i)
     if (body[i].count != head->count) {
-      nm_msg_printf(&m, "file %s, row %d: expected %d cells (one per column), got %d", file, body[i].number,
+      nm_text_printf(&m, "file %s, row %d: expected %d cells (one per column), got %d", file, body[i].number,
                     head->count, body[i].count);
       goto done;
     }
@@ -536,7 +401,7 @@ int nm_read_waypoints(const char *file, nm_waypoints *wp, char *err, size_t err_
   wp->points = malloc(sizeof(double) * 3 * (size_t)count);
   wp->rows = malloc(sizeof(int) * (size_t)count);
   if (!wp->points || !wp->rows) {
-    nm_msg_put(&m, "out of memory");
+    nm_text_put(&m, "out of memory");
     goto done;
   }
   ok = body_checks(file, body, count, t.cells, index, wp, &m);
@@ -552,17 +417,17 @@ done:
 int nm_path_build_file(const char *file, int polyline, double corner_radius_m, nm_path *path, char *err,
                        size_t err_len, int *corner_field) {
   nm_waypoints wp;
-  nm_msg m;
+  nm_text m;
   *corner_field = 0;
   if (!nm_read_waypoints(file, &wp, err, err_len)) return 0;
-  nm_msg_init(&m, err, err_len);
+  nm_text_init(&m, err, err_len);
   int closed = nm_waypoints_closed(&wp), ok = 0, segments = 0;
   double *knots = NULL, *coef = NULL;
   if (closed && wp.n < 4) {
-    nm_msg_printf(&m, "file %s: expected at least 3 distinct points for a closed path (its last row repeats the "
+    nm_text_printf(&m, "file %s: expected at least 3 distinct points for a closed path (its last row repeats the "
                   "first), got %d", file, wp.n - 1);
   } else if (polyline && wp.times) {
-    nm_msg_printf(&m, "file %s, column 't [s]': expected no times for a polyline (it runs at a constant speed; a "
+    nm_text_printf(&m, "file %s, column 't [s]': expected no times for a polyline (it runs at a constant speed; a "
                   "timed path is path_shape 'waypoints')", file);
   } else if (polyline) {
     ok = nm_rounded_polyline(wp.n, wp.points, corner_radius_m, closed, wp.rows, file, &segments, &knots, &coef, err,
@@ -571,7 +436,7 @@ int nm_path_build_file(const char *file, int polyline, double corner_radius_m, n
   } else {
     ok = wp.times ? nm_timed_spline(wp.n, wp.times, wp.points, closed, &segments, &knots, &coef)
                   : nm_arc_length_spline(wp.n, wp.points, closed, &segments, &knots, &coef);
-    if (!ok) nm_msg_put(&m, "out of memory building the spline");
+    if (!ok) nm_text_put(&m, "out of memory building the spline");
   }
   nm_waypoints_free(&wp);
   if (!ok) return 0;

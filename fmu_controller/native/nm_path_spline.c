@@ -388,8 +388,8 @@ static void arc(pieces *out, const double vertex[3], const double d_in[3], const
 int nm_rounded_polyline(int count, const double *vertices, double corner_radius_m, int closed, const int *rows,
                         const char *source, int *segments, double **knots_out, double **coef_out, char *err,
                         size_t err_len) {
-  nm_msg msg;
-  nm_msg_init(&msg, err, err_len);
+  nm_text msg;
+  nm_text_init(&msg, err, err_len);
   int n = closed ? count - 1 : count;
   const double *v = vertices;
   double *phis = calloc((size_t)(2 * n), sizeof(double)), *tangents = phis ? phis + n : NULL;
@@ -400,7 +400,7 @@ int nm_rounded_polyline(int count, const double *vertices, double corner_radius_
   for (int i = closed ? 0 : 1; i < (closed ? n : n - 1); ++i) {
     double d_in[3], d_out[3], phi = corner(v, n, i, d_in, d_out);
     if (phi > M_PI_VALUE - REVERSAL_MARGIN_RAD) {
-      nm_msg_printf(&msg, "path_corner_radius_m: expected corners that a circle can round, got a reversal of the "
+      nm_text_printf(&msg, "path_corner_radius_m: expected corners that a circle can round, got a reversal of the "
                     "direction at row %d of %s", rows[i], source);
       goto done;
     }
@@ -416,10 +416,10 @@ int nm_rounded_polyline(int count, const double *vertices, double corner_radius_
     double length = nm_norm3(ab);
     if (tangents[i] + tangents[j] > length * (1.0 + 1e-12)) {
       double fit = length / (tangents[i] + tangents[j]) * corner_radius_m;
-      nm_msg_printf(&msg, "path_corner_radius_m: expected at most %.6g m for the corners at rows %d and %d of %s "
+      nm_text_printf(&msg, "path_corner_radius_m: expected at most %.6g m for the corners at rows %d and %d of %s "
                     "(their roundings must fit on the %.6g m between them), got ", fit, rows[i], rows[j], source,
                     length);
-      nm_msg_float(&msg, corner_radius_m);
+      nm_text_float(&msg, corner_radius_m);
       goto done;
     }
   }
@@ -469,7 +469,7 @@ int nm_rounded_polyline(int count, const double *vertices, double corner_radius_
   ok = 1;
   goto done;
 oom:
-  nm_msg_put(&msg, "path_file: out of memory building the polyline");
+  nm_text_put(&msg, "path_file: out of memory building the polyline");
 done:
   free(phis);
   free(out.lengths);

@@ -26,7 +26,7 @@ from fmu_controller.native_presets import write_presets_source
 from tests.native.native_lib import NATIVE_DIR, build_library, compiler
 
 HERE = NATIVE_DIR.parents[1] / "tests" / "native"
-CONFIG_SOURCES = ["nm_config.c", "nm_config_checks.c", "nm_config_path.c", "nm_config_text.c"]
+CONFIG_SOURCES = ["nm_config.c", "nm_config_checks.c", "nm_config_path.c", "nm_text.c"]
 NM, NT = 5, 6
 D = ctypes.c_double
 
@@ -81,7 +81,6 @@ def native(tmp_path_factory):
     lib.nm_config_free.argtypes = [ctypes.POINTER(Config_)]
     for f in ("size", "offset_posture", "offset_supervisor", "offset_path"):
         getattr(lib, f"stub_config_{f}").restype = ctypes.c_size_t
-    lib.nm_float_repr.argtypes = [D, ctypes.c_char_p, ctypes.c_size_t]
     return lib, real
 
 
@@ -123,23 +122,6 @@ def test_layout_matches_the_header(native):
     assert lib.stub_config_offset_posture() == Config_.posture.offset
     assert lib.stub_config_offset_supervisor() == Config_.supervisor.offset
     assert lib.stub_config_offset_path() == Config_.path.offset
-
-
-def test_float_repr_is_pythons(native):
-    lib, _ = native
-    rng = np.random.default_rng(3)
-    values = list(rng.standard_normal(3000) * 10.0 ** rng.integers(-30, 30, 3000))
-    values += list(np.frombuffer(rng.integers(0, 2 ** 63, 20000, dtype=np.uint64).tobytes(), dtype=np.float64))
-    values += [2.0 ** k for k in range(-1074, 1024)] + [-2.0 ** k for k in range(-60, 60)]
-    values += [0.0, -0.0, math.inf, -math.inf, math.nan, 1e16, 1e15, 9.999999999999999e15, 1e-4, 1e-5, 0.1, 5e-324,
-               1.7976931348623157e308, 123456789012345678.0, 0.015, 0.0514, 4 * math.pi]
-    buf = ctypes.create_string_buffer(64)
-    wrong = []
-    for x in values:
-        lib.nm_float_repr(float(x), buf, 64)
-        if buf.value.decode() != repr(float(x)):
-            wrong.append((repr(float(x)), buf.value))
-    assert not wrong
 
 
 def _check_same(cfg, python, real):

@@ -33,7 +33,7 @@ class CWaypoints(ctypes.Structure):
 
 @pytest.fixture(scope="module")
 def lib(tmp_path_factory):
-    lib = build_library(tmp_path_factory.mktemp("path_file"), ["nm_path.c", "nm_path_file.c", "nm_path_spline.c"])
+    lib = build_library(tmp_path_factory.mktemp("path_file"), ["nm_path.c", "nm_path_file.c", "nm_path_spline.c", "nm_text.c"])
     lib.nm_path_build_file.argtypes = [ctypes.c_char_p, ctypes.c_int, ctypes.c_double, ctypes.POINTER(CPath),
                                        ctypes.c_char_p, ctypes.c_size_t, ctypes.POINTER(ctypes.c_int)]
     lib.nm_read_waypoints.argtypes = [ctypes.c_char_p, ctypes.POINTER(CWaypoints), ctypes.c_char_p, ctypes.c_size_t]
