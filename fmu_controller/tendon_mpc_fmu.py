@@ -42,7 +42,7 @@ from fmu_controller.mpc import MpcController
 from fmu_controller.torque_model import TorqueModel
 from plant_models.contract import PLAN_POINTS, plan_theta_dot_name, plan_theta_name
 from plant_models.fixed_step import refuse_step
-from plant_models.fmi_failure import reject_initialization
+from plant_models.fmi_failure import refused_step, reject_initialization
 from plant_models.fmu_variables import pythonfmu_variable
 from plant_models.params import MOTOR_NAMES, N_MOTORS, N_TORQUES
 
@@ -144,8 +144,7 @@ class TendonMpc(Fmi2Slave):
         refusal = refuse_step(ready=self._controller is not None, reason=self._rejected, current_time=current_time,
                               step_size=step_size, step_name="the controller's fixed step")
         if refusal is not None:
-            self.log(refusal.message, Fmi2Status[refusal.status])
-            return refusal.taken
+            return refused_step(self, refusal)  # a no-op step is taken; others fail (fmi2Error)
         k = int(round(current_time / step_size))
         r = self._controller.step(self._in[:N_MOTORS], self._in[N_MOTORS:2 * N_MOTORS],
                                   state_valid=self._values["state_valid"],

@@ -1,7 +1,11 @@
-"""Failing ``exitInitializationMode`` of a Python slave without crashing the importer.
+"""Failing ``exitInitializationMode`` or ``doStep`` of a Python slave without crashing the importer.
 
 Used by the three wrappers (plant, controller, HIL adapter) to reject invalid parameters or an
-unreachable robot at initialization, so the importer's ``fmi2ExitInitializationMode`` fails.
+unreachable robot at initialization, so the importer's ``fmi2ExitInitializationMode`` fails, and
+to fail a step with fmi2Error (:func:`fail_step`: a refused step, :mod:`plant_models.fixed_step`;
+the HIL adapter's watchdog trip). A slave's ``do_step`` returning False is fmi2Discard under both
+libraries ("computed successfully only a subinterval", which none of ours does), so a step fails
+by raising, as an initialization does.
 
 Which native library runs the slave decides how (``resources/bundle.json``, ``native_library``):
 
@@ -45,6 +49,10 @@ import json
 from pathlib import Path
 from typing import Any, NoReturn
 
+from pythonfmu.enums import Fmi2Status
+
+from plant_models.fixed_step import StepRefusal
+
 
 class InitializationRejected(Exception):
     """Raised out of ``exit_initialization_mode``: our library logs its message (no traceback:
@@ -54,6 +62,11 @@ class InitializationRejected(Exception):
 
     def __repr__(self) -> str:
         return str(self)
+
+
+class StepFailed(InitializationRejected):
+    """Raised out of ``do_step``: fmi2Error with our library (logged as ``do_step: <message>``),
+    fmi2Fatal with pythonfmu's, as :class:`InitializationRejected`."""
 
 
 def runs_on_pythonfmu_library(slave: Any) -> bool:
@@ -76,12 +89,41 @@ def reject_initialization(slave: Any, message: str) -> NoReturn:
     Raises:
         InitializationRejected: always.
     """
+    _raise_safely(slave, InitializationRejected, message)
+
+
+def fail_step(slave: Any, message: str) -> NoReturn:
+    """Fail ``doStep`` with ``message``: fmi2Error with our native library, fmi2Fatal with
+    pythonfmu's; made safe for the instance's later fmi2FreeInstance as :func:`reject_initialization`.
+
+    Raises:
+        StepFailed: always.
+    """
+    _raise_safely(slave, StepFailed, message)
+
+
+def refused_step(slave: Any, refusal: StepRefusal) -> bool:
+    """What ``do_step`` does with a :func:`~plant_models.fixed_step.refuse_step` verdict: a no-op
+    step is logged at status ok and taken (True); any other fails the call (fmi2Error).
+
+    Raises:
+        StepFailed: the step is refused.
+    """
+    if refusal.taken:
+        slave.log(refusal.message, Fmi2Status.ok)
+        return True
+    fail_step(slave, refusal.message)
+
+
+def _raise_safely(slave: Any, kind: type[InitializationRejected], message: str) -> NoReturn:
+    """Raise ``kind(message)``, under pythonfmu's library with the extra references and the queued
+    messages moved into the text (the module docstring says why)."""
     if not runs_on_pythonfmu_library(slave):
-        raise InitializationRejected(message)
+        raise kind(message)
     queue = slave.log_queue
     earlier = [str(entry.msg) for entry in queue]  # already '%'-escaped by the wrappers' log()
     del queue[:]  # the same list object: pythonfmu holds a pointer to it
     text = message.replace("%", "%%") + (f" (logged before: {' | '.join(earlier)})" if earlier else "")
     for obj in (slave, type(slave), queue):
         ctypes.pythonapi.Py_IncRef(ctypes.py_object(obj))
-    raise InitializationRejected(text)
+    raise kind(text)

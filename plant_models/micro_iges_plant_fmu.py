@@ -4,7 +4,7 @@ A thin wrapper around :class:`plant_models.transmission.TendonPlant`. The variab
 causality, units, descriptions, start values) come from :mod:`plant_models.plant_spec`. The
 plant is built in ``exit_initialization_mode`` from the parameters. The step is fixed at 10 ms
 (``plant_models.fixed_step``): a rounding-sized step (<= 1e-11 s) is a no-op returning fmi2OK,
-another ``step_size`` is logged and the step returns fmi2Discard without moving the plant.
+another ``step_size`` fails the step with fmi2Error without moving the plant.
 
 After initialization the outputs are the plant at rest at ``theta0_*`` (``state_valid`` true,
 ``applied_step`` -1): they depend on the parameters and on no input, so a master may read them
@@ -29,7 +29,7 @@ from pythonfmu.enums import Fmi2Status
 
 from plant_models import plant_spec
 from plant_models.fixed_step import refuse_step
-from plant_models.fmi_failure import reject_initialization
+from plant_models.fmi_failure import refused_step, reject_initialization
 from plant_models.fmu_variables import pythonfmu_variable
 from plant_models.params import STEP_S
 from plant_models.plant_params import PlantConfigError
@@ -70,8 +70,7 @@ class MicroIgesPlant(Fmi2Slave):
         refusal = refuse_step(ready=self._plant is not None, reason=self._invalid, current_time=current_time,
                               step_size=step_size, step_name="the plant's fixed step")
         if refusal is not None:
-            self.log(refusal.message, Fmi2Status[refusal.status])
-            return refusal.taken
+            return refused_step(self, refusal)  # a no-op step is taken; others fail (fmi2Error)
         values = self._values
         valid = bool(values[plant_spec.CMD_VALID_NAME])
         self._plant.step([values[n] for n in plant_spec.THETA_CMD_NAMES],

@@ -22,8 +22,9 @@ An invalid parameter, a key file with open permissions or an unanswered HELLO fa
 ``exit_initialization_mode`` with fmi2Error (the importer's ``fmi2ExitInitializationMode`` fails;
 fmi2Fatal in an FMU that carries pythonfmu's native library), through
 :func:`plant_models.fmi_failure.reject_initialization`, which keeps a later fmi2FreeInstance
-safe. A tripped watchdog fails the step it trips in (fmi2Discard). A communication step of at
-most 1e-11 s is a no-op (``plant_models.fixed_step``): nothing is sent to the robot.
+safe. A tripped watchdog fails the step it trips in with fmi2Error (fmi2Fatal under pythonfmu's
+library), as any refused step (:func:`plant_models.fmi_failure.fail_step`). A communication step of
+at most 1e-11 s is a no-op (``plant_models.fixed_step``): nothing is sent to the robot.
 A command with a non-finite entry in point 0 is not sent: the robot is told to hold instead
 (HOLD flag), counted on ``rejected_commands`` as the plant does; a non-finite later point cuts
 the plan there. A step with ``cmd_valid`` false holds the same way, uncounted. Plan inputs that
@@ -49,7 +50,7 @@ from cosim.hil.protocol import Hello
 from plant_models import plant_spec
 from plant_models.contract import BRAKE_DECEL
 from plant_models.fixed_step import refuse_step
-from plant_models.fmi_failure import reject_initialization
+from plant_models.fmi_failure import fail_step, refused_step, reject_initialization
 from plant_models.fmu_variables import pythonfmu_variable
 from plant_models.params import MOTOR_NAMES, STEP_S
 from plant_models.plant_params import PlantConfigError
@@ -123,8 +124,7 @@ class HilAdapter(Fmi2Slave):
         refusal = refuse_step(ready=link is not None, reason=self._invalid, current_time=current_time,
                               step_size=step_size, step_name="the robot's fixed tick")
         if refusal is not None:
-            self.log(refusal.message, Fmi2Status[refusal.status])
-            return refusal.taken
+            return refused_step(self, refusal)  # a no-op step is taken; others fail (fmi2Error)
         values = self._values
         step = int(values[plant_spec.CMD_STEP_NAME])
         if step < 0:  # -1: no step given; this step's own count
@@ -146,11 +146,12 @@ class HilAdapter(Fmi2Slave):
         link.exchange(step, current_time, points, brake, hold=not (valid and finite))
         self._publish()
         if link.status == LinkStatus.TRIPPED:
-            self.log(f"robot link watchdog tripped at t = {current_time!r} s: {link.config.host}:{link.config.port}: "
-                     f"{link.trip_reason} ({link.stale_samples} stale steps so far; dropped: "
-                     f"{link.drop_summary() or 'none'}). The robot follows its last plan and brakes to rest on "
-                     f"its own; the run stops here.", Fmi2Status.error)
-            return False
+            # fmi2Error, not fmi2Discard: nothing a master could retry (a shorter step, other
+            # inputs) brings the link back; the robot is already braking on its own.
+            fail_step(self, f"robot link watchdog tripped at t = {current_time!r} s: {link.config.host}:"
+                            f"{link.config.port}: {link.trip_reason} ({link.stale_samples} stale steps so far; "
+                            f"dropped: {link.drop_summary() or 'none'}). The robot follows its last plan and brakes "
+                            f"to rest on its own; the run stops here.")
         return True
 
     def _plan(self, values: dict) -> list[tuple[list[float], list[float]]] | None:

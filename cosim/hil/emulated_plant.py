@@ -59,7 +59,7 @@ def _hello_values(hello: Hello) -> dict[str, float]:
 class ModelPlant:
     """The plant model the plant FMU wraps (:class:`plant_models.transmission.TendonPlant`), run in
     process and stepped every ``step_s``: a driver tick other than the FMU's fixed 10 ms (the FMU
-    discards any other step). Restarted with a HELLO's parameters at each :meth:`start`."""
+    refuses any other step). Restarted with a HELLO's parameters at each :meth:`start`."""
 
     def __init__(self, *, step_s: float) -> None:
         from plant_models import plant_spec
@@ -210,7 +210,7 @@ class FmuPlant:
 
 def plant_for_tick(fmu: Path, tick_ms: float) -> EmulatedPlant:
     """The plant of a driver ticking every ``tick_ms``: the plant FMU ``fmu`` at 10 ms; at another
-    tick the model it wraps, in process (:class:`ModelPlant`), since the FMU discards any step but
+    tick the model it wraps, in process (:class:`ModelPlant`), since the FMU refuses any step but
     its fixed 10 ms. Raises PlantError for a missing FMU."""
     if tick_ms == 10.0:
         return FmuPlant(fmu, step_s=0.01)

@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 from cosim.core.errors import BuildError
+from cosim.packaging.fmu_binary import GUID_FILE
 from plant_models import params as P
 
 #: Communication step written to every DefaultExperiment (the paper's 10 ms sampling).
@@ -232,16 +233,21 @@ def _check_dependencies(svs: Sequence[ET.Element], dependencies: Mapping[str, An
 def postprocess_model_description(fmu: Path, units: Mapping[str, str],
                                   dependencies: Mapping[str, Any] | None = None, *,
                                   replace: Mapping[str, bytes] | None = None) -> None:
-    """Rewrite ``modelDescription.xml`` inside the zip ``fmu`` in place (via a temp file), and
-    replace the members named in ``replace`` (each must exist) with the bytes given."""
+    """Rewrite ``modelDescription.xml`` inside the zip ``fmu`` in place (via a temp file), store
+    its guid as :data:`~cosim.packaging.fmu_binary.GUID_FILE` (what our binary checks the importer's
+    fmuGUID against), and replace the members named in ``replace`` (each must exist) with the bytes
+    given."""
     fmu = Path(fmu)
     tmp = fmu.with_suffix(".fmu.tmp")
     pending = dict(replace or {})
     with zipfile.ZipFile(fmu) as src, zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED) as dst:
         for item in src.infolist():
             data = src.read(item.filename)
+            if item.filename == GUID_FILE:
+                continue  # written below, from the description
             if item.filename == "modelDescription.xml":
                 data = rewrite_model_description(data, units, dependencies)
+                dst.writestr(GUID_FILE, ET.fromstring(data).get("guid", "") + "\n")
             elif item.filename in pending:
                 data = pending.pop(item.filename)
             dst.writestr(item, data)

@@ -27,7 +27,7 @@ from typing import Sequence
 
 from cosim.core.errors import BuildError
 from cosim.core.paths import DEFAULT_FMU_DIR, REPO_ROOT
-from cosim.packaging.fmu_binary import PLATFORM
+from cosim.packaging.fmu_binary import GUID_FILE, PLATFORM
 
 NAME = "TendonMpcNative"
 NATIVE_DIR = REPO_ROOT / "fmu_controller" / "native"
@@ -205,7 +205,7 @@ def build_native_fmu(out_dir: Path = DEFAULT_FMU_DIR, *, sources: Sequence[Path]
     with tempfile.TemporaryDirectory(prefix=f"cosim_build_{NAME}_") as tmp:
         library = Path(tmp) / f"{NAME}.so"
         compiled = build_library(library, Path(tmp), sources=sources, extra_sources=extra_sources, defines=defines)
-        xml, _guid = model_description(
+        xml, guid = model_description(
             spec.VARIABLES, units_of(spec.VARIABLES), spec.output_dependencies(), model_identifier=NAME,
             description=TendonMpc.description + " (native)", author=TendonMpc.author,
             sources_digest=_digest([*compiled, MODEL_FILE], "\0".join(defines).encode()))
@@ -214,6 +214,7 @@ def build_native_fmu(out_dir: Path = DEFAULT_FMU_DIR, *, sources: Sequence[Path]
             zf.writestr("modelDescription.xml", xml)
             zf.write(library, f"binaries/{PLATFORM}/{NAME}.so")
             zf.write(MODEL_FILE, f"resources/{MODEL_FILE.name}")
+            zf.writestr(GUID_FILE, guid + "\n")  # what fmi2Instantiate checks fmuGUID against
             zf.writestr(INPUTS_DIGEST, inputs_digest() + "\n")
             daqp_license = _daqp_license()
             if daqp_license is not None:

@@ -2,7 +2,8 @@
  *
  * Follows fmu_controller/tendon_mpc_fmu.py (TendonMpc) as our Python FMU library runs it
  * (cosim/packaging/fmu_binary/fmi2_pyslave.c), so an importer sees the same statuses, messages
- * and values from both FMUs: exitInitializationMode builds the configuration, loads the torque
+ * and values from both FMUs: fmi2Instantiate checks fmuGUID as that library does (fmi2_common.c);
+ * exitInitializationMode builds the configuration, loads the torque
  * model and creates the controller, a rejection failing the call with fmi2Error and the message
  * "TendonMpc initialization rejected: ..."; doStep refuses as plant_models.fixed_step.refuse_step
  * does and otherwise runs one controller step and writes the outputs as TendonMpc.do_step.
@@ -48,7 +49,6 @@ static void free_instance(nm_instance *in) {
 fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2String guid,
                               fmi2String resourceLocation, const fmi2CallbackFunctions *functions,
                               fmi2Boolean visible, fmi2Boolean loggingOn) {
-  (void)guid;  /* not checked, as the Python FMU does not */
   (void)visible;
   nm_instance *in = calloc(1, sizeof *in);
   if (!in) return NULL;
@@ -59,6 +59,12 @@ fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2Str
   if (!in->name || !in->resources) { free_instance(in); return NULL; }
   if (fmuType != fmi2CoSimulation) {
     nm_fmi2_log(in, fmi2Error, "fmi2Instantiate: only co-simulation is supported");
+    free_instance(in);
+    return NULL;
+  }
+  char mismatch[1024];
+  if (!fmi2_guid_matches(in->resources, guid, mismatch, sizeof mismatch)) {
+    nm_fmi2_log(in, fmi2Error, mismatch);
     free_instance(in);
     return NULL;
   }
@@ -161,16 +167,22 @@ static int is_close(double a, double b, double rel) {
   return diff <= fabs(rel * b) || diff <= fabs(rel * a);
 }
 
-/* plant_models.fixed_step.refuse_step as TendonMpc.do_step logs and returns it (False is fmi2Discard
- * under our library, the not-initialized case included); -1: the step may run. */
+/* plant_models.fixed_step.refuse_step as TendonMpc.do_step meets it (plant_models.fmi_failure
+ * refused_step): a no-op step logged at status ok and taken; any other refusal fails the step with
+ * fmi2Error, its message logged as our Python FMU library logs the StepFailed raised
+ * ("do_step: <message>"). fmi2Error, not fmi2Discard, as FMI 2.0.4 (4.2.2, fmi2DoStep) words them:
+ * "fmi2Discard - if the slave computed successfully only a subinterval of the communication
+ * step", "fmi2Error - the communication step could not be carried out at all": a refused step
+ * computes nothing, and no shorter one would be taken. -1: the step may run. */
 static int refused(nm_instance *in, double t, double h) {
   char ts[40], hs[40], msg[NM_ERR_LEN + 256];
   nm_float_repr(t, ts, sizeof ts);
   nm_float_repr(h, hs, sizeof hs);
   if (!in->controller) {
-    snprintf(msg, sizeof msg, "%s; step at t = %s s refused", in->rejected[0] ? in->rejected : "not initialised", ts);
+    snprintf(msg, sizeof msg, "do_step: %s; step at t = %s s refused", in->rejected[0] ? in->rejected : "not initialised",
+             ts);
     nm_fmi2_log(in, fmi2Error, msg);
-    return fmi2Discard;
+    return fmi2Error;
   }
   if (0.0 <= h && h <= NM_NOOP_STEP_S) {
     snprintf(msg, sizeof msg, "step_size %s s at t = %s s is at most %s s (an importer's rounding): taken as a no-op",
@@ -179,10 +191,10 @@ static int refused(nm_instance *in, double t, double h) {
     return fmi2OK;
   }
   if (!is_close(h, NM_STEP_S, 1e-9)) {
-    snprintf(msg, sizeof msg, "step_size: expected %s s (the controller's fixed step), got %s s; step at t = %s s "
-             "discarded", NM_STEP_S_TEXT, hs, ts);
-    nm_fmi2_log(in, fmi2Discard, msg);
-    return fmi2Discard;
+    snprintf(msg, sizeof msg, "do_step: step_size: expected %s s (the controller's fixed step), got %s s; step at "
+             "t = %s s refused", NM_STEP_S_TEXT, hs, ts);
+    nm_fmi2_log(in, fmi2Error, msg);
+    return fmi2Error;
   }
   return -1;
 }

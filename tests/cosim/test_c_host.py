@@ -95,13 +95,13 @@ def test_the_hil_adapter_in_the_c_host_agrees_with_the_master_on_the_robot_state
 
 
 def test_the_exit_code_is_the_first_non_ok_status(project_fmus, tmp_path):
-    """A 20 ms step is refused by the plant with fmi2Discard: the host stops there and exits 2,
+    """A 20 ms step is refused by the plant with fmi2Error: the host stops there and exits 3,
     keeping the rows written before (row 0), and still unloads cleanly (no signal)."""
     system = load_system(SYSTEMS / "plant_demo.toml", stop_time_s=1.0, fmu_dir=project_fmus)
     plan = dataclasses.replace(plan_from_system(system, tmp_path), step_s=0.02)
     run = run_host(plan, tmp_path)
-    assert run.returncode == 2, run.log
-    assert "fmi2DoStep returned fmi2Discard" in run.log and "step_size: expected 0.01 s" in run.log
+    assert run.returncode == 3, run.log
+    assert "fmi2DoStep returned fmi2Error" in run.log and "step_size: expected 0.01 s" in run.log
     assert len(_rows(run.outputs_csv)) == 1
 
 
@@ -142,16 +142,16 @@ def test_compare_runs_finds_a_difference_a_missing_row_and_a_text_mismatch(tmp_p
     assert any("a.r row 0" in p for p in compare_runs(master, host)[2])
 
 
-@pytest.mark.parametrize("final_step_s, code", [(6.2e-14, 0), (0.005, 2)])
-def test_an_importers_rounding_of_the_last_step_is_a_no_op_other_sizes_are_discarded(final_step_s, code,
-                                                                                     project_fmus, tmp_path):
+@pytest.mark.parametrize("final_step_s, code", [(6.2e-14, 0), (0.005, 3)])
+def test_an_importers_rounding_of_the_last_step_is_a_no_op_other_sizes_fail(final_step_s, code, project_fmus,
+                                                                             tmp_path):
     """OMSimulator ended a run with a 6.2e-14 s step: taken as a no-op (exit 0); 5 ms is refused."""
     system = _case("loop-gauss-seidel").system(project_fmus)
     plan = dataclasses.replace(plan_from_system(system, tmp_path), steps=5, final_step_s=final_step_s)
     run = run_host(plan, tmp_path)
     assert run.returncode == code, run.log
     if code:
-        assert "fmi2DoStep returned fmi2Discard" in run.log
+        assert "fmi2DoStep returned fmi2Error" in run.log
 
 
 def test_a_hil_adapter_without_a_robot_fails_initialization_with_fmi2error_and_exits_cleanly(project_fmus, tmp_path):

@@ -48,11 +48,15 @@ def test_the_final_counters_go_into_run_json_and_the_result(fmus, tmp_path):
 def test_a_failing_step_records_the_counters_it_published(fmus, tmp_path):
     with pytest.raises(RunFailed) as err:
         run_system(load_system(_system(tmp_path, fmus, stop=1.0, fail_at=7)), tmp_path / "out")
-    assert isinstance(err.value.__cause__, FmiCallError) and err.value.__cause__.function == "fmi2DoStep"
+    cause = err.value.__cause__
+    assert isinstance(cause, FmiCallError) and cause.function == "fmi2DoStep"
+    assert cause.status == 3 and "fmi2DoStep at t = 0.06 s returned error" in str(cause)  # fmi2Error, as a watchdog trip
+    assert [m for m in cause.messages if "link tripped" in m] == ["do_step: link tripped at step 7"]
     result = err.value.result
     assert result.steps == 6  # steps 1..6 completed; step 7 failed after publishing its counters
     doc = json.loads(result.run_json_path.read_text())
-    assert doc["status"].startswith("failed: ") and doc["link"] == _counters(7)  # read again after the failure
+    # read again after the failure; the step was not retried (an 8th call would publish 8)
+    assert doc["status"].startswith("failed: ") and doc["link"] == _counters(7)
     assert result.link == {"plant": _counters(7)}
 
 

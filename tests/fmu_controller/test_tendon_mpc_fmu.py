@@ -99,11 +99,11 @@ def test_invalid_parameters_are_rejected_at_initialization_naming_them(project_f
     assert "controller" in str(info.value.__cause__)
 
 
-def test_a_wrong_step_size_is_discarded(project_fmus):
+def test_a_wrong_step_size_fails_with_fmi2error(project_fmus):
     from fmpy.fmi1 import FMICallException
 
     with controller(project_fmus) as (slave, vr, _):
-        with pytest.raises(FMICallException):
+        with pytest.raises(FMICallException, match="status 3"):
             slave.doStep(currentCommunicationPoint=0.0, communicationStepSize=0.02)
 
 

@@ -43,11 +43,14 @@ def _unzip_with(tmp: Path, library: Path) -> Path:
     from fmu_controller import controller_spec as spec
     from plant_models.variable_spec import units_of
 
-    xml, _ = model_description(spec.VARIABLES, units_of(spec.VARIABLES), spec.output_dependencies(),
-                               model_identifier=NAME, description="d", author="a", sources_digest="test")
+    from cosim.packaging.fmu_binary import GUID_FILE
+
+    xml, guid = model_description(spec.VARIABLES, units_of(spec.VARIABLES), spec.output_dependencies(),
+                                  model_identifier=NAME, description="d", author="a", sources_digest="test")
     (tmp / "binaries" / "linux64").mkdir(parents=True)
     (tmp / "resources").mkdir()
     (tmp / "modelDescription.xml").write_bytes(xml)
+    (tmp / GUID_FILE).write_text(guid + "\n")
     shutil.copy(library, tmp / "binaries" / "linux64" / f"{NAME}.so")
     shutil.copy(MODEL_FILE, tmp / "resources" / MODEL_FILE.name)
     return tmp
@@ -72,7 +75,7 @@ def layer_dir(tmp_path_factory):
 class Slave:
     """An fmpy FMU2Slave over an unpacked FMU, with its log kept and statuses returned, not raised."""
 
-    def __init__(self, unzip: Path, name: str = "c"):
+    def __init__(self, unzip: Path, name: str = "c", guid: str | None = None, instantiate: bool = True):
         from fmpy import read_model_description
         from fmpy.fmi2 import FMU2Slave, fmi2CallbackFunctions, fmi2CallbackLoggerTYPE
 
@@ -84,11 +87,21 @@ class Slave:
             self.log.append((status, category.decode(), message.decode()))
 
         self._logger = fmi2CallbackLoggerTYPE(logger)
-        callbacks = fmi2CallbackFunctions()
-        callbacks.logger = self._logger
-        self.fmu = FMU2Slave(guid=md.guid, unzipDirectory=str(unzip), modelIdentifier=md.coSimulation.modelIdentifier,
-                             instanceName=name)
-        self.fmu.instantiate(callbacks=callbacks, loggingOn=True)
+        self._callbacks = fmi2CallbackFunctions()
+        self._callbacks.logger = self._logger
+        self.fmu = FMU2Slave(guid=md.guid if guid is None else guid, unzipDirectory=str(unzip),
+                             modelIdentifier=md.coSimulation.modelIdentifier, instanceName=name)
+        if instantiate:
+            self.fmu.instantiate(callbacks=self._callbacks, loggingOn=True)
+
+    def instantiate(self) -> bool:
+        """fmi2Instantiate; False when it returned NULL (the log says why)."""
+        try:
+            self.fmu.instantiate(callbacks=self._callbacks, loggingOn=True)
+        except Exception as exc:  # fmpy raises a bare Exception for a NULL instance
+            assert "Failed to instantiate" in str(exc), exc
+            return False
+        return True
 
     def status(self, call, *args) -> int:
         from fmpy.fmi1 import FMICallException
@@ -213,14 +226,16 @@ def _expected_refusal(ready, reason, t, h):
     r = refuse_step(ready=ready, reason=reason, current_time=t, step_size=h, step_name="the controller's fixed step")
     if r is None:
         return None
-    return {"ok": 0, "discard": 2, "error": 2}[r.status], {"ok": 0, "discard": 2, "error": 3}[r.status], \
-        r.message.replace("%", "%%")
+    if r.taken:
+        return 0, 0, r.message.replace("%", "%%")
+    # plant_models.fmi_failure.refused_step raises: fmi2Error, the message after the method's name
+    return 3, 3, f"do_step: {r.message}".replace("%", "%%")
 
 
 @pytest.mark.parametrize("rejected", [False, True])
 def test_refused_steps_say_what_refuse_step_says(layer_dir, rejected):
-    """Status and message of every refused step as the Python FMU gives them (a refusal is fmi2Discard
-    under our library, logged with refuse_step's status); the floats printed as Python's repr."""
+    """Status and message of every refused step as the Python FMU gives them (fmi2Error, the message
+    logged after "do_step: "; a no-op step fmi2OK); the floats printed as Python's repr."""
     s = Slave(layer_dir)
     try:
         if rejected:
@@ -243,8 +258,7 @@ def test_refused_steps_say_what_refuse_step_says(layer_dir, rejected):
                     continue
                 n = len(s.log)
                 assert s.status(s.fmu.doStep, float(t), float(h)) == want[0], (t, h)
-                assert s.log[n:] == [(want[1], {0: "logAll", 2: "logStatusDiscard", 3: "logStatusError"}[want[1]],
-                                      want[2])], (t, h)
+                assert s.log[n:] == [(want[1], {0: "logAll", 3: "logStatusError"}[want[1]], want[2])], (t, h)
     finally:
         s.free()
 

@@ -26,9 +26,11 @@ def test_a_rounding_remainder_is_taken_as_a_no_op_logged_at_status_ok(step_size)
 
 
 @pytest.mark.parametrize("step_size", [NOOP_STEP_S * 1.5, 1e-6, 0.005, STEP_S * (1 + 2e-9), 0.02, -1e-14, -STEP_S])
-def test_any_other_step_is_discarded_naming_both_sizes(step_size):
+def test_any_other_step_fails_with_error_naming_both_sizes(step_size):
+    # fmi2Error, not fmi2Discard (FMI 2.0.4 fmi2DoStep: discard is "computed successfully only a
+    # subinterval of the communication step"; a refused step computes nothing)
     verdict = _verdict(step_size)
-    assert not verdict.taken and verdict.status == "discard"
+    assert not verdict.taken and verdict.status == "error" and verdict.message.endswith("refused")
     assert "expected 0.01 s (the test's fixed step)" in verdict.message and repr(step_size) in verdict.message
 
 

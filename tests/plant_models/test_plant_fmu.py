@@ -118,10 +118,11 @@ def test_initial_outputs_depend_on_no_input_as_the_model_description_says(built)
     assert problems == [] and noisy == set()
 
 
-def test_wrong_step_size_is_discarded_with_a_message_naming_both_values(unpacked):
+def test_wrong_step_size_fails_with_fmi2error_and_a_message_naming_both_values(unpacked):
+    """fmi2Error, not fmi2Discard: nothing of the step was computed (plant_models.fixed_step)."""
     with _instance(unpacked) as (fmu, vr, log):
         before = fmu.getReal([vr["theta_W"]])
-        with pytest.raises(FMICallException, match="discard"):
+        with pytest.raises(FMICallException, match="status 3"):
             fmu.doStep(currentCommunicationPoint=0.0, communicationStepSize=0.02)
         assert fmu.getReal([vr["theta_W"]]) == before  # the plant did not move
         fmu.doStep(currentCommunicationPoint=0.0, communicationStepSize=STEP_S)  # the right step still works

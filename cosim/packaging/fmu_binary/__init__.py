@@ -23,6 +23,9 @@ COMMON = Path(__file__).with_name("fmi2_common.c")
 COMMON_HEADER = COMMON.with_suffix(".h")
 #: The platform folder of ``binaries/`` the library is built for.
 PLATFORM = "linux64"
+#: The member holding the modelDescription.xml guid, which both of our FMI binaries compare with
+#: the importer's fmuGUID in fmi2Instantiate (fmi2_common.h FMI2_GUID_FILE).
+GUID_FILE = "resources/fmu_guid.txt"
 
 
 class NativeBuildError(RuntimeError):

@@ -2,9 +2,11 @@
  * and the build of TendonMpcNative.fmu compiles it beside fmu_controller/native/nm_fmi2.c.
  * - fmi2GetTypesPlatform, fmi2GetVersion;
  * - fmi2_path_from_uri: the importer's resource location as a path;
+ * - fmi2_guid_matches: fmi2Instantiate's check of the importer's fmuGUID;
  * - the co-simulation functions our FMUs do not support (FMU state, derivatives, asynchronous
  *   status): fmi2Error, or fmi2Discard for the status queries, as the standard allows. */
 #include <stddef.h>
+#include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
 
@@ -39,6 +41,33 @@ char *fmi2_path_from_uri(const char *uri) {
   size_t n = strlen(out);
   while (n > 1 && out[n - 1] == '/') out[--n] = 0;
   return out;
+}
+
+/* FMI 2.0.4, fmi2Instantiate: "Argument fmuGUID is used to check that the modelDescription.xml
+ * file (see section 2.3) is compatible with the C code of the FMU. [...] It must be identical to
+ * the one stored inside the fmi2Instantiate function; otherwise the C code and the XML file of
+ * the FMU are not consistent with each other." Ours is stored beside the code the binary runs
+ * (the Python slave, the torque model), in the resources folder, by the same build that wrote
+ * the modelDescription.xml. */
+int fmi2_guid_matches(const char *resources, const char *given, char *msg, size_t cap) {
+  char path[4096], stored[128] = "";
+  snprintf(path, sizeof path, "%s/%s", resources ? resources : "", FMI2_GUID_FILE);
+  FILE *fp = fopen(path, "r");
+  if (fp) {
+    if (!fgets(stored, sizeof stored, fp)) stored[0] = 0;
+    fclose(fp);
+    stored[strcspn(stored, "\r\n")] = 0;
+  }
+  if (!stored[0]) {
+    snprintf(msg, cap, "fmi2Instantiate: fmuGUID: expected the GUID in resources/%s (written with the "
+             "modelDescription.xml by the build), got no such file at %s: cannot check fmuGUID %s",
+             FMI2_GUID_FILE, path, given ? given : "(null)");
+    return 0;
+  }
+  if (given && !strcmp(given, stored)) return 1;
+  snprintf(msg, cap, "fmi2Instantiate: fmuGUID: expected %s (the guid of this FMU's modelDescription.xml), "
+           "got %s: the modelDescription.xml read is not this FMU's", stored, given ? given : "(null)");
+  return 0;
 }
 
 fmi2Status fmi2GetFMUstate(fmi2Component c, fmi2FMUstate *s) { (void)c; (void)s; return fmi2Error; }

@@ -16,13 +16,16 @@
  *     with numpy and casadi loaded cannot be finalized safely; the OS reclaims it at exit). In a
  *     Python host the host's interpreter is used. Every call takes the GIL (PyGILState_Ensure),
  *     so any thread may call.
+ *   - fmi2Instantiate checks the importer's fmuGUID against the modelDescription's guid the
+ *     build stored in resources/fmu_guid.txt (fmi2_common.c): another one fails it, logged.
  *   - Each instance: sys.path gets the resources folder first, the module is imported once (a
  *     normal import), the class named MODEL_IDENTIFIER is called with instance_name, resources
  *     and visible, as pythonfmu's does. Only owned references are released.
  *   - Calls map to the slave's methods (setup_experiment, enter/exit_initialization_mode,
  *     do_step, terminate, get_/set_real/integer/boolean/string). A Python exception makes the
  *     call return fmi2Error, with the exception logged (its traceback; only its message when the
- *     exception has the attribute fmi_plain_message); do_step returning False is fmi2Discard.
+ *     exception has the attribute fmi_plain_message); do_step returning False is fmi2Discard
+ *     (pythonfmu's meaning; our slaves fail a step by raising: plant_models/fmi_failure.py).
  *     fmi2Reset builds a new slave object. FMU state functions are not supported (fmi2Error).
  *   - Messages the slave queued (slave.log -> log_queue) go to the importer's logger after every
  *     call; the text is passed as the format string, as pythonfmu does (the slaves escape '%'),
@@ -188,7 +191,6 @@ static void free_instance(Instance *in) {
 fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2String guid,
                               fmi2String resourceLocation, const fmi2CallbackFunctions *functions,
                               fmi2Boolean visible, fmi2Boolean loggingOn) {
-    (void)guid;
     Instance *in = calloc(1, sizeof *in);
     if (!in) return NULL;
     in->name = strdup(instanceName ? instanceName : STR(MODEL_IDENTIFIER));
@@ -199,6 +201,12 @@ fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2Str
     if (!in->name || !in->resources) { free_instance(in); return NULL; }
     if (fmuType != fmi2CoSimulation) {
         emit(in, fmi2Error, "logStatusError", "fmi2Instantiate: only co-simulation is supported", 0);
+        free_instance(in);
+        return NULL;
+    }
+    char mismatch[1024];
+    if (!fmi2_guid_matches(in->resources, guid, mismatch, sizeof mismatch)) {
+        emit(in, fmi2Error, "logStatusError", mismatch, 0);
         free_instance(in);
         return NULL;
     }
@@ -314,6 +322,9 @@ fmi2Status fmi2DoStep(fmi2Component c, fmi2Real t, fmi2Real h, fmi2Boolean noSet
     fmi2Status status = fmi2Error;
     if (r) {
         int truth = PyObject_IsTrue(r);
+        /* False: pythonfmu's fmi2Discard ("the slave computed successfully only a subinterval of
+         * the communication step", FMI 2.0.4 fmi2DoStep). None of our slaves returns it: a step
+         * that computed nothing raises (fmi2Error above, plant_models/fmi_failure.py). */
         status = truth > 0 ? fmi2OK : fmi2Discard;
         if (truth < 0) { log_exception(in, "do_step's result"); status = fmi2Error; }
     }

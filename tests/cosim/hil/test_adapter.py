@@ -144,9 +144,9 @@ def test_both_implementations_pass_the_same_checks(which, project_fmus, robot, t
         assert all(math.isfinite(v) for v in inst.real(outputs))
     assert inst.real(["theta_W"])[0] == pytest.approx(20.5, abs=0.05)  # the servo went to the command
     before = inst.real(outputs)
-    with pytest.raises(FMICallException, match="discard"):
+    with pytest.raises(FMICallException, match="status 3"):  # fmi2Error: plant_models.fixed_step
         inst.fmu.doStep(currentCommunicationPoint=30 * STEP_S, communicationStepSize=0.02)
-    assert inst.real(outputs) == before  # nothing moved on the discarded step
+    assert inst.real(outputs) == before  # nothing moved on the refused step
     inst.fmu.doStep(currentCommunicationPoint=30 * STEP_S, communicationStepSize=STEP_S)
     after = inst.real(outputs) + inst.fmu.getInteger([inst.vr[n] for n in ("applied_step", "applied_point")])
     inst.fmu.doStep(currentCommunicationPoint=31 * STEP_S, communicationStepSize=6.2e-14)  # an importer's last step
@@ -406,7 +406,9 @@ def test_emulator_killed_mid_run_trips_the_watchdog_and_keeps_every_row(project_
         killer.join(timeout=5)
     cause = err.value.__cause__
     assert isinstance(cause, FmiCallError) and cause.component == "plant" and cause.function == "fmi2DoStep"
-    assert any("watchdog tripped" in m for m in cause.messages)
+    # fmi2Error, not fmi2Discard (nothing to retry), the run stopped at the first trip
+    assert cause.status == 3 and "returned error" in str(cause)
+    assert len([m for m in cause.messages if m.startswith("do_step: robot link watchdog tripped")]) == 1
     # Trip within watchdog + one step + the reply wait (+ scheduling margin on a shared machine).
     assert failed_at - killed["at"] < watchdog_s + STEP_S + 0.005 + 0.15
     c = _columns(csv_path)

@@ -45,7 +45,7 @@ def test_v3_emulator_killed_mid_run_reconnects_then_trips_and_run_json_keeps_the
         failed_at = time.monotonic()
         killer.join(timeout=5)
     cause = err.value.__cause__
-    assert isinstance(cause, FmiCallError) and cause.function == "fmi2DoStep"
+    assert isinstance(cause, FmiCallError) and cause.function == "fmi2DoStep" and cause.status == 3  # fmi2Error
     assert any("watchdog tripped" in m and "reconnecting for" in m for m in cause.messages), cause.messages
     # not at the 0.2 s watchdog: resume 0.05 s after the last state (just before the kill), then
     # reconnect_timeout of trying
