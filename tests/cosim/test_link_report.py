@@ -50,8 +50,8 @@ def test_a_failing_step_records_the_counters_it_published(fmus, tmp_path):
         run_system(load_system(_system(tmp_path, fmus, stop=1.0, fail_at=7)), tmp_path / "out")
     cause = err.value.__cause__
     assert isinstance(cause, FmiCallError) and cause.function == "fmi2DoStep"
-    assert cause.status == 3 and "fmi2DoStep at t = 0.06 s returned error" in str(cause)  # fmi2Error, as a watchdog trip
-    assert [m for m in cause.messages if "link tripped" in m] == ["do_step: link tripped at step 7"]
+    assert cause.status == 3 and "fmi2DoStep at t = 0.06 s returned error" in str(cause)  # fmi2Error
+    assert [m for m in cause.messages if "link tripped" in m] == ["[ERROR] do_step: link tripped at step 7"]
     result = err.value.result
     assert result.steps == 6  # steps 1..6 completed; step 7 failed after publishing its counters
     doc = json.loads(result.run_json_path.read_text())

@@ -4,8 +4,9 @@
 either sign (2^-1074 .. 2^1023, where the rounding interval is lopsided: the first precision at
 which printf's digits read back is one digit too long for 46 of them), the neighbours of every
 power of ten, the switch between fixed and exponent notation, and a million random bit patterns
-(a fixed seed). Cost: about 5 s (1e6 values at roughly 4 us each in C, on a loaded 2-core
-machine), the Python side's repr and comparison about 1 s.
+(a fixed seed). Cost: the million doubles take about 3 us each in C (2.7-3.1 s measured for
+all of them in a C loop on the shared 2-core machine under load 5-9) plus about 3 s of Python
+(repr and the comparison); the whole file took 13.6 s under load 4.8.
 """
 
 from __future__ import annotations
@@ -13,13 +14,14 @@ from __future__ import annotations
 import ctypes
 import math
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from tests.native.native_lib import build_library, ptr
 
-HERE = __import__("pathlib").Path(__file__).parent
+HERE = Path(__file__).parent
 RANDOM_VALUES = 1_000_000
 
 
@@ -97,8 +99,9 @@ def test_special_values_and_the_switch_to_exponent_notation(lib, x, text):
     assert c_reprs(lib, [x]) == [text]
 
 
-@pytest.mark.parametrize("s", ["plain", "it's", "say \"hi\"", "both ' and \"", "back\\slash", "tab\tnew\nline\r",
-                               "\x01\x7f", "é ü 中", "nbsp\u00a0soft\u00adhyphen", "line\u2028sep", "zero\ufeffwidth"])
+@pytest.mark.parametrize("s", ["plain", "it's", "say \"hi\"", "both ' and \"", "back\\slash",
+                               "tab\tnew\nline\r", "\x01\x7f", "é ü 中", "nbsp\u00a0soft\u00adhyphen",
+                               "line\u2028sep", "zero\ufeffwidth"])
 def test_str_repr_is_pythons(lib, s):
     out = ctypes.create_string_buffer(256)
     lib.text_str(s.encode(), out, 256)

@@ -408,7 +408,7 @@ def test_emulator_killed_mid_run_trips_the_watchdog_and_keeps_every_row(project_
     assert isinstance(cause, FmiCallError) and cause.component == "plant" and cause.function == "fmi2DoStep"
     # fmi2Error, not fmi2Discard (nothing to retry), the run stopped at the first trip
     assert cause.status == 3 and "returned error" in str(cause)
-    assert len([m for m in cause.messages if m.startswith("do_step: robot link watchdog tripped")]) == 1
+    assert len([m for m in cause.messages if m.startswith("[ERROR] do_step: robot link watchdog tripped")]) == 1
     # Trip within watchdog + one step + the reply wait (+ scheduling margin on a shared machine).
     assert failed_at - killed["at"] < watchdog_s + STEP_S + 0.005 + 0.15
     c = _columns(csv_path)
