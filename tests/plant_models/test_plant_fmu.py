@@ -239,3 +239,51 @@ def test_fmpy_simulate_warns_only_about_inputs_its_input_table_lacks(built):
     assert run_in_subprocess(_fmpy_simulate_output, str(built.path), inputs) == ""
     without = run_in_subprocess(_fmpy_simulate_output, str(built.path), [n for n in inputs if n != "cmd_valid"])
     assert without.strip() == 'Warning: missing input for variable "cmd_valid"'
+
+
+@pytest.fixture(scope="module")
+def stock_library_fmu(tmp_path_factory) -> Path:
+    """MicroIgesPlant.fmu with pythonfmu 0.7.0's own native library (what a build without a C
+    compiler gives): exceptions there become fmi2Fatal and freed objects were freed twice."""
+    spec = next(s for s in fmu_build.REGISTRY if s.name == "MicroIgesPlant")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(fmu_build, "_native_library", lambda _name: None)
+        return fmu_build.build_fmu(spec, tmp_path_factory.mktemp("stock_library")).path
+
+
+def test_under_pythonfmus_library_a_refused_step_is_fatal_and_the_instance_frees_cleanly(stock_library_fmu):
+    """plant_models.fmi_failure.fail_step raises out of do_step; pythonfmu's library makes that
+    fmi2Fatal (it has no fmi2Error for Python) and DECREFs the slave once too often: the extra
+    references keep fmi2Terminate, fmi2FreeInstance and the process exit safe. A fresh interpreter
+    per run, 6 runs (without the extra references 5 of 8 runs ended with SIGSEGV, measured)."""
+    import subprocess
+    import sys
+    import textwrap
+
+    fmu = str(stock_library_fmu)
+    script = textwrap.dedent(f"""
+        import gc
+        from fmpy import extract, read_model_description
+        from fmpy.fmi2 import FMU2Slave
+        md = read_model_description({fmu!r})
+        s = FMU2Slave(guid=md.guid, unzipDirectory=extract({fmu!r}), modelIdentifier="MicroIgesPlant",
+                      instanceName="p")
+        s.instantiate(loggingOn=True)
+        s.setupExperiment(startTime=0.0)
+        s.enterInitializationMode()
+        s.exitInitializationMode()
+        try:
+            s.doStep(0.0, 0.02)
+        except Exception as exc:
+            print("FAILED", exc, flush=True)
+        gc.collect()
+        s.terminate()
+        s.freeInstance()
+        gc.collect()
+        print("FREED", flush=True)
+    """)
+    root = Path(fmu_build.__file__).resolve().parents[2]
+    for _ in range(6):
+        done = subprocess.run([sys.executable, "-c", script], cwd=root, capture_output=True, text=True, timeout=60)
+        out = done.stdout + done.stderr
+        assert done.returncode == 0 and "FAILED fmi2DoStep failed with status 4 (fatal)" in out and "FREED" in out, out
