@@ -14,7 +14,8 @@ from fmpy import calloc, extract, free, read_model_description
 from fmpy.fmi1 import FMICallException  # fmi2 raises fmi1's exception class
 
 from cosim.packaging import fmu_build
-from fmu_initial_dependencies import check  # tests/: on sys.path through its conftest
+from fmu_failure_probe import fail_then_free  # tests/: on sys.path through its conftest
+from fmu_initial_dependencies import check
 from plant_models import plant_spec
 from plant_models.params import STEP_S
 
@@ -256,34 +257,9 @@ def test_under_pythonfmus_library_a_refused_step_is_fatal_and_the_instance_frees
     fmi2Fatal (it has no fmi2Error for Python) and DECREFs the slave once too often: the extra
     references keep fmi2Terminate, fmi2FreeInstance and the process exit safe. A fresh interpreter
     per run, 6 runs (without the extra references 5 of 8 runs ended with SIGSEGV, measured)."""
-    import subprocess
-    import sys
-    import textwrap
-
-    fmu = str(stock_library_fmu)
-    script = textwrap.dedent(f"""
-        import gc
-        from fmpy import extract, read_model_description
-        from fmpy.fmi2 import FMU2Slave
-        md = read_model_description({fmu!r})
-        s = FMU2Slave(guid=md.guid, unzipDirectory=extract({fmu!r}), modelIdentifier="MicroIgesPlant",
-                      instanceName="p")
-        s.instantiate(loggingOn=True)
-        s.setupExperiment(startTime=0.0)
-        s.enterInitializationMode()
-        s.exitInitializationMode()
-        try:
-            s.doStep(0.0, 0.02)
-        except Exception as exc:
-            print("FAILED", exc, flush=True)
-        gc.collect()
-        s.terminate()
-        s.freeInstance()
-        gc.collect()
-        print("FREED", flush=True)
-    """)
-    root = Path(fmu_build.__file__).resolve().parents[2]
     for _ in range(6):
-        done = subprocess.run([sys.executable, "-c", script], cwd=root, capture_output=True, text=True, timeout=60)
-        out = done.stdout + done.stderr
-        assert done.returncode == 0 and "FAILED fmi2DoStep failed with status 4 (fatal)" in out and "FREED" in out, out
+        code, out = fail_then_free(stock_library_fmu, "MicroIgesPlant", """
+            s.exitInitializationMode()
+            s.doStep(0.0, 0.02)
+        """)
+        assert code == 0 and "FAILED fmi2DoStep failed with status 4 (fatal)" in out and "FREED" in out, out

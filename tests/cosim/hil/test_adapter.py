@@ -16,7 +16,6 @@ import signal
 import socket
 import subprocess
 import sys
-import textwrap
 import threading
 import time
 from pathlib import Path
@@ -31,7 +30,8 @@ from fmpy.fmi2 import FMU2Slave
 sys.path.insert(0, str(Path(__file__).parents[1] / "fixtures"))
 
 from cosim_fixture_clock import FakeClock  # noqa: E402
-from fmu_initial_dependencies import check  # noqa: E402  (tests/: on sys.path through its conftest)
+from fmu_failure_probe import fail_then_free  # noqa: E402  (tests/: on sys.path through its conftest)
+from fmu_initial_dependencies import check  # noqa: E402
 
 from cosim.core.errors import FmiCallError, RunFailed
 from cosim.core.paths import REPO_ROOT
@@ -201,32 +201,13 @@ def test_no_robot_fails_initialisation(project_fmus, tmp_path):
 
 
 def _fail_initialization_then_free(fmu: str) -> tuple[int, str]:
-    """In a fresh interpreter: the failed exitInitializationMode's status, its message, then
+    """The failed exitInitializationMode (no robot at port 9) in a fresh interpreter, then
     terminate and free the instance and end the process normally (unload handlers and all)."""
-    script = textwrap.dedent(f"""
-        import gc
-        from fmpy import extract, read_model_description
-        from fmpy.fmi2 import FMU2Slave
-        md = read_model_description({fmu!r})
-        vr = {{v.name: v.valueReference for v in md.modelVariables}}
-        s = FMU2Slave(guid=md.guid, unzipDirectory=extract({fmu!r}), modelIdentifier="HilAdapter", instanceName="p")
-        s.instantiate(loggingOn=True)
-        s.setupExperiment(startTime=0.0)
-        s.enterInitializationMode()
+    return fail_then_free(fmu, "HilAdapter", """
         s.setInteger([vr["port"]], [9])
         s.setReal([vr["connect_timeout"]], [0.1])
-        try:
-            s.exitInitializationMode()
-        except Exception as exc:
-            print("FAILED", exc, flush=True)
-        gc.collect()
-        s.terminate()
-        s.freeInstance()
-        gc.collect()
-        print("FREED", flush=True)
+        s.exitInitializationMode()
     """)
-    done = subprocess.run([sys.executable, "-c", script], cwd=REPO_ROOT, capture_output=True, text=True, timeout=60)
-    return done.returncode, done.stdout + done.stderr
 
 
 def test_a_failed_initialisation_leaves_a_process_that_frees_the_instance_and_exits_cleanly(project_fmus):
