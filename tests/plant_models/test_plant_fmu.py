@@ -14,7 +14,8 @@ from fmpy import calloc, extract, free, read_model_description
 from fmpy.fmi1 import FMICallException  # fmi2 raises fmi1's exception class
 
 from cosim.packaging import fmu_build
-from fmu_initial_dependencies import check  # tests/: on sys.path through its conftest
+from fmu_failure_probe import fail_then_free  # tests/: on sys.path through its conftest
+from fmu_initial_dependencies import check
 from plant_models import plant_spec
 from plant_models.params import STEP_S
 
@@ -118,10 +119,11 @@ def test_initial_outputs_depend_on_no_input_as_the_model_description_says(built)
     assert problems == [] and noisy == set()
 
 
-def test_wrong_step_size_is_discarded_with_a_message_naming_both_values(unpacked):
+def test_wrong_step_size_fails_with_fmi2error_and_a_message_naming_both_values(unpacked):
+    """fmi2Error, not fmi2Discard: nothing of the step was computed (plant_models.fixed_step)."""
     with _instance(unpacked) as (fmu, vr, log):
         before = fmu.getReal([vr["theta_W"]])
-        with pytest.raises(FMICallException, match="discard"):
+        with pytest.raises(FMICallException, match="status 3"):
             fmu.doStep(currentCommunicationPoint=0.0, communicationStepSize=0.02)
         assert fmu.getReal([vr["theta_W"]]) == before  # the plant did not move
         fmu.doStep(currentCommunicationPoint=0.0, communicationStepSize=STEP_S)  # the right step still works
@@ -238,3 +240,26 @@ def test_fmpy_simulate_warns_only_about_inputs_its_input_table_lacks(built):
     assert run_in_subprocess(_fmpy_simulate_output, str(built.path), inputs) == ""
     without = run_in_subprocess(_fmpy_simulate_output, str(built.path), [n for n in inputs if n != "cmd_valid"])
     assert without.strip() == 'Warning: missing input for variable "cmd_valid"'
+
+
+@pytest.fixture(scope="module")
+def stock_library_fmu(tmp_path_factory) -> Path:
+    """MicroIgesPlant.fmu with pythonfmu 0.7.0's own native library (what a build without a C
+    compiler gives): exceptions there become fmi2Fatal and freed objects were freed twice."""
+    spec = next(s for s in fmu_build.REGISTRY if s.name == "MicroIgesPlant")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(fmu_build, "_native_library", lambda _name: None)
+        return fmu_build.build_fmu(spec, tmp_path_factory.mktemp("stock_library")).path
+
+
+def test_under_pythonfmus_library_a_refused_step_is_fatal_and_the_instance_frees_cleanly(stock_library_fmu):
+    """plant_models.fmi_failure.fail_step raises out of do_step; pythonfmu's library makes that
+    fmi2Fatal (it has no fmi2Error for Python) and DECREFs the slave once too often: the extra
+    references keep fmi2Terminate, fmi2FreeInstance and the process exit safe. A fresh interpreter
+    per run, 6 runs (without the extra references 5 of 8 runs ended with SIGSEGV, measured)."""
+    for _ in range(6):
+        code, out = fail_then_free(stock_library_fmu, "MicroIgesPlant", """
+            s.exitInitializationMode()
+            s.doStep(0.0, 0.02)
+        """)
+        assert code == 0 and "FAILED fmi2DoStep failed with status 4 (fatal)" in out and "FREED" in out, out

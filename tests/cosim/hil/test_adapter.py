@@ -16,7 +16,6 @@ import signal
 import socket
 import subprocess
 import sys
-import textwrap
 import threading
 import time
 from pathlib import Path
@@ -31,7 +30,8 @@ from fmpy.fmi2 import FMU2Slave
 sys.path.insert(0, str(Path(__file__).parents[1] / "fixtures"))
 
 from cosim_fixture_clock import FakeClock  # noqa: E402
-from fmu_initial_dependencies import check  # noqa: E402  (tests/: on sys.path through its conftest)
+from fmu_failure_probe import fail_then_free  # noqa: E402  (tests/: on sys.path through its conftest)
+from fmu_initial_dependencies import check  # noqa: E402
 
 from cosim.core.errors import FmiCallError, RunFailed
 from cosim.core.paths import REPO_ROOT
@@ -144,9 +144,9 @@ def test_both_implementations_pass_the_same_checks(which, project_fmus, robot, t
         assert all(math.isfinite(v) for v in inst.real(outputs))
     assert inst.real(["theta_W"])[0] == pytest.approx(20.5, abs=0.05)  # the servo went to the command
     before = inst.real(outputs)
-    with pytest.raises(FMICallException, match="discard"):
+    with pytest.raises(FMICallException, match="status 3"):  # fmi2Error: plant_models.fixed_step
         inst.fmu.doStep(currentCommunicationPoint=30 * STEP_S, communicationStepSize=0.02)
-    assert inst.real(outputs) == before  # nothing moved on the discarded step
+    assert inst.real(outputs) == before  # nothing moved on the refused step
     inst.fmu.doStep(currentCommunicationPoint=30 * STEP_S, communicationStepSize=STEP_S)
     after = inst.real(outputs) + inst.fmu.getInteger([inst.vr[n] for n in ("applied_step", "applied_point")])
     inst.fmu.doStep(currentCommunicationPoint=31 * STEP_S, communicationStepSize=6.2e-14)  # an importer's last step
@@ -201,32 +201,13 @@ def test_no_robot_fails_initialisation(project_fmus, tmp_path):
 
 
 def _fail_initialization_then_free(fmu: str) -> tuple[int, str]:
-    """In a fresh interpreter: the failed exitInitializationMode's status, its message, then
+    """The failed exitInitializationMode (no robot at port 9) in a fresh interpreter, then
     terminate and free the instance and end the process normally (unload handlers and all)."""
-    script = textwrap.dedent(f"""
-        import gc
-        from fmpy import extract, read_model_description
-        from fmpy.fmi2 import FMU2Slave
-        md = read_model_description({fmu!r})
-        vr = {{v.name: v.valueReference for v in md.modelVariables}}
-        s = FMU2Slave(guid=md.guid, unzipDirectory=extract({fmu!r}), modelIdentifier="HilAdapter", instanceName="p")
-        s.instantiate(loggingOn=True)
-        s.setupExperiment(startTime=0.0)
-        s.enterInitializationMode()
+    return fail_then_free(fmu, "HilAdapter", """
         s.setInteger([vr["port"]], [9])
         s.setReal([vr["connect_timeout"]], [0.1])
-        try:
-            s.exitInitializationMode()
-        except Exception as exc:
-            print("FAILED", exc, flush=True)
-        gc.collect()
-        s.terminate()
-        s.freeInstance()
-        gc.collect()
-        print("FREED", flush=True)
+        s.exitInitializationMode()
     """)
-    done = subprocess.run([sys.executable, "-c", script], cwd=REPO_ROOT, capture_output=True, text=True, timeout=60)
-    return done.returncode, done.stdout + done.stderr
 
 
 def test_a_failed_initialisation_leaves_a_process_that_frees_the_instance_and_exits_cleanly(project_fmus):
@@ -407,7 +388,9 @@ def test_emulator_killed_mid_run_trips_the_watchdog_and_keeps_every_row(project_
                                  [f"plant.watchdog_timeout={watchdog_s}", "controller.sup_echo_age=100"])
     cause = failure.__cause__
     assert isinstance(cause, FmiCallError) and cause.component == "plant" and cause.function == "fmi2DoStep"
-    assert any("watchdog tripped" in m for m in cause.messages)
+    # fmi2Error, not fmi2Discard (nothing to retry), the run stopped at the first trip
+    assert cause.status == 3 and "returned error" in str(cause)
+    assert len([m for m in cause.messages if m.startswith("[ERROR] do_step: robot link watchdog tripped")]) == 1
     # tripped on the link's own clock once the newest state was older than the watchdog (how soon
     # after: test_link.py, on a stepped clock; here a loaded machine may stretch a step)
     ages = [float(m) for msg in cause.messages for m in re.findall(r"no new state for ([0-9.]+) s", msg)]

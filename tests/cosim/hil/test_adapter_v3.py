@@ -33,7 +33,7 @@ def test_v3_emulator_killed_mid_run_reconnects_then_trips_and_run_json_keeps_the
     failure = run_killed_mid_run(project_fmus, tmp_path / "out", [f"plant.reconnect_timeout={reconnect_s}",
                                                                    *_SUPERVISOR_OFF], "--protocol", "3")
     cause = failure.__cause__
-    assert isinstance(cause, FmiCallError) and cause.function == "fmi2DoStep"
+    assert isinstance(cause, FmiCallError) and cause.function == "fmi2DoStep" and cause.status == 3  # fmi2Error
     assert any("watchdog tripped" in m and "reconnecting for" in m for m in cause.messages), cause.messages
     # not at the 0.2 s watchdog: a resume once the newest state was resume_after old, then
     # reconnect_timeout of trying, on the link's own clock (how soon after: test_link_v3.py)
