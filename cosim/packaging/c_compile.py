@@ -10,11 +10,12 @@ from __future__ import annotations
 
 import hashlib
 import os
-import shutil
 import subprocess
 import tempfile
 from pathlib import Path
 from typing import Sequence
+
+from cosim.packaging.platforms import LINUX64, platform
 
 COMPILE_TIMEOUT_S = 120.0
 
@@ -24,27 +25,34 @@ class CompileError(RuntimeError):
 
 
 def compile_cached(source: Path, stem: str, flags: Sequence[str], *, suffix: str = "", depends_on: bytes = b"",
-                   cache_dir: Path | None = None) -> Path:
+                   cache_dir: Path | None = None, target_platform: str = LINUX64.name) -> Path:
     """``cache/<stem>_<digest><suffix>`` compiled from ``source`` with ``cc <flags> source -o out``.
 
     ``flags`` go before the source, except those starting with ``-l`` (libraries), which follow it.
+    ``target_platform`` (a key of :data:`cosim.packaging.platforms.PLATFORMS`) picks the compiler
+    and adds that platform's flags; it is part of the digest, so each platform has its own file.
 
     Raises:
-        CompileError: no compiler (``cc``, ``gcc`` or ``$CC``) or a failed compile.
+        CompileError: no compiler (``cc``, ``gcc`` or ``$CC``; a cross compiler: its name) or a failed compile.
+        ValueError: an unknown ``target_platform``.
     """
     from fmu_controller.compiled_function import default_cache_dir
 
+    target_spec = platform(target_platform)
     source = Path(source)
+    flags = [*flags, *target_spec.flags]
     before = [f for f in flags if not f.startswith("-l")]
     libs = [f for f in flags if f.startswith("-l")]
-    digest = hashlib.sha256(source.read_bytes() + "\0".join(flags).encode() + b"\0" + depends_on).hexdigest()[:16]
+    digest = hashlib.sha256(source.read_bytes() + "\0".join(flags).encode() + b"\0" + depends_on
+                            + b"\0" + target_spec.name.encode()).hexdigest()[:16]
     cache = Path(cache_dir) if cache_dir is not None else default_cache_dir()
     target = cache / f"{stem}_{digest}{suffix}"
     if target.is_file():
         return target
-    compiler = shutil.which(os.environ.get("CC", "cc")) or shutil.which("gcc")
+    compiler = target_spec.compiler_path()
     if compiler is None:
-        raise CompileError("no C compiler found (cc, gcc; or set CC)")
+        raise CompileError("no C compiler found (cc, gcc; or set CC)" if target_spec.native else
+                           f"no {target_spec.compiler} found: {target_spec.name} is not built here")
     cache.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=cache) as tmp:
         out = Path(tmp) / target.name
