@@ -3,10 +3,13 @@
 The build generates the C that depends on Python tables (the shipped horizons' casadi code,
 the weight presets, the kinematics constants, the variable table), takes DAQP's C sources (the
 pinned sdist, :mod:`cosim.packaging.daqp_source`), compiles them with every
-``fmu_controller/native/*.c`` into ``binaries/linux64/TendonMpcNative.so`` (only the fmi2 functions
-exported, libc and libm only: checked with ``ldd`` after the build), and zips it with the shipped
-torque model in ``resources/`` and a modelDescription equal to TendonMpc.fmu's in every variable
-and in ModelStructure (:mod:`cosim.packaging.native_model_description`).
+``fmu_controller/native/*.c`` for each platform of :mod:`cosim.packaging.platforms` whose compiler
+is here: ``binaries/linux64/TendonMpcNative.so``, ``binaries/win64/TendonMpcNative.dll`` (mingw-w64),
+``binaries/aarch64-linux/TendonMpcNative.so`` (why that folder: the platforms module). Each binary
+exports only the fmi2 functions and needs only libc and libm (Windows: kernel32 and msvcrt),
+checked with binutils after the build (:mod:`cosim.packaging.binary_check`). They are zipped with
+the shipped torque model in ``resources/`` and a modelDescription equal to TendonMpc.fmu's in
+every variable and in ModelStructure (:mod:`cosim.packaging.native_model_description`).
 
 A retrained torque model or weight preset file needs a rebuild: both are read at build time.
 Without a C compiler there is no native FMU (:class:`NoCompilerError`; ``cosim build`` says so and
@@ -16,6 +19,7 @@ builds the Python FMUs).
 from __future__ import annotations
 
 import hashlib
+import logging
 import os
 import shutil
 import subprocess
@@ -23,11 +27,14 @@ import tempfile
 import zipfile
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
-from typing import Sequence
+from typing import Mapping, Sequence
 
 from cosim.core.errors import BuildError
 from cosim.core.paths import DEFAULT_FMU_DIR, REPO_ROOT
-from cosim.packaging.fmu_binary import PLATFORM
+from cosim.packaging.binary_check import check_binary
+from cosim.packaging.platforms import LINUX64, PLATFORMS, Platform, platform
+
+log = logging.getLogger(__name__)
 
 NAME = "TendonMpcNative"
 NATIVE_DIR = REPO_ROOT / "fmu_controller" / "native"
@@ -42,8 +49,6 @@ C_FLAGS = ("-std=c99", "-D_POSIX_C_SOURCE=200809L", "-O3", "-fPIC", "-fvisibilit
 DAQP_ALLOCATOR = ("-Dmalloc=nm_daqp_malloc", "-Dcalloc=nm_daqp_calloc", "-Dfree=nm_daqp_free")
 #: Messages are cut at their buffer's end on purpose (snprintf): -O3's truncation warning is no error.
 STRICT_FLAGS = ("-Wall", "-Werror", "-Wno-format-truncation")
-#: The shared libraries the binary may need: what every Linux host has.
-ALLOWED_LIBRARIES = ("linux-vdso.so", "linux-gate.so", "libc.so", "libm.so", "ld-linux")
 COMPILE_TIMEOUT_S = 600.0
 
 
@@ -55,12 +60,32 @@ class NoCompilerError(BuildError):
     """No C compiler here: the native FMU cannot be built."""
 
 
-def compiler() -> str:
-    """The C compiler (``$CC``, ``cc`` or ``gcc``); NoCompilerError without one."""
-    cc = shutil.which(os.environ.get("CC", "cc")) or shutil.which("gcc")
+def compiler(target: Platform = LINUX64) -> str:
+    """The C compiler for ``target`` (native: ``$CC``, ``cc`` or ``gcc``); NoCompilerError without one."""
+    cc = target.compiler_path()
     if cc is None:
-        raise NoCompilerError(f"no C compiler found (cc, gcc; or set CC): {NAME}.fmu is not built")
+        raise NoCompilerError(f"no C compiler found (cc, gcc; or set CC): {NAME}.fmu is not built" if target.native
+                              else f"no {target.compiler}: {NAME}.fmu has no {target.name} binary")
     return cc
+
+
+def available_platforms(names: Sequence[str] | None = None) -> list[Platform]:
+    """The platforms of ``names`` (default: every one of the table) whose compiler is here.
+
+    Each cross platform left out is said in one log line (which compiler is missing, which Debian
+    package has it); the host's own compiler missing is NoCompilerError: no FMU at all then.
+    """
+    wanted = [platform(n) for n in (names if names is not None else PLATFORMS)]
+    found = []
+    for target in wanted:
+        if target.compiler_path() is not None:
+            found.append(target)
+        elif target.native:
+            compiler(target)  # raises
+        else:
+            log.warning("%s.fmu: no %s binary, %s not found (Debian: apt-get install %s)", NAME, target.name,
+                        target.compiler, target.debian_compiler)
+    return found
 
 
 def generate_sources(out_dir: Path) -> list[Path]:
@@ -91,43 +116,37 @@ def _compile(cc: str, source: Path, obj: Path, includes: Sequence[Path], group: 
         raise BuildError(f"{NAME}: compiling {source.name} failed ({done.returncode}):\n{done.stderr.strip()[:3000]}")
 
 
-def check_libraries(library: Path) -> list[str]:
-    """The shared libraries ``ldd`` lists for ``library`` (BuildError if any is not libc/libm/the loader)."""
-    ldd = shutil.which("ldd")
-    if ldd is None:
-        raise BuildError(f"{NAME}: ldd not found, the binary's dependencies cannot be checked")
-    done = subprocess.run([ldd, str(library)], capture_output=True, text=True)
-    if done.returncode != 0:
-        raise BuildError(f"{NAME}: ldd {library.name} failed: {(done.stdout + done.stderr).strip()}")
-    names = [line.split()[0] for line in done.stdout.splitlines() if line.strip()]
-    extra = [n for n in names if not any(Path(n).name.startswith(a) for a in ALLOWED_LIBRARIES)]
-    if extra:
-        raise BuildError(f"{NAME}: the binary needs {extra}; expected only libc and libm")
-    return names
-
-
 def _flags_of(source: Path) -> tuple[str, ...]:
     """Our C's flags; the networks (nm_torque.c, with fmu_controller/c_sources) add their Python
     twin's -fno-trapping-math (torque_networks_compiled.PLAN_FLAGS), so their loops vectorise alike."""
     return (*STRICT_FLAGS, "-fno-trapping-math") if source.name == "nm_torque.c" else STRICT_FLAGS
 
 
-def build_library(out: Path, work: Path, *, sources: Sequence[Path] | None = None,
-                  extra_sources: Sequence[Path] = (), defines: Sequence[str] = ()) -> list[Path]:
-    """Compile the native controller into the shared library ``out``; returns every source compiled.
+def _link_flags(target: Platform) -> tuple[str, ...]:
+    # -z defs (ELF): a function no module defines fails here, not in the importer's dlopen; a PE
+    # DLL is always linked with every symbol resolved.
+    if target.windows:
+        return ("-shared", "-static-libgcc", *target.flags)
+    return ("-shared", "-fPIC", "-static-libgcc", "-Wl,-z,defs", *target.flags)
+
+
+def build_libraries(outs: Mapping[str, Path], work: Path, *, sources: Sequence[Path] | None = None,
+                    extra_sources: Sequence[Path] = (), defines: Sequence[str] = ()) -> list[Path]:
+    """Compile the native controller into one shared library per platform (``outs``: platform
+    name -> library path); returns every source compiled. Each library is checked after linking:
+    only libc and libm (Windows: the kernel and msvcrt) needed, only fmi2* exported.
 
     ``sources``: our C files (default: every ``fmu_controller/native/*.c``); ``extra_sources`` and
     ``defines`` are compiled with them (a test's stand-ins for the modules it leaves out).
     """
     from cosim.packaging.daqp_source import DAQP_FLAGS, daqp_sources
+    from cosim.packaging.fmu_binary import COMMON
     from fmu_controller.compiled_function import COMPILE_FLAGS
 
-    cc = compiler()
+    targets = {name: (platform(name), compiler(platform(name))) for name in outs}
     work = Path(work)
     generated = generate_sources(work / "generated")
     daqp = daqp_sources()
-    from cosim.packaging.fmu_binary import COMMON
-
     ours = (list(sources if sources is not None else sorted(NATIVE_DIR.glob("*.c"))) + [COMMON]
             + list(extra_sources))
     if DAQP_ARENA not in ours:
@@ -139,18 +158,22 @@ def build_library(out: Path, work: Path, *, sources: Sequence[Path] | None = Non
     gen_flags = (*STRICT_FLAGS, *(f for f in COMPILE_FLAGS if f.startswith("-O") or f.startswith("-fno-tree")))
     jobs = ([(s, _flags_of(Path(s))) for s in ours] + [(s, gen_flags) for s in generated]
             + [(s, ("-w", *DAQP_FLAGS, *DAQP_ALLOCATOR)) for s in daqp.c_files])
-    objs = [work / "obj" / f"{i:03d}_{Path(s).stem}.o" for i, (s, _) in enumerate(jobs)]
-    objs[0].parent.mkdir(parents=True, exist_ok=True)
+    objs = {name: [work / "obj" / name / f"{i:03d}_{Path(s).stem}.o" for i, (s, _) in enumerate(jobs)]
+            for name in outs}
     with ThreadPoolExecutor(max_workers=os.cpu_count() or 2) as pool:
-        for f in [pool.submit(_compile, cc, Path(s), o, includes, group, defines)
-                  for (s, group), o in zip(jobs, objs)]:
+        futures = []
+        for name, (target, cc) in targets.items():
+            objs[name][0].parent.mkdir(parents=True, exist_ok=True)
+            futures += [pool.submit(_compile, cc, Path(s), o, includes, (*group, *target.flags), defines)
+                        for (s, group), o in zip(jobs, objs[name])]
+        for f in futures:
             f.result()
-    # -z defs: a function no module defines fails here, not in the importer's dlopen
-    cmd = [cc, "-shared", "-fPIC", "-static-libgcc", "-Wl,-z,defs", *map(str, objs), "-o", str(out), "-lm"]
-    done = subprocess.run(cmd, capture_output=True, text=True, timeout=COMPILE_TIMEOUT_S)
-    if done.returncode != 0:
-        raise BuildError(f"{NAME}: linking failed ({done.returncode}):\n{done.stderr.strip()[:3000]}")
-    check_libraries(out)
+    for name, (target, cc) in targets.items():
+        cmd = [cc, *_link_flags(target), *map(str, objs[name]), "-o", str(outs[name]), "-lm"]
+        done = subprocess.run(cmd, capture_output=True, text=True, timeout=COMPILE_TIMEOUT_S)
+        if done.returncode != 0:
+            raise BuildError(f"{NAME}: linking for {name} failed ({done.returncode}):\n{done.stderr.strip()[:3000]}")
+        check_binary(outs[name], target, label=NAME)
     return [Path(s) for s, _ in jobs]
 
 
@@ -188,11 +211,15 @@ def _digest(paths: Sequence[Path], extra: bytes) -> str:
 
 
 def build_native_fmu(out_dir: Path = DEFAULT_FMU_DIR, *, sources: Sequence[Path] | None = None,
-                     extra_sources: Sequence[Path] = (), defines: Sequence[str] = ()):
+                     extra_sources: Sequence[Path] = (), defines: Sequence[str] = (),
+                     platforms: Sequence[str] | None = None):
     """Build ``out_dir/TendonMpcNative.fmu`` and validate it; returns the BuildOutcome.
 
+    ``platforms``: names of :data:`~cosim.packaging.platforms.PLATFORMS` to ship (default all);
+    one whose cross compiler is missing is left out with a log line (:func:`available_platforms`).
+
     Raises NoCompilerError without a C compiler, BuildError when a piece fails (compile, link,
-    a library other than libc/libm).
+    a library other than libc/libm, an export other than fmi2*).
     """
     from cosim.packaging.fmu_build import BuildOutcome, validate
     from cosim.packaging.native_model_description import model_description
@@ -203,8 +230,12 @@ def build_native_fmu(out_dir: Path = DEFAULT_FMU_DIR, *, sources: Sequence[Path]
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix=f"cosim_build_{NAME}_") as tmp:
-        library = Path(tmp) / f"{NAME}.so"
-        compiled = build_library(library, Path(tmp), sources=sources, extra_sources=extra_sources, defines=defines)
+        targets = available_platforms(platforms)
+        libraries = {t.name: Path(tmp) / t.name / f"{NAME}{t.library_suffix}" for t in targets}
+        for path in libraries.values():
+            path.parent.mkdir()
+        compiled = build_libraries(libraries, Path(tmp), sources=sources, extra_sources=extra_sources,
+                                   defines=defines)
         xml, _guid = model_description(
             spec.VARIABLES, units_of(spec.VARIABLES), spec.output_dependencies(), model_identifier=NAME,
             description=TendonMpc.description + " (native)", author=TendonMpc.author,
@@ -212,7 +243,8 @@ def build_native_fmu(out_dir: Path = DEFAULT_FMU_DIR, *, sources: Sequence[Path]
         staged = Path(tmp) / f"{NAME}.fmu"
         with zipfile.ZipFile(staged, "w", zipfile.ZIP_DEFLATED) as zf:
             zf.writestr("modelDescription.xml", xml)
-            zf.write(library, f"binaries/{PLATFORM}/{NAME}.so")
+            for target in targets:
+                zf.write(libraries[target.name], f"binaries/{target.fmi2_folder}/{NAME}{target.library_suffix}")
             zf.write(MODEL_FILE, f"resources/{MODEL_FILE.name}")
             zf.writestr(INPUTS_DIGEST, inputs_digest() + "\n")
             daqp_license = _daqp_license()

@@ -40,10 +40,16 @@ class Platform:
     runner_args: tuple[str, ...] = ()
     dl_libraries: tuple[str, ...] = ("-ldl",)  #: what an importer links to load a shared library
     windows: bool = False
+    debian_compiler: str = ""  #: the Debian package of :attr:`compiler`
+    debian_runner: str = ""  #: the Debian package of :attr:`runners`
 
     @property
     def native(self) -> bool:
         return not self.runners
+
+    def tool(self, name: str) -> str:
+        """The binutils program ``name`` (objdump, nm) for this platform: the cross toolchain's prefix + name."""
+        return name if self.native else self.compiler.removesuffix("gcc") + name
 
     def compiler_path(self) -> str | None:
         """The compiler's path, or None if it is not installed."""
@@ -73,22 +79,26 @@ class Platform:
 
 
 LINUX64 = Platform(name="linux64", compiler="cc", library_suffix=".so", executable_suffix="", fmi2_folder="linux64",
-                   fmi3_tuple="x86_64-linux")
+                   fmi3_tuple="x86_64-linux", debian_compiler="gcc")
 #: Debian's wine64 package installs only /usr/lib/wine/wine64; the ``wine`` package adds the wrapper.
 WINE = ("wine", "wine64", "/usr/lib/wine/wine64")
 #: -static-libgcc: no libgcc_s_seh-1.dll beside the DLL (a Windows host does not have one).
+#: __USE_MINGW_ANSI_STDIO: mingw's own C99 printf family, compiled in: msvcrt.dll's knows no %zu
+#: and writes three exponent digits (1e-005), so messages and numbers in text would differ from Linux.
 WIN64 = Platform(name="win64", compiler="x86_64-w64-mingw32-gcc", library_suffix=".dll", executable_suffix=".exe",
-                 fmi2_folder="win64", fmi3_tuple="x86_64-windows", flags=("-static-libgcc",),
-                 runners=WINE, dl_libraries=(), windows=True)
+                 fmi2_folder="win64", fmi3_tuple="x86_64-windows", flags=("-static-libgcc", "-D__USE_MINGW_ANSI_STDIO=1"),
+                 runners=WINE, dl_libraries=(), windows=True, debian_compiler="gcc-mingw-w64-x86-64",
+                 debian_runner="wine64")
 #: Folder: see the module docstring. qemu's -L: where the aarch64 loader and libc are (Debian's
 #: cross libc, libc6-arm64-cross, installs them there).
 AARCH64 = Platform(name="aarch64", compiler="aarch64-linux-gnu-gcc", library_suffix=".so", executable_suffix="",
                    fmi2_folder="aarch64-linux", fmi3_tuple="aarch64-linux",
-                   runners=("qemu-aarch64",), runner_args=("-L", "/usr/aarch64-linux-gnu"))
+                   runners=("qemu-aarch64",), runner_args=("-L", "/usr/aarch64-linux-gnu"),
+                   debian_compiler="gcc-aarch64-linux-gnu", debian_runner="qemu-user")
 
 PLATFORMS: dict[str, Platform] = {p.name: p for p in (LINUX64, WIN64, AARCH64)}
 #: The Debian packages that provide the cross compilers and runners (``python -m cosim platform-check`` names them).
-DEBIAN_PACKAGES = ("gcc-mingw-w64-x86-64", "gcc-aarch64-linux-gnu", "wine64", "qemu-user")
+DEBIAN_PACKAGES = tuple(n for p in PLATFORMS.values() if not p.native for n in (p.debian_compiler, p.debian_runner))
 
 
 def platform(name: str) -> Platform:

@@ -18,8 +18,8 @@ typedef struct {
 void nm_text_init(nm_text *t, char *buf, size_t cap);
 void nm_text_put(nm_text *t, const char *s);
 void nm_text_printf(nm_text *t, const char *fmt, ...)
-#if defined(__GNUC__)
-    __attribute__((format(printf, 2, 3)))
+#if defined(__GNUC__)  /* gnu_printf: the C99 formats (%zu), also on mingw (__USE_MINGW_ANSI_STDIO) */
+    __attribute__((format(gnu_printf, 2, 3)))
 #endif
     ;
 void nm_text_float(nm_text *t, double x);                        /* repr(float(x)) */

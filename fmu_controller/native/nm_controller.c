@@ -7,15 +7,27 @@
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
+#ifdef _WIN32
+#include <windows.h>
+#else
 #include <time.h>
+#endif
 
 #include "nm_controller_impl.h"
 
-/* time.perf_counter's part in mpc.py: a clock that never jumps (the step's timings and budget). */
+/* time.perf_counter's part in mpc.py: a clock that never jumps (the step's timings and budget).
+ * Windows: the performance counter (mingw's clock_gettime would need libwinpthread-1.dll). */
 double nm_now_s(void) {
+#ifdef _WIN32
+  LARGE_INTEGER count, frequency;
+  QueryPerformanceCounter(&count);
+  QueryPerformanceFrequency(&frequency);
+  return (double)count.QuadPart / (double)frequency.QuadPart;
+#else
   struct timespec ts;
   clock_gettime(CLOCK_MONOTONIC, &ts);
   return (double)ts.tv_sec + 1e-9 * (double)ts.tv_nsec;
+#endif
 }
 
 /* mpc_build.shift_index: shifts stage-major groups (size per stage, n stages) by one stage. */

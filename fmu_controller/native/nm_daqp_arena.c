@@ -5,8 +5,29 @@
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
+#ifdef _WIN32
+#include <malloc.h>
+#endif
 
 #define ALIGN 64  /* a cache line; malloc's 16 would do for DAQP's doubles */
+
+/* posix_memalign and free; Windows has no posix_memalign, its aligned blocks go back with _aligned_free. */
+static void *aligned_block(size_t size) {
+#ifdef _WIN32
+  return _aligned_malloc(size, ALIGN);
+#else
+  void *p = NULL;
+  return posix_memalign(&p, ALIGN, size) == 0 ? p : NULL;
+#endif
+}
+
+static void free_block(void *p) {
+#ifdef _WIN32
+  _aligned_free(p);
+#else
+  free(p);
+#endif
+}
 
 static __thread nm_daqp_arena *current;
 
@@ -27,15 +48,15 @@ void nm_daqp_arena_end(nm_daqp_arena *arena) {
   if (arena->need <= arena->cap) return;
   /* Room for this call and a quarter more, for steps that keep more rows. */
   size_t cap = arena->need + arena->need / 4;
-  void *p = NULL;
-  if (posix_memalign(&p, ALIGN, cap) != 0) return;  /* none: the next call uses malloc again */
-  free(arena->base);
+  void *p = aligned_block(cap);
+  if (!p) return;  /* none: the next call uses malloc again */
+  free_block(arena->base);
   arena->base = p;
   arena->cap = cap;
 }
 
 void nm_daqp_arena_free(nm_daqp_arena *arena) {
-  free(arena->base);
+  free_block(arena->base);
   memset(arena, 0, sizeof *arena);
 }
 

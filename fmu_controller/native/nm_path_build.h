@@ -21,8 +21,8 @@ typedef struct {
 void nm_msg_init(nm_msg *m, char *buf, size_t cap);
 void nm_msg_put(nm_msg *m, const char *s);
 void nm_msg_printf(nm_msg *m, const char *fmt, ...)
-#if defined(__GNUC__)
-    __attribute__((format(printf, 2, 3)))
+#if defined(__GNUC__)  /* gnu_printf: the C99 formats (%zu), also on mingw (__USE_MINGW_ANSI_STDIO) */
+    __attribute__((format(gnu_printf, 2, 3)))
 #endif
     ;
 void nm_msg_float(nm_msg *m, double x);          /* repr(float(x)) */

@@ -15,7 +15,7 @@ const char *fmi2GetTypesPlatform(void) { return fmi2TypesPlatform; }
 const char *fmi2GetVersion(void) { return fmi2Version; }
 
 /* file:///a%20b/ -> /a b: percent escapes decoded, trailing '/' dropped; a new malloc'ed string,
- * NULL if out of memory. */
+ * NULL if out of memory. On Windows file:///C:/a -> C:/a (the drive's path has no leading '/'). */
 char *fmi2_path_from_uri(const char *uri) {
   const char *p = uri ? uri : "";
   if (!strncmp(p, "file://", 7)) {
@@ -24,6 +24,9 @@ char *fmi2_path_from_uri(const char *uri) {
   } else if (!strncmp(p, "file:", 5)) {
     p += 5;
   }
+#ifdef _WIN32
+  if (p[0] == '/' && ((p[1] >= 'A' && p[1] <= 'Z') || (p[1] >= 'a' && p[1] <= 'z')) && p[2] == ':') p++;
+#endif
   char *out = malloc(strlen(p) + 1), *o = out;
   if (!out) return NULL;
   for (; *p; p++) {

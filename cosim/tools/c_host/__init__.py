@@ -42,17 +42,23 @@ def _fmi_headers() -> Path:
     return path
 
 
-def build_host(cache_dir: Path | None = None) -> Path:
-    """The compiled host (built on first use into the cache; keyed by the source's digest).
+def build_host(cache_dir: Path | None = None, *, target_platform: str = "linux64") -> Path:
+    """The compiled host for ``target_platform`` (a key of
+    :data:`cosim.packaging.platforms.PLATFORMS`; built on first use into the cache, keyed by the
+    source's digest and the platform). Another platform's host runs here through
+    :func:`run_host`'s ``target_platform`` (wine, qemu).
 
     Raises:
-        HostError: no C compiler, or the compile failed (its message included).
+        HostError: no C compiler for the platform, or the compile failed (its message included).
     """
     from cosim.packaging.c_compile import CompileError, compile_cached
+    from cosim.packaging.platforms import platform
 
+    target = platform(target_platform)
     try:
-        return compile_cached(SOURCE, "fmi2_host", ["-std=c11", "-O1", "-Wall", "-I", str(_fmi_headers()), "-ldl"],
-                              cache_dir=cache_dir)
+        return compile_cached(SOURCE, f"fmi2_host_{target.name}",
+                              ["-std=c11", "-O1", "-Wall", "-I", str(_fmi_headers()), *target.dl_libraries],
+                              suffix=target.executable_suffix, cache_dir=cache_dir, target_platform=target.name)
     except CompileError as exc:
         raise HostError(f"the C host cannot be built: {exc}") from exc
 
@@ -89,10 +95,14 @@ class HostFmu:
     model_identifier: str
     guid: str
     variables: Mapping[str, tuple[str, int]]  # name -> (FMI type, value reference)
+    platform: str = "linux64"  # whose binary the host loads (a key of cosim.packaging.platforms.PLATFORMS)
 
     @property
     def library(self) -> Path:
-        return self.unzip_dir / "binaries" / "linux64" / f"{self.model_identifier}.so"
+        from cosim.packaging.platforms import platform
+
+        target = platform(self.platform)
+        return self.unzip_dir / "binaries" / target.fmi2_folder / f"{self.model_identifier}{target.library_suffix}"
 
     def ref(self, name: str) -> tuple[str, int]:
         try:
@@ -101,8 +111,9 @@ class HostFmu:
             raise HostError(f"{self.name}: no variable {name!r}") from None
 
 
-def extract_fmu(fmu: Path, name: str, into: Path) -> HostFmu:
-    """Unzip ``fmu`` into ``into/name`` and read what the host needs from its modelDescription."""
+def extract_fmu(fmu: Path, name: str, into: Path, *, target_platform: str = "linux64") -> HostFmu:
+    """Unzip ``fmu`` into ``into/name`` and read what the host needs from its modelDescription
+    (``target_platform``: whose binary a host loads; HostError if the FMU has none)."""
     from fmpy import read_model_description
 
     target = Path(into) / name
@@ -111,8 +122,12 @@ def extract_fmu(fmu: Path, name: str, into: Path) -> HostFmu:
     md = read_model_description(str(fmu))
     if md.coSimulation is None:
         raise HostError(f"{fmu}: not a co-simulation FMU")
-    return HostFmu(name=name, unzip_dir=target, model_identifier=md.coSimulation.modelIdentifier, guid=md.guid,
-                   variables={v.name: (v.type, v.valueReference) for v in md.modelVariables})
+    found = HostFmu(name=name, unzip_dir=target, model_identifier=md.coSimulation.modelIdentifier, guid=md.guid,
+                    variables={v.name: (v.type, v.valueReference) for v in md.modelVariables},
+                    platform=target_platform)
+    if not found.library.is_file():
+        raise HostError(f"{fmu}: no {target_platform} binary ({found.library.relative_to(target)} missing)")
+    return found
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -126,6 +141,8 @@ class HostPlan:
     ``outputs``: ``(fmu, variable)`` logged as column ``fmu.variable``.
     ``final_step_s``: one more step of this size after the last (an importer's rounding).
     ``realtime``: step k starts no earlier than k·step_s after the first step (wall clock).
+    ``init_outputs_csv``: where the host writes the outputs it read after enterInitializationMode
+    (what the first exitInitializationMode's inputs are set from).
     """
 
     fmus: Sequence[HostFmu]
@@ -141,6 +158,7 @@ class HostPlan:
     outputs: Sequence[tuple[str, str]] = ()
     final_step_s: float = 0.0
     realtime: bool = False
+    init_outputs_csv: Path | None = None
 
     def __post_init__(self) -> None:
         if self.coupling not in COUPLINGS:
@@ -194,6 +212,8 @@ class HostPlan:
                   f"realtime\t{int(self.realtime)}"]
         if self.stop_time_s is not None:
             lines.append(f"stop_time\t{self.stop_time_s!r}")
+        if self.init_outputs_csv is not None:
+            lines.append(f"init_outputs\t{self.init_outputs_csv}")
         return "\n".join(lines) + "\n"
 
 
@@ -212,15 +232,25 @@ class HostRun:
 
 
 def run_host(plan: HostPlan, work_dir: Path, *, exe: Path | None = None, timeout_s: float = 600.0,
-             env: Mapping[str, str] | None = None) -> HostRun:
-    """Write the plan into ``work_dir`` and run the host on it (environment: :func:`host_environment`)."""
+             env: Mapping[str, str] | None = None, target_platform: str = "linux64") -> HostRun:
+    """Write the plan into ``work_dir`` and run the host on it (environment: :func:`host_environment`).
+
+    ``target_platform``: the host of that platform (``exe`` or :func:`build_host`'s), run here
+    through the platform's runner (wine, qemu-aarch64); its FMUs are extracted for it too."""
+    from cosim.packaging.platforms import platform
+
+    target = platform(target_platform)
     work_dir = Path(work_dir)
     work_dir.mkdir(parents=True, exist_ok=True)
     out_csv = work_dir / "outputs.csv"
     plan_file = work_dir / "plan.tsv"
     plan_file.write_text(plan.text() + f"outputs\t{out_csv}\n")
-    exe = exe or build_host()
-    done = subprocess.run([str(exe), str(plan_file)], capture_output=True, text=True, timeout=timeout_s,
+    exe = exe or build_host(target_platform=target.name)
+    try:
+        command = target.run_command(Path(exe), str(plan_file))
+    except RuntimeError as exc:
+        raise HostError(str(exc)) from exc
+    done = subprocess.run(command, capture_output=True, text=True, timeout=timeout_s,
                           env=dict(env) if env is not None else host_environment(), cwd=work_dir)
     (work_dir / "host.log").write_text(done.stdout + done.stderr)
     return HostRun(returncode=done.returncode, outputs_csv=out_csv, log=done.stdout + done.stderr)

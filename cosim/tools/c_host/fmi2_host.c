@@ -1,6 +1,6 @@
 /* fmi2_host: a small FMI 2.0 co-simulation importer in C, for testing FMUs outside Python.
  *
- * It loads one or more FMUs' shared libraries with dlopen, instantiates them, and steps them
+ * It loads one or more FMUs' shared libraries (dlopen; on Windows LoadLibrary), instantiates them, and steps them
  * with a fixed communication step, the way the project's fmpy master does (cosim/core/master.py):
  *
  *   instantiate all (in plan order); set the plan's start values; setupExperiment and
@@ -33,6 +33,8 @@
  *   realtime   0 | 1     (optional; 1: step k starts no earlier than t0 + k * h on the wall clock)
  *   inputs     PATH      (optional)
  *   outputs    PATH
+ *   init_outputs PATH    (optional: the outputs read after enterInitializationMode, what the
+ *                         first exitInitializationMode's inputs are set from; one row, time 0)
  *
  * Exit code: the first status other than fmi2OK any FMI call returned (1 warning, 2 discard,
  * 3 error, 4 fatal, 5 pending), 0 if every call returned fmi2OK, 10 for a host error (bad plan,
@@ -40,15 +42,56 @@
  * status above fmi2Warning; the rows written so far stay in the output CSV.
  */
 #define _GNU_SOURCE
-#include <dlfcn.h>
 #include <errno.h>
 #include <time.h>
 #include <stdarg.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
+#ifdef _WIN32
+#include <windows.h>
+#else
+#include <dlfcn.h>
+#endif
 
 #include "fmi2Functions.h"
+
+/* The platform's library loader and clock: dlopen and CLOCK_MONOTONIC, or on Windows
+ * LoadLibrary and the performance counter. */
+#ifdef _WIN32
+static void *open_library(const char *path) { return (void *)LoadLibraryA(path); }
+static void *library_symbol(void *lib, const char *name) { return (void *)GetProcAddress((HMODULE)lib, name); }
+static void close_library(void *lib) { FreeLibrary((HMODULE)lib); }
+static const char *library_error(void) {
+    static char text[64];
+    snprintf(text, sizeof text, "Windows error %lu", (unsigned long)GetLastError());
+    return text;
+}
+static double monotonic_s(void) {
+    LARGE_INTEGER count, frequency;
+    QueryPerformanceCounter(&count);
+    QueryPerformanceFrequency(&frequency);
+    return (double)count.QuadPart / (double)frequency.QuadPart;
+}
+static void sleep_until_s(double at) {  /* Sleep's millisecond steps, then yield until due */
+    for (double left = at - monotonic_s(); left > 0.0; left = at - monotonic_s())
+        Sleep(left > 0.002 ? (DWORD)((left - 0.001) * 1e3) : 0);
+}
+#else
+static void *open_library(const char *path) { return dlopen(path, RTLD_NOW | RTLD_LOCAL); }
+static void *library_symbol(void *lib, const char *name) { return dlsym(lib, name); }
+static void close_library(void *lib) { dlclose(lib); }
+static const char *library_error(void) { return dlerror(); }
+static double monotonic_s(void) {
+    struct timespec ts;
+    clock_gettime(CLOCK_MONOTONIC, &ts);
+    return (double)ts.tv_sec + (double)ts.tv_nsec * 1e-9;
+}
+static void sleep_until_s(double at) {  /* an absolute deadline: no drift */
+    struct timespec due = {(time_t)at, (long)((at - (double)(time_t)at) * 1e9)};
+    while (clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &due, NULL) == EINTR) {}
+}
+#endif
 
 #define MAX_FMUS 8
 #define HOST_ERROR 10
@@ -94,7 +137,7 @@ static char **labels = NULL;
 static double step_h = 0.0, stop_time = 0.0, final_step = 0.0;
 static long n_steps = 0;
 static int jacobi = 0, exchange_after_init = 0, realtime = 0;
-static char inputs_path[4096] = "", outputs_path[4096] = "";
+static char inputs_path[4096] = "", outputs_path[4096] = "", init_outputs_path[4096] = "";
 static int first_status = fmi2OK;
 
 static void die(const char *fmt, ...) {
@@ -136,14 +179,14 @@ static int check(int fmu, const char *function, fmi2Status status) {
 }
 
 static void *symbol(Fmu *f, const char *name) {
-    void *p = dlsym(f->lib, name);
-    if (!p) die("%s: function %s not found: %s", f->name, name, dlerror());
+    void *p = library_symbol(f->lib, name);
+    if (!p) die("%s: function %s not found: %s", f->name, name, library_error());
     return p;
 }
 
 static void load(Fmu *f, const char *library) {
-    f->lib = dlopen(library, RTLD_NOW | RTLD_LOCAL);
-    if (!f->lib) die("%s: cannot load %s: %s", f->name, library, dlerror());
+    f->lib = open_library(library);
+    if (!f->lib) die("%s: cannot load %s: %s", f->name, library, library_error());
     f->instantiate = symbol(f, "fmi2Instantiate");
     f->freeInstance = symbol(f, "fmi2FreeInstance");
     f->setupExperiment = symbol(f, "fmi2SetupExperiment");
@@ -277,6 +320,8 @@ static void read_plan(const char *path) {
             snprintf(inputs_path, sizeof inputs_path, "%s", tok[1]);
         } else if (!strcmp(key, "outputs") && n == 2) {
             snprintf(outputs_path, sizeof outputs_path, "%s", tok[1]);
+        } else if (!strcmp(key, "init_outputs") && n == 2) {
+            snprintf(init_outputs_path, sizeof init_outputs_path, "%s", tok[1]);
         } else {
             die("plan line %d: cannot read '%s' with %d fields", line, key, n);
         }
@@ -395,6 +440,13 @@ static void write_row(FILE *out, double t) {
     fflush(out);
 }
 
+static void write_header(FILE *out) {
+    fputs("time", out);
+    for (int k = 0; k < n_outputs; k++)
+        if (labels[k]) fprintf(out, ",%s", labels[k]);
+    fputc('\n', out);
+}
+
 static int run(FILE *out) {
     for (int k = 0; k < n_starts; k++) {
         Slot *s = &starts[k];
@@ -408,6 +460,13 @@ static int run(FILE *out) {
     }
     for (int m = 0; m < n_fmus; m++)
         if (read_outputs(m)) return 1;
+    if (init_outputs_path[0]) {
+        FILE *init = fopen(init_outputs_path, "w");
+        if (!init) die("cannot write %s", init_outputs_path);
+        write_header(init);
+        write_row(init, 0.0);
+        fclose(init);
+    }
     for (int m = 0; m < n_fmus; m++) {
         if (!jacobi && set_inputs(m, outputs, 0)) return 1;
         if (jacobi && set_inputs(m, NULL, 0)) return 1;  /* only the CSV's row 0 */
@@ -423,15 +482,10 @@ static int run(FILE *out) {
         held[k].s = NULL;
         if (!exchange_after_init) { held[k].r = 0.0; held[k].i = 0; }
     }
-    struct timespec t0;
-    clock_gettime(CLOCK_MONOTONIC, &t0);
+    const double t0 = monotonic_s();
     for (long k = 0; k < n_steps; k++) {
         double t = (double)k * step_h;
-        if (realtime) {  /* absolute deadlines from the counter: no drift */
-            double at = (double)t0.tv_sec + (double)t0.tv_nsec * 1e-9 + t;
-            struct timespec due = {(time_t)at, (long)((at - (double)(time_t)at) * 1e9)};
-            while (clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, &due, NULL) == EINTR) {}
-        }
+        if (realtime) sleep_until_s(t0 + t);  /* deadlines from the counter */
         for (int m = 0; m < n_fmus; m++) {
             if (jacobi) {
                 if (set_inputs(m, held, k + 1)) return 1;
@@ -461,10 +515,7 @@ int main(int argc, char **argv) {
     read_inputs();
     FILE *out = fopen(outputs_path, "w");
     if (!out) die("cannot write %s", outputs_path);
-    fputs("time", out);
-    for (int k = 0; k < n_outputs; k++)
-        if (labels[k]) fprintf(out, ",%s", labels[k]);
-    fputc('\n', out);
+    write_header(out);
     int stopped = run(out);
     fclose(out);
     /* terminate every instance that initialized (even after a failure), then free and unload */
@@ -476,7 +527,7 @@ int main(int argc, char **argv) {
         fmus[m].freeInstance(fmus[m].c);
         fprintf(stderr, "fmi2_host: %s: fmi2FreeInstance done\n", fmus[m].name);
     }
-    for (int m = n_fmus - 1; m >= 0; m--) dlclose(fmus[m].lib);
+    for (int m = n_fmus - 1; m >= 0; m--) close_library(fmus[m].lib);
     fprintf(stderr, "fmi2_host: unloaded; exit status %d\n", first_status);
     fflush(stderr);
     return first_status;
