@@ -29,7 +29,9 @@ Post-processing: the modelDescription is made to pass ``fmpy validate`` (units, 
 model structure, fixed step) by :mod:`cosim.packaging.model_description`.
 
 Native library: pythonfmu's is replaced by :mod:`cosim.packaging.fmu_binary`'s (compiled here; pythonfmu's
-crashes importers at unload and exit). ``bundle.json`` says which one an FMU carries.
+crashes importers at unload and exit). ``bundle.json`` says which one an FMU carries. Only
+``binaries/linux64`` ships: pythonfmu's stock win64 DLL is left out (no binary for a platform
+the FMU was never run on, and the controller's resources hold Linux-only compiled code).
 
 Non-Python hosts: the FMU's native library does not link libpython; a C importer needs
 ``LD_PRELOAD=<libpython3.11.so>`` and ``PYTHONPATH`` pointing at numpy/casadi/pythonfmu.
@@ -249,7 +251,10 @@ def build_fmu(spec: FmuSpec, out_dir: Path) -> BuildOutcome:
         project_files.append(_write_manifest(spec, stage, modules, native))
         built = _pythonfmu_build(spec, Path(tmp) / f"{spec.name}.fmu", project_files)
         replace = {f"binaries/{PLATFORM}/{spec.name}.so": native.read_bytes()} if native is not None else {}
-        postprocess_model_description(built, units, dependencies, replace=replace)
+        # Only the platform the FMU runs on: pythonfmu also ships its own win64 DLL, but the
+        # resources hold Linux-only code (the controller's compiled .so files) and the FMU is run
+        # and tested with our library on linux64 only (tests/cosim/test_fmu_platforms.py).
+        postprocess_model_description(built, units, dependencies, replace=replace, binaries=(PLATFORM,))
         target = out_dir / f"{spec.name}.fmu"
         shutil.move(str(built), str(target))  # whole file at once: no half-written FMU in out_dir
     problems = tuple(validate(target))

@@ -20,7 +20,7 @@ import xml.etree.ElementTree as ET
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, Collection, Mapping, Sequence
 
 from cosim.core.errors import BuildError
 from plant_models import params as P
@@ -231,14 +231,19 @@ def _check_dependencies(svs: Sequence[ET.Element], dependencies: Mapping[str, An
 
 def postprocess_model_description(fmu: Path, units: Mapping[str, str],
                                   dependencies: Mapping[str, Any] | None = None, *,
-                                  replace: Mapping[str, bytes] | None = None) -> None:
+                                  replace: Mapping[str, bytes] | None = None,
+                                  binaries: Collection[str] | None = None) -> None:
     """Rewrite ``modelDescription.xml`` inside the zip ``fmu`` in place (via a temp file), and
-    replace the members named in ``replace`` (each must exist) with the bytes given."""
+    replace the members named in ``replace`` (each must exist) with the bytes given.
+    ``binaries``: the ``binaries/`` folders to keep (every other one is left out; None: all)."""
     fmu = Path(fmu)
     tmp = fmu.with_suffix(".fmu.tmp")
     pending = dict(replace or {})
     with zipfile.ZipFile(fmu) as src, zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED) as dst:
         for item in src.infolist():
+            parts = item.filename.split("/")
+            if binaries is not None and parts[0] == "binaries" and len(parts) > 2 and parts[1] not in binaries:
+                continue
             data = src.read(item.filename)
             if item.filename == "modelDescription.xml":
                 data = rewrite_model_description(data, units, dependencies)

@@ -308,21 +308,29 @@ def test_model_description_is_the_python_fmus(native_fmu, project_fmus):
 def test_guid_is_stable_across_builds(native_fmu, tmp_path):
     from cosim.packaging.native_fmu import build_native_fmu
 
-    again = build_native_fmu(tmp_path)
+    again = build_native_fmu(tmp_path, platforms=["linux64"])  # the GUID names the sources, not the platforms
     assert _md(again.path).get("guid") == _md(native_fmu).get("guid")
 
 
-def test_binary_needs_only_libc_and_libm(native_fmu, tmp_path):
-    from cosim.packaging.native_fmu import check_libraries
+def test_every_binary_needs_only_libc_and_libm_and_exports_only_fmi2(native_fmu, tmp_path):
+    from cosim.packaging.binary_check import check_binary, exported_functions
+    from cosim.packaging.platforms import PLATFORMS
 
     with zipfile.ZipFile(native_fmu) as zf:
         zf.extractall(tmp_path)
-    lib = tmp_path / "binaries" / "linux64" / "TendonMpcNative.so"
-    names = check_libraries(lib)
-    assert any("libc.so" in n for n in names)
-    done = subprocess.run(["nm", "-D", "--defined-only", str(lib)], capture_output=True, text=True)
-    exported = [line.split()[-1] for line in done.stdout.splitlines()]
-    assert exported and all(n.startswith("fmi2") for n in exported), exported
+    exports = {}
+    for target in PLATFORMS.values():
+        lib = tmp_path / "binaries" / target.fmi2_folder / f"TendonMpcNative{target.library_suffix}"
+        if not lib.is_file():
+            continue
+        names = check_binary(lib, target, label="test")
+        assert any(n.lower().startswith("msvcrt" if target.windows else "libc.so") for n in names), names
+        exports[target.name] = sorted(exported_functions(lib, target))
+    assert "linux64" in exports
+    done = subprocess.run(["nm", "-D", "--defined-only", str(tmp_path / "binaries" / "linux64" / "TendonMpcNative.so")],
+                          capture_output=True, text=True)
+    assert sorted(line.split()[-1] for line in done.stdout.splitlines()) == exports["linux64"]
+    assert all(e == exports["linux64"] for e in exports.values()), exports  # the same functions everywhere
 
 
 def test_rejected_horizon_names_the_parameter(native_fmu, tmp_path):
