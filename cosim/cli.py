@@ -1,5 +1,5 @@
 """Command line: ``python -m cosim build | check | run | table2 | demo | collect | train | bench | emulate |
-hil-key | hil-check | sweep | held-out | export-ssp | hil-soak``
+hil-key | hil-check | sweep | held-out | export-ssp | hil-soak | platform-check``
 (also installed as ``tendon-cosim``). This module parses and maps errors to exit codes; each
 command's handler is in :mod:`cosim.cli_commands`.
 
@@ -66,6 +66,7 @@ command's handler is in :mod:`cosim.cli_commands`.
   child (:mod:`cosim.tools.hil_soak`); one line per scenario start and end on stderr; soak.json/.md/.png
   in --out; prints the verdict table; exit 0 when every target holds, 1 when one does not, 2 a
   bad option.
+- ``platform-check``: the native FMU's win64 and aarch64 binaries against linux64 (:mod:`cosim.cli_platform_commands`).
 
 Exit-time crash: pythonfmu's native wrapper has a use-after-free in its unload handlers, so a
 process that loaded several pythonfmu FMUs can abort at interpreter exit ("corrupted
@@ -86,6 +87,7 @@ from pathlib import Path
 from typing import Sequence
 
 from cosim.cli_commands import COMMANDS
+from cosim.cli_platform_commands import add_platform_check
 from cosim.core.errors import BuildError, BundleConflictError, ConfigError, HostError, RunFailed
 from cosim.core.link_report import summary_line
 from cosim.core.paths import DEFAULT_FMU_DIR
@@ -115,6 +117,7 @@ def _parser() -> argparse.ArgumentParser:
     _add_held_out(sub)
     _add_hil_soak(sub)
     _add_export_ssp(sub)
+    add_platform_check(sub)
     return ap
 
 

@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Callable, Mapping
 
 from cosim.cli_hil_commands import HIL_COMMANDS
+from cosim.cli_platform_commands import PLATFORM_COMMANDS
 from cosim.core.errors import ConfigError, RunFailed
 
 _MAX_EXIT = 255  # exit statuses wrap modulo 256: 256 problems must not read as success
@@ -296,4 +297,4 @@ def _bench(args: argparse.Namespace) -> int:
 COMMANDS: Mapping[str, Callable[[argparse.Namespace], int]] = {
     "build": _build, "variables": _variables, "check": _check, "run": _run, "table2": _table2, "demo": _demo,
     "collect": _collect, "train": _train, "bench": _bench, "sweep": _sweep, "held-out": _held_out,
-    "export-ssp": _export_ssp, **HIL_COMMANDS}
+    "export-ssp": _export_ssp, **HIL_COMMANDS, **PLATFORM_COMMANDS}

@@ -108,12 +108,26 @@ def _fmi_headers() -> Path:
     return Path(fmpy.__file__).with_name("c-code")
 
 
-def _compile(cc: str, source: Path, obj: Path, includes: Sequence[Path], group: Sequence[str],
-             defines: Sequence[str]) -> None:
-    cmd = [cc, *C_FLAGS, *group, *defines, *(f"-I{p}" for p in includes), "-c", str(source), "-o", str(obj)]
-    done = subprocess.run(cmd, capture_output=True, text=True, timeout=COMPILE_TIMEOUT_S)
-    if done.returncode != 0:
-        raise BuildError(f"{NAME}: compiling {source.name} failed ({done.returncode}):\n{done.stderr.strip()[:3000]}")
+def _compile(target: Platform, source: Path, includes: Sequence[Path], group: Sequence[str],
+             defines: Sequence[str], compiler_id: bytes) -> Path:
+    """The object of ``source`` for ``target``, from the cache when its inputs were compiled before
+    (the source, every file in ``includes``, the flags, the compiler: :func:`compile_cached`)."""
+    from cosim.packaging.c_compile import CompileError, compile_cached
+    from fmu_controller.compiled_function import default_cache_dir
+
+    try:
+        return compile_cached(source, f"{NAME}_{source.stem}", [*C_FLAGS, *group, *defines, "-c"], suffix=".o",
+                              depends_on=compiler_id, cache_dir=default_cache_dir() / "native_objects",
+                              target_platform=target.name, include_dirs=includes, timeout_s=COMPILE_TIMEOUT_S)
+    except CompileError as exc:
+        raise BuildError(f"{NAME}: {exc}") from exc
+
+
+def _compiler_id(cc: str) -> bytes:
+    """Which compiler ``cc`` is (its resolved path, size and time): an upgraded one compiles anew."""
+    real = Path(cc).resolve()
+    st = real.stat()
+    return f"{real}\0{st.st_size}\0{st.st_mtime_ns}".encode()
 
 
 def _flags_of(source: Path) -> tuple[str, ...]:
@@ -158,16 +172,10 @@ def build_libraries(outs: Mapping[str, Path], work: Path, *, sources: Sequence[P
     gen_flags = (*STRICT_FLAGS, *(f for f in COMPILE_FLAGS if f.startswith("-O") or f.startswith("-fno-tree")))
     jobs = ([(s, _flags_of(Path(s))) for s in ours] + [(s, gen_flags) for s in generated]
             + [(s, ("-w", *DAQP_FLAGS, *DAQP_ALLOCATOR)) for s in daqp.c_files])
-    objs = {name: [work / "obj" / name / f"{i:03d}_{Path(s).stem}.o" for i, (s, _) in enumerate(jobs)]
-            for name in outs}
     with ThreadPoolExecutor(max_workers=os.cpu_count() or 2) as pool:
-        futures = []
-        for name, (target, cc) in targets.items():
-            objs[name][0].parent.mkdir(parents=True, exist_ok=True)
-            futures += [pool.submit(_compile, cc, Path(s), o, includes, (*group, *target.flags), defines)
-                        for (s, group), o in zip(jobs, objs[name])]
-        for f in futures:
-            f.result()
+        futures = {name: [pool.submit(_compile, target, Path(s), includes, group, defines, _compiler_id(cc))
+                          for s, group in jobs] for name, (target, cc) in targets.items()}
+        objs = {name: [f.result() for f in fs] for name, fs in futures.items()}
     for name, (target, cc) in targets.items():
         cmd = [cc, *_link_flags(target), *map(str, objs[name]), "-o", str(outs[name]), "-lm"]
         done = subprocess.run(cmd, capture_output=True, text=True, timeout=COMPILE_TIMEOUT_S)

@@ -147,7 +147,10 @@ def check_platform(loop: HostPlan, loop_csv: Path, work: Path, target_platform: 
         return PlatformResult(platform=target.name, skipped=f"not installed: {', '.join(missing)} (Debian: "
                               f"apt-get install {target.debian_compiler} {target.debian_runner})".replace("  ", " "))
     start = time.perf_counter()
-    plan = replay_plan(loop, loop_csv, Path(work) / target.name, target.name, controller_fmu)
+    try:
+        plan = replay_plan(loop, loop_csv, Path(work) / target.name, target.name, controller_fmu)
+    except HostError as exc:  # e.g. the FMU was built without this platform's compiler
+        return PlatformResult(platform=target.name, returncode=-1, problems=(str(exc),))
     run = run_host(plan, Path(work) / target.name / "run", env=_environment(), target_platform=target.name,
                    timeout_s=1800.0)
     seconds = time.perf_counter() - start
