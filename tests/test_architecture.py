@@ -151,16 +151,18 @@ def test_imports_resolve_absolute_and_relative_names(tmp_path, source):
 
 #: What each part of ``cosim`` may import of the others: core <- packaging <- paper <- tools,
 #: the HIL package alone, the command line on top (its parser in ``cli``, its handlers in ``cli_commands``,
-#: those of the HIL subcommands in ``cli_hil_commands``).
+#: those of the HIL subcommands in ``cli_hil_commands``, ``platform-check``'s in ``cli_platform_commands``).
 COSIM_LAYERS = {
     "cosim.core": set(),
     "cosim.packaging": {"cosim.core"},
     "cosim.paper": {"cosim.core", "cosim.packaging"},
     "cosim.tools": {"cosim.core", "cosim.packaging", "cosim.paper"},
     "cosim.hil": set(),
-    "cosim.cli": {"cosim.core", "cosim.packaging", "cosim.paper", "cosim.tools", "cosim.hil", "cosim.cli_commands"},
+    "cosim.cli": {"cosim.core", "cosim.packaging", "cosim.paper", "cosim.tools", "cosim.hil", "cosim.cli_commands",
+                  "cosim.cli_platform_commands"},
     "cosim.cli_commands": {"cosim.core", "cosim.packaging", "cosim.paper", "cosim.tools", "cosim.hil",
-                           "cosim.cli_hil_commands"},
+                           "cosim.cli_hil_commands", "cosim.cli_platform_commands"},
+    "cosim.cli_platform_commands": {"cosim.core", "cosim.packaging", "cosim.tools"},
     "cosim.cli_hil_commands": {"cosim.core", "cosim.tools", "cosim.hil"},
     "cosim.__main__": {"cosim.cli"},
 }
