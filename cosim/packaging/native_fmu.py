@@ -191,7 +191,7 @@ _INPUT_GLOBS = ("fmu_controller/native/*", "fmu_controller/c_sources/*", "fmu_co
                 "fmu_controller/controller_spec.py", "fmu_controller/mpc_problem.py", "fmu_controller/answer_check.py",
                 "fmu_controller/mpc_build.py", "fmu_controller/data/*", "plant_models/params.py",
                 "plant_models/contract.py", "cosim/packaging/native_*.py", "cosim/packaging/daqp_source.py",
-                "cosim/packaging/fmu_binary/fmi2_common.*")
+                "cosim/packaging/platforms.py", "cosim/packaging/fmu_binary/fmi2_common.*")
 INPUTS_DIGEST = "resources/build_inputs.sha256"
 
 

@@ -11,9 +11,9 @@ Binary folders. FMI 2.0 names only ``win32``/``win64``/``linux32``/``linux64``/`
 ``"linux64"`` too (``fmpy/__init__.py`` appends ``64`` for aarch64 as for x86-64); FMI Library
 maps every LP64 Linux to ``linux64`` as well. ``linux64`` already holds the x86-64 library, so no
 FMI 2.0 folder name exists that those importers look for on ARM. The aarch64 library goes where
-FMI 3.0 puts it, ``binaries/aarch64-linux`` (the platform tuple), which ``fmpy.supported_platforms``
-also reads as a Linux folder for x86-64; on an ARM host an FMI 2.0 importer is pointed at it
-(fmpy: ``FMU2Slave(libraryPath=...)``, our C host: the library path in its plan).
+FMI 3.0 puts it, ``binaries/aarch64-linux`` (the platform tuple; ``fmpy.supported_platforms``
+does not list it, it knows x86 Linux folders only). On an ARM host an FMI 2.0 importer is pointed
+at it (fmpy: ``FMU2Slave(libraryPath=...)``; our C host: the library path in its plan).
 """
 
 from __future__ import annotations

@@ -12,7 +12,7 @@ output's largest difference is reported. The same replay on linux64 must give th
 the bit: that checks the replay itself.
 
 A platform whose cross compiler or runner is missing is reported as skipped with what to install
-(:data:`cosim.packaging.platforms.DEBIAN_PACKAGES`).
+(the Debian packages of :data:`cosim.packaging.platforms.PLATFORMS`).
 """
 
 from __future__ import annotations

@@ -75,3 +75,26 @@ def test_each_platform_gives_the_linux64_commands_over_test2(name, reference, re
     assert result.max_command_diff <= COMMAND_TOLERANCE_RAD and math.isfinite(result.max_other_diff)
     if name == "linux64":  # the replay itself changes nothing: the same binary gives the loop's bits
         assert result.max_command_diff == 0.0 and result.max_other_diff == 0.0, report_line(result)
+
+
+def test_ci_installs_every_platforms_tools_and_requires_their_tests():
+    from cosim.core.paths import REPO_ROOT
+
+    script = (REPO_ROOT / ".ci" / "run").read_text()
+    listed = next(line for line in script.splitlines() if line.startswith("packages=("))
+    assert set(platforms.DEBIAN_PACKAGES) <= set(listed.removeprefix("packages=(").rstrip(")").split())
+    assert 'COSIM_REQUIRE_PLATFORMS="${COSIM_REQUIRE_PLATFORMS:-1}"' in script
+
+
+def test_missing_tools_skip_here_and_fail_where_ci_requires_them(monkeypatch):
+    # a compiler every machine has ("sh" stands in), a runner none has
+    monkeypatch.setitem(PLATFORMS, "aarch64", dataclasses.replace(PLATFORMS["aarch64"], compiler="sh",
+                                                                  runners=("no-such-qemu",)))
+    monkeypatch.delenv("COSIM_REQUIRE_PLATFORMS", raising=False)
+    with pytest.raises(pytest.skip.Exception, match=r"aarch64: no-such-qemu not installed \(Debian: apt-get install "
+                                                    r"gcc-aarch64-linux-gnu qemu-user\)"):
+        require_platform("aarch64")
+    monkeypatch.setenv("COSIM_REQUIRE_PLATFORMS", "1")
+    with pytest.raises(pytest.fail.Exception, match="COSIM_REQUIRE_PLATFORMS=1 requires every platform"):
+        require_platform("aarch64")
+    require_platform("aarch64", runner=False)  # the compiler alone is there: no skip, no failure
