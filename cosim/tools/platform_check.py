@@ -44,7 +44,7 @@ class PlatformResult:
     platform: str
     returncode: int = 0
     rows: int = 0
-    max_command_diff: float = math.nan  #: theta_cmd_* and theta_dot_cmd_* (rad, rad/s)
+    max_command_diff: float = math.nan  #: theta_cmd_* (rad) and theta_dot_cmd_* (rad/s)
     max_other_diff: float = math.nan  #: every other Real output but the timings
     worst_other: str = ""
     seconds: float = 0.0
@@ -181,6 +181,6 @@ def report_line(r: PlatformResult) -> str:
     if r.skipped:
         return f"SKIP {r.platform}: {r.skipped}"
     head = "PASS" if r.passed else "FAIL"
-    text = (f"{head} {r.platform}: {r.rows} rows, commands differ by at most {r.max_command_diff:.3g} rad, "
+    text = (f"{head} {r.platform}: {r.rows} rows, commands differ by at most {r.max_command_diff:.3g} (rad, rad/s), "
             f"other outputs by {r.max_other_diff:.3g} ({r.worst_other or '-'}), {r.seconds:.1f} s")
     return text + "".join(f"\n  {p}" for p in r.problems[:5])

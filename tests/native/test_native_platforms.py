@@ -2,8 +2,8 @@
 
 The answers: test 2 for 30 s, the controller's commands through our C host built for each platform
 (win64 under wine, aarch64 under qemu-aarch64) against the linux64 closed loop
-(:mod:`cosim.tools.platform_check`). Measured here: win64 2.2e-14 rad (mingw-w64's and wine's
-libm round sin, cos, tanh, ... differently from glibc in the last bit), aarch64 0; wine about
+(:mod:`cosim.tools.platform_check`). Measured here: win64 1.4e-14 rad, 2.2e-14 rad/s (mingw-w64's
+and wine's libm round sin, cos, tanh, ... differently from glibc in the last bit), aarch64 0; wine about
 5 s, qemu about 30 s. Without a platform's tools its tests skip saying what to install (in CI,
 where .ci/run installs them, they fail: tests/platform_tools.py).
 """
