@@ -2,7 +2,7 @@
 
 The build generates the C that depends on Python tables (the shipped horizons' casadi code,
 the weight presets, the kinematics constants, the variable table), takes DAQP's C sources (the
-pinned sdist, :mod:`cosim.packaging.daqp_source`), compiles them with every
+pinned version, vendored: :mod:`cosim.packaging.daqp_source`), compiles them with every
 ``fmu_controller/native/*.c`` into ``binaries/linux64/TendonMpcNative.so`` (only the fmi2 functions
 exported, libc and libm only: checked with ``ldd`` after the build), and zips it with the shipped
 torque model in ``resources/`` and a modelDescription equal to TendonMpc.fmu's in every variable
@@ -156,7 +156,8 @@ def build_library(out: Path, work: Path, *, sources: Sequence[Path] | None = Non
 
 #: The tree's files a native build reads, for :func:`native_outdated`: its C, the Python that
 #: generates C from tables (and those tables), the model, the presets and this build.
-_INPUT_GLOBS = ("fmu_controller/native/*", "fmu_controller/c_sources/*", "fmu_controller/native_*.py",
+_INPUT_GLOBS = ("fmu_controller/native/*", "fmu_controller/native/vendor/daqp/*",
+                "fmu_controller/native/vendor/daqp/*/*", "fmu_controller/c_sources/*", "fmu_controller/native_*.py",
                 "fmu_controller/controller_spec.py", "fmu_controller/mpc_problem.py", "fmu_controller/answer_check.py",
                 "fmu_controller/mpc_build.py", "fmu_controller/data/*", "plant_models/params.py",
                 "plant_models/contract.py", "cosim/packaging/native_*.py", "cosim/packaging/daqp_source.py",
