@@ -13,10 +13,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-toppra = pytest.importorskip("toppra")  # the dev extra pins it
-import toppra.algorithm  # noqa: E402
-import toppra.constraint  # noqa: E402
+import toppra  # the dev extra pins it: a missing one is a failure, not a skip
+import toppra.algorithm
+import toppra.constraint
 
 from cosim.paper.time_optimal import table_derivatives, time_optimal
 from fmu_controller.mpc_build import posture_table

@@ -2,15 +2,15 @@
 
 from __future__ import annotations
 
+import casadi as ca
 import numpy as np
 import pytest
+import torch  # the dev extra pins it: a missing one is a failure, not a skip
 
 from fmu_controller.errors import TorqueModelFileError, TorqueModelInputError
 from fmu_controller.torque_model import FORMAT_VERSION, TorqueModel, default_model_path
+from fmu_controller.torque_training import BatchedTorqueNets
 from plant_models import params as P
-
-torch = pytest.importorskip("torch")
-from fmu_controller.torque_training import BatchedTorqueNets  # noqa: E402  (needs torch)
 
 BOUNDS = np.asarray(P.THETA_MAX_RAD)
 
@@ -89,7 +89,6 @@ def test_batched_linearize_equals_pointwise(model: TorqueModel) -> None:
 
 @pytest.mark.parametrize("kind", ["SX", "MX"])
 def test_casadi_expression_equals_numpy(model: TorqueModel, kind: str) -> None:
-    ca = pytest.importorskip("casadi")
     sym = ca.SX if kind == "SX" else ca.MX
     th, thd = sym.sym("th", 5), sym.sym("thd", 5)
     expr = model.casadi(th, thd)

@@ -6,14 +6,13 @@ import json
 
 import numpy as np
 import pytest
+import torch  # the dev extra pins it: a missing one is a failure, not a skip
 
-torch = pytest.importorskip("torch")
-
-from fmu_controller.errors import TrainingConfigError, TrainingDataError  # noqa: E402
-from fmu_controller.torque_model import TorqueModel  # noqa: E402
-from fmu_controller.torque_training import (  # noqa: E402
+from fmu_controller.errors import TrainingConfigError, TrainingDataError
+from fmu_controller.torque_model import TorqueModel
+from fmu_controller.torque_training import (
     TrainConfig, fit, load_dataset, rmse_per_motor, robust_scale, split_indices, train)
-from plant_models import params as P  # noqa: E402
+from plant_models import params as P
 
 BOUNDS = np.asarray(P.THETA_MAX_RAD)
 NOISE_MNM = np.array([0.028, 0.065, 0.037, 0.041, 0.048, 0.039])
