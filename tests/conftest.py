@@ -12,6 +12,9 @@ from __future__ import annotations
 import os
 import sys
 
+# CI's strict mode (TENDON_CI_STRICT=1): a skipped native, controller-FMU or cluster test fails.
+from strict_skips import pytest_configure, pytest_make_collect_report, pytest_runtest_makereport  # noqa: F401
+
 
 def pytest_unconfigure(config) -> None:  # runs after the terminal summary is written
     status = getattr(config, "_tendon_exitstatus", None)
