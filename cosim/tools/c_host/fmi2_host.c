@@ -57,6 +57,8 @@ typedef struct {
     char name[128];
     void *lib;
     fmi2Component c;
+    /* must stay valid until fmi2FreeInstance (FMI 2.0): kept here, with the instance */
+    fmi2CallbackFunctions callbacks;
     fmi2InstantiateTYPE *instantiate;
     fmi2FreeInstanceTYPE *freeInstance;
     fmi2SetupExperimentTYPE *setupExperiment;
@@ -208,7 +210,7 @@ static void read_plan(const char *path) {
             Fmu *f = &fmus[n_fmus++];
             snprintf(f->name, sizeof f->name, "%s", tok[1]);
             load(f, tok[2]);
-            fmi2CallbackFunctions *cb = calloc(1, sizeof *cb);
+            fmi2CallbackFunctions *cb = &f->callbacks;
             cb->logger = logger;
             cb->allocateMemory = calloc;
             cb->freeMemory = free;
