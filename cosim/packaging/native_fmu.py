@@ -44,6 +44,13 @@ DAQP_ALLOCATOR = ("-Dmalloc=nm_daqp_malloc", "-Dcalloc=nm_daqp_calloc", "-Dfree=
 STRICT_FLAGS = ("-Wall", "-Werror", "-Wno-format-truncation")
 #: The shared libraries the binary may need: what every Linux host has.
 ALLOWED_LIBRARIES = ("linux-vdso.so", "linux-gate.so", "libc.so", "libm.so", "ld-linux")
+#: A test build's instrumentation (``sanitize=True``): AddressSanitizer and UndefinedBehaviorSanitizer,
+#: every report fatal. Every part is instrumented, the generated code and DAQP included, at -O0:
+#: instrumented, -O1 takes 2.7x the compile (measured, CPU: 9 s at -O0, 23 s at -O1; our C and
+#: DAQP alone 32 s at -O3), and nothing is optimized away before the sanitizers see it.
+SANITIZE_FLAGS = ("-fsanitize=address,undefined", "-fno-omit-frame-pointer", "-fno-sanitize-recover=all", "-O0")
+#: ... and the runtimes such a build needs besides (shipped with the compiler, not with every host).
+SANITIZER_LIBRARIES = ("libasan.so", "libubsan.so", "libstdc++.so", "libgcc_s.so")
 COMPILE_TIMEOUT_S = 600.0
 
 
@@ -63,8 +70,9 @@ def compiler() -> str:
     return cc
 
 
-def generate_sources(out_dir: Path) -> list[Path]:
-    """Write the generated C and headers into ``out_dir``; returns the .c files to compile."""
+def generate_sources(out_dir: Path, horizons: Sequence[int] | None = None) -> list[Path]:
+    """Write the generated C and headers into ``out_dir``; returns the .c files to compile.
+    ``horizons``: the horizons compiled in (default: the bundled ones)."""
     from cosim.packaging.native_variable_table import write_table
     from fmu_controller.native_kinematics_constants import HEADER_NAME, header_text
     from fmu_controller.native_presets import write_presets_source
@@ -74,7 +82,8 @@ def generate_sources(out_dir: Path) -> list[Path]:
     out_dir.mkdir(parents=True, exist_ok=True)
     write_table(out_dir)
     (out_dir / HEADER_NAME).write_text(header_text())
-    return [*write_horizon_sources(out_dir), write_presets_source(out_dir)]
+    shipped = write_horizon_sources(out_dir) if horizons is None else write_horizon_sources(out_dir, horizons)
+    return [*shipped, write_presets_source(out_dir)]
 
 
 def _fmi_headers() -> Path:
@@ -91,8 +100,9 @@ def _compile(cc: str, source: Path, obj: Path, includes: Sequence[Path], group: 
         raise BuildError(f"{NAME}: compiling {source.name} failed ({done.returncode}):\n{done.stderr.strip()[:3000]}")
 
 
-def check_libraries(library: Path) -> list[str]:
-    """The shared libraries ``ldd`` lists for ``library`` (BuildError if any is not libc/libm/the loader)."""
+def check_libraries(library: Path, allowed: Sequence[str] = ALLOWED_LIBRARIES) -> list[str]:
+    """The shared libraries ``ldd`` lists for ``library`` (BuildError if any is not libc/libm/the
+    loader, or another of ``allowed``)."""
     ldd = shutil.which("ldd")
     if ldd is None:
         raise BuildError(f"{NAME}: ldd not found, the binary's dependencies cannot be checked")
@@ -100,7 +110,7 @@ def check_libraries(library: Path) -> list[str]:
     if done.returncode != 0:
         raise BuildError(f"{NAME}: ldd {library.name} failed: {(done.stdout + done.stderr).strip()}")
     names = [line.split()[0] for line in done.stdout.splitlines() if line.strip()]
-    extra = [n for n in names if not any(Path(n).name.startswith(a) for a in ALLOWED_LIBRARIES)]
+    extra = [n for n in names if not any(Path(n).name.startswith(a) for a in allowed)]
     if extra:
         raise BuildError(f"{NAME}: the binary needs {extra}; expected only libc and libm")
     return names
@@ -113,18 +123,22 @@ def _flags_of(source: Path) -> tuple[str, ...]:
 
 
 def build_library(out: Path, work: Path, *, sources: Sequence[Path] | None = None,
-                  extra_sources: Sequence[Path] = (), defines: Sequence[str] = ()) -> list[Path]:
+                  extra_sources: Sequence[Path] = (), defines: Sequence[str] = (), sanitize: bool = False,
+                  horizons: Sequence[int] | None = None) -> list[Path]:
     """Compile the native controller into the shared library ``out``; returns every source compiled.
 
     ``sources``: our C files (default: every ``fmu_controller/native/*.c``); ``extra_sources`` and
     ``defines`` are compiled with them (a test's stand-ins for the modules it leaves out).
+    ``sanitize``: every part built with :data:`SANITIZE_FLAGS` (a test build: it needs the
+    compiler's sanitizer runtimes, and an importer built with them, to load). ``horizons``: see
+    :func:`generate_sources`.
     """
     from cosim.packaging.daqp_source import DAQP_FLAGS, daqp_sources
     from fmu_controller.compiled_function import COMPILE_FLAGS
 
     cc = compiler()
     work = Path(work)
-    generated = generate_sources(work / "generated")
+    generated = generate_sources(work / "generated", horizons)
     daqp = daqp_sources()
     from cosim.packaging.fmu_binary import COMMON
 
@@ -141,16 +155,18 @@ def build_library(out: Path, work: Path, *, sources: Sequence[Path] | None = Non
             + [(s, ("-w", *DAQP_FLAGS, *DAQP_ALLOCATOR)) for s in daqp.c_files])
     objs = [work / "obj" / f"{i:03d}_{Path(s).stem}.o" for i, (s, _) in enumerate(jobs)]
     objs[0].parent.mkdir(parents=True, exist_ok=True)
+    instrument = SANITIZE_FLAGS if sanitize else ()
     with ThreadPoolExecutor(max_workers=os.cpu_count() or 2) as pool:
-        for f in [pool.submit(_compile, cc, Path(s), o, includes, group, defines)
+        for f in [pool.submit(_compile, cc, Path(s), o, includes, (*group, *instrument), defines)
                   for (s, group), o in zip(jobs, objs)]:
             f.result()
     # -z defs: a function no module defines fails here, not in the importer's dlopen
-    cmd = [cc, "-shared", "-fPIC", "-static-libgcc", "-Wl,-z,defs", *map(str, objs), "-o", str(out), "-lm"]
+    cmd = [cc, "-shared", "-fPIC", "-static-libgcc", *instrument, "-Wl,-z,defs", *map(str, objs), "-o", str(out),
+           "-lm"]
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=COMPILE_TIMEOUT_S)
     if done.returncode != 0:
         raise BuildError(f"{NAME}: linking failed ({done.returncode}):\n{done.stderr.strip()[:3000]}")
-    check_libraries(out)
+    check_libraries(out, ALLOWED_LIBRARIES + (SANITIZER_LIBRARIES if sanitize else ()))
     return [Path(s) for s, _ in jobs]
 
 
@@ -189,8 +205,10 @@ def _digest(paths: Sequence[Path], extra: bytes) -> str:
 
 
 def build_native_fmu(out_dir: Path = DEFAULT_FMU_DIR, *, sources: Sequence[Path] | None = None,
-                     extra_sources: Sequence[Path] = (), defines: Sequence[str] = ()):
+                     extra_sources: Sequence[Path] = (), defines: Sequence[str] = (), sanitize: bool = False,
+                     horizons: Sequence[int] | None = None):
     """Build ``out_dir/TendonMpcNative.fmu`` and validate it; returns the BuildOutcome.
+    ``sanitize`` and ``horizons``: a test build's (see :func:`build_library`).
 
     Raises NoCompilerError without a C compiler, BuildError when a piece fails (compile, link,
     a library other than libc/libm).
@@ -205,11 +223,13 @@ def build_native_fmu(out_dir: Path = DEFAULT_FMU_DIR, *, sources: Sequence[Path]
     out_dir.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix=f"cosim_build_{NAME}_") as tmp:
         library = Path(tmp) / f"{NAME}.so"
-        compiled = build_library(library, Path(tmp), sources=sources, extra_sources=extra_sources, defines=defines)
+        compiled = build_library(library, Path(tmp), sources=sources, extra_sources=extra_sources, defines=defines,
+                                 sanitize=sanitize, horizons=horizons)
         xml, _guid = model_description(
             spec.VARIABLES, units_of(spec.VARIABLES), spec.output_dependencies(), model_identifier=NAME,
             description=TendonMpc.description + " (native)", author=TendonMpc.author,
-            sources_digest=_digest([*compiled, MODEL_FILE], "\0".join(defines).encode()))
+            sources_digest=_digest([*compiled, MODEL_FILE],
+                                   "\0".join((*defines, *(SANITIZE_FLAGS if sanitize else ()))).encode()))
         staged = Path(tmp) / f"{NAME}.fmu"
         with zipfile.ZipFile(staged, "w", zipfile.ZIP_DEFLATED) as zf:
             zf.writestr("modelDescription.xml", xml)

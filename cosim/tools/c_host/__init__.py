@@ -42,17 +42,21 @@ def _fmi_headers() -> Path:
     return path
 
 
-def build_host(cache_dir: Path | None = None) -> Path:
+def build_host(cache_dir: Path | None = None, *, sanitize: bool = False) -> Path:
     """The compiled host (built on first use into the cache; keyed by the source's digest).
+
+    ``sanitize``: built with the sanitizers of a test build of the native FMU
+    (:data:`cosim.packaging.native_fmu.SANITIZE_FLAGS`), which only such a host can load.
 
     Raises:
         HostError: no C compiler, or the compile failed (its message included).
     """
     from cosim.packaging.c_compile import CompileError, compile_cached
+    from cosim.packaging.native_fmu import SANITIZE_FLAGS
 
+    flags = ["-std=c11", "-O1", "-Wall", *(SANITIZE_FLAGS if sanitize else ()), "-I", str(_fmi_headers()), "-ldl"]
     try:
-        return compile_cached(SOURCE, "fmi2_host", ["-std=c11", "-O1", "-Wall", "-I", str(_fmi_headers()), "-ldl"],
-                              cache_dir=cache_dir)
+        return compile_cached(SOURCE, "fmi2_host_asan" if sanitize else "fmi2_host", flags, cache_dir=cache_dir)
     except CompileError as exc:
         raise HostError(f"the C host cannot be built: {exc}") from exc
 
