@@ -13,6 +13,7 @@ import re
 import shutil
 import subprocess
 from pathlib import Path
+from typing import Sequence
 
 from cosim.core.errors import BuildError
 from cosim.packaging.platforms import Platform
@@ -58,11 +59,13 @@ def exported_functions(library: Path, target: Platform) -> list[str]:
     return [line.split()[-1] for line in done.stdout.splitlines() if line.strip()]
 
 
-def check_binary(library: Path, target: Platform, *, label: str, export_prefix: str = "fmi2") -> list[str]:
-    """The libraries ``library`` needs; BuildError if one is not allowed (:data:`ALLOWED_LIBRARIES`)
-    or a name it exports does not start with ``export_prefix``."""
+def check_binary(library: Path, target: Platform, *, label: str, export_prefix: str = "fmi2",
+                 also_allowed: Sequence[str] = ()) -> list[str]:
+    """The libraries ``library`` needs; BuildError if one is not allowed (:data:`ALLOWED_LIBRARIES`,
+    and ``also_allowed``: a test build's sanitizer runtimes) or a name it exports does not start
+    with ``export_prefix``."""
     names = needed_libraries(library, target)
-    allowed = ALLOWED_LIBRARIES[target.windows]
+    allowed = (*ALLOWED_LIBRARIES[target.windows], *also_allowed)
     extra = [n for n in names if not any(n.lower().startswith(a) for a in allowed)]
     if extra:
         raise BuildError(f"{label}: the {target.name} binary needs {extra}; expected only {list(allowed)}")

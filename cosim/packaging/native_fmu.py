@@ -2,7 +2,7 @@
 
 The build generates the C that depends on Python tables (the shipped horizons' casadi code,
 the weight presets, the kinematics constants, the variable table), takes DAQP's C sources (the
-pinned sdist, :mod:`cosim.packaging.daqp_source`), compiles them with every
+pinned version, vendored: :mod:`cosim.packaging.daqp_source`), compiles them with every
 ``fmu_controller/native/*.c`` for each platform of :mod:`cosim.packaging.platforms` whose compiler
 is here: ``binaries/linux64/TendonMpcNative.so``, ``binaries/win64/TendonMpcNative.dll`` (mingw-w64),
 ``binaries/aarch64-linux/TendonMpcNative.so`` (why that folder: the platforms module). Each binary
@@ -51,6 +51,13 @@ DAQP_ALLOCATOR = ("-Dmalloc=nm_daqp_malloc", "-Dcalloc=nm_daqp_calloc", "-Dfree=
 #: Messages are cut at their buffer's end on purpose (snprintf): -O3's truncation warning is no error.
 STRICT_FLAGS = ("-Wall", "-Werror", "-Wno-format-truncation")
 COMPILE_TIMEOUT_S = 600.0
+#: A test build's instrumentation (``sanitize=True``): AddressSanitizer and UndefinedBehaviorSanitizer,
+#: every report fatal. Every part is instrumented, the generated code and DAQP included, at -O0:
+#: instrumented, -O1 takes 2.7x the compile (measured, CPU: 9 s at -O0, 23 s at -O1; our C and
+#: DAQP alone 32 s at -O3), and nothing is optimized away before the sanitizers see it.
+SANITIZE_FLAGS = ("-fsanitize=address,undefined", "-fno-omit-frame-pointer", "-fno-sanitize-recover=all", "-O0")
+#: ... and the runtimes such a build needs besides (shipped with the compiler, not with every host).
+SANITIZER_LIBRARIES = ("libasan.so", "libubsan.so", "libstdc++.so", "libgcc_s.so")
 
 
 #: The error a failed native build raises (the bench catches it to say why it measured nothing).
@@ -89,8 +96,9 @@ def available_platforms(names: Sequence[str] | None = None) -> list[Platform]:
     return found
 
 
-def generate_sources(out_dir: Path) -> list[Path]:
-    """Write the generated C and headers into ``out_dir``; returns the .c files to compile."""
+def generate_sources(out_dir: Path, horizons: Sequence[int] | None = None) -> list[Path]:
+    """Write the generated C and headers into ``out_dir``; returns the .c files to compile.
+    ``horizons``: the horizons compiled in (default: the bundled ones)."""
     from cosim.packaging.native_variable_table import write_table
     from fmu_controller.native_kinematics_constants import HEADER_NAME, header_text
     from fmu_controller.native_presets import write_presets_source
@@ -100,7 +108,8 @@ def generate_sources(out_dir: Path) -> list[Path]:
     out_dir.mkdir(parents=True, exist_ok=True)
     write_table(out_dir)
     (out_dir / HEADER_NAME).write_text(header_text())
-    return [*write_horizon_sources(out_dir), write_presets_source(out_dir)]
+    shipped = write_horizon_sources(out_dir) if horizons is None else write_horizon_sources(out_dir, horizons)
+    return [*shipped, write_presets_source(out_dir)]
 
 
 def _fmi_headers() -> Path:
@@ -146,21 +155,27 @@ def _link_flags(target: Platform) -> tuple[str, ...]:
 
 
 def build_libraries(outs: Mapping[str, Path], work: Path, *, sources: Sequence[Path] | None = None,
-                    extra_sources: Sequence[Path] = (), defines: Sequence[str] = ()) -> list[Path]:
+                    extra_sources: Sequence[Path] = (), defines: Sequence[str] = (), sanitize: bool = False,
+                    horizons: Sequence[int] | None = None) -> list[Path]:
     """Compile the native controller into one shared library per platform (``outs``: platform
     name -> library path); returns every source compiled. Each library is checked after linking:
     only libc and libm (Windows: the kernel and msvcrt) needed, only fmi2* exported.
 
     ``sources``: our C files (default: every ``fmu_controller/native/*.c``); ``extra_sources`` and
     ``defines`` are compiled with them (a test's stand-ins for the modules it leaves out).
+    ``sanitize``: every part built with :data:`SANITIZE_FLAGS` (a test build for this host only: it
+    needs the compiler's sanitizer runtimes, and an importer built with them, to load).
+    ``horizons``: see :func:`generate_sources`.
     """
     from cosim.packaging.daqp_source import DAQP_FLAGS, daqp_sources
     from cosim.packaging.fmu_binary import COMMON
     from fmu_controller.compiled_function import COMPILE_FLAGS
 
     targets = {name: (platform(name), compiler(platform(name))) for name in outs}
+    if sanitize and any(not target.native for target, _ in targets.values()):
+        raise BuildError(f"{NAME}: a sanitized build is for this host only, not for {sorted(outs)}")
     work = Path(work)
-    generated = generate_sources(work / "generated")
+    generated = generate_sources(work / "generated", horizons)
     daqp = daqp_sources()
     ours = (list(sources if sources is not None else sorted(NATIVE_DIR.glob("*.c"))) + [COMMON]
             + list(extra_sources))
@@ -173,22 +188,25 @@ def build_libraries(outs: Mapping[str, Path], work: Path, *, sources: Sequence[P
     gen_flags = (*STRICT_FLAGS, *(f for f in COMPILE_FLAGS if f.startswith("-O") or f.startswith("-fno-tree")))
     jobs = ([(s, _flags_of(Path(s))) for s in ours] + [(s, gen_flags) for s in generated]
             + [(s, ("-w", *DAQP_FLAGS, *DAQP_ALLOCATOR)) for s in daqp.c_files])
+    instrument = SANITIZE_FLAGS if sanitize else ()
     with ThreadPoolExecutor(max_workers=os.cpu_count() or 2) as pool:
-        futures = {name: [pool.submit(_compile, target, Path(s), includes, group, defines, _compiler_id(cc))
+        futures = {name: [pool.submit(_compile, target, Path(s), includes, (*group, *instrument), defines,
+                                      _compiler_id(cc))
                           for s, group in jobs] for name, (target, cc) in targets.items()}
         objs = {name: [f.result() for f in fs] for name, fs in futures.items()}
     for name, (target, cc) in targets.items():
-        cmd = [cc, *_link_flags(target), *map(str, objs[name]), "-o", str(outs[name]), "-lm"]
+        cmd = [cc, *_link_flags(target), *instrument, *map(str, objs[name]), "-o", str(outs[name]), "-lm"]
         done = subprocess.run(cmd, capture_output=True, text=True, timeout=COMPILE_TIMEOUT_S)
         if done.returncode != 0:
             raise BuildError(f"{NAME}: linking for {name} failed ({done.returncode}):\n{done.stderr.strip()[:3000]}")
-        check_binary(outs[name], target, label=NAME)
+        check_binary(outs[name], target, label=NAME, also_allowed=SANITIZER_LIBRARIES if sanitize else ())
     return [Path(s) for s, _ in jobs]
 
 
 #: The tree's files a native build reads, for :func:`native_outdated`: its C, the Python that
 #: generates C from tables (and those tables), the model, the presets and this build.
-_INPUT_GLOBS = ("fmu_controller/native/*", "fmu_controller/c_sources/*", "fmu_controller/native_*.py",
+_INPUT_GLOBS = ("fmu_controller/native/*", "fmu_controller/native/vendor/daqp/*",
+                "fmu_controller/native/vendor/daqp/*/*", "fmu_controller/c_sources/*", "fmu_controller/native_*.py",
                 "fmu_controller/controller_spec.py", "fmu_controller/mpc_problem.py", "fmu_controller/answer_check.py",
                 "fmu_controller/mpc_build.py", "fmu_controller/data/*", "plant_models/params.py",
                 "plant_models/contract.py", "cosim/packaging/native_*.py", "cosim/packaging/daqp_source.py",
@@ -221,11 +239,13 @@ def _digest(paths: Sequence[Path], extra: bytes) -> str:
 
 def build_native_fmu(out_dir: Path = DEFAULT_FMU_DIR, *, sources: Sequence[Path] | None = None,
                      extra_sources: Sequence[Path] = (), defines: Sequence[str] = (),
-                     platforms: Sequence[str] | None = None):
+                     platforms: Sequence[str] | None = None, sanitize: bool = False,
+                     horizons: Sequence[int] | None = None):
     """Build ``out_dir/TendonMpcNative.fmu`` and validate it; returns the BuildOutcome.
 
     ``platforms``: names of :data:`~cosim.packaging.platforms.PLATFORMS` to ship (default all);
     one whose cross compiler is missing is left out with a log line (:func:`available_platforms`).
+    ``sanitize`` and ``horizons``: a test build's (see :func:`build_libraries`; this host only).
 
     Raises NoCompilerError without a C compiler, BuildError when a piece fails (compile, link,
     a library other than libc/libm, an export other than fmi2*).
@@ -239,16 +259,17 @@ def build_native_fmu(out_dir: Path = DEFAULT_FMU_DIR, *, sources: Sequence[Path]
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix=f"cosim_build_{NAME}_") as tmp:
-        targets = available_platforms(platforms)
+        targets = available_platforms([LINUX64.name] if sanitize else platforms)
         libraries = {t.name: Path(tmp) / t.name / f"{NAME}{t.library_suffix}" for t in targets}
         for path in libraries.values():
             path.parent.mkdir()
         compiled = build_libraries(libraries, Path(tmp), sources=sources, extra_sources=extra_sources,
-                                   defines=defines)
+                                   defines=defines, sanitize=sanitize, horizons=horizons)
         xml, guid = model_description(
             spec.VARIABLES, units_of(spec.VARIABLES), spec.output_dependencies(), model_identifier=NAME,
             description=TendonMpc.description + " (native)", author=TendonMpc.author,
-            sources_digest=_digest([*compiled, MODEL_FILE], "\0".join(defines).encode()))
+            sources_digest=_digest([*compiled, MODEL_FILE],
+                                   "\0".join((*defines, *(SANITIZE_FLAGS if sanitize else ()))).encode()))
         staged = Path(tmp) / f"{NAME}.fmu"
         with zipfile.ZipFile(staged, "w", zipfile.ZIP_DEFLATED) as zf:
             zf.writestr("modelDescription.xml", xml)

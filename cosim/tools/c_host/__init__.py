@@ -42,23 +42,32 @@ def _fmi_headers() -> Path:
     return path
 
 
-def build_host(cache_dir: Path | None = None, *, target_platform: str = "linux64") -> Path:
+def build_host(cache_dir: Path | None = None, *, target_platform: str = "linux64", sanitize: bool = False) -> Path:
     """The compiled host for ``target_platform`` (a key of
     :data:`cosim.packaging.platforms.PLATFORMS`; built on first use into the cache, keyed by the
     source's digest and the platform). Another platform's host runs here through
     :func:`run_host`'s ``target_platform`` (wine, qemu).
 
+    ``sanitize``: built with the sanitizers of a test build of the native FMU
+    (:data:`cosim.packaging.native_fmu.SANITIZE_FLAGS`), which only such a host can load (this
+    host's platform only).
+
     Raises:
         HostError: no C compiler for the platform, or the compile failed (its message included).
     """
     from cosim.packaging.c_compile import CompileError, compile_cached
+    from cosim.packaging.native_fmu import SANITIZE_FLAGS
     from cosim.packaging.platforms import platform
 
     target = platform(target_platform)
+    if sanitize and not target.native:
+        raise HostError(f"a sanitized C host is for this host only, not for {target.name}")
+    flags = ["-std=c11", "-O1", "-Wall", *(SANITIZE_FLAGS if sanitize else ()), "-I", str(_fmi_headers()),
+             *target.dl_libraries]
+    stem = f"fmi2_host_{target.name}" + ("_asan" if sanitize else "")
     try:
-        return compile_cached(SOURCE, f"fmi2_host_{target.name}",
-                              ["-std=c11", "-O1", "-Wall", "-I", str(_fmi_headers()), *target.dl_libraries],
-                              suffix=target.executable_suffix, cache_dir=cache_dir, target_platform=target.name)
+        return compile_cached(SOURCE, stem, flags, suffix=target.executable_suffix, cache_dir=cache_dir,
+                              target_platform=target.name)
     except CompileError as exc:
         raise HostError(f"the C host cannot be built: {exc}") from exc
 
