@@ -125,12 +125,14 @@ def test_the_sanitizers_report_and_fail_a_program_here(tmp_path):
 def test_the_instrumented_build_links_the_sanitizer_runtimes(sanitized):
     import zipfile
 
-    from cosim.packaging.native_fmu import ALLOWED_LIBRARIES, SANITIZER_LIBRARIES, check_libraries
+    from cosim.packaging.binary_check import needed_libraries
+    from cosim.packaging.platforms import LINUX64
 
     fmu, _ = sanitized
     with zipfile.ZipFile(fmu) as zf:
+        assert [n for n in zf.namelist() if n.startswith("binaries/")] == ["binaries/linux64/TendonMpcNative.so"]
         library = Path(zf.extract("binaries/linux64/TendonMpcNative.so", fmu.parent / "unzipped"))
-    names = [Path(n).name for n in check_libraries(library, ALLOWED_LIBRARIES + SANITIZER_LIBRARIES)]
+    names = [Path(n).name for n in needed_libraries(library, LINUX64)]
     assert any(n.startswith("libasan.so") for n in names) and any(n.startswith("libubsan.so") for n in names)
 
 
