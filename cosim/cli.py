@@ -124,6 +124,9 @@ def _add_build(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--out", type=Path, default=DEFAULT_FMU_DIR, help=f"output folder ({DEFAULT_FMU_DIR})")
     b.add_argument("--native", action="store_true",
                    help="build only TendonMpcNative.fmu (the controller in C, no Python on the host)")
+    b.add_argument("--fmi", type=int, choices=(2, 3), action="append", default=None, dest="fmi_versions",
+                   help="the native controller's FMI version: 2 (TendonMpcNative.fmu), 3 (TendonMpcNative3.fmu); "
+                        "repeatable; default both")
 
 
 def _add_variables(sub: argparse._SubParsersAction) -> None:

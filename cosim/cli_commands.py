@@ -18,6 +18,7 @@ from typing import Callable, Mapping
 
 from cosim.cli_hil_commands import HIL_COMMANDS
 from cosim.core.errors import ConfigError, RunFailed
+from cosim.core.paths import DEFAULT_FMU_DIR
 
 _MAX_EXIT = 255  # exit statuses wrap modulo 256: 256 problems must not read as success
 
@@ -85,19 +86,22 @@ def _export_ssp(args: argparse.Namespace) -> int:
 
 
 def _build(args: argparse.Namespace) -> int:
-    """The Python FMUs and TendonMpcNative.fmu beside them (``--native``: only that one). Without a C
-    compiler the native FMU is skipped with one line (exit 0); with ``--native`` that is a build error."""
+    """The Python FMUs and the native controller beside them: TendonMpcNative.fmu (FMI 2.0) and
+    TendonMpcNative3.fmu (FMI 3.0), or the versions of ``--fmi``; ``--native``: only the native ones.
+    Without a C compiler the native FMUs are skipped with one line (exit 0); with ``--native`` that
+    is a build error."""
     from cosim.packaging.native_fmu import NoCompilerError, build_native_fmu
 
     total = 0
     if not getattr(args, "native", False):
         total = _build_python(args)
+    versions = sorted(set(getattr(args, "fmi_versions", None) or (2, 3)))
     try:
-        outcomes = [build_native_fmu(args.out)]
+        outcomes = [build_native_fmu(args.out, fmi_version=v) for v in versions]
     except NoCompilerError as exc:
         if getattr(args, "native", False):
             raise
-        print(f"skipped TendonMpcNative.fmu: {exc}")
+        print(f"skipped the native FMUs: {exc}")
         outcomes = []
     for o in outcomes:
         print(f"built {o.path} ({len(o.problems)} problems)")

@@ -46,6 +46,7 @@ def project_fmus(tmp_path_factory):
     outcomes = build_all(out, REGISTRY)
     try:  # TendonMpcNative.fmu beside them, as `cosim build` does (tests of it skip without a compiler)
         outcomes.append(build_native_fmu(out))
+        outcomes.append(build_native_fmu(out, fmi_version=3))  # TendonMpcNative3.fmu, FMI 3.0
     except NoCompilerError:
         pass
     failed = [o for o in outcomes if o.path is None or o.problems]
@@ -54,13 +55,23 @@ def project_fmus(tmp_path_factory):
     return out
 
 
+def _native(project_fmus, name: str):
+    path = project_fmus / f"{name}.fmu"
+    if not path.is_file():
+        pytest.skip(f"no C compiler: {name}.fmu is not built here")
+    return path
+
+
 @pytest.fixture(scope="session")
 def native_fmu(project_fmus):
     """TendonMpcNative.fmu of the session's FMUs (skip without a C compiler: it is not built then)."""
-    path = project_fmus / "TendonMpcNative.fmu"
-    if not path.is_file():
-        pytest.skip("no C compiler: TendonMpcNative.fmu is not built here")
-    return path
+    return _native(project_fmus, "TendonMpcNative")
+
+
+@pytest.fixture(scope="session")
+def native3_fmu(project_fmus):
+    """TendonMpcNative3.fmu (FMI 3.0) of the session's FMUs (skip without a C compiler)."""
+    return _native(project_fmus, "TendonMpcNative3")
 
 
 #: The controller FMUs a test can run against (the ``controller_fmu`` fixture): the Python one and the

@@ -70,7 +70,7 @@ from cosim.core.pacing import Pacer
 from cosim.core.records import RUN_JSON, TRAJECTORY_CSV, Column, Observer, PacingStats, RunInfo, RunResult
 from cosim.core.supervision import FAULT_GRACE_S, StallInjection, SupervisedStop, Supervision
 from cosim.core.system import FmuComponent, SystemConfig, outputs_of
-from cosim.core.units import Exchange, FmuUnit, ScheduleUnit, SlotPlan
+from cosim.core.units import Exchange, FmuUnit, ScheduleUnit, SlotPlan, fmu_unit
 
 log = logging.getLogger(__name__)
 
@@ -259,13 +259,14 @@ class _Run:
         for comp in system.components:
             outp, inp = SlotPlan(), SlotPlan()
             for v in outputs_of(comp):
-                outp.add(v.type, v.value_reference, slot[(comp.name, v.name)])
+                outp.add(v.type, v.value_reference, slot[(comp.name, v.name)], v.element)
             for con in system.connections:
                 if con.target.component == comp.name:
                     var = comp.interface.variables[con.target.variable]  # type: ignore[union-attr]
-                    inp.add(var.type, var.value_reference, slot[(con.source.component, con.source.variable)])
+                    inp.add(var.type, var.value_reference, slot[(con.source.component, con.source.variable)],
+                            var.element)
             plans.append((outp, inp))
-            units.append(FmuUnit(comp, stack) if isinstance(comp, FmuComponent) else ScheduleUnit(comp))
+            units.append(fmu_unit(comp, stack) if isinstance(comp, FmuComponent) else ScheduleUnit(comp))
         for unit in units:
             if isinstance(unit, FmuUnit):
                 unit.instantiate()

@@ -74,15 +74,27 @@ def _callbacks() -> fmi2CallbackFunctions:
 
 
 class SlotPlan:
-    """Value references grouped by FMI type with the cache slots they read from / write to."""
+    """Value references grouped by FMI type with the cache slots they read from / write to (and,
+    for an FMI 3.0 array's element, its place in the array: :attr:`elements`)."""
 
     def __init__(self) -> None:
         self.groups: dict[str, tuple[list[int], list[int]]] = {}
+        self.elements: dict[str, list[int]] = {}
 
-    def add(self, typ: str, vr: int, slot: int) -> None:
+    def add(self, typ: str, vr: int, slot: int, element: int = 0) -> None:
         vrs, slots = self.groups.setdefault(typ, ([], []))
         vrs.append(vr)
         slots.append(slot)
+        self.elements.setdefault(typ, []).append(element)
+
+
+def fmu_unit(comp: FmuComponent, stack: contextlib.ExitStack) -> "FmuUnit":
+    """The unit of ``comp``: :class:`FmuUnit` (FMI 2.0) or :class:`cosim.core.units_fmi3.Fmu3Unit`."""
+    if comp.interface.fmi_version.startswith("3"):
+        from cosim.core.units_fmi3 import Fmu3Unit
+
+        return Fmu3Unit(comp, stack)
+    return FmuUnit(comp, stack)
 
 
 class FmuUnit:
@@ -95,14 +107,17 @@ class FmuUnit:
         self.state = "loaded"  # -> instantiated -> initializing -> initialized -> terminated | error | fatal
         unzip = stack.enter_context(tempfile.TemporaryDirectory(prefix=f"cosim_{comp.name}_"))
         extract(str(comp.fmu), unzipdir=unzip)
-        iface = comp.interface
-        self.fmu = FMU2Slave(guid=iface.guid, unzipDirectory=unzip, modelIdentifier=iface.model_identifier,
-                             instanceName=comp.name)
+        self.fmu = self._load(unzip)
         # ExitStack unwinds last-in first-out: release (which may terminate, and the FMU log while
         # doing so) runs before the log route goes, so those messages still reach this component.
         LOG_ROUTES[comp.name] = self
         stack.callback(LOG_ROUTES.pop, comp.name, None)
         stack.callback(self.release)
+
+    def _load(self, unzip: str) -> Any:
+        iface = self.comp.interface
+        return FMU2Slave(guid=iface.guid, unzipDirectory=unzip, modelIdentifier=iface.model_identifier,
+                         instanceName=self.name)
 
     def on_log(self, status: int, text: str) -> None:
         label = _FMI_LABELS[status] if 0 <= status < len(_FMI_LABELS) else str(status)
@@ -157,8 +172,8 @@ class FmuUnit:
             return [v.decode("utf-8", "replace") if v is not None else "" for v in values]
         return values
 
-    def reader(self, typ: str, vrs: list[int]) -> Callable[[], list[Any]]:
-        """A getter for ``vrs`` on buffers allocated once (call after instantiate).
+    def reader(self, typ: str, vrs: list[int], elements: Sequence[int] = ()) -> Callable[[], list[Any]]:
+        """A getter for ``vrs`` on buffers allocated once (call after instantiate; ``elements``: FMI 3.0's).
 
         fmpy's getReal builds two ctypes arrays and a list per call; for the controller's 121
         outputs that is ~22 us and a dozen allocations per step, against ~10 us here.
@@ -176,8 +191,8 @@ class FmuUnit:
             return buf[:]
         return get
 
-    def writer(self, typ: str, vrs: list[int]) -> Callable[[Sequence[Any]], None]:
-        """A setter for ``vrs`` on buffers allocated once (call after instantiate)."""
+    def writer(self, typ: str, vrs: list[int], elements: Sequence[int] = ()) -> Callable[[Sequence[Any]], None]:
+        """A setter for ``vrs`` on buffers allocated once (call after instantiate; ``elements``: FMI 3.0's)."""
         if typ not in _CTYPE:
             return lambda values: self.set_values(typ, vrs, list(values))
         n = len(vrs)
@@ -268,9 +283,9 @@ class Exchange:
                 self.reads.append((unit.read_all, slots, _contiguous(slots)))
             return
         for typ, (vrs, slots) in out_plan.groups.items():
-            self.reads.append((unit.reader(typ, vrs), slots, _contiguous(slots)))
+            self.reads.append((unit.reader(typ, vrs, out_plan.elements[typ]), slots, _contiguous(slots)))
         for typ, (vrs, slots) in in_plan.groups.items():
-            self.writes.append((unit.writer(typ, vrs), _picker(slots)))
+            self.writes.append((unit.writer(typ, vrs, in_plan.elements[typ]), _picker(slots)))
 
     def read(self, values: list[Any]) -> None:
         for get, slots, where in self.reads:

@@ -29,7 +29,12 @@ from cosim.core.errors import BuildError
 from cosim.core.paths import DEFAULT_FMU_DIR, REPO_ROOT
 from cosim.packaging.fmu_binary import PLATFORM
 
+#: The platform tuple of ``binaries/`` in the FMI 3.0 FMU (x86-64 Linux, the build host).
+FMI3_PLATFORM = "x86_64-linux"
+
 NAME = "TendonMpcNative"
+#: The FMI 3.0 variant's model identifier (the same controller; :mod:`cosim.packaging.native_fmu3`).
+NAME3 = "TendonMpcNative3"
 NATIVE_DIR = REPO_ROOT / "fmu_controller" / "native"
 DAQP_ARENA = NATIVE_DIR / "nm_daqp_arena.c"  # compiled in every build: DAQP calls it (DAQP_ALLOCATOR)
 MODEL_FILE = REPO_ROOT / "fmu_controller" / "data" / "torque_ann.npz"
@@ -112,11 +117,20 @@ def _flags_of(source: Path) -> tuple[str, ...]:
     return (*STRICT_FLAGS, "-fno-trapping-math") if source.name == "nm_torque.c" else STRICT_FLAGS
 
 
+def layer_sources(fmi_version: int) -> list[Path]:
+    """Our C files of the FMU for FMI ``fmi_version`` (2 or 3): every ``fmu_controller/native/*.c``
+    but the other version's layer (``nm_fmi2*.c``, ``nm_fmi3*.c``; ``nm_fmi_*.c`` is both's)."""
+    if fmi_version not in (2, 3):
+        raise ValueError(f"fmi_version: expected 2 or 3, got {fmi_version!r}")
+    other = "nm_fmi3" if fmi_version == 2 else "nm_fmi2"
+    return [p for p in sorted(NATIVE_DIR.glob("*.c")) if not p.name.startswith(other)]
+
+
 def build_library(out: Path, work: Path, *, sources: Sequence[Path] | None = None,
-                  extra_sources: Sequence[Path] = (), defines: Sequence[str] = ()) -> list[Path]:
+                  extra_sources: Sequence[Path] = (), defines: Sequence[str] = (), fmi_version: int = 2) -> list[Path]:
     """Compile the native controller into the shared library ``out``; returns every source compiled.
 
-    ``sources``: our C files (default: every ``fmu_controller/native/*.c``); ``extra_sources`` and
+    ``sources``: our C files (default: :func:`layer_sources` of ``fmi_version``); ``extra_sources`` and
     ``defines`` are compiled with them (a test's stand-ins for the modules it leaves out).
     """
     from cosim.packaging.daqp_source import DAQP_FLAGS, daqp_sources
@@ -128,7 +142,8 @@ def build_library(out: Path, work: Path, *, sources: Sequence[Path] | None = Non
     daqp = daqp_sources()
     from cosim.packaging.fmu_binary import COMMON
 
-    ours = (list(sources if sources is not None else sorted(NATIVE_DIR.glob("*.c"))) + [COMMON]
+    # the FMI 2.0 functions no FMU of ours supports are fmi2_common.c's (FMI 3.0's: nm_fmi3_unsupported.c)
+    ours = (list(sources if sources is not None else layer_sources(fmi_version)) + ([COMMON] if fmi_version == 2 else [])
             + list(extra_sources))
     if DAQP_ARENA not in ours:
         ours.append(DAQP_ARENA)
@@ -188,8 +203,10 @@ def _digest(paths: Sequence[Path], extra: bytes) -> str:
 
 
 def build_native_fmu(out_dir: Path = DEFAULT_FMU_DIR, *, sources: Sequence[Path] | None = None,
-                     extra_sources: Sequence[Path] = (), defines: Sequence[str] = ()):
-    """Build ``out_dir/TendonMpcNative.fmu`` and validate it; returns the BuildOutcome.
+                     extra_sources: Sequence[Path] = (), defines: Sequence[str] = (), fmi_version: int = 2):
+    """Build ``out_dir/TendonMpcNative.fmu`` (``fmi_version`` 3: ``TendonMpcNative3.fmu``, the FMI 3.0
+    layer and description, :mod:`cosim.packaging.native_model_description3`) and validate it;
+    returns the BuildOutcome.
 
     Raises NoCompilerError without a C compiler, BuildError when a piece fails (compile, link,
     a library other than libc/libm).
@@ -200,27 +217,51 @@ def build_native_fmu(out_dir: Path = DEFAULT_FMU_DIR, *, sources: Sequence[Path]
     from fmu_controller.tendon_mpc_fmu import TendonMpc
     from plant_models.variable_spec import units_of
 
+    name = NAME if fmi_version == 2 else NAME3
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(prefix=f"cosim_build_{NAME}_") as tmp:
-        library = Path(tmp) / f"{NAME}.so"
-        compiled = build_library(library, Path(tmp), sources=sources, extra_sources=extra_sources, defines=defines)
+    with tempfile.TemporaryDirectory(prefix=f"cosim_build_{name}_") as tmp:
+        library = Path(tmp) / f"{name}.so"
+        compiled = build_library(library, Path(tmp), sources=sources, extra_sources=extra_sources, defines=defines,
+                                 fmi_version=fmi_version)
         xml, _guid = model_description(
-            spec.VARIABLES, units_of(spec.VARIABLES), spec.output_dependencies(), model_identifier=NAME,
+            spec.VARIABLES, units_of(spec.VARIABLES), spec.output_dependencies(), model_identifier=name,
             description=TendonMpc.description + " (native)", author=TendonMpc.author,
             sources_digest=_digest([*compiled, MODEL_FILE], "\0".join(defines).encode()))
-        staged = Path(tmp) / f"{NAME}.fmu"
+        folder = PLATFORM
+        if fmi_version == 3:
+            from cosim.packaging.native_model_description3 import model_description3
+
+            xml, _token = model_description3(xml, spec.VARIABLES, model_identifier=name)
+            folder = FMI3_PLATFORM
+        staged = Path(tmp) / f"{name}.fmu"
         with zipfile.ZipFile(staged, "w", zipfile.ZIP_DEFLATED) as zf:
             zf.writestr("modelDescription.xml", xml)
-            zf.write(library, f"binaries/{PLATFORM}/{NAME}.so")
+            zf.write(library, f"binaries/{folder}/{name}.so")
             zf.write(MODEL_FILE, f"resources/{MODEL_FILE.name}")
             zf.writestr(INPUTS_DIGEST, inputs_digest() + "\n")
             daqp_license = _daqp_license()
             if daqp_license is not None:
                 zf.write(daqp_license, "documentation/licenses/daqp-LICENSE")
-        target = out_dir / f"{NAME}.fmu"
+            zf.writestr("documentation/licenses/fmi-headers-LICENSE.txt", fmi_headers_license(fmi_version))
+        target = out_dir / f"{name}.fmu"
         shutil.move(str(staged), str(target))  # whole file at once: no half-written FMU in out_dir
-    return BuildOutcome(name=NAME, path=target, problems=tuple(validate(target)))
+    return BuildOutcome(name=name, path=target, problems=tuple(validate(target)))
+
+
+def fmi_headers_license(fmi_version: int) -> str:
+    """The copyright and licence text of the FMI headers the binary is compiled against (BSD-2-Clause,
+    whose binary redistribution must reproduce it): the opening comment of fmpy's ``fmi<N>Functions.h``
+    from its copyright line on."""
+    import re
+
+    text = (_fmi_headers() / f"fmi{fmi_version}Functions.h").read_text()
+    comment = next((c for c in re.finditer(r"/\*(.*?)\*/", text, re.S) if "Copyright" in c.group(1)), None)
+    if comment is None:
+        raise BuildError(f"{NAME}: no copyright notice found in fmi{fmi_version}Functions.h")
+    body = comment.group(1)
+    return (f"The FMI {fmi_version}.0 headers (fmi{fmi_version}Functions.h and the headers it includes, as fmpy "
+            f"ships them) this binary is compiled against:\n\n" + body[body.find("Copyright"):].strip() + "\n")
 
 
 def _daqp_license() -> Path | None:

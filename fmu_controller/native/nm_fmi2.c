@@ -1,46 +1,37 @@
 /* TendonMpcNative.fmu: the FMI 2.0 co-simulation interface over the native controller.
  *
- * Follows fmu_controller/tendon_mpc_fmu.py (TendonMpc) as our Python FMU library runs it
- * (cosim/packaging/fmu_binary/fmi2_pyslave.c), so an importer sees the same statuses, messages
- * and values from both FMUs: exitInitializationMode builds the configuration, loads the torque
- * model and creates the controller, a rejection failing the call with fmi2Error and the message
- * "TendonMpc initialization rejected: ..."; doStep refuses as plant_models.fixed_step.refuse_step
- * does and otherwise runs one controller step and writes the outputs as TendonMpc.do_step.
- * get/set and the log: nm_fmi2_values.c.
+ * The lifecycle and the values are nm_fmi_instance.c's and nm_fmi_values.c's (shared with the
+ * FMI 3.0 layer, nm_fmi3*.c); this file holds what is FMI 2.0's own: the instance with its callback
+ * struct, the printf-style logger, the resource URI, the entry points. get/set: nm_fmi2_values.c.
  */
-#include <math.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
 
+#include "fmi2Functions.h"
 #include "fmi2_common.h"  /* cosim/packaging/fmu_binary: shared with the Python FMUs' binary */
 #include "nm_fmi2.h"
 
-#define MODEL_FILE_NAME "torque_ann.npz"   /* the shipped model, in the FMU's resources folder */
-
-/* What exitInitializationMode built, released (also what a rejected one had built so far). */
-static void release_controller(nm_instance *in) {
-  if (in->controller) nm_controller_free(in->controller);
-  in->controller = NULL;
-  if (in->have_model) nm_torque_free(&in->model);
-  in->have_model = 0;
-  if (in->have_config) nm_config_free(&in->config);
-  in->have_config = 0;
+/* TendonMpc.log + fmi2_pyslave.c emit: '%' doubled, since the FMI 2.0 logger reads the text as a format. */
+static void emit(nm_instance *core, int status, const char *category, const char *text) {
+  nm_fmi2_instance *in = (nm_fmi2_instance *)core;  /* core is the first member */
+  if (!in->cb.logger) return;
+  size_t n = 0;
+  for (const char *p = text; *p; p++) n += (*p == '%') ? 2 : 1;
+  char small[1024], *escaped = n < sizeof small ? small : malloc(n + 1), *o = escaped;
+  if (!escaped) return;
+  for (const char *p = text; *p; p++) {
+    *o++ = *p;
+    if (*p == '%') *o++ = '%';
+  }
+  *o = 0;
+  in->cb.logger(in->cb.componentEnvironment, core->name, (fmi2Status)status, category, escaped);
+  if (escaped != small) free(escaped);
 }
 
-/* TendonMpc.__init__ (pythonfmu runs it at instantiate and reset). */
-static int fresh_state(nm_instance *in) {
-  release_controller(in);
-  snprintf(in->rejected, sizeof in->rejected, "TendonMpc is not initialized");
-  return nm_fmi2_values_init(&in->values);
-}
-
-static void free_instance(nm_instance *in) {
+static void free_instance(nm_fmi2_instance *in) {
   if (!in) return;
-  release_controller(in);
-  nm_fmi2_values_free(&in->values);
-  free(in->name);
-  free(in->resources);
+  nm_instance_release(&in->core);
   free(in);
 }
 
@@ -49,19 +40,18 @@ fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2Str
                               fmi2Boolean visible, fmi2Boolean loggingOn) {
   (void)guid;  /* not checked, as the Python FMU does not */
   (void)visible;
-  nm_instance *in = calloc(1, sizeof *in);
+  nm_fmi2_instance *in = calloc(1, sizeof *in);
   if (!in) return NULL;
-  in->name = strdup(instanceName ? instanceName : "TendonMpcNative");
-  in->resources = fmi2_path_from_uri(resourceLocation);
   if (functions) in->cb = *functions;
-  in->logging_on = loggingOn;
-  if (!in->name || !in->resources) { free_instance(in); return NULL; }
-  if (fmuType != fmi2CoSimulation) {
-    nm_fmi2_log(in, fmi2Error, "fmi2Instantiate: only co-simulation is supported");
+  if (!nm_instance_init(&in->core, instanceName, fmi2_path_from_uri(resourceLocation), emit, loggingOn)) {
     free_instance(in);
     return NULL;
   }
-  if (!fresh_state(in)) { free_instance(in); return NULL; }
+  if (fmuType != fmi2CoSimulation) {
+    nm_fmi_log(&in->core, NM_FMI_ERROR, "fmi2Instantiate: only co-simulation is supported");
+    free_instance(in);
+    return NULL;
+  }
   return in;
 }
 
@@ -82,168 +72,20 @@ fmi2Status fmi2SetupExperiment(fmi2Component c, fmi2Boolean toleranceDefined, fm
 
 fmi2Status fmi2EnterInitializationMode(fmi2Component c) { return c ? fmi2OK : fmi2Error; }
 
-/* reject_initialization under our library: fmi2Error, the message logged after the method's name
- * (fmi2_pyslave.c log_exception of an exception with fmi_plain_message). */
-static fmi2Status reject(nm_instance *in, const char *message) {
-  release_controller(in);
-  snprintf(in->rejected, sizeof in->rejected, "TendonMpc initialization rejected: %s", message);
-  char text[sizeof in->rejected + 32];
-  snprintf(text, sizeof text, "exit_initialization_mode: %s", in->rejected);
-  nm_fmi2_log(in, fmi2Error, text);
-  return fmi2Error;
-}
-
-/* TendonMpc._write_reference */
-static void write_reference(nm_instance *in, double xi) {
-  double *o = in->values.real;
-  o[NM_R_xi] = xi;
-  nm_path_point(&in->config.path, xi, &o[NM_R_p_ref_x]);
-}
-
-/* TendonMpc.exit_initialization_mode. nm_config_from_values checks the supervisor's parameters
- * with the others, before the model is loaded: with both a bad supervisor parameter and a bad
- * model_file the message names the parameter where Python names the file. */
 fmi2Status fmi2ExitInitializationMode(fmi2Component c) {
-  nm_instance *in = c;
-  if (!in) return fmi2Error;
-  release_controller(in);
-  char err[NM_ERR_LEN], msg[NM_ERR_LEN + 32];
-  memset(&in->config, 0, sizeof in->config);
-  if (!nm_config_from_values(&in->values, &in->config, err, sizeof err)) return reject(in, err);
-  in->have_config = 1;
-  const char *model_file = nm_values_string(&in->values, "model_file");
-  char shipped[4096];
-  if (!model_file || !model_file[0]) {
-    snprintf(shipped, sizeof shipped, "%s/%s", in->resources, MODEL_FILE_NAME);
-    model_file = shipped;
-  }
-  memset(&in->model, 0, sizeof in->model);
-  if (!nm_torque_load(model_file, &in->model, err, sizeof err)) {
-    snprintf(msg, sizeof msg, "parameter model_file: %s", err);
-    return reject(in, msg);
-  }
-  in->have_model = 1;
-  in->controller = nm_controller_create(&in->config, &in->model, err, sizeof err);
-  if (!in->controller) return reject(in, err);
-  /* Until the first step the command holds the measured position, clipped into the bounds (0
-   * if any is not finite), flagged as no command: the robot holds wherever it stands. */
-  const nm_bounds *b = nm_controller_bounds(in->controller);
-  double *o = in->values.real;
-  const double *theta = &o[NM_R_theta_R];
-  int finite = 1;
-  for (int i = 0; i < NM; i++) finite = finite && isfinite(theta[i]);
-  for (int i = 0; i < NM; i++) {
-    double held = finite ? theta[i] : 0.0;
-    o[NM_R_theta_cmd_R + i] = fmin(fmax(held, b->theta_min[i]), b->theta_max[i]);  /* np.clip */
-  }
-  for (int j = 0; j < PLAN_POINTS - 1; j++)
-    memcpy(&o[NM_R_plan_theta_R_1 + j * NM], &o[NM_R_theta_cmd_R], NM * sizeof(double));
-  o[NM_R_brake_decel] = nm_controller_brake_decel(in->controller);
-  write_reference(in, 0.0);
-  memcpy(&o[NM_R_p_ref_meas_x], &o[NM_R_p_ref_x], 3 * sizeof(double));
-  return fmi2OK;
+  return c ? (fmi2Status)nm_instance_exit_initialization(c) : fmi2Error;
 }
 
 fmi2Status fmi2Terminate(fmi2Component c) { return c ? fmi2OK : fmi2Error; }
 
 fmi2Status fmi2Reset(fmi2Component c) {
-  nm_instance *in = c;
-  if (!in) return fmi2Error;
-  return fresh_state(in) ? fmi2OK : fmi2Error;
+  if (!c) return fmi2Error;
+  return nm_instance_reset(c) ? fmi2OK : fmi2Error;
 }
 
-/* math.isclose(a, b, rel_tol=rel, abs_tol=0.0), CPython's order of tests. */
-static int is_close(double a, double b, double rel) {
-  if (a == b) return 1;
-  if (isinf(a) || isinf(b)) return 0;
-  double diff = fabs(b - a);
-  return diff <= fabs(rel * b) || diff <= fabs(rel * a);
-}
-
-/* plant_models.fixed_step.refuse_step as TendonMpc.do_step logs and returns it (False is fmi2Discard
- * under our library, the not-initialized case included); -1: the step may run. */
-static int refused(nm_instance *in, double t, double h) {
-  char ts[40], hs[40], msg[NM_ERR_LEN + 256];
-  nm_fmi2_repr(t, ts, sizeof ts);
-  nm_fmi2_repr(h, hs, sizeof hs);
-  if (!in->controller) {
-    snprintf(msg, sizeof msg, "%s; step at t = %s s refused", in->rejected[0] ? in->rejected : "not initialised", ts);
-    nm_fmi2_log(in, fmi2Error, msg);
-    return fmi2Discard;
-  }
-  if (0.0 <= h && h <= NM_NOOP_STEP_S) {
-    snprintf(msg, sizeof msg, "step_size %s s at t = %s s is at most %s s (an importer's rounding): taken as a no-op",
-             hs, ts, NM_NOOP_STEP_S_TEXT);
-    nm_fmi2_log(in, fmi2OK, msg);
-    return fmi2OK;
-  }
-  if (!is_close(h, NM_STEP_S, 1e-9)) {
-    snprintf(msg, sizeof msg, "step_size: expected %s s (the controller's fixed step), got %s s; step at t = %s s "
-             "discarded", NM_STEP_S_TEXT, hs, ts);
-    nm_fmi2_log(in, fmi2Discard, msg);
-    return fmi2Discard;
-  }
-  return -1;
-}
-
-/* TendonMpc.do_step */
 fmi2Status fmi2DoStep(fmi2Component c, fmi2Real t, fmi2Real h, fmi2Boolean noSetFMUStatePriorToCurrentPoint) {
   (void)noSetFMUStatePriorToCurrentPoint;
-  nm_instance *in = c;
-  if (!in) return fmi2Error;
-  int refusal = refused(in, t, h);
-  if (refusal >= 0) return (fmi2Status)refusal;
-  /* int(round(t / h)): round half to even, as nearbyint in the default rounding mode */
-  double k = nearbyint(t / h);
-  if (!isfinite(k) || fabs(k) > 9.0e15) {
-    nm_fmi2_log(in, fmi2Error, "do_step: the step index round(current_time / step_size) is not a finite integer");
-    return fmi2Error;
-  }
-  nm_values *v = &in->values;
-  double *o = v->real;
-  nm_step_input s;
-  memcpy(s.theta, &o[NM_R_theta_R], NM * sizeof(double));
-  memcpy(s.theta_dot, &o[NM_R_theta_dot_R], NM * sizeof(double));
-  memcpy(s.tau, &o[NM_R_tau_R], NT * sizeof(double));
-  s.state_valid = v->boolean[NM_B_state_valid];
-  s.applied_step = v->integer[NM_I_applied_step];
-  s.applied_point = v->integer[NM_I_applied_point];
-  s.step_index = (long)k;
-  nm_step_result *r = &in->result;
-  nm_controller_step(in->controller, &s, r);
-  v->boolean[NM_B_cmd_valid] = r->command_valid != 0;
-  if (r->command_valid) {  /* otherwise the held outputs stay (the robot ignores them anyway) */
-    memcpy(&o[NM_R_theta_cmd_R], r->command.theta, NM * sizeof(double));
-    memcpy(&o[NM_R_theta_dot_cmd_R], r->command.theta_dot, NM * sizeof(double));
-    memcpy(&o[NM_R_theta_ddot_cmd_R], r->command.theta_ddot, NM * sizeof(double));
-    memcpy(&o[NM_R_plan_theta_R_1], &r->stream_theta[NM], (PLAN_POINTS - 1) * NM * sizeof(double));
-    memcpy(&o[NM_R_plan_theta_dot_R_1], &r->stream_theta_dot[NM], (PLAN_POINTS - 1) * NM * sizeof(double));
-  }
-  memcpy(&o[NM_R_tau_pred_R], r->tau_pred, NT * sizeof(double));
-  o[NM_R_s] = r->s0;
-  o[NM_R_slack_max] = r->slack_max;
-  o[NM_R_lin_err_max] = r->lin_err_max;
-  o[NM_R_solve_time] = 1e3 * r->total_s;
-  o[NM_R_qp_time] = 1e3 * r->solver_s;
-  write_reference(in, r->xi);
-  nm_path_point(&in->config.path, r->xi_measured, &o[NM_R_p_ref_meas_x]);
-  v->integer[NM_I_cmd_step] = (int)r->cmd_step;
-  v->integer[NM_I_status] = r->status;
-  const char *reason = r->fault_reason ? r->fault_reason : "";
-  if (r->fault && !v->integer[NM_I_fault]) {  /* once: the fault is latched */
-    char msg[NM_ERR_LEN + 32];
-    snprintf(msg, sizeof msg, "supervised stop: %s", reason);
-    nm_fmi2_log(in, fmi2Warning, msg);
-  }
-  v->integer[NM_I_fault] = r->fault;
-  if (strcmp(v->string[NM_S_fault_reason], reason) && !nm_fmi2_set_string_slot(v, NM_S_fault_reason, reason)) {
-    nm_fmi2_log(in, fmi2Error, "do_step: out of memory for fault_reason");
-    return fmi2Error;
-  }
-  v->boolean[NM_B_halted] = r->halted != 0;
-  v->integer[NM_I_iterations] = r->iterations;
-  if (r->status >= NM_FALLBACK_SHIFTED && r->command_valid) v->integer[NM_I_fallback_count] += 1;
-  return fmi2OK;
+  return c ? (fmi2Status)nm_instance_do_step(c, t, h) : fmi2Error;
 }
 
 fmi2Status fmi2CancelStep(fmi2Component c) { (void)c; return fmi2Error; }

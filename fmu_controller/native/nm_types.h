@@ -19,12 +19,13 @@
  *   nm_controller*.c, nm_plan_stream.c, nm_intake.c, nm_fallback.c
  *                    fmu_controller/mpc.py, plan_stream.py, mpc_measurement.py, mpc_fallback.py
  *   nm_config*.c     fmu_controller/controller_spec.py, mpc_config.py, supervisor.py (config)
- *   nm_fmi2*.c       fmu_controller/tendon_mpc_fmu.py      the FMI 2.0 co-simulation layer
+ *   nm_fmi_*.c       fmu_controller/tendon_mpc_fmu.py      the FMU's lifecycle and values, both FMI versions
+ *   nm_fmi2*.c, nm_fmi3*.c                                 the FMI 2.0 and FMI 3.0 co-simulation layers
  * Generated at build from the Python tables (cosim/packaging/native_fmu.py): nm_generated*.c (the
  * casadi C of the QP pieces and the answer check per shipped horizon, and their layouts;
  * fmu_controller/native_sources.py), nm_presets.c (the weight presets; native_presets.py),
- * nm_kinematics_constants.h (native_kinematics_constants.py) and nm_fmi2_table.h (the variable
- * table; cosim/packaging/native_variable_table.py).
+ * nm_kinematics_constants.h (native_kinematics_constants.py) and nm_fmi_table.h (the variable
+ * tables; cosim/packaging/native_variable_table.py).
  */
 #ifndef NM_TYPES_H
 #define NM_TYPES_H

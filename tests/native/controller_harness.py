@@ -98,7 +98,7 @@ STEP_MODULES = ("nm_controller", "nm_plan_stream", "nm_intake", "nm_fallback", "
 
 
 #: Files that are not the step's: the FMU layer and the configuration.
-NOT_STEP = ("nm_fmi2", "nm_config", "nm_generated")
+NOT_STEP = ("nm_fmi", "nm_config", "nm_generated")
 
 
 def step_sources() -> list[Path]:

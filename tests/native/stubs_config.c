@@ -1,5 +1,5 @@
 /* Test-only parameter values for nm_config_from_values: a small name -> value table standing in
- * for the FMU layer's variable arrays (nm_fmi2_values.c), and the layout of nm_config for ctypes. */
+ * for the FMU layer's variable arrays (nm_fmi_values.c), and the layout of nm_config for ctypes. */
 #include <stddef.h>
 #include <stdlib.h>
 #include <string.h>

@@ -26,7 +26,8 @@ from tests.native.native_lib import NATIVE_DIR, compiler
 
 STUBS = Path(__file__).with_name("stubs_fmi2.c")
 ALL_STUBS = ("-DNM_STUB_CONFIG", "-DNM_STUB_TORQUE", "-DNM_STUB_PATH", "-DNM_STUB_CONTROLLER")
-LAYER = [NATIVE_DIR / "nm_fmi2.c", NATIVE_DIR / "nm_fmi2_values.c",
+LAYER = [NATIVE_DIR / "nm_fmi2.c", NATIVE_DIR / "nm_fmi2_values.c", NATIVE_DIR / "nm_fmi_instance.c",
+         NATIVE_DIR / "nm_fmi_values.c",
          NATIVE_DIR.parents[1] / "cosim" / "packaging" / "fmu_binary" / "fmi2_common.c"]
 
 
