@@ -64,7 +64,8 @@ def read_interface(fmu: Path) -> FmuInterface:
         from cosim.core.interface_fmi3 import fmi3_variables
 
         return FmuInterface(path=Path(fmu), model_identifier=md.coSimulation.modelIdentifier,
-                            guid=md.instantiationToken, variables=fmi3_variables(fmu, md),
+                            guid=md.instantiationToken,
+                            variables={k: Variable(**v) for k, v in fmi3_variables(fmu, md).items()},
                             generation_tool=md.generationTool or "", fmi_version=md.fmiVersion)
     variables = {}
     for v in md.modelVariables:

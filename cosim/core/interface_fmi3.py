@@ -1,5 +1,6 @@
-"""An FMI 3.0 modelDescription's variables as the master's scalar :class:`~cosim.core.interface.Variable`
-records: types named as in FMI 2.0, each array element a variable (see :mod:`cosim.core.interface`)."""
+"""An FMI 3.0 modelDescription's variables as the master's scalars: the fields of one
+:class:`~cosim.core.interface.Variable` each (that module builds them), types named as in FMI 2.0,
+each array element a variable (see :mod:`cosim.core.interface`)."""
 
 from __future__ import annotations
 
@@ -42,17 +43,16 @@ def _shape(v: Any, fmu: Path) -> tuple[int, ...]:
     return tuple(shape)
 
 
-def fmi3_variables(fmu: Path, md: Any) -> dict[str, Any]:
-    """The scalar variables of ``md`` (fmpy's FMI 3.0 ModelDescription of ``fmu``), by name, in file order.
+def fmi3_variables(fmu: Path, md: Any) -> dict[str, dict[str, Any]]:
+    """The scalar variables of ``md`` (fmpy's FMI 3.0 ModelDescription of ``fmu``), by name, in file
+    order: each one's Variable fields.
 
     Raises:
         ConfigError: a type the master does not exchange (Binary, Clock), an array whose elements
             annotation does not have one name per element, or a name given twice.
     """
-    from cosim.core.interface import Variable
-
     elements = _element_names(fmu)
-    out: dict[str, Variable] = {}
+    out: dict[str, dict[str, Any]] = {}
     for v in md.modelVariables:
         if v.type not in TYPE_NAMES:
             raise ConfigError(f"{fmu}: variable {v.name} is of type {v.type}, which the master does not exchange")
@@ -71,8 +71,7 @@ def fmi3_variables(fmu: Path, md: Any) -> dict[str, Any]:
         for i, (name, start) in enumerate(zip(names, starts)):
             if name in out:
                 raise ConfigError(f"{fmu}: variable name {name} given twice (an array's elements annotation)")
-            out[name] = Variable(name=name, causality=v.causality, type=TYPE_NAMES[v.type], unit=unit,
-                                 value_reference=v.valueReference, variability=v.variability,
-                                 description=v.description, start=start, element=i, elements=count,
-                                 fmi_type=v.type)
+            out[name] = dict(name=name, causality=v.causality, type=TYPE_NAMES[v.type], unit=unit,
+                             value_reference=v.valueReference, variability=v.variability,
+                             description=v.description, start=start, element=i, elements=count, fmi_type=v.type)
     return out

@@ -1,4 +1,5 @@
-"""The co-simulation master: steps a :class:`~cosim.core.system.SystemConfig` with fmpy's FMU2Slave.
+"""The co-simulation master: steps a :class:`~cosim.core.system.SystemConfig` with fmpy's FMU2Slave
+(an FMI 3.0 FMU with its FMU3Slave: :mod:`cosim.core.units_fmi3`; its arrays are one scalar per element).
 
 Per step k (t_k = k·dt from the step counter, never accumulated), for each component in the
 configured order (Gauss–Seidel): set its inputs from the latest outputs of their sources, call
@@ -70,7 +71,8 @@ from cosim.core.pacing import Pacer
 from cosim.core.records import RUN_JSON, TRAJECTORY_CSV, Column, Observer, PacingStats, RunInfo, RunResult
 from cosim.core.supervision import FAULT_GRACE_S, StallInjection, SupervisedStop, Supervision
 from cosim.core.system import FmuComponent, SystemConfig, outputs_of
-from cosim.core.units import Exchange, FmuUnit, ScheduleUnit, SlotPlan, fmu_unit
+from cosim.core.units import Exchange, FmuUnit, ScheduleUnit, SlotPlan
+from cosim.core.units_fmi3 import fmu_unit
 
 log = logging.getLogger(__name__)
 

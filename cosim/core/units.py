@@ -88,17 +88,11 @@ class SlotPlan:
         self.elements.setdefault(typ, []).append(element)
 
 
-def fmu_unit(comp: FmuComponent, stack: contextlib.ExitStack) -> "FmuUnit":
-    """The unit of ``comp``: :class:`FmuUnit` (FMI 2.0) or :class:`cosim.core.units_fmi3.Fmu3Unit`."""
-    if comp.interface.fmi_version.startswith("3"):
-        from cosim.core.units_fmi3 import Fmu3Unit
-
-        return Fmu3Unit(comp, stack)
-    return FmuUnit(comp, stack)
-
-
 class FmuUnit:
     """One FMU instance behind the thin FMI boundary; every call goes through :meth:`_call`."""
+
+    #: The FMI functions' prefix in the names the errors report.
+    PREFIX = "fmi2"
 
     def __init__(self, comp: FmuComponent, stack: contextlib.ExitStack) -> None:
         self.name = comp.name
@@ -157,11 +151,11 @@ class FmuUnit:
         self.state = "initializing"
 
     def exit_initialization(self) -> None:
-        self._call("fmi2ExitInitializationMode", self.fmu.exitInitializationMode)
+        self._call(f"{self.PREFIX}ExitInitializationMode", self.fmu.exitInitializationMode)
         self.state = "initialized"
 
     def do_step(self, t_s: float, dt: float) -> None:
-        self._call("fmi2DoStep", self.fmu.doStep, t_s, dt, t_s=t_s)
+        self._call(f"{self.PREFIX}DoStep", self.fmu.doStep, t_s, dt, t_s=t_s)
 
     def get_values(self, typ: str, vrs: list[int]) -> list[Any]:
         getter = {"Real": self.fmu.getReal, "Integer": self.fmu.getInteger,
@@ -215,7 +209,7 @@ class FmuUnit:
         self._call(f"fmi2Set{typ}", setter, vrs, values)
 
     def terminate(self) -> None:
-        self._call("fmi2Terminate", self.fmu.terminate)
+        self._call(f"{self.PREFIX}Terminate", self.fmu.terminate)
         self.state = "terminated"
 
     def release(self) -> None:

@@ -13,6 +13,7 @@ the instance is in step mode.
 
 from __future__ import annotations
 
+import contextlib
 import operator
 from typing import Any, Callable, Sequence
 
@@ -20,6 +21,7 @@ from fmpy.fmi3 import (FMU3Slave, fmi3Boolean, fmi3Float32, fmi3Float64, fmi3Int
                        fmi3UInt8, fmi3UInt16, fmi3UInt32, fmi3UInt64, fmi3ValueReference)
 
 from cosim.core.errors import FmiCallError
+from cosim.core.system_records import FmuComponent
 from cosim.core.units import FmuUnit
 
 _CTYPE = {"Float64": fmi3Float64, "Float32": fmi3Float32, "Int8": fmi3Int8, "UInt8": fmi3UInt8, "Int16": fmi3Int16,
@@ -43,7 +45,10 @@ def _start_of(var: Any) -> Any:
 
 
 class Fmu3Unit(FmuUnit):
-    """One FMI 3.0 co-simulation instance (fmpy's FMU3Slave)."""
+    """One FMI 3.0 co-simulation instance (fmpy's FMU3Slave; exitInitializationMode, doStep and
+    terminate are FmuUnit's: fmpy names them alike)."""
+
+    PREFIX = "fmi3"
 
     def _load(self, unzip: str) -> Any:
         iface = self.comp.interface
@@ -71,17 +76,6 @@ class Fmu3Unit(FmuUnit):
     def setup(self, stop_time_s: float) -> None:
         self._call("fmi3EnterInitializationMode", self.fmu.enterInitializationMode, None, 0.0, stop_time_s)
         self.state = "initializing"
-
-    def exit_initialization(self) -> None:
-        self._call("fmi3ExitInitializationMode", self.fmu.exitInitializationMode)
-        self.state = "initialized"
-
-    def do_step(self, t_s: float, dt: float) -> None:
-        self._call("fmi3DoStep", self.fmu.doStep, t_s, dt, t_s=t_s)
-
-    def terminate(self) -> None:
-        self._call("fmi3Terminate", self.fmu.terminate)
-        self.state = "terminated"
 
     def release(self) -> None:
         """Terminate if needed and free the instance; never unload the library (see FmuUnit.release)."""
@@ -182,3 +176,8 @@ class Fmu3Unit(FmuUnit):
             raise FmiCallError(component=self.name, function=f"fmi3Get/Set{fmi_type}", status=-1,
                                messages=[f"value references {other} are not {fmi_type} (the master groups by "
                                          f"its type names; an FMU mixing Float32 and Float64 is not supported)"])
+
+
+def fmu_unit(comp: FmuComponent, stack: contextlib.ExitStack) -> FmuUnit:
+    """The unit of ``comp``: :class:`Fmu3Unit` for an FMI 3.0 FMU, else (FMI 2.0) :class:`FmuUnit`."""
+    return Fmu3Unit(comp, stack) if comp.interface.fmi_version.startswith("3") else FmuUnit(comp, stack)
