@@ -1,11 +1,12 @@
 """Command line: ``python -m cosim build | check | run | table2 | demo | collect | train | bench | emulate |
-hil-key | hil-check | sweep | held-out | export-ssp | hil-soak``
+hil-key | hil-check | sweep | held-out | export-ssp | cross-check | hil-soak``
 (also installed as ``tendon-cosim``). This module parses and maps errors to exit codes; each
 command's handler is in :mod:`cosim.cli_commands`.
 
-- ``build [--out DIR] [--native]``: build every registered FMU (default ``build/fmus``) and
-  TendonMpcNative.fmu beside them (no C compiler: said in one line, the Python FMUs only);
-  ``--native``: only the native one (no C compiler: a build error). Exit code = number of
+- ``build [--out DIR] [--native] [--fmi 2|3]``: build every registered FMU (default ``build/fmus``)
+  and the controller in C beside them, TendonMpcNative.fmu (FMI 2.0) and TendonMpcNative3.fmu
+  (FMI 3.0; ``--fmi``: only that version's) (no C compiler: said in one line, the Python FMUs
+  only); ``--native``: only the native ones (no C compiler: a build error). Exit code = number of
   validation problems (a build error, a missing script included, is exit 1).
 - ``check [--dir DIR] [--host c [--case NAME ...] [--repeat N] [--work DIR]]``: validate every
   ``*.fmu`` in DIR with fmpy; print each problem. ``--host c`` also runs the FMUs through our C
@@ -61,6 +62,8 @@ command's handler is in :mod:`cosim.cli_commands`.
   meets the target (0 violations, errors no worse than the paper's weights), 1 when one misses it.
 - ``export-ssp [--test N] [--out build/TendonMpc.ssp] [--fmu-dir DIR]``: the scenario as an SSP
   archive with its HIL variant (:mod:`cosim.tools.ssp_export`).
+- ``cross-check --out DIR [--fmu-dir DIR] [--stop-time 0.2]``: the FMI compatibility-information
+  files of every FMU we ship (:mod:`cosim.tools.cross_check`); exit 0.
 - ``hil-soak [--out results/hil_soak] [--quick] [--scenarios a,b,...] [--fmu-dir DIR] [--timeout S]
   [--set COMP.PARAM=VALUE ...] [--emulator-cmd CMD]``: test 2 through the emulator under each fault scenario, every run in a
   child (:mod:`cosim.tools.hil_soak`); one line per scenario start and end on stderr; soak.json/.md/.png
@@ -85,7 +88,7 @@ import sys
 from pathlib import Path
 from typing import Sequence
 
-from cosim.cli_commands import COMMANDS
+from cosim.cli_commands import COMMANDS, add_cross_check
 from cosim.core.errors import BuildError, BundleConflictError, ConfigError, HostError, RunFailed
 from cosim.core.link_report import summary_line
 from cosim.core.paths import DEFAULT_FMU_DIR
@@ -115,6 +118,7 @@ def _parser() -> argparse.ArgumentParser:
     _add_held_out(sub)
     _add_hil_soak(sub)
     _add_export_ssp(sub)
+    add_cross_check(sub)
     return ap
 
 
@@ -366,11 +370,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                         format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
     try:
         return COMMANDS[args.command](args)
-    except ConfigError as exc:
-        print(f"configuration error: {exc}", file=sys.stderr)
-        return 2
-    except BundleConflictError as exc:
-        print(f"error: {exc}", file=sys.stderr)
+    except (ConfigError, BundleConflictError) as exc:
+        print(f"{'configuration error' if isinstance(exc, ConfigError) else 'error'}: {exc}", file=sys.stderr)
         return 2
     except RunFailed as exc:
         link = summary_line(exc.result.link)

@@ -296,8 +296,28 @@ def _bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def add_cross_check(sub: argparse._SubParsersAction) -> None:
+    """``cross-check``'s arguments (here beside its handler: cli.py is full)."""
+    cc = sub.add_parser("cross-check", help="write the FMI compatibility-information files of our FMUs")
+    cc.add_argument("--out", type=Path, required=True, help="the folder (its fmus/ tree is written)")
+    cc.add_argument("--fmu-dir", type=Path, default=DEFAULT_FMU_DIR, help="where the FMUs are taken from")
+    cc.add_argument("--stop-time", type=float, default=0.2, dest="stop_time_s", help="each reference's length (0.2 s)")
+
+
+def _cross_check(args: argparse.Namespace) -> int:
+    """The compatibility files (cosim.tools.cross_check): one line per FMU written and per FMU left out."""
+    from cosim.tools.cross_check import write_cross_check
+
+    result = write_cross_check(args.out, fmu_dir=args.fmu_dir, stop_time_s=args.stop_time_s)
+    for folder in result.folders.values():
+        print(f"wrote {folder}")
+    for name, why in result.left_out.items():
+        print(f"left out {name}: {why}")
+    return 0
+
+
 #: Every subcommand's handler, by the subcommand's name.
 COMMANDS: Mapping[str, Callable[[argparse.Namespace], int]] = {
     "build": _build, "variables": _variables, "check": _check, "run": _run, "table2": _table2, "demo": _demo,
     "collect": _collect, "train": _train, "bench": _bench, "sweep": _sweep, "held-out": _held_out,
-    "export-ssp": _export_ssp, **HIL_COMMANDS}
+    "export-ssp": _export_ssp, "cross-check": _cross_check, **HIL_COMMANDS}

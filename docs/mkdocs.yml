@@ -35,6 +35,7 @@ nav:
       - Our FMUs in OMSimulator and fmusim: tutorials/other-importers.md
   - How-to guides:
       - Run the native controller: how-to/native-controller.md
+      - FMI 3.0 and the compatibility files: how-to/fmi3-cross-check.md
       - Choose a horizon: how-to/horizons.md
       - Run a sweep: how-to/sweeps.md
       - Export an SSP archive: how-to/ssp.md
