@@ -46,7 +46,10 @@ def project_fmus(tmp_path_factory):
     outcomes = build_all(out, REGISTRY)
     try:  # TendonMpcNative.fmu beside them, as `cosim build` does (tests of it skip without a compiler)
         outcomes.append(build_native_fmu(out))
-        outcomes.append(build_native_fmu(out, fmi_version=3))  # TendonMpcNative3.fmu, FMI 3.0
+        # TendonMpcNative3.fmu (FMI 3.0), for this host only: its other platforms' binaries are
+        # built and checked by `cosim build` (the same C as TendonMpcNative.fmu's, which the session
+        # builds for every platform whose compiler is here); here they would cost two more full builds
+        outcomes.append(build_native_fmu(out, fmi_version=3, platforms=("linux64",)))
     except NoCompilerError:
         pass
     failed = [o for o in outcomes if o.path is None or o.problems]

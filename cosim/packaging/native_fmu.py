@@ -3,10 +3,18 @@
 The build generates the C that depends on Python tables (the shipped horizons' casadi code,
 the weight presets, the kinematics constants, the variable table), takes DAQP's C sources (the
 pinned sdist, :mod:`cosim.packaging.daqp_source`), compiles them with every
-``fmu_controller/native/*.c`` into ``binaries/linux64/TendonMpcNative.so`` (only the fmi2 functions
-exported, libc and libm only: checked with ``ldd`` after the build), and zips it with the shipped
-torque model in ``resources/`` and a modelDescription equal to TendonMpc.fmu's in every variable
-and in ModelStructure (:mod:`cosim.packaging.native_model_description`).
+``fmu_controller/native/*.c`` for each platform of :mod:`cosim.packaging.platforms` whose compiler
+is here: ``binaries/linux64/TendonMpcNative.so``, ``binaries/win64/TendonMpcNative.dll`` (mingw-w64),
+``binaries/aarch64-linux/TendonMpcNative.so`` (why that folder: the platforms module). Each binary
+exports only the fmi2 functions and needs only libc and libm (Windows: kernel32 and msvcrt),
+checked with binutils after the build (:mod:`cosim.packaging.binary_check`). They are zipped with
+the shipped torque model in ``resources/`` and a modelDescription equal to TendonMpc.fmu's in
+every variable and in ModelStructure (:mod:`cosim.packaging.native_model_description`).
+
+``TendonMpcNative3.fmu`` (``fmi_version=3``) is the same build with the FMI 3.0 layer
+(``nm_fmi3*.c`` in place of ``nm_fmi2*.c``): its binaries in the platform tuples' folders
+(``binaries/x86_64-linux``, ``x86_64-windows``, ``aarch64-linux``), exporting only fmi3 functions,
+and the FMI 3.0 description of :mod:`cosim.packaging.native_model_description3`.
 
 A retrained torque model or weight preset file needs a rebuild: both are read at build time.
 Without a C compiler there is no native FMU (:class:`NoCompilerError`; ``cosim build`` says so and
@@ -16,6 +24,7 @@ builds the Python FMUs).
 from __future__ import annotations
 
 import hashlib
+import logging
 import os
 import shutil
 import subprocess
@@ -23,17 +32,17 @@ import tempfile
 import zipfile
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
-from typing import Sequence
+from typing import Mapping, Sequence
 
 from cosim.core.errors import BuildError
 from cosim.core.paths import DEFAULT_FMU_DIR, REPO_ROOT
-from cosim.packaging.fmu_binary import PLATFORM
+from cosim.packaging.binary_check import check_binary
+from cosim.packaging.platforms import LINUX64, PLATFORMS, Platform, platform
 
-#: The platform tuple of ``binaries/`` in the FMI 3.0 FMU (x86-64 Linux, the build host).
-FMI3_PLATFORM = "x86_64-linux"
+log = logging.getLogger(__name__)
 
 NAME = "TendonMpcNative"
-#: The FMI 3.0 variant's model identifier (the same controller; :mod:`cosim.packaging.native_fmu3`).
+#: The FMI 3.0 variant's model identifier (the same controller, ``build_native_fmu(fmi_version=3)``).
 NAME3 = "TendonMpcNative3"
 NATIVE_DIR = REPO_ROOT / "fmu_controller" / "native"
 DAQP_ARENA = NATIVE_DIR / "nm_daqp_arena.c"  # compiled in every build: DAQP calls it (DAQP_ALLOCATOR)
@@ -47,8 +56,6 @@ C_FLAGS = ("-std=c99", "-D_POSIX_C_SOURCE=200809L", "-O3", "-fPIC", "-fvisibilit
 DAQP_ALLOCATOR = ("-Dmalloc=nm_daqp_malloc", "-Dcalloc=nm_daqp_calloc", "-Dfree=nm_daqp_free")
 #: Messages are cut at their buffer's end on purpose (snprintf): -O3's truncation warning is no error.
 STRICT_FLAGS = ("-Wall", "-Werror", "-Wno-format-truncation")
-#: The shared libraries the binary may need: what every Linux host has.
-ALLOWED_LIBRARIES = ("linux-vdso.so", "linux-gate.so", "libc.so", "libm.so", "ld-linux")
 COMPILE_TIMEOUT_S = 600.0
 
 
@@ -60,12 +67,32 @@ class NoCompilerError(BuildError):
     """No C compiler here: the native FMU cannot be built."""
 
 
-def compiler() -> str:
-    """The C compiler (``$CC``, ``cc`` or ``gcc``); NoCompilerError without one."""
-    cc = shutil.which(os.environ.get("CC", "cc")) or shutil.which("gcc")
+def compiler(target: Platform = LINUX64) -> str:
+    """The C compiler for ``target`` (native: ``$CC``, ``cc`` or ``gcc``); NoCompilerError without one."""
+    cc = target.compiler_path()
     if cc is None:
-        raise NoCompilerError(f"no C compiler found (cc, gcc; or set CC): {NAME}.fmu is not built")
+        raise NoCompilerError(f"no C compiler found (cc, gcc; or set CC): {NAME}.fmu is not built" if target.native
+                              else f"no {target.compiler}: {NAME}.fmu has no {target.name} binary")
     return cc
+
+
+def available_platforms(names: Sequence[str] | None = None) -> list[Platform]:
+    """The platforms of ``names`` (default: every one of the table) whose compiler is here.
+
+    Each cross platform left out is said in one log line (which compiler is missing, which Debian
+    package has it); the host's own compiler missing is NoCompilerError: no FMU at all then.
+    """
+    wanted = [platform(n) for n in (names if names is not None else PLATFORMS)]
+    found = []
+    for target in wanted:
+        if target.compiler_path() is not None:
+            found.append(target)
+        elif target.native:
+            compiler(target)  # raises
+        else:
+            log.warning("%s.fmu: no %s binary, %s not found (Debian: apt-get install %s)", NAME, target.name,
+                        target.compiler, target.debian_compiler)
+    return found
 
 
 def generate_sources(out_dir: Path) -> list[Path]:
@@ -96,21 +123,6 @@ def _compile(cc: str, source: Path, obj: Path, includes: Sequence[Path], group: 
         raise BuildError(f"{NAME}: compiling {source.name} failed ({done.returncode}):\n{done.stderr.strip()[:3000]}")
 
 
-def check_libraries(library: Path) -> list[str]:
-    """The shared libraries ``ldd`` lists for ``library`` (BuildError if any is not libc/libm/the loader)."""
-    ldd = shutil.which("ldd")
-    if ldd is None:
-        raise BuildError(f"{NAME}: ldd not found, the binary's dependencies cannot be checked")
-    done = subprocess.run([ldd, str(library)], capture_output=True, text=True)
-    if done.returncode != 0:
-        raise BuildError(f"{NAME}: ldd {library.name} failed: {(done.stdout + done.stderr).strip()}")
-    names = [line.split()[0] for line in done.stdout.splitlines() if line.strip()]
-    extra = [n for n in names if not any(Path(n).name.startswith(a) for a in ALLOWED_LIBRARIES)]
-    if extra:
-        raise BuildError(f"{NAME}: the binary needs {extra}; expected only libc and libm")
-    return names
-
-
 def _flags_of(source: Path) -> tuple[str, ...]:
     """Our C's flags; the networks (nm_torque.c, with fmu_controller/c_sources) add their Python
     twin's -fno-trapping-math (torque_networks_compiled.PLAN_FLAGS), so their loops vectorise alike."""
@@ -126,22 +138,32 @@ def layer_sources(fmi_version: int) -> list[Path]:
     return [p for p in sorted(NATIVE_DIR.glob("*.c")) if not p.name.startswith(other)]
 
 
-def build_library(out: Path, work: Path, *, sources: Sequence[Path] | None = None,
-                  extra_sources: Sequence[Path] = (), defines: Sequence[str] = (), fmi_version: int = 2) -> list[Path]:
-    """Compile the native controller into the shared library ``out``; returns every source compiled.
+def _link_flags(target: Platform) -> tuple[str, ...]:
+    # -z defs (ELF): a function no module defines fails here, not in the importer's dlopen; a PE
+    # DLL is always linked with every symbol resolved.
+    if target.windows:
+        return ("-shared", "-static-libgcc", *target.flags)
+    return ("-shared", "-fPIC", "-static-libgcc", "-Wl,-z,defs", *target.flags)
+
+
+def build_libraries(outs: Mapping[str, Path], work: Path, *, sources: Sequence[Path] | None = None,
+                    extra_sources: Sequence[Path] = (), defines: Sequence[str] = (), fmi_version: int = 2) -> list[Path]:
+    """Compile the native controller into one shared library per platform (``outs``: platform
+    name -> library path) for FMI ``fmi_version`` (2 or 3); returns every source compiled. Each
+    library is checked after linking: only libc and libm (Windows: the kernel and msvcrt) needed,
+    only fmi2* (fmi3*) exported.
 
     ``sources``: our C files (default: :func:`layer_sources` of ``fmi_version``); ``extra_sources`` and
     ``defines`` are compiled with them (a test's stand-ins for the modules it leaves out).
     """
     from cosim.packaging.daqp_source import DAQP_FLAGS, daqp_sources
+    from cosim.packaging.fmu_binary import COMMON
     from fmu_controller.compiled_function import COMPILE_FLAGS
 
-    cc = compiler()
+    targets = {name: (platform(name), compiler(platform(name))) for name in outs}
     work = Path(work)
     generated = generate_sources(work / "generated")
     daqp = daqp_sources()
-    from cosim.packaging.fmu_binary import COMMON
-
     # the FMI 2.0 functions no FMU of ours supports are fmi2_common.c's (FMI 3.0's: nm_fmi3_unsupported.c)
     ours = (list(sources if sources is not None else layer_sources(fmi_version)) + ([COMMON] if fmi_version == 2 else [])
             + list(extra_sources))
@@ -154,18 +176,22 @@ def build_library(out: Path, work: Path, *, sources: Sequence[Path] | None = Non
     gen_flags = (*STRICT_FLAGS, *(f for f in COMPILE_FLAGS if f.startswith("-O") or f.startswith("-fno-tree")))
     jobs = ([(s, _flags_of(Path(s))) for s in ours] + [(s, gen_flags) for s in generated]
             + [(s, ("-w", *DAQP_FLAGS, *DAQP_ALLOCATOR)) for s in daqp.c_files])
-    objs = [work / "obj" / f"{i:03d}_{Path(s).stem}.o" for i, (s, _) in enumerate(jobs)]
-    objs[0].parent.mkdir(parents=True, exist_ok=True)
+    objs = {name: [work / "obj" / name / f"{i:03d}_{Path(s).stem}.o" for i, (s, _) in enumerate(jobs)]
+            for name in outs}
     with ThreadPoolExecutor(max_workers=os.cpu_count() or 2) as pool:
-        for f in [pool.submit(_compile, cc, Path(s), o, includes, group, defines)
-                  for (s, group), o in zip(jobs, objs)]:
+        futures = []
+        for name, (target, cc) in targets.items():
+            objs[name][0].parent.mkdir(parents=True, exist_ok=True)
+            futures += [pool.submit(_compile, cc, Path(s), o, includes, (*group, *target.flags), defines)
+                        for (s, group), o in zip(jobs, objs[name])]
+        for f in futures:
             f.result()
-    # -z defs: a function no module defines fails here, not in the importer's dlopen
-    cmd = [cc, "-shared", "-fPIC", "-static-libgcc", "-Wl,-z,defs", *map(str, objs), "-o", str(out), "-lm"]
-    done = subprocess.run(cmd, capture_output=True, text=True, timeout=COMPILE_TIMEOUT_S)
-    if done.returncode != 0:
-        raise BuildError(f"{NAME}: linking failed ({done.returncode}):\n{done.stderr.strip()[:3000]}")
-    check_libraries(out)
+    for name, (target, cc) in targets.items():
+        cmd = [cc, *_link_flags(target), *map(str, objs[name]), "-o", str(outs[name]), "-lm"]
+        done = subprocess.run(cmd, capture_output=True, text=True, timeout=COMPILE_TIMEOUT_S)
+        if done.returncode != 0:
+            raise BuildError(f"{NAME}: linking for {name} failed ({done.returncode}):\n{done.stderr.strip()[:3000]}")
+        check_binary(outs[name], target, label=NAME if fmi_version == 2 else NAME3, export_prefix=f"fmi{fmi_version}")
     return [Path(s) for s, _ in jobs]
 
 
@@ -203,13 +229,17 @@ def _digest(paths: Sequence[Path], extra: bytes) -> str:
 
 
 def build_native_fmu(out_dir: Path = DEFAULT_FMU_DIR, *, sources: Sequence[Path] | None = None,
-                     extra_sources: Sequence[Path] = (), defines: Sequence[str] = (), fmi_version: int = 2):
+                     extra_sources: Sequence[Path] = (), defines: Sequence[str] = (),
+                     platforms: Sequence[str] | None = None, fmi_version: int = 2):
     """Build ``out_dir/TendonMpcNative.fmu`` (``fmi_version`` 3: ``TendonMpcNative3.fmu``, the FMI 3.0
-    layer and description, :mod:`cosim.packaging.native_model_description3`) and validate it;
-    returns the BuildOutcome.
+    layer and description, :mod:`cosim.packaging.native_model_description3`, its binaries in the
+    platform tuples' folders) and validate it; returns the BuildOutcome.
+
+    ``platforms``: names of :data:`~cosim.packaging.platforms.PLATFORMS` to ship (default all);
+    one whose cross compiler is missing is left out with a log line (:func:`available_platforms`).
 
     Raises NoCompilerError without a C compiler, BuildError when a piece fails (compile, link,
-    a library other than libc/libm).
+    a library other than libc/libm, an export other than fmi2*).
     """
     from cosim.packaging.fmu_build import BuildOutcome, validate
     from cosim.packaging.native_model_description import model_description
@@ -221,23 +251,26 @@ def build_native_fmu(out_dir: Path = DEFAULT_FMU_DIR, *, sources: Sequence[Path]
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix=f"cosim_build_{name}_") as tmp:
-        library = Path(tmp) / f"{name}.so"
-        compiled = build_library(library, Path(tmp), sources=sources, extra_sources=extra_sources, defines=defines,
-                                 fmi_version=fmi_version)
+        targets = available_platforms(platforms)
+        libraries = {t.name: Path(tmp) / t.name / f"{name}{t.library_suffix}" for t in targets}
+        for path in libraries.values():
+            path.parent.mkdir()
+        compiled = build_libraries(libraries, Path(tmp), sources=sources, extra_sources=extra_sources,
+                                   defines=defines, fmi_version=fmi_version)
         xml, _guid = model_description(
             spec.VARIABLES, units_of(spec.VARIABLES), spec.output_dependencies(), model_identifier=name,
             description=TendonMpc.description + " (native)", author=TendonMpc.author,
             sources_digest=_digest([*compiled, MODEL_FILE], "\0".join(defines).encode()))
-        folder = PLATFORM
         if fmi_version == 3:
             from cosim.packaging.native_model_description3 import model_description3
 
             xml, _token = model_description3(xml, spec.VARIABLES, model_identifier=name)
-            folder = FMI3_PLATFORM
         staged = Path(tmp) / f"{name}.fmu"
         with zipfile.ZipFile(staged, "w", zipfile.ZIP_DEFLATED) as zf:
             zf.writestr("modelDescription.xml", xml)
-            zf.write(library, f"binaries/{folder}/{name}.so")
+            for target in targets:
+                folder = target.fmi2_folder if fmi_version == 2 else target.fmi3_tuple
+                zf.write(libraries[target.name], f"binaries/{folder}/{name}{target.library_suffix}")
             zf.write(MODEL_FILE, f"resources/{MODEL_FILE.name}")
             zf.writestr(INPUTS_DIGEST, inputs_digest() + "\n")
             daqp_license = _daqp_license()
