@@ -90,7 +90,7 @@ def _build(args: argparse.Namespace) -> int:
     TendonMpcNative3.fmu (FMI 3.0), or the versions of ``--fmi``; ``--native``: only the native ones.
     Without a C compiler the native FMUs are skipped with one line (exit 0); with ``--native`` that
     is a build error."""
-    from cosim.packaging.native_fmu import NoCompilerError, build_native_fmu
+    from cosim.packaging.native_fmu import NAME, NAME3, NoCompilerError, build_native_fmu
 
     total = 0
     if not getattr(args, "native", False):
@@ -101,7 +101,7 @@ def _build(args: argparse.Namespace) -> int:
     except NoCompilerError as exc:
         if getattr(args, "native", False):
             raise
-        print(f"skipped the native FMUs: {exc}")
+        print(f"skipped {' and '.join(f'{NAME if v == 2 else NAME3}.fmu' for v in versions)}: {exc}")
         outcomes = []
     for o in outcomes:
         print(f"built {o.path} ({len(o.problems)} problems)")

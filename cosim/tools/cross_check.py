@@ -279,11 +279,23 @@ def _readme(model: Model, interface: Any, stop_time_s: float, controller_fmu: st
              + (f" and the wall-clock outputs {', '.join(TIMED_OUTPUTS)} (ms)." if model.role == "controller" else "."),
              f"- The FMU accepts only a communication step of {STEP_S} s (canHandleVariableCommunicationStepSize="
              f"\"false\"); other step sizes are discarded."]
+    folders = _binary_folders(interface.path)
+    if folders != [model.platform]:
+        lines.append(f"- The FMU carries binaries for {', '.join(folders)}; this reference was computed on "
+                     f"{model.platform} (x86-64 Linux) only.")
     if fmi3:
         lines.append("- FMI 3.0: an array is one column, its values space-separated, as fmusim reads and writes "
                      "them (`fmusim --interface-type cs --input-file "
                      f"{model.name}_in.csv --output-interval {STEP_S} --stop-time {stop_time_s:g} {model.name}.fmu`).")
     return "\n".join(lines + ["", "Written by `python -m cosim cross-check`.", ""])
+
+
+def _binary_folders(fmu: Path) -> list[str]:
+    """The ``binaries/<folder>/`` names the FMU holds, sorted."""
+    import zipfile
+
+    with zipfile.ZipFile(fmu) as zf:
+        return sorted({n.split("/")[1] for n in zf.namelist() if n.startswith("binaries/") and n.count("/") >= 2})
 
 
 _LICENSE = """tendon-mpc-cosim is distributed under the BSD 3-Clause License (pyproject.toml).

@@ -1,5 +1,5 @@
 """``cosim build`` on a machine without a C compiler: the Python FMUs are built, the native one is
-skipped with one line saying why (exit 0); ``cosim build --native`` fails with that line."""
+skipped with one line saying why (exit 0; both FMI versions' FMUs); ``cosim build --native`` fails with that line."""
 
 from __future__ import annotations
 
@@ -22,8 +22,8 @@ def test_build_without_a_compiler_builds_the_python_fmus_and_says_why_not_the_na
     assert cli.main(["build", "--out", str(tmp_path)]) == 0
     assert built == [tmp_path]
     out = capsys.readouterr().out
-    assert out.strip() == "skipped TendonMpcNative.fmu: no C compiler found (cc, gcc; or set CC): " \
-                          "TendonMpcNative.fmu is not built"
+    assert out.strip() == "skipped TendonMpcNative.fmu and TendonMpcNative3.fmu: no C compiler found (cc, gcc; " \
+                          "or set CC): TendonMpcNative.fmu is not built"
     assert not (tmp_path / "TendonMpcNative.fmu").exists()
 
 
