@@ -37,7 +37,7 @@ def _rows(path: Path) -> list[dict[str, str]]:
 
 def test_every_fmu_carries_our_native_library_not_pythonfmus(project_fmus):
     for fmu in sorted(project_fmus.glob("*.fmu")):
-        if fmu.stem == "TendonMpcNative":  # no Python at all: tests/native/test_native_fmu.py
+        if fmu.stem.startswith("TendonMpcNative"):  # no Python at all: tests/native/test_native_fmu*.py
             continue
         with zipfile.ZipFile(fmu) as zf:
             manifest = json.loads(zf.read("resources/bundle.json"))

@@ -16,7 +16,9 @@ import zipfile
 from cosim.packaging.binary_check import binary_platform
 from cosim.packaging.platforms import PLATFORMS
 
-FOLDER_PLATFORM = {p.fmi2_folder: p.fmi3_tuple for p in PLATFORMS.values()}
+#: binaries/<folder> -> its platform: FMI 2.0 folder names, and FMI 3.0's platform tuples (TendonMpcNative3.fmu)
+FOLDER_PLATFORM = {**{p.fmi3_tuple: p.fmi3_tuple for p in PLATFORMS.values()},
+                   **{p.fmi2_folder: p.fmi3_tuple for p in PLATFORMS.values()}}
 
 
 def _contents(fmu):
