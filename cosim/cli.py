@@ -1,12 +1,11 @@
 """Command line: ``python -m cosim build | check | run | table2 | demo | collect | train | bench | emulate |
-hil-key | hil-check | sweep | held-out | export-ssp | cross-check | hil-soak``
+hil-key | hil-check | sweep | held-out | export-ssp | cross-check | hil-soak | platform-check``
 (also installed as ``tendon-cosim``). This module parses and maps errors to exit codes; each
 command's handler is in :mod:`cosim.cli_commands`.
 
-- ``build [--out DIR] [--native] [--fmi 2|3]``: build every registered FMU (default ``build/fmus``)
-  and the controller in C beside them, TendonMpcNative.fmu (FMI 2.0) and TendonMpcNative3.fmu
-  (FMI 3.0; ``--fmi``: only that version's) (no C compiler: said in one line, the Python FMUs
-  only); ``--native``: only the native ones (no C compiler: a build error). Exit code = number of
+- ``build [--out DIR] [--native] [--fmi 2|3]``: every registered FMU (default ``build/fmus``) and the
+  controller in C, TendonMpcNative.fmu (FMI 2.0) and TendonMpcNative3.fmu (FMI 3.0; ``--fmi``: one); no C
+  compiler: said in one line (``--native``: only those, a build error). Exit code = number of
   validation problems (a build error, a missing script included, is exit 1).
 - ``check [--dir DIR] [--host c [--case NAME ...] [--repeat N] [--work DIR]]``: validate every
   ``*.fmu`` in DIR with fmpy; print each problem. ``--host c`` also runs the FMUs through our C
@@ -62,13 +61,13 @@ command's handler is in :mod:`cosim.cli_commands`.
   meets the target (0 violations, errors no worse than the paper's weights), 1 when one misses it.
 - ``export-ssp [--test N] [--out build/TendonMpc.ssp] [--fmu-dir DIR]``: the scenario as an SSP
   archive with its HIL variant (:mod:`cosim.tools.ssp_export`).
-- ``cross-check --out DIR [--fmu-dir DIR] [--stop-time 0.2]``: the FMI compatibility-information
-  files of every FMU we ship (:mod:`cosim.tools.cross_check`); exit 0.
+- ``cross-check --out DIR [--fmu-dir DIR] [--stop-time 0.2]``: the FMI compatibility files (:mod:`cosim.tools.cross_check`).
 - ``hil-soak [--out results/hil_soak] [--quick] [--scenarios a,b,...] [--fmu-dir DIR] [--timeout S]
   [--set COMP.PARAM=VALUE ...] [--emulator-cmd CMD]``: test 2 through the emulator under each fault scenario, every run in a
   child (:mod:`cosim.tools.hil_soak`); one line per scenario start and end on stderr; soak.json/.md/.png
   in --out; prints the verdict table; exit 0 when every target holds, 1 when one does not, 2 a
   bad option.
+- ``platform-check``: the native FMU's win64 and aarch64 binaries against linux64 (:mod:`cosim.cli_platform_commands`).
 
 Exit-time crash: pythonfmu's native wrapper has a use-after-free in its unload handlers, so a
 process that loaded several pythonfmu FMUs can abort at interpreter exit ("corrupted
@@ -89,6 +88,7 @@ from pathlib import Path
 from typing import Sequence
 
 from cosim.cli_commands import COMMANDS, add_cross_check
+from cosim.cli_platform_commands import add_platform_check
 from cosim.core.errors import BuildError, BundleConflictError, ConfigError, HostError, RunFailed
 from cosim.core.link_report import summary_line
 from cosim.core.paths import DEFAULT_FMU_DIR
@@ -119,6 +119,7 @@ def _parser() -> argparse.ArgumentParser:
     _add_hil_soak(sub)
     _add_export_ssp(sub)
     add_cross_check(sub)
+    add_platform_check(sub)
     return ap
 
 

@@ -108,7 +108,8 @@ def _structure(root: ET.Element, fmi2: ET.Element, vr_of_index: dict[str, int], 
                                             "dependencies": " ".join(map(str, sorted(deps[vr])))})
 
 
-def model_description3(fmi2_xml: bytes, variables: Sequence[VariableSpec], *, model_identifier: str) -> tuple[bytes, str]:
+def model_description3(fmi2_xml: bytes, variables: Sequence[VariableSpec], *,
+                       model_identifier: str) -> tuple[bytes, str]:
     """``(modelDescription.xml, instantiation token)`` of the FMI 3.0 FMU from the FMI 2.0 one's
     description ``fmi2_xml`` of ``variables`` (see the module docstring)."""
     from cosim.packaging.native_variable_table import TIME_NAME, fmi3_layout

@@ -342,7 +342,8 @@ def write_cross_check(out_dir: Path, *, fmu_dir: Path = DEFAULT_FMU_DIR, stop_ti
     controller_fmu = next((f"{n}.fmu" for n in ("TendonMpcNative", "TendonMpc") if (fmu_dir / f"{n}.fmu").is_file()),
                           None)
     if controller_fmu is None or not (fmu_dir / "MicroIgesPlant.fmu").is_file():
-        raise ConfigError(f"cross-check: {fmu_dir} lacks a controller FMU or MicroIgesPlant.fmu (run 'python -m cosim build')")
+        raise ConfigError(f"cross-check: {fmu_dir} lacks a controller FMU or MicroIgesPlant.fmu "
+                          f"(run 'python -m cosim build')")
     loops = result.loops
     with tempfile.TemporaryDirectory(prefix="cosim_cross_check_") as tmp:
         for model in models:

@@ -12,7 +12,7 @@ output's largest difference is reported. The same replay on linux64 must give th
 the bit: that checks the replay itself.
 
 A platform whose cross compiler or runner is missing is reported as skipped with what to install
-(:data:`cosim.packaging.platforms.DEBIAN_PACKAGES`).
+(the Debian packages of :data:`cosim.packaging.platforms.PLATFORMS`).
 """
 
 from __future__ import annotations
@@ -44,7 +44,7 @@ class PlatformResult:
     platform: str
     returncode: int = 0
     rows: int = 0
-    max_command_diff: float = math.nan  #: theta_cmd_* and theta_dot_cmd_* (rad, rad/s)
+    max_command_diff: float = math.nan  #: theta_cmd_* (rad) and theta_dot_cmd_* (rad/s)
     max_other_diff: float = math.nan  #: every other Real output but the timings
     worst_other: str = ""
     seconds: float = 0.0
@@ -147,7 +147,10 @@ def check_platform(loop: HostPlan, loop_csv: Path, work: Path, target_platform: 
         return PlatformResult(platform=target.name, skipped=f"not installed: {', '.join(missing)} (Debian: "
                               f"apt-get install {target.debian_compiler} {target.debian_runner})".replace("  ", " "))
     start = time.perf_counter()
-    plan = replay_plan(loop, loop_csv, Path(work) / target.name, target.name, controller_fmu)
+    try:
+        plan = replay_plan(loop, loop_csv, Path(work) / target.name, target.name, controller_fmu)
+    except HostError as exc:  # e.g. the FMU was built without this platform's compiler
+        return PlatformResult(platform=target.name, returncode=-1, problems=(str(exc),))
     run = run_host(plan, Path(work) / target.name / "run", env=_environment(), target_platform=target.name,
                    timeout_s=1800.0)
     seconds = time.perf_counter() - start
@@ -178,6 +181,6 @@ def report_line(r: PlatformResult) -> str:
     if r.skipped:
         return f"SKIP {r.platform}: {r.skipped}"
     head = "PASS" if r.passed else "FAIL"
-    text = (f"{head} {r.platform}: {r.rows} rows, commands differ by at most {r.max_command_diff:.3g} rad, "
+    text = (f"{head} {r.platform}: {r.rows} rows, commands differ by at most {r.max_command_diff:.3g} (rad, rad/s), "
             f"other outputs by {r.max_other_diff:.3g} ({r.worst_other or '-'}), {r.seconds:.1f} s")
     return text + "".join(f"\n  {p}" for p in r.problems[:5])

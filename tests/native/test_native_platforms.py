@@ -2,8 +2,8 @@
 
 The answers: test 2 for 30 s, the controller's commands through our C host built for each platform
 (win64 under wine, aarch64 under qemu-aarch64) against the linux64 closed loop
-(:mod:`cosim.tools.platform_check`). Measured here: win64 2.2e-14 rad (mingw-w64's and wine's
-libm round sin, cos, tanh, ... differently from glibc in the last bit), aarch64 0; wine about
+(:mod:`cosim.tools.platform_check`). Measured here: win64 1.4e-14 rad, 2.2e-14 rad/s (mingw-w64's
+and wine's libm round sin, cos, tanh, ... differently from glibc in the last bit), aarch64 0; wine about
 5 s, qemu about 30 s. Without a platform's tools its tests skip saying what to install (in CI,
 where .ci/run installs them, they fail: tests/platform_tools.py).
 """
@@ -75,3 +75,26 @@ def test_each_platform_gives_the_linux64_commands_over_test2(name, reference, re
     assert result.max_command_diff <= COMMAND_TOLERANCE_RAD and math.isfinite(result.max_other_diff)
     if name == "linux64":  # the replay itself changes nothing: the same binary gives the loop's bits
         assert result.max_command_diff == 0.0 and result.max_other_diff == 0.0, report_line(result)
+
+
+def test_ci_installs_every_platforms_tools_and_requires_their_tests():
+    from cosim.core.paths import REPO_ROOT
+
+    script = (REPO_ROOT / ".ci" / "run").read_text()
+    listed = next(line for line in script.splitlines() if line.startswith("packages=("))
+    assert set(platforms.DEBIAN_PACKAGES) <= set(listed.removeprefix("packages=(").rstrip(")").split())
+    assert 'COSIM_REQUIRE_PLATFORMS="${COSIM_REQUIRE_PLATFORMS:-1}"' in script
+
+
+def test_missing_tools_skip_here_and_fail_where_ci_requires_them(monkeypatch):
+    # a compiler every machine has ("sh" stands in), a runner none has
+    monkeypatch.setitem(PLATFORMS, "aarch64", dataclasses.replace(PLATFORMS["aarch64"], compiler="sh",
+                                                                  runners=("no-such-qemu",)))
+    monkeypatch.delenv("COSIM_REQUIRE_PLATFORMS", raising=False)
+    with pytest.raises(pytest.skip.Exception, match=r"aarch64: no-such-qemu not installed \(Debian: apt-get install "
+                                                    r"gcc-aarch64-linux-gnu qemu-user\)"):
+        require_platform("aarch64")
+    monkeypatch.setenv("COSIM_REQUIRE_PLATFORMS", "1")
+    with pytest.raises(pytest.fail.Exception, match="COSIM_REQUIRE_PLATFORMS=1 requires every platform"):
+        require_platform("aarch64")
+    require_platform("aarch64", runner=False)  # the compiler alone is there: no skip, no failure
