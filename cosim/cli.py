@@ -1,11 +1,11 @@
 """Command line: ``python -m cosim build | check | run | table2 | demo | collect | train | bench | emulate |
-hil-key | hil-check | sweep | held-out | export-ssp | hil-soak | platform-check``
+hil-key | hil-check | sweep | held-out | export-ssp | cross-check | hil-soak | platform-check``
 (also installed as ``tendon-cosim``). This module parses and maps errors to exit codes; each
 command's handler is in :mod:`cosim.cli_commands`.
 
-- ``build [--out DIR] [--native]``: build every registered FMU (default ``build/fmus``) and
-  TendonMpcNative.fmu beside them (no C compiler: said in one line, the Python FMUs only);
-  ``--native``: only the native one (no C compiler: a build error). Exit code = number of
+- ``build [--out DIR] [--native] [--fmi 2|3]``: every registered FMU (default ``build/fmus``) and the
+  controller in C, TendonMpcNative.fmu (FMI 2.0) and TendonMpcNative3.fmu (FMI 3.0; ``--fmi``: one); no C
+  compiler: said in one line (``--native``: only those, a build error). Exit code = number of
   validation problems (a build error, a missing script included, is exit 1).
 - ``check [--dir DIR] [--host c [--case NAME ...] [--repeat N] [--work DIR]]``: validate every
   ``*.fmu`` in DIR with fmpy; print each problem. ``--host c`` also runs the FMUs through our C
@@ -62,6 +62,7 @@ command's handler is in :mod:`cosim.cli_commands`.
   meets the target (0 violations, errors no worse than the paper's weights), 1 when one misses it.
 - ``export-ssp [--test N] [--out build/TendonMpc.ssp] [--fmu-dir DIR]``: the scenario as an SSP
   archive with its HIL variant (:mod:`cosim.tools.ssp_export`).
+- ``cross-check --out DIR [--fmu-dir DIR] [--stop-time 0.2]``: the FMI compatibility files (:mod:`cosim.tools.cross_check`).
 - ``hil-soak [--out results/hil_soak] [--quick] [--scenarios a,b,...] [--fmu-dir DIR] [--timeout S]
   [--set COMP.PARAM=VALUE ...] [--emulator-cmd CMD]``: test 2 through the emulator under each fault scenario, every run in a
   child (:mod:`cosim.tools.hil_soak`); one line per scenario start and end on stderr; soak.json/.md/.png
@@ -87,7 +88,7 @@ import sys
 from pathlib import Path
 from typing import Sequence
 
-from cosim.cli_commands import COMMANDS
+from cosim.cli_commands import COMMANDS, add_cross_check
 from cosim.cli_hil_args import add_emulate, add_hil_check, add_hil_key, add_hil_soak
 from cosim.cli_platform_commands import add_platform_check
 from cosim.core.errors import BuildError, BundleConflictError, ConfigError, HostError, RunFailed
@@ -119,6 +120,7 @@ def _parser() -> argparse.ArgumentParser:
     _add_held_out(sub)
     add_hil_soak(sub)
     _add_export_ssp(sub)
+    add_cross_check(sub)
     add_platform_check(sub)
     return ap
 
@@ -129,6 +131,9 @@ def _add_build(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--out", type=Path, default=DEFAULT_FMU_DIR, help=f"output folder ({DEFAULT_FMU_DIR})")
     b.add_argument("--native", action="store_true",
                    help="build only TendonMpcNative.fmu (the controller in C, no Python on the host)")
+    b.add_argument("--fmi", type=int, choices=(2, 3), action="append", default=None, dest="fmi_versions",
+                   help="the native controller's FMI version: 2 (TendonMpcNative.fmu), 3 (TendonMpcNative3.fmu); "
+                        "repeatable; default both")
 
 
 def _add_variables(sub: argparse._SubParsersAction) -> None:
@@ -277,11 +282,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                         format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
     try:
         return COMMANDS[args.command](args)
-    except ConfigError as exc:
-        print(f"configuration error: {exc}", file=sys.stderr)
-        return 2
-    except BundleConflictError as exc:
-        print(f"error: {exc}", file=sys.stderr)
+    except (ConfigError, BundleConflictError) as exc:
+        print(f"{'configuration error' if isinstance(exc, ConfigError) else 'error'}: {exc}", file=sys.stderr)
         return 2
     except RunFailed as exc:
         link = summary_line(exc.result.link)

@@ -19,6 +19,7 @@ from typing import Callable, Mapping
 from cosim.cli_hil_commands import HIL_COMMANDS
 from cosim.cli_platform_commands import PLATFORM_COMMANDS
 from cosim.core.errors import ConfigError, RunFailed
+from cosim.core.paths import DEFAULT_FMU_DIR
 
 _MAX_EXIT = 255  # exit statuses wrap modulo 256: 256 problems must not read as success
 
@@ -86,19 +87,22 @@ def _export_ssp(args: argparse.Namespace) -> int:
 
 
 def _build(args: argparse.Namespace) -> int:
-    """The Python FMUs and TendonMpcNative.fmu beside them (``--native``: only that one). Without a C
-    compiler the native FMU is skipped with one line (exit 0); with ``--native`` that is a build error."""
-    from cosim.packaging.native_fmu import NoCompilerError, build_native_fmu
+    """The Python FMUs and the native controller beside them: TendonMpcNative.fmu (FMI 2.0) and
+    TendonMpcNative3.fmu (FMI 3.0), or the versions of ``--fmi``; ``--native``: only the native ones.
+    Without a C compiler the native FMUs are skipped with one line (exit 0); with ``--native`` that
+    is a build error."""
+    from cosim.packaging.native_fmu import NAME, NAME3, NoCompilerError, build_native_fmu
 
     total = 0
     if not getattr(args, "native", False):
         total = _build_python(args)
+    versions = sorted(set(getattr(args, "fmi_versions", None) or (2, 3)))
     try:
-        outcomes = [build_native_fmu(args.out)]
+        outcomes = [build_native_fmu(args.out, fmi_version=v) for v in versions]
     except NoCompilerError as exc:
         if getattr(args, "native", False):
             raise
-        print(f"skipped TendonMpcNative.fmu: {exc}")
+        print(f"skipped {' and '.join(f'{NAME if v == 2 else NAME3}.fmu' for v in versions)}: {exc}")
         outcomes = []
     for o in outcomes:
         print(f"built {o.path} ({len(o.problems)} problems)")
@@ -293,8 +297,28 @@ def _bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def add_cross_check(sub: argparse._SubParsersAction) -> None:
+    """``cross-check``'s arguments (here beside its handler: cli.py is full)."""
+    cc = sub.add_parser("cross-check", help="write the FMI compatibility-information files of our FMUs")
+    cc.add_argument("--out", type=Path, required=True, help="the folder (its fmus/ tree is written)")
+    cc.add_argument("--fmu-dir", type=Path, default=DEFAULT_FMU_DIR, help="where the FMUs are taken from")
+    cc.add_argument("--stop-time", type=float, default=0.2, dest="stop_time_s", help="each reference's length (0.2 s)")
+
+
+def _cross_check(args: argparse.Namespace) -> int:
+    """The compatibility files (cosim.tools.cross_check): one line per FMU written and per FMU left out."""
+    from cosim.tools.cross_check import write_cross_check
+
+    result = write_cross_check(args.out, fmu_dir=args.fmu_dir, stop_time_s=args.stop_time_s)
+    for folder in result.folders.values():
+        print(f"wrote {folder}")
+    for name, why in result.left_out.items():
+        print(f"left out {name}: {why}")
+    return 0
+
+
 #: Every subcommand's handler, by the subcommand's name.
 COMMANDS: Mapping[str, Callable[[argparse.Namespace], int]] = {
     "build": _build, "variables": _variables, "check": _check, "run": _run, "table2": _table2, "demo": _demo,
     "collect": _collect, "train": _train, "bench": _bench, "sweep": _sweep, "held-out": _held_out,
-    "export-ssp": _export_ssp, **HIL_COMMANDS, **PLATFORM_COMMANDS}
+    "export-ssp": _export_ssp, "cross-check": _cross_check, **HIL_COMMANDS, **PLATFORM_COMMANDS}

@@ -49,6 +49,10 @@ def project_fmus(tmp_path_factory):
     outcomes = build_all(out, REGISTRY)
     try:  # TendonMpcNative.fmu beside them, as `cosim build` does (tests of it skip without a compiler)
         outcomes.append(build_native_fmu(out))
+        # TendonMpcNative3.fmu (FMI 3.0), for this host only: its other platforms' binaries are
+        # built and checked by `cosim build` (the same C as TendonMpcNative.fmu's, which the session
+        # builds for every platform whose compiler is here); here they would cost two more full builds
+        outcomes.append(build_native_fmu(out, fmi_version=3, platforms=("linux64",)))
     except NoCompilerError:
         pass
     failed = [o for o in outcomes if o.path is None or o.problems]
@@ -57,13 +61,23 @@ def project_fmus(tmp_path_factory):
     return out
 
 
+def _native(project_fmus, name: str):
+    path = project_fmus / f"{name}.fmu"
+    if not path.is_file():
+        pytest.skip(f"no C compiler: {name}.fmu is not built here")
+    return path
+
+
 @pytest.fixture(scope="session")
 def native_fmu(project_fmus):
     """TendonMpcNative.fmu of the session's FMUs (skip without a C compiler: it is not built then)."""
-    path = project_fmus / "TendonMpcNative.fmu"
-    if not path.is_file():
-        pytest.skip("no C compiler: TendonMpcNative.fmu is not built here")
-    return path
+    return _native(project_fmus, "TendonMpcNative")
+
+
+@pytest.fixture(scope="session")
+def native3_fmu(project_fmus):
+    """TendonMpcNative3.fmu (FMI 3.0) of the session's FMUs (skip without a C compiler)."""
+    return _native(project_fmus, "TendonMpcNative3")
 
 
 #: The controller FMUs a test can run against (the ``controller_fmu`` fixture): the Python one and the

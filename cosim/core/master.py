@@ -1,4 +1,5 @@
-"""The co-simulation master: steps a :class:`~cosim.core.system.SystemConfig` with fmpy's FMU2Slave.
+"""The co-simulation master: steps a :class:`~cosim.core.system.SystemConfig` with fmpy's FMU2Slave
+(an FMI 3.0 FMU with its FMU3Slave: :mod:`cosim.core.units_fmi3`; its arrays are one scalar per element).
 
 Per step k (t_k = k·dt from the step counter, never accumulated), for each component in the
 configured order (Gauss–Seidel): set its inputs from the latest outputs of their sources, call
@@ -71,6 +72,7 @@ from cosim.core.records import RUN_JSON, TRAJECTORY_CSV, Column, Observer, Pacin
 from cosim.core.supervision import FAULT_GRACE_S, StallInjection, SupervisedStop, Supervision
 from cosim.core.system import FmuComponent, SystemConfig, outputs_of
 from cosim.core.units import Exchange, FmuUnit, ScheduleUnit, SlotPlan
+from cosim.core.units_fmi3 import fmu_unit
 
 log = logging.getLogger(__name__)
 
@@ -259,13 +261,14 @@ class _Run:
         for comp in system.components:
             outp, inp = SlotPlan(), SlotPlan()
             for v in outputs_of(comp):
-                outp.add(v.type, v.value_reference, slot[(comp.name, v.name)])
+                outp.add(v.type, v.value_reference, slot[(comp.name, v.name)], v.element)
             for con in system.connections:
                 if con.target.component == comp.name:
                     var = comp.interface.variables[con.target.variable]  # type: ignore[union-attr]
-                    inp.add(var.type, var.value_reference, slot[(con.source.component, con.source.variable)])
+                    inp.add(var.type, var.value_reference, slot[(con.source.component, con.source.variable)],
+                            var.element)
             plans.append((outp, inp))
-            units.append(FmuUnit(comp, stack) if isinstance(comp, FmuComponent) else ScheduleUnit(comp))
+            units.append(fmu_unit(comp, stack) if isinstance(comp, FmuComponent) else ScheduleUnit(comp))
         for unit in units:
             if isinstance(unit, FmuUnit):
                 unit.instantiate()

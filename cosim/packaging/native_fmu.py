@@ -11,6 +11,11 @@ checked with binutils after the build (:mod:`cosim.packaging.binary_check`). The
 the shipped torque model in ``resources/`` and a modelDescription equal to TendonMpc.fmu's in
 every variable and in ModelStructure (:mod:`cosim.packaging.native_model_description`).
 
+``TendonMpcNative3.fmu`` (``fmi_version=3``) is the same build with the FMI 3.0 layer
+(``nm_fmi3*.c`` in place of ``nm_fmi2*.c``): its binaries in the platform tuples' folders
+(``binaries/x86_64-linux``, ``x86_64-windows``, ``aarch64-linux``), exporting only fmi3 functions,
+and the FMI 3.0 description of :mod:`cosim.packaging.native_model_description3`.
+
 A retrained torque model or weight preset file needs a rebuild: both are read at build time.
 Without a C compiler there is no native FMU (:class:`NoCompilerError`; ``cosim build`` says so and
 builds the Python FMUs).
@@ -38,6 +43,8 @@ from cosim.packaging.platforms import LINUX64, PLATFORMS, Platform, platform
 log = logging.getLogger(__name__)
 
 NAME = "TendonMpcNative"
+#: The FMI 3.0 variant's model identifier (the same controller, ``build_native_fmu(fmi_version=3)``).
+NAME3 = "TendonMpcNative3"
 NATIVE_DIR = REPO_ROOT / "fmu_controller" / "native"
 DAQP_ARENA = NATIVE_DIR / "nm_daqp_arena.c"  # compiled in every build: DAQP calls it (DAQP_ALLOCATOR)
 MODEL_FILE = REPO_ROOT / "fmu_controller" / "data" / "torque_ann.npz"
@@ -146,6 +153,15 @@ def _flags_of(source: Path) -> tuple[str, ...]:
     return (*STRICT_FLAGS, "-fno-trapping-math") if source.name == "nm_torque.c" else STRICT_FLAGS
 
 
+def layer_sources(fmi_version: int) -> list[Path]:
+    """Our C files of the FMU for FMI ``fmi_version`` (2 or 3): every ``fmu_controller/native/*.c``
+    but the other version's layer (``nm_fmi2*.c``, ``nm_fmi3*.c``; ``nm_fmi_*.c`` is both's)."""
+    if fmi_version not in (2, 3):
+        raise ValueError(f"fmi_version: expected 2 or 3, got {fmi_version!r}")
+    other = "nm_fmi3" if fmi_version == 2 else "nm_fmi2"
+    return [p for p in sorted(NATIVE_DIR.glob("*.c")) if not p.name.startswith(other)]
+
+
 def _link_flags(target: Platform) -> tuple[str, ...]:
     # -z defs (ELF): a function no module defines fails here, not in the importer's dlopen; a PE
     # DLL is always linked with every symbol resolved.
@@ -156,12 +172,13 @@ def _link_flags(target: Platform) -> tuple[str, ...]:
 
 def build_libraries(outs: Mapping[str, Path], work: Path, *, sources: Sequence[Path] | None = None,
                     extra_sources: Sequence[Path] = (), defines: Sequence[str] = (), sanitize: bool = False,
-                    horizons: Sequence[int] | None = None) -> list[Path]:
+                    horizons: Sequence[int] | None = None, fmi_version: int = 2) -> list[Path]:
     """Compile the native controller into one shared library per platform (``outs``: platform
-    name -> library path); returns every source compiled. Each library is checked after linking:
-    only libc and libm (Windows: the kernel and msvcrt) needed, only fmi2* exported.
+    name -> library path) for FMI ``fmi_version`` (2 or 3); returns every source compiled. Each
+    library is checked after linking: only libc and libm (Windows: the kernel and msvcrt) needed,
+    only fmi2* (fmi3*) exported.
 
-    ``sources``: our C files (default: every ``fmu_controller/native/*.c``); ``extra_sources`` and
+    ``sources``: our C files (default: :func:`layer_sources` of ``fmi_version``); ``extra_sources`` and
     ``defines`` are compiled with them (a test's stand-ins for the modules it leaves out).
     ``sanitize``: every part built with :data:`SANITIZE_FLAGS` (a test build for this host only: it
     needs the compiler's sanitizer runtimes, and an importer built with them, to load).
@@ -177,7 +194,9 @@ def build_libraries(outs: Mapping[str, Path], work: Path, *, sources: Sequence[P
     work = Path(work)
     generated = generate_sources(work / "generated", horizons)
     daqp = daqp_sources()
-    ours = (list(sources if sources is not None else sorted(NATIVE_DIR.glob("*.c"))) + [COMMON]
+    # the FMI 2.0 functions no FMU of ours supports are fmi2_common.c's (FMI 3.0's: nm_fmi3_unsupported.c)
+    ours = (list(sources if sources is not None else layer_sources(fmi_version))
+            + ([COMMON] if fmi_version == 2 else [])
             + list(extra_sources))
     if DAQP_ARENA not in ours:
         ours.append(DAQP_ARENA)
@@ -199,7 +218,8 @@ def build_libraries(outs: Mapping[str, Path], work: Path, *, sources: Sequence[P
         done = subprocess.run(cmd, capture_output=True, text=True, timeout=COMPILE_TIMEOUT_S)
         if done.returncode != 0:
             raise BuildError(f"{NAME}: linking for {name} failed ({done.returncode}):\n{done.stderr.strip()[:3000]}")
-        check_binary(outs[name], target, label=NAME, also_allowed=SANITIZER_LIBRARIES if sanitize else ())
+        check_binary(outs[name], target, label=NAME if fmi_version == 2 else NAME3, export_prefix=f"fmi{fmi_version}",
+                     also_allowed=SANITIZER_LIBRARIES if sanitize else ())
     return [Path(s) for s, _ in jobs]
 
 
@@ -239,9 +259,11 @@ def _digest(paths: Sequence[Path], extra: bytes) -> str:
 
 def build_native_fmu(out_dir: Path = DEFAULT_FMU_DIR, *, sources: Sequence[Path] | None = None,
                      extra_sources: Sequence[Path] = (), defines: Sequence[str] = (),
-                     platforms: Sequence[str] | None = None, sanitize: bool = False,
+                     platforms: Sequence[str] | None = None, fmi_version: int = 2, sanitize: bool = False,
                      horizons: Sequence[int] | None = None):
-    """Build ``out_dir/TendonMpcNative.fmu`` and validate it; returns the BuildOutcome.
+    """Build ``out_dir/TendonMpcNative.fmu`` (``fmi_version`` 3: ``TendonMpcNative3.fmu``, the FMI 3.0
+    layer and description, :mod:`cosim.packaging.native_model_description3`, its binaries in the
+    platform tuples' folders) and validate it; returns the BuildOutcome.
 
     ``platforms``: names of :data:`~cosim.packaging.platforms.PLATFORMS` to ship (default all);
     one whose cross compiler is missing is left out with a log line (:func:`available_platforms`).
@@ -256,34 +278,56 @@ def build_native_fmu(out_dir: Path = DEFAULT_FMU_DIR, *, sources: Sequence[Path]
     from fmu_controller.tendon_mpc_fmu import TendonMpc
     from plant_models.variable_spec import units_of
 
+    name = NAME if fmi_version == 2 else NAME3
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(prefix=f"cosim_build_{NAME}_") as tmp:
+    with tempfile.TemporaryDirectory(prefix=f"cosim_build_{name}_") as tmp:
         targets = available_platforms([LINUX64.name] if sanitize else platforms)
-        libraries = {t.name: Path(tmp) / t.name / f"{NAME}{t.library_suffix}" for t in targets}
+        libraries = {t.name: Path(tmp) / t.name / f"{name}{t.library_suffix}" for t in targets}
         for path in libraries.values():
             path.parent.mkdir()
         compiled = build_libraries(libraries, Path(tmp), sources=sources, extra_sources=extra_sources,
-                                   defines=defines, sanitize=sanitize, horizons=horizons)
+                                   defines=defines, sanitize=sanitize, horizons=horizons, fmi_version=fmi_version)
         xml, guid = model_description(
-            spec.VARIABLES, units_of(spec.VARIABLES), spec.output_dependencies(), model_identifier=NAME,
+            spec.VARIABLES, units_of(spec.VARIABLES), spec.output_dependencies(), model_identifier=name,
             description=TendonMpc.description + " (native)", author=TendonMpc.author,
             sources_digest=_digest([*compiled, MODEL_FILE],
                                    "\0".join((*defines, *(SANITIZE_FLAGS if sanitize else ()))).encode()))
-        staged = Path(tmp) / f"{NAME}.fmu"
+        if fmi_version == 3:
+            from cosim.packaging.native_model_description3 import model_description3
+
+            xml, guid = model_description3(xml, spec.VARIABLES, model_identifier=name)  # its instantiationToken
+        staged = Path(tmp) / f"{name}.fmu"
         with zipfile.ZipFile(staged, "w", zipfile.ZIP_DEFLATED) as zf:
             zf.writestr("modelDescription.xml", xml)
             for target in targets:
-                zf.write(libraries[target.name], f"binaries/{target.fmi2_folder}/{NAME}{target.library_suffix}")
+                folder = target.fmi2_folder if fmi_version == 2 else target.fmi3_tuple
+                zf.write(libraries[target.name], f"binaries/{folder}/{name}{target.library_suffix}")
             zf.write(MODEL_FILE, f"resources/{MODEL_FILE.name}")
             zf.writestr(GUID_FILE, guid + "\n")  # what fmi2Instantiate checks fmuGUID against
             zf.writestr(INPUTS_DIGEST, inputs_digest() + "\n")
             daqp_license = _daqp_license()
             if daqp_license is not None:
                 zf.write(daqp_license, "documentation/licenses/daqp-LICENSE")
-        target = out_dir / f"{NAME}.fmu"
+            zf.writestr("documentation/licenses/fmi-headers-LICENSE.txt", fmi_headers_license(fmi_version))
+        target = out_dir / f"{name}.fmu"
         shutil.move(str(staged), str(target))  # whole file at once: no half-written FMU in out_dir
-    return BuildOutcome(name=NAME, path=target, problems=tuple(validate(target)))
+    return BuildOutcome(name=name, path=target, problems=tuple(validate(target)))
+
+
+def fmi_headers_license(fmi_version: int) -> str:
+    """The copyright and licence text of the FMI headers the binary is compiled against (BSD-2-Clause,
+    whose binary redistribution must reproduce it): the opening comment of fmpy's ``fmi<N>Functions.h``
+    from its copyright line on."""
+    import re
+
+    text = (_fmi_headers() / f"fmi{fmi_version}Functions.h").read_text()
+    comment = next((c for c in re.finditer(r"/\*(.*?)\*/", text, re.S) if "Copyright" in c.group(1)), None)
+    if comment is None:
+        raise BuildError(f"{NAME}: no copyright notice found in fmi{fmi_version}Functions.h")
+    body = comment.group(1)
+    return (f"The FMI {fmi_version}.0 headers (fmi{fmi_version}Functions.h and the headers it includes, as fmpy "
+            f"ships them) this binary is compiled against:\n\n" + body[body.find("Copyright"):].strip() + "\n")
 
 
 def _daqp_license() -> Path | None:
