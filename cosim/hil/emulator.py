@@ -187,9 +187,8 @@ class RobotEmulator:
                 ready = []
             if ready:
                 self._receive_all()
-        self._release_due()
-        self._tick_if_due()
-        self._release_due()
+        self._tick_if_due()  # what the fault channels made due is released tick by tick (release_due)
+        self.release_due()
 
     def _receive_all(self) -> None:
         assert self._sock is not None
@@ -226,8 +225,9 @@ class RobotEmulator:
             log.error("peer at %s:%d speaks HIL protocol v1; this side speaks v%d (authenticated plan "
                       "streaming): update the adapter (rebuild HilAdapter.fmu)", *address, self.config.protocol)
 
-    def _release_due(self) -> None:
-        now = self._clock()
+    def release_due(self, until_ns: int | None = None) -> None:
+        """Deliver (and send) what is due by ``until_ns`` (default: now), in time order."""
+        now = self._clock() if until_ns is None else until_ns
         while self._queue and self._queue[0][0] <= now:
             _, _, direction, data, address = heapq.heappop(self._queue)
             if direction == "in":

@@ -288,7 +288,7 @@ class DriverV3:
             if s is not None and s.open and self.gap_until_ns is None:
                 self._send_state(s, tick=sample.boundary - s.tick_base, lag_ns=sample.lag_ns, echo=sample.echo)
 
-        ran = self.motion.tick_if_due(now, on_sample=send)
+        ran = self.motion.tick_if_due(now, on_sample=send, before_tick=self.emu.release_due)
         if ran is None:
             if self.motion.drive is None and self.session is not None:  # the plant failed
                 self.session.open = False

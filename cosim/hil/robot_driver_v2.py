@@ -176,7 +176,9 @@ class DriverV2:
     # --- ticks ---------------------------------------------------------------------------------
 
     def tick_if_due(self) -> None:
-        """Run the ticks that are due (a few late ones in a burst; further behind, re-anchored)."""
+        """Run the ticks that are due (a few late ones in a burst; further behind, re-anchored),
+        with everything that has arrived by now delivered first (version 2's robot exactly)."""
+        self.emu.release_due()
         s = self._session
         if s is None or not s.open:
             return

@@ -135,12 +135,16 @@ class RobotMotion:
                                                      (t_from - self._seg_start_ns) / 1e9, (t_to - t_from) / 1e9,
                                                      PLAN_STEP_S)
 
-    def tick_if_due(self, now_ns: int, on_sample: Callable[[Sample], None] | None = None
-                    ) -> tuple[int, Sample | None] | None:
+    def tick_if_due(self, now_ns: int, on_sample: Callable[[Sample], None] | None = None,
+                    before_tick: Callable[[int], None] | None = None) -> tuple[int, Sample | None] | None:
         """Run the ticks due by ``now_ns``: their end (ns) and the newest sample, if one reached a
-        boundary; None when no tick was due (or the plant failed). ``on_sample`` is called with
-        each tick's sample right after that tick, while :attr:`reading` is still its own: of
-        ticks run late, every boundary's STATE is sent, in order (one STATE per plan step).
+        boundary; None when no tick was due (or the plant failed). ``before_tick(end_ns)`` is
+        called before each tick: what arrived by that tick's end is delivered then, so a tick run
+        late decides its boundary only with the commands that had arrived by its time, not with
+        those read when the process woke (one such plan, entered a step early, made the roll motor
+        swing at 104-108 rad/s2 in a loaded 1 ms soak). ``on_sample`` is called with each tick's
+        sample right after that tick, while :attr:`reading` is still its own: of ticks run late,
+        every boundary's STATE is sent, in order (one STATE per plan step).
 
         Ticks this process was late for, up to one plan step's worth (and one late tick at least), are
         run now, in order (counted
@@ -160,6 +164,8 @@ class RobotMotion:
         newest = None
         for _ in range(min(due, catch_up)):
             end = self.next_tick_end_ns
+            if before_tick is not None:
+                before_tick(end)
             self.next_tick_end_ns += self.tick_ns
             done = self._tick(end - self.tick_ns, end)
             if done is None:

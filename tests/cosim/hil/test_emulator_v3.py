@@ -396,6 +396,21 @@ def test_a_tick_run_late_at_a_10_ms_tick_sends_its_own_state_before_the_next_one
     assert late[0].theta_rad != late[1].theta_rad  # each its own tick's measurement
 
 
+def test_a_tick_run_late_decides_its_boundary_without_the_commands_read_on_waking(rig):
+    # the process wakes at 30 ms with the ticks ending at 20 and 30 ms due, and reads a plan then:
+    # the tick deciding boundary 1 (10 ms) runs without it, as it had not arrived by that tick's
+    # end; the tick after it enters it (entered at boundary 1, it would start a step early)
+    a = Client()
+    t0 = rig.open(a, lambda: a.command(0, _plan_for(0, 17)))
+    rig.run_to(t0 + 10 * MS, step_ms=10.0)
+    assert [s.tick for s in _states(a.receive())] == [0, 1]
+    rig.clock.now = t0 + 30 * MS
+    rig.send(a.sock, a.command(2, _plan_for(2, 17)))
+    late = _states(a.receive())
+    assert [(s.tick, s.applied_step, s.applied_point) for s in late] == [(2, 0, 1), (3, 2, 0)]
+    assert rig.emu.counters["late_ticks"] == 1
+
+
 def test_after_bye_the_robot_follows_its_plan_and_brakes_to_rest_without_states(rig):
     a = Client()
     t0, _, _ = _run_on_the_plan_clock(rig, a, 5, plan_for=lambda k: _plan_for(k, 3))
