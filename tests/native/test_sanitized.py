@@ -1,7 +1,7 @@
 """The native controller under AddressSanitizer and UndefinedBehaviorSanitizer, on a replayed loop.
 
-The native core is the controller's only runtime, so a memory error in it is a defect of every
-run. Here TendonMpcNative.fmu is built with ``-fsanitize=address,undefined`` (every part: our C,
+The native core runs behind TendonMpcNative.fmu on every host it ships for, so a memory error in
+it is a defect of every run there. Here TendonMpcNative.fmu is built with ``-fsanitize=address,undefined`` (every part: our C,
 the generated code, DAQP; every report fatal) and stepped by our C importer, built with the same
 flags, through 1000 steps of test 2: the measurements the plant gave the ordinary native FMU in a
 closed loop, replayed from a CSV. No Python is in that process (an instrumented library cannot be
