@@ -3,7 +3,7 @@
 Without a C compiler the native tests skip, and so do the TendonMpcNative cases of every test
 run against both controller FMUs; without user namespaces the cluster test skips. On a user's
 machine that is right, and the skip says why. In CI a skip there would hide that the native
-controller, the only runtime, went untested: ``.ci/run`` sets ``TENDON_CI_STRICT=1`` and the
+controller went untested: ``.ci/run`` sets ``TENDON_CI_STRICT=1`` and the
 hooks below (imported by tests/conftest.py) turn such a skip into a failure that keeps the skip's
 reason. Other skips (no git, an OpenBLAS-only check) and expected failures stay as they are.
 """
