@@ -129,15 +129,19 @@ class FmuUnit:
                                messages=list(self.messages), time_s=t_s) from exc
 
     def instantiate(self) -> None:
+        # loggingOn alone forwards every category; fmi2SetDebugLogging with a category list
+        # would filter pythonfmu's uncategorised fatal message out.
+        self._instantiate("fmi2Instantiate", lambda: self.fmu.instantiate(callbacks=_callbacks(), loggingOn=True))
+
+    def _instantiate(self, function: str, call: Callable[[], object]) -> None:
+        """Run ``call`` (fmpy's instantiate); no instance returned is FmiCallError naming ``function``."""
         try:
-            self.fmu.instantiate(callbacks=_callbacks(), loggingOn=True)
+            call()
         except Exception as exc:  # fmpy raises a plain Exception when no instance is returned
             if self.fmu.component:
                 raise
-            raise FmiCallError(component=self.name, function="fmi2Instantiate", status=-1,
+            raise FmiCallError(component=self.name, function=function, status=-1,
                                messages=list(self.messages)) from exc
-        # loggingOn alone forwards every category; fmi2SetDebugLogging with a category list
-        # would filter pythonfmu's uncategorised fatal message out.
         self.state = "instantiated"
 
     def set_parameters(self) -> None:

@@ -64,14 +64,8 @@ class Fmu3Unit(FmuUnit):
         self.on_log(status, (message or b"").decode("utf-8", "replace"))
 
     def instantiate(self) -> None:
-        try:
-            self.fmu.instantiate(loggingOn=True, logMessage=self._log_message)
-        except Exception as exc:  # fmpy raises a plain Exception when no instance is returned
-            if self.fmu.component:
-                raise
-            raise FmiCallError(component=self.name, function="fmi3InstantiateCoSimulation", status=-1,
-                               messages=list(self.messages)) from exc
-        self.state = "instantiated"
+        self._instantiate("fmi3InstantiateCoSimulation",
+                          lambda: self.fmu.instantiate(loggingOn=True, logMessage=self._log_message))
 
     def setup(self, stop_time_s: float) -> None:
         self._call("fmi3EnterInitializationMode", self.fmu.enterInitializationMode, None, 0.0, stop_time_s)
