@@ -122,13 +122,10 @@ def _build_python(args: argparse.Namespace) -> int:
             print(f"  {p}")
         total += len(o.problems)
     from fmu_controller.compiled_function import default_cache_dir
-    from fmu_controller.mpc_build import BUNDLED_HORIZONS, precompile
+    from fmu_controller.mpc_build import BUNDLED_HORIZONS
 
-    compiled = precompile()  # already compiled by the build, which ships them in TendonMpc.fmu
-    missing = [f for f in compiled if not f.compiled]
-    state = "compiled" if not missing else f"{len(missing)} interpreted ({missing[0].reason})"
-    print(f"controller step functions of N = {', '.join(map(str, BUNDLED_HORIZONS))}: {state} (in TendonMpc.fmu); "
-          f"other horizons compile on first use into the cache {default_cache_dir()}")
+    print(f"controller core: horizons N = {', '.join(map(str, BUNDLED_HORIZONS))} compiled in (TendonMpc.fmu); "
+          f"others compile on first use into the cache {default_cache_dir()}")
     return total
 
 

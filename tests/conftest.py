@@ -41,12 +41,17 @@ def project_fmus(tmp_path_factory):
     Tests never depend on a ``build/fmus`` left over from an earlier ``python -m cosim build``:
     CI starts from a clean clone.
     """
+    from cosim.core.errors import BuildError
     from cosim.packaging.fmu_build import REGISTRY, build_all
-
     from cosim.packaging.native_fmu import NoCompilerError, build_native_fmu
 
     out = tmp_path_factory.mktemp("fmus")
-    outcomes = build_all(out, REGISTRY)
+    try:
+        outcomes = build_all(out, REGISTRY)
+    except BuildError as exc:  # TendonMpc.fmu carries the C core: without a compiler there is none
+        if isinstance(exc.__cause__, NoCompilerError):
+            pytest.skip(f"no C compiler: the controller FMUs cannot be built here ({exc})")
+        raise
     try:  # TendonMpcNative.fmu beside them, as `cosim build` does (tests of it skip without a compiler)
         outcomes.append(build_native_fmu(out))
         # TendonMpcNative3.fmu (FMI 3.0), for this host only: its other platforms' binaries are

@@ -76,11 +76,12 @@ def from_spec(module: str, function: str) -> Callable[[], Mapping[str, Any]]:
     return load
 
 
-def hook_from(module: str, function: str) -> Callable[[Path], None]:
-    """A staging hook that imports ``module`` only when called: ``function(staged_package_dir)``."""
+def hook_from(module: str, function: str) -> Callable[[Path], Any]:
+    """A hook that imports ``module`` only when called: ``function(path)`` (a staging hook gets the
+    staged package's folder, ``generated_outdated`` the built FMU), its result returned."""
 
-    def run(staged: Path) -> None:
-        getattr(importlib.import_module(module), function)(staged)
+    def run(staged: Path) -> Any:
+        return getattr(importlib.import_module(module), function)(staged)
 
     run.__qualname__ = f"hook_from({module}:{function})"
     return run
@@ -107,6 +108,8 @@ class FmuSpec:
         resources: extra files or directories bundled next to them.
         stage_hooks: ``{package name: hook}``; each hook gets the staged copy of that package and
             may add files generated from its code (not part of the package's digest).
+        generated_outdated: callable taking the built FMU: whether what a hook generated from
+            files outside the bundled code (the controller core, from its C) is outdated.
         root: the directory relative paths start from (the repository by default).
     """
 
@@ -118,6 +121,7 @@ class FmuSpec:
     packages: tuple[Path | str, ...] = ()
     resources: tuple[Path | str, ...] = ()
     stage_hooks: Mapping[str, Callable[[Path], None]] = field(default_factory=dict)
+    generated_outdated: Callable[[Path], bool] | None = None
     root: Path = field(default=REPO_ROOT)
 
     def __post_init__(self) -> None:
@@ -168,8 +172,9 @@ REGISTRY: tuple[FmuSpec, ...] = (
             table="fmu_controller.controller_spec",
             dependencies=from_spec("fmu_controller.controller_spec", "output_dependencies"),
             packages=("plant_models", "fmu_controller"),
-            # the compiled per-step functions ride along: the FMU runs compiled without a compiler
-            stage_hooks={"fmu_controller": hook_from("fmu_controller.mpc", "bundle_compiled")}),
+            # its step is the C controller core, built from fmu_controller/native into the package
+            stage_hooks={"fmu_controller": hook_from("cosim.packaging.core_library", "bundle_core")},
+            generated_outdated=hook_from("cosim.packaging.core_library", "core_outdated")),
     # cosim.hil alone (with an empty cosim/__init__.py around it): editing the rest of cosim
     # leaves this FMU's digests, and so the master's shared-module check, unchanged.
     FmuSpec(name="HilAdapter", script="cosim/hil/adapter_fmu.py",
@@ -375,7 +380,8 @@ def outdated(directory: Path = DEFAULT_FMU_DIR, specs: Sequence[FmuSpec] = REGIS
         manifest = read_bundle_manifest(fmu) if fmu.is_file() else None
         sources = {spec.script_path.stem: tree_digest(spec.script_path)}
         sources.update({name: tree_digest(pkg) for name, pkg in spec.package_modules})
-        if manifest is None or dict(manifest.modules) != sources:
+        if manifest is None or dict(manifest.modules) != sources or (
+                spec.generated_outdated is not None and spec.generated_outdated(fmu)):
             out.append(spec.name)
     return out
 

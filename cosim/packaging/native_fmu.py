@@ -153,13 +153,22 @@ def _flags_of(source: Path) -> tuple[str, ...]:
     return (*STRICT_FLAGS, "-fno-trapping-math") if source.name == "nm_torque.c" else STRICT_FLAGS
 
 
+#: ``fmi_version`` of the core library: no FMI layer, the API of ``nm_core.h`` (TendonMpc.fmu's
+#: wrapper and the Python API load it: :mod:`cosim.packaging.core_library`).
+CORE = 0
+#: What each build exports (the FMI layer's functions, or the core API's), and its own C files.
+_EXPORTS = {2: "fmi2", 3: "fmi3", CORE: "nm_core_"}
+_LAYER_FILES = {2: "nm_fmi2", 3: "nm_fmi3", CORE: "nm_core."}
+
+
 def layer_sources(fmi_version: int) -> list[Path]:
-    """Our C files of the FMU for FMI ``fmi_version`` (2 or 3): every ``fmu_controller/native/*.c``
-    but the other version's layer (``nm_fmi2*.c``, ``nm_fmi3*.c``; ``nm_fmi_*.c`` is both's)."""
-    if fmi_version not in (2, 3):
-        raise ValueError(f"fmi_version: expected 2 or 3, got {fmi_version!r}")
-    other = "nm_fmi3" if fmi_version == 2 else "nm_fmi2"
-    return [p for p in sorted(NATIVE_DIR.glob("*.c")) if not p.name.startswith(other)]
+    """Our C files of the library for FMI ``fmi_version`` (2 or 3; :data:`CORE`: the core API):
+    every ``fmu_controller/native/*.c`` but the other layers (``nm_fmi2*.c``, ``nm_fmi3*.c``,
+    ``nm_core.c``; ``nm_fmi_*.c``, the instance, is every build's)."""
+    if fmi_version not in _EXPORTS:
+        raise ValueError(f"fmi_version: expected 2, 3 or {CORE} (the core library), got {fmi_version!r}")
+    others = tuple(stem for v, stem in _LAYER_FILES.items() if v != fmi_version)
+    return [p for p in sorted(NATIVE_DIR.glob("*.c")) if not p.name.startswith(others)]
 
 
 def _link_flags(target: Platform) -> tuple[str, ...]:
@@ -218,7 +227,8 @@ def build_libraries(outs: Mapping[str, Path], work: Path, *, sources: Sequence[P
         done = subprocess.run(cmd, capture_output=True, text=True, timeout=COMPILE_TIMEOUT_S)
         if done.returncode != 0:
             raise BuildError(f"{NAME}: linking for {name} failed ({done.returncode}):\n{done.stderr.strip()[:3000]}")
-        check_binary(outs[name], target, label=NAME if fmi_version == 2 else NAME3, export_prefix=f"fmi{fmi_version}",
+        check_binary(outs[name], target, label={2: NAME, 3: NAME3}.get(fmi_version, f"{NAME} core"),
+                     export_prefix=_EXPORTS[fmi_version],
                      also_allowed=SANITIZER_LIBRARIES if sanitize else ())
     return [Path(s) for s, _ in jobs]
 

@@ -284,6 +284,7 @@ def _add_native(result: dict[str, Any], fmu_dir: str | Path | None, stop_time_s:
                           echo=echo)
     result["mpc_step_us"]["native"] = native["c_host_step_us"]
     result["mpc_step_us"]["native_do_step_fmpy"] = native["fmpy_do_step_us"]
+    result["mpc_step_us"]["python_fmu_do_step_fmpy"] = native["python_fmu_do_step_us"]
     result["native_closed_loop"] = native["closed_loop"]
     result["native"] = {"fmu": NATIVE_FMU, "replay_max_diff_rad": native["replay_max_diff_rad"]}
 
@@ -333,7 +334,7 @@ def _aims(default: dict[str, float], speedup: float, result: dict[str, Any]) -> 
 
 
 _AIM_UNITS = {"median_us": "µs", "p99_us": "µs", "closed_loop_wall_s": "s", "controller_peak_rss_mb": "MB",
-              "native_median_us": "µs", "native_p99_us": "µs", "native_do_step_median_us": "µs",
+              "native_median_us": "µs", "native_p99_us": "µs", "native_do_step_median_us": "µs", "python_fmu_do_step_median_us": "µs",
               "native_controller_share_percent": "%"}
 
 
@@ -366,6 +367,7 @@ def format_table(result: dict[str, Any]) -> list[str]:
         lines.extend(format_native({"closed_loop": result["native_closed_loop"],
                                     "c_host_step_us": result["mpc_step_us"]["native"],
                                     "fmpy_do_step_us": result["mpc_step_us"]["native_do_step_fmpy"],
+                                    "python_fmu_do_step_us": result["mpc_step_us"]["python_fmu_do_step_fmpy"],
                                     "replay_max_diff_rad": result["native"]["replay_max_diff_rad"]}))
     elif result.get("native") is not None:
         lines.append(f"native controller: not measured, {result['native']['reason']}")

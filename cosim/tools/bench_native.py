@@ -10,7 +10,8 @@ Three numbers, all on Table II test 2 (``systems/test2.toml``):
   inputs the controller saw in that closed loop (a replay: the same inputs give the same
   commands, which is checked), its ``solve_time`` output per step. No Python in that process.
 - **doStep through fmpy**: the same replay in this process, each ``fmi2DoStep`` call timed from
-  Python (fmpy's ctypes call included, setting the inputs not).
+  Python (fmpy's ctypes call included, setting the inputs not), of TendonMpcNative.fmu and of
+  TendonMpc.fmu (the pythonfmu wrapper over the same core: its commands must be the loop's too).
 
 The replay makes the two step timings independent of the plant: they measure the controller
 on the inputs of a real closed loop, step for step.
@@ -34,6 +35,9 @@ NATIVE_FMU = CONTROLLER_FMUS["native"]
 #: Aims (issue "native controller FMU"): the step inside the C host, median and p99 (µs); doStep
 #: through fmpy, median (µs); the controller's share of the 30 s closed loop's wall time (%).
 AIM_STEP_MEDIAN_US, AIM_STEP_P99_US, AIM_DO_STEP_MEDIAN_US, AIM_SHARE_PERCENT = 50.0, 150.0, 100.0, 15.0
+#: Aim (issue "One controller, written once"): TendonMpc.fmu's doStep through fmpy, median (µs).
+AIM_PYTHON_FMU_DO_STEP_MEDIAN_US = 120.0
+PYTHON_FMU = "TendonMpc.fmu"
 #: The C host replay's commands must equal the closed loop's to this (rad): the same inputs into
 #: the same code. Anything above is a bug worth stopping the benchmark for.
 REPLAY_TOL_RAD = 1e-12
@@ -45,7 +49,7 @@ def bench_native(fmu_dir: Path, *, stop_time_s: float = CLOSED_LOOP_S, warmup_st
     """The native controller's numbers (module docstring) with the FMUs in ``fmu_dir``.
 
     Returns {"closed_loop": fmu_closed_loop's dict + "controller_share", "c_host_step_us": stats,
-    "fmpy_do_step_us": stats, "replay_max_diff_rad"}; ``stats_of`` turns step times (s) into the
+    "fmpy_do_step_us": stats, "python_fmu_do_step_us": stats (TendonMpc.fmu), "replay_max_diff_rad"}; ``stats_of`` turns step times (s) into the
     bench's statistics. The first ``warmup_steps`` of each replay are left out.
     """
     echo(f"native controller: closed loop of test {CLOSED_LOOP_TEST}, {stop_time_s:g} s, with {NATIVE_FMU} ...")
@@ -57,8 +61,12 @@ def bench_native(fmu_dir: Path, *, stop_time_s: float = CLOSED_LOOP_S, warmup_st
         echo("native controller: the same inputs replayed in the C host and through fmpy ...")
         host_s, host_diff = replay.c_host(Path(tmp) / "host")
         fmpy_s, fmpy_diff = replay.fmpy_do_steps()
+        echo(f"native controller: the same inputs replayed through {PYTHON_FMU} (the same core) ...")
+        python_s, python_diff = replay.fmpy_do_steps(Path(fmu_dir) / PYTHON_FMU)
     return {"closed_loop": loop, "c_host_step_us": stats_of(host_s[warmup_steps:]),
-            "fmpy_do_step_us": stats_of(fmpy_s[warmup_steps:]), "replay_max_diff_rad": max(host_diff, fmpy_diff)}
+            "fmpy_do_step_us": stats_of(fmpy_s[warmup_steps:]),
+            "python_fmu_do_step_us": stats_of(python_s[warmup_steps:]),
+            "replay_max_diff_rad": max(host_diff, fmpy_diff, python_diff)}
 
 
 class _Replay:
@@ -114,14 +122,16 @@ class _Replay:
         commands = np.array([[float(r[f"controller.theta_cmd_{m}"]) for m in self.motors] for r in rows])
         return np.array([float(r["controller.solve_time"]) for r in rows]) / 1e3, self._check(commands)
 
-    def fmpy_do_steps(self) -> tuple[np.ndarray, float]:
-        """Wall time of each fmi2DoStep call through fmpy (s), and the largest command difference."""
+    def fmpy_do_steps(self, fmu: Path | None = None) -> tuple[np.ndarray, float]:
+        """Wall time of each fmi2DoStep call through fmpy (s), and the largest command difference,
+        of ``fmu`` (default the native FMU; it must have the same variables)."""
         from fmpy import extract, read_model_description
         from fmpy.fmi2 import FMU2Slave
 
-        md = read_model_description(str(self.fmu))
+        fmu = self.fmu if fmu is None else fmu
+        md = read_model_description(str(fmu))
         refs = {v.name: (v.type, v.valueReference) for v in md.modelVariables}
-        unzipped = extract(str(self.fmu))
+        unzipped = extract(str(fmu))
         slave = FMU2Slave(guid=md.guid, unzipDirectory=unzipped, modelIdentifier=md.coSimulation.modelIdentifier,
                           instanceName="controller")
         setters = {"Real": slave.setReal, "Integer": slave.setInteger, "Boolean": slave.setBoolean,
@@ -160,14 +170,15 @@ def format_native(native: dict[str, Any]) -> list[str]:
     loop = native["closed_loop"]
     per = 1e6 / loop["steps"]
     lines = []
-    for label, key in (("native (step, C host)", "c_host_step_us"), ("native (doStep, fmpy)", "fmpy_do_step_us")):
+    for label, key in (("native (step, C host)", "c_host_step_us"), ("native (doStep, fmpy)", "fmpy_do_step_us"),
+                       ("TendonMpc (doStep, fmpy)", "python_fmu_do_step_us")):
         s = native[key]
         lines.append(f"{label:24s} {s['median']:9.0f} {s['p90']:9.0f} {s['p99']:9.0f} {s['max']:9.0f}")
     lines.append(f"closed loop with {NATIVE_FMU}, test {CLOSED_LOOP_TEST}, {loop['simulated_s']:g} s simulated: "
                  f"{loop['wall_s']:.2f} s wall stepping, controller share {100 * loop['controller_share']:.1f} %")
     lines.append(f"  per step: controller step {loop['controller_solve_s'] * per:.0f} µs, plant physics "
                  f"{loop['plant_core_s'] * per:.0f} µs, FMU layer and master {loop['fmu_overhead_us_per_step']:.0f} µs")
-    lines.append(f"  replayed in the C host and through fmpy: commands equal the loop's to "
+    lines.append(f"  replayed in the C host and through fmpy (both FMUs): commands equal the loop's to "
                  f"{native['replay_max_diff_rad']:.1g} rad")
     return lines
 
@@ -179,6 +190,8 @@ def native_aims(result: dict[str, Any]) -> dict[str, dict[str, Any]]:
     values = {"native_median_us": (AIM_STEP_MEDIAN_US, steps.get("native", {}).get("median")),
               "native_p99_us": (AIM_STEP_P99_US, steps.get("native", {}).get("p99")),
               "native_do_step_median_us": (AIM_DO_STEP_MEDIAN_US, steps.get("native_do_step_fmpy", {}).get("median")),
+              "python_fmu_do_step_median_us": (AIM_PYTHON_FMU_DO_STEP_MEDIAN_US,
+                                               steps.get("python_fmu_do_step_fmpy", {}).get("median")),
               "native_controller_share_percent": (AIM_SHARE_PERCENT,
                                                   None if loop is None else 100.0 * loop["controller_share"])}
     return {key: {"aim": aim, "value": value, "met": None if value is None else value <= aim}

@@ -91,24 +91,21 @@ int nm_config_supervisor(nm_config_reader *r, nm_supervisor_config *s) {
   return 1;
 }
 
-/* What the Python controller accepts but the native one cannot run: it has DAQP compiled in and
- * nothing else (solve_path.make_solve_path would take qpOASES for a singular Hessian). */
+/* What the Python reference (fmu_controller.mpc.MpcController) accepts but the core cannot run:
+ * it has DAQP compiled in and nothing else (solve_path.make_solve_path would take qpOASES for a
+ * singular Hessian). */
 int nm_config_native_solver(nm_text *t, const char *backend, const char *mode, const nm_config *cfg) {
   if (strcmp(backend, "daqp") != 0) {
     nm_config_at(t, "qp_backend");
-    nm_text_put(t, "expected 'daqp' (TendonMpcNative.fmu solves with DAQP only; use TendonMpc.fmu for "
-                   "qp_backend ");
-    nm_text_str(t, backend);
-    nm_text_put(t, "), got ");
+    nm_text_put(t, "expected 'daqp' (the controller core solves with DAQP only; the other backends are the Python "
+                   "reference's, fmu_controller.mpc.MpcController), got ");
     nm_text_str(t, backend);
     return 0;
   }
   if (strcmp(mode, "rti") != 0) {
     nm_config_at(t, "solver_mode");
-    nm_text_put(t, "expected 'rti' (TendonMpcNative.fmu solves one QP per step with DAQP only; use TendonMpc.fmu "
-                   "for solver_mode ");
-    nm_text_str(t, mode);
-    nm_text_put(t, "), got ");
+    nm_text_put(t, "expected 'rti' (the controller core solves one QP per step; ipopt to convergence is the Python "
+                   "reference's, fmu_controller.mpc.MpcController), got ");
     nm_text_str(t, mode);
     return 0;
   }
@@ -116,15 +113,15 @@ int nm_config_native_solver(nm_text *t, const char *backend, const char *mode, c
   for (int i = 1; i < NM; ++i) w_a_min = cfg->w_a[i] < w_a_min ? cfg->w_a[i] : w_a_min;
   if (!(w_a_min > 0.0)) {
     nm_config_at(t, "w_a");
-    nm_text_put(t, "expected weights > 0 (TendonMpcNative.fmu solves with DAQP only, which needs a positive "
-                   "definite Hessian; TendonMpc.fmu solves w_a = 0 with qpOASES), got ");
+    nm_text_put(t, "expected weights > 0 (the controller core solves with DAQP only, which needs a positive "
+                   "definite Hessian), got ");
     nm_text_floats(t, cfg->w_a, NM, "[", "]");
     return 0;
   }
   if (!(cfg->w_s > 0.0)) {
     nm_config_at(t, "w_s");
-    nm_text_put(t, "expected a weight > 0 (TendonMpcNative.fmu solves with DAQP only, which needs a positive "
-                   "definite Hessian; TendonMpc.fmu solves w_s = 0 with qpOASES), got ");
+    nm_text_put(t, "expected a weight > 0 (the controller core solves with DAQP only, which needs a positive "
+                   "definite Hessian), got ");
     nm_text_float(t, cfg->w_s);
     return 0;
   }

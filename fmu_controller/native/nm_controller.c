@@ -67,10 +67,20 @@ static void controller_reset(nm_controller *c) {
   nm_supervisor_reset(&c->sup);
 }
 
-/* MpcController.__init__ for the DAQP solve path: everything built once. */
 nm_controller *nm_controller_create(const nm_config *cfg, const nm_torque_model *model, char *err, size_t err_len) {
+  return nm_controller_create_with(cfg, model, NULL, err, err_len);
+}
+
+/* MpcController.__init__ for the DAQP solve path: everything built once. */
+nm_controller *nm_controller_create_with(const nm_config *cfg, const nm_torque_model *model, const nm_horizon *extra,
+                                         char *err, size_t err_len) {
   const int n = cfg->horizon;
-  const nm_horizon *h = n >= 1 && n <= NM_MAX_N ? nm_horizon_find(n) : NULL;
+  if (n > NM_MAX_N) {
+    snprintf(err, err_len, "horizon: expected at most %d (the controller core's buffers), got %d", NM_MAX_N, n);
+    return NULL;
+  }
+  const nm_horizon *h = n >= 1 ? nm_horizon_find(n) : NULL;
+  if (h == NULL && extra != NULL && extra->n == n) h = extra;
   if (h == NULL) {   /* named with the horizons there are, so the message says what to choose */
     char built[128] = "";
     size_t used = 0;

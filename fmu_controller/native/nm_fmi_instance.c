@@ -91,7 +91,7 @@ int nm_instance_exit_initialization(nm_instance *in) {
     return reject(in, msg);
   }
   in->have_model = 1;
-  in->controller = nm_controller_create(&in->config, &in->model, err, sizeof err);
+  in->controller = nm_controller_create_with(&in->config, &in->model, in->extra_horizon, err, sizeof err);
   if (!in->controller) return reject(in, err);
   /* Until the first step the command holds the measured position, clipped into the bounds (0
    * if any is not finite), flagged as no command: the robot holds wherever it stands. */

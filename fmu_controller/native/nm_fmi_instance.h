@@ -39,6 +39,7 @@ struct nm_instance {
   nm_config config;
   nm_torque_model model;
   nm_controller *controller;
+  const nm_horizon *extra_horizon; /* a horizon the host loaded (nm_core_set_horizon), or NULL */
   nm_step_result result;      /* filled by each step: a buffer made once, not per step */
   char rejected[NM_ERR_LEN + 64];
 };

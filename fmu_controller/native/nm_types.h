@@ -35,7 +35,7 @@
 #define NM 5            /* motors (plant_models.params.N_MOTORS) */
 #define NT 6            /* torques (N_TORQUES) */
 #define PLAN_POINTS 17  /* plant_models.contract.PLAN_POINTS */
-#define NM_MAX_N 30     /* largest horizon a controller buffer is sized for */
+#define NM_MAX_N 40     /* largest horizon a controller buffer is sized for (the range tested: 5..40) */
 #define NM_ERR_LEN 1024
 
 /* A hot loop's AVX2 copy, called when the machine has it (__builtin_cpu_supports): no -march, so
@@ -292,6 +292,10 @@ typedef struct nm_controller nm_controller;
 /* MpcController(config, model, supervisor=config->supervisor); NULL and a message on failure
  * (e.g. a horizon this FMU was not built for). Keeps pointers to cfg and model. */
 nm_controller *nm_controller_create(const nm_config *cfg, const nm_torque_model *model, char *err, size_t err_len);
+/* The same with a horizon the build did not compile in (extra: its table entry, from a library
+ * of its generated code the host compiled and loaded; fmu_controller/core_horizons.py). */
+nm_controller *nm_controller_create_with(const nm_config *cfg, const nm_torque_model *model, const nm_horizon *extra,
+                                         char *err, size_t err_len);
 void nm_controller_free(nm_controller *c);
 void nm_controller_step(nm_controller *c, const nm_step_input *in, nm_step_result *out);
 const nm_bounds *nm_controller_bounds(const nm_controller *c);

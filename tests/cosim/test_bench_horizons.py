@@ -82,10 +82,12 @@ def test_cosim_run_shows_the_compile_of_a_new_horizon_with_its_cache(project_fmu
     done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600, cwd=tmp_path)
     assert done.returncode == 0, done.stderr
     lines = [line for line in done.stderr.splitlines() if line.startswith("WARNING fmu_controller.")]
-    start = [i for i, line in enumerate(lines) if "compiling the QP pieces of horizon N = 5" in line]
-    end = [i for i, line in enumerate(lines) if re.search(r"compiled the QP pieces of horizon N = 5 in \d+\.\d s", line)]
+    start = [i for i, line in enumerate(lines) if "compiling the controller core's horizon N = 5" in line]
+    end = [i for i, line in enumerate(lines)
+           if re.search(r"compiled the controller core's horizon N = 5 in \d+\.\d s", line)]
     assert len(start) == len(end) == 1 and start[0] < end[0], done.stderr
     assert f"(cache: {cache})" in lines[start[0]] and f"(cache: {cache})" in lines[end[0]]
-    assert any(p.name.startswith("mpc_qp_parts_") for p in cache.iterdir())
+    assert any(p.name.startswith("nm_horizon_5_") for p in cache.iterdir())
     # The FMU's own log has them too (status OK: the master shows those only with -v, as DEBUG).
-    assert any("controller [OK] compiling the QP pieces of horizon N = 5" in line for line in done.stderr.splitlines())
+    assert any("controller [OK] compiling the controller core's horizon N = 5" in line
+               for line in done.stderr.splitlines())

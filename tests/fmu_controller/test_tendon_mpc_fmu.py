@@ -25,7 +25,6 @@ from cosim.core.master import run_system
 from cosim.paper.scenarios import start_posture_rad, system_path
 from cosim.core.system import load_system
 from fmu_controller.controller_spec import CONTROLLER_INPUTS, CONTROLLER_OUTPUTS
-from fmu_controller.mpc_build import BUNDLED_HORIZONS
 from plant_models.params import MOTOR_NAMES, THETA_MAX_RAD
 
 pytestmark = pytest.mark.reliability
@@ -144,25 +143,22 @@ def test_garbage_in_every_input_keeps_commands_inside_the_hard_bounds(project_fm
         assert all(s != 0 for s in statuses[:10]) and statuses[-1] != 0
 
 
-def test_the_fmu_ships_its_compiled_step_functions_and_needs_no_compiler(project_fmus, tmp_path):
+def test_the_fmu_ships_its_controller_core_and_needs_no_compiler(project_fmus, tmp_path):
     with zipfile.ZipFile(project_fmus / "TendonMpc.fmu") as zf:
-        shipped = [n for n in zf.namelist() if n.startswith("resources/fmu_controller/compiled/")]
+        shipped = sorted(n for n in zf.namelist() if n.startswith("resources/fmu_controller/compiled/"))
         zf.extractall(tmp_path / "fmu")
-    # the networks' linearization, and per bundled horizon the QP pieces, the answer check, the plan's torques
-    assert len(shipped) == 1 + 3 * len(BUNDLED_HORIZONS) and all(n.endswith(".so") for n in shipped)
-    cache = tmp_path / "empty-cache"
-    probe = ("from fmu_controller.mpc import precompile\n"
-             "print([str(f.library) if f.compiled else f.reason for f in precompile()])")
+    core = "resources/fmu_controller/compiled/core/"
+    assert shipped == [core + name for name in ("build_inputs.sha256", "libtendon_mpc_core.so", "nm_core.h", "nm_types.h")]
+    probe = ("from fmu_controller.core_binding import load_library\n"
+             "print(repr(str(load_library().path)))")
     env = {"PATH": str(Path(sys.executable).parent), "PYTHONPATH": str(tmp_path / "fmu" / "resources"),
-           "TENDON_MPC_CACHE_DIR": str(cache), "HOME": str(tmp_path)}  # no cc, no gcc on this PATH
+           "HOME": str(tmp_path)}  # no cc, no gcc on this PATH
     done = subprocess.run([sys.executable, "-c", probe], env=env, cwd=tmp_path, capture_output=True, text=True,
                           timeout=120)  # cwd: python -c imports from it first, and the repo has its own copy
     assert done.returncode == 0, done.stderr
-    libraries = ast.literal_eval(done.stdout.strip())
     bundled = tmp_path / "fmu" / "resources" / "fmu_controller" / "compiled"
-    assert [Path(p).parent for p in libraries] == [bundled] * len(shipped)  # loaded from the FMU, nothing compiled
-    assert not cache.exists()
-    # the shipped libraries are not code of their own: the extracted package digests as the manifest says,
+    assert Path(ast.literal_eval(done.stdout.strip())) == bundled / "core" / "libtendon_mpc_core.so"
+    # the shipped library is not code of its own: the extracted package digests as the manifest says,
     # so the shared-interpreter conflict check accepts a process that imported it from the FMU
     manifest = read_bundle_manifest(project_fmus / "TendonMpc.fmu")
     assert tree_digest(bundled.parent) == manifest.modules["fmu_controller"] == tree_digest(REPO_ROOT / "fmu_controller")

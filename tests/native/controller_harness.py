@@ -97,8 +97,8 @@ STEP_MODULES = ("nm_controller", "nm_plan_stream", "nm_intake", "nm_fallback", "
                 "nm_supervisor", "nm_torque", "nm_qp")
 
 
-#: Files that are not the step's: the FMU layer and the configuration.
-NOT_STEP = ("nm_fmi", "nm_config", "nm_generated")
+#: Files that are not the step's: the FMU layers, the core API over them, and the configuration.
+NOT_STEP = ("nm_fmi", "nm_config", "nm_generated", "nm_core")
 
 
 def step_sources() -> list[Path]:
