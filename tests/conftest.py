@@ -85,6 +85,20 @@ def native3_fmu(project_fmus):
     return _native(project_fmus, "TendonMpcNative3")
 
 
+@pytest.fixture(scope="session")
+def core_library(project_fmus, tmp_path_factory):
+    """The controller core library inside the session's TendonMpc.fmu, extracted and loaded
+    (fmu_controller.core_binding)."""
+    import zipfile
+
+    from fmu_controller.core_binding import load_library
+
+    out = tmp_path_factory.mktemp("core")
+    with zipfile.ZipFile(project_fmus / "TendonMpc.fmu") as zf:
+        zf.extractall(out)
+    return load_library(out / "resources" / "fmu_controller" / "compiled" / "core" / "libtendon_mpc_core.so")
+
+
 #: The controller FMUs a test can run against (the ``controller_fmu`` fixture): the Python one and the
 #: native one (same variables, same answers; the native one is skipped where no C compiler built it).
 CONTROLLER_FMU_NAMES = ("TendonMpc", "TendonMpcNative")

@@ -44,8 +44,8 @@ def build_core_library(directory: Path) -> Path:
         try:
             build_libraries({LINUX64.name: built}, Path(tmp), fmi_version=CORE)
         except NoCompilerError as exc:
-            raise BuildError(f"TendonMpc.fmu: its step is the C controller core, which needs a C compiler: {exc}") \
-                from exc
+            raise BuildError("TendonMpc.fmu: its step is the C controller core, which needs a C compiler; none "
+                             "found here (cc, gcc; or set CC)") from exc
         for header in (HEADER, HEADER.with_name(TYPES_HEADER)):  # the binding's, and a horizon compile's
             shutil.copy2(header, directory / header.name)
         (directory / DIGEST_NAME).write_text(inputs_digest() + "\n")

@@ -89,6 +89,11 @@ nm_controller *nm_controller_create_with(const nm_config *cfg, const nm_torque_m
     snprintf(err, err_len, "horizon: expected one of the horizons this FMU was built for (%s), got %d", built, n);
     return NULL;
   }
+  if (h->z_size > NM_Z_PER_STAGE * n || h->rows > NM_ROWS_PER_STAGE * n) {  /* a layout the buffers do not fit */
+    snprintf(err, err_len, "horizon N = %d: its QP has %d variables and %d rows, the core's buffers %d and %d", n,
+             h->z_size, h->rows, NM_Z_PER_STAGE * n, NM_ROWS_PER_STAGE * n);
+    return NULL;
+  }
   if (cfg->posture_points < 2 || cfg->posture == NULL) {
     snprintf(err, err_len, "posture_reference: expected shape (G >= 2, %d), got %d rows", NM, cfg->posture_points);
     return NULL;

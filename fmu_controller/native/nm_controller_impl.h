@@ -57,11 +57,11 @@ struct nm_controller {
   double xi_rate;
   double *p, *check_in, *check_out;      /* _p, _check.input and its output */
   double *posture_step;                  /* _posture_step: (G - 1, NM) */
-  int z_shift[12 * NM_MAX_N], row_shift[26 * NM_MAX_N];
+  int z_shift[NM_Z_PER_STAGE * NM_MAX_N], row_shift[NM_ROWS_PER_STAGE * NM_MAX_N];
   /* the state reset() sets */
   double xi, xi_measured;
   int has_plan; nm_plan plan;
-  double lam_x[12 * NM_MAX_N], lam_a[26 * NM_MAX_N];
+  double lam_x[NM_Z_PER_STAGE * NM_MAX_N], lam_a[NM_ROWS_PER_STAGE * NM_MAX_N];
   int has_last_command; nm_command last_command;
   int shifted_fallbacks;
   double inc_theta[NM_MAX_DELAY][NM], inc_v[NM_MAX_DELAY][NM];   /* _increments, a ring */
@@ -81,7 +81,8 @@ struct nm_controller {
   int restart_wait;                                            /* _restart_wait */
   /* per-step scratch, made at creation */
   nm_plan scratch_plan;
-  double warm_z[12 * NM_MAX_N], warm_lx[12 * NM_MAX_N], warm_la[26 * NM_MAX_N];
+  double warm_z[NM_Z_PER_STAGE * NM_MAX_N], warm_lx[NM_Z_PER_STAGE * NM_MAX_N];
+  double warm_la[NM_ROWS_PER_STAGE * NM_MAX_N];
   char solver_return[NM_RETURN_LEN];
 };
 

@@ -19,7 +19,7 @@ static void warm_start(const nm_controller *c, double *z, double *lx, double *la
     memset(la, 0, sizeof(double) * rows);
     return;
   }
-  double full[12 * NM_MAX_N];
+  double full[NM_Z_PER_STAGE * NM_MAX_N];
   memcpy(full, c->plan.a, sizeof(double) * NM * n);
   memcpy(full + NM * n, c->plan.s, sizeof(double) * n);
   for (int m = 0; m < NT * n; m++) full[6 * n + m] = c->plan.sigma[m] / NM_SIGMA_SCALE;

@@ -36,6 +36,11 @@
 #define NT 6            /* torques (N_TORQUES) */
 #define PLAN_POINTS 17  /* plant_models.contract.PLAN_POINTS */
 #define NM_MAX_N 40     /* largest horizon a controller buffer is sized for (the range tested: 5..40) */
+/* Per stage of the horizon: decision variables (mpc_problem.decision_layout(n).size = 12 n) and
+ * constraint rows (row_count(n) = 32 n), what the per-horizon buffers are sized by
+ * (tests/native/test_core_buffers.py holds them to the Python). */
+#define NM_Z_PER_STAGE 12
+#define NM_ROWS_PER_STAGE 32
 #define NM_ERR_LEN 1024
 
 /* A hot loop's AVX2 copy, called when the machine has it (__builtin_cpu_supports): no -march, so

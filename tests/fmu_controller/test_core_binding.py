@@ -5,7 +5,6 @@ TendonMpc.fmu ships."""
 from __future__ import annotations
 
 import re
-import zipfile
 
 import cffi
 import numpy as np
@@ -21,13 +20,9 @@ from plant_models.params import MOTOR_NAMES
 EXPECTED = tuple((v.name, v.type) for v in VARIABLES)
 
 
-@pytest.fixture(scope="module")
-def core(project_fmus, tmp_path_factory):
-    """The core library inside TendonMpc.fmu, extracted."""
-    out = tmp_path_factory.mktemp("core")
-    with zipfile.ZipFile(project_fmus / "TendonMpc.fmu") as zf:
-        zf.extractall(out)
-    return load_library(out / "resources" / "fmu_controller" / "compiled" / "core" / "libtendon_mpc_core.so")
+@pytest.fixture
+def core(core_library):
+    return core_library
 
 
 def _instance(core, **parameters) -> CoreInstance:
