@@ -71,6 +71,11 @@ nm_controller *nm_controller_create(const nm_config *cfg, const nm_torque_model 
   memcpy(c->bounds.theta_max, cfg->theta_max, sizeof c->bounds.theta_max);
   return c;
 }
+nm_controller *nm_controller_create_with(const nm_config *cfg, const nm_torque_model *model, const nm_horizon *extra,
+                                         char *err, size_t err_len) {
+  (void)extra;
+  return nm_controller_create(cfg, model, err, err_len);
+}
 void nm_controller_free(nm_controller *c) { free(c); }
 const nm_bounds *nm_controller_bounds(const nm_controller *c) { return &c->bounds; }
 double nm_controller_brake_decel(const nm_controller *c) { (void)c; return 42.5; }

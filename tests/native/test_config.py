@@ -171,8 +171,9 @@ def _check_same(cfg, python, real):
 
 
 def _native_refusal(values: dict, message: str) -> bool:
-    """A setting Python runs and TendonMpcNative.fmu does not: the message names it and says why."""
-    if "TendonMpcNative.fmu" not in message:
+    """A setting the Python reference runs and the controller core does not: the message names it
+    and says why."""
+    if "the controller core solves" not in message:
         return False
     for name, bad in (("qp_backend", values["qp_backend"] != "daqp"), ("solver_mode", values["solver_mode"] == "nlp"),
                       ("w_a", values["w_a"] == 0.0), ("w_s", values["w_s"] == 0.0)):
@@ -301,7 +302,7 @@ def test_native_refusals(native):
         values[name] = value
         cfg, message = run_c(lib, values)
         assert cfg is None and _native_refusal(values, message), message
-        assert "TendonMpcNative.fmu" in message
+        assert "the controller core solves" in message and ("DAQP" in message or "one QP per step" in message)
 
 
 def test_a_long_message_is_cut_not_overrun(native):
