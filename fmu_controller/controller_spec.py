@@ -14,9 +14,9 @@ at t_k+1 pairs the plant's measured state with the point it was sent toward.
 from __future__ import annotations
 
 import dataclasses
-import math
 from typing import Any, Mapping
 
+from fmu_controller.config_checks import FINITE, field_check
 from fmu_controller.errors import MpcConfigError
 from fmu_controller.mpc_config import MpcConfig
 from fmu_controller.supervisor import SupervisorConfig
@@ -139,6 +139,8 @@ def output_dependencies() -> dict[str, Dependencies]:
 #: MpcConfig fields whose None the FMU writes as 0 (an FMI Real has no None): "no budget".
 _ZERO_IS_NONE: tuple[str, ...] = ("solve_time_budget_s",)
 _FMI_TYPES: dict[type, str] = {float: "Real", int: "Integer", bool: "Integer", str: "String"}
+#: An entry of a per-motor field (its own FMU parameter) must be finite; the field's checks follow.
+ENTRY_CHECK = FINITE
 
 
 def _parameter(config: type, name: str, unit: str, field: str | None, description: str, *,
@@ -146,7 +148,9 @@ def _parameter(config: type, name: str, unit: str, field: str | None, descriptio
     """The FMU parameter ``name`` that sets ``config.field`` (entry ``index`` of a per-motor field).
 
     Its start is the field's default (None of a :data:`_ZERO_IS_NONE` field: 0.0, True: 1), its
-    type follows from the start; ``start`` is given only for a parameter with no field.
+    type follows from the start; ``start`` is given only for a parameter with no field. Its check
+    is the field's (:func:`~fmu_controller.config_checks.field_check`); an entry of a per-motor
+    field is checked on its own to be finite (:data:`ENTRY_CHECK`).
     """
     if field is not None:
         start = {f.name: f.default for f in dataclasses.fields(config)}[field]
@@ -157,9 +161,10 @@ def _parameter(config: type, name: str, unit: str, field: str | None, descriptio
         if isinstance(start, bool):
             start = int(start)
     typ = _FMI_TYPES[type(start)]
+    check = ENTRY_CHECK if index is not None else field_check(config, field) if field is not None else None
     return VariableSpec(name=name, causality="parameter", variability="fixed", type=typ,
                         unit=(unit if typ == "Real" else None), description=description, start=start, field=field,
-                        index=index)
+                        index=index, check=check)
 
 
 def _mpc(name: str, unit: str, field: str, description: str, **kw: Any) -> VariableSpec:
@@ -256,8 +261,8 @@ def config_from_parameters(values: Mapping[str, Any]) -> MpcConfig:
     for p in MPC_PARAMETERS:
         # MpcConfig reports a non-finite entry for the whole vector; name the motor's parameter here.
         bound = values[p.name]
-        if p.index is not None and not (isinstance(bound, (int, float)) and math.isfinite(bound)):
-            raise MpcConfigError(f"parameter {p.name}: expected a finite number, got {bound!r}", field=p.field,
+        if p.index is not None and not p.check.accepts(bound):
+            raise MpcConfigError(f"parameter {p.name}: expected {p.check.expected}, got {bound!r}", field=p.field,
                                  index=p.index)
     try:
         return MpcConfig(**config_fields(values))

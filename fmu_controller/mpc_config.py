@@ -21,6 +21,8 @@ import math
 from dataclasses import dataclass
 from typing import Any, Sequence
 
+from fmu_controller.config_checks import (AT_LEAST_ONE, POSITIVE, WEIGHT, check_fields, checked, choice, integer,
+                                          real)
 from fmu_controller.errors import MpcConfigError
 from plant_models import params as P
 from plant_models.paths.base import TipPath
@@ -122,7 +124,7 @@ class MpcConfig:
         does not promise (the HIL divergence of 2026-12-18).
     """
 
-    horizon: int = 10
+    horizon: int = checked(10, AT_LEAST_ONE)
     dt_s: float = P.STEP_S
     theta_max_rad: Sequence[float] = P.THETA_MAX_RAD
     theta_min_rad: Sequence[float] | None = None
@@ -133,7 +135,7 @@ class MpcConfig:
     tau_max_mnm: Sequence[float] | float = 1.0
     tau_min_mnm: Sequence[float] | float | None = None
     w_p: Sequence[float] | float = 1e8
-    w_s: float = 10.0
+    w_s: float = checked(10.0, WEIGHT)
     w_t: Sequence[float] | float = 1e2
     w_a: Sequence[float] | float = 1e-2
     w_sigma: Sequence[float] | float = 1e6
@@ -147,31 +149,36 @@ class MpcConfig:
     path_ellipse_tilt_rad: float = _PATH.path_ellipse_tilt_rad
     path_file: str = _PATH.path_file
     path_corner_radius_m: float = _PATH.path_corner_radius_m
-    path_period_s: float = 30.0
-    s_ref: float = 1.0
-    posture_weight: float = 1e4
-    viability_factor: float = 1.0
-    backend: str = "daqp"
-    solver_mode: str = "rti"
-    rti_iterations: int = 1
-    velocity_anchor: str = "plan"
-    qp_max_iter: int = 1000
-    nlp_max_iter: int = 200
-    feasibility_tol: float = 1e-6
-    fallback_tol_rad: float = 0.05
-    solve_time_budget_s: float | None = None
-    measurement_delay_steps: int = ECHO_DELAY
+    path_period_s: float = checked(30.0, POSITIVE)
+    s_ref: float = checked(1.0, real(low=0, high=1, note="eq. 2g"))
+    posture_weight: float = checked(1e4, WEIGHT)
+    viability_factor: float = checked(1.0, real(low=1, note="below 1 the braking set is not control-invariant"))
+    backend: str = checked("daqp", choice(QP_BACKENDS))
+    solver_mode: str = checked("rti", choice(SOLVER_MODES))
+    rti_iterations: int = checked(1, AT_LEAST_ONE)
+    velocity_anchor: str = checked("plan", choice(VELOCITY_ANCHORS))
+    qp_max_iter: int = checked(1000, AT_LEAST_ONE)
+    nlp_max_iter: int = checked(200, AT_LEAST_ONE)
+    feasibility_tol: float = checked(1e-6, POSITIVE)
+    fallback_tol_rad: float = checked(0.05, POSITIVE)
+    solve_time_budget_s: float | None = checked(None, real(low=0, low_open=True, optional=True, note="seconds"))
+    measurement_delay_steps: int = checked(ECHO_DELAY, integer(
+        low=ECHO_DELAY, high=MAX_MEASUREMENT_DELAY_STEPS,
+        text=f"{ECHO_DELAY} (from the echo) or an integer from 0 to {MAX_MEASUREMENT_DELAY_STEPS}"))
     weights: str = "paper"
 
     def __post_init__(self) -> None:
-        """Check every field (module docstring); per-motor fields are stored as tuples of floats."""
+        """Check every field (module docstring); per-motor fields are stored as tuples of floats.
+
+        First the weight preset, then each field's own check (:func:`~fmu_controller.config_checks.
+        check_fields`, in field order), then what relates fields: the step, the bound pairs, the
+        weight vectors, the path."""
         self._apply_preset()
-        self._check_horizon()
+        check_fields(self)
+        self._check_step()
         self._check_bounds()
         self._check_weights()
         self._check_path()
-        self._check_solver()
-        self._check_timing()
         object.__setattr__(self, "dt_s", float(self.dt_s))
 
     def _apply_preset(self) -> None:
@@ -183,9 +190,7 @@ class MpcConfig:
             if getattr(self, name) == defaults[name]:
                 object.__setattr__(self, name, value)
 
-    def _check_horizon(self) -> None:
-        if isinstance(self.horizon, bool) or not isinstance(self.horizon, int) or self.horizon < 1:
-            raise MpcConfigError(f"horizon: expected an integer >= 1, got {self.horizon!r}", field="horizon")
+    def _check_step(self) -> None:
         if not (isinstance(self.dt_s, (int, float)) and abs(float(self.dt_s) - P.STEP_S) < 1e-12):
             raise MpcConfigError(f"dt_s: expected {P.STEP_S} (the FMU communication step), got {self.dt_s!r}",
                                  field="dt_s")
@@ -225,18 +230,12 @@ class MpcConfig:
             if any(v < 0.0 for v in vec):
                 raise MpcConfigError(f"{name}: expected weights >= 0, got {list(vec)}", field=name)
             object.__setattr__(self, name, vec)
-        for name in ("w_s", "posture_weight"):
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0.0):
-                raise MpcConfigError(f"{name}: expected a finite weight >= 0, got {value!r}", field=name)
-            object.__setattr__(self, name, float(value))
         if min(self.w_sigma) <= 0.0:
             raise MpcConfigError(f"w_sigma: expected weights > 0 (the slacks must cost), got {list(self.w_sigma)}",
                                  field="w_sigma")
 
     def _check_path(self) -> None:
-        """The path (its PathSpec's checks, then its build: a waypoint file is read here), s_ref,
-        the tolerances and the viability factor."""
+        """The path: its PathSpec's checks, then its build (a waypoint file is read here)."""
         try:
             spec = self.path_spec()
             path = build_path(spec)
@@ -246,18 +245,6 @@ class MpcConfig:
         for name in spec.__dataclass_fields__:
             object.__setattr__(self, name, getattr(spec, name))
         object.__setattr__(self, "_path", path)
-        positive = {"path_period_s": self.path_period_s, "feasibility_tol": self.feasibility_tol,
-                    "fallback_tol_rad": self.fallback_tol_rad}
-        for name, value in positive.items():
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0.0):
-                raise MpcConfigError(f"{name}: expected a finite number > 0, got {value!r}", field=name)
-        if not (isinstance(self.s_ref, (int, float)) and 0.0 <= self.s_ref <= 1.0):
-            raise MpcConfigError(f"s_ref: expected a number in [0, 1] (eq. 2g), got {self.s_ref!r}", field="s_ref")
-        if not (isinstance(self.viability_factor, (int, float)) and math.isfinite(self.viability_factor)
-                and self.viability_factor >= 1.0):
-            raise MpcConfigError(
-                f"viability_factor: expected a finite number >= 1 (below 1 the braking set is not "
-                f"control-invariant), got {self.viability_factor!r}", field="viability_factor")
 
     def path_spec(self) -> PathSpec:
         """The path fields as a :class:`~plant_models.paths.spec.PathSpec` (PathError if one is invalid)."""
@@ -267,39 +254,6 @@ class MpcConfig:
     def path(self) -> TipPath:
         """The configured path P_d(xi), built once when the configuration was checked."""
         return self._path  # type: ignore[attr-defined]  # set in __post_init__
-
-    def _check_solver(self) -> None:
-        """The named choices (backend, solver mode, velocity anchor) and the iteration counts."""
-        if self.backend not in QP_BACKENDS:
-            raise MpcConfigError(f"backend: expected one of {list(QP_BACKENDS)}, got {self.backend!r}",
-                                 field="backend")
-        if self.solver_mode not in SOLVER_MODES:
-            raise MpcConfigError(f"solver_mode: expected one of {list(SOLVER_MODES)}, got {self.solver_mode!r}",
-                                 field="solver_mode")
-        if self.velocity_anchor not in VELOCITY_ANCHORS:
-            raise MpcConfigError(
-                f"velocity_anchor: expected one of {list(VELOCITY_ANCHORS)}, got {self.velocity_anchor!r}",
-                field="velocity_anchor")
-        for name in ("rti_iterations", "qp_max_iter", "nlp_max_iter"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise MpcConfigError(f"{name}: expected an integer >= 1, got {value!r}", field=name)
-
-    def _check_timing(self) -> None:
-        """The solve-time budget and the measurement delay."""
-        budget = self.solve_time_budget_s
-        if budget is not None:
-            if isinstance(budget, bool) or not (isinstance(budget, (int, float)) and math.isfinite(budget)
-                                                and budget > 0.0):
-                raise MpcConfigError(f"solve_time_budget_s: expected None or a finite number > 0 (seconds), "
-                                     f"got {budget!r}", field="solve_time_budget_s")
-            object.__setattr__(self, "solve_time_budget_s", float(budget))
-        delay = self.measurement_delay_steps
-        if (isinstance(delay, bool) or not isinstance(delay, int)
-                or not ECHO_DELAY <= delay <= MAX_MEASUREMENT_DELAY_STEPS):
-            raise MpcConfigError(f"measurement_delay_steps: expected {ECHO_DELAY} (from the echo) or an integer "
-                                 f"from 0 to {MAX_MEASUREMENT_DELAY_STEPS}, got {delay!r}",
-                                 field="measurement_delay_steps")
 
     # --- derived quantities -----------------------------------------------------------------------
 

@@ -33,6 +33,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from fmu_controller.config_checks import POSITIVE, check_fields, checked, integer, real
 from fmu_controller.errors import MpcConfigError
 from plant_models import kinematics as K
 from plant_models.params import MOTOR_NAMES
@@ -45,6 +46,10 @@ MOTION_WINDOW = 20
 #: Planned motion (rad, one motor, over the window) below which the undelivered share is not judged:
 #: a motor planned to stand (nearly) still cannot show a stall, and its servo noise is no evidence.
 MOTION_FLOOR_RAD = 0.2
+#: A share of steps or of motion: in (0, 1].
+_SHARE = real(low=0, high=1, low_open=True)
+#: A count of steps.
+_STEPS = integer(low=1, high=1000, note="steps")
 
 
 class FaultCode(enum.IntEnum):
@@ -75,35 +80,18 @@ class SupervisorConfig:
     """
 
     enabled: bool = True
-    tracking_error_m: float = 0.002
-    motor_gap_rad: float = 1.0
-    motion_share: float = 0.9
-    torque_limit_mnm: float = 3.0
-    torque_steps: int = 5
-    echo_age_steps: int = 10
-    stale_rate: float = 0.5
+    tracking_error_m: float = checked(0.002, POSITIVE)
+    motor_gap_rad: float = checked(1.0, POSITIVE)
+    motion_share: float = checked(0.9, _SHARE)
+    torque_limit_mnm: float = checked(3.0, POSITIVE)
+    torque_steps: int = checked(5, _STEPS)
+    echo_age_steps: int = checked(10, _STEPS)
+    stale_rate: float = checked(0.5, _SHARE)
 
     def __post_init__(self) -> None:
         if not isinstance(self.enabled, bool):
             raise MpcConfigError(f"supervisor enabled: expected True or False, got {self.enabled!r}", field="enabled")
-        for name in ("tracking_error_m", "motor_gap_rad", "torque_limit_mnm"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-                raise MpcConfigError(f"{name}: expected a finite number > 0, got {value!r}", field=name)
-            object.__setattr__(self, name, float(value))
-        for name in ("torque_steps", "echo_age_steps"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= 1000:
-                raise MpcConfigError(f"{name}: expected an integer from 1 to 1000 (steps), got {value!r}",
-                                     field=name)
-        share = self.motion_share
-        if isinstance(share, bool) or not (isinstance(share, (int, float)) and math.isfinite(share) and 0 < share <= 1):
-            raise MpcConfigError(f"motion_share: expected a number in (0, 1], got {share!r}", field="motion_share")
-        object.__setattr__(self, "motion_share", float(share))
-        rate = self.stale_rate
-        if isinstance(rate, bool) or not (isinstance(rate, (int, float)) and math.isfinite(rate) and 0 < rate <= 1):
-            raise MpcConfigError(f"stale_rate: expected a number in (0, 1], got {rate!r}", field="stale_rate")
-        object.__setattr__(self, "stale_rate", float(rate))
+        check_fields(self)
 
 
 @dataclass(frozen=True)

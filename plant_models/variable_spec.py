@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from typing import Any
 
 _CAUSALITIES = ("input", "output", "parameter")
 _VARIABILITIES = ("continuous", "discrete", "fixed")
@@ -30,7 +31,8 @@ class VariableSpec:
     are calculated (a String output excepted: pythonfmu writes its start, the value it has before
     the first step). ``field``: for a parameter, the field of the core's configuration it sets
     (None: the wrapper handles it); ``index``: the entry of a per-motor ``field`` (None: the whole
-    field).
+    field); ``check``: what the parameter accepts, as data (the controller's
+    :class:`fmu_controller.config_checks.Check`; None: checked elsewhere, or not at all).
     """
 
     name: str
@@ -42,6 +44,7 @@ class VariableSpec:
     start: float | int | str | None
     field: str | None = None
     index: int | None = None
+    check: Any = None
 
     def __post_init__(self) -> None:
         if self.causality not in _CAUSALITIES:

@@ -1,7 +1,8 @@
 """Building TendonMpcNative.fmu: the controller compiled to C, an FMU that needs no Python on the host.
 
 The build generates the C that depends on Python tables (the shipped horizons' casadi code,
-the weight presets, the kinematics constants, the variable table), takes DAQP's C sources (the
+the weight presets, the shared constants, the configuration's parameter table and checks, the
+variable table), takes DAQP's C sources (the
 pinned version, vendored: :mod:`cosim.packaging.daqp_source`), compiles them with every
 ``fmu_controller/native/*.c`` for each platform of :mod:`cosim.packaging.platforms` whose compiler
 is here: ``binaries/linux64/TendonMpcNative.so``, ``binaries/win64/TendonMpcNative.dll`` (mingw-w64),
@@ -106,17 +107,27 @@ def available_platforms(names: Sequence[str] | None = None) -> list[Platform]:
 def generate_sources(out_dir: Path, horizons: Sequence[int] | None = None) -> list[Path]:
     """Write the generated C and headers into ``out_dir``; returns the .c files to compile.
     ``horizons``: the horizons compiled in (default: the bundled ones)."""
-    from cosim.packaging.native_variable_table import write_table
-    from fmu_controller.native_kinematics_constants import HEADER_NAME, header_text
+    from fmu_controller.native_config_table import write_source
     from fmu_controller.native_presets import write_presets_source
     from fmu_controller.native_sources import write_horizon_sources
 
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    write_table(out_dir)
-    (out_dir / HEADER_NAME).write_text(header_text())
+    write_headers(out_dir)
     shipped = write_horizon_sources(out_dir) if horizons is None else write_horizon_sources(out_dir, horizons)
-    return [*shipped, write_presets_source(out_dir)]
+    return [*shipped, write_presets_source(out_dir), write_source(out_dir)]
+
+
+def write_headers(out_dir: Path) -> list[Path]:
+    """Write the generated headers every native C file may include into ``out_dir``: the constants
+    (nm_constants.h), the configuration's parameter table (nm_config_table.h), the variable table."""
+    from cosim.packaging.native_variable_table import write_table
+    from fmu_controller import native_config_table, native_constants
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    constants = out_dir / native_constants.HEADER_NAME
+    constants.write_text(native_constants.header_text())
+    return [constants, native_config_table.write_header(out_dir), write_table(out_dir)]
 
 
 def _fmi_headers() -> Path:
@@ -228,7 +239,10 @@ def build_libraries(outs: Mapping[str, Path], work: Path, *, sources: Sequence[P
 _INPUT_GLOBS = ("fmu_controller/native/*", "fmu_controller/native/vendor/daqp/*",
                 "fmu_controller/native/vendor/daqp/*/*", "fmu_controller/c_sources/*", "fmu_controller/native_*.py",
                 "fmu_controller/controller_spec.py", "fmu_controller/mpc_problem.py", "fmu_controller/answer_check.py",
-                "fmu_controller/mpc_build.py", "fmu_controller/data/*", "plant_models/params.py",
+                "fmu_controller/mpc_build.py", "fmu_controller/mpc_config.py", "fmu_controller/supervisor.py",
+                "fmu_controller/config_checks.py", "fmu_controller/plan_stream.py", "fmu_controller/mpc_measurement.py",
+                "fmu_controller/data/*", "plant_models/params.py", "plant_models/kinematics.py",
+                "plant_models/posture_search.py", "plant_models/paths/reach.py", "plant_models/variable_spec.py",
                 "plant_models/contract.py", "cosim/packaging/native_*.py", "cosim/packaging/daqp_source.py",
                 "cosim/packaging/platforms.py", "cosim/packaging/fmu_binary/fmi2_common.*")
 INPUTS_DIGEST = "resources/build_inputs.sha256"

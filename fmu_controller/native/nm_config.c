@@ -1,27 +1,17 @@
 /* The configuration from the FMU's parameters: fmu_controller/controller_spec.py
  * config_from_parameters and supervisor_from_parameters, with the checks and derivations of
  * mpc_config.MpcConfig.__post_init__ and supervisor.SupervisorConfig.__post_init__ in their order,
- * every message worded as Python's str(exc). The path is nm_config_path.c's. */
+ * every message worded as Python's str(exc). Reading the parameters and each field's own check
+ * are the generated nm_config_table.c's (fmu_controller/native_config_table.py); what relates
+ * fields is here; the path is nm_config_path.c's. */
 #include <math.h>
-#include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
 
 #include "nm_config_internal.h"
+#include "nm_constants.h"
 #include "nm_types.h"
 
-static const char *const MOTOR_NAMES[NM] = {"R", "e1", "e2", "W", "j1"};
-#define STEP_S 0.01                  /* plant_models.params.STEP_S */
-#define ECHO_DELAY (-1)
-#define MAX_MEASUREMENT_DELAY_STEPS 5
-#define POSTURE_TABLE_POINTS 161     /* mpc_build.POSTURE_TABLE_POINTS */
-/* MpcConfig's weight defaults: a preset sets the weights still equal to them. */
-#define W_P_DEFAULT 1e8
-#define W_S_DEFAULT 10.0
-#define W_T_DEFAULT 1e2
-#define W_A_DEFAULT 1e-2
-#define W_SIGMA_DEFAULT 1e6
-#define POSTURE_WEIGHT_DEFAULT 1e4
 
 static void fill(double *out, int n, double value) {
   for (int i = 0; i < n; ++i) out[i] = value;
@@ -93,24 +83,6 @@ static int bound_scalar(nm_text *t, const char *parameter, const char *field, do
   return 1;
 }
 
-static int one_of(const char *s, const char *const *choices, int n) {
-  for (int i = 0; i < n; ++i)
-    if (strcmp(s, choices[i]) == 0) return 1;
-  return 0;
-}
-
-/* "expected one of [...], got '<s>'" of _check_solver and weight_presets.preset. */
-static int choice(nm_text *t, const char *parameter, const char *field, const char *s, const char *const *choices,
-                  int n) {
-  if (one_of(s, choices, n)) return 1;
-  nm_config_at(t, parameter);
-  nm_text_printf(t, "%s: expected one of ", field);
-  nm_text_strs(t, choices, n);
-  nm_text_put(t, ", got ");
-  nm_text_str(t, s);
-  return 0;
-}
-
 /* weight_presets.preset(name): NULL for "paper" (the defaults); *ok 0 with the message if unknown. */
 static const nm_preset *find_preset(nm_text *t, const char *name, int *ok) {
   *ok = 1;
@@ -141,10 +113,6 @@ static void braking_gains(nm_config *cfg) {
   }
 }
 
-static const char *const QP_BACKENDS[] = {"qpoases", "osqp", "daqp", "qrqp", "proxqp"};
-static const char *const SOLVER_MODES[] = {"rti", "nlp"};
-static const char *const VELOCITY_ANCHORS[] = {"measured", "plan"};
-
 /* config_from_parameters, supervisor_from_parameters, the solver the native FMU has, and
  * configured_posture_table, in the order TendonMpc.exit_initialization_mode meets them. */
 int nm_config_from_values(const nm_values *values, nm_config *cfg, char *err, size_t err_len) {
@@ -152,101 +120,53 @@ int nm_config_from_values(const nm_values *values, nm_config *cfg, char *err, si
   nm_text text, *t = &text;
   nm_text_init(t, err, err_len);
   nm_config_reader r = {values, t, 1};
-  char name[32];
-
-  double tau_max = nm_config_real(&r, "tau_max"), v_max = nm_config_real(&r, "theta_dot_max");
-  double a_max = nm_config_real(&r, "theta_ddot_max");
-  for (int i = 0; i < NM; ++i) {
-    snprintf(name, sizeof name, "theta_max_%s", MOTOR_NAMES[i]);
-    cfg->theta_max[i] = nm_config_real(&r, name);
-  }
-  cfg->path_period_s = nm_config_real(&r, "T");
-  cfg->s_ref = nm_config_real(&r, "s_ref");
-  nm_path_spec spec;
-  spec.shape = nm_config_string(&r, "path_shape");
-  spec.radius = nm_config_real(&r, "path_radius");
-  spec.z = nm_config_real(&r, "path_z");
-  spec.alpha_f = nm_config_real(&r, "alpha_f");
-  spec.centre[0] = nm_config_real(&r, "ellipse_x");
-  spec.centre[1] = nm_config_real(&r, "ellipse_y");
-  spec.centre[2] = nm_config_real(&r, "ellipse_z");
-  spec.axes[0] = nm_config_real(&r, "ellipse_a");
-  spec.axes[1] = nm_config_real(&r, "ellipse_b");
-  spec.heading = nm_config_real(&r, "ellipse_heading");
-  spec.tilt = nm_config_real(&r, "ellipse_tilt");
-  spec.file = nm_config_string(&r, "path_file");
-  spec.corner_radius = nm_config_real(&r, "corner_radius");
-  cfg->horizon = nm_config_int(&r, "N");
-  double w_p = nm_config_real(&r, "w_p"), w_s = nm_config_real(&r, "w_s"), w_t = nm_config_real(&r, "w_t");
-  double w_a = nm_config_real(&r, "w_a"), w_sigma = nm_config_real(&r, "w_sigma");
-  const char *weights = nm_config_string(&r, "weights");
-  double posture_weight = nm_config_real(&r, "posture_weight");
-  const char *backend = nm_config_string(&r, "qp_backend"), *mode = nm_config_string(&r, "solver_mode");
-  double budget = nm_config_real(&r, "solve_time_budget");
-  const char *anchor = nm_config_string(&r, "velocity_anchor");
-  cfg->measurement_delay_steps = nm_config_int(&r, "measurement_delay");
-  if (!r.ok) return 0;
-
-  /* config_from_parameters: a per-motor entry names its own parameter when not finite. */
-  for (int i = 0; i < NM; ++i)
-    if (!isfinite(cfg->theta_max[i])) {
-      nm_text_printf(t, "parameter theta_max_%s: expected a finite number, got ", MOTOR_NAMES[i]);
-      nm_text_float(t, cfg->theta_max[i]);
-      return 0;
-    }
-  const char *vector_names[5] = {"ellipse_x", "ellipse_y", "ellipse_z", "ellipse_a", "ellipse_b"};
-  const double vector_values[5] = {spec.centre[0], spec.centre[1], spec.centre[2], spec.axes[0], spec.axes[1]};
-  for (int i = 0; i < 5; ++i)
-    if (!isfinite(vector_values[i])) {
-      nm_text_printf(t, "parameter %s: expected a finite number, got ", vector_names[i]);
-      nm_text_float(t, vector_values[i]);
-      return 0;
-    }
+  nm_params *p = &cfg->params;
+  if (!nm_params_read(&r, p)) return 0;   /* config_from_parameters: every value, each entry finite */
+  memcpy(cfg->theta_max, p->theta_max_rad, sizeof cfg->theta_max);
+  nm_path_spec spec = {p->path_shape, p->path_file, p->path_radius_m, p->path_z_m, p->path_alpha_f_rad,
+                       {p->path_ellipse_centre_m[0], p->path_ellipse_centre_m[1], p->path_ellipse_centre_m[2]},
+                       {p->path_ellipse_axes_m[0], p->path_ellipse_axes_m[1]}, p->path_ellipse_heading_rad,
+                       p->path_ellipse_tilt_rad, p->path_corner_radius_m};
 
   /* MpcConfig._apply_preset */
   int ok;
-  const nm_preset *preset = find_preset(t, weights, &ok);
+  const nm_preset *preset = find_preset(t, p->weights, &ok);
   if (!ok) return 0;
   static const double none[6] = {0};
-  weight wp = weight_from(w_p, W_P_DEFAULT, preset ? preset->w_p_n : 0, preset ? preset->w_p : none);
-  weight ws = weight_from(w_s, W_S_DEFAULT, preset ? preset->w_s_n : 0, preset ? &preset->w_s : none);
-  weight wt = weight_from(w_t, W_T_DEFAULT, preset ? preset->w_t_n : 0, preset ? preset->w_t : none);
-  weight wa = weight_from(w_a, W_A_DEFAULT, preset ? preset->w_a_n : 0, preset ? preset->w_a : none);
-  weight wsig = weight_from(w_sigma, W_SIGMA_DEFAULT, preset ? preset->w_sigma_n : 0, preset ? preset->w_sigma : none);
-  weight wpost = weight_from(posture_weight, POSTURE_WEIGHT_DEFAULT, preset ? preset->posture_weight_n : 0,
+  weight wp = weight_from(p->w_p, NM_W_P_DEFAULT, preset ? preset->w_p_n : 0, preset ? preset->w_p : none);
+  weight ws = weight_from(p->w_s, NM_W_S_DEFAULT, preset ? preset->w_s_n : 0, preset ? &preset->w_s : none);
+  weight wt = weight_from(p->w_t, NM_W_T_DEFAULT, preset ? preset->w_t_n : 0, preset ? preset->w_t : none);
+  weight wa = weight_from(p->w_a, NM_W_A_DEFAULT, preset ? preset->w_a_n : 0, preset ? preset->w_a : none);
+  weight wsig = weight_from(p->w_sigma, NM_W_SIGMA_DEFAULT, preset ? preset->w_sigma_n : 0,
+                            preset ? preset->w_sigma : none);
+  weight wpost = weight_from(p->posture_weight, NM_POSTURE_WEIGHT_DEFAULT, preset ? preset->posture_weight_n : 0,
                              preset ? &preset->posture_weight : none);
 
-  /* _check_horizon (dt_s is not a parameter: its default, STEP_S) */
-  if (cfg->horizon < 1) {
-    nm_text_printf(t, "parameter N: horizon: expected an integer >= 1, got %d", cfg->horizon);
-    return 0;
-  }
-  cfg->dt = STEP_S;
+  /* check_fields: each field's own check, on the FMU's values (a preset's weights are checked at
+   * build, native_presets.py); then _check_step: dt_s is not a parameter, its default STEP_S. */
+  if (!nm_params_check_mpc(t, p)) return 0;
+  cfg->horizon = p->horizon;
+  cfg->dt = NM_STEP_S;
+  cfg->path_period_s = p->path_period_s;
+  cfg->s_ref = p->s_ref;
+  cfg->measurement_delay_steps = p->measurement_delay_steps;
+  cfg->solve_time_budget_s = p->solve_time_budget_s;   /* 0: no budget (None) */
 
   /* _check_bounds: every lower bound mirrored; then min <= 0 <= max and min < 0 < max hold. */
   const char *theta_params[NM] = {"theta_max_R", "theta_max_e1", "theta_max_e2", "theta_max_W", "theta_max_j1"};
   if (!bound_pair(t, "theta", "_rad", theta_params, NULL, cfg->theta_max, cfg->theta_min, NM)
-      || !bound_scalar(t, "theta_dot_max", "theta_dot_max_rad_s", v_max, cfg->v_max, NM)
+      || !bound_scalar(t, "theta_dot_max", "theta_dot_max_rad_s", p->theta_dot_max_rad_s, cfg->v_max, NM)
       || !bound_pair(t, "theta_dot", "_rad_s", NULL, "theta_dot_max", cfg->v_max, cfg->v_min, NM)
-      || !bound_scalar(t, "theta_ddot_max", "theta_ddot_max_rad_s2", a_max, cfg->a_max, NM)
+      || !bound_scalar(t, "theta_ddot_max", "theta_ddot_max_rad_s2", p->theta_ddot_max_rad_s2, cfg->a_max, NM)
       || !bound_pair(t, "theta_ddot", "_rad_s2", NULL, "theta_ddot_max", cfg->a_max, cfg->a_min, NM)
-      || !bound_scalar(t, "tau_max", "tau_max_mnm", tau_max, cfg->tau_max, NT)
+      || !bound_scalar(t, "tau_max", "tau_max_mnm", p->tau_max_mnm, cfg->tau_max, NT)
       || !bound_pair(t, "tau", "_mnm", NULL, "tau_max", cfg->tau_max, cfg->tau_min, NT))
     return 0;
 
-  /* _check_weights */
+  /* _check_weights (w_s and posture_weight: their field checks, above) */
   if (!weight_vector(t, "w_p", &wp, 3, cfg->w_p) || !weight_vector(t, "w_t", &wt, NT, cfg->w_t)
       || !weight_vector(t, "w_a", &wa, NM, cfg->w_a) || !weight_vector(t, "w_sigma", &wsig, NT, cfg->w_sigma))
     return 0;
-  const char *scalar_names[2] = {"w_s", "posture_weight"};
-  const double scalar_values[2] = {ws.x[0], wpost.x[0]};
-  for (int i = 0; i < 2; ++i)
-    if (!(isfinite(scalar_values[i]) && scalar_values[i] >= 0.0)) {
-      nm_config_at(t, scalar_names[i]);
-      nm_text_printf(t, "%s: expected a finite weight >= 0, got ", scalar_names[i]);
-      nm_text_float(t, scalar_values[i]);
-      return 0;
-    }
   cfg->w_s = ws.x[0];
   cfg->posture_weight = wpost.x[0];
   double w_sigma_min = cfg->w_sigma[0];
@@ -263,53 +183,23 @@ int nm_config_from_values(const nm_values *values, nm_config *cfg, char *err, si
   cfg->feasibility_tol = 1e-6;
   cfg->fallback_tol_rad = 0.05;
   cfg->viability_factor = 1.0;
-  if (!nm_config_positive(t, "T", "path_period_s", cfg->path_period_s)) goto fail;
-  if (!(0.0 <= cfg->s_ref && cfg->s_ref <= 1.0)) {
-    nm_config_at(t, "s_ref");
-    nm_text_put(t, "s_ref: expected a number in [0, 1] (eq. 2g), got ");
-    nm_text_float(t, cfg->s_ref);
-    goto fail;
-  }
-
-  /* _check_solver */
-  if (!choice(t, "qp_backend", "backend", backend, QP_BACKENDS, 5)
-      || !choice(t, "solver_mode", "solver_mode", mode, SOLVER_MODES, 2)
-      || !choice(t, "velocity_anchor", "velocity_anchor", anchor, VELOCITY_ANCHORS, 2))
-    goto fail;
-  cfg->velocity_anchor_plan = strcmp(anchor, "plan") == 0;
+  cfg->velocity_anchor_plan = strcmp(p->velocity_anchor, "plan") == 0;
   cfg->rti_iterations = 1;
   cfg->qp_max_iter = 1000;
-
-  /* _check_timing: the FMU's 0 is "no budget" (None) */
-  if (budget == 0.0) {
-    cfg->solve_time_budget_s = 0.0;
-  } else if (!(isfinite(budget) && budget > 0.0)) {
-    nm_config_at(t, "solve_time_budget");
-    nm_text_put(t, "solve_time_budget_s: expected None or a finite number > 0 (seconds), got ");
-    nm_text_float(t, budget);
-    goto fail;
-  } else {
-    cfg->solve_time_budget_s = budget;
-  }
-  if (!(ECHO_DELAY <= cfg->measurement_delay_steps && cfg->measurement_delay_steps <= MAX_MEASUREMENT_DELAY_STEPS)) {
-    nm_text_printf(t, "parameter measurement_delay: measurement_delay_steps: expected %d (from the echo) or an "
-                      "integer from 0 to %d, got %d", ECHO_DELAY, MAX_MEASUREMENT_DELAY_STEPS,
-                   cfg->measurement_delay_steps);
-    goto fail;
-  }
   braking_gains(cfg);
 
-  if (!nm_config_supervisor(&r, &cfg->supervisor) || !nm_config_native_solver(t, backend, mode, cfg)) goto fail;
+  if (!nm_config_supervisor(t, p, &cfg->supervisor) || !nm_config_native_solver(t, p->backend, p->solver_mode, cfg))
+    goto fail;
 
   /* MpcController: the table is built (every point's reach checked) whatever the weight; held
    * only when the posture weight is on, else zeros((2, NM)). */
-  cfg->posture_points = POSTURE_TABLE_POINTS;
-  cfg->posture = malloc((size_t)POSTURE_TABLE_POINTS * NM * sizeof(double));
+  cfg->posture_points = NM_POSTURE_TABLE_POINTS;
+  cfg->posture = malloc((size_t)NM_POSTURE_TABLE_POINTS * NM * sizeof(double));
   if (!cfg->posture) {
     nm_text_put(t, "the posture table: out of memory");
     goto fail;
   }
-  if (!nm_config_posture(&spec, &cfg->path, POSTURE_TABLE_POINTS, cfg->posture, t)) goto fail;
+  if (!nm_config_posture(&spec, &cfg->path, NM_POSTURE_TABLE_POINTS, cfg->posture, t)) goto fail;
   if (!(cfg->posture_weight > 0.0)) {
     cfg->posture_points = 2;
     memset(cfg->posture, 0, 2 * NM * sizeof(double));

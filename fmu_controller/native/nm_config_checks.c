@@ -1,7 +1,6 @@
-/* The supervisor's parameters (controller_spec.supervisor_from_parameters and
- * supervisor.SupervisorConfig.__post_init__), the solver settings the native FMU runs, and the
- * parameter reading and wording the configuration modules share. */
-#include <math.h>
+/* The supervisor's parameters (controller_spec.supervisor_from_parameters; SupervisorConfig's
+ * field checks are the generated nm_config_table.c's), the solver settings the native FMU runs,
+ * and the parameter reading and wording the configuration modules share. */
 #include <string.h>
 
 #include "nm_config_internal.h"
@@ -38,56 +37,20 @@ const char *nm_config_string(nm_config_reader *r, const char *name) {
 /* "parameter <name>: " of config_from_parameters' wrapping (the field's row of the table). */
 void nm_config_at(nm_text *t, const char *parameter) { nm_text_printf(t, "parameter %s: ", parameter); }
 
-/* A finite number > 0 (MpcConfig._check_path's tolerances and period, SupervisorConfig's limits). */
-int nm_config_positive(nm_text *t, const char *parameter, const char *field, double value) {
-  if (isfinite(value) && value > 0.0) return 1;
-  nm_config_at(t, parameter);
-  nm_text_printf(t, "%s: expected a finite number > 0, got ", field);
-  nm_text_float(t, value);
+int nm_config_one_of(const char *s, const char *const *choices, int n) {
+  for (int i = 0; i < n; ++i)
+    if (strcmp(s, choices[i]) == 0) return 1;
   return 0;
 }
 
-/* SupervisorConfig.__post_init__ (after supervisor_from_parameters' switch check). */
-int nm_config_supervisor(nm_config_reader *r, nm_supervisor_config *s) {
-  nm_text *t = r->t;
-  int sw = nm_config_int(r, "supervisor");
-  s->tracking_error_m = nm_config_real(r, "sup_tracking_error");
-  s->motor_gap_rad = nm_config_real(r, "sup_motor_gap");
-  s->motion_share = nm_config_real(r, "sup_motion_share");
-  s->torque_limit_mnm = nm_config_real(r, "sup_torque_limit");
-  s->torque_steps = nm_config_int(r, "sup_torque_steps");
-  s->echo_age_steps = nm_config_int(r, "sup_echo_age");
-  s->stale_rate = nm_config_real(r, "sup_stale_rate");
-  if (!r->ok) return 0;
-  if (sw != 0 && sw != 1) {
-    nm_text_printf(t, "parameter supervisor: expected 1 (on) or 0 (off), got %d", sw);
+/* supervisor_from_parameters: the switch, then SupervisorConfig's field checks. */
+int nm_config_supervisor(nm_text *t, const nm_params *p, nm_supervisor_config *s) {
+  if (p->enabled != 0 && p->enabled != 1) {
+    nm_text_printf(t, "parameter supervisor: expected 1 (on) or 0 (off), got %d", p->enabled);
     return 0;
   }
-  s->enabled = sw == 1;
-  if (!nm_config_positive(t, "sup_tracking_error", "tracking_error_m", s->tracking_error_m)
-      || !nm_config_positive(t, "sup_motor_gap", "motor_gap_rad", s->motor_gap_rad)
-      || !nm_config_positive(t, "sup_torque_limit", "torque_limit_mnm", s->torque_limit_mnm))
-    return 0;
-  const char *steps[2][2] = {{"sup_torque_steps", "torque_steps"}, {"sup_echo_age", "echo_age_steps"}};
-  int values[2] = {s->torque_steps, s->echo_age_steps};
-  for (int i = 0; i < 2; ++i)
-    if (!(1 <= values[i] && values[i] <= 1000)) {
-      nm_config_at(t, steps[i][0]);
-      nm_text_printf(t, "%s: expected an integer from 1 to 1000 (steps), got %d", steps[i][1], values[i]);
-      return 0;
-    }
-  if (!(isfinite(s->motion_share) && 0 < s->motion_share && s->motion_share <= 1)) {
-    nm_config_at(t, "sup_motion_share");
-    nm_text_put(t, "motion_share: expected a number in (0, 1], got ");
-    nm_text_float(t, s->motion_share);
-    return 0;
-  }
-  if (!(isfinite(s->stale_rate) && 0 < s->stale_rate && s->stale_rate <= 1)) {
-    nm_config_at(t, "sup_stale_rate");
-    nm_text_put(t, "stale_rate: expected a number in (0, 1], got ");
-    nm_text_float(t, s->stale_rate);
-    return 0;
-  }
+  if (!nm_params_check_supervisor(t, p)) return 0;
+  nm_params_supervisor(p, s);
   return 1;
 }
 

@@ -1,6 +1,6 @@
 /* Internal to the configuration modules (nm_config*.c): the messages (nm_text.h, Python's text
  * of a value, so that they read exactly as the Python controller's); the path's parameters between
- * nm_config.c and nm_config_path.c; the weight-preset table (nm_presets.c, written at build by
+ * nm_config.c and nm_config_path.c; the generated parameter table's functions; the weight-preset table (nm_presets.c, written at build by
  * fmu_controller/native_presets.py from data/weight_presets.toml). */
 #ifndef NM_CONFIG_INTERNAL_H
 #define NM_CONFIG_INTERNAL_H
@@ -46,10 +46,18 @@ int nm_config_int(nm_config_reader *r, const char *name);
 const char *nm_config_string(nm_config_reader *r, const char *name);
 /* "parameter <name>: ", config_from_parameters' wrapping of a field's message. */
 void nm_config_at(nm_text *t, const char *parameter);
-/* A finite number > 0, else "parameter <parameter>: <field>: expected a finite number > 0, got x". */
-int nm_config_positive(nm_text *t, const char *parameter, const char *field, double value);
-/* supervisor_from_parameters: the supervisor's parameters into s; 0 with Python's message. */
-int nm_config_supervisor(nm_config_reader *r, nm_supervisor_config *s);
+/* Whether s is one of the n choices. */
+int nm_config_one_of(const char *s, const char *const *choices, int n);
+/* The generated nm_config_table.c (fmu_controller/native_config_table.py): every parameter's value
+ * into p, then each entry of a per-motor field finite; the field checks of MpcConfig and of
+ * SupervisorConfig that the table's parameters set, in check_fields' order. 0 with Python's message. */
+int nm_params_read(nm_config_reader *r, nm_params *p);
+int nm_params_check_mpc(nm_text *t, const nm_params *p);
+int nm_params_check_supervisor(nm_text *t, const nm_params *p);
+/* The supervisor's fields into s (nm_supervisor_config's members are SupervisorConfig's fields). */
+void nm_params_supervisor(const nm_params *p, nm_supervisor_config *s);
+/* supervisor_from_parameters: the switch and the supervisor's checks, then its values into s. */
+int nm_config_supervisor(nm_text *t, const nm_params *p, nm_supervisor_config *s);
 /* The settings Python runs and the native FMU has no solver for (backend, solver_mode, w_a, w_s). */
 int nm_config_native_solver(nm_text *t, const char *backend, const char *mode, const nm_config *cfg);
 

@@ -6,18 +6,9 @@
 #ifndef NM_CONTROLLER_IMPL_H
 #define NM_CONTROLLER_IMPL_H
 
+#include "nm_constants.h"   /* NM_PLAN_STORE .. NM_SIGMA_SCALE: plan_stream, mpc_measurement, mpc_config, mpc_problem */
 #include "nm_types.h"
 
-#define NM_PLAN_STORE 64               /* plan_stream.PLAN_STORE */
-#define NM_BRAKE_LAG_TICKS 3           /* plan_stream.BRAKE_LAG_TICKS */
-#define NM_STREAM_STOP_AGE 3           /* plan_stream.STREAM_STOP_AGE */
-#define NM_OFFSET_DECAY_PER_STEP 0.5   /* plan_stream.OFFSET_DECAY_PER_STEP */
-#define NM_LEAD_WINDOW 8               /* plan_stream.LEAD_WINDOW */
-#define NM_LEAD_MIN 2                  /* plan_stream.LEAD_MIN */
-#define NM_RESTART_REST_TICKS 0.25     /* mpc_measurement.RESTART_REST_TICKS */
-#define NM_MAX_DELAY 5                 /* mpc_config.MAX_MEASUREMENT_DELAY_STEPS */
-#define NM_ECHO_DELAY (-1)             /* mpc_config.ECHO_DELAY */
-#define NM_SIGMA_SCALE 1e-3            /* mpc_problem.SIGMA_SCALE */
 #define NM_RETURN_LEN (2 * NM_ERR_LEN)
 
 typedef struct {                       /* mpc_fallback._Plan; rows k = 1..n (inputs k = 0..n-1) */

@@ -1,6 +1,6 @@
 /* Nominal kinematics of the Micro-IGES (plant_models/kinematics.py) and the posture table along a
  * path (plant_models/paths/reach.py). The robot's numbers come from plant_models/params.py through
- * the generated nm_kinematics_constants.h (fmu_controller/native_kinematics_constants.py), so the
+ * the generated nm_constants.h (fmu_controller/native_constants.py), so the
  * C and the Python read the same doubles.
  *
  * Where numpy hands work to BLAS/LAPACK (jac @ jac.T, the 3x3 inverse, pinv by SVD, matrix-vector
@@ -9,18 +9,13 @@
  * to rounding; the posture table's test measures how far that carries (far below 1e-10 rad). */
 #include <math.h>
 
-#include "nm_kinematics_constants.h"
+#include "nm_constants.h"
 #include "nm_types.h"
 
 #define NQ 8       /* joints (params.N_JOINTS) */
 #define NCHAIN 7   /* chain joints: the two jaws are one */
 
-/* Defaults of kinematics.inverse_kinematics. */
-#define IK_POSTURE_GAIN 0.5
-#define IK_DAMPING 1e-8
-#define IK_TOL_M 1e-9
-#define IK_MAX_ITER 300
-#define IK_BOUND_FRACTION 0.95
+/* The defaults of kinematics.inverse_kinematics are NM_IK_* (nm_constants.h). */
 /* posture_search: the continuation's steps and the numbers of PULL_FRACTIONS and SEED_BENDS (the
  * header holds their values; a test holds the count of starts to Python's). */
 #define NM_CONTINUATION_STEPS 8
@@ -254,16 +249,16 @@ int nm_inverse_kinematics_counted(const double target[3], const double *guess_in
   double null[NM][NM], pull[NM], dz[NM], task, post;
   int it, i, j, k, m;
   for (m = 0; m < NM; ++m) {
-    bounds[m] = IK_BOUND_FRACTION * theta_max[m];
+    bounds[m] = NM_IK_BOUND_FRACTION * theta_max[m];
     guess[m] = guess_in ? guess_in[m] : 0.0;
     theta[m] = clip(guess[m], -bounds[m], bounds[m]);
   }
   nm_tip_position(theta, tip);
   for (i = 0; i < 3; ++i) err[i] = target[i] - tip[i];
-  for (it = 0; it < IK_MAX_ITER; ++it) {
+  for (it = 0; it < NM_IK_MAX_ITER; ++it) {
     nm_tip_position(theta, tip);
     for (i = 0; i < 3; ++i) err[i] = target[i] - tip[i];
-    if (norm3(err) < IK_TOL_M) {
+    if (norm3(err) < NM_IK_TOL_M) {
       if (steps) *steps = it;
       for (m = 0; m < NM; ++m) theta_out[m] = theta[m];
       if (residual_m) *residual_m = norm3(err);
@@ -277,7 +272,7 @@ int nm_inverse_kinematics_counted(const double target[3], const double *guess_in
       for (j = 0; j < 3; ++j) {
         a[i][j] = 0.0;
         for (m = 0; m < NM; ++m) a[i][j] += jac[i * NM + m] * jac[j * NM + m];
-        a[i][j] = a[i][j] + (i == j ? IK_DAMPING : 0.0);
+        a[i][j] = a[i][j] + (i == j ? NM_IK_DAMPING : 0.0);
       }
     inverse3((const double(*)[3])a, ainv);
     for (m = 0; m < NM; ++m)
@@ -292,12 +287,12 @@ int nm_inverse_kinematics_counted(const double target[3], const double *guess_in
       task = 0.0;
       for (k = 0; k < 3; ++k) task += pinv[m][k] * err[k];
       post = 0.0;
-      for (j = 0; j < NM; ++j) post += (IK_POSTURE_GAIN * null[m][j]) * pull[j];
+      for (j = 0; j < NM; ++j) post += (NM_IK_POSTURE_GAIN * null[m][j]) * pull[j];
       dz[m] = task - post;
     }
     for (m = 0; m < NM; ++m) theta[m] = clip(theta[m] + dz[m] * theta_max[m], -bounds[m], bounds[m]);
   }
-  if (steps) *steps = IK_MAX_ITER;
+  if (steps) *steps = NM_IK_MAX_ITER;
   for (m = 0; m < NM; ++m) theta_out[m] = theta[m];
   if (residual_m) *residual_m = norm3(err);
   return 0;

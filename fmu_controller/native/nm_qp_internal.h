@@ -4,12 +4,12 @@
 #ifndef NM_QP_INTERNAL_H
 #define NM_QP_INTERNAL_H
 
+#include "nm_constants.h"   /* NM_SIGMA_SCALE: mpc_problem.SIGMA_SCALE */
 #include "nm_daqp_arena.h"
 #include "nm_types.h"
 
 #define NM_QP_SOFT_ITERATIONS 12    /* DaqpQp(soft_iterations=12) */
 #define NM_QP_PRIMAL_TOL 1e-9       /* DaqpQp(primal_tol=1e-9) */
-#define NM_SIGMA_SCALE 1e-3         /* mpc_problem.SIGMA_SCALE */
 
 struct nm_qp {
   const nm_horizon *h;

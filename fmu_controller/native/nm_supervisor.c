@@ -9,7 +9,6 @@
 #include <stdio.h>
 #include <string.h>
 
-#define MOTION_FLOOR_RAD 0.2   /* supervisor.MOTION_FLOOR_RAD */
 #define NUM_LEN 320            /* room for any double in %.3f (DBL_MAX has 309 digits) */
 
 static const char *const MOTOR_NAMES[NM] = {"R", "e1", "e2", "W", "j1"};   /* params.MOTOR_NAMES */
@@ -230,8 +229,8 @@ static int judge_motion(nm_supervisor *s, long k, const double theta_meas[NM], c
     double moved = s->motion_theta[last][i] - s->motion_theta[first][i];
     size[i] = fabs(p);
     double sign = p > 0.0 ? 1.0 : p < 0.0 ? -1.0 : p == 0.0 ? 0.0 : p;   /* np.sign */
-    double floor = (isnan(size[i]) || size[i] > MOTION_FLOOR_RAD) ? size[i] : MOTION_FLOOR_RAD;
-    share[i] = size[i] >= MOTION_FLOOR_RAD ? (p - moved) * sign / floor : 0.0;
+    double floor = (isnan(size[i]) || size[i] > NM_MOTION_FLOOR_RAD) ? size[i] : NM_MOTION_FLOOR_RAD;
+    share[i] = size[i] >= NM_MOTION_FLOOR_RAD ? (p - moved) * sign / floor : 0.0;
   }
   /* np.argmax: the first largest, a NaN the largest of all */
   int m = 0;

@@ -24,17 +24,18 @@
  * Generated at build from the Python tables (cosim/packaging/native_fmu.py): nm_generated*.c (the
  * casadi C of the QP pieces and the answer check per shipped horizon, and their layouts;
  * fmu_controller/native_sources.py), nm_presets.c (the weight presets; native_presets.py),
- * nm_kinematics_constants.h (native_kinematics_constants.py) and nm_fmi_table.h (the variable
- * tables; cosim/packaging/native_variable_table.py).
+ * nm_constants.h (the constants the C shares with the Python; native_constants.py),
+ * nm_config_table.h/.c (the configuration's parameters and their checks; native_config_table.py)
+ * and nm_fmi_table.h (the variable tables; cosim/packaging/native_variable_table.py).
  */
 #ifndef NM_TYPES_H
 #define NM_TYPES_H
 
 #include <stddef.h>
 
-#define NM 5            /* motors (plant_models.params.N_MOTORS) */
-#define NT 6            /* torques (N_TORQUES) */
-#define PLAN_POINTS 17  /* plant_models.contract.PLAN_POINTS */
+#include "nm_config_table.h"
+#include "nm_constants.h"   /* NM (motors), NT (torques), PLAN_POINTS, NM_STALE_WINDOW, ...: the Python's */
+
 #define NM_MAX_N 30     /* largest horizon a controller buffer is sized for */
 #define NM_ERR_LEN 1024
 
@@ -121,8 +122,6 @@ int nm_posture_table(const nm_path *path, int points, double *table, nm_reach *f
 
 enum { NM_FAULT_NONE = 0, NM_FAULT_TRACKING = 1, NM_FAULT_MOTOR_GAP = 2, NM_FAULT_TORQUE = 3,
        NM_FAULT_ECHO_AGE = 4, NM_FAULT_STALE_RATE = 5 };
-#define NM_STALE_WINDOW 100
-#define NM_MOTION_WINDOW 20
 
 typedef struct {
   int enabled;
@@ -249,6 +248,7 @@ typedef struct {
   nm_supervisor_config supervisor;
   int posture_points;                  /* rows of posture (>= 2) */
   double *posture;                     /* (posture_points, NM), owned: configured_posture_table or zeros((2, 5)) */
+  nm_params params;                    /* the FMU's values of the table's fields, checked (nm_config_table.h) */
 } nm_config;
 
 /* Parameter values as the FMU layer holds them, looked up by FMU parameter name. */

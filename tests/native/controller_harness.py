@@ -19,13 +19,14 @@ from fmu_controller import mpc_build, safety
 from fmu_controller.answer_check import input_layout
 from fmu_controller.mpc import MpcController
 from fmu_controller.mpc_config import MpcConfig
+from fmu_controller.native_config_table import param_values
 from fmu_controller.mpc_problem import parameter_layout
 from fmu_controller.mpc_result import MpcStatus
 from fmu_controller.supervisor import SupervisorConfig
 from fmu_controller.torque_model import TorqueModel
 from fmu_controller.torque_networks_compiled import weight_vector
 from plant_models.contract import PLAN_POINTS
-from tests.native.native_lib import NATIVE_DIR, build_library, compiler
+from tests.native.native_lib import NATIVE_DIR, NmParams, build_library, compiler, fill_params
 
 MODEL_FILE = Path(__file__).resolve().parents[2] / "fmu_controller" / "data" / "torque_ann.npz"
 PROBE = Path(__file__).with_name("probe_controller.c")  # the step's vectors, for the comparison
@@ -66,7 +67,7 @@ class NmConfig(ctypes.Structure):
         ("rti_iterations", ctypes.c_int), ("qp_max_iter", ctypes.c_int), ("feasibility_tol", D),
         ("fallback_tol_rad", D), ("solve_time_budget_s", D), ("measurement_delay_steps", ctypes.c_int),
         ("velocity_anchor_plan", ctypes.c_int), ("supervisor", NmSupervisorConfig), ("posture_points", ctypes.c_int),
-        ("posture", ctypes.POINTER(D))]
+        ("posture", ctypes.POINTER(D)), ("params", NmParams)]
 
 
 class NmTorqueModel(ctypes.Structure):
@@ -130,9 +131,6 @@ def build_controller_library(out: Path, *, extra_sources: tuple[Path, ...] = (),
     keep = [_global(out / "libdaqp.so")]
     build_library(out, write_horizon_sources(out / "gen", HORIZONS), name="gen", flags=GEN_FLAGS)
     keep.append(_global(out / "libgen.so"))
-    from fmu_controller.native_kinematics_constants import HEADER_NAME, header_text
-
-    (out / "gen" / HEADER_NAME).write_text(header_text())
     lib = build_library(out, [*step_sources(), PROBE, *extra_sources], name="controller",
                         include=[out / "gen", C_SOURCES, *daqp.include_dirs], flags=("-O2", *defines))
     lib._keep = keep
@@ -187,6 +185,7 @@ def native_config(config: MpcConfig, supervisor: SupervisorConfig, posture: np.n
     s.motion_share, s.torque_limit_mnm, s.torque_steps = supervisor.motion_share, supervisor.torque_limit_mnm, \
         supervisor.torque_steps
     s.echo_age_steps, s.stale_rate = supervisor.echo_age_steps, supervisor.stale_rate
+    fill_params(cfg.params, param_values(config, supervisor))
     cfg._posture = np.ascontiguousarray(posture, dtype=float)
     cfg.posture_points = cfg._posture.shape[0]
     cfg.posture = cfg._posture.ctypes.data_as(ctypes.POINTER(D))

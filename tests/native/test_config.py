@@ -20,10 +20,9 @@ from fmu_controller import mpc_build
 from fmu_controller.controller_spec import PARAMETERS, config_from_parameters, default_parameters, \
     supervisor_from_parameters
 from fmu_controller.errors import MpcConfigError
-from fmu_controller.native_kinematics_constants import HEADER_NAME as KINEMATICS_HEADER
-from fmu_controller.native_kinematics_constants import header_text as kinematics_header
+from fmu_controller.native_config_table import write_source as write_config_table
 from fmu_controller.native_presets import write_presets_source
-from tests.native.native_lib import NATIVE_DIR, build_library, compiler
+from tests.native.native_lib import NATIVE_DIR, NmParams, build_library, compiler, generated_headers
 
 HERE = NATIVE_DIR.parents[1] / "tests" / "native"
 CONFIG_SOURCES = ["nm_config.c", "nm_config_checks.c", "nm_config_path.c", "nm_text.c"]
@@ -51,12 +50,13 @@ class Config_(ctypes.Structure):
                    ("rti_iterations", ctypes.c_int), ("qp_max_iter", ctypes.c_int), ("feasibility_tol", D),
                    ("fallback_tol_rad", D), ("solve_time_budget_s", D), ("measurement_delay_steps", ctypes.c_int),
                    ("velocity_anchor_plan", ctypes.c_int), ("supervisor", Supervisor_),
-                   ("posture_points", ctypes.c_int), ("posture", ctypes.POINTER(D))])
+                   ("posture_points", ctypes.c_int), ("posture", ctypes.POINTER(D)), ("params", NmParams)])
 
 
 def _compiles(sources: list[str], include) -> bool:
     done = subprocess.run([compiler(), "-std=c99", "-D_POSIX_C_SOURCE=200809L", "-Wall", "-Werror", "-fsyntax-only",
-                           f"-I{NATIVE_DIR}", f"-I{include}", *(str(NATIVE_DIR / s) for s in sources)],
+                           f"-I{NATIVE_DIR}", f"-I{include}", f"-I{generated_headers()}",
+                           *(str(NATIVE_DIR / s) for s in sources)],
                           capture_output=True)
     return done.returncode == 0
 
@@ -66,12 +66,11 @@ def native(tmp_path_factory):
     """(lib, real): the configuration library, with the real path and kinematics (``real`` is True)."""
     out = tmp_path_factory.mktemp("config")
     presets = write_presets_source(out)
-    (out / KINEMATICS_HEADER).write_text(kinematics_header())
     real = _compiles(["nm_path.c", "nm_kinematics.c"], out)
     assert real, "nm_path.c and nm_kinematics.c do not compile"
     others = ["nm_path.c", "nm_kinematics.c", "nm_path_file.c", "nm_path_spline.c"]
-    lib = build_library(out, [*CONFIG_SOURCES, presets, HERE / "stubs_config.c", *others], name="config_test",
-                        include=[out])
+    lib = build_library(out, [*CONFIG_SOURCES, presets, write_config_table(out), HERE / "stubs_config.c", *others],
+                        name="config_test", include=[out])
     lib.stub_values_new.restype = ctypes.c_void_p
     lib.stub_values_free.argtypes = [ctypes.c_void_p]
     lib.stub_set_real.argtypes = [ctypes.c_void_p, ctypes.c_char_p, D]

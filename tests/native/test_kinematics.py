@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from fmu_controller.mpc_build import POSTURE_TABLE_POINTS
-from fmu_controller.native_kinematics_constants import HEADER_NAME, constants, header_text
+from fmu_controller.native_constants import HEADER_NAME, constants, header_text
 from plant_models import kinematics as K
 from plant_models import params as P
 from plant_models.paths import reach

@@ -60,10 +60,10 @@ def _unzip_with(tmp: Path, library: Path) -> Path:
 @pytest.fixture(scope="module")
 def layer_dir(tmp_path_factory):
     """The FMI layer linked with every stand-in, unpacked as an FMU."""
-    from cosim.packaging.native_variable_table import write_table
+    from cosim.packaging.native_fmu import write_headers
 
     tmp = tmp_path_factory.mktemp("fmi2_layer")
-    write_table(tmp)
+    write_headers(tmp)
     lib = tmp / "layer.so"
     cmd = [compiler(), "-O2", "-std=c99", "-D_POSIX_C_SOURCE=200809L", "-Wall", "-Werror", "-fPIC", "-shared",
            "-Wl,-z,defs", *ALL_STUBS, f"-I{NATIVE_DIR}", f"-I{tmp}", f"-I{_fmi_headers()}", f"-I{LAYER[-1].parent}",

@@ -57,7 +57,7 @@ def lib(tmp_path_factory):
     sizes = out / "sizes.c"  # the struct sizes C sees, to check the ctypes mirrors above against
     sizes.write_text('#include "nm_types.h"\nsize_t sizeof_supervisor(void) { return sizeof(nm_supervisor); }\n'
                      'size_t sizeof_plan_point(void) { return sizeof(nm_plan_point); }\n')
-    from fmu_controller.native_kinematics_constants import HEADER_NAME, header_text
+    from fmu_controller.native_constants import HEADER_NAME, header_text
 
     (out / HEADER_NAME).write_text(header_text())
     lib = build_library(out, ["nm_supervisor.c", "nm_path.c", "nm_safety.c", "nm_kinematics.c", sizes], include=[out])

@@ -5,7 +5,7 @@ The controller's cases run against both controller FMUs (TendonMpc and TendonMpc
 
 The lists of parameters come from the FMUs' specs (plant_models.plant_spec.PARAMETERS and
 fmu_controller.controller_spec.PARAMETERS): a parameter added there without a rejection case
-here fails :func:`test_every_parameter_has_rejection_cases`. Each case runs the system through
+here, or a check that gives its cases, fails :func:`test_every_parameter_has_rejection_cases`. Each case runs the system through
 ``cosim.core.system.load_system(..., overrides=[...])`` and ``cosim.core.master.run_system``, which must
 raise RunFailed before the first step, its cause carrying the FMU's log message that names the
 parameter. The loader checks a controller's path itself (a ConfigError naming the parameter,
@@ -85,6 +85,17 @@ CONTROLLER_INVALID: dict[str, tuple[str, ...]] = {
     "sup_echo_age": ("0", "100000"),
     "sup_stale_rate": ("0.0", "1.01", "-inf"),
 }
+
+
+def _toml(value) -> str:
+    """``value`` as a TOML scalar (``--set`` syntax)."""
+    return repr(value) if isinstance(value, str) else str(value).lower() if isinstance(value, float) else str(value)
+
+
+#: A parameter with no cases above has those of its check (the values it refuses, one per way to
+#: fail: :meth:`fmu_controller.config_checks.Check.rejected_values`).
+CONTROLLER_INVALID.update({p.name: tuple(_toml(v) for v in p.check.rejected_values())
+                           for p in controller_spec.PARAMETERS if p.name not in CONTROLLER_INVALID and p.check})
 #: Invalid values per plant FMU parameter.
 PLANT_INVALID: dict[str, tuple[str, ...]] = {
     "noise_seed": ("-1",),
