@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import inspect
+from pathlib import Path
 
 from fmu_controller import mpc_config, mpc_measurement, mpc_problem, plan_stream, supervisor
 from plant_models import contract, kinematics
@@ -101,3 +102,15 @@ def header_text() -> str:
     lines += [f"#define {name} ({_literal(value)})" for name, value in constants().items()]
     lines += ["#endif", ""]
     return "\n".join(lines)
+
+
+def write_type_headers(out_dir: Path) -> list[Path]:
+    """Write the generated headers ``nm_types.h`` includes into ``out_dir``: this one and the
+    configuration's parameter table (:mod:`fmu_controller.native_config_table`)."""
+    from fmu_controller import native_config_table
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    constants_header = out_dir / HEADER_NAME
+    constants_header.write_text(header_text())
+    return [constants_header, native_config_table.write_header(out_dir)]

@@ -121,13 +121,9 @@ def write_headers(out_dir: Path) -> list[Path]:
     """Write the generated headers every native C file may include into ``out_dir``: the constants
     (nm_constants.h), the configuration's parameter table (nm_config_table.h), the variable table."""
     from cosim.packaging.native_variable_table import write_table
-    from fmu_controller import native_config_table, native_constants
+    from fmu_controller.native_constants import write_type_headers
 
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    constants = out_dir / native_constants.HEADER_NAME
-    constants.write_text(native_constants.header_text())
-    return [constants, native_config_table.write_header(out_dir), write_table(out_dir)]
+    return [*write_type_headers(out_dir), write_table(out_dir)]
 
 
 def _fmi_headers() -> Path:
