@@ -2,7 +2,8 @@
 (``nm_constants.h``) from their Python source, so that the C and the Python read one number and
 never drift: the sizes (motors, torques, plan points), the robot's kinematics
 (plant_models.params, posture_search), the inverse kinematics' defaults, the supervisor's windows, the plan stream's and the measurement's constants, the QP's slack scale,
-the configuration's step, delays, posture table size and weight defaults.
+the configuration's step, delays, posture table size, weight defaults and the defaults of the
+fields no FMU parameter sets.
 
 The native build and the tests write :func:`header_text` as :data:`HEADER_NAME` into an include
 directory of the compiler. No native C file defines one of these names itself
@@ -24,6 +25,8 @@ from plant_models.paths import reach
 HEADER_NAME = "nm_constants.h"
 #: The weights a preset may set, whose defaults the native configuration compares against.
 _WEIGHT_DEFAULTS = ("w_p", "w_s", "w_t", "w_a", "w_sigma", "posture_weight")
+#: MpcConfig fields no FMU parameter sets: the native configuration holds their defaults.
+_FIXED_DEFAULTS = ("feasibility_tol", "fallback_tol_rad", "viability_factor", "rti_iterations", "qp_max_iter")
 #: C macro -> keyword of kinematics.inverse_kinematics whose default it is.
 _IK_DEFAULTS = {"NM_IK_POSTURE_GAIN": "posture_gain", "NM_IK_DAMPING": "damping", "NM_IK_TOL_M": "tol_m",
                 "NM_IK_MAX_ITER": "max_iter", "NM_IK_BOUND_FRACTION": "bound_fraction"}
@@ -77,6 +80,7 @@ def controller_constants() -> dict[str, float | int]:
         "NM_MOTION_FLOOR_RAD": supervisor.MOTION_FLOOR_RAD,
     })
     values.update({f"NM_{name.upper()}_DEFAULT": float(defaults[name]) for name in _WEIGHT_DEFAULTS})
+    values.update({f"NM_{name.upper()}_DEFAULT": defaults[name] for name in _FIXED_DEFAULTS})
     return values
 
 

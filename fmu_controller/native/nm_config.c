@@ -180,12 +180,12 @@ int nm_config_from_values(const nm_values *values, nm_config *cfg, char *err, si
 
   /* _check_path (the MpcConfig fields the FMU does not set keep their defaults) */
   if (!nm_config_path_build(&spec, &cfg->path, t)) return 0;
-  cfg->feasibility_tol = 1e-6;
-  cfg->fallback_tol_rad = 0.05;
-  cfg->viability_factor = 1.0;
+  cfg->feasibility_tol = NM_FEASIBILITY_TOL_DEFAULT;
+  cfg->fallback_tol_rad = NM_FALLBACK_TOL_RAD_DEFAULT;
+  cfg->viability_factor = NM_VIABILITY_FACTOR_DEFAULT;
   cfg->velocity_anchor_plan = strcmp(p->velocity_anchor, "plan") == 0;
-  cfg->rti_iterations = 1;
-  cfg->qp_max_iter = 1000;
+  cfg->rti_iterations = NM_RTI_ITERATIONS_DEFAULT;
+  cfg->qp_max_iter = NM_QP_MAX_ITER_DEFAULT;
   braking_gains(cfg);
 
   if (!nm_config_supervisor(t, p, &cfg->supervisor) || !nm_config_native_solver(t, p->backend, p->solver_mode, cfg))

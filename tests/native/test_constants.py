@@ -37,7 +37,9 @@ def _expected() -> dict[str, float | int]:
         "NM_POSTURE_TABLE_POINTS": reach.POSTURE_TABLE_POINTS,
         "NM_STALE_WINDOW": supervisor.STALE_WINDOW, "NM_MOTION_WINDOW": supervisor.MOTION_WINDOW,
         "NM_MOTION_FLOOR_RAD": supervisor.MOTION_FLOOR_RAD,
-        **{f"NM_{w.upper()}_DEFAULT": defaults[w] for w in ("w_p", "w_s", "w_t", "w_a", "w_sigma", "posture_weight")},
+        **{f"NM_{w.upper()}_DEFAULT": defaults[w] for w in ("w_p", "w_s", "w_t", "w_a", "w_sigma", "posture_weight",
+                                                            "feasibility_tol", "fallback_tol_rad", "viability_factor",
+                                                            "rti_iterations", "qp_max_iter")},
         "NM_KIN_ELBOW_LINK_M": P.ELBOW_LINK_M, "NM_KIN_THETA_MAX_4": P.THETA_MAX_RAD[4],
     }
 
