@@ -73,6 +73,8 @@ def horizon_entry(library: CoreLibrary, n: int, cache_dir: Path | None = None) -
     Raises:
         HorizonUnavailable: no C compiler, or the compile failed (the reason in the message).
     """
+    from fmu_controller.native_constants import header_text
+    from fmu_controller.native_config_table import header_text as table_header
     from fmu_controller.native_sources import horizon_source, table_source
 
     source = horizon_source(n) + "\n" + table_source((n,))
@@ -81,7 +83,8 @@ def horizon_entry(library: CoreLibrary, n: int, cache_dir: Path | None = None) -
         raise HorizonUnavailable(f"horizon N = {n} is not compiled into the controller core, and this machine has "
                                  f"no C compiler to compile it (cc, gcc; or set CC)")
     types_dir = _types_dir(library)
-    key = hashlib.sha256("\0".join((source, *FLAGS, (types_dir / TYPES_HEADER).read_text(),
+    key = hashlib.sha256("\0".join((source, *FLAGS, (types_dir / TYPES_HEADER).read_text(), header_text(),
+                                    table_header(),
                                     os.path.realpath(compiler))).encode()).hexdigest()[:16]
     cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir()
     lib_path = cache_dir / f"nm_horizon_{n}_{key}.so"
@@ -101,8 +104,11 @@ def _compile(compiler: str, source: str, types_dir: Path, lib_path: Path) -> Non
         src = Path(tmp) / "horizon.c"
         src.write_text(source)
         out = Path(tmp) / lib_path.name
+        from fmu_controller.native_constants import write_type_headers
+
+        write_type_headers(Path(tmp))  # the generated headers nm_types.h includes (the bundled ones first)
         try:
-            done = subprocess.run([compiler, *FLAGS, f"-I{types_dir}", str(src), "-o", str(out), "-lm"],
+            done = subprocess.run([compiler, *FLAGS, f"-I{types_dir}", f"-I{tmp}", str(src), "-o", str(out), "-lm"],
                                   capture_output=True, text=True, timeout=COMPILE_TIMEOUT_S)
         except (OSError, subprocess.TimeoutExpired) as exc:
             raise HorizonUnavailable(f"compiling {lib_path.name}: {exc}") from exc

@@ -24,6 +24,7 @@ from cosim.packaging.native_fmu import CORE, NoCompilerError, build_libraries, i
 from cosim.packaging.platforms import LINUX64
 from fmu_controller.core_binding import HEADER, LIBRARY_DIR, LIBRARY_NAME
 from fmu_controller.core_horizons import TYPES_HEADER
+from fmu_controller.native_constants import write_type_headers
 
 #: Next to the library: the digest of what it was built from.
 DIGEST_NAME = "build_inputs.sha256"
@@ -48,6 +49,7 @@ def build_core_library(directory: Path) -> Path:
                              "found here (cc, gcc; or set CC)") from exc
         for header in (HEADER, HEADER.with_name(TYPES_HEADER)):  # the binding's, and a horizon compile's
             shutil.copy2(header, directory / header.name)
+        write_type_headers(directory)  # the generated headers nm_types.h includes
         (directory / DIGEST_NAME).write_text(inputs_digest() + "\n")
         shutil.move(str(built), str(directory / LIBRARY_NAME))  # last: a library is never half-written
     return directory / LIBRARY_NAME

@@ -148,7 +148,8 @@ def test_the_fmu_ships_its_controller_core_and_needs_no_compiler(project_fmus, t
         shipped = sorted(n for n in zf.namelist() if n.startswith("resources/fmu_controller/compiled/"))
         zf.extractall(tmp_path / "fmu")
     core = "resources/fmu_controller/compiled/core/"
-    assert shipped == [core + name for name in ("build_inputs.sha256", "libtendon_mpc_core.so", "nm_core.h", "nm_types.h")]
+    assert shipped == [core + name for name in ("build_inputs.sha256", "libtendon_mpc_core.so", "nm_config_table.h",
+                                                "nm_constants.h", "nm_core.h", "nm_types.h")]
     probe = ("from fmu_controller.core_binding import load_library\n"
              "print(repr(str(load_library().path)))")
     env = {"PATH": str(Path(sys.executable).parent), "PYTHONPATH": str(tmp_path / "fmu" / "resources"),
