@@ -26,6 +26,7 @@ from fmu_controller.supervisor import SupervisorConfig
 from fmu_controller.torque_model import TorqueModel
 from fmu_controller.torque_networks_compiled import weight_vector
 from plant_models.contract import PLAN_POINTS
+from tests.native.c_types import ctypes_struct
 from tests.native.native_lib import NATIVE_DIR, NmParams, build_library, compiler, fill_params
 
 MODEL_FILE = Path(__file__).resolve().parents[2] / "fmu_controller" / "data" / "torque_ann.npz"
@@ -42,55 +43,13 @@ NO_RESCUE = "no qpOASES in the native controller"
 D = ctypes.c_double
 
 
-def _arr(n):
-    return D * n
-
-
-class NmPath(ctypes.Structure):
-    _fields_ = [("shape", ctypes.c_int), ("radius", D), ("z", D), ("alpha_f", D), ("centre", _arr(3)),
-                ("u", _arr(3)), ("v", _arr(3)), ("segments", ctypes.c_int), ("knots", ctypes.POINTER(D)),
-                ("coef", ctypes.POINTER(D))]
-
-
-class NmSupervisorConfig(ctypes.Structure):
-    _fields_ = [("enabled", ctypes.c_int), ("tracking_error_m", D), ("motor_gap_rad", D), ("motion_share", D),
-                ("torque_limit_mnm", D), ("torque_steps", ctypes.c_int), ("echo_age_steps", ctypes.c_int),
-                ("stale_rate", D)]
-
-
-class NmConfig(ctypes.Structure):
-    _fields_ = [("horizon", ctypes.c_int), ("dt", D)] + [
-        (f, _arr(NM)) for f in ("theta_min", "theta_max", "v_min", "v_max", "a_min", "a_max")] + [
-        ("tau_min", _arr(NT)), ("tau_max", _arr(NT)), ("w_p", _arr(3)), ("w_s", D), ("w_t", _arr(NT)),
-        ("w_a", _arr(NM)), ("w_sigma", _arr(NT)), ("posture_weight", D), ("s_ref", D), ("path_period_s", D),
-        ("viability_factor", D), ("c_up", _arr(NM)), ("c_low", _arr(NM)), ("path", NmPath),
-        ("rti_iterations", ctypes.c_int), ("qp_max_iter", ctypes.c_int), ("feasibility_tol", D),
-        ("fallback_tol_rad", D), ("solve_time_budget_s", D), ("measurement_delay_steps", ctypes.c_int),
-        ("velocity_anchor_plan", ctypes.c_int), ("supervisor", NmSupervisorConfig), ("posture_points", ctypes.c_int),
-        ("posture", ctypes.POINTER(D)), ("params", NmParams)]
-
-
-class NmTorqueModel(ctypes.Structure):
-    _fields_ = [("h1", ctypes.c_int), ("h2", ctypes.c_int), ("nw", ctypes.c_int), ("w", ctypes.POINTER(D)),
-                ("tau_max_mnm", D)]
-
-
-class NmStepInput(ctypes.Structure):
-    _fields_ = [("theta", _arr(NM)), ("theta_dot", _arr(NM)), ("tau", _arr(NT)), ("state_valid", ctypes.c_int),
-                ("applied_step", ctypes.c_long), ("applied_point", ctypes.c_long), ("step_index", ctypes.c_long)]
-
-
-class NmCommand(ctypes.Structure):
-    _fields_ = [("theta", _arr(NM)), ("theta_dot", _arr(NM)), ("theta_ddot", _arr(NM))]
-
-
-class NmStepResult(ctypes.Structure):
-    _fields_ = [("command_valid", ctypes.c_int), ("command", NmCommand), ("stream_theta", _arr(PLAN_POINTS * NM)),
-                ("stream_theta_dot", _arr(PLAN_POINTS * NM)), ("tau_pred", _arr(NT))] + [
-        (f, D) for f in ("s0", "xi", "xi_measured", "slack_max", "lin_err_max", "total_s", "solver_s",
-                         "linearization_s")] + [
-        ("status", ctypes.c_int), ("iterations", ctypes.c_int), ("cmd_step", ctypes.c_long), ("fault", ctypes.c_int),
-        ("halted", ctypes.c_int), ("fault_reason", ctypes.c_char_p), ("solver_return", ctypes.c_char_p)]
+NmPath = ctypes_struct("nm_path")
+NmSupervisorConfig = ctypes_struct("nm_supervisor_config")
+NmConfig = ctypes_struct("nm_config")
+NmTorqueModel = ctypes_struct("nm_torque_model")
+NmStepInput = ctypes_struct("nm_step_input")
+NmCommand = ctypes_struct("nm_command")
+NmStepResult = ctypes_struct("nm_step_result")
 
 
 #: The modules the step needs (each may be split into more files of the same stem).

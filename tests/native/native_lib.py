@@ -17,9 +17,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fmu_controller.native_config_table import members
+from tests.native.c_types import NATIVE_DIR, ctypes_struct
 
-NATIVE_DIR = Path(__file__).resolve().parents[2] / "fmu_controller" / "native"
 
 
 def compiler() -> str:
@@ -61,13 +60,8 @@ def ptr(array: np.ndarray):
     return array.ctypes.data_as(ctypes.POINTER(ctypes.c_double))
 
 
-_CTYPES = {"Real": ctypes.c_double, "Integer": ctypes.c_int, "String": ctypes.c_char_p}
-
-
-class NmParams(ctypes.Structure):
-    """nm_params (the generated nm_config_table.h), built from the same table."""
-
-    _fields_ = [(field, _CTYPES[typ] * count if count else _CTYPES[typ]) for field, typ, count in members()]
+#: nm_params (the generated nm_config_table.h), from the header.
+NmParams = ctypes_struct("nm_params")
 
 
 def fill_params(params: NmParams, values: dict) -> None:

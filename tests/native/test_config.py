@@ -22,6 +22,7 @@ from fmu_controller.controller_spec import PARAMETERS, config_from_parameters, d
 from fmu_controller.errors import MpcConfigError
 from fmu_controller.native_config_table import write_source as write_config_table
 from fmu_controller.native_presets import write_presets_source
+from tests.native.c_types import ctypes_struct
 from tests.native.native_lib import NATIVE_DIR, NmParams, build_library, compiler, generated_headers
 
 HERE = NATIVE_DIR.parents[1] / "tests" / "native"
@@ -30,27 +31,9 @@ NM, NT = 5, 6
 D = ctypes.c_double
 
 
-class Path_(ctypes.Structure):
-    _fields_ = [("shape", ctypes.c_int), ("radius", D), ("z", D), ("alpha_f", D), ("centre", D * 3), ("u", D * 3),
-                ("v", D * 3), ("segments", ctypes.c_int), ("knots", ctypes.POINTER(D)), ("coef", ctypes.POINTER(D))]
-
-
-class Supervisor_(ctypes.Structure):
-    _fields_ = [("enabled", ctypes.c_int), ("tracking_error_m", D), ("motor_gap_rad", D), ("motion_share", D),
-                ("torque_limit_mnm", D), ("torque_steps", ctypes.c_int), ("echo_age_steps", ctypes.c_int),
-                ("stale_rate", D)]
-
-
-class Config_(ctypes.Structure):
-    _fields_ = ([("horizon", ctypes.c_int), ("dt", D)]
-                + [(n, D * NM) for n in ("theta_min", "theta_max", "v_min", "v_max", "a_min", "a_max")]
-                + [("tau_min", D * NT), ("tau_max", D * NT), ("w_p", D * 3), ("w_s", D), ("w_t", D * NT),
-                   ("w_a", D * NM), ("w_sigma", D * NT), ("posture_weight", D), ("s_ref", D), ("path_period_s", D),
-                   ("viability_factor", D), ("c_up", D * NM), ("c_low", D * NM), ("path", Path_),
-                   ("rti_iterations", ctypes.c_int), ("qp_max_iter", ctypes.c_int), ("feasibility_tol", D),
-                   ("fallback_tol_rad", D), ("solve_time_budget_s", D), ("measurement_delay_steps", ctypes.c_int),
-                   ("velocity_anchor_plan", ctypes.c_int), ("supervisor", Supervisor_),
-                   ("posture_points", ctypes.c_int), ("posture", ctypes.POINTER(D)), ("params", NmParams)])
+Path_ = ctypes_struct("nm_path")
+Supervisor_ = ctypes_struct("nm_supervisor_config")
+Config_ = ctypes_struct("nm_config")
 
 
 def _compiles(sources: list[str], include) -> bool:

@@ -9,12 +9,11 @@ import ctypes
 
 import pytest
 
+from tests.native.c_types import ctypes_struct
 from tests.native.native_lib import build_library
 
 
-class Arena(ctypes.Structure):
-    _fields_ = [("base", ctypes.c_void_p), ("cap", ctypes.c_size_t), ("used", ctypes.c_size_t),
-                ("need", ctypes.c_size_t)]
+Arena = ctypes_struct("nm_daqp_arena")
 
 
 @pytest.fixture(scope="module")
@@ -48,24 +47,29 @@ def _call(lib, arena: Arena, sizes: list[int], *, dirty: bool = False) -> list[i
     return blocks
 
 
+def _base(arena: Arena) -> int | None:
+    """The arena's block as an address (its field is an unsigned char *)."""
+    return ctypes.cast(arena.base, ctypes.c_void_p).value
+
+
 def test_the_arena_serves_a_call_after_it_has_grown(lib):
     arena = Arena()
     sizes = [480, 8, 4800, 28800, 24, 96, 1000]
     first = _call(lib, arena, sizes, dirty=True)  # empty arena: all from malloc, then grown
     assert arena.cap >= arena.need >= sum(sizes)
-    assert not any(arena.base <= p < arena.base + arena.cap for p in first)
+    assert not any(_base(arena) <= p < _base(arena) + arena.cap for p in first)
     second = _call(lib, arena, sizes)  # calloc after dirty blocks: still zero (checked in _call)
     second = _call(lib, arena, sizes, dirty=True)
-    assert all(arena.base <= p < arena.base + arena.cap for p in second)
+    assert all(_base(arena) <= p < _base(arena) + arena.cap for p in second)
     assert all(p % 64 == 0 for p in second)
     spans = sorted(zip(second, sizes))
     assert all(a + size <= b for (a, size), (b, _) in zip(spans, spans[1:])), "blocks overlap"
-    base, cap = arena.base, arena.cap
+    base, cap = _base(arena), arena.cap
     grown = _call(lib, arena, sizes + [100000])  # more than fits: that block from malloc, then room
     assert all(base <= p < base + cap for p in grown[:-1]) and not base <= grown[-1] < base + cap
     assert arena.cap >= sum(sizes) + 100000
     lib.nm_daqp_arena_free(ctypes.byref(arena))
-    assert arena.base is None and arena.cap == 0
+    assert _base(arena) is None and arena.cap == 0
 
 
 def test_without_a_current_arena_the_c_library_allocates(lib):

@@ -20,23 +20,15 @@ from fmu_controller.native_sources import (CHECK_IN_FIELDS, CHECK_OUT_FIELDS, PA
                                            horizon_layouts, write_horizon_sources)
 from fmu_controller.solve_path import qp_parts_function
 from plant_models import params as P
+from tests.native.c_types import ctypes_struct
 from tests.native.native_lib import build_library, ptr
 
 #: The flags the Python controller compiles these functions with (compiled_function.COMPILE_FLAGS),
 #: which keep the compile of the long straight-line code short.
 FLAGS = ("-O1", "-fno-tree-dominator-opts", "-fno-tree-fre", "-fno-tree-pre")
 
-_FN = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.POINTER(ctypes.c_double), ctypes.POINTER(ctypes.c_double))
 
-
-def _layout_struct(fields):
-    return type("Layout", (ctypes.Structure,), {"_fields_": [(f, ctypes.c_int) for f in fields]})
-
-
-class Horizon(ctypes.Structure):
-    _fields_ = [("n", ctypes.c_int), ("p", _layout_struct(PARAM_FIELDS)), ("parts", _layout_struct(PARTS_FIELDS)),
-                ("check_in", _layout_struct(CHECK_IN_FIELDS)), ("check_out", _layout_struct(CHECK_OUT_FIELDS)),
-                ("z_size", ctypes.c_int), ("rows", ctypes.c_int), ("qp_parts", _FN), ("answer_check", _FN)]
+Horizon = ctypes_struct("nm_horizon")
 
 
 @pytest.fixture(scope="module")
@@ -160,3 +152,11 @@ def test_non_finite_inputs_propagate_like_casadi(lib):
     py = np.asarray(fn(p)).ravel()
     assert np.isnan(py).any()
     _equal(out, py)
+
+
+def test_the_headers_layouts_have_the_python_layouts_fields_in_order():
+    """nm_types.h's layout structs, which the generated table fills, name the fields
+    native_sources writes, in its order."""
+    for typedef, fields in (("nm_param_layout", PARAM_FIELDS), ("nm_parts_layout", PARTS_FIELDS),
+                            ("nm_check_in_layout", CHECK_IN_FIELDS), ("nm_check_out_layout", CHECK_OUT_FIELDS)):
+        assert [name for name, _ in ctypes_struct(typedef)._fields_] == list(fields), typedef

@@ -20,6 +20,7 @@ from plant_models.paths import reach
 from plant_models.paths.errors import PathReachError
 from plant_models.paths.spec import PathSpec, build_path
 from plant_models.paths.trig import Circle, Ellipse
+from tests.native.c_types import ctypes_struct
 from tests.native.native_lib import build_library, ptr
 
 SYSTEMS = Path(__file__).resolve().parents[2] / "systems"
@@ -27,16 +28,8 @@ STUB = Path(__file__).with_name("stubs_kinematics.c")
 BOUNDS = np.asarray(P.THETA_MAX_RAD)
 
 
-class NmPath(ctypes.Structure):
-    _fields_ = [("shape", ctypes.c_int), ("radius", ctypes.c_double), ("z", ctypes.c_double),
-                ("alpha_f", ctypes.c_double), ("centre", ctypes.c_double * 3), ("u", ctypes.c_double * 3),
-                ("v", ctypes.c_double * 3), ("segments", ctypes.c_int),
-                ("knots", ctypes.POINTER(ctypes.c_double)), ("coef", ctypes.POINTER(ctypes.c_double))]
-
-
-class NmReach(ctypes.Structure):
-    _fields_ = [("starts", ctypes.c_int), ("closest_m", ctypes.c_double), ("beyond_tool", ctypes.c_int),
-                ("distance_m", ctypes.c_double), ("tool_length_m", ctypes.c_double)]
+NmPath = ctypes_struct("nm_path")
+NmReach = ctypes_struct("nm_reach")
 
 
 @pytest.fixture(scope="module")

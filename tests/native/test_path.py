@@ -14,6 +14,7 @@ import pytest
 from plant_models.paths.piecewise import PiecewiseCubic
 from plant_models.paths.spec import PathSpec, build_path
 from plant_models.paths.trig import Circle, Ellipse
+from tests.native.c_types import ctypes_struct
 from tests.native.native_lib import build_library, ptr
 
 pytestmark = pytest.mark.filterwarnings("ignore::RuntimeWarning")
@@ -23,10 +24,7 @@ ROOT = Path(__file__).resolve().parents[2]
 CIRCLE, ELLIPSE, PIECEWISE = 0, 1, 2
 
 
-class CPath(ctypes.Structure):
-    _fields_ = [("shape", ctypes.c_int), ("radius", ctypes.c_double), ("z", ctypes.c_double),
-                ("alpha_f", ctypes.c_double), ("centre", D3), ("u", D3), ("v", D3), ("segments", ctypes.c_int),
-                ("knots", ctypes.POINTER(ctypes.c_double)), ("coef", ctypes.POINTER(ctypes.c_double))]
+CPath = ctypes_struct("nm_path")
 
 
 @pytest.fixture(scope="module")

@@ -15,6 +15,7 @@ from plant_models.paths.errors import PathError
 from plant_models.paths.spec import PathSpec, build_path
 from plant_models.paths.spline import spline_coefficients
 from plant_models.paths.waypoint_file import read_waypoints
+from tests.native.c_types import ctypes_struct
 from tests.native.native_lib import build_library, ptr
 from tests.native.test_path import CPath
 
@@ -27,8 +28,7 @@ FILES = ["systems/suture_zigzag.csv", f"{DATA}/path_closed.csv", f"{DATA}/path_t
 P = ctypes.POINTER(ctypes.c_double)
 
 
-class CWaypoints(ctypes.Structure):
-    _fields_ = [("n", ctypes.c_int), ("points", P), ("times", P), ("rows", ctypes.POINTER(ctypes.c_int))]
+CWaypoints = ctypes_struct("nm_waypoints")
 
 
 @pytest.fixture(scope="module")

@@ -29,6 +29,7 @@ from fmu_controller.native_sources import write_horizon_sources
 from fmu_controller.qp_dense import hard_rows
 from fmu_controller.supervisor import SupervisorConfig
 from fmu_controller.torque_model import TorqueModel
+from tests.native.c_types import ctypes_struct
 from tests.native.native_lib import build_library, compiler, ptr
 
 HERE = Path(__file__).resolve().parent
@@ -37,10 +38,7 @@ HORIZONS = (10, 30)
 STEPS = {10: 250, 30: 100}
 
 
-class Solution(ctypes.Structure):
-    _fields_ = [("x", ctypes.POINTER(ctypes.c_double)), ("lam_x", ctypes.POINTER(ctypes.c_double)),
-                ("lam_a", ctypes.POINTER(ctypes.c_double)), ("success", ctypes.c_int), ("iterations", ctypes.c_int),
-                ("status", ctypes.c_char * 512)]
+Solution = ctypes_struct("nm_qp_solution")
 
 
 @pytest.fixture(scope="module")

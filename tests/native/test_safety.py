@@ -13,18 +13,14 @@ pytestmark = pytest.mark.filterwarnings("ignore::RuntimeWarning")
 
 from fmu_controller import safety as S
 from fmu_controller.mpc_result import MotorCommand
+from tests.native.c_types import ctypes_struct
 from tests.native.native_lib import build_library, ptr
 
 D5 = ctypes.c_double * 5
 
 
-class Bounds(ctypes.Structure):
-    _fields_ = [(n, D5) for n in ("theta_min", "theta_max", "v_min", "v_max", "a_min", "a_max", "c_up", "c_low",
-                                  "v_lo", "v_hi")] + [("dt", ctypes.c_double)]
-
-
-class Command(ctypes.Structure):
-    _fields_ = [("theta", D5), ("theta_dot", D5), ("theta_ddot", D5)]
+Bounds = ctypes_struct("nm_bounds")
+Command = ctypes_struct("nm_command")
 
 
 @pytest.fixture(scope="module")

@@ -17,6 +17,7 @@ import pytest
 from fmu_controller.supervisor import FaultCode, PlanPoint, Supervisor, SupervisorConfig
 from plant_models import kinematics as K
 from plant_models.paths.piecewise import PiecewiseCubic
+from tests.native.c_types import ctypes_struct
 from tests.native.native_lib import NATIVE_DIR, build_library
 from tests.native.test_path import CPath, c_path
 
@@ -28,27 +29,10 @@ D5 = ctypes.c_double * 5
 D6 = ctypes.c_double * 6
 
 
-class Config(ctypes.Structure):
-    _fields_ = [("enabled", ctypes.c_int), ("tracking_error_m", ctypes.c_double), ("motor_gap_rad", ctypes.c_double),
-                ("motion_share", ctypes.c_double), ("torque_limit_mnm", ctypes.c_double),
-                ("torque_steps", ctypes.c_int), ("echo_age_steps", ctypes.c_int), ("stale_rate", ctypes.c_double)]
-
-
-class Echo(ctypes.Structure):
-    _fields_ = [("present", ctypes.c_int), ("ks", ctypes.c_long), ("j", ctypes.c_long)]
-
-
-class Point(ctypes.Structure):
-    _fields_ = [("theta", D5), ("xi", ctypes.c_double), ("has_increment", ctypes.c_int), ("increment", D5)]
-
-
-class Sup(ctypes.Structure):
-    _fields_ = [("config", Config), ("path", ctypes.POINTER(CPath)), ("dt", ctypes.c_double),
-                ("fault", ctypes.c_int), ("fault_step", ctypes.c_long), ("reason", ctypes.c_char * ERR_LEN),
-                ("last_echo", Echo), ("age", ctypes.c_long), ("torque_run", ctypes.c_int),
-                ("stale", ctypes.c_ubyte * 100), ("stale_count", ctypes.c_int), ("stale_head", ctypes.c_int),
-                ("motion_theta", (ctypes.c_double * 5) * 21), ("motion_inc", (ctypes.c_double * 5) * 21),
-                ("motion_count", ctypes.c_int), ("motion_head", ctypes.c_int)]
+Config = ctypes_struct("nm_supervisor_config")
+Echo = ctypes_struct("nm_echo")
+Point = ctypes_struct("nm_plan_point")
+Sup = ctypes_struct("nm_supervisor")
 
 
 @pytest.fixture(scope="module")

@@ -17,14 +17,13 @@ import pytest
 from fmu_controller.errors import TorqueModelFileError
 from fmu_controller.torque_model import DEFAULT_HIDDEN, TorqueModel, default_model_path
 from fmu_controller.torque_networks_compiled import C_SOURCES_DIR, CompiledTorqueNetworks, weight_vector
+from tests.native.c_types import ctypes_struct
 from tests.native.native_lib import build_library, ptr
 
 NM, NT = 5, 6
 
 
-class NmTorqueModel(ctypes.Structure):
-    _fields_ = [("h1", ctypes.c_int), ("h2", ctypes.c_int), ("nw", ctypes.c_int),
-                ("w", ctypes.POINTER(ctypes.c_double)), ("tau_max_mnm", ctypes.c_double)]
+NmTorqueModel = ctypes_struct("nm_torque_model")
 
 
 def _build(out: Path, name: str, hidden: tuple[int, int] | None = None) -> ctypes.CDLL:
