@@ -51,9 +51,11 @@ def _call(lib, arena: Arena, sizes: list[int], *, dirty: bool = False) -> list[i
 def test_the_arena_serves_a_call_after_it_has_grown(lib):
     arena = Arena()
     sizes = [480, 8, 4800, 28800, 24, 96, 1000]
-    first = _call(lib, arena, sizes, dirty=True)  # empty arena: all from malloc, then grown
+    # empty arena: all from malloc (written to: a block from no arena would crash), then grown.
+    # Those blocks are freed before the arena grows, so its memory may be theirs: where they lay
+    # says nothing (it depends on the heap the earlier tests of the session left).
+    _call(lib, arena, sizes, dirty=True)
     assert arena.cap >= arena.need >= sum(sizes)
-    assert not any(arena.base <= p < arena.base + arena.cap for p in first)
     second = _call(lib, arena, sizes)  # calloc after dirty blocks: still zero (checked in _call)
     second = _call(lib, arena, sizes, dirty=True)
     assert all(arena.base <= p < arena.base + arena.cap for p in second)
