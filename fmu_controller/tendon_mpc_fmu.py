@@ -99,7 +99,6 @@ class TendonMpc(Fmi2Slave):
     def __init__(self, **kwargs):
         super().__init__(**kwargs)
         self._core: CoreInstance | None = None
-        self._rejected = "TendonMpc is not initialized"
         self._real = np.zeros(_COUNTS["Real"])
         self._integer = np.zeros(_COUNTS["Integer"], dtype=np.intc)
         self._boolean = np.zeros(_COUNTS["Boolean"], dtype=np.intc)
@@ -193,9 +192,8 @@ class TendonMpc(Fmi2Slave):
     def exit_initialization_mode(self):
         try:
             core = self._attached_core()
-        except (CoreLibraryError, MemoryError) as exc:
-            self._rejected = f"TendonMpc initialization rejected: {exc}"
-            reject_initialization(self, self._rejected)  # the call fails (fmi2Error): see plant_models.fmi_failure
+        except (CoreLibraryError, MemoryError) as exc:  # the call fails (fmi2Error): see plant_models.fmi_failure
+            reject_initialization(self, f"TendonMpc initialization rejected: {exc}")
         self._give_horizon(core)
         failure = self._forwarded(*core.exit_initialization(), "exit_initialization_mode")
         if failure is not None:
@@ -210,8 +208,8 @@ class TendonMpc(Fmi2Slave):
         try:
             with _forwarded_to_fmu_log(self):  # the compile's notices, for an importer that shows FMU logs
                 entry = horizon_entry(core.library, n)
-        except HorizonUnavailable as exc:
-            self.log(str(exc), Fmi2Status.warning)
+        except (HorizonUnavailable, OSError) as exc:  # OSError: the cache folder cannot be written
+            self.log(f"horizon N = {n}: {exc}" if isinstance(exc, OSError) else str(exc), Fmi2Status.warning)
             return
         core.set_horizon(entry)
 
