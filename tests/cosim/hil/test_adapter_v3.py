@@ -37,8 +37,10 @@ def test_v3_emulator_killed_mid_run_reconnects_then_trips_and_run_json_keeps_the
     assert any("watchdog tripped" in m and "reconnecting for" in m for m in cause.messages), cause.messages
     # not at the 0.2 s watchdog: a resume once the newest state was resume_after old, then
     # reconnect_timeout of trying, on the link's own clock (how soon after: test_link_v3.py)
+    # (the message rounds to the millisecond: a trip 0.3004 s in reads "0.300", so >= here; that it
+    # trips only past the timeout is test_link_v3.py's, exactly)
     tried = [float(m) for msg in cause.messages for m in re.findall(r"reconnecting for ([0-9.]+) s", msg)]
-    assert tried and tried[0] > reconnect_s
+    assert tried and tried[0] >= reconnect_s
     c = _columns(csv_path)
     status = c["plant.link_status"]
     last_fresh = int(np.nonzero(status == 0)[0][-1])
