@@ -345,8 +345,8 @@ def format_table(result: dict[str, Any]) -> list[str]:
              f"load {m['load_average']}",
              f"{'configuration':24s} {'median':>9s} {'p90':>9s} {'p99':>9s} {'max':>9s}   (µs per step)"]
     for name, s in result["mpc_step_us"].items():
-        if name.startswith("native"):
-            continue  # printed with the native closed loop below
+        if name.startswith(("native", "python_fmu")):
+            continue  # the core's rows: printed with the native closed loop below
         tag = "  (default)" if name == result["default_backend"] else ""
         lines.append(f"{name:24s} {s['median']:9.0f} {s['p90']:9.0f} {s['p99']:9.0f} {s['max']:9.0f}{tag}")
     n = result["nlp_reference_step_us"]
