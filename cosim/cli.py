@@ -188,7 +188,8 @@ def _add_table2(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--timeout", type=float, default=None, dest="timeout_s",
                    help="kill a test running longer than this many seconds (default: no limit)")
     t.add_argument("--controller", choices=("python", "native"), default="python",
-                   help="the controller FMU: TendonMpc.fmu (python, default) or TendonMpcNative.fmu (native)")
+                   help="the controller FMU: TendonMpc.fmu (python: the pythonfmu unit, default) or TendonMpcNative.fmu "
+                        "(native); both run the same C core")
     t.add_argument("--weights", default="paper",
                    help="the controller's weight preset (paper); another preset also runs the paper's weights "
                         "into OUT/paper_weights and prints the two beside the paper's")
