@@ -89,14 +89,9 @@ def native3_fmu(project_fmus):
 def core_library(project_fmus, tmp_path_factory):
     """The controller core library inside the session's TendonMpc.fmu, extracted and loaded
     (fmu_controller.core_binding)."""
-    import zipfile
+    from cosim.packaging.core_library import library_of_fmu
 
-    from fmu_controller.core_binding import load_library
-
-    out = tmp_path_factory.mktemp("core")
-    with zipfile.ZipFile(project_fmus / "TendonMpc.fmu") as zf:
-        zf.extractall(out)
-    return load_library(out / "resources" / "fmu_controller" / "compiled" / "core" / "libtendon_mpc_core.so")
+    return library_of_fmu(project_fmus / "TendonMpc.fmu", tmp_path_factory.mktemp("core"))
 
 
 #: The controller FMUs a test can run against (the ``controller_fmu`` fixture): the Python one and the

@@ -67,3 +67,16 @@ def core_outdated(fmu: Path) -> bool:
             return zf.read(f"{ZIP_DIR}/{DIGEST_NAME}").decode().strip() != inputs_digest()
     except (OSError, KeyError, zipfile.BadZipFile):
         return True
+
+
+def library_of_fmu(fmu: Path, directory: Path):
+    """The core library inside the Python FMU ``fmu``, extracted into ``directory`` and loaded
+    (:func:`fmu_controller.core_binding.load_library`)."""
+    from fmu_controller.core_binding import load_library
+
+    with zipfile.ZipFile(fmu) as zf:
+        names = [n for n in zf.namelist() if n.startswith(ZIP_DIR + "/")]
+        if not names:
+            raise BuildError(f"{fmu}: no controller core in it (expected {ZIP_DIR}/; rebuild: python -m cosim build)")
+        zf.extractall(directory, names)
+    return load_library(Path(directory) / ZIP_DIR / LIBRARY_NAME)

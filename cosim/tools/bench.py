@@ -35,7 +35,8 @@ import numpy as np
 
 from cosim.tools.bench_horizons import check_horizons, format_horizons, time_horizons
 from cosim.tools.bench_native import format_native, native_aims
-from cosim.tools.bench_system import CLOSED_LOOP_S, CLOSED_LOOP_TEST, fmu_closed_loop, training_time
+from cosim.tools.bench_system import (BENCH_PARAMETERS, CLOSED_LOOP_S, CLOSED_LOOP_TEST,
+                                      fmu_closed_loop, training_time)
 from cosim.core.paths import DEFAULT_FMU_DIR
 
 log = logging.getLogger(__name__)
@@ -65,9 +66,6 @@ def _load_model(model_path: Path | None) -> tuple[Any, str]:
     return TorqueModel.random(0), "TorqueModel.random(0) (no trained model file)"
 
 
-#: The controller FMU parameters of the benchmark: Table II test 2 (systems/test2.toml).
-BENCH_PARAMETERS: dict[str, float] = {"T": 30.0, "s_ref": 1.0, "tau_max": 1.0, "theta_dot_max": 100.0,
-                                      "theta_ddot_max": 100.0}
 
 
 def bench_config(**overrides: Any) -> Any:
@@ -285,6 +283,7 @@ def _add_native(result: dict[str, Any], fmu_dir: str | Path | None, stop_time_s:
     result["mpc_step_us"]["native"] = native["c_host_step_us"]
     result["mpc_step_us"]["native_do_step_fmpy"] = native["fmpy_do_step_us"]
     result["mpc_step_us"]["python_fmu_do_step_fmpy"] = native["python_fmu_do_step_us"]
+    result["mpc_step_us"]["core_api"] = native["core_api_step_us"]
     result["native_closed_loop"] = native["closed_loop"]
     result["native"] = {"fmu": NATIVE_FMU, "replay_max_diff_rad": native["replay_max_diff_rad"]}
 
@@ -334,7 +333,7 @@ def _aims(default: dict[str, float], speedup: float, result: dict[str, Any]) -> 
 
 
 _AIM_UNITS = {"median_us": "µs", "p99_us": "µs", "closed_loop_wall_s": "s", "controller_peak_rss_mb": "MB",
-              "native_median_us": "µs", "native_p99_us": "µs", "native_do_step_median_us": "µs", "python_fmu_do_step_median_us": "µs",
+              "native_median_us": "µs", "native_p99_us": "µs", "native_do_step_median_us": "µs", "python_fmu_do_step_median_us": "µs", "core_api_step_median_us": "µs",
               "native_controller_share_percent": "%"}
 
 
@@ -345,7 +344,7 @@ def format_table(result: dict[str, Any]) -> list[str]:
              f"load {m['load_average']}",
              f"{'configuration':24s} {'median':>9s} {'p90':>9s} {'p99':>9s} {'max':>9s}   (µs per step)"]
     for name, s in result["mpc_step_us"].items():
-        if name.startswith(("native", "python_fmu")):
+        if name.startswith(("native", "python_fmu", "core_api")):
             continue  # the core's rows: printed with the native closed loop below
         tag = "  (default)" if name == result["default_backend"] else ""
         lines.append(f"{name:24s} {s['median']:9.0f} {s['p90']:9.0f} {s['p99']:9.0f} {s['max']:9.0f}{tag}")
@@ -368,6 +367,7 @@ def format_table(result: dict[str, Any]) -> list[str]:
                                     "c_host_step_us": result["mpc_step_us"]["native"],
                                     "fmpy_do_step_us": result["mpc_step_us"]["native_do_step_fmpy"],
                                     "python_fmu_do_step_us": result["mpc_step_us"]["python_fmu_do_step_fmpy"],
+                                    "core_api_step_us": result["mpc_step_us"]["core_api"],
                                     "replay_max_diff_rad": result["native"]["replay_max_diff_rad"]}))
     elif result.get("native") is not None:
         lines.append(f"native controller: not measured, {result['native']['reason']}")

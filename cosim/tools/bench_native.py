@@ -15,6 +15,10 @@ Three numbers, all on Table II test 2 (``systems/test2.toml``):
 
 The replay makes the two step timings independent of the plant: they measure the controller
 on the inputs of a real closed loop, step for step.
+
+- **The Python API's step** (``fmu_controller.core_controller.CoreController``, the core library
+  TendonMpc.fmu ships): each ``step()`` call timed in an in-process loop with the plant's Python
+  core, the bench's configuration (``bench_system.BENCH_PARAMETERS``), inputs written and outputs copied.
 """
 
 from __future__ import annotations
@@ -29,7 +33,7 @@ from typing import Any, Callable
 import numpy as np
 
 from cosim.paper.scenarios import CONTROLLER_FMUS
-from cosim.tools.bench_system import CLOSED_LOOP_S, CLOSED_LOOP_TEST, fmu_closed_loop
+from cosim.tools.bench_system import BENCH_PARAMETERS, CLOSED_LOOP_S, CLOSED_LOOP_TEST, fmu_closed_loop
 
 NATIVE_FMU = CONTROLLER_FMUS["native"]
 #: Aims (issue "native controller FMU"): the step inside the C host, median and p99 (µs); doStep
@@ -37,6 +41,10 @@ NATIVE_FMU = CONTROLLER_FMUS["native"]
 AIM_STEP_MEDIAN_US, AIM_STEP_P99_US, AIM_DO_STEP_MEDIAN_US, AIM_SHARE_PERCENT = 50.0, 150.0, 100.0, 15.0
 #: Aim (issue "One controller, written once"): TendonMpc.fmu's doStep through fmpy, median (µs).
 AIM_PYTHON_FMU_DO_STEP_MEDIAN_US = 120.0
+#: Aim (the same issue): the Python API's step on the core, median (µs).
+AIM_CORE_API_STEP_MEDIAN_US = 60.0
+#: Steps of the Python API's loop.
+CORE_API_STEPS = 300
 PYTHON_FMU = "TendonMpc.fmu"
 #: The C host replay's commands must equal the closed loop's to this (rad): the same inputs into
 #: the same code. Anything above is a bug worth stopping the benchmark for.
@@ -49,8 +57,8 @@ def bench_native(fmu_dir: Path, *, stop_time_s: float = CLOSED_LOOP_S, warmup_st
     """The native controller's numbers (module docstring) with the FMUs in ``fmu_dir``.
 
     Returns {"closed_loop": fmu_closed_loop's dict + "controller_share", "c_host_step_us": stats,
-    "fmpy_do_step_us": stats, "python_fmu_do_step_us": stats (TendonMpc.fmu), "replay_max_diff_rad"}; ``stats_of`` turns step times (s) into the
-    bench's statistics. The first ``warmup_steps`` of each replay are left out.
+    "fmpy_do_step_us": stats, "python_fmu_do_step_us": stats (TendonMpc.fmu), "core_api_step_us": stats (the
+    Python API), "replay_max_diff_rad"}; ``stats_of`` turns step times (s) into the bench's statistics. The first ``warmup_steps`` of each replay are left out.
     """
     echo(f"native controller: closed loop of test {CLOSED_LOOP_TEST}, {stop_time_s:g} s, with {NATIVE_FMU} ...")
     with tempfile.TemporaryDirectory(prefix="cosim_bench_native_") as tmp:
@@ -63,7 +71,9 @@ def bench_native(fmu_dir: Path, *, stop_time_s: float = CLOSED_LOOP_S, warmup_st
         fmpy_s, fmpy_diff = replay.fmpy_do_steps()
         echo(f"native controller: the same inputs replayed through {PYTHON_FMU} (the same core) ...")
         python_s, python_diff = replay.fmpy_do_steps(Path(fmu_dir) / PYTHON_FMU)
-    return {"closed_loop": loop, "c_host_step_us": stats_of(host_s[warmup_steps:]),
+        echo(f"controller core: its Python API in a loop with the plant, {CORE_API_STEPS} steps ...")
+        api_s = core_api_loop(Path(fmu_dir) / PYTHON_FMU, Path(tmp) / "core", CORE_API_STEPS)
+    return {"core_api_step_us": stats_of(api_s[warmup_steps:]), "closed_loop": loop, "c_host_step_us": stats_of(host_s[warmup_steps:]),
             "fmpy_do_step_us": stats_of(fmpy_s[warmup_steps:]),
             "python_fmu_do_step_us": stats_of(python_s[warmup_steps:]),
             "replay_max_diff_rad": max(host_diff, fmpy_diff, python_diff)}
@@ -165,13 +175,36 @@ class _Replay:
             setters[typ]([vr], [float(value) if typ == "Real" else (int(value) if typ == "Integer" else bool(value))])
 
 
+def core_api_loop(fmu: Path, work: Path, steps: int) -> np.ndarray:
+    """Wall time (s) of each ``CoreController.step`` call, the core library of the Python FMU ``fmu``,
+    in a closed loop with the plant's Python core (lock-step: each state answers the last command)."""
+    from cosim.packaging.core_library import library_of_fmu
+    from fmu_controller.controller_spec import config_from_parameters, default_parameters
+    from fmu_controller.core_controller import CoreController
+    from plant_models import kinematics as K
+    from plant_models.transmission import TendonPlant
+
+    path = config_from_parameters({**default_parameters(), **BENCH_PARAMETERS}).path
+    plant = TendonPlant(theta0=K.inverse_kinematics(path.point(0.0)))
+    ctl = CoreController(BENCH_PARAMETERS, library=library_of_fmu(fmu, work), theta0=plant.theta)
+    theta, theta_dot, echo = plant.theta.copy(), plant.theta_dot.copy(), -1
+    times = np.empty(steps)
+    for k in range(steps):
+        t0 = time.perf_counter()
+        r = ctl.step(theta, theta_dot, applied_step=echo)
+        times[k] = time.perf_counter() - t0
+        out = plant.step(r.theta_rad, r.theta_dot_rad_s)
+        theta, theta_dot, echo = out.theta, out.theta_dot, r.cmd_step
+    return times
+
+
 def format_native(native: dict[str, Any]) -> list[str]:
     """The bench table's lines for :func:`bench_native`'s result."""
     loop = native["closed_loop"]
     per = 1e6 / loop["steps"]
     lines = []
     for label, key in (("native (step, C host)", "c_host_step_us"), ("native (doStep, fmpy)", "fmpy_do_step_us"),
-                       ("TendonMpc (doStep, fmpy)", "python_fmu_do_step_us")):
+                       ("TendonMpc (doStep, fmpy)", "python_fmu_do_step_us"), ("core (Python API)", "core_api_step_us")):
         s = native[key]
         lines.append(f"{label:24s} {s['median']:9.0f} {s['p90']:9.0f} {s['p99']:9.0f} {s['max']:9.0f}")
     lines.append(f"closed loop with {NATIVE_FMU}, test {CLOSED_LOOP_TEST}, {loop['simulated_s']:g} s simulated: "
@@ -192,6 +225,7 @@ def native_aims(result: dict[str, Any]) -> dict[str, dict[str, Any]]:
               "native_do_step_median_us": (AIM_DO_STEP_MEDIAN_US, steps.get("native_do_step_fmpy", {}).get("median")),
               "python_fmu_do_step_median_us": (AIM_PYTHON_FMU_DO_STEP_MEDIAN_US,
                                                steps.get("python_fmu_do_step_fmpy", {}).get("median")),
+              "core_api_step_median_us": (AIM_CORE_API_STEP_MEDIAN_US, steps.get("core_api", {}).get("median")),
               "native_controller_share_percent": (AIM_SHARE_PERCENT,
                                                   None if loop is None else 100.0 * loop["controller_share"])}
     return {key: {"aim": aim, "value": value, "met": None if value is None else value <= aim}

@@ -34,6 +34,9 @@ log = logging.getLogger(__name__)
 CLOSED_LOOP_S = 30.0
 #: The loop benchmarked: Table II test 2.
 CLOSED_LOOP_TEST = 2
+#: The controller FMU parameters of the benchmark: Table II test 2 (systems/test2.toml).
+BENCH_PARAMETERS: dict[str, float] = {"T": 30.0, "s_ref": 1.0, "tau_max": 1.0, "theta_dot_max": 100.0,
+                                      "theta_ddot_max": 100.0}
 
 
 def fmu_closed_loop(fmu_dir: Path, stop_time_s: float = CLOSED_LOOP_S, *, controller_fmu: str | None = None,
