@@ -1,12 +1,14 @@
-"""The native controller gives the Python controller's answers: Table II test 2, 30 s through the
-master, TendonMpcNative.fmu + the plant FMU against TendonMpc.fmu + the plant FMU.
+"""The controller core gives the Python reference controller's answers over a whole test.
 
-Every step's command, streamed plan, path state and supervisor output must agree: the commands
-and plan points to 1e-9 rad (measured: about 1e-13; not 0 because numpy sums some products (H =
-R'R, the Kronecker terms, the folded network bias) through BLAS in another order than the C's
-loops, and DAQP turns 1e-16 in H into about 1e-13 in its answer), every integer and text output
-exactly. The closed loop feeds each difference back through the plant, so this is also the test
-that the differences do not grow over 3000 steps.
+- Table II test 2's controller for 30 s (3000 steps) through the core's Python API
+  (``CoreController``) and through ``MpcController``, each in a closed loop with the plant's Python
+  core: every command to 1e-9 rad (measured: about 1e-13; not 0 because numpy sums some products
+  (H = R'R, the Kronecker terms, the folded network bias) through BLAS in another order than the
+  C's loops, and DAQP turns 1e-16 in H into about 1e-13 in its answer), every status and step
+  label exactly. Each loop feeds its differences back through its plant, so this is also the test
+  that they do not grow.
+- The two controller FMUs through the master (TendonMpcNative.fmu's FMI layer and TendonMpc.fmu's
+  pythonfmu wrapper over the same core): every output but the wall-clock timings the same.
 """
 
 from __future__ import annotations
@@ -40,7 +42,40 @@ def both_runs(native_fmu, project_fmus, tmp_path_factory):
     return _run(project_fmus, out / "python", "python"), _run(project_fmus, out / "native", "native")
 
 
-def test_every_step_of_test2_agrees_with_the_python_controller(both_runs):
+def test_30_s_of_test2_through_the_core_agree_with_the_python_reference(core_library, project_fmus):
+    from fmu_controller.controller_spec import config_from_parameters, default_parameters, supervisor_from_parameters
+    from fmu_controller.core_controller import CoreController
+    from fmu_controller.mpc import MpcController
+    from fmu_controller.tendon_mpc_fmu import _DATA
+    from fmu_controller.torque_model import TorqueModel
+    from plant_models import kinematics as K
+    from plant_models.transmission import TendonPlant
+
+    parameters = dict(load_system(system_path(2), fmu_dir=project_fmus).component("controller").parameters)
+    values = {**default_parameters(), **parameters}
+    config = config_from_parameters(values)
+    start = K.inverse_kinematics(config.path.point(0.0))
+    core = CoreController(parameters, library=core_library, theta0=start)
+    reference = MpcController(config, TorqueModel.load(_DATA / "torque_ann.npz"),
+                              supervisor=supervisor_from_parameters(values))
+    plants = [TendonPlant(theta0=start), TendonPlant(theta0=start)]
+    states = [(p.theta.copy(), p.theta_dot.copy()) for p in plants]
+    echo, worst = [-1, -1], 0.0
+    for k in range(3000):
+        (th_c, v_c), (th_r, v_r) = states
+        c = core.step(th_c, v_c, applied_step=echo[0])
+        r = reference.step(th_r, v_r, applied_step=echo[1], applied_point=0, step_index=k)
+        assert c.status == r.status and c.cmd_step == r.cmd_step, f"step {k}"
+        worst = max(worst, float(np.max(np.abs(c.theta_rad - r.command.theta_rad))))
+        assert worst <= AGREEMENT_RAD, f"step {k}: {worst:.3g} rad"
+        outs = [plants[0].step(c.theta_rad, c.theta_dot_rad_s), plants[1].step(r.command.theta_rad,
+                                                                                 r.command.theta_dot_rad_s)]
+        states = [(o.theta, o.theta_dot) for o in outs]
+        echo = [c.cmd_step, r.cmd_step]
+    assert c.xi > 0.45 and abs(c.xi - r.xi) <= 1e-9  # half of the path in 30 s, as test 2 does
+
+
+def test_both_controller_fmus_give_the_same_outputs_through_the_master(both_runs):
     python, native = both_runs
     rows = len(python.columns["controller.xi"])
     assert rows == len(native.columns["controller.xi"]) == 3001
