@@ -7,10 +7,8 @@ costs a few µs of call overhead (measured on the shared 2-core machine for the 
 QP-parts function: ~190 µs interpreted, ~15 µs compiled).
 
 Compiled libraries are keyed by a hash of the generated source, the compiler flags and the
-casadi version. They are looked up first in :data:`BUNDLED_DIR` (``fmu_controller/compiled``:
-``cosim build`` puts the bundled horizons' libraries there inside TendonMpc.fmu, so the FMU
-runs compiled on a machine without a compiler), then in the on-disk cache, where every process
-that builds the same function (tests, FMU instances, sweeps) compiles it once. The library is written under a temporary name and renamed
+casadi version. They are looked up in the on-disk cache, where every process that builds the
+same function (tests, the bench, sweeps) compiles it once. The library is written under a temporary name and renamed
 into place, so concurrent builders never load a half-written file. No compiler, a failed
 compile or ``TENDON_MPC_NO_COMPILE=1`` fall back to the interpreted Function (same numbers,
 slower); :attr:`CompiledVectorFunction.compiled` and ``.reason`` say which one runs. A function
@@ -46,9 +44,6 @@ COMPILE_FLAGS: tuple[str, ...] = ("-O1", "-fno-tree-dominator-opts", "-fno-tree-
                                   "-shared")
 COMPILE_TIMEOUT_S = 300.0
 
-
-#: Libraries shipped next to this module (read only; filled in the FMU by the build).
-BUNDLED_DIR = Path(__file__).with_name("compiled")
 
 #: Libraries this process already resolved: (id of the Function, cache dir, digest of the
 #: hand-written source and flags) -> (Function, path).
@@ -152,14 +147,12 @@ class CompiledVectorFunction:
                 source = gen.dump()
             key = hashlib.sha256("\n".join([source, *self._flags, ca.__version__]).encode()).hexdigest()
             file_name = f"{name}_{key[:20]}.so"
-            lib_path = BUNDLED_DIR / file_name
+            lib_path = cache_dir / file_name
             if not lib_path.exists():
-                lib_path = cache_dir / file_name
-                if not lib_path.exists():
-                    compiler = shutil.which(os.environ.get("CC", "cc")) or shutil.which("gcc")
-                    if compiler is None:
-                        raise OSError("no C compiler found (cc, gcc; or set CC)")
-                    self._compile_announced(compiler, source, cache_dir, lib_path)
+                compiler = shutil.which(os.environ.get("CC", "cc")) or shutil.which("gcc")
+                if compiler is None:
+                    raise OSError("no C compiler found (cc, gcc; or set CC)")
+                self._compile_announced(compiler, source, cache_dir, lib_path)
             _LIBRARIES[memo] = (self.fn, lib_path)  # keeps fn alive: its id stays its own
         lib = ctypes.CDLL(str(lib_path))
         self._bind(lib, name)
@@ -208,18 +201,3 @@ class CompiledVectorFunction:
         self._lib = lib  # keep the library loaded as long as this object lives
         args = (self._arg, self._res, self._iw, self._w, 0)
         self._call = lambda: fn(*args)
-
-
-def bundle_libraries(functions: list[CompiledVectorFunction], package_dir: Path) -> list[Path]:
-    """Copy the libraries of the compiled ``functions`` into ``package_dir/compiled`` (a staged
-    copy of this package: the lookup place of :data:`BUNDLED_DIR`). Returns the copies; an
-    interpreted function is skipped with a warning (the FMU then compiles or interprets it)."""
-    target = Path(package_dir) / BUNDLED_DIR.name
-    copies = []
-    for f in functions:
-        if f.library is None:
-            log.warning("casadi function %s not bundled: %s", f.fn.name(), f.reason)
-            continue
-        target.mkdir(exist_ok=True)
-        copies.append(Path(shutil.copy2(f.library, target / f.library.name)))
-    return copies

@@ -56,11 +56,12 @@ class CoreController:
     Raises:
         MpcConfigError: the core rejects the parameters (its message names the parameter).
         CoreLibraryError: the library is missing or was built from another table.
+        HorizonUnavailable: a horizon the core lacks could not be compiled here.
     """
 
     def __init__(self, parameters: Mapping[str, Any] | None = None, *, library: CoreLibrary | None = None,
                  theta0: Any = None) -> None:
-        from fmu_controller.core_horizons import horizon_entry
+        from fmu_controller.core_horizons import ensure_horizon
 
         self._lib = library if library is not None else load_library()
         self._core = core = CoreInstance(self._lib, _DATA)
@@ -78,9 +79,7 @@ class CoreController:
         self._at = {name: slot for name, (_typ, slot) in self._lib.slots.items()}
         if theta0 is not None:  # held as the command until the first step, as the FMU holds it
             self._reals("theta_R")[:] = np.asarray(theta0, float)
-        n = int(values["N"])
-        if not core.has_horizon(n) and 1 <= n <= core.max_horizon():
-            core.set_horizon(horizon_entry(self._lib, n))
+        ensure_horizon(core, int(values["N"]))
         status, messages = core.exit_initialization()
         if status >= 3:
             text = next((m for level, m in messages if level >= 3), f"status {status}")

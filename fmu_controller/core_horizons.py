@@ -28,7 +28,7 @@ import time
 from pathlib import Path
 
 from fmu_controller.compiled_function import COMPILE_TIMEOUT_S, default_cache_dir
-from fmu_controller.core_binding import HEADER, CoreLibrary
+from fmu_controller.core_binding import HEADER, CoreInstance, CoreLibrary
 
 log = logging.getLogger(__name__)
 
@@ -96,6 +96,18 @@ def horizon_entry(library: CoreLibrary, n: int, cache_dir: Path | None = None) -
         log.warning("compiled the controller core's horizon N = %d in %.1f s (cache: %s)", n,
                     time.perf_counter() - t0, cache_dir)
     return _loaded(str(lib_path), n)[1]
+
+
+def ensure_horizon(core: CoreInstance, n: int, cache_dir: Path | None = None) -> None:
+    """Give ``core`` horizon ``n`` if the library lacks it and its buffers fit it (compiled first
+    if this machine has not compiled it before); a horizon out of range is left for the core's
+    initialization to reject, naming the horizons there are.
+
+    Raises:
+        HorizonUnavailable: as :func:`horizon_entry`.
+    """
+    if not core.has_horizon(n) and 1 <= n <= core.max_horizon():
+        core.set_horizon(horizon_entry(core.library, n, cache_dir))
 
 
 def _compile(compiler: str, source: str, types_dir: Path, lib_path: Path) -> None:

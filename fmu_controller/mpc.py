@@ -43,9 +43,8 @@ import numpy as np
 from fmu_controller import safety
 from fmu_controller.answer_check import compiled_answer_check, input_buffer, input_layout, output_layout
 from fmu_controller.errors import MpcConfigError, MpcInputError
-from fmu_controller.mpc_build import (POSTURE_TABLE_POINTS, TorqueLinearizer, bundle_compiled,  # noqa: F401 - public here
-                                      compiled_networks, configured_posture_table, posture_table, precompile,
-                                      shift_index)
+from fmu_controller.mpc_build import (POSTURE_TABLE_POINTS, TorqueLinearizer,  # noqa: F401 - public here
+                                      compiled_networks, configured_posture_table, posture_table, shift_index)
 from fmu_controller.mpc_config import ECHO_DELAY, MAX_MEASUREMENT_DELAY_STEPS, MpcConfig
 from fmu_controller.mpc_fallback import BrakingPlans, _Plan
 from fmu_controller.mpc_measurement import MeasurementIntake

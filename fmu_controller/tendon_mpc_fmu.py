@@ -32,7 +32,7 @@ from pythonfmu.enums import Fmi2Status
 import fmu_controller
 from fmu_controller.controller_spec import OUTPUT_START_VALUES, VARIABLES
 from fmu_controller.core_binding import CoreInstance, CoreLibraryError, library_path, load_library
-from fmu_controller.core_horizons import HorizonUnavailable, horizon_entry
+from fmu_controller.core_horizons import HorizonUnavailable, ensure_horizon
 from plant_models.fmi_failure import fail_step, reject_initialization
 
 #: The folder with the shipped torque model (torque_ann.npz), read when model_file is empty.
@@ -203,15 +203,11 @@ class TendonMpc(Fmi2Slave):
         """A horizon the core was not built with: compiled (once per machine) and given to it. If it
         cannot be, the core rejects the horizon, naming those it has; the reason is logged first."""
         n = int(self._integer[_SLOTS["N"][1]])
-        if core.has_horizon(n) or not 1 <= n <= core.max_horizon():
-            return  # the core's own, or one it rejects with the reason
         try:
             with _forwarded_to_fmu_log(self):  # the compile's notices, for an importer that shows FMU logs
-                entry = horizon_entry(core.library, n)
+                ensure_horizon(core, n)
         except (HorizonUnavailable, OSError) as exc:  # OSError: the cache folder cannot be written
             self.log(f"horizon N = {n}: {exc}" if isinstance(exc, OSError) else str(exc), Fmi2Status.warning)
-            return
-        core.set_horizon(entry)
 
     def do_step(self, current_time, step_size):
         try:

@@ -6,9 +6,9 @@ checked the same way (only libc and libm needed, only ``nm_core_*`` exported). B
 host's platform only: the Python FMUs ship ``binaries/linux64`` only.
 
 TendonMpc.fmu carries it in its copy of ``fmu_controller``, in ``compiled/core/`` (a generated
-folder: not part of the package's code digest), with the header the binding is generated from
-``nm_types.h`` (what a horizon compiled on first use includes: :mod:`fmu_controller.core_horizons`)
-and the digest of the build's inputs (:func:`~cosim.packaging.native_fmu.inputs_digest`):
+folder: not part of the package's code digest), with the header the binding is generated from,
+``nm_types.h`` and the generated headers it includes (what a horizon compiled on first use
+needs: :mod:`fmu_controller.core_horizons`), and the digest of the build's inputs (:func:`~cosim.packaging.native_fmu.inputs_digest`):
 :func:`core_outdated` reads it, so a C edit makes the FMU outdated as it does the native FMU.
 """
 

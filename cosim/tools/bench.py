@@ -66,8 +66,6 @@ def _load_model(model_path: Path | None) -> tuple[Any, str]:
     return TorqueModel.random(0), "TorqueModel.random(0) (no trained model file)"
 
 
-
-
 def bench_config(**overrides: Any) -> Any:
     """The MpcConfig of the benchmark, plus ``overrides`` (MpcConfig fields).
 
@@ -333,7 +331,8 @@ def _aims(default: dict[str, float], speedup: float, result: dict[str, Any]) -> 
 
 
 _AIM_UNITS = {"median_us": "µs", "p99_us": "µs", "closed_loop_wall_s": "s", "controller_peak_rss_mb": "MB",
-              "native_median_us": "µs", "native_p99_us": "µs", "native_do_step_median_us": "µs", "python_fmu_do_step_median_us": "µs", "core_api_step_median_us": "µs",
+              "native_median_us": "µs", "native_p99_us": "µs", "native_do_step_median_us": "µs",
+              "python_fmu_do_step_median_us": "µs", "core_api_step_median_us": "µs",
               "native_controller_share_percent": "%"}
 
 

@@ -1,6 +1,6 @@
 """The native controller (TendonMpcNative.fmu) in ``python -m cosim bench``.
 
-Three numbers, all on Table II test 2 (``systems/test2.toml``):
+Four numbers, all on Table II test 2 (``systems/test2.toml``):
 
 - **The 30 s closed loop** with the native controller and the plant FMU through the master
   (:func:`cosim.tools.bench_system.fmu_closed_loop` with the controller slot swapped), and its
@@ -12,13 +12,12 @@ Three numbers, all on Table II test 2 (``systems/test2.toml``):
 - **doStep through fmpy**: the same replay in this process, each ``fmi2DoStep`` call timed from
   Python (fmpy's ctypes call included, setting the inputs not), of TendonMpcNative.fmu and of
   TendonMpc.fmu (the pythonfmu wrapper over the same core: its commands must be the loop's too).
-
-The replay makes the two step timings independent of the plant: they measure the controller
-on the inputs of a real closed loop, step for step.
-
 - **The Python API's step** (``fmu_controller.core_controller.CoreController``, the core library
   TendonMpc.fmu ships): each ``step()`` call timed in an in-process loop with the plant's Python
   core, the bench's configuration (``bench_system.BENCH_PARAMETERS``), inputs written and outputs copied.
+
+The replay makes the doStep timings independent of the plant: they measure the controller on the
+inputs of a real closed loop, step for step.
 """
 
 from __future__ import annotations
@@ -45,7 +44,7 @@ AIM_PYTHON_FMU_DO_STEP_MEDIAN_US = 120.0
 AIM_CORE_API_STEP_MEDIAN_US = 60.0
 #: Steps of the Python API's loop.
 CORE_API_STEPS = 300
-PYTHON_FMU = "TendonMpc.fmu"
+PYTHON_FMU = CONTROLLER_FMUS["python"]
 #: The C host replay's commands must equal the closed loop's to this (rad): the same inputs into
 #: the same code. Anything above is a bug worth stopping the benchmark for.
 REPLAY_TOL_RAD = 1e-12
@@ -57,8 +56,9 @@ def bench_native(fmu_dir: Path, *, stop_time_s: float = CLOSED_LOOP_S, warmup_st
     """The native controller's numbers (module docstring) with the FMUs in ``fmu_dir``.
 
     Returns {"closed_loop": fmu_closed_loop's dict + "controller_share", "c_host_step_us": stats,
-    "fmpy_do_step_us": stats, "python_fmu_do_step_us": stats (TendonMpc.fmu), "core_api_step_us": stats (the
-    Python API), "replay_max_diff_rad"}; ``stats_of`` turns step times (s) into the bench's statistics. The first ``warmup_steps`` of each replay are left out.
+    "fmpy_do_step_us": stats, "python_fmu_do_step_us": stats (TendonMpc.fmu), "core_api_step_us":
+    stats (the Python API), "replay_max_diff_rad"}; ``stats_of`` turns step times (s) into the
+    bench's statistics. The first ``warmup_steps`` of each are left out.
     """
     echo(f"native controller: closed loop of test {CLOSED_LOOP_TEST}, {stop_time_s:g} s, with {NATIVE_FMU} ...")
     with tempfile.TemporaryDirectory(prefix="cosim_bench_native_") as tmp:
@@ -73,9 +73,9 @@ def bench_native(fmu_dir: Path, *, stop_time_s: float = CLOSED_LOOP_S, warmup_st
         python_s, python_diff = replay.fmpy_do_steps(Path(fmu_dir) / PYTHON_FMU)
         echo(f"controller core: its Python API in a loop with the plant, {CORE_API_STEPS} steps ...")
         api_s = core_api_loop(Path(fmu_dir) / PYTHON_FMU, Path(tmp) / "core", CORE_API_STEPS)
-    return {"core_api_step_us": stats_of(api_s[warmup_steps:]), "closed_loop": loop, "c_host_step_us": stats_of(host_s[warmup_steps:]),
-            "fmpy_do_step_us": stats_of(fmpy_s[warmup_steps:]),
-            "python_fmu_do_step_us": stats_of(python_s[warmup_steps:]),
+    return {"closed_loop": loop, "c_host_step_us": stats_of(host_s[warmup_steps:]),
+            "fmpy_do_step_us": stats_of(fmpy_s[warmup_steps:]), "python_fmu_do_step_us": stats_of(python_s[warmup_steps:]),
+            "core_api_step_us": stats_of(api_s[warmup_steps:]),
             "replay_max_diff_rad": max(host_diff, fmpy_diff, python_diff)}
 
 
@@ -204,7 +204,8 @@ def format_native(native: dict[str, Any]) -> list[str]:
     per = 1e6 / loop["steps"]
     lines = []
     for label, key in (("native (step, C host)", "c_host_step_us"), ("native (doStep, fmpy)", "fmpy_do_step_us"),
-                       ("TendonMpc (doStep, fmpy)", "python_fmu_do_step_us"), ("core (Python API)", "core_api_step_us")):
+                       ("TendonMpc (doStep, fmpy)", "python_fmu_do_step_us"),
+                       ("core (Python API)", "core_api_step_us")):
         s = native[key]
         lines.append(f"{label:24s} {s['median']:9.0f} {s['p90']:9.0f} {s['p99']:9.0f} {s['max']:9.0f}")
     lines.append(f"closed loop with {NATIVE_FMU}, test {CLOSED_LOOP_TEST}, {loop['simulated_s']:g} s simulated: "

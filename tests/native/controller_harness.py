@@ -27,7 +27,7 @@ from fmu_controller.torque_model import TorqueModel
 from fmu_controller.torque_networks_compiled import weight_vector
 from plant_models.contract import PLAN_POINTS
 from tests.native.c_types import ctypes_struct
-from tests.native.native_lib import NATIVE_DIR, NmParams, build_library, compiler, fill_params
+from tests.native.native_lib import NATIVE_DIR, build_library, compiler, fill_params
 
 MODEL_FILE = Path(__file__).resolve().parents[2] / "fmu_controller" / "data" / "torque_ann.npz"
 PROBE = Path(__file__).with_name("probe_controller.c")  # the step's vectors, for the comparison

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.native.c_types import NATIVE_DIR, ctypes_struct
+from tests.native.c_types import NATIVE_DIR
 
 
 
@@ -60,11 +60,7 @@ def ptr(array: np.ndarray):
     return array.ctypes.data_as(ctypes.POINTER(ctypes.c_double))
 
 
-#: nm_params (the generated nm_config_table.h), from the header.
-NmParams = ctypes_struct("nm_params")
-
-
-def fill_params(params: NmParams, values: dict) -> None:
+def fill_params(params: ctypes.Structure, values: dict) -> None:
     """Set nm_params from ``native_config_table.param_values`` (strings are kept alive on ``params``)."""
     keep = []
     for field, value in values.items():

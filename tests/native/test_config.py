@@ -23,7 +23,7 @@ from fmu_controller.errors import MpcConfigError
 from fmu_controller.native_config_table import write_source as write_config_table
 from fmu_controller.native_presets import write_presets_source
 from tests.native.c_types import ctypes_struct
-from tests.native.native_lib import NATIVE_DIR, NmParams, build_library, compiler, generated_headers
+from tests.native.native_lib import NATIVE_DIR, build_library, compiler, generated_headers
 
 HERE = NATIVE_DIR.parents[1] / "tests" / "native"
 CONFIG_SOURCES = ["nm_config.c", "nm_config_checks.c", "nm_config_path.c", "nm_text.c"]

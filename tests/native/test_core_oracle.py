@@ -1,5 +1,5 @@
-"""The controller core against the Python reference controller, through the core's generated
-binding (no struct mirrored): the same FMU parameters on both sides, every path shape and
+"""The controller core against the Python reference controller, through the core's Python API
+(``CoreController``, over the generated binding: no struct mirrored): the same FMU parameters on both sides, every path shape and
 horizons 5 to 40, a closed loop with a lagging servo and the plant slot's echo. Each step's
 status, command and streamed plan must agree (1e-9 rad; measured: 3e-13 on test 2 over 30 s).
 
@@ -14,13 +14,11 @@ import numpy as np
 import pytest
 
 from fmu_controller.controller_spec import config_from_parameters, default_parameters, supervisor_from_parameters
-from fmu_controller.core_binding import CoreInstance
-from fmu_controller.core_horizons import horizon_entry
+from fmu_controller.core_controller import CoreController
 from fmu_controller.mpc import MpcController
 from fmu_controller.mpc_build import configured_posture_table
 from fmu_controller.torque_model import TorqueModel
 from fmu_controller.tendon_mpc_fmu import _DATA
-from plant_models.contract import PLAN_POINTS
 
 STEPS = 40
 TOL_RAD = 1e-9
@@ -37,21 +35,6 @@ def _paths(tmp_path) -> dict[str, dict]:
             "waypoints": dict(path_shape="waypoints", path_file=str(file))}
 
 
-def _core(core_library, values: dict, tmp_path) -> CoreInstance:
-    c = CoreInstance(core_library, _DATA)
-    arrays = {"Real": c.reals, "Integer": c.integers, "Boolean": c.booleans}
-    for name, value in values.items():
-        typ, slot = core_library.slots[name]
-        if typ == "String":
-            c.set_string(slot, value)
-        else:
-            arrays[typ][slot] = value
-    n = values["N"]
-    if not c.has_horizon(n):
-        c.set_horizon(horizon_entry(core_library, n, cache_dir=tmp_path / "horizons"))
-    return c
-
-
 CASES = [(shape, 10) for shape in ("circle", "ellipse", "polyline", "waypoints")] + [
     ("circle", n) for n in (5, 20, 30, 40)]
 
@@ -63,33 +46,24 @@ def test_the_core_plans_as_the_python_reference_on_every_path_shape_and_horizon(
     reference = MpcController(config, TorqueModel.load(_DATA / "torque_ann.npz"),
                               supervisor=supervisor_from_parameters(values))
     start = configured_posture_table(config)[0]
-    s = core_library.slots
-    core = _core(core_library, dict(values, **{f"theta_{m}": x for m, x in zip("R e1 e2 W j1".split(), start)}),
-                 tmp_path)
-    assert core.exit_initialization() == (0, [])
-    R = lambda name, k=5: core.reals[s[name][1]:s[name][1] + k]  # noqa: E731
+    core = CoreController(values, library=core_library, theta0=start)
     theta, speed, echo = start.copy(), np.zeros(5), -1
     rng = np.random.default_rng(n)
     statuses = set()
     for k in range(STEPS):
-        R("theta_R")[:], R("theta_dot_R")[:] = theta, speed
-        core.integers[s["applied_step"][1]] = echo
         tau = rng.uniform(-0.3, 0.3, 6)
-        R("tau_R", 6)[:] = tau
-        assert core.do_step(k * 0.01, 0.01)[0] == 0
+        c = core.step(theta, speed, tau_meas=tau, applied_step=echo)
         r = reference.step(theta, speed, tau_meas=tau, applied_step=echo, applied_point=0, step_index=k)
         where = f"{shape} N = {n}, step {k}"
-        assert core.integers[s["status"][1]] == int(r.status), where
+        assert c.status == r.status and c.cmd_step == r.cmd_step, where
         statuses.add(int(r.status))
-        assert core.integers[s["cmd_step"][1]] == r.cmd_step, where
-        np.testing.assert_allclose(R("theta_cmd_R"), r.command.theta_rad, rtol=0, atol=TOL_RAD, err_msg=where)
-        np.testing.assert_allclose(R("theta_dot_cmd_R"), r.command.theta_dot_rad_s, rtol=0, atol=TOL_RAD,
+        np.testing.assert_allclose(c.theta_rad, r.command.theta_rad, rtol=0, atol=TOL_RAD, err_msg=where)
+        np.testing.assert_allclose(c.theta_dot_rad_s, r.command.theta_dot_rad_s, rtol=0, atol=TOL_RAD,
                                    err_msg=where)
-        plan = R("plan_theta_R_1", 5 * (PLAN_POINTS - 1))
-        np.testing.assert_allclose(plan, r.stream_theta_rad[1:].ravel(), rtol=0, atol=TOL_RAD, err_msg=where)
-        np.testing.assert_allclose(core.reals[s["xi"][1]], r.xi, rtol=0, atol=1e-12, err_msg=where)
+        np.testing.assert_allclose(c.stream_theta_rad, r.stream_theta_rad[1:], rtol=0, atol=TOL_RAD, err_msg=where)
+        np.testing.assert_allclose(c.xi, r.xi, rtol=0, atol=1e-12, err_msg=where)
         # the servo lags the command a little: the next measurement is not the plan's own point
         theta = r.command.theta_rad - 0.05 * (r.command.theta_rad - theta)
         speed = 0.9 * r.command.theta_dot_rad_s
         echo = r.cmd_step
-    assert statuses <= {0, 1, 2} and core.reals[s["xi"][1]] > 0.0
+    assert statuses <= {0, 1, 2} and c.xi > 0.0
